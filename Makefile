@@ -1,0 +1,45 @@
+# psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
+.PHONY: all deps build demo test test-asan fuzz bench clean format
+
+JOBS ?= $(shell nproc)
+FUZZ_SECONDS ?= 60
+
+all: build
+
+deps:
+	@scripts/install-deps.sh
+
+build: deps
+	cmake --preset default
+	cmake --build --preset default -j $(JOBS)
+
+demo: build
+	scripts/demo.sh build/default
+
+# Under CI (CI=true) the unit tests also run under ASan+UBSan and each fuzzer runs FUZZ_SECONDS.
+test: build
+	ctest --preset default
+ifeq ($(CI),true)
+	$(MAKE) test-asan fuzz
+endif
+
+test-asan: deps
+	cmake --preset asan
+	cmake --build --preset asan -j $(JOBS)
+	ctest --preset asan
+
+fuzz: deps
+	cmake --preset fuzz
+	cmake --build --preset fuzz -j $(JOBS)
+	scripts/run-fuzzers.sh build/fuzz $(FUZZ_SECONDS)
+
+bench: deps
+	cmake --preset release
+	cmake --build --preset release -j $(JOBS)
+	bench/run.sh build/release
+
+format:
+	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i
+
+clean:
+	rm -rf build
