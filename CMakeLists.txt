@@ -21,6 +21,7 @@ if(PSFCAM_BUILD_TESTS)
 endif()
 
 # Parts, in dependency order (DESIGN.md "Layout").
+add_subdirectory(imageio)
 add_subdirectory(optics)
 add_subdirectory(proto)
 add_subdirectory(config)

@@ -1,0 +1,9 @@
+# Benchmarks (Google Benchmark): bench/*_bench.cpp → one executable each; bench/run.sh runs them all.
+file(GLOB PSFCAM_BENCHES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_bench.cpp)
+foreach(b ${PSFCAM_BENCHES})
+  get_filename_component(name ${b} NAME_WE)
+  add_executable(${name} ${b})
+  target_link_libraries(${name} PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline
+    psfcam_proto psfcam_config benchmark::benchmark psfcam_warnings)
+  target_compile_definitions(${name} PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+endforeach()

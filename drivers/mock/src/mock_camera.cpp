@@ -1,0 +1,296 @@
+// Mock camera: a frame clock at the configured rate (free run), or one exposure per software or
+// external trigger; each frame is rendered from the optical state during its exposure (actuator
+// position at exposure start and end, LCoS pattern, diffuser) and delivered after readout with a
+// sensor timestamp at exposure start. A bounded pool of buffers: when the consumer falls behind the
+// frame is dropped and counted as an underrun, and its frame id is skipped (a gap is a drop).
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <mutex>
+#include <set>
+#include <thread>
+
+#include "mock_common.hpp"
+#include "psfcam/drivers/mock/mock.hpp"
+
+namespace psfcam::drivers::mock {
+namespace {
+
+class MockCamera final : public Camera {
+ public:
+  MockCamera(const std::string& name, const nlohmann::json& cfg, std::shared_ptr<World> world)
+      : Camera(name), world_(std::move(world)) {
+    limits_.max_width = cfg.value("max_width", 1280);
+    limits_.max_height = cfg.value("max_height", 1024);
+    limits_.min_exposure_us = cfg.value("min_exposure_us", 20.0);
+    limits_.max_exposure_us = cfg.value("max_exposure_us", 1e6);
+    limits_.max_gain_db = cfg.value("max_gain_db", 24.0);
+    limits_.max_frame_rate_hz = cfg.value("max_frame_rate_hz", 120.0);
+    limits_.bit_depth = cfg.value("bit_depth", 12);
+    settings_.width = limits_.max_width;
+    settings_.height = limits_.max_height;
+    settings_.bit_depth = limits_.bit_depth;
+    readout_ms_ = cfg.value("readout_ms", 1.0);
+    const auto faults = cfg.value("faults", nlohmann::json::object());
+    for (const auto& id : faults.value("drop_frames", nlohmann::json::array())) drop_ids_.insert(id.get<std::uint64_t>());
+    disconnect_at_ = faults.value("disconnect_at_frame", std::int64_t{-1});
+    stall_at_ = faults.value("stall_at_frame", std::int64_t{-1});
+    stall_ms_ = faults.value("stall_ms", 0.0);
+  }
+  ~MockCamera() override { stop(); }
+
+  std::string backend() const override { return "mock"; }
+  nlohmann::json describe() const override {
+    const auto c = counters();
+    std::lock_guard lk(m_);
+    return {{"backend", "mock"},
+            {"model", "simulated sensor (rendered by the rig simulator)"},
+            {"kind", kind()},
+            {"capabilities", {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "fault_injection"}},
+            {"limits",
+             {{"max_width", limits_.max_width}, {"max_height", limits_.max_height},
+              {"min_exposure_us", limits_.min_exposure_us}, {"max_exposure_us", limits_.max_exposure_us},
+              {"max_gain_db", limits_.max_gain_db}, {"max_frame_rate_hz", limits_.max_frame_rate_hz},
+              {"bit_depth", limits_.bit_depth}}},
+            {"counters",
+             {{"delivered", c.delivered}, {"dropped", c.dropped}, {"underruns", c.underruns},
+              {"missing_packets", c.missing_packets}, {"resent_packets", c.resent_packets},
+              {"timeouts", c.timeouts}}},
+            {"connected", connected_},
+            {"streaming", streaming_.load()}};
+  }
+  nlohmann::json get() const override {
+    std::lock_guard lk(m_);
+    return settings_json(settings_);
+  }
+  static nlohmann::json settings_json(const CameraSettings& s) {
+    return {{"width", s.width}, {"height", s.height}, {"bit_depth", s.bit_depth}, {"exposure_us", s.exposure_us},
+            {"gain_db", s.gain_db}, {"frame_rate_hz", s.frame_rate_hz}, {"trigger", to_string(s.trigger)},
+            {"trigger_source", s.trigger_source}};
+  }
+  void set(const nlohmann::json& s) override {
+    reject_unknown(name(), s, {"width", "height", "exposure_us", "gain_db", "frame_rate_hz", "trigger",
+                               "trigger_source", "inject_fault"});
+    if (s.contains("inject_fault")) {
+      if (!s["inject_fault"].is_string())
+        throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected a string", "inject_fault");
+      const std::string f = s["inject_fault"];
+      std::lock_guard lk(m_);
+      if (f == "disconnect") connected_ = false;
+      else if (f == "drop_next") drop_ids_.insert(next_id_);
+      else if (f == "none") connected_ = true;
+      else throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected disconnect, drop_next or none",
+                             "inject_fault");
+      cv_.notify_all();
+      return;
+    }
+    CameraSettings next = settings();
+    if (s.contains("width")) next.width = static_cast<int>(number_in(name(), s, "width", 16, limits_.max_width));
+    if (s.contains("height")) next.height = static_cast<int>(number_in(name(), s, "height", 16, limits_.max_height));
+    if (s.contains("exposure_us"))
+      next.exposure_us = number_in(name(), s, "exposure_us", limits_.min_exposure_us, limits_.max_exposure_us);
+    if (s.contains("gain_db")) next.gain_db = number_in(name(), s, "gain_db", 0, limits_.max_gain_db);
+    if (s.contains("frame_rate_hz"))
+      next.frame_rate_hz = number_in(name(), s, "frame_rate_hz", 0.1, limits_.max_frame_rate_hz);
+    if (s.contains("trigger")) {
+      const auto m = s["trigger"].is_string() ? trigger_mode_from_string(s["trigger"]) : std::nullopt;
+      if (!m)
+        throw DeviceError(ErrorKind::invalid_setting, name(), "trigger: expected free_run, software or external",
+                          "trigger");
+      next.trigger = *m;
+    }
+    if (s.contains("trigger_source")) {
+      if (!s["trigger_source"].is_string())
+        throw DeviceError(ErrorKind::invalid_setting, name(), "trigger_source: expected a string", "trigger_source");
+      next.trigger_source = s["trigger_source"];
+    }
+    configure(next);
+  }
+  void connect() override {
+    std::lock_guard lk(m_);
+    connected_ = true;
+  }
+  void disconnect() override {
+    stop();
+    std::lock_guard lk(m_);
+    connected_ = false;
+  }
+  bool connected() const override {
+    std::lock_guard lk(m_);
+    return connected_;
+  }
+  CameraLimits limits() const override { return limits_; }
+  CameraSettings settings() const override {
+    std::lock_guard lk(m_);
+    return settings_;
+  }
+  void configure(const CameraSettings& s) override {
+    auto bad = [&](const std::string& field, const std::string& msg) {
+      throw DeviceError(ErrorKind::invalid_setting, name(), field + ": " + msg, field);
+    };
+    if (s.width < 16 || s.width > limits_.max_width) bad("width", "outside [16, " + std::to_string(limits_.max_width) + "]");
+    if (s.height < 16 || s.height > limits_.max_height)
+      bad("height", "outside [16, " + std::to_string(limits_.max_height) + "]");
+    if (!(s.frame_rate_hz > 0 && s.frame_rate_hz <= limits_.max_frame_rate_hz))
+      bad("frame_rate_hz", "outside (0, " + std::to_string(limits_.max_frame_rate_hz) + "]");
+    if (!(s.exposure_us >= limits_.min_exposure_us && s.exposure_us <= limits_.max_exposure_us))
+      bad("exposure_us", "outside [" + std::to_string(limits_.min_exposure_us) + ", " +
+                             std::to_string(limits_.max_exposure_us) + "]");
+    if (s.trigger == TriggerMode::free_run && s.exposure_us > 1e6 / s.frame_rate_hz)
+      bad("exposure_us", "longer than the frame period at " + std::to_string(s.frame_rate_hz) + " fps");
+    if (!(s.gain_db >= 0 && s.gain_db <= limits_.max_gain_db))
+      bad("gain_db", "outside [0, " + std::to_string(limits_.max_gain_db) + "]");
+    std::lock_guard lk(m_);
+    settings_ = s;
+    settings_.bit_depth = limits_.bit_depth;
+  }
+
+  void start(std::size_t buffer_count) override {
+    stop();
+    std::lock_guard lk(m_);
+    require_connected(name(), connected_);
+    capacity_ = std::max<std::size_t>(1, buffer_count);
+    queue_.clear();
+    triggers_ = 0;
+    frame_index_ = 0;
+    streaming_ = true;
+    thread_ = std::thread([this] { run(); });
+  }
+  void stop() override {
+    streaming_ = false;
+    cv_.notify_all();
+    if (thread_.joinable()) thread_.join();
+  }
+  bool streaming() const override { return streaming_; }
+  void software_trigger() override {
+    std::lock_guard lk(m_);
+    ++triggers_;
+    cv_.notify_all();
+  }
+  std::optional<Frame> wait_frame(std::chrono::milliseconds timeout) override {
+    std::unique_lock lk(m_);
+    const bool ready = frame_cv_.wait_for(lk, timeout, [&] { return !queue_.empty() || !connected_; });
+    if (!connected_) throw DeviceError(ErrorKind::lost, name(), name() + " stopped responding (link lost)");
+    if (!ready) {
+      ++counters_.timeouts;
+      return std::nullopt;
+    }
+    Frame f = std::move(queue_.front());
+    queue_.pop_front();
+    return f;
+  }
+  CameraCounters counters() const override {
+    std::lock_guard lk(m_);
+    return counters_;
+  }
+
+ private:
+  void run() {
+    const CameraSettings s = settings();
+    const auto period_ns = static_cast<std::int64_t>(1e9 / s.frame_rate_hz);
+    std::int64_t next = monotonic_ns() + period_ns / 4;
+    while (streaming_) {
+      if (s.trigger != TriggerMode::free_run) {
+        std::unique_lock lk(m_);
+        cv_.wait_for(lk, std::chrono::milliseconds(20), [&] { return triggers_ > 0 || !streaming_; });
+        if (!streaming_) break;
+        if (triggers_ == 0) continue;
+        --triggers_;
+        next = monotonic_ns();
+      } else {
+        const std::int64_t now = monotonic_ns();
+        if (next > now) std::this_thread::sleep_for(std::chrono::nanoseconds(next - now));
+      }
+      const std::int64_t t0 = next;
+      const auto exposure_ns = static_cast<std::int64_t>(s.exposure_us * 1e3);
+      next += period_ns;
+      // Exposure and readout happen in real time; render once the exposure window is over.
+      const std::int64_t ready_at = t0 + exposure_ns + static_cast<std::int64_t>(readout_ms_ * 1e6);
+      const std::int64_t now = monotonic_ns();
+      if (ready_at > now) std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - now));
+      std::uint64_t id;
+      bool drop, disconnect, stall;
+      {
+        std::lock_guard lk(m_);
+        if (!connected_) {
+          frame_cv_.notify_all();
+          continue;
+        }
+        id = next_id_++;
+        drop = drop_ids_.erase(id) > 0;
+        disconnect = disconnect_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == disconnect_at_;
+        stall = stall_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == stall_at_;
+      }
+      if (disconnect) {
+        std::lock_guard lk(m_);
+        connected_ = false;
+        disconnect_at_ = -1;
+        frame_cv_.notify_all();
+        continue;
+      }
+      if (stall) std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(stall_ms_ * 1e3)));
+      sim::OpticalState os;
+      os.exposure_us = s.exposure_us;
+      os.gain_db = s.gain_db;
+      os.frame_index = frame_index_++;
+      os.exposure_start_ns = t0;
+      os.width = s.width;
+      os.height = s.height;
+      os.bit_depth = s.bit_depth;
+      if (world_ && world_->focus) {
+        os.focus_start_mm = true_position_at(*world_->focus, t0);
+        os.focus_end_mm = true_position_at(*world_->focus, t0 + exposure_ns);
+      }
+      if (world_ && world_->aperture) std::tie(os.aperture, os.aperture_slot) = pattern_at(*world_->aperture, t0);
+      if (world_ && world_->diffuser) os.diffuser_in = diffuser_in_at(*world_->diffuser, t0);
+      if (drop) {
+        std::lock_guard lk(m_);
+        ++counters_.dropped;
+        continue;
+      }
+      Frame f;
+      f.image = world_ && world_->renderer ? world_->renderer->render(os)
+                                           : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
+      f.frame_id = id;
+      f.sensor_timestamp_ns = t0;  // the mock's sensor clock is the host monotonic clock
+      f.host_monotonic_ns = monotonic_ns();
+      f.host_realtime_ns = realtime_ns();
+      f.exposure_us = s.exposure_us;
+      f.gain_db = s.gain_db;
+      std::lock_guard lk(m_);
+      if (queue_.size() >= capacity_) {
+        ++counters_.underruns;
+        ++counters_.dropped;
+        continue;
+      }
+      queue_.push_back(std::move(f));
+      ++counters_.delivered;
+      frame_cv_.notify_all();
+    }
+  }
+
+  mutable std::mutex m_;
+  std::condition_variable cv_, frame_cv_;
+  std::shared_ptr<World> world_;
+  CameraLimits limits_;
+  CameraSettings settings_;
+  CameraCounters counters_;
+  std::deque<Frame> queue_;
+  std::size_t capacity_ = 8;
+  std::thread thread_;
+  std::atomic<bool> streaming_{false};
+  bool connected_ = true;
+  std::uint64_t triggers_ = 0, next_id_ = 1, frame_index_ = 0;
+  std::set<std::uint64_t> drop_ids_;
+  std::int64_t disconnect_at_ = -1, stall_at_ = -1;
+  double stall_ms_ = 0, readout_ms_ = 1.0;
+};
+
+}  // namespace
+
+std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg, std::shared_ptr<World> world) {
+  return std::make_unique<MockCamera>(name, cfg, std::move(world));
+}
+
+}  // namespace psfcam::drivers::mock

@@ -1,0 +1,196 @@
+// Mock focus actuator: trapezoidal kinematics (max speed, max acceleration), command latency,
+// travel limits and Gaussian readback noise.
+#include <chrono>
+#include <cmath>
+#include <mutex>
+#include <random>
+#include <thread>
+
+#include "mock_common.hpp"
+#include "psfcam/drivers/mock/mock.hpp"
+
+namespace psfcam::drivers::mock {
+
+// One move: starts at t0_ns from p0 towards p1, cruise speed v, acceleration a.
+struct Move {
+  std::int64_t t0_ns = 0;
+  double p0 = 0, p1 = 0, v = 1, a = 1;
+
+  double duration_s() const {
+    const double d = std::abs(p1 - p0);
+    if (d == 0) return 0;
+    if (d < v * v / a) return 2.0 * std::sqrt(d / a);
+    return v / a + (d - v * v / a) / v + v / a;
+  }
+  double at(std::int64_t t_ns) const {
+    const double t = static_cast<double>(t_ns - t0_ns) * 1e-9;
+    if (t <= 0) return p0;
+    const double d = std::abs(p1 - p0), dir = p1 >= p0 ? 1.0 : -1.0;
+    double s;
+    if (d < v * v / a) {  // triangular profile
+      const double th = std::sqrt(d / a);
+      if (t < th) s = 0.5 * a * t * t;
+      else if (t < 2 * th) s = d - 0.5 * a * (2 * th - t) * (2 * th - t);
+      else s = d;
+    } else {
+      const double ta = v / a, tc = (d - v * v / a) / v;
+      if (t < ta) s = 0.5 * a * t * t;
+      else if (t < ta + tc) s = 0.5 * v * ta + v * (t - ta);
+      else if (t < 2 * ta + tc) s = d - 0.5 * a * (2 * ta + tc - t) * (2 * ta + tc - t);
+      else s = d;
+    }
+    return p0 + dir * s;
+  }
+  std::int64_t end_ns() const { return t0_ns + static_cast<std::int64_t>(duration_s() * 1e9); }
+};
+
+class MockFocusActuator final : public FocusActuator {
+ public:
+  MockFocusActuator(const std::string& name, const nlohmann::json& cfg) : FocusActuator(name) {
+    limits_.min_mm = cfg.value("min_mm", 0.0);
+    limits_.max_mm = cfg.value("max_mm", 1.0);
+    limits_.max_speed_mm_s = cfg.value("max_speed_mm_s", 10.0);
+    limits_.max_accel_mm_s2 = cfg.value("max_accel_mm_s2", 500.0);
+    limits_.latency_ms = cfg.value("latency_ms", 1.0);
+    limits_.position_noise_mm = cfg.value("position_noise_mm", 0.0);
+    limits_.park_mm = cfg.value("park_mm", limits_.min_mm);
+    move_.p0 = move_.p1 = limits_.park_mm;
+    rng_.seed(cfg.value("seed", 11u));
+  }
+
+  std::string backend() const override { return "mock"; }
+  nlohmann::json describe() const override {
+    std::lock_guard lk(m_);
+    return {{"backend", "mock"},
+            {"model", "simulated actuator (trapezoidal kinematics)"},
+            {"kind", kind()},
+            {"capabilities", {"move_to", "readback", "stop", "park"}},
+            {"limits",
+             {{"min_mm", limits_.min_mm}, {"max_mm", limits_.max_mm}, {"max_speed_mm_s", limits_.max_speed_mm_s},
+              {"max_accel_mm_s2", limits_.max_accel_mm_s2}, {"latency_ms", limits_.latency_ms},
+              {"position_noise_mm", limits_.position_noise_mm}, {"park_mm", limits_.park_mm}}},
+            {"counters", {{"moves", moves_}, {"readbacks", readbacks_}}},
+            {"connected", connected_}};
+  }
+  nlohmann::json get() const override {
+    std::lock_guard lk(m_);
+    return {{"position_mm", move_.at(monotonic_ns())}, {"target_mm", move_.p1}, {"speed_mm_s", move_.v}};
+  }
+  void set(const nlohmann::json& s) override {
+    reject_unknown(name(), s, {"target_mm", "speed_mm_s", "inject_fault"});
+    if (s.contains("inject_fault")) {
+      std::lock_guard lk(m_);
+      connected_ = s["inject_fault"] != "disconnect";
+      return;
+    }
+    const double speed = s.contains("speed_mm_s") ? number_in(name(), s, "speed_mm_s", 1e-6, limits_.max_speed_mm_s)
+                                                  : limits_.max_speed_mm_s;
+    if (s.contains("target_mm")) move_to(number_in(name(), s, "target_mm", limits_.min_mm, limits_.max_mm), speed);
+  }
+  void connect() override {
+    std::lock_guard lk(m_);
+    connected_ = true;
+  }
+  void disconnect() override {
+    std::lock_guard lk(m_);
+    connected_ = false;
+  }
+  bool connected() const override {
+    std::lock_guard lk(m_);
+    return connected_;
+  }
+
+  ActuatorLimits limits() const override { return limits_; }
+
+  void move_to(double target_mm, double speed_mm_s) override {
+    if (!(target_mm >= limits_.min_mm - 1e-9 && target_mm <= limits_.max_mm + 1e-9))
+      throw DeviceError(ErrorKind::invalid_setting, name(),
+                        "target " + std::to_string(target_mm) + " mm is outside the travel [" +
+                            std::to_string(limits_.min_mm) + ", " + std::to_string(limits_.max_mm) + "] mm",
+                        "target_mm");
+    if (!(speed_mm_s > 0 && speed_mm_s <= limits_.max_speed_mm_s * (1 + 1e-9)))
+      throw DeviceError(ErrorKind::invalid_setting, name(),
+                        "speed " + std::to_string(speed_mm_s) + " mm/s is outside (0, " +
+                            std::to_string(limits_.max_speed_mm_s) + "] mm/s",
+                        "speed_mm_s");
+    std::lock_guard lk(m_);
+    require_connected(name(), connected_);
+    const std::int64_t now = monotonic_ns();
+    Move m;
+    m.t0_ns = now + static_cast<std::int64_t>(limits_.latency_ms * 1e6);
+    m.p0 = move_.at(now);
+    m.p1 = target_mm;
+    m.v = std::min(speed_mm_s, limits_.max_speed_mm_s);
+    m.a = limits_.max_accel_mm_s2;
+    move_ = m;
+    ++moves_;
+  }
+
+  void wait_idle(std::chrono::milliseconds timeout) override {
+    const std::int64_t deadline = monotonic_ns() + timeout.count() * 1'000'000;
+    for (;;) {
+      std::int64_t end;
+      {
+        std::lock_guard lk(m_);
+        require_connected(name(), connected_);
+        end = move_.end_ns();
+      }
+      const std::int64_t now = monotonic_ns();
+      if (now >= end) return;
+      if (now >= deadline)
+        throw DeviceError(ErrorKind::timeout, name(), "move did not finish within " +
+                                                          std::to_string(timeout.count()) + " ms");
+      std::this_thread::sleep_for(std::chrono::nanoseconds(std::min<std::int64_t>(end - now, 2'000'000)));
+    }
+  }
+
+  PositionSample position() override {
+    std::lock_guard lk(m_);
+    if (!connected_) throw DeviceError(ErrorKind::lost, name(), name() + " does not answer (disconnected)");
+    ++readbacks_;
+    const std::int64_t now = monotonic_ns();
+    std::normal_distribution<double> noise(0.0, limits_.position_noise_mm);
+    const double n = limits_.position_noise_mm > 0 ? noise(rng_) : 0.0;
+    return {move_.at(now) + n, now, now < move_.end_ns()};
+  }
+  bool moving() override {
+    std::lock_guard lk(m_);
+    return monotonic_ns() < move_.end_ns();
+  }
+  void stop() override {
+    std::lock_guard lk(m_);
+    const std::int64_t now = monotonic_ns();
+    const double p = move_.at(now);
+    move_ = Move{now, p, p, limits_.max_speed_mm_s, limits_.max_accel_mm_s2};
+  }
+  void park() override {
+    move_to(limits_.park_mm, limits_.max_speed_mm_s);
+    wait_idle(std::chrono::milliseconds(
+        static_cast<int>(2000 + 1000 * (limits_.max_mm - limits_.min_mm) / limits_.max_speed_mm_s)));
+  }
+
+  double true_at(std::int64_t t_ns) const {
+    std::lock_guard lk(m_);
+    return move_.at(t_ns);
+  }
+
+ private:
+  mutable std::mutex m_;
+  ActuatorLimits limits_;
+  Move move_;
+  bool connected_ = true;
+  std::uint64_t moves_ = 0, readbacks_ = 0;
+  std::mt19937 rng_;
+};
+
+std::unique_ptr<FocusActuator> make_focus_actuator(const std::string& name, const nlohmann::json& cfg) {
+  return std::make_unique<MockFocusActuator>(name, cfg);
+}
+
+double true_position_at(const MockFocusActuator& focus, std::int64_t t_ns) { return focus.true_at(t_ns); }
+
+}  // namespace psfcam::drivers::mock
+
+namespace psfcam::drivers::mock {
+MockFocusActuator* as_mock(FocusActuator* device) { return dynamic_cast<MockFocusActuator*>(device); }
+}  // namespace psfcam::drivers::mock

@@ -1,0 +1,77 @@
+#pragma once
+// Image files: multi-page TIFF (16-bit and float32) through libtiff, other formats through OpenCV,
+// PNG previews, and atomic file replacement (temp file, fsync, rename, fsync of the folder).
+// Files open in Fiji, tifffile/PIL and OpenCV without special readers.
+
+#include <opencv2/core.hpp>
+
+#include <cstdint>
+#include <filesystem>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace psfcam::imageio {
+
+class ImageIoError : public std::runtime_error {
+ public:
+  ImageIoError(const std::filesystem::path& path, const std::string& what)
+      : std::runtime_error(path.string() + ": " + what), path_(path) {}
+  const std::filesystem::path& path() const { return path_; }
+
+ private:
+  std::filesystem::path path_;
+};
+
+// Write `content` to `path` atomically (the old file, if any, stays until the new one is complete).
+void atomic_write(const std::filesystem::path& path, const std::string& content);
+
+// Pages must share size and type: CV_8UC1, CV_16UC1, CV_32FC1 or CV_8UC3/CV_16UC3 (RGB on disk,
+// BGR in memory as OpenCV has it). Written atomically.
+void write_tiff(const std::filesystem::path& path, const std::vector<cv::Mat>& pages,
+                const std::string& description = {});
+inline void write_tiff(const std::filesystem::path& path, const cv::Mat& image,
+                       const std::string& description = {}) {
+  write_tiff(path, std::vector<cv::Mat>{image}, description);
+}
+
+// Every page of a TIFF. Throws ImageIoError naming the file on any problem. A file cut off after
+// some complete pages returns those pages when `allow_truncated` is true.
+std::vector<cv::Mat> read_tiff(const std::filesystem::path& path, bool allow_truncated = false);
+
+// Any single image OpenCV or libtiff can read, unchanged depth (8 or 16 bit, grey or colour).
+cv::Mat read_image(const std::filesystem::path& path);
+
+// Appends pages to a TIFF one at a time (capture streams frames to disk). The file is written
+// under `<path>.partial` and renamed to `path` by finish(); every page is flushed as it is
+// written, so a killed process leaves a partial file whose complete pages can be read back.
+class TiffAppender {
+ public:
+  explicit TiffAppender(const std::filesystem::path& path, const std::string& description = {});
+  ~TiffAppender();
+  TiffAppender(const TiffAppender&) = delete;
+  TiffAppender& operator=(const TiffAppender&) = delete;
+
+  void append(const cv::Mat& page);
+  std::size_t pages() const { return pages_; }
+  std::uint64_t bytes_written() const { return bytes_; }
+  // fsync, rename to the final path, fsync the folder.
+  void finish();
+  static std::filesystem::path partial_path(const std::filesystem::path& path);
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+  std::filesystem::path path_;
+  std::size_t pages_ = 0;
+  std::uint64_t bytes_ = 0;
+};
+
+// An 8-bit PNG a person can look at. Float images are scaled from [lo, hi] (NaN → black); when
+// lo == hi the range is taken from the 1st and 99th percentiles of the finite values.
+// colormap: -1 = grey, otherwise an OpenCV cv::ColormapTypes value (e.g. cv::COLORMAP_VIRIDIS).
+void write_png_preview(const std::filesystem::path& path, const cv::Mat& image, double lo = 0.0,
+                       double hi = 0.0, int colormap = -1);
+
+}  // namespace psfcam::imageio

@@ -1,0 +1,305 @@
+#include "psfcam/imageio/imageio.hpp"
+
+#include <fcntl.h>
+#include <tiffio.h>
+#include <unistd.h>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <cerrno>
+#include <cmath>
+#include <cstring>
+#include <fstream>
+
+namespace psfcam::imageio {
+namespace fs = std::filesystem;
+namespace {
+
+void fsync_path(const fs::path& p, bool directory) {
+  const int fd = ::open(p.c_str(), directory ? (O_RDONLY | O_DIRECTORY) : O_RDONLY);
+  if (fd < 0) return;
+  ::fsync(fd);
+  ::close(fd);
+}
+
+fs::path temp_path_for(const fs::path& path) {
+  return path.parent_path() / ("." + path.filename().string() + ".tmp" + std::to_string(::getpid()));
+}
+
+void commit_rename(const fs::path& tmp, const fs::path& path) {
+  fsync_path(tmp, false);
+  std::error_code ec;
+  fs::rename(tmp, path, ec);
+  if (ec) {
+    fs::remove(tmp, ec);
+    throw ImageIoError(path, "rename failed: " + ec.message());
+  }
+  fsync_path(path.parent_path().empty() ? fs::path(".") : path.parent_path(), true);
+}
+
+// libtiff reports through global handlers; keep the last message so errors can name it.
+thread_local std::string g_tiff_error;
+void tiff_error_handler(const char* module, const char* fmt, va_list ap) {
+  char buf[512];
+  std::vsnprintf(buf, sizeof buf, fmt, ap);
+  g_tiff_error = std::string(module ? module : "tiff") + ": " + buf;
+}
+void tiff_warning_handler(const char*, const char*, va_list) {}
+struct TiffHandlers {
+  TiffHandlers() {
+    TIFFSetErrorHandler(tiff_error_handler);
+    TIFFSetWarningHandler(tiff_warning_handler);
+  }
+};
+const TiffHandlers g_handlers;
+
+void check_page_type(const fs::path& path, const cv::Mat& m) {
+  const int t = m.type();
+  if (t != CV_8UC1 && t != CV_16UC1 && t != CV_32FC1 && t != CV_8UC3 && t != CV_16UC3)
+    throw ImageIoError(path, "unsupported image type " + cv::typeToString(t) +
+                                 " (expected 8/16-bit grey or RGB, or 32-bit float grey)");
+  if (m.empty()) throw ImageIoError(path, "empty image");
+}
+
+void write_page(TIFF* tif, const fs::path& path, const cv::Mat& page, const std::string& description,
+                bool first, int page_index) {
+  check_page_type(path, page);
+  const int channels = page.channels();
+  const int depth = page.depth();
+  const int bits = depth == CV_8U ? 8 : depth == CV_16U ? 16 : 32;
+  TIFFSetField(tif, TIFFTAG_IMAGEWIDTH, static_cast<uint32_t>(page.cols));
+  TIFFSetField(tif, TIFFTAG_IMAGELENGTH, static_cast<uint32_t>(page.rows));
+  TIFFSetField(tif, TIFFTAG_SAMPLESPERPIXEL, static_cast<uint16_t>(channels));
+  TIFFSetField(tif, TIFFTAG_BITSPERSAMPLE, static_cast<uint16_t>(bits));
+  TIFFSetField(tif, TIFFTAG_SAMPLEFORMAT,
+               static_cast<uint16_t>(depth == CV_32F ? SAMPLEFORMAT_IEEEFP : SAMPLEFORMAT_UINT));
+  TIFFSetField(tif, TIFFTAG_PHOTOMETRIC,
+               static_cast<uint16_t>(channels == 3 ? PHOTOMETRIC_RGB : PHOTOMETRIC_MINISBLACK));
+  TIFFSetField(tif, TIFFTAG_PLANARCONFIG, static_cast<uint16_t>(PLANARCONFIG_CONTIG));
+  TIFFSetField(tif, TIFFTAG_COMPRESSION, static_cast<uint16_t>(COMPRESSION_NONE));
+  TIFFSetField(tif, TIFFTAG_ROWSPERSTRIP, static_cast<uint32_t>(std::max(1, 65536 / static_cast<int>(page.step[0]))));
+  TIFFSetField(tif, TIFFTAG_SUBFILETYPE, static_cast<uint32_t>(0));
+  TIFFSetField(tif, TIFFTAG_PAGENUMBER, static_cast<uint16_t>(page_index), static_cast<uint16_t>(0));
+  if (first && !description.empty()) TIFFSetField(tif, TIFFTAG_IMAGEDESCRIPTION, description.c_str());
+  cv::Mat rgb;
+  const cv::Mat* src = &page;
+  if (channels == 3) {
+    cv::cvtColor(page, rgb, cv::COLOR_BGR2RGB);
+    src = &rgb;
+  }
+  for (int y = 0; y < src->rows; ++y) {
+    if (TIFFWriteScanline(tif, const_cast<uchar*>(src->ptr(y)), static_cast<uint32_t>(y), 0) < 0)
+      throw ImageIoError(path, "write failed (disk full?): " + g_tiff_error);
+  }
+  if (!TIFFWriteDirectory(tif)) throw ImageIoError(path, "write failed (disk full?): " + g_tiff_error);
+}
+
+// Large stacks (> 2 GiB) need BigTIFF; Fiji and tifffile read both.
+const char* tiff_mode_for(std::uint64_t bytes) { return bytes > (std::uint64_t{1} << 31) ? "w8" : "w"; }
+
+}  // namespace
+
+void atomic_write(const fs::path& path, const std::string& content) {
+  const fs::path tmp = temp_path_for(path);
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) throw ImageIoError(path, std::string("cannot create: ") + std::strerror(errno));
+  std::size_t done = 0;
+  while (done < content.size()) {
+    const ssize_t n = ::write(fd, content.data() + done, content.size() - done);
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      const int err = errno;
+      ::close(fd);
+      ::unlink(tmp.c_str());
+      throw ImageIoError(path, std::string("write failed: ") + std::strerror(err));
+    }
+    done += static_cast<std::size_t>(n);
+  }
+  if (::fsync(fd) != 0 || ::close(fd) != 0) {
+    const int err = errno;
+    ::unlink(tmp.c_str());
+    throw ImageIoError(path, std::string("write failed: ") + std::strerror(err));
+  }
+  commit_rename(tmp, path);
+}
+
+void write_tiff(const fs::path& path, const std::vector<cv::Mat>& pages, const std::string& description) {
+  if (pages.empty()) throw ImageIoError(path, "no pages to write");
+  std::uint64_t bytes = 0;
+  for (const auto& p : pages) bytes += p.total() * p.elemSize();
+  const fs::path tmp = temp_path_for(path);
+  TIFF* tif = TIFFOpen(tmp.c_str(), tiff_mode_for(bytes));
+  if (!tif) throw ImageIoError(path, "cannot create: " + g_tiff_error);
+  try {
+    for (std::size_t i = 0; i < pages.size(); ++i) {
+      if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
+        throw ImageIoError(path, "page " + std::to_string(i) + " differs in size or type from page 0");
+      write_page(tif, path, pages[i], description, i == 0, static_cast<int>(i));
+    }
+  } catch (...) {
+    TIFFClose(tif);
+    std::error_code ec;
+    fs::remove(tmp, ec);
+    throw;
+  }
+  TIFFClose(tif);
+  commit_rename(tmp, path);
+}
+
+std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
+  if (!fs::exists(path)) throw ImageIoError(path, "no such file");
+  TIFF* tif = TIFFOpen(path.c_str(), "r");
+  if (!tif) throw ImageIoError(path, "not a readable TIFF: " + g_tiff_error);
+  std::vector<cv::Mat> pages;
+  try {
+    do {
+      uint32_t w = 0, h = 0;
+      uint16_t spp = 1, bps = 8, fmt = SAMPLEFORMAT_UINT, planar = PLANARCONFIG_CONTIG, photometric = 1;
+      TIFFGetField(tif, TIFFTAG_IMAGEWIDTH, &w);
+      TIFFGetField(tif, TIFFTAG_IMAGELENGTH, &h);
+      TIFFGetFieldDefaulted(tif, TIFFTAG_SAMPLESPERPIXEL, &spp);
+      TIFFGetFieldDefaulted(tif, TIFFTAG_BITSPERSAMPLE, &bps);
+      TIFFGetFieldDefaulted(tif, TIFFTAG_SAMPLEFORMAT, &fmt);
+      TIFFGetFieldDefaulted(tif, TIFFTAG_PLANARCONFIG, &planar);
+      TIFFGetFieldDefaulted(tif, TIFFTAG_PHOTOMETRIC, &photometric);
+      if (w == 0 || h == 0 || w > 65536 || h > 65536)
+        throw ImageIoError(path, "page " + std::to_string(pages.size()) + " has invalid size");
+      int depth = -1;
+      if (bps == 8 && fmt == SAMPLEFORMAT_UINT) depth = CV_8U;
+      if (bps == 16 && fmt == SAMPLEFORMAT_UINT) depth = CV_16U;
+      if (bps == 32 && fmt == SAMPLEFORMAT_IEEEFP) depth = CV_32F;
+      if (depth < 0 || (spp != 1 && spp != 3 && spp != 4) || (spp > 1 && planar != PLANARCONFIG_CONTIG)) {
+        // Anything else (palette, 1-bit, planar, YCbCr...) goes through libtiff's RGBA reader.
+        cv::Mat rgba(static_cast<int>(h), static_cast<int>(w), CV_8UC4);
+        if (!TIFFReadRGBAImageOriented(tif, w, h, reinterpret_cast<uint32_t*>(rgba.data), ORIENTATION_TOPLEFT, 0))
+          throw ImageIoError(path, "page " + std::to_string(pages.size()) + ": " + g_tiff_error);
+        cv::Mat bgr;
+        cv::cvtColor(rgba, bgr, cv::COLOR_RGBA2BGR);
+        pages.push_back(bgr);
+        continue;
+      }
+      cv::Mat page(static_cast<int>(h), static_cast<int>(w), CV_MAKETYPE(depth, spp));
+      const tmsize_t line = TIFFScanlineSize(tif);
+      if (line != static_cast<tmsize_t>(page.step[0]))
+        throw ImageIoError(path, "page " + std::to_string(pages.size()) + " has an unexpected row layout");
+      for (uint32_t y = 0; y < h; ++y) {
+        if (TIFFReadScanline(tif, page.ptr(static_cast<int>(y)), y, 0) < 0)
+          throw ImageIoError(path, "page " + std::to_string(pages.size()) + " row " + std::to_string(y) +
+                                       ": " + g_tiff_error);
+      }
+      if (photometric == PHOTOMETRIC_MINISWHITE && spp == 1 && depth != CV_32F) {
+        cv::bitwise_not(page, page);
+      }
+      if (spp == 3) cv::cvtColor(page, page, cv::COLOR_RGB2BGR);
+      if (spp == 4) cv::cvtColor(page, page, cv::COLOR_RGBA2BGR);
+      pages.push_back(page);
+    } while (TIFFReadDirectory(tif));
+  } catch (const ImageIoError&) {
+    TIFFClose(tif);
+    if (allow_truncated && !pages.empty()) return pages;
+    throw;
+  }
+  TIFFClose(tif);
+  return pages;
+}
+
+cv::Mat read_image(const fs::path& path) {
+  if (!fs::exists(path)) throw ImageIoError(path, "no such file");
+  std::string ext = path.extension().string();
+  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return std::tolower(c); });
+  if (ext == ".tif" || ext == ".tiff") {
+    auto pages = read_tiff(path);
+    return pages.front();
+  }
+  cv::Mat img = cv::imread(path.string(), cv::IMREAD_UNCHANGED);
+  if (img.empty()) throw ImageIoError(path, "not a readable image");
+  if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2BGR);
+  return img;
+}
+
+struct TiffAppender::Impl {
+  TIFF* tif = nullptr;
+  fs::path partial;
+  std::string description;
+  int fd = -1;
+};
+
+fs::path TiffAppender::partial_path(const fs::path& path) { return fs::path(path.string() + ".partial"); }
+
+TiffAppender::TiffAppender(const fs::path& path, const std::string& description)
+    : impl_(std::make_unique<Impl>()), path_(path) {
+  impl_->partial = partial_path(path);
+  impl_->description = description;
+  // BigTIFF: a long stack can pass 4 GiB and the final size is not known up front.
+  impl_->tif = TIFFOpen(impl_->partial.c_str(), "w8");
+  if (!impl_->tif) throw ImageIoError(path, "cannot create: " + g_tiff_error);
+}
+
+TiffAppender::~TiffAppender() {
+  if (impl_ && impl_->tif) TIFFClose(impl_->tif);
+}
+
+void TiffAppender::append(const cv::Mat& page) {
+  if (!impl_->tif) throw ImageIoError(path_, "already finished");
+  write_page(impl_->tif, path_, page, impl_->description, pages_ == 0, static_cast<int>(pages_));
+  TIFFFlush(impl_->tif);
+  ++pages_;
+  bytes_ += page.total() * page.elemSize();
+}
+
+void TiffAppender::finish() {
+  if (!impl_->tif) return;
+  TIFFClose(impl_->tif);
+  impl_->tif = nullptr;
+  commit_rename(impl_->partial, path_);
+}
+
+void write_png_preview(const fs::path& path, const cv::Mat& image, double lo, double hi, int colormap) {
+  if (image.empty()) throw ImageIoError(path, "empty image");
+  cv::Mat grey;
+  if (image.channels() == 3) {
+    cv::cvtColor(image, grey, cv::COLOR_BGR2GRAY);
+  } else {
+    grey = image;
+  }
+  cv::Mat f;
+  grey.convertTo(f, CV_32F);
+  cv::Mat finite = (f == f);  // false for NaN
+  if (lo == hi) {
+    std::vector<float> vals;
+    vals.reserve(f.total());
+    for (int y = 0; y < f.rows; ++y)
+      for (int x = 0; x < f.cols; ++x)
+        if (std::isfinite(f.at<float>(y, x))) vals.push_back(f.at<float>(y, x));
+    if (vals.empty()) {
+      lo = 0;
+      hi = 1;
+    } else {
+      const auto q = [&](double p) {
+        auto it = vals.begin() + static_cast<std::ptrdiff_t>(p * static_cast<double>(vals.size() - 1));
+        std::nth_element(vals.begin(), it, vals.end());
+        return static_cast<double>(*it);
+      };
+      lo = q(0.01);
+      hi = q(0.99);
+      if (hi <= lo) hi = lo + 1.0;
+    }
+  }
+  cv::Mat u8;
+  f.convertTo(u8, CV_8U, 255.0 / (hi - lo), -lo * 255.0 / (hi - lo));
+  u8.setTo(0, ~finite);
+  cv::Mat out = u8;
+  if (colormap >= 0) {
+    cv::applyColorMap(u8, out, colormap);
+    out.setTo(cv::Scalar::all(0), ~finite);
+  } else if (image.channels() == 3 && image.depth() == CV_8U) {
+    out = image;
+  }
+  std::vector<uchar> buf;
+  if (!cv::imencode(".png", out, buf)) throw ImageIoError(path, "PNG encoding failed");
+  atomic_write(path, std::string(buf.begin(), buf.end()));
+}
+
+}  // namespace psfcam::imageio

@@ -1,0 +1,48 @@
+#pragma once
+// Run a capture mode's pipeline on a stored session (or any folder laid out like one):
+// reads frames.tif + meta.json from `session_dir`, writes the mode's results and report.json there
+// (or into `out_dir` when set). Used by the daemon after a capture (`pipeline.run`) and by
+// `psfcam process`.
+
+#include <nlohmann/json.hpp>
+
+#include <atomic>
+#include <filesystem>
+#include <functional>
+#include <stdexcept>
+#include <string>
+
+namespace psfcam::pipeline {
+
+// A bad parameter or input: `field` names it (e.g. "params.d", "frames.tif").
+class PipelineError : public std::runtime_error {
+ public:
+  PipelineError(std::string field, const std::string& message)
+      : std::runtime_error(message), field_(std::move(field)) {}
+  const std::string& field() const { return field_; }
+
+ private:
+  std::string field_;
+};
+
+struct RunContext {
+  std::filesystem::path session_dir;
+  std::filesystem::path out_dir;  // empty = session_dir
+  nlohmann::json params = nlohmann::json::object();  // mode parameters (`--set k=v`)
+  // progress(fraction 0..1, stage name); may be empty.
+  std::function<void(double, const std::string&)> progress;
+  // Set by the caller to ask the run to stop early; stages poll it between steps.
+  const std::atomic<bool>* cancel = nullptr;
+};
+
+// Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written
+// as report.json). Throws PipelineError for bad input.
+nlohmann::json run_session(const std::string& mode, const RunContext& ctx);
+
+// One runner per mode (pipeline/src/<mode>/...); run_session dispatches to them.
+nlohmann::json run_sweep_session(const RunContext& ctx);
+nlohmann::json run_coded_pair_session(const RunContext& ctx);
+nlohmann::json run_coded_single_session(const RunContext& ctx);
+nlohmann::json run_diffusion_pair_session(const RunContext& ctx);
+
+}  // namespace psfcam::pipeline

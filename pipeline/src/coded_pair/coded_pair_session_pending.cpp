@@ -1,0 +1,10 @@
+// The coded_pair pipeline is not implemented yet: say so instead of returning a fake result.
+#include "psfcam/pipeline/session_runner.hpp"
+
+namespace psfcam::pipeline {
+
+nlohmann::json run_coded_pair_session(const RunContext&) {
+  throw PipelineError("mode", "the coded_pair pipeline is not available in this build yet");
+}
+
+}  // namespace psfcam::pipeline

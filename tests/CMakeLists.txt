@@ -1,0 +1,22 @@
+# Every library a test may use.
+add_library(psfcam_test_deps INTERFACE)
+target_link_libraries(psfcam_test_deps INTERFACE psfcam_optics psfcam_imageio psfcam_proto psfcam_config
+  psfcam_sim psfcam_drivers psfcam_pipeline psfcam_daemon_core)
+
+# tests/unit/<part>/*_test.cpp → one GoogleTest executable per part, label "unit".
+file(GLOB PSFCAM_UNIT_DIRS LIST_DIRECTORIES true CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/unit/*)
+foreach(dir ${PSFCAM_UNIT_DIRS})
+  if(IS_DIRECTORY ${dir})
+    get_filename_component(part ${dir} NAME)
+    file(GLOB sources CONFIGURE_DEPENDS ${dir}/*_test.cpp)
+    if(sources)
+      psfcam_test(unit_${part} SOURCES ${sources} DEPS psfcam_test_deps LABELS unit)
+    endif()
+  endif()
+endforeach()
+
+add_subdirectory(system)
+add_subdirectory(integration)
+if(PSFCAM_FUZZ)
+  add_subdirectory(fuzz)
+endif()
