@@ -7,6 +7,9 @@
 
 // ---- hardware backends: one include block per backend ----
 // (backend headers are added here, each inside its #ifdef PSFCAM_HAVE_<BACKEND>)
+#ifdef PSFCAM_HAVE_ARAVIS
+#include "psfcam/drivers/aravis/aravis_camera.hpp"
+#endif
 // ---- end of hardware backends ----
 
 namespace psfcam::drivers {
@@ -67,6 +70,9 @@ Rig make_rig(const nlohmann::json& rig) {
         any_mock = true;
       }
       // ---- hardware camera backends ----
+#ifdef PSFCAM_HAVE_ARAVIS
+      if (backend == "aravis") out.camera = aravis::make_aravis_camera(name, cfg);
+#endif
       // ---- end ----
       if (!out.camera) unknown_backend(name, backend);
     } else if (name == "focus") {

@@ -1,0 +1,275 @@
+// Aravis backend against Aravis' own fake GigE Vision camera on loopback: discovery, settings,
+// streaming with frame ids and timestamps, packet loss accounting, loss of the camera and
+// reconnection. Every wait is bounded; every fake camera started is stopped.
+#include <gtest/gtest.h>
+
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <iostream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "psfcam/drivers/aravis/aravis_camera.hpp"
+
+using namespace std::chrono_literals;
+namespace drv = psfcam::drivers;
+
+namespace {
+
+constexpr const char* kSerial = "PSFCAMIT";
+constexpr const char* kAddress = "127.0.0.1";
+
+// arv-fake-gv-camera on 127.0.0.1, optionally losing packets.
+class FakeCamera {
+ public:
+  explicit FakeCamera(int lost_per_thousand = 0) { start(lost_per_thousand); }
+  ~FakeCamera() { kill_now(); }
+  FakeCamera(const FakeCamera&) = delete;
+  FakeCamera& operator=(const FakeCamera&) = delete;
+
+  void start(int lost_per_thousand) {
+    pid_ = fork();
+    if (pid_ == 0) {
+      const std::string ratio = std::to_string(lost_per_thousand);
+      std::vector<const char*> argv{ARV_FAKE_GV_CAMERA, "-i", kAddress, "-s", kSerial};
+      if (lost_per_thousand > 0) {
+        argv.push_back("-r");
+        argv.push_back(ratio.c_str());
+      }
+      argv.push_back(nullptr);
+      execv(ARV_FAKE_GV_CAMERA, const_cast<char* const*>(argv.data()));
+      _exit(127);
+    }
+    // The fake camera answers GVCP within a few hundred ms; wait for it to bind its port.
+    std::this_thread::sleep_for(700ms);
+  }
+  void kill_now() {
+    if (pid_ <= 0) return;
+    ::kill(pid_, SIGKILL);
+    int status = 0;
+    waitpid(pid_, &status, 0);
+    pid_ = -1;
+  }
+
+ private:
+  pid_t pid_ = -1;
+};
+
+nlohmann::json rig_entry() { return {{"backend", "aravis"}, {"address", kAddress}, {"control_probe_ms", 300}}; }
+
+// Connects, retrying for a bounded time while the fake camera comes up.
+std::unique_ptr<drv::Camera> open_camera(const nlohmann::json& cfg) {
+  auto cam = psfcam::drivers::aravis::make_aravis_camera("camera", cfg);
+  for (int i = 0; i < 20 && !cam->connected(); ++i) {
+    std::this_thread::sleep_for(200ms);
+    try {
+      cam->connect();
+    } catch (const drv::DeviceError&) {
+    }
+  }
+  return cam;
+}
+
+drv::CameraSettings small_mono16(double fps) {
+  drv::CameraSettings s;
+  s.width = 256;
+  s.height = 192;
+  s.bit_depth = 16;
+  s.exposure_us = 2000;
+  s.frame_rate_hz = fps;
+  s.trigger = drv::TriggerMode::free_run;
+  return s;
+}
+
+std::vector<drv::Frame> grab(drv::Camera& cam, int n, std::chrono::milliseconds each = 2000ms) {
+  std::vector<drv::Frame> out;
+  for (int i = 0; i < n; ++i) {
+    auto f = cam.wait_frame(each);
+    if (!f) break;
+    out.push_back(std::move(*f));
+  }
+  return out;
+}
+
+}  // namespace
+
+TEST(AravisFakeCamera, OpensBySerialAddressAndIdAndDescribesIt) {
+  FakeCamera fake;
+  auto by_address = open_camera(rig_entry());
+  ASSERT_TRUE(by_address->connected());
+  const auto d = by_address->describe();
+  EXPECT_EQ(d["backend"], "aravis");
+  EXPECT_EQ(d["serial"], kSerial);
+  EXPECT_EQ(d["protocol"], "GigEVision");
+  EXPECT_NE(d["model"].get<std::string>().find("Fake"), std::string::npos);
+  EXPECT_GT(d["limits"]["max_width"].get<int>(), 256);
+  EXPECT_EQ(d["limits"]["bit_depth"], 16);  // the fake camera offers Mono8 and Mono16
+  const std::string id = d["id"];
+  by_address.reset();  // release control before the next open
+
+  auto by_serial = open_camera({{"backend", "aravis"}, {"serial", kSerial}});
+  ASSERT_TRUE(by_serial->connected());
+  const std::string discovered_id = by_serial->describe()["id"];
+  EXPECT_NE(discovered_id.find(kSerial), std::string::npos);
+  by_serial.reset();
+
+  auto by_id = open_camera({{"backend", "aravis"}, {"id", discovered_id}});
+  EXPECT_TRUE(by_id->connected());
+  EXPECT_EQ(by_id->describe()["serial"], kSerial);
+}
+
+TEST(AravisFakeCamera, RejectsSettingsTheCameraCannotDo) {
+  FakeCamera fake;
+  auto cam = open_camera(rig_entry());
+  ASSERT_TRUE(cam->connected());
+  try {
+    cam->set({{"bit_depth", 12}});  // no Mono12 on the fake camera
+    FAIL() << "Mono12 accepted";
+  } catch (const drv::DeviceError& e) {
+    EXPECT_EQ(e.kind(), drv::ErrorKind::invalid_setting);
+    EXPECT_EQ(e.field(), "bit_depth");
+  }
+  try {
+    cam->set({{"width", 100000}});
+    FAIL() << "width beyond the sensor accepted";
+  } catch (const drv::DeviceError& e) {
+    EXPECT_EQ(e.field(), "width");
+  }
+  try {
+    cam->set({{"trigger", "external"}, {"trigger_source", "Line7"}});
+    FAIL() << "unknown trigger source accepted";
+  } catch (const drv::DeviceError& e) {
+    EXPECT_EQ(e.field(), "trigger_source");
+  }
+}
+
+TEST(AravisFakeCamera, StreamsConsecutiveFramesWithIncreasingTimestamps) {
+  FakeCamera fake;
+  auto cam = open_camera(rig_entry());
+  ASSERT_TRUE(cam->connected());
+  const double fps = 50;
+  cam->configure(small_mono16(fps));
+  EXPECT_EQ(cam->get()["bit_depth"], 16);
+  const std::int64_t t_start = drv::monotonic_ns();
+  cam->start(6);
+  const auto frames = grab(*cam, 20);
+  cam->stop();
+  ASSERT_EQ(frames.size(), 20u);
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    const auto& f = frames[i];
+    EXPECT_EQ(f.image.type(), CV_16UC1);
+    EXPECT_EQ(f.image.cols, 256);
+    EXPECT_EQ(f.image.rows, 192);
+    EXPECT_GE(f.host_monotonic_ns, t_start);
+    EXPECT_LE(f.host_monotonic_ns, drv::monotonic_ns());
+    EXPECT_GT(f.host_realtime_ns, 0);
+    if (i == 0) continue;
+    EXPECT_EQ(f.frame_id, frames[i - 1].frame_id + 1) << "frame " << i;
+    EXPECT_GT(f.sensor_timestamp_ns, frames[i - 1].sensor_timestamp_ns);
+    EXPECT_GT(f.host_monotonic_ns, frames[i - 1].host_monotonic_ns);
+  }
+  // The fake camera's frame clock follows AcquisitionFrameRate; over 19 periods the host arrival
+  // times must span 19/fps within scheduling slack (±40 %: the machine is shared and loaded).
+  const double span_s = static_cast<double>(frames.back().host_monotonic_ns - frames.front().host_monotonic_ns) * 1e-9;
+  EXPECT_NEAR(span_s, 19 / fps, 0.4 * 19 / fps);
+  const auto c = cam->counters();
+  EXPECT_EQ(c.delivered, 20u);
+  EXPECT_EQ(c.dropped, 0u);
+  EXPECT_EQ(cam->describe()["counters"]["delivered"], 20);
+}
+
+TEST(AravisFakeCamera, SoftwareTriggerGivesOneFramePerTrigger) {
+  FakeCamera fake;
+  auto cam = open_camera(rig_entry());
+  ASSERT_TRUE(cam->connected());
+  auto s = small_mono16(20);
+  s.trigger = drv::TriggerMode::software;
+  cam->configure(s);
+  cam->start(4);
+  EXPECT_FALSE(cam->wait_frame(300ms).has_value()) << "a frame came without a trigger";
+  int got = 0;
+  for (int i = 0; i < 3; ++i) {
+    cam->software_trigger();
+    if (cam->wait_frame(2000ms)) ++got;
+  }
+  cam->stop();
+  EXPECT_EQ(got, 3);
+  EXPECT_GE(cam->counters().timeouts, 1u);
+}
+
+TEST(AravisFakeCamera, CountsLostPacketsResendRequestsAndIncompleteFrames) {
+  FakeCamera fake(/*lost_per_thousand=*/10);
+  auto cam = open_camera(rig_entry());
+  ASSERT_TRUE(cam->connected());
+  cam->configure(small_mono16(30));
+  cam->start(8);
+  const auto frames = grab(*cam, 12, 3000ms);
+  cam->stop();
+  const auto d = cam->describe()["counters"];
+  std::cout << "counters with 1 % packet loss: " << d.dump() << " frames " << frames.size() << std::endl;
+  // 256×192×2 bytes is over 60 packets a frame; at 1 % loss most frames lose one, so zero missing
+  // packets or zero resend requests would mean the loss is not seen. The fake camera does not
+  // answer resend requests (resent_packets stays 0), so those frames end incomplete and must be
+  // counted as dropped.
+  EXPECT_GT(d["missing_packets"].get<std::uint64_t>(), 0u);
+  EXPECT_GT(d["resend_requests"].get<std::uint64_t>(), 0u);
+  EXPECT_GT(d["incomplete_frames"].get<std::uint64_t>(), 0u);
+  EXPECT_GE(d["dropped"].get<std::uint64_t>(), d["incomplete_frames"].get<std::uint64_t>());
+  EXPECT_GE(frames.size(), 6u);
+  // Every frame is either delivered, or counted as dropped (incomplete or id gap).
+  ASSERT_FALSE(frames.empty());
+  const auto span = frames.back().frame_id - frames.front().frame_id + 1;
+  EXPECT_LE(span, frames.size() + d["dropped"].get<std::uint64_t>());
+}
+
+TEST(AravisFakeCamera, ReportsLostWhenTheCameraDiesAndRecoversOnConnect) {
+  FakeCamera fake;
+  auto cam = open_camera(rig_entry());
+  ASSERT_TRUE(cam->connected());
+  cam->configure(small_mono16(40));
+  cam->start(6);
+  ASSERT_EQ(grab(*cam, 5).size(), 5u);
+
+  fake.kill_now();
+  const auto t0 = std::chrono::steady_clock::now();
+  bool lost = false;
+  // wait_frame must give up on its own: the probe fires after control_probe_ms without frames.
+  for (int i = 0; i < 20 && !lost; ++i) {
+    try {
+      (void)cam->wait_frame(500ms);
+    } catch (const drv::DeviceError& e) {
+      lost = e.kind() == drv::ErrorKind::lost;
+      EXPECT_EQ(e.device(), "camera");
+    }
+  }
+  const double detect_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  ASSERT_TRUE(lost) << "no DeviceError(lost) within " << detect_s << " s";
+  EXPECT_LT(detect_s, 8.0);
+  EXPECT_FALSE(cam->connected());
+  EXPECT_THROW(cam->connect(), drv::DeviceError);  // nothing to reconnect to yet
+
+  fake.start(0);
+  bool back = false;
+  for (int i = 0; i < 20 && !back; ++i) {
+    try {
+      cam->connect();
+      back = true;
+    } catch (const drv::DeviceError&) {
+      std::this_thread::sleep_for(250ms);
+    }
+  }
+  ASSERT_TRUE(back);
+  // The restarted camera came up at its defaults (512×512 Mono8); the driver re-applied ours.
+  EXPECT_EQ(cam->describe()["pixel_format"], "Mono16");
+  cam->start(6);
+  const auto frames = grab(*cam, 5);
+  cam->stop();
+  ASSERT_EQ(frames.size(), 5u);
+  EXPECT_EQ(frames[0].image.cols, 256);
+  EXPECT_EQ(frames[0].image.rows, 192);
+  EXPECT_EQ(cam->describe()["counters"]["reconnects"], 1);
+}
