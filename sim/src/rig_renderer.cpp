@@ -1,67 +1,130 @@
-// Placeholder renderer: a fixed 1/f-like texture with Gaussian defocus from the thin-lens model,
-// plus Gaussian read noise. The physically based renderer replaces this.
+// The renderer behind the mock camera: the rig profile's "scene" section picks a built-in scene;
+// noise-free images are cached per optical state (prepare() renders a planned capture ahead), and
+// every frame gets fresh, deterministic sensor noise from (scene seed, frame_index).
 #include "psfcam/sim/rig_renderer.hpp"
 
-#include <opencv2/imgproc.hpp>
+#include <list>
+#include <map>
+#include <mutex>
+#include <tuple>
 
-#include <cmath>
-#include <random>
+#include "psfcam/sim/renderer.hpp"
+#include "psfcam/sim/rig_model.hpp"
+#include "psfcam/sim/scene.hpp"
+#include "psfcam/sim/sensor.hpp"
 
 namespace psfcam::sim {
 namespace {
 
-class SimpleRenderer final : public RigRenderer {
+std::uint64_t hash_pattern(const cv::Mat& m) {
+  if (m.empty()) return 0;
+  cv::Mat c = m.isContinuous() ? m : m.clone();
+  std::uint64_t h = 1469598103934665603ULL ^ (static_cast<std::uint64_t>(m.rows) << 32 | static_cast<std::uint64_t>(m.type()));
+  const auto* p = c.data;
+  for (std::size_t i = 0; i < c.total() * c.elemSize(); ++i) h = (h ^ p[i]) * 1099511628211ULL;
+  return h;
+}
+
+using StateKey = std::tuple<long long, long long, std::uint64_t, bool, int, int, long long>;
+
+class PhysicalRigRenderer final : public RigRenderer {
  public:
-  explicit SimpleRenderer(const nlohmann::json& rig) {
-    const auto& optics = rig.value("optics", nlohmann::json::object());
-    focal_mm_ = optics.value("focal_length_mm", 9.0);
-    f_number_ = optics.value("f_number", 1.4);
-    pitch_mm_ = optics.value("pixel_pitch_um", 2.2) * 1e-3;
-    sensor_offset_mm_ = optics.value("sensor_distance_at_zero_mm", focal_mm_);
-    depth_m_ = rig.value("scene", nlohmann::json::object()).value("depth_m", 1.0);
+  explicit PhysicalRigRenderer(const nlohmann::json& rig)
+      : optics_(rig_optics_from_json(rig)), sensor_(sensor_model_from_json(rig)) {
+    scene_params_ = rig.contains("scene") && rig["scene"].is_object() ? rig["scene"] : nlohmann::json::object();
+    scene_name_ = scene_params_.value("name", std::string("staircase"));
+    settings_ = render_settings_from_json(scene_params_);
+    const double full_well_exposure_us = scene_params_.value("full_well_exposure_us", 10000.0);
+    if (!(full_well_exposure_us > 0)) throw SimError("scene.full_well_exposure_us", "expected a number > 0");
+    exposure_.electrons_per_us = sensor_.full_well_e / full_well_exposure_us;
+    exposure_.model = noise_model_from_string(scene_params_.value("noise", std::string("physical")));
+    exposure_.sigma = scene_params_.value("noise_sigma", -1.0);
+    exposure_.seed = scene_params_.value("seed", 1ULL);
+    capacity_ = scene_params_.value("cache_frames", 32);
+    // Build the scene for the rig's own frame size now so that a bad scene fails at start-up.
+    renderer_for({optics_.width, optics_.height});
   }
 
-  cv::Mat render(const OpticalState& s) override {
-    if (texture_.cols != s.width || texture_.rows != s.height) make_texture(s.width, s.height);
-    const double u = sensor_offset_mm_ + 0.5 * (s.focus_start_mm + s.focus_end_mm);
-    const double z = depth_m_ * 1000.0;
-    const double v = 1.0 / (1.0 / focal_mm_ - 1.0 / z);
-    const double blur_px = (focal_mm_ / f_number_) * std::abs(u - v) / v / pitch_mm_;
-    cv::Mat img;
-    const double sigma = std::max(0.3, blur_px / 4.0);
-    cv::GaussianBlur(texture_, img, cv::Size(), sigma);
-    cv::Mat noise(img.size(), CV_32F);
-    cv::randn(noise, 0.0, 0.002);
-    img += noise;
-    const double full = std::ldexp(1.0, s.bit_depth) - 1.0;
-    cv::Mat out;
-    img.convertTo(out, CV_16U, full);
-    return out;
+  cv::Mat render(const OpticalState& state) override {
+    std::lock_guard lk(m_);
+    const cv::Mat signal = signal_for(state);
+    ExposureSettings e = exposure_;
+    e.exposure_us = state.exposure_us;
+    e.gain_db = state.gain_db;
+    e.frame_index = state.frame_index;
+    SensorModel sensor = sensor_;
+    sensor.bit_depth = state.bit_depth;
+    return expose(signal, sensor, e);
+  }
+
+  void prepare(const std::vector<OpticalState>& planned) override {
+    std::lock_guard lk(m_);
+    pinned_.clear();
+    for (const auto& s : planned) {
+      const StateKey k = key(s);
+      pinned_[k] = true;
+      signal_for(s);
+    }
   }
 
  private:
-  void make_texture(int w, int h) {
-    cv::Mat acc(h, w, CV_32F, cv::Scalar(0.5));
-    cv::RNG rng(7);
-    for (int octave = 0; octave < 6; ++octave) {
-      const int cw = std::max(2, w >> (6 - octave)), ch = std::max(2, h >> (6 - octave));
-      cv::Mat small(ch, cw, CV_32F);
-      rng.fill(small, cv::RNG::NORMAL, 0.0, 0.08);
-      cv::Mat up;
-      cv::resize(small, up, cv::Size(w, h), 0, 0, cv::INTER_CUBIC);
-      acc += up;
+  SceneRenderer& renderer_for(cv::Size size) {
+    if (!renderer_ || renderer_->scene().frame_size != size) {
+      renderer_ = std::make_unique<SceneRenderer>(make_scene(scene_name_, scene_params_, optics_, size), optics_, settings_);
+      cache_.clear();
+      lru_.clear();
     }
-    cv::min(cv::max(acc, 0.02), 0.98, texture_);
+    return *renderer_;
   }
 
-  double focal_mm_, f_number_, pitch_mm_, sensor_offset_mm_, depth_m_;
-  cv::Mat texture_;
+  StateKey key(const OpticalState& s) {
+    const bool dynamic = renderer_for({s.width, s.height}).scene().dynamic();
+    return {std::llround(s.focus_start_mm * 1e5), std::llround(s.focus_end_mm * 1e5),
+            hash_pattern(s.aperture) ^ static_cast<std::uint64_t>(s.aperture.empty() ? 0 : 1),
+            s.diffuser_in, s.width, s.height, dynamic ? static_cast<long long>(s.frame_index) : -1};
+  }
+
+  const cv::Mat& signal_for(const OpticalState& s) {
+    const StateKey k = key(s);
+    auto it = cache_.find(k);
+    if (it != cache_.end()) {
+      lru_.remove(k);
+      lru_.push_front(k);
+      return it->second;
+    }
+    const cv::Mat signal = renderer_for({s.width, s.height}).render_signal(s);
+    lru_.push_front(k);
+    auto& slot = cache_[k] = signal;
+    // Evict the least recently used unpinned entries beyond capacity.
+    for (auto r = lru_.rbegin(); cache_.size() > static_cast<std::size_t>(std::max(capacity_, 1)) && r != lru_.rend();) {
+      if (pinned_.count(*r) || *r == k) {
+        ++r;
+        continue;
+      }
+      cache_.erase(*r);
+      r = std::make_reverse_iterator(lru_.erase(std::next(r).base()));
+    }
+    return slot;
+  }
+
+  std::mutex m_;
+  RigOptics optics_;
+  SensorModel sensor_;
+  std::string scene_name_;
+  nlohmann::json scene_params_;
+  RenderSettings settings_;
+  ExposureSettings exposure_;
+  int capacity_ = 32;
+  std::unique_ptr<SceneRenderer> renderer_;
+  std::map<StateKey, cv::Mat> cache_;
+  std::map<StateKey, bool> pinned_;
+  std::list<StateKey> lru_;
 };
 
 }  // namespace
 
 std::shared_ptr<RigRenderer> make_rig_renderer(const nlohmann::json& rig) {
-  return std::make_shared<SimpleRenderer>(rig);
+  return std::make_shared<PhysicalRigRenderer>(rig);
 }
 
 }  // namespace psfcam::sim
