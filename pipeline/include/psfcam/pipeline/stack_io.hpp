@@ -1,0 +1,48 @@
+#pragma once
+// Loading image stacks for the pipelines: a session folder (frames.tif + meta.json), a multi-page
+// TIFF, or a folder of single images (PNG, JPEG, TIFF) taken in name order. Frames keep the type
+// they had on disk; to_unit_grey() gives the CV_32F 0..1 grey image the stages work on.
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include <filesystem>
+#include <vector>
+
+namespace psfcam::pipeline {
+
+struct FocalStack {
+  std::vector<cv::Mat> frames;  // CV_8U/CV_16U, 1 or 3 channels, all the same size and type
+  // Object distance in focus per frame (metres); NaN = unknown, +inf = focused at infinity.
+  std::vector<double> focus_distance_m;
+  // Significant bits of the sensor data (e.g. 12 for 12-bit data stored in 16-bit pages): from
+  // meta.json ("rig.sensor.bit_depth" or "bit_depth") when present, otherwise the smallest bit
+  // count that holds the stack's largest value (at least 8).
+  int bit_depth = 8;
+  std::filesystem::path source;              // what was loaded
+  std::filesystem::path meta_path;           // meta.json used, empty when none
+  nlohmann::json meta = nlohmann::json::object();
+
+  int size() const { return static_cast<int>(frames.size()); }
+  // True when every frame has a known focus distance.
+  bool has_focus_distances() const;
+};
+
+// `path` is a session folder (frames.tif + meta.json), a folder of images, or a TIFF file (a
+// meta.json beside it is used when present). Throws PipelineError naming the file for a missing or
+// unreadable file, frames of different size or type, fewer than `min_frames` frames, or a meta.json
+// whose frame count or focus distances do not fit the stack.
+FocalStack load_stack(const std::filesystem::path& path, int min_frames = 2);
+
+// focus distances from a meta.json object ("frames[].focus_distance_m"; null with
+// "focus_at_infinity": true = +inf; null or missing = NaN). Throws PipelineError for a count that
+// differs from `frame_count` or a non-positive distance.
+std::vector<double> focus_distances_from_meta(const nlohmann::json& meta, int frame_count,
+                                              const std::string& meta_name);
+
+// Grey CV_32F in 0..1: colour is converted with the usual luma weights, integers are divided by
+// 2^bit_depth - 1 (so 12-bit data in 16-bit pages spans 0..1).
+cv::Mat to_unit_grey(const cv::Mat& frame, int bit_depth);
+void to_unit_grey(const cv::Mat& frame, int bit_depth, cv::Mat& out);
+
+}  // namespace psfcam::pipeline

@@ -1,0 +1,49 @@
+#pragma once
+// Stage 2: the space-time in-focus image (thesis §6.5.1), a focus-weighted mean of the stack that
+// needs no index map: I(x) = Σ_i W_i(x)·F_i(x) / (Σ_i W_i(x) + ε)  (eq 6.13), with W_i(x) the
+// variance of the Laplacian over the d×d patch around x in frame i (eq 6.14).
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+struct AllInFocusParams {
+  int d = 7;           // patch side (odd, ≥ 3)
+  double eps = 1e-10;  // ε of eq 6.13, in (intensity/px²)² units of the 0..1 image
+};
+
+// W_i of eq 6.14 for one CV_32F frame: var(Laplacian) over d×d, computed with two box filters.
+// `laplacian` and `scratch` are work buffers (reused between calls).
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch);
+cv::Mat focus_weight(const cv::Mat& frame, int d);
+
+// Running sums of eq 6.13. Where every weight vanishes (a flat or saturated region) the result
+// falls back to the plain mean of the frames instead of dividing 0 by ε.
+class AllInFocusAccumulator {
+ public:
+  AllInFocusAccumulator() = default;
+  AllInFocusAccumulator(cv::Size size, double eps);
+  void add(const cv::Mat& frame, const cv::Mat& weight);
+  void merge(const AllInFocusAccumulator& other);  // sums of another accumulator (same size)
+  cv::Mat result() const;
+  int frames() const { return frames_; }
+  std::size_t bytes() const { return 3 * weighted_.total() * sizeof(float); }
+
+ private:
+  cv::Mat weighted_, weights_, plain_;
+  double eps_ = 1e-10;
+  int frames_ = 0;
+};
+
+struct AllInFocusResult {
+  cv::Mat image;  // CV_32F, the range of the input
+  StageReport report;
+};
+
+AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFocusParams& params);
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,60 @@
+#pragma once
+// Stage 3: in-focus index maps at several pyramid levels and their merge by consistency (thesis
+// §6.5.2–6.5.3). At one scale the index is the frame whose high frequencies are most similar to the
+// all-in-focus image: M(x) = argmin_i S(F_i, I)(x) (eq 6.15), S = local aggregate of the difference
+// of the high-passed patches (eq 6.16). Across k levels (2×2 reduction each) an index is kept only
+// where all levels agree within τ (eq 6.17).
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+// The similarity cost at one scale, reduced to what the later stages need: the best frame and the
+// costs of it and its two neighbours (for sub-frame refinement) and the mean over frames (for
+// confidence). Costs of neighbours outside the stack are +inf.
+struct ScaleIndexMap {
+  cv::Mat best_frame;  // CV_32S, argmin_i S_i
+  cv::Mat cost_best;   // CV_32F, S at the best frame
+  cv::Mat cost_before; // CV_32F, S at best − 1
+  cv::Mat cost_after;  // CV_32F, S at best + 1
+  cv::Mat cost_mean;   // CV_32F, mean_i S_i
+};
+
+// Eq 6.16's high-pass: the 3×3 Laplacian (the text lost the operator; the Laplacian matches the
+// one the weights of eq 6.14 use).
+void high_pass(const cv::Mat& image, cv::Mat& out);
+
+// Eq 6.15–6.16 at one scale. The pillbox of radius r is a (2r+1)² box (separable; a square window
+// instead of a disc changes the aggregate only at its corners).
+ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r);
+
+// The number of pyramid levels (≤ k) at which a (2r+1)² window still sees local structure: the
+// coarsest level keeps at least 2·(2r+1) pixels along the image's shorter side.
+int supported_levels(cv::Size size, int k, int r);
+
+// Eq 6.17: D0 = M_0 where max_l M_l − min_l M_l < τ, NaN elsewhere. Maps are CV_32F, full size.
+cv::Mat merge_consistent(const std::vector<cv::Mat>& level_maps, double tau);
+
+struct IndexMapParams {
+  int r = 5;
+  int k = 7;
+  double tau = 1.0;
+};
+
+struct MultiScaleIndex {
+  ScaleIndexMap full;              // level 0 costs
+  cv::Mat full_index;              // CV_32F sub-frame index at level 0
+  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level, upsampled to full size
+  cv::Mat reliable;                // D0, CV_32F, NaN = not consistent
+  int levels_used = 0;
+  StageReport report;
+};
+
+MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
+                                      const IndexMapParams& params);
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,31 @@
+#pragma once
+// Stage 5: sub-frame index, depth in metres and a confidence map.
+
+#include "psfcam/pipeline/sweep/index_map.hpp"
+#include "psfcam/pipeline/sweep/segment_fill.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+// Vertex of the parabola through (−1, before), (0, best), (+1, after), clamped to ±0.5 (0 at the
+// ends of the stack or where the three costs are not convex).
+float parabola_offset(float before, float best, float after);
+
+// Sub-frame index (CV_32F) from one scale's costs.
+cv::Mat refine_subframe(const ScaleIndexMap& scale);
+
+// Object distance for a (fractional) frame index: linear in 1/z between the two frames around it
+// (focus steps of a sweep are even in 1/z, eq 6.11–6.12). `focus_distance_m` may hold +inf.
+double depth_at_index(double index, const std::vector<double>& focus_distance_m);
+// Per pixel; NaN index → NaN depth; +inf where the index is at a frame focused at infinity.
+cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_distance_m);
+
+// Confidence 0..1: the depth of the cost minimum relative to the mean cost, (mean − best)/mean,
+// scaled by how the index was obtained (consistent across scales ×1, plane fill ×0.5, nearest
+// fill ×0.25), so textureless regions and filled holes say they are guesses.
+cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind);
+
+}  // namespace psfcam::pipeline::sweep

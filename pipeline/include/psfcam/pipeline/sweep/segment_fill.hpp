@@ -1,0 +1,42 @@
+#pragma once
+// Stage 4: over-segment the all-in-focus image and fill the holes of the reliable index map inside
+// each segment (thesis §6.5.3): a plane fitted to the segment's reliable indices where it has at
+// least m of them, otherwise the nearest reliable index — never an average across a depth edge.
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <string>
+
+namespace psfcam::pipeline::sweep {
+
+struct SegmentationParams {
+  // Felzenszwalb–Huttenlocher graph segmentation (OpenCV ximgproc).
+  double sigma = 0.5;       // pre-smoothing, px of the segmented image
+  double k = 300.0;         // merge threshold, in 8-bit grey-level units (larger = bigger segments)
+  int min_size_px = 50;     // smallest segment, full-resolution px
+  int downscale = 2;        // segment an image reduced by this factor, labels scaled back (1 or 2)
+};
+
+struct Segmentation {
+  cv::Mat labels;  // CV_32S, 0..count-1, full size
+  int count = 0;
+  StageReport report;
+};
+
+Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params);
+
+enum FillKind : unsigned char { kFillReliable = 0, kFillPlane = 1, kFillNearest = 2 };
+
+struct FillResult {
+  cv::Mat index;      // CV_32F, every pixel set (unless no pixel was reliable: then NaN)
+  cv::Mat fill_kind;  // CV_8U FillKind per pixel
+  StageReport report;
+};
+
+// `reliable`: CV_32F with NaN holes; `labels` from oversegment(). Plane values are clamped to the
+// range of the segment's own reliable indices, so a plane never extrapolates beyond what was seen.
+FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m);
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,67 @@
+#pragma once
+// Stage 1: stabilise a focal stack against hand shake and focus breathing (thesis §6.5, fig. 6.6
+// step 2). Neighbouring frames are registered to each other (their defocus differs little, so
+// features track reliably) by pyramidal Lucas–Kanade on corner features with a forward–backward
+// check; each neighbour pair is fitted with every motion model and the stack uses the lowest order
+// the data supports by BIC. The frame-to-frame transforms are chained to a reference frame and every
+// frame is warped onto it.
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <optional>
+#include <string>
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+// In order of increasing parameter count (0, 2, 4, 6, 8).
+enum class MotionModel { identity, translation, similarity, affine, homography };
+
+const char* to_string(MotionModel model);
+std::optional<MotionModel> motion_model_from_string(const std::string& name);
+int parameter_count(MotionModel model);
+
+struct StabiliseParams {
+  // "auto" (choose the model by BIC), "off" (no registration), or a model name to force it.
+  std::string mode = "auto";
+  int reference_frame = -1;   // -1 = the middle frame (shortest chains)
+  int max_features = 400;     // corners tracked per neighbour pair
+  double residual_clip_px = 1.0;  // robust residual: squared errors are clipped at this radius
+  int tracking_downscale = 2;     // features are tracked on an image reduced by this factor (1 or 2)
+};
+
+// A fit of one motion model to one neighbour pair (points of frame i → frame i+1).
+struct MotionFit {
+  MotionModel model = MotionModel::identity;
+  cv::Matx33d transform = cv::Matx33d::eye();
+  double clipped_rss_px2 = 0.0;  // Σ min(|residual|², clip²) over all tracked points
+  int points = 0;
+};
+
+// Fits every motion model to matched points (`from` → `to`, pixels).
+std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
+                                         const std::vector<cv::Point2f>& to, double residual_clip_px);
+
+// BIC = n·ln(RSS/n) + p·ln(n) with n = 2·points, summed over the pairs (fits[pair][model]).
+// Returns the model with the lowest total and the totals per model (indexed by MotionModel).
+MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
+                                std::vector<double>* bic_per_model = nullptr);
+
+// Matched points between two neighbouring frames (CV_32F 0..1 grey), in full-resolution pixels.
+void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
+                            std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points);
+
+struct StabiliseResult {
+  std::vector<cv::Mat> frames;               // warped onto the reference frame
+  std::vector<cv::Matx33d> to_reference;     // frame i → reference
+  MotionModel model = MotionModel::identity;
+  int reference_frame = 0;
+  StageReport report;
+};
+
+// `frames`: CV_32F grey, same size. Frames are moved in and warped in place.
+StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params);
+
+}  // namespace psfcam::pipeline::sweep

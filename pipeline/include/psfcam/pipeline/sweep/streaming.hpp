@@ -1,0 +1,48 @@
+#pragma once
+// The per-frame half of the sweep pipeline for a live capture: the daemon pushes frames as they
+// arrive; each push converts the frame, computes its focus weight (eq 6.14) and adds it to the
+// running in-focus image (eq 6.13), so after the last frame only the index maps remain to do.
+// Every buffer is allocated at construction for the given frame count.
+
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <cstddef>
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+class StreamingAllInFocus {
+ public:
+  // `bit_depth`: significant bits of the pushed frames (their values are scaled by 2^bits − 1).
+  StreamingAllInFocus(cv::Size size, int frame_count, int bit_depth = 16, AllInFocusParams params = {});
+
+  // `frame16`: CV_16UC1 (CV_8UC1 accepted) of the constructed size; `index` in [0, frame_count),
+  // each once. Throws PipelineError otherwise.
+  void push(const cv::Mat& frame16, int index);
+
+  int pushed() const { return pushed_; }
+  bool complete() const { return pushed_ == frame_count_; }
+  // The in-focus image so far (usable before the last frame, e.g. for a live preview).
+  cv::Mat all_in_focus() const { return accumulator_.result(); }
+  // Frames as CV_32F 0..1, in index order (valid for pushed indices).
+  const std::vector<cv::Mat>& frames() const { return frames_; }
+  // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
+  const std::vector<double>& frame_sharpness() const { return sharpness_; }
+  std::size_t bytes_allocated() const;
+
+ private:
+  cv::Size size_;
+  int frame_count_;
+  int bit_depth_;
+  AllInFocusParams params_;
+  std::vector<cv::Mat> frames_;
+  std::vector<bool> seen_;
+  std::vector<double> sharpness_;
+  cv::Mat weight_, laplacian_, scratch_;
+  AllInFocusAccumulator accumulator_;
+  int pushed_ = 0;
+};
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,56 @@
+#pragma once
+// The focal-sweep pipeline end to end (METHODS.md §4, thesis fig. 6.6): stabilise → in-focus image
+// → multi-scale index maps → merge → over-segment + fill → sub-frame index, depth, confidence; or
+// the difference-of-Gaussians baseline (method=dog).
+
+#include "psfcam/pipeline/sweep/dog_baseline.hpp"
+#include "psfcam/pipeline/sweep/segment_fill.hpp"
+#include "psfcam/pipeline/sweep/stabilise.hpp"
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include <atomic>
+#include <functional>
+#include <string>
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+struct SweepParams {
+  int d = 7;
+  int r = 5;
+  int k = 7;
+  double tau = 1.0;
+  int m = 10;
+  std::string method = "zhou";  // "zhou" (thesis ch. 6) or "dog" (baseline)
+  StabiliseParams stabilise;
+  SegmentationParams segmentation;
+  DogParams dog;
+  double eps = 1e-10;
+};
+
+// From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
+// seg_sigma, seg_k, seg_min_size, seg_downscale, dog_sigma_fine, dog_sigma_coarse,
+// dog_aggregate_sigma, dog_median, eps. Values may be numbers or numeric strings. Throws
+// PipelineError("params.<key>") for an unknown key or a value out of range.
+SweepParams parse_sweep_params(const nlohmann::json& params);
+nlohmann::json to_json(const SweepParams& params);
+
+struct SweepResult {
+  cv::Mat all_in_focus;  // CV_32F 0..1 grey
+  cv::Mat index;         // CV_32F 0-based sub-frame index, NaN unknown
+  cv::Mat depth;         // CV_32F metres (empty when focus distances are unknown)
+  cv::Mat confidence;    // CV_32F 0..1
+  nlohmann::json report; // stages, model choices, parameters
+};
+
+using ProgressFn = std::function<void(double, const std::string&)>;
+
+// `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
+// empty. Throws PipelineError("cancel", …) when `cancel` becomes true between stages.
+SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
+                      const SweepParams& params, const ProgressFn& progress = {},
+                      const std::atomic<bool>* cancel = nullptr);
+
+}  // namespace psfcam::pipeline::sweep

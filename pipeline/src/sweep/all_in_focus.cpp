@@ -1,0 +1,107 @@
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <opencv2/imgproc.hpp>
+
+#include <mutex>
+
+namespace psfcam::pipeline::sweep {
+
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch) {
+  // eq 6.14: V(∇²P_i(x, d)) = E[L²] − E[L]² over the d×d patch, from two normalised box filters.
+  cv::Laplacian(frame, laplacian, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+  cv::multiply(laplacian, laplacian, scratch);
+  cv::boxFilter(scratch, weight, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  cv::boxFilter(laplacian, scratch, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  cv::multiply(scratch, scratch, scratch);
+  cv::subtract(weight, scratch, weight);
+  cv::max(weight, 0.0, weight);  // rounding can leave tiny negatives
+}
+
+cv::Mat focus_weight(const cv::Mat& frame, int d) {
+  cv::Mat w, l, s;
+  focus_weight(frame, d, w, l, s);
+  return w;
+}
+
+AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps)
+    : weighted_(size, CV_32F, cv::Scalar(0)),
+      weights_(size, CV_32F, cv::Scalar(0)),
+      plain_(size, CV_32F, cv::Scalar(0)),
+      eps_(eps) {}
+
+void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
+  cv::accumulateProduct(frame, weight, weighted_);
+  cv::accumulate(weight, weights_);
+  cv::accumulate(frame, plain_);
+  ++frames_;
+}
+
+void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
+  if (other.frames_ == 0) return;
+  if (frames_ == 0) {
+    other.weighted_.copyTo(weighted_);
+    other.weights_.copyTo(weights_);
+    other.plain_.copyTo(plain_);
+    eps_ = other.eps_;
+  } else {
+    weighted_ += other.weighted_;
+    weights_ += other.weights_;
+    plain_ += other.plain_;
+  }
+  frames_ += other.frames_;
+}
+
+cv::Mat AllInFocusAccumulator::result() const {
+  if (frames_ == 0) return cv::Mat();
+  // eq 6.13 with ε·mean added to the numerator: (ΣW·F + ε·F̄)/(ΣW + ε) is eq 6.13 wherever the
+  // weights are non-negligible and the mean frame where they all vanish.
+  const int rows = weighted_.rows, cols = weighted_.cols;
+  cv::Mat out(weighted_.size(), CV_32F);
+  const float eps = static_cast<float>(eps_);
+  const float inv_n = 1.0f / static_cast<float>(frames_);
+  cv::parallel_for_(cv::Range(0, rows), [&](const cv::Range& r) {
+    for (int y = r.start; y < r.end; ++y) {
+      const float* num = weighted_.ptr<float>(y);
+      const float* den = weights_.ptr<float>(y);
+      const float* sum = plain_.ptr<float>(y);
+      float* o = out.ptr<float>(y);
+      for (int x = 0; x < cols; ++x) o[x] = (num[x] + eps * sum[x] * inv_n) / (den[x] + eps);
+    }
+  });
+  return out;
+}
+
+AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFocusParams& params) {
+  StageTimer timer;
+  if (frames.empty()) throw PipelineError("frames", "all-in-focus: empty stack");
+  if (params.d < 3 || params.d % 2 == 0)
+    throw PipelineError("params.d", "d must be an odd patch size ≥ 3, got " + std::to_string(params.d));
+  const cv::Size size = frames.front().size();
+  // One accumulator per worker, merged at the end (two cores, frames are independent).
+  std::mutex mutex;
+  AllInFocusAccumulator total(size, params.eps);
+  std::vector<double> sharpness(frames.size(), 0.0);
+  cv::parallel_for_(cv::Range(0, static_cast<int>(frames.size())), [&](const cv::Range& range) {
+    AllInFocusAccumulator local(size, params.eps);
+    cv::Mat w, l, s;
+    for (int i = range.start; i < range.end; ++i) {
+      focus_weight(frames[static_cast<std::size_t>(i)], params.d, w, l, s);
+      sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
+      local.add(frames[static_cast<std::size_t>(i)], w);
+    }
+    std::lock_guard<std::mutex> lock(mutex);
+    total.merge(local);
+  }, cv::getNumThreads());
+  AllInFocusResult result;
+  result.image = total.result();
+  result.report.stage = "all_in_focus";
+  result.report.model["d"] = params.d;
+  result.report.model["eps"] = params.eps;
+  result.report.metrics["frame_sharpness"] = sharpness;
+  result.report.time_ms = timer.elapsed_ms();
+  return result;
+}
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,197 @@
+#include "psfcam/pipeline/sweep/segment_fill.hpp"
+
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <opencv2/imgproc.hpp>
+#include <opencv2/ximgproc/segmentation.hpp>
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace psfcam::pipeline::sweep {
+
+Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params) {
+  StageTimer timer;
+  if (params.downscale != 1 && params.downscale != 2)
+    throw PipelineError("params.seg_downscale", "seg_downscale must be 1 or 2, got " +
+                                                    std::to_string(params.downscale));
+  if (params.min_size_px < 1)
+    throw PipelineError("params.seg_min_size", "seg_min_size must be ≥ 1 px");
+  if (!(params.k > 0.0)) throw PipelineError("params.seg_k", "seg_k must be > 0");
+  cv::Mat small = all_in_focus;
+  if (params.downscale == 2) cv::pyrDown(all_in_focus, small);
+  cv::Mat grey255;
+  small.convertTo(grey255, CV_32F, 255.0);
+  const int min_size = std::max(1, params.min_size_px / (params.downscale * params.downscale));
+  auto gs = cv::ximgproc::segmentation::createGraphSegmentation(params.sigma, static_cast<float>(params.k),
+                                                                min_size);
+  cv::Mat labels_small;
+  gs->processImage(grey255, labels_small);
+  Segmentation out;
+  if (params.downscale == 2)
+    cv::resize(labels_small, out.labels, all_in_focus.size(), 0, 0, cv::INTER_NEAREST);
+  else
+    out.labels = labels_small;
+  double max_label = 0.0;
+  cv::minMaxLoc(out.labels, nullptr, &max_label);
+  out.count = static_cast<int>(max_label) + 1;
+  out.report.stage = "oversegment";
+  out.report.model["method"] = "graph (Felzenszwalb-Huttenlocher)";
+  out.report.model["sigma"] = params.sigma;
+  out.report.model["k"] = params.k;
+  out.report.model["min_size_px"] = params.min_size_px;
+  out.report.model["downscale"] = params.downscale;
+  out.report.metrics["segments"] = out.count;
+  out.report.time_ms = timer.elapsed_ms();
+  return out;
+}
+
+namespace {
+
+// Least-squares plane d = a·x + b·y + c through one segment's reliable indices (coordinates are
+// relative to the segment's first reliable pixel to keep the normal equations well conditioned).
+struct PlaneSums {
+  double n = 0, sx = 0, sy = 0, sd = 0, sxx = 0, sxy = 0, syy = 0, sxd = 0, syd = 0;
+  void add(double x, double y, double d) {
+    n += 1;
+    sx += x;
+    sy += y;
+    sd += d;
+    sxx += x * x;
+    sxy += x * y;
+    syy += y * y;
+    sxd += x * d;
+    syd += y * d;
+  }
+  // Returns (a, b, c); a constant when the points do not span a plane.
+  std::array<double, 3> solve() const {
+    const cv::Matx33d a(sxx, sxy, sx, sxy, syy, sy, sx, sy, n);
+    const cv::Vec3d rhs(sxd, syd, sd);
+    cv::Vec3d p;
+    if (std::abs(cv::determinant(a)) > 1e-9 * std::max(1.0, n * n * n) && cv::solve(a, rhs, p, cv::DECOMP_LU))
+      return {p[0], p[1], p[2]};
+    return {0.0, 0.0, n > 0 ? sd / n : 0.0};
+  }
+};
+
+}  // namespace
+
+FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
+  StageTimer timer;
+  if (m < 3) throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
+  if (segmentation.labels.size() != reliable.size())
+    throw PipelineError("labels", "segmentation and index map differ in size");
+  const int rows = reliable.rows, cols = reliable.cols;
+  const int count = segmentation.count;
+  const cv::Mat& labels = segmentation.labels;
+
+  // Pass 1: plane per segment from all its reliable indices; pass 2 refits on the indices within
+  // one frame of the first plane, so a few wrong indices do not tilt it.
+  std::vector<PlaneSums> sums(static_cast<std::size_t>(count));
+  std::vector<cv::Point> origin(static_cast<std::size_t>(count), cv::Point(-1, -1));
+  for (int y = 0; y < rows; ++y) {
+    const float* d = reliable.ptr<float>(y);
+    const int* l = labels.ptr<int>(y);
+    for (int x = 0; x < cols; ++x) {
+      if (std::isnan(d[x])) continue;
+      auto& o = origin[static_cast<std::size_t>(l[x])];
+      if (o.x < 0) o = cv::Point(x, y);
+      sums[static_cast<std::size_t>(l[x])].add(x - o.x, y - o.y, d[x]);
+    }
+  }
+  std::vector<std::array<double, 3>> plane(static_cast<std::size_t>(count));
+  for (int s = 0; s < count; ++s)
+    if (sums[static_cast<std::size_t>(s)].n >= m) plane[static_cast<std::size_t>(s)] = sums[static_cast<std::size_t>(s)].solve();
+  std::vector<PlaneSums> inlier_sums(static_cast<std::size_t>(count));
+  std::vector<float> lo(static_cast<std::size_t>(count), std::numeric_limits<float>::infinity());
+  std::vector<float> hi(static_cast<std::size_t>(count), -std::numeric_limits<float>::infinity());
+  for (int y = 0; y < rows; ++y) {
+    const float* d = reliable.ptr<float>(y);
+    const int* l = labels.ptr<int>(y);
+    for (int x = 0; x < cols; ++x) {
+      if (std::isnan(d[x])) continue;
+      const auto s = static_cast<std::size_t>(l[x]);
+      if (sums[s].n < m) continue;
+      const double px = x - origin[s].x, py = y - origin[s].y;
+      const double fit = plane[s][0] * px + plane[s][1] * py + plane[s][2];
+      if (std::abs(d[x] - fit) <= 1.0) {
+        inlier_sums[s].add(px, py, d[x]);
+        lo[s] = std::min(lo[s], d[x]);
+        hi[s] = std::max(hi[s], d[x]);
+      }
+    }
+  }
+  int plane_segments = 0;
+  std::vector<unsigned char> use_plane(static_cast<std::size_t>(count), 0);
+  for (int s = 0; s < count; ++s) {
+    const auto si = static_cast<std::size_t>(s);
+    if (inlier_sums[si].n >= m) {
+      plane[si] = inlier_sums[si].solve();
+      use_plane[si] = 1;
+      ++plane_segments;
+    }
+  }
+
+  FillResult out;
+  out.index = reliable.clone();
+  out.fill_kind = cv::Mat(reliable.size(), CV_8U, cv::Scalar(kFillReliable));
+  cv::Mat hole_mask(reliable.size(), CV_8U, cv::Scalar(0));
+  std::vector<float> reliable_values;  // in row-major order: the labels distanceTransform assigns
+  reliable_values.reserve(static_cast<std::size_t>(reliable.total()));
+  bool need_nearest = false;
+  for (int y = 0; y < rows; ++y) {
+    const float* d = reliable.ptr<float>(y);
+    const int* l = labels.ptr<int>(y);
+    float* o = out.index.ptr<float>(y);
+    unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
+    unsigned char* h = hole_mask.ptr<unsigned char>(y);
+    for (int x = 0; x < cols; ++x) {
+      if (!std::isnan(d[x])) {
+        reliable_values.push_back(d[x]);
+        continue;
+      }
+      h[x] = 255;
+      const auto s = static_cast<std::size_t>(l[x]);
+      if (use_plane[s]) {
+        const double v = plane[s][0] * (x - origin[s].x) + plane[s][1] * (y - origin[s].y) + plane[s][2];
+        o[x] = std::clamp(static_cast<float>(v), lo[s], hi[s]);
+        k[x] = kFillPlane;
+      } else {
+        k[x] = kFillNearest;
+        need_nearest = true;
+      }
+    }
+  }
+
+  if (need_nearest && !reliable_values.empty()) {
+    // Voronoi labels of the reliable pixels: every hole takes the index of the nearest reliable
+    // pixel as it is (no averaging, so nothing is smoothed across a depth edge).
+    cv::Mat dist, nearest;
+    cv::distanceTransform(hole_mask, dist, nearest, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
+    for (int y = 0; y < rows; ++y) {
+      const int* nl = nearest.ptr<int>(y);
+      float* o = out.index.ptr<float>(y);
+      const unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
+      for (int x = 0; x < cols; ++x)
+        if (k[x] == kFillNearest && nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size())
+          o[x] = reliable_values[static_cast<std::size_t>(nl[x] - 1)];
+    }
+  }
+
+  const double total = static_cast<double>(reliable.total());
+  out.report.stage = "fill";
+  out.report.model["m"] = m;
+  out.report.model["rule"] = "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
+                             "indices, nearest reliable index otherwise";
+  out.report.metrics["segments_plane"] = plane_segments;
+  out.report.metrics["segments_nearest"] = count - plane_segments;
+  out.report.metrics["plane_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillPlane) / total;
+  out.report.metrics["nearest_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillNearest) / total;
+  out.report.time_ms = timer.elapsed_ms();
+  return out;
+}
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,302 @@
+#include "psfcam/pipeline/sweep/stabilise.hpp"
+
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/video/tracking.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <numeric>
+
+namespace psfcam::pipeline::sweep {
+
+namespace {
+
+constexpr int kModelCount = 5;
+
+cv::Matx33d to_3x3(const cv::Mat& m) {
+  cv::Matx33d out = cv::Matx33d::eye();
+  if (m.empty()) return out;
+  for (int r = 0; r < m.rows; ++r)
+    for (int c = 0; c < 3; ++c) out(r, c) = m.at<double>(r, c);
+  return out;
+}
+
+double clipped_rss(const cv::Matx33d& t, const std::vector<cv::Point2f>& from,
+                   const std::vector<cv::Point2f>& to, double clip_px) {
+  const double clip2 = clip_px * clip_px;
+  double rss = 0.0;
+  for (std::size_t i = 0; i < from.size(); ++i) {
+    const cv::Vec3d p = t * cv::Vec3d(from[i].x, from[i].y, 1.0);
+    const double w = std::abs(p[2]) > 1e-12 ? p[2] : 1e-12;
+    const double dx = p[0] / w - to[i].x;
+    const double dy = p[1] / w - to[i].y;
+    rss += std::min(dx * dx + dy * dy, clip2);
+  }
+  return rss;
+}
+
+// Robust translation: component-wise median, then the mean of the points within the clip radius.
+cv::Matx33d fit_translation(const std::vector<cv::Point2f>& from, const std::vector<cv::Point2f>& to,
+                            double clip_px) {
+  std::vector<double> dx(from.size()), dy(from.size());
+  for (std::size_t i = 0; i < from.size(); ++i) {
+    dx[i] = to[i].x - from[i].x;
+    dy[i] = to[i].y - from[i].y;
+  }
+  auto median = [](std::vector<double> v) {
+    std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+    return v[v.size() / 2];
+  };
+  const double mx = median(dx), my = median(dy);
+  double sx = 0.0, sy = 0.0;
+  int n = 0;
+  for (std::size_t i = 0; i < from.size(); ++i) {
+    if (std::hypot(dx[i] - mx, dy[i] - my) <= clip_px) {
+      sx += dx[i];
+      sy += dy[i];
+      ++n;
+    }
+  }
+  cv::Matx33d t = cv::Matx33d::eye();
+  t(0, 2) = n > 0 ? sx / n : mx;
+  t(1, 2) = n > 0 ? sy / n : my;
+  return t;
+}
+
+}  // namespace
+
+const char* to_string(MotionModel model) {
+  switch (model) {
+    case MotionModel::identity: return "identity";
+    case MotionModel::translation: return "translation";
+    case MotionModel::similarity: return "similarity";
+    case MotionModel::affine: return "affine";
+    case MotionModel::homography: return "homography";
+  }
+  return "identity";
+}
+
+std::optional<MotionModel> motion_model_from_string(const std::string& name) {
+  for (int i = 0; i < kModelCount; ++i) {
+    const auto m = static_cast<MotionModel>(i);
+    if (name == to_string(m)) return m;
+  }
+  return std::nullopt;
+}
+
+int parameter_count(MotionModel model) { return 2 * static_cast<int>(model); }
+
+std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
+                                         const std::vector<cv::Point2f>& to, double residual_clip_px) {
+  std::vector<MotionFit> fits(kModelCount);
+  const int n = static_cast<int>(from.size());
+  for (int i = 0; i < kModelCount; ++i) {
+    fits[static_cast<std::size_t>(i)].model = static_cast<MotionModel>(i);
+    fits[static_cast<std::size_t>(i)].points = n;
+  }
+  if (n >= 1) fits[1].transform = fit_translation(from, to, residual_clip_px);
+  // RANSAC thresholds equal the clip radius, so inliers and the robust residual agree.
+  if (n >= 3) {
+    fits[2].transform = to_3x3(cv::estimateAffinePartial2D(from, to, cv::noArray(), cv::RANSAC,
+                                                           residual_clip_px, 2000, 0.995, 10));
+    fits[3].transform = to_3x3(
+        cv::estimateAffine2D(from, to, cv::noArray(), cv::RANSAC, residual_clip_px, 2000, 0.995, 10));
+  }
+  if (n >= 5) {
+    cv::Mat h = cv::findHomography(from, to, cv::RANSAC, residual_clip_px, cv::noArray(), 2000, 0.995);
+    if (!h.empty()) fits[4].transform = to_3x3(h);
+  }
+  for (auto& f : fits) f.clipped_rss_px2 = clipped_rss(f.transform, from, to, residual_clip_px);
+  // Each model contains the one below it: where RANSAC found a worse fit than the lower order
+  // (or failed), the lower-order transform is the better member of the family.
+  for (std::size_t i = 2; i < fits.size(); ++i) {
+    if (fits[i - 1].clipped_rss_px2 < fits[i].clipped_rss_px2) {
+      fits[i].transform = fits[i - 1].transform;
+      fits[i].clipped_rss_px2 = fits[i - 1].clipped_rss_px2;
+    }
+  }
+  return fits;
+}
+
+MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
+                                std::vector<double>* bic_per_model) {
+  std::vector<double> bic(kModelCount, 0.0);
+  // Tracking precision floor (px²): below it residual differences are noise, not model error.
+  constexpr double kVarianceFloor = 1e-4;
+  for (const auto& pair : fits) {
+    for (const auto& f : pair) {
+      const double n = 2.0 * f.points;
+      if (n < 1.0) continue;
+      const double variance = std::max(f.clipped_rss_px2 / n, kVarianceFloor);
+      bic[static_cast<std::size_t>(f.model)] += n * std::log(variance) + parameter_count(f.model) * std::log(n);
+    }
+  }
+  int best = 0;
+  for (int i = 1; i < kModelCount; ++i)
+    if (bic[static_cast<std::size_t>(i)] < bic[static_cast<std::size_t>(best)]) best = i;
+  if (bic_per_model) *bic_per_model = bic;
+  return static_cast<MotionModel>(best);
+}
+
+void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
+                            std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
+  from_points.clear();
+  to_points.clear();
+  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  cv::Mat a8, b8;
+  {
+    cv::Mat a = from, b = to;
+    if (down == 2) {
+      cv::pyrDown(from, a);
+      cv::pyrDown(to, b);
+    }
+    // LK and the corner detector work on 8-bit images; stretch to the frame's own range first.
+    double lo = 0.0, hi = 1.0;
+    cv::minMaxLoc(a, &lo, &hi);
+    const double scale = hi > lo ? 255.0 / (hi - lo) : 255.0;
+    a.convertTo(a8, CV_8U, scale, -lo * scale);
+    b.convertTo(b8, CV_8U, scale, -lo * scale);
+  }
+  std::vector<cv::Point2f> corners;
+  cv::goodFeaturesToTrack(a8, corners, params.max_features, 0.01, 8.0, cv::noArray(), 7);
+  if (corners.size() < 3) return;
+  std::vector<cv::Point2f> forward, backward;
+  std::vector<unsigned char> ok_f, ok_b;
+  std::vector<float> err;
+  const cv::TermCriteria term(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 0.01);
+  cv::calcOpticalFlowPyrLK(a8, b8, corners, forward, ok_f, err, cv::Size(21, 21), 3, term);
+  cv::calcOpticalFlowPyrLK(b8, a8, forward, backward, ok_b, err, cv::Size(21, 21), 3, term);
+  // Forward–backward check: a track that does not return to its start is discarded (defocus can
+  // smear a corner until LK slides along an edge).
+  constexpr float kMaxRoundTripPx = 0.5f;
+  for (std::size_t i = 0; i < corners.size(); ++i) {
+    if (!ok_f[i] || !ok_b[i]) continue;
+    const cv::Point2f d = backward[i] - corners[i];
+    if (d.x * d.x + d.y * d.y > kMaxRoundTripPx * kMaxRoundTripPx) continue;
+    from_points.push_back(corners[i] * static_cast<float>(down));
+    to_points.push_back(forward[i] * static_cast<float>(down));
+  }
+}
+
+StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params) {
+  StageTimer timer;
+  StabiliseResult result;
+  result.report.stage = "stabilise";
+  const int n = static_cast<int>(frames.size());
+  if (n == 0) throw PipelineError("frames", "stabilise: empty stack");
+  int ref = params.reference_frame < 0 ? n / 2 : params.reference_frame;
+  if (ref >= n)
+    throw PipelineError("params.reference_frame", "reference frame " + std::to_string(ref) +
+                                                      " is outside the stack of " + std::to_string(n));
+  result.reference_frame = ref;
+  result.to_reference.assign(static_cast<std::size_t>(n), cv::Matx33d::eye());
+  result.report.model["mode"] = params.mode;
+  result.report.model["reference_frame"] = ref;
+
+  std::optional<MotionModel> forced;
+  if (params.mode == "off") {
+    result.frames = std::move(frames);
+    result.model = MotionModel::identity;
+    result.report.model["motion_model"] = "identity";
+    result.report.model["reason"] = "stabilisation switched off";
+    result.report.time_ms = timer.elapsed_ms();
+    return result;
+  }
+  if (params.mode != "auto") {
+    forced = motion_model_from_string(params.mode);
+    if (!forced)
+      throw PipelineError("params.stabilise",
+                          "stabilise must be auto, off, identity, translation, similarity, affine or "
+                          "homography, got '" + params.mode + "'");
+  }
+
+  // Neighbour pairs (i, i+1) are independent: track them on both cores.
+  std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
+  std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0);
+  cv::parallel_for_(cv::Range(0, n - 1), [&](const cv::Range& range) {
+    std::vector<cv::Point2f> a, b;
+    for (int i = range.start; i < range.end; ++i) {
+      track_neighbour_points(frames[static_cast<std::size_t>(i)], frames[static_cast<std::size_t>(i + 1)],
+                             params, a, b);
+      tracked[static_cast<std::size_t>(i)] = static_cast<int>(a.size());
+      fits[static_cast<std::size_t>(i)] = fit_motion_models(a, b, params.residual_clip_px);
+    }
+  }, cv::getNumThreads());
+
+  constexpr int kMinTracksPerPair = 8;
+  const int min_tracked = *std::min_element(tracked.begin(), tracked.end());
+  std::vector<double> bic;
+  MotionModel model = choose_motion_model(fits, &bic);
+  std::string reason = "lowest total BIC over neighbour pairs";
+  if (forced) {
+    model = *forced;
+    reason = "forced by params.stabilise";
+  }
+  if (min_tracked < kMinTracksPerPair && model != MotionModel::identity) {
+    reason = "too few tracked features (" + std::to_string(min_tracked) + " in the weakest pair, need " +
+             std::to_string(kMinTracksPerPair) + "); frames left unregistered";
+    model = MotionModel::identity;
+  }
+  result.model = model;
+  result.report.model["motion_model"] = to_string(model);
+  result.report.model["reason"] = reason;
+  nlohmann::json bic_json = nlohmann::json::object();
+  for (int i = 0; i < kModelCount; ++i)
+    bic_json[to_string(static_cast<MotionModel>(i))] = bic[static_cast<std::size_t>(i)];
+  result.report.model["bic"] = bic_json;
+  result.report.metrics["tracked_points_min"] = min_tracked;
+  result.report.metrics["tracked_points_mean"] =
+      static_cast<double>(std::accumulate(tracked.begin(), tracked.end(), 0)) / std::max(1, n - 1);
+
+  // Chain neighbour transforms (i → i+1) to the reference.
+  const auto mi = static_cast<std::size_t>(model);
+  for (int i = ref - 1; i >= 0; --i)
+    result.to_reference[static_cast<std::size_t>(i)] =
+        result.to_reference[static_cast<std::size_t>(i + 1)] * fits[static_cast<std::size_t>(i)][mi].transform;
+  for (int i = ref + 1; i < n; ++i)
+    result.to_reference[static_cast<std::size_t>(i)] =
+        result.to_reference[static_cast<std::size_t>(i - 1)] *
+        fits[static_cast<std::size_t>(i - 1)][mi].transform.inv();
+
+  double max_shift_px = 0.0, max_scale_dev = 0.0, rms_residual = 0.0;
+  int residual_points = 0;
+  for (int i = 0; i < n - 1; ++i) {
+    const auto& f = fits[static_cast<std::size_t>(i)][mi];
+    rms_residual += f.clipped_rss_px2;
+    residual_points += f.points;
+  }
+  for (const auto& t : result.to_reference) {
+    max_shift_px = std::max(max_shift_px, std::hypot(t(0, 2), t(1, 2)));
+    max_scale_dev = std::max(max_scale_dev, std::abs(std::sqrt(std::abs(t(0, 0) * t(1, 1) - t(0, 1) * t(1, 0))) - 1.0));
+  }
+  result.report.metrics["max_shift_px"] = max_shift_px;
+  result.report.metrics["max_scale_change"] = max_scale_dev;  // focus breathing
+  result.report.metrics["neighbour_rms_residual_px"] =
+      residual_points > 0 ? std::sqrt(rms_residual / residual_points) : 0.0;
+
+  if (model != MotionModel::identity) {
+    cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
+      cv::Mat warped;
+      for (int i = range.start; i < range.end; ++i) {
+        if (i == ref) continue;
+        const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
+        auto& f = frames[static_cast<std::size_t>(i)];
+        if (model == MotionModel::homography)
+          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+        else
+          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), cv::INTER_LINEAR,
+                         cv::BORDER_REPLICATE);
+        std::swap(f, warped);
+      }
+    }, cv::getNumThreads());
+  }
+  result.frames = std::move(frames);
+  result.report.time_ms = timer.elapsed_ms();
+  return result;
+}
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,236 @@
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+
+#include <cmath>
+#include <limits>
+#include <string>
+
+namespace psfcam::pipeline::sweep {
+
+namespace {
+
+double number_param(const std::string& key, const nlohmann::json& v) {
+  if (v.is_number()) return v.get<double>();
+  if (v.is_string()) {
+    const std::string s = v.get<std::string>();
+    try {
+      std::size_t used = 0;
+      const double x = std::stod(s, &used);
+      if (used == s.size()) return x;
+    } catch (const std::exception&) {
+    }
+  }
+  throw PipelineError("params." + key, "params." + key + " must be a number, got " + v.dump());
+}
+
+int int_param(const std::string& key, const nlohmann::json& v) {
+  const double x = number_param(key, v);
+  if (x != std::floor(x) || std::abs(x) > 1e9)
+    throw PipelineError("params." + key, "params." + key + " must be an integer, got " + v.dump());
+  return static_cast<int>(x);
+}
+
+std::string string_param(const std::string& key, const nlohmann::json& v) {
+  if (v.is_string()) return v.get<std::string>();
+  throw PipelineError("params." + key, "params." + key + " must be a string, got " + v.dump());
+}
+
+void require(bool ok, const std::string& key, const std::string& what) {
+  if (!ok) throw PipelineError("params." + key, "params." + key + " " + what);
+}
+
+void check_cancel(const std::atomic<bool>* cancel) {
+  if (cancel && cancel->load()) throw PipelineError("cancel", "the sweep run was cancelled");
+}
+
+}  // namespace
+
+SweepParams parse_sweep_params(const nlohmann::json& params) {
+  SweepParams p;
+  if (params.is_null()) return p;
+  if (!params.is_object()) throw PipelineError("params", "sweep parameters must be a JSON object");
+  for (const auto& [key, v] : params.items()) {
+    if (key == "d") p.d = int_param(key, v);
+    else if (key == "r") p.r = int_param(key, v);
+    else if (key == "k") p.k = int_param(key, v);
+    else if (key == "tau") p.tau = number_param(key, v);
+    else if (key == "m") p.m = int_param(key, v);
+    else if (key == "method") p.method = string_param(key, v);
+    else if (key == "stabilise") p.stabilise.mode = string_param(key, v);
+    else if (key == "reference_frame") p.stabilise.reference_frame = int_param(key, v);
+    else if (key == "track_features") p.stabilise.max_features = int_param(key, v);
+    else if (key == "seg_sigma") p.segmentation.sigma = number_param(key, v);
+    else if (key == "seg_k") p.segmentation.k = number_param(key, v);
+    else if (key == "seg_min_size") p.segmentation.min_size_px = int_param(key, v);
+    else if (key == "seg_downscale") p.segmentation.downscale = int_param(key, v);
+    else if (key == "dog_sigma_fine") p.dog.sigma_fine_px = number_param(key, v);
+    else if (key == "dog_sigma_coarse") p.dog.sigma_coarse_px = number_param(key, v);
+    else if (key == "dog_aggregate_sigma") p.dog.aggregate_sigma_px = number_param(key, v);
+    else if (key == "dog_median") p.dog.median_px = int_param(key, v);
+    else if (key == "eps") p.eps = number_param(key, v);
+    else
+      throw PipelineError("params." + key,
+                          "unknown sweep parameter '" + key +
+                              "' (known: d, r, k, tau, m, method, stabilise, reference_frame, "
+                              "track_features, seg_sigma, seg_k, seg_min_size, seg_downscale, "
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps)");
+  }
+  require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
+  require(p.r >= 1, "r", "must be ≥ 1");
+  require(p.k >= 1 && p.k <= 12, "k", "must be 1..12 pyramid levels");
+  require(p.tau > 0.0, "tau", "must be > 0 frames");
+  require(p.m >= 3, "m", "must be ≥ 3 (a plane needs three points)");
+  require(p.method == "zhou" || p.method == "dog", "method", "must be zhou or dog");
+  require(p.stabilise.mode == "auto" || p.stabilise.mode == "off" ||
+              motion_model_from_string(p.stabilise.mode).has_value(),
+          "stabilise", "must be auto, off, identity, translation, similarity, affine or homography");
+  require(p.stabilise.reference_frame >= -1, "reference_frame", "must be ≥ 0 (or -1 = middle)");
+  require(p.stabilise.max_features >= 8, "track_features", "must be ≥ 8");
+  require(p.segmentation.sigma >= 0.0, "seg_sigma", "must be ≥ 0");
+  require(p.segmentation.k > 0.0, "seg_k", "must be > 0");
+  require(p.segmentation.min_size_px >= 1, "seg_min_size", "must be ≥ 1 px");
+  require(p.segmentation.downscale == 1 || p.segmentation.downscale == 2, "seg_downscale", "must be 1 or 2");
+  require(p.dog.sigma_fine_px > 0.0, "dog_sigma_fine", "must be > 0");
+  require(p.dog.sigma_coarse_px > p.dog.sigma_fine_px, "dog_sigma_coarse", "must exceed dog_sigma_fine");
+  require(p.dog.aggregate_sigma_px > 0.0, "dog_aggregate_sigma", "must be > 0");
+  require(p.dog.median_px >= 1 && p.dog.median_px % 2 == 1, "dog_median", "must be odd and ≥ 1");
+  require(p.eps > 0.0, "eps", "must be > 0");
+  return p;
+}
+
+nlohmann::json to_json(const SweepParams& p) {
+  return {{"d", p.d},
+          {"r", p.r},
+          {"k", p.k},
+          {"tau", p.tau},
+          {"m", p.m},
+          {"method", p.method},
+          {"stabilise", p.stabilise.mode},
+          {"reference_frame", p.stabilise.reference_frame},
+          {"track_features", p.stabilise.max_features},
+          {"seg_sigma", p.segmentation.sigma},
+          {"seg_k", p.segmentation.k},
+          {"seg_min_size", p.segmentation.min_size_px},
+          {"seg_downscale", p.segmentation.downscale},
+          {"dog_sigma_fine", p.dog.sigma_fine_px},
+          {"dog_sigma_coarse", p.dog.sigma_coarse_px},
+          {"dog_aggregate_sigma", p.dog.aggregate_sigma_px},
+          {"dog_median", p.dog.median_px},
+          {"eps", p.eps}};
+}
+
+SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
+                      const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel) {
+  StageTimer total;
+  auto report_progress = [&](double f, const std::string& stage) {
+    if (progress) progress(f, stage);
+  };
+  const int n = static_cast<int>(frames.size());
+  if (n < 2) throw PipelineError("frames", "a sweep needs at least 2 frames, got " + std::to_string(n));
+  const cv::Size size = frames.front().size();
+  for (int i = 0; i < n; ++i) {
+    const auto& f = frames[static_cast<std::size_t>(i)];
+    if (f.type() != CV_32FC1 || f.size() != size)
+      throw PipelineError("frames", "frame " + std::to_string(i) + " must be CV_32FC1 of the first frame's size");
+  }
+  if (size.width < 8 || size.height < 8)
+    throw PipelineError("frames", "frames must be at least 8x8 px");
+  if (!focus_distance_m.empty() && static_cast<int>(focus_distance_m.size()) != n)
+    throw PipelineError("focus_distance_m", "one focus distance per frame expected");
+
+  SweepResult result;
+  nlohmann::json stages = nlohmann::json::array();
+
+  report_progress(0.0, "stabilise");
+  check_cancel(cancel);
+  StabiliseResult stab = stabilise_stack(std::move(frames), params.stabilise);
+  stages.push_back(stab.report.to_json());
+  frames = std::move(stab.frames);
+
+  if (params.method == "dog") {
+    report_progress(0.3, "dog_baseline");
+    check_cancel(cancel);
+    DogResult dog = dog_index_map(frames, params.dog);
+    stages.push_back(dog.report.to_json());
+    result.all_in_focus = dog.all_in_focus;
+    result.index = dog.index;
+    result.confidence = dog.confidence;
+  } else {
+    report_progress(0.25, "all_in_focus");
+    check_cancel(cancel);
+    AllInFocusResult aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps});
+    stages.push_back(aif.report.to_json());
+    result.all_in_focus = aif.image;
+
+    report_progress(0.4, "index_maps");
+    check_cancel(cancel);
+    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau});
+    if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
+      // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
+      // low-confidence guess rather than returning nothing.
+      ms.reliable = ms.full_index.clone();
+      ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
+    }
+    stages.push_back(ms.report.to_json());
+    // The stack is no longer needed: release it before segmentation.
+    frames.clear();
+    frames.shrink_to_fit();
+
+    report_progress(0.7, "oversegment");
+    check_cancel(cancel);
+    Segmentation seg = oversegment(aif.image, params.segmentation);
+    stages.push_back(seg.report.to_json());
+
+    report_progress(0.85, "fill");
+    check_cancel(cancel);
+    FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
+    stages.push_back(fill.report.to_json());
+    result.index = fill.index;
+
+    StageTimer conf_timer;
+    result.confidence = confidence_map(ms.full, fill.fill_kind);
+    StageReport conf;
+    conf.stage = "confidence";
+    conf.model["rule"] = "(mean cost − best cost)/mean cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}";
+    conf.metrics["mean"] = cv::mean(result.confidence)[0];
+    conf.time_ms = conf_timer.elapsed_ms();
+    stages.push_back(conf.to_json());
+  }
+
+  nlohmann::json depth_info = {{"available", false}};
+  const bool distances_known =
+      !focus_distance_m.empty() &&
+      std::none_of(focus_distance_m.begin(), focus_distance_m.end(), [](double z) { return std::isnan(z); });
+  if (distances_known) {
+    report_progress(0.95, "depth");
+    StageTimer depth_timer;
+    result.depth = index_to_depth(result.index, focus_distance_m);
+    StageReport depth;
+    depth.stage = "depth";
+    depth.model["interpolation"] = "linear in 1/z between the frames around the sub-frame index";
+    depth.time_ms = depth_timer.elapsed_ms();
+    stages.push_back(depth.to_json());
+    depth_info = {{"available", true}};
+  } else {
+    depth_info["reason"] = "focus distances unknown for some frames";
+  }
+
+  report_progress(1.0, "done");
+  result.report = {{"mode", "sweep"},
+                   {"method", params.method},
+                   {"frames", n},
+                   {"size", {size.width, size.height}},
+                   {"parameters", to_json(params)},
+                   {"stages", stages},
+                   {"depth", depth_info},
+                   {"index_definition",
+                    "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"},
+                   {"total_ms", total.elapsed_ms()}};
+  return result;
+}
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,88 @@
+// run_sweep_session: load a stack, run the sweep pipeline, write the results and report.json.
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/stack_io.hpp"
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+
+#include <opencv2/imgproc.hpp>
+
+namespace psfcam::pipeline {
+namespace fs = std::filesystem;
+
+namespace {
+
+void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_count, nlohmann::json& files) {
+  try {
+    imageio::write_tiff(out / "allfocus.tif", r.all_in_focus, "psfcam sweep all-in-focus, float32 grey 0..1");
+    imageio::write_tiff(out / "index.tif", r.index, "psfcam sweep in-focus index, float32 0-based, NaN unknown");
+    imageio::write_tiff(out / "confidence.tif", r.confidence, "psfcam sweep confidence, float32 0..1");
+    imageio::write_png_preview(out / "allfocus.png", r.all_in_focus, 0.0, 1.0);
+    imageio::write_png_preview(out / "index.png", r.index, 0.0, frame_count - 1.0, cv::COLORMAP_VIRIDIS);
+    imageio::write_png_preview(out / "confidence.png", r.confidence, 0.0, 1.0);
+    files["allfocus"] = {{"file", "allfocus.tif"}, {"type", "float32 grey, 0..1 of the sensor range"}};
+    files["index"] = {{"file", "index.tif"}, {"type", "float32 0-based frame index, NaN unknown"}};
+    files["confidence"] = {{"file", "confidence.tif"}, {"type", "float32 0..1"}};
+    files["previews"] = {"allfocus.png", "index.png", "confidence.png"};
+    if (!r.depth.empty()) {
+      imageio::write_tiff(out / "depth.tif", r.depth, "psfcam sweep depth, float32 metres, inf = infinity");
+      // Preview in dioptres: finite everywhere (infinity → 0) and even across the sweep's steps.
+      cv::Mat dioptres;
+      cv::divide(1.0, r.depth, dioptres);
+      imageio::write_png_preview(out / "depth.png", dioptres, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
+      files["depth"] = {{"file", "depth.tif"}, {"type", "float32 metres, +inf at infinity focus, NaN unknown"}};
+      files["previews"].push_back("depth.png");
+    }
+  } catch (const imageio::ImageIoError& e) {
+    throw PipelineError(e.path().string(), e.what());
+  }
+}
+
+}  // namespace
+
+nlohmann::json run_sweep_session(const RunContext& ctx) {
+  sweep::StageTimer timer;
+  const sweep::SweepParams params = sweep::parse_sweep_params(ctx.params);
+  if (ctx.progress) ctx.progress(0.0, "load");
+  FocalStack stack = load_stack(ctx.session_dir);
+  fs::path out = ctx.out_dir;
+  if (out.empty()) out = fs::is_directory(ctx.session_dir) ? ctx.session_dir : ctx.session_dir.parent_path();
+  std::error_code ec;
+  fs::create_directories(out, ec);
+  if (!fs::is_directory(out)) throw PipelineError("out_dir", "cannot create output folder " + out.string());
+
+  const bool colour = stack.frames.front().channels() == 3;
+  std::vector<cv::Mat> frames(stack.frames.size());
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    to_unit_grey(stack.frames[i], stack.bit_depth, frames[i]);
+    stack.frames[i].release();  // keep one copy of the stack in memory
+  }
+  const double load_ms = timer.elapsed_ms();
+
+  auto progress = [&](double f, const std::string& stage) {
+    if (ctx.progress) ctx.progress(0.05 + 0.9 * f, stage);
+  };
+  sweep::SweepResult result = sweep::run_sweep(std::move(frames), stack.focus_distance_m, params, progress, ctx.cancel);
+
+  nlohmann::json report = result.report;
+  report["input"] = {{"source", stack.source.string()},
+                     {"meta", stack.meta_path.string()},
+                     {"bit_depth", stack.bit_depth},
+                     {"colour", colour},
+                     {"load_ms", load_ms}};
+  if (colour)
+    report["input"]["note"] = "colour frames were processed as grey (luma)";
+  nlohmann::json files = nlohmann::json::object();
+  write_outputs(out, result, stack.size(), files);
+  report["outputs"] = files;
+  report["total_ms"] = timer.elapsed_ms();
+  try {
+    imageio::atomic_write(out / "report.json", report.dump(2) + "\n");
+  } catch (const imageio::ImageIoError& e) {
+    throw PipelineError(e.path().string(), e.what());
+  }
+  if (ctx.progress) ctx.progress(1.0, "done");
+  return report;
+}
+
+}  // namespace psfcam::pipeline
