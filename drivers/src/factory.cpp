@@ -10,6 +10,9 @@
 #ifdef PSFCAM_HAVE_ARAVIS
 #include "psfcam/drivers/aravis/aravis_camera.hpp"
 #endif
+#ifdef PSFCAM_HAVE_MODBUS
+#include "psfcam/drivers/modbus/modbus_actuator.hpp"
+#endif
 // ---- end of hardware backends ----
 
 namespace psfcam::drivers {
@@ -78,6 +81,9 @@ Rig make_rig(const nlohmann::json& rig) {
     } else if (name == "focus") {
       if (backend == "mock") out.focus = mock::make_focus_actuator(name, cfg);
       // ---- hardware focus backends ----
+#ifdef PSFCAM_HAVE_MODBUS
+      if (backend == "modbus") out.focus = modbus::make_modbus_focus_actuator(name, cfg);
+#endif
       // ---- end ----
       if (!out.focus) unknown_backend(name, backend);
     } else if (name == "aperture") {
