@@ -13,6 +13,12 @@
 #ifdef PSFCAM_HAVE_MODBUS
 #include "psfcam/drivers/modbus/modbus_actuator.hpp"
 #endif
+#ifdef PSFCAM_HAVE_FBDEV
+#include "psfcam/drivers/fbdev/fbdev_modulator.hpp"
+#endif
+#ifdef PSFCAM_HAVE_GPIOD
+#include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
+#endif
 // ---- end of hardware backends ----
 
 namespace psfcam::drivers {
@@ -89,11 +95,17 @@ Rig make_rig(const nlohmann::json& rig) {
     } else if (name == "aperture") {
       if (backend == "mock") out.aperture = mock::make_aperture_modulator(name, cfg);
       // ---- hardware aperture backends ----
+#ifdef PSFCAM_HAVE_FBDEV
+      if (backend == "fbdev") out.aperture = fbdev::make_fbdev_modulator(name, cfg);
+#endif
       // ---- end ----
       if (!out.aperture) unknown_backend(name, backend);
     } else if (name == "trigger") {
       if (backend == "mock") out.trigger = mock::make_trigger_io(name, cfg);
       // ---- hardware trigger backends ----
+#ifdef PSFCAM_HAVE_GPIOD
+      if (backend == "gpiod") out.trigger = gpiod::make_gpiod_trigger(name, cfg);
+#endif
       // ---- end ----
       if (!out.trigger) unknown_backend(name, backend);
     } else if (name == "diffuser") {
