@@ -19,6 +19,9 @@
 #ifdef PSFCAM_HAVE_GPIOD
 #include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
 #endif
+#ifdef PSFCAM_HAVE_USB
+#include "psfcam/drivers/usb/rig_controller.hpp"
+#endif
 // ---- end of hardware backends ----
 
 namespace psfcam::drivers {
@@ -90,6 +93,9 @@ Rig make_rig(const nlohmann::json& rig) {
 #ifdef PSFCAM_HAVE_MODBUS
       if (backend == "modbus") out.focus = modbus::make_modbus_focus_actuator(name, cfg);
 #endif
+#ifdef PSFCAM_HAVE_USB
+      if (backend == "usb") out.focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
       // ---- end ----
       if (!out.focus) unknown_backend(name, backend);
     } else if (name == "aperture") {
@@ -98,6 +104,10 @@ Rig make_rig(const nlohmann::json& rig) {
 #ifdef PSFCAM_HAVE_FBDEV
       if (backend == "fbdev") out.aperture = fbdev::make_fbdev_modulator(name, cfg);
 #endif
+#ifdef PSFCAM_HAVE_USB
+      if (backend == "usb")
+        out.aperture = usb::make_usb_aperture_modulator(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
       // ---- end ----
       if (!out.aperture) unknown_backend(name, backend);
     } else if (name == "trigger") {
@@ -105,6 +115,9 @@ Rig make_rig(const nlohmann::json& rig) {
       // ---- hardware trigger backends ----
 #ifdef PSFCAM_HAVE_GPIOD
       if (backend == "gpiod") out.trigger = gpiod::make_gpiod_trigger(name, cfg);
+#endif
+#ifdef PSFCAM_HAVE_USB
+      if (backend == "usb") out.trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
 #endif
       // ---- end ----
       if (!out.trigger) unknown_backend(name, backend);
