@@ -1,0 +1,69 @@
+#pragma once
+// Defocus deblurring for coded apertures (thesis ch. 3): Wiener with the 1/f prior (eq 3.12,
+// parameter-free given σ), and the baselines run through the same code path: Wiener with a scalar
+// λ and FFT-based Richardson–Lucy. Images are CV_32FC1 in 0..1; PSFs are centred odd kernels with
+// sum 1 in convolution orientation (image = sharp ⊗ psf; an asymmetric PSF is NOT flipped by the
+// caller — the spectral conjugate K̄ does that).
+
+#include "psfcam/pipeline/coded/spectral.hpp"
+
+#include <opencv2/core.hpp>
+
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace psfcam::pipeline::coded {
+
+enum class DeblurMethod { kWienerPrior, kWienerScalar, kRichardsonLucy };
+DeblurMethod deblur_method_from_string(const std::string& name);  // wiener, wiener_scalar, rl
+std::string to_string(DeblurMethod method);
+
+struct DeblurSettings {
+  DeblurMethod method = DeblurMethod::kWienerPrior;
+  double sigma = 0.005;      // image noise std (0..1 range)
+  NaturalImagePrior prior;
+  double lambda = 2e-3;      // scalar Wiener: |K|² + λ
+  int rl_iterations = 30;
+  int margin_px = -1;        // padding around the image; -1 = 2 × the largest kernel radius + 8
+  int threads = 2;
+};
+
+// Reflect-pads `image` by `margin` on every side to an FFT-friendly size and fades the padded band
+// to the image mean with a raised-cosine taper, so the periodic FFT sees no edge step (untapered
+// Wiener on a real photo rings from the borders inward). `roi` receives the image's place.
+cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi);
+
+// Holds one image's padded spectrum so many PSFs (depth hypotheses) reuse it.
+class Deblurrer {
+ public:
+  Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettings& settings);
+  ~Deblurrer();
+  cv::Mat deblur(const cv::Mat& psf);
+  // −log p(image | psf) under the Gaussian 1/f prior and white noise, per pixel, up to a
+  // constant: mean_ξ |F|²/(A|K|² + σ²) + log(A|K|² + σ²). The sharpness criterion of the blur
+  // search: the blur size that best explains the image's spectrum.
+  double neg_log_evidence(const cv::Mat& psf);
+  const DeblurSettings& settings() const { return settings_; }
+
+ private:
+  struct Work;
+  DeblurSettings settings_;
+  std::unique_ptr<Work> work_;
+};
+
+cv::Mat deblur(const cv::Mat& image, const cv::Mat& psf, const DeblurSettings& settings);
+
+struct BlurSearch {
+  std::vector<double> blur_px;
+  std::vector<double> energy;   // neg_log_evidence per hypothesis (lower = better)
+  int best = -1;
+  double best_blur_px = 0.0;
+  cv::Mat deblurred;            // at the best hypothesis
+};
+
+// Depth searched over sampled blur sizes of one aperture pattern (signed px).
+BlurSearch deblur_search(const cv::Mat& image, const cv::Mat& transmittance,
+                         const std::vector<double>& blurs_px, const DeblurSettings& settings);
+
+}  // namespace psfcam::pipeline::coded

@@ -1,0 +1,68 @@
+#pragma once
+// Depth from defocus with an aperture pair (thesis §4.3–4.4): register the pair (affine ECC),
+// two-image Wiener deconvolution per depth hypothesis (eq 4.3, each image weighted by its own
+// noise), residual W(d) = Σ_i |IFFT(F̂0·K_i − F_i)| aggregated over a local window (eq 4.12–4.13),
+// U = argmin_d W(d), cubic sub-sample refinement over d−2 … d+2, all-in-focus image from the chosen
+// F̂0 (eq 4.14), and a confidence from the energy curve (minimum vs the runner-up away from it).
+//
+// The same code runs the thesis's baselines: a circular pair (different apertures, same focus)
+// and two focal planes (same aperture, two focus settings) — a hypothesis is a scene value (blur
+// of image 1, or anything monotonic in depth) that maps to one blur size per image.
+
+#include "psfcam/pipeline/coded/spectral.hpp"
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include <atomic>
+#include <functional>
+#include <string>
+#include <utility>
+#include <vector>
+
+namespace psfcam::pipeline::coded {
+
+struct PairDfdSettings {
+  double sigma1 = 0.005;          // noise std of each normalised image (after light scaling)
+  double sigma2 = 0.005;
+  NaturalImagePrior prior;
+  double value_min = 1.0;         // scene range of the hypothesis value (e.g. blur of image 1, px)
+  double value_max = 15.0;
+  double coarse_step = 1.0;       // first pass spacing
+  double fine_step = 0.5;         // added around the coarse minima that pixels actually chose
+  int max_hypotheses = 30;
+  int window_px = 11;             // local aggregation of the residual (box filter side)
+  bool register_pair = true;      // affine ECC of image 2 onto image 1
+  bool match_brightness = true;   // scale image 2 to image 1's mean (apertures pass different light)
+  int threads = 2;
+};
+
+// value → (blur of image 1, blur of image 2), signed px.
+using BlurMap = std::function<std::pair<double, double>(double value)>;
+
+struct PairDfdResult {
+  cv::Mat value;        // CV_32FC1: refined hypothesis value per pixel (NaN where undefined)
+  cv::Mat allfocus;     // CV_32FC1, in image 1's brightness
+  cv::Mat confidence;   // CV_32FC1 in [0,1]: 1 − W_min / W_runner-up
+  cv::Mat registered2;  // image 2 after registration and brightness matching
+  std::vector<double> hypotheses;  // values actually evaluated, ascending
+  cv::Mat affine;       // 2×3 warp applied to image 2 (identity when not registered)
+  nlohmann::json report;
+};
+
+PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                       const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& settings,
+                       const std::function<void(double)>& progress = {},
+                       const std::atomic<bool>* cancel = nullptr);
+
+// Same-focus pair (coded or circular): both images see blur size = the hypothesis value.
+BlurMap same_focus_blur_map();
+
+// Affine ECC registration of `moving` onto `fixed` (both CV_32FC1). Returns the 2×3 warp (to be
+// used with WARP_INVERSE_MAP) and whether ECC converged.
+cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* converged);
+
+// Least-squares cubic through (x_k, w_k), k = 0..n-1, minimised over [lo, hi].
+double cubic_minimum(const double* x, const double* w, int n, double lo, double hi);
+
+}  // namespace psfcam::pipeline::coded

@@ -1,0 +1,160 @@
+// coded_pair: depth, all-in-focus image and confidence from two exposures through apertures A, B.
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/coded/coded_runs.hpp"
+#include "psfcam/pipeline/coded/criterion.hpp"
+#include "psfcam/pipeline/coded/pair_dfd.hpp"
+#include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <opencv2/imgproc.hpp>
+
+#include <chrono>
+#include <cmath>
+
+namespace psfcam::pipeline {
+namespace coded {
+
+namespace {
+
+double number_param(const nlohmann::json& p, const std::string& key, double fallback, double lo, double hi) {
+  if (!p.contains(key) || p[key].is_null()) return fallback;
+  double v = 0;
+  if (p[key].is_number()) v = p[key].get<double>();
+  else if (p[key].is_string()) {
+    try {
+      v = std::stod(p[key].get<std::string>());
+    } catch (const std::exception&) {
+      throw PipelineError("params." + key, "expected a number");
+    }
+  } else throw PipelineError("params." + key, "expected a number");
+  if (!(v >= lo && v <= hi))
+    throw PipelineError("params." + key, "expected a value in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  return v;
+}
+
+bool bool_param(const nlohmann::json& p, const std::string& key, bool fallback) {
+  if (!p.contains(key) || p[key].is_null()) return fallback;
+  if (p[key].is_boolean()) return p[key].get<bool>();
+  if (p[key].is_string()) {
+    const std::string s = p[key].get<std::string>();
+    if (s == "true" || s == "1") return true;
+    if (s == "false" || s == "0") return false;
+  }
+  throw PipelineError("params." + key, "expected true or false");
+}
+
+void check_input(const CodedInput& in, const std::string& name) {
+  if (in.image.empty() || in.image.type() != CV_32FC1)
+    throw PipelineError(name, "expected a grey image");
+  if (in.transmittance.empty()) throw PipelineError(name, "no aperture pattern for this image");
+}
+
+}  // namespace
+
+nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const CodedRunContext& ctx,
+                              const std::filesystem::path& out_dir) {
+  check_input(a, "image A");
+  check_input(b, "image B");
+  if (a.image.size() != b.image.size())
+    throw PipelineError("image B", "expected the same size as image A");
+  const auto t0 = std::chrono::steady_clock::now();
+  const nlohmann::json& p = ctx.params;
+  if (!p.contains("blur_range")) throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
+  const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
+  PairDfdSettings s;
+  s.value_min = lo;
+  s.value_max = hi;
+  s.window_px = static_cast<int>(number_param(p, "window_px", s.window_px, 1, 255));
+  if (s.window_px % 2 == 0) ++s.window_px;
+  s.max_hypotheses = static_cast<int>(number_param(p, "max_hypotheses", s.max_hypotheses, 1, 500));
+  s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
+  s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
+  s.register_pair = bool_param(p, "register", true);
+  NoiseModel noise = NoiseModel::kShot;
+  if (p.contains("noise_model")) {
+    try {
+      noise = noise_model_from_string(p["noise_model"].get<std::string>());
+    } catch (const std::exception& e) {
+      throw PipelineError("params.noise_model", e.what());
+    }
+  }
+  // Image B is scaled to A's brightness; its noise after scaling follows from the light ratio.
+  const double ma = cv::mean(a.image)[0], mb = cv::mean(b.image)[0];
+  if (!(ma > 0) || !(mb > 0)) throw PipelineError("frames", "an image is black: nothing to measure");
+  const double light_ratio = mb / ma;  // B's light relative to A's
+  s.sigma1 = ctx.sigma;
+  s.sigma2 = effective_sigma(ctx.sigma, light_ratio, noise);
+  auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
+  PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, same_focus_blur_map(), s,
+                             progress, ctx.cancel);
+  std::filesystem::create_directories(out_dir);
+  write_float_tiff(out_dir / "blur.tif", r.value);
+  write_float_tiff(out_dir / "allfocus.tif", r.allfocus);
+  write_float_tiff(out_dir / "confidence.tif", r.confidence);
+  imageio::write_png_preview(out_dir / "blur.png", r.value, lo, hi, cv::COLORMAP_VIRIDIS);
+  imageio::write_png_preview(out_dir / "allfocus.png", r.allfocus, 0.0, 1.0);
+  imageio::write_png_preview(out_dir / "confidence.png", r.confidence, 0.0, 1.0);
+  nlohmann::json report = {{"mode", "coded_pair"},
+                           {"apertures", {a.pattern_id, b.pattern_id}},
+                           {"light_model", ctx.light_model},
+                           {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},
+                                      {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
+                           {"dfd", r.report},
+                           {"hypotheses_used", r.hypotheses.size()},
+                           {"hypotheses", r.hypotheses},
+                           {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
+  // depth.tif when the rig gives the lens and the frames give the focus distance
+  if (ctx.rig.is_object() && ctx.rig.contains("optics") && ctx.focus_distance_m) {
+    const auto& o = ctx.rig["optics"];
+    const double f = o.value("focal_length_mm", 0.0), n = o.value("f_number", 0.0), pitch = o.value("pixel_pitch_um", 0.0);
+    if (f > 0 && n > 0 && pitch > 0) {
+      cv::Mat depth(r.value.size(), CV_32FC1);
+      for (int y = 0; y < depth.rows; ++y)
+        for (int x = 0; x < depth.cols; ++x)
+          depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(r.value.at<float>(y, x), f, n, pitch, *ctx.focus_distance_m));
+      write_float_tiff(out_dir / "depth.tif", depth);
+      imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
+      report["outputs"].push_back("depth.tif");
+      report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
+                         {"focus_distance_m", *ctx.focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
+    }
+  }
+  report["time_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  report["confidence_mean"] = cv::mean(r.confidence)[0];
+  write_report(out_dir / "report.json", report);
+  if (ctx.progress) ctx.progress(1.0, "coded_pair done");
+  return report;
+}
+
+}  // namespace coded
+
+nlohmann::json run_coded_pair_session(const RunContext& ctx) {
+  using namespace coded;
+  CodedSession s = load_coded_session(ctx.session_dir);
+  // Image A: the first frame showing pattern "A" (else the first frame); B likewise (else the second).
+  int ia = -1, ib = -1;
+  for (std::size_t i = 0; i < s.frames.size(); ++i) {
+    if (s.frames[i].pattern_id == "A" && ia < 0) ia = static_cast<int>(i);
+    if (s.frames[i].pattern_id == "B" && ib < 0) ib = static_cast<int>(i);
+  }
+  if (ia < 0 || ib < 0) {
+    if (s.frames.size() < 2) throw PipelineError("frames.tif", "coded_pair needs two frames");
+    ia = 0, ib = 1;
+  }
+  CodedRunContext rc;
+  rc.params = ctx.params;
+  rc.rig = s.meta.value("rig", nlohmann::json());
+  rc.focus_distance_m = s.frames[ia].focus_distance_m;
+  rc.sigma = frame_sigma(ctx.params, s.meta, s.frames[ia].gain_db, &rc.sigma_source);
+  rc.light_model = s.light_model;
+  rc.progress = ctx.progress;
+  rc.cancel = ctx.cancel;
+  if (!rc.params.contains("blur_range") && s.meta.contains("plan") && s.meta["plan"].contains("blur_range_px"))
+    rc.params["blur_range"] = s.meta["plan"]["blur_range_px"];
+  CodedInput a{s.frames[ia].image, s.frames[ia].transmittance, s.frames[ia].pattern_id};
+  CodedInput b{s.frames[ib].image, s.frames[ib].transmittance, s.frames[ib].pattern_id};
+  const auto out = ctx.out_dir.empty() ? ctx.session_dir : ctx.out_dir;
+  return run_coded_pair(a, b, rc, out);
+}
+
+}  // namespace psfcam::pipeline

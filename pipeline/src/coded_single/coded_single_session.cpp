@@ -1,0 +1,105 @@
+// coded_single: deblur one exposure through a coded aperture at a given or searched blur size.
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/coded/coded_runs.hpp"
+#include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <chrono>
+#include <cmath>
+
+namespace psfcam::pipeline {
+namespace coded {
+
+nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx,
+                                const std::filesystem::path& out_dir) {
+  if (in.image.empty() || in.image.type() != CV_32FC1) throw PipelineError("image", "expected a grey image");
+  if (in.transmittance.empty()) throw PipelineError("apertures", "no aperture pattern for the frame");
+  const auto t0 = std::chrono::steady_clock::now();
+  const nlohmann::json& p = ctx.params;
+  DeblurSettings s;
+  s.sigma = ctx.sigma;
+  if (p.contains("method")) {
+    try {
+      s.method = deblur_method_from_string(p["method"].get<std::string>());
+    } catch (const std::exception& e) {
+      throw PipelineError("params.method", e.what());
+    }
+  }
+  if (p.contains("lambda")) s.lambda = p["lambda"].get<double>();
+  if (p.contains("rl_iterations")) s.rl_iterations = p["rl_iterations"].get<int>();
+  nlohmann::json report = {{"mode", "coded_single"}, {"aperture", in.pattern_id},
+                           {"method", to_string(s.method)}, {"light_model", ctx.light_model},
+                           {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};
+  cv::Mat out;
+  auto number = [&](const char* key) {
+    const auto& v = p[key];
+    if (v.is_number()) return v.get<double>();
+    try {
+      return std::stod(v.get<std::string>());
+    } catch (const std::exception&) {
+      throw PipelineError(std::string("params.") + key, "expected a number");
+    }
+  };
+  if (p.contains("blur_px")) {
+    const double b = number("blur_px");
+    if (!(std::abs(b) <= 200)) throw PipelineError("params.blur_px", "expected |blur| <= 200 px");
+    out = deblur(in.image, pattern_psf(in.transmittance, b), s);
+    report["blur_px"] = b;
+    report["blur_source"] = "given";
+  } else if (p.contains("blur_range")) {
+    const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
+    const int n = p.contains("hypotheses") ? static_cast<int>(number("hypotheses")) : 20;
+    if (n < 1 || n > 500) throw PipelineError("params.hypotheses", "expected 1..500");
+    std::vector<double> blurs;
+    for (int i = 0; i < n; ++i) blurs.push_back(n == 1 ? lo : lo + (hi - lo) * i / (n - 1));
+    DeblurSettings search = s;
+    search.method = DeblurMethod::kWienerPrior;  // the evidence is defined by the Gaussian model
+    BlurSearch r = deblur_search(in.image, in.transmittance, blurs, search);
+    out = s.method == DeblurMethod::kWienerPrior ? r.deblurred
+                                                 : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), s);
+    report["blur_px"] = r.best_blur_px;
+    report["blur_source"] = "searched";
+    report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
+                        {"hypotheses_used", n}, {"blur_px", r.blur_px}, {"energy", r.energy}};
+  } else {
+    throw PipelineError("params.blur_px", "give blur_px (known blur) or blur_range MIN:MAX to search");
+  }
+  std::filesystem::create_directories(out_dir);
+  write_float_tiff(out_dir / "deblurred.tif", out);
+  imageio::write_png_preview(out_dir / "deblurred.png", out, 0.0, 1.0);
+  report["outputs"] = {"deblurred.tif", "deblurred.png"};
+  report["time_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  write_report(out_dir / "report.json", report);
+  if (ctx.progress) ctx.progress(1.0, "coded_single done");
+  return report;
+}
+
+}  // namespace coded
+
+nlohmann::json run_coded_single_session(const RunContext& ctx) {
+  using namespace coded;
+  CodedSession s = load_coded_session(ctx.session_dir);
+  int idx = -1;
+  for (std::size_t i = 0; i < s.frames.size(); ++i)
+    if (!s.frames[i].transmittance.empty()) { idx = static_cast<int>(i); break; }
+  if (idx < 0) throw PipelineError("meta.json: frames[].aperture_pattern", "no frame names its aperture pattern");
+  CodedRunContext rc;
+  rc.params = ctx.params;
+  rc.rig = s.meta.value("rig", nlohmann::json());
+  rc.focus_distance_m = s.frames[idx].focus_distance_m;
+  rc.sigma = frame_sigma(ctx.params, s.meta, s.frames[idx].gain_db, &rc.sigma_source);
+  rc.light_model = s.light_model;
+  rc.progress = ctx.progress;
+  rc.cancel = ctx.cancel;
+  if (!rc.params.contains("blur_px") && !rc.params.contains("blur_range") && s.meta.contains("plan") &&
+      s.meta["plan"].contains("blur_range_px"))
+    rc.params["blur_range"] = s.meta["plan"]["blur_range_px"];
+  // The deblurred image keeps the frame's brightness (PSFs have sum 1; the aperture's light loss
+  // is not undone here).
+  CodedInput in{s.frames[idx].image, s.frames[idx].transmittance, s.frames[idx].pattern_id};
+  const auto out = ctx.out_dir.empty() ? ctx.session_dir : ctx.out_dir;
+  return run_coded_single(in, rc, out);
+}
+
+}  // namespace psfcam::pipeline

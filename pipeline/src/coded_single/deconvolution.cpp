@@ -1,0 +1,168 @@
+#include "psfcam/pipeline/coded/deconvolution.hpp"
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <cmath>
+#include <stdexcept>
+
+namespace psfcam::pipeline::coded {
+
+DeblurMethod deblur_method_from_string(const std::string& name) {
+  if (name == "wiener" || name == "wiener_prior") return DeblurMethod::kWienerPrior;
+  if (name == "wiener_scalar") return DeblurMethod::kWienerScalar;
+  if (name == "rl" || name == "richardson_lucy") return DeblurMethod::kRichardsonLucy;
+  throw std::invalid_argument("unknown deblur method '" + name + "' (expected wiener, wiener_scalar or rl)");
+}
+
+std::string to_string(DeblurMethod m) {
+  switch (m) {
+    case DeblurMethod::kWienerPrior: return "wiener (1/f prior, eq 3.12)";
+    case DeblurMethod::kWienerScalar: return "wiener_scalar";
+    case DeblurMethod::kRichardsonLucy: return "richardson_lucy";
+  }
+  return "wiener";
+}
+
+cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi) {
+  CV_Assert(image.type() == CV_32FC1);
+  margin = std::max(margin, 1);
+  const int rows = cv::getOptimalDFTSize(image.rows + 2 * margin);
+  const int cols = cv::getOptimalDFTSize(image.cols + 2 * margin);
+  const int top = (rows - image.rows) / 2, left = (cols - image.cols) / 2;
+  cv::Mat padded;
+  cv::copyMakeBorder(image, padded, top, rows - image.rows - top, left, cols - image.cols - left,
+                     cv::BORDER_REFLECT_101);
+  const float mean = static_cast<float>(cv::mean(image)[0]);
+  // weight 1 inside the image, falling to 0 by a raised cosine across the padded band
+  auto ramp = [](int i, int lo, int hi, int n) {
+    if (i >= lo && i < hi) return 1.0f;
+    const int d = i < lo ? lo - i : i - hi + 1;
+    const int band = i < lo ? lo : n - hi;
+    if (band <= 0) return 1.0f;
+    return 0.5f * (1.0f + std::cos(static_cast<float>(CV_PI) * std::min(1.0f, float(d) / band)));
+  };
+  std::vector<float> wy(rows), wx(cols);
+  for (int y = 0; y < rows; ++y) wy[y] = ramp(y, top, top + image.rows, rows);
+  for (int x = 0; x < cols; ++x) wx[x] = ramp(x, left, left + image.cols, cols);
+  for (int y = 0; y < rows; ++y) {
+    float* p = padded.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) {
+      const float w = wy[y] * wx[x];
+      p[x] = mean + w * (p[x] - mean);
+    }
+  }
+  if (roi) *roi = cv::Rect(left, top, image.cols, image.rows);
+  return padded;
+}
+
+struct Deblurrer::Work {
+  cv::Rect roi;
+  std::unique_ptr<RealFft2> fft;
+  cv::Mat padded, spectrum, inv_a;
+};
+
+Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettings& s)
+    : settings_(s), work_(std::make_unique<Work>()) {
+  if (image.empty() || image.type() != CV_32FC1)
+    throw std::invalid_argument("Deblurrer: expected a non-empty CV_32FC1 image");
+  const int margin = s.margin_px >= 0 ? s.margin_px : max_kernel_px + 8;
+  work_->padded = pad_and_taper(image, margin, &work_->roi);
+  work_->fft = std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads);
+  work_->fft->forward(work_->padded, work_->spectrum);
+  work_->inv_a = inverse_prior(work_->padded.rows, work_->padded.cols, s.prior);
+}
+
+Deblurrer::~Deblurrer() = default;
+
+cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
+  Work& w = *work_;
+  const cv::Mat k = psf_to_otf(psf, *w.fft);
+  if (settings_.method == DeblurMethod::kRichardsonLucy) {
+    // FFT-based Richardson–Lucy on the padded frame: x ← x · (k̃ ⊗ (y / (k ⊗ x))), k̃ = flipped k
+    // (the conjugate spectrum).
+    cv::Mat y = cv::max(w.padded, 1e-4f), x = cv::Mat(y.size(), CV_32FC1, cv::mean(y));
+    cv::Mat xs, tmp, ratio, rs;
+    for (int it = 0; it < settings_.rl_iterations; ++it) {
+      w.fft->forward(x, xs);
+      cv::mulSpectrums(xs, k, tmp, 0);
+      w.fft->inverse(tmp, tmp);
+      cv::divide(y, cv::max(tmp, 1e-6f), ratio);
+      w.fft->forward(ratio, rs);
+      cv::mulSpectrums(rs, k, tmp, 0, true);
+      w.fft->inverse(tmp, tmp);
+      cv::multiply(x, tmp, x);
+    }
+    return x(w.roi).clone();
+  }
+  const double s2 = settings_.sigma * settings_.sigma;
+  cv::Mat out(w.spectrum.size(), CV_32FC2);
+  for (int r = 0; r < out.rows; ++r) {
+    const cv::Vec2f* f = w.spectrum.ptr<cv::Vec2f>(r);
+    const cv::Vec2f* kk = k.ptr<cv::Vec2f>(r);
+    const float* ia = w.inv_a.ptr<float>(r);
+    cv::Vec2f* o = out.ptr<cv::Vec2f>(r);
+    for (int c = 0; c < out.cols; ++c) {
+      const float k2 = kk[c][0] * kk[c][0] + kk[c][1] * kk[c][1];
+      // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
+      const float reg = settings_.method == DeblurMethod::kWienerPrior ? float(s2) * ia[c]
+                                                                        : float(settings_.lambda);
+      const float den = k2 + reg;
+      const float inv = den > 0 ? 1.0f / den : 0.0f;
+      // F·K̄ = (fr + i fi)(kr − i ki)
+      o[c] = {(f[c][0] * kk[c][0] + f[c][1] * kk[c][1]) * inv, (f[c][1] * kk[c][0] - f[c][0] * kk[c][1]) * inv};
+    }
+  }
+  cv::Mat img;
+  w.fft->inverse(out, img);
+  return img(w.roi).clone();
+}
+
+double Deblurrer::neg_log_evidence(const cv::Mat& psf) {
+  Work& w = *work_;
+  const cv::Mat k = psf_to_otf(psf, *w.fft);
+  const double s2 = settings_.sigma * settings_.sigma;
+  const cv::Mat weights = half_spectrum_weights(w.padded.rows, w.padded.cols);
+  double sum = 0.0, n = 0.0;
+  for (int r = 0; r < k.rows; ++r) {
+    const cv::Vec2f* f = w.spectrum.ptr<cv::Vec2f>(r);
+    const cv::Vec2f* kk = k.ptr<cv::Vec2f>(r);
+    const float* ia = w.inv_a.ptr<float>(r);
+    const float* wt = weights.ptr<float>(r);
+    for (int c = 0; c < k.cols; ++c) {
+      if (ia[c] == 0.0f) continue;
+      const double var = (kk[c][0] * kk[c][0] + kk[c][1] * kk[c][1]) / ia[c] + s2;
+      const double f2 = double(f[c][0]) * f[c][0] + double(f[c][1]) * f[c][1];
+      sum += wt[c] * (f2 / var + std::log(var));
+      n += wt[c];
+    }
+  }
+  return sum / n;
+}
+
+cv::Mat deblur(const cv::Mat& image, const cv::Mat& psf, const DeblurSettings& settings) {
+  Deblurrer d(image, std::max(psf.rows, psf.cols), settings);
+  return d.deblur(psf);
+}
+
+BlurSearch deblur_search(const cv::Mat& image, const cv::Mat& transmittance,
+                         const std::vector<double>& blurs_px, const DeblurSettings& settings) {
+  if (blurs_px.empty()) throw std::invalid_argument("deblur_search: no blur hypotheses");
+  double bmax = 0;
+  for (double b : blurs_px) bmax = std::max(bmax, std::abs(b));
+  Deblurrer d(image, static_cast<int>(std::ceil(bmax)) + 2, settings);
+  BlurSearch out;
+  out.blur_px = blurs_px;
+  double best = 1e300;
+  for (std::size_t i = 0; i < blurs_px.size(); ++i) {
+    const double e = d.neg_log_evidence(pattern_psf(transmittance, blurs_px[i]));
+    out.energy.push_back(e);
+    if (e < best) best = e, out.best = static_cast<int>(i);
+  }
+  out.best_blur_px = blurs_px[out.best];
+  out.deblurred = d.deblur(pattern_psf(transmittance, out.best_blur_px));
+  return out;
+}
+
+}  // namespace psfcam::pipeline::coded

@@ -1,0 +1,106 @@
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/criterion.hpp"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+using namespace psfcam::pipeline::coded;
+namespace optics = psfcam::optics;
+
+namespace {
+
+// Radius ratio with the largest pair score R among `ratios`: the large disk fills the frame, the
+// small one has radius 1/ratio of it; both patterns share one 65×65 grid so their PSFs are
+// area-sampled at the same blur size.
+double best_circular_ratio(NoiseModel noise, const std::vector<double>& ratios, std::vector<double>* scores = nullptr) {
+  PairSettings s;  // d* = 15 px, σ = 0.005, A ∝ |ξ|^-2 (METHODS.md check)
+  s.noise = noise;
+  s.grid = 128;
+  PairCriterion crit(s);
+  const cv::Mat large = optics::circular_transmittance(65, 1.0);
+  double best = 0, best_ratio = 0;
+  for (double r : ratios) {
+    const double score = crit.score(large, optics::circular_transmittance(65, 1.0 / r));
+    if (scores) scores->push_back(score);
+    if (score > best) best = score, best_ratio = r;
+  }
+  return best_ratio;
+}
+
+std::vector<double> ratio_range(double lo, double hi) {
+  std::vector<double> out;
+  for (double r = lo; r <= hi + 1e-9; r += 0.1) out.push_back(r);
+  return out;
+}
+
+}  // namespace
+
+TEST(ApertureCriterion, DeltaPsfErrorIsNoiseVariance) {
+  // A PSF much smaller than a pixel has |K| = 1: R = mean σ²/(1 + σ²/A) ≈ σ² (to 1 %: σ²/A ≤
+  // 2.5e-5·0.5²/1e-3 ≈ 0.6 % at the highest frequency).
+  CriterionSettings s;
+  s.sigma = 0.005;
+  s.blur_px = 0.0;
+  ApertureCriterion crit(s);
+  const double r = crit.deblur_error(optics::circular_transmittance(13));
+  EXPECT_NEAR(r, s.sigma * s.sigma, 0.01 * s.sigma * s.sigma);
+}
+
+TEST(ApertureCriterion, LargerBlurGivesLargerError) {
+  CriterionSettings s;
+  ApertureCriterion crit(s);
+  const cv::Mat disk = optics::circular_transmittance(33);
+  s.blur_px = 8;
+  ApertureCriterion small(s);
+  EXPECT_GT(crit.deblur_error(disk), small.deblur_error(disk));
+}
+
+TEST(ApertureCriterion, ShotNoiseModelPenalisesDarkPatterns) {
+  // A small disk is a smaller blur but passes 1/4 of the light: under the shot model its noise
+  // doubles, under same_sigma it does not; the two models must rank it differently vs its size.
+  CriterionSettings s;
+  s.noise = NoiseModel::kShot;
+  ApertureCriterion shot(s);
+  s.noise = NoiseModel::kSameSigma;
+  ApertureCriterion same(s);
+  const cv::Mat half = optics::circular_transmittance(33, 0.5);
+  EXPECT_GT(shot.deblur_error(half), same.deblur_error(half) * 1.5);
+}
+
+TEST(PairCriterion, CircularPairPeaksAtRatioOnePointFiveWithShotNoise) {
+  // METHODS.md: with each image weighted by its own (shot) noise, 1.5 is the global optimum for
+  // disks over 1.1–3.0 (sampled every 0.1).
+  const double best = best_circular_ratio(NoiseModel::kShot, ratio_range(1.1, 3.0));
+  EXPECT_NEAR(best, 1.5, 0.051);
+}
+
+TEST(PairCriterion, CircularPairSameSigmaHasLocalPeakAtOnePointFive) {
+  std::vector<double> scores;
+  best_circular_ratio(NoiseModel::kSameSigma, {1.4, 1.5, 1.6}, &scores);
+  EXPECT_GT(scores[1], scores[0]);
+  EXPECT_GT(scores[1], scores[2]);
+}
+
+TEST(PairCriterion, GaussianPairPeaksNearOnePointSeven) {
+  // Gaussian apertures (read-noise model, σ2 ∝ ratio²: light ∝ 1/ratio²): METHODS.md puts the
+  // optimum at 1.7–1.9 (Rajagopalan & Chaudhuri: 1.73); accept 1.6–2.0.
+  PairSettings s;
+  s.noise = NoiseModel::kRead;
+  s.grid = 128;
+  PairCriterion crit(s);
+  double best = 0, best_ratio = 0;
+  for (double r : ratio_range(1.1, 3.0)) {
+    const double score = crit.gaussian_curve(15.0 / 4.0, r, 1.0, 1.0 / (r * r)).score;
+    if (score > best) best = score, best_ratio = r;
+  }
+  EXPECT_GE(best_ratio, 1.6 - 1e-9);
+  EXPECT_LE(best_ratio, 2.0 + 1e-9);
+}
+
+TEST(PairCriterion, IdenticalPatternsCannotTellDepth) {
+  // Two equal apertures give D = 0 at every hypothesis: R = 0.
+  PairCriterion crit(PairSettings{});
+  const cv::Mat disk = optics::circular_transmittance(33);
+  EXPECT_NEAR(crit.score(disk, disk), 0.0, 1e-9);
+}

@@ -1,0 +1,120 @@
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/pair_dfd.hpp"
+#include "psfcam/pipeline/coded/spectral.hpp"
+
+#include <gtest/gtest.h>
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+
+using namespace psfcam::pipeline::coded;
+namespace optics = psfcam::optics;
+
+namespace {
+
+cv::Mat texture(int rows, int cols, int seed) {
+  cv::RNG rng(seed);
+  cv::Mat sum(rows, cols, CV_32FC1, cv::Scalar(0));
+  for (double s : {1.0, 2.0, 4.0, 8.0}) {
+    cv::Mat n(rows, cols, CV_32FC1);
+    rng.fill(n, cv::RNG::NORMAL, 0, 1);
+    cv::GaussianBlur(n, n, cv::Size(0, 0), s);
+    sum += n * s;
+  }
+  cv::normalize(sum, sum, 0.15, 0.85, cv::NORM_MINMAX);
+  return sum;
+}
+
+cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf, double sigma, int seed) {
+  cv::Mat flipped, out;
+  cv::flip(psf, flipped, -1);
+  cv::filter2D(sharp, out, CV_32F, flipped, cv::Point(-1, -1), 0, cv::BORDER_REFLECT);
+  cv::Mat n(out.size(), CV_32FC1);
+  cv::RNG(seed).fill(n, cv::RNG::NORMAL, 0, sigma);
+  return out + n;
+}
+
+double median_inner(const cv::Mat& m, int border) {
+  std::vector<float> v;
+  for (int y = border; y < m.rows - border; ++y)
+    for (int x = border; x < m.cols - border; ++x) v.push_back(m.at<float>(y, x));
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  return v[v.size() / 2];
+}
+
+}  // namespace
+
+TEST(CubicMinimum, FindsTheMinimumOfAnExactCubic) {
+  // w = (x − 2.3)² (x + 4) has its local minimum at x = 2.3.
+  const double x[5] = {0, 1, 2, 3, 4};
+  double w[5];
+  for (int i = 0; i < 5; ++i) w[i] = (x[i] - 2.3) * (x[i] - 2.3) * (x[i] + 4);
+  EXPECT_NEAR(cubic_minimum(x, w, 5, 1, 3), 2.3, 1e-6);
+}
+
+TEST(PairDfd, RecoversThePlaneBlurWithSubSamplePrecision) {
+  // A fronto-parallel plane at blur 7.4 px through a coded pair; hypotheses 2..12 px every 1 px.
+  // Median of the refined map within 0.3 px (sub-sample: half the coarse spacing is 0.5 px).
+  const cv::Mat sharp = texture(112, 112, 1);
+  const cv::Mat ta = optics::levin2007_transmittance();
+  cv::Mat tb;
+  cv::flip(optics::levin2007_transmittance(), tb, 1);
+  const double b = 7.4;
+  const cv::Mat ia = blur(sharp, pattern_psf(ta, b), 0.003, 2), ib = blur(sharp, pattern_psf(tb, b), 0.003, 3);
+  PairDfdSettings s;
+  s.sigma1 = s.sigma2 = 0.003;
+  s.value_min = 2;
+  s.value_max = 12;
+  s.fine_step = 1.0;  // no fine pass: test the cubic refinement alone
+  s.register_pair = false;
+  const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  EXPECT_NEAR(median_inner(r.value, 12), b, 0.3);
+  EXPECT_EQ(r.hypotheses.size(), 11u);
+  // all-in-focus closer to the sharp image than either input
+  const cv::Rect in(12, 12, 88, 88);
+  EXPECT_LT(cv::norm(r.allfocus(in), sharp(in)), cv::norm(ia(in), sharp(in)));
+  EXPECT_GT(cv::mean(r.confidence)[0], 0.05);
+}
+
+TEST(PairDfd, RegistrationUndoesTheShiftOfSwappingApertures) {
+  const cv::Mat sharp = texture(128, 128, 4);
+  const cv::Mat ta = optics::circular_transmittance(33), tb = optics::circular_transmittance(33, 1 / 1.5);
+  const double b = 8.0;
+  cv::Mat ia = blur(sharp, pattern_psf(ta, b), 0.002, 5), ib = blur(sharp, pattern_psf(tb, b), 0.002, 6);
+  const cv::Mat shift = (cv::Mat_<float>(2, 3) << 1, 0, 3.0, 0, 1, -2.0);
+  cv::warpAffine(ib, ib, shift, ib.size(), cv::INTER_LINEAR, cv::BORDER_REFLECT);
+  PairDfdSettings s;
+  s.sigma1 = 0.002;
+  s.sigma2 = 0.003;
+  s.value_min = 3;
+  s.value_max = 13;
+  const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  EXPECT_NEAR(r.affine.at<float>(0, 2), 3.0, 0.5);
+  EXPECT_NEAR(r.affine.at<float>(1, 2), -2.0, 0.5);
+  EXPECT_NEAR(median_inner(r.value, 16), b, 0.5);
+}
+
+TEST(PairDfd, CoarseToFineAddsHypothesesOnlyWhereChosen) {
+  const cv::Mat sharp = texture(96, 96, 7);
+  const cv::Mat ta = optics::levin2007_transmittance();
+  cv::Mat tb;
+  cv::flip(ta, tb, 0);
+  const cv::Mat ia = blur(sharp, pattern_psf(ta, 6.0), 0.002, 8), ib = blur(sharp, pattern_psf(tb, 6.0), 0.002, 9);
+  PairDfdSettings s;
+  s.sigma1 = s.sigma2 = 0.002;
+  s.value_min = 1;
+  s.value_max = 15;
+  s.coarse_step = 2.0;
+  s.fine_step = 1.0;
+  s.register_pair = false;
+  const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  EXPECT_LT(r.hypotheses.size(), 15u);  // a uniform 1 px grid would need 15
+  EXPECT_NEAR(median_inner(r.value, 12), 6.0, 0.4);
+}
+
+TEST(PairDfd, RejectsMismatchedImages) {
+  PairDfdSettings s;
+  EXPECT_THROW(pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(12, 10, CV_32FC1), cv::Mat(), cv::Mat(),
+                        same_focus_blur_map(), s),
+               std::invalid_argument);
+}
