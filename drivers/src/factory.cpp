@@ -22,6 +22,9 @@
 #ifdef PSFCAM_HAVE_USB
 #include "psfcam/drivers/usb/rig_controller.hpp"
 #endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+#include "psfcam/drivers/libcamera/libcamera_camera.hpp"
+#endif
 // ---- end of hardware backends ----
 
 namespace psfcam::drivers {
@@ -85,6 +88,9 @@ Rig make_rig(const nlohmann::json& rig) {
 #ifdef PSFCAM_HAVE_ARAVIS
       if (backend == "aravis") out.camera = aravis::make_aravis_camera(name, cfg);
 #endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+      if (backend == "libcamera") out.camera = libcamera_backend::make_libcamera_camera(name, cfg);
+#endif
       // ---- end ----
       if (!out.camera) unknown_backend(name, backend);
     } else if (name == "focus") {
@@ -95,6 +101,10 @@ Rig make_rig(const nlohmann::json& rig) {
 #endif
 #ifdef PSFCAM_HAVE_USB
       if (backend == "usb") out.focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+      // The camera's VCM: "camera" sorts before "focus", so the camera exists by now.
+      if (backend == "libcamera") out.focus = libcamera_backend::make_libcamera_lens(name, cfg);
 #endif
       // ---- end ----
       if (!out.focus) unknown_backend(name, backend);
