@@ -30,7 +30,7 @@ test-asan: deps
 
 fuzz: deps
 	cmake --preset fuzz
-	cmake --build --preset fuzz -j $(JOBS)
+	cmake --build --preset fuzz -j $(JOBS) --target fuzz_protocol fuzz_config
 	scripts/run-fuzzers.sh build/fuzz $(FUZZ_SECONDS)
 
 bench: deps

@@ -10,3 +10,6 @@ if(PSFCAM_WITH_SYSTEMD)
 endif()
 add_executable(psfcamd src/main.cpp)
 target_link_libraries(psfcamd PRIVATE psfcam_daemon_core CLI11::CLI11 psfcam_warnings)
+target_compile_definitions(psfcam_daemon_core PRIVATE
+  PSFCAM_SOURCE_APERTURE_BANK="${PROJECT_SOURCE_DIR}/config/apertures"
+  PSFCAM_VERSION="${PROJECT_VERSION}")

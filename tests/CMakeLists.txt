@@ -17,6 +17,3 @@ endforeach()
 
 add_subdirectory(system)
 add_subdirectory(integration)
-if(PSFCAM_FUZZ)
-  add_subdirectory(fuzz)
-endif()

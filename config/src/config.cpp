@@ -1,1 +1,159 @@
-// placeholder
+#include "psfcam/config/config.hpp"
+
+#include <fstream>
+#include <sstream>
+
+#include "psfcam/proto/schema.hpp"
+
+namespace psfcam::config {
+
+extern const std::string_view kDaemonSchemaJson;
+extern const std::string_view kRigSchemaJson;
+
+namespace fs = std::filesystem;
+
+const nlohmann::json& daemon_schema() {
+  static const nlohmann::json s = nlohmann::json::parse(kDaemonSchemaJson);
+  return s;
+}
+const nlohmann::json& rig_schema() {
+  static const nlohmann::json s = nlohmann::json::parse(kRigSchemaJson);
+  return s;
+}
+
+namespace {
+
+std::string read_file(const fs::path& file) {
+  std::error_code ec;
+  if (!fs::exists(file, ec)) throw ConfigError(file.string(), "", "no such file");
+  if (fs::is_directory(file, ec)) throw ConfigError(file.string(), "", "is a folder, expected a JSON file");
+  const auto size = fs::file_size(file, ec);
+  if (!ec && size > (16u << 20)) throw ConfigError(file.string(), "", "larger than 16 MiB; not a config file");
+  std::ifstream in(file, std::ios::binary);
+  if (!in) throw ConfigError(file.string(), "", "cannot be read (permissions?)");
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+nlohmann::json parse_json(const std::string& text, const std::string& file) {
+  try {
+    return nlohmann::json::parse(text);
+  } catch (const nlohmann::json::parse_error& e) {
+    // e.byte is the offset of the problem; give line and column, which a person can find.
+    std::size_t line = 1, col = 1;
+    for (std::size_t i = 0; i + 1 < e.byte && i < text.size(); ++i) {
+      if (text[i] == '\n') {
+        ++line;
+        col = 1;
+      } else {
+        ++col;
+      }
+    }
+    throw ConfigError(file, "", "invalid JSON at line " + std::to_string(line) + ", column " + std::to_string(col));
+  }
+}
+
+void check(const nlohmann::json& schema, const nlohmann::json& v, const std::string& file, const std::string& root = "") {
+  if (auto bad = proto::validate(schema, v, root)) throw ConfigError(file, bad->path, bad->message);
+}
+
+unsigned parse_mode(const std::string& s) { return static_cast<unsigned>(std::stoul(s, nullptr, 8)); }
+
+}  // namespace
+
+std::pair<std::string, unsigned short> parse_host_port(const std::string& s, const std::string& field) {
+  const auto colon = s.rfind(':');
+  if (colon == std::string::npos || colon == 0 || colon + 1 == s.size())
+    throw ConfigError("", field, "expected HOST:PORT, got '" + s + "'");
+  std::string host = s.substr(0, colon);
+  if (host.size() > 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  const std::string port = s.substr(colon + 1);
+  unsigned long p = 0;
+  try {
+    std::size_t used = 0;
+    p = std::stoul(port, &used);
+    if (used != port.size()) throw std::invalid_argument("trailing");
+  } catch (const std::exception&) {
+    throw ConfigError("", field, "port '" + port + "' is not a number");
+  }
+  if (p == 0 || p > 65535) throw ConfigError("", field, "port must be in 1..65535");
+  return {host, static_cast<unsigned short>(p)};
+}
+
+nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file) {
+  check(rig_schema(), rig, file);
+  nlohmann::json out = proto::apply_defaults(rig_schema(), rig);
+  if (out.contains("focus") && !out["devices"].contains("focus"))
+    throw ConfigError(file, "devices.focus", "the profile has a focus section but no focus actuator device");
+  const auto& optics = out["optics"];
+  if (out.contains("focus") && out["focus"]["lens_sensor_mm_at_zero"].get<double>() < optics["focal_length_mm"].get<double>())
+    throw ConfigError(file, "focus.lens_sensor_mm_at_zero",
+                      "must be at least the focal length (" + optics["focal_length_mm"].dump() +
+                          " mm): a sensor inside the focal length focuses nothing");
+  if (out.contains("sensor") && out["sensor"].contains("noise_calibration")) {
+    const auto& cal = out["sensor"]["noise_calibration"];
+    for (std::size_t i = 1; i < cal.size(); ++i)
+      if (cal[i]["gain_db"].get<double>() <= cal[i - 1]["gain_db"].get<double>())
+        throw ConfigError(file, "sensor.noise_calibration[" + std::to_string(i) + "].gain_db",
+                          "entries must be sorted by increasing gain");
+  }
+  return out;
+}
+
+nlohmann::json load_rig(const fs::path& file) {
+  return validate_rig(parse_json(read_file(file), file.string()), file.string());
+}
+
+DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) {
+  const std::string fname = file.string();
+  nlohmann::json j = parse_json(text, fname);
+  check(daemon_schema(), j, fname);
+  j = proto::apply_defaults(daemon_schema(), j);
+  DaemonConfig c;
+  c.source = file;
+  c.socket = j["socket"];
+  c.socket_mode = parse_mode(j["socket_mode"]);
+  c.data_dir = j["data_dir"].get<std::string>();
+  c.log_level = j["log_level"];
+  const auto& l = j["limits"];
+  c.limits.max_message_bytes = l["max_message_bytes"];
+  c.limits.max_clients = l["max_clients"];
+  c.limits.max_queued_jobs = l["max_queued_jobs"];
+  c.limits.max_frames_per_stack = l["max_frames_per_stack"];
+  c.limits.min_free_disk_mb = l["min_free_disk_mb"];
+  c.limits.max_pending_events = l["max_pending_events"];
+  c.tcp_enabled = j["tcp"]["enabled"];
+  c.tcp_listen = j["tcp"]["listen"];
+  c.tcp_token = j["tcp"]["token"];
+  if (c.tcp_enabled) {
+    parse_host_port(c.tcp_listen, "tcp.listen");
+    if (c.tcp_token.size() < 16)
+      throw ConfigError(fname, "tcp.token", "TCP is enabled, so a token of at least 16 characters is required");
+  }
+  c.run_pipeline_after_capture = j["pipeline"]["run_after_capture"];
+  c.pipeline_threads = j["pipeline"]["threads"];
+  const fs::path base = file.empty() ? fs::current_path() : file.parent_path();
+  if (j.contains("aperture_bank")) {
+    fs::path bank = j["aperture_bank"].get<std::string>();
+    c.aperture_bank = bank.is_absolute() ? bank : base / bank;
+  }
+  if (j["rig"].is_object()) {
+    c.rig = validate_rig(j["rig"], fname + " (rig)");
+  } else {
+    fs::path rig = j["rig"].get<std::string>();
+    if (!rig.is_absolute()) rig = base / rig;
+    try {
+      c.rig = load_rig(rig);
+    } catch (const ConfigError& e) {
+      if (!fs::exists(rig)) throw ConfigError(fname, "rig", "rig profile " + rig.string() + " does not exist");
+      throw;
+    }
+    c.rig_source = rig;
+  }
+  return c;
+}
+
+DaemonConfig load_daemon_config(const fs::path& file) { return parse_daemon_config(read_file(file), file); }
+
+}  // namespace psfcam::config

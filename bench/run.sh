@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# make bench: every benchmark on this machine, one table. BUILD is a Release build folder.
+set -uo pipefail
+build=${1:-build/release}
+root=$(cd "$(dirname "$0")/.." && pwd)
+out="$build/bench-results.md"
+: > "$out"
+echo "# psfcam benchmarks — $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" | tee -a "$out"
+
+# Daemon round trip: start psfcamd on the simulated rig in a temp folder.
+tmp=$(mktemp -d /tmp/psfcam-bench-XXXXXX)
+cat > "$tmp/psfcamd.json" <<JSON
+{"socket": "$tmp/psfcamd.sock", "data_dir": "$tmp/data", "rig": "$root/config/rigs/sim-voicecoil.json",
+ "log_level": "warn", "limits": {"max_clients": 128}}
+JSON
+"$build/daemon/psfcamd" --config "$tmp/psfcamd.json" > "$tmp/psfcamd.log" 2>&1 &
+pid=$!
+for _ in $(seq 100); do [ -S "$tmp/psfcamd.sock" ] && break; sleep 0.1; done
+"$build/bench/rpc_bench" "$tmp/psfcamd.sock" 50 200 | tee -a "$out"
+kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
+
+# Google Benchmark executables (each prints its own table; --benchmark_min_time keeps runs short).
+for b in "$build"/bench/*_bench; do
+  name=$(basename "$b")
+  [ "$name" = rpc_bench ] && continue
+  [ -x "$b" ] || continue
+  echo "## $name" | tee -a "$out"
+  "$b" --benchmark_counters_tabular=true 2>&1 | tee -a "$out"
+done
+echo "results: $out"

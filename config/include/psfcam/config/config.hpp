@@ -1,0 +1,65 @@
+#pragma once
+// The daemon config and rig profiles: loading, schema validation (config/schema/*.json, embedded),
+// defaults. Every error names the offending field path and what was expected.
+
+#include <nlohmann/json.hpp>
+
+#include <filesystem>
+#include <stdexcept>
+#include <string>
+
+namespace psfcam::config {
+
+class ConfigError : public std::runtime_error {
+ public:
+  ConfigError(std::string file, std::string field, const std::string& message)
+      : std::runtime_error((file.empty() ? "" : file + ": ") + (field.empty() ? "" : field + ": ") + message),
+        file_(std::move(file)), field_(std::move(field)) {}
+  const std::string& file() const { return file_; }
+  const std::string& field() const { return field_; }
+
+ private:
+  std::string file_;
+  std::string field_;
+};
+
+struct Limits {
+  std::size_t max_message_bytes = 1 << 20;
+  int max_clients = 64;
+  int max_queued_jobs = 8;
+  int max_frames_per_stack = 400;
+  double min_free_disk_mb = 256;
+  std::size_t max_pending_events = 4096;
+};
+
+struct DaemonConfig {
+  std::filesystem::path source;  // the file it came from (empty for built-in defaults)
+  std::string socket = "/run/psfcamd/psfcamd.sock";
+  unsigned socket_mode = 0660;
+  std::filesystem::path data_dir = "/var/lib/psfcamd";
+  std::filesystem::path aperture_bank;  // empty = none configured
+  std::string log_level = "info";
+  Limits limits;
+  bool tcp_enabled = false;
+  std::string tcp_listen = "127.0.0.1:7878";
+  std::string tcp_token;
+  bool run_pipeline_after_capture = true;
+  int pipeline_threads = 2;
+  nlohmann::json rig;  // the validated rig profile, with defaults applied
+  std::filesystem::path rig_source;
+};
+
+const nlohmann::json& daemon_schema();
+const nlohmann::json& rig_schema();
+
+// Parse + validate the daemon config; loads the rig profile it names. Throws ConfigError.
+DaemonConfig load_daemon_config(const std::filesystem::path& file);
+DaemonConfig parse_daemon_config(const std::string& text, const std::filesystem::path& file_for_errors = {});
+// Validate a rig profile (throws ConfigError) and return it with defaults applied.
+nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file_for_errors = {});
+nlohmann::json load_rig(const std::filesystem::path& file);
+
+// Parse "HOST:PORT" (throws ConfigError naming `field`).
+std::pair<std::string, unsigned short> parse_host_port(const std::string& s, const std::string& field);
+
+}  // namespace psfcam::config

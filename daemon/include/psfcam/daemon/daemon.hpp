@@ -1,0 +1,91 @@
+#pragma once
+// psfcamd: owns the rig's devices, the state machine, the job lanes, the session store and the
+// event bus; answers JSON-RPC requests (handle()) — the Server only moves bytes.
+
+#include <nlohmann/json.hpp>
+
+#include <atomic>
+#include <condition_variable>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+
+#include "psfcam/config/config.hpp"
+#include "psfcam/daemon/events.hpp"
+#include "psfcam/daemon/jobs.hpp"
+#include "psfcam/daemon/session_store.hpp"
+#include "psfcam/daemon/state_machine.hpp"
+#include "psfcam/drivers/factory.hpp"
+
+namespace psfcam::daemon {
+
+// What the daemon knows about the connection a request came on.
+struct ClientInfo {
+  std::uint64_t id = 0;
+  bool tcp = false;
+  bool authenticated = true;  // TCP connections start unauthenticated
+  std::string name;
+  EventBus::Sink sink;        // where this connection's notifications go
+};
+
+class Daemon {
+ public:
+  explicit Daemon(config::DaemonConfig cfg);
+  ~Daemon();
+
+  // Opens the devices (a missing device starts the daemon in fault, not a crash), recovers sessions
+  // cut off by a crash, parks the actuator.
+  void start();
+  // Stops jobs (aborting a capture, flushing its session), parks the actuator, closes devices.
+  void stop();
+
+  // One request line in, one response line out ("" for JSON-RPC notifications).
+  std::string handle(const std::string& line, ClientInfo& client);
+  void client_disconnected(const ClientInfo& client);
+
+  // Set by system.shutdown (and SIGTERM through request_shutdown).
+  void set_shutdown_handler(std::function<void()> h) { on_shutdown_ = std::move(h); }
+  void request_shutdown(const std::string& why);
+
+  const config::DaemonConfig& config() const { return cfg_; }
+  Counters& counters() { return counters_; }
+  EventBus& events() { return events_; }
+  StateMachine& state() { return state_; }
+  std::size_t& clients() { return clients_; }
+
+ private:
+  nlohmann::json dispatch(const std::string& method, const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json status();
+  nlohmann::json capabilities() const;
+  drivers::Device* device(const std::string& name);
+  std::vector<drivers::Device*> devices();
+  nlohmann::json capture_job(Job& job, const struct CaptureRequest& req);
+  nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params);
+  void enter_fault(const std::string& device, const std::string& reason);
+  void monitor_devices();
+  void on_state(State from, State to, const std::string& reason);
+
+  config::DaemonConfig cfg_;
+  drivers::Rig rig_;
+  StateMachine state_;
+  SessionStore store_;
+  EventBus events_;
+  Counters counters_;
+  std::unique_ptr<Jobs> jobs_;
+  std::mutex device_m_;  // serialises device access between requests and the capture lane
+  std::string active_session_;
+  std::string fault_device_;
+  std::mutex continue_m_;
+  std::condition_variable continue_cv_;
+  bool continue_flag_ = false;
+  std::thread monitor_;
+  std::atomic<bool> stopping_{false};
+  std::function<void()> on_shutdown_;
+  double started_s_ = 0;
+  std::size_t clients_ = 0;
+  std::mutex session_m_;
+};
+
+}  // namespace psfcam::daemon

@@ -1,0 +1,85 @@
+#pragma once
+// Jobs: long work (captures, pipeline runs, aperture optimisation) runs on worker lanes and is
+// reported through job.status and events. Two lanes: "capture" (one capture at a time, nothing
+// queued behind it: a second capture.start is `busy`) and "compute" (pipeline and aperture jobs,
+// bounded by max_queued_jobs).
+
+#include <nlohmann/json.hpp>
+
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "psfcam/proto/protocol.hpp"
+
+namespace psfcam::daemon {
+
+enum class JobState { queued, running, done, failed, cancelled };
+const char* to_string(JobState s);
+
+struct Job {
+  std::string id;
+  std::string kind;  // "capture", "pipeline", "aperture.optimize"
+  std::string lane;  // "capture" or "compute"
+  std::atomic<bool> cancel{false};
+  // Filled by the worker; read under Jobs' lock via snapshot().
+  JobState state = JobState::queued;
+  double progress = 0.0;
+  std::string stage;
+  std::string session;
+  nlohmann::json result;
+  nlohmann::json error;  // {code, message, data}
+  double created_s = 0, started_s = 0, finished_s = 0;
+  std::function<nlohmann::json(Job&)> work;
+};
+
+class Jobs {
+ public:
+  using DoneListener = std::function<void(const nlohmann::json& snapshot)>;
+  explicit Jobs(std::size_t max_queued, DoneListener on_done = {});
+  ~Jobs();
+  void stop();  // cancels everything and joins the workers
+
+  // Throws RpcError(busy) for a second capture, RpcError(limit_exceeded) when the queue is full.
+  std::shared_ptr<Job> submit(const std::string& kind, const std::string& lane, std::function<nlohmann::json(Job&)> work,
+                              const std::string& session = {});
+  nlohmann::json status(const std::string& id) const;  // throws RpcError(not_found)
+  nlohmann::json list() const;
+  bool cancel(const std::string& id);
+  std::shared_ptr<Job> running_capture() const;
+  bool capture_busy() const;
+  // Progress update from a worker (thread-safe).
+  void update(Job& job, double progress, const std::string& stage);
+  void set_session(Job& job, const std::string& session);
+  nlohmann::json snapshot(const Job& job) const;
+
+ private:
+  struct Lane {
+    std::deque<std::shared_ptr<Job>> queue;
+    std::shared_ptr<Job> running;
+    std::thread worker;
+  };
+  void run_lane(const std::string& name);
+  nlohmann::json snapshot_locked(const Job& job) const;
+
+  mutable std::mutex m_;
+  std::condition_variable cv_;
+  std::map<std::string, Lane> lanes_;
+  std::map<std::string, std::shared_ptr<Job>> jobs_;
+  std::deque<std::string> finished_order_;
+  std::size_t max_queued_;
+  std::uint64_t next_id_ = 1;
+  bool stopping_ = false;
+  DoneListener on_done_;
+};
+
+double now_s();
+
+}  // namespace psfcam::daemon

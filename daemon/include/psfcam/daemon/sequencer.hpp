@@ -1,0 +1,67 @@
+#pragma once
+// The capture sequencer: turns a capture request into a per-frame schedule (capture.plan), and
+// runs it on the rig (capture.start): arms the devices, lets the leader (camera frame clock, or the
+// software trigger for the pair modes) step the followers, tags every frame and checks it against
+// the schedule (missing, duplicate, late), applies the overflow policy, and streams frames to the
+// session store.
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include <atomic>
+#include <functional>
+#include <string>
+
+#include "psfcam/config/config.hpp"
+#include "psfcam/daemon/events.hpp"
+#include "psfcam/daemon/session_store.hpp"
+#include "psfcam/daemon/state_machine.hpp"
+#include "psfcam/drivers/factory.hpp"
+
+namespace psfcam::daemon {
+
+// A validated capture request (capture.plan / capture.start params).
+struct CaptureRequest {
+  std::string mode;
+  nlohmann::json params = nlohmann::json::object();  // validated against capture_modes[mode], defaults applied
+  bool overflow_fail = false;
+  bool process = true;
+};
+
+// Validates params["params"] against the mode schema (RpcError(invalid_params) naming params.params.<key>).
+CaptureRequest parse_capture_request(const nlohmann::json& params);
+
+// The schedule and every limit it would break: {mode, feasible, violations, suggestions,
+// estimated_time_s, frame_count, frames, derived}. Pure: touches no device.
+nlohmann::json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                            double free_disk_mb);
+
+struct CaptureContext {
+  const config::DaemonConfig& cfg;
+  drivers::Rig& rig;
+  StateMachine& state;
+  SessionStore& store;
+  EventBus& events;
+  Counters& counters;
+  std::string job_id;
+  const std::atomic<bool>& cancel;
+  std::function<void(double fraction, const std::string& stage)> progress;
+  std::function<void(const std::string& session)> on_session;  // the session id, as soon as it exists
+  // Blocks until the user calls capture.continue (returns true) or the job is cancelled (false).
+  std::function<bool(const std::string& prompt)> wait_for_user;
+};
+
+// Runs the capture; returns {session, counters, frames, status}. Throws RpcError on failure
+// (device_error for a lost device, limit_exceeded for disk or overflow, cancelled on abort); the
+// session, if created, is always finished (complete / incomplete / failed) before it returns.
+nlohmann::json run_capture(const CaptureRequest& req, CaptureContext& ctx);
+
+// An aperture pattern from a spec: a file (.json or image), a bank id, or a built-in (open,
+// circular, circular-1.5). CV_32FC1 in [0,1]; empty for "open". RpcError naming `field` otherwise.
+cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& field);
+nlohmann::json pattern_to_json(const cv::Mat& pattern);
+
+// Noise σ (0..1 image range) at a gain from the rig's sensor.noise_calibration (log-linear).
+double sigma_for_gain(const nlohmann::json& rig, double gain_db);
+
+}  // namespace psfcam::daemon

@@ -1,0 +1,91 @@
+#pragma once
+// Session folders under the data dir (docs/session-format.md). A capture writes frames.tif through
+// a TiffAppender (frames.tif.partial until finished) and one line per frame to frames.jsonl, both
+// flushed per frame, and meta.json atomically at start and end. After a crash or SIGKILL, recover()
+// turns any session still marked `capturing` into an `incomplete` one with the frames that reached
+// the disk: never a corrupt file.
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "psfcam/imageio/imageio.hpp"
+
+namespace psfcam::daemon {
+
+class SessionError : public std::runtime_error {
+ public:
+  enum class Kind { not_found, invalid_path, io, busy };
+  SessionError(Kind kind, std::string field, const std::string& message)
+      : std::runtime_error(message), kind_(kind), field_(std::move(field)) {}
+  Kind kind() const { return kind_; }
+  const std::string& field() const { return field_; }
+
+ private:
+  Kind kind_;
+  std::string field_;
+};
+
+// One capture being written.
+class SessionWriter {
+ public:
+  SessionWriter(std::filesystem::path dir, nlohmann::json meta);
+  ~SessionWriter();
+  const std::filesystem::path& dir() const { return dir_; }
+  const std::string& id() const { return id_; }
+  // Appends the frame's image to frames.tif and its record to frames.jsonl (both flushed).
+  void add_frame(const cv::Mat& image16, const nlohmann::json& record);
+  std::size_t frames() const { return records_.size(); }
+  std::uint64_t bytes_written() const;
+  // Writes the final meta.json with `status` ("complete", "incomplete", "failed") and counters.
+  void finish(const std::string& status, const std::string& reason, const nlohmann::json& extra);
+  nlohmann::json& meta() { return meta_; }
+
+ private:
+  void write_meta();
+  std::filesystem::path dir_;
+  std::string id_;
+  nlohmann::json meta_;
+  std::unique_ptr<imageio::TiffAppender> tiff_;
+  std::ofstream jsonl_;
+  std::vector<nlohmann::json> records_;
+  bool finished_ = false;
+};
+
+class SessionStore {
+ public:
+  explicit SessionStore(std::filesystem::path data_dir);
+  const std::filesystem::path& root() const { return root_; }
+
+  // Creates a new session folder and its initial meta.json (status capturing).
+  std::unique_ptr<SessionWriter> create(const std::string& mode, nlohmann::json meta);
+  // Marks every session left `capturing` (crash, SIGKILL) as incomplete, salvaging complete frames.
+  // Returns the ids it recovered.
+  std::vector<std::string> recover();
+
+  nlohmann::json list(std::size_t limit) const;
+  nlohmann::json describe(const std::string& id) const;
+  // Reads [offset, offset+length) of a file inside the session. Refuses anything outside it.
+  nlohmann::json read(const std::string& id, const std::string& file, std::uint64_t offset, std::size_t length) const;
+  void remove(const std::string& id, const std::string& active_id);
+  // Folder of a session id; throws SessionError(not_found / invalid_path).
+  std::filesystem::path path_of(const std::string& id) const;
+  // Free space of the data dir in MiB.
+  double free_mb() const;
+
+ private:
+  std::filesystem::path root_;
+  mutable std::mutex m_;
+  unsigned seq_ = 0;
+};
+
+nlohmann::json read_json_file(const std::filesystem::path& file);
+
+}  // namespace psfcam::daemon

@@ -1,0 +1,501 @@
+#include "psfcam/daemon/daemon.hpp"
+
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+
+#include "psfcam/daemon/sequencer.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/proto/protocol.hpp"
+
+namespace psfcam::daemon {
+namespace fs = std::filesystem;
+using nlohmann::json;
+using proto::ErrorCode;
+using proto::RpcError;
+
+namespace {
+
+RpcError from_device_error(const drivers::DeviceError& e) {
+  return RpcError(e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
+                  e.device() + ": " + e.what(),
+                  {{"device", e.device()}, {"kind", drivers::to_string(e.kind())},
+                   {"field", e.field().empty() ? json() : json("params.settings." + e.field())}});
+}
+
+RpcError from_session_error(const SessionError& e) {
+  switch (e.kind()) {
+    case SessionError::Kind::not_found: return RpcError(ErrorCode::not_found, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::invalid_path: return RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::busy: return RpcError(ErrorCode::busy, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::io: break;
+  }
+  return RpcError(ErrorCode::io_error, e.what(), {{"field", "params." + e.field()}});
+}
+
+}  // namespace
+
+Daemon::Daemon(config::DaemonConfig cfg) : cfg_(std::move(cfg)), store_(cfg_.data_dir) {
+  started_s_ = now_s();
+  state_.set_listener([this](State a, State b, const std::string& r) { on_state(a, b, r); });
+}
+
+Daemon::~Daemon() { stop(); }
+
+void Daemon::on_state(State from, State to, const std::string& reason) {
+  spdlog::info("state {} -> {}{}{}", to_string(from), to_string(to), reason.empty() ? "" : ": ", reason);
+  auto job = jobs_ ? jobs_->running_capture() : nullptr;
+  events_.publish("state", {{"state", to_string(to)}, {"previous", to_string(from)}, {"reason", reason},
+                            {"job", job ? json(job->id) : json()}});
+}
+
+void Daemon::start() {
+  const auto recovered = store_.recover();
+  for (const auto& id : recovered) spdlog::warn("session {} was cut off by a crash: marked incomplete", id);
+  jobs_ = std::make_unique<Jobs>(static_cast<std::size_t>(cfg_.limits.max_queued_jobs), [this](const json& snap) {
+    events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
+                             {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
+  });
+  try {
+    rig_ = drivers::make_rig(cfg_.rig);
+  } catch (const drivers::DeviceError& e) {
+    throw config::ConfigError(cfg_.rig_source.string(), e.field(), e.what());
+  }
+  for (auto* d : devices()) {
+    try {
+      d->connect();
+    } catch (const drivers::DeviceError& e) {
+      enter_fault(d->name(), e.what());
+    }
+  }
+  if (rig_.focus && state_.state() != State::fault) {
+    try {
+      rig_.focus->park();
+    } catch (const drivers::DeviceError& e) {
+      enter_fault(rig_.focus->name(), std::string("parking failed: ") + e.what());
+    }
+  }
+  monitor_ = std::thread([this] { monitor_devices(); });
+  spdlog::info("rig '{}' ready with {} device(s); data dir {}", cfg_.rig.value("name", "?"), devices().size(),
+               cfg_.data_dir.string());
+}
+
+void Daemon::stop() {
+  if (stopping_.exchange(true)) return;
+  {
+    std::lock_guard lk(continue_m_);
+    continue_cv_.notify_all();
+  }
+  if (jobs_) jobs_->stop();
+  if (monitor_.joinable()) monitor_.join();
+  try {
+    if (rig_.camera && rig_.camera->streaming()) rig_.camera->stop();
+    if (rig_.focus && rig_.focus->connected()) {
+      rig_.focus->stop();
+      rig_.focus->park();
+    }
+  } catch (const std::exception& e) {
+    spdlog::warn("while stopping: {}", e.what());
+  }
+  for (auto* d : devices()) {
+    try {
+      d->disconnect();
+    } catch (...) {
+    }
+  }
+}
+
+void Daemon::request_shutdown(const std::string& why) {
+  spdlog::info("shutdown requested: {}", why);
+  if (on_shutdown_) on_shutdown_();
+}
+
+std::vector<drivers::Device*> Daemon::devices() {
+  std::vector<drivers::Device*> out;
+  for (drivers::Device* d : std::initializer_list<drivers::Device*>{rig_.camera.get(), rig_.focus.get(), rig_.aperture.get(),
+                                                                    rig_.trigger.get(), rig_.diffuser.get()})
+    if (d) out.push_back(d);
+  return out;
+}
+
+drivers::Device* Daemon::device(const std::string& name) {
+  for (auto* d : devices())
+    if (d->name() == name) return d;
+  std::string names;
+  for (auto* d : devices()) names += (names.empty() ? "" : ", ") + d->name();
+  throw RpcError(ErrorCode::not_found, "no device '" + name + "' (this rig has: " + names + ")", {{"field", "params.name"}});
+}
+
+void Daemon::enter_fault(const std::string& device, const std::string& reason) {
+  {
+    std::lock_guard lk(session_m_);
+    fault_device_ = device;
+  }
+  if (state_.state() != State::fault) state_.transition(State::fault, device + ": " + reason);
+}
+
+// Watches device health: a device that stops answering while idle puts the daemon in fault; in
+// fault, reconnects every second and returns to idle (actuator parked) once every device is back.
+void Daemon::monitor_devices() {
+  while (!stopping_) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(250));
+    if (stopping_) break;
+    const State s = state_.state();
+    if (s == State::idle) {
+      for (auto* d : devices())
+        if (!d->connected()) {
+          enter_fault(d->name(), "stopped responding");
+          break;
+        }
+    } else if (s == State::fault && !jobs_->capture_busy()) {
+      static int tick = 0;
+      if (++tick % 4) continue;
+      bool all = true;
+      for (auto* d : devices()) {
+        if (d->connected()) continue;
+        try {
+          d->connect();
+          spdlog::info("{} reconnected", d->name());
+        } catch (const std::exception& e) {
+          all = false;
+        }
+        all = all && d->connected();
+      }
+      if (all) {
+        try {
+          if (rig_.focus) rig_.focus->park();
+          {
+            std::lock_guard lk(session_m_);
+            fault_device_.clear();
+          }
+          state_.transition(State::idle, "devices reconnected");
+        } catch (const std::exception& e) {
+          spdlog::warn("recovery: {}", e.what());
+        }
+      }
+    }
+  }
+}
+
+json Daemon::capabilities() const {
+  json methods = json::array(), events = json::array(), modes = json::array();
+  for (const auto& [m, v] : proto::method_schema()["methods"].items()) methods.push_back(m);
+  for (const auto& [e, v] : proto::method_schema()["events"].items()) events.push_back(e);
+  for (const auto& [m, v] : proto::method_schema()["capture_modes"].items()) modes.push_back(m);
+  json devs = json::object();
+  for (auto* d : const_cast<Daemon*>(this)->devices()) devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}};
+  return {{"modes", modes}, {"methods", methods}, {"events", events}, {"backends", drivers::compiled_backends()},
+          {"devices", devs}};
+}
+
+json Daemon::status() {
+  json devs = json::object();
+  for (auto* d : devices()) devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}};
+  std::string fault_device;
+  {
+    std::lock_guard lk(session_m_);
+    fault_device = fault_device_;
+  }
+  const State s = state_.state();
+  json active = json::array();
+  for (const auto& j : jobs_->list())
+    if (j["state"] == "queued" || j["state"] == "running") active.push_back(j);
+  return {{"state", to_string(s)},
+          {"state_reason", state_.reason()},
+          {"fault", s == State::fault ? json{{"device", fault_device}, {"reason", state_.reason()}} : json()},
+          {"devices", devs},
+          {"counters", counters_.to_json()},
+          {"jobs", active},
+          {"clients", clients_},
+          {"uptime_s", now_s() - started_s_},
+          {"data_dir", cfg_.data_dir.string()},
+          {"free_disk_mb", store_.free_mb()},
+          {"rig", cfg_.rig.value("name", "")}};
+}
+
+std::string Daemon::handle(const std::string& line, ClientInfo& client) {
+  ++counters_.requests;
+  json id = nullptr;
+  proto::Request req;
+  try {
+    req = proto::parse_request(line, &id);
+  } catch (const RpcError& e) {
+    ++counters_.errors;
+    return proto::make_error(id, e.code(), e.what(), e.data());
+  }
+  try {
+    if (!client.authenticated && req.method != "system.hello")
+      throw RpcError(ErrorCode::unauthorized, "this TCP connection must start with system.hello carrying the token",
+                     {{"field", "params.token"}});
+    const json params = proto::validate_params(req.method, req.params);
+    json result = dispatch(req.method, params, client);
+    if (req.is_notification) return "";
+    return proto::make_response(req.id, result);
+  } catch (const RpcError& e) {
+    ++counters_.errors;
+    if (req.is_notification) return "";
+    return proto::make_error(req.id, e.code(), e.what(), e.data());
+  } catch (const drivers::DeviceError& e) {
+    ++counters_.errors;
+    if (e.kind() == drivers::ErrorKind::lost) enter_fault(e.device(), e.what());
+    const RpcError r = from_device_error(e);
+    return req.is_notification ? "" : proto::make_error(req.id, r.code(), r.what(), r.data());
+  } catch (const SessionError& e) {
+    ++counters_.errors;
+    const RpcError r = from_session_error(e);
+    return req.is_notification ? "" : proto::make_error(req.id, r.code(), r.what(), r.data());
+  } catch (const std::exception& e) {
+    ++counters_.errors;
+    spdlog::error("internal error in {}: {}", req.method, e.what());
+    return req.is_notification ? "" : proto::make_error(req.id, ErrorCode::internal_error, std::string("internal error: ") + e.what());
+  }
+}
+
+void Daemon::client_disconnected(const ClientInfo& client) { events_.unsubscribe(client.id); }
+
+json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
+  if (m == "system.hello") {
+    if (client.tcp) {
+      if (cfg_.tcp_token.empty() || p.value("token", "") != cfg_.tcp_token)
+        throw RpcError(ErrorCode::unauthorized, "missing or wrong token", {{"field", "params.token"}});
+      client.authenticated = true;
+    }
+    client.name = p.value("client", "");
+    return {{"protocol", proto::kProtocolVersion},
+            {"daemon", "psfcamd"},
+            {"daemon_version", PSFCAM_VERSION},
+            {"capabilities", capabilities()},
+            {"limits", {{"max_message_bytes", cfg_.limits.max_message_bytes}, {"max_clients", cfg_.limits.max_clients},
+                        {"max_queued_jobs", cfg_.limits.max_queued_jobs}, {"max_frames_per_stack", cfg_.limits.max_frames_per_stack},
+                        {"min_free_disk_mb", cfg_.limits.min_free_disk_mb}}}};
+  }
+  if (m == "system.status") return status();
+  if (m == "system.shutdown") {
+    request_shutdown("system.shutdown from client " + (client.name.empty() ? std::to_string(client.id) : client.name));
+    return {{"stopping", true}};
+  }
+  if (m == "device.list") {
+    json out = json::array();
+    for (auto* d : devices()) out.push_back({{"name", d->name()}, {"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}});
+    return out;
+  }
+  if (m == "device.describe") return device(p["name"])->describe();
+  if (m == "device.get") return device(p["name"])->get();
+  if (m == "device.set") {
+    drivers::Device* d = device(p["name"]);
+    const State s = state_.state();
+    const bool fault_injection = p["settings"].contains("inject_fault");
+    if (s != State::idle && s != State::fault && !fault_injection)
+      throw RpcError(ErrorCode::invalid_state, std::string("device.set is not allowed while ") + to_string(s),
+                     {{"state", to_string(s)}});
+    d->set(p["settings"]);
+    return d->get();
+  }
+  if (m == "capture.plan") {
+    const CaptureRequest req = parse_capture_request(p);
+    return plan_capture(req, cfg_, rig_, store_.free_mb());
+  }
+  if (m == "capture.start") {
+    const CaptureRequest req = parse_capture_request(p);
+    const State s = state_.state();
+    if (jobs_->capture_busy()) {
+      auto j = jobs_->running_capture();
+      throw RpcError(ErrorCode::busy, "a capture is already running (job " + j->id + ")", {{"job", j->id}});
+    }
+    if (s == State::fault)
+      throw RpcError(ErrorCode::invalid_state, "the daemon is in fault: " + state_.reason(), {{"state", "fault"}});
+    if (s != State::idle)
+      throw RpcError(ErrorCode::busy, std::string("the daemon is ") + to_string(s), {{"state", to_string(s)}});
+    // Refuse an infeasible plan now, not from the job: the client gets the reason in the reply.
+    const json plan = plan_capture(req, cfg_, rig_, store_.free_mb());
+    if (!plan["feasible"].get<bool>()) {
+      const auto& first = plan["violations"][0];
+      const std::string limit = first["limit"];
+      throw RpcError(limit == "max_frames_per_stack" || limit == "min_free_disk_mb" ? ErrorCode::limit_exceeded
+                                                                                    : ErrorCode::invalid_params,
+                     "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+                     {{"limit", limit}, {"field", "params.params"}, {"violations", plan["violations"]}});
+    }
+    auto job = jobs_->submit("capture", "capture", [this, req](Job& j) { return capture_job(j, req); });
+    // Wait briefly for the session id so the reply can carry it.
+    for (int i = 0; i < 200; ++i) {
+      const json snap = jobs_->snapshot(*job);
+      if (!snap["session"].is_null() || (snap["state"] != "queued" && snap["state"] != "running")) break;
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+    return {{"job", job->id}, {"session", jobs_->snapshot(*job)["session"]}};
+  }
+  if (m == "capture.abort") {
+    auto job = jobs_->running_capture();
+    if (!job) {
+      if (state_.state() != State::idle && state_.state() != State::fault) state_.transition(State::idle, "aborted");
+      return {{"aborted", false}, {"job", nullptr}};
+    }
+    jobs_->cancel(job->id);
+    {
+      std::lock_guard lk(continue_m_);
+      continue_cv_.notify_all();
+    }
+    return {{"aborted", true}, {"job", job->id}};
+  }
+  if (m == "capture.continue") {
+    if (state_.state() != State::waiting_for_user)
+      throw RpcError(ErrorCode::invalid_state, std::string("nothing is waiting for the user (state ") + to_string(state_.state()) + ")",
+                     {{"state", to_string(state_.state())}});
+    {
+      std::lock_guard lk(continue_m_);
+      continue_flag_ = true;
+    }
+    continue_cv_.notify_all();
+    auto job = jobs_->running_capture();
+    return {{"continued", true}, {"job", job ? json(job->id) : json()}};
+  }
+  if (m == "job.status") return jobs_->status(p["job"]);
+  if (m == "job.list") return jobs_->list();
+  if (m == "job.cancel") {
+    const bool c = jobs_->cancel(p["job"]);
+    std::lock_guard lk(continue_m_);
+    continue_cv_.notify_all();
+    return {{"cancelled", c}};
+  }
+  if (m == "events.subscribe") {
+    std::set<std::string> kinds;
+    if (p.contains("events"))
+      for (const auto& k : p["events"]) kinds.insert(k.get<std::string>());
+    else
+      kinds = EventBus::kinds();
+    events_.subscribe(client.id, kinds, client.sink);
+    return {{"subscribed", kinds}};
+  }
+  if (m == "session.list") return store_.list(p["limit"].get<std::size_t>());
+  if (m == "session.describe") return store_.describe(p["session"]);
+  if (m == "session.read")
+    return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(), p["length"].get<std::size_t>());
+  if (m == "session.delete") {
+    std::string active;
+    {
+      std::lock_guard lk(session_m_);
+      active = active_session_;
+    }
+    store_.remove(p["session"], active);
+    return {{"deleted", true}};
+  }
+  if (m == "pipeline.run") {
+    const fs::path dir = store_.path_of(p["session"]);
+    const json meta = read_json_file(dir / "meta.json");
+    const std::string mode = meta.value("mode", "");
+    const json params = p.value("params", json::object());
+    auto job = jobs_->submit("pipeline", "compute",
+                             [this, mode, dir, params](Job& j) { return pipeline_job(j, mode, dir.string(), params); },
+                             p["session"]);
+    return {{"job", job->id}};
+  }
+  if (m == "pipeline.refocus") {
+    throw RpcError(ErrorCode::pipeline_error, "refocus needs the sweep pipeline's index map, which this build does not produce yet",
+                   {{"field", "params.session"}});
+  }
+  if (m == "aperture.upload") {
+    if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+    cv::Mat pat = p["pattern"].is_array() ? cv::Mat() : resolve_pattern(p["pattern"], cfg_, "params.pattern");
+    if (p["pattern"].is_array()) {
+      // Reuse the file loader's checks through a JSON round trip.
+      const fs::path tmp = store_.root() / ".upload-pattern.json";
+      std::ofstream(tmp) << json{{"pattern", p["pattern"]}}.dump();
+      pat = resolve_pattern(tmp.string(), cfg_, "params.pattern");
+      fs::remove(tmp);
+    }
+    if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
+    rig_.aperture->upload(p["slot"], pat);
+    return {{"slot", p["slot"]}, {"size", pat.rows}};
+  }
+  if (m == "aperture.select") {
+    if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+    const auto t = rig_.aperture->select(p["slot"]);
+    return {{"slot", p["slot"]}, {"stable_at_ns", t}};
+  }
+  if (m == "aperture.evaluate" || m == "aperture.optimize") {
+    throw RpcError(ErrorCode::pipeline_error, m + " is not available in this build yet", {{"field", "method"}});
+  }
+  throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
+}
+
+json Daemon::capture_job(Job& job, const CaptureRequest& req) {
+  CaptureContext ctx{cfg_, rig_, state_, store_, events_, counters_, job.id, job.cancel,
+                     [&](double f, const std::string& stage) { jobs_->update(job, f, stage); },
+                     [&](const std::string& s) {
+                       jobs_->set_session(job, s);
+                       std::lock_guard lk(session_m_);
+                       active_session_ = s;
+                     },
+                     [&](const std::string& prompt) {
+                       events_.publish("warning", {{"job", job.id}, {"code", "waiting_for_user"}, {"message", prompt}});
+                       std::unique_lock lk(continue_m_);
+                       continue_flag_ = false;
+                       continue_cv_.wait(lk, [&] { return continue_flag_ || job.cancel || stopping_; });
+                       return continue_flag_ && !job.cancel;
+                     }};
+  json result;
+  try {
+    result = run_capture(req, ctx);
+  } catch (const RpcError& e) {
+    {
+      std::lock_guard lk(session_m_);
+      active_session_.clear();
+    }
+    if (e.code() == ErrorCode::device_error && e.data().value("kind", "") == "lost") {
+      enter_fault(e.data().value("device", "?"), e.what());
+    } else if (state_.state() != State::fault) {
+      state_.transition(State::idle, e.code() == ErrorCode::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
+    }
+    throw;
+  } catch (...) {
+    {
+      std::lock_guard lk(session_m_);
+      active_session_.clear();
+    }
+    if (state_.state() != State::fault) state_.transition(State::idle, "capture failed");
+    throw;
+  }
+  {
+    std::lock_guard lk(session_m_);
+    active_session_.clear();
+  }
+  if (req.process && cfg_.run_pipeline_after_capture) {
+    state_.transition(State::processing, req.mode + " pipeline");
+    try {
+      result["pipeline"] = pipeline_job(job, req.mode, result["path"], json::object());
+    } catch (const RpcError& e) {
+      // The capture itself succeeded: report the pipeline failure, keep the session.
+      result["pipeline"] = {{"error", {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}}}};
+      events_.publish("warning", {{"job", job.id}, {"code", "pipeline_failed"}, {"message", e.what()}});
+    }
+  }
+  state_.transition(State::idle, "capture done");
+  return result;
+}
+
+json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params) {
+  pipeline::RunContext ctx;
+  ctx.session_dir = session_dir;
+  ctx.params = params;
+  ctx.cancel = &job.cancel;
+  ctx.progress = [&](double f, const std::string& stage) {
+    jobs_->update(job, f, stage);
+    events_.publish("progress", {{"job", job.id}, {"kind", job.kind}, {"stage", stage}, {"fraction", f}});
+  };
+  try {
+    json report = pipeline::run_session(mode, ctx);
+    counters_.processed += 1;
+    return report;
+  } catch (const pipeline::PipelineError& e) {
+    throw RpcError(ErrorCode::pipeline_error, e.what(), {{"field", e.field()}});
+  } catch (const RpcError&) {
+    throw;
+  } catch (const std::exception& e) {
+    throw RpcError(ErrorCode::pipeline_error, e.what(), {{"field", "session"}});
+  }
+}
+
+}  // namespace psfcam::daemon

@@ -1,0 +1,725 @@
+#include "psfcam/daemon/sequencer.hpp"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <deque>
+#include <fstream>
+#include <limits>
+#include <thread>
+
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/drivers/mock/mock.hpp"
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/optics/sweep_plan.hpp"
+#include "psfcam/optics/thin_lens.hpp"
+#include "psfcam/proto/protocol.hpp"
+#include "psfcam/proto/schema.hpp"
+
+namespace psfcam::daemon {
+namespace fs = std::filesystem;
+using nlohmann::json;
+using proto::ErrorCode;
+using proto::RpcError;
+
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+
+json finite_or_null(double x) { return std::isfinite(x) ? json(x) : json(nullptr); }
+
+RpcError device_error(const drivers::DeviceError& e) {
+  return RpcError(e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
+                  e.device() + ": " + e.what(),
+                  {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
+}
+
+// ---- aperture patterns -------------------------------------------------------------------------
+
+fs::path default_bank(const config::DaemonConfig& cfg) {
+  if (!cfg.aperture_bank.empty()) return cfg.aperture_bank;
+  if (fs::exists("/usr/share/psfcam/apertures")) return "/usr/share/psfcam/apertures";
+  return fs::path(PSFCAM_SOURCE_APERTURE_BANK);
+}
+
+cv::Mat disc(int n, double radius_frac) {
+  cv::Mat p(n, n, CV_32F);
+  const double c = (n - 1) / 2.0, r = radius_frac * n / 2.0;
+  for (int y = 0; y < n; ++y)
+    for (int x = 0; x < n; ++x) p.at<float>(y, x) = std::hypot(x - c, y - c) <= r ? 1.f : 0.f;
+  return p;
+}
+
+cv::Mat pattern_from_json(const json& j, const std::string& what) {
+  const json& rows = j.is_array() ? j : j.value("pattern", json());
+  if (!rows.is_array() || rows.empty() || rows.size() > 256)
+    throw RpcError(ErrorCode::invalid_params, what + ": expected an N x N array of transmittances", {{"field", what}});
+  const int n = static_cast<int>(rows.size());
+  cv::Mat p(n, n, CV_32F);
+  for (int y = 0; y < n; ++y) {
+    if (!rows[static_cast<std::size_t>(y)].is_array() || rows[static_cast<std::size_t>(y)].size() != rows.size())
+      throw RpcError(ErrorCode::invalid_params, what + ": row " + std::to_string(y) + " is not of length " + std::to_string(n),
+                     {{"field", what}});
+    for (int x = 0; x < n; ++x) {
+      const auto& v = rows[static_cast<std::size_t>(y)][static_cast<std::size_t>(x)];
+      if (!v.is_number() || v.get<double>() < 0 || v.get<double>() > 1)
+        throw RpcError(ErrorCode::invalid_params, what + ": values must be numbers in [0, 1]", {{"field", what}});
+      p.at<float>(y, x) = v.get<float>();
+    }
+  }
+  return p;
+}
+
+cv::Mat pattern_from_file(const fs::path& file, const std::string& what) {
+  if (file.extension() == ".json") {
+    std::ifstream in(file);
+    json j = json::parse(in, nullptr, false);
+    if (j.is_discarded()) throw RpcError(ErrorCode::io_error, what + ": " + file.string() + " is not valid JSON", {{"path", file.string()}, {"field", what}});
+    return pattern_from_json(j, what);
+  }
+  try {
+    cv::Mat img = imageio::read_image(file);
+    if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
+    cv::Mat f;
+    img.convertTo(f, CV_32F, img.depth() == CV_16U ? 1.0 / 65535.0 : img.depth() == CV_8U ? 1.0 / 255.0 : 1.0);
+    if (f.rows != f.cols) throw RpcError(ErrorCode::invalid_params, what + ": pattern image must be square", {{"field", what}});
+    return f;
+  } catch (const imageio::ImageIoError& e) {
+    throw RpcError(ErrorCode::io_error, what + ": " + e.what(), {{"path", file.string()}, {"field", what}});
+  }
+}
+
+}  // namespace
+
+// Resolves a pattern spec: a file path, a bank id (<bank>/<id>.json or .png), or a built-in
+// (open, circular, circular-1.5 = a disc 1/1.5 the radius of circular).
+cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& what) {
+  if (spec == "open") return {};
+  if (spec == "circular") return disc(33, 1.0);
+  if (spec == "circular-1.5") return disc(33, 1.0 / 1.5);
+  const fs::path bank = default_bank(cfg);
+  for (const fs::path& cand : {fs::path(spec), bank / (spec + ".json"), bank / (spec + ".png")}) {
+    std::error_code ec;
+    if (fs::is_regular_file(cand, ec)) return pattern_from_file(cand, what);
+  }
+  throw RpcError(ErrorCode::not_found,
+                 what + ": no pattern '" + spec + "' (not a file, not in the bank " + bank.string() +
+                     ", not one of open, circular, circular-1.5)",
+                 {{"field", what}});
+}
+
+json pattern_to_json(const cv::Mat& p) {
+  json rows = json::array();
+  for (int y = 0; y < p.rows; ++y) {
+    json row = json::array();
+    for (int x = 0; x < p.cols; ++x) row.push_back(std::round(p.at<float>(y, x) * 1e4) / 1e4);
+    rows.push_back(row);
+  }
+  return rows;
+}
+
+double sigma_for_gain(const json& rig, double gain_db) {
+  const json cal = rig.value("sensor", json::object()).value("noise_calibration", json::array());
+  if (cal.empty()) return 0.005;
+  if (gain_db <= cal.front()["gain_db"].get<double>()) return cal.front()["sigma"];
+  for (std::size_t i = 1; i < cal.size(); ++i) {
+    const double g0 = cal[i - 1]["gain_db"], g1 = cal[i]["gain_db"];
+    if (gain_db <= g1) {
+      const double s0 = std::log(cal[i - 1]["sigma"].get<double>()), s1 = std::log(cal[i]["sigma"].get<double>());
+      return std::exp(s0 + (s1 - s0) * (gain_db - g0) / (g1 - g0));
+    }
+  }
+  return cal.back()["sigma"];
+}
+
+namespace {
+
+// Bank pattern for a noise level (§3.4.2): the bank's index.json lists {id, sigma}; nearest in log σ.
+std::string bank_pattern_for_sigma(const config::DaemonConfig& cfg, double sigma) {
+  const fs::path index = default_bank(cfg) / "index.json";
+  std::ifstream in(index);
+  json j = json::parse(in, nullptr, false);
+  std::string best = "circular";
+  double best_d = kInf;
+  if (!j.is_discarded()) {
+    for (const auto& e : j.value("single", json::array())) {
+      if (!e.contains("sigma") || !e.contains("id")) continue;
+      const double d = std::abs(std::log(e["sigma"].get<double>()) - std::log(sigma));
+      if (d < best_d) {
+        best_d = d;
+        best = e["id"];
+      }
+    }
+  }
+  return best;
+}
+
+// ---- planning ----------------------------------------------------------------------------------
+
+struct Violations {
+  json list = json::array();
+  json suggestions = json::array();
+  void add(const std::string& limit, const std::string& message) { list.push_back({{"limit", limit}, {"message", message}}); }
+};
+
+double frame_bytes(const config::DaemonConfig& cfg) {
+  const auto& o = cfg.rig["optics"];
+  return static_cast<double>(o["width"].get<int>()) * o["height"].get<int>() * 2.0;
+}
+
+void check_common(const config::DaemonConfig& cfg, int frames, double free_disk_mb, Violations& v) {
+  if (frames > cfg.limits.max_frames_per_stack)
+    v.add("max_frames_per_stack", std::to_string(frames) + " frames exceed the limit of " +
+                                      std::to_string(cfg.limits.max_frames_per_stack));
+  const double need_mb = frames * frame_bytes(cfg) / (1024.0 * 1024.0) * 1.05 + 1.0;
+  if (free_disk_mb - need_mb < cfg.limits.min_free_disk_mb)
+    v.add("min_free_disk_mb", "the capture needs " + std::to_string(static_cast<int>(need_mb)) + " MiB and would leave " +
+                                  std::to_string(static_cast<int>(free_disk_mb - need_mb)) + " MiB free (minimum " +
+                                  std::to_string(static_cast<int>(cfg.limits.min_free_disk_mb)) + " MiB)");
+}
+
+void check_exposure(const drivers::Rig& rig, double exposure_us, double gain_db, Violations& v) {
+  const auto lim = rig.camera->limits();
+  if (exposure_us < lim.min_exposure_us || exposure_us > lim.max_exposure_us)
+    v.add("exposure_us", "exposure " + std::to_string(exposure_us) + " us is outside the camera's [" +
+                             std::to_string(lim.min_exposure_us) + ", " + std::to_string(lim.max_exposure_us) + "] us");
+  if (gain_db > lim.max_gain_db)
+    v.add("gain_db", "gain " + std::to_string(gain_db) + " dB exceeds the camera's " + std::to_string(lim.max_gain_db) + " dB");
+}
+
+struct SweepSetup {
+  optics::SweepPlan plan;
+  double frame_rate_hz = 0, exposure_us = 0, gain_db = 0;
+  optics::ActuatorEnvelope envelope;
+};
+
+SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig, Violations& v) {
+  SweepSetup s;
+  const json& o = cfg.rig["optics"];
+  const json& p = req.params;
+  const auto cam = rig.camera->limits();
+  s.frame_rate_hz = p.contains("frame_rate_hz") ? p["frame_rate_hz"].get<double>() : cam.max_frame_rate_hz;
+  s.exposure_us = p.contains("exposure_us") ? p["exposure_us"].get<double>() : 0.9e6 / s.frame_rate_hz;
+  s.gain_db = p.value("gain_db", 0.0);
+  if (s.frame_rate_hz > cam.max_frame_rate_hz)
+    v.add("frame_rate", "frame rate " + std::to_string(s.frame_rate_hz) + " fps exceeds the camera's " +
+                            std::to_string(cam.max_frame_rate_hz) + " fps");
+  if (s.exposure_us > 1e6 / s.frame_rate_hz)
+    v.add("exposure_us", "exposure " + std::to_string(s.exposure_us) + " us is longer than the frame period");
+  check_exposure(rig, s.exposure_us, s.gain_db, v);
+  optics::SweepRequest r;
+  r.focal_length_mm = o["focal_length_mm"];
+  r.f_number = o["f_number"];
+  r.pixel_pitch_um = o["pixel_pitch_um"];
+  r.coc_px = p.contains("coc_px") ? p["coc_px"].get<double>() : o.value("coc_px", 2.0);
+  r.frame_rate_hz = s.frame_rate_hz;
+  r.z_min_m = p.value("z_min_m", 0.4);
+  r.z_max_m = p.contains("z_max_m") && p["z_max_m"].is_number() ? p["z_max_m"].get<double>() : kInf;
+  r.exposure_s = s.exposure_us * 1e-6;
+  const json focus = cfg.rig.value("focus", json::object());
+  r.mechanism = focus.value("mechanism", "sensor") == "lens" ? optics::FocusMechanism::lens : optics::FocusMechanism::sensor;
+  if (!(r.z_max_m > r.z_min_m))
+    throw RpcError(ErrorCode::invalid_params, "params.z_max_m: must be greater than z_min_m", {{"field", "params.z_max_m"}});
+  if (r.z_min_m * 1000.0 <= r.focal_length_mm * 1.01)
+    throw RpcError(ErrorCode::invalid_params, "params.z_min_m: must be farther than the focal length", {{"field", "params.z_min_m"}});
+  std::optional<optics::ActuatorEnvelope> env;
+  if (rig.focus) {
+    const auto lim = rig.focus->limits();
+    optics::ActuatorEnvelope e;
+    e.min_mm = lim.min_mm;
+    e.max_mm = lim.max_mm;
+    e.max_speed_mm_s = lim.max_speed_mm_s;
+    e.max_accel_mm_s2 = lim.max_accel_mm_s2;
+    e.lens_sensor_mm_at_zero = focus.value("lens_sensor_mm_at_zero", r.focal_length_mm);
+    e.mm_per_unit = focus.value("mm_per_unit", 1.0);
+    env = e;
+    s.envelope = e;
+  } else {
+    v.add("focus_actuator", "this rig has no focus actuator; a sweep needs one");
+  }
+  try {
+    s.plan = optics::plan_sweep(r, env);
+  } catch (const std::invalid_argument& e) {
+    throw RpcError(ErrorCode::invalid_params, std::string("params: ") + e.what(), {{"field", "params"}});
+  }
+  for (const auto& pv : s.plan.violations) v.add(pv.limit, pv.message);
+  for (const auto& sg : s.plan.suggestions) v.suggestions.push_back(sg);
+  return s;
+}
+
+json plan_frames_sweep(const SweepSetup& s) {
+  json frames = json::array();
+  for (const auto& f : s.plan.frames)
+    frames.push_back({{"index", f.index}, {"time_s", f.t_mid_s}, {"actuator_mm", f.actuator_mm},
+                      {"lens_sensor_mm", f.lens_sensor_mm}, {"focus_distance_m", finite_or_null(f.focus_distance_m)},
+                      {"z_near_m", finite_or_null(f.z_near_m)}, {"z_far_m", finite_or_null(f.z_far_m)},
+                      {"aperture_pattern", nullptr}, {"diffuser_in", false}, {"exposure_us", s.exposure_us},
+                      {"gain_db", s.gain_db}});
+  return frames;
+}
+
+double focus_distance_for_actuator(const config::DaemonConfig& cfg, double actuator_mm) {
+  const json focus = cfg.rig.value("focus", json::object());
+  const double f = cfg.rig["optics"]["focal_length_mm"];
+  const double u = focus.value("lens_sensor_mm_at_zero", f) + focus.value("mm_per_unit", 1.0) * actuator_mm;
+  return optics::focus_distance_m(f, u);
+}
+
+}  // namespace
+
+CaptureRequest parse_capture_request(const json& params) {
+  CaptureRequest r;
+  r.mode = params.at("mode");
+  const json& modes = proto::method_schema()["capture_modes"];
+  const json given = params.value("params", json::object());
+  if (auto bad = proto::validate(modes[r.mode], given, "params.params"))
+    throw RpcError(ErrorCode::invalid_params, bad->path + ": " + bad->message, {{"field", bad->path}});
+  r.params = proto::apply_defaults(modes[r.mode], given);
+  r.overflow_fail = params.value("overflow", "drop") == "fail";
+  r.process = params.value("process", true);
+  return r;
+}
+
+json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig, double free_disk_mb) {
+  Violations v;
+  json out{{"mode", req.mode}};
+  const json& p = req.params;
+  if (req.mode == "sweep") {
+    SweepSetup s = sweep_setup(req, cfg, rig, v);
+    check_common(cfg, s.plan.frame_count, free_disk_mb, v);
+    out["frames"] = plan_frames_sweep(s);
+    out["frame_count"] = s.plan.frame_count;
+    // Positioning to the run-up start, the sweep itself, and the camera's first-frame latency.
+    const double position_s = rig.focus ? std::abs(s.plan.actuator_run_up_start_mm - s.envelope.min_mm) /
+                                                  std::max(1e-9, s.envelope.max_speed_mm_s) : 0.0;
+    out["estimated_time_s"] = position_s + 2 * s.plan.run_up_s + s.plan.total_time_s + 0.05;
+    out["derived"] = {{"step_mm", s.plan.step_mm}, {"speed_mm_s", s.plan.speed_mm_s},
+                      {"actuator_speed_mm_s", s.plan.actuator_speed_mm_s}, {"run_up_mm", s.plan.run_up_mm},
+                      {"run_up_s", s.plan.run_up_s}, {"sweep_time_s", s.plan.total_time_s},
+                      {"actuator_start_mm", s.plan.actuator_start_mm}, {"actuator_end_mm", s.plan.actuator_end_mm},
+                      {"actuator_run_up_start_mm", s.plan.actuator_run_up_start_mm},
+                      {"actuator_run_out_end_mm", s.plan.actuator_run_out_end_mm},
+                      {"coc_mm", s.plan.coc_mm}, {"frame_rate_hz", s.frame_rate_hz}, {"exposure_us", s.exposure_us},
+                      {"gain_db", s.gain_db}, {"covered_near_m", finite_or_null(s.plan.covered_near_m)},
+                      {"covered_far_m", finite_or_null(s.plan.covered_far_m)}};
+  } else {
+    const double exposure = p.value("exposure_us", 20000.0), gain = p.value("gain_db", 0.0);
+    check_exposure(rig, exposure, gain, v);
+    const int n = req.mode == "coded_single" ? 1 : 2;
+    check_common(cfg, n, free_disk_mb, v);
+    json frames = json::array();
+    double t = 0;
+    json derived = json::object();
+    if (req.mode == "coded_pair" || req.mode == "coded_single") {
+      if (!rig.aperture) v.add("aperture_modulator", "this rig has no aperture modulator (LCoS); " + req.mode + " needs one");
+      const double switch_s = rig.aperture ? std::max(rig.aperture->limits().switch_latency_ms * 1e-3,
+                                                      1.0 / rig.aperture->limits().max_rate_hz) : 0.0;
+      std::string pa, pb;
+      if (req.mode == "coded_single") {
+        const double sigma = sigma_for_gain(cfg.rig, gain);
+        pa = p.value("pattern", "auto") == "auto" ? bank_pattern_for_sigma(cfg, sigma) : p.value("pattern", "auto");
+        derived["sigma"] = sigma;
+        derived["pattern"] = pa;
+      } else {
+        pa = p.value("pattern_a", "pair-a");
+        pb = p.value("pattern_b", "pair-b");
+        derived["pattern_a"] = pa;
+        derived["pattern_b"] = pb;
+      }
+      for (int i = 0; i < n; ++i) {
+        t += switch_s;
+        frames.push_back({{"index", i}, {"time_s", t}, {"aperture_pattern", i == 0 ? "A" : "B"}, {"diffuser_in", false},
+                          {"exposure_us", exposure}, {"gain_db", gain}, {"focus_distance_m", nullptr}});
+        t += exposure * 1e-6;
+      }
+    } else {  // diffusion_pair
+      if (!rig.diffuser) v.add("diffuser", "this rig has no diffuser device; diffusion_pair needs one (motorised or manual)");
+      const double settle_s = rig.diffuser ? rig.diffuser->info().settle_ms * 1e-3 : 0.0;
+      derived["motorised_diffuser"] = rig.diffuser ? rig.diffuser->info().motorised : false;
+      for (int i = 0; i < 2; ++i) {
+        t += settle_s;
+        frames.push_back({{"index", i}, {"time_s", t}, {"aperture_pattern", nullptr}, {"diffuser_in", i == 1},
+                          {"exposure_us", exposure}, {"gain_db", gain}, {"focus_distance_m", nullptr}});
+        t += exposure * 1e-6;
+      }
+    }
+    out["frames"] = frames;
+    out["frame_count"] = n;
+    out["estimated_time_s"] = t + 0.05;
+    out["derived"] = derived;
+  }
+  out["violations"] = v.list;
+  out["suggestions"] = v.suggestions;
+  out["feasible"] = v.list.empty();
+  return out;
+}
+
+// ---- running -----------------------------------------------------------------------------------
+
+namespace {
+
+struct Run {
+  const CaptureRequest& req;
+  CaptureContext& ctx;
+  std::unique_ptr<SessionWriter> session;
+  int saved = 0;
+
+  void check_cancel() {
+    if (ctx.cancel) throw RpcError(ErrorCode::cancelled, "capture aborted", {});
+  }
+  void check_disk() {
+    if (ctx.store.free_mb() < ctx.cfg.limits.min_free_disk_mb)
+      throw RpcError(ErrorCode::limit_exceeded,
+                     "min_free_disk_mb: the data dir has less than " +
+                         std::to_string(static_cast<int>(ctx.cfg.limits.min_free_disk_mb)) + " MiB free; capture stopped",
+                     {{"limit", "min_free_disk_mb"}});
+  }
+  void save(const drivers::Frame& f, json record) {
+    record["index"] = saved;
+    record["sequence"] = f.frame_id;
+    record["sensor_timestamp_ns"] = f.sensor_timestamp_ns;
+    record["host_monotonic_ns"] = f.host_monotonic_ns;
+    record["host_realtime_ns"] = f.host_realtime_ns;
+    record["exposure_us"] = f.exposure_us;
+    record["gain_db"] = f.gain_db;
+    if (saved % 8 == 0) check_disk();
+    try {
+      session->add_frame(f.image, record);
+    } catch (const imageio::ImageIoError& e) {
+      throw RpcError(ErrorCode::io_error, std::string("saving frame failed: ") + e.what(), {{"path", e.path().string()}});
+    }
+    ++saved;
+    ctx.counters.saved = static_cast<std::uint64_t>(saved);
+    json ev = record;
+    ev["job"] = ctx.job_id;
+    ev["session"] = session->id();
+    ctx.events.publish("frame", ev);
+  }
+  void warn(const std::string& code, const std::string& message) {
+    ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", code}, {"message", message}});
+  }
+};
+
+std::chrono::milliseconds frame_timeout(double exposure_us, double frame_rate_hz) {
+  return std::chrono::milliseconds(static_cast<int>(exposure_us * 1e-3 + 2000.0 / frame_rate_hz + 250));
+}
+
+drivers::Frame wait_one(drivers::Camera& cam, std::chrono::milliseconds timeout) {
+  auto f = cam.wait_frame(timeout);
+  if (!f)
+    throw RpcError(ErrorCode::device_error, cam.name() + ": no frame within " + std::to_string(timeout.count()) + " ms",
+                   {{"device", cam.name()}, {"kind", "timeout"}});
+  return std::move(*f);
+}
+
+// Position readback history, to interpolate the actuator position at any instant.
+struct Readback {
+  std::deque<drivers::PositionSample> samples;
+  void add(const drivers::PositionSample& s) {
+    samples.push_back(s);
+    if (samples.size() > 4096) samples.pop_front();
+  }
+  double at(std::int64_t t_ns) const {
+    if (samples.empty()) return std::nan("");
+    if (samples.size() == 1) return samples.front().position_mm;
+    // Find bracketing samples (or the last two, to extrapolate a little).
+    std::size_t i = 1;
+    while (i + 1 < samples.size() && samples[i].host_monotonic_ns < t_ns) ++i;
+    const auto& a = samples[i - 1];
+    const auto& b = samples[i];
+    const double dt = static_cast<double>(b.host_monotonic_ns - a.host_monotonic_ns);
+    if (dt <= 0) return b.position_mm;
+    const double w = static_cast<double>(t_ns - a.host_monotonic_ns) / dt;
+    return a.position_mm + std::clamp(w, -1.0, 2.0) * (b.position_mm - a.position_mm);
+  }
+};
+
+void prepare_renderer(drivers::Rig& rig, const std::vector<sim::OpticalState>& states) {
+  if (!rig.mock_world) return;
+  auto world = std::static_pointer_cast<drivers::mock::World>(rig.mock_world);
+  if (world->renderer) world->renderer->prepare(states);
+}
+
+json run_sweep(Run& run) {
+  CaptureContext& ctx = run.ctx;
+  Violations v;
+  SweepSetup s = sweep_setup(run.req, ctx.cfg, ctx.rig, v);
+  drivers::Camera& cam = *ctx.rig.camera;
+  drivers::FocusActuator& focus = *ctx.rig.focus;
+  const auto& plan = s.plan;
+  const int n = plan.frame_count;
+  const double dir = plan.actuator_end_mm >= plan.actuator_start_mm ? 1.0 : -1.0;
+  const double step_act = n > 1 ? std::abs(plan.actuator_end_mm - plan.actuator_start_mm) / (n - 1)
+                                : plan.step_mm / std::max(1e-12, s.envelope.mm_per_unit);
+  ctx.counters.expected = static_cast<std::uint64_t>(n);
+
+  // Render-ahead hint for the simulated camera.
+  {
+    std::vector<sim::OpticalState> states;
+    const double half = 0.5 * s.exposure_us * 1e-6 * plan.actuator_speed_mm_s * dir;
+    const auto cs = cam.settings();
+    for (const auto& f : plan.frames) {
+      sim::OpticalState os;
+      os.focus_start_mm = f.actuator_mm - half;
+      os.focus_end_mm = f.actuator_mm + half;
+      os.exposure_us = s.exposure_us;
+      os.gain_db = s.gain_db;
+      os.frame_index = static_cast<std::uint64_t>(f.index);
+      os.width = cs.width;
+      os.height = cs.height;
+      os.bit_depth = cs.bit_depth;
+      states.push_back(os);
+    }
+    ctx.progress(0.0, "preparing");
+    prepare_renderer(ctx.rig, states);
+  }
+
+  // Arm: camera configured, actuator at the run-up start.
+  drivers::CameraSettings cs = cam.settings();
+  cs.frame_rate_hz = s.frame_rate_hz;
+  cs.exposure_us = s.exposure_us;
+  cs.gain_db = s.gain_db;
+  cs.trigger = drivers::TriggerMode::free_run;
+  cam.configure(cs);
+  focus.move_to(plan.actuator_run_up_start_mm, focus.limits().max_speed_mm_s);
+  focus.wait_idle(std::chrono::milliseconds(static_cast<int>(
+      5000 + 2000.0 * std::abs(focus.limits().max_mm - focus.limits().min_mm) / focus.limits().max_speed_mm_s)));
+  run.check_cancel();
+  cam.start(static_cast<std::size_t>(n) + 16);
+  ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames");
+
+  Readback rb;
+  rb.add(focus.position());
+  focus.move_to(plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s);
+  const std::int64_t t_cmd = drivers::monotonic_ns();
+  const auto timeout = frame_timeout(s.exposure_us, s.frame_rate_hz);
+  // The ramp lasts run-up + sweep + run-out; allow the actuator's latency and some slack.
+  const std::int64_t deadline = t_cmd + static_cast<std::int64_t>(
+      (2 * plan.run_up_s + plan.total_time_s + focus.limits().latency_ms * 1e-3 + 2.0) * 1e9);
+  std::vector<bool> filled(static_cast<std::size_t>(n), false);
+  std::uint64_t last_id = 0;
+  bool have_id = false;
+  const double tolerance = 0.5 * step_act;
+  while (drivers::monotonic_ns() < deadline) {
+    run.check_cancel();
+    auto fr = cam.wait_frame(timeout);
+    if (!fr) {
+      run.warn("frame_timeout", "no frame within " + std::to_string(timeout.count()) + " ms");
+      break;
+    }
+    rb.add(focus.position());
+    if (have_id && fr->frame_id > last_id + 1) {
+      const auto gap = fr->frame_id - last_id - 1;
+      ctx.counters.dropped += gap;
+      run.warn("frame_dropped", std::to_string(gap) + " frame(s) lost before sequence " + std::to_string(fr->frame_id));
+    }
+    have_id = true;
+    last_id = fr->frame_id;
+    const std::int64_t mid = fr->sensor_timestamp_ns + static_cast<std::int64_t>(fr->exposure_us * 500.0);
+    const double pos = rb.at(mid);
+    const double along = (pos - plan.actuator_start_mm) * dir;
+    if (along < -tolerance) continue;                 // still in the run-up
+    if (along > (n - 1) * step_act + tolerance) break;  // past the last frame: the sweep is done
+    const int slot = static_cast<int>(std::lround(along / step_act));
+    if (slot < 0 || slot >= n) continue;
+    ctx.counters.acquired += 1;
+    if (filled[static_cast<std::size_t>(slot)]) {
+      ctx.counters.duplicate += 1;
+      run.warn("frame_duplicate", "a second frame for schedule slot " + std::to_string(slot) + " was discarded");
+      continue;
+    }
+    const double late_ms = static_cast<double>(fr->host_monotonic_ns - (fr->sensor_timestamp_ns +
+                                                                        static_cast<std::int64_t>(fr->exposure_us * 1e3))) * 1e-6;
+    if (late_ms > 2000.0 / s.frame_rate_hz + 20.0) {
+      ctx.counters.late += 1;
+      run.warn("frame_late", "frame " + std::to_string(fr->frame_id) + " arrived " + std::to_string(late_ms) + " ms after readout");
+      if (run.req.overflow_fail)
+        throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': a frame arrived late", {{"limit", "overflow"}});
+    }
+    filled[static_cast<std::size_t>(slot)] = true;
+    json rec{{"slot", slot},
+             {"commanded_position_mm", plan.frames[static_cast<std::size_t>(slot)].actuator_mm},
+             {"measured_position_mm", pos},
+             {"aperture_pattern", nullptr},
+             {"diffuser_in", false}};
+    const double z = focus_distance_for_actuator(ctx.cfg, pos);
+    rec["focus_distance_m"] = finite_or_null(z);
+    if (!std::isfinite(z)) rec["focus_at_infinity"] = true;
+    run.save(*fr, rec);
+    ctx.progress(static_cast<double>(run.saved) / n * 0.9, "capturing");
+    json pe{{"job", ctx.job_id}, {"kind", "capture"}, {"stage", "capturing"}, {"fraction", static_cast<double>(run.saved) / n},
+            {"frames_acquired", run.saved}, {"frames_expected", n}};
+    ctx.events.publish("progress", pe);
+    if (run.saved == n) break;
+  }
+  cam.stop();
+  focus.stop();
+  int missing = 0;
+  for (bool f : filled) missing += f ? 0 : 1;
+  ctx.counters.missing = static_cast<std::uint64_t>(missing);
+  if (missing > 0) {
+    run.warn("frames_missing", std::to_string(missing) + " of " + std::to_string(n) + " scheduled frames were not captured");
+    if (run.req.overflow_fail)
+      throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': " + std::to_string(missing) + " frame(s) missing",
+                     {{"limit", "overflow"}});
+  }
+  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing}};
+}
+
+json run_pair(Run& run) {
+  CaptureContext& ctx = run.ctx;
+  const json& p = run.req.params;
+  drivers::Camera& cam = *ctx.rig.camera;
+  const double exposure = p.value("exposure_us", 20000.0), gain = p.value("gain_db", 0.0);
+  const std::string mode = run.req.mode;
+  const int n = mode == "coded_single" ? 1 : 2;
+  ctx.counters.expected = static_cast<std::uint64_t>(n);
+  json apertures = json::object();
+  std::vector<std::string> labels;
+  if (mode != "diffusion_pair") {
+    if (!ctx.rig.aperture) throw RpcError(ErrorCode::invalid_state, "this rig has no aperture modulator", {{"field", "mode"}});
+    std::vector<std::pair<std::string, std::string>> specs;
+    if (mode == "coded_single") {
+      const std::string spec = p.value("pattern", "auto") == "auto"
+                                   ? bank_pattern_for_sigma(ctx.cfg, sigma_for_gain(ctx.cfg.rig, gain))
+                                   : p.value("pattern", "auto");
+      specs.emplace_back("A", spec);
+    } else {
+      specs.emplace_back("A", p.value("pattern_a", "pair-a"));
+      specs.emplace_back("B", p.value("pattern_b", "pair-b"));
+    }
+    for (std::size_t i = 0; i < specs.size(); ++i) {
+      const std::string field = mode == "coded_single" ? "params.params.pattern" : (i == 0 ? "params.params.pattern_a" : "params.params.pattern_b");
+      cv::Mat pat;
+      std::string used = specs[i].second;
+      try {
+        pat = resolve_pattern(used, ctx.cfg, field);
+      } catch (const RpcError& e) {
+        // The default pair falls back to a circular pair (ratio 1.5) when the bank has none.
+        if (e.code() != ErrorCode::not_found || (used != "pair-a" && used != "pair-b")) throw;
+        used = i == 0 ? "circular" : "circular-1.5";
+        pat = resolve_pattern(used, ctx.cfg, field);
+        run.warn("pattern_fallback", "the aperture bank has no " + specs[i].second + "; using " + used);
+      }
+      if (pat.empty()) pat = disc(33, 1.0);
+      ctx.rig.aperture->upload(static_cast<int>(i), pat);
+      apertures[specs[i].first] = {{"id", used}, {"slot", i}, {"pattern", pattern_to_json(pat)}};
+      labels.push_back(specs[i].first);
+    }
+    run.session->meta()["apertures"] = apertures;
+  }
+  if (p.contains("focus_mm") && ctx.rig.focus) {
+    ctx.rig.focus->move_to(p["focus_mm"].get<double>(), ctx.rig.focus->limits().max_speed_mm_s);
+    ctx.rig.focus->wait_idle(std::chrono::seconds(30));
+  }
+  drivers::CameraSettings cs = cam.settings();
+  cs.exposure_us = exposure;
+  cs.gain_db = gain;
+  cs.trigger = drivers::TriggerMode::software;
+  cs.frame_rate_hz = std::min(cs.frame_rate_hz, std::min(cam.limits().max_frame_rate_hz, 1e6 / (exposure + 1000.0)));
+  cam.configure(cs);
+  cam.start(4);
+  ctx.state.transition(State::capturing, mode);
+  const auto timeout = frame_timeout(exposure, 1.0);
+  for (int i = 0; i < n; ++i) {
+    run.check_cancel();
+    json rec{{"aperture_pattern", nullptr}, {"diffuser_in", false}, {"commanded_position_mm", nullptr},
+             {"measured_position_mm", nullptr}};
+    if (mode == "diffusion_pair") {
+      drivers::Diffuser& d = *ctx.rig.diffuser;
+      const bool want_in = i == 1;
+      const double settle = p.value("settle_timeout_ms", 10000.0);
+      if (d.info().motorised) {
+        d.set_inserted(want_in);
+        d.wait_settled(std::chrono::milliseconds(static_cast<int>(settle)));
+      } else if (d.inserted() != want_in) {
+        ctx.state.transition(State::waiting_for_user, want_in ? "place the diffuser" : "remove the diffuser");
+        const bool go = ctx.wait_for_user(want_in ? "place the diffuser in front of the scene, then call capture.continue"
+                                                  : "remove the diffuser, then call capture.continue");
+        if (!go) throw RpcError(ErrorCode::cancelled, "capture aborted while waiting for the user", {});
+        d.confirm_manual(want_in);
+        ctx.state.transition(State::capturing, "resumed");
+      }
+      rec["diffuser_in"] = want_in;
+    } else {
+      ctx.rig.aperture->select(i);
+      rec["aperture_pattern"] = labels[static_cast<std::size_t>(i)];
+    }
+    if (ctx.rig.focus) {
+      const auto pos = ctx.rig.focus->position();
+      rec["measured_position_mm"] = pos.position_mm;
+      rec["focus_distance_m"] = finite_or_null(focus_distance_for_actuator(ctx.cfg, pos.position_mm));
+    }
+    cam.software_trigger();
+    drivers::Frame f = wait_one(cam, timeout);
+    ctx.counters.acquired += 1;
+    run.save(f, rec);
+    ctx.progress(static_cast<double>(i + 1) / n * 0.9, "capturing");
+    ctx.events.publish("progress", {{"job", ctx.job_id}, {"kind", "capture"}, {"stage", "capturing"},
+                                    {"fraction", static_cast<double>(i + 1) / n}, {"frames_acquired", i + 1},
+                                    {"frames_expected", n}});
+  }
+  cam.stop();
+  if (mode == "diffusion_pair" && ctx.rig.diffuser && ctx.rig.diffuser->info().motorised) ctx.rig.diffuser->set_inserted(false);
+  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", 0}};
+}
+
+void park_safely(drivers::Rig& rig) {
+  try {
+    if (rig.camera && rig.camera->streaming()) rig.camera->stop();
+  } catch (...) {
+  }
+  try {
+    if (rig.focus && rig.focus->connected()) {
+      rig.focus->stop();
+      rig.focus->park();
+    }
+  } catch (...) {
+  }
+}
+
+}  // namespace
+
+json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
+  ctx.counters.reset_capture();
+  const json plan = plan_capture(req, ctx.cfg, ctx.rig, ctx.store.free_mb());
+  if (!plan["feasible"].get<bool>()) {
+    const auto& first = plan["violations"][0];
+    throw RpcError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb" ? ErrorCode::limit_exceeded
+                                                                                                    : ErrorCode::invalid_params,
+                   "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+                   {{"limit", first["limit"]}, {"violations", plan["violations"]}});
+  }
+  ctx.state.transition(State::armed, req.mode);
+  json meta{{"rig", ctx.cfg.rig}, {"plan", plan}, {"params", req.params}};
+  Run run{req, ctx, nullptr};
+  try {
+    run.session = ctx.store.create(req.mode, meta);
+  } catch (const SessionError& e) {
+    ctx.state.transition(State::idle, "session could not be created");
+    throw RpcError(ErrorCode::io_error, e.what(), {{"path", ctx.store.root().string()}});
+  }
+  ctx.on_session(run.session->id());
+  json result;
+  try {
+    result = req.mode == "sweep" ? run_sweep(run) : run_pair(run);
+  } catch (const RpcError& e) {
+    park_safely(ctx.rig);
+    run.session->finish(run.saved > 0 ? "incomplete" : "failed", e.what(), {{"counters", ctx.counters.to_json()}});
+    throw;
+  } catch (const drivers::DeviceError& e) {
+    park_safely(ctx.rig);
+    run.session->finish(run.saved > 0 ? "incomplete" : "failed", std::string(e.device()) + ": " + e.what(),
+                        {{"counters", ctx.counters.to_json()}});
+    throw device_error(e);
+  }
+  park_safely(ctx.rig);
+  run.session->finish("complete", "", {{"counters", ctx.counters.to_json()}});
+  result["session"] = run.session->id();
+  result["path"] = run.session->dir().string();
+  result["counters"] = ctx.counters.to_json();
+  return result;
+}
+
+}  // namespace psfcam::daemon

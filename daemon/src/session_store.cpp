@@ -1,0 +1,282 @@
+#include "psfcam/daemon/session_store.hpp"
+
+#include <sys/statvfs.h>
+
+#include <algorithm>
+#include <chrono>
+#include <ctime>
+#include <sstream>
+
+#include "psfcam/proto/protocol.hpp"
+
+namespace psfcam::daemon {
+namespace fs = std::filesystem;
+
+namespace {
+
+std::string utc_now_iso() {
+  const auto now = std::chrono::system_clock::now();
+  const std::time_t t = std::chrono::system_clock::to_time_t(now);
+  const auto ms = std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[64];
+  std::strftime(buf, sizeof buf, "%Y-%m-%dT%H:%M:%S", &tm);
+  char out[80];
+  std::snprintf(out, sizeof out, "%s.%03lldZ", buf, static_cast<long long>(ms));
+  return out;
+}
+
+std::string stamp_now() {
+  const std::time_t t = std::time(nullptr);
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof buf, "%Y%m%d-%H%M%S", &tm);
+  return buf;
+}
+
+// A session id is a single path component of safe characters.
+bool valid_id(const std::string& id) {
+  if (id.empty() || id.size() > 128 || id == "." || id == "..") return false;
+  return std::all_of(id.begin(), id.end(), [](unsigned char c) { return std::isalnum(c) || c == '-' || c == '_' || c == '.'; });
+}
+
+const char* kTimestampNotes[][2] = {
+    {"sensor_timestamp_ns", "camera clock, start of exposure"},
+    {"host_monotonic_ns", "host CLOCK_MONOTONIC when the frame buffer reached the host"},
+    {"host_realtime_ns", "host CLOCK_REALTIME at the same instant as host_monotonic_ns"},
+};
+
+}  // namespace
+
+nlohmann::json read_json_file(const fs::path& file) {
+  std::ifstream in(file);
+  if (!in) throw SessionError(SessionError::Kind::not_found, "file", file.string() + ": cannot be read");
+  nlohmann::json j = nlohmann::json::parse(in, nullptr, false);
+  if (j.is_discarded()) throw SessionError(SessionError::Kind::io, "file", file.string() + ": not valid JSON");
+  return j;
+}
+
+SessionWriter::SessionWriter(fs::path dir, nlohmann::json meta) : dir_(std::move(dir)), meta_(std::move(meta)) {
+  id_ = dir_.filename().string();
+  meta_["format"] = "psfcam-session/1";
+  meta_["session"] = id_;
+  meta_["status"] = "capturing";
+  meta_["status_reason"] = "";
+  meta_["created_realtime"] = utc_now_iso();
+  nlohmann::json notes = nlohmann::json::object();
+  for (const auto& n : kTimestampNotes) notes[n[0]] = n[1];
+  meta_["timestamps"] = notes;
+  meta_["frames"] = nlohmann::json::array();
+  write_meta();
+  tiff_ = std::make_unique<imageio::TiffAppender>(dir_ / "frames.tif", "psfcam session " + id_);
+  jsonl_.open(dir_ / "frames.jsonl.partial", std::ios::out | std::ios::trunc);
+  if (!jsonl_) throw SessionError(SessionError::Kind::io, "data_dir", "cannot write " + (dir_ / "frames.jsonl.partial").string());
+}
+
+SessionWriter::~SessionWriter() {
+  if (!finished_) {
+    try {
+      finish("incomplete", "capture ended without finishing its session", nlohmann::json::object());
+    } catch (...) {
+    }
+  }
+}
+
+void SessionWriter::add_frame(const cv::Mat& image16, const nlohmann::json& record) {
+  tiff_->append(image16);
+  jsonl_ << record.dump() << '\n';
+  jsonl_.flush();
+  if (!jsonl_) throw imageio::ImageIoError(dir_ / "frames.jsonl.partial", "write failed (disk full?)");
+  records_.push_back(record);
+}
+
+std::uint64_t SessionWriter::bytes_written() const { return tiff_ ? tiff_->bytes_written() : 0; }
+
+void SessionWriter::write_meta() { imageio::atomic_write(dir_ / "meta.json", meta_.dump(2) + "\n"); }
+
+void SessionWriter::finish(const std::string& status, const std::string& reason, const nlohmann::json& extra) {
+  if (finished_) return;
+  finished_ = true;
+  std::string final_status = status;
+  if (tiff_ && tiff_->pages() > 0) {
+    tiff_->finish();
+  } else if (tiff_) {
+    tiff_.reset();
+    std::error_code ec;
+    fs::remove(imageio::TiffAppender::partial_path(dir_ / "frames.tif"), ec);
+    if (final_status == "complete") final_status = "failed";
+  }
+  jsonl_.close();
+  std::error_code ec;
+  fs::remove(dir_ / "frames.jsonl.partial", ec);
+  meta_["frames"] = records_;
+  meta_["status"] = final_status;
+  meta_["status_reason"] = reason;
+  meta_["finished_realtime"] = utc_now_iso();
+  for (const auto& [k, v] : extra.items()) meta_[k] = v;
+  write_meta();
+}
+
+SessionStore::SessionStore(fs::path data_dir) : root_(std::move(data_dir)) {
+  std::error_code ec;
+  fs::create_directories(root_ / "sessions", ec);
+  if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + (root_ / "sessions").string() + ": " + ec.message());
+}
+
+std::unique_ptr<SessionWriter> SessionStore::create(const std::string& mode, nlohmann::json meta) {
+  std::lock_guard lk(m_);
+  fs::path dir;
+  for (int attempt = 0; attempt < 10000; ++attempt) {
+    char seq[16];
+    std::snprintf(seq, sizeof seq, "%04u", ++seq_);
+    dir = root_ / "sessions" / (stamp_now() + "-" + mode + "-" + seq);
+    std::error_code ec;
+    if (fs::create_directory(dir, ec)) break;
+    if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + dir.string() + ": " + ec.message());
+  }
+  meta["mode"] = mode;
+  return std::make_unique<SessionWriter>(dir, std::move(meta));
+}
+
+std::vector<std::string> SessionStore::recover() {
+  std::vector<std::string> recovered;
+  std::error_code ec;
+  for (const auto& entry : fs::directory_iterator(root_ / "sessions", ec)) {
+    if (!entry.is_directory()) continue;
+    const fs::path dir = entry.path();
+    const fs::path meta_path = dir / "meta.json";
+    nlohmann::json meta;
+    try {
+      meta = read_json_file(meta_path);
+    } catch (const SessionError&) {
+      continue;  // not a session folder (or meta.json never written): leave it alone
+    }
+    if (meta.value("status", "") != "capturing") continue;
+    // Salvage frames: complete pages of frames.tif.partial and their frames.jsonl records.
+    std::vector<nlohmann::json> records;
+    {
+      std::ifstream jl(dir / "frames.jsonl.partial");
+      std::string line;
+      while (std::getline(jl, line)) {
+        nlohmann::json r = nlohmann::json::parse(line, nullptr, false);
+        if (r.is_discarded()) break;  // a torn last line
+        records.push_back(r);
+      }
+    }
+    const fs::path partial = imageio::TiffAppender::partial_path(dir / "frames.tif");
+    std::size_t pages = 0;
+    if (fs::exists(partial)) {
+      try {
+        auto frames = imageio::read_tiff(partial, /*allow_truncated=*/true);
+        pages = std::min(frames.size(), records.size());
+        frames.resize(pages);
+        if (pages > 0) imageio::write_tiff(dir / "frames.tif", frames, "psfcam session " + dir.filename().string());
+      } catch (const imageio::ImageIoError&) {
+        pages = 0;
+      }
+      fs::remove(partial, ec);
+    }
+    records.resize(std::min(records.size(), pages));
+    fs::remove(dir / "frames.jsonl.partial", ec);
+    meta["frames"] = records;
+    meta["status"] = pages > 0 ? "incomplete" : "failed";
+    meta["status_reason"] = "the daemon stopped during the capture; " + std::to_string(pages) + " frame(s) recovered";
+    if (meta.contains("counters")) meta["counters"]["saved"] = pages;
+    imageio::atomic_write(meta_path, meta.dump(2) + "\n");
+    recovered.push_back(dir.filename().string());
+  }
+  return recovered;
+}
+
+fs::path SessionStore::path_of(const std::string& id) const {
+  if (!valid_id(id)) throw SessionError(SessionError::Kind::invalid_path, "session", "session: '" + id + "' is not a session id");
+  fs::path dir = root_ / "sessions" / id;
+  if (!fs::is_directory(dir)) throw SessionError(SessionError::Kind::not_found, "session", "no session '" + id + "'");
+  return dir;
+}
+
+nlohmann::json SessionStore::list(std::size_t limit) const {
+  std::vector<std::pair<std::string, nlohmann::json>> rows;
+  std::error_code ec;
+  for (const auto& entry : fs::directory_iterator(root_ / "sessions", ec)) {
+    if (!entry.is_directory()) continue;
+    nlohmann::json meta;
+    try {
+      meta = read_json_file(entry.path() / "meta.json");
+    } catch (const SessionError&) {
+      continue;
+    }
+    std::uint64_t bytes = 0;
+    for (const auto& f : fs::directory_iterator(entry.path(), ec))
+      if (f.is_regular_file()) bytes += f.file_size();
+    rows.emplace_back(entry.path().filename().string(),
+                      nlohmann::json{{"session", entry.path().filename().string()},
+                                     {"mode", meta.value("mode", "")},
+                                     {"status", meta.value("status", "")},
+                                     {"created", meta.value("created_realtime", "")},
+                                     {"frames", meta.contains("frames") ? meta["frames"].size() : 0},
+                                     {"bytes", bytes}});
+  }
+  std::sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+  nlohmann::json out = nlohmann::json::array();
+  for (std::size_t i = 0; i < rows.size() && i < limit; ++i) out.push_back(rows[i].second);
+  return out;
+}
+
+nlohmann::json SessionStore::describe(const std::string& id) const {
+  const fs::path dir = path_of(id);
+  nlohmann::json files = nlohmann::json::array();
+  std::error_code ec;
+  std::vector<fs::path> paths;
+  for (const auto& f : fs::recursive_directory_iterator(dir, ec))
+    if (f.is_regular_file()) paths.push_back(f.path());
+  std::sort(paths.begin(), paths.end());
+  for (const auto& p : paths) files.push_back({{"name", fs::relative(p, dir).string()}, {"bytes", fs::file_size(p, ec)}});
+  return {{"session", id}, {"path", dir.string()}, {"meta", read_json_file(dir / "meta.json")}, {"files", files}};
+}
+
+nlohmann::json SessionStore::read(const std::string& id, const std::string& file, std::uint64_t offset,
+                                  std::size_t length) const {
+  const fs::path dir = fs::weakly_canonical(path_of(id));
+  const fs::path rel(file);
+  if (rel.is_absolute() || file.find('\0') != std::string::npos)
+    throw SessionError(SessionError::Kind::invalid_path, "file", "file: must be a path relative to the session");
+  std::error_code ec;
+  const fs::path target = fs::weakly_canonical(dir / rel, ec);
+  // The resolved path (symlinks followed) must stay inside the session folder.
+  const auto [d, t] = std::mismatch(dir.begin(), dir.end(), target.begin(), target.end());
+  if (ec || d != dir.end() || target == dir)
+    throw SessionError(SessionError::Kind::invalid_path, "file", "file: '" + file + "' is outside the session");
+  if (!fs::is_regular_file(target))
+    throw SessionError(SessionError::Kind::not_found, "file", "file: no file '" + file + "' in session " + id);
+  const std::uint64_t size = fs::file_size(target);
+  if (offset > size) throw SessionError(SessionError::Kind::invalid_path, "offset", "offset: beyond the end of the file (" + std::to_string(size) + " bytes)");
+  std::ifstream in(target, std::ios::binary);
+  in.seekg(static_cast<std::streamoff>(offset));
+  std::string data(static_cast<std::size_t>(std::min<std::uint64_t>(length, size - offset)), '\0');
+  in.read(data.data(), static_cast<std::streamsize>(data.size()));
+  data.resize(static_cast<std::size_t>(in.gcount()));
+  return {{"data", proto::base64_encode(data)},
+          {"offset", offset},
+          {"length", data.size()},
+          {"size", size},
+          {"eof", offset + data.size() >= size}};
+}
+
+void SessionStore::remove(const std::string& id, const std::string& active_id) {
+  const fs::path dir = path_of(id);
+  if (id == active_id) throw SessionError(SessionError::Kind::busy, "session", "session '" + id + "' is being captured");
+  std::error_code ec;
+  fs::remove_all(dir, ec);
+  if (ec) throw SessionError(SessionError::Kind::io, "session", "cannot delete " + dir.string() + ": " + ec.message());
+}
+
+double SessionStore::free_mb() const {
+  struct statvfs s{};
+  if (::statvfs(root_.c_str(), &s) != 0) return 0;
+  return static_cast<double>(s.f_bavail) * static_cast<double>(s.f_frsize) / (1024.0 * 1024.0);
+}
+
+}  // namespace psfcam::daemon

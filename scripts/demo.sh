@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# make demo: start psfcamd on the simulated rig, run a scripted sweep capture through its socket,
+# print the session folder. Leaves the demo folder in place for a look; stops the daemon.
+set -euo pipefail
+build=${1:-build/default}
+root=$(cd "$(dirname "$0")/.." && pwd)
+demo=$(mktemp -d /tmp/psfcam-demo-XXXXXX)
+sock="$demo/psfcamd.sock"
+cat > "$demo/psfcamd.json" <<JSON
+{
+  "socket": "$sock",
+  "data_dir": "$demo/data",
+  "rig": "$root/config/rigs/sim-voicecoil.json",
+  "aperture_bank": "$root/config/apertures",
+  "log_level": "info"
+}
+JSON
+"$build/daemon/psfcamd" --config "$demo/psfcamd.json" > "$demo/psfcamd.log" 2>&1 &
+pid=$!
+cleanup() { kill "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; }
+trap cleanup EXIT
+for _ in $(seq 100); do [ -S "$sock" ] && break; sleep 0.1; done
+if [ ! -S "$sock" ]; then echo "psfcamd did not start:"; cat "$demo/psfcamd.log"; exit 1; fi
+
+psfcam="$build/tools/psfcam --socket $sock"
+echo "== psfcam status"
+$psfcam status
+echo "== psfcam plan sweep (0.4 m to infinity)"
+$psfcam plan sweep --set z_min_m=0.4 | head -12
+echo "== scripted session (clients/python/examples/sweep_session.py)"
+python3 "$root/clients/python/examples/sweep_session.py" --socket "$sock" --out "$demo/download"
+session=$($psfcam --json sessions | python3 -c 'import json,sys; print(json.load(sys.stdin)[0]["session"])')
+echo "== session folder: $demo/data/sessions/$session"
+ls -l "$demo/data/sessions/$session"
+$psfcam shutdown
+wait "$pid" || true
+trap - EXIT
+echo "demo folder: $demo (daemon log: $demo/psfcamd.log)"

@@ -1,0 +1,110 @@
+"""Starts psfcamd in a temporary folder on the simulated rig, and stops it (used by the system tests)."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+
+import psfcam
+
+BUILD = os.environ.get("PSFCAM_BUILD_DIR", os.path.join(os.path.dirname(__file__), "..", "..", "build", "default"))
+SOURCE = os.environ.get("PSFCAM_SOURCE_DIR", os.path.join(os.path.dirname(__file__), "..", ".."))
+PSFCAMD = os.path.join(BUILD, "daemon", "psfcamd")
+PSFCAM = os.path.join(BUILD, "tools", "psfcam")
+
+
+def rig_path(name):
+    return os.path.join(SOURCE, "config", "rigs", name + ".json")
+
+
+class Daemon:
+    """psfcamd on a temp dir; `overrides` are merged into the config, `rig` may be a dict or a file."""
+
+    def __init__(self, rig="sim-voicecoil", overrides=None, keep_dir=None):
+        self.dir = keep_dir or tempfile.mkdtemp(prefix="psfcam-sys-")
+        self.sock = os.path.join(self.dir, "psfcamd.sock")
+        self.data = os.path.join(self.dir, "data")
+        self.log_path = os.path.join(self.dir, "psfcamd.log")
+        cfg = {
+            "socket": self.sock,
+            "data_dir": self.data,
+            "rig": rig if isinstance(rig, dict) else rig_path(rig),
+            "aperture_bank": os.path.join(SOURCE, "config", "apertures"),
+            "log_level": "debug",
+        }
+        for k, v in (overrides or {}).items():
+            if isinstance(v, dict) and isinstance(cfg.get(k), dict):
+                cfg[k].update(v)
+            else:
+                cfg[k] = v
+        self.config_path = os.path.join(self.dir, "psfcamd.json")
+        with open(self.config_path, "w") as f:
+            json.dump(cfg, f)
+        self.proc = None
+
+    def start(self, timeout=20.0):
+        self.log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([PSFCAMD, "--config", self.config_path], stdout=self.log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"psfcamd exited with {self.proc.returncode}: {self.read_log()}")
+            if os.path.exists(self.sock):
+                try:
+                    with psfcam.Client(self.sock, timeout=5) as c:
+                        c.call("system.status")
+                    return self
+                except (psfcam.ConnectionError_, OSError):
+                    pass
+            time.sleep(0.05)
+        raise RuntimeError("psfcamd did not come up: " + self.read_log())
+
+    def client(self, timeout=30.0):
+        return psfcam.Client(self.sock, timeout=timeout)
+
+    def read_log(self):
+        try:
+            with open(self.log_path, "rb") as f:
+                return f.read().decode(errors="replace")[-4000:]
+        except OSError:
+            return ""
+
+    def kill9(self):
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self, timeout=30.0):
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if getattr(self, "log", None):
+            self.log.close()
+        return self.proc.returncode if self.proc else None
+
+    def cleanup(self):
+        self.stop()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def wait_state(self, client, states, timeout=20.0):
+        deadline = time.monotonic() + timeout
+        st = None
+        while time.monotonic() < deadline:
+            st = client.call("system.status")
+            if st["state"] in states:
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"state stayed {st and st['state']}, wanted {states}")
+
+
+def run_cli(sock, *args, check=False, timeout=120):
+    r = subprocess.run([PSFCAM, "--socket", sock, *args], capture_output=True, text=True, timeout=timeout)
+    if check and r.returncode != 0:
+        raise AssertionError(f"psfcam {' '.join(args)} failed ({r.returncode}): {r.stderr}")
+    return r

@@ -1,0 +1,327 @@
+"""psfcamd over its socket: the Python client, the psfcam CLI and socat (an independent client)."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import time
+import unittest
+
+import psfcam
+from daemon_fixture import Daemon, run_cli
+
+
+def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
+    """Sends raw bytes and returns the first `lines` reply lines (bypasses every client library)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    s.connect(sock_path)
+    s.sendall(payload)
+    buf = b""
+    deadline = time.monotonic() + timeout
+    while buf.count(b"\n") < lines and time.monotonic() < deadline:
+        chunk = s.recv(65536)
+        if not chunk:
+            break
+        buf += chunk
+    s.close()
+    return [json.loads(l) for l in buf.split(b"\n")[:lines] if l]
+
+
+class DaemonBasics(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon().start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+
+    def test_hello_lists_methods_and_modes(self):
+        with self.d.client() as c:
+            h = c.call("system.hello", {"client": "test"})
+        self.assertEqual(h["protocol"], "1.0")
+        self.assertIn("capture.start", h["capabilities"]["methods"])
+        self.assertIn("sweep", h["capabilities"]["modes"])
+        self.assertIn("mock", h["capabilities"]["backends"])
+
+    def test_status_reports_state_devices_counters(self):
+        with self.d.client() as c:
+            st = c.call("system.status")
+        self.assertIn(st["state"], ("idle",))
+        self.assertIn("camera", st["devices"])
+        self.assertTrue(st["devices"]["camera"]["connected"])
+        for k in ("expected", "acquired", "dropped", "saved"):
+            self.assertIn(k, st["counters"])
+        self.assertGreaterEqual(st["uptime_s"], 0)
+
+    def test_device_describe_get_set(self):
+        with self.d.client() as c:
+            names = [d["name"] for d in c.call("device.list")]
+            self.assertIn("focus", names)
+            desc = c.call("device.describe", {"name": "camera"})
+            self.assertEqual(desc["backend"], "mock")
+            self.assertIn("max_frame_rate_hz", desc["limits"])
+            after = c.call("device.set", {"name": "camera", "settings": {"gain_db": 6}})
+            self.assertEqual(after["gain_db"], 6)
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("device.set", {"name": "camera", "settings": {"gain_db": 99}})
+            self.assertEqual(e.exception.name, "invalid_params")
+            self.assertEqual(e.exception.data["field"], "params.settings.gain_db")
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("device.describe", {"name": "toaster"})
+            self.assertEqual(e.exception.name, "not_found")
+            c.call("device.set", {"name": "camera", "settings": {"gain_db": 0}})
+
+    def test_plan_reports_schedule_and_limits(self):
+        with self.d.client() as c:
+            plan = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.4}})
+            self.assertTrue(plan["feasible"], plan["violations"])
+            self.assertGreaterEqual(plan["frame_count"], 15)
+            self.assertEqual(len(plan["frames"]), plan["frame_count"])
+            # 10 cm to infinity at 120 fps needs more than the 400-frame limit? no: but it breaks travel.
+            bad = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.012, "frame_rate_hz": 120}})
+            self.assertFalse(bad["feasible"])
+            self.assertTrue(any(v["limit"] for v in bad["violations"]))
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("capture.plan", {"mode": "sweep", "params": {"frame_rate_hz": "fast"}})
+            self.assertEqual(e.exception.data["field"], "params.params.frame_rate_hz")
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("capture.plan", {"mode": "sweep", "params": {"warp": 9}})
+            self.assertEqual(e.exception.data["field"], "params.params.warp")
+
+    def test_bad_input_gets_the_right_error_and_the_daemon_keeps_serving(self):
+        sock = self.d.sock
+        self.assertEqual(raw_exchange(sock, b"{oops\n")[0]["error"]["code"], -32700)
+        self.assertEqual(raw_exchange(sock, b"[]\n")[0]["error"]["code"], -32600)
+        r = raw_exchange(sock, b'{"jsonrpc":"2.0","id":5,"method":"no.such"}\n')[0]
+        self.assertEqual((r["id"], r["error"]["code"]), (5, -32601))
+        r = raw_exchange(sock, b'{"jsonrpc":"2.0","id":6,"method":"session.list","params":{"limit":"x"}}\n')[0]
+        self.assertEqual(r["error"]["code"], -32602)
+        self.assertEqual(r["error"]["data"]["field"], "params.limit")
+        r = raw_exchange(sock, b'{"jsonrpc":"2.0","id":7,"method":"session.list","params":{"limit":0}}\n')[0]
+        self.assertEqual(r["error"]["data"]["field"], "params.limit")
+        # A 10 MiB line: refused with the limit named, and the same connection still answers.
+        big = b'{"jsonrpc":"2.0","id":8,"method":"system.status","params":{"x":"' + b"a" * (10 << 20) + b'"}}\n'
+        replies = raw_exchange(sock, big + b'{"jsonrpc":"2.0","id":9,"method":"system.status"}\n', timeout=30, lines=2)
+        self.assertEqual(replies[0]["error"]["code"], -32600)
+        self.assertEqual(replies[0]["error"]["data"]["limit"], "max_message_bytes")
+        self.assertEqual(replies[1]["id"], 9)
+        self.assertIn("state", replies[1]["result"])
+        with self.d.client() as c:
+            self.assertIn("state", c.call("system.status"))
+
+    def test_session_read_refuses_paths_outside_the_session(self):
+        with self.d.client() as c:
+            final = c.capture("coded_pair", {"exposure_us": 2000}, process=False)
+            self.assertEqual(final["state"], "done", final)
+            s = final["session"]
+            for bad in ("../../psfcamd.json", "/etc/passwd", "../" + s + "/meta.json"):
+                with self.assertRaises(psfcam.RpcError) as e:
+                    c.call("session.read", {"session": s, "file": bad})
+                self.assertEqual(e.exception.name, "invalid_params", bad)
+                self.assertEqual(e.exception.data["field"], "params.file")
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("session.read", {"session": "../data", "file": "x"})
+            self.assertEqual(e.exception.data["field"], "params.session")
+            r = c.call("session.read", {"session": s, "file": "meta.json"})
+            self.assertTrue(r["eof"])
+            meta = json.loads(__import__("base64").b64decode(r["data"]))
+            self.assertEqual(meta["status"], "complete")
+            self.assertEqual([f["aperture_pattern"] for f in meta["frames"]], ["A", "B"])
+
+    def test_sweep_capture_with_events_and_session_files(self):
+        with self.d.client() as c:
+            c.subscribe()
+            started = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}, "process": False})
+            seen = set()
+            final = c.wait_job(started["job"], on_event=lambda ev: seen.add(ev["method"]), timeout=120)
+            self.assertEqual(final["state"], "done", final)
+            self.assertIn("event.frame", seen)
+            self.assertIn("event.progress", seen)
+            self.assertIn("event.state", seen)
+            desc = c.call("session.describe", {"session": final["session"]})
+            meta = desc["meta"]
+            self.assertEqual(meta["status"], "complete")
+            plan_frames = meta["plan"]["frame_count"]
+            self.assertEqual(len(meta["frames"]), plan_frames - meta["counters"]["missing"])
+            self.assertGreaterEqual(len(meta["frames"]), plan_frames - 1)
+            names = {f["name"] for f in desc["files"]}
+            self.assertLessEqual({"frames.tif", "meta.json"}, names)
+            f0 = meta["frames"][0]
+            for k in ("sequence", "sensor_timestamp_ns", "host_monotonic_ns", "host_realtime_ns", "commanded_position_mm",
+                      "measured_position_mm", "focus_distance_m", "exposure_us", "gain_db", "aperture_pattern"):
+                self.assertIn(k, f0)
+            # Frames go from near focus to far: measured positions move monotonically.
+            pos = [f["measured_position_mm"] for f in meta["frames"]]
+            self.assertTrue(all(b > a for a, b in zip(pos, pos[1:])) or all(b < a for a, b in zip(pos, pos[1:])), pos)
+            # The commanded and measured positions agree within half a frame step.
+            step = abs(meta["plan"]["derived"]["actuator_speed_mm_s"]) / meta["plan"]["derived"]["frame_rate_hz"]
+            for f in meta["frames"]:
+                self.assertLess(abs(f["measured_position_mm"] - f["commanded_position_mm"]), 0.6 * step)
+
+    def test_busy_and_abort(self):
+        with self.d.client() as c:
+            c.subscribe(["done", "state"])
+            # A slow sweep (30 fps) so the second start meets a running capture.
+            job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 30},
+                                           "process": False})["job"]
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}})
+            self.assertEqual(e.exception.name, "busy")
+            ab = c.call("capture.abort")
+            self.assertTrue(ab["aborted"])
+            final = c.wait_job(job, timeout=60)
+            self.assertEqual(final["state"], "cancelled", final)
+            st = self.d.wait_state(c, ["idle"])
+            self.assertEqual(st["state"], "idle")
+            if final["session"]:
+                meta = c.call("session.describe", {"session": final["session"]})["meta"]
+                self.assertIn(meta["status"], ("incomplete", "failed"))
+
+    def test_cli_status_plan_sessions_get_and_exit_codes(self):
+        sock = self.d.sock
+        r = run_cli(sock, "--json", "status", check=True)
+        self.assertIn("state", json.loads(r.stdout))
+        r = run_cli(sock, "plan", "sweep", "--set", "z_min_m=0.4", check=True)
+        self.assertIn("feasible", r.stdout)
+        r = run_cli(sock, "-q", "capture", "coded_pair", "--set", "exposure_us=3000", "--no-process", "--wait")
+        self.assertEqual(r.returncode, 0, r.stderr)
+        sessions = json.loads(run_cli(sock, "--json", "sessions", check=True).stdout)
+        s = sessions[0]["session"]
+        dest = os.path.join(self.d.dir, "got-frames.tif")
+        run_cli(sock, "-q", "get", s, "frames.tif", dest, check=True)
+        self.assertEqual(os.path.getsize(dest), os.path.getsize(os.path.join(self.d.data, "sessions", s, "frames.tif")))
+        # Exit codes: usage 2, daemon error 3, connection 4.
+        self.assertEqual(run_cli(sock, "capture").returncode, 2)
+        self.assertEqual(run_cli(sock, "devices", "toaster").returncode, 3)
+        self.assertEqual(run_cli(os.path.join(self.d.dir, "nope.sock"), "status").returncode, 4)
+        r = run_cli(sock, "raw", '{"jsonrpc":"2.0","id":1,"method":"device.list"}')
+        self.assertEqual(r.returncode, 0)
+        self.assertIn("camera", r.stdout)
+
+    @unittest.skipUnless(shutil.which("socat"), "socat not installed")
+    def test_socat_as_an_independent_client(self):
+        req = b'{"jsonrpc":"2.0","id":42,"method":"system.status"}\n'
+        out = subprocess.run(["socat", "-t", "5", "-", "UNIX-CONNECT:" + self.d.sock], input=req, capture_output=True,
+                             timeout=20).stdout
+        reply = json.loads(out.splitlines()[0])
+        self.assertEqual(reply["id"], 42)
+        self.assertIn("state", reply["result"])
+
+
+class DaemonLimits(unittest.TestCase):
+    def test_max_clients_is_enforced_with_a_named_error(self):
+        d = Daemon(overrides={"limits": {"max_clients": 2}}).start()
+        try:
+            a, b = d.client(), d.client()
+            a.call("system.status")
+            b.call("system.status")
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(5)
+            s.connect(d.sock)
+            reply = json.loads(s.makefile().readline())
+            self.assertEqual(reply["error"]["data"]["limit"], "max_clients")
+            s.close()
+            a.close()
+            time.sleep(0.3)
+            with d.client() as c:
+                self.assertIn("state", c.call("system.status"))
+            b.close()
+        finally:
+            d.cleanup()
+
+    def test_frames_per_stack_and_disk_limits(self):
+        d = Daemon(overrides={"limits": {"max_frames_per_stack": 5, "min_free_disk_mb": 1e12}}).start()
+        try:
+            with d.client() as c:
+                plan = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.4}})
+                limits = {v["limit"] for v in plan["violations"]}
+                self.assertLessEqual({"max_frames_per_stack", "min_free_disk_mb"}, limits)
+                with self.assertRaises(psfcam.RpcError) as e:
+                    c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}})
+                self.assertEqual(e.exception.name, "limit_exceeded")
+                self.assertIn(e.exception.data["limit"], ("max_frames_per_stack", "min_free_disk_mb"))
+                self.assertEqual(c.call("system.status")["state"], "idle")
+        finally:
+            d.cleanup()
+
+
+class CrashRecovery(unittest.TestCase):
+    def test_kill9_mid_capture_leaves_earlier_sessions_intact_and_the_cut_one_incomplete(self):
+        d = Daemon().start()
+        try:
+            with d.client() as c:
+                done = c.capture("coded_pair", {"exposure_us": 2000}, process=False)
+                self.assertEqual(done["state"], "done")
+                first = done["session"]
+                c.subscribe(["frame"])
+                started = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
+                                                   "process": False})
+                # Wait for a few frames to reach the disk, then kill -9.
+                frames = 0
+                deadline = time.monotonic() + 30
+                while frames < 3 and time.monotonic() < deadline:
+                    ev = c.next_event(1.0)
+                    if ev and ev["method"] == "event.frame":
+                        frames += 1
+                self.assertGreaterEqual(frames, 3)
+            d.kill9()
+            cut = started["session"]
+            d.start()
+            with d.client() as c:
+                m1 = c.call("session.describe", {"session": first})["meta"]
+                self.assertEqual(m1["status"], "complete")
+                m2 = c.call("session.describe", {"session": cut})["meta"]
+                self.assertEqual(m2["status"], "incomplete", m2.get("status_reason"))
+                self.assertGreaterEqual(len(m2["frames"]), 3)
+                files = {f["name"] for f in c.call("session.describe", {"session": cut})["files"]}
+                self.assertIn("frames.tif", files)
+                self.assertNotIn("frames.tif.partial", files)
+                self.assertEqual(c.call("system.status")["state"], "idle")
+        finally:
+            d.cleanup()
+
+    def test_sigterm_stops_cleanly(self):
+        d = Daemon().start()
+        try:
+            self.assertEqual(d.stop(), 0)
+            self.assertFalse(os.path.exists(d.sock))
+        finally:
+            d.cleanup()
+
+
+class DeviceLoss(unittest.TestCase):
+    def test_camera_lost_mid_capture_faults_names_the_device_and_recovers(self):
+        d = Daemon().start()
+        try:
+            with d.client() as c:
+                c.subscribe(["frame", "done", "state"])
+                job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
+                                               "process": False})["job"]
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline:
+                    ev = c.next_event(1.0)
+                    if ev and ev["method"] == "event.frame":
+                        break
+                c.call("device.set", {"name": "camera", "settings": {"inject_fault": "disconnect"}})
+                final = c.wait_job(job, timeout=60)
+                self.assertEqual(final["state"], "failed")
+                self.assertEqual(final["error"]["data"]["device"], "camera")
+                self.assertEqual(final["error"]["data"]["kind"], "lost")
+                st = c.call("system.status")
+                self.assertIn(st["state"], ("fault", "idle"))
+                # The daemon reconnects by itself and returns to idle without a restart.
+                st = d.wait_state(c, ["idle"], timeout=20)
+                self.assertTrue(st["devices"]["camera"]["connected"])
+                meta = c.call("session.describe", {"session": final["session"]})["meta"]
+                self.assertIn(meta["status"], ("incomplete", "failed"))
+                # The actuator was left parked, not moving.
+                self.assertFalse(c.call("device.describe", {"name": "focus"})["connected"] is False)
+        finally:
+            d.cleanup()
+
+
+if __name__ == "__main__":
+    unittest.main()

@@ -1,0 +1,80 @@
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+
+#include "psfcam/config/config.hpp"
+
+using namespace psfcam::config;
+namespace fs = std::filesystem;
+
+namespace {
+std::string field_of(const std::string& text) {
+  try {
+    parse_daemon_config(text, fs::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json");
+  } catch (const ConfigError& e) {
+    return e.field();
+  }
+  return "<no error>";
+}
+}  // namespace
+
+TEST(Config, ShippedConfigAndEveryRigProfileLoad) {
+  const auto cfg = load_daemon_config(fs::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json");
+  EXPECT_EQ(cfg.limits.max_message_bytes, 1u << 20);
+  EXPECT_EQ(cfg.rig["name"], "sim-voicecoil");
+  EXPECT_DOUBLE_EQ(cfg.rig["optics"]["focal_length_mm"].get<double>(), 9.0);
+  int rigs = 0;
+  for (const auto& e : fs::directory_iterator(fs::path(PSFCAM_SOURCE_DIR) / "config" / "rigs")) {
+    SCOPED_TRACE(e.path().string());
+    EXPECT_NO_THROW(load_rig(e.path()));
+    ++rigs;
+  }
+  EXPECT_GE(rigs, 3);
+}
+
+TEST(Config, ErrorsNameTheFieldPath) {
+  EXPECT_EQ(field_of(R"({"limits":{"max_clients":0}})"), "limits.max_clients");
+  EXPECT_EQ(field_of(R"({"limits":{"max_clients":"many"}})"), "limits.max_clients");
+  EXPECT_EQ(field_of(R"({"log_level":"loud"})"), "log_level");
+  EXPECT_EQ(field_of(R"({"tcp":{"enabled":true,"token":"short"}})"), "tcp.token");
+  EXPECT_EQ(field_of(R"({"tcp":{"enabled":true,"listen":"nohost","token":"0123456789abcdef"}})"), "tcp.listen");
+  EXPECT_EQ(field_of(R"({"unknown_key":1})"), "unknown_key");
+  EXPECT_EQ(field_of(R"({"rig":"rigs/does-not-exist.json"})"), "rig");
+  EXPECT_EQ(field_of(R"({"rig":{"name":"r","optics":{"focal_length_mm":-1,"f_number":1,"pixel_pitch_um":1},"devices":{"camera":{"backend":"mock"}}}})"),
+            "optics.focal_length_mm");
+  EXPECT_EQ(field_of(R"({"rig":{"name":"r","optics":{"focal_length_mm":9,"f_number":1,"pixel_pitch_um":1},"devices":{}}})"),
+            "devices.camera");
+}
+
+TEST(Config, BrokenJsonGivesLineAndColumn) {
+  try {
+    parse_daemon_config("{\n  \"socket\": \"/x\",\n  oops\n}", "f.json");
+    FAIL() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("line 3"), std::string::npos) << e.what();
+  }
+}
+
+TEST(Config, MissingFileIsAClearError) {
+  EXPECT_THROW(load_daemon_config("/nonexistent/psfcamd.json"), ConfigError);
+}
+
+TEST(Config, RigChecksFocusAgainstFocalLength) {
+  auto rig = nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},
+    "focus":{"mechanism":"sensor","lens_sensor_mm_at_zero":8.0},"devices":{"camera":{"backend":"mock"},"focus":{"backend":"mock"}}})");
+  try {
+    validate_rig(rig);
+    FAIL();
+  } catch (const ConfigError& e) {
+    EXPECT_EQ(e.field(), "focus.lens_sensor_mm_at_zero");
+  }
+}
+
+TEST(Config, HostPortParsing) {
+  EXPECT_EQ(parse_host_port("127.0.0.1:7878", "f").second, 7878);
+  EXPECT_EQ(parse_host_port("[::1]:80", "f").first, "::1");
+  EXPECT_THROW(parse_host_port("x:0", "f"), ConfigError);
+  EXPECT_THROW(parse_host_port("x:70000", "f"), ConfigError);
+  EXPECT_THROW(parse_host_port(":80", "f"), ConfigError);
+}

@@ -1,0 +1,29 @@
+#pragma once
+// Helpers shared by psfcam subcommands: --set k=v parsing, progress bar, printing.
+
+#include <nlohmann/json.hpp>
+
+#include <string>
+#include <vector>
+
+namespace psfcam::tools {
+
+// "k=v" pairs into an object; v is parsed as JSON when it is valid JSON (numbers, true, null,
+// arrays), else taken as a string. Dotted keys nest ("a.b=1" → {"a":{"b":1}}). Throws
+// std::invalid_argument naming the bad pair.
+nlohmann::json parse_set(const std::vector<std::string>& pairs);
+
+// A one-line progress bar on stderr: "[#####.....]  42 %  stage".
+class ProgressBar {
+ public:
+  explicit ProgressBar(bool enabled) : enabled_(enabled) {}
+  ~ProgressBar() { finish(); }
+  void update(double fraction, const std::string& label);
+  void finish();
+
+ private:
+  bool enabled_;
+  bool drawn_ = false;
+};
+
+}  // namespace psfcam::tools
