@@ -28,8 +28,8 @@ void unpack_raw(const std::uint8_t* data, std::size_t size, const StreamFormat& 
   std::size_t row_bytes;
   if (bits == 8) row_bytes = static_cast<std::size_t>(f.width);
   else if (!packed) row_bytes = static_cast<std::size_t>(f.width) * 2;
-  else if (bits == 10) row_bytes = (static_cast<std::size_t>(f.width) * 5 + 3) / 4;
-  else if (bits == 12) row_bytes = (static_cast<std::size_t>(f.width) * 3 + 1) / 2;
+  else if (bits == 10) row_bytes = (static_cast<std::size_t>(f.width) + 3) / 4 * 5;  // whole groups
+  else if (bits == 12) row_bytes = (static_cast<std::size_t>(f.width) + 1) / 2 * 3;
   else throw std::invalid_argument("unpack_raw: CSI-2 packing of " + std::to_string(bits) + " bits is not supported");
   const std::size_t stride = f.stride > 0 ? static_cast<std::size_t>(f.stride) : row_bytes;
   if (stride < row_bytes || size < stride * static_cast<std::size_t>(f.height - 1) + row_bytes)
@@ -44,18 +44,29 @@ void unpack_raw(const std::uint8_t* data, std::size_t size, const StreamFormat& 
     } else if (!packed) {
       std::memcpy(dst, src, static_cast<std::size_t>(f.width) * 2);
     } else if (bits == 10) {
-      // Four pixels' 8 MSBs, then one byte of their 2 LSBs (pixel 0 in bits 1:0).
-      for (int x = 0; x < f.width; ++x) {
+      // Four pixels' 8 MSBs, then one byte of their 2 LSBs (pixel 0 in bits 1:0). Whole groups
+      // first, then the tail of a width that is not a multiple of 4.
+      int x = 0;
+      for (const std::uint8_t* g = src; x + 4 <= f.width; x += 4, g += 5) {
+        dst[x] = static_cast<std::uint16_t>((g[0] << 2) | (g[4] & 0x3));
+        dst[x + 1] = static_cast<std::uint16_t>((g[1] << 2) | ((g[4] >> 2) & 0x3));
+        dst[x + 2] = static_cast<std::uint16_t>((g[2] << 2) | ((g[4] >> 4) & 0x3));
+        dst[x + 3] = static_cast<std::uint16_t>((g[3] << 2) | (g[4] >> 6));
+      }
+      for (; x < f.width; ++x) {
         const std::uint8_t* g = src + (x / 4) * 5;
-        const int k = x % 4;
-        dst[x] = static_cast<std::uint16_t>((g[k] << 2) | ((g[4] >> (2 * k)) & 0x3));
+        dst[x] = static_cast<std::uint16_t>((g[x % 4] << 2) | ((g[4] >> (2 * (x % 4))) & 0x3));
       }
     } else {
       // Two pixels' 8 MSBs, then one byte of their 4 LSBs (pixel 0 in bits 3:0).
-      for (int x = 0; x < f.width; ++x) {
+      int x = 0;
+      for (const std::uint8_t* g = src; x + 2 <= f.width; x += 2, g += 3) {
+        dst[x] = static_cast<std::uint16_t>((g[0] << 4) | (g[2] & 0xF));
+        dst[x + 1] = static_cast<std::uint16_t>((g[1] << 4) | (g[2] >> 4));
+      }
+      if (x < f.width) {
         const std::uint8_t* g = src + (x / 2) * 3;
-        const int k = x % 2;
-        dst[x] = static_cast<std::uint16_t>((g[k] << 4) | ((g[2] >> (4 * k)) & 0xF));
+        dst[x] = static_cast<std::uint16_t>((g[0] << 4) | (g[2] & 0xF));
       }
     }
   }

@@ -21,9 +21,13 @@ TEST(HwRigProfiles, EveryExampleLoadsAndItsDevicesParse) {
     const auto& devices = rig.at("devices");
     for (const auto& [device, cfg] : devices.items()) {
       const std::string backend = cfg.at("backend");
-      if (backend == "aravis") EXPECT_NO_THROW(psfcam::drivers::aravis::parse_aravis_config(device, cfg));
-      if (backend == "modbus") EXPECT_NO_THROW(psfcam::drivers::modbus::parse_register_map(device, cfg));
-      if (backend == "usb") EXPECT_NO_THROW(psfcam::drivers::usb::parse_usb_identity(device, cfg));
+      if (backend == "aravis") {
+        EXPECT_NO_THROW(psfcam::drivers::aravis::parse_aravis_config(device, cfg));
+      } else if (backend == "modbus") {
+        EXPECT_NO_THROW(psfcam::drivers::modbus::parse_register_map(device, cfg));
+      } else if (backend == "usb") {
+        EXPECT_NO_THROW(psfcam::drivers::usb::parse_usb_identity(device, cfg));
+      }
     }
     ++checked;
   }

@@ -30,6 +30,17 @@ TEST(LibcameraRaw, UnpacksCsi2Packed10And12Bit) {
   EXPECT_EQ(out.at<std::uint16_t>(0, 1), 0x123);
 }
 
+TEST(LibcameraRaw, Csi2Packed10BitWidthNotAMultipleOfFour) {
+  // Width 6: one whole group and a half-filled one (the sensor still sends its LSB byte).
+  const std::uint8_t p[10] = {1, 2, 3, 4, 0x00, 0x40, 0x41, 0, 0, 0x0D};  // tail LSBs: 01, 11 → 0x101, 0x107
+  cv::Mat out;
+  lcb::unpack_raw(p, sizeof p, {6, 1, 10, "SBGGR10_CSI2P"}, out);
+  EXPECT_EQ(out.at<std::uint16_t>(0, 3), 4 << 2);
+  EXPECT_EQ(out.at<std::uint16_t>(0, 4), (0x40 << 2) | 1);
+  EXPECT_EQ(out.at<std::uint16_t>(0, 5), (0x41 << 2) | 3);
+  EXPECT_THROW(lcb::unpack_raw(p, 9, {6, 1, 10, "SBGGR10_CSI2P"}, out), std::invalid_argument);
+}
+
 TEST(LibcameraRaw, HonoursStrideAndRejectsShortPayloads) {
   const std::uint8_t r8[8] = {1, 2, 99, 99, 3, 4, 99, 99};  // 2×2, stride 4
   cv::Mat out;
