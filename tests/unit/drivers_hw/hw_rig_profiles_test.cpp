@@ -20,6 +20,7 @@ TEST(HwRigProfiles, EveryExampleLoadsAndItsDevicesParse) {
     const nlohmann::json rig = psfcam::config::load_rig(e.path());
     const auto& devices = rig.at("devices");
     for (const auto& [device, cfg] : devices.items()) {
+      if (!cfg.contains("backend")) continue;  // an absent device the loader filled in as {}
       const std::string backend = cfg.at("backend");
       if (backend == "aravis") {
         EXPECT_NO_THROW(psfcam::drivers::aravis::parse_aravis_config(device, cfg));
