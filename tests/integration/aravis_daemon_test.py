@@ -54,7 +54,13 @@ def rig_profile(lcos_file):
                    "width": 256, "height": 192, "bit_depth": 16},
         "sensor": {"full_well_e": 10500, "read_noise_e": 3.0, "black_level_dn": 0,
                    "noise_calibration": [{"gain_db": 0, "sigma": 0.002}, {"gain_db": 10, "sigma": 0.01}]},
+        "focus": {"mechanism": "sensor", "lens_sensor_mm_at_zero": 9.0, "mm_per_unit": 1.0},
         "devices": {
+            # The loader fills absent device slots with {} (which make_rig rejects), so every slot is
+            # given; focus, diffuser and trigger are simulated, camera and aperture are real backends.
+            "diffuser": {"backend": "mock", "motorised": True},
+            "trigger": {"backend": "mock", "lines": [{"name": "exposure", "output": True}]},
+            "focus": {"backend": "mock", "min_mm": 0.0, "max_mm": 0.5, "max_speed_mm_s": 20.0, "park_mm": 0.0},
             "camera": {"backend": "aravis", "address": "127.0.0.1", "bit_depth": 16, "control_probe_ms": 300},
             "aperture": {"backend": "fbdev", "device": lcos_file, "create": True, "width": 64, "height": 64,
                          "bits_per_pixel": 8, "switch_latency_ms": 5, "max_rate_hz": 100},
@@ -86,7 +92,8 @@ def main():
         sock = os.path.join(tmp, "psfcamd.sock")
         daemon = subprocess.Popen([args.psfcamd, "--config", os.path.join(tmp, "psfcamd.json"),
                                    "--socket", sock, "--data-dir", os.path.join(tmp, "data")])
-        wait_for(lambda: os.path.exists(sock), 20, "the daemon's socket")
+        wait_for(lambda: os.path.exists(sock) or daemon.poll() is not None, 20, "the daemon's socket")
+        assert daemon.poll() is None, f"psfcamd exited with {daemon.returncode}"
 
         with psfcam.Client(sock, timeout=30) as c:
             cam = wait_for(lambda: c.call("device.describe", {"name": "camera"}), 10, "device.describe")
