@@ -210,8 +210,10 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
     req.pixel_pitch_um = optics.pixel_pitch_um;
     req.coc_px = optics.coc_px;
     req.frame_rate_hz = frame_rate_hz;
-    req.z_min_m = num(params, "sweep_near_m", near_mm / 1000.0);
-    req.z_max_m = num(params, "sweep_far_m", far_mm / 1000.0);
+    // A single-depth scene gets a sweep from 0.8× to 1.25× its depth around it.
+    const bool single_depth = far_mm < near_mm * 1.001;
+    req.z_min_m = num(params, "sweep_near_m", (single_depth ? 0.8 : 1.0) * near_mm / 1000.0);
+    req.z_max_m = num(params, "sweep_far_m", (single_depth ? 1.25 : 1.0) * far_mm / 1000.0);
     req.mechanism = optics.mechanism == FocusMechanism::lens ? optics::FocusMechanism::lens : optics::FocusMechanism::sensor;
     req.exposure_s = exposure.exposure_us * 1e-6;
     optics::SweepPlan sp;

@@ -1,0 +1,97 @@
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+#include "psfcam/sim/sensor.hpp"
+#include "sim_test_util.hpp"
+
+namespace psfcam::sim {
+namespace {
+
+struct FlatFieldStats {
+  double mean_dn, var_dn;
+};
+
+FlatFieldStats flat_field(const SensorModel& sensor, const ExposureSettings& e, double level) {
+  const cv::Mat signal(256, 256, CV_32F, cv::Scalar(level));
+  cv::Mat dn;
+  expose(signal, sensor, e).convertTo(dn, CV_64F);
+  cv::Scalar m, sd;
+  cv::meanStdDev(dn, m, sd);
+  return {m[0], sd[0] * sd[0]};
+}
+
+// Photon transfer: mean = g·λ, variance = g²·(λ + read²) + 1/12 (quantisation). With 65 536
+// pixels the sample variance has a relative std of √(2/N) ≈ 0.6 %, so 3 % is > 5σ; the mean's
+// std is √var/256 DN.
+TEST(PhotonTransfer, FlatFieldMeanAndVarianceMatchTheSensorModel) {
+  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-voicecoil"));
+  for (double gain_db : {0.0, 12.0}) {
+    ExposureSettings e;
+    e.exposure_us = 4000;
+    e.gain_db = gain_db;
+    e.electrons_per_us = 1.0;
+    e.seed = 5;
+    const double level = 0.5;
+    const double lambda = level * e.electrons_per_us * e.exposure_us;  // 2000 e-
+    const double g = sensor.dn_per_electron(gain_db);
+    const auto s = flat_field(sensor, e, level);
+    const double var = g * g * (lambda + sensor.read_noise_e * sensor.read_noise_e) + 1.0 / 12.0;
+    EXPECT_NEAR(s.mean_dn, g * lambda, 4.0 * std::sqrt(var) / 256.0 + 0.01) << "gain " << gain_db;
+    EXPECT_NEAR(s.var_dn, var, 0.03 * var) << "gain " << gain_db;
+  }
+}
+
+TEST(PhotonTransfer, LowLightUsesExactPoissonStatistics) {
+  // λ = 8 e- (below the normal-approximation threshold), high gain so each electron is many DN.
+  SensorModel sensor = sensor_model_from_json(testing::rig("sim-voicecoil"));
+  sensor.read_noise_e = 0.0;
+  ExposureSettings e;
+  e.exposure_us = 8;
+  e.electrons_per_us = 1.0;
+  e.gain_db = 24;
+  e.seed = 2;
+  const double g = sensor.dn_per_electron(e.gain_db);
+  const auto s = flat_field(sensor, e, 1.0);
+  EXPECT_NEAR(s.mean_dn, g * 8.0, 0.03 * g * 8.0);
+  EXPECT_NEAR(s.var_dn, g * g * 8.0 + 1.0 / 12.0, 0.04 * g * g * 8.0);
+}
+
+TEST(PhotonTransfer, SaturatesAtFullWellAndAdcRange) {
+  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-voicecoil"));
+  ExposureSettings e;
+  e.exposure_us = 10000;
+  e.electrons_per_us = sensor.full_well_e / 1000.0;  // 10× the full well
+  const auto s = flat_field(sensor, e, 1.0);
+  EXPECT_GT(s.mean_dn, sensor.max_dn() - 2.0);
+  EXPECT_LE(s.mean_dn, sensor.max_dn());
+}
+
+TEST(SensorNoise, IsDeterministicPerSeedAndFrame) {
+  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-lcos"));
+  const cv::Mat signal(64, 64, CV_32F, cv::Scalar(0.3));
+  ExposureSettings e;
+  e.seed = 11;
+  e.frame_index = 3;
+  const cv::Mat a = expose(signal, sensor, e), b = expose(signal, sensor, e);
+  EXPECT_EQ(cv::norm(a, b, cv::NORM_INF), 0.0);
+  e.frame_index = 4;
+  EXPECT_GT(cv::norm(a, expose(signal, sensor, e), cv::NORM_L1), 0.0);
+}
+
+TEST(SensorNoise, CalibratedModelUsesTheRigTableSigma) {
+  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-lcos"));
+  EXPECT_NEAR(sensor.calibrated_sigma(12), 0.005, 1e-12);
+  EXPECT_NEAR(sensor.calibrated_sigma(9), 0.0035, 1e-12);  // linear between 6 and 12 dB
+  ExposureSettings e;
+  e.model = NoiseModel::calibrated;
+  e.gain_db = 12;
+  e.electrons_per_us = 2.0;
+  e.exposure_us = 1250;  // 2500 e-: about half the ADC range at 12 dB
+  const auto s = flat_field(sensor, e, 1.0);
+  const double sigma_dn = 0.005 * sensor.max_dn();
+  EXPECT_NEAR(std::sqrt(s.var_dn), std::sqrt(sigma_dn * sigma_dn + 1.0 / 12.0), 0.03 * sigma_dn);
+}
+
+}  // namespace
+}  // namespace psfcam::sim

@@ -1,0 +1,149 @@
+#include <gtest/gtest.h>
+
+#include <opencv2/imgproc.hpp>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/sim/rig_model.hpp"
+#include "psfcam/sim/rig_renderer.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "sim_test_util.hpp"
+
+namespace psfcam::sim {
+namespace {
+
+const nlohmann::json kSmall = {{"width", 96}, {"height", 72}};
+
+nlohmann::json small(nlohmann::json extra = nlohmann::json::object()) {
+  nlohmann::json p = kSmall;
+  for (auto it = extra.begin(); it != extra.end(); ++it) p[it.key()] = it.value();
+  return p;
+}
+
+TEST(SimulateSession, IsDeterministicForASeed) {
+  const auto rig = testing::rig("sim-lcos");
+  const auto a = simulate("staircase", "coded_pair", rig, small({{"seed", 3}}));
+  const auto b = simulate("staircase", "coded_pair", rig, small({{"seed", 3}}));
+  const auto c = simulate("staircase", "coded_pair", rig, small({{"seed", 4}}));
+  ASSERT_EQ(a.frames.size(), 2u);
+  for (std::size_t i = 0; i < a.frames.size(); ++i) EXPECT_EQ(cv::norm(a.frames[i], b.frames[i], cv::NORM_INF), 0.0);
+  EXPECT_GT(cv::norm(a.frames[0], c.frames[0], cv::NORM_L1), 0.0);
+}
+
+TEST(SimulateSession, WritesFramesMetaAndTruth) {
+  const auto dir = std::filesystem::temp_directory_path() / ("psfcam-sim-test-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  const auto result = simulate_session("staircase", "coded_pair", testing::rig("sim-lcos"), small(), dir);
+  const auto frames = imageio::read_tiff(dir / "frames.tif");
+  ASSERT_EQ(frames.size(), 2u);
+  EXPECT_EQ(frames[0].type(), CV_16UC1);
+  EXPECT_EQ(frames[0].cols, 96);
+  std::ifstream in(dir / "meta.json");
+  const auto meta = nlohmann::json::parse(in);
+  EXPECT_EQ(meta["format"], "psfcam-session/1");
+  EXPECT_EQ(meta["status"], "complete");
+  ASSERT_EQ(meta["frames"].size(), 2u);
+  for (const char* key : {"index", "sequence", "sensor_timestamp_ns", "host_monotonic_ns", "host_realtime_ns",
+                          "commanded_position_mm", "measured_position_mm", "focus_distance_m", "aperture_pattern",
+                          "diffuser_in", "exposure_us", "gain_db"})
+    EXPECT_TRUE(meta["frames"][0].contains(key)) << key;
+  EXPECT_EQ(meta["frames"][0]["aperture_pattern"], "A");
+  EXPECT_EQ(meta["frames"][1]["aperture_pattern"], "B");
+  EXPECT_TRUE(meta["apertures"]["A"]["pattern"].is_array());
+  // Default coded pair: circular apertures focused at the nearest step (0.8 m).
+  EXPECT_NEAR(meta["frames"][0]["focus_distance_m"].get<double>(), 0.8, 1e-6);
+  for (const char* f : {"sharp.tif", "depth.tif", "blur.tif", "truth.json"})
+    EXPECT_TRUE(std::filesystem::exists(dir / "truth" / f)) << f;
+  const auto depth = imageio::read_tiff(dir / "truth" / "depth.tif");
+  ASSERT_EQ(depth.size(), 1u);
+  double lo, hi;
+  cv::minMaxLoc(depth[0], &lo, &hi);
+  EXPECT_NEAR(lo, 0.8, 1e-4);
+  EXPECT_NEAR(hi, 1.8, 1e-4);
+  EXPECT_EQ(imageio::read_tiff(dir / "truth" / "blur.tif").size(), 2u);
+  EXPECT_EQ(result["truth"]["scene"], "staircase");
+  std::filesystem::remove_all(dir);
+}
+
+TEST(SimulateSession, SmallerApertureOfThePairCollectsLessLight) {
+  const auto s = simulate("plane", "coded_pair", testing::rig("sim-lcos"), small({{"noise", "none"}}));
+  // Radius ratio 1.5 → area ratio 2.25.
+  EXPECT_NEAR(cv::mean(s.signal[0])[0] / cv::mean(s.signal[1])[0], 2.25, 0.05);
+}
+
+TEST(SweepSession, InFocusIndexTruthPointsAtTheSharpestFrame) {
+  const auto s = simulate("plane", "sweep", testing::rig("sim-voicecoil"),
+                          small({{"noise", "none"}, {"depth_m", 0.2}}));
+  ASSERT_GE(s.frames.size(), 5u);
+  const float idx = s.index.at<float>(36, 48);
+  ASSERT_TRUE(std::isfinite(idx));
+  // The sharpest frame (largest Laplacian energy of the noise-free signal) is the truth's index.
+  int sharpest = -1;
+  double best = -1;
+  for (std::size_t i = 0; i < s.signal.size(); ++i) {
+    cv::Mat lap;
+    cv::Laplacian(s.signal[i], lap, CV_32F);
+    const double e = cv::norm(lap);
+    if (e > best) {
+      best = e;
+      sharpest = static_cast<int>(i);
+    }
+  }
+  EXPECT_LE(std::abs(sharpest - idx), 1.0);
+  // Frames sample focus from near to far: the frame-0 focus distance is the nearest.
+  EXPECT_LT(s.meta["frames"][0]["focus_distance_m"].get<double>(),
+            s.meta["frames"][s.frames.size() - 1]["focus_distance_m"].get<double>());
+}
+
+TEST(DiffusionPair, DiffusedFrameIsTheClearFrameConvolvedWithTheDiffusionKernel) {
+  // Prop. 5.2.2: P2 = P1 ⊗ D_r, whatever the lens PSF. One card (constant Z behind the diffuser).
+  const auto s = simulate("cards", "diffusion_pair", testing::rig("sim-lcos"),
+                          small({{"noise", "none"}, {"cards", 1}, {"gap_mm", 2.0}, {"diffuser_transmittance", 1.0}}));
+  ASSERT_EQ(s.frames.size(), 2u);
+  ASSERT_EQ(s.diffusion_px.size(), 1u);
+  const double r = s.diffusion_px[0].at<float>(36, 48);
+  // eq 5.3 at the centre: r = V/(Z+U)·Z·tan20° / pitch with Z = 2 mm, U = 500 mm.
+  const double v = s.truth["frames"][1]["lens_sensor_mm"].get<double>();
+  EXPECT_NEAR(r, v / 502.0 * 2.0 * std::tan(20.0 * M_PI / 180.0) / 0.01, 1e-3);
+  cv::Mat predicted;
+  const int k = static_cast<int>(std::ceil(4 * r));
+  cv::GaussianBlur(s.signal[0], predicted, cv::Size(2 * k + 1, 2 * k + 1), r, r, cv::BORDER_REFLECT);
+  // Interior only (the clear frame lacks the light from beyond its border); the field angle changes
+  // r by < 0.2 % over this small frame, so the residual is the Gaussian's sampling (erf vs point).
+  const cv::Rect inner(k, k, 96 - 2 * k, 72 - 2 * k);
+  EXPECT_LT(cv::norm(s.signal[1](inner), predicted(inner), cv::NORM_INF), 4e-3);
+  EXPECT_GT(cv::norm(s.signal[1](inner), s.signal[0](inner), cv::NORM_INF), 2e-2);  // it did diffuse
+}
+
+TEST(RigRenderer, PreparedStatesRenderTheSameFramesAsColdOnes) {
+  auto rig = testing::rig("sim-voicecoil");
+  rig["optics"]["width"] = 64;
+  rig["optics"]["height"] = 48;
+  const auto renderer = make_rig_renderer(rig);
+  OpticalState st;
+  st.width = 64;
+  st.height = 48;
+  st.focus_start_mm = 0.1;
+  st.focus_end_mm = 0.12;
+  st.frame_index = 7;
+  const cv::Mat cold = renderer->render(st);
+  renderer->prepare({st});
+  EXPECT_EQ(cv::norm(cold, renderer->render(st), cv::NORM_INF), 0.0);
+  st.frame_index = 8;  // fresh noise on the cached image
+  EXPECT_GT(cv::norm(cold, renderer->render(st), cv::NORM_L1), 0.0);
+}
+
+TEST(SimulateSession, RejectsUnknownSceneNamingTheField) {
+  try {
+    simulate("teapot", "sweep", testing::rig("sim-voicecoil"), small());
+    FAIL() << "no exception";
+  } catch (const SimError& e) {
+    EXPECT_EQ(e.field(), "scene");
+  }
+}
+
+}  // namespace
+}  // namespace psfcam::sim
