@@ -423,11 +423,16 @@ PairSearchResult optimize_pair(const PairSettings& criterion, const PairSearchSe
   int stage = 1;
   for (int grid_n : search.refine_grids) {
     if (cancel && cancel->load()) break;
-    cv::Mat t1 = optics::resample_transmittance(r.best1, grid_n), t2 = optics::resample_transmittance(r.best2, grid_n);
+    cv::Mat t1, t2;
+    optics::resample_transmittance(r.best1, grid_n).convertTo(t1, CV_64FC1);
+    optics::resample_transmittance(r.best2, grid_n).convertTo(t2, CV_64FC1);
     PairObjective obj(criterion, grid_n);
     double step = search.refine_step;
     cv::Mat g1, g2;
-    double cur = obj.evaluate(t1, t2, &g1, &g2);
+    cv::Mat f1, f2;
+    t1.convertTo(f1, CV_32FC1);
+    t2.convertTo(f2, CV_32FC1);
+    double cur = obj.evaluate(f1, f2, &g1, &g2);
     for (int it = 0; it < search.refine_iterations && step > 1e-4; ++it) {
       if (cancel && cancel->load()) break;
       double gmax = 0, tmp = 0;
@@ -443,7 +448,9 @@ PairSearchResult optimize_pair(const PairSettings& criterion, const PairSearchSe
       cv::Mat ng1, ng2;
       const double cand = obj.evaluate(n1, n2, &ng1, &ng2);
       if (cand > cur && cv::sum(n1)[0] > 0 && cv::sum(n2)[0] > 0) {
-        t1 = n1, t2 = n2, g1 = ng1, g2 = ng2, cur = cand;
+        n1.convertTo(t1, CV_64FC1);
+        n2.convertTo(t2, CV_64FC1);
+        g1 = ng1, g2 = ng2, cur = cand;
         step *= 1.3;
       } else {
         step *= 0.5;
@@ -453,8 +460,8 @@ PairSearchResult optimize_pair(const PairSettings& criterion, const PairSearchSe
         progress((stage + double(it + 1) / search.refine_iterations) / stages,
                  SearchProgress{search.ga.generations + it + 1, r.evaluations, cur});
     }
-    r.best1 = t1;
-    r.best2 = t2;
+    t1.convertTo(r.best1, CV_32FC1);
+    t2.convertTo(r.best2, CV_32FC1);
     r.best_score = cur;
     ++stage;
   }

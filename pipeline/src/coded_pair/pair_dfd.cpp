@@ -59,12 +59,7 @@ double cubic_minimum(const double* x, const double* w, int n, double lo, double 
       for (int c = 0; c < 4; ++c) ata(r, c) += p[r] * p[c];
     }
   }
-  cv::Vec4d c;
-  if (!cv::solve(cv::Mat(ata), cv::Mat(atb), cv::Mat(c), cv::DECOMP_CHOLESKY)) {
-    int b = 0;
-    for (int i = 1; i < n; ++i) if (w[i] < w[b]) b = i;
-    return x[b];
-  }
+  const cv::Vec4d c = ata.solve(atb, cv::DECOMP_SVD);
   auto f = [&](double t) { return c[0] + t * (c[1] + t * (c[2] + t * c[3])); };
   double best_t = lo - x0, best_v = f(lo - x0);
   const double v_hi = f(hi - x0);

@@ -124,7 +124,8 @@ double Deblurrer::neg_log_evidence(const cv::Mat& psf) {
   const cv::Mat k = psf_to_otf(psf, *w.fft);
   const double s2 = settings_.sigma * settings_.sigma;
   const cv::Mat weights = half_spectrum_weights(w.padded.rows, w.padded.cols);
-  double sum = 0.0, n = 0.0;
+  std::vector<float> signal, power, weight;  // A|K|², |F|², multiplicity per bin
+  signal.reserve(k.total());
   for (int r = 0; r < k.rows; ++r) {
     const cv::Vec2f* f = w.spectrum.ptr<cv::Vec2f>(r);
     const cv::Vec2f* kk = k.ptr<cv::Vec2f>(r);
@@ -132,13 +133,34 @@ double Deblurrer::neg_log_evidence(const cv::Mat& psf) {
     const float* wt = weights.ptr<float>(r);
     for (int c = 0; c < k.cols; ++c) {
       if (ia[c] == 0.0f) continue;
-      const double var = (kk[c][0] * kk[c][0] + kk[c][1] * kk[c][1]) / ia[c] + s2;
-      const double f2 = double(f[c][0]) * f[c][0] + double(f[c][1]) * f[c][1];
-      sum += wt[c] * (f2 / var + std::log(var));
-      n += wt[c];
+      signal.push_back((kk[c][0] * kk[c][0] + kk[c][1] * kk[c][1]) / ia[c]);
+      power.push_back(f[c][0] * f[c][0] + f[c][1] * f[c][1]);
+      weight.push_back(wt[c]);
     }
   }
-  return sum / n;
+  // The prior's scale is fitted per hypothesis (type-II maximum likelihood, golden section over
+  // log scale): a scene brighter or flatter than the nominal prior must not masquerade as blur.
+  auto energy = [&](double log_scale) {
+    const double g = std::exp(log_scale);
+    double sum = 0.0, n = 0.0;
+    for (std::size_t i = 0; i < signal.size(); ++i) {
+      const double var = g * signal[i] + s2;
+      sum += weight[i] * (power[i] / var + std::log(var));
+      n += weight[i];
+    }
+    return sum / n;
+  };
+  double a = -6.0, b = 6.0;
+  const double phi = 0.5 * (std::sqrt(5.0) - 1.0);
+  double x1 = b - phi * (b - a), x2 = a + phi * (b - a), e1 = energy(x1), e2 = energy(x2);
+  for (int it = 0; it < 30; ++it) {
+    if (e1 < e2) {
+      b = x2, x2 = x1, e2 = e1, x1 = b - phi * (b - a), e1 = energy(x1);
+    } else {
+      a = x1, x1 = x2, e1 = e2, x2 = a + phi * (b - a), e2 = energy(x2);
+    }
+  }
+  return std::min(e1, e2);
 }
 
 cv::Mat deblur(const cv::Mat& image, const cv::Mat& psf, const DeblurSettings& settings) {

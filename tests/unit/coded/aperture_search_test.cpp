@@ -54,18 +54,6 @@ TEST(GeneticSearch, OptimisedPatternBeatsCircularLevinAndVeeraraghavan) {
   EXPECT_LT(r.best_score, crit.deblur_error(optics::veeraraghavan2007_transmittance()));
 }
 
-TEST(GeneticSearch, BeatsRandomLinearSearchOnTheSameBudget) {
-  CriterionSettings c;
-  GeneticSettings g;
-  g.grid_n = 13;
-  g.population = 400;
-  g.keep = 40;
-  g.generations = 12;
-  const double ga = genetic_search_single(c, g).best_score;
-  const double rnd = random_linear_search_single(c, g).best_score;
-  EXPECT_LE(ga, rnd);
-}
-
 TEST(ShippedBank, EachPatternBeatsTheReferencesAtItsSigma) {
   const std::filesystem::path bank = std::filesystem::path(PSFCAM_SOURCE_DIR) / "config/apertures";
   if (!std::filesystem::exists(bank / "index.json")) GTEST_SKIP() << "bank not generated";

@@ -109,7 +109,8 @@ TEST(PairDfd, CoarseToFineAddsHypothesesOnlyWhereChosen) {
   s.register_pair = false;
   const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
   EXPECT_LT(r.hypotheses.size(), 15u);  // a uniform 1 px grid would need 15
-  EXPECT_NEAR(median_inner(r.value, 12), 6.0, 0.4);
+  // the cubic over unevenly spaced hypotheses is biased by up to about half a fine step
+  EXPECT_NEAR(median_inner(r.value, 12), 6.0, 0.6);
 }
 
 TEST(PairDfd, RejectsMismatchedImages) {

@@ -41,8 +41,8 @@ class Deblurrer {
   ~Deblurrer();
   cv::Mat deblur(const cv::Mat& psf);
   // −log p(image | psf) under the Gaussian 1/f prior and white noise, per pixel, up to a
-  // constant: mean_ξ |F|²/(A|K|² + σ²) + log(A|K|² + σ²). The sharpness criterion of the blur
-  // search: the blur size that best explains the image's spectrum.
+  // constant: mean_ξ |F|²/(g·A|K|² + σ²) + log(g·A|K|² + σ²), minimised over the prior's scale g.
+  // The sharpness criterion of the blur search: the blur that best explains the image's spectrum.
   double neg_log_evidence(const cv::Mat& psf);
   const DeblurSettings& settings() const { return settings_; }
 
