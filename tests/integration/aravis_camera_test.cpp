@@ -3,12 +3,15 @@
 // reconnection. Every wait is bounded; every fake camera started is stopped.
 #include <gtest/gtest.h>
 
+#include <netinet/in.h>
 #include <signal.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <chrono>
 #include <iostream>
+#include <stdexcept>
 #include <string>
 #include <thread>
 #include <vector>
@@ -23,6 +26,18 @@ namespace {
 constexpr const char* kSerial = "PSFCAMIT";
 constexpr const char* kAddress = "127.0.0.1";
 
+// True when nothing holds the GVCP port on loopback (the fake camera binds 127.0.0.1:3956/udp).
+bool gvcp_port_free() {
+  const int fd = socket(AF_INET, SOCK_DGRAM, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_port = htons(3956);
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  const bool ok = bind(fd, reinterpret_cast<sockaddr*>(&a), sizeof a) == 0;
+  close(fd);
+  return ok;
+}
+
 // arv-fake-gv-camera on 127.0.0.1, optionally losing packets.
 class FakeCamera {
  public:
@@ -32,6 +47,9 @@ class FakeCamera {
   FakeCamera& operator=(const FakeCamera&) = delete;
 
   void start(int lost_per_thousand) {
+    // Another GigE Vision device on loopback would answer instead of ours: wait for it (bounded).
+    for (int i = 0; i < 50 && !gvcp_port_free(); ++i) std::this_thread::sleep_for(100ms);
+    if (!gvcp_port_free()) throw std::runtime_error("UDP 127.0.0.1:3956 is taken by another GigE Vision device");
     pid_ = fork();
     if (pid_ == 0) {
       const std::string ratio = std::to_string(lost_per_thousand);

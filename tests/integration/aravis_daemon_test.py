@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +35,18 @@ def wait_for(pred, timeout, what):
             pass
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def gvcp_port_free():
+    """Nothing else (another fake camera) holds the GVCP port on loopback."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", 3956))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
 
 
 def stop(proc):
@@ -80,6 +93,7 @@ def main():
     tmp = tempfile.mkdtemp(prefix="psfcam-it-")
     fake = daemon = None
     try:
+        wait_for(gvcp_port_free, 5, "UDP 127.0.0.1:3956 to be free (another GigE Vision device is there)")
         fake = subprocess.Popen([args.fake_camera, "-i", "127.0.0.1", "-s", SERIAL],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(0.7)
@@ -131,6 +145,7 @@ def main():
             status = wait_for(lambda: (s := c.call("system.status")) and s["state"] == "fault" and s, 15,
                               "the daemon to report the lost camera")
             assert "camera" in json.dumps(status), status
+            wait_for(gvcp_port_free, 5, "the killed fake camera's port to be released")
             fake = subprocess.Popen([args.fake_camera, "-i", "127.0.0.1", "-s", SERIAL],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             wait_for(lambda: c.call("system.status")["state"] == "idle", 30, "the daemon to reconnect the camera")
