@@ -194,6 +194,7 @@ TEST(AravisFakeCamera, StreamsConsecutiveFramesWithIncreasingTimestamps) {
   // times must span 19/fps within scheduling slack (±40 %: the machine is shared and loaded).
   const double span_s = static_cast<double>(frames.back().host_monotonic_ns - frames.front().host_monotonic_ns) * 1e-9;
   EXPECT_NEAR(span_s, 19 / fps, 0.4 * 19 / fps);
+  std::cout << "19 frame periods at " << fps << " fps took " << span_s << " s on the host clock" << std::endl;
   const auto c = cam->counters();
   EXPECT_EQ(c.delivered, 20u);
   EXPECT_EQ(c.dropped, 0u);
@@ -266,6 +267,7 @@ TEST(AravisFakeCamera, ReportsLostWhenTheCameraDiesAndRecoversOnConnect) {
   }
   const double detect_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   ASSERT_TRUE(lost) << "no DeviceError(lost) within " << detect_s << " s";
+  std::cout << "camera loss reported " << detect_s << " s after the fake camera was killed" << std::endl;
   EXPECT_LT(detect_s, 8.0);
   EXPECT_FALSE(cam->connected());
   EXPECT_THROW(cam->connect(), drv::DeviceError);  // nothing to reconnect to yet

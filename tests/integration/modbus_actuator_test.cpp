@@ -12,6 +12,7 @@
 
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <string>
 #include <thread>
 #include <vector>
@@ -146,6 +147,8 @@ TEST(ModbusController, SweepsAtConstantSpeedWithReadbackDuringTheMove) {
   ASSERT_GE(n, 10);
   const double slope = (n * stp - st * sp) / (n * stt - st * st);
   EXPECT_NEAR(slope, speed, 0.1 * speed);
+  std::printf("cruise speed from %d readbacks: %.3f mm/s (commanded %.1f); %zu samples over the move\n", n, slope, speed,
+              samples.size());
   EXPECT_NO_THROW(focus->wait_idle(500ms));
   focus->park();
   EXPECT_NEAR(focus->position().position_mm, 0.0, 0.001);
