@@ -1,0 +1,287 @@
+// One diffusion pair end to end: reflection fit → diffusion-size search → depth (eq 5.4), with the
+// choices made and the time taken in a report.
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+
+#include "psfcam/optics/thin_lens.hpp"
+#include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <numbers>
+#include <stdexcept>
+#include <vector>
+
+namespace psfcam::pipeline::diffusion {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+constexpr double kDeg = std::numbers::pi / 180.0;
+
+double seconds_since(Clock::time_point t0) {
+  return std::chrono::duration<double>(Clock::now() - t0).count();
+}
+
+// Largest field angle in the frame: the corner farthest from the principal point.
+double max_field_angle(const optics::DiffuserCamera& cam, cv::Size size) {
+  double best = 0.0;
+  for (double x : {0.0, size.width - 1.0})
+    for (double y : {0.0, size.height - 1.0}) best = std::max(best, optics::field_angle_rad(cam, x, y));
+  return best;
+}
+
+nlohmann::json stats(const cv::Mat& m) {
+  std::vector<float> v;
+  v.reserve(m.total());
+  for (int y = 0; y < m.rows; ++y) {
+    const float* r = m.ptr<float>(y);
+    for (int x = 0; x < m.cols; ++x)
+      if (std::isfinite(r[x])) v.push_back(r[x]);
+  }
+  nlohmann::json j;
+  j["valid_fraction"] = m.total() ? static_cast<double>(v.size()) / static_cast<double>(m.total()) : 0.0;
+  if (v.empty()) return j;
+  std::sort(v.begin(), v.end());
+  auto q = [&v](double p) { return v[static_cast<std::size_t>(p * static_cast<double>(v.size() - 1))]; };
+  j["min"] = v.front();
+  j["p05"] = q(0.05);
+  j["median"] = q(0.5);
+  j["p95"] = q(0.95);
+  j["max"] = v.back();
+  return j;
+}
+
+double number(const nlohmann::json& obj, const char* key, const std::string& where, double fallback) {
+  if (!obj.is_object() || !obj.contains(key) || obj.at(key).is_null()) return fallback;
+  const auto& v = obj.at(key);
+  if (!v.is_number()) throw PipelineError(where + "." + key, "expected a number");
+  return v.get<double>();
+}
+
+double positive(const nlohmann::json& obj, const char* key, const std::string& where, double fallback) {
+  const double v = number(obj, key, where, fallback);
+  if (!(v > 0.0) || !std::isfinite(v)) throw PipelineError(where + "." + key, "expected a positive number");
+  return v;
+}
+
+}  // namespace
+
+DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
+                                       const DiffusionPairConfig& config, const ProgressFn& progress,
+                                       const std::atomic<bool>* cancel) {
+  const auto t_start = Clock::now();
+  if (clear.empty()) throw PipelineError("clear", "the clear image is empty");
+  if (diffused.size() != clear.size() || diffused.channels() != clear.channels()) {
+    throw PipelineError("diffused", "the diffused image must have the clear image's size and channels (" +
+                                        std::to_string(clear.cols) + "x" + std::to_string(clear.rows) + ")");
+  }
+  if (clear.depth() != CV_32F || diffused.depth() != CV_32F) {
+    throw PipelineError("clear", "expected CV_32F images scaled to 0..1");
+  }
+  if (clear.cols < 16 || clear.rows < 16) throw PipelineError("clear", "images must be at least 16x16 pixels");
+  try {
+    optics::validate(config.camera);
+  } catch (const std::invalid_argument& e) {
+    throw PipelineError("camera", e.what());
+  }
+  if (!(config.diffuser.angle_rad > 0.0)) throw PipelineError("diffuser.angle_deg", "must be positive");
+  if (config.hypotheses < 2) throw PipelineError("hypotheses", "at least 2 diffusion sizes are needed");
+  if (config.depth_min_mm < 0.0) throw PipelineError("depth_min_mm", "must be ≥ 0");
+  if (config.depth_max_mm != 0.0 && !(config.depth_max_mm > config.depth_min_mm)) {
+    throw PipelineError("depth_max_mm", "must be larger than depth_min_mm (or 0 for max_size_px)");
+  }
+
+  DiffusionPairResult out;
+  nlohmann::json& report = out.report;
+  report["method"] = "depth from diffusion (thesis ch. 5, eq 5.7-5.9, depth by eq 5.4)";
+  report["diffuser"] = {{"profile", optics::to_string(config.diffuser.profile)},
+                        {"angle_deg", config.diffuser.angle_rad / kDeg},
+                        {"angle_convention", config.diffuser.profile == optics::DiffuserProfile::kGaussian
+                                                 ? "standard deviation of the scatter angle"
+                                                 : "half-angle of the scatter cone"},
+                        {"distance_mm", config.camera.diffuser_distance_mm}};
+  report["camera"] = {{"lens_sensor_mm", config.camera.lens_sensor_mm},
+                      {"pixel_pitch_mm", config.camera.pixel_pitch_mm},
+                      {"principal_point_px", {config.camera.principal_x_px, config.camera.principal_y_px}}};
+
+  // ---- which sizes to search: those the depth range produces anywhere in the frame ----
+  const double alpha_max = max_field_angle(config.camera, clear.size());
+  const double s_min = optics::diffusion_size_px(config.diffuser, config.camera, config.depth_min_mm, 0.0);
+  double s_max = config.max_size_px;
+  std::string range_reason = "max_size_px";
+  if (config.depth_max_mm > 0.0) {
+    s_max = optics::diffusion_size_px(config.diffuser, config.camera, config.depth_max_mm, alpha_max);
+    range_reason = "depth range at the centre and the farthest corner (eq 5.3)";
+  }
+  if (!(s_max > s_min)) throw PipelineError("max_size_px", "the size range to search is empty");
+  const std::vector<double> sizes = linear_samples(s_min, s_max, config.hypotheses);
+  report["search"] = {{"sizes_px", {{"first", s_min}, {"last", s_max}, {"count", config.hypotheses},
+                                    {"step", (s_max - s_min) / (config.hypotheses - 1)}}},
+                      {"range_from", range_reason},
+                      {"depth_range_mm", {config.depth_min_mm, config.depth_max_mm}},
+                      {"max_field_angle_deg", alpha_max / kDeg}};
+
+  DiffusionSearchParams sp;
+  sp.profile = config.diffuser.profile;
+  sp.sizes_px = sizes;
+  sp.highpass_inner_px = config.highpass_inner_px;
+  sp.highpass_outer_px = config.highpass_outer_px;
+  sp.window_radius_px = config.window_radius_px;
+  sp.noise_sigma = config.noise_sigma;
+  sp.fft_threads = config.fft_threads;
+
+  // ---- reflections ----
+  auto t0 = Clock::now();
+  cv::Mat corrected = diffused;
+  if (config.correct_reflection) {
+    out.reflection = estimate_reflection(clear, diffused, config.reflection_b);
+    corrected = remove_reflection(diffused, out.reflection);
+    report["reflection"] = {{"a", out.reflection.a}, {"b", out.reflection.b},
+                            {"model", "F2' = a*F2 + b, a and b shared by the colour channels"},
+                            {"method", out.reflection.method}, {"equations", out.reflection.samples}};
+  } else {
+    report["reflection"] = {{"a", 1.0}, {"b", 0.0}, {"method", "none"}};
+  }
+  const double t_reflection = seconds_since(t0);
+  if (progress) progress(0.05, "reflection");
+
+  cv::Mat grey1;
+  cv::Mat grey2;
+  if (clear.channels() == 3) {
+    cv::cvtColor(clear, grey1, cv::COLOR_BGR2GRAY);
+    cv::cvtColor(corrected, grey2, cv::COLOR_BGR2GRAY);
+  } else {
+    grey1 = clear;
+    grey2 = corrected;
+  }
+
+  // ---- search ----
+  t0 = Clock::now();
+  const ProgressFn search_progress = [&progress](double f, const std::string& stage) {
+    if (progress) progress(0.05 + 0.9 * f, stage);
+  };
+  DiffusionSearchResult search = estimate_diffusion_sizes(grey1, grey2, sp, search_progress, cancel);
+  const double t_search = seconds_since(t0);
+
+  // ---- depth ----
+  t0 = Clock::now();
+  out.confidence = search.confidence;
+  out.size_px = search.size_px;
+  const cv::Mat unknown = out.confidence < config.min_confidence;
+  out.size_px.setTo(std::numeric_limits<float>::quiet_NaN(), unknown);
+  out.depth_mm = optics::depth_map_from_diffusion_sizes(config.diffuser, config.camera, out.size_px);
+  const double t_depth = seconds_since(t0);
+  if (progress) progress(1.0, "depth");
+
+  report["search"]["highpass"] = {{"kind", "difference of Gaussians"},
+                                  {"inner_px", config.highpass_inner_px},
+                                  {"outer_px", search.highpass_outer_px}};
+  report["search"]["window_radius_px"] = config.window_radius_px;
+  report["search"]["noise_sigma"] = search.noise_sigma;
+  report["search"]["noise_sigma_from"] = config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
+  report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
+  report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
+  report["quality"] = {{"size_px", stats(out.size_px)},
+                       {"depth_mm", stats(out.depth_mm)},
+                       {"confidence", stats(out.confidence)},
+                       {"at_range_end_fraction",
+                        static_cast<double>(cv::countNonZero(search.at_range_end)) /
+                            static_cast<double>(search.at_range_end.total())},
+                       {"min_confidence", config.min_confidence}};
+  report["stages"] = nlohmann::json::array({
+      {{"name", "reflection"}, {"seconds", t_reflection}},
+      {{"name", "diffusion_search"}, {"seconds", t_search}},
+      {{"name", "depth"}, {"seconds", t_depth}},
+  });
+  report["seconds"] = seconds_since(t_start);
+  report["width"] = clear.cols;
+  report["height"] = clear.rows;
+  return out;
+}
+
+DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& params, cv::Size image_size,
+                                    double focus_distance_mm) {
+  if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
+  if (!params.is_object() && !params.is_null()) throw PipelineError("params", "expected an object");
+  DiffusionPairConfig c;
+  const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
+  const double f_mm = positive(optics_j, "focal_length_mm", "rig.optics", std::nan(""));
+  const double pitch_um = positive(optics_j, "pixel_pitch_um", "rig.optics", std::nan(""));
+
+  // the diffuser: params.diffuser ("gaussian:20deg") overrides the rig's section
+  const nlohmann::json dj = rig.value("diffuser", nlohmann::json::object());
+  if (params.contains("diffuser")) {
+    if (!params.at("diffuser").is_string()) throw PipelineError("params.diffuser", "expected e.g. \"gaussian:20deg\"");
+    try {
+      c.diffuser = optics::parse_diffuser(params.at("diffuser").get<std::string>(), "params.diffuser");
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("params.diffuser", e.what());
+    }
+  } else {
+    if (!dj.is_object() || dj.empty()) throw PipelineError("rig.diffuser", "the rig profile has no diffuser section");
+    try {
+      c.diffuser.profile = optics::parse_diffuser_profile(dj.value("profile", std::string("gaussian")),
+                                                          "rig.diffuser.profile");
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("rig.diffuser.profile", e.what());
+    }
+    if (dj.contains("fwhm_deg")) {
+      if (c.diffuser.profile != optics::DiffuserProfile::kGaussian) {
+        throw PipelineError("rig.diffuser.fwhm_deg", "FWHM is only defined for a gaussian diffuser");
+      }
+      c.diffuser.angle_rad = positive(dj, "fwhm_deg", "rig.diffuser", 0.0) * kDeg / optics::kGaussianFwhmPerStd;
+    } else {
+      c.diffuser.angle_rad = positive(dj, "angle_deg", "rig.diffuser", std::nan("")) * kDeg;
+    }
+    if (c.diffuser.angle_rad >= 80.0 * kDeg) throw PipelineError("rig.diffuser.angle_deg", "must be below 80 degrees");
+  }
+  const double u_mm = positive(params, "diffuser_distance_mm", "params",
+                               number(dj, "distance_mm", "rig.diffuser", std::nan("")));
+  if (!std::isfinite(u_mm)) throw PipelineError("rig.diffuser.distance_mm", "the diffuser distance is missing");
+  c.camera.diffuser_distance_mm = u_mm;
+  c.camera.pixel_pitch_mm = pitch_um * 1e-3;
+
+  // V: given, or the thin lens focused at the frame's focus distance, or at the diffuser plane
+  double v_mm = number(params, "lens_sensor_mm", "params", 0.0);
+  if (v_mm == 0.0) {
+    const double focus_mm = positive(params, "focus_distance_mm", "params",
+                                     focus_distance_mm > 0.0 ? focus_distance_mm : u_mm);
+    try {
+      v_mm = optics::lens_sensor_for_focus_mm(f_mm, focus_mm * 1e-3);
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("params.focus_distance_mm", e.what());
+    }
+  }
+  if (!(v_mm > 0.0)) throw PipelineError("params.lens_sensor_mm", "expected a positive number");
+  c.camera.lens_sensor_mm = v_mm;
+  c.camera.principal_x_px = number(params, "principal_x_px", "params", (image_size.width - 1) / 2.0);
+  c.camera.principal_y_px = number(params, "principal_y_px", "params", (image_size.height - 1) / 2.0);
+
+  c.depth_min_mm = number(params, "depth_min_mm", "params", c.depth_min_mm);
+  c.depth_max_mm = number(params, "depth_max_mm", "params", c.depth_max_mm);
+  c.max_size_px = positive(params, "max_size_px", "params", c.max_size_px);
+  c.hypotheses = static_cast<int>(number(params, "hypotheses", "params", c.hypotheses));
+  c.window_radius_px = static_cast<int>(number(params, "window_radius_px", "params", c.window_radius_px));
+  c.highpass_inner_px = number(params, "highpass_inner_px", "params", c.highpass_inner_px);
+  c.highpass_outer_px = number(params, "highpass_outer_px", "params", c.highpass_outer_px);
+  c.noise_sigma = number(params, "noise_sigma", "params", c.noise_sigma);
+  c.reflection_b = number(params, "reflection_b", "params", c.reflection_b);
+  c.min_confidence = number(params, "min_confidence", "params", c.min_confidence);
+  c.fft_threads = static_cast<int>(number(params, "fft_threads", "params", c.fft_threads));
+  if (params.contains("correct_reflection")) {
+    if (!params.at("correct_reflection").is_boolean()) {
+      throw PipelineError("params.correct_reflection", "expected true or false");
+    }
+    c.correct_reflection = params.at("correct_reflection").get<bool>();
+  }
+  if (c.hypotheses < 2 || c.hypotheses > 1000) throw PipelineError("params.hypotheses", "expected 2..1000");
+  if (c.window_radius_px < 0 || c.window_radius_px > 200) throw PipelineError("params.window_radius_px", "expected 0..200");
+  if (c.fft_threads < 1 || c.fft_threads > 64) throw PipelineError("params.fft_threads", "expected 1..64");
+  return c;
+}
+
+}  // namespace psfcam::pipeline::diffusion

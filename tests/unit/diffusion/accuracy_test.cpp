@@ -1,0 +1,166 @@
+// Accuracy of depth from diffusion on the simulator's renderings of the thesis's two experiments
+// (§5.5.2 playing cards, §5.5.3 relief). The simulator renders with its own layered forward model
+// (sub-pixel PSFs, occlusion, Poisson–Gaussian noise, 12-bit quantisation, diffuser transmittance
+// 0.9), so these figures are not an inverse crime.
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "synthetic_pair.hpp"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <map>
+#include <vector>
+
+namespace psfcam::pipeline::diffusion {
+namespace {
+
+struct PairRun {
+  sim::SimulatedSession session;
+  DiffusionPairResult result;
+};
+
+PairRun run_sim(const std::string& scene, const nlohmann::json& rig, const nlohmann::json& sim_params,
+                const nlohmann::json& params) {
+  PairRun run;
+  run.session = sim::simulate(scene, "diffusion_pair", rig, sim_params);
+  const auto& s = run.session;
+  const int bits = rig["optics"].value("bit_depth", 12);
+  const cv::Mat clear = to_unit_float(s.frames.at(0), bits);
+  const cv::Mat diffused = to_unit_float(s.frames.at(1), bits);
+  const double focus_mm = s.meta["frames"][0]["focus_distance_m"].get<double>() * 1e3;
+  const DiffusionPairConfig config = config_from_rig(rig, params, clear.size(), focus_mm);
+  run.result = run_diffusion_pair(clear, diffused, config);
+  return run;
+}
+
+// Median estimated depth per distinct true depth (the cards are constant-depth layers), over
+// pixels at least `erode_px` from another card so the window never straddles an edge.
+std::map<float, double> median_per_level(const cv::Mat& truth, const cv::Mat& estimate, int erode_px) {
+  std::vector<float> levels;
+  for (int y = 0; y < truth.rows; ++y)
+    for (int x = 0; x < truth.cols; ++x) {
+      const float t = truth.at<float>(y, x);
+      if (std::find(levels.begin(), levels.end(), t) == levels.end()) levels.push_back(t);
+    }
+  std::map<float, double> out;
+  for (float level : levels) {
+    cv::Mat mask = truth == level;
+    cv::erode(mask, mask, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(2 * erode_px + 1, 2 * erode_px + 1)));
+    std::vector<float> v;
+    for (int y = 0; y < truth.rows; ++y)
+      for (int x = 0; x < truth.cols; ++x)
+        if (mask.at<uchar>(y, x) && std::isfinite(estimate.at<float>(y, x))) v.push_back(estimate.at<float>(y, x));
+    if (v.size() < 50) continue;
+    std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+    out[level] = v[v.size() / 2];
+  }
+  return out;
+}
+
+nlohmann::json cards_rig() {
+  nlohmann::json rig = sim::load_rig("sim-lcos");
+  rig["optics"]["f_number"] = 1.8;  // thesis: Canon EF 50 mm f/1.8
+  rig["diffuser"] = {{"profile", "gaussian"}, {"angle_deg", 20.0}, {"distance_mm", 500.0}};
+  return rig;
+}
+
+const nlohmann::json kCardsSim = {{"width", 256}, {"height", 192}, {"seed", 4}};
+const nlohmann::json kCardsParams = {{"depth_min_mm", 0.5}, {"depth_max_mm", 3.0}, {"hypotheses", 30},
+                                     {"window_radius_px", 8}};
+
+// Five cards 0.29 mm apart, the top one 1 mm behind a 20° Gaussian diffuser at 500 mm: the thesis
+// reports 0.1 mm precision (fig. 5.7). Each card's median depth must be within 0.1 mm and the five
+// must come out in order.
+TEST(DiffusionAccuracy, FiveStackedCardsWithinATenthOfAMillimetre) {
+  const PairRun run = run_sim("cards", cards_rig(), kCardsSim, kCardsParams);
+  const auto medians = median_per_level(run.session.depth.at(0), run.result.depth_mm, 10);
+  ASSERT_EQ(medians.size(), 5u);
+  double previous = -1.0;
+  for (const auto& [truth, median] : medians) {
+    EXPECT_NEAR(median, truth, 0.1) << "card at " << truth << " mm";
+    EXPECT_GT(median, previous) << "cards out of order at " << truth << " mm";
+    previous = median;
+  }
+  // the diffuser's transmittance (0.9 in the simulator) comes back as the reflection gain
+  EXPECT_NEAR(run.result.reflection.a, 0.9, 0.03);
+  EXPECT_NEAR(run.result.reflection.b, 0.0, 0.02);
+}
+
+// Prop. 5.2.2: P2 = P1 ⊗ D whatever the lens PSF. The same cards with the lens focused 11 mm in front
+// of them (a ≈ 9 px defocus disk at f/1.8, beyond the 6 mm depth of field) give the same depths.
+TEST(DiffusionAccuracy, DepthDoesNotDependOnLensDefocus) {
+  nlohmann::json defocused = kCardsSim;
+  defocused["focus_m"] = 0.490;
+  const PairRun sharp = run_sim("cards", cards_rig(), kCardsSim, kCardsParams);
+  const PairRun blurred = run_sim("cards", cards_rig(), defocused, kCardsParams);
+  const auto m_sharp = median_per_level(sharp.session.depth.at(0), sharp.result.depth_mm, 10);
+  const auto m_blurred = median_per_level(blurred.session.depth.at(0), blurred.result.depth_mm, 10);
+  ASSERT_EQ(m_sharp.size(), 5u);
+  ASSERT_EQ(m_blurred.size(), 5u);
+  for (const auto& [truth, median] : m_blurred) {
+    EXPECT_NEAR(median, truth, 0.1) << "defocused, card at " << truth;
+    EXPECT_NEAR(median, m_sharp.at(truth), 0.1) << "card at " << truth;
+  }
+}
+
+// An asymmetric (coma-like) lens PSF with a synthetic pair: the estimated size must not move.
+TEST(DiffusionAccuracy, AsymmetricLensPsfLeavesTheSizeUnchanged) {
+  const cv::Mat texture = test::random_texture(cv::Size(128, 128), 41);
+  cv::Mat coma(9, 9, CV_32FC1, cv::Scalar(0));
+  for (int i = 0; i < 5; ++i) coma.at<float>(4 + i / 2, 4 + i) = 1.0f / (1.0f + i);  // a fanned streak
+  coma.at<float>(2, 3) = 0.4f;
+  coma /= cv::sum(coma)[0];
+  DiffusionSearchParams p;
+  p.sizes_px = {0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0};
+  p.window_radius_px = 6;
+  p.fft_threads = 1;
+  std::vector<double> medians;
+  for (const cv::Mat& lens : {cv::Mat(1, 1, CV_32FC1, cv::Scalar(1.0f)), coma}) {
+    cv::Mat clear = test::convolve(texture, lens);
+    cv::Mat diffused = test::convolve(clear, test::shared_diffusion_kernel(false, 2.8));
+    test::add_noise(clear, 0.003, 1);
+    test::add_noise(diffused, 0.003, 2);
+    const cv::Mat s = estimate_diffusion_sizes(clear, diffused, p).size_px(cv::Rect(16, 16, 96, 96)).clone();
+    std::vector<float> v(s.begin<float>(), s.end<float>());
+    std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+    medians.push_back(v[v.size() / 2]);
+  }
+  EXPECT_NEAR(medians[0], 2.8, 0.1);
+  EXPECT_NEAR(medians[1], 2.8, 0.1);  // same tolerance: the lens PSF must not matter
+}
+
+// Thesis §5.5.3: a 4 mm relief at 300 mm, 28.8 mm f/4.5 compact camera, 5° diffuser → 0.25 mm.
+TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
+  const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+  const PairRun run = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
+                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30},
+                               {"window_radius_px", 8}});
+  const cv::Mat& truth = run.session.depth.at(0);
+  const cv::Mat& est = run.result.depth_mm;
+  // leave out a border as wide as the largest kernel plus the window (no content comes from beyond
+  // the frame edge in the diffused image)
+  const int border = 32;
+  double sum2 = 0.0;
+  int n = 0;
+  int unknown = 0;
+  for (int y = border; y < truth.rows - border; ++y)
+    for (int x = border; x < truth.cols - border; ++x) {
+      const float e = est.at<float>(y, x);
+      if (!std::isfinite(e)) {
+        ++unknown;
+        continue;
+      }
+      sum2 += (e - truth.at<float>(y, x)) * (e - truth.at<float>(y, x));
+      ++n;
+    }
+  ASSERT_GT(n, 0);
+  const double rmse = std::sqrt(sum2 / n);
+  RecordProperty("rmse_mm", std::to_string(rmse));
+  EXPECT_LE(rmse, 0.25);
+  EXPECT_LT(unknown, n / 20);  // the textured relief is almost everywhere estimable
+}
+
+}  // namespace
+}  // namespace psfcam::pipeline::diffusion
