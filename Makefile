@@ -2,6 +2,11 @@
 .PHONY: all deps build demo test test-asan fuzz bench clean format
 
 JOBS ?= $(shell nproc)
+# Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
+export PSFCAM_CCACHE := $(shell command -v ccache 2>/dev/null)
+export CCACHE_BASEDIR := $(CURDIR)
+export CCACHE_NOHASHDIR := 1
+export CCACHE_MAXSIZE := 5G
 FUZZ_SECONDS ?= 60
 
 all: build

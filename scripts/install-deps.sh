@@ -11,7 +11,7 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev
   clang libclang-rt-14-dev
   python3 python3-numpy python3-matplotlib python3-pymodbus
-  socat systemd
+  socat systemd ccache
 )
 
 missing=()

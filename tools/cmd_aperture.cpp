@@ -17,7 +17,7 @@ namespace psfcam::tools {
 namespace {
 
 std::atomic<bool> g_cancel{false};
-extern "C" void on_interrupt(int) { g_cancel.store(true); }
+extern "C" void aperture_on_interrupt(int) { g_cancel.store(true); }
 
 struct EvaluateArgs {
   std::vector<std::string> patterns;
@@ -93,7 +93,7 @@ void optimize(const OptimizeArgs& a, const GlobalOptions& opts, int& exit_code) 
   if (!a.out.empty()) params["out"] = a.out;
   ProgressBar bar(!opts.quiet);
   g_cancel.store(false);
-  auto previous = std::signal(SIGINT, on_interrupt);
+  auto previous = std::signal(SIGINT, aperture_on_interrupt);
   try {
     const nlohmann::json r = pipeline::optimize_aperture(
         params,

@@ -23,7 +23,7 @@ namespace psfcam::tools {
 namespace {
 
 std::atomic<bool> g_cancel{false};
-extern "C" void on_interrupt(int) { g_cancel.store(true); }
+extern "C" void coded_on_interrupt(int) { g_cancel.store(true); }
 
 struct CodedArgs {
   std::vector<std::string> inputs;
@@ -72,7 +72,7 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
   const char* cmd = pair ? "process coded-pair" : "process coded-single";
   ProgressBar bar(!opts.quiet);
   g_cancel.store(false);
-  auto previous = std::signal(SIGINT, on_interrupt);
+  auto previous = std::signal(SIGINT, coded_on_interrupt);
   try {
     nlohmann::json params = parse_set(a.sets);
     if (!a.blur_range.empty()) params["blur_range"] = a.blur_range;

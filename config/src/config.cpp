@@ -1,5 +1,6 @@
 #include "psfcam/config/config.hpp"
 
+#include <algorithm>
 #include <fstream>
 #include <sstream>
 
@@ -87,10 +88,19 @@ nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file) 
   if (out.contains("focus") && !out["devices"].contains("focus"))
     throw ConfigError(file, "devices.focus", "the profile has a focus section but no focus actuator device");
   const auto& optics = out["optics"];
-  if (out.contains("focus") && out["focus"]["lens_sensor_mm_at_zero"].get<double>() < optics["focal_length_mm"].get<double>())
-    throw ConfigError(file, "focus.lens_sensor_mm_at_zero",
-                      "must be at least the focal length (" + optics["focal_length_mm"].dump() +
-                          " mm): a sensor inside the focal length focuses nothing");
+  if (out.contains("focus")) {
+    // Somewhere in its travel the actuator must put the sensor behind the focal length, or no
+    // object distance can be in focus.
+    const auto& focus = out["focus"];
+    const nlohmann::json dev = out["devices"].value("focus", nlohmann::json::object());
+    const double at_zero = focus["lens_sensor_mm_at_zero"], per_unit = focus.value("mm_per_unit", 1.0);
+    const double a = dev.value("min_mm", 0.0), b = dev.value("max_mm", 1.0);
+    const double u_max = std::max(at_zero + per_unit * a, at_zero + per_unit * b);
+    if (u_max <= optics["focal_length_mm"].get<double>())
+      throw ConfigError(file, "focus.lens_sensor_mm_at_zero",
+                        "over the actuator's whole travel the lens-sensor distance stays within the focal length (" +
+                            optics["focal_length_mm"].dump() + " mm): nothing can be in focus");
+  }
   if (out.contains("sensor") && out["sensor"].contains("noise_calibration")) {
     const auto& cal = out["sensor"]["noise_calibration"];
     for (std::size_t i = 1; i < cal.size(); ++i)

@@ -7,7 +7,10 @@
 #include <fstream>
 
 #include "psfcam/daemon/sequencer.hpp"
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/coded/aperture_jobs.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/refocus.hpp"
 #include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
@@ -393,8 +396,20 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     return {{"job", job->id}};
   }
   if (m == "pipeline.refocus") {
-    throw RpcError(ErrorCode::pipeline_error, "refocus needs the sweep pipeline's index map, which this build does not produce yet",
-                   {{"field", "params.session"}});
+    const fs::path dir = store_.path_of(p["session"]);
+    if (!fs::exists(dir / "index.tif"))
+      throw RpcError(ErrorCode::not_found, "session has no index.tif: run pipeline.run on this sweep session first",
+                     {{"field", "params.session"}});
+    const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
+    const json meta = read_json_file(dir / "meta.json");
+    const int frames = static_cast<int>(meta.value("frames", json::array()).size());
+    const int current = p.contains("current") ? p["current"].get<int>() : std::max(0, frames / 2);
+    try {
+      const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
+      return {{"target", plan.target_frame}, {"frames", plan.frames}};
+    } catch (const pipeline::PipelineError& e) {
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+    }
   }
   if (m == "aperture.upload") {
     if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
@@ -415,8 +430,40 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     const auto t = rig_.aperture->select(p["slot"]);
     return {{"slot", p["slot"]}, {"stable_at_ns", t}};
   }
-  if (m == "aperture.evaluate" || m == "aperture.optimize") {
-    throw RpcError(ErrorCode::pipeline_error, m + " is not available in this build yet", {{"field", "method"}});
+  if (m == "aperture.evaluate") {
+    json q = p;
+    for (auto& spec : q["patterns"]) spec = resolve_pattern_path(spec.get<std::string>(), cfg_);
+    try {
+      return pipeline::evaluate_apertures(q);
+    } catch (const pipeline::PipelineError& e) {
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+    }
+  }
+  if (m == "aperture.optimize") {
+    json q = p;
+    if (q.contains("out")) {
+      const std::string name = q["out"];
+      if (name.find('/') != std::string::npos || name.find("..") != std::string::npos)
+        throw RpcError(ErrorCode::invalid_params, "params.out: a plain file name, stored under the data dir's apertures/",
+                       {{"field", "params.out"}});
+      fs::create_directories(store_.root() / "apertures");
+      q["out"] = (store_.root() / "apertures" / (name + ".json")).string();
+    }
+    auto job = jobs_->submit("aperture.optimize", "compute", [this, q](Job& j) {
+      try {
+        return pipeline::optimize_aperture(
+            q,
+            [this, &j](double f, const json& info) {
+              jobs_->update(j, f, "generation " + std::to_string(info.value("generation", 0)));
+              events_.publish("progress", {{"job", j.id}, {"kind", j.kind}, {"stage", "optimizing"}, {"fraction", f},
+                                           {"best", info.value("best", json())}});
+            },
+            &j.cancel);
+      } catch (const pipeline::PipelineError& e) {
+        throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+      }
+    });
+    return {{"job", job->id}};
   }
   throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
 }

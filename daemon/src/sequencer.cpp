@@ -13,6 +13,8 @@
 #include "psfcam/drivers/mock/mock.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
+#include "psfcam/pipeline/coded/aperture_jobs.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/proto/protocol.hpp"
 #include "psfcam/proto/schema.hpp"
@@ -109,6 +111,15 @@ cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg
                  {{"field", what}});
 }
 
+std::string resolve_pattern_path(const std::string& spec, const config::DaemonConfig& cfg) {
+  const fs::path bank = default_bank(cfg);
+  for (const fs::path& cand : {fs::path(spec), bank / (spec + ".json"), bank / (spec + ".png")}) {
+    std::error_code ec;
+    if (fs::is_regular_file(cand, ec)) return cand.string();
+  }
+  return spec;
+}
+
 json pattern_to_json(const cv::Mat& p) {
   json rows = json::array();
   for (int y = 0; y < p.rows; ++y) {
@@ -121,38 +132,25 @@ json pattern_to_json(const cv::Mat& p) {
 
 double sigma_for_gain(const json& rig, double gain_db) {
   const json cal = rig.value("sensor", json::object()).value("noise_calibration", json::array());
-  if (cal.empty()) return 0.005;
-  if (gain_db <= cal.front()["gain_db"].get<double>()) return cal.front()["sigma"];
-  for (std::size_t i = 1; i < cal.size(); ++i) {
-    const double g0 = cal[i - 1]["gain_db"], g1 = cal[i]["gain_db"];
-    if (gain_db <= g1) {
-      const double s0 = std::log(cal[i - 1]["sigma"].get<double>()), s1 = std::log(cal[i]["sigma"].get<double>());
-      return std::exp(s0 + (s1 - s0) * (gain_db - g0) / (g1 - g0));
-    }
+  if (cal.empty()) return 0.005;  // the thesis's design noise level (ch. 4)
+  try {
+    return pipeline::sigma_from_gain(cal, gain_db);
+  } catch (const pipeline::PipelineError& e) {
+    throw RpcError(ErrorCode::invalid_params, std::string("rig sensor.noise_calibration: ") + e.what(),
+                   {{"field", "rig.sensor.noise_calibration"}});
   }
-  return cal.back()["sigma"];
 }
 
 namespace {
 
-// Bank pattern for a noise level (§3.4.2): the bank's index.json lists {id, sigma}; nearest in log σ.
+// Bank pattern for a noise level (§3.4.2): the one optimised for the nearest σ (log scale).
+// Falls back to the circular aperture when the bank is empty, and says so in the plan.
 std::string bank_pattern_for_sigma(const config::DaemonConfig& cfg, double sigma) {
-  const fs::path index = default_bank(cfg) / "index.json";
-  std::ifstream in(index);
-  json j = json::parse(in, nullptr, false);
-  std::string best = "circular";
-  double best_d = kInf;
-  if (!j.is_discarded()) {
-    for (const auto& e : j.value("single", json::array())) {
-      if (!e.contains("sigma") || !e.contains("id")) continue;
-      const double d = std::abs(std::log(e["sigma"].get<double>()) - std::log(sigma));
-      if (d < best_d) {
-        best_d = d;
-        best = e["id"];
-      }
-    }
+  try {
+    return pipeline::select_bank_pattern(sigma, default_bank(cfg)).string();
+  } catch (const pipeline::PipelineError&) {
+    return "circular";
   }
-  return best;
 }
 
 // ---- planning ----------------------------------------------------------------------------------
@@ -498,6 +496,7 @@ json run_sweep(Run& run) {
   const std::int64_t deadline = t_cmd + static_cast<std::int64_t>(
       (2 * plan.run_up_s + plan.total_time_s + focus.limits().latency_ms * 1e-3 + 2.0) * 1e9);
   std::vector<bool> filled(static_cast<std::size_t>(n), false);
+  std::int64_t clock_offset = std::numeric_limits<std::int64_t>::max();
   std::uint64_t last_id = 0;
   bool have_id = false;
   const double tolerance = 0.5 * step_act;
@@ -516,7 +515,15 @@ json run_sweep(Run& run) {
     }
     have_id = true;
     last_id = fr->frame_id;
-    const std::int64_t mid = fr->sensor_timestamp_ns + static_cast<std::int64_t>(fr->exposure_us * 500.0);
+    // The sensor timestamp is on the camera's clock; map it to the host clock the actuator
+    // readback uses. The smallest (arrival − exposure end) seen so far bounds the clock offset
+    // plus the transfer time; its error (the transfer time, ~1 ms) moves the interpolated position
+    // by speed × 1 ms, a tenth of a frame step at the planned speed.
+    const auto exposure_ns = static_cast<std::int64_t>(fr->exposure_us * 1e3);
+    clock_offset = fr->sensor_clock_is_monotonic
+                       ? 0
+                       : std::min(clock_offset, fr->host_monotonic_ns - fr->sensor_timestamp_ns - exposure_ns);
+    const std::int64_t mid = fr->sensor_timestamp_ns + clock_offset + exposure_ns / 2;
     const double pos = rb.at(mid);
     const double along = (pos - plan.actuator_start_mm) * dir;
     if (along < -tolerance) continue;                 // still in the run-up
@@ -529,8 +536,8 @@ json run_sweep(Run& run) {
       run.warn("frame_duplicate", "a second frame for schedule slot " + std::to_string(slot) + " was discarded");
       continue;
     }
-    const double late_ms = static_cast<double>(fr->host_monotonic_ns - (fr->sensor_timestamp_ns +
-                                                                        static_cast<std::int64_t>(fr->exposure_us * 1e3))) * 1e-6;
+    const double late_ms =
+        static_cast<double>(fr->host_monotonic_ns - (fr->sensor_timestamp_ns + clock_offset + exposure_ns)) * 1e-6;
     if (late_ms > 2000.0 / s.frame_rate_hz + 20.0) {
       ctx.counters.late += 1;
       run.warn("frame_late", "frame " + std::to_string(fr->frame_id) + " arrived " + std::to_string(late_ms) + " ms after readout");

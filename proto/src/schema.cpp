@@ -134,7 +134,11 @@ nlohmann::json apply_defaults(const nlohmann::json& schema, const nlohmann::json
   for (const auto& [k, p] : props.items()) {
     if (!out.contains(k)) {
       if (p.contains("default")) out[k] = p["default"];
-      else if (p.value("type", "") == "object" && p.contains("properties")) out[k] = apply_defaults(p, nlohmann::json::object());
+      else if (p.value("type", "") == "object" && p.contains("properties") && !p.contains("required")) {
+        // An optional section appears only when it has defaults to carry.
+        nlohmann::json filled = apply_defaults(p, nlohmann::json::object());
+        if (!filled.empty()) out[k] = filled;
+      }
     } else if (out[k].is_object()) {
       out[k] = apply_defaults(p, out[k]);
     }

@@ -20,10 +20,20 @@ def rig_path(name):
     return os.path.join(SOURCE, "config", "rigs", name + ".json")
 
 
+def small_rig(name, width=320, height=256):
+    """A shipped rig profile with a smaller simulated sensor, so tests render quickly."""
+    with open(rig_path(name)) as f:
+        rig = json.load(f)
+    rig["optics"]["width"], rig["optics"]["height"] = width, height
+    cam = rig["devices"]["camera"]
+    cam["max_width"], cam["max_height"] = width, height
+    return rig
+
+
 class Daemon:
     """psfcamd on a temp dir; `overrides` are merged into the config, `rig` may be a dict or a file."""
 
-    def __init__(self, rig="sim-voicecoil", overrides=None, keep_dir=None):
+    def __init__(self, rig="sim-voicecoil", overrides=None, keep_dir=None, full_size=False):
         self.dir = keep_dir or tempfile.mkdtemp(prefix="psfcam-sys-")
         self.sock = os.path.join(self.dir, "psfcamd.sock")
         self.data = os.path.join(self.dir, "data")
@@ -31,7 +41,7 @@ class Daemon:
         cfg = {
             "socket": self.sock,
             "data_dir": self.data,
-            "rig": rig if isinstance(rig, dict) else rig_path(rig),
+            "rig": rig if isinstance(rig, dict) else (rig_path(rig) if full_size else small_rig(rig)),
             "aperture_bank": os.path.join(SOURCE, "config", "apertures"),
             "log_level": "debug",
         }

@@ -254,6 +254,7 @@ class MockCamera final : public Camera {
                                            : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
       f.frame_id = id;
       f.sensor_timestamp_ns = t0;  // the mock's sensor clock is the host monotonic clock
+      f.sensor_clock_is_monotonic = true;
       f.host_monotonic_ns = monotonic_ns();
       f.host_realtime_ns = realtime_ns();
       f.exposure_us = s.exposure_us;

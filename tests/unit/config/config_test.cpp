@@ -62,7 +62,7 @@ TEST(Config, MissingFileIsAClearError) {
 
 TEST(Config, RigChecksFocusAgainstFocalLength) {
   auto rig = nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},
-    "focus":{"mechanism":"sensor","lens_sensor_mm_at_zero":8.0},"devices":{"camera":{"backend":"mock"},"focus":{"backend":"mock"}}})");
+    "focus":{"mechanism":"sensor","lens_sensor_mm_at_zero":8.0},"devices":{"camera":{"backend":"mock"},"focus":{"backend":"mock","min_mm":0,"max_mm":0.5}}})");
   try {
     validate_rig(rig);
     FAIL();

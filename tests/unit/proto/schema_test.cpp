@@ -36,3 +36,10 @@ TEST(Schema, DefaultsFillNestedObjects) {
   EXPECT_EQ(out["o"]["y"], "s");
   EXPECT_EQ(apply_defaults(schema, {{"x", 9}})["x"], 9);
 }
+
+TEST(Schema, OptionalSectionsWithoutDefaultsAreNotInvented) {
+  const auto schema = nlohmann::json::parse(R"({"type":"object","properties":{
+      "dev":{"type":"object","properties":{"a":{"type":"object","required":["backend"],"properties":{"backend":{"type":"string"}}}}}}})");
+  const auto out = apply_defaults(schema, {{"dev", nlohmann::json::object()}});
+  EXPECT_FALSE(out["dev"].contains("a"));
+}

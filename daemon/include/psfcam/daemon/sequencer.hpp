@@ -60,6 +60,8 @@ nlohmann::json run_capture(const CaptureRequest& req, CaptureContext& ctx);
 // circular, circular-1.5). CV_32FC1 in [0,1]; empty for "open". RpcError naming `field` otherwise.
 cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& field);
 nlohmann::json pattern_to_json(const cv::Mat& pattern);
+// A pattern spec as a file path when it names a file or a bank entry; unchanged otherwise (built-in ids).
+std::string resolve_pattern_path(const std::string& spec, const config::DaemonConfig& cfg);
 
 // Noise σ (0..1 image range) at a gain from the rig's sensor.noise_calibration (log-linear).
 double sigma_for_gain(const nlohmann::json& rig, double gain_db);

@@ -42,6 +42,9 @@ struct Frame {
   cv::Mat image;
   std::uint64_t frame_id = 0;             // camera's own counter: a gap is a dropped frame
   std::int64_t sensor_timestamp_ns = 0;   // camera clock, at the start of exposure
+  // True when the camera clock is the host's CLOCK_MONOTONIC (mock, V4L2/libcamera); otherwise the
+  // sequencer estimates the offset between the two clocks from arrival times.
+  bool sensor_clock_is_monotonic = false;
   std::int64_t host_monotonic_ns = 0;     // host CLOCK_MONOTONIC when the buffer reached the host
   std::int64_t host_realtime_ns = 0;      // host CLOCK_REALTIME at the same instant
   double exposure_us = 0.0;
