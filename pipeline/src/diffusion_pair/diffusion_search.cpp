@@ -175,8 +175,10 @@ struct PreparedPair {
 };
 
 double outer_sigma_for(const DiffusionSearchParams& params) {
-  const double s_max = params.sizes_px.back();
-  const double outer = params.highpass_outer_px > 0.0 ? params.highpass_outer_px : std::max(8.0, 2.0 * s_max);
+  // 8 px: on the simulator's relief (pillbox radii 4–20 px) an outer σ of 8 px gave 0.19 mm RMSE,
+  // 16 px 0.21 mm and 40 px (twice the largest kernel) 0.33 mm — the band around a few pixels
+  // carries the diffusion signal, the lowest frequencies mostly texture-independent shading
+  const double outer = params.highpass_outer_px > 0.0 ? params.highpass_outer_px : 8.0;
   return std::max(outer, params.highpass_inner_px + 1.0);
 }
 

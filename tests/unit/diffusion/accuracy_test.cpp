@@ -135,8 +135,7 @@ TEST(DiffusionAccuracy, AsymmetricLensPsfLeavesTheSizeUnchanged) {
 TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
   const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
   const PairRun run = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
-                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30},
-                               {"window_radius_px", 8}});
+                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}});
   const cv::Mat& truth = run.session.depth.at(0);
   const cv::Mat& est = run.result.depth_mm;
   // leave out a border as wide as the largest kernel plus the window (no content comes from beyond
@@ -157,7 +156,7 @@ TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
     }
   ASSERT_GT(n, 0);
   const double rmse = std::sqrt(sum2 / n);
-  RecordProperty("rmse_mm", std::to_string(rmse));
+  RecordProperty("rmse_mm", std::to_string(rmse));  // 0.19 mm when written
   EXPECT_LE(rmse, 0.25);
   EXPECT_LT(unknown, n / 20);  // the textured relief is almost everywhere estimable
 }

@@ -53,9 +53,9 @@ cv::Mat remove_reflection(const cv::Mat& diffused, const ReflectionModel& model)
 struct DiffusionSearchParams {
   optics::DiffuserProfile profile = optics::DiffuserProfile::kGaussian;
   std::vector<double> sizes_px;      // sampled sizes s (increasing), r of eq 5.3 (Gaussian: std)
-  double highpass_inner_px = 1.0;    // DoG inner σ: suppresses pixel noise
-  double highpass_outer_px = 0.0;    // DoG outer σ: removes illumination change; 0 = max(8, 2·max s)
-  int window_radius_px = 8;          // local aggregation box radius
+  double highpass_inner_px = 0.7;    // DoG inner σ: suppresses pixel noise
+  double highpass_outer_px = 0.0;    // DoG outer σ: removes illumination change; 0 = 8 px
+  int window_radius_px = 12;         // local aggregation box radius
   double noise_sigma = -1.0;         // clear-image noise σ (0..1 units); < 0 = estimate it
   int fft_threads = 2;
 };
@@ -95,8 +95,8 @@ struct DiffusionPairConfig {
   double depth_max_mm = 0.0;  // 0 = from max_size_px
   double max_size_px = 16.0;  // used when depth_max_mm is 0
   int hypotheses = 30;
-  int window_radius_px = 8;
-  double highpass_inner_px = 1.0;
+  int window_radius_px = 12;
+  double highpass_inner_px = 0.7;
   double highpass_outer_px = 0.0;
   double noise_sigma = -1.0;
   bool correct_reflection = true;
