@@ -78,7 +78,7 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
 }
 
 int supported_levels(cv::Size size, int k, int r) {
-  const int min_side = 2 * (2 * r + 1);
+  const int min_side = 4 * (2 * r + 1);
   int levels = 1;
   int side = std::min(size.width, size.height);
   while (levels < k && side / 2 >= min_side) {
@@ -139,17 +139,20 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     level_sizes.push_back({level_ref.cols, level_ref.rows});
   }
   out.reliable = merge_consistent(out.level_maps, params.tau);
+  cv::Mat contrast = (out.full.cost_mean - out.full.cost_best) / out.full.cost_mean;
+  out.reliable.setTo(std::numeric_limits<float>::quiet_NaN(), contrast < params.min_contrast);
 
   const double total = static_cast<double>(size.area());
   const double reliable = static_cast<double>(cv::countNonZero(out.reliable == out.reliable));
   out.report.model["levels_requested"] = params.k;
   out.report.model["levels_used"] = out.levels_used;
   out.report.model["levels_reason"] =
-      "coarsest level keeps ≥ 2·(2r+1) = " + std::to_string(2 * (2 * params.r + 1)) +
-      " px on the shorter side";
+      "coarsest level keeps ≥ 4·(2r+1) = " + std::to_string(4 * (2 * params.r + 1)) +
+      " px on the shorter side (its window spans at most a quarter of the image)";
   out.report.model["level_sizes"] = level_sizes;
   out.report.model["r"] = params.r;
   out.report.model["tau"] = params.tau;
+  out.report.model["min_contrast"] = params.min_contrast;
   out.report.metrics["reliable_fraction"] = reliable / total;
   out.report.time_ms = timer.elapsed_ms();
   return out;

@@ -15,14 +15,14 @@ namespace psfcam::pipeline::sweep {
 
 Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params) {
   StageTimer timer;
-  if (params.downscale != 1 && params.downscale != 2)
-    throw PipelineError("params.seg_downscale", "seg_downscale must be 1 or 2, got " +
+  if (params.downscale != 1 && params.downscale != 2 && params.downscale != 4)
+    throw PipelineError("params.seg_downscale", "seg_downscale must be 1, 2 or 4, got " +
                                                     std::to_string(params.downscale));
   if (params.min_size_px < 1)
     throw PipelineError("params.seg_min_size", "seg_min_size must be ≥ 1 px");
   if (!(params.k > 0.0)) throw PipelineError("params.seg_k", "seg_k must be > 0");
   cv::Mat small = all_in_focus;
-  if (params.downscale == 2) cv::pyrDown(all_in_focus, small);
+  for (int f = 1; f < params.downscale; f *= 2) cv::pyrDown(small, small);
   cv::Mat grey255;
   small.convertTo(grey255, CV_32F, 255.0);
   const int min_size = std::max(1, params.min_size_px / (params.downscale * params.downscale));
@@ -31,7 +31,7 @@ Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& 
   cv::Mat labels_small;
   gs->processImage(grey255, labels_small);
   Segmentation out;
-  if (params.downscale == 2)
+  if (params.downscale > 1)
     cv::resize(labels_small, out.labels, all_in_focus.size(), 0, 0, cv::INTER_NEAREST);
   else
     out.labels = labels_small;
@@ -81,6 +81,7 @@ struct PlaneSums {
 
 FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
   StageTimer timer;
+  constexpr double kMinInlierShare = 0.8;
   if (m < 3) throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
   if (segmentation.labels.size() != reliable.size())
     throw PipelineError("labels", "segmentation and index map differ in size");
@@ -128,7 +129,9 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   std::vector<unsigned char> use_plane(static_cast<std::size_t>(count), 0);
   for (int s = 0; s < count; ++s) {
     const auto si = static_cast<std::size_t>(s);
-    if (inlier_sums[si].n >= m) {
+    // A segment whose reliable indices do not lie on one plane straddles a depth edge the image
+    // does not show: fill it from the nearest reliable index instead of forcing a plane.
+    if (inlier_sums[si].n >= m && inlier_sums[si].n >= kMinInlierShare * sums[si].n) {
       plane[si] = inlier_sums[si].solve();
       use_plane[si] = 1;
       ++plane_segments;
@@ -141,43 +144,47 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   cv::Mat hole_mask(reliable.size(), CV_8U, cv::Scalar(0));
   std::vector<float> reliable_values;  // in row-major order: the labels distanceTransform assigns
   reliable_values.reserve(static_cast<std::size_t>(reliable.total()));
-  bool need_nearest = false;
   for (int y = 0; y < rows; ++y) {
     const float* d = reliable.ptr<float>(y);
-    const int* l = labels.ptr<int>(y);
-    float* o = out.index.ptr<float>(y);
-    unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
     unsigned char* h = hole_mask.ptr<unsigned char>(y);
     for (int x = 0; x < cols; ++x) {
-      if (!std::isnan(d[x])) {
-        reliable_values.push_back(d[x]);
-        continue;
-      }
-      h[x] = 255;
-      const auto s = static_cast<std::size_t>(l[x]);
-      if (use_plane[s]) {
-        const double v = plane[s][0] * (x - origin[s].x) + plane[s][1] * (y - origin[s].y) + plane[s][2];
-        o[x] = std::clamp(static_cast<float>(v), lo[s], hi[s]);
-        k[x] = kFillPlane;
-      } else {
-        k[x] = kFillNearest;
-        need_nearest = true;
-      }
+      if (std::isnan(d[x])) h[x] = 255;
+      else reliable_values.push_back(d[x]);
     }
   }
-
-  if (need_nearest && !reliable_values.empty()) {
-    // Voronoi labels of the reliable pixels: every hole takes the index of the nearest reliable
-    // pixel as it is (no averaging, so nothing is smoothed across a depth edge).
+  if (reliable_values.empty()) {
+    out.fill_kind.setTo(kFillNearest);
+  } else {
+    // Voronoi labels of the reliable pixels: the nearest reliable index of every hole.
     cv::Mat dist, nearest;
     cv::distanceTransform(hole_mask, dist, nearest, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
     for (int y = 0; y < rows; ++y) {
+      const int* l = labels.ptr<int>(y);
       const int* nl = nearest.ptr<int>(y);
+      const unsigned char* h = hole_mask.ptr<unsigned char>(y);
       float* o = out.index.ptr<float>(y);
-      const unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
-      for (int x = 0; x < cols; ++x)
-        if (k[x] == kFillNearest && nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size())
-          o[x] = reliable_values[static_cast<std::size_t>(nl[x] - 1)];
+      unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
+      for (int x = 0; x < cols; ++x) {
+        if (!h[x]) continue;
+        const float near_value =
+            nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size()
+                ? reliable_values[static_cast<std::size_t>(nl[x] - 1)]
+                : std::numeric_limits<float>::quiet_NaN();
+        const auto s = static_cast<std::size_t>(l[x]);
+        if (use_plane[s]) {
+          const double v = plane[s][0] * (x - origin[s].x) + plane[s][1] * (y - origin[s].y) + plane[s][2];
+          const float pv = std::clamp(static_cast<float>(v), lo[s], hi[s]);
+          // The plane interpolates only where it agrees with the nearest reliable index: a hole
+          // whose nearest evidence says another depth lies across an edge the segment missed.
+          if (!(std::abs(pv - near_value) > 1.0f)) {
+            o[x] = pv;
+            k[x] = kFillPlane;
+            continue;
+          }
+        }
+        o[x] = near_value;
+        k[x] = kFillNearest;
+      }
     }
   }
 
@@ -185,7 +192,8 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   out.report.stage = "fill";
   out.report.model["m"] = m;
   out.report.model["rule"] = "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
-                             "indices, nearest reliable index otherwise";
+                             "indices, ≥ 80 % of them fit the plane and the plane agrees with the nearest "
+                             "reliable index within 1 frame; nearest reliable index otherwise";
   out.report.metrics["segments_plane"] = plane_segments;
   out.report.metrics["segments_nearest"] = count - plane_segments;
   out.report.metrics["plane_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillPlane) / total;

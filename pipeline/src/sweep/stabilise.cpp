@@ -122,11 +122,11 @@ std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
   return fits;
 }
 
-MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
+MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits, double tracking_precision_px,
                                 std::vector<double>* bic_per_model) {
   std::vector<double> bic(kModelCount, 0.0);
-  // Tracking precision floor (px²): below it residual differences are noise, not model error.
-  constexpr double kVarianceFloor = 1e-4;
+  // Below the tracking precision residual differences are noise, not model error.
+  const double kVarianceFloor = std::max(tracking_precision_px * tracking_precision_px, 1e-12);
   for (const auto& pair : fits) {
     for (const auto& f : pair) {
       const double n = 2.0 * f.points;
@@ -230,7 +230,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   constexpr int kMinTracksPerPair = 8;
   const int min_tracked = *std::min_element(tracked.begin(), tracked.end());
   std::vector<double> bic;
-  MotionModel model = choose_motion_model(fits, &bic);
+  MotionModel model = choose_motion_model(fits, params.tracking_precision_px, &bic);
   std::string reason = "lowest total BIC over neighbour pairs";
   if (forced) {
     model = *forced;

@@ -59,10 +59,12 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "k") p.k = int_param(key, v);
     else if (key == "tau") p.tau = number_param(key, v);
     else if (key == "m") p.m = int_param(key, v);
+    else if (key == "min_contrast") p.min_contrast = number_param(key, v);
     else if (key == "method") p.method = string_param(key, v);
     else if (key == "stabilise") p.stabilise.mode = string_param(key, v);
     else if (key == "reference_frame") p.stabilise.reference_frame = int_param(key, v);
     else if (key == "track_features") p.stabilise.max_features = int_param(key, v);
+    else if (key == "track_precision_px") p.stabilise.tracking_precision_px = number_param(key, v);
     else if (key == "seg_sigma") p.segmentation.sigma = number_param(key, v);
     else if (key == "seg_k") p.segmentation.k = number_param(key, v);
     else if (key == "seg_min_size") p.segmentation.min_size_px = int_param(key, v);
@@ -75,8 +77,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
-                              "' (known: d, r, k, tau, m, method, stabilise, reference_frame, "
-                              "track_features, seg_sigma, seg_k, seg_min_size, seg_downscale, "
+                              "' (known: d, r, k, tau, m, min_contrast, method, stabilise, reference_frame, "
+                              "track_features, track_precision_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
                               "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
@@ -84,16 +86,19 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.k >= 1 && p.k <= 12, "k", "must be 1..12 pyramid levels");
   require(p.tau > 0.0, "tau", "must be > 0 frames");
   require(p.m >= 3, "m", "must be ≥ 3 (a plane needs three points)");
+  require(p.min_contrast >= 0.0 && p.min_contrast < 1.0, "min_contrast", "must be in [0, 1)");
   require(p.method == "zhou" || p.method == "dog", "method", "must be zhou or dog");
   require(p.stabilise.mode == "auto" || p.stabilise.mode == "off" ||
               motion_model_from_string(p.stabilise.mode).has_value(),
           "stabilise", "must be auto, off, identity, translation, similarity, affine or homography");
   require(p.stabilise.reference_frame >= -1, "reference_frame", "must be ≥ 0 (or -1 = middle)");
   require(p.stabilise.max_features >= 8, "track_features", "must be ≥ 8");
+  require(p.stabilise.tracking_precision_px > 0.0, "track_precision_px", "must be > 0");
   require(p.segmentation.sigma >= 0.0, "seg_sigma", "must be ≥ 0");
   require(p.segmentation.k > 0.0, "seg_k", "must be > 0");
   require(p.segmentation.min_size_px >= 1, "seg_min_size", "must be ≥ 1 px");
-  require(p.segmentation.downscale == 1 || p.segmentation.downscale == 2, "seg_downscale", "must be 1 or 2");
+  require(p.segmentation.downscale == 1 || p.segmentation.downscale == 2 || p.segmentation.downscale == 4,
+          "seg_downscale", "must be 1, 2 or 4");
   require(p.dog.sigma_fine_px > 0.0, "dog_sigma_fine", "must be > 0");
   require(p.dog.sigma_coarse_px > p.dog.sigma_fine_px, "dog_sigma_coarse", "must exceed dog_sigma_fine");
   require(p.dog.aggregate_sigma_px > 0.0, "dog_aggregate_sigma", "must be > 0");
@@ -108,10 +113,12 @@ nlohmann::json to_json(const SweepParams& p) {
           {"k", p.k},
           {"tau", p.tau},
           {"m", p.m},
+          {"min_contrast", p.min_contrast},
           {"method", p.method},
           {"stabilise", p.stabilise.mode},
           {"reference_frame", p.stabilise.reference_frame},
           {"track_features", p.stabilise.max_features},
+          {"track_precision_px", p.stabilise.tracking_precision_px},
           {"seg_sigma", p.segmentation.sigma},
           {"seg_k", p.segmentation.k},
           {"seg_min_size", p.segmentation.min_size_px},
@@ -168,7 +175,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
 
     report_progress(0.4, "index_maps");
     check_cancel(cancel);
-    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau});
+    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast});
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.

@@ -33,7 +33,8 @@ void high_pass(const cv::Mat& image, cv::Mat& out);
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r);
 
 // The number of pyramid levels (≤ k) at which a (2r+1)² window still sees local structure: the
-// coarsest level keeps at least 2·(2r+1) pixels along the image's shorter side.
+// coarsest level keeps at least 4·(2r+1) pixels along the image's shorter side, so its window
+// covers at most a quarter of the image.
 int supported_levels(cv::Size size, int k, int r);
 
 // Eq 6.17: D0 = M_0 where max_l M_l − min_l M_l < τ, NaN elsewhere. Maps are CV_32F, full size.
@@ -43,6 +44,11 @@ struct IndexMapParams {
   int r = 5;
   int k = 7;
   double tau = 1.0;
+  // An index is reliable only where the level-0 cost minimum is also distinct:
+  // (mean − best)/mean ≥ min_contrast. Where the stack has no texture every frame matches the
+  // in-focus image equally and the minimum is noise (contrast ≈ 0.1–0.2 for 20 frames); with few
+  // pyramid levels (small images) such noise indices can agree across levels by chance.
+  double min_contrast = 0.3;
 };
 
 struct MultiScaleIndex {

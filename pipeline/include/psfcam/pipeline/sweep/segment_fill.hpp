@@ -14,9 +14,11 @@ namespace psfcam::pipeline::sweep {
 struct SegmentationParams {
   // Felzenszwalb–Huttenlocher graph segmentation (OpenCV ximgproc).
   double sigma = 0.5;       // pre-smoothing, px of the segmented image
-  double k = 300.0;         // merge threshold, in 8-bit grey-level units (larger = bigger segments)
+  // Merge threshold in 8-bit grey-level units (larger = bigger segments). 50 over-segments a
+  // textured 1/f scene into segments of a few hundred pixels, small enough to follow depth edges.
+  double k = 50.0;
   int min_size_px = 50;     // smallest segment, full-resolution px
-  int downscale = 2;        // segment an image reduced by this factor, labels scaled back (1 or 2)
+  int downscale = 2;        // segment an image reduced by this factor, labels scaled back (1, 2 or 4)
 };
 
 struct Segmentation {

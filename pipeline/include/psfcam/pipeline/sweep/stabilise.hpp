@@ -30,6 +30,11 @@ struct StabiliseParams {
   int max_features = 400;     // corners tracked per neighbour pair
   double residual_clip_px = 1.0;  // robust residual: squared errors are clipped at this radius
   int tracking_downscale = 2;     // features are tracked on an image reduced by this factor (1 or 2)
+  // Precision of a single track (px). Residuals below it are not evidence for a richer model:
+  // the BIC's residual variance is floored at its square. Pyramidal LK on real, noisy, differently
+  // defocused neighbours is good to a few hundredths of a pixel, with errors correlated between
+  // nearby tracks, which an unfloored BIC would read as structure.
+  double tracking_precision_px = 0.05;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).
@@ -44,9 +49,10 @@ struct MotionFit {
 std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
                                          const std::vector<cv::Point2f>& to, double residual_clip_px);
 
-// BIC = n·ln(RSS/n) + p·ln(n) with n = 2·points, summed over the pairs (fits[pair][model]).
-// Returns the model with the lowest total and the totals per model (indexed by MotionModel).
-MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
+// BIC = n·ln(max(RSS/n, precision²)) + p·ln(n) with n = 2·points, summed over the pairs
+// (fits[pair][model]). Returns the model with the lowest total and the totals per model (indexed
+// by MotionModel).
+MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits, double tracking_precision_px,
                                 std::vector<double>* bic_per_model = nullptr);
 
 // Matched points between two neighbouring frames (CV_32F 0..1 grey), in full-resolution pixels.

@@ -1,0 +1,308 @@
+// Focal-sweep pipeline on the reference workload (20 frames, 1280×1024, 12 bits in 16): per-stage
+// time, the end-to-end time of stabilise + in-focus image + final index map + depth, peak memory,
+// streaming throughput, and accuracy of both methods on a synthetic stack with ground truth.
+//
+//   sweep_bench                       Google Benchmark timings (+ counters) and a summary table
+//   sweep_bench --charts OUT.json     speed/accuracy points for bench/sweep_charts.py
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+
+#include <benchmark/benchmark.h>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <malloc.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <map>
+#include <string>
+
+namespace sw = psfcam::pipeline::sweep;
+
+namespace {
+
+constexpr int kFrames = 20;
+const cv::Size kSize(1280, 1024);
+constexpr int kBits = 12;
+
+struct Workload {
+  cv::Mat sharp;                  // CV_32F ground truth texture (reference frame coordinates)
+  cv::Mat true_index;             // CV_32F
+  std::vector<cv::Mat> frames16;  // CV_16U, 12-bit data
+  std::vector<double> focus_distance_m;
+};
+
+cv::Mat texture(cv::Size size, std::uint64_t seed) {
+  cv::RNG rng(seed);
+  cv::Mat noise(size, CV_32F);
+  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
+  cv::Mat spec;
+  cv::dft(noise, spec, cv::DFT_COMPLEX_OUTPUT);
+  for (int y = 0; y < size.height; ++y) {
+    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
+    auto* row = spec.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < size.width; ++x) {
+      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
+      const double f = std::hypot(fx, fy);
+      row[x] *= f > 0 ? static_cast<float>(1.0 / f) : 0.0f;
+    }
+  }
+  cv::Mat tex;
+  cv::idft(spec, tex, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
+  cv::normalize(tex, tex, 0.15, 0.85, cv::NORM_MINMAX);
+  return tex;
+}
+
+// Staircase of 5 bands (indices 2…17) plus a card at index 6 over the middle bands; textured
+// everywhere except a flat panel; a hand-shake translation of up to ±2 px per frame.
+const Workload& workload() {
+  static const Workload w = [] {
+    Workload w;
+    w.sharp = texture(kSize, 7);
+    w.sharp(cv::Rect(1000, 700, 200, 200)).setTo(0.5);  // textureless panel
+    w.true_index = cv::Mat(kSize, CV_32F);
+    for (int x = 0; x < kSize.width; ++x) w.true_index.col(x).setTo(2.0f + 15.0f * std::min(4, x * 5 / kSize.width) / 4.0f);
+    w.true_index(cv::Rect(400, 300, 420, 380)).setTo(6.0f);
+    std::map<float, cv::Mat> regions;
+    for (int y = 0; y < kSize.height; ++y)
+      for (int x = 0; x < kSize.width; ++x) {
+        const float v = w.true_index.at<float>(y, x);
+        auto& m = regions[v];
+        if (m.empty()) m = cv::Mat(kSize, CV_8U, cv::Scalar(0));
+        m.at<unsigned char>(y, x) = 255;
+      }
+    cv::RNG rng(3);
+    for (int i = 0; i < kFrames; ++i) {
+      cv::Mat frame(kSize, CV_32F, cv::Scalar(0));
+      for (const auto& [t, mask] : regions) {
+        const double sigma = 0.7 * std::abs(i - t);
+        cv::Mat b;
+        if (sigma < 0.05) b = w.sharp; else cv::GaussianBlur(w.sharp, b, cv::Size(), sigma, 0, cv::BORDER_REFLECT);
+        b.copyTo(frame, mask);
+      }
+      const double dx = 2.0 * std::sin(i * 1.7), dy = 2.0 * std::cos(i * 1.1);
+      cv::Mat shifted;
+      cv::warpAffine(frame, shifted, cv::Matx23d(1, 0, dx, 0, 1, dy), kSize, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+      cv::Mat noise(kSize, CV_32F);
+      rng.fill(noise, cv::RNG::NORMAL, 0.0, 0.002);
+      shifted += noise;
+      cv::Mat q;
+      shifted.convertTo(q, CV_16U, (1 << kBits) - 1.0);
+      w.frames16.push_back(q);
+      w.focus_distance_m.push_back(1.0 / (2.5 - 0.125 * i));
+    }
+    // The stabiliser aligns to the middle frame: put the truth in its coordinates.
+    const int ref = kFrames / 2;
+    const cv::Matx23d to_ref(1, 0, 2.0 * std::sin(ref * 1.7), 0, 1, 2.0 * std::cos(ref * 1.1));
+    cv::warpAffine(w.sharp, w.sharp, to_ref, kSize, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+    cv::warpAffine(w.true_index, w.true_index, to_ref, kSize, cv::INTER_NEAREST, cv::BORDER_REPLICATE);
+    malloc_trim(0);
+    return w;
+  }();
+  return w;
+}
+
+std::vector<cv::Mat> unit_frames() {
+  std::vector<cv::Mat> f(kFrames);
+  for (int i = 0; i < kFrames; ++i) workload().frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F, 1.0 / ((1 << kBits) - 1));
+  return f;
+}
+
+// Peak resident memory since the last reset (Linux: VmHWM; "5" to clear_refs resets it).
+void reset_peak_rss() { std::ofstream("/proc/self/clear_refs") << "5"; }
+double peak_rss_mb() {
+  std::ifstream in("/proc/self/status");
+  std::string line;
+  while (std::getline(in, line))
+    if (line.rfind("VmHWM:", 0) == 0) return std::stod(line.substr(6)) / 1024.0;
+  return 0.0;
+}
+
+struct Accuracy {
+  double within1_all = 0, within1_textured = 0, psnr_db = 0;
+};
+
+Accuracy accuracy(const sw::SweepResult& r) {
+  const auto& w = workload();
+  // Textured = the sharp texture has local structure (std over 7×7 above the noise level).
+  cv::Mat mean, sq, var;
+  cv::blur(w.sharp, mean, {7, 7});
+  cv::blur(w.sharp.mul(w.sharp), sq, {7, 7});
+  var = sq - mean.mul(mean);
+  const int b = 16;  // border: reflected windows and the shake's warped margin
+  int all = 0, ok_all = 0, tex = 0, ok_tex = 0;
+  double se = 0;
+  for (int y = b; y < kSize.height - b; ++y)
+    for (int x = b; x < kSize.width - b; ++x) {
+      const float e = r.index.at<float>(y, x), t = w.true_index.at<float>(y, x);
+      const bool ok = !std::isnan(e) && std::abs(e - t) <= 1.0f;
+      const bool textured = var.at<float>(y, x) > 1e-4f;
+      ++all;
+      ok_all += ok;
+      tex += textured;
+      ok_tex += ok && textured;
+      const double d = r.all_in_focus.at<float>(y, x) - w.sharp.at<float>(y, x);
+      se += d * d;
+    }
+  return {static_cast<double>(ok_all) / all, tex ? static_cast<double>(ok_tex) / tex : 0.0,
+          10.0 * std::log10(1.0 / (se / all))};
+}
+
+sw::SweepParams params_for(const std::string& method) {
+  sw::SweepParams p;
+  p.method = method;
+  return p;
+}
+
+void BM_Stabilise(benchmark::State& state) {
+  const auto frames = unit_frames();
+  std::string model;
+  for (auto _ : state) {
+    auto r = sw::stabilise_stack(frames, sw::StabiliseParams{});
+    model = sw::to_string(r.model);
+    benchmark::DoNotOptimize(r.frames.data());
+  }
+  state.SetLabel(model);
+}
+
+void BM_AllInFocus(benchmark::State& state) {
+  const auto frames = unit_frames();
+  for (auto _ : state) benchmark::DoNotOptimize(sw::all_in_focus(frames, {}).image.data);
+}
+
+void BM_IndexMaps(benchmark::State& state) {
+  const auto frames = unit_frames();
+  const cv::Mat aif = sw::all_in_focus(frames, {}).image;
+  int levels = 0;
+  for (auto _ : state) levels = sw::multiscale_index_maps(frames, aif, {}).levels_used;
+  state.counters["levels"] = levels;
+}
+
+void BM_OversegmentAndFill(benchmark::State& state) {
+  const auto frames = unit_frames();
+  const cv::Mat aif = sw::all_in_focus(frames, {}).image;
+  const auto ms = sw::multiscale_index_maps(frames, aif, {});
+  for (auto _ : state) {
+    const auto seg = sw::oversegment(aif, {});
+    benchmark::DoNotOptimize(sw::fill_index_holes(ms.reliable, seg, 10).index.data);
+  }
+}
+
+// End to end from 16-bit frames: conversion + stabilise + in-focus image + final index map + depth.
+void BM_SweepEndToEnd(benchmark::State& state, const std::string& method) {
+  const auto& w = workload();
+  Accuracy acc;
+  double peak = 0;
+  for (auto _ : state) {
+    reset_peak_rss();
+    std::vector<cv::Mat> f(kFrames);
+    for (int i = 0; i < kFrames; ++i) w.frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F, 1.0 / ((1 << kBits) - 1));
+    const auto r = sw::run_sweep(std::move(f), w.focus_distance_m, params_for(method));
+    peak = peak_rss_mb();
+    state.PauseTiming();
+    acc = accuracy(r);
+    state.ResumeTiming();
+  }
+  state.counters["peak_rss_MB"] = peak;
+  state.counters["within1_all"] = acc.within1_all;
+  state.counters["within1_textured"] = acc.within1_textured;
+  state.counters["aif_psnr_dB"] = acc.psnr_db;
+}
+
+// Per pushed frame; 60 fps needs ≤ 16.7 ms.
+void BM_StreamingPush(benchmark::State& state) {
+  const auto& w = workload();
+  sw::StreamingAllInFocus s(kSize, kFrames, kBits);
+  int i = 0;
+  for (auto _ : state) {
+    if (i == kFrames) {
+      state.PauseTiming();
+      s = sw::StreamingAllInFocus(kSize, kFrames, kBits);
+      i = 0;
+      state.ResumeTiming();
+    }
+    s.push(w.frames16[static_cast<std::size_t>(i)], i);
+    ++i;
+  }
+  state.counters["fps"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+  state.counters["buffers_MB"] = s.bytes_allocated() / 1048576.0;
+}
+
+double seconds_of(const std::function<void()>& fn) {
+  const auto t0 = std::chrono::steady_clock::now();
+  fn();
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+// Speed/accuracy points for the charts: each configuration run twice, the faster time kept.
+int write_chart_points(const std::string& path) {
+  const auto& w = workload();
+  struct Config {
+    std::string name;
+    nlohmann::json params;
+  };
+  const std::vector<Config> configs = {
+      {"zhou (defaults)", nlohmann::json::object()},
+      {"zhou k=1", {{"k", 1}}},
+      {"zhou k=3", {{"k", 3}}},
+      {"zhou k=5", {{"k", 5}}},
+      {"zhou r=3", {{"r", 3}}},
+      {"zhou r=8", {{"r", 8}}},
+      {"zhou seg full-res", {{"seg_downscale", 1}}},
+      {"zhou stabilise=off", {{"stabilise", "off"}}},
+      {"dog", {{"method", "dog"}}},
+      {"dog no median", {{"method", "dog"}, {"dog_median", 1}}},
+      {"dog wide window", {{"method", "dog"}, {"dog_aggregate_sigma", 6}}},
+  };
+  nlohmann::json points = nlohmann::json::array();
+  for (const auto& c : configs) {
+    const auto p = sw::parse_sweep_params(c.params);
+    double best = 1e9, peak = 0;
+    sw::SweepResult r;
+    for (int rep = 0; rep < 2; ++rep) {
+      reset_peak_rss();
+      std::vector<cv::Mat> f = unit_frames();
+      best = std::min(best, seconds_of([&] { r = sw::run_sweep(std::move(f), w.focus_distance_m, p); }));
+      peak = std::max(peak, peak_rss_mb());
+    }
+    const Accuracy a = accuracy(r);
+    nlohmann::json stages = nlohmann::json::object();
+    for (const auto& s : r.report["stages"]) stages[s["stage"].get<std::string>()] = s["time_ms"];
+    points.push_back({{"config", c.name}, {"method", p.method}, {"params", c.params}, {"seconds", best},
+                      {"peak_rss_mb", peak}, {"within1_all", a.within1_all},
+                      {"within1_textured", a.within1_textured}, {"aif_psnr_db", a.psnr_db}, {"stage_ms", stages}});
+    std::printf("%-22s %6.3f s  within±1 all %.3f textured %.3f  PSNR %.2f dB  peak %.0f MB\n", c.name.c_str(), best,
+                a.within1_all, a.within1_textured, a.psnr_db, peak);
+  }
+  nlohmann::json out = {{"workload", {{"frames", kFrames}, {"width", kSize.width}, {"height", kSize.height}, {"bits", kBits}}},
+                        {"threads", cv::getNumThreads()}, {"points", points}};
+  std::ofstream(path) << out.dump(2) << "\n";
+  return 0;
+}
+
+}  // namespace
+
+BENCHMARK(BM_Stabilise)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_AllInFocus)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_IndexMaps)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_OversegmentAndFill)->Unit(benchmark::kMillisecond);
+BENCHMARK_CAPTURE(BM_SweepEndToEnd, zhou, std::string("zhou"))->Unit(benchmark::kMillisecond)->Iterations(3);
+BENCHMARK_CAPTURE(BM_SweepEndToEnd, dog, std::string("dog"))->Unit(benchmark::kMillisecond)->Iterations(3);
+BENCHMARK(BM_StreamingPush)->Unit(benchmark::kMillisecond);
+
+int main(int argc, char** argv) {
+  if (argc == 3 && std::strcmp(argv[1], "--charts") == 0) return write_chart_points(argv[2]);
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+  benchmark::Shutdown();
+  return 0;
+}

@@ -1,0 +1,118 @@
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/stabilise.hpp"
+#include "synthetic_stack.hpp"
+
+#include <gtest/gtest.h>
+#include <opencv2/imgproc.hpp>
+
+#include <cmath>
+
+namespace psfcam::pipeline::sweep {
+namespace {
+using namespace testing;
+
+// A stack whose frame i is the scene seen through `motion(i)` (scene → frame), blurred by its
+// distance from focus: camera shake and focus breathing on top of the defocus change.
+std::vector<cv::Mat> moving_stack(const cv::Mat& scene, int n, const std::function<cv::Matx33d(int)>& motion,
+                                  cv::Size out_size) {
+  std::vector<cv::Mat> frames;
+  cv::RNG rng(99);
+  for (int i = 0; i < n; ++i) {
+    cv::Mat warped;
+    cv::warpPerspective(scene, warped, cv::Mat(motion(i)), out_size, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+    cv::Mat f = blur_by(warped, 0.3 * std::abs(i - n / 2.0));
+    cv::Mat noise(out_size, CV_32F);
+    rng.fill(noise, cv::RNG::NORMAL, 0.0, 0.002);
+    frames.push_back(f + noise);
+  }
+  return frames;
+}
+
+cv::Matx33d shift(double dx, double dy) { return {1, 0, dx, 0, 1, dy, 0, 0, 1}; }
+
+cv::Matx33d scale_about(double s, cv::Point2d c) { return shift(c.x, c.y) * cv::Matx33d(s, 0, 0, 0, s, 0, 0, 0, 1) * shift(-c.x, -c.y); }
+
+// Residual misalignment (px) of frame i after stabilisation: where a reference-frame pixel's scene
+// point lands in frame i versus where to_reference maps it.
+double alignment_error_px(const StabiliseResult& r, const std::function<cv::Matx33d(int)>& motion, int i, cv::Size size) {
+  const cv::Matx33d truth_i_to_ref = motion(r.reference_frame) * motion(i).inv();
+  double worst = 0.0;
+  for (const cv::Point2d p : {cv::Point2d(10, 10), cv::Point2d(size.width - 10.0, 10), cv::Point2d(size.width / 2.0, size.height / 2.0),
+                              cv::Point2d(10, size.height - 10.0), cv::Point2d(size.width - 10.0, size.height - 10.0)}) {
+    const cv::Vec3d a = truth_i_to_ref * cv::Vec3d(p.x, p.y, 1), b = r.to_reference[static_cast<std::size_t>(i)] * cv::Vec3d(p.x, p.y, 1);
+    worst = std::max(worst, std::hypot(a[0] / a[2] - b[0] / b[2], a[1] / a[2] - b[1] / b[2]));
+  }
+  return worst;
+}
+
+const cv::Size kSize(192, 160);
+
+TEST(Stabilise, StaticStackNeedsNoMotionModel) {
+  const cv::Mat scene = one_over_f_texture(kSize, 41);
+  auto motion = [](int) { return cv::Matx33d::eye(); };
+  const auto r = stabilise_stack(moving_stack(scene, 8, motion, kSize), StabiliseParams{});
+  EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
+}
+
+TEST(Stabilise, HandShakeIsTranslationAndIsRemoved) {
+  const cv::Mat scene = one_over_f_texture({256, 224}, 42);
+  // Shake of a few px between frames (scene is larger, so no border enters the frame).
+  auto motion = [](int i) { return shift(-20 - 3.0 * std::sin(i * 1.3), -20 - 2.0 * std::cos(i * 0.7)); };
+  const auto r = stabilise_stack(moving_stack(scene, 8, motion, kSize), StabiliseParams{});
+  EXPECT_EQ(r.model, MotionModel::translation) << r.report.to_json().dump();
+  // LK on 0.5-scale features is precise to ~0.05 px per pair; chains of ≤ 4 pairs accumulate it.
+  for (int i = 0; i < 8; ++i) EXPECT_LT(alignment_error_px(r, motion, i, kSize), 0.25) << "frame " << i;
+}
+
+TEST(Stabilise, FocusBreathingIsSimilarityAndIsRemoved) {
+  const cv::Mat scene = one_over_f_texture({256, 224}, 43);
+  // Magnification grows 0.4 % per frame about the optical centre (a lens sweep's breathing).
+  const cv::Point2d c(kSize.width / 2.0, kSize.height / 2.0);
+  auto motion = [&](int i) { return scale_about(1.0 + 0.004 * i, c) * shift(-20, -20); };
+  const auto r = stabilise_stack(moving_stack(scene, 8, motion, kSize), StabiliseParams{});
+  EXPECT_EQ(r.model, MotionModel::similarity) << r.report.to_json().dump();
+  for (int i = 0; i < 8; ++i) EXPECT_LT(alignment_error_px(r, motion, i, kSize), 0.3) << "frame " << i;
+  EXPECT_NEAR(r.report.metrics["max_scale_change"].get<double>(), 1.004 * 1.004 * 1.004 * 1.004 - 1.0, 0.002);
+}
+
+TEST(Stabilise, ModelChoiceFollowsBicOnExactPoints) {
+  // Points under a pure affine shear (noise 0.02 px, below the 0.05 px precision floor): affine
+  // fits to the floor, lower orders leave residuals; the homography's two extra parameters buy
+  // nothing, so BIC stops at affine.
+  std::vector<cv::Point2f> a, b;
+  cv::RNG rng(5);
+  const cv::Matx33d t(1.01, 0.03, 2.0, -0.02, 0.99, -1.0, 0, 0, 1);
+  for (int i = 0; i < 200; ++i) {
+    const cv::Point2f p(rng.uniform(0.f, 200.f), rng.uniform(0.f, 200.f));
+    const cv::Vec3d q = t * cv::Vec3d(p.x, p.y, 1);
+    a.push_back(p);
+    b.emplace_back(static_cast<float>(q[0] + rng.gaussian(0.02)), static_cast<float>(q[1] + rng.gaussian(0.02)));
+  }
+  const auto fits = fit_motion_models(a, b, 1.0);
+  ASSERT_EQ(fits.size(), 5u);
+  EXPECT_LT(fits[3].clipped_rss_px2, fits[2].clipped_rss_px2);
+  EXPECT_EQ(choose_motion_model({fits}, 0.05), MotionModel::affine);
+}
+
+TEST(Stabilise, OffLeavesFramesUntouchedAndUnknownModeThrows) {
+  std::vector<cv::Mat> frames = {cv::Mat(32, 32, CV_32F, cv::Scalar(0.1)), cv::Mat(32, 32, CV_32F, cv::Scalar(0.2))};
+  StabiliseParams p;
+  p.mode = "off";
+  const auto r = stabilise_stack(frames, p);
+  EXPECT_EQ(r.model, MotionModel::identity);
+  EXPECT_FLOAT_EQ(r.frames[1].at<float>(3, 3), 0.2f);
+  p.mode = "rigid";
+  EXPECT_THROW(stabilise_stack(frames, p), PipelineError);
+}
+
+TEST(Stabilise, TexturelessStackFallsBackToIdentity) {
+  std::vector<cv::Mat> frames(4, cv::Mat(64, 64, CV_32F, cv::Scalar(0.5)));
+  StabiliseParams p;
+  p.mode = "translation";
+  const auto r = stabilise_stack(frames, p);
+  EXPECT_EQ(r.model, MotionModel::identity);
+  EXPECT_NE(r.report.model["reason"].get<std::string>().find("too few"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,60 @@
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
+#include "synthetic_stack.hpp"
+
+#include <gtest/gtest.h>
+
+namespace psfcam::pipeline::sweep {
+namespace {
+using namespace testing;
+
+TEST(StreamingAllInFocus, MatchesBatchResultInAnyArrivalOrder) {
+  const cv::Size size(64, 48);
+  const auto stack = render_stack(one_over_f_texture(size, 61), staircase_index(size, 2, 2.0f, 6.0f), 8, 0.8, 0.002, 3);
+  std::vector<cv::Mat> frames16, unit;
+  for (const auto& f : stack.frames) {
+    cv::Mat q;
+    f.convertTo(q, CV_16U, 4095.0);  // 12-bit data
+    frames16.push_back(q);
+    cv::Mat u;
+    q.convertTo(u, CV_32F, 1.0 / 4095.0);
+    unit.push_back(u);
+  }
+  StreamingAllInFocus s(size, 8, 12);
+  for (int i : {3, 0, 7, 1, 2, 6, 5, 4}) s.push(frames16[static_cast<std::size_t>(i)], i);
+  EXPECT_TRUE(s.complete());
+  const cv::Mat batch = all_in_focus(unit, AllInFocusParams{}).image;
+  // Same arithmetic, different summation order: float rounding only.
+  EXPECT_LT(cv::norm(s.all_in_focus(), batch, cv::NORM_INF), 1e-5);
+  EXPECT_LT(cv::norm(s.frames()[5], unit[5], cv::NORM_INF), 1e-7);
+  EXPECT_GT(s.frame_sharpness()[2], 0.0);
+}
+
+TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
+  StreamingAllInFocus s({32, 32}, 4, 16);
+  const std::size_t before = s.bytes_allocated();
+  const cv::Mat* data0 = &s.frames()[0];
+  const uchar* pixels0 = s.frames()[0].data;
+  s.push(cv::Mat(32, 32, CV_16U, cv::Scalar(100)), 0);
+  EXPECT_EQ(s.bytes_allocated(), before);
+  EXPECT_EQ(&s.frames()[0], data0);
+  EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
+  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u));
+}
+
+TEST(StreamingAllInFocus, RejectsBadPushes) {
+  StreamingAllInFocus s({32, 32}, 2, 16);
+  const cv::Mat ok(32, 32, CV_16U, cv::Scalar(1));
+  EXPECT_THROW(s.push(ok, 2), PipelineError);
+  EXPECT_THROW(s.push(ok, -1), PipelineError);
+  EXPECT_THROW(s.push(cv::Mat(16, 32, CV_16U), 0), PipelineError);
+  EXPECT_THROW(s.push(cv::Mat(32, 32, CV_32F), 0), PipelineError);
+  s.push(ok, 0);
+  EXPECT_THROW(s.push(ok, 0), PipelineError);
+  EXPECT_EQ(s.pushed(), 1);
+  EXPECT_THROW(StreamingAllInFocus({32, 32}, 0), PipelineError);
+}
+
+}  // namespace
+}  // namespace psfcam::pipeline::sweep
