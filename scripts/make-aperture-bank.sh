@@ -22,7 +22,10 @@ for s in "${sigmas[@]}"; do
   entries+=("{\"sigma\": $s, \"file\": \"sigma-$s.json\", \"png\": \"sigma-$s.png\", \"kind\": \"single\"}")
 done
 echo "coded pair (sigma 0.005)" >&2
-"$psfcam" --quiet aperture optimize --pair --sigma 0.005 --seed 1 --threads 2 --out "$out/pair" >&2
+# Pair search budget: S 300, M 40, G 15 on 11x11 (a pair evaluation costs 58 small FFTs), then
+# gradient refinement at 22x22 and 33x33.
+"$psfcam" --quiet aperture optimize --pair --sigma 0.005 --seed 1 --threads 2 --out "$out/pair" \
+  --set population=300 --set keep=40 --set generations=15 >&2
 
 {
   echo "{"

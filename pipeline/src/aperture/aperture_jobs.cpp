@@ -187,18 +187,21 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
            {"open_fraction", optics::open_fraction(r.best)},
            {"pattern", pattern_json(r.best)}};
     if (!out_path.empty()) {
-      std::filesystem::path p(out_path);
-      optics::AperturePattern ap{p.stem().string(), r.best,
+      // "sigma-0.005" has no extension to replace: only a given .json/.png is stripped
+      std::filesystem::path base(out_path);
+      if (base.extension() == ".json" || base.extension() == ".png") base.replace_extension();
+      const std::filesystem::path json_path = base.string() + ".json", png_path = base.string() + ".png";
+      optics::AperturePattern ap{base.filename().string(), r.best,
                                  "genetic search (Table 3.1) for sigma " + sigma_tag};
       nlohmann::json extra = out;
       extra.erase("pattern");
       try {
-        optics::save_aperture_json(p.replace_extension(".json"), ap, extra.dump());
-        optics::save_aperture_png(p.replace_extension(".png"), ap, 16);
+        optics::save_aperture_json(json_path, ap, extra.dump());
+        optics::save_aperture_png(png_path, ap, 16);
       } catch (const std::exception& e) {
         throw PipelineError("params.out", e.what());
       }
-      out["files"] = {p.replace_extension(".json").string(), p.replace_extension(".png").string()};
+      out["files"] = {json_path.string(), png_path.string()};
     }
     return out;
   }
@@ -236,14 +239,14 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
          {"pattern_a", pattern_json(r.best1)},
          {"pattern_b", pattern_json(r.best2)}};
   if (!out_path.empty()) {
-    const std::filesystem::path base(out_path);
+    std::filesystem::path base(out_path);
+    if (base.extension() == ".json" || base.extension() == ".png") base.replace_extension();
     nlohmann::json files = nlohmann::json::array();
     nlohmann::json extra = out;
     extra.erase("pattern_a");
     extra.erase("pattern_b");
     for (int i = 0; i < 2; ++i) {
-      std::filesystem::path p = base;
-      p.replace_filename(base.stem().string() + (i == 0 ? "-A" : "-B"));
+      const std::filesystem::path p = base.string() + (i == 0 ? "-A" : "-B");
       optics::AperturePattern ap{p.filename().string(), i == 0 ? r.best1 : r.best2,
                                  std::string("coded pair, aperture ") + (i == 0 ? "A" : "B")};
       try {

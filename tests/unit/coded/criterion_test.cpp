@@ -1,4 +1,5 @@
 #include "psfcam/optics/aperture.hpp"
+#include "psfcam/optics/psf.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 
 #include <gtest/gtest.h>
@@ -113,4 +114,22 @@ TEST(PairCriterion, IdenticalPatternsCannotTellDepth) {
   PairCriterion crit(PairSettings{});
   const cv::Mat disk = optics::circular_transmittance(33);
   EXPECT_NEAR(crit.score(disk, disk), 0.0, 1e-9);
+}
+
+TEST(AreaSampling, FastEvaluatorWeightsMatchOpticsAperturePsf) {
+  // The evaluators build PSFs as W·P·Wᵀ; they must equal optics::aperture_psf (same area sampling,
+  // same 180° rotation behind the focal plane) to float precision.
+  const cv::Mat t = optics::levin2007_transmittance();
+  for (double b : {9.3, -9.3, 4.0}) {
+    cv::Mat w, p64;
+    area_sampling_weights(t.rows, b).convertTo(w, CV_64FC1);
+    t.convertTo(p64, CV_64FC1);
+    cv::Mat mine = w * p64 * w.t();
+    mine /= cv::sum(mine)[0];
+    const cv::Mat theirs = psfcam::optics::aperture_psf(t, b);
+    ASSERT_EQ(mine.rows, theirs.rows) << b;
+    cv::Mat theirs64;
+    theirs.convertTo(theirs64, CV_64FC1);
+    EXPECT_LT(cv::norm(mine, theirs64, cv::NORM_INF), 1e-6) << b;
+  }
 }
