@@ -164,6 +164,16 @@ double estimate_noise_sigma(const cv::Mat& image) {
 
 namespace {
 
+// Smallest n' ≥ n whose prime factors are 2, 3, 5 and 7 (FFTW's fast radices).
+int fftw_friendly_size(int n) {
+  for (int m = std::max(1, n);; ++m) {
+    int r = m;
+    for (int p : {2, 3, 5, 7})
+      while (r % p == 0) r /= p;
+    if (r == 1) return m;
+  }
+}
+
 // Both images padded, transformed and band-passed once; every hypothesis reuses them.
 struct PreparedPair {
   std::unique_ptr<coded::RealFft2> fft;
@@ -188,9 +198,14 @@ PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const Diffus
   const double s_max = params.sizes_px.back();
   // Reflect-pad by the widest kernel plus the window so that the circular convolution of the FFT
   // never wraps image content from one side onto the other inside the frame.
-  const int margin = optics::diffusion_kernel_half_width(params.profile, s_max) + params.window_radius_px + 4;
-  const int rows = cv::getOptimalDFTSize(clear.rows + 2 * margin);
-  const int cols = cv::getOptimalDFTSize(clear.cols + 2 * margin);
+  // The window is applied after cropping (with reflected edges), so only the kernel needs room:
+  // a Gaussian's tail beyond 3σ holds 0.3 % of its energy, and that wraps onto reflected content.
+  const int reach = params.profile == optics::DiffuserProfile::kGaussian
+                        ? static_cast<int>(std::ceil(3.0 * s_max))
+                        : static_cast<int>(std::ceil(s_max + 1.0));
+  const int margin = reach + 4;
+  const int rows = fftw_friendly_size(clear.rows + 2 * margin);
+  const int cols = fftw_friendly_size(clear.cols + 2 * margin);
   const int extra_y = rows - clear.rows - 2 * margin;
   const int extra_x = cols - clear.cols - 2 * margin;
   cv::Mat pad1;

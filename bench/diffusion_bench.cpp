@@ -1,0 +1,78 @@
+// Depth from diffusion speed on the reference workload: a 1280×1024 pair, 30 diffusion sizes,
+// FFTW float with 2 threads (target ≤ 1.0 s wall in Release on the 2-core machine).
+#include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+
+#include <benchmark/benchmark.h>
+#include <opencv2/imgproc.hpp>
+
+#include <numbers>
+
+namespace {
+
+using namespace psfcam;
+
+struct Pair {
+  cv::Mat clear;
+  cv::Mat diffused;
+};
+
+const Pair& reference_pair() {
+  static const Pair pair = [] {
+    Pair p;
+    cv::RNG rng(7);
+    cv::Mat acc(1024, 1280, CV_32FC1, cv::Scalar(0));
+    for (double s : {0.8, 1.6, 3.2, 6.4}) {
+      cv::Mat n(acc.size(), CV_32FC1);
+      rng.fill(n, cv::RNG::NORMAL, 0.0, 1.0);
+      cv::GaussianBlur(n, n, cv::Size(0, 0), s);
+      acc += n * s;
+    }
+    cv::normalize(acc, p.clear, 0.2, 0.8, cv::NORM_MINMAX);
+    cv::GaussianBlur(p.clear, p.diffused, cv::Size(0, 0), 5.0);
+    p.diffused = p.diffused * 0.9;
+    return p;
+  }();
+  return pair;
+}
+
+pipeline::diffusion::DiffusionPairConfig reference_config(int threads) {
+  pipeline::diffusion::DiffusionPairConfig c;
+  c.diffuser = {optics::DiffuserProfile::kGaussian, 20.0 * std::numbers::pi / 180.0};
+  c.camera = {500.0, 55.56, 0.010, 639.5, 511.5};
+  c.depth_min_mm = 0.0;
+  c.depth_max_mm = 3.0;
+  c.hypotheses = 30;
+  c.fft_threads = threads;
+  return c;
+}
+
+void BM_DiffusionPair_1280x1024_30Sizes(benchmark::State& state) {
+  const Pair& p = reference_pair();
+  const auto config = reference_config(static_cast<int>(state.range(0)));
+  double search_s = 0.0;
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    search_s = r.report["stages"][1]["seconds"].get<double>();
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+  state.counters["search_s"] = search_s;
+  state.counters["Mpx"] = 1280.0 * 1024.0 / 1e6;
+  state.counters["sizes"] = 30;
+}
+BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
+
+void BM_DiffusionPair_PillboxSizes(benchmark::State& state) {
+  const Pair& p = reference_pair();
+  auto config = reference_config(2);
+  config.diffuser.profile = optics::DiffuserProfile::kPillbox;
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+}
+BENCHMARK(BM_DiffusionPair_PillboxSizes)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
+
+}  // namespace
+
+BENCHMARK_MAIN();
