@@ -8,6 +8,9 @@ export CCACHE_BASEDIR := $(CURDIR)
 export CCACHE_NOHASHDIR := 1
 export CCACHE_MAXSIZE := 5G
 FUZZ_SECONDS ?= 60
+# Unit suites run under ASan+UBSan in CI: the daemon core, its I/O and protocol, optics and the
+# hardware backends (the numerical pipeline suites run in the default build only, to keep CI short).
+ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw
 
 all: build
 
@@ -30,7 +33,7 @@ endif
 
 test-asan: deps
 	cmake --preset asan
-	cmake --build --preset asan -j $(JOBS)
+	cmake --build --preset asan -j $(JOBS) --target $(ASAN_UNITS)
 	ctest --preset asan
 
 fuzz: deps

@@ -26,6 +26,7 @@ function(psfcam_test name)
   target_compile_definitions(${name} PRIVATE
     PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}" PSFCAM_BINARY_DIR="${PROJECT_BINARY_DIR}")
   gtest_discover_tests(${name}
+    TEST_PREFIX "${name}."
     PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT ${ARG_TIMEOUT}
     DISCOVERY_TIMEOUT 60)
 endfunction()

@@ -399,8 +399,10 @@ struct Run {
   }
 };
 
+// Exposure plus two frame periods, and never under 3 s: a camera silent that long has stalled (a
+// simulated camera rendering a state it has not prepared can take a second or two per frame).
 std::chrono::milliseconds frame_timeout(double exposure_us, double frame_rate_hz) {
-  return std::chrono::milliseconds(static_cast<int>(exposure_us * 1e-3 + 2000.0 / frame_rate_hz + 250));
+  return std::chrono::milliseconds(std::max(3000, static_cast<int>(exposure_us * 1e-3 + 2000.0 / frame_rate_hz + 250)));
 }
 
 drivers::Frame wait_one(drivers::Camera& cam, std::chrono::milliseconds timeout) {

@@ -25,6 +25,9 @@ def small_rig(name, width=320, height=256):
     with open(rig_path(name)) as f:
         rig = json.load(f)
     rig["optics"]["width"], rig["optics"]["height"] = width, height
+    # One textured plane renders far faster than the layered staircase; these tests check the
+    # daemon's behaviour, the pipelines' accuracy is tested elsewhere.
+    rig["scene"] = {"name": "plane", "seed": 1}
     cam = rig["devices"]["camera"]
     cam["max_width"], cam["max_height"] = width, height
     return rig
