@@ -28,6 +28,9 @@ def small_rig(name, width=320, height=256):
     # One textured plane renders far faster than the layered staircase; these tests check the
     # daemon's behaviour, the pipelines' accuracy is tested elsewhere.
     rig["scene"] = {"name": "plane", "seed": 1}
+    # Every test rig also has a (mock) LCoS and a motorised diffuser, so one daemon serves all modes.
+    rig["devices"].setdefault("aperture", {"backend": "mock", "switch_latency_ms": 5, "max_rate_hz": 100})
+    rig["devices"].setdefault("diffuser", {"backend": "mock", "motorised": True, "settle_ms": 20})
     cam = rig["devices"]["camera"]
     cam["max_width"], cam["max_height"] = width, height
     return rig
