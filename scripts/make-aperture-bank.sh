@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerates the shipped aperture bank config/apertures/: one genetic search (Table 3.1 settings,
-# criterion eq 3.15 at blur 26 px, same-sigma noise model) per noise level, a coded pair for DFD
+# criterion eq 3.15 at blur 26 px, shot-noise model: under same_sigma the search converges to a pinhole) per noise level, a coded pair for DFD
 # (sigma 0.005, shot-noise model), and index.json listing them. Deterministic: seed 1.
 #
 #   scripts/make-aperture-bank.sh [BUILD_DIR]     (default build/release; needs the psfcam tool)
@@ -18,7 +18,7 @@ sigmas=(0.0001 0.001 0.002 0.005 0.008 0.01 0.02 0.03)
 entries=()
 for s in "${sigmas[@]}"; do
   echo "sigma $s" >&2
-  "$psfcam" --quiet aperture optimize --sigma "$s" --seed 1 --threads 2 --out "$out/sigma-$s" >&2
+  "$psfcam" --quiet aperture optimize --sigma "$s" --seed 1 --threads 2 --set noise_model=shot --out "$out/sigma-$s" >&2
   entries+=("{\"sigma\": $s, \"file\": \"sigma-$s.json\", \"png\": \"sigma-$s.png\", \"kind\": \"single\"}")
 done
 echo "coded pair (sigma 0.005)" >&2

@@ -61,6 +61,7 @@ TEST(ShippedBank, EachPatternBeatsTheReferencesAtItsSigma) {
     const optics::AperturePattern p = optics::load_aperture(bank / (std::string(name) + ".json"));
     CriterionSettings c;
     c.sigma = std::stod(std::string(name).substr(6));
+    c.noise = NoiseModel::kShot;  // the bank is optimised under the shot-noise model
     ApertureCriterion crit(c);
     const double r = crit.deblur_error(p.transmittance);
     EXPECT_LT(r, crit.deblur_error(optics::circular_transmittance(33))) << name;
