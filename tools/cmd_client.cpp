@@ -118,7 +118,7 @@ struct CaptureArgs {
 const CommandRegistrar status_cmd("status", [](CLI::App& app, const GlobalOptions& opts, int& rc) {
   auto* sub = app.add_subcommand("status", "daemon state, devices, counters, jobs");
   sub->callback([&opts, &rc] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const json s = c.call("system.status");
       print(opts, s, [&] {
         std::cout << "state    " << s["state"].get<std::string>();
@@ -146,7 +146,7 @@ const CommandRegistrar devices_cmd("devices", [](CLI::App& app, const GlobalOpti
   auto name = std::make_shared<std::string>();
   sub->add_option("name", *name, "device to describe");
   sub->callback([&opts, &rc, name] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const json r = name->empty() ? c.call("device.list") : c.call("device.describe", {{"name", *name}});
       std::cout << r.dump(2) << "\n";
       return kExitOk;
@@ -160,7 +160,7 @@ const CommandRegistrar plan_cmd("plan", [](CLI::App& app, const GlobalOptions& o
   sub->add_option("mode", a->mode, "sweep, coded_pair, coded_single, diffusion_pair")->required();
   sub->add_option("--set", a->sets, "mode parameter key=value (repeatable)");
   sub->callback([&opts, &rc, a] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const json plan = c.call("capture.plan", capture_request(a->mode, a->sets, "", false));
       print(opts, plan, [&] { print_plan(plan); });
       return plan["feasible"].get<bool>() ? kExitOk : kExitFailure;
@@ -177,7 +177,7 @@ const CommandRegistrar capture_cmd("capture", [](CLI::App& app, const GlobalOpti
   sub->add_flag("--no-process", a->no_process, "do not run the pipeline after the capture");
   sub->add_flag("--wait", a->wait, "wait for the job, with a progress bar");
   sub->callback([&opts, &rc, a] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       if (a->wait) c.call("events.subscribe", {{"events", {"progress", "warning", "done"}}});
       const json r = c.call("capture.start", capture_request(a->mode, a->sets, a->overflow, a->no_process));
       if (!a->wait) {
@@ -195,7 +195,7 @@ const CommandRegistrar capture_cmd("capture", [](CLI::App& app, const GlobalOpti
 const CommandRegistrar abort_cmd("abort", [](CLI::App& app, const GlobalOptions& opts, int& rc) {
   auto* sub = app.add_subcommand("abort", "abort the running capture");
   sub->callback([&opts, &rc] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const json r = c.call("capture.abort");
       print(opts, r, [&] { std::cout << (r["aborted"].get<bool>() ? "aborted " + r["job"].get<std::string>() : "no capture running") << "\n"; });
       return kExitOk;
@@ -206,7 +206,7 @@ const CommandRegistrar abort_cmd("abort", [](CLI::App& app, const GlobalOptions&
 const CommandRegistrar continue_cmd("continue", [](CLI::App& app, const GlobalOptions& opts, int& rc) {
   auto* sub = app.add_subcommand("continue", "resume a capture waiting for the user");
   sub->callback([&opts, &rc] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const json r = c.call("capture.continue");
       print(opts, r, [&] { std::cout << "continued\n"; });
       return kExitOk;
@@ -221,7 +221,7 @@ const CommandRegistrar jobs_cmd("jobs", [](CLI::App& app, const GlobalOptions& o
   sub->add_option("job", *id, "job id");
   sub->add_flag("--wait", *wait, "wait for the job to end");
   sub->callback([&opts, &rc, id, wait] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       if (id->empty()) {
         const json r = c.call("job.list");
         print(opts, r, [&] {
@@ -245,7 +245,7 @@ const CommandRegistrar sessions_cmd("sessions", [](CLI::App& app, const GlobalOp
   auto id = std::make_shared<std::string>();
   sub->add_option("session", *id, "session id");
   sub->callback([&opts, &rc, id] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       if (!id->empty()) {
         std::cout << c.call("session.describe", {{"session", *id}}).dump(2) << "\n";
         return kExitOk;
@@ -268,7 +268,7 @@ const CommandRegistrar get_cmd("get", [](CLI::App& app, const GlobalOptions& opt
   sub->add_option("file", (*args)[1], "path inside the session, e.g. frames.tif")->required();
   sub->add_option("dest", (*args)[2], "local file to write")->required();
   sub->callback([&opts, &rc, args] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const std::string tmp = (*args)[2] + ".part";
       std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
       if (!out) {
@@ -304,7 +304,7 @@ const CommandRegistrar raw_cmd("raw", [](CLI::App& app, const GlobalOptions& opt
   auto line = std::make_shared<std::string>();
   sub->add_option("json", *line, "the request, e.g. '{\"jsonrpc\":\"2.0\",\"id\":1,\"method\":\"system.status\"}'")->required();
   sub->callback([&opts, &rc, line] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       const std::string reply = c.call_raw(*line);
       std::cout << reply << "\n";
       const json j = json::parse(reply, nullptr, false);
@@ -321,7 +321,7 @@ const CommandRegistrar refocus_cmd("refocus", [](CLI::App& app, const GlobalOpti
   sub->add_option("y", std::get<2>(*args))->required()->check(CLI::NonNegativeNumber);
   sub->add_option("--current", std::get<3>(*args), "frame shown now");
   sub->callback([&opts, &rc, args] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       json p{{"session", std::get<0>(*args)}, {"x", std::get<1>(*args)}, {"y", std::get<2>(*args)}};
       if (std::get<3>(*args) >= 0) p["current"] = std::get<3>(*args);
       const json r = c.call("pipeline.refocus", p);
@@ -338,7 +338,7 @@ const CommandRegistrar refocus_cmd("refocus", [](CLI::App& app, const GlobalOpti
 const CommandRegistrar shutdown_cmd("shutdown", [](CLI::App& app, const GlobalOptions& opts, int& rc) {
   auto* sub = app.add_subcommand("shutdown", "stop the daemon cleanly");
   sub->callback([&opts, &rc] {
-    rc = with_client(opts, [&](proto::Client& c) {
+    rc = with_client(opts, [&](proto::Client& c) -> int {
       c.call("system.shutdown");
       print(opts, json{{"stopping", true}}, [] { std::cout << "stopping\n"; });
       return kExitOk;
