@@ -4,6 +4,7 @@
 #include <fstream>
 
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/imageio/imageio.hpp"
 
@@ -18,7 +19,7 @@ TEST(ImageIo, MultiPage16BitAndFloatRoundTrip) {
   cv::Mat a(31, 17, CV_16UC1), b(31, 17, CV_16UC1);
   cv::randu(a, 0, 4096);
   cv::randu(b, 0, 65535);
-  write_tiff(tmp("s.tif"), {a, b}, "desc");
+  write_tiff(tmp("s.tif"), std::vector<cv::Mat>{a, b}, "desc");
   auto pages = read_tiff(tmp("s.tif"));
   ASSERT_EQ(pages.size(), 2u);
   EXPECT_EQ(cv::norm(pages[0], a, cv::NORM_INF), 0);
