@@ -319,8 +319,11 @@ class DeviceLoss(unittest.TestCase):
                 self.assertTrue(st["devices"]["camera"]["connected"])
                 meta = c.call("session.describe", {"session": final["session"]})["meta"]
                 self.assertIn(meta["status"], ("incomplete", "failed"))
-                # The actuator was left parked, not moving.
-                self.assertFalse(c.call("device.describe", {"name": "focus"})["connected"] is False)
+                # The actuator was stopped and parked, not left mid-sweep.
+                focus = c.call("device.get", {"name": "focus"})
+                park = c.call("device.describe", {"name": "focus"})["limits"]["park_mm"]
+                self.assertAlmostEqual(focus["position_mm"], park, delta=1e-6)
+                self.assertAlmostEqual(focus["target_mm"], park, delta=1e-6)
         finally:
             d.cleanup()
 
