@@ -124,3 +124,13 @@ def run_cli(sock, *args, check=False, timeout=120):
     if check and r.returncode != 0:
         raise AssertionError(f"psfcam {' '.join(args)} failed ({r.returncode}): {r.stderr}")
     return r
+
+
+def wait_until(predicate, timeout, what):
+    """Polls `predicate` every 50 ms; fails with `what` after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for: {what}")

@@ -9,7 +9,7 @@ import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, run_cli
+from daemon_fixture import Daemon, run_cli, wait_until
 
 
 def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
@@ -217,8 +217,10 @@ class DaemonLimits(unittest.TestCase):
     def test_max_clients_is_enforced_with_a_named_error(self):
         d = Daemon(overrides={"limits": {"max_clients": 2}}).start()
         try:
-            a, b = d.client(), d.client()
-            a.call("system.status")
+            a = d.client()
+            # The fixture's readiness probe may still be counted until the daemon reads its EOF.
+            wait_until(lambda: a.call("system.status")["clients"] == 1, 10, "probe connection released")
+            b = d.client()
             b.call("system.status")
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.settimeout(5)
@@ -227,7 +229,7 @@ class DaemonLimits(unittest.TestCase):
             self.assertEqual(reply["error"]["data"]["limit"], "max_clients")
             s.close()
             a.close()
-            time.sleep(0.3)
+            wait_until(lambda: b.call("system.status")["clients"] == 1, 10, "closed client released")
             with d.client() as c:
                 self.assertIn("state", c.call("system.status"))
             b.close()
