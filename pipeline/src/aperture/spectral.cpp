@@ -4,11 +4,19 @@
 
 #include <fftw3.h>
 
+#include <sys/mman.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
+#include <cstdint>
 #include <mutex>
+#include <new>
 #include <stdexcept>
+#include <string>
 
 namespace psfcam::pipeline::coded {
 namespace {
@@ -22,6 +30,35 @@ std::mutex& planner_mutex() {
 void init_fftw_threads() {
   static std::once_flag once;
   std::call_once(once, [] { fftwf_init_threads(); });
+}
+
+// PSFCAM_FFTW_WISDOM, or empty. Called with the planner mutex held.
+const std::string& wisdom_file() {
+  static const std::string path = [] {
+    const char* env = std::getenv("PSFCAM_FFTW_WISDOM");
+    return std::string(env ? env : "");
+  }();
+  return path;
+}
+
+void import_wisdom_once() {
+  static bool done = false;
+  if (done) return;
+  done = true;
+  if (!wisdom_file().empty()) fftwf_import_wisdom_from_filename(wisdom_file().c_str());
+}
+
+void export_wisdom() {
+  if (wisdom_file().empty()) return;
+  // write-then-rename: a process reading the file never sees half of it
+  const std::string tmp = wisdom_file() + ".tmp." + std::to_string(::getpid());
+  if (fftwf_export_wisdom_to_filename(tmp.c_str()) && std::rename(tmp.c_str(), wisdom_file().c_str()) == 0) return;
+  std::remove(tmp.c_str());
+}
+
+bool same_alignment(const void* a, const void* b) {
+  return fftwf_alignment_of(static_cast<float*>(const_cast<void*>(a))) ==
+         fftwf_alignment_of(static_cast<float*>(const_cast<void*>(b)));
 }
 
 }  // namespace
@@ -40,7 +77,8 @@ struct RealFft2::Plans {
   }
 };
 
-RealFft2::RealFft2(int rows, int cols, int threads) : rows_(rows), cols_(cols), plans_(new Plans) {
+RealFft2::RealFft2(int rows, int cols, int threads, FftPlanning planning)
+    : rows_(rows), cols_(cols), plans_(new Plans) {
   if (rows < 1 || cols < 1) throw std::invalid_argument("RealFft2: empty size");
   init_fftw_threads();
   const std::size_t n_real = static_cast<std::size_t>(rows) * cols;
@@ -49,10 +87,24 @@ RealFft2::RealFft2(int rows, int cols, int threads) : rows_(rows), cols_(cols), 
   plans_->spec = fftwf_alloc_complex(n_spec);
   std::lock_guard<std::mutex> lock(planner_mutex());
   fftwf_plan_with_nthreads(std::max(1, threads));
-  // FFTW_ESTIMATE: planning in microseconds; sizes are padded to FFT-friendly ones by callers.
-  plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_ESTIMATE);
-  plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_ESTIMATE);
+  if (planning == FftPlanning::kEstimate) {
+    // planning in microseconds; sizes are padded to FFT-friendly ones by callers
+    plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_ESTIMATE);
+    plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_ESTIMATE);
+  } else {
+    import_wisdom_once();
+    // Known sizes come straight from wisdom; only a new size pays for measuring (which scribbles
+    // over the buffers: they hold nothing yet).
+    plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE | FFTW_WISDOM_ONLY);
+    plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE | FFTW_WISDOM_ONLY);
+    if (!plans_->fwd || !plans_->inv) {
+      if (!plans_->fwd) plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE);
+      if (!plans_->inv) plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE);
+      export_wisdom();
+    }
+  }
   fftwf_plan_with_nthreads(1);
+  if (!plans_->fwd || !plans_->inv) throw std::runtime_error("RealFft2: FFTW could not plan the transform");
 }
 
 RealFft2::~RealFft2() = default;
@@ -88,6 +140,173 @@ void RealFft2::inverse(const cv::Mat& spectrum, cv::Mat& image) {
     const float* s = plans_->real + static_cast<std::size_t>(y) * cols_;
     for (int x = 0; x < cols_; ++x) out[x] = s[x] * scale;
   }
+}
+
+void RealFft2::forward_unnormalised(const cv::Mat& image, cv::Mat& spectrum) {
+  CV_Assert(image.type() == CV_32FC1 && image.rows == rows_ && image.cols == cols_ && image.isContinuous());
+  CV_Assert(spectrum.type() == CV_32FC2 && spectrum.rows == rows_ && spectrum.cols == spectrum_cols() &&
+            spectrum.isContinuous());
+  CV_Assert(same_alignment(image.data, plans_->real) && same_alignment(spectrum.data, plans_->spec));
+  // out-of-place r2c leaves its input alone (FFTW_PRESERVE_INPUT is its default)
+  fftwf_execute_dft_r2c(plans_->fwd, const_cast<float*>(image.ptr<float>()),
+                        reinterpret_cast<fftwf_complex*>(spectrum.ptr<float>()));
+}
+
+void RealFft2::inverse_unnormalised(cv::Mat& spectrum, cv::Mat& image) {
+  CV_Assert(spectrum.type() == CV_32FC2 && spectrum.rows == rows_ && spectrum.cols == spectrum_cols() &&
+            spectrum.isContinuous());
+  CV_Assert(image.type() == CV_32FC1 && image.rows == rows_ && image.cols == cols_ && image.isContinuous());
+  CV_Assert(same_alignment(image.data, plans_->real) && same_alignment(spectrum.data, plans_->spec));
+  fftwf_execute_dft_c2r(plans_->inv, reinterpret_cast<fftwf_complex*>(spectrum.ptr<float>()), image.ptr<float>());
+}
+
+DirectOtf::DirectOtf(int rows, int cols) : rows_(rows), cols_(cols) {
+  if (rows < 1 || cols < 1) throw std::invalid_argument("DirectOtf: empty size");
+  auto table = [](int n, std::vector<float>& c, std::vector<float>& s) {
+    c.resize(n);
+    s.resize(n);
+    for (int m = 0; m < n; ++m) {
+      const double a = 2.0 * CV_PI * m / n;
+      c[m] = static_cast<float>(std::cos(a));
+      s[m] = static_cast<float>(std::sin(a));
+    }
+  };
+  table(rows, row_cos_, row_sin_);
+  table(cols, col_cos_, col_sin_);
+}
+
+void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
+  CV_Assert(psf.type() == CV_32FC1 && psf.rows % 2 == 1 && psf.cols % 2 == 1);
+  const int hy = psf.rows / 2, hx = psf.cols / 2, hc = spectrum_cols();
+  // Row 0: the centre kernel row transformed along x; then for each dy = 1 … hy the sum (row
+  // 2dy−1) and difference (row 2dy) of the transforms of kernel rows hy+dy and hy−dy, which is
+  // what row() needs to share one twiddle between them.
+  cv::Mat g(psf.rows, hc, CV_64FC2);
+  for (int y = 0; y < psf.rows; ++y) {
+    const float* p = psf.ptr<float>(y);
+    double* o = g.ptr<double>(y);
+    for (int v = 0; v < hc; ++v) {
+      // psf(hx+dx)·e^{−iθ} + psf(hx−dx)·e^{iθ} = (a+b)·cos θ − i·(a−b)·sin θ, θ = 2π·v·dx/cols
+      double re = p[hx], im = 0.0;
+      for (int dx = 1; dx <= hx; ++dx) {
+        const int m = static_cast<int>((static_cast<long>(v) * dx) % cols_);
+        const double a = p[hx + dx], b = p[hx - dx];
+        re += (a + b) * col_cos_[m];
+        im -= (a - b) * col_sin_[m];
+      }
+      o[2 * v] = re;
+      o[2 * v + 1] = im;
+    }
+  }
+  columns.create(2 * hy + 1, hc, CV_32FC2);
+  g.row(hy).convertTo(columns.row(0), CV_32FC2);
+  for (int dy = 1; dy <= hy; ++dy) {
+    cv::Mat sum = g.row(hy + dy) + g.row(hy - dy), diff = g.row(hy + dy) - g.row(hy - dy);
+    sum.convertTo(columns.row(2 * dy - 1), CV_32FC2);
+    diff.convertTo(columns.row(2 * dy), CV_32FC2);
+  }
+}
+
+void DirectOtf::row(const cv::Mat& columns, int u, float* out) const {
+  const int hc = spectrum_cols(), n = 2 * hc, hy = columns.rows / 2;
+  const float* g0 = columns.ptr<float>(0);
+  std::memcpy(out, g0, sizeof(float) * n);
+  for (int dy = 1; dy <= hy; ++dy) {
+    // e^{−iφ}·G₊ + e^{iφ}·G₋ = cos φ·(G₊+G₋) − i·sin φ·(G₊−G₋), φ = 2π·u·dy/rows
+    const int m = static_cast<int>((static_cast<long>(u) * dy) % rows_);
+    const float c = row_cos_[m], s = row_sin_[m];
+    const float* sum = columns.ptr<float>(2 * dy - 1);
+    const float* diff = columns.ptr<float>(2 * dy);
+    for (int i = 0; i < n; i += 2) {
+      out[i] += c * sum[i] + s * diff[i + 1];
+      out[i + 1] += c * sum[i + 1] - s * diff[i];
+    }
+  }
+}
+
+cv::Mat DirectOtf::otf(const cv::Mat& psf) const {
+  cv::Mat columns, k(rows_, spectrum_cols(), CV_32FC2);
+  transform_columns(psf, columns);
+  for (int u = 0; u < rows_; ++u) row(columns, u, k.ptr<float>(u));
+  return k;
+}
+
+namespace {
+
+class LargeBufferAllocator final : public cv::MatAllocator {
+ public:
+  static constexpr std::size_t kHugePage = std::size_t(2) << 20;
+  static constexpr int kMapped = 1;  // UMatData::allocatorFlags_: block from mmap, not fastMalloc
+
+  cv::UMatData* allocate(int dims, const int* sizes, int type, void* data, std::size_t* step,
+                         cv::AccessFlag, cv::UMatUsageFlags) const override {
+    // the layout rules of OpenCV's standard allocator
+    std::size_t total = CV_ELEM_SIZE(type);
+    for (int i = dims - 1; i >= 0; --i) {
+      if (step) {
+        if (data && step[i] != cv::Mat::AUTO_STEP) {
+          CV_Assert(total <= step[i]);
+          total = step[i];
+        } else {
+          step[i] = total;
+        }
+      }
+      total *= sizes[i];
+    }
+    auto* u = new cv::UMatData(this);
+    u->size = total;
+    if (data) {
+      u->data = u->origdata = static_cast<uchar*>(data);
+      u->flags |= cv::UMatData::USER_ALLOCATED;
+    } else if (total >= kHugePage) {
+      void* p = ::mmap(nullptr, mapped_size(total), PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+      if (p == MAP_FAILED) {
+        delete u;
+        throw std::bad_alloc();
+      }
+      // huge pages need 2 MB-aligned ranges: the mapping has one page to spare for the shift
+      const auto aligned = (reinterpret_cast<std::uintptr_t>(p) + kHugePage - 1) & ~(kHugePage - 1);
+      u->origdata = static_cast<uchar*>(p);
+      u->data = reinterpret_cast<uchar*>(aligned);
+      ::madvise(u->data, round_up(total), MADV_HUGEPAGE);  // advice only: 4 KB pages if refused
+      u->allocatorFlags_ = kMapped;
+    } else {
+      u->data = u->origdata = static_cast<uchar*>(cv::fastMalloc(total));
+    }
+    return u;
+  }
+
+  bool allocate(cv::UMatData* u, cv::AccessFlag, cv::UMatUsageFlags) const override { return u != nullptr; }
+
+  void deallocate(cv::UMatData* u) const override {
+    if (!u) return;
+    CV_Assert(u->urefcount == 0 && u->refcount == 0);
+    if (!(u->flags & cv::UMatData::USER_ALLOCATED)) {
+      if (u->allocatorFlags_ == kMapped)
+        ::munmap(u->origdata, mapped_size(u->size));
+      else
+        cv::fastFree(u->origdata);
+    }
+    delete u;
+  }
+
+ private:
+  static std::size_t round_up(std::size_t n) { return (n + kHugePage - 1) / kHugePage * kHugePage; }
+  static std::size_t mapped_size(std::size_t n) { return round_up(n) + kHugePage; }
+};
+
+}  // namespace
+
+cv::MatAllocator* large_buffer_allocator() {
+  static LargeBufferAllocator* allocator = new LargeBufferAllocator;  // never destroyed: Mats may outlive statics
+  return allocator;
+}
+
+cv::Mat large_mat(int rows, int cols, int type) {
+  cv::Mat m;
+  m.allocator = large_buffer_allocator();
+  m.create(rows, cols, type);
+  return m;
 }
 
 cv::Mat area_sampling_weights(int grid_n, double blur_px) {
@@ -141,10 +360,13 @@ cv::Mat inverse_prior(int rows, int cols, const NaturalImagePrior& prior) {
   cv::Mat inv(rows, hc, CV_32FC1);
   for (int y = 0; y < rows; ++y) {
     const double fy = (y <= rows / 2 ? y : y - rows) / static_cast<double>(rows);
+    float* out = inv.ptr<float>(y);
     for (int x = 0; x < hc; ++x) {
       const double fx = x / static_cast<double>(cols);
-      const double r = std::sqrt(fx * fx + fy * fy);
-      inv.at<float>(y, x) = r == 0.0 ? 0.0f : static_cast<float>(std::pow(r, prior.alpha) / prior.scale);
+      // |ξ|^α from |ξ|²: no square root, and no pow at all for the default α = 2
+      const double r2 = fx * fx + fy * fy;
+      const double p = prior.alpha == 2.0 ? r2 : std::pow(r2, prior.alpha / 2);
+      out[x] = r2 == 0.0 ? 0.0f : static_cast<float>(p / prior.scale);
     }
   }
   return inv;

@@ -65,4 +65,19 @@ cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* conve
 // Least-squares cubic through (x_k, w_k), k = 0..n-1, minimised over [lo, hi].
 double cubic_minimum(const double* x, const double* w, int n, double lo, double hi);
 
+// cubic_minimum with the sample positions fixed: the least-squares matrix is made once, so each
+// new set of values costs a 4×n product (the per-pixel refinement reuses one fit per hypothesis).
+// Fewer than 4 samples: the best sample.
+class CubicFit {
+ public:
+  CubicFit(const double* x, int n);
+  double minimum(const double* w, double lo, double hi) const;
+
+ private:
+  int n_;
+  double x0_ = 0.0;
+  std::vector<double> x_;
+  std::vector<double> m_;  // 4 × n, row-major
+};
+
 }  // namespace psfcam::pipeline::coded

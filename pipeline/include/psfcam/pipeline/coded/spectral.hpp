@@ -13,14 +13,23 @@
 #include <opencv2/core.hpp>
 
 #include <memory>
+#include <vector>
 
 namespace psfcam::pipeline::coded {
+
+// How hard FFTW looks for a fast plan. kEstimate plans in microseconds with a heuristic; kMeasure
+// times candidate algorithms once per size and thread count (about a second at 1280×1024) and
+// keeps the result as FFTW wisdom for the rest of the process, so later plans of that size are
+// instant. Use kMeasure where one size is transformed many times (depth hypotheses). When the
+// environment names a file in PSFCAM_FFTW_WISDOM, wisdom is read from it before the first measured
+// plan and written back (atomically) after each new one, so other processes skip the measuring.
+enum class FftPlanning { kEstimate, kMeasure };
 
 // A real-to-complex / complex-to-real FFT of one size with its plans made once. Not thread-safe
 // per object (each thread owns its own); creating one is (planning is serialised internally).
 class RealFft2 {
  public:
-  RealFft2(int rows, int cols, int threads = 1);
+  RealFft2(int rows, int cols, int threads = 1, FftPlanning planning = FftPlanning::kEstimate);
   ~RealFft2();
   RealFft2(const RealFft2&) = delete;
   RealFft2& operator=(const RealFft2&) = delete;
@@ -33,6 +42,13 @@ class RealFft2 {
   void forward(const cv::Mat& image, cv::Mat& spectrum);
   // spectrum → image (normalised so that inverse(forward(x)) == x).
   void inverse(const cv::Mat& spectrum, cv::Mat& image);
+
+  // The plain (unnormalised) transforms between caller-owned buffers, without copies: for hot
+  // loops that fold the 1/sqrt(rows·cols) factors into their own arithmetic. Both arguments must
+  // already have the right size and type (continuous cv::Mat allocations are aligned as FFTW
+  // needs). inverse_unnormalised overwrites `spectrum` (FFTW's c2r uses it as scratch).
+  void forward_unnormalised(const cv::Mat& image, cv::Mat& spectrum);
+  void inverse_unnormalised(cv::Mat& spectrum, cv::Mat& image);
 
  private:
   struct Plans;
@@ -56,6 +72,43 @@ cv::Mat area_sampling_weights(int grid_n, double blur_px);
 // OTF of a centred odd kernel on a rows×cols grid (kernel centre moved to pixel (0,0), wrapping),
 // half spectrum, NOT divided by sqrt(rows·cols): a delta gives K = 1 everywhere.
 cv::Mat psf_to_otf(const cv::Mat& psf, RealFft2& fft);
+
+// OTFs of small centred kernels on a rows×cols grid by the direct DFT instead of an FFT of the
+// zero-padded kernel: K(u, v) = Σ_y Σ_x psf(y, x)·exp(−2πi(u·(y−hy)/rows + v·(x−hx)/cols)). A k×k
+// kernel costs k·(cols/2+1) complex products for the column pass and (k/2+1)·rows·(cols/2+1) for
+// the row pass (the ±(y−hy) terms share one twiddle), far less than a full-grid FFT while k is
+// small; wrapping kernels need no special case (the exponent is periodic). The same values as
+// psf_to_otf to float rounding (a test checks). Thread-safe after construction (const methods).
+class DirectOtf {
+ public:
+  DirectOtf(int rows, int cols);
+  int rows() const { return rows_; }
+  int spectrum_cols() const { return cols_ / 2 + 1; }
+
+  // The kernel transformed along x: k × (cols/2+1) complex values, the input of row(). `columns`
+  // is reused storage (CV_32FC2).
+  void transform_columns(const cv::Mat& psf, cv::Mat& columns) const;
+  // One spectrum row u (cols/2+1 complex values, interleaved re/im) from transform_columns' output.
+  void row(const cv::Mat& columns, int u, float* out) const;
+  // The whole half-spectrum OTF (CV_32FC2 rows × (cols/2+1)), as psf_to_otf.
+  cv::Mat otf(const cv::Mat& psf) const;
+
+ private:
+  int rows_, cols_;
+  std::vector<float> row_cos_, row_sin_;  // cos, sin of 2π·m/rows, m = 0 … rows−1
+  std::vector<float> col_cos_, col_sin_;  // of 2π·m/cols
+};
+
+// For large short-lived buffers (hypothesis maps, FFT work areas of 5–6 MB each, hundreds of MB
+// per pair): blocks of 2 MB or more are mapped with transparent huge pages where the kernel allows
+// them (madvise mode), so touching them the first time costs one fault per 2 MB instead of one per
+// 4 KB (on the 2-core bench machine 4 KB faults cost about a quarter of the coded-pair CPU time:
+// 160 MB took 0.6 s to touch, 15 ms with huge pages). Smaller blocks come
+// from OpenCV's own allocator. Set it on an empty cv::Mat before create() (or use large_mat); the
+// Mat and its copies free through it. Lives for the whole process.
+cv::MatAllocator* large_buffer_allocator();
+// An uninitialised rows×cols Mat of `type` from large_buffer_allocator().
+cv::Mat large_mat(int rows, int cols, int type);
 
 // The 1/f prior A(ξ) = scale·|ξ|^-α of optics/prior.hpp (ξ in cycles/pixel, per-pixel normalised
 // power, the same units as these spectra).
