@@ -8,10 +8,13 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <exception>
 #include <limits>
 #include <map>
 #include <memory>
+#include <mutex>
 #include <set>
+#include <thread>
 
 namespace psfcam::pipeline::coded {
 
@@ -40,57 +43,85 @@ cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* conve
   return warp;
 }
 
-double cubic_minimum(const double* x, const double* w, int n, double lo, double hi) {
-  if (n < 4) {
-    // too few samples for a cubic: keep the best sample
-    int b = 0;
-    for (int i = 1; i < n; ++i) if (w[i] < w[b]) b = i;
-    return x[b];
-  }
-  // Normal equations of the least-squares cubic in t = x − x0 (well conditioned for 5 points).
-  const double x0 = x[n / 2];
-  cv::Matx44d ata = cv::Matx44d::zeros();
-  cv::Vec4d atb(0, 0, 0, 0);
+CubicFit::CubicFit(const double* x, int n) : n_(n), x_(x, x + n) {
+  if (n < 4) return;  // too few samples for a cubic: minimum() keeps the best sample
+  // Least-squares cubic in t = x − x0 (well conditioned for 5 points): c = (AᵀA)⁺·Aᵀ·w. The matrix
+  // depends on the sample positions only, so it is made once and reused for every pixel.
+  x0_ = x[n / 2];
+  cv::Mat a(n, 4, CV_64FC1);
   for (int i = 0; i < n; ++i) {
-    const double t = x[i] - x0;
-    const double p[4] = {1, t, t * t, t * t * t};
-    for (int r = 0; r < 4; ++r) {
-      atb[r] += p[r] * w[i];
-      for (int c = 0; c < 4; ++c) ata(r, c) += p[r] * p[c];
-    }
+    const double t = x[i] - x0_;
+    a.at<double>(i, 0) = 1, a.at<double>(i, 1) = t, a.at<double>(i, 2) = t * t, a.at<double>(i, 3) = t * t * t;
   }
-  const cv::Vec4d c = ata.solve(atb, cv::DECOMP_SVD);
+  cv::Mat ata_inv;
+  cv::invert(a.t() * a, ata_inv, cv::DECOMP_SVD);
+  const cv::Mat m = ata_inv * a.t();  // 4 × n
+  m_.assign(m.begin<double>(), m.end<double>());
+}
+
+double CubicFit::minimum(const double* w, double lo, double hi) const {
+  if (n_ < 4) {
+    int b = 0;
+    for (int i = 1; i < n_; ++i)
+      if (w[i] < w[b]) b = i;
+    return x_[b];
+  }
+  double c[4] = {0, 0, 0, 0};
+  for (int r = 0; r < 4; ++r)
+    for (int i = 0; i < n_; ++i) c[r] += m_[r * n_ + i] * w[i];
   auto f = [&](double t) { return c[0] + t * (c[1] + t * (c[2] + t * c[3])); };
-  double best_t = lo - x0, best_v = f(lo - x0);
-  const double v_hi = f(hi - x0);
-  if (v_hi < best_v) best_t = hi - x0, best_v = v_hi;
+  double best_t = lo - x0_, best_v = f(lo - x0_);
+  const double v_hi = f(hi - x0_);
+  if (v_hi < best_v) best_t = hi - x0_, best_v = v_hi;
   // stationary points: 3c3 t² + 2c2 t + c1 = 0
   const double qa = 3 * c[3], qb = 2 * c[2], qc = c[1];
-  std::vector<double> roots;
+  double roots[2];
+  int n_roots = 0;
   if (std::abs(qa) < 1e-15) {
-    if (std::abs(qb) > 1e-15) roots.push_back(-qc / qb);
+    if (std::abs(qb) > 1e-15) roots[n_roots++] = -qc / qb;
   } else {
     const double disc = qb * qb - 4 * qa * qc;
     if (disc >= 0) {
-      roots.push_back((-qb + std::sqrt(disc)) / (2 * qa));
-      roots.push_back((-qb - std::sqrt(disc)) / (2 * qa));
+      roots[n_roots++] = (-qb + std::sqrt(disc)) / (2 * qa);
+      roots[n_roots++] = (-qb - std::sqrt(disc)) / (2 * qa);
     }
   }
-  for (double t : roots) {
-    if (t + x0 < lo || t + x0 > hi) continue;
+  for (int i = 0; i < n_roots; ++i) {
+    const double t = roots[i];
+    if (t + x0_ < lo || t + x0_ > hi) continue;
     const double v = f(t);
     if (v < best_v) best_v = v, best_t = t;
   }
-  return best_t + x0;
+  return best_t + x0_;
+}
+
+double cubic_minimum(const double* x, const double* w, int n, double lo, double hi) {
+  return CubicFit(x, n).minimum(w, lo, hi);
 }
 
 namespace {
 
-struct Evaluation {
-  cv::Mat w;        // aggregated residual (image size)
-  cv::Mat f0;       // deblurred estimate (image size)
+// One thread's FFT plans and buffers, made once and reused by every hypothesis it evaluates.
+struct PairWorker {
+  PairWorker(int rows, int cols, int roi_rows, int roi_cols)
+      : fft(rows, cols, 1, FftPlanning::kMeasure),
+        r1(large_mat(rows, cols / 2 + 1, CV_32FC2)), r2(large_mat(rows, cols / 2 + 1, CV_32FC2)),
+        s1(large_mat(rows, cols, CV_32FC1)), s2(large_mat(rows, cols, CV_32FC1)),
+        sum(large_mat(roi_rows, roi_cols, CV_32FC1)),
+        k1(2 * (cols / 2 + 1)), k2(2 * (cols / 2 + 1)) {}
+  RealFft2 fft;
+  cv::Mat cols1, cols2;  // the two kernels transformed along x (DirectOtf)
+  cv::Mat r1, r2;        // residual spectra, then F̂0 (destroyed by the inverse FFT)
+  cv::Mat s1, s2;        // their images
+  cv::Mat sum;           // Σ_i |r_i| / σ_i before the window
+  std::vector<float> k1, k2;  // one OTF row each
 };
 
+// Evaluates depth hypotheses against one registered pair. The image spectra are made once; each
+// hypothesis needs its two OTFs (direct DFT of the small kernels, row by row, never stored whole),
+// the two residual images (two inverse FFTs) and a box filter. The deblurred estimate F̂0 is not
+// transformed back per hypothesis: only the hypotheses pixels chose are (deblurred()).
+// Thread-safe for distinct workers.
 class PairEvaluator {
  public:
   PairEvaluator(const cv::Mat& i1, const cv::Mat& i2, const cv::Mat& t1, const cv::Mat& t2,
@@ -99,63 +130,125 @@ class PairEvaluator {
     const int margin = max_kernel_px + 8;
     cv::Mat p1 = pad_and_taper(i1, margin, &roi_);
     cv::Mat p2 = pad_and_taper(i2, margin, nullptr);
-    fft_ = std::make_unique<RealFft2>(p1.rows, p1.cols, s.threads);
-    fft_->forward(p1, f1_);  // image spectra are computed once and reused by every hypothesis
-    fft_->forward(p2, f2_);
-    inv_a_ = inverse_prior(p1.rows, p1.cols, s.prior);
+    rows_ = p1.rows, cols_ = p1.cols;
+    otf_ = std::make_unique<DirectOtf>(rows_, cols_);
+    PairWorker& w = worker(0);
+    f1_.allocator = f2_.allocator = large_buffer_allocator();
+    w.fft.forward(p1, f1_);  // image spectra are computed once and reused by every hypothesis
+    w.fft.forward(p2, f2_);
+    inv_a_ = inverse_prior(rows_, cols_, s.prior);
   }
 
-  Evaluation evaluate(double b1, double b2) {
-    const cv::Mat k1 = psf_to_otf(pattern_psf(t1_, b1), *fft_);
-    const cv::Mat k2 = psf_to_otf(pattern_psf(t2_, b2), *fft_);
-    const float w1 = float(1.0 / (s_.sigma1 * s_.sigma1)), w2 = float(1.0 / (s_.sigma2 * s_.sigma2));
-    cv::Mat f0(f1_.size(), CV_32FC2), r1(f1_.size(), CV_32FC2), r2(f1_.size(), CV_32FC2);
-    for (int y = 0; y < f1_.rows; ++y) {
-      const cv::Vec2f* a = f1_.ptr<cv::Vec2f>(y);
-      const cv::Vec2f* b = f2_.ptr<cv::Vec2f>(y);
-      const cv::Vec2f* ka = k1.ptr<cv::Vec2f>(y);
-      const cv::Vec2f* kb = k2.ptr<cv::Vec2f>(y);
-      const float* ia = inv_a_.ptr<float>(y);
-      cv::Vec2f* o = f0.ptr<cv::Vec2f>(y);
-      cv::Vec2f* ra = r1.ptr<cv::Vec2f>(y);
-      cv::Vec2f* rb = r2.ptr<cv::Vec2f>(y);
-      for (int x = 0; x < f1_.cols; ++x) {
-        // eq 4.3 with each image weighted by its own noise (σ1 = σ2 gives eq 4.3 exactly):
-        // F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A)
-        const float nr = w1 * (a[x][0] * ka[x][0] + a[x][1] * ka[x][1]) + w2 * (b[x][0] * kb[x][0] + b[x][1] * kb[x][1]);
-        const float ni = w1 * (a[x][1] * ka[x][0] - a[x][0] * ka[x][1]) + w2 * (b[x][1] * kb[x][0] - b[x][0] * kb[x][1]);
-        const float den = w1 * (ka[x][0] * ka[x][0] + ka[x][1] * ka[x][1]) +
-                          w2 * (kb[x][0] * kb[x][0] + kb[x][1] * kb[x][1]) + ia[x];
-        const float inv = den > 0 ? 1.0f / den : 0.0f;
-        const float fr = nr * inv, fi = ni * inv;
-        o[x] = {fr, fi};
-        // residuals F̂0·K_i − F_i (eq 4.12)
-        ra[x] = {fr * ka[x][0] - fi * ka[x][1] - a[x][0], fr * ka[x][1] + fi * ka[x][0] - a[x][1]};
-        rb[x] = {fr * kb[x][0] - fi * kb[x][1] - b[x][0], fr * kb[x][1] + fi * kb[x][0] - b[x][1]};
-      }
+  // Worker i (made on first use; planning is serialised inside RealFft2).
+  PairWorker& worker(int i) {
+    std::lock_guard<std::mutex> lock(workers_mutex_);
+    while (static_cast<int>(workers_.size()) <= i)
+      workers_.push_back(std::make_unique<PairWorker>(rows_, cols_, roi_.height, roi_.width));
+    return *workers_[i];
+  }
+
+  // W(d) (image size, CV_32FC1): Σ_i |r_i|/σ_i (in units of σ1) over the window (eq 4.13).
+  void residual(double b1, double b2, PairWorker& wk, cv::Mat& w) const {
+    spectra(b1, b2, wk, true);
+    wk.fft.inverse_unnormalised(wk.r1, wk.s1);
+    wk.fft.inverse_unnormalised(wk.r2, wk.s2);  // σ1/σ2 and 1/sqrt(rows·cols) are already in
+    for (int y = 0; y < roi_.height; ++y) {
+      const float* a = wk.s1.ptr<float>(y + roi_.y) + roi_.x;
+      const float* b = wk.s2.ptr<float>(y + roi_.y) + roi_.x;
+      float* o = wk.sum.ptr<float>(y);
+      for (int x = 0; x < roi_.width; ++x) o[x] = std::abs(a[x]) + std::abs(b[x]);
     }
-    cv::Mat s1, s2, sf;
-    fft_->inverse(r1, s1);
-    fft_->inverse(r2, s2);
-    fft_->inverse(f0, sf);
-    Evaluation e;
-    // W = Σ_i |r_i| / σ_i (in units of σ1), aggregated by a box window (eq 4.13)
-    cv::Mat w = cv::abs(s1(roi_)) + cv::abs(s2(roi_)) * float(s_.sigma1 / s_.sigma2);
-    cv::boxFilter(w, e.w, CV_32F, cv::Size(s_.window_px, s_.window_px), cv::Point(-1, -1), true,
+    cv::boxFilter(wk.sum, w, CV_32F, cv::Size(s_.window_px, s_.window_px), cv::Point(-1, -1), true,
                   cv::BORDER_REFLECT);
-    e.f0 = sf(roi_).clone();
-    return e;
+  }
+
+  // f̂0 for one hypothesis (eq 4.3): a view of the worker's buffer, valid until its next use.
+  cv::Mat deblurred(double b1, double b2, PairWorker& wk) const {
+    spectra(b1, b2, wk, false);
+    wk.fft.inverse_unnormalised(wk.r1, wk.s1);
+    return wk.s1(roi_);
   }
 
   cv::Size size() const { return roi_.size(); }
 
  private:
+  // residuals = true: wk.r1, wk.r2 ← (F̂0·K_i − F_i) scaled for the inverse FFT; false: wk.r1 ← F̂0.
+  void spectra(double b1, double b2, PairWorker& wk, bool residuals) const {
+    otf_->transform_columns(pattern_psf(t1_, b1), wk.cols1);
+    otf_->transform_columns(pattern_psf(t2_, b2), wk.cols2);
+    const float w1 = float(1.0 / (s_.sigma1 * s_.sigma1)), w2 = float(1.0 / (s_.sigma2 * s_.sigma2));
+    // the spectra are per-pixel normalised: the unnormalised inverse needs 1/sqrt(rows·cols) more;
+    // image 2's residual is weighted by σ1/σ2 (W in units of σ1)
+    const float g1 = float(1.0 / std::sqrt(double(rows_) * cols_));
+    const float g2 = float(g1 * s_.sigma1 / s_.sigma2);
+    const int n = f1_.cols;
+    float* ka = wk.k1.data();
+    float* kb = wk.k2.data();
+    for (int y = 0; y < rows_; ++y) {
+      otf_->row(wk.cols1, y, ka);
+      otf_->row(wk.cols2, y, kb);
+      const float* a = f1_.ptr<float>(y);
+      const float* b = f2_.ptr<float>(y);
+      const float* ia = inv_a_.ptr<float>(y);
+      float* ra = wk.r1.ptr<float>(y);
+      float* rb = wk.r2.ptr<float>(y);
+      for (int x = 0; x < n; ++x) {
+        const float ar = a[2 * x], ai = a[2 * x + 1], br = b[2 * x], bi = b[2 * x + 1];
+        const float k1r = ka[2 * x], k1i = ka[2 * x + 1], k2r = kb[2 * x], k2i = kb[2 * x + 1];
+        // eq 4.3 with each image weighted by its own noise (σ1 = σ2 gives eq 4.3 exactly):
+        // F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A)
+        const float nr = w1 * (ar * k1r + ai * k1i) + w2 * (br * k2r + bi * k2i);
+        const float ni = w1 * (ai * k1r - ar * k1i) + w2 * (bi * k2r - br * k2i);
+        const float den = w1 * (k1r * k1r + k1i * k1i) + w2 * (k2r * k2r + k2i * k2i) + ia[x];
+        const float inv = den > 0 ? 1.0f / den : 0.0f;
+        const float fr = nr * inv, fi = ni * inv;
+        if (residuals) {
+          // residuals F̂0·K_i − F_i (eq 4.12)
+          ra[2 * x] = g1 * (fr * k1r - fi * k1i - ar);
+          ra[2 * x + 1] = g1 * (fr * k1i + fi * k1r - ai);
+          rb[2 * x] = g2 * (fr * k2r - fi * k2i - br);
+          rb[2 * x + 1] = g2 * (fr * k2i + fi * k2r - bi);
+        } else {
+          ra[2 * x] = g1 * fr;
+          ra[2 * x + 1] = g1 * fi;
+        }
+      }
+    }
+  }
+
   cv::Mat t1_, t2_;
   PairDfdSettings s_;
   cv::Rect roi_;
-  std::unique_ptr<RealFft2> fft_;
+  int rows_ = 0, cols_ = 0;
+  std::unique_ptr<DirectOtf> otf_;
   cv::Mat f1_, f2_, inv_a_;
+  std::mutex workers_mutex_;
+  std::vector<std::unique_ptr<PairWorker>> workers_;
 };
+
+// Runs job(i, worker) for i = 0 … n−1 on `threads` threads (the caller's included), each with its
+// own worker; the first exception is rethrown after all threads stop.
+void run_parallel(PairEvaluator& ev, int threads, int n, const std::function<void(int, PairWorker&)>& job) {
+  threads = std::clamp(threads, 1, std::max(1, n));
+  std::atomic<int> next{0};
+  std::mutex error_mutex;
+  std::exception_ptr error;
+  auto body = [&](int t) {
+    try {
+      PairWorker& wk = ev.worker(t);
+      for (int i; (i = next.fetch_add(1)) < n;) job(i, wk);
+    } catch (...) {
+      std::lock_guard<std::mutex> lock(error_mutex);
+      if (!error) error = std::current_exception();
+      next.store(n);
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int t = 1; t < threads; ++t) pool.emplace_back(body, t);
+  body(0);
+  for (auto& th : pool) th.join();
+  if (error) std::rethrow_exception(error);
+}
 
 }  // namespace
 
@@ -204,52 +297,69 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     kmax = std::max({kmax, std::abs(a), std::abs(b)});
   }
   PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s);
+  timing["setup_s"] = std::chrono::duration<double>(clock::now() - t0).count() - timing["register_s"].get<double>();
   std::map<double, cv::Mat> wmaps;
-  cv::Mat best_w(ev.size(), CV_32FC1, cv::Scalar(std::numeric_limits<float>::infinity()));
-  cv::Mat best_f(ev.size(), CV_32FC1, cv::Scalar(0.0f));
-  cv::Mat best_v(ev.size(), CV_32FC1, cv::Scalar(0.0f));
   const int budget = std::max<int>(s.max_hypotheses, static_cast<int>(coarse.size()));
   int done = 0;
-  auto run = [&](double v) {
-    const auto [b1, b2] = blur_of(v);
-    Evaluation e = ev.evaluate(b1, b2);
-    cv::Mat better = e.w < best_w;
-    e.w.copyTo(best_w, better);
-    e.f0.copyTo(best_f, better);
-    best_v.setTo(static_cast<float>(v), better);
-    wmaps[v] = e.w;
-    ++done;
-    if (progress) progress(std::min(0.95, double(done) / budget));
+  std::mutex progress_mutex;
+  // Hypotheses run in parallel, one worker (FFT plans + buffers) per thread: better on two cores
+  // than threading each FFT, whose passes are too short to share well.
+  auto run = [&](const std::vector<double>& values) {
+    std::vector<std::pair<double, double>> blurs;
+    for (double v : values) blurs.push_back(blur_of(v));
+    std::vector<cv::Mat> maps(values.size());
+    for (cv::Mat& m : maps) m.allocator = large_buffer_allocator();  // 5 MB each, touched once
+    run_parallel(ev, s.threads, static_cast<int>(values.size()), [&](int i, PairWorker& wk) {
+      if (cancel && cancel->load()) return;
+      ev.residual(blurs[i].first, blurs[i].second, wk, maps[i]);
+      std::lock_guard<std::mutex> lock(progress_mutex);
+      ++done;
+      if (progress) progress(std::min(0.95, double(done) / budget));
+    });
+    for (std::size_t i = 0; i < values.size(); ++i)
+      if (!maps[i].empty()) wmaps[values[i]] = maps[i];
   };
   const auto t1 = clock::now();
-  for (double v : coarse) {
-    if (cancel && cancel->load()) break;
-    run(v);
-  }
+  run(std::vector<double>(coarse.begin(), coarse.end()));
   // 3. fine pass around the coarse values pixels actually chose (coarse-to-fine)
-  std::map<double, long> votes;
-  for (int y = 0; y < best_v.rows; ++y)
-    for (int x = 0; x < best_v.cols; ++x) ++votes[best_v.at<float>(y, x)];
-  std::vector<std::pair<long, double>> ranked;
-  for (const auto& [v, n] : votes) ranked.emplace_back(n, v);
-  std::sort(ranked.rbegin(), ranked.rend());
-  const long min_votes = static_cast<long>(0.002 * best_v.total());
   int added = 0;
-  if (s.fine_step < s.coarse_step) {
+  if (s.fine_step < s.coarse_step && !wmaps.empty() && !(cancel && cancel->load())) {
+    // each pixel's best coarse value (the first of equal minima, in ascending order)
+    std::vector<double> coarse_vals;
+    std::vector<const cv::Mat*> coarse_maps;
+    for (const auto& [v, m] : wmaps) coarse_vals.push_back(v), coarse_maps.push_back(&m);
+    std::vector<long> counts(coarse_vals.size(), 0);
+    const cv::Size size = ev.size();
+    for (int y = 0; y < size.height; ++y) {
+      std::vector<const float*> rows;
+      for (const cv::Mat* m : coarse_maps) rows.push_back(m->ptr<float>(y));
+      for (int x = 0; x < size.width; ++x) {
+        std::size_t bi = 0;
+        for (std::size_t i = 1; i < rows.size(); ++i)
+          if (rows[i][x] < rows[bi][x]) bi = i;
+        ++counts[bi];
+      }
+    }
+    std::vector<std::pair<long, double>> ranked;
+    for (std::size_t i = 0; i < counts.size(); ++i)
+      if (counts[i] > 0) ranked.emplace_back(counts[i], coarse_vals[i]);
+    std::sort(ranked.rbegin(), ranked.rend());
+    const long min_votes = static_cast<long>(0.002 * size.area());
+    std::vector<double> known(coarse_vals), fine;
     for (const auto& [n, v] : ranked) {
       if (n < min_votes) break;
       for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
         for (double cand : {v - f, v + f}) {
           if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
-          bool known = false;
-          for (const auto& [k, m] : wmaps) if (std::abs(k - cand) < 1e-6) known = true;
-          if (known || static_cast<int>(wmaps.size()) >= budget) continue;
-          if (cancel && cancel->load()) break;
-          run(cand);
-          ++added;
+          const bool is_known = std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
+          if (is_known || static_cast<int>(known.size()) >= budget) continue;
+          known.push_back(cand);
+          fine.push_back(cand);
         }
       }
     }
+    run(fine);
+    added = static_cast<int>(fine.size());
   }
   timing["hypotheses_s"] = std::chrono::duration<double>(clock::now() - t1).count();
 
@@ -260,31 +370,80 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   for (const auto& [v, m] : wmaps) vals.push_back(v), maps.push_back(&m);
   out.hypotheses = vals;
   const int h = static_cast<int>(vals.size());
-  out.value.create(ev.size(), CV_32FC1);
-  out.confidence.create(ev.size(), CV_32FC1);
-  std::vector<double> wv(h);
-  for (int y = 0; y < out.value.rows; ++y) {
-    for (int x = 0; x < out.value.cols; ++x) {
-      int bi = 0;
-      for (int i = 0; i < h; ++i) {
-        wv[i] = maps[i]->at<float>(y, x);
-        if (wv[i] < wv[bi]) bi = i;
-      }
-      const int lo = std::max(0, bi - 2), hi = std::min(h - 1, bi + 2);
-      double refined = vals[bi];
-      if (hi - lo + 1 >= 4)
-        refined = cubic_minimum(&vals[lo], &wv[lo], hi - lo + 1, vals[std::max(0, bi - 1)],
-                                vals[std::min(h - 1, bi + 1)]);
-      out.value.at<float>(y, x) = static_cast<float>(refined);
-      double runner = std::numeric_limits<double>::infinity();
-      for (int i = 0; i < h; ++i)
-        if (i < lo || i > hi) runner = std::min(runner, wv[i]);
-      const double conf = std::isfinite(runner) && runner > 0 ? 1.0 - wv[bi] / runner : 0.0;
-      out.confidence.at<float>(y, x) = static_cast<float>(std::clamp(conf, 0.0, 1.0));
-    }
+  out.value = large_mat(ev.size().height, ev.size().width, CV_32FC1);
+  out.confidence = large_mat(ev.size().height, ev.size().width, CV_32FC1);
+  cv::Mat chosen = large_mat(ev.size().height, ev.size().width, CV_32SC1);  // each pixel's best hypothesis
+  // the cubic through d−2 … d+2 depends only on which hypothesis won: one fit per index
+  std::vector<CubicFit> fits;
+  for (int bi = 0; bi < h; ++bi) {
+    const int lo = std::max(0, bi - 2), hi = std::min(h - 1, bi + 2);
+    fits.emplace_back(&vals[lo], hi - lo + 1);
   }
-  out.allfocus = best_f;
+  if (h == 0) {
+    out.value.setTo(std::numeric_limits<float>::quiet_NaN());
+    out.confidence.setTo(0.0f);
+    chosen.setTo(-1);
+  } else {
+    cv::parallel_for_(cv::Range(0, out.value.rows), [&](const cv::Range& range) {
+      std::vector<double> wv(h);
+      std::vector<const float*> rows(h);
+      for (int y = range.start; y < range.end; ++y) {
+        for (int i = 0; i < h; ++i) rows[i] = maps[i]->ptr<float>(y);
+        float* value = out.value.ptr<float>(y);
+        float* confidence = out.confidence.ptr<float>(y);
+        int* index = chosen.ptr<int>(y);
+        for (int x = 0; x < out.value.cols; ++x) {
+          int bi = 0;
+          for (int i = 0; i < h; ++i) {
+            wv[i] = rows[i][x];
+            if (wv[i] < wv[bi]) bi = i;
+          }
+          const int lo = std::max(0, bi - 2), hi = std::min(h - 1, bi + 2);
+          double refined = vals[bi];
+          if (hi - lo + 1 >= 4)
+            refined = fits[bi].minimum(&wv[lo], vals[std::max(0, bi - 1)], vals[std::min(h - 1, bi + 1)]);
+          value[x] = static_cast<float>(refined);
+          double runner = std::numeric_limits<double>::infinity();
+          for (int i = 0; i < h; ++i)
+            if (i < lo || i > hi) runner = std::min(runner, wv[i]);
+          const double conf = std::isfinite(runner) && runner > 0 ? 1.0 - wv[bi] / runner : 0.0;
+          confidence[x] = static_cast<float>(std::clamp(conf, 0.0, 1.0));
+          index[x] = bi;
+        }
+      }
+    });
+  }
   timing["refine_s"] = std::chrono::duration<double>(clock::now() - t2).count();
+
+  // 5. all-in-focus (eq 4.14): f̂0 of each pixel's hypothesis, transformed back only for the
+  // hypotheses some pixel chose
+  const auto t3 = clock::now();
+  std::vector<char> used(h, 0);
+  for (int y = 0; y < chosen.rows; ++y) {
+    const int* index = chosen.ptr<int>(y);
+    for (int x = 0; x < chosen.cols; ++x)
+      if (index[x] >= 0) used[index[x]] = 1;
+  }
+  std::vector<int> to_transform;
+  for (int i = 0; i < h; ++i)
+    if (used[i]) to_transform.push_back(i);
+  std::vector<std::pair<double, double>> blurs;
+  for (int i : to_transform) blurs.push_back(blur_of(vals[i]));
+  out.allfocus = large_mat(ev.size().height, ev.size().width, CV_32FC1);
+  out.allfocus.setTo(0.0f);
+  run_parallel(ev, s.threads, static_cast<int>(to_transform.size()), [&](int j, PairWorker& wk) {
+    const int i = to_transform[j];
+    const cv::Mat f0 = ev.deblurred(blurs[j].first, blurs[j].second, wk);
+    for (int y = 0; y < chosen.rows; ++y) {  // the pixels of distinct hypotheses are disjoint
+      const int* index = chosen.ptr<int>(y);
+      const float* src = f0.ptr<float>(y);
+      float* dst = out.allfocus.ptr<float>(y);
+      for (int x = 0; x < chosen.cols; ++x)
+        if (index[x] == i) dst[x] = src[x];
+    }
+  });
+  timing["allfocus_s"] = std::chrono::duration<double>(clock::now() - t3).count();
+  timing["allfocus_hypotheses"] = to_transform.size();
   timing["total_s"] = std::chrono::duration<double>(clock::now() - t0).count();
   out.report["hypotheses"] = {{"coarse", coarse.size()}, {"fine_added", added}, {"used", h},
                               {"range", {s.value_min, s.value_max}}, {"coarse_step", s.coarse_step},
