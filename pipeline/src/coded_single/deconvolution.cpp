@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
+#include <vector>
 
 namespace psfcam::pipeline::coded {
 
@@ -60,7 +61,9 @@ cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi) {
 struct Deblurrer::Work {
   cv::Rect roi;
   std::unique_ptr<RealFft2> fft;
+  std::unique_ptr<DirectOtf> otf;
   cv::Mat padded, spectrum, inv_a;
+  cv::Mat columns, estimate, image;  // reused by every deblur(): kernel along x, F̂0, f̂0
 };
 
 Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettings& s)
@@ -69,8 +72,14 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
     throw std::invalid_argument("Deblurrer: expected a non-empty CV_32FC1 image");
   const int margin = s.margin_px >= 0 ? s.margin_px : max_kernel_px + 8;
   work_->padded = pad_and_taper(image, margin, &work_->roi);
-  work_->fft = std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads);
+  // measured plans: one image is deblurred at many depths (wisdom makes later Deblurrers of the
+  // same size plan instantly)
+  work_->fft = std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads, FftPlanning::kMeasure);
+  work_->otf = std::make_unique<DirectOtf>(work_->padded.rows, work_->padded.cols);
+  work_->spectrum.allocator = large_buffer_allocator();
   work_->fft->forward(work_->padded, work_->spectrum);
+  work_->estimate = large_mat(work_->spectrum.rows, work_->spectrum.cols, CV_32FC2);
+  work_->image = large_mat(work_->padded.rows, work_->padded.cols, CV_32FC1);
   work_->inv_a = inverse_prior(work_->padded.rows, work_->padded.cols, s.prior);
 }
 
@@ -78,8 +87,8 @@ Deblurrer::~Deblurrer() = default;
 
 cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
   Work& w = *work_;
-  const cv::Mat k = psf_to_otf(psf, *w.fft);
   if (settings_.method == DeblurMethod::kRichardsonLucy) {
+    const cv::Mat k = w.otf->otf(psf);
     // FFT-based Richardson–Lucy on the padded frame: x ← x · (k̃ ⊗ (y / (k ⊗ x))), k̃ = flipped k
     // (the conjugate spectrum).
     cv::Mat y = cv::max(w.padded, 1e-4f), x = cv::Mat(y.size(), CV_32FC1, cv::mean(y));
@@ -96,32 +105,43 @@ cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
     }
     return x(w.roi).clone();
   }
-  const double s2 = settings_.sigma * settings_.sigma;
-  cv::Mat out(w.spectrum.size(), CV_32FC2);
-  for (int r = 0; r < out.rows; ++r) {
-    const cv::Vec2f* f = w.spectrum.ptr<cv::Vec2f>(r);
-    const cv::Vec2f* kk = k.ptr<cv::Vec2f>(r);
-    const float* ia = w.inv_a.ptr<float>(r);
-    cv::Vec2f* o = out.ptr<cv::Vec2f>(r);
-    for (int c = 0; c < out.cols; ++c) {
-      const float k2 = kk[c][0] * kk[c][0] + kk[c][1] * kk[c][1];
-      // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
-      const float reg = settings_.method == DeblurMethod::kWienerPrior ? float(s2) * ia[c]
-                                                                        : float(settings_.lambda);
-      const float den = k2 + reg;
-      const float inv = den > 0 ? 1.0f / den : 0.0f;
-      // F·K̄ = (fr + i fi)(kr − i ki)
-      o[c] = {(f[c][0] * kk[c][0] + f[c][1] * kk[c][1]) * inv, (f[c][1] * kk[c][0] - f[c][0] * kk[c][1]) * inv};
+  // The OTF is made row by row where it is used (direct DFT of the small kernel) and never stored;
+  // the rows are shared between threads, the inverse FFT is threaded by FFTW.
+  const float s2 = static_cast<float>(settings_.sigma * settings_.sigma);
+  const bool prior = settings_.method == DeblurMethod::kWienerPrior;
+  const float lambda = static_cast<float>(settings_.lambda);
+  // the spectrum is per-pixel normalised: the unnormalised inverse needs 1/sqrt(rows·cols) more
+  const float g = static_cast<float>(1.0 / std::sqrt(double(w.padded.rows) * w.padded.cols));
+  w.otf->transform_columns(psf, w.columns);
+  const int n = w.spectrum.cols;
+  cv::parallel_for_(cv::Range(0, w.spectrum.rows), [&](const cv::Range& range) {
+    std::vector<float> krow(2 * n);
+    for (int r = range.start; r < range.end; ++r) {
+      w.otf->row(w.columns, r, krow.data());
+      const float* f = w.spectrum.ptr<float>(r);
+      const float* kk = krow.data();
+      const float* ia = w.inv_a.ptr<float>(r);
+      float* o = w.estimate.ptr<float>(r);
+      for (int c = 0; c < n; ++c) {
+        const float kr = kk[2 * c], ki = kk[2 * c + 1], fr = f[2 * c], fi = f[2 * c + 1];
+        // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
+        const float den = kr * kr + ki * ki + (prior ? s2 * ia[c] : lambda);
+        const float inv = den > 0 ? g / den : 0.0f;
+        // F·K̄ = (fr + i fi)(kr − i ki)
+        o[2 * c] = (fr * kr + fi * ki) * inv;
+        o[2 * c + 1] = (fi * kr - fr * ki) * inv;
+      }
     }
-  }
-  cv::Mat img;
-  w.fft->inverse(out, img);
-  return img(w.roi).clone();
+  }, settings_.threads);
+  w.fft->inverse_unnormalised(w.estimate, w.image);
+  cv::Mat deblurred = large_mat(w.roi.height, w.roi.width, CV_32FC1);
+  w.image(w.roi).copyTo(deblurred);
+  return deblurred;
 }
 
 double Deblurrer::neg_log_evidence(const cv::Mat& psf) {
   Work& w = *work_;
-  const cv::Mat k = psf_to_otf(psf, *w.fft);
+  const cv::Mat k = w.otf->otf(psf);
   const double s2 = settings_.sigma * settings_.sigma;
   const cv::Mat weights = half_spectrum_weights(w.padded.rows, w.padded.cols);
   std::vector<float> signal, power, weight;  // A|K|², |F|², multiplicity per bin
