@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include <chrono>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -75,12 +76,20 @@ void BM_CodedPairDepth1280x1024(benchmark::State& state) {
   s.coarse_step = 0.5;  // exactly 30 blur sizes, no fine pass
   s.fine_step = 0.5;
   s.register_pair = state.range(0) != 0;
+  // The first call in a process also measures FFT plans for this size (FFTW wisdom, kept for the
+  // process — the daemon pays it once); it is reported apart and not timed with the rest.
+  const auto c0 = std::chrono::steady_clock::now();
+  pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  state.counters["first_call_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
   for (auto _ : state) {
     const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+    const auto& t = r.report["timing"];
     state.counters["hypotheses"] = static_cast<double>(r.hypotheses.size());
-    state.counters["register_s"] = r.report["timing"]["register_s"].get<double>();
-    state.counters["hypotheses_s"] = r.report["timing"]["hypotheses_s"].get<double>();
-    state.counters["refine_s"] = r.report["timing"]["refine_s"].get<double>();
+    state.counters["register_s"] = t["register_s"].get<double>();
+    state.counters["setup_s"] = t.value("setup_s", 0.0);
+    state.counters["hypotheses_s"] = t["hypotheses_s"].get<double>();
+    state.counters["refine_s"] = t["refine_s"].get<double>();
+    state.counters["allfocus_s"] = t.value("allfocus_s", 0.0);
   }
 }
 BENCHMARK(BM_CodedPairDepth1280x1024)->Arg(0)->Arg(1)->Iterations(2)->Unit(benchmark::kMillisecond)->UseRealTime();
@@ -90,6 +99,12 @@ void BM_Deblur20Depths1280x1024(benchmark::State& state) {
   const cv::Mat t = optics::levin2007_transmittance();
   const cv::Mat img = blur(sharp, pattern_psf(t, 10.0));
   DeblurSettings s;
+  {
+    // the first Deblurrer of a size in a process measures its FFT plans (reported, not timed)
+    const auto c0 = std::chrono::steady_clock::now();
+    Deblurrer first(img, 24, s);
+    state.counters["first_plan_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
+  }
   for (auto _ : state) {
     Deblurrer d(img, 24, s);  // one image spectrum, reused by every depth
     for (int i = 0; i < 20; ++i) benchmark::DoNotOptimize(d.deblur(pattern_psf(t, 1.0 + i)).data);
