@@ -178,9 +178,10 @@ DirectOtf::DirectOtf(int rows, int cols) : rows_(rows), cols_(cols) {
 void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
   CV_Assert(psf.type() == CV_32FC1 && psf.rows % 2 == 1 && psf.cols % 2 == 1);
   const int hy = psf.rows / 2, hx = psf.cols / 2, hc = spectrum_cols();
-  // Row 0: the centre kernel row transformed along x; then for each dy = 1 … hy the sum (row
-  // 2dy−1) and difference (row 2dy) of the transforms of kernel rows hy+dy and hy−dy, which is
-  // what row() needs to share one twiddle between them.
+  // Entry 0: the centre kernel row transformed along x; then for each dy = 1 … hy the sum (entry
+  // 2dy−1) and difference (entry 2dy) of the transforms of kernel rows hy+dy and hy−dy, which is
+  // what row() needs to share one twiddle between them. Entry j is stored as rows 2j (real) and
+  // 2j+1 (imaginary).
   cv::Mat g(psf.rows, hc, CV_64FC2);
   for (int y = 0; y < psf.rows; ++y) {
     const float* p = psf.ptr<float>(y);
@@ -198,36 +199,53 @@ void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
       o[2 * v + 1] = im;
     }
   }
-  columns.create(2 * hy + 1, hc, CV_32FC2);
-  g.row(hy).convertTo(columns.row(0), CV_32FC2);
+  // split real and imaginary rows, so row() runs on plain float arrays
+  columns.create(2 * (2 * hy + 1), hc, CV_32FC1);
+  auto store = [&](int j, const double* src) {
+    float* re = columns.ptr<float>(2 * j);
+    float* im = columns.ptr<float>(2 * j + 1);
+    for (int v = 0; v < hc; ++v) re[v] = static_cast<float>(src[2 * v]), im[v] = static_cast<float>(src[2 * v + 1]);
+  };
+  store(0, g.ptr<double>(hy));
+  std::vector<double> sum(2 * hc), diff(2 * hc);
   for (int dy = 1; dy <= hy; ++dy) {
-    cv::Mat sum = g.row(hy + dy) + g.row(hy - dy), diff = g.row(hy + dy) - g.row(hy - dy);
-    sum.convertTo(columns.row(2 * dy - 1), CV_32FC2);
-    diff.convertTo(columns.row(2 * dy), CV_32FC2);
+    const double* p = g.ptr<double>(hy + dy);
+    const double* m = g.ptr<double>(hy - dy);
+    for (int i = 0; i < 2 * hc; ++i) sum[i] = p[i] + m[i], diff[i] = p[i] - m[i];
+    store(2 * dy - 1, sum.data());
+    store(2 * dy, diff.data());
   }
 }
 
-void DirectOtf::row(const cv::Mat& columns, int u, float* out) const {
-  const int hc = spectrum_cols(), n = 2 * hc, hy = columns.rows / 2;
-  const float* g0 = columns.ptr<float>(0);
-  std::memcpy(out, g0, sizeof(float) * n);
+void DirectOtf::row(const cv::Mat& columns, int u, float* re, float* im) const {
+  const int hc = spectrum_cols(), hy = columns.rows / 4;
+  std::memcpy(re, columns.ptr<float>(0), sizeof(float) * hc);
+  std::memcpy(im, columns.ptr<float>(1), sizeof(float) * hc);
   for (int dy = 1; dy <= hy; ++dy) {
     // e^{−iφ}·G₊ + e^{iφ}·G₋ = cos φ·(G₊+G₋) − i·sin φ·(G₊−G₋), φ = 2π·u·dy/rows
     const int m = static_cast<int>((static_cast<long>(u) * dy) % rows_);
     const float c = row_cos_[m], s = row_sin_[m];
-    const float* sum = columns.ptr<float>(2 * dy - 1);
-    const float* diff = columns.ptr<float>(2 * dy);
-    for (int i = 0; i < n; i += 2) {
-      out[i] += c * sum[i] + s * diff[i + 1];
-      out[i + 1] += c * sum[i + 1] - s * diff[i];
+    const float* sum_re = columns.ptr<float>(4 * dy - 2);
+    const float* sum_im = columns.ptr<float>(4 * dy - 1);
+    const float* diff_re = columns.ptr<float>(4 * dy);
+    const float* diff_im = columns.ptr<float>(4 * dy + 1);
+    for (int v = 0; v < hc; ++v) {
+      re[v] += c * sum_re[v] + s * diff_im[v];
+      im[v] += c * sum_im[v] - s * diff_re[v];
     }
   }
 }
 
 cv::Mat DirectOtf::otf(const cv::Mat& psf) const {
-  cv::Mat columns, k(rows_, spectrum_cols(), CV_32FC2);
+  const int hc = spectrum_cols();
+  cv::Mat columns, k(rows_, hc, CV_32FC2);
+  std::vector<float> re(hc), im(hc);
   transform_columns(psf, columns);
-  for (int u = 0; u < rows_; ++u) row(columns, u, k.ptr<float>(u));
+  for (int u = 0; u < rows_; ++u) {
+    row(columns, u, re.data(), im.data());
+    float* o = k.ptr<float>(u);
+    for (int v = 0; v < hc; ++v) o[2 * v] = re[v], o[2 * v + 1] = im[v];
+  }
   return k;
 }
 

@@ -114,7 +114,7 @@ struct PairWorker {
   cv::Mat r1, r2;        // residual spectra, then F̂0 (destroyed by the inverse FFT)
   cv::Mat s1, s2;        // their images
   cv::Mat sum;           // Σ_i |r_i| / σ_i before the window
-  std::vector<float> k1, k2;  // one OTF row each
+  std::vector<float> k1, k2;  // one OTF row each: real parts, then imaginary parts
 };
 
 // Evaluates depth hypotheses against one registered pair. The image spectra are made once; each
@@ -149,7 +149,7 @@ class PairEvaluator {
 
   // W(d) (image size, CV_32FC1): Σ_i |r_i|/σ_i (in units of σ1) over the window (eq 4.13).
   void residual(double b1, double b2, PairWorker& wk, cv::Mat& w) const {
-    spectra(b1, b2, wk, true);
+    spectra<true>(b1, b2, wk);
     wk.fft.inverse_unnormalised(wk.r1, wk.s1);
     wk.fft.inverse_unnormalised(wk.r2, wk.s2);  // σ1/σ2 and 1/sqrt(rows·cols) are already in
     for (int y = 0; y < roi_.height; ++y) {
@@ -164,7 +164,7 @@ class PairEvaluator {
 
   // f̂0 for one hypothesis (eq 4.3): a view of the worker's buffer, valid until its next use.
   cv::Mat deblurred(double b1, double b2, PairWorker& wk) const {
-    spectra(b1, b2, wk, false);
+    spectra<false>(b1, b2, wk);
     wk.fft.inverse_unnormalised(wk.r1, wk.s1);
     return wk.s1(roi_);
   }
@@ -172,8 +172,9 @@ class PairEvaluator {
   cv::Size size() const { return roi_.size(); }
 
  private:
-  // residuals = true: wk.r1, wk.r2 ← (F̂0·K_i − F_i) scaled for the inverse FFT; false: wk.r1 ← F̂0.
-  void spectra(double b1, double b2, PairWorker& wk, bool residuals) const {
+  // kResiduals: wk.r1, wk.r2 ← (F̂0·K_i − F_i) scaled for the inverse FFT; otherwise wk.r1 ← F̂0.
+  template <bool kResiduals>
+  void spectra(double b1, double b2, PairWorker& wk) const {
     otf_->transform_columns(pattern_psf(t1_, b1), wk.cols1);
     otf_->transform_columns(pattern_psf(t2_, b2), wk.cols2);
     const float w1 = float(1.0 / (s_.sigma1 * s_.sigma1)), w2 = float(1.0 / (s_.sigma2 * s_.sigma2));
@@ -182,11 +183,13 @@ class PairEvaluator {
     const float g1 = float(1.0 / std::sqrt(double(rows_) * cols_));
     const float g2 = float(g1 * s_.sigma1 / s_.sigma2);
     const int n = f1_.cols;
-    float* ka = wk.k1.data();
-    float* kb = wk.k2.data();
+    float* k1r = wk.k1.data();
+    float* k1i = k1r + n;
+    float* k2r = wk.k2.data();
+    float* k2i = k2r + n;
     for (int y = 0; y < rows_; ++y) {
-      otf_->row(wk.cols1, y, ka);
-      otf_->row(wk.cols2, y, kb);
+      otf_->row(wk.cols1, y, k1r, k1i);
+      otf_->row(wk.cols2, y, k2r, k2i);
       const float* a = f1_.ptr<float>(y);
       const float* b = f2_.ptr<float>(y);
       const float* ia = inv_a_.ptr<float>(y);
@@ -194,20 +197,21 @@ class PairEvaluator {
       float* rb = wk.r2.ptr<float>(y);
       for (int x = 0; x < n; ++x) {
         const float ar = a[2 * x], ai = a[2 * x + 1], br = b[2 * x], bi = b[2 * x + 1];
-        const float k1r = ka[2 * x], k1i = ka[2 * x + 1], k2r = kb[2 * x], k2i = kb[2 * x + 1];
         // eq 4.3 with each image weighted by its own noise (σ1 = σ2 gives eq 4.3 exactly):
         // F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A)
-        const float nr = w1 * (ar * k1r + ai * k1i) + w2 * (br * k2r + bi * k2i);
-        const float ni = w1 * (ai * k1r - ar * k1i) + w2 * (bi * k2r - br * k2i);
-        const float den = w1 * (k1r * k1r + k1i * k1i) + w2 * (k2r * k2r + k2i * k2i) + ia[x];
-        const float inv = den > 0 ? 1.0f / den : 0.0f;
+        const float nr = w1 * (ar * k1r[x] + ai * k1i[x]) + w2 * (br * k2r[x] + bi * k2i[x]);
+        const float ni = w1 * (ai * k1r[x] - ar * k1i[x]) + w2 * (bi * k2r[x] - br * k2i[x]);
+        const float den = w1 * (k1r[x] * k1r[x] + k1i[x] * k1i[x]) + w2 * (k2r[x] * k2r[x] + k2i[x] * k2i[x]) + ia[x];
+        // den > 0 in every bin: K_i(0) = 1 (unit-sum PSFs) at DC, 1/A > 0 elsewhere; no guard, so
+        // the loop vectorises
+        const float inv = 1.0f / den;
         const float fr = nr * inv, fi = ni * inv;
-        if (residuals) {
+        if constexpr (kResiduals) {
           // residuals F̂0·K_i − F_i (eq 4.12)
-          ra[2 * x] = g1 * (fr * k1r - fi * k1i - ar);
-          ra[2 * x + 1] = g1 * (fr * k1i + fi * k1r - ai);
-          rb[2 * x] = g2 * (fr * k2r - fi * k2i - br);
-          rb[2 * x + 1] = g2 * (fr * k2i + fi * k2r - bi);
+          ra[2 * x] = g1 * (fr * k1r[x] - fi * k1i[x] - ar);
+          ra[2 * x + 1] = g1 * (fr * k1i[x] + fi * k1r[x] - ai);
+          rb[2 * x] = g2 * (fr * k2r[x] - fi * k2i[x] - br);
+          rb[2 * x + 1] = g2 * (fr * k2i[x] + fi * k2r[x] - bi);
         } else {
           ra[2 * x] = g1 * fr;
           ra[2 * x + 1] = g1 * fi;

@@ -116,17 +116,18 @@ cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
   const int n = w.spectrum.cols;
   cv::parallel_for_(cv::Range(0, w.spectrum.rows), [&](const cv::Range& range) {
     std::vector<float> krow(2 * n);
+    float* k_re = krow.data();
+    float* k_im = k_re + n;
     for (int r = range.start; r < range.end; ++r) {
-      w.otf->row(w.columns, r, krow.data());
+      w.otf->row(w.columns, r, k_re, k_im);
       const float* f = w.spectrum.ptr<float>(r);
-      const float* kk = krow.data();
       const float* ia = w.inv_a.ptr<float>(r);
       float* o = w.estimate.ptr<float>(r);
       for (int c = 0; c < n; ++c) {
-        const float kr = kk[2 * c], ki = kk[2 * c + 1], fr = f[2 * c], fi = f[2 * c + 1];
+        const float kr = k_re[c], ki = k_im[c], fr = f[2 * c], fi = f[2 * c + 1];
         // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
         const float den = kr * kr + ki * ki + (prior ? s2 * ia[c] : lambda);
-        const float inv = den > 0 ? g / den : 0.0f;
+        const float inv = den > 0 ? g / den : 0.0f;  // σ = 0 or λ = 0 can leave a bin empty
         // F·K̄ = (fr + i fi)(kr − i ki)
         o[2 * c] = (fr * kr + fi * ki) * inv;
         o[2 * c + 1] = (fi * kr - fr * ki) * inv;

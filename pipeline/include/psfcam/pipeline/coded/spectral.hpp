@@ -85,11 +85,11 @@ class DirectOtf {
   int rows() const { return rows_; }
   int spectrum_cols() const { return cols_ / 2 + 1; }
 
-  // The kernel transformed along x: k × (cols/2+1) complex values, the input of row(). `columns`
-  // is reused storage (CV_32FC2).
+  // The kernel transformed along x (folded by ±y, real and imaginary parts apart), the input of
+  // row(). `columns` is reused storage.
   void transform_columns(const cv::Mat& psf, cv::Mat& columns) const;
-  // One spectrum row u (cols/2+1 complex values, interleaved re/im) from transform_columns' output.
-  void row(const cv::Mat& columns, int u, float* out) const;
+  // Spectrum row u (cols/2+1 values: real parts to `re`, imaginary parts to `im`).
+  void row(const cv::Mat& columns, int u, float* re, float* im) const;
   // The whole half-spectrum OTF (CV_32FC2 rows × (cols/2+1)), as psf_to_otf.
   cv::Mat otf(const cv::Mat& psf) const;
 
