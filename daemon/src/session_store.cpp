@@ -1,5 +1,7 @@
 #include "psfcam/daemon/session_store.hpp"
 
+#include <spdlog/spdlog.h>
+
 #include <sys/statvfs.h>
 
 #include <algorithm>
@@ -101,7 +103,14 @@ void SessionWriter::finish(const std::string& status, const std::string& reason,
   finished_ = true;
   std::string final_status = status;
   if (tiff_ && tiff_->pages() > 0) {
-    tiff_->finish();
+    try {
+      tiff_->finish();
+    } catch (const imageio::ImageIoError&) {
+      // A half-written page (full disk): meta.json keeps saying "capturing" and the partial files
+      // stay, so SessionStore::recover salvages the complete pages with their records.
+      jsonl_.close();
+      throw;
+    }
   } else if (tiff_) {
     tiff_.reset();
     std::error_code ec;
@@ -109,14 +118,16 @@ void SessionWriter::finish(const std::string& status, const std::string& reason,
     if (final_status == "complete") final_status = "failed";
   }
   jsonl_.close();
-  std::error_code ec;
-  fs::remove(dir_ / "frames.jsonl.partial", ec);
   meta_["frames"] = records_;
   meta_["status"] = final_status;
   meta_["status_reason"] = reason;
   meta_["finished_realtime"] = utc_now_iso();
   for (const auto& [k, v] : extra.items()) meta_[k] = v;
+  // The per-frame records leave frames.jsonl.partial only once meta.json holds them: on a full disk
+  // write_meta throws, meta.json still says "capturing" and the partial files are recovered later.
   write_meta();
+  std::error_code ec;
+  fs::remove(dir_ / "frames.jsonl.partial", ec);
 }
 
 SessionStore::SessionStore(fs::path data_dir) : root_(std::move(data_dir)) {
@@ -145,49 +156,108 @@ std::vector<std::string> SessionStore::recover() {
   std::error_code ec;
   for (const auto& entry : fs::directory_iterator(root_ / "sessions", ec)) {
     if (!entry.is_directory()) continue;
-    const fs::path dir = entry.path();
-    const fs::path meta_path = dir / "meta.json";
-    nlohmann::json meta;
     try {
-      meta = read_json_file(meta_path);
-    } catch (const SessionError&) {
-      continue;  // not a session folder (or meta.json never written): leave it alone
+      if (recover_dir(entry.path())) recovered.push_back(entry.path().filename().string());
+    } catch (const std::exception& e) {
+      // Most likely a full disk: the session keeps its partial files and is tried again next time.
+      spdlog::warn("session {}: recovery postponed: {}", entry.path().filename().string(), e.what());
     }
-    if (meta.value("status", "") != "capturing") continue;
-    // Salvage frames: complete pages of frames.tif.partial and their frames.jsonl records.
-    std::vector<nlohmann::json> records;
-    {
-      std::ifstream jl(dir / "frames.jsonl.partial");
-      std::string line;
-      while (std::getline(jl, line)) {
-        nlohmann::json r = nlohmann::json::parse(line, nullptr, false);
-        if (r.is_discarded()) break;  // a torn last line
-        records.push_back(r);
-      }
-    }
-    const fs::path partial = imageio::TiffAppender::partial_path(dir / "frames.tif");
-    std::size_t pages = 0;
-    if (fs::exists(partial)) {
-      try {
-        auto frames = imageio::read_tiff(partial, /*allow_truncated=*/true);
-        pages = std::min(frames.size(), records.size());
-        frames.resize(pages);
-        if (pages > 0) imageio::write_tiff(dir / "frames.tif", frames, "psfcam session " + dir.filename().string());
-      } catch (const imageio::ImageIoError&) {
-        pages = 0;
-      }
-      fs::remove(partial, ec);
-    }
-    records.resize(std::min(records.size(), pages));
-    fs::remove(dir / "frames.jsonl.partial", ec);
-    meta["frames"] = records;
-    meta["status"] = pages > 0 ? "incomplete" : "failed";
-    meta["status_reason"] = "the daemon stopped during the capture; " + std::to_string(pages) + " frame(s) recovered";
-    if (meta.contains("counters")) meta["counters"]["saved"] = pages;
-    imageio::atomic_write(meta_path, meta.dump(2) + "\n");
-    recovered.push_back(dir.filename().string());
   }
   return recovered;
+}
+
+std::vector<std::string> SessionStore::recover(const std::vector<std::string>& ids) {
+  std::vector<std::string> recovered;
+  for (const auto& id : ids) {
+    if (!valid_id(id)) continue;
+    try {
+      if (recover_dir(root_ / "sessions" / id)) recovered.push_back(id);
+    } catch (const std::exception& e) {
+      spdlog::warn("session {}: recovery postponed: {}", id, e.what());
+    }
+  }
+  return recovered;
+}
+
+void SessionStore::defer_recovery(const std::string& id) {
+  std::lock_guard lk(m_);
+  if (std::find(deferred_.begin(), deferred_.end(), id) == deferred_.end()) deferred_.push_back(id);
+}
+
+std::vector<std::string> SessionStore::recover_deferred() {
+  std::vector<std::string> ids;
+  {
+    std::lock_guard lk(m_);
+    ids.swap(deferred_);
+  }
+  if (ids.empty()) return ids;
+  const auto done = recover(ids);
+  std::lock_guard lk(m_);
+  for (const auto& id : ids)
+    if (std::find(done.begin(), done.end(), id) == done.end()) deferred_.push_back(id);
+  return done;
+}
+
+bool SessionStore::recover_dir(const fs::path& dir) {
+  const fs::path meta_path = dir / "meta.json";
+  nlohmann::json meta;
+  try {
+    meta = read_json_file(meta_path);
+  } catch (const SessionError&) {
+    return false;  // not a session folder (or meta.json never written): leave it alone
+  }
+  if (meta.value("status", "") != "capturing") return false;
+  // Salvage frames: complete pages of frames.tif.partial and their frames.jsonl records.
+  std::vector<nlohmann::json> records;
+  {
+    std::ifstream jl(dir / "frames.jsonl.partial");
+    std::string line;
+    while (std::getline(jl, line)) {
+      nlohmann::json r = nlohmann::json::parse(line, nullptr, false);
+      if (r.is_discarded()) break;  // a torn last line
+      records.push_back(r);
+    }
+  }
+  // The frames are in frames.tif.partial (cut off while appending) or, when meta.json could not be
+  // written after frames.tif was finalised (full disk), in frames.tif.
+  const fs::path final_tif = dir / "frames.tif";
+  const fs::path partial = imageio::TiffAppender::partial_path(final_tif);
+  const fs::path source = fs::exists(partial) ? partial : final_tif;
+  std::size_t pages = 0;
+  if (fs::exists(source)) {
+    std::vector<cv::Mat> frames;
+    try {
+      frames = imageio::read_tiff(source, /*allow_truncated=*/true);
+    } catch (const imageio::ImageIoError&) {
+      frames.clear();  // not one readable page
+    }
+    pages = std::min(frames.size(), records.size());
+    bool intact = false;
+    if (pages > 0 && pages == frames.size()) {
+      try {
+        intact = imageio::read_tiff(source, /*allow_truncated=*/false).size() == pages;
+      } catch (const imageio::ImageIoError&) {
+      }
+    }
+    if (pages > 0 && intact) {
+      if (source == partial) fs::rename(partial, final_tif);  // as it is: no copy, no extra space
+    } else if (pages > 0) {
+      frames.resize(pages);
+      // Throws on a full disk: nothing is removed and the session is tried again later.
+      imageio::write_tiff(final_tif, frames, "psfcam session " + dir.filename().string());
+    }
+  }
+  records.resize(std::min(records.size(), pages));
+  meta["frames"] = records;
+  meta["status"] = pages > 0 ? "incomplete" : "failed";
+  meta["status_reason"] = "the capture was cut off (daemon stopped or disk full); " + std::to_string(pages) +
+                          " frame(s) recovered";
+  if (meta.contains("counters")) meta["counters"]["saved"] = pages;
+  imageio::atomic_write(meta_path, meta.dump(2) + "\n");
+  std::error_code ec;
+  fs::remove(partial, ec);
+  fs::remove(dir / "frames.jsonl.partial", ec);
+  return true;
 }
 
 fs::path SessionStore::path_of(const std::string& id) const {

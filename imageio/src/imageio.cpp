@@ -224,6 +224,7 @@ struct TiffAppender::Impl {
   fs::path partial;
   std::string description;
   int fd = -1;
+  bool broken = false;  // a page write failed part-way
 };
 
 fs::path TiffAppender::partial_path(const fs::path& path) { return fs::path(path.string() + ".partial"); }
@@ -243,8 +244,17 @@ TiffAppender::~TiffAppender() {
 
 void TiffAppender::append(const cv::Mat& page) {
   if (!impl_->tif) throw ImageIoError(path_, "already finished");
+  if (impl_->broken) throw ImageIoError(path_, "an earlier page failed to write; no more pages are added");
+  check_page_type(path_, page);
+  // From here a failure leaves a half-written page: the file stays .partial (finish refuses).
+  impl_->broken = true;
   write_page(impl_->tif, path_, page, impl_->description, pages_ == 0, static_cast<int>(pages_));
-  TIFFFlush(impl_->tif);
+  // The flush is where a full disk shows: the page counts only once it is on disk.
+  g_tiff_error.clear();
+  if (TIFFFlush(impl_->tif) != 1)
+    throw ImageIoError(path_, "writing page " + std::to_string(pages_) + " failed" +
+                                  (g_tiff_error.empty() ? std::string() : ": " + g_tiff_error) + " (disk full?)");
+  impl_->broken = false;
   ++pages_;
   bytes_ += page.total() * page.elemSize();
 }
@@ -253,6 +263,9 @@ void TiffAppender::finish() {
   if (!impl_->tif) return;
   TIFFClose(impl_->tif);
   impl_->tif = nullptr;
+  if (impl_->broken)
+    throw ImageIoError(path_, "not finalised: its last page failed to write; " + impl_->partial.string() +
+                                  " keeps the " + std::to_string(pages_) + " complete page(s)");
   commit_rename(impl_->partial, path_);
 }
 

@@ -1,7 +1,11 @@
 #include <gtest/gtest.h>
 
+#include <sys/wait.h>
+#include <unistd.h>
+
 #include <filesystem>
 #include <fstream>
+#include <functional>
 
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/imageio/imageio.hpp"
@@ -21,6 +25,28 @@ struct TempDir {
   ~TempDir() { fs::remove_all(path); }
 };
 cv::Mat frame(int v) { return cv::Mat(8, 12, CV_16UC1, cv::Scalar(v)); }
+
+// Runs `body` in a child process that then dies without any destructor or exit handler running,
+// as a SIGKILLed daemon would. Returns the id `body` wrote to `id_file`.
+std::string in_dying_child(const fs::path& id_file, const std::function<std::string()>& body) {
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    std::string id;
+    try {
+      id = body();
+    } catch (...) {
+      ::_exit(3);
+    }
+    std::ofstream(id_file) << id;
+    ::_exit(0);
+  }
+  int status = 0;
+  ::waitpid(pid, &status, 0);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0);
+  std::string id;
+  std::ifstream(id_file) >> id;
+  return id;
+}
 }  // namespace
 
 TEST(SessionStore, CompleteSessionHasFramesAndMeta) {
@@ -46,15 +72,13 @@ TEST(SessionStore, CompleteSessionHasFramesAndMeta) {
 
 TEST(SessionStore, CaptureCutOffIsRecoveredAsIncompleteWithItsFrames) {
   TempDir t;
-  std::string id;
-  {
+  // The writer's process dies mid-capture: nothing is finished or tidied up.
+  const std::string id = in_dying_child(t.path / "id", [&] {
     SessionStore store(t.path);
     auto w = store.create("sweep", nlohmann::json::object());
-    id = w->id();
     for (int i = 0; i < 4; ++i) w->add_frame(frame(i + 1), {{"index", i}});
-    // Simulate SIGKILL: the writer is never finished; leak it so no destructor tidies up.
-    (void)w.release();
-  }
+    return w.release()->id();  // the dying process never destroys the writer
+  });
   SessionStore store(t.path);
   const auto recovered = store.recover();
   ASSERT_EQ(recovered.size(), 1u);
@@ -98,4 +122,58 @@ TEST(SessionStore, DeleteRefusesTheActiveSession) {
   w->finish("failed", "test", {});
   store.remove(w->id(), "");
   EXPECT_THROW(store.path_of(w->id()), SessionError);
+}
+
+// A full disk after frames.tif was finalised: meta.json still says "capturing" and one frame's
+// record never reached frames.jsonl. Recovery keeps the frames that have a record, and only those.
+TEST(SessionStore, RecoveryAfterMetaCouldNotBeWrittenKeepsFramesWithRecords) {
+  TempDir t;
+  const std::string id = in_dying_child(t.path / "id", [&] {  // as if finish failed before meta.json
+    SessionStore store(t.path);
+    auto w = store.create("sweep", nlohmann::json::object());
+    for (int i = 0; i < 3; ++i) w->add_frame(frame(10 + i), {{"index", i}});
+    return w.release()->id();  // the dying process never destroys the writer
+  });
+  SessionStore store(t.path);
+  const fs::path dir = store.path_of(id);
+  // frames.tif finalised with 3 pages; frames.jsonl.partial holds 2 records (the third was lost).
+  fs::rename(psfcam::imageio::TiffAppender::partial_path(dir / "frames.tif"), dir / "frames.tif");
+  {
+    std::ofstream jl(dir / "frames.jsonl.partial", std::ios::trunc);
+    jl << R"({"index":0})" << '\n' << R"({"index":1})" << '\n';
+  }
+  store.defer_recovery(id);
+  EXPECT_EQ(store.recover_deferred(), std::vector<std::string>{id});
+  const auto meta = read_json_file(dir / "meta.json");
+  EXPECT_EQ(meta["status"], "incomplete");
+  ASSERT_EQ(meta["frames"].size(), 2u);
+  const auto pages = psfcam::imageio::read_tiff(dir / "frames.tif");
+  ASSERT_EQ(pages.size(), 2u);  // page count matches the records again
+  EXPECT_EQ(pages[1].at<std::uint16_t>(0, 0), 11);
+  EXPECT_FALSE(fs::exists(dir / "frames.jsonl.partial"));
+  EXPECT_TRUE(store.recover_deferred().empty());
+}
+
+// A torn last page (the write that met the full disk): the pages before it are kept.
+TEST(SessionStore, RecoveryDropsATornLastPage) {
+  TempDir t;
+  const std::string id = in_dying_child(t.path / "id", [&] {
+    SessionStore store(t.path);
+    auto w = store.create("sweep", nlohmann::json::object());
+    for (int i = 0; i < 3; ++i) w->add_frame(frame(20 + i), {{"index", i}});
+    return w.release()->id();  // the dying process never destroys the writer
+  });
+  SessionStore store(t.path);
+  const fs::path dir = store.path_of(id);
+  const fs::path partial = psfcam::imageio::TiffAppender::partial_path(dir / "frames.tif");
+  fs::resize_file(partial, fs::file_size(partial) - 40);  // cut into the last page
+  ASSERT_EQ(store.recover(), std::vector<std::string>{id});
+  const auto meta = read_json_file(dir / "meta.json");
+  EXPECT_EQ(meta["status"], "incomplete");
+  const auto pages = psfcam::imageio::read_tiff(dir / "frames.tif");
+  EXPECT_EQ(meta["frames"].size(), pages.size());
+  EXPECT_GE(pages.size(), 2u);
+  EXPECT_LE(pages.size(), 3u);
+  EXPECT_EQ(pages[0].at<std::uint16_t>(0, 0), 20);
+  EXPECT_FALSE(fs::exists(partial));
 }

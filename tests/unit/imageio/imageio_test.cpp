@@ -1,5 +1,10 @@
 #include <gtest/gtest.h>
 
+#include <sys/resource.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <csignal>
 #include <filesystem>
 #include <fstream>
 
@@ -59,10 +64,16 @@ TEST(ImageIo, MissingAndCorruptFilesAreNamedErrors) {
 
 TEST(ImageIo, AppenderLeavesReadablePagesWhenNotFinished) {
   const fs::path p = tmp("a.tif");
-  {
-    auto* app = new TiffAppender(p);  // never finished nor destroyed: as if the process died
-    for (int i = 0; i < 3; ++i) app->append(cv::Mat(6, 7, CV_16UC1, cv::Scalar(i + 1)));
+  // The writing process dies with the appender open: no destructor, no exit handler runs.
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    TiffAppender app(p);
+    for (int i = 0; i < 3; ++i) app.append(cv::Mat(6, 7, CV_16UC1, cv::Scalar(i + 1)));
+    ::_exit(0);
   }
+  int status = 0;
+  ::waitpid(pid, &status, 0);
+  ASSERT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0);
   EXPECT_FALSE(fs::exists(p));
   auto pages = read_tiff(TiffAppender::partial_path(p), true);
   ASSERT_GE(pages.size(), 2u);  // at least every page before the last is complete on disk
@@ -90,4 +101,60 @@ TEST(ImageIo, PreviewHandlesNaN) {
   ASSERT_FALSE(png.empty());
   EXPECT_EQ(png.at<cv::Vec3b>(0, 9), cv::Vec3b(0, 0, 0));
   fs::remove(tmp("p.png"));
+}
+
+// /dev/full answers every write with ENOSPC: the file cannot even be started.
+TEST(ImageIo, AppenderOnAFullDiskFailsAtCreationNamingTheFile) {
+  if (!fs::exists("/dev/full")) GTEST_SKIP() << "no /dev/full";
+  const fs::path path = tmp("full.tif");
+  fs::remove(TiffAppender::partial_path(path));
+  fs::create_symlink("/dev/full", TiffAppender::partial_path(path));
+  try {
+    TiffAppender app(path, "full disk");
+    FAIL() << "an appender was created on a full disk";
+  } catch (const ImageIoError& e) {
+    EXPECT_EQ(e.path(), path);
+    EXPECT_NE(std::string(e.what()).find("cannot create"), std::string::npos) << e.what();
+  }
+  EXPECT_FALSE(fs::exists(path));
+  fs::remove(TiffAppender::partial_path(path));
+}
+
+// The disk fills up part-way through a stack: a file-size limit makes every write past 400 KiB
+// fail (EFBIG) as a full disk would (ENOSPC). Pages before it stay readable, the torn page is not
+// counted, no page follows it, and the file is never renamed to its final name.
+TEST(ImageIo, AppenderThatRunsOutOfSpaceKeepsItsCompletePagesAndRefusesToFinalise) {
+  const fs::path path = tmp("fills.tif");
+  fs::remove(path);
+  fs::remove(TiffAppender::partial_path(path));
+  const cv::Mat page(256, 320, CV_16UC1, cv::Scalar(1234));  // 160 KiB
+  rlimit old{};
+  ASSERT_EQ(::getrlimit(RLIMIT_FSIZE, &old), 0);
+  auto* old_handler = std::signal(SIGXFSZ, SIG_IGN);
+  std::size_t pages = 0;
+  std::string error;
+  {
+    TiffAppender app(path, "fills up");
+    rlimit lim = old;
+    lim.rlim_cur = 400 * 1024;
+    ASSERT_EQ(::setrlimit(RLIMIT_FSIZE, &lim), 0);
+    try {
+      for (int i = 0; i < 10; ++i) app.append(page);
+    } catch (const ImageIoError& e) {
+      error = e.what();
+      EXPECT_EQ(e.path(), path);
+    }
+    pages = app.pages();
+    EXPECT_THROW(app.append(page), ImageIoError);
+    ::setrlimit(RLIMIT_FSIZE, &old);
+    EXPECT_THROW(app.finish(), ImageIoError);
+  }
+  std::signal(SIGXFSZ, old_handler);
+  EXPECT_NE(error.find("disk full"), std::string::npos) << error;
+  EXPECT_EQ(pages, 2u);  // 2 × 160 KiB fit under 400 KiB, the third does not
+  EXPECT_FALSE(fs::exists(path));
+  const auto back = read_tiff(TiffAppender::partial_path(path), /*allow_truncated=*/true);
+  ASSERT_GE(back.size(), pages);
+  EXPECT_EQ(back[1].at<std::uint16_t>(100, 100), 1234);
+  fs::remove(TiffAppender::partial_path(path));
 }

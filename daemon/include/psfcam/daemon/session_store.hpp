@@ -45,6 +45,8 @@ class SessionWriter {
   std::size_t frames() const { return records_.size(); }
   std::uint64_t bytes_written() const;
   // Writes the final meta.json with `status` ("complete", "incomplete", "failed") and counters.
+  // Throws imageio::ImageIoError when meta.json cannot be written (full disk); the partial files
+  // are then kept for SessionStore::recover.
   void finish(const std::string& status, const std::string& reason, const nlohmann::json& extra);
   nlohmann::json& meta() { return meta_; }
 
@@ -68,7 +70,14 @@ class SessionStore {
   std::unique_ptr<SessionWriter> create(const std::string& mode, nlohmann::json meta);
   // Marks every session left `capturing` (crash, SIGKILL) as incomplete, salvaging complete frames.
   // Returns the ids it recovered.
+  // A session whose frames.tif.partial cannot be turned into frames.tif (full disk) keeps its
+  // partial files and stays `capturing`; it is tried again on the next call.
   std::vector<std::string> recover();
+  // The same for the named sessions only (those a failed finish left behind).
+  std::vector<std::string> recover(const std::vector<std::string>& ids);
+  // A session a failed finish left behind; recover_deferred() retries those (returns the recovered).
+  void defer_recovery(const std::string& id);
+  std::vector<std::string> recover_deferred();
 
   nlohmann::json list(std::size_t limit) const;
   nlohmann::json describe(const std::string& id) const;
@@ -81,9 +90,11 @@ class SessionStore {
   double free_mb() const;
 
  private:
+  bool recover_dir(const std::filesystem::path& dir);
   std::filesystem::path root_;
   mutable std::mutex m_;
   unsigned seq_ = 0;
+  std::vector<std::string> deferred_;
 };
 
 nlohmann::json read_json_file(const std::filesystem::path& file);
