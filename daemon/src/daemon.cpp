@@ -197,9 +197,11 @@ json Daemon::status() {
   json devs = json::object();
   for (auto* d : devices()) devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}};
   std::string fault_device;
+  json trigger_latency;
   {
     std::lock_guard lk(session_m_);
     fault_device = fault_device_;
+    trigger_latency = last_trigger_latency_;
   }
   const State s = state_.state();
   json active = json::array();
@@ -212,6 +214,7 @@ json Daemon::status() {
           {"counters", counters_.to_json()},
           {"jobs", active},
           {"clients", clients_},
+          {"trigger_latency", trigger_latency},
           {"uptime_s", now_s() - started_s_},
           {"data_dir", cfg_.data_dir.string()},
           {"free_disk_mb", store_.free_mb()},
@@ -482,7 +485,12 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
                        continue_flag_ = false;
                        continue_cv_.wait(lk, [&] { return continue_flag_ || job.cancel || stopping_; });
                        return continue_flag_ && !job.cancel;
-                     }};
+                     },
+                     [&](const json& latency) {
+                       std::lock_guard lk(session_m_);
+                       last_trigger_latency_ = latency;
+                     },
+                     nullptr};
   json result;
   try {
     result = run_capture(req, ctx);
@@ -512,7 +520,8 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
   if (req.process && cfg_.run_pipeline_after_capture) {
     state_.transition(State::processing, req.mode + " pipeline");
     try {
-      result["pipeline"] = pipeline_job(job, req.mode, result["path"], json::object());
+      result["pipeline"] = pipeline_job(job, req.mode, result["path"], json::object(), ctx.streamed);
+      ctx.streamed.reset();
     } catch (const RpcError& e) {
       // The capture itself succeeded: report the pipeline failure, keep the session.
       result["pipeline"] = {{"error", {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}}}};
@@ -523,8 +532,10 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
   return result;
 }
 
-json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params) {
+json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params,
+                          std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed) {
   pipeline::RunContext ctx;
+  ctx.streamed = std::move(streamed);
   ctx.session_dir = session_dir;
   ctx.params = params;
   ctx.cancel = &job.cancel;

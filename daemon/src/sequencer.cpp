@@ -15,6 +15,7 @@
 #include "psfcam/optics/sweep_plan.hpp"
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/proto/protocol.hpp"
 #include "psfcam/proto/schema.hpp"
@@ -489,6 +490,17 @@ json run_sweep(Run& run) {
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames");
 
+  // Live path: each frame goes into the in-focus accumulation as it arrives (buffers for the whole
+  // plan allocated here), so the pipeline after the capture has only the index maps left to do.
+  std::shared_ptr<pipeline::sweep::StreamingAllInFocus> live;
+  if (run.req.process && ctx.cfg.run_pipeline_after_capture) {
+    try {
+      live = std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n, cs.bit_depth);
+    } catch (const std::exception& e) {
+      run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+    }
+  }
+
   Readback rb;
   rb.add(focus.position());
   focus.move_to(plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s);
@@ -556,6 +568,14 @@ json run_sweep(Run& run) {
     rec["focus_distance_m"] = finite_or_null(z);
     if (!std::isfinite(z)) rec["focus_at_infinity"] = true;
     run.save(*fr, rec);
+    if (live) {
+      try {
+        live->push(fr->image, slot);
+      } catch (const std::exception& e) {
+        live.reset();
+        run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+      }
+    }
     ctx.progress(static_cast<double>(run.saved) / n * 0.9, "capturing");
     json pe{{"job", ctx.job_id}, {"kind", "capture"}, {"stage", "capturing"}, {"fraction", static_cast<double>(run.saved) / n},
             {"frames_acquired", run.saved}, {"frames_expected", n}};
@@ -573,7 +593,9 @@ json run_sweep(Run& run) {
       throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': " + std::to_string(missing) + " frame(s) missing",
                      {{"limit", "overflow"}});
   }
-  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing}};
+  if (live && live->complete()) ctx.streamed = live;
+  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing},
+          {"streamed_to_pipeline", live ? live->pushed() : 0}};
 }
 
 json run_pair(Run& run) {
@@ -688,6 +710,38 @@ void park_safely(drivers::Rig& rig) {
   }
 }
 
+// Trigger-to-exposure latency before a capture, when the rig profile asks for it with
+// devices.trigger.latency_probe {output, input, pulses, period_ms, width_us}: pulses on the output
+// line (the exposure trigger) timed against the rising edges of the input (the camera's strobe),
+// with the camera not yet streaming. Null with a reason when the rig has no probe.
+json probe_trigger_latency(CaptureContext& ctx) {
+  const json& dev = ctx.cfg.rig.value("devices", json::object());
+  const json probe = dev.contains("trigger") ? dev["trigger"].value("latency_probe", json()) : json();
+  if (!ctx.rig.trigger || !probe.is_object()) return {{"measured", false}, {"why", "the rig profile has no devices.trigger.latency_probe"}};
+  const auto out = probe.value("output", std::string("exposure"));
+  const auto in = probe.value("input", std::string("strobe"));
+  const int pulses = probe.value("pulses", 8);
+  const auto period = std::chrono::milliseconds(probe.value("period_ms", 5));
+  const auto width = std::chrono::microseconds(probe.value("width_us", 100));
+  try {
+    const auto stats = drivers::measure_trigger_latency(*ctx.rig.trigger, out, in, pulses, width, period);
+    json j = stats.to_json();
+    j["measured"] = stats.observed > 0;
+    j["output"] = out;
+    j["input"] = in;
+    if (stats.observed < stats.pulses)
+      ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "trigger_edges_missed"},
+                                     {"message", std::to_string(stats.pulses - stats.observed) + " of " +
+                                                     std::to_string(stats.pulses) + " strobe edges on '" + in +
+                                                     "' were not seen within " + std::to_string(period.count()) + " ms"}});
+    return j;
+  } catch (const drivers::DeviceError& e) {
+    // Lines missing or the controller gone: the capture does not need the figure, so it goes on.
+    ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "trigger_probe_failed"}, {"message", e.what()}});
+    return {{"measured", false}, {"why", std::string(e.device()) + ": " + e.what()}};
+  }
+}
+
 }  // namespace
 
 json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
@@ -701,6 +755,9 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
                    {{"limit", first["limit"]}, {"violations", plan["violations"]}});
   }
   ctx.state.transition(State::armed, req.mode);
+  for (const auto& id : ctx.store.recover_deferred())
+    ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "session_recovered"},
+                                   {"message", "session " + id + " (cut off by a full disk) was recovered"}});
   json meta{{"rig", ctx.cfg.rig}, {"plan", plan}, {"params", req.params}};
   Run run{req, ctx, nullptr};
   try {
@@ -708,23 +765,46 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   } catch (const SessionError& e) {
     ctx.state.transition(State::idle, "session could not be created");
     throw RpcError(ErrorCode::io_error, e.what(), {{"path", ctx.store.root().string()}});
+  } catch (const imageio::ImageIoError& e) {
+    ctx.state.transition(State::idle, "session could not be created");
+    throw RpcError(ErrorCode::io_error, std::string("cannot create the session: ") + e.what(), {{"path", e.path().string()}});
   }
   ctx.on_session(run.session->id());
   json result;
+  json latency;
+  // On a full disk the final meta.json cannot be written: the session keeps its partial files and
+  // is recovered at the next capture (or start). Returns the error, empty when it was written.
+  auto finish = [&](const std::string& status, const std::string& reason) -> std::string {
+    try {
+      run.session->finish(status, reason, {{"counters", ctx.counters.to_json()}, {"trigger_latency", latency}});
+      return {};
+    } catch (const imageio::ImageIoError& e) {
+      ctx.store.defer_recovery(run.session->id());
+      run.warn("session_not_finalised", "session " + run.session->id() + ": " + e.what() +
+                                            "; its frames are kept and recovered at the next capture");
+      return e.what();
+    }
+  };
   try {
+    latency = probe_trigger_latency(ctx);
+    if (ctx.on_trigger_latency) ctx.on_trigger_latency(latency);
     result = req.mode == "sweep" ? run_sweep(run) : run_pair(run);
   } catch (const RpcError& e) {
     park_safely(ctx.rig);
-    run.session->finish(run.saved > 0 ? "incomplete" : "failed", e.what(), {{"counters", ctx.counters.to_json()}});
+    finish(run.saved > 0 ? "incomplete" : "failed", e.what());
     throw;
   } catch (const drivers::DeviceError& e) {
     park_safely(ctx.rig);
-    run.session->finish(run.saved > 0 ? "incomplete" : "failed", std::string(e.device()) + ": " + e.what(),
-                        {{"counters", ctx.counters.to_json()}});
+    finish(run.saved > 0 ? "incomplete" : "failed", std::string(e.device()) + ": " + e.what());
     throw device_error(e);
   }
   park_safely(ctx.rig);
-  run.session->finish("complete", "", {{"counters", ctx.counters.to_json()}});
+  if (const std::string err = finish("complete", ""); !err.empty())
+    throw RpcError(ErrorCode::io_error,
+                   "all frames were captured but the session could not be finalised: " + err +
+                       " (free space; the session is recovered at the next capture)",
+                   {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
+  result["trigger_latency"] = latency;
   result["session"] = run.session->id();
   result["path"] = run.session->dir().string();
   result["counters"] = ctx.counters.to_json();

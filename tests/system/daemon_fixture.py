@@ -91,6 +91,7 @@ class Daemon:
     def kill9(self):
         self.proc.send_signal(signal.SIGKILL)
         self.proc.wait(timeout=10)
+        self.log.close()
 
     def stop(self, timeout=30.0):
         if self.proc and self.proc.poll() is None:
@@ -100,7 +101,7 @@ class Daemon:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        if getattr(self, "log", None):
+        if getattr(self, "log", None) and not self.log.closed:
             self.log.close()
         return self.proc.returncode if self.proc else None
 

@@ -5,11 +5,12 @@ import os
 import shutil
 import socket
 import subprocess
+import tempfile
 import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, run_cli, wait_until
+from daemon_fixture import Daemon, run_cli, small_rig, wait_until
 
 
 def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
@@ -144,6 +145,14 @@ class DaemonBasics(unittest.TestCase):
             desc = c.call("session.describe", {"session": final["session"]})
             meta = desc["meta"]
             self.assertEqual(meta["status"], "complete")
+            # The rig's latency probe: the mock loops the exposure line back to the strobe input
+            # after 35 us with 3 us Gaussian jitter, so the mean of 8 pulses is 35 +- 4 (4 sigma).
+            lat = meta["trigger_latency"]
+            self.assertTrue(lat["measured"], lat)
+            self.assertEqual((lat["pulses"], lat["observed"]), (8, 8))
+            self.assertAlmostEqual(lat["mean_us"], 35.0, delta=4.5)
+            self.assertLess(lat["std_us"], 10.0)
+            self.assertEqual(c.call("system.status")["trigger_latency"]["mean_us"], lat["mean_us"])
             plan_frames = meta["plan"]["frame_count"]
             self.assertEqual(len(meta["frames"]), plan_frames - meta["counters"]["missing"])
             # Every scheduled slot is either saved or counted missing. On a loaded machine the
@@ -202,6 +211,30 @@ class DaemonBasics(unittest.TestCase):
         r = run_cli(sock, "raw", '{"jsonrpc":"2.0","id":1,"method":"device.list"}')
         self.assertEqual(r.returncode, 0)
         self.assertIn("camera", r.stdout)
+
+    def test_sweep_frames_stream_into_the_pipeline_during_the_capture(self):
+        with self.d.client() as c:
+            c.subscribe(["done"])
+            job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}})["job"]
+            final = c.wait_job(job, timeout=180)
+            self.assertEqual(final["state"], "done", final)
+            res = final["result"]
+            report = res["pipeline"]
+            self.assertNotIn("error", report)
+            if res["missing"] == 0:
+                # Every slot filled: the run used the frames pushed while they arrived and the
+                # in-focus image accumulated then, and did not read frames.tif back.
+                self.assertEqual(res["streamed_to_pipeline"], res["frames_expected"])
+                self.assertEqual(report["input"]["source"], "frames streamed during the capture")
+                aif = [st for st in report["stages"] if st["stage"] == "all_in_focus"][0]
+                self.assertIn("accumulated while the frames arrived", aif["model"]["source"])
+            names = {f["name"] for f in c.call("session.describe", {"session": final["session"]})["files"]}
+            self.assertLessEqual({"allfocus.tif", "index.tif", "depth.tif", "report.json", "allfocus.png"}, names)
+            # A re-run reads the stored frames.
+            rerun = c.call("pipeline.run", {"session": final["session"]})["job"]
+            again = c.wait_job(rerun, timeout=180)
+            self.assertEqual(again["state"], "done", again)
+            self.assertTrue(again["result"]["input"]["source"].endswith(final["session"]))
 
     @unittest.skipUnless(shutil.which("socat"), "socat not installed")
     def test_socat_as_an_independent_client(self):
@@ -329,6 +362,112 @@ class DeviceLoss(unittest.TestCase):
         finally:
             d.cleanup()
 
+
+class ManualDiffuser(unittest.TestCase):
+    """diffusion_pair on a rig whose diffuser is placed by hand: the job waits for capture.continue."""
+
+    def test_job_waits_for_the_user_and_continues(self):
+        rig = small_rig("sim-voicecoil")
+        rig["devices"]["diffuser"] = {"backend": "mock", "motorised": False}
+        d = Daemon(rig=rig).start()
+        try:
+            with d.client() as c:
+                c.subscribe(["state", "warning", "done"])
+                # Nothing waits yet: continue is refused with the state named.
+                with self.assertRaises(psfcam.RpcError) as err:
+                    c.call("capture.continue")
+                self.assertEqual(err.exception.data["state"], "idle")
+                job = c.call("capture.start", {"mode": "diffusion_pair", "process": False})["job"]
+                st = d.wait_state(c, ["waiting_for_user"], timeout=30)
+                self.assertIn("diffuser", st["state_reason"])
+                # It keeps waiting: no time-out moves it on by itself.
+                time.sleep(0.5)
+                self.assertEqual(c.call("system.status")["state"], "waiting_for_user")
+                self.assertEqual(c.call("job.status", {"job": job})["state"], "running")
+                self.assertEqual(c.call("capture.continue")["job"], job)
+                # The clear frame was taken before the wait; the diffused one follows the continue.
+                c.wait_job(job, timeout=60)
+                final = c.call("job.status", {"job": job})
+                self.assertEqual(final["state"], "done", final)
+                meta = c.call("session.describe", {"session": final["session"]})["meta"]
+                self.assertEqual([f["diffuser_in"] for f in meta["frames"]], [False, True])
+                self.assertFalse(meta["plan"]["derived"]["motorised_diffuser"])
+        finally:
+            d.cleanup()
+
+
+def _can_mount_tmpfs():
+    if os.geteuid() != 0 or not shutil.which("mount"):
+        return False
+    probe = tempfile.mkdtemp(prefix="psfcam-mnt-")
+    try:
+        ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", probe], capture_output=True).returncode == 0
+        if ok:
+            subprocess.run(["umount", probe], capture_output=True)
+        return ok
+    finally:
+        os.rmdir(probe)
+
+
+@unittest.skipUnless(_can_mount_tmpfs(), "needs root and tmpfs mounts (a real full disk)")
+class FullDisk(unittest.TestCase):
+    """The data dir is an 8 MiB tmpfs; once the sweep has started, another writer fills it."""
+
+    def test_full_disk_mid_capture_gives_an_io_error_and_loses_no_complete_frame(self):
+        d = Daemon(overrides={"limits": {"min_free_disk_mb": 0}})
+        os.makedirs(d.data)
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", d.data], check=True)
+        ballast = os.path.join(d.data, "ballast")
+        try:
+            d.start()
+            with d.client() as c:
+                c.subscribe(["frame", "warning", "done"])
+                job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
+                                               "process": False})["job"]
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline:
+                    ev = c.next_event(1.0)
+                    if ev and ev["method"] == "event.frame":
+                        break
+                # Leave less than one 160 KiB frame free.
+                st = os.statvfs(d.data)
+                with open(ballast, "wb") as f:
+                    f.write(b"\0" * max(0, st.f_bavail * st.f_frsize - 100 * 1024))
+                final = c.wait_job(job, timeout=120)
+                self.assertEqual(final["state"], "failed", final)
+                self.assertEqual(final["error"]["code"], -32006, final["error"])  # io_error
+                self.assertIn("disk full", final["error"]["message"])
+                self.assertIn("path", final["error"]["data"])
+                # The daemon carries on serving and is ready for the next capture.
+                self.assertEqual(d.wait_state(c, ["idle"], timeout=10)["state"], "idle")
+                cut = final["session"]
+                # The operator frees the disk: the next capture recovers the cut session with every
+                # frame that reached the disk whole.
+                os.remove(ballast)
+                warnings = []
+                job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}, "process": False})["job"]
+                done = c.wait_job(job, timeout=120, on_event=lambda ev: warnings.append(ev["params"]))
+                self.assertEqual(done["state"], "done", done)
+                meta = c.call("session.describe", {"session": cut})["meta"]
+                self.assertEqual(meta["status"], "incomplete", meta["status_reason"])
+                saved = len(meta["frames"])
+                self.assertGreaterEqual(saved, 1)
+                path = os.path.join(d.data, "sessions", cut, "frames.tif")
+                self.assertFalse(os.path.exists(path + ".partial"))
+                # Every recovered record has its whole 320x256 16-bit page in frames.tif.
+                dest = os.path.join(d.dir, "cut.tif")
+                run_cli(d.sock, "-q", "get", cut, "frames.tif", dest, check=True)
+                self.assertEqual(os.path.getsize(dest), os.path.getsize(path))
+                self.assertGreaterEqual(os.path.getsize(path), saved * 320 * 256 * 2)
+                # Either the failed finish left it for recovery (and the warning says so), or the
+                # final meta.json still fitted and it was finished as incomplete at once.
+                codes = [w.get("code") for w in warnings]
+                self.assertTrue("session_recovered" in codes or "disk full" in meta["status_reason"],
+                                (codes, meta["status_reason"]))
+        finally:
+            d.stop()
+            subprocess.run(["umount", d.data], capture_output=True)
+            d.cleanup()
 
 if __name__ == "__main__":
     unittest.main()

@@ -206,6 +206,20 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
   return stack;
 }
 
+FocalStack load_session_meta(const fs::path& session_dir, int frame_count) {
+  FocalStack stack;
+  stack.source = session_dir;
+  stack.meta_path = session_dir / "meta.json";
+  if (!fs::exists(stack.meta_path))
+    throw PipelineError(stack.meta_path.string(), stack.meta_path.string() + " is missing");
+  stack.meta = read_json_file(stack.meta_path);
+  if (!stack.meta.is_object())
+    throw PipelineError(stack.meta_path.string(), stack.meta_path.string() + " must hold a JSON object");
+  stack.focus_distance_m = focus_distances_from_meta(stack.meta, frame_count, stack.meta_path.string());
+  stack.bit_depth = bit_depth_from_meta(stack.meta);
+  return stack;
+}
+
 void to_unit_grey(const cv::Mat& frame, int bit_depth, cv::Mat& out) {
   const double scale = frame.depth() == CV_32F ? 1.0 : 1.0 / (std::ldexp(1.0, bit_depth) - 1.0);
   if (frame.channels() == 1) {

@@ -131,7 +131,8 @@ nlohmann::json to_json(const SweepParams& p) {
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
-                      const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel) {
+                      const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel,
+                      const StreamedAllInFocus* streamed) {
   StageTimer total;
   auto report_progress = [&](double f, const std::string& stage) {
     if (progress) progress(f, stage);
@@ -169,7 +170,22 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   } else {
     report_progress(0.25, "all_in_focus");
     check_cancel(cancel);
-    AllInFocusResult aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps});
+    std::string streamed_unused;
+    if (streamed) {
+      if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
+      else if (streamed->params.d != params.d || streamed->params.eps != params.eps) streamed_unused = "made with another d or eps";
+      else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
+        streamed_unused = "made from another frame set";
+    }
+    AllInFocusResult aif;
+    if (streamed && streamed_unused.empty()) {
+      aif.image = streamed->image;
+      aif.report.stage = "all_in_focus";
+      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
+    } else {
+      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps});
+      if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
+    }
     stages.push_back(aif.report.to_json());
     result.all_in_focus = aif.image;
 

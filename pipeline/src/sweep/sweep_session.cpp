@@ -3,6 +3,7 @@
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/stack_io.hpp"
 #include "psfcam/pipeline/sweep/stage_report.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -44,28 +45,51 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   sweep::StageTimer timer;
   const sweep::SweepParams params = sweep::parse_sweep_params(ctx.params);
   if (ctx.progress) ctx.progress(0.0, "load");
-  FocalStack stack = load_stack(ctx.session_dir);
+  // Frames pushed during the capture are used when they are the session's frames in its order
+  // (every schedule slot filled, frame i = slot i); anything else reads frames.tif back.
+  const auto* live = ctx.streamed.get();
+  bool use_live = live && live->complete() && fs::is_directory(ctx.session_dir);
+  FocalStack stack;
+  if (use_live) {
+    stack = load_session_meta(ctx.session_dir, live->frame_count());
+    const nlohmann::json mf = stack.meta.value("frames", nlohmann::json::array());
+    use_live = mf.is_array() && static_cast<int>(mf.size()) == live->frame_count();
+    for (int i = 0; use_live && i < live->frame_count(); ++i) {
+      const auto& f = mf[static_cast<std::size_t>(i)];
+      use_live = f.is_object() && f.value("slot", -1) == i;
+    }
+  }
+  if (!use_live) stack = load_stack(ctx.session_dir);
   fs::path out = ctx.out_dir;
   if (out.empty()) out = fs::is_directory(ctx.session_dir) ? ctx.session_dir : ctx.session_dir.parent_path();
   std::error_code ec;
   fs::create_directories(out, ec);
   if (!fs::is_directory(out)) throw PipelineError("out_dir", "cannot create output folder " + out.string());
 
-  const bool colour = stack.frames.front().channels() == 3;
-  std::vector<cv::Mat> frames(stack.frames.size());
-  for (std::size_t i = 0; i < frames.size(); ++i) {
-    to_unit_grey(stack.frames[i], stack.bit_depth, frames[i]);
-    stack.frames[i].release();  // keep one copy of the stack in memory
+  const bool colour = !use_live && stack.frames.front().channels() == 3;
+  std::vector<cv::Mat> frames;
+  sweep::StreamedAllInFocus streamed;
+  if (use_live) {
+    frames = live->frames();  // shares the pixel buffers: stabilisation warps into new ones
+    streamed = {live->all_in_focus(), live->params(), live->frame_count()};
+  } else {
+    frames.resize(stack.frames.size());
+    for (std::size_t i = 0; i < frames.size(); ++i) {
+      to_unit_grey(stack.frames[i], stack.bit_depth, frames[i]);
+      stack.frames[i].release();  // keep one copy of the stack in memory
+    }
   }
+  const int frame_count = static_cast<int>(frames.size());
   const double load_ms = timer.elapsed_ms();
 
   auto progress = [&](double f, const std::string& stage) {
     if (ctx.progress) ctx.progress(0.05 + 0.9 * f, stage);
   };
-  sweep::SweepResult result = sweep::run_sweep(std::move(frames), stack.focus_distance_m, params, progress, ctx.cancel);
+  sweep::SweepResult result = sweep::run_sweep(std::move(frames), stack.focus_distance_m, params, progress, ctx.cancel,
+                                               use_live ? &streamed : nullptr);
 
   nlohmann::json report = result.report;
-  report["input"] = {{"source", stack.source.string()},
+  report["input"] = {{"source", use_live ? std::string("frames streamed during the capture") : stack.source.string()},
                      {"meta", stack.meta_path.string()},
                      {"bit_depth", stack.bit_depth},
                      {"colour", colour},
@@ -73,7 +97,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   if (colour)
     report["input"]["note"] = "colour frames were processed as grey (luma)";
   nlohmann::json files = nlohmann::json::object();
-  write_outputs(out, result, stack.size(), files);
+  write_outputs(out, result, frame_count, files);
   report["outputs"] = files;
   report["total_ms"] = timer.elapsed_ms();
   try {

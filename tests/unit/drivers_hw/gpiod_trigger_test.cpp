@@ -108,7 +108,7 @@ TEST(GpiodTrigger, MeasuresTriggerToStrobeLatency) {
   auto state = std::make_shared<ChipState>();
   state->loop_delay_ns = 300'000;
   auto t = gp::make_gpiod_trigger("trigger", rig(), std::make_unique<FakeChip>(state));
-  const auto s = gp::measure_trigger_latency(*t, "exposure", "strobe", 8, std::chrono::microseconds(100),
+  const auto s = psfcam::drivers::measure_trigger_latency(*t, "exposure", "strobe", 8, std::chrono::microseconds(100),
                                              std::chrono::milliseconds(20));
   EXPECT_EQ(s.pulses, 8);
   EXPECT_EQ(s.observed, 8);

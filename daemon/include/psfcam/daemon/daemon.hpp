@@ -15,6 +15,7 @@
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/events.hpp"
 #include "psfcam/daemon/jobs.hpp"
+#include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/daemon/state_machine.hpp"
 #include "psfcam/drivers/factory.hpp"
@@ -62,7 +63,8 @@ class Daemon {
   drivers::Device* device(const std::string& name);
   std::vector<drivers::Device*> devices();
   nlohmann::json capture_job(Job& job, const struct CaptureRequest& req);
-  nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params);
+  nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params,
+                              std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);
   void monitor_devices();
   void on_state(State from, State to, const std::string& reason);
@@ -86,6 +88,7 @@ class Daemon {
   double started_s_ = 0;
   std::size_t clients_ = 0;
   std::mutex session_m_;
+  nlohmann::json last_trigger_latency_;  // from the last capture's probe (guarded by session_m_)
 };
 
 }  // namespace psfcam::daemon

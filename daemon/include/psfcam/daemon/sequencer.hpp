@@ -10,6 +10,7 @@
 
 #include <atomic>
 #include <functional>
+#include <memory>
 #include <string>
 
 #include "psfcam/config/config.hpp"
@@ -17,6 +18,10 @@
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/daemon/state_machine.hpp"
 #include "psfcam/drivers/factory.hpp"
+
+namespace psfcam::pipeline::sweep {
+class StreamingAllInFocus;
+}
 
 namespace psfcam::daemon {
 
@@ -49,6 +54,10 @@ struct CaptureContext {
   std::function<void(const std::string& session)> on_session;  // the session id, as soon as it exists
   // Blocks until the user calls capture.continue (returns true) or the job is cancelled (false).
   std::function<bool(const std::string& prompt)> wait_for_user;
+  // The trigger-to-exposure latency measured before the capture (for system.status); may be empty.
+  std::function<void(const nlohmann::json& latency)> on_trigger_latency;
+  // Set by a sweep that pushed every frame into the live in-focus accumulation (for the pipeline run).
+  std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed;
 };
 
 // Runs the capture; returns {session, counters, frames, status}. Throws RpcError on failure

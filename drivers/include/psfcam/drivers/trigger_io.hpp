@@ -36,4 +36,14 @@ class TriggerIo : public Device {
   virtual std::optional<Edge> wait_edge(const std::string& line, std::chrono::milliseconds timeout) = 0;
 };
 
+// Trigger-to-edge latency over `count` pulses on `output`, observed as rising edges on `input`
+// (exposure trigger → camera strobe); the sequencer measures it before a capture and reports it.
+struct LatencyStats {
+  int pulses = 0, observed = 0;  // observed < pulses: edges missed within the period
+  double mean_us = 0, std_us = 0, min_us = 0, max_us = 0;
+  nlohmann::json to_json() const;
+};
+LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input, int count,
+                                     std::chrono::microseconds width, std::chrono::milliseconds period);
+
 }  // namespace psfcam::drivers

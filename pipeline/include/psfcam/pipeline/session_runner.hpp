@@ -9,10 +9,14 @@
 #include <atomic>
 #include <filesystem>
 #include <functional>
+#include <memory>
 #include <stdexcept>
 #include <string>
 
 namespace psfcam::pipeline {
+namespace sweep {
+class StreamingAllInFocus;
+}
 
 // A bad parameter or input: `field` names it (e.g. "params.d", "frames.tif").
 class PipelineError : public std::runtime_error {
@@ -33,6 +37,10 @@ struct RunContext {
   std::function<void(double, const std::string&)> progress;
   // Set by the caller to ask the run to stop early; stages poll it between steps.
   const std::atomic<bool>* cancel = nullptr;
+  // Sweep only: frames already pushed during the capture (the daemon's live path). When it holds
+  // every frame of the session, the run takes the frames and the in-focus image from it instead of
+  // reading frames.tif back.
+  std::shared_ptr<const sweep::StreamingAllInFocus> streamed;
 };
 
 // Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written

@@ -34,6 +34,10 @@ struct FocalStack {
 // whose frame count or focus distances do not fit the stack.
 FocalStack load_stack(const std::filesystem::path& path, int min_frames = 2);
 
+// A session's meta.json alone (no frames): focus distances and bit depth for `frame_count` frames
+// that are already in memory (the daemon's streamed capture). Same errors as load_stack.
+FocalStack load_session_meta(const std::filesystem::path& session_dir, int frame_count);
+
 // focus distances from a meta.json object ("frames[].focus_distance_m"; null with
 // "focus_at_infinity": true = +inf; null or missing = NaN). Throws PipelineError for a count that
 // differs from `frame_count` or a non-positive distance.

@@ -31,6 +31,9 @@ class StreamingAllInFocus {
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
   const std::vector<double>& frame_sharpness() const { return sharpness_; }
   std::size_t bytes_allocated() const;
+  const AllInFocusParams& params() const { return params_; }
+  cv::Size size() const { return size_; }
+  int frame_count() const { return frame_count_; }
 
  private:
   cv::Size size_;

@@ -5,6 +5,7 @@
 
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
 
 #include <nlohmann/json.hpp>
@@ -49,10 +50,19 @@ struct SweepResult {
 
 using ProgressFn = std::function<void(double, const std::string&)>;
 
+// An in-focus image accumulated while the frames arrived (StreamingAllInFocus). run_sweep uses it
+// instead of recomputing eq 6.13 when stabilisation left the frames unwarped (identity model) and
+// it was made with the run's d and ε; otherwise it recomputes and says why in the report.
+struct StreamedAllInFocus {
+  cv::Mat image;
+  AllInFocusParams params;
+  int frames = 0;
+};
+
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
 // empty. Throws PipelineError("cancel", …) when `cancel` becomes true between stages.
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
                       const SweepParams& params, const ProgressFn& progress = {},
-                      const std::atomic<bool>* cancel = nullptr);
+                      const std::atomic<bool>* cancel = nullptr, const StreamedAllInFocus* streamed = nullptr);
 
 }  // namespace psfcam::pipeline::sweep

@@ -45,14 +45,7 @@ class GpioChip {
 
 std::unique_ptr<GpioChip> make_libgpiod_chip();
 
-// Trigger-to-edge latency over `count` pulses on `output`, observed as edges on `input`
-// (e.g. exposure trigger → camera strobe): what the sequencer uses to align the schedule.
-struct LatencyStats {
-  int pulses = 0, observed = 0;  // observed < pulses: edges missed within the timeout
-  double mean_us = 0, std_us = 0, min_us = 0, max_us = 0;
-};
-LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input, int count,
-                                     std::chrono::microseconds width, std::chrono::milliseconds period);
+// measure_trigger_latency() (psfcam/drivers/trigger_io.hpp) works on any TriggerIo, this one included.
 
 std::unique_ptr<TriggerIo> make_gpiod_trigger(const std::string& name, const nlohmann::json& cfg);
 std::unique_ptr<TriggerIo> make_gpiod_trigger(const std::string& name, const nlohmann::json& cfg,
