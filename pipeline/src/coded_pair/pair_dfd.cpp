@@ -101,6 +101,31 @@ double cubic_minimum(const double* x, const double* w, int n, double lo, double 
 
 namespace {
 
+// a() on this thread and b() on another one (both here when threads < 2).
+void in_parallel(int threads, const std::function<void()>& a, const std::function<void()>& b) {
+  if (threads < 2) {
+    a();
+    b();
+    return;
+  }
+  std::exception_ptr error;
+  std::thread other([&] {
+    try {
+      b();
+    } catch (...) {
+      error = std::current_exception();
+    }
+  });
+  try {
+    a();
+  } catch (...) {
+    other.join();
+    throw;
+  }
+  other.join();
+  if (error) std::rethrow_exception(error);
+}
+
 // One thread's FFT plans and buffers, made once and reused by every hypothesis it evaluates.
 struct PairWorker {
   PairWorker(int rows, int cols, int roi_rows, int roi_cols)
@@ -128,14 +153,16 @@ class PairEvaluator {
                 int max_kernel_px, const PairDfdSettings& s)
       : t1_(t1), t2_(t2), s_(s) {
     const int margin = max_kernel_px + 8;
-    cv::Mat p1 = pad_and_taper(i1, margin, &roi_);
-    cv::Mat p2 = pad_and_taper(i2, margin, nullptr);
+    cv::Mat p1, p2;
+    in_parallel(s.threads, [&] { p1 = pad_and_taper(i1, margin, &roi_); },
+                [&] { p2 = pad_and_taper(i2, margin, nullptr); });
     rows_ = p1.rows, cols_ = p1.cols;
     otf_ = std::make_unique<DirectOtf>(rows_, cols_);
-    PairWorker& w = worker(0);
+    PairWorker& w1 = worker(0);
+    PairWorker& w2 = worker(s.threads > 1 ? 1 : 0);
     f1_.allocator = f2_.allocator = large_buffer_allocator();
-    w.fft.forward(p1, f1_);  // image spectra are computed once and reused by every hypothesis
-    w.fft.forward(p2, f2_);
+    // image spectra are computed once and reused by every hypothesis
+    in_parallel(s.threads, [&] { w1.fft.forward(p1, f1_); }, [&] { w2.fft.forward(p2, f2_); });
     inv_a_ = inverse_prior(rows_, cols_, s.prior);
   }
 

@@ -18,9 +18,9 @@
 namespace psfcam::pipeline::coded {
 
 // How hard FFTW looks for a fast plan. kEstimate plans in microseconds with a heuristic; kMeasure
-// times candidate algorithms once per size and thread count (about a second at 1280×1024) and
-// keeps the result as FFTW wisdom for the rest of the process, so later plans of that size are
-// instant. Use kMeasure where one size is transformed many times (depth hypotheses). When the
+// times candidate algorithms once per size and thread count (1–1.5 s for a 1080×1350 pair of plans
+// on the 2-core bench machine; a 0.25 s limit per plan gave plans 30 % slower there) and keeps the
+// result as FFTW wisdom for the rest of the process, so later plans of that size are instant. Use kMeasure where one size is transformed many times (depth hypotheses). When the
 // environment names a file in PSFCAM_FFTW_WISDOM, wisdom is read from it before the first measured
 // plan and written back (atomically) after each new one, so other processes skip the measuring.
 enum class FftPlanning { kEstimate, kMeasure };
