@@ -3,6 +3,7 @@
 // every frame gets fresh, deterministic sensor noise from (scene seed, frame_index).
 #include "psfcam/sim/rig_renderer.hpp"
 
+#include <cstdlib>
 #include <list>
 #include <map>
 #include <mutex>
@@ -57,6 +58,11 @@ class PhysicalRigRenderer final : public RigRenderer {
     return expose(signal, sensor, e);
   }
 
+  nlohmann::json stats() override {
+    std::lock_guard lk(m_);
+    return {{"rendered", rendered_}, {"interpolated", interpolated_}, {"cached", cache_.size()}};
+  }
+
   void prepare(const std::vector<OpticalState>& planned) override {
     std::lock_guard lk(m_);
     pinned_.clear();
@@ -92,7 +98,13 @@ class PhysicalRigRenderer final : public RigRenderer {
       lru_.push_front(k);
       return it->second;
     }
-    const cv::Mat signal = renderer_for({s.width, s.height}).render_signal(s);
+    cv::Mat signal = interpolate_prepared(k);
+    if (signal.empty()) {
+      signal = renderer_for({s.width, s.height}).render_signal(s);
+      ++rendered_;
+    } else {
+      ++interpolated_;
+    }
     lru_.push_front(k);
     auto& slot = cache_[k] = signal;
     // Evict the least recently used unpinned entries beyond capacity.
@@ -107,7 +119,39 @@ class PhysicalRigRenderer final : public RigRenderer {
     return slot;
   }
 
+  // A state between two consecutive prepared states of one planned capture (same aperture,
+  // diffuser, size and exposure travel) is the linear blend of their noise-free images. The live
+  // actuator runs at an arbitrary phase to the camera's frame clock, so its frames fall up to half
+  // a step from the planned positions; an exact render of each would take far longer than a frame
+  // period at full size. Blending neighbours a step apart is first-order in the focus offset (the
+  // exposure integral over a shifted interval). Empty when there are no such neighbours.
+  cv::Mat interpolate_prepared(const StateKey& k) {
+    if (std::get<6>(k) >= 0) return {};  // a moving scene: each frame is rendered exactly
+    const long long start = std::get<0>(k), travel = std::get<1>(k) - std::get<0>(k);
+    const StateKey* below = nullptr;
+    const StateKey* above = nullptr;
+    for (const auto& [p, on] : pinned_) {
+      if (std::get<2>(p) != std::get<2>(k) || std::get<3>(p) != std::get<3>(k) || std::get<4>(p) != std::get<4>(k) ||
+          std::get<5>(p) != std::get<5>(k) || std::get<6>(p) != std::get<6>(k))
+        continue;
+      const long long pt = std::get<1>(p) - std::get<0>(p);
+      if (std::llabs(pt - travel) > std::max(2LL, std::llabs(travel) / 50)) continue;  // another exposure
+      if (std::get<0>(p) <= start && (!below || std::get<0>(p) > std::get<0>(*below))) below = &p;
+      if (std::get<0>(p) >= start && (!above || std::get<0>(p) < std::get<0>(*above))) above = &p;
+    }
+    if (!below || !above) return {};
+    const auto a = cache_.find(*below), b = cache_.find(*above);
+    if (a == cache_.end() || b == cache_.end()) return {};
+    const long long span = std::get<0>(*above) - std::get<0>(*below);
+    if (span == 0) return a->second;
+    const double w = static_cast<double>(start - std::get<0>(*below)) / static_cast<double>(span);
+    cv::Mat out;
+    cv::addWeighted(a->second, 1.0 - w, b->second, w, 0.0, out);
+    return out;
+  }
+
   std::mutex m_;
+  std::uint64_t rendered_ = 0, interpolated_ = 0;
   RigOptics optics_;
   SensorModel sensor_;
   std::string scene_name_;

@@ -57,6 +57,7 @@ class MockCamera final : public Camera {
              {{"delivered", c.delivered}, {"dropped", c.dropped}, {"underruns", c.underruns},
               {"missing_packets", c.missing_packets}, {"resent_packets", c.resent_packets},
               {"timeouts", c.timeouts}}},
+            {"renderer", world_ && world_->renderer ? world_->renderer->stats() : nlohmann::json()},
             {"connected", connected_},
             {"streaming", streaming_.load()}};
   }

@@ -136,6 +136,42 @@ TEST(RigRenderer, PreparedStatesRenderTheSameFramesAsColdOnes) {
   EXPECT_GT(cv::norm(cold, renderer->render(st), cv::NORM_L1), 0.0);
 }
 
+// The live actuator runs at an arbitrary phase to the frame clock: a frame between two prepared
+// states is blended from them. The blend must be closer to the exact render than either neighbour
+// (first-order interpolation; its error is second order in the focus offset).
+TEST(RigRenderer, StatesBetweenPreparedNeighboursAreBlendedCloseToTheExactRender) {
+  auto rig = testing::rig("sim-voicecoil");
+  rig["optics"]["width"] = 64;
+  rig["optics"]["height"] = 48;
+  rig["scene"]["noise"] = "none";
+  auto state = [](double start, double end) {
+    OpticalState st;
+    st.width = 64;
+    st.height = 48;
+    st.focus_start_mm = start;
+    st.focus_end_mm = end;
+    return st;
+  };
+  const OpticalState a = state(0.10, 0.12), b = state(0.12, 0.14), mid = state(0.11, 0.13);
+  const auto live = make_rig_renderer(rig);
+  live->prepare({a, b});
+  cv::Mat fa, fb, fm, exact;
+  live->render(a).convertTo(fa, CV_64F);
+  live->render(b).convertTo(fb, CV_64F);
+  live->render(mid).convertTo(fm, CV_64F);
+  EXPECT_EQ(live->stats()["interpolated"], 1);
+  make_rig_renderer(rig)->render(mid).convertTo(exact, CV_64F);  // a cold renderer renders it exactly
+  const double step = cv::norm(fa, fb, cv::NORM_L1);
+  ASSERT_GT(step, 0.0);  // the neighbours differ, so the test can tell a blend from a copy
+  EXPECT_LE(cv::norm(fm, 0.5 * (fa + fb), cv::NORM_INF), 1.0);  // the blend (1 LSB of rounding)
+  EXPECT_LT(cv::norm(fm, exact, cv::NORM_L1), 0.25 * step);
+  EXPECT_LT(cv::norm(fm, exact, cv::NORM_L1), cv::norm(fa, exact, cv::NORM_L1));
+  // Outside the prepared range nothing is blended: the state is rendered exactly.
+  const cv::Mat far = live->render(state(0.30, 0.32));
+  EXPECT_EQ(live->stats()["interpolated"], 1);
+  EXPECT_EQ(cv::norm(far, make_rig_renderer(rig)->render(state(0.30, 0.32)), cv::NORM_INF), 0.0);
+}
+
 TEST(SimulateSession, RejectsUnknownSceneNamingTheField) {
   try {
     simulate("teapot", "sweep", testing::rig("sim-voicecoil"), small());

@@ -35,6 +35,8 @@ class RigRenderer {
   virtual cv::Mat render(const OpticalState& state) = 0;
   // Optional hint: the frames of a planned capture, so the renderer can render ahead or cache.
   virtual void prepare(const std::vector<OpticalState>& /*planned*/) {}
+  // Counters: exact renders, frames blended from prepared neighbours, cached images.
+  virtual nlohmann::json stats() { return nlohmann::json::object(); }
 };
 
 // Build the renderer for a rig profile (its "optics", "sensor" and "scene" sections).
