@@ -416,7 +416,7 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     chosen.setTo(-1);
   } else {
     cv::parallel_for_(cv::Range(0, out.value.rows), [&](const cv::Range& range) {
-      std::vector<double> wv(h);
+      std::vector<float> wv(h);
       std::vector<const float*> rows(h);
       for (int y = range.start; y < range.end; ++y) {
         for (int i = 0; i < h; ++i) rows[i] = maps[i]->ptr<float>(y);
@@ -431,13 +431,16 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
           }
           const int lo = std::max(0, bi - 2), hi = std::min(h - 1, bi + 2);
           double refined = vals[bi];
-          if (hi - lo + 1 >= 4)
-            refined = fits[bi].minimum(&wv[lo], vals[std::max(0, bi - 1)], vals[std::min(h - 1, bi + 1)]);
+          if (hi - lo + 1 >= 4) {
+            double window[5];
+            for (int i = lo; i <= hi; ++i) window[i - lo] = wv[i];
+            refined = fits[bi].minimum(window, vals[std::max(0, bi - 1)], vals[std::min(h - 1, bi + 1)]);
+          }
           value[x] = static_cast<float>(refined);
-          double runner = std::numeric_limits<double>::infinity();
-          for (int i = 0; i < h; ++i)
-            if (i < lo || i > hi) runner = std::min(runner, wv[i]);
-          const double conf = std::isfinite(runner) && runner > 0 ? 1.0 - wv[bi] / runner : 0.0;
+          float runner = std::numeric_limits<float>::infinity();
+          for (int i = 0; i < lo; ++i) runner = std::min(runner, wv[i]);
+          for (int i = hi + 1; i < h; ++i) runner = std::min(runner, wv[i]);
+          const double conf = std::isfinite(runner) && runner > 0 ? 1.0 - double(wv[bi]) / runner : 0.0;
           confidence[x] = static_cast<float>(std::clamp(conf, 0.0, 1.0));
           index[x] = bi;
         }
