@@ -198,6 +198,15 @@ class PairEvaluator {
 
   cv::Size size() const { return roi_.size(); }
 
+  // Bytes held by the image spectra, the prior and the workers' buffers.
+  std::size_t buffer_bytes() {
+    auto bytes = [](const cv::Mat& m) { return m.total() * m.elemSize(); };
+    std::size_t n = bytes(f1_) + bytes(f2_) + bytes(inv_a_);
+    std::lock_guard<std::mutex> lock(workers_mutex_);
+    for (const auto& w : workers_) n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
+    return n;
+  }
+
  private:
   // kResiduals: wk.r1, wk.r2 ← (F̂0·K_i − F_i) scaled for the inverse FFT; otherwise wk.r1 ← F̂0.
   template <bool kResiduals>
@@ -486,7 +495,9 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   out.report["window_px"] = s.window_px;
   out.report["sigma"] = {s.sigma1, s.sigma2};
   out.report["timing"] = timing;
-  out.report["memory_bytes_per_pixel"] = 4.0 * (h + 6);
+  // hypothesis maps, spectra and work buffers, and the four per-pixel outputs
+  out.report["memory_bytes_per_pixel"] =
+      4.0 * (h + 4) + static_cast<double>(ev.buffer_bytes()) / static_cast<double>(ev.size().area());
   if (progress) progress(1.0);
   return out;
 }
