@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <limits>
 
@@ -88,18 +89,78 @@ int supported_levels(cv::Size size, int k, int r) {
   return levels;
 }
 
+cv::Mat resolves_index(const ScaleIndexMap& scale, double tau, double min_rise) {
+  cv::Mat out(scale.best_frame.size(), CV_8U);
+  const float half_tau2 = static_cast<float>(0.5 * tau * tau);
+  const float rise_min = static_cast<float>(min_rise);
+  const int cols = out.cols;
+  cv::parallel_for_(cv::Range(0, out.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* b = scale.cost_best.ptr<float>(y);
+      const float* bb = scale.cost_before.ptr<float>(y);
+      const float* ba = scale.cost_after.ptr<float>(y);
+      unsigned char* o = out.ptr<unsigned char>(y);
+      for (int x = 0; x < cols; ++x) {
+        // Curvature of the parabola through the three costs; at an end of the stack the one
+        // neighbour gives the symmetric parabola through it.
+        float c = 0.0f;
+        if (std::isfinite(bb[x]) && std::isfinite(ba[x])) c = bb[x] - 2.0f * b[x] + ba[x];
+        else if (std::isfinite(bb[x])) c = 2.0f * (bb[x] - b[x]);
+        else if (std::isfinite(ba[x])) c = 2.0f * (ba[x] - b[x]);
+        o[x] = c * half_tau2 >= rise_min * b[x] && c > 0.0f ? 255 : 0;
+      }
+    }
+  });
+  return out;
+}
+
+double level_agreement(const cv::Mat& level0, const cv::Mat& level, double tau) {
+  const float t = static_cast<float>(tau);
+  std::atomic<long> both{0}, agree{0};
+  cv::parallel_for_(cv::Range(0, level0.rows), [&](const cv::Range& range) {
+    long b = 0, a = 0;
+    for (int y = range.start; y < range.end; ++y) {
+      const float* m0 = level0.ptr<float>(y);
+      const float* ml = level.ptr<float>(y);
+      for (int x = 0; x < level0.cols; ++x) {
+        if (std::isnan(m0[x]) || std::isnan(ml[x])) continue;
+        ++b;
+        a += std::abs(m0[x] - ml[x]) < t;
+      }
+    }
+    both += b;
+    agree += a;
+  });
+  return both > 0 ? static_cast<double>(agree) / static_cast<double>(both) : 0.0;
+}
+
 cv::Mat merge_consistent(const std::vector<cv::Mat>& level_maps, double tau) {
   if (level_maps.empty()) throw PipelineError("levels", "merge: no index maps");
   const cv::Mat& base = level_maps.front();
-  cv::Mat lo = base.clone(), hi = base.clone();
-  for (std::size_t l = 1; l < level_maps.size(); ++l) {
-    cv::min(lo, level_maps[l], lo);
-    cv::max(hi, level_maps[l], hi);
-  }
-  // eq 6.17: keep M_0 where the levels agree to within τ.
-  cv::Mat spread = hi - lo;
-  cv::Mat out = base.clone();
-  out.setTo(std::numeric_limits<float>::quiet_NaN(), spread >= tau);
+  cv::Mat out(base.size(), CV_32F);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const float t = static_cast<float>(tau);
+  const int cols = base.cols;
+  const std::size_t levels = level_maps.size();
+  cv::parallel_for_(cv::Range(0, base.rows), [&](const cv::Range& range) {
+    std::vector<const float*> rows(levels);
+    for (int y = range.start; y < range.end; ++y) {
+      for (std::size_t l = 0; l < levels; ++l) rows[l] = level_maps[l].ptr<float>(y);
+      float* o = out.ptr<float>(y);
+      for (int x = 0; x < cols; ++x) {
+        const float m0 = rows[0][x];
+        float lo = m0, hi = m0;
+        for (std::size_t l = 1; l < levels; ++l) {
+          const float v = rows[l][x];
+          if (std::isnan(v)) continue;  // this level abstains here
+          lo = std::min(lo, v);
+          hi = std::max(hi, v);
+        }
+        // eq 6.17: keep M_0 where the levels that take part agree to within τ.
+        o[x] = !std::isnan(m0) && hi - lo < t ? m0 : nan;
+      }
+    }
+  });
   return out;
 }
 
@@ -112,17 +173,32 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   MultiScaleIndex out;
   out.report.stage = "index_maps";
   const cv::Size size = all_in_focus.size();
-  out.levels_used = supported_levels(size, params.k, params.r);
+  const int levels_supported = supported_levels(size, params.k, params.r);
+  out.levels_used = 1;
 
   out.full = index_map_at_scale(frames, all_in_focus, params.r);
   out.full_index = refine_subframe(out.full);
-  out.level_maps.push_back(out.full_index);
+  {
+    // Level 0 is the index D0 keeps: where it cannot resolve τ frames, or where its minimum is not
+    // distinct from the mean cost (no texture), it is not reliable. Coarser levels are judged
+    // against the remaining pixels only.
+    cv::Mat level0 = out.full_index.clone();
+    const float nan = std::numeric_limits<float>::quiet_NaN();
+    level0.setTo(nan, resolves_index(out.full, params.tau, params.min_rise) == 0);
+    const cv::Mat contrast = (out.full.cost_mean - out.full.cost_best) / out.full.cost_mean;
+    level0.setTo(nan, contrast < params.min_contrast);
+    out.level_maps.push_back(level0);
+  }
+  nlohmann::json abstained = nlohmann::json::array({1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
+                                                              static_cast<double>(size.area())});
 
   std::vector<cv::Mat> level_frames;
   cv::Mat level_ref = all_in_focus;
   const std::vector<cv::Mat>* current = &frames;
   nlohmann::json level_sizes = nlohmann::json::array({{size.width, size.height}});
-  for (int l = 1; l < out.levels_used; ++l) {
+  nlohmann::json agreement = nlohmann::json::array();
+  std::string stop_reason;
+  for (int l = 1; l < levels_supported; ++l) {
     std::vector<cv::Mat> next(current->size());
     cv::parallel_for_(cv::Range(0, static_cast<int>(next.size())), [&](const cv::Range& range) {
       for (int i = range.start; i < range.end; ++i)
@@ -132,27 +208,48 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     current = &level_frames;
     cv::pyrDown(level_ref, level_ref);
     const ScaleIndexMap scale = index_map_at_scale(level_frames, level_ref, params.r);
+    cv::Mat level = refine_subframe(scale);
+    const cv::Mat resolves = resolves_index(scale, params.tau, params.min_rise);
+    abstained.push_back(1.0 - cv::countNonZero(resolves) / static_cast<double>(level.total()));
+    level.setTo(std::numeric_limits<float>::quiet_NaN(), resolves == 0);
     cv::Mat up;
     // Nearest neighbour: the coarse index is not blended across a depth edge before the check.
-    cv::resize(refine_subframe(scale), up, size, 0, 0, cv::INTER_NEAREST);
+    cv::resize(level, up, size, 0, 0, cv::INTER_NEAREST);
+    const double agrees = level_agreement(out.level_maps.front(), up, params.tau);
+    agreement.push_back(agrees);
+    if (agrees < params.min_level_agreement) {
+      // Each level halves the blur change per frame in its pixels; once registration error and
+      // noise outweigh it, this level's minima are mostly wrong, and every coarser level's more so.
+      stop_reason = "level " + std::to_string(l) + " agrees with level 0 on " + std::to_string(agrees) +
+                    " of the pixels both resolve (< min_level_agreement): it cannot resolve tau frames";
+      break;
+    }
     out.level_maps.push_back(up);
     level_sizes.push_back({level_ref.cols, level_ref.rows});
+    out.levels_used = l + 1;
   }
   out.reliable = merge_consistent(out.level_maps, params.tau);
-  cv::Mat contrast = (out.full.cost_mean - out.full.cost_best) / out.full.cost_mean;
-  out.reliable.setTo(std::numeric_limits<float>::quiet_NaN(), contrast < params.min_contrast);
 
   const double total = static_cast<double>(size.area());
   const double reliable = static_cast<double>(cv::countNonZero(out.reliable == out.reliable));
   out.report.model["levels_requested"] = params.k;
+  out.report.model["levels_supported"] = levels_supported;
   out.report.model["levels_used"] = out.levels_used;
   out.report.model["levels_reason"] =
       "coarsest level keeps ≥ 4·(2r+1) = " + std::to_string(4 * (2 * params.r + 1)) +
-      " px on the shorter side (its window spans at most a quarter of the image)";
+      " px on the shorter side (its window spans at most a quarter of the image)" +
+      (stop_reason.empty() ? std::string() : "; " + stop_reason);
+  out.report.model["min_level_agreement"] = params.min_level_agreement;
+  out.report.metrics["level_agreement_with_level0"] = agreement;
   out.report.model["level_sizes"] = level_sizes;
   out.report.model["r"] = params.r;
   out.report.model["tau"] = params.tau;
   out.report.model["min_contrast"] = params.min_contrast;
+  out.report.model["min_rise"] = params.min_rise;
+  out.report.model["abstain_rule"] =
+      "a level takes part in eq 6.17 at a pixel only where its cost parabola rises by >= min_rise x "
+      "S_best within +-tau frames of the minimum (level 0 must, or the pixel is unreliable)";
+  out.report.metrics["abstained_fraction_per_level"] = abstained;
   out.report.metrics["reliable_fraction"] = reliable / total;
   out.report.time_ms = timer.elapsed_ms();
   return out;

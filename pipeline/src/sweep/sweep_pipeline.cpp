@@ -60,6 +60,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "tau") p.tau = number_param(key, v);
     else if (key == "m") p.m = int_param(key, v);
     else if (key == "min_contrast") p.min_contrast = number_param(key, v);
+    else if (key == "min_rise") p.min_rise = number_param(key, v);
+    else if (key == "min_level_agreement") p.min_level_agreement = number_param(key, v);
     else if (key == "method") p.method = string_param(key, v);
     else if (key == "stabilise") p.stabilise.mode = string_param(key, v);
     else if (key == "reference_frame") p.stabilise.reference_frame = int_param(key, v);
@@ -77,7 +79,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
-                              "' (known: d, r, k, tau, m, min_contrast, method, stabilise, reference_frame, "
+                              "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
                               "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps)");
   }
@@ -87,6 +89,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.tau > 0.0, "tau", "must be > 0 frames");
   require(p.m >= 3, "m", "must be ≥ 3 (a plane needs three points)");
   require(p.min_contrast >= 0.0 && p.min_contrast < 1.0, "min_contrast", "must be in [0, 1)");
+  require(p.min_rise >= 0.0, "min_rise", "must be ≥ 0");
+  require(p.min_level_agreement >= 0.0 && p.min_level_agreement <= 1.0, "min_level_agreement", "must be in [0, 1]");
   require(p.method == "zhou" || p.method == "dog", "method", "must be zhou or dog");
   require(p.stabilise.mode == "auto" || p.stabilise.mode == "off" ||
               motion_model_from_string(p.stabilise.mode).has_value(),
@@ -114,6 +118,8 @@ nlohmann::json to_json(const SweepParams& p) {
           {"tau", p.tau},
           {"m", p.m},
           {"min_contrast", p.min_contrast},
+          {"min_rise", p.min_rise},
+          {"min_level_agreement", p.min_level_agreement},
           {"method", p.method},
           {"stabilise", p.stabilise.mode},
           {"reference_frame", p.stabilise.reference_frame},
@@ -191,7 +197,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
 
     report_progress(0.4, "index_maps");
     check_cancel(cancel);
-    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast});
+    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
+                                                                    params.min_level_agreement});
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.

@@ -6,6 +6,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <limits>
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -42,6 +43,52 @@ TEST(IndexMap, MergeKeepsOnlyConsistentIndices) {
   EXPECT_FLOAT_EQ(d0.at<float>(0, 0), 5.0f);
   EXPECT_FLOAT_EQ(d0.at<float>(0, 1), 5.0f);
   EXPECT_TRUE(std::isnan(d0.at<float>(1, 0)));
+}
+
+TEST(IndexMap, AbstainingLevelDoesNotVeto) {
+  cv::Mat a(1, 3, CV_32F, cv::Scalar(5.0f)), b = a.clone();
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  b.at<float>(0, 0) = nan;   // level 1 abstains: level 0's index stands
+  b.at<float>(0, 1) = 9.0f;  // level 1 takes part and disagrees: vetoed
+  a.at<float>(0, 2) = nan;   // level 0 cannot resolve: never reliable
+  const cv::Mat d0 = merge_consistent({a, b}, 1.0);
+  EXPECT_FLOAT_EQ(d0.at<float>(0, 0), 5.0f);
+  EXPECT_TRUE(std::isnan(d0.at<float>(0, 1)));
+  EXPECT_TRUE(std::isnan(d0.at<float>(0, 2)));
+  EXPECT_DOUBLE_EQ(level_agreement(a, b, 1.0), 0.0);  // the one pixel both resolve disagrees
+}
+
+TEST(IndexMap, FlatCostCurveDoesNotResolveOneFrame) {
+  ScaleIndexMap m;
+  m.best_frame = (cv::Mat_<int>(1, 3) << 4, 4, 0);
+  m.cost_best = (cv::Mat_<float>(1, 3) << 1.0f, 1.0f, 1.0f);
+  const float inf = std::numeric_limits<float>::infinity();
+  m.cost_before = (cv::Mat_<float>(1, 3) << 1.5f, 1.05f, inf);
+  m.cost_after = (cv::Mat_<float>(1, 3) << 1.5f, 1.05f, 1.5f);
+  // Curvatures 1.0, 0.1 and (one-sided) 1.0: rises at ±1 frame of 0.5, 0.05 and 0.5 of S_best.
+  const cv::Mat r = resolves_index(m, 1.0, 0.1);
+  EXPECT_EQ(r.at<unsigned char>(0, 0), 255);
+  EXPECT_EQ(r.at<unsigned char>(0, 1), 0);
+  EXPECT_EQ(r.at<unsigned char>(0, 2), 255);
+}
+
+TEST(IndexMap, LevelsStopWhereTheyCannotResolveTheBlurChange) {
+  // A slow sweep at full size: 0.35 px more blur per frame. From level 2 on the change per frame
+  // is below 0.1 px in the level's own pixels, and those levels disagree with level 0 on most
+  // pixels; they must not be used (the old all-levels check kept < 30 % of the indices here).
+  const cv::Size size(512, 384);
+  const cv::Mat truth = staircase_index(size, 4, 3.0f, 16.0f);
+  const auto stack = render_stack(one_over_f_texture(size, 25), truth, 20, 0.35, 0.002, 11);
+  const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
+  const MultiScaleIndex ms = multiscale_index_maps(stack.frames, aif, IndexMapParams{});
+  const cv::Mat known = ms.reliable == ms.reliable;
+  const double density = cv::countNonZero(known) / static_cast<double>(size.area());
+  const double ok = fraction_within(ms.reliable, truth, 1.0, known);
+  std::printf("slow sweep: levels used %d of %d, reliable density %.3f, correct where known %.4f\n", ms.levels_used,
+              ms.report.model["levels_supported"].get<int>(), density, ok);
+  EXPECT_LT(ms.levels_used, ms.report.model["levels_supported"].get<int>());
+  EXPECT_GT(density, 0.6);  // most textured indices survive (band edges and abstentions do not)
+  EXPECT_GE(ok, 0.98);      // and the survivors are right
 }
 
 TEST(IndexMap, MultiScaleReliableMapIsCorrectWhereDefined) {

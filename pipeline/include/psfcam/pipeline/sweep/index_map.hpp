@@ -3,7 +3,10 @@
 // §6.5.2–6.5.3). At one scale the index is the frame whose high frequencies are most similar to the
 // all-in-focus image: M(x) = argmin_i S(F_i, I)(x) (eq 6.15), S = local aggregate of the difference
 // of the high-passed patches (eq 6.16). Across k levels (2×2 reduction each) an index is kept only
-// where all levels agree within τ (eq 6.17).
+// where all levels agree within τ (eq 6.17) — all levels that can resolve τ frames there: each
+// level's blur change per frame halves with its pixel size, so a coarse level's cost curve can be
+// too flat around its minimum to place it within ±τ frames. Such a level abstains at that pixel
+// instead of vetoing (resolves_index); level 0 must always resolve.
 
 #include "psfcam/pipeline/sweep/stage_report.hpp"
 
@@ -37,7 +40,19 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
 // covers at most a quarter of the image.
 int supported_levels(cv::Size size, int k, int r);
 
-// Eq 6.17: D0 = M_0 where max_l M_l − min_l M_l < τ, NaN elsewhere. Maps are CV_32F, full size.
+// Whether one level's cost curve resolves its minimum to within ±τ frames (CV_8U, 255 = yes). The
+// parabola through the costs at best−1, best, best+1 (one-sided at the ends of the stack) predicts
+// the rise τ frames from the minimum, c·τ²/2 with c the curvature; the level resolves τ where that
+// rise is at least `min_rise` of the cost at the minimum, S_best being the level's floor of noise
+// and residual mismatch that the rise must stand out of.
+cv::Mat resolves_index(const ScaleIndexMap& scale, double tau, double min_rise);
+
+// Fraction of the pixels where both maps hold an index (not NaN) at which they agree within τ.
+double level_agreement(const cv::Mat& level0, const cv::Mat& level, double tau);
+
+// Eq 6.17: D0 = M_0 where max_l M_l − min_l M_l < τ, NaN elsewhere. Maps are CV_32F, full size. A
+// NaN in a level l ≥ 1 means that level abstains at that pixel (it cannot resolve τ frames there);
+// a NaN in M_0 stays NaN.
 cv::Mat merge_consistent(const std::vector<cv::Mat>& level_maps, double tau);
 
 struct IndexMapParams {
@@ -49,12 +64,23 @@ struct IndexMapParams {
   // in-focus image equally and the minimum is noise (contrast ≈ 0.1–0.2 for 20 frames); with few
   // pyramid levels (small images) such noise indices can agree across levels by chance.
   double min_contrast = 0.3;
+  // resolves_index threshold: a level takes part in the eq 6.17 check at a pixel only where its
+  // cost rises by ≥ min_rise·S_best within ±τ frames of its minimum.
+  double min_rise = 0.1;
+  // A pyramid level is used only while it agrees with level 0 (within τ) on at least this fraction
+  // of the pixels both resolve. Each level halves the blur change per frame in its own pixels;
+  // once that change is smaller than what registration error and noise do to a frame, the level's
+  // minima are mostly wrong (fig. 6.8's space-scale effect turned into noise), it would veto good
+  // level-0 indices, and every coarser level is worse. This chooses the number of levels from the
+  // stack itself: many for a fast sweep (large blur change per frame), few for a slow one.
+  double min_level_agreement = 0.9;
 };
 
 struct MultiScaleIndex {
   ScaleIndexMap full;              // level 0 costs
   cv::Mat full_index;              // CV_32F sub-frame index at level 0
-  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level, upsampled to full size
+  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level, upsampled to full size,
+                                   // NaN where the level abstains (levels ≥ 1)
   cv::Mat reliable;                // D0, CV_32F, NaN = not consistent
   int levels_used = 0;
   StageReport report;

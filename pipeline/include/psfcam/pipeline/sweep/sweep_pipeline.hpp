@@ -25,6 +25,8 @@ struct SweepParams {
   double tau = 1.0;
   int m = 10;
   double min_contrast = 0.3;  // IndexMapParams::min_contrast
+  double min_rise = 0.1;      // IndexMapParams::min_rise
+  double min_level_agreement = 0.9;  // IndexMapParams::min_level_agreement
   std::string method = "zhou";  // "zhou" (thesis ch. 6) or "dog" (baseline)
   StabiliseParams stabilise;
   SegmentationParams segmentation;
@@ -33,7 +35,7 @@ struct SweepParams {
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
-// track_features, track_precision_px, min_contrast,
+// track_features, track_precision_px, min_contrast, min_rise, min_level_agreement,
 // seg_sigma, seg_k, seg_min_size, seg_downscale, dog_sigma_fine, dog_sigma_coarse,
 // dog_aggregate_sigma, dog_median, eps. Values may be numbers or numeric strings. Throws
 // PipelineError("params.<key>") for an unknown key or a value out of range.
