@@ -7,6 +7,7 @@
 #include <opencv2/video/tracking.hpp>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <limits>
 #include <numeric>
@@ -142,34 +143,52 @@ MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
   return static_cast<MotionModel>(best);
 }
 
-void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
-                            std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
+namespace {
+
+constexpr int kLkLevels = 3;
+const cv::Size kLkWindow(21, 21);
+
+// A frame as the tracker sees it: reduced by the tracking downscale, stretched to 8 bits with the
+// stack's common range (LK assumes brightness constancy, so neighbours must share one mapping) and
+// its LK pyramid built once, for the pair before it and the pair after it.
+struct TrackingFrame {
+  cv::Mat grey8;
+  std::vector<cv::Mat> pyramid;
+};
+
+cv::Mat reduce_for_tracking(const cv::Mat& frame, int down) {
+  if (down != 2) return frame;
+  cv::Mat small;
+  cv::pyrDown(frame, small);
+  return small;
+}
+
+TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
+  TrackingFrame t;
+  const double scale = hi > lo ? 255.0 / (hi - lo) : 255.0;
+  reduced.convertTo(t.grey8, CV_8U, scale, -lo * scale);
+  cv::buildOpticalFlowPyramid(t.grey8, t.pyramid, kLkWindow, kLkLevels);
+  return t;
+}
+
+std::vector<cv::Point2f> tracking_corners(const TrackingFrame& t, int max_features) {
+  std::vector<cv::Point2f> corners;
+  cv::goodFeaturesToTrack(t.grey8, corners, max_features, 0.01, 8.0, cv::noArray(), 7);
+  return corners;
+}
+
+// Forward–backward LK from `a` to `b` for the corners of `a`; points in full-resolution pixels.
+void track_pair(const TrackingFrame& a, const TrackingFrame& b, const std::vector<cv::Point2f>& corners, int down,
+                std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
   from_points.clear();
   to_points.clear();
-  const int down = params.tracking_downscale == 2 ? 2 : 1;
-  cv::Mat a8, b8;
-  {
-    cv::Mat a = from, b = to;
-    if (down == 2) {
-      cv::pyrDown(from, a);
-      cv::pyrDown(to, b);
-    }
-    // LK and the corner detector work on 8-bit images; stretch to the frame's own range first.
-    double lo = 0.0, hi = 1.0;
-    cv::minMaxLoc(a, &lo, &hi);
-    const double scale = hi > lo ? 255.0 / (hi - lo) : 255.0;
-    a.convertTo(a8, CV_8U, scale, -lo * scale);
-    b.convertTo(b8, CV_8U, scale, -lo * scale);
-  }
-  std::vector<cv::Point2f> corners;
-  cv::goodFeaturesToTrack(a8, corners, params.max_features, 0.01, 8.0, cv::noArray(), 7);
   if (corners.size() < 3) return;
   std::vector<cv::Point2f> forward, backward;
   std::vector<unsigned char> ok_f, ok_b;
   std::vector<float> err;
   const cv::TermCriteria term(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 30, 0.01);
-  cv::calcOpticalFlowPyrLK(a8, b8, corners, forward, ok_f, err, cv::Size(21, 21), 3, term);
-  cv::calcOpticalFlowPyrLK(b8, a8, forward, backward, ok_b, err, cv::Size(21, 21), 3, term);
+  cv::calcOpticalFlowPyrLK(a.pyramid, b.pyramid, corners, forward, ok_f, err, kLkWindow, kLkLevels, term);
+  cv::calcOpticalFlowPyrLK(b.pyramid, a.pyramid, forward, backward, ok_b, err, kLkWindow, kLkLevels, term);
   // Forward–backward check: a track that does not return to its start is discarded (defocus can
   // smear a corner until LK slides along an edge).
   constexpr float kMaxRoundTripPx = 0.5f;
@@ -180,6 +199,52 @@ void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const Stabil
     from_points.push_back(corners[i] * static_cast<float>(down));
     to_points.push_back(forward[i] * static_cast<float>(down));
   }
+}
+
+// Cubic-convolution weights (a = −0.75, OpenCV's INTER_CUBIC) for the taps at −1, 0, 1, 2 around
+// a sample `frac` ∈ [0, 1) past the integer position.
+std::array<float, 4> cubic_weights(double frac) {
+  constexpr double a = -0.75;
+  const double x = frac;
+  std::array<float, 4> w{};
+  w[0] = static_cast<float>(((a * (x + 1) - 5 * a) * (x + 1) + 8 * a) * (x + 1) - 4 * a);
+  w[1] = static_cast<float>(((a + 2) * x - (a + 3)) * x * x + 1);
+  w[2] = static_cast<float>(((a + 2) * (1 - x) - (a + 3)) * (1 - x) * (1 - x) + 1);
+  w[3] = 1.0f - w[0] - w[1] - w[2];
+  return w;
+}
+
+// One axis of a translation as a correlation kernel: out(x) = Σ_j w_j · in(x + floor(s) + j),
+// s = −shift (the warp samples the source at x − shift), centred on the kernel's anchor.
+cv::Mat shift_kernel(double shift) {
+  const double s = -shift;
+  const int whole = static_cast<int>(std::floor(s));
+  const auto w = cubic_weights(s - whole);
+  const int half = std::abs(whole) + 2;
+  cv::Mat k(2 * half + 1, 1, CV_32F, cv::Scalar(0));
+  for (int j = -1; j <= 2; ++j) k.at<float>(half + whole + j) = w[static_cast<std::size_t>(j + 1)];
+  return k;
+}
+
+}  // namespace
+
+void shift_bicubic(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
+  // Separable: two short 1-D passes instead of a general warp's per-pixel 4×4 gather. The same
+  // interpolation as warpAffine(…, INTER_CUBIC, BORDER_REPLICATE) for a pure translation, without
+  // its 1/32 px table quantisation.
+  cv::sepFilter2D(frame, out, CV_32F, shift_kernel(dx), shift_kernel(dy), cv::Point(-1, -1), 0.0,
+                  cv::BORDER_REPLICATE);
+}
+
+void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
+                            std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
+  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  const cv::Mat a = reduce_for_tracking(from, down), b = reduce_for_tracking(to, down);
+  // LK and the corner detector work on 8-bit images; stretch to the frame's own range first.
+  double lo = 0.0, hi = 1.0;
+  cv::minMaxLoc(a, &lo, &hi);
+  const TrackingFrame ta = tracking_frame(a, lo, hi), tb = tracking_frame(b, lo, hi);
+  track_pair(ta, tb, tracking_corners(ta, params.max_features), down, from_points, to_points);
 }
 
 StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params) {
@@ -214,18 +279,46 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
                           "homography, got '" + params.mode + "'");
   }
 
-  // Neighbour pairs (i, i+1) are independent: track them on both cores.
+  // Every frame is reduced, stretched and given its LK pyramid once (each frame serves the pair
+  // before it and the pair after it); the neighbour pairs (i, i+1) are then independent and are
+  // tracked and fitted on both cores. Only the final warp touches the full-size frames again.
+  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  std::vector<cv::Mat> reduced(static_cast<std::size_t>(n));
+  std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
+  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
+    for (int i = range.start; i < range.end; ++i) {
+      const auto k = static_cast<std::size_t>(i);
+      reduced[k] = reduce_for_tracking(frames[k], down);
+      cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
+    }
+  }, cv::getNumThreads());
+  // One stretch for the whole stack: the in-focus frames bound it, the blurred ones sit inside.
+  const double lo = *std::min_element(lows.begin(), lows.end());
+  const double hi = *std::max_element(highs.begin(), highs.end());
+  std::vector<TrackingFrame> tracking(static_cast<std::size_t>(n));
+  std::vector<std::vector<cv::Point2f>> corners(static_cast<std::size_t>(n));
+  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
+    for (int i = range.start; i < range.end; ++i) {
+      const auto k = static_cast<std::size_t>(i);
+      tracking[k] = tracking_frame(reduced[k], lo, hi);
+      reduced[k].release();
+      if (i + 1 < n) corners[k] = tracking_corners(tracking[k], params.max_features);
+    }
+  }, cv::getNumThreads());
+
   std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
   std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0);
   cv::parallel_for_(cv::Range(0, n - 1), [&](const cv::Range& range) {
     std::vector<cv::Point2f> a, b;
     for (int i = range.start; i < range.end; ++i) {
-      track_neighbour_points(frames[static_cast<std::size_t>(i)], frames[static_cast<std::size_t>(i + 1)],
-                             params, a, b);
-      tracked[static_cast<std::size_t>(i)] = static_cast<int>(a.size());
-      fits[static_cast<std::size_t>(i)] = fit_motion_models(a, b, params.residual_clip_px);
+      const auto k = static_cast<std::size_t>(i);
+      track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
+      tracked[k] = static_cast<int>(a.size());
+      fits[k] = fit_motion_models(a, b, params.residual_clip_px);
     }
   }, cv::getNumThreads());
+  tracking.clear();
+  result.report.metrics["tracking_ms"] = timer.elapsed_ms();
 
   constexpr int kMinTracksPerPair = 8;
   const int min_tracked = *std::min_element(tracked.begin(), tracked.end());
@@ -278,6 +371,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   result.report.metrics["neighbour_rms_residual_px"] =
       residual_points > 0 ? std::sqrt(rms_residual / residual_points) : 0.0;
 
+  const double warp_start_ms = timer.elapsed_ms();
   if (model != MotionModel::identity) {
     cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
       cv::Mat warped;
@@ -285,10 +379,12 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
         if (i == ref) continue;
         const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
         auto& f = frames[static_cast<std::size_t>(i)];
-        if (model == MotionModel::homography)
-          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), cv::INTER_LINEAR, cv::BORDER_REPLICATE);
+        if (model == MotionModel::translation)
+          shift_bicubic(f, t(0, 2), t(1, 2), warped);
+        else if (model == MotionModel::homography)
+          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), cv::INTER_CUBIC, cv::BORDER_REPLICATE);
         else
-          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), cv::INTER_LINEAR,
+          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), cv::INTER_CUBIC,
                          cv::BORDER_REPLICATE);
         std::swap(f, warped);
       }
@@ -296,6 +392,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   }
   result.frames = std::move(frames);
   result.report.time_ms = timer.elapsed_ms();
+  result.report.metrics["warp_ms"] = result.report.time_ms - warp_start_ms;
   return result;
 }
 

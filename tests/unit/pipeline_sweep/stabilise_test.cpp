@@ -75,6 +75,19 @@ TEST(Stabilise, FocusBreathingIsSimilarityAndIsRemoved) {
   EXPECT_NEAR(r.report.metrics["max_scale_change"].get<double>(), 1.004 * 1.004 * 1.004 * 1.004 - 1.0, 0.002);
 }
 
+TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
+  const cv::Mat f = one_over_f_texture({96, 80}, 44);
+  // Shifts on warpAffine's 1/32 px interpolation grid, so both sample at the same positions.
+  for (const cv::Point2d t : {cv::Point2d(0.25, -1.75), cv::Point2d(-2.5, 3.125), cv::Point2d(4.0, 0.0)}) {
+    cv::Mat ours, warped;
+    shift_bicubic(f, t.x, t.y, ours);
+    cv::warpAffine(f, warped, cv::Matx23d(1, 0, t.x, 0, 1, t.y), f.size(), cv::INTER_CUBIC, cv::BORDER_REPLICATE);
+    // Same kernel at the same positions: only float rounding differs (values are 0.15..0.85).
+    const cv::Rect inner(6, 6, f.cols - 12, f.rows - 12);
+    EXPECT_LT(cv::norm(ours(inner), warped(inner), cv::NORM_INF), 1e-4) << t;
+  }
+}
+
 TEST(Stabilise, ModelChoiceFollowsBicOnExactPoints) {
   // Points under a pure affine shear (noise 0.02 px, below the 0.05 px precision floor): affine
   // fits to the floor, lower orders leave residuals; the homography's two extra parameters buy

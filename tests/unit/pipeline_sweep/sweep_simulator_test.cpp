@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <cmath>
+#include <string>
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -69,8 +70,11 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   SweepParams dog;
   dog.method = "dog";
   Pair p{score(run_sweep(frames, z, SweepParams{}), s), score(run_sweep(frames, z, dog), s)};
+  // Built step by step: g++ 12 -O3 reports a false -Wrestrict on the one-expression concatenation.
+  std::string label = scene;
+  if (params.contains("texture")) label.append("/").append(params["texture"].get<std::string>());
   std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.1f dB | dog: ±1 all %.3f textured %.3f\n",
-              (scene + (params.contains("texture") ? "/" + params["texture"].get<std::string>() : "")).c_str(),
+              label.c_str(),
               s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db, p.dog.within1_all,
               p.dog.within1_textured);
   return p;

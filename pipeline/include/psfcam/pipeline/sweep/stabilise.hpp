@@ -3,8 +3,11 @@
 // step 2). Neighbouring frames are registered to each other (their defocus differs little, so
 // features track reliably) by pyramidal Lucas–Kanade on corner features with a forward–backward
 // check; each neighbour pair is fitted with every motion model and the stack uses the lowest order
-// the data supports by BIC. The frame-to-frame transforms are chained to a reference frame and every
-// frame is warped onto it.
+// the data supports by BIC. Tracking works on reduced copies (each frame reduced, stretched and
+// given its LK pyramid once); the frame-to-frame transforms are chained to a reference frame and
+// every full-size frame is warped onto it once, with cubic interpolation (a separable shift for the
+// translation model): linear interpolation's blur depends on each frame's sub-pixel offset and
+// would bias both the in-focus image and the index.
 
 #include "psfcam/pipeline/sweep/stage_report.hpp"
 
@@ -58,6 +61,10 @@ MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
 // Matched points between two neighbouring frames (CV_32F 0..1 grey), in full-resolution pixels.
 void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
                             std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points);
+
+// `frame` moved by (dx, dy) px (out(x, y) = frame(x − dx, y − dy)) with cubic convolution and
+// replicated borders; the warp for the translation model.
+void shift_bicubic(const cv::Mat& frame, double dx, double dy, cv::Mat& out);
 
 struct StabiliseResult {
   std::vector<cv::Mat> frames;               // warped onto the reference frame
