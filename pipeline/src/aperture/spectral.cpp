@@ -111,12 +111,26 @@ RealFft2::~RealFft2() = default;
 
 void RealFft2::forward(const cv::Mat& image, cv::Mat& spectrum) {
   CV_Assert(image.type() == CV_32FC1 && image.rows == rows_ && image.cols == cols_);
+  const float scale = 1.0f / std::sqrt(static_cast<float>(rows_) * cols_);
+  if (&image != &spectrum && image.isContinuous() && same_alignment(image.data, plans_->real)) {
+    // straight from the caller's image into the caller's spectrum: the plan's own buffers stay
+    // untouched (no copies, no first-touch page faults on them)
+    spectrum.create(rows_, spectrum_cols(), CV_32FC2);
+    if (spectrum.isContinuous() && same_alignment(spectrum.data, plans_->spec)) {
+      fftwf_execute_dft_r2c(plans_->fwd, const_cast<float*>(image.ptr<float>()),
+                            reinterpret_cast<fftwf_complex*>(spectrum.ptr<float>()));
+      for (int y = 0; y < rows_; ++y) {
+        float* dst = spectrum.ptr<float>(y);
+        for (int i = 0; i < spectrum_cols() * 2; ++i) dst[i] *= scale;
+      }
+      return;
+    }
+  }
   for (int y = 0; y < rows_; ++y)
     std::memcpy(plans_->real + static_cast<std::size_t>(y) * cols_, image.ptr<float>(y),
                 sizeof(float) * cols_);
   fftwf_execute(plans_->fwd);
   spectrum.create(rows_, spectrum_cols(), CV_32FC2);
-  const float scale = 1.0f / std::sqrt(static_cast<float>(rows_) * cols_);
   const float* src = reinterpret_cast<const float*>(plans_->spec);
   for (int y = 0; y < rows_; ++y) {
     float* dst = spectrum.ptr<float>(y);
@@ -375,7 +389,7 @@ cv::Mat psf_to_otf(const cv::Mat& psf, RealFft2& fft) {
 
 cv::Mat inverse_prior(int rows, int cols, const NaturalImagePrior& prior) {
   const int hc = cols / 2 + 1;
-  cv::Mat inv(rows, hc, CV_32FC1);
+  cv::Mat inv = large_mat(rows, hc, CV_32FC1);
   for (int y = 0; y < rows; ++y) {
     const double fy = (y <= rows / 2 ? y : y - rows) / static_cast<double>(rows);
     float* out = inv.ptr<float>(y);

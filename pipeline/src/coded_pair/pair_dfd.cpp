@@ -306,7 +306,8 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   nlohmann::json timing;
 
   // 1. registration and brightness
-  cv::Mat moving = image2.clone();
+  cv::Mat moving = large_mat(image2.rows, image2.cols, CV_32FC1);
+  image2.copyTo(moving);
   if (s.match_brightness) {
     const double m1 = cv::mean(image1)[0], m2 = cv::mean(moving)[0];
     if (m2 > 0) moving *= m1 / m2;

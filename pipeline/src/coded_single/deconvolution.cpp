@@ -33,6 +33,7 @@ cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi) {
   const int cols = cv::getOptimalDFTSize(image.cols + 2 * margin);
   const int top = (rows - image.rows) / 2, left = (cols - image.cols) / 2;
   cv::Mat padded;
+  padded.allocator = large_buffer_allocator();
   cv::copyMakeBorder(image, padded, top, rows - image.rows - top, left, cols - image.cols - left,
                      cv::BORDER_REFLECT_101);
   const float mean = static_cast<float>(cv::mean(image)[0]);
