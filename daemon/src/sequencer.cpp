@@ -3,7 +3,9 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <deque>
+#include <mutex>
 #include <fstream>
 #include <limits>
 #include <thread>
@@ -414,19 +416,26 @@ drivers::Frame wait_one(drivers::Camera& cam, std::chrono::milliseconds timeout)
   return std::move(*f);
 }
 
-// Position readback history, to interpolate the actuator position at any instant.
+// Position readback history, to interpolate the actuator position at any instant. Filled by a
+// poller thread at a fixed rate during the ramp, so the history does not depend on when frames
+// reach the host (a late frame is still placed by the readback around its own exposure).
 struct Readback {
+  mutable std::mutex m;
   std::deque<drivers::PositionSample> samples;
   void add(const drivers::PositionSample& s) {
+    std::lock_guard lk(m);
     samples.push_back(s);
-    if (samples.size() > 4096) samples.pop_front();
+    if (samples.size() > (1u << 17)) samples.pop_front();
   }
   double at(std::int64_t t_ns) const {
+    std::lock_guard lk(m);
     if (samples.empty()) return std::nan("");
     if (samples.size() == 1) return samples.front().position_mm;
-    // Find bracketing samples (or the last two, to extrapolate a little).
-    std::size_t i = 1;
-    while (i + 1 < samples.size() && samples[i].host_monotonic_ns < t_ns) ++i;
+    // Bracketing samples (or the first/last two, to extrapolate a little).
+    auto it = std::lower_bound(samples.begin(), samples.end(), t_ns,
+                               [](const drivers::PositionSample& s, std::int64_t t) { return s.host_monotonic_ns < t; });
+    std::size_t i = static_cast<std::size_t>(std::distance(samples.begin(), it));
+    i = std::clamp<std::size_t>(i, 1, samples.size() - 1);
     const auto& a = samples[i - 1];
     const auto& b = samples[i];
     const double dt = static_cast<double>(b.host_monotonic_ns - a.host_monotonic_ns);
@@ -434,6 +443,37 @@ struct Readback {
     const double w = static_cast<double>(t_ns - a.host_monotonic_ns) / dt;
     return a.position_mm + std::clamp(w, -1.0, 2.0) * (b.position_mm - a.position_mm);
   }
+};
+
+// Polls the actuator's position every `period` until destroyed. A read that fails (device lost)
+// ends the polling; the capture loop then meets the loss through the camera or the final checks.
+class ReadbackPoller {
+ public:
+  ReadbackPoller(drivers::FocusActuator& focus, Readback& rb, std::chrono::microseconds period)
+      : thread_([this, &focus, &rb, period] {
+          while (!stop_) {
+            try {
+              rb.add(focus.position());
+            } catch (const std::exception&) {
+              return;
+            }
+            std::unique_lock lk(m_);
+            cv_.wait_for(lk, period, [this] { return stop_.load(); });
+          }
+        }) {}
+  ~ReadbackPoller() {
+    stop_ = true;
+    cv_.notify_all();
+    thread_.join();
+  }
+  ReadbackPoller(const ReadbackPoller&) = delete;
+  ReadbackPoller& operator=(const ReadbackPoller&) = delete;
+
+ private:
+  std::atomic<bool> stop_{false};
+  std::mutex m_;
+  std::condition_variable cv_;
+  std::thread thread_;
 };
 
 void prepare_renderer(drivers::Rig& rig, const std::vector<sim::OpticalState>& states) {
@@ -472,6 +512,14 @@ json run_sweep(Run& run) {
       os.bit_depth = cs.bit_depth;
       states.push_back(os);
     }
+    // The actuator also rests at the run-up start and the run-out end while frames stream, so the
+    // renderer can place every frame of the ramp between prepared states.
+    for (const double rest : {plan.actuator_run_up_start_mm, plan.actuator_run_out_end_mm}) {
+      if (states.empty()) break;
+      sim::OpticalState os = states.front();
+      os.focus_start_mm = os.focus_end_mm = rest;
+      states.push_back(os);
+    }
     ctx.progress(0.0, "preparing");
     prepare_renderer(ctx.rig, states);
   }
@@ -503,12 +551,22 @@ json run_sweep(Run& run) {
 
   Readback rb;
   rb.add(focus.position());
+  // Eight readings per frame step, between 0.5 and 5 ms apart.
+  const auto poll = std::chrono::microseconds(static_cast<std::int64_t>(
+      std::clamp(1e6 / s.frame_rate_hz / 8.0, 500.0, 5000.0)));
+  ReadbackPoller poller(focus, rb, poll);
   focus.move_to(plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s);
   const std::int64_t t_cmd = drivers::monotonic_ns();
   const auto timeout = frame_timeout(s.exposure_us, s.frame_rate_hz);
-  // The ramp lasts run-up + sweep + run-out; allow the actuator's latency and some slack.
-  const std::int64_t deadline = t_cmd + static_cast<std::int64_t>(
-      (2 * plan.run_up_s + plan.total_time_s + focus.limits().latency_ms * 1e-3 + 2.0) * 1e9);
+  // The ramp lasts run-up + sweep + run-out, plus the actuator's latency. The loop ends on the
+  // frames' own clock: at the first frame exposed after the ramp, or when every slot is filled, or
+  // when the camera falls silent for a frame timeout. A camera that delivers late (a simulated one
+  // rendering full-size frames, a congested link) still has each frame matched by its timestamp;
+  // the wall-clock limit is only the last resort against a camera that streams but never advances.
+  const std::int64_t ramp_end = t_cmd + static_cast<std::int64_t>(
+      (2 * plan.run_up_s + plan.total_time_s + focus.limits().latency_ms * 1e-3 + 0.5) * 1e9);
+  const std::int64_t deadline = ramp_end + static_cast<std::int64_t>(1.5e9) +
+                                static_cast<std::int64_t>(n) * static_cast<std::int64_t>(timeout.count()) * 1'000'000;
   std::vector<bool> filled(static_cast<std::size_t>(n), false);
   std::int64_t clock_offset = std::numeric_limits<std::int64_t>::max();
   std::uint64_t last_id = 0;
@@ -521,7 +579,6 @@ json run_sweep(Run& run) {
       run.warn("frame_timeout", "no frame within " + std::to_string(timeout.count()) + " ms");
       break;
     }
-    rb.add(focus.position());
     if (have_id && fr->frame_id > last_id + 1) {
       const auto gap = fr->frame_id - last_id - 1;
       ctx.counters.dropped += gap;
@@ -538,6 +595,7 @@ json run_sweep(Run& run) {
                        ? 0
                        : std::min(clock_offset, fr->host_monotonic_ns - fr->sensor_timestamp_ns - exposure_ns);
     const std::int64_t mid = fr->sensor_timestamp_ns + clock_offset + exposure_ns / 2;
+    if (mid > ramp_end) break;  // exposed after the ramp: nothing later can fill a slot
     const double pos = rb.at(mid);
     const double along = (pos - plan.actuator_start_mm) * dir;
     if (along < -tolerance) continue;                 // still in the run-up

@@ -120,22 +120,22 @@ class PhysicalRigRenderer final : public RigRenderer {
   }
 
   // A state between two consecutive prepared states of one planned capture (same aperture,
-  // diffuser, size and exposure travel) is the linear blend of their noise-free images. The live
+  // diffuser and size) is the linear blend of their noise-free images. Neighbours are taken by
+  // exposure start; the planned sweep frames share one exposure travel, and the frames between them
+  // and the stationary run-up/run-out states (acceleration) are discarded by the sequencer anyway. The live
   // actuator runs at an arbitrary phase to the camera's frame clock, so its frames fall up to half
   // a step from the planned positions; an exact render of each would take far longer than a frame
   // period at full size. Blending neighbours a step apart is first-order in the focus offset (the
   // exposure integral over a shifted interval). Empty when there are no such neighbours.
   cv::Mat interpolate_prepared(const StateKey& k) {
     if (std::get<6>(k) >= 0) return {};  // a moving scene: each frame is rendered exactly
-    const long long start = std::get<0>(k), travel = std::get<1>(k) - std::get<0>(k);
+    const long long start = std::get<0>(k);
     const StateKey* below = nullptr;
     const StateKey* above = nullptr;
     for (const auto& [p, on] : pinned_) {
       if (std::get<2>(p) != std::get<2>(k) || std::get<3>(p) != std::get<3>(k) || std::get<4>(p) != std::get<4>(k) ||
           std::get<5>(p) != std::get<5>(k) || std::get<6>(p) != std::get<6>(k))
         continue;
-      const long long pt = std::get<1>(p) - std::get<0>(p);
-      if (std::llabs(pt - travel) > std::max(2LL, std::llabs(travel) / 50)) continue;  // another exposure
       if (std::get<0>(p) <= start && (!below || std::get<0>(p) > std::get<0>(*below))) below = &p;
       if (std::get<0>(p) >= start && (!above || std::get<0>(p) < std::get<0>(*above))) above = &p;
     }
