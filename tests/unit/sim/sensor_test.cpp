@@ -80,7 +80,10 @@ TEST(SensorNoise, IsDeterministicPerSeedAndFrame) {
 }
 
 TEST(SensorNoise, CalibratedModelUsesTheRigTableSigma) {
-  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-lcos"));
+  auto rig = testing::rig("sim-lcos");
+  rig["sensor"]["noise_calibration"] = nlohmann::json::parse(
+      R"([{"gain_db": 0, "sigma": 0.001}, {"gain_db": 6, "sigma": 0.002}, {"gain_db": 12, "sigma": 0.005}])");
+  const SensorModel sensor = sensor_model_from_json(rig);
   EXPECT_NEAR(sensor.calibrated_sigma(12), 0.005, 1e-12);
   EXPECT_NEAR(sensor.calibrated_sigma(9), 0.0035, 1e-12);  // linear between 6 and 12 dB
   ExposureSettings e;
@@ -91,6 +94,25 @@ TEST(SensorNoise, CalibratedModelUsesTheRigTableSigma) {
   const auto s = flat_field(sensor, e, 1.0);
   const double sigma_dn = 0.005 * sensor.max_dn();
   EXPECT_NEAR(std::sqrt(s.var_dn), std::sqrt(sigma_dn * sigma_dn + 1.0 / 12.0), 0.03 * sigma_dn);
+}
+
+// The daemon picks the LCoS pattern from noise_calibration (the σ at a gain); the simulator adds
+// noise from the physical sensor model. For the simulated rigs the two must agree, or the pattern
+// is chosen for a σ the frames do not have: each table row is the model's σ at the stated
+// reference level, a quarter of full scale (config/README.md), within 1 % (the table's rounding).
+TEST(SensorNoise, SimulatedRigTablesAreTheSensorModelAtTheReferenceLevel) {
+  for (const std::string name : {"sim-voicecoil", "sim-linear-lens", "sim-lcos"}) {
+    const auto rig = testing::rig(name);
+    const SensorModel sensor = sensor_model_from_json(rig);
+    ASSERT_FALSE(rig["sensor"]["noise_calibration"].empty()) << name;
+    for (const auto& row : rig["sensor"]["noise_calibration"]) {
+      ExposureSettings e;
+      e.model = NoiseModel::physical;
+      e.gain_db = row["gain_db"].get<double>();
+      const double model = expected_noise_sigma(sensor, e, 0.25);
+      EXPECT_NEAR(row["sigma"].get<double>(), model, 0.01 * model) << name << " at " << e.gain_db << " dB";
+    }
+  }
 }
 
 }  // namespace
