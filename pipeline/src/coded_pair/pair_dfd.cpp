@@ -6,8 +6,10 @@
 #include <opencv2/video/tracking.hpp>
 
 #include <algorithm>
+#include <bit>
 #include <chrono>
 #include <cmath>
+#include <cstdint>
 #include <exception>
 #include <limits>
 #include <map>
@@ -425,34 +427,54 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     out.confidence.setTo(0.0f);
     chosen.setTo(-1);
   } else {
+    // W ≥ 0 (box-filtered absolute values), so the order of the values is the order of their bit
+    // patterns as signed integers: the argmin and runner-up passes compare integers, which keeps
+    // them branch-free and vectorised (float compares are not, under GCC's trapping-math default).
+    const std::int32_t inf_bits = std::bit_cast<std::int32_t>(std::numeric_limits<float>::infinity());
     cv::parallel_for_(cv::Range(0, out.value.rows), [&](const cv::Range& range) {
-      std::vector<float> wv(h);
+      const int cols = out.value.cols;
+      std::vector<std::int32_t> best(cols), runner(cols);
       std::vector<const float*> rows(h);
       for (int y = range.start; y < range.end; ++y) {
         for (int i = 0; i < h; ++i) rows[i] = maps[i]->ptr<float>(y);
         float* value = out.value.ptr<float>(y);
         float* confidence = out.confidence.ptr<float>(y);
         int* index = chosen.ptr<int>(y);
-        for (int x = 0; x < out.value.cols; ++x) {
-          int bi = 0;
-          for (int i = 0; i < h; ++i) {
-            wv[i] = rows[i][x];
-            if (wv[i] < wv[bi]) bi = i;
+        // each pixel's best hypothesis (the first of equal minima)
+        for (int x = 0; x < cols; ++x) best[x] = std::bit_cast<std::int32_t>(rows[0][x]), index[x] = 0;
+        for (int i = 1; i < h; ++i) {
+          const float* r = rows[i];
+          for (int x = 0; x < cols; ++x) {
+            const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
+            const bool lower = v < best[x];
+            best[x] = lower ? v : best[x];
+            index[x] = lower ? i : index[x];
           }
+        }
+        // the runner-up: the lowest W outside d−2 … d+2
+        std::fill(runner.begin(), runner.end(), inf_bits);
+        for (int i = 0; i < h; ++i) {
+          const float* r = rows[i];
+          for (int x = 0; x < cols; ++x) {
+            const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
+            const bool take = (i < index[x] - 2 || i > index[x] + 2) && v < runner[x];
+            runner[x] = take ? v : runner[x];
+          }
+        }
+        // cubic refinement and confidence per pixel
+        for (int x = 0; x < cols; ++x) {
+          const int bi = index[x];
           const int lo = std::max(0, bi - 2), hi = std::min(h - 1, bi + 2);
           double refined = vals[bi];
           if (hi - lo + 1 >= 4) {
             double window[5];
-            for (int i = lo; i <= hi; ++i) window[i - lo] = wv[i];
+            for (int i = lo; i <= hi; ++i) window[i - lo] = rows[i][x];
             refined = fits[bi].minimum(window, vals[std::max(0, bi - 1)], vals[std::min(h - 1, bi + 1)]);
           }
           value[x] = static_cast<float>(refined);
-          float runner = std::numeric_limits<float>::infinity();
-          for (int i = 0; i < lo; ++i) runner = std::min(runner, wv[i]);
-          for (int i = hi + 1; i < h; ++i) runner = std::min(runner, wv[i]);
-          const double conf = std::isfinite(runner) && runner > 0 ? 1.0 - double(wv[bi]) / runner : 0.0;
+          const float second = std::bit_cast<float>(runner[x]);
+          const double conf = std::isfinite(second) && second > 0 ? 1.0 - double(rows[bi][x]) / second : 0.0;
           confidence[x] = static_cast<float>(std::clamp(conf, 0.0, 1.0));
-          index[x] = bi;
         }
       }
     });
