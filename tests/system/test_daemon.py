@@ -429,10 +429,19 @@ class FullDisk(unittest.TestCase):
                     ev = c.next_event(1.0)
                     if ev and ev["method"] == "event.frame":
                         break
-                # Leave less than one 160 KiB frame free.
-                st = os.statvfs(d.data)
+                # Leave less than one 160 KiB frame free (the daemon writes meanwhile, so the
+                # ballast may itself meet the full disk: that is the point).
                 with open(ballast, "wb") as f:
-                    f.write(b"\0" * max(0, st.f_bavail * st.f_frsize - 100 * 1024))
+                    try:
+                        while True:
+                            st = os.statvfs(d.data)
+                            free = st.f_bavail * st.f_frsize
+                            if free <= 100 * 1024:
+                                break
+                            f.write(b"\0" * min(64 * 1024, free - 100 * 1024))
+                            f.flush()
+                    except OSError:
+                        pass
                 final = c.wait_job(job, timeout=120)
                 self.assertEqual(final["state"], "failed", final)
                 self.assertEqual(final["error"]["code"], -32006, final["error"])  # io_error
