@@ -52,6 +52,9 @@ nlohmann::json parse_json(const std::string& text, const std::string& file) {
       }
     }
     throw ConfigError(file, "", "invalid JSON at line " + std::to_string(line) + ", column " + std::to_string(col));
+  } catch (const nlohmann::json::exception& e) {
+    // Well-formed text the parser still refuses, e.g. a number too large for a double.
+    throw ConfigError(file, "", std::string("invalid JSON: ") + e.what());
   }
 }
 

@@ -56,6 +56,17 @@ TEST(Config, BrokenJsonGivesLineAndColumn) {
   }
 }
 
+// Found by fuzz_config: well-formed JSON with a number beyond double range made the parser throw
+// out_of_range, which escaped as an uncaught exception instead of a config error.
+TEST(Config, NumberBeyondDoubleRangeIsAConfigError) {
+  try {
+    parse_daemon_config(R"({"socket": 3.3e333333})", "f.json");
+    FAIL() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("invalid JSON"), std::string::npos) << e.what();
+  }
+}
+
 TEST(Config, MissingFileIsAClearError) {
   EXPECT_THROW(load_daemon_config("/nonexistent/psfcamd.json"), ConfigError);
 }
