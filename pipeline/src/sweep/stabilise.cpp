@@ -27,16 +27,19 @@ cv::Matx33d to_3x3(const cv::Mat& m) {
 }
 
 double clipped_rss(const cv::Matx33d& t, const std::vector<cv::Point2f>& from,
-                   const std::vector<cv::Point2f>& to, double clip_px) {
+                   const std::vector<cv::Point2f>& to, double clip_px, int* inliers = nullptr) {
   const double clip2 = clip_px * clip_px;
   double rss = 0.0;
+  int in = 0;
   for (std::size_t i = 0; i < from.size(); ++i) {
     const cv::Vec3d p = t * cv::Vec3d(from[i].x, from[i].y, 1.0);
     const double w = std::abs(p[2]) > 1e-12 ? p[2] : 1e-12;
     const double dx = p[0] / w - to[i].x;
     const double dy = p[1] / w - to[i].y;
     rss += std::min(dx * dx + dy * dy, clip2);
+    in += dx * dx + dy * dy < clip2;
   }
+  if (inliers) *inliers = in;
   return rss;
 }
 
@@ -111,13 +114,14 @@ std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
     cv::Mat h = cv::findHomography(from, to, cv::RANSAC, residual_clip_px, cv::noArray(), 2000, 0.995);
     if (!h.empty()) fits[4].transform = to_3x3(h);
   }
-  for (auto& f : fits) f.clipped_rss_px2 = clipped_rss(f.transform, from, to, residual_clip_px);
+  for (auto& f : fits) f.clipped_rss_px2 = clipped_rss(f.transform, from, to, residual_clip_px, &f.inliers);
   // Each model contains the one below it: where RANSAC found a worse fit than the lower order
   // (or failed), the lower-order transform is the better member of the family.
   for (std::size_t i = 2; i < fits.size(); ++i) {
     if (fits[i - 1].clipped_rss_px2 < fits[i].clipped_rss_px2) {
       fits[i].transform = fits[i - 1].transform;
       fits[i].clipped_rss_px2 = fits[i - 1].clipped_rss_px2;
+      fits[i].inliers = fits[i - 1].inliers;
     }
   }
   return fits;
@@ -345,8 +349,21 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   result.report.metrics["tracked_points_mean"] =
       static_cast<double>(std::accumulate(tracked.begin(), tracked.end(), 0)) / std::max(1, n - 1);
 
-  // Chain neighbour transforms (i → i+1) to the reference.
   const auto mi = static_cast<std::size_t>(model);
+  int unregistered = 0;
+  if (model != MotionModel::identity) {
+    for (auto& pair : fits) {
+      auto& f = pair[mi];
+      if (f.inliers < params.min_inlier_fraction * std::max(1, f.points)) {
+        f.transform = cv::Matx33d::eye();
+        ++unregistered;
+      }
+    }
+  }
+  result.report.metrics["pairs_unregistered"] = unregistered;
+  result.report.model["min_inlier_fraction"] = params.min_inlier_fraction;
+
+  // Chain neighbour transforms (i → i+1) to the reference.
   for (int i = ref - 1; i >= 0; --i)
     result.to_reference[static_cast<std::size_t>(i)] =
         result.to_reference[static_cast<std::size_t>(i + 1)] * fits[static_cast<std::size_t>(i)][mi].transform;

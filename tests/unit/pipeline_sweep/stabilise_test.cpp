@@ -118,6 +118,35 @@ TEST(Stabilise, OffLeavesFramesUntouchedAndUnknownModeThrows) {
   EXPECT_THROW(stabilise_stack(frames, p), PipelineError);
 }
 
+TEST(Stabilise, PairsWhoseTracksFollowNoiseStayUnregistered) {
+  // A static, very weak texture under noise three times its contrast: LK finds corners in the
+  // noise and follows it, so no model explains most tracks. Forcing the translation model must
+  // not chain invented shifts onto the frames.
+  const cv::Mat scene = one_over_f_texture({160, 128}, 45, 1.0, 0.49, 0.51);
+  std::vector<cv::Mat> frames;
+  cv::RNG rng(7);
+  for (int i = 0; i < 6; ++i) {
+    cv::Mat noise(scene.size(), CV_32F);
+    rng.fill(noise, cv::RNG::NORMAL, 0.0, 0.03);
+    frames.push_back(scene + noise);
+  }
+  StabiliseParams p;
+  p.mode = "translation";
+  const auto r = stabilise_stack(frames, p);
+  const int unregistered = r.report.metrics["pairs_unregistered"].get<int>();
+  double worst = 0.0;
+  for (const auto& t : r.to_reference) worst = std::max(worst, std::hypot(t(0, 2), t(1, 2)));
+  std::printf("noise stack: %s, %d of 5 pairs unregistered, largest shift %.2f px\n",
+              r.report.model["reason"].get<std::string>().c_str(), unregistered, worst);
+  EXPECT_LT(worst, 0.5);  // the scene does not move; half a pixel would already blur the index
+  p.min_inlier_fraction = 0.0;  // without the check the same tracks are chained into motion
+  const auto unchecked = stabilise_stack(frames, p);
+  double drift = 0.0;
+  for (const auto& t : unchecked.to_reference) drift = std::max(drift, std::hypot(t(0, 2), t(1, 2)));
+  std::printf("without the inlier check: largest shift %.2f px\n", drift);
+  EXPECT_GT(drift, worst);
+}
+
 TEST(Stabilise, TexturelessStackFallsBackToIdentity) {
   std::vector<cv::Mat> frames(4, cv::Mat(64, 64, CV_32F, cv::Scalar(0.5)));
   StabiliseParams p;

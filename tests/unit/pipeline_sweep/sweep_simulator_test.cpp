@@ -16,6 +16,7 @@ namespace {
 
 struct SceneScore {
   double within1_all = 0, within1_textured = 0, psnr_db = 0;
+  double confidence_right = 0, confidence_wrong = 0;  // mean confidence where ±1 holds / fails
 };
 
 SceneScore score(const SweepResult& r, const sim::SimulatedSession& s) {
@@ -36,7 +37,7 @@ SceneScore score(const SweepResult& r, const sim::SimulatedSession& s) {
     }
   const double gain = (n * sab - sa * sb) / std::max(1e-12, n * saa - sa * sa), offset = (sb - gain * sa) / n;
   int all = 0, ok_all = 0, tex = 0, ok_tex = 0;
-  double se = 0;
+  double se = 0, conf_ok = 0, conf_bad = 0;
   for (int y = b; y < truth.rows - b; ++y)
     for (int x = b; x < truth.cols - b; ++x) {
       const float t = truth.at<float>(y, x);
@@ -48,11 +49,13 @@ SceneScore score(const SweepResult& r, const sim::SimulatedSession& s) {
       ok_all += ok;
       tex += textured;
       ok_tex += ok && textured;
+      (ok ? conf_ok : conf_bad) += r.confidence.at<float>(y, x);
       const double d = gain * r.all_in_focus.at<float>(y, x) + offset - std::min(1.0f, sharp.at<float>(y, x));
       se += d * d;
     }
   return {all ? static_cast<double>(ok_all) / all : 0, tex ? static_cast<double>(ok_tex) / tex : 0,
-          all ? 10.0 * std::log10(1.0 / (se / all)) : 0};
+          all ? 10.0 * std::log10(1.0 / (se / all)) : 0, ok_all ? conf_ok / ok_all : 0,
+          all > ok_all ? conf_bad / (all - ok_all) : 0};
 }
 
 struct Pair {
@@ -73,33 +76,44 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   // Built step by step: g++ 12 -O3 reports a false -Wrestrict on the one-expression concatenation.
   std::string label = scene;
   if (params.contains("texture")) label.append("/").append(params["texture"].get<std::string>());
-  std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.1f dB | dog: ±1 all %.3f textured %.3f\n",
-              label.c_str(),
-              s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db, p.dog.within1_all,
-              p.dog.within1_textured);
+  std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.1f dB confidence right %.3f wrong %.3f | "
+              "dog: ±1 all %.3f textured %.3f\n",
+              label.c_str(), s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db,
+              p.zhou.confidence_right, p.zhou.confidence_wrong, p.dog.within1_all, p.dog.within1_textured);
   return p;
 }
 
-// Floors below are what the implementation reaches today minus a margin for the simulator's
-// evolution; the issue's targets (≥ 0.95 textured, ≥ 0.90 all, ≥ 38 dB) are reported in
-// pipeline/README.md with the measured figures.
+// Floors below are what the implementation reaches today (strong 0.895, with shake 0.81) minus
+// about 0.05 for the simulator's evolution (noise draws, renderer changes); the issue's targets
+// (≥ 0.95 textured, ≥ 0.90 all, ≥ 38 dB) are reported in pipeline/README.md with the figures.
 TEST(SweepSimulator, StaircaseStrongTexture) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}});
-  EXPECT_GT(p.zhou.within1_textured, 0.5);
-  EXPECT_GE(p.zhou.within1_all, p.dog.within1_all - 0.02);
+  EXPECT_GT(p.zhou.within1_textured, 0.85);
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // DoG reaches 0.56 here
 }
 
-// Known gap: on the simulator's weak (wood) texture the index map is wrong almost everywhere
-// (±1 on ~4 % of pixels, DoG ~41 %); disabled until that is fixed so the suite stays meaningful.
+// Known gap: on the simulator's weak (wood) texture the frames' high-pass content is noise, and the
+// frames' noise energy differs (the first frames carry about a third of the Laplacian variance of
+// the middle ones at every pixel, whatever its depth), so the eq 6.16 cost is lowest at the
+// quietest frame, not the sharpest: the index sits at frame 0 nearly everywhere (±1 on 2–4 % of
+// pixels, DoG ~45 %). Disabled until the cost discounts each frame's noise floor.
 TEST(SweepSimulator, DISABLED_StaircaseWeakTexture) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
   EXPECT_GT(p.zhou.within1_all, 0.9);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
 }
 
+// What the issue asks where the index fails: the confidence map says so. Correct indices on strong
+// texture carry ≈ 0.6 on average; the wrong ones on weak texture must stay below 0.1 (a sixth of
+// that, where a refocus client treats the index as a guess). Measured: 0.04.
+TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
+  const Pair p = run_scene("staircase", {{"texture", "weak"}});
+  EXPECT_LT(p.zhou.confidence_wrong, 0.1);
+}
+
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
-  EXPECT_GT(p.zhou.within1_textured, 0.4);
+  EXPECT_GT(p.zhou.within1_textured, 0.75);
 }
 
 }  // namespace

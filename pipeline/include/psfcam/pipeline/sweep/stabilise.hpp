@@ -38,6 +38,10 @@ struct StabiliseParams {
   // defocused neighbours is good to a few hundredths of a pixel, with errors correlated between
   // nearby tracks, which an unfloored BIC would read as structure.
   double tracking_precision_px = 0.05;
+  // A neighbour pair whose chosen model explains fewer than this fraction of its tracks within the
+  // clip radius is left unregistered (identity): on weak texture LK follows noise, every model
+  // then fits equally badly, and chaining such fits invents tens of pixels of motion.
+  double min_inlier_fraction = 0.5;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).
@@ -46,6 +50,7 @@ struct MotionFit {
   cv::Matx33d transform = cv::Matx33d::eye();
   double clipped_rss_px2 = 0.0;  // Σ min(|residual|², clip²) over all tracked points
   int points = 0;
+  int inliers = 0;               // points with |residual| < clip
 };
 
 // Fits every motion model to matched points (`from` → `to`, pixels).
