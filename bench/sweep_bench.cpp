@@ -3,7 +3,8 @@
 // streaming throughput, and accuracy of both methods on a synthetic stack with ground truth.
 //
 //   sweep_bench                       Google Benchmark timings (+ counters) and a summary table
-//   sweep_bench --charts OUT.json     speed/accuracy points for bench/sweep_charts.py
+//   sweep_bench --charts OUT.json [NAME]  speed/accuracy points for bench/sweep_charts.py (only the
+//                                         configurations whose name contains NAME, if given)
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
@@ -236,6 +237,13 @@ void BM_StreamingPush(benchmark::State& state) {
   state.counters["buffers_MB"] = s.bytes_allocated() / 1048576.0;
 }
 
+// The 1-minute load average: the machine is shared, so every timing is reported with it.
+double load_average() {
+  double one = 0.0;
+  std::ifstream("/proc/loadavg") >> one;
+  return one;
+}
+
 double seconds_of(const std::function<void()>& fn) {
   const auto t0 = std::chrono::steady_clock::now();
   fn();
@@ -243,7 +251,7 @@ double seconds_of(const std::function<void()>& fn) {
 }
 
 // Speed/accuracy points for the charts: each configuration run twice, the faster time kept.
-int write_chart_points(const std::string& path) {
+int write_chart_points(const std::string& path, const std::string& only) {
   const auto& w = workload();
   struct Config {
     std::string name;
@@ -253,17 +261,25 @@ int write_chart_points(const std::string& path) {
       {"zhou (defaults)", nlohmann::json::object()},
       {"zhou k=1", {{"k", 1}}},
       {"zhou k=3", {{"k", 3}}},
-      {"zhou k=5", {{"k", 5}}},
+      {"zhou k=2", {{"k", 2}}},
+      {"zhou min_rise=0 (no abstention)", {{"min_rise", 0}}},
+      {"zhou min_rise=0.3", {{"min_rise", 0.3}}},
+      {"zhou all levels (eq 6.17 as printed)", {{"min_level_agreement", 0}, {"min_rise", 0}}},
+      {"zhou min_level_agreement=0.8", {{"min_level_agreement", 0.8}}},
       {"zhou r=3", {{"r", 3}}},
       {"zhou r=8", {{"r", 8}}},
       {"zhou seg full-res", {{"seg_downscale", 1}}},
+      {"zhou seg_downscale=4", {{"seg_downscale", 4}}},
+      {"zhou track_features=200", {{"track_features", 200}}},
       {"zhou stabilise=off", {{"stabilise", "off"}}},
       {"dog", {{"method", "dog"}}},
       {"dog no median", {{"method", "dog"}, {"dog_median", 1}}},
       {"dog wide window", {{"method", "dog"}, {"dog_aggregate_sigma", 6}}},
   };
   nlohmann::json points = nlohmann::json::array();
+  const double load_before = load_average();
   for (const auto& c : configs) {
+    if (!only.empty() && c.name.find(only) == std::string::npos) continue;
     const auto p = sw::parse_sweep_params(c.params);
     double best = 1e9, peak = 0;
     sw::SweepResult r;
@@ -283,10 +299,13 @@ int write_chart_points(const std::string& path) {
                 a.within1_all, a.within1_textured, a.psnr_db, peak);
   }
   nlohmann::json out = {{"workload", {{"frames", kFrames}, {"width", kSize.width}, {"height", kSize.height}, {"bits", kBits}}},
-                        {"threads", cv::getNumThreads()}, {"points", points}};
+                        {"threads", cv::getNumThreads()},
+                        {"load_average_1min", {load_before, load_average()}},
+                        {"points", points}};
   std::ofstream(path) << out.dump(2) << "\n";
   return 0;
 }
+
 
 }  // namespace
 
@@ -299,7 +318,8 @@ BENCHMARK_CAPTURE(BM_SweepEndToEnd, dog, std::string("dog"))->Unit(benchmark::kM
 BENCHMARK(BM_StreamingPush)->Unit(benchmark::kMillisecond);
 
 int main(int argc, char** argv) {
-  if (argc == 3 && std::strcmp(argv[1], "--charts") == 0) return write_chart_points(argv[2]);
+  if ((argc == 3 || argc == 4) && std::strcmp(argv[1], "--charts") == 0)
+    return write_chart_points(argv[2], argc == 4 ? argv[3] : "");
   benchmark::Initialize(&argc, argv);
   if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
   benchmark::RunSpecifiedBenchmarks();

@@ -25,6 +25,9 @@ def main() -> int:
     pts = data["points"]
     w = data["workload"]
     title = f"{w['frames']} frames {w['width']}x{w['height']} {w['bits']}-bit, {data['threads']} threads"
+    if "load_average_1min" in data:
+        lo, hi = data["load_average_1min"]
+        title += f", load average {lo:.1f} → {hi:.1f}"
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for p in pts:

@@ -93,8 +93,8 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
 }
 
 // Known gap: on the simulator's weak (wood) texture the frames' high-pass content is noise, and the
-// frames' noise energy differs (the first frames carry about a third of the Laplacian variance of
-// the middle ones at every pixel, whatever its depth), so the eq 6.16 cost is lowest at the
+// frames' noise energy differs (frame 0 carries a quarter to a third of the Laplacian variance of
+// the middle frames at every pixel, whatever its depth), so the eq 6.16 cost is lowest at the
 // quietest frame, not the sharpest: the index sits at frame 0 nearly everywhere (±1 on 2–4 % of
 // pixels, DoG ~45 %). Disabled until the cost discounts each frame's noise floor.
 TEST(SweepSimulator, DISABLED_StaircaseWeakTexture) {
