@@ -6,11 +6,19 @@ build=${1:-build/default}
 root=$(cd "$(dirname "$0")/.." && pwd)
 demo=$(mktemp -d /tmp/psfcam-demo-XXXXXX)
 sock="$demo/psfcamd.sock"
+# The simulated prototype-1 rig, with its staircase placed 0.45-1.5 m away: inside the 0.4 m -> infinity
+# sweep the rig is built for (the profile's own scene is scaled for the unit tests' 28-frame stacks).
+python3 - "$root/config/rigs/sim-voicecoil.json" "$demo/rig.json" <<'PY'
+import json, sys
+rig = json.load(open(sys.argv[1]))
+rig["scene"].update({"near_m": 0.45, "far_m": 1.5})
+json.dump(rig, open(sys.argv[2], "w"), indent=1)
+PY
 cat > "$demo/psfcamd.json" <<JSON
 {
   "socket": "$sock",
   "data_dir": "$demo/data",
-  "rig": "$root/config/rigs/sim-voicecoil.json",
+  "rig": "$demo/rig.json",
   "aperture_bank": "$root/config/apertures",
   "log_level": "info"
 }

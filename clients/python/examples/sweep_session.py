@@ -15,20 +15,22 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--socket", default=psfcam.DEFAULT_SOCKET)
     ap.add_argument("--z-min", type=float, default=0.4, help="nearest depth (m)")
+    ap.add_argument("--z-max", type=float, default=None, help="farthest depth (m); default infinity")
     ap.add_argument("--out", default="", help="folder to download frames.tif and meta.json into")
     args = ap.parse_args()
 
     with psfcam.Client(args.socket) as cam:
         hello = cam.call("system.hello", {"client": "sweep_session.py"})
         print(f"connected to {hello['daemon']} {hello['daemon_version']} (protocol {hello['protocol']})")
-        plan = cam.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": args.z_min}})
+        sweep = {"z_min_m": args.z_min, "z_max_m": args.z_max}
+        plan = cam.call("capture.plan", {"mode": "sweep", "params": sweep})
         print(f"plan: {plan['frame_count']} frames, {plan['estimated_time_s']:.2f} s, feasible={plan['feasible']}")
         for v in plan["violations"]:
             print(f"  limit {v['limit']}: {v['message']}")
         if not plan["feasible"]:
             return 1
         cam.subscribe(["progress", "warning", "done"])
-        job = cam.call("capture.start", {"mode": "sweep", "params": {"z_min_m": args.z_min}})["job"]
+        job = cam.call("capture.start", {"mode": "sweep", "params": sweep})["job"]
 
         def show(ev):
             p = ev["params"]
