@@ -29,15 +29,20 @@ std::uint16_t crc16(const std::uint8_t* data, std::size_t n) {
 
 std::vector<std::uint8_t> encode_frame(const Message& m) {
   if (m.payload.size() > kMaxPayload) throw std::length_error("payload longer than " + std::to_string(kMaxPayload));
-  std::vector<std::uint8_t> f;
-  f.reserve(kHeaderBytes + m.payload.size() + kCrcBytes);
+  // Sized once and written by index (GCC 12 at -O3 misreads initializer-list inserts as overflows).
+  const std::size_t body = kHeaderBytes + m.payload.size();
+  std::vector<std::uint8_t> f(body + kCrcBytes);
   const auto n = static_cast<std::uint16_t>(m.payload.size());
-  f.insert(f.end(), {kMagic, m.type, static_cast<std::uint8_t>(m.seq & 0xFF), static_cast<std::uint8_t>(m.seq >> 8),
-                     static_cast<std::uint8_t>(n & 0xFF), static_cast<std::uint8_t>(n >> 8)});
-  f.insert(f.end(), m.payload.begin(), m.payload.end());
-  const std::uint16_t crc = crc16(f.data(), f.size());
-  f.push_back(static_cast<std::uint8_t>(crc & 0xFF));
-  f.push_back(static_cast<std::uint8_t>(crc >> 8));
+  f[0] = kMagic;
+  f[1] = m.type;
+  f[2] = static_cast<std::uint8_t>(m.seq & 0xFF);
+  f[3] = static_cast<std::uint8_t>(m.seq >> 8);
+  f[4] = static_cast<std::uint8_t>(n & 0xFF);
+  f[5] = static_cast<std::uint8_t>(n >> 8);
+  std::copy(m.payload.begin(), m.payload.end(), f.begin() + static_cast<std::ptrdiff_t>(kHeaderBytes));
+  const std::uint16_t crc = crc16(f.data(), body);
+  f[body] = static_cast<std::uint8_t>(crc & 0xFF);
+  f[body + 1] = static_cast<std::uint8_t>(crc >> 8);
   return f;
 }
 
