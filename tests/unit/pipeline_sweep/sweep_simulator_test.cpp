@@ -96,7 +96,8 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
 // frames' noise energy differs (frame 0 carries a quarter to a third of the Laplacian variance of
 // the middle frames at every pixel, whatever its depth), so the eq 6.16 cost is lowest at the
 // quietest frame, not the sharpest: the index sits at frame 0 nearly everywhere (±1 on 2–4 % of
-// pixels, DoG ~45 %). Disabled until the cost discounts each frame's noise floor.
+// pixels, DoG ~45 %). A per-frame noise-floor discount did not help (pipeline/README.md); disabled
+// until the cause of the frames' differing high-pass energy is found.
 TEST(SweepSimulator, DISABLED_StaircaseWeakTexture) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
   EXPECT_GT(p.zhou.within1_all, 0.9);
