@@ -79,8 +79,9 @@ struct IndexMapParams {
 struct MultiScaleIndex {
   ScaleIndexMap full;              // level 0 costs
   cv::Mat full_index;              // CV_32F sub-frame index at level 0
-  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level, upsampled to full size,
-                                   // NaN where the level abstains (levels ≥ 1)
+  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level used, upsampled to full
+                                   // size; NaN where the level abstains (level 0: where it does
+                                   // not resolve τ frames or its contrast is below min_contrast)
   cv::Mat reliable;                // D0, CV_32F, NaN = not consistent
   int levels_used = 0;
   StageReport report;
