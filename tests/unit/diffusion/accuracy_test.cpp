@@ -3,12 +3,18 @@
 // (sub-pixel PSFs, occlusion, Poisson–Gaussian noise, 12-bit quantisation, diffuser transmittance
 // 0.9), so these figures are not an inverse crime.
 #include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/sim/simulate.hpp"
 #include "synthetic_pair.hpp"
 
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
 #include <algorithm>
+#include <cstdio>
+#include <filesystem>
 #include <cmath>
 #include <map>
 #include <vector>
@@ -159,6 +165,62 @@ TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
   RecordProperty("rmse_mm", std::to_string(rmse));  // 0.19 mm when written
   EXPECT_LE(rmse, 0.25);
   EXPECT_LT(unknown, n / 20);  // the textured relief is almost everywhere estimable
+}
+
+// The comparison of §5.5.3: the same scene, lens and sensor, with depth from defocus by a circular
+// aperture pair (radius ratio 1.5, focused at the nearest point so blur has one sign) instead of the
+// diffuser. The whole 4 mm relief spans under 4 px of blur at f/4.5 and 300 mm, so each 0.1 px of
+// blur error is 0.1 mm of depth. The thesis found DFD could not resolve the relief at all; on this
+// simulated relief (strong texture, moderate noise) it does resolve it, but with about twice the
+// error of depth from diffusion (0.37 against 0.19 mm when written). The test holds that ordering
+// with a margin: DFD's RMSE is at least 1.5× DFDiff's on the same scene and seed.
+TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief) {
+  const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+  const auto session = sim::simulate("relief", "coded_pair", rig, {{"width", 320}, {"height", 256}, {"seed", 5}});
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() / ("psfcam-relief-dfd-" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  sim::write_session(session, dir);
+  RunContext ctx;
+  ctx.session_dir = dir;
+  ctx.params = {{"blur_range", "0:4.5"}};
+  const nlohmann::json report = run_session("coded_pair", ctx);
+  ASSERT_TRUE(std::filesystem::exists(dir / "depth.tif")) << report.dump();
+  const cv::Mat depth_m = imageio::read_tiff(dir / "depth.tif").at(0);
+  const cv::Mat& truth = session.depth.at(0);  // mm behind the diffuser plane (300 mm)
+  const int border = 32;
+  double sum2 = 0.0;
+  int n = 0;
+  for (int y = border; y < truth.rows - border; ++y)
+    for (int x = border; x < truth.cols - border; ++x) {
+      const float z = depth_m.at<float>(y, x);
+      if (!std::isfinite(z)) continue;
+      const double e = z * 1000.0 - 300.0 - truth.at<float>(y, x);
+      sum2 += e * e;
+      ++n;
+    }
+  ASSERT_GT(n, 0);
+  const double rmse = std::sqrt(sum2 / n);
+  RecordProperty("dfd_rmse_mm", std::to_string(rmse));
+  // Depth from diffusion on the same relief and seed (the test above).
+  const PairRun dfdiff = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
+                                 {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}});
+  double sum2d = 0.0;
+  int nd = 0;
+  for (int y = border; y < truth.rows - border; ++y)
+    for (int x = border; x < truth.cols - border; ++x) {
+      const float e = dfdiff.result.depth_mm.at<float>(y, x);
+      if (!std::isfinite(e)) continue;
+      sum2d += (e - dfdiff.session.depth.at(0).at<float>(y, x)) * (e - dfdiff.session.depth.at(0).at<float>(y, x));
+      ++nd;
+    }
+  ASSERT_GT(nd, 0);
+  const double rmse_dfdiff = std::sqrt(sum2d / nd);
+  RecordProperty("dfdiff_rmse_mm", std::to_string(rmse_dfdiff));
+  std::printf("relief depth RMSE: circular-pair DFD %.3f mm (%d px), depth from diffusion %.3f mm (%d px)\n", rmse,
+              n, rmse_dfdiff, nd);
+  EXPECT_GT(rmse, 1.5 * rmse_dfdiff);
+  std::filesystem::remove_all(dir);
 }
 
 }  // namespace
