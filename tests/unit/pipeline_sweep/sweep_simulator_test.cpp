@@ -92,12 +92,11 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // DoG reaches 0.56 here
 }
 
-// Known gap: on the simulator's weak (wood) texture the frames' high-pass content is noise, and the
-// frames' noise energy differs (frame 0 carries a quarter to a third of the Laplacian variance of
-// the middle frames at every pixel, whatever its depth), so the eq 6.16 cost is lowest at the
-// quietest frame, not the sharpest: the index sits at frame 0 nearly everywhere (±1 on 2–4 % of
-// pixels, DoG ~45 %). A per-frame noise-floor discount did not help (pipeline/README.md); disabled
-// until the cause of the frames' differing high-pass energy is found.
+// Known gap: on the simulator's weak (wood) texture the frames' high-pass content is noise (the
+// Laplacian std of every raw frame is 0.0255–0.0259, what the noise alone gives), and the index
+// lands on frame 0 nearly everywhere (±1 on 2–4 % of pixels, DoG ~45 %, whose coarser band still
+// sees the texture). Why frame 0 wins the eq 6.16 cost is not established; a per-frame noise-floor
+// discount did not help (pipeline/README.md). Disabled until it is.
 TEST(SweepSimulator, DISABLED_StaircaseWeakTexture) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
   EXPECT_GT(p.zhou.within1_all, 0.9);
@@ -111,6 +110,19 @@ TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
   EXPECT_LT(p.zhou.confidence_wrong, 0.1);
 }
+
+// The halo case (bright highlights on a dark far background): what the issue asks where the index
+// fails is that the confidence map says so. Measured when written: ±1 on 0.43 of all pixels (0.75
+// textured; DoG 0.46 / 0.76), mean confidence 0.50 where the index is right and 0.15 where it is
+// wrong. The check keeps wrong indices at under half the confidence of right ones.
+TEST(SweepSimulator, HighlightsHaloConfidenceIsLowerWhereTheIndexIsWrong) {
+  const Pair p = run_scene("highlights", {});
+  EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
+}
+
+// Known gap, not tested here: on the moving-balls scene the index sits about 22 frames below the
+// truth nearly everywhere (±1 on 0.3 % of pixels, DoG 88 %), with confidence ≈ 0.04 whether right
+// or wrong — the same pull towards frame 0 as the weak texture above (pipeline/README.md).
 
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
