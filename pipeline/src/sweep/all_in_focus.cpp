@@ -25,15 +25,24 @@ cv::Mat focus_weight(const cv::Mat& frame, int d) {
   return w;
 }
 
-AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps)
+AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power)
     : weighted_(size, CV_32F, cv::Scalar(0)),
       weights_(size, CV_32F, cv::Scalar(0)),
       plain_(size, CV_32F, cv::Scalar(0)),
-      eps_(eps) {}
+      eps_(eps),
+      power_(power) {
+  if (power < 1 || power > 4) throw PipelineError("params.aif_power", "the weight power must be 1..4");
+}
 
 void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
-  cv::accumulateProduct(frame, weight, weighted_);
-  cv::accumulate(weight, weights_);
+  const cv::Mat* w = &weight;
+  if (power_ > 1) {
+    cv::multiply(weight, weight, powered_);
+    for (int p = 2; p < power_; ++p) cv::multiply(powered_, weight, powered_);
+    w = &powered_;
+  }
+  cv::accumulateProduct(frame, *w, weighted_);
+  cv::accumulate(*w, weights_);
   cv::accumulate(frame, plain_);
   ++frames_;
 }
@@ -45,6 +54,7 @@ void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
     other.weights_.copyTo(weights_);
     other.plain_.copyTo(plain_);
     eps_ = other.eps_;
+    power_ = other.power_;
   } else {
     weighted_ += other.weighted_;
     weights_ += other.weights_;
@@ -81,10 +91,10 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   const cv::Size size = frames.front().size();
   // One accumulator per worker, merged at the end (two cores, frames are independent).
   std::mutex mutex;
-  AllInFocusAccumulator total(size, params.eps);
+  AllInFocusAccumulator total(size, params.eps, params.power);
   std::vector<double> sharpness(frames.size(), 0.0);
   cv::parallel_for_(cv::Range(0, static_cast<int>(frames.size())), [&](const cv::Range& range) {
-    AllInFocusAccumulator local(size, params.eps);
+    AllInFocusAccumulator local(size, params.eps, params.power);
     cv::Mat w, l, s;
     for (int i = range.start; i < range.end; ++i) {
       focus_weight(frames[static_cast<std::size_t>(i)], params.d, w, l, s);
@@ -99,6 +109,7 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   result.report.stage = "all_in_focus";
   result.report.model["d"] = params.d;
   result.report.model["eps"] = params.eps;
+  result.report.model["weight_power"] = params.power;
   result.report.metrics["frame_sharpness"] = sharpness;
   result.report.time_ms = timer.elapsed_ms();
   return result;

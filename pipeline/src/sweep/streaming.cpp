@@ -25,7 +25,7 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   weight_.create(size, CV_32F);
   laplacian_.create(size, CV_32F);
   scratch_.create(size, CV_32F);
-  accumulator_ = AllInFocusAccumulator(size, params.eps);
+  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power);
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {

@@ -76,12 +76,13 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "dog_aggregate_sigma") p.dog.aggregate_sigma_px = number_param(key, v);
     else if (key == "dog_median") p.dog.median_px = int_param(key, v);
     else if (key == "eps") p.eps = number_param(key, v);
+    else if (key == "aif_power") p.aif_power = int_param(key, v);
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -108,6 +109,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.dog.aggregate_sigma_px > 0.0, "dog_aggregate_sigma", "must be > 0");
   require(p.dog.median_px >= 1 && p.dog.median_px % 2 == 1, "dog_median", "must be odd and ≥ 1");
   require(p.eps > 0.0, "eps", "must be > 0");
+  require(p.aif_power >= 1 && p.aif_power <= 4, "aif_power", "must be 1..4");
   return p;
 }
 
@@ -133,7 +135,8 @@ nlohmann::json to_json(const SweepParams& p) {
           {"dog_sigma_coarse", p.dog.sigma_coarse_px},
           {"dog_aggregate_sigma", p.dog.aggregate_sigma_px},
           {"dog_median", p.dog.median_px},
-          {"eps", p.eps}};
+          {"eps", p.eps},
+          {"aif_power", p.aif_power}};
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
@@ -179,7 +182,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     std::string streamed_unused;
     if (streamed) {
       if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
-      else if (streamed->params.d != params.d || streamed->params.eps != params.eps) streamed_unused = "made with another d or eps";
+      else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
+               streamed->params.power != params.aif_power)
+        streamed_unused = "made with another d, eps or aif_power";
       else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
     }
@@ -189,7 +194,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       aif.report.stage = "all_in_focus";
       aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
     } else {
-      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps});
+      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power});
       if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
     }
     stages.push_back(aif.report.to_json());

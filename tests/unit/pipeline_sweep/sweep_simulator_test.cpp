@@ -120,9 +120,15 @@ TEST(SweepSimulator, HighlightsHaloConfidenceIsLowerWhereTheIndexIsWrong) {
   EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
 }
 
-// Known gap, not tested here: on the moving-balls scene the index sits about 22 frames below the
-// truth nearly everywhere (±1 on 0.3 % of pixels, DoG 88 %), with confidence ≈ 0.04 whether right
-// or wrong — the same pull towards frame 0 as the weak texture above (pipeline/README.md).
+// Moving balls (fig. 6.1): the scene is sharp only near the two ends of the sweep, so 35 of its 37
+// frames carry only the noise floor of eq 6.14's weight; with plain W they outweighed the sharp
+// frame and the index sat ~22 frames low (±1 on 0.3 %). With W² (AllInFocusParams::power) it
+// reaches 0.883 (DoG 0.882) when written; the floor is that minus 0.05, as above.
+TEST(SweepSimulator, MovingBalls) {
+  const Pair p = run_scene("balls", {});
+  EXPECT_GT(p.zhou.within1_all, 0.83);
+  EXPECT_LT(p.zhou.confidence_wrong, p.zhou.confidence_right);
+}
 
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});

@@ -13,7 +13,11 @@ namespace psfcam::pipeline::sweep {
 
 struct AllInFocusParams {
   int d = 7;           // patch side (odd, ≥ 3)
-  double eps = 1e-10;  // ε of eq 6.13, in (intensity/px²)² units of the 0..1 image
+  double eps = 1e-10;  // ε of eq 6.13, in the units of the (powered) weights
+  // The weights of eq 6.13 are W_i^power (eq 6.14's W_i for power 1). With many frames and sensor
+  // noise, every defocused frame keeps a noise floor of var(∇²) and together they outweigh the one
+  // sharp frame; squaring keeps the ordering and lets the sharp frame dominate (pipeline/README.md).
+  int power = 2;
 };
 
 // W_i of eq 6.14 for one CV_32F frame: var(Laplacian) over d×d, computed with two box filters.
@@ -26,7 +30,7 @@ cv::Mat focus_weight(const cv::Mat& frame, int d);
 class AllInFocusAccumulator {
  public:
   AllInFocusAccumulator() = default;
-  AllInFocusAccumulator(cv::Size size, double eps);
+  AllInFocusAccumulator(cv::Size size, double eps, int power = 2);
   void add(const cv::Mat& frame, const cv::Mat& weight);
   void merge(const AllInFocusAccumulator& other);  // sums of another accumulator (same size)
   cv::Mat result() const;
@@ -34,8 +38,9 @@ class AllInFocusAccumulator {
   std::size_t bytes() const { return 3 * weighted_.total() * sizeof(float); }
 
  private:
-  cv::Mat weighted_, weights_, plain_;
+  cv::Mat weighted_, weights_, plain_, powered_;
   double eps_ = 1e-10;
+  int power_ = 2;
   int frames_ = 0;
 };
 

@@ -32,6 +32,7 @@ struct SweepParams {
   SegmentationParams segmentation;
   DogParams dog;
   double eps = 1e-10;
+  int aif_power = 2;  // all-in-focus weights W^aif_power (AllInFocusParams::power)
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
