@@ -82,7 +82,7 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
   sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")->required();
   sub->add_option("--out,-o", args->out, "output folder (created)")->required();
   sub->add_option("--set", args->sets,
-                  "parameter k=v: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method=zhou|dog, "
+                  "parameter k=v: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, aif_power, method=zhou|dog, "
                   "stabilise=auto|off|translation|similarity|"
                   "affine|homography, reference_frame, seg_k, seg_sigma, seg_min_size, seg_downscale, dog_* (repeatable)");
   sub->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
