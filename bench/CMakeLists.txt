@@ -5,5 +5,6 @@ foreach(b ${PSFCAM_BENCHES})
   add_executable(${name} ${b})
   target_link_libraries(${name} PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline
     psfcam_proto psfcam_config benchmark::benchmark psfcam_warnings)
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
   target_compile_definitions(${name} PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endforeach()

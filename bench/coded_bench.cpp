@@ -4,6 +4,7 @@
 // `coded_bench --chart-data=DIR` instead writes the data bench/coded_charts.py plots
 // (R vs σ, spectrum slices, M curves, GA vs random search).
 #include "psfcam/optics/aperture.hpp"
+#include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/aperture_search.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
@@ -25,23 +26,11 @@ namespace optics = psfcam::optics;
 namespace {
 
 cv::Mat texture(int rows, int cols, int seed) {
-  cv::RNG rng(seed);
-  cv::Mat sum(rows, cols, CV_32FC1, cv::Scalar(0));
-  for (double s : {1.0, 2.0, 4.0, 8.0}) {
-    cv::Mat n(rows, cols, CV_32FC1);
-    rng.fill(n, cv::RNG::NORMAL, 0, 1);
-    cv::GaussianBlur(n, n, cv::Size(0, 0), s);
-    sum += n * s;
-  }
-  cv::normalize(sum, sum, 0.15, 0.85, cv::NORM_MINMAX);
-  return sum;
+  return psfcam::testing::octave_texture(rows, cols, seed);
 }
 
 cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf) {
-  cv::Mat flipped, out;
-  cv::flip(psf, flipped, -1);
-  cv::filter2D(sharp, out, CV_32F, flipped, cv::Point(-1, -1), 0, cv::BORDER_REFLECT);
-  return out;
+  return psfcam::testing::convolve(sharp, psf);
 }
 
 void BM_ApertureCriterionEvaluation(benchmark::State& state) {

@@ -6,6 +6,7 @@
 //   sweep_bench --charts OUT.json [NAME]  speed/accuracy points for bench/sweep_charts.py (only the
 //                                         configurations whose name contains NAME, if given)
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "synthetic_images.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
@@ -42,24 +43,7 @@ struct Workload {
 };
 
 cv::Mat texture(cv::Size size, std::uint64_t seed) {
-  cv::RNG rng(seed);
-  cv::Mat noise(size, CV_32F);
-  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
-  cv::Mat spec;
-  cv::dft(noise, spec, cv::DFT_COMPLEX_OUTPUT);
-  for (int y = 0; y < size.height; ++y) {
-    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
-    auto* row = spec.ptr<cv::Vec2f>(y);
-    for (int x = 0; x < size.width; ++x) {
-      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
-      const double f = std::hypot(fx, fy);
-      row[x] *= f > 0 ? static_cast<float>(1.0 / f) : 0.0f;
-    }
-  }
-  cv::Mat tex;
-  cv::idft(spec, tex, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
-  cv::normalize(tex, tex, 0.15, 0.85, cv::NORM_MINMAX);
-  return tex;
+  return psfcam::testing::one_over_f_texture(size, seed);
 }
 
 // Staircase of 5 bands (indices 2…17) plus a card at index 6 over the middle bands; textured

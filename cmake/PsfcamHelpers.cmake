@@ -23,6 +23,7 @@ function(psfcam_test name)
   endif()
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE ${ARG_DEPS} GTest::gtest GTest::gtest_main GTest::gmock psfcam_warnings)
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
   target_compile_definitions(${name} PRIVATE
     PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}" PSFCAM_BINARY_DIR="${PROJECT_BINARY_DIR}")
   gtest_discover_tests(${name}

@@ -135,3 +135,16 @@ def wait_until(predicate, timeout, what):
             return
         time.sleep(0.05)
     raise AssertionError(f"timed out after {timeout} s waiting for: {what}")
+
+
+def wait_for_frames(client, count, timeout):
+    """Reads events (subscribe to "frame" first) until `count` event.frame notifications arrived;
+    fails after `timeout` seconds. Other events read meanwhile are dropped."""
+    seen = 0
+    deadline = time.monotonic() + timeout
+    while seen < count:
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"only {seen} of {count} frame events within {timeout} s")
+        ev = client.next_event(1.0)
+        if ev and ev["method"] == "event.frame":
+            seen += 1

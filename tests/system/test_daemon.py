@@ -10,7 +10,7 @@ import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, run_cli, small_rig, wait_until
+from daemon_fixture import Daemon, run_cli, small_rig, wait_for_frames, wait_until
 
 
 def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
@@ -297,13 +297,7 @@ class CrashRecovery(unittest.TestCase):
                 started = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
                                                    "process": False})
                 # Wait for a few frames to reach the disk, then kill -9.
-                frames = 0
-                deadline = time.monotonic() + 30
-                while frames < 3 and time.monotonic() < deadline:
-                    ev = c.next_event(1.0)
-                    if ev and ev["method"] == "event.frame":
-                        frames += 1
-                self.assertGreaterEqual(frames, 3)
+                wait_for_frames(c, 3, 30)
             d.kill9()
             cut = started["session"]
             d.start()
@@ -337,11 +331,7 @@ class DeviceLoss(unittest.TestCase):
                 c.subscribe(["frame", "done", "state"])
                 job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
                                                "process": False})["job"]
-                deadline = time.monotonic() + 30
-                while time.monotonic() < deadline:
-                    ev = c.next_event(1.0)
-                    if ev and ev["method"] == "event.frame":
-                        break
+                wait_for_frames(c, 1, 30)
                 c.call("device.set", {"name": "camera", "settings": {"inject_fault": "disconnect"}})
                 final = c.wait_job(job, timeout=60)
                 self.assertEqual(final["state"], "failed")
@@ -424,11 +414,7 @@ class FullDisk(unittest.TestCase):
                 c.subscribe(["frame", "warning", "done"])
                 job = c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4, "frame_rate_hz": 20},
                                                "process": False})["job"]
-                deadline = time.monotonic() + 60
-                while time.monotonic() < deadline:
-                    ev = c.next_event(1.0)
-                    if ev and ev["method"] == "event.frame":
-                        break
+                wait_for_frames(c, 1, 60)
                 # Leave less than one 160 KiB frame free (the daemon writes meanwhile, so the
                 # ballast may itself meet the full disk: that is the point).
                 with open(ballast, "wb") as f:

@@ -1,4 +1,5 @@
 #include "psfcam/optics/aperture.hpp"
+#include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 
 #include <gtest/gtest.h>
@@ -11,26 +12,12 @@ namespace {
 
 // A texture with a roughly 1/f spectrum: white noise summed over octave Gaussian scales.
 cv::Mat texture(int rows, int cols, int seed) {
-  cv::RNG rng(seed);
-  cv::Mat sum(rows, cols, CV_32FC1, cv::Scalar(0));
-  for (double s : {0.5, 1.0, 2.0, 4.0, 8.0, 16.0}) {
-    cv::Mat n(rows, cols, CV_32FC1);
-    rng.fill(n, cv::RNG::NORMAL, 0, 1);
-    cv::GaussianBlur(n, n, cv::Size(0, 0), s);
-    sum += n * s;
-  }
-  cv::normalize(sum, sum, 0.15, 0.85, cv::NORM_MINMAX);
-  return sum;
+  return psfcam::testing::octave_texture(rows, cols, seed, {0.5, 1.0, 2.0, 4.0, 8.0, 16.0});
 }
 
 // image = sharp ⊗ psf (true convolution: filter2D correlates, so it gets the flipped kernel).
 cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf, double sigma, int seed) {
-  cv::Mat flipped, out;
-  cv::flip(psf, flipped, -1);
-  cv::filter2D(sharp, out, CV_32F, flipped, cv::Point(-1, -1), 0, cv::BORDER_REFLECT);
-  cv::Mat n(out.size(), CV_32FC1);
-  cv::RNG(seed).fill(n, cv::RNG::NORMAL, 0, sigma);
-  return out + n;
+  return psfcam::testing::convolve_with_noise(sharp, psf, sigma, seed);
 }
 
 double rmse(const cv::Mat& a, const cv::Mat& b, int border = 0) {

@@ -6,34 +6,15 @@
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "synthetic_images.hpp"
+
 #include <cmath>
 #include <map>
 #include <vector>
 
 namespace psfcam::pipeline::sweep::testing {
 
-// Texture with a power spectrum ∝ 1/|ξ|^(2·slope), scaled to [lo, hi].
-inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slope = 1.0, double lo = 0.15,
-                                  double hi = 0.85) {
-  cv::RNG rng(seed);
-  cv::Mat noise(size, CV_32F);
-  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
-  cv::Mat spectrum;
-  cv::dft(noise, spectrum, cv::DFT_COMPLEX_OUTPUT);
-  for (int y = 0; y < size.height; ++y) {
-    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
-    for (int x = 0; x < size.width; ++x) {
-      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
-      const double f = std::hypot(fx, fy);
-      const float g = f > 0 ? static_cast<float>(std::pow(f, -slope)) : 0.0f;
-      spectrum.at<cv::Vec2f>(y, x) *= g;
-    }
-  }
-  cv::Mat tex;
-  cv::idft(spectrum, tex, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
-  cv::normalize(tex, tex, lo, hi, cv::NORM_MINMAX);
-  return tex;
-}
+using psfcam::testing::one_over_f_texture;
 
 struct SyntheticStack {
   cv::Mat sharp;                 // CV_32F ground-truth texture

@@ -1,0 +1,68 @@
+#pragma once
+// Synthetic images shared by the unit tests and the benchmarks: textures with a known spectrum
+// and exact convolution with a PSF. Header-only; include dir tests/support.
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <cmath>
+#include <cstdint>
+#include <initializer_list>
+
+namespace psfcam::testing {
+
+// Power spectrum ∝ 1/|ξ|^(2·slope) (white noise shaped in the Fourier domain), scaled to [lo, hi].
+inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slope = 1.0, double lo = 0.15,
+                                  double hi = 0.85) {
+  cv::RNG rng(seed);
+  cv::Mat noise(size, CV_32F);
+  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
+  cv::Mat spectrum;
+  cv::dft(noise, spectrum, cv::DFT_COMPLEX_OUTPUT);
+  for (int y = 0; y < size.height; ++y) {
+    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
+    auto* row = spectrum.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < size.width; ++x) {
+      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
+      const double f = std::hypot(fx, fy);
+      row[x] *= f > 0 ? static_cast<float>(std::pow(f, -slope)) : 0.0f;
+    }
+  }
+  cv::Mat tex;
+  cv::idft(spectrum, tex, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
+  cv::normalize(tex, tex, lo, hi, cv::NORM_MINMAX);
+  return tex;
+}
+
+// A roughly 1/f texture from white noise summed over octave Gaussian scales (weight = scale),
+// scaled to [0.15, 0.85]. CV_32FC1 rows × cols.
+inline cv::Mat octave_texture(int rows, int cols, int seed, std::initializer_list<double> scales = {1.0, 2.0, 4.0, 8.0}) {
+  cv::RNG rng(seed);
+  cv::Mat sum(rows, cols, CV_32FC1, cv::Scalar(0));
+  for (double s : scales) {
+    cv::Mat n(rows, cols, CV_32FC1);
+    rng.fill(n, cv::RNG::NORMAL, 0, 1);
+    cv::GaussianBlur(n, n, cv::Size(0, 0), s);
+    sum += n * s;
+  }
+  cv::normalize(sum, sum, 0.15, 0.85, cv::NORM_MINMAX);
+  return sum;
+}
+
+// sharp ⊗ psf, a true convolution (filter2D correlates, so it gets the flipped kernel).
+inline cv::Mat convolve(const cv::Mat& sharp, const cv::Mat& psf) {
+  cv::Mat flipped, out;
+  cv::flip(psf, flipped, -1);
+  cv::filter2D(sharp, out, CV_32F, flipped, cv::Point(-1, -1), 0, cv::BORDER_REFLECT);
+  return out;
+}
+
+// sharp ⊗ psf plus white Gaussian noise of std `sigma` (deterministic for `seed`).
+inline cv::Mat convolve_with_noise(const cv::Mat& sharp, const cv::Mat& psf, double sigma, int seed) {
+  cv::Mat out = convolve(sharp, psf);
+  cv::Mat n(out.size(), CV_32FC1);
+  cv::RNG(seed).fill(n, cv::RNG::NORMAL, 0, sigma);
+  return out + n;
+}
+
+}  // namespace psfcam::testing
