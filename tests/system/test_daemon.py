@@ -228,6 +228,9 @@ class DaemonBasics(unittest.TestCase):
                 self.assertEqual(report["input"]["source"], "frames streamed during the capture")
                 aif = [st for st in report["stages"] if st["stage"] == "all_in_focus"][0]
                 self.assertIn("accumulated while the frames arrived", aif["model"]["source"])
+            else:
+                # A slot stayed empty (a loaded machine): the run must fall back to frames.tif.
+                self.assertTrue(report["input"]["source"].endswith(final["session"]), report["input"])
             names = {f["name"] for f in c.call("session.describe", {"session": final["session"]})["files"]}
             self.assertLessEqual({"allfocus.tif", "index.tif", "depth.tif", "report.json", "allfocus.png"}, names)
             # A re-run reads the stored frames.
