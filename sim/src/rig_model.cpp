@@ -1,5 +1,7 @@
 #include "psfcam/sim/rig_model.hpp"
 
+#include "psfcam/optics/diffuser.hpp"
+
 #include <algorithm>
 #include <cmath>
 
@@ -72,7 +74,11 @@ RigOptics rig_optics_from_json(const nlohmann::json& rig) {
     else if (profile == "pillbox") o.diffuser_profile = DiffuserProfile::pillbox;
     else throw SimError("diffuser.profile", "expected \"gaussian\" or \"pillbox\", got \"" + profile + "\"");
     o.diffuser_angle_deg = positive(d, "diffuser", "angle_deg", 5.0);
-    if (d.contains("fwhm_deg")) o.diffuser_angle_deg = positive(d, "diffuser", "fwhm_deg", 1.0) / 2.3548;
+    if (d.contains("fwhm_deg")) {
+      if (o.diffuser_profile != DiffuserProfile::gaussian)
+        throw SimError("diffuser.fwhm_deg", "FWHM is only defined for a gaussian diffuser");
+      o.diffuser_angle_deg = positive(d, "diffuser", "fwhm_deg", 1.0) / optics::kGaussianFwhmPerStd;
+    }
     if (o.diffuser_angle_deg >= 89.0) throw SimError("diffuser.angle_deg", "expected an angle below 89 degrees");
     o.diffuser_distance_mm = positive(d, "diffuser", "distance_mm", 500.0);
   }

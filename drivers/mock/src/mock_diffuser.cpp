@@ -5,6 +5,7 @@
 
 #include "mock_common.hpp"
 #include "psfcam/drivers/mock/mock.hpp"
+#include "psfcam/optics/diffuser.hpp"
 
 namespace psfcam::drivers::mock {
 
@@ -15,6 +16,12 @@ class MockDiffuser final : public Diffuser {
     info_.settle_ms = cfg.value("settle_ms", 200.0);
     info_.profile = cfg.value("profile", std::string("gaussian"));
     info_.angle_deg = cfg.value("angle_deg", 20.0);
+    // Vendors rate Gaussian diffusers by FWHM; the device reports θ as the standard deviation.
+    if (cfg.contains("fwhm_deg")) {
+      if (info_.profile != "gaussian")
+        throw DeviceError(ErrorKind::invalid_setting, name, "fwhm_deg is only defined for a gaussian diffuser", "fwhm_deg");
+      info_.angle_deg = cfg.value("fwhm_deg", 0.0) / optics::kGaussianFwhmPerStd;
+    }
   }
   std::string backend() const override { return "mock"; }
   nlohmann::json describe() const override {

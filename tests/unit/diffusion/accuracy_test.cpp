@@ -137,34 +137,82 @@ TEST(DiffusionAccuracy, AsymmetricLensPsfLeavesTheSizeUnchanged) {
   EXPECT_NEAR(medians[1], 2.8, 0.1);  // same tolerance: the lens PSF must not matter
 }
 
-// Thesis §5.5.3: a 4 mm relief at 300 mm, 28.8 mm f/4.5 compact camera, 5° diffuser → 0.25 mm.
-TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
-  const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+// Depth RMSE (mm) and unknown-pixel count of depth from diffusion on the simulated relief, away
+// from a border as wide as the largest kernel plus the window (no content comes from beyond the frame
+// edge in the diffused image).
+struct ReliefScore {
+  double rmse_mm = 0.0;
+  int scored = 0;
+  int unknown = 0;
+  double median_confidence = 0.0;
+};
+
+ReliefScore relief_score(const nlohmann::json& rig) {
   const PairRun run = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
                               {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}});
   const cv::Mat& truth = run.session.depth.at(0);
   const cv::Mat& est = run.result.depth_mm;
-  // leave out a border as wide as the largest kernel plus the window (no content comes from beyond
-  // the frame edge in the diffused image)
   const int border = 32;
   double sum2 = 0.0;
-  int n = 0;
-  int unknown = 0;
+  ReliefScore score;
+  std::vector<float> confidence;
   for (int y = border; y < truth.rows - border; ++y)
     for (int x = border; x < truth.cols - border; ++x) {
+      if (std::isfinite(run.result.confidence.at<float>(y, x))) confidence.push_back(run.result.confidence.at<float>(y, x));
       const float e = est.at<float>(y, x);
       if (!std::isfinite(e)) {
-        ++unknown;
+        ++score.unknown;
         continue;
       }
       sum2 += (e - truth.at<float>(y, x)) * (e - truth.at<float>(y, x));
-      ++n;
+      ++score.scored;
     }
-  ASSERT_GT(n, 0);
-  const double rmse = std::sqrt(sum2 / n);
-  RecordProperty("rmse_mm", std::to_string(rmse));  // 0.19 mm when written
-  EXPECT_LE(rmse, 0.25);
-  EXPECT_LT(unknown, n / 20);  // the textured relief is almost everywhere estimable
+  if (score.scored > 0) score.rmse_mm = std::sqrt(sum2 / score.scored);
+  if (confidence.empty()) return score;
+  const auto mid = confidence.begin() + static_cast<std::ptrdiff_t>(confidence.size() / 2);
+  std::nth_element(confidence.begin(), mid, confidence.end());
+  score.median_confidence = *mid;
+  return score;
+}
+
+// Thesis §5.5.3: a 4 mm relief at 300 mm, 28.8 mm f/4.5 compact camera, a 5° Gaussian diffuser →
+// 0.25 mm. The rig rates the diffuser as its vendor does, by FWHM (θ_std = 2.12°): the kernel's
+// standard deviation then runs 1.7–8.4 px over the relief, 1.7 px per mm.
+TEST(DiffusionAccuracy, FourMillimetreReliefRmseWithinAQuarterMillimetre) {
+  const ReliefScore score = relief_score(sim::load_rig("sim-g5-diffusion"));
+  ASSERT_GT(score.scored, 0);
+  RecordProperty("rmse_mm", std::to_string(score.rmse_mm));  // 0.17 mm when written
+  EXPECT_LE(score.rmse_mm, 0.25);
+  EXPECT_LT(score.unknown, score.scored / 20);  // the textured relief is almost everywhere estimable
+}
+
+// The same relief through a 5° pillbox (half-angle; radius 4–20 px): the sharp edge of the pillbox
+// keeps the diffusion signal at high frequencies, so even these large kernels resolve the relief.
+TEST(DiffusionAccuracy, FourMillimetreReliefThroughAPillboxDiffuser) {
+  nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+  rig["diffuser"] = {{"profile", "pillbox"}, {"angle_deg", 5.0}, {"distance_mm", 300.0}};
+  const ReliefScore score = relief_score(rig);
+  ASSERT_GT(score.scored, 0);
+  RecordProperty("rmse_mm", std::to_string(score.rmse_mm));  // 0.19 mm when written
+  EXPECT_LE(score.rmse_mm, 0.25);
+  EXPECT_LT(score.unknown, score.scored / 20);
+}
+
+// Where it breaks: a Gaussian whose standard deviation (not FWHM) is 5° spreads 4–20 px over the
+// relief. A 20 px Gaussian passes nothing above 1/(2π·20) ≈ 0.008 cycles/px, periods longer than
+// the 25 px aggregation window, so neighbouring sizes differ by less than the noise inside one
+// window; the relief comes out at 0.7–0.8 mm RMSE. The test pins the failure so that a change
+// that fixes it (or makes it worse) is seen, and checks the estimator says it is unsure.
+TEST(DiffusionAccuracy, WideGaussianDiffuserOnTheReliefIsCoarseAndSaysSo) {
+  nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+  rig["diffuser"] = {{"profile", "gaussian"}, {"angle_deg", 5.0}, {"distance_mm", 300.0}};
+  const ReliefScore wide = relief_score(rig);
+  const ReliefScore rated = relief_score(sim::load_rig("sim-g5-diffusion"));
+  ASSERT_GT(wide.scored, 0);
+  RecordProperty("rmse_mm", std::to_string(wide.rmse_mm));  // 0.77 mm when written
+  EXPECT_GT(wide.rmse_mm, 2.0 * rated.rmse_mm);
+  // median confidence 0.12 against 0.26 when written: the flatter energy curves show
+  EXPECT_LT(wide.median_confidence, 0.7 * rated.median_confidence);
 }
 
 // The comparison of §5.5.3: the same scene, lens and sensor, with depth from defocus by a circular
