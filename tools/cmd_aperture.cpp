@@ -128,7 +128,7 @@ const CommandRegistrar kEvaluate("aperture evaluate", [](CLI::App& parent, const
   auto a = std::make_shared<EvaluateArgs>();
   CLI::App* sub = parent.add_subcommand("evaluate", "aperture quality R(K, sigma), eq 3.15 (and the pair criterion, eq 4.9)");
   sub->add_option("patterns", a->patterns,
-                  "circular, circular:R, open, levin2007, veeraraghavan2007, or .png/.json files")->required();
+                  "circular, circular:R, gaussian, gaussian:W, open, levin2007, veeraraghavan2007, or .png/.json files")->required();
   sub->add_option("--sigma", a->sigma, "noise std, image range 0..1")->capture_default_str();
   sub->add_option("--blur-px", a->blur_px, "evaluation blur size (px)")->capture_default_str();
   sub->add_option("--grid", a->grid, "frequency grid size")->capture_default_str();

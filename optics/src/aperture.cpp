@@ -52,6 +52,33 @@ cv::Mat circular_transmittance(int grid_n, double radius_fraction) {
   return t;
 }
 
+cv::Mat gaussian_transmittance(int grid_n, double width_fraction) {
+  if (grid_n < 1) throw ApertureError("grid_n", "expected a grid size >= 1");
+  if (!(width_fraction > 0.0) || width_fraction > 1.0)
+    throw ApertureError("width_fraction", "expected a width fraction in (0, 1]");
+  // The same 16×16 supersampling as the disk: each cell is the mean transmittance over its area,
+  // so narrow Gaussians (a few cells wide) keep their true light.
+  constexpr int kSub = 16;
+  const double w = width_fraction * grid_n / 2.0;
+  const double centre = grid_n / 2.0;
+  const double inv_2w2 = 1.0 / (2.0 * w * w);
+  cv::Mat t(grid_n, grid_n, CV_32FC1);
+  for (int y = 0; y < grid_n; ++y) {
+    for (int x = 0; x < grid_n; ++x) {
+      double sum = 0.0;
+      for (int sy = 0; sy < kSub; ++sy) {
+        const double py = y + (sy + 0.5) / kSub - centre;
+        for (int sx = 0; sx < kSub; ++sx) {
+          const double px = x + (sx + 0.5) / kSub - centre;
+          sum += std::exp(-(px * px + py * py) * inv_2w2);
+        }
+      }
+      t.at<float>(y, x) = static_cast<float>(sum / (kSub * kSub));
+    }
+  }
+  return t;
+}
+
 // Reconstruction of Levin et al. 2007: a 13×13 binary pattern chosen (by greedy bit flips from a
 // fixed random start) to maximise the smallest symmetrised KL divergence between the image
 // spectra it produces at blur scales 1, 2 and 3 under the 1/f² prior — the depth-discrimination
@@ -106,20 +133,41 @@ cv::Mat resample_transmittance(const cv::Mat& t, int grid_n) {
   return out;
 }
 
+namespace {
+
+// The number after "name:" in a spec such as "circular:0.67", or `fallback` when there is none.
+double spec_parameter(const std::string& spec, std::size_t name_length, double fallback,
+                      const std::string& expected) {
+  if (spec.size() <= name_length + 1) return fallback;
+  try {
+    std::size_t used = 0;
+    const double v = std::stod(spec.substr(name_length + 1), &used);
+    if (used != spec.size() - name_length - 1) throw std::invalid_argument("trailing characters");
+    return v;
+  } catch (const std::exception&) {
+    throw ApertureError(spec, "expected " + expected);
+  }
+}
+
+}  // namespace
+
 AperturePattern named_aperture(const std::string& spec, int circular_grid_n) {
   const std::string s = lower(spec);
   if (s == "circular" || s.rfind("circular:", 0) == 0) {
-    double r = 1.0;
-    if (s.size() > 9) {
-      try {
-        r = std::stod(s.substr(9));
-      } catch (const std::exception&) {
-        throw ApertureError(spec, "expected circular:<radius fraction in (0,1]>");
-      }
-    }
+    const double r = spec_parameter(s, 8, 1.0, "circular:<radius fraction in (0,1]>");
     std::ostringstream d;
     d << "circular aperture, radius " << r << " of the frame";
     return {r == 1.0 ? "circular" : spec, circular_transmittance(circular_grid_n, r), d.str()};
+  }
+  if (s == "gaussian" || s.rfind("gaussian:", 0) == 0) {
+    const double w = spec_parameter(s, 8, 0.5, "gaussian:<width fraction in (0,1]>");
+    std::ostringstream d;
+    d << "Gaussian aperture exp(-r^2/2w^2), w = " << w << " of the half frame";
+    try {
+      return {s == "gaussian" ? "gaussian" : spec, gaussian_transmittance(circular_grid_n, w), d.str()};
+    } catch (const ApertureError& e) {
+      throw ApertureError(spec, e.what());
+    }
   }
   if (s == "open")
     return {"open", cv::Mat(circular_grid_n, circular_grid_n, CV_32FC1, cv::Scalar(1.0f)),
@@ -133,8 +181,8 @@ AperturePattern named_aperture(const std::string& spec, int circular_grid_n) {
   const std::filesystem::path path(spec);
   if (std::filesystem::exists(path)) return load_aperture(path);
   throw ApertureError(spec,
-                      "not a pattern name (circular, circular:R, open, levin2007, "
-                      "veeraraghavan2007) nor an existing .png/.json file");
+                      "not a pattern name (circular, circular:R, gaussian, gaussian:W, open, "
+                      "levin2007, veeraraghavan2007) nor an existing .png/.json file");
 }
 
 AperturePattern load_aperture(const std::filesystem::path& path) {

@@ -93,9 +93,11 @@ TEST(PairCriterion, SameSigmaForBothImagesFavoursLargeRatios) {
   EXPECT_GT(best, 2.0);
 }
 
-TEST(PairCriterion, GaussianPairPeaksNearOnePointSeven) {
-  // Gaussian apertures (read-noise model, σ2 ∝ ratio²: light ∝ 1/ratio²): METHODS.md puts the
-  // optimum at 1.7–1.9 (Rajagopalan & Chaudhuri: 1.73); accept 1.6–2.0.
+TEST(PairCriterion, AnalyticGaussianPairPeaksBetweenOnePointSixAndTwo) {
+  // Analytic Gaussian OTFs (no frame, no pixel sampling), read-noise model (σ2 ∝ ratio²: light ∝
+  // 1/ratio²), the large aperture passing the whole frame's light: the optimum is at 1.8–1.9 with
+  // these settings (it moves down as the images get noisier: the gridded test below passes 14 %
+  // of the light and peaks at 1.75). Accept 1.6–2.0.
   PairSettings s;
   s.noise = NoiseModel::kRead;
   s.grid = 128;
@@ -107,6 +109,39 @@ TEST(PairCriterion, GaussianPairPeaksNearOnePointSeven) {
   }
   EXPECT_GE(best_ratio, 1.6 - 1e-9);
   EXPECT_LE(best_ratio, 2.0 + 1e-9);
+}
+
+TEST(PairCriterion, GaussianPairPeaksNearOnePointSevenUnderReadNoise) {
+  // Thesis §4.3 / Rajagopalan & Chaudhuri: Gaussian pairs are best at a width ratio ≈ 1.7 (1.73).
+  // Gridded apertures (optics::gaussian_transmittance, 65×65 cells); the large one has w = 0.3 of
+  // the half frame, so the frame edge lies 3.3 w out, truncation removes 0.2 % of the light and
+  // the PSFs are Gaussian. Read-noise weighting (signal ∝ light, noise fixed: σ2 = σ1·ratio²)
+  // reproduces the optimum: measured 1.75 (R(1.8) within 0.02 %; 1.70 on the CLI's 33-cell grid).
+  // The top is flat (R within 1.1 % of the best over 1.65–1.9), hence ±0.1 around 1.7 for the
+  // sampled argmax.
+  PairSettings s;  // d* = 15 px, σ = 0.005, A ∝ |ξ|^-2
+  s.noise = NoiseModel::kRead;
+  s.grid = 128;
+  PairCriterion read(s);
+  const cv::Mat large = optics::gaussian_transmittance(65, 0.3);
+  auto small = [](double ratio) { return optics::gaussian_transmittance(65, 0.3 / ratio); };
+  double best = 0, best_ratio = 0;
+  for (int i = 0; i <= 16; ++i) {
+    const double r = 1.4 + 0.05 * i;
+    const double score = read.score(large, small(r));
+    std::cout << "gaussian read ratio " << r << " R " << score << "\n";
+    if (score > best) best = score, best_ratio = r;
+  }
+  EXPECT_GE(best_ratio, 1.6 - 1e-9);
+  EXPECT_LE(best_ratio, 1.8 + 1e-9);
+  // The maximum is inside the scanned 1.4–2.2, not at its ends.
+  EXPECT_GT(best, 1.02 * read.score(large, small(1.4)));
+  EXPECT_GT(best, 1.02 * read.score(large, small(2.2)));
+  // Shot noise (σ2 = σ1·ratio) does not reproduce it: its optimum is at 2.65 (measured), and
+  // R(2.6) exceeds R(1.75) by 13 %; require 5 %.
+  s.noise = NoiseModel::kShot;
+  PairCriterion shot(s);
+  EXPECT_GT(shot.score(large, small(2.6)), 1.05 * shot.score(large, small(1.75)));
 }
 
 TEST(PairCriterion, IdenticalPatternsCannotTellDepth) {

@@ -37,6 +37,27 @@ TEST(CircularAperture, RejectsBadRadius) {
   EXPECT_THROW(circular_transmittance(13, 1.5), ApertureError);
 }
 
+TEST(GaussianAperture, LightAndCentreMatchTheGaussian) {
+  // Untruncated, the mean transmittance of exp(−r²/2w²) over an N×N frame is 2πw²/N² with
+  // w = f·N/2, i.e. π f²/2. At f = 0.2 the frame edge lies 5 w from the centre, so truncation
+  // removes under 1e-5 of the light, and 16× supersampling of a 3.3-cell-wide Gaussian is exact to
+  // well under 0.1 %. The centre cell of an odd grid is the mean over ±½ cell around the peak,
+  // ≈ 1 − 1/(12 w²) = 0.992 for w = 3.3 cells: within 1 % of 1.
+  const cv::Mat t = gaussian_transmittance(33, 0.2);
+  EXPECT_NEAR(open_fraction(t), M_PI * 0.2 * 0.2 / 2.0, 1e-3 * M_PI * 0.2 * 0.2 / 2.0);
+  EXPECT_NEAR(t.at<float>(16, 16), 1.0, 0.01);
+  // One width out from the centre (w = 3.3 cells: cell 16 + 3.3 → between cells 19 and 20) the
+  // transmittance falls through e^-1/2 = 0.607.
+  EXPECT_GT(t.at<float>(16, 19), 0.607f);
+  EXPECT_LT(t.at<float>(16, 20), 0.607f);
+  // Grey and symmetric under 90° rotation (the pair criterion's front/behind ambiguity).
+  cv::Mat rotated;
+  cv::rotate(t, rotated, cv::ROTATE_90_CLOCKWISE);
+  EXPECT_LT(cv::norm(t, rotated, cv::NORM_INF), 1e-6);
+  EXPECT_THROW(gaussian_transmittance(33, 0.0), ApertureError);
+  EXPECT_THROW(gaussian_transmittance(33, 1.5), ApertureError);
+}
+
 TEST(PublishedPatterns, HaveThePublishedGridsAndAreBinary) {
   const cv::Mat levin = levin2007_transmittance(), veer = veeraraghavan2007_transmittance();
   EXPECT_EQ(levin.rows, 13);
@@ -49,6 +70,13 @@ TEST(PublishedPatterns, HaveThePublishedGridsAndAreBinary) {
 TEST(NamedAperture, ResolvesNamesAndRejectsUnknownOnes) {
   EXPECT_EQ(named_aperture("levin2007").id, "levin2007");
   EXPECT_EQ(named_aperture("circular:0.5").transmittance.rows, 33);
+  // "gaussian" is w = 0.5 of the half frame; "gaussian:W" any width in (0, 1].
+  EXPECT_EQ(cv::norm(named_aperture("gaussian").transmittance, gaussian_transmittance(33, 0.5),
+                     cv::NORM_INF), 0.0);
+  EXPECT_EQ(named_aperture("gaussian:0.3").id, "gaussian:0.3");
+  EXPECT_THROW(named_aperture("gaussian:wide"), ApertureError);
+  EXPECT_THROW(named_aperture("gaussian:2"), ApertureError);
+  EXPECT_THROW(named_aperture("circular:0.5x"), ApertureError);
   try {
     named_aperture("no-such-pattern");
     FAIL() << "expected ApertureError";

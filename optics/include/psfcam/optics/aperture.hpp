@@ -34,6 +34,12 @@ struct AperturePattern {
 // true open area).
 cv::Mat circular_transmittance(int grid_n, double radius_fraction = 1.0);
 
+// A grey Gaussian aperture centred in a grid_n × grid_n frame: transmittance exp(−r²/2w²) with
+// w = `width_fraction` × half the frame, 1 at the centre; each cell holds the mean over its area,
+// and the frame truncates the tails (at w = 0.5 the edge midpoints pass e⁻² ≈ 0.14). Used for the
+// Gaussian-pair check of ch. 4 (optimal width ratio ≈ 1.7).
+cv::Mat gaussian_transmittance(int grid_n, double width_fraction = 0.5);
+
 // The 13×13 binary pattern of Levin et al. 2007 and the 7×7 binary pattern of Veeraraghavan et
 // al. 2007. Neither bitmap is in the thesis text, so both are reconstructions made by the method
 // each paper describes (see pipeline/README_coded.md "Published patterns"): they are not the published
@@ -41,8 +47,10 @@ cv::Mat circular_transmittance(int grid_n, double radius_fraction = 1.0);
 cv::Mat levin2007_transmittance();
 cv::Mat veeraraghavan2007_transmittance();
 
-// "circular", "circular:0.67" (radius fraction), "levin2007", "veeraraghavan2007", "open" (all
-// cells clear), or a path to a .png / .json pattern file. Throws ApertureError.
+// "circular", "circular:0.67" (radius fraction), "gaussian", "gaussian:0.3" (width fraction,
+// default 0.5), "levin2007", "veeraraghavan2007", "open" (all cells clear), or a path to a .png /
+// .json pattern file. Circular, Gaussian and open patterns are built on circular_grid_n cells.
+// Throws ApertureError.
 AperturePattern named_aperture(const std::string& spec, int circular_grid_n = 33);
 
 // PNG: 8- or 16-bit grey, one pixel per cell (or an integer upscale of it, see save), 0 = opaque.
