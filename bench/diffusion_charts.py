@@ -35,9 +35,15 @@ def tif(path):
     return np.array(Image.open(path), dtype=np.float64)
 
 
-def rig_with(diffuser, work, name):
+# the aberrated lens of tests/unit/diffusion/accuracy_test.cpp: a 6 px flare at 30° on a 1 px core
+ABERRATION = {"coma_px": 6.0, "coma_angle_deg": 30.0, "blur_px": 1.0}
+
+
+def rig_with(diffuser, work, name, aberration=None):
     rig = json.loads(G5.read_text())
     rig["diffuser"] = {**diffuser, "distance_mm": 300.0}
+    if aberration:
+        rig["optics"]["aberration"] = aberration
     path = work / f"{name}.json"
     path.write_text(json.dumps(rig))
     return path
@@ -61,10 +67,10 @@ def dfdiff(psfcam, work, name, rig):
     return tif(d / "truth" / "depth.tif"), tif(d / "out" / "depth.tif"), report
 
 
-def dfd(psfcam, work):
-    d = work / "dfd"
-    run(psfcam, "simulate", "relief", "--mode", "coded_pair", "--rig", G5, *SIZE, "--set", "seed=5", "--out", d)
-    run(psfcam, "--json", "process", "coded-pair", "--input", d, "--rig", G5, "--blur-range", "0:4.5",
+def dfd(psfcam, work, name, rig):
+    d = work / name
+    run(psfcam, "simulate", "relief", "--mode", "coded_pair", "--rig", rig, *SIZE, "--set", "seed=5", "--out", d)
+    run(psfcam, "--json", "process", "coded-pair", "--input", d, "--rig", rig, "--blur-range", "0:4.5",
         "--out", d / "out")
     report = json.loads((d / "out" / "report.json").read_text())
     # depth.tif is metres from the lens; the truth is mm behind the diffuser 300 mm away
@@ -73,13 +79,13 @@ def dfd(psfcam, work):
 
 def relief_chart(out, truth, maps, points):
     names = list(maps)
-    fig, axes = plt.subplots(2, len(names) + 1, figsize=(3.3 * (len(names) + 1), 5.6))
+    fig, axes = plt.subplots(2, len(names) + 1, figsize=(2.9 * (len(names) + 1), 5.2))
     lo, hi = float(np.nanmin(truth)), float(np.nanmax(truth))
     im = axes[0, 0].imshow(truth, vmin=lo, vmax=hi, cmap="viridis")
-    axes[0, 0].set_title("truth (mm behind the diffuser)")
+    axes[0, 0].set_title("truth\n(mm behind the diffuser)", fontsize=8)
     for i, n in enumerate(names, start=1):
         axes[0, i].imshow(maps[n], vmin=lo, vmax=hi, cmap="viridis")
-        axes[0, i].set_title(f"{n}\nRMSE {points[n]['rmse_mm']:.2f} mm")
+        axes[0, i].set_title(f"{n.replace(', ', chr(10), 1)}\nRMSE {points[n]['rmse_mm']:.2f} mm", fontsize=8)
         err = axes[1, i].imshow(maps[n] - truth, vmin=-1.0, vmax=1.0, cmap="RdBu_r")
     fig.colorbar(im, ax=axes[0, :].tolist(), shrink=0.8, label="mm")
     fig.colorbar(err, ax=axes[1, 1:].tolist(), shrink=0.8, label="error (mm)")
@@ -153,17 +159,22 @@ def main():
         work = Path(tmp)
         maps = {}
         truth = None
-        for name, diffuser in [("DFDiff, Gaussian FWHM 5°", {"profile": "gaussian", "fwhm_deg": 5.0}),
-                               ("DFDiff, pillbox 5°", {"profile": "pillbox", "angle_deg": 5.0}),
-                               ("DFDiff, Gaussian std 5°", {"profile": "gaussian", "angle_deg": 5.0})]:
-            key = name.split(", ")[1].replace(" ", "_").replace("°", "deg")
-            truth, est, report = dfdiff(psfcam, work, key, rig_with(diffuser, work, key))
+        rated = {"profile": "gaussian", "fwhm_deg": 5.0}
+        for name, diffuser, aberration in [
+                ("DFDiff, Gaussian FWHM 5°", rated, None),
+                ("DFDiff, pillbox 5°", {"profile": "pillbox", "angle_deg": 5.0}, None),
+                ("DFDiff, Gaussian std 5°", {"profile": "gaussian", "angle_deg": 5.0}, None),
+                ("DFDiff, FWHM 5°, aberrated lens", rated, ABERRATION)]:
+            key = f"dfdiff{len(maps)}"
+            truth, est, report = dfdiff(psfcam, work, key, rig_with(diffuser, work, key, aberration))
             maps[name] = est
             points[name] = {**score(truth, est), "seconds": report["seconds"],
                             "median_confidence": report["quality"]["confidence"]["median"]}
-        t2, est, report = dfd(psfcam, work)
-        maps["DFD, circular pair 1.5"] = est
-        points["DFD, circular pair 1.5"] = {**score(t2, est), "seconds": report.get("seconds")}
+        for name, aberration in [("DFD, circular pair 1.5", None), ("DFD, pair 1.5, aberrated lens", ABERRATION)]:
+            key = f"dfd{len(maps)}"
+            t2, est, report = dfd(psfcam, work, key, rig_with(rated, work, key, aberration))
+            maps[name] = est
+            points[name] = {**score(t2, est), "seconds": report.get("seconds")}
         relief_chart(out, truth, maps, points)
         cards_chart(psfcam, work, out, points)
     (out / "points.json").write_text(json.dumps(points, indent=1) + "\n")

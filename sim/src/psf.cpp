@@ -115,6 +115,33 @@ cv::Mat diffusion_kernel(DiffuserProfile profile, double r_px) {
   return k;
 }
 
+cv::Mat lens_aberration_kernel(const RigOptics& o) {
+  const double len = o.aberration_coma_px;
+  cv::Mat flare;
+  if (len > 0.0) {
+    const int radius = static_cast<int>(std::ceil(len)) + 1;
+    flare = cv::Mat(2 * radius + 1, 2 * radius + 1, CV_32F, cv::Scalar(0));
+    const double a = o.aberration_coma_angle_deg * std::numbers::pi / 180.0;
+    const double dx = std::cos(a), dy = -std::sin(a);  // image rows grow downwards
+    const int samples = std::max(16, static_cast<int>(std::ceil(16.0 * len)));
+    for (int i = 0; i < samples; ++i) {
+      const double t = (i + 0.5) / samples;  // 0 at the core, 1 at the tail
+      const double w = 1.0 - t;             // the flare fades linearly to its tip
+      const double x = radius + t * len * dx, y = radius + t * len * dy;
+      const int x0 = static_cast<int>(std::floor(x)), y0 = static_cast<int>(std::floor(y));
+      const double fx = x - x0, fy = y - y0;
+      flare.at<float>(y0, x0) += static_cast<float>(w * (1 - fx) * (1 - fy));
+      flare.at<float>(y0, x0 + 1) += static_cast<float>(w * fx * (1 - fy));
+      flare.at<float>(y0 + 1, x0) += static_cast<float>(w * (1 - fx) * fy);
+      flare.at<float>(y0 + 1, x0 + 1) += static_cast<float>(w * fx * fy);
+    }
+    flare /= cv::sum(flare)[0];
+  }
+  const cv::Mat core = diffusion_kernel(DiffuserProfile::gaussian, o.aberration_blur_px);
+  if (flare.empty()) return core;
+  return convolve_kernels(flare, core);
+}
+
 double diffusion_radius_px(const RigOptics& o, double lens_sensor_mm, double z_mm, double cos2_alpha) {
   if (z_mm <= 0.0) return 0.0;
   const double m = lens_sensor_mm / (z_mm + o.diffuser_distance_mm);

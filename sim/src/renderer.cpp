@@ -291,6 +291,13 @@ cv::Mat SceneRenderer::render_signal(const OpticalState& state) {
     image = image.mul(1.0 - planes[1]) + planes[0];
   }
   last_levels_ = level_count;
+  if (optics_.has_aberration()) {
+    // The lens is the last element before the sensor: its own PSF applies to everything that
+    // reaches it, diffused or not (prop. 5.2.2). filter2D correlates, so flip the kernel.
+    cv::Mat k;
+    cv::flip(lens_aberration_kernel(optics_), k, -1);
+    cv::filter2D(image, image, CV_32F, k, cv::Point(-1, -1), 0.0, cv::BORDER_REPLICATE);
+  }
   double gain = aperture_throughput(transmittance);
   double offset = 0.0;
   if (diffused) {

@@ -44,6 +44,21 @@ RigOptics rig_optics_from_json(const nlohmann::json& rig) {
   o.bit_depth = static_cast<int>(positive(optics, "optics", "bit_depth", o.bit_depth));
   if (o.bit_depth > 16) throw SimError("optics.bit_depth", "expected 1..16 bits");
   o.breathing_per_mm = number(optics, "optics", "breathing_per_mm", 0.0);
+  if (optics.contains("aberration")) {
+    const auto& ab = optics["aberration"];
+    if (!ab.is_object()) throw SimError("optics.aberration", "expected an object {coma_px, coma_angle_deg, blur_px}");
+    for (const auto& [key, value] : ab.items())
+      if (key != "coma_px" && key != "coma_angle_deg" && key != "blur_px")
+        throw SimError("optics.aberration." + key, "unknown field (expected coma_px, coma_angle_deg, blur_px)");
+    o.aberration_coma_px = number(ab, "optics.aberration", "coma_px", 0.0);
+    o.aberration_coma_angle_deg = number(ab, "optics.aberration", "coma_angle_deg", 0.0);
+    o.aberration_blur_px = number(ab, "optics.aberration", "blur_px", 0.0);
+    if (!(o.aberration_coma_px >= 0.0 && o.aberration_coma_px <= 64.0))
+      throw SimError("optics.aberration.coma_px", "expected 0..64 px");
+    if (!(o.aberration_blur_px >= 0.0 && o.aberration_blur_px <= 16.0))
+      throw SimError("optics.aberration.blur_px", "expected 0..16 px");
+    if (!std::isfinite(o.aberration_coma_angle_deg)) throw SimError("optics.aberration.coma_angle_deg", "expected a finite angle");
+  }
 
   const auto& focus = section(rig, "focus");
   const std::string mech = focus.value("mechanism", std::string("sensor"));

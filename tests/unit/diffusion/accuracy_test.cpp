@@ -215,15 +215,9 @@ TEST(DiffusionAccuracy, WideGaussianDiffuserOnTheReliefIsCoarseAndSaysSo) {
   EXPECT_LT(wide.median_confidence, 0.7 * rated.median_confidence);
 }
 
-// The comparison of §5.5.3: the same scene, lens and sensor, with depth from defocus by a circular
-// aperture pair (radius ratio 1.5, focused at the nearest point so blur has one sign) instead of the
-// diffuser. The whole 4 mm relief spans under 4 px of blur at f/4.5 and 300 mm, so each 0.1 px of
-// blur error is 0.1 mm of depth. The thesis found DFD could not resolve the relief at all; on this
-// simulated relief (strong texture, moderate noise) it does resolve it, but with about twice the
-// error of depth from diffusion (0.37 against 0.19 mm when written). The test holds that ordering
-// with a margin: DFD's RMSE is at least 1.5× DFDiff's on the same scene and seed.
-TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief) {
-  const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+// Depth RMSE (mm) of circular-pair depth from defocus (radius ratio 1.5, focused at the nearest
+// point so blur has one sign) on the relief rendered through `rig`'s lens without the diffuser.
+double circular_pair_dfd_relief_rmse(const nlohmann::json& rig) {
   const auto session = sim::simulate("relief", "coded_pair", rig, {{"width", 320}, {"height", 256}, {"seed", 5}});
   const std::filesystem::path dir =
       std::filesystem::temp_directory_path() / ("psfcam-relief-dfd-" + std::to_string(::getpid()));
@@ -233,8 +227,10 @@ TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief)
   ctx.session_dir = dir;
   ctx.params = {{"blur_range", "0:4.5"}};
   const nlohmann::json report = run_session("coded_pair", ctx);
-  ASSERT_TRUE(std::filesystem::exists(dir / "depth.tif")) << report.dump();
+  EXPECT_TRUE(std::filesystem::exists(dir / "depth.tif")) << report.dump();
+  if (!std::filesystem::exists(dir / "depth.tif")) return std::nan("");
   const cv::Mat depth_m = imageio::read_tiff(dir / "depth.tif").at(0);
+  std::filesystem::remove_all(dir);
   const cv::Mat& truth = session.depth.at(0);  // mm behind the diffuser plane (300 mm)
   const int border = 32;
   double sum2 = 0.0;
@@ -247,28 +243,51 @@ TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief)
       sum2 += e * e;
       ++n;
     }
-  ASSERT_GT(n, 0);
-  const double rmse = std::sqrt(sum2 / n);
+  return n > 0 ? std::sqrt(sum2 / n) : std::nan("");
+}
+
+// A strongly aberrated lens: a 6 px coma-like flare at 30° on a 1 px Gaussian core, the same for
+// every depth (the simulator convolves every frame with it, diffused or not).
+nlohmann::json aberrated(nlohmann::json rig) {
+  rig["optics"]["aberration"] = {{"coma_px", 6.0}, {"coma_angle_deg", 30.0}, {"blur_px", 1.0}};
+  return rig;
+}
+
+// The comparison of §5.5.3: the same scene, lens and sensor, with depth from defocus by a circular
+// aperture pair instead of the diffuser. The whole 4 mm relief spans under 4 px of blur at f/4.5 and
+// 300 mm, so each 0.1 px of blur error is 0.1 mm of depth. On the simulator's ideal lens DFD does
+// resolve the relief, with about twice the error of depth from diffusion (0.37 against 0.17 mm when
+// written); the test holds that ordering with a margin of 1.5×.
+TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief) {
+  const nlohmann::json rig = sim::load_rig("sim-g5-diffusion");
+  const double rmse = circular_pair_dfd_relief_rmse(rig);
+  const ReliefScore dfdiff = relief_score(rig);
   RecordProperty("dfd_rmse_mm", std::to_string(rmse));
-  // Depth from diffusion on the same relief and seed (the test above).
-  const PairRun dfdiff = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
-                                 {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}});
-  double sum2d = 0.0;
-  int nd = 0;
-  for (int y = border; y < truth.rows - border; ++y)
-    for (int x = border; x < truth.cols - border; ++x) {
-      const float e = dfdiff.result.depth_mm.at<float>(y, x);
-      if (!std::isfinite(e)) continue;
-      sum2d += (e - dfdiff.session.depth.at(0).at<float>(y, x)) * (e - dfdiff.session.depth.at(0).at<float>(y, x));
-      ++nd;
-    }
-  ASSERT_GT(nd, 0);
-  const double rmse_dfdiff = std::sqrt(sum2d / nd);
-  RecordProperty("dfdiff_rmse_mm", std::to_string(rmse_dfdiff));
-  std::printf("relief depth RMSE: circular-pair DFD %.3f mm (%d px), depth from diffusion %.3f mm (%d px)\n", rmse,
-              n, rmse_dfdiff, nd);
-  EXPECT_GT(rmse, 1.5 * rmse_dfdiff);
-  std::filesystem::remove_all(dir);
+  RecordProperty("dfdiff_rmse_mm", std::to_string(dfdiff.rmse_mm));
+  std::printf("relief depth RMSE, ideal lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm\n", rmse,
+              dfdiff.rmse_mm);
+  EXPECT_GT(rmse, 1.5 * dfdiff.rmse_mm);
+}
+
+// Prop. 5.2.2 on a real lens: the diffused patch is the clear patch ⊗ D whatever the lens PSF, so
+// depth from diffusion through the aberrated lens stays within 0.05 mm RMSE of the ideal lens
+// (0.18 against 0.17 mm when written) and inside the 0.25 mm bound. DFD models the lens PSF as the
+// aperture scaled by defocus, so the unmodelled flare is taken for blur: 1.20 mm RMSE when written,
+// over a quarter of the 4 mm relief. This is the thesis's "DFD cannot resolve it" with a lens that
+// is not ideal; the test asks DFD's error to be at least 0.8 mm and 4× depth from diffusion's.
+TEST(DiffusionAccuracy, AnAberratedLensLeavesDepthFromDiffusionAloneAndDefeatsDfd) {
+  const nlohmann::json rig = aberrated(sim::load_rig("sim-g5-diffusion"));
+  const ReliefScore ideal = relief_score(sim::load_rig("sim-g5-diffusion"));
+  const ReliefScore dfdiff = relief_score(rig);
+  const double dfd = circular_pair_dfd_relief_rmse(rig);
+  RecordProperty("dfdiff_rmse_mm", std::to_string(dfdiff.rmse_mm));
+  RecordProperty("dfd_rmse_mm", std::to_string(dfd));
+  std::printf("relief depth RMSE, aberrated lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm (ideal lens %.3f)\n",
+              dfd, dfdiff.rmse_mm, ideal.rmse_mm);
+  EXPECT_LE(dfdiff.rmse_mm, 0.25);
+  EXPECT_NEAR(dfdiff.rmse_mm, ideal.rmse_mm, 0.05);
+  EXPECT_GT(dfd, 0.8);
+  EXPECT_GT(dfd, 4.0 * dfdiff.rmse_mm);
 }
 
 }  // namespace

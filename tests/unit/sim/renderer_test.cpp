@@ -3,6 +3,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <cmath>
+#include <numbers>
 
 #include "psfcam/sim/psf.hpp"
 #include "psfcam/sim/renderer.hpp"
@@ -139,6 +140,75 @@ TEST(OcclusionEdge, SharpForegroundIsNotOverlaidByTheBlurredBackground) {
   // The wall beside the edge is seen through the whole aperture (the cone converging on an in-focus
   // point beside the card passes it): the wall's own radiance, so the edge is a one-pixel step.
   for (int x = edge + 1; x < e.size.width; ++x) EXPECT_NEAR(row.at<float>(0, x), 1.0f, 2e-3) << "x=" << x;
+}
+
+// A linearly fading flare of length L has its centroid at L/3 along its direction
+// (∫t(1−t)dt / ∫(1−t)dt over 0..1); bilinear splats keep the first moment exact.
+TEST(LensAberration, FlareKernelHasUnitEnergyAndItsCentroidAtAThirdOfItsLength) {
+  RigOptics o;
+  o.aberration_coma_px = 6.0;
+  o.aberration_coma_angle_deg = 30.0;
+  const cv::Mat k = lens_aberration_kernel(o);
+  ASSERT_EQ(k.rows % 2, 1);
+  EXPECT_NEAR(cv::sum(k)[0], 1.0, 1e-5);
+  const cv::Moments m = cv::moments(k);
+  const double c = k.rows / 2;
+  EXPECT_NEAR(m.m10 / m.m00 - c, 2.0 * std::cos(std::numbers::pi / 6), 0.02);
+  EXPECT_NEAR(m.m01 / m.m00 - c, -2.0 * std::sin(std::numbers::pi / 6), 0.02);  // 30° is up the screen
+}
+
+TEST(LensAberration, IdealLensIsTheUnitKernelAndTheCoreIsAGaussian) {
+  RigOptics o;
+  EXPECT_FALSE(o.has_aberration());
+  const cv::Mat unit = lens_aberration_kernel(o);
+  ASSERT_EQ(unit.total(), 1u);
+  EXPECT_FLOAT_EQ(unit.at<float>(0, 0), 1.0f);
+  o.aberration_blur_px = 1.5;
+  const cv::Mat g = lens_aberration_kernel(o);
+  const cv::Moments m = cv::moments(g);
+  // pixel integration adds the box's variance, 1/12 px²
+  EXPECT_NEAR(m.mu20 / m.m00, 1.5 * 1.5 + 1.0 / 12.0, 0.02);
+  EXPECT_NEAR(m.mu02 / m.m00, 1.5 * 1.5 + 1.0 / 12.0, 0.02);
+}
+
+TEST(LensAberration, RigFieldsAreValidatedByName) {
+  auto rig = testing::rig("sim-lcos");
+  rig["optics"]["aberration"] = {{"coma_px", -1.0}};
+  try {
+    (void)rig_optics_from_json(rig);
+    FAIL() << "a negative flare length was accepted";
+  } catch (const SimError& e) {
+    EXPECT_EQ(e.field(), "optics.aberration.coma_px");
+  }
+  rig["optics"]["aberration"] = {{"astigmatism", 2.0}};
+  try {
+    (void)rig_optics_from_json(rig);
+    FAIL() << "an unknown aberration field was accepted";
+  } catch (const SimError& e) {
+    EXPECT_EQ(e.field(), "optics.aberration.astigmatism");
+  }
+}
+
+// The lens PSF applies after defocus: the aberrated frame is the ideal frame convolved with L.
+TEST(LensAberration, AberratedFrameIsTheIdealFrameConvolvedWithTheLensKernel) {
+  auto rig = testing::rig("sim-lcos");
+  const RigOptics ideal = rig_optics_from_json(rig);
+  rig["optics"]["aberration"] = {{"coma_px", 5.0}, {"coma_angle_deg", 120.0}, {"blur_px", 0.8}};
+  const RigOptics aberrated = rig_optics_from_json(rig);
+  const cv::Size size(96, 80);
+  const nlohmann::json params = {{"depth_m", 1.0}, {"seed", 4}, {"texture", "strong"}};
+  SceneRenderer a(make_scene("plane", params, ideal, size), ideal);
+  SceneRenderer b(make_scene("plane", params, aberrated, size), aberrated);
+  const OpticalState st = state_for(ideal, 1200.0, size);
+  const cv::Mat sharp_lens = a.render_signal(st);
+  const cv::Mat soft_lens = b.render_signal(st);
+  cv::Mat k;
+  cv::flip(lens_aberration_kernel(aberrated), k, -1);
+  cv::Mat expected;
+  cv::filter2D(sharp_lens, expected, CV_32F, k, cv::Point(-1, -1), 0.0, cv::BORDER_REPLICATE);
+  const cv::Rect inner(12, 12, size.width - 24, size.height - 24);  // the canvas margin differs from the frame's edge
+  EXPECT_LT(cv::norm(soft_lens(inner), expected(inner), cv::NORM_INF), 1e-4);
+  EXPECT_GT(cv::norm(soft_lens(inner), sharp_lens(inner), cv::NORM_INF), 1e-2);  // and the flare shows
 }
 
 TEST(AperturePsf, PositiveBlurRotatesThePatternHalfATurn) {

@@ -41,6 +41,11 @@ cv::Mat diffusion_kernel(DiffuserProfile profile, double r_px);
 double diffusion_radius_px(const RigOptics& optics, double lens_sensor_mm, double z_behind_diffuser_mm,
                            double cos2_alpha);
 
+// The rig's lens aberration kernel L (RigOptics::aberration_*): odd square CV_32F, sum 1; a 1×1
+// unit kernel for an ideal lens. The flare is area-sampled (bilinear splats of 16 samples per pixel
+// of length); the core is a pixel-integrated Gaussian.
+cv::Mat lens_aberration_kernel(const RigOptics& optics);
+
 // Full linear convolution of two small kernels (result size a+b-1), renormalised to sum 1.
 cv::Mat convolve_kernels(const cv::Mat& a, const cv::Mat& b);
 

@@ -50,6 +50,14 @@ struct RigOptics {
   DiffuserProfile diffuser_profile = DiffuserProfile::gaussian;
   double diffuser_angle_deg = 0.0;  // θ: std of the scatter angle (gaussian) or half-angle (pillbox)
   double diffuser_distance_mm = 0.0;  // U: lens to diffuser
+  // Lens aberration ("optics.aberration"): a depth-independent PSF L convolved with every frame
+  // (PSF = L ⊗ defocus ⊗ diffusion, prop. 5.2.2). A coma-like flare of coma_px pixels in the
+  // direction coma_angle_deg (0 = +x, counter-clockwise on screen = towards −y), fading linearly,
+  // on a Gaussian core of std blur_px. All 0 = an ideal lens.
+  double aberration_coma_px = 0.0;
+  double aberration_coma_angle_deg = 0.0;
+  double aberration_blur_px = 0.0;
+  bool has_aberration() const { return aberration_coma_px > 0.0 || aberration_blur_px > 0.0; }
 
   double aperture_mm() const { return focal_length_mm / f_number; }
   double pixel_pitch_mm() const { return pixel_pitch_um * 1e-3; }
