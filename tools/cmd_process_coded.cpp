@@ -1,5 +1,5 @@
 // `psfcam process coded-pair --input A.tif B.tif --apertures PA PB --blur-range MIN:MAX [--sigma S]
-// [--rig RIG.json] --out DIR` and `psfcam process coded-single --input IMG --aperture P
+// [--rig RIG.json [--set focus_distance_m=ZA [--set focus_distance_b_m=ZB]]] --out DIR` and `psfcam process coded-single --input IMG --aperture P
 // (--blur-px B | --blur-range MIN:MAX) --out DIR`: the coded-aperture pipelines on files. A session
 // folder may be given as the single --input instead (its meta.json names the patterns).
 #include <atomic>
@@ -104,6 +104,8 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
           throw pipeline::PipelineError("--rig", std::string("not valid JSON: ") + e.what());
         }
         if (params.contains("focus_distance_m")) ctx.focus_distance_m = params["focus_distance_m"].get<double>();
+        // B focused elsewhere (two focal planes): its blur follows from A's through the rig's lens
+        if (params.contains("focus_distance_b_m")) ctx.focus_distance_b_m = params["focus_distance_b_m"].get<double>();
       }
       const nlohmann::json meta = ctx.rig.is_object() ? nlohmann::json{{"rig", ctx.rig}} : nlohmann::json::object();
       ctx.sigma = pipeline::coded::frame_sigma(params, meta, params.value("gain_db", 0.0), &ctx.sigma_source);

@@ -237,16 +237,26 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
   } else {
     exposure.exposure_us = num(params, "exposure_us", 0.8 * full_well_exposure_us);
     if (mode == "coded_pair") {
+      // baseline=two_focal_planes (thesis §4.4.1): one circular aperture, A focused at the nearest
+      // and B at the farthest depth, unless apertures or focus distances are given.
+      const std::string baseline =
+          params.contains("baseline") && params["baseline"].is_string() ? params["baseline"].get<std::string>()
+          : params.contains("baseline") ? std::string("?") : std::string("circular_pair");
+      if (baseline != "circular_pair" && baseline != "two_focal_planes")
+        throw SimError("baseline", "expected circular_pair or two_focal_planes");
+      const bool two_planes = baseline == "two_focal_planes";
       const bool defaults = !params.contains("aperture_a") && !params.contains("aperture_b");
       const auto a = aperture_param(params, "aperture_a", "circular");
-      const auto b = aperture_param(params, "aperture_b", "circular:0.6667");
+      const auto b = aperture_param(params, "aperture_b", two_planes ? "circular" : "circular:0.6667");
       // Circular pairs cannot tell front from behind: focus at the nearest point (thesis §4.4.1);
       // other pairs focus in the middle of the range in inverse depth.
       const double focus_mm = num(params, "focus_m", -1) > 0 ? num(params, "focus_m", 1) * 1000.0
-                              : defaults ? near_mm : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
+                              : defaults || two_planes ? near_mm : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
+      const double focus_b_mm = num(params, "focus_b_m", -1) > 0 ? num(params, "focus_b_m", 1) * 1000.0
+                                : two_planes ? far_mm : focus_mm;
       for (const auto* ap : {&a, &b}) {
         PlannedFrame pf;
-        pf.state = state_at(focus_position(focus_mm));
+        pf.state = state_at(focus_position(ap == &a ? focus_mm : focus_b_mm));
         pf.state.aperture = ap->transmittance;
         pf.state.aperture_slot = ap == &a ? 0 : 1;
         pf.pattern_id = ap == &a ? "A" : "B";
@@ -254,6 +264,8 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
         apertures[pf.pattern_id] = {{"id", ap->id}, {"description", ap->description}, {"pattern", pattern_json(ap->transmittance)}};
       }
       plan["focus_m"] = focus_mm / 1000.0;
+      if (focus_b_mm != focus_mm) plan["focus_b_m"] = focus_b_mm / 1000.0;
+      if (params.contains("baseline")) plan["baseline"] = baseline;
     } else if (mode == "coded_single") {
       const auto a = aperture_param(params, "aperture", "levin2007");
       const double focus_mm = num(params, "focus_m", -1) > 0 ? num(params, "focus_m", 1) * 1000.0 : near_mm;

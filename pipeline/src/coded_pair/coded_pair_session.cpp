@@ -43,6 +43,19 @@ bool bool_param(const nlohmann::json& p, const std::string& key, bool fallback) 
   throw PipelineError("params." + key, "expected true or false");
 }
 
+struct RigLens {
+  double focal_length_mm = 0, f_number = 0, pixel_pitch_um = 0;
+  bool moves = false;  // focus.mechanism "lens": the lens moves, not the sensor
+  bool valid() const { return focal_length_mm > 0 && f_number > 0 && pixel_pitch_um > 0; }
+};
+
+RigLens rig_lens(const nlohmann::json& rig) {
+  if (!rig.is_object() || !rig.contains("optics")) return {};
+  const auto& o = rig["optics"];
+  const bool moves = rig.contains("focus") && rig["focus"].is_object() && rig["focus"].value("mechanism", "") == "lens";
+  return {o.value("focal_length_mm", 0.0), o.value("f_number", 0.0), o.value("pixel_pitch_um", 0.0), moves};
+}
+
 void check_input(const CodedInput& in, const std::string& name) {
   if (in.image.empty() || in.image.type() != CV_32FC1)
     throw PipelineError(name, "expected a grey image");
@@ -84,9 +97,28 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   const double light_ratio = mb / ma;  // B's light relative to A's
   s.sigma1 = ctx.sigma;
   s.sigma2 = effective_sigma(ctx.sigma, light_ratio, noise);
+  // Two focus settings (the two-focal-planes baseline): B's blur follows from A's through the lens.
+  const RigLens lens = rig_lens(ctx.rig);
+  BlurMap blur_of = same_focus_blur_map();
+  nlohmann::json blur_map = {{"kind", "same_focus"}};
+  if (ctx.focus_distance_m && ctx.focus_distance_b_m &&
+      std::abs(*ctx.focus_distance_b_m - *ctx.focus_distance_m) > 1e-4 * *ctx.focus_distance_m) {
+    if (!lens.valid())
+      throw PipelineError("rig.optics", "images A and B were focused at different distances: B's blur needs the "
+                                        "rig's focal_length_mm, f_number and pixel_pitch_um");
+    try {
+      blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um, *ctx.focus_distance_m,
+                                   *ctx.focus_distance_b_m, lens.moves);
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("focus_distance_m", e.what());
+    }
+    blur_map = {{"kind", "two_focus"}, {"focus_a_m", *ctx.focus_distance_m}, {"focus_b_m", *ctx.focus_distance_b_m},
+                {"blur_range_b_px", {blur_of(lo).second, blur_of(hi).second}},
+                {"model", lens.moves ? "thin lens, lens moves between A and B" : "thin lens, sensor moves: "
+                                           "b_B = (s_B/s_A)·b_A + (A/pitch)·(s_B/s_A − 1)"}};
+  }
   auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
-  PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, same_focus_blur_map(), s,
-                             progress, ctx.cancel);
+  PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
   std::filesystem::create_directories(out_dir);
   write_float_tiff(out_dir / "blur.tif", r.value);
   write_float_tiff(out_dir / "allfocus.tif", r.allfocus);
@@ -100,24 +132,22 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},
                                       {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
                            {"dfd", r.report},
+                           {"blur_map", blur_map},
                            {"hypotheses_used", r.hypotheses.size()},
                            {"hypotheses", r.hypotheses},
                            {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
   // depth.tif when the rig gives the lens and the frames give the focus distance
-  if (ctx.rig.is_object() && ctx.rig.contains("optics") && ctx.focus_distance_m) {
-    const auto& o = ctx.rig["optics"];
-    const double f = o.value("focal_length_mm", 0.0), n = o.value("f_number", 0.0), pitch = o.value("pixel_pitch_um", 0.0);
-    if (f > 0 && n > 0 && pitch > 0) {
-      cv::Mat depth(r.value.size(), CV_32FC1);
-      for (int y = 0; y < depth.rows; ++y)
-        for (int x = 0; x < depth.cols; ++x)
-          depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(r.value.at<float>(y, x), f, n, pitch, *ctx.focus_distance_m));
-      write_float_tiff(out_dir / "depth.tif", depth);
-      imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
-      report["outputs"].push_back("depth.tif");
-      report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
-                         {"focus_distance_m", *ctx.focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
-    }
+  if (lens.valid() && ctx.focus_distance_m) {
+    const double f = lens.focal_length_mm, n = lens.f_number, pitch = lens.pixel_pitch_um;
+    cv::Mat depth(r.value.size(), CV_32FC1);
+    for (int y = 0; y < depth.rows; ++y)
+      for (int x = 0; x < depth.cols; ++x)
+        depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(r.value.at<float>(y, x), f, n, pitch, *ctx.focus_distance_m));
+    write_float_tiff(out_dir / "depth.tif", depth);
+    imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
+    report["outputs"].push_back("depth.tif");
+    report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
+                       {"focus_distance_m", *ctx.focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
   }
   report["time_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   report["confidence_mean"] = cv::mean(r.confidence)[0];
@@ -145,6 +175,7 @@ nlohmann::json run_coded_pair_session(const RunContext& ctx) {
   rc.params = ctx.params;
   rc.rig = s.meta.value("rig", nlohmann::json());
   rc.focus_distance_m = s.frames[ia].focus_distance_m;
+  rc.focus_distance_b_m = s.frames[ib].focus_distance_m;
   rc.sigma = frame_sigma(ctx.params, s.meta, s.frames[ia].gain_db, &rc.sigma_source);
   rc.light_model = s.light_model;
   rc.progress = ctx.progress;

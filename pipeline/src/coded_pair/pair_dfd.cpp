@@ -1,5 +1,6 @@
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 
+#include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -16,12 +17,33 @@
 #include <memory>
 #include <mutex>
 #include <set>
+#include <stdexcept>
 #include <thread>
 
 namespace psfcam::pipeline::coded {
 
 BlurMap same_focus_blur_map() {
   return [](double v) { return std::make_pair(v, v); };
+}
+
+BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
+                           double focus2_m, bool lens_moves) {
+  if (!(focal_length_mm > 0) || !(f_number > 0) || !(pixel_pitch_um > 0))
+    throw std::invalid_argument("two_focus_blur_map: expected focal length, f-number and pixel pitch > 0");
+  if (!(focus1_m > focal_length_mm * 1e-3) || !(focus2_m > focal_length_mm * 1e-3))
+    throw std::invalid_argument("two_focus_blur_map: expected focus distances beyond the focal length");
+  const double f = focal_length_mm;
+  const double s1 = optics::lens_sensor_for_focus_mm(f, focus1_m);
+  const double s2 = optics::lens_sensor_for_focus_mm(f, focus2_m);
+  const double ratio = s2 / s1;
+  const double aperture_px = f / f_number / (pixel_pitch_um * 1e-3);
+  if (!lens_moves)  // blur is affine in inverse depth for each image, so image 2's is affine in image 1's
+    return [ratio, aperture_px](double b1) { return std::make_pair(b1, ratio * b1 + aperture_px * (ratio - 1.0)); };
+  return [f, s1, s2, aperture_px](double b1) {
+    const double inv_v1 = (b1 / aperture_px + 1.0) / s1;  // b1 = A(s1/v1 − 1)/pitch
+    const double inv_z2 = 1.0 / (1.0 / (1.0 / f - inv_v1) + (s1 - s2));  // lens s1 − s2 farther away
+    return std::make_pair(b1, aperture_px * (s2 * (1.0 / f - inv_z2) - 1.0));
+  };
 }
 
 cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* converged) {

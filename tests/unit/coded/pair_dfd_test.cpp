@@ -2,6 +2,7 @@
 #include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
+#include "psfcam/sim/simulate.hpp"
 
 #include <gtest/gtest.h>
 #include <opencv2/imgproc.hpp>
@@ -98,6 +99,37 @@ TEST(PairDfd, CoarseToFineAddsHypothesesOnlyWhereChosen) {
   EXPECT_LT(r.hypotheses.size(), 15u);  // a uniform 1 px grid would need 15
   // the cubic over unevenly spaced hypotheses is biased by up to about half a fine step
   EXPECT_NEAR(median_inner(r.value, 12), 6.0, 0.6);
+}
+
+// The two-focal-planes map against the simulator's own blur of both frames, for a moving sensor and
+// a moving lens (whose travel changes the object distance between the frames: ignoring it is
+// 0.106 px wrong at 0.8 m). Exact but for float rounding of the stored blur maps.
+TEST(PairDfd, TwoFocusBlurMapMatchesTheSimulatedBlurOfBothFrames) {
+  for (const char* mechanism : {"sensor", "lens"}) {
+    nlohmann::json rig = psfcam::sim::load_rig("sim-lcos");
+    rig["optics"]["f_number"] = 7.25;
+    rig["focus"]["mechanism"] = mechanism;
+    const auto s = psfcam::sim::simulate("staircase", "coded_pair", rig,
+                                         {{"width", 96}, {"height", 32}, {"noise", "none"}, {"baseline", "two_focal_planes"}});
+    const double fa = s.meta["frames"][0]["focus_distance_m"], fb = s.meta["frames"][1]["focus_distance_m"];
+    EXPECT_NEAR(fa, 0.8, 1e-3);
+    EXPECT_NEAR(fb, 1.8, 1e-3);
+    const bool lens_moves = std::string(mechanism) == "lens";
+    const BlurMap map = two_focus_blur_map(50.0, 7.25, 10.0, fa, fb, lens_moves);
+    double worst = 0;
+    for (int y = 0; y < s.blur_px[0].rows; ++y)
+      for (int x = 0; x < s.blur_px[0].cols; ++x) {
+        const auto [b1, b2] = map(s.blur_px[0].at<float>(y, x));
+        EXPECT_EQ(b1, s.blur_px[0].at<float>(y, x));
+        worst = std::max(worst, std::abs(b2 - s.blur_px[1].at<float>(y, x)));
+      }
+    EXPECT_LT(worst, 1e-3) << mechanism;
+    // the scene spans 0 … 25.5 px in A and −24.6 … 0 px in B
+    double lo, hi;
+    cv::minMaxLoc(s.blur_px[1], &lo, &hi);
+    EXPECT_NEAR(lo, -24.6, 0.3);
+  }
+  EXPECT_THROW(two_focus_blur_map(50.0, 0.0, 10.0, 0.8, 1.8), std::invalid_argument);
 }
 
 TEST(PairDfd, RejectsMismatchedImages) {

@@ -5,7 +5,9 @@
 //
 // coded_pair params: blur_range ("MIN:MAX" px, required), noise_model (same_sigma|shot|read,
 //   default shot: how image B's noise follows from its light), window_px (11), max_hypotheses (30),
-//   coarse_step_px (1), fine_step_px (0.5), register (true).
+//   coarse_step_px (1), fine_step_px (0.5), register (true). When A and B
+//   were focused at different distances (two focal planes) the hypothesis stays A's blur and B's
+//   follows from the rig's lens (two_focus_blur_map); the rig's optics are then required.
 // coded_single params: blur_px (known blur) or blur_range + hypotheses (20) for a search,
 //   method (wiener|wiener_scalar|rl), lambda (scalar Wiener), rl_iterations (30).
 
@@ -29,7 +31,8 @@ struct CodedInput {
 struct CodedRunContext {
   nlohmann::json params = nlohmann::json::object();
   nlohmann::json rig;                       // may be null: then no depth.tif
-  std::optional<double> focus_distance_m;   // needed with the rig for depth.tif
+  std::optional<double> focus_distance_m;   // image A's; needed with the rig for depth.tif
+  std::optional<double> focus_distance_b_m; // image B's (coded_pair); unset = A's
   double sigma = 0.005;                     // image A's noise
   std::string sigma_source = "default";
   nlohmann::json light_model;

@@ -58,6 +58,17 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
 // Same-focus pair (coded or circular): both images see blur size = the hypothesis value.
 BlurMap same_focus_blur_map();
 
+// Two focus settings (the thesis's "two focal planes" baseline: one aperture, image 1 focused at
+// focus1_m and image 2 at focus2_m; the aperture may differ too). The hypothesis is image 1's signed
+// blur; image 2's follows from the thin lens: b_i = (A/pitch)·(s_i/v − 1), A = f/N, s_i the
+// lens–sensor distance focusing focus_i, v the point's image distance. With the sensor moving
+// (lens fixed) this is affine, b2 = (s2/s1)·b1 + (A/pitch)·(s2/s1 − 1). With the lens moving
+// (lens_moves) the lens is s1 − s2 farther from the scene for image 2, so the point's distance
+// changes by that much between the images (≈ 0.1 px of blur at 0.8 m on the 50 mm staircase).
+// Throws std::invalid_argument for non-positive lens parameters or focus distances.
+BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
+                           double focus2_m, bool lens_moves = false);
+
 // Affine ECC registration of `moving` onto `fixed` (both CV_32FC1). Returns the 2×3 warp (to be
 // used with WARP_INVERSE_MAP) and whether ECC converged.
 cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* converged);
