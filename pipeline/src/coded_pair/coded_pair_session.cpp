@@ -83,6 +83,9 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
   s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
   s.register_pair = bool_param(p, "register", true);
+  // The 1/f prior's scale (A at 1 cycle/px): 1e-3 suits images of std ≈ 0.2; a scene of lower
+  // contrast needs a smaller one, or the Wiener estimate amplifies noise where it has no signal.
+  s.prior.scale = number_param(p, "prior_scale", s.prior.scale, 1e-9, 1.0);
   NoiseModel noise = NoiseModel::kShot;
   if (p.contains("noise_model")) {
     try {
@@ -132,6 +135,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},
                                       {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
                            {"dfd", r.report},
+                           {"prior", {{"scale", s.prior.scale}, {"alpha", s.prior.alpha}}},
                            {"blur_map", blur_map},
                            {"hypotheses_used", r.hypotheses.size()},
                            {"hypotheses", r.hypotheses},
