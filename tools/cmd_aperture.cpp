@@ -150,7 +150,8 @@ const CommandRegistrar kOptimize("aperture optimize", [](CLI::App& parent, const
   sub->add_option("--threads", a->threads, "evaluation threads")->capture_default_str();
   sub->add_option("--set", a->sets,
                   "k=v: population, keep, crossover, mutation, generations, grid_n, blur_px, grid, noise_model, "
-                  "lcos, refine_grids, refine_iterations, pair_blur_px (repeatable)");
+                  "lcos, refine_grids, refine_iterations, pair_blur_px, search (genetic | random_linear | random: "
+                  "baselines at the same budget), patience (repeatable)");
   sub->callback([a, &opts, &exit_code] { optimize(*a, opts, exit_code); });
 });
 

@@ -167,16 +167,44 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
   };
   nlohmann::json out;
   const std::string sigma_tag = std::to_string(get_number<double>(params, "sigma", 0.005, 1e-6, 1.0));
+  std::string method = "genetic";
+  if (params.contains("search") && !params["search"].is_null()) {
+    if (!params["search"].is_string() || (params["search"] != "genetic" && params["search"] != "random_linear" &&
+                                          params["search"] != "random"))
+      throw PipelineError("params.search", "expected genetic, random_linear or random");
+    method = params["search"].get<std::string>();
+  }
+  if (pair && method != "genetic")
+    throw PipelineError("params.search", "pairs are searched by the genetic algorithm only");
+  const int patience = get_number<int>(params, "patience", 400, 1, 1000000);
   if (!pair) {
     const CriterionSettings s = single_settings(params);
-    const coded::SingleSearchResult r = coded::genetic_search_single(s, ga, report, cancel);
+    // random_linear (the fig 3.2 baseline) and random (independent random patterns) spend the
+    // genetic search's evaluation budget and report their best so far at the same evaluation
+    // counts ("curve", "curve_evaluations").
+    const coded::SingleSearchResult r =
+        method == "genetic"         ? coded::genetic_search_single(s, ga, report, cancel)
+        : method == "random_linear" ? coded::random_linear_search_single(s, ga, patience, report, cancel)
+                                    : coded::random_sampling_search_single(s, ga, report, cancel);
     coded::ApertureCriterion crit(s);
     const double r_circ = crit.deblur_error(optics::circular_transmittance(33));
+    const char* method_name = method == "genetic"         ? "genetic (Table 3.1)"
+                              : method == "random_linear" ? "randomised linear (fig 3.2)"
+                                                          : "random patterns";
+    nlohmann::json search = {{"method", method_name},
+                             {"grid_n", ga.grid_n}, {"population", ga.population}, {"keep", ga.keep},
+                             {"generations", ga.generations}, {"seed", ga.seed}};
+    if (method == "genetic") {
+      search["crossover"] = ga.crossover;
+      search["mutation"] = ga.mutation;
+      search["threads"] = ga.threads;
+    } else {
+      if (method == "random_linear") search["patience"] = patience;
+      search["threads"] = 1;
+    }
     out = {{"kind", "single"},
            {"criterion", s.to_json()},
-           {"search", {{"method", "genetic (Table 3.1)"}, {"grid_n", ga.grid_n}, {"population", ga.population},
-                       {"keep", ga.keep}, {"crossover", ga.crossover}, {"mutation", ga.mutation},
-                       {"generations", ga.generations}, {"seed", ga.seed}, {"threads", ga.threads}}},
+           {"search", search},
            {"R", r.best_score},
            {"R_circular", r_circ},
            {"curve", r.best_per_generation},
@@ -192,7 +220,7 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
       if (base.extension() == ".json" || base.extension() == ".png") base.replace_extension();
       const std::filesystem::path json_path = base.string() + ".json", png_path = base.string() + ".png";
       optics::AperturePattern ap{base.filename().string(), r.best,
-                                 "genetic search (Table 3.1) for sigma " + sigma_tag};
+                                 std::string(method_name) + " search for sigma " + sigma_tag};
       nlohmann::json extra = out;
       extra.erase("pattern");
       try {

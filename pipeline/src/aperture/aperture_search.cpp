@@ -6,9 +6,11 @@
 #include <complex>
 #include <chrono>
 #include <cmath>
+#include <limits>
 #include <memory>
 #include <numeric>
 #include <random>
+#include <stdexcept>
 #include <thread>
 
 namespace psfcam::pipeline::coded {
@@ -158,56 +160,101 @@ SingleSearchResult genetic_search_single(const CriterionSettings& criterion, con
   return r;
 }
 
+std::vector<long> genetic_evaluation_counts(const GeneticSettings& ga) {
+  std::vector<long> out;
+  long total = 0;
+  for (int gen = 0; gen < ga.generations; ++gen) {
+    total += gen == 0 ? ga.population : ga.population - ga.keep;
+    out.push_back(total);
+  }
+  return out;
+}
+
+namespace {
+
+// Runs a sequential search for the genetic search's budget: `step` makes one evaluation and
+// returns the score of the pattern it evaluated in *evaluated (the best so far is kept here), and
+// the best so far is recorded at the genetic search's evaluation counts.
+SingleSearchResult run_sequential(const GeneticSettings& budget, const SearchCallback& progress,
+                                  const std::atomic<bool>* cancel,
+                                  const std::function<double(Genome* evaluated)>& step) {
+  const auto t0 = std::chrono::steady_clock::now();
+  const std::vector<long> report_at = genetic_evaluation_counts(budget);
+  if (report_at.empty()) throw std::invalid_argument("sequential search: need generations >= 1");
+  const long total = report_at.back();
+  Genome best, evaluated;
+  double best_score = std::numeric_limits<double>::infinity();
+  std::size_t next_report = 0;
+  SingleSearchResult r;
+  for (long e = 1; e <= total; ++e) {
+    const double s = step(&evaluated);
+    if (s < best_score) best_score = s, best = evaluated;
+    if (e == report_at[next_report]) {
+      r.best_per_generation.push_back(best_score);
+      r.evaluations_per_generation.push_back(e);
+      ++next_report;
+      if (progress)
+        progress(double(e) / total, SearchProgress{static_cast<int>(next_report), e, best_score});
+      if (cancel && cancel->load()) break;
+    }
+  }
+  r.best = genome_to_pattern(best, budget.grid_n);
+  r.best_score = best_score;
+  r.evaluations = r.evaluations_per_generation.back();
+  r.seconds = seconds_since(t0);
+  return r;
+}
+
+Genome random_genome(int bits, int min_open, Rng& rng) {
+  Genome g(bits);
+  for (auto& b : g) b = rng.uniform() < 0.5 ? 1 : 0;
+  ensure_open(g, 1, min_open, rng);
+  return g;
+}
+
+}  // namespace
+
 SingleSearchResult random_linear_search_single(const CriterionSettings& criterion,
                                                const GeneticSettings& budget, int patience,
                                                const SearchCallback& progress,
                                                const std::atomic<bool>* cancel) {
-  const auto t0 = std::chrono::steady_clock::now();
+  if (patience < 1) throw std::invalid_argument("random linear search: need patience >= 1");
   const int n = budget.grid_n, bits = n * n;
-  const long total = static_cast<long>(budget.population) * budget.generations;
-  const long per_report = budget.population;
   Rng rng(budget.seed);
   ApertureCriterion crit(criterion);
-  auto random_genome = [&] {
-    Genome g(bits);
-    for (auto& b : g) b = rng.uniform() < 0.5 ? 1 : 0;
-    ensure_open(g, 1, budget.min_open_cells, rng);
-    return g;
-  };
-  Genome cur = random_genome();
-  double cur_score = crit.deblur_error(genome_to_pattern(cur, n));
-  Genome best = cur;
-  double best_score = cur_score;
-  int fails = 0;
-  SingleSearchResult r;
-  for (long e = 1; e < total; ++e) {
+  Genome cur;
+  double cur_score = 0.0;
+  int fails = patience;  // the first step draws the starting pattern
+  return run_sequential(budget, progress, cancel, [&](Genome* evaluated) {
     if (fails >= patience) {
-      cur = random_genome();
+      cur = random_genome(bits, budget.min_open_cells, rng);
       cur_score = crit.deblur_error(genome_to_pattern(cur, n));
       fails = 0;
-    } else {
-      Genome cand = cur;
-      cand[rng.index(bits)] ^= 1;
-      ensure_open(cand, 1, budget.min_open_cells, rng);
-      const double s = crit.deblur_error(genome_to_pattern(cand, n));
-      if (s < cur_score) cur = std::move(cand), cur_score = s, fails = 0;
-      else ++fails;
+      *evaluated = cur;
+      return cur_score;
     }
-    if (cur_score < best_score) best = cur, best_score = cur_score;
-    if ((e + 1) % per_report == 0) {
-      r.best_per_generation.push_back(best_score);
-      r.evaluations_per_generation.push_back(e + 1);
-      if (progress)
-        progress(double(e + 1) / total,
-                 SearchProgress{static_cast<int>((e + 1) / per_report), e + 1, best_score});
-      if (cancel && cancel->load()) break;
-    }
-  }
-  r.best = genome_to_pattern(best, n);
-  r.best_score = best_score;
-  r.evaluations = r.evaluations_per_generation.empty() ? total : r.evaluations_per_generation.back();
-  r.seconds = seconds_since(t0);
-  return r;
+    Genome cand = cur;
+    cand[rng.index(bits)] ^= 1;
+    ensure_open(cand, 1, budget.min_open_cells, rng);
+    const double s = crit.deblur_error(genome_to_pattern(cand, n));
+    *evaluated = cand;
+    if (s < cur_score) cur = std::move(cand), cur_score = s, fails = 0;
+    else ++fails;
+    return s;
+  });
+}
+
+SingleSearchResult random_sampling_search_single(const CriterionSettings& criterion,
+                                                 const GeneticSettings& budget,
+                                                 const SearchCallback& progress,
+                                                 const std::atomic<bool>* cancel) {
+  const int n = budget.grid_n;
+  Rng rng(budget.seed);
+  ApertureCriterion crit(criterion);
+  return run_sequential(budget, progress, cancel, [&](Genome* evaluated) {
+    *evaluated = random_genome(n * n, budget.min_open_cells, rng);
+    return crit.deblur_error(genome_to_pattern(*evaluated, n));
+  });
 }
 
 }  // namespace psfcam::pipeline::coded

@@ -78,3 +78,35 @@ TEST(OptimizeAperture, ReportsProgressAndStopsWhenCancelled) {
   EXPECT_TRUE(r["cancelled"].get<bool>());
   EXPECT_EQ(r["curve"].size(), 3u);
 }
+
+TEST(OptimizeAperture, RandomLinearBaselineUsesTheGeneticBudget) {
+  const nlohmann::json base = {{"sigma", 0.005}, {"population", 40}, {"keep", 8}, {"generations", 5},
+                               {"grid_n", 7}};
+  nlohmann::json p = base;
+  const nlohmann::json ga = optimize_aperture(p, {}, nullptr);
+  p["search"] = "random_linear";
+  p["patience"] = 30;
+  const nlohmann::json rl = optimize_aperture(p, {}, nullptr);
+  EXPECT_EQ(rl["search"]["method"], "randomised linear (fig 3.2)");
+  EXPECT_EQ(rl["search"]["patience"], 30);
+  EXPECT_EQ(rl["curve_evaluations"], ga["curve_evaluations"]);  // 40, 72, 104, 136, 168
+  EXPECT_EQ(rl["evaluations"].get<long>(), 40 + 4 * 32);
+  EXPECT_EQ(rl["curve"].size(), 5u);
+  p["search"] = "random";
+  const nlohmann::json rs = optimize_aperture(p, {}, nullptr);
+  EXPECT_EQ(rs["search"]["method"], "random patterns");
+  EXPECT_EQ(rs["curve_evaluations"], ga["curve_evaluations"]);
+  for (const auto& bad : {nlohmann::json("simulated_annealing"), nlohmann::json(3)}) {
+    p["search"] = bad;
+    try {
+      optimize_aperture(p, {}, nullptr);
+      FAIL() << bad;
+    } catch (const PipelineError& e) {
+      EXPECT_EQ(e.field(), "params.search");
+    }
+  }
+  nlohmann::json pair = base;
+  pair["pair"] = true;
+  pair["search"] = "random_linear";
+  EXPECT_THROW(optimize_aperture(pair, {}, nullptr), PipelineError);
+}

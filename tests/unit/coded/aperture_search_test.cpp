@@ -38,6 +38,27 @@ TEST(GeneticSearch, BestSoFarNeverGetsWorse) {
     EXPECT_LE(r.best_per_generation[i], r.best_per_generation[i - 1]);
 }
 
+TEST(RandomLinearSearch, SpendsTheGeneticBudgetAndReportsAtTheSameCounts) {
+  // Fig 3.2 compares the two searches at equal cost: the baseline must make exactly as many
+  // evaluations as the GA (120 + 7 × 100 here) and report its best so far after the same counts.
+  const GeneticSettings ga = small_ga(2);
+  const SingleSearchResult g = genetic_search_single(CriterionSettings{}, ga);
+  const SingleSearchResult r = random_linear_search_single(CriterionSettings{}, ga, 50);
+  EXPECT_EQ(r.evaluations, g.evaluations);
+  EXPECT_EQ(r.evaluations_per_generation, g.evaluations_per_generation);
+  EXPECT_EQ(genetic_evaluation_counts(ga), g.evaluations_per_generation);
+  ASSERT_EQ(r.best_per_generation.size(), 8u);
+  for (std::size_t i = 1; i < r.best_per_generation.size(); ++i)
+    EXPECT_LE(r.best_per_generation[i], r.best_per_generation[i - 1]);
+  // The reported best is the score of the returned pattern.
+  ApertureCriterion crit(CriterionSettings{});
+  EXPECT_NEAR(crit.deblur_error(r.best), r.best_score, 1e-12);
+  EXPECT_DOUBLE_EQ(r.best_per_generation.back(), r.best_score);
+  const SingleSearchResult s = random_sampling_search_single(CriterionSettings{}, ga);
+  EXPECT_EQ(s.evaluations_per_generation, g.evaluations_per_generation);
+  EXPECT_NEAR(crit.deblur_error(s.best), s.best_score, 1e-12);
+}
+
 TEST(GeneticSearch, OptimisedPatternBeatsCircularLevinAndVeeraraghavan) {
   // A reduced search (13×13, S = 600, M = 60, G = 25) at σ = 0.005 already beats the references;
   // the shipped bank runs the full Table 3.1 settings.

@@ -12,8 +12,12 @@
 //   {"sigma": 0.005, "pair": false, "seed": 1, "threads": 2, "grid_n": 13, "population": 4000,
 //    "keep": 400, "crossover": 0.2, "mutation": 0.05, "generations": 80, "blur_px", "grid",
 //    "noise_model", "lcos", "out": "file.json" (optional: also writes .json + .png),
-//    "refine_grids": [22, 33], "refine_iterations": 40}
-//   → {"best": {"pattern": [[...]]}, "R", "curve": [...], "evaluations", "seconds", ...}
+//    "refine_grids": [22, 33], "refine_iterations": 40,
+//    "search": "genetic"|"random_linear"|"random" (single apertures: the fig 3.2 baseline and
+//    independent random patterns, both at the genetic search's budget),
+//    "patience": 400 (random_linear: failed flips before a restart)}
+//   → {"pattern": [[...]], "R", "curve": [best so far per generation],
+//      "curve_evaluations": [cumulative evaluations], "evaluations", "seconds", ...}
 
 #include <nlohmann/json.hpp>
 

@@ -49,13 +49,26 @@ SingleSearchResult genetic_search_single(const CriterionSettings& criterion, con
                                          const SearchCallback& progress = {},
                                          const std::atomic<bool>* cancel = nullptr);
 
+// Cumulative evaluations of the genetic search after each generation: the first generation
+// scores the whole population, later ones only the population − keep new children.
+std::vector<long> genetic_evaluation_counts(const GeneticSettings& ga);
+
 // Randomised linear search: from a random pattern flip one random bit at a time and keep the flip
-// when R improves, restarting from a fresh random pattern after `patience` failures in a row;
-// same evaluation budget as the genetic search (population × generations).
+// when R improves, restarting from a fresh random pattern after `patience` failures in a row.
+// Same evaluation budget as the genetic search with these settings (genetic_evaluation_counts),
+// and the best so far is reported at the same counts, so the two curves compare point by point.
 SingleSearchResult random_linear_search_single(const CriterionSettings& criterion,
                                                const GeneticSettings& budget, int patience = 400,
                                                const SearchCallback& progress = {},
                                                const std::atomic<bool>* cancel = nullptr);
+
+// Plain random search: every evaluation scores a fresh random pattern (each cell open with
+// probability ½); same budget and report counts as random_linear_search_single. The floor any
+// search has to beat.
+SingleSearchResult random_sampling_search_single(const CriterionSettings& criterion,
+                                                 const GeneticSettings& budget,
+                                                 const SearchCallback& progress = {},
+                                                 const std::atomic<bool>* cancel = nullptr);
 
 struct PairSearchSettings {
   GeneticSettings ga{11, 1000, 100, 0.2, 0.05, 30, 2, 1, 4};  // 11×11 binary pairs
