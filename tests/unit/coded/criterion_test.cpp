@@ -73,16 +73,39 @@ TEST(ApertureCriterion, ShotNoiseModelPenalisesDarkPatterns) {
 }
 
 TEST(PairCriterion, CircularPairPeaksNearRatioOnePointFiveWithShotNoise) {
-  // METHODS.md: weighting each image by its own (shot) noise puts the optimum for disks at 1.5 over
-  // 1.1–3.0. With exactly area-sampled disks the curve is flat between 1.4 and 1.5 (R differs by
-  // < 1 %), so the check is: the best ratio (sampled every 0.1) lies in 1.4–1.5 and R(1.5) is within
-  // 2 % of the best.
-  std::vector<double> scores;
-  const auto ratios = ratio_range(1.1, 3.0);
-  const double best = best_circular_ratio(NoiseModel::kShot, ratios, &scores);
-  EXPECT_GE(best, 1.4 - 1e-9);
-  EXPECT_LE(best, 1.5 + 1e-9);
-  EXPECT_GT(scores[4], 0.98 * *std::max_element(scores.begin(), scores.end()));
+  // Shot-noise weighting (each image by its own light), R sampled every 0.05 over 1.1–2.6.
+  // Within the thesis's plotted range 1.1–2.0 the best ratio lies in 1.35–1.5 (thesis: 1.5;
+  // measured 1.4 here, 1.35–1.4 with analytic disk OTFs; R(1.5) within 1 % of it).
+  std::vector<double> ratios, scores;
+  for (int i = 0; i <= 30; ++i) ratios.push_back(1.1 + 0.05 * i);
+  best_circular_ratio(NoiseModel::kShot, ratios, &scores);
+  auto argmax_in = [&](double lo, double hi, bool largest) {
+    std::size_t best = 0;
+    bool found = false;
+    for (std::size_t i = 0; i < ratios.size(); ++i) {
+      if (ratios[i] < lo - 1e-9 || ratios[i] > hi + 1e-9) continue;
+      if (!found || (largest ? scores[i] > scores[best] : scores[i] < scores[best])) best = i, found = true;
+    }
+    return best;
+  };
+  const std::size_t first = argmax_in(1.1, 2.0, true);
+  EXPECT_GE(ratios[first], 1.35 - 1e-9);
+  EXPECT_LE(ratios[first], 1.5 + 1e-9);
+  EXPECT_GT(scores[8], 0.99 * scores[first]);  // ratios[8] = 1.5
+  // Past 2 the curve rises again: R dips where the small disk's first OTF zero meets the large
+  // disk's second (the jinc zeros j₁,₁ = 3.832 and j₁,₂ = 7.016 give the ratio 1.831), and a second
+  // maximum follows between that and the next coincidence (j₁,₃/j₁,₁ = 2.655). The dip must sit at
+  // 1.83 ± 0.05 (the sampling step) ...
+  const std::size_t dip = argmax_in(1.6, 2.1, false);
+  EXPECT_NEAR(ratios[dip], 1.831, 0.05 + 1e-9);
+  EXPECT_LT(scores[dip], 0.95 * scores[first]);
+  // ... and the second maximum (measured at 2.2) is as high as the first to within 1 % (an
+  // analytic continuous-disk computation puts them within 0.05 %: a near tie that the pattern
+  // grid decides — 65 cells favour 1.4 by 0.35 %, the CLI's 33 cells favour 2.2 by 0.8 %).
+  const std::size_t second = argmax_in(2.0, 2.6, true);
+  EXPECT_GT(ratios[second], 2.05);
+  EXPECT_LT(ratios[second], 2.5);
+  EXPECT_NEAR(scores[second] / scores[first], 1.0, 0.01);
 }
 
 TEST(PairCriterion, SameSigmaForBothImagesFavoursLargeRatios) {
