@@ -6,6 +6,8 @@
 
 #include <fstream>
 
+#include <opencv2/core.hpp>
+
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/sim/renderer.hpp"
 #include "psfcam/sim/rig_renderer.hpp"
@@ -90,9 +92,39 @@ void BM_RenderCached(benchmark::State& state) {
   state.SetLabel(std::string(kNames[state.range(0)]) + " prepared state + fresh noise");
 }
 
+// What the mock camera pays per live sweep frame: the actuator runs at an arbitrary phase to the
+// frame clock, so the state falls between two prepared ones and is blended from them, then gets
+// fresh noise. Arg: OpenCV threads (1 = the CPU time one frame costs).
+void BM_RenderBlendedLive(benchmark::State& state) {
+  const ModeCase& c = kCases[0];
+  auto r = rig(c.rig);
+  r["scene"]["name"] = c.scene;
+  const RigOptics o = rig_optics_from_json(r);
+  const auto renderer = make_rig_renderer(r);
+  const int threads = cv::getNumThreads();
+  cv::setNumThreads(static_cast<int>(state.range(0)));
+  OpticalState a = state_for(c, o, 0);
+  OpticalState b = a;
+  b.focus_start_mm += 0.0123;
+  b.focus_end_mm += 0.0123;
+  renderer->prepare({a, b});
+  int i = 0;
+  for (auto _ : state) {
+    OpticalState s = a;
+    const double w = 0.05 + 0.9 * ((i * 37) % 100) / 100.0;  // a new phase every frame
+    s.focus_start_mm += 0.0123 * w;
+    s.focus_end_mm += 0.0123 * w;
+    s.frame_index = ++i;
+    benchmark::DoNotOptimize(renderer->render(s));
+  }
+  cv::setNumThreads(threads);
+  state.SetLabel(std::string("sweep live frame between prepared states, threads=") + std::to_string(state.range(0)));
+}
+
 }  // namespace
 
 BENCHMARK(BM_RenderCold)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Iterations(2);
 BENCHMARK(BM_RenderWarm)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK(BM_RenderCached)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK(BM_RenderBlendedLive)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->Iterations(300)->UseRealTime();
 BENCHMARK_MAIN();

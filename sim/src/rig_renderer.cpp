@@ -48,14 +48,15 @@ class PhysicalRigRenderer final : public RigRenderer {
 
   cv::Mat render(const OpticalState& state) override {
     std::lock_guard lk(m_);
-    const cv::Mat signal = signal_for(state);
+    const Signal signal = signal_for(state);
     ExposureSettings e = exposure_;
     e.exposure_us = state.exposure_us;
     e.gain_db = state.gain_db;
     e.frame_index = state.frame_index;
     SensorModel sensor = sensor_;
     sensor.bit_depth = state.bit_depth;
-    return expose(signal, sensor, e);
+    if (signal.b != nullptr) return expose_blend(*signal.a, *signal.b, signal.w, sensor, e);
+    return expose(*signal.a, sensor, e);
   }
 
   nlohmann::json stats() override {
@@ -90,23 +91,33 @@ class PhysicalRigRenderer final : public RigRenderer {
             s.diffuser_in, s.width, s.height, dynamic ? static_cast<long long>(s.frame_index) : -1};
   }
 
-  const cv::Mat& signal_for(const OpticalState& s) {
+  // A noise-free image, or two cached ones to blend with weight w on b (b null: a alone).
+  struct Signal {
+    const cv::Mat* a = nullptr;
+    const cv::Mat* b = nullptr;
+    double w = 0.0;
+  };
+
+  Signal signal_for(const OpticalState& s) {
     const StateKey k = key(s);
     auto it = cache_.find(k);
     if (it != cache_.end()) {
       lru_.remove(k);
       lru_.push_front(k);
-      return it->second;
+      return {&it->second};
     }
-    cv::Mat signal = interpolate_prepared(k);
-    if (signal.empty()) {
-      signal = renderer_for({s.width, s.height}).render_signal(s);
-      ++rendered_;
-    } else {
+    // A blended live state is not cached: the actuator's phase makes it unique, and keeping it
+    // would evict useful entries and fault in fresh pages for every frame. The blend is done row
+    // by row while the frame is exposed.
+    if (const Signal blend = interpolate_prepared(k); blend.a != nullptr) {
       ++interpolated_;
+      return blend;
     }
+    cv::Mat signal = renderer_for({s.width, s.height}).render_signal(s);
+    ++rendered_;
     lru_.push_front(k);
     auto& slot = cache_[k] = signal;
+    const Signal out{&slot};
     // Evict the least recently used unpinned entries beyond capacity.
     for (auto r = lru_.rbegin(); cache_.size() > static_cast<std::size_t>(std::max(capacity_, 1)) && r != lru_.rend();) {
       if (pinned_.count(*r) || *r == k) {
@@ -116,7 +127,7 @@ class PhysicalRigRenderer final : public RigRenderer {
       cache_.erase(*r);
       r = std::make_reverse_iterator(lru_.erase(std::next(r).base()));
     }
-    return slot;
+    return out;
   }
 
   // A state between two consecutive prepared states of one planned capture (same aperture,
@@ -126,8 +137,8 @@ class PhysicalRigRenderer final : public RigRenderer {
   // actuator runs at an arbitrary phase to the camera's frame clock, so its frames fall up to half
   // a step from the planned positions; an exact render of each would take far longer than a frame
   // period at full size. Blending neighbours a step apart is first-order in the focus offset (the
-  // exposure integral over a shifted interval). Empty when there are no such neighbours.
-  cv::Mat interpolate_prepared(const StateKey& k) {
+  // exposure integral over a shifted interval). Empty (a null) when there are no such neighbours.
+  Signal interpolate_prepared(const StateKey& k) const {
     if (std::get<6>(k) >= 0) return {};  // a moving scene: each frame is rendered exactly
     const long long start = std::get<0>(k);
     const StateKey* below = nullptr;
@@ -143,11 +154,8 @@ class PhysicalRigRenderer final : public RigRenderer {
     const auto a = cache_.find(*below), b = cache_.find(*above);
     if (a == cache_.end() || b == cache_.end()) return {};
     const long long span = std::get<0>(*above) - std::get<0>(*below);
-    if (span == 0) return a->second;
-    const double w = static_cast<double>(start - std::get<0>(*below)) / static_cast<double>(span);
-    cv::Mat out;
-    cv::addWeighted(a->second, 1.0 - w, b->second, w, 0.0, out);
-    return out;
+    if (span == 0) return {&a->second};
+    return {&a->second, &b->second, static_cast<double>(start - std::get<0>(*below)) / static_cast<double>(span)};
   }
 
   std::mutex m_;

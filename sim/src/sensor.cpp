@@ -38,7 +38,15 @@ std::string to_string(NoiseModel m) {
 }
 
 cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureSettings& st) {
+  return expose_blend(signal, cv::Mat(), 0.0, sensor, st);
+}
+
+cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, const SensorModel& sensor,
+                     const ExposureSettings& st) {
   CV_Assert(signal.type() == CV_32FC1);
+  const bool blend = !other.empty();
+  CV_Assert(!blend || (other.type() == CV_32FC1 && other.size() == signal.size()));
+  const float wa = static_cast<float>(1.0 - w), wb = static_cast<float>(w);
   cv::Mat out(signal.size(), CV_16UC1);
   const double g = sensor.dn_per_electron(st.gain_db);
   const double e_scale = st.electrons_per_us * st.exposure_us;
@@ -49,6 +57,7 @@ cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureS
   const int blocks = (signal.rows + kRowsPerBlock - 1) / kRowsPerBlock;
   cv::parallel_for_(cv::Range(0, blocks), [&](const cv::Range& range) {
     std::vector<float> z(static_cast<std::size_t>(signal.cols));
+    std::vector<float> mixed(blend ? static_cast<std::size_t>(signal.cols) : 0);
     for (int blk = range.start; blk < range.end; ++blk) {
       const std::uint64_t stream = mix(mix(st.seed) ^ mix(st.frame_index * 0x632be59bd9b4e019ULL + static_cast<std::uint64_t>(blk)));
       cv::RNG rng(stream);
@@ -56,6 +65,11 @@ cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureS
       const int y1 = std::min(signal.rows, (blk + 1) * kRowsPerBlock);
       for (int y = blk * kRowsPerBlock; y < y1; ++y) {
         const float* s = signal.ptr<float>(y);
+        if (blend) {
+          const float* t = other.ptr<float>(y);
+          for (int x = 0; x < signal.cols; ++x) mixed[static_cast<std::size_t>(x)] = wa * s[x] + wb * t[x];
+          s = mixed.data();
+        }
         std::uint16_t* o = out.ptr<std::uint16_t>(y);
         if (st.model != NoiseModel::none) {
           cv::Mat zrow(1, signal.cols, CV_32F, z.data());

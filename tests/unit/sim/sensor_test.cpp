@@ -79,6 +79,27 @@ TEST(SensorNoise, IsDeterministicPerSeedAndFrame) {
   EXPECT_GT(cv::norm(a, expose(signal, sensor, e), cv::NORM_L1), 0.0);
 }
 
+// The mock camera's live frames blend two noise-free images while exposing; the frame must be the
+// one exposing the blended image would give, with the same noise.
+TEST(SensorNoise, ExposingABlendIsExposingTheBlendedSignal) {
+  const SensorModel sensor = sensor_model_from_json(testing::rig("sim-lcos"));
+  cv::Mat a(48, 80, CV_32F), b(48, 80, CV_32F);
+  cv::randu(a, 0.0, 1.0);
+  cv::randu(b, 0.0, 1.0);
+  ExposureSettings e;
+  e.seed = 5;
+  e.frame_index = 7;
+  const double w = 0.3;
+  cv::Mat mixed(a.size(), CV_32F);
+  for (int y = 0; y < a.rows; ++y)  // the same float arithmetic as the blend
+    for (int x = 0; x < a.cols; ++x)
+      mixed.at<float>(y, x) = 0.7f * a.at<float>(y, x) + 0.3f * b.at<float>(y, x);
+  const cv::Mat blended = expose_blend(a, b, w, sensor, e);
+  EXPECT_EQ(cv::norm(blended, expose(mixed, sensor, e), cv::NORM_INF), 0.0);
+  EXPECT_GT(cv::norm(blended, expose(a, sensor, e), cv::NORM_L1), 0.0);
+  EXPECT_THROW(expose_blend(a, b(cv::Rect(0, 0, 40, 48)), w, sensor, e), cv::Exception);
+}
+
 TEST(SensorNoise, CalibratedModelUsesTheRigTableSigma) {
   auto rig = testing::rig("sim-lcos");
   rig["sensor"]["noise_calibration"] = nlohmann::json::parse(

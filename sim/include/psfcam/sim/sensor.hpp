@@ -34,6 +34,11 @@ struct ExposureSettings {
 // `signal` (CV_32F, relative radiance through the aperture: 1 = white, open lens) → CV_16UC1 DN.
 cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureSettings& settings);
 
+// The same for the signal (1 − w)·a + w·b, blended row by row as it is exposed (one pass over
+// memory instead of two: the mock camera's live frames between two prepared states).
+cv::Mat expose_blend(const cv::Mat& a, const cv::Mat& b, double w, const SensorModel& sensor,
+                     const ExposureSettings& settings);
+
 // The noise std (fraction of full scale) expected for a mean signal level (fraction of full scale)
 // under `settings` — what a pipeline should assume as σ.
 double expected_noise_sigma(const SensorModel& sensor, const ExposureSettings& settings, double level_fraction);
