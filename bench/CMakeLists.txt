@@ -8,3 +8,9 @@ foreach(b ${PSFCAM_BENCHES})
   target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
   target_compile_definitions(${name} PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endforeach()
+
+# The staircase accuracy table (docs/results/coded/staircase.md): run on demand, not by make bench.
+add_executable(coded_staircase coded_staircase.cpp)
+target_link_libraries(coded_staircase PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline psfcam_warnings)
+target_include_directories(coded_staircase PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
+target_compile_definitions(coded_staircase PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
