@@ -1,8 +1,9 @@
 // Coded-aperture speed figures (issue 5 targets, Release build, this 2-core machine):
 //   GA with Table 3.1 settings (320 000 evaluations target ≤ 20 s), coded-pair depth 1280×1024 with
 //   30 blur sizes (≤ 1.0 s), deblurring at 20 depths 1280×1024 (≤ 0.5 s).
-// `coded_bench --chart-data=DIR` instead writes the data bench/coded_charts.py plots
-// (R vs σ, spectrum slices, M curves, GA vs random search).
+// `coded_bench --chart-data=DIR` instead dumps the raw criteria data (R vs σ, spectrum slices,
+// M curves, GA vs randomised linear search) as one JSON file; the charts in docs/results/coded
+// are drawn by bench/coded_charts.py from the psfcam CLI, not from this file.
 #include "psfcam/optics/aperture.hpp"
 #include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/aperture_search.hpp"
