@@ -54,15 +54,71 @@ cv::Mat prior_power_spectrum(cv::Size size, const PowerLawPrior& prior) {
   return a * prior.scale;
 }
 
+PowerSpectrumRings::PowerSpectrumRings(double lo, double hi, int rings)
+    : lo_(lo), hi_(hi), power_sum_(static_cast<std::size_t>(std::max(rings, 0)), 0.0),
+      log_frequency_sum_(power_sum_.size(), 0.0), count_(power_sum_.size(), 0.0) {
+  if (!(lo > 0) || !(hi > lo) || !std::isfinite(hi) || rings < 1)
+    throw std::invalid_argument("PowerSpectrumRings: expected 0 < lo < hi and at least one ring");
+  log_lo_ = std::log(lo);
+  log_step_ = (std::log(hi) - log_lo_) / rings;
+}
+
+void PowerSpectrumRings::add(double radius, double power, double multiplicity) {
+  if (!(radius >= lo_) || radius >= hi_) return;
+  const double log_r = std::log(radius);
+  const auto ring = static_cast<std::size_t>(std::min(rings() - 1, static_cast<int>((log_r - log_lo_) / log_step_)));
+  power_sum_[ring] += multiplicity * power;
+  log_frequency_sum_[ring] += multiplicity * log_r;
+  count_[ring] += multiplicity;
+}
+
+double PowerSpectrumRings::mean_power(int ring) const {
+  const auto k = static_cast<std::size_t>(ring);
+  return count_[k] > 0 ? power_sum_[k] / count_[k] : std::numeric_limits<double>::quiet_NaN();
+}
+
+double PowerSpectrumRings::mean_log_frequency(int ring) const {
+  const auto k = static_cast<std::size_t>(ring);
+  return count_[k] > 0 ? log_frequency_sum_[k] / count_[k] : std::numeric_limits<double>::quiet_NaN();
+}
+
+PriorFit fit_power_law(const PowerSpectrumRings& rings, const PowerLawFitOptions& options) {
+  std::vector<double> xs, ys, ws;
+  for (int k = 0; k < rings.rings(); ++k) {
+    if (!(rings.count(k) > 0)) continue;
+    const double signal = rings.mean_power(k) - options.noise_power;
+    if (!(signal > 0)) continue;
+    xs.push_back(rings.mean_log_frequency(k));
+    ys.push_back(std::log(signal));
+    ws.push_back(rings.count(k));
+  }
+  const int used = static_cast<int>(xs.size());
+  const int needed = options.fixed_alpha ? 2 : 3;
+  if (used < needed)
+    throw std::invalid_argument("too little structure above the noise to fit a power law (" + std::to_string(used) +
+                                " usable rings, need " + std::to_string(needed) + ")");
+  // log A = log scale − α·log |ξ|
+  double sw = 0, sx = 0, sy = 0, sxx = 0, sxy = 0;
+  for (std::size_t k = 0; k < xs.size(); ++k) {
+    sw += ws[k], sx += ws[k] * xs[k], sy += ws[k] * ys[k], sxx += ws[k] * xs[k] * xs[k], sxy += ws[k] * xs[k] * ys[k];
+  }
+  const double slope = options.fixed_alpha ? -*options.fixed_alpha : (sw * sxy - sx * sy) / (sw * sxx - sx * sx);
+  const double intercept = (sy - slope * sx) / sw;
+  PriorFit fit;
+  fit.prior.alpha = -slope;
+  fit.prior.scale = std::exp(intercept);
+  fit.bins_used = used;
+  double sq = 0;
+  for (std::size_t k = 0; k < xs.size(); ++k) sq += ws[k] * std::pow(ys[k] - (intercept + slope * xs[k]), 2);
+  fit.rms_log_residual = std::sqrt(sq / sw);
+  return fit;
+}
+
 PriorFit fit_prior_exponent(const std::vector<cv::Mat>& images) {
   if (images.empty()) throw std::invalid_argument("images must not be empty");
   int min_side = std::numeric_limits<int>::max();
   for (const cv::Mat& im : images) min_side = std::min({min_side, im.rows, im.cols});
-  const double lo = 2.0 / std::max(min_side, 16), hi = kHighestFitFrequency;
-  const double log_lo = std::log(lo), log_step = (std::log(hi) - log_lo) / kRings;
-  std::vector<double> ring_sum(kRings, 0.0), ring_log_freq(kRings, 0.0);
-  std::vector<int> ring_count(kRings, 0);
-
+  PowerSpectrumRings rings(2.0 / std::max(min_side, 16), kHighestFitFrequency, kRings);
   for (std::size_t n = 0; n < images.size(); ++n) {
     cv::Mat f = as_unit_range_float(images[n], n);
     f -= cv::mean(f)[0];
@@ -75,45 +131,17 @@ PriorFit fit_prior_exponent(const std::vector<cv::Mat>& images) {
     const cv::Mat radius = dft_radial_frequency(f.size());
     for (int i = 0; i < spectrum.rows; ++i) {
       for (int j = 0; j < spectrum.cols; ++j) {
-        const double r = radius.at<float>(i, j);
-        if (r < lo || r >= hi) continue;
-        const int ring = std::min(kRings - 1, static_cast<int>((std::log(r) - log_lo) / log_step));
         const cv::Vec2f v = spectrum.at<cv::Vec2f>(i, j);
-        // Per-pixel power: |DFT|² over the window's energy Σw² (= n for no window).
-        ring_sum[static_cast<std::size_t>(ring)] += (v[0] * v[0] + v[1] * v[1]) / window_energy;
-        ring_log_freq[static_cast<std::size_t>(ring)] += std::log(r);
-        ++ring_count[static_cast<std::size_t>(ring)];
+        // per-pixel power: |DFT|² over the window's energy Σw² (= n for no window)
+        rings.add(radius.at<float>(i, j), (v[0] * v[0] + v[1] * v[1]) / window_energy);
       }
     }
   }
-
-  // Weighted least squares: log A = log scale − α·log |ξ|, one point per ring, weighted by its
-  // number of frequencies (the variance of a ring's log mean power falls as 1/count).
-  double sw = 0, sx = 0, sy = 0, sxx = 0, sxy = 0;
-  int used = 0;
-  std::vector<double> xs, ys, ws;
-  for (int k = 0; k < kRings; ++k) {
-    const auto idx = static_cast<std::size_t>(k);
-    if (ring_count[idx] == 0 || !(ring_sum[idx] > 0)) continue;
-    const double x = ring_log_freq[idx] / ring_count[idx], y = std::log(ring_sum[idx] / ring_count[idx]);
-    const double w = ring_count[idx];
-    xs.push_back(x);
-    ys.push_back(y);
-    ws.push_back(w);
-    sw += w, sx += w * x, sy += w * y, sxx += w * x * x, sxy += w * x * y;
-    ++used;
+  try {
+    return fit_power_law(rings);
+  } catch (const std::invalid_argument&) {
+    throw std::invalid_argument("images have too little structure to fit a power law (fewer than 3 rings)");
   }
-  if (used < 3) throw std::invalid_argument("images have too little structure to fit a power law (fewer than 3 rings)");
-  const double slope = (sw * sxy - sx * sy) / (sw * sxx - sx * sx);
-  const double intercept = (sy - slope * sx) / sw;
-  PriorFit fit;
-  fit.prior.alpha = -slope;
-  fit.prior.scale = std::exp(intercept);
-  fit.bins_used = used;
-  double sq = 0;
-  for (std::size_t k = 0; k < xs.size(); ++k) sq += ws[k] * std::pow(ys[k] - (intercept + slope * xs[k]), 2);
-  fit.rms_log_residual = std::sqrt(sq / sw);
-  return fit;
 }
 
 }  // namespace psfcam::optics

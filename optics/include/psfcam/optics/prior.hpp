@@ -9,6 +9,7 @@
 
 #include <opencv2/core.hpp>
 
+#include <optional>
 #include <vector>
 
 namespace psfcam::optics {
@@ -39,6 +40,43 @@ struct PriorFit {
   double rms_log_residual = 0;  // frequency-weighted RMS of the log-log fit residual (natural log)
   int bins_used = 0;
 };
+
+// A power spectrum averaged over logarithmic rings of |ξ| in [lo, hi) cycles/px: the data of a
+// power-law fit. Bins are added one by one, so any layout (cv::dft's full spectrum, FFTW's half
+// spectrum with its column multiplicities) can feed it; bins outside [lo, hi) are ignored.
+class PowerSpectrumRings {
+ public:
+  // Throws std::invalid_argument unless 0 < lo < hi and rings >= 1.
+  PowerSpectrumRings(double lo, double hi, int rings);
+  // One frequency bin: its |ξ|, its per-pixel power and how many bins of the full spectrum it
+  // stands for (2 for a half-spectrum column that has a mirror twin).
+  void add(double radius, double power, double multiplicity = 1.0);
+  int rings() const { return static_cast<int>(count_.size()); }
+  double lo() const { return lo_; }
+  double hi() const { return hi_; }
+  double count(int ring) const { return count_[static_cast<std::size_t>(ring)]; }
+  // Mean power and mean log |ξ| of a ring (NaN for an empty ring).
+  double mean_power(int ring) const;
+  double mean_log_frequency(int ring) const;
+
+ private:
+  double lo_, hi_, log_lo_, log_step_;
+  std::vector<double> power_sum_, log_frequency_sum_, count_;
+};
+
+struct PowerLawFitOptions {
+  // Per-pixel white-noise power (σ²) subtracted from every ring's mean power before the fit; rings
+  // left with no power above it are not used.
+  double noise_power = 0.0;
+  // When set, α is held at this value and only the scale is fitted (a narrow band cannot pin α).
+  std::optional<double> fixed_alpha;
+};
+
+// Weighted least squares of log(ring mean power − noise) against log |ξ|, each ring weighted by its
+// number of frequencies (the variance of a ring's log mean power falls as 1/count): the slope gives
+// −α, the intercept log scale. Throws std::invalid_argument with fewer than 3 usable rings (2 when
+// α is fixed).
+PriorFit fit_power_law(const PowerSpectrumRings& rings, const PowerLawFitOptions& options = {});
 
 // Fits α and scale to a set of single-channel images (8U scaled by 1/255, 16U by 1/65535, float as
 // is): each image minus its mean is Hann-windowed (so the image border does not add a spurious
