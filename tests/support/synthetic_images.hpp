@@ -34,6 +34,29 @@ inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slop
   return tex;
 }
 
+// Zero-mean Gaussian noise whose expected per-pixel power spectrum is exactly scale·|ξ|^−alpha
+// (ξ in cycles/px, E|DFT|²/n): white noise (E|DFT|²/n = 1) shaped by the square root of that
+// power in the Fourier domain, no power at DC. The ground truth of the prior fits.
+inline cv::Mat power_law_image(cv::Size size, double alpha, double scale, std::uint64_t seed) {
+  cv::RNG rng(seed);
+  cv::Mat noise(size, CV_32F);
+  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
+  cv::Mat spectrum;
+  cv::dft(noise, spectrum, cv::DFT_COMPLEX_OUTPUT);
+  for (int y = 0; y < size.height; ++y) {
+    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
+    auto* row = spectrum.ptr<cv::Vec2f>(y);
+    for (int x = 0; x < size.width; ++x) {
+      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
+      const double f = std::hypot(fx, fy);
+      row[x] *= f > 0 ? static_cast<float>(std::sqrt(scale * std::pow(f, -alpha))) : 0.0f;
+    }
+  }
+  cv::Mat image;
+  cv::idft(spectrum, image, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
+  return image;
+}
+
 // A roughly 1/f texture from white noise summed over octave Gaussian scales (weight = scale),
 // scaled to [0.15, 0.85]. CV_32FC1 rows × cols.
 inline cv::Mat octave_texture(int rows, int cols, int seed, std::initializer_list<double> scales = {1.0, 2.0, 4.0, 8.0}) {

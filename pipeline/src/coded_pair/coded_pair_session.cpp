@@ -3,6 +3,7 @@
 #include "psfcam/pipeline/coded/coded_runs.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
+#include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
@@ -85,7 +86,10 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   s.register_pair = bool_param(p, "register", true);
   // The 1/f prior's scale (A at 1 cycle/px): 1e-3 suits images of std ≈ 0.2; a scene of lower
   // contrast needs a smaller one, or the Wiener estimate amplifies noise where it has no signal.
-  s.prior.scale = number_param(p, "prior_scale", s.prior.scale, 1e-9, 1.0);
+  // "auto" fits it to the pair (prior_fit.hpp).
+  const PriorChoice prior = prior_choice(p);
+  s.prior.scale = prior.scale;
+  s.fit_prior = prior.fit;
   NoiseModel noise = NoiseModel::kShot;
   if (p.contains("noise_model")) {
     try {
@@ -135,7 +139,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},
                                       {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
                            {"dfd", r.report},
-                           {"prior", {{"scale", s.prior.scale}, {"alpha", s.prior.alpha}}},
+                           {"prior", prior_report(prior, r.prior, r.prior_fitted, r.report.value("prior_fit", nlohmann::json()))},
                            {"blur_map", blur_map},
                            {"hypotheses_used", r.hypotheses.size()},
                            {"hypotheses", r.hypotheses},

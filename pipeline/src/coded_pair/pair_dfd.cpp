@@ -16,8 +16,10 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <set>
 #include <stdexcept>
+#include <string>
 #include <thread>
 
 namespace psfcam::pipeline::coded {
@@ -173,13 +175,16 @@ struct PairWorker {
 // Thread-safe for distinct workers.
 class PairEvaluator {
  public:
+  // band_hi1, band_hi2: each image's prior-fit band (flat_otf_frequency of its largest blur),
+  // used when s.fit_prior.
   PairEvaluator(const cv::Mat& i1, const cv::Mat& i2, const cv::Mat& t1, const cv::Mat& t2,
-                int max_kernel_px, const PairDfdSettings& s)
+                int max_kernel_px, const PairDfdSettings& s, double band_hi1 = 0.4, double band_hi2 = 0.4)
       : t1_(t1), t2_(t2), s_(s) {
     const int margin = max_kernel_px + 8;
     cv::Mat p1, p2;
-    in_parallel(s.threads, [&] { p1 = pad_and_taper(i1, margin, &roi_); },
-                [&] { p2 = pad_and_taper(i2, margin, nullptr); });
+    double energy1 = 1.0, energy2 = 1.0;
+    in_parallel(s.threads, [&] { p1 = pad_and_taper(i1, margin, &roi_, &energy1); },
+                [&] { p2 = pad_and_taper(i2, margin, nullptr, &energy2); });
     rows_ = p1.rows, cols_ = p1.cols;
     otf_ = std::make_unique<DirectOtf>(rows_, cols_);
     PairWorker& w1 = worker(0);
@@ -187,8 +192,39 @@ class PairEvaluator {
     f1_.allocator = f2_.allocator = large_buffer_allocator();
     // image spectra are computed once and reused by every hypothesis
     in_parallel(s.threads, [&] { w1.fft.forward(p1, f1_); }, [&] { w2.fft.forward(p2, f2_); });
-    inv_a_ = inverse_prior(rows_, cols_, s.prior);
+    if (s.fit_prior) {  // from the spectra just made: no extra transform
+      std::optional<ImagePriorFit> fits[2];
+      const cv::Mat* spectra[2] = {&f1_, &f2_};
+      const double energies[2] = {energy1, energy2}, sigmas[2] = {s.sigma1, s.sigma2}, bands[2] = {band_hi1, band_hi2};
+      prior_fit_report_ = nlohmann::json::object();
+      for (int i = 0; i < 2; ++i) {
+        const std::string key = i == 0 ? "image_1" : "image_2";
+        try {
+          fits[i] = fit_prior_from_spectrum(*spectra[i], rows_, cols_, roi_.size(), energies[i], sigmas[i], bands[i],
+                                            s.prior.alpha);
+          prior_fit_report_[key] = fits[i]->to_json();
+        } catch (const std::invalid_argument& e) {  // e.g. a flat frame: no power above the noise
+          prior_fit_report_[key] = {{"error", e.what()}};
+        }
+      }
+      // the less blurred image: its flat band reaches higher and its power is least lowered by blur
+      int use = -1;
+      if (fits[0]) use = 0;
+      if (fits[1] && (use < 0 || fits[1]->flat_frequency > fits[0]->flat_frequency)) use = 1;
+      if (use >= 0) {
+        s_.prior = fits[use]->prior;
+        prior_fit_report_["used"] = use == 0 ? "image_1" : "image_2";
+      } else {
+        prior_fit_report_["used"] = "none: the fixed scale was kept";
+      }
+      prior_fitted_ = use >= 0;
+    }
+    inv_a_ = inverse_prior(rows_, cols_, s_.prior);
   }
+
+  const NaturalImagePrior& prior() const { return s_.prior; }
+  bool prior_fitted() const { return prior_fitted_; }
+  const nlohmann::json& prior_fit_report() const { return prior_fit_report_; }
 
   // Worker i (made on first use; planning is serialised inside RealFft2).
   PairWorker& worker(int i) {
@@ -286,6 +322,8 @@ class PairEvaluator {
   int rows_ = 0, cols_ = 0;
   std::unique_ptr<DirectOtf> otf_;
   cv::Mat f1_, f2_, inv_a_;
+  nlohmann::json prior_fit_report_;
+  bool prior_fitted_ = false;
   std::mutex workers_mutex_;
   std::vector<std::unique_ptr<PairWorker>> workers_;
 };
@@ -356,12 +394,22 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   const int n_coarse = std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
   for (int i = 0; i < n_coarse; ++i) coarse.insert(s.value_min + i * s.coarse_step);
   if (*coarse.rbegin() < s.value_max - 1e-9) coarse.insert(s.value_max);
-  double kmax = 0;
+  double kmax = 0, b1max = 0, b2max = 0;  // each image's largest blur (signed) over the range
   for (double v : {s.value_min, s.value_max}) {
     const auto [a, b] = blur_of(v);
     kmax = std::max({kmax, std::abs(a), std::abs(b)});
+    if (std::abs(a) > std::abs(b1max)) b1max = a;
+    if (std::abs(b) > std::abs(b2max)) b2max = b;
   }
-  PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s);
+  double band1 = 0.4, band2 = 0.4;
+  if (s.fit_prior) {
+    band1 = flat_otf_frequency(pattern_psf(pattern1, b1max));
+    band2 = flat_otf_frequency(pattern_psf(pattern2, b2max));
+  }
+  PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s, band1, band2);
+  out.prior = ev.prior();
+  out.prior_fitted = ev.prior_fitted();
+  if (s.fit_prior) out.report["prior_fit"] = ev.prior_fit_report();
   timing["setup_s"] = std::chrono::duration<double>(clock::now() - t0).count() - timing["register_s"].get<double>();
   std::map<double, cv::Mat> wmaps;
   const int budget = std::max<int>(s.max_hypotheses, static_cast<int>(coarse.size()));

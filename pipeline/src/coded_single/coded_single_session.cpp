@@ -2,9 +2,11 @@
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/coded/coded_runs.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 
@@ -26,6 +28,9 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
       throw PipelineError("params.method", e.what());
     }
   }
+  const PriorChoice prior = prior_choice(p);  // "auto": fitted to the frame (prior_fit.hpp)
+  s.prior.scale = prior.scale;
+  s.fit_prior = prior.fit;
   if (p.contains("lambda")) s.lambda = p["lambda"].get<double>();
   if (p.contains("rl_iterations")) s.rl_iterations = p["rl_iterations"].get<int>();
   nlohmann::json report = {{"mode", "coded_single"}, {"aperture", in.pattern_id},
@@ -44,7 +49,12 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   if (p.contains("blur_px")) {
     const double b = number("blur_px");
     if (!(std::abs(b) <= 200)) throw PipelineError("params.blur_px", "expected |blur| <= 200 px");
-    out = deblur(in.image, pattern_psf(in.transmittance, b), s);
+    const cv::Mat psf = pattern_psf(in.transmittance, b);
+    s.prior_fit_band_hi = flat_otf_frequency(psf);
+    Deblurrer d(in.image, std::max(psf.rows, psf.cols), s);
+    out = d.deblur(psf);
+    report["prior"] = prior_report(prior, d.prior(), d.prior_fit().has_value(),
+                                   d.prior_fit() ? d.prior_fit()->to_json() : nlohmann::json());
     report["blur_px"] = b;
     report["blur_source"] = "given";
   } else if (p.contains("blur_range")) {
@@ -55,9 +65,18 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
     for (int i = 0; i < n; ++i) blurs.push_back(n == 1 ? lo : lo + (hi - lo) * i / (n - 1));
     DeblurSettings search = s;
     search.method = DeblurMethod::kWienerPrior;  // the evidence is defined by the Gaussian model
+    // the prior is fitted below the flat band of the largest blur searched
+    const double widest = std::abs(lo) > std::abs(hi) ? lo : hi;
+    search.prior_fit_band_hi = flat_otf_frequency(pattern_psf(in.transmittance, widest));
     BlurSearch r = deblur_search(in.image, in.transmittance, blurs, search);
-    out = s.method == DeblurMethod::kWienerPrior ? r.deblurred
-                                                 : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), s);
+    report["prior"] = prior_report(prior, r.prior, r.prior_fit.has_value(),
+                                   r.prior_fit ? r.prior_fit->to_json() : nlohmann::json());
+    DeblurSettings chosen = s;
+    chosen.prior = r.prior;
+    chosen.fit_prior = false;  // the search's fitted prior, not a second fit
+    out = s.method == DeblurMethod::kWienerPrior
+              ? r.deblurred
+              : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), chosen);
     report["blur_px"] = r.best_blur_px;
     report["blur_source"] = "searched";
     report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},

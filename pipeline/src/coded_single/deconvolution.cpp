@@ -26,7 +26,7 @@ std::string to_string(DeblurMethod m) {
   return "wiener";
 }
 
-cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi) {
+cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi, double* window_energy) {
   CV_Assert(image.type() == CV_32FC1);
   margin = std::max(margin, 1);
   const int rows = cv::getOptimalDFTSize(image.rows + 2 * margin);
@@ -56,6 +56,12 @@ cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi) {
     }
   }
   if (roi) *roi = cv::Rect(left, top, image.cols, image.rows);
+  if (window_energy) {  // separable window: Σw² = Σwy²·Σwx²
+    double sy = 0, sx = 0;
+    for (const float v : wy) sy += double(v) * v;
+    for (const float v : wx) sx += double(v) * v;
+    *window_energy = sy * sx / (double(rows) * cols);
+  }
   return padded;
 }
 
@@ -72,7 +78,8 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
   if (image.empty() || image.type() != CV_32FC1)
     throw std::invalid_argument("Deblurrer: expected a non-empty CV_32FC1 image");
   const int margin = s.margin_px >= 0 ? s.margin_px : max_kernel_px + 8;
-  work_->padded = pad_and_taper(image, margin, &work_->roi);
+  double window_energy = 1.0;
+  work_->padded = pad_and_taper(image, margin, &work_->roi, &window_energy);
   // measured plans: one image is deblurred at many depths (wisdom makes later Deblurrers of the
   // same size plan instantly)
   work_->fft = std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads, FftPlanning::kMeasure);
@@ -81,7 +88,16 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
   work_->fft->forward(work_->padded, work_->spectrum);
   work_->estimate = large_mat(work_->spectrum.rows, work_->spectrum.cols, CV_32FC2);
   work_->image = large_mat(work_->padded.rows, work_->padded.cols, CV_32FC1);
-  work_->inv_a = inverse_prior(work_->padded.rows, work_->padded.cols, s.prior);
+  if (s.fit_prior) {  // from the spectrum just made: no second transform
+    try {
+      prior_fit_ = fit_prior_from_spectrum(work_->spectrum, work_->padded.rows, work_->padded.cols, image.size(),
+                                           window_energy, s.sigma, s.prior_fit_band_hi, s.prior.alpha);
+      settings_.prior = prior_fit_->prior;
+    } catch (const std::invalid_argument&) {
+      // no power above the noise (a flat frame): the fixed prior stays, prior_fit() stays empty
+    }
+  }
+  work_->inv_a = inverse_prior(work_->padded.rows, work_->padded.cols, settings_.prior);
 }
 
 Deblurrer::~Deblurrer() = default;
@@ -206,6 +222,8 @@ BlurSearch deblur_search(const cv::Mat& image, const cv::Mat& transmittance,
   }
   out.best_blur_px = blurs_px[out.best];
   out.deblurred = d.deblur(pattern_psf(transmittance, out.best_blur_px));
+  out.prior = d.prior();
+  out.prior_fit = d.prior_fit();
   return out;
 }
 

@@ -5,11 +5,13 @@
 // sum 1 in convolution orientation (image = sharp ⊗ psf; an asymmetric PSF is NOT flipped by the
 // caller — the spectral conjugate K̄ does that).
 
+#include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
 
 #include <opencv2/core.hpp>
 
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -27,12 +29,18 @@ struct DeblurSettings {
   int rl_iterations = 30;
   int margin_px = -1;        // padding around the image; -1 = 2 × the largest kernel radius + 8
   int threads = 2;
+  // Fit the prior's scale to the image (prior_fit.hpp) instead of using prior.scale; the band
+  // ends at prior_fit_band_hi (cycles/px: flat_otf_frequency of the largest blur's PSF).
+  bool fit_prior = false;
+  double prior_fit_band_hi = 0.4;
 };
 
 // Reflect-pads `image` by `margin` on every side to an FFT-friendly size and fades the padded band
 // to the image mean with a raised-cosine taper, so the periodic FFT sees no edge step (untapered
-// Wiener on a real photo rings from the borders inward). `roi` receives the image's place.
-cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi);
+// Wiener on a real photo rings from the borders inward). `roi` receives the image's place;
+// `window_energy` the taper's Σw²/(rows·cols), the factor by which the frame's per-pixel power
+// spectrum falls short of the image's (fit_prior_from_spectrum).
+cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi, double* window_energy = nullptr);
 
 // Holds one image's padded spectrum so many PSFs (depth hypotheses) reuse it.
 class Deblurrer {
@@ -45,10 +53,15 @@ class Deblurrer {
   // The sharpness criterion of the blur search: the blur that best explains the image's spectrum.
   double neg_log_evidence(const cv::Mat& psf);
   const DeblurSettings& settings() const { return settings_; }
+  // The prior in use (settings().prior, or the fitted one) and the fit, when there was one (with
+  // fit_prior and an image too flat to fit, the fixed prior is kept and prior_fit() is empty).
+  const NaturalImagePrior& prior() const { return settings_.prior; }
+  const std::optional<ImagePriorFit>& prior_fit() const { return prior_fit_; }
 
  private:
   struct Work;
   DeblurSettings settings_;
+  std::optional<ImagePriorFit> prior_fit_;
   std::unique_ptr<Work> work_;
 };
 
@@ -60,6 +73,8 @@ struct BlurSearch {
   int best = -1;
   double best_blur_px = 0.0;
   cv::Mat deblurred;            // at the best hypothesis
+  NaturalImagePrior prior;      // the prior used
+  std::optional<ImagePriorFit> prior_fit;  // with DeblurSettings::fit_prior
 };
 
 // Depth searched over sampled blur sizes of one aperture pattern (signed px).

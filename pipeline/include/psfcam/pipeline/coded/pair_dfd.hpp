@@ -9,6 +9,7 @@
 // and two focal planes (same aperture, two focus settings) — a hypothesis is a scene value (blur
 // of image 1, or anything monotonic in depth) that maps to one blur size per image.
 
+#include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
 
 #include <nlohmann/json.hpp>
@@ -35,6 +36,10 @@ struct PairDfdSettings {
   bool register_pair = true;      // affine ECC of image 2 onto image 1
   bool match_brightness = true;   // scale image 2 to image 1's mean (apertures pass different light)
   int threads = 2;
+  // Fit the prior's scale to the pair (prior_fit.hpp) instead of using prior.scale: each image is
+  // fitted below the flat band of its largest blur over the hypothesis range, and the image with
+  // the wider band (the less blurred one) gives the scale.
+  bool fit_prior = false;
 };
 
 // value → (blur of image 1, blur of image 2), signed px.
@@ -47,7 +52,9 @@ struct PairDfdResult {
   cv::Mat registered2;  // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
   cv::Mat affine;       // 2×3 warp applied to image 2 (identity when not registered)
-  nlohmann::json report;
+  NaturalImagePrior prior;  // the prior used (settings.prior, or the fitted one)
+  bool prior_fitted = false;  // settings.fit_prior and at least one image could be fitted
+  nlohmann::json report;    // with settings.fit_prior, "prior_fit": both images' fits and the one used
 };
 
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
