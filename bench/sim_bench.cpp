@@ -94,7 +94,7 @@ void BM_RenderCached(benchmark::State& state) {
 
 // What the mock camera pays per live sweep frame: the actuator runs at an arbitrary phase to the
 // frame clock, so the state falls between two prepared ones and is blended from them, then gets
-// fresh noise (drawn ahead at prepare() time). Arg: OpenCV threads (1 = the CPU time one frame costs).
+// fresh noise. Arg: OpenCV threads (1 = the CPU time one frame costs).
 void BM_RenderBlendedLive(benchmark::State& state) {
   const ModeCase& c = kCases[0];
   auto r = rig(c.rig);
@@ -107,18 +107,10 @@ void BM_RenderBlendedLive(benchmark::State& state) {
   OpticalState b = a;
   b.focus_start_mm += 0.0123;
   b.focus_end_mm += 0.0123;
-  // As in a capture: prepare() (untimed) renders the planned states and draws the noise of the
-  // acquisition's first frames; every frame then has a new phase between the two states.
-  const std::vector<OpticalState> planned = {a, b};
+  renderer->prepare({a, b});
   int i = 0;
   std::uint64_t frame = 0;
   for (auto _ : state) {
-    if (frame % 18 == 0) {
-      state.PauseTiming();
-      renderer->prepare(planned);
-      frame = 0;
-      state.ResumeTiming();
-    }
     OpticalState s = a;
     const double w = 0.05 + 0.9 * ((++i * 37) % 100) / 100.0;
     s.focus_start_mm += 0.0123 * w;
@@ -140,14 +132,12 @@ void BM_ExposeFullFrame(benchmark::State& state) {
   e.electrons_per_us = sensor.full_well_e / 10000.0;
   const int threads = cv::getNumThreads();
   cv::setNumThreads(1);
-  const bool ahead = state.range(0) != 0;
-  const cv::Mat normals = ahead ? normal_field(signal.size(), e) : cv::Mat();
   for (auto _ : state) {
-    if (!ahead) ++e.frame_index;
-    benchmark::DoNotOptimize(expose_blend(signal, cv::Mat(), 0.0, sensor, e, normals));
+    ++e.frame_index;
+    benchmark::DoNotOptimize(expose(signal, sensor, e));
   }
   cv::setNumThreads(threads);
-  state.SetLabel(ahead ? "1280x1024, physical noise drawn ahead, one thread" : "1280x1024, physical noise, one thread");
+  state.SetLabel("1280x1024, physical noise, one thread");
 }
 
 }  // namespace
@@ -155,6 +145,6 @@ void BM_ExposeFullFrame(benchmark::State& state) {
 BENCHMARK(BM_RenderCold)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Iterations(2);
 BENCHMARK(BM_RenderWarm)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK(BM_RenderCached)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->MinTime(1.0);
-BENCHMARK(BM_ExposeFullFrame)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK(BM_ExposeFullFrame)->Unit(benchmark::kMillisecond)->MinTime(1.0);
 BENCHMARK(BM_RenderBlendedLive)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->Iterations(180)->UseRealTime();
 BENCHMARK_MAIN();

@@ -42,8 +42,6 @@ class PhysicalRigRenderer final : public RigRenderer {
     exposure_.sigma = scene_params_.value("noise_sigma", -1.0);
     exposure_.seed = scene_params_.value("seed", 1ULL);
     capacity_ = scene_params_.value("cache_frames", 32);
-    noise_ahead_mb_ = scene_params_.value("noise_ahead_mb", 128.0);
-    if (!(noise_ahead_mb_ >= 0.0)) throw SimError("scene.noise_ahead_mb", "expected a number >= 0");
     // Build the scene for the rig's own frame size now so that a bad scene fails at start-up.
     renderer_for({optics_.width, optics_.height});
   }
@@ -57,19 +55,12 @@ class PhysicalRigRenderer final : public RigRenderer {
     e.frame_index = state.frame_index;
     SensorModel sensor = sensor_;
     sensor.bit_depth = state.bit_depth;
-    cv::Mat normals;
-    if (auto it = normals_.find(state.frame_index); it != normals_.end()) {
-      if (it->second.size() == signal.a->size()) normals = it->second;
-      normals_.erase(it);  // each frame index is exposed once per acquisition
-      ++noise_ahead_used_;
-    }
-    return expose_blend(*signal.a, signal.b != nullptr ? *signal.b : cv::Mat(), signal.w, sensor, e, normals);
+    return expose_blend(*signal.a, signal.b != nullptr ? *signal.b : cv::Mat(), signal.w, sensor, e);
   }
 
   nlohmann::json stats() override {
     std::lock_guard lk(m_);
-    return {{"rendered", rendered_}, {"interpolated", interpolated_}, {"cached", cache_.size()},
-            {"noise_drawn_ahead", noise_ahead_used_}};
+    return {{"rendered", rendered_}, {"interpolated", interpolated_}, {"cached", cache_.size()}};
   }
 
   void prepare(const std::vector<OpticalState>& planned) override {
@@ -80,28 +71,9 @@ class PhysicalRigRenderer final : public RigRenderer {
       pinned_[k] = true;
       signal_for(s);
     }
-    draw_noise_ahead(planned);
   }
 
  private:
-  // Most of a live frame's cost is drawing its normal deviates; they depend only on the seed and
-  // the frame index, so they are drawn for the acquisition's first frames (the camera counts from 0
-  // at each start) while the capture is being armed: the plan's frames plus the run-up and run-out,
-  // at most `noise_ahead_mb` of memory (int16 per pixel).
-  void draw_noise_ahead(const std::vector<OpticalState>& planned) {
-    normals_.clear();
-    if (planned.empty() || exposure_.model == NoiseModel::none) return;
-    const cv::Size size(planned.front().width, planned.front().height);
-    const double frame_mb = 2.0 * size.area() / 1e6;
-    const int budget = static_cast<int>(noise_ahead_mb_ / frame_mb);
-    const int frames = std::min(budget, static_cast<int>(planned.size()) + 16);
-    for (int i = 0; i < frames; ++i) {
-      ExposureSettings e = exposure_;
-      e.frame_index = static_cast<std::uint64_t>(i);
-      normals_[e.frame_index] = normal_field(size, e);
-    }
-  }
-
   SceneRenderer& renderer_for(cv::Size size) {
     if (!renderer_ || renderer_->scene().frame_size != size) {
       renderer_ = std::make_unique<SceneRenderer>(make_scene(scene_name_, scene_params_, optics_, size), optics_, settings_);
@@ -186,9 +158,7 @@ class PhysicalRigRenderer final : public RigRenderer {
   }
 
   std::mutex m_;
-  std::uint64_t rendered_ = 0, interpolated_ = 0, noise_ahead_used_ = 0;
-  double noise_ahead_mb_ = 128.0;
-  std::map<std::uint64_t, cv::Mat> normals_;  // frame index → normal deviates drawn ahead
+  std::uint64_t rendered_ = 0, interpolated_ = 0;
   RigOptics optics_;
   SensorModel sensor_;
   std::string scene_name_;

@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <numbers>
 #include <random>
 #include <vector>
 
@@ -44,35 +45,72 @@ std::uint64_t block_stream(const ExposureSettings& st, int blk) {
   return mix(mix(st.seed) ^ mix(st.frame_index * 0x632be59bd9b4e019ULL + static_cast<std::uint64_t>(blk)));
 }
 
-// Standard normal draws are kept as z·kNormalScale in int16 (±7.99σ; the error, 1.2e-4σ, is far
-// below a DN), so that a field drawn ahead of time and one drawn while exposing are the same.
-constexpr float kNormalScale = 4096.0f;
+// Standard normal deviates by inversion: 16 random bits pick one of 65 536 equal-probability bins,
+// each represented by the normal quantile at its centre, scaled so the table has unit variance
+// (the bins' spread would otherwise lose 0.02 %). The tails stop at ±4.3σ (expected 20 pixels of
+// a 1280×1024 frame beyond it). One 64-bit hash gives four deviates, several times faster than a
+// ziggurat, and that is most of a simulated frame's cost at full size.
+constexpr int kNormalBits = 16;
 
-void draw_normal_row(cv::RNG& rng, std::vector<float>& scratch, std::int16_t* dst, int cols) {
-  cv::Mat row(1, cols, CV_32F, scratch.data());
-  rng.fill(row, cv::RNG::NORMAL, 0.0, 1.0);
-  const float* __restrict src = scratch.data();
-  std::int16_t* __restrict out = dst;
-  for (int x = 0; x < cols; ++x) {
-    // round half up via a positive truncation (vectorises without SSE4.1's roundps)
-    const float v = std::clamp(src[x] * kNormalScale, -32767.0f, 32767.0f);
-    out[x] = static_cast<std::int16_t>(static_cast<int>(v + 32768.5f) - 32768);
+double inverse_normal_cdf(double p) {
+  // Newton on Φ(x) = erfc(−x/√2)/2, safeguarded by bisection of a bracket that always holds the
+  // root (a plain Newton step from a poor guess overshoots in the far tails).
+  double lo = -40.0, hi = 40.0, x = 0.0;
+  for (int i = 0; i < 200; ++i) {
+    const double f = 0.5 * std::erfc(-x / std::numbers::sqrt2) - p;
+    if (f < 0) lo = x;
+    else hi = x;
+    const double d = std::exp(-0.5 * x * x) / std::sqrt(2.0 * std::numbers::pi);
+    double next = d > 0 ? x - f / d : 0.5 * (lo + hi);
+    if (!(next > lo && next < hi)) next = 0.5 * (lo + hi);
+    if (std::abs(next - x) < 1e-13) return next;
+    x = next;
+  }
+  return x;
+}
+
+const std::vector<float>& normal_quantiles() {
+  static const std::vector<float> table = [] {
+    const int n = 1 << kNormalBits;
+    std::vector<double> q(static_cast<std::size_t>(n));
+    double sum2 = 0.0;
+    for (int i = 0; i < n / 2; ++i) {  // symmetric: exact zero mean
+      const double v = inverse_normal_cdf((i + 0.5) / n);
+      q[static_cast<std::size_t>(i)] = v;
+      q[static_cast<std::size_t>(n - 1 - i)] = -v;
+      sum2 += 2.0 * v * v;
+    }
+    const double scale = 1.0 / std::sqrt(sum2 / n);
+    std::vector<float> t(static_cast<std::size_t>(n));
+    for (int i = 0; i < n; ++i) t[static_cast<std::size_t>(i)] = static_cast<float>(q[static_cast<std::size_t>(i)] * scale);
+    return t;
+  }();
+  return table;
+}
+
+void draw_normal_row(std::uint64_t& state, float* dst, int cols) {
+  const float* table = normal_quantiles().data();
+  int x = 0;
+  for (; x + 4 <= cols; x += 4) {
+    state += 0x9e3779b97f4a7c15ULL;
+    const std::uint64_t r = mix(state);
+    dst[x] = table[r & 0xffff];
+    dst[x + 1] = table[(r >> 16) & 0xffff];
+    dst[x + 2] = table[(r >> 32) & 0xffff];
+    dst[x + 3] = table[r >> 48];
+  }
+  if (x < cols) {
+    state += 0x9e3779b97f4a7c15ULL;
+    std::uint64_t r = mix(state);
+    for (; x < cols; ++x, r >>= 16) dst[x] = table[r & 0xffff];
   }
 }
 
 }  // namespace
 
-cv::Mat normal_field(cv::Size size, const ExposureSettings& st) {
-  cv::Mat z(size, CV_16SC1);
-  const int blocks = (size.height + kRowsPerBlock - 1) / kRowsPerBlock;
-  cv::parallel_for_(cv::Range(0, blocks), [&](const cv::Range& range) {
-    std::vector<float> scratch(static_cast<std::size_t>(size.width));
-    for (int blk = range.start; blk < range.end; ++blk) {
-      cv::RNG rng(block_stream(st, blk));
-      const int y1 = std::min(size.height, (blk + 1) * kRowsPerBlock);
-      for (int y = blk * kRowsPerBlock; y < y1; ++y) draw_normal_row(rng, scratch, z.ptr<std::int16_t>(y), size.width);
-    }
-  });
+std::vector<float> normal_deviates(std::uint64_t stream, int count) {
+  std::vector<float> z(static_cast<std::size_t>(std::max(0, count)));
+  draw_normal_row(stream, z.data(), count);
   return z;
 }
 
@@ -81,12 +119,10 @@ cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureS
 }
 
 cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, const SensorModel& sensor,
-                     const ExposureSettings& st, const cv::Mat& normals) {
+                     const ExposureSettings& st) {
   CV_Assert(signal.type() == CV_32FC1);
   const bool blend = !other.empty();
   CV_Assert(!blend || (other.type() == CV_32FC1 && other.size() == signal.size()));
-  const bool drawn = !normals.empty();
-  CV_Assert(!drawn || (normals.type() == CV_16SC1 && normals.size() == signal.size()));
   const float wa = static_cast<float>(1.0 - w), wb = static_cast<float>(w);
   cv::Mat out(signal.size(), CV_16UC1);
   const float g = static_cast<float>(sensor.dn_per_electron(st.gain_db));
@@ -104,27 +140,18 @@ cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, cons
   const int cols = signal.cols;
   const int blocks = (signal.rows + kRowsPerBlock - 1) / kRowsPerBlock;
   cv::parallel_for_(cv::Range(0, blocks), [&](const cv::Range& range) {
-    std::vector<float> scratch(static_cast<std::size_t>(cols));
-    std::vector<std::int16_t> zq(static_cast<std::size_t>(cols), 0);
     std::vector<float> z(static_cast<std::size_t>(cols), 0.0f);
     std::vector<float> lam(static_cast<std::size_t>(cols));
     for (int blk = range.start; blk < range.end; ++blk) {
       const std::uint64_t stream = block_stream(st, blk);
-      cv::RNG rng(stream);
+      std::uint64_t normal_state = stream;
       std::mt19937_64 poisson_rng(stream);
       const int y1 = std::min(signal.rows, (blk + 1) * kRowsPerBlock);
       for (int y = blk * kRowsPerBlock; y < y1; ++y) {
         const float* s = signal.ptr<float>(y);
         const float* t = blend ? other.ptr<float>(y) : nullptr;
         std::uint16_t* o = out.ptr<std::uint16_t>(y);
-        if (noisy) {
-          const std::int16_t* q = zq.data();
-          if (drawn) q = normals.ptr<std::int16_t>(y);
-          else draw_normal_row(rng, scratch, zq.data(), cols);
-          const std::int16_t* __restrict qq = q;
-          float* __restrict zo = z.data();
-          for (int x = 0; x < cols; ++x) zo[x] = static_cast<float>(qq[x]) * (1.0f / kNormalScale);
-        }
+        if (noisy) draw_normal_row(normal_state, z.data(), cols);
         // Branch-free pass (vectorised): the normal approximation everywhere, rounded half up.
         float* __restrict lm = lam.data();
         const float* __restrict zz = z.data();

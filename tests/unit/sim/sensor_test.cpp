@@ -1,6 +1,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <vector>
 
 #include "psfcam/sim/sensor.hpp"
 #include "sim_test_util.hpp"
@@ -98,6 +99,34 @@ TEST(SensorNoise, ExposingABlendIsExposingTheBlendedSignal) {
   EXPECT_EQ(cv::norm(blended, expose(mixed, sensor, e), cv::NORM_INF), 0.0);
   EXPECT_GT(cv::norm(blended, expose(a, sensor, e), cv::NORM_L1), 0.0);
   EXPECT_THROW(expose_blend(a, b(cv::Rect(0, 0, 40, 48)), w, sensor, e), cv::Exception);
+}
+
+// The deviates come by inversion from a table of 65 536 normal quantiles. Over 2^21 draws the
+// sample mean has a std of 0.0007, the variance 0.001, the kurtosis 0.0034 and the 2σ tail
+// fraction 0.00014; the bounds are 5–7 of those. The table's tails stop at ±4.3σ, which lowers the
+// kurtosis by about 0.007 — inside the bound.
+TEST(SensorNoise, NormalDeviatesHaveTheMomentsAndTailsOfAStandardNormal) {
+  const std::vector<float> z = normal_deviates(12345, 1 << 21);
+  double m1 = 0, m2 = 0, m4 = 0;
+  int beyond2 = 0;
+  for (float v : z) {
+    m1 += v;
+    m2 += static_cast<double>(v) * v;
+    m4 += static_cast<double>(v) * v * v * v;
+    beyond2 += std::abs(v) > 2.0f;
+  }
+  const double n = static_cast<double>(z.size());
+  m1 /= n;
+  m2 /= n;
+  m4 /= n;
+  EXPECT_NEAR(m1, 0.0, 0.004);
+  EXPECT_NEAR(m2, 1.0, 0.005);
+  EXPECT_NEAR(m4 / (m2 * m2), 3.0, 0.02);
+  EXPECT_NEAR(beyond2 / n, 0.0455003, 0.001);
+  const std::vector<float> other = normal_deviates(12346, 1 << 10);
+  double dot = 0;
+  for (std::size_t i = 0; i < other.size(); ++i) dot += static_cast<double>(other[i]) * z[i];
+  EXPECT_LT(std::abs(dot / other.size()), 0.15);  // another stream is uncorrelated (5σ of 1/32)
 }
 
 TEST(SensorNoise, CalibratedModelUsesTheRigTableSigma) {

@@ -130,16 +130,10 @@ TEST(RigRenderer, PreparedStatesRenderTheSameFramesAsColdOnes) {
   st.focus_end_mm = 0.12;
   st.frame_index = 7;
   const cv::Mat cold = renderer->render(st);
-  renderer->prepare({st});  // also draws the noise of frames 0..16 ahead
+  renderer->prepare({st});
   EXPECT_EQ(cv::norm(cold, renderer->render(st), cv::NORM_INF), 0.0);
-  EXPECT_EQ(renderer->stats().value("noise_drawn_ahead", 0), 1);  // frame 7's noise came from the field
   st.frame_index = 8;  // fresh noise on the cached image
   EXPECT_GT(cv::norm(cold, renderer->render(st), cv::NORM_L1), 0.0);
-  st.frame_index = 40;  // beyond what was drawn ahead: drawn while exposing, same frame as cold
-  const cv::Mat late = renderer->render(st);
-  EXPECT_EQ(renderer->stats().value("noise_drawn_ahead", 0), 2);
-  const auto fresh = make_rig_renderer(rig);
-  EXPECT_EQ(cv::norm(late, fresh->render(st), cv::NORM_INF), 0.0);
 }
 
 // The live actuator runs at an arbitrary phase to the frame clock: a frame between two prepared

@@ -7,6 +7,7 @@
 
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include "psfcam/sim/rig_model.hpp"
 
@@ -36,15 +37,11 @@ cv::Mat expose(const cv::Mat& signal, const SensorModel& sensor, const ExposureS
 
 // The same for the signal (1 − w)·a + w·b, blended row by row as it is exposed (one pass over
 // memory instead of two: the mock camera's live frames between two prepared states).
-// `normals` (optional): the frame's standard normal draws from normal_field() for the same seed and
-// frame_index, drawn ahead of time; the result is the same as without them.
 cv::Mat expose_blend(const cv::Mat& a, const cv::Mat& b, double w, const SensorModel& sensor,
-                     const ExposureSettings& settings, const cv::Mat& normals = cv::Mat());
+                     const ExposureSettings& settings);
 
-// The standard normal draws expose() makes for a frame of `size` under settings.seed and
-// settings.frame_index (CV_16SC1, z·4096). Drawing them is most of a frame's cost, so a renderer
-// that knows which frames are coming can draw them before the capture.
-cv::Mat normal_field(cv::Size size, const ExposureSettings& settings);
+// The simulator's standard normal deviates, as a test sees them: `count` draws of one stream.
+std::vector<float> normal_deviates(std::uint64_t stream, int count);
 
 // The noise std (fraction of full scale) expected for a mean signal level (fraction of full scale)
 // under `settings` — what a pipeline should assume as σ.
