@@ -4,12 +4,14 @@
 // Set-up and scoring: tests/support/staircase_experiment.hpp.
 //
 //   coded_staircase [--width=640] [--height=480] [--seed=3] [--markdown=FILE] [--data=FILE.json]
+//                   [--only=thesis,thesis_fitted_prior,...]
 //
 // Prints the table; --markdown writes it with the set-up (docs/results/coded/staircase.md);
 // --data writes the scores and one column of every depth map (bench/coded_staircase_plot.py).
 // Not one of `make bench`'s *_bench programs: it is an accuracy table, run on demand.
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -25,6 +27,9 @@
 namespace st = psfcam::testing::staircase;
 
 namespace {
+
+// The fixed prior of the "default prior" rows: the pipeline's 1/f² prior scale for images of std ≈ 0.2.
+constexpr double kFixedPriorScale = 1e-3;
 
 struct Row {
   std::string protocol, texture;
@@ -85,7 +90,7 @@ int main(int argc, char** argv) {
   st::Setup base;
   base.width = 640;
   base.height = 480;
-  std::string markdown, data;
+  std::string markdown, data, only;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     auto value = [&](const char* key) -> const char* {
@@ -102,9 +107,11 @@ int main(int argc, char** argv) {
       markdown = v4;
     else if (const char* v5 = value("--data="))
       data = v5;
+    else if (const char* v6 = value("--only="))
+      only = v6;
     else {
       std::cerr
-          << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] [--data=FILE]\n";
+          << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] [--data=FILE] [--only=VARIANT,...]\n";
       return 2;
     }
   }
@@ -117,29 +124,38 @@ int main(int argc, char** argv) {
   std::vector<Row> rows;
   nlohmann::json out = {{"width", base.width},       {"height", base.height}, {"seed", base.seed},
                         {"f_number", base.f_number}, {"sigma", base.sigma},   {"border_px", base.border_px}};
+  enum class Prior { kFixed, kMatched, kFitted };
   struct Variant {
     std::string name;
     st::NoiseProtocol noise;
-    bool matched_prior;
+    Prior prior;
   };
-  const std::vector<Variant> variants{{"thesis", st::NoiseProtocol::kThesis, false},
-                                      {"thesis_matched_prior", st::NoiseProtocol::kThesis, true},
-                                      {"physical", st::NoiseProtocol::kPhysical, false},
-                                      {"physical_matched_prior", st::NoiseProtocol::kPhysical, true}};
+  std::vector<Variant> variants{{"thesis", st::NoiseProtocol::kThesis, Prior::kFixed},
+                                {"thesis_matched_prior", st::NoiseProtocol::kThesis, Prior::kMatched},
+                                {"thesis_fitted_prior", st::NoiseProtocol::kThesis, Prior::kFitted},
+                                {"physical", st::NoiseProtocol::kPhysical, Prior::kFixed},
+                                {"physical_matched_prior", st::NoiseProtocol::kPhysical, Prior::kMatched},
+                                {"physical_fitted_prior", st::NoiseProtocol::kPhysical, Prior::kFitted}};
+  if (!only.empty())
+    variants.erase(std::remove_if(variants.begin(), variants.end(),
+                                  [&](const Variant& v) { return ("," + only + ",").find("," + v.name + ",") == std::string::npos; }),
+                   variants.end());
   // The first run at each padded size measures its FFT plans (seconds, kept for the process): one
   // untimed run per method first, so the time column is the steady-state cost.
   for (const st::Method m : st::methods()) st::run(m, base, work);
   for (const auto& variant : variants) {
     const std::string& pname = variant.name;
     for (const char* tex : {"strong", "weak"}) {
-      // the matched prior is the default one for the strong texture: only the weak one is rerun
-      if (variant.matched_prior && std::string(tex) == "strong") continue;
+      // the matched prior is the fixed one for the strong texture: only the weak one is rerun
+      if (variant.prior == Prior::kMatched && std::string(tex) == "strong") continue;
       for (const st::Method m : st::methods()) {
         st::Setup s = base;
         s.texture = tex;
         s.noise = variant.noise;
         s.oracle_allfocus = variant.noise == st::NoiseProtocol::kThesis;
-        if (variant.matched_prior) s.prior_scale = st::matched_prior_scale(tex);
+        s.prior_scale = variant.prior == Prior::kMatched ? st::matched_prior_scale(tex) : kFixedPriorScale;
+        s.fit_prior = variant.prior == Prior::kFitted;
+        if (s.fit_prior) s.prior_scale = 0;
         Row r{pname, tex, st::run(m, s, work)};
         std::cerr << pname << " " << tex << " " << st::method_id(m) << ": depth "
                   << fmt(r.score.depth_rmse_mm, 1) << " mm, blur " << fmt(r.score.blur_rmse_px, 3)
@@ -178,6 +194,7 @@ int main(int argc, char** argv) {
                                                             ? nlohmann::json(nullptr)
                                                             : nlohmann::json(r.score.oracle_allfocus_rmse)},
                                {"prior_scale", r.score.report["prior"]["scale"]},
+                               {"prior", r.score.report["prior"]},
                                {"time_s", r.score.time_s},
                                {"pixels", r.score.pixels},
                                {"non_finite", r.score.non_finite},
@@ -191,22 +208,20 @@ int main(int argc, char** argv) {
     }
   }
   std::filesystem::remove_all(work);
+  const std::vector<std::pair<std::string, std::string>> titles{
+      {"thesis", "Thesis protocol (identical Gaussian noise σ = 0.005 on brightness-normalised images), fixed prior "
+                 "(scale 1e-3)"},
+      {"thesis_matched_prior", "Thesis protocol, weak texture with the prior matched to its contrast by hand (scale " +
+                                   fmt(st::matched_prior_scale("weak") * 1e5, 0) + "e-5)"},
+      {"thesis_fitted_prior", "Thesis protocol, prior fitted to the pair (prior_scale=auto)"},
+      {"physical", "Physical protocol (simulator's Poisson–Gaussian noise, one exposure for both frames), fixed prior"},
+      {"physical_matched_prior", "Physical protocol, weak texture with the matched prior"},
+      {"physical_fitted_prior", "Physical protocol, prior fitted to the pair (prior_scale=auto)"}};
   std::ostringstream md;
-  md << "### Thesis protocol (identical Gaussian noise σ = 0.005 on brightness-normalised images), default "
-        "prior\n\n"
-     << table(rows, "thesis") << "\n"
-     << verdict(rows, "thesis") << "\n"
-     << "### Thesis protocol, weak texture with the prior matched to its contrast (scale "
-     << st::matched_prior_scale("weak") << ")\n\n"
-     << table(rows, "thesis_matched_prior") << "\n"
-     << verdict(rows, "thesis_matched_prior") << "\n"
-     << "### Physical protocol (simulator's Poisson–Gaussian noise, one exposure for both frames), default "
-        "prior\n\n"
-     << table(rows, "physical") << "\n"
-     << verdict(rows, "physical") << "\n"
-     << "### Physical protocol, weak texture with the matched prior\n\n"
-     << table(rows, "physical_matched_prior") << "\n"
-     << verdict(rows, "physical_matched_prior");
+  for (const auto& [name, title] : titles) {
+    if (std::none_of(rows.begin(), rows.end(), [&](const Row& r) { return r.protocol == name; })) continue;
+    md << "#### " << title << "\n\n" << table(rows, name) << "\n" << verdict(rows, name) << "\n";
+  }
   std::cout << md.str();
   if (!markdown.empty()) std::ofstream(markdown) << md.str();
   if (!data.empty()) std::ofstream(data) << out.dump(1) << "\n";

@@ -27,8 +27,9 @@
 //   hypotheses (so every method gets its fine pass), 11 px window, no registration (the simulated pair is
 //   aligned; ECC on two differently focused images moved them by about 1 px, which would only measure the
 //   registration).
-// - Prior: the pipeline's default 1/f² prior (scale 1e-3, for images of std ≈ 0.2) unless
-//   Setup::prior_scale says otherwise (matched_prior_scale: the weak wood texture has std 0.04).
+// - Prior: the runner's default unless Setup::prior_scale fixes the scale of the 1/f² prior (1e-3
+//   is for images of std ≈ 0.2; matched_prior_scale: the weak wood texture has std 0.04) or
+//   Setup::fit_prior has the runner fit it to the pair (prior_scale=auto).
 // - Scores over the frame less a 16 px border (the reflect padding at the frame edge is wrong
 //   within half the largest blur, 13 px): depth RMSE (mm, the runner's depth.tif against the
 //   simulator's depth), blur RMSE (px of image A's blur against the simulator's blur of frame A),
@@ -96,10 +97,11 @@ struct Setup {
   NoiseProtocol noise = NoiseProtocol::kThesis;
   int border_px = 16;
   bool oracle_allfocus = false;  // also score the all-in-focus image at the true depths
-  // The Wiener prior's scale (prior_scale of the runner); 0 = the pipeline's default 1e-3, which
-  // suits images of std ≈ 0.2 (the strong texture). matched_prior_scale() gives the one for the
-  // texture's contrast.
+  // The Wiener prior's scale (prior_scale of the runner); 0 = the runner's default. 1e-3 suits
+  // images of std ≈ 0.2 (the strong texture); matched_prior_scale() gives the one for the
+  // texture's contrast. fit_prior: prior_scale=auto, the scale fitted to the pair by the runner.
   double prior_scale = 0;
+  bool fit_prior = false;
 };
 
 // 1e-3·(std/0.2)²: the default prior scaled to the simulator's texture contrast (sim/src/texture.cpp:
@@ -207,10 +209,11 @@ inline double median_abs(const cv::Mat& a, const cv::Mat& b, int border) {
   return e[e.size() / 2];
 }
 
-// The two-image Wiener estimate (eq 4.3) at each step's true blur, composed by the true blur map.
+// The two-image Wiener estimate (eq 4.3) at each step's true blur, composed by the true blur map,
+// with the prior's scale fixed at prior_scale.
 inline double oracle_allfocus_rmse(const pipeline::coded::CodedInput& a, const pipeline::coded::CodedInput& b,
                                    const sim::SimulatedSession& session, const nlohmann::json& rig,
-                                   const Setup& s) {
+                                   const Setup& s, double prior_scale) {
   const auto& frames = session.meta["frames"];
   const double fa = frames[0]["focus_distance_m"].get<double>(),
                fb = frames[1]["focus_distance_m"].get<double>();
@@ -231,7 +234,7 @@ inline double oracle_allfocus_rmse(const pipeline::coded::CodedInput& a, const p
   for (const float v : values) {
     pipeline::coded::PairDfdSettings ps;
     ps.sigma1 = ps.sigma2 = s.sigma;
-    if (s.prior_scale > 0) ps.prior.scale = s.prior_scale;
+    ps.prior.scale = prior_scale;
     ps.value_min = ps.value_max = v;
     ps.register_pair = false;
     const pipeline::coded::PairDfdResult r =
@@ -270,6 +273,7 @@ inline Score run(Method m, const Setup& s, const std::filesystem::path& work_dir
                            {"window_px", 11},
                            {"register", false}};
   if (s.prior_scale > 0) params["prior_scale"] = s.prior_scale;
+  if (s.fit_prior) params["prior_scale"] = "auto";
   std::filesystem::remove_all(work_dir);
   std::filesystem::create_directories(work_dir);
   const std::filesystem::path out_dir = work_dir / "out";
@@ -299,7 +303,10 @@ inline Score run(Method m, const Setup& s, const std::filesystem::path& work_dir
       in.push_back({img, t, i == 0 ? "A" : "B"});
     }
     out.report = pipeline::coded::run_coded_pair(in[0], in[1], ctx, out_dir);
-    if (s.oracle_allfocus) out.oracle_allfocus_rmse = oracle_allfocus_rmse(in[0], in[1], session, r, s);
+    // at the prior the run used (fitted or fixed)
+    if (s.oracle_allfocus)
+      out.oracle_allfocus_rmse =
+          oracle_allfocus_rmse(in[0], in[1], session, r, s, out.report["prior"]["scale"].get<double>());
   } else {
     params["noise_model"] = "shot";
     const std::filesystem::path sdir = work_dir / "session";

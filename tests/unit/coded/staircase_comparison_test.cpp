@@ -7,15 +7,14 @@
 // What holds here and what does not (256×192, seed 3; the margins below were checked on seeds
 // 3–7 and at 640×480):
 // - Depth: the coded pair is best on both textures, by a wide margin on the weak one.
-// - All-in-focus, strong texture: the coded pair is best.
-// - All-in-focus, weak texture: NOT with the pipeline's default prior. Its 1/f² prior (scale 1e-3)
-//   is made for images of std ≈ 0.2; the wood texture has std 0.04, so every method's Wiener
+// - All-in-focus with the prior fitted to the pair (prior_scale=auto): the coded pair is best on
+//   both textures and better than the blurred input, as the thesis says.
+// - All-in-focus, weak texture, with the fixed prior (scale 1e-3, the runner's default): NOT. That
+//   prior is made for images of std ≈ 0.2; the wood texture has std 0.04, so every method's Wiener
 //   estimate amplifies noise where the texture has no signal and all three come out worse than
 //   the blurred input; two focal planes then score lowest (0.0209 against the coded pair's 0.0225)
 //   because its wrong depths deblur less (with the true depths its RMSE is 0.0305, the coded
-//   pair's 0.0231). With the prior matched to the texture's contrast the coded pair is lowest
-//   (0.0089 against 0.0108 and 0.0147) and better than the input — on 4 of 5 seeds; on seed 7 it
-//   ties with two focal planes. The tests assert that, and no more.
+//   pair's 0.0231). Kept as a test while the fixed prior is the default.
 
 #include <gtest/gtest.h>
 #include <unistd.h>
@@ -65,52 +64,68 @@ double best_baseline(const std::map<st::Method, st::Score>& r, double st::Score:
 
 }  // namespace
 
-TEST(StaircaseComparison, CodedPairHasTheLowestDepthAndAllInFocusErrorOnStrongTexture) {
+TEST(StaircaseComparison, WithTheFittedPriorTheCodedPairHasTheLowestDepthAndAllInFocusErrorOnStrongTexture) {
   st::Setup s;
   s.texture = "strong";
-  const auto r = run_all(s, "strong");
+  s.fit_prior = true;
+  const auto r = run_all(s, "strong-fitted-prior");
   const st::Score& coded = r.at(st::Method::kCodedPair);
-  // Depth: measured 46 mm against 84 (circular) and 77 (two focal planes), ratio 0.60 to the better
-  // baseline (0.47–0.65 on seeds 3–7, 0.61 at 640×480); 0.8 leaves room for seeds and rounding and
+  ASSERT_EQ(coded.report["prior"]["source"], "fitted") << coded.report["prior"].dump();
+  // Depth: measured 46 mm against 84 (circular) and 80 (two focal planes), ratio 0.58 to the better
+  // baseline (0.47–0.65 on seeds 3–7, 0.60 at 640×480); 0.8 leaves room for seeds and rounding and
   // still fails if the coded pair were merely as good.
   EXPECT_LT(coded.depth_rmse_mm, 0.8 * best_baseline(r, &st::Score::depth_rmse_mm));
   EXPECT_LT(coded.blur_rmse_px, best_baseline(r, &st::Score::blur_rmse_px));
-  // All-in-focus: 0.076 against 0.118 and 0.141, ratio 0.64 (0.63–0.65 on seeds 3–7 and at 640×480).
+  // All-in-focus: 0.076 against 0.118 and 0.129, ratio 0.65 (0.64–0.66 on seeds 3–7, 0.69 at
+  // 640×480; with the fixed prior 0.64).
   EXPECT_LT(coded.allfocus_rmse, 0.8 * best_baseline(r, &st::Score::allfocus_rmse));
-  // and it actually deblurs: the input image A (noise-free) is at 0.155
+  // and it actually deblurs: the input image A (noise-free) is at 0.155 (ratio 0.49)
   EXPECT_LT(coded.allfocus_rmse, 0.6 * coded.input_rmse);
+  // the fitted scale: ≈ 5e-4 for this std-0.2, |ξ|^−1.6 texture (1e-3 assumes |ξ|^−2 over a 1024²
+  // frame); a factor 3 either way would mean the fit read blur or noise instead of the texture
+  const double scale = coded.report["prior"]["scale"].get<double>();
+  EXPECT_GT(scale, 2e-4);
+  EXPECT_LT(scale, 2e-3);
 }
 
-TEST(StaircaseComparison,
-     OnWeakTextureTheCodedPairHasTheLowestDepthErrorButTheDefaultPriorOverAmplifiesNoise) {
+TEST(StaircaseComparison, OnWeakTextureTheCodedPairHasTheLowestDepthErrorButTheFixedPriorOverAmplifiesNoise) {
   st::Setup s;
   s.texture = "weak";
-  const auto r = run_all(s, "weak");
+  s.prior_scale = 1e-3;  // the fixed prior, whatever the runner's default
+  const auto r = run_all(s, "weak-fixed-prior");
   const st::Score& coded = r.at(st::Method::kCodedPair);
   // Depth: 56 mm against 482 (the circular pair reads most of the wood as in focus) and 201 mm,
   // ratio 0.28 (0.20–0.28 on seeds 3–7, 0.32 at 640×480).
   EXPECT_LT(coded.depth_rmse_mm, 0.5 * best_baseline(r, &st::Score::depth_rmse_mm));
-  // The thesis's all-in-focus claim does not hold with the default prior (header comment): every
+  // The thesis's all-in-focus claim does not hold with the fixed prior (header comment): every
   // method ends above the blurred input (ratios 1.24–1.36 here, 1.3–2.1 at 640×480), and two
-  // focal planes is lowest. Asserted so that a better prior or a fix shows up here.
+  // focal planes is lowest. Asserted so that a change to the fixed prior's behaviour shows up here.
   for (const auto& [m, score] : r) EXPECT_GT(score.allfocus_rmse, 1.1 * score.input_rmse) << st::method_id(m);
 }
 
-TEST(StaircaseComparison, OnWeakTextureWithAMatchedPriorTheCodedPairAlsoHasTheLowestAllInFocusError) {
+TEST(StaircaseComparison, OnWeakTextureWithTheFittedPriorTheCodedPairAlsoHasTheLowestAllInFocusError) {
   st::Setup s;
   s.texture = "weak";
-  s.prior_scale = st::matched_prior_scale("weak");  // 4e-5: the default scaled by (0.04 / 0.2)²
-  const auto r = run_all(s, "weak-matched-prior");
+  s.fit_prior = true;  // prior_scale=auto
+  const auto r = run_all(s, "weak-fitted-prior");
   const st::Score& coded = r.at(st::Method::kCodedPair);
-  // depth still best: 72 mm against 506 and 233 (ratio 0.31)
+  ASSERT_EQ(coded.report["prior"]["source"], "fitted") << coded.report["prior"].dump();
+  // The fit reads the wood's low contrast: about 4e-5–7e-5 for the three pairs here (the scale
+  // matched to its std by hand is 4e-5), against the fixed 1e-3. Below 2e-4 is what separates a
+  // fit of the texture from the fixed prior (every method then fails, test above).
+  for (const auto& [m, score] : r)
+    EXPECT_LT(score.report["prior"]["scale"].get<double>(), 2e-4) << st::method_id(m);
+  // depth still best: 70 mm against 505 and 232 (ratio 0.30; 0.23–0.33 on seeds 3–7, 0.38 at 640×480)
   EXPECT_LT(coded.depth_rmse_mm, 0.5 * best_baseline(r, &st::Score::depth_rmse_mm));
-  // All-in-focus 0.0089: below the input's 0.0166 (ratio 0.54; 0.74 on seed 7, 0.69 at 640×480)
-  // and the circular pair's 0.0147 (0.61; at most 0.71 on seeds 3–7 and 640×480).
-  EXPECT_LT(coded.allfocus_rmse, 0.8 * coded.input_rmse);
-  EXPECT_LT(coded.allfocus_rmse, 0.8 * r.at(st::Method::kCircularPair).allfocus_rmse);
-  // Against two focal planes (0.0108) the ratio is 0.82 here, 0.73–1.00 on seeds 3–7 and 0.90 at
-  // 640×480: "no worse than" is what holds on every seed, so that is what is asserted.
-  EXPECT_LT(coded.allfocus_rmse, 1.05 * r.at(st::Method::kTwoFocalPlanes).allfocus_rmse);
+  // All-in-focus 0.0098: below the input's 0.0166 (ratio 0.59; 0.52–0.63 on seeds 3–7, 0.64 at
+  // 640×480) and the circular pair's 0.0147 (0.67; 0.57–0.67, 0.65 at 640×480).
+  EXPECT_LT(coded.allfocus_rmse, 0.75 * coded.input_rmse);
+  EXPECT_LT(coded.allfocus_rmse, 0.75 * r.at(st::Method::kCircularPair).allfocus_rmse);
+  // Against two focal planes (0.0108) the ratio is 0.91 here, 0.75–0.94 on seeds 3–7 and 0.86 at
+  // 640×480: lower on every seed, with 3 % to spare on the worst.
+  EXPECT_LT(coded.allfocus_rmse, 0.97 * r.at(st::Method::kTwoFocalPlanes).allfocus_rmse);
+  // every method deblurs once the prior fits (none above its input, as all were with the fixed one)
+  for (const auto& [m, score] : r) EXPECT_LT(score.allfocus_rmse, score.input_rmse) << st::method_id(m);
 }
 
 // Two focal planes end to end: the simulator's two_focal_planes baseline written as a session, the
