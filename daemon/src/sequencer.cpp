@@ -476,6 +476,28 @@ class ReadbackPoller {
   std::thread thread_;
 };
 
+}  // namespace
+
+SweepSlots::Placement SweepSlots::place(double along) {
+  const double tolerance = 0.5 * step_;
+  if (std::isnan(phase_)) {
+    if (along < -tolerance) return {};  // still in the run-up
+    // The first frame inside the sweep is slot 0 unless it is clearly past it (a dropped first
+    // frame): with readback noise a frame half a step off may fall either side of the run-up's
+    // edge, and the one after it must then still be slot 0.
+    const double first = along < 0.75 * step_ ? 0.0 : std::round(along / step_);
+    phase_ = along - step_ * first;
+  }
+  const double u = along - phase_;
+  if (u < -tolerance) return {};
+  if (u > (slots_ - 1) * step_ + tolerance) return {Where::done, -1};
+  const int slot = static_cast<int>(std::lround(u / step_));
+  if (slot < 0 || slot >= slots_) return {};
+  return {Where::slot, slot};
+}
+
+namespace {
+
 void prepare_renderer(drivers::Rig& rig, const std::vector<sim::OpticalState>& states) {
   if (!rig.mock_world) return;
   auto world = std::static_pointer_cast<drivers::mock::World>(rig.mock_world);
@@ -555,6 +577,9 @@ json run_sweep(Run& run) {
   const auto poll = std::chrono::microseconds(static_cast<std::int64_t>(
       std::clamp(1e6 / s.frame_rate_hz / 8.0, 500.0, 5000.0)));
   ReadbackPoller poller(focus, rb, poll);
+  // Frames exposed before the ramp is commanded show the actuator at rest at the run-up start. The
+  // run-up can be shorter than half a step, so their position alone would put them in slot 0.
+  const std::int64_t t_move = drivers::monotonic_ns();
   focus.move_to(plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s);
   const std::int64_t t_cmd = drivers::monotonic_ns();
   const auto timeout = frame_timeout(s.exposure_us, s.frame_rate_hz);
@@ -571,7 +596,7 @@ json run_sweep(Run& run) {
   std::int64_t clock_offset = std::numeric_limits<std::int64_t>::max();
   std::uint64_t last_id = 0;
   bool have_id = false;
-  const double tolerance = 0.5 * step_act;
+  SweepSlots slots(n, step_act);
   while (drivers::monotonic_ns() < deadline) {
     run.check_cancel();
     auto fr = cam.wait_frame(timeout);
@@ -596,12 +621,12 @@ json run_sweep(Run& run) {
                        : std::min(clock_offset, fr->host_monotonic_ns - fr->sensor_timestamp_ns - exposure_ns);
     const std::int64_t mid = fr->sensor_timestamp_ns + clock_offset + exposure_ns / 2;
     if (mid > ramp_end) break;  // exposed after the ramp: nothing later can fill a slot
+    if (mid < t_move) continue;  // at rest before the ramp
     const double pos = rb.at(mid);
-    const double along = (pos - plan.actuator_start_mm) * dir;
-    if (along < -tolerance) continue;                 // still in the run-up
-    if (along > (n - 1) * step_act + tolerance) break;  // past the last frame: the sweep is done
-    const int slot = static_cast<int>(std::lround(along / step_act));
-    if (slot < 0 || slot >= n) continue;
+    const SweepSlots::Placement at = slots.place((pos - plan.actuator_start_mm) * dir);
+    if (at.where == SweepSlots::Where::run_up) continue;
+    if (at.where == SweepSlots::Where::done) break;  // past the last frame: the sweep is done
+    const int slot = at.slot;
     ctx.counters.acquired += 1;
     if (filled[static_cast<std::size_t>(slot)]) {
       ctx.counters.duplicate += 1;
@@ -653,7 +678,8 @@ json run_sweep(Run& run) {
   }
   if (live && live->complete()) ctx.streamed = live;
   return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing},
-          {"streamed_to_pipeline", live ? live->pushed() : 0}};
+          {"streamed_to_pipeline", live ? live->pushed() : 0},
+          {"schedule_phase_steps", std::isnan(slots.phase_steps()) ? json(nullptr) : json(slots.phase_steps())}};
 }
 
 json run_pair(Run& run) {

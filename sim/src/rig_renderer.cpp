@@ -71,6 +71,15 @@ class PhysicalRigRenderer final : public RigRenderer {
       pinned_[k] = true;
       signal_for(s);
     }
+    // Expose one throwaway frame so that the first live one does not pay for the noise table,
+    // the thread pool's start and the allocator's first pages (60 ms at full size).
+    if (!planned.empty()) {
+      const OpticalState& s = planned.front();
+      ExposureSettings e = exposure_;
+      e.exposure_us = s.exposure_us;
+      e.gain_db = s.gain_db;
+      (void)expose(*signal_for(s).a, sensor_, e);
+    }
   }
 
  private:

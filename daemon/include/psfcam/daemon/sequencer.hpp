@@ -6,6 +6,8 @@
 // session store.
 
 #include <nlohmann/json.hpp>
+
+#include <limits>
 #include <opencv2/core.hpp>
 
 #include <atomic>
@@ -71,6 +73,30 @@ cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg
 nlohmann::json pattern_to_json(const cv::Mat& pattern);
 // A pattern spec as a file path when it names a file or a bank entry; unchanged otherwise (built-in ids).
 std::string resolve_pattern_path(const std::string& spec, const config::DaemonConfig& cfg);
+
+// Places sweep frames in schedule slots from their measured position along the sweep (mm from the
+// first slot's position, in the sweep's direction). A free-running camera's frames fall at an
+// arbitrary but fixed phase to the schedule, one frame per step at the planned speed: rounding
+// each position to the nearest slot would make frames half a step off jitter between two slots (a
+// duplicate and a gap). The phase of the first frame inside the sweep is taken as the schedule's
+// offset instead; each frame keeps its measured position, so the offset costs no accuracy.
+class SweepSlots {
+ public:
+  SweepSlots(int slots, double step_mm) : slots_(slots), step_(step_mm) {}
+  enum class Where { run_up, slot, done };
+  struct Placement {
+    Where where = Where::run_up;
+    int slot = -1;
+  };
+  Placement place(double along_mm);
+  // The offset of the frames from the schedule in steps (−0.5..0.75); NaN before the first frame.
+  double phase_steps() const { return phase_ / step_; }
+
+ private:
+  int slots_;
+  double step_;
+  double phase_ = std::numeric_limits<double>::quiet_NaN();
+};
 
 // Noise σ (0..1 image range) at a gain from the rig's sensor.noise_calibration (log-linear).
 double sigma_for_gain(const nlohmann::json& rig, double gain_db);
