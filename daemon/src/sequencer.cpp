@@ -577,12 +577,29 @@ json run_sweep(Run& run) {
   const auto poll = std::chrono::microseconds(static_cast<std::int64_t>(
       std::clamp(1e6 / s.frame_rate_hz / 8.0, 500.0, 5000.0)));
   ReadbackPoller poller(focus, rb, poll);
+  const auto timeout = frame_timeout(s.exposure_us, s.frame_rate_hz);
+  // Start the ramp on the camera's frame clock: command it so that, after the actuator's latency and
+  // its run-up, it reaches the first frame's exposure edge as a frame's exposure begins. The frames
+  // then land on the planned positions instead of at an arbitrary phase. Needs a sensor clock on
+  // the host's monotonic clock (otherwise the phase is only measured; see SweepSlots).
+  bool ramp_aligned = false;
+  if (auto first = cam.wait_frame(timeout); first && first->sensor_clock_is_monotonic) {
+    const auto period_ns = static_cast<std::int64_t>(1e9 / s.frame_rate_hz);
+    const auto lead_ns = static_cast<std::int64_t>((focus.limits().latency_ms * 1e-3 + plan.run_up_s) * 1e9);
+    const std::int64_t earliest = drivers::monotonic_ns() + 1'000'000 + lead_ns;  // 1 ms to spare
+    const std::int64_t k = std::max<std::int64_t>(0, (earliest - first->sensor_timestamp_ns + period_ns - 1) / period_ns);
+    const std::int64_t command_at = first->sensor_timestamp_ns + k * period_ns - lead_ns;
+    const std::int64_t wait_ns = command_at - drivers::monotonic_ns();
+    if (wait_ns > 0 && wait_ns < 2 * period_ns + lead_ns) {
+      std::this_thread::sleep_for(std::chrono::nanoseconds(wait_ns));
+      ramp_aligned = true;
+    }
+  }
   // Frames exposed before the ramp is commanded show the actuator at rest at the run-up start. The
   // run-up can be shorter than half a step, so their position alone would put them in slot 0.
   const std::int64_t t_move = drivers::monotonic_ns();
   focus.move_to(plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s);
   const std::int64_t t_cmd = drivers::monotonic_ns();
-  const auto timeout = frame_timeout(s.exposure_us, s.frame_rate_hz);
   // The ramp lasts run-up + sweep + run-out, plus the actuator's latency. The loop ends on the
   // frames' own clock: at the first frame exposed after the ramp, or when every slot is filled, or
   // when the camera falls silent for a frame timeout. A camera that delivers late (a simulated one
@@ -679,7 +696,8 @@ json run_sweep(Run& run) {
   if (live && live->complete()) ctx.streamed = live;
   return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing},
           {"streamed_to_pipeline", live ? live->pushed() : 0},
-          {"schedule_phase_steps", std::isnan(slots.phase_steps()) ? json(nullptr) : json(slots.phase_steps())}};
+          {"schedule_phase_steps", std::isnan(slots.phase_steps()) ? json(nullptr) : json(slots.phase_steps())},
+          {"ramp_on_frame_clock", ramp_aligned}};
 }
 
 json run_pair(Run& run) {
