@@ -1,7 +1,7 @@
 #pragma once
 // The natural-image prior A(ξ) = scale·|ξ|^−α (eq 3.12, 4.3) fitted to the captured image itself
 // instead of a fixed scale: a scene of low contrast (the staircase's wood texture, std 0.04 against
-// the ≈ 0.2 the default scale 1e-3 stands for) otherwise gets a prior that over-trusts the data
+// the ≈ 0.2 the fixed scale 1e-3 stands for) otherwise gets a prior that over-trusts the data
 // and a Wiener estimate that amplifies noise (docs/results/coded/staircase.md).
 //
 // The fit reads the padded, tapered frame's spectrum the runners already transform
@@ -51,7 +51,7 @@ ImagePriorFit fit_prior_from_spectrum(const cv::Mat& spectrum, int rows, int col
 // The coded runners' `prior_scale` parameter: "auto" fits the scale to the image(s), a number in
 // [1e-9, 1] fixes it (A at 1 cycle/px; 1e-3 suits images of std ≈ 0.2). Absent: kPriorFitByDefault.
 // Throws PipelineError("params.prior_scale") for anything else.
-inline constexpr bool kPriorFitByDefault = false;
+inline constexpr bool kPriorFitByDefault = true;
 struct PriorChoice {
   bool fit = kPriorFitByDefault;
   double scale = NaturalImagePrior{}.scale;  // the fixed scale (also the fallback of a failed fit)
