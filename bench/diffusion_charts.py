@@ -58,23 +58,24 @@ def score(truth, est):
             "bias_mm": float(np.mean(err)), "valid_fraction": float(ok.mean())}
 
 
-def dfdiff(psfcam, work, name, rig):
+def relief_run(psfcam, work, name, rig, mode, process, search):
+    """Simulate the relief in `mode` and run `psfcam process PROCESS` on it; the truth, the depth
+    map as written and the report."""
     d = work / name
-    run(psfcam, "simulate", "relief", "--mode", "diffusion_pair", "--rig", rig, *SIZE, "--set", "seed=5", "--out", d)
-    run(psfcam, "--json", "process", "diffusion-pair", "--input", d, "--rig", rig, "--depth-range", "0.5:5.5",
-        "--out", d / "out")
+    run(psfcam, "simulate", "relief", "--mode", mode, "--rig", rig, *SIZE, "--set", "seed=5", "--out", d)
+    run(psfcam, "--json", "process", process, "--input", d, "--rig", rig, *search, "--out", d / "out")
     report = json.loads((d / "out" / "report.json").read_text())
     return tif(d / "truth" / "depth.tif"), tif(d / "out" / "depth.tif"), report
 
 
+def dfdiff(psfcam, work, name, rig):
+    return relief_run(psfcam, work, name, rig, "diffusion_pair", "diffusion-pair", ["--depth-range", "0.5:5.5"])
+
+
 def dfd(psfcam, work, name, rig):
-    d = work / name
-    run(psfcam, "simulate", "relief", "--mode", "coded_pair", "--rig", rig, *SIZE, "--set", "seed=5", "--out", d)
-    run(psfcam, "--json", "process", "coded-pair", "--input", d, "--rig", rig, "--blur-range", "0:4.5",
-        "--out", d / "out")
-    report = json.loads((d / "out" / "report.json").read_text())
+    truth, depth_m, report = relief_run(psfcam, work, name, rig, "coded_pair", "coded-pair", ["--blur-range", "0:4.5"])
     # depth.tif is metres from the lens; the truth is mm behind the diffuser 300 mm away
-    return tif(d / "truth" / "depth.tif"), tif(d / "out" / "depth.tif") * 1000.0 - 300.0, report
+    return truth, depth_m * 1000.0 - 300.0, report
 
 
 def relief_chart(out, truth, maps, points):

@@ -11,9 +11,10 @@
 
 namespace psfcam::testing {
 
-// Power spectrum ∝ 1/|ξ|^(2·slope) (white noise shaped in the Fourier domain), scaled to [lo, hi].
-inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slope = 1.0, double lo = 0.15,
-                                  double hi = 0.85) {
+// White Gaussian noise shaped in the Fourier domain: every frequency ξ (cycles/px, |ξ| > 0) is
+// multiplied by gain(|ξ|), DC by 0. CV_32FC1, not rescaled.
+template <class Gain>
+cv::Mat shaped_noise(cv::Size size, std::uint64_t seed, Gain gain) {
   cv::RNG rng(seed);
   cv::Mat noise(size, CV_32F);
   rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
@@ -25,36 +26,27 @@ inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slop
     for (int x = 0; x < size.width; ++x) {
       const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
       const double f = std::hypot(fx, fy);
-      row[x] *= f > 0 ? static_cast<float>(std::pow(f, -slope)) : 0.0f;
+      row[x] *= f > 0 ? static_cast<float>(gain(f)) : 0.0f;
     }
   }
-  cv::Mat tex;
-  cv::idft(spectrum, tex, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
+  cv::Mat image;
+  cv::idft(spectrum, image, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
+  return image;
+}
+
+// Power spectrum ∝ 1/|ξ|^(2·slope), scaled to [lo, hi].
+inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slope = 1.0, double lo = 0.15,
+                                  double hi = 0.85) {
+  cv::Mat tex = shaped_noise(size, seed, [slope](double f) { return std::pow(f, -slope); });
   cv::normalize(tex, tex, lo, hi, cv::NORM_MINMAX);
   return tex;
 }
 
 // Zero-mean Gaussian noise whose expected per-pixel power spectrum is exactly scale·|ξ|^−alpha
 // (ξ in cycles/px, E|DFT|²/n): white noise (E|DFT|²/n = 1) shaped by the square root of that
-// power in the Fourier domain, no power at DC. The ground truth of the prior fits.
+// power, no power at DC. The ground truth of the prior fits.
 inline cv::Mat power_law_image(cv::Size size, double alpha, double scale, std::uint64_t seed) {
-  cv::RNG rng(seed);
-  cv::Mat noise(size, CV_32F);
-  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
-  cv::Mat spectrum;
-  cv::dft(noise, spectrum, cv::DFT_COMPLEX_OUTPUT);
-  for (int y = 0; y < size.height; ++y) {
-    const double fy = (y <= size.height / 2 ? y : y - size.height) / static_cast<double>(size.height);
-    auto* row = spectrum.ptr<cv::Vec2f>(y);
-    for (int x = 0; x < size.width; ++x) {
-      const double fx = (x <= size.width / 2 ? x : x - size.width) / static_cast<double>(size.width);
-      const double f = std::hypot(fx, fy);
-      row[x] *= f > 0 ? static_cast<float>(std::sqrt(scale * std::pow(f, -alpha))) : 0.0f;
-    }
-  }
-  cv::Mat image;
-  cv::idft(spectrum, image, cv::DFT_REAL_OUTPUT | cv::DFT_SCALE);
-  return image;
+  return shaped_noise(size, seed, [alpha, scale](double f) { return std::sqrt(scale * std::pow(f, -alpha)); });
 }
 
 // A roughly 1/f texture from white noise summed over octave Gaussian scales (weight = scale),

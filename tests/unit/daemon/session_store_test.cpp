@@ -70,15 +70,21 @@ TEST(SessionStore, CompleteSessionHasFramesAndMeta) {
   EXPECT_EQ(store.list(10)[0]["session"], id);
 }
 
+// A capture of `count` frames (pixel values first, first+1, …) by a process that dies before
+// finishing the session, as a killed daemon would. Returns the session id.
+std::string cut_off_capture(const fs::path& root, int first, int count) {
+  return in_dying_child(root / "id", [&] {
+    SessionStore store(root);
+    auto w = store.create("sweep", nlohmann::json::object());
+    for (int i = 0; i < count; ++i) w->add_frame(frame(first + i), {{"index", i}});
+    return w.release()->id();  // the dying process never destroys the writer
+  });
+}
+
 TEST(SessionStore, CaptureCutOffIsRecoveredAsIncompleteWithItsFrames) {
   TempDir t;
   // The writer's process dies mid-capture: nothing is finished or tidied up.
-  const std::string id = in_dying_child(t.path / "id", [&] {
-    SessionStore store(t.path);
-    auto w = store.create("sweep", nlohmann::json::object());
-    for (int i = 0; i < 4; ++i) w->add_frame(frame(i + 1), {{"index", i}});
-    return w.release()->id();  // the dying process never destroys the writer
-  });
+  const std::string id = cut_off_capture(t.path, 1, 4);
   SessionStore store(t.path);
   const auto recovered = store.recover();
   ASSERT_EQ(recovered.size(), 1u);
@@ -128,12 +134,7 @@ TEST(SessionStore, DeleteRefusesTheActiveSession) {
 // record never reached frames.jsonl. Recovery keeps the frames that have a record, and only those.
 TEST(SessionStore, RecoveryAfterMetaCouldNotBeWrittenKeepsFramesWithRecords) {
   TempDir t;
-  const std::string id = in_dying_child(t.path / "id", [&] {  // as if finish failed before meta.json
-    SessionStore store(t.path);
-    auto w = store.create("sweep", nlohmann::json::object());
-    for (int i = 0; i < 3; ++i) w->add_frame(frame(10 + i), {{"index", i}});
-    return w.release()->id();  // the dying process never destroys the writer
-  });
+  const std::string id = cut_off_capture(t.path, 10, 3);  // as if finish failed before meta.json
   SessionStore store(t.path);
   const fs::path dir = store.path_of(id);
   // frames.tif finalised with 3 pages; frames.jsonl.partial holds 2 records (the third was lost).
@@ -157,12 +158,7 @@ TEST(SessionStore, RecoveryAfterMetaCouldNotBeWrittenKeepsFramesWithRecords) {
 // A torn last page (the write that met the full disk): the pages before it are kept.
 TEST(SessionStore, RecoveryDropsATornLastPage) {
   TempDir t;
-  const std::string id = in_dying_child(t.path / "id", [&] {
-    SessionStore store(t.path);
-    auto w = store.create("sweep", nlohmann::json::object());
-    for (int i = 0; i < 3; ++i) w->add_frame(frame(20 + i), {{"index", i}});
-    return w.release()->id();  // the dying process never destroys the writer
-  });
+  const std::string id = cut_off_capture(t.path, 20, 3);
   SessionStore store(t.path);
   const fs::path dir = store.path_of(id);
   const fs::path partial = psfcam::imageio::TiffAppender::partial_path(dir / "frames.tif");

@@ -5,6 +5,7 @@
 // shapes), not from the estimator's own spectra, and are applied in the image domain.
 
 #include "psfcam/optics/psf.hpp"
+#include "synthetic_images.hpp"
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
@@ -33,12 +34,8 @@ inline cv::Mat random_texture(cv::Size size, std::uint64_t seed) {
   return out;
 }
 
-inline cv::Mat convolve(const cv::Mat& image, const cv::Mat& kernel) {
-  cv::Mat flipped, out;
-  cv::flip(kernel, flipped, -1);
-  cv::filter2D(image, out, CV_32F, flipped, cv::Point(-1, -1), 0.0, cv::BORDER_REFLECT_101);
-  return out;
-}
+// image ⊗ kernel, the tests' one true convolution.
+using psfcam::testing::convolve;
 
 inline void add_noise(cv::Mat& image, double sigma, std::uint64_t seed) {
   if (sigma <= 0.0) return;
