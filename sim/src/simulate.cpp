@@ -1,5 +1,7 @@
 #include "psfcam/sim/simulate.hpp"
 
+#include <opencv2/imgproc.hpp>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -126,6 +128,34 @@ std::vector<std::filesystem::path> rig_search_dirs() {
 std::vector<std::string> mode_names() { return {"sweep", "coded_pair", "coded_single", "diffusion_pair"}; }
 
 std::string default_rig_name(const std::string& mode) { return mode == "sweep" ? "sim-voicecoil" : "sim-lcos"; }
+
+cv::Mat in_focus_index_in_frame(const SimulatedSession& session, int reference) {
+  const int n = static_cast<int>(session.blur_px.size());
+  if (session.mode != "sweep" || n == 0) throw SimError("mode", "an in-focus index needs a sweep session");
+  if (reference < 0 || reference >= n)
+    throw SimError("reference", "frame " + std::to_string(reference) + " is outside the sweep of " + std::to_string(n));
+  const auto& frames = session.truth.at("frames");
+  const double margin = session.truth.at("margin_px").get<double>();
+  auto transform = [&](int i) {  // canvas → canvas of frame i (the renderer's warp), as 3×3
+    const auto& m = frames.at(static_cast<std::size_t>(i)).at("shake");
+    return cv::Matx33d(m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], 0, 0, 1);
+  };
+  const cv::Matx33d to_canvas(1, 0, margin, 0, 1, margin, 0, 0, 1), from_canvas(1, 0, -margin, 0, 1, -margin, 0, 0, 1);
+  const cv::Matx33d ref_inverse = transform(reference).inv();
+  std::vector<cv::Mat> carried(static_cast<std::size_t>(n));
+  for (int i = 0; i < n; ++i) {
+    // A reference pixel q sees the scene point that frame i shows at M·q.
+    const cv::Matx33d m = from_canvas * transform(i) * ref_inverse * to_canvas;
+    const auto& blur = session.blur_px[static_cast<std::size_t>(i)];
+    if (m == cv::Matx33d::eye()) {
+      carried[static_cast<std::size_t>(i)] = blur;
+      continue;
+    }
+    cv::warpAffine(blur, carried[static_cast<std::size_t>(i)], cv::Matx23d(m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2)),
+                   blur.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
+  }
+  return in_focus_index(carried, session.meta.at("rig").at("optics").value("coc_px", RigOptics{}.coc_px));
+}
 
 nlohmann::json load_rig(const std::string& name_or_path) {
   std::filesystem::path path(name_or_path);

@@ -1,16 +1,21 @@
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
 
 #include <opencv2/imgproc.hpp>
 
+#include <algorithm>
+#include <cmath>
+#include <limits>
 #include <mutex>
 
 namespace psfcam::pipeline::sweep {
 
-void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch) {
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch,
+                  bool prefilter) {
   // eq 6.14: V(∇²P_i(x, d)) = E[L²] − E[L]² over the d×d patch, from two normalised box filters.
-  cv::Laplacian(frame, laplacian, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+  high_pass(frame, laplacian, prefilter);
   cv::multiply(laplacian, laplacian, scratch);
   cv::boxFilter(scratch, weight, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
   cv::boxFilter(laplacian, scratch, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
@@ -19,10 +24,40 @@ void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplaci
   cv::max(weight, 0.0, weight);  // rounding can leave tiny negatives
 }
 
-cv::Mat focus_weight(const cv::Mat& frame, int d) {
+cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
   cv::Mat w, l, s;
-  focus_weight(frame, d, w, l, s);
+  focus_weight(frame, d, w, l, s, prefilter);
   return w;
+}
+
+double noise_sigma(const cv::Mat& frame) {
+  if (frame.rows < 3 || frame.cols < 3) return 0.0;
+  static const cv::Mat mask = (cv::Mat_<float>(3, 3) << 1, -2, 1, -2, 4, -2, 1, -2, 1);
+  cv::Mat response;
+  cv::filter2D(frame, response, CV_32F, mask);
+  const cv::Rect inner(1, 1, frame.cols - 2, frame.rows - 2);
+  const double mean_abs = cv::mean(cv::abs(response(inner)))[0];
+  return std::sqrt(CV_PI / 2.0) * mean_abs / 6.0;
+}
+
+double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
+  if (frames.empty()) throw PipelineError("frames", "noise estimate: empty stack");
+  const std::size_t n = frames.size();
+  double s = std::numeric_limits<double>::infinity();
+  for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) s = std::min(s, noise_sigma(frames[i]));
+  std::vector<double> energy(n, 0.0);
+  cv::parallel_for_(cv::Range(0, static_cast<int>(n)), [&](const cv::Range& range) {
+    cv::Mat lap;
+    for (int i = range.start; i < range.end; ++i) {
+      cv::Laplacian(frames[static_cast<std::size_t>(i)], lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+      cv::Scalar mean, stddev;
+      cv::meanStdDev(lap, mean, stddev);
+      energy[static_cast<std::size_t>(i)] = stddev[0] * stddev[0];
+    }
+  });
+  if (sigma) *sigma = s;
+  const double texture = *std::max_element(energy.begin(), energy.end());
+  return texture > 0.0 ? 20.0 * s * s / texture : 1.0;
 }
 
 AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power)
@@ -97,7 +132,7 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
     AllInFocusAccumulator local(size, params.eps, params.power);
     cv::Mat w, l, s;
     for (int i = range.start; i < range.end; ++i) {
-      focus_weight(frames[static_cast<std::size_t>(i)], params.d, w, l, s);
+      focus_weight(frames[static_cast<std::size_t>(i)], params.d, w, l, s, params.prefilter);
       sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
       local.add(frames[static_cast<std::size_t>(i)], w);
     }
@@ -110,6 +145,7 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   result.report.model["d"] = params.d;
   result.report.model["eps"] = params.eps;
   result.report.model["weight_power"] = params.power;
+  result.report.model["prefilter"] = params.prefilter;
   result.report.metrics["frame_sharpness"] = sharpness;
   result.report.time_ms = timer.elapsed_ms();
   return result;

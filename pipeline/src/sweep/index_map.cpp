@@ -13,11 +13,19 @@
 
 namespace psfcam::pipeline::sweep {
 
-void high_pass(const cv::Mat& image, cv::Mat& out) {
-  cv::Laplacian(image, out, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
+  if (!prefilter) {
+    cv::Laplacian(image, out, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+    return;
+  }
+  static const cv::Mat binomial = (cv::Mat_<float>(1, 5) << 1.f / 16, 4.f / 16, 6.f / 16, 4.f / 16, 1.f / 16);
+  thread_local cv::Mat smooth;  // reused between calls (the streaming path allocates nothing per frame)
+  cv::sepFilter2D(image, smooth, CV_32F, binomial, binomial, cv::Point(-1, -1), 0.0, cv::BORDER_REFLECT);
+  cv::Laplacian(smooth, out, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
 }
 
-ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r) {
+ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
+                                 bool prefilter) {
   if (frames.empty()) throw PipelineError("frames", "index map: empty stack");
   if (r < 1) throw PipelineError("params.r", "r must be ≥ 1, got " + std::to_string(r));
   const cv::Size size = all_in_focus.size();
@@ -37,7 +45,7 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     const int rows = st.end - st.begin, cols = size.width;
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
     cv::Mat hp_ref, hp, diff, cost, prev(rows, cols, CV_32F), sum(rows, cols, CV_32F, cv::Scalar(0));
-    high_pass(all_in_focus.rowRange(read), hp_ref);
+    high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
     cv::Mat best_frame = out.best_frame.rowRange(st.begin, st.end);
     cv::Mat cost_best = out.cost_best.rowRange(st.begin, st.end);
     cv::Mat cost_before = out.cost_before.rowRange(st.begin, st.end);
@@ -47,7 +55,7 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     cost_after.setTo(inf);
     best_frame.setTo(0);
     for (int i = 0; i < n; ++i) {
-      high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp);
+      high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
       cv::absdiff(hp, hp_ref, diff);  // eq 6.16: |H(F_i) − H(I)|, then the local window
       cv::blur(diff, cost, cv::Size(window, window), cv::Point(-1, -1), cv::BORDER_REFLECT);
       for (int y = 0; y < rows; ++y) {
@@ -176,7 +184,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   const int levels_supported = supported_levels(size, params.k, params.r);
   out.levels_used = 1;
 
-  out.full = index_map_at_scale(frames, all_in_focus, params.r);
+  out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter);
   out.full_index = refine_subframe(out.full);
   {
     // Level 0 is the index D0 keeps: where it cannot resolve τ frames, or where its minimum is not
@@ -243,6 +251,8 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.report.metrics["level_agreement_with_level0"] = agreement;
   out.report.model["level_sizes"] = level_sizes;
   out.report.model["r"] = params.r;
+  out.report.model["high_pass"] = params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)"
+                                                   : "3x3 Laplacian";
   out.report.model["tau"] = params.tau;
   out.report.model["min_contrast"] = params.min_contrast;
   out.report.model["min_rise"] = params.min_rise;

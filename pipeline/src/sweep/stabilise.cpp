@@ -181,6 +181,45 @@ std::vector<cv::Point2f> tracking_corners(const TrackingFrame& t, int max_featur
   return corners;
 }
 
+// Local sharpness on a coarse grid: the Laplacian's energy averaged over cells of kSharpnessCell²
+// tracking pixels (16 px at full size with the default reduction).
+constexpr int kSharpnessCell = 8;
+
+cv::Mat local_sharpness(const cv::Mat& reduced) {
+  cv::Mat lap;
+  cv::Laplacian(reduced, lap, CV_32F);
+  cv::Mat cells;
+  cv::resize(lap.mul(lap), cells,
+             cv::Size((reduced.cols + kSharpnessCell - 1) / kSharpnessCell,
+                      (reduced.rows + kSharpnessCell - 1) / kSharpnessCell),
+             0, 0, cv::INTER_AREA);
+  return cells;
+}
+
+// The corners of a pair where one of its frames is near the sharpest any frame is there
+// (StabiliseParams::focus_fraction); at least `min_keep` of them, the sharpest first.
+std::vector<cv::Point2f> focus_gated_corners(const std::vector<cv::Point2f>& corners, const cv::Mat& sharp_a,
+                                             const cv::Mat& sharp_b, const cv::Mat& sharp_max, double fraction,
+                                             int min_keep) {
+  if (fraction <= 0.0) return corners;
+  std::vector<std::pair<float, std::size_t>> ranked;
+  ranked.reserve(corners.size());
+  for (std::size_t i = 0; i < corners.size(); ++i) {
+    const int cx = std::clamp(static_cast<int>(corners[i].x) / kSharpnessCell, 0, sharp_max.cols - 1);
+    const int cy = std::clamp(static_cast<int>(corners[i].y) / kSharpnessCell, 0, sharp_max.rows - 1);
+    const float best = sharp_max.at<float>(cy, cx);
+    const float here = std::max(sharp_a.at<float>(cy, cx), sharp_b.at<float>(cy, cx));
+    ranked.emplace_back(best > 0.0f ? here / best : 1.0f, i);
+  }
+  std::stable_sort(ranked.begin(), ranked.end(), [](const auto& x, const auto& y) { return x.first > y.first; });
+  std::vector<cv::Point2f> kept;
+  for (std::size_t j = 0; j < ranked.size(); ++j) {
+    if (ranked[j].first < fraction && static_cast<int>(j) >= min_keep) break;
+    kept.push_back(corners[ranked[j].second]);
+  }
+  return kept;
+}
+
 // Forward–backward LK from `a` to `b` for the corners of `a`; points in full-resolution pixels.
 void track_pair(const TrackingFrame& a, const TrackingFrame& b, const std::vector<cv::Point2f>& corners, int down,
                 std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
@@ -288,14 +327,22 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   // tracked and fitted on both cores. Only the final warp touches the full-size frames again.
   const int down = params.tracking_downscale == 2 ? 2 : 1;
   std::vector<cv::Mat> reduced(static_cast<std::size_t>(n));
+  std::vector<cv::Mat> sharpness(static_cast<std::size_t>(n));
   std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
+  const bool gate = params.focus_fraction > 0.0;
   cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
     for (int i = range.start; i < range.end; ++i) {
       const auto k = static_cast<std::size_t>(i);
       reduced[k] = reduce_for_tracking(frames[k], down);
       cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
+      if (gate) sharpness[k] = local_sharpness(reduced[k]);
     }
   }, cv::getNumThreads());
+  cv::Mat sharpness_max;
+  if (gate) {
+    sharpness_max = sharpness.front().clone();
+    for (const auto& s : sharpness) cv::max(sharpness_max, s, sharpness_max);
+  }
   // One stretch for the whole stack: the in-focus frames bound it, the blurred ones sit inside.
   const double lo = *std::min_element(lows.begin(), lows.end());
   const double hi = *std::max_element(highs.begin(), highs.end());
@@ -311,11 +358,15 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   }, cv::getNumThreads());
 
   std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
-  std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0);
+  std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0), detected(static_cast<std::size_t>(n - 1), 0);
   cv::parallel_for_(cv::Range(0, n - 1), [&](const cv::Range& range) {
     std::vector<cv::Point2f> a, b;
     for (int i = range.start; i < range.end; ++i) {
       const auto k = static_cast<std::size_t>(i);
+      detected[k] = static_cast<int>(corners[k].size());
+      if (gate)
+        corners[k] = focus_gated_corners(corners[k], sharpness[k], sharpness[k + 1], sharpness_max,
+                                         params.focus_fraction, params.min_gated_tracks);
       track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
       tracked[k] = static_cast<int>(a.size());
       fits[k] = fit_motion_models(a, b, params.residual_clip_px);
@@ -346,6 +397,12 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     bic_json[to_string(static_cast<MotionModel>(i))] = bic[static_cast<std::size_t>(i)];
   result.report.model["bic"] = bic_json;
   result.report.metrics["tracked_points_min"] = min_tracked;
+  std::size_t gated = 0;
+  for (const auto& c : corners) gated += c.size();
+  result.report.metrics["corners_detected_mean"] =
+      static_cast<double>(std::accumulate(detected.begin(), detected.end(), 0)) / std::max(1, n - 1);
+  result.report.metrics["corners_in_focus_mean"] = static_cast<double>(gated) / std::max(1, n - 1);
+  result.report.model["focus_fraction"] = params.focus_fraction;
   result.report.metrics["tracked_points_mean"] =
       static_cast<double>(std::accumulate(tracked.begin(), tracked.end(), 0)) / std::max(1, n - 1);
 

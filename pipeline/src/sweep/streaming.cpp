@@ -26,6 +26,7 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   laplacian_.create(size, CV_32F);
   scratch_.create(size, CV_32F);
   accumulator_ = AllInFocusAccumulator(size, params.eps, params.power);
+  other_ = AllInFocusAccumulator(size, params.eps, params.power);
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
@@ -43,16 +44,18 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   cv::Mat& f = frames_[static_cast<std::size_t>(index)];
   const int bits = frame16.depth() == CV_8U ? 8 : bit_depth_;
   frame16.convertTo(f, CV_32F, 1.0 / (std::ldexp(1.0, bits) - 1.0));
-  focus_weight(f, params_.d, weight_, laplacian_, scratch_);
+  focus_weight(f, params_.d, weight_, laplacian_, scratch_, params_.prefilter);
   sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
   accumulator_.add(f, weight_);
+  focus_weight(f, params_.d, weight_, laplacian_, scratch_, !params_.prefilter);
+  other_.add(f, weight_);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
 }
 
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  return plane * (frames_.size() + 3) + accumulator_.bytes();
+  return plane * (frames_.size() + 3) + accumulator_.bytes() + other_.bytes();
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -34,6 +34,11 @@ int int_param(const std::string& key, const nlohmann::json& v) {
   return static_cast<int>(x);
 }
 
+bool bool_param(const std::string& key, const nlohmann::json& v) {
+  if (!v.is_boolean()) throw PipelineError("params." + key, "must be true or false");
+  return v.get<bool>();
+}
+
 std::string string_param(const std::string& key, const nlohmann::json& v) {
   if (v.is_string()) return v.get<std::string>();
   throw PipelineError("params." + key, "params." + key + " must be a string, got " + v.dump());
@@ -67,6 +72,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "reference_frame") p.stabilise.reference_frame = int_param(key, v);
     else if (key == "track_features") p.stabilise.max_features = int_param(key, v);
     else if (key == "track_precision_px") p.stabilise.tracking_precision_px = number_param(key, v);
+    else if (key == "track_focus_fraction") p.stabilise.focus_fraction = number_param(key, v);
     else if (key == "seg_sigma") p.segmentation.sigma = number_param(key, v);
     else if (key == "seg_k") p.segmentation.k = number_param(key, v);
     else if (key == "seg_min_size") p.segmentation.min_size_px = int_param(key, v);
@@ -77,12 +83,15 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "dog_median") p.dog.median_px = int_param(key, v);
     else if (key == "eps") p.eps = number_param(key, v);
     else if (key == "aif_power") p.aif_power = int_param(key, v);
+    else if (key == "aif_prefilter") p.aif_prefilter = v.is_boolean() ? (v.get<bool>() ? "on" : "off") : string_param(key, v);
+    else if (key == "prefilter_noise_ratio") p.prefilter_noise_ratio = number_param(key, v);
+    else if (key == "hp_prefilter") p.hp_prefilter = bool_param(key, v);
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
-                              "track_features, track_precision_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power)");
+                              "track_features, track_precision_px, track_focus_fraction, seg_sigma, seg_k, seg_min_size, seg_downscale, "
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -99,6 +108,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.stabilise.reference_frame >= -1, "reference_frame", "must be ≥ 0 (or -1 = middle)");
   require(p.stabilise.max_features >= 8, "track_features", "must be ≥ 8");
   require(p.stabilise.tracking_precision_px > 0.0, "track_precision_px", "must be > 0");
+  require(p.stabilise.focus_fraction >= 0.0 && p.stabilise.focus_fraction <= 1.0, "track_focus_fraction",
+          "must be in [0, 1] (0 tracks every corner)");
   require(p.segmentation.sigma >= 0.0, "seg_sigma", "must be ≥ 0");
   require(p.segmentation.k > 0.0, "seg_k", "must be > 0");
   require(p.segmentation.min_size_px >= 1, "seg_min_size", "must be ≥ 1 px");
@@ -110,6 +121,9 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.dog.median_px >= 1 && p.dog.median_px % 2 == 1, "dog_median", "must be odd and ≥ 1");
   require(p.eps > 0.0, "eps", "must be > 0");
   require(p.aif_power >= 1 && p.aif_power <= 4, "aif_power", "must be 1..4");
+  require(p.aif_prefilter == "auto" || p.aif_prefilter == "on" || p.aif_prefilter == "off", "aif_prefilter",
+          "must be auto, on, off, true or false");
+  require(p.prefilter_noise_ratio >= 0.0, "prefilter_noise_ratio", "must be ≥ 0");
   return p;
 }
 
@@ -127,6 +141,7 @@ nlohmann::json to_json(const SweepParams& p) {
           {"reference_frame", p.stabilise.reference_frame},
           {"track_features", p.stabilise.max_features},
           {"track_precision_px", p.stabilise.tracking_precision_px},
+          {"track_focus_fraction", p.stabilise.focus_fraction},
           {"seg_sigma", p.segmentation.sigma},
           {"seg_k", p.segmentation.k},
           {"seg_min_size", p.segmentation.min_size_px},
@@ -136,7 +151,10 @@ nlohmann::json to_json(const SweepParams& p) {
           {"dog_aggregate_sigma", p.dog.aggregate_sigma_px},
           {"dog_median", p.dog.median_px},
           {"eps", p.eps},
-          {"aif_power", p.aif_power}};
+          {"aif_power", p.aif_power},
+          {"aif_prefilter", p.aif_prefilter},
+          {"prefilter_noise_ratio", p.prefilter_noise_ratio},
+          {"hp_prefilter", p.hp_prefilter}};
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
@@ -179,31 +197,47 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   } else {
     report_progress(0.25, "all_in_focus");
     check_cancel(cancel);
+    bool prefilter = params.aif_prefilter == "on";
+    nlohmann::json prefilter_choice = {{"mode", params.aif_prefilter}};
+    if (params.aif_prefilter == "auto") {
+      double sigma = 0.0;
+      const double ratio = noise_to_texture(frames, &sigma);
+      prefilter = ratio >= params.prefilter_noise_ratio;
+      prefilter_choice["noise_sigma"] = sigma;
+      prefilter_choice["noise_to_texture"] = ratio;
+      prefilter_choice["threshold"] = params.prefilter_noise_ratio;
+    }
+    prefilter_choice["prefilter"] = prefilter;
     std::string streamed_unused;
+    const cv::Mat* streamed_image = nullptr;
     if (streamed) {
+      streamed_image = streamed->params.prefilter == prefilter ? &streamed->image : &streamed->image_other;
       if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
       else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
                streamed->params.power != params.aif_power)
         streamed_unused = "made with another d, eps or aif_power";
-      else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
+      else if (streamed_image->empty())
+        streamed_unused = "not accumulated with the chosen prefilter";
+      else if (streamed->frames != n || streamed_image->size() != size || streamed_image->type() != CV_32FC1)
         streamed_unused = "made from another frame set";
     }
     AllInFocusResult aif;
     if (streamed && streamed_unused.empty()) {
-      aif.image = streamed->image;
+      aif.image = *streamed_image;
       aif.report.stage = "all_in_focus";
       aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
     } else {
-      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power});
+      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter});
       if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
     }
+    aif.report.model["prefilter_choice"] = prefilter_choice;
     stages.push_back(aif.report.to_json());
     result.all_in_focus = aif.image;
 
     report_progress(0.4, "index_maps");
     check_cancel(cancel);
     MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
-                                                                    params.min_level_agreement});
+                                                                    params.min_level_agreement, params.hp_prefilter});
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.

@@ -55,5 +55,34 @@ TEST(AllInFocus, RejectsEvenPatch) {
   EXPECT_THROW(all_in_focus(frames, AllInFocusParams{6, 1e-10}), PipelineError);
 }
 
+// Immerkær's estimate on a ramp (planar signal, which the mask cancels) with known noise, and the
+// noise-to-texture ratio that switches the weights' prefilter: low for a clean textured stack,
+// near 1 when the texture's Laplacian is below the noise's.
+TEST(AllInFocus, NoiseEstimateAndNoiseToTextureRatio) {
+  const cv::Size size(200, 150);
+  cv::Mat ramp(size, CV_32F);
+  for (int y = 0; y < size.height; ++y)
+    for (int x = 0; x < size.width; ++x) ramp.at<float>(y, x) = 0.2f + 0.002f * x + 0.001f * y;
+  cv::RNG rng(5);
+  cv::Mat noise(size, CV_32F);
+  rng.fill(noise, cv::RNG::NORMAL, 0.0, 0.01);
+  EXPECT_NEAR(noise_sigma(ramp + noise), 0.01, 0.0005);  // 5 %: the estimator's spread at 30 000 px
+  EXPECT_LT(noise_sigma(ramp), 1e-5);
+
+  const cv::Mat texture = one_over_f_texture(size, 8);
+  std::vector<cv::Mat> clean, buried;
+  for (int i = 0; i < 5; ++i) {
+    cv::Mat n(size, CV_32F);
+    rng.fill(n, cv::RNG::NORMAL, 0.0, 0.002);
+    clean.push_back(blur_by(texture, 1.5 * std::abs(i - 2)) + n);
+    rng.fill(n, cv::RNG::NORMAL, 0.0, 0.05);
+    buried.push_back(0.5f + 0.02f * (blur_by(texture, 1.5 * std::abs(i - 2)) - 0.5f) + n);
+  }
+  double sigma = 0.0;
+  EXPECT_LT(noise_to_texture(clean, &sigma), 0.03);
+  EXPECT_NEAR(sigma, 0.002, 0.0005);
+  EXPECT_GT(noise_to_texture(buried), 0.5);
+}
+
 }  // namespace
 }  // namespace psfcam::pipeline::sweep

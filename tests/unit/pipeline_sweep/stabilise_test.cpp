@@ -1,5 +1,7 @@
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
+#include "psfcam/pipeline/stack_io.hpp"
+#include "psfcam/sim/simulate.hpp"
 #include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
@@ -154,6 +156,39 @@ TEST(Stabilise, TexturelessStackFallsBackToIdentity) {
   const auto r = stabilise_stack(frames, p);
   EXPECT_EQ(r.model, MotionModel::identity);
   EXPECT_NE(r.report.model["reason"].get<std::string>().find("too few"), std::string::npos);
+}
+
+// A still camera in front of a staircase whose steps are 32 px wide and blurred by up to 100 px:
+// next to each occlusion edge the defocused far step's texture slides as the blur changes (the
+// near step truncates it), by up to 1 px per frame. Tracked everywhere, those corners made the
+// BIC choose an affine model and chaining invented 13 px of shift and 5 % of scale (index ±1
+// 0.905 → 0.940 and all-in-focus 16.7 → 25.4 dB once it stopped). Tracked only where a frame of
+// the pair is near its sharpest (focus_fraction), every frame but the last stays within 1.5 px.
+// Known remainder: the last pair, whose in-focus band is the 32 px step at the frame's edge,
+// keeps about 5 px of spurious shift in this draw (pipeline/README.md).
+TEST(Stabilise, StillCameraBeforeOcclusionEdgesStaysNearlyUnwarped) {
+  const auto s = sim::simulate("staircase", "sweep", sim::load_rig("sim-voicecoil"),
+                               {{"width", 256}, {"height", 192}, {"texture", "strong"}});
+  std::vector<cv::Mat> frames;
+  for (const auto& f : s.frames) frames.push_back(to_unit_grey(f, 12));
+  StabiliseParams all_corners;
+  all_corners.focus_fraction = 0.0;
+  const StabiliseResult ungated = stabilise_stack(frames, all_corners);
+  const StabiliseResult gated = stabilise_stack(frames, StabiliseParams{});
+  // Largest shift of any frame but the last onto the reference.
+  auto largest = [](const StabiliseResult& r) {
+    double m = 0.0;
+    for (std::size_t i = 0; i + 1 < r.to_reference.size(); ++i)
+      m = std::max(m, std::hypot(r.to_reference[i](0, 2), r.to_reference[i](1, 2)));
+    return m;
+  };
+  std::printf("still staircase: every corner -> %s, largest shift %.2f px; focus-gated -> %s, %.2f px (last frame %.2f)\n",
+              to_string(ungated.model), largest(ungated), to_string(gated.model), largest(gated),
+              std::hypot(gated.to_reference.back()(0, 2), gated.to_reference.back()(1, 2)));
+  EXPECT_GT(largest(ungated), 5.0);  // the failure being guarded
+  EXPECT_LT(largest(gated), 1.5);  // measured 0.97: a slow drift over the far frames
+  EXPECT_LT(gated.report.metrics["corners_in_focus_mean"].get<double>(),
+            gated.report.metrics["corners_detected_mean"].get<double>());
 }
 
 }  // namespace

@@ -98,6 +98,40 @@ TEST(SweepSession, InFocusIndexTruthPointsAtTheSharpestFrame) {
             s.meta["frames"][s.frames.size() - 1]["focus_distance_m"].get<double>());
 }
 
+// The truth for a stabilised result: on frame r's grid each pixel follows one scene point. A
+// shaken staircase's map must then be the still camera's map moved by frame r's shake (the
+// shake is a pure translation here), while the per-frame-grid `index` mixes scene points.
+TEST(SweepSession, InFocusIndexOnAReferenceFrameFollowsTheShake) {
+  const nlohmann::json base = small({{"noise", "none"}, {"texture", "strong"}});
+  nlohmann::json shaken_params = base;
+  shaken_params["shake_px"] = 1.5;
+  const auto still = simulate("staircase", "sweep", testing::rig("sim-voicecoil"), base);
+  const auto shaken = simulate("staircase", "sweep", testing::rig("sim-voicecoil"), shaken_params);
+  EXPECT_EQ(cv::norm(in_focus_index_in_frame(still, 3), still.index, cv::NORM_INF,
+                     still.index == still.index), 0.0);
+  const int ref = static_cast<int>(shaken.frames.size()) / 2;
+  const auto& m = shaken.truth["frames"][static_cast<std::size_t>(ref)]["shake"];
+  const int dx = static_cast<int>(std::lround(m[0][2].get<double>()));
+  const int dy = static_cast<int>(std::lround(m[1][2].get<double>()));
+  ASSERT_GT(std::abs(dx) + std::abs(dy), 1);  // the reference frame has moved
+  const cv::Mat carried = in_focus_index_in_frame(shaken, ref);
+  int compared = 0, agree = 0, agree_own_grid = 0;
+  for (int y = 12; y < still.index.rows - 12; ++y)
+    for (int x = 12; x < still.index.cols - 12; ++x) {
+      const int sx = x - dx, sy = y - dy;  // the still camera's pixel showing the same point
+      if (sx < 0 || sy < 0 || sx >= still.index.cols || sy >= still.index.rows) continue;
+      const float want = still.index.at<float>(sy, sx), got = carried.at<float>(y, x);
+      if (!std::isfinite(want) || !std::isfinite(got)) continue;
+      ++compared;
+      agree += std::abs(got - want) <= 0.5f;
+      agree_own_grid += std::abs(shaken.index.at<float>(y, x) - want) <= 0.5f;
+    }
+  ASSERT_GT(compared, 1000);
+  // Sub-pixel shake and the nearest-pixel carry leave a pixel of disagreement at each step edge.
+  EXPECT_GT(static_cast<double>(agree) / compared, 0.9);
+  EXPECT_LT(agree_own_grid, agree);
+}
+
 TEST(DiffusionPair, DiffusedFrameIsTheClearFrameConvolvedWithTheDiffusionKernel) {
   // Prop. 5.2.2: P2 = P1 ⊗ D_r, whatever the lens PSF. One card (constant Z behind the diffuser).
   const auto s = simulate("cards", "diffusion_pair", testing::rig("sim-lcos"),

@@ -40,6 +40,13 @@ using ProgressFn = std::function<void(int frames_done, int frames_total)>;
 SimulatedSession simulate(const std::string& scene, const std::string& mode, const nlohmann::json& rig,
                           const nlohmann::json& params = nlohmann::json::object(), const ProgressFn& progress = {});
 
+// A sweep's in-focus frame index on the pixel grid of frame `reference`: every frame's blur map is
+// carried onto that frame's pixels through the camera-shake transforms before the zero crossing
+// is found, so each pixel follows one scene point through the sweep. `index` is the same map on
+// each frame's own grid, which under shake mixes scene points; a stabilised result lives on the
+// reference frame's grid and is scored against this one. Equal to `index` without shake.
+cv::Mat in_focus_index_in_frame(const SimulatedSession& session, int reference);
+
 // Writes frames.tif, meta.json and truth/ (sharp.tif, depth.tif, blur.tif, index.tif for sweeps,
 // diffusion.tif for diffuser frames, truth.json) atomically into out_dir (created if missing).
 void write_session(const SimulatedSession& session, const std::filesystem::path& out_dir);

@@ -18,12 +18,27 @@ struct AllInFocusParams {
   // noise, every defocused frame keeps a noise floor of var(∇²) and together they outweigh the one
   // sharp frame; squaring keeps the ordering and lets the sharp frame dominate (pipeline/README.md).
   int power = 2;
+  // The Laplacian of eq 6.14 is taken after the pyramid's binomial smoothing (high_pass in
+  // index_map.hpp): the weights then rank frames by texture, not by their sensor noise. It costs
+  // resolution of small blur changes, so the sweep pipeline turns it on only for noisy stacks
+  // (noise_to_texture).
+  bool prefilter = false;
 };
+
+// Sensor noise σ of a frame by Immerkær's estimator (the mean |response| to the 3×3 mask
+// [1 −2 1; −2 4 −2; 1 −2 1], which cancels locally planar signal), in the frame's units.
+double noise_sigma(const cv::Mat& frame);
+
+// How much of the sharpest frame's Laplacian energy is noise: 20σ²/max_i var(∇²F_i), with σ the
+// smallest noise_sigma of the first, middle and last frames (the most defocused frame has the
+// least texture to leak into the estimate) and 20 the 3×3 Laplacian's noise gain.
+double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma = nullptr);
 
 // W_i of eq 6.14 for one CV_32F frame: var(Laplacian) over d×d, computed with two box filters.
 // `laplacian` and `scratch` are work buffers (reused between calls).
-void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch);
-cv::Mat focus_weight(const cv::Mat& frame, int d);
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch,
+                  bool prefilter = false);
+cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter = false);
 
 // Running sums of eq 6.13. Where every weight vanishes (a flat or saturated region) the result
 // falls back to the plain mean of the frames instead of dividing 0 by ε.

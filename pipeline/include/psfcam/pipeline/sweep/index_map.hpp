@@ -28,12 +28,16 @@ struct ScaleIndexMap {
 };
 
 // Eq 6.16's high-pass: the 3×3 Laplacian (the text lost the operator; the Laplacian matches the
-// one the weights of eq 6.14 use).
-void high_pass(const cv::Mat& image, cv::Mat& out);
+// one the weights of eq 6.14 use). With `prefilter` the image is first smoothed by the 5-tap
+// binomial [1 4 6 4 1]/16 (σ ≈ 1 px), the filter every pyramid reduction applies before it
+// decimates: at full resolution the bare Laplacian's band is where sensor noise outweighs texture
+// (its noise gain is √20), and the sharpest frame's advantage lies below that band.
+void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter = false);
 
 // Eq 6.15–6.16 at one scale. The pillbox of radius r is a (2r+1)² box (separable; a square window
 // instead of a disc changes the aggregate only at its corners).
-ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r);
+ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
+                                 bool prefilter = false);
 
 // The number of pyramid levels (≤ k) at which a (2r+1)² window still sees local structure: the
 // coarsest level keeps at least 4·(2r+1) pixels along the image's shorter side, so its window
@@ -74,6 +78,9 @@ struct IndexMapParams {
   // level-0 indices, and every coarser level is worse. This chooses the number of levels from the
   // stack itself: many for a fast sweep (large blur change per frame), few for a slow one.
   double min_level_agreement = 0.9;
+  // Level 0's high-pass smooths first (high_pass); coarser levels are already smoothed by their
+  // reduction. Off by default (SweepParams::hp_prefilter).
+  bool prefilter = false;
 };
 
 struct MultiScaleIndex {

@@ -42,6 +42,14 @@ struct StabiliseParams {
   // clip radius is left unregistered (identity): on weak texture LK follows noise, every model
   // then fits equally badly, and chaining such fits invents tens of pixels of motion.
   double min_inlier_fraction = 0.5;
+  // Corners are tracked only where one frame of the pair is near its sharpest: a corner is kept
+  // when max(S_i, S_i+1) ≥ focus_fraction · max_k S_k at its position (S = local Laplacian
+  // energy). Deeply defocused texture next to an occlusion edge moves as the blur changes (the
+  // occluder truncates the blur), so its tracks report motion on a static scene; tracks on
+  // near-focused texture do not. 0 keeps every corner. A pair left with fewer than
+  // `min_gated_tracks` corners keeps its sharpest ones.
+  double focus_fraction = 0.5;
+  int min_gated_tracks = 8;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).

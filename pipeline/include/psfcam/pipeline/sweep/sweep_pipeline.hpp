@@ -33,6 +33,14 @@ struct SweepParams {
   DogParams dog;
   double eps = 1e-10;
   int aif_power = 2;  // all-in-focus weights W^aif_power (AllInFocusParams::power)
+  // Binomial smoothing before the Laplacian (high_pass): of eq 6.14's weights (AllInFocusParams::
+  // prefilter) and of eq 6.16's level-0 cost (IndexMapParams::prefilter). Measured on the
+  // simulator (pipeline/README.md): the weights gain from it, the cost loses at occlusion edges.
+  // "auto" smooths the weights' input when noise_to_texture(frames) ≥ prefilter_noise_ratio;
+  // "on" / "off" force it.
+  std::string aif_prefilter = "auto";
+  double prefilter_noise_ratio = 0.03;
+  bool hp_prefilter = false;
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
@@ -57,7 +65,8 @@ using ProgressFn = std::function<void(double, const std::string&)>;
 // instead of recomputing eq 6.13 when stabilisation left the frames unwarped (identity model) and
 // it was made with the run's d and ε; otherwise it recomputes and says why in the report.
 struct StreamedAllInFocus {
-  cv::Mat image;
+  cv::Mat image;              // with params.prefilter
+  cv::Mat image_other;        // with the other prefilter setting (may be empty)
   AllInFocusParams params;
   int frames = 0;
 };
