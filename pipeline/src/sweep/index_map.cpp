@@ -172,6 +172,37 @@ cv::Mat merge_consistent(const std::vector<cv::Mat>& level_maps, double tau) {
   return out;
 }
 
+int keep_level0_beside_reliable(cv::Mat& reliable, const cv::Mat& level0, int r, double tau) {
+  const float big = std::numeric_limits<float>::max();
+  const cv::Mat missing = reliable != reliable;
+  cv::Mat lo = reliable.clone(), hi = reliable.clone();
+  lo.setTo(big, missing);
+  hi.setTo(-big, missing);
+  const cv::Mat window = cv::getStructuringElement(cv::MORPH_RECT, cv::Size(2 * r + 1, 2 * r + 1));
+  cv::erode(lo, lo, window);  // smallest reliable index in the window
+  cv::dilate(hi, hi, window);  // largest
+  const float t = static_cast<float>(tau);
+  std::atomic<int> kept{0};
+  cv::parallel_for_(cv::Range(0, reliable.rows), [&](const cv::Range& range) {
+    int k = 0;
+    for (int y = range.start; y < range.end; ++y) {
+      float* out = reliable.ptr<float>(y);
+      const float* l0 = level0.ptr<float>(y);
+      const float* a = lo.ptr<float>(y);
+      const float* b = hi.ptr<float>(y);
+      for (int x = 0; x < reliable.cols; ++x) {
+        if (!std::isnan(out[x]) || std::isnan(l0[x])) continue;
+        if (std::abs(l0[x] - a[x]) < t || std::abs(l0[x] - b[x]) < t) {
+          out[x] = l0[x];
+          ++k;
+        }
+      }
+    }
+    kept += k;
+  });
+  return kept;
+}
+
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
                                       const IndexMapParams& params) {
   StageTimer timer;
@@ -237,6 +268,9 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     out.levels_used = l + 1;
   }
   out.reliable = merge_consistent(out.level_maps, params.tau);
+  int kept = 0;
+  if (params.keep_level0_at_edges && out.levels_used > 1)
+    kept = keep_level0_beside_reliable(out.reliable, out.level_maps.front(), params.r, params.tau);
 
   const double total = static_cast<double>(size.area());
   const double reliable = static_cast<double>(cv::countNonZero(out.reliable == out.reliable));
@@ -261,6 +295,8 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
       "S_best within +-tau frames of the minimum (level 0 must, or the pixel is unreliable)";
   out.report.metrics["abstained_fraction_per_level"] = abstained;
   out.report.metrics["reliable_fraction"] = reliable / total;
+  out.report.metrics["level0_kept_beside_reliable_fraction"] = kept / total;
+  out.report.model["edge_keep"] = params.keep_level0_at_edges;
   out.report.time_ms = timer.elapsed_ms();
   return out;
 }

@@ -86,12 +86,13 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "aif_prefilter") p.aif_prefilter = v.is_boolean() ? (v.get<bool>() ? "on" : "off") : string_param(key, v);
     else if (key == "prefilter_noise_ratio") p.prefilter_noise_ratio = number_param(key, v);
     else if (key == "hp_prefilter") p.hp_prefilter = bool_param(key, v);
+    else if (key == "edge_keep") p.edge_keep = bool_param(key, v);
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -154,7 +155,8 @@ nlohmann::json to_json(const SweepParams& p) {
           {"aif_power", p.aif_power},
           {"aif_prefilter", p.aif_prefilter},
           {"prefilter_noise_ratio", p.prefilter_noise_ratio},
-          {"hp_prefilter", p.hp_prefilter}};
+          {"hp_prefilter", p.hp_prefilter},
+          {"edge_keep", p.edge_keep}};
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
@@ -237,7 +239,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     report_progress(0.4, "index_maps");
     check_cancel(cancel);
     MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
-                                                                    params.min_level_agreement, params.hp_prefilter});
+                                                                    params.min_level_agreement, params.hp_prefilter,
+                                                                    params.edge_keep});
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.

@@ -58,7 +58,8 @@ TEST(SweepPipeline, CardsWithOcclusionEdgesMatchDogBaseline) {
   // bands along the card edges); the "better than DoG on every scene" is not met here.
   // Squared all-in-focus weights (AllInFocusParams::power = 2) cost 0.01 at these edges (0.980 →
   // 0.971 against DoG's 0.983) while they fix the moving-balls scene and raise the bench and the
-  // staircase; this guards against falling further behind than that.
+  // staircase; keeping level-0 indices beside reliable ones (edge_keep) won back 0.007 (0.978).
+  // This guards against falling further behind than that.
   EXPECT_GT(ok, ok_dog - 0.015);
 }
 

@@ -90,16 +90,18 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
 // Floors below are what the implementation reaches today minus about 0.05 for the simulator's
 // evolution (noise draws, renderer changes); the targets (≥ 0.95 textured, ≥ 0.90 all,
 // ≥ 38 dB) are reported in pipeline/README.md with the figures. Measured when written: strong
-// 0.954 (DoG 0.985), with 1.5 px shake 0.963 (DoG 0.567).
+// 0.975 (DoG 0.985), with 1.5 px shake 0.970 (DoG 0.567).
 //
 // On this staircase the DoG baseline beats eq 6.16 (the "better than DoG" is not met):
 // every step edge is an occlusion edge with 30–100 px of blur on its far side, and the
-// comparison with the in-focus image spreads the near step's index 3–6 px over the far one (the
+// comparison with the in-focus image spreads the near step's index 2–4 px over the far one (the
 // d×d weights and the (2r+1)² window both straddle the edge), where DoG's narrower measure misses
-// 1–2 px. The assertion below is the part that holds: the index map is right on ≥ 90 %.
+// 1–2 px. What holds is the issue's ≥ 0.95 textured / ≥ 0.90 all, asserted with its own bounds
+// here (0.975 measured leaves 0.025 for noise draws and renderer changes).
 TEST(SweepSimulator, StaircaseStrongTexture) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}});
-  EXPECT_GT(p.zhou.within1_textured, 0.90);
+  EXPECT_GE(p.zhou.within1_textured, 0.95);
+  EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -148,7 +150,7 @@ TEST(SweepSimulator, MovingBalls) {
 // sub-pixel offset, in the band (σ 1–2 px) DoG ranks frames by.
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
-  EXPECT_GT(p.zhou.within1_textured, 0.91);
+  EXPECT_GE(p.zhou.within1_textured, 0.95);  // the target; 0.970 measured
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
 }
 

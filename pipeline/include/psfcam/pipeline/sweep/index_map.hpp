@@ -59,6 +59,12 @@ double level_agreement(const cv::Mat& level0, const cv::Mat& level, double tau);
 // a NaN in M_0 stays NaN.
 cv::Mat merge_consistent(const std::vector<cv::Mat>& level_maps, double tau);
 
+// Beside an occlusion edge the coarser levels' windows straddle both depths, so eq 6.17 rejects
+// level-0 indices that are right. Where `reliable` is NaN but `level0` has an index within τ of the
+// smallest or the largest reliable index in the (2r+1)² window around the pixel (a depth present
+// next to it), that index is kept. Returns the number of pixels kept; `reliable` is updated.
+int keep_level0_beside_reliable(cv::Mat& reliable, const cv::Mat& level0, int r, double tau);
+
 struct IndexMapParams {
   int r = 5;
   int k = 7;
@@ -81,6 +87,8 @@ struct IndexMapParams {
   // Level 0's high-pass smooths first (high_pass); coarser levels are already smoothed by their
   // reduction. Off by default (SweepParams::hp_prefilter).
   bool prefilter = false;
+  // keep_level0_beside_reliable after the merge (SweepParams::edge_keep).
+  bool keep_level0_at_edges = true;
 };
 
 struct MultiScaleIndex {

@@ -41,6 +41,7 @@ struct SweepParams {
   std::string aif_prefilter = "auto";
   double prefilter_noise_ratio = 0.03;
   bool hp_prefilter = false;
+  bool edge_keep = true;  // IndexMapParams::keep_level0_at_edges
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
