@@ -202,15 +202,18 @@ void BM_SweepEndToEnd(benchmark::State& state, const std::string& method) {
   state.counters["aif_psnr_dB"] = acc.psnr_db;
 }
 
-// Per pushed frame; 60 fps needs ≤ 16.7 ms.
+// Per pushed frame; 60 fps needs ≤ 16.7 ms. With the daemon's live settings (the weights' noise
+// prefilter on).
 void BM_StreamingPush(benchmark::State& state) {
   const auto& w = workload();
-  sw::StreamingAllInFocus s(kSize, kFrames, kBits);
+  sw::AllInFocusParams live;
+  live.prefilter = true;
+  sw::StreamingAllInFocus s(kSize, kFrames, kBits, live);
   int i = 0;
   for (auto _ : state) {
     if (i == kFrames) {
       state.PauseTiming();
-      s = sw::StreamingAllInFocus(kSize, kFrames, kBits);
+      s = sw::StreamingAllInFocus(kSize, kFrames, kBits, live);
       i = 0;
       state.ResumeTiming();
     }

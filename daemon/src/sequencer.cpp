@@ -565,7 +565,13 @@ json run_sweep(Run& run) {
   std::shared_ptr<pipeline::sweep::StreamingAllInFocus> live;
   if (run.req.process && ctx.cfg.run_pipeline_after_capture) {
     try {
-      live = std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n, cs.bit_depth);
+      // The batch stage smooths the weights' input for noisy stacks (SweepParams::aif_prefilter
+      // auto); sweep exposures are short and every simulated rig is that noisy, so the live sums
+      // use it. For a clean stack the batch stage recomputes the in-focus image and says so.
+      pipeline::sweep::AllInFocusParams live_params;
+      live_params.prefilter = true;
+      live = std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n, cs.bit_depth,
+                                                                    live_params);
     } catch (const std::exception& e) {
       run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
     }

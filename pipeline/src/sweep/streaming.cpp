@@ -26,7 +26,6 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   laplacian_.create(size, CV_32F);
   scratch_.create(size, CV_32F);
   accumulator_ = AllInFocusAccumulator(size, params.eps, params.power);
-  other_ = AllInFocusAccumulator(size, params.eps, params.power);
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
@@ -47,15 +46,13 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   focus_weight(f, params_.d, weight_, laplacian_, scratch_, params_.prefilter);
   sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
   accumulator_.add(f, weight_);
-  focus_weight(f, params_.d, weight_, laplacian_, scratch_, !params_.prefilter);
-  other_.add(f, weight_);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
 }
 
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  return plane * (frames_.size() + 3) + accumulator_.bytes() + other_.bytes();
+  return plane * (frames_.size() + 3) + accumulator_.bytes();
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -211,21 +211,17 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     }
     prefilter_choice["prefilter"] = prefilter;
     std::string streamed_unused;
-    const cv::Mat* streamed_image = nullptr;
     if (streamed) {
-      streamed_image = streamed->params.prefilter == prefilter ? &streamed->image : &streamed->image_other;
       if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
       else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
-               streamed->params.power != params.aif_power)
-        streamed_unused = "made with another d, eps or aif_power";
-      else if (streamed_image->empty())
-        streamed_unused = "not accumulated with the chosen prefilter";
-      else if (streamed->frames != n || streamed_image->size() != size || streamed_image->type() != CV_32FC1)
+               streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter)
+        streamed_unused = "made with another d, eps, aif_power or prefilter";
+      else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
     }
     AllInFocusResult aif;
     if (streamed && streamed_unused.empty()) {
-      aif.image = *streamed_image;
+      aif.image = streamed->image;
       aif.report.stage = "all_in_focus";
       aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
     } else {

@@ -40,7 +40,7 @@ TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   EXPECT_EQ(s.bytes_allocated(), before);
   EXPECT_EQ(&s.frames()[0], data0);
   EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
-  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u + 3u));  // frames, work buffers, two sets of sums
+  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u));
 }
 
 TEST(StreamingAllInFocus, RejectsBadPushes) {

@@ -1,8 +1,7 @@
 #pragma once
 // The per-frame half of the sweep pipeline for a live capture: the daemon pushes frames as they
 // arrive; each push converts the frame, computes its focus weight (eq 6.14) and adds it to the
-// running in-focus image (eq 6.13), with and without the weights' noise prefilter, so after the
-// last frame only the index maps remain to do.
+// running in-focus image (eq 6.13), so after the last frame only the index maps remain to do.
 // Every buffer is allocated at construction for the given frame count.
 
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
@@ -25,13 +24,8 @@ class StreamingAllInFocus {
 
   int pushed() const { return pushed_; }
   bool complete() const { return pushed_ == frame_count_; }
-  // The in-focus image so far (usable before the last frame, e.g. for a live preview), with the
-  // weights of params().prefilter; the other is kept too, because whether the batch stage uses
-  // the weights' noise prefilter is decided from the whole stack (SweepParams::aif_prefilter).
+  // The in-focus image so far (usable before the last frame, e.g. for a live preview).
   cv::Mat all_in_focus() const { return accumulator_.result(); }
-  cv::Mat all_in_focus(bool prefilter) const {
-    return prefilter == params_.prefilter ? accumulator_.result() : other_.result();
-  }
   // Frames as CV_32F 0..1, in index order (valid for pushed indices).
   const std::vector<cv::Mat>& frames() const { return frames_; }
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
@@ -51,7 +45,6 @@ class StreamingAllInFocus {
   std::vector<double> sharpness_;
   cv::Mat weight_, laplacian_, scratch_;
   AllInFocusAccumulator accumulator_;
-  AllInFocusAccumulator other_;  // the same sums with the other prefilter setting
   int pushed_ = 0;
 };
 

@@ -66,8 +66,7 @@ using ProgressFn = std::function<void(double, const std::string&)>;
 // instead of recomputing eq 6.13 when stabilisation left the frames unwarped (identity model) and
 // it was made with the run's d and ε; otherwise it recomputes and says why in the report.
 struct StreamedAllInFocus {
-  cv::Mat image;              // with params.prefilter
-  cv::Mat image_other;        // with the other prefilter setting (may be empty)
+  cv::Mat image;
   AllInFocusParams params;
   int frames = 0;
 };
