@@ -45,14 +45,23 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
   const std::size_t n = frames.size();
   double s = std::numeric_limits<double>::infinity();
   for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) s = std::min(s, noise_sigma(frames[i]));
+  // The Laplacian's variance from bands of 16 rows every 64 (a quarter of each frame): an estimate
+  // of a whole-frame statistic that needs no more (the filter reads the real rows around a band).
+  constexpr int kBand = 16, kPeriod = 64;
   std::vector<double> energy(n, 0.0);
   cv::parallel_for_(cv::Range(0, static_cast<int>(n)), [&](const cv::Range& range) {
     cv::Mat lap;
     for (int i = range.start; i < range.end; ++i) {
-      cv::Laplacian(frames[static_cast<std::size_t>(i)], lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
-      cv::Scalar mean, stddev;
-      cv::meanStdDev(lap, mean, stddev);
-      energy[static_cast<std::size_t>(i)] = stddev[0] * stddev[0];
+      const cv::Mat& f = frames[static_cast<std::size_t>(i)];
+      double sum = 0.0, sum2 = 0.0, count = 0.0;
+      for (int y = 0; y < f.rows; y += kPeriod) {
+        cv::Laplacian(f.rowRange(y, std::min(f.rows, y + kBand)), lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+        sum += cv::sum(lap)[0];
+        sum2 += lap.dot(lap);
+        count += static_cast<double>(lap.total());
+      }
+      const double mean = sum / count;
+      energy[static_cast<std::size_t>(i)] = std::max(0.0, sum2 / count - mean * mean);
     }
   });
   if (sigma) *sigma = s;
