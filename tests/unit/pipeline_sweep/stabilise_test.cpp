@@ -56,6 +56,24 @@ TEST(Stabilise, StaticStackNeedsNoMotionModel) {
   EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
 }
 
+// A 0.4 px jitter is real motion, but below min_motion_px a warp costs each frame its own
+// interpolation blur for less than it corrects: auto leaves the frames alone and says why; a
+// forced model still registers them.
+TEST(Stabilise, SubPixelMotionIsNotWorthAWarpUnlessForced) {
+  const cv::Mat scene = one_over_f_texture(kSize, 43);
+  auto motion = [](int i) { return shift(i % 2 ? 0.4 : 0.0, 0.0); };
+  const auto frames = moving_stack(scene, 8, motion, kSize);
+  const auto r = stabilise_stack(frames, StabiliseParams{});
+  EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
+  EXPECT_NE(r.report.model["reason"].get<std::string>().find("unwarped"), std::string::npos);
+  EXPECT_LT(r.report.metrics["max_corner_displacement_px"].get<double>(), 1.0);
+  StabiliseParams forced;
+  forced.mode = "translation";
+  const auto f = stabilise_stack(frames, forced);
+  EXPECT_EQ(f.model, MotionModel::translation);
+  EXPECT_LT(alignment_error_px(f, motion, 1, kSize), 0.1);  // registered to a tenth of a pixel
+}
+
 TEST(Stabilise, HandShakeIsTranslationAndIsRemoved) {
   const cv::Mat scene = one_over_f_texture({256, 224}, 42);
   // Shake of a few px between frames (scene is larger, so no border enters the frame).
