@@ -16,12 +16,15 @@ void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplaci
                   bool prefilter) {
   // eq 6.14: V(∇²P_i(x, d)) = E[L²] − E[L]² over the d×d patch, from two normalised box filters.
   high_pass(frame, laplacian, prefilter);
-  cv::multiply(laplacian, laplacian, scratch);
-  cv::boxFilter(scratch, weight, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  cv::sqrBoxFilter(laplacian, weight, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
   cv::boxFilter(laplacian, scratch, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-  cv::multiply(scratch, scratch, scratch);
-  cv::subtract(weight, scratch, weight);
-  cv::max(weight, 0.0, weight);  // rounding can leave tiny negatives
+  // One pass for E[L²] − E[L]², clamped at 0 (rounding can leave tiny negatives).
+  const int cols = weight.cols * weight.channels();
+  for (int y = 0; y < weight.rows; ++y) {
+    float* w = weight.ptr<float>(y);
+    const float* m = scratch.ptr<float>(y);
+    for (int x = 0; x < cols; ++x) w[x] = std::max(w[x] - m[x] * m[x], 0.0f);
+  }
 }
 
 cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
@@ -79,15 +82,33 @@ AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int powe
 }
 
 void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
-  const cv::Mat* w = &weight;
-  if (power_ > 1) {
-    cv::multiply(weight, weight, powered_);
-    for (int p = 2; p < power_; ++p) cv::multiply(powered_, weight, powered_);
-    w = &powered_;
+  CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
+            weight.size() == weighted_.size());
+  // One pass over the image for W^power, Σ W·F, Σ W and Σ F.
+  const int power = power_;
+  for (int y = 0; y < frame.rows; ++y) {
+    const float* f = frame.ptr<float>(y);
+    const float* w = weight.ptr<float>(y);
+    float* num = weighted_.ptr<float>(y);
+    float* den = weights_.ptr<float>(y);
+    float* sum = plain_.ptr<float>(y);
+    if (power == 2) {  // the default, kept branch-free so the compiler vectorises it
+      for (int x = 0; x < frame.cols; ++x) {
+        const float wp = w[x] * w[x];
+        num[x] += wp * f[x];
+        den[x] += wp;
+        sum[x] += f[x];
+      }
+      continue;
+    }
+    for (int x = 0; x < frame.cols; ++x) {
+      float wp = w[x];
+      for (int p = 1; p < power; ++p) wp *= w[x];
+      num[x] += wp * f[x];
+      den[x] += wp;
+      sum[x] += f[x];
+    }
   }
-  cv::accumulateProduct(frame, *w, weighted_);
-  cv::accumulate(*w, weights_);
-  cv::accumulate(frame, plain_);
   ++frames_;
 }
 

@@ -53,7 +53,7 @@ class AllInFocusAccumulator {
   std::size_t bytes() const { return 3 * weighted_.total() * sizeof(float); }
 
  private:
-  cv::Mat weighted_, weights_, plain_, powered_;
+  cv::Mat weighted_, weights_, plain_;
   double eps_ = 1e-10;
   int power_ = 2;
   int frames_ = 0;
