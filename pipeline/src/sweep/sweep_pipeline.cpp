@@ -73,6 +73,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "track_features") p.stabilise.max_features = int_param(key, v);
     else if (key == "track_precision_px") p.stabilise.tracking_precision_px = number_param(key, v);
     else if (key == "track_focus_fraction") p.stabilise.focus_fraction = number_param(key, v);
+    else if (key == "min_motion_px") p.stabilise.min_motion_px = number_param(key, v);
     else if (key == "seg_sigma") p.segmentation.sigma = number_param(key, v);
     else if (key == "seg_k") p.segmentation.k = number_param(key, v);
     else if (key == "seg_min_size") p.segmentation.min_size_px = int_param(key, v);
@@ -91,7 +92,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
-                              "track_features, track_precision_px, track_focus_fraction, seg_sigma, seg_k, seg_min_size, seg_downscale, "
+                              "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
                               "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
@@ -109,6 +110,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.stabilise.reference_frame >= -1, "reference_frame", "must be ≥ 0 (or -1 = middle)");
   require(p.stabilise.max_features >= 8, "track_features", "must be ≥ 8");
   require(p.stabilise.tracking_precision_px > 0.0, "track_precision_px", "must be > 0");
+  require(p.stabilise.min_motion_px >= 0.0, "min_motion_px", "must be ≥ 0 px (0 applies any chosen model)");
   require(p.stabilise.focus_fraction >= 0.0 && p.stabilise.focus_fraction <= 1.0, "track_focus_fraction",
           "must be in [0, 1] (0 tracks every corner)");
   require(p.segmentation.sigma >= 0.0, "seg_sigma", "must be ≥ 0");
@@ -143,6 +145,7 @@ nlohmann::json to_json(const SweepParams& p) {
           {"track_features", p.stabilise.max_features},
           {"track_precision_px", p.stabilise.tracking_precision_px},
           {"track_focus_fraction", p.stabilise.focus_fraction},
+          {"min_motion_px", p.stabilise.min_motion_px},
           {"seg_sigma", p.segmentation.sigma},
           {"seg_k", p.segmentation.k},
           {"seg_min_size", p.segmentation.min_size_px},
