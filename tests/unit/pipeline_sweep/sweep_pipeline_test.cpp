@@ -4,6 +4,7 @@
 #include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
+#include <opencv2/imgcodecs.hpp>
 
 #include <fstream>
 
@@ -158,6 +159,45 @@ TEST(SweepSession, WritesResultsAndReport) {
   ctx.cancel = nullptr;
   ctx.params = {{"bogus", 1}};
   EXPECT_THROW(run_session("sweep", ctx), PipelineError);
+  fs::remove_all(dir);
+}
+
+// What a camera without psfcam gives: a folder of 8-bit colour JPEGs named in focus order and no
+// meta.json. The in-focus image, the index map and the confidence come back (no depth: no focus
+// distances), in grey, and report.json says the input was colour.
+TEST(SweepSession, FolderOfColourJpegsWithoutMetadata) {
+  const fs::path dir = fs::temp_directory_path() / "psfcam_sweep_jpeg_test";
+  fs::remove_all(dir);
+  fs::create_directories(dir / "in");
+  const cv::Size size(128, 96);
+  constexpr int n = 12;
+  const auto s = render_stack(one_over_f_texture(size, 106), staircase_index(size, 3, 2.0f, 9.0f), n, 0.8, 0.002, 6);
+  for (int i = 0; i < n; ++i) {
+    cv::Mat grey8, bgr;
+    s.frames[static_cast<std::size_t>(i)].convertTo(grey8, CV_8U, 255.0);
+    cv::Mat channels[] = {grey8 * 0.9, grey8, grey8 * 0.8};  // a tinted colour image
+    cv::merge(channels, 3, bgr);
+    char name[32];
+    std::snprintf(name, sizeof name, "IMG_%04d.jpg", 100 + i);
+    ASSERT_TRUE(cv::imwrite((dir / "in" / name).string(), bgr, {cv::IMWRITE_JPEG_QUALITY, 92}));
+  }
+  RunContext ctx;
+  ctx.session_dir = dir / "in";
+  ctx.out_dir = dir / "out";
+  const nlohmann::json report = run_session("sweep", ctx);
+  for (const char* f : {"allfocus.tif", "index.tif", "confidence.tif", "allfocus.png", "index.png", "confidence.png",
+                        "report.json"})
+    EXPECT_TRUE(fs::exists(ctx.out_dir / f)) << f;
+  EXPECT_FALSE(fs::exists(ctx.out_dir / "depth.tif"));
+  EXPECT_TRUE(report["input"]["colour"].get<bool>());
+  EXPECT_EQ(report["frames"], n);
+  const auto index = imageio::read_tiff(ctx.out_dir / "index.tif");
+  ASSERT_EQ(index.size(), 1u);
+  const double ok = fraction_within(index[0], s.true_index, 1.0, {}, 6);
+  std::printf("colour JPEG folder: within ±1 %.4f\n", ok);
+  // Measured 0.981. The bound is the all-pixel target: 8-bit quantisation and JPEG block
+  // artefacts are noise the pipeline must live with, not a reason for a lower bar.
+  EXPECT_GE(ok, 0.9);
   fs::remove_all(dir);
 }
 
