@@ -484,6 +484,9 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
           cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), cv::INTER_CUBIC,
                          cv::BORDER_REPLICATE);
         std::swap(f, warped);
+        // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
+        // share pixels): the next warp must not write into it.
+        warped.release();
       }
     }, cv::getNumThreads());
   }

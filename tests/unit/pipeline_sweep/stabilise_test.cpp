@@ -74,6 +74,21 @@ TEST(Stabilise, SubPixelMotionIsNotWorthAWarpUnlessForced) {
   EXPECT_LT(alignment_error_px(f, motion, 1, kSize), 0.1);  // registered to a tenth of a pixel
 }
 
+// The stack is taken by value, and cv::Mat copies share pixels: warping must leave the caller's
+// frames as they were. (It once wrote each warp into the previous frame's buffer, so a second
+// run on the same frames — the DoG baseline after eq 6.16 in the simulator tests — saw every
+// frame replaced by a warped neighbour; DoG fell from 0.98 to 0.57 on the shaken staircase.)
+TEST(Stabilise, CallersFramesAreNotOverwritten) {
+  const cv::Mat scene = one_over_f_texture({256, 224}, 44);
+  auto motion = [](int i) { return shift(1.5 * i, -1.0 * i); };
+  const auto frames = moving_stack(scene, 6, motion, kSize);
+  std::vector<cv::Mat> before;
+  for (const auto& f : frames) before.push_back(f.clone());
+  const auto r = stabilise_stack(frames, StabiliseParams{});  // shallow copies of `frames`
+  ASSERT_NE(r.model, MotionModel::identity);
+  for (std::size_t i = 0; i < frames.size(); ++i) EXPECT_EQ(cv::norm(frames[i], before[i], cv::NORM_INF), 0.0) << i;
+}
+
 TEST(Stabilise, HandShakeIsTranslationAndIsRemoved) {
   const cv::Mat scene = one_over_f_texture({256, 224}, 42);
   // Shake of a few px between frames (scene is larger, so no border enters the frame).

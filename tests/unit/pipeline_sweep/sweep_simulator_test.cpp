@@ -145,13 +145,13 @@ TEST(SweepSimulator, MovingBalls) {
 }
 
 // A 1.5 px-per-frame random walk (24 px over the sweep), scored on the reference frame's grid.
-// DoG gets the same stabilised frames and reaches 0.57 (0.985 without shake). Why is not
-// established; a candidate is the warps' cubic interpolation, which smooths each frame by its own
-// sub-pixel offset, in the band (σ 1–2 px) DoG ranks frames by.
+// DoG reaches 0.983 here, above eq 6.16 (as without shake). It once showed 0.57: stabilisation
+// wrote each warp into the buffer of the caller's previous frame, so the DoG run, second on the
+// same frames, saw scrambled ones (Stabilise.CallersFramesAreNotOverwritten).
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
   EXPECT_GE(p.zhou.within1_textured, 0.95);  // the target; 0.970 measured
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
+  EXPECT_GE(p.dog.within1_textured, 0.95);   // the baseline sees the same registered frames
 }
 
 }  // namespace
