@@ -21,6 +21,13 @@ using proto::RpcError;
 
 namespace {
 
+// The request field a pipeline error names: pipeline parsers already say "params.<key>" for the
+// request's own parameters; other fields are relative to the request's params.
+std::string params_field(const std::string& field) {
+  return field.rfind("params.", 0) == 0 ? field : "params." + field;
+}
+
+
 RpcError from_device_error(const drivers::DeviceError& e) {
   return RpcError(e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
                   e.device() + ": " + e.what(),
@@ -411,7 +418,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
       const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
       return {{"target", plan.target_frame}, {"frames", plan.frames}};
     } catch (const pipeline::PipelineError& e) {
-      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
     }
   }
   if (m == "aperture.upload") {
@@ -439,7 +446,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     try {
       return pipeline::evaluate_apertures(q);
     } catch (const pipeline::PipelineError& e) {
-      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
     }
   }
   if (m == "aperture.optimize") {
@@ -463,7 +470,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
             },
             &j.cancel);
       } catch (const pipeline::PipelineError& e) {
-        throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+        throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
       }
     });
     return {{"job", job->id}};

@@ -113,6 +113,32 @@ class DaemonBasics(unittest.TestCase):
         with self.d.client() as c:
             self.assertIn("state", c.call("system.status"))
 
+    def test_aperture_optimize_runs_the_chosen_search(self):
+        # A small budget (400 patterns x 2 generations) keeps it short; what is checked is that the
+        # daemon runs the search asked for and reports it, and refuses what it cannot do by name.
+        with self.d.client() as c:
+            job = c.call("aperture.optimize", {"sigma": 0.01, "population": 400, "generations": 2,
+                                               "search": "random_linear", "patience": 20})["job"]
+            final = c.wait_job(job, timeout=120)
+            self.assertEqual(final["state"], "done", final)
+            res = final["result"]
+            self.assertEqual(res["search"]["method"], "randomised linear (fig 3.2)", res["search"])
+            self.assertEqual(res["search"]["patience"], 20)
+            self.assertGreater(res["evaluations"], 0)
+            self.assertGreater(res["R"], 0.0)
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("aperture.optimize", {"sigma": 0.01, "search": "annealing"})
+            self.assertEqual(e.exception.data["field"], "params.search")
+            # The GA keeps `keep` of `population`: a smaller population is refused when the job
+            # starts, naming the field.
+            job = c.call("aperture.optimize", {"sigma": 0.01, "population": 30, "keep": 40})["job"]
+            final = c.wait_job(job, timeout=60)
+            self.assertEqual((final["state"], final["error"]["data"]["field"]), ("failed", "params.keep"), final)
+            job = c.call("aperture.optimize", {"sigma": 0.01, "pair": True, "search": "random"})["job"]
+            final = c.wait_job(job, timeout=60)
+            self.assertEqual(final["state"], "failed", final)
+            self.assertEqual(final["error"]["data"]["field"], "params.search", final["error"])
+
     def test_session_read_refuses_paths_outside_the_session(self):
         with self.d.client() as c:
             final = c.capture("coded_pair", {"exposure_us": 2000}, process=False)
