@@ -214,6 +214,15 @@ def slice_summary(s):
     return {"min": min(s[1:]), "first_dip_cycles_per_px": first_dip}
 
 
+def style_slice_axis(ax, title, top):
+    """Axis of a horizontal power-spectrum slice: log scale down to 1e-7, grid and legend."""
+    ax.set_xlabel("ξ (cycles/px), horizontal slice")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_ylim(1e-7, top)
+
+
 def chart_spectra(psfcam, out, bank):
     """Fig 3.3: |K(xi)|^2 along the horizontal frequency axis at the evaluation blur (26 px)."""
     blur = 26
@@ -232,11 +241,7 @@ def chart_spectra(psfcam, out, bank):
         result["b"][f"bank σ = {sig:g}"] = {"slice": s, **slice_summary(s)}
     for ax, title in zip(axes, ["(a) references and the pattern optimised for σ = 0.001",
                                 "(b) patterns optimised for three noise levels"]):
-        ax.set_xlabel("ξ (cycles/px), horizontal slice")
-        ax.set_title(title, fontsize=10)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_ylim(1e-7, 1.5)
+        style_slice_axis(ax, title, 1.5)
     axes[0].set_ylabel("|K(ξ)|² (unit-sum PSF), blur 26 px")
     save(fig, out, "spectra.png")
     return result
@@ -259,11 +264,7 @@ def chart_pair_spectra(psfcam, out, bank):
         ax.semilogy(freqs, s1, ls="--", label=f"|K|² {names[0]}")
         ax.semilogy(freqs, s2, ls="--", label=f"|K|² {names[1]}")
         ax.semilogy(freqs, joint, color="k", lw=1.5, label="joint |K₁|² + |K₂|²")
-        ax.set_title(f"{title}, d* = {blur} px", fontsize=10)
-        ax.set_xlabel("ξ (cycles/px), horizontal slice")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_ylim(1e-7, 3)
+        style_slice_axis(ax, f"{title}, d* = {blur} px", 3)
     axes[0].set_ylabel("power spectrum")
     save(fig, out, "pair_spectra.png")
     return result

@@ -63,29 +63,22 @@ inline const std::vector<Method>& methods() {
   return m;
 }
 
-inline std::string method_id(Method m) {
-  switch (m) {
-    case Method::kCodedPair:
-      return "coded_pair";
-    case Method::kCircularPair:
-      return "circular_pair";
-    case Method::kTwoFocalPlanes:
-      return "two_focal_planes";
-  }
-  return "";
+struct MethodNames {
+  const char* id;
+  const char* label;
+};
+
+// Indexed by Method.
+inline const MethodNames& method_names(Method m) {
+  static const MethodNames names[] = {
+      {"coded_pair", "optimised coded pair (pair-A/B, focus 1.2 m)"},
+      {"circular_pair", "circular pair, ratio 1.5 (focus 0.8 m)"},
+      {"two_focal_planes", "two focal planes, circular (0.8 m, 1.8 m)"}};
+  return names[static_cast<int>(m)];
 }
 
-inline std::string method_label(Method m) {
-  switch (m) {
-    case Method::kCodedPair:
-      return "optimised coded pair (pair-A/B, focus 1.2 m)";
-    case Method::kCircularPair:
-      return "circular pair, ratio 1.5 (focus 0.8 m)";
-    case Method::kTwoFocalPlanes:
-      return "two focal planes, circular (0.8 m, 1.8 m)";
-  }
-  return "";
-}
+inline std::string method_id(Method m) { return method_names(m).id; }
+inline std::string method_label(Method m) { return method_names(m).label; }
 
 struct Setup {
   int width = 256;

@@ -34,9 +34,11 @@ int int_param(const std::string& key, const nlohmann::json& v) {
   return static_cast<int>(x);
 }
 
+// Like the numbers, a boolean may come as text ("--set edge_keep=false" from a shell).
 bool bool_param(const std::string& key, const nlohmann::json& v) {
-  if (!v.is_boolean()) throw PipelineError("params." + key, "must be true or false");
-  return v.get<bool>();
+  if (v.is_boolean()) return v.get<bool>();
+  if (v == "true" || v == "false") return v == "true";
+  throw PipelineError("params." + key, "params." + key + " must be true or false, got " + v.dump());
 }
 
 std::string string_param(const std::string& key, const nlohmann::json& v) {

@@ -107,6 +107,23 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
   EXPECT_THROW(parse_sweep_params({{"method", "graphcut"}}), PipelineError);
   EXPECT_THROW(parse_sweep_params({{"stabilise", "rigid"}}), PipelineError);
   EXPECT_THROW(parse_sweep_params({{"tau", "abc"}}), PipelineError);
+  // The parameters added for the simulator scenes: wrong types and ranges name the key.
+  for (const auto& [key, bad] : std::vector<std::pair<std::string, nlohmann::json>>{
+           {"aif_prefilter", "sometimes"}, {"aif_prefilter", 3}, {"prefilter_noise_ratio", -0.1},
+           {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5}, {"min_motion_px", -1}}) {
+    try {
+      parse_sweep_params({{key, bad}});
+      ADD_FAILURE() << key << " = " << bad.dump() << " was accepted";
+    } catch (const PipelineError& e) {
+      EXPECT_EQ(e.field(), "params." + key) << bad.dump();
+    }
+  }
+  const SweepParams q = parse_sweep_params({{"edge_keep", "false"}, {"hp_prefilter", true}, {"aif_prefilter", false},
+                                            {"min_motion_px", "0"}});
+  EXPECT_FALSE(q.edge_keep);
+  EXPECT_TRUE(q.hp_prefilter);
+  EXPECT_EQ(q.aif_prefilter, "off");
+  EXPECT_DOUBLE_EQ(q.stabilise.min_motion_px, 0.0);
   const SweepParams p = parse_sweep_params({{"d", "9"}, {"tau", "1.5"}, {"method", "dog"}, {"stabilise", "off"}});
   EXPECT_EQ(p.d, 9);
   EXPECT_DOUBLE_EQ(p.tau, 1.5);
