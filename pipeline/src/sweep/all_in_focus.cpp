@@ -6,6 +6,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <limits>
 #include <mutex>
@@ -31,6 +32,48 @@ cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
   cv::Mat w, l, s;
   focus_weight(frame, d, w, l, s, prefilter);
   return w;
+}
+
+void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half, cv::Mat& laplacian,
+                         cv::Mat& scratch) {
+  cv::pyrDown(frame, half, cv::Size(), cv::BORDER_REFLECT);
+  focus_weight(half, coarse_d, weight, laplacian, scratch, false);
+}
+
+double fine_noise_gain(bool prefilter) {
+  // The high-pass is linear and shift-invariant: its response to an impulse is its kernel, and
+  // white noise of unit variance leaves the sum of the kernel's squares.
+  cv::Mat impulse(15, 15, CV_32F, cv::Scalar(0)), response;
+  impulse.at<float>(7, 7) = 1.0f;
+  high_pass(impulse, response, prefilter);
+  return response.dot(response);
+}
+
+double coarse_noise_gain() {
+  // One half-size output pixel is Σ_k L_k·(B∗n)(2(p+k)): the 5×5 binomial B placed at twice each
+  // Laplacian tap's offset. Its squares summed are the output's variance for unit white noise.
+  static const double gain = [] {
+    const double b[5] = {1 / 16.0, 4 / 16.0, 6 / 16.0, 4 / 16.0, 1 / 16.0};
+    const int taps[5][3] = {{0, 0, -4}, {-1, 0, 1}, {1, 0, 1}, {0, -1, 1}, {0, 1, 1}};
+    double h[9][9] = {};
+    for (const auto& t : taps)
+      for (int y = 0; y < 5; ++y)
+        for (int x = 0; x < 5; ++x) h[2 + 2 * t[0] + y][2 + 2 * t[1] + x] += t[2] * b[y] * b[x];
+    double sum = 0.0;
+    for (const auto& row : h)
+      for (double v : row) sum += v * v;
+    return sum;
+  }();
+  return gain;
+}
+
+TierFloors tier_floors(const AllInFocusParams& params, double sigma) {
+  TierFloors f;
+  if (params.coarse_d <= 0 || !(sigma > 0.0)) return f;
+  f.fine_noise = sigma * sigma * fine_noise_gain(params.prefilter);
+  f.coarse_noise = sigma * sigma * coarse_noise_gain();
+  f.fine_threshold = params.scale_snr * f.fine_noise;
+  return f;
 }
 
 double noise_sigma(const cv::Mat& frame) {
@@ -72,18 +115,57 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
   return texture > 0.0 ? 20.0 * s * s / texture : 1.0;
 }
 
-AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power)
+AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool coarse)
     : weighted_(size, CV_32F, cv::Scalar(0)),
       weights_(size, CV_32F, cv::Scalar(0)),
       plain_(size, CV_32F, cv::Scalar(0)),
       eps_(eps),
       power_(power) {
   if (power < 1 || power > 4) throw PipelineError("params.aif_power", "the weight power must be 1..4");
+  if (coarse) {
+    weighted_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
+    weights_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
+    max_fine_ = cv::Mat(size, CV_32F, cv::Scalar(0));
+    max_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
+  }
 }
 
-void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
+namespace {
+
+inline float powered(float w, int power) {
+  float wp = w;
+  for (int p = 1; p < power; ++p) wp *= w;
+  return wp;
+}
+
+}  // namespace
+
+void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight, const cv::Mat& coarse_weight) {
   CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
             weight.size() == weighted_.size());
+  if (coarse()) {
+    CV_Assert(coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
+              coarse_weight.rows == (frame.rows + 1) / 2);
+    // The coarse tier: each half-size weight serves its 2×2 block of full-size pixels (the weights
+    // vary over 2·coarse_d px, so the block steps are far below their own variation).
+    const int power = power_;
+    for (int y = 0; y < frame.rows; ++y) {
+      const float* f = frame.ptr<float>(y);
+      const float* w = weight.ptr<float>(y);
+      const float* wc = coarse_weight.ptr<float>(y / 2);
+      float* num = weighted_coarse_.ptr<float>(y);
+      float* den = weights_coarse_.ptr<float>(y);
+      float* mx = max_fine_.ptr<float>(y);
+      float* mc = max_coarse_.ptr<float>(y);
+      for (int x = 0; x < frame.cols; ++x) {
+        const float wp = powered(wc[x / 2], power);
+        num[x] += wp * f[x];
+        den[x] += wp;
+        mx[x] = std::max(mx[x], w[x]);
+        mc[x] = std::max(mc[x], wc[x / 2]);
+      }
+    }
+  }
   // One pass over the image for W^power, Σ W·F, Σ W and Σ F.
   const int power = power_;
   for (int y = 0; y < frame.rows; ++y) {
@@ -102,8 +184,7 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
       continue;
     }
     for (int x = 0; x < frame.cols; ++x) {
-      float wp = w[x];
-      for (int p = 1; p < power; ++p) wp *= w[x];
+      const float wp = powered(w[x], power);
       num[x] += wp * f[x];
       den[x] += wp;
       sum[x] += f[x];
@@ -118,18 +199,37 @@ void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
     other.weighted_.copyTo(weighted_);
     other.weights_.copyTo(weights_);
     other.plain_.copyTo(plain_);
+    if (other.coarse()) {
+      other.weighted_coarse_.copyTo(weighted_coarse_);
+      other.weights_coarse_.copyTo(weights_coarse_);
+      other.max_fine_.copyTo(max_fine_);
+      other.max_coarse_.copyTo(max_coarse_);
+    }
     eps_ = other.eps_;
     power_ = other.power_;
   } else {
     weighted_ += other.weighted_;
     weights_ += other.weights_;
     plain_ += other.plain_;
+    if (coarse() && other.coarse()) {
+      weighted_coarse_ += other.weighted_coarse_;
+      weights_coarse_ += other.weights_coarse_;
+      cv::max(max_fine_, other.max_fine_, max_fine_);
+      cv::max(max_coarse_, other.max_coarse_, max_coarse_);
+    }
   }
   frames_ += other.frames_;
 }
 
-cv::Mat AllInFocusAccumulator::result() const {
+cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_fraction, cv::Mat* evidence) const {
+  if (coarse_fraction) *coarse_fraction = 0.0;
+  if (evidence) evidence->release();
   if (frames_ == 0) return cv::Mat();
+  const bool tiers = coarse() && floors.fine_threshold > 0.0;
+  const float floor = static_cast<float>(floors.fine_threshold);
+  const float noise_fine = static_cast<float>(floors.fine_noise), noise_coarse = static_cast<float>(floors.coarse_noise);
+  if (evidence && coarse()) evidence->create(weighted_.size(), CV_32F);
+  std::atomic<long> on_coarse{0};
   // eq 6.13 with ε·mean added to the numerator: (ΣW·F + ε·F̄)/(ΣW + ε) is eq 6.13 wherever the
   // weights are non-negligible and the mean frame where they all vanish.
   const int rows = weighted_.rows, cols = weighted_.cols;
@@ -143,8 +243,28 @@ cv::Mat AllInFocusAccumulator::result() const {
       const float* sum = plain_.ptr<float>(y);
       float* o = out.ptr<float>(y);
       for (int x = 0; x < cols; ++x) o[x] = (num[x] + eps * sum[x] * inv_n) / (den[x] + eps);
+      if (!coarse()) continue;
+      const float* mx = max_fine_.ptr<float>(y);
+      const float* mc = max_coarse_.ptr<float>(y);
+      const float* cnum = weighted_coarse_.ptr<float>(y);
+      const float* cden = weights_coarse_.ptr<float>(y);
+      float* ev = evidence && coarse() ? evidence->ptr<float>(y) : nullptr;
+      long c = 0;
+      for (int x = 0; x < cols; ++x) {
+        const bool on_fine = !tiers || mx[x] >= floor;
+        if (!on_fine) {
+          o[x] = (cnum[x] + eps * sum[x] * inv_n) / (cden[x] + eps);
+          ++c;
+        }
+        if (ev) {
+          const float peak = on_fine ? mx[x] : mc[x], noise = on_fine ? noise_fine : noise_coarse;
+          ev[x] = peak > 0.0f ? std::clamp(1.0f - noise / peak, 0.0f, 1.0f) : 0.0f;
+        }
+      }
+      on_coarse += c;
     }
   });
+  if (coarse_fraction) *coarse_fraction = static_cast<double>(on_coarse) / static_cast<double>(out.total());
   return out;
 }
 
@@ -155,22 +275,48 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
     throw PipelineError("params.d", "d must be an odd patch size ≥ 3, got " + std::to_string(params.d));
   const cv::Size size = frames.front().size();
   // One accumulator per worker, merged at the end (two cores, frames are independent).
+  if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
+    throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
+                                               std::to_string(params.coarse_d));
+  if (!(params.scale_snr > 0.0))
+    throw PipelineError("params.scale_snr", "scale_snr must be > 0, got " + std::to_string(params.scale_snr));
+  double sigma = params.noise_sigma;
+  if (params.coarse_d > 0 && sigma < 0.0) {
+    sigma = std::numeric_limits<double>::infinity();
+    const std::size_t n = frames.size();
+    for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) sigma = std::min(sigma, noise_sigma(frames[i]));
+  }
+  const bool coarse = params.coarse_d > 0;
   std::mutex mutex;
-  AllInFocusAccumulator total(size, params.eps, params.power);
+  AllInFocusAccumulator total(size, params.eps, params.power, coarse);
   std::vector<double> sharpness(frames.size(), 0.0);
   cv::parallel_for_(cv::Range(0, static_cast<int>(frames.size())), [&](const cv::Range& range) {
-    AllInFocusAccumulator local(size, params.eps, params.power);
-    cv::Mat w, l, s;
+    AllInFocusAccumulator local(size, params.eps, params.power, coarse);
+    cv::Mat w, l, s, wc, half;
     for (int i = range.start; i < range.end; ++i) {
-      focus_weight(frames[static_cast<std::size_t>(i)], params.d, w, l, s, params.prefilter);
+      const cv::Mat& f = frames[static_cast<std::size_t>(i)];
+      focus_weight(f, params.d, w, l, s, params.prefilter);
       sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
-      local.add(frames[static_cast<std::size_t>(i)], w);
+      if (coarse) coarse_focus_weight(f, params.coarse_d, wc, half, l, s);
+      local.add(f, w, wc);
     }
     std::lock_guard<std::mutex> lock(mutex);
     total.merge(local);
   }, cv::getNumThreads());
   AllInFocusResult result;
-  result.image = total.result();
+  double coarse_fraction = 0.0;
+  const TierFloors floors = tier_floors(params, sigma);
+  result.image = total.result(floors, &coarse_fraction, &result.evidence);
+  if (coarse) {
+    result.report.model["coarse_d"] = params.coarse_d;
+    result.report.model["scale_snr"] = params.scale_snr;
+    result.report.model["scale_rule"] =
+        "coarse tier (pyramid level 1, coarse_d x coarse_d) where max_i W_i < scale_snr x sigma^2 x "
+        "the high-pass's noise gain";
+    result.report.metrics["noise_sigma"] = sigma;
+    result.report.metrics["fine_threshold"] = floors.fine_threshold;
+    result.report.metrics["coarse_fraction"] = coarse_fraction;
+  }
   result.report.stage = "all_in_focus";
   result.report.model["d"] = params.d;
   result.report.model["eps"] = params.eps;

@@ -25,7 +25,7 @@ void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
 }
 
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
-                                 bool prefilter) {
+                                 bool prefilter, Similarity similarity) {
   if (frames.empty()) throw PipelineError("frames", "index map: empty stack");
   if (r < 1) throw PipelineError("params.r", "r must be ≥ 1, got " + std::to_string(r));
   const cv::Size size = all_in_focus.size();
@@ -36,6 +36,7 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   out.cost_before.create(size, CV_32F);
   out.cost_after.create(size, CV_32F);
   out.cost_mean.create(size, CV_32F);
+  out.cost_far.create(size, CV_32F);
   const int n = static_cast<int>(frames.size());
   const int window = 2 * r + 1;
 
@@ -45,7 +46,19 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     const int rows = st.end - st.begin, cols = size.width;
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
     cv::Mat hp_ref, hp, diff, cost, prev(rows, cols, CV_32F), sum(rows, cols, CV_32F, cv::Scalar(0));
+    // For the smallest cost more than kFar frames from the minimum: the costs of the two frames
+    // before the previous one, the least cost of the frames before those, and the least cost since
+    // kFar frames after the running minimum.
+    constexpr int kFar = 2;
+    cv::Mat prev2(rows, cols, CV_32F, cv::Scalar(inf)), prev3(rows, cols, CV_32F, cv::Scalar(inf));
+    cv::Mat lagged_min(rows, cols, CV_32F, cv::Scalar(inf)), before_best(rows, cols, CV_32F, cv::Scalar(inf));
+    cv::Mat after_best(rows, cols, CV_32F, cv::Scalar(inf));
+    prev.setTo(inf);
+    cv::Mat ref_energy, energy;
     high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
+    const bool ncc = similarity == Similarity::ncc;
+    const cv::Size box(window, window);
+    if (ncc) cv::sqrBoxFilter(hp_ref, ref_energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
     cv::Mat best_frame = out.best_frame.rowRange(st.begin, st.end);
     cv::Mat cost_best = out.cost_best.rowRange(st.begin, st.end);
     cv::Mat cost_before = out.cost_before.rowRange(st.begin, st.end);
@@ -56,8 +69,25 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     best_frame.setTo(0);
     for (int i = 0; i < n; ++i) {
       high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
-      cv::absdiff(hp, hp_ref, diff);  // eq 6.16: |H(F_i) − H(I)|, then the local window
-      cv::blur(diff, cost, cv::Size(window, window), cv::Point(-1, -1), cv::BORDER_REFLECT);
+      if (ncc) {
+        // 1 − the normalised correlation of H(F_i) and H(I) over the window. A frame that holds
+        // less texture than I in that band scores as badly as one that holds more.
+        cv::multiply(hp, hp_ref, diff);
+        cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
+        cv::sqrBoxFilter(hp, energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+        for (int y = 0; y < rows; ++y) {
+          float* c = cost.ptr<float>(y + off);
+          const float* e = energy.ptr<float>(y + off);
+          const float* er = ref_energy.ptr<float>(y + off);
+          for (int x = 0; x < cols; ++x) {
+            const float norm = e[x] * er[x];
+            c[x] = norm > 0.0f ? 1.0f - c[x] / std::sqrt(norm) : 1.0f;
+          }
+        }
+      } else {
+        cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
+        cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
+      }
       for (int y = 0; y < rows; ++y) {
         const float* s = cost.ptr<float>(y + off);
         float* p = prev.ptr<float>(y);
@@ -66,22 +96,35 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
         float* b = cost_best.ptr<float>(y);
         float* bb = cost_before.ptr<float>(y);
         float* ba = cost_after.ptr<float>(y);
+        float* p2 = prev2.ptr<float>(y);
+        float* p3 = prev3.ptr<float>(y);
+        float* lag = lagged_min.ptr<float>(y);
+        float* before = before_best.ptr<float>(y);
+        float* after = after_best.ptr<float>(y);
         for (int x = 0; x < cols; ++x) {
           const float v = s[x];
+          lag[x] = std::min(lag[x], p3[x]);  // least cost of frames 0 … i − kFar − 1
           if (v < b[x]) {  // eq 6.15: running argmin over frames
             bb[x] = i > 0 ? p[x] : inf;
             b[x] = v;
             ba[x] = inf;
             idx[x] = i;
-          } else if (idx[x] == i - 1) {
-            ba[x] = v;
+            before[x] = lag[x];
+            after[x] = inf;
+          } else {
+            if (idx[x] == i - 1) ba[x] = v;
+            if (i - idx[x] > kFar) after[x] = std::min(after[x], v);
           }
+          p3[x] = p2[x];
+          p2[x] = p[x];
           p[x] = v;
           acc[x] += v;
         }
       }
     }
     sum.convertTo(out.cost_mean.rowRange(st.begin, st.end), CV_32F, 1.0 / n);
+    cv::Mat far = out.cost_far.rowRange(st.begin, st.end);
+    cv::min(before_best, after_best, far);
   });
   return out;
 }
@@ -204,7 +247,7 @@ int keep_level0_beside_reliable(cv::Mat& reliable, const cv::Mat& level0, int r,
 }
 
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
-                                      const IndexMapParams& params) {
+                                      const IndexMapParams& params, const cv::Mat& evidence) {
   StageTimer timer;
   if (params.k < 1) throw PipelineError("params.k", "k must be ≥ 1, got " + std::to_string(params.k));
   if (!(params.tau > 0.0))
@@ -215,7 +258,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   const int levels_supported = supported_levels(size, params.k, params.r);
   out.levels_used = 1;
 
-  out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter);
+  out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity);
   out.full_index = refine_subframe(out.full);
   {
     // Level 0 is the index D0 keeps: where it cannot resolve τ frames, or where its minimum is not
@@ -224,8 +267,13 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     cv::Mat level0 = out.full_index.clone();
     const float nan = std::numeric_limits<float>::quiet_NaN();
     level0.setTo(nan, resolves_index(out.full, params.tau, params.min_rise) == 0);
-    const cv::Mat contrast = (out.full.cost_mean - out.full.cost_best) / out.full.cost_mean;
+    // The contrast the confidence map uses: against the deepest cost more than 2 frames away where
+    // the stack has one, the mean cost otherwise.
+    cv::Mat ref = out.full.cost_far.clone();
+    out.full.cost_mean.copyTo(ref, ref == std::numeric_limits<float>::infinity());
+    const cv::Mat contrast = (ref - out.full.cost_best) / ref;
     level0.setTo(nan, contrast < params.min_contrast);
+    if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
     out.level_maps.push_back(level0);
   }
   nlohmann::json abstained = nlohmann::json::array({1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
@@ -246,7 +294,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     level_frames = std::move(next);
     current = &level_frames;
     cv::pyrDown(level_ref, level_ref);
-    const ScaleIndexMap scale = index_map_at_scale(level_frames, level_ref, params.r);
+    const ScaleIndexMap scale = index_map_at_scale(level_frames, level_ref, params.r, false, params.similarity);
     cv::Mat level = refine_subframe(scale);
     const cv::Mat resolves = resolves_index(scale, params.tau, params.min_rise);
     abstained.push_back(1.0 - cv::countNonZero(resolves) / static_cast<double>(level.total()));
@@ -287,9 +335,13 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.report.model["r"] = params.r;
   out.report.model["high_pass"] = params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)"
                                                    : "3x3 Laplacian";
+  out.report.model["similarity"] = params.similarity == Similarity::ncc
+                                        ? "1 - normalised correlation of the high-passed frame and in-focus image"
+                                        : "mean |high-passed frame - high-passed in-focus image|";
   out.report.model["tau"] = params.tau;
   out.report.model["min_contrast"] = params.min_contrast;
   out.report.model["min_rise"] = params.min_rise;
+  if (!evidence.empty()) out.report.model["min_evidence"] = params.min_evidence;
   out.report.model["abstain_rule"] =
       "a level takes part in eq 6.17 at a pixel only where its cost parabola rises by >= min_rise x "
       "S_best within +-tau frames of the minimum (level 0 must, or the pixel is unreliable)";

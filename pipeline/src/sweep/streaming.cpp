@@ -2,6 +2,7 @@
 
 #include "psfcam/pipeline/session_runner.hpp"
 
+#include <algorithm>
 #include <cmath>
 
 namespace psfcam::pipeline::sweep {
@@ -25,7 +26,17 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   weight_.create(size, CV_32F);
   laplacian_.create(size, CV_32F);
   scratch_.create(size, CV_32F);
-  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power);
+  if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
+    throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
+                                               std::to_string(params.coarse_d));
+  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0);
+  if (params.coarse_d > 0) {
+    const cv::Size half((size.width + 1) / 2, (size.height + 1) / 2);
+    coarse_weight_.create(half, CV_32F);
+    half_.create(half, CV_32F);
+    half_laplacian_.create(half, CV_32F);
+    half_scratch_.create(half, CV_32F);
+  }
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
@@ -45,14 +56,27 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   frame16.convertTo(f, CV_32F, 1.0 / (std::ldexp(1.0, bits) - 1.0));
   focus_weight(f, params_.d, weight_, laplacian_, scratch_, params_.prefilter);
   sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
-  accumulator_.add(f, weight_);
+  if (accumulator_.coarse()) {
+    coarse_focus_weight(f, params_.coarse_d, coarse_weight_, half_, half_laplacian_, half_scratch_);
+    // σ as the batch stage takes it: the least of the first, middle and last frames' estimates.
+    if (params_.noise_sigma < 0.0 && (index == 0 || index == frame_count_ / 2 || index == frame_count_ - 1)) {
+      const double s = sweep::noise_sigma(f);
+      sigma_ = sigma_ < 0.0 ? s : std::min(sigma_, s);
+    }
+  }
+  accumulator_.add(f, weight_, coarse_weight_);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
 }
 
+cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evidence) const {
+  const double sigma = params_.noise_sigma >= 0.0 ? params_.noise_sigma : std::max(0.0, sigma_);
+  return accumulator_.result(tier_floors(params_, sigma), coarse_fraction, evidence);
+}
+
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  return plane * (frames_.size() + 3) + accumulator_.bytes();
+  return plane * (frames_.size() + 3) + 4 * coarse_weight_.total() * sizeof(float) + accumulator_.bytes();
 }
 
 }  // namespace psfcam::pipeline::sweep

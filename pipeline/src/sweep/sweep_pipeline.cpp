@@ -90,12 +90,16 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "prefilter_noise_ratio") p.prefilter_noise_ratio = number_param(key, v);
     else if (key == "hp_prefilter") p.hp_prefilter = bool_param(key, v);
     else if (key == "edge_keep") p.edge_keep = bool_param(key, v);
+    else if (key == "similarity") p.similarity = string_param(key, v);
+    else if (key == "coarse_d") p.coarse_d = int_param(key, v);
+    else if (key == "min_evidence") p.min_evidence = number_param(key, v);
+    else if (key == "scale_snr") p.scale_snr = number_param(key, v);
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -129,6 +133,11 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.aif_prefilter == "auto" || p.aif_prefilter == "on" || p.aif_prefilter == "off", "aif_prefilter",
           "must be auto, on, off, true or false");
   require(p.prefilter_noise_ratio >= 0.0, "prefilter_noise_ratio", "must be ≥ 0");
+  require(p.similarity == "ncc" || p.similarity == "absdiff", "similarity", "must be ncc or absdiff");
+  require(p.coarse_d == 0 || (p.coarse_d >= 3 && p.coarse_d % 2 == 1), "coarse_d",
+          "must be 0 (off) or an odd patch size ≥ 3");
+  require(p.scale_snr > 0.0, "scale_snr", "must be > 0");
+  require(p.min_evidence >= 0.0 && p.min_evidence <= 1.0, "min_evidence", "must be in [0, 1]");
   return p;
 }
 
@@ -161,7 +170,11 @@ nlohmann::json to_json(const SweepParams& p) {
           {"aif_prefilter", p.aif_prefilter},
           {"prefilter_noise_ratio", p.prefilter_noise_ratio},
           {"hp_prefilter", p.hp_prefilter},
-          {"edge_keep", p.edge_keep}};
+          {"edge_keep", p.edge_keep},
+          {"similarity", p.similarity},
+          {"coarse_d", p.coarse_d},
+          {"scale_snr", p.scale_snr},
+          {"min_evidence", p.min_evidence}};
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
@@ -206,8 +219,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     check_cancel(cancel);
     bool prefilter = params.aif_prefilter == "on";
     nlohmann::json prefilter_choice = {{"mode", params.aif_prefilter}};
+    double sigma = -1.0;  // estimated by the stage unless the noise ratio measured it
     if (params.aif_prefilter == "auto") {
-      double sigma = 0.0;
       const double ratio = noise_to_texture(frames, &sigma);
       prefilter = ratio >= params.prefilter_noise_ratio;
       prefilter_choice["noise_sigma"] = sigma;
@@ -219,18 +232,21 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     if (streamed) {
       if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
       else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
-               streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter)
-        streamed_unused = "made with another d, eps, aif_power or prefilter";
+               streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter ||
+               streamed->params.coarse_d != params.coarse_d || streamed->params.scale_snr != params.scale_snr)
+        streamed_unused = "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
       else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
     }
     AllInFocusResult aif;
     if (streamed && streamed_unused.empty()) {
       aif.image = streamed->image;
+      aif.evidence = streamed->evidence;
       aif.report.stage = "all_in_focus";
       aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
     } else {
-      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter});
+      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter, params.coarse_d,
+                                                  params.scale_snr, sigma});
       if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
     }
     aif.report.model["prefilter_choice"] = prefilter_choice;
@@ -241,7 +257,10 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     check_cancel(cancel);
     MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
                                                                     params.min_level_agreement, params.hp_prefilter,
-                                                                    params.edge_keep});
+                                                                    params.edge_keep,
+                                                                    params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
+                                                                    params.min_evidence},
+                                            aif.evidence);
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.
@@ -265,10 +284,11 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     result.index = fill.index;
 
     StageTimer conf_timer;
-    result.confidence = confidence_map(ms.full, fill.fill_kind);
+    result.confidence = confidence_map(ms.full, fill.fill_kind, aif.evidence);
     StageReport conf;
     conf.stage = "confidence";
-    conf.model["rule"] = "(mean cost − best cost)/mean cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}";
+    conf.model["rule"] = std::string("(mean cost − best cost)/mean cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}") +
+                         (aif.evidence.empty() ? "" : " × the in-focus weights' evidence above noise");
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
     conf.time_ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());

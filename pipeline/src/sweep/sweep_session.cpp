@@ -71,7 +71,9 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   sweep::StreamedAllInFocus streamed;
   if (use_live) {
     frames = live->frames();  // shares the pixel buffers: stabilisation warps into new ones
-    streamed = {live->all_in_focus(), live->params(), live->frame_count()};
+    streamed.params = live->params();
+    streamed.frames = live->frame_count();
+    streamed.image = live->all_in_focus(nullptr, &streamed.evidence);
   } else {
     frames.resize(stack.frames.size());
     for (std::size_t i = 0; i < frames.size(); ++i) {

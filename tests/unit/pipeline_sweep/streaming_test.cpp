@@ -40,7 +40,9 @@ TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   EXPECT_EQ(s.bytes_allocated(), before);
   EXPECT_EQ(&s.frames()[0], data0);
   EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
-  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u));
+  // 4 frames, 3 work planes, the fine tier's 3 sums, the coarse tier's 2 sums and the two tiers'
+  // weight maxima; the coarse weight and its 3 work buffers at half size (one plane together).
+  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u + 4u + 1u));
 }
 
 TEST(StreamingAllInFocus, RejectsBadPushes) {

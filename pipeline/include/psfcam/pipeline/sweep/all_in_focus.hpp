@@ -23,6 +23,17 @@ struct AllInFocusParams {
   // resolution of small blur changes, so the sweep pipeline turns it on only for noisy stacks
   // (noise_to_texture).
   bool prefilter = false;
+  // Scale selection. Where no frame's weight stands above the sensor noise's own variance in the
+  // high-pass band by `scale_snr` (max_i W_i < scale_snr·σ²·g, g = fine_noise_gain), the d×d
+  // patch cannot tell the sharp frame from noise: the pixel takes a coarse tier instead, eq
+  // 6.13–6.14 with the weights of pyramid level 1 over coarse_d × coarse_d there (2·coarse_d px
+  // at full size; coarse_focus_weight). coarse_d = 0 keeps every pixel on the d×d weights.
+  int coarse_d = 15;
+  double scale_snr = 8.0;
+  // σ of the sensor noise in frame units; < 0: estimated from the stack (the smallest
+  // noise_sigma of the first, middle and last frames). 0 (a noise-free stack) keeps every pixel on
+  // the fine tier.
+  double noise_sigma = -1.0;
 };
 
 // Sensor noise σ of a frame by Immerkær's estimator (the mean |response| to the 3×3 mask
@@ -40,27 +51,60 @@ void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplaci
                   bool prefilter = false);
 cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter = false);
 
+// The coarse tier's weight: var(Laplacian) over coarse_d × coarse_d of pyrDown(frame), at half
+// size (CV_32F, ⌈w/2⌉ × ⌈h/2⌉). `half` and `laplacian` are work buffers.
+void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half, cv::Mat& laplacian,
+                         cv::Mat& scratch);
+
+// Variance of the fine tier's high-pass (high_pass) applied to unit white noise: 20 for the 3×3
+// Laplacian, less after the binomial prefilter.
+double fine_noise_gain(bool prefilter);
+// The same for the coarse tier's pyrDown and 3×3 Laplacian, per half-size pixel.
+double coarse_noise_gain();
+
+// What the tiers compare weights with, in the units of W: the fine tier's threshold
+// (scale_snr·σ²·g_fine) and the noise variance alone in each tier's band (σ²·g).
+struct TierFloors {
+  double fine_threshold = 0.0;  // 0: every pixel on the fine tier
+  double fine_noise = 0.0;
+  double coarse_noise = 0.0;
+};
+TierFloors tier_floors(const AllInFocusParams& params, double sigma);
+
 // Running sums of eq 6.13. Where every weight vanishes (a flat or saturated region) the result
 // falls back to the plain mean of the frames instead of dividing 0 by ε.
 class AllInFocusAccumulator {
  public:
   AllInFocusAccumulator() = default;
-  AllInFocusAccumulator(cv::Size size, double eps, int power = 2);
-  void add(const cv::Mat& frame, const cv::Mat& weight);
+  // `coarse`: also keep the sums of the coarse tier and each pixel's largest fine weight.
+  AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool coarse = false);
+  // `coarse_weight`: the frame's coarse_focus_weight (half size), required when constructed with
+  // `coarse`.
+  void add(const cv::Mat& frame, const cv::Mat& weight, const cv::Mat& coarse_weight = cv::Mat());
   void merge(const AllInFocusAccumulator& other);  // sums of another accumulator (same size)
-  cv::Mat result() const;
+  // Eq 6.13 per pixel on the fine tier where its largest weight reaches floors.fine_threshold, on
+  // the coarse tier elsewhere (threshold ≤ 0 or no coarse sums: fine everywhere).
+  // `coarse_fraction` receives the share of pixels on the coarse tier. `evidence` (with coarse
+  // sums only) receives, per pixel, the share of the chosen tier's largest weight that the
+  // sensor noise does not explain, 1 − σ²g/max_i W_i, clamped to [0, 1].
+  cv::Mat result(const TierFloors& floors = {}, double* coarse_fraction = nullptr, cv::Mat* evidence = nullptr) const;
   int frames() const { return frames_; }
-  std::size_t bytes() const { return 3 * weighted_.total() * sizeof(float); }
+  bool coarse() const { return !weighted_coarse_.empty(); }
+  std::size_t bytes() const {
+    return (3 + (coarse() ? 4 : 0)) * weighted_.total() * sizeof(float);
+  }
 
  private:
   cv::Mat weighted_, weights_, plain_;
+  cv::Mat weighted_coarse_, weights_coarse_, max_fine_, max_coarse_;
   double eps_ = 1e-10;
   int power_ = 2;
   int frames_ = 0;
 };
 
 struct AllInFocusResult {
-  cv::Mat image;  // CV_32F, the range of the input
+  cv::Mat image;     // CV_32F, the range of the input
+  cv::Mat evidence;  // CV_32F 0..1 (AllInFocusAccumulator::result); empty without the coarse tier
   StageReport report;
 };
 

@@ -25,6 +25,9 @@ struct ScaleIndexMap {
   cv::Mat cost_before; // CV_32F, S at best − 1
   cv::Mat cost_after;  // CV_32F, S at best + 1
   cv::Mat cost_mean;   // CV_32F, mean_i S_i
+  // CV_32F, the least S_i more than 2 frames from the best (+inf if none): where a window holds
+  // two depths, or noise, a second minimum as deep as the first (index_map_at_scale only).
+  cv::Mat cost_far;
 };
 
 // Eq 6.16's high-pass: the 3×3 Laplacian (the text lost the operator; the Laplacian matches the
@@ -34,10 +37,17 @@ struct ScaleIndexMap {
 // (its noise gain is √20), and the sharpest frame's advantage lies below that band.
 void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter = false);
 
+// Eq 6.16's similarity S of the high-passed frame and in-focus image over the window (the text
+// lost the operator). `ncc`: 1 − normalised correlation, Σ H(F_i)H(I) / √(Σ H(F_i)² Σ H(I)²).
+// `absdiff`: Σ |H(F_i) − H(I)|. Where the in-focus image averages noise, the difference is
+// smallest for the frame with the least energy in the band, the most defocused; the correlation
+// is largest for the frame whose texture I carries, whatever its energy.
+enum class Similarity { ncc, absdiff };
+
 // Eq 6.15–6.16 at one scale. The pillbox of radius r is a (2r+1)² box (separable; a square window
 // instead of a disc changes the aggregate only at its corners).
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
-                                 bool prefilter = false);
+                                 bool prefilter = false, Similarity similarity = Similarity::ncc);
 
 // The number of pyramid levels (≤ k) at which a (2r+1)² window still sees local structure: the
 // coarsest level keeps at least 4·(2r+1) pixels along the image's shorter side, so its window
@@ -70,7 +80,8 @@ struct IndexMapParams {
   int k = 7;
   double tau = 1.0;
   // An index is reliable only where the level-0 cost minimum is also distinct:
-  // (mean − best)/mean ≥ min_contrast. Where the stack has no texture every frame matches the
+  // (far − best)/far ≥ min_contrast, far the least cost more than 2 frames away (ScaleIndexMap::
+  // cost_far; the mean cost in stacks of 5 frames or fewer). Where the stack has no texture every frame matches the
   // in-focus image equally and the minimum is noise (contrast ≈ 0.1–0.2 for 20 frames); with few
   // pyramid levels (small images) such noise indices can agree across levels by chance.
   double min_contrast = 0.3;
@@ -89,6 +100,11 @@ struct IndexMapParams {
   bool prefilter = false;
   // keep_level0_beside_reliable after the merge (SweepParams::edge_keep).
   bool keep_level0_at_edges = true;
+  Similarity similarity = Similarity::ncc;  // SweepParams::similarity
+  // Where sensor noise explains more than half of the in-focus weights' peak (evidence < 0.5),
+  // the in-focus image there is mostly one frame's noise, and that frame matches it best
+  // whatever its focus: such indices go to the fill.
+  double min_evidence = 0.5;
 };
 
 struct MultiScaleIndex {
@@ -102,7 +118,9 @@ struct MultiScaleIndex {
   StageReport report;
 };
 
+// `evidence` (AllInFocusResult::evidence, may be empty): level 0 is unreliable where it is below
+// params.min_evidence.
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
-                                      const IndexMapParams& params);
+                                      const IndexMapParams& params, const cv::Mat& evidence = cv::Mat());
 
 }  // namespace psfcam::pipeline::sweep

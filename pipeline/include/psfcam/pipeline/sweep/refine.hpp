@@ -25,7 +25,9 @@ cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_di
 
 // Confidence 0..1: the depth of the cost minimum relative to the mean cost, (mean − best)/mean,
 // scaled by how the index was obtained (consistent across scales ×1, plane fill ×0.5, nearest
-// fill ×0.25), so textureless regions and filled holes say they are guesses.
-cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind);
+// fill ×0.25), so textureless regions and filled holes say they are guesses. With `evidence`
+// (AllInFocusResult::evidence) it is scaled by that too: where sensor noise explains the weights,
+// the in-focus image and so every frame's match with it are noise.
+cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat());
 
 }  // namespace psfcam::pipeline::sweep

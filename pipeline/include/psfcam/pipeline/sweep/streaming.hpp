@@ -24,8 +24,13 @@ class StreamingAllInFocus {
 
   int pushed() const { return pushed_; }
   bool complete() const { return pushed_ == frame_count_; }
-  // The in-focus image so far (usable before the last frame, e.g. for a live preview).
-  cv::Mat all_in_focus() const { return accumulator_.result(); }
+  // The in-focus image so far (usable before the last frame, e.g. for a live preview). With the
+  // coarse tier on, its noise floor uses σ from the first, middle and last frames once pushed
+  // (until then every pixel is on the fine tier). `coarse_fraction`: share on the coarse tier.
+  // `evidence`: AllInFocusAccumulator::result's.
+  cv::Mat all_in_focus(double* coarse_fraction = nullptr, cv::Mat* evidence = nullptr) const;
+  // σ the coarse tier's floor uses (< 0 until one of those frames arrives).
+  double noise_sigma() const { return params_.noise_sigma >= 0.0 ? params_.noise_sigma : sigma_; }
   // Frames as CV_32F 0..1, in index order (valid for pushed indices).
   const std::vector<cv::Mat>& frames() const { return frames_; }
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
@@ -44,6 +49,8 @@ class StreamingAllInFocus {
   std::vector<bool> seen_;
   std::vector<double> sharpness_;
   cv::Mat weight_, laplacian_, scratch_;
+  cv::Mat coarse_weight_, half_, half_laplacian_, half_scratch_;
+  double sigma_ = -1.0;
   AllInFocusAccumulator accumulator_;
   int pushed_ = 0;
 };

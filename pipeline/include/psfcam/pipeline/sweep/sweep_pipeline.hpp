@@ -42,6 +42,10 @@ struct SweepParams {
   double prefilter_noise_ratio = 0.03;
   bool hp_prefilter = false;
   bool edge_keep = true;  // IndexMapParams::keep_level0_at_edges
+  int coarse_d = 15;       // AllInFocusParams::coarse_d (0 = no coarse tier)
+  double scale_snr = 8.0;  // AllInFocusParams::scale_snr
+  double min_evidence = 0.5;  // IndexMapParams::min_evidence
+  std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
@@ -69,6 +73,7 @@ struct StreamedAllInFocus {
   cv::Mat image;
   AllInFocusParams params;
   int frames = 0;
+  cv::Mat evidence;  // AllInFocusResult::evidence
 };
 
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
