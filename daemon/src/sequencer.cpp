@@ -699,7 +699,15 @@ json run_sweep(Run& run) {
       throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': " + std::to_string(missing) + " frame(s) missing",
                      {{"limit", "overflow"}});
   }
-  if (live && live->complete()) ctx.streamed = live;
+  if (live && live->complete()) {
+    try {
+      // The weights' coarse tier, where the stack needs it, runs once the frames are all in.
+      live->finish();
+      ctx.streamed = live;
+    } catch (const std::exception& e) {
+      run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+    }
+  }
   return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing},
           {"streamed_to_pipeline", live ? live->pushed() : 0},
           {"schedule_phase_steps", std::isnan(slots.phase_steps()) ? json(nullptr) : json(slots.phase_steps())},

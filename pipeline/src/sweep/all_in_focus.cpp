@@ -115,19 +115,22 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
   return texture > 0.0 ? 20.0 * s * s / texture : 1.0;
 }
 
-AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool coarse)
+AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool tiers, bool coarse_now)
     : weighted_(size, CV_32F, cv::Scalar(0)),
       weights_(size, CV_32F, cv::Scalar(0)),
       plain_(size, CV_32F, cv::Scalar(0)),
       eps_(eps),
       power_(power) {
   if (power < 1 || power > 4) throw PipelineError("params.aif_power", "the weight power must be 1..4");
-  if (coarse) {
-    weighted_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
-    weights_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
-    max_fine_ = cv::Mat(size, CV_32F, cv::Scalar(0));
-    max_coarse_ = cv::Mat(size, CV_32F, cv::Scalar(0));
-  }
+  if (tiers) max_fine_ = cv::Mat(size, CV_32F, cv::Scalar(0));
+  if (tiers && coarse_now) allocate_coarse();
+}
+
+void AllInFocusAccumulator::allocate_coarse() {
+  if (!weighted_coarse_.empty()) return;
+  weighted_coarse_ = cv::Mat(weighted_.size(), CV_32F, cv::Scalar(0));
+  weights_coarse_ = cv::Mat(weighted_.size(), CV_32F, cv::Scalar(0));
+  max_coarse_ = cv::Mat(weighted_.size(), CV_32F, cv::Scalar(0));
 }
 
 namespace {
@@ -140,40 +143,22 @@ inline float powered(float w, int power) {
 
 }  // namespace
 
-void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight, const cv::Mat& coarse_weight) {
+void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
   CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
             weight.size() == weighted_.size());
-  if (coarse()) {
-    CV_Assert(coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
-              coarse_weight.rows == (frame.rows + 1) / 2);
-    // The coarse tier: each half-size weight serves its 2×2 block of full-size pixels (the weights
-    // vary over 2·coarse_d px, so the block steps are far below their own variation).
-    const int power = power_;
-    for (int y = 0; y < frame.rows; ++y) {
-      const float* f = frame.ptr<float>(y);
-      const float* w = weight.ptr<float>(y);
-      const float* wc = coarse_weight.ptr<float>(y / 2);
-      float* num = weighted_coarse_.ptr<float>(y);
-      float* den = weights_coarse_.ptr<float>(y);
-      float* mx = max_fine_.ptr<float>(y);
-      float* mc = max_coarse_.ptr<float>(y);
-      for (int x = 0; x < frame.cols; ++x) {
-        const float wp = powered(wc[x / 2], power);
-        num[x] += wp * f[x];
-        den[x] += wp;
-        mx[x] = std::max(mx[x], w[x]);
-        mc[x] = std::max(mc[x], wc[x / 2]);
-      }
-    }
-  }
-  // One pass over the image for W^power, Σ W·F, Σ W and Σ F.
+  // One pass over the image for W^power, Σ W·F, Σ W and Σ F (and max W for the tiers).
   const int power = power_;
+  const bool tiers = !max_fine_.empty();
   for (int y = 0; y < frame.rows; ++y) {
     const float* f = frame.ptr<float>(y);
     const float* w = weight.ptr<float>(y);
     float* num = weighted_.ptr<float>(y);
     float* den = weights_.ptr<float>(y);
     float* sum = plain_.ptr<float>(y);
+    if (tiers) {
+      float* mx = max_fine_.ptr<float>(y);
+      for (int x = 0; x < frame.cols; ++x) mx[x] = std::max(mx[x], w[x]);
+    }
     if (power == 2) {  // the default, kept branch-free so the compiler vectorises it
       for (int x = 0; x < frame.cols; ++x) {
         const float wp = w[x] * w[x];
@@ -193,42 +178,76 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight, con
   ++frames_;
 }
 
+void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight) {
+  CV_Assert(!max_fine_.empty() && frame.type() == CV_32FC1 && frame.size() == weighted_.size() &&
+            coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
+            coarse_weight.rows == (frame.rows + 1) / 2);
+  allocate_coarse();
+  // Each half-size weight serves its 2×2 block of full-size pixels: the weights vary over
+  // 2·coarse_d px, far more slowly than the block steps.
+  const int power = power_;
+  cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* f = frame.ptr<float>(y);
+      const float* wc = coarse_weight.ptr<float>(y / 2);
+      float* num = weighted_coarse_.ptr<float>(y);
+      float* den = weights_coarse_.ptr<float>(y);
+      float* mc = max_coarse_.ptr<float>(y);
+      for (int x = 0; x < frame.cols; ++x) {
+        const float w = wc[x / 2], wp = powered(w, power);
+        num[x] += wp * f[x];
+        den[x] += wp;
+        mc[x] = std::max(mc[x], w);
+      }
+    }
+  });
+  ++coarse_frames_;
+}
+
+bool AllInFocusAccumulator::needs_coarse(double fine_threshold) const {
+  if (max_fine_.empty() || !(fine_threshold > 0.0) || frames_ == 0) return false;
+  double lowest = 0.0;
+  cv::minMaxLoc(max_fine_, &lowest);
+  return lowest < fine_threshold;
+}
+
 void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
   if (other.frames_ == 0) return;
   if (frames_ == 0) {
     other.weighted_.copyTo(weighted_);
     other.weights_.copyTo(weights_);
     other.plain_.copyTo(plain_);
-    if (other.coarse()) {
-      other.weighted_coarse_.copyTo(weighted_coarse_);
-      other.weights_coarse_.copyTo(weights_coarse_);
-      other.max_fine_.copyTo(max_fine_);
-      other.max_coarse_.copyTo(max_coarse_);
-    }
+    if (!other.max_fine_.empty()) other.max_fine_.copyTo(max_fine_);
     eps_ = other.eps_;
     power_ = other.power_;
   } else {
     weighted_ += other.weighted_;
     weights_ += other.weights_;
     plain_ += other.plain_;
-    if (coarse() && other.coarse()) {
-      weighted_coarse_ += other.weighted_coarse_;
-      weights_coarse_ += other.weights_coarse_;
-      cv::max(max_fine_, other.max_fine_, max_fine_);
-      cv::max(max_coarse_, other.max_coarse_, max_coarse_);
-    }
+    if (!max_fine_.empty() && !other.max_fine_.empty()) cv::max(max_fine_, other.max_fine_, max_fine_);
   }
   frames_ += other.frames_;
+}
+
+void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d) {
+  // Frame by frame, each step parallel inside: the coarse sums are one set of planes, whatever
+  // the number of workers.
+  cv::Mat weight, half, laplacian, scratch;
+  for (const cv::Mat& f : frames) {
+    coarse_focus_weight(f, coarse_d, weight, half, laplacian, scratch);
+    accumulator.add_coarse(f, weight);
+  }
 }
 
 cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_fraction, cv::Mat* evidence) const {
   if (coarse_fraction) *coarse_fraction = 0.0;
   if (evidence) evidence->release();
   if (frames_ == 0) return cv::Mat();
-  const bool tiers = coarse() && floors.fine_threshold > 0.0;
+  const bool tiers = coarse_ready() && floors.fine_threshold > 0.0;
+  const bool have_max = !max_fine_.empty();
   const float floor = static_cast<float>(floors.fine_threshold);
   const float noise_fine = static_cast<float>(floors.fine_noise), noise_coarse = static_cast<float>(floors.coarse_noise);
-  if (evidence && coarse()) evidence->create(weighted_.size(), CV_32F);
+  if (evidence && have_max) evidence->create(weighted_.size(), CV_32F);
   std::atomic<long> on_coarse{0};
   // eq 6.13 with ε·mean added to the numerator: (ΣW·F + ε·F̄)/(ΣW + ε) is eq 6.13 wherever the
   // weights are non-negligible and the mean frame where they all vanish.
@@ -243,12 +262,12 @@ cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_f
       const float* sum = plain_.ptr<float>(y);
       float* o = out.ptr<float>(y);
       for (int x = 0; x < cols; ++x) o[x] = (num[x] + eps * sum[x] * inv_n) / (den[x] + eps);
-      if (!coarse()) continue;
+      if (!have_max) continue;
       const float* mx = max_fine_.ptr<float>(y);
-      const float* mc = max_coarse_.ptr<float>(y);
-      const float* cnum = weighted_coarse_.ptr<float>(y);
-      const float* cden = weights_coarse_.ptr<float>(y);
-      float* ev = evidence && coarse() ? evidence->ptr<float>(y) : nullptr;
+      const float* mc = tiers ? max_coarse_.ptr<float>(y) : nullptr;
+      const float* cnum = tiers ? weighted_coarse_.ptr<float>(y) : nullptr;
+      const float* cden = tiers ? weights_coarse_.ptr<float>(y) : nullptr;
+      float* ev = evidence ? evidence->ptr<float>(y) : nullptr;
       long c = 0;
       for (int x = 0; x < cols; ++x) {
         const bool on_fine = !tiers || mx[x] >= floor;
@@ -286,19 +305,18 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
     const std::size_t n = frames.size();
     for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) sigma = std::min(sigma, noise_sigma(frames[i]));
   }
-  const bool coarse = params.coarse_d > 0;
+  const bool tiers = params.coarse_d > 0;
   std::mutex mutex;
-  AllInFocusAccumulator total(size, params.eps, params.power, coarse);
+  AllInFocusAccumulator total(size, params.eps, params.power, tiers);
   std::vector<double> sharpness(frames.size(), 0.0);
   cv::parallel_for_(cv::Range(0, static_cast<int>(frames.size())), [&](const cv::Range& range) {
-    AllInFocusAccumulator local(size, params.eps, params.power, coarse);
-    cv::Mat w, l, s, wc, half;
+    AllInFocusAccumulator local(size, params.eps, params.power, tiers);
+    cv::Mat w, l, s;
     for (int i = range.start; i < range.end; ++i) {
       const cv::Mat& f = frames[static_cast<std::size_t>(i)];
       focus_weight(f, params.d, w, l, s, params.prefilter);
       sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
-      if (coarse) coarse_focus_weight(f, params.coarse_d, wc, half, l, s);
-      local.add(f, w, wc);
+      local.add(f, w);
     }
     std::lock_guard<std::mutex> lock(mutex);
     total.merge(local);
@@ -306,8 +324,12 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   AllInFocusResult result;
   double coarse_fraction = 0.0;
   const TierFloors floors = tier_floors(params, sigma);
+  // The coarse tier is computed only when some pixel needs it.
+  const bool coarse_needed = total.needs_coarse(floors.fine_threshold);
+  if (coarse_needed) add_coarse_tier(total, frames, params.coarse_d);
   result.image = total.result(floors, &coarse_fraction, &result.evidence);
-  if (coarse) {
+  if (tiers) {
+    result.report.model["coarse_tier_computed"] = coarse_needed;
     result.report.model["coarse_d"] = params.coarse_d;
     result.report.model["scale_snr"] = params.scale_snr;
     result.report.model["scale_rule"] =

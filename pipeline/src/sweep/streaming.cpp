@@ -29,7 +29,7 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
     throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
                                                std::to_string(params.coarse_d));
-  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0);
+  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0, params.coarse_d > 0);
   if (params.coarse_d > 0) {
     const cv::Size half((size.width + 1) / 2, (size.height + 1) / 2);
     coarse_weight_.create(half, CV_32F);
@@ -56,17 +56,27 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   frame16.convertTo(f, CV_32F, 1.0 / (std::ldexp(1.0, bits) - 1.0));
   focus_weight(f, params_.d, weight_, laplacian_, scratch_, params_.prefilter);
   sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
-  if (accumulator_.coarse()) {
-    coarse_focus_weight(f, params_.coarse_d, coarse_weight_, half_, half_laplacian_, half_scratch_);
-    // σ as the batch stage takes it: the least of the first, middle and last frames' estimates.
-    if (params_.noise_sigma < 0.0 && (index == 0 || index == frame_count_ / 2 || index == frame_count_ - 1)) {
-      const double s = sweep::noise_sigma(f);
-      sigma_ = sigma_ < 0.0 ? s : std::min(sigma_, s);
-    }
+  // σ as the batch stage takes it: the least of the first, middle and last frames' estimates.
+  if (params_.coarse_d > 0 && params_.noise_sigma < 0.0 &&
+      (index == 0 || index == frame_count_ / 2 || index == frame_count_ - 1)) {
+    const double s = sweep::noise_sigma(f);
+    sigma_ = sigma_ < 0.0 ? s : std::min(sigma_, s);
   }
-  accumulator_.add(f, weight_, coarse_weight_);
+  accumulator_.add(f, weight_);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
+}
+
+bool StreamingAllInFocus::finish() {
+  if (!complete() || finished_) return false;
+  finished_ = true;
+  const double sigma = params_.noise_sigma >= 0.0 ? params_.noise_sigma : std::max(0.0, sigma_);
+  if (!accumulator_.needs_coarse(tier_floors(params_, sigma).fine_threshold)) return false;
+  for (const cv::Mat& f : frames_) {
+    coarse_focus_weight(f, params_.coarse_d, coarse_weight_, half_, half_laplacian_, half_scratch_);
+    accumulator_.add_coarse(f, coarse_weight_);
+  }
+  return true;
 }
 
 cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evidence) const {

@@ -237,6 +237,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
         streamed_unused = "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
       else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
+      else if (params.coarse_d > 0 && !streamed->finished)
+        streamed_unused = "its coarse tier was not computed (StreamingAllInFocus::finish)";
     }
     AllInFocusResult aif;
     if (streamed && streamed_unused.empty()) {

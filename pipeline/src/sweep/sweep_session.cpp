@@ -73,6 +73,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
     frames = live->frames();  // shares the pixel buffers: stabilisation warps into new ones
     streamed.params = live->params();
     streamed.frames = live->frame_count();
+    streamed.finished = live->finished();
     streamed.image = live->all_in_focus(nullptr, &streamed.evidence);
   } else {
     frames.resize(stack.frames.size());

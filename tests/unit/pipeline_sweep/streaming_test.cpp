@@ -24,11 +24,49 @@ TEST(StreamingAllInFocus, MatchesBatchResultInAnyArrivalOrder) {
   StreamingAllInFocus s(size, 8, 12);
   for (int i : {3, 0, 7, 1, 2, 6, 5, 4}) s.push(frames16[static_cast<std::size_t>(i)], i);
   EXPECT_TRUE(s.complete());
+  s.finish();
   const cv::Mat batch = all_in_focus(unit, AllInFocusParams{}).image;
   // Same arithmetic, different summation order: float rounding only.
   EXPECT_LT(cv::norm(s.all_in_focus(), batch, cv::NORM_INF), 1e-5);
   EXPECT_LT(cv::norm(s.frames()[5], unit[5], cv::NORM_INF), 1e-7);
   EXPECT_GT(s.frame_sharpness()[2], 0.0);
+}
+
+// A flat, noisy half: no frame's fine weight there stands above the noise, so those pixels take the
+// coarse tier, which the live path computes in finish() once the last frame is in. Before that the
+// image is the fine tier's everywhere; after it, the batch stage's result.
+TEST(StreamingAllInFocus, CoarseTierComesWithFinish) {
+  const cv::Size size(64, 48);
+  cv::Mat texture = one_over_f_texture(size, 62);
+  texture.colRange(32, 64).setTo(0.5);
+  const auto stack = render_stack(texture, staircase_index(size, 2, 2.0f, 6.0f), 8, 0.8, 0.01, 5);
+  std::vector<cv::Mat> frames16, unit;
+  for (const auto& f : stack.frames) {
+    cv::Mat q, u;
+    f.convertTo(q, CV_16U, 4095.0);
+    q.convertTo(u, CV_32F, 1.0 / 4095.0);
+    frames16.push_back(q);
+    unit.push_back(u);
+  }
+  StreamingAllInFocus s(size, 8, 12);
+  const std::size_t bytes = s.bytes_allocated();
+  for (int i = 0; i < 8; ++i) s.push(frames16[static_cast<std::size_t>(i)], i);
+  const AllInFocusResult batch = all_in_focus(unit, AllInFocusParams{});
+  ASSERT_TRUE(batch.report.model.value("coarse_tier_computed", false));
+  const double on_coarse = batch.report.metrics.value("coarse_fraction", 0.0);
+  EXPECT_GT(on_coarse, 0.3);  // most of the flat half
+  double before = -1.0, after = -1.0;
+  const cv::Mat fine_only = s.all_in_focus(&before);
+  EXPECT_EQ(before, 0.0);
+  EXPECT_GT(cv::norm(fine_only, batch.image, cv::NORM_INF), 1e-4);
+  EXPECT_FALSE(s.finished());
+  EXPECT_TRUE(s.finish());
+  EXPECT_FALSE(s.finish());  // once
+  cv::Mat evidence;
+  EXPECT_LT(cv::norm(s.all_in_focus(&after, &evidence), batch.image, cv::NORM_INF), 1e-5);
+  EXPECT_DOUBLE_EQ(after, on_coarse);
+  EXPECT_LT(cv::norm(evidence, batch.evidence, cv::NORM_INF), 1e-5);
+  EXPECT_EQ(s.bytes_allocated(), bytes);  // the coarse tier's planes were there from the start
 }
 
 TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {

@@ -76,31 +76,43 @@ TierFloors tier_floors(const AllInFocusParams& params, double sigma);
 class AllInFocusAccumulator {
  public:
   AllInFocusAccumulator() = default;
-  // `coarse`: also keep the sums of the coarse tier and each pixel's largest fine weight.
-  AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool coarse = false);
-  // `coarse_weight`: the frame's coarse_focus_weight (half size), required when constructed with
-  // `coarse`.
-  void add(const cv::Mat& frame, const cv::Mat& weight, const cv::Mat& coarse_weight = cv::Mat());
-  void merge(const AllInFocusAccumulator& other);  // sums of another accumulator (same size)
+  // `tiers`: also keep each pixel's largest fine weight, for the scale selection and the evidence.
+  // `coarse_now`: allocate the coarse tier's sums at once (a live capture's memory is fixed at
+  // its start); otherwise add_coarse allocates them when first called.
+  AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false, bool coarse_now = false);
+  void add(const cv::Mat& frame, const cv::Mat& weight);
+  // The coarse tier's sums for one frame: `coarse_weight` is its coarse_focus_weight (half size).
+  // Needs `tiers`.
+  void add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight);
+  // Whether any pixel's largest fine weight is below `fine_threshold` (TierFloors).
+  bool needs_coarse(double fine_threshold) const;
+  void merge(const AllInFocusAccumulator& other);  // fine sums of another accumulator (same size)
   // Eq 6.13 per pixel on the fine tier where its largest weight reaches floors.fine_threshold, on
   // the coarse tier elsewhere (threshold ≤ 0 or no coarse sums: fine everywhere).
-  // `coarse_fraction` receives the share of pixels on the coarse tier. `evidence` (with coarse
-  // sums only) receives, per pixel, the share of the chosen tier's largest weight that the
-  // sensor noise does not explain, 1 − σ²g/max_i W_i, clamped to [0, 1].
+  // `coarse_fraction` receives the share of pixels on the coarse tier. `evidence` (with `tiers`)
+  // receives, per pixel, the share of the chosen tier's largest weight that the sensor noise does
+  // not explain, 1 − σ²g/max_i W_i, clamped to [0, 1].
   cv::Mat result(const TierFloors& floors = {}, double* coarse_fraction = nullptr, cv::Mat* evidence = nullptr) const;
   int frames() const { return frames_; }
-  bool coarse() const { return !weighted_coarse_.empty(); }
+  // The coarse sums hold every frame the fine ones do.
+  bool coarse_ready() const { return coarse_frames_ > 0 && coarse_frames_ == frames_; }
   std::size_t bytes() const {
-    return (3 + (coarse() ? 4 : 0)) * weighted_.total() * sizeof(float);
+    return (3 + (max_fine_.empty() ? 0 : 1) + (weighted_coarse_.empty() ? 0 : 3)) * weighted_.total() *
+           sizeof(float);
   }
 
  private:
+  void allocate_coarse();
   cv::Mat weighted_, weights_, plain_;
   cv::Mat weighted_coarse_, weights_coarse_, max_fine_, max_coarse_;
   double eps_ = 1e-10;
   int power_ = 2;
   int frames_ = 0;
+  int coarse_frames_ = 0;
 };
+
+// The coarse tier's sums over `frames` (CV_32F, the accumulator's size).
+void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d);
 
 struct AllInFocusResult {
   cv::Mat image;     // CV_32F, the range of the input

@@ -24,9 +24,14 @@ class StreamingAllInFocus {
 
   int pushed() const { return pushed_; }
   bool complete() const { return pushed_ == frame_count_; }
-  // The in-focus image so far (usable before the last frame, e.g. for a live preview). With the
-  // coarse tier on, its noise floor uses σ from the first, middle and last frames once pushed
-  // (until then every pixel is on the fine tier). `coarse_fraction`: share on the coarse tier.
+  // After the last push: the coarse tier of the weights (AllInFocusParams::coarse_d) over the
+  // stored frames, if some pixel needs it; a push stays the fine tier's work only, so it keeps up
+  // with the frame rate. Returns whether the coarse tier was computed (once; later calls: false).
+  bool finish();
+  bool finished() const { return finished_; }
+  // The in-focus image so far (usable before the last frame, e.g. for a live preview); the coarse
+  // tier takes part once finish() has computed it. σ for the floors comes from the first, middle
+  // and last frames as they arrive. `coarse_fraction`: share of pixels on the coarse tier.
   // `evidence`: AllInFocusAccumulator::result's.
   cv::Mat all_in_focus(double* coarse_fraction = nullptr, cv::Mat* evidence = nullptr) const;
   // σ the coarse tier's floor uses (< 0 until one of those frames arrives).
@@ -51,6 +56,7 @@ class StreamingAllInFocus {
   cv::Mat weight_, laplacian_, scratch_;
   cv::Mat coarse_weight_, half_, half_laplacian_, half_scratch_;
   double sigma_ = -1.0;
+  bool finished_ = false;
   AllInFocusAccumulator accumulator_;
   int pushed_ = 0;
 };

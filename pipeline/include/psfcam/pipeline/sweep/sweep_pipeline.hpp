@@ -74,6 +74,7 @@ struct StreamedAllInFocus {
   AllInFocusParams params;
   int frames = 0;
   cv::Mat evidence;  // AllInFocusResult::evidence
+  bool finished = true;  // StreamingAllInFocus::finish() has run (the coarse tier is in the image)
 };
 
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
