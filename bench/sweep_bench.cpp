@@ -160,7 +160,13 @@ void BM_Stabilise(benchmark::State& state) {
 
 void BM_AllInFocus(benchmark::State& state) {
   const auto frames = unit_frames();
-  for (auto _ : state) benchmark::DoNotOptimize(sw::all_in_focus(frames, {}).image.data);
+  sw::AllInFocusResult r;
+  for (auto _ : state) {
+    r = sw::all_in_focus(frames, {});
+    benchmark::DoNotOptimize(r.image.data);
+  }
+  // The share of pixels whose weights the noise leaves to the coarse tier (0: not computed).
+  state.counters["coarse_fraction"] = r.report.metrics.value("coarse_fraction", 0.0);
 }
 
 void BM_IndexMaps(benchmark::State& state) {

@@ -178,7 +178,7 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
   ++frames_;
 }
 
-void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight) {
+void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight, double fine_threshold) {
   CV_Assert(!max_fine_.empty() && frame.type() == CV_32FC1 && frame.size() == weighted_.size() &&
             coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
             coarse_weight.rows == (frame.rows + 1) / 2);
@@ -186,8 +186,15 @@ void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coar
   // Each half-size weight serves its 2×2 block of full-size pixels: the weights vary over
   // 2·coarse_d px, far more slowly than the block steps.
   const int power = power_;
+  const float threshold = static_cast<float>(fine_threshold);
   cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& range) {
     for (int y = range.start; y < range.end; ++y) {
+      if (fine_threshold > 0.0) {  // rows where every pixel stays on the fine tier are not needed
+        const float* mx = max_fine_.ptr<float>(y);
+        bool needed = false;
+        for (int x = 0; x < frame.cols && !needed; ++x) needed = mx[x] < threshold;
+        if (!needed) continue;
+      }
       const float* f = frame.ptr<float>(y);
       const float* wc = coarse_weight.ptr<float>(y / 2);
       float* num = weighted_coarse_.ptr<float>(y);
@@ -229,13 +236,14 @@ void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
   frames_ += other.frames_;
 }
 
-void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d) {
+void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d,
+                     double fine_threshold) {
   // Frame by frame, each step parallel inside: the coarse sums are one set of planes, whatever
   // the number of workers.
   cv::Mat weight, half, laplacian, scratch;
   for (const cv::Mat& f : frames) {
     coarse_focus_weight(f, coarse_d, weight, half, laplacian, scratch);
-    accumulator.add_coarse(f, weight);
+    accumulator.add_coarse(f, weight, fine_threshold);
   }
 }
 
@@ -326,7 +334,7 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   const TierFloors floors = tier_floors(params, sigma);
   // The coarse tier is computed only when some pixel needs it.
   const bool coarse_needed = total.needs_coarse(floors.fine_threshold);
-  if (coarse_needed) add_coarse_tier(total, frames, params.coarse_d);
+  if (coarse_needed) add_coarse_tier(total, frames, params.coarse_d, floors.fine_threshold);
   result.image = total.result(floors, &coarse_fraction, &result.evidence);
   if (tiers) {
     result.report.model["coarse_tier_computed"] = coarse_needed;

@@ -71,10 +71,11 @@ bool StreamingAllInFocus::finish() {
   if (!complete() || finished_) return false;
   finished_ = true;
   const double sigma = params_.noise_sigma >= 0.0 ? params_.noise_sigma : std::max(0.0, sigma_);
-  if (!accumulator_.needs_coarse(tier_floors(params_, sigma).fine_threshold)) return false;
+  const double threshold = tier_floors(params_, sigma).fine_threshold;
+  if (!accumulator_.needs_coarse(threshold)) return false;
   for (const cv::Mat& f : frames_) {
     coarse_focus_weight(f, params_.coarse_d, coarse_weight_, half_, half_laplacian_, half_scratch_);
-    accumulator_.add_coarse(f, coarse_weight_);
+    accumulator_.add_coarse(f, coarse_weight_, threshold);
   }
   return true;
 }

@@ -82,8 +82,9 @@ class AllInFocusAccumulator {
   AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false, bool coarse_now = false);
   void add(const cv::Mat& frame, const cv::Mat& weight);
   // The coarse tier's sums for one frame: `coarse_weight` is its coarse_focus_weight (half size).
-  // Needs `tiers`.
-  void add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight);
+  // Needs `tiers`. With `fine_threshold` > 0, rows where every pixel's fine weight reaches it are
+  // skipped (result() with the same threshold never reads them).
+  void add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight, double fine_threshold = 0.0);
   // Whether any pixel's largest fine weight is below `fine_threshold` (TierFloors).
   bool needs_coarse(double fine_threshold) const;
   void merge(const AllInFocusAccumulator& other);  // fine sums of another accumulator (same size)
@@ -112,7 +113,8 @@ class AllInFocusAccumulator {
 };
 
 // The coarse tier's sums over `frames` (CV_32F, the accumulator's size).
-void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d);
+void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d,
+                     double fine_threshold = 0.0);
 
 struct AllInFocusResult {
   cv::Mat image;     // CV_32F, the range of the input
