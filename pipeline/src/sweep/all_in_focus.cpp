@@ -1,15 +1,14 @@
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/index_map.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <limits>
 #include <mutex>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -34,8 +33,8 @@ cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
   return w;
 }
 
-void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half, cv::Mat& laplacian,
-                         cv::Mat& scratch) {
+void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half,
+                         cv::Mat& laplacian, cv::Mat& scratch) {
   cv::pyrDown(frame, half, cv::Size(), cv::BORDER_REFLECT);
   focus_weight(half, coarse_d, weight, laplacian, scratch, false);
 }
@@ -77,13 +76,31 @@ TierFloors tier_floors(const AllInFocusParams& params, double sigma) {
 }
 
 double noise_sigma(const cv::Mat& frame) {
+  CV_Assert(frame.type() == CV_32FC1);
   if (frame.rows < 3 || frame.cols < 3) return 0.0;
-  static const cv::Mat mask = (cv::Mat_<float>(3, 3) << 1, -2, 1, -2, 4, -2, 1, -2, 1);
-  cv::Mat response;
-  cv::filter2D(frame, response, CV_32F, mask);
-  const cv::Rect inner(1, 1, frame.cols - 2, frame.rows - 2);
-  const double mean_abs = cv::mean(cv::abs(response(inner)))[0];
-  return std::sqrt(CV_PI / 2.0) * mean_abs / 6.0;
+  // Above 256 rows, 16 rows in every 64 (a quarter of the frame, 300 000 px at 1280×1024) give
+  // the estimate to well under 1 %; the live path takes it in the time between two frames.
+  const bool bands = frame.rows > 256;
+  double sum = 0.0;
+  long count = 0;
+  for (int y = 1; y < frame.rows - 1; ++y) {
+    if (bands && (y - 1) % 64 >= 16) continue;
+    const float* a = frame.ptr<float>(y - 1);
+    const float* b = frame.ptr<float>(y);
+    const float* c = frame.ptr<float>(y + 1);
+    float row = 0.0f;
+    for (int x = 1; x < frame.cols - 1; ++x) {
+      // Immerkær's mask [1 −2 1; −2 4 −2; 1 −2 1] = (second difference across) of (second
+      // difference down): it cancels locally planar signal.
+      const float da = a[x - 1] - 2.0f * a[x] + a[x + 1];
+      const float db = b[x - 1] - 2.0f * b[x] + b[x + 1];
+      const float dc = c[x - 1] - 2.0f * c[x] + c[x + 1];
+      row += std::abs(da - 2.0f * db + dc);
+    }
+    sum += row;
+    count += frame.cols - 2;
+  }
+  return count > 0 ? std::sqrt(CV_PI / 2.0) * (sum / static_cast<double>(count)) / 6.0 : 0.0;
 }
 
 double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
@@ -101,7 +118,8 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
       const cv::Mat& f = frames[static_cast<std::size_t>(i)];
       double sum = 0.0, sum2 = 0.0, count = 0.0;
       for (int y = 0; y < f.rows; y += kPeriod) {
-        cv::Laplacian(f.rowRange(y, std::min(f.rows, y + kBand)), lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+        cv::Laplacian(f.rowRange(y, std::min(f.rows, y + kBand)), lap, CV_32F, 1, 1.0, 0.0,
+                      cv::BORDER_REFLECT);
         sum += cv::sum(lap)[0];
         sum2 += lap.dot(lap);
         count += static_cast<double>(lap.total());
@@ -115,7 +133,8 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
   return texture > 0.0 ? 20.0 * s * s / texture : 1.0;
 }
 
-AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool tiers, bool coarse_now)
+AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool tiers,
+                                             bool coarse_now)
     : weighted_(size, CV_32F, cv::Scalar(0)),
       weights_(size, CV_32F, cv::Scalar(0)),
       plain_(size, CV_32F, cv::Scalar(0)),
@@ -155,6 +174,17 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
     float* num = weighted_.ptr<float>(y);
     float* den = weights_.ptr<float>(y);
     float* sum = plain_.ptr<float>(y);
+    if (tiers && power == 2) {  // the live default, one loop for the sums and the maximum
+      float* mx = max_fine_.ptr<float>(y);
+      for (int x = 0; x < frame.cols; ++x) {
+        const float wp = w[x] * w[x];
+        num[x] += wp * f[x];
+        den[x] += wp;
+        sum[x] += f[x];
+        mx[x] = std::max(mx[x], w[x]);
+      }
+      continue;
+    }
     if (tiers) {
       float* mx = max_fine_.ptr<float>(y);
       for (int x = 0; x < frame.cols; ++x) mx[x] = std::max(mx[x], w[x]);
@@ -178,7 +208,8 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
   ++frames_;
 }
 
-void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight, double fine_threshold) {
+void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight,
+                                       double fine_threshold) {
   CV_Assert(!max_fine_.empty() && frame.type() == CV_32FC1 && frame.size() == weighted_.size() &&
             coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
             coarse_weight.rows == (frame.rows + 1) / 2);
@@ -247,14 +278,16 @@ void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::M
   }
 }
 
-cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_fraction, cv::Mat* evidence) const {
+cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_fraction,
+                                      cv::Mat* evidence) const {
   if (coarse_fraction) *coarse_fraction = 0.0;
   if (evidence) evidence->release();
   if (frames_ == 0) return cv::Mat();
   const bool tiers = coarse_ready() && floors.fine_threshold > 0.0;
   const bool have_max = !max_fine_.empty();
   const float floor = static_cast<float>(floors.fine_threshold);
-  const float noise_fine = static_cast<float>(floors.fine_noise), noise_coarse = static_cast<float>(floors.coarse_noise);
+  const float noise_fine = static_cast<float>(floors.fine_noise),
+              noise_coarse = static_cast<float>(floors.coarse_noise);
   if (evidence && have_max) evidence->create(weighted_.size(), CV_32F);
   std::atomic<long> on_coarse{0};
   // eq 6.13 with ε·mean added to the numerator: (ΣW·F + ε·F̄)/(ΣW + ε) is eq 6.13 wherever the
@@ -317,18 +350,21 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   std::mutex mutex;
   AllInFocusAccumulator total(size, params.eps, params.power, tiers);
   std::vector<double> sharpness(frames.size(), 0.0);
-  cv::parallel_for_(cv::Range(0, static_cast<int>(frames.size())), [&](const cv::Range& range) {
-    AllInFocusAccumulator local(size, params.eps, params.power, tiers);
-    cv::Mat w, l, s;
-    for (int i = range.start; i < range.end; ++i) {
-      const cv::Mat& f = frames[static_cast<std::size_t>(i)];
-      focus_weight(f, params.d, w, l, s, params.prefilter);
-      sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
-      local.add(f, w);
-    }
-    std::lock_guard<std::mutex> lock(mutex);
-    total.merge(local);
-  }, cv::getNumThreads());
+  cv::parallel_for_(
+      cv::Range(0, static_cast<int>(frames.size())),
+      [&](const cv::Range& range) {
+        AllInFocusAccumulator local(size, params.eps, params.power, tiers);
+        cv::Mat w, l, s;
+        for (int i = range.start; i < range.end; ++i) {
+          const cv::Mat& f = frames[static_cast<std::size_t>(i)];
+          focus_weight(f, params.d, w, l, s, params.prefilter);
+          sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
+          local.add(f, w);
+        }
+        std::lock_guard<std::mutex> lock(mutex);
+        total.merge(local);
+      },
+      cv::getNumThreads());
   AllInFocusResult result;
   double coarse_fraction = 0.0;
   const TierFloors floors = tier_floors(params, sigma);

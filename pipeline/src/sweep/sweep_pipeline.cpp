@@ -245,7 +245,10 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       aif.image = streamed->image;
       aif.evidence = streamed->evidence;
       aif.report.stage = "all_in_focus";
-      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d}};
+      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d},
+                          {"coarse_d", streamed->params.coarse_d}, {"scale_snr", streamed->params.scale_snr}};
+      aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
+      aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
     } else {
       aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter, params.coarse_d,
                                                   params.scale_snr, sigma});

@@ -74,7 +74,8 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
     streamed.params = live->params();
     streamed.frames = live->frame_count();
     streamed.finished = live->finished();
-    streamed.image = live->all_in_focus(nullptr, &streamed.evidence);
+    streamed.image = live->all_in_focus(&streamed.coarse_fraction, &streamed.evidence);
+    streamed.noise_sigma = live->noise_sigma();
   } else {
     frames.resize(stack.frames.size());
     for (std::size_t i = 0; i < frames.size(); ++i) {

@@ -75,6 +75,8 @@ struct StreamedAllInFocus {
   int frames = 0;
   cv::Mat evidence;  // AllInFocusResult::evidence
   bool finished = true;  // StreamingAllInFocus::finish() has run (the coarse tier is in the image)
+  double coarse_fraction = 0.0;  // share of pixels on the coarse tier
+  double noise_sigma = -1.0;     // σ the tiers used
 };
 
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
