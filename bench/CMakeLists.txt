@@ -9,6 +9,11 @@ foreach(b ${PSFCAM_BENCHES})
   target_compile_definitions(${name} PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endforeach()
 
+# The sweep pipeline on the simulator's scenes (docs/results/sweep/scenes.md): on demand too.
+add_executable(sweep_scenes sweep_scenes.cpp)
+target_link_libraries(sweep_scenes PRIVATE psfcam_sim psfcam_pipeline psfcam_warnings)
+target_include_directories(sweep_scenes PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
+
 # The staircase accuracy table (docs/results/coded/staircase.md): run on demand, not by make bench.
 add_executable(coded_staircase coded_staircase.cpp)
 target_link_libraries(coded_staircase PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline psfcam_warnings)

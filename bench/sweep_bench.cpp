@@ -265,11 +265,20 @@ int write_chart_points(const std::string& path, const std::string& only) {
       {"zhou seg_downscale=4", {{"seg_downscale", 4}}},
       {"zhou track_features=200", {{"track_features", 200}}},
       {"zhou stabilise=off", {{"stabilise", "off"}}},
+      {"zhou similarity=absdiff", {{"similarity", "absdiff"}}},
+      {"zhou coarse_d=0 (no coarse tier)", {{"coarse_d", 0}}},
+      {"zhou min_evidence=0", {{"min_evidence", 0}}},
       {"dog", {{"method", "dog"}}},
       {"dog no median", {{"method", "dog"}, {"dog_median", 1}}},
       {"dog wide window", {{"method", "dog"}, {"dog_aggregate_sigma", 6}}},
   };
   nlohmann::json points = nlohmann::json::array();
+  // One untimed run first: the first configuration otherwise pays for the page faults of a cold
+  // heap and the OpenCV thread pool's start (0.75–1.06 s against 0.62–0.65 s warm).
+  {
+    std::vector<cv::Mat> f = unit_frames();
+    sw::run_sweep(std::move(f), w.focus_distance_m, sw::parse_sweep_params(nlohmann::json::object()));
+  }
   const double load_before = load_average();
   for (const auto& c : configs) {
     if (!only.empty() && c.name.find(only) == std::string::npos) continue;

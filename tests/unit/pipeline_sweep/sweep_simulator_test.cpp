@@ -4,9 +4,9 @@
 #include "psfcam/pipeline/stack_io.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 #include "psfcam/sim/simulate.hpp"
+#include "sweep_scene_score.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgproc.hpp>
 
 #include <cmath>
 #include <string>
@@ -14,53 +14,8 @@
 namespace psfcam::pipeline::sweep {
 namespace {
 
-struct SceneScore {
-  double within1_all = 0, within1_textured = 0, psnr_db = 0;
-  double confidence_right = 0, confidence_wrong = 0;  // mean confidence where ±1 holds / fails
-};
-
-// The pipeline registers every frame onto the middle one (StabiliseParams::reference_frame = -1),
-// so its maps are scored on that frame's pixel grid: the truth index follows each scene point
-// through the shaken sweep, and the sharp texture is the middle frame's page.
-SceneScore score(const SweepResult& r, const sim::SimulatedSession& s) {
-  const int reference = static_cast<int>(s.frames.size()) / 2;
-  const cv::Mat truth = sim::in_focus_index_in_frame(s, reference);
-  const cv::Mat sharp = s.sharp.size() > 1 ? s.sharp[static_cast<std::size_t>(reference)] : s.sharp.front();
-  cv::Mat mean, sq;
-  cv::blur(sharp, mean, {7, 7});
-  cv::blur(sharp.mul(sharp), sq, {7, 7});
-  const cv::Mat var = sq - mean.mul(mean);
-  const int b = 8;
-  // The frames are in sensor units (exposure, gain), the truth in radiance: compare the
-  // all-in-focus image after the least-squares gain and offset that map it onto the truth.
-  double sa = 0, sb = 0, saa = 0, sab = 0, n = 0;
-  for (int y = b; y < truth.rows - b; ++y)
-    for (int x = b; x < truth.cols - b; ++x) {
-      const double a = r.all_in_focus.at<float>(y, x), t = std::min(1.0f, sharp.at<float>(y, x));
-      sa += a; sb += t; saa += a * a; sab += a * t; n += 1;
-    }
-  const double gain = (n * sab - sa * sb) / std::max(1e-12, n * saa - sa * sa), offset = (sb - gain * sa) / n;
-  int all = 0, ok_all = 0, tex = 0, ok_tex = 0;
-  double se = 0, conf_ok = 0, conf_bad = 0;
-  for (int y = b; y < truth.rows - b; ++y)
-    for (int x = b; x < truth.cols - b; ++x) {
-      const float t = truth.at<float>(y, x);
-      if (std::isnan(t)) continue;
-      const float e = r.index.at<float>(y, x);
-      const bool ok = !std::isnan(e) && std::abs(e - t) <= 1.0f;
-      const bool textured = var.at<float>(y, x) > 1e-4f;
-      ++all;
-      ok_all += ok;
-      tex += textured;
-      ok_tex += ok && textured;
-      (ok ? conf_ok : conf_bad) += r.confidence.at<float>(y, x);
-      const double d = gain * r.all_in_focus.at<float>(y, x) + offset - std::min(1.0f, sharp.at<float>(y, x));
-      se += d * d;
-    }
-  return {all ? static_cast<double>(ok_all) / all : 0, tex ? static_cast<double>(ok_tex) / tex : 0,
-          all ? 10.0 * std::log10(1.0 / (se / all)) : 0, ok_all ? conf_ok / ok_all : 0,
-          all > ok_all ? conf_bad / (all - ok_all) : 0};
-}
+using sweep_score::SceneScore;
+using sweep_score::score;
 
 struct Pair {
   SceneScore zhou, dog;
