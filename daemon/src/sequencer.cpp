@@ -478,6 +478,18 @@ class ReadbackPoller {
 
 }  // namespace
 
+std::uint64_t lost_frames_in_window(std::uint64_t gap, std::int64_t mid_ns, std::int64_t period_ns,
+                                    std::int64_t window_begin_ns, std::int64_t window_end_ns) {
+  if (period_ns <= 0) return gap;
+  std::uint64_t in_window = 0;
+  for (std::uint64_t j = 1; j <= gap; ++j) {
+    const std::int64_t lost = mid_ns - static_cast<std::int64_t>(j) * period_ns;
+    if (lost < window_begin_ns) break;
+    in_window += lost <= window_end_ns;
+  }
+  return in_window;
+}
+
 SweepSlots::Placement SweepSlots::place(double along) {
   const double tolerance = 0.5 * step_;
   if (std::isnan(phase_)) {
@@ -627,13 +639,6 @@ json run_sweep(Run& run) {
       run.warn("frame_timeout", "no frame within " + std::to_string(timeout.count()) + " ms");
       break;
     }
-    if (have_id && fr->frame_id > last_id + 1) {
-      const auto gap = fr->frame_id - last_id - 1;
-      ctx.counters.dropped += gap;
-      run.warn("frame_dropped", std::to_string(gap) + " frame(s) lost before sequence " + std::to_string(fr->frame_id));
-    }
-    have_id = true;
-    last_id = fr->frame_id;
     // The sensor timestamp is on the camera's clock; map it to the host clock the actuator
     // readback uses. The smallest (arrival − exposure end) seen so far bounds the clock offset
     // plus the transfer time; its error (the transfer time, ~1 ms) moves the interpolated position
@@ -643,6 +648,20 @@ json run_sweep(Run& run) {
                        ? 0
                        : std::min(clock_offset, fr->host_monotonic_ns - fr->sensor_timestamp_ns - exposure_ns);
     const std::int64_t mid = fr->sensor_timestamp_ns + clock_offset + exposure_ns / 2;
+    if (have_id && fr->frame_id > last_id + 1) {
+      // Lost frames count as dropped where they were exposed during the ramp, one frame period
+      // apart before this one; frames lost while the stage was at rest before it (the camera
+      // free-runs from its start) could not have filled a slot.
+      const std::uint64_t in_sweep = lost_frames_in_window(fr->frame_id - last_id - 1, mid,
+                                                           static_cast<std::int64_t>(1e9 / s.frame_rate_hz), t_move, ramp_end);
+      if (in_sweep > 0) {
+        ctx.counters.dropped += in_sweep;
+        run.warn("frame_dropped", std::to_string(in_sweep) + " frame(s) exposed during the sweep lost before sequence " +
+                                      std::to_string(fr->frame_id));
+      }
+    }
+    have_id = true;
+    last_id = fr->frame_id;
     if (mid > ramp_end) break;  // exposed after the ramp: nothing later can fill a slot
     if (mid < t_move) continue;  // at rest before the ramp
     const double pos = rb.at(mid);

@@ -11,6 +11,7 @@
 #include <opencv2/core.hpp>
 
 #include <atomic>
+#include <cstdint>
 #include <functional>
 #include <memory>
 #include <string>
@@ -97,6 +98,12 @@ class SweepSlots {
   double step_;
   double phase_ = std::numeric_limits<double>::quiet_NaN();
 };
+
+// Of `gap` frames lost just before a frame exposed (mid-exposure) at `mid_ns`, one frame period
+// apart, how many were exposed in [window_begin_ns, window_end_ns] (the ramp): the camera
+// free-runs from its start, and frames lost while the stage is still at rest fill no slot.
+std::uint64_t lost_frames_in_window(std::uint64_t gap, std::int64_t mid_ns, std::int64_t period_ns,
+                                    std::int64_t window_begin_ns, std::int64_t window_end_ns);
 
 // Noise σ (0..1 image range) at a gain from the rig's sensor.noise_calibration (log-linear).
 double sigma_for_gain(const nlohmann::json& rig, double gain_db);
