@@ -1,6 +1,7 @@
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 
 #include "parallel_stripes.hpp"
+#include "stripe_argmin.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
@@ -32,7 +33,6 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
     throw PipelineError("params.dog_median", "dog_median must be odd and ≥ 1");
   const cv::Size size = frames.front().size();
   const int n = static_cast<int>(frames.size());
-  const float inf = std::numeric_limits<float>::infinity();
   // Run as a cost (−focus measure) so the neighbour bookkeeping matches the index-map stage.
   ScaleIndexMap scale;
   scale.best_frame.create(size, CV_32S);
@@ -44,42 +44,12 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
   detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
-    const int rows = st.end - st.begin, cols = size.width;
-    cv::Mat prev(rows, cols, CV_32F), sum(rows, cols, CV_32F, cv::Scalar(0));
-    cv::Mat idx_m = scale.best_frame.rowRange(st.begin, st.end);
-    cv::Mat b_m = scale.cost_best.rowRange(st.begin, st.end);
-    cv::Mat bb_m = scale.cost_before.rowRange(st.begin, st.end);
-    cv::Mat ba_m = scale.cost_after.rowRange(st.begin, st.end);
-    b_m.setTo(inf);
-    bb_m.setTo(inf);
-    ba_m.setTo(inf);
-    idx_m.setTo(0);
+    detail::StripeArgmin argmin(scale, st, size.width, false);
     for (int i = 0; i < n; ++i) {
       const cv::Mat fm = dog_focus_measure(frames[static_cast<std::size_t>(i)].rowRange(read), params);
-      for (int y = 0; y < rows; ++y) {
-        const float* s = fm.ptr<float>(y + off);
-        float* p = prev.ptr<float>(y);
-        float* acc = sum.ptr<float>(y);
-        int* idx = idx_m.ptr<int>(y);
-        float* b = b_m.ptr<float>(y);
-        float* bb = bb_m.ptr<float>(y);
-        float* ba = ba_m.ptr<float>(y);
-        for (int x = 0; x < cols; ++x) {
-          const float v = -s[x];
-          if (v < b[x]) {
-            bb[x] = i > 0 ? p[x] : inf;
-            b[x] = v;
-            ba[x] = inf;
-            idx[x] = i;
-          } else if (idx[x] == i - 1) {
-            ba[x] = v;
-          }
-          p[x] = v;
-          acc[x] += v;
-        }
-      }
+      argmin.add(i, fm, off, true);
     }
-    sum.convertTo(scale.cost_mean.rowRange(st.begin, st.end), CV_32F, 1.0 / n);
+    argmin.finish(n);
   });
 
   DogResult out;

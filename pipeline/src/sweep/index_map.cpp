@@ -1,6 +1,7 @@
 #include "psfcam/pipeline/sweep/index_map.hpp"
 
 #include "parallel_stripes.hpp"
+#include "stripe_argmin.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
@@ -29,7 +30,6 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   if (frames.empty()) throw PipelineError("frames", "index map: empty stack");
   if (r < 1) throw PipelineError("params.r", "r must be ≥ 1, got " + std::to_string(r));
   const cv::Size size = all_in_focus.size();
-  const float inf = std::numeric_limits<float>::infinity();
   ScaleIndexMap out;
   out.best_frame.create(size, CV_32S);
   out.cost_best.create(size, CV_32F);
@@ -45,28 +45,13 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     const int off = st.begin - st.read_begin;
     const int rows = st.end - st.begin, cols = size.width;
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
-    cv::Mat hp_ref, hp, diff, cost, prev(rows, cols, CV_32F), sum(rows, cols, CV_32F, cv::Scalar(0));
-    // For the smallest cost more than kFar frames from the minimum: the costs of the two frames
-    // before the previous one, the least cost of the frames before those, and the least cost since
-    // kFar frames after the running minimum.
-    constexpr int kFar = 2;
-    cv::Mat prev2(rows, cols, CV_32F, cv::Scalar(inf)), prev3(rows, cols, CV_32F, cv::Scalar(inf));
-    cv::Mat lagged_min(rows, cols, CV_32F, cv::Scalar(inf)), before_best(rows, cols, CV_32F, cv::Scalar(inf));
-    cv::Mat after_best(rows, cols, CV_32F, cv::Scalar(inf));
-    prev.setTo(inf);
+    cv::Mat hp_ref, hp, diff, cost;
+    detail::StripeArgmin argmin(out, st, cols, true);
     cv::Mat ref_energy, energy;
     high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
     const bool ncc = similarity == Similarity::ncc;
     const cv::Size box(window, window);
     if (ncc) cv::sqrBoxFilter(hp_ref, ref_energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-    cv::Mat best_frame = out.best_frame.rowRange(st.begin, st.end);
-    cv::Mat cost_best = out.cost_best.rowRange(st.begin, st.end);
-    cv::Mat cost_before = out.cost_before.rowRange(st.begin, st.end);
-    cv::Mat cost_after = out.cost_after.rowRange(st.begin, st.end);
-    cost_best.setTo(inf);
-    cost_before.setTo(inf);
-    cost_after.setTo(inf);
-    best_frame.setTo(0);
     for (int i = 0; i < n; ++i) {
       high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
       if (ncc) {
@@ -88,43 +73,9 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
         cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
         cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
       }
-      for (int y = 0; y < rows; ++y) {
-        const float* s = cost.ptr<float>(y + off);
-        float* p = prev.ptr<float>(y);
-        float* acc = sum.ptr<float>(y);
-        int* idx = best_frame.ptr<int>(y);
-        float* b = cost_best.ptr<float>(y);
-        float* bb = cost_before.ptr<float>(y);
-        float* ba = cost_after.ptr<float>(y);
-        float* p2 = prev2.ptr<float>(y);
-        float* p3 = prev3.ptr<float>(y);
-        float* lag = lagged_min.ptr<float>(y);
-        float* before = before_best.ptr<float>(y);
-        float* after = after_best.ptr<float>(y);
-        for (int x = 0; x < cols; ++x) {
-          const float v = s[x];
-          lag[x] = std::min(lag[x], p3[x]);  // least cost of frames 0 … i − kFar − 1
-          if (v < b[x]) {  // eq 6.15: running argmin over frames
-            bb[x] = i > 0 ? p[x] : inf;
-            b[x] = v;
-            ba[x] = inf;
-            idx[x] = i;
-            before[x] = lag[x];
-            after[x] = inf;
-          } else {
-            if (idx[x] == i - 1) ba[x] = v;
-            if (i - idx[x] > kFar) after[x] = std::min(after[x], v);
-          }
-          p3[x] = p2[x];
-          p2[x] = p[x];
-          p[x] = v;
-          acc[x] += v;
-        }
-      }
+      argmin.add(i, cost, off);  // eq 6.15: running argmin over frames
     }
-    sum.convertTo(out.cost_mean.rowRange(st.begin, st.end), CV_32F, 1.0 / n);
-    cv::Mat far = out.cost_far.rowRange(st.begin, st.end);
-    cv::min(before_best, after_best, far);
+    argmin.finish(n);
   });
   return out;
 }
