@@ -110,7 +110,9 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
   // The parameters added for the simulator scenes: wrong types and ranges name the key.
   for (const auto& [key, bad] : std::vector<std::pair<std::string, nlohmann::json>>{
            {"aif_prefilter", "sometimes"}, {"aif_prefilter", 3}, {"prefilter_noise_ratio", -0.1},
-           {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5}, {"min_motion_px", -1}}) {
+           {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5}, {"min_motion_px", -1},
+           {"similarity", "ssd"}, {"similarity", 1}, {"coarse_d", 4}, {"coarse_d", 1}, {"scale_snr", 0},
+           {"min_evidence", 1.5}, {"min_evidence", "high"}}) {
     try {
       parse_sweep_params({{key, bad}});
       ADD_FAILURE() << key << " = " << bad.dump() << " was accepted";
@@ -119,8 +121,10 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
     }
   }
   const SweepParams q = parse_sweep_params({{"edge_keep", "false"}, {"hp_prefilter", true}, {"aif_prefilter", false},
-                                            {"min_motion_px", "0"}});
+                                            {"min_motion_px", "0"}, {"coarse_d", 0}, {"similarity", "absdiff"}});
   EXPECT_FALSE(q.edge_keep);
+  EXPECT_EQ(q.coarse_d, 0);  // 0 turns the coarse tier off
+  EXPECT_EQ(q.similarity, "absdiff");
   EXPECT_TRUE(q.hp_prefilter);
   EXPECT_EQ(q.aif_prefilter, "off");
   EXPECT_DOUBLE_EQ(q.stabilise.min_motion_px, 0.0);
