@@ -12,6 +12,8 @@
 #include "psfcam/pipeline/sweep/streaming.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
+#include "sweep_scene_score.hpp"
+
 #include <benchmark/benchmark.h>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
@@ -117,28 +119,10 @@ struct Accuracy {
 
 Accuracy accuracy(const sw::SweepResult& r) {
   const auto& w = workload();
-  // Textured = the sharp texture has local structure (std over 7×7 above the noise level).
-  cv::Mat mean, sq, var;
-  cv::blur(w.sharp, mean, {7, 7});
-  cv::blur(w.sharp.mul(w.sharp), sq, {7, 7});
-  var = sq - mean.mul(mean);
-  const int b = 16;  // border: reflected windows and the shake's warped margin
-  int all = 0, ok_all = 0, tex = 0, ok_tex = 0;
-  double se = 0;
-  for (int y = b; y < kSize.height - b; ++y)
-    for (int x = b; x < kSize.width - b; ++x) {
-      const float e = r.index.at<float>(y, x), t = w.true_index.at<float>(y, x);
-      const bool ok = !std::isnan(e) && std::abs(e - t) <= 1.0f;
-      const bool textured = var.at<float>(y, x) > 1e-4f;
-      ++all;
-      ok_all += ok;
-      tex += textured;
-      ok_tex += ok && textured;
-      const double d = r.all_in_focus.at<float>(y, x) - w.sharp.at<float>(y, x);
-      se += d * d;
-    }
-  return {static_cast<double>(ok_all) / all, tex ? static_cast<double>(ok_tex) / tex : 0.0,
-          10.0 * std::log10(1.0 / (se / all))};
+  // Border 16 px: reflected windows and the shake's warped margin. The stack is rendered in the
+  // sharp texture's units, so no gain is fitted.
+  const auto s = psfcam::sweep_score::score_maps(r, w.true_index, w.sharp, 16, false);
+  return {s.within1_all, s.within1_textured, s.psnr_db};
 }
 
 sw::SweepParams params_for(const std::string& method) {
