@@ -82,9 +82,13 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
   sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")->required();
   sub->add_option("--out,-o", args->out, "output folder (created)")->required();
   sub->add_option("--set", args->sets,
-                  "parameter k=v: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, aif_power, method=zhou|dog, "
-                  "stabilise=auto|off|translation|similarity|"
-                  "affine|homography, reference_frame, seg_k, seg_sigma, seg_min_size, seg_downscale, dog_* (repeatable)");
+                  "parameter k=v (repeatable): d, r, k, tau, m, method=zhou|dog, similarity=ncc|absdiff, "
+                  "coarse_d (0 = one tier of weights), scale_snr, min_evidence, min_contrast, min_rise, "
+                  "min_level_agreement, edge_keep, aif_power, aif_prefilter=auto|on|off, prefilter_noise_ratio, "
+                  "hp_prefilter, stabilise=auto|off|translation|similarity|affine|homography, reference_frame, "
+                  "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_k, seg_sigma, "
+                  "seg_min_size, seg_downscale, dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps "
+                  "(pipeline/README.md)");
   sub->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
 });
 
