@@ -33,10 +33,26 @@ cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
   return w;
 }
 
-void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half,
-                         cv::Mat& laplacian, cv::Mat& scratch) {
-  cv::pyrDown(frame, half, cv::Size(), cv::BORDER_REFLECT);
-  focus_weight(half, coarse_d, weight, laplacian, scratch, false);
+void CoarseWeight::allocate(cv::Size frame_size) {
+  const cv::Size half_size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2);
+  for (cv::Mat* m : {&weight, &half, &laplacian, &scratch}) m->create(half_size, CV_32F);
+}
+
+void coarse_focus_weight(const cv::Mat& frame, int coarse_d, CoarseWeight& out) {
+  cv::pyrDown(frame, out.half, cv::Size(), cv::BORDER_REFLECT);
+  focus_weight(out.half, coarse_d, out.weight, out.laplacian, out.scratch, false);
+}
+
+void validate(const AllInFocusParams& params) {
+  if (params.d < 3 || params.d % 2 == 0)
+    throw PipelineError("params.d", "d must be an odd patch size ≥ 3, got " + std::to_string(params.d));
+  if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
+    throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
+                                               std::to_string(params.coarse_d));
+  if (!(params.scale_snr > 0.0))
+    throw PipelineError("params.scale_snr", "scale_snr must be > 0, got " + std::to_string(params.scale_snr));
+  if (params.power < 1 || params.power > 4)
+    throw PipelineError("params.aif_power", "the weight power must be 1..4");
 }
 
 double fine_noise_gain(bool prefilter) {
@@ -76,7 +92,9 @@ TierFloors tier_floors(const AllInFocusParams& params, double sigma) {
 }
 
 double noise_sigma(const cv::Mat& frame) {
-  CV_Assert(frame.type() == CV_32FC1);
+  if (frame.type() != CV_32FC1)
+    throw PipelineError("frames",
+                        "noise estimate: frames must be grey CV_32F, got " + cv::typeToString(frame.type()));
   if (frame.rows < 3 || frame.cols < 3) return 0.0;
   // Above 256 rows, 16 rows in every 64 (a quarter of the frame, 300 000 px at 1280×1024) give
   // the estimate to well under 1 %; the live path takes it in the time between two frames.
@@ -103,11 +121,22 @@ double noise_sigma(const cv::Mat& frame) {
   return count > 0 ? std::sqrt(CV_PI / 2.0) * (sum / static_cast<double>(count)) / 6.0 : 0.0;
 }
 
-double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
+bool is_noise_frame(int index, int frame_count) {
+  return index == 0 || index == frame_count / 2 || index == frame_count - 1;
+}
+
+double stack_noise_sigma(const std::vector<cv::Mat>& frames) {
   if (frames.empty()) throw PipelineError("frames", "noise estimate: empty stack");
-  const std::size_t n = frames.size();
+  const int n = static_cast<int>(frames.size());
   double s = std::numeric_limits<double>::infinity();
-  for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) s = std::min(s, noise_sigma(frames[i]));
+  for (int i = 0; i < n; ++i)
+    if (is_noise_frame(i, n)) s = std::min(s, noise_sigma(frames[static_cast<std::size_t>(i)]));
+  return s;
+}
+
+double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
+  const double s = stack_noise_sigma(frames);
+  const std::size_t n = frames.size();
   // The Laplacian's variance from bands of 16 rows every 64 (a quarter of each frame): an estimate
   // of a whole-frame statistic that needs no more (the filter reads the real rows around a band).
   constexpr int kBand = 16, kPeriod = 64;
@@ -130,7 +159,7 @@ double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma) {
   });
   if (sigma) *sigma = s;
   const double texture = *std::max_element(energy.begin(), energy.end());
-  return texture > 0.0 ? 20.0 * s * s / texture : 1.0;
+  return texture > 0.0 ? fine_noise_gain(false) * s * s / texture : 1.0;
 }
 
 AllInFocusAccumulator::AllInFocusAccumulator(cv::Size size, double eps, int power, bool tiers,
@@ -162,84 +191,76 @@ inline float powered(float w, int power) {
 
 }  // namespace
 
+namespace {
+
+// One row of eq 6.13's sums (and the tiers' running maximum of W). Instantiated for the default
+// power 2 so the compiler vectorises the loop without a power loop inside it.
+template <bool kMax, bool kSquare>
+void accumulate_row(const float* f, const float* w, float* num, float* den, float* sum, float* mx, int cols,
+                    int power) {
+  for (int x = 0; x < cols; ++x) {
+    const float wp = kSquare ? w[x] * w[x] : powered(w[x], power);
+    num[x] += wp * f[x];
+    den[x] += wp;
+    sum[x] += f[x];
+    if constexpr (kMax) mx[x] = std::max(mx[x], w[x]);
+  }
+}
+
+}  // namespace
+
 void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
   CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
             weight.size() == weighted_.size());
   // One pass over the image for W^power, Σ W·F, Σ W and Σ F (and max W for the tiers).
-  const int power = power_;
-  const bool tiers = !max_fine_.empty();
-  for (int y = 0; y < frame.rows; ++y) {
-    const float* f = frame.ptr<float>(y);
-    const float* w = weight.ptr<float>(y);
-    float* num = weighted_.ptr<float>(y);
-    float* den = weights_.ptr<float>(y);
-    float* sum = plain_.ptr<float>(y);
-    if (tiers && power == 2) {  // the live default, one loop for the sums and the maximum
-      float* mx = max_fine_.ptr<float>(y);
-      for (int x = 0; x < frame.cols; ++x) {
-        const float wp = w[x] * w[x];
-        num[x] += wp * f[x];
-        den[x] += wp;
-        sum[x] += f[x];
-        mx[x] = std::max(mx[x], w[x]);
-      }
-      continue;
-    }
-    if (tiers) {
-      float* mx = max_fine_.ptr<float>(y);
-      for (int x = 0; x < frame.cols; ++x) mx[x] = std::max(mx[x], w[x]);
-    }
-    if (power == 2) {  // the default, kept branch-free so the compiler vectorises it
-      for (int x = 0; x < frame.cols; ++x) {
-        const float wp = w[x] * w[x];
-        num[x] += wp * f[x];
-        den[x] += wp;
-        sum[x] += f[x];
-      }
-      continue;
-    }
-    for (int x = 0; x < frame.cols; ++x) {
-      const float wp = powered(w[x], power);
-      num[x] += wp * f[x];
-      den[x] += wp;
-      sum[x] += f[x];
-    }
-  }
+  const bool tiers = !max_fine_.empty(), square = power_ == 2;
+  auto row = tiers ? (square ? accumulate_row<true, true> : accumulate_row<true, false>)
+                   : (square ? accumulate_row<false, true> : accumulate_row<false, false>);
+  for (int y = 0; y < frame.rows; ++y)
+    row(frame.ptr<float>(y), weight.ptr<float>(y), weighted_.ptr<float>(y), weights_.ptr<float>(y),
+        plain_.ptr<float>(y), tiers ? max_fine_.ptr<float>(y) : nullptr, frame.cols, power_);
   ++frames_;
 }
 
-void AllInFocusAccumulator::add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight,
-                                       double fine_threshold) {
-  CV_Assert(!max_fine_.empty() && frame.type() == CV_32FC1 && frame.size() == weighted_.size() &&
-            coarse_weight.type() == CV_32FC1 && coarse_weight.cols == (frame.cols + 1) / 2 &&
-            coarse_weight.rows == (frame.rows + 1) / 2);
+void AllInFocusAccumulator::add_coarse_tier(const std::vector<cv::Mat>& frames, int coarse_d,
+                                            double fine_threshold, CoarseWeight& work) {
+  CV_Assert(!max_fine_.empty() && static_cast<int>(frames.size()) == frames_);
   allocate_coarse();
-  // Each half-size weight serves its 2×2 block of full-size pixels: the weights vary over
-  // 2·coarse_d px, far more slowly than the block steps.
-  const int power = power_;
+  // The rows with a pixel below the threshold, found once for all the frames.
   const float threshold = static_cast<float>(fine_threshold);
-  cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& range) {
-    for (int y = range.start; y < range.end; ++y) {
-      if (fine_threshold > 0.0) {  // rows where every pixel stays on the fine tier are not needed
-        const float* mx = max_fine_.ptr<float>(y);
-        bool needed = false;
-        for (int x = 0; x < frame.cols && !needed; ++x) needed = mx[x] < threshold;
-        if (!needed) continue;
-      }
-      const float* f = frame.ptr<float>(y);
-      const float* wc = coarse_weight.ptr<float>(y / 2);
-      float* num = weighted_coarse_.ptr<float>(y);
-      float* den = weights_coarse_.ptr<float>(y);
-      float* mc = max_coarse_.ptr<float>(y);
-      for (int x = 0; x < frame.cols; ++x) {
-        const float w = wc[x / 2], wp = powered(w, power);
-        num[x] += wp * f[x];
-        den[x] += wp;
-        mc[x] = std::max(mc[x], w);
-      }
+  std::vector<unsigned char> needed(static_cast<std::size_t>(weighted_.rows), 1);
+  if (fine_threshold > 0.0)
+    for (int y = 0; y < weighted_.rows; ++y) {
+      const float* mx = max_fine_.ptr<float>(y);
+      needed[static_cast<std::size_t>(y)] =
+          std::any_of(mx, mx + weighted_.cols, [&](float v) { return v < threshold; });
     }
-  });
-  ++coarse_frames_;
+  const int power = power_;
+  // Frame by frame, each step parallel inside: the coarse sums are one set of planes, whatever the
+  // number of workers.
+  for (const cv::Mat& frame : frames) {
+    CV_Assert(frame.type() == CV_32FC1 && frame.size() == weighted_.size());
+    coarse_focus_weight(frame, coarse_d, work);
+    // Each half-size weight serves its 2×2 block of full-size pixels: the weights vary over
+    // 2·coarse_d px, far more slowly than the block steps.
+    cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& range) {
+      for (int y = range.start; y < range.end; ++y) {
+        if (!needed[static_cast<std::size_t>(y)]) continue;
+        const float* f = frame.ptr<float>(y);
+        const float* wc = work.weight.ptr<float>(y / 2);
+        float* num = weighted_coarse_.ptr<float>(y);
+        float* den = weights_coarse_.ptr<float>(y);
+        float* mc = max_coarse_.ptr<float>(y);
+        for (int x = 0; x < frame.cols; ++x) {
+          const float w = wc[x / 2], wp = powered(w, power);
+          num[x] += wp * f[x];
+          den[x] += wp;
+          mc[x] = std::max(mc[x], w);
+        }
+      }
+    });
+  }
+  coarse_frames_ = static_cast<int>(frames.size());
 }
 
 bool AllInFocusAccumulator::needs_coarse(double fine_threshold) const {
@@ -265,17 +286,6 @@ void AllInFocusAccumulator::merge(const AllInFocusAccumulator& other) {
     if (!max_fine_.empty() && !other.max_fine_.empty()) cv::max(max_fine_, other.max_fine_, max_fine_);
   }
   frames_ += other.frames_;
-}
-
-void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d,
-                     double fine_threshold) {
-  // Frame by frame, each step parallel inside: the coarse sums are one set of planes, whatever
-  // the number of workers.
-  cv::Mat weight, half, laplacian, scratch;
-  for (const cv::Mat& f : frames) {
-    coarse_focus_weight(f, coarse_d, weight, half, laplacian, scratch);
-    accumulator.add_coarse(f, weight, fine_threshold);
-  }
 }
 
 cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_fraction,
@@ -331,22 +341,11 @@ cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_f
 AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFocusParams& params) {
   StageTimer timer;
   if (frames.empty()) throw PipelineError("frames", "all-in-focus: empty stack");
-  if (params.d < 3 || params.d % 2 == 0)
-    throw PipelineError("params.d", "d must be an odd patch size ≥ 3, got " + std::to_string(params.d));
+  validate(params);
   const cv::Size size = frames.front().size();
-  // One accumulator per worker, merged at the end (two cores, frames are independent).
-  if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
-    throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
-                                               std::to_string(params.coarse_d));
-  if (!(params.scale_snr > 0.0))
-    throw PipelineError("params.scale_snr", "scale_snr must be > 0, got " + std::to_string(params.scale_snr));
-  double sigma = params.noise_sigma;
-  if (params.coarse_d > 0 && sigma < 0.0) {
-    sigma = std::numeric_limits<double>::infinity();
-    const std::size_t n = frames.size();
-    for (std::size_t i : {std::size_t{0}, n / 2, n - 1}) sigma = std::min(sigma, noise_sigma(frames[i]));
-  }
   const bool tiers = params.coarse_d > 0;
+  const double sigma = tiers && params.noise_sigma < 0.0 ? stack_noise_sigma(frames) : params.noise_sigma;
+  // One accumulator per worker, merged at the end (two cores, frames are independent).
   std::mutex mutex;
   AllInFocusAccumulator total(size, params.eps, params.power, tiers);
   std::vector<double> sharpness(frames.size(), 0.0);
@@ -370,7 +369,10 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   const TierFloors floors = tier_floors(params, sigma);
   // The coarse tier is computed only when some pixel needs it.
   const bool coarse_needed = total.needs_coarse(floors.fine_threshold);
-  if (coarse_needed) add_coarse_tier(total, frames, params.coarse_d, floors.fine_threshold);
+  if (coarse_needed) {
+    CoarseWeight work;
+    total.add_coarse_tier(frames, params.coarse_d, floors.fine_threshold, work);
+  }
   result.image = total.result(floors, &coarse_fraction, &result.evidence);
   if (tiers) {
     result.report.model["coarse_tier_computed"] = coarse_needed;

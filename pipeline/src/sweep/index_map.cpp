@@ -80,6 +80,23 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   return out;
 }
 
+cv::Mat minimum_contrast(const ScaleIndexMap& scale) {
+  cv::Mat out(scale.cost_best.size(), CV_32F);
+  cv::parallel_for_(cv::Range(0, out.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* b = scale.cost_best.ptr<float>(y);
+      const float* m = scale.cost_mean.ptr<float>(y);
+      const float* far = scale.cost_far.empty() ? nullptr : scale.cost_far.ptr<float>(y);
+      float* o = out.ptr<float>(y);
+      for (int x = 0; x < out.cols; ++x) {
+        const float ref = far && std::isfinite(far[x]) ? far[x] : m[x];
+        o[x] = ref > 0.0f ? std::clamp((ref - b[x]) / ref, 0.0f, 1.0f) : 0.0f;
+      }
+    }
+  });
+  return out;
+}
+
 int supported_levels(cv::Size size, int k, int r) {
   const int min_side = 4 * (2 * r + 1);
   int levels = 1;
@@ -212,18 +229,14 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity);
   out.full_index = refine_subframe(out.full);
   {
-    // Level 0 is the index D0 keeps: where it cannot resolve τ frames, or where its minimum is not
-    // distinct from the mean cost (no texture), it is not reliable. Coarser levels are judged
+    // Level 0 is the index D0 keeps: where it cannot resolve τ frames, where its minimum is not
+    // distinct (minimum_contrast: no texture, or two depths in the window) or where noise explains
+    // the in-focus weights (evidence), it is not reliable. Coarser levels are judged
     // against the remaining pixels only.
     cv::Mat level0 = out.full_index.clone();
     const float nan = std::numeric_limits<float>::quiet_NaN();
     level0.setTo(nan, resolves_index(out.full, params.tau, params.min_rise) == 0);
-    // The contrast the confidence map uses: against the deepest cost more than 2 frames away where
-    // the stack has one, the mean cost otherwise.
-    cv::Mat ref = out.full.cost_far.clone();
-    out.full.cost_mean.copyTo(ref, ref == std::numeric_limits<float>::infinity());
-    const cv::Mat contrast = (ref - out.full.cost_best) / ref;
-    level0.setTo(nan, contrast < params.min_contrast);
+    level0.setTo(nan, minimum_contrast(out.full) < params.min_contrast);
     if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
     out.level_maps.push_back(level0);
   }

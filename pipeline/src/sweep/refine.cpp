@@ -64,23 +64,16 @@ cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_di
 }
 
 cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, const cv::Mat& evidence) {
-  cv::Mat out(full.cost_best.size(), CV_32F);
+  cv::Mat out = minimum_contrast(full);
   const int cols = out.cols;
   cv::parallel_for_(cv::Range(0, out.rows), [&](const cv::Range& range) {
     for (int y = range.start; y < range.end; ++y) {
-      const float* b = full.cost_best.ptr<float>(y);
-      const float* m = full.cost_mean.ptr<float>(y);
-      const float* far = full.cost_far.empty() ? nullptr : full.cost_far.ptr<float>(y);
       const unsigned char* k = fill_kind.ptr<unsigned char>(y);
-      float* o = out.ptr<float>(y);
       const float* e = evidence.empty() ? nullptr : evidence.ptr<float>(y);
+      float* o = out.ptr<float>(y);
       for (int x = 0; x < cols; ++x) {
-        // Against the deepest cost away from the minimum where there is one: a second minimum as
-        // deep (two depths in the window, or matched noise) leaves nothing to choose between them.
-        const float ref = far && std::isfinite(far[x]) ? far[x] : m[x];
-        const float contrast = ref > 0.0f ? std::clamp((ref - b[x]) / ref, 0.0f, 1.0f) : 0.0f;
         const float factor = k[x] == kFillReliable ? 1.0f : (k[x] == kFillPlane ? 0.5f : 0.25f);
-        o[x] = contrast * factor * (e ? e[x] : 1.0f);
+        o[x] *= factor * (e ? e[x] : 1.0f);
       }
     }
   });

@@ -1,9 +1,9 @@
 #include "psfcam/pipeline/sweep/streaming.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-
 #include <algorithm>
 #include <cmath>
+
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -13,12 +13,11 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   if (size.width < 1 || size.height < 1)
     throw PipelineError("size", "streaming all-in-focus: frame size must be positive");
   if (frame_count < 1)
-    throw PipelineError("frame_count", "streaming all-in-focus: frame count must be ≥ 1, got " +
-                                           std::to_string(frame_count));
+    throw PipelineError(
+        "frame_count", "streaming all-in-focus: frame count must be ≥ 1, got " + std::to_string(frame_count));
   if (bit_depth < 1 || bit_depth > 16)
     throw PipelineError("bit_depth", "bit depth must be 1..16, got " + std::to_string(bit_depth));
-  if (params.d < 3 || params.d % 2 == 0)
-    throw PipelineError("params.d", "d must be an odd patch size ≥ 3, got " + std::to_string(params.d));
+  validate(params);
   frames_.reserve(static_cast<std::size_t>(frame_count));
   for (int i = 0; i < frame_count; ++i) frames_.emplace_back(size, CV_32F, cv::Scalar(0));
   seen_.assign(static_cast<std::size_t>(frame_count), false);
@@ -26,23 +25,15 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   weight_.create(size, CV_32F);
   laplacian_.create(size, CV_32F);
   scratch_.create(size, CV_32F);
-  if (params.coarse_d != 0 && (params.coarse_d < 3 || params.coarse_d % 2 == 0))
-    throw PipelineError("params.coarse_d", "coarse_d must be 0 (off) or an odd patch size ≥ 3, got " +
-                                               std::to_string(params.coarse_d));
-  accumulator_ = AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0, params.coarse_d > 0);
-  if (params.coarse_d > 0) {
-    const cv::Size half((size.width + 1) / 2, (size.height + 1) / 2);
-    coarse_weight_.create(half, CV_32F);
-    half_.create(half, CV_32F);
-    half_laplacian_.create(half, CV_32F);
-    half_scratch_.create(half, CV_32F);
-  }
+  accumulator_ =
+      AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0, params.coarse_d > 0);
+  if (params.coarse_d > 0) coarse_.allocate(size);
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   if (index < 0 || index >= frame_count_)
-    throw PipelineError("index", "frame index " + std::to_string(index) + " outside 0.." +
-                                     std::to_string(frame_count_ - 1));
+    throw PipelineError(
+        "index", "frame index " + std::to_string(index) + " outside 0.." + std::to_string(frame_count_ - 1));
   if (seen_[static_cast<std::size_t>(index)])
     throw PipelineError("index", "frame " + std::to_string(index) + " was already pushed");
   if (frame16.size() != size_ || frame16.channels() != 1 ||
@@ -57,8 +48,7 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   focus_weight(f, params_.d, weight_, laplacian_, scratch_, params_.prefilter);
   sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
   // σ as the batch stage takes it: the least of the first, middle and last frames' estimates.
-  if (params_.coarse_d > 0 && params_.noise_sigma < 0.0 &&
-      (index == 0 || index == frame_count_ / 2 || index == frame_count_ - 1)) {
+  if (params_.coarse_d > 0 && params_.noise_sigma < 0.0 && is_noise_frame(index, frame_count_)) {
     const double s = sweep::noise_sigma(f);
     sigma_ = sigma_ < 0.0 ? s : std::min(sigma_, s);
   }
@@ -70,24 +60,19 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
 bool StreamingAllInFocus::finish() {
   if (!complete() || finished_) return false;
   finished_ = true;
-  const double sigma = params_.noise_sigma >= 0.0 ? params_.noise_sigma : std::max(0.0, sigma_);
-  const double threshold = tier_floors(params_, sigma).fine_threshold;
+  const double threshold = tier_floors(params_, std::max(0.0, noise_sigma())).fine_threshold;
   if (!accumulator_.needs_coarse(threshold)) return false;
-  for (const cv::Mat& f : frames_) {
-    coarse_focus_weight(f, params_.coarse_d, coarse_weight_, half_, half_laplacian_, half_scratch_);
-    accumulator_.add_coarse(f, coarse_weight_, threshold);
-  }
+  accumulator_.add_coarse_tier(frames_, params_.coarse_d, threshold, coarse_);
   return true;
 }
 
 cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evidence) const {
-  const double sigma = params_.noise_sigma >= 0.0 ? params_.noise_sigma : std::max(0.0, sigma_);
-  return accumulator_.result(tier_floors(params_, sigma), coarse_fraction, evidence);
+  return accumulator_.result(tier_floors(params_, std::max(0.0, noise_sigma())), coarse_fraction, evidence);
 }
 
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  return plane * (frames_.size() + 3) + 4 * coarse_weight_.total() * sizeof(float) + accumulator_.bytes();
+  return plane * (frames_.size() + 3) + coarse_.bytes() + accumulator_.bytes();
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -52,6 +52,13 @@ TEST(Confidence, LowForFlatCostAndForFilledPixels) {
   EXPECT_NEAR(c.at<float>(0, 0), 0.8f, 1e-6f);
   EXPECT_NEAR(c.at<float>(0, 1), 0.0f, 1e-6f);
   EXPECT_NEAR(c.at<float>(0, 2), 0.2f, 1e-6f);
+  // A second minimum more than 2 frames away as deep as the first (a window across two depths)
+  // leaves nothing to choose; a far cost well above the minimum keeps the contrast.
+  m.cost_far = (cv::Mat_<float>(1, 3) << 0.2f, std::numeric_limits<float>::infinity(), 0.5f);
+  const cv::Mat f = confidence_map(m, kind);
+  EXPECT_NEAR(f.at<float>(0, 0), 0.0f, 1e-6f);
+  EXPECT_NEAR(f.at<float>(0, 1), 0.0f, 1e-6f);         // no far cost: the mean's, as before
+  EXPECT_NEAR(f.at<float>(0, 2), 0.25f * 0.6f, 1e-6f);  // (0.5 − 0.2)/0.5, nearest-filled
 }
 
 TEST(Refocus, PlanStepsThroughEveryFrameToTarget) {

@@ -94,6 +94,20 @@ TEST(StreamingAllInFocus, RejectsBadPushes) {
   EXPECT_THROW(s.push(ok, 0), PipelineError);
   EXPECT_EQ(s.pushed(), 1);
   EXPECT_THROW(StreamingAllInFocus({32, 32}, 0), PipelineError);
+  // The same parameter checks as the batch stage, naming the field.
+  for (const auto& [p, field] : std::vector<std::pair<AllInFocusParams, std::string>>{
+           {AllInFocusParams{6}, "params.d"},
+           {AllInFocusParams{7, 1e-10, 2, false, 4}, "params.coarse_d"},
+           {AllInFocusParams{7, 1e-10, 2, false, 15, 0.0}, "params.scale_snr"},
+           {AllInFocusParams{7, 1e-10, 5}, "params.aif_power"}}) {
+    try {
+      StreamingAllInFocus bad({32, 32}, 2, 16, p);
+      ADD_FAILURE() << field << " was accepted";
+    } catch (const PipelineError& e) {
+      EXPECT_EQ(e.field(), field);
+    }
+    EXPECT_THROW(all_in_focus({cv::Mat(32, 32, CV_32F, cv::Scalar(0.5))}, p), PipelineError) << field;
+  }
 }
 
 }  // namespace

@@ -36,13 +36,19 @@ struct AllInFocusParams {
   double noise_sigma = -1.0;
 };
 
+// PipelineError naming the field for a d, coarse_d, scale_snr or power the stage cannot use.
+void validate(const AllInFocusParams& params);
+
 // Sensor noise σ of a frame by Immerkær's estimator (the mean |response| to the 3×3 mask
 // [1 −2 1; −2 4 −2; 1 −2 1], which cancels locally planar signal), in the frame's units.
 double noise_sigma(const cv::Mat& frame);
+// A stack's σ: the smallest noise_sigma of its first, middle and last frames (the most defocused
+// frame has the least texture to leak into the estimate). A live capture takes the same three.
+bool is_noise_frame(int index, int frame_count);
+double stack_noise_sigma(const std::vector<cv::Mat>& frames);
 
-// How much of the sharpest frame's Laplacian energy is noise: 20σ²/max_i var(∇²F_i), with σ the
-// smallest noise_sigma of the first, middle and last frames (the most defocused frame has the
-// least texture to leak into the estimate) and 20 the 3×3 Laplacian's noise gain.
+// How much of the sharpest frame's Laplacian energy is noise: 20σ²/max_i var(∇²F_i), with σ from
+// stack_noise_sigma and 20 the 3×3 Laplacian's noise gain.
 double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma = nullptr);
 
 // W_i of eq 6.14 for one CV_32F frame: var(Laplacian) over d×d, computed with two box filters.
@@ -51,10 +57,14 @@ void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplaci
                   bool prefilter = false);
 cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter = false);
 
-// The coarse tier's weight: var(Laplacian) over coarse_d × coarse_d of pyrDown(frame), at half
-// size (CV_32F, ⌈w/2⌉ × ⌈h/2⌉). `half` and `laplacian` are work buffers.
-void coarse_focus_weight(const cv::Mat& frame, int coarse_d, cv::Mat& weight, cv::Mat& half, cv::Mat& laplacian,
-                         cv::Mat& scratch);
+// The coarse tier's weight of a frame and its work buffers, all half size (⌈w/2⌉ × ⌈h/2⌉, CV_32F).
+struct CoarseWeight {
+  cv::Mat weight, half, laplacian, scratch;
+  void allocate(cv::Size frame_size);  // at once (a live capture's memory is fixed at its start)
+  std::size_t bytes() const { return 4 * weight.total() * sizeof(float); }
+};
+// var(Laplacian) over coarse_d × coarse_d of pyrDown(frame), into `out.weight`.
+void coarse_focus_weight(const cv::Mat& frame, int coarse_d, CoarseWeight& out);
 
 // Variance of the fine tier's high-pass (high_pass) applied to unit white noise: 20 for the 3×3
 // Laplacian, less after the binomial prefilter.
@@ -81,10 +91,10 @@ class AllInFocusAccumulator {
   // its start); otherwise add_coarse allocates them when first called.
   AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false, bool coarse_now = false);
   void add(const cv::Mat& frame, const cv::Mat& weight);
-  // The coarse tier's sums for one frame: `coarse_weight` is its coarse_focus_weight (half size).
-  // Needs `tiers`. With `fine_threshold` > 0, rows where every pixel's fine weight reaches it are
-  // skipped (result() with the same threshold never reads them).
-  void add_coarse(const cv::Mat& frame, const cv::Mat& coarse_weight, double fine_threshold = 0.0);
+  // The coarse tier's sums over all the frames added (the same frames, in any order). Needs
+  // `tiers`. Rows where every pixel's fine weight reaches `fine_threshold` are skipped (result()
+  // with the same threshold never reads them).
+  void add_coarse_tier(const std::vector<cv::Mat>& frames, int coarse_d, double fine_threshold, CoarseWeight& work);
   // Whether any pixel's largest fine weight is below `fine_threshold` (TierFloors).
   bool needs_coarse(double fine_threshold) const;
   void merge(const AllInFocusAccumulator& other);  // fine sums of another accumulator (same size)
@@ -111,10 +121,6 @@ class AllInFocusAccumulator {
   int frames_ = 0;
   int coarse_frames_ = 0;
 };
-
-// The coarse tier's sums over `frames` (CV_32F, the accumulator's size).
-void add_coarse_tier(AllInFocusAccumulator& accumulator, const std::vector<cv::Mat>& frames, int coarse_d,
-                     double fine_threshold = 0.0);
 
 struct AllInFocusResult {
   cv::Mat image;     // CV_32F, the range of the input

@@ -37,6 +37,13 @@ struct ScaleIndexMap {
 // (its noise gain is √20), and the sharpest frame's advantage lies below that band.
 void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter = false);
 
+// How distinct the cost minimum is, CV_32F in [0, 1]: (ref − best)/ref with ref the least cost
+// more than 2 frames from the minimum (cost_far) where the stack has one, the mean cost otherwise;
+// 0 where ref ≤ 0. A second minimum as deep as the first (two depths in the window, or noise that
+// matches itself) gives 0. Level-0 reliability (IndexMapParams::min_contrast) and the confidence
+// map both use it.
+cv::Mat minimum_contrast(const ScaleIndexMap& scale);
+
 // Eq 6.16's similarity S of the high-passed frame and in-focus image over the window (the text
 // lost the operator). `ncc`: 1 − normalised correlation, Σ H(F_i)H(I) / √(Σ H(F_i)² Σ H(I)²).
 // `absdiff`: Σ |H(F_i) − H(I)|. Where the in-focus image averages noise, the difference is

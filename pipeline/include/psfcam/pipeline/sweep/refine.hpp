@@ -23,8 +23,8 @@ double depth_at_index(double index, const std::vector<double>& focus_distance_m)
 // Per pixel; NaN index → NaN depth; +inf where the index is at a frame focused at infinity.
 cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_distance_m);
 
-// Confidence 0..1: the depth of the cost minimum relative to the mean cost, (mean − best)/mean,
-// scaled by how the index was obtained (consistent across scales ×1, plane fill ×0.5, nearest
+// Confidence 0..1: how distinct the cost minimum is (minimum_contrast: against the least cost more
+// than 2 frames away, or the mean cost in short stacks), scaled by how the index was obtained (consistent across scales ×1, plane fill ×0.5, nearest
 // fill ×0.25), so textureless regions and filled holes say they are guesses. With `evidence`
 // (AllInFocusResult::evidence) it is scaled by that too: where sensor noise explains the weights,
 // the in-focus image and so every frame's match with it are noise.

@@ -54,7 +54,7 @@ class StreamingAllInFocus {
   std::vector<bool> seen_;
   std::vector<double> sharpness_;
   cv::Mat weight_, laplacian_, scratch_;
-  cv::Mat coarse_weight_, half_, half_laplacian_, half_scratch_;
+  CoarseWeight coarse_;
   double sigma_ = -1.0;
   bool finished_ = false;
   AllInFocusAccumulator accumulator_;
