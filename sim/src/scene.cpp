@@ -134,6 +134,8 @@ void build_plane(Builder& b, bool flat) {
   b.s.layers.push_back(constant_layer(flat ? "flat" : "plane", rad, full_alpha(b.canvas()), depth));
 }
 
+bool cards_behind_diffuser(const RigOptics& o) { return o.has_diffuser; }
+
 double diffuser_distance(const Builder& b, double fallback_mm) {
   if (b.p.contains("diffuser_distance_mm")) return param_number(b.p, "diffuser_distance_mm", fallback_mm);
   return b.o.has_diffuser ? b.o.diffuser_distance_mm : fallback_mm;
@@ -141,16 +143,24 @@ double diffuser_distance(const Builder& b, double fallback_mm) {
 
 // Thesis ch. 5: five playing cards 0.29 mm thick stacked behind the diffuser (500 mm for the 50 mm
 // rig). Card 0 is the bottom (farthest) card and covers everything; each card above is shifted
-// towards the lower right, so the visible parts are L-shaped bands.
+// towards the lower right, so the visible parts are L-shaped bands. On a rig without a diffuser
+// (a focal-sweep rig) the same stack is spread evenly over the scene's depth range (near_m to
+// far_m): fronto-parallel cards whose edges are occlusion edges in both directions.
 void build_cards(Builder& b) {
   const int cards = static_cast<int>(param_number(b.p, "cards", 5));
-  const double step = param_number(b.p, "step_mm", 0.29);
-  const double gap = param_number(b.p, "gap_mm", 1.0);  // diffuser to the top card
-  const double u = diffuser_distance(b, 500.0 * b.o.focal_length_mm / 50.0);
-  b.s.relative_to_diffuser = true;
-  b.s.diffuser_distance_mm = u;
-  b.s.near_mm = u + gap;
-  b.s.far_mm = u + gap + (cards - 1) * step;
+  if (cards < 1) throw SimError("scene.cards", "expected at least 1 card");
+  double step = 0.0;
+  if (cards_behind_diffuser(b.o)) {
+    step = param_number(b.p, "step_mm", 0.29);
+    const double gap = param_number(b.p, "gap_mm", 1.0);  // diffuser to the top card
+    const double u = diffuser_distance(b, 500.0 * b.o.focal_length_mm / 50.0);
+    b.s.relative_to_diffuser = true;
+    b.s.diffuser_distance_mm = u;
+    b.s.near_mm = u + gap;
+    b.s.far_mm = u + gap + (cards - 1) * step;
+  } else if (cards > 1) {
+    step = (b.s.far_mm - b.s.near_mm) / (cards - 1);
+  }
   for (int i = 0; i < cards; ++i) {
     cv::Mat alpha(b.canvas(), CV_32F, cv::Scalar(0.0f));
     const int x0 = i == 0 ? 0 : static_cast<int>(b.cx(b.frame.width * i / (cards + 1.0)));
@@ -332,7 +342,7 @@ Scene make_scene(const std::string& name, const nlohmann::json& params, const Ri
   b.s.far_mm = far_mm;
   b.s.shake.translation_px = param_number(params, "shake_px", 0.0);
   b.s.shake.rotation_deg = param_number(params, "shake_deg", 0.0);
-  const bool diffusion = name == "cards" || name == "relief";
+  const bool diffusion = (name == "cards" && cards_behind_diffuser(optics)) || name == "relief";
   double margin_near = near_mm, margin_far = far_mm;
   if (diffusion) {
     // Bounds of the stacked cards / relief behind the diffuser (their builders set the exact range).

@@ -152,6 +152,24 @@ TEST(DiffusionPair, DiffusedFrameIsTheClearFrameConvolvedWithTheDiffusionKernel)
   EXPECT_GT(cv::norm(s.signal[1](inner), s.signal[0](inner), cv::NORM_INF), 2e-2);  // it did diffuse
 }
 
+TEST(Cards, OnARigWithoutADiffuserSpreadOverTheDepthRange) {
+  // The focal-sweep rig has no diffuser: the five cards lie evenly from far_m (card 0, the whole
+  // frame behind) to near_m, in metres from the lens, and the sweep spans them.
+  const auto s = simulate("cards", "sweep", testing::rig("sim-voicecoil"),
+                          small({{"noise", "none"}, {"near_m", 0.2}, {"far_m", 0.4}}));
+  EXPECT_EQ(s.truth["depth_units"], "m from the lens");
+  EXPECT_GT(s.frames.size(), 10u);
+  ASSERT_EQ(s.depth.size(), 1u);
+  const cv::Mat& z = s.depth[0];
+  EXPECT_NEAR(z.at<float>(0, 0), 0.4, 1e-4);      // upper left: only card 0 is there
+  EXPECT_NEAR(z.at<float>(71, 95), 0.2, 1e-4);    // lower right: the top card
+  EXPECT_NEAR(z.at<float>(72 * 2 / 6 + 2, 96 * 2 / 6 + 2), 0.3, 1e-4);  // inside card 2's corner
+  double lo = 0, hi = 0;
+  cv::minMaxLoc(z, &lo, &hi);
+  EXPECT_NEAR(lo, 0.2, 1e-4);
+  EXPECT_NEAR(hi, 0.4, 1e-4);
+}
+
 TEST(RigRenderer, PreparedStatesRenderTheSameFramesAsColdOnes) {
   auto rig = testing::rig("sim-voicecoil");
   rig["optics"]["width"] = 64;
