@@ -94,12 +94,17 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "coarse_d") p.coarse_d = int_param(key, v);
     else if (key == "min_evidence") p.min_evidence = number_param(key, v);
     else if (key == "scale_snr") p.scale_snr = number_param(key, v);
+    else if (key == "edge_refine") p.edge_refine.radius = int_param(key, v);
+    else if (key == "edge_refine_sigma") p.edge_refine.sigma = number_param(key, v);
+    else if (key == "edge_refine_range") p.edge_refine.min_range = number_param(key, v);
+    else if (key == "index_median") p.index_median = int_param(key, v);
+    else if (key == "confidence_spread") p.confidence_spread = number_param(key, v);
     else
       throw PipelineError("params." + key,
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, edge_refine, edge_refine_sigma, edge_refine_range, index_median, confidence_spread)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -138,6 +143,11 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
           "must be 0 (off) or an odd patch size ≥ 3");
   require(p.scale_snr > 0.0, "scale_snr", "must be > 0");
   require(p.min_evidence >= 0.0 && p.min_evidence <= 1.0, "min_evidence", "must be in [0, 1]");
+  require(p.edge_refine.radius >= 0, "edge_refine", "must be ≥ 0 px (0 = off)");
+  require(p.edge_refine.sigma > 0.0, "edge_refine_sigma", "must be > 0 px");
+  require(p.edge_refine.min_range > 0.0, "edge_refine_range", "must be > 0 frames");
+  require(p.index_median >= 1 && p.index_median % 2 == 1, "index_median", "must be odd and ≥ 1 (1 = off)");
+  require(p.confidence_spread > 0.0, "confidence_spread", "must be > 0 frames");
   return p;
 }
 
@@ -174,7 +184,12 @@ nlohmann::json to_json(const SweepParams& p) {
           {"similarity", p.similarity},
           {"coarse_d", p.coarse_d},
           {"scale_snr", p.scale_snr},
-          {"min_evidence", p.min_evidence}};
+          {"min_evidence", p.min_evidence},
+          {"edge_refine", p.edge_refine.radius},
+          {"edge_refine_sigma", p.edge_refine.sigma},
+          {"edge_refine_range", p.edge_refine.min_range},
+          {"index_median", p.index_median},
+          {"confidence_spread", p.confidence_spread}};
 }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
@@ -273,9 +288,6 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
     }
     stages.push_back(ms.report.to_json());
-    // The stack is no longer needed: release it before segmentation.
-    frames.clear();
-    frames.shrink_to_fit();
 
     report_progress(0.7, "oversegment");
     check_cancel(cancel);
@@ -288,12 +300,27 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     stages.push_back(fill.report.to_json());
     result.index = fill.index;
 
+    // The stack is kept until here for the refinement's focus measure, then released: the bench's
+    // peak (20 × 1280×1024) rose from 350 to 369 MB for it, against a 400 MB budget.
+    report_progress(0.9, "edge_refine");
+    check_cancel(cancel);
+    EdgeRefineResult edges = refine_depth_edges(frames, result.index, params.edge_refine);
+    stages.push_back(edges.report.to_json());
+    result.index = edges.index;
+    frames.clear();
+    frames.shrink_to_fit();
+    EdgeRefineResult median = median_index(result.index, params.index_median);
+    stages.push_back(median.report.to_json());
+    result.index = median.index;
+
     StageTimer conf_timer;
     result.confidence = confidence_map(ms.full, fill.fill_kind, aif.evidence);
+    scale_confidence_by_index_spread(result.confidence, result.index, 2 * params.r + 1, params.confidence_spread);
     StageReport conf;
     conf.stage = "confidence";
-    conf.model["rule"] = std::string("(mean cost − best cost)/mean cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}") +
-                         (aif.evidence.empty() ? "" : " × the in-focus weights' evidence above noise");
+    conf.model["rule"] = std::string("(far cost − best cost)/far cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}") +
+                         (aif.evidence.empty() ? "" : " × the in-focus weights' evidence above noise") +
+                         " × exp(−(index std over (2r+1)² / confidence_spread)²)";
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
     conf.time_ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());

@@ -43,10 +43,11 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_GE(ok, 0.95);  // issue target for textured pixels (all pixels are textured here)
   EXPECT_GT(psnr, 33.0);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
-  EXPECT_EQ(r.report["stages"].size(), 6u);
+  // stabilise, all_in_focus, index_maps, oversegment, fill, edge_refine, index_median, confidence
+  EXPECT_EQ(r.report["stages"].size(), 8u);
 }
 
-TEST(SweepPipeline, CardsWithOcclusionEdgesMatchDogBaseline) {
+TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {
   const auto s = render_stack(one_over_f_texture(kSize, 102), cards_index(), kFrames, 0.7, 0.002, 2);
   const SweepResult zhou = run_sweep(s.frames, {}, SweepParams{});
   SweepParams dog_params;
@@ -56,12 +57,11 @@ TEST(SweepPipeline, CardsWithOcclusionEdgesMatchDogBaseline) {
   std::printf("cards: within ±1 zhou %.4f, dog %.4f\n", ok, ok_dog);
   EXPECT_GE(ok, 0.95);
   // On strongly textured cards both methods are near their limit (the misses are the few-pixel
-  // bands along the card edges); the issue's "better than DoG on every scene" is not met here.
-  // Squared all-in-focus weights (AllInFocusParams::power = 2) cost 0.01 at these edges (0.980 →
-  // 0.971 against DoG's 0.983) while they fix the moving-balls scene and raise the bench and the
-  // staircase; keeping level-0 indices beside reliable ones (edge_keep) won back 0.007 (0.978).
-  // This guards against falling further behind than that.
-  EXPECT_GT(ok, ok_dog - 0.015);
+  // bands along the card edges). Squared all-in-focus weights (AllInFocusParams::power = 2) cost
+  // 0.01 at these edges (0.980 → 0.971 against DoG's 0.983); keeping level-0 indices beside
+  // reliable ones (edge_keep) won back 0.007 (0.978), and the depth-edge refinement with the
+  // index median 0.008 (0.986).
+  EXPECT_GT(ok, ok_dog);
 }
 
 TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {

@@ -4,6 +4,7 @@
 // the difference-of-Gaussians baseline (method=dog).
 
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
@@ -46,6 +47,9 @@ struct SweepParams {
   double scale_snr = 8.0;  // AllInFocusParams::scale_snr
   double min_evidence = 0.5;  // IndexMapParams::min_evidence
   std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
+  EdgeRefineParams edge_refine;     // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
+  int index_median = 11;            // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
+  double confidence_spread = 2.0;   // frames: scale_confidence_by_index_spread over (2r+1)²
 };
 
 // From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,

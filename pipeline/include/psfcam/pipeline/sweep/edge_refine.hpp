@@ -1,0 +1,49 @@
+#pragma once
+// Depth-edge refinement of the in-focus index. Eq 6.16 compares (2r+1)² windows, so within r px of
+// a depth edge the window holds both sides and the nearer side's index spreads over the farther
+// one (2–4 px on the simulator's staircase and cards). Where the index spans more than
+// `min_range` frames within the window, each pixel chooses among the indices found r px away in
+// the four directions (and its own) the one whose frame is sharpest at the pixel itself, by the
+// DoG focus measure over a small Gaussian window (dog_focus_measure). Only those few candidates
+// are compared, so the narrow measure's noise cannot pick an arbitrary frame; elsewhere the index
+// is left as it is.
+
+#include <opencv2/core.hpp>
+#include <vector>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
+
+namespace psfcam::pipeline::sweep {
+
+struct EdgeRefineParams {
+  int radius = 5;          // candidates ±radius px away; the zone's window is (2·radius+1)²; 0 = off
+  double sigma = 2.0;      // Gaussian window (px) over |DoG| of the candidates' frames
+  double min_range = 2.0;  // frames: the index's max − min over the window that marks a depth edge
+};
+
+struct EdgeRefineResult {
+  cv::Mat index;  // CV_32F: the input with edge pixels set to their chosen candidate's index
+  StageReport report;
+};
+
+// `frames`: the registered stack (CV_32F, same size); `index`: CV_32F 0-based sub-frame index, NaN
+// unknown (NaN pixels and NaN candidates are skipped). Throws PipelineError("params.edge_refine*")
+// for bad parameters.
+EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
+                                    const EdgeRefineParams& params);
+
+// ksize×ksize median of the index (odd ksize; 1 = unchanged): a window's odd pixels out, straight
+// depth edges kept. Runs on the index quantised to 256 levels over its range (cv::medianBlur takes
+// 8-bit only above 5 px), so the median is exact to (max − min)/255 frames; a pixel within that of
+// its median keeps its own value. NaN stays NaN and counts as the lowest index in its neighbours'
+// windows. Throws PipelineError("params.index_median") for an even or negative ksize.
+EdgeRefineResult median_index(const cv::Mat& index, int ksize);
+
+// Multiplies `confidence` (CV_32F, in place) by exp(−(s/spread)²), s the standard deviation of the
+// index over the ksize×ksize window (NaN left out). Near a depth edge or where the index is unstable
+// the window holds several depths and no single frame there is sure; on a surface s is the index's
+// own noise (0.3–0.5 frame on the simulator). Throws PipelineError("params.confidence_spread") for
+// spread ≤ 0.
+void scale_confidence_by_index_spread(cv::Mat& confidence, const cv::Mat& index, int ksize, double spread);
+
+}  // namespace psfcam::pipeline::sweep

@@ -1,0 +1,167 @@
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <limits>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "synthetic_stack.hpp"
+
+namespace psfcam::pipeline::sweep {
+namespace {
+
+using testing::render_stack;
+using testing::staircase_index;
+
+const cv::Size kSize(96, 64);
+constexpr int kFrames = 16;
+constexpr float kNear = 3.0f, kFar = 12.0f;  // the two halves' in-focus frames
+constexpr int kEdge = 48;                    // first column of the far half
+
+// Two fronto-parallel halves, in focus at frames 3 (left) and 12 (right).
+testing::SyntheticStack two_depths() {
+  return render_stack(testing::one_over_f_texture(kSize, 301), staircase_index(kSize, 2, kNear, kFar),
+                      kFrames, 0.7, 0.002, 7);
+}
+
+// The error eq 6.16 makes at a depth edge: the near side's index spread `spread` px over the far
+// side.
+cv::Mat fattened(const cv::Mat& truth, int spread) {
+  cv::Mat e = truth.clone();
+  e.colRange(kEdge, kEdge + spread).setTo(kNear);
+  return e;
+}
+
+int count_within(const cv::Mat& a, const cv::Mat& b, cv::Range cols, float tol) {
+  int n = 0;
+  for (int y = 0; y < a.rows; ++y)
+    for (int x = cols.start; x < cols.end; ++x) n += std::abs(a.at<float>(y, x) - b.at<float>(y, x)) <= tol;
+  return n;
+}
+
+TEST(EdgeRefine, GivesBackTheFarSideItsIndexAtADepthEdge) {
+  const auto s = two_depths();
+  const cv::Mat spread = fattened(s.true_index, 4);
+  const EdgeRefineResult r = refine_depth_edges(s.frames, spread, EdgeRefineParams{});
+  // The four spread columns: before, none is within ±1 of the truth; after, nearly all are (the
+  // column next to the edge sees the near side's sharp edge in its σ = 2 px window, so it may stay).
+  const cv::Range band(kEdge, kEdge + 4);
+  EXPECT_EQ(count_within(spread, s.true_index, band, 1.0f), 0);
+  EXPECT_GE(count_within(r.index, s.true_index, band, 1.0f), 3 * kSize.height);
+  // Away from the edge (more than the radius) nothing changes.
+  const cv::Range left(0, kEdge - 6), right(kEdge + 10, kSize.width);
+  EXPECT_EQ(count_within(r.index, spread, left, 0.0f), left.size() * kSize.height);
+  EXPECT_EQ(count_within(r.index, spread, right, 0.0f), right.size() * kSize.height);
+  EXPECT_GT(r.report.metrics["changed_fraction"].get<double>(), 0.0);
+  EXPECT_GT(r.report.metrics["edge_fraction"].get<double>(),
+            r.report.metrics["changed_fraction"].get<double>());
+}
+
+TEST(EdgeRefine, KeepsACorrectEdgeAndLeavesNaNAlone) {
+  const auto s = two_depths();
+  cv::Mat index = s.true_index.clone();
+  index.at<float>(10, kEdge + 2) = std::numeric_limits<float>::quiet_NaN();
+  const EdgeRefineResult r = refine_depth_edges(s.frames, index, EdgeRefineParams{});
+  EXPECT_TRUE(std::isnan(r.index.at<float>(10, kEdge + 2)));
+  // The measure's σ = 2 px window reaches across the edge, so pixels up to 2 px from it may take
+  // the other side's index (43 of 64 rows' worth here, on this stack without occlusion); none
+  // farther away does.
+  int changed = 0;
+  for (int y = 0; y < kSize.height; ++y)
+    for (int x = 0; x < kSize.width; ++x) {
+      const float a = r.index.at<float>(y, x), b = index.at<float>(y, x);
+      if (!(std::isnan(a) && std::isnan(b)) && a != b) {
+        ++changed;
+        EXPECT_NEAR(x, kEdge, 2) << "at y " << y;
+      }
+    }
+  EXPECT_LE(changed, kSize.height);
+}
+
+TEST(EdgeRefine, RadiusZeroIsOffAndBadParametersNameTheirKey) {
+  const auto s = two_depths();
+  const cv::Mat spread = fattened(s.true_index, 4);
+  EdgeRefineParams off;
+  off.radius = 0;
+  const EdgeRefineResult r = refine_depth_edges(s.frames, spread, off);
+  EXPECT_EQ(cv::norm(r.index, spread, cv::NORM_INF), 0.0);
+  EXPECT_TRUE(r.report.model["off"].get<bool>());
+  auto field_of = [&](EdgeRefineParams p) {
+    try {
+      refine_depth_edges(s.frames, spread, p);
+    } catch (const PipelineError& e) {
+      return e.field();
+    }
+    return std::string("no error");
+  };
+  EdgeRefineParams p;
+  p.radius = -1;
+  EXPECT_EQ(field_of(p), "params.edge_refine");
+  p = {};
+  p.sigma = 0.0;
+  EXPECT_EQ(field_of(p), "params.edge_refine_sigma");
+  p = {};
+  p.min_range = -1.0;
+  EXPECT_EQ(field_of(p), "params.edge_refine_range");
+  std::vector<cv::Mat> wrong_size = {cv::Mat(8, 8, CV_32F, cv::Scalar(0))};
+  EXPECT_THROW(refine_depth_edges(wrong_size, spread, EdgeRefineParams{}), PipelineError);
+}
+
+TEST(IndexMedian, RemovesOddPixelsAndKeepsStraightEdges) {
+  cv::Mat index = staircase_index(kSize, 2, 2.25f, 9.75f);
+  index.at<float>(20, 10) = 15.0f;  // an outlier inside the left half
+  index.at<float>(30, 70) = 9.5f;   // noise on the right half
+  index.at<float>(40, 20) = std::numeric_limits<float>::quiet_NaN();
+  const EdgeRefineResult r = median_index(index, 11);
+  const double quantum = r.report.model["quantum_frames"].get<double>();
+  EXPECT_NEAR(quantum, (15.0 - 2.25) / 255.0, 1e-9);
+  EXPECT_NEAR(r.index.at<float>(20, 10), 2.25f, quantum);  // → its window's median
+  EXPECT_NEAR(r.index.at<float>(30, 70), 9.75f, quantum);
+  EXPECT_TRUE(std::isnan(r.index.at<float>(40, 20)));
+  // The straight edge between the halves stays where it was, to the column.
+  for (int y = 6; y < kSize.height - 6; y += 7) {
+    EXPECT_NEAR(r.index.at<float>(y, kEdge - 1), 2.25f, quantum) << y;
+    EXPECT_NEAR(r.index.at<float>(y, kEdge), 9.75f, quantum) << y;
+  }
+  EXPECT_GT(r.report.metrics["changed_fraction"].get<double>(), 0.0);
+  const EdgeRefineResult off = median_index(index, 1);
+  EXPECT_TRUE(off.report.model["off"].get<bool>());
+  EXPECT_FLOAT_EQ(off.index.at<float>(20, 10), 15.0f);
+  try {
+    median_index(index, 4);
+    FAIL() << "an even window was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.index_median");
+  }
+}
+
+TEST(IndexMedian, KeepsATiltedPlaneToAQuantum) {
+  // A plane tilted in x (0.1 frame per px): the window's median is its centre value.
+  cv::Mat index(kSize, CV_32F);
+  for (int x = 0; x < kSize.width; ++x) index.col(x).setTo(2.0f + 0.1f * static_cast<float>(x));
+  const EdgeRefineResult r = median_index(index, 11);
+  const double quantum = r.report.model["quantum_frames"].get<double>();
+  double worst = 0.0;
+  for (int y = 0; y < kSize.height; ++y)
+    for (int x = 5; x < kSize.width - 5; ++x)
+      worst = std::max(worst, static_cast<double>(std::abs(r.index.at<float>(y, x) - index.at<float>(y, x))));
+  EXPECT_LE(worst, quantum);
+}
+
+TEST(ConfidenceSpread, LowersConfidenceWhereTheWindowHoldsTwoDepthsByTheStatedAmount) {
+  const cv::Mat index = staircase_index(kSize, 2, kNear, kFar);
+  cv::Mat confidence(kSize, CV_32F, cv::Scalar(0.8f));
+  scale_confidence_by_index_spread(confidence, index, 11, 2.0);
+  // On one depth the standard deviation is 0: unchanged.
+  EXPECT_FLOAT_EQ(confidence.at<float>(32, 10), 0.8f);
+  EXPECT_FLOAT_EQ(confidence.at<float>(32, 80), 0.8f);
+  // At the edge's first far column the 11 px window holds 5 near and 6 far columns:
+  // variance p(1 − p)(far − near)² with p = 5/11.
+  const double p = 5.0 / 11.0, var = p * (1 - p) * (kFar - kNear) * (kFar - kNear);
+  EXPECT_NEAR(confidence.at<float>(32, kEdge), 0.8 * std::exp(-var / 4.0), 1e-4);
+  EXPECT_THROW(scale_confidence_by_index_spread(confidence, index, 11, 0.0), PipelineError);
+}
+
+}  // namespace
+}  // namespace psfcam::pipeline::sweep
