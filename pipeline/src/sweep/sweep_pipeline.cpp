@@ -94,6 +94,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "coarse_d") p.coarse_d = int_param(key, v);
     else if (key == "min_evidence") p.min_evidence = number_param(key, v);
     else if (key == "scale_snr") p.scale_snr = number_param(key, v);
+    else if (key == "fill_refine") p.fill_refine = number_param(key, v);
+    else if (key == "fill_refine_z") p.fill_refine_z = number_param(key, v);
     else if (key == "edge_refine") p.edge_refine.radius = int_param(key, v);
     else if (key == "edge_refine_sigma") p.edge_refine.sigma = number_param(key, v);
     else if (key == "edge_refine_range") p.edge_refine.min_range = number_param(key, v);
@@ -104,7 +106,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, edge_refine, edge_refine_sigma, edge_refine_range, index_median, confidence_spread)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, index_median, confidence_spread)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -143,6 +145,8 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
           "must be 0 (off) or an odd patch size ≥ 3");
   require(p.scale_snr > 0.0, "scale_snr", "must be > 0");
   require(p.min_evidence >= 0.0 && p.min_evidence <= 1.0, "min_evidence", "must be in [0, 1]");
+  require(p.fill_refine >= 0.0, "fill_refine", "must be ≥ 0 px (0 = off)");
+  require(p.fill_refine_z >= 0.0, "fill_refine_z", "must be ≥ 0 standard deviations");
   require(p.edge_refine.radius >= 0, "edge_refine", "must be ≥ 0 px (0 = off)");
   require(p.edge_refine.sigma > 0.0, "edge_refine_sigma", "must be > 0 px");
   require(p.edge_refine.min_range > 0.0, "edge_refine_range", "must be > 0 frames");
@@ -185,6 +189,8 @@ nlohmann::json to_json(const SweepParams& p) {
           {"coarse_d", p.coarse_d},
           {"scale_snr", p.scale_snr},
           {"min_evidence", p.min_evidence},
+          {"fill_refine", p.fill_refine},
+          {"fill_refine_z", p.fill_refine_z},
           {"edge_refine", p.edge_refine.radius},
           {"edge_refine_sigma", p.edge_refine.sigma},
           {"edge_refine_range", p.edge_refine.min_range},
@@ -302,8 +308,14 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
 
     // The stack is kept until here for the refinement's focus measure, then released: the bench's
     // peak (20 × 1280×1024) rose from 350 to 369 MB for it, against a 400 MB budget.
-    report_progress(0.9, "edge_refine");
+    report_progress(0.9, "refine");
     check_cancel(cancel);
+    const double noise = aif.report.metrics.contains("noise_sigma") ? aif.report.metrics["noise_sigma"].get<double>()
+                                                                      : stack_noise_sigma(frames);
+    EdgeRefineResult holes =
+        refine_filled(frames, result.index, ms.reliable, params.fill_refine, noise, params.fill_refine_z);
+    stages.push_back(holes.report.to_json());
+    result.index = holes.index;
     EdgeRefineResult edges = refine_depth_edges(frames, result.index, params.edge_refine);
     stages.push_back(edges.report.to_json());
     result.index = edges.index;

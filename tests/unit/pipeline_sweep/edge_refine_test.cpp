@@ -108,6 +108,71 @@ TEST(EdgeRefine, RadiusZeroIsOffAndBadParametersNameTheirKey) {
   EXPECT_THROW(refine_depth_edges(wrong_size, spread, EdgeRefineParams{}), PipelineError);
 }
 
+TEST(FillRefine, AHoleFilledFromAcrossTheEdgeTakesItsOwnSidesIndex) {
+  const auto s = two_depths();
+  // Reliable indices only in the left third and in a band on the right; the fill gave the hole
+  // columns 40..69 the near side's value (as a nearest fill from the left would).
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  cv::Mat reliable = s.true_index.clone();
+  reliable.colRange(40, 70).setTo(nan);
+  cv::Mat filled = reliable.clone();
+  filled.colRange(40, 70).setTo(kNear);
+  const EdgeRefineResult r = refine_filled(s.frames, filled, reliable, 4.0);
+  // Columns 40..47 are near (their fill was right), 48..69 far (the band to the right is their
+  // nearest reliable index in x). Within 4 px of the edge the σ = 4 px window sees both sides.
+  EXPECT_GE(count_within(r.index, s.true_index, cv::Range(40, 44), 1.0f), 4 * kSize.height * 9 / 10);
+  EXPECT_EQ(count_within(filled, s.true_index, cv::Range(52, 70), 1.0f), 0);
+  EXPECT_GE(count_within(r.index, s.true_index, cv::Range(52, 70), 1.0f), 18 * kSize.height * 9 / 10);
+  // Reliable pixels are not touched.
+  EXPECT_EQ(count_within(r.index, reliable, cv::Range(0, 40), 0.0f), 40 * kSize.height);
+  EXPECT_EQ(count_within(r.index, reliable, cv::Range(70, kSize.width), 0.0f),
+            (kSize.width - 70) * kSize.height);
+  EXPECT_NEAR(r.report.metrics["filled_fraction"].get<double>(), 30.0 / kSize.width, 1e-9);
+  // 0 is off; a negative window names the key.
+  EXPECT_TRUE(refine_filled(s.frames, filled, reliable, 0.0).report.model["off"].get<bool>());
+  try {
+    refine_filled(s.frames, filled, reliable, -1.0);
+    FAIL() << "a negative window was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.fill_refine");
+  }
+}
+
+TEST(FillRefine, KeepsTheFillValueWhereTheMeasureIsOnlyNoise) {
+  // A textureless stack: every frame is flat grey plus sensor noise, so no frame is sharper than
+  // another and the fill value must stay.
+  constexpr double kNoise = 0.01;
+  std::vector<cv::Mat> frames;
+  cv::RNG rng(11);
+  for (int i = 0; i < kFrames; ++i) {
+    cv::Mat f(kSize, CV_32F, cv::Scalar(0.5));
+    cv::Mat n(kSize, CV_32F);
+    rng.fill(n, cv::RNG::NORMAL, 0.0, kNoise);
+    frames.push_back(f + n);
+  }
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  cv::Mat reliable(kSize, CV_32F, cv::Scalar(nan));
+  reliable.colRange(0, 10).setTo(kNear);
+  reliable.colRange(kSize.width - 10, kSize.width).setTo(kFar);
+  cv::Mat filled = reliable.clone();
+  filled.colRange(10, kSize.width - 10).setTo(kNear);
+  const double holes = (kSize.width - 20.0) / kSize.width;
+  // Without the noise level the measure's noise moves a good share of the holes.
+  const auto blind = refine_filled(frames, filled, reliable, 6.0);
+  EXPECT_GT(blind.report.metrics["changed_fraction"].get<double>(), 0.1 * holes);
+  // With it (3 standard deviations), almost none: 0.13 % per candidate pair by the normal tail.
+  const auto guarded = refine_filled(frames, filled, reliable, 6.0, kNoise, 3.0);
+  EXPECT_LT(guarded.report.metrics["changed_fraction"].get<double>(), 0.01 * holes);
+  EXPECT_GT(guarded.report.model["measure_margin"].get<double>(), 0.0);
+}
+
+TEST(FillRefine, NoiseSpreadOfTheMeasureScalesWithTheNoiseAndShrinksWithTheWindow) {
+  const double a = dog_noise_measure_std(0.01, 4.0);
+  EXPECT_GT(a, 0.0);
+  EXPECT_NEAR(dog_noise_measure_std(0.02, 4.0), 2.0 * a, 1e-12);
+  EXPECT_LT(dog_noise_measure_std(0.01, 8.0), a);
+}
+
 TEST(IndexMedian, RemovesOddPixelsAndKeepsStraightEdges) {
   cv::Mat index = staircase_index(kSize, 2, 2.25f, 9.75f);
   index.at<float>(20, 10) = 15.0f;  // an outlier inside the left half

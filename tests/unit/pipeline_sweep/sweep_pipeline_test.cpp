@@ -43,8 +43,9 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_GE(ok, 0.95);  // issue target for textured pixels (all pixels are textured here)
   EXPECT_GT(psnr, 33.0);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
-  // stabilise, all_in_focus, index_maps, oversegment, fill, edge_refine, index_median, confidence
-  EXPECT_EQ(r.report["stages"].size(), 8u);
+  // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, index_median,
+  // confidence
+  EXPECT_EQ(r.report["stages"].size(), 9u);
 }
 
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {

@@ -77,37 +77,40 @@ TEST(SweepSimulator, CardsWithOcclusionEdges) {
 }
 
 // The simulator's weak (wood) texture lies below the noise of the 3×3 Laplacian in every frame
-// (its std there, 0.0255–0.0259, is what the noise alone gives). Three things carry it:
-// eq 6.16's similarity as a normalised correlation (the absolute difference favoured the most
-// defocused frame, the one nearest the noise-averaged in-focus image), the coarse tier of eq
-// 6.14's weights on the 99.6 % of pixels where no frame's fine weight stands 8× above the noise
-// floor, and the fill of indices whose weights the noise explains (min_evidence). The edge
-// refinement and the median add 0.047. Measured: ±1 on 0.881 of all pixels (0.918 textured);
-// DoG 0.707 (0.955 textured). The issue's 0.90 all / 0.95 textured are not met; the floor is
-// 0.881 minus 0.05 as above, and eq 6.16 must stay ahead of DoG on all pixels.
+// (its std there, 0.0255–0.0259, is what the noise alone gives). What carries it: eq 6.16's
+// similarity as a normalised correlation (the absolute difference favoured the most defocused
+// frame, the one nearest the noise-averaged in-focus image), the coarse tier of eq 6.14's weights
+// on the 99.6 % of pixels where no frame's fine weight stands 8× above the noise floor, the fill of
+// indices whose weights the noise explains (min_evidence), and the choice among the nearest
+// reliable indices for the 60 % of pixels filled (fill_refine: the nearest one alone was right on
+// 0.36 of step 6, 1.3 frames from its neighbour). Measured: ±1 on 0.909 of all pixels (0.951
+// textured); DoG 0.707 (0.955 textured). Without fill_refine's 3σ noise margin it reached 0.932
+// (0.968), but the margin keeps textureless patches from being moved by noise (the bench stack's
+// flat panel: 0.984 without it, 0.989 with it). The floor is 0.909 minus 0.05 as above; DoG stays
+// ahead on the textured pixels by 0.004.
 TEST(SweepSimulator, StaircaseWeakTexture) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
-  EXPECT_GT(p.zhou.within1_all, 0.83);
+  EXPECT_GT(p.zhou.within1_all, 0.86);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
 }
 
 // What the issue asks where the index fails: the confidence map says so. Correct indices on strong
 // texture carry ≈ 0.9 on average; the wrong ones on weak texture must stay below 0.1 (a tenth of
-// that, where a refocus client treats the index as a guess). Measured: 0.017 (right: 0.141).
+// that, where a refocus client treats the index as a guess). Measured: 0.02 (right: 0.14).
 TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
   EXPECT_LT(p.zhou.confidence_wrong, 0.1);
 }
 
-// The halo case (bright highlights on a dark far background). Measured: ±1 on 0.925 of all pixels
-// (0.903 textured; DoG 0.462 / 0.758); the dark background, textureless at the d×d scale, takes
+// The halo case (bright highlights on a dark far background). Measured: ±1 on 0.928 of all pixels
+// (0.906 textured; DoG 0.462 / 0.758); the dark background, textureless at the d×d scale, takes
 // the coarse tier of the weights (70 % of pixels). Mean confidence is 0.61 where the index is
-// right and 0.20 where it is wrong. Of the 3150 wrong pixels, 630 still carry a confidence above
-// 0.8: there frame 0 holds the sharp rim of a highlight's defocus disc over the dark background,
-// a structure no other frame has at that place, and eq 6.16 takes it as in-focus texture (index
-// 0 where the truth is 36; all 630 are such). The issue's "low where wrong" is therefore met on
-// average but not at every pixel; the check keeps wrong indices below half the right ones'
-// confidence, the issue's 0.90 on all pixels, and eq 6.16 ahead of DoG by 0.3 (measured 0.46).
+// right and 0.22 where it is wrong. About 630 wrong pixels still carry a confidence above 0.8:
+// there frame 0 holds the sharp rim of a highlight's defocus disc over the dark background, a
+// structure no other frame has at that place, and eq 6.16 takes it as in-focus texture (index 0
+// where the truth is 36). The issue's "low where wrong" is therefore met on average but not at
+// every pixel; the check keeps wrong indices below half the right ones' confidence, the issue's
+// 0.90 on all pixels, and eq 6.16 ahead of DoG by 0.3 (measured 0.47).
 TEST(SweepSimulator, HighlightsHalo) {
   const Pair p = run_scene("highlights", {});
   EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
@@ -119,8 +122,8 @@ TEST(SweepSimulator, HighlightsHalo) {
 // frames carry only the noise floor of eq 6.14's weight; with plain W they outweighed the sharp
 // frame and the index sat ~22 frames low (±1 on 0.3 %). With W² (AllInFocusParams::power) it
 // reached 0.883 (DoG 0.882); with the weights' noise prefilter 0.860, and with the normalised
-// correlation of eq 6.16 0.882 again, as with the edge refinement and median (DoG 0.882: a tie,
-// not "better"). The floor is 0.883 minus 0.05, as above.
+// correlation of eq 6.16 0.882 again, and 0.881 with the refinements (DoG 0.882: not "better";
+// 4 pixels behind). The floor is 0.883 minus 0.05, as above.
 TEST(SweepSimulator, MovingBalls) {
   const Pair p = run_scene("balls", {});
   EXPECT_GT(p.zhou.within1_all, 0.83);

@@ -32,6 +32,24 @@ struct EdgeRefineResult {
 EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
                                     const EdgeRefineParams& params);
 
+// The fill's counterpart: a hole the fill gave its nearest reliable index may lie across a depth
+// edge from it (weak texture leaves few reliable indices, and the nearest can be on the
+// neighbouring surface). Each filled pixel (NaN in `reliable`, a number in `filled`) takes, of its
+// fill value and the nearest reliable index to its left, right, above and below, the one whose
+// frame has the largest |DoG| measure over a Gaussian window `sigma` (wider than the edges' σ: these
+// pixels have little texture). Another candidate replaces the fill value only where its measure
+// exceeds the fill value's by more than `min_z` standard deviations of the difference of two noise
+// measures (sensor noise of std `noise_sigma`, dog_noise_measure_std; no such check for
+// noise_sigma ≤ 0): on a textureless patch every frame's measure is noise. sigma = 0 is off.
+// Throws PipelineError("params.fill_refine") for sigma < 0.
+EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat& filled,
+                               const cv::Mat& reliable, double sigma, double noise_sigma = -1.0,
+                               double min_z = 3.0);
+
+// The standard deviation of dog_focus_measure (window `sigma`) over white noise of std
+// `noise_sigma`.
+double dog_noise_measure_std(double noise_sigma, double sigma);
+
 // ksize×ksize median of the index (odd ksize; 1 = unchanged): a window's odd pixels out, straight
 // depth edges kept. Runs on the index quantised to 256 levels over its range (cv::medianBlur takes
 // 8-bit only above 5 px), so the median is exact to (max − min)/255 frames; a pixel within that of
