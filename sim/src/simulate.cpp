@@ -85,11 +85,29 @@ struct PlannedFrame {
 
 // In-focus frame index per pixel: where the signed blur crosses zero between consecutive frames
 // (linear interpolation; blur is linear in the lens–sensor distance), else the frame with the
-// smallest |blur| if that is within the circle of confusion, else NaN.
+// smallest |blur| if that is within the circle of confusion, else NaN. A sign change counts only
+// between frames that show one surface: a moving object passing over a pixel swaps the surface
+// there, and the blur then jumps between two unrelated values (from +130 px of the wall to −4 px
+// of a ball on the balls scene), which interpolated to an index where nothing was in focus. One
+// surface's blur changes by about the sweep's step per frame, so a pair whose change exceeds 3×
+// the pixel's median step is a change of surface.
 cv::Mat in_focus_index(const std::vector<cv::Mat>& blur, double coc_px) {
   cv::Mat out(blur[0].size(), CV_32F, cv::Scalar(kNaN));
+  std::vector<double> steps;
+  steps.reserve(blur.size());
   for (int y = 0; y < out.rows; ++y)
     for (int x = 0; x < out.cols; ++x) {
+      steps.clear();
+      for (std::size_t i = 0; i + 1 < blur.size(); ++i) {
+        const double b = blur[i].at<float>(y, x), b1 = blur[i + 1].at<float>(y, x);
+        if (std::isfinite(b) && std::isfinite(b1)) steps.push_back(std::abs(b1 - b));
+      }
+      double max_step = std::numeric_limits<double>::infinity();
+      if (!steps.empty()) {
+        const auto mid = steps.begin() + static_cast<std::ptrdiff_t>(steps.size() / 2);
+        std::nth_element(steps.begin(), mid, steps.end());
+        max_step = 3.0 * *mid;
+      }
       double best = kNaN, best_abs = std::numeric_limits<double>::infinity();
       for (std::size_t i = 0; i < blur.size(); ++i) {
         const double b = blur[i].at<float>(y, x);
@@ -100,7 +118,8 @@ cv::Mat in_focus_index(const std::vector<cv::Mat>& blur, double coc_px) {
         }
         if (i + 1 < blur.size()) {
           const double b1 = blur[i + 1].at<float>(y, x);
-          if (std::isfinite(b1) && b != b1 && ((b <= 0 && b1 >= 0) || (b >= 0 && b1 <= 0))) {
+          if (std::isfinite(b1) && b != b1 && ((b <= 0 && b1 >= 0) || (b >= 0 && b1 <= 0)) &&
+              std::abs(b1 - b) <= max_step) {
             out.at<float>(y, x) = static_cast<float>(i + b / (b - b1));
             best_abs = -1;
             break;

@@ -152,6 +152,36 @@ TEST(DiffusionPair, DiffusedFrameIsTheClearFrameConvolvedWithTheDiffusionKernel)
   EXPECT_GT(cv::norm(s.signal[1](inner), s.signal[0](inner), cv::NORM_INF), 2e-2);  // it did diffuse
 }
 
+TEST(SweepTruth, AMovingObjectsPassageIsNotTakenForAFocusCrossing) {
+  // Balls cross each pixel in one or two frames. The blur there jumps between the wall's and the
+  // ball's (+130 → −4 px); interpolating that sign change put the in-focus index where neither
+  // surface was in focus. Every crossing in the truth must lie between two frames within a few
+  // sweep steps of focus, and every integer index at a frame within the circle of confusion.
+  const auto s = simulate("balls", "sweep", testing::rig("sim-voicecoil"), small({{"noise", "none"}}));
+  const int n = static_cast<int>(s.blur_px.size());
+  ASSERT_GT(n, 10);
+  const double coc = s.meta["rig"]["optics"].value("coc_px", 2.0);
+  int checked = 0, passages = 0;
+  for (int y = 0; y < s.index.rows; ++y)
+    for (int x = 0; x < s.index.cols; ++x) {
+      const float t = s.index.at<float>(y, x);
+      // A pixel some ball passes: the blur jumps by more than 50 px between two frames.
+      for (int i = 0; i + 1 < n; ++i)
+        if (std::abs(s.blur_px[i + 1].at<float>(y, x) - s.blur_px[i].at<float>(y, x)) > 50.0f) {
+          ++passages;
+          break;
+        }
+      if (std::isnan(t)) continue;
+      const int i0 = std::min(n - 1, static_cast<int>(std::floor(t))), i1 = std::min(n - 1, i0 + 1);
+      const double b0 = std::abs(s.blur_px[i0].at<float>(y, x)), b1 = std::abs(s.blur_px[i1].at<float>(y, x));
+      if (t == std::floor(t)) EXPECT_LE(b0, coc + 1e-6) << y << "," << x;
+      else EXPECT_LE(std::max(b0, b1), 20.0) << y << "," << x << " index " << t;  // steps are ~4 px here
+      ++checked;
+    }
+  EXPECT_GT(passages, 100);  // the scene does move over many pixels
+  EXPECT_GT(checked, s.index.rows * s.index.cols / 2);
+}
+
 TEST(Cards, OnARigWithoutADiffuserSpreadOverTheDepthRange) {
   // The focal-sweep rig has no diffuser: the five cards lie evenly from far_m (card 0, the whole
   // frame behind) to near_m, in metres from the lens, and the sweep spans them.
