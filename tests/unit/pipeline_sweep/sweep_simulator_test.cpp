@@ -120,25 +120,29 @@ TEST(SweepSimulator, HighlightsHalo) {
 
 // Moving balls (fig. 6.1): the scene is sharp only near the two ends of the sweep, so 35 of its 37
 // frames carry only the noise floor of eq 6.14's weight; with plain W they outweighed the sharp
-// frame and the index sat ~22 frames low (±1 on 0.3 %). With W² (AllInFocusParams::power) it
-// reached 0.883 (DoG 0.882); with the weights' noise prefilter 0.860, and with the normalised
-// correlation of eq 6.16 0.882 again, and 0.881 with the refinements (DoG 0.882: not "better";
-// 4 pixels behind). The floor is 0.883 minus 0.05, as above.
+// frame and the index sat ~22 frames low (±1 on 0.3 %); W² (AllInFocusParams::power) fixed it.
+// The balls cross a pixel in one or two frames, mostly out of focus. The simulator's truth once
+// interpolated the blur's jump between wall and ball as a focus crossing, and so scored the wall's
+// in-focus frame as wrong on 5000 pixels (0.882 for both methods;
+// SweepTruth.AMovingObjectsPassageIsNotTakenForAFocusCrossing). Against the corrected truth:
+// ±1 on 0.979, DoG 0.979 (866 wrong pixels against 868: a tie, not "better"); confidence 0.96
+// right, 0.27 wrong. The floor is 0.979 minus 0.05, as above.
 TEST(SweepSimulator, MovingBalls) {
   const Pair p = run_scene("balls", {});
-  EXPECT_GT(p.zhou.within1_all, 0.83);
-  EXPECT_LT(p.zhou.confidence_wrong, p.zhou.confidence_right);
+  EXPECT_GT(p.zhou.within1_all, 0.93);
+  EXPECT_GE(p.zhou.within1_all, p.dog.within1_all - 0.002);
+  EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
 }
 
 // A 1.5 px-per-frame random walk (24 px over the sweep), scored on the reference frame's grid.
-// Measured 0.986 (0.970 without the edge refinement and median); DoG 0.983. DoG once showed 0.57:
+// Measured 0.988 (0.970 without the edge refinement and median); DoG 0.985. DoG once showed 0.57:
 // stabilisation wrote each warp into the buffer of the caller's previous frame, so the DoG run,
 // second on the same frames, saw scrambled ones (Stabilise.CallersFramesAreNotOverwritten).
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
   EXPECT_GE(p.zhou.within1_textured, 0.95);  // the target
   EXPECT_GE(p.dog.within1_textured, 0.95);   // the baseline sees the same registered frames
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.986 against 0.983
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.988 against 0.985
 }
 
 }  // namespace
