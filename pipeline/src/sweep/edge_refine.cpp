@@ -159,6 +159,7 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
 }
 
 double dog_noise_measure_std(double noise_sigma, double sigma) {
+  if (!(sigma > 0.0)) throw PipelineError("sigma", "the measure's Gaussian window must be > 0 px");
   // Measured once per σ on white noise of unit std (fixed seed), scaled by noise_sigma: the spread
   // of dog_focus_measure over a textureless patch, which depends on the Gaussian window through the
   // DoG output's correlation length.
@@ -187,16 +188,16 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
        "each filled pixel takes, of its fill value and the nearest reliable index left, right, above "
        "and below, the one whose frame has the largest |DoG| measure at the pixel"},
       {"sigma_px", sigma}};
-  // On a textureless patch every frame's measure is noise: another candidate wins only by more
-  // than `min_z` standard deviations of the difference of two noise measures.
-  const double margin =
-      noise_sigma > 0.0 ? min_z * std::sqrt(2.0) * dog_noise_measure_std(noise_sigma, sigma) : 0.0;
-  out.report.model["measure_margin"] = margin;
   if (sigma == 0.0) {
     out.report.model["off"] = true;
     out.report.time_ms = timer.elapsed_ms();
     return out;
   }
+  // On a textureless patch every frame's measure is noise: another candidate wins only by more
+  // than `min_z` standard deviations of the difference of two noise measures.
+  const double margin =
+      noise_sigma > 0.0 ? min_z * std::sqrt(2.0) * dog_noise_measure_std(noise_sigma, sigma) : 0.0;
+  out.report.model["measure_margin"] = margin;
   const int rows = filled.rows, cols = filled.cols;
   // The nearest reliable index above and below each pixel (column scans); left and right come from
   // row scans in the gather.

@@ -130,6 +130,7 @@ TEST(FillRefine, AHoleFilledFromAcrossTheEdgeTakesItsOwnSidesIndex) {
   EXPECT_NEAR(r.report.metrics["filled_fraction"].get<double>(), 30.0 / kSize.width, 1e-9);
   // 0 is off; a negative window names the key.
   EXPECT_TRUE(refine_filled(s.frames, filled, reliable, 0.0).report.model["off"].get<bool>());
+  EXPECT_TRUE(refine_filled(s.frames, filled, reliable, 0.0, 0.01).report.model["off"].get<bool>());
   try {
     refine_filled(s.frames, filled, reliable, -1.0);
     FAIL() << "a negative window was accepted";

@@ -113,7 +113,9 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
            {"aif_prefilter", "sometimes"}, {"aif_prefilter", 3}, {"prefilter_noise_ratio", -0.1},
            {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5}, {"min_motion_px", -1},
            {"similarity", "ssd"}, {"similarity", 1}, {"coarse_d", 4}, {"coarse_d", 1}, {"scale_snr", 0},
-           {"min_evidence", 1.5}, {"min_evidence", "high"}}) {
+           {"min_evidence", 1.5}, {"min_evidence", "high"}, {"fill_refine", -1}, {"fill_refine_z", -0.5},
+           {"edge_refine", -2}, {"edge_refine", 2.5}, {"edge_refine_sigma", 0}, {"edge_refine_range", 0},
+           {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}}) {
     try {
       parse_sweep_params({{key, bad}});
       ADD_FAILURE() << key << " = " << bad.dump() << " was accepted";
@@ -134,6 +136,21 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
   EXPECT_DOUBLE_EQ(p.tau, 1.5);
   EXPECT_EQ(p.method, "dog");
   EXPECT_EQ(p.stabilise.mode, "off");
+}
+
+TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
+  const auto s = render_stack(one_over_f_texture(kSize, 104), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames, 0.7,
+                              0.002, 5);
+  const SweepResult r = run_sweep(s.frames, {}, parse_sweep_params({{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}));
+  int off = 0;
+  for (const auto& st : r.report["stages"])
+    if (st["model"].value("off", false)) ++off;
+  EXPECT_EQ(off, 3);
+  const SweepResult on = run_sweep(s.frames, {}, SweepParams{});
+  // The refinements only move the index at edges and holes: both runs agree on most pixels, and
+  // the default run is at least as accurate.
+  EXPECT_GT(fraction_within(on.index, r.index, 0.0, {}, 6), 0.8);
+  EXPECT_GE(fraction_within(on.index, s.true_index, 1.0, {}, 6), fraction_within(r.index, s.true_index, 1.0, {}, 6));
 }
 
 TEST(SweepSession, WritesResultsAndReport) {
