@@ -3,6 +3,7 @@
 #include "parallel_stripes.hpp"
 #include "stripe_argmin.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -55,15 +56,9 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
   DogResult out;
   cv::Mat raw = refine_subframe(scale);
   if (params.median_px > 1) {
-    // cv::medianBlur takes 8-bit for windows above 5; 5 and below work on float directly.
-    if (params.median_px <= 5) {
-      cv::medianBlur(raw, out.index, params.median_px);
-    } else {
-      cv::Mat q;
-      raw.convertTo(q, CV_16U, 256.0);
-      cv::medianBlur(q, q, 5);
-      q.convertTo(out.index, CV_32F, 1.0 / 256.0);
-    }
+    // cv::medianBlur works on float for windows up to 5; above, only on 8-bit (median_index).
+    if (params.median_px <= 5) cv::medianBlur(raw, out.index, params.median_px);
+    else out.index = median_index(raw, params.median_px).index;
   } else {
     out.index = raw;
   }

@@ -153,6 +153,16 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   EXPECT_GE(fraction_within(on.index, s.true_index, 1.0, {}, 6), fraction_within(r.index, s.true_index, 1.0, {}, 6));
 }
 
+TEST(SweepPipeline, DogMedianAboveFiveUsesItsOwnWindow) {
+  // dog_median 7 and up once ran a 5×5 median whatever was asked.
+  const auto s = render_stack(one_over_f_texture(kSize, 105), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames, 0.7,
+                              0.01, 6);
+  auto dog = [&](int median) { return run_sweep(s.frames, {}, parse_sweep_params({{"method", "dog"}, {"dog_median", median}})); };
+  const SweepResult five = dog(5), nine = dog(9);
+  EXPECT_LT(fraction_within(nine.index, five.index, 0.25, {}, 6), 1.0);
+  EXPECT_GE(fraction_within(nine.index, s.true_index, 1.0, {}, 6), fraction_within(five.index, s.true_index, 1.0, {}, 6) - 0.01);
+}
+
 TEST(SweepSession, WritesResultsAndReport) {
   const fs::path dir = fs::temp_directory_path() / "psfcam_sweep_session_test";
   fs::remove_all(dir);
