@@ -40,13 +40,15 @@ void check_inputs(const std::vector<cv::Mat>& frames, const cv::Mat& index) {
 template <typename Gather>
 std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double sigma, float margin,
                                       cv::Mat& index, const Gather& gather) {
-  const int rows = index.rows, n = static_cast<int>(frames.size());
+  const int rows = index.rows, cols = index.cols, n = static_cast<int>(frames.size());
   const DogParams dog{1.0, 2.0, sigma, 1};
   const int halo = static_cast<int>(std::ceil(4.0 * (dog.sigma_coarse_px + sigma))) + 1;
   std::atomic<long> decided_px{0}, changed_px{0};
   detail::for_each_stripe(rows, 0, [&](const detail::Stripe& st) {
     std::vector<std::vector<Undecided>> undecided(static_cast<std::size_t>(st.end - st.begin));
+    // Per frame, the box of the pixels whose candidates name it: its measure is computed there only.
     std::vector<int> first_row(static_cast<std::size_t>(n), rows), last_row(static_cast<std::size_t>(n), -1);
+    std::vector<int> first_col(static_cast<std::size_t>(n), cols), last_col(static_cast<std::size_t>(n), -1);
     long decided = 0;
     for (int y = st.begin; y < st.end; ++y) {
       auto& row = undecided[static_cast<std::size_t>(y - st.begin)];
@@ -57,6 +59,8 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double
           const auto f = static_cast<std::size_t>(std::clamp(static_cast<int>(std::lround(v)), 0, n - 1));
           first_row[f] = std::min(first_row[f], y);
           last_row[f] = std::max(last_row[f], y);
+          first_col[f] = std::min(first_col[f], p.x);
+          last_col[f] = std::max(last_col[f], p.x);
         }
       decided += static_cast<long>(row.size());
     }
@@ -66,10 +70,12 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double
       const int y0 = first_row[static_cast<std::size_t>(f)], y1 = last_row[static_cast<std::size_t>(f)];
       if (y1 < y0) continue;
       const int read0 = std::max(0, y0 - halo), read1 = std::min(rows, y1 + 1 + halo);
-      const cv::Mat measure =
-          dog_focus_measure(frames[static_cast<std::size_t>(f)].rowRange(read0, read1), dog);
+      const int col0 = std::max(0, first_col[static_cast<std::size_t>(f)] - halo);
+      const int col1 = std::min(cols, last_col[static_cast<std::size_t>(f)] + 1 + halo);
+      const cv::Mat measure = dog_focus_measure(
+          frames[static_cast<std::size_t>(f)](cv::Rect(col0, read0, col1 - col0, read1 - read0)), dog);
       for (int y = y0; y <= y1; ++y) {
-        const float* m = measure.ptr<float>(y - read0);
+        const float* m = measure.ptr<float>(y - read0) - col0;
         for (auto& p : undecided[static_cast<std::size_t>(y - st.begin)])
           for (std::size_t c = 0; c < p.value.size(); ++c) {
             const float v = p.value[c];
