@@ -6,9 +6,11 @@
 #include <sstream>
 
 #include "commands.hpp"
+#include "psfcam/pipeline/allocator.hpp"
 
 int main(int argc, char** argv) {
   using namespace psfcam::tools;
+  psfcam::pipeline::keep_freed_buffers();
   CLI::App app{"psfcam: drive psfcamd and run the psfcam pipelines offline"};
   app.require_subcommand(1);
   GlobalOptions opts;

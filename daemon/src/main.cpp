@@ -12,6 +12,7 @@
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/daemon.hpp"
 #include "psfcam/daemon/server.hpp"
+#include "psfcam/pipeline/allocator.hpp"
 
 #ifdef PSFCAM_HAVE_SYSTEMD
 #include <systemd/sd-daemon.h>
@@ -47,6 +48,7 @@ bool watchdog_enabled() {
 }  // namespace
 
 int main(int argc, char** argv) {
+  psfcam::pipeline::keep_freed_buffers();
   CLI::App app{"psfcamd: PSF-engineered camera rig daemon"};
   std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, log_level;
   app.add_option("--config", config_file, "daemon config file (JSON)")->capture_default_str();
