@@ -7,7 +7,7 @@ namespace psfcam::pipeline {
 // once. The pipelines allocate and free many frame-sized buffers (5 MB at 1280×1024 float); with
 // glibc's defaults each large one is mapped afresh or the heap top is trimmed, and the first touch
 // of every page faults again. On the 2-core machine that cost about 20 ms per 5 MB buffer: the
-// offline sweep of a 1280×1024 session took 1.9 s with the defaults and 1.4 s with this. The price
+// offline sweep of a 1280×1024 session took 1.9 s with the defaults and 1.2 s with this. The price
 // is that the process keeps up to its peak working set until it exits (the pipelines' peak stays
 // bounded by their budgets). Call once, at the start of main(); a no-op outside glibc.
 void keep_freed_buffers();
