@@ -31,6 +31,15 @@ def bars(ax, rows, scenes, methods, key, fmt):
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 
 
+def target(ax, value, label, top, ylabel):
+    """A dashed target line with its label, the axis range and label."""
+    ax.axhline(value, color="grey", lw=0.8, ls="--")
+    ax.text(-0.45, value + 0.02 * top, label, ha="left", fontsize=7, color="grey",
+            bbox=dict(facecolor="white", edgecolor="none", pad=1))
+    ax.set_ylim(0, top)
+    ax.set_ylabel(ylabel)
+
+
 def main():
     rows = json.load(open(sys.argv[1]))
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
@@ -38,19 +47,11 @@ def main():
     scored = [m for m in methods if any(r["method"] == m and "within1_all" in r for r in rows)]
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(11, 7.6))
     bars(top, rows, scenes, scored, "within1_all", "{:.2f}")
-    top.axhline(0.90, color="grey", lw=0.8, ls="--")
-    top.text(-0.45, 0.915, "target, all pixels", ha="left", fontsize=7, color="grey",
-             bbox=dict(facecolor="white", edgecolor="none", pad=1))
-    top.set_ylim(0, 1.1)
-    top.set_ylabel("share of pixels within ±1 frame")
+    target(top, 0.90, "target, all pixels", 1.1, "share of pixels within ±1 frame")
     top.set_title("Focal sweep on the simulator's scenes (256×192, sim-voicecoil)")
     psnr = [m for m in methods if m == "dog" or "defaults" in m or "oracle" in m]
     bars(bottom, rows, scenes, psnr, "psnr_db", "{:.1f}")
-    bottom.axhline(38.0, color="grey", lw=0.8, ls="--")
-    bottom.text(-0.45, 39.0, "target 38 dB", ha="left", fontsize=7, color="grey",
-                bbox=dict(facecolor="white", edgecolor="none", pad=1))
-    bottom.set_ylim(0, 50)
-    bottom.set_ylabel("all-in-focus PSNR (dB) against the sharp texture")
+    target(bottom, 38.0, "target 38 dB", 50, "all-in-focus PSNR (dB) against the sharp texture")
     fig.tight_layout()
     fig.savefig(sys.argv[2], dpi=110)
 
