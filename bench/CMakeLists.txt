@@ -2,7 +2,7 @@
 file(GLOB PSFCAM_BENCHES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_bench.cpp)
 foreach(b ${PSFCAM_BENCHES})
   get_filename_component(name ${b} NAME_WE)
-  add_executable(${name} ${b})
+  add_executable(${name} ${b} allocator_as_deployed.cpp)
   target_link_libraries(${name} PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline
     psfcam_proto psfcam_config benchmark::benchmark psfcam_warnings)
   target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)

@@ -5,7 +5,6 @@
 //   sweep_bench                       Google Benchmark timings (+ counters) and a summary table
 //   sweep_bench --charts OUT.json [NAME]  speed/accuracy points for bench/sweep_charts.py (only the
 //                                         configurations whose name contains NAME, if given)
-#include "psfcam/pipeline/allocator.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "synthetic_images.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
@@ -309,7 +308,6 @@ BENCHMARK_CAPTURE(BM_SweepEndToEnd, dog, std::string("dog"))->Unit(benchmark::kM
 BENCHMARK(BM_StreamingPush)->Unit(benchmark::kMillisecond);
 
 int main(int argc, char** argv) {
-  psfcam::pipeline::keep_freed_buffers();  // as psfcamd and psfcam run the pipeline
   if ((argc == 3 || argc == 4) && std::strcmp(argv[1], "--charts") == 0)
     return write_chart_points(argv[2], argc == 4 ? argv[3] : "");
   benchmark::Initialize(&argc, argv);
