@@ -306,12 +306,15 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     stages.push_back(fill.report.to_json());
     result.index = fill.index;
 
-    // The stack is kept until here for the refinement's focus measure, then released: the bench's
-    // peak (20 × 1280×1024) rose from 350 to 369 MB for it, against a 400 MB budget.
+    // The stack is kept until here for the refinements' focus measure, then released (about
+    // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
     report_progress(0.9, "refine");
     check_cancel(cancel);
-    const double noise = aif.report.metrics.contains("noise_sigma") ? aif.report.metrics["noise_sigma"].get<double>()
-                                                                      : stack_noise_sigma(frames);
+    // σ as the in-focus stage measured it; a stage without tiers (coarse_d = 0) did not, and a
+    // streamed image made without them reports −1: then it is measured here, so the fill's noise
+    // margin never goes silently to 0.
+    double noise = aif.report.metrics.value("noise_sigma", -1.0);
+    if (!(noise > 0.0) && params.fill_refine > 0.0) noise = stack_noise_sigma(frames);
     EdgeRefineResult holes =
         refine_filled(frames, result.index, ms.reliable, params.fill_refine, noise, params.fill_refine_z);
     stages.push_back(holes.report.to_json());

@@ -153,6 +153,30 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   EXPECT_GE(fraction_within(on.index, s.true_index, 1.0, {}, 6), fraction_within(r.index, s.true_index, 1.0, {}, 6));
 }
 
+TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoise) {
+  // A live image made without the coarse tier reports σ = −1; the fill's noise margin must then
+  // come from the stack itself, not fall to 0 (which let noise move textureless patches).
+  const auto s = render_stack(one_over_f_texture(kSize, 106), staircase_index(kSize, 3, 4.0f, 14.0f), kFrames, 0.7,
+                              0.01, 8);
+  SweepParams p = parse_sweep_params({{"coarse_d", 0}, {"stabilise", "off"}});
+  AllInFocusParams ap{p.d, p.eps, p.aif_power, false, 0, p.scale_snr, -1.0};
+  StreamedAllInFocus live;
+  live.image = all_in_focus(s.frames, ap).image;
+  live.params = ap;
+  live.frames = kFrames;
+  live.noise_sigma = -1.0;
+  p.aif_prefilter = "off";
+  const SweepResult r = run_sweep(s.frames, {}, p, {}, nullptr, &live);
+  bool streamed_used = false;
+  double margin = -1.0;
+  for (const auto& st : r.report["stages"]) {
+    if (st["stage"] == "all_in_focus") streamed_used = st["model"].contains("source");
+    if (st["stage"] == "fill_refine") margin = st["model"].value("measure_margin", -1.0);
+  }
+  EXPECT_TRUE(streamed_used);
+  EXPECT_GT(margin, 0.0);
+}
+
 TEST(SweepPipeline, DogMedianAboveFiveUsesItsOwnWindow) {
   // dog_median 7 and up once ran a 5×5 median whatever was asked.
   const auto s = render_stack(one_over_f_texture(kSize, 105), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames, 0.7,
