@@ -22,6 +22,7 @@ struct Undecided {
   std::array<float, kCandidates> value{};  // NaN: no candidate
   float best_measure = -1.0f;
   float own_measure = -1.0f;  // value[0]'s: the pixel's own index
+  float own_context = -1.0f;  // the own frame's context (LocalMeasure), −1 where none
   float chosen = std::numeric_limits<float>::quiet_NaN();
 };
 
@@ -33,54 +34,98 @@ void check_inputs(const std::vector<cv::Mat>& frames, const cv::Mat& index) {
       throw PipelineError("frames", "index refinement: every frame must be CV_32F of the index map's size");
 }
 
+// The |DoG| focus measure over a Gaussian window (dog_focus_measure): smooth enough for weak
+// texture, but a strong edge within about 2σ + 4 px outweighs the texture at the pixel.
+struct DogMeasure {
+  double sigma;
+  int halo() const { return static_cast<int>(std::ceil(4.0 * (2.0 + sigma))) + 1; }
+  void operator()(const cv::Mat& roi, cv::Mat& measure, cv::Mat*) const {
+    measure = dog_focus_measure(roi, DogParams{1.0, 2.0, sigma, 1});
+  }
+};
+
+// The pixel's own |Laplacian|: the least of the four 3×3 means of the 3×3 Laplacian's magnitude
+// centred one pixel diagonally away (together they cover the 5×5 around it). An edge 2 px away
+// or further reaches at most three of them, so the quadrant on the pixel's own side decides.
+// `context`, computed for the pixel's own index only, is the mean |Laplacian| over the
+// (2·radius+1)² window eq 6.16 compared: far above the measure, something other than the pixel
+// filled the window that chose that index.
+struct LocalMeasure {
+  int radius;
+  int halo() const { return std::max(3, radius + 1) + 1; }
+  void operator()(const cv::Mat& roi, cv::Mat& measure, cv::Mat* context) const {
+    cv::Mat lap, mean, padded;
+    cv::Laplacian(roi, lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
+    lap = cv::abs(lap);
+    cv::blur(lap, mean, {3, 3}, {-1, -1}, cv::BORDER_REFLECT);
+    cv::copyMakeBorder(mean, padded, 1, 1, 1, 1, cv::BORDER_REPLICATE);
+    const cv::Size size = roi.size();
+    cv::Mat upper;
+    cv::min(padded(cv::Rect({0, 0}, size)), padded(cv::Rect({2, 0}, size)), upper);
+    cv::min(padded(cv::Rect({0, 2}, size)), padded(cv::Rect({2, 2}, size)), measure);
+    cv::min(upper, measure, measure);
+    if (context) cv::blur(lap, *context, {2 * radius + 1, 2 * radius + 1}, {-1, -1}, cv::BORDER_REFLECT);
+  }
+};
+
 // Sets each pixel `gather(y, row)` lists (value[0] its own index) to the candidate whose (rounded)
-// frame has the largest |DoG| measure (Gaussian window `sigma`) at the pixel, where that measure
-// exceeds its own index's by more than `margin`. The measure is computed one frame at a time, per
-// stripe, over the rows whose pixels name that frame. Returns {pixels listed, pixels changed}.
-template <typename Gather>
-std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double sigma, float margin,
-                                      cv::Mat& index, const Gather& gather) {
+// frame has the largest `measure` at the pixel, where `accept(pixel)` agrees (it sees the own and
+// best measures, and the own frame's context when the measure gives one). The measure is computed
+// one frame at a time, per stripe, over the box of the pixels that name that frame. Returns
+// {pixels listed, pixels changed}.
+template <typename Measure, typename Gather, typename Accept>
+std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const Measure& measure_of,
+                                      cv::Mat& index, const Gather& gather, const Accept& accept) {
   const int rows = index.rows, cols = index.cols, n = static_cast<int>(frames.size());
-  const DogParams dog{1.0, 2.0, sigma, 1};
-  const int halo = static_cast<int>(std::ceil(4.0 * (dog.sigma_coarse_px + sigma))) + 1;
+  const int halo = measure_of.halo();
   std::atomic<long> decided_px{0}, changed_px{0};
   detail::for_each_stripe(rows, 0, [&](const detail::Stripe& st) {
     std::vector<std::vector<Undecided>> undecided(static_cast<std::size_t>(st.end - st.begin));
     // Per frame, the box of the pixels whose candidates name it: its measure is computed there only.
     std::vector<int> first_row(static_cast<std::size_t>(n), rows), last_row(static_cast<std::size_t>(n), -1);
     std::vector<int> first_col(static_cast<std::size_t>(n), cols), last_col(static_cast<std::size_t>(n), -1);
+    std::vector<unsigned char> owns(static_cast<std::size_t>(n), 0);  // some pixel's own index names it
     long decided = 0;
     for (int y = st.begin; y < st.end; ++y) {
       auto& row = undecided[static_cast<std::size_t>(y - st.begin)];
       gather(y, row);
       for (const auto& p : row)
-        for (float v : p.value) {
+        for (std::size_t c = 0; c < p.value.size(); ++c) {
+          const float v = p.value[c];
           if (std::isnan(v)) continue;
           const auto f = static_cast<std::size_t>(std::clamp(static_cast<int>(std::lround(v)), 0, n - 1));
           first_row[f] = std::min(first_row[f], y);
           last_row[f] = std::max(last_row[f], y);
           first_col[f] = std::min(first_col[f], p.x);
           last_col[f] = std::max(last_col[f], p.x);
+          if (c == 0) owns[f] = 1;
         }
       decided += static_cast<long>(row.size());
     }
     decided_px += decided;
     if (decided == 0) return;
+    cv::Mat measure, context;
     for (int f = 0; f < n; ++f) {
       const int y0 = first_row[static_cast<std::size_t>(f)], y1 = last_row[static_cast<std::size_t>(f)];
       if (y1 < y0) continue;
       const int read0 = std::max(0, y0 - halo), read1 = std::min(rows, y1 + 1 + halo);
       const int col0 = std::max(0, first_col[static_cast<std::size_t>(f)] - halo);
       const int col1 = std::min(cols, last_col[static_cast<std::size_t>(f)] + 1 + halo);
-      const cv::Mat measure = dog_focus_measure(
-          frames[static_cast<std::size_t>(f)](cv::Rect(col0, read0, col1 - col0, read1 - read0)), dog);
+      const bool own = owns[static_cast<std::size_t>(f)] != 0;
+      measure_of(frames[static_cast<std::size_t>(f)](cv::Rect(col0, read0, col1 - col0, read1 - read0)),
+                 measure, own ? &context : nullptr);
+      const bool with_context = own && !context.empty();
       for (int y = y0; y <= y1; ++y) {
         const float* m = measure.ptr<float>(y - read0) - col0;
+        const float* ctx = with_context ? context.ptr<float>(y - read0) - col0 : nullptr;
         for (auto& p : undecided[static_cast<std::size_t>(y - st.begin)])
           for (std::size_t c = 0; c < p.value.size(); ++c) {
             const float v = p.value[c];
             if (std::isnan(v) || std::clamp(static_cast<int>(std::lround(v)), 0, n - 1) != f) continue;
-            if (c == 0) p.own_measure = m[p.x];
+            if (c == 0) {
+              p.own_measure = m[p.x];
+              if (ctx) p.own_context = ctx[p.x];
+            }
             if (m[p.x] > p.best_measure) {
               p.best_measure = m[p.x];
               p.chosen = v;
@@ -93,7 +138,7 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double
       float* o = index.ptr<float>(y);
       for (const auto& p : undecided[static_cast<std::size_t>(y - st.begin)]) {
         if (std::isnan(p.chosen) || p.chosen == o[p.x]) continue;
-        if (p.own_measure >= 0.0f && !(p.best_measure - p.own_measure > margin)) continue;
+        if (p.own_measure >= 0.0f && !accept(p)) continue;
         o[p.x] = p.chosen;
         ++changed;
       }
@@ -101,6 +146,68 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, double
     changed_px += changed;
   });
   return {decided_px.load(), changed_px.load()};
+}
+
+// Where the index spans more than `min_range` frames over the (2·radius+1)² window, NaN left out:
+// CV_8U, 255 there. The index is quantised to 256 levels over its range for the window's min and
+// max (8-bit morphology, a quarter of the float maps' memory), so the span is exact to a quantum,
+// (max − min)/255 frames; `q`, `lo` and `hi` are work buffers, reused between calls.
+void edge_zone_mask(const cv::Mat& index, int radius, double min_range, cv::Mat& zone, cv::Mat& q,
+                    cv::Mat& lo, cv::Mat& hi) {
+  const cv::Mat finite = index == index;
+  double lowest = 0.0, highest = 0.0;
+  zone.create(index.size(), CV_8U);
+  if (cv::countNonZero(finite) == 0) {
+    zone.setTo(0);
+    return;
+  }
+  cv::minMaxLoc(index, &lowest, &highest, nullptr, nullptr, finite);
+  const double step = highest > lowest ? (highest - lowest) / 255.0 : 1.0;
+  index.convertTo(q, CV_8U, 1.0 / step, -lowest / step);  // rounds and saturates
+  q.copyTo(lo);
+  q.copyTo(hi);
+  lo.setTo(255, ~finite);  // a NaN lowers no window's minimum and raises no maximum
+  hi.setTo(0, ~finite);
+  const cv::Mat window = cv::getStructuringElement(cv::MORPH_RECT, {2 * radius + 1, 2 * radius + 1});
+  cv::erode(lo, lo, window, {-1, -1}, 1, cv::BORDER_REPLICATE);
+  cv::dilate(hi, hi, window, {-1, -1}, 1, cv::BORDER_REPLICATE);
+  cv::subtract(hi, lo, q, cv::noArray(), CV_8U);  // saturates at 0 where a window holds no number
+  cv::compare(q, min_range / step, zone, cv::CMP_GT);
+}
+
+// Gathers the pixels of `zone` (and, with `only`, non-zero there) that hold a number, with their
+// candidates: own and ±radius px in x and y.
+auto edge_zone(const cv::Mat& index, const cv::Mat& zone, int radius, const cv::Mat* only = nullptr) {
+  return [&index, &zone, radius, only](int y, std::vector<Undecided>& row) {
+    const int rows = index.rows, cols = index.cols;
+    const float* e = index.ptr<float>(y);
+    const unsigned char* z = zone.ptr<unsigned char>(y);
+    const unsigned char* in = only ? only->ptr<unsigned char>(y) : nullptr;
+    for (int x = 0; x < cols; ++x) {
+      if (!z[x] || (in && !in[x]) || std::isnan(e[x])) continue;
+      Undecided p;
+      p.x = x;
+      p.value = {e[x], index.at<float>(std::max(0, y - radius), x),
+                 index.at<float>(std::min(rows - 1, y + radius), x), e[std::max(0, x - radius)],
+                 e[std::min(cols - 1, x + radius)]};
+      row.push_back(p);
+    }
+  };
+}
+
+// The standard deviation of `measure` over white noise of std `noise_sigma`: measured once on a
+// fixed-seed patch, since it depends on the measure's correlation length.
+template <typename Measure>
+double noise_measure_std(const Measure& measure, double noise_sigma) {
+  cv::Mat noise(160, 160, CV_32F);
+  cv::RNG rng(12345);
+  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
+  cv::Mat m;
+  measure(noise, m, nullptr);
+  const int b = measure.halo();
+  cv::Scalar mean, std;
+  cv::meanStdDev(m(cv::Rect(b, b, 160 - 2 * b, 160 - 2 * b)), mean, std);
+  return noise_sigma * std[0];
 }
 
 }  // namespace
@@ -131,32 +238,11 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
   }
 
   const int rows = index.rows, cols = index.cols;
-  const int rad = params.radius;
-  // The index's range over the window, NaN left out (±inf where a window has no number).
-  cv::Mat finite_mask = index == index;
-  cv::Mat lo(index.size(), CV_32F, cv::Scalar(std::numeric_limits<float>::infinity()));
-  cv::Mat hi(index.size(), CV_32F, cv::Scalar(-std::numeric_limits<float>::infinity()));
-  index.copyTo(lo, finite_mask);
-  index.copyTo(hi, finite_mask);
-  const cv::Mat window = cv::getStructuringElement(cv::MORPH_RECT, {2 * rad + 1, 2 * rad + 1});
-  cv::erode(lo, lo, window, {-1, -1}, 1, cv::BORDER_REPLICATE);
-  cv::dilate(hi, hi, window, {-1, -1}, 1, cv::BORDER_REPLICATE);
-
+  cv::Mat zone_mask, q, lo, hi;
+  edge_zone_mask(index, params.radius, params.min_range, zone_mask, q, lo, hi);
   const auto [zone, changed] =
-      choose_sharpest(frames, params.sigma, 0.0f, out.index, [&](int y, std::vector<Undecided>& row) {
-        const float* e = index.ptr<float>(y);
-        const float* l = lo.ptr<float>(y);
-        const float* h = hi.ptr<float>(y);
-        for (int x = 0; x < cols; ++x) {
-          if (std::isnan(e[x]) || !(h[x] - l[x] > params.min_range)) continue;
-          Undecided p;
-          p.x = x;
-          p.value = {e[x], index.at<float>(std::max(0, y - rad), x),
-                     index.at<float>(std::min(rows - 1, y + rad), x), e[std::max(0, x - rad)],
-                     e[std::min(cols - 1, x + rad)]};
-          row.push_back(p);
-        }
-      });
+      choose_sharpest(frames, DogMeasure{params.sigma}, out.index, edge_zone(index, zone_mask, params.radius),
+                      [](const Undecided& p) { return p.best_measure > p.own_measure; });
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["edge_fraction"] = static_cast<double>(zone) / total;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed) / total;
@@ -164,19 +250,90 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
   return out;
 }
 
+EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
+                                    const EdgeRefineParams& params, double noise_sigma) {
+  StageTimer timer;
+  if (params.local_passes < 0)
+    throw PipelineError("params.edge_local", "edge_local must be ≥ 0 passes (0 = off)");
+  if (!(params.local_z >= 0.0))
+    throw PipelineError("params.edge_local_z", "edge_local_z must be ≥ 0 standard deviations");
+  if (!(params.local_context > 0.0))
+    throw PipelineError("params.edge_local_context", "edge_local_context must be > 0");
+  if (params.radius < 0) throw PipelineError("params.edge_refine", "edge_refine must be ≥ 0 px (0 = off)");
+  if (!(params.min_range > 0.0))
+    throw PipelineError("params.edge_refine_range", "edge_refine_range must be > 0 frames");
+  check_inputs(frames, index);
+
+  EdgeRefineResult out;
+  out.index = index.clone();
+  out.report.stage = "edge_local";
+  out.report.model = {
+      {"rule",
+       "where the index spans > range frames within (2·radius+1)², the candidate index (own, "
+       "±radius px in x and y) whose frame has the largest least-quadrant |Laplacian| at the pixel; "
+       "it replaces the own index by more than z noise deviations, or by any amount where the own "
+       "frame's mean |Laplacian| over the window exceeds context × (its median + one deviation)"},
+      {"passes", params.local_passes},
+      {"radius_px", params.radius},
+      {"z", params.local_z},
+      {"context", params.local_context}};
+  if (params.local_passes == 0 || params.radius == 0) {
+    out.report.model["off"] = true;
+    out.report.time_ms = timer.elapsed_ms();
+    return out;
+  }
+  const LocalMeasure measure{params.radius};
+  const float deviation =
+      noise_sigma > 0.0 ? static_cast<float>(noise_measure_std(measure, noise_sigma)) : 0.0f;
+  const float margin = static_cast<float>(params.local_z * std::sqrt(2.0)) * deviation;
+  const float context = static_cast<float>(params.local_context);
+  out.report.model["measure_deviation"] = deviation;
+  const auto accept = [&](const Undecided& p) {
+    // A window dominated by a stronger structure than the pixel's own chose the own index: the
+    // pixel's own measure decides, with no margin.
+    const bool borrowed = p.own_context > context * (p.own_measure + deviation);
+    return p.best_measure - p.own_measure > (borrowed ? 0.0f : margin);
+  };
+  // Each pass moves the edge by up to radius px; the zone follows it. A later pass looks again only
+  // where the last one can have changed the answer: pixels whose own index or a candidate (±radius
+  // in x or y) moved, and pixels new to the zone. Elsewhere the same inputs would give the same
+  // choice.
+  long changed_total = 0, zone_first = 0;
+  int passes = 0;
+  cv::Mat zone_mask, previous_zone, q, lo, hi, current, moved, recheck;
+  const int w = 2 * params.radius + 1;
+  cv::Mat cross(w, w, CV_8U, cv::Scalar(0));
+  for (const cv::Point at :
+       {cv::Point(params.radius, params.radius), cv::Point(0, params.radius), cv::Point(w - 1, params.radius),
+        cv::Point(params.radius, 0), cv::Point(params.radius, w - 1)})
+    cross.at<unsigned char>(at) = 1;
+  while (passes < params.local_passes) {
+    out.index.copyTo(current);  // candidates are read from the pass's input (its buffer is reused)
+    edge_zone_mask(current, params.radius, params.min_range, zone_mask, q, lo, hi);
+    if (passes > 0) recheck |= zone_mask & ~previous_zone;
+    const auto [zone, changed] = choose_sharpest(
+        frames, measure, out.index,
+        edge_zone(current, zone_mask, params.radius, passes == 0 ? nullptr : &recheck), accept);
+    if (passes == 0) zone_first = zone;
+    ++passes;
+    changed_total += changed;
+    if (changed == 0) break;
+    cv::compare(current, out.index, moved, cv::CMP_NE);
+    moved &= current == current;  // NaN compares unequal to itself but never moves
+    cv::dilate(moved, recheck, cross);
+    zone_mask.copyTo(previous_zone);
+  }
+  const double total = static_cast<double>(index.total());
+  out.report.metrics["passes_run"] = passes;
+  out.report.metrics["edge_fraction"] = static_cast<double>(zone_first) / total;
+  out.report.metrics["changed_fraction"] = static_cast<double>(changed_total) / total;
+  out.report.time_ms = timer.elapsed_ms();
+  return out;
+}
+
 double dog_noise_measure_std(double noise_sigma, double sigma) {
   if (!(sigma > 0.0)) throw PipelineError("sigma", "the measure's Gaussian window must be > 0 px");
-  // Measured once per σ on white noise of unit std (fixed seed), scaled by noise_sigma: the spread
-  // of dog_focus_measure over a textureless patch, which depends on the Gaussian window through the
-  // DoG output's correlation length.
-  cv::Mat noise(160, 160, CV_32F);
-  cv::RNG rng(12345);
-  rng.fill(noise, cv::RNG::NORMAL, 0.0, 1.0);
-  const cv::Mat m = dog_focus_measure(noise, DogParams{1.0, 2.0, sigma, 1});
-  const int b = static_cast<int>(std::ceil(4.0 * (2.0 + sigma))) + 1;
-  cv::Scalar mean, std;
-  cv::meanStdDev(m(cv::Rect(b, b, 160 - 2 * b, 160 - 2 * b)), mean, std);
-  return noise_sigma * std[0];
+  return noise_measure_std(DogMeasure{sigma}, noise_sigma);
 }
 
 EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat& filled,
@@ -222,7 +379,8 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
     for (int x = 0; x < cols; ++x) b[x] = std::isnan(r[x]) ? next[x] : r[x];
   }
   const auto [holes, changed] = choose_sharpest(
-      frames, sigma, static_cast<float>(margin), out.index, [&](int y, std::vector<Undecided>& row) {
+      frames, DogMeasure{sigma}, out.index,
+      [&](int y, std::vector<Undecided>& row) {
         const float* r = reliable.ptr<float>(y);
         const float* f = filled.ptr<float>(y);
         const float* a = above.ptr<float>(y);
@@ -241,6 +399,9 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
           }
           if (!std::isnan(r[x])) left = r[x];
         }
+      },
+      [margin = static_cast<float>(margin)](const Undecided& p) {
+        return p.best_measure - p.own_measure > margin;
       });
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["filled_fraction"] = static_cast<double>(holes) / total;

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdio>
 #include <limits>
 
 #include "psfcam/pipeline/session_runner.hpp"
@@ -106,6 +107,94 @@ TEST(EdgeRefine, RadiusZeroIsOffAndBadParametersNameTheirKey) {
   EXPECT_EQ(field_of(p), "params.edge_refine_range");
   std::vector<cv::Mat> wrong_size = {cv::Mat(8, 8, CV_32F, cv::Scalar(0))};
   EXPECT_THROW(refine_depth_edges(wrong_size, spread, EdgeRefineParams{}), PipelineError);
+}
+
+// The halo scene's case: a bright, strongly textured near half (frame 3) beside a dark, weakly
+// textured far half (frame 12; contrast 1/8 of the near half's, 3–4× the noise in |Laplacian|).
+testing::SyntheticStack bright_beside_dark() {
+  cv::Mat texture = testing::one_over_f_texture(kSize, 302);
+  cv::Mat sharp(kSize, CV_32F);
+  for (int y = 0; y < kSize.height; ++y)
+    for (int x = 0; x < kSize.width; ++x) {
+      const float t = texture.at<float>(y, x) - 0.5f;
+      sharp.at<float>(y, x) = x < kEdge ? 0.55f + t : 0.1f + t / 8.0f;
+    }
+  return render_stack(sharp, staircase_index(kSize, 2, kNear, kFar), kFrames, 0.7, 0.002, 8);
+}
+
+TEST(EdgeLocal, TakesBackTheRingABrightNeighbourLeavesOnAWeakBackground) {
+  const auto s = bright_beside_dark();
+  const cv::Mat spread = fattened(s.true_index, 9);
+  const EdgeRefineResult dog = refine_depth_edges(s.frames, spread, EdgeRefineParams{});
+  const EdgeRefineResult local = refine_local_edges(s.frames, dog.index, EdgeRefineParams{}, 0.002);
+  const cv::Range ring(kEdge + 2, kEdge + 9);
+  const int ring_px = ring.size() * kSize.height;
+  const int after_dog = count_within(dog.index, s.true_index, ring, 1.0f);
+  const int after_local = count_within(local.index, s.true_index, ring, 1.0f);
+  std::printf("ring %d px: right after the DoG pass %d, after the local pass %d; passes %d\n", ring_px,
+              after_dog, after_local, local.report.metrics["passes_run"].get<int>());
+  for (int f : {3, 12}) {
+    cv::Mat lap, med, ctx;
+    cv::Laplacian(s.frames[f], lap, CV_32F);
+    lap = cv::abs(lap);
+    cv::medianBlur(lap, med, 5);
+    cv::blur(lap, ctx, {11, 11});
+    for (int x : {46, 49, 52, 55, 58, 61})
+      std::printf("f%d x%d med %.5f ctx %.5f | ", f, x, med.at<float>(30, x), ctx.at<float>(30, x));
+    std::printf("\n");
+  }
+  EXPECT_LT(after_dog, ring_px / 2);  // the bright side's edge outweighs the far side's texture
+  EXPECT_GE(after_local, ring_px * 9 / 10);
+  // The near half keeps its index, and so does the far half beyond the ring.
+  const cv::Range near(0, kEdge - 1), far(kEdge + 10, kSize.width);
+  EXPECT_EQ(count_within(local.index, s.true_index, near, 0.0f), near.size() * kSize.height);
+  EXPECT_EQ(count_within(local.index, s.true_index, far, 0.0f), far.size() * kSize.height);
+}
+
+TEST(EdgeLocal, LeavesARightIndexAloneWhereTheTextureIsNearNoise) {
+  // Two depths of a texture at 1.5 × the noise: the local measure is mostly noise, and a right
+  // index must not move by it.
+  cv::Mat sharp = testing::one_over_f_texture(kSize, 303);
+  sharp = 0.5 + (sharp - 0.5) * 0.03;
+  constexpr double kNoise = 0.01;
+  const auto s = render_stack(sharp, staircase_index(kSize, 2, kNear, kFar), kFrames, 0.7, kNoise, 9);
+  const EdgeRefineResult guarded = refine_local_edges(s.frames, s.true_index, EdgeRefineParams{}, kNoise);
+  const EdgeRefineResult blind = refine_local_edges(s.frames, s.true_index, EdgeRefineParams{}, 0.0);
+  const double zone = guarded.report.metrics["edge_fraction"].get<double>();
+  std::printf("zone %.3f, changed with the noise margin %.4f, without %.4f\n", zone,
+              guarded.report.metrics["changed_fraction"].get<double>(),
+              blind.report.metrics["changed_fraction"].get<double>());
+  EXPECT_GT(zone, 0.1);
+  EXPECT_GT(blind.report.metrics["changed_fraction"].get<double>(), 0.1 * zone);
+  EXPECT_LT(guarded.report.metrics["changed_fraction"].get<double>(), 0.02 * zone);
+  EXPECT_GT(guarded.report.model["measure_deviation"].get<double>(), 0.0);
+}
+
+TEST(EdgeLocal, ZeroPassesIsOffAndBadParametersNameTheirKey) {
+  const auto s = two_depths();
+  const cv::Mat spread = fattened(s.true_index, 4);
+  EdgeRefineParams off;
+  off.local_passes = 0;
+  const EdgeRefineResult r = refine_local_edges(s.frames, spread, off, 0.002);
+  EXPECT_EQ(cv::norm(r.index, spread, cv::NORM_INF), 0.0);
+  EXPECT_TRUE(r.report.model["off"].get<bool>());
+  auto field_of = [&](EdgeRefineParams p) {
+    try {
+      refine_local_edges(s.frames, spread, p, 0.002);
+    } catch (const PipelineError& e) {
+      return e.field();
+    }
+    return std::string("no error");
+  };
+  EdgeRefineParams p;
+  p.local_passes = -1;
+  EXPECT_EQ(field_of(p), "params.edge_local");
+  p = {};
+  p.local_z = -0.5;
+  EXPECT_EQ(field_of(p), "params.edge_local_z");
+  p = {};
+  p.local_context = 0.0;
+  EXPECT_EQ(field_of(p), "params.edge_local_context");
 }
 
 TEST(FillRefine, AHoleFilledFromAcrossTheEdgeTakesItsOwnSidesIndex) {

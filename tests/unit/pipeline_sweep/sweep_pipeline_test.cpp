@@ -43,9 +43,9 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_GE(ok, 0.95);  // issue target for textured pixels (all pixels are textured here)
   EXPECT_GT(psnr, 33.0);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
-  // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, index_median,
-  // confidence
-  EXPECT_EQ(r.report["stages"].size(), 9u);
+  // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, edge_local,
+  // index_median, confidence
+  EXPECT_EQ(r.report["stages"].size(), 10u);
 }
 
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {
@@ -115,6 +115,7 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
            {"similarity", "ssd"}, {"similarity", 1}, {"coarse_d", 4}, {"coarse_d", 1}, {"scale_snr", 0},
            {"min_evidence", 1.5}, {"min_evidence", "high"}, {"fill_refine", -1}, {"fill_refine_z", -0.5},
            {"edge_refine", -2}, {"edge_refine", 2.5}, {"edge_refine_sigma", 0}, {"edge_refine_range", 0},
+           {"edge_local", -1}, {"edge_local", 1.5}, {"edge_local_z", -1}, {"edge_local_context", 0},
            {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}}) {
     try {
       parse_sweep_params({{key, bad}});
@@ -145,7 +146,7 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   int off = 0;
   for (const auto& st : r.report["stages"])
     if (st["model"].value("off", false)) ++off;
-  EXPECT_EQ(off, 3);
+  EXPECT_EQ(off, 4);  // fill_refine, edge_refine, edge_local (edge_refine = 0 turns both off), index_median
   const SweepResult on = run_sweep(s.frames, {}, SweepParams{});
   // The refinements only move the index at edges and holes: both runs agree on most pixels, and
   // the default run is at least as accurate.
@@ -168,13 +169,15 @@ TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoi
   p.aif_prefilter = "off";
   const SweepResult r = run_sweep(s.frames, {}, p, {}, nullptr, &live);
   bool streamed_used = false;
-  double margin = -1.0;
+  double margin = -1.0, local_deviation = -1.0;
   for (const auto& st : r.report["stages"]) {
     if (st["stage"] == "all_in_focus") streamed_used = st["model"].contains("source");
     if (st["stage"] == "fill_refine") margin = st["model"].value("measure_margin", -1.0);
+    if (st["stage"] == "edge_local") local_deviation = st["model"].value("measure_deviation", -1.0);
   }
   EXPECT_TRUE(streamed_used);
   EXPECT_GT(margin, 0.0);
+  EXPECT_GT(local_deviation, 0.0);  // the local edge pass's margin has the same source
 }
 
 TEST(SweepPipeline, DogMedianAboveFiveUsesItsOwnWindow) {

@@ -19,6 +19,11 @@ struct EdgeRefineParams {
   int radius = 5;          // candidates ±radius px away; the zone's window is (2·radius+1)²; 0 = off
   double sigma = 2.0;      // Gaussian window (px) over |DoG| of the candidates' frames
   double min_range = 2.0;  // frames: the index's max − min over the window that marks a depth edge
+  // refine_local_edges: passes (0 = off), its margin in noise deviations, and the context ratio
+  // above which the own index is taken to come from a stronger structure elsewhere in the window.
+  int local_passes = 3;
+  double local_z = 3.0;
+  double local_context = 2.5;
 };
 
 struct EdgeRefineResult {
@@ -31,6 +36,22 @@ struct EdgeRefineResult {
 // for bad parameters.
 EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
                                     const EdgeRefineParams& params);
+
+// The same choice by the pixel's own texture, after refine_depth_edges. Its Gaussian-window
+// measure still sees a strong edge up to about 8 px away: beside a bright textured object in front
+// of a weakly textured background, the object's index keeps a ring of 5–10 px of background (the
+// simulator's halo scene). Here each candidate frame's measure is the least of the four 3×3 means
+// of |Laplacian| centred diagonally next to the pixel: an edge 2 px away or further misses at least
+// one of them. It is noisier, so a candidate
+// replaces the own index only by more than `local_z` standard deviations of the difference of two
+// noise measures (sensor noise of std `noise_sigma`; no margin for noise_sigma ≤ 0), except where
+// the own frame's mean |Laplacian| over the window is more than `local_context` × (its measure at
+// the pixel + one deviation): there a stronger structure elsewhere in the window chose the own
+// index, and the pixel's own measure decides. Up to `local_passes` passes, each on the zone of the
+// index the previous one left, stopping when one changes nothing. Throws
+// PipelineError("params.edge_local*", "params.edge_refine*") for bad parameters.
+EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
+                                    const EdgeRefineParams& params, double noise_sigma);
 
 // The fill's counterpart: a hole the fill gave its nearest reliable index may lie across a depth
 // edge from it (weak texture leaves few reliable indices, and the nearest can be on the
