@@ -1,6 +1,7 @@
 // The focal-sweep pipeline on the rig simulator's scenes with ground truth (the scenes and size of
 // tests/unit/pipeline_sweep/sweep_simulator_test.cpp): eq 6.16 with today's defaults, without the
-// index refinements (fill_refine, edge_refine, index_median), with the absolute difference, one tier
+// local edge pass (edge_local), without the index refinements (fill_refine, edge_refine and with it
+// edge_local, index_median), with the absolute difference, one tier
 // of weights and no evidence check (the rest as the defaults), and the DoG baseline, each scored by
 // tests/support/sweep_scene_score.hpp and timed; and the PSNR of an oracle composite (each pixel
 // from the frames around its true index). Writes OUT/scenes.json and
@@ -47,6 +48,7 @@ int main(int argc, char** argv) {
   };
   const std::vector<Method> methods = {
       {"zhou (defaults)", nlohmann::json::object()},
+      {"zhou, no local edge pass", {{"edge_local", 0}}},
       {"zhou, no index refinements", {{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}},
       {"zhou absdiff, one tier, no refinements",
        {{"similarity", "absdiff"}, {"coarse_d", 0}, {"min_evidence", 0}, {"fill_refine", 0}, {"edge_refine", 0},

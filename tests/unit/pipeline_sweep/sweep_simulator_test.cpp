@@ -45,34 +45,34 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
 // Floors below are what the implementation reaches today minus about 0.05 for the simulator's
 // evolution (noise draws, renderer changes); the targets (≥ 0.95 textured, ≥ 0.90 all,
 // ≥ 38 dB) are reported in pipeline/README.md with the figures. "Better than DoG" is asserted
-// where it holds; its margins are small (0.002–0.003 on the staircases and the cards), so a
-// failure there after a simulator change means re-measuring, not necessarily a regression.
+// where it holds; its margins are 0.006–0.018 (staircases, cards, balls), so a failure there after
+// a simulator change means re-measuring, not necessarily a regression.
 //
 // Every step edge of this staircase is an occlusion edge with 30–100 px of blur on its far side.
 // Eq 6.16's comparison with the in-focus image spreads the near step's index 2–4 px over the far
 // one (the d×d weights and the (2r+1)² window both straddle the edge): 0.974 on its own, below
 // DoG's 0.985, whose narrower measure misses 1–2 px. The depth-edge refinement (edge_refine: the
-// candidates r px away judged by a σ = 2 px DoG measure at the pixel) and the (2r+1)² median of
-// the index bring it to 0.987. Confidence: 0.83 where the index is right, 0.16 where it is wrong
-// (the cost contrast against the deepest cost more than 2 frames away, times the index's spread
-// over the window).
+// candidates r px away judged by a σ = 2 px DoG measure at the pixel), its pass by the pixel's own
+// |Laplacian| (edge_local) and the (2r+1)² median of the index bring it to 0.993. Confidence: 0.83
+// where the index is right, 0.20 where it is wrong (the cost contrast against the deepest cost
+// more than 2 frames away, times the index's spread over the window).
 TEST(SweepSimulator, StaircaseStrongTexture) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}});
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.987 against 0.985
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.993 against 0.985
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
 // Five cards spread over the depth range (the simulator's cards scene on a rig without a
 // diffuser), each nearer card covering the lower right of the one behind: occlusion edges in both
-// directions and corners. Measured: ±1 on 0.975 (0.940 without the edge refinement and median);
-// DoG 0.972. Confidence 0.83 right, 0.25 wrong; no wrong pixel carries more than 0.8.
+// directions and corners. Measured: ±1 on 0.990 (0.940 without the index refinements, 0.975
+// without the local edge pass); DoG 0.972. Confidence 0.83 right, 0.19 wrong.
 TEST(SweepSimulator, CardsWithOcclusionEdges) {
   const Pair p = run_scene("cards", {});
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.975 against 0.972
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.990 against 0.972
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -102,18 +102,21 @@ TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
   EXPECT_LT(p.zhou.confidence_wrong, 0.1);
 }
 
-// The halo case (bright highlights on a dark far background). Measured: ±1 on 0.928 of all pixels
-// (0.906 textured; DoG 0.462 / 0.758); the dark background, textureless at the d×d scale, takes
-// the coarse tier of the weights (70 % of pixels). Mean confidence is 0.61 where the index is
-// right and 0.22 where it is wrong. About 630 wrong pixels still carry a confidence above 0.8:
-// there frame 0 holds the sharp rim of a highlight's defocus disc over the dark background, a
-// structure no other frame has at that place, and eq 6.16 takes it as in-focus texture (index 0
-// where the truth is 36). The "low where wrong" is therefore met on average but not at
-// every pixel; the check keeps wrong indices below half the right ones' confidence, the issue's
-// 0.90 on all pixels, and eq 6.16 ahead of DoG by 0.3 (measured 0.47).
+// The halo case: a bright textured card in front of highlights on a dark, faintly textured far
+// background. Measured: ±1 on 0.958 of all pixels (0.935 textured; DoG 0.462 / 0.758; 0.928 /
+// 0.906 without the local edge pass, which takes back most of the 5–10 px ring of background the
+// card's sharp edge in frame 0 kept). The dark background, textureless at the d×d scale, takes the
+// coarse tier of the weights (70 % of pixels). Of the 997 wrong textured pixels, 934 lie within
+// 4 px outside the card: background whose own texture (std 0.004 of full scale) is below the
+// textured threshold, counted as textured because its 7×7 window reaches the card's edge, and
+// where the card's edge in frame 0, 30× brighter than the background, still stands above the
+// noise. Mean confidence is 0.61 where the index is right and 0.07 where it is wrong; 123 wrong
+// pixels carry more than 0.8, 98 of them within 3 px of the card. The checks: wrong indices below
+// a quarter of the right ones' confidence, the 0.90 on all pixels, and eq 6.16 ahead of
+// DoG by 0.3 (measured 0.50).
 TEST(SweepSimulator, HighlightsHalo) {
   const Pair p = run_scene("highlights", {});
-  EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
+  EXPECT_LT(p.zhou.confidence_wrong, 0.25 * p.zhou.confidence_right);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all + 0.3);
 }
@@ -125,24 +128,24 @@ TEST(SweepSimulator, HighlightsHalo) {
 // interpolated the blur's jump between wall and ball as a focus crossing, and so scored the wall's
 // in-focus frame as wrong on 5000 pixels (0.882 for both methods;
 // SweepTruth.AMovingObjectsPassageIsNotTakenForAFocusCrossing). Against the corrected truth:
-// ±1 on 0.979, DoG 0.979 (866 wrong pixels against 868: a tie, not "better"); confidence 0.96
-// right, 0.27 wrong. The floor is 0.979 minus 0.05, as above.
+// ±1 on 0.985 (0.979 without the local edge pass, which tied with DoG: 866 wrong pixels against
+// 868), DoG 0.979; confidence 0.96 right, 0.31 wrong. The floor is 0.985 minus 0.05, as above.
 TEST(SweepSimulator, MovingBalls) {
   const Pair p = run_scene("balls", {});
-  EXPECT_GT(p.zhou.within1_all, 0.93);
-  EXPECT_GE(p.zhou.within1_all, p.dog.within1_all - 0.002);
+  EXPECT_GT(p.zhou.within1_all, 0.935);
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.985 against 0.979
   EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
 }
 
 // A 1.5 px-per-frame random walk (24 px over the sweep), scored on the reference frame's grid.
-// Measured 0.988 (0.970 without the edge refinement and median); DoG 0.985. DoG once showed 0.57:
+// Measured 0.992 (0.973 without the index refinements); DoG 0.985. DoG once showed 0.57:
 // stabilisation wrote each warp into the buffer of the caller's previous frame, so the DoG run,
 // second on the same frames, saw scrambled ones (Stabilise.CallersFramesAreNotOverwritten).
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
   EXPECT_GE(p.zhou.within1_textured, 0.95);  // the target
   EXPECT_GE(p.dog.within1_textured, 0.95);   // the baseline sees the same registered frames
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.988 against 0.985
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.992 against 0.985
 }
 
 }  // namespace
