@@ -83,15 +83,18 @@ TEST(SweepSimulator, CardsWithOcclusionEdges) {
 // on the 99.6 % of pixels where no frame's fine weight stands 8× above the noise floor, the fill of
 // indices whose weights the noise explains (min_evidence), and the choice among the nearest
 // reliable indices for the 60 % of pixels filled (fill_refine: the nearest one alone was right on
-// 0.36 of step 6, 1.3 frames from its neighbour). Measured: ±1 on 0.909 of all pixels (0.951
-// textured); DoG 0.707 (0.955 textured). Without fill_refine's 3σ noise margin it reached 0.932
-// (0.968), but the margin keeps textureless patches from being moved by noise (the bench stack's
-// flat panel: 0.984 without it, 0.989 with it). The floor is 0.909 minus 0.05 as above; DoG stays
-// ahead on the textured pixels by 0.004.
+// 0.36 of step 6, 1.3 frames from its neighbour). Measured: ±1 on 0.925 of all pixels (0.961
+// textured); DoG 0.707 (0.955 textured). fill_refine's noise margin of 2 deviations keeps
+// textureless patches from being moved by noise (none: 0.932 / 0.968 here, but the bench stack's
+// flat panel fell 0.989 → 0.984; 3 deviations: 0.910 / 0.951, behind DoG's textured pixels). The
+// floor is 0.925 minus 0.05 as above; the textured margin over DoG is 0.006, the smallest of the
+// "better than DoG" checks.
 TEST(SweepSimulator, StaircaseWeakTexture) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
-  EXPECT_GT(p.zhou.within1_all, 0.86);
+  EXPECT_GT(p.zhou.within1_all, 0.875);
+  EXPECT_GE(p.zhou.within1_textured, 0.95);  // the issue's target
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
+  EXPECT_GT(p.zhou.within1_textured, p.dog.within1_textured);  // 0.961 against 0.955
 }
 
 // What the issue asks where the index fails: the confidence map says so. Correct indices on strong

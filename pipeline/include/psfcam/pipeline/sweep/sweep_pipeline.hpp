@@ -48,7 +48,7 @@ struct SweepParams {
   double min_evidence = 0.5;  // IndexMapParams::min_evidence
   std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
   double fill_refine = 6.0;         // refine_filled's Gaussian window (px, 0 = off)
-  double fill_refine_z = 3.0;       // refine_filled's margin over noise (standard deviations)
+  double fill_refine_z = 2.0;       // refine_filled's margin over noise (standard deviations)
   EdgeRefineParams edge_refine;     // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
   int index_median = 11;            // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
   double confidence_spread = 2.0;   // frames: scale_confidence_by_index_spread over (2r+1)²
