@@ -16,6 +16,7 @@ namespace psfcam::pipeline::sweep {
 namespace {
 
 constexpr int kCandidates = 5;
+constexpr float kKeep = std::numeric_limits<float>::quiet_NaN();  // a decision to keep the own index
 
 struct Undecided {
   int x = 0;
@@ -47,35 +48,40 @@ struct DogMeasure {
 // The pixel's own |Laplacian|: the least of the four 3×3 means of the 3×3 Laplacian's magnitude
 // centred one pixel diagonally away (together they cover the 5×5 around it). An edge 2 px away
 // or further reaches at most three of them, so the quadrant on the pixel's own side decides.
-// `context`, computed for the pixel's own index only, is the mean |Laplacian| over the
-// (2·radius+1)² window eq 6.16 compared: far above the measure, something other than the pixel
-// filled the window that chose that index.
+// `wide`: the four 5×5 means centred 2 px diagonally away (the 9×9 around it), which an edge 3 px
+// away misses in one quadrant; but near a step between two textured surfaces every candidate frame
+// has a blurred quadrant there, so refine_local_edges lets them decide only where the own index
+// was borrowed. `context`, computed for the pixel's own index only, is the mean |Laplacian| over
+// the (2·radius+1)² window eq 6.16 compared: far above the measure, something other than the
+// pixel filled the window that chose that index.
 struct LocalMeasure {
   int radius;
-  int halo() const { return std::max(3, radius + 1) + 1; }
+  bool wide = false;
+  int halo() const { return std::max(wide ? 5 : 3, radius + 1) + 1; }
   void operator()(const cv::Mat& roi, cv::Mat& measure, cv::Mat* context) const {
-    cv::Mat lap, mean, padded;
+    const int box = wide ? 5 : 3, shift = box / 2;
+    cv::Mat lap, mean, padded, upper;
     cv::Laplacian(roi, lap, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
     lap = cv::abs(lap);
-    cv::blur(lap, mean, {3, 3}, {-1, -1}, cv::BORDER_REFLECT);
-    cv::copyMakeBorder(mean, padded, 1, 1, 1, 1, cv::BORDER_REPLICATE);
+    cv::blur(lap, mean, {box, box}, {-1, -1}, cv::BORDER_REFLECT);
+    cv::copyMakeBorder(mean, padded, shift, shift, shift, shift, cv::BORDER_REPLICATE);
     const cv::Size size = roi.size();
-    cv::Mat upper;
-    cv::min(padded(cv::Rect({0, 0}, size)), padded(cv::Rect({2, 0}, size)), upper);
-    cv::min(padded(cv::Rect({0, 2}, size)), padded(cv::Rect({2, 2}, size)), measure);
+    cv::min(padded(cv::Rect({0, 0}, size)), padded(cv::Rect({2 * shift, 0}, size)), upper);
+    cv::min(padded(cv::Rect({0, 2 * shift}, size)), padded(cv::Rect({2 * shift, 2 * shift}, size)), measure);
     cv::min(upper, measure, measure);
     if (context) cv::blur(lap, *context, {2 * radius + 1, 2 * radius + 1}, {-1, -1}, cv::BORDER_REFLECT);
   }
 };
 
-// Sets each pixel `gather(y, row)` lists (value[0] its own index) to the candidate whose (rounded)
-// frame has the largest `measure` at the pixel, where `accept(pixel)` agrees (it sees the own and
-// best measures, and the own frame's context when the measure gives one). The measure is computed
+// Sets each pixel `gather(y, row)` lists (value[0] its own index) to what `decide(pixel)` returns
+// (kKeep: its own index). It sees, for the candidates' (rounded) frames, the own and the largest
+// `measure` at the pixel, the candidate with the largest, and the own frame's context where the
+// measure gives one. The measure is computed
 // one frame at a time, per stripe, over the box of the pixels that name that frame. Returns
 // {pixels listed, pixels changed}.
-template <typename Measure, typename Gather, typename Accept>
+template <typename Measure, typename Gather, typename Decide>
 std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const Measure& measure_of,
-                                      cv::Mat& index, const Gather& gather, const Accept& accept) {
+                                      cv::Mat& index, const Gather& gather, const Decide& decide) {
   const int rows = index.rows, cols = index.cols, n = static_cast<int>(frames.size());
   const int halo = measure_of.halo();
   std::atomic<long> decided_px{0}, changed_px{0};
@@ -137,9 +143,9 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const 
     for (int y = st.begin; y < st.end; ++y) {
       float* o = index.ptr<float>(y);
       for (const auto& p : undecided[static_cast<std::size_t>(y - st.begin)]) {
-        if (std::isnan(p.chosen) || p.chosen == o[p.x]) continue;
-        if (p.own_measure >= 0.0f && !accept(p)) continue;
-        o[p.x] = p.chosen;
+        const float v = decide(p);  // kKeep (NaN): the own index stays
+        if (std::isnan(v) || v == o[p.x]) continue;
+        o[p.x] = v;
         ++changed;
       }
     }
@@ -242,7 +248,7 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
   edge_zone_mask(index, params.radius, params.min_range, zone_mask, q, lo, hi);
   const auto [zone, changed] =
       choose_sharpest(frames, DogMeasure{params.sigma}, out.index, edge_zone(index, zone_mask, params.radius),
-                      [](const Undecided& p) { return p.best_measure > p.own_measure; });
+                      [](const Undecided& p) { return p.best_measure > p.own_measure ? p.chosen : kKeep; });
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["edge_fraction"] = static_cast<double>(zone) / total;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed) / total;
@@ -251,14 +257,19 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
 }
 
 EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
-                                    const EdgeRefineParams& params, double noise_sigma) {
+                                    const EdgeRefineParams& params, double noise_sigma, bool wide) {
   StageTimer timer;
+  const int passes_asked = wide ? params.wide_passes : params.local_passes;
   if (params.local_passes < 0)
     throw PipelineError("params.edge_local", "edge_local must be ≥ 0 passes (0 = off)");
+  if (params.wide_passes < 0)
+    throw PipelineError("params.edge_local_wide", "edge_local_wide must be ≥ 0 passes (0 = off)");
   if (!(params.local_z >= 0.0))
     throw PipelineError("params.edge_local_z", "edge_local_z must be ≥ 0 standard deviations");
   if (!(params.local_context > 0.0))
     throw PipelineError("params.edge_local_context", "edge_local_context must be > 0");
+  if (!(params.wide_context > 0.0))
+    throw PipelineError("params.edge_local_wide_context", "edge_local_wide_context must be > 0");
   if (params.radius < 0) throw PipelineError("params.edge_refine", "edge_refine must be ≥ 0 px (0 = off)");
   if (!(params.min_range > 0.0))
     throw PipelineError("params.edge_refine_range", "edge_refine_range must be > 0 frames");
@@ -266,33 +277,40 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
 
   EdgeRefineResult out;
   out.index = index.clone();
-  out.report.stage = "edge_local";
+  out.report.stage = wide ? "edge_local_wide" : "edge_local";
   out.report.model = {
-      {"rule",
-       "where the index spans > range frames within (2·radius+1)², the candidate index (own, "
-       "±radius px in x and y) whose frame has the largest least-quadrant |Laplacian| at the pixel; "
-       "it replaces the own index by more than z noise deviations, or by any amount where the own "
-       "frame's mean |Laplacian| over the window exceeds context × (its median + one deviation)"},
-      {"passes", params.local_passes},
+      {"rule", wide ? "where the index spans > range frames within (2·radius+1)² and the own frame's mean "
+                      "|Laplacian| over that window exceeds context × (its wide least-quadrant "
+                      "measure + one deviation), the candidate index (own, ±radius px in x and "
+                      "y) whose frame has the largest least-quadrant |Laplacian| over 5×5 "
+                      "quadrants at the pixel"
+                    : "where the index spans > range frames within (2·radius+1)², the candidate "
+                      "index (own, ±radius px in x and y) whose frame has the largest "
+                      "least-quadrant |Laplacian| (3×3 quadrants) at the pixel; it replaces the "
+                      "own index by more than z noise deviations, or by any amount where the "
+                      "own frame's mean |Laplacian| over the window exceeds context × (its "
+                      "measure + one deviation)"},
+      {"passes", passes_asked},
       {"radius_px", params.radius},
-      {"z", params.local_z},
-      {"context", params.local_context}};
-  if (params.local_passes == 0 || params.radius == 0) {
+      {"context", wide ? params.wide_context : params.local_context}};
+  if (!wide) out.report.model["z"] = params.local_z;
+  if (passes_asked == 0 || params.radius == 0) {
     out.report.model["off"] = true;
     out.report.time_ms = timer.elapsed_ms();
     return out;
   }
-  const LocalMeasure measure{params.radius};
+  const LocalMeasure measure{params.radius, wide};
   const float deviation =
       noise_sigma > 0.0 ? static_cast<float>(noise_measure_std(measure, noise_sigma)) : 0.0f;
-  const float margin = static_cast<float>(params.local_z * std::sqrt(2.0)) * deviation;
-  const float context = static_cast<float>(params.local_context);
+  const float margin = wide ? 0.0f : static_cast<float>(params.local_z * std::sqrt(2.0)) * deviation;
+  const float context = static_cast<float>(wide ? params.wide_context : params.local_context);
   out.report.model["measure_deviation"] = deviation;
-  const auto accept = [&](const Undecided& p) {
-    // A window dominated by a stronger structure than the pixel's own chose the own index: the
-    // pixel's own measure decides, with no margin.
+  // A window dominated by a stronger structure than the pixel's own chose the own index: the
+  // pixel's own measure decides, with no margin. The wide quadrants decide only there.
+  const auto decide = [&](const Undecided& p) {
     const bool borrowed = p.own_context > context * (p.own_measure + deviation);
-    return p.best_measure - p.own_measure > (borrowed ? 0.0f : margin);
+    if (wide && !borrowed) return kKeep;
+    return p.best_measure - p.own_measure > (borrowed ? 0.0f : margin) ? p.chosen : kKeep;
   };
   // Each pass moves the edge by up to radius px; the zone follows it. A later pass looks again only
   // where the last one can have changed the answer: pixels whose own index or a candidate (±radius
@@ -307,13 +325,13 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
        {cv::Point(params.radius, params.radius), cv::Point(0, params.radius), cv::Point(w - 1, params.radius),
         cv::Point(params.radius, 0), cv::Point(params.radius, w - 1)})
     cross.at<unsigned char>(at) = 1;
-  while (passes < params.local_passes) {
+  while (passes < passes_asked) {
     out.index.copyTo(current);  // candidates are read from the pass's input (its buffer is reused)
     edge_zone_mask(current, params.radius, params.min_range, zone_mask, q, lo, hi);
     if (passes > 0) recheck |= zone_mask & ~previous_zone;
     const auto [zone, changed] = choose_sharpest(
         frames, measure, out.index,
-        edge_zone(current, zone_mask, params.radius, passes == 0 ? nullptr : &recheck), accept);
+        edge_zone(current, zone_mask, params.radius, passes == 0 ? nullptr : &recheck), decide);
     if (passes == 0) zone_first = zone;
     ++passes;
     changed_total += changed;
@@ -401,7 +419,7 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
         }
       },
       [margin = static_cast<float>(margin)](const Undecided& p) {
-        return p.best_measure - p.own_measure > margin;
+        return p.best_measure - p.own_measure > margin ? p.chosen : kKeep;
       });
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["filled_fraction"] = static_cast<double>(holes) / total;

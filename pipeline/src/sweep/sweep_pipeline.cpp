@@ -100,8 +100,10 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "edge_refine_sigma") p.edge_refine.sigma = number_param(key, v);
     else if (key == "edge_refine_range") p.edge_refine.min_range = number_param(key, v);
     else if (key == "edge_local") p.edge_refine.local_passes = int_param(key, v);
+    else if (key == "edge_local_wide") p.edge_refine.wide_passes = int_param(key, v);
     else if (key == "edge_local_z") p.edge_refine.local_z = number_param(key, v);
     else if (key == "edge_local_context") p.edge_refine.local_context = number_param(key, v);
+    else if (key == "edge_local_wide_context") p.edge_refine.wide_context = number_param(key, v);
     else if (key == "index_median") p.index_median = int_param(key, v);
     else if (key == "confidence_spread") p.confidence_spread = number_param(key, v);
     else
@@ -109,7 +111,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, edge_local, edge_local_z, edge_local_context, index_median, confidence_spread)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, edge_local, edge_local_wide, edge_local_z, edge_local_context, edge_local_wide_context, index_median, confidence_spread)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -154,8 +156,10 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
   require(p.edge_refine.sigma > 0.0, "edge_refine_sigma", "must be > 0 px");
   require(p.edge_refine.min_range > 0.0, "edge_refine_range", "must be > 0 frames");
   require(p.edge_refine.local_passes >= 0, "edge_local", "must be ≥ 0 passes (0 = off)");
+  require(p.edge_refine.wide_passes >= 0, "edge_local_wide", "must be ≥ 0 passes (0 = off)");
   require(p.edge_refine.local_z >= 0.0, "edge_local_z", "must be ≥ 0 standard deviations");
   require(p.edge_refine.local_context > 0.0, "edge_local_context", "must be > 0");
+  require(p.edge_refine.wide_context > 0.0, "edge_local_wide_context", "must be > 0");
   require(p.index_median >= 1 && p.index_median % 2 == 1, "index_median", "must be odd and ≥ 1 (1 = off)");
   require(p.confidence_spread > 0.0, "confidence_spread", "must be > 0 frames");
   return p;
@@ -201,8 +205,10 @@ nlohmann::json to_json(const SweepParams& p) {
           {"edge_refine_sigma", p.edge_refine.sigma},
           {"edge_refine_range", p.edge_refine.min_range},
           {"edge_local", p.edge_refine.local_passes},
+          {"edge_local_wide", p.edge_refine.wide_passes},
           {"edge_local_z", p.edge_refine.local_z},
           {"edge_local_context", p.edge_refine.local_context},
+          {"edge_local_wide_context", p.edge_refine.wide_context},
           {"index_median", p.index_median},
           {"confidence_spread", p.confidence_spread}};
 }
@@ -335,11 +341,16 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     EdgeRefineResult local = refine_local_edges(frames, result.index, params.edge_refine, noise);
     stages.push_back(local.report.to_json());
     result.index = local.index;
-    frames.clear();
-    frames.shrink_to_fit();
     EdgeRefineResult median = median_index(result.index, params.index_median);
     stages.push_back(median.report.to_json());
     result.index = median.index;
+    // The wide quadrants after the median: on the simulator's halo 0.945 of the textured pixels
+    // before the median, 0.969 after (pipeline/README.md).
+    EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
+    stages.push_back(wide.report.to_json());
+    result.index = wide.index;
+    frames.clear();
+    frames.shrink_to_fit();
 
     StageTimer conf_timer;
     result.confidence = confidence_map(ms.full, fill.fill_kind, aif.evidence);

@@ -133,22 +133,35 @@ TEST(EdgeLocal, TakesBackTheRingABrightNeighbourLeavesOnAWeakBackground) {
   const int after_local = count_within(local.index, s.true_index, ring, 1.0f);
   std::printf("ring %d px: right after the DoG pass %d, after the local pass %d; passes %d\n", ring_px,
               after_dog, after_local, local.report.metrics["passes_run"].get<int>());
-  for (int f : {3, 12}) {
-    cv::Mat lap, med, ctx;
-    cv::Laplacian(s.frames[f], lap, CV_32F);
-    lap = cv::abs(lap);
-    cv::medianBlur(lap, med, 5);
-    cv::blur(lap, ctx, {11, 11});
-    for (int x : {46, 49, 52, 55, 58, 61})
-      std::printf("f%d x%d med %.5f ctx %.5f | ", f, x, med.at<float>(30, x), ctx.at<float>(30, x));
-    std::printf("\n");
-  }
   EXPECT_LT(after_dog, ring_px / 2);  // the bright side's edge outweighs the far side's texture
   EXPECT_GE(after_local, ring_px * 9 / 10);
   // The near half keeps its index, and so does the far half beyond the ring.
   const cv::Range near(0, kEdge - 1), far(kEdge + 10, kSize.width);
   EXPECT_EQ(count_within(local.index, s.true_index, near, 0.0f), near.size() * kSize.height);
   EXPECT_EQ(count_within(local.index, s.true_index, far, 0.0f), far.size() * kSize.height);
+}
+
+TEST(EdgeLocal, TheWidePassTakesBackABorrowedRingAndKeepsARightEdge) {
+  const auto s = bright_beside_dark();
+  // A ring within the window's reach of the bright side (farther out nothing is borrowed: the
+  // window no longer holds the bright side's texture).
+  const cv::Mat spread = fattened(s.true_index, 5);
+  const EdgeRefineResult wide = refine_local_edges(s.frames, spread, EdgeRefineParams{}, 0.002, true);
+  EXPECT_EQ(wide.report.stage, "edge_local_wide");
+  const cv::Range ring(kEdge + 1, kEdge + 5);
+  const int ring_px = ring.size() * kSize.height;
+  EXPECT_EQ(count_within(spread, s.true_index, ring, 1.0f), 0);
+  const int after = count_within(wide.index, s.true_index, ring, 1.0f);
+  // Two equally textured halves with the right index: where a pixel's own frame is blurred on its
+  // side of the edge, the other side fills its window, but the window's mean stays within
+  // wide_context × the measure, so few own indices count as borrowed.
+  const auto t = two_depths();
+  const EdgeRefineResult kept = refine_local_edges(t.frames, t.true_index, EdgeRefineParams{}, 0.002, true);
+  std::printf("ring %d px: %d right after the wide pass; right edge: changed %.4f (zone %.4f)\n", ring_px,
+              after, kept.report.metrics["changed_fraction"].get<double>(),
+              kept.report.metrics["edge_fraction"].get<double>());
+  EXPECT_GE(after, ring_px * 9 / 10);
+  EXPECT_GE(testing::fraction_within(kept.index, t.true_index, 1.0), 0.99);
 }
 
 TEST(EdgeLocal, LeavesARightIndexAloneWhereTheTextureIsNearNoise) {
@@ -195,6 +208,15 @@ TEST(EdgeLocal, ZeroPassesIsOffAndBadParametersNameTheirKey) {
   p = {};
   p.local_context = 0.0;
   EXPECT_EQ(field_of(p), "params.edge_local_context");
+  p = {};
+  p.wide_passes = -2;
+  EXPECT_EQ(field_of(p), "params.edge_local_wide");
+  p = {};
+  p.wide_context = -1.0;
+  EXPECT_EQ(field_of(p), "params.edge_local_wide_context");
+  off = {};
+  off.wide_passes = 0;
+  EXPECT_TRUE(refine_local_edges(s.frames, spread, off, 0.002, true).report.model["off"].get<bool>());
 }
 
 TEST(FillRefine, AHoleFilledFromAcrossTheEdgeTakesItsOwnSidesIndex) {

@@ -44,8 +44,8 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_GT(psnr, 33.0);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
   // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, edge_local,
-  // index_median, confidence
-  EXPECT_EQ(r.report["stages"].size(), 10u);
+  // index_median, edge_local_wide, confidence
+  EXPECT_EQ(r.report["stages"].size(), 11u);
 }
 
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {
@@ -116,6 +116,7 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
            {"min_evidence", 1.5}, {"min_evidence", "high"}, {"fill_refine", -1}, {"fill_refine_z", -0.5},
            {"edge_refine", -2}, {"edge_refine", 2.5}, {"edge_refine_sigma", 0}, {"edge_refine_range", 0},
            {"edge_local", -1}, {"edge_local", 1.5}, {"edge_local_z", -1}, {"edge_local_context", 0},
+           {"edge_local_wide", -1}, {"edge_local_wide_context", 0},
            {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}}) {
     try {
       parse_sweep_params({{key, bad}});
@@ -146,7 +147,9 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   int off = 0;
   for (const auto& st : r.report["stages"])
     if (st["model"].value("off", false)) ++off;
-  EXPECT_EQ(off, 4);  // fill_refine, edge_refine, edge_local (edge_refine = 0 turns both off), index_median
+  // fill_refine, edge_refine, edge_local and edge_local_wide (edge_refine = 0 turns all three off),
+  // index_median
+  EXPECT_EQ(off, 5);
   const SweepResult on = run_sweep(s.frames, {}, SweepParams{});
   // The refinements only move the index at edges and holes: both runs agree on most pixels, and
   // the default run is at least as accurate.

@@ -19,11 +19,17 @@ struct EdgeRefineParams {
   int radius = 5;          // candidates ±radius px away; the zone's window is (2·radius+1)²; 0 = off
   double sigma = 2.0;      // Gaussian window (px) over |DoG| of the candidates' frames
   double min_range = 2.0;  // frames: the index's max − min over the window that marks a depth edge
-  // refine_local_edges: passes (0 = off), its margin in noise deviations, and the context ratio
-  // above which the own index is taken to come from a stronger structure elsewhere in the window.
+  // refine_local_edges: passes (0 = off) with the narrow and the wide quadrants, the narrow ones'
+  // margin in noise deviations, and the context ratio above which the own index is taken to come
+  // from a stronger structure elsewhere in the window.
   int local_passes = 3;
+  int wide_passes = 3;
   double local_z = 3.0;
   double local_context = 2.5;
+  // The wide pass's ratio: its measure is lower beside any edge, so the same ratio would call own
+  // indices borrowed along textured steps (simulator strong staircase: 27 more wrong pixels at
+  // 2.5, 0.003 of them at 2, none at 4).
+  double wide_context = 4.0;
 };
 
 struct EdgeRefineResult {
@@ -48,10 +54,16 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
 // the own frame's mean |Laplacian| over the window is more than `local_context` × (its measure at
 // the pixel + one deviation): there a stronger structure elsewhere in the window chose the own
 // index, and the pixel's own measure decides. Up to `local_passes` passes, each on the zone of the
-// index the previous one left, stopping when one changes nothing. Throws
-// PipelineError("params.edge_local*", "params.edge_refine*") for bad parameters.
+// index the previous one left, stopping when one changes nothing.
+//
+// `wide`: the same with the four 5×5 means centred 2 px diagonally away (an edge up to 4 px away
+// misses one), up to `wide_passes` passes, and only where the own index was borrowed by the ratio
+// `wide_context` (there with no margin): near a step between two textured surfaces every candidate frame has
+// a blurred quadrant at that reach, so elsewhere it would judge by blur, not by the pixel. run_sweep runs it
+// after the index median, the narrow one before. Throws PipelineError("params.edge_local*",
+// "params.edge_refine*") for bad parameters.
 EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
-                                    const EdgeRefineParams& params, double noise_sigma);
+                                    const EdgeRefineParams& params, double noise_sigma, bool wide = false);
 
 // The fill's counterpart: a hole the fill gave its nearest reliable index may lie across a depth
 // edge from it (weak texture leaves few reliable indices, and the nearest can be on the
