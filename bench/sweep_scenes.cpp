@@ -1,9 +1,10 @@
 // The focal-sweep pipeline on the rig simulator's scenes with ground truth (the scenes and size of
 // tests/unit/pipeline_sweep/sweep_simulator_test.cpp): eq 6.16 with today's defaults, without the
-// local edge pass (edge_local), without the index refinements (fill_refine, edge_refine and with it
-// edge_local, index_median), with the absolute difference, one tier
-// of weights and no evidence check (the rest as the defaults), and the DoG baseline, each scored by
-// tests/support/sweep_scene_score.hpp and timed; and the PSNR of an oracle composite (each pixel
+// wide local pass (edge_local_wide), without both local edge passes, without the index
+// refinements (fill_refine, edge_refine and with it both local passes, index_median), with the
+// absolute difference, one tier of weights and no evidence check (the rest as the defaults), and
+// the DoG baseline, each scored by tests/support/sweep_scene_score.hpp and timed; and the PSNR of
+// an oracle composite (each pixel
 // from the frames around its true index). Writes OUT/scenes.json and
 // OUT/scenes.md; bench/sweep_scenes_plot.py draws OUT/scenes.png. Run on demand (not by make bench):
 //   build/release/bench/sweep_scenes docs/results/sweep
@@ -48,7 +49,8 @@ int main(int argc, char** argv) {
   };
   const std::vector<Method> methods = {
       {"zhou (defaults)", nlohmann::json::object()},
-      {"zhou, no local edge pass", {{"edge_local", 0}}},
+      {"zhou, no wide local pass", {{"edge_local_wide", 0}}},
+      {"zhou, no local edge passes", {{"edge_local", 0}, {"edge_local_wide", 0}}},
       {"zhou, no index refinements", {{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}},
       {"zhou absdiff, one tier, no refinements",
        {{"similarity", "absdiff"}, {"coarse_d", 0}, {"min_evidence", 0}, {"fill_refine", 0}, {"edge_refine", 0},

@@ -85,6 +85,7 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
                   "parameter k=v (repeatable): d, r, k, tau, m, method=zhou|dog, similarity=ncc|absdiff, "
                   "coarse_d (0 = one tier of weights), scale_snr, min_evidence, min_contrast, min_rise, "
                   "min_level_agreement, edge_keep, fill_refine (0 = off), fill_refine_z, edge_refine (0 = off), edge_refine_sigma, edge_refine_range, "
+                  "edge_local (0 = off), edge_local_z, edge_local_context, edge_local_wide (0 = off), edge_local_wide_context, "
                   "index_median (1 = off), confidence_spread, aif_power, aif_prefilter=auto|on|off, prefilter_noise_ratio, "
                   "hp_prefilter, stabilise=auto|off|translation|similarity|affine|homography, reference_frame, "
                   "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_k, seg_sigma, "

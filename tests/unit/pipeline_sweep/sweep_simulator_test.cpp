@@ -106,20 +106,21 @@ TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
 }
 
 // The halo case: a bright textured card in front of highlights on a dark, faintly textured far
-// background. Measured: ±1 on 0.958 of all pixels (0.935 textured; DoG 0.462 / 0.758; 0.928 /
-// 0.906 without the local edge pass, which takes back most of the 5–10 px ring of background the
-// card's sharp edge in frame 0 kept). The dark background, textureless at the d×d scale, takes the
-// coarse tier of the weights (70 % of pixels). Of the 997 wrong textured pixels, 934 lie within
-// 4 px outside the card: background whose own texture (std 0.004 of full scale) is below the
-// textured threshold, counted as textured because its 7×7 window reaches the card's edge, and
-// where the card's edge in frame 0, 30× brighter than the background, still stands above the
-// noise. Mean confidence is 0.61 where the index is right and 0.07 where it is wrong; 123 wrong
-// pixels carry more than 0.8, 98 of them within 3 px of the card. The checks: wrong indices below
-// a quarter of the right ones' confidence, the 0.90 on all pixels, and eq 6.16 ahead of
-// DoG by 0.3 (measured 0.50).
+// background. Measured: ±1 on 0.981 of all pixels (0.969 textured; DoG 0.462 / 0.758). Without
+// the local edge passes 0.928 / 0.906: the card's sharp edge in frame 0 kept a 5–10 px ring of
+// background at the card's index; the narrow pass takes back most of it (0.959 / 0.935) and the
+// wide one, after the median, the pixels 2–4 px out (its blur-spread edge). The dark background,
+// textureless at the d×d scale, takes the coarse tier of the weights (70 % of pixels). Of the 482
+// wrong textured pixels, 466 lie within 4 px outside the card: background whose own texture (std
+// 0.004 of full scale) is below the textured threshold, counted as textured because its 7×7
+// window reaches the card's edge. Mean confidence is 0.58 where the index is right and below 0.001
+// where it is wrong (the index's spread over the window beside the card). The checks: the issue's
+// 0.95 textured and 0.90 on all pixels, wrong indices below a quarter of the right ones'
+// confidence, and eq 6.16 ahead of DoG by 0.3 (measured 0.52).
 TEST(SweepSimulator, HighlightsHalo) {
   const Pair p = run_scene("highlights", {});
   EXPECT_LT(p.zhou.confidence_wrong, 0.25 * p.zhou.confidence_right);
+  EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all + 0.3);
 }
