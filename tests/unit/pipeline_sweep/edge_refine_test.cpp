@@ -34,6 +34,17 @@ cv::Mat fattened(const cv::Mat& truth, int spread) {
   return e;
 }
 
+// The field a PipelineError from `call` names ("no error" when it throws none).
+template <typename Call>
+std::string field_named(const Call& call) {
+  try {
+    call();
+  } catch (const PipelineError& e) {
+    return e.field();
+  }
+  return "no error";
+}
+
 int count_within(const cv::Mat& a, const cv::Mat& b, cv::Range cols, float tol) {
   int n = 0;
   for (int y = 0; y < a.rows; ++y)
@@ -88,13 +99,8 @@ TEST(EdgeRefine, RadiusZeroIsOffAndBadParametersNameTheirKey) {
   const EdgeRefineResult r = refine_depth_edges(s.frames, spread, off);
   EXPECT_EQ(cv::norm(r.index, spread, cv::NORM_INF), 0.0);
   EXPECT_TRUE(r.report.model["off"].get<bool>());
-  auto field_of = [&](EdgeRefineParams p) {
-    try {
-      refine_depth_edges(s.frames, spread, p);
-    } catch (const PipelineError& e) {
-      return e.field();
-    }
-    return std::string("no error");
+  const auto field_of = [&](const EdgeRefineParams& p) {
+    return field_named([&] { refine_depth_edges(s.frames, spread, p); });
   };
   EdgeRefineParams p;
   p.radius = -1;
@@ -191,13 +197,8 @@ TEST(EdgeLocal, ZeroPassesIsOffAndBadParametersNameTheirKey) {
   const EdgeRefineResult r = refine_local_edges(s.frames, spread, off, 0.002);
   EXPECT_EQ(cv::norm(r.index, spread, cv::NORM_INF), 0.0);
   EXPECT_TRUE(r.report.model["off"].get<bool>());
-  auto field_of = [&](EdgeRefineParams p) {
-    try {
-      refine_local_edges(s.frames, spread, p, 0.002);
-    } catch (const PipelineError& e) {
-      return e.field();
-    }
-    return std::string("no error");
+  const auto field_of = [&](const EdgeRefineParams& p) {
+    return field_named([&] { refine_local_edges(s.frames, spread, p, 0.002); });
   };
   EdgeRefineParams p;
   p.local_passes = -1;
