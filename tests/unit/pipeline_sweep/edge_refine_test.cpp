@@ -220,6 +220,38 @@ TEST(EdgeLocal, ZeroPassesIsOffAndBadParametersNameTheirKey) {
   EXPECT_TRUE(refine_local_edges(s.frames, spread, off, 0.002, true).report.model["off"].get<bool>());
 }
 
+TEST(EdgeLocal, LeavesNaNAloneAndCopesWithAllNaNAndImagesSmallerThanTheWindow) {
+  const auto s = two_depths();
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  // Scattered NaN (every 7th pixel) inside a spread edge: NaN stays NaN, numbers stay numbers.
+  cv::Mat spread = fattened(s.true_index, 4);
+  for (int y = 0; y < kSize.height; ++y)
+    for (int x = (y % 7); x < kSize.width; x += 7) spread.at<float>(y, x) = nan;
+  for (const bool wide : {false, true}) {
+    const EdgeRefineResult r = refine_local_edges(s.frames, spread, EdgeRefineParams{}, 0.002, wide);
+    for (int y = 0; y < kSize.height; ++y)
+      for (int x = 0; x < kSize.width; ++x)
+        ASSERT_EQ(std::isnan(r.index.at<float>(y, x)), std::isnan(spread.at<float>(y, x))) << x << "," << y;
+  }
+  // All NaN: nothing to refine.
+  const cv::Mat none(kSize, CV_32F, cv::Scalar(nan));
+  const EdgeRefineResult empty = refine_local_edges(s.frames, none, EdgeRefineParams{}, 0.002);
+  EXPECT_EQ(cv::countNonZero(empty.index == empty.index), 0);
+  EXPECT_EQ(empty.report.metrics["edge_fraction"].get<double>(), 0.0);
+  // A 4×3 stack against the 11×11 window: runs, and every index stays in the frames' range.
+  std::vector<cv::Mat> tiny;
+  for (int i = 0; i < 4; ++i)
+    tiny.push_back(s.frames[static_cast<std::size_t>(i * 4)](cv::Rect(40, 20, 4, 3)).clone());
+  cv::Mat small = (cv::Mat_<float>(3, 4) << 0, 0, 3, 3, 0, 0, 3, 3, 0, 3, 3, 3);
+  for (const bool wide : {false, true}) {
+    const EdgeRefineResult r = refine_local_edges(tiny, small, EdgeRefineParams{}, 0.002, wide);
+    double lo = 0, hi = 0;
+    cv::minMaxLoc(r.index, &lo, &hi);
+    EXPECT_GE(lo, 0.0);
+    EXPECT_LE(hi, 3.0);
+  }
+}
+
 TEST(FillRefine, AHoleFilledFromAcrossTheEdgeTakesItsOwnSidesIndex) {
   const auto s = two_depths();
   // Reliable indices only in the left third and in a band on the right; the fill gave the hole
