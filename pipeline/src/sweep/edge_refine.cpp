@@ -76,8 +76,8 @@ struct LocalMeasure {
 // Sets each pixel `gather(y, row)` lists (value[0] its own index) to what `decide(pixel)` returns
 // (kKeep: its own index). It sees, for the candidates' (rounded) frames, the own and the largest
 // `measure` at the pixel, the candidate with the largest, and the own frame's context where the
-// measure gives one. The measure is computed
-// one frame at a time, per stripe, over the box of the pixels that name that frame. Returns
+// measure gives one. The measure is computed one frame at a time, per stripe, over the box of the
+// pixels that name that frame, and each frame visits only the candidates that name it. Returns
 // {pixels listed, pixels changed}.
 template <typename Measure, typename Gather, typename Decide>
 std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const Measure& measure_of,
@@ -86,16 +86,19 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const 
   const int halo = measure_of.halo();
   std::atomic<long> decided_px{0}, changed_px{0};
   detail::for_each_stripe(rows, 0, [&](const detail::Stripe& st) {
-    std::vector<std::vector<Undecided>> undecided(static_cast<std::size_t>(st.end - st.begin));
-    // Per frame, the box of the pixels whose candidates name it: its measure is computed there only.
+    std::vector<Undecided> listed, row;
+    std::vector<int> row_of;  // listed[i]'s row
+    // Per frame, the box of the pixels whose candidates name it (its measure is computed there
+    // only) and those candidates, as listed index × 8 + candidate, in row, column, candidate order.
     std::vector<int> first_row(static_cast<std::size_t>(n), rows), last_row(static_cast<std::size_t>(n), -1);
     std::vector<int> first_col(static_cast<std::size_t>(n), cols), last_col(static_cast<std::size_t>(n), -1);
     std::vector<unsigned char> owns(static_cast<std::size_t>(n), 0);  // some pixel's own index names it
-    long decided = 0;
+    std::vector<std::vector<std::uint32_t>> naming(static_cast<std::size_t>(n));
     for (int y = st.begin; y < st.end; ++y) {
-      auto& row = undecided[static_cast<std::size_t>(y - st.begin)];
+      row.clear();
       gather(y, row);
-      for (const auto& p : row)
+      for (const auto& p : row) {
+        const auto i = static_cast<std::uint32_t>(listed.size());
         for (std::size_t c = 0; c < p.value.size(); ++c) {
           const float v = p.value[c];
           if (std::isnan(v)) continue;
@@ -105,11 +108,14 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const 
           first_col[f] = std::min(first_col[f], p.x);
           last_col[f] = std::max(last_col[f], p.x);
           if (c == 0) owns[f] = 1;
+          naming[f].push_back(i * 8u + static_cast<std::uint32_t>(c));
         }
-      decided += static_cast<long>(row.size());
+        listed.push_back(p);
+        row_of.push_back(y);
+      }
     }
-    decided_px += decided;
-    if (decided == 0) return;
+    decided_px += static_cast<long>(listed.size());
+    if (listed.empty()) return;
     cv::Mat measure, context;
     for (int f = 0; f < n; ++f) {
       const int y0 = first_row[static_cast<std::size_t>(f)], y1 = last_row[static_cast<std::size_t>(f)];
@@ -121,33 +127,29 @@ std::pair<long, long> choose_sharpest(const std::vector<cv::Mat>& frames, const 
       measure_of(frames[static_cast<std::size_t>(f)](cv::Rect(col0, read0, col1 - col0, read1 - read0)),
                  measure, own ? &context : nullptr);
       const bool with_context = own && !context.empty();
-      for (int y = y0; y <= y1; ++y) {
-        const float* m = measure.ptr<float>(y - read0) - col0;
-        const float* ctx = with_context ? context.ptr<float>(y - read0) - col0 : nullptr;
-        for (auto& p : undecided[static_cast<std::size_t>(y - st.begin)])
-          for (std::size_t c = 0; c < p.value.size(); ++c) {
-            const float v = p.value[c];
-            if (std::isnan(v) || std::clamp(static_cast<int>(std::lround(v)), 0, n - 1) != f) continue;
-            if (c == 0) {
-              p.own_measure = m[p.x];
-              if (ctx) p.own_context = ctx[p.x];
-            }
-            if (m[p.x] > p.best_measure) {
-              p.best_measure = m[p.x];
-              p.chosen = v;
-            }
-          }
+      for (const std::uint32_t entry : naming[static_cast<std::size_t>(f)]) {
+        Undecided& p = listed[entry / 8u];
+        const std::size_t c = entry % 8u;
+        const int y = row_of[entry / 8u] - read0, x = p.x - col0;
+        const float m = measure.at<float>(y, x);
+        if (c == 0) {
+          p.own_measure = m;
+          if (with_context) p.own_context = context.at<float>(y, x);
+        }
+        if (m > p.best_measure) {
+          p.best_measure = m;
+          p.chosen = p.value[c];
+        }
       }
     }
     long changed = 0;
-    for (int y = st.begin; y < st.end; ++y) {
-      float* o = index.ptr<float>(y);
-      for (const auto& p : undecided[static_cast<std::size_t>(y - st.begin)]) {
-        const float v = decide(p);  // kKeep (NaN): the own index stays
-        if (std::isnan(v) || v == o[p.x]) continue;
-        o[p.x] = v;
-        ++changed;
-      }
+    for (std::size_t i = 0; i < listed.size(); ++i) {
+      const Undecided& p = listed[i];
+      float* o = index.ptr<float>(row_of[i]);
+      const float v = decide(p);  // kKeep (NaN): the own index stays
+      if (std::isnan(v) || v == o[p.x]) continue;
+      o[p.x] = v;
+      ++changed;
     }
     changed_px += changed;
   });
@@ -182,7 +184,9 @@ void edge_zone_mask(const cv::Mat& index, int radius, double min_range, cv::Mat&
 }
 
 // Gathers the pixels of `zone` (and, with `only`, non-zero there) that hold a number, with their
-// candidates: own and ±radius px in x and y.
+// candidates: own and ±radius px in x and y. A candidate in the own index's (rounded) frame has the
+// own measure and can never win, so it is left out, and a pixel with no other candidate is not
+// listed (on a filled, smoothly varying index most of the zone's pixels are such).
 auto edge_zone(const cv::Mat& index, const cv::Mat& zone, int radius, const cv::Mat* only = nullptr) {
   return [&index, &zone, radius, only](int y, std::vector<Undecided>& row) {
     const int rows = index.rows, cols = index.cols;
@@ -196,7 +200,16 @@ auto edge_zone(const cv::Mat& index, const cv::Mat& zone, int radius, const cv::
       p.value = {e[x], index.at<float>(std::max(0, y - radius), x),
                  index.at<float>(std::min(rows - 1, y + radius), x), e[std::max(0, x - radius)],
                  e[std::min(cols - 1, x + radius)]};
-      row.push_back(p);
+      const long own = std::lround(e[x]);
+      bool any = false;
+      for (std::size_t c = 1; c < p.value.size(); ++c) {
+        if (std::isnan(p.value[c])) continue;
+        if (std::lround(p.value[c]) == own)
+          p.value[c] = std::numeric_limits<float>::quiet_NaN();
+        else
+          any = true;
+      }
+      if (any) row.push_back(p);
     }
   };
 }
