@@ -43,25 +43,25 @@ struct EdgeRefineResult {
 EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
                                     const EdgeRefineParams& params);
 
-// The same choice by the pixel's own texture, after refine_depth_edges. Its Gaussian-window
-// measure still sees a strong edge up to about 8 px away: beside a bright textured object in front
-// of a weakly textured background, the object's index keeps a ring of 5–10 px of background (the
+// The same choice by the pixel's own texture, after refine_depth_edges. Its Gaussian-window measure
+// still sees a strong edge up to about 8 px away: beside a bright textured object in front of a
+// weakly textured background, the object's index keeps a ring of 5–10 px of background (the
 // simulator's halo scene). Here each candidate frame's measure is the least of the four 3×3 means
 // of |Laplacian| centred diagonally next to the pixel: an edge 2 px away or further misses at least
-// one of them. It is noisier, so a candidate
-// replaces the own index only by more than `local_z` standard deviations of the difference of two
-// noise measures (sensor noise of std `noise_sigma`; no margin for noise_sigma ≤ 0), except where
-// the own frame's mean |Laplacian| over the window is more than `local_context` × (its measure at
-// the pixel + one deviation): there a stronger structure elsewhere in the window chose the own
-// index, and the pixel's own measure decides. Up to `local_passes` passes, each on the zone of the
-// index the previous one left, stopping when one changes nothing.
+// one of them. It is noisier, so a candidate replaces the own index only by more than `local_z`
+// standard deviations of the difference of two noise measures (sensor noise of std `noise_sigma`;
+// no margin for noise_sigma ≤ 0), except where the own frame's mean |Laplacian| over the window is
+// more than `local_context` × (its measure at the pixel + one deviation): there a stronger
+// structure elsewhere in the window chose the own index, and the pixel's own measure decides. Up to
+// `local_passes` passes, each on the zone of the index the previous one left, stopping when one
+// changes nothing.
 //
 // `wide`: the same with the four 5×5 means centred 2 px diagonally away (an edge up to 4 px away
 // misses one), up to `wide_passes` passes, and only where the own index was borrowed by the ratio
-// `wide_context` (there with no margin): near a step between two textured surfaces every candidate frame has
-// a blurred quadrant at that reach, so elsewhere it would judge by blur, not by the pixel. run_sweep runs it
-// after the index median, the narrow one before. Throws PipelineError("params.edge_local*",
-// "params.edge_refine*") for bad parameters.
+// `wide_context` (there with no margin): near a step between two textured surfaces every candidate
+// frame has a blurred quadrant at that reach, so elsewhere it would judge by blur, not by the
+// pixel. run_sweep runs it after the index median, the narrow one before. Throws
+// PipelineError("params.edge_local*", "params.edge_refine*") for bad parameters.
 EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
                                     const EdgeRefineParams& params, double noise_sigma, bool wide = false);
 
