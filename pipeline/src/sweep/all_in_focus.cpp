@@ -395,4 +395,31 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   return result;
 }
 
+cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback) {
+  if (frames.empty()) throw PipelineError("frames", "compose: empty stack");
+  for (const auto& f : frames)
+    if (f.type() != CV_32FC1 || f.size() != index.size())
+      throw PipelineError("frames", "compose: every frame must be CV_32F of the index map's size");
+  if (index.type() != CV_32FC1 || fallback.type() != CV_32FC1 || fallback.size() != index.size())
+    throw PipelineError("index", "compose: the index and the fallback image must be CV_32F of one size");
+  cv::Mat out(index.size(), CV_32F);
+  const int last = static_cast<int>(frames.size()) - 1;
+  cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* e = index.ptr<float>(y);
+      const float* fb = fallback.ptr<float>(y);
+      float* o = out.ptr<float>(y);
+      for (int x = 0; x < index.cols; ++x) {
+        if (std::isnan(e[x])) {
+          o[x] = fb[x];
+          continue;
+        }
+        const int f = std::clamp(static_cast<int>(std::lround(e[x])), 0, last);
+        o[x] = frames[static_cast<std::size_t>(f)].ptr<float>(y)[x];
+      }
+    }
+  });
+  return out;
+}
+
 }  // namespace psfcam::pipeline::sweep

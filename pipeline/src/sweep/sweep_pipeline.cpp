@@ -91,6 +91,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
     else if (key == "hp_prefilter") p.hp_prefilter = bool_param(key, v);
     else if (key == "edge_keep") p.edge_keep = bool_param(key, v);
     else if (key == "similarity") p.similarity = string_param(key, v);
+    else if (key == "aif_compose") p.aif_compose = string_param(key, v);
     else if (key == "coarse_d") p.coarse_d = int_param(key, v);
     else if (key == "min_evidence") p.min_evidence = number_param(key, v);
     else if (key == "scale_snr") p.scale_snr = number_param(key, v);
@@ -111,7 +112,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
                           "unknown sweep parameter '" + key +
                               "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
                               "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, edge_local, edge_local_wide, edge_local_z, edge_local_context, edge_local_wide_context, index_median, confidence_spread)");
+                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, aif_compose, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, edge_local, edge_local_wide, edge_local_z, edge_local_context, edge_local_wide_context, index_median, confidence_spread)");
   }
   require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
   require(p.r >= 1, "r", "must be ≥ 1");
@@ -146,6 +147,7 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
           "must be auto, on, off, true or false");
   require(p.prefilter_noise_ratio >= 0.0, "prefilter_noise_ratio", "must be ≥ 0");
   require(p.similarity == "ncc" || p.similarity == "absdiff", "similarity", "must be ncc or absdiff");
+  require(p.aif_compose == "index" || p.aif_compose == "blend", "aif_compose", "must be index or blend");
   require(p.coarse_d == 0 || (p.coarse_d >= 3 && p.coarse_d % 2 == 1), "coarse_d",
           "must be 0 (off) or an odd patch size ≥ 3");
   require(p.scale_snr > 0.0, "scale_snr", "must be > 0");
@@ -196,6 +198,7 @@ nlohmann::json to_json(const SweepParams& p) {
           {"hp_prefilter", p.hp_prefilter},
           {"edge_keep", p.edge_keep},
           {"similarity", p.similarity},
+          {"aif_compose", p.aif_compose},
           {"coarse_d", p.coarse_d},
           {"scale_snr", p.scale_snr},
           {"min_evidence", p.min_evidence},
@@ -349,6 +352,15 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
     stages.push_back(wide.report.to_json());
     result.index = wide.index;
+    if (params.aif_compose == "index") {
+      StageTimer compose_timer;
+      result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
+      StageReport compose;
+      compose.stage = "compose";
+      compose.model["rule"] = "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
+      compose.time_ms = compose_timer.elapsed_ms();
+      stages.push_back(compose.to_json());
+    }
     frames.clear();
     frames.shrink_to_fit();
 

@@ -1,5 +1,6 @@
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 #include "synthetic_stack.hpp"
 
@@ -7,6 +8,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include <fstream>
+#include <limits>
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -39,13 +41,35 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   const SweepResult r = run_sweep(s.frames, {}, SweepParams{});
   const double ok = evaluate(r, s).within1;
   const double psnr = psnr_db(r.all_in_focus, s.sharp, 6);
-  std::printf("staircase: within ±1 %.4f, all-in-focus PSNR %.2f dB\n", ok, psnr);
+  const SweepResult blend = run_sweep(s.frames, {}, parse_sweep_params({{"aif_compose", "blend"}}));
+  const double psnr_blend = psnr_db(blend.all_in_focus, s.sharp, 6);
+  std::printf("staircase: within ±1 %.4f, all-in-focus PSNR %.2f dB (eq 6.13's blend %.2f dB)\n", ok, psnr,
+              psnr_blend);
   EXPECT_GE(ok, 0.95);  // issue target for textured pixels (all pixels are textured here)
-  EXPECT_GT(psnr, 33.0);
+  // This stack's in-focus frame is exactly sharp (Gaussian defocus 0.7 px per frame away from
+  // focus), so the frame the index names reproduces the texture up to its noise; eq 6.13 also
+  // blends the neighbouring frames. The issue's 38 dB is met here by the composite.
+  EXPECT_GE(psnr, 38.0);
+  EXPECT_GT(psnr, psnr_blend);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
   // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, edge_local,
-  // index_median, edge_local_wide, confidence
-  EXPECT_EQ(r.report["stages"].size(), 11u);
+  // index_median, edge_local_wide, compose, confidence
+  EXPECT_EQ(r.report["stages"].size(), 12u);
+  EXPECT_EQ(blend.report["stages"].size(), 11u);  // no compose stage
+}
+
+TEST(ComposeAtIndex, TakesTheNearestFrameAndTheFallbackWhereTheIndexIsUnknown) {
+  std::vector<cv::Mat> frames;
+  for (int i = 0; i < 4; ++i) frames.emplace_back(2, 3, CV_32F, cv::Scalar(10.0f * i));
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const cv::Mat index = (cv::Mat_<float>(2, 3) << 0.4f, 0.6f, 2.49f, nan, -3.0f, 7.0f);
+  const cv::Mat fallback(2, 3, CV_32F, cv::Scalar(-1.0f));
+  const cv::Mat out = compose_at_index(frames, index, fallback);
+  const cv::Mat expected = (cv::Mat_<float>(2, 3) << 0.0f, 10.0f, 20.0f, -1.0f, 0.0f, 30.0f);
+  EXPECT_EQ(cv::norm(out, expected, cv::NORM_INF), 0.0);  // out-of-range indices clamp to the stack
+  EXPECT_THROW(compose_at_index({}, index, fallback), PipelineError);
+  EXPECT_THROW(compose_at_index(frames, index, cv::Mat(1, 1, CV_32F)), PipelineError);
+  EXPECT_THROW(parse_sweep_params({{"aif_compose", "median"}}), PipelineError);
 }
 
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {

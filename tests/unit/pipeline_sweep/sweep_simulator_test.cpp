@@ -46,7 +46,10 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
 // evolution (noise draws, renderer changes); the issue's targets (≥ 0.95 textured, ≥ 0.90 all,
 // ≥ 38 dB) are reported in pipeline/README.md with the figures. "Better than DoG" is asserted
 // where it holds; its margins are 0.006–0.018 (staircases, cards, balls), so a failure there after
-// a simulator change means re-measuring, not necessarily a regression.
+// a simulator change means re-measuring, not necessarily a regression. The same holds for the
+// all-in-focus PSNR against DoG's photomontage (0.2–0.3 dB on the staircase, cards and balls; on
+// the shaken staircase 27.0 against 26.9 dB, not asserted): the image is composed from the final
+// index (SweepParams::aif_compose), each pixel from the frame nearest it.
 //
 // Every step edge of this staircase is an occlusion edge with 30–100 px of blur on its far side.
 // Eq 6.16's comparison with the in-focus image spreads the near step's index 2–4 px over the far
@@ -61,6 +64,7 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.993 against 0.985
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 26.3 against 26.0 dB (the oracle: 25.5)
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -73,6 +77,7 @@ TEST(SweepSimulator, CardsWithOcclusionEdges) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.990 against 0.972
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 26.2 against 25.9 dB
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -95,6 +100,7 @@ TEST(SweepSimulator, StaircaseWeakTexture) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);  // the issue's target
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);
   EXPECT_GT(p.zhou.within1_textured, p.dog.within1_textured);  // 0.961 against 0.955
+  EXPECT_GE(p.zhou.psnr_db, 38.0);  // the issue's target, met where the texture is weak (42.6 dB)
 }
 
 // What the issue asks where the index fails: the confidence map says so. Correct indices on strong
@@ -123,6 +129,7 @@ TEST(SweepSimulator, HighlightsHalo) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all + 0.3);
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);  // 23.1 against 20.9 dB
 }
 
 // Moving balls (fig. 6.1): the scene is sharp only near the two ends of the sweep, so 35 of its 37
@@ -134,10 +141,14 @@ TEST(SweepSimulator, HighlightsHalo) {
 // SweepTruth.AMovingObjectsPassageIsNotTakenForAFocusCrossing). Against the corrected truth:
 // ±1 on 0.985 (0.979 without the local edge pass, which tied with DoG: 866 wrong pixels against
 // 868), DoG 0.979; confidence 0.96 right, 0.31 wrong. The floor is 0.985 minus 0.05, as above.
+// All-in-focus: 25.8 dB composed from the index, 26.7 dB for eq 6.13's blend. The truth is the
+// middle frame's page, with the balls where they were then; a composite shows each ball where it
+// was in focus, a blend averages the passage away.
 TEST(SweepSimulator, MovingBalls) {
   const Pair p = run_scene("balls", {});
   EXPECT_GT(p.zhou.within1_all, 0.935);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.985 against 0.979
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 25.8 against 25.5 dB
   EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
 }
 

@@ -130,4 +130,12 @@ struct AllInFocusResult {
 
 AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFocusParams& params);
 
+// The in-focus image composed from the final index: each pixel from the frame nearest its
+// sub-frame index (a photomontage, as the thesis's DoG comparison makes), `fallback` where the
+// index is NaN. Eq 6.13's weighted mean also blends neighbouring frames where the d×d weights
+// straddle a depth edge and each frame's own blur; once the index is right to a frame (after the
+// refinements), the nearest frame is sharper (pipeline/README.md). `frames`: CV_32F, the index's
+// size; throws PipelineError("frames") otherwise.
+cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback);
+
 }  // namespace psfcam::pipeline::sweep

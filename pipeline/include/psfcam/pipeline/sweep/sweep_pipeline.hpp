@@ -47,6 +47,9 @@ struct SweepParams {
   double scale_snr = 8.0;  // AllInFocusParams::scale_snr
   double min_evidence = 0.5;  // IndexMapParams::min_evidence
   std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
+  // The returned in-focus image: "index" composes it from the final index (compose_at_index);
+  // "blend" keeps eq 6.13's weighted mean, which the index stages use as their reference either way.
+  std::string aif_compose = "index";
   double fill_refine = 6.0;         // refine_filled's Gaussian window (px, 0 = off)
   double fill_refine_z = 2.0;       // refine_filled's margin over noise (standard deviations)
   EdgeRefineParams edge_refine;     // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
