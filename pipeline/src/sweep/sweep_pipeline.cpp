@@ -312,6 +312,11 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
     }
     stages.push_back(ms.report.to_json());
+    // Only the level-0 costs (confidence) and the reliable index (the fill and its refinement) are
+    // needed from here on; the per-level maps go now rather than at the end (peak memory).
+    ms.level_maps.clear();
+    ms.level_maps.shrink_to_fit();
+    ms.full_index.release();
 
     report_progress(0.7, "oversegment");
     check_cancel(cancel);
@@ -322,7 +327,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     check_cancel(cancel);
     FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
     stages.push_back(fill.report.to_json());
-    result.index = fill.index;
+    result.index = std::move(fill.index);  // the previous map is freed here
+    seg = Segmentation{};  // the labels are not needed after the fill
 
     // The stack is kept until here for the refinements' focus measure, then released (about
     // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
@@ -337,21 +343,21 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     EdgeRefineResult holes =
         refine_filled(frames, result.index, ms.reliable, params.fill_refine, noise, params.fill_refine_z);
     stages.push_back(holes.report.to_json());
-    result.index = holes.index;
+    result.index = std::move(holes.index);  // the previous map is freed here
     EdgeRefineResult edges = refine_depth_edges(frames, result.index, params.edge_refine);
     stages.push_back(edges.report.to_json());
-    result.index = edges.index;
+    result.index = std::move(edges.index);  // the previous map is freed here
     EdgeRefineResult local = refine_local_edges(frames, result.index, params.edge_refine, noise);
     stages.push_back(local.report.to_json());
-    result.index = local.index;
+    result.index = std::move(local.index);  // the previous map is freed here
     EdgeRefineResult median = median_index(result.index, params.index_median);
     stages.push_back(median.report.to_json());
-    result.index = median.index;
+    result.index = std::move(median.index);  // the previous map is freed here
     // The wide quadrants after the median: on the simulator's halo 0.945 of the textured pixels
     // before the median, 0.969 after (pipeline/README.md).
     EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
     stages.push_back(wide.report.to_json());
-    result.index = wide.index;
+    result.index = std::move(wide.index);  // the previous map is freed here
     if (params.aif_compose == "index") {
       StageTimer compose_timer;
       result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
