@@ -20,7 +20,7 @@ if(PSFCAM_BUILD_TESTS)
   include(GoogleTest)
 endif()
 
-# Parts, in dependency order (DESIGN.md "Layout").
+# Parts, in dependency order (README.md "Layout").
 add_subdirectory(imageio)
 add_subdirectory(optics)
 add_subdirectory(proto)

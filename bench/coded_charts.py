@@ -117,7 +117,7 @@ def analytic_disk_pair_r(ratios, sigma=0.005, d_star=15.0, grid=128, prior_scale
 
 def chart_pair_ratio(psfcam, out, bank):
     """Circular pairs: R = min_c M against the radius ratio (thesis fig 4.5b: 1.5). Shot noise: the
-    smaller disk passes less light, so its image is noisier (METHODS.md)."""
+    smaller disk passes less light, so its image is noisier (docs/methods.md §3)."""
     ratios = [round(1.1 + 0.05 * i, 2) for i in range(49)]  # 1.1 ... 3.5
     pairs = [evaluate(psfcam, ["circular", f"circular:{1.0 / q:.5f}"], 0.005, pair=True, noise="shot")["pair"]
              for q in ratios]

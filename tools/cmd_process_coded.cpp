@@ -158,7 +158,8 @@ void add_common(CLI::App* sub, CodedArgs& a) {
 
 const CommandRegistrar kPair("process coded-pair", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
   auto a = std::make_shared<CodedArgs>();
-  CLI::App* sub = parent.add_subcommand("coded-pair", "coded aperture pair DFD: blur/depth, all-in-focus, confidence (METHODS.md §2)");
+  CLI::App* sub = parent.add_subcommand(
+      "coded-pair", "coded aperture pair DFD: blur/depth, all-in-focus, confidence (docs/methods.md §3)");
   sub->add_option("--input,-i", a->inputs, "images A and B (or one session folder)")->required()->expected(1, 2);
   sub->add_option("--apertures", a->apertures, "patterns of A and B (names or .png/.json)")->expected(0, 2);
   sub->add_option("--blur-range", a->blur_range, "scene blur range MIN:MAX in px (signed)");

@@ -171,7 +171,8 @@ const CommandRegistrar kDiffusionPair(
     "process diffusion-pair", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
       auto a = std::make_shared<DiffusionArgs>();
       CLI::App* sub = parent.add_subcommand(
-          "diffusion-pair", "depth from diffusion: diffusion size, depth behind the diffuser, confidence (METHODS.md §3)");
+          "diffusion-pair",
+          "depth from diffusion: diffusion size, depth behind the diffuser, confidence (docs/methods.md §4)");
       sub->add_option("--input,-i", a->inputs, "CLEAR (no diffuser) and DIFFUSED images, or one session folder")
           ->required()
           ->expected(1, 2);

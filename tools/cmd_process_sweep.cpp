@@ -78,7 +78,7 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
                                                          int& exit_code) {
   auto args = std::make_shared<ProcessSweepArgs>();
   CLI::App* sub = parent.add_subcommand(
-      "sweep", "focal sweep: all-in-focus image, in-focus index map, depth, confidence (METHODS.md §4)");
+      "sweep", "focal sweep: all-in-focus image, in-focus index map, depth, confidence (docs/methods.md §5)");
   sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")->required();
   sub->add_option("--out,-o", args->out, "output folder (created)")->required();
   sub->add_option("--set", args->sets,

@@ -10,7 +10,7 @@
 
 namespace psfcam::tools {
 
-// Exit codes (documented in docs/cli.md).
+// Exit codes (documented in README.md "Using it" and tools/README.md).
 enum ExitCode : int {
   kExitOk = 0,
   kExitFailure = 1,     // the work ran and failed (pipeline error, bad file)

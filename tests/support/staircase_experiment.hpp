@@ -20,8 +20,8 @@
 //   synthesized images" — each noise-free frame is divided by its aperture's throughput (so every
 //   image has the sharp image's brightness, unit-sum PSFs) and gets N(0, 0.005²); processed with
 //   the same_sigma noise model. `kPhysical`: the simulator's Poisson–Gaussian noise at one
-//   exposure for both frames (smaller openings give darker, noisier images; METHODS.md "light
-//   matters"), written as a session and run through run_session with the shot model.
+//   exposure for both frames (smaller openings give darker, noisier images; docs/methods.md §3, the light
+//   each aperture passes), written as a session and run through run_session with the shot model.
 // - Every method: the hypothesis range is image A's blur over 0.8–1.8 m widened by 1 px (not below
 //   0 when A is focused at the nearest point), 1 px coarse and 0.5 px fine steps, up to 60
 //   hypotheses (so every method gets its fine pass), 11 px window, no registration (the simulated pair is
@@ -99,7 +99,7 @@ struct Setup {
 
 // 1e-3·(std/0.2)²: the default prior scaled to the simulator's texture contrast (sim/src/texture.cpp:
 // strong std 0.2, weak wood std 0.04) — the "average power spectrum of images like the scene"
-// METHODS.md allows for A, known here from the scene rather than fitted.
+// docs/methods.md §2 allows for A, known here from the scene rather than fitted.
 inline double matched_prior_scale(const std::string& texture) {
   const double contrast = texture == "weak" ? 0.04 : 0.2;
   return 1e-3 * (contrast / 0.2) * (contrast / 0.2);

@@ -17,7 +17,7 @@ namespace {
 // small one has radius 1/ratio of it; both patterns share one 65×65 grid so their PSFs are
 // area-sampled at the same blur size.
 double best_circular_ratio(NoiseModel noise, const std::vector<double>& ratios, std::vector<double>* scores = nullptr) {
-  PairSettings s;  // d* = 15 px, σ = 0.005, A ∝ |ξ|^-2 (METHODS.md check)
+  PairSettings s;  // d* = 15 px, σ = 0.005, A ∝ |ξ|^-2 (docs/methods.md §3)
   s.noise = noise;
   s.grid = 128;
   PairCriterion crit(s);
@@ -109,7 +109,7 @@ TEST(PairCriterion, CircularPairPeaksNearRatioOnePointFiveWithShotNoise) {
 }
 
 TEST(PairCriterion, SameSigmaForBothImagesFavoursLargeRatios) {
-  // METHODS.md: with one σ for both images R "climbs again past 2" — ignoring that the small
+  // docs/methods.md §3: with one σ for both images R rises again past ratio 2 — ignoring that the small
   // aperture collects less light rewards ever smaller apertures.
   std::vector<double> scores;
   const double best = best_circular_ratio(NoiseModel::kSameSigma, ratio_range(1.1, 3.0), &scores);

@@ -1,8 +1,8 @@
 #pragma once
 // Aperture patterns: the transmittance of the lens aperture (or LCoS) on an N×N grid of cells.
 // A pattern is CV_32FC1 with values in [0,1], row 0 at the top of the aperture as seen from the
-// sensor side. The defocus PSF of a pattern is the pattern scaled to the blur size (METHODS.md
-// "Optics"); see psf.hpp for that scaling.
+// sensor side. The defocus PSF of a pattern is the pattern scaled to the blur size (docs/methods.md
+// §1); see psf.hpp for that scaling.
 
 #include <opencv2/core.hpp>
 

@@ -15,8 +15,8 @@
 namespace psfcam::optics {
 
 struct PowerLawPrior {
-  // α = 2: the 1/f amplitude law of natural images (power ∝ |ξ|^−2), the form METHODS.md's numerical
-  // checks use. (The thesis's ch. 4 reports 1.4 for the exponent of its M-scaling law, eq 4.11 —
+  // α = 2: the 1/f amplitude law of natural images (power ∝ |ξ|^−2), the form docs/methods.md's criteria
+  // assume. (The thesis's ch. 4 reports 1.4 for the exponent of its M-scaling law, eq 4.11 —
   // kThesisScalingAlpha — a different quantity.)
   double alpha = 2.0;
   // Scale at |ξ| = 1 cycle/px. 1e-3 gives a 1024² image of std ≈ 0.2 (range 0..1) under α = 2:

@@ -8,7 +8,7 @@
 //   (x to the right / columns, y down / rows).
 // - Sampling is area-correct: each pixel holds the integral of the continuous shape over the pixel's
 //   square (exact for the pillbox, the Gaussian and piecewise-constant aperture patterns).
-// - Blur sizes are signed diameters in pixels of the aperture pattern's full frame (METHODS.md):
+// - Blur sizes are signed diameters in pixels of the aperture pattern's full frame (docs/methods.md §1):
 //   negative (in front of the focal plane) shows the pattern as stored, row 0 at the top; positive
 //   (behind the focal plane) shows it rotated 180°.
 // - size 0 picks the smallest odd side that holds the whole shape; a given size must be odd and

@@ -20,10 +20,10 @@ double focus_distance_m(double focal_length_mm, double lens_sensor_mm);
 // image_distance_mm but with the object distance in metres.
 double lens_sensor_for_focus_mm(double focal_length_mm, double object_distance_m);
 
-// Hyperfocal distance f²/(N·c) (METHODS.md; the exact thin-lens value is f²/(N·c) + f).
+// Hyperfocal distance f²/(N·c) (thesis ch. 2, after eq 2.2; the exact thin-lens value is f²/(N·c) + f).
 double hyperfocal_distance_m(double focal_length_mm, double f_number, double coc_mm);
 
-// Depth of field 2Ncf²z² / (f⁴ − N²c²z²) (eq 2.2, METHODS.md); +inf at or beyond the hyperfocal
+// Depth of field 2Ncf²z² / (f⁴ − N²c²z²) (eq 2.2); +inf at or beyond the hyperfocal
 // distance. An approximation that drops f against z; dof_limits_m gives the exact limits.
 double depth_of_field_m(double focal_length_mm, double f_number, double coc_mm, double object_distance_m);
 
@@ -56,7 +56,7 @@ double reciprocal_dof_half_width_diopter(double focal_length_mm, double f_number
                                          double lens_sensor_mm);
 
 // Signed geometric blur diameter in pixels for a point at object_distance_m with the sensor at
-// lens_sensor_mm: b = A·(s − v)/v / pitch, v the point's sharp-image distance (METHODS.md).
+// lens_sensor_mm: b = A·(s − v)/v / pitch, v the point's sharp-image distance (docs/methods.md §1).
 // Positive for points behind the focal plane (farther than the in-focus distance; the aperture
 // pattern appears rotated 180°), negative in front.
 double blur_diameter_px(double focal_length_mm, double f_number, double pixel_pitch_um, double lens_sensor_mm,

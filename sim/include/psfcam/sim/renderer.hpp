@@ -1,6 +1,6 @@
 #pragma once
 // Forward rendering of a scene for one optical state (thesis image formation, made stricter than
-// the pipeline's models — DESIGN.md "no inverse crime"):
+// the pipeline's models — no "inverse crime"):
 //  - every layer is split into depth levels with linear (tent) weights in inverse depth, where blur
 //    is linear; each level is blurred by its own area-sampled PSF, so a continuous depth map is
 //    rendered without staircase artefacts;

@@ -96,7 +96,7 @@ double image_distance_mm(double focal_length_mm, double depth_mm);
 double in_focus_depth_mm(double focal_length_mm, double lens_sensor_mm);
 
 // Signed geometric blur diameter in pixels of a point at depth_mm (measured from the lens at actuator
-// position 0) with the actuator at position_mm: b = A·(u − v)/v / pitch (METHODS.md, optics), positive
+// position 0) with the actuator at position_mm: b = A·(u − v)/v / pitch (docs/methods.md §1), positive
 // behind the focal plane. For a moving lens the object distance shrinks by the lens travel.
 double signed_blur_px(const RigOptics& optics, double position_mm, double depth_mm);
 

@@ -3,7 +3,7 @@
 //  - ApertureCriterion: R(K, σ) = mean_ξ σ² / (|K_ξ|² + σ²/A_ξ), eq 3.15 divided by the number of
 //    frequencies, i.e. the expected per-pixel squared error of Wiener deblurring (eq 3.12).
 //    Lower is better.
-//  - PairCriterion: M(K1, K2, d, d*) of eq 4.8 (noise-weighted form of METHODS.md) and
+//  - PairCriterion: M(K1, K2, d, d*) of eq 4.8 (noise-weighted form, docs/methods.md §3) and
 //    R = min_{d ∈ D \ {d*}} M, D = {c·d*}, c ∈ {0.1, 0.15, …, 1.5} (eq 4.9). Larger is better.
 // Both model the light an aperture passes (its open area, optional LCoS fill factor and contrast)
 // through the noise model, and say which one they used.
@@ -67,7 +67,7 @@ class ApertureCriterion {
 };
 
 struct PairSettings {
-  double sigma = 0.005;       // METHODS.md: the chapter's σ was lost; 0.005 is our stated choice
+  double sigma = 0.005;       // the chapter's σ is lost in the text; 0.005 is our stated choice
   double blur_px = 15.0;      // d*, the blur size the pair is judged at (staircase max blur)
   int grid = 64;
   NaturalImagePrior prior;

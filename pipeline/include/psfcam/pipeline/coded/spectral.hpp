@@ -57,7 +57,7 @@ class RealFft2 {
   std::unique_ptr<Plans> plans_;
 };
 
-// The defocus PSF of an aperture pattern at a signed blur size (METHODS.md "Optics": the pattern's
+// The defocus PSF of an aperture pattern at a signed blur size (docs/methods.md §1: the pattern's
 // full frame spans |blur_px| pixels; positive blur = behind the focal plane, pattern rotated 180°).
 // Area-correct: each PSF pixel holds the integral of the transmittance over its footprint, so a
 // pattern keeps its exact light and shape at any non-integer size. Odd square kernel, centre pixel

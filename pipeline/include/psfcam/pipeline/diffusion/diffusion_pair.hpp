@@ -1,5 +1,5 @@
 #pragma once
-// Depth from diffusion (thesis ch. 5, METHODS.md §3): from a clear image F1 (no diffuser) and a
+// Depth from diffusion (thesis ch. 5, docs/methods.md §4): from a clear image F1 (no diffuser) and a
 // diffused image F2 of the same scene, estimate per pixel the diffusion size S (px) and from it the
 // depth behind the diffuser (eq 5.4 with each pixel's field angle).
 //

@@ -1,5 +1,5 @@
 #pragma once
-// The focal-sweep pipeline end to end (METHODS.md §4, thesis fig. 6.6): stabilise → in-focus image
+// The focal-sweep pipeline end to end (docs/methods.md §5, thesis fig. 6.6): stabilise → in-focus image
 // → multi-scale index maps → merge → over-segment + fill → sub-frame index, depth, confidence; or
 // the difference-of-Gaussians baseline (method=dog).
 
