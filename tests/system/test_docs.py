@@ -83,6 +83,25 @@ def broken_links(root, files):
     return broken
 
 
+# A path to a markdown file that starts at one of the repository's top-level folders
+# (`docs/results/sweep/scenes.md`, `pipeline/README_coded.md`), anywhere in a tracked file.
+DOC_PATH = re.compile(r"(?<![\w./-])([A-Za-z0-9_-]+(?:/[A-Za-z0-9_.-]+)+\.md)\b")
+
+
+def missing_doc_paths(root, files):
+    top = {f.split("/", 1)[0] for f in files if "/" in f}
+    missing = []
+    for rel in files:
+        text = read_text(os.path.join(root, rel))
+        if text is None:
+            continue
+        for n, line in enumerate(text.splitlines(), 1):
+            for path in DOC_PATH.findall(line):
+                if path.split("/", 1)[0] in top and not os.path.exists(os.path.join(root, path)):
+                    missing.append(f"{rel}:{n}: {path}")
+    return missing
+
+
 class RepositoryStandsAlone(unittest.TestCase):
     def setUp(self):
         self.files = tracked_files(ROOT)
@@ -95,6 +114,11 @@ class RepositoryStandsAlone(unittest.TestCase):
     def test_every_relative_markdown_link_resolves_inside_the_repository(self):
         broken = broken_links(ROOT, self.files)
         self.assertEqual(broken, [], "links that do not resolve inside the repository:\n" + "\n".join(broken))
+
+    def test_every_named_document_path_exists(self):
+        own = os.path.relpath(os.path.realpath(__file__), ROOT)  # its self-test names missing files
+        missing = missing_doc_paths(ROOT, [f for f in self.files if f != own])
+        self.assertEqual(missing, [], "documents named but not in the repository:\n" + "\n".join(missing))
 
     def test_methods_document_exists_and_cites_the_thesis_by_chapter(self):
         text = read_text(os.path.join(ROOT, "docs", "methods.md"))
@@ -118,6 +142,17 @@ class CheckersCatchWhatTheyShould(unittest.TestCase):
             hits = forbidden_references(d, sorted(os.listdir(d)))
             self.assertEqual(len(hits), 3, hits)
             self.assertTrue(all(":2:" in h for h in hits), hits)
+
+    def test_named_document_paths_that_do_not_exist_are_caught(self):
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            os.makedirs(os.path.join(d, "docs"))
+            open(os.path.join(d, "docs", "a.md"), "w").close()
+            with open(os.path.join(d, "x.cpp"), "w") as f:
+                f.write("// docs/a.md, docs/gone.md, /usr/share/doc/x/y.md, other/z.md\n")
+            missing = missing_doc_paths(d, ["docs/a.md", "x.cpp"])
+            self.assertEqual(missing, ["x.cpp:1: docs/gone.md"])
 
     def test_links_outside_or_missing_are_caught(self):
         import tempfile

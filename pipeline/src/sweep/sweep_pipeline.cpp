@@ -354,7 +354,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     stages.push_back(median.report.to_json());
     result.index = std::move(median.index);  // the previous map is freed here
     // The wide quadrants after the median: on the simulator's halo 0.945 of the textured pixels
-    // before the median, 0.969 after (pipeline/README.md).
+    // before the median, 0.969 after (docs/results/sweep/history-2026-12.md).
     EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
     stages.push_back(wide.report.to_json());
     result.index = std::move(wide.index);  // the previous map is freed here

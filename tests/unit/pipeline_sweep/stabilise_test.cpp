@@ -198,7 +198,7 @@ TEST(Stabilise, TexturelessStackFallsBackToIdentity) {
 // 0.905 → 0.940 and all-in-focus 16.7 → 25.4 dB once it stopped). Tracked only where a frame of
 // the pair is near its sharpest (focus_fraction), every frame but the last stays within 1.5 px.
 // Known remainder: the last pair, whose in-focus band is the 32 px step at the frame's edge,
-// keeps about 5 px of spurious shift in this draw (pipeline/README.md).
+// keeps about 5 px of spurious shift in this draw (docs/results/sweep/history-2026-12.md).
 TEST(Stabilise, StillCameraBeforeOcclusionEdgesStaysNearlyUnwarped) {
   const auto s = sim::simulate("staircase", "sweep", sim::load_rig("sim-voicecoil"),
                                {{"width", 256}, {"height", 192}, {"texture", "strong"}});

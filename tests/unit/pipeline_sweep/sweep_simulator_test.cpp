@@ -44,7 +44,7 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
 
 // Floors below are what the implementation reaches today minus about 0.05 for the simulator's
 // evolution (noise draws, renderer changes); the targets (≥ 0.95 textured, ≥ 0.90 all,
-// ≥ 38 dB) are reported in pipeline/README.md with the figures. "Better than DoG" is asserted
+// ≥ 38 dB) are reported in docs/results/sweep/ with the figures. "Better than DoG" is asserted
 // where it holds; its margins are 0.006–0.018 (staircases, cards, balls), so a failure there after
 // a simulator change means re-measuring, not necessarily a regression. The same holds for the
 // all-in-focus PSNR against DoG's photomontage (0.2–0.3 dB on the staircase, cards and balls; on

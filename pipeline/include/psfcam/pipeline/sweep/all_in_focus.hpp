@@ -16,7 +16,7 @@ struct AllInFocusParams {
   double eps = 1e-10;  // ε of eq 6.13, in the units of the (powered) weights
   // The weights of eq 6.13 are W_i^power (eq 6.14's W_i for power 1). With many frames and sensor
   // noise, every defocused frame keeps a noise floor of var(∇²) and together they outweigh the one
-  // sharp frame; squaring keeps the ordering and lets the sharp frame dominate (pipeline/README.md).
+  // sharp frame; squaring keeps the ordering and lets the sharp frame dominate (docs/methods.md §5).
   int power = 2;
   // The Laplacian of eq 6.14 is taken after the pyramid's binomial smoothing (high_pass in
   // index_map.hpp): the weights then rank frames by texture, not by their sensor noise. It costs
@@ -134,8 +134,8 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
 // sub-frame index (a photomontage, as the thesis's DoG comparison makes), `fallback` where the
 // index is NaN. Eq 6.13's weighted mean also blends neighbouring frames where the d×d weights
 // straddle a depth edge and each frame's own blur; once the index is right to a frame (after the
-// refinements), the nearest frame is sharper (pipeline/README.md). `frames`: CV_32F, the index's
-// size; throws PipelineError("frames") otherwise.
+// refinements), the nearest frame is sharper (docs/results/sweep/history-2026-12.md). `frames`:
+// CV_32F, the index's size; throws PipelineError("frames") otherwise.
 cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback);
 
 }  // namespace psfcam::pipeline::sweep

@@ -2,7 +2,7 @@
 // Baseline for comparison (thesis §6.6): a photomontage-style focus measure — local contrast from a
 // difference of Gaussians — maximised per pixel. The thesis smoothed it with a graph cut; here the
 // focus measure is aggregated by a Gaussian window and the index map median-filtered (stated in
-// pipeline/README.md), which is the cheap spatial prior such baselines are usually run with.
+// docs/methods.md §5), which is the cheap spatial prior such baselines are usually run with.
 
 #include "psfcam/pipeline/sweep/stage_report.hpp"
 

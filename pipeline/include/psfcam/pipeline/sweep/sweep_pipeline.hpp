@@ -36,7 +36,8 @@ struct SweepParams {
   int aif_power = 2;  // all-in-focus weights W^aif_power (AllInFocusParams::power)
   // Binomial smoothing before the Laplacian (high_pass): of eq 6.14's weights (AllInFocusParams::
   // prefilter) and of eq 6.16's level-0 cost (IndexMapParams::prefilter). Measured on the
-  // simulator (pipeline/README.md): the weights gain from it, the cost loses at occlusion edges.
+  // simulator (docs/results/sweep/history-2026-12.md): the weights gain from it, the cost loses at
+  // occlusion edges.
   // "auto" smooths the weights' input when noise_to_texture(frames) ≥ prefilter_noise_ratio;
   // "on" / "off" force it.
   std::string aif_prefilter = "auto";
