@@ -1,5 +1,5 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps build demo test test-asan fuzz bench clean format
+.PHONY: all deps build demo test test-asan test-tsan fuzz bench clean format
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -11,6 +11,8 @@ FUZZ_SECONDS ?= 60
 # Unit suites run under ASan+UBSan in CI: the daemon core, its I/O and protocol, optics and the
 # hardware backends (the numerical pipeline suites run in the default build only, to keep CI short).
 ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw
+# Unit suites run under ThreadSanitizer: the daemon core and the protocol.
+TSAN_UNITS = unit_proto unit_daemon
 
 all: build
 
@@ -35,6 +37,11 @@ test-asan: deps
 	cmake --preset asan
 	cmake --build --preset asan -j $(JOBS) --target $(ASAN_UNITS)
 	ctest --preset asan
+
+test-tsan: deps
+	cmake --preset tsan
+	cmake --build --preset tsan -j $(JOBS) --target $(TSAN_UNITS)
+	ctest --preset tsan
 
 fuzz: deps
 	cmake --preset fuzz
