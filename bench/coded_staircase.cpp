@@ -4,7 +4,7 @@
 // Set-up and scoring: tests/support/staircase_experiment.hpp.
 //
 //   coded_staircase [--width=640] [--height=480] [--seed=3] [--markdown=FILE] [--data=FILE.json]
-//                   [--only=thesis,thesis_fitted_prior,...]
+//                   [--only=thesis,thesis_fitted_prior,...] [--register]
 //
 // Prints the table; --markdown writes it with the set-up (docs/results/coded/staircase.md);
 // --data writes the scores and one column of every depth map (bench/coded_staircase_plot.py).
@@ -109,9 +109,11 @@ int main(int argc, char** argv) {
       data = v5;
     else if (const char* v6 = value("--only="))
       only = v6;
+    else if (a == "--register")
+      base.register_pair = true;
     else {
       std::cerr
-          << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] [--data=FILE] [--only=VARIANT,...]\n";
+          << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] [--data=FILE] [--only=VARIANT,...] [--register]\n";
       return 2;
     }
   }
@@ -159,7 +161,7 @@ int main(int argc, char** argv) {
         Row r{pname, tex, st::run(m, s, work)};
         std::cerr << pname << " " << tex << " " << st::method_id(m) << ": depth "
                   << fmt(r.score.depth_rmse_mm, 1) << " mm, blur " << fmt(r.score.blur_rmse_px, 3)
-                  << " px, all-in-focus " << fmt(r.score.allfocus_rmse, 4) << " (input "
+                  << " px (±1 px " << fmt(r.score.blur_within_1px, 3) << "), all-in-focus " << fmt(r.score.allfocus_rmse, 4) << " (input "
                   << fmt(r.score.input_rmse, 4) << "), " << fmt(r.score.time_s, 2) << " s\n";
         // one column through every step (the middle row) for the plot
         const int y = s.height / 2;

@@ -95,6 +95,9 @@ struct Setup {
   // texture's contrast. fit_prior: prior_scale=auto, the scale fitted to the pair by the runner.
   double prior_scale = 0;
   bool fit_prior = false;
+  // The runner's registration of B onto A (params.register): off in the thesis protocol, whose
+  // frames are registered by construction; on, the default a user gets.
+  bool register_pair = false;
 };
 
 // 1e-3·(std/0.2)²: the default prior scaled to the simulator's texture contrast (sim/src/texture.cpp:
@@ -109,6 +112,7 @@ struct Score {
   Method method = Method::kCodedPair;
   double depth_rmse_mm = 0, blur_rmse_px = 0, allfocus_rmse = 0;
   double depth_median_abs_mm = 0;
+  double blur_within_1px = 0;  // fraction of scored pixels whose blur of image A is within 1 px
   double input_rmse = 0;  // image A without noise against the sharp radiance (means matched): doing nothing
   // all-in-focus RMSE with every pixel deblurred at its true blur (eq 4.3 at the truth, no depth
   // search): the deblurring alone. Thesis protocol with Setup::oracle_allfocus only, else NaN.
@@ -190,6 +194,19 @@ inline double rms(const cv::Mat& a, const cv::Mat& b, int border, int* pixels = 
   return n > 0 ? std::sqrt(sum2 / n) : std::numeric_limits<double>::quiet_NaN();
 }
 
+// Fraction of the finite pixels (leaving out `border`) where |a − b| ≤ tol.
+inline double within(const cv::Mat& a, const cv::Mat& b, double tol, int border) {
+  long n = 0, ok = 0;
+  for (int y = border; y < a.rows - border; ++y)
+    for (int x = border; x < a.cols - border; ++x) {
+      const double d = std::abs(double(a.at<float>(y, x)) - double(b.at<float>(y, x)));
+      if (!std::isfinite(d)) continue;
+      ++n;
+      ok += d <= tol;
+    }
+  return n > 0 ? static_cast<double>(ok) / n : std::numeric_limits<double>::quiet_NaN();
+}
+
 inline double median_abs(const cv::Mat& a, const cv::Mat& b, int border) {
   std::vector<double> e;
   for (int y = border; y < a.rows - border; ++y)
@@ -264,7 +281,7 @@ inline Score run(Method m, const Setup& s, const std::filesystem::path& work_dir
                            {"fine_step_px", 0.5},
                            {"max_hypotheses", 60},
                            {"window_px", 11},
-                           {"register", false}};
+                           {"register", s.register_pair}};
   if (s.prior_scale > 0) params["prior_scale"] = s.prior_scale;
   if (s.fit_prior) params["prior_scale"] = "auto";
   std::filesystem::remove_all(work_dir);
@@ -322,6 +339,7 @@ inline Score run(Method m, const Setup& s, const std::filesystem::path& work_dir
   out.depth_rmse_mm = rms(depth_mm, truth_mm, s.border_px, &out.pixels, &out.non_finite);
   out.depth_median_abs_mm = median_abs(depth_mm, truth_mm, s.border_px);
   out.blur_rmse_px = rms(blur, session.blur_px.at(0), s.border_px);
+  out.blur_within_1px = within(blur, session.blur_px.at(0), 1.0, s.border_px);
   const cv::Rect inner(s.border_px, s.border_px, out.sharp.cols - 2 * s.border_px,
                        out.sharp.rows - 2 * s.border_px);
   cv::Mat scaled;

@@ -84,6 +84,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
   s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
   s.register_pair = bool_param(p, "register", true);
+  s.shift_range_px = number_param(p, "register_range_px", s.shift_range_px, 0, 64);
   // The 1/f prior's scale (A at 1 cycle/px): 1e-3 suits images of std ≈ 0.2; a scene of lower
   // contrast needs a smaller one, or the Wiener estimate amplifies noise where it has no signal.
   // "auto" fits it to the pair (prior_fit.hpp).

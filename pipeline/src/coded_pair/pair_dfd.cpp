@@ -4,18 +4,19 @@
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 
 #include <opencv2/imgproc.hpp>
-#include <opencv2/video/tracking.hpp>
 
 #include <algorithm>
 #include <bit>
 #include <chrono>
 #include <cmath>
+#include <complex>
 #include <cstdint>
 #include <exception>
 #include <limits>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <numbers>
 #include <optional>
 #include <set>
 #include <stdexcept>
@@ -46,27 +47,6 @@ BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel
     const double inv_z2 = 1.0 / (1.0 / (1.0 / f - inv_v1) + (s1 - s2));  // lens s1 − s2 farther away
     return std::make_pair(b1, aperture_px * (s2 * (1.0 / f - inv_z2) - 1.0));
   };
-}
-
-cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* converged) {
-  cv::Mat warp = cv::Mat::eye(2, 3, CV_32F);
-  // ECC on a half-size copy: the shift between aperture swaps is a few pixels, and half size is
-  // 4× cheaper; the translation is scaled back afterwards.
-  cv::Mat a, b;
-  cv::pyrDown(fixed, a);
-  cv::pyrDown(moving, b);
-  try {
-    cv::findTransformECC(a, b, warp, cv::MOTION_AFFINE,
-                         cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 60, 1e-5),
-                         cv::noArray(), 5);
-    warp.at<float>(0, 2) *= 2.0f;
-    warp.at<float>(1, 2) *= 2.0f;
-    if (converged) *converged = true;
-  } catch (const cv::Exception&) {
-    warp = cv::Mat::eye(2, 3, CV_32F);
-    if (converged) *converged = false;
-  }
-  return warp;
 }
 
 CubicFit::CubicFit(const double* x, int n) : n_(n), x_(x, x + n) {
@@ -258,10 +238,32 @@ class PairEvaluator {
 
   cv::Size size() const { return roi_.size(); }
 
+  // Image 2 read at x + t (registered2(x) = image2(x + t)), exact for any sub-pixel t: its spectrum
+  // times e^{2πi(ξx·tx + ξy·ty)}. keep_base keeps the unshifted spectrum, so that later calls shift
+  // from it rather than adding up (the shift search); without it the shift is applied in place once.
+  void shift_image2(double tx, double ty, bool keep_base) {
+    if (keep_base && f2_base_.empty()) f2_.copyTo(f2_base_);
+    const cv::Mat& from = f2_base_.empty() ? f2_ : f2_base_;
+    const int n = f2_.cols;
+    std::vector<std::complex<double>> ex(n);
+    for (int x = 0; x < n; ++x) ex[x] = std::polar(1.0, 2.0 * std::numbers::pi * tx * x / cols_);
+    for (int y = 0; y < rows_; ++y) {
+      const double fy = (y <= rows_ / 2 ? y : y - rows_) / static_cast<double>(rows_);
+      const std::complex<double> ey = std::polar(1.0, 2.0 * std::numbers::pi * ty * fy);
+      const float* src = from.ptr<float>(y);
+      float* dst = f2_.ptr<float>(y);
+      for (int x = 0; x < n; ++x) {
+        const std::complex<double> v = std::complex<double>(src[2 * x], src[2 * x + 1]) * ex[x] * ey;
+        dst[2 * x] = static_cast<float>(v.real());
+        dst[2 * x + 1] = static_cast<float>(v.imag());
+      }
+    }
+  }
+
   // Bytes held by the image spectra, the prior and the workers' buffers.
   std::size_t buffer_bytes() {
     auto bytes = [](const cv::Mat& m) { return m.total() * m.elemSize(); };
-    std::size_t n = bytes(f1_) + bytes(f2_) + bytes(inv_a_);
+    std::size_t n = bytes(f1_) + bytes(f2_) + bytes(f2_base_) + bytes(inv_a_);
     std::lock_guard<std::mutex> lock(workers_mutex_);
     for (const auto& w : workers_) n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
     return n;
@@ -321,7 +323,7 @@ class PairEvaluator {
   cv::Rect roi_;
   int rows_ = 0, cols_ = 0;
   std::unique_ptr<DirectOtf> otf_;
-  cv::Mat f1_, f2_, inv_a_;
+  cv::Mat f1_, f2_, f2_base_, inv_a_;
   nlohmann::json prior_fit_report_;
   bool prior_fitted_ = false;
   std::mutex workers_mutex_;
@@ -352,7 +354,151 @@ void run_parallel(PairEvaluator& ev, int threads, int n, const std::function<voi
   if (error) std::rethrow_exception(error);
 }
 
+// lo, lo + step, … and hi itself.
+std::vector<double> value_grid(double lo, double hi, double step) {
+  std::vector<double> v;
+  for (int i = 0; lo + i * step < hi - 1e-9; ++i) v.push_back(lo + i * step);
+  v.push_back(hi);
+  return v;
+}
+
+// The cost of one shift t of image 2: the mean over `inner` of min_d W(d, x; t). With `chosen`, each
+// inner pixel's best hypothesis (CV_32SC1).
+double shift_cost(PairEvaluator& ev, const std::vector<std::pair<double, double>>& blurs, cv::Point2d t,
+                  const cv::Rect& inner, int threads, cv::Mat* chosen = nullptr) {
+  ev.shift_image2(t.x, t.y, true);
+  std::vector<cv::Mat> maps(blurs.size());
+  run_parallel(ev, threads, static_cast<int>(blurs.size()),
+               [&](int i, PairWorker& wk) { ev.residual(blurs[i].first, blurs[i].second, wk, maps[i]); });
+  cv::Mat best = maps[0](inner).clone();
+  cv::Mat index(inner.size(), CV_32SC1, cv::Scalar(0));
+  for (std::size_t i = 1; i < maps.size(); ++i) {
+    const cv::Mat lower = maps[i](inner) < best;
+    maps[i](inner).copyTo(best, lower);
+    index.setTo(static_cast<int>(i), lower);
+  }
+  if (chosen) *chosen = index;
+  return cv::mean(best)[0];
+}
+
+// One level of the shift search: the crop reduced `scale` times, its hypotheses (blurs divided by
+// the scale) and the pixels whose cost is averaged (away from the border, where the shift and the
+// largest kernel read padding).
+struct ShiftLevel {
+  ShiftLevel(const cv::Mat& a, const cv::Mat& b, const cv::Mat& p1, const cv::Mat& p2, const BlurMap& blur_of,
+             const PairDfdSettings& s, int scale, double kmax)
+      : scale(scale) {
+    for (double v : value_grid(s.value_min, s.value_max, s.coarse_step * scale)) {
+      const auto [b1, b2] = blur_of(v);
+      values.push_back(v);
+      blurs.emplace_back(b1 / scale, b2 / scale);
+    }
+    const int range = static_cast<int>(std::ceil(s.shift_range_px / scale)) + 1;
+    const int kernel = static_cast<int>(std::ceil(kmax / scale)) + 2;
+    PairDfdSettings es = s;
+    es.fit_prior = false;
+    ev = std::make_unique<PairEvaluator>(a, b, p1, p2, kernel + range, es);
+    const int border = std::min({range + kernel / 2 + s.window_px / 2, (a.cols - 16) / 2, (a.rows - 16) / 2});
+    inner = cv::Rect(std::max(0, border), std::max(0, border), a.cols - 2 * std::max(0, border),
+                     a.rows - 2 * std::max(0, border));
+  }
+  int scale;
+  std::vector<double> values;
+  std::vector<std::pair<double, double>> blurs;
+  std::unique_ptr<PairEvaluator> ev;
+  cv::Rect inner;
+};
+
+// The hypotheses (indices into `level.blurs`) that at least 0.5 % of the pixels chose, with their
+// neighbours: the sub-pixel stages need only those.
+std::vector<std::pair<double, double>> chosen_blurs(const ShiftLevel& level, const cv::Mat& chosen) {
+  const int h = static_cast<int>(level.blurs.size());
+  std::vector<long> votes(h, 0);
+  for (int y = 0; y < chosen.rows; ++y)
+    for (int x = 0; x < chosen.cols; ++x) ++votes[chosen.at<int>(y, x)];
+  std::vector<char> keep(h, 0);
+  for (int i = 0; i < h; ++i)
+    if (votes[i] >= 0.005 * chosen.total())
+      for (int j = std::max(0, i - 1); j <= std::min(h - 1, i + 1); ++j) keep[j] = 1;
+  std::vector<std::pair<double, double>> out;
+  for (int i = 0; i < h; ++i)
+    if (keep[i]) out.push_back(level.blurs[i]);
+  return out;
+}
+
 }  // namespace
+
+PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                              const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s) {
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
+    throw std::invalid_argument("estimate_pair_shift: expected two CV_32FC1 images of one size");
+  if (!(s.shift_range_px >= 0) || !(s.shift_range_px <= 64))
+    throw std::invalid_argument("estimate_pair_shift: shift_range_px must be in [0, 64]");
+  double kmax = 0;
+  for (double v : {s.value_min, s.value_max}) {
+    const auto [a, b] = blur_of(v);
+    kmax = std::max({kmax, std::abs(a), std::abs(b)});
+  }
+  // a central crop: the shift is global, and its cost is an average that a crop estimates well
+  const cv::Rect crop((image1.cols - std::min(image1.cols, kShiftSearchSide)) / 2,
+                      (image1.rows - std::min(image1.rows, kShiftSearchSide)) / 2, std::min(image1.cols, kShiftSearchSide),
+                      std::min(image1.rows, kShiftSearchSide));
+  // coarse levels (each halving the crop) until the range is ±2 px there, keeping ≥ 48 px
+  int levels = 0;
+  while (s.shift_range_px / (1 << levels) > 2.0 && std::min(crop.width, crop.height) / (2 << levels) >= 48) ++levels;
+  std::vector<cv::Mat> pa{image1(crop).clone()}, pb{image2(crop).clone()};
+  for (int l = 1; l <= levels; ++l) {
+    pa.emplace_back(), pb.emplace_back();
+    cv::pyrDown(pa[l - 1], pa[l]);
+    cv::pyrDown(pb[l - 1], pb[l]);
+  }
+  PairShift out;
+  cv::Point2d t(0, 0);  // full-size px
+  double best = std::numeric_limits<double>::infinity();
+  std::vector<std::pair<double, double>> refine_blurs;
+  for (int l = levels; l >= 0; --l) {
+    ShiftLevel level(pa[l], pb[l], pattern1, pattern2, blur_of, s, 1 << l, kmax);
+    const int radius = l == levels ? static_cast<int>(std::ceil(s.shift_range_px / level.scale)) : 1;
+    const cv::Point2d centre(std::round(t.x / level.scale), std::round(t.y / level.scale));
+    best = std::numeric_limits<double>::infinity();
+    cv::Mat chosen;
+    for (int dy = -radius; dy <= radius; ++dy)
+      for (int dx = -radius; dx <= radius; ++dx) {
+        const cv::Point2d c = centre + cv::Point2d(dx, dy);
+        if (std::abs(c.x * level.scale) > s.shift_range_px + 0.5 || std::abs(c.y * level.scale) > s.shift_range_px + 0.5) continue;
+        cv::Mat ch;
+        const double cost = shift_cost(*level.ev, level.blurs, c, level.inner, s.threads, l == 0 ? &ch : nullptr);
+        out.evaluations += static_cast<int>(level.blurs.size());
+        // the smaller shift wins a tie (a flat image has no shift to find)
+        if (cost < best - 1e-12 || (cost <= best + 1e-12 && std::hypot(c.x, c.y) * level.scale < std::hypot(t.x, t.y))) {
+          best = cost;
+          t = c * level.scale;
+          chosen = ch;
+        }
+        if (l == 0 && dx == -centre.x && dy == -centre.y) out.cost_at_zero = cost;
+      }
+    if (l == 0) {
+      if (!(out.cost_at_zero > 0)) out.cost_at_zero = shift_cost(*level.ev, level.blurs, {0, 0}, level.inner, s.threads);
+      refine_blurs = chosen_blurs(level, chosen);
+      // sub-pixel: the 8 neighbours at ½ px, then at ¼ px
+      for (double step : {0.5, 0.25}) {
+        const cv::Point2d from = t;
+        for (int dy = -1; dy <= 1; ++dy)
+          for (int dx = -1; dx <= 1; ++dx) {
+            if (dx == 0 && dy == 0) continue;
+            const cv::Point2d c = from + cv::Point2d(dx * step, dy * step);
+            const double cost = shift_cost(*level.ev, refine_blurs, c, level.inner, s.threads);
+            out.evaluations += static_cast<int>(refine_blurs.size());
+            if (cost < best) best = cost, t = c;
+          }
+      }
+    }
+  }
+  out.shift = t;
+  out.cost = best;
+  out.levels = levels + 1;
+  return out;
+}
 
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
@@ -376,17 +522,25 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     out.report["brightness_scale_2"] = m2 > 0 ? m1 / m2 : 1.0;
   }
   out.affine = cv::Mat::eye(2, 3, CV_32F);
+  std::optional<PairShift> shift;
   if (s.register_pair) {
-    bool ok = false;
-    out.affine = register_affine(image1, moving, &ok);
-    cv::warpAffine(moving, moving, out.affine, moving.size(), cv::INTER_LINEAR | cv::WARP_INVERSE_MAP,
-                   cv::BORDER_REFLECT);
-    out.report["registration"] = {{"method", "ECC affine (half size)"}, {"converged", ok},
-                                  {"shift_px", {out.affine.at<float>(0, 2), out.affine.at<float>(1, 2)}}};
+    shift = estimate_pair_shift(image1, moving, pattern1, pattern2, blur_of, s);
+    out.affine.at<float>(0, 2) = static_cast<float>(shift->shift.x);
+    out.affine.at<float>(1, 2) = static_cast<float>(shift->shift.y);
+    out.report["registration"] = {
+        {"method", "translation minimising the mean of min_d W(d, x; t), estimated with depth"},
+        {"shift_px", {shift->shift.x, shift->shift.y}}, {"cost", shift->cost}, {"cost_at_zero", shift->cost_at_zero},
+        {"range_px", s.shift_range_px}, {"levels", shift->levels}, {"hypothesis_evaluations", shift->evaluations}};
   } else {
     out.report["registration"] = {{"method", "none"}};
   }
-  out.registered2 = moving;
+  if (shift) {  // the evaluator shifts the spectrum exactly; this copy is for the caller to look at
+    cv::Mat shifted = large_mat(moving.rows, moving.cols, CV_32FC1);
+    cv::warpAffine(moving, shifted, out.affine, moving.size(), cv::INTER_CUBIC | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+    out.registered2 = shifted;
+  } else {
+    out.registered2 = moving;
+  }
   timing["register_s"] = std::chrono::duration<double>(clock::now() - t0).count();
 
   // 2. hypotheses: coarse pass over the scene range
@@ -406,7 +560,10 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     band1 = flat_otf_frequency(pattern_psf(pattern1, b1max));
     band2 = flat_otf_frequency(pattern_psf(pattern2, b2max));
   }
-  PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s, band1, band2);
+  const int shift_margin = shift ? static_cast<int>(std::ceil(std::max(std::abs(shift->shift.x), std::abs(shift->shift.y)))) : 0;
+  PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1,
+                   band2);
+  if (shift) ev.shift_image2(shift->shift.x, shift->shift.y, false);
   out.prior = ev.prior();
   out.prior_fitted = ev.prior_fitted();
   if (s.fit_prior) out.report["prior_fit"] = ev.prior_fit_report();

@@ -1,5 +1,6 @@
 #pragma once
-// Depth from defocus with an aperture pair (thesis §4.3–4.4): register the pair (affine ECC),
+// Depth from defocus with an aperture pair (thesis §4.3–4.4): register the pair (a translation
+// estimated jointly with depth, estimate_pair_shift),
 // two-image Wiener deconvolution per depth hypothesis (eq 4.3, each image weighted by its own
 // noise), residual W(d) = Σ_i |IFFT(F̂0·K_i − F_i)| aggregated over a local window (eq 4.12–4.13),
 // U = argmin_d W(d), cubic sub-sample refinement over d−2 … d+2, all-in-focus image from the chosen
@@ -33,7 +34,10 @@ struct PairDfdSettings {
   double fine_step = 0.5;         // added around the coarse minima that pixels actually chose
   int max_hypotheses = 30;
   int window_px = 11;             // local aggregation of the residual (box filter side)
-  bool register_pair = true;      // affine ECC of image 2 onto image 1
+  // Register image 2 onto image 1 by the translation estimated with depth (estimate_pair_shift),
+  // searched within ±shift_range_px per axis.
+  bool register_pair = true;
+  double shift_range_px = 8.0;
   bool match_brightness = true;   // scale image 2 to image 1's mean (apertures pass different light)
   int threads = 2;
   // Fit the prior's scale to the pair (prior_fit.hpp) instead of using prior.scale: each image is
@@ -51,7 +55,7 @@ struct PairDfdResult {
   cv::Mat confidence;   // CV_32FC1 in [0,1]: 1 − W_min / W_runner-up
   cv::Mat registered2;  // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
-  cv::Mat affine;       // 2×3 warp applied to image 2 (identity when not registered)
+  cv::Mat affine;       // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)
   NaturalImagePrior prior;  // the prior used (settings.prior, or the fitted one)
   bool prior_fitted = false;  // settings.fit_prior and at least one image could be fitted
   nlohmann::json report;    // with settings.fit_prior, "prior_fit": both images' fits and the one used
@@ -76,9 +80,25 @@ BlurMap same_focus_blur_map();
 BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
                            double focus2_m, bool lens_moves = false);
 
-// Affine ECC registration of `moving` onto `fixed` (both CV_32FC1). Returns the 2×3 warp (to be
-// used with WARP_INVERSE_MAP) and whether ECC converged.
-cv::Mat register_affine(const cv::Mat& fixed, const cv::Mat& moving, bool* converged);
+// The translation t of image 2 against image 1 (registered2(x) = image2(x + t)) that minimises the
+// mean over pixels of min_d W(d, x; t): the pair's own disparity (an off-centre aperture pair shifts
+// each point by its blur) is explained by the depth hypotheses, so only a shift common to all depths
+// is left for t. A central crop of kShiftSearchSide px, searched coarse to fine: integer shifts
+// within ±shift_range_px on a pyramid (half size per level), then ½ and ¼ px steps at full size with
+// the hypotheses its pixels chose. Exact sub-pixel shifts (phase ramp on the spectrum).
+// Throws std::invalid_argument for mismatched images or a range outside [0, 64] px.
+constexpr int kShiftSearchSide = 256;
+
+struct PairShift {
+  cv::Point2d shift;        // px, image 2 read at x + shift
+  double cost = 0;          // mean min_d W at the shift (units of σ1)
+  double cost_at_zero = 0;  // the same without a shift
+  int levels = 0;           // pyramid levels searched
+  int evaluations = 0;      // W(d) maps made
+};
+
+PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                              const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& settings);
 
 // Least-squares cubic through (x_k, w_k), k = 0..n-1, minimised over [lo, hi].
 double cubic_minimum(const double* x, const double* w, int n, double lo, double hi);
