@@ -1,5 +1,5 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps build demo test test-asan test-tsan fuzz bench clean format
+.PHONY: all deps build demo test test-asan test-tsan fuzz bench eval clean format
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -52,6 +52,10 @@ bench: deps
 	cmake --preset release
 	cmake --build --preset release -j $(JOBS)
 	bench/run.sh build/release
+
+# The independent evaluation on scenes from real photographs (eval/README.md): minutes, not in `make test`.
+eval: build
+	/usr/bin/python3 eval/run_eval.py --psfcam build/default/tools/psfcam $(EVAL_ARGS)
 
 format:
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i

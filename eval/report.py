@@ -1,0 +1,229 @@
+"""Tables and pictures of the evaluation: the printed table, docs/results/realdata.md and the
+truth | result | error pictures under docs/results/realdata/."""
+
+import datetime
+import io
+import math
+import os
+import platform
+import subprocess
+
+import numpy as np
+
+import matplotlib
+
+matplotlib.use("Agg")
+from matplotlib import cm  # noqa: E402
+from matplotlib import pyplot as plt  # noqa: E402
+
+import score  # noqa: E402
+
+PANEL = 200  # px per panel side in the pictures
+TARGETS = {"sweep_within": 0.95, "sweep_mae": 0.4, "sweep_psnr": 40.0, "pair_within": 0.85, "pair_rmse_ratio": 0.5,
+           "card_mm": 0.05, "bias_mm": 0.02, "conf_ratio": 2.0}
+
+
+def _panel(img, lo, hi, cmap):
+    a = np.nan_to_num((np.asarray(img, float) - lo) / max(1e-9, hi - lo), nan=-1.0)
+    step = max(1, int(math.ceil(a.shape[0] / PANEL)))
+    a = a[::step, ::step]
+    rgb = getattr(cm, cmap)(np.clip(a, 0, 1))[..., :3]
+    rgb[a < 0] = 0.5  # unknown: grey
+    return rgb
+
+
+def _strip(panels):
+    h = max(p.shape[0] for p in panels)
+    gap = np.ones((h, 4, 3))
+    row = []
+    for p in panels:
+        row += [p, gap]
+    buf = io.BytesIO()
+    plt.imsave(buf, np.concatenate(row[:-1], axis=1), format="png")
+    return buf.getvalue()
+
+
+def sweep_picture(name, truth, est, frames):
+    err = np.abs(est - truth) if est is not None else np.full(truth.shape, np.nan)
+    return _strip([_panel(truth, 0, frames - 1, "viridis"),
+                   _panel(est if est is not None else truth * np.nan, 0, frames - 1, "viridis"),
+                   _panel(err, 0, 3, "magma")])
+
+
+def pair_picture(name, truth, est):
+    lo, hi = float(np.nanmin(truth)) - 2, float(np.nanmax(truth)) + 2
+    err = np.abs(est - truth) if est is not None else np.full(truth.shape, np.nan)
+    return _strip([_panel(truth, lo, hi, "viridis"), _panel(est if est is not None else truth * np.nan, lo, hi,
+                                                             "viridis"), _panel(err, 0, 3, "magma")])
+
+
+def diffusion_picture(name, truth, est):
+    lo, hi = float(np.min(truth)) - 0.3, float(np.max(truth)) + 0.3
+    err = np.abs(est - truth) if est is not None else np.full(truth.shape, np.nan)
+    return _strip([_panel(truth, lo, hi, "viridis"), _panel(est if est is not None else truth * np.nan, lo, hi,
+                                                             "viridis"), _panel(err, 0, 0.15, "magma")])
+
+
+def _f(v, fmt="%.3f"):
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt % v
+
+
+def _rows(results, method):
+    return [r for s in results.get(method, []) for r in s["rows"]]
+
+
+def _systems(rows):
+    seen = []
+    for r in rows:
+        if r["system"] not in seen:
+            seen.append(r["system"])
+    return seen
+
+
+def _med(rows, system, key):
+    return score.median([r.get(key) for r in rows if r["system"] == system and r.get("ok")])
+
+
+def sweep_tables(results):
+    rows = _rows(results, "sweep")
+    out = ["| scene | system | ±1 frame | index MAE | AIF PSNR dB | conf ≥ 0.5 / < 0.5 right | s |", "|---" * 7 + "|"]
+    for r in rows:
+        out.append("| %s | %s | %s | %s | %s | %s / %s | %s |" % (
+            r["scene"], r["system"], _f(r.get("within")), _f(r.get("mae")), _f(r.get("psnr"), "%.1f"),
+            _f(r.get("conf_hi_acc")), _f(r.get("conf_lo_acc")), _f(r.get("seconds"), "%.1f")))
+    med = ["| **median** | system | ±1 frame | index MAE | AIF PSNR dB | conf ratio |", "|---" * 6 + "|"]
+    for s in _systems(rows):
+        med.append("| | %s | %s | %s | %s | %s |" % (s, _f(_med(rows, s, "within")), _f(_med(rows, s, "mae")),
+                                                     _f(_med(rows, s, "psnr"), "%.1f"), _f(_med(rows, s, "conf_ratio"),
+                                                                                            "%.2f")))
+    return out, med
+
+
+def pair_tables(results):
+    rows = _rows(results, "pair")
+    out = ["| scene | system | blur ±1 px | blur MAE px | depth RMSE mm | AIF PSNR dB | conf ≥ 0.5 / < 0.5 right | s |",
+           "|---" * 8 + "|"]
+    for r in rows:
+        out.append("| %s | %s | %s | %s | %s | %s | %s / %s | %s |" % (
+            r["scene"], r["system"], _f(r.get("within")), _f(r.get("mae"), "%.2f"),
+            _f(1000 * r["depth_rmse_m"] if r.get("depth_rmse_m") is not None else None, "%.0f"),
+            _f(r.get("psnr"), "%.1f"), _f(r.get("conf_hi_acc")), _f(r.get("conf_lo_acc")), _f(r.get("seconds"), "%.1f")))
+    med = ["| **median** | system | blur ±1 px | depth RMSE mm | AIF PSNR dB | conf ratio |", "|---" * 6 + "|"]
+    for s in _systems(rows):
+        rm = _med(rows, s, "depth_rmse_m")
+        med.append("| | %s | %s | %s | %s | %s |" % (s, _f(_med(rows, s, "within")), _f(1000 * rm, "%.0f"),
+                                                     _f(_med(rows, s, "psnr"), "%.1f"), _f(_med(rows, s, "conf_ratio"),
+                                                                                            "%.2f")))
+    return out, med
+
+
+def diffusion_tables(results):
+    rows = _rows(results, "diffusion")
+    out = ["| scene | system | per-card error mm (bottom → top) | max abs mm | common bias mm | in order | "
+           "conf ≥ 0.5 / < 0.5 right | s |", "|---" * 8 + "|"]
+    for r in rows:
+        errs = " ".join(_f(e, "%+.3f") for e in r.get("errors_mm", []))
+        out.append("| %s | %s | %s | %s | %s | %s | %s / %s | %s |" % (
+            r["scene"], r["system"], errs or "—", _f(r.get("max_abs_mm")), _f(r.get("bias_mm"), "%+.3f"),
+            {True: "yes", False: "no"}.get(r.get("ordered"), "—"), _f(r.get("conf_hi_acc")), _f(r.get("conf_lo_acc")),
+            _f(r.get("seconds"), "%.1f")))
+    med = ["| **median** | system | max abs card error mm | common bias mm | conf ratio |", "|---" * 5 + "|"]
+    for s in _systems(rows):
+        med.append("| | %s | %s | %s | %s |" % (s, _f(_med(rows, s, "max_abs_mm")), _f(_med(rows, s, "bias_mm"), "%+.3f"),
+                                                _f(_med(rows, s, "conf_ratio"), "%.2f")))
+    return out, med
+
+
+def targets(results):
+    """Issue targets on the defaults: list of (target, value, held)."""
+    out = []
+    sw = _rows(results, "sweep")
+    if sw:
+        w, m, p = _med(sw, "psfcam", "within"), _med(sw, "psfcam", "mae"), _med(sw, "psfcam", "psnr")
+        others = [s for s in _systems(sw) if s != "psfcam" and not s.startswith("oracle")]
+        base_w = max([_med(sw, s, "within") for s in others if np.isfinite(_med(sw, s, "within"))], default=float("nan"))
+        base_p = max([_med(sw, s, "psnr") for s in others if np.isfinite(_med(sw, s, "psnr"))], default=float("nan"))
+        out += [("sweep ±1 frame ≥ 0.95", w, w >= 0.95), ("sweep index MAE ≤ 0.4", m, m <= 0.4),
+                ("sweep AIF PSNR ≥ 40 dB", p, p >= 40.0),
+                ("sweep ahead of every baseline (±1; AIF PSNR)", "%.3f vs %.3f; %.1f vs %.1f" % (w, base_w, p, base_p),
+                 w > base_w and p > base_p),
+                ("sweep confidence ratio ≥ 2", _med(sw, "psfcam", "conf_ratio"), _med(sw, "psfcam", "conf_ratio") >= 2)]
+    pr = _rows(results, "pair")
+    if pr:
+        w = _med(pr, "coded pair-A/B", "within")
+        rc, rcirc = _med(pr, "coded pair-A/B", "depth_rmse_m"), _med(pr, "circular pair 1.5", "depth_rmse_m")
+        cr = _med(pr, "coded pair-A/B", "conf_ratio")
+        out += [("coded pair blur ±1 px ≥ 0.85", w, w >= 0.85),
+                ("coded depth RMSE ≤ ½ circular pair's", "%.0f vs %.0f mm" % (1000 * rc, 1000 * rcirc), rc <= 0.5 * rcirc),
+                ("coded pair confidence ratio ≥ 2", cr, cr >= 2)]
+    df = _rows(results, "diffusion")
+    if df:
+        mx = max((r.get("max_abs_mm", float("nan")) for r in df if r["system"] == "psfcam" and r.get("ok")),
+                 default=float("nan"))
+        b = _med(df, "psfcam", "bias_mm")
+        cr = _med(df, "psfcam", "conf_ratio")
+        out += [("diffusion every card within 0.05 mm (worst scene)", mx, mx <= 0.05),
+                ("diffusion common bias ≤ 0.02 mm (median)", b, abs(b) <= 0.02),
+                ("diffusion confidence ratio ≥ 2", cr, cr >= 2)]
+    return out
+
+
+def tables(results, size, elapsed):
+    parts = ["psfcam independent evaluation, %d×%d, %.0f s" % (size, size, elapsed)]
+    for title, fn, key in (("Focal sweep", sweep_tables, "sweep"), ("Coded pair DFD", pair_tables, "pair"),
+                           ("Depth from diffusion", diffusion_tables, "diffusion")):
+        if key in results:
+            full, med = fn(results)
+            parts += ["", "### " + title, ""] + full + [""] + med
+    parts += ["", "### Targets (issue 15 §3) on the default settings", "", "| target | measured | held |", "|---|---|---|"]
+    for name, v, ok in targets(results):
+        parts.append("| %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**"))
+    return "\n".join(parts)
+
+
+def machine():
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return "%s, %d cores, %s %s" % (cpu, os.cpu_count() or 0, platform.system(), platform.release())
+
+
+def write_docs(docs, results, text, size, elapsed, argv):
+    pic_dir = os.path.join(docs, "realdata")
+    os.makedirs(pic_dir, exist_ok=True)
+    for f in os.listdir(pic_dir):
+        if f.endswith(".png"):
+            os.remove(os.path.join(pic_dir, f))
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+    except OSError:
+        rev = "unknown"
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    lines = ["# Independent evaluation on real photographs (`make eval`)", "",
+             "Generated by `eval/run_eval.py %s` on %s, commit %s; machine: %s. Total %.0f s. How the scenes are "
+             "rendered, what each column means and how the baselines run: `eval/README.md`." % (
+                 argv, now, rev, machine(), elapsed), "",
+             "Every psfcam row is `psfcam process ...` with its default settings (rows marked [..] are "
+             "non-default runs, listed for comparison). Pictures: truth | psfcam | |error| (sweep: in-focus "
+             "index, error 0–3 frames; coded pair: blur of A, error 0–3 px; diffusion: depth behind the diffuser, "
+             "error 0–0.15 mm); grey = unknown.", "", text.split("\n", 1)[1], ""]
+    for method, title in (("sweep", "Focal sweep"), ("pair", "Coded pair (pair-A/B, default settings)"),
+                          ("diffusion", "Depth from diffusion")):
+        if method not in results:
+            continue
+        lines += ["## Pictures: " + title, ""]
+        for s in results[method]:
+            fn = "%s-%s.png" % (method, s["name"])
+            with open(os.path.join(pic_dir, fn), "wb") as f:
+                f.write(s["png"])
+            lines += ["**%s** — %s (photographs: %s)" % (s["name"], s["description"], ", ".join(s["photos"])), "",
+                      "![%s](realdata/%s)" % (s["name"], fn), ""]
+    with open(os.path.join(docs, "realdata.md"), "w") as f:
+        f.write("\n".join(lines))
