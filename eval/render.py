@@ -16,16 +16,18 @@ Conventions (the same text is in eval/README.md; this is the one place the code 
   form), normalised to unit sum. A circular aperture is a disk inscribed in the frame, rasterised at
   64×64 cells with 16×16 supersampling per cell. The frame's centre is the chief ray: an off-centre
   pattern shifts the image by its light's centroid, as a real lens does.
-- Focal sweep: the sensor moves during the exposure; a frame's PSF is the mean of the PSFs over
-  `sweep_substeps` equally spaced sensor positions within the exposure.
+- Focal sweep: the sensor moves uniformly during the exposure; a frame's PSF is the mean of the
+  disk PSFs at every 1/32 px of blur over the blur's travel within the exposure (SweptDisk).
 - Diffuser (thesis ch. 5): scene point Z mm behind a diffuser U mm in front of the lens; Gaussian
   scatter of angular std θ gives a pixel-integrated Gaussian kernel of std r = m·Z·tanθ/cos²α
   (eq 5.3, m = V/(Z + U), α the field angle of the pixel); the diffused image's PSF is the lens PSF
   convolved with it (prop. 5.2.2), and the diffuser passes F' = a·F + b (§5.3.1).
 - Occlusion-aware layering: layers are composited back to front; each layer's per-pixel kernel
-  parameter (blur, or diffusion size) is split into levels at most `level_step` apart with tent
-  weights, and per level the layer's colour·α and its α are convolved with that level's PSF:
-  I ← I·(1 − α⊗k) + (T·α)⊗k. Hidden parts of far layers are textured (no holes behind occluders).
+  parameter (inverse depth, or diffusion size) is split into levels with tent weights, at most
+  0.5 px of blur (0.02 px of diffusion size) apart, and per level the layer's colour·α and its α
+  are convolved with that level's PSF: I ← I·(1 − α⊗k) + (T·α)⊗k. Hidden parts of far layers are
+  textured (no holes behind occluders). Frames that share the levels (a sweep, a pair) are
+  rendered together, summing each frame's levels in the Fourier domain on the padded canvas.
 - Hand shake and pair misregistration: a sub-pixel translation of the optical image (Fourier shift
   on the padded canvas) before the sensor. Truth is given in the reference frame's geometry.
 - Sensor: electrons = signal · white_fill · full_well; Poisson shot noise, Gaussian read noise
@@ -90,6 +92,30 @@ def swept_psf(transmittance, blur_px, travel_px, substeps):
     offs = (np.arange(substeps) + 0.5) / substeps - 0.5
     n_half = int(math.ceil((abs(blur_px) + abs(travel_px) / 2.0) / 2.0 + 0.5))
     return np.mean([aperture_psf(transmittance, blur_px + o * travel_px, n_half) for o in offs], axis=0)
+
+
+class SweptDisk:
+    """Swept PSFs of the circular aperture from a table of disk PSFs every 1/32 px of blur over
+    ±max_blur: the mean over the table's entries within blur ± travel/2 (time-average of a uniform
+    sensor motion, 32 samples per px of travel). Kernels share one size, (2·n_half+1)²."""
+
+    STEP = 1.0 / 32.0
+
+    def __init__(self, max_blur):
+        self.max_blur = float(max_blur)
+        self.n_half = int(math.ceil(self.max_blur / 2.0 + 1.0))
+        disk = disk_transmittance()
+        grid = np.arange(-self.max_blur, self.max_blur + self.STEP / 2, self.STEP)
+        self.grid = grid
+        self.table = np.stack([aperture_psf(disk, b, self.n_half) for b in grid]).astype(np.float32)
+
+    def __call__(self, blur_px, travel_px):
+        lo, hi = blur_px - abs(travel_px) / 2.0, blur_px + abs(travel_px) / 2.0
+        if lo < -self.max_blur or hi > self.max_blur:
+            raise ValueError("blur %.2f ± %.2f px beyond the table's ±%.1f px" % (blur_px, travel_px / 2, self.max_blur))
+        i0 = int(np.searchsorted(self.grid, lo))
+        i1 = max(i0 + 1, int(np.searchsorted(self.grid, hi)))
+        return self.table[i0:i1].mean(axis=0, dtype=np.float64)
 
 
 def gaussian_kernel(std_px):
@@ -178,6 +204,48 @@ def render_layers(layers, kernel_of, step):
             cov[Y0:Y1, X0:X1] += a
         image = image * (1.0 - np.clip(cov, 0.0, 1.0)) + col
     return image
+
+
+def _spectrum_of_kernel(kernel, shape):
+    """rfft2 of a small kernel placed with its centre at the origin of a `shape` canvas."""
+    n = kernel.shape[0] // 2
+    pad = np.zeros(shape)
+    pad[:kernel.shape[0], :kernel.shape[1]] = kernel
+    return np.fft.rfft2(np.roll(pad, (-n, -n), axis=(0, 1)))
+
+
+def render_stack(layers, kernel_fns, step, layer_shifts=None):
+    """Composite the same layers into several frames whose PSFs differ (one kernel function per
+    frame, taking a level's parameter), as render_layers does for one frame. The levels are shared
+    by the frames, so each level is transformed once; each frame's levels are summed in the Fourier
+    domain (circular convolution on the canvas: its margin must exceed the largest kernel radius).
+    layer_shifts[j][i] = (dy, dx) moves layer j in frame i (a moving object)."""
+    shape = layers[0].alpha.shape
+    n = len(kernel_fns)
+    ky = np.fft.fftfreq(shape[0])[:, None]
+    kx = np.fft.rfftfreq(shape[1])[None, :]
+    images = [np.zeros(shape) for _ in range(n)]
+    for j, layer in enumerate(layers):
+        col = [0j] * n
+        cov = [0j] * n
+        for value, ys, xs, w in _levels(layer.param, layer.alpha, step):
+            aw = np.zeros(shape)
+            aw[ys, xs] = layer.alpha[ys, xs] * w
+            fc, fa = np.fft.rfft2(aw * layer.radiance), np.fft.rfft2(aw)
+            for i, kf in enumerate(kernel_fns):
+                k = _spectrum_of_kernel(kf(value), shape)
+                if layer_shifts is not None and layer_shifts[j] is not None:
+                    dy, dx = layer_shifts[j][i]
+                    k = k * np.exp(-2j * np.pi * (ky * dy + kx * dx))
+                col[i] = col[i] + fc * k
+                cov[i] = cov[i] + fa * k
+        for i in range(n):
+            if isinstance(col[i], complex):
+                continue
+            c = np.fft.irfft2(col[i], shape)
+            a = np.clip(np.fft.irfft2(cov[i], shape), 0.0, 1.0)
+            images[i] = images[i] * (1.0 - a) + c
+    return images
 
 
 def shift_image(img, dy, dx):

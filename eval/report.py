@@ -18,7 +18,7 @@ from matplotlib import pyplot as plt  # noqa: E402
 
 import score  # noqa: E402
 
-PANEL = 200  # px per panel side in the pictures
+PANEL = 160  # px per panel side in the pictures
 TARGETS = {"sweep_within": 0.95, "sweep_mae": 0.4, "sweep_psnr": 40.0, "pair_within": 0.85, "pair_rmse_ratio": 0.5,
            "card_mm": 0.05, "bias_mm": 0.02, "conf_ratio": 2.0}
 

@@ -3,17 +3,23 @@
 settings), run the baselines, score everything against the exact truth, print the table and write
 docs/results/realdata.md with pictures (eval/README.md)."""
 
-import argparse
-import json
-import multiprocessing
 import os
-import shutil
-import subprocess
-import sys
-import time
 
-import numpy as np
-import tifffile
+# One BLAS/OpenMP thread per process: the scenes run in parallel processes (--jobs), and threaded
+# BLAS on small matrices only contends for the cores.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import multiprocessing  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import tifffile  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)

@@ -6,8 +6,6 @@ import math
 import os
 
 import numpy as np
-from scipy import ndimage
-
 import render
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -15,7 +13,7 @@ APERTURES = os.path.join(HERE, "..", "config", "apertures")
 
 # Focal sweep: the thesis prototype's optics (9 mm f/1.4, 2.2 µm pixels, CoC 2 px), 0.4–2.0 m.
 SWEEP = {"f_mm": 9.0, "N": 1.4, "pitch_um": 2.2, "coc_px": 2.0, "z_near_mm": 400.0, "z_far_mm": 2000.0,
-         "full_well": 10500.0, "read_e": 3.0, "bits": 12, "white_fill": 0.6, "substeps": 8, "level_step": 0.5}
+         "full_well": 10500.0, "read_e": 3.0, "bits": 12, "white_fill": 0.6, "level_step": 0.5}
 # Coded pair / DFD baselines: 50 mm f/8, 10 µm pixels, staircase depths 0.8–1.8 m (thesis §4.4.1).
 PAIR = {"f_mm": 50.0, "N": 8.0, "pitch_um": 10.0, "z_near_mm": 800.0, "z_far_mm": 1800.0,
         "full_well": 20000.0, "read_e": 5.0, "bits": 12, "white_fill": 0.8, "level_step": 0.5}
@@ -52,15 +50,6 @@ def _shake_offsets(n, step, rng):
     return off - off[n // 2]
 
 
-def _moved(layer, shift):
-    if shift[0] == 0 and shift[1] == 0:
-        return layer
-    m = dict(layer)
-    for k in ("radiance", "alpha", "u"):
-        m[k] = ndimage.shift(layer[k], shift, order=1, mode="nearest")
-    return m
-
-
 def sweep_plan(cfg=SWEEP):
     lens = render.ThinLens(cfg["f_mm"], cfg["N"], cfg["pitch_um"])
     du = 2.0 * cfg["coc_px"] * lens.p * cfg["N"]  # eq 6.11: δu = 2cN per frame
@@ -76,21 +65,28 @@ def render_sweep(scene, margin, rng, cfg=SWEEP):
     lens, du, s = sweep_plan(cfg)
     k = len(s)
     shake = _shake_offsets(k, scene.shake_px, rng)
+    gain = lens.aperture_mm / lens.p  # blur px per unit of s·(1/f − 1/z) − 1
+    layers = [render.Layer(L["radiance"], L["alpha"], inverse_depth(L["u"], cfg["z_near_mm"], cfg["z_far_mm"]))
+              for L in scene.layers]
+    shifts = [None] * len(layers)
+    if scene.moving:
+        j, dy, dx = scene.moving
+        shifts[j] = [((i - k // 2) * dy, (i - k // 2) * dx) for i in range(k)]
+    z_all = 1.0 / np.concatenate([L.param.ravel() for L in layers])
+    max_blur = max(np.abs(lens.blur_px(si, z_all)).max() for si in s) + gain * du
+    swept = render.SweptDisk(max_blur + 1.0)
+
+    def kernel_fn(si):
+        def kernel_of(inv_z):
+            b = gain * (si * (1.0 / lens.f - inv_z) - 1.0)
+            travel = gain * du * (1.0 / lens.f - inv_z)  # the blur's change while the sensor moves δu
+            return swept(b, travel)
+        return kernel_of
+
+    step = cfg["level_step"] / (gain * s[0])  # levels ≤ level_step px of blur apart in every frame
+    images = render.render_stack(layers, [kernel_fn(si) for si in s], step, shifts)
     frames, signals = [], []
-    for i in range(k):
-        layers = []
-        for j, L in enumerate(scene.layers):
-            if scene.moving and scene.moving[0] == j:
-                L = _moved(L, ((i - k // 2) * scene.moving[1], (i - k // 2) * scene.moving[2]))
-            z = 1.0 / inverse_depth(L["u"], cfg["z_near_mm"], cfg["z_far_mm"])
-            layers.append(render.Layer(L["radiance"], L["alpha"], lens.blur_px(s[i], z)))
-        T = render.disk_transmittance()
-
-        def kernel_of(b, si=s[i]):
-            travel = lens.aperture_mm / lens.p * du * (b * lens.p / lens.aperture_mm + 1.0) / si
-            return render.swept_psf(T, b, travel, cfg["substeps"])
-
-        img = render.render_layers(layers, kernel_of, cfg["level_step"])
+    for i, img in enumerate(images):
         img = render.crop(render.shift_image(img, *shake[i]), margin)
         signals.append(img)
         frames.append(render.sensor(img, rng, cfg["full_well"], cfg["read_e"], cfg["bits"], cfg["white_fill"]))
@@ -115,21 +111,25 @@ def pair_systems(cfg=PAIR):
 def render_pair(scene, system, margin, rng, cfg=PAIR):
     name, pa, pb, fa, fb = system
     lens = render.ThinLens(cfg["f_mm"], cfg["N"], cfg["pitch_um"])
+    gain = lens.aperture_mm / lens.p
     TA, TB = load_pattern(pa), load_pattern(pb)
     tA, tB = throughput(TA), throughput(TB)
     fill = cfg["white_fill"] / max(tA, tB)  # one exposure for both: the brighter image at white_fill
+    sA, sB = lens.sensor_distance(fa), lens.sensor_distance(fb)
+    layers = [render.Layer(L["radiance"], L["alpha"], inverse_depth(L["u"], cfg["z_near_mm"], cfg["z_far_mm"]))
+              for L in scene.layers]
+
+    def kernel_fn(T, si):
+        return lambda inv_z: render.aperture_psf(T, gain * (si * (1.0 / lens.f - inv_z) - 1.0))
+
+    step = cfg["level_step"] / (gain * max(sA, sB))
+    imgA, imgB = render.render_stack(layers, [kernel_fn(TA, sA), kernel_fn(TB, sB)], step)
     out = {}
-    for tag, T, t, fz, shift in (("A", TA, tA, fa, (0.0, 0.0)), ("B", TB, tB, fb, scene.misregister_px)):
-        s = lens.sensor_distance(fz)
-        layers = [render.Layer(L["radiance"], L["alpha"],
-                               lens.blur_px(s, 1.0 / inverse_depth(L["u"], cfg["z_near_mm"], cfg["z_far_mm"])))
-                  for L in scene.layers]
-        img = render.render_layers(layers, lambda b, T=T: render.aperture_psf(T, b), cfg["level_step"]) * t
-        img = render.crop(render.shift_image(img, *shift), margin)
+    for tag, img, t, shift in (("A", imgA, tA, (0.0, 0.0)), ("B", imgB, tB, scene.misregister_px)):
+        img = render.crop(render.shift_image(img * t, *shift), margin)
         out[tag] = render.sensor(img, rng, cfg["full_well"], cfg["read_e"], cfg["bits"], fill)
     sharp, u = scene.truth()
     z = 1.0 / inverse_depth(u, cfg["z_near_mm"], cfg["z_far_mm"])
-    sA = lens.sensor_distance(fa)
     bA = render.crop(lens.blur_px(sA, z), margin)
     brange = (float(np.floor(bA.min() - 2)), float(np.ceil(bA.max() + 2)))
     out.update({"blur": bA, "depth_m": render.crop(z, margin) / 1000.0, "blur_range": brange,
