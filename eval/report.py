@@ -178,6 +178,12 @@ def tables(results, size, elapsed):
     parts += ["", "### Targets (issue 15 §3) on the default settings", "", "| target | measured | held |", "|---|---|---|"]
     for name, v, ok in targets(results):
         parts.append("| %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**"))
+    sw = _rows(results, "sweep")
+    oracle = [s for s in _systems(sw) if s.startswith("oracle")]
+    if oracle:
+        parts += ["", "The sweep's in-focus frame is itself blurred by the sweep (the blur crosses ±c during its "
+                  "exposure): composing the nearest frame at the true index with the shake undone gives a median "
+                  "of %.1f dB, the ceiling for a method that composes frames." % _med(sw, oracle[0], "psnr")]
     return "\n".join(parts)
 
 
@@ -191,7 +197,9 @@ def machine():
                     break
     except OSError:
         pass
-    return "%s, %d cores, %s %s" % (cpu, os.cpu_count() or 0, platform.system(), platform.release())
+    load = os.getloadavg()[1]
+    return "%s, %d cores, %s %s, load average %.1f over the last 5 min at the end (other work shares the cores)" % (
+        cpu, os.cpu_count() or 0, platform.system(), platform.release(), load)
 
 
 def write_docs(docs, results, text, size, elapsed, argv):

@@ -103,7 +103,10 @@ def pair_systems(cfg=PAIR):
     """(name, pattern A, pattern B, focus A mm, focus B mm) of the three DFD systems."""
     near, far = cfg["z_near_mm"], cfg["z_far_mm"]
     mid = 1.0 / inverse_depth(0.5, near, far)
-    return [("coded pair-A/B", "pair-A", "pair-B", mid, mid),
+    with open(os.path.join(APERTURES, "index.json")) as f:
+        pair = json.load(f)["pairs"][0]  # the bank's optimised pair
+    a, b = (os.path.splitext(pair[k])[0] for k in ("a", "b"))
+    return [("coded %s/%s" % (a, b[-1]) if a[:-1] == b[:-1] else "coded %s/%s" % (a, b), a, b, mid, mid),
             ("circular pair 1.5", "circular", "circular:0.6667", near, near),
             ("two focal planes", "circular", "circular", near, far)]
 
