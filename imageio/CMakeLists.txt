@@ -1,5 +1,5 @@
 psfcam_library(psfcam_imageio
-  SOURCES src/imageio.cpp
+  SOURCES src/imageio.cpp src/confined.cpp
   DEPS psfcam_opencv
   PRIVATE_DEPS TIFF::TIFF)
 # g++ 12 at -O3 reports a false -Wrestrict inside std::string concatenation (GCC bug 105329).

@@ -11,7 +11,7 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev
   clang libclang-rt-14-dev
   python3 python3-numpy python3-matplotlib python3-pymodbus
-  python3-scipy python3-skimage python3-tifffile enfuse
+  python3-scipy python3-skimage python3-tifffile enfuse libtiff-tools
   socat systemd ccache
 )
 

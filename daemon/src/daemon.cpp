@@ -2,10 +2,14 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
+#include <cctype>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
 
+#include "psfcam/daemon/budgets.hpp"
+#include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
@@ -43,6 +47,31 @@ RpcError from_session_error(const SessionError& e) {
     case SessionError::Kind::io: break;
   }
   return RpcError(ErrorCode::io_error, e.what(), {{"field", "params." + e.field()}});
+}
+
+// Names aperture.optimize writes under <data_dir>/apertures/: one plain file name component.
+bool valid_out_name(const std::string& name) {
+  if (name.empty() || name.size() > 64 || !std::isalnum(static_cast<unsigned char>(name[0]))) return false;
+  return std::all_of(name.begin(), name.end(),
+                     [](unsigned char c) { return std::isalnum(c) || c == '.' || c == '_' || c == '-'; });
+}
+
+// The searches' cost is population × generations criterion evaluations; refused past the budget
+// before the job is queued (defaults: 4000 × 80 single, 1000 × 30 pair).
+void check_optimize_budget(const json& q) {
+  const bool pair = q.value("pair", false);
+  const double population = q.value("population", pair ? 1000 : 4000),
+               generations = q.value("generations", pair ? 30 : 80);
+  const double budget = pair ? kMaxPairEvaluations : kMaxSingleEvaluations;
+  if (population * generations > budget)
+    throw RpcError(ErrorCode::limit_exceeded,
+                   std::string(pair ? "max_pair_evaluations" : "max_single_evaluations") +
+                       ": population x generations = " +
+                       std::to_string(static_cast<long long>(population * generations)) +
+                       " evaluations, the limit is " + std::to_string(static_cast<long long>(budget)),
+                   {{"limit", pair ? "max_pair_evaluations" : "max_single_evaluations"},
+                    {"value", budget},
+                    {"field", "params.population"}});
 }
 
 }  // namespace
@@ -396,13 +425,17 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     return {{"deleted", true}};
   }
   if (m == "pipeline.run") {
-    const fs::path dir = store_.path_of(p["session"]);
-    const json meta = read_json_file(dir / "meta.json");
+    const std::string id = p["session"];
+    const fs::path dir = store_.path_of(id);
+    const json meta = store_.read_meta(id);
     const std::string mode = meta.value("mode", "");
     const json params = p.value("params", json::object());
-    auto job = jobs_->submit("pipeline", "compute",
-                             [this, mode, dir, params](Job& j) { return pipeline_job(j, mode, dir.string(), params); },
-                             p["session"]);
+    auto job = jobs_->submit(
+        "pipeline", "compute",
+        [this, mode, dir, id, params](Job& j) {
+          return processing_job(j, mode, id, dir.string(), params, nullptr);
+        },
+        id);
     return {{"job", job->id}};
   }
   if (m == "pipeline.refocus") {
@@ -423,14 +456,8 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   }
   if (m == "aperture.upload") {
     if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
-    cv::Mat pat = p["pattern"].is_array() ? cv::Mat() : resolve_pattern(p["pattern"], cfg_, "params.pattern");
-    if (p["pattern"].is_array()) {
-      // Reuse the file loader's checks through a JSON round trip.
-      const fs::path tmp = store_.root() / ".upload-pattern.json";
-      std::ofstream(tmp) << json{{"pattern", p["pattern"]}}.dump();
-      pat = resolve_pattern(tmp.string(), cfg_, "params.pattern");
-      fs::remove(tmp);
-    }
+    const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
+                                                : resolve_pattern(p["pattern"], cfg_, "params.pattern");
     if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
     rig_.aperture->upload(p["slot"], pat);
     return {{"slot", p["slot"]}, {"size", pat.rows}};
@@ -441,22 +468,27 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     return {{"slot", p["slot"]}, {"stable_at_ns", t}};
   }
   if (m == "aperture.evaluate") {
-    json q = p;
-    for (auto& spec : q["patterns"]) spec = resolve_pattern_path(spec.get<std::string>(), cfg_);
+    std::vector<optics::AperturePattern> patterns;
+    for (std::size_t i = 0; i < p["patterns"].size(); ++i)
+      patterns.push_back(load_pattern(p["patterns"][i], cfg_, "params.patterns[" + std::to_string(i) + "]"));
     try {
-      return pipeline::evaluate_apertures(q);
+      return pipeline::evaluate_apertures(p, patterns);
     } catch (const pipeline::PipelineError& e) {
       throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
     }
   }
   if (m == "aperture.optimize") {
     json q = p;
+    check_optimize_budget(q);
     if (q.contains("out")) {
       const std::string name = q["out"];
-      if (name.find('/') != std::string::npos || name.find("..") != std::string::npos)
-        throw RpcError(ErrorCode::invalid_params, "params.out: a plain file name, stored under the data dir's apertures/",
-                       {{"field", "params.out"}});
-      fs::create_directories(store_.root() / "apertures");
+      if (!valid_out_name(name))
+        throw RpcError(
+            ErrorCode::invalid_params,
+            "params.out: expected a plain name of letters, digits, '.', '_' or '-' (at most 64, starting "
+            "with a letter or digit), stored under the data dir's apertures/",
+            {{"field", "params.out"}});
+      store_.ensure_dir("apertures");
       q["out"] = (store_.root() / "apertures" / (name + ".json")).string();
     }
     auto job = jobs_->submit("aperture.optimize", "compute", [this, q](Job& j) {
@@ -527,16 +559,54 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
   if (req.process && cfg_.run_pipeline_after_capture) {
     state_.transition(State::processing, req.mode + " pipeline");
     try {
-      result["pipeline"] = pipeline_job(job, req.mode, result["path"], json::object(), ctx.streamed);
-      ctx.streamed.reset();
+      result["pipeline"] =
+          processing_job(job, req.mode, result["session"], result["path"], json::object(), ctx.streamed);
     } catch (const RpcError& e) {
-      // The capture itself succeeded: report the pipeline failure, keep the session.
-      result["pipeline"] = {{"error", {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}}}};
-      events_.publish("warning", {{"job", job.id}, {"code", "pipeline_failed"}, {"message", e.what()}});
+      // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
+      state_.transition(State::idle,
+                        e.code() == ErrorCode::cancelled ? "processing cancelled" : "processing failed");
+      throw;
     }
   }
   state_.transition(State::idle, "capture done");
   return result;
+}
+
+// Runs the pipeline on a stored session and keeps its record truthful: a failure marks the
+// session `failed` and a cancel `cancelled` (frames kept, the capture's own status saved as
+// capture_status); a later successful run gives the capture's status back.
+json Daemon::processing_job(Job& job, const std::string& mode, const std::string& id, const std::string& dir,
+                            const json& params,
+                            std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed) {
+  const json meta = store_.read_meta(id);
+  const std::string capture_status = meta.value("capture_status", meta.value("status", "complete"));
+  try {
+    json report = pipeline_job(job, mode, dir, params, std::move(streamed));
+    if (job.cancel) throw RpcError(ErrorCode::cancelled, "processing cancelled", {{"session", id}});
+    if (meta.contains("capture_status")) store_.mark(id, capture_status, "", {{"processing", "done"}});
+    return report;
+  } catch (const RpcError& e) {
+    const bool cancelled = job.cancel || e.code() == ErrorCode::cancelled;
+    // A bad pipeline parameter is the request's fault, not the session's: its record stays.
+    const std::string field = e.data().value("field", "");
+    if (!cancelled && field.rfind("params.", 0) == 0) throw;
+    try {
+      store_.mark(id, cancelled ? "cancelled" : "failed",
+                  cancelled ? "processing was cancelled; the frames are kept"
+                            : std::string("processing failed: ") + e.what(),
+                  {{"capture_status", capture_status}, {"processing", cancelled ? "cancelled" : "failed"}});
+    } catch (const std::exception& w) {
+      spdlog::warn("session {}: the processing outcome could not be recorded: {}", id, w.what());
+    }
+    events_.publish("warning", {{"job", job.id},
+                                {"code", cancelled ? "processing_cancelled" : "pipeline_failed"},
+                                {"message", e.what()},
+                                {"session", id}});
+    json data = e.data();
+    data["session"] = id;
+    if (cancelled) throw RpcError(ErrorCode::cancelled, "processing cancelled", data);
+    throw RpcError(e.code(), e.what(), data);
+  }
 }
 
 json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params,

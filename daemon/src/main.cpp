@@ -1,8 +1,9 @@
 // psfcamd: the camera rig daemon. See docs/protocol.md for the socket API.
-#include <CLI/CLI.hpp>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
+#include <sys/stat.h>
 
+#include <CLI/CLI.hpp>
 #include <asio.hpp>
 #include <csignal>
 #include <cstdlib>
@@ -48,6 +49,9 @@ bool watchdog_enabled() {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // Sessions, apertures and logs are readable by the psfcam group and nobody else (0640 files,
+  // 0750 folders), whatever umask the daemon was started with.
+  ::umask(0027);
   psfcam::pipeline::keep_freed_buffers();
   CLI::App app{"psfcamd: PSF-engineered camera rig daemon"};
   std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, log_level;

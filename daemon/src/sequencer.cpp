@@ -4,21 +4,22 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <cstdio>
 #include <deque>
-#include <mutex>
 #include <fstream>
 #include <limits>
+#include <mutex>
+#include <opencv2/imgproc.hpp>
 #include <thread>
 
-#include <opencv2/imgproc.hpp>
-
+#include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/drivers/mock/mock.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
+#include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
-#include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/proto/protocol.hpp"
 #include "psfcam/proto/schema.hpp"
 
@@ -40,88 +41,7 @@ RpcError device_error(const drivers::DeviceError& e) {
                   {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
 }
 
-// ---- aperture patterns -------------------------------------------------------------------------
-
-fs::path default_bank(const config::DaemonConfig& cfg) {
-  if (!cfg.aperture_bank.empty()) return cfg.aperture_bank;
-  if (fs::exists("/usr/share/psfcam/apertures")) return "/usr/share/psfcam/apertures";
-  return fs::path(PSFCAM_SOURCE_APERTURE_BANK);
-}
-
-cv::Mat disc(int n, double radius_frac) {
-  cv::Mat p(n, n, CV_32F);
-  const double c = (n - 1) / 2.0, r = radius_frac * n / 2.0;
-  for (int y = 0; y < n; ++y)
-    for (int x = 0; x < n; ++x) p.at<float>(y, x) = std::hypot(x - c, y - c) <= r ? 1.f : 0.f;
-  return p;
-}
-
-cv::Mat pattern_from_json(const json& j, const std::string& what) {
-  const json& rows = j.is_array() ? j : j.value("pattern", json());
-  if (!rows.is_array() || rows.empty() || rows.size() > 256)
-    throw RpcError(ErrorCode::invalid_params, what + ": expected an N x N array of transmittances", {{"field", what}});
-  const int n = static_cast<int>(rows.size());
-  cv::Mat p(n, n, CV_32F);
-  for (int y = 0; y < n; ++y) {
-    if (!rows[static_cast<std::size_t>(y)].is_array() || rows[static_cast<std::size_t>(y)].size() != rows.size())
-      throw RpcError(ErrorCode::invalid_params, what + ": row " + std::to_string(y) + " is not of length " + std::to_string(n),
-                     {{"field", what}});
-    for (int x = 0; x < n; ++x) {
-      const auto& v = rows[static_cast<std::size_t>(y)][static_cast<std::size_t>(x)];
-      if (!v.is_number() || v.get<double>() < 0 || v.get<double>() > 1)
-        throw RpcError(ErrorCode::invalid_params, what + ": values must be numbers in [0, 1]", {{"field", what}});
-      p.at<float>(y, x) = v.get<float>();
-    }
-  }
-  return p;
-}
-
-cv::Mat pattern_from_file(const fs::path& file, const std::string& what) {
-  if (file.extension() == ".json") {
-    std::ifstream in(file);
-    json j = json::parse(in, nullptr, false);
-    if (j.is_discarded()) throw RpcError(ErrorCode::io_error, what + ": " + file.string() + " is not valid JSON", {{"path", file.string()}, {"field", what}});
-    return pattern_from_json(j, what);
-  }
-  try {
-    cv::Mat img = imageio::read_image(file);
-    if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
-    cv::Mat f;
-    img.convertTo(f, CV_32F, img.depth() == CV_16U ? 1.0 / 65535.0 : img.depth() == CV_8U ? 1.0 / 255.0 : 1.0);
-    if (f.rows != f.cols) throw RpcError(ErrorCode::invalid_params, what + ": pattern image must be square", {{"field", what}});
-    return f;
-  } catch (const imageio::ImageIoError& e) {
-    throw RpcError(ErrorCode::io_error, what + ": " + e.what(), {{"path", file.string()}, {"field", what}});
-  }
-}
-
 }  // namespace
-
-// Resolves a pattern spec: a file path, a bank id (<bank>/<id>.json or .png), or a built-in
-// (open, circular, circular-1.5 = a disc 1/1.5 the radius of circular).
-cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& what) {
-  if (spec == "open") return {};
-  if (spec == "circular") return disc(33, 1.0);
-  if (spec == "circular-1.5") return disc(33, 1.0 / 1.5);
-  const fs::path bank = default_bank(cfg);
-  for (const fs::path& cand : {fs::path(spec), bank / (spec + ".json"), bank / (spec + ".png")}) {
-    std::error_code ec;
-    if (fs::is_regular_file(cand, ec)) return pattern_from_file(cand, what);
-  }
-  throw RpcError(ErrorCode::not_found,
-                 what + ": no pattern '" + spec + "' (not a file, not in the bank " + bank.string() +
-                     ", not one of open, circular, circular-1.5)",
-                 {{"field", what}});
-}
-
-std::string resolve_pattern_path(const std::string& spec, const config::DaemonConfig& cfg) {
-  const fs::path bank = default_bank(cfg);
-  for (const fs::path& cand : {fs::path(spec), bank / (spec + ".json"), bank / (spec + ".png")}) {
-    std::error_code ec;
-    if (fs::is_regular_file(cand, ec)) return cand.string();
-  }
-  return spec;
-}
 
 json pattern_to_json(const cv::Mat& p) {
   json rows = json::array();
@@ -150,7 +70,7 @@ namespace {
 // Falls back to the circular aperture when the bank is empty, and says so in the plan.
 std::string bank_pattern_for_sigma(const config::DaemonConfig& cfg, double sigma) {
   try {
-    return pipeline::select_bank_pattern(sigma, default_bank(cfg)).string();
+    return pipeline::select_bank_pattern(sigma, aperture_bank(cfg)).string();
   } catch (const pipeline::PipelineError&) {
     return "circular";
   }
@@ -169,15 +89,48 @@ double frame_bytes(const config::DaemonConfig& cfg) {
   return static_cast<double>(o["width"].get<int>()) * o["height"].get<int>() * 2.0;
 }
 
-void check_common(const config::DaemonConfig& cfg, int frames, double free_disk_mb, Violations& v) {
+// A count as text: an integer while it is one, otherwise (a count far beyond any integer type) %.4g.
+std::string count_text(double n) {
+  if (n < 1e15) return std::to_string(static_cast<long long>(n));
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.4g", n);
+  return buf;
+}
+
+void check_common(const config::DaemonConfig& cfg, double frames, double free_disk_mb, Violations& v) {
   if (frames > cfg.limits.max_frames_per_stack)
-    v.add("max_frames_per_stack", std::to_string(frames) + " frames exceed the limit of " +
+    v.add("max_frames_per_stack", count_text(frames) + " frames exceed the limit of " +
                                       std::to_string(cfg.limits.max_frames_per_stack));
   const double need_mb = frames * frame_bytes(cfg) / (1024.0 * 1024.0) * 1.05 + 1.0;
   if (free_disk_mb - need_mb < cfg.limits.min_free_disk_mb)
-    v.add("min_free_disk_mb", "the capture needs " + std::to_string(static_cast<int>(need_mb)) + " MiB and would leave " +
-                                  std::to_string(static_cast<int>(free_disk_mb - need_mb)) + " MiB free (minimum " +
-                                  std::to_string(static_cast<int>(cfg.limits.min_free_disk_mb)) + " MiB)");
+    v.add("min_free_disk_mb",
+          "the capture needs " + count_text(need_mb) + " MiB and would leave " +
+              (need_mb < 1e15 ? std::to_string(static_cast<long long>(free_disk_mb - need_mb)) : "nothing") +
+              " MiB free (minimum " + std::to_string(static_cast<int>(cfg.limits.min_free_disk_mb)) +
+              " MiB)");
+}
+
+// The frame count of the sweep, in closed form, checked against max_frames_per_stack before any
+// frame is laid out: past the limit the request is refused with every limit the count breaks.
+void check_sweep_size(const optics::SweepRequest& r, const config::DaemonConfig& cfg, double free_disk_mb,
+                      Violations& v) {
+  double count = 0;
+  try {
+    count = optics::sweep_frame_count(r);
+  } catch (const std::invalid_argument& e) {
+    throw RpcError(ErrorCode::invalid_params, std::string("params: ") + e.what(), {{"field", "params"}});
+  }
+  if (count <= cfg.limits.max_frames_per_stack) return;
+  check_common(cfg, count, free_disk_mb, v);
+  throw RpcError(ErrorCode::limit_exceeded,
+                 "max_frames_per_stack: the sweep needs " + count_text(count) + " frames, the limit is " +
+                     std::to_string(cfg.limits.max_frames_per_stack) +
+                     " (raise coc_px or narrow the depth range)",
+                 {{"limit", "max_frames_per_stack"},
+                  {"field", "params.params"},
+                  {"frame_count", count},
+                  {"value", cfg.limits.max_frames_per_stack},
+                  {"violations", v.list}});
 }
 
 void check_exposure(const drivers::Rig& rig, double exposure_us, double gain_db, Violations& v) {
@@ -195,7 +148,8 @@ struct SweepSetup {
   optics::ActuatorEnvelope envelope;
 };
 
-SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig, Violations& v) {
+SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                       double free_disk_mb, Violations& v) {
   SweepSetup s;
   const json& o = cfg.rig["optics"];
   const json& p = req.params;
@@ -239,9 +193,11 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   } else {
     v.add("focus_actuator", "this rig has no focus actuator; a sweep needs one");
   }
+  check_sweep_size(r, cfg, free_disk_mb, v);
+  r.max_frames = cfg.limits.max_frames_per_stack;
   try {
     s.plan = optics::plan_sweep(r, env);
-  } catch (const std::invalid_argument& e) {
+  } catch (const std::logic_error& e) {
     throw RpcError(ErrorCode::invalid_params, std::string("params: ") + e.what(), {{"field", "params"}});
   }
   for (const auto& pv : s.plan.violations) v.add(pv.limit, pv.message);
@@ -287,7 +243,7 @@ json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, co
   json out{{"mode", req.mode}};
   const json& p = req.params;
   if (req.mode == "sweep") {
-    SweepSetup s = sweep_setup(req, cfg, rig, v);
+    SweepSetup s = sweep_setup(req, cfg, rig, free_disk_mb, v);
     check_common(cfg, s.plan.frame_count, free_disk_mb, v);
     out["frames"] = plan_frames_sweep(s);
     out["frame_count"] = s.plan.frame_count;
@@ -519,7 +475,7 @@ void prepare_renderer(drivers::Rig& rig, const std::vector<sim::OpticalState>& s
 json run_sweep(Run& run) {
   CaptureContext& ctx = run.ctx;
   Violations v;
-  SweepSetup s = sweep_setup(run.req, ctx.cfg, ctx.rig, v);
+  SweepSetup s = sweep_setup(run.req, ctx.cfg, ctx.rig, ctx.store.free_mb(), v);
   drivers::Camera& cam = *ctx.rig.camera;
   drivers::FocusActuator& focus = *ctx.rig.focus;
   const auto& plan = s.plan;
@@ -768,7 +724,7 @@ json run_pair(Run& run) {
         pat = resolve_pattern(used, ctx.cfg, field);
         run.warn("pattern_fallback", "the aperture bank has no " + specs[i].second + "; using " + used);
       }
-      if (pat.empty()) pat = disc(33, 1.0);
+      if (pat.empty()) pat = disc_pattern(33, 1.0);
       ctx.rig.aperture->upload(static_cast<int>(i), pat);
       apertures[specs[i].first] = {{"id", used}, {"slot", i}, {"pattern", pattern_to_json(pat)}};
       labels.push_back(specs[i].first);

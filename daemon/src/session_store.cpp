@@ -1,14 +1,18 @@
 #include "psfcam/daemon/session_store.hpp"
 
 #include <spdlog/spdlog.h>
-
+#include <sys/stat.h>
 #include <sys/statvfs.h>
+#include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <chrono>
+#include <cstdint>
 #include <ctime>
 #include <sstream>
 
+#include "psfcam/imageio/confined.hpp"
 #include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
@@ -84,6 +88,7 @@ SessionWriter::~SessionWriter() {
     } catch (...) {
     }
   }
+  if (on_closed_) on_closed_();
 }
 
 void SessionWriter::add_frame(const cv::Mat& image16, const nlohmann::json& record) {
@@ -130,10 +135,36 @@ void SessionWriter::finish(const std::string& status, const std::string& reason,
   fs::remove(dir_ / "frames.jsonl.partial", ec);
 }
 
+namespace {
+
+// The data dir and its folders are 0750 (owner psfcam, group readers): tightened when the daemon
+// owns a folder that is wider, left alone when it does not own it.
+void restrict_dir(const fs::path& dir) {
+  struct stat st {};
+  if (::lstat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode) || st.st_uid != ::geteuid()) return;
+  if ((st.st_mode & 07777) != kDataDirMode) ::chmod(dir.c_str(), kDataDirMode);
+}
+
+}  // namespace
+
 SessionStore::SessionStore(fs::path data_dir) : root_(std::move(data_dir)) {
   std::error_code ec;
   fs::create_directories(root_ / "sessions", ec);
   if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + (root_ / "sessions").string() + ": " + ec.message());
+  restrict_dir(root_);
+  restrict_dir(root_ / "sessions");
+}
+
+fs::path SessionStore::ensure_dir(const std::string& name) const {
+  const fs::path dir = root_ / name;
+  if (::mkdir(dir.c_str(), kDataDirMode) != 0 && errno != EEXIST)
+    throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + dir.string());
+  struct stat st {};
+  if (::lstat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode))
+    throw SessionError(SessionError::Kind::io, "data_dir",
+                       dir.string() + " is not a folder (a symlink is refused)");
+  restrict_dir(dir);
+  return dir;
 }
 
 std::unique_ptr<SessionWriter> SessionStore::create(const std::string& mode, nlohmann::json meta) {
@@ -148,14 +179,61 @@ std::unique_ptr<SessionWriter> SessionStore::create(const std::string& mode, nlo
     if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + dir.string() + ": " + ec.message());
   }
   meta["mode"] = mode;
-  return std::make_unique<SessionWriter>(dir, std::move(meta));
+  const std::string id = dir.filename().string();
+  auto writer = std::make_unique<SessionWriter>(dir, std::move(meta));
+  open_.insert(id);
+  writer->on_closed_ = [this, id] {
+    std::lock_guard lk(m_);
+    open_.erase(id);
+  };
+  return writer;
+}
+
+bool SessionStore::is_open(const std::string& id) const {
+  std::lock_guard lk(m_);
+  return open_.count(id) > 0;
+}
+
+nlohmann::json SessionStore::truthful(const std::string& id, nlohmann::json meta) const {
+  if (meta.value("status", "") == "capturing" && !is_open(id)) {
+    meta["status"] = "incomplete";
+    meta["status_reason"] = "the capture was cut off; its frames are recovered at the next capture or start";
+  }
+  return meta;
+}
+
+nlohmann::json SessionStore::read_meta(const std::string& id) const {
+  std::string text;
+  try {
+    text = imageio::read_file_confined(root_ / "sessions", id + "/meta.json", kMaxMetaBytes);
+  } catch (const imageio::NotFound&) {
+    throw SessionError(SessionError::Kind::not_found, "session", "session '" + id + "' has no meta.json");
+  } catch (const std::length_error& e) {
+    throw SessionError(SessionError::Kind::io, "session", "session '" + id + "': meta.json: " + e.what());
+  }
+  nlohmann::json j = nlohmann::json::parse(text, nullptr, false);
+  if (j.is_discarded())
+    throw SessionError(SessionError::Kind::io, "session",
+                       "session '" + id + "': meta.json is not valid JSON");
+  return j;
+}
+
+void SessionStore::mark(const std::string& id, const std::string& status, const std::string& reason,
+                        const nlohmann::json& extra) {
+  const fs::path dir = path_of(id);
+  std::lock_guard lk(meta_m_);
+  nlohmann::json meta = read_meta(id);
+  for (const auto& [k, v] : extra.items()) meta[k] = v;
+  meta["status"] = status;
+  meta["status_reason"] = reason;
+  imageio::atomic_write(dir / "meta.json", meta.dump(2) + "\n");
 }
 
 std::vector<std::string> SessionStore::recover() {
   std::vector<std::string> recovered;
   std::error_code ec;
   for (const auto& entry : fs::directory_iterator(root_ / "sessions", ec)) {
-    if (!entry.is_directory()) continue;
+    if (entry.is_symlink() || !entry.is_directory()) continue;
     try {
       if (recover_dir(entry.path())) recovered.push_back(entry.path().filename().string());
     } catch (const std::exception& e) {
@@ -169,7 +247,7 @@ std::vector<std::string> SessionStore::recover() {
 std::vector<std::string> SessionStore::recover(const std::vector<std::string>& ids) {
   std::vector<std::string> recovered;
   for (const auto& id : ids) {
-    if (!valid_id(id)) continue;
+    if (!valid_id(id) || fs::is_symlink(root_ / "sessions" / id)) continue;
     try {
       if (recover_dir(root_ / "sessions" / id)) recovered.push_back(id);
     } catch (const std::exception& e) {
@@ -225,26 +303,13 @@ bool SessionStore::recover_dir(const fs::path& dir) {
   const fs::path source = fs::exists(partial) ? partial : final_tif;
   std::size_t pages = 0;
   if (fs::exists(source)) {
-    std::vector<cv::Mat> frames;
-    try {
-      frames = imageio::read_tiff(source, /*allow_truncated=*/true);
-    } catch (const imageio::ImageIoError&) {
-      frames.clear();  // not one readable page
-    }
-    pages = std::min(frames.size(), records.size());
-    bool intact = false;
-    if (pages > 0 && pages == frames.size()) {
-      try {
-        intact = imageio::read_tiff(source, /*allow_truncated=*/false).size() == pages;
-      } catch (const imageio::ImageIoError&) {
-      }
-    }
-    if (pages > 0 && intact) {
-      if (source == partial) fs::rename(partial, final_tif);  // as it is: no copy, no extra space
-    } else if (pages > 0) {
-      frames.resize(pages);
-      // Throws on a full disk: nothing is removed and the session is tried again later.
-      imageio::write_tiff(final_tif, frames, "psfcam session " + dir.filename().string());
+    // The pages that read back whole and have their record; the file is kept in place (no copy,
+    // no extra space on a full disk) and sealed after the last of them, so a page cut off before
+    // its directory reached the disk leaves no dangling next-page offset behind.
+    pages = std::min(imageio::readable_tiff_pages(source), records.size());
+    if (pages > 0) {
+      imageio::seal_tiff(source, pages);  // throws on a full disk: tried again later
+      if (source == partial) fs::rename(partial, final_tif);
     }
   }
   records.resize(std::min(records.size(), pages));
@@ -263,7 +328,10 @@ bool SessionStore::recover_dir(const fs::path& dir) {
 fs::path SessionStore::path_of(const std::string& id) const {
   if (!valid_id(id)) throw SessionError(SessionError::Kind::invalid_path, "session", "session: '" + id + "' is not a session id");
   fs::path dir = root_ / "sessions" / id;
-  if (!fs::is_directory(dir)) throw SessionError(SessionError::Kind::not_found, "session", "no session '" + id + "'");
+  // A symlink is never a session folder (it could point anywhere): the same error as a missing one.
+  std::error_code ec;
+  if (!fs::is_directory(fs::symlink_status(dir, ec)))
+    throw SessionError(SessionError::Kind::not_found, "session", "no session '" + id + "'");
   return dir;
 }
 
@@ -271,16 +339,17 @@ nlohmann::json SessionStore::list(std::size_t limit) const {
   std::vector<std::pair<std::string, nlohmann::json>> rows;
   std::error_code ec;
   for (const auto& entry : fs::directory_iterator(root_ / "sessions", ec)) {
-    if (!entry.is_directory()) continue;
+    if (entry.is_symlink() || !entry.is_directory()) continue;
+    const std::string id = entry.path().filename().string();
     nlohmann::json meta;
     try {
-      meta = read_json_file(entry.path() / "meta.json");
+      meta = truthful(id, read_meta(id));
     } catch (const SessionError&) {
       continue;
     }
     std::uint64_t bytes = 0;
     for (const auto& f : fs::directory_iterator(entry.path(), ec))
-      if (f.is_regular_file()) bytes += f.file_size();
+      if (f.is_regular_file() && !f.is_symlink()) bytes += f.file_size();
     rows.emplace_back(entry.path().filename().string(),
                       nlohmann::json{{"session", entry.path().filename().string()},
                                      {"mode", meta.value("mode", "")},
@@ -301,33 +370,41 @@ nlohmann::json SessionStore::describe(const std::string& id) const {
   std::error_code ec;
   std::vector<fs::path> paths;
   for (const auto& f : fs::recursive_directory_iterator(dir, ec))
-    if (f.is_regular_file()) paths.push_back(f.path());
+    if (!f.is_symlink() && f.is_regular_file()) paths.push_back(f.path());
   std::sort(paths.begin(), paths.end());
   for (const auto& p : paths) files.push_back({{"name", fs::relative(p, dir).string()}, {"bytes", fs::file_size(p, ec)}});
-  return {{"session", id}, {"path", dir.string()}, {"meta", read_json_file(dir / "meta.json")}, {"files", files}};
+  return {{"session", id}, {"path", dir.string()}, {"meta", truthful(id, read_meta(id))}, {"files", files}};
 }
 
 nlohmann::json SessionStore::read(const std::string& id, const std::string& file, std::uint64_t offset,
                                   std::size_t length) const {
-  const fs::path dir = fs::weakly_canonical(path_of(id));
-  const fs::path rel(file);
-  if (rel.is_absolute() || file.find('\0') != std::string::npos)
-    throw SessionError(SessionError::Kind::invalid_path, "file", "file: must be a path relative to the session");
-  std::error_code ec;
-  const fs::path target = fs::weakly_canonical(dir / rel, ec);
-  // The resolved path (symlinks followed) must stay inside the session folder.
-  const auto [d, t] = std::mismatch(dir.begin(), dir.end(), target.begin(), target.end());
-  if (ec || d != dir.end() || target == dir)
-    throw SessionError(SessionError::Kind::invalid_path, "file", "file: '" + file + "' is outside the session");
-  if (!fs::is_regular_file(target))
+  path_of(id);
+  const auto rel = imageio::plain_relative(file);
+  if (!rel)
+    throw SessionError(SessionError::Kind::invalid_path, "file",
+                       "file: must be a plain path relative to the session");
+  // Opened below the session folder without following any symlink; a FIFO or device is refused
+  // like a missing file.
+  std::uint64_t size = 0;
+  imageio::Fd fd;
+  try {
+    fd = imageio::open_file_confined(root_ / "sessions", id + "/" + rel->string(), UINT64_MAX, size);
+  } catch (const imageio::NotFound&) {
     throw SessionError(SessionError::Kind::not_found, "file", "file: no file '" + file + "' in session " + id);
-  const std::uint64_t size = fs::file_size(target);
-  if (offset > size) throw SessionError(SessionError::Kind::invalid_path, "offset", "offset: beyond the end of the file (" + std::to_string(size) + " bytes)");
-  std::ifstream in(target, std::ios::binary);
-  in.seekg(static_cast<std::streamoff>(offset));
+  }
+  if (offset > size)
+    throw SessionError(SessionError::Kind::invalid_path, "offset",
+                       "offset: beyond the end of the file (" + std::to_string(size) + " bytes)");
   std::string data(static_cast<std::size_t>(std::min<std::uint64_t>(length, size - offset)), '\0');
-  in.read(data.data(), static_cast<std::streamsize>(data.size()));
-  data.resize(static_cast<std::size_t>(in.gcount()));
+  std::size_t done = 0;
+  while (done < data.size()) {
+    const ssize_t n =
+        ::pread(fd.get(), data.data() + done, data.size() - done, static_cast<off_t>(offset + done));
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) break;
+    done += static_cast<std::size_t>(n);
+  }
+  data.resize(done);
   return {{"data", proto::base64_encode(data)},
           {"offset", offset},
           {"length", data.size()},

@@ -4,14 +4,14 @@
 #include <tiffio.h>
 #include <unistd.h>
 
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <vector>
 
 namespace psfcam::imageio {
 namespace fs = std::filesystem;
@@ -203,6 +203,58 @@ std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
   }
   TIFFClose(tif);
   return pages;
+}
+
+std::size_t readable_tiff_pages(const fs::path& path) {
+  TIFF* tif = TIFFOpen(path.c_str(), "r");
+  if (!tif) return 0;
+  std::size_t pages = 0;
+  std::vector<unsigned char> row;
+  do {
+    const tmsize_t line = TIFFScanlineSize(tif);
+    uint32_t h = 0;
+    if (line <= 0 || !TIFFGetField(tif, TIFFTAG_IMAGELENGTH, &h) || h == 0) break;
+    row.resize(static_cast<std::size_t>(line));
+    bool whole = true;
+    for (uint32_t y = 0; y < h && whole; ++y) whole = TIFFReadScanline(tif, row.data(), y, 0) >= 0;
+    if (!whole) break;
+    ++pages;
+  } while (TIFFReadDirectory(tif));
+  TIFFClose(tif);
+  return pages;
+}
+
+void seal_tiff(const fs::path& path, std::size_t pages) {
+  if (pages == 0) throw ImageIoError(path, "a TIFF keeps at least one page");
+  TIFF* tif = TIFFOpen(path.c_str(), "r");
+  if (!tif) throw ImageIoError(path, "not a readable TIFF: " + g_tiff_error);
+  const bool ok = TIFFSetDirectory(tif, static_cast<tdir_t>(pages - 1)) == 1;
+  const std::uint64_t ifd = TIFFCurrentDirOffset(tif);
+  const bool big = TIFFIsBigTIFF(tif) != 0;
+  TIFFClose(tif);
+  if (!ok || ifd == 0) throw ImageIoError(path, "has no page " + std::to_string(pages - 1));
+  // The directory: an entry count (2 bytes, BigTIFF 8), the entries (12 bytes, BigTIFF 20), then
+  // the offset of the next directory (4 bytes, BigTIFF 8).
+  const int fd = ::open(path.c_str(), O_RDWR | O_NOFOLLOW | O_CLOEXEC);
+  if (fd < 0) throw ImageIoError(path, std::string("cannot open: ") + std::strerror(errno));
+  unsigned char order[2] = {}, count_bytes[8] = {};
+  const std::size_t count_size = big ? 8 : 2;
+  bool done =
+      ::pread(fd, order, 2, 0) == 2 &&
+      ::pread(fd, count_bytes, count_size, static_cast<off_t>(ifd)) == static_cast<ssize_t>(count_size);
+  const bool little = order[0] == 'I';  // "II": little-endian file, "MM": big-endian
+  std::uint64_t count = 0;
+  for (std::size_t i = 0; i < count_size; ++i)
+    count = (count << 8) | count_bytes[little ? count_size - 1 - i : i];
+  const std::uint64_t next_at = ifd + count_size + count * (big ? 20 : 12);
+  const unsigned char zero[8] = {};
+  done = done && ::pwrite(fd, zero, big ? 8 : 4, static_cast<off_t>(next_at)) == (big ? 8 : 4) &&
+         ::fsync(fd) == 0;
+  const int err = errno;
+  ::close(fd);
+  if (!done)
+    throw ImageIoError(path,
+                       std::string("cannot rewrite the last page's next offset: ") + std::strerror(err));
 }
 
 cv::Mat read_image(const fs::path& path) {

@@ -193,7 +193,22 @@ void check_timing(const SweepRequest& r, SweepPlan& plan) {
   plan.suggestions.push_back(format("split the range into %g sweeps of at most %.4g s each", sweeps, budget_s));
 }
 
+// Enough constant steps from the far anchor to reach the near anchor (the first frame overshoots
+// towards near by less than one step). A double: a tiny step gives a count far beyond int.
+double frame_count_for(const Anchors& anchors, double step_mm) {
+  const double span_mm = anchors.u_near_mm - anchors.u_far_mm;
+  return span_mm > 0 ? std::ceil(span_mm / step_mm - 1e-9) + 1 : 1;
+}
+
 }  // namespace
+
+double sweep_frame_count(const SweepRequest& request) {
+  validate(request);
+  const double coc_mm = request.coc_px * request.pixel_pitch_um * 1e-3;
+  const double step_mm = 2 * coc_mm * request.f_number;  // eq 6.11
+  return frame_count_for(sweep_anchors(request, coc_mm * request.f_number / request.focal_length_mm),
+                         step_mm);
+}
 
 SweepPlan plan_sweep(const SweepRequest& request, const std::optional<ActuatorEnvelope>& actuator) {
   validate(request);
@@ -208,10 +223,11 @@ SweepPlan plan_sweep(const SweepRequest& request, const std::optional<ActuatorEn
 
   const double k = plan.coc_mm * n / f;
   const Anchors anchors = sweep_anchors(request, k);
-  const double span_mm = anchors.u_near_mm - anchors.u_far_mm;
-  // Enough constant steps from the far anchor to reach the near anchor (the first frame overshoots
-  // towards near by less than one step).
-  plan.frame_count = span_mm > 0 ? static_cast<int>(std::ceil(span_mm / plan.step_mm - 1e-9)) + 1 : 1;
+  const double count = frame_count_for(anchors, plan.step_mm);
+  if (!(count <= request.max_frames))
+    throw std::length_error(
+        format("the sweep needs %.4g frames, more than the %g allowed", count, request.max_frames));
+  plan.frame_count = static_cast<int>(count);
   plan.total_time_s = plan.frame_count / p;
   plan.u_end_mm = anchors.u_far_mm;
   plan.u_start_mm = anchors.u_far_mm + (plan.frame_count - 1) * plan.step_mm;

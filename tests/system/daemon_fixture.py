@@ -148,3 +148,27 @@ def wait_for_frames(client, count, timeout):
         ev = client.next_event(1.0)
         if ev and ev["method"] == "event.frame":
             seen += 1
+
+
+def tifffile_warnings(path):
+    """Pages tifffile reads and the warnings it logs (run in a subprocess: tifffile logs, not raises)."""
+    code = ("import logging, sys, warnings, tifffile\n"
+            "logging.basicConfig(level=logging.WARNING, stream=sys.stdout, format='LOG %(message)s')\n"
+            "warnings.simplefilter('always')\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    with tifffile.TiffFile(sys.argv[1]) as t:\n"
+            "        n = len(t.pages); t.asarray(key=n - 1)\n"
+            "print('PAGES', n)\n"
+            "for x in w: print('LOG', x.message)\n")
+    # Debian's python3-tifffile (scripts/install-deps.sh), whichever python runs the tests.
+    r = subprocess.run(["/usr/bin/python3", "-c", code, path], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    pages = int([l for l in r.stdout.splitlines() if l.startswith("PAGES")][0].split()[1])
+    logs = [l for l in (r.stdout + r.stderr).splitlines() if l.startswith("LOG") or "warn" in l.lower()]
+    return pages, logs
+
+
+def tiffinfo_messages(path):
+    """libtiff's own reader: tiffinfo prints its warnings and errors on stderr."""
+    r = subprocess.run(["tiffinfo", path], capture_output=True, text=True, timeout=60)
+    return r.stdout.count("TIFF Directory at offset"), r.stderr.strip()

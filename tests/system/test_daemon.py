@@ -10,7 +10,7 @@ import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, run_cli, small_rig, wait_for_frames, wait_until
+from daemon_fixture import Daemon, run_cli, small_rig, tiffinfo_messages, tifffile_warnings, wait_for_frames, wait_until
 
 
 def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
@@ -309,9 +309,15 @@ class DaemonLimits(unittest.TestCase):
         d = Daemon(overrides={"limits": {"max_frames_per_stack": 5, "min_free_disk_mb": 1e12}}).start()
         try:
             with d.client() as c:
-                plan = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.4}})
-                limits = {v["limit"] for v in plan["violations"]}
+                # Past max_frames_per_stack the plan is refused before any frame is laid out; the
+                # refusal still names every limit the frame count breaks.
+                with self.assertRaises(psfcam.RpcError) as e:
+                    c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.4}})
+                self.assertEqual((e.exception.name, e.exception.data["limit"]), ("limit_exceeded", "max_frames_per_stack"))
+                limits = {v["limit"] for v in e.exception.data["violations"]}
                 self.assertLessEqual({"max_frames_per_stack", "min_free_disk_mb"}, limits)
+                plan = c.call("capture.plan", {"mode": "coded_pair"})
+                self.assertIn("min_free_disk_mb", {v["limit"] for v in plan["violations"]})
                 with self.assertRaises(psfcam.RpcError) as e:
                     c.call("capture.start", {"mode": "sweep", "params": {"z_min_m": 0.4}})
                 self.assertEqual(e.exception.name, "limit_exceeded")
@@ -490,6 +496,9 @@ class FullDisk(unittest.TestCase):
                 run_cli(d.sock, "-q", "get", cut, "frames.tif", dest, check=True)
                 self.assertEqual(os.path.getsize(dest), os.path.getsize(path))
                 self.assertGreaterEqual(os.path.getsize(path), saved * 320 * 256 * 2)
+                # Sealed after its last whole page: both readers see exactly those, without warnings.
+                self.assertEqual(tifffile_warnings(path), (saved, []))
+                self.assertEqual(tiffinfo_messages(path), (saved, ""))
                 # Either the failed finish left it for recovery (and the warning says so), or the
                 # final meta.json still fitted and it was finished as incomplete at once.
                 codes = [w.get("code") for w in warnings]

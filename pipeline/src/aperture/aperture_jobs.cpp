@@ -109,6 +109,13 @@ nlohmann::json evaluate_apertures(const nlohmann::json& params) {
     if (!v.is_string()) throw PipelineError(field, "expected a pattern name or file path");
     patterns.push_back(load_named(v.get<std::string>(), field));
   }
+  return evaluate_apertures(params, patterns);
+}
+
+nlohmann::json evaluate_apertures(const nlohmann::json& params,
+                                  const std::vector<optics::AperturePattern>& patterns) {
+  check_object(params);
+  if (patterns.empty()) throw PipelineError("params.patterns", "expected a non-empty list of patterns");
   const CriterionSettings s = single_settings(params);
   const bool slices = get_bool(params, "slices", false);
   coded::ApertureCriterion crit(s);

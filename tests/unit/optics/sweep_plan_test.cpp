@@ -206,5 +206,43 @@ TEST(SweepPlan, RejectsNonsenseNamingTheParameter) {
   EXPECT_THROW(plan_sweep(SweepRequest{}, a), std::invalid_argument);
 }
 
+TEST(SweepPlan, ClosedFormFrameCountMatchesThePlan) {
+  for (double coc : {0.5, 1.0, 2.0, 7.0}) {
+    for (double z_max : {kInf, 5.0, 0.6}) {
+      SweepRequest request;
+      request.coc_px = coc;
+      request.z_max_m = z_max;
+      EXPECT_EQ(sweep_frame_count(request), plan_sweep(request).frame_count) << coc << " " << z_max;
+    }
+  }
+}
+
+TEST(SweepPlan, TinyCircleOfConfusionIsCountedNotBuilt) {
+  // 1e-4 px: c·N/f ≈ 3e-8, so the span is v(0.4 m) − f (eq 6.3–6.4 with k → 0) in steps of 2cN
+  // (eq 6.11): about 336 000 frames. 1e-300 px: far beyond int, still finite as a double.
+  SweepRequest request;
+  request.coc_px = 1e-4;
+  const double step_mm = 2 * 1e-4 * request.pixel_pitch_um * 1e-3 * request.f_number;
+  const double span_mm = lens_sensor_for_focus_mm(request.focal_length_mm, 0.4) - request.focal_length_mm;
+  EXPECT_NEAR(sweep_frame_count(request), span_mm / step_mm + 1, 2.0);
+  request.coc_px = 1e-300;
+  const double n = sweep_frame_count(request);
+  EXPECT_TRUE(std::isfinite(n));
+  EXPECT_GT(n, 1e290);
+  // plan_sweep refuses before reserving anything (a reserve of that size would throw length_error
+  // from std::vector or exhaust memory; the message names the count instead).
+  request.max_frames = 1000;
+  try {
+    plan_sweep(request);
+    FAIL() << "expected length_error";
+  } catch (const std::length_error& e) {
+    EXPECT_NE(std::string(e.what()).find("1000 allowed"), std::string::npos) << e.what();
+  }
+  request.coc_px = 1e-4;
+  EXPECT_THROW(plan_sweep(request), std::length_error);
+  request.max_frames = 400000;
+  EXPECT_EQ(plan_sweep(request).frames.size(), static_cast<std::size_t>(sweep_frame_count(request)));
+}
+
 }  // namespace
 }  // namespace psfcam::optics

@@ -63,6 +63,9 @@ class Daemon {
   drivers::Device* device(const std::string& name);
   std::vector<drivers::Device*> devices();
   nlohmann::json capture_job(Job& job, const struct CaptureRequest& req);
+  nlohmann::json processing_job(Job& job, const std::string& mode, const std::string& session,
+                                const std::string& session_dir, const nlohmann::json& params,
+                                std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed);
   nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params,
                               std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);

@@ -68,12 +68,7 @@ struct CaptureContext {
 // session, if created, is always finished (complete / incomplete / failed) before it returns.
 nlohmann::json run_capture(const CaptureRequest& req, CaptureContext& ctx);
 
-// An aperture pattern from a spec: a file (.json or image), a bank id, or a built-in (open,
-// circular, circular-1.5). CV_32FC1 in [0,1]; empty for "open". RpcError naming `field` otherwise.
-cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& field);
 nlohmann::json pattern_to_json(const cv::Mat& pattern);
-// A pattern spec as a file path when it names a file or a bank entry; unchanged otherwise (built-in ids).
-std::string resolve_pattern_path(const std::string& spec, const config::DaemonConfig& cfg);
 
 // Places sweep frames in schedule slots from their measured position along the sweep (mm from the
 // first slot's position, in the sweep's direction). A free-running camera's frames fall at an

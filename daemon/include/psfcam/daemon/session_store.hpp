@@ -5,20 +5,25 @@
 // turns any session still marked `capturing` into an `incomplete` one with the frames that reached
 // the disk: never a corrupt file.
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <optional>
+#include <set>
 #include <string>
 #include <vector>
 
 #include "psfcam/imageio/imageio.hpp"
 
 namespace psfcam::daemon {
+
+// Mode of the data dir and the folders in it (with the daemon's umask 0027, files are 0640).
+constexpr unsigned kDataDirMode = 0750;
+constexpr std::uint64_t kMaxMetaBytes = 64u << 20;  // meta.json of a session (per-frame records)
 
 class SessionError : public std::runtime_error {
  public:
@@ -59,6 +64,8 @@ class SessionWriter {
   std::ofstream jsonl_;
   std::vector<nlohmann::json> records_;
   bool finished_ = false;
+  std::function<void()> on_closed_;  // set by SessionStore::create
+  friend class SessionStore;
 };
 
 class SessionStore {
@@ -78,6 +85,15 @@ class SessionStore {
   // A session a failed finish left behind; recover_deferred() retries those (returns the recovered).
   void defer_recovery(const std::string& id);
   std::vector<std::string> recover_deferred();
+  // A folder <data_dir>/NAME (0750), created when missing; refuses a symlink or a non-folder.
+  std::filesystem::path ensure_dir(const std::string& name) const;
+  // Rewrites the session's status and status_reason (and `extra` keys) in meta.json, atomically.
+  void mark(const std::string& id, const std::string& status, const std::string& reason,
+            const nlohmann::json& extra = nlohmann::json::object());
+  // meta.json of a session, read without following symlinks.
+  nlohmann::json read_meta(const std::string& id) const;
+  // True while a SessionWriter of this session exists (its capture is running).
+  bool is_open(const std::string& id) const;
 
   nlohmann::json list(std::size_t limit) const;
   nlohmann::json describe(const std::string& id) const;
@@ -91,10 +107,15 @@ class SessionStore {
 
  private:
   bool recover_dir(const std::filesystem::path& dir);
+  // A meta.json still saying "capturing" for a session no capture is writing is reported as
+  // incomplete (the capture was cut off; recovery rewrites the file at the next capture or start).
+  nlohmann::json truthful(const std::string& id, nlohmann::json meta) const;
   std::filesystem::path root_;
   mutable std::mutex m_;
   unsigned seq_ = 0;
   std::vector<std::string> deferred_;
+  std::set<std::string> open_;
+  mutable std::mutex meta_m_;  // serialises mark()'s read-modify-write of meta.json
 };
 
 nlohmann::json read_json_file(const std::filesystem::path& file);

@@ -40,6 +40,16 @@ inline void write_tiff(const std::filesystem::path& path, const cv::Mat& image,
 // some complete pages returns those pages when `allow_truncated` is true.
 std::vector<cv::Mat> read_tiff(const std::filesystem::path& path, bool allow_truncated = false);
 
+// How many leading pages of a TIFF read back whole (every row of each), one page in memory at a
+// time; 0 when the file is not a readable TIFF. For recovering a stack cut off while appending.
+std::size_t readable_tiff_pages(const std::filesystem::path& path);
+
+// Makes a TIFF end after its first `pages` pages (pages >= 1) in place: the next-page offset of
+// page `pages` - 1 becomes 0, so a directory chain left dangling by a cut-off append (a page whose
+// directory never reached the disk) no longer points past what is there. Readers (libtiff,
+// tifffile) then see exactly `pages` pages without warnings. Throws ImageIoError.
+void seal_tiff(const std::filesystem::path& path, std::size_t pages);
+
 // Any single image OpenCV or libtiff can read, unchanged depth (8 or 16 bit, grey or colour).
 cv::Mat read_image(const std::filesystem::path& path);
 

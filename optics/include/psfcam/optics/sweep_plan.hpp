@@ -33,6 +33,8 @@ struct SweepRequest {
   double exposure_s = 0;
   // Optional limit on the whole sweep's duration (e.g. to bound scene motion within one sweep).
   std::optional<double> max_total_time_s;
+  // plan_sweep refuses (std::length_error) a sweep of more frames than this before building any.
+  int max_frames = 1'000'000;
 };
 
 // The actuator as the rig profile describes it; actuator units map to lens-sensor distance by
@@ -85,6 +87,13 @@ struct SweepPlan {
 // frame rate, z_min_m not beyond the focal length, z_max_m <= z_min_m, exposure_s < 0, an envelope
 // with max_mm <= min_mm, non-positive speed/acceleration or mm_per_unit == 0).
 // Physical limits that the request exceeds are reported in SweepPlan::violations, never thrown.
+// Throws std::length_error when the sweep needs more than request.max_frames frames (see
+// sweep_frame_count), before any frame is built.
 SweepPlan plan_sweep(const SweepRequest& request, const std::optional<ActuatorEnvelope>& actuator = std::nullopt);
+
+// The number of frames plan_sweep would lay out, in closed form (eq 6.11 steps between the two
+// DOF anchors) and as a double, so a request of astronomically many frames (a tiny coc_px) is
+// counted without building them. Validates like plan_sweep (std::invalid_argument).
+double sweep_frame_count(const SweepRequest& request);
 
 }  // namespace psfcam::optics

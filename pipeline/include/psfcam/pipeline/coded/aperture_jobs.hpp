@@ -19,16 +19,22 @@
 //   → {"pattern": [[...]], "R", "curve": [best so far per generation],
 //      "curve_evaluations": [cumulative evaluations], "evaluations", "seconds", ...}
 
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <filesystem>
 #include <functional>
+#include <nlohmann/json.hpp>
 #include <string>
+#include <vector>
+
+#include "psfcam/optics/aperture.hpp"
 
 namespace psfcam::pipeline {
 
 nlohmann::json evaluate_apertures(const nlohmann::json& params);
+// The same for patterns the caller has loaded (params["patterns"] is then not read): the daemon
+// reads client-named files itself, confined to its allowed folders.
+nlohmann::json evaluate_apertures(const nlohmann::json& params,
+                                  const std::vector<optics::AperturePattern>& patterns);
 
 // progress(fraction 0..1, {"generation", "evaluations", "best"}) after each generation.
 nlohmann::json optimize_aperture(const nlohmann::json& params,
