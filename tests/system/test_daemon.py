@@ -81,10 +81,14 @@ class DaemonBasics(unittest.TestCase):
             self.assertTrue(plan["feasible"], plan["violations"])
             self.assertGreaterEqual(plan["frame_count"], 15)
             self.assertEqual(len(plan["frames"]), plan["frame_count"])
-            # 10 cm to infinity at 120 fps needs more than the 400-frame limit? no: but it breaks travel.
-            bad = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.012, "frame_rate_hz": 120}})
+            # 5 cm to infinity: about 160 frames, within the 400-frame limit, but beyond the travel.
+            bad = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.05, "frame_rate_hz": 120}})
             self.assertFalse(bad["feasible"])
-            self.assertTrue(any(v["limit"] for v in bad["violations"]))
+            self.assertIn("travel", {v["limit"] for v in bad["violations"]})
+            # 12 mm: about 2200 frames, refused before they are laid out.
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": 0.012, "frame_rate_hz": 120}})
+            self.assertEqual(e.exception.data["limit"], "max_frames_per_stack")
             with self.assertRaises(psfcam.RpcError) as e:
                 c.call("capture.plan", {"mode": "sweep", "params": {"frame_rate_hz": "fast"}})
             self.assertEqual(e.exception.data["field"], "params.params.frame_rate_hz")
