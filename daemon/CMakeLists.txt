@@ -3,7 +3,7 @@ list(REMOVE_ITEM PSFCAM_DAEMON_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/src/main.cpp)
 psfcam_library(psfcam_daemon_core
   SOURCES ${PSFCAM_DAEMON_SOURCES}
   DEPS psfcam_proto psfcam_config psfcam_drivers psfcam_pipeline psfcam_optics psfcam_imageio
-       psfcam_asio spdlog::spdlog)
+       psfcam_web psfcam_asio spdlog::spdlog)
 if(PSFCAM_WITH_SYSTEMD)
   target_link_libraries(psfcam_daemon_core PRIVATE PkgConfig::SYSTEMD)
   target_compile_definitions(psfcam_daemon_core PRIVATE PSFCAM_HAVE_SYSTEMD=1)

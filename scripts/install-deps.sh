@@ -13,6 +13,7 @@ packages=(
   python3 python3-numpy python3-matplotlib python3-pymodbus
   python3-scipy python3-skimage python3-tifffile enfuse libtiff-tools
   socat systemd ccache
+  libboost-dev chromium chromium-driver python3-selenium python3-websocket
 )
 
 missing=()

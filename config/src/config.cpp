@@ -1,5 +1,7 @@
 #include "psfcam/config/config.hpp"
 
+#include <arpa/inet.h>
+
 #include <algorithm>
 #include <fstream>
 #include <sstream>
@@ -144,6 +146,9 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
     if (c.tcp_token.size() < 16)
       throw ConfigError(fname, "tcp.token", "TCP is enabled, so a token of at least 16 characters is required");
   }
+  c.http_enabled = j["http"]["enabled"];
+  c.http_listen = j["http"]["listen"];
+  if (c.http_enabled) check_http_listen(c, "http.listen", fname);
   c.run_pipeline_after_capture = j["pipeline"]["run_after_capture"];
   c.pipeline_threads = j["pipeline"]["threads"];
   const fs::path base = file.empty() ? fs::current_path() : file.parent_path();
@@ -165,6 +170,31 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
     c.rig_source = rig;
   }
   return c;
+}
+
+void check_http_listen(const DaemonConfig& c, const std::string& field, const std::string& file) {
+  std::string host;
+  try {
+    host = parse_host_port(c.http_listen, field).first;
+  } catch (const ConfigError& e) {
+    const std::string what = e.what(), prefix = field + ": ";
+    throw ConfigError(file, field, what.rfind(prefix, 0) == 0 ? what.substr(prefix.size()) : what);
+  }
+  unsigned char addr[16] = {};
+  bool loopback = false;
+  if (::inet_pton(AF_INET, host.c_str(), addr) == 1) {
+    loopback = addr[0] == 127;
+  } else if (::inet_pton(AF_INET6, host.c_str(), addr) == 1) {
+    static const unsigned char one[16] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1};
+    loopback = std::equal(addr, addr + 16, one);
+  } else {
+    throw ConfigError(file, field, "'" + host + "' is not an IP address");
+  }
+  if (!loopback && c.tcp_token.size() < 16)
+    throw ConfigError(file, field,
+                      "'" + host +
+                          "' is beyond the loopback: set tcp.token (at least 16 characters), which every "
+                          "state-changing method from the viewer then needs");
 }
 
 DaemonConfig load_daemon_config(const fs::path& file) { return parse_daemon_config(read_file(file), file); }

@@ -271,6 +271,11 @@ std::string Daemon::handle(const std::string& line, ClientInfo& client) {
     if (!client.authenticated && req.method != "system.hello")
       throw RpcError(ErrorCode::unauthorized, "this TCP connection must start with system.hello carrying the token",
                      {{"field", "params.token"}});
+    if (client.read_only && !proto::is_read_only(req.method) &&
+        proto::method_schema()["methods"].contains(req.method))
+      throw RpcError(ErrorCode::unauthorized,
+                     req.method + " changes state: send system.hello with the token first",
+                     {{"field", "params.token"}, {"method", req.method}});
     const json params = proto::validate_params(req.method, req.params);
     json result = dispatch(req.method, params, client);
     if (req.is_notification) return "";
@@ -303,6 +308,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
       if (cfg_.tcp_token.empty() || p.value("token", "") != cfg_.tcp_token)
         throw RpcError(ErrorCode::unauthorized, "missing or wrong token", {{"field", "params.token"}});
       client.authenticated = true;
+      client.read_only = false;
     }
     client.name = p.value("client", "");
     return {{"protocol", proto::kProtocolVersion},

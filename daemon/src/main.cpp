@@ -12,6 +12,7 @@
 
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/daemon.hpp"
+#include "psfcam/daemon/http_bridge.hpp"
 #include "psfcam/daemon/server.hpp"
 #include "psfcam/pipeline/allocator.hpp"
 
@@ -54,11 +55,12 @@ int main(int argc, char** argv) {
   ::umask(0027);
   psfcam::pipeline::keep_freed_buffers();
   CLI::App app{"psfcamd: PSF-engineered camera rig daemon"};
-  std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, log_level;
+  std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, http, log_level;
   app.add_option("--config", config_file, "daemon config file (JSON)")->capture_default_str();
   app.add_option("--socket", socket_path, "Unix socket path (overrides the config)");
   app.add_option("--data-dir", data_dir, "session store folder (overrides the config)");
   app.add_option("--tcp", tcp, "also listen on HOST:PORT (needs tcp.token in the config)");
+  app.add_option("--http", http, "serve the browser viewer on HOST:PORT (docs/viewer.md)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error, off")
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "off"}));
   try {
@@ -83,6 +85,11 @@ int main(int argc, char** argv) {
       cfg.tcp_enabled = true;
       cfg.tcp_listen = tcp;
     }
+    if (!http.empty()) {
+      cfg.http_enabled = true;
+      cfg.http_listen = http;
+      psfcam::config::check_http_listen(cfg, "--http");
+    }
     if (!log_level.empty()) cfg.log_level = log_level;
   } catch (const psfcam::config::ConfigError& e) {
     std::cerr << "psfcamd: config error: " << e.what() << "\n";
@@ -105,6 +112,12 @@ int main(int argc, char** argv) {
     psfcam::daemon::Server server(daemon, cfg);
     server.listen(activated_fd());
     daemon.set_shutdown_handler([&server] { server.stop(); });
+    std::unique_ptr<psfcam::web::HttpServer> viewer;
+    if (cfg.http_enabled) {
+      viewer = psfcam::daemon::make_http_server(daemon, cfg);
+      viewer->start();
+      spdlog::info("viewer on {}", viewer->url());
+    }
 
     std::thread signals([&] {
       int sig = 0;
@@ -123,6 +136,7 @@ int main(int argc, char** argv) {
       if (watchdog) notify("WATCHDOG=1");
     });
     notify("STOPPING=1");
+    if (viewer) viewer->stop();
     spdlog::info("stopping: aborting jobs, parking the actuator");
     daemon.stop();
   } catch (const psfcam::config::ConfigError& e) {

@@ -1,5 +1,7 @@
 #include "psfcam/proto/protocol.hpp"
 
+#include <set>
+
 #include "psfcam/proto/schema.hpp"
 
 namespace psfcam::proto {
@@ -73,6 +75,14 @@ Request parse_request(std::string_view line, nlohmann::json* id_out) {
 const nlohmann::json& method_schema() {
   static const nlohmann::json schema = nlohmann::json::parse(kMethodsJson);
   return schema;
+}
+
+bool is_read_only(const std::string& method) {
+  static const std::set<std::string> read_only{
+      "system.hello",     "system.status", "device.list",     "device.describe",  "device.get",
+      "capture.plan",     "job.status",    "job.list",        "events.subscribe", "session.list",
+      "session.describe", "session.read",  "pipeline.refocus"};
+  return read_only.count(method) > 0;
 }
 
 nlohmann::json validate_params(const std::string& method, const nlohmann::json& params) {

@@ -43,6 +43,8 @@ struct DaemonConfig {
   bool tcp_enabled = false;
   std::string tcp_listen = "127.0.0.1:7878";
   std::string tcp_token;
+  bool http_enabled = false;  // the browser viewer (docs/viewer.md)
+  std::string http_listen = "127.0.0.1:8080";
   bool run_pipeline_after_capture = true;
   int pipeline_threads = 2;
   nlohmann::json rig;  // the validated rig profile, with defaults applied
@@ -58,6 +60,10 @@ DaemonConfig parse_daemon_config(const std::string& text, const std::filesystem:
 // Validate a rig profile (throws ConfigError) and return it with defaults applied.
 nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file_for_errors = {});
 nlohmann::json load_rig(const std::filesystem::path& file);
+
+// Checks http.listen (given as `field`): an IP address and port; a bind beyond the loopback needs
+// tcp.token (at least 16 characters), which state-changing methods then require. Throws ConfigError.
+void check_http_listen(const DaemonConfig& c, const std::string& field, const std::string& file = {});
 
 // Parse "HOST:PORT" (throws ConfigError naming `field`).
 std::pair<std::string, unsigned short> parse_host_port(const std::string& s, const std::string& field);

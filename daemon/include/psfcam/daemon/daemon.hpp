@@ -27,6 +27,7 @@ struct ClientInfo {
   std::uint64_t id = 0;
   bool tcp = false;
   bool authenticated = true;  // TCP connections start unauthenticated
+  bool read_only = false;     // the viewer's WebSocket before system.hello with the token
   std::string name;
   EventBus::Sink sink;        // where this connection's notifications go
 };

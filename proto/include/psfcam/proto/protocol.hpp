@@ -67,6 +67,9 @@ const nlohmann::json& method_schema();
 // Validates params against the method's schema: RpcError(method_not_found | invalid_params).
 // Returns params with schema defaults applied.
 nlohmann::json validate_params(const std::string& method, const nlohmann::json& params);
+// True for a method that only reads (status, lists, descriptions, plans, session files, refocus):
+// what a read-only client (the viewer's WebSocket without the token) may call.
+bool is_read_only(const std::string& method);
 
 std::string make_response(const nlohmann::json& id, const nlohmann::json& result);
 std::string make_error(const nlohmann::json& id, ErrorCode code, const std::string& message,
