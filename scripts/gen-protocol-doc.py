@@ -62,7 +62,16 @@ def main():
   `invalid_request` (`data.limit = "max_message_bytes"`); the connection stays usable.
 - Every error carries `data.name` (the code's name) and, where one parameter is at fault,
   `data.field` with its path (`params.params.frame_rate_hz`).
-- Over TCP (off by default) the first call must be `system.hello` with `token`.
+- A request is parsed under limits checked while it is read: nesting depth (64), object members
+  (10000), array length (100000), string length (65536 bytes). A broken one is answered
+  `limit_exceeded` with `data.limit` (`max_depth`, `max_keys`, `max_array_length`,
+  `max_string_bytes`) and `data.value`.
+- Over TCP (off by default) the first call must be `system.hello` with `token`; until then lines
+  are limited to 16 KiB. A wrong token closes the connection and backs the address off.
+- A connection is closed, after an error line naming the limit, when a request takes longer than
+  `request_timeout_s` to arrive, after `idle_timeout_s` without traffic, or (TCP) without a hello
+  within `auth_timeout_s`; and at once when more than `max_client_queue_bytes` of replies and
+  events wait unread. Every limit, its default and config key: `docs/security.md`.
 - Images never travel inside JSON: results are files in the session folder; `session.read`
   returns them in base64 chunks.
 

@@ -138,9 +138,23 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
   c.limits.max_frames_per_stack = l["max_frames_per_stack"];
   c.limits.min_free_disk_mb = l["min_free_disk_mb"];
   c.limits.max_pending_events = l["max_pending_events"];
+  c.limits.max_depth = l["max_depth"];
+  c.limits.max_keys = l["max_keys"];
+  c.limits.max_array_length = l["max_array_length"];
+  c.limits.max_string_bytes = l["max_string_bytes"];
+  c.limits.max_client_queue_bytes = l["max_client_queue_bytes"];
+  c.limits.request_timeout_s = l["request_timeout_s"];
+  c.limits.idle_timeout_s = l["idle_timeout_s"];
   c.tcp_enabled = j["tcp"]["enabled"];
   c.tcp_listen = j["tcp"]["listen"];
   c.tcp_token = j["tcp"]["token"];
+  const auto& t = j["tcp"];
+  c.tcp_limits.max_clients = t["max_clients"];
+  c.tcp_limits.max_unauthenticated = std::min(t["max_unauthenticated"].get<int>(), c.tcp_limits.max_clients);
+  c.tcp_limits.auth_timeout_s = t["auth_timeout_s"];
+  c.tcp_limits.auth_backoff_ms = t["auth_backoff_ms"];
+  c.tcp_limits.max_failed_auth = t["max_failed_auth"];
+  c.tcp_limits.auth_lockout_s = t["auth_lockout_s"];
   if (c.tcp_enabled) {
     parse_host_port(c.tcp_listen, "tcp.listen");
     if (c.tcp_token.size() < 16)

@@ -262,7 +262,9 @@ std::string Daemon::handle(const std::string& line, ClientInfo& client) {
   json id = nullptr;
   proto::Request req;
   try {
-    req = proto::parse_request(line, &id);
+    req = proto::parse_request(line, &id,
+                               {cfg_.limits.max_depth, cfg_.limits.max_keys, cfg_.limits.max_array_length,
+                                cfg_.limits.max_string_bytes});
   } catch (const RpcError& e) {
     ++counters_.errors;
     return proto::make_error(id, e.code(), e.what(), e.data());
@@ -305,8 +307,10 @@ void Daemon::client_disconnected(const ClientInfo& client) { events_.unsubscribe
 json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   if (m == "system.hello") {
     if (client.tcp) {
-      if (cfg_.tcp_token.empty() || p.value("token", "") != cfg_.tcp_token)
+      if (cfg_.tcp_token.empty() || !proto::constant_time_equal(cfg_.tcp_token, p.value("token", ""))) {
+        ++client.failed_auth;
         throw RpcError(ErrorCode::unauthorized, "missing or wrong token", {{"field", "params.token"}});
+      }
       client.authenticated = true;
       client.read_only = false;
     }

@@ -36,7 +36,8 @@ nlohmann::json Counters::to_json() const {
           {"duplicate", duplicate.load()}, {"late", late.load()},             {"missing", missing.load()},
           {"processed", processed.load()}, {"saved", saved.load()},           {"requests", requests.load()},
           {"errors", errors.load()},       {"events_dropped", events_dropped.load()},
-          {"connections", connections.load()}, {"rejected_connections", rejected_connections.load()}};
+          {"connections", connections.load()}, {"rejected_connections", rejected_connections.load()},
+          {"clients_dropped", clients_dropped.load()}, {"auth_failures", auth_failures.load()}};
 }
 
 void Counters::reset_capture() {

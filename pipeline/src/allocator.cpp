@@ -17,4 +17,10 @@ void keep_freed_buffers() {
 #endif
 }
 
+void release_freed_buffers() {
+#if defined(__GLIBC__)
+  malloc_trim(0);
+#endif
+}
+
 }  // namespace psfcam::pipeline

@@ -35,8 +35,97 @@ std::vector<ErrorCode> all_error_codes() {
           ErrorCode::pipeline_error, ErrorCode::cancelled};
 }
 
-Request parse_request(std::string_view line, nlohmann::json* id_out) {
-  nlohmann::json j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
+namespace {
+
+// Thrown out of the parser callback: nlohmann-json stops parsing and drops what it built so far,
+// which is never deeper than the limit.
+struct LimitBreak {
+  const char* limit;
+  std::size_t value;
+  const char* what;
+};
+
+// The parser callback (called for every key, value and container start/end, before the value is
+// stored) that enforces ParseLimits and remembers the top-level id for the error reply.
+class LimitChecker {
+ public:
+  LimitChecker(const ParseLimits& limits, nlohmann::json* id_out) : l_(limits), id_out_(id_out) {}
+
+  bool operator()(int depth, nlohmann::json::parse_event_t event, nlohmann::json& parsed) {
+    using E = nlohmann::json::parse_event_t;
+    switch (event) {
+      case E::object_start:
+      case E::array_start:
+        count_element();
+        // `depth` is the parent's level; the request object itself is level 1.
+        if (depth + 1 > l_.max_depth)
+          throw LimitBreak{"max_depth", static_cast<std::size_t>(l_.max_depth),
+                           "the request nests deeper than"};
+        open_.push_back({event == E::array_start, 0});
+        break;
+      case E::object_end:
+      case E::array_end:
+        if (!open_.empty()) open_.pop_back();
+        break;
+      case E::key:
+        if (++keys_ > l_.max_keys)
+          throw LimitBreak{"max_keys", l_.max_keys, "the request has more object members than"};
+        check_string(parsed);
+        if (depth == 1) top_key_ = parsed.get<std::string>();
+        break;
+      case E::value:
+        count_element();
+        check_string(parsed);
+        if (depth == 1 && top_key_ == "id" && id_out_ && (parsed.is_primitive() && !parsed.is_number_float()))
+          *id_out_ = parsed;
+        break;
+    }
+    return true;
+  }
+
+ private:
+  void count_element() {
+    if (open_.empty()) return;
+    auto& [is_array, n] = open_.back();
+    if (is_array && ++n > l_.max_array_length)
+      throw LimitBreak{"max_array_length", l_.max_array_length,
+                       "an array in the request has more elements than"};
+  }
+  void check_string(const nlohmann::json& v) const {
+    if (v.is_string() && v.get_ref<const std::string&>().size() > l_.max_string_bytes)
+      throw LimitBreak{"max_string_bytes", l_.max_string_bytes,
+                       "a string in the request is longer (in bytes) than"};
+  }
+
+  const ParseLimits& l_;
+  nlohmann::json* id_out_;
+  std::vector<std::pair<bool, std::size_t>> open_;  // per open container: is it an array, elements so far
+  std::size_t keys_ = 0;
+  std::string top_key_;
+};
+
+}  // namespace
+
+bool constant_time_equal(std::string_view secret, std::string_view candidate) {
+  // Every byte of the secret is visited whatever the candidate holds; only the candidate's own
+  // length (known to its sender) decides which byte it is compared with.
+  volatile unsigned char diff = secret.size() == candidate.size() ? 0 : 1;
+  for (std::size_t i = 0; i < secret.size(); ++i) {
+    const unsigned char c = i < candidate.size() ? static_cast<unsigned char>(candidate[i]) : 0;
+    diff = diff | (static_cast<unsigned char>(secret[i]) ^ c);
+  }
+  return diff == 0;
+}
+
+Request parse_request(std::string_view line, nlohmann::json* id_out, const ParseLimits& limits) {
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(line, LimitChecker(limits, id_out), /*allow_exceptions=*/false);
+  } catch (const LimitBreak& b) {
+    throw RpcError(ErrorCode::limit_exceeded,
+                   std::string(b.limit) + ": " + b.what + " " + std::to_string(b.value),
+                   {{"limit", b.limit}, {"value", b.value}});
+  }
   if (j.is_discarded()) throw RpcError(ErrorCode::parse_error, "the message is not valid JSON");
   if (!j.is_object())
     throw RpcError(ErrorCode::invalid_request, "a request must be a JSON object (batches are not supported)");
@@ -62,7 +151,7 @@ Request parse_request(std::string_view line, nlohmann::json* id_out) {
     } else if (!p->is_object()) {
       throw RpcError(ErrorCode::invalid_params, "params: expected an object (named parameters)", {{"field", "params"}});
     } else {
-      r.params = *p;
+      r.params = std::move(*p);
     }
   }
   for (const auto& [k, val] : j.items()) {

@@ -89,3 +89,35 @@ TEST(Config, HostPortParsing) {
   EXPECT_THROW(parse_host_port("x:70000", "f"), ConfigError);
   EXPECT_THROW(parse_host_port(":80", "f"), ConfigError);
 }
+
+TEST(Config, ConnectionAndParsingLimitsHaveTheirDocumentedDefaults) {
+  const auto c = parse_daemon_config("{}", fs::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json");
+  EXPECT_EQ(c.limits.max_depth, 64);
+  EXPECT_EQ(c.limits.max_keys, 10000u);
+  EXPECT_EQ(c.limits.max_array_length, 100000u);
+  EXPECT_EQ(c.limits.max_string_bytes, 65536u);
+  EXPECT_EQ(c.limits.max_client_queue_bytes, 16u << 20);
+  EXPECT_EQ(c.limits.max_pending_events, 4096u);
+  EXPECT_DOUBLE_EQ(c.limits.request_timeout_s, 30);
+  EXPECT_DOUBLE_EQ(c.limits.idle_timeout_s, 900);
+  EXPECT_EQ(c.tcp_limits.max_clients, 16);
+  EXPECT_EQ(c.tcp_limits.max_unauthenticated, 4);
+  EXPECT_DOUBLE_EQ(c.tcp_limits.auth_timeout_s, 5);
+  EXPECT_DOUBLE_EQ(c.tcp_limits.auth_backoff_ms, 100);
+  EXPECT_EQ(c.tcp_limits.max_failed_auth, 10);
+  EXPECT_DOUBLE_EQ(c.tcp_limits.auth_lockout_s, 600);
+}
+
+TEST(Config, ConnectionAndParsingLimitErrorsNameTheField) {
+  EXPECT_EQ(field_of(R"({"limits":{"max_depth":1}})"), "limits.max_depth");
+  EXPECT_EQ(field_of(R"({"limits":{"request_timeout_s":0}})"), "limits.request_timeout_s");
+  EXPECT_EQ(field_of(R"({"limits":{"max_client_queue_bytes":10}})"), "limits.max_client_queue_bytes");
+  EXPECT_EQ(field_of(R"({"tcp":{"max_unauthenticated":0}})"), "tcp.max_unauthenticated");
+  EXPECT_EQ(field_of(R"({"tcp":{"auth_timeout_s":-1}})"), "tcp.auth_timeout_s");
+}
+
+TEST(Config, UnauthenticatedTcpSlotsNeverExceedTheTcpSlots) {
+  const auto c = parse_daemon_config(R"({"tcp":{"max_clients":2,"max_unauthenticated":8}})",
+                                     fs::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json");
+  EXPECT_EQ(c.tcp_limits.max_unauthenticated, 2);
+}

@@ -29,7 +29,27 @@ struct Limits {
   int max_queued_jobs = 8;
   int max_frames_per_stack = 400;
   double min_free_disk_mb = 256;
-  std::size_t max_pending_events = 4096;
+  std::size_t max_pending_events = 4096;  // events queued per connection before events are dropped
+  // Request parsing (proto::ParseLimits).
+  int max_depth = 64;
+  std::size_t max_keys = 10000;
+  std::size_t max_array_length = 100000;
+  std::size_t max_string_bytes = 65536;
+  // Per connection.
+  // Replies + events queued; past it the connection is closed.
+  std::size_t max_client_queue_bytes = 16u << 20;
+  double request_timeout_s = 30;  // from a request's first byte to its newline
+  double idle_timeout_s = 900;    // no bytes either way; 0 = never
+};
+
+// TCP connections (the Unix socket is limited by Limits::max_clients alone).
+struct TcpLimits {
+  int max_clients = 16;         // authenticated or not
+  int max_unauthenticated = 4;  // not yet past system.hello
+  double auth_timeout_s = 5;
+  double auth_backoff_ms = 100;  // refusal after the n-th failed token: backoff * 2^(n-1), at most 60 s
+  int max_failed_auth = 10;      // per address, then locked out for auth_lockout_s
+  double auth_lockout_s = 600;
 };
 
 struct DaemonConfig {
@@ -45,6 +65,7 @@ struct DaemonConfig {
   std::string tcp_token;
   bool http_enabled = false;  // the browser viewer (docs/viewer.md)
   std::string http_listen = "127.0.0.1:8080";
+  TcpLimits tcp_limits;
   bool run_pipeline_after_capture = true;
   int pipeline_threads = 2;
   nlohmann::json rig;  // the validated rig profile, with defaults applied

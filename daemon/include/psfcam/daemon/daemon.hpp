@@ -28,6 +28,7 @@ struct ClientInfo {
   bool tcp = false;
   bool authenticated = true;  // TCP connections start unauthenticated
   bool read_only = false;     // the viewer's WebSocket before system.hello with the token
+  int failed_auth = 0;        // system.hello calls with a wrong token (the server backs off and closes)
   std::string name;
   EventBus::Sink sink;        // where this connection's notifications go
 };

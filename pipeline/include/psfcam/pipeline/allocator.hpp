@@ -12,4 +12,9 @@ namespace psfcam::pipeline {
 // bounded by their budgets). Call once, at the start of main(); a no-op outside glibc.
 void keep_freed_buffers();
 
+// Returns the freed heap kept by keep_freed_buffers() to the kernel (malloc_trim). For the rare
+// release of a large transient, such as the unread replies of a client that was disconnected;
+// the next capture then faults its buffers in afresh. A no-op outside glibc.
+void release_freed_buffers();
+
 }  // namespace psfcam::pipeline

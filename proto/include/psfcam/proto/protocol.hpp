@@ -51,6 +51,15 @@ class RpcError : public std::runtime_error {
   nlohmann::json data_;
 };
 
+// Limits enforced while a request line is parsed, before any value is built past them, so a hostile
+// line (deep nesting, huge arrays, many keys, long strings) costs at most one bounded parse.
+struct ParseLimits {
+  int max_depth = 64;                     // nested arrays/objects, the request object itself is depth 1
+  std::size_t max_keys = 10000;           // object members in the whole request
+  std::size_t max_array_length = 100000;  // elements of any one array
+  std::size_t max_string_bytes = 65536;   // any one string or key
+};
+
 struct Request {
   nlohmann::json id;  // null for notifications (no reply expected)
   std::string method;
@@ -58,9 +67,16 @@ struct Request {
   bool is_notification = false;
 };
 
-// Parses one line. Throws RpcError(parse_error | invalid_request). On invalid_request, `id_out`
-// gets the request id when one could be read, so the error reply can carry it.
-Request parse_request(std::string_view line, nlohmann::json* id_out = nullptr);
+// Parses one line. Throws RpcError(parse_error | invalid_request | limit_exceeded); a broken parse
+// limit is limit_exceeded with data.limit naming it (max_depth, max_keys, max_array_length,
+// max_string_bytes) and data.value its number. On invalid_request and limit_exceeded, `id_out` gets
+// the request id when one could be read, so the error reply can carry it. params are moved, never
+// copied, out of the parsed line.
+Request parse_request(std::string_view line, nlohmann::json* id_out = nullptr,
+                      const ParseLimits& limits = {});
+
+// Compares a secret with a candidate in time that depends only on the secret's length.
+bool constant_time_equal(std::string_view secret, std::string_view candidate);
 
 // The method table (embedded copy of proto/schema/methods.json).
 const nlohmann::json& method_schema();
@@ -88,7 +104,10 @@ class LineFramer {
   // Feed bytes; complete lines (without '\n', '\r' stripped) are appended to `out`.
   void feed(std::string_view bytes, std::vector<Item>& out);
   std::size_t buffered() const { return buf_.size(); }
+  // True while a line has begun and its newline has not arrived (also while discarding one).
+  bool mid_line() const { return !buf_.empty() || discarding_; }
   std::size_t max_bytes() const { return max_; }
+  void set_max_bytes(std::size_t max_bytes) { max_ = max_bytes; }
 
  private:
   std::size_t max_;
