@@ -45,7 +45,7 @@ test-tsan: deps
 
 fuzz: deps
 	cmake --preset fuzz
-	cmake --build --preset fuzz -j $(JOBS) --target fuzz_protocol fuzz_config
+	cmake --build --preset fuzz -j $(JOBS) --target fuzz_protocol fuzz_config fuzz_structured
 	scripts/run-fuzzers.sh build/fuzz $(FUZZ_SECONDS)
 
 bench: deps

@@ -6,6 +6,11 @@ build=${1:-build/fuzz}
 seconds=${2:-60}
 root=$(cd "$(dirname "$0")/.." && pwd)
 status=0
+# A request whose params nest 140 000 arrays (280 kB; parsed without the depth limit it overflows
+# the stack) joins the protocol corpus; it is written here rather than committed.
+mkdir -p "$root/tests/fuzz/corpus-fuzz_protocol"
+python3 -c 'd=140000;print("{\"jsonrpc\":\"2.0\",\"id\":1,\"method\":\"x\",\"params\":{\"a\":"+"["*d+"]"*d+"}}")' \
+  > "$root/tests/fuzz/corpus-fuzz_protocol/deep-140000"
 for target in "$build"/tests/fuzz/fuzz_*; do
   [ -x "$target" ] || continue
   name=$(basename "$target")
