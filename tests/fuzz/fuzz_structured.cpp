@@ -107,7 +107,9 @@ json value_of_type(FuzzedDataProvider& in, const std::string& type, const json& 
   }
   if (type == "object") {
     json o = json::object();
-    for (const auto& [k, p] : prop.value("properties", json::object()).items())
+    // Bound to a name: items() of a temporary would dangle inside the loop.
+    const json props = prop.value("properties", json::object());
+    for (const auto& [k, p] : props.items())
       if (in.ConsumeBool()) o[k] = mutate(in, p, level + 1);
     return o;
   }
