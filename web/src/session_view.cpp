@@ -1,13 +1,13 @@
 #include "psfcam/web/session_view.hpp"
 
 #include <algorithm>
+#include <cctype>
 #include <charconv>
 #include <cmath>
 #include <cstring>
 #include <fstream>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <regex>
 #include <sstream>
 
 #include "psfcam/imageio/imageio.hpp"
@@ -29,8 +29,10 @@ struct Refused {
 
 // Session ids, file and map names: letters, digits, '-', '_', '.', not starting with '.'.
 bool plain_name(const std::string& s) {
-  static const std::regex re("[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}");
-  return std::regex_match(s, re);
+  if (s.empty() || s.size() > 128 || s[0] == '.') return false;
+  return std::all_of(s.begin(), s.end(), [](unsigned char c) {
+    return std::isalnum(c) || c == '_' || c == '-' || c == '.';
+  });
 }
 
 std::vector<std::string> split_path(std::string_view path) {
