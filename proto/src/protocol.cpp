@@ -1,5 +1,6 @@
 #include "psfcam/proto/protocol.hpp"
 
+#include <optional>
 #include <set>
 
 #include "psfcam/proto/schema.hpp"
@@ -37,71 +38,88 @@ std::vector<ErrorCode> all_error_codes() {
 
 namespace {
 
-// Thrown out of the parser callback: nlohmann-json stops parsing and drops what it built so far,
-// which is never deeper than the limit.
-struct LimitBreak {
-  const char* limit;
-  std::size_t value;
-  const char* what;
-};
-
-// The parser callback (called for every key, value and container start/end, before the value is
-// stored) that enforces ParseLimits and remembers the top-level id for the error reply.
-class LimitChecker {
+// The first of two passes over a request line: a SAX walk that builds nothing, enforces ParseLimits
+// and remembers the top-level id for the error reply. Only a line that passes it is parsed into a
+// DOM, by nlohmann-json's plain parser (linear in the line's length). The library's callback
+// parser is not used: after every closed object it scans the parent for discarded members, so an
+// array of n empty objects costs n^2/2 steps (100 000 of them held a thread for seconds).
+class LimitChecker final : public nlohmann::json_sax<nlohmann::json> {
  public:
+  struct Break {
+    const char* limit;
+    std::size_t value;
+    const char* what;
+  };
+
   LimitChecker(const ParseLimits& limits, nlohmann::json* id_out) : l_(limits), id_out_(id_out) {}
 
-  bool operator()(int depth, nlohmann::json::parse_event_t event, nlohmann::json& parsed) {
-    using E = nlohmann::json::parse_event_t;
-    switch (event) {
-      case E::object_start:
-      case E::array_start:
-        count_element();
-        // `depth` is the parent's level; the request object itself is level 1.
-        if (depth + 1 > l_.max_depth)
-          throw LimitBreak{"max_depth", static_cast<std::size_t>(l_.max_depth),
-                           "the request nests deeper than"};
-        open_.push_back({event == E::array_start, 0});
-        break;
-      case E::object_end:
-      case E::array_end:
-        if (!open_.empty()) open_.pop_back();
-        break;
-      case E::key:
-        if (++keys_ > l_.max_keys)
-          throw LimitBreak{"max_keys", l_.max_keys, "the request has more object members than"};
-        check_string(parsed);
-        if (depth == 1) top_key_ = parsed.get<std::string>();
-        break;
-      case E::value:
-        count_element();
-        check_string(parsed);
-        if (depth == 1 && top_key_ == "id" && id_out_ && (parsed.is_primitive() && !parsed.is_number_float()))
-          *id_out_ = parsed;
-        break;
-    }
+  const std::optional<Break>& breach() const { return breach_; }
+
+  bool null() override { return scalar(nullptr); }
+  bool boolean(bool v) override { return scalar(v); }
+  bool number_integer(number_integer_t v) override { return scalar(v); }
+  bool number_unsigned(number_unsigned_t v) override { return scalar(v); }
+  bool number_float(number_float_t, const string_t&) override {
+    want_id_ = false;
+    return element();
+  }
+  bool string(string_t& v) override { return check_string(v) && scalar(v); }
+  bool binary(binary_t&) override { return element(); }
+  bool start_object(std::size_t) override { return open(false); }
+  bool start_array(std::size_t) override { return open(true); }
+  bool end_object() override { return close(); }
+  bool end_array() override { return close(); }
+  bool key(string_t& k) override {
+    if (++keys_ > l_.max_keys) return fail({"max_keys", l_.max_keys, "the request has more object members than"});
+    if (!check_string(k)) return false;
+    want_id_ = open_.size() == 1 && k == "id";
     return true;
   }
+  bool parse_error(std::size_t, const std::string&, const nlohmann::detail::exception&) override { return false; }
 
  private:
-  void count_element() {
-    if (open_.empty()) return;
+  bool fail(Break b) {
+    breach_ = b;
+    return false;
+  }
+  // A value inside an array counts towards that array's length.
+  bool element() {
+    if (open_.empty()) return true;
     auto& [is_array, n] = open_.back();
     if (is_array && ++n > l_.max_array_length)
-      throw LimitBreak{"max_array_length", l_.max_array_length,
-                       "an array in the request has more elements than"};
+      return fail({"max_array_length", l_.max_array_length, "an array in the request has more elements than"});
+    return true;
   }
-  void check_string(const nlohmann::json& v) const {
-    if (v.is_string() && v.get_ref<const std::string&>().size() > l_.max_string_bytes)
-      throw LimitBreak{"max_string_bytes", l_.max_string_bytes,
-                       "a string in the request is longer (in bytes) than"};
+  bool scalar(const nlohmann::json& v) {
+    if (want_id_ && id_out_) *id_out_ = v;
+    want_id_ = false;
+    return element();
+  }
+  bool open(bool is_array) {
+    want_id_ = false;
+    if (!element()) return false;
+    // The request object itself is level 1.
+    if (open_.size() + 1 > static_cast<std::size_t>(l_.max_depth))
+      return fail({"max_depth", static_cast<std::size_t>(l_.max_depth), "the request nests deeper than"});
+    open_.push_back({is_array, 0});
+    return true;
+  }
+  bool close() {
+    if (!open_.empty()) open_.pop_back();
+    return true;
+  }
+  bool check_string(const std::string& v) {
+    if (v.size() > l_.max_string_bytes)
+      return fail({"max_string_bytes", l_.max_string_bytes, "a string in the request is longer (in bytes) than"});
+    return true;
   }
 
   const ParseLimits& l_;
   nlohmann::json* id_out_;
   std::vector<std::pair<bool, std::size_t>> open_;  // per open container: is it an array, elements so far
   std::size_t keys_ = 0;
-  std::string top_key_;
+  bool want_id_ = false;  // the previous event was the request object's "id" key
+  std::optional<Break> breach_;
 };
 
 }  // namespace
@@ -118,14 +136,13 @@ bool constant_time_equal(std::string_view secret, std::string_view candidate) {
 }
 
 Request parse_request(std::string_view line, nlohmann::json* id_out, const ParseLimits& limits) {
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(line, LimitChecker(limits, id_out), /*allow_exceptions=*/false);
-  } catch (const LimitBreak& b) {
-    throw RpcError(ErrorCode::limit_exceeded,
-                   std::string(b.limit) + ": " + b.what + " " + std::to_string(b.value),
-                   {{"limit", b.limit}, {"value", b.value}});
-  }
+  LimitChecker checker(limits, id_out);
+  const bool well_formed = nlohmann::json::sax_parse(line, &checker);
+  if (const auto& b = checker.breach())
+    throw RpcError(ErrorCode::limit_exceeded, std::string(b->limit) + ": " + b->what + " " + std::to_string(b->value),
+                   {{"limit", b->limit}, {"value", b->value}});
+  if (!well_formed) throw RpcError(ErrorCode::parse_error, "the message is not valid JSON");
+  nlohmann::json j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
   if (j.is_discarded()) throw RpcError(ErrorCode::parse_error, "the message is not valid JSON");
   if (!j.is_object())
     throw RpcError(ErrorCode::invalid_request, "a request must be a JSON object (batches are not supported)");

@@ -121,6 +121,30 @@ TEST(ParseLimits, ALimitBreakBeforeTheIdLeavesItNull) {
   EXPECT_EQ(id, "unset");
 }
 
+TEST(ParseLimits, AnArrayOfEmptyObjectsAtTheLengthLimitParses) {
+  // 100 000 `{}` in one array: within every default limit, and parsed in one linear pass (the
+  // callback parser this replaced took quadratic time on it).
+  std::string arr = "[";
+  for (int i = 0; i < 100000; ++i) arr += i ? ",{}" : "{}";
+  arr += "]";
+  const auto r = parse_request(with_params("{\"a\":" + arr + "}"));
+  EXPECT_EQ(r.params["a"].size(), 100000u);
+  EXPECT_EQ(limit_of(with_params("{\"a\":" + arr.substr(0, arr.size() - 1) + ",{}]}")), "max_array_length");
+}
+
+TEST(ParseLimits, OnlyTheRequestObjectsOwnIdIsReportedOnALimitBreak) {
+  ParseLimits l;
+  l.max_array_length = 1;
+  nlohmann::json id = "unset";
+  EXPECT_THROW(parse_request(R"({"id":"top","params":{"id":"inner","a":[1,2]},"jsonrpc":"2.0","method":"x"})", &id, l),
+               RpcError);
+  EXPECT_EQ(id, "top");
+  id = "unset";
+  EXPECT_THROW(parse_request(R"({"params":{"id":"inner","a":[1,2]},"id":7,"jsonrpc":"2.0","method":"x"})", &id, l),
+               RpcError);
+  EXPECT_EQ(id, "unset");
+}
+
 TEST(ConstantTimeEqual, ComparesContentAndLength) {
   EXPECT_TRUE(constant_time_equal("0123456789abcdef", "0123456789abcdef"));
   EXPECT_FALSE(constant_time_equal("0123456789abcdef", "0123456789abcdeF"));
