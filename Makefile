@@ -1,9 +1,11 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps build demo test test-asan test-tsan fuzz bench eval clean format
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval package clean format
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
-export PSFCAM_CCACHE := $(shell command -v ccache 2>/dev/null)
+# It is looked up when a recipe runs, after `deps` has installed it (a parse-time lookup would miss
+# it on a fresh machine, and the next run would then rebuild everything with a new launcher).
+CMAKE_CONFIGURE = PSFCAM_CCACHE="$$(command -v ccache || true)" cmake --preset
 export CCACHE_BASEDIR := $(CURDIR)
 export CCACHE_NOHASHDIR := 1
 export CCACHE_MAXSIZE := 5G
@@ -19,37 +21,51 @@ all: build
 deps:
 	@scripts/install-deps.sh
 
-build: deps
-	cmake --preset default
+# Prints how long a make target took, counting its setup (deps, configure, build).
+TIMED = start=$$(date +%s); $(MAKE) --no-print-directory $(1); rc=$$?; \
+	t=$$(( $$(date +%s) - start )); echo "make $(2): $$(( t / 60 )) min $$(( t % 60 )) s (exit $$rc)"; exit $$rc
+
+configure: deps
+	$(CMAKE_CONFIGURE) default
+
+build: configure
 	cmake --build --preset default -j $(JOBS)
 
-demo: build
+# The demo builds only what it runs: the daemon and the client.
+demo:
+	@$(call TIMED,demo-run,demo)
+
+demo-run: configure
+	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
 	scripts/demo.sh build/default
 
 # Under CI (CI=true) the unit tests also run under ASan+UBSan and each fuzzer runs FUZZ_SECONDS.
-test: build
+test:
+	@$(call TIMED,test-run,test)
+
+test-run: build
 	ctest --preset default
 ifeq ($(CI),true)
 	$(MAKE) test-asan fuzz
 endif
 
 test-asan: deps
-	cmake --preset asan
+	$(CMAKE_CONFIGURE) asan
 	cmake --build --preset asan -j $(JOBS) --target $(ASAN_UNITS)
 	ctest --preset asan
 
 test-tsan: deps
-	cmake --preset tsan
+	$(CMAKE_CONFIGURE) tsan
 	cmake --build --preset tsan -j $(JOBS) --target $(TSAN_UNITS)
 	ctest --preset tsan
 
 fuzz: deps
-	cmake --preset fuzz
+	$(CMAKE_CONFIGURE) fuzz
 	cmake --build --preset fuzz -j $(JOBS) --target fuzz_protocol fuzz_config fuzz_structured
 	scripts/run-fuzzers.sh build/fuzz $(FUZZ_SECONDS)
 
 bench: deps
-	cmake --preset release
+	$(CMAKE_CONFIGURE) release
 	cmake --build --preset release -j $(JOBS)
 	bench/run.sh build/release
 
