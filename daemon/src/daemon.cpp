@@ -25,6 +25,12 @@ using proto::RpcError;
 
 namespace {
 
+std::int64_t steady_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+
 // The request field a pipeline error names: pipeline parsers already say "params.<key>" for the
 // request's own parameters; other fields are relative to the request's params.
 std::string params_field(const std::string& field) {
@@ -116,6 +122,7 @@ void Daemon::start() {
       enter_fault(rig_.focus->name(), std::string("parking failed: ") + e.what());
     }
   }
+  monitor_beat_ns_ = steady_ns();
   monitor_ = std::thread([this] { monitor_devices(); });
   spdlog::info("rig '{}' ready with {} device(s); data dir {}", cfg_.rig.value("name", "?"), devices().size(),
                cfg_.data_dir.string());
@@ -175,10 +182,16 @@ void Daemon::enter_fault(const std::string& device, const std::string& reason) {
   if (state_.state() != State::fault) state_.transition(State::fault, device + ": " + reason);
 }
 
+double Daemon::monitor_age_s() const {
+  const std::int64_t now = steady_ns();
+  return static_cast<double>(now - monitor_beat_ns_.load()) * 1e-9;
+}
+
 // Watches device health: a device that stops answering while idle puts the daemon in fault; in
 // fault, reconnects every second and returns to idle (actuator parked) once every device is back.
 void Daemon::monitor_devices() {
   while (!stopping_) {
+    monitor_beat_ns_ = steady_ns();
     std::this_thread::sleep_for(std::chrono::milliseconds(250));
     if (stopping_) break;
     const State s = state_.state();

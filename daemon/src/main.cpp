@@ -5,6 +5,8 @@
 
 #include <CLI/CLI.hpp>
 #include <asio.hpp>
+#include <atomic>
+#include <chrono>
 #include <csignal>
 #include <cstdlib>
 #include <iostream>
@@ -14,37 +16,47 @@
 #include "psfcam/daemon/daemon.hpp"
 #include "psfcam/daemon/http_bridge.hpp"
 #include "psfcam/daemon/server.hpp"
+#include "psfcam/daemon/service.hpp"
 #include "psfcam/pipeline/allocator.hpp"
-
-#ifdef PSFCAM_HAVE_SYSTEMD
-#include <systemd/sd-daemon.h>
-#endif
 
 namespace {
 
-void notify(const char* what) {
-#ifdef PSFCAM_HAVE_SYSTEMD
-  sd_notify(0, what);
-#else
-  (void)what;
-#endif
+using psfcam::daemon::service::notify;
+
+std::int64_t steady_ns() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
 }
 
-int activated_fd() {
-#ifdef PSFCAM_HAVE_SYSTEMD
-  const int n = sd_listen_fds(1);
-  if (n >= 1) return SD_LISTEN_FDS_START;
-#endif
-  return -1;
+// "" while the event loop ticks and the device monitor keeps its rounds, otherwise why not.
+std::string stall_reason(const std::atomic<std::int64_t>& loop_beat_ns, const psfcam::daemon::Daemon& daemon,
+                         double max_age_s) {
+  const std::string limit = " for more than " + std::to_string(static_cast<int>(max_age_s)) + " s";
+  if (static_cast<double>(steady_ns() - loop_beat_ns.load()) * 1e-9 > max_age_s)
+    return "the event loop has not ticked" + limit;
+  if (daemon.monitor_age_s() > max_age_s)
+    return "the device monitor has not finished a round" + limit + " (a hung device)";
+  return "";
 }
 
-bool watchdog_enabled() {
-#ifdef PSFCAM_HAVE_SYSTEMD
-  uint64_t usec = 0;
-  return sd_watchdog_enabled(0, &usec) > 0;
-#else
-  return false;
-#endif
+// The STATUS= line systemctl status shows: the daemon's state and why it is in it.
+std::string state_line(psfcam::daemon::Daemon& daemon) {
+  const std::string reason = daemon.state().reason();
+  return std::string(to_string(daemon.state().state())) + (reason.empty() ? "" : ": " + reason);
+}
+
+// Signals are taken synchronously by a dedicated thread so shutdown runs outside any handler.
+void take_signals(sigset_t set, psfcam::daemon::Daemon& daemon) {
+  std::thread([set, &daemon] {
+    int sig = 0;
+    sigwait(&set, &sig);
+    if (sig == SIGTERM || sig == SIGINT || sig == SIGHUP) {
+      notify("STOPPING=1");
+      notify(std::string("STATUS=stopping: signal ") + strsignal(sig));
+      daemon.request_shutdown(std::string("signal ") + strsignal(sig));
+    }
+  }).detach();
 }
 
 }  // namespace
@@ -97,7 +109,6 @@ int main(int argc, char** argv) {
   }
   spdlog::set_level(spdlog::level::from_str(cfg.log_level));
 
-  // Signals are taken synchronously by a dedicated thread so shutdown runs outside any handler.
   sigset_t set;
   sigemptyset(&set);
   sigaddset(&set, SIGTERM);
@@ -110,7 +121,7 @@ int main(int argc, char** argv) {
     psfcam::daemon::Daemon daemon(cfg);
     daemon.start();
     psfcam::daemon::Server server(daemon, cfg);
-    server.listen(activated_fd());
+    server.listen(psfcam::daemon::service::listen_fd());
     daemon.set_shutdown_handler([&server] { server.stop(); });
     std::unique_ptr<psfcam::web::HttpServer> viewer;
     if (cfg.http_enabled) {
@@ -119,21 +130,18 @@ int main(int argc, char** argv) {
       spdlog::info("viewer on {}", viewer->url());
     }
 
-    std::thread signals([&] {
-      int sig = 0;
-      sigwait(&set, &sig);
-      if (sig == SIGTERM || sig == SIGINT || sig == SIGHUP) {
-        notify("STOPPING=1");
-        daemon.request_shutdown(std::string("signal ") + strsignal(sig));
-      }
-    });
-    signals.detach();
+    take_signals(set, daemon);
 
-    notify("READY=1");
+    std::atomic<std::int64_t> loop_beat_ns{steady_ns()};
+    psfcam::daemon::service::Watchdog watchdog(
+        [&](double max_age_s) { return stall_reason(loop_beat_ns, daemon, max_age_s); });
+    std::string status = state_line(daemon);
+    notify("READY=1\nSTATUS=" + status);
     spdlog::info("psfcamd ready");
-    const bool watchdog = watchdog_enabled();
     server.run([&] {
-      if (watchdog) notify("WATCHDOG=1");
+      loop_beat_ns = steady_ns();
+      const std::string now = state_line(daemon);
+      if (now != status) notify("STATUS=" + (status = now));
     });
     notify("STOPPING=1");
     if (viewer) viewer->stop();

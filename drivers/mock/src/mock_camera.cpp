@@ -77,12 +77,15 @@ class MockCamera final : public Camera {
       if (!s["inject_fault"].is_string())
         throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected a string", "inject_fault");
       const std::string f = s["inject_fault"];
+      set_hung(f == "hang");
+      if (f == "hang") return;
       std::lock_guard lk(m_);
       if (f == "disconnect") connected_ = false;
       else if (f == "drop_next") drop_ids_.insert(next_id_);
       else if (f == "none") connected_ = true;
-      else throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected disconnect, drop_next or none",
-                             "inject_fault");
+      else
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          "inject_fault: expected disconnect, drop_next, hang or none", "inject_fault");
       cv_.notify_all();
       return;
     }
@@ -113,11 +116,18 @@ class MockCamera final : public Camera {
     connected_ = true;
   }
   void disconnect() override {
+    set_hung(false);
     stop();
     std::lock_guard lk(m_);
     connected_ = false;
   }
+  // A hung device (inject_fault "hang") blocks whoever asks it whether it is connected, as a
+  // driver stuck in a kernel call would, until the fault is cleared or the device is disconnected.
   bool connected() const override {
+    {
+      std::unique_lock hl(hang_m_);
+      hang_cv_.wait(hl, [&] { return !hung_; });
+    }
     std::lock_guard lk(m_);
     return connected_;
   }
@@ -272,8 +282,17 @@ class MockCamera final : public Camera {
     }
   }
 
+  void set_hung(bool hung) {
+    std::lock_guard hl(hang_m_);
+    hung_ = hung;
+    hang_cv_.notify_all();
+  }
+
   mutable std::mutex m_;
   std::condition_variable cv_, frame_cv_;
+  mutable std::mutex hang_m_;
+  mutable std::condition_variable hang_cv_;
+  bool hung_ = false;
   std::shared_ptr<World> world_;
   CameraLimits limits_;
   CameraSettings settings_;

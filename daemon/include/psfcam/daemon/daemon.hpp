@@ -52,6 +52,10 @@ class Daemon {
   void set_shutdown_handler(std::function<void()> h) { on_shutdown_ = std::move(h); }
   void request_shutdown(const std::string& why);
 
+  // Seconds since the device monitor last finished a round (it asks every device whether it is
+  // connected every 250 ms): a hung device stops the rounds, and main stops the systemd watchdog.
+  double monitor_age_s() const;
+
   const config::DaemonConfig& config() const { return cfg_; }
   Counters& counters() { return counters_; }
   EventBus& events() { return events_; }
@@ -88,6 +92,7 @@ class Daemon {
   std::condition_variable continue_cv_;
   bool continue_flag_ = false;
   std::thread monitor_;
+  std::atomic<std::int64_t> monitor_beat_ns_{0};  // steady clock
   std::atomic<bool> stopping_{false};
   std::function<void()> on_shutdown_;
   double started_s_ = 0;
