@@ -40,3 +40,6 @@ endif()
 if(PSFCAM_FUZZ)
   add_subdirectory(tests/fuzz)
 endif()
+
+# Install rules and the Debian package (`make package`).
+include(packaging/Packaging.cmake)

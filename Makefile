@@ -72,6 +72,11 @@ bench: deps
 # The independent evaluation on scenes from real photographs (eval/README.md): minutes, not in `make test`.
 eval: build
 	/usr/bin/python3 eval/run_eval.py --psfcam build/default/tools/psfcam $(EVAL_ARGS)
+# The Debian package, from the default build's psfcamd and psfcam (packaging/README.md).
+package: configure
+	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
+	cd build/default && cpack -G DEB -B $(CURDIR)/build/package
+	@ls build/package/psfcam_*.deb
 
 format:
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i

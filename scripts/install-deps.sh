@@ -14,6 +14,7 @@ packages=(
   python3-scipy python3-skimage python3-tifffile enfuse libtiff-tools
   socat systemd ccache
   libboost-dev chromium chromium-driver python3-selenium python3-websocket
+  dpkg-dev lintian strace slurm-wlm munge
 )
 
 missing=()

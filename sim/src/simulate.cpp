@@ -139,6 +139,7 @@ std::vector<std::filesystem::path> rig_search_dirs() {
   dirs.emplace_back(std::filesystem::path(PSFCAM_SIM_SOURCE_DIR) / "sim" / "rigs");
 #endif
   dirs.emplace_back("/etc/psfcam/rigs");
+  dirs.emplace_back("/usr/share/psfcam/rigs");  // the Debian package's rig profiles
   return dirs;
 }
 
