@@ -19,3 +19,8 @@ add_executable(coded_staircase coded_staircase.cpp)
 target_link_libraries(coded_staircase PRIVATE psfcam_optics psfcam_imageio psfcam_sim psfcam_pipeline psfcam_warnings)
 target_include_directories(coded_staircase PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
 target_compile_definitions(coded_staircase PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+
+# Sweep timing per sync strategy on the simulated rig (bench/run.sh prints its table).
+add_executable(sync_timing sync_timing.cpp)
+target_link_libraries(sync_timing PRIVATE psfcam_daemon_core psfcam_drivers psfcam_config psfcam_warnings)
+target_compile_definitions(sync_timing PRIVATE PSFCAM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")

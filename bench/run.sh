@@ -19,6 +19,9 @@ for _ in $(seq 100); do [ -S "$tmp/psfcamd.sock" ] && break; sleep 0.1; done
 "$build/bench/rpc_bench" "$tmp/psfcamd.sock" 50 200 | tee -a "$out"
 kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
 
+# Sweep timing per sync strategy on the simulated rig (loads the other core for the last column).
+[ -x "$build/bench/sync_timing" ] && "$build/bench/sync_timing" 3 | tee -a "$out"
+
 # Google Benchmark executables (each prints its own table; --benchmark_min_time keeps runs short).
 for b in "$build"/bench/*_bench; do
   name=$(basename "$b")

@@ -121,7 +121,7 @@ Rig make_rig(const nlohmann::json& rig) {
       // ---- end ----
       if (!out.aperture) unknown_backend(name, backend);
     } else if (name == "trigger") {
-      if (backend == "mock") out.trigger = mock::make_trigger_io(name, cfg);
+      if (backend == "mock") out.trigger = mock::make_trigger_io(name, cfg, world);
       // ---- hardware trigger backends ----
 #ifdef PSFCAM_HAVE_GPIOD
       if (backend == "gpiod") out.trigger = gpiod::make_gpiod_trigger(name, cfg);
@@ -146,13 +146,12 @@ Rig make_rig(const nlohmann::json& rig) {
     throw DeviceError(ErrorKind::invalid_setting, "camera", "devices.camera: every rig needs a camera",
                       "devices.camera");
 
-  if (any_mock) {
-    world->focus = out.focus ? mock::as_mock(out.focus.get()) : nullptr;
-    world->aperture = out.aperture ? mock::as_mock(out.aperture.get()) : nullptr;
-    world->diffuser = out.diffuser ? mock::as_mock(out.diffuser.get()) : nullptr;
-    world->renderer = sim::make_rig_renderer(rig);
-    out.mock_world = world;
-  }
+  // The mock trigger io's position pulses follow a mock actuator even behind a real camera.
+  world->focus = out.focus ? mock::as_mock(out.focus.get()) : nullptr;
+  world->aperture = out.aperture ? mock::as_mock(out.aperture.get()) : nullptr;
+  world->diffuser = out.diffuser ? mock::as_mock(out.diffuser.get()) : nullptr;
+  if (any_mock) world->renderer = sim::make_rig_renderer(rig);
+  out.mock_world = world;
   return out;
 }
 

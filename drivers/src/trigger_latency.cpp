@@ -9,6 +9,11 @@
 
 namespace psfcam::drivers {
 
+void TriggerIo::arm_position_pulses(const std::string&, const std::vector<double>&, std::chrono::microseconds) {
+  throw DeviceError(ErrorKind::unsupported, name(),
+                    name() + " (" + backend() + ") cannot emit pulses at actuator positions (sync controller_master)");
+}
+
 nlohmann::json LatencyStats::to_json() const {
   return {{"pulses", pulses}, {"observed", observed}, {"mean_us", mean_us}, {"std_us", std_us},
           {"min_us", min_us}, {"max_us", max_us}};

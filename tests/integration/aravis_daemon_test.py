@@ -1,14 +1,19 @@
 #!/usr/bin/python3
-"""A stack captured THROUGH psfcamd from Aravis' fake GigE Vision camera on 127.0.0.1.
+"""Captures THROUGH psfcamd from Aravis' fake GigE Vision camera on 127.0.0.1, with the focus on
+the pymodbus motion controller simulation (modbus_controller_sim.py) when pymodbus is installed.
 
-The rig profile uses only hardware backends: the aravis camera and an fbdev aperture backed by a
-file. The test starts the fake camera and the daemon (bounded waits), captures a coded pair (two
-software-triggered exposures with the LCoS showing pattern A then B), and checks the session: two
-frames with increasing frame ids and timestamps, the LCoS file holding the last pattern, and the
-camera's counters in device.describe. Then it kills the fake camera and checks the daemon reports the
-camera lost, restarts it and checks the daemon recovers. Everything started is stopped.
+The rig profile uses hardware backends: the aravis camera, the modbus focus actuator and an fbdev
+aperture backed by a file. The test starts the fake camera, the controller and the daemon (bounded
+waits) and drives them through the socket API as a lab script would:
+- a coded pair (two software-triggered exposures, TriggerMode=On with TriggerSource=Software, the
+  LCoS showing the bank's optimised pair A then B), checked slot by slot by the daemon;
+- a sweep under sync host_trigger: the daemon fires one software trigger per planned slot while the
+  Modbus stage ramps, and every slot's mid-exposure position must be on the plan;
+then the frames' ids and timestamps, the LCoS file and the camera's counters. Then it kills the fake
+camera and checks the daemon reports the camera lost, restarts it and checks the daemon recovers.
+Everything started is stopped.
 
-usage: aravis_daemon_test.py --psfcamd PATH --fake-camera PATH --client-dir DIR
+usage: aravis_daemon_test.py --psfcamd PATH --fake-camera PATH --client-dir DIR [--modbus-sim PATH]
 """
 import argparse
 import json
@@ -59,7 +64,69 @@ def stop(proc):
             proc.wait(5)
 
 
-def rig_profile(lcos_file):
+def start_controller(script, port):
+    """The Modbus controller simulation on a loopback port; returns the process once it is READY."""
+    proc = subprocess.Popen([sys.executable, script, "--port", str(port)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if "READY" in line:
+            return proc
+        if proc.poll() is not None:
+            break
+    stop(proc)
+    raise AssertionError("the Modbus controller simulation did not come up")
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def modbus_focus(port):
+    return {"backend": "modbus", "transport": "tcp", "host": "127.0.0.1", "port": port, "unit_id": 1,
+            "timeout_ms": 200, "poll_ms": 5, "word_order": "high_first",
+            "registers": {"target_position": {"address": 0, "type": "int32"},
+                          "velocity": {"address": 2, "type": "uint32"},
+                          "acceleration": {"address": 4, "type": "uint32"},
+                          "command": {"address": 6, "type": "uint16"}, "status": {"address": 7, "type": "uint16"},
+                          "actual_position": {"address": 8, "type": "int32"},
+                          "fault_code": {"address": 10, "type": "uint16"}},
+            "commands": {"start": 1, "stop": 2, "clear_fault": 3}, "status_bits": {"moving": 0, "fault": 1},
+            "scale": {"position_counts_per_mm": 1000, "velocity_counts_per_mm_s": 1000,
+                      "accel_counts_per_mm_s2": 1000},
+            "min_mm": 0.0, "max_mm": 0.5, "max_speed_mm_s": 2.0, "max_accel_mm_s2": 50.0, "park_mm": 0.0,
+            "latency_ms": 3.0}
+
+
+def check_sweep(c, tmp):
+    """A host-triggered sweep on the Modbus stage: every planned slot filled and on the plan."""
+    final = c.capture("sweep", {"z_min_m": 0.5, "frame_rate_hz": 20, "exposure_us": 5000, "sync": "host_trigger"},
+                      process=False)
+    assert final["state"] == "done", final
+    with open(os.path.join(tmp, "data", "sessions", final["session"], "meta.json")) as f:
+        meta = json.load(f)
+    assert meta["sync"]["strategy"] == "host_trigger", meta["sync"]
+    assert meta["status"] == "complete", meta["status_reason"]
+    n = meta["plan"]["frame_count"]
+    assert len(meta["slots"]) == n and all(s["ok"] for s in meta["slots"]), [s for s in meta["slots"] if not s["ok"]]
+    assert len(meta["frames"]) == n, (len(meta["frames"]), n)
+    assert meta["sync"]["trigger_jitter_us"]["count"] == n, meta["sync"]
+    seq = [f["sequence"] for f in meta["frames"]]
+    assert seq == sorted(seq), seq
+    pos = [f["measured_position_mm"] for f in meta["frames"]]
+    assert all(b > a for a, b in zip(pos, pos[1:])), pos
+    # The camera ran triggered (TriggerMode=On, TriggerSource=Software), not free.
+    assert c.call("device.get", {"name": "camera"})["trigger"] == "software"
+    print(f"sweep of {n} host-triggered frames on the Modbus stage; deviation",
+          meta["sync"]["deviation_steps"], "steps")
+
+
+def rig_profile(lcos_file, modbus_port=None):
     return {
         "name": "it-aravis-fake",
         "description": "integration test: Aravis fake camera on loopback, file-backed LCoS",
@@ -73,11 +140,16 @@ def rig_profile(lcos_file):
             # given; focus, diffuser and trigger are simulated, camera and aperture are real backends.
             "diffuser": {"backend": "mock", "motorised": True},
             "trigger": {"backend": "mock", "lines": [{"name": "exposure", "output": True}]},
-            "focus": {"backend": "mock", "min_mm": 0.0, "max_mm": 0.5, "max_speed_mm_s": 20.0, "park_mm": 0.0},
+            "focus": modbus_focus(modbus_port) if modbus_port else
+                     {"backend": "mock", "min_mm": 0.0, "max_mm": 0.5, "max_speed_mm_s": 20.0, "park_mm": 0.0},
             "camera": {"backend": "aravis", "address": "127.0.0.1", "bit_depth": 16, "control_probe_ms": 300},
             "aperture": {"backend": "fbdev", "device": lcos_file, "create": True, "width": 64, "height": 64,
                          "bits_per_pixel": 8, "switch_latency_ms": 5, "max_rate_hz": 100},
         },
+        # The fake camera's software trigger goes over GVCP on loopback: its latency is a few
+        # hundred microseconds, well inside a 50 ms frame step.
+        "sync": {"strategy": "host_trigger", "host_trigger_via": "software", "tolerance_steps": 0.3,
+                 "pattern_settle_ms": 2},
     }
 
 
@@ -86,20 +158,25 @@ def main():
     ap.add_argument("--psfcamd", required=True)
     ap.add_argument("--fake-camera", required=True)
     ap.add_argument("--client-dir", required=True)
+    ap.add_argument("--modbus-sim")
     args = ap.parse_args()
     sys.path.insert(0, args.client_dir)
     import psfcam  # noqa: E402
 
     tmp = tempfile.mkdtemp(prefix="psfcam-it-")
-    fake = daemon = None
+    fake = daemon = controller = None
     try:
         wait_for(gvcp_port_free, 5, "UDP 127.0.0.1:3956 to be free (another GigE Vision device is there)")
         fake = subprocess.Popen([args.fake_camera, "-i", "127.0.0.1", "-s", SERIAL],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(0.7)
         lcos = os.path.join(tmp, "lcos.raw")
+        port = None
+        if args.modbus_sim:
+            port = free_port()
+            controller = start_controller(args.modbus_sim, port)
         with open(os.path.join(tmp, "rig.json"), "w") as f:
-            json.dump(rig_profile(lcos), f)
+            json.dump(rig_profile(lcos, port), f)
         with open(os.path.join(tmp, "psfcamd.json"), "w") as f:
             json.dump({"socket": os.path.join(tmp, "psfcamd.sock"), "data_dir": os.path.join(tmp, "data"),
                        "rig": os.path.join(tmp, "rig.json"), "log_level": "warn"}, f)
@@ -124,6 +201,10 @@ def main():
                 meta = json.load(f)
             frames = meta["frames"]
             assert len(frames) == 2, frames
+            # The default pair is the bank's optimised one, each exposure checked by the daemon.
+            assert (meta["apertures"]["A"]["id"], meta["apertures"]["B"]["id"]) == ("pair-A", "pair-B"), meta["apertures"]
+            assert meta["status"] == "complete", meta["status_reason"]
+            assert [s["pattern"] for s in meta["slots"]] == ["A", "B"], meta["slots"]
             ids = [fr.get("frame_id", fr.get("sequence")) for fr in frames]
             assert ids[1] > ids[0], ids
             ts = [fr.get("sensor_timestamp_ns") for fr in frames]
@@ -134,6 +215,8 @@ def main():
             counters = c.call("device.describe", {"name": "camera"})["counters"]
             assert counters["delivered"] >= 2, counters
             print("captured", len(frames), "frames through psfcamd; camera counters", counters)
+            if controller:
+                check_sweep(c, tmp)
 
             # Loss and recovery through the daemon.
             stop(fake)
@@ -156,6 +239,7 @@ def main():
     finally:
         stop(daemon)
         stop(fake)
+        stop(controller)
         shutil.rmtree(tmp, ignore_errors=True)
 
 

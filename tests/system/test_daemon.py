@@ -201,13 +201,13 @@ class DaemonBasics(unittest.TestCase):
             step = abs(meta["plan"]["derived"]["actuator_speed_mm_s"]) / meta["plan"]["derived"]["frame_rate_hz"]
             for f in meta["frames"]:
                 self.assertLess(abs(f["measured_position_mm"] - f["commanded_position_mm"]), 0.6 * step)
-            # The ramp was started on the frame clock (the mock's sensor clock is the host's), so the
-            # frames sit on the schedule: about 0.02 step off on a quiet machine. A free-running
-            # start would put them anywhere in -0.5..0.75; the bound leaves 0.4 step (3 ms at
-            # 120 fps) for the command being late on a loaded machine.
+            # The rig's controller pulses the exposures at the planned positions, so the frames sit
+            # on the schedule; the bound leaves room for the readback being polled late on a
+            # loaded machine.
             res = final["result"]
-            self.assertTrue(res["ramp_on_frame_clock"], res)
-            self.assertLess(abs(res["schedule_phase_steps"]), 0.4, res)
+            self.assertEqual(res["sync"], "controller_master", res)
+            self.assertEqual(meta["sync"]["strategy"], "controller_master")
+            self.assertLess(abs(res["schedule_phase_steps"]), 0.25, res)
 
     def test_busy_and_abort(self):
         with self.d.client() as c:

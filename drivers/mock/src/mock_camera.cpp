@@ -3,11 +3,16 @@
 // position at exposure start and end, LCoS pattern, diffuser) and delivered after readout with a
 // sensor timestamp at exposure start. A bounded pool of buffers: when the consumer falls behind the
 // frame is dropped and counted as an underrun, and its frame id is skipped (a gap is a drop).
+// Timing as a real camera's: a software trigger exposes after a command latency with jitter, an
+// external trigger (an edge from the mock trigger io's wiring) after the sensor's own latency, and
+// each exposure raises the exposure-active output (the strobe). The sensor clock has its own
+// offset and drift from the host's (sensor_clock_offset_ms, sensor_clock_drift_ppm).
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <mutex>
+#include <random>
 #include <set>
 #include <thread>
 
@@ -17,7 +22,7 @@
 namespace psfcam::drivers::mock {
 namespace {
 
-class MockCamera final : public Camera {
+class MockCamera final : public Camera, public ExposurePlanHint {
  public:
   MockCamera(const std::string& name, const nlohmann::json& cfg, std::shared_ptr<World> world)
       : Camera(name), world_(std::move(world)) {
@@ -33,12 +38,52 @@ class MockCamera final : public Camera {
     settings_.bit_depth = limits_.bit_depth;
     readout_ms_ = cfg.value("readout_ms", 1.0);
     const auto faults = cfg.value("faults", nlohmann::json::object());
-    for (const auto& id : faults.value("drop_frames", nlohmann::json::array())) drop_ids_.insert(id.get<std::uint64_t>());
+    for (const auto& id : faults.value("drop_frames", nlohmann::json::array()))
+      profile_faults_.drop.insert(id.get<std::uint64_t>());
     disconnect_at_ = faults.value("disconnect_at_frame", std::int64_t{-1});
     stall_at_ = faults.value("stall_at_frame", std::int64_t{-1});
     stall_ms_ = faults.value("stall_ms", 0.0);
+    for (const auto& id : faults.value("duplicate_frames", nlohmann::json::array()))
+      profile_faults_.duplicate.insert(id.get<std::uint64_t>());
+    for (const auto& k : faults.value("miss_triggers", nlohmann::json::array()))
+      profile_faults_.miss.insert(k.get<std::uint64_t>());
+    software_latency_us_ = cfg.value("software_trigger_latency_us", 150.0);
+    software_jitter_us_ = cfg.value("software_trigger_jitter_us", 20.0);
+    external_latency_us_ = cfg.value("external_trigger_latency_us", 15.0);
+    external_jitter_us_ = cfg.value("external_trigger_jitter_us", 1.0);
+    clock_offset_ns_ = static_cast<std::int64_t>(cfg.value("sensor_clock_offset_ms", 0.0) * 1e6);
+    clock_drift_ = cfg.value("sensor_clock_drift_ppm", 0.0) * 1e-6;
+    clock_epoch_ns_ = monotonic_ns();
+    if (world_) {
+      std::lock_guard lk(world_->wiring_m);
+      world_->camera_trigger_in = [this](std::int64_t t) { external_edge(t); };
+    }
   }
-  ~MockCamera() override { stop(); }
+  ~MockCamera() override {
+    if (world_) {
+      std::lock_guard lk(world_->wiring_m);
+      world_->camera_trigger_in = nullptr;
+    }
+    stop();
+  }
+  ExposurePlanHint* plan_hint() override { return world_ && world_->renderer ? this : nullptr; }
+  void prepare(const std::vector<PlannedExposure>& plan) override {
+    const CameraSettings s = settings();
+    std::vector<sim::OpticalState> states;
+    for (const auto& e : plan) {
+      sim::OpticalState os;
+      os.focus_start_mm = e.focus_start_mm;
+      os.focus_end_mm = e.focus_end_mm;
+      os.exposure_us = e.exposure_us;
+      os.gain_db = e.gain_db;
+      os.frame_index = e.frame_index;
+      os.width = s.width;
+      os.height = s.height;
+      os.bit_depth = s.bit_depth;
+      states.push_back(os);
+    }
+    if (world_ && world_->renderer) world_->renderer->prepare(states);
+  }
 
   std::string backend() const override { return "mock"; }
   nlohmann::json describe() const override {
@@ -47,7 +92,8 @@ class MockCamera final : public Camera {
     return {{"backend", "mock"},
             {"model", "simulated sensor (rendered by the rig simulator)"},
             {"kind", kind()},
-            {"capabilities", {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "fault_injection"}},
+            {"capabilities",
+             {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "strobe", "fault_injection"}},
             {"limits",
              {{"max_width", limits_.max_width}, {"max_height", limits_.max_height},
               {"min_exposure_us", limits_.min_exposure_us}, {"max_exposure_us", limits_.max_exposure_us},
@@ -56,7 +102,7 @@ class MockCamera final : public Camera {
             {"counters",
              {{"delivered", c.delivered}, {"dropped", c.dropped}, {"underruns", c.underruns},
               {"missing_packets", c.missing_packets}, {"resent_packets", c.resent_packets},
-              {"timeouts", c.timeouts}}},
+              {"timeouts", c.timeouts}, {"triggers_missed", triggers_missed_}}},
             {"renderer", world_ && world_->renderer ? world_->renderer->stats() : nlohmann::json()},
             {"connected", connected_},
             {"streaming", streaming_.load()}};
@@ -82,10 +128,12 @@ class MockCamera final : public Camera {
       std::lock_guard lk(m_);
       if (f == "disconnect") connected_ = false;
       else if (f == "drop_next") drop_ids_.insert(next_id_);
+      else if (f == "duplicate_next") duplicate_ids_.insert(next_id_);
+      else if (f == "miss_next_trigger") miss_triggers_.insert(trigger_count_ + 1);
       else if (f == "none") connected_ = true;
-      else
-        throw DeviceError(ErrorKind::invalid_setting, name(),
-                          "inject_fault: expected disconnect, drop_next, hang or none", "inject_fault");
+      else throw DeviceError(ErrorKind::invalid_setting, name(),
+                             "inject_fault: expected disconnect, drop_next, duplicate_next, miss_next_trigger, hang or none",
+                             "inject_fault");
       cv_.notify_all();
       return;
     }
@@ -163,7 +211,14 @@ class MockCamera final : public Camera {
     require_connected(name(), connected_);
     capacity_ = std::max<std::size_t>(1, buffer_count);
     queue_.clear();
-    triggers_ = 0;
+    trigger_at_.clear();
+    trigger_count_ = 0;
+    // Frame ids restart with each stream (as GigE Vision block ids do), and the profile's faults
+    // apply to every stream.
+    next_id_ = 1;
+    drop_ids_.insert(profile_faults_.drop.begin(), profile_faults_.drop.end());
+    duplicate_ids_.insert(profile_faults_.duplicate.begin(), profile_faults_.duplicate.end());
+    miss_triggers_.insert(profile_faults_.miss.begin(), profile_faults_.miss.end());
     frame_index_ = 0;
     streaming_ = true;
     thread_ = std::thread([this] { run(); });
@@ -176,8 +231,8 @@ class MockCamera final : public Camera {
   bool streaming() const override { return streaming_; }
   void software_trigger() override {
     std::lock_guard lk(m_);
-    ++triggers_;
-    cv_.notify_all();
+    if (settings_.trigger != TriggerMode::software) return;  // the sensor listens to its line only
+    accept_trigger(monotonic_ns() + delay_ns(software_latency_us_, software_jitter_us_));
   }
   std::optional<Frame> wait_frame(std::chrono::milliseconds timeout) override {
     std::unique_lock lk(m_);
@@ -197,31 +252,60 @@ class MockCamera final : public Camera {
   }
 
  private:
+  // A trigger edge on the camera's line input at t (from the wiring).
+  void external_edge(std::int64_t t) {
+    std::lock_guard lk(m_);
+    if (!streaming_ || settings_.trigger != TriggerMode::external) return;
+    accept_trigger(t + delay_ns(external_latency_us_, external_jitter_us_));
+  }
+  void accept_trigger(std::int64_t exposure_at) {
+    if (miss_triggers_.erase(++trigger_count_) > 0) {
+      ++triggers_missed_;
+      return;
+    }
+    trigger_at_.push_back(exposure_at);
+    cv_.notify_all();
+  }
+  std::int64_t delay_ns(double latency_us, double jitter_us) {
+    std::normal_distribution<double> jitter(0.0, jitter_us);
+    return static_cast<std::int64_t>(std::max(0.0, latency_us + (jitter_us > 0 ? jitter(rng_) : 0.0)) * 1e3);
+  }
+  // The next triggered exposure start, or nullopt (not streaming, or no trigger within 20 ms). A
+  // trigger during the previous exposure is missed, as on a sensor without overlapped exposure.
+  std::optional<std::int64_t> next_trigger(std::int64_t busy_until) {
+    std::unique_lock lk(m_);
+    cv_.wait_for(lk, std::chrono::milliseconds(20), [&] { return !trigger_at_.empty() || !streaming_; });
+    if (!streaming_ || trigger_at_.empty()) return std::nullopt;
+    const std::int64_t t = trigger_at_.front();
+    trigger_at_.pop_front();
+    if (t < busy_until) {
+      ++triggers_missed_;
+      return std::nullopt;
+    }
+    return t;
+  }
   void run() {
     const CameraSettings s = settings();
     const auto period_ns = static_cast<std::int64_t>(1e9 / s.frame_rate_hz);
-    std::int64_t next = monotonic_ns() + period_ns / 4;
+    const auto exposure_ns = static_cast<std::int64_t>(s.exposure_us * 1e3);
+    std::int64_t next = monotonic_ns() + period_ns / 4, busy_until = 0;
     while (streaming_) {
       if (s.trigger != TriggerMode::free_run) {
-        std::unique_lock lk(m_);
-        cv_.wait_for(lk, std::chrono::milliseconds(20), [&] { return triggers_ > 0 || !streaming_; });
-        if (!streaming_) break;
-        if (triggers_ == 0) continue;
-        --triggers_;
-        next = monotonic_ns();
-      } else {
-        const std::int64_t now = monotonic_ns();
-        if (next > now) std::this_thread::sleep_for(std::chrono::nanoseconds(next - now));
+        const auto t = next_trigger(busy_until);
+        if (!t) continue;
+        next = *t;
       }
+      const std::int64_t now = monotonic_ns();
+      if (next > now) std::this_thread::sleep_for(std::chrono::nanoseconds(next - now));
       const std::int64_t t0 = next;
-      const auto exposure_ns = static_cast<std::int64_t>(s.exposure_us * 1e3);
+      busy_until = t0 + exposure_ns;
+      if (world_) world_->camera_exposed(t0);
       next += period_ns;
       // Exposure and readout happen in real time; render once the exposure window is over.
       const std::int64_t ready_at = t0 + exposure_ns + static_cast<std::int64_t>(readout_ms_ * 1e6);
-      const std::int64_t now = monotonic_ns();
-      if (ready_at > now) std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - now));
+      if (const std::int64_t t = monotonic_ns(); ready_at > t) std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - t));
       std::uint64_t id;
-      bool drop, disconnect, stall;
+      bool drop, disconnect, stall, duplicate;
       {
         std::lock_guard lk(m_);
         if (!connected_) {
@@ -230,6 +314,7 @@ class MockCamera final : public Camera {
         }
         id = next_id_++;
         drop = drop_ids_.erase(id) > 0;
+        duplicate = duplicate_ids_.erase(id) > 0;
         disconnect = disconnect_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == disconnect_at_;
         stall = stall_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == stall_at_;
       }
@@ -264,8 +349,8 @@ class MockCamera final : public Camera {
       f.image = world_ && world_->renderer ? world_->renderer->render(os)
                                            : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
       f.frame_id = id;
-      f.sensor_timestamp_ns = t0;  // the mock's sensor clock is the host monotonic clock
-      f.sensor_clock_is_monotonic = true;
+      f.sensor_timestamp_ns = t0 + clock_offset_ns_ +
+                              static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
       f.host_monotonic_ns = monotonic_ns();
       f.host_realtime_ns = realtime_ns();
       f.exposure_us = s.exposure_us;
@@ -276,6 +361,7 @@ class MockCamera final : public Camera {
         ++counters_.dropped;
         continue;
       }
+      if (duplicate) queue_.push_back(f);  // the same buffer delivered twice (a driver fault)
       queue_.push_back(std::move(f));
       ++counters_.delivered;
       frame_cv_.notify_all();
@@ -302,8 +388,16 @@ class MockCamera final : public Camera {
   std::thread thread_;
   std::atomic<bool> streaming_{false};
   bool connected_ = true;
-  std::uint64_t triggers_ = 0, next_id_ = 1, frame_index_ = 0;
-  std::set<std::uint64_t> drop_ids_;
+  std::uint64_t next_id_ = 1, frame_index_ = 0, trigger_count_ = 0, triggers_missed_ = 0;
+  std::deque<std::int64_t> trigger_at_;  // exposure starts of accepted triggers
+  std::set<std::uint64_t> drop_ids_, duplicate_ids_, miss_triggers_;
+  struct {
+    std::set<std::uint64_t> drop, duplicate, miss;
+  } profile_faults_;
+  double software_latency_us_ = 150, software_jitter_us_ = 20, external_latency_us_ = 15, external_jitter_us_ = 1;
+  std::int64_t clock_offset_ns_ = 0, clock_epoch_ns_ = 0;
+  double clock_drift_ = 0;
+  std::mt19937 rng_{17};
   std::int64_t disconnect_at_ = -1, stall_at_ = -1;
   double stall_ms_ = 0, readout_ms_ = 1.0;
 };

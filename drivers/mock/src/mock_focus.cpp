@@ -1,5 +1,6 @@
 // Mock focus actuator: trapezoidal kinematics (max speed, max acceleration), command latency,
-// travel limits and Gaussian readback noise.
+// travel limits and Gaussian readback noise. Fault: faults.lag_ms (or set {"lag_ms": x}) makes every
+// move start that much later than the latency its limits promise (a sluggish stage).
 #include <chrono>
 #include <cmath>
 #include <mutex>
@@ -56,6 +57,7 @@ class MockFocusActuator final : public FocusActuator {
     limits_.park_mm = cfg.value("park_mm", limits_.min_mm);
     move_.p0 = move_.p1 = limits_.park_mm;
     rng_.seed(cfg.value("seed", 11u));
+    lag_ms_ = cfg.value("faults", nlohmann::json::object()).value("lag_ms", 0.0);
   }
 
   std::string backend() const override { return "mock"; }
@@ -77,7 +79,12 @@ class MockFocusActuator final : public FocusActuator {
     return {{"position_mm", move_.at(monotonic_ns())}, {"target_mm", move_.p1}, {"speed_mm_s", move_.v}};
   }
   void set(const nlohmann::json& s) override {
-    reject_unknown(name(), s, {"target_mm", "speed_mm_s", "inject_fault"});
+    reject_unknown(name(), s, {"target_mm", "speed_mm_s", "inject_fault", "lag_ms"});
+    if (s.contains("lag_ms")) {
+      const double lag = number_in(name(), s, "lag_ms", 0, 10000);
+      std::lock_guard lk(m_);
+      lag_ms_ = lag;
+    }
     if (s.contains("inject_fault")) {
       std::lock_guard lk(m_);
       connected_ = s["inject_fault"] != "disconnect";
@@ -117,7 +124,7 @@ class MockFocusActuator final : public FocusActuator {
     require_connected(name(), connected_);
     const std::int64_t now = monotonic_ns();
     Move m;
-    m.t0_ns = now + static_cast<std::int64_t>(limits_.latency_ms * 1e6);
+    m.t0_ns = now + static_cast<std::int64_t>((limits_.latency_ms + lag_ms_) * 1e6);
     m.p0 = move_.at(now);
     m.p1 = target_mm;
     m.v = std::min(speed_mm_s, limits_.max_speed_mm_s);
@@ -180,6 +187,7 @@ class MockFocusActuator final : public FocusActuator {
   Move move_;
   bool connected_ = true;
   std::uint64_t moves_ = 0, readbacks_ = 0;
+  double lag_ms_ = 0;
   std::mt19937 rng_;
 };
 

@@ -1,13 +1,12 @@
 #pragma once
 // The capture sequencer: turns a capture request into a per-frame schedule (capture.plan), and
-// runs it on the rig (capture.start): arms the devices, lets the leader (camera frame clock, or the
-// software trigger for the pair modes) step the followers, tags every frame and checks it against
-// the schedule (missing, duplicate, late), applies the overflow policy, and streams frames to the
-// session store.
+// runs it on the rig (capture.start): arms the devices, lets the rig's sync strategy
+// (daemon/sync/sweep_sync.hpp) lead the exposures, tags every frame and verifies each planned slot
+// (daemon/sync/slot_verifier.hpp: missing, duplicate, late, off plan, wrong pattern), applies the
+// overflow policy, and streams frames to the session store.
 
 #include <nlohmann/json.hpp>
 
-#include <limits>
 #include <opencv2/core.hpp>
 
 #include <atomic>
@@ -69,30 +68,6 @@ struct CaptureContext {
 nlohmann::json run_capture(const CaptureRequest& req, CaptureContext& ctx);
 
 nlohmann::json pattern_to_json(const cv::Mat& pattern);
-
-// Places sweep frames in schedule slots from their measured position along the sweep (mm from the
-// first slot's position, in the sweep's direction). A free-running camera's frames fall at an
-// arbitrary but fixed phase to the schedule, one frame per step at the planned speed: rounding
-// each position to the nearest slot would make frames half a step off jitter between two slots (a
-// duplicate and a gap). The phase of the first frame inside the sweep is taken as the schedule's
-// offset instead; each frame keeps its measured position, so the offset costs no accuracy.
-class SweepSlots {
- public:
-  SweepSlots(int slots, double step_mm) : slots_(slots), step_(step_mm) {}
-  enum class Where { run_up, slot, done };
-  struct Placement {
-    Where where = Where::run_up;
-    int slot = -1;
-  };
-  Placement place(double along_mm);
-  // The offset of the frames from the schedule in steps (−0.5..0.75); NaN before the first frame.
-  double phase_steps() const { return phase_ / step_; }
-
- private:
-  int slots_;
-  double step_;
-  double phase_ = std::numeric_limits<double>::quiet_NaN();
-};
 
 // Of `gap` frames lost just before a frame exposed (mid-exposure) at `mid_ns`, one frame period
 // apart, how many were exposed in [window_begin_ns, window_end_ns] (the ramp): the camera

@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "psfcam/drivers/device.hpp"
 
@@ -41,10 +42,9 @@ struct CameraLimits {
 struct Frame {
   cv::Mat image;
   std::uint64_t frame_id = 0;             // camera's own counter: a gap is a dropped frame
-  std::int64_t sensor_timestamp_ns = 0;   // camera clock, at the start of exposure
-  // True when the camera clock is the host's CLOCK_MONOTONIC (mock, V4L2/libcamera); otherwise the
-  // sequencer estimates the offset between the two clocks from arrival times.
-  bool sensor_clock_is_monotonic = false;
+  // Camera clock, at the start of exposure. Never assumed to be the host's: the sequencer maps it
+  // (daemon/sync/clock_map.hpp).
+  std::int64_t sensor_timestamp_ns = 0;
   std::int64_t host_monotonic_ns = 0;     // host CLOCK_MONOTONIC when the buffer reached the host
   std::int64_t host_realtime_ns = 0;      // host CLOCK_REALTIME at the same instant
   double exposure_us = 0.0;
@@ -58,6 +58,21 @@ struct CameraCounters {
   std::uint64_t missing_packets = 0;
   std::uint64_t resent_packets = 0;
   std::uint64_t timeouts = 0;
+};
+
+// One exposure a capture plans (focus travel during it, exposure, gain), in plan order.
+struct PlannedExposure {
+  double focus_start_mm = 0, focus_end_mm = 0;
+  double exposure_us = 0, gain_db = 0;
+  std::uint64_t frame_index = 0;
+};
+
+// Optional: a camera that can use the plan ahead of the capture (a simulated camera renders the
+// planned optical states ahead). Cameras without it ignore plans.
+class ExposurePlanHint {
+ public:
+  virtual ~ExposurePlanHint() = default;
+  virtual void prepare(const std::vector<PlannedExposure>& plan) = 0;
 };
 
 class Camera : public Device {
@@ -80,6 +95,8 @@ class Camera : public Device {
   virtual std::optional<Frame> wait_frame(std::chrono::milliseconds timeout) = 0;
 
   virtual CameraCounters counters() const = 0;
+  // The plan hint this camera takes, or nullptr.
+  virtual ExposurePlanHint* plan_hint() { return nullptr; }
 };
 
 }  // namespace psfcam::drivers

@@ -34,6 +34,17 @@ class TriggerIo : public Device {
   virtual void set_level(const std::string& line, bool active) = 0;
   // Next edge on an input line, or nullopt after `timeout`.
   virtual std::optional<Edge> wait_edge(const std::string& line, std::chrono::milliseconds timeout) = 0;
+
+  // Position-timed pulses (sync strategy controller_master): a controller that reads the focus
+  // actuator's encoder emits one pulse of `width` on `line` as the actuator crosses each of
+  // `positions_mm` in turn during its next move, without the host in the loop. Controllers that
+  // cannot say false and throw DeviceError(unsupported).
+  virtual bool can_pulse_at_positions() const { return false; }
+  virtual void arm_position_pulses(const std::string& line, const std::vector<double>& positions_mm,
+                                   std::chrono::microseconds width);
+  // Leading-edge instants (host CLOCK_MONOTONIC) of the pulses emitted since arming, in order.
+  virtual std::vector<std::int64_t> emitted_pulses() const { return {}; }
+  virtual void disarm_pulses() {}
 };
 
 // Trigger-to-edge latency over `count` pulses on `output`, observed as rising edges on `input`

@@ -7,7 +7,9 @@
 
 #include <nlohmann/json.hpp>
 
+#include <functional>
 #include <memory>
+#include <mutex>
 
 #include "psfcam/drivers/aperture_modulator.hpp"
 #include "psfcam/drivers/camera.hpp"
@@ -29,13 +31,24 @@ struct World {
   MockApertureModulator* aperture = nullptr;
   MockDiffuser* diffuser = nullptr;
   std::shared_ptr<sim::RigRenderer> renderer;
+
+  // Simulated wiring between the mock trigger io and the mock camera (devices.trigger.wiring): an
+  // edge reaching the camera's trigger input at an instant, and the camera's exposure-active
+  // output going high at an instant. Each end installs its function and clears it when destroyed;
+  // unwired ends stay empty and the edges go nowhere, as on a rig with the cable missing.
+  std::mutex wiring_m;
+  std::function<void(std::int64_t)> camera_trigger_in;   // installed by the camera
+  std::function<void(std::int64_t)> camera_strobe_out;   // installed by the trigger io
+  void trigger_camera(std::int64_t t_ns);
+  void camera_exposed(std::int64_t t_ns);
 };
 
 std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
                                     std::shared_ptr<World> world);
 std::unique_ptr<FocusActuator> make_focus_actuator(const std::string& name, const nlohmann::json& cfg);
 std::unique_ptr<ApertureModulator> make_aperture_modulator(const std::string& name, const nlohmann::json& cfg);
-std::unique_ptr<TriggerIo> make_trigger_io(const std::string& name, const nlohmann::json& cfg);
+std::unique_ptr<TriggerIo> make_trigger_io(const std::string& name, const nlohmann::json& cfg,
+                                           std::shared_ptr<World> world);
 std::unique_ptr<Diffuser> make_diffuser(const std::string& name, const nlohmann::json& cfg);
 
 // Exact (noise-free) kinematic position at a CLOCK_MONOTONIC instant; used by the mock camera.

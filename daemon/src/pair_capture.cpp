@@ -1,0 +1,164 @@
+// The pair modes (coded_pair, coded_single, diffusion_pair): one exposure per aperture pattern or
+// diffuser state, each triggered by the host only once its pattern is committed and settled (the
+// modulator's stable instant plus the rig's sync.pattern_settle_ms), then checked slot by slot.
+#include <cmath>
+#include <limits>
+
+#include "capture_run.hpp"
+#include "psfcam/daemon/sync/slot_verifier.hpp"
+#include "sync/sweep_sync_common.hpp"
+
+namespace psfcam::daemon {
+using nlohmann::json;
+using proto::ErrorCode;
+using proto::RpcError;
+
+namespace {
+
+constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+
+// Uploads the mode's patterns to slots 0.. and records them in meta.json; returns their labels.
+std::vector<std::string> upload_patterns(Run& run) {
+  CaptureContext& ctx = run.ctx;
+  const json& p = run.req.params;
+  const bool single = run.req.mode == "coded_single";
+  if (!ctx.rig.aperture) throw RpcError(ErrorCode::invalid_state, "this rig has no aperture modulator", {{"field", "mode"}});
+  std::vector<std::pair<std::string, std::string>> specs;
+  if (single) {
+    const std::string given = p.value("pattern", "auto");
+    specs.emplace_back("A", given == "auto" ? bank_pattern_for_sigma(ctx.cfg, sigma_for_gain(ctx.cfg.rig, p.value("gain_db", 0.0)))
+                                            : given);
+  } else {
+    specs.emplace_back("A", pair_pattern_spec(run.req, ctx.cfg, false));
+    specs.emplace_back("B", pair_pattern_spec(run.req, ctx.cfg, true));
+    if (p.value("pattern_a", "auto") == "auto" && specs[0].second == "circular")
+      run.warn("pattern_fallback", "the aperture bank has no optimised pair (index.json \"pairs\"); using a circular "
+                                   "pair (ratio 1.5)");
+  }
+  json apertures = json::object();
+  std::vector<std::string> labels;
+  for (std::size_t i = 0; i < specs.size(); ++i) {
+    const std::string field = single ? "params.params.pattern" : (i == 0 ? "params.params.pattern_a" : "params.params.pattern_b");
+    cv::Mat pat = resolve_pattern(specs[i].second, ctx.cfg, field);
+    if (pat.empty()) pat = resolve_pattern("circular", ctx.cfg, field);  // "open" still needs a slot
+    ctx.rig.aperture->upload(static_cast<int>(i), pat);
+    apertures[specs[i].first] = {{"id", specs[i].second}, {"slot", i}, {"pattern", pattern_to_json(pat)}};
+    labels.push_back(specs[i].first);
+  }
+  run.session->meta()["apertures"] = apertures;
+  return labels;
+}
+
+// Shows slot i and waits until the modulator reports it stable plus the rig's settle time (an
+// absolute sleep); returns that instant.
+std::int64_t commit_pattern(Run& run, int slot, double settle_ms) {
+  const std::int64_t stable = run.ctx.rig.aperture->select(slot);
+  const std::int64_t ready = stable + static_cast<std::int64_t>(settle_ms * 1e6);
+  sync::sleep_until_ns(ready);
+  return ready;
+}
+
+// The diffuser in or out for exposure i of diffusion_pair (motorised, or the user moves it).
+void place_diffuser(Run& run, bool want_in) {
+  CaptureContext& ctx = run.ctx;
+  drivers::Diffuser& d = *ctx.rig.diffuser;
+  const double settle = run.req.params.value("settle_timeout_ms", 10000.0);
+  if (d.info().motorised) {
+    d.set_inserted(want_in);
+    d.wait_settled(std::chrono::milliseconds(static_cast<int>(settle)));
+  } else if (d.inserted() != want_in) {
+    ctx.state.transition(State::waiting_for_user, want_in ? "place the diffuser" : "remove the diffuser");
+    const bool go = ctx.wait_for_user(want_in ? "place the diffuser in front of the scene, then call capture.continue"
+                                              : "remove the diffuser, then call capture.continue");
+    if (!go) throw RpcError(ErrorCode::cancelled, "capture aborted while waiting for the user", {});
+    d.confirm_manual(want_in);
+    ctx.state.transition(State::capturing, "resumed");
+  }
+}
+
+void start_camera(Run& run, double exposure, double gain) {
+  drivers::Camera& cam = *run.ctx.rig.camera;
+  drivers::CameraSettings cs = cam.settings();
+  cs.exposure_us = exposure;
+  cs.gain_db = gain;
+  cs.trigger = drivers::TriggerMode::software;
+  cs.trigger_source = "Software";
+  cs.frame_rate_hz = std::min(cs.frame_rate_hz, std::min(cam.limits().max_frame_rate_hz, 1e6 / (exposure + 1000.0)));
+  cam.configure(cs);
+  cam.start(4);
+}
+
+// One exposure: trigger, wait for the frame, and what the verifier needs to know about it.
+sync::Observation expose(Run& run, const std::string& shown, double latency_us, drivers::Frame& out,
+                         std::chrono::milliseconds timeout) {
+  CaptureContext& ctx = run.ctx;
+  sync::Observation obs;
+  obs.position_start_mm = obs.position_mid_mm = obs.position_end_mm = kNaN;
+  if (ctx.rig.focus) obs.position_start_mm = obs.position_mid_mm = obs.position_end_mm = ctx.rig.focus->position().position_mm;
+  const std::int64_t fired = drivers::monotonic_ns();
+  ctx.rig.camera->software_trigger();
+  out = wait_one(*ctx.rig.camera, timeout);
+  obs.exposure_start_ns = fired + static_cast<std::int64_t>(latency_us * 1e3);
+  obs.exposure_end_ns = obs.exposure_start_ns + static_cast<std::int64_t>(out.exposure_us * 1e3);
+  obs.pattern = shown;
+  obs.sequence = out.frame_id;
+  return obs;
+}
+
+}  // namespace
+
+json run_pair_capture(Run& run) {
+  CaptureContext& ctx = run.ctx;
+  const json& p = run.req.params;
+  const double exposure = p.value("exposure_us", 20000.0), gain = p.value("gain_db", 0.0);
+  const bool diffusion = run.req.mode == "diffusion_pair";
+  const int n = run.req.mode == "coded_single" ? 1 : 2;
+  const sync::SyncConfig sc = sync_config(run.req, ctx.cfg);
+  ctx.counters.expected = static_cast<std::uint64_t>(n);
+  const std::vector<std::string> labels = diffusion ? std::vector<std::string>{} : upload_patterns(run);
+  std::vector<sync::SlotPlan> plan;
+  for (int i = 0; i < n; ++i) plan.push_back({kNaN, diffusion ? "" : labels[static_cast<std::size_t>(i)]});
+  sync::SlotVerifier verifier(plan, 0.0, sc.tolerance_steps);
+  if (p.contains("focus_mm") && ctx.rig.focus) {
+    ctx.rig.focus->move_to(p["focus_mm"].get<double>(), ctx.rig.focus->limits().max_speed_mm_s);
+    ctx.rig.focus->wait_idle(std::chrono::seconds(30));
+  }
+  start_camera(run, exposure, gain);
+  ctx.state.transition(State::capturing, run.req.mode);
+  for (int i = 0; i < n; ++i) {
+    run.check_cancel();
+    json rec{{"aperture_pattern", nullptr}, {"diffuser_in", false}, {"commanded_position_mm", nullptr},
+             {"measured_position_mm", nullptr}};
+    std::string shown;
+    if (diffusion) {
+      place_diffuser(run, i == 1);
+      rec["diffuser_in"] = i == 1;
+    } else {
+      rec["pattern_ready_ns"] = commit_pattern(run, i, sc.pattern_settle_ms);
+      // What the modulator shows when the trigger goes out (checked against the slot's plan).
+      const int sel = ctx.rig.aperture->selected();
+      shown = sel >= 0 && sel < static_cast<int>(labels.size()) ? labels[static_cast<std::size_t>(sel)] : "none";
+      rec["aperture_pattern"] = shown;
+    }
+    drivers::Frame f;
+    const sync::Observation obs = expose(run, shown, sc.trigger_latency_us, f, frame_timeout(exposure, 1.0));
+    if (std::isfinite(obs.position_mid_mm)) {
+      rec["measured_position_mm"] = obs.position_mid_mm;
+      rec["focus_distance_m"] = finite_or_null(focus_distance_for_actuator(ctx.cfg, obs.position_mid_mm));
+    }
+    rec["exposure_start_ns"] = obs.exposure_start_ns;
+    verifier.record(i, obs);
+    ctx.counters.acquired += 1;
+    run.save(f, rec);
+    run.progress(i + 1, n);
+  }
+  ctx.rig.camera->stop();
+  if (diffusion && ctx.rig.diffuser->info().motorised) ctx.rig.diffuser->set_inserted(false);
+  run.meta_extra["sync"] = {{"strategy", "host_trigger"}, {"trigger", "software command"},
+                            {"timing", "measured"}, {"config", sc.to_json()}};
+  run.meta_extra["slots"] = verifier.to_json();
+  if (!verifier.complete()) run.incomplete_reason = verifier.summary();
+  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", verifier.missing()}};
+}
+
+}  // namespace psfcam::daemon

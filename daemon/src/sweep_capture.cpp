@@ -1,0 +1,345 @@
+// The sweep: arms the camera and actuator, lets the rig's sync strategy start the ramp and time
+// the exposures, places every frame in its slot, verifies the slot (window, positions, deviation
+// from plan), saves it and streams it into the live in-focus accumulation.
+#include <algorithm>
+#include <cmath>
+#include <condition_variable>
+#include <deque>
+#include <mutex>
+#include <thread>
+
+#include "capture_run.hpp"
+#include "psfcam/daemon/sync/slot_verifier.hpp"
+#include "psfcam/daemon/sync/sweep_sync.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
+
+namespace psfcam::daemon {
+using nlohmann::json;
+using proto::ErrorCode;
+using proto::RpcError;
+
+namespace {
+
+// Position readback history, to interpolate the actuator position at any instant. Filled by a
+// poller thread at a fixed rate during the ramp, so the history does not depend on when frames
+// reach the host (a late frame is still placed by the readback around its own exposure).
+struct Readback {
+  mutable std::mutex m;
+  std::deque<drivers::PositionSample> samples;
+  void add(const drivers::PositionSample& s) {
+    std::lock_guard lk(m);
+    samples.push_back(s);
+    if (samples.size() > (1u << 17)) samples.pop_front();
+  }
+  double at(std::int64_t t_ns) const {
+    std::lock_guard lk(m);
+    if (samples.empty()) return std::nan("");
+    if (samples.size() == 1) return samples.front().position_mm;
+    // Bracketing samples (or the first/last two, to extrapolate a little).
+    auto it = std::lower_bound(samples.begin(), samples.end(), t_ns,
+                               [](const drivers::PositionSample& s, std::int64_t t) { return s.host_monotonic_ns < t; });
+    std::size_t i = static_cast<std::size_t>(std::distance(samples.begin(), it));
+    i = std::clamp<std::size_t>(i, 1, samples.size() - 1);
+    const auto& a = samples[i - 1];
+    const auto& b = samples[i];
+    const double dt = static_cast<double>(b.host_monotonic_ns - a.host_monotonic_ns);
+    if (dt <= 0) return b.position_mm;
+    const double w = static_cast<double>(t_ns - a.host_monotonic_ns) / dt;
+    return a.position_mm + std::clamp(w, -1.0, 2.0) * (b.position_mm - a.position_mm);
+  }
+};
+
+// Polls the actuator's position every `period` until destroyed. A read that fails (device lost)
+// ends the polling; the capture loop then meets the loss through the camera or the final checks.
+class ReadbackPoller {
+ public:
+  ReadbackPoller(drivers::FocusActuator& focus, Readback& rb, std::chrono::microseconds period)
+      : thread_([this, &focus, &rb, period] {
+          while (!stop_) {
+            try {
+              rb.add(focus.position());
+            } catch (const std::exception&) {
+              return;
+            }
+            std::unique_lock lk(m_);
+            cv_.wait_for(lk, period, [this] { return stop_.load(); });
+          }
+        }) {}
+  ~ReadbackPoller() {
+    stop_ = true;
+    cv_.notify_all();
+    thread_.join();
+  }
+  ReadbackPoller(const ReadbackPoller&) = delete;
+  ReadbackPoller& operator=(const ReadbackPoller&) = delete;
+
+ private:
+  std::atomic<bool> stop_{false};
+  std::mutex m_;
+  std::condition_variable cv_;
+  std::thread thread_;
+};
+
+// The sweep's planned exposures for a camera that renders ahead (the simulated one), with the
+// actuator also at rest at the run-up start and the run-out end while frames stream.
+void hint_plan(drivers::Camera& cam, const SweepInputs& in, double dir) {
+  drivers::ExposurePlanHint* hint = cam.plan_hint();
+  if (!hint) return;
+  const auto& plan = in.plan;
+  const double half = 0.5 * in.exposure_us * 1e-6 * plan.actuator_speed_mm_s * dir;
+  std::vector<drivers::PlannedExposure> states;
+  for (const auto& f : plan.frames)
+    states.push_back({f.actuator_mm - half, f.actuator_mm + half, in.exposure_us, in.gain_db,
+                      static_cast<std::uint64_t>(f.index)});
+  for (const double rest : {plan.actuator_run_up_start_mm, plan.actuator_run_out_end_mm}) {
+    if (states.empty()) break;
+    drivers::PlannedExposure e = states.front();
+    e.focus_start_mm = e.focus_end_mm = rest;
+    states.push_back(e);
+  }
+  hint->prepare(states);
+}
+
+// Live path: each frame goes into the in-focus accumulation as it arrives (buffers for the whole
+// plan allocated here), so the pipeline after the capture has only the index maps left to do.
+std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const drivers::CameraSettings& cs, int n) {
+  if (!run.req.process || !run.ctx.cfg.run_pipeline_after_capture) return nullptr;
+  try {
+    // The batch stage smooths the weights' input for noisy stacks (SweepParams::aif_prefilter
+    // auto); sweep exposures are short and every simulated rig is that noisy, so the live sums
+    // use it. For a clean stack the batch stage recomputes the in-focus image and says so.
+    pipeline::sweep::AllInFocusParams live_params;
+    live_params.prefilter = true;
+    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n, cs.bit_depth,
+                                                                  live_params);
+  } catch (const std::exception& e) {
+    run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+    return nullptr;
+  }
+}
+
+std::vector<sync::SlotPlan> slot_plan(const SweepInputs& in) {
+  std::vector<sync::SlotPlan> out;
+  for (const auto& f : in.plan.frames) out.push_back({f.actuator_mm, ""});
+  return out;
+}
+
+// Everything the frame loop works with.
+struct SweepState {
+  Run& run;
+  const SweepInputs& in;
+  sync::SweepSync& sync;
+  sync::SlotVerifier& verifier;
+  Readback& rb;
+  sync::SweepTimeline timeline;
+  std::shared_ptr<pipeline::sweep::StreamingAllInFocus> live;
+  std::int64_t exposure_ns = 0;
+  std::uint64_t last_id = 0;
+  bool have_id = false;
+  int unmatched = 0;
+};
+
+// Frames lost by the camera (a gap in its sequence) count as dropped where they were exposed
+// during the sweep, one frame period apart before this one.
+void count_gap(SweepState& st, const drivers::Frame& f, std::int64_t start_ns) {
+  if (st.have_id && f.frame_id > st.last_id + 1) {
+    const std::uint64_t lost = lost_frames_in_window(f.frame_id - st.last_id - 1, start_ns, st.timeline.period_ns,
+                                                     st.timeline.start(0), st.timeline.end());
+    if (lost > 0) {
+      st.run.ctx.counters.dropped += lost;
+      st.run.warn("frame_dropped", std::to_string(lost) + " frame(s) exposed during the sweep lost before sequence " +
+                                       std::to_string(f.frame_id));
+    }
+  }
+  if (!st.have_id || f.frame_id > st.last_id) st.last_id = f.frame_id;
+  st.have_id = true;
+}
+
+sync::Observation observe(const SweepState& st, const drivers::Frame& f, std::int64_t start_ns) {
+  sync::Observation o;
+  o.exposure_start_ns = start_ns;
+  o.exposure_end_ns = start_ns + st.exposure_ns;
+  o.position_start_mm = st.rb.at(start_ns);
+  o.position_mid_mm = st.rb.at(start_ns + st.exposure_ns / 2);
+  o.position_end_mm = st.rb.at(o.exposure_end_ns);
+  o.sequence = f.frame_id;
+  return o;
+}
+
+// A frame that reached the host more than two frame periods (and 20 ms) after its exposure ended.
+void check_late(SweepState& st, const drivers::Frame& f, int slot, std::int64_t start_ns) {
+  const double late_ms = static_cast<double>(f.host_monotonic_ns - (start_ns + st.exposure_ns)) * 1e-6;
+  if (late_ms <= 2000.0 / st.in.frame_rate_hz + 20.0) return;
+  st.run.ctx.counters.late += 1;
+  const std::string why = "late: frame " + std::to_string(f.frame_id) + " arrived " + std::to_string(late_ms) +
+                          " ms after its exposure ended";
+  st.verifier.flag(slot, why);
+  st.run.warn("frame_late", why);
+  if (st.run.req.overflow_fail)
+    throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': a frame arrived late", {{"limit", "overflow"}});
+}
+
+void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Observation& o) {
+  json rec{{"slot", slot},
+           {"commanded_position_mm", st.in.plan.frames[static_cast<std::size_t>(slot)].actuator_mm},
+           {"measured_position_mm", o.position_mid_mm},
+           {"exposure_start_ns", o.exposure_start_ns},
+           {"aperture_pattern", nullptr},
+           {"diffuser_in", false}};
+  const double z = focus_distance_for_actuator(st.run.ctx.cfg, o.position_mid_mm);
+  rec["focus_distance_m"] = finite_or_null(z);
+  if (!std::isfinite(z)) rec["focus_at_infinity"] = true;
+  st.run.save(f, rec);
+  if (st.live) {
+    try {
+      st.live->push(f.image, slot);
+    } catch (const std::exception& e) {
+      st.live.reset();
+      st.run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+    }
+  }
+}
+
+// One frame: false once the sweep is over (every slot filled, or a frame exposed after it).
+bool take_frame(SweepState& st, const drivers::Frame& f) {
+  const sync::Placement at = st.sync.place(f);
+  if (!at.matched) {
+    ++st.unmatched;
+    return true;
+  }
+  count_gap(st, f, at.exposure_start_ns);
+  const int n = st.verifier.slots();
+  if (at.slot < 0) return true;        // the run-up
+  if (at.slot >= n) return false;      // exposed after the last slot
+  const sync::Observation o = observe(st, f, at.exposure_start_ns);
+  if (st.verifier.record(at.slot, o) == sync::SlotVerifier::Outcome::duplicate) {
+    st.run.ctx.counters.duplicate += 1;
+    st.run.warn("frame_duplicate", "a second frame for schedule slot " + std::to_string(at.slot) + " was discarded");
+    return true;
+  }
+  st.run.ctx.counters.acquired += 1;
+  check_late(st, f, at.slot, at.exposure_start_ns);
+  save_slot(st, f, at.slot, o);
+  st.run.progress(st.run.saved, n);
+  return st.verifier.filled_count() < n;
+}
+
+// Frames until the sweep is over, the strategy expects no more, or the camera falls silent.
+void frame_loop(SweepState& st, drivers::Camera& cam) {
+  const auto timeout = frame_timeout(st.in.exposure_us, st.in.frame_rate_hz);
+  const auto grace_ns = static_cast<std::int64_t>(timeout.count()) * 1'000'000;
+  std::int64_t last_frame = drivers::monotonic_ns();
+  for (;;) {
+    st.run.check_cancel();
+    auto fr = cam.wait_frame(std::chrono::milliseconds(50));
+    const std::int64_t now = drivers::monotonic_ns();
+    if (!fr) {
+      if (now > st.sync.last_exposure_ns() + grace_ns / 4 && now - last_frame > grace_ns / 4) return;
+      if (now - last_frame > grace_ns) {
+        st.run.warn("frame_timeout", "no frame within " + std::to_string(timeout.count()) + " ms");
+        return;
+      }
+      continue;
+    }
+    last_frame = now;
+    if (!take_frame(st, *fr)) return;
+  }
+}
+
+// Stops the strategy, verifies every slot and applies the overflow policy; the session is
+// incomplete (drop) or the run fails (fail) when a slot did not pass.
+json finish_sweep(SweepState& st, sync::SweepSync& strategy) {
+  Run& run = st.run;
+  strategy.finish(st.verifier);
+  const int n = st.verifier.slots(), missing = st.verifier.missing(), failed = st.verifier.failed();
+  run.ctx.counters.missing = static_cast<std::uint64_t>(missing);
+  std::vector<double> dev = st.verifier.deviations();
+  json report = strategy.report();
+  report["deviation_steps"] = {{"p50", finite_or_null(sync::percentile_abs(dev, 50))},
+                               {"p99", finite_or_null(sync::percentile_abs(dev, 99))},
+                               {"max", finite_or_null(sync::percentile_abs(dev, 100))}};
+  report["unmatched_frames"] = st.unmatched;
+  run.meta_extra["sync"] = report;
+  run.meta_extra["slots"] = st.verifier.to_json();
+  if (missing > 0)
+    run.warn("frames_missing", std::to_string(missing) + " of " + std::to_string(n) + " scheduled frames were not captured");
+  if (failed > 0) {
+    run.incomplete_reason = st.verifier.summary();
+    run.warn("slots_failed", run.incomplete_reason);
+    if (run.req.overflow_fail)
+      throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': " + run.incomplete_reason,
+                     {{"limit", "overflow"}, {"slots_failed", failed}});
+  }
+  if (st.live && st.live->complete()) {
+    try {
+      // The weights' coarse tier, where the stack needs it, runs once the frames are all in.
+      st.live->finish();
+      run.ctx.streamed = st.live;
+    } catch (const std::exception& e) {
+      run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
+    }
+  }
+  std::sort(dev.begin(), dev.end());
+  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing}, {"slots_failed", failed},
+          {"sync", sync::to_string(strategy.strategy())}, {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
+          {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
+}
+
+}  // namespace
+
+json run_sweep_capture(Run& run, const SweepInputs& in) {
+  CaptureContext& ctx = run.ctx;
+  drivers::Camera& cam = *ctx.rig.camera;
+  drivers::FocusActuator& focus = *ctx.rig.focus;
+  const auto& plan = in.plan;
+  const int n = plan.frame_count;
+  const double dir = plan.actuator_end_mm >= plan.actuator_start_mm ? 1.0 : -1.0;
+  const double step_act = n > 1 ? std::abs(plan.actuator_end_mm - plan.actuator_start_mm) / (n - 1)
+                                : plan.step_mm / std::max(1e-12, in.mm_per_unit);
+  ctx.counters.expected = static_cast<std::uint64_t>(n);
+  const sync::SyncConfig sc = sync_config(run.req, ctx.cfg);
+  auto strategy = sync::make_sweep_sync(sc);
+  sync::SweepArm arm{cam, focus, ctx.rig.trigger.get(), n, in.frame_rate_hz, in.exposure_us, plan.run_up_s,
+                     plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s, {},
+                     [&run](const std::string& c, const std::string& m) { run.warn(c, m); }};
+  const double half = 0.5 * in.exposure_us * 1e-6 * plan.actuator_speed_mm_s * dir;
+  for (const auto& f : plan.frames) arm.exposure_start_mm.push_back(f.actuator_mm - half);
+
+  ctx.progress(0.0, "preparing");
+  hint_plan(cam, in, dir);
+  drivers::CameraSettings cs = cam.settings();
+  cs.frame_rate_hz = in.frame_rate_hz;
+  cs.exposure_us = in.exposure_us;
+  cs.gain_db = in.gain_db;
+  strategy->configure(cs, arm);
+  cam.configure(cs);
+  focus.move_to(plan.actuator_run_up_start_mm, focus.limits().max_speed_mm_s);
+  focus.wait_idle(std::chrono::milliseconds(static_cast<int>(
+      5000 + 2000.0 * std::abs(focus.limits().max_mm - focus.limits().min_mm) / focus.limits().max_speed_mm_s)));
+  run.check_cancel();
+  cam.start(static_cast<std::size_t>(n) + 16);
+  ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
+                                             sync::to_string(sc.strategy) + ")");
+  sync::SlotVerifier verifier(slot_plan(in), step_act, sc.tolerance_steps);
+  Readback rb;
+  rb.add(focus.position());
+  // Eight readings per frame step, between 0.5 and 5 ms apart.
+  ReadbackPoller poller(focus, rb, std::chrono::microseconds(static_cast<std::int64_t>(
+                                       std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
+  SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
+  st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
+  try {
+    st.timeline = strategy->start(arm);
+    frame_loop(st, cam);
+  } catch (...) {
+    strategy->finish(verifier);
+    run.meta_extra["sync"] = strategy->report();
+    run.meta_extra["slots"] = verifier.to_json();
+    throw;
+  }
+  cam.stop();
+  focus.stop();
+  return finish_sweep(st, *strategy);
+}
+
+}  // namespace psfcam::daemon
