@@ -167,7 +167,7 @@ class Wiring(unittest.TestCase):
         rig["devices"]["camera"].update({"sensor_clock_offset_ms": -4000.0, "sensor_clock_drift_ppm": 80.0})
         d = Daemon(rig=rig).start()
         try:
-            for strategy in ("controller_master", "free_run"):
+            for strategy in ("controller_master", "camera_master"):
                 final, meta, _ = capture(d, "sweep", dict(SWEEP, sync=strategy))
                 self.assertEqual(meta["status"], "complete", (strategy, meta["status_reason"]))
             # The matched-edge map finds the camera 4 s ahead of the host (host − camera = +4 s).
