@@ -42,13 +42,7 @@ class ControllerMaster final : public SweepSyncBase {
 
   Placement place(const drivers::Frame& f) override {
     refresh_edges();
-    Placement p;
-    const std::int64_t estimate = arrival_estimate(f);
-    const auto i = matcher_.match(f.sensor_timestamp_ns, estimate);
-    p.matched = i.has_value();
-    p.slot = i ? static_cast<int>(*i) : -1;
-    p.exposure_start_ns = i ? matcher_.edge(*i) : estimate;
-    return p;
+    return place_on_edge(matcher_, f);
   }
 
   // The pulses follow the actuator, not the clock: allow a lagging stage a second more.

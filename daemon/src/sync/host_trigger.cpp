@@ -49,13 +49,7 @@ class HostTrigger final : public SweepSyncBase {
   }
 
   Placement place(const drivers::Frame& f) override {
-    Placement p;
-    const std::int64_t estimate = arrival_estimate(f);
-    const auto i = matcher_.match(f.sensor_timestamp_ns, estimate);
-    p.matched = i.has_value();
-    p.slot = i ? static_cast<int>(*i) : -1;
-    p.exposure_start_ns = i ? matcher_.edge(*i) : estimate;
-    return p;
+    return place_on_edge(matcher_, f);
   }
 
   std::int64_t last_exposure_ns() const override {

@@ -126,6 +126,16 @@ std::int64_t SweepSyncBase::arrival_estimate(const drivers::Frame& f) {
   return arrivals_.to_host(f.sensor_timestamp_ns);
 }
 
+Placement SweepSyncBase::place_on_edge(EdgeMatcher& matcher, const drivers::Frame& f) {
+  const std::int64_t estimate = arrival_estimate(f);
+  const auto i = matcher.match(f.sensor_timestamp_ns, estimate);
+  Placement p;
+  p.matched = i.has_value();
+  p.slot = i ? static_cast<int>(*i) : -1;
+  p.exposure_start_ns = i ? matcher.edge(*i) : estimate;
+  return p;
+}
+
 void SweepSyncBase::warn(const SweepArm& arm, const std::string& code, const std::string& message) {
   warnings_.push_back({{"code", code}, {"message", message}});
   if (arm.warn) arm.warn(code, message);

@@ -56,6 +56,9 @@ class SweepSyncBase : public SweepSync {
   SweepTimeline timeline_from(const SweepArm& arm, std::int64_t first_start_ns) const;
   // Adds the frame's arrival to the arrival map; returns its estimated exposure start (host).
   std::int64_t arrival_estimate(const drivers::Frame& f);
+  // The frame placed on the edge the matcher finds for it (its slot is the edge's index), or left
+  // unmatched at its estimated exposure start.
+  Placement place_on_edge(EdgeMatcher& matcher, const drivers::Frame& f);
   void warn(const SweepArm& arm, const std::string& code, const std::string& message);
   // Jitter of planned against achieved instants, for the report.
   void note_jitter(double us) { jitter_us_.push_back(us); }

@@ -7,6 +7,7 @@
 // external trigger (an edge from the mock trigger io's wiring) after the sensor's own latency, and
 // each exposure raises the exposure-active output (the strobe). The sensor clock has its own
 // offset and drift from the host's (sensor_clock_offset_ms, sensor_clock_drift_ppm).
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -351,8 +352,12 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       f.frame_id = id;
       f.sensor_timestamp_ns = t0 + clock_offset_ns_ +
                               static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
-      f.host_monotonic_ns = monotonic_ns();
-      f.host_realtime_ns = realtime_ns();
+      // The frame reaches the host when a real camera's would: at the end of its exposure and
+      // readout, plus an injected stall. The time the simulation spends rendering the picture is
+      // not the camera's, so a loaded machine does not make the simulated camera deliver late.
+      const std::int64_t arrived = ready_at + (stall ? static_cast<std::int64_t>(stall_ms_ * 1e6) : 0);
+      f.host_monotonic_ns = std::min(arrived, monotonic_ns());
+      f.host_realtime_ns = realtime_ns() - (monotonic_ns() - f.host_monotonic_ns);
       f.exposure_us = s.exposure_us;
       f.gain_db = s.gain_db;
       std::lock_guard lk(m_);

@@ -153,7 +153,8 @@ class MockTriggerIo final : public TriggerIo {
     while (pending_.size() > 4096) pending_.pop_front();
     cv_.notify_all();
   }
-  void watch_positions(std::string line, std::vector<double> positions, std::chrono::microseconds width);
+  void watch_positions(std::string line, std::vector<double> positions, std::chrono::microseconds width,
+                       std::int64_t t_first, double p_first);
   const TriggerLine& find(const std::string& line, bool output) const {
     for (const auto& l : lines_)
       if (l.name == line) {
@@ -192,16 +193,19 @@ void MockTriggerIo::arm_position_pulses(const std::string& line, const std::vect
     emitted_.clear();
   }
   armed_ = true;
-  watcher_ = std::thread([this, line, positions, width] { watch_positions(line, positions, width); });
+  // The first sample is taken here, before the caller commands the ramp: a watcher thread that is
+  // scheduled late (a loaded machine) still sees the crossings it missed, in its first interval.
+  const std::int64_t t0 = monotonic_ns();
+  const double p0 = true_position_at(*world_->focus, t0);
+  watcher_ = std::thread([this, line, positions, width, t0, p0] { watch_positions(line, positions, width, t0, p0); });
 }
 
 // Samples the actuator every poll_us and emits a pulse at each planned position it crosses, timed
 // by interpolating between the two samples around the crossing (an encoder compare unit).
-void MockTriggerIo::watch_positions(std::string line, std::vector<double> positions, std::chrono::microseconds) {
+void MockTriggerIo::watch_positions(std::string line, std::vector<double> positions, std::chrono::microseconds,
+                                    std::int64_t t_prev, double p_prev) {
   const double dir = positions.size() > 1 && positions.back() < positions.front() ? -1.0 : 1.0;
   std::size_t next = 0;
-  std::int64_t t_prev = monotonic_ns();
-  double p_prev = true_position_at(*world_->focus, t_prev);
   while (armed_ && next < positions.size()) {
     std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(wiring_.poll_us)));
     const std::int64_t t = monotonic_ns();
