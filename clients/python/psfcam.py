@@ -113,6 +113,11 @@ class Client:
             if "id" not in msg:
                 self._events.append(msg)
                 continue
+            if msg["id"] is None and "error" in msg:
+                # The daemon could not read this request's id (a line over the size limit, or not
+                # JSON): with one call in flight, the error is this call's.
+                e = msg["error"]
+                raise RpcError(e.get("code", -32603), e.get("message", ""), e.get("data"))
             if msg["id"] != rid:
                 continue
             if "error" in msg:

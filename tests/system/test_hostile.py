@@ -146,6 +146,15 @@ class ParsingLimits(unittest.TestCase):
         s.close()
         self.assertIsNone(self.d.proc.poll())
 
+    def test_the_python_client_gets_the_size_error_of_its_own_oversized_call_at_once(self):
+        # A line over max_message_bytes is answered with a null id (the id was never read); the
+        # client takes it as its call's error instead of waiting for its own id until the timeout.
+        with self.d.client(timeout=30) as c:
+            with self.assertRaises(psfcam.RpcError) as e:  # not the client's "no reply" timeout
+                c.call("system.status", {"pad": "x" * (2 << 20)})
+            self.assertEqual(e.exception.data["limit"], "max_message_bytes")
+            self.assertIn("state", c.call("system.status"))
+
 
 def capture_session(d):
     """A small coded-pair session whose frames.tif is longer than one session.read chunk."""
