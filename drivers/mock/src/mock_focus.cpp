@@ -1,6 +1,7 @@
 // Mock focus actuator: trapezoidal kinematics (max speed, max acceleration), command latency,
 // travel limits and Gaussian readback noise. Fault: faults.lag_ms (or set {"lag_ms": x}) makes every
 // move start that much later than the latency its limits promise (a sluggish stage).
+#include <deque>
 #include <chrono>
 #include <cmath>
 #include <mutex>
@@ -129,7 +130,7 @@ class MockFocusActuator final : public FocusActuator {
     m.p1 = target_mm;
     m.v = std::min(speed_mm_s, limits_.max_speed_mm_s);
     m.a = limits_.max_accel_mm_s2;
-    move_ = m;
+    replace_move(now, m);
     ++moves_;
   }
 
@@ -168,7 +169,7 @@ class MockFocusActuator final : public FocusActuator {
     std::lock_guard lk(m_);
     const std::int64_t now = monotonic_ns();
     const double p = move_.at(now);
-    move_ = Move{now, p, p, limits_.max_speed_mm_s, limits_.max_accel_mm_s2};
+    replace_move(now, Move{now, p, p, limits_.max_speed_mm_s, limits_.max_accel_mm_s2});
   }
   void park() override {
     move_to(limits_.park_mm, limits_.max_speed_mm_s);
@@ -176,15 +177,28 @@ class MockFocusActuator final : public FocusActuator {
         static_cast<int>(2000 + 1000 * (limits_.max_mm - limits_.min_mm) / limits_.max_speed_mm_s)));
   }
 
+  // The true position at t, also for a t in the past: the move that was current then. A simulated
+  // camera that renders a frame after the stage was re-commanded (a loaded machine), and a bench that
+  // checks a finished sweep, see where the stage was during the exposure, not where it is going now.
   double true_at(std::int64_t t_ns) const {
     std::lock_guard lk(m_);
-    return move_.at(t_ns);
+    for (auto it = history_.rbegin(); it != history_.rend(); ++it)
+      if (it->first <= t_ns) return it->second.at(t_ns);
+    return history_.empty() ? move_.at(t_ns) : history_.front().second.at(t_ns);
   }
 
  private:
+  // Called with m_ held: `m` replaces the current move from the instant `now` it was commanded.
+  void replace_move(std::int64_t now, const Move& m) {
+    move_ = m;
+    history_.emplace_back(now, m);
+    while (history_.size() > 64) history_.pop_front();
+  }
+
   mutable std::mutex m_;
   ActuatorLimits limits_;
   Move move_;
+  std::deque<std::pair<std::int64_t, Move>> history_;  // (commanded at, move), oldest first
   bool connected_ = true;
   std::uint64_t moves_ = 0, readbacks_ = 0;
   double lag_ms_ = 0;
