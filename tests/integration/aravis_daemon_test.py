@@ -150,9 +150,11 @@ def rig_profile(lcos_file, modbus_port=None):
             "aperture": {"backend": "fbdev", "device": lcos_file, "create": True, "width": 64, "height": 64,
                          "bits_per_pixel": 8, "switch_latency_ms": 5, "max_rate_hz": 100},
         },
-        # The fake camera's software trigger goes over GVCP on loopback: its latency is a few
-        # hundred microseconds, well inside a 50 ms frame step.
-        "sync": {"strategy": "host_trigger", "host_trigger_via": "software", "tolerance_steps": 0.3,
+        # The pair is host-triggered (software trigger over GVCP on loopback). The sweep runs
+        # free_run: its exposures are estimated from frame arrivals and placed on a Modbus readback
+        # polled every 5 ms, 0.15 step off plan on a quiet machine and up to 0.4 on a loaded one, so
+        # the tolerance is the half step that still gives each frame its own slot.
+        "sync": {"strategy": "host_trigger", "host_trigger_via": "software", "tolerance_steps": 0.5,
                  "pattern_settle_ms": 2},
     }
 
