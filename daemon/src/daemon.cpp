@@ -9,6 +9,7 @@
 #include <fstream>
 
 #include "psfcam/daemon/budgets.hpp"
+#include "psfcam/daemon/device_settings.hpp"
 #include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/imageio/imageio.hpp"
@@ -171,7 +172,8 @@ drivers::Device* Daemon::device(const std::string& name) {
     if (d->name() == name) return d;
   std::string names;
   for (auto* d : devices()) names += (names.empty() ? "" : ", ") + d->name();
-  throw RpcError(ErrorCode::not_found, "no device '" + name + "' (this rig has: " + names + ")", {{"field", "params.name"}});
+  throw RpcError(ErrorCode::not_found, "no device '" + name + "' (this rig has: " + names + ")",
+                 {{"field", "params.name"}, {"device", name}});
 }
 
 void Daemon::enter_fault(const std::string& device, const std::string& reason) {
@@ -351,10 +353,16 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   if (m == "device.set") {
     drivers::Device* d = device(p["name"]);
     const State s = state_.state();
+    check_device_settings(rig_, *d, p["settings"]);
+    // Fault injection (mock rigs) is the one setting a running capture may receive.
     const bool fault_injection = p["settings"].contains("inject_fault");
     if (s != State::idle && s != State::fault && !fault_injection)
       throw RpcError(ErrorCode::invalid_state, std::string("device.set is not allowed while ") + to_string(s),
                      {{"state", to_string(s)}});
+    // A capture is queued or running before its state changes: refused too.
+    if (const auto job = jobs_->running_capture(); job && !fault_injection)
+      throw RpcError(ErrorCode::invalid_state, "device.set is not allowed while a capture is running (job " + job->id + ")",
+                     {{"state", "capturing"}, {"job", job->id}});
     d->set(p["settings"]);
     return d->get();
   }

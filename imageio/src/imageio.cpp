@@ -1,6 +1,7 @@
 #include "psfcam/imageio/imageio.hpp"
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <tiffio.h>
 #include <unistd.h>
 
@@ -203,6 +204,38 @@ std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
   }
   TIFFClose(tif);
   return pages;
+}
+
+TiffShape tiff_shape(const fs::path& path) {
+  // A symlink or a FIFO is refused at once instead of followed or waited on.
+  const int fd = ::open(path.c_str(), O_RDONLY | O_NOFOLLOW | O_NONBLOCK | O_CLOEXEC);
+  struct stat st {};
+  if (fd < 0 || ::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    if (fd >= 0) ::close(fd);
+    throw ImageIoError(path, "not a regular file");
+  }
+  TIFF* tif = TIFFFdOpen(fd, path.c_str(), "r");  // TIFFClose closes fd; a failed open does not
+  if (!tif) {
+    ::close(fd);
+    throw ImageIoError(path, "not a readable TIFF: " + g_tiff_error);
+  }
+  TiffShape s;
+  do {
+    uint32_t w = 0, h = 0;
+    uint16_t spp = 1;
+    TIFFGetField(tif, TIFFTAG_IMAGEWIDTH, &w);
+    TIFFGetField(tif, TIFFTAG_IMAGELENGTH, &h);
+    TIFFGetFieldDefaulted(tif, TIFFTAG_SAMPLESPERPIXEL, &spp);
+    if (s.pages == 0) {
+      s.width = static_cast<int>(std::min<uint32_t>(w, 1u << 30));
+      s.height = static_cast<int>(std::min<uint32_t>(h, 1u << 30));
+      s.channels = spp;
+    }
+    s.max_page_samples = std::max<std::uint64_t>(s.max_page_samples, std::uint64_t{w} * h * spp);
+    ++s.pages;
+  } while (TIFFReadDirectory(tif));
+  TIFFClose(tif);
+  return s;
 }
 
 std::size_t readable_tiff_pages(const fs::path& path) {

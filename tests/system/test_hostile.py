@@ -387,6 +387,58 @@ class FailedTokens(unittest.TestCase):
             d.cleanup()
 
 
+class DeviceSettings(unittest.TestCase):
+    """device.set checked by the daemon against the device's own limits before the driver sees it."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon().start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+
+    def refusal(self, c, params):
+        with self.assertRaises(psfcam.RpcError) as e:
+            c.call("device.set", params)
+        return e.exception
+
+    def test_an_unknown_device_is_not_found_naming_it(self):
+        with self.d.client() as c:
+            e = self.refusal(c, {"name": "laser", "settings": {}})
+            self.assertEqual((e.name, e.data["field"], e.data["device"]), ("not_found", "params.name", "laser"))
+
+    def test_bad_settings_are_invalid_params_naming_the_field_and_change_nothing(self):
+        with self.d.client() as c:
+            before = c.call("device.get", {"name": "camera"})
+            limits = c.call("device.describe", {"name": "camera"})["limits"]
+            for settings, field in (({"shutter": 1}, "shutter"),
+                                    ({"gain_db": 1, "width": limits["max_width"] + 1}, "width"),
+                                    ({"width": 640.5}, "width"),
+                                    ({"exposure_us": 1e300}, "exposure_us"),
+                                    ({"trigger": 3}, "trigger")):
+                e = self.refusal(c, {"name": "camera", "settings": settings})
+                self.assertEqual((e.name, e.data["field"], e.data["device"]),
+                                 ("invalid_params", "params.settings." + field, "camera"), settings)
+            self.assertEqual(c.call("device.get", {"name": "camera"}), before)
+            # The mock actuator once took any inject_fault value as "reconnect".
+            e = self.refusal(c, {"name": "focus", "settings": {"inject_fault": 5}})
+            self.assertEqual(e.data["field"], "params.settings.inject_fault")
+            e = self.refusal(c, {"name": "focus", "settings": {"target_mm": 1e9}})
+            self.assertEqual(e.data["field"], "params.settings.target_mm")
+            self.assertEqual(c.call("system.status")["state"], "idle")
+
+    def test_device_set_is_refused_while_a_capture_runs(self):
+        with self.d.client(timeout=120) as c:
+            c.subscribe(["done"])
+            started = c.call("capture.start", {"mode": "sweep", "params": {}, "process": False})
+            e = self.refusal(c, {"name": "camera", "settings": {"gain_db": 3}})
+            self.assertEqual(e.name, "invalid_state")
+            self.assertEqual(c.wait_job(started["job"], timeout=120)["state"], "done")
+            self.assertEqual(c.call("device.set", {"name": "camera", "settings": {"gain_db": 3}})["gain_db"], 3)
+            c.call("device.set", {"name": "camera", "settings": {"gain_db": 0}})
+
+
 class OthersKeepBeingAnswered(unittest.TestCase):
     def test_status_stays_prompt_while_hostile_clients_run(self):
         port = free_port()

@@ -46,12 +46,13 @@ class MockApertureModulator final : public ApertureModulator {
   void set(const nlohmann::json& s) override {
     reject_unknown(name(), s, {"selected", "inject_fault"});
     if (s.contains("inject_fault")) {
+      const bool disconnect = fault_disconnects(name(), s);
       std::lock_guard lk(m_);
-      connected_ = s["inject_fault"] != "disconnect";
+      connected_ = !disconnect;
       return;
     }
     if (s.contains("selected"))
-      select(static_cast<int>(number_in(name(), s, "selected", 0, limits_.slots - 1)));
+      select(integer_in(name(), s, "selected", 0, limits_.slots - 1));
   }
   void connect() override { std::lock_guard lk(m_); connected_ = true; }
   void disconnect() override { std::lock_guard lk(m_); connected_ = false; }

@@ -139,8 +139,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       return;
     }
     CameraSettings next = settings();
-    if (s.contains("width")) next.width = static_cast<int>(number_in(name(), s, "width", 16, limits_.max_width));
-    if (s.contains("height")) next.height = static_cast<int>(number_in(name(), s, "height", 16, limits_.max_height));
+    if (s.contains("width")) next.width = integer_in(name(), s, "width", 16, limits_.max_width);
+    if (s.contains("height")) next.height = integer_in(name(), s, "height", 16, limits_.max_height);
     if (s.contains("exposure_us"))
       next.exposure_us = number_in(name(), s, "exposure_us", limits_.min_exposure_us, limits_.max_exposure_us);
     if (s.contains("gain_db")) next.gain_db = number_in(name(), s, "gain_db", 0, limits_.max_gain_db);

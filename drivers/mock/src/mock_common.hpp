@@ -2,6 +2,7 @@
 // Small helpers shared by the mock devices: settings validation against a JSON config.
 #include <nlohmann/json.hpp>
 
+#include <cmath>
 #include <string>
 
 #include "psfcam/drivers/device.hpp"
@@ -20,6 +21,22 @@ inline double number_in(const std::string& device, const nlohmann::json& j, cons
                           std::to_string(hi) + "]",
                       key);
   return x;
+}
+
+// number_in for counts and indices: a fraction is refused, not truncated.
+inline int integer_in(const std::string& device, const nlohmann::json& j, const std::string& key, int lo, int hi) {
+  const double x = number_in(device, j, key, lo, hi);
+  if (std::floor(x) != x)
+    throw DeviceError(ErrorKind::invalid_setting, device, key + ": expected an integer, got " + std::to_string(x), key);
+  return static_cast<int>(x);
+}
+
+// inject_fault on the focus actuator and the modulator: "disconnect" or "none" (reconnect).
+inline bool fault_disconnects(const std::string& device, const nlohmann::json& settings) {
+  const auto& v = settings.at("inject_fault");
+  if (v != "disconnect" && v != "none")
+    throw DeviceError(ErrorKind::invalid_setting, device, "inject_fault: expected disconnect or none", "inject_fault");
+  return v == "disconnect";
 }
 
 inline void reject_unknown(const std::string& device, const nlohmann::json& settings,

@@ -87,8 +87,9 @@ class MockFocusActuator final : public FocusActuator {
       lag_ms_ = lag;
     }
     if (s.contains("inject_fault")) {
+      const bool disconnect = fault_disconnects(name(), s);
       std::lock_guard lk(m_);
-      connected_ = s["inject_fault"] != "disconnect";
+      connected_ = !disconnect;
       return;
     }
     const double speed = s.contains("speed_mm_s") ? number_in(name(), s, "speed_mm_s", 1e-6, limits_.max_speed_mm_s)

@@ -40,6 +40,17 @@ inline void write_tiff(const std::filesystem::path& path, const cv::Mat& image,
 // some complete pages returns those pages when `allow_truncated` is true.
 std::vector<cv::Mat> read_tiff(const std::filesystem::path& path, bool allow_truncated = false);
 
+// A TIFF's size from its directories alone (no pixel is read): the first page's width, height and
+// samples per pixel, the number of pages, and the largest page's samples (width x height x
+// samples per pixel). For checking what reading a file would cost before reading it. Throws
+// ImageIoError when it is not a readable TIFF.
+struct TiffShape {
+  int width = 0, height = 0, channels = 0;
+  std::size_t pages = 0;
+  std::uint64_t max_page_samples = 0;
+};
+TiffShape tiff_shape(const std::filesystem::path& path);
+
 // How many leading pages of a TIFF read back whole (every row of each), one page in memory at a
 // time; 0 when the file is not a readable TIFF. For recovering a stack cut off while appending.
 std::size_t readable_tiff_pages(const std::filesystem::path& path);
