@@ -138,6 +138,7 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
   c.limits.max_frames_per_stack = l["max_frames_per_stack"];
   c.limits.min_free_disk_mb = l["min_free_disk_mb"];
   c.limits.max_pending_events = l["max_pending_events"];
+  c.limits.max_job_bytes = l["max_job_bytes"];
   c.limits.max_depth = l["max_depth"];
   c.limits.max_keys = l["max_keys"];
   c.limits.max_array_length = l["max_array_length"];

@@ -10,6 +10,7 @@
 
 #include "psfcam/daemon/budgets.hpp"
 #include "psfcam/daemon/device_settings.hpp"
+#include "psfcam/daemon/job_cost.hpp"
 #include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/imageio/imageio.hpp"
@@ -81,7 +82,29 @@ void check_optimize_budget(const json& q) {
                     {"field", "params.population"}});
 }
 
+// A TIFF's shape, or an empty one when it cannot be read (the reader then names the problem).
+imageio::TiffShape tiff_shape_or_empty(const fs::path& file) {
+  try {
+    return imageio::tiff_shape(file);
+  } catch (const imageio::ImageIoError&) {
+    return {};
+  }
+}
+
 }  // namespace
+
+// pipeline.run's memory, from frames.tif's directories and the params, before the job is queued.
+void Daemon::check_pipeline_cost(const std::string& mode, const fs::path& dir, const json& params) const {
+  const imageio::TiffShape frames = tiff_shape_or_empty(dir / "frames.tif");
+  try {
+    check_job_bytes("pipeline.run", pipeline_run_cost(mode, frames, params), cfg_.limits.max_job_bytes,
+                    "params.params");
+  } catch (const RpcError& e) {
+    json data = e.data();
+    data["session"] = dir.filename().string();
+    throw RpcError(e.code(), e.what(), data);
+  }
+}
 
 Daemon::Daemon(config::DaemonConfig cfg) : cfg_(std::move(cfg)), store_(cfg_.data_dir) {
   started_s_ = now_s();
@@ -461,6 +484,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     const json meta = store_.read_meta(id);
     const std::string mode = meta.value("mode", "");
     const json params = p.value("params", json::object());
+    check_pipeline_cost(mode, dir, params);
     auto job = jobs_->submit(
         "pipeline", "compute",
         [this, mode, dir, id, params](Job& j) {
@@ -474,6 +498,8 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     if (!fs::exists(dir / "index.tif"))
       throw RpcError(ErrorCode::not_found, "session has no index.tif: run pipeline.run on this sweep session first",
                      {{"field", "params.session"}});
+    check_job_bytes("pipeline.refocus", image_read_cost(tiff_shape_or_empty(dir / "index.tif")),
+                    cfg_.limits.max_job_bytes, "params.session");
     const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
     const json meta = read_json_file(dir / "meta.json");
     const int frames = static_cast<int>(meta.value("frames", json::array()).size());
@@ -500,8 +526,14 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   }
   if (m == "aperture.evaluate") {
     std::vector<optics::AperturePattern> patterns;
-    for (std::size_t i = 0; i < p["patterns"].size(); ++i)
-      patterns.push_back(load_pattern(p["patterns"][i], cfg_, "params.patterns[" + std::to_string(i) + "]"));
+    JobCost cost;  // the patterns' float transmittances, counted as each is read (each is bounded)
+    for (std::size_t i = 0; i < p["patterns"].size(); ++i) {
+      const std::string field = "params.patterns[" + std::to_string(i) + "]";
+      patterns.push_back(load_pattern(p["patterns"][i], cfg_, field));
+      cost.bytes += patterns.back().transmittance.total() * sizeof(float);
+      cost.counts = {{"patterns", i + 1}};
+      check_job_bytes("aperture.evaluate", cost, cfg_.limits.max_job_bytes, field);
+    }
     try {
       return pipeline::evaluate_apertures(p, patterns);
     } catch (const pipeline::PipelineError& e) {

@@ -51,6 +51,16 @@ def png_declaring(width, height):
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
 
 
+def tiff_declaring(width, height):
+    """A TIFF header and directory declaring width x height float32 grey pixels, with no pixel data."""
+    entries = [(256, 4, width), (257, 4, height), (258, 3, 32), (259, 3, 1), (262, 3, 1), (273, 4, 4096),
+               (277, 3, 1), (278, 4, height), (279, 4, width * height * 4), (339, 3, 3)]
+    ifd = struct.pack("<H", len(entries))
+    for tag, kind, value in entries:
+        ifd += struct.pack("<HHI", tag, kind, 1) + (struct.pack("<HH", value, 0) if kind == 3 else struct.pack("<I", value))
+    return b"II*\0" + struct.pack("<I", 8) + ifd + struct.pack("<I", 0)
+
+
 class CostBeforeWork(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
@@ -143,6 +153,69 @@ class CostBeforeWork(unittest.TestCase):
                 self.assertNotEqual(reply["error"]["code"], -32603, (method, params, reply["error"]))
         self.assertEqual(calls, 240)
         self.assertLess(rss_kib(self.d.proc.pid, "VmHWM") - before, 64 * 1024)
+
+
+class JobBudget(unittest.TestCase):
+    """pipeline.run, pipeline.refocus and aperture.evaluate are refused past limits.max_job_bytes
+    from the session's headers and the params, before any pixel is read."""
+
+    @staticmethod
+    def session(d, mode, params):
+        with d.client(timeout=300) as c:
+            final = c.capture(mode, params, process=False)
+            assert final["state"] == "done", final
+            return final["session"]
+
+    def refused(self, c, method, params):
+        with self.assertRaises(psfcam.RpcError) as e:
+            c.call(method, params)
+        self.assertEqual((e.exception.name, e.exception.data["limit"]), ("limit_exceeded", "max_job_bytes"),
+                         e.exception)
+        return e.exception
+
+    def test_the_default_budget_admits_the_demo_session(self):
+        d = Daemon(full_size=True).start()  # make demo's rig and its 1280 x 1024 camera, the default limits
+        try:
+            session = self.session(d, "sweep", {})
+            with d.client(timeout=120) as c:
+                # Admitted means queued: cancelled at once, as only the admission is tested here.
+                job = c.call("pipeline.run", {"session": session})["job"]
+                c.call("job.cancel", {"job": job})
+                self.assertEqual(c.call("system.status")["state"], "idle")
+        finally:
+            d.cleanup()
+
+    def test_a_small_budget_refuses_each_method_by_name_and_the_daemon_stays_up(self):
+        d = Daemon(rig="sim-lcos", overrides={"limits": {"max_job_bytes": 1 << 20}}).start()
+        try:
+            session = self.session(d, "coded_pair", {"exposure_us": 2000})
+            with d.client(timeout=60) as c:
+                # 320 x 256 pair with 30 hypothesis maps: about 16 MB.
+                e = self.refused(c, "pipeline.run", {"session": session, "params": {"blur_range": "1:12"}})
+                self.assertGreater(e.data["bytes"], 1 << 20)
+                self.assertEqual(e.data["session"], session)
+                # 256 x 256 patterns (the largest) are 256 KiB each as float: the fifth passes 1 MiB.
+                os.makedirs(os.path.join(d.data, "apertures"), exist_ok=True)
+                with open(os.path.join(d.data, "apertures", "big.json"), "w") as f:
+                    json.dump([[1] * 256] * 256, f)
+                e = self.refused(c, "aperture.evaluate", {"patterns": ["circular"] + ["big"] * 4, "sigma": 0.005})
+                self.assertEqual(e.data["field"], "params.patterns[4]")
+                self.assertEqual(len(c.call("aperture.evaluate", {"patterns": ["big"] * 3,
+                                                                   "sigma": 0.005})["results"]), 3)
+                # An index.tif declaring 1500 x 1000 float pixels (6 MB), refused from its header.
+                with open(os.path.join(d.data, "sessions", session, "index.tif"), "wb") as f:
+                    f.write(tiff_declaring(1500, 1000))
+                e = self.refused(c, "pipeline.refocus", {"session": session, "x": 1, "y": 1})
+                self.assertEqual(e.data["counts"]["width"], 1500)
+                # The runaway search of the unit tests: 8001 hypothesis maps.
+                e = self.refused(c, "pipeline.run", {"session": session, "params": {
+                    "blur_range": "-200:200", "coarse_step_px": 0.05}})
+                self.assertEqual(e.data["counts"]["hypotheses"], 8001)
+                self.assertEqual([j for j in c.call("job.list") if j["kind"] == "pipeline"], [])
+                self.assertEqual(c.call("system.status")["state"], "idle")
+            self.assertIsNone(d.proc.poll())
+        finally:
+            d.cleanup()
 
 
 class ConfinedFiles(unittest.TestCase):

@@ -98,6 +98,7 @@ TEST(Config, ConnectionAndParsingLimitsHaveTheirDocumentedDefaults) {
   EXPECT_EQ(c.limits.max_string_bytes, 65536u);
   EXPECT_EQ(c.limits.max_client_queue_bytes, 16u << 20);
   EXPECT_EQ(c.limits.max_pending_events, 4096u);
+  EXPECT_EQ(c.limits.max_job_bytes, 6ull << 30);
   EXPECT_DOUBLE_EQ(c.limits.request_timeout_s, 30);
   EXPECT_DOUBLE_EQ(c.limits.idle_timeout_s, 900);
   EXPECT_EQ(c.tcp_limits.max_clients, 16);

@@ -4,6 +4,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <cstdint>
 #include <filesystem>
 #include <stdexcept>
 #include <string>
@@ -30,6 +31,9 @@ struct Limits {
   int max_frames_per_stack = 400;
   double min_free_disk_mb = 256;
   std::size_t max_pending_events = 4096;  // events queued per connection before events are dropped
+  // Memory pipeline.run, pipeline.refocus and aperture.evaluate may build (estimated before any
+  // pixel is read): a 400-frame 1280 x 1024 sweep needs about 5.3 GB.
+  std::uint64_t max_job_bytes = 6ull << 30;
   // Request parsing (proto::ParseLimits).
   int max_depth = 64;
   std::size_t max_keys = 10000;

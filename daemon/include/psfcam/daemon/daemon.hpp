@@ -65,6 +65,7 @@ class Daemon {
  private:
   nlohmann::json dispatch(const std::string& method, const nlohmann::json& params, ClientInfo& client);
   nlohmann::json status();
+  void check_pipeline_cost(const std::string& mode, const std::filesystem::path& dir, const nlohmann::json& params) const;
   nlohmann::json capabilities() const;
   drivers::Device* device(const std::string& name);
   std::vector<drivers::Device*> devices();
