@@ -74,6 +74,12 @@ def main():
   events wait unread. Every limit, its default and config key: `docs/security.md`.
 - Images never travel inside JSON: results are files in the session folder; `session.read`
   returns them in base64 chunks.
+- `session.read`, `pipeline.refocus` and `aperture.evaluate` read files a client names: the daemon
+  answers them from a pool of two worker threads, not from the threads that serve the sockets, so
+  a slow disk or a large read delays only the connection that asked. They stay synchronous on the
+  wire (one request, one reply with the result); that connection's next requests are read once the
+  reply is queued, so replies keep their order. Long work (captures, `pipeline.run`,
+  `aperture.optimize`) is a job: the reply carries a job id.
 
 Example:
 

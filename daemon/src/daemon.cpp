@@ -7,6 +7,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <future>
 
 #include "psfcam/daemon/budgets.hpp"
 #include "psfcam/daemon/device_settings.hpp"
@@ -158,6 +159,7 @@ void Daemon::stop() {
     std::lock_guard lk(continue_m_);
     continue_cv_.notify_all();
   }
+  pool_.stop();  // the file requests in progress finish; queued ones are answered "shutting down"
   if (jobs_) jobs_->stop();
   if (monitor_.joinable()) monitor_.join();
   try {
@@ -296,6 +298,14 @@ json Daemon::status() {
 }
 
 std::string Daemon::handle(const std::string& line, ClientInfo& client) {
+  // Shared: the worker that answers may still be inside set_value when this thread wakes.
+  auto done = std::make_shared<std::promise<std::string>>();
+  auto reply = done->get_future();
+  handle(line, client, [done](std::string r) { done->set_value(std::move(r)); });
+  return reply.get();
+}
+
+void Daemon::handle(const std::string& line, ClientInfo& client, Reply reply) {
   ++counters_.requests;
   json id = nullptr;
   proto::Request req;
@@ -305,9 +315,25 @@ std::string Daemon::handle(const std::string& line, ClientInfo& client) {
                                 cfg_.limits.max_string_bytes});
   } catch (const RpcError& e) {
     ++counters_.errors;
-    return proto::make_error(id, e.code(), e.what(), e.data());
+    return reply(proto::make_error(id, e.code(), e.what(), e.data()));
   }
-  try {
+  const bool allowed = client.authenticated && !(client.read_only && !proto::is_read_only(req.method));
+  if (allowed && runs_on_pool(req.method)) {
+    auto shared = std::make_shared<Reply>(std::move(reply));
+    auto r = std::make_shared<proto::Request>(std::move(req));
+    pool_.post(
+        [this, r, shared] {
+          (*shared)(answer(
+              *r, [&] { return file_request(r->method, proto::validate_params(r->method, r->params)); }));
+        },
+        [this, r, shared] {
+          (*shared)(answer(*r, []() -> json {
+            throw RpcError(ErrorCode::invalid_state, "the daemon is shutting down", {{"state", "stopping"}});
+          }));
+        });
+    return;
+  }
+  reply(answer(req, [&] {
     if (!client.authenticated && req.method != "system.hello")
       throw RpcError(ErrorCode::unauthorized, "this TCP connection must start with system.hello carrying the token",
                      {{"field", "params.token"}});
@@ -316,8 +342,18 @@ std::string Daemon::handle(const std::string& line, ClientInfo& client) {
       throw RpcError(ErrorCode::unauthorized,
                      req.method + " changes state: send system.hello with the token first",
                      {{"field", "params.token"}, {"method", req.method}});
-    const json params = proto::validate_params(req.method, req.params);
-    json result = dispatch(req.method, params, client);
+    return dispatch(req.method, proto::validate_params(req.method, req.params), client);
+  }));
+}
+
+bool Daemon::runs_on_pool(const std::string& method) {
+  return method == "session.read" || method == "pipeline.refocus" || method == "aperture.evaluate";
+}
+
+// The reply line for a request whose result `work` computes, every error mapped to its code.
+std::string Daemon::answer(const proto::Request& req, const std::function<json()>& work) {
+  try {
+    json result = work();
     if (req.is_notification) return "";
     return proto::make_response(req.id, result);
   } catch (const RpcError& e) {
@@ -384,7 +420,8 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
                      {{"state", to_string(s)}});
     // A capture is queued or running before its state changes: refused too.
     if (const auto job = jobs_->running_capture(); job && !fault_injection)
-      throw RpcError(ErrorCode::invalid_state, "device.set is not allowed while a capture is running (job " + job->id + ")",
+      throw RpcError(ErrorCode::invalid_state,
+                     "device.set is not allowed while a capture is running (job " + job->id + ")",
                      {{"state", "capturing"}, {"job", job->id}});
     d->set(p["settings"]);
     return d->get();
@@ -467,8 +504,6 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   }
   if (m == "session.list") return store_.list(p["limit"].get<std::size_t>());
   if (m == "session.describe") return store_.describe(p["session"]);
-  if (m == "session.read")
-    return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(), p["length"].get<std::size_t>());
   if (m == "session.delete") {
     std::string active;
     {
@@ -493,24 +528,6 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
         id);
     return {{"job", job->id}};
   }
-  if (m == "pipeline.refocus") {
-    const fs::path dir = store_.path_of(p["session"]);
-    if (!fs::exists(dir / "index.tif"))
-      throw RpcError(ErrorCode::not_found, "session has no index.tif: run pipeline.run on this sweep session first",
-                     {{"field", "params.session"}});
-    check_job_bytes("pipeline.refocus", image_read_cost(tiff_shape_or_empty(dir / "index.tif")),
-                    cfg_.limits.max_job_bytes, "params.session");
-    const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
-    const json meta = read_json_file(dir / "meta.json");
-    const int frames = static_cast<int>(meta.value("frames", json::array()).size());
-    const int current = p.contains("current") ? p["current"].get<int>() : std::max(0, frames / 2);
-    try {
-      const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
-      return {{"target", plan.target_frame}, {"frames", plan.frames}};
-    } catch (const pipeline::PipelineError& e) {
-      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
-    }
-  }
   if (m == "aperture.upload") {
     if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
     const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
@@ -523,22 +540,6 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
     const auto t = rig_.aperture->select(p["slot"]);
     return {{"slot", p["slot"]}, {"stable_at_ns", t}};
-  }
-  if (m == "aperture.evaluate") {
-    std::vector<optics::AperturePattern> patterns;
-    JobCost cost;  // the patterns' float transmittances, counted as each is read (each is bounded)
-    for (std::size_t i = 0; i < p["patterns"].size(); ++i) {
-      const std::string field = "params.patterns[" + std::to_string(i) + "]";
-      patterns.push_back(load_pattern(p["patterns"][i], cfg_, field));
-      cost.bytes += patterns.back().transmittance.total() * sizeof(float);
-      cost.counts = {{"patterns", i + 1}};
-      check_job_bytes("aperture.evaluate", cost, cfg_.limits.max_job_bytes, field);
-    }
-    try {
-      return pipeline::evaluate_apertures(p, patterns);
-    } catch (const pipeline::PipelineError& e) {
-      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
-    }
   }
   if (m == "aperture.optimize") {
     json q = p;
@@ -569,6 +570,50 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
       }
     });
     return {{"job", job->id}};
+  }
+  throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
+}
+
+// The requests that read client-named files, run on the request pool (runs_on_pool), never on a
+// socket thread: a slow disk or a large read holds up only the connection that asked.
+json Daemon::file_request(const std::string& m, const json& p) {
+  if (m == "session.read")
+    return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(),
+                       p["length"].get<std::size_t>());
+  if (m == "pipeline.refocus") {
+    const fs::path dir = store_.path_of(p["session"]);
+    if (!fs::exists(dir / "index.tif"))
+      throw RpcError(ErrorCode::not_found,
+                     "session has no index.tif: run pipeline.run on this sweep session first",
+                     {{"field", "params.session"}});
+    check_job_bytes("pipeline.refocus", image_read_cost(tiff_shape_or_empty(dir / "index.tif")),
+                    cfg_.limits.max_job_bytes, "params.session");
+    const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
+    const json meta = read_json_file(dir / "meta.json");
+    const int frames = static_cast<int>(meta.value("frames", json::array()).size());
+    const int current = p.contains("current") ? p["current"].get<int>() : std::max(0, frames / 2);
+    try {
+      const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
+      return {{"target", plan.target_frame}, {"frames", plan.frames}};
+    } catch (const pipeline::PipelineError& e) {
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
+    }
+  }
+  if (m == "aperture.evaluate") {
+    std::vector<optics::AperturePattern> patterns;
+    JobCost cost;  // the patterns' float transmittances, counted as each is read (each is bounded)
+    for (std::size_t i = 0; i < p["patterns"].size(); ++i) {
+      const std::string field = "params.patterns[" + std::to_string(i) + "]";
+      patterns.push_back(load_pattern(p["patterns"][i], cfg_, field));
+      cost.bytes += patterns.back().transmittance.total() * sizeof(float);
+      cost.counts = {{"patterns", i + 1}};
+      check_job_bytes("aperture.evaluate", cost, cfg_.limits.max_job_bytes, field);
+    }
+    try {
+      return pipeline::evaluate_apertures(p, patterns);
+    } catch (const pipeline::PipelineError& e) {
+      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
+    }
   }
   throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
 }

@@ -28,8 +28,9 @@ std::string text(double v) {
 }
 
 [[noreturn]] void bad(const drivers::Device& d, const std::string& key, const std::string& why) {
-  throw RpcError(ErrorCode::invalid_params, d.name() + ": settings." + key + ": " + why,
-                 {{"field", "params.settings" + (key.empty() ? std::string() : "." + key)}, {"device", d.name()}});
+  throw RpcError(
+      ErrorCode::invalid_params, d.name() + ": settings." + key + ": " + why,
+      {{"field", "params.settings" + (key.empty() ? std::string() : "." + key)}, {"device", d.name()}});
 }
 
 void check_value(const drivers::Device& d, const std::string& key, const json& v, const Rule& r) {
@@ -39,7 +40,8 @@ void check_value(const drivers::Device& d, const std::string& key, const json& v
     return;
   }
   if (r.type == T::string) {
-    if (!v.is_string() || v.get_ref<const std::string&>().size() > 64) bad(d, key, "expected a string of at most 64 bytes");
+    if (!v.is_string() || v.get_ref<const std::string&>().size() > 64)
+      bad(d, key, "expected a string of at most 64 bytes");
     if (r.values.empty()) return;
     std::string list;
     for (const auto& s : r.values) {
@@ -52,7 +54,9 @@ void check_value(const drivers::Device& d, const std::string& key, const json& v
   const double x = v.get<double>();
   if (r.type == T::integer && std::floor(x) != x) bad(d, key, "expected an integer, got " + text(x));
   if (!(r.open_lo ? x > r.lo : x >= r.lo) || !(x <= r.hi))
-    bad(d, key, text(x) + " is outside " + (r.open_lo ? "(" : "[") + text(r.lo) + ", " + text(r.hi) + "] (the device's limits)");
+    bad(d, key,
+        text(x) + " is outside " + (r.open_lo ? "(" : "[") + text(r.lo) + ", " + text(r.hi) +
+            "] (the device's limits)");
 }
 
 // The keys a device of this kind takes, with their rules from the device's own limits.
@@ -71,16 +75,18 @@ std::vector<std::pair<std::string, Rule>> rules_for(const drivers::Rig& rig, con
            {"trigger_source", {T::string}}};
   } else if (&d == rig.focus.get()) {
     const auto l = rig.focus->limits();
-    out = {{"target_mm", {T::number, l.min_mm, l.max_mm}}, {"speed_mm_s", {T::number, 0, l.max_speed_mm_s, true}}};
+    out = {{"target_mm", {T::number, l.min_mm, l.max_mm}},
+           {"speed_mm_s", {T::number, 0, l.max_speed_mm_s, true}}};
   } else if (&d == rig.aperture.get()) {
     out = {{"selected", {T::integer, 0, static_cast<double>(rig.aperture->limits().slots - 1)}}};
   } else if (&d == rig.diffuser.get()) {
     out = {{"inserted", {T::boolean}}};
   }
   if (d.backend() == "mock" && &d != rig.trigger.get() && &d != rig.diffuser.get())
-    out.push_back({"inject_fault", {T::string, 0, 0, false,
-                                    &d == rig.camera.get() ? std::vector<std::string>{"disconnect", "drop_next", "none"}
-                                                           : std::vector<std::string>{"disconnect", "none"}}});
+    out.push_back({"inject_fault",
+                   {T::string, 0, 0, false,
+                    &d == rig.camera.get() ? std::vector<std::string>{"disconnect", "drop_next", "none"}
+                                           : std::vector<std::string>{"disconnect", "none"}}});
   return out;
 }
 
@@ -96,7 +102,9 @@ void check_device_settings(const drivers::Rig& rig, const drivers::Device& d, co
     if (!rule) {
       std::string known;
       for (const auto& [name, r] : rules) known += (known.empty() ? "" : ", ") + name;
-      bad(d, key, "unknown setting (" + (known.empty() ? std::string("this device has none") : "known: " + known) + ")");
+      bad(d, key,
+          "unknown setting (" + (known.empty() ? std::string("this device has none") : "known: " + known) +
+              ")");
     }
     check_value(d, key, value, *rule);
   }

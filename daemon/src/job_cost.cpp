@@ -65,14 +65,18 @@ JobCost image_read_cost(const imageio::TiffShape& tiff) {
   return c;
 }
 
-void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64_t limit, const std::string& field) {
+void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64_t limit,
+                     const std::string& field) {
   if (cost.bytes <= limit) return;
   auto mib = [](std::uint64_t b) { return std::to_string(b >> 20) + " MiB"; };
-  json data = {{"limit", "max_job_bytes"}, {"value", limit}, {"bytes", cost.bytes}, {"counts", cost.counts},
+  json data = {{"limit", "max_job_bytes"},
+               {"value", limit},
+               {"bytes", cost.bytes},
+               {"counts", cost.counts},
                {"field", field}};
   throw proto::RpcError(proto::ErrorCode::limit_exceeded,
-                        "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" + cost.counts.dump() +
-                            "), the limit is " + mib(limit),
+                        "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" +
+                            cost.counts.dump() + "), the limit is " + mib(limit),
                         data);
 }
 

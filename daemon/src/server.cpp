@@ -232,7 +232,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   // the io threads to other connections between turns. Reads again once all are answered.
   void serve() {
     const auto start = Clock::now();
-    for (int n = 0; !pending_.empty() && !closed_ && !closing_; ++n) {
+    for (int n = 0; !pending_.empty() && !closed_ && !closing_ && !awaiting_; ++n) {
       if (n >= kLinesPerTurn || Clock::now() - start > kTurn) {
         asio::post(strand_, [self = shared_from_this()] { self->serve(); });
         return;
@@ -252,14 +252,41 @@ class Connection : public std::enable_shared_from_this<Connection> {
     }
     if (closed_ || closing_)
       pending_.clear();
-    else
+    else if (!awaiting_)
       read();
   }
 
+  // A request the daemon answers on its request pool (file reads) leaves this connection
+  // awaiting: its next lines wait, in order, until the reply is queued; other connections go on.
   void handle(const std::string& line) {
+    struct Handoff {
+      std::mutex m;
+      bool returned = false;
+      std::optional<std::string> reply;
+    };
+    auto handoff = std::make_shared<Handoff>();
+    auto self = shared_from_this();
     const bool was_authenticated = info_.authenticated;
     const int failures = info_.failed_auth;
-    std::string reply = daemon_.handle(line, info_);
+    daemon_.handle(line, info_, [self, handoff](std::string reply) {
+      std::lock_guard lk(handoff->m);
+      if (!handoff->returned) {
+        handoff->reply = std::move(reply);  // answered at once, on this strand
+        return;
+      }
+      asio::post(self->strand_,
+                 [self, reply = std::move(reply)]() mutable { self->resume(std::move(reply)); });
+    });
+    std::string reply;
+    {
+      std::lock_guard lk(handoff->m);
+      handoff->returned = true;
+      if (!handoff->reply) {
+        awaiting_ = true;  // resume() runs on this strand, so after this handler
+        return;
+      }
+      reply = std::move(*handoff->reply);
+    }
     if (!was_authenticated && info_.authenticated) {
       gate_.authenticated(address_);
       framer_.set_max_bytes(cfg_.limits.max_message_bytes);
@@ -272,6 +299,12 @@ class Connection : public std::enable_shared_from_this<Connection> {
                    fmt_s(wait));
       finish();
     }
+  }
+
+  void resume(std::string reply) {
+    awaiting_ = false;
+    if (!reply.empty()) enqueue(std::move(reply), false);
+    serve();
   }
 
   void enqueue(std::string line, bool event) {
@@ -408,6 +441,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
   bool writing_ = false;
   bool closing_ = false;
   bool closed_ = false;
+  bool awaiting_ = false;  // a request of this connection is being answered on the request pool
   Clock::time_point started_{}, last_activity_{}, line_started_{}, closing_since_{};
   ClientInfo info_;
   std::function<void()> on_close_;

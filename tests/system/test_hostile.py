@@ -439,6 +439,35 @@ class DeviceSettings(unittest.TestCase):
             c.call("device.set", {"name": "camera", "settings": {"gain_db": 0}})
 
 
+class FileReadsOffTheSocketThreads(unittest.TestCase):
+    def test_system_status_answers_while_large_session_reads_are_in_progress(self):
+        d = Daemon().start()
+        try:
+            session = capture_session(d)
+            readers, per_reader, chunk = 4, 12, 262144  # frames.tif is longer than one chunk
+            conns = [unix_conn(d, timeout=60) for _ in range(readers)]
+            for s in conns:  # every read pipelined at once, none of the replies read yet
+                s.sendall(b"".join(request("session.read", {"session": session, "file": "frames.tif",
+                                                            "offset": 0, "length": chunk}, rid=i)
+                                   for i in range(per_reader)))
+            answered = 0
+            with d.client(timeout=30) as c:
+                for _ in range(20):
+                    self.assertEqual(c.call("system.status")["state"], "idle")
+                    answered += 1
+            self.assertEqual(answered, 20)
+            # Every read is answered, whole and in the order sent, on each connection.
+            for s in conns:
+                lines, eof = read_lines(s, count=per_reader, timeout=120)
+                self.assertFalse(eof)
+                self.assertEqual([l["id"] for l in lines], list(range(per_reader)))
+                self.assertTrue(all(len(base64.b64decode(l["result"]["data"])) == chunk for l in lines))
+                s.close()
+            self.assertIsNone(d.proc.poll())
+        finally:
+            d.cleanup()
+
+
 class OthersKeepBeingAnswered(unittest.TestCase):
     def test_status_stays_prompt_while_hostile_clients_run(self):
         port = free_port()

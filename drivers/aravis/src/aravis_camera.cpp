@@ -149,7 +149,8 @@ class AravisCamera final : public Camera {
       } else if (!v.is_number()) {
         invalid(k, "expected a number");
       } else if ((k == "width" || k == "height" || k == "bit_depth") &&
-                 !(v.get<double>() >= 0 && v.get<double>() <= (1 << 20) && std::floor(v.get<double>()) == v.get<double>())) {
+                 !(v.get<double>() >= 0 && v.get<double>() <= (1 << 20) &&
+                   std::floor(v.get<double>()) == v.get<double>())) {
         invalid(k, "expected a whole number of at most 2^20");  // checked before the cast to int
       }
     }

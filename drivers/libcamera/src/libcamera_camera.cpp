@@ -101,7 +101,8 @@ class LibcameraCamera final : public Camera {
       if (!v.is_number()) bad(k, "unknown setting or not a number (known: width, height, bit_depth, exposure_us, "
                                  "gain_db, frame_rate_hz, trigger)");
       if ((k == "width" || k == "height" || k == "bit_depth") &&
-          !(v.get<double>() >= 0 && v.get<double>() <= (1 << 20) && std::floor(v.get<double>()) == v.get<double>()))
+          !(v.get<double>() >= 0 && v.get<double>() <= (1 << 20) &&
+            std::floor(v.get<double>()) == v.get<double>()))
         bad(k, "expected a whole number of at most 2^20");  // checked before the cast to int
       if (k == "width") next.width = v.get<int>();
       else if (k == "height") next.height = v.get<int>();
@@ -387,10 +388,12 @@ class LibcameraLens final : public FocusActuator {
     return {{"target_mm", lens_->p1 * mm_per_dioptre_}, {"speed_mm_s", lens_->speed * mm_per_dioptre_}};
   }
   void set(const nlohmann::json& s) override {
-    if (!s.is_object()) throw DeviceError(ErrorKind::invalid_setting, name(), "settings: expected an object", "settings");
+    if (!s.is_object())
+      throw DeviceError(ErrorKind::invalid_setting, name(), "settings: expected an object", "settings");
     for (const auto& [k, v] : s.items())
       if ((k != "target_mm" && k != "speed_mm_s") || !v.is_number())
-        throw DeviceError(ErrorKind::invalid_setting, name(), k + ": unknown or not a number (known: target_mm, speed_mm_s)", k);
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          k + ": unknown or not a number (known: target_mm, speed_mm_s)", k);
     if (!s.contains("target_mm"))
       throw DeviceError(ErrorKind::invalid_setting, name(), "target_mm: expected a number", "target_mm");
     move_to(s["target_mm"], s.value("speed_mm_s", limits().max_speed_mm_s));

@@ -51,8 +51,7 @@ class MockApertureModulator final : public ApertureModulator {
       connected_ = !disconnect;
       return;
     }
-    if (s.contains("selected"))
-      select(integer_in(name(), s, "selected", 0, limits_.slots - 1));
+    if (s.contains("selected")) select(integer_in(name(), s, "selected", 0, limits_.slots - 1));
   }
   void connect() override { std::lock_guard lk(m_); connected_ = true; }
   void disconnect() override { std::lock_guard lk(m_); connected_ = false; }

@@ -24,10 +24,12 @@ inline double number_in(const std::string& device, const nlohmann::json& j, cons
 }
 
 // number_in for counts and indices: a fraction is refused, not truncated.
-inline int integer_in(const std::string& device, const nlohmann::json& j, const std::string& key, int lo, int hi) {
+inline int integer_in(const std::string& device, const nlohmann::json& j, const std::string& key, int lo,
+                      int hi) {
   const double x = number_in(device, j, key, lo, hi);
   if (std::floor(x) != x)
-    throw DeviceError(ErrorKind::invalid_setting, device, key + ": expected an integer, got " + std::to_string(x), key);
+    throw DeviceError(ErrorKind::invalid_setting, device,
+                      key + ": expected an integer, got " + std::to_string(x), key);
   return static_cast<int>(x);
 }
 
@@ -35,7 +37,8 @@ inline int integer_in(const std::string& device, const nlohmann::json& j, const 
 inline bool fault_disconnects(const std::string& device, const nlohmann::json& settings) {
   const auto& v = settings.at("inject_fault");
   if (v != "disconnect" && v != "none")
-    throw DeviceError(ErrorKind::invalid_setting, device, "inject_fault: expected disconnect or none", "inject_fault");
+    throw DeviceError(ErrorKind::invalid_setting, device, "inject_fault: expected disconnect or none",
+                      "inject_fault");
   return v == "disconnect";
 }
 

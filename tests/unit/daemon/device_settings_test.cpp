@@ -15,7 +15,8 @@ namespace {
 
 // The simulated LCoS rig: one mock device of every kind.
 drivers::Rig lcos_rig() {
-  return drivers::make_rig(config::load_rig(std::filesystem::path(PSFCAM_SOURCE_DIR) / "config/rigs/sim-lcos.json"));
+  return drivers::make_rig(
+      config::load_rig(std::filesystem::path(PSFCAM_SOURCE_DIR) / "config/rigs/sim-lcos.json"));
 }
 
 // The field check_device_settings names, or "" when it accepts the settings.
@@ -37,13 +38,19 @@ TEST(DeviceSettings, AcceptsEveryKeyOfItsKindAtTheDevicesLimits) {
   const auto cam = rig.camera->limits();
   // bit_depth only hardware cameras set: the daemon passes it, the mock driver refuses it itself.
   EXPECT_EQ(refused_field(rig, *rig.camera,
-                          {{"width", cam.max_width}, {"height", cam.max_height}, {"bit_depth", 12},
-                           {"exposure_us", cam.min_exposure_us}, {"gain_db", cam.max_gain_db},
-                           {"frame_rate_hz", cam.max_frame_rate_hz}, {"trigger", "software"},
+                          {{"width", cam.max_width},
+                           {"height", cam.max_height},
+                           {"bit_depth", 12},
+                           {"exposure_us", cam.min_exposure_us},
+                           {"gain_db", cam.max_gain_db},
+                           {"frame_rate_hz", cam.max_frame_rate_hz},
+                           {"trigger", "software"},
                            {"trigger_source", "Line0"}}),
             "");
-  EXPECT_EQ(refused_field(rig, *rig.camera, {{"width", static_cast<double>(cam.max_width)}}), "");  // a whole float
-  EXPECT_EQ(refused_field(rig, *rig.focus, {{"target_mm", rig.focus->limits().max_mm}, {"speed_mm_s", 1}}), "");
+  EXPECT_EQ(refused_field(rig, *rig.camera, {{"width", static_cast<double>(cam.max_width)}}),
+            "");  // a whole float
+  EXPECT_EQ(refused_field(rig, *rig.focus, {{"target_mm", rig.focus->limits().max_mm}, {"speed_mm_s", 1}}),
+            "");
   EXPECT_EQ(refused_field(rig, *rig.aperture, {{"selected", rig.aperture->limits().slots - 1}}), "");
   EXPECT_EQ(refused_field(rig, *rig.diffuser, {{"inserted", true}}), "");
   EXPECT_EQ(refused_field(rig, *rig.trigger, json::object()), "");
@@ -60,7 +67,8 @@ TEST(DeviceSettings, UnknownKeysAreRefusedByName) {
   const auto rig = lcos_rig();
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"gain_db", 1}, {"shutter", 1}}), "params.settings.shutter");
   EXPECT_EQ(refused_field(rig, *rig.trigger, {{"anything", 1}}), "params.settings.anything");
-  EXPECT_EQ(refused_field(rig, *rig.diffuser, {{"inject_fault", "disconnect"}}), "params.settings.inject_fault");
+  EXPECT_EQ(refused_field(rig, *rig.diffuser, {{"inject_fault", "disconnect"}}),
+            "params.settings.inject_fault");
 }
 
 TEST(DeviceSettings, ValuesOutsideTheDevicesOwnLimitsAreRefused) {
@@ -69,11 +77,13 @@ TEST(DeviceSettings, ValuesOutsideTheDevicesOwnLimitsAreRefused) {
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"width", cam.max_width + 1}}), "params.settings.width");
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"height", 0}}), "params.settings.height");
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"gain_db", cam.max_gain_db + 0.5}}), "params.settings.gain_db");
-  EXPECT_EQ(refused_field(rig, *rig.camera, {{"exposure_us", cam.min_exposure_us / 2}}), "params.settings.exposure_us");
+  EXPECT_EQ(refused_field(rig, *rig.camera, {{"exposure_us", cam.min_exposure_us / 2}}),
+            "params.settings.exposure_us");
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"frame_rate_hz", 0}}), "params.settings.frame_rate_hz");
   EXPECT_EQ(refused_field(rig, *rig.camera, {{"exposure_us", 1e300}}), "params.settings.exposure_us");
   const auto focus = rig.focus->limits();
-  EXPECT_EQ(refused_field(rig, *rig.focus, {{"target_mm", focus.max_mm + 0.01}}), "params.settings.target_mm");
+  EXPECT_EQ(refused_field(rig, *rig.focus, {{"target_mm", focus.max_mm + 0.01}}),
+            "params.settings.target_mm");
   EXPECT_EQ(refused_field(rig, *rig.focus, {{"target_mm", focus.min_mm}, {"speed_mm_s", -1}}),
             "params.settings.speed_mm_s");
   EXPECT_EQ(refused_field(rig, *rig.aperture, {{"selected", rig.aperture->limits().slots}}),

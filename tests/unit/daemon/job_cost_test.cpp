@@ -23,7 +23,8 @@ imageio::TiffShape grey(int width, int height, std::size_t pages) {
 }
 
 std::uint64_t default_limit() {
-  return config::parse_daemon_config("{}", std::filesystem::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json")
+  return config::parse_daemon_config("{}",
+                                     std::filesystem::path(PSFCAM_SOURCE_DIR) / "config" / "psfcamd.json")
       .limits.max_job_bytes;
 }
 
@@ -52,8 +53,8 @@ TEST(JobCost, EveryModeAtItsDefaultParamsIsAdmittedAtTheDemoSize) {
 TEST(JobCost, CodedPairCountsTheCoarsePassWhenItHasMoreHypothesesThanTheCap) {
   const auto capped = daemon::pipeline_run_cost("coded_pair", grey(100, 100, 2), {{"blur_range", "1:20"}});
   EXPECT_EQ(capped.counts["hypotheses"], 30);  // PairDfdSettings::max_hypotheses
-  const auto wide =
-      daemon::pipeline_run_cost("coded_pair", grey(1280, 1024, 2), {{"blur_range", "-200:200"}, {"coarse_step_px", 0.05}});
+  const auto wide = daemon::pipeline_run_cost("coded_pair", grey(1280, 1024, 2),
+                                              {{"blur_range", "-200:200"}, {"coarse_step_px", 0.05}});
   EXPECT_EQ(wide.counts["hypotheses"], 8001);
   try {
     daemon::check_job_bytes("pipeline.run", wide, default_limit(), "params.params");
@@ -72,7 +73,8 @@ TEST(JobCost, AHugeDeclaredStackIsRefusedFromItsHeaderAlone) {
   EXPECT_THROW(daemon::check_job_bytes("pipeline.run", c, default_limit(), "params.params"), proto::RpcError);
   const auto index = daemon::image_read_cost(grey(60000, 60000, 1));
   EXPECT_EQ(index.bytes, 4ull * 60000 * 60000);
-  EXPECT_THROW(daemon::check_job_bytes("pipeline.refocus", index, default_limit(), "params.session"), proto::RpcError);
-  EXPECT_NO_THROW(
-      daemon::check_job_bytes("pipeline.refocus", daemon::image_read_cost(grey(1280, 1024, 1)), default_limit(), "x"));
+  EXPECT_THROW(daemon::check_job_bytes("pipeline.refocus", index, default_limit(), "params.session"),
+               proto::RpcError);
+  EXPECT_NO_THROW(daemon::check_job_bytes("pipeline.refocus", daemon::image_read_cost(grey(1280, 1024, 1)),
+                                          default_limit(), "x"));
 }

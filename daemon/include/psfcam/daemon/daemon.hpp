@@ -15,6 +15,7 @@
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/events.hpp"
 #include "psfcam/daemon/jobs.hpp"
+#include "psfcam/daemon/request_pool.hpp"
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/daemon/state_machine.hpp"
@@ -46,6 +47,12 @@ class Daemon {
 
   // One request line in, one response line out ("" for JSON-RPC notifications).
   std::string handle(const std::string& line, ClientInfo& client);
+  // The same, the response handed to `reply` exactly once: before handle returns, or later from
+  // a request-pool thread for the methods that read client-named files (runs_on_pool). `client`
+  // is read only before handle returns.
+  using Reply = std::function<void(std::string)>;
+  void handle(const std::string& line, ClientInfo& client, Reply reply);
+  static bool runs_on_pool(const std::string& method);
   void client_disconnected(const ClientInfo& client);
 
   // Set by system.shutdown (and SIGTERM through request_shutdown).
@@ -64,8 +71,11 @@ class Daemon {
 
  private:
   nlohmann::json dispatch(const std::string& method, const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json file_request(const std::string& method, const nlohmann::json& params);
+  std::string answer(const proto::Request& req, const std::function<nlohmann::json()>& work);
   nlohmann::json status();
-  void check_pipeline_cost(const std::string& mode, const std::filesystem::path& dir, const nlohmann::json& params) const;
+  void check_pipeline_cost(const std::string& mode, const std::filesystem::path& dir,
+                           const nlohmann::json& params) const;
   nlohmann::json capabilities() const;
   drivers::Device* device(const std::string& name);
   std::vector<drivers::Device*> devices();
@@ -86,6 +96,7 @@ class Daemon {
   EventBus events_;
   Counters counters_;
   std::unique_ptr<Jobs> jobs_;
+  RequestPool pool_{2};
   std::mutex device_m_;  // serialises device access between requests and the capture lane
   std::string active_session_;
   std::string fault_device_;

@@ -24,13 +24,15 @@ struct JobCost {
 //   coded_pair:  the float pair and one 4-byte map per hypothesis kept (max_hypotheses, or the
 //                coarse pass over blur_range when it has more)
 //   coded_single, diffusion_pair: the float images (each hypothesis is reduced as it is made)
-JobCost pipeline_run_cost(const std::string& mode, const imageio::TiffShape& frames, const nlohmann::json& params);
+JobCost pipeline_run_cost(const std::string& mode, const imageio::TiffShape& frames,
+                          const nlohmann::json& params);
 
 // Reading every page of a float TIFF (pipeline.refocus's index.tif): 4 bytes per sample.
 JobCost image_read_cost(const imageio::TiffShape& tiff);
 
 // Refuses with RpcError(limit_exceeded), data {limit: "max_job_bytes", value: limit, bytes, counts,
 // field}, when the cost is over the limit.
-void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64_t limit, const std::string& field);
+void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64_t limit,
+                     const std::string& field);
 
 }  // namespace psfcam::daemon
