@@ -82,11 +82,9 @@ std::vector<std::pair<std::string, Rule>> rules_for(const drivers::Rig& rig, con
   } else if (&d == rig.diffuser.get()) {
     out = {{"inserted", {T::boolean}}};
   }
+  // The faults each mock device can play are its own to check (the camera has more than the others).
   if (d.backend() == "mock" && &d != rig.trigger.get() && &d != rig.diffuser.get())
-    out.push_back({"inject_fault",
-                   {T::string, 0, 0, false,
-                    &d == rig.camera.get() ? std::vector<std::string>{"disconnect", "drop_next", "none"}
-                                           : std::vector<std::string>{"disconnect", "none"}}});
+    out.push_back({"inject_fault", {T::string}});
   return out;
 }
 

@@ -98,7 +98,7 @@ TEST(DeviceSettings, WrongTypesAndFractionalCountsAreRefused) {
   EXPECT_EQ(refused_field(rig, *rig.aperture, {{"selected", 1.5}}), "params.settings.selected");
   EXPECT_EQ(refused_field(rig, *rig.diffuser, {{"inserted", 1}}), "params.settings.inserted");
   EXPECT_EQ(refused_field(rig, *rig.focus, {{"inject_fault", 5}}), "params.settings.inject_fault");
-  EXPECT_EQ(refused_field(rig, *rig.camera, {{"inject_fault", "explode"}}), "params.settings.inject_fault");
+  EXPECT_EQ(refused_field(rig, *rig.camera, {{"inject_fault", 7}}), "params.settings.inject_fault");
 }
 
 // The mock drivers refuse the same on their own (the CLI and tests call them without the daemon).
@@ -114,5 +114,6 @@ TEST(DeviceSettings, MockDriversRefuseFractionsAndUntypedFaultsThemselves) {
   EXPECT_THROW(rig.focus->set({{"inject_fault", 5}}), drivers::DeviceError);
   EXPECT_TRUE(rig.focus->connected());
   EXPECT_THROW(rig.aperture->set({{"inject_fault", json::array()}}), drivers::DeviceError);
+  EXPECT_THROW(rig.focus->set({{"inject_fault", "drop_next"}}), drivers::DeviceError);  // the camera's only
   EXPECT_TRUE(rig.aperture->connected());
 }

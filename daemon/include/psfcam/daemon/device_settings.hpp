@@ -12,7 +12,8 @@ namespace psfcam::daemon {
 
 // Throws RpcError(invalid_params) with data {field: "params.settings.<key>", device} naming the
 // first bad key: not an object, a key the kind does not have, the wrong type or out of range.
-// `inject_fault` is a setting of the mock backend only (the test rigs' fault injection).
+// `inject_fault` is a setting of the mock backend only (the test rigs' fault injection): a string
+// here, its values checked by the mock device.
 void check_device_settings(const drivers::Rig& rig, const drivers::Device& device,
                            const nlohmann::json& settings);
 
