@@ -7,6 +7,7 @@ import signal
 import subprocess
 import tempfile
 import time
+import unittest
 
 import psfcam
 
@@ -172,3 +173,16 @@ def tiffinfo_messages(path):
     """libtiff's own reader: tiffinfo prints its warnings and errors on stderr."""
     r = subprocess.run(["tiffinfo", path], capture_output=True, text=True, timeout=60)
     return r.stdout.count("TIFF Directory at offset"), r.stderr.strip()
+
+
+class DaemonTestCase(unittest.TestCase):
+    """Tests that share one psfcamd on the default simulated rig (self.d), started for the class and
+    stopped after it."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon().start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()

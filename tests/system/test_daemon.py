@@ -10,7 +10,7 @@ import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, run_cli, small_rig, tiffinfo_messages, tifffile_warnings, wait_for_frames, wait_until
+from daemon_fixture import Daemon, DaemonTestCase, run_cli, small_rig, tiffinfo_messages, tifffile_warnings, wait_for_frames, wait_until
 
 
 def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
@@ -30,15 +30,7 @@ def raw_exchange(sock_path, payload: bytes, timeout=10.0, lines=1):
     return [json.loads(l) for l in buf.split(b"\n")[:lines] if l]
 
 
-class DaemonBasics(unittest.TestCase):
-    @classmethod
-    def setUpClass(cls):
-        cls.d = Daemon().start()
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
-
+class DaemonBasics(DaemonTestCase):
     def test_hello_lists_methods_and_modes(self):
         with self.d.client() as c:
             h = c.call("system.hello", {"client": "test"})

@@ -14,7 +14,7 @@ import time
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, wait_until
+from daemon_fixture import Daemon, DaemonTestCase, wait_until
 
 TOKEN = "hostile-suite-token-0123456789"
 
@@ -387,16 +387,8 @@ class FailedTokens(unittest.TestCase):
             d.cleanup()
 
 
-class DeviceSettings(unittest.TestCase):
+class DeviceSettings(DaemonTestCase):
     """device.set checked by the daemon against the device's own limits before the driver sees it."""
-
-    @classmethod
-    def setUpClass(cls):
-        cls.d = Daemon().start()
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
 
     def refusal(self, c, params):
         with self.assertRaises(psfcam.RpcError) as e:

@@ -15,7 +15,7 @@ import unittest
 import zlib
 
 import psfcam
-from daemon_fixture import Daemon, small_rig, tiffinfo_messages, tifffile_warnings
+from daemon_fixture import Daemon, DaemonTestCase, small_rig, tiffinfo_messages, tifffile_warnings
 
 
 def rss_kib(pid, field="VmRSS"):
@@ -61,15 +61,7 @@ def tiff_declaring(width, height):
     return b"II*\0" + struct.pack("<I", 8) + ifd + struct.pack("<I", 0)
 
 
-class CostBeforeWork(unittest.TestCase):
-    @classmethod
-    def setUpClass(cls):
-        cls.d = Daemon().start()
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
-
+class CostBeforeWork(DaemonTestCase):
     def test_a_tiny_circle_of_confusion_is_refused_before_any_frame_is_built(self):
         before = rss_kib(self.d.proc.pid, "VmHWM")
         for coc in (1e-4, 1e-5, 1e-300):

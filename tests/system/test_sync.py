@@ -6,7 +6,7 @@ import copy
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, small_rig
+from daemon_fixture import Daemon, DaemonTestCase, small_rig
 
 # A short sweep keeps each capture well under a second of frames: 1.0 m to infinity.
 SWEEP = {"z_min_m": 1.0, "frame_rate_hz": 60}
@@ -27,16 +27,8 @@ def failed_reasons(meta):
     return [r for s in meta["slots"] if not s["ok"] for r in s["reasons"]]
 
 
-class Strategies(unittest.TestCase):
+class Strategies(DaemonTestCase):
     """One daemon on the voice-coil rig; each sweep picks its strategy with params.sync."""
-
-    @classmethod
-    def setUpClass(cls):
-        cls.d = Daemon().start()
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
 
     def check_complete_sweep(self, strategy):
         final, meta, warnings = capture(self.d, "sweep", dict(SWEEP, sync=strategy))
