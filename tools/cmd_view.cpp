@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <iostream>
 #include <memory>
+#include <opencv2/core/utility.hpp>
 
 #include "commands.hpp"
 #include "psfcam/web/http_server.hpp"
@@ -55,6 +56,9 @@ void run(const ViewArgs& a, const GlobalOptions& opts, int& exit_code) {
   sigaddset(&set, SIGINT);
   sigaddset(&set, SIGTERM);
   pthread_sigmask(SIG_BLOCK, &set, nullptr);  // before the server's threads start: they inherit it
+  // The server's threads encode a PNG per request; OpenCV does that work on the calling thread, not
+  // in its TBB pool, so no pool arena belongs to a server thread that ends before the process does.
+  cv::setNumThreads(1);
   web::HttpOptions o;
   o.listen = a.listen;
   o.sessions_root = dir.parent_path();
