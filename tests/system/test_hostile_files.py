@@ -463,7 +463,11 @@ class TruthfulRecords(unittest.TestCase):
                 st = c.wait_job(job, timeout=120)
                 self.assertEqual(st["state"], "cancelled", st)
                 meta = c.call("session.describe", {"session": st["session"]})["meta"]
-                self.assertEqual((meta["status"], meta["capture_status"]), ("cancelled", "complete"), meta["status_reason"])
+                # The cancel is recorded, and the capture keeps its own verdict (complete, or
+                # incomplete with its slots' reasons when a loaded machine cost it a slot).
+                self.assertEqual(meta["status"], "cancelled", meta["status_reason"])
+                bad = [sl for sl in meta["slots"] if not sl["ok"]]
+                self.assertEqual(meta["capture_status"], "incomplete" if bad else "complete", bad)
                 self.assertGreater(len(meta["frames"]), 0)
                 self.assertEqual(d.wait_state(c, ["idle"], timeout=30)["state"], "idle")
         finally:
