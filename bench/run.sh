@@ -22,6 +22,9 @@ kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
 # Sweep timing per sync strategy on the simulated rig (loads the other core for the last column).
 [ -x "$build/bench/sync_timing" ] && "$build/bench/sync_timing" 3 | tee -a "$out"
 
+# Memory soak: psfcamd's RSS over back-to-back processed 20-frame sweeps (PSFCAM_SOAK_CAPTURES, default 50).
+/usr/bin/python3 "$root/bench/soak.py" "$build" --out "$build" | tee -a "$out"
+
 # Google Benchmark executables (each prints its own table; --benchmark_min_time keeps runs short).
 for b in "$build"/bench/*_bench; do
   name=$(basename "$b")

@@ -1,0 +1,127 @@
+#!/usr/bin/env python3
+"""Memory soak: back-to-back 20-frame sweeps, each processed, on the full-size simulated voice-coil
+rig (1280 x 1024), with psfcamd's resident memory (VmRSS) sampled after every capture.
+
+    soak.py BUILD [--captures N] [--out DIR]
+
+Each session is deleted after it is measured, so the disk stays bounded. Prints one table row
+(first, after the first 10, last and highest RSS, and the slope over the second half in MB per 100
+captures) and writes DIR/soak.csv and DIR/soak.png (RSS against capture number, with the 400 MB
+budget). Part of `make bench` (bench/run.sh) with PSFCAM_SOAK_CAPTURES captures (default 50).
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "clients", "python"))
+import psfcam  # noqa: E402
+
+BUDGET_MB = 400.0
+FRAMES = 20
+
+
+def rss_mb(pid):
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS for pid %d" % pid)
+
+
+def sweep_params(c):
+    """Sweep params whose plan has FRAMES frames on this rig (the near limit is searched)."""
+    lo, hi = 0.12, 5.0  # metres: nearer gives more frames
+    for _ in range(40):
+        z = (lo * hi) ** 0.5
+        n = c.call("capture.plan", {"mode": "sweep", "params": {"z_min_m": z}})["frame_count"]
+        if n == FRAMES:
+            return {"z_min_m": z}
+        lo, hi = (z, hi) if n > FRAMES else (lo, z)
+    raise RuntimeError(f"no near limit gives a {FRAMES}-frame sweep (last {n} at {z:.3f} m)")
+
+
+def slope_per_100(ys):
+    """Least-squares slope of the second half, in MB per 100 captures."""
+    half = ys[len(ys) // 2:]
+    if len(half) < 2:
+        return float("nan")
+    xs = range(len(half))
+    mx, my = sum(xs) / len(half), sum(half) / len(half)
+    sxx = sum((x - mx) ** 2 for x in xs)
+    return 100.0 * sum((x - mx) * (y - my) for x, y in zip(xs, half)) / sxx
+
+
+def chart(path, rss):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(range(1, len(rss) + 1), rss, marker=".", label="psfcamd RSS")
+    ax.axhline(BUDGET_MB, color="red", linestyle="--", label=f"budget {BUDGET_MB:.0f} MB")
+    ax.set_xlabel("capture (20-frame 1280x1024 sweep, processed)")
+    ax.set_ylabel("RSS after the capture (MB)")
+    ax.set_ylim(0, max(max(rss), BUDGET_MB) * 1.1)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return True
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("build")
+    ap.add_argument("--captures", type=int, default=int(os.environ.get("PSFCAM_SOAK_CAPTURES", "50")))
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    out = a.out or a.build
+    os.makedirs(out, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix="psfcam-soak-")
+    sock = os.path.join(tmp, "psfcamd.sock")
+    with open(os.path.join(tmp, "psfcamd.json"), "w") as f:
+        json.dump({"socket": sock, "data_dir": os.path.join(tmp, "data"), "log_level": "warn",
+                   "rig": os.path.join(ROOT, "config", "rigs", "sim-voicecoil.json")}, f)
+    log = open(os.path.join(tmp, "psfcamd.log"), "wb")
+    d = subprocess.Popen([os.path.join(a.build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
+                         stdout=log, stderr=subprocess.STDOUT)
+    rss, started = [], time.monotonic()
+    try:
+        for _ in range(200):
+            if os.path.exists(sock) or d.poll() is not None:
+                break
+            time.sleep(0.05)
+        with psfcam.Client(sock, timeout=300) as c:
+            params = sweep_params(c)
+            for i in range(a.captures):
+                final = c.capture("sweep", params, process=True)
+                if final["state"] != "done":
+                    raise RuntimeError(f"capture {i + 1}: {final}")
+                rss.append(rss_mb(d.pid))
+                c.call("session.delete", {"session": final["session"]})
+                sys.stderr.write(f"\rsoak: {i + 1}/{a.captures} captures, RSS {rss[-1]:.0f} MB")
+        sys.stderr.write("\n")
+    finally:
+        d.terminate()
+        d.wait(timeout=30)
+        log.close()
+    with open(os.path.join(out, "soak.csv"), "w") as f:
+        f.write("capture,rss_mb\n")
+        f.writelines(f"{i + 1},{r:.1f}\n" for i, r in enumerate(rss))
+    drew = chart(os.path.join(out, "soak.png"), rss)
+    tenth = rss[min(9, len(rss) - 1)]
+    print(f"| memory soak, {len(rss)} x {FRAMES}-frame 1280x1024 sweeps processed | RSS first {rss[0]:.0f} MB | "
+          f"after 10 {tenth:.0f} MB | last {rss[-1]:.0f} MB | max {max(rss):.0f} MB | "
+          f"slope {slope_per_100(rss):+.1f} MB/100 | budget {BUDGET_MB:.0f} MB "
+          f"{'held' if max(rss) <= BUDGET_MB else 'NOT held'} | {time.monotonic() - started:.0f} s |")
+    print(f"soak: {os.path.join(out, 'soak.csv')}" + (f", {os.path.join(out, 'soak.png')}" if drew else ""))
+
+
+if __name__ == "__main__":
+    main()
