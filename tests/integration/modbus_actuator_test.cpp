@@ -133,8 +133,10 @@ TEST(ModbusController, SweepsAtConstantSpeedWithReadbackDuringTheMove) {
     EXPECT_GE(samples[i].position_mm, samples[i - 1].position_mm - 1e-9);
     EXPECT_GT(samples[i].host_monotonic_ns, samples[i - 1].host_monotonic_ns);
   }
-  // Ends on target within one count (1 µm) — the simulation snaps onto the target.
-  EXPECT_NEAR(samples.back().position_mm, 2.0, 0.001);
+  // Ends on target within one count (1 µm) — the simulation snaps onto the target. Status and
+  // position are separate reads, so the sample on which `moving` clears can hold the position from
+  // one tick before; the readback after it is on target.
+  EXPECT_NEAR(focus->position().position_mm, 2.0, 0.001);
   // Cruise speed from the readback between 0.5 and 1.5 mm (accelerating takes 0.1 mm at 500 mm/s²):
   // a least-squares slope; ±10 % allows for the 1 ms simulation tick and readback timestamp jitter.
   double st = 0, sp = 0, stt = 0, stp = 0;
