@@ -85,16 +85,16 @@ def status(d):
         return c.call("system.status")
 
 
-class ParsingLimits(unittest.TestCase):
+class TcpDaemonTestCase(DaemonTestCase):
+    """One psfcamd for the class with TCP on a free loopback port and the token."""
+
     @classmethod
     def setUpClass(cls):
         cls.port = free_port()
         cls.d = Daemon(overrides={"tcp": {"enabled": True, "listen": f"127.0.0.1:{cls.port}", "token": TOKEN}}).start()
 
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
 
+class ParsingLimits(TcpDaemonTestCase):
     def test_the_reported_deep_request_gets_max_depth_and_the_daemon_stays_up(self):
         line = deep_request(140000)
         self.assertLess(len(line), 1 << 20)
@@ -238,17 +238,8 @@ class BackPressure(unittest.TestCase):
             d.cleanup()
 
 
-class TcpDefaults(unittest.TestCase):
+class TcpDefaults(TcpDaemonTestCase):
     """TCP with the default limits a user gets (4 unauthenticated of 16 TCP slots, 5 s to authenticate)."""
-
-    @classmethod
-    def setUpClass(cls):
-        cls.port = free_port()
-        cls.d = Daemon(overrides={"tcp": {"enabled": True, "listen": f"127.0.0.1:{cls.port}", "token": TOKEN}}).start()
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.d.cleanup()
 
     def test_64_unauthenticated_tcp_connections_do_not_lock_out_local_users(self):
         conns = []
