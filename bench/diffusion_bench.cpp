@@ -53,7 +53,7 @@ void BM_DiffusionPair_1280x1024_30Sizes(benchmark::State& state) {
   double search_s = 0.0;
   for (auto _ : state) {
     auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
-    search_s = r.report["stages"][1]["seconds"].get<double>();
+    search_s = r.report["stages"][1]["ms"].get<double>() / 1e3;
     benchmark::DoNotOptimize(r.depth_mm.data);
   }
   state.counters["search_s"] = search_s;

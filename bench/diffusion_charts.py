@@ -169,7 +169,7 @@ def main():
             key = f"dfdiff{len(maps)}"
             truth, est, report = dfdiff(psfcam, work, key, rig_with(diffuser, work, key, aberration))
             maps[name] = est
-            points[name] = {**score(truth, est), "seconds": report["seconds"],
+            points[name] = {**score(truth, est), "seconds": report["total_ms"] / 1e3,
                             "median_confidence": report["quality"]["confidence"]["median"]}
         for name, aberration in [("DFD, circular pair 1.5", None), ("DFD, pair 1.5, aberrated lens", ABERRATION)]:
             key = f"dfd{len(maps)}"

@@ -283,7 +283,7 @@ int write_chart_points(const std::string& path, const std::string& only) {
     }
     const Accuracy a = accuracy(r);
     nlohmann::json stages = nlohmann::json::object();
-    for (const auto& s : r.report["stages"]) stages[s["stage"].get<std::string>()] = s["time_ms"];
+    for (const auto& s : r.report["stages"]) stages[s["name"].get<std::string>()] = s["ms"];
     points.push_back({{"config", c.name}, {"method", p.method}, {"params", c.params}, {"seconds", best},
                       {"peak_rss_mb", peak}, {"within1_all", a.within1_all},
                       {"within1_textured", a.within1_textured}, {"aif_psnr_db", a.psnr_db}, {"stage_ms", stages}});

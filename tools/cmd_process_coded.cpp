@@ -123,11 +123,11 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
       std::cout << report.dump() << "\n";
     } else if (pair) {
       std::cout << "coded pair: " << report["hypotheses_used"] << " blur hypotheses, mean confidence "
-                << report["confidence_mean"].get<double>() << ", " << report["time_s"].get<double>() << " s → " << a.out
+                << report["confidence_mean"].get<double>() << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out
                 << "\n";
     } else {
       std::cout << "coded single: blur " << report["blur_px"].get<double>() << " px (" << report["blur_source"].get<std::string>()
-                << "), " << report["method"].get<std::string>() << ", " << report["time_s"].get<double>() << " s → " << a.out
+                << "), " << report["method"].get<std::string>() << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out
                 << "\n";
     }
     exit_code = kExitOk;

@@ -146,7 +146,7 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
                   << q["depth_mm"]["p05"].get<double>() << "–" << q["depth_mm"]["p95"].get<double>() << " mm), "
                   << 100.0 * q["depth_mm"]["valid_fraction"].get<double>() << " % of pixels known\n";
       }
-      std::cout << report["seconds"].get<double>() << " s → " << a.out << "\n";
+      std::cout << report["total_ms"].get<double>() / 1e3 << " s → " << a.out << "\n";
     }
     exit_code = kExitOk;
   } catch (const pipeline::PipelineError& e) {

@@ -50,7 +50,7 @@ void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
                 << ", method " << report["method"].get<std::string>() << ", "
                 << report["total_ms"].get<double>() / 1000.0 << " s → " << a.out << "\n";
       for (const auto& s : report["stages"]) {
-        std::cout << "  " << s["stage"].get<std::string>() << ": " << s["time_ms"].get<double>() << " ms";
+        std::cout << "  " << s["name"].get<std::string>() << ": " << s["ms"].get<double>() << " ms";
         if (s["model"].contains("motion_model"))
           std::cout << " (motion model " << s["model"]["motion_model"].get<std::string>() << ")";
         if (s["model"].contains("levels_used")) std::cout << " (" << s["model"]["levels_used"] << " levels)";

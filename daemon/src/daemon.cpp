@@ -732,6 +732,8 @@ json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& 
     json report = pipeline::run_session(mode, ctx);
     counters_.processed += 1;
     return report;
+  } catch (const pipeline::Cancelled& e) {  // nothing was written
+    throw RpcError(ErrorCode::cancelled, e.what(), {{"field", "cancel"}});
   } catch (const pipeline::PipelineError& e) {
     throw RpcError(ErrorCode::pipeline_error, e.what(), {{"field", e.field()}});
   } catch (const RpcError&) {

@@ -327,7 +327,7 @@ inline Score run(Method m, const Setup& s, const std::filesystem::path& work_dir
     ctx.params = params;
     out.report = pipeline::run_session("coded_pair", ctx);
   }
-  out.time_s = out.report.value("time_s", 0.0);
+  out.time_s = out.report.value("total_ms", 0.0) / 1e3;
   out.depth_m = imageio::read_tiff(out_dir / "depth.tif").at(0);
   const cv::Mat blur = imageio::read_tiff(out_dir / "blur.tif").at(0);
   out.allfocus = imageio::read_tiff(out_dir / "allfocus.tif").at(0);

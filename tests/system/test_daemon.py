@@ -258,8 +258,8 @@ class DaemonBasics(DaemonTestCase):
                 # in-focus image accumulated then, and did not read frames.tif back.
                 self.assertEqual(res["streamed_to_pipeline"], res["frames_expected"])
                 self.assertEqual(report["input"]["source"], "frames streamed during the capture")
-                aif = [st for st in report["stages"] if st["stage"] == "all_in_focus"][0]
-                stab = [st for st in report["stages"] if st["stage"] == "stabilise"]
+                aif = [st for st in report["stages"] if st["name"] == "all_in_focus"][0]
+                stab = [st for st in report["stages"] if st["name"] == "stabilise"]
                 warped = bool(stab) and stab[0]["model"].get("motion_model", "identity") != "identity"
                 if warped:
                     # The stabiliser chose to warp the frames (its own model choice on this

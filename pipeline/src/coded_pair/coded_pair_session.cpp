@@ -63,6 +63,23 @@ void check_input(const CodedInput& in, const std::string& name) {
   if (in.transmittance.empty()) throw PipelineError(name, "no aperture pattern for this image");
 }
 
+// The pair's passes as report stages: pair_dfd's own timing, then the writing of the outputs.
+nlohmann::json pair_stages(const nlohmann::json& dfd, const nlohmann::json& report, double write_ms) {
+  const nlohmann::json& t = dfd.at("timing");
+  auto stage = [&](const char* name, const char* key, nlohmann::json metrics, nlohmann::json model) {
+    return StageReport{name, 1e3 * t.value(key, 0.0), std::move(metrics), std::move(model)}.to_json();
+  };
+  return nlohmann::json::array(
+      {stage("register", "register_s", nlohmann::json::object(), dfd.at("registration")),
+       stage("setup", "setup_s", nlohmann::json::object(), {{"prior", report.at("prior")}}),
+       stage("hypotheses", "hypotheses_s", {{"evaluated", report.at("hypotheses_used")}}, dfd.at("hypotheses")),
+       stage("refine", "refine_s", {{"confidence_mean", report.at("confidence_mean")}},
+             {{"rule", "cubic through the 5 hypotheses around the arg-min; confidence 1 − W_min / W_runner-up"}}),
+       stage("allfocus", "allfocus_s", {{"hypotheses", t.value("allfocus_hypotheses", 0)}},
+             {{"rule", "each pixel from the deblurred image at its chosen hypothesis"}}),
+       StageReport{"outputs", write_ms, {{"files", report.at("outputs").size()}}, nlohmann::json::object()}.to_json()});
+}
+
 }  // namespace
 
 nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const CodedRunContext& ctx,
@@ -114,12 +131,8 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
     if (!lens.valid())
       throw PipelineError("rig.optics", "images A and B were focused at different distances: B's blur needs the "
                                         "rig's focal_length_mm, f_number and pixel_pitch_um");
-    try {
-      blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um, *ctx.focus_distance_m,
-                                   *ctx.focus_distance_b_m, lens.moves);
-    } catch (const std::invalid_argument& e) {
-      throw PipelineError("focus_distance_m", e.what());
-    }
+    blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um, *ctx.focus_distance_m,
+                                 *ctx.focus_distance_b_m, lens.moves);
     blur_map = {{"kind", "two_focus"}, {"focus_a_m", *ctx.focus_distance_m}, {"focus_b_m", *ctx.focus_distance_b_m},
                 {"blur_range_b_px", {blur_of(lo).second, blur_of(hi).second}},
                 {"model", lens.moves ? "thin lens, lens moves between A and B" : "thin lens, sensor moves: "
@@ -127,6 +140,8 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   }
   auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
   PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
+  throw_if_cancelled(ctx.cancel, "the coded pair run");
+  StageTimer write_timer;
   std::filesystem::create_directories(out_dir);
   write_float_tiff(out_dir / "blur.tif", r.value);
   write_float_tiff(out_dir / "allfocus.tif", r.allfocus);
@@ -158,8 +173,9 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
     report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
                        {"focus_distance_m", *ctx.focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
   }
-  report["time_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   report["confidence_mean"] = cv::mean(r.confidence)[0];
+  finish_report(report, "coded_pair", pair_stages(r.report, report, write_timer.elapsed_ms()),
+                std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
   if (ctx.progress) ctx.progress(1.0, "coded_pair done");
   return report;

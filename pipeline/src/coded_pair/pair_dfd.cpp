@@ -2,6 +2,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/report.hpp"
 
 #include <opencv2/imgproc.hpp>
 
@@ -32,9 +33,9 @@ BlurMap same_focus_blur_map() {
 BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
                            double focus2_m, bool lens_moves) {
   if (!(focal_length_mm > 0) || !(f_number > 0) || !(pixel_pitch_um > 0))
-    throw std::invalid_argument("two_focus_blur_map: expected focal length, f-number and pixel pitch > 0");
+    throw PipelineError("rig.optics", "two focus settings need the focal length, f-number and pixel pitch > 0");
   if (!(focus1_m > focal_length_mm * 1e-3) || !(focus2_m > focal_length_mm * 1e-3))
-    throw std::invalid_argument("two_focus_blur_map: expected focus distances beyond the focal length");
+    throw PipelineError("focus_distance_m", "both focus distances must lie beyond the focal length");
   const double f = focal_length_mm;
   const double s1 = optics::lens_sensor_for_focus_mm(f, focus1_m);
   const double s2 = optics::lens_sensor_for_focus_mm(f, focus2_m);
@@ -431,9 +432,9 @@ std::vector<std::pair<double, double>> chosen_blurs(const ShiftLevel& level, con
 PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                               const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s) {
   if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
-    throw std::invalid_argument("estimate_pair_shift: expected two CV_32FC1 images of one size");
+    throw PipelineError("frames", "the pair's registration needs two grey float images of one size");
   if (!(s.shift_range_px >= 0) || !(s.shift_range_px <= 64))
-    throw std::invalid_argument("estimate_pair_shift: shift_range_px must be in [0, 64]");
+    throw PipelineError("params.register_range_px", "params.register_range_px must be in [0, 64] px");
   double kmax = 0;
   for (double v : {s.value_min, s.value_max}) {
     const auto [a, b] = blur_of(v);
@@ -504,10 +505,10 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
                        const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {
   if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
-    throw std::invalid_argument("pair_dfd: expected two CV_32FC1 images of one size");
+    throw PipelineError("frames", "pair DFD needs two grey float images of one size");
   if (!(s.value_max >= s.value_min) || !(s.coarse_step > 0) || !(s.fine_step > 0))
-    throw std::invalid_argument("pair_dfd: bad hypothesis range or steps");
-  if (s.window_px < 1 || s.window_px % 2 == 0) throw std::invalid_argument("pair_dfd: window_px must be odd");
+    throw PipelineError("params.blur_range", "pair DFD needs blur_range MIN ≤ MAX and steps > 0");
+  if (s.window_px < 1 || s.window_px % 2 == 0) throw PipelineError("params.window_px", "params.window_px must be odd and ≥ 1");
   using clock = std::chrono::steady_clock;
   const auto t0 = clock::now();
   PairDfdResult out;
@@ -591,6 +592,7 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   };
   const auto t1 = clock::now();
   run(std::vector<double>(coarse.begin(), coarse.end()));
+  throw_if_cancelled(cancel, "the coded pair run");
   // 3. fine pass around the coarse values pixels actually chose (coarse-to-fine)
   int added = 0;
   if (s.fine_step < s.coarse_step && !wmaps.empty() && !(cancel && cancel->load())) {
@@ -630,6 +632,7 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     }
     run(fine);
     added = static_cast<int>(fine.size());
+    throw_if_cancelled(cancel, "the coded pair run");
   }
   timing["hypotheses_s"] = std::chrono::duration<double>(clock::now() - t1).count();
 

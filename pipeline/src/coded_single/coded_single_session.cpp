@@ -37,6 +37,8 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
                            {"method", to_string(s.method)}, {"light_model", ctx.light_model},
                            {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};
   cv::Mat out;
+  StageTimer stage_timer;
+  nlohmann::json stages = nlohmann::json::array();
   auto number = [&](const char* key) {
     const auto& v = p[key];
     if (v.is_number()) return v.get<double>();
@@ -57,6 +59,7 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
                                    d.prior_fit() ? d.prior_fit()->to_json() : nlohmann::json());
     report["blur_px"] = b;
     report["blur_source"] = "given";
+    stages.push_back(StageReport{"deblur", stage_timer.elapsed_ms(), {{"blur_px", b}}, {{"method", to_string(s.method)}}}.to_json());
   } else if (p.contains("blur_range")) {
     const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
     const int n = p.contains("hypotheses") ? static_cast<int>(number("hypotheses")) : 20;
@@ -81,14 +84,22 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
     report["blur_source"] = "searched";
     report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
                         {"hypotheses_used", n}, {"blur_px", r.blur_px}, {"energy", r.energy}};
+    stages.push_back(StageReport{"blur_search_and_deblur", stage_timer.elapsed_ms(),
+                                 {{"blur_px", r.best_blur_px}, {"hypotheses", n}},
+                                 {{"criterion", report["search"]["criterion"]}, {"method", to_string(s.method)}}}
+                         .to_json());
   } else {
     throw PipelineError("params.blur_px", "give blur_px (known blur) or blur_range MIN:MAX to search");
   }
+  throw_if_cancelled(ctx.cancel, "the coded single run");
+  stage_timer.restart();
   std::filesystem::create_directories(out_dir);
   write_float_tiff(out_dir / "deblurred.tif", out);
   imageio::write_png_preview(out_dir / "deblurred.png", out, 0.0, 1.0);
   report["outputs"] = {"deblurred.tif", "deblurred.png"};
-  report["time_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  stages.push_back(StageReport{"outputs", stage_timer.elapsed_ms(), {{"files", 2}}, nlohmann::json::object()}.to_json());
+  finish_report(report, "coded_single", std::move(stages),
+                std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
   if (ctx.progress) ctx.progress(1.0, "coded_single done");
   return report;

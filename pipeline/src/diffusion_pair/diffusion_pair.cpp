@@ -196,12 +196,17 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
                         static_cast<double>(cv::countNonZero(search.at_range_end)) /
                             static_cast<double>(search.at_range_end.total())},
                        {"min_confidence", config.min_confidence}};
-  report["stages"] = nlohmann::json::array({
-      {{"name", "reflection"}, {"seconds", t_reflection}},
-      {{"name", "diffusion_search"}, {"seconds", t_search}},
-      {{"name", "depth"}, {"seconds", t_depth}},
-  });
-  report["seconds"] = seconds_since(t_start);
+  const nlohmann::json stages = nlohmann::json::array(
+      {StageReport{"reflection", 1e3 * t_reflection, nlohmann::json::object(), report["reflection"]}.to_json(),
+       StageReport{"diffusion_search", 1e3 * t_search,
+                   {{"noise_sigma", search.noise_sigma}, {"at_range_end_fraction", report["quality"]["at_range_end_fraction"]}},
+                   {{"sizes_px", report["search"].value("sizes_px", nlohmann::json())},
+                    {"highpass", report["search"]["highpass"]}}}
+           .to_json(),
+       StageReport{"depth", 1e3 * t_depth, {{"min_confidence", config.min_confidence}},
+                   {{"rule", "size below min_confidence is unknown (NaN); depth from the diffuser geometry"}}}
+           .to_json()});
+  finish_report(report, "diffusion_pair", stages, 1e3 * seconds_since(t_start));
   report["width"] = clear.cols;
   report["height"] = clear.rows;
   return out;

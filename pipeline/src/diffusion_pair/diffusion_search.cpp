@@ -252,7 +252,7 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   cv::Mat squared;
   cv::Mat energy;
   for (int k = 0; k < n; ++k) {
-    if (cancel != nullptr && cancel->load()) throw PipelineError("cancel", "diffusion search cancelled");
+    throw_if_cancelled(cancel, "the diffusion search");
     const cv::Mat d = diffusion_spectrum(params.profile, params.sizes_px[static_cast<std::size_t>(k)], *p.fft);
     residual_spectrum(p.a, d, p.b, residual_spec);
     p.fft->inverse(residual_spec, residual);

@@ -385,13 +385,13 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
     result.report.metrics["fine_threshold"] = floors.fine_threshold;
     result.report.metrics["coarse_fraction"] = coarse_fraction;
   }
-  result.report.stage = "all_in_focus";
+  result.report.name = "all_in_focus";
   result.report.model["d"] = params.d;
   result.report.model["eps"] = params.eps;
   result.report.model["weight_power"] = params.power;
   result.report.model["prefilter"] = params.prefilter;
   result.report.metrics["frame_sharpness"] = sharpness;
-  result.report.time_ms = timer.elapsed_ms();
+  result.report.ms = timer.elapsed_ms();
   return result;
 }
 

@@ -76,14 +76,14 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
       c[x] = b[x] < 0.0f ? std::clamp((m[x] - b[x]) / -b[x], 0.0f, 1.0f) : 0.0f;
     }
   }
-  out.report.stage = "dog_baseline";
+  out.report.name = "dog_baseline";
   out.report.model["focus_measure"] = "|DoG| aggregated by a Gaussian window";
   out.report.model["sigma_fine_px"] = params.sigma_fine_px;
   out.report.model["sigma_coarse_px"] = params.sigma_coarse_px;
   out.report.model["aggregate_sigma_px"] = params.aggregate_sigma_px;
   out.report.model["median_px"] = params.median_px;
   out.report.model["smoothing"] = "median filter of the index map (in place of the thesis's graph cut)";
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 

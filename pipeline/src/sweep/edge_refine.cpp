@@ -243,7 +243,7 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
 
   EdgeRefineResult out;
   out.index = index.clone();
-  out.report.stage = "edge_refine";
+  out.report.name = "edge_refine";
   out.report.model = {{"rule",
                        "where the index spans > range frames within (2·radius+1)², the candidate index (own, "
                        "±radius px in x and y) whose frame has the largest |DoG| measure at the pixel"},
@@ -252,7 +252,7 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
                       {"range_frames", params.min_range}};
   if (params.radius == 0) {
     out.report.model["off"] = true;
-    out.report.time_ms = timer.elapsed_ms();
+    out.report.ms = timer.elapsed_ms();
     return out;
   }
 
@@ -265,7 +265,7 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["edge_fraction"] = static_cast<double>(zone) / total;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed) / total;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 
@@ -290,7 +290,7 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
 
   EdgeRefineResult out;
   out.index = index.clone();
-  out.report.stage = wide ? "edge_local_wide" : "edge_local";
+  out.report.name = wide ? "edge_local_wide" : "edge_local";
   out.report.model = {
       {"rule", wide ? "where the index spans > range frames within (2·radius+1)² and the own frame's mean "
                       "|Laplacian| over that window exceeds context × (its wide least-quadrant "
@@ -309,7 +309,7 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
   if (!wide) out.report.model["z"] = params.local_z;
   if (passes_asked == 0 || params.radius == 0) {
     out.report.model["off"] = true;
-    out.report.time_ms = timer.elapsed_ms();
+    out.report.ms = timer.elapsed_ms();
     return out;
   }
   const LocalMeasure measure{params.radius, wide};
@@ -358,7 +358,7 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
   out.report.metrics["passes_run"] = passes;
   out.report.metrics["edge_fraction"] = static_cast<double>(zone_first) / total;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed_total) / total;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 
@@ -376,7 +376,7 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
     throw PipelineError("reliable", "the reliable index must be CV_32F of the filled map's size");
   EdgeRefineResult out;
   out.index = filled.clone();
-  out.report.stage = "fill_refine";
+  out.report.name = "fill_refine";
   out.report.model = {
       {"rule",
        "each filled pixel takes, of its fill value and the nearest reliable index left, right, above "
@@ -384,7 +384,7 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
       {"sigma_px", sigma}};
   if (sigma == 0.0) {
     out.report.model["off"] = true;
-    out.report.time_ms = timer.elapsed_ms();
+    out.report.ms = timer.elapsed_ms();
     return out;
   }
   // On a textureless patch every frame's measure is noise: another candidate wins only by more
@@ -437,7 +437,7 @@ EdgeRefineResult refine_filled(const std::vector<cv::Mat>& frames, const cv::Mat
   const double total = static_cast<double>(rows) * cols;
   out.report.metrics["filled_fraction"] = static_cast<double>(holes) / total;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed) / total;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 
@@ -447,14 +447,14 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize) {
     throw PipelineError("params.index_median", "index_median must be odd and ≥ 1 (1 = off)");
   if (index.type() != CV_32FC1) throw PipelineError("index", "the index median needs a CV_32F index map");
   EdgeRefineResult out;
-  out.report.stage = "index_median";
+  out.report.name = "index_median";
   out.report.model = {{"ksize_px", ksize}};
   const cv::Mat finite = index == index;
   double lo = 0.0, hi = 0.0;
   if (ksize == 1 || cv::countNonZero(finite) == 0) {
     out.index = index.clone();
     out.report.model["off"] = true;
-    out.report.time_ms = timer.elapsed_ms();
+    out.report.ms = timer.elapsed_ms();
     return out;
   }
   cv::minMaxLoc(index, &lo, &hi, nullptr, nullptr, finite);
@@ -483,7 +483,7 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize) {
   }
   out.report.model["quantum_frames"] = step;
   out.report.metrics["changed_fraction"] = static_cast<double>(changed) / static_cast<double>(index.total());
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 

@@ -221,7 +221,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   if (!(params.tau > 0.0))
     throw PipelineError("params.tau", "tau must be > 0, got " + std::to_string(params.tau));
   MultiScaleIndex out;
-  out.report.stage = "index_maps";
+  out.report.name = "index_maps";
   const cv::Size size = all_in_focus.size();
   const int levels_supported = supported_levels(size, params.k, params.r);
   out.levels_used = 1;
@@ -313,7 +313,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.report.metrics["reliable_fraction"] = reliable / total;
   out.report.metrics["level0_kept_beside_reliable_fraction"] = kept / total;
   out.report.model["edge_keep"] = params.keep_level0_at_edges;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 

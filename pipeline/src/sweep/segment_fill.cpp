@@ -38,14 +38,14 @@ Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& 
   double max_label = 0.0;
   cv::minMaxLoc(out.labels, nullptr, &max_label);
   out.count = static_cast<int>(max_label) + 1;
-  out.report.stage = "oversegment";
+  out.report.name = "oversegment";
   out.report.model["method"] = "graph (Felzenszwalb-Huttenlocher)";
   out.report.model["sigma"] = params.sigma;
   out.report.model["k"] = params.k;
   out.report.model["min_size_px"] = params.min_size_px;
   out.report.model["downscale"] = params.downscale;
   out.report.metrics["segments"] = out.count;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 
@@ -189,7 +189,7 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   }
 
   const double total = static_cast<double>(reliable.total());
-  out.report.stage = "fill";
+  out.report.name = "fill";
   out.report.model["m"] = m;
   out.report.model["rule"] = "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
                              "indices, ≥ 80 % of them fit the plane and the plane agrees with the nearest "
@@ -198,7 +198,7 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   out.report.metrics["segments_nearest"] = count - plane_segments;
   out.report.metrics["plane_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillPlane) / total;
   out.report.metrics["nearest_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillNearest) / total;
-  out.report.time_ms = timer.elapsed_ms();
+  out.report.ms = timer.elapsed_ms();
   return out;
 }
 

@@ -293,7 +293,7 @@ void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const Stabil
 StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params) {
   StageTimer timer;
   StabiliseResult result;
-  result.report.stage = "stabilise";
+  result.report.name = "stabilise";
   const int n = static_cast<int>(frames.size());
   if (n == 0) throw PipelineError("frames", "stabilise: empty stack");
   int ref = params.reference_frame < 0 ? n / 2 : params.reference_frame;
@@ -311,7 +311,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     result.model = MotionModel::identity;
     result.report.model["motion_model"] = "identity";
     result.report.model["reason"] = "stabilisation switched off";
-    result.report.time_ms = timer.elapsed_ms();
+    result.report.ms = timer.elapsed_ms();
     return result;
   }
   if (params.mode != "auto") {
@@ -491,8 +491,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     }, cv::getNumThreads());
   }
   result.frames = std::move(frames);
-  result.report.time_ms = timer.elapsed_ms();
-  result.report.metrics["warp_ms"] = result.report.time_ms - warp_start_ms;
+  result.report.ms = timer.elapsed_ms();
+  result.report.metrics["warp_ms"] = result.report.ms - warp_start_ms;
   return result;
 }
 

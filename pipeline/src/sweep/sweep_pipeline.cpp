@@ -51,7 +51,7 @@ void require(bool ok, const std::string& key, const std::string& what) {
 }
 
 void check_cancel(const std::atomic<bool>* cancel) {
-  if (cancel && cancel->load()) throw PipelineError("cancel", "the sweep run was cancelled");
+  throw_if_cancelled(cancel, "the sweep run");
 }
 
 }  // namespace
@@ -283,7 +283,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     if (streamed && streamed_unused.empty()) {
       aif.image = streamed->image;
       aif.evidence = streamed->evidence;
-      aif.report.stage = "all_in_focus";
+      aif.report.name = "all_in_focus";
       aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d},
                           {"coarse_d", streamed->params.coarse_d}, {"scale_snr", streamed->params.scale_snr}};
       aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
@@ -362,9 +362,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       StageTimer compose_timer;
       result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
       StageReport compose;
-      compose.stage = "compose";
+      compose.name = "compose";
       compose.model["rule"] = "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
-      compose.time_ms = compose_timer.elapsed_ms();
+      compose.ms = compose_timer.elapsed_ms();
       stages.push_back(compose.to_json());
     }
     frames.clear();
@@ -374,12 +374,12 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     result.confidence = confidence_map(ms.full, fill.fill_kind, aif.evidence);
     scale_confidence_by_index_spread(result.confidence, result.index, 2 * params.r + 1, params.confidence_spread);
     StageReport conf;
-    conf.stage = "confidence";
+    conf.name = "confidence";
     conf.model["rule"] = std::string("(far cost − best cost)/far cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}") +
                          (aif.evidence.empty() ? "" : " × the in-focus weights' evidence above noise") +
                          " × exp(−(index std over (2r+1)² / confidence_spread)²)";
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
-    conf.time_ms = conf_timer.elapsed_ms();
+    conf.ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());
   }
 
@@ -392,9 +392,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     StageTimer depth_timer;
     result.depth = index_to_depth(result.index, focus_distance_m);
     StageReport depth;
-    depth.stage = "depth";
+    depth.name = "depth";
     depth.model["interpolation"] = "linear in 1/z between the frames around the sub-frame index";
-    depth.time_ms = depth_timer.elapsed_ms();
+    depth.ms = depth_timer.elapsed_ms();
     stages.push_back(depth.to_json());
     depth_info = {{"available", true}};
   } else {
@@ -402,16 +402,14 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   }
 
   report_progress(1.0, "done");
-  result.report = {{"mode", "sweep"},
-                   {"method", params.method},
+  result.report = {{"method", params.method},
                    {"frames", n},
                    {"size", {size.width, size.height}},
                    {"parameters", to_json(params)},
-                   {"stages", stages},
                    {"depth", depth_info},
                    {"index_definition",
-                    "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"},
-                   {"total_ms", total.elapsed_ms()}};
+                    "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
+  finish_report(result.report, "sweep", std::move(stages), total.elapsed_ms());
   return result;
 }
 

@@ -1,6 +1,7 @@
 #include "psfcam/optics/aperture.hpp"
 #include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
+#include "psfcam/pipeline/report.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
 #include "psfcam/sim/simulate.hpp"
 
@@ -10,6 +11,7 @@
 #include <algorithm>
 
 using namespace psfcam::pipeline::coded;
+using psfcam::pipeline::PipelineError;
 namespace optics = psfcam::optics;
 
 namespace {
@@ -129,12 +131,27 @@ TEST(PairDfd, TwoFocusBlurMapMatchesTheSimulatedBlurOfBothFrames) {
     cv::minMaxLoc(s.blur_px[1], &lo, &hi);
     EXPECT_NEAR(lo, -24.6, 0.3);
   }
-  EXPECT_THROW(two_focus_blur_map(50.0, 0.0, 10.0, 0.8, 1.8), std::invalid_argument);
+  try {
+    two_focus_blur_map(50.0, 0.0, 10.0, 0.8, 1.8);
+    ADD_FAILURE() << "an f-number of 0 was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "rig.optics");
+  }
 }
 
 TEST(PairDfd, RejectsMismatchedImages) {
   PairDfdSettings s;
-  EXPECT_THROW(pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(12, 10, CV_32FC1), cv::Mat(), cv::Mat(),
-                        same_focus_blur_map(), s),
-               std::invalid_argument);
+  try {
+    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(12, 10, CV_32FC1), cv::Mat(), cv::Mat(), same_focus_blur_map(), s);
+    ADD_FAILURE() << "images of two sizes were accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "frames");
+  }
+  s.window_px = 4;
+  try {
+    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(10, 10, CV_32FC1), cv::Mat(), cv::Mat(), same_focus_blur_map(), s);
+    ADD_FAILURE() << "an even window was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.window_px");
+  }
 }

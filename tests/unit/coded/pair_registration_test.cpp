@@ -19,6 +19,7 @@
 
 namespace st = psfcam::testing::staircase;
 using namespace psfcam::pipeline::coded;
+using psfcam::pipeline::PipelineError;
 
 namespace {
 
@@ -146,5 +147,10 @@ TEST(PairRegistration, FlatPairIsNotShifted) {
   EXPECT_EQ(s.shift, cv::Point2d(0, 0));
   PairDfdSettings bad = default_settings();
   bad.shift_range_px = -1;
-  EXPECT_THROW(estimate_pair_shift(flat, flat, p.ta, p.tb, same_focus_blur_map(), bad), std::invalid_argument);
+  try {
+    estimate_pair_shift(flat, flat, p.ta, p.tb, same_focus_blur_map(), bad);
+    ADD_FAILURE() << "a negative shift range was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.register_range_px");
+  }
 }

@@ -153,7 +153,7 @@ TEST(EdgeLocal, TheWidePassTakesBackABorrowedRingAndKeepsARightEdge) {
   // window no longer holds the bright side's texture).
   const cv::Mat spread = fattened(s.true_index, 5);
   const EdgeRefineResult wide = refine_local_edges(s.frames, spread, EdgeRefineParams{}, 0.002, true);
-  EXPECT_EQ(wide.report.stage, "edge_local_wide");
+  EXPECT_EQ(wide.report.name, "edge_local_wide");
   const cv::Range ring(kEdge + 1, kEdge + 5);
   const int ring_px = ring.size() * kSize.height;
   EXPECT_EQ(count_within(spread, s.true_index, ring, 1.0f), 0);

@@ -198,9 +198,9 @@ TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoi
   bool streamed_used = false;
   double margin = -1.0, local_deviation = -1.0;
   for (const auto& st : r.report["stages"]) {
-    if (st["stage"] == "all_in_focus") streamed_used = st["model"].contains("source");
-    if (st["stage"] == "fill_refine") margin = st["model"].value("measure_margin", -1.0);
-    if (st["stage"] == "edge_local") local_deviation = st["model"].value("measure_deviation", -1.0);
+    if (st["name"] == "all_in_focus") streamed_used = st["model"].contains("source");
+    if (st["name"] == "fill_refine") margin = st["model"].value("measure_margin", -1.0);
+    if (st["name"] == "edge_local") local_deviation = st["model"].value("measure_deviation", -1.0);
   }
   EXPECT_TRUE(streamed_used);
   EXPECT_GT(margin, 0.0);

@@ -4,6 +4,8 @@
 // (or into `out_dir` when set). Used by the daemon after a capture (`pipeline.run`) and by
 // `psfcam process`.
 
+#include "psfcam/pipeline/report.hpp"
+
 #include <nlohmann/json.hpp>
 
 #include <atomic>
@@ -17,17 +19,6 @@ namespace psfcam::pipeline {
 namespace sweep {
 class StreamingAllInFocus;
 }
-
-// A bad parameter or input: `field` names it (e.g. "params.d", "frames.tif").
-class PipelineError : public std::runtime_error {
- public:
-  PipelineError(std::string field, const std::string& message)
-      : std::runtime_error(message), field_(std::move(field)) {}
-  const std::string& field() const { return field_; }
-
- private:
-  std::string field_;
-};
 
 struct RunContext {
   std::filesystem::path session_dir;
@@ -44,7 +35,8 @@ struct RunContext {
 };
 
 // Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written
-// as report.json). Throws PipelineError for bad input.
+// as report.json; its shared fields: report.hpp). Throws PipelineError for bad input and Cancelled,
+// having written nothing, when ctx.cancel is set.
 nlohmann::json run_session(const std::string& mode, const RunContext& ctx);
 
 // One runner per mode (pipeline/src/<mode>/...); run_session dispatches to them.

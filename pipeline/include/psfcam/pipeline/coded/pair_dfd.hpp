@@ -61,6 +61,8 @@ struct PairDfdResult {
   nlohmann::json report;    // with settings.fit_prior, "prior_fit": both images' fits and the one used
 };
 
+// Throws PipelineError naming the field for bad images or settings, and Cancelled when `cancel` is
+// set (checked after each pass of hypotheses).
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& settings,
                        const std::function<void(double)>& progress = {},
@@ -76,7 +78,8 @@ BlurMap same_focus_blur_map();
 // (lens fixed) this is affine, b2 = (s2/s1)·b1 + (A/pitch)·(s2/s1 − 1). With the lens moving
 // (lens_moves) the lens is s1 − s2 farther from the scene for image 2, so the point's distance
 // changes by that much between the images (≈ 0.1 px of blur at 0.8 m on the 50 mm staircase).
-// Throws std::invalid_argument for non-positive lens parameters or focus distances.
+// Throws PipelineError ("rig.optics", "focus_distance_m") for non-positive lens parameters or focus
+// distances.
 BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
                            double focus2_m, bool lens_moves = false);
 
@@ -86,7 +89,8 @@ BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel
 // is left for t. A central crop of kShiftSearchSide px, searched coarse to fine: integer shifts
 // within ±shift_range_px on a pyramid (half size per level), then ½ and ¼ px steps at full size with
 // the hypotheses its pixels chose. Exact sub-pixel shifts (phase ramp on the spectrum).
-// Throws std::invalid_argument for mismatched images or a range outside [0, 64] px.
+// Throws PipelineError ("frames", "params.register_range_px") for mismatched images or a range
+// outside [0, 64] px.
 constexpr int kShiftSearchSide = 256;
 
 struct PairShift {
