@@ -10,6 +10,7 @@
 #include "cli_util.hpp"
 #include "commands.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
 namespace psfcam::tools {
 namespace {
@@ -82,16 +83,8 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
   sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")->required();
   sub->add_option("--out,-o", args->out, "output folder (created)")->required();
   sub->add_option("--set", args->sets,
-                  "parameter k=v (repeatable): d, r, k, tau, m, method=zhou|dog, similarity=ncc|absdiff, "
-                  "coarse_d (0 = one tier of weights), scale_snr, min_evidence, min_contrast, min_rise, "
-                  "min_level_agreement, edge_keep, fill_refine (0 = off), fill_refine_z, edge_refine (0 = off), edge_refine_sigma, edge_refine_range, "
-                  "edge_local (0 = off), edge_local_z, edge_local_context, edge_local_wide (0 = off), edge_local_wide_context, "
-                  "index_median (1 = off), confidence_spread, aif_power, aif_prefilter=auto|on|off, aif_compose=index|blend, "
-                  "prefilter_noise_ratio, "
-                  "hp_prefilter, stabilise=auto|off|translation|similarity|affine|homography, reference_frame, "
-                  "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_k, seg_sigma, "
-                  "seg_min_size, seg_downscale, dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps "
-                  "(pipeline/README.md)");
+                  "parameter k=v (repeatable; `psfcam params sweep` lists each with its default and range): " +
+                      pipeline::sweep::sweep_param_table().keys());
   sub->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
 });
 

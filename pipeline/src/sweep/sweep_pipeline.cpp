@@ -1,5 +1,6 @@
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
@@ -13,208 +14,84 @@ namespace psfcam::pipeline::sweep {
 
 namespace {
 
-double number_param(const std::string& key, const nlohmann::json& v) {
-  if (v.is_number()) return v.get<double>();
-  if (v.is_string()) {
-    const std::string s = v.get<std::string>();
-    try {
-      std::size_t used = 0;
-      const double x = std::stod(s, &used);
-      if (used == s.size()) return x;
-    } catch (const std::exception&) {
-    }
-  }
-  throw PipelineError("params." + key, "params." + key + " must be a number, got " + v.dump());
-}
-
-int int_param(const std::string& key, const nlohmann::json& v) {
-  const double x = number_param(key, v);
-  if (x != std::floor(x) || std::abs(x) > 1e9)
-    throw PipelineError("params." + key, "params." + key + " must be an integer, got " + v.dump());
-  return static_cast<int>(x);
-}
-
-// Like the numbers, a boolean may come as text ("--set edge_keep=false" from a shell).
-bool bool_param(const std::string& key, const nlohmann::json& v) {
-  if (v.is_boolean()) return v.get<bool>();
-  if (v == "true" || v == "false") return v == "true";
-  throw PipelineError("params." + key, "params." + key + " must be true or false, got " + v.dump());
-}
-
-std::string string_param(const std::string& key, const nlohmann::json& v) {
-  if (v.is_string()) return v.get<std::string>();
-  throw PipelineError("params." + key, "params." + key + " must be a string, got " + v.dump());
-}
-
-void require(bool ok, const std::string& key, const std::string& what) {
-  if (!ok) throw PipelineError("params." + key, "params." + key + " " + what);
-}
-
 void check_cancel(const std::atomic<bool>* cancel) {
   throw_if_cancelled(cancel, "the sweep run");
 }
 
+#define PSFCAM_SWEEP_FIELD(expr) +[](SweepParams& p) -> auto& { return p.expr; }
+
+ParamTable<SweepParams> make_sweep_table() {
+  using P = Param<SweepParams>;
+  const std::vector<std::string> stabilise_modes = {"auto", "off", "identity", "translation", "similarity", "affine",
+                                                    "homography"};
+  std::vector<P> t = {
+      {"d", PSFCAM_SWEEP_FIELD(d), odd_at_least(3), {}, "px", "patch side of eq 6.14's focus weights (thesis value)"},
+      {"r", PSFCAM_SWEEP_FIELD(r), at_least(1), {}, "px", "radius of eq 6.16's aggregation window, (2r+1)² box (thesis value)"},
+      {"k", PSFCAM_SWEEP_FIELD(k), between(1, 12), {}, "levels", "most pyramid levels for eq 6.17 (thesis value); fewer when the image is small"},
+      {"tau", PSFCAM_SWEEP_FIELD(tau), above(0), {}, "frames", "levels agree when their sub-frame indices differ by less than τ (thesis value)"},
+      {"m", PSFCAM_SWEEP_FIELD(m), at_least(3), {}, "", "reliable indices a segment needs for a plane fit (thesis value)"},
+      {"method", PSFCAM_SWEEP_FIELD(method), {}, {"zhou", "dog"}, "", "`zhou` (thesis ch. 6) or `dog` (difference-of-Gaussians baseline)"},
+      {"min_contrast", PSFCAM_SWEEP_FIELD(min_contrast), Range{0, 1, false, true}, {}, "", "level-0 cost contrast (far − best)/far a reliable index needs"},
+      {"min_rise", PSFCAM_SWEEP_FIELD(min_rise), at_least(0), {}, "", "a level abstains where its cost rises less than this × the cost within ±τ"},
+      {"min_level_agreement", PSFCAM_SWEEP_FIELD(min_level_agreement), between(0, 1), {}, "", "a level votes only while it agrees with level 0 on this share of pixels"},
+      {"min_evidence", PSFCAM_SWEEP_FIELD(min_evidence), between(0, 1), {}, "", "share of the largest weight the noise does not explain; below it the index is left to the fill"},
+      {"edge_keep", PSFCAM_SWEEP_FIELD(edge_keep), {}, {}, "", "keep a level-0 index within τ of a reliable depth in its window (occlusion edges)"},
+      {"similarity", PSFCAM_SWEEP_FIELD(similarity), {}, {"ncc", "absdiff"}, "", "eq 6.16's S: `ncc` (1 − normalised correlation) or `absdiff`"},
+      {"stabilise", PSFCAM_SWEEP_FIELD(stabilise.mode), {}, stabilise_modes, "", "`auto` (BIC picks the model), `off`, or a forced model"},
+      {"reference_frame", PSFCAM_SWEEP_FIELD(stabilise.reference_frame), at_least(-1), {}, "frame", "frame the others are registered to (−1 = the middle)"},
+      {"track_features", PSFCAM_SWEEP_FIELD(stabilise.max_features), at_least(8), {}, "", "corners tracked per neighbour pair"},
+      {"track_precision_px", PSFCAM_SWEEP_FIELD(stabilise.tracking_precision_px), above(0), {}, "px", "floor of the BIC's residual: a track's precision"},
+      {"track_focus_fraction", PSFCAM_SWEEP_FIELD(stabilise.focus_fraction), between(0, 1), {}, "", "track only corners where one frame of the pair has this share of the sharpest energy (0 = every corner)"},
+      {"min_motion_px", PSFCAM_SWEEP_FIELD(stabilise.min_motion_px), at_least(0), {}, "px", "`auto`: a model that moves no image corner this far is not applied (0 applies any chosen model)"},
+      {"aif_power", PSFCAM_SWEEP_FIELD(aif_power), between(1, 4), {}, "", "eq 6.13 weights W^p (1 = eq 6.14 as written)"},
+      {"aif_prefilter", PSFCAM_SWEEP_FIELD(aif_prefilter), {}, {"auto", "on", "off"}, "", "binomial smoothing before the weights' Laplacian: `auto` (when noisy), `on`, `off` (true/false accepted)", {"on", "off"}},
+      {"prefilter_noise_ratio", PSFCAM_SWEEP_FIELD(prefilter_noise_ratio), at_least(0), {}, "", "`auto` smooths when 20σ²/max var(∇²F) reaches this"},
+      {"hp_prefilter", PSFCAM_SWEEP_FIELD(hp_prefilter), {}, {}, "", "smooth eq 6.16's level-0 high-pass as well"},
+      {"coarse_d", PSFCAM_SWEEP_FIELD(coarse_d), or_off(odd_at_least(3)), {}, "px", "patch of the coarse tier (level 1) for pixels the d×d weights cannot resolve"},
+      {"scale_snr", PSFCAM_SWEEP_FIELD(scale_snr), above(0), {}, "", "a pixel stays on the fine tier where some weight exceeds this × the noise's variance in the band"},
+      {"aif_compose", PSFCAM_SWEEP_FIELD(aif_compose), {}, {"index", "blend"}, "", "returned in-focus image: `index` (frame nearest the final index) or `blend` (eq 6.13)"},
+      {"fill_refine", PSFCAM_SWEEP_FIELD(fill_refine), at_least(0), {}, "px", "window of the filled-pixel refinement (0 = off)"},
+      {"fill_refine_z", PSFCAM_SWEEP_FIELD(fill_refine_z), at_least(0), {}, "σ", "noise deviations a candidate must win by to replace a fill value"},
+      {"edge_refine", PSFCAM_SWEEP_FIELD(edge_refine.radius), at_least(0), {}, "px", "radius of the depth-edge refinement (0 = off, and turns the local passes off)"},
+      {"edge_refine_sigma", PSFCAM_SWEEP_FIELD(edge_refine.sigma), above(0), {}, "px", "Gaussian window of its focus measure"},
+      {"edge_refine_range", PSFCAM_SWEEP_FIELD(edge_refine.min_range), above(0), {}, "frames", "index range in the window that marks a depth edge"},
+      {"edge_local", PSFCAM_SWEEP_FIELD(edge_refine.local_passes), at_least(0), {}, "passes", "passes of the local edge refinement (0 = off)"},
+      {"edge_local_z", PSFCAM_SWEEP_FIELD(edge_refine.local_z), at_least(0), {}, "σ", "noise deviations a candidate must win by in the local pass"},
+      {"edge_local_context", PSFCAM_SWEEP_FIELD(edge_refine.local_context), above(0), {}, "", "ratio above which the window's own structure decides with no margin"},
+      {"edge_local_wide", PSFCAM_SWEEP_FIELD(edge_refine.wide_passes), at_least(0), {}, "passes", "passes of the wide local pass after the median (0 = off)"},
+      {"edge_local_wide_context", PSFCAM_SWEEP_FIELD(edge_refine.wide_context), above(0), {}, "", "the wide pass's ratio"},
+      {"index_median", PSFCAM_SWEEP_FIELD(index_median), odd_at_least(1), {}, "px", "median of the index (1 = off)"},
+      {"confidence_spread", PSFCAM_SWEEP_FIELD(confidence_spread), above(0), {}, "frames", "confidence × exp(−(s/spread)²), s the index's spread over (2r+1)²"},
+      {"seg_sigma", PSFCAM_SWEEP_FIELD(segmentation.sigma), at_least(0), {}, "px", "smoothing before the graph segmentation"},
+      {"seg_k", PSFCAM_SWEEP_FIELD(segmentation.k), above(0), {}, "grey levels", "segmentation merge threshold (8-bit grey units; larger = bigger segments)"},
+      {"seg_min_size", PSFCAM_SWEEP_FIELD(segmentation.min_size_px), at_least(1), {}, "px", "smallest segment"},
+      {"seg_downscale", PSFCAM_SWEEP_FIELD(segmentation.downscale), between(1, 4), {}, "", "segment an image reduced by 1, 2 or 4"},
+      {"dog_sigma_fine", PSFCAM_SWEEP_FIELD(dog.sigma_fine_px), above(0), {}, "px", "DoG baseline's inner Gaussian"},
+      {"dog_sigma_coarse", PSFCAM_SWEEP_FIELD(dog.sigma_coarse_px), above(0), {}, "px", "its outer Gaussian (> dog_sigma_fine)"},
+      {"dog_aggregate_sigma", PSFCAM_SWEEP_FIELD(dog.aggregate_sigma_px), above(0), {}, "px", "Gaussian window over |DoG|"},
+      {"dog_median", PSFCAM_SWEEP_FIELD(dog.median_px), odd_at_least(1), {}, "px", "median of the DoG index (1 = off)"},
+      {"eps", PSFCAM_SWEEP_FIELD(eps), above(0), {}, "", "ε of eq 6.13"},
+  };
+  std::vector<CrossRule<SweepParams>> rules = {
+      {"seg_downscale", [](const SweepParams& p) { return p.segmentation.downscale != 3; }, "must be 1, 2 or 4"},
+      {"dog_sigma_coarse", [](const SweepParams& p) { return p.dog.sigma_coarse_px > p.dog.sigma_fine_px; },
+       "must exceed dog_sigma_fine"},
+  };
+  return ParamTable<SweepParams>("sweep", std::move(t), std::move(rules));
+}
+
+#undef PSFCAM_SWEEP_FIELD
+
 }  // namespace
 
-SweepParams parse_sweep_params(const nlohmann::json& params) {
-  SweepParams p;
-  if (params.is_null()) return p;
-  if (!params.is_object()) throw PipelineError("params", "sweep parameters must be a JSON object");
-  for (const auto& [key, v] : params.items()) {
-    if (key == "d") p.d = int_param(key, v);
-    else if (key == "r") p.r = int_param(key, v);
-    else if (key == "k") p.k = int_param(key, v);
-    else if (key == "tau") p.tau = number_param(key, v);
-    else if (key == "m") p.m = int_param(key, v);
-    else if (key == "min_contrast") p.min_contrast = number_param(key, v);
-    else if (key == "min_rise") p.min_rise = number_param(key, v);
-    else if (key == "min_level_agreement") p.min_level_agreement = number_param(key, v);
-    else if (key == "method") p.method = string_param(key, v);
-    else if (key == "stabilise") p.stabilise.mode = string_param(key, v);
-    else if (key == "reference_frame") p.stabilise.reference_frame = int_param(key, v);
-    else if (key == "track_features") p.stabilise.max_features = int_param(key, v);
-    else if (key == "track_precision_px") p.stabilise.tracking_precision_px = number_param(key, v);
-    else if (key == "track_focus_fraction") p.stabilise.focus_fraction = number_param(key, v);
-    else if (key == "min_motion_px") p.stabilise.min_motion_px = number_param(key, v);
-    else if (key == "seg_sigma") p.segmentation.sigma = number_param(key, v);
-    else if (key == "seg_k") p.segmentation.k = number_param(key, v);
-    else if (key == "seg_min_size") p.segmentation.min_size_px = int_param(key, v);
-    else if (key == "seg_downscale") p.segmentation.downscale = int_param(key, v);
-    else if (key == "dog_sigma_fine") p.dog.sigma_fine_px = number_param(key, v);
-    else if (key == "dog_sigma_coarse") p.dog.sigma_coarse_px = number_param(key, v);
-    else if (key == "dog_aggregate_sigma") p.dog.aggregate_sigma_px = number_param(key, v);
-    else if (key == "dog_median") p.dog.median_px = int_param(key, v);
-    else if (key == "eps") p.eps = number_param(key, v);
-    else if (key == "aif_power") p.aif_power = int_param(key, v);
-    else if (key == "aif_prefilter") p.aif_prefilter = v.is_boolean() ? (v.get<bool>() ? "on" : "off") : string_param(key, v);
-    else if (key == "prefilter_noise_ratio") p.prefilter_noise_ratio = number_param(key, v);
-    else if (key == "hp_prefilter") p.hp_prefilter = bool_param(key, v);
-    else if (key == "edge_keep") p.edge_keep = bool_param(key, v);
-    else if (key == "similarity") p.similarity = string_param(key, v);
-    else if (key == "aif_compose") p.aif_compose = string_param(key, v);
-    else if (key == "coarse_d") p.coarse_d = int_param(key, v);
-    else if (key == "min_evidence") p.min_evidence = number_param(key, v);
-    else if (key == "scale_snr") p.scale_snr = number_param(key, v);
-    else if (key == "fill_refine") p.fill_refine = number_param(key, v);
-    else if (key == "fill_refine_z") p.fill_refine_z = number_param(key, v);
-    else if (key == "edge_refine") p.edge_refine.radius = int_param(key, v);
-    else if (key == "edge_refine_sigma") p.edge_refine.sigma = number_param(key, v);
-    else if (key == "edge_refine_range") p.edge_refine.min_range = number_param(key, v);
-    else if (key == "edge_local") p.edge_refine.local_passes = int_param(key, v);
-    else if (key == "edge_local_wide") p.edge_refine.wide_passes = int_param(key, v);
-    else if (key == "edge_local_z") p.edge_refine.local_z = number_param(key, v);
-    else if (key == "edge_local_context") p.edge_refine.local_context = number_param(key, v);
-    else if (key == "edge_local_wide_context") p.edge_refine.wide_context = number_param(key, v);
-    else if (key == "index_median") p.index_median = int_param(key, v);
-    else if (key == "confidence_spread") p.confidence_spread = number_param(key, v);
-    else
-      throw PipelineError("params." + key,
-                          "unknown sweep parameter '" + key +
-                              "' (known: d, r, k, tau, m, min_contrast, min_rise, min_level_agreement, method, stabilise, reference_frame, "
-                              "track_features, track_precision_px, track_focus_fraction, min_motion_px, seg_sigma, seg_k, seg_min_size, seg_downscale, "
-                              "dog_sigma_fine, dog_sigma_coarse, dog_aggregate_sigma, dog_median, eps, aif_power, aif_prefilter, aif_compose, prefilter_noise_ratio, hp_prefilter, edge_keep, similarity, coarse_d, scale_snr, min_evidence, fill_refine, fill_refine_z, edge_refine, edge_refine_sigma, edge_refine_range, edge_local, edge_local_wide, edge_local_z, edge_local_context, edge_local_wide_context, index_median, confidence_spread)");
-  }
-  require(p.d >= 3 && p.d % 2 == 1, "d", "must be an odd patch size ≥ 3");
-  require(p.r >= 1, "r", "must be ≥ 1");
-  require(p.k >= 1 && p.k <= 12, "k", "must be 1..12 pyramid levels");
-  require(p.tau > 0.0, "tau", "must be > 0 frames");
-  require(p.m >= 3, "m", "must be ≥ 3 (a plane needs three points)");
-  require(p.min_contrast >= 0.0 && p.min_contrast < 1.0, "min_contrast", "must be in [0, 1)");
-  require(p.min_rise >= 0.0, "min_rise", "must be ≥ 0");
-  require(p.min_level_agreement >= 0.0 && p.min_level_agreement <= 1.0, "min_level_agreement", "must be in [0, 1]");
-  require(p.method == "zhou" || p.method == "dog", "method", "must be zhou or dog");
-  require(p.stabilise.mode == "auto" || p.stabilise.mode == "off" ||
-              motion_model_from_string(p.stabilise.mode).has_value(),
-          "stabilise", "must be auto, off, identity, translation, similarity, affine or homography");
-  require(p.stabilise.reference_frame >= -1, "reference_frame", "must be ≥ 0 (or -1 = middle)");
-  require(p.stabilise.max_features >= 8, "track_features", "must be ≥ 8");
-  require(p.stabilise.tracking_precision_px > 0.0, "track_precision_px", "must be > 0");
-  require(p.stabilise.min_motion_px >= 0.0, "min_motion_px", "must be ≥ 0 px (0 applies any chosen model)");
-  require(p.stabilise.focus_fraction >= 0.0 && p.stabilise.focus_fraction <= 1.0, "track_focus_fraction",
-          "must be in [0, 1] (0 tracks every corner)");
-  require(p.segmentation.sigma >= 0.0, "seg_sigma", "must be ≥ 0");
-  require(p.segmentation.k > 0.0, "seg_k", "must be > 0");
-  require(p.segmentation.min_size_px >= 1, "seg_min_size", "must be ≥ 1 px");
-  require(p.segmentation.downscale == 1 || p.segmentation.downscale == 2 || p.segmentation.downscale == 4,
-          "seg_downscale", "must be 1, 2 or 4");
-  require(p.dog.sigma_fine_px > 0.0, "dog_sigma_fine", "must be > 0");
-  require(p.dog.sigma_coarse_px > p.dog.sigma_fine_px, "dog_sigma_coarse", "must exceed dog_sigma_fine");
-  require(p.dog.aggregate_sigma_px > 0.0, "dog_aggregate_sigma", "must be > 0");
-  require(p.dog.median_px >= 1 && p.dog.median_px % 2 == 1, "dog_median", "must be odd and ≥ 1");
-  require(p.eps > 0.0, "eps", "must be > 0");
-  require(p.aif_power >= 1 && p.aif_power <= 4, "aif_power", "must be 1..4");
-  require(p.aif_prefilter == "auto" || p.aif_prefilter == "on" || p.aif_prefilter == "off", "aif_prefilter",
-          "must be auto, on, off, true or false");
-  require(p.prefilter_noise_ratio >= 0.0, "prefilter_noise_ratio", "must be ≥ 0");
-  require(p.similarity == "ncc" || p.similarity == "absdiff", "similarity", "must be ncc or absdiff");
-  require(p.aif_compose == "index" || p.aif_compose == "blend", "aif_compose", "must be index or blend");
-  require(p.coarse_d == 0 || (p.coarse_d >= 3 && p.coarse_d % 2 == 1), "coarse_d",
-          "must be 0 (off) or an odd patch size ≥ 3");
-  require(p.scale_snr > 0.0, "scale_snr", "must be > 0");
-  require(p.min_evidence >= 0.0 && p.min_evidence <= 1.0, "min_evidence", "must be in [0, 1]");
-  require(p.fill_refine >= 0.0, "fill_refine", "must be ≥ 0 px (0 = off)");
-  require(p.fill_refine_z >= 0.0, "fill_refine_z", "must be ≥ 0 standard deviations");
-  require(p.edge_refine.radius >= 0, "edge_refine", "must be ≥ 0 px (0 = off)");
-  require(p.edge_refine.sigma > 0.0, "edge_refine_sigma", "must be > 0 px");
-  require(p.edge_refine.min_range > 0.0, "edge_refine_range", "must be > 0 frames");
-  require(p.edge_refine.local_passes >= 0, "edge_local", "must be ≥ 0 passes (0 = off)");
-  require(p.edge_refine.wide_passes >= 0, "edge_local_wide", "must be ≥ 0 passes (0 = off)");
-  require(p.edge_refine.local_z >= 0.0, "edge_local_z", "must be ≥ 0 standard deviations");
-  require(p.edge_refine.local_context > 0.0, "edge_local_context", "must be > 0");
-  require(p.edge_refine.wide_context > 0.0, "edge_local_wide_context", "must be > 0");
-  require(p.index_median >= 1 && p.index_median % 2 == 1, "index_median", "must be odd and ≥ 1 (1 = off)");
-  require(p.confidence_spread > 0.0, "confidence_spread", "must be > 0 frames");
-  return p;
+const ParamTable<SweepParams>& sweep_param_table() {
+  static const ParamTable<SweepParams> table = make_sweep_table();
+  return table;
 }
 
-nlohmann::json to_json(const SweepParams& p) {
-  return {{"d", p.d},
-          {"r", p.r},
-          {"k", p.k},
-          {"tau", p.tau},
-          {"m", p.m},
-          {"min_contrast", p.min_contrast},
-          {"min_rise", p.min_rise},
-          {"min_level_agreement", p.min_level_agreement},
-          {"method", p.method},
-          {"stabilise", p.stabilise.mode},
-          {"reference_frame", p.stabilise.reference_frame},
-          {"track_features", p.stabilise.max_features},
-          {"track_precision_px", p.stabilise.tracking_precision_px},
-          {"track_focus_fraction", p.stabilise.focus_fraction},
-          {"min_motion_px", p.stabilise.min_motion_px},
-          {"seg_sigma", p.segmentation.sigma},
-          {"seg_k", p.segmentation.k},
-          {"seg_min_size", p.segmentation.min_size_px},
-          {"seg_downscale", p.segmentation.downscale},
-          {"dog_sigma_fine", p.dog.sigma_fine_px},
-          {"dog_sigma_coarse", p.dog.sigma_coarse_px},
-          {"dog_aggregate_sigma", p.dog.aggregate_sigma_px},
-          {"dog_median", p.dog.median_px},
-          {"eps", p.eps},
-          {"aif_power", p.aif_power},
-          {"aif_prefilter", p.aif_prefilter},
-          {"prefilter_noise_ratio", p.prefilter_noise_ratio},
-          {"hp_prefilter", p.hp_prefilter},
-          {"edge_keep", p.edge_keep},
-          {"similarity", p.similarity},
-          {"aif_compose", p.aif_compose},
-          {"coarse_d", p.coarse_d},
-          {"scale_snr", p.scale_snr},
-          {"min_evidence", p.min_evidence},
-          {"fill_refine", p.fill_refine},
-          {"fill_refine_z", p.fill_refine_z},
-          {"edge_refine", p.edge_refine.radius},
-          {"edge_refine_sigma", p.edge_refine.sigma},
-          {"edge_refine_range", p.edge_refine.min_range},
-          {"edge_local", p.edge_refine.local_passes},
-          {"edge_local_wide", p.edge_refine.wide_passes},
-          {"edge_local_z", p.edge_refine.local_z},
-          {"edge_local_context", p.edge_refine.local_context},
-          {"edge_local_wide_context", p.edge_refine.wide_context},
-          {"index_median", p.index_median},
-          {"confidence_spread", p.confidence_spread}};
-}
+SweepParams parse_sweep_params(const nlohmann::json& params) { return sweep_param_table().parse(params); }
+
+nlohmann::json to_json(const SweepParams& p) { return sweep_param_table().to_json(p); }
 
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
                       const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel,

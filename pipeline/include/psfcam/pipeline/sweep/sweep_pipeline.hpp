@@ -3,6 +3,7 @@
 // → multi-scale index maps → merge → over-segment + fill → sub-frame index, depth, confidence; or
 // the difference-of-Gaussians baseline (method=dog).
 
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 #include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
@@ -58,11 +59,13 @@ struct SweepParams {
   double confidence_spread = 2.0;   // frames: scale_confidence_by_index_spread over (2r+1)²
 };
 
-// From `--set` style parameters: keys d, r, k, tau, m, method, stabilise, reference_frame,
-// track_features, track_precision_px, min_contrast, min_rise, min_level_agreement,
-// seg_sigma, seg_k, seg_min_size, seg_downscale, dog_sigma_fine, dog_sigma_coarse,
-// dog_aggregate_sigma, dog_median, eps. Values may be numbers or numeric strings. Throws
-// PipelineError("params.<key>") for an unknown key or a value out of range.
+// The sweep's parameters, declared once (sweep_pipeline.cpp): their keys, members, ranges, units
+// and docs. parse_sweep_params and to_json use it; `psfcam params sweep` prints it.
+const ParamTable<SweepParams>& sweep_param_table();
+
+// From `--set` style parameters (an object, or null for the defaults). Values may be numbers or
+// numeric strings, booleans true/false or "true"/"false". Throws PipelineError("params.<key>") for
+// an unknown key, a wrong type or a value out of range.
 SweepParams parse_sweep_params(const nlohmann::json& params);
 nlohmann::json to_json(const SweepParams& params);
 
