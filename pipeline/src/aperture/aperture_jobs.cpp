@@ -3,6 +3,7 @@
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/aperture_search.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <algorithm>
@@ -17,25 +18,20 @@ using coded::CriterionSettings;
 using coded::NoiseModel;
 using coded::PairSettings;
 
+// The shared reader (param_table.hpp): numbers or numeric text, booleans true/false or the same text.
 template <class T>
 T get_number(const nlohmann::json& p, const std::string& key, T fallback, double lo, double hi) {
   if (!p.contains(key) || p[key].is_null()) return fallback;
-  if (!p[key].is_number())
-    throw PipelineError("params." + key, "expected a number");
-  const double v = p[key].get<double>();
-  if (!(v >= lo && v <= hi))
-    throw PipelineError("params." + key, "expected a value in [" + std::to_string(lo) + ", " +
-                                             std::to_string(hi) + "], got " + std::to_string(v));
-  if constexpr (std::is_integral_v<T>) {
-    if (std::floor(v) != v) throw PipelineError("params." + key, "expected an integer");
-  }
+  const std::string field = "params." + key;
+  const double v = read_number(field, p[key]);
+  if (!between(lo, hi).contains(v)) detail::out_of_range(key, between(lo, hi).text(), p[key]);
+  if (std::is_integral_v<T> && std::floor(v) != v) throw PipelineError(field, field + " must be an integer, got " + p[key].dump());
   return static_cast<T>(v);
 }
 
 bool get_bool(const nlohmann::json& p, const std::string& key, bool fallback) {
   if (!p.contains(key) || p[key].is_null()) return fallback;
-  if (!p[key].is_boolean()) throw PipelineError("params." + key, "expected true or false");
-  return p[key].get<bool>();
+  return read_bool("params." + key, p[key]);
 }
 
 NoiseModel get_noise(const nlohmann::json& p, NoiseModel fallback) {

@@ -5,6 +5,7 @@
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -17,31 +18,17 @@ namespace coded {
 
 namespace {
 
+// The shared reader (param_table.hpp): numbers or numeric text, booleans true/false or the same text.
 double number_param(const nlohmann::json& p, const std::string& key, double fallback, double lo, double hi) {
   if (!p.contains(key) || p[key].is_null()) return fallback;
-  double v = 0;
-  if (p[key].is_number()) v = p[key].get<double>();
-  else if (p[key].is_string()) {
-    try {
-      v = std::stod(p[key].get<std::string>());
-    } catch (const std::exception&) {
-      throw PipelineError("params." + key, "expected a number");
-    }
-  } else throw PipelineError("params." + key, "expected a number");
-  if (!(v >= lo && v <= hi))
-    throw PipelineError("params." + key, "expected a value in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  const double v = read_number("params." + key, p[key]);
+  if (!between(lo, hi).contains(v)) detail::out_of_range(key, between(lo, hi).text(), p[key]);
   return v;
 }
 
 bool bool_param(const nlohmann::json& p, const std::string& key, bool fallback) {
   if (!p.contains(key) || p[key].is_null()) return fallback;
-  if (p[key].is_boolean()) return p[key].get<bool>();
-  if (p[key].is_string()) {
-    const std::string s = p[key].get<std::string>();
-    if (s == "true" || s == "1") return true;
-    if (s == "false" || s == "0") return false;
-  }
-  throw PipelineError("params." + key, "expected true or false");
+  return read_bool("params." + key, p[key]);
 }
 
 struct RigLens {
