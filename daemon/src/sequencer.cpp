@@ -15,7 +15,6 @@
 #include <thread>
 
 #include "psfcam/daemon/pattern_files.hpp"
-#include "psfcam/drivers/mock/mock.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
 #include "psfcam/optics/thin_lens.hpp"
