@@ -77,6 +77,10 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
     throw PipelineError("image B", "expected the same size as image A");
   const auto t0 = std::chrono::steady_clock::now();
   const nlohmann::json& p = ctx.params;
+  check_known_keys(p, "coded_pair",
+                   {"blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
+                    "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db", "focus_distance_m",
+                    "focus_distance_b_m"});
   if (!p.contains("blur_range")) throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
   const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
   PairDfdSettings s;

@@ -4,6 +4,7 @@
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <algorithm>
@@ -19,11 +20,14 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   if (in.transmittance.empty()) throw PipelineError("apertures", "no aperture pattern for the frame");
   const auto t0 = std::chrono::steady_clock::now();
   const nlohmann::json& p = ctx.params;
+  check_known_keys(p, "coded_single",
+                   {"blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations", "prior_scale", "sigma",
+                    "gain_db", "focus_distance_m"});
   DeblurSettings s;
   s.sigma = ctx.sigma;
   if (p.contains("method")) {
     try {
-      s.method = deblur_method_from_string(p["method"].get<std::string>());
+      s.method = deblur_method_from_string(read_string("params.method", p["method"]));
     } catch (const std::exception& e) {
       throw PipelineError("params.method", e.what());
     }
@@ -31,8 +35,8 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   const PriorChoice prior = prior_choice(p);  // "auto": fitted to the frame (prior_fit.hpp)
   s.prior.scale = prior.scale;
   s.fit_prior = prior.fit;
-  if (p.contains("lambda")) s.lambda = p["lambda"].get<double>();
-  if (p.contains("rl_iterations")) s.rl_iterations = p["rl_iterations"].get<int>();
+  if (p.contains("lambda")) s.lambda = read_number("params.lambda", p["lambda"]);
+  if (p.contains("rl_iterations")) s.rl_iterations = read_int("params.rl_iterations", p["rl_iterations"]);
   nlohmann::json report = {{"mode", "coded_single"}, {"aperture", in.pattern_id},
                            {"method", to_string(s.method)}, {"light_model", ctx.light_model},
                            {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};

@@ -36,6 +36,19 @@ std::string read_string(const std::string& field, const nlohmann::json& v) {
   throw PipelineError(field, field + " must be a string, got " + v.dump());
 }
 
+void check_known_keys(const nlohmann::json& params, const std::string& mode, const std::vector<std::string>& known) {
+  if (params.is_null()) return;
+  if (!params.is_object()) throw PipelineError("params", mode + " parameters must be a JSON object");
+  for (const auto& [key, v] : params.items()) {
+    bool ok = false;
+    for (const auto& k : known) ok = ok || k == key;
+    if (ok) continue;
+    std::string list;
+    for (const auto& k : known) list += (list.empty() ? "" : ", ") + k;
+    throw PipelineError("params." + key, "unknown " + mode + " parameter '" + key + "' (known: " + list + ")");
+  }
+}
+
 bool Range::contains(double x) const {
   if (or_off && x == 0.0) return true;
   if (!std::isfinite(x)) return false;

@@ -4,6 +4,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -216,6 +217,11 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
                                     double focus_distance_mm) {
   if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
   if (!params.is_object() && !params.is_null()) throw PipelineError("params", "expected an object");
+  check_known_keys(params, "diffusion_pair",
+                   {"diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm", "principal_x_px",
+                    "principal_y_px", "depth_min_mm", "depth_max_mm", "max_size_px", "hypotheses", "window_radius_px",
+                    "highpass_inner_px", "highpass_outer_px", "noise_sigma", "reflection_b", "min_confidence",
+                    "fft_threads", "correct_reflection"});
   DiffusionPairConfig c;
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
   const double f_mm = positive(optics_j, "focal_length_mm", "rig.optics", std::nan(""));

@@ -24,6 +24,11 @@ int read_int(const std::string& field, const nlohmann::json& v);
 bool read_bool(const std::string& field, const nlohmann::json& v);
 std::string read_string(const std::string& field, const nlohmann::json& v);
 
+// For a mode whose parameters are read key by key rather than through a ParamTable: every key of
+// `params` must be one of `known`, else a PipelineError("params.<key>") lists the known ones (a
+// misspelt key is an error, never silently ignored).
+void check_known_keys(const nlohmann::json& params, const std::string& mode, const std::vector<std::string>& known);
+
 // The values a numeric parameter may take: [min, max] (either end open or absent), optionally
 // odd only, optionally with 0 also allowed as "off".
 struct Range {
