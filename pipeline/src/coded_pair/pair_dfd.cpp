@@ -501,20 +501,18 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   return out;
 }
 
-PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
-                       const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
-                       const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {
-  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
-    throw PipelineError("frames", "pair DFD needs two grey float images of one size");
-  if (!(s.value_max >= s.value_min) || !(s.coarse_step > 0) || !(s.fine_step > 0))
-    throw PipelineError("params.blur_range", "pair DFD needs blur_range MIN ≤ MAX and steps > 0");
-  if (s.window_px < 1 || s.window_px % 2 == 0) throw PipelineError("params.window_px", "params.window_px must be odd and ≥ 1");
-  using clock = std::chrono::steady_clock;
-  const auto t0 = clock::now();
-  PairDfdResult out;
-  nlohmann::json timing;
+namespace {
 
-  // 1. registration and brightness
+using Clock = std::chrono::steady_clock;
+
+double seconds_since(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+
+// 1. Registration and brightness: image 2 scaled to image 1's mean and, with register_pair, the
+// translation common to all depths (estimate_pair_shift). Returns image 2 before the shift (the
+// evaluator shifts its spectrum exactly); out.registered2 is the shifted copy for the caller.
+cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1, const cv::Mat& pattern2,
+                        const BlurMap& blur_of, const PairDfdSettings& s, std::optional<PairShift>& shift,
+                        PairDfdResult& out) {
   cv::Mat moving = large_mat(image2.rows, image2.cols, CV_32FC1);
   image2.copyTo(moving);
   if (s.match_brightness) {
@@ -523,7 +521,6 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     out.report["brightness_scale_2"] = m2 > 0 ? m1 / m2 : 1.0;
   }
   out.affine = cv::Mat::eye(2, 3, CV_32F);
-  std::optional<PairShift> shift;
   if (s.register_pair) {
     shift = estimate_pair_shift(image1, moving, pattern1, pattern2, blur_of, s);
     out.affine.at<float>(0, 2) = static_cast<float>(shift->shift.x);
@@ -542,10 +539,20 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   } else {
     out.registered2 = moving;
   }
-  timing["register_s"] = std::chrono::duration<double>(clock::now() - t0).count();
+  return moving;
+}
 
-  // 2. hypotheses: coarse pass over the scene range
+// 2. The coarse hypotheses over the scene's range, and the evaluator set up for them (its padding
+// from the largest blur, the prior's fit band from the most blurred PSF of each image).
+struct Setup {
   std::set<double> coarse;
+  std::unique_ptr<PairEvaluator> ev;
+};
+
+Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& pattern1, const cv::Mat& pattern2,
+             const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
+  Setup setup;
+  std::set<double>& coarse = setup.coarse;
   const int n_coarse = std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
   for (int i = 0; i < n_coarse; ++i) coarse.insert(s.value_min + i * s.coarse_step);
   if (*coarse.rbegin() < s.value_max - 1e-9) coarse.insert(s.value_max);
@@ -562,19 +569,62 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     band2 = flat_otf_frequency(pattern_psf(pattern2, b2max));
   }
   const int shift_margin = shift ? static_cast<int>(std::ceil(std::max(std::abs(shift->shift.x), std::abs(shift->shift.y)))) : 0;
-  PairEvaluator ev(image1, moving, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1,
-                   band2);
-  if (shift) ev.shift_image2(shift->shift.x, shift->shift.y, false);
-  out.prior = ev.prior();
-  out.prior_fitted = ev.prior_fitted();
-  if (s.fit_prior) out.report["prior_fit"] = ev.prior_fit_report();
-  timing["setup_s"] = std::chrono::duration<double>(clock::now() - t0).count() - timing["register_s"].get<double>();
+  setup.ev = std::make_unique<PairEvaluator>(image1, moving, pattern1, pattern2,
+                                             static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1, band2);
+  if (shift) setup.ev->shift_image2(shift->shift.x, shift->shift.y, false);
+  return setup;
+}
+
+// The fine hypotheses: ±fine_step around the coarse values enough pixels chose (coarse-to-fine),
+// within the range and the hypothesis budget.
+std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size, const PairDfdSettings& s,
+                                    int budget) {
+  // each pixel's best coarse value (the first of equal minima, in ascending order)
+  std::vector<double> coarse_vals;
+  std::vector<const cv::Mat*> coarse_maps;
+  for (const auto& [v, m] : wmaps) coarse_vals.push_back(v), coarse_maps.push_back(&m);
+  std::vector<long> counts(coarse_vals.size(), 0);
+  for (int y = 0; y < size.height; ++y) {
+    std::vector<const float*> rows;
+    for (const cv::Mat* m : coarse_maps) rows.push_back(m->ptr<float>(y));
+    for (int x = 0; x < size.width; ++x) {
+      std::size_t bi = 0;
+      for (std::size_t i = 1; i < rows.size(); ++i)
+        if (rows[i][x] < rows[bi][x]) bi = i;
+      ++counts[bi];
+    }
+  }
+  std::vector<std::pair<long, double>> ranked;
+  for (std::size_t i = 0; i < counts.size(); ++i)
+    if (counts[i] > 0) ranked.emplace_back(counts[i], coarse_vals[i]);
+  std::sort(ranked.rbegin(), ranked.rend());
+  const long min_votes = static_cast<long>(0.002 * size.area());
+  std::vector<double> known(coarse_vals), fine;
+  for (const auto& [n, v] : ranked) {
+    if (n < min_votes) break;
+    for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
+      for (double cand : {v - f, v + f}) {
+        if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
+        const bool is_known = std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
+        if (is_known || static_cast<int>(known.size()) >= budget) continue;
+        known.push_back(cand);
+        fine.push_back(cand);
+      }
+    }
+  }
+  return fine;
+}
+
+// 3. W(d) for every hypothesis, coarse then fine; the maps by value. Hypotheses run in parallel,
+// one worker (FFT plans + buffers) per thread: better on two cores than threading each FFT, whose
+// passes are too short to share well. Throws Cancelled after a pass when `cancel` is set.
+std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<double>& coarse, const BlurMap& blur_of,
+                                              const PairDfdSettings& s, const std::function<void(double)>& progress,
+                                              const std::atomic<bool>* cancel, int& added) {
   std::map<double, cv::Mat> wmaps;
   const int budget = std::max<int>(s.max_hypotheses, static_cast<int>(coarse.size()));
   int done = 0;
   std::mutex progress_mutex;
-  // Hypotheses run in parallel, one worker (FFT plans + buffers) per thread: better on two cores
-  // than threading each FFT, whose passes are too short to share well.
   auto run = [&](const std::vector<double>& values) {
     std::vector<std::pair<double, double>> blurs;
     for (double v : values) blurs.push_back(blur_of(v));
@@ -590,62 +640,29 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
     for (std::size_t i = 0; i < values.size(); ++i)
       if (!maps[i].empty()) wmaps[values[i]] = maps[i];
   };
-  const auto t1 = clock::now();
   run(std::vector<double>(coarse.begin(), coarse.end()));
   throw_if_cancelled(cancel, "the coded pair run");
-  // 3. fine pass around the coarse values pixels actually chose (coarse-to-fine)
-  int added = 0;
-  if (s.fine_step < s.coarse_step && !wmaps.empty() && !(cancel && cancel->load())) {
-    // each pixel's best coarse value (the first of equal minima, in ascending order)
-    std::vector<double> coarse_vals;
-    std::vector<const cv::Mat*> coarse_maps;
-    for (const auto& [v, m] : wmaps) coarse_vals.push_back(v), coarse_maps.push_back(&m);
-    std::vector<long> counts(coarse_vals.size(), 0);
-    const cv::Size size = ev.size();
-    for (int y = 0; y < size.height; ++y) {
-      std::vector<const float*> rows;
-      for (const cv::Mat* m : coarse_maps) rows.push_back(m->ptr<float>(y));
-      for (int x = 0; x < size.width; ++x) {
-        std::size_t bi = 0;
-        for (std::size_t i = 1; i < rows.size(); ++i)
-          if (rows[i][x] < rows[bi][x]) bi = i;
-        ++counts[bi];
-      }
-    }
-    std::vector<std::pair<long, double>> ranked;
-    for (std::size_t i = 0; i < counts.size(); ++i)
-      if (counts[i] > 0) ranked.emplace_back(counts[i], coarse_vals[i]);
-    std::sort(ranked.rbegin(), ranked.rend());
-    const long min_votes = static_cast<long>(0.002 * size.area());
-    std::vector<double> known(coarse_vals), fine;
-    for (const auto& [n, v] : ranked) {
-      if (n < min_votes) break;
-      for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
-        for (double cand : {v - f, v + f}) {
-          if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
-          const bool is_known = std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
-          if (is_known || static_cast<int>(known.size()) >= budget) continue;
-          known.push_back(cand);
-          fine.push_back(cand);
-        }
-      }
-    }
+  added = 0;
+  if (s.fine_step < s.coarse_step && !wmaps.empty()) {
+    const std::vector<double> fine = fine_hypotheses(wmaps, ev.size(), s, budget);
     run(fine);
     added = static_cast<int>(fine.size());
     throw_if_cancelled(cancel, "the coded pair run");
   }
-  timing["hypotheses_s"] = std::chrono::duration<double>(clock::now() - t1).count();
+  return wmaps;
+}
 
-  // 4. per pixel: argmin, cubic refinement over d−2 … d+2, confidence vs the runner-up
-  const auto t2 = clock::now();
+// 4. Per pixel: the arg-min over the hypotheses, a cubic refinement over d−2 … d+2 and the
+// confidence against the runner-up outside that window. `chosen` gets each pixel's hypothesis.
+void pick_per_pixel(const std::map<double, cv::Mat>& wmaps, cv::Size size, PairDfdResult& out, cv::Mat& chosen) {
   std::vector<double> vals;
   std::vector<const cv::Mat*> maps;
   for (const auto& [v, m] : wmaps) vals.push_back(v), maps.push_back(&m);
   out.hypotheses = vals;
   const int h = static_cast<int>(vals.size());
-  out.value = large_mat(ev.size().height, ev.size().width, CV_32FC1);
-  out.confidence = large_mat(ev.size().height, ev.size().width, CV_32FC1);
-  cv::Mat chosen = large_mat(ev.size().height, ev.size().width, CV_32SC1);  // each pixel's best hypothesis
+  out.value = large_mat(size.height, size.width, CV_32FC1);
+  out.confidence = large_mat(size.height, size.width, CV_32FC1);
+  chosen = large_mat(size.height, size.width, CV_32SC1);  // each pixel's best hypothesis
   // the cubic through d−2 … d+2 depends only on which hypothesis won: one fit per index
   std::vector<CubicFit> fits;
   for (int bi = 0; bi < h; ++bi) {
@@ -709,11 +726,14 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
       }
     });
   }
-  timing["refine_s"] = std::chrono::duration<double>(clock::now() - t2).count();
+}
 
-  // 5. all-in-focus (eq 4.14): f̂0 of each pixel's hypothesis, transformed back only for the
-  // hypotheses some pixel chose
-  const auto t3 = clock::now();
+// 5. All-in-focus (eq 4.14): f̂0 of each pixel's hypothesis, transformed back only for the
+// hypotheses some pixel chose. Returns how many were transformed.
+int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& blur_of, const PairDfdSettings& s,
+                     PairDfdResult& out) {
+  const std::vector<double>& vals = out.hypotheses;
+  const int h = static_cast<int>(vals.size());
   std::vector<char> used(h, 0);
   for (int y = 0; y < chosen.rows; ++y) {
     const int* index = chosen.ptr<int>(y);
@@ -738,10 +758,45 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
         if (index[x] == i) dst[x] = src[x];
     }
   });
-  timing["allfocus_s"] = std::chrono::duration<double>(clock::now() - t3).count();
-  timing["allfocus_hypotheses"] = to_transform.size();
-  timing["total_s"] = std::chrono::duration<double>(clock::now() - t0).count();
-  out.report["hypotheses"] = {{"coarse", coarse.size()}, {"fine_added", added}, {"used", h},
+  return static_cast<int>(to_transform.size());
+}
+
+}  // namespace
+
+PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                       const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
+                       const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
+    throw PipelineError("frames", "pair DFD needs two grey float images of one size");
+  if (!(s.value_max >= s.value_min) || !(s.coarse_step > 0) || !(s.fine_step > 0))
+    throw PipelineError("params.blur_range", "pair DFD needs blur_range MIN ≤ MAX and steps > 0");
+  if (s.window_px < 1 || s.window_px % 2 == 0) throw PipelineError("params.window_px", "params.window_px must be odd and ≥ 1");
+  const auto t0 = Clock::now();
+  PairDfdResult out;
+  nlohmann::json timing;
+  std::optional<PairShift> shift;
+  const cv::Mat moving = register_image2(image1, image2, pattern1, pattern2, blur_of, s, shift, out);
+  timing["register_s"] = seconds_since(t0);
+  Setup setup = set_up(image1, moving, pattern1, pattern2, blur_of, s, shift);
+  PairEvaluator& ev = *setup.ev;
+  out.prior = ev.prior();
+  out.prior_fitted = ev.prior_fitted();
+  if (s.fit_prior) out.report["prior_fit"] = ev.prior_fit_report();
+  timing["setup_s"] = seconds_since(t0) - timing["register_s"].get<double>();
+  const auto t1 = Clock::now();
+  int added = 0;
+  const std::map<double, cv::Mat> wmaps = evaluate_hypotheses(ev, setup.coarse, blur_of, s, progress, cancel, added);
+  timing["hypotheses_s"] = seconds_since(t1);
+  const auto t2 = Clock::now();
+  cv::Mat chosen;
+  pick_per_pixel(wmaps, ev.size(), out, chosen);
+  const int h = static_cast<int>(out.hypotheses.size());
+  timing["refine_s"] = seconds_since(t2);
+  const auto t3 = Clock::now();
+  timing["allfocus_hypotheses"] = compose_allfocus(ev, chosen, blur_of, s, out);
+  timing["allfocus_s"] = seconds_since(t3);
+  timing["total_s"] = seconds_since(t0);
+  out.report["hypotheses"] = {{"coarse", setup.coarse.size()}, {"fine_added", added}, {"used", h},
                               {"range", {s.value_min, s.value_max}}, {"coarse_step", s.coarse_step},
                               {"fine_step", s.fine_step},
                               {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
