@@ -75,10 +75,9 @@ double positive(const nlohmann::json& obj, const char* key, const std::string& w
 
 }  // namespace
 
-DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
-                                       const DiffusionPairConfig& config, const ProgressFn& progress,
-                                       const std::atomic<bool>* cancel) {
-  const auto t_start = Clock::now();
+namespace {
+
+void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionPairConfig& config) {
   if (clear.empty()) throw PipelineError("clear", "the clear image is empty");
   if (diffused.size() != clear.size() || diffused.channels() != clear.channels()) {
     throw PipelineError("diffused", "the diffused image must have the clear image's size and channels (" +
@@ -100,21 +99,12 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
     throw PipelineError("depth_max_mm", "must be larger than depth_min_mm (or 0 for max_size_px)");
   }
 
-  DiffusionPairResult out;
-  nlohmann::json& report = out.report;
-  report["method"] = "depth from diffusion (thesis ch. 5, eq 5.7-5.9, depth by eq 5.4)";
-  report["diffuser"] = {{"profile", optics::to_string(config.diffuser.profile)},
-                        {"angle_deg", config.diffuser.angle_rad / kDeg},
-                        {"angle_convention", config.diffuser.profile == optics::DiffuserProfile::kGaussian
-                                                 ? "standard deviation of the scatter angle"
-                                                 : "half-angle of the scatter cone"},
-                        {"distance_mm", config.camera.diffuser_distance_mm}};
-  report["camera"] = {{"lens_sensor_mm", config.camera.lens_sensor_mm},
-                      {"pixel_pitch_mm", config.camera.pixel_pitch_mm},
-                      {"principal_point_px", {config.camera.principal_x_px, config.camera.principal_y_px}}};
+}
 
+// The diffusion sizes to search: those the depth range produces anywhere in the frame (eq 5.3).
+std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size size, nlohmann::json& report) {
   // ---- which sizes to search: those the depth range produces anywhere in the frame ----
-  const double alpha_max = max_field_angle(config.camera, clear.size());
+  const double alpha_max = max_field_angle(config.camera, size);
   const double s_min = optics::diffusion_size_px(config.diffuser, config.camera, config.depth_min_mm, 0.0);
   double s_max = config.max_size_px;
   std::string range_reason = "max_size_px";
@@ -130,17 +120,14 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
                       {"depth_range_mm", {config.depth_min_mm, config.depth_max_mm}},
                       {"max_field_angle_deg", alpha_max / kDeg}};
 
-  DiffusionSearchParams sp;
-  sp.profile = config.diffuser.profile;
-  sp.sizes_px = sizes;
-  sp.highpass_inner_px = config.highpass_inner_px;
-  sp.highpass_outer_px = config.highpass_outer_px;
-  sp.window_radius_px = config.window_radius_px;
-  sp.noise_sigma = config.noise_sigma;
-  sp.fft_threads = config.fft_threads;
+  return sizes;
+}
 
+// The reflection off the diffuser removed from the diffused image (§5.3.1), or the image as given.
+cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionPairConfig& config,
+                           DiffusionPairResult& out) {
+  nlohmann::json& report = out.report;
   // ---- reflections ----
-  auto t0 = Clock::now();
   cv::Mat corrected = diffused;
   if (config.correct_reflection) {
     out.reflection = estimate_reflection(clear, diffused, config.reflection_b);
@@ -151,6 +138,72 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   } else {
     report["reflection"] = {{"a", 1.0}, {"b", 0.0}, {"method", "none"}};
   }
+  return corrected;
+}
+
+// The search's and the maps' figures in the report, and the three stages' entries.
+nlohmann::json describe_result(const DiffusionPairConfig& config, const DiffusionSearchResult& search,
+                               double t_reflection, double t_search, double t_depth, DiffusionPairResult& out) {
+  nlohmann::json& report = out.report;
+  report["search"]["highpass"] = {{"kind", "difference of Gaussians"},
+                                  {"inner_px", config.highpass_inner_px},
+                                  {"outer_px", search.highpass_outer_px}};
+  report["search"]["window_radius_px"] = config.window_radius_px;
+  report["search"]["noise_sigma"] = search.noise_sigma;
+  report["search"]["noise_sigma_from"] = config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
+  report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
+  report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
+  report["quality"] = {{"size_px", stats(out.size_px)},
+                       {"depth_mm", stats(out.depth_mm)},
+                       {"confidence", stats(out.confidence)},
+                       {"at_range_end_fraction",
+                        static_cast<double>(cv::countNonZero(search.at_range_end)) /
+                            static_cast<double>(search.at_range_end.total())},
+                       {"min_confidence", config.min_confidence}};
+  return nlohmann::json::array(
+      {StageReport{"reflection", 1e3 * t_reflection, nlohmann::json::object(), report["reflection"]}.to_json(),
+       StageReport{"diffusion_search", 1e3 * t_search,
+                   {{"noise_sigma", search.noise_sigma}, {"at_range_end_fraction", report["quality"]["at_range_end_fraction"]}},
+                   {{"sizes_px", report["search"].value("sizes_px", nlohmann::json())},
+                    {"highpass", report["search"]["highpass"]}}}
+           .to_json(),
+       StageReport{"depth", 1e3 * t_depth, {{"min_confidence", config.min_confidence}},
+                   {{"rule", "size below min_confidence is unknown (NaN); depth from the diffuser geometry"}}}
+           .to_json()});
+}
+
+}  // namespace
+
+DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
+                                       const DiffusionPairConfig& config, const ProgressFn& progress,
+                                       const std::atomic<bool>* cancel) {
+  const auto t_start = Clock::now();
+  validate_pair_inputs(clear, diffused, config);
+  DiffusionPairResult out;
+  nlohmann::json& report = out.report;
+  report["method"] = "depth from diffusion (thesis ch. 5, eq 5.7-5.9, depth by eq 5.4)";
+  report["diffuser"] = {{"profile", optics::to_string(config.diffuser.profile)},
+                        {"angle_deg", config.diffuser.angle_rad / kDeg},
+                        {"angle_convention", config.diffuser.profile == optics::DiffuserProfile::kGaussian
+                                                 ? "standard deviation of the scatter angle"
+                                                 : "half-angle of the scatter cone"},
+                        {"distance_mm", config.camera.diffuser_distance_mm}};
+  report["camera"] = {{"lens_sensor_mm", config.camera.lens_sensor_mm},
+                      {"pixel_pitch_mm", config.camera.pixel_pitch_mm},
+                      {"principal_point_px", {config.camera.principal_x_px, config.camera.principal_y_px}}};
+
+  const std::vector<double> sizes = sizes_to_search(config, clear.size(), report);
+  DiffusionSearchParams sp;
+  sp.profile = config.diffuser.profile;
+  sp.sizes_px = sizes;
+  sp.highpass_inner_px = config.highpass_inner_px;
+  sp.highpass_outer_px = config.highpass_outer_px;
+  sp.window_radius_px = config.window_radius_px;
+  sp.noise_sigma = config.noise_sigma;
+  sp.fft_threads = config.fft_threads;
+
+  auto t0 = Clock::now();
+  const cv::Mat corrected = correct_reflection(clear, diffused, config, out);
   const double t_reflection = seconds_since(t0);
   if (progress) progress(0.05, "reflection");
 
@@ -182,36 +235,47 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   const double t_depth = seconds_since(t0);
   if (progress) progress(1.0, "depth");
 
-  report["search"]["highpass"] = {{"kind", "difference of Gaussians"},
-                                  {"inner_px", config.highpass_inner_px},
-                                  {"outer_px", search.highpass_outer_px}};
-  report["search"]["window_radius_px"] = config.window_radius_px;
-  report["search"]["noise_sigma"] = search.noise_sigma;
-  report["search"]["noise_sigma_from"] = config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
-  report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
-  report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
-  report["quality"] = {{"size_px", stats(out.size_px)},
-                       {"depth_mm", stats(out.depth_mm)},
-                       {"confidence", stats(out.confidence)},
-                       {"at_range_end_fraction",
-                        static_cast<double>(cv::countNonZero(search.at_range_end)) /
-                            static_cast<double>(search.at_range_end.total())},
-                       {"min_confidence", config.min_confidence}};
-  const nlohmann::json stages = nlohmann::json::array(
-      {StageReport{"reflection", 1e3 * t_reflection, nlohmann::json::object(), report["reflection"]}.to_json(),
-       StageReport{"diffusion_search", 1e3 * t_search,
-                   {{"noise_sigma", search.noise_sigma}, {"at_range_end_fraction", report["quality"]["at_range_end_fraction"]}},
-                   {{"sizes_px", report["search"].value("sizes_px", nlohmann::json())},
-                    {"highpass", report["search"]["highpass"]}}}
-           .to_json(),
-       StageReport{"depth", 1e3 * t_depth, {{"min_confidence", config.min_confidence}},
-                   {{"rule", "size below min_confidence is unknown (NaN); depth from the diffuser geometry"}}}
-           .to_json()});
+  const nlohmann::json stages = describe_result(config, search, t_reflection, t_search, t_depth, out);
   finish_report(report, "diffusion_pair", stages, 1e3 * seconds_since(t_start));
   report["width"] = clear.cols;
   report["height"] = clear.rows;
   return out;
 }
+
+namespace {
+
+// The diffuser: params.diffuser ("gaussian:20deg") overrides the rig's section `dj`.
+optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& params) {
+  optics::Diffuser d;
+  if (params.contains("diffuser")) {
+    if (!params.at("diffuser").is_string()) throw PipelineError("params.diffuser", "expected e.g. \"gaussian:20deg\"");
+    try {
+      d = optics::parse_diffuser(params.at("diffuser").get<std::string>(), "params.diffuser");
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("params.diffuser", e.what());
+    }
+  } else {
+    if (!dj.is_object() || dj.empty()) throw PipelineError("rig.diffuser", "the rig profile has no diffuser section");
+    try {
+      d.profile = optics::parse_diffuser_profile(dj.value("profile", std::string("gaussian")),
+                                                          "rig.diffuser.profile");
+    } catch (const std::invalid_argument& e) {
+      throw PipelineError("rig.diffuser.profile", e.what());
+    }
+    if (dj.contains("fwhm_deg")) {
+      if (d.profile != optics::DiffuserProfile::kGaussian) {
+        throw PipelineError("rig.diffuser.fwhm_deg", "FWHM is only defined for a gaussian diffuser");
+      }
+      d.angle_rad = positive(dj, "fwhm_deg", "rig.diffuser", 0.0) * kDeg / optics::kGaussianFwhmPerStd;
+    } else {
+      d.angle_rad = positive(dj, "angle_deg", "rig.diffuser", std::nan("")) * kDeg;
+    }
+    if (d.angle_rad >= 80.0 * kDeg) throw PipelineError("rig.diffuser.angle_deg", "must be below 80 degrees");
+  }
+  return d;
+}
+
+}  // namespace
 
 DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& params, cv::Size image_size,
                                     double focus_distance_mm) {
@@ -227,33 +291,8 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
   const double f_mm = positive(optics_j, "focal_length_mm", "rig.optics", std::nan(""));
   const double pitch_um = positive(optics_j, "pixel_pitch_um", "rig.optics", std::nan(""));
 
-  // the diffuser: params.diffuser ("gaussian:20deg") overrides the rig's section
   const nlohmann::json dj = rig.value("diffuser", nlohmann::json::object());
-  if (params.contains("diffuser")) {
-    if (!params.at("diffuser").is_string()) throw PipelineError("params.diffuser", "expected e.g. \"gaussian:20deg\"");
-    try {
-      c.diffuser = optics::parse_diffuser(params.at("diffuser").get<std::string>(), "params.diffuser");
-    } catch (const std::invalid_argument& e) {
-      throw PipelineError("params.diffuser", e.what());
-    }
-  } else {
-    if (!dj.is_object() || dj.empty()) throw PipelineError("rig.diffuser", "the rig profile has no diffuser section");
-    try {
-      c.diffuser.profile = optics::parse_diffuser_profile(dj.value("profile", std::string("gaussian")),
-                                                          "rig.diffuser.profile");
-    } catch (const std::invalid_argument& e) {
-      throw PipelineError("rig.diffuser.profile", e.what());
-    }
-    if (dj.contains("fwhm_deg")) {
-      if (c.diffuser.profile != optics::DiffuserProfile::kGaussian) {
-        throw PipelineError("rig.diffuser.fwhm_deg", "FWHM is only defined for a gaussian diffuser");
-      }
-      c.diffuser.angle_rad = positive(dj, "fwhm_deg", "rig.diffuser", 0.0) * kDeg / optics::kGaussianFwhmPerStd;
-    } else {
-      c.diffuser.angle_rad = positive(dj, "angle_deg", "rig.diffuser", std::nan("")) * kDeg;
-    }
-    if (c.diffuser.angle_rad >= 80.0 * kDeg) throw PipelineError("rig.diffuser.angle_deg", "must be below 80 degrees");
-  }
+  c.diffuser = diffuser_from(dj, params);
   const double u_mm = positive(params, "diffuser_distance_mm", "params",
                                number(dj, "distance_mm", "rig.diffuser", std::nan("")));
   if (!std::isfinite(u_mm)) throw PipelineError("rig.diffuser.distance_mm", "the diffuser distance is missing");
