@@ -143,11 +143,12 @@ nlohmann::json evaluate_apertures(const nlohmann::json& params,
   return out;
 }
 
-nlohmann::json optimize_aperture(const nlohmann::json& params,
-                                 std::function<void(double, const nlohmann::json&)> progress,
-                                 const std::atomic<bool>* cancel) {
-  check_object(params);
-  const bool pair = get_bool(params, "pair", false);
+namespace {
+
+using SearchReport = std::function<void(double, const coded::SearchProgress&)>;
+
+// The genetic search's settings (Table 3.1, or the pair search's), from the request.
+coded::GeneticSettings genetic_settings(const nlohmann::json& params, bool pair) {
   coded::GeneticSettings ga;
   if (pair) ga = coded::PairSearchSettings{}.ga;
   ga.grid_n = get_number<int>(params, "grid_n", ga.grid_n, 3, 33);
@@ -159,83 +160,75 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
   ga.generations = get_number<int>(params, "generations", ga.generations, 1, 100000);
   ga.threads = get_number<int>(params, "threads", ga.threads, 1, 64);
   ga.seed = get_number<std::uint64_t>(params, "seed", ga.seed, 0, 1e15);
-  std::string out_path;
-  if (params.contains("out") && !params["out"].is_null()) {
-    if (!params["out"].is_string()) throw PipelineError("params.out", "expected a file path");
-    out_path = params["out"].get<std::string>();
-  }
-  auto report = [&](double f, const coded::SearchProgress& p) {
-    if (progress)
-      progress(f, {{"generation", p.generation}, {"evaluations", p.evaluations}, {"best", p.best_score}});
-  };
+  return ga;
+}
+
+// One aperture for deblurring (eq 3.15), by the genetic search or a baseline; saved to out_path.
+nlohmann::json optimize_single(const nlohmann::json& params, const coded::GeneticSettings& ga, const std::string& method,
+                               int patience, const std::string& out_path, const std::string& sigma_tag,
+                               const SearchReport& report, const std::atomic<bool>* cancel) {
   nlohmann::json out;
-  const std::string sigma_tag = std::to_string(get_number<double>(params, "sigma", 0.005, 1e-6, 1.0));
-  std::string method = "genetic";
-  if (params.contains("search") && !params["search"].is_null()) {
-    if (!params["search"].is_string() || (params["search"] != "genetic" && params["search"] != "random_linear" &&
-                                          params["search"] != "random"))
-      throw PipelineError("params.search", "expected genetic, random_linear or random");
-    method = params["search"].get<std::string>();
+  const CriterionSettings s = single_settings(params);
+  // random_linear (the fig 3.2 baseline) and random (independent random patterns) spend the
+  // genetic search's evaluation budget and report their best so far at the same evaluation
+  // counts ("curve", "curve_evaluations").
+  const coded::SingleSearchResult r =
+      method == "genetic"         ? coded::genetic_search_single(s, ga, report, cancel)
+      : method == "random_linear" ? coded::random_linear_search_single(s, ga, patience, report, cancel)
+                                  : coded::random_sampling_search_single(s, ga, report, cancel);
+  coded::ApertureCriterion crit(s);
+  const double r_circ = crit.deblur_error(optics::circular_transmittance(33));
+  const char* method_name = method == "genetic"         ? "genetic (Table 3.1)"
+                            : method == "random_linear" ? "randomised linear (fig 3.2)"
+                                                        : "random patterns";
+  nlohmann::json search = {{"method", method_name},
+                           {"grid_n", ga.grid_n}, {"population", ga.population}, {"keep", ga.keep},
+                           {"generations", ga.generations}, {"seed", ga.seed}};
+  if (method == "genetic") {
+    search["crossover"] = ga.crossover;
+    search["mutation"] = ga.mutation;
+    search["threads"] = ga.threads;
+  } else {
+    if (method == "random_linear") search["patience"] = patience;
+    search["threads"] = 1;
   }
-  if (pair && method != "genetic")
-    throw PipelineError("params.search", "pairs are searched by the genetic algorithm only");
-  const int patience = get_number<int>(params, "patience", 400, 1, 1000000);
-  if (!pair) {
-    const CriterionSettings s = single_settings(params);
-    // random_linear (the fig 3.2 baseline) and random (independent random patterns) spend the
-    // genetic search's evaluation budget and report their best so far at the same evaluation
-    // counts ("curve", "curve_evaluations").
-    const coded::SingleSearchResult r =
-        method == "genetic"         ? coded::genetic_search_single(s, ga, report, cancel)
-        : method == "random_linear" ? coded::random_linear_search_single(s, ga, patience, report, cancel)
-                                    : coded::random_sampling_search_single(s, ga, report, cancel);
-    coded::ApertureCriterion crit(s);
-    const double r_circ = crit.deblur_error(optics::circular_transmittance(33));
-    const char* method_name = method == "genetic"         ? "genetic (Table 3.1)"
-                              : method == "random_linear" ? "randomised linear (fig 3.2)"
-                                                          : "random patterns";
-    nlohmann::json search = {{"method", method_name},
-                             {"grid_n", ga.grid_n}, {"population", ga.population}, {"keep", ga.keep},
-                             {"generations", ga.generations}, {"seed", ga.seed}};
-    if (method == "genetic") {
-      search["crossover"] = ga.crossover;
-      search["mutation"] = ga.mutation;
-      search["threads"] = ga.threads;
-    } else {
-      if (method == "random_linear") search["patience"] = patience;
-      search["threads"] = 1;
+  out = {{"kind", "single"},
+         {"criterion", s.to_json()},
+         {"search", search},
+         {"R", r.best_score},
+         {"R_circular", r_circ},
+         {"curve", r.best_per_generation},
+         {"curve_evaluations", r.evaluations_per_generation},
+         {"evaluations", r.evaluations},
+         {"seconds", r.seconds},
+         {"cancelled", cancel && cancel->load()},
+         {"open_fraction", optics::open_fraction(r.best)},
+         {"pattern", pattern_json(r.best)}};
+  if (!out_path.empty()) {
+    // "sigma-0.005" has no extension to replace: only a given .json/.png is stripped
+    std::filesystem::path base(out_path);
+    if (base.extension() == ".json" || base.extension() == ".png") base.replace_extension();
+    const std::filesystem::path json_path = base.string() + ".json", png_path = base.string() + ".png";
+    optics::AperturePattern ap{base.filename().string(), r.best,
+                               std::string(method_name) + " search for sigma " + sigma_tag};
+    nlohmann::json extra = out;
+    extra.erase("pattern");
+    try {
+      optics::save_aperture_json(json_path, ap, extra.dump());
+      optics::save_aperture_png(png_path, ap, 16);
+    } catch (const std::exception& e) {
+      throw PipelineError("params.out", e.what());
     }
-    out = {{"kind", "single"},
-           {"criterion", s.to_json()},
-           {"search", search},
-           {"R", r.best_score},
-           {"R_circular", r_circ},
-           {"curve", r.best_per_generation},
-           {"curve_evaluations", r.evaluations_per_generation},
-           {"evaluations", r.evaluations},
-           {"seconds", r.seconds},
-           {"cancelled", cancel && cancel->load()},
-           {"open_fraction", optics::open_fraction(r.best)},
-           {"pattern", pattern_json(r.best)}};
-    if (!out_path.empty()) {
-      // "sigma-0.005" has no extension to replace: only a given .json/.png is stripped
-      std::filesystem::path base(out_path);
-      if (base.extension() == ".json" || base.extension() == ".png") base.replace_extension();
-      const std::filesystem::path json_path = base.string() + ".json", png_path = base.string() + ".png";
-      optics::AperturePattern ap{base.filename().string(), r.best,
-                                 std::string(method_name) + " search for sigma " + sigma_tag};
-      nlohmann::json extra = out;
-      extra.erase("pattern");
-      try {
-        optics::save_aperture_json(json_path, ap, extra.dump());
-        optics::save_aperture_png(png_path, ap, 16);
-      } catch (const std::exception& e) {
-        throw PipelineError("params.out", e.what());
-      }
-      out["files"] = {json_path.string(), png_path.string()};
-    }
-    return out;
+    out["files"] = {json_path.string(), png_path.string()};
   }
+  return out;
+}
+
+// A coded pair for DFD (eq 4.8–4.9): genetic on binary pairs, then projected gradient ascent.
+nlohmann::json optimize_pair_patterns(const nlohmann::json& params, const coded::GeneticSettings& ga,
+                                      const std::string& out_path, const SearchReport& report,
+                                      const std::atomic<bool>* cancel) {
+  nlohmann::json out;
   coded::PairSearchSettings search;
   search.ga = ga;
   if (params.contains("refine_grids")) {
@@ -292,6 +285,38 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
     out["files"] = files;
   }
   return out;
+}
+
+}  // namespace
+
+nlohmann::json optimize_aperture(const nlohmann::json& params,
+                                 std::function<void(double, const nlohmann::json&)> progress,
+                                 const std::atomic<bool>* cancel) {
+  check_object(params);
+  const bool pair = get_bool(params, "pair", false);
+  const coded::GeneticSettings ga = genetic_settings(params, pair);
+  std::string out_path;
+  if (params.contains("out") && !params["out"].is_null()) {
+    if (!params["out"].is_string()) throw PipelineError("params.out", "expected a file path");
+    out_path = params["out"].get<std::string>();
+  }
+  const SearchReport report = [&](double f, const coded::SearchProgress& p) {
+    if (progress)
+      progress(f, {{"generation", p.generation}, {"evaluations", p.evaluations}, {"best", p.best_score}});
+  };
+  const std::string sigma_tag = std::to_string(get_number<double>(params, "sigma", 0.005, 1e-6, 1.0));
+  std::string method = "genetic";
+  if (params.contains("search") && !params["search"].is_null()) {
+    if (!params["search"].is_string() || (params["search"] != "genetic" && params["search"] != "random_linear" &&
+                                          params["search"] != "random"))
+      throw PipelineError("params.search", "expected genetic, random_linear or random");
+    method = params["search"].get<std::string>();
+  }
+  if (pair && method != "genetic")
+    throw PipelineError("params.search", "pairs are searched by the genetic algorithm only");
+  const int patience = get_number<int>(params, "patience", 400, 1, 1000000);
+  if (!pair) return optimize_single(params, ga, method, patience, out_path, sigma_tag, report, cancel);
+  return optimize_pair_patterns(params, ga, out_path, report, cancel);
 }
 
 std::filesystem::path select_bank_pattern(double sigma, const std::filesystem::path& bank_dir) {
