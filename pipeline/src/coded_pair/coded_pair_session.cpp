@@ -11,6 +11,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <chrono>
+#include <tuple>
 #include <cmath>
 
 namespace psfcam::pipeline {
@@ -50,6 +51,75 @@ void check_input(const CodedInput& in, const std::string& name) {
   if (in.transmittance.empty()) throw PipelineError(name, "no aperture pattern for this image");
 }
 
+// The pair DFD settings, the prior and the noise model from the request's parameters.
+struct PairSettingsChoice {
+  PairDfdSettings settings;
+  PriorChoice prior;
+  NoiseModel noise = NoiseModel::kShot;
+};
+
+PairSettingsChoice pair_settings_from(const nlohmann::json& p) {
+  PairSettingsChoice c;
+  PairDfdSettings& s = c.settings;
+  if (!p.contains("blur_range")) throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
+  std::tie(s.value_min, s.value_max) = parse_range(p["blur_range"], "params.blur_range");
+  s.window_px = static_cast<int>(number_param(p, "window_px", s.window_px, 1, 255));
+  if (s.window_px % 2 == 0) ++s.window_px;
+  s.max_hypotheses = static_cast<int>(number_param(p, "max_hypotheses", s.max_hypotheses, 1, 500));
+  s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
+  s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
+  s.register_pair = bool_param(p, "register", true);
+  s.shift_range_px = number_param(p, "register_range_px", s.shift_range_px, 0, 64);
+  // The 1/f prior's scale (A at 1 cycle/px): 1e-3 suits images of std ≈ 0.2; a scene of lower
+  // contrast needs a smaller one, or the Wiener estimate amplifies noise where it has no signal.
+  // "auto" fits it to the pair (prior_fit.hpp).
+  c.prior = prior_choice(p);
+  s.prior.scale = c.prior.scale;
+  s.fit_prior = c.prior.fit;
+  if (p.contains("noise_model")) {
+    try {
+      c.noise = noise_model_from_string(p["noise_model"].get<std::string>());
+    } catch (const std::exception& e) {
+      throw PipelineError("params.noise_model", e.what());
+    }
+  }
+  return c;
+}
+
+// Image B's blur as a function of A's: the same (one focus setting), or through the thin lens when
+// A and B were focused at different distances (the two-focal-planes baseline). `report` says which.
+BlurMap blur_map_for(const CodedRunContext& ctx, const RigLens& lens, double lo, double hi, nlohmann::json& report) {
+  report = {{"kind", "same_focus"}};
+  if (!(ctx.focus_distance_m && ctx.focus_distance_b_m &&
+        std::abs(*ctx.focus_distance_b_m - *ctx.focus_distance_m) > 1e-4 * *ctx.focus_distance_m))
+    return same_focus_blur_map();
+  if (!lens.valid())
+    throw PipelineError("rig.optics", "images A and B were focused at different distances: B's blur needs the "
+                                      "rig's focal_length_mm, f_number and pixel_pitch_um");
+  BlurMap blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um,
+                                       *ctx.focus_distance_m, *ctx.focus_distance_b_m, lens.moves);
+  report = {{"kind", "two_focus"}, {"focus_a_m", *ctx.focus_distance_m}, {"focus_b_m", *ctx.focus_distance_b_m},
+            {"blur_range_b_px", {blur_of(lo).second, blur_of(hi).second}},
+            {"model", lens.moves ? "thin lens, lens moves between A and B" : "thin lens, sensor moves: "
+                                       "b_B = (s_B/s_A)·b_A + (A/pitch)·(s_B/s_A − 1)"}};
+  return blur_of;
+}
+
+// depth.tif (and its preview) from the blur map through the thin lens, when the rig gives the lens.
+void write_depth(const cv::Mat& blur, const RigLens& lens, double focus_distance_m, const std::filesystem::path& out_dir,
+                 nlohmann::json& report) {
+  const double f = lens.focal_length_mm, n = lens.f_number, pitch = lens.pixel_pitch_um;
+  cv::Mat depth(blur.size(), CV_32FC1);
+  for (int y = 0; y < depth.rows; ++y)
+    for (int x = 0; x < depth.cols; ++x)
+      depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(blur.at<float>(y, x), f, n, pitch, focus_distance_m));
+  write_float_tiff(out_dir / "depth.tif", depth);
+  imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
+  report["outputs"].push_back("depth.tif");
+  report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
+                     {"focus_distance_m", focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
+}
+
 // The pair's passes as report stages: pair_dfd's own timing, then the writing of the outputs.
 nlohmann::json pair_stages(const nlohmann::json& dfd, const nlohmann::json& report, double write_ms) {
   const nlohmann::json& t = dfd.at("timing");
@@ -81,54 +151,20 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                    {"blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
                     "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db", "focus_distance_m",
                     "focus_distance_b_m"});
-  if (!p.contains("blur_range")) throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
-  const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
-  PairDfdSettings s;
-  s.value_min = lo;
-  s.value_max = hi;
-  s.window_px = static_cast<int>(number_param(p, "window_px", s.window_px, 1, 255));
-  if (s.window_px % 2 == 0) ++s.window_px;
-  s.max_hypotheses = static_cast<int>(number_param(p, "max_hypotheses", s.max_hypotheses, 1, 500));
-  s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
-  s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
-  s.register_pair = bool_param(p, "register", true);
-  s.shift_range_px = number_param(p, "register_range_px", s.shift_range_px, 0, 64);
-  // The 1/f prior's scale (A at 1 cycle/px): 1e-3 suits images of std ≈ 0.2; a scene of lower
-  // contrast needs a smaller one, or the Wiener estimate amplifies noise where it has no signal.
-  // "auto" fits it to the pair (prior_fit.hpp).
-  const PriorChoice prior = prior_choice(p);
-  s.prior.scale = prior.scale;
-  s.fit_prior = prior.fit;
-  NoiseModel noise = NoiseModel::kShot;
-  if (p.contains("noise_model")) {
-    try {
-      noise = noise_model_from_string(p["noise_model"].get<std::string>());
-    } catch (const std::exception& e) {
-      throw PipelineError("params.noise_model", e.what());
-    }
-  }
+  PairSettingsChoice choice = pair_settings_from(p);
+  PairDfdSettings& s = choice.settings;
+  const double lo = s.value_min, hi = s.value_max;
+  const PriorChoice& prior = choice.prior;
+  const NoiseModel noise = choice.noise;
   // Image B is scaled to A's brightness; its noise after scaling follows from the light ratio.
   const double ma = cv::mean(a.image)[0], mb = cv::mean(b.image)[0];
   if (!(ma > 0) || !(mb > 0)) throw PipelineError("frames", "an image is black: nothing to measure");
   const double light_ratio = mb / ma;  // B's light relative to A's
   s.sigma1 = ctx.sigma;
   s.sigma2 = effective_sigma(ctx.sigma, light_ratio, noise);
-  // Two focus settings (the two-focal-planes baseline): B's blur follows from A's through the lens.
   const RigLens lens = rig_lens(ctx.rig);
-  BlurMap blur_of = same_focus_blur_map();
-  nlohmann::json blur_map = {{"kind", "same_focus"}};
-  if (ctx.focus_distance_m && ctx.focus_distance_b_m &&
-      std::abs(*ctx.focus_distance_b_m - *ctx.focus_distance_m) > 1e-4 * *ctx.focus_distance_m) {
-    if (!lens.valid())
-      throw PipelineError("rig.optics", "images A and B were focused at different distances: B's blur needs the "
-                                        "rig's focal_length_mm, f_number and pixel_pitch_um");
-    blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um, *ctx.focus_distance_m,
-                                 *ctx.focus_distance_b_m, lens.moves);
-    blur_map = {{"kind", "two_focus"}, {"focus_a_m", *ctx.focus_distance_m}, {"focus_b_m", *ctx.focus_distance_b_m},
-                {"blur_range_b_px", {blur_of(lo).second, blur_of(hi).second}},
-                {"model", lens.moves ? "thin lens, lens moves between A and B" : "thin lens, sensor moves: "
-                                           "b_B = (s_B/s_A)·b_A + (A/pitch)·(s_B/s_A − 1)"}};
-  }
+  nlohmann::json blur_map;
+  const BlurMap blur_of = blur_map_for(ctx, lens, lo, hi, blur_map);
   auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
   PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
   throw_if_cancelled(ctx.cancel, "the coded pair run");
@@ -151,19 +187,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"hypotheses_used", r.hypotheses.size()},
                            {"hypotheses", r.hypotheses},
                            {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
-  // depth.tif when the rig gives the lens and the frames give the focus distance
-  if (lens.valid() && ctx.focus_distance_m) {
-    const double f = lens.focal_length_mm, n = lens.f_number, pitch = lens.pixel_pitch_um;
-    cv::Mat depth(r.value.size(), CV_32FC1);
-    for (int y = 0; y < depth.rows; ++y)
-      for (int x = 0; x < depth.cols; ++x)
-        depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(r.value.at<float>(y, x), f, n, pitch, *ctx.focus_distance_m));
-    write_float_tiff(out_dir / "depth.tif", depth);
-    imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
-    report["outputs"].push_back("depth.tif");
-    report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
-                       {"focus_distance_m", *ctx.focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
-  }
+  if (lens.valid() && ctx.focus_distance_m) write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];
   finish_report(report, "coded_pair", pair_stages(r.report, report, write_timer.elapsed_ms()),
                 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
