@@ -14,6 +14,63 @@
 namespace psfcam::pipeline {
 namespace coded {
 
+namespace {
+
+// A known blur: one deconvolution at blur_px.
+cv::Mat deblur_known(const CodedInput& in, const nlohmann::json& p, DeblurSettings s, const PriorChoice& prior,
+                     const StageTimer& stage_timer, nlohmann::json& report, nlohmann::json& stages) {
+  cv::Mat out;
+  const double b = read_number("params.blur_px", p["blur_px"]);
+  if (!(std::abs(b) <= 200)) throw PipelineError("params.blur_px", "expected |blur| <= 200 px");
+  const cv::Mat psf = pattern_psf(in.transmittance, b);
+  s.prior_fit_band_hi = flat_otf_frequency(psf);
+  Deblurrer d(in.image, std::max(psf.rows, psf.cols), s);
+  out = d.deblur(psf);
+  report["prior"] = prior_report(prior, d.prior(), d.prior_fit().has_value(),
+                                 d.prior_fit() ? d.prior_fit()->to_json() : nlohmann::json());
+  report["blur_px"] = b;
+  report["blur_source"] = "given";
+  stages.push_back(StageReport{"deblur", stage_timer.elapsed_ms(), {{"blur_px", b}}, {{"method", to_string(s.method)}}}.to_json());
+  return out;
+}
+
+// An unknown blur: the Gaussian evidence over `hypotheses` blurs in blur_range picks it, then the
+// chosen method deblurs at it.
+cv::Mat deblur_searched(const CodedInput& in, const nlohmann::json& p, const DeblurSettings& s, const PriorChoice& prior,
+                        const StageTimer& stage_timer, nlohmann::json& report, nlohmann::json& stages) {
+  cv::Mat out;
+  const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
+  const int n = p.contains("hypotheses") ? read_int("params.hypotheses", p["hypotheses"]) : 20;
+  if (n < 1 || n > 500) throw PipelineError("params.hypotheses", "expected 1..500");
+  std::vector<double> blurs;
+  for (int i = 0; i < n; ++i) blurs.push_back(n == 1 ? lo : lo + (hi - lo) * i / (n - 1));
+  DeblurSettings search = s;
+  search.method = DeblurMethod::kWienerPrior;  // the evidence is defined by the Gaussian model
+  // the prior is fitted below the flat band of the largest blur searched
+  const double widest = std::abs(lo) > std::abs(hi) ? lo : hi;
+  search.prior_fit_band_hi = flat_otf_frequency(pattern_psf(in.transmittance, widest));
+  BlurSearch r = deblur_search(in.image, in.transmittance, blurs, search);
+  report["prior"] = prior_report(prior, r.prior, r.prior_fit.has_value(),
+                                 r.prior_fit ? r.prior_fit->to_json() : nlohmann::json());
+  DeblurSettings chosen = s;
+  chosen.prior = r.prior;
+  chosen.fit_prior = false;  // the search's fitted prior, not a second fit
+  out = s.method == DeblurMethod::kWienerPrior
+            ? r.deblurred
+            : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), chosen);
+  report["blur_px"] = r.best_blur_px;
+  report["blur_source"] = "searched";
+  report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
+                      {"hypotheses_used", n}, {"blur_px", r.blur_px}, {"energy", r.energy}};
+  stages.push_back(StageReport{"blur_search_and_deblur", stage_timer.elapsed_ms(),
+                               {{"blur_px", r.best_blur_px}, {"hypotheses", n}},
+                               {{"criterion", report["search"]["criterion"]}, {"method", to_string(s.method)}}}
+                       .to_json());
+  return out;
+}
+
+}  // namespace
+
 nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx,
                                 const std::filesystem::path& out_dir) {
   if (in.image.empty() || in.image.type() != CV_32FC1) throw PipelineError("image", "expected a grey image");
@@ -43,58 +100,12 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   cv::Mat out;
   StageTimer stage_timer;
   nlohmann::json stages = nlohmann::json::array();
-  auto number = [&](const char* key) {
-    const auto& v = p[key];
-    if (v.is_number()) return v.get<double>();
-    try {
-      return std::stod(v.get<std::string>());
-    } catch (const std::exception&) {
-      throw PipelineError(std::string("params.") + key, "expected a number");
-    }
-  };
-  if (p.contains("blur_px")) {
-    const double b = number("blur_px");
-    if (!(std::abs(b) <= 200)) throw PipelineError("params.blur_px", "expected |blur| <= 200 px");
-    const cv::Mat psf = pattern_psf(in.transmittance, b);
-    s.prior_fit_band_hi = flat_otf_frequency(psf);
-    Deblurrer d(in.image, std::max(psf.rows, psf.cols), s);
-    out = d.deblur(psf);
-    report["prior"] = prior_report(prior, d.prior(), d.prior_fit().has_value(),
-                                   d.prior_fit() ? d.prior_fit()->to_json() : nlohmann::json());
-    report["blur_px"] = b;
-    report["blur_source"] = "given";
-    stages.push_back(StageReport{"deblur", stage_timer.elapsed_ms(), {{"blur_px", b}}, {{"method", to_string(s.method)}}}.to_json());
-  } else if (p.contains("blur_range")) {
-    const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
-    const int n = p.contains("hypotheses") ? static_cast<int>(number("hypotheses")) : 20;
-    if (n < 1 || n > 500) throw PipelineError("params.hypotheses", "expected 1..500");
-    std::vector<double> blurs;
-    for (int i = 0; i < n; ++i) blurs.push_back(n == 1 ? lo : lo + (hi - lo) * i / (n - 1));
-    DeblurSettings search = s;
-    search.method = DeblurMethod::kWienerPrior;  // the evidence is defined by the Gaussian model
-    // the prior is fitted below the flat band of the largest blur searched
-    const double widest = std::abs(lo) > std::abs(hi) ? lo : hi;
-    search.prior_fit_band_hi = flat_otf_frequency(pattern_psf(in.transmittance, widest));
-    BlurSearch r = deblur_search(in.image, in.transmittance, blurs, search);
-    report["prior"] = prior_report(prior, r.prior, r.prior_fit.has_value(),
-                                   r.prior_fit ? r.prior_fit->to_json() : nlohmann::json());
-    DeblurSettings chosen = s;
-    chosen.prior = r.prior;
-    chosen.fit_prior = false;  // the search's fitted prior, not a second fit
-    out = s.method == DeblurMethod::kWienerPrior
-              ? r.deblurred
-              : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), chosen);
-    report["blur_px"] = r.best_blur_px;
-    report["blur_source"] = "searched";
-    report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
-                        {"hypotheses_used", n}, {"blur_px", r.blur_px}, {"energy", r.energy}};
-    stages.push_back(StageReport{"blur_search_and_deblur", stage_timer.elapsed_ms(),
-                                 {{"blur_px", r.best_blur_px}, {"hypotheses", n}},
-                                 {{"criterion", report["search"]["criterion"]}, {"method", to_string(s.method)}}}
-                         .to_json());
-  } else {
+  if (p.contains("blur_px"))
+    out = deblur_known(in, p, s, prior, stage_timer, report, stages);
+  else if (p.contains("blur_range"))
+    out = deblur_searched(in, p, s, prior, stage_timer, report, stages);
+  else
     throw PipelineError("params.blur_px", "give blur_px (known blur) or blur_range MIN:MAX to search");
-  }
   throw_if_cancelled(ctx.cancel, "the coded single run");
   stage_timer.restart();
   std::filesystem::create_directories(out_dir);
