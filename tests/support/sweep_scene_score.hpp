@@ -24,6 +24,9 @@ namespace psfcam::sweep_score {
 struct SceneScore {
   double within1_all = 0, within1_textured = 0, psnr_db = 0;
   double confidence_right = 0, confidence_wrong = 0;  // mean confidence where ±1 holds / fails
+  // Share within ±1 of the pixels with confidence ≥ 0.5 and of those below (the independent
+  // suite's split, eval/score.py); 1 where a side is empty.
+  double right_if_confident = 1, right_if_unsure = 1;
 };
 
 // Scores maps against a truth index (CV_32F, NaN = no truth) and the sharp texture on the same
@@ -55,6 +58,7 @@ inline SceneScore score_maps(const pipeline::sweep::SweepResult& r, const cv::Ma
   const bool with_confidence = !r.confidence.empty();
   int all = 0, ok_all = 0, tex = 0, ok_tex = 0;
   double se = 0, conf_ok = 0, conf_bad = 0;
+  int hi = 0, ok_hi = 0, lo = 0, ok_lo = 0;
   for (int y = b; y < truth.rows - b; ++y)
     for (int x = b; x < truth.cols - b; ++x) {
       const float t = truth.at<float>(y, x);
@@ -66,14 +70,23 @@ inline SceneScore score_maps(const pipeline::sweep::SweepResult& r, const cv::Ma
       ok_all += ok;
       tex += textured;
       ok_tex += ok && textured;
-      if (with_confidence) (ok ? conf_ok : conf_bad) += r.confidence.at<float>(y, x);
+      if (with_confidence) {
+        const float c = r.confidence.at<float>(y, x);
+        (ok ? conf_ok : conf_bad) += c;
+        (c >= 0.5f ? hi : lo) += 1;
+        (c >= 0.5f ? ok_hi : ok_lo) += ok;
+      }
       const float target = fit_gain ? std::min(1.0f, sharp.at<float>(y, x)) : sharp.at<float>(y, x);
       const double d = gain * r.all_in_focus.at<float>(y, x) + offset - target;
       se += d * d;
     }
-  return {all ? static_cast<double>(ok_all) / all : 0, tex ? static_cast<double>(ok_tex) / tex : 0,
-          all ? 10.0 * std::log10(1.0 / (se / all)) : 0, ok_all ? conf_ok / ok_all : 0,
-          all > ok_all ? conf_bad / (all - ok_all) : 0};
+  return {all ? static_cast<double>(ok_all) / all : 0,
+          tex ? static_cast<double>(ok_tex) / tex : 0,
+          all ? 10.0 * std::log10(1.0 / (se / all)) : 0,
+          ok_all ? conf_ok / ok_all : 0,
+          all > ok_all ? conf_bad / (all - ok_all) : 0,
+          hi ? static_cast<double>(ok_hi) / hi : 1.0,
+          lo ? static_cast<double>(ok_lo) / lo : 1.0};
 }
 
 // A simulated session's result, on the reference (middle) frame's grid with an 8 px border.

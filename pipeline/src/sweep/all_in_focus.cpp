@@ -422,4 +422,49 @@ cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& inde
   return out;
 }
 
+cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback,
+                           const cv::Mat& evidence, const ComposeParams& params) {
+  if (!(params.reach >= 0.0)) throw PipelineError("params.aif_compose_reach", "aif_compose_reach must be ≥ 0 frames");
+  const cv::Mat nearest = compose_at_index(frames, index, fallback);  // checks the inputs
+  // Per pixel, Σ W^power over the frames within reach of the index and over all frames.
+  cv::Mat near_den(index.size(), CV_32F, cv::Scalar(0)), all_den(index.size(), CV_32F, cv::Scalar(0));
+  const float r = static_cast<float>(params.reach);
+  cv::Mat w, lap, scratch;
+  for (std::size_t i = 0; i < frames.size(); ++i) {
+    focus_weight(frames[i], params.d, w, lap, scratch, params.prefilter);
+    const float fi = static_cast<float>(i);
+    cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
+      for (int y = range.start; y < range.end; ++y) {
+        const float* e = index.ptr<float>(y);
+        const float* wi = w.ptr<float>(y);
+        float* nd = near_den.ptr<float>(y);
+        float* ad = all_den.ptr<float>(y);
+        for (int x = 0; x < index.cols; ++x) {
+          const float wp = powered(wi[x], params.power);
+          ad[x] += wp;
+          if (!(std::abs(fi - std::round(e[x])) <= r)) continue;  // NaN index: not taken
+          nd[x] += wp;
+        }
+      }
+    });
+  }
+  cv::Mat out(index.size(), CV_32F);
+  const float share = static_cast<float>(params.min_share), min_ev = static_cast<float>(params.min_evidence);
+  cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* nd = near_den.ptr<float>(y);
+      const float* ad = all_den.ptr<float>(y);
+      const float* nf = nearest.ptr<float>(y);
+      const float* fb = fallback.ptr<float>(y);
+      const float* ev = evidence.empty() ? nullptr : evidence.ptr<float>(y);
+      float* o = out.ptr<float>(y);
+      for (int x = 0; x < index.cols; ++x) {
+        const bool trusted = nd[x] >= share * ad[x] && (!ev || ev[x] >= min_ev);
+        o[x] = trusted ? nf[x] : fb[x];
+      }
+    }
+  });
+  return out;
+}
+
 }  // namespace psfcam::pipeline::sweep

@@ -6,6 +6,7 @@
 #include "psfcam/pipeline/sweep/refine.hpp"
 
 #include <opencv2/imgproc.hpp>
+#include <opencv2/ximgproc/edge_filter.hpp>
 
 #include <algorithm>
 #include <atomic>
@@ -26,7 +27,7 @@ void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
 }
 
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
-                                 bool prefilter, Similarity similarity) {
+                                 bool prefilter, Similarity similarity, int guided_radius, double guided_eps) {
   if (frames.empty()) throw PipelineError("frames", "index map: empty stack");
   if (r < 1) throw PipelineError("params.r", "r must be ≥ 1, got " + std::to_string(r));
   const cv::Size size = all_in_focus.size();
@@ -40,10 +41,16 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   const int n = static_cast<int>(frames.size());
   const int window = 2 * r + 1;
 
-  detail::for_each_stripe(size.height, r, [&](const detail::Stripe& st) {
+  // The guided filter's two box means reach 2·guided_radius rows beyond the costs' own r.
+  const int halo = r + 2 * std::max(0, guided_radius);
+  detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
     const int rows = st.end - st.begin, cols = size.width;
+    cv::Ptr<cv::ximgproc::GuidedFilter> guided;
+    if (guided_radius > 0)
+      guided = cv::ximgproc::createGuidedFilter(all_in_focus.rowRange(read), guided_radius, guided_eps);
+    cv::Mat smoothed;
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
     cv::Mat hp_ref, hp, diff, cost;
     detail::StripeArgmin argmin(out, st, cols, true);
@@ -72,6 +79,10 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
       } else {
         cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
         cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
+      }
+      if (guided) {
+        guided->filter(cost, smoothed);
+        std::swap(cost, smoothed);
       }
       argmin.add(i, cost, off);  // eq 6.15: running argmin over frames
     }
@@ -226,7 +237,8 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   const int levels_supported = supported_levels(size, params.k, params.r);
   out.levels_used = 1;
 
-  out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity);
+  out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity,
+                                params.guided_radius, params.guided_eps);
   out.full_index = refine_subframe(out.full);
   {
     // Level 0 is the index D0 keeps: where it cannot resolve τ frames, where its minimum is not

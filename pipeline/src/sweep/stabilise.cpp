@@ -445,8 +445,9 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   result.report.metrics["neighbour_rms_residual_px"] =
       residual_points > 0 ? std::sqrt(rms_residual / residual_points) : 0.0;
 
-  // Largest displacement of an image corner under any frame's transform: below min_motion_px a
-  // warp would cost each frame its own sub-pixel interpolation blur for less than it corrects.
+  // Largest displacement of an image corner under any frame's transform (reported; the chosen
+  // model is applied whatever its size: a sub-pixel shake left in costs more than the warp's
+  // interpolation, and the BIC has already judged that the motion is real).
   double max_corner_px = 0.0;
   const cv::Size sz = frames.front().size();
   for (const auto& t : result.to_reference)
@@ -457,16 +458,6 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
       max_corner_px = std::max(max_corner_px, std::hypot(m[0] / w - c[0], m[1] / w - c[1]));
     }
   result.report.metrics["max_corner_displacement_px"] = max_corner_px;
-  result.report.model["min_motion_px"] = params.min_motion_px;
-  if (!forced && model != MotionModel::identity && max_corner_px < params.min_motion_px) {
-    result.report.model["reason"] = reason + "; " + to_string(model) + " moves no image corner by " +
-                                    std::to_string(params.min_motion_px) + " px (largest " +
-                                    std::to_string(max_corner_px) + "): frames left unwarped";
-    model = MotionModel::identity;
-    result.model = model;
-    result.report.model["motion_model"] = to_string(model);
-    result.to_reference.assign(static_cast<std::size_t>(n), cv::Matx33d::eye());
-  }
 
   const double warp_start_ms = timer.elapsed_ms();
   if (model != MotionModel::identity) {

@@ -36,20 +36,23 @@ ParamTable<SweepParams> make_sweep_table() {
       {"min_level_agreement", PSFCAM_SWEEP_FIELD(min_level_agreement), between(0, 1), {}, "", "a level votes only while it agrees with level 0 on this share of pixels"},
       {"min_evidence", PSFCAM_SWEEP_FIELD(min_evidence), between(0, 1), {}, "", "share of the largest weight the noise does not explain; below it the index is left to the fill"},
       {"edge_keep", PSFCAM_SWEEP_FIELD(edge_keep), {}, {}, "", "keep a level-0 index within τ of a reliable depth in its window (occlusion edges)"},
+      {"cost_guided", PSFCAM_SWEEP_FIELD(cost_guided), at_least(0), {}, "px", "radius of the guided filter of level 0's cost slices, guide = in-focus image (0 = off)"},
+      {"cost_guided_eps", PSFCAM_SWEEP_FIELD(cost_guided_eps), above(0), {}, "", "its regularisation (in-focus intensity², full scale 1)"},
       {"similarity", PSFCAM_SWEEP_FIELD(similarity), {}, {"ncc", "absdiff"}, "", "eq 6.16's S: `ncc` (1 − normalised correlation) or `absdiff`"},
       {"stabilise", PSFCAM_SWEEP_FIELD(stabilise.mode), {}, stabilise_modes, "", "`auto` (BIC picks the model), `off`, or a forced model"},
       {"reference_frame", PSFCAM_SWEEP_FIELD(stabilise.reference_frame), at_least(-1), {}, "frame", "frame the others are registered to (−1 = the middle)"},
       {"track_features", PSFCAM_SWEEP_FIELD(stabilise.max_features), at_least(8), {}, "", "corners tracked per neighbour pair"},
       {"track_precision_px", PSFCAM_SWEEP_FIELD(stabilise.tracking_precision_px), above(0), {}, "px", "floor of the BIC's residual: a track's precision"},
       {"track_focus_fraction", PSFCAM_SWEEP_FIELD(stabilise.focus_fraction), between(0, 1), {}, "", "track only corners where one frame of the pair has this share of the sharpest energy (0 = every corner)"},
-      {"min_motion_px", PSFCAM_SWEEP_FIELD(stabilise.min_motion_px), at_least(0), {}, "px", "`auto`: a model that moves no image corner this far is not applied (0 applies any chosen model)"},
       {"aif_power", PSFCAM_SWEEP_FIELD(aif_power), between(1, 4), {}, "", "eq 6.13 weights W^p (1 = eq 6.14 as written)"},
       {"aif_prefilter", PSFCAM_SWEEP_FIELD(aif_prefilter), {}, {"auto", "on", "off"}, "", "binomial smoothing before the weights' Laplacian: `auto` (when noisy), `on`, `off` (true/false accepted)", {"on", "off"}},
       {"prefilter_noise_ratio", PSFCAM_SWEEP_FIELD(prefilter_noise_ratio), at_least(0), {}, "", "`auto` smooths when 20σ²/max var(∇²F) reaches this"},
       {"hp_prefilter", PSFCAM_SWEEP_FIELD(hp_prefilter), {}, {}, "", "smooth eq 6.16's level-0 high-pass as well"},
       {"coarse_d", PSFCAM_SWEEP_FIELD(coarse_d), or_off(odd_at_least(3)), {}, "px", "patch of the coarse tier (level 1) for pixels the d×d weights cannot resolve"},
       {"scale_snr", PSFCAM_SWEEP_FIELD(scale_snr), above(0), {}, "", "a pixel stays on the fine tier where some weight exceeds this × the noise's variance in the band"},
-      {"aif_compose", PSFCAM_SWEEP_FIELD(aif_compose), {}, {"index", "blend"}, "", "returned in-focus image: `index` (frame nearest the final index) or `blend` (eq 6.13)"},
+      {"aif_compose", PSFCAM_SWEEP_FIELD(aif_compose), {}, {"near", "index", "blend"}, "", "returned in-focus image: `near` (frame nearest the final index where the pixel's weights agree with it, eq 6.13 elsewhere), `index` (frame nearest the final index everywhere) or `blend` (eq 6.13)"},
+      {"aif_compose_reach", PSFCAM_SWEEP_FIELD(aif_compose_reach), at_least(0), {}, "frames", "`near`: frames within this many of the index count as the index's"},
+      {"aif_compose_share", PSFCAM_SWEEP_FIELD(aif_compose_share), between(0, 1), {}, "", "`near`: share of the pixel's Σ W^aif_power those frames must hold"},
       {"fill_refine", PSFCAM_SWEEP_FIELD(fill_refine), at_least(0), {}, "px", "window of the filled-pixel refinement (0 = off)"},
       {"fill_refine_z", PSFCAM_SWEEP_FIELD(fill_refine_z), at_least(0), {}, "σ", "noise deviations a candidate must win by to replace a fill value"},
       {"edge_refine", PSFCAM_SWEEP_FIELD(edge_refine.radius), at_least(0), {}, "px", "radius of the depth-edge refinement (0 = off, and turns the local passes off)"},
@@ -61,7 +64,8 @@ ParamTable<SweepParams> make_sweep_table() {
       {"edge_local_wide", PSFCAM_SWEEP_FIELD(edge_refine.wide_passes), at_least(0), {}, "passes", "passes of the wide local pass after the median (0 = off)"},
       {"edge_local_wide_context", PSFCAM_SWEEP_FIELD(edge_refine.wide_context), above(0), {}, "", "the wide pass's ratio"},
       {"index_median", PSFCAM_SWEEP_FIELD(index_median), odd_at_least(1), {}, "px", "median of the index (1 = off)"},
-      {"confidence_spread", PSFCAM_SWEEP_FIELD(confidence_spread), above(0), {}, "frames", "confidence × exp(−(s/spread)²), s the index's spread over (2r+1)²"},
+      {"confidence_spread", PSFCAM_SWEEP_FIELD(confidence_spread), above(0), {}, "frames", "confidence × exp(−(s/spread)²), s the index's spread over the window"},
+      {"confidence_window", PSFCAM_SWEEP_FIELD(confidence_window), odd_at_least(1), {}, "px", "side of that window"},
       {"seg_sigma", PSFCAM_SWEEP_FIELD(segmentation.sigma), at_least(0), {}, "px", "smoothing before the graph segmentation"},
       {"seg_k", PSFCAM_SWEEP_FIELD(segmentation.k), above(0), {}, "grey levels", "segmentation merge threshold (8-bit grey units; larger = bigger segments)"},
       {"seg_min_size", PSFCAM_SWEEP_FIELD(segmentation.min_size_px), at_least(1), {}, "px", "smallest segment"},
@@ -180,7 +184,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
                                                                     params.min_level_agreement, params.hp_prefilter,
                                                                     params.edge_keep,
                                                                     params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
-                                                                    params.min_evidence},
+                                                                    params.min_evidence, params.cost_guided,
+                                                                    params.cost_guided_eps},
                                             aif.evidence);
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
@@ -235,12 +240,22 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
     stages.push_back(wide.report.to_json());
     result.index = std::move(wide.index);  // the previous map is freed here
-    if (params.aif_compose == "index") {
+    if (params.aif_compose != "blend") {
       StageTimer compose_timer;
-      result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
       StageReport compose;
       compose.name = "compose";
-      compose.model["rule"] = "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
+      if (params.aif_compose == "near") {
+        const ComposeParams cp{params.aif_compose_reach, params.d, params.aif_power, prefilter,
+                               params.aif_compose_share, params.min_evidence};
+        result.all_in_focus = compose_near_index(frames, result.index, result.all_in_focus, aif.evidence, cp);
+        compose.model["rule"] =
+            "the registered frame nearest the final index where the frames within aif_compose_reach of it hold "
+            "aif_compose_share of the eq 6.14 weights W^aif_power and noise does not explain them (evidence >= "
+            "min_evidence); eq 6.13's image elsewhere";
+      } else {
+        result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
+        compose.model["rule"] = "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
+      }
       compose.ms = compose_timer.elapsed_ms();
       stages.push_back(compose.to_json());
     }
@@ -248,13 +263,13 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     frames.shrink_to_fit();
 
     StageTimer conf_timer;
-    result.confidence = confidence_map(ms.full, fill.fill_kind, aif.evidence);
-    scale_confidence_by_index_spread(result.confidence, result.index, 2 * params.r + 1, params.confidence_spread);
+    result.confidence = fill_confidence(fill.fill_kind, aif.evidence, params.min_evidence);
+    scale_confidence_by_index_spread(result.confidence, result.index, params.confidence_window,
+                                     params.confidence_spread);
     StageReport conf;
     conf.name = "confidence";
-    conf.model["rule"] = std::string("(far cost − best cost)/far cost × {1 consistent, 0.5 plane fill, 0.25 nearest fill}") +
-                         (aif.evidence.empty() ? "" : " × the in-focus weights' evidence above noise") +
-                         " × exp(−(index std over (2r+1)² / confidence_spread)²)";
+    conf.model["rule"] = "{1 consistent, 0.95 plane fill, 0.7 nearest fill} × (the evidence where below "
+                         "min_evidence) × exp(−(index std over confidence_window² / confidence_spread)²)";
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
     conf.ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());

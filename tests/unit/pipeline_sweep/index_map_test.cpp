@@ -27,6 +27,24 @@ TEST(IndexMap, SingleScaleRecoversStaircaseOnTexture) {
   EXPECT_GE(ok, 0.95);
 }
 
+// The guided filter of each cost slice (guide: the in-focus image) averages the cost over a surface
+// beyond the (2r+1)² box without carrying it across the in-focus image's edges: on a slanted plane
+// of weak texture in noise the single-scale arg-min is right on more pixels with it.
+TEST(IndexMap, GuidedCostFilterHelpsWeakTextureInNoise) {
+  const cv::Size size(128, 96);
+  const cv::Mat sharp = 0.5 + 0.1 * (one_over_f_texture(size, 23) - 0.5);
+  cv::Mat truth(size, CV_32F);
+  for (int y = 0; y < size.height; ++y)
+    for (int x = 0; x < size.width; ++x) truth.at<float>(y, x) = 2.0f + 15.0f * x / (size.width - 1.0f);
+  const auto stack = render_stack(sharp, truth, 20, 0.7, 0.02, 9);
+  const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
+  const double box = fraction_within(refine_subframe(index_map_at_scale(stack.frames, aif, 5)), truth, 1.0, {}, 6);
+  const double guided = fraction_within(
+      refine_subframe(index_map_at_scale(stack.frames, aif, 5, false, Similarity::ncc, 8, 1e-3)), truth, 1.0, {}, 6);
+  std::printf("weak slanted texture in noise, within ±1: box %.4f, guided %.4f\n", box, guided);
+  EXPECT_GT(guided, box + 0.1);  // measured 0.39 → 0.55
+}
+
 TEST(IndexMap, SupportedLevelsFollowImageSize) {
   EXPECT_EQ(supported_levels({1280, 1024}, 7, 5), 5);  // 1024 → 64 px at level 4, 32 < 44 at level 5
   EXPECT_EQ(supported_levels({256, 192}, 7, 5), 3);    // 192 → 48 at level 2

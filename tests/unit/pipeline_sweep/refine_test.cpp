@@ -1,4 +1,5 @@
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 #include "psfcam/pipeline/sweep/refocus.hpp"
 
@@ -59,6 +60,23 @@ TEST(Confidence, LowForFlatCostAndForFilledPixels) {
   EXPECT_NEAR(f.at<float>(0, 0), 0.0f, 1e-6f);
   EXPECT_NEAR(f.at<float>(0, 1), 0.0f, 1e-6f);         // no far cost: the mean's, as before
   EXPECT_NEAR(f.at<float>(0, 2), 0.25f * 0.6f, 1e-6f);  // (0.5 − 0.2)/0.5, nearest-filled
+}
+
+TEST(Confidence, FillConfidenceIsTheShareRightOfEachFillKind) {
+  const cv::Mat kind = (cv::Mat_<unsigned char>(1, 3) << kFillReliable, kFillPlane, kFillNearest);
+  const cv::Mat c = fill_confidence(kind);
+  EXPECT_EQ(c.at<float>(0, 0), 1.0f);
+  EXPECT_EQ(c.at<float>(0, 1), 0.95f);
+  EXPECT_EQ(c.at<float>(0, 2), 0.7f);
+  EXPECT_THROW(fill_confidence(cv::Mat(1, 3, CV_32F)), PipelineError);
+  // The spread over the window then takes a pixel beside a depth jump below 0.5, a surface's own
+  // index noise (0.3 frame) does not.
+  cv::Mat idx(9, 9, CV_32F, cv::Scalar(4.0f)), conf(9, 9, CV_32F, cv::Scalar(1.0f));
+  idx.colRange(5, 9).setTo(8.0f);
+  for (int x = 0; x < 9; x += 2) idx.at<float>(0, x) += 0.3f;
+  scale_confidence_by_index_spread(conf, idx, 5, 1.5);
+  EXPECT_LT(conf.at<float>(4, 4), 0.5f);
+  EXPECT_GT(conf.at<float>(0, 0), 0.9f);
 }
 
 TEST(Refocus, PlanStepsThroughEveryFrameToTarget) {

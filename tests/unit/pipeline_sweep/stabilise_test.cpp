@@ -56,22 +56,19 @@ TEST(Stabilise, StaticStackNeedsNoMotionModel) {
   EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
 }
 
-// A 0.4 px jitter is real motion, but below min_motion_px a warp costs each frame its own
-// interpolation blur for less than it corrects: auto leaves the frames alone and says why; a
-// forced model still registers them.
-TEST(Stabilise, SubPixelMotionIsNotWorthAWarpUnlessForced) {
+// Hand shake of 0.5 px per frame, the largest excursion 0.71 px: below a pixel, but real motion
+// the BIC reads as translation, and left in it costs every frame a sub-pixel misregistration
+// against its neighbours (on the independent suite's shaken stacks, 7 dB of all-in-focus PSNR).
+// The defaults apply the model the BIC chose, whatever the size of the motion.
+TEST(Stabilise, SubPixelShakeGetsTheBicsTranslationWithDefaults) {
   const cv::Mat scene = one_over_f_texture(kSize, 43);
-  auto motion = [](int i) { return shift(i % 2 ? 0.4 : 0.0, 0.0); };
-  const auto frames = moving_stack(scene, 8, motion, kSize);
-  const auto r = stabilise_stack(frames, StabiliseParams{});
-  EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
-  EXPECT_NE(r.report.model["reason"].get<std::string>().find("unwarped"), std::string::npos);
+  auto motion = [](int i) { return shift(i % 2 ? 0.5 : 0.0, (i / 2) % 2 ? 0.5 : 0.0); };
+  const auto r = stabilise_stack(moving_stack(scene, 8, motion, kSize), StabiliseParams{});
+  ASSERT_EQ(r.model, MotionModel::translation) << r.report.to_json().dump();
   EXPECT_LT(r.report.metrics["max_corner_displacement_px"].get<double>(), 1.0);
-  StabiliseParams forced;
-  forced.mode = "translation";
-  const auto f = stabilise_stack(frames, forced);
-  EXPECT_EQ(f.model, MotionModel::translation);
-  EXPECT_LT(alignment_error_px(f, motion, 1, kSize), 0.1);  // registered to a tenth of a pixel
+  // The warp was applied (unwarped, every frame but 0 stays 0.5–0.71 px off the reference). LK on
+  // 0.5-scale features is precise to ~0.05 px per pair; chains of ≤ 4 pairs accumulate it.
+  for (int i = 0; i < 8; ++i) EXPECT_LT(alignment_error_px(r, motion, i, kSize), 0.2) << "frame " << i;
 }
 
 // The stack is taken by value, and cv::Mat copies share pixels: warping must leave the caller's

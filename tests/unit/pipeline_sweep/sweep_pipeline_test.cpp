@@ -72,6 +72,34 @@ TEST(ComposeAtIndex, TakesTheNearestFrameAndTheFallbackWhereTheIndexIsUnknown) {
   EXPECT_THROW(parse_sweep_params({{"aif_compose", "median"}}), PipelineError);
 }
 
+// Where the frames around the index hold the pixel's focus weights, the nearest frame; where the
+// weights lie on a frame far from the index (a wrong index across texture), or noise explains them,
+// or the index is unknown, eq 6.13's image (the fallback).
+TEST(ComposeNearIndex, TakesTheIndexFrameOnlyWhereThePixelsWeightsAgree) {
+  const cv::Size size(32, 32);
+  std::vector<cv::Mat> frames{one_over_f_texture(size, 7)};
+  for (int i = 1; i < 5; ++i) frames.emplace_back(size, CV_32F, cv::Scalar(0.5f));  // flat: no weight
+  cv::Mat index(size, CV_32F, cv::Scalar(0.0f));
+  index.colRange(0, 16).setTo(3.0f);  // frames 2–4 around it hold no weight: the index is wrong there
+  index.at<float>(20, 20) = std::numeric_limits<float>::quiet_NaN();
+  cv::Mat evidence(size, CV_32F, cv::Scalar(1.0f));
+  evidence.rowRange(28, 32).setTo(0.2f);  // noise explains the weights
+  const cv::Mat fallback(size, CV_32F, cv::Scalar(-1.0f));
+  ComposeParams p;
+  const cv::Mat out = compose_near_index(frames, index, fallback, evidence, p);
+  EXPECT_EQ(out.at<float>(10, 5), -1.0f);                               // wrong index: fallback
+  EXPECT_EQ(out.at<float>(10, 25), frames[0].at<float>(10, 25));        // index frame
+  EXPECT_EQ(out.at<float>(20, 20), -1.0f);                              // unknown index
+  EXPECT_EQ(out.at<float>(30, 25), -1.0f);                              // noise-explained weights
+  // With no share required the index decides wherever noise does not explain the weights.
+  p.min_share = 0.0;
+  const cv::Mat any = compose_near_index(frames, index, fallback, evidence, p);
+  EXPECT_EQ(any.at<float>(10, 5), 0.5f);
+  p.reach = -1.0;
+  EXPECT_THROW(compose_near_index(frames, index, fallback, evidence, p), PipelineError);
+  EXPECT_THROW(parse_sweep_params({{"aif_compose_share", -0.1}}), PipelineError);
+}
+
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {
   const auto s = render_stack(one_over_f_texture(kSize, 102), cards_index(), kFrames, 0.7, 0.002, 2);
   const SweepResult zhou = run_sweep(s.frames, {}, SweepParams{});
@@ -135,13 +163,15 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
   // The parameters added for the simulator scenes: wrong types and ranges name the key.
   for (const auto& [key, bad] : std::vector<std::pair<std::string, nlohmann::json>>{
            {"aif_prefilter", "sometimes"}, {"aif_prefilter", 3}, {"prefilter_noise_ratio", -0.1},
-           {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5}, {"min_motion_px", -1},
+           {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5},
            {"similarity", "ssd"}, {"similarity", 1}, {"coarse_d", 4}, {"coarse_d", 1}, {"scale_snr", 0},
            {"min_evidence", 1.5}, {"min_evidence", "high"}, {"fill_refine", -1}, {"fill_refine_z", -0.5},
            {"edge_refine", -2}, {"edge_refine", 2.5}, {"edge_refine_sigma", 0}, {"edge_refine_range", 0},
            {"edge_local", -1}, {"edge_local", 1.5}, {"edge_local_z", -1}, {"edge_local_context", 0},
            {"edge_local_wide", -1}, {"edge_local_wide_context", 0},
-           {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}}) {
+           {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}, {"confidence_window", 4},
+           {"cost_guided", -1}, {"cost_guided_eps", 0}, {"aif_compose_reach", -1}, {"aif_compose_share", 1.5},
+           {"min_motion_px", 1}}) {
     try {
       parse_sweep_params({{key, bad}});
       ADD_FAILURE() << key << " = " << bad.dump() << " was accepted";
@@ -150,13 +180,13 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
     }
   }
   const SweepParams q = parse_sweep_params({{"edge_keep", "false"}, {"hp_prefilter", true}, {"aif_prefilter", false},
-                                            {"min_motion_px", "0"}, {"coarse_d", 0}, {"similarity", "absdiff"}});
+                                            {"cost_guided", "0"}, {"coarse_d", 0}, {"similarity", "absdiff"}});
   EXPECT_FALSE(q.edge_keep);
   EXPECT_EQ(q.coarse_d, 0);  // 0 turns the coarse tier off
   EXPECT_EQ(q.similarity, "absdiff");
   EXPECT_TRUE(q.hp_prefilter);
   EXPECT_EQ(q.aif_prefilter, "off");
-  EXPECT_DOUBLE_EQ(q.stabilise.min_motion_px, 0.0);
+  EXPECT_EQ(q.cost_guided, 0);  // 0 turns the guided cost filter off
   const SweepParams p = parse_sweep_params({{"d", "9"}, {"tau", "1.5"}, {"method", "dog"}, {"stabilise", "off"}});
   EXPECT_EQ(p.d, 9);
   EXPECT_DOUBLE_EQ(p.tau, 1.5);

@@ -19,6 +19,7 @@ using sweep_score::score;
 
 struct Pair {
   SceneScore zhou, dog;
+  double oracle_psnr_db = 0;  // each pixel from the frame nearest its true index (unshaken scenes)
 };
 
 Pair run_scene(const std::string& scene, nlohmann::json params) {
@@ -31,16 +32,32 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   const auto z = focus_distances_from_meta(s.meta, static_cast<int>(frames.size()), "meta.json");
   SweepParams dog;
   dog.method = "dog";
-  Pair p{score(run_sweep(frames, z, SweepParams{}), s), score(run_sweep(frames, z, dog), s)};
+  const SweepResult zhou = run_sweep(frames, z, SweepParams{});
+  Pair p{score(zhou, s), score(run_sweep(frames, z, dog), s)};
+  SweepResult oracle = zhou;
+  oracle.all_in_focus =
+      compose_at_index(frames, sim::in_focus_index_in_frame(s, static_cast<int>(frames.size()) / 2), zhou.all_in_focus);
+  p.oracle_psnr_db = score(oracle, s).psnr_db;
   // Built step by step: g++ 12 -O3 reports a false -Wrestrict on the one-expression concatenation.
   std::string label = scene;
   if (params.contains("texture")) label.append("/").append(params["texture"].get<std::string>());
-  std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.1f dB confidence right %.3f wrong %.3f | "
-              "dog: ±1 all %.3f textured %.3f\n",
+  std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.2f dB confidence right %.3f wrong %.3f, "
+              "right if ≥ 0.5 %.3f / < 0.5 %.3f | dog: ±1 all %.3f textured %.3f PSNR %.2f dB | oracle PSNR %.2f dB\n",
               label.c_str(), s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db,
-              p.zhou.confidence_right, p.zhou.confidence_wrong, p.dog.within1_all, p.dog.within1_textured);
+              p.zhou.confidence_right, p.zhou.confidence_wrong, p.zhou.right_if_confident, p.zhou.right_if_unsure,
+              p.dog.within1_all, p.dog.within1_textured, p.dog.psnr_db, p.oracle_psnr_db);
   return p;
 }
+
+// The returned in-focus image (aif_compose=near) takes the frame nearest the index only where the
+// pixel's own focus weights agree with it and noise does not explain them, eq 6.13's blend
+// elsewhere. On the independent suite (eval/, docs/results/sweep/realdata-sweep-2026-12-18.md)
+// that gains 2.7 dB median over the nearest frame everywhere (aif_compose=index), which loses
+// where a fill crossed a textureless region or noise outweighs weak texture. Here, where the index
+// is right on 99 % of the pixels and every frame at the index is as sharp as the stack allows, the
+// blended pixels cost 0.3–0.4 dB against aif_compose=index (staircase 25.9 against 26.3 dB, cards
+// 25.8 against 26.2): the PSNR checks against DoG's photomontage allow 0.3 dB for that.
+constexpr double kBlendAllowanceDb = 0.3;
 
 // Floors below are what the implementation reaches today minus about 0.05 for the simulator's
 // evolution (noise draws, renderer changes); the issue's targets (≥ 0.95 textured, ≥ 0.90 all,
@@ -64,7 +81,7 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.993 against 0.985
-  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 26.3 against 26.0 dB (the oracle: 25.5)
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db - kBlendAllowanceDb);  // 25.9 against 26.0 dB
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -77,7 +94,7 @@ TEST(SweepSimulator, CardsWithOcclusionEdges) {
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.990 against 0.972
-  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 26.2 against 25.9 dB
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db - kBlendAllowanceDb);  // 25.8 against 25.9 dB
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
 
@@ -103,12 +120,17 @@ TEST(SweepSimulator, StaircaseWeakTexture) {
   EXPECT_GE(p.zhou.psnr_db, 38.0);  // the issue's target, met where the texture is weak (42.6 dB)
 }
 
-// What the issue asks where the index fails: the confidence map says so. Correct indices on strong
-// texture carry ≈ 0.9 on average; the wrong ones on weak texture must stay below 0.1 (a tenth of
-// that, where a refocus client treats the index as a guess). Measured: 0.02 (right: 0.14).
+// What the issue asks where the index fails: the confidence map says so. The confidence starts
+// from the share of each fill kind the independent suite finds right (fill_confidence) and is
+// scaled by the evidence where noise explains the weights: the wrong indices here, in weak texture
+// under noise, carry 0.21 on average against 0.61 for the right ones (with the cost-contrast
+// confidence, 0.02 against 0.14: lower, but on real texture that contrast marked right pixels as
+// unsure as often as wrong ones). The checks: wrong indices below a quarter (a refocus client's
+// "guess"), and below 0.4 of the right ones'.
 TEST(SweepSimulator, WeakTextureKeepsConfidenceLowWhereIndexIsWrong) {
   const Pair p = run_scene("staircase", {{"texture", "weak"}});
-  EXPECT_LT(p.zhou.confidence_wrong, 0.1);
+  EXPECT_LT(p.zhou.confidence_wrong, 0.25);
+  EXPECT_LT(p.zhou.confidence_wrong, 0.4 * p.zhou.confidence_right);
 }
 
 // The halo case: a bright textured card in front of highlights on a dark, faintly textured far
@@ -140,7 +162,9 @@ TEST(SweepSimulator, HighlightsHalo) {
 // in-focus frame as wrong on 5000 pixels (0.882 for both methods;
 // SweepTruth.AMovingObjectsPassageIsNotTakenForAFocusCrossing). Against the corrected truth:
 // ±1 on 0.985 (0.979 without the local edge pass, which tied with DoG: 866 wrong pixels against
-// 868), DoG 0.979; confidence 0.96 right, 0.31 wrong. The floor is 0.985 minus 0.05, as above.
+// 868), DoG 0.979. Confidence: the balls' passage keeps a smooth, filled index, so its wrong
+// pixels are not marked by the index's spread (mean 0.99 right, 0.67 wrong); of the pixels below
+// 0.5, 0.69 are right, against 0.99 above. The floor is 0.985 minus 0.05, as above.
 // All-in-focus: 25.8 dB composed from the index, 26.7 dB for eq 6.13's blend. The truth is the
 // middle frame's page, with the balls where they were then; a composite shows each ball where it
 // was in focus, a blend averages the passage away.
@@ -149,7 +173,7 @@ TEST(SweepSimulator, MovingBalls) {
   EXPECT_GT(p.zhou.within1_all, 0.935);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.985 against 0.979
   EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 25.8 against 25.5 dB
-  EXPECT_LT(p.zhou.confidence_wrong, 0.5 * p.zhou.confidence_right);
+  EXPECT_LT(p.zhou.right_if_unsure, p.zhou.right_if_confident - 0.2);
 }
 
 // A 1.5 px-per-frame random walk (24 px over the sweep), scored on the reference frame's grid.

@@ -138,4 +138,24 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
 // CV_32F, the index's size; throws PipelineError("frames") otherwise.
 cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback);
 
+struct ComposeParams {
+  double reach = 1.0;       // frames around the index whose weights count as the index's
+  int d = 7;                // eq 6.14's patch
+  int power = 2;            // weights W^power
+  bool prefilter = false;   // as the in-focus stage chose (noise_to_texture)
+  double min_share = 0.5;   // of Σ W^power held by the frames within reach
+  double min_evidence = 0.5;
+};
+
+// The in-focus image composed from the final index where the pixel's own focus weights agree
+// with it, eq 6.13's image (`fallback`) elsewhere: a pixel takes the frame nearest its index
+// where the frames within `reach` of it hold at least `min_share` of Σ_i W_i^power (eq 6.14's
+// weights) and, when `evidence` is given, where noise does not explain the weights (evidence ≥
+// `min_evidence`). Where the index is wrong (a fill across a textureless region, a surface the
+// regularisation moved) the nearest frame is visibly blurred and the pixel's weights say so;
+// where the texture is below the noise, eq 6.13's mean of several frames is less noisy than any
+// one frame. Throws PipelineError("frames") like compose_at_index.
+cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback,
+                           const cv::Mat& evidence, const ComposeParams& params);
+
 }  // namespace psfcam::pipeline::sweep

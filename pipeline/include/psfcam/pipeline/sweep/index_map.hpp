@@ -53,8 +53,13 @@ enum class Similarity { ncc, absdiff };
 
 // Eq 6.15–6.16 at one scale. The pillbox of radius r is a (2r+1)² box (separable; a square window
 // instead of a disc changes the aggregate only at its corners).
+// `guided_radius` > 0: each frame's cost slice is smoothed by the guided filter (He et al.,
+// cv::ximgproc) with the in-focus image as guide, radius `guided_radius` px and regularisation
+// `guided_eps` (guide intensity²) before the arg-min: an edge-aware aggregation of the focus cost
+// volume, which follows the in-focus image's edges instead of spreading each cost over the box.
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
-                                 bool prefilter = false, Similarity similarity = Similarity::ncc);
+                                 bool prefilter = false, Similarity similarity = Similarity::ncc,
+                                 int guided_radius = 0, double guided_eps = 1e-3);
 
 // The number of pyramid levels (≤ k) at which a (2r+1)² window still sees local structure: the
 // coarsest level keeps at least 4·(2r+1) pixels along the image's shorter side, so its window
@@ -112,6 +117,9 @@ struct IndexMapParams {
   // the in-focus image there is mostly one frame's noise, and that frame matches it best
   // whatever its focus: such indices go to the fill.
   double min_evidence = 0.5;
+  // Level 0's cost slices through the guided filter (index_map_at_scale; 0 = off).
+  int guided_radius = 0;
+  double guided_eps = 1e-3;
 };
 
 struct MultiScaleIndex {

@@ -30,4 +30,15 @@ cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_di
 // the in-focus image and so every frame's match with it are noise.
 cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat());
 
+// The confidence run_sweep starts from, before scale_confidence_by_index_spread: per fill kind the
+// share of its pixels within ±1 frame of the truth on the independent suite (eval/, median over
+// its sweep scenes: 0.98 reliable, 0.96 plane fill, 0.71 nearest fill), rounded; times the
+// evidence (AllInFocusResult::evidence) where it is below `min_evidence`, where sensor noise
+// explains the in-focus weights and the index is a guess. The cost's contrast (confidence_map)
+// does not separate right from wrong indices on real texture (pixels below the reliability
+// contrast are right on 0.63–0.98 of them), so it is not used. `fill_kind`: CV_8U FillKind;
+// `evidence` empty or CV_32F of its size; throws PipelineError("fill_kind" / "evidence").
+constexpr float kConfidenceReliable = 1.0f, kConfidencePlane = 0.95f, kConfidenceNearest = 0.7f;
+cv::Mat fill_confidence(const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat(), double min_evidence = 0.5);
+
 }  // namespace psfcam::pipeline::sweep

@@ -50,12 +50,6 @@ struct StabiliseParams {
   // `min_gated_tracks` corners keeps its sharpest ones.
   double focus_fraction = 0.5;
   int min_gated_tracks = 8;
-  // In auto mode, a chosen model that moves no image corner of any frame by this much is not
-  // applied: a warp smooths each frame by its own sub-pixel offset (cubic interpolation), which
-  // costs more than registering to within a pixel gains. Defocus changes leave tracks with
-  // biases of a few tenths of a pixel per pair that the BIC reads as motion (a still 1280×1024
-  // staircase: "translation", 0.9 px).
-  double min_motion_px = 1.0;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).

@@ -48,15 +48,23 @@ struct SweepParams {
   int coarse_d = 15;       // AllInFocusParams::coarse_d (0 = no coarse tier)
   double scale_snr = 8.0;  // AllInFocusParams::scale_snr
   double min_evidence = 0.5;  // IndexMapParams::min_evidence
+  int cost_guided = 8;             // IndexMapParams::guided_radius (px, 0 = off)
+  double cost_guided_eps = 1e-3;   // IndexMapParams::guided_eps
   std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
-  // The returned in-focus image: "index" composes it from the final index (compose_at_index);
-  // "blend" keeps eq 6.13's weighted mean, which the index stages use as their reference either way.
-  std::string aif_compose = "index";
+  // The returned in-focus image: "near" (compose_near_index) takes each pixel from the frame
+  // nearest its final index where the frames within aif_compose_reach of the index hold at least
+  // aif_compose_share of the pixel's eq 6.14 weights W^aif_power, eq 6.13's image elsewhere;
+  // "index" takes the nearest frame everywhere (compose_at_index); "blend" keeps eq 6.13's
+  // weighted mean, which the index stages use as their reference either way.
+  std::string aif_compose = "near";
+  double aif_compose_reach = 1.0;
+  double aif_compose_share = 0.5;
   double fill_refine = 6.0;         // refine_filled's Gaussian window (px, 0 = off)
   double fill_refine_z = 2.0;       // refine_filled's margin over noise (standard deviations)
   EdgeRefineParams edge_refine;     // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
   int index_median = 11;            // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
-  double confidence_spread = 2.0;   // frames: scale_confidence_by_index_spread over (2r+1)²
+  double confidence_spread = 1.5;   // frames: scale_confidence_by_index_spread
+  int confidence_window = 5;        // odd px: the window of that spread
 };
 
 // The sweep's parameters, declared once (sweep_pipeline.cpp): their keys, members, ranges, units
