@@ -201,6 +201,15 @@ drivers::Device* Daemon::device(const std::string& name) {
                  {{"field", "params.name"}, {"device", name}});
 }
 
+// A device command from a client while a capture is queued or running would change the rig under
+// it: refused. Called with device_m_ held, so no capture can be submitted before the command runs.
+void Daemon::refuse_during_capture(const std::string& method) const {
+  if (const auto job = jobs_->running_capture())
+    throw RpcError(ErrorCode::invalid_state,
+                   method + " is not allowed while a capture is running (job " + job->id + ")",
+                   {{"state", "capturing"}, {"job", job->id}});
+}
+
 void Daemon::enter_fault(const std::string& device, const std::string& reason) {
   {
     std::lock_guard lk(session_m_);
@@ -217,6 +226,7 @@ double Daemon::monitor_age_s() const {
 // Watches device health: a device that stops answering while idle puts the daemon in fault; in
 // fault, reconnects every second and returns to idle (actuator parked) once every device is back.
 void Daemon::monitor_devices() {
+  int fault_rounds = 0;  // rounds seen in fault: a reconnection is tried every fourth (1 s)
   while (!stopping_) {
     monitor_beat_ns_ = steady_ns();
     std::this_thread::sleep_for(std::chrono::milliseconds(250));
@@ -229,8 +239,9 @@ void Daemon::monitor_devices() {
           break;
         }
     } else if (s == State::fault && !jobs_->capture_busy()) {
-      static int tick = 0;
-      if (++tick % 4) continue;
+      // No capture starts in fault, so the reconnection and the parking need no device_m_ (which
+      // a hung device would then hold against every client's device command).
+      if (++fault_rounds % 4) continue;
       bool all = true;
       for (auto* d : devices()) {
         if (d->connected()) continue;
@@ -289,7 +300,7 @@ json Daemon::status() {
           {"devices", devs},
           {"counters", counters_.to_json()},
           {"jobs", active},
-          {"clients", clients_},
+          {"clients", clients_.load()},
           {"trigger_latency", trigger_latency},
           {"uptime_s", now_s() - started_s_},
           {"data_dir", cfg_.data_dir.string()},
@@ -411,8 +422,9 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   if (m == "device.get") return device(p["name"])->get();
   if (m == "device.set") {
     drivers::Device* d = device(p["name"]);
-    const State s = state_.state();
     check_device_settings(rig_, *d, p["settings"]);
+    std::lock_guard dev(device_m_);  // no capture may start between the checks and the command
+    const State s = state_.state();
     // Fault injection (mock rigs) is the one setting a running capture may receive.
     const bool fault_injection = p["settings"].contains("inject_fault");
     if (s != State::idle && s != State::fault && !fault_injection)
@@ -432,6 +444,7 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
   }
   if (m == "capture.start") {
     const CaptureRequest req = parse_capture_request(p);
+    std::unique_lock dev(device_m_);  // the checks and the submission, against device commands
     const State s = state_.state();
     if (jobs_->capture_busy()) {
       auto j = jobs_->running_capture();
@@ -452,13 +465,10 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
                      {{"limit", limit}, {"field", "params.params"}, {"violations", plan["violations"]}});
     }
     auto job = jobs_->submit("capture", "capture", [this, req](Job& j) { return capture_job(j, req); });
+    dev.unlock();
     // Wait briefly for the session id so the reply can carry it.
-    for (int i = 0; i < 200; ++i) {
-      const json snap = jobs_->snapshot(*job);
-      if (!snap["session"].is_null() || (snap["state"] != "queued" && snap["state"] != "running")) break;
-      std::this_thread::sleep_for(std::chrono::milliseconds(5));
-    }
-    return {{"job", job->id}, {"session", jobs_->snapshot(*job)["session"]}};
+    const json snap = jobs_->wait_for_session(*job, std::chrono::seconds(1));
+    return {{"job", job->id}, {"session", snap["session"]}};
   }
   if (m == "capture.abort") {
     auto job = jobs_->running_capture();
@@ -533,11 +543,15 @@ json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
     const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
                                                 : resolve_pattern(p["pattern"], cfg_, "params.pattern");
     if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
+    std::lock_guard dev(device_m_);
+    refuse_during_capture(m);
     rig_.aperture->upload(p["slot"], pat);
     return {{"slot", p["slot"]}, {"size", pat.rows}};
   }
   if (m == "aperture.select") {
     if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+    std::lock_guard dev(device_m_);
+    refuse_during_capture(m);
     const auto t = rig_.aperture->select(p["slot"]);
     return {{"slot", p["slot"]}, {"stable_at_ns", t}};
   }

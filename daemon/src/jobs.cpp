@@ -84,6 +84,7 @@ void Jobs::run_lane(const std::string& name) {
       if (job->cancel) {
         job->state = JobState::cancelled;
         job->finished_s = now_s();
+        seen_cv_.notify_all();
       } else {
         job->state = JobState::running;
         job->started_s = now_s();
@@ -110,6 +111,7 @@ void Jobs::run_lane(const std::string& name) {
       job->finished_s = now_s();
       if (final_state == JobState::done) job->progress = 1.0;
       lanes_.at(name).running.reset();
+      seen_cv_.notify_all();
     }
     nlohmann::json snap;
     {
@@ -185,6 +187,15 @@ void Jobs::update(Job& job, double progress, const std::string& stage) {
 void Jobs::set_session(Job& job, const std::string& session) {
   std::lock_guard lk(m_);
   job.session = session;
+  seen_cv_.notify_all();
+}
+
+nlohmann::json Jobs::wait_for_session(const Job& job, std::chrono::milliseconds timeout) const {
+  std::unique_lock lk(m_);
+  seen_cv_.wait_for(lk, timeout, [&] {
+    return !job.session.empty() || (job.state != JobState::queued && job.state != JobState::running);
+  });
+  return snapshot_locked(job);
 }
 
 }  // namespace psfcam::daemon

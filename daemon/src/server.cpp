@@ -51,7 +51,10 @@ std::string fmt_s(double s) {
 // failed tokens and the time until which that address is refused.
 class Gate {
  public:
-  explicit Gate(const config::DaemonConfig& cfg) : cfg_(cfg) {}
+  // `on_count` gets the number of connections holding a slot each time it changes, under the
+  // gate's lock (so the daemon's count is never left at a stale value by a reordering).
+  Gate(const config::DaemonConfig& cfg, std::function<void(int)> on_count)
+      : cfg_(cfg), on_count_(std::move(on_count)) {}
   enum class Kind { unix_socket, tcp };
 
   struct Refusal {
@@ -72,6 +75,7 @@ class Gate {
             std::to_string(cfg_.limits.max_clients) + " clients are connected to the Unix socket already",
             cfg_.limits.max_clients};
       ++unix_;
+      counted();
       return std::nullopt;
     }
     const auto& t = cfg_.tcp_limits;
@@ -93,6 +97,7 @@ class Gate {
           t.max_unauthenticated};
     ++tcp_;
     ++unauth_;
+    counted();
     return std::nullopt;
   }
 
@@ -128,14 +133,13 @@ class Gate {
       --tcp_;
       if (!authenticated) --unauth_;
     }
-  }
-
-  int active() const {
-    std::lock_guard lk(m_);
-    return unix_ + tcp_;
+    counted();
   }
 
  private:
+  void counted() {
+    if (on_count_) on_count_(unix_ + tcp_);
+  }
   struct Failures {
     int count = 0;
     Clock::time_point last{};
@@ -149,6 +153,7 @@ class Gate {
   }
 
   const config::DaemonConfig& cfg_;
+  std::function<void(int)> on_count_;
   mutable std::mutex m_;
   int unix_ = 0, tcp_ = 0, unauth_ = 0;
   std::map<std::string, Failures> failures_;
@@ -157,7 +162,7 @@ class Gate {
 class Connection : public std::enable_shared_from_this<Connection> {
  public:
   Connection(stream_protocol::socket socket, Daemon& daemon, std::uint64_t id, Gate& gate, Gate::Kind kind,
-             std::string address, std::function<void()> on_close)
+             std::string address)
       : socket_(std::move(socket)),
         strand_(asio::make_strand(socket_.get_executor())),
         timer_(strand_),
@@ -168,8 +173,7 @@ class Connection : public std::enable_shared_from_this<Connection> {
         address_(std::move(address)),
         framer_(kind == Gate::Kind::tcp
                     ? std::min(kMaxUnauthenticatedMessageBytes, cfg_.limits.max_message_bytes)
-                    : cfg_.limits.max_message_bytes),
-        on_close_(std::move(on_close)) {
+                    : cfg_.limits.max_message_bytes) {
     info_.id = id;
     info_.tcp = kind == Gate::Kind::tcp;
     info_.authenticated = !info_.tcp;
@@ -416,7 +420,6 @@ class Connection : public std::enable_shared_from_this<Connection> {
       out_.pop_back();
     }
     gate_.released(kind_, info_.authenticated);
-    if (on_close_) on_close_();
   }
 
   struct Out {
@@ -444,7 +447,6 @@ class Connection : public std::enable_shared_from_this<Connection> {
   bool awaiting_ = false;  // a request of this connection is being answered on the request pool
   Clock::time_point started_{}, last_activity_{}, line_started_{}, closing_since_{};
   ClientInfo info_;
-  std::function<void()> on_close_;
 };
 
 }  // namespace
@@ -461,7 +463,8 @@ struct Server::Impl {
   Gate gate;
   bool owns_socket_file = false;
 
-  Impl(Daemon& d, const config::DaemonConfig& c) : daemon(d), cfg(c), gate(c) {}
+  Impl(Daemon& d, const config::DaemonConfig& c)
+      : daemon(d), cfg(c), gate(c, [&d](int n) { d.set_clients(static_cast<std::size_t>(n)); }) {}
 
   void accept_unix() {
     unix_acceptor.async_accept([this](std::error_code ec, asio::local::stream_protocol::socket s) {
@@ -481,9 +484,7 @@ struct Server::Impl {
     });
   }
   void adopt(stream_protocol::socket s, Gate::Kind kind, const std::string& address) {
-    auto conn = std::make_shared<Connection>(std::move(s), daemon, next_id++, gate, kind, address, [this] {
-      daemon.clients() = static_cast<std::size_t>(gate.active());
-    });
+    auto conn = std::make_shared<Connection>(std::move(s), daemon, next_id++, gate, kind, address);
     daemon.counters().connections += 1;
     if (auto no = gate.admit(kind, address)) {
       daemon.counters().rejected_connections += 1;
@@ -495,7 +496,6 @@ struct Server::Impl {
           proto::make_error(nullptr, proto::ErrorCode::limit_exceeded, no->limit + ": " + no->message, data));
       return;
     }
-    daemon.clients() = static_cast<std::size_t>(gate.active());
     conn->start();
   }
   void schedule_tick() {

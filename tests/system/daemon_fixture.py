@@ -108,7 +108,16 @@ class Daemon:
 
     def cleanup(self):
         self.stop()
+        # Against a sanitizer build (PSFCAM_BUILD_DIR=build/tsan), a report in the log fails the test.
+        try:
+            with open(self.log_path, "rb") as f:
+                log = f.read().decode(errors="replace")
+        except OSError:
+            log = ""
+        report = next((l for l in log.splitlines() if "ThreadSanitizer" in l), None)
         shutil.rmtree(self.dir, ignore_errors=True)
+        if report:
+            raise AssertionError("psfcamd: " + report)
 
     def wait_state(self, client, states, timeout=20.0):
         deadline = time.monotonic() + timeout

@@ -67,7 +67,9 @@ class Daemon {
   Counters& counters() { return counters_; }
   EventBus& events() { return events_; }
   StateMachine& state() { return state_; }
-  std::size_t& clients() { return clients_; }
+  // Connected clients, as the server's connection gate counts them (set from the io threads).
+  std::size_t clients() const { return clients_.load(); }
+  void set_clients(std::size_t n) { clients_.store(n); }
 
  private:
   nlohmann::json dispatch(const std::string& method, const nlohmann::json& params, ClientInfo& client);
@@ -86,6 +88,7 @@ class Daemon {
   nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params,
                               std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);
+  void refuse_during_capture(const std::string& method) const;
   void monitor_devices();
   void on_state(State from, State to, const std::string& reason);
 
@@ -97,7 +100,11 @@ class Daemon {
   Counters counters_;
   std::unique_ptr<Jobs> jobs_;
   RequestPool pool_{2};
-  std::mutex device_m_;  // serialises device access between requests and the capture lane
+  // Held by every request that commands a device (device.set, aperture.upload/select) across its
+  // "no capture is queued or running" check and the command, and by capture.start across its
+  // checks and the job's submission: a capture owns the devices from its submission to its end,
+  // and no client command reaches them meanwhile. Never held across a capture or by the monitor.
+  std::mutex device_m_;
   std::string active_session_;
   std::string fault_device_;
   std::mutex continue_m_;
@@ -108,7 +115,7 @@ class Daemon {
   std::atomic<bool> stopping_{false};
   std::function<void()> on_shutdown_;
   double started_s_ = 0;
-  std::size_t clients_ = 0;
+  std::atomic<std::size_t> clients_{0};
   std::mutex session_m_;
   nlohmann::json last_trigger_latency_;  // from the last capture's probe (guarded by session_m_)
 };

@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <functional>
@@ -59,6 +60,8 @@ class Jobs {
   void update(Job& job, double progress, const std::string& stage);
   void set_session(Job& job, const std::string& session);
   nlohmann::json snapshot(const Job& job) const;
+  // The job's snapshot once it has a session or has ended, or when `timeout` passes first.
+  nlohmann::json wait_for_session(const Job& job, std::chrono::milliseconds timeout) const;
 
  private:
   struct Lane {
@@ -70,7 +73,8 @@ class Jobs {
   nlohmann::json snapshot_locked(const Job& job) const;
 
   mutable std::mutex m_;
-  std::condition_variable cv_;
+  std::condition_variable cv_;               // a job was queued or cancelled, or the lanes stop
+  mutable std::condition_variable seen_cv_;  // a job got its session or ended
   std::map<std::string, Lane> lanes_;
   std::map<std::string, std::shared_ptr<Job>> jobs_;
   std::deque<std::string> finished_order_;
