@@ -69,6 +69,8 @@ class ConcurrentClients(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.d = Daemon().start(timeout=60)
+        with cls.d.client() as c:  # a pattern in the slot the loops select
+            c.call("aperture.upload", {"slot": 0, "pattern": "circular"})
 
     @classmethod
     def tearDownClass(cls):
