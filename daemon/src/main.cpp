@@ -10,6 +10,7 @@
 #include <csignal>
 #include <cstdlib>
 #include <iostream>
+#include <opencv2/core/utility.hpp>
 #include <thread>
 
 #include "psfcam/config/config.hpp"
@@ -108,6 +109,13 @@ int main(int argc, char** argv) {
     return 2;
   }
   spdlog::set_level(spdlog::level::from_str(cfg.log_level));
+#if defined(__SANITIZE_THREAD__)
+  // OpenCV's parallel loops run on its TBB pool, which synchronises in code ThreadSanitizer does
+  // not see (every loop would be reported). Under TSan they run on the calling thread: the
+  // daemon's own threads are what the tsan build checks.
+  cv::setNumThreads(0);
+  spdlog::info("ThreadSanitizer build: OpenCV's parallel loops run sequentially");
+#endif
 
   sigset_t set;
   sigemptyset(&set);

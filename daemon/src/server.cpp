@@ -455,9 +455,12 @@ struct Server::Impl {
   Daemon& daemon;
   const config::DaemonConfig& cfg;
   asio::io_context io;
+  // The acceptors' and the tick's handlers, and stop(), run on this strand: the io_context has two
+  // threads, and an acceptor closed on one while the other starts its next accept is a data race.
+  asio::strand<asio::io_context::executor_type> control{io.get_executor()};
   asio::local::stream_protocol::acceptor unix_acceptor{io};
   asio::ip::tcp::acceptor tcp_acceptor{io};
-  asio::steady_timer tick{io};
+  asio::steady_timer tick{control};
   std::function<void()> on_tick;
   std::atomic<std::uint64_t> next_id{1};
   Gate gate;
@@ -467,21 +470,23 @@ struct Server::Impl {
       : daemon(d), cfg(c), gate(c, [&d](int n) { d.set_clients(static_cast<std::size_t>(n)); }) {}
 
   void accept_unix() {
-    unix_acceptor.async_accept([this](std::error_code ec, asio::local::stream_protocol::socket s) {
-      if (!ec) adopt(stream_protocol::socket(std::move(s)), Gate::Kind::unix_socket, "");
-      if (unix_acceptor.is_open()) accept_unix();
-    });
+    unix_acceptor.async_accept(
+        asio::bind_executor(control, [this](std::error_code ec, asio::local::stream_protocol::socket s) {
+          if (!ec) adopt(stream_protocol::socket(std::move(s)), Gate::Kind::unix_socket, "");
+          if (unix_acceptor.is_open()) accept_unix();
+        }));
   }
   void accept_tcp() {
-    tcp_acceptor.async_accept([this](std::error_code ec, asio::ip::tcp::socket s) {
-      if (!ec) {
-        std::error_code pec;
-        const auto peer = s.remote_endpoint(pec);
-        const std::string address = pec ? "?" : peer.address().to_string();
-        adopt(stream_protocol::socket(std::move(s)), Gate::Kind::tcp, address);
-      }
-      if (tcp_acceptor.is_open()) accept_tcp();
-    });
+    tcp_acceptor.async_accept(
+        asio::bind_executor(control, [this](std::error_code ec, asio::ip::tcp::socket s) {
+          if (!ec) {
+            std::error_code pec;
+            const auto peer = s.remote_endpoint(pec);
+            const std::string address = pec ? "?" : peer.address().to_string();
+            adopt(stream_protocol::socket(std::move(s)), Gate::Kind::tcp, address);
+          }
+          if (tcp_acceptor.is_open()) accept_tcp();
+        }));
   }
   void adopt(stream_protocol::socket s, Gate::Kind kind, const std::string& address) {
     auto conn = std::make_shared<Connection>(std::move(s), daemon, next_id++, gate, kind, address);
@@ -567,7 +572,7 @@ void Server::run(std::function<void()> on_tick) {
 }
 
 void Server::stop() {
-  asio::post(impl_->io, [this] {
+  asio::post(impl_->control, [this] {
     std::error_code ec;
     impl_->unix_acceptor.close(ec);
     impl_->tcp_acceptor.close(ec);

@@ -114,7 +114,7 @@ class Daemon:
                 log = f.read().decode(errors="replace")
         except OSError:
             log = ""
-        report = next((l for l in log.splitlines() if "ThreadSanitizer" in l), None)
+        report = next((l for l in log.splitlines() if "WARNING: ThreadSanitizer:" in l), None)
         shutil.rmtree(self.dir, ignore_errors=True)
         if report:
             raise AssertionError("psfcamd: " + report)
