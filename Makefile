@@ -1,5 +1,6 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval package clean format
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval package clean format \
+	format-check tidy
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -13,8 +14,9 @@ FUZZ_SECONDS ?= 60
 # Unit suites run under ASan+UBSan in CI: the daemon core, its I/O and protocol, optics and the
 # hardware backends (the numerical pipeline suites run in the default build only, to keep CI short).
 ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw
-# Unit suites run under ThreadSanitizer: the daemon core and the protocol.
-TSAN_UNITS = unit_proto unit_daemon
+# Under ThreadSanitizer: the daemon's and the protocol's unit suites, and psfcamd for the system
+# tests the tsan test preset selects (the concurrency stress test among them).
+TSAN_TARGETS = unit_proto unit_daemon psfcamd
 
 all: build
 
@@ -39,14 +41,15 @@ demo-run: configure
 	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
 	scripts/demo.sh build/default
 
-# Under CI (CI=true) the unit tests also run under ASan+UBSan and each fuzzer runs FUZZ_SECONDS.
+# Under CI (CI=true) the unit tests also run under ASan+UBSan, the daemon's under TSan, and each
+# fuzzer runs FUZZ_SECONDS.
 test:
 	@$(call TIMED,test-run,test)
 
 test-run: build
 	ctest --preset default
 ifeq ($(CI),true)
-	$(MAKE) test-asan fuzz
+	$(MAKE) test-asan test-tsan fuzz
 endif
 
 test-asan: deps
@@ -56,7 +59,7 @@ test-asan: deps
 
 test-tsan: deps
 	$(CMAKE_CONFIGURE) tsan
-	cmake --build --preset tsan -j $(JOBS) --target $(TSAN_UNITS)
+	cmake --build --preset tsan -j $(JOBS) --target $(TSAN_TARGETS)
 	ctest --preset tsan
 
 fuzz: deps
@@ -80,6 +83,16 @@ package: configure
 
 format:
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i
+
+# Fails when a tracked C++ file differs from the house style (.clang-format); changes nothing.
+format-check:
+	git ls-files '*.cpp' '*.hpp' | xargs clang-format --dry-run --Werror
+
+# clang-tidy (.clang-tidy) over the daemon's sources, from the default build's compile commands.
+# Minutes on two cores: on demand, not part of `make test`.
+tidy: configure
+	git ls-files 'daemon/src/*.cpp' 'daemon/src/sync/*.cpp' | \
+		xargs -P $(JOBS) -n 4 clang-tidy -p build/default --quiet --warnings-as-errors='*'
 
 clean:
 	rm -rf build
