@@ -2,6 +2,8 @@
 
 #include <chrono>
 
+#include "psfcam/pipeline/allocator.hpp"
+
 namespace psfcam::daemon {
 
 using proto::ErrorCode;
@@ -104,6 +106,7 @@ void Jobs::run_lane(const std::string& name) {
         final_state = JobState::failed;
         error = {{"code", static_cast<int>(ErrorCode::internal_error)}, {"message", e.what()}, {"data", nlohmann::json::object()}};
       }
+      release_if_alone(name);
       std::lock_guard lk(m_);
       job->state = final_state;
       job->result = result;
@@ -129,6 +132,18 @@ void Jobs::run_lane(const std::string& name) {
       if (lanes_.at(name).queue.empty()) return;
     }
   }
+}
+
+// The image buffers a job freed go back to the kernel before it is reported finished, so the
+// daemon's resident size between jobs is what it holds, not its last job's peak. Skipped while
+// another lane runs a job, which may still reuse them.
+void Jobs::release_if_alone(const std::string& name) {
+  {
+    std::lock_guard lk(m_);
+    for (const auto& [other, lane] : lanes_)
+      if (other != name && lane.running) return;
+  }
+  pipeline::release_freed_buffers();
 }
 
 nlohmann::json Jobs::snapshot_locked(const Job& j) const {

@@ -67,6 +67,7 @@ int main(int argc, char** argv) {
   // 0750 folders), whatever umask the daemon was started with.
   ::umask(0027);
   psfcam::pipeline::keep_freed_buffers();
+  psfcam::pipeline::use_one_heap_arena();
   CLI::App app{"psfcamd: PSF-engineered camera rig daemon"};
   std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, http, log_level;
   app.add_option("--config", config_file, "daemon config file (JSON)")->capture_default_str();
@@ -128,6 +129,7 @@ int main(int argc, char** argv) {
   try {
     psfcam::daemon::Daemon daemon(cfg);
     daemon.start();
+    psfcam::pipeline::release_freed_buffers();  // the rig's start-up temporaries (the simulator's scene)
     psfcam::daemon::Server server(daemon, cfg);
     server.listen(psfcam::daemon::service::listen_fd());
     daemon.set_shutdown_handler([&server] { server.stop(); });

@@ -2,8 +2,10 @@
 
 #include <gtest/gtest.h>
 
+#include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <opencv2/core.hpp>
 
 #if defined(__GLIBC__)
 #include <malloc.h>
@@ -24,7 +26,17 @@ constexpr bool kSanitizedHeap = false;
 constexpr bool kSanitizedHeap = false;
 #endif
 
-TEST(Allocator, AFreedFrameSizedBufferStaysInTheHeapForReuse) {
+constexpr std::size_t kHugePage = std::size_t(2) << 20;
+
+// A Mat from the pool (whatever the process default is).
+cv::Mat pooled(int rows, int cols, int type) {
+  cv::Mat m;
+  m.allocator = image_buffer_allocator();
+  m.create(rows, cols, type);
+  return m;
+}
+
+TEST(Allocator, AFreedFrameSizedBufferStaysInTheHeapUntilReleased) {
 #if !defined(__GLIBC__)
   GTEST_SKIP() << "glibc only";
 #else
@@ -37,9 +49,85 @@ TEST(Allocator, AFreedFrameSizedBufferStaysInTheHeapForReuse) {
   ASSERT_NE(p, nullptr);
   std::memset(p, 1, kBytes);
   std::free(p);
-  const struct mallinfo2 info = mallinfo2();
-  EXPECT_GE(info.fordblks, kBytes);  // kept as free heap, not returned
+  EXPECT_GE(mallinfo2().fordblks, kBytes);  // kept as free heap, not returned
+  release_freed_buffers();
+  EXPECT_LT(mallinfo2().keepcost, kBytes);  // the main arena's free top went back to the kernel
 #endif
+}
+
+TEST(Allocator, KeepFreedBuffersMakesThePoolOpenCvsDefault) {
+  if (kSanitizedHeap) GTEST_SKIP() << "under the sanitizer OpenCV keeps its own allocator";
+  keep_freed_buffers();
+  EXPECT_EQ(cv::Mat::getDefaultAllocator(), image_buffer_allocator());
+}
+
+TEST(Allocator, AFreedImageBufferServesTheNextMatOfTheSameSize) {
+  release_freed_buffers();
+  const ImageBufferPoolStats before = image_buffer_pool_stats();
+  const void* first = nullptr;
+  {
+    cv::Mat a = pooled(1024, 1280, CV_32F);
+    first = a.data;
+    a.setTo(1.0f);
+  }
+  EXPECT_GE(image_buffer_pool_stats().pooled_bytes, std::size_t(1280 * 1024 * 4));
+  cv::Mat b = pooled(1024, 1280, CV_32F);
+  EXPECT_EQ(static_cast<const void*>(b.data), first);
+  const ImageBufferPoolStats after = image_buffer_pool_stats();
+  EXPECT_EQ(after.reused, before.reused + 1);
+  EXPECT_EQ(after.mapped, before.mapped + 1);
+}
+
+TEST(Allocator, ImageBuffersStartOnAHugePageBoundary) {
+  cv::Mat a = pooled(1024, 1280, CV_32F), b = pooled(512, 1280, CV_16U);
+  EXPECT_EQ(reinterpret_cast<std::uintptr_t>(a.data) % kHugePage, 0u);
+  EXPECT_EQ(reinterpret_cast<std::uintptr_t>(b.data) % kHugePage, 0u);
+}
+
+TEST(Allocator, MatsUnderAMegabyteComeFromOpenCvsOwnAllocator) {
+  const ImageBufferPoolStats before = image_buffer_pool_stats();
+  cv::Mat small = pooled(256, 320, CV_32F);  // 320 KB
+  small.setTo(2.0f);
+  const ImageBufferPoolStats after = image_buffer_pool_stats();
+  EXPECT_EQ(after.mapped, before.mapped);
+  EXPECT_EQ(after.reused, before.reused);
+  EXPECT_EQ(after.live_bytes, before.live_bytes);
+}
+
+TEST(Allocator, APoolMissUnmapsAtLeastAsMuchPooledMemoryAsItMaps) {
+  release_freed_buffers();
+  { cv::Mat a = pooled(1024, 1280, CV_32F), b = pooled(1024, 1280, CV_32F), c = pooled(1024, 1280, CV_32F); }
+  const ImageBufferPoolStats before = image_buffer_pool_stats();
+  ASSERT_GT(before.pooled_bytes, 0u);
+  cv::Mat other = pooled(2048, 2048, CV_32F);  // 16 MB: no pooled block of its size
+  const ImageBufferPoolStats after = image_buffer_pool_stats();
+  EXPECT_EQ(after.mapped, before.mapped + 1);
+  EXPECT_LE(after.live_bytes + after.pooled_bytes, before.live_bytes + before.pooled_bytes);
+}
+
+TEST(Allocator, ReleaseReturnsEveryPooledBufferAndKeepsLiveOnes) {
+  cv::Mat live = pooled(1024, 1280, CV_32F);
+  live.setTo(3.0f);
+  { cv::Mat gone = pooled(1024, 1280, CV_8U); }
+  ASSERT_GT(image_buffer_pool_stats().pooled_bytes, 0u);
+  release_freed_buffers();
+  const ImageBufferPoolStats s = image_buffer_pool_stats();
+  EXPECT_EQ(s.pooled_bytes, 0u);
+  EXPECT_GE(s.live_bytes, live.total() * live.elemSize());
+  EXPECT_EQ(cv::countNonZero(live != 3.0f), 0);
+}
+
+TEST(Allocator, AFrameMapsWholeHugePagesAndASmallRestInPages) {
+  // 5 MB (1280×1024 float): its 1 MB rest takes a third huge page; 6.1 MB keeps its 0.1 MB rest
+  // in 4 KB pages.
+  release_freed_buffers();
+  const std::size_t base = image_buffer_pool_stats().live_bytes;
+  {
+    cv::Mat frame = pooled(1024, 1280, CV_32F);
+    EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, 3 * kHugePage);
+  }
+  cv::Mat wider = pooled(1024, 1560, CV_32F);  // 6 389 760 bytes
+  EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, 3 * kHugePage + 24 * 4096);
 }
 
 }  // namespace

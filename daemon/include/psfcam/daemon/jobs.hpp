@@ -70,6 +70,7 @@ class Jobs {
     std::thread worker;
   };
   void run_lane(const std::string& name);
+  void release_if_alone(const std::string& name);
   nlohmann::json snapshot_locked(const Job& job) const;
 
   mutable std::mutex m_;
