@@ -335,7 +335,10 @@ void Daemon::handle(const std::string& line, ClientInfo& client, Reply reply) {
     pool_.post(
         [this, r, shared] {
           (*shared)(answer(
-              *r, [&] { return file_request(r->method, proto::validate_params(r->method, r->params)); }));
+              *r, [&] {
+                ClientInfo no_client;  // pool handlers read files only, never the connection
+                return dispatch(r->method, proto::validate_params(r->method, r->params), no_client);
+              }));
         },
         [this, r, shared] {
           (*shared)(answer(*r, []() -> json {
@@ -358,7 +361,8 @@ void Daemon::handle(const std::string& line, ClientInfo& client, Reply reply) {
 }
 
 bool Daemon::runs_on_pool(const std::string& method) {
-  return method == "session.read" || method == "pipeline.refocus" || method == "aperture.evaluate";
+  const auto it = methods().find(method);
+  return it != methods().end() && it->second.on_pool;
 }
 
 // The reply line for a request whose result `work` computes, every error mapped to its code.
@@ -389,247 +393,317 @@ std::string Daemon::answer(const proto::Request& req, const std::function<json()
 
 void Daemon::client_disconnected(const ClientInfo& client) { events_.unsubscribe(client.id); }
 
-json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
-  if (m == "system.hello") {
-    if (client.tcp) {
-      if (cfg_.tcp_token.empty() || !proto::constant_time_equal(cfg_.tcp_token, p.value("token", ""))) {
-        ++client.failed_auth;
-        throw RpcError(ErrorCode::unauthorized, "missing or wrong token", {{"field", "params.token"}});
-      }
-      client.authenticated = true;
-      client.read_only = false;
-    }
-    client.name = p.value("client", "");
-    return {{"protocol", proto::kProtocolVersion},
-            {"daemon", "psfcamd"},
-            {"daemon_version", PSFCAM_VERSION},
-            {"capabilities", capabilities()},
-            {"limits", {{"max_message_bytes", cfg_.limits.max_message_bytes}, {"max_clients", cfg_.limits.max_clients},
-                        {"max_queued_jobs", cfg_.limits.max_queued_jobs}, {"max_frames_per_stack", cfg_.limits.max_frames_per_stack},
-                        {"min_free_disk_mb", cfg_.limits.min_free_disk_mb}}}};
-  }
-  if (m == "system.status") return status();
-  if (m == "system.shutdown") {
-    request_shutdown("system.shutdown from client " + (client.name.empty() ? std::to_string(client.id) : client.name));
-    return {{"stopping", true}};
-  }
-  if (m == "device.list") {
-    json out = json::array();
-    for (auto* d : devices()) out.push_back({{"name", d->name()}, {"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}});
-    return out;
-  }
-  if (m == "device.describe") return device(p["name"])->describe();
-  if (m == "device.get") return device(p["name"])->get();
-  if (m == "device.set") {
-    drivers::Device* d = device(p["name"]);
-    check_device_settings(rig_, *d, p["settings"]);
-    std::lock_guard dev(device_m_);  // no capture may start between the checks and the command
-    const State s = state_.state();
-    // Fault injection (mock rigs) is the one setting a running capture may receive.
-    const bool fault_injection = p["settings"].contains("inject_fault");
-    if (s != State::idle && s != State::fault && !fault_injection)
-      throw RpcError(ErrorCode::invalid_state, std::string("device.set is not allowed while ") + to_string(s),
-                     {{"state", to_string(s)}});
-    // A capture is queued or running before its state changes: refused too.
-    if (const auto job = jobs_->running_capture(); job && !fault_injection)
-      throw RpcError(ErrorCode::invalid_state,
-                     "device.set is not allowed while a capture is running (job " + job->id + ")",
-                     {{"state", "capturing"}, {"job", job->id}});
-    d->set(p["settings"]);
-    return d->get();
-  }
-  if (m == "capture.plan") {
-    const CaptureRequest req = parse_capture_request(p);
-    return plan_capture(req, cfg_, rig_, store_.free_mb());
-  }
-  if (m == "capture.start") {
-    const CaptureRequest req = parse_capture_request(p);
-    std::unique_lock dev(device_m_);  // the checks and the submission, against device commands
-    const State s = state_.state();
-    if (jobs_->capture_busy()) {
-      auto j = jobs_->running_capture();
-      throw RpcError(ErrorCode::busy, "a capture is already running (job " + j->id + ")", {{"job", j->id}});
-    }
-    if (s == State::fault)
-      throw RpcError(ErrorCode::invalid_state, "the daemon is in fault: " + state_.reason(), {{"state", "fault"}});
-    if (s != State::idle)
-      throw RpcError(ErrorCode::busy, std::string("the daemon is ") + to_string(s), {{"state", to_string(s)}});
-    // Refuse an infeasible plan now, not from the job: the client gets the reason in the reply.
-    const json plan = plan_capture(req, cfg_, rig_, store_.free_mb());
-    if (!plan["feasible"].get<bool>()) {
-      const auto& first = plan["violations"][0];
-      const std::string limit = first["limit"];
-      throw RpcError(limit == "max_frames_per_stack" || limit == "min_free_disk_mb" ? ErrorCode::limit_exceeded
-                                                                                    : ErrorCode::invalid_params,
-                     "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
-                     {{"limit", limit}, {"field", "params.params"}, {"violations", plan["violations"]}});
-    }
-    auto job = jobs_->submit("capture", "capture", [this, req](Job& j) { return capture_job(j, req); });
-    dev.unlock();
-    // Wait briefly for the session id so the reply can carry it.
-    const json snap = jobs_->wait_for_session(*job, std::chrono::seconds(1));
-    return {{"job", job->id}, {"session", snap["session"]}};
-  }
-  if (m == "capture.abort") {
-    auto job = jobs_->running_capture();
-    if (!job) {
-      if (state_.state() != State::idle && state_.state() != State::fault) state_.transition(State::idle, "aborted");
-      return {{"aborted", false}, {"job", nullptr}};
-    }
-    jobs_->cancel(job->id);
-    {
-      std::lock_guard lk(continue_m_);
-      continue_cv_.notify_all();
-    }
-    return {{"aborted", true}, {"job", job->id}};
-  }
-  if (m == "capture.continue") {
-    if (state_.state() != State::waiting_for_user)
-      throw RpcError(ErrorCode::invalid_state, std::string("nothing is waiting for the user (state ") + to_string(state_.state()) + ")",
-                     {{"state", to_string(state_.state())}});
-    {
-      std::lock_guard lk(continue_m_);
-      continue_flag_ = true;
-    }
-    continue_cv_.notify_all();
-    auto job = jobs_->running_capture();
-    return {{"continued", true}, {"job", job ? json(job->id) : json()}};
-  }
-  if (m == "job.status") return jobs_->status(p["job"]);
-  if (m == "job.list") return jobs_->list();
-  if (m == "job.cancel") {
-    const bool c = jobs_->cancel(p["job"]);
-    std::lock_guard lk(continue_m_);
-    continue_cv_.notify_all();
-    return {{"cancelled", c}};
-  }
-  if (m == "events.subscribe") {
-    std::set<std::string> kinds;
-    if (p.contains("events"))
-      for (const auto& k : p["events"]) kinds.insert(k.get<std::string>());
-    else
-      kinds = EventBus::kinds();
-    events_.subscribe(client.id, kinds, client.sink);
-    return {{"subscribed", kinds}};
-  }
-  if (m == "session.list") return store_.list(p["limit"].get<std::size_t>());
-  if (m == "session.describe") return store_.describe(p["session"]);
-  if (m == "session.delete") {
-    std::string active;
-    {
-      std::lock_guard lk(session_m_);
-      active = active_session_;
-    }
-    store_.remove(p["session"], active);
-    return {{"deleted", true}};
-  }
-  if (m == "pipeline.run") {
-    const std::string id = p["session"];
-    const fs::path dir = store_.path_of(id);
-    const json meta = store_.read_meta(id);
-    const std::string mode = meta.value("mode", "");
-    const json params = p.value("params", json::object());
-    check_pipeline_cost(mode, dir, params);
-    auto job = jobs_->submit(
-        "pipeline", "compute",
-        [this, mode, dir, id, params](Job& j) {
-          return processing_job(j, mode, id, dir.string(), params, nullptr);
-        },
-        id);
-    return {{"job", job->id}};
-  }
-  if (m == "aperture.upload") {
-    if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
-    const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
-                                                : resolve_pattern(p["pattern"], cfg_, "params.pattern");
-    if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
-    std::lock_guard dev(device_m_);
-    refuse_during_capture(m);
-    rig_.aperture->upload(p["slot"], pat);
-    return {{"slot", p["slot"]}, {"size", pat.rows}};
-  }
-  if (m == "aperture.select") {
-    if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
-    std::lock_guard dev(device_m_);
-    refuse_during_capture(m);
-    const auto t = rig_.aperture->select(p["slot"]);
-    return {{"slot", p["slot"]}, {"stable_at_ns", t}};
-  }
-  if (m == "aperture.optimize") {
-    json q = p;
-    check_optimize_budget(q);
-    if (q.contains("out")) {
-      const std::string name = q["out"];
-      if (!valid_out_name(name))
-        throw RpcError(
-            ErrorCode::invalid_params,
-            "params.out: expected a plain name of letters, digits, '.', '_' or '-' (at most 64, starting "
-            "with a letter or digit), stored under the data dir's apertures/",
-            {{"field", "params.out"}});
-      store_.ensure_dir("apertures");
-      q["out"] = (store_.root() / "apertures" / (name + ".json")).string();
-    }
-    auto job = jobs_->submit("aperture.optimize", "compute", [this, q](Job& j) {
-      try {
-        return pipeline::optimize_aperture(
-            q,
-            [this, &j](double f, const json& info) {
-              jobs_->update(j, f, "generation " + std::to_string(info.value("generation", 0)));
-              events_.publish("progress", {{"job", j.id}, {"kind", j.kind}, {"stage", "optimizing"}, {"fraction", f},
-                                           {"best", info.value("best", json())}});
-            },
-            &j.cancel);
-      } catch (const pipeline::PipelineError& e) {
-        throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
-      }
-    });
-    return {{"job", job->id}};
-  }
-  throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
+// The methods: one handler each, keyed by the name proto/schema/methods.json gives it (a unit test
+// checks that the two lists are the same). `on_pool`: the handler reads client-named files and runs
+// on the request pool, never on a socket thread (a slow disk holds up only the connection that asked).
+const std::map<std::string, Daemon::Method>& Daemon::methods() {
+  static const std::map<std::string, Method> table = {
+      {"system.hello", {&Daemon::m_system_hello, false}},
+      {"system.status", {&Daemon::m_system_status, false}},
+      {"system.shutdown", {&Daemon::m_system_shutdown, false}},
+      {"device.list", {&Daemon::m_device_list, false}},
+      {"device.describe", {&Daemon::m_device_describe, false}},
+      {"device.get", {&Daemon::m_device_get, false}},
+      {"device.set", {&Daemon::m_device_set, false}},
+      {"capture.plan", {&Daemon::m_capture_plan, false}},
+      {"capture.start", {&Daemon::m_capture_start, false}},
+      {"capture.abort", {&Daemon::m_capture_abort, false}},
+      {"capture.continue", {&Daemon::m_capture_continue, false}},
+      {"job.status", {&Daemon::m_job_status, false}},
+      {"job.list", {&Daemon::m_job_list, false}},
+      {"job.cancel", {&Daemon::m_job_cancel, false}},
+      {"events.subscribe", {&Daemon::m_events_subscribe, false}},
+      {"session.list", {&Daemon::m_session_list, false}},
+      {"session.describe", {&Daemon::m_session_describe, false}},
+      {"session.delete", {&Daemon::m_session_delete, false}},
+      {"pipeline.run", {&Daemon::m_pipeline_run, false}},
+      {"aperture.upload", {&Daemon::m_aperture_upload, false}},
+      {"aperture.select", {&Daemon::m_aperture_select, false}},
+      {"aperture.optimize", {&Daemon::m_aperture_optimize, false}},
+      {"session.read", {&Daemon::m_session_read, true}},
+      {"pipeline.refocus", {&Daemon::m_pipeline_refocus, true}},
+      {"aperture.evaluate", {&Daemon::m_aperture_evaluate, true}},
+  };
+  return table;
 }
 
-// The requests that read client-named files, run on the request pool (runs_on_pool), never on a
-// socket thread: a slow disk or a large read holds up only the connection that asked.
-json Daemon::file_request(const std::string& m, const json& p) {
-  if (m == "session.read")
-    return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(),
-                       p["length"].get<std::size_t>());
-  if (m == "pipeline.refocus") {
-    const fs::path dir = store_.path_of(p["session"]);
-    if (!fs::exists(dir / "index.tif"))
-      throw RpcError(ErrorCode::not_found,
-                     "session has no index.tif: run pipeline.run on this sweep session first",
-                     {{"field", "params.session"}});
-    check_job_bytes("pipeline.refocus", image_read_cost(tiff_shape_or_empty(dir / "index.tif")),
-                    cfg_.limits.max_job_bytes, "params.session");
-    const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
-    const json meta = read_json_file(dir / "meta.json");
-    const int frames = static_cast<int>(meta.value("frames", json::array()).size());
-    const int current = p.contains("current") ? p["current"].get<int>() : std::max(0, frames / 2);
+json Daemon::dispatch(const std::string& m, const json& p, ClientInfo& client) {
+  const auto it = methods().find(m);
+  if (it == methods().end())
+    throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
+  return (this->*it->second.handler)(p, client);
+}
+
+json Daemon::m_system_hello(const json& p, ClientInfo& client) {
+  if (client.tcp) {
+    if (cfg_.tcp_token.empty() || !proto::constant_time_equal(cfg_.tcp_token, p.value("token", ""))) {
+      ++client.failed_auth;
+      throw RpcError(ErrorCode::unauthorized, "missing or wrong token", {{"field", "params.token"}});
+    }
+    client.authenticated = true;
+    client.read_only = false;
+  }
+  client.name = p.value("client", "");
+  return {{"protocol", proto::kProtocolVersion},
+          {"daemon", "psfcamd"},
+          {"daemon_version", PSFCAM_VERSION},
+          {"capabilities", capabilities()},
+          {"limits", {{"max_message_bytes", cfg_.limits.max_message_bytes}, {"max_clients", cfg_.limits.max_clients},
+                      {"max_queued_jobs", cfg_.limits.max_queued_jobs}, {"max_frames_per_stack", cfg_.limits.max_frames_per_stack},
+                      {"min_free_disk_mb", cfg_.limits.min_free_disk_mb}}}};
+}
+
+json Daemon::m_system_status(const json& /*p*/, ClientInfo& /*client*/) {
+  return status();
+}
+
+json Daemon::m_system_shutdown(const json& /*p*/, ClientInfo& client) {
+  request_shutdown("system.shutdown from client " + (client.name.empty() ? std::to_string(client.id) : client.name));
+  return {{"stopping", true}};
+}
+
+json Daemon::m_device_list(const json& /*p*/, ClientInfo& /*client*/) {
+  json out = json::array();
+  for (auto* d : devices()) out.push_back({{"name", d->name()}, {"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}});
+  return out;
+}
+
+json Daemon::m_device_describe(const json& p, ClientInfo& /*client*/) {
+  return device(p["name"])->describe();
+}
+
+json Daemon::m_device_get(const json& p, ClientInfo& /*client*/) {
+  return device(p["name"])->get();
+}
+
+json Daemon::m_device_set(const json& p, ClientInfo& /*client*/) {
+  drivers::Device* d = device(p["name"]);
+  check_device_settings(rig_, *d, p["settings"]);
+  std::lock_guard dev(device_m_);  // no capture may start between the checks and the command
+  const State s = state_.state();
+  // Fault injection (mock rigs) is the one setting a running capture may receive.
+  const bool fault_injection = p["settings"].contains("inject_fault");
+  if (s != State::idle && s != State::fault && !fault_injection)
+    throw RpcError(ErrorCode::invalid_state, std::string("device.set is not allowed while ") + to_string(s),
+                   {{"state", to_string(s)}});
+  // A capture is queued or running before its state changes: refused too.
+  if (const auto job = jobs_->running_capture(); job && !fault_injection)
+    throw RpcError(ErrorCode::invalid_state,
+                   "device.set is not allowed while a capture is running (job " + job->id + ")",
+                   {{"state", "capturing"}, {"job", job->id}});
+  d->set(p["settings"]);
+  return d->get();
+}
+
+json Daemon::m_capture_plan(const json& p, ClientInfo& /*client*/) {
+  const CaptureRequest req = parse_capture_request(p);
+  return plan_capture(req, cfg_, rig_, store_.free_mb());
+}
+
+json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
+  const CaptureRequest req = parse_capture_request(p);
+  std::unique_lock dev(device_m_);  // the checks and the submission, against device commands
+  const State s = state_.state();
+  if (jobs_->capture_busy()) {
+    auto j = jobs_->running_capture();
+    throw RpcError(ErrorCode::busy, "a capture is already running (job " + j->id + ")", {{"job", j->id}});
+  }
+  if (s == State::fault)
+    throw RpcError(ErrorCode::invalid_state, "the daemon is in fault: " + state_.reason(), {{"state", "fault"}});
+  if (s != State::idle)
+    throw RpcError(ErrorCode::busy, std::string("the daemon is ") + to_string(s), {{"state", to_string(s)}});
+  // Refuse an infeasible plan now, not from the job: the client gets the reason in the reply.
+  const json plan = plan_capture(req, cfg_, rig_, store_.free_mb());
+  if (!plan["feasible"].get<bool>()) {
+    const auto& first = plan["violations"][0];
+    const std::string limit = first["limit"];
+    throw RpcError(limit == "max_frames_per_stack" || limit == "min_free_disk_mb" ? ErrorCode::limit_exceeded
+                                                                                  : ErrorCode::invalid_params,
+                   "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+                   {{"limit", limit}, {"field", "params.params"}, {"violations", plan["violations"]}});
+  }
+  auto job = jobs_->submit("capture", "capture", [this, req](Job& j) { return capture_job(j, req); });
+  dev.unlock();
+  // Wait briefly for the session id so the reply can carry it.
+  const json snap = jobs_->wait_for_session(*job, std::chrono::seconds(1));
+  return {{"job", job->id}, {"session", snap["session"]}};
+}
+
+json Daemon::m_capture_abort(const json& /*p*/, ClientInfo& /*client*/) {
+  auto job = jobs_->running_capture();
+  if (!job) {
+    if (state_.state() != State::idle && state_.state() != State::fault) state_.transition(State::idle, "aborted");
+    return {{"aborted", false}, {"job", nullptr}};
+  }
+  jobs_->cancel(job->id);
+  {
+    std::lock_guard lk(continue_m_);
+    continue_cv_.notify_all();
+  }
+  return {{"aborted", true}, {"job", job->id}};
+}
+
+json Daemon::m_capture_continue(const json& /*p*/, ClientInfo& /*client*/) {
+  if (state_.state() != State::waiting_for_user)
+    throw RpcError(ErrorCode::invalid_state, std::string("nothing is waiting for the user (state ") + to_string(state_.state()) + ")",
+                   {{"state", to_string(state_.state())}});
+  {
+    std::lock_guard lk(continue_m_);
+    continue_flag_ = true;
+  }
+  continue_cv_.notify_all();
+  auto job = jobs_->running_capture();
+  return {{"continued", true}, {"job", job ? json(job->id) : json()}};
+}
+
+json Daemon::m_job_status(const json& p, ClientInfo& /*client*/) {
+  return jobs_->status(p["job"]);
+}
+
+json Daemon::m_job_list(const json& /*p*/, ClientInfo& /*client*/) {
+  return jobs_->list();
+}
+
+json Daemon::m_job_cancel(const json& p, ClientInfo& /*client*/) {
+  const bool c = jobs_->cancel(p["job"]);
+  std::lock_guard lk(continue_m_);
+  continue_cv_.notify_all();
+  return {{"cancelled", c}};
+}
+
+json Daemon::m_events_subscribe(const json& p, ClientInfo& client) {
+  std::set<std::string> kinds;
+  if (p.contains("events"))
+    for (const auto& k : p["events"]) kinds.insert(k.get<std::string>());
+  else
+    kinds = EventBus::kinds();
+  events_.subscribe(client.id, kinds, client.sink);
+  return {{"subscribed", kinds}};
+}
+
+json Daemon::m_session_list(const json& p, ClientInfo& /*client*/) {
+  return store_.list(p["limit"].get<std::size_t>());
+}
+
+json Daemon::m_session_describe(const json& p, ClientInfo& /*client*/) {
+  return store_.describe(p["session"]);
+}
+
+json Daemon::m_session_delete(const json& p, ClientInfo& /*client*/) {
+  std::string active;
+  {
+    std::lock_guard lk(session_m_);
+    active = active_session_;
+  }
+  store_.remove(p["session"], active);
+  return {{"deleted", true}};
+}
+
+json Daemon::m_pipeline_run(const json& p, ClientInfo& /*client*/) {
+  const std::string id = p["session"];
+  const fs::path dir = store_.path_of(id);
+  const json meta = store_.read_meta(id);
+  const std::string mode = meta.value("mode", "");
+  const json params = p.value("params", json::object());
+  check_pipeline_cost(mode, dir, params);
+  auto job = jobs_->submit(
+      "pipeline", "compute",
+      [this, mode, dir, id, params](Job& j) {
+        return processing_job(j, mode, id, dir.string(), params, nullptr);
+      },
+      id);
+  return {{"job", job->id}};
+}
+
+json Daemon::m_aperture_upload(const json& p, ClientInfo& /*client*/) {
+  if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+  const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
+                                              : resolve_pattern(p["pattern"], cfg_, "params.pattern");
+  if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
+  std::lock_guard dev(device_m_);
+  refuse_during_capture("aperture.upload");
+  rig_.aperture->upload(p["slot"], pat);
+  return {{"slot", p["slot"]}, {"size", pat.rows}};
+}
+
+json Daemon::m_aperture_select(const json& p, ClientInfo& /*client*/) {
+  if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+  std::lock_guard dev(device_m_);
+  refuse_during_capture("aperture.select");
+  const auto t = rig_.aperture->select(p["slot"]);
+  return {{"slot", p["slot"]}, {"stable_at_ns", t}};
+}
+
+json Daemon::m_aperture_optimize(const json& p, ClientInfo& /*client*/) {
+  json q = p;
+  check_optimize_budget(q);
+  if (q.contains("out")) {
+    const std::string name = q["out"];
+    if (!valid_out_name(name))
+      throw RpcError(
+          ErrorCode::invalid_params,
+          "params.out: expected a plain name of letters, digits, '.', '_' or '-' (at most 64, starting "
+          "with a letter or digit), stored under the data dir's apertures/",
+          {{"field", "params.out"}});
+    store_.ensure_dir("apertures");
+    q["out"] = (store_.root() / "apertures" / (name + ".json")).string();
+  }
+  auto job = jobs_->submit("aperture.optimize", "compute", [this, q](Job& j) {
     try {
-      const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
-      return {{"target", plan.target_frame}, {"frames", plan.frames}};
+      return pipeline::optimize_aperture(
+          q,
+          [this, &j](double f, const json& info) {
+            jobs_->update(j, f, "generation " + std::to_string(info.value("generation", 0)));
+            events_.publish("progress", {{"job", j.id}, {"kind", j.kind}, {"stage", "optimizing"}, {"fraction", f},
+                                         {"best", info.value("best", json())}});
+          },
+          &j.cancel);
     } catch (const pipeline::PipelineError& e) {
       throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
     }
+  });
+  return {{"job", job->id}};
+}
+
+json Daemon::m_session_read(const json& p, ClientInfo& /*client*/) {
+  return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(), p["length"].get<std::size_t>());
+}
+
+json Daemon::m_pipeline_refocus(const json& p, ClientInfo& /*client*/) {
+  const fs::path dir = store_.path_of(p["session"]);
+  if (!fs::exists(dir / "index.tif"))
+    throw RpcError(ErrorCode::not_found,
+                   "session has no index.tif: run pipeline.run on this sweep session first",
+                   {{"field", "params.session"}});
+  check_job_bytes("pipeline.refocus", image_read_cost(tiff_shape_or_empty(dir / "index.tif")),
+                  cfg_.limits.max_job_bytes, "params.session");
+  const cv::Mat index = imageio::read_tiff(dir / "index.tif").front();
+  const json meta = read_json_file(dir / "meta.json");
+  const int frames = static_cast<int>(meta.value("frames", json::array()).size());
+  const int current = p.contains("current") ? p["current"].get<int>() : std::max(0, frames / 2);
+  try {
+    const auto plan = pipeline::sweep::refocus_plan(index, current, p["x"], p["y"]);
+    return {{"target", plan.target_frame}, {"frames", plan.frames}};
+  } catch (const pipeline::PipelineError& e) {
+    throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
   }
-  if (m == "aperture.evaluate") {
-    std::vector<optics::AperturePattern> patterns;
-    JobCost cost;  // the patterns' float transmittances, counted as each is read (each is bounded)
-    for (std::size_t i = 0; i < p["patterns"].size(); ++i) {
-      const std::string field = "params.patterns[" + std::to_string(i) + "]";
-      patterns.push_back(load_pattern(p["patterns"][i], cfg_, field));
-      cost.bytes += patterns.back().transmittance.total() * sizeof(float);
-      cost.counts = {{"patterns", i + 1}};
-      check_job_bytes("aperture.evaluate", cost, cfg_.limits.max_job_bytes, field);
-    }
-    try {
-      return pipeline::evaluate_apertures(p, patterns);
-    } catch (const pipeline::PipelineError& e) {
-      throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
-    }
+}
+
+json Daemon::m_aperture_evaluate(const json& p, ClientInfo& /*client*/) {
+  std::vector<optics::AperturePattern> patterns;
+  JobCost cost;  // the patterns' float transmittances, counted as each is read (each is bounded)
+  for (std::size_t i = 0; i < p["patterns"].size(); ++i) {
+    const std::string field = "params.patterns[" + std::to_string(i) + "]";
+    patterns.push_back(load_pattern(p["patterns"][i], cfg_, field));
+    cost.bytes += patterns.back().transmittance.total() * sizeof(float);
+    cost.counts = {{"patterns", i + 1}};
+    check_job_bytes("aperture.evaluate", cost, cfg_.limits.max_job_bytes, field);
   }
-  throw RpcError(ErrorCode::method_not_found, "unknown method '" + m + "'", {{"method", m}});
+  try {
+    return pipeline::evaluate_apertures(p, patterns);
+  } catch (const pipeline::PipelineError& e) {
+    throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", params_field(e.field())}});
+  }
 }
 
 json Daemon::capture_job(Job& job, const CaptureRequest& req) {

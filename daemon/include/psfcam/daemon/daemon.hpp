@@ -7,6 +7,7 @@
 #include <atomic>
 #include <condition_variable>
 #include <functional>
+#include <map>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -53,6 +54,12 @@ class Daemon {
   using Reply = std::function<void(std::string)>;
   void handle(const std::string& line, ClientInfo& client, Reply reply);
   static bool runs_on_pool(const std::string& method);
+  // The method table: every method's handler, and whether it runs on the request pool.
+  struct Method {
+    nlohmann::json (Daemon::*handler)(const nlohmann::json& params, ClientInfo& client);
+    bool on_pool = false;
+  };
+  static const std::map<std::string, Method>& methods();
   void client_disconnected(const ClientInfo& client);
 
   // Set by system.shutdown (and SIGTERM through request_shutdown).
@@ -73,7 +80,32 @@ class Daemon {
 
  private:
   nlohmann::json dispatch(const std::string& method, const nlohmann::json& params, ClientInfo& client);
-  nlohmann::json file_request(const std::string& method, const nlohmann::json& params);
+  // One handler per method of methods.json (daemon.cpp's table).
+  nlohmann::json m_system_hello(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_system_status(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_system_shutdown(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_device_list(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_device_describe(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_device_get(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_device_set(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_capture_plan(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_capture_start(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_capture_abort(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_capture_continue(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_job_status(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_job_list(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_job_cancel(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_events_subscribe(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_session_list(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_session_describe(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_session_delete(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_pipeline_run(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_aperture_upload(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_aperture_select(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_aperture_optimize(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_session_read(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_pipeline_refocus(const nlohmann::json& params, ClientInfo& client);
+  nlohmann::json m_aperture_evaluate(const nlohmann::json& params, ClientInfo& client);
   std::string answer(const proto::Request& req, const std::function<nlohmann::json()>& work);
   nlohmann::json status();
   void check_pipeline_cost(const std::string& mode, const std::filesystem::path& dir,
