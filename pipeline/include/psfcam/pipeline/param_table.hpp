@@ -121,6 +121,20 @@ class ParamTable {
     throw PipelineError("params." + key, "unknown " + mode_ + " parameter '" + key + "' (known: " + keys() + ")");
   }
   void set(P& p, const Param<P>& e, const nlohmann::json& v) const;
+  // The defaults as JSON. GCC 12 at -O3 reports the default object's strings as maybe used
+  // uninitialised when it is destroyed (a false positive, in the inlined std::string destructor,
+  // that -Werror would make a failure of the Release build); the warning is off here only.
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+  nlohmann::json default_json() const {
+    const P p{};
+    return to_json(p);
+  }
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
 
   std::string mode_;
   std::vector<Param<P>> params_;
@@ -162,7 +176,7 @@ void ParamTable<P>::set(P& p, const Param<P>& e, const nlohmann::json& v) const 
 
 template <class P>
 nlohmann::json ParamTable<P>::schema() const {
-  const nlohmann::json defaults = to_json(P{});
+  const nlohmann::json defaults = default_json();
   nlohmann::json out = nlohmann::json::object();
   for (const auto& e : params_) {
     nlohmann::json s = {{"default", defaults[e.key]}, {"description", e.doc}};
@@ -188,7 +202,7 @@ nlohmann::json ParamTable<P>::schema() const {
 
 template <class P>
 std::string ParamTable<P>::markdown() const {
-  const nlohmann::json defaults = to_json(P{});
+  const nlohmann::json defaults = default_json();
   std::string out = "| key | default | unit | allowed | meaning |\n|---|---|---|---|---|\n";
   for (const auto& e : params_) {
     const bool text = std::holds_alternative<std::string& (*)(P&)>(e.ref);
