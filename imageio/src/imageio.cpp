@@ -149,6 +149,39 @@ void write_tiff(const fs::path& path, const std::vector<cv::Mat>& pages, const s
   commit_rename(tmp, path);
 }
 
+namespace {
+
+// A page's pixels into `page` (rows of TIFFScanlineSize bytes). Stripped pages are decoded strip by
+// strip straight into the image: TIFFReadScanline would decode each strip into libtiff's own buffer
+// and copy it out row by row (a tenth of a sweep's load time). Tiled pages keep the scanline path,
+// which refuses them with libtiff's message.
+void read_rows(TIFF* tif, const fs::path& path, cv::Mat& page, std::size_t index) {
+  g_tiff_error.clear();
+  const auto h = static_cast<uint32_t>(page.rows);
+  const auto line = static_cast<tmsize_t>(page.step[0]);
+  uint32_t rows_per_strip = 0;
+  if (!TIFFIsTiled(tif) && TIFFGetFieldDefaulted(tif, TIFFTAG_ROWSPERSTRIP, &rows_per_strip) && rows_per_strip > 0) {
+    const uint32_t rps = std::min(rows_per_strip, h);
+    const uint32_t strips = (h + rps - 1) / rps;
+    if (TIFFNumberOfStrips(tif) == strips) {
+      for (uint32_t s = 0; s < strips; ++s) {
+        const uint32_t y0 = s * rps, rows = std::min(rps, h - y0);
+        const tmsize_t want = static_cast<tmsize_t>(rows) * line;
+        if (TIFFReadEncodedStrip(tif, s, page.ptr(static_cast<int>(y0)), want) != want)
+          throw ImageIoError(path, "page " + std::to_string(index) + " row " + std::to_string(y0) + ": " +
+                                       (g_tiff_error.empty() ? std::string("strip shorter than its rows") : g_tiff_error));
+      }
+      return;
+    }
+  }
+  for (uint32_t y = 0; y < h; ++y) {
+    if (TIFFReadScanline(tif, page.ptr(static_cast<int>(y)), y, 0) < 0)
+      throw ImageIoError(path, "page " + std::to_string(index) + " row " + std::to_string(y) + ": " + g_tiff_error);
+  }
+}
+
+}  // namespace
+
 std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
   if (!fs::exists(path)) throw ImageIoError(path, "no such file");
   TIFF* tif = TIFFOpen(path.c_str(), "r");
@@ -185,11 +218,7 @@ std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
       const tmsize_t line = TIFFScanlineSize(tif);
       if (line != static_cast<tmsize_t>(page.step[0]))
         throw ImageIoError(path, "page " + std::to_string(pages.size()) + " has an unexpected row layout");
-      for (uint32_t y = 0; y < h; ++y) {
-        if (TIFFReadScanline(tif, page.ptr(static_cast<int>(y)), y, 0) < 0)
-          throw ImageIoError(path, "page " + std::to_string(pages.size()) + " row " + std::to_string(y) +
-                                       ": " + g_tiff_error);
-      }
+      read_rows(tif, path, page, pages.size());
       if (photometric == PHOTOMETRIC_MINISWHITE && spp == 1 && depth != CV_32F) {
         cv::bitwise_not(page, page);
       }
