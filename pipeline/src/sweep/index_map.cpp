@@ -3,15 +3,16 @@
 #include "parallel_stripes.hpp"
 #include "stripe_argmin.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/guided_filter.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
 #include <opencv2/imgproc.hpp>
-#include <opencv2/ximgproc/edge_filter.hpp>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <optional>
 
 namespace psfcam::pipeline::sweep {
 
@@ -47,10 +48,8 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
     const int rows = st.end - st.begin, cols = size.width;
-    cv::Ptr<cv::ximgproc::GuidedFilter> guided;
-    if (guided_radius > 0)
-      guided = cv::ximgproc::createGuidedFilter(all_in_focus.rowRange(read), guided_radius, guided_eps);
-    cv::Mat smoothed;
+    std::optional<GreyGuidedFilter> guided;
+    if (guided_radius > 0) guided.emplace(all_in_focus.rowRange(read), guided_radius, guided_eps);
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
     cv::Mat hp_ref, hp, diff, cost;
     detail::StripeArgmin argmin(out, st, cols, true);
@@ -80,10 +79,7 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
         cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
         cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
       }
-      if (guided) {
-        guided->filter(cost, smoothed);
-        std::swap(cost, smoothed);
-      }
+      if (guided) guided->filter(cost, cost);
       argmin.add(i, cost, off);  // eq 6.15: running argmin over frames
     }
     argmin.finish(n);
