@@ -429,21 +429,44 @@ cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& in
   // Per pixel, Σ W^power over the frames within reach of the index and over all frames.
   cv::Mat near_den(index.size(), CV_32F, cv::Scalar(0)), all_den(index.size(), CV_32F, cv::Scalar(0));
   const float r = static_cast<float>(params.reach);
-  cv::Mat w, lap, scratch;
+  // The rounded index once, NaN (no index) far outside every frame's reach: the per-frame loop
+  // below is then branch-free arithmetic the compiler vectorises.
+  cv::Mat rounded(index.size(), CV_32F);
+  cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* e = index.ptr<float>(y);
+      float* q = rounded.ptr<float>(y);
+      for (int x = 0; x < index.cols; ++x) q[x] = std::isnan(e[x]) ? 1e9f : std::round(e[x]);
+    }
+  });
+  cv::Mat lap, mean_sq, mean;
   for (std::size_t i = 0; i < frames.size(); ++i) {
-    focus_weight(frames[i], params.d, w, lap, scratch, params.prefilter);
+    // eq 6.14's weight (focus_weight()) fused with the sums: E[L²] − E[L]² is formed in the loop.
+    high_pass(frames[i], lap, params.prefilter);
+    const cv::Size box(params.d, params.d);
+    cv::sqrBoxFilter(lap, mean_sq, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+    cv::boxFilter(lap, mean, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
     const float fi = static_cast<float>(i);
+    const int power = params.power;
     cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
       for (int y = range.start; y < range.end; ++y) {
-        const float* e = index.ptr<float>(y);
-        const float* wi = w.ptr<float>(y);
+        const float* q = rounded.ptr<float>(y);
+        const float* sq = mean_sq.ptr<float>(y);
+        const float* m = mean.ptr<float>(y);
         float* nd = near_den.ptr<float>(y);
         float* ad = all_den.ptr<float>(y);
-        for (int x = 0; x < index.cols; ++x) {
-          const float wp = powered(wi[x], params.power);
-          ad[x] += wp;
-          if (!(std::abs(fi - std::round(e[x])) <= r)) continue;  // NaN index: not taken
-          nd[x] += wp;
+        if (power == 2) {
+          for (int x = 0; x < index.cols; ++x) {
+            const float w = std::max(sq[x] - m[x] * m[x], 0.0f), wp = w * w;
+            ad[x] += wp;
+            nd[x] += std::abs(fi - q[x]) <= r ? wp : 0.0f;
+          }
+        } else {
+          for (int x = 0; x < index.cols; ++x) {
+            const float wp = powered(std::max(sq[x] - m[x] * m[x], 0.0f), power);
+            ad[x] += wp;
+            nd[x] += std::abs(fi - q[x]) <= r ? wp : 0.0f;
+          }
         }
       }
     });
