@@ -1,6 +1,10 @@
 # Shared compile settings for every psfcam target.
 add_library(psfcam_warnings INTERFACE)
 target_compile_options(psfcam_warnings INTERFACE -Wall -Wextra -Wpedantic)
+# sqrt, floor and the like need not set errno (no psfcam code reads it after a math call): without
+# this, GCC keeps every std::sqrt in a pixel loop as a scalar call with an error check, and the loop
+# is not vectorised. Results are unchanged (IEEE sqrt is exact either way; no reassociation).
+target_compile_options(psfcam_warnings INTERFACE -fno-math-errno)
 if(PSFCAM_WERROR)
   target_compile_options(psfcam_warnings INTERFACE -Werror)
 endif()
