@@ -182,11 +182,16 @@ void read_rows(TIFF* tif, const fs::path& path, cv::Mat& page, std::size_t index
 
 }  // namespace
 
-std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
+namespace {
+
+// Decodes the pages of `path` in order, handing each to `fn`; returns how many were handed over.
+// With `allow_truncated`, a decoding error after at least one page ends the file there.
+std::size_t for_each_tiff_page(const fs::path& path, bool allow_truncated,
+                               const std::function<void(std::size_t, cv::Mat&)>& fn) {
   if (!fs::exists(path)) throw ImageIoError(path, "no such file");
   TIFF* tif = TIFFOpen(path.c_str(), "r");
   if (!tif) throw ImageIoError(path, "not a readable TIFF: " + g_tiff_error);
-  std::vector<cv::Mat> pages;
+  std::size_t count = 0;
   try {
     do {
       uint32_t w = 0, h = 0;
@@ -199,7 +204,7 @@ std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
       TIFFGetFieldDefaulted(tif, TIFFTAG_PLANARCONFIG, &planar);
       TIFFGetFieldDefaulted(tif, TIFFTAG_PHOTOMETRIC, &photometric);
       if (w == 0 || h == 0 || w > 65536 || h > 65536)
-        throw ImageIoError(path, "page " + std::to_string(pages.size()) + " has invalid size");
+        throw ImageIoError(path, "page " + std::to_string(count) + " has invalid size");
       int depth = -1;
       if (bps == 8 && fmt == SAMPLEFORMAT_UINT) depth = CV_8U;
       if (bps == 16 && fmt == SAMPLEFORMAT_UINT) depth = CV_16U;
@@ -208,31 +213,46 @@ std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
         // Anything else (palette, 1-bit, planar, YCbCr...) goes through libtiff's RGBA reader.
         cv::Mat rgba(static_cast<int>(h), static_cast<int>(w), CV_8UC4);
         if (!TIFFReadRGBAImageOriented(tif, w, h, reinterpret_cast<uint32_t*>(rgba.data), ORIENTATION_TOPLEFT, 0))
-          throw ImageIoError(path, "page " + std::to_string(pages.size()) + ": " + g_tiff_error);
+          throw ImageIoError(path, "page " + std::to_string(count) + ": " + g_tiff_error);
         cv::Mat bgr;
         cv::cvtColor(rgba, bgr, cv::COLOR_RGBA2BGR);
-        pages.push_back(bgr);
+        fn(count++, bgr);
         continue;
       }
       cv::Mat page(static_cast<int>(h), static_cast<int>(w), CV_MAKETYPE(depth, spp));
       const tmsize_t line = TIFFScanlineSize(tif);
       if (line != static_cast<tmsize_t>(page.step[0]))
-        throw ImageIoError(path, "page " + std::to_string(pages.size()) + " has an unexpected row layout");
-      read_rows(tif, path, page, pages.size());
+        throw ImageIoError(path, "page " + std::to_string(count) + " has an unexpected row layout");
+      read_rows(tif, path, page, count);
       if (photometric == PHOTOMETRIC_MINISWHITE && spp == 1 && depth != CV_32F) {
         cv::bitwise_not(page, page);
       }
       if (spp == 3) cv::cvtColor(page, page, cv::COLOR_RGB2BGR);
       if (spp == 4) cv::cvtColor(page, page, cv::COLOR_RGBA2BGR);
-      pages.push_back(page);
+      fn(count++, page);
     } while (TIFFReadDirectory(tif));
   } catch (const ImageIoError&) {
     TIFFClose(tif);
-    if (allow_truncated && !pages.empty()) return pages;
+    if (allow_truncated && count > 0) return count;
+    throw;
+  } catch (...) {
+    TIFFClose(tif);
     throw;
   }
   TIFFClose(tif);
+  return count;
+}
+
+}  // namespace
+
+std::vector<cv::Mat> read_tiff(const fs::path& path, bool allow_truncated) {
+  std::vector<cv::Mat> pages;
+  for_each_tiff_page(path, allow_truncated, [&](std::size_t, cv::Mat& page) { pages.push_back(page); });
   return pages;
+}
+
+void read_tiff_pages(const fs::path& path, const std::function<void(std::size_t, cv::Mat&)>& page) {
+  for_each_tiff_page(path, false, page);
 }
 
 TiffShape tiff_shape(const fs::path& path) {

@@ -60,6 +60,23 @@ cv::Mat read_image_checked(const fs::path& path) {
   }
 }
 
+// Grey CV_32F = stored value × scale (colour through the luma weights first).
+void convert_grey(const cv::Mat& frame, double scale, cv::Mat& out) {
+  if (frame.channels() == 1) {
+    frame.convertTo(out, CV_32F, scale);
+    return;
+  }
+  cv::Mat grey;
+  cv::cvtColor(frame, grey, frame.channels() == 4 ? cv::COLOR_BGRA2GRAY : cv::COLOR_BGR2GRAY);
+  grey.convertTo(out, CV_32F, scale);
+}
+
+int bits_for(double max_value) {
+  int bits = 8;
+  while (bits < 16 && max_value > std::ldexp(1.0, bits) - 1.0) ++bits;
+  return bits;
+}
+
 void check_frame(const cv::Mat& frame, const std::string& name) {
   const int depth = frame.depth();
   const int ch = frame.channels();
@@ -86,9 +103,27 @@ int bit_depth_from_data(const std::vector<cv::Mat>& frames) {
     cv::minMaxLoc(f.reshape(1), nullptr, &mx);
     max_value = std::max(max_value, mx);
   }
-  int bits = 8;
-  while (bits < 16 && max_value > std::ldexp(1.0, bits) - 1.0) ++bits;
-  return bits;
+  return bits_for(max_value);
+}
+
+nlohmann::json read_meta_object(const fs::path& meta_path) {
+  nlohmann::json meta = read_json_file(meta_path);
+  if (!meta.is_object()) throw PipelineError(meta_path.string(), meta_path.string() + " must hold a JSON object");
+  return meta;
+}
+
+void check_meta_bits(int meta_bits, int container_bits, const fs::path& meta_path) {
+  if (meta_bits < 1 || meta_bits > container_bits)
+    throw PipelineError(meta_path.string() + ":bit_depth", "bit depth " + std::to_string(meta_bits) +
+                                                               " does not fit " + std::to_string(container_bits) +
+                                                               "-bit frames");
+}
+
+std::string mismatch_text(const std::string& name, const cv::Mat& f, const std::string& first_name, cv::Size size0,
+                          int type0) {
+  return name + " is " + std::to_string(f.cols) + "x" + std::to_string(f.rows) + " " + cv::typeToString(f.type()) +
+         " but " + first_name + " is " + std::to_string(size0.width) + "x" + std::to_string(size0.height) + " " +
+         cv::typeToString(type0) + " (all frames must match)";
 }
 
 }  // namespace
@@ -177,31 +212,95 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
     const auto& f0 = stack.frames.front();
     if (f.size() != f0.size() || f.type() != f0.type())
       throw PipelineError(names[static_cast<std::size_t>(i)],
-                          names[static_cast<std::size_t>(i)] + " is " + std::to_string(f.cols) + "x" +
-                              std::to_string(f.rows) + " " + cv::typeToString(f.type()) + " but " +
-                              names.front() + " is " + std::to_string(f0.cols) + "x" +
-                              std::to_string(f0.rows) + " " + cv::typeToString(f0.type()) +
-                              " (all frames must match)");
+                          mismatch_text(names[static_cast<std::size_t>(i)], f, names.front(), f0.size(), f0.type()));
   }
 
   if (!meta_path.empty()) {
     stack.meta_path = meta_path;
-    stack.meta = read_json_file(meta_path);
-    if (!stack.meta.is_object())
-      throw PipelineError(meta_path.string(), meta_path.string() + " must hold a JSON object");
+    stack.meta = read_meta_object(meta_path);
   }
   stack.focus_distance_m = focus_distances_from_meta(stack.meta, stack.size(), meta_path.string());
+  stack.colour = stack.frames.front().channels() == 3;
 
   const int container_bits = stack.frames.front().depth() == CV_8U ? 8 : 16;
   const int meta_bits = bit_depth_from_meta(stack.meta);
   if (meta_bits != 0) {
-    if (meta_bits < 1 || meta_bits > container_bits)
-      throw PipelineError(meta_path.string() + ":bit_depth",
-                          "bit depth " + std::to_string(meta_bits) + " does not fit " +
-                              std::to_string(container_bits) + "-bit frames");
+    check_meta_bits(meta_bits, container_bits, meta_path);
     stack.bit_depth = meta_bits;
   } else {
     stack.bit_depth = container_bits == 8 ? 8 : bit_depth_from_data(stack.frames);
+  }
+  return stack;
+}
+
+FocalStack load_stack_unit_grey(const fs::path& path, int min_frames) {
+  if (!fs::exists(path)) throw PipelineError("input", path.string() + ": no such file or folder");
+  fs::path tiff, meta_path;
+  if (fs::is_directory(path) && fs::exists(path / "frames.tif")) {
+    tiff = path / "frames.tif";
+    if (fs::exists(path / "meta.json")) meta_path = path / "meta.json";
+  } else if (!fs::is_directory(path) && is_tiff(path)) {
+    tiff = path;
+    if (fs::exists(path.parent_path() / "meta.json")) meta_path = path.parent_path() / "meta.json";
+  }
+  if (tiff.empty()) {  // a folder of single images
+    FocalStack stack = load_stack(path, min_frames);
+    for (auto& f : stack.frames) f = to_unit_grey(f, stack.bit_depth);
+    return stack;
+  }
+  FocalStack stack;
+  stack.source = path;
+  // meta.json first: its bit depth gives each page's scale as the page is read. Without one, the
+  // pages are kept as stored values and scaled once the stack's largest value is known.
+  if (!meta_path.empty()) {
+    stack.meta_path = meta_path;
+    stack.meta = read_meta_object(meta_path);
+  }
+  const int meta_bits = bit_depth_from_meta(stack.meta);
+  cv::Size first_size;  // the first page's, which every page must match
+  int first_type = -1;
+  int container_bits = 8;
+  double max_value = 0.0;
+  try {
+    imageio::read_tiff_pages(tiff, [&](std::size_t i, cv::Mat& page) {
+      const std::string name = tiff.string() + " page " + std::to_string(i);
+      check_frame(page, name);
+      if (page.channels() == 4) cv::cvtColor(page, page, cv::COLOR_BGRA2BGR);
+      if (i == 0) {
+        first_size = page.size();
+        first_type = page.type();
+        container_bits = page.depth() == CV_8U ? 8 : 16;
+        if (meta_bits != 0) check_meta_bits(meta_bits, container_bits, meta_path);
+        stack.colour = page.channels() == 3;
+      } else if (page.size() != first_size || page.type() != first_type) {
+        throw PipelineError(name, mismatch_text(name, page, tiff.string() + " page 0", first_size, first_type));
+      }
+      const int bits = meta_bits != 0 ? meta_bits : container_bits == 8 ? 8 : 0;
+      if (bits == 0) {
+        double mx = 0.0;
+        cv::minMaxLoc(page.reshape(1), nullptr, &mx);
+        max_value = std::max(max_value, mx);
+      }
+      cv::Mat grey;
+      convert_grey(page, bits != 0 ? 1.0 / (std::ldexp(1.0, bits) - 1.0) : 1.0, grey);
+      page.release();  // its buffer serves the next page
+      stack.frames.push_back(std::move(grey));
+    });
+  } catch (const imageio::ImageIoError& e) {
+    throw PipelineError(tiff.string(), e.what());
+  }
+  if (stack.size() < min_frames)
+    throw PipelineError("input", path.string() + ": a stack needs at least " + std::to_string(min_frames) +
+                                     " frames, found " + std::to_string(stack.size()));
+  stack.focus_distance_m = focus_distances_from_meta(stack.meta, stack.size(), meta_path.string());
+  if (meta_bits != 0) {
+    stack.bit_depth = meta_bits;
+  } else if (container_bits == 8) {
+    stack.bit_depth = 8;
+  } else {
+    stack.bit_depth = bits_for(max_value);
+    const double scale = 1.0 / (std::ldexp(1.0, stack.bit_depth) - 1.0);
+    for (auto& f : stack.frames) f.convertTo(f, CV_32F, scale);
   }
   return stack;
 }
@@ -221,14 +320,7 @@ FocalStack load_session_meta(const fs::path& session_dir, int frame_count) {
 }
 
 void to_unit_grey(const cv::Mat& frame, int bit_depth, cv::Mat& out) {
-  const double scale = frame.depth() == CV_32F ? 1.0 : 1.0 / (std::ldexp(1.0, bit_depth) - 1.0);
-  if (frame.channels() == 1) {
-    frame.convertTo(out, CV_32F, scale);
-    return;
-  }
-  cv::Mat grey;
-  cv::cvtColor(frame, grey, frame.channels() == 4 ? cv::COLOR_BGRA2GRAY : cv::COLOR_BGR2GRAY);
-  grey.convertTo(out, CV_32F, scale);
+  convert_grey(frame, frame.depth() == CV_32F ? 1.0 : 1.0 / (std::ldexp(1.0, bit_depth) - 1.0), out);
 }
 
 cv::Mat to_unit_grey(const cv::Mat& frame, int bit_depth) {

@@ -59,14 +59,15 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
       use_live = f.is_object() && f.value("slot", -1) == i;
     }
   }
-  if (!use_live) stack = load_stack(ctx.session_dir);
+  // Offline, frames are converted to grey floats as each page is read (load_stack_unit_grey).
+  if (!use_live) stack = load_stack_unit_grey(ctx.session_dir);
   fs::path out = ctx.out_dir;
   if (out.empty()) out = fs::is_directory(ctx.session_dir) ? ctx.session_dir : ctx.session_dir.parent_path();
   std::error_code ec;
   fs::create_directories(out, ec);
   if (!fs::is_directory(out)) throw PipelineError("out_dir", "cannot create output folder " + out.string());
 
-  const bool colour = !use_live && stack.frames.front().channels() == 3;
+  const bool colour = !use_live && stack.colour;
   std::vector<cv::Mat> frames;
   sweep::StreamedAllInFocus streamed;
   if (use_live) {
@@ -77,11 +78,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
     streamed.image = live->all_in_focus(&streamed.coarse_fraction, &streamed.evidence);
     streamed.noise_sigma = live->noise_sigma();
   } else {
-    frames.resize(stack.frames.size());
-    for (std::size_t i = 0; i < frames.size(); ++i) {
-      to_unit_grey(stack.frames[i], stack.bit_depth, frames[i]);
-      stack.frames[i].release();  // keep one copy of the stack in memory
-    }
+    frames = std::move(stack.frames);
   }
   const int frame_count = static_cast<int>(frames.size());
   const double load_ms = timer.elapsed_ms();

@@ -27,8 +27,36 @@ class StackIo : public ::testing::Test {
     for (int i = 0; i < n; ++i) v.emplace_back(size, type, cv::Scalar::all(100 * (i + 1)));
     return v;
   }
+  void expect_errors_name_the_file(FocalStack (*load)(const fs::path&, int));
   fs::path dir_;
 };
+
+// load_stack_unit_grey converts each page as it is read; its frames must be what load_stack's
+// frames give through to_unit_grey, bit for bit, whatever tells the bit depth.
+void expect_same_as_load_then_convert(const fs::path& p) {
+  const FocalStack stored = load_stack(p), grey = load_stack_unit_grey(p);
+  ASSERT_EQ(grey.size(), stored.size()) << p;
+  EXPECT_EQ(grey.bit_depth, stored.bit_depth) << p;
+  EXPECT_EQ(grey.colour, stored.colour) << p;
+  EXPECT_EQ(grey.meta, stored.meta) << p;
+  ASSERT_EQ(grey.focus_distance_m.size(), stored.focus_distance_m.size()) << p;
+  for (int i = 0; i < stored.size(); ++i) {
+    const cv::Mat want = to_unit_grey(stored.frames[static_cast<std::size_t>(i)], stored.bit_depth);
+    const cv::Mat& got = grey.frames[static_cast<std::size_t>(i)];
+    ASSERT_EQ(got.type(), CV_32FC1) << p;
+    EXPECT_EQ(cv::norm(got, want, cv::NORM_INF), 0.0) << p << " frame " << i;
+  }
+}
+
+cv::Mat ramp(cv::Size size, int type, double top) {
+  cv::Mat f(size, CV_64FC(CV_MAT_CN(type)));
+  for (int y = 0; y < size.height; ++y)
+    for (int x = 0; x < size.width * f.channels(); ++x)
+      f.ptr<double>(y)[x] = top * ((x * 7 + y * 13) % 101) / 100.0;
+  cv::Mat out;
+  f.convertTo(out, type);
+  return out;
+}
 
 TEST_F(StackIo, SessionFolderReadsFramesAndFocusDistances) {
   imageio::write_tiff(dir_ / "frames.tif", pages(3));
@@ -59,6 +87,32 @@ TEST_F(StackIo, FolderOfImagesIsSortedByNameWithoutMetadata) {
   EXPECT_NEAR(to_unit_grey(s.frames[1], s.bit_depth).at<float>(0, 0), 50.0f / 255.0f, 1e-3f);
 }
 
+TEST_F(StackIo, UnitGreyLoadIsLoadThenConvert) {
+  const cv::Size size(301, 250);  // 64 KB strips: several per page, the last one shorter
+  // A session with a bit depth: each page scaled as it is read.
+  fs::create_directories(dir_ / "session");
+  imageio::write_tiff(dir_ / "session" / "frames.tif",
+                      {ramp(size, CV_16U, 4000), ramp(size, CV_16U, 3000), ramp(size, CV_16U, 100)});
+  write_text(dir_ / "session" / "meta.json", R"({"bit_depth": 12, "frames": [{}, {"focus_distance_m": 1}, {}]})");
+  expect_same_as_load_then_convert(dir_ / "session");
+  // No metadata: 16-bit pages scaled once the largest value (10-bit here) is known.
+  imageio::write_tiff(dir_ / "raw16.tif", {ramp(size, CV_16U, 1000), ramp(size, CV_16U, 700)});
+  expect_same_as_load_then_convert(dir_ / "raw16.tif");
+  // 8-bit grey and colour pages.
+  fs::create_directories(dir_ / "eight");
+  imageio::write_tiff(dir_ / "eight" / "frames.tif", {ramp(size, CV_8U, 255), ramp(size, CV_8U, 90)});
+  expect_same_as_load_then_convert(dir_ / "eight");
+  fs::create_directories(dir_ / "colour");
+  imageio::write_tiff(dir_ / "colour" / "frames.tif", {ramp(size, CV_16UC3, 60000), ramp(size, CV_16UC3, 5000)});
+  expect_same_as_load_then_convert(dir_ / "colour");
+  EXPECT_TRUE(load_stack_unit_grey(dir_ / "colour").colour);
+  // A folder of single images goes through load_stack.
+  fs::create_directories(dir_ / "pngs");
+  cv::imwrite((dir_ / "pngs" / "a.png").string(), ramp(size, CV_8UC3, 200));
+  cv::imwrite((dir_ / "pngs" / "b.png").string(), ramp(size, CV_8UC3, 100));
+  expect_same_as_load_then_convert(dir_ / "pngs");
+}
+
 TEST_F(StackIo, TiffFileUsesMetaJsonBesideIt) {
   imageio::write_tiff(dir_ / "stack.tif", pages(2));
   write_text(dir_ / "meta.json", R"({"frames": [{"focus_distance_m": 2.0}, {"focus_distance_m": 1.5}]})");
@@ -69,9 +123,13 @@ TEST_F(StackIo, TiffFileUsesMetaJsonBesideIt) {
 }
 
 TEST_F(StackIo, ErrorsNameTheFile) {
-  auto expect_error = [](const fs::path& p, const std::string& needle) {
+  for (auto* load : {&load_stack, &load_stack_unit_grey}) expect_errors_name_the_file(load);
+}
+
+void StackIo::expect_errors_name_the_file(FocalStack (*load)(const fs::path&, int)) {
+  auto expect_error = [load](const fs::path& p, const std::string& needle) {
     try {
-      load_stack(p);
+      load(p, 2);
       ADD_FAILURE() << "no error for " << p;
     } catch (const PipelineError& e) {
       EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();

@@ -7,6 +7,7 @@
 
 #include <cstdint>
 #include <filesystem>
+#include <functional>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -39,6 +40,12 @@ inline void write_tiff(const std::filesystem::path& path, const cv::Mat& image,
 // Every page of a TIFF. Throws ImageIoError naming the file on any problem. A file cut off after
 // some complete pages returns those pages when `allow_truncated` is true.
 std::vector<cv::Mat> read_tiff(const std::filesystem::path& path, bool allow_truncated = false);
+
+// read_tiff() one page at a time: `page(index, image)` is called for each page as it is decoded,
+// and may keep or release the image before the next is read (a stack converted page by page never
+// holds more than one page in its stored type). Same errors as read_tiff (allow_truncated = false);
+// pages handed over before an error stay handed over.
+void read_tiff_pages(const std::filesystem::path& path, const std::function<void(std::size_t, cv::Mat&)>& page);
 
 // A TIFF's size from its directories alone (no pixel is read): the first page's width, height and
 // samples per pixel, the number of pages, and the largest page's samples (width x height x

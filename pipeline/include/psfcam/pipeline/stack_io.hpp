@@ -22,6 +22,7 @@ struct FocalStack {
   std::filesystem::path source;              // what was loaded
   std::filesystem::path meta_path;           // meta.json used, empty when none
   nlohmann::json meta = nlohmann::json::object();
+  bool colour = false;  // the stored frames are colour (load_stack_unit_grey: converted to grey)
 
   int size() const { return static_cast<int>(frames.size()); }
   // True when every frame has a known focus distance.
@@ -33,6 +34,13 @@ struct FocalStack {
 // unreadable file, frames of different size or type, fewer than `min_frames` frames, or a meta.json
 // whose frame count or focus distances do not fit the stack.
 FocalStack load_stack(const std::filesystem::path& path, int min_frames = 2);
+
+// load_stack() with every frame as to_unit_grey() gives it (CV_32F grey, 0..1 of bit_depth), made
+// as each page is read: a TIFF stack (a session's frames.tif, or a TIFF file) never holds more than
+// one page in its stored type, so the float stack is the only copy in memory and the pages' buffers
+// are reused page after page. A folder of single images is loaded by load_stack() and converted.
+// Same errors as load_stack.
+FocalStack load_stack_unit_grey(const std::filesystem::path& path, int min_frames = 2);
 
 // A session's meta.json alone (no frames): focus distances and bit depth for `frame_count` frames
 // that are already in memory (the daemon's streamed capture). Same errors as load_stack.
