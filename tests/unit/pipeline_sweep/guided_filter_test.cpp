@@ -26,8 +26,10 @@ double max_abs_diff(const cv::Mat& a, const cv::Mat& b) {
   return mx;
 }
 
-// The oracle: OpenCV's own guided filter (ximgproc) on the same guide and input. Both are float
-// box means of the same quantities; their difference is rounding, a few 1e-6 of values near 1.
+// The oracle: OpenCV's own guided filter (ximgproc) on the same guide and input, borders included.
+// Both are float box means of the same quantities; they differ by rounding, at most 2e-5 here (at
+// radius 1 and eps 1e-4, where a = cov/(var + eps) amplifies it) on values in 0..1. Another border
+// rule or a wrong mean would differ by 1e-2 or more.
 TEST(GreyGuidedFilter, AgreesWithOpenCvsGuidedFilter) {
   const cv::Mat guide = random_image({211, 163}, 1, 1.5), input = random_image({211, 163}, 2, 0.0);
   for (int radius : {1, 4, 8}) {

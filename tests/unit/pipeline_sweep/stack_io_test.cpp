@@ -92,18 +92,18 @@ TEST_F(StackIo, UnitGreyLoadIsLoadThenConvert) {
   // A session with a bit depth: each page scaled as it is read.
   fs::create_directories(dir_ / "session");
   imageio::write_tiff(dir_ / "session" / "frames.tif",
-                      {ramp(size, CV_16U, 4000), ramp(size, CV_16U, 3000), ramp(size, CV_16U, 100)});
+                      std::vector<cv::Mat>{ramp(size, CV_16U, 4000), ramp(size, CV_16U, 3000), ramp(size, CV_16U, 100)});
   write_text(dir_ / "session" / "meta.json", R"({"bit_depth": 12, "frames": [{}, {"focus_distance_m": 1}, {}]})");
   expect_same_as_load_then_convert(dir_ / "session");
   // No metadata: 16-bit pages scaled once the largest value (10-bit here) is known.
-  imageio::write_tiff(dir_ / "raw16.tif", {ramp(size, CV_16U, 1000), ramp(size, CV_16U, 700)});
+  imageio::write_tiff(dir_ / "raw16.tif", std::vector<cv::Mat>{ramp(size, CV_16U, 1000), ramp(size, CV_16U, 700)});
   expect_same_as_load_then_convert(dir_ / "raw16.tif");
   // 8-bit grey and colour pages.
   fs::create_directories(dir_ / "eight");
-  imageio::write_tiff(dir_ / "eight" / "frames.tif", {ramp(size, CV_8U, 255), ramp(size, CV_8U, 90)});
+  imageio::write_tiff(dir_ / "eight" / "frames.tif", std::vector<cv::Mat>{ramp(size, CV_8U, 255), ramp(size, CV_8U, 90)});
   expect_same_as_load_then_convert(dir_ / "eight");
   fs::create_directories(dir_ / "colour");
-  imageio::write_tiff(dir_ / "colour" / "frames.tif", {ramp(size, CV_16UC3, 60000), ramp(size, CV_16UC3, 5000)});
+  imageio::write_tiff(dir_ / "colour" / "frames.tif", std::vector<cv::Mat>{ramp(size, CV_16UC3, 60000), ramp(size, CV_16UC3, 5000)});
   expect_same_as_load_then_convert(dir_ / "colour");
   EXPECT_TRUE(load_stack_unit_grey(dir_ / "colour").colour);
   // A folder of single images goes through load_stack.

@@ -7,7 +7,7 @@
 //   a = cov(I, p) / (var(I) + eps),  b = mean(p) − a·mean(I),  q = mean(a)·I + mean(b)
 //
 // with every mean over the (2·radius+1)² box, borders reflected (as cv::ximgproc's guided filter;
-// its output agrees to float rounding, tests/unit/pipeline_sweep/guided_filter_test.cpp).
+// its output agrees to float rounding, ≤ 2e-5, tests/unit/pipeline_sweep/guided_filter_test.cpp).
 
 #include <opencv2/core.hpp>
 
