@@ -171,7 +171,9 @@ TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
   TrackingFrame t;
   const double scale = hi > lo ? 255.0 / (hi - lo) : 255.0;
   reduced.convertTo(t.grey8, CV_8U, scale, -lo * scale);
-  cv::buildOpticalFlowPyramid(t.grey8, t.pyramid, kLkWindow, kLkLevels);
+  // Without the derivative images (4 bytes a pixel per level, 54 MB for 28 frames at 1.3 MP):
+  // LK computes them itself from the images, with the same Scharr filter.
+  cv::buildOpticalFlowPyramid(t.grey8, t.pyramid, kLkWindow, kLkLevels, false);
   return t;
 }
 
