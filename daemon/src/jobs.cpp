@@ -127,9 +127,10 @@ void Jobs::run_lane(const std::string& name) {
       snap = snapshot_locked(*job);
     }
     if (on_done_) on_done_(snap);
-    if (stopping_) {
+    {
+      // stopping_ is written by stop() under m_: read it under m_ too (TSan saw the race).
       std::lock_guard lk(m_);
-      if (lanes_.at(name).queue.empty()) return;
+      if (stopping_ && lanes_.at(name).queue.empty()) return;
     }
   }
 }
