@@ -1,11 +1,10 @@
 #include "psfcam/pipeline/coded/spectral.hpp"
 
 #include "psfcam/optics/psf.hpp"
+#include "psfcam/pipeline/allocator.hpp"
 
 #include <fftw3.h>
 
-#include <sys/mman.h>
-#include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
@@ -14,7 +13,6 @@
 #include <cstring>
 #include <cstdint>
 #include <mutex>
-#include <new>
 #include <stdexcept>
 #include <string>
 
@@ -263,76 +261,9 @@ cv::Mat DirectOtf::otf(const cv::Mat& psf) const {
   return k;
 }
 
-namespace {
-
-class LargeBufferAllocator final : public cv::MatAllocator {
- public:
-  static constexpr std::size_t kHugePage = std::size_t(2) << 20;
-  static constexpr int kMapped = 1;  // UMatData::allocatorFlags_: block from mmap, not fastMalloc
-
-  cv::UMatData* allocate(int dims, const int* sizes, int type, void* data, std::size_t* step,
-                         cv::AccessFlag, cv::UMatUsageFlags) const override {
-    // the layout rules of OpenCV's standard allocator
-    std::size_t total = CV_ELEM_SIZE(type);
-    for (int i = dims - 1; i >= 0; --i) {
-      if (step) {
-        if (data && step[i] != cv::Mat::AUTO_STEP) {
-          CV_Assert(total <= step[i]);
-          total = step[i];
-        } else {
-          step[i] = total;
-        }
-      }
-      total *= sizes[i];
-    }
-    auto* u = new cv::UMatData(this);
-    u->size = total;
-    if (data) {
-      u->data = u->origdata = static_cast<uchar*>(data);
-      u->flags |= cv::UMatData::USER_ALLOCATED;
-    } else if (total >= kHugePage) {
-      void* p = ::mmap(nullptr, mapped_size(total), PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-      if (p == MAP_FAILED) {
-        delete u;
-        throw std::bad_alloc();
-      }
-      // huge pages need 2 MB-aligned ranges: the mapping has one page to spare for the shift
-      const auto aligned = (reinterpret_cast<std::uintptr_t>(p) + kHugePage - 1) & ~(kHugePage - 1);
-      u->origdata = static_cast<uchar*>(p);
-      u->data = reinterpret_cast<uchar*>(aligned);
-      ::madvise(u->data, round_up(total), MADV_HUGEPAGE);  // advice only: 4 KB pages if refused
-      u->allocatorFlags_ = kMapped;
-    } else {
-      u->data = u->origdata = static_cast<uchar*>(cv::fastMalloc(total));
-    }
-    return u;
-  }
-
-  bool allocate(cv::UMatData* u, cv::AccessFlag, cv::UMatUsageFlags) const override { return u != nullptr; }
-
-  void deallocate(cv::UMatData* u) const override {
-    if (!u) return;
-    CV_Assert(u->urefcount == 0 && u->refcount == 0);
-    if (!(u->flags & cv::UMatData::USER_ALLOCATED)) {
-      if (u->allocatorFlags_ == kMapped)
-        ::munmap(u->origdata, mapped_size(u->size));
-      else
-        cv::fastFree(u->origdata);
-    }
-    delete u;
-  }
-
- private:
-  static std::size_t round_up(std::size_t n) { return (n + kHugePage - 1) / kHugePage * kHugePage; }
-  static std::size_t mapped_size(std::size_t n) { return round_up(n) + kHugePage; }
-};
-
-}  // namespace
-
-cv::MatAllocator* large_buffer_allocator() {
-  static LargeBufferAllocator* allocator = new LargeBufferAllocator;  // never destroyed: Mats may outlive statics
-  return allocator;
-}
+// The image-buffer pool (allocator.hpp) already maps large blocks 2 MB-aligned with huge-page
+// advice; the coded pipelines' work areas come from it too, and are kept for reuse when freed.
+cv::MatAllocator* large_buffer_allocator() { return image_buffer_allocator(); }
 
 cv::Mat large_mat(int rows, int cols, int type) {
   cv::Mat m;

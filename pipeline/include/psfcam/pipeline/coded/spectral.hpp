@@ -100,12 +100,11 @@ class DirectOtf {
 };
 
 // For large short-lived buffers (hypothesis maps, FFT work areas of 5–6 MB each, hundreds of MB
-// per pair): blocks of 2 MB or more are mapped with transparent huge pages where the kernel allows
-// them (madvise mode), so touching them the first time costs one fault per 2 MB instead of one per
-// 4 KB (on the 2-core bench machine 4 KB faults cost about a quarter of the coded-pair CPU time:
-// 160 MB took 0.6 s to touch, 15 ms with huge pages). Smaller blocks come
-// from OpenCV's own allocator. Set it on an empty cv::Mat before create() (or use large_mat); the
-// Mat and its copies free through it. Lives for the whole process.
+// per pair): image_buffer_allocator() (allocator.hpp), whose blocks are mapped with transparent
+// huge pages where the kernel allows them, so touching them the first time costs one fault per
+// 2 MB instead of one per 4 KB (on the 2-core bench machine 160 MB took 0.6 s to touch in 4 KB
+// pages, 15 ms in huge pages), and are kept for reuse when freed. Set it on an empty cv::Mat
+// before create() (or use large_mat); the Mat and its copies free through it.
 cv::MatAllocator* large_buffer_allocator();
 // An uninitialised rows×cols Mat of `type` from large_buffer_allocator().
 cv::Mat large_mat(int rows, int cols, int type);
