@@ -154,6 +154,9 @@ bool still_scheduled(const json& prov) {
 
 std::string default_label(const nlohmann::json& overrides) {
   if (overrides.empty()) return "default";
+  // A preset alone names its folder.
+  if (overrides.size() == 1 && overrides.contains("preset") && overrides["preset"].is_string())
+    return overrides["preset"].get<std::string>();
   std::uint32_t h = 2166136261u;  // FNV-1a of the canonical (sorted-key) JSON
   for (const unsigned char c : overrides.dump()) h = (h ^ c) * 16777619u;
   char buf[16];
@@ -215,6 +218,7 @@ fs::path write_manifest(const Request& req, const std::vector<fs::path>& session
   for (const auto& s : sessions) list.push_back(s.string());
   write_json(manifest, {{"label", req.label},
                         {"set", req.overrides},
+{"preset", req.overrides.value("preset", "balanced")},
                         {"psfcam_version", PSFCAM_VERSION},
                         {"psfcam", own_executable().string()},
                         {"created", utc_now()},
@@ -225,6 +229,7 @@ fs::path write_manifest(const Request& req, const std::vector<fs::path>& session
     write_json(dir / "provenance.json", {{"state", "queued"},
                                          {"label", req.label},
                                          {"set", req.overrides},
+{"preset", req.overrides.value("preset", "balanced")},
                                          {"psfcam_version", PSFCAM_VERSION},
                                          {"queued", utc_now()},
                                          {"manifest", manifest.string()},

@@ -1,5 +1,8 @@
 #include "cli_util.hpp"
 
+#include "psfcam/pipeline/presets.hpp"
+
+#include <CLI/CLI.hpp>
 #include <unistd.h>
 
 #include <algorithm>
@@ -32,6 +35,22 @@ nlohmann::json parse_set(const std::vector<std::string>& pairs) {
     }
   }
   return out;
+}
+
+void add_preset_option(CLI::App* sub, std::string& preset) {
+  sub->add_option("--preset", preset,
+                  "named parameter set: fast, balanced (the defaults) or best; --set keys override it "
+                  "(docs/results/frontier/)")
+      ->check(CLI::IsMember(pipeline::preset_names()));
+}
+
+nlohmann::json with_preset(nlohmann::json params, const std::string& preset) {
+  if (preset.empty()) return params;
+  if (params.contains("preset") && params["preset"] != preset)
+    throw std::invalid_argument("--preset " + preset + " and --set preset=" + params["preset"].dump() +
+                                " disagree: give one");
+  params["preset"] = preset;
+  return params;
 }
 
 void ProgressBar::update(double fraction, const std::string& label) {

@@ -6,12 +6,23 @@
 #include <string>
 #include <vector>
 
+namespace CLI {
+class App;
+}
+
 namespace psfcam::tools {
 
 // "k=v" pairs into an object; v is parsed as JSON when it is valid JSON (numbers, true, null,
 // arrays), else taken as a string. Dotted keys nest ("a.b=1" → {"a":{"b":1}}). Throws
 // std::invalid_argument naming the bad pair.
 nlohmann::json parse_set(const std::vector<std::string>& pairs);
+
+// `--preset NAME` (fast, balanced, best: pipeline/presets.hpp) on a command that takes a mode's
+// parameters.
+void add_preset_option(CLI::App* sub, std::string& preset);
+// `params` with "preset" set to `preset` when it is given; a `--set preset=` that names another
+// preset is std::invalid_argument.
+nlohmann::json with_preset(nlohmann::json params, const std::string& preset);
 
 // A one-line progress bar on stderr: "[#####.....]  42 %  stage".
 class ProgressBar {

@@ -33,7 +33,7 @@ struct BatchArgs {
 
 // The parameters, label and session list every batch subcommand shares.
 void add_selection(CLI::App* cmd, BatchArgs& a) {
-  cmd->add_option("--preset", a.preset, "a pipeline preset by name (the pipeline has none yet: use --set)");
+  add_preset_option(cmd, a.preset);
   cmd->add_option("--set", a.sets,
                   "pipeline parameter k=v (repeatable), as for `psfcam process`; recorded in provenance")
       ->expected(1)
@@ -44,13 +44,9 @@ void add_selection(CLI::App* cmd, BatchArgs& a) {
 }
 
 batch::Request make_request(const BatchArgs& a) {
-  if (!a.preset.empty())
-    throw batch::BatchError("--preset", "'" + a.preset +
-                                            "' is not a preset the pipeline knows (it has none yet); "
-                                            "give the parameters with --set k=v");
   batch::Request req;
   try {
-    req.overrides = parse_set(a.sets);
+    req.overrides = with_preset(parse_set(a.sets), a.preset);
   } catch (const std::invalid_argument& e) {
     throw batch::BatchError("--set", e.what());
   }

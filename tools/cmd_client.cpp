@@ -45,9 +45,10 @@ void print(const GlobalOptions& opts, const json& j, const std::function<void()>
 std::string fmt_value(const json& v) { return v.is_string() ? v.get<std::string>() : v.dump(); }
 
 json capture_request(const std::string& mode, const std::vector<std::string>& sets, const std::string& overflow,
-                     bool no_process) {
+                     bool no_process, const std::string& preset = "") {
   json req{{"mode", mode}, {"params", parse_set(sets)}};
   if (!overflow.empty()) req["overflow"] = overflow;
+  if (!preset.empty()) req["preset"] = preset;
   if (no_process) req["process"] = false;
   return req;
 }
@@ -112,6 +113,7 @@ struct CaptureArgs {
   std::string mode;
   std::vector<std::string> sets;
   std::string overflow;
+  std::string preset;
   bool wait = false, no_process = false;
 };
 
@@ -175,11 +177,12 @@ const CommandRegistrar capture_cmd("capture", [](CLI::App& app, const GlobalOpti
   sub->add_option("--set", a->sets, "mode parameter key=value (repeatable)");
   sub->add_option("--overflow", a->overflow, "fail or drop (default drop)")->check(CLI::IsMember({"fail", "drop"}));
   sub->add_flag("--no-process", a->no_process, "do not run the pipeline after the capture");
+  add_preset_option(sub, a->preset);
   sub->add_flag("--wait", a->wait, "wait for the job, with a progress bar");
   sub->callback([&opts, &rc, a] {
     rc = with_client(opts, [&](proto::Client& c) -> int {
       if (a->wait) c.call("events.subscribe", {{"events", {"progress", "warning", "done"}}});
-      const json r = c.call("capture.start", capture_request(a->mode, a->sets, a->overflow, a->no_process));
+      const json r = c.call("capture.start", capture_request(a->mode, a->sets, a->overflow, a->no_process, a->preset));
       if (!a->wait) {
         print(opts, r, [&] {
           std::cout << "job " << r["job"].get<std::string>() << "\n";

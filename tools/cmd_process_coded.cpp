@@ -35,6 +35,7 @@ struct CodedArgs {
   std::string out;
   bool lcos = false;
   std::vector<std::string> sets;
+  std::string preset;
 };
 
 cv::Mat load_grey(const std::string& path) {
@@ -74,7 +75,7 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
   g_cancel.store(false);
   auto previous = std::signal(SIGINT, coded_on_interrupt);
   try {
-    nlohmann::json params = parse_set(a.sets);
+    nlohmann::json params = with_preset(parse_set(a.sets), a.preset);
     if (!a.blur_range.empty()) params["blur_range"] = a.blur_range;
     if (!std::isnan(a.blur_px)) params["blur_px"] = a.blur_px;
     if (a.sigma > 0) params["sigma"] = a.sigma;
@@ -154,6 +155,7 @@ void add_common(CLI::App* sub, CodedArgs& a) {
   sub->add_option("--rig", a.rig, "rig profile JSON (lens → depth.tif, noise table)");
   sub->add_flag("--lcos", a.lcos, "the patterns were shown on the LCoS (fill factor 0.92, contrast 221:1)");
   sub->add_option("--set", a.sets, "parameter k=v (see pipeline/README_coded.md; repeatable)");
+  add_preset_option(sub, a.preset);
 }
 
 const CommandRegistrar kPair("process coded-pair", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {

@@ -32,6 +32,7 @@ struct DiffusionArgs {
   std::string rig;
   std::string out;
   std::vector<std::string> sets;
+  std::string preset;
 };
 
 cv::Mat load_frame(const std::string& path, const char* field) {
@@ -76,7 +77,7 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
   g_cancel.store(false);
   auto previous = std::signal(SIGINT, diffusion_on_interrupt);
   try {
-    nlohmann::json params = parse_set(a.sets);
+    nlohmann::json params = with_preset(parse_set(a.sets), a.preset);
     if (!a.diffuser.empty()) params["diffuser"] = a.diffuser;
     if (a.distance_mm != 0.0) {
       if (!(a.distance_mm > 0.0)) throw pipeline::PipelineError("--distance", "expected a positive distance in mm");
@@ -184,6 +185,7 @@ const CommandRegistrar kDiffusionPair(
       sub->add_option("--rig", a->rig, "rig profile JSON (optics, diffuser)");
       sub->add_option("--out,-o", a->out, "output folder (created)")->required();
       sub->add_option("--set", a->sets, "parameter k=v (see pipeline/README_diffusion.md; repeatable)");
+      add_preset_option(sub, a->preset);
       sub->callback([a, &opts, &exit_code] { run(*a, opts, exit_code); });
     });
 

@@ -19,6 +19,7 @@ struct ProcessSweepArgs {
   std::string input;
   std::string out;
   std::vector<std::string> sets;
+  std::string preset;
 };
 
 std::atomic<bool> g_cancel{false};
@@ -27,7 +28,7 @@ extern "C" void sweep_on_interrupt(int) { g_cancel.store(true); }
 void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
   pipeline::RunContext ctx;
   try {
-    ctx.params = parse_set(a.sets);
+    ctx.params = with_preset(parse_set(a.sets), a.preset);
   } catch (const std::invalid_argument& e) {
     std::cerr << "psfcam process sweep: " << e.what() << "\n";
     exit_code = kExitUsage;
@@ -85,6 +86,7 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
   sub->add_option("--set", args->sets,
                   "parameter k=v (repeatable; `psfcam params sweep` lists each with its default and range): " +
                       pipeline::sweep::sweep_param_table().keys());
+  add_preset_option(sub, args->preset);
   sub->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
 });
 

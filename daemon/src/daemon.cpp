@@ -16,6 +16,7 @@
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/refocus.hpp"
 #include "psfcam/proto/protocol.hpp"
@@ -502,6 +503,7 @@ json Daemon::m_capture_plan(const json& p, ClientInfo& /*client*/) {
 
 json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
   const CaptureRequest req = parse_capture_request(p);
+  if (req.process) pipeline_params(req.mode, req.preset, json::object());  // a preset the mode lacks is refused now
   std::unique_lock dev(device_m_);  // the checks and the submission, against device commands
   const State s = state_.state();
   if (jobs_->capture_busy()) {
@@ -604,7 +606,7 @@ json Daemon::m_pipeline_run(const json& p, ClientInfo& /*client*/) {
   const fs::path dir = store_.path_of(id);
   const json meta = store_.read_meta(id);
   const std::string mode = meta.value("mode", "");
-  const json params = p.value("params", json::object());
+  const json params = pipeline_params(mode, p.value("preset", ""), p.value("params", json::object()));
   check_pipeline_cost(mode, dir, params);
   auto job = jobs_->submit(
       "pipeline", "compute",
@@ -756,7 +758,9 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
     state_.transition(State::processing, req.mode + " pipeline");
     try {
       result["pipeline"] =
-          processing_job(job, req.mode, result["session"], result["path"], json::object(), ctx.streamed);
+          processing_job(job, req.mode, result["session"], result["path"],
+                         pipeline_params(req.mode, req.preset, json::object()),
+                         ctx.streamed);
     } catch (const RpcError& e) {
       // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
       state_.transition(State::idle,
@@ -803,6 +807,42 @@ json Daemon::processing_job(Job& job, const std::string& mode, const std::string
     if (cancelled) throw RpcError(ErrorCode::cancelled, "processing cancelled", data);
     throw RpcError(e.code(), e.what(), data);
   }
+}
+
+// The pipeline's parameters with its preset: the request's (`preset`, or params.preset), else the
+// rig profile's pipeline.preset, else none (the mode's balanced defaults). A preset the mode does
+// not have is refused here, before a job exists.
+json Daemon::pipeline_params(const std::string& mode, const std::string& preset, json params) const {
+  std::string field = "params.params.preset";
+  if (!preset.empty()) {
+    field = "params.preset";
+    if (params.contains("preset") && params["preset"] != preset)
+      throw RpcError(ErrorCode::invalid_params,
+                     "params.params.preset: " + params["preset"].dump() + " disagrees with preset \"" + preset +
+                         "\": give one",
+                     {{"field", "params.params.preset"}});
+    params["preset"] = preset;
+  } else if (!params.contains("preset")) {
+    // The rig profile's preset, where the mode has one of that name (else the mode's defaults).
+    const json rp = cfg_.rig.value("pipeline", json::object());
+    if (rp.is_object() && rp.contains("preset") && rp["preset"].is_string()) {
+      try {
+        pipeline::apply_preset(mode, {{"preset", rp["preset"]}});
+        params["preset"] = rp["preset"];
+      } catch (const pipeline::PipelineError&) {
+        spdlog::debug("{} has no preset '{}' (rig.pipeline.preset): its defaults run", mode,
+                      rp["preset"].get<std::string>());
+      }
+    }
+  }
+  try {
+    pipeline::apply_preset(mode, params);
+  } catch (const pipeline::PipelineError& e) {
+    if (e.field() == "params.preset")
+      throw RpcError(ErrorCode::invalid_params, field + ": " + e.what(), {{"field", field}});
+    // anything else (a session of no known mode) is named by the run itself
+  }
+  return params;
 }
 
 json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params,

@@ -5,6 +5,7 @@
 
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/proto/protocol.hpp"
 
@@ -47,7 +48,14 @@ JobCost pipeline_run_cost(const std::string& mode, const imageio::TiffShape& fra
   if (mode == "sweep") {
     per_pixel += 8 * pages;
   } else if (mode == "coded_pair") {
-    const double h = pair_hypotheses(params);
+    // The preset's hypothesis settings count where the request does not set its own.
+    json resolved = params;
+    try {
+      resolved = pipeline::apply_preset(mode, params);
+    } catch (const pipeline::PipelineError&) {
+      // the run itself names the bad preset
+    }
+    const double h = pair_hypotheses(resolved);
     per_pixel += 8 + 4 * h;
     c.counts["hypotheses"] = h;
   } else {

@@ -236,6 +236,7 @@ CaptureRequest parse_capture_request(const json& params) {
   r.params = proto::apply_defaults(modes[r.mode], given);
   r.overflow_fail = params.value("overflow", "drop") == "fail";
   r.process = params.value("process", true);
+  r.preset = params.value("preset", "");
   return r;
 }
 

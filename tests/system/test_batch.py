@@ -61,6 +61,19 @@ class LocalBatch(unittest.TestCase):
             with open(os.path.join(out, "report.json")) as f:
                 self.assertEqual(json.load(f)["method"], "dog")
 
+    def test_a_preset_names_its_folder_and_is_recorded(self):
+        self.run_batch("--local", "1", "--preset", "fast", self.sessions[0])
+        out = os.path.join(self.sessions[0], "reprocessed", "fast")
+        p = provenance(self.sessions[0], "fast")
+        self.assertEqual(p["state"], "ok")
+        self.assertEqual(p["preset"], "fast")
+        self.assertEqual(p["set"], {"preset": "fast"})
+        with open(os.path.join(out, "report.json")) as f:
+            self.assertEqual(json.load(f)["parameters"]["preset"], "fast")
+        # --preset and a --set preset= that disagree are refused by option.
+        r = self.run_batch("--local", "1", "--preset", "best", "--set", "preset=fast", self.sessions[0], rc=2)
+        self.assertIn("--set", r.stderr)
+
     def test_a_current_result_is_skipped(self):
         self.run_batch("--local", "2", *SETS, *self.sessions)
         label = self.label()
@@ -110,8 +123,9 @@ class LocalBatch(unittest.TestCase):
             self.assertRegex(row, r"^session-\d +ok +\d+ +dog ")
 
     def test_bad_requests_name_the_option(self):
-        r = self.run_batch("--local", "1", "--preset", "fast", *self.sessions, rc=2)
-        self.assertIn("--preset: 'fast' is not a preset the pipeline knows", r.stderr)
+        r = self.run_batch("--local", "1", "--preset", "fastest", *self.sessions, rc=2)
+        self.assertIn("--preset", r.stderr)
+        self.assertIn("fastest", r.stderr)
         r = self.run_batch("--local", "1", "--set", "=3", *self.sessions, rc=2)
         self.assertIn("--set", r.stderr)
         r = self.run_batch("--local", "1", self.dir, rc=2)

@@ -6,6 +6,7 @@
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/param_table.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -146,9 +147,9 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   if (a.image.size() != b.image.size())
     throw PipelineError("image B", "expected the same size as image A");
   const auto t0 = std::chrono::steady_clock::now();
-  const nlohmann::json& p = ctx.params;
+  const nlohmann::json p = apply_preset("coded_pair", ctx.params);
   check_known_keys(p, "coded_pair",
-                   {"blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
+                   {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
                     "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db", "focus_distance_m",
                     "focus_distance_b_m"});
   PairSettingsChoice choice = pair_settings_from(p);
@@ -177,6 +178,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   imageio::write_png_preview(out_dir / "allfocus.png", r.allfocus, 0.0, 1.0);
   imageio::write_png_preview(out_dir / "confidence.png", r.confidence, 0.0, 1.0);
   nlohmann::json report = {{"mode", "coded_pair"},
+                           {"preset", p["preset"]},
                            {"apertures", {a.pattern_id, b.pattern_id}},
                            {"light_model", ctx.light_model},
                            {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},

@@ -5,6 +5,7 @@
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/param_table.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <algorithm>
@@ -76,9 +77,9 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   if (in.image.empty() || in.image.type() != CV_32FC1) throw PipelineError("image", "expected a grey image");
   if (in.transmittance.empty()) throw PipelineError("apertures", "no aperture pattern for the frame");
   const auto t0 = std::chrono::steady_clock::now();
-  const nlohmann::json& p = ctx.params;
+  const nlohmann::json p = apply_preset("coded_single", ctx.params);
   check_known_keys(p, "coded_single",
-                   {"blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations", "prior_scale", "sigma",
+                   {"preset", "blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations", "prior_scale", "sigma",
                     "gain_db", "focus_distance_m"});
   DeblurSettings s;
   s.sigma = ctx.sigma;
@@ -94,7 +95,7 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   s.fit_prior = prior.fit;
   if (p.contains("lambda")) s.lambda = read_number("params.lambda", p["lambda"]);
   if (p.contains("rl_iterations")) s.rl_iterations = read_int("params.rl_iterations", p["rl_iterations"]);
-  nlohmann::json report = {{"mode", "coded_single"}, {"aperture", in.pattern_id},
+  nlohmann::json report = {{"mode", "coded_single"}, {"preset", p["preset"]}, {"aperture", in.pattern_id},
                            {"method", to_string(s.method)}, {"light_model", ctx.light_model},
                            {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};
   cv::Mat out;

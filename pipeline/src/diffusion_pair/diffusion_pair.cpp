@@ -5,6 +5,7 @@
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/blur_search.hpp"
 #include "psfcam/pipeline/param_table.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
 #include <opencv2/imgproc.hpp>
@@ -114,6 +115,7 @@ std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size 
   }
   if (!(s_max > s_min)) throw PipelineError("max_size_px", "the size range to search is empty");
   const std::vector<double> sizes = linear_samples(s_min, s_max, config.hypotheses);
+  report["preset"] = config.preset;
   report["search"] = {{"sizes_px", {{"first", s_min}, {"last", s_max}, {"count", config.hypotheses},
                                     {"step", (s_max - s_min) / (config.hypotheses - 1)}}},
                       {"range_from", range_reason},
@@ -277,16 +279,18 @@ optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& p
 
 }  // namespace
 
-DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& params, cv::Size image_size,
+DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& given, cv::Size image_size,
                                     double focus_distance_mm) {
   if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
-  if (!params.is_object() && !params.is_null()) throw PipelineError("params", "expected an object");
+  if (!given.is_object() && !given.is_null()) throw PipelineError("params", "expected an object");
+  const nlohmann::json params = apply_preset("diffusion_pair", given);
   check_known_keys(params, "diffusion_pair",
-                   {"diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm", "principal_x_px",
+                   {"preset", "diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm", "principal_x_px",
                     "principal_y_px", "depth_min_mm", "depth_max_mm", "max_size_px", "hypotheses", "window_radius_px",
                     "highpass_inner_px", "highpass_outer_px", "noise_sigma", "reflection_b", "min_confidence",
                     "fft_threads", "correct_reflection"});
   DiffusionPairConfig c;
+  c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
   const double f_mm = positive(optics_j, "focal_length_mm", "rig.optics", std::nan(""));
   const double pitch_um = positive(optics_j, "pixel_pitch_um", "rig.optics", std::nan(""));

@@ -117,6 +117,7 @@ class Daemon {
   nlohmann::json processing_job(Job& job, const std::string& mode, const std::string& session,
                                 const std::string& session_dir, const nlohmann::json& params,
                                 std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed);
+  nlohmann::json pipeline_params(const std::string& mode, const std::string& preset, nlohmann::json params) const;
   nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params,
                               std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);

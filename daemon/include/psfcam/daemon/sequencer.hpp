@@ -33,6 +33,7 @@ struct CaptureRequest {
   nlohmann::json params = nlohmann::json::object();  // validated against capture_modes[mode], defaults applied
   bool overflow_fail = false;
   bool process = true;
+  std::string preset;  // the pipeline preset after the capture ("" = the rig profile's pipeline.preset, else balanced)
 };
 
 // Validates params["params"] against the mode schema (RpcError(invalid_params) naming params.params.<key>).

@@ -87,6 +87,7 @@ double estimate_noise_sigma(const cv::Mat& image);
 // ---- one pair end to end ----
 
 struct DiffusionPairConfig {
+  std::string preset = "balanced";  // the preset config_from_rig laid the parameters on (presets.hpp)
   optics::Diffuser diffuser;
   optics::DiffuserCamera camera;
   // Depth range to search (mm behind the diffuser). The sampled sizes span the sizes this range
