@@ -1,11 +1,15 @@
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
 #include "psfcam/pipeline/param_table.hpp"
+#include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
+#include <opencv2/imgproc.hpp>
+
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <string>
@@ -18,6 +22,57 @@ void check_cancel(const std::atomic<bool>* cancel) {
   throw_if_cancelled(cancel, "the sweep run");
 }
 
+// Each frame reduced by `scale` (area average; the last partial block is dropped).
+std::vector<cv::Mat> reduce_frames(const std::vector<cv::Mat>& frames, int scale) {
+  const cv::Size small(std::max(8, frames.front().cols / scale), std::max(8, frames.front().rows / scale));
+  std::vector<cv::Mat> out(frames.size());
+  for (std::size_t i = 0; i < frames.size(); ++i) cv::resize(frames[i], out[i], small, 0, 0, cv::INTER_AREA);
+  return out;
+}
+
+// A map with NaN holes brought to `size` by bilinear interpolation of its known values only (a
+// pixel none of whose four neighbours is known stays NaN).
+cv::Mat enlarge_with_holes(const cv::Mat& m, cv::Size size) {
+  cv::Mat known = (m == m);  // 255 where not NaN
+  cv::Mat weight, value, w_big, v_big;
+  known.convertTo(weight, CV_32F, 1.0 / 255.0);
+  value = m.clone();
+  value.setTo(0.0f, ~known);
+  cv::resize(weight, w_big, size, 0, 0, cv::INTER_LINEAR);
+  cv::resize(value.mul(weight), v_big, size, 0, 0, cv::INTER_LINEAR);
+  cv::Mat out(size, CV_32F);
+  for (int y = 0; y < size.height; ++y) {
+    const float* w = w_big.ptr<float>(y);
+    const float* v = v_big.ptr<float>(y);
+    float* o = out.ptr<float>(y);
+    for (int x = 0; x < size.width; ++x) o[x] = w[x] > 1e-6f ? v[x] / w[x] : std::numeric_limits<float>::quiet_NaN();
+  }
+  return out;
+}
+
+// After the stages ran on reduced frames: the index and confidence at full size, and the returned
+// image from the full-size registered frames at that index (eq 6.13's reduced image, enlarged,
+// where the index is unknown), unless aif_compose=blend keeps that enlarged image.
+StageReport restore_full_size(SweepResult& result, const std::vector<cv::Mat>& full, const std::string& compose) {
+  StageTimer timer;
+  const cv::Size size = full.front().size();
+  result.index = enlarge_with_holes(result.index, size);
+  cv::Mat confidence;
+  cv::resize(result.confidence, confidence, size, 0, 0, cv::INTER_LINEAR);
+  result.confidence = confidence;
+  cv::Mat blend;
+  cv::resize(result.all_in_focus, blend, size, 0, 0, cv::INTER_LINEAR);
+  result.all_in_focus = compose == "blend" ? blend : compose_at_index(full, result.index, blend);
+  StageReport r;
+  r.name = "restore";
+  r.model = {{"rule", compose == "blend" ? "index and confidence enlarged bilinearly (known values only); eq 6.13's "
+                                           "image enlarged"
+                                         : "index and confidence enlarged bilinearly (known values only); each pixel "
+                                           "from the full-size registered frame nearest the index"}};
+  r.ms = timer.elapsed_ms();
+  return r;
+}
+
 #define PSFCAM_SWEEP_FIELD(expr) +[](SweepParams& p) -> auto& { return p.expr; }
 
 ParamTable<SweepParams> make_sweep_table() {
@@ -25,6 +80,8 @@ ParamTable<SweepParams> make_sweep_table() {
   const std::vector<std::string> stabilise_modes = {"auto", "off", "identity", "translation", "similarity", "affine",
                                                     "homography"};
   std::vector<P> t = {
+      {"preset", PSFCAM_SWEEP_FIELD(preset), {}, preset_names(), "", "named parameter set the other keys are laid on: `fast`, `balanced` (the defaults) or `best` (docs/results/frontier/sweep.md)"},
+      {"work_scale", PSFCAM_SWEEP_FIELD(work_scale), between(1, 4), {}, "", "run the in-focus, index and fill stages on the registered frames reduced 1, 2 or 4×; the index comes back to full size and the image is composed from the full-size frames"},
       {"d", PSFCAM_SWEEP_FIELD(d), odd_at_least(3), {}, "px", "patch side of eq 6.14's focus weights (thesis value)"},
       {"r", PSFCAM_SWEEP_FIELD(r), at_least(1), {}, "px", "radius of eq 6.16's aggregation window, (2r+1)² box (thesis value)"},
       {"k", PSFCAM_SWEEP_FIELD(k), between(1, 12), {}, "levels", "most pyramid levels for eq 6.17 (thesis value); fewer when the image is small"},
@@ -78,6 +135,7 @@ ParamTable<SweepParams> make_sweep_table() {
   };
   std::vector<CrossRule<SweepParams>> rules = {
       {"seg_downscale", [](const SweepParams& p) { return p.segmentation.downscale != 3; }, "must be 1, 2 or 4"},
+      {"work_scale", [](const SweepParams& p) { return p.work_scale != 3; }, "must be 1, 2 or 4"},
       {"dog_sigma_coarse", [](const SweepParams& p) { return p.dog.sigma_coarse_px > p.dog.sigma_fine_px; },
        "must exceed dog_sigma_fine"},
   };
@@ -93,7 +151,9 @@ const ParamTable<SweepParams>& sweep_param_table() {
   return table;
 }
 
-SweepParams parse_sweep_params(const nlohmann::json& params) { return sweep_param_table().parse(params); }
+SweepParams parse_sweep_params(const nlohmann::json& params) {
+  return sweep_param_table().parse(apply_preset("sweep", params));
+}
 
 nlohmann::json to_json(const SweepParams& p) { return sweep_param_table().to_json(p); }
 
@@ -126,6 +186,25 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   stages.push_back(stab.report.to_json());
   frames = std::move(stab.frames);
 
+  // work_scale > 1: the in-focus, index and fill stages run on the registered frames reduced by
+  // that factor; the index and confidence come back to full size at the end, and the returned
+  // image is composed from the full-size frames at that index (restore_full_size).
+  std::vector<cv::Mat> full;
+  if (params.work_scale > 1 && params.method != "dog") {
+    StageTimer reduce_timer;
+    full = std::move(frames);
+    frames = reduce_frames(full, params.work_scale);
+    StageReport reduce;
+    reduce.name = "reduce";
+    reduce.model = {{"work_scale", params.work_scale},
+                    {"size", {frames.front().cols, frames.front().rows}},
+                    {"rule", "area average of each registered frame; d, r, seg_min_size and the other px "
+                             "parameters count pixels of the reduced frames"}};
+    reduce.ms = reduce_timer.elapsed_ms();
+    stages.push_back(reduce.to_json());
+  }
+  const cv::Size work_size = frames.front().size();
+
   if (params.method == "dog") {
     report_progress(0.3, "dog_baseline");
     check_cancel(cancel);
@@ -151,11 +230,12 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     std::string streamed_unused;
     if (streamed) {
       if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
+      else if (!full.empty()) streamed_unused = "the stages run on reduced frames (work_scale)";
       else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
                streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter ||
                streamed->params.coarse_d != params.coarse_d || streamed->params.scale_snr != params.scale_snr)
         streamed_unused = "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
-      else if (streamed->frames != n || streamed->image.size() != size || streamed->image.type() != CV_32FC1)
+      else if (streamed->frames != n || streamed->image.size() != work_size || streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
       else if (params.coarse_d > 0 && !streamed->finished)
         streamed_unused = "its coarse tier was not computed (StreamingAllInFocus::finish)";
@@ -240,7 +320,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
     stages.push_back(wide.report.to_json());
     result.index = std::move(wide.index);  // the previous map is freed here
-    if (params.aif_compose != "blend") {
+    if (params.aif_compose != "blend" && full.empty()) {
       StageTimer compose_timer;
       StageReport compose;
       compose.name = "compose";
@@ -273,6 +353,14 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
     conf.ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());
+
+    if (!full.empty()) {
+      report_progress(0.93, "restore");
+      check_cancel(cancel);
+      stages.push_back(restore_full_size(result, full, params.aif_compose).to_json());
+      full.clear();
+      full.shrink_to_fit();
+    }
   }
 
   nlohmann::json depth_info = {{"available", false}};

@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
 
+#include <algorithm>
 #include <fstream>
 #include <limits>
 
@@ -56,6 +57,37 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   // index_median, edge_local_wide, compose, confidence
   EXPECT_EQ(r.report["stages"].size(), 12u);
   EXPECT_EQ(blend.report["stages"].size(), 11u);  // no compose stage
+}
+
+// The stages on frames reduced 2× (work_scale, the fast preset): the index and confidence come back
+// at full size, the image is composed from the full-size frames, and on a staircase of 64 px steps
+// the index stays within ±1 frame on 85 % of the pixels (measured 88 %: the reduced windows span
+// two steps beside each step edge; on 32 px steps fast keeps only 74 %, where balanced keeps all;
+// a map returned at the reduced size, shifted by the enlargement, or without its steps fails here).
+TEST(SweepPipeline, ReducedWorkScaleKeepsTheFullSizeAndTheStaircase) {
+  const cv::Size size(2 * kSize.width, 2 * kSize.height);
+  const auto s = render_stack(one_over_f_texture(size, 101), staircase_index(size, 5, 2.0f, 17.0f), kFrames, 0.7,
+                              0.002, 1);
+  for (const auto& preset : {"fast", "balanced", "best"}) {
+    const SweepResult r = run_sweep(s.frames, {}, parse_sweep_params({{"preset", preset}}));
+    ASSERT_EQ(r.index.size(), size) << preset;
+    ASSERT_EQ(r.confidence.size(), size) << preset;
+    ASSERT_EQ(r.all_in_focus.size(), size) << preset;
+    const double ok = evaluate(r, s).within1;
+    const double psnr = psnr_db(r.all_in_focus, s.sharp, 6);
+    std::printf("staircase, preset %s: within ±1 %.4f, PSNR %.2f dB, %.0f ms\n", preset, ok, psnr,
+                r.report["total_ms"].get<double>());
+    EXPECT_GE(ok, std::string(preset) == "fast" ? 0.85 : 0.95) << preset;
+    EXPECT_GE(psnr, std::string(preset) == "fast" ? 33.0 : 38.0) << preset;
+    std::vector<std::string> names;
+    for (const auto& st : r.report["stages"]) names.push_back(st["name"]);
+    const bool reduced = std::find(names.begin(), names.end(), "reduce") != names.end();
+    EXPECT_EQ(reduced, std::string(preset) == "fast") << preset;
+    EXPECT_EQ(reduced, std::find(names.begin(), names.end(), "restore") != names.end()) << preset;
+    EXPECT_EQ(r.report["parameters"]["preset"], preset);
+  }
+  EXPECT_THROW(parse_sweep_params({{"work_scale", 3}}), PipelineError);
+  EXPECT_THROW(parse_sweep_params({{"work_scale", 8}}), PipelineError);
 }
 
 TEST(ComposeAtIndex, TakesTheNearestFrameAndTheFallbackWhereTheIndexIsUnknown) {

@@ -21,6 +21,10 @@
 namespace psfcam::pipeline::sweep {
 
 struct SweepParams {
+  std::string preset = "balanced";  // the preset the other values were laid on (presets.hpp)
+  // The in-focus, index and fill stages on the registered frames reduced by this factor (1, 2 or
+  // 4); index and confidence enlarged back, the image composed from the full-size frames.
+  int work_scale = 1;
   int d = 7;
   int r = 5;
   int k = 7;
@@ -71,7 +75,8 @@ struct SweepParams {
 // and docs. parse_sweep_params and to_json use it; `psfcam params sweep` prints it.
 const ParamTable<SweepParams>& sweep_param_table();
 
-// From `--set` style parameters (an object, or null for the defaults). Values may be numbers or
+// From `--set` style parameters (an object, or null for the defaults), laid on the preset their
+// "preset" key names (presets.hpp; balanced when absent). Values may be numbers or
 // numeric strings, booleans true/false or "true"/"false". Throws PipelineError("params.<key>") for
 // an unknown key, a wrong type or a value out of range.
 SweepParams parse_sweep_params(const nlohmann::json& params);
