@@ -1,6 +1,6 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval package clean format \
-	format-check tidy
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval charts package clean \
+	format format-check tidy
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -75,6 +75,10 @@ bench: deps
 # The independent evaluation on scenes from real photographs (eval/README.md): minutes, not in `make test`.
 eval: build
 	/usr/bin/python3 eval/run_eval.py --psfcam build/default/tools/psfcam $(EVAL_ARGS)
+# Speed against accuracy on the independent suite's scenes, each mode's configurations and presets
+# (eval/frontier.py): docs/results/frontier/. Minutes, not in `make test`.
+charts: build
+	/usr/bin/python3 eval/frontier.py --psfcam build/default/tools/psfcam $(CHARTS_ARGS)
 # The Debian package, from the default build's psfcamd and psfcam (packaging/README.md).
 package: configure
 	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
