@@ -6,7 +6,7 @@ set -euo pipefail
 packages=(
   build-essential cmake ninja-build pkg-config git
   libopencv-dev libopencv-contrib-dev libfftw3-dev libspdlog-dev nlohmann-json3-dev libcli11-dev
-  libasio-dev libtiff-dev libsystemd-dev
+  libasio-dev libtiff-dev libpng-dev libjpeg-dev libsystemd-dev
   libaravis-dev aravis-tools libcamera-dev libusb-1.0-0-dev libmodbus-dev libgpiod-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   clang libclang-rt-14-dev

@@ -5,7 +5,6 @@
 #include <unistd.h>
 
 #include <cerrno>
-#include <opencv2/imgcodecs.hpp>
 #include <vector>
 
 #include "psfcam/imageio/imageio.hpp"
@@ -135,15 +134,7 @@ cv::Mat decode_png_checked(const std::string& bytes, const std::string& name, st
     throw ImageIoError(name, "the image declares " + std::to_string(size->width) + " x " +
                                  std::to_string(size->height) + " pixels, more than the " +
                                  std::to_string(max_pixels) + " allowed");
-  const cv::Mat buf(1, static_cast<int>(bytes.size()), CV_8U, const_cast<char*>(bytes.data()));
-  cv::Mat img;
-  try {
-    img = cv::imdecode(buf, cv::IMREAD_UNCHANGED);
-  } catch (const cv::Exception& e) {
-    throw ImageIoError(name, std::string("not a readable PNG: ") + e.what());
-  }
-  if (img.empty()) throw ImageIoError(name, "not a readable PNG");
-  return img;
+  return decode_png(bytes, name);
 }
 
 }  // namespace psfcam::imageio

@@ -10,7 +10,6 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <vector>
 
@@ -147,6 +146,73 @@ void write_tiff(const fs::path& path, const std::vector<cv::Mat>& pages, const s
   }
   TIFFClose(tif);
   commit_rename(tmp, path);
+}
+
+namespace {
+
+// A growing in-memory file for TIFFClientOpen (write side; reads serve what was written).
+struct MemoryTiff {
+  std::string data;
+  std::uint64_t pos = 0;
+};
+
+tmsize_t mem_read(thandle_t h, void* buf, tmsize_t n) {
+  auto* m = static_cast<MemoryTiff*>(h);
+  if (m->pos >= m->data.size()) return 0;
+  const auto k = static_cast<tmsize_t>(std::min<std::uint64_t>(static_cast<std::uint64_t>(n), m->data.size() - m->pos));
+  std::memcpy(buf, m->data.data() + m->pos, static_cast<std::size_t>(k));
+  m->pos += static_cast<std::uint64_t>(k);
+  return k;
+}
+
+tmsize_t mem_write(thandle_t h, void* buf, tmsize_t n) {
+  auto* m = static_cast<MemoryTiff*>(h);
+  try {
+    const std::uint64_t end = m->pos + static_cast<std::uint64_t>(n);
+    if (end > m->data.size()) m->data.resize(static_cast<std::size_t>(end));
+  } catch (const std::bad_alloc&) {
+    return 0;
+  }
+  std::memcpy(m->data.data() + m->pos, buf, static_cast<std::size_t>(n));
+  m->pos += static_cast<std::uint64_t>(n);
+  return n;
+}
+
+toff_t mem_seek(thandle_t h, toff_t off, int whence) {
+  auto* m = static_cast<MemoryTiff*>(h);
+  const std::uint64_t base = whence == SEEK_CUR ? m->pos : whence == SEEK_END ? m->data.size() : 0;
+  m->pos = base + off;
+  return m->pos;
+}
+
+int mem_close(thandle_t) { return 0; }
+toff_t mem_size(thandle_t h) { return static_cast<MemoryTiff*>(h)->data.size(); }
+int mem_map(thandle_t, void**, toff_t*) { return 0; }
+void mem_unmap(thandle_t, void*, toff_t) {}
+
+}  // namespace
+
+std::string encode_tiff(const std::vector<cv::Mat>& pages, const std::string& description) {
+  const fs::path name("(TIFF in memory)");
+  if (pages.empty()) throw ImageIoError(name, "no pages to write");
+  std::uint64_t bytes = 0;
+  for (const auto& p : pages) bytes += p.total() * p.elemSize();
+  MemoryTiff mem;
+  TIFF* tif = TIFFClientOpen("memory", tiff_mode_for(bytes), &mem, mem_read, mem_write, mem_seek, mem_close,
+                             mem_size, mem_map, mem_unmap);
+  if (!tif) throw ImageIoError(name, "cannot create: " + g_tiff_error);
+  try {
+    for (std::size_t i = 0; i < pages.size(); ++i) {
+      if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
+        throw ImageIoError(name, "page " + std::to_string(i) + " differs in size or type from page 0");
+      write_page(tif, name, pages[i], description, i == 0, static_cast<int>(i));
+    }
+  } catch (...) {
+    TIFFClose(tif);
+    throw;
+  }
+  TIFFClose(tif);
+  return std::move(mem.data);
 }
 
 namespace {
@@ -347,8 +413,19 @@ cv::Mat read_image(const fs::path& path) {
     auto pages = read_tiff(path);
     return pages.front();
   }
-  cv::Mat img = cv::imread(path.string(), cv::IMREAD_UNCHANGED);
-  if (img.empty()) throw ImageIoError(path, "not a readable image");
+  std::ifstream in(path, std::ios::binary);
+  if (!in) throw ImageIoError(path, std::string("cannot open: ") + std::strerror(errno));
+  // The format from the first bytes: a TIFF is read by libtiff from the file, a PNG or JPEG decoded
+  // from memory.
+  std::string bytes(8, '\0');
+  in.read(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+  bytes.resize(static_cast<std::size_t>(in.gcount()));
+  if (is_tiff(bytes)) return read_tiff(path).front();
+  const bool png = is_png(bytes), jpeg = is_jpeg(bytes);
+  if (!png && !jpeg) throw ImageIoError(path, "not a PNG, JPEG or TIFF image (the formats read_image reads)");
+  bytes.append(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  if (in.bad()) throw ImageIoError(path, "read failed");
+  cv::Mat img = png ? decode_png(bytes, path) : decode_jpeg(bytes, path);
   if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2BGR);
   return img;
 }
@@ -444,9 +521,7 @@ void write_png_preview(const fs::path& path, const cv::Mat& image, double lo, do
   } else if (image.channels() == 3 && image.depth() == CV_8U) {
     out = image;
   }
-  std::vector<uchar> buf;
-  if (!cv::imencode(".png", out, buf)) throw ImageIoError(path, "PNG encoding failed");
-  atomic_write(path, std::string(buf.begin(), buf.end()));
+  write_png(path, out);
 }
 
 }  // namespace psfcam::imageio

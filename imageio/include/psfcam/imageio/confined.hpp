@@ -63,7 +63,7 @@ std::string read_file_confined(const std::filesystem::path& root, const std::str
 std::optional<cv::Size> png_size(const std::string& bytes);
 
 // Decodes an in-memory PNG after checking its header: throws ImageIoError (naming `name`) when it
-// is not a PNG or declares more than `max_pixels` pixels. Unchanged depth, colour as OpenCV reads it.
+// is not a PNG or declares more than `max_pixels` pixels, then decode_png() (unchanged depth, BGR(A)).
 cv::Mat decode_png_checked(const std::string& bytes, const std::string& name, std::uint64_t max_pixels);
 
 }  // namespace psfcam::imageio

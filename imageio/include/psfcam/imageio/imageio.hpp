@@ -1,7 +1,8 @@
 #pragma once
-// Image files: multi-page TIFF (16-bit and float32) through libtiff, other formats through OpenCV,
-// PNG previews, and atomic file replacement (temp file, fsync, rename, fsync of the folder).
-// Files open in Fiji, tifffile/PIL and OpenCV without special readers.
+// Image files: multi-page TIFF (16-bit and float32) through libtiff, PNG through libpng, JPEG
+// through libjpeg (OpenCV's imgcodecs is not used: see README.md), PNG previews, and atomic file
+// replacement (temp file, fsync, rename, fsync of the folder). Files open in Fiji, tifffile/PIL and
+// OpenCV without special readers.
 
 #include <opencv2/core.hpp>
 
@@ -11,6 +12,7 @@
 #include <memory>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace psfcam::imageio {
@@ -68,8 +70,39 @@ std::size_t readable_tiff_pages(const std::filesystem::path& path);
 // tifffile) then see exactly `pages` pages without warnings. Throws ImageIoError.
 void seal_tiff(const std::filesystem::path& path, std::size_t pages);
 
-// Any single image OpenCV or libtiff can read, unchanged depth (8 or 16 bit, grey or colour).
+// A single PNG, JPEG or TIFF image (the first page of a TIFF), told apart by its first bytes (a
+// .tif/.tiff name is always read as TIFF), unchanged depth: 8 or 16 bit, grey or BGR (an alpha
+// channel is dropped). Other formats are refused with an ImageIoError naming the file.
 cv::Mat read_image(const std::filesystem::path& path);
+
+// A TIFF in memory, written as write_tiff writes a file (same page types).
+std::string encode_tiff(const std::vector<cv::Mat>& pages, const std::string& description = {});
+inline std::string encode_tiff(const cv::Mat& image, const std::string& description = {}) {
+  return encode_tiff(std::vector<cv::Mat>{image}, description);
+}
+
+// PNG in memory (libpng). 8- or 16-bit, 1 (grey), 3 (BGR) or 4 (BGRA) channels; RGB(A) in the file,
+// BGR(A) in memory as OpenCV has it. zlib level 0-9; at 1 and below the fast settings (one filter,
+// run-length compression), as OpenCV's PNG writer uses by default. Throws std::invalid_argument on
+// an unsupported image.
+std::string encode_png(const cv::Mat& image, int compression = 1);
+// encode_png() written atomically to `path`; throws ImageIoError naming it.
+void write_png(const std::filesystem::path& path, const cv::Mat& image, int compression = 1);
+
+// Decodes a PNG as OpenCV's imread(IMREAD_UNCHANGED) did: unchanged depth (8 or 16 bit; 1, 2 and
+// 4 bit grey expanded to 8), grey as CV_8UC1/CV_16UC1, colour as BGR, any transparency (alpha,
+// grey + alpha, a palette's or colour key's tRNS) as BGRA. Throws ImageIoError naming `name` when
+// the bytes are not a PNG, are corrupt or cut short, or declare more than 2^30 pixels.
+cv::Mat decode_png(std::string_view bytes, const std::filesystem::path& name);
+// Decodes a baseline or progressive 8-bit JPEG: grey as CV_8UC1, colour (and CMYK) as BGR. A file
+// cut short decodes with its missing rows grey, as libjpeg (and OpenCV) do; anything libjpeg cannot
+// decode throws ImageIoError naming `name`.
+cv::Mat decode_jpeg(std::string_view bytes, const std::filesystem::path& name);
+
+// Signatures: PNG, JPEG (FF D8 FF) and TIFF/BigTIFF (II / MM).
+bool is_png(std::string_view bytes);
+bool is_jpeg(std::string_view bytes);
+bool is_tiff(std::string_view bytes);
 
 // Appends pages to a TIFF one at a time (capture streams frames to disk). The file is written
 // under `<path>.partial` and renamed to `path` by finish(); every page is flushed as it is
