@@ -1,7 +1,8 @@
 #include "psfcam/optics/aperture.hpp"
 
+#include "psfcam/imageio/imageio.hpp"
+
 #include <nlohmann/json.hpp>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include <algorithm>
@@ -12,6 +13,12 @@
 
 namespace psfcam::optics {
 namespace {
+
+// An imageio error's reason, without the file name it starts with (ApertureError names the file).
+std::string reason(const imageio::ImageIoError& e) {
+  const std::string what = e.what(), prefix = e.path().string() + ": ";
+  return what.rfind(prefix, 0) == 0 ? what.substr(prefix.size()) : what;
+}
 
 cv::Mat from_bits(const char* const* rows, int n) {
   cv::Mat t(n, n, CV_32FC1);
@@ -216,10 +223,13 @@ AperturePattern load_aperture(const std::filesystem::path& path) {
     p.id = j.value("id", p.id);
     p.description = j.value("description", std::string());
   } else {
-    cv::Mat raw = cv::imread(path.string(), cv::IMREAD_UNCHANGED);
-    if (raw.empty()) throw ApertureError(path.string(), "cannot read the pattern image");
+    cv::Mat raw;
+    try {
+      raw = imageio::read_image(path);
+    } catch (const imageio::ImageIoError& e) {
+      throw ApertureError(path.string(), "cannot read the pattern image: " + reason(e));
+    }
     if (raw.channels() == 3) cv::cvtColor(raw, raw, cv::COLOR_BGR2GRAY);
-    if (raw.channels() == 4) cv::cvtColor(raw, raw, cv::COLOR_BGRA2GRAY);
     const double scale = raw.depth() == CV_16U ? 1.0 / 65535.0 : raw.depth() == CV_8U ? 1.0 / 255.0 : 1.0;
     raw.convertTo(p.transmittance, CV_32FC1, scale);
     p.description = "loaded from " + path.filename().string();
@@ -236,7 +246,11 @@ void save_aperture_png(const std::filesystem::path& path, const AperturePattern&
   pattern.transmittance.convertTo(img16, CV_16UC1, 65535.0);
   if (pixels_per_cell > 1)
     cv::resize(img16, img16, cv::Size(), pixels_per_cell, pixels_per_cell, cv::INTER_NEAREST);
-  if (!cv::imwrite(path.string(), img16)) throw ApertureError(path.string(), "cannot write PNG");
+  try {
+    imageio::write_png(path, img16);
+  } catch (const imageio::ImageIoError& e) {
+    throw ApertureError(path.string(), "cannot write PNG: " + reason(e));
+  }
 }
 
 void save_aperture_json(const std::filesystem::path& path, const AperturePattern& pattern,

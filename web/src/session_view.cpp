@@ -6,7 +6,6 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
-#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
 
@@ -80,9 +79,7 @@ json read_json(const fs::path& file) {
 }
 
 Reply png_reply(const cv::Mat& img8, bool cacheable) {
-  std::vector<uchar> buf;
-  cv::imencode(".png", img8, buf, {cv::IMWRITE_PNG_COMPRESSION, 1});
-  return {200, "image/png", std::string(buf.begin(), buf.end()), cacheable};
+  return {200, "image/png", imageio::encode_png(img8, 1), cacheable};
 }
 
 // The value a 16-bit frame reaches at full scale: the rig's sensor bit depth as stored in meta.json.
@@ -273,9 +270,7 @@ Reply SessionView::frame(const std::string& id, const std::string& name, std::st
     if (scale > 1)
       cv::resize(img, out, cv::Size(std::max(1, img.cols / scale), std::max(1, img.rows / scale)), 0, 0,
                  cv::INTER_AREA);
-    std::vector<uchar> buf;
-    cv::imencode(".tiff", out, buf);
-    return {200, "image/tiff", std::string(buf.begin(), buf.end()), complete};
+    return {200, "image/tiff", imageio::encode_tiff(out), complete};
   }
   return png_reply(to_display8(img, white_level(read_json(dir / "meta.json")), scale), complete);
 }
