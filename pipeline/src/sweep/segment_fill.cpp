@@ -1,9 +1,9 @@
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
 
 #include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/graph_segmentation.hpp"
 
 #include <opencv2/imgproc.hpp>
-#include <opencv2/ximgproc/segmentation.hpp>
 
 #include <algorithm>
 #include <array>
@@ -26,18 +26,14 @@ Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& 
   cv::Mat grey255;
   small.convertTo(grey255, CV_32F, 255.0);
   const int min_size = std::max(1, params.min_size_px / (params.downscale * params.downscale));
-  auto gs = cv::ximgproc::segmentation::createGraphSegmentation(params.sigma, static_cast<float>(params.k),
-                                                                min_size);
-  cv::Mat labels_small;
-  gs->processImage(grey255, labels_small);
+  int count = 0;
+  const cv::Mat labels_small = graph_segmentation(grey255, params.sigma, static_cast<float>(params.k), min_size, &count);
   Segmentation out;
   if (params.downscale > 1)
     cv::resize(labels_small, out.labels, all_in_focus.size(), 0, 0, cv::INTER_NEAREST);
   else
     out.labels = labels_small;
-  double max_label = 0.0;
-  cv::minMaxLoc(out.labels, nullptr, &max_label);
-  out.count = static_cast<int>(max_label) + 1;
+  out.count = count;
   out.report.name = "oversegment";
   out.report.model["method"] = "graph (Felzenszwalb-Huttenlocher)";
   out.report.model["sigma"] = params.sigma;

@@ -12,7 +12,7 @@
 namespace psfcam::pipeline::sweep {
 
 struct SegmentationParams {
-  // Felzenszwalb–Huttenlocher graph segmentation (OpenCV ximgproc).
+  // Felzenszwalb–Huttenlocher graph segmentation (graph_segmentation.hpp, as OpenCV ximgproc's).
   double sigma = 0.5;       // pre-smoothing, px of the segmented image
   // Merge threshold in 8-bit grey-level units (larger = bigger segments). 50 over-segments a
   // textured 1/f scene into segments of a few hundred pixels, small enough to follow depth edges.
