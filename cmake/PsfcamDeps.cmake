@@ -1,13 +1,16 @@
 # Third-party dependencies (Debian 12 packages; scripts/install-deps.sh installs them).
 find_package(PkgConfig REQUIRED)
 find_package(Threads REQUIRED)
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs video ximgproc)
+# OpenCV's imgcodecs and ximgproc are not linked by the binaries or libraries: Debian's imgcodecs
+# needs libgdal, which loads about a hundred more shared libraries at every start (imageio and
+# pipeline README). Tests link both as oracles (tests/CMakeLists.txt).
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc calib3d video)
+find_package(PNG REQUIRED)
+find_package(JPEG REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
 find_package(spdlog REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(TIFF REQUIRED)
-find_package(PNG REQUIRED)
-find_package(JPEG REQUIRED)
 pkg_check_modules(FFTW3F REQUIRED IMPORTED_TARGET fftw3f)
 find_library(FFTW3F_THREADS_LIB fftw3f_threads REQUIRED)
 add_library(psfcam_fftw INTERFACE)
@@ -21,7 +24,7 @@ target_link_libraries(psfcam_asio INTERFACE Threads::Threads)
 
 add_library(psfcam_opencv INTERFACE)
 target_include_directories(psfcam_opencv SYSTEM INTERFACE ${OpenCV_INCLUDE_DIRS})
-target_link_libraries(psfcam_opencv INTERFACE ${OpenCV_LIBS})
+target_link_libraries(psfcam_opencv INTERFACE opencv_core opencv_imgproc opencv_calib3d opencv_video)
 
 pkg_check_modules(SYSTEMD IMPORTED_TARGET libsystemd)
 
