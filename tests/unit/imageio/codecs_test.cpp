@@ -153,7 +153,9 @@ TEST(Codecs, JpegDecodesAsOpenCvDecodes) {
         const cv::Mat ours = decode_jpeg(jpg, "x.jpg");
         EXPECT_TRUE(same(ours, cv_decode(jpg))) << "quality " << quality << " progressive " << progressive
                                                 << " channels " << img->channels();
-        EXPECT_LT(cv::norm(ours, *img, cv::NORM_L1) / static_cast<double>(img->total() * img->channels()), 4.0);
+        // A sanity bound on the decoded image itself (quality 50 with 4:2:0 chroma reaches 4.7 grey
+        // levels of mean error on this colour noise).
+        EXPECT_LT(cv::norm(ours, *img, cv::NORM_L1) / static_cast<double>(img->total() * img->channels()), 8.0);
       }
     }
   }
