@@ -323,10 +323,11 @@ def chart(summary, path, title, machine, mode, tkey):
     m = MODES[mode]
     fig, ax = plt.subplots(figsize=(8.5, 5.2), dpi=110)
     cfgs = [s for s in summary if not s["baseline"] and np.isfinite(s["within"]) and np.isfinite(s[tkey])]
-    # A configuration whose all-in-focus image loses more than 1 dB against the defaults is drawn
-    # hollow and kept off the frontier: it buys its index accuracy with the other output.
+    # A configuration whose all-in-focus image loses more than 3 dB against the defaults is drawn
+    # hollow and kept off the frontier: it buys its index accuracy or speed with the other output
+    # (the sweep without stabilisation loses 5.7 dB on the shaken scenes).
     bal = next((s for s in cfgs if s["config"] == "balanced"), None)
-    floor = bal["psnr"] - 1.0 if bal is not None and np.isfinite(bal["psnr"]) else -np.inf
+    floor = bal["psnr"] - 3.0 if bal is not None and np.isfinite(bal["psnr"]) else -np.inf
     lossy = [s for s in cfgs if np.isfinite(s["psnr"]) and s["psnr"] < floor]
     cfgs = [s for s in cfgs if s not in lossy]
     pts = [(s[tkey], s["within"]) for s in cfgs]
@@ -335,7 +336,7 @@ def chart(summary, path, title, machine, mode, tkey):
             label="configurations tried")
     if lossy:
         ax.plot([s[tkey] for s in lossy], [s["within"] for s in lossy], "o", mfc="none", mec="0.5", ms=5, zorder=2,
-                label="all-in-focus PSNR > 1 dB below balanced")
+                label="all-in-focus PSNR > 3 dB below balanced")
     if front:
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "-", color="tab:blue", lw=1.2, zorder=3,
                 label="frontier")
@@ -414,7 +415,10 @@ def main():
         for mode in a.modes.split(","):
             with open(os.path.join(a.docs, mode + ".json")) as f:
                 d = json.load(f)
-            write_docs(mode, d["summary"], d["runs"], d["scenes"], d["size"], d["machine"], a.docs, d["time_axis"])
+            with open(os.path.join(HERE, "frontier_%s.json" % mode)) as f:
+                configs = json.load(f)["configurations"]
+            summary = summarise(d["runs"], configs)
+            write_docs(mode, summary, d["runs"], d["scenes"], d["size"], d["machine"], a.docs, d["time_axis"])
         return
     if not os.path.exists(a.psfcam):
         sys.exit("frontier: %s not found: run `make build` first (or give --psfcam)" % a.psfcam)

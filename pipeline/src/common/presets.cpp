@@ -26,8 +26,8 @@ std::vector<Preset> sweep_presets() {
 
 std::vector<Preset> coded_pair_presets() {
   return {
-      {"fast", "hypotheses 2 px apart (1 px refined), at most 12, the pair taken as registered",
-       {{"coarse_step_px", 2.0}, {"fine_step_px", 1.0}, {"max_hypotheses", 12}, {"register", false}}},
+      {"fast", "hypotheses 2 px apart (1 px refined), at most 12, a 15 px window, the pair taken as registered",
+       {{"coarse_step_px", 2.0}, {"fine_step_px", 1.0}, {"max_hypotheses", 12}, {"register", false}, {"window_px", 15}}},
       {"balanced", "the defaults", nlohmann::json::object()},
       {"best", "hypotheses 0.5 px apart, at most 60, a 15 px window",
        {{"coarse_step_px", 0.5}, {"max_hypotheses", 60}, {"window_px", 15}}},
@@ -41,7 +41,7 @@ std::vector<Preset> diffusion_pair_presets() {
   return {
       {"fast", "20 diffusion sizes, an 18 px window", {{"hypotheses", 20}, {"window_radius_px", 18}}},
       {"balanced", "the defaults", nlohmann::json::object()},
-      {"best", "60 diffusion sizes, an 18 px window", {{"hypotheses", 60}, {"window_radius_px", 18}}},
+      {"best", "45 diffusion sizes, an 18 px window", {{"hypotheses", 45}, {"window_radius_px", 18}}},
   };
 }
 
