@@ -5,11 +5,12 @@ Renders the suite's scenes (eval/systems.py, eval/scenes.py: real photographs on
 structures, exact truth) for a mode — focal sweeps (`sweep`), the coded aperture pair (`pair`) or
 the diffuser pair (`diffusion`) — runs `psfcam process <mode>` on every scene with each
 configuration of eval/frontier_<mode>.json (the presets among them, by `--preset`), scores each
-run against the truth, and writes, for MODE:
+run against the truth, and writes, into docs/results/frontier/ for each mode (sweep.json,
+sweep.md, sweep.png, and pair.*, diffusion.*):
 
-  docs/results/frontier/MODE.json   every run: scene, configuration, times, stage times, scores
-  docs/results/frontier/MODE.md     the table (median over the scenes, inter-quartile range)
-  docs/results/frontier/MODE.png    accuracy against time, the frontier, the presets, the baselines
+  <mode>.json   every run: scene, configuration, times, stage times, scores
+  <mode>.md     the table (median over the scenes, inter-quartile range)
+  <mode>.png    accuracy against time, the frontier, the presets, the baselines
 
 Accuracy: sweep, pixels within ±1 frame of the true index; pair, pixels within ±1 px of the true
 blur; diffusion, pixels within ±0.05 mm of the true depth.
