@@ -25,6 +25,13 @@ function(psfcam_test name)
   if(NOT ARG_TIMEOUT)
     set(ARG_TIMEOUT 300)
   endif()
+  set(discovery_timeout 60)
+  # Under an emulator (the arm64 cross build runs its tests in qemu-user) the same work takes
+  # several times longer.
+  if(CMAKE_CROSSCOMPILING_EMULATOR)
+    math(EXPR ARG_TIMEOUT "${ARG_TIMEOUT} * 5")
+    set(discovery_timeout 300)
+  endif()
   add_executable(${name} ${ARG_SOURCES})
   target_link_libraries(${name} PRIVATE ${ARG_DEPS} GTest::gtest GTest::gtest_main GTest::gmock psfcam_warnings)
   target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/tests/support)
@@ -33,5 +40,5 @@ function(psfcam_test name)
   gtest_discover_tests(${name}
     TEST_PREFIX "${name}."
     PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT ${ARG_TIMEOUT}
-    DISCOVERY_TIMEOUT 60)
+    DISCOVERY_TIMEOUT ${discovery_timeout})
 endfunction()
