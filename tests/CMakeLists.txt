@@ -15,5 +15,9 @@ foreach(dir ${PSFCAM_UNIT_DIRS})
   endif()
 endforeach()
 
+# tiff_seal_test.cpp reads the files with libtiff itself (its headers are in the multiarch include
+# folder, which only a native compiler searches without being told).
+target_link_libraries(unit_imageio PRIVATE TIFF::TIFF)
+
 add_subdirectory(system)
 add_subdirectory(integration)
