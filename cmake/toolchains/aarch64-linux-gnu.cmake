@@ -23,8 +23,10 @@ set(CMAKE_FIND_ROOT_PATH /usr/${PSFCAM_CROSS_TRIPLET})
 set(_psfcam_pc_libdir /usr/lib/${PSFCAM_CROSS_TRIPLET}/pkgconfig:/usr/share/pkgconfig)
 if(IS_DIRECTORY ${PSFCAM_ARM64_SYSROOT}/usr/lib/${PSFCAM_CROSS_TRIPLET})
   list(PREPEND CMAKE_FIND_ROOT_PATH ${PSFCAM_ARM64_SYSROOT})
-  set(_psfcam_libdirs ${PSFCAM_ARM64_SYSROOT}/usr/lib/${PSFCAM_CROSS_TRIPLET} ${PSFCAM_ARM64_SYSROOT}/lib/${PSFCAM_CROSS_TRIPLET})
-  # The sysroot's shared libraries need each other at link time.
+  # The sysroot's shared libraries need each other at link time; the few that are not Multi-Arch
+  # (libgdal32's libarmadillo11, libhdf4-0-alt, libogdi4.1) are in /usr/lib.
+  set(_psfcam_libdirs ${PSFCAM_ARM64_SYSROOT}/usr/lib/${PSFCAM_CROSS_TRIPLET} ${PSFCAM_ARM64_SYSROOT}/lib/${PSFCAM_CROSS_TRIPLET}
+      ${PSFCAM_ARM64_SYSROOT}/usr/lib)
   list(JOIN _psfcam_libdirs ":" _psfcam_rpath_link)
   foreach(kind EXE SHARED MODULE)
     set(CMAKE_${kind}_LINKER_FLAGS_INIT "-Wl,-rpath-link,${_psfcam_rpath_link}")
@@ -33,6 +35,9 @@ if(IS_DIRECTORY ${PSFCAM_ARM64_SYSROOT}/usr/lib/${PSFCAM_CROSS_TRIPLET})
   set(ENV{PKG_CONFIG_SYSROOT_DIR} ${PSFCAM_ARM64_SYSROOT})
   set(_psfcam_pc_libdir ${PSFCAM_ARM64_SYSROOT}/usr/lib/${PSFCAM_CROSS_TRIPLET}/pkgconfig:${PSFCAM_ARM64_SYSROOT}/usr/share/pkgconfig)
   set(_psfcam_qemu_root ${PSFCAM_ARM64_SYSROOT})
+  # Under qemu's -L root the libraries are where they are on a board: no build-tree RPATH naming
+  # this machine's sysroot.
+  set(CMAKE_SKIP_BUILD_RPATH TRUE)
 else()
   set(_psfcam_qemu_root /usr/${PSFCAM_CROSS_TRIPLET})
 endif()
