@@ -17,6 +17,9 @@ namespace fs = std::filesystem;
 
 const cv::Size kSize(160, 128);
 constexpr int kFrames = 20;
+// The default parameters, named: GCC 12 at -O3 (the arm64 Release build) reports a
+// maybe-uninitialized std::string in a SweepParams{} temporary passed by reference (a false positive).
+const SweepParams kDefaults{};
 
 // Cards: a background at index 15 with two cards (indices 4 and 9) whose edges are depth edges.
 cv::Mat cards_index() {
@@ -38,7 +41,7 @@ Accuracy evaluate(const SweepResult& r, const SyntheticStack& s) {
 TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   const auto s = render_stack(one_over_f_texture(kSize, 101), staircase_index(kSize, 5, 2.0f, 17.0f), kFrames, 0.7,
                               0.002, 1);
-  const SweepResult r = run_sweep(s.frames, {}, SweepParams{});
+  const SweepResult r = run_sweep(s.frames, {}, kDefaults);
   const double ok = evaluate(r, s).within1;
   const double psnr = psnr_db(r.all_in_focus, s.sharp, 6);
   const SweepResult blend = run_sweep(s.frames, {}, parse_sweep_params({{"aif_compose", "blend"}}));
@@ -102,7 +105,7 @@ TEST(ComposeNearIndex, TakesTheIndexFrameOnlyWhereThePixelsWeightsAgree) {
 
 TEST(SweepPipeline, CardsWithOcclusionEdgesBeatDogBaseline) {
   const auto s = render_stack(one_over_f_texture(kSize, 102), cards_index(), kFrames, 0.7, 0.002, 2);
-  const SweepResult zhou = run_sweep(s.frames, {}, SweepParams{});
+  const SweepResult zhou = run_sweep(s.frames, {}, kDefaults);
   SweepParams dog_params;
   dog_params.method = "dog";
   const SweepResult dog = run_sweep(s.frames, {}, dog_params);
@@ -124,7 +127,7 @@ TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {
   const auto s = render_stack(tex, cv::Mat(kSize, CV_32F, cv::Scalar(8.0f)), kFrames, 0.7, 0.002, 3);
   SweepParams dog_params;
   dog_params.method = "dog";
-  const SweepResult r = run_sweep(s.frames, {}, SweepParams{});
+  const SweepResult r = run_sweep(s.frames, {}, kDefaults);
   const SweepResult dog = run_sweep(s.frames, {}, dog_params);
   const double ok = evaluate(r, s).within1, ok_dog = evaluate(dog, s).within1;
   const double conf_textured = cv::mean(r.confidence(cv::Rect(10, 10, 60, 108)))[0];
@@ -142,7 +145,7 @@ TEST(SweepPipeline, DepthFollowsFocusDistances) {
                               0.002, 4);
   std::vector<double> z;
   for (int i = 0; i < kFrames; ++i) z.push_back(1.0 / (2.5 - 0.125 * i));  // even in dioptres: 0.4 m … 6.4 m
-  const SweepResult r = run_sweep(s.frames, z, SweepParams{});
+  const SweepResult r = run_sweep(s.frames, z, kDefaults);
   ASSERT_FALSE(r.depth.empty());
   // Band at index 5 → 1/(2.5 − 0.625) m; within ±1 frame → ±0.125 D.
   const float d = r.depth.at<float>(64, 40);
@@ -204,7 +207,7 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   // fill_refine, edge_refine, edge_local and edge_local_wide (edge_refine = 0 turns all three off),
   // index_median
   EXPECT_EQ(off, 5);
-  const SweepResult on = run_sweep(s.frames, {}, SweepParams{});
+  const SweepResult on = run_sweep(s.frames, {}, kDefaults);
   // The refinements only move the index at edges and holes: both runs agree on most pixels, and
   // the default run is at least as accurate.
   EXPECT_GT(fraction_within(on.index, r.index, 0.0, {}, 6), 0.8);

@@ -30,9 +30,10 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   std::vector<cv::Mat> frames;
   for (const auto& f : s.frames) frames.push_back(to_unit_grey(f, bits));
   const auto z = focus_distances_from_meta(s.meta, static_cast<int>(frames.size()), "meta.json");
+  const SweepParams defaults;  // named, not a temporary: see kDefaults in sweep_pipeline_test.cpp
   SweepParams dog;
   dog.method = "dog";
-  const SweepResult zhou = run_sweep(frames, z, SweepParams{});
+  const SweepResult zhou = run_sweep(frames, z, defaults);
   Pair p{score(zhou, s), score(run_sweep(frames, z, dog), s)};
   SweepResult oracle = zhou;
   oracle.all_in_focus =
