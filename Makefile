@@ -1,6 +1,6 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
 .PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval package clean format \
-	format-check tidy
+	format-check tidy cross-arm64
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -80,6 +80,12 @@ package: configure
 	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
 	cd build/default && cpack -G DEB -B $(CURDIR)/build/package
 	@ls build/package/psfcam_*.deb
+
+# The arm64 (aarch64) cross build: psfcamd, psfcam and the unit suites, run under qemu-user, with the
+# binaries' sizes and the daemon's start-up time (docs/hardware.md "arm64 cross build"). Tens of
+# minutes on two cores: on demand, not part of `make test`.
+cross-arm64:
+	JOBS=$(JOBS) scripts/cross-arm64.sh
 
 format:
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i
