@@ -178,6 +178,10 @@ double depth_from_diffusion_radius_mm(double angle_rad, double diffuser_distance
                                       double lens_sensor_mm, double field_angle) {
   if (!(radius_mm >= 0.0)) return kNaN;
   const double c2 = cos2(field_angle);
+  // At and beyond the asymptote r = V·tanθ/cos²α no depth exists. Compared as radii, not by the
+  // sign of the denominator: where the compiler fuses V·tanθ − r·cos²α into one multiply-add
+  // (GCC does on arm64), the denominator at the asymptote is the product's rounding error, not 0.
+  if (!(radius_mm < lens_sensor_mm * std::tan(angle_rad) / c2)) return kNaN;
   const double denom = lens_sensor_mm * std::tan(angle_rad) - radius_mm * c2;
   if (!(denom > 0.0)) return kNaN;
   // eq 5.4
