@@ -241,8 +241,20 @@ std::shared_ptr<const std::vector<cv::Mat>> SessionView::frames(const fs::path& 
   std::lock_guard lk(m_);
   if (cache_.frames && cache_.file == file && cache_.size == size && cache_.mtime == mtime)
     return cache_.frames;
-  auto pages =
-      std::make_shared<const std::vector<cv::Mat>>(imageio::read_tiff(file, /*allow_truncated=*/!*complete));
+  std::shared_ptr<const std::vector<cv::Mat>> pages;
+  try {
+    pages = std::make_shared<const std::vector<cv::Mat>>(imageio::read_tiff(file, /*allow_truncated=*/!*complete));
+  } catch (const imageio::ImageIoError&) {
+    if (*complete) throw;
+    // The capture is writing the stack: the partial file was renamed to frames.tif as the
+    // capture ended (read that), or its first page is not whole yet ("not yet", not a failure).
+    file = dir / "frames.tif";
+    if (!fs::exists(file)) throw Refused{404, "this session's first frame is still being written", "index"};
+    *complete = true;
+    pages = std::make_shared<const std::vector<cv::Mat>>(imageio::read_tiff(file));
+    cache_ = Cache{file, fs::file_size(file), fs::last_write_time(file), pages};
+    return pages;
+  }
   cache_ = Cache{file, size, mtime, pages};
   return pages;
 }

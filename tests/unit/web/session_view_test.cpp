@@ -162,6 +162,23 @@ TEST(SessionView, FramesOfACaptureInProgressComeFromThePartialFile) {
   EXPECT_EQ(v.get("/api/sessions/s1/frames/1.tif", "").status, 200);
 }
 
+// A capture whose partial stack has no whole page yet is "not yet" (404), never a server error; once
+// it is renamed to frames.tif, that is read.
+TEST(SessionView, APartialStackWithoutAWholePageIsNotYetAnError) {
+  TempDir t;
+  const fs::path dir = t.path / "s1";
+  fs::create_directories(dir);
+  std::ofstream(dir / "meta.json") << json{{"mode", "sweep"}, {"status", "capturing"}}.dump();
+  const fs::path partial = psfcam::imageio::TiffAppender::partial_path(dir / "frames.tif");
+  std::ofstream(partial, std::ios::binary) << std::string("II*\0\x08\0\0\0\x0c", 9);  // header, half an IFD
+  const SessionView v(t.path);
+  const Reply r = v.get("/api/sessions/s1/frames/0.png", "");
+  EXPECT_EQ(r.status, 404) << r.body;
+  EXPECT_NE(r.body.find("still being written"), std::string::npos) << r.body;
+  psfcam::imageio::write_tiff(dir / "frames.tif", {cv::Mat(4, 4, CV_16UC1, cv::Scalar(7))});
+  EXPECT_EQ(v.get("/api/sessions/s1/frames/0.tif", "").status, 200);
+}
+
 TEST(SessionView, FloatMapIsWidthHeightThenFloat32) {
   TempDir t;
   make_session(t.path, "s1");
