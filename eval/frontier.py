@@ -80,6 +80,24 @@ def run_cli(psfcam, args, out, cfg):
     return row, rep
 
 
+def prepare(names, work, render_one):
+    """Each scene rendered once into work/<scene>/ by render_one(name, folder) -> its facts (kept
+    in rendered.json and reused by later runs)."""
+    out = {}
+    for name in names:
+        d = os.path.join(work, name)
+        done = os.path.join(d, "rendered.json")
+        if not os.path.exists(done):
+            shutil.rmtree(d, ignore_errors=True)
+            os.makedirs(d)
+            facts = render_one(name, d)
+            with open(done, "w") as f:
+                json.dump(dict(facts, scene=name), f)
+            print("frontier: rendered %s" % name, flush=True)
+        out[name] = d
+    return out
+
+
 # ---- sweep: the sessions are rendered once and kept under the work folder ----
 
 def sweep_scenes():
@@ -87,23 +105,14 @@ def sweep_scenes():
 
 
 def sweep_prepare(names, size, work):
-    """Each scene's input session under work/<scene>/input (kept when already there)."""
-    out = {}
-    for name in names:
-        d = os.path.join(work, name)
-        done = os.path.join(d, "rendered.json")
-        if not os.path.exists(done):
-            sc = scenes.depth_scenes((size + 2 * run_eval.MARGIN,) * 2, [name])[0]
-            # The seed `make eval` gives the scene: the same noise and shake.
-            order = sweep_scenes().index(name)
-            r = systems.render_sweep(sc, run_eval.MARGIN, np.random.default_rng(100 + order))
-            shutil.rmtree(d, ignore_errors=True)
-            run_eval.write_sweep_session(os.path.join(d, "input"), r, size)
-            with open(done, "w") as f:
-                json.dump({"scene": name, "size": size, "frames": len(r["frames"])}, f)
-            print("frontier: rendered %s" % name, flush=True)
-        out[name] = d
-    return out
+    """Each scene's input session under work/<scene>/input."""
+    def render_one(name, d):
+        sc = scenes.depth_scenes((size + 2 * run_eval.MARGIN,) * 2, [name])[0]
+        # The seed `make eval` gives the scene: the same noise and shake.
+        r = systems.render_sweep(sc, run_eval.MARGIN, np.random.default_rng(100 + sweep_scenes().index(name)))
+        run_eval.write_sweep_session(os.path.join(d, "input"), r, size)
+        return {"size": size, "frames": len(r["frames"])}
+    return prepare(names, work, render_one)
 
 
 def sweep_truth(d):
@@ -152,23 +161,16 @@ def pair_scenes():
 
 
 def pair_prepare(names, size, work):
-    out = {}
     system = systems.pair_systems()[0]
-    for name in names:
-        d = os.path.join(work, name)
-        done = os.path.join(d, "rendered.json")
-        if not os.path.exists(done):
-            sc = scenes.depth_scenes((size + 2 * run_eval.MARGIN,) * 2, [name])[0]
-            i = pair_scenes().index(name)
-            p = systems.render_pair(sc, system, run_eval.MARGIN, np.random.default_rng(200 + 10 * i))
-            shutil.rmtree(d, ignore_errors=True)
-            run_eval.write_pair_files(d, p, size)
-            with open(done, "w") as f:
-                json.dump({"scene": name, "size": size, "blur_range": p["blur_range"], "patterns": p["patterns"],
-                           "focus_a_m": p["focus_a_m"], "focus_b_m": p["focus_b_m"]}, f)
-            print("frontier: rendered %s" % name, flush=True)
-        out[name] = d
-    return out
+
+    def render_one(name, d):
+        sc = scenes.depth_scenes((size + 2 * run_eval.MARGIN,) * 2, [name])[0]
+        rng = np.random.default_rng(200 + 10 * pair_scenes().index(name))
+        p = systems.render_pair(sc, system, run_eval.MARGIN, rng)
+        run_eval.write_pair_files(d, p, size)
+        return {"size": size, "blur_range": p["blur_range"], "patterns": p["patterns"], "focus_a_m": p["focus_a_m"],
+                "focus_b_m": p["focus_b_m"]}
+    return prepare(names, work, render_one)
 
 
 def pair_run(psfcam, d, cfg):
@@ -202,26 +204,17 @@ def diffusion_scenes():
 
 def diffusion_prepare(names, size, work):
     import tifffile
-    out = {}
-    for name in names:
-        d = os.path.join(work, name)
-        done = os.path.join(d, "rendered.json")
-        if not os.path.exists(done):
-            sc = scenes.cards_scenes((size + 2 * run_eval.MARGIN,) * 2, [name], run_eval.MARGIN)[0]
-            i = diffusion_scenes().index(name)
-            r = systems.render_diffusion(sc, run_eval.MARGIN, np.random.default_rng(300 + i))
-            shutil.rmtree(d, ignore_errors=True)
-            os.makedirs(d)
-            for tag in ("clear", "diffused"):
-                tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
-            run_eval.write_truth(d, depth=r["depth_mm"], card=r["card_id"])
-            with open(os.path.join(d, "rig.json"), "w") as f:
-                json.dump(systems.diffusion_rig(width=size, height=size), f, indent=1)
-            with open(done, "w") as f:
-                json.dump({"scene": name, "size": size, "depths": [float(z) for z in r["depths"]]}, f)
-            print("frontier: rendered %s" % name, flush=True)
-        out[name] = d
-    return out
+
+    def render_one(name, d):
+        sc = scenes.cards_scenes((size + 2 * run_eval.MARGIN,) * 2, [name], run_eval.MARGIN)[0]
+        r = systems.render_diffusion(sc, run_eval.MARGIN, np.random.default_rng(300 + diffusion_scenes().index(name)))
+        for tag in ("clear", "diffused"):
+            tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
+        run_eval.write_truth(d, depth=r["depth_mm"], card=r["card_id"])
+        with open(os.path.join(d, "rig.json"), "w") as f:
+            json.dump(systems.diffusion_rig(width=size, height=size), f, indent=1)
+        return {"size": size, "depths": [float(z) for z in r["depths"]]}
+    return prepare(names, work, render_one)
 
 
 def diffusion_run(psfcam, d, cfg):

@@ -125,19 +125,34 @@ void atomic_write(const fs::path& path, const std::string& content) {
   commit_rename(tmp, path);
 }
 
-void write_tiff(const fs::path& path, const std::vector<cv::Mat>& pages, const std::string& description) {
-  if (pages.empty()) throw ImageIoError(path, "no pages to write");
+namespace {
+
+// The libtiff open mode for these pages (tiff_mode_for); none is an error.
+const char* tiff_mode_for_pages(const fs::path& name, const std::vector<cv::Mat>& pages) {
+  if (pages.empty()) throw ImageIoError(name, "no pages to write");
   std::uint64_t bytes = 0;
   for (const auto& p : pages) bytes += p.total() * p.elemSize();
+  return tiff_mode_for(bytes);
+}
+
+// Every page into an open TIFF (file or memory), each of page 0's size and type.
+void write_pages(TIFF* tif, const fs::path& name, const std::vector<cv::Mat>& pages, const std::string& description) {
+  for (std::size_t i = 0; i < pages.size(); ++i) {
+    if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
+      throw ImageIoError(name, "page " + std::to_string(i) + " differs in size or type from page 0");
+    write_page(tif, name, pages[i], description, i == 0, static_cast<int>(i));
+  }
+}
+
+}  // namespace
+
+void write_tiff(const fs::path& path, const std::vector<cv::Mat>& pages, const std::string& description) {
+  const char* mode = tiff_mode_for_pages(path, pages);
   const fs::path tmp = temp_path_for(path);
-  TIFF* tif = TIFFOpen(tmp.c_str(), tiff_mode_for(bytes));
+  TIFF* tif = TIFFOpen(tmp.c_str(), mode);
   if (!tif) throw ImageIoError(path, "cannot create: " + g_tiff_error);
   try {
-    for (std::size_t i = 0; i < pages.size(); ++i) {
-      if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
-        throw ImageIoError(path, "page " + std::to_string(i) + " differs in size or type from page 0");
-      write_page(tif, path, pages[i], description, i == 0, static_cast<int>(i));
-    }
+    write_pages(tif, path, pages, description);
   } catch (...) {
     TIFFClose(tif);
     std::error_code ec;
@@ -194,19 +209,13 @@ void mem_unmap(thandle_t, void*, toff_t) {}
 
 std::string encode_tiff(const std::vector<cv::Mat>& pages, const std::string& description) {
   const fs::path name("(TIFF in memory)");
-  if (pages.empty()) throw ImageIoError(name, "no pages to write");
-  std::uint64_t bytes = 0;
-  for (const auto& p : pages) bytes += p.total() * p.elemSize();
+  const char* mode = tiff_mode_for_pages(name, pages);
   MemoryTiff mem;
-  TIFF* tif = TIFFClientOpen("memory", tiff_mode_for(bytes), &mem, mem_read, mem_write, mem_seek, mem_close,
-                             mem_size, mem_map, mem_unmap);
+  TIFF* tif =
+      TIFFClientOpen("memory", mode, &mem, mem_read, mem_write, mem_seek, mem_close, mem_size, mem_map, mem_unmap);
   if (!tif) throw ImageIoError(name, "cannot create: " + g_tiff_error);
   try {
-    for (std::size_t i = 0; i < pages.size(); ++i) {
-      if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
-        throw ImageIoError(name, "page " + std::to_string(i) + " differs in size or type from page 0");
-      write_page(tif, name, pages[i], description, i == 0, static_cast<int>(i));
-    }
+    write_pages(tif, name, pages, description);
   } catch (...) {
     TIFFClose(tif);
     throw;

@@ -80,8 +80,10 @@ nlohmann::json apply_preset(const std::string& mode, const nlohmann::json& param
   if (it == presets.end()) {
     std::string known;
     for (const auto& p : presets) known += (known.empty() ? "" : ", ") + p.name;
+    // The name is echoed at most 64 characters long: it comes from the client.
+    const std::string shown = name.size() > 64 ? name.substr(0, 64) + "…" : name;
     throw PipelineError("params.preset",
-                        "params.preset: unknown " + mode + " preset '" + name + "' (known: " + known + ")");
+                        "params.preset: unknown " + mode + " preset '" + shown + "' (known: " + known + ")");
   }
   nlohmann::json out = it->params;
   if (params.is_object())

@@ -76,6 +76,12 @@ TEST(Presets, AnUnknownOrMistypedPresetIsRefusedByField) {
       EXPECT_EQ(e.field(), "params.preset");
     }
   }
+  try {  // a client's long name is not echoed whole
+    apply_preset("sweep", {{"preset", std::string(100000, 'x')}});
+    ADD_FAILURE() << "took a 100000-character preset";
+  } catch (const PipelineError& e) {
+    EXPECT_LT(std::string(e.what()).size(), 300u);
+  }
   EXPECT_THROW(apply_preset("sweep", nlohmann::json::array()), PipelineError);
   EXPECT_THROW(mode_presets("video"), PipelineError);
 }
