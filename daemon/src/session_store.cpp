@@ -11,6 +11,7 @@
 #include <cstdint>
 #include <ctime>
 #include <sstream>
+#include <tuple>
 
 #include "psfcam/imageio/confined.hpp"
 #include "psfcam/proto/protocol.hpp"
@@ -358,7 +359,15 @@ nlohmann::json SessionStore::list(std::size_t limit) const {
                                      {"frames", meta.contains("frames") ? meta["frames"].size() : 0},
                                      {"bytes", bytes}});
   }
-  std::sort(rows.begin(), rows.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+  // Newest first. A folder is "<stamp>-<mode>-<seq>": two sessions made in the same second order by
+  // their sequence number, not by the mode's name.
+  const auto key = [](const std::string& id) {
+    const auto dash = id.rfind('-');
+    const std::string stamp = id.substr(0, std::min<std::size_t>(15, id.size()));
+    const std::string seq = dash == std::string::npos ? std::string() : id.substr(dash + 1);
+    return std::make_tuple(stamp, seq.size(), seq, id);
+  };
+  std::sort(rows.begin(), rows.end(), [&](const auto& a, const auto& b) { return key(a.first) > key(b.first); });
   nlohmann::json out = nlohmann::json::array();
   for (std::size_t i = 0; i < rows.size() && i < limit; ++i) out.push_back(rows[i].second);
   return out;

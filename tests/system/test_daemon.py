@@ -232,6 +232,8 @@ class DaemonBasics(DaemonTestCase):
         r = run_cli(sock, "-q", "capture", "coded_pair", "--set", "exposure_us=3000", "--no-process", "--wait")
         self.assertEqual(r.returncode, 0, r.stderr)
         sessions = json.loads(run_cli(sock, "--json", "sessions", check=True).stdout)
+        # Newest first, even when other tests' sweeps were made in the same second.
+        self.assertEqual(sessions[0]["mode"], "coded_pair", sessions[:3])
         s = sessions[0]["session"]
         dest = os.path.join(self.d.dir, "got-frames.tif")
         run_cli(sock, "-q", "get", s, "frames.tif", dest, check=True)
