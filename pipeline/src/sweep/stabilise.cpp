@@ -155,6 +155,9 @@ const cv::Size kLkWindow(21, 21);
 // A frame as the tracker sees it: reduced by the tracking downscale, stretched to 8 bits with the
 // stack's common range (LK assumes brightness constancy, so neighbours must share one mapping) and
 // its LK pyramid built once, for the pair before it and the pair after it.
+// Fewer tracks than this cannot fit a neighbour pair's motion.
+constexpr int kMinTracksPerPair = 8;
+
 struct TrackingFrame {
   cv::Mat grey8;
   std::vector<cv::Mat> pyramid;
@@ -175,6 +178,37 @@ TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
   // LK computes them itself from the images, with the same Scharr filter.
   cv::buildOpticalFlowPyramid(t.grey8, t.pyramid, kLkWindow, kLkLevels, false);
   return t;
+}
+
+// The translation of `to` against `from` (px at full size: a point p of `from` is at p + shift
+// in `to`) by enhanced-correlation (ECC) alignment of the whole tracking images, and the
+// correlation coefficient it reaches (−1..1). Dense, so it holds on weak or defocused texture where
+// too few corners track; the fallback for a neighbour pair the tracks do not explain. A pair that
+// does not converge reports response 0.
+struct DenseShift {
+  cv::Point2d shift;
+  double response = 0.0;
+  double response_unmoved = 0.0;  // the correlation with no shift
+};
+
+DenseShift dense_shift(const TrackingFrame& from, const TrackingFrame& to, int down) {
+  cv::Mat a, b;
+  from.grey8.convertTo(a, CV_32F, 1.0 / 255.0);
+  to.grey8.convertTo(b, CV_32F, 1.0 / 255.0);
+  // ECC warps its input image onto the template: template = to, input = from, so the warp maps a
+  // point of `to` to its place in `from` (x_from = x_to + w): the shift is −w.
+  cv::Mat warp = cv::Mat::eye(2, 3, CV_32F);
+  DenseShift out;
+  try {
+    out.response_unmoved = cv::computeECC(b, a);
+    out.response = cv::findTransformECC(b, a, warp, cv::MOTION_TRANSLATION,
+                                        cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 50, 1e-4),
+                                        cv::noArray(), 5);
+  } catch (const cv::Exception&) {
+    return DenseShift{};  // did not converge
+  }
+  out.shift = cv::Point2d(-warp.at<float>(0, 2), -warp.at<float>(1, 2)) * static_cast<double>(down);
+  return out;
 }
 
 std::vector<cv::Point2f> tracking_corners(const TrackingFrame& t, int max_features) {
@@ -259,16 +293,51 @@ std::array<float, 4> cubic_weights(double frac) {
   return w;
 }
 
-// One axis of a translation as a correlation kernel: out(x) = Σ_j w_j · in(x + floor(s) + j),
-// s = −shift (the warp samples the source at x − shift), centred on the kernel's anchor.
-cv::Mat shift_kernel(double shift) {
-  const double s = -shift;
-  const int whole = static_cast<int>(std::floor(s));
-  const auto w = cubic_weights(s - whole);
-  const int half = std::abs(whole) + 2;
-  cv::Mat k(2 * half + 1, 1, CV_32F, cv::Scalar(0));
-  for (int j = -1; j <= 2; ++j) k.at<float>(half + whole + j) = w[static_cast<std::size_t>(j + 1)];
-  return k;
+// Lanczos-4 weights for the 8 taps at −3 … 4 around a sample `frac` ∈ [0, 1) past the integer
+// position, normalised to sum 1 (a flat image stays flat).
+std::array<float, 8> lanczos4_weights(double frac) {
+  constexpr double a = 4.0;
+  std::array<double, 8> w{};
+  double sum = 0.0;
+  for (int j = -3; j <= 4; ++j) {
+    const double x = j - frac;
+    double v = 1.0;
+    if (std::abs(x) > 1e-9) {
+      const double px = M_PI * x;
+      v = a * std::sin(px) * std::sin(px / a) / (px * px);
+    }
+    w[static_cast<std::size_t>(j + 3)] = v;
+    sum += v;
+  }
+  std::array<float, 8> out{};
+  for (std::size_t k = 0; k < 8; ++k) out[k] = static_cast<float>(w[k] / sum);
+  return out;
+}
+
+// One axis of a translation's fractional part as a correlation kernel: taps at `first` … `last`
+// around the integer position, anchored on tap 0.
+cv::Mat fraction_kernel(double frac, bool lanczos) {
+  if (lanczos) {
+    const auto w = lanczos4_weights(frac);
+    return cv::Mat(8, 1, CV_32F, const_cast<float*>(w.data())).clone();
+  }
+  const auto w = cubic_weights(frac);
+  return cv::Mat(4, 1, CV_32F, const_cast<float*>(w.data())).clone();
+}
+
+// out(x, y) = frame(x − dx, y − dy), replicated borders. The whole-pixel part is a view into a
+// replicate-padded copy, so the filter has only the interpolation's taps (4 or 8) whatever the
+// size of the shift; the filter reads the padding around the view, not a border of its own.
+void shift_separable(const cv::Mat& frame, double dx, double dy, cv::Mat& out, bool lanczos) {
+  const double sx = -dx, sy = -dy;  // the warp samples the source at x + s
+  const int wx = static_cast<int>(std::floor(sx)), wy = static_cast<int>(std::floor(sy));
+  const int first = lanczos ? -3 : -1, last = lanczos ? 4 : 2;
+  const int pad = std::max(std::abs(wx), std::abs(wy)) + std::max(-first, last) + 1;
+  cv::Mat padded;
+  cv::copyMakeBorder(frame, padded, pad, pad, pad, pad, cv::BORDER_REPLICATE);
+  const cv::Mat view = padded(cv::Rect(pad + wx, pad + wy, frame.cols, frame.rows));
+  cv::sepFilter2D(view, out, CV_32F, fraction_kernel(sx - wx, lanczos), fraction_kernel(sy - wy, lanczos),
+                  cv::Point(-first, -first), 0.0, cv::BORDER_REPLICATE);
 }
 
 }  // namespace
@@ -277,8 +346,11 @@ void shift_bicubic(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
   // Separable: two short 1-D passes instead of a general warp's per-pixel 4×4 gather. The same
   // interpolation as warpAffine(…, INTER_CUBIC, BORDER_REPLICATE) for a pure translation, without
   // its 1/32 px table quantisation.
-  cv::sepFilter2D(frame, out, CV_32F, shift_kernel(dx), shift_kernel(dy), cv::Point(-1, -1), 0.0,
-                  cv::BORDER_REPLICATE);
+  shift_separable(frame, dx, dy, out, false);
+}
+
+void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
+  shift_separable(frame, dx, dy, out, true);
 }
 
 void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
@@ -316,6 +388,9 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     result.report.ms = timer.elapsed_ms();
     return result;
   }
+  if (params.interpolation != "lanczos4" && params.interpolation != "cubic")
+    throw PipelineError("params.stabilise_interpolation",
+                        "must be lanczos4 or cubic, got '" + params.interpolation + "'");
   if (params.mode != "auto") {
     forced = motion_model_from_string(params.mode);
     if (!forced)
@@ -361,6 +436,10 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
 
   std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
   std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0), detected(static_cast<std::size_t>(n - 1), 0);
+  std::vector<std::optional<DenseShift>> dense(static_cast<std::size_t>(n - 1));
+  const auto poorly_tracked = [&](const MotionFit& f) {
+    return f.points < kMinTracksPerPair || f.inliers < params.min_inlier_fraction * std::max(1, f.points);
+  };
   cv::parallel_for_(cv::Range(0, n - 1), [&](const cv::Range& range) {
     std::vector<cv::Point2f> a, b;
     for (int i = range.start; i < range.end; ++i) {
@@ -372,12 +451,13 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
       track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
       tracked[k] = static_cast<int>(a.size());
       fits[k] = fit_motion_models(a, b, params.residual_clip_px);
+      if (params.dense_fallback && poorly_tracked(fits[k][static_cast<std::size_t>(MotionModel::translation)]))
+        dense[k] = dense_shift(tracking[k], tracking[k + 1], down);
     }
   }, cv::getNumThreads());
   tracking.clear();
   result.report.metrics["tracking_ms"] = timer.elapsed_ms();
 
-  constexpr int kMinTracksPerPair = 8;
   const int min_tracked = *std::min_element(tracked.begin(), tracked.end());
   std::vector<double> bic;
   MotionModel model = choose_motion_model(fits, params.tracking_precision_px, &bic);
@@ -386,7 +466,18 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     model = *forced;
     reason = "forced by params.stabilise";
   }
-  if (min_tracked < kMinTracksPerPair && model != MotionModel::identity) {
+  // A pair with too few tracks cannot be fitted; it is registered by its dense shift when that
+  // is trustworthy, and otherwise the stack stays unregistered.
+  const auto dense_ok = [&](std::size_t k) {
+    // The shift must correlate well and explain at least half of what the unmoved pair leaves
+    // unexplained (1 − ρ): ECC also locks onto an object moving before a still background.
+    return dense[k] && dense[k]->response >= params.dense_min_response &&
+           1.0 - dense[k]->response <= 0.5 * (1.0 - dense[k]->response_unmoved);
+  };
+  bool weak_pair_unexplained = false;
+  for (std::size_t k = 0; k < tracked.size(); ++k)
+    if (tracked[k] < kMinTracksPerPair && !dense_ok(k)) weak_pair_unexplained = true;
+  if (weak_pair_unexplained && model != MotionModel::identity) {
     reason = "too few tracked features (" + std::to_string(min_tracked) + " in the weakest pair, need " +
              std::to_string(kMinTracksPerPair) + "); frames left unregistered";
     model = MotionModel::identity;
@@ -409,17 +500,29 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
       static_cast<double>(std::accumulate(tracked.begin(), tracked.end(), 0)) / std::max(1, n - 1);
 
   const auto mi = static_cast<std::size_t>(model);
-  int unregistered = 0;
+  int unregistered = 0, densely_registered = 0;
+  nlohmann::json dense_json = nlohmann::json::array();
   if (model != MotionModel::identity) {
-    for (auto& pair : fits) {
-      auto& f = pair[mi];
-      if (f.inliers < params.min_inlier_fraction * std::max(1, f.points)) {
+    for (std::size_t k = 0; k < fits.size(); ++k) {
+      auto& f = fits[k][mi];
+      if (!poorly_tracked(f)) continue;
+      if (dense_ok(k)) {
+        f.transform = cv::Matx33d(1, 0, dense[k]->shift.x, 0, 1, dense[k]->shift.y, 0, 0, 1);
+        ++densely_registered;
+      } else {
         f.transform = cv::Matx33d::eye();
         ++unregistered;
       }
+      if (dense[k])
+        dense_json.push_back({{"pair", k}, {"shift_px", {dense[k]->shift.x, dense[k]->shift.y}},
+                              {"response", dense[k]->response}, {"response_unmoved", dense[k]->response_unmoved},
+                              {"used", dense_ok(k)}});
     }
   }
   result.report.metrics["pairs_unregistered"] = unregistered;
+  result.report.metrics["pairs_densely_registered"] = densely_registered;
+  if (!dense_json.empty()) result.report.metrics["dense_registration"] = std::move(dense_json);
+  result.report.model["dense_min_response"] = params.dense_min_response;
   result.report.model["min_inlier_fraction"] = params.min_inlier_fraction;
 
   // Chain neighbour transforms (i → i+1) to the reference.
@@ -460,8 +563,21 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
       max_corner_px = std::max(max_corner_px, std::hypot(m[0] / w - c[0], m[1] / w - c[1]));
     }
   result.report.metrics["max_corner_displacement_px"] = max_corner_px;
+  // Where each frame's centre lands on the reference (px, 3 decimals): the registered motion, for a
+  // user to compare with the rig's own record of its shake.
+  nlohmann::json centre_shifts = nlohmann::json::array();
+  for (const auto& t : result.to_reference) {
+    const cv::Vec3d c((sz.width - 1) / 2.0, (sz.height - 1) / 2.0, 1.0);
+    const cv::Vec3d m = t * c;
+    const double w = std::abs(m[2]) > 1e-12 ? m[2] : 1e-12;
+    centre_shifts.push_back({std::round((m[0] / w - c[0]) * 1000.0) / 1000.0, std::round((m[1] / w - c[1]) * 1000.0) / 1000.0});
+  }
+  result.report.metrics["frame_centre_shift_px"] = std::move(centre_shifts);
 
   const double warp_start_ms = timer.elapsed_ms();
+  const bool lanczos = params.interpolation == "lanczos4";
+  const int inter = lanczos ? cv::INTER_LANCZOS4 : cv::INTER_CUBIC;
+  if (model != MotionModel::identity) result.report.model["interpolation"] = params.interpolation;
   if (model != MotionModel::identity) {
     cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
       cv::Mat warped;
@@ -470,12 +586,11 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
         const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
         auto& f = frames[static_cast<std::size_t>(i)];
         if (model == MotionModel::translation)
-          shift_bicubic(f, t(0, 2), t(1, 2), warped);
+          (lanczos ? shift_lanczos4 : shift_bicubic)(f, t(0, 2), t(1, 2), warped);
         else if (model == MotionModel::homography)
-          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), cv::INTER_CUBIC, cv::BORDER_REPLICATE);
+          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), inter, cv::BORDER_REPLICATE);
         else
-          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), cv::INTER_CUBIC,
-                         cv::BORDER_REPLICATE);
+          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), inter, cv::BORDER_REPLICATE);
         std::swap(f, warped);
         // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
         // share pixels): the next warp must not write into it.

@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 #include <opencv2/imgproc.hpp>
 
+#include <array>
 #include <cmath>
 
 namespace psfcam::pipeline::sweep {
@@ -120,6 +121,55 @@ TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
   }
 }
 
+// Amplitude left of a horizontal cosine at `cycles_per_px` after a shift of `dx` px and back by the
+// whole part, measured against the exact shifted cosine by least squares (the interior only).
+double passed_amplitude(void (*shifter)(const cv::Mat&, double, double, cv::Mat&), double cycles_per_px, double dx) {
+  cv::Mat f(16, 128, CV_32F);
+  for (int y = 0; y < f.rows; ++y)
+    for (int x = 0; x < f.cols; ++x) f.at<float>(y, x) = static_cast<float>(std::cos(2 * M_PI * cycles_per_px * x));
+  cv::Mat out;
+  shifter(f, dx, 0.0, out);
+  double num = 0.0, den = 0.0;
+  for (int x = 16; x < f.cols - 16; ++x) {
+    const double truth = std::cos(2 * M_PI * cycles_per_px * (x - dx));
+    num += out.at<float>(8, x) * truth;
+    den += truth * truth;
+  }
+  return num / den;
+}
+
+TEST(Stabilise, Lanczos4ShiftKeepsFineDetailAtEverySubPixelOffset) {
+  // At 0.35 cycles/px (0.7 of Nyquist) a half-pixel cubic shift passes about 0.72 of the amplitude
+  // and a whole-pixel one all of it: a shaken stack's frames would lose different amounts of
+  // detail, which the focus measure reads as focus. Lanczos-4 passes ≥ 0.95 at every offset.
+  for (const double frac : {0.0, 0.25, 0.5, 0.75}) {
+    EXPECT_GT(passed_amplitude(shift_lanczos4, 0.35, 2.0 + frac), 0.95) << frac;
+    EXPECT_LT(passed_amplitude(shift_lanczos4, 0.35, 2.0 + frac), 1.05) << frac;
+  }
+  EXPECT_LT(passed_amplitude(shift_bicubic, 0.35, 2.5), 0.8);
+  EXPECT_NEAR(passed_amplitude(shift_bicubic, 0.35, 2.0), 1.0, 1e-4);
+  // A whole-pixel Lanczos shift is exact, and a flat image stays flat at any offset.
+  const cv::Mat f = one_over_f_texture({96, 80}, 45);
+  cv::Mat a, b;
+  shift_lanczos4(f, -3.0, 2.0, a);
+  cv::warpAffine(f, b, cv::Matx23d(1, 0, -3, 0, 1, 2), f.size(), cv::INTER_NEAREST, cv::BORDER_REPLICATE);
+  const cv::Rect inner(6, 6, f.cols - 12, f.rows - 12);
+  EXPECT_LT(cv::norm(a(inner), b(inner), cv::NORM_INF), 1e-5);
+  shift_lanczos4(cv::Mat(40, 40, CV_32F, cv::Scalar(0.4)), 0.37, -1.61, a);
+  EXPECT_LT(cv::norm(a - 0.4, cv::NORM_INF), 1e-5);
+}
+
+TEST(Stabilise, DefaultWarpIsLanczos4AndReportsIt) {
+  const cv::Mat scene = one_over_f_texture({256, 224}, 46);
+  auto motion = [](int i) { return shift(-20 + 0.5 * (i % 2), -20 + 0.5 * ((i / 2) % 2)); };
+  const auto r = stabilise_stack(moving_stack(scene, 6, motion, kSize), StabiliseParams{});
+  ASSERT_EQ(r.model, MotionModel::translation) << r.report.to_json().dump();
+  EXPECT_EQ(r.report.model.value("interpolation", ""), "lanczos4");
+  StabiliseParams bad;
+  bad.interpolation = "nearest";
+  EXPECT_THROW(stabilise_stack(moving_stack(scene, 3, motion, kSize), bad), PipelineError);
+}
+
 TEST(Stabilise, ModelChoiceFollowsBicOnExactPoints) {
   // Points under a pure affine shear (noise 0.02 px, below the 0.05 px precision floor): affine
   // fits to the floor, lower orders leave residuals; the homography's two extra parameters buy
@@ -171,12 +221,38 @@ TEST(Stabilise, PairsWhoseTracksFollowNoiseStayUnregistered) {
   std::printf("noise stack: %s, %d of 5 pairs unregistered, largest shift %.2f px\n",
               r.report.model["reason"].get<std::string>().c_str(), unregistered, worst);
   EXPECT_LT(worst, 0.5);  // the scene does not move; half a pixel would already blur the index
+  // The dense fallback fits the noise too (correlation 0.1–0.25), below the response it needs.
+  EXPECT_EQ(r.report.metrics["pairs_densely_registered"].get<int>(), 0) << r.report.to_json().dump();
   p.min_inlier_fraction = 0.0;  // without the check the same tracks are chained into motion
   const auto unchecked = stabilise_stack(frames, p);
   double drift = 0.0;
   for (const auto& t : unchecked.to_reference) drift = std::max(drift, std::hypot(t(0, 2), t(1, 2)));
   std::printf("without the inlier check: largest shift %.2f px\n", drift);
   EXPECT_GT(drift, worst);
+}
+
+TEST(Stabilise, PairsTheTracksDoNotExplainAreRegisteredDensely) {
+  // Hand shake of 1.5 px per frame on a defocused, low-contrast texture. With no pair allowed to
+  // pass the inlier check (as on weak texture far from focus, where the corners fail), every pair
+  // is registered by the dense ECC fallback, to within a tenth of a pixel; without the fallback
+  // the pairs are left unregistered and the frames keep their shake.
+  cv::Mat scene;
+  cv::GaussianBlur(one_over_f_texture({256, 224}, 47, 1.0, 0.4, 0.6), scene, cv::Size(), 2.0);
+  const std::array<cv::Point2d, 6> walk = {cv::Point2d(0, 0), cv::Point2d(1.5, 0), cv::Point2d(1.5, 1.5),
+                                           cv::Point2d(0.4, 2.5), cv::Point2d(-1.0, 2.1), cv::Point2d(-1.3, 0.6)};
+  auto motion = [&](int i) { return shift(-20 + walk[static_cast<std::size_t>(i)].x, -20 + walk[static_cast<std::size_t>(i)].y); };
+  const auto frames = moving_stack(scene, 6, motion, kSize);
+  StabiliseParams p;
+  p.mode = "translation";
+  p.min_inlier_fraction = 1.01;
+  const auto r = stabilise_stack(frames, p);
+  EXPECT_EQ(r.report.metrics["pairs_densely_registered"].get<int>(), 5) << r.report.to_json().dump();
+  EXPECT_EQ(r.report.metrics["pairs_unregistered"].get<int>(), 0);
+  for (int i = 0; i < 6; ++i) EXPECT_LT(alignment_error_px(r, motion, i, kSize), 0.1) << "frame " << i;
+  p.dense_fallback = false;
+  const auto without = stabilise_stack(frames, p);
+  EXPECT_EQ(without.report.metrics["pairs_unregistered"].get<int>(), 5);
+  EXPECT_GT(alignment_error_px(without, motion, 0, kSize), 2.0);  // 2.5 px from the reference (frame 3)
 }
 
 TEST(Stabilise, TexturelessStackFallsBackToIdentity) {

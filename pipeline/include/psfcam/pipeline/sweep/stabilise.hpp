@@ -5,9 +5,9 @@
 // check; each neighbour pair is fitted with every motion model and the stack uses the lowest order
 // the data supports by BIC. Tracking works on reduced copies (each frame reduced, stretched and
 // given its LK pyramid once); the frame-to-frame transforms are chained to a reference frame and
-// every full-size frame is warped onto it once, with cubic interpolation (a separable shift for the
-// translation model): linear interpolation's blur depends on each frame's sub-pixel offset and
-// would bias both the in-focus image and the index.
+// every full-size frame is warped onto it once, with Lanczos-4 interpolation (a separable shift for
+// the translation model): a shorter kernel's blur depends on each frame's sub-pixel offset and
+// biases both the in-focus image and the index (see StabiliseParams::interpolation).
 
 #include "psfcam/pipeline/sweep/stage_report.hpp"
 
@@ -50,6 +50,21 @@ struct StabiliseParams {
   // `min_gated_tracks` corners keeps its sharpest ones.
   double focus_fraction = 0.5;
   int min_gated_tracks = 8;
+  // Interpolation of the warp onto the reference: "lanczos4" (8 taps per axis) or "cubic" (4 taps,
+  // a = −0.75). A sub-pixel shift through cubic convolution is a low-pass whose strength depends
+  // on the shift's fraction (at half a pixel it passes 0.72 of the amplitude at 0.7 of Nyquist,
+  // 1.0 at a whole pixel), so the frames of one stack lose different amounts of fine detail and
+  // the focus measure ranks them by their shift as well as by their focus. Lanczos-4 passes 0.97
+  // there.
+  std::string interpolation = "lanczos4";
+  // A neighbour pair the tracks do not explain (fewer than 8, or too few inliers) is registered by
+  // dense ECC alignment of the whole pair (a translation) when the correlation it reaches is at
+  // least dense_min_response, rather than left unregistered: on weak texture far from focus the
+  // corners fail, while a hand's 1.5 px/frame left in breaks the chain for every frame beyond the
+  // pair. Aligned neighbours of real texture correlate at 0.99 and more; frames of noise that ECC
+  // fits anyway reach 0.1–0.25.
+  bool dense_fallback = true;
+  double dense_min_response = 0.5;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).
@@ -76,8 +91,10 @@ void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const Stabil
                             std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points);
 
 // `frame` moved by (dx, dy) px (out(x, y) = frame(x − dx, y − dy)) with cubic convolution and
-// replicated borders; the warp for the translation model.
+// replicated borders; the translation model's warp under interpolation = "cubic".
 void shift_bicubic(const cv::Mat& frame, double dx, double dy, cv::Mat& out);
+// The same with Lanczos-4 (8 taps per axis, weights normalised to 1); the default.
+void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out);
 
 struct StabiliseResult {
   std::vector<cv::Mat> frames;               // warped onto the reference frame
