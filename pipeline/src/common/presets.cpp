@@ -20,7 +20,7 @@ std::vector<Preset> sweep_presets() {
        "edge refinement",
        {{"work_scale", 2}, {"k", 1}, {"coarse_d", 0}, {"fill_refine", 0}, {"edge_refine", 0}}},
       {"balanced", "the defaults", nlohmann::json::object()},
-      {"best", "no fill refinement, the segmentation at full size", {{"fill_refine", 0}, {"seg_downscale", 1}}},
+      {"best", "a 13 px aggregation window (r = 6): the defaults' ±1 share, a lower index error", {{"r", 6}}},
   };
 }
 

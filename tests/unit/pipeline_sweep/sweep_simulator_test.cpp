@@ -34,7 +34,6 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   SweepParams dog;
   dog.method = "dog";
   const SweepResult zhou = run_sweep(frames, z, defaults);
-  if (std::getenv("PSFCAM_DEBUG_STAB")) std::printf("%s\n", zhou.report["stages"][0].dump().c_str());
   Pair p{score(zhou, s), score(run_sweep(frames, z, dog), s)};
   SweepResult oracle = zhou;
   oracle.all_in_focus =
