@@ -46,7 +46,7 @@ class DaemonPresets(unittest.TestCase):
             self.assertEqual(report["parameters"]["preset"], "best")
             self.assertEqual(report["parameters"]["work_scale"], 1)
             self.assertEqual(report["parameters"]["d"], 9)
-            self.assertEqual(report["parameters"]["seg_downscale"], 1)
+            self.assertEqual(report["parameters"]["r"], 6)  # best's own value
             job = c.call("pipeline.run", {"session": session, "preset": "balanced"})["job"]
             self.assertEqual(sweep_report(c, job)["parameters"]["fill_refine"], 6.0)
             # Refused, by field, before a job exists.
