@@ -479,8 +479,19 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
         if (l == 0 && dx == -centre.x && dy == -centre.y) out.cost_at_zero = cost;
       }
     if (l == 0) {
-      if (!(out.cost_at_zero > 0)) out.cost_at_zero = shift_cost(*level.ev, level.blurs, {0, 0}, level.inner, s.threads);
+      if (!(out.cost_at_zero > 0)) {
+        cv::Mat ch;
+        out.cost_at_zero = shift_cost(*level.ev, level.blurs, {0, 0}, level.inner, s.threads, &ch);
+        out.evaluations += static_cast<int>(level.blurs.size());
+        // The coarse levels can lead the full-size window away from zero on a pair that needs no
+        // shift: no shift is the answer unless a searched one beats it.
+        if (out.cost_at_zero <= best) best = out.cost_at_zero, t = {0, 0}, chosen = ch;
+      }
       refine_blurs = chosen_blurs(level, chosen);
+      // The sub-pixel steps compare costs over the chosen hypotheses only: the integer winner is
+      // re-costed over the same set, so a step wins by its shift, not by a smaller set.
+      best = shift_cost(*level.ev, refine_blurs, t, level.inner, s.threads);
+      out.evaluations += static_cast<int>(refine_blurs.size());
       // sub-pixel: the 8 neighbours at ½ px, then at ¼ px
       for (double step : {0.5, 0.25}) {
         const cv::Point2d from = t;
@@ -498,6 +509,23 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   out.shift = t;
   out.cost = best;
   out.levels = levels + 1;
+  if (t.x != 0.0 || t.y != 0.0) {
+    // No more model than the pair needs: the shift's two parameters must pay for themselves by BIC.
+    // The residual is aggregated over window_px² boxes, so the cost map has about
+    // area / window_px² independent samples; with n of them the shift is kept when
+    // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses.
+    ShiftLevel full(pa[0], pb[0], pattern1, pattern2, blur_of, s, 1, kmax);
+    const double zero = shift_cost(*full.ev, refine_blurs, {0, 0}, full.inner, s.threads);
+    out.evaluations += static_cast<int>(refine_blurs.size());
+    out.samples = std::max(1.0, static_cast<double>(full.inner.area()) / (s.window_px * s.window_px));
+    out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
+    out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
+    if (!(out.log_gain > out.min_log_gain)) {
+      out.rejected = t;
+      out.shift = {0, 0};
+      out.cost = zero;
+    }
+  }
   return out;
 }
 
@@ -528,7 +556,13 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
     out.report["registration"] = {
         {"method", "translation minimising the mean of min_d W(d, x; t), estimated with depth"},
         {"shift_px", {shift->shift.x, shift->shift.y}}, {"cost", shift->cost}, {"cost_at_zero", shift->cost_at_zero},
-        {"range_px", s.shift_range_px}, {"levels", shift->levels}, {"hypothesis_evaluations", shift->evaluations}};
+        {"range_px", s.shift_range_px}, {"levels", shift->levels}, {"hypothesis_evaluations", shift->evaluations},
+        {"decision",
+         {{"rule", "keep the best shift when n·ln(cost(0)/cost(t)) > 2·ln n, n = searched area / window_px²"},
+          {"samples", shift->samples}, {"log_gain", shift->log_gain}, {"min_log_gain", shift->min_log_gain},
+          {"kept", !shift->rejected}}}};
+    if (shift->rejected)
+      out.report["registration"]["decision"]["rejected_shift_px"] = {shift->rejected->x, shift->rejected->y};
   } else {
     out.report["registration"] = {{"method", "none"}};
   }

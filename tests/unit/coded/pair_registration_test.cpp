@@ -154,3 +154,37 @@ TEST(PairRegistration, FlatPairIsNotShifted) {
     EXPECT_EQ(e.field(), "params.register_range_px");
   }
 }
+
+// A low-contrast pair (the plane's texture at a tenth of its contrast, the same noise) that needs
+// no shift: its cost curve over t is nearly flat, and the search must not wander. The answer is
+// never worse than no shift at all, and a shift is kept only when it passes the BIC test against
+// none; on these pairs, which are not misregistered, no shift is kept.
+TEST(PairRegistration, WeakPairNeedsNoShiftAndKeepsNone) {
+  for (const int seed : {21, 22, 23}) {
+    Pair p = plane_pair(1.8, seed);
+    for (cv::Mat* m : {&p.a, &p.b}) {
+      const double mean = cv::mean(*m)[0];
+      *m = (*m - mean) * 0.1 + mean;
+      cv::Mat noise(m->size(), CV_32F);
+      cv::RNG rng(static_cast<std::uint64_t>(seed) + (m == &p.a ? 100u : 200u));
+      rng.fill(noise, cv::RNG::NORMAL, 0.0, kSigma);
+      *m += noise;
+    }
+    const PairShift s = estimate_pair_shift(p.a, p.b, p.ta, p.tb, same_focus_blur_map(), default_settings());
+    EXPECT_EQ(s.shift, cv::Point2d(0, 0)) << "seed " << seed << ": cost " << s.cost << " at zero " << s.cost_at_zero
+                                          << ", log gain " << s.log_gain << " of " << s.min_log_gain;
+    if (s.rejected) {
+      EXPECT_LE(s.log_gain, s.min_log_gain);
+    }
+  }
+}
+
+// A misregistered pair keeps its shift, and the report says why (the BIC test passed).
+TEST(PairRegistration, KeptShiftReportsItsBicDecision) {
+  const Pair p = plane_pair(1.8, 24);
+  const PairDfdResult r = pair_dfd(p.a, moved_by(p.b, {1.0, -1.0}), p.ta, p.tb, same_focus_blur_map(), default_settings());
+  const auto& d = r.report["registration"]["decision"];
+  EXPECT_TRUE(d["kept"].get<bool>()) << d.dump();
+  EXPECT_GT(d["log_gain"].get<double>(), d["min_log_gain"].get<double>());
+  EXPECT_GT(d["samples"].get<double>(), 10.0);
+}

@@ -18,6 +18,7 @@
 
 #include <atomic>
 #include <functional>
+#include <optional>
 #include <string>
 #include <utility>
 #include <vector>
@@ -88,7 +89,9 @@ BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel
 // each point by its blur) is explained by the depth hypotheses, so only a shift common to all depths
 // is left for t. A central crop of kShiftSearchSide px, searched coarse to fine: integer shifts
 // within ±shift_range_px on a pyramid (half size per level), then ½ and ¼ px steps at full size with
-// the hypotheses its pixels chose. Exact sub-pixel shifts (phase ramp on the spectrum).
+// the hypotheses its pixels chose. Exact sub-pixel shifts (phase ramp on the spectrum). The search
+// keeps no shift unless one beats it, and a shift must pass a BIC test against none (the cost
+// map's samples counted as area / window_px²).
 // Throws PipelineError ("frames", "params.register_range_px") for mismatched images or a range
 // outside [0, 64] px.
 constexpr int kShiftSearchSide = 256;
@@ -99,6 +102,10 @@ struct PairShift {
   double cost_at_zero = 0;  // the same without a shift
   int levels = 0;           // pyramid levels searched
   int evaluations = 0;      // W(d) maps made
+  // The BIC test a non-zero shift must pass (estimate_pair_shift); `rejected` is the shift that
+  // failed it (the result is then no shift).
+  double samples = 0, log_gain = 0, min_log_gain = 0;
+  std::optional<cv::Point2d> rejected;
 };
 
 PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
