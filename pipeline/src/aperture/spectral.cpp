@@ -5,13 +5,13 @@
 
 #include <fftw3.h>
 
-
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
-#include <cstring>
 #include <cstdint>
+#include <cstring>
+#include <filesystem>
 #include <mutex>
 #include <stdexcept>
 #include <string>
@@ -30,11 +30,22 @@ void init_fftw_threads() {
   std::call_once(once, [] { fftwf_init_threads(); });
 }
 
-// PSFCAM_FFTW_WISDOM, or empty. Called with the planner mutex held.
+// The file measured plans persist in: PSFCAM_FFTW_WISDOM when set (set and empty: none), else
+// fftw-wisdom in the user's cache folder ($XDG_CACHE_HOME/psfcam, or ~/.cache/psfcam, made 0700
+// when missing), else none. Measuring a size's plans costs about a second on the first run; every
+// later run of that size, in any process, plans instantly. Called with the planner mutex held.
 const std::string& wisdom_file() {
-  static const std::string path = [] {
-    const char* env = std::getenv("PSFCAM_FFTW_WISDOM");
-    return std::string(env ? env : "");
+  static const std::string path = []() -> std::string {
+    if (const char* env = std::getenv("PSFCAM_FFTW_WISDOM")) return env;
+    std::string dir;
+    if (const char* xdg = std::getenv("XDG_CACHE_HOME"); xdg && *xdg == '/') dir = std::string(xdg) + "/psfcam";
+    else if (const char* home = std::getenv("HOME"); home && *home == '/') dir = std::string(home) + "/.cache/psfcam";
+    if (dir.empty()) return "";
+    std::error_code ec;
+    std::filesystem::create_directories(dir, ec);
+    if (ec || !std::filesystem::is_directory(dir, ec)) return "";
+    std::filesystem::permissions(dir, std::filesystem::perms::owner_all, std::filesystem::perm_options::replace, ec);
+    return dir + "/fftw-wisdom";
   }();
   return path;
 }

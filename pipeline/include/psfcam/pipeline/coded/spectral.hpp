@@ -20,9 +20,11 @@ namespace psfcam::pipeline::coded {
 // How hard FFTW looks for a fast plan. kEstimate plans in microseconds with a heuristic; kMeasure
 // times candidate algorithms once per size and thread count (1–1.5 s for a 1080×1350 pair of plans
 // on the 2-core bench machine; a 0.25 s limit per plan gave plans 30 % slower there) and keeps the
-// result as FFTW wisdom for the rest of the process, so later plans of that size are instant. Use kMeasure where one size is transformed many times (depth hypotheses). When the
-// environment names a file in PSFCAM_FFTW_WISDOM, wisdom is read from it before the first measured
-// plan and written back (atomically) after each new one, so other processes skip the measuring.
+// result as FFTW wisdom for the rest of the process, so later plans of that size are instant. Use
+// kMeasure where one size is transformed many times (depth hypotheses). Wisdom is read from a file
+// before the first measured plan and written back (atomically) after each new one, so later
+// processes skip the measuring: PSFCAM_FFTW_WISDOM names the file (empty: no file), by default
+// $XDG_CACHE_HOME/psfcam/fftw-wisdom or ~/.cache/psfcam/fftw-wisdom.
 enum class FftPlanning { kEstimate, kMeasure };
 
 // A real-to-complex / complex-to-real FFT of one size with its plans made once. Not thread-safe
