@@ -457,6 +457,7 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   cv::Point2d t(0, 0);  // full-size px
   double best = std::numeric_limits<double>::infinity();
   std::vector<std::pair<double, double>> refine_blurs;
+  double zero_same_set = 0.0, samples = 1.0;
   for (int l = levels; l >= 0; --l) {
     ShiftLevel level(pa[l], pb[l], pattern1, pattern2, blur_of, s, 1 << l, kmax);
     const int radius = l == levels ? static_cast<int>(std::ceil(s.shift_range_px / level.scale)) : 1;
@@ -492,6 +493,10 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
       // re-costed over the same set, so a step wins by its shift, not by a smaller set.
       best = shift_cost(*level.ev, refine_blurs, t, level.inner, s.threads);
       out.evaluations += static_cast<int>(refine_blurs.size());
+      // no shift over the same set, for the BIC test below
+      zero_same_set = t.x == 0.0 && t.y == 0.0 ? best : shift_cost(*level.ev, refine_blurs, {0, 0}, level.inner, s.threads);
+      if (t.x != 0.0 || t.y != 0.0) out.evaluations += static_cast<int>(refine_blurs.size());
+      samples = std::max(1.0, static_cast<double>(level.inner.area()) / (s.window_px * s.window_px));
       // sub-pixel: the 8 neighbours at ½ px, then at ¼ px
       for (double step : {0.5, 0.25}) {
         const cv::Point2d from = t;
@@ -514,10 +519,8 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
     // The residual is aggregated over window_px² boxes, so the cost map has about
     // area / window_px² independent samples; with n of them the shift is kept when
     // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses.
-    ShiftLevel full(pa[0], pb[0], pattern1, pattern2, blur_of, s, 1, kmax);
-    const double zero = shift_cost(*full.ev, refine_blurs, {0, 0}, full.inner, s.threads);
-    out.evaluations += static_cast<int>(refine_blurs.size());
-    out.samples = std::max(1.0, static_cast<double>(full.inner.area()) / (s.window_px * s.window_px));
+    const double zero = zero_same_set;
+    out.samples = samples;
     out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
     out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
     if (!(out.log_gain > out.min_log_gain)) {
