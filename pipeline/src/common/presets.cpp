@@ -29,8 +29,8 @@ std::vector<Preset> coded_pair_presets() {
       {"fast", "hypotheses 2 px apart (1 px refined), at most 12, a 15 px window, the pair taken as registered",
        {{"coarse_step_px", 2.0}, {"fine_step_px", 1.0}, {"max_hypotheses", 12}, {"register", false}, {"window_px", 15}}},
       {"balanced", "the defaults", nlohmann::json::object()},
-      {"best", "hypotheses 0.5 px apart, at most 60, a 15 px window",
-       {{"coarse_step_px", 0.5}, {"max_hypotheses", 60}, {"window_px", 15}}},
+      {"best", "hypotheses 0.5 px apart, at most 60, a 25 px window",
+       {{"coarse_step_px", 0.5}, {"max_hypotheses", 60}, {"window_px", 25}}},
   };
 }
 

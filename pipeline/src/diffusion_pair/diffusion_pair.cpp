@@ -154,6 +154,7 @@ nlohmann::json describe_result(const DiffusionPairConfig& config, const Diffusio
   report["search"]["noise_sigma"] = search.noise_sigma;
   report["search"]["noise_sigma_from"] = config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
   report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
+  report["search"]["fft_threads"] = search.fft_threads;
   report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
   report["quality"] = {{"size_px", stats(out.size_px)},
                        {"depth_mm", stats(out.depth_mm)},

@@ -4,7 +4,7 @@
 // and call these; `psfcam process coded-pair|coded-single` builds the inputs from files.
 //
 // coded_pair params: blur_range ("MIN:MAX" px, required), noise_model (same_sigma|shot|read,
-//   default shot: how image B's noise follows from its light), window_px (11), max_hypotheses (30),
+//   default shot: how image B's noise follows from its light), window_px (21), max_hypotheses (60),
 //   coarse_step_px (1), fine_step_px (0.5), register (true), prior_scale (1e-3). When A and B
 //   were focused at different distances (two focal planes) the hypothesis stays A's blur and B's
 //   follows from the rig's lens (two_focus_blur_map); the rig's optics are then required.

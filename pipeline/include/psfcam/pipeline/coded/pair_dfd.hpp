@@ -33,8 +33,14 @@ struct PairDfdSettings {
   double value_max = 15.0;
   double coarse_step = 1.0;       // first pass spacing
   double fine_step = 0.5;         // added around the coarse minima that pixels actually chose
-  int max_hypotheses = 30;
-  int window_px = 11;             // local aggregation of the residual (box filter side)
+  // The hypothesis budget and the aggregation window, chosen on the independent suite
+  // (docs/results/frontier/pair.md): with a 30-value budget a wide blur range spends it all on the
+  // coarse pass and no fine value is added; a 21 px window rather than the thesis's 11 holds the
+  // blur on more textured pixels. Both together: ±1 px 0.765 → 0.860 (median of 8 scenes), at
+  // 1.1–1.4× the time; the fine pass adds values only where pixels chose, so simple scenes pay
+  // little for the larger budget.
+  int max_hypotheses = 60;
+  int window_px = 21;             // local aggregation of the residual (box filter side)
   // Register image 2 onto image 1 by the translation estimated with depth (estimate_pair_shift),
   // searched within ±shift_range_px per axis.
   bool register_pair = true;
