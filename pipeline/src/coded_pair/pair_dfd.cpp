@@ -514,15 +514,15 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   out.shift = t;
   out.cost = best;
   out.levels = levels + 1;
+  // No more model than the pair needs: the shift's two parameters must pay for themselves by BIC.
+  // The residual is aggregated over window_px² boxes, so the cost map has about
+  // area / window_px² independent samples; with n of them the shift is kept when
+  // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses. (No shift found: gain 0.)
+  out.samples = samples;
+  out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
   if (t.x != 0.0 || t.y != 0.0) {
-    // No more model than the pair needs: the shift's two parameters must pay for themselves by BIC.
-    // The residual is aggregated over window_px² boxes, so the cost map has about
-    // area / window_px² independent samples; with n of them the shift is kept when
-    // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses.
     const double zero = zero_same_set;
-    out.samples = samples;
     out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
-    out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
     if (!(out.log_gain > out.min_log_gain)) {
       out.rejected = t;
       out.shift = {0, 0};
@@ -563,7 +563,7 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
         {"decision",
          {{"rule", "keep the best shift when n·ln(cost(0)/cost(t)) > 2·ln n, n = searched area / window_px²"},
           {"samples", shift->samples}, {"log_gain", shift->log_gain}, {"min_log_gain", shift->min_log_gain},
-          {"kept", !shift->rejected}}}};
+          {"kept", shift->shift != cv::Point2d(0, 0)}}}};
     if (shift->rejected)
       out.report["registration"]["decision"]["rejected_shift_px"] = {shift->rejected->x, shift->rejected->y};
   } else {

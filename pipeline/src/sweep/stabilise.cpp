@@ -10,6 +10,7 @@
 #include <array>
 #include <cmath>
 #include <limits>
+#include <numbers>
 #include <numeric>
 
 namespace psfcam::pipeline::sweep {
@@ -152,12 +153,12 @@ namespace {
 constexpr int kLkLevels = 3;
 const cv::Size kLkWindow(21, 21);
 
-// A frame as the tracker sees it: reduced by the tracking downscale, stretched to 8 bits with the
-// stack's common range (LK assumes brightness constancy, so neighbours must share one mapping) and
-// its LK pyramid built once, for the pair before it and the pair after it.
 // Fewer tracks than this cannot fit a neighbour pair's motion.
 constexpr int kMinTracksPerPair = 8;
 
+// A frame as the tracker sees it: reduced by the tracking downscale, stretched to 8 bits with the
+// stack's common range (LK assumes brightness constancy, so neighbours must share one mapping) and
+// its LK pyramid built once, for the pair before it and the pair after it.
 struct TrackingFrame {
   cv::Mat grey8;
   std::vector<cv::Mat> pyramid;
@@ -303,7 +304,7 @@ std::array<float, 8> lanczos4_weights(double frac) {
     const double x = j - frac;
     double v = 1.0;
     if (std::abs(x) > 1e-9) {
-      const double px = M_PI * x;
+      const double px = std::numbers::pi * x;
       v = a * std::sin(px) * std::sin(px / a) / (px * px);
     }
     w[static_cast<std::size_t>(j + 3)] = v;

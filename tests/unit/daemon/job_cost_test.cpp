@@ -52,7 +52,7 @@ TEST(JobCost, EveryModeAtItsDefaultParamsIsAdmittedAtTheDemoSize) {
 
 TEST(JobCost, CodedPairCountsTheCoarsePassWhenItHasMoreHypothesesThanTheCap) {
   const auto capped = daemon::pipeline_run_cost("coded_pair", grey(100, 100, 2), {{"blur_range", "1:20"}});
-  EXPECT_EQ(capped.counts["hypotheses"], 30);  // PairDfdSettings::max_hypotheses
+  EXPECT_EQ(capped.counts["hypotheses"], 60);  // PairDfdSettings::max_hypotheses
   const auto wide = daemon::pipeline_run_cost("coded_pair", grey(1280, 1024, 2),
                                               {{"blur_range", "-200:200"}, {"coarse_step_px", 0.05}});
   EXPECT_EQ(wide.counts["hypotheses"], 8001);

@@ -9,6 +9,7 @@
 
 #include <array>
 #include <cmath>
+#include <numbers>
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -126,12 +127,12 @@ TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
 double passed_amplitude(void (*shifter)(const cv::Mat&, double, double, cv::Mat&), double cycles_per_px, double dx) {
   cv::Mat f(16, 128, CV_32F);
   for (int y = 0; y < f.rows; ++y)
-    for (int x = 0; x < f.cols; ++x) f.at<float>(y, x) = static_cast<float>(std::cos(2 * M_PI * cycles_per_px * x));
+    for (int x = 0; x < f.cols; ++x) f.at<float>(y, x) = static_cast<float>(std::cos(2 * std::numbers::pi * cycles_per_px * x));
   cv::Mat out;
   shifter(f, dx, 0.0, out);
   double num = 0.0, den = 0.0;
   for (int x = 16; x < f.cols - 16; ++x) {
-    const double truth = std::cos(2 * M_PI * cycles_per_px * (x - dx));
+    const double truth = std::cos(2 * std::numbers::pi * cycles_per_px * (x - dx));
     num += out.at<float>(8, x) * truth;
     den += truth * truth;
   }
