@@ -87,15 +87,18 @@ struct RealFft2::Plans {
 };
 
 RealFft2::RealFft2(int rows, int cols, int threads, FftPlanning planning)
-    : rows_(rows), cols_(cols), plans_(new Plans) {
+    : rows_(rows), cols_(cols), threads_(std::max(1, threads)), plans_(new Plans) {
   if (rows < 1 || cols < 1) throw std::invalid_argument("RealFft2: empty size");
+  if (planning == FftPlanning::kEstimate)
+    threads_ = static_cast<int>(
+        std::clamp<long>(static_cast<long>(rows) * cols / kMinFftPixelsPerThread, 1, threads_));
   init_fftw_threads();
   const std::size_t n_real = static_cast<std::size_t>(rows) * cols;
   const std::size_t n_spec = static_cast<std::size_t>(rows) * (cols / 2 + 1);
   plans_->real = fftwf_alloc_real(n_real);
   plans_->spec = fftwf_alloc_complex(n_spec);
   std::lock_guard<std::mutex> lock(planner_mutex());
-  fftwf_plan_with_nthreads(std::max(1, threads));
+  fftwf_plan_with_nthreads(threads_);
   if (planning == FftPlanning::kEstimate) {
     // planning in microseconds; sizes are padded to FFT-friendly ones by callers
     plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_ESTIMATE);

@@ -457,7 +457,6 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   cv::Point2d t(0, 0);  // full-size px
   double best = std::numeric_limits<double>::infinity();
   std::vector<std::pair<double, double>> refine_blurs;
-  double zero_same_set = 0.0, samples = 1.0;
   for (int l = levels; l >= 0; --l) {
     ShiftLevel level(pa[l], pb[l], pattern1, pattern2, blur_of, s, 1 << l, kmax);
     const int radius = l == levels ? static_cast<int>(std::ceil(s.shift_range_px / level.scale)) : 1;
@@ -493,10 +492,8 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
       // re-costed over the same set, so a step wins by its shift, not by a smaller set.
       best = shift_cost(*level.ev, refine_blurs, t, level.inner, s.threads);
       out.evaluations += static_cast<int>(refine_blurs.size());
-      // no shift over the same set, for the BIC test below
-      zero_same_set = t.x == 0.0 && t.y == 0.0 ? best : shift_cost(*level.ev, refine_blurs, {0, 0}, level.inner, s.threads);
-      if (t.x != 0.0 || t.y != 0.0) out.evaluations += static_cast<int>(refine_blurs.size());
-      samples = std::max(1.0, static_cast<double>(level.inner.area()) / (s.window_px * s.window_px));
+      const cv::Point2d integer_t = t;
+      const double integer_best = best;
       // sub-pixel: the 8 neighbours at ½ px, then at ¼ px
       for (double step : {0.5, 0.25}) {
         const cv::Point2d from = t;
@@ -509,26 +506,30 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
             if (cost < best) best = cost, t = c;
           }
       }
+      // No more model than the pair needs: the shift's two parameters must pay for themselves by
+      // BIC. The residual is aggregated over window_px² boxes, so the cost map has about
+      // area / window_px² independent samples; with n of them the shift is kept when
+      // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses. (No shift found: gain 0.)
+      out.samples = std::max(1.0, static_cast<double>(level.inner.area()) / (s.window_px * s.window_px));
+      out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
+      if (t.x != 0.0 || t.y != 0.0) {
+        double zero = integer_best;
+        if (integer_t.x != 0.0 || integer_t.y != 0.0) {
+          zero = shift_cost(*level.ev, refine_blurs, {0, 0}, level.inner, s.threads);
+          out.evaluations += static_cast<int>(refine_blurs.size());
+        }
+        out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
+        if (!(out.log_gain > out.min_log_gain)) {
+          out.rejected = t;
+          t = {0, 0};
+          best = zero;
+        }
+      }
     }
   }
   out.shift = t;
   out.cost = best;
   out.levels = levels + 1;
-  // No more model than the pair needs: the shift's two parameters must pay for themselves by BIC.
-  // The residual is aggregated over window_px² boxes, so the cost map has about
-  // area / window_px² independent samples; with n of them the shift is kept when
-  // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses. (No shift found: gain 0.)
-  out.samples = samples;
-  out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
-  if (t.x != 0.0 || t.y != 0.0) {
-    const double zero = zero_same_set;
-    out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
-    if (!(out.log_gain > out.min_log_gain)) {
-      out.rejected = t;
-      out.shift = {0, 0};
-      out.cost = zero;
-    }
-  }
   return out;
 }
 

@@ -39,17 +39,6 @@ std::vector<double> symmetric_kernel_dft(const cv::Mat& kernel_1d, int n, int bi
 }
 
 // Diffusion kernel spectrum D_s on the half-spectrum grid (CV_32FC1 rows × (cols/2+1)).
-// FFTW threads pay a hand-over per transform. Measured on the 2-core development machine (a VM):
-// a 625×625 transform ran 9–16× slower on two threads than on one (the time in futex wake-ups),
-// a 1.6 MP one 1.13× faster. So a transform gets a second thread only with at least
-// kMinFftPixelsPerThread pixels for each.
-constexpr long kMinFftPixelsPerThread = 600000;
-
-int fft_threads_for(int rows, int cols, int requested) {
-  const long px = static_cast<long>(rows) * cols;
-  return static_cast<int>(std::clamp<long>(px / kMinFftPixelsPerThread, 1, std::max(1, requested)));
-}
-
 cv::Mat diffusion_spectrum(optics::DiffuserProfile profile, double size_px, coded::RealFft2& fft) {
   const int rows = fft.rows();
   const int hc = fft.spectrum_cols();
@@ -223,7 +212,7 @@ PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const Diffus
   cv::Mat pad2;
   cv::copyMakeBorder(clear, pad1, margin, margin + extra_y, margin, margin + extra_x, cv::BORDER_REFLECT_101);
   cv::copyMakeBorder(diffused, pad2, margin, margin + extra_y, margin, margin + extra_x, cv::BORDER_REFLECT_101);
-  p.fft = std::make_unique<coded::RealFft2>(rows, cols, fft_threads_for(rows, cols, params.fft_threads));
+  p.fft = std::make_unique<coded::RealFft2>(rows, cols, std::max(1, params.fft_threads));
   cv::Mat spec1;
   cv::Mat spec2;
   p.fft->forward(pad1, spec1);
@@ -255,7 +244,7 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   result.noise_sigma = params.noise_sigma >= 0.0 ? params.noise_sigma : estimate_noise_sigma(clear);
   PreparedPair p = prepare(clear, diffused, params, result.highpass_outer_px);
   result.fft_size = cv::Size(p.fft->cols(), p.fft->rows());
-  result.fft_threads = fft_threads_for(p.fft->rows(), p.fft->cols(), params.fft_threads);
+  result.fft_threads = p.fft->threads();
 
   const int n = static_cast<int>(params.sizes_px.size());
   HypothesisSearch search(clear.size(), n);

@@ -54,3 +54,18 @@ TEST(CubicFit, MatchesCubicMinimumForEveryWindow) {
   const CubicFit few(x, 3);
   EXPECT_DOUBLE_EQ(few.minimum(w, 1.0, 2.0), 2.0);  // fewer than 4 samples: the best one
 }
+
+namespace psfcam::pipeline::coded {
+namespace {
+
+// An estimated plan takes a second thread only with kMinFftPixelsPerThread pixels for each; a
+// measured one keeps what it is given (FFTW's measurement tries fewer itself).
+TEST(RealFft2, EstimatedPlansGetThreadsBySize) {
+  EXPECT_EQ(RealFft2(128, 128, 2).threads(), 1);
+  EXPECT_EQ(RealFft2(1100, 1100, 2).threads(), 2);
+  EXPECT_EQ(RealFft2(1100, 1100, 1).threads(), 1);
+  EXPECT_EQ(RealFft2(128, 128, 2, FftPlanning::kMeasure).threads(), 2);
+}
+
+}  // namespace
+}  // namespace psfcam::pipeline::coded

@@ -2,6 +2,7 @@
 // (field "cancel") and writes nothing into its output folder.
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/sim/simulate.hpp"
+#include "every_mode_case.hpp"
 
 #include <gtest/gtest.h>
 
@@ -9,7 +10,6 @@
 
 #include <atomic>
 #include <filesystem>
-#include <ostream>
 #include <string>
 
 namespace psfcam::pipeline {
@@ -17,12 +17,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-struct ModeCase {
-  std::string mode, scene, rig;
-  nlohmann::json params;
-};
-
-void PrintTo(const ModeCase& c, std::ostream* os) { *os << c.mode; }
+using psfcam::testing::ModeCase;
 
 fs::path fresh_dir(const std::string& name) {
   const fs::path dir = fs::temp_directory_path() / ("psfcam_cancel_" + name + "_" + std::to_string(::getpid()));
@@ -58,13 +53,8 @@ TEST_P(CancelRule, ACancelledRunThrowsCancelledAndWritesNothing) {
   fs::remove_all(ctx.out_dir);
 }
 
-INSTANTIATE_TEST_SUITE_P(
-    EveryMode, CancelRule,
-    ::testing::Values(ModeCase{"sweep", "plane", "sim-voicecoil", nlohmann::json::object()},
-                      ModeCase{"coded_pair", "plane", "sim-lcos", {{"blur_range", "0:6"}}},
-                      ModeCase{"coded_single", "plane", "sim-lcos", {{"blur_range", "0:6"}}},
-                      ModeCase{"diffusion_pair", "cards", "sim-lcos", nlohmann::json::object()}),
-    [](const ::testing::TestParamInfo<ModeCase>& info) { return info.param.mode; });
+INSTANTIATE_TEST_SUITE_P(EveryMode, CancelRule, ::testing::ValuesIn(psfcam::testing::every_mode_case()),
+                         psfcam::testing::mode_case_name);
 
 }  // namespace
 }  // namespace psfcam::pipeline

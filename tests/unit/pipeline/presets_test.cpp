@@ -7,12 +7,12 @@
 #include <unistd.h>
 
 #include <filesystem>
-#include <ostream>
 #include <string>
 
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 #include "psfcam/sim/simulate.hpp"
+#include "every_mode_case.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -86,18 +86,13 @@ TEST(Presets, AnUnknownOrMistypedPresetIsRefusedByField) {
   EXPECT_THROW(mode_presets("video"), PipelineError);
 }
 
-struct PresetCase {
-  std::string mode, scene, rig;
-  nlohmann::json params;
-};
+using psfcam::testing::ModeCase;
 
-void PrintTo(const PresetCase& c, std::ostream* os) { *os << c.mode; }
-
-class EveryModesPresets : public ::testing::TestWithParam<PresetCase> {};
+class EveryModesPresets : public ::testing::TestWithParam<ModeCase> {};
 
 // Each preset runs end to end on a small simulated session of its mode, and the report says which.
 TEST_P(EveryModesPresets, RunAndAreNamedInTheReport) {
-  const PresetCase& c = GetParam();
+  const ModeCase& c = GetParam();
   const fs::path tmp =
       fs::temp_directory_path() / ("psfcam_presets_" + c.mode + "_" + std::to_string(::getpid()));
   fs::remove_all(tmp);
@@ -131,13 +126,8 @@ TEST_P(EveryModesPresets, RunAndAreNamedInTheReport) {
   fs::remove_all(tmp);
 }
 
-INSTANTIATE_TEST_SUITE_P(
-    Modes, EveryModesPresets,
-    ::testing::Values(PresetCase{"sweep", "plane", "sim-voicecoil", nlohmann::json::object()},
-                      PresetCase{"coded_pair", "plane", "sim-lcos", {{"blur_range", "0:6"}}},
-                      PresetCase{"coded_single", "plane", "sim-lcos", {{"blur_range", "0:6"}}},
-                      PresetCase{"diffusion_pair", "cards", "sim-lcos", nlohmann::json::object()}),
-    [](const ::testing::TestParamInfo<PresetCase>& info) { return info.param.mode; });
+INSTANTIATE_TEST_SUITE_P(Modes, EveryModesPresets, ::testing::ValuesIn(psfcam::testing::every_mode_case()),
+                         psfcam::testing::mode_case_name);
 
 }  // namespace
 }  // namespace psfcam::pipeline

@@ -27,6 +27,12 @@ namespace psfcam::pipeline::coded {
 // $XDG_CACHE_HOME/psfcam/fftw-wisdom or ~/.cache/psfcam/fftw-wisdom.
 enum class FftPlanning { kEstimate, kMeasure };
 
+// FFTW threads pay a hand-over per transform, and an estimated plan takes the threads it is given.
+// Measured on the 2-core development machine (a VM): a 625×625 transform ran 9–16× slower on two
+// threads than on one (the time in futex wake-ups), a 1.6 MP one 1.13× faster. So an estimated
+// plan gets a second thread only with at least this many pixels for each.
+constexpr long kMinFftPixelsPerThread = 600000;
+
 // A real-to-complex / complex-to-real FFT of one size with its plans made once. Not thread-safe
 // per object (each thread owns its own); creating one is (planning is serialised internally).
 class RealFft2 {
@@ -39,6 +45,9 @@ class RealFft2 {
   int rows() const { return rows_; }
   int cols() const { return cols_; }
   int spectrum_cols() const { return cols_ / 2 + 1; }
+  // Threads the plans use: the requested number for measured plans (FFTW's measurement also tries
+  // fewer), at most one per kMinFftPixelsPerThread pixels for estimated ones.
+  int threads() const { return threads_; }
 
   // image: CV_32FC1 rows×cols → spectrum CV_32FC2 rows×(cols/2+1), normalised by 1/sqrt(rows·cols).
   void forward(const cv::Mat& image, cv::Mat& spectrum);
@@ -56,6 +65,7 @@ class RealFft2 {
   struct Plans;
   int rows_;
   int cols_;
+  int threads_;
   std::unique_ptr<Plans> plans_;
 };
 

@@ -57,7 +57,7 @@ struct DiffusionSearchParams {
   double highpass_outer_px = 0.0;    // DoG outer σ: removes illumination change; 0 = 8 px
   int window_radius_px = 12;         // local aggregation box radius
   double noise_sigma = -1.0;         // clear-image noise σ (0..1 units); < 0 = estimate it
-  int fft_threads = 2;               // at most; a transform under 1.2 MP gets one (diffusion_search.cpp)
+  int fft_threads = 2;               // at most; a transform under 1.2 MP gets one (coded::RealFft2)
 };
 
 struct DiffusionSearchResult {
