@@ -1,5 +1,5 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval charts package \
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate charts package \
 	cross-arm64 clean format format-check tidy
 
 JOBS ?= $(shell nproc)
@@ -75,6 +75,10 @@ bench: deps
 # The independent evaluation on scenes from real photographs (eval/README.md): minutes, not in `make test`.
 eval: build
 	/usr/bin/python3 eval/run_eval.py --psfcam build/default/tools/psfcam $(EVAL_ARGS)
+# The confidence calibration of every mode, fitted on simulated sessions (eval/calibrate.py), written
+# into pipeline/src/common/confidence_calibration.cpp. Minutes, not in `make test`.
+calibrate: build
+	/usr/bin/python3 eval/calibrate.py --psfcam build/default/tools/psfcam --write $(CALIBRATE_ARGS)
 # Speed against accuracy on the independent suite's scenes, each mode's configurations and presets
 # (eval/frontier.py): docs/results/frontier/. Minutes, not in `make test`.
 charts: build

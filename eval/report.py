@@ -134,6 +134,69 @@ def diffusion_tables(results):
     return out, med
 
 
+# The default system of each method, whose confidence is calibrated.
+CALIBRATED = (("sweep", "Focal sweep", "psfcam", "±1 frame"), ("pair", "Coded pair", "coded pair-A/B", "±1 px"),
+              ("diffusion", "Depth from diffusion", "psfcam", "±0.05 mm"))
+ECE_TARGET = 0.05
+
+
+def _pooled(rows, system):
+    return score.pool_bins([r for r in rows if r["system"] == system and r.get("ok")])
+
+
+def _ece_target(label, rows, system):
+    e = score.ece(_pooled(rows, system))
+    return ("%s confidence ECE ≤ %.2f (all scenes' pixels)" % (label, ECE_TARGET), e, e <= ECE_TARGET)
+
+
+def calibration_lines(results):
+    """The calibration of each method's default confidence on the suite: ECE and the 0.5 split, pooled."""
+    out = ["| method | right means | ECE | pixels ≥ 0.5 | right among them | right below 0.5 | mean confidence | right |",
+           "|---" * 8 + "|"]
+    for key, title, system, right in CALIBRATED:
+        rows = _rows(results, key)
+        if not rows:
+            continue
+        b = _pooled(rows, system)
+        n = b[:, 0].sum()
+        if n == 0:
+            continue
+        hi = b[score.CALIBRATION_BINS // 2:]
+        lo = b[:score.CALIBRATION_BINS // 2]
+        out.append("| %s | %s | %s | %s | %s | %s | %s | %s |" % (
+            title, right, _f(score.ece(b)), _f(hi[:, 0].sum() / n), _f(hi[:, 2].sum() / max(1, hi[:, 0].sum())),
+            _f(lo[:, 2].sum() / lo[:, 0].sum() if lo[:, 0].sum() > 0 else float("nan")), _f(b[:, 1].sum() / n),
+            _f(b[:, 2].sum() / n)))
+    return out
+
+
+def calibration_picture(results):
+    """Reliability diagrams: accuracy against mean confidence per bin, pooled over each method's scenes."""
+    methods = [m for m in CALIBRATED if _rows(results, m[0])]
+    if not methods:
+        return None
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods), 3.6), squeeze=False)
+    for ax, (key, title, system, right) in zip(axes[0], methods):
+        b = _pooled(_rows(results, key), system)
+        ok = b[:, 0] > 0
+        conf, acc, n = b[ok, 1] / b[ok, 0], b[ok, 2] / b[ok, 0], b[ok, 0]
+        ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--")
+        ax.bar((np.arange(score.CALIBRATION_BINS)[ok] + 0.5) / score.CALIBRATION_BINS, n / n.sum(),
+               width=0.9 / score.CALIBRATION_BINS, color="0.85", label="share of pixels")
+        ax.plot(conf, acc, "o-", color="C0", label="measured")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("confidence (bin mean)")
+        ax.set_ylabel("right (%s)" % right)
+        ax.set_title("%s: ECE %.3f" % (title, score.ece(b)), fontsize=10)
+        ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def targets(results):
     """Issue targets on the defaults: list of (target, value, held)."""
     out = []
@@ -147,7 +210,8 @@ def targets(results):
                 ("sweep AIF PSNR ≥ 40 dB", p, p >= 40.0),
                 ("sweep ahead of every baseline (±1; AIF PSNR)", "%.3f vs %.3f; %.1f vs %.1f" % (w, base_w, p, base_p),
                  w > base_w and p > base_p),
-                ("sweep confidence ratio ≥ 2", _med(sw, "psfcam", "conf_ratio"), _med(sw, "psfcam", "conf_ratio") >= 2)]
+                ("sweep confidence ratio ≥ 2", _med(sw, "psfcam", "conf_ratio"), _med(sw, "psfcam", "conf_ratio") >= 2),
+                _ece_target("sweep", sw, "psfcam")]
     pr = _rows(results, "pair")
     if pr:
         w = _med(pr, "coded pair-A/B", "within")
@@ -155,7 +219,7 @@ def targets(results):
         cr = _med(pr, "coded pair-A/B", "conf_ratio")
         out += [("coded pair blur ±1 px ≥ 0.85", w, w >= 0.85),
                 ("coded depth RMSE ≤ ½ circular pair's", "%.0f vs %.0f mm" % (1000 * rc, 1000 * rcirc), rc <= 0.5 * rcirc),
-                ("coded pair confidence ratio ≥ 2", cr, cr >= 2)]
+                ("coded pair confidence ratio ≥ 2", cr, cr >= 2), _ece_target("coded pair", pr, "coded pair-A/B")]
     df = _rows(results, "diffusion")
     if df:
         mx = max((r.get("max_abs_mm", float("nan")) for r in df if r["system"] == "psfcam" and r.get("ok")),
@@ -164,7 +228,7 @@ def targets(results):
         cr = _med(df, "psfcam", "conf_ratio")
         out += [("diffusion every card within 0.05 mm (worst scene)", mx, mx <= 0.05),
                 ("diffusion common bias ≤ 0.02 mm (median)", b, abs(b) <= 0.02),
-                ("diffusion confidence ratio ≥ 2", cr, cr >= 2)]
+                ("diffusion confidence ratio ≥ 2", cr, cr >= 2), _ece_target("diffusion", df, "psfcam")]
     return out
 
 
@@ -178,6 +242,13 @@ def tables(results, size, elapsed):
     parts += ["", "### Targets (issue 15 §3) on the default settings", "", "| target | measured | held |", "|---|---|---|"]
     for name, v, ok in targets(results):
         parts.append("| %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**"))
+    cal = calibration_lines(results)
+    if len(cal) > 2:
+        parts += ["", "### Confidence calibration", "",
+                  "Each method's default confidence is mapped to the probability of being right, fitted on the "
+                  "simulator (`eval/calibrate.py`) and never on these scenes. Pooled over every scene's pixels; "
+                  "ECE = Σ over ten equal confidence bins of (share of pixels) × |right − mean confidence|.", ""] + cal
+        parts += ["", "![reliability diagrams](realdata/calibration.png)"]
     sw = _rows(results, "sweep")
     oracle = [s for s in _systems(sw) if s.startswith("oracle")]
     if oracle:
@@ -222,6 +293,10 @@ def write_docs(docs, results, text, size, elapsed, argv):
              "non-default runs, listed for comparison). Pictures: truth | psfcam | |error| (sweep: in-focus "
              "index, error 0–3 frames; coded pair: blur of A, error 0–3 px; diffusion: depth behind the diffuser, "
              "error 0–0.15 mm); grey = unknown.", "", text.split("\n", 1)[1], ""]
+    png = calibration_picture(results)
+    if png:
+        with open(os.path.join(pic_dir, "calibration.png"), "wb") as f:
+            f.write(png)
     for method, title in (("sweep", "Focal sweep"), ("pair", "Coded pair (pair-A/B, default settings)"),
                           ("diffusion", "Depth from diffusion")):
         if method not in results:

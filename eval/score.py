@@ -40,7 +40,37 @@ def confidence_split(conf, right, valid):
     acc_hi = float(right[hi].mean()) if hi.any() else float("nan")
     acc_lo = float(right[lo].mean()) if lo.any() else float("nan")
     return {"conf_hi_acc": acc_hi, "conf_lo_acc": acc_lo, "conf_hi_share": float(hi.sum() / max(1, valid.sum())),
-            "conf_ratio": acc_hi / acc_lo if acc_lo and acc_lo > 0 else float("inf")}
+            "conf_ratio": acc_hi / acc_lo if acc_lo and acc_lo > 0 else float("inf"),
+            "calibration_bins": calibration_bins(conf, right, valid)}
+
+
+CALIBRATION_BINS = 10
+
+
+def calibration_bins(conf, right, valid, bins=CALIBRATION_BINS):
+    """Per equal-width confidence bin: [pixels, Σ confidence, Σ right] of the valid pixels with a known
+    confidence. Sums, so that the scenes of a method pool by adding them (ece, reliability)."""
+    ok = valid & np.isfinite(conf)
+    c = np.clip(conf[ok], 0.0, 1.0)
+    b = np.minimum((c * bins).astype(int), bins - 1)
+    return [[float(x) for x in v] for v in zip(np.bincount(b, minlength=bins), np.bincount(b, weights=c, minlength=bins),
+                                               np.bincount(b, weights=right[ok].astype(float), minlength=bins))]
+
+
+def pool_bins(rows):
+    """The bins of several rows added up."""
+    total = np.zeros((CALIBRATION_BINS, 3))
+    for r in rows:
+        if r.get("calibration_bins"):
+            total += np.asarray(r["calibration_bins"], dtype=float)
+    return total
+
+
+def ece(bins):
+    """Expected calibration error Σ_b n_b/N · |accuracy_b − mean confidence_b| of pooled bins."""
+    b = np.asarray(bins, dtype=float)
+    n = b[:, 0].sum()
+    return float(np.abs(b[:, 2] - b[:, 1]).sum() / n) if n > 0 else float("nan")
 
 
 def depth_rmse(est, truth):

@@ -5,6 +5,7 @@
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
+#include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
@@ -151,7 +152,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   check_known_keys(p, "coded_pair",
                    {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
                     "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db", "focus_distance_m",
-                    "focus_distance_b_m"});
+                    "focus_distance_b_m", "calibrate_confidence"});
   PairSettingsChoice choice = pair_settings_from(p);
   PairDfdSettings& s = choice.settings;
   const double lo = s.value_min, hi = s.value_max;
@@ -169,6 +170,14 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
   PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
   throw_if_cancelled(ctx.cancel, "the coded pair run");
+  StageTimer calibration_timer;
+  nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
+  if (bool_param(p, "calibrate_confidence", true)) {
+    const ConfidenceCalibration& table = confidence_calibration("coded_pair");
+    calibrate_confidence(r.confidence, table);
+    calibration = calibration_report(r.confidence, table);
+  }
+  const double calibration_ms = calibration_timer.elapsed_ms();
   StageTimer write_timer;
   std::filesystem::create_directories(out_dir);
   write_float_tiff(out_dir / "blur.tif", r.value);
@@ -191,7 +200,9 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
   if (lens.valid() && ctx.focus_distance_m) write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];
-  finish_report(report, "coded_pair", pair_stages(r.report, report, write_timer.elapsed_ms()),
+  nlohmann::json stages = pair_stages(r.report, report, write_timer.elapsed_ms());
+  stages.insert(stages.end() - 1, StageReport{"calibrate_confidence", calibration_ms, nlohmann::json::object(), calibration}.to_json());
+  finish_report(report, "coded_pair", std::move(stages),
                 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
   if (ctx.progress) ctx.progress(1.0, "coded_pair done");

@@ -4,6 +4,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
@@ -238,7 +239,16 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   const double t_depth = seconds_since(t0);
   if (progress) progress(1.0, "depth");
 
-  const nlohmann::json stages = describe_result(config, search, t_reflection, t_search, t_depth, out);
+  nlohmann::json stages = describe_result(config, search, t_reflection, t_search, t_depth, out);
+  StageTimer calibration_timer;
+  nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
+  if (config.calibrate_confidence) {
+    const ConfidenceCalibration& table = confidence_calibration("diffusion_pair");
+    calibrate_confidence(out.confidence, table);
+    calibration = calibration_report(out.confidence, table);
+    calibration["unknown_rule"] = "depth is unknown where the raw score is below min_confidence";
+  }
+  stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(), nlohmann::json::object(), calibration}.to_json());
   finish_report(report, "diffusion_pair", stages, 1e3 * seconds_since(t_start));
   report["width"] = clear.cols;
   report["height"] = clear.rows;
@@ -289,7 +299,7 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
                    {"preset", "diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm", "principal_x_px",
                     "principal_y_px", "depth_min_mm", "depth_max_mm", "max_size_px", "hypotheses", "window_radius_px",
                     "highpass_inner_px", "highpass_outer_px", "noise_sigma", "reflection_b", "min_confidence",
-                    "fft_threads", "correct_reflection"});
+                    "fft_threads", "correct_reflection", "calibrate_confidence"});
   DiffusionPairConfig c;
   c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
@@ -337,6 +347,7 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
     }
     c.correct_reflection = params.at("correct_reflection").get<bool>();
   }
+  if (params.contains("calibrate_confidence")) c.calibrate_confidence = read_bool("params.calibrate_confidence", params.at("calibrate_confidence"));
   if (c.hypotheses < 2 || c.hypotheses > 1000) throw PipelineError("params.hypotheses", "expected 2..1000");
   if (c.window_radius_px < 0 || c.window_radius_px > 200) throw PipelineError("params.window_radius_px", "expected 0..200");
   if (c.fft_threads < 1 || c.fft_threads > 64) throw PipelineError("params.fft_threads", "expected 1..64");

@@ -181,6 +181,18 @@ TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
   return t;
 }
 
+// The largest displacement (px) of a frame corner under a neighbour transform.
+double corner_step_px(const cv::Matx33d& t, cv::Size sz) {
+  double m = 0.0;
+  for (const cv::Vec3d& c : {cv::Vec3d(0, 0, 1), cv::Vec3d(sz.width - 1.0, 0, 1), cv::Vec3d(0, sz.height - 1.0, 1),
+                            cv::Vec3d(sz.width - 1.0, sz.height - 1.0, 1)}) {
+    const cv::Vec3d p = t * c;
+    const double w = std::abs(p[2]) > 1e-12 ? p[2] : 1e-12;
+    m = std::max(m, std::hypot(p[0] / w - c[0], p[1] / w - c[1]));
+  }
+  return m;
+}
+
 // The translation of `to` against `from` (px at full size: a point p of `from` is at p + shift
 // in `to`) by enhanced-correlation (ECC) alignment of the whole tracking images, and the
 // correlation coefficient it reaches (−1..1). Dense, so it holds on weak or defocused texture where
@@ -473,7 +485,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     // The shift must correlate well and explain at least half of what the unmoved pair leaves
     // unexplained (1 − ρ): ECC also locks onto an object moving before a still background.
     return dense[k] && dense[k]->response >= params.dense_min_response &&
-           1.0 - dense[k]->response <= 0.5 * (1.0 - dense[k]->response_unmoved);
+           1.0 - dense[k]->response <= 0.5 * (1.0 - dense[k]->response_unmoved) &&
+           std::hypot(dense[k]->shift.x, dense[k]->shift.y) <= params.max_step_px;
   };
   bool weak_pair_unexplained = false;
   for (std::size_t k = 0; k < tracked.size(); ++k)
@@ -503,9 +516,17 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   const auto mi = static_cast<std::size_t>(model);
   int unregistered = 0, densely_registered = 0;
   nlohmann::json dense_json = nlohmann::json::array();
+  int beyond_step = 0;
+  const cv::Size frame_size = frames.front().size();
   if (model != MotionModel::identity) {
     for (std::size_t k = 0; k < fits.size(); ++k) {
       auto& f = fits[k][mi];
+      if (!poorly_tracked(f) && corner_step_px(f.transform, frame_size) > params.max_step_px) {
+        f.transform = cv::Matx33d::eye();
+        ++beyond_step;
+        ++unregistered;
+        continue;
+      }
       if (!poorly_tracked(f)) continue;
       if (dense_ok(k)) {
         f.transform = cv::Matx33d(1, 0, dense[k]->shift.x, 0, 1, dense[k]->shift.y, 0, 0, 1);
@@ -521,9 +542,11 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     }
   }
   result.report.metrics["pairs_unregistered"] = unregistered;
+  result.report.metrics["pairs_beyond_max_step"] = beyond_step;
   result.report.metrics["pairs_densely_registered"] = densely_registered;
   if (!dense_json.empty()) result.report.metrics["dense_registration"] = std::move(dense_json);
   result.report.model["dense_min_response"] = params.dense_min_response;
+  result.report.model["max_step_px"] = params.max_step_px;
   result.report.model["min_inlier_fraction"] = params.min_inlier_fraction;
 
   // Chain neighbour transforms (i → i+1) to the reference.
@@ -556,13 +579,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   // interpolation, and the BIC has already judged that the motion is real).
   double max_corner_px = 0.0;
   const cv::Size sz = frames.front().size();
-  for (const auto& t : result.to_reference)
-    for (const cv::Vec3d& c : {cv::Vec3d(0, 0, 1), cv::Vec3d(sz.width - 1.0, 0, 1), cv::Vec3d(0, sz.height - 1.0, 1),
-                              cv::Vec3d(sz.width - 1.0, sz.height - 1.0, 1)}) {
-      const cv::Vec3d m = t * c;
-      const double w = std::abs(m[2]) > 1e-12 ? m[2] : 1e-12;
-      max_corner_px = std::max(max_corner_px, std::hypot(m[0] / w - c[0], m[1] / w - c[1]));
-    }
+  for (const auto& t : result.to_reference) max_corner_px = std::max(max_corner_px, corner_step_px(t, sz));
   result.report.metrics["max_corner_displacement_px"] = max_corner_px;
   // Where each frame's centre lands on the reference (px, 3 decimals): the registered motion, for a
   // user to compare with the rig's own record of its shake.

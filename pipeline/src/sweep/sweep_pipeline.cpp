@@ -1,5 +1,6 @@
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
+#include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
@@ -101,6 +102,7 @@ ParamTable<SweepParams> make_sweep_table() {
       {"stabilise_interpolation", PSFCAM_SWEEP_FIELD(stabilise.interpolation), {}, {"lanczos4", "cubic"}, "", "interpolation of the warp onto the reference frame: `lanczos4` (8 taps, passes fine detail at every sub-pixel shift alike) or `cubic` (4 taps, blurs half-pixel shifts more)"},
       {"stabilise_dense", PSFCAM_SWEEP_FIELD(stabilise.dense_fallback), {}, {}, "", "register a neighbour pair the tracks do not explain by dense ECC alignment of the whole pair, a translation (else it is left unregistered)"},
       {"stabilise_dense_response", PSFCAM_SWEEP_FIELD(stabilise.dense_min_response), between(0, 1), {}, "", "least correlation coefficient the dense alignment must reach to be used"},
+      {"stabilise_max_step_px", PSFCAM_SWEEP_FIELD(stabilise.max_step_px), above(0), {}, "px", "the largest step a neighbour pair's registration may move a frame corner (a hand moves the camera a few px per frame); a pair beyond it stays unregistered"},
       {"track_features", PSFCAM_SWEEP_FIELD(stabilise.max_features), at_least(8), {}, "", "corners tracked per neighbour pair"},
       {"track_precision_px", PSFCAM_SWEEP_FIELD(stabilise.tracking_precision_px), above(0), {}, "px", "floor of the BIC's residual: a track's precision"},
       {"track_focus_fraction", PSFCAM_SWEEP_FIELD(stabilise.focus_fraction), between(0, 1), {}, "", "track only corners where one frame of the pair has this share of the sharpest energy (0 = every corner)"},
@@ -126,6 +128,7 @@ ParamTable<SweepParams> make_sweep_table() {
       {"index_median", PSFCAM_SWEEP_FIELD(index_median), odd_at_least(1), {}, "px", "median of the index (1 = off)"},
       {"confidence_spread", PSFCAM_SWEEP_FIELD(confidence_spread), above(0), {}, "frames", "confidence × exp(−(s/spread)²), s the index's spread over the window"},
       {"confidence_window", PSFCAM_SWEEP_FIELD(confidence_window), odd_at_least(1), {}, "px", "side of that window"},
+      {"calibrate_confidence", PSFCAM_SWEEP_FIELD(calibrate_confidence), {}, {}, "", "map the confidence score to the probability that the index is within ±1 frame, fitted on simulated sweeps (false: the raw score)"},
       {"seg_sigma", PSFCAM_SWEEP_FIELD(segmentation.sigma), at_least(0), {}, "px", "smoothing before the graph segmentation"},
       {"seg_k", PSFCAM_SWEEP_FIELD(segmentation.k), above(0), {}, "grey levels", "segmentation merge threshold (8-bit grey units; larger = bigger segments)"},
       {"seg_min_size", PSFCAM_SWEEP_FIELD(segmentation.min_size_px), at_least(1), {}, "px", "smallest segment"},
@@ -364,6 +367,21 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       full.clear();
       full.shrink_to_fit();
     }
+  }
+
+  if (params.method != "dog") {
+    StageTimer calibration_timer;
+    StageReport calibration;
+    calibration.name = "calibrate_confidence";
+    if (params.calibrate_confidence) {
+      const ConfidenceCalibration& table = confidence_calibration("sweep");
+      calibrate_confidence(result.confidence, table);
+      calibration.model = calibration_report(result.confidence, table);
+    } else {
+      calibration.model = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
+    }
+    calibration.ms = calibration_timer.elapsed_ms();
+    stages.push_back(calibration.to_json());
   }
 
   nlohmann::json depth_info = {{"available", false}};

@@ -298,5 +298,31 @@ TEST(Stabilise, StillCameraBeforeOcclusionEdgesStaysNearlyUnwarped) {
             gated.report.metrics["corners_detected_mean"].get<double>());
 }
 
+// Weak texture behind moving balls, camera still: the tracks fail on many pairs, and dense ECC on
+// the smooth, deeply defocused frames slid 26–50 px along the balls on four of them (correlation
+// 0.97–0.99, above the unmoved pair's). Chained, the far frames drifted 290 px and not one pixel's
+// index came out within ±1 frame. A dense shift beyond dense_max_shift_px leaves its pair
+// unregistered.
+TEST(Stabilise, DenseFallbackNeverChainsAnImplausibleShift) {
+  const auto s = sim::simulate("balls", "sweep", sim::load_rig("sim-voicecoil"),
+                               {{"width", 512}, {"height", 384}, {"texture", "weak"}, {"seed", 25}});
+  std::vector<cv::Mat> frames;
+  for (const auto& f : s.frames) frames.push_back(to_unit_grey(f, 12));
+  auto largest = [](const StabiliseResult& r) {
+    double m = 0.0;
+    for (const auto& t : r.to_reference) m = std::max(m, std::hypot(t(0, 2), t(1, 2)));
+    return m;
+  };
+  StabiliseParams unbounded;
+  unbounded.max_step_px = 1e9;
+  const StabiliseResult slid = stabilise_stack(frames, unbounded);
+  const StabiliseResult bounded = stabilise_stack(frames, StabiliseParams{});
+  std::printf("still camera, moving balls: unbounded dense shifts -> %.1f px; default -> %.2f px\n", largest(slid),
+              largest(bounded));
+  EXPECT_GT(largest(slid), 20.0);    // the failure being guarded (measured 292 px)
+  EXPECT_LT(largest(bounded), 4.0);  // the camera did not move
+  EXPECT_EQ(bounded.report.model["max_step_px"].get<double>(), 5.0);
+}
+
 }  // namespace
 }  // namespace psfcam::pipeline::sweep

@@ -57,9 +57,9 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_GT(psnr, psnr_blend);
   EXPECT_TRUE(r.depth.empty());  // no focus distances given
   // stabilise, all_in_focus, index_maps, oversegment, fill, fill_refine, edge_refine, edge_local,
-  // index_median, edge_local_wide, compose, confidence
-  EXPECT_EQ(r.report["stages"].size(), 12u);
-  EXPECT_EQ(blend.report["stages"].size(), 11u);  // no compose stage
+  // index_median, edge_local_wide, compose, confidence, calibrate_confidence
+  EXPECT_EQ(r.report["stages"].size(), 13u);
+  EXPECT_EQ(blend.report["stages"].size(), 12u);  // no compose stage
 }
 
 // The stages on frames reduced 2× (work_scale, the fast preset): the index and confidence come back
@@ -161,15 +161,21 @@ TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {
   dog_params.method = "dog";
   const SweepResult r = run_sweep(s.frames, {}, kDefaults);
   const SweepResult dog = run_sweep(s.frames, {}, dog_params);
+  SweepParams raw_params;
+  raw_params.calibrate_confidence = false;
+  const SweepResult raw = run_sweep(s.frames, {}, raw_params);
   const double ok = evaluate(r, s).within1, ok_dog = evaluate(dog, s).within1;
-  const double conf_textured = cv::mean(r.confidence(cv::Rect(10, 10, 60, 108)))[0];
-  const double conf_flat = cv::mean(r.confidence(cv::Rect(90, 10, 60, 108)))[0];
-  std::printf("weak texture: within ±1 %.4f (dog %.4f), confidence textured %.3f flat %.3f\n", ok, ok_dog,
-              conf_textured, conf_flat);
+  const cv::Rect textured(10, 10, 60, 108), flat(90, 10, 60, 108);
+  const double conf_textured = cv::mean(raw.confidence(textured))[0], conf_flat = cv::mean(raw.confidence(flat))[0];
+  const double cal_textured = cv::mean(r.confidence(textured))[0], cal_flat = cv::mean(r.confidence(flat))[0];
+  std::printf("weak texture: within ±1 %.4f (dog %.4f), raw confidence textured %.3f flat %.3f, calibrated %.3f %.3f\n",
+              ok, ok_dog, conf_textured, conf_flat, cal_textured, cal_flat);
   EXPECT_EQ(cv::countNonZero(r.index != r.index), 0);  // no holes left
   EXPECT_GE(ok, 0.90);                                  // issue target for all pixels
   EXPECT_GT(ok, ok_dog);
   EXPECT_LT(conf_flat, 0.5 * conf_textured);
+  // The default (calibrated) map keeps the order, and says the filled wall is less certain.
+  EXPECT_LT(cal_flat, cal_textured - 0.2);
 }
 
 TEST(SweepPipeline, DepthFollowsFocusDistances) {

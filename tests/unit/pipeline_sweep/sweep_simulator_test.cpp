@@ -30,7 +30,11 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   std::vector<cv::Mat> frames;
   for (const auto& f : s.frames) frames.push_back(to_unit_grey(f, bits));
   const auto z = focus_distances_from_meta(s.meta, static_cast<int>(frames.size()), "meta.json");
-  const SweepParams defaults;  // named, not a temporary: see kDefaults in sweep_pipeline_test.cpp
+  // The defaults but the raw confidence score: these tests judge how the score separates right
+  // pixels from wrong ones. The default map of it (calibrated, strictly increasing, so it keeps the
+  // order) is tested in confidence_calibration_test.cpp.
+  SweepParams defaults;
+  defaults.calibrate_confidence = false;
   SweepParams dog;
   dog.method = "dog";
   const SweepResult zhou = run_sweep(frames, z, defaults);

@@ -103,7 +103,8 @@ struct DiffusionPairConfig {
   double noise_sigma = -1.0;
   bool correct_reflection = true;
   double reflection_b = std::numeric_limits<double>::quiet_NaN();  // known veil, NaN = estimate
-  double min_confidence = 0.05; // depth is NaN below this
+  double min_confidence = 0.05; // depth is NaN below this (on the raw score)
+  bool calibrate_confidence = true; // the returned confidence is P(depth within ±0.05 mm) (confidence_calibration.hpp)
   int fft_threads = 2;
 };
 

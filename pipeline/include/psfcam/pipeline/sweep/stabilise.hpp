@@ -65,6 +65,14 @@ struct StabiliseParams {
   // fits anyway reach 0.1–0.25.
   bool dense_fallback = true;
   double dense_min_response = 0.5;
+  // The largest step (px) any neighbour pair's transform may move a corner of the frame: a hand
+  // moves a camera at 120 fps by a few pixels between frames at most. A larger step is not camera
+  // motion but tracks or ECC following something else: on a simulated stack of weak texture behind
+  // moving balls (camera still), LK tracks on the blurred balls gave neighbour shifts growing to
+  // 33 px and dense ECC on smooth defocused pairs slid 26–50 px; chained, the far frames drifted
+  // 290 px and no pixel's index came out within ±1 frame. A pair beyond the step is left
+  // unregistered.
+  double max_step_px = 5.0;
 };
 
 // A fit of one motion model to one neighbour pair (points of frame i → frame i+1).

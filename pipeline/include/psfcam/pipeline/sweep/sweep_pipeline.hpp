@@ -69,6 +69,7 @@ struct SweepParams {
   int index_median = 11;            // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
   double confidence_spread = 1.5;   // frames: scale_confidence_by_index_spread
   int confidence_window = 5;        // odd px: the window of that spread
+  bool calibrate_confidence = true; // map the score to P(index within ±1 frame) (confidence_calibration.hpp)
 };
 
 // The sweep's parameters, declared once (sweep_pipeline.cpp): their keys, members, ranges, units

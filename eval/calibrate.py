@@ -1,0 +1,226 @@
+#!/usr/bin/python3
+"""Fit the confidence calibration of every mode on the simulator (`make calibrate`).
+
+For each mode, `psfcam simulate` renders a set of scenes with several textures, shakes and seeds;
+`psfcam process` runs on each with its default settings but calibrate_confidence=false (the raw
+score). Every pixel gives (raw score, right?) against the simulator's truth: sweep index within ±1
+frame, coded-pair blur within ±1 px, diffusion depth within ±0.05 mm. "right" against the raw score
+is fitted by isotonic regression (pool adjacent violators) over 21 bins centred on the knots 0,
+0.05, …, 1 (with a 1 % ramp under it, so that the map is strictly increasing), and the knots go into pipeline/src/common/confidence_calibration.cpp (--write). The
+calibration is checked on the independent suite by `make eval` (eval/README.md, "Calibration").
+
+The fit never sees the evaluation suite's scenes, renderer or photographs.
+"""
+
+import argparse
+import json
+import multiprocessing
+import os
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import tifffile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+TABLE_FILE = os.path.join(ROOT, "pipeline", "src", "common", "confidence_calibration.cpp")
+KNOTS = 21
+RAMP = 0.01
+BORDER = 16  # px left out on every side, as the suite scores (score.BORDER)
+
+TEXTURES = ("strong", "weak", "pink")
+# (mode, scene, extra simulate settings): the training set. Scenes and textures are the simulator's
+# own; shake and seeds vary the difficulty.
+TRAIN = {
+    "sweep": [(s, {"texture": t, "shake_px": sh, "seed": 11 + i})
+              for i, (s, t, sh) in enumerate((s, t, sh) for s in ("staircase", "tilted_plane", "balls", "wall", "highlights")
+                                               for t in TEXTURES for sh in (0.0, 0.7))],
+    # focused at the near end (0.8 m) and 0.12 m deep: blur 0–22 px, the range of the suite's pairs
+    "coded_pair": [(s, {"texture": t, "seed": 31 + i, "near_m": 0.8, "far_m": 0.92})
+                   for i, (s, t) in enumerate((s, t) for s in ("staircase", "tilted_plane", "plane", "wall", "highlights")
+                                              for t in TEXTURES)],
+    "diffusion_pair": [(s, {"texture": t, "seed": 51 + i})
+                       for i, (s, t) in enumerate((s, t) for s in ("cards", "relief") for t in TEXTURES for _ in (0, 1))],
+}
+PROCESS = {"sweep": "sweep", "coded_pair": "coded-pair", "diffusion_pair": "diffusion-pair"}
+TOLERANCE = {"sweep": ("index.tif", "index.tif", 1.0), "coded_pair": ("blur.tif", "blur.tif", 1.0),
+             "diffusion_pair": ("depth.tif", "depth.tif", 0.05)}
+SIZE = {"sweep": (512, 384), "coded_pair": (512, 384), "diffusion_pair": (320, 256)}
+
+
+def read(path):
+    """A float image; of a multi-page file (the coded pair's truth: A's blur, then B's) the first page."""
+    if not os.path.exists(path):
+        return None
+    a = tifffile.imread(path).astype(np.float64)
+    return a[0] if a.ndim == 3 else a
+
+
+def inner(a, border=BORDER):
+    return a[border:a.shape[0] - border, border:a.shape[1] - border]
+
+
+def run_one(job):
+    """Simulate one scene and process it with the raw score; returns (raw, right) of its valid pixels."""
+    psfcam, work, mode, k, scene, settings = job
+    d = os.path.join(work, mode, "%02d-%s" % (k, scene))
+    w, h = SIZE[mode]
+    sets = dict(settings, width=w, height=h)
+    args = [psfcam, "-q", "simulate", scene, "--mode", mode, "--out", d]
+    for key, v in sets.items():
+        args += ["--set", "%s=%s" % (key, json.dumps(v) if not isinstance(v, str) else v)]
+    subprocess.run(["rm", "-rf", d], check=True)
+    r = subprocess.run(args, capture_output=True, text=True)
+    if r.returncode != 0:
+        return mode, scene, None, r.stderr.strip()
+    out = os.path.join(d, "out")
+    extra = []
+    if mode == "coded_pair":  # the scene's blur range, as a user gives it: the truth's, 1 px wider
+        blur = read(os.path.join(d, "truth", "blur.tif"))
+        extra = ["--blur-range", "%.1f:%.1f" % (np.floor(np.nanmin(blur)) - 1, np.ceil(np.nanmax(blur)) + 1)]
+    elif mode == "diffusion_pair":  # the depth range behind the diffuser, as a user gives it: 0.5 mm wider
+        depth = read(os.path.join(d, "truth", "depth.tif"))
+        extra = ["--depth-range", "%.2f:%.2f" % (max(0.0, np.nanmin(depth) - 0.5), np.nanmax(depth) + 0.5)]
+    r = subprocess.run([psfcam, "-q", "process", PROCESS[mode], "--input", d, "--out", out,
+                        "--set", "calibrate_confidence=false"] + extra, capture_output=True, text=True)
+    if r.returncode != 0:
+        return mode, scene, None, r.stderr.strip()
+    est_name, truth_name, tol = TOLERANCE[mode]
+    est, truth = read(os.path.join(out, est_name)), read(os.path.join(d, "truth", truth_name))
+    conf = read(os.path.join(out, "confidence.tif"))
+    if est is None or truth is None or conf is None or est.shape != truth.shape:
+        return mode, scene, None, "missing or mismatched outputs"
+    e, t, c = inner(est), inner(truth), inner(conf)
+    valid = np.isfinite(e) & np.isfinite(t) & np.isfinite(c)
+    right = np.abs(e - t) <= tol
+    return mode, scene, (c[valid].astype(np.float32), right[valid]), ""
+
+
+def isotonic(y, w):
+    """Pool adjacent violators: the non-decreasing fit of y with weights w."""
+    blocks = []  # [value, weight, count]
+    for v, wt in zip(y, w):
+        blocks.append([v, wt, 1])
+        while len(blocks) > 1 and blocks[-2][0] > blocks[-1][0]:
+            v2, w2, n2 = blocks.pop()
+            v1, w1, n1 = blocks.pop()
+            wsum = w1 + w2
+            blocks.append([(v1 * w1 + v2 * w2) / wsum if wsum > 0 else (v1 + v2) / 2, wsum, n1 + n2])
+    out = []
+    for v, _, n in blocks:
+        out += [v] * n
+    return np.array(out)
+
+
+def fit_knots(raw, right):
+    """P(right) at the knots: per-bin accuracy (bins centred on the knots), made monotone."""
+    b = np.clip(np.rint(np.clip(raw, 0, 1) * (KNOTS - 1)).astype(int), 0, KNOTS - 1)
+    n = np.bincount(b, minlength=KNOTS).astype(float)
+    hits = np.bincount(b, weights=right.astype(float), minlength=KNOTS)
+    have = n > 0
+    acc = np.where(have, hits / np.maximum(n, 1), 0.0)
+    xs = np.arange(KNOTS)
+    # empty bins: linear between their filled neighbours (constant beyond them) before the fit
+    acc = np.interp(xs, xs[have], acc[have])
+    fit = np.clip(isotonic(acc, np.maximum(n, 1e-3)), 0.0, 1.0)
+    # A 1 % ramp under the fit keeps the map strictly increasing, so the calibrated map orders the
+    # pixels as the raw score does where pooling made the fit flat.
+    return (1.0 - RAMP) * fit + RAMP * xs / (KNOTS - 1)
+
+
+def apply_knots(knots, raw):
+    return np.interp(np.clip(raw, 0, 1), np.linspace(0, 1, KNOTS), knots)
+
+
+def ece(conf, right, bins=10):
+    """Expected calibration error: Σ_b n_b/N · |accuracy_b − mean confidence_b| over equal bins."""
+    conf = np.clip(conf, 0, 1)
+    b = np.minimum((conf * bins).astype(int), bins - 1)
+    n = np.bincount(b, minlength=bins).astype(float)
+    s_conf = np.bincount(b, weights=conf, minlength=bins)
+    s_right = np.bincount(b, weights=right.astype(float), minlength=bins)
+    ok = n > 0
+    return float(np.sum(np.abs(s_right[ok] - s_conf[ok])) / max(1.0, n.sum()))
+
+
+def reliability(conf, right, bins=10):
+    """Per bin: (mean confidence, accuracy, count) — the reliability diagram's points."""
+    conf = np.clip(conf, 0, 1)
+    b = np.minimum((conf * bins).astype(int), bins - 1)
+    rows = []
+    for k in range(bins):
+        m = b == k
+        if m.any():
+            rows.append((float(conf[m].mean()), float(right[m].mean()), int(m.sum())))
+    return rows
+
+
+def write_tables(fits):
+    """Rewrite the tables between the markers of confidence_calibration.cpp."""
+    with open(TABLE_FILE) as f:
+        text = f.read()
+    lines = ["// BEGIN CALIBRATION TABLES (eval/calibrate.py)", "// clang-format off",
+             "const ConfidenceCalibration kTables[] = {"]
+    for mode in ("sweep", "coded_pair", "diffusion_pair"):
+        fit = fits[mode]
+        v = ["%.4ff" % x for x in fit["knots"]]
+        lines += ['    {"%s",' % mode,
+                  "     {" + ", ".join(v[:11]) + ",",
+                  "      " + ", ".join(v[11:]) + "},",
+                  '     "%s", %d, %.4f, %.4f},' % (fit["fitted_on"], fit["pixels"], fit["ece_raw"], fit["ece"])]
+    lines += ["};", "// clang-format on", "// END CALIBRATION TABLES"]
+    new = re.sub(r"// BEGIN CALIBRATION TABLES.*?// END CALIBRATION TABLES", "\n".join(lines), text, flags=re.S)
+    with open(TABLE_FILE, "w") as f:
+        f.write(new)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--psfcam", default=os.path.join(ROOT, "build", "default", "tools", "psfcam"))
+    ap.add_argument("--work", default=os.path.join(ROOT, "build", "calibrate"))
+    ap.add_argument("--modes", default="sweep,coded_pair,diffusion_pair")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--write", action="store_true", help="rewrite the tables in " + os.path.relpath(TABLE_FILE, ROOT))
+    ap.add_argument("--json", default="", help="also write the fit (knots, reliability) to this file")
+    a = ap.parse_args()
+    modes = [m for m in a.modes.split(",") if m]
+    jobs = [(a.psfcam, a.work, m, k, s, st) for m in modes for k, (s, st) in enumerate(TRAIN[m])]
+    t0 = time.time()
+    data = {m: [] for m in modes}
+    with multiprocessing.Pool(a.jobs) as pool:
+        for i, (mode, scene, pixels, err) in enumerate(pool.imap_unordered(run_one, jobs)):
+            if pixels is None:
+                print("calibrate: %s %s failed: %s" % (mode, scene, err), file=sys.stderr)
+                sys.exit(1)
+            data[mode].append(pixels)
+            print("\r[%d/%d] %s %s" % (i + 1, len(jobs), mode, scene), end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    fits = {}
+    for mode in modes:
+        raw = np.concatenate([p[0] for p in data[mode]])
+        right = np.concatenate([p[1] for p in data[mode]])
+        knots = fit_knots(raw, right)
+        cal = apply_knots(knots, raw)
+        fits[mode] = {"knots": [float(x) for x in knots], "pixels": int(raw.size),
+                      "fitted_on": "simulator: %d scenes (%s)" % (len(TRAIN[mode]), ", ".join(sorted({s for s, _ in TRAIN[mode]}))),
+                      "accuracy": float(right.mean()), "ece_raw": ece(raw, right), "ece": ece(cal, right),
+                      "reliability_raw": reliability(raw, right), "reliability": reliability(cal, right)}
+        f = fits[mode]
+        print("%-15s %9d px  right %.3f  ECE raw %.3f -> calibrated %.3f  knots %s" % (
+            mode, f["pixels"], f["accuracy"], f["ece_raw"], f["ece"], " ".join("%.2f" % x for x in knots)))
+    print("calibrate: %.0f s" % (time.time() - t0))
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(fits, fh, indent=1)
+    if a.write:
+        if set(modes) != set(TRAIN):
+            sys.exit("calibrate: --write needs every mode (--modes %s)" % ",".join(TRAIN))
+        write_tables(fits)
+        print("calibrate: wrote " + os.path.relpath(TABLE_FILE, ROOT))
+
+
+if __name__ == "__main__":
+    main()

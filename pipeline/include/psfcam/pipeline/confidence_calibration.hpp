@@ -1,0 +1,43 @@
+#pragma once
+// Calibrated confidence: each mode's raw confidence score is mapped so that its value is the measured
+// probability that the pixel is right (sweep: index within ±1 frame; coded pair: blur within ±1 px;
+// diffusion: depth within ±0.05 mm).
+//
+// The map is monotone and piecewise linear through kCalibrationKnots knots at raw scores 0, 1/20,
+// …, 1. It is fitted on the simulator (eval/calibrate.py: `psfcam simulate` scenes of several
+// textures, shakes and seeds, processed with calibrate_confidence=false, then an isotonic fit of
+// "right" against the raw score) and checked on the independent evaluation suite (`make eval`).
+// The knots live in confidence_calibration.cpp, which that script rewrites.
+
+#include <array>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+#include <string>
+
+namespace psfcam::pipeline {
+
+inline constexpr int kCalibrationKnots = 21;
+
+struct ConfidenceCalibration {
+  const char* mode = "";                         // "sweep", "coded_pair", "diffusion_pair"
+  std::array<float, kCalibrationKnots> knots{};  // P(right) at raw score k / (kCalibrationKnots − 1)
+  const char* fitted_on = "";                    // what the fit saw
+  long pixels = 0;                               // pixels in the fit
+  double ece_raw = 0.0;  // expected calibration error of the raw score on the fit's pixels
+  double ece = 0.0;      // … and of the calibrated one
+};
+
+// The table of `mode`; a PipelineError("mode") when there is none.
+const ConfidenceCalibration& confidence_calibration(const std::string& mode);
+
+// The calibrated value of one raw score (clamped to [0, 1] first; NaN stays NaN).
+float calibrated(const ConfidenceCalibration& table, float raw);
+
+// Maps every pixel of a CV_32F confidence map in place.
+void calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& table);
+
+// The report's entry: the map's provenance and, for this run, the share of pixels at or above 0.5
+// (the calibrated map says those are more likely right than wrong).
+nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const ConfidenceCalibration& table);
+
+}  // namespace psfcam::pipeline
