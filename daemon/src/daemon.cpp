@@ -49,6 +49,21 @@ RpcError from_device_error(const drivers::DeviceError& e) {
                    {"field", e.field().empty() ? json() : json("params.settings." + e.field())}});
 }
 
+// A capture error's wire code: the code of the same name.
+ErrorCode code_of(CaptureError::Kind kind) {
+  switch (kind) {
+    case CaptureError::Kind::invalid_params: return ErrorCode::invalid_params;
+    case CaptureError::Kind::limit_exceeded: return ErrorCode::limit_exceeded;
+    case CaptureError::Kind::not_found: return ErrorCode::not_found;
+    case CaptureError::Kind::busy: return ErrorCode::busy;
+    case CaptureError::Kind::invalid_state: return ErrorCode::invalid_state;
+    case CaptureError::Kind::device_error: return ErrorCode::device_error;
+    case CaptureError::Kind::io_error: return ErrorCode::io_error;
+    case CaptureError::Kind::cancelled: return ErrorCode::cancelled;
+  }
+  return ErrorCode::internal_error;
+}
+
 RpcError from_session_error(const SessionError& e) {
   switch (e.kind()) {
     case SessionError::Kind::not_found: return RpcError(ErrorCode::not_found, e.what(), {{"field", "params." + e.field()}});
@@ -94,6 +109,13 @@ imageio::TiffShape tiff_shape_or_empty(const fs::path& file) {
 }
 
 }  // namespace
+
+RpcError to_rpc_error(const CaptureError& e) {
+  // Null when the error names nothing: a reply then carries {} (make_error), a job record null.
+  json data = e.data();
+  if (!e.field().empty()) data["field"] = e.field();
+  return RpcError(code_of(e.kind()), e.what(), std::move(data));
+}
 
 // pipeline.run's memory, from frames.tif's directories and the params, before the job is queued.
 void Daemon::check_pipeline_cost(const std::string& mode, const fs::path& dir, const json& params) const {
@@ -376,6 +398,10 @@ std::string Daemon::answer(const proto::Request& req, const std::function<json()
     ++counters_.errors;
     if (req.is_notification) return "";
     return proto::make_error(req.id, e.code(), e.what(), e.data());
+  } catch (const CaptureError& e) {
+    ++counters_.errors;
+    const RpcError r = to_rpc_error(e);
+    return req.is_notification ? "" : proto::make_error(req.id, r.code(), r.what(), r.data());
   } catch (const drivers::DeviceError& e) {
     ++counters_.errors;
     if (e.kind() == drivers::ErrorKind::lost) enter_fault(e.device(), e.what());

@@ -14,6 +14,7 @@
 #include <thread>
 
 #include "psfcam/config/config.hpp"
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/daemon/events.hpp"
 #include "psfcam/daemon/jobs.hpp"
 #include "psfcam/daemon/request_pool.hpp"
@@ -21,8 +22,15 @@
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/daemon/state_machine.hpp"
 #include "psfcam/drivers/factory.hpp"
+#include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
+
+// The wire's error for a capture error: the kind's code (invalid_params, limit_exceeded, not_found,
+// busy, invalid_state, device_error, io_error, cancelled: the code of the same name), the message,
+// and the error's data with data.field set to its field when it names one. The one place a
+// CaptureError becomes an RpcError.
+proto::RpcError to_rpc_error(const CaptureError& e);
 
 // What the daemon knows about the connection a request came on.
 struct ClientInfo {
