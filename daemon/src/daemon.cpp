@@ -117,6 +117,15 @@ RpcError to_rpc_error(const CaptureError& e) {
   return RpcError(code_of(e.kind()), e.what(), std::move(data));
 }
 
+JobFailure job_failure(const std::exception& e) {
+  if (const auto* c = dynamic_cast<const CaptureError*>(&e)) return job_failure(to_rpc_error(*c));
+  if (const auto* r = dynamic_cast<const RpcError*>(&e))
+    return {{{"code", static_cast<int>(r->code())}, {"message", r->what()}, {"data", r->data()}},
+            r->code() == ErrorCode::cancelled};
+  return {{{"code", static_cast<int>(ErrorCode::internal_error)}, {"message", e.what()}, {"data", json::object()}},
+          false};
+}
+
 // pipeline.run's memory, from frames.tif's directories and the params, before the job is queued.
 void Daemon::check_pipeline_cost(const std::string& mode, const fs::path& dir, const json& params) const {
   const imageio::TiffShape frames = tiff_shape_or_empty(dir / "frames.tif");
@@ -147,10 +156,11 @@ void Daemon::on_state(State from, State to, const std::string& reason) {
 void Daemon::start() {
   const auto recovered = store_.recover();
   for (const auto& id : recovered) spdlog::warn("session {} was cut off by a crash: marked incomplete", id);
-  jobs_ = std::make_unique<Jobs>(static_cast<std::size_t>(cfg_.limits.max_queued_jobs), [this](const json& snap) {
-    events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
-                             {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
-  });
+  jobs_ = std::make_unique<Jobs>(
+      static_cast<std::size_t>(cfg_.limits.max_queued_jobs), job_failure, [this](const json& snap) {
+        events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
+                                 {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
+      });
   try {
     rig_ = drivers::make_rig(cfg_.rig);
   } catch (const drivers::DeviceError& e) {

@@ -6,8 +6,7 @@
 
 namespace psfcam::daemon {
 
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 const char* to_string(JobState s) {
   switch (s) {
@@ -24,7 +23,8 @@ double now_s() {
   return std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count();
 }
 
-Jobs::Jobs(std::size_t max_queued, DoneListener on_done) : max_queued_(max_queued), on_done_(std::move(on_done)) {
+Jobs::Jobs(std::size_t max_queued, FailureRecorder record_failure, DoneListener on_done)
+    : max_queued_(max_queued), record_failure_(std::move(record_failure)), on_done_(std::move(on_done)) {
   for (const char* name : {"capture", "compute"}) {
     lanes_[name];
     lanes_[name].worker = std::thread([this, n = std::string(name)] { run_lane(n); });
@@ -48,18 +48,19 @@ void Jobs::stop() {
 std::shared_ptr<Job> Jobs::submit(const std::string& kind, const std::string& lane,
                                   std::function<nlohmann::json(Job&)> work, const std::string& session) {
   std::lock_guard lk(m_);
-  if (stopping_) throw RpcError(ErrorCode::invalid_state, "the daemon is shutting down", {{"state", "stopping"}});
+  if (stopping_) throw CaptureError(Kind::invalid_state, "", "the daemon is shutting down", {{"state", "stopping"}});
   Lane& l = lanes_.at(lane);
   if (lane == "capture" && (l.running || !l.queue.empty()))
-    throw RpcError(ErrorCode::busy, "a capture is already running (job " + (l.running ? l.running->id : l.queue.front()->id) +
-                                        "); abort it or wait for its done event",
-                   {{"job", l.running ? l.running->id : l.queue.front()->id}});
+    throw CaptureError(Kind::busy, "",
+                       "a capture is already running (job " + (l.running ? l.running->id : l.queue.front()->id) +
+                           "); abort it or wait for its done event",
+                       {{"job", l.running ? l.running->id : l.queue.front()->id}});
   std::size_t queued = 0;
   for (const auto& [n, ln] : lanes_) queued += ln.queue.size();
   if (queued >= max_queued_)
-    throw RpcError(ErrorCode::limit_exceeded,
-                   "max_queued_jobs: " + std::to_string(max_queued_) + " jobs are already queued",
-                   {{"limit", "max_queued_jobs"}, {"value", max_queued_}});
+    throw CaptureError(Kind::limit_exceeded, "",
+                       "max_queued_jobs: " + std::to_string(max_queued_) + " jobs are already queued",
+                       {{"limit", "max_queued_jobs"}, {"value", max_queued_}});
   auto job = std::make_shared<Job>();
   job->id = "job-" + std::to_string(next_id_++);
   job->kind = kind;
@@ -99,12 +100,10 @@ void Jobs::run_lane(const std::string& name) {
       try {
         result = job->work(*job);
         if (job->cancel) final_state = JobState::cancelled;
-      } catch (const RpcError& e) {
-        final_state = e.code() == ErrorCode::cancelled ? JobState::cancelled : JobState::failed;
-        error = {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}};
       } catch (const std::exception& e) {
-        final_state = JobState::failed;
-        error = {{"code", static_cast<int>(ErrorCode::internal_error)}, {"message", e.what()}, {"data", nlohmann::json::object()}};
+        JobFailure failure = record_failure_(e);
+        final_state = failure.cancelled ? JobState::cancelled : JobState::failed;
+        error = std::move(failure.error);
       }
       release_if_alone(name);
       std::lock_guard lk(m_);
@@ -162,7 +161,7 @@ nlohmann::json Jobs::snapshot(const Job& job) const {
 nlohmann::json Jobs::status(const std::string& id) const {
   std::lock_guard lk(m_);
   auto it = jobs_.find(id);
-  if (it == jobs_.end()) throw RpcError(ErrorCode::not_found, "no job '" + id + "'", {{"field", "job"}});
+  if (it == jobs_.end()) throw CaptureError(Kind::not_found, "job", "no job '" + id + "'");
   return snapshot_locked(*it->second);
 }
 
@@ -176,7 +175,7 @@ nlohmann::json Jobs::list() const {
 bool Jobs::cancel(const std::string& id) {
   std::lock_guard lk(m_);
   auto it = jobs_.find(id);
-  if (it == jobs_.end()) throw RpcError(ErrorCode::not_found, "no job '" + id + "'", {{"field", "job"}});
+  if (it == jobs_.end()) throw CaptureError(Kind::not_found, "job", "no job '" + id + "'");
   const auto st = it->second->state;
   if (st != JobState::queued && st != JobState::running) return false;
   it->second->cancel = true;

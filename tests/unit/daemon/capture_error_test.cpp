@@ -1,13 +1,15 @@
 // The daemon's capture errors on the wire: to_rpc_error gives each kind its code and puts the field
-// in data.field.
+// in data.field, and a job's failure is recorded with the same code, message and data.
 #include <gtest/gtest.h>
 
+#include <chrono>
 #include <stdexcept>
 #include <utility>
 #include <vector>
 
 #include "psfcam/daemon/daemon.hpp"
 #include "psfcam/daemon/errors.hpp"
+#include "psfcam/daemon/jobs.hpp"
 #include "psfcam/proto/protocol.hpp"
 
 using namespace psfcam;
@@ -61,4 +63,48 @@ TEST(CaptureError, TheDataKeepsWhatTheErrorNamesBesidesTheField) {
   const json reply = json::parse(proto::make_error(1, n.code(), n.what(), n.data()));
   const json named = {{"name", "cancelled"}};
   EXPECT_EQ(reply["error"]["data"], named);
+}
+
+TEST(CaptureError, AJobsFailureIsRecordedWithTheWireCodeMessageAndData) {
+  const daemon::JobFailure bad = daemon::job_failure(CaptureError(Kind::not_found, "job", "no job 'job-9'"));
+  EXPECT_FALSE(bad.cancelled);
+  const json not_found = {{"code", static_cast<int>(proto::ErrorCode::not_found)},
+                          {"message", "no job 'job-9'"},
+                          {"data", {{"field", "job"}}}};
+  EXPECT_EQ(bad.error, not_found);
+  const daemon::JobFailure cancelled = daemon::job_failure(CaptureError(Kind::cancelled, "", "capture aborted"));
+  EXPECT_TRUE(cancelled.cancelled);
+  EXPECT_EQ(cancelled.error["code"], static_cast<int>(proto::ErrorCode::cancelled));
+  EXPECT_TRUE(cancelled.error["data"].is_null());
+  // The daemon's own RpcErrors (pipeline runs) as they are; anything else is an internal error.
+  const daemon::JobFailure rpc =
+      daemon::job_failure(proto::RpcError(proto::ErrorCode::pipeline_error, "bad stack", {{"field", "session"}}));
+  EXPECT_EQ(rpc.error["code"], static_cast<int>(proto::ErrorCode::pipeline_error));
+  const json session = {{"field", "session"}};
+  EXPECT_EQ(rpc.error["data"], session);
+  const daemon::JobFailure other = daemon::job_failure(std::runtime_error("oops"));
+  const json internal = {{"code", static_cast<int>(proto::ErrorCode::internal_error)},
+                         {"message", "oops"},
+                         {"data", json::object()}};
+  EXPECT_EQ(other.error, internal);
+}
+
+TEST(CaptureError, AJobThatThrowsOneEndsFailedOrCancelledWithItsRecord) {
+  daemon::Jobs jobs(4, daemon::job_failure);
+  auto failed = jobs.submit("pipeline", "compute", [](daemon::Job&) -> json {
+    throw CaptureError(Kind::invalid_params, "params.params", "params.params: no");
+  });
+  auto cancelled = jobs.submit("capture", "capture", [](daemon::Job&) -> json {
+    throw CaptureError(Kind::cancelled, "", "capture aborted");
+  });
+  const json f = jobs.wait_for_session(*failed, std::chrono::seconds(30));
+  const json c = jobs.wait_for_session(*cancelled, std::chrono::seconds(30));
+  EXPECT_EQ(f["state"], "failed") << f.dump();
+  const json invalid = {{"code", static_cast<int>(proto::ErrorCode::invalid_params)},
+                        {"message", "params.params: no"},
+                        {"data", {{"field", "params.params"}}}};
+  EXPECT_EQ(f["error"], invalid);
+  EXPECT_EQ(c["state"], "cancelled") << c.dump();
+  EXPECT_EQ(c["error"]["code"], static_cast<int>(proto::ErrorCode::cancelled));
+  jobs.stop();
 }

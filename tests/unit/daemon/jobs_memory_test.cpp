@@ -7,6 +7,7 @@
 #include <mutex>
 #include <opencv2/core.hpp>
 
+#include "psfcam/daemon/daemon.hpp"
 #include "psfcam/pipeline/allocator.hpp"
 
 namespace psfcam::daemon {
@@ -37,7 +38,7 @@ struct DoneProbe {
 
 TEST(Jobs, TheImageBuffersAJobFreedAreReturnedBeforeItIsReportedDone) {
   DoneProbe probe;
-  Jobs jobs(4, probe.listener());
+  Jobs jobs(4, job_failure, probe.listener());
   jobs.submit("pipeline", "compute", [](Job&) {
     cv::Mat frame;
     frame.allocator = pipeline::image_buffer_allocator();

@@ -7,6 +7,8 @@
 #include <mutex>
 #include <thread>
 
+#include "psfcam/daemon/daemon.hpp"
+
 using namespace psfcam;
 using nlohmann::json;
 using namespace std::chrono_literals;
@@ -36,7 +38,7 @@ struct Gate {
 // capture.start replies with the session the capture job names: the wait ends when the worker
 // sets it, while the job is still running (not when the job ends, not at the timeout).
 TEST(Jobs, WaitForSessionReturnsOnceTheWorkerNamesTheSession) {
-  daemon::Jobs jobs(4);
+  daemon::Jobs jobs(4, daemon::job_failure);
   Gate gate;
   auto job = jobs.submit("capture", "capture", [&](daemon::Job& j) {
     std::this_thread::sleep_for(100ms);  // the caller is waiting by then (a wait that returned early fails)
@@ -56,9 +58,9 @@ TEST(Jobs, WaitForSessionReturnsOnceTheWorkerNamesTheSession) {
 
 // A job that ends before it names a session ends the wait too (its state says why).
 TEST(Jobs, WaitForSessionReturnsWhenTheJobEndsWithoutASession) {
-  daemon::Jobs jobs(4);
+  daemon::Jobs jobs(4, daemon::job_failure);
   auto job = jobs.submit("capture", "capture", [](daemon::Job&) -> json {
-    throw proto::RpcError(proto::ErrorCode::invalid_params, "no", {});
+    throw daemon::CaptureError(daemon::CaptureError::Kind::invalid_params, "params", "no");
   });
   const auto start = std::chrono::steady_clock::now();
   const json snap = jobs.wait_for_session(*job, 30s);
@@ -70,7 +72,7 @@ TEST(Jobs, WaitForSessionReturnsWhenTheJobEndsWithoutASession) {
 
 // A job still queued and unnamed when the timeout passes: the wait gives up and says so.
 TEST(Jobs, WaitForSessionGivesUpAfterItsTimeout) {
-  daemon::Jobs jobs(4);
+  daemon::Jobs jobs(4, daemon::job_failure);
   Gate gate;
   auto job = jobs.submit("capture", "capture", [&](daemon::Job&) {
     gate.wait();

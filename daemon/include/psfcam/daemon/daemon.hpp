@@ -29,8 +29,12 @@ namespace psfcam::daemon {
 // The wire's error for a capture error: the kind's code (invalid_params, limit_exceeded, not_found,
 // busy, invalid_state, device_error, io_error, cancelled: the code of the same name), the message,
 // and the error's data with data.field set to its field when it names one. The one place a
-// CaptureError becomes an RpcError.
+// CaptureError becomes an RpcError, for request replies and job records alike.
 proto::RpcError to_rpc_error(const CaptureError& e);
+// A failed job's record {code, message, data}: a CaptureError through to_rpc_error, an RpcError as
+// it is, anything else internal_error with the exception's message. Cancelled for the code
+// cancelled.
+JobFailure job_failure(const std::exception& e);
 
 // What the daemon knows about the connection a request came on.
 struct ClientInfo {

@@ -10,6 +10,7 @@
 #include <chrono>
 #include <condition_variable>
 #include <deque>
+#include <exception>
 #include <functional>
 #include <map>
 #include <memory>
@@ -18,7 +19,7 @@
 #include <thread>
 #include <vector>
 
-#include "psfcam/proto/protocol.hpp"
+#include "psfcam/daemon/errors.hpp"
 
 namespace psfcam::daemon {
 
@@ -41,19 +42,29 @@ struct Job {
   std::function<nlohmann::json(Job&)> work;
 };
 
+// How a job that threw is recorded: its error {code, message, data} for job.status and the done
+// event, and whether it ends `cancelled` rather than `failed`. The daemon says (it owns the error
+// codes of the wire); Jobs only stores what it is given.
+struct JobFailure {
+  nlohmann::json error;
+  bool cancelled = false;
+};
+
 class Jobs {
  public:
   using DoneListener = std::function<void(const nlohmann::json& snapshot)>;
-  explicit Jobs(std::size_t max_queued, DoneListener on_done = {});
+  using FailureRecorder = std::function<JobFailure(const std::exception& e)>;
+  Jobs(std::size_t max_queued, FailureRecorder record_failure, DoneListener on_done = {});
   ~Jobs();
   void stop();  // cancels everything and joins the workers
 
-  // Throws RpcError(busy) for a second capture, RpcError(limit_exceeded) when the queue is full.
+  // Throws CaptureError: busy for a second capture, limit_exceeded when the queue is full,
+  // invalid_state once stopping.
   std::shared_ptr<Job> submit(const std::string& kind, const std::string& lane, std::function<nlohmann::json(Job&)> work,
                               const std::string& session = {});
-  nlohmann::json status(const std::string& id) const;  // throws RpcError(not_found)
+  nlohmann::json status(const std::string& id) const;  // throws CaptureError(not_found)
   nlohmann::json list() const;
-  bool cancel(const std::string& id);
+  bool cancel(const std::string& id);  // throws CaptureError(not_found)
   std::shared_ptr<Job> running_capture() const;
   bool capture_busy() const;
   // Progress update from a worker (thread-safe).
@@ -82,6 +93,7 @@ class Jobs {
   std::size_t max_queued_;
   std::uint64_t next_id_ = 1;
   bool stopping_ = false;
+  FailureRecorder record_failure_;
   DoneListener on_done_;
 };
 
