@@ -9,19 +9,18 @@
 namespace psfcam::daemon {
 namespace fs = std::filesystem;
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 void Run::check_cancel() {
-  if (ctx.cancel) throw RpcError(ErrorCode::cancelled, "capture aborted", {});
+  if (ctx.cancel) throw CaptureError(Kind::cancelled, "", "capture aborted");
 }
 
 void Run::check_disk() {
   if (ctx.store.free_mb() < ctx.cfg.limits.min_free_disk_mb)
-    throw RpcError(ErrorCode::limit_exceeded,
-                   "min_free_disk_mb: the data dir has less than " +
-                       std::to_string(static_cast<int>(ctx.cfg.limits.min_free_disk_mb)) + " MiB free; capture stopped",
-                   {{"limit", "min_free_disk_mb"}});
+    throw CaptureError(Kind::limit_exceeded, "",
+                       "min_free_disk_mb: the data dir has less than " +
+                           std::to_string(static_cast<int>(ctx.cfg.limits.min_free_disk_mb)) + " MiB free; capture stopped",
+                       {{"limit", "min_free_disk_mb"}});
 }
 
 void Run::save(const drivers::Frame& f, json record) {
@@ -36,7 +35,7 @@ void Run::save(const drivers::Frame& f, json record) {
   try {
     session->add_frame(f.image, record);
   } catch (const imageio::ImageIoError& e) {
-    throw RpcError(ErrorCode::io_error, std::string("saving frame failed: ") + e.what(), {{"path", e.path().string()}});
+    throw CaptureError(Kind::io_error, "", std::string("saving frame failed: ") + e.what(), {{"path", e.path().string()}});
   }
   ++saved;
   ctx.counters.saved = static_cast<std::uint64_t>(saved);
@@ -64,8 +63,8 @@ std::chrono::milliseconds frame_timeout(double exposure_us, double frame_rate_hz
 drivers::Frame wait_one(drivers::Camera& cam, std::chrono::milliseconds timeout) {
   auto f = cam.wait_frame(timeout);
   if (!f)
-    throw RpcError(ErrorCode::device_error, cam.name() + ": no frame within " + std::to_string(timeout.count()) + " ms",
-                   {{"device", cam.name()}, {"kind", "timeout"}});
+    throw CaptureError(Kind::device_error, "", cam.name() + ": no frame within " + std::to_string(timeout.count()) + " ms",
+                       {{"device", cam.name()}, {"kind", "timeout"}});
   return std::move(*f);
 }
 

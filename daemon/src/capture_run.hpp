@@ -9,11 +9,11 @@
 #include <string>
 #include <utility>
 
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/daemon/sequencer.hpp"
 #include "psfcam/daemon/sync/sync_config.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
-#include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
 

@@ -132,10 +132,10 @@ void Daemon::check_pipeline_cost(const std::string& mode, const fs::path& dir, c
   try {
     check_job_bytes("pipeline.run", pipeline_run_cost(mode, frames, params), cfg_.limits.max_job_bytes,
                     "params.params");
-  } catch (const RpcError& e) {
+  } catch (const CaptureError& e) {
     json data = e.data();
     data["session"] = dir.filename().string();
-    throw RpcError(e.code(), e.what(), data);
+    throw CaptureError(e.kind(), e.field(), e.what(), data);
   }
 }
 
@@ -767,17 +767,18 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
   json result;
   try {
     result = run_capture(req, ctx);
-  } catch (const RpcError& e) {
+  } catch (const CaptureError& e) {
     {
       std::lock_guard lk(session_m_);
       active_session_.clear();
     }
-    if (e.code() == ErrorCode::device_error && e.data().value("kind", "") == "lost") {
+    if (e.kind() == CaptureError::Kind::device_error && e.data().value("kind", "") == "lost") {
       enter_fault(e.data().value("device", "?"), e.what());
     } else if (state_.state() != State::fault) {
-      state_.transition(State::idle, e.code() == ErrorCode::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
+      state_.transition(State::idle,
+                        e.kind() == CaptureError::Kind::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
     }
-    throw;
+    throw;  // recorded as the job's error by job_failure
   } catch (...) {
     {
       std::lock_guard lk(session_m_);

@@ -3,12 +3,9 @@
 #include <cmath>
 #include <sstream>
 
-#include "psfcam/proto/protocol.hpp"
-
 namespace psfcam::daemon {
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 namespace {
 
@@ -28,9 +25,8 @@ std::string text(double v) {
 }
 
 [[noreturn]] void bad(const drivers::Device& d, const std::string& key, const std::string& why) {
-  throw RpcError(
-      ErrorCode::invalid_params, d.name() + ": settings." + key + ": " + why,
-      {{"field", "params.settings" + (key.empty() ? std::string() : "." + key)}, {"device", d.name()}});
+  throw CaptureError(Kind::invalid_params, "params.settings" + (key.empty() ? std::string() : "." + key),
+                     d.name() + ": settings." + key + ": " + why, {{"device", d.name()}});
 }
 
 void check_value(const drivers::Device& d, const std::string& key, const json& v, const Rule& r) {

@@ -7,7 +7,6 @@
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
 using nlohmann::json;
@@ -77,15 +76,10 @@ void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64
                      const std::string& field) {
   if (cost.bytes <= limit) return;
   auto mib = [](std::uint64_t b) { return std::to_string(b >> 20) + " MiB"; };
-  json data = {{"limit", "max_job_bytes"},
-               {"value", limit},
-               {"bytes", cost.bytes},
-               {"counts", cost.counts},
-               {"field", field}};
-  throw proto::RpcError(proto::ErrorCode::limit_exceeded,
-                        "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" +
-                            cost.counts.dump() + "), the limit is " + mib(limit),
-                        data);
+  throw CaptureError(CaptureError::Kind::limit_exceeded, field,
+                     "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" +
+                         cost.counts.dump() + "), the limit is " + mib(limit),
+                     {{"limit", "max_job_bytes"}, {"value", limit}, {"bytes", cost.bytes}, {"counts", cost.counts}});
 }
 
 }  // namespace psfcam::daemon

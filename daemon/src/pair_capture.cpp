@@ -10,8 +10,7 @@
 
 namespace psfcam::daemon {
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 namespace {
 
@@ -22,7 +21,7 @@ std::vector<std::string> upload_patterns(Run& run) {
   CaptureContext& ctx = run.ctx;
   const json& p = run.req.params;
   const bool single = run.req.mode == "coded_single";
-  if (!ctx.rig.aperture) throw RpcError(ErrorCode::invalid_state, "this rig has no aperture modulator", {{"field", "mode"}});
+  if (!ctx.rig.aperture) throw CaptureError(Kind::invalid_state, "mode", "this rig has no aperture modulator");
   std::vector<std::pair<std::string, std::string>> specs;
   if (single) {
     const std::string given = p.value("pattern", "auto");
@@ -70,7 +69,7 @@ void place_diffuser(Run& run, bool want_in) {
     ctx.state.transition(State::waiting_for_user, want_in ? "place the diffuser" : "remove the diffuser");
     const bool go = ctx.wait_for_user(want_in ? "place the diffuser in front of the scene, then call capture.continue"
                                               : "remove the diffuser, then call capture.continue");
-    if (!go) throw RpcError(ErrorCode::cancelled, "capture aborted while waiting for the user", {});
+    if (!go) throw CaptureError(Kind::cancelled, "", "capture aborted while waiting for the user");
     d.confirm_manual(want_in);
     ctx.state.transition(State::capturing, "resumed");
   }

@@ -7,13 +7,11 @@
 
 #include "psfcam/imageio/confined.hpp"
 #include "psfcam/imageio/imageio.hpp"
-#include "psfcam/proto/protocol.hpp"
 
 namespace psfcam::daemon {
 namespace fs = std::filesystem;
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 namespace {
 
@@ -22,11 +20,10 @@ struct PatternFile {
   fs::path name;  // as found: root / relative path
 };
 
-RpcError no_pattern(const std::string& spec, const std::string& field) {
-  return RpcError(ErrorCode::not_found,
-                  field + ": no pattern '" + spec +
-                      "' among the built-ins, the aperture bank and the data dir's apertures/ folder",
-                  {{"field", field}});
+CaptureError no_pattern(const std::string& spec, const std::string& field) {
+  return CaptureError(Kind::not_found, field,
+                      field + ": no pattern '" + spec +
+                          "' among the built-ins, the aperture bank and the data dir's apertures/ folder");
 }
 
 bool has_pattern_extension(const fs::path& p) { return p.extension() == ".json" || p.extension() == ".png"; }
@@ -60,9 +57,8 @@ std::optional<PatternFile> find_file(const std::string& spec, const config::Daem
       return PatternFile{imageio::read_file_confined(root, rel, kMaxPatternFileBytes), root / rel};
     } catch (const imageio::NotFound&) {
     } catch (const std::length_error& e) {
-      throw RpcError(
-          ErrorCode::limit_exceeded, field + ": pattern file " + rel + ": " + e.what(),
-          {{"field", field}, {"limit", "max_pattern_file_bytes"}, {"value", kMaxPatternFileBytes}});
+      throw CaptureError(Kind::limit_exceeded, field, field + ": pattern file " + rel + ": " + e.what(),
+                         {{"limit", "max_pattern_file_bytes"}, {"value", kMaxPatternFileBytes}});
     }
   }
   return std::nullopt;
@@ -72,8 +68,8 @@ cv::Mat decode_file(const PatternFile& f, const std::string& field, json* parsed
   if (f.name.extension() == ".json") {
     json j = json::parse(f.bytes, nullptr, false);
     if (j.is_discarded())
-      throw RpcError(ErrorCode::invalid_params,
-                     field + ": " + f.name.filename().string() + " is not valid JSON", {{"field", field}});
+      throw CaptureError(Kind::invalid_params, field,
+                         field + ": " + f.name.filename().string() + " is not valid JSON");
     cv::Mat p = pattern_from_rows(j, field);
     if (parsed) *parsed = std::move(j);
     return p;
@@ -83,10 +79,8 @@ cv::Mat decode_file(const PatternFile& f, const std::string& field, json* parsed
     img = imageio::decode_png_checked(f.bytes, f.name.filename().string(), kMaxPatternPixels);
   } catch (const imageio::ImageIoError& e) {
     const bool too_big = std::string(e.what()).find("allowed") != std::string::npos;
-    throw RpcError(too_big ? ErrorCode::limit_exceeded : ErrorCode::invalid_params, field + ": " + e.what(),
-                   too_big
-                       ? json{{"field", field}, {"limit", "max_pattern_pixels"}, {"value", kMaxPatternPixels}}
-                       : json{{"field", field}});
+    throw CaptureError(too_big ? Kind::limit_exceeded : Kind::invalid_params, field, field + ": " + e.what(),
+                       too_big ? json{{"limit", "max_pattern_pixels"}, {"value", kMaxPatternPixels}} : json());
   }
   if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
   if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
@@ -96,7 +90,7 @@ cv::Mat decode_file(const PatternFile& f, const std::string& field, json* parsed
                 : img.depth() == CV_8U ? 1.0 / 255.0
                                        : 1.0);
   if (f32.rows != f32.cols)
-    throw RpcError(ErrorCode::invalid_params, field + ": pattern image must be square", {{"field", field}});
+    throw CaptureError(Kind::invalid_params, field, field + ": pattern image must be square");
   return f32;
 }
 
@@ -133,23 +127,20 @@ cv::Mat disc_pattern(int n, double radius_frac) {
 cv::Mat pattern_from_rows(const json& j, const std::string& what) {
   const json& rows = j.is_array() ? j : j.is_object() ? j.value("pattern", json()) : json();
   if (!rows.is_array() || rows.empty() || rows.size() > static_cast<std::size_t>(kMaxPatternCells))
-    throw RpcError(
-        ErrorCode::invalid_params,
-        what + ": expected an N x N array of transmittances, N at most " + std::to_string(kMaxPatternCells),
-        {{"field", what}});
+    throw CaptureError(
+        Kind::invalid_params, what,
+        what + ": expected an N x N array of transmittances, N at most " + std::to_string(kMaxPatternCells));
   const int n = static_cast<int>(rows.size());
   cv::Mat p(n, n, CV_32F);
   for (int y = 0; y < n; ++y) {
     const json& row = rows[static_cast<std::size_t>(y)];
     if (!row.is_array() || row.size() != rows.size())
-      throw RpcError(ErrorCode::invalid_params,
-                     what + ": row " + std::to_string(y) + " is not of length " + std::to_string(n),
-                     {{"field", what}});
+      throw CaptureError(Kind::invalid_params, what,
+                         what + ": row " + std::to_string(y) + " is not of length " + std::to_string(n));
     for (int x = 0; x < n; ++x) {
       const auto& v = row[static_cast<std::size_t>(x)];
       if (!v.is_number() || !(v.get<double>() >= 0) || v.get<double>() > 1)
-        throw RpcError(ErrorCode::invalid_params, what + ": values must be numbers in [0, 1]",
-                       {{"field", what}});
+        throw CaptureError(Kind::invalid_params, what, what + ": values must be numbers in [0, 1]");
       p.at<float>(y, x) = v.get<float>();
     }
   }
@@ -173,7 +164,7 @@ optics::AperturePattern load_pattern(const std::string& spec, const config::Daem
     try {
       return optics::named_aperture(spec);
     } catch (const optics::ApertureError& e) {
-      throw RpcError(ErrorCode::invalid_params, field + ": " + e.what(), {{"field", field}});
+      throw CaptureError(Kind::invalid_params, field, field + ": " + e.what());
     }
   }
   json parsed;
@@ -185,7 +176,7 @@ optics::AperturePattern load_pattern(const std::string& spec, const config::Daem
   try {
     optics::validate_transmittance(p.transmittance, field);
   } catch (const optics::ApertureError& e) {
-    throw RpcError(ErrorCode::invalid_params, e.what(), {{"field", field}});
+    throw CaptureError(Kind::invalid_params, field, e.what());
   }
   return p;
 }

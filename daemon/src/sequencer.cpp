@@ -27,17 +27,18 @@
 namespace psfcam::daemon {
 namespace fs = std::filesystem;
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 
-RpcError device_error(const drivers::DeviceError& e) {
-  return RpcError(e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
-                  e.device() + ": " + e.what(),
-                  {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
+// A device's failure during a capture. data.field is the driver's own name for the setting, and is
+// there (empty) when the driver named none.
+CaptureError device_error(const drivers::DeviceError& e) {
+  return CaptureError(e.kind() == drivers::ErrorKind::invalid_setting ? Kind::invalid_params : Kind::device_error,
+                      e.field(), e.device() + ": " + e.what(),
+                      {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
 }
 
 }  // namespace
@@ -60,8 +61,8 @@ double sigma_for_gain(const json& rig, double gain_db) {
   try {
     return pipeline::sigma_from_gain(cal, gain_db);
   } catch (const pipeline::PipelineError& e) {
-    throw RpcError(ErrorCode::invalid_params, std::string("rig sensor.noise_calibration: ") + e.what(),
-                   {{"field", "rig.sensor.noise_calibration"}});
+    throw CaptureError(Kind::invalid_params, "rig.sensor.noise_calibration",
+                       std::string("rig sensor.noise_calibration: ") + e.what());
   }
 }
 
@@ -119,19 +120,18 @@ void check_sweep_size(const optics::SweepRequest& r, const config::DaemonConfig&
   try {
     count = optics::sweep_frame_count(r);
   } catch (const std::invalid_argument& e) {
-    throw RpcError(ErrorCode::invalid_params, std::string("params: ") + e.what(), {{"field", "params"}});
+    throw CaptureError(Kind::invalid_params, "params", std::string("params: ") + e.what());
   }
   if (count <= cfg.limits.max_frames_per_stack) return;
   check_common(cfg, count, free_disk_mb, v);
-  throw RpcError(ErrorCode::limit_exceeded,
-                 "max_frames_per_stack: the sweep needs " + count_text(count) + " frames, the limit is " +
-                     std::to_string(cfg.limits.max_frames_per_stack) +
-                     " (raise coc_px or narrow the depth range)",
-                 {{"limit", "max_frames_per_stack"},
-                  {"field", "params.params"},
-                  {"frame_count", count},
-                  {"value", cfg.limits.max_frames_per_stack},
-                  {"violations", v.list}});
+  throw CaptureError(Kind::limit_exceeded, "params.params",
+                     "max_frames_per_stack: the sweep needs " + count_text(count) + " frames, the limit is " +
+                         std::to_string(cfg.limits.max_frames_per_stack) +
+                         " (raise coc_px or narrow the depth range)",
+                     {{"limit", "max_frames_per_stack"},
+                      {"frame_count", count},
+                      {"value", cfg.limits.max_frames_per_stack},
+                      {"violations", v.list}});
 }
 
 void check_exposure(const drivers::Rig& rig, double exposure_us, double gain_db, Violations& v) {
@@ -176,9 +176,9 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   const json focus = cfg.rig.value("focus", json::object());
   r.mechanism = focus.value("mechanism", "sensor") == "lens" ? optics::FocusMechanism::lens : optics::FocusMechanism::sensor;
   if (!(r.z_max_m > r.z_min_m))
-    throw RpcError(ErrorCode::invalid_params, "params.z_max_m: must be greater than z_min_m", {{"field", "params.z_max_m"}});
+    throw CaptureError(Kind::invalid_params, "params.z_max_m", "params.z_max_m: must be greater than z_min_m");
   if (r.z_min_m * 1000.0 <= r.focal_length_mm * 1.01)
-    throw RpcError(ErrorCode::invalid_params, "params.z_min_m: must be farther than the focal length", {{"field", "params.z_min_m"}});
+    throw CaptureError(Kind::invalid_params, "params.z_min_m", "params.z_min_m: must be farther than the focal length");
   std::optional<optics::ActuatorEnvelope> env;
   if (rig.focus) {
     const auto lim = rig.focus->limits();
@@ -199,7 +199,7 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   try {
     s.plan = optics::plan_sweep(r, env);
   } catch (const std::logic_error& e) {
-    throw RpcError(ErrorCode::invalid_params, std::string("params: ") + e.what(), {{"field", "params"}});
+    throw CaptureError(Kind::invalid_params, "params", std::string("params: ") + e.what());
   }
   for (const auto& pv : s.plan.violations) v.add(pv.limit, pv.message);
   for (const auto& sg : s.plan.suggestions) v.suggestions.push_back(sg);
@@ -232,7 +232,7 @@ CaptureRequest parse_capture_request(const json& params) {
   const json& modes = proto::method_schema()["capture_modes"];
   const json given = params.value("params", json::object());
   if (auto bad = proto::validate(modes[r.mode], given, "params.params"))
-    throw RpcError(ErrorCode::invalid_params, bad->path + ": " + bad->message, {{"field", bad->path}});
+    throw CaptureError(Kind::invalid_params, bad->path, bad->path + ": " + bad->message);
   r.params = proto::apply_defaults(modes[r.mode], given);
   r.overflow_fail = params.value("overflow", "drop") == "fail";
   r.process = params.value("process", true);
@@ -389,10 +389,10 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   const json plan = plan_capture(req, ctx.cfg, ctx.rig, ctx.store.free_mb());
   if (!plan["feasible"].get<bool>()) {
     const auto& first = plan["violations"][0];
-    throw RpcError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb" ? ErrorCode::limit_exceeded
-                                                                                                    : ErrorCode::invalid_params,
-                   "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
-                   {{"limit", first["limit"]}, {"violations", plan["violations"]}});
+    throw CaptureError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb" ? Kind::limit_exceeded
+                                                                                                        : Kind::invalid_params,
+                       "", "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+                       {{"limit", first["limit"]}, {"violations", plan["violations"]}});
   }
   const sync::SyncConfig sync_cfg = sync_config(req, ctx.cfg);  // a bad rig.sync is refused before arming
   ctx.state.transition(State::armed, req.mode);
@@ -407,10 +407,10 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
     run.session = ctx.store.create(req.mode, meta);
   } catch (const SessionError& e) {
     ctx.state.transition(State::idle, "session could not be created");
-    throw RpcError(ErrorCode::io_error, e.what(), {{"path", ctx.store.root().string()}});
+    throw CaptureError(Kind::io_error, "", e.what(), {{"path", ctx.store.root().string()}});
   } catch (const imageio::ImageIoError& e) {
     ctx.state.transition(State::idle, "session could not be created");
-    throw RpcError(ErrorCode::io_error, std::string("cannot create the session: ") + e.what(), {{"path", e.path().string()}});
+    throw CaptureError(Kind::io_error, "", std::string("cannot create the session: ") + e.what(), {{"path", e.path().string()}});
   }
   ctx.on_session(run.session->id());
   json result;
@@ -435,7 +435,7 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
     latency = probe_trigger_latency(ctx);
     if (ctx.on_trigger_latency) ctx.on_trigger_latency(latency);
     result = req.mode == "sweep" ? run_sweep(run) : run_pair_capture(run);
-  } catch (const RpcError& e) {
+  } catch (const CaptureError& e) {
     park_safely(ctx.rig);
     finish(run.saved > 0 ? "incomplete" : "failed", e.what());
     throw;
@@ -448,10 +448,10 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   // Every slot verified, or the session is incomplete with the failed slots named.
   const std::string status = run.incomplete_reason.empty() ? "complete" : "incomplete";
   if (const std::string err = finish(status, run.incomplete_reason); !err.empty())
-    throw RpcError(ErrorCode::io_error,
-                   "all frames were captured but the session could not be finalised: " + err +
-                       " (free space; the session is recovered at the next capture)",
-                   {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
+    throw CaptureError(Kind::io_error, "",
+                       "all frames were captured but the session could not be finalised: " + err +
+                           " (free space; the session is recovered at the next capture)",
+                       {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
   result["trigger_latency"] = latency;
   result["status"] = status;
   if (!run.incomplete_reason.empty()) result["status_reason"] = run.incomplete_reason;

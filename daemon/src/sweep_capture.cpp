@@ -15,8 +15,7 @@
 
 namespace psfcam::daemon {
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 namespace {
 
@@ -176,7 +175,7 @@ void check_late(SweepState& st, const drivers::Frame& f, int slot, std::int64_t 
   st.verifier.flag(slot, why);
   st.run.warn("frame_late", why);
   if (st.run.req.overflow_fail)
-    throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': a frame arrived late", {{"limit", "overflow"}});
+    throw CaptureError(Kind::limit_exceeded, "", "overflow policy 'fail': a frame arrived late", {{"limit", "overflow"}});
 }
 
 void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Observation& o) {
@@ -267,8 +266,8 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy) {
     run.incomplete_reason = st.verifier.summary();
     run.warn("slots_failed", run.incomplete_reason);
     if (run.req.overflow_fail)
-      throw RpcError(ErrorCode::limit_exceeded, "overflow policy 'fail': " + run.incomplete_reason,
-                     {{"limit", "overflow"}, {"slots_failed", failed}});
+      throw CaptureError(Kind::limit_exceeded, "", "overflow policy 'fail': " + run.incomplete_reason,
+                         {{"limit", "overflow"}, {"slots_failed", failed}});
   }
   if (st.live && st.live->complete()) {
     try {

@@ -6,14 +6,12 @@
 #include <atomic>
 #include <thread>
 
-#include "psfcam/proto/protocol.hpp"
 #include "sweep_sync_common.hpp"
 
 namespace psfcam::daemon::sync {
 namespace {
 
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 class CameraMaster final : public SweepSyncBase {
  public:
@@ -26,10 +24,9 @@ class CameraMaster final : public SweepSyncBase {
     if (arm.trigger)
       for (const auto& l : arm.trigger->lines()) has_input = has_input || (!l.output && l.name == cfg_.strobe_line);
     if (!has_input)
-      throw RpcError(ErrorCode::invalid_params,
-                     "rig.sync.strobe_line: camera_master needs a trigger io input '" + cfg_.strobe_line +
-                         "' wired to the camera's exposure-active output",
-                     {{"field", "rig.sync.strobe_line"}});
+      throw CaptureError(Kind::invalid_params, "rig.sync.strobe_line",
+                         "rig.sync.strobe_line: camera_master needs a trigger io input '" + cfg_.strobe_line +
+                             "' wired to the camera's exposure-active output");
     cs.trigger = drivers::TriggerMode::free_run;
     // The listener runs from before the stream starts, so the first exposure's edge is kept.
     period_ns_ = static_cast<std::int64_t>(1e9 / cs.frame_rate_hz);
@@ -45,13 +42,13 @@ class CameraMaster final : public SweepSyncBase {
       std::this_thread::sleep_for(std::chrono::milliseconds(1));
     if (matcher_.edges() < 3) {
       stop_listener();
-      throw RpcError(ErrorCode::device_error,
-                     "sync camera_master: " + std::to_string(matcher_.edges()) + " strobe edge(s) on '" +
-                         cfg_.strobe_line + "' within " + std::to_string((4 * period_ns_ + 300'000'000) / 1'000'000) +
-                         " ms of the camera streaming at " + std::to_string(1e9 / static_cast<double>(period_ns_)) +
-                         " fps: check that the camera's exposure-active output (strobe) is wired to that input and "
-                         "enabled (docs/hardware.md)",
-                     {{"device", arm.trigger->name()}, {"kind", "no_strobe"}, {"line", cfg_.strobe_line}});
+      throw CaptureError(Kind::device_error, "",
+                         "sync camera_master: " + std::to_string(matcher_.edges()) + " strobe edge(s) on '" +
+                             cfg_.strobe_line + "' within " + std::to_string((4 * period_ns_ + 300'000'000) / 1'000'000) +
+                             " ms of the camera streaming at " + std::to_string(1e9 / static_cast<double>(period_ns_)) +
+                             " fps: check that the camera's exposure-active output (strobe) is wired to that input and "
+                             "enabled (docs/hardware.md)",
+                         {{"device", arm.trigger->name()}, {"kind", "no_strobe"}, {"line", cfg_.strobe_line}});
     }
     // The ramp starts on the strobe clock: slot 0 is exposed at an edge, lead after the command.
     const auto edges = matcher_.edge_list();

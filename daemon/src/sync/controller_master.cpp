@@ -2,14 +2,12 @@
 // trigger input as the actuator crosses each slot's exposure-start position, with the host out of
 // the loop; the camera runs in external-trigger mode. The daemon arms both, starts the ramp, and
 // matches one frame to each pulse the controller reports.
-#include "psfcam/proto/protocol.hpp"
 #include "sweep_sync_common.hpp"
 
 namespace psfcam::daemon::sync {
 namespace {
 
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 class ControllerMaster final : public SweepSyncBase {
  public:
@@ -21,11 +19,10 @@ class ControllerMaster final : public SweepSyncBase {
 
   void configure(drivers::CameraSettings& cs, const SweepArm& arm) override {
     if (!arm.trigger || !arm.trigger->can_pulse_at_positions())
-      throw RpcError(ErrorCode::invalid_params,
-                     "rig.sync.strategy: controller_master needs a rig controller that pulses at actuator positions "
-                     "(devices.trigger" + std::string(arm.trigger ? " '" + arm.trigger->backend() + "' cannot" : " is absent") +
-                         "); use host_trigger or camera_master",
-                     {{"field", "rig.sync.strategy"}});
+      throw CaptureError(Kind::invalid_params, "rig.sync.strategy",
+                         "rig.sync.strategy: controller_master needs a rig controller that pulses at actuator positions "
+                         "(devices.trigger" + std::string(arm.trigger ? " '" + arm.trigger->backend() + "' cannot" : " is absent") +
+                             "); use host_trigger or camera_master");
     cs.trigger = drivers::TriggerMode::external;
     cs.trigger_source = cfg_.camera_trigger_source;
   }

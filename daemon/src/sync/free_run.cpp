@@ -4,14 +4,12 @@
 // error (the fastest transfer of those frames). The session says the timing is estimated.
 #include <algorithm>
 
-#include "psfcam/proto/protocol.hpp"
 #include "sweep_sync_common.hpp"
 
 namespace psfcam::daemon::sync {
 namespace {
 
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 class FreeRun final : public SweepSyncBase {
  public:
@@ -31,10 +29,10 @@ class FreeRun final : public SweepSyncBase {
     for (int i = 0; i < 8; ++i) {
       auto f = arm.camera.wait_frame(timeout);
       if (!f)
-        throw RpcError(ErrorCode::device_error,
-                       arm.camera.name() + ": no frame within " + std::to_string(timeout.count()) +
-                           " ms of starting a free-running stream",
-                       {{"device", arm.camera.name()}, {"kind", "timeout"}});
+        throw CaptureError(Kind::device_error, "",
+                           arm.camera.name() + ": no frame within " + std::to_string(timeout.count()) +
+                               " ms of starting a free-running stream",
+                           {{"device", arm.camera.name()}, {"kind", "timeout"}});
       last_start = arrival_estimate(*f);
     }
     const auto period = static_cast<std::int64_t>(1e9 / arm.frame_rate_hz);

@@ -9,15 +9,13 @@
 #include <cstring>
 #include <thread>
 
-#include "psfcam/proto/protocol.hpp"
 #include "sweep_sync_common.hpp"
 
 namespace psfcam::daemon::sync {
 namespace {
 
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 class HostTrigger final : public SweepSyncBase {
  public:
@@ -28,10 +26,9 @@ class HostTrigger final : public SweepSyncBase {
   void configure(drivers::CameraSettings& cs, const SweepArm& arm) override {
     via_line_ = cfg_.host_trigger_via == "line";
     if (via_line_ && !arm.trigger)
-      throw RpcError(ErrorCode::invalid_params,
-                     "rig.sync.host_trigger_via: 'line' needs a trigger io device (devices.trigger) with the output '" +
-                         cfg_.trigger_line + "'",
-                     {{"field", "rig.sync.host_trigger_via"}});
+      throw CaptureError(Kind::invalid_params, "rig.sync.host_trigger_via",
+                         "rig.sync.host_trigger_via: 'line' needs a trigger io device (devices.trigger) with the output '" +
+                             cfg_.trigger_line + "'");
     cs.trigger = via_line_ ? drivers::TriggerMode::external : drivers::TriggerMode::software;
     cs.trigger_source = via_line_ ? cfg_.camera_trigger_source : "Software";
   }

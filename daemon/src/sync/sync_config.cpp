@@ -1,11 +1,8 @@
 #include "psfcam/daemon/sync/sync_config.hpp"
 
-#include "psfcam/proto/protocol.hpp"
-
 namespace psfcam::daemon::sync {
 using nlohmann::json;
-using proto::ErrorCode;
-using proto::RpcError;
+using Kind = CaptureError::Kind;
 
 const char* to_string(Strategy s) {
   switch (s) {
@@ -26,7 +23,7 @@ std::optional<Strategy> strategy_from_string(const std::string& s) {
 namespace {
 
 [[noreturn]] void bad(const std::string& field, const std::string& message) {
-  throw RpcError(ErrorCode::invalid_params, field + ": " + message, {{"field", field}});
+  throw CaptureError(Kind::invalid_params, field, field + ": " + message);
 }
 
 double number(const json& j, const char* key, double fallback, double lo, double hi) {

@@ -6,7 +6,6 @@
 
 #include "psfcam/config/config.hpp"
 #include "psfcam/drivers/factory.hpp"
-#include "psfcam/proto/protocol.hpp"
 
 using namespace psfcam;
 using nlohmann::json;
@@ -23,10 +22,10 @@ drivers::Rig lcos_rig() {
 std::string refused_field(const drivers::Rig& rig, const drivers::Device& d, const json& settings) {
   try {
     daemon::check_device_settings(rig, d, settings);
-  } catch (const proto::RpcError& e) {
-    EXPECT_EQ(e.code(), proto::ErrorCode::invalid_params) << e.what();
+  } catch (const daemon::CaptureError& e) {
+    EXPECT_EQ(e.kind(), daemon::CaptureError::Kind::invalid_params) << e.what();
     EXPECT_EQ(e.data().value("device", ""), d.name());
-    return e.data().value("field", "?");
+    return e.field().empty() ? "?" : e.field();
   }
   return "";
 }

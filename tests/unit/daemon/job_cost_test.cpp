@@ -5,6 +5,7 @@
 #include <filesystem>
 
 #include "psfcam/config/config.hpp"
+#include "psfcam/daemon/daemon.hpp"
 #include "psfcam/proto/protocol.hpp"
 
 using namespace psfcam;
@@ -59,22 +60,25 @@ TEST(JobCost, CodedPairCountsTheCoarsePassWhenItHasMoreHypothesesThanTheCap) {
   try {
     daemon::check_job_bytes("pipeline.run", wide, default_limit(), "params.params");
     FAIL() << "an 8001-hypothesis pair at 1.3 MP is admitted";
-  } catch (const proto::RpcError& e) {
-    EXPECT_EQ(e.code(), proto::ErrorCode::limit_exceeded);
-    EXPECT_EQ(e.data()["limit"], "max_job_bytes");
-    EXPECT_EQ(e.data()["value"], default_limit());
-    EXPECT_EQ(e.data()["field"], "params.params");
-    EXPECT_GT(e.data()["bytes"].get<std::uint64_t>(), 32ull << 30);  // 1.3 MP x 4 B x 8001 maps = 42 GB
+  } catch (const daemon::CaptureError& e) {
+    EXPECT_EQ(e.kind(), daemon::CaptureError::Kind::limit_exceeded);
+    EXPECT_EQ(e.field(), "params.params");
+    const proto::RpcError r = daemon::to_rpc_error(e);  // what the client gets
+    EXPECT_EQ(r.code(), proto::ErrorCode::limit_exceeded);
+    EXPECT_EQ(r.data()["limit"], "max_job_bytes");
+    EXPECT_EQ(r.data()["value"], default_limit());
+    EXPECT_EQ(r.data()["field"], "params.params");
+    EXPECT_GT(r.data()["bytes"].get<std::uint64_t>(), 32ull << 30);  // 1.3 MP x 4 B x 8001 maps = 42 GB
   }
 }
 
 TEST(JobCost, AHugeDeclaredStackIsRefusedFromItsHeaderAlone) {
   const auto c = daemon::pipeline_run_cost("sweep", grey(60000, 60000, 1000), json::object());
-  EXPECT_THROW(daemon::check_job_bytes("pipeline.run", c, default_limit(), "params.params"), proto::RpcError);
+  EXPECT_THROW(daemon::check_job_bytes("pipeline.run", c, default_limit(), "params.params"), daemon::CaptureError);
   const auto index = daemon::image_read_cost(grey(60000, 60000, 1));
   EXPECT_EQ(index.bytes, 4ull * 60000 * 60000);
   EXPECT_THROW(daemon::check_job_bytes("pipeline.refocus", index, default_limit(), "params.session"),
-               proto::RpcError);
+               daemon::CaptureError);
   EXPECT_NO_THROW(daemon::check_job_bytes("pipeline.refocus", daemon::image_read_cost(grey(1280, 1024, 1)),
                                           default_limit(), "x"));
 }

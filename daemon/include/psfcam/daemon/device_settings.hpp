@@ -6,12 +6,14 @@
 
 #include <nlohmann/json.hpp>
 
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/drivers/factory.hpp"
 
 namespace psfcam::daemon {
 
-// Throws RpcError(invalid_params) with data {field: "params.settings.<key>", device} naming the
-// first bad key: not an object, a key the kind does not have, the wrong type or out of range.
+// Throws CaptureError(invalid_params) with field "params.settings.<key>" and data {device},
+// naming the first bad key: not an object, a key the kind does not have, the wrong type or out of
+// range.
 // `inject_fault` is a setting of the mock backend only (the test rigs' fault injection): a string
 // here, its values checked by the mock device.
 void check_device_settings(const drivers::Rig& rig, const drivers::Device& device,

@@ -8,6 +8,7 @@
 #include <nlohmann/json.hpp>
 #include <string>
 
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/imageio/imageio.hpp"
 
 namespace psfcam::daemon {
@@ -30,8 +31,8 @@ JobCost pipeline_run_cost(const std::string& mode, const imageio::TiffShape& fra
 // Reading every page of a float TIFF (pipeline.refocus's index.tif): 4 bytes per sample.
 JobCost image_read_cost(const imageio::TiffShape& tiff);
 
-// Refuses with RpcError(limit_exceeded), data {limit: "max_job_bytes", value: limit, bytes, counts,
-// field}, when the cost is over the limit.
+// Refuses with CaptureError(limit_exceeded) naming `field`, data {limit: "max_job_bytes", value:
+// limit, bytes, counts}, when the cost is over the limit.
 void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64_t limit,
                      const std::string& field);
 

@@ -16,6 +16,7 @@
 
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/budgets.hpp"
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/optics/aperture.hpp"
 
 namespace psfcam::daemon {
@@ -29,12 +30,12 @@ std::vector<std::filesystem::path> pattern_roots(const config::DaemonConfig& cfg
 cv::Mat disc_pattern(int n, double radius_frac);
 
 // An N x N array of transmittances in [0, 1] (or an object with "pattern" holding one); at most
-// kMaxPatternCells rows. RpcError(invalid_params) naming `field`.
+// kMaxPatternCells rows. CaptureError(invalid_params) naming `field`.
 cv::Mat pattern_from_rows(const nlohmann::json& j, const std::string& field);
 
 // The transmittance for a capture or upload: empty for "open", the discs for "circular" and
-// "circular-1.5", else a file in the roots (RpcError: not_found naming `field`, or invalid_params
-// / limit_exceeded for a file that is there but unusable). CV_32FC1 in [0, 1], square.
+// "circular-1.5", else a file in the roots (CaptureError: not_found naming `field`, or
+// invalid_params / limit_exceeded for a file that is there but unusable). CV_32FC1 in [0, 1], square.
 cv::Mat resolve_pattern(const std::string& spec, const config::DaemonConfig& cfg, const std::string& field);
 
 // The pattern for aperture.evaluate: optics' named patterns (circular, circular:R, gaussian,

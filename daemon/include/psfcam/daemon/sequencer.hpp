@@ -16,6 +16,7 @@
 #include <string>
 
 #include "psfcam/config/config.hpp"
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/daemon/events.hpp"
 #include "psfcam/daemon/session_store.hpp"
 #include "psfcam/daemon/state_machine.hpp"
@@ -36,7 +37,7 @@ struct CaptureRequest {
   std::string preset;  // the pipeline preset after the capture ("" = the rig profile's pipeline.preset, else balanced)
 };
 
-// Validates params["params"] against the mode schema (RpcError(invalid_params) naming params.params.<key>).
+// Validates params["params"] against the mode schema (CaptureError(invalid_params) naming params.params.<key>).
 CaptureRequest parse_capture_request(const nlohmann::json& params);
 
 // The schedule and every limit it would break: {mode, feasible, violations, suggestions,
@@ -63,7 +64,7 @@ struct CaptureContext {
   std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed;
 };
 
-// Runs the capture; returns {session, counters, frames, status}. Throws RpcError on failure
+// Runs the capture; returns {session, counters, frames, status}. Throws CaptureError on failure
 // (device_error for a lost device, limit_exceeded for disk or overflow, cancelled on abort); the
 // session, if created, is always finished (complete / incomplete / failed) before it returns.
 nlohmann::json run_capture(const CaptureRequest& req, CaptureContext& ctx);

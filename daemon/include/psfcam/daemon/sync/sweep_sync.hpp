@@ -19,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "psfcam/daemon/errors.hpp"
 #include "psfcam/daemon/sync/slot_verifier.hpp"
 #include "psfcam/daemon/sync/sync_config.hpp"
 #include "psfcam/drivers/camera.hpp"
@@ -59,11 +60,11 @@ class SweepSync {
  public:
   virtual ~SweepSync() = default;
   virtual Strategy strategy() const = 0;
-  // The camera's trigger settings for this strategy; throws RpcError when the rig lacks a line
+  // The camera's trigger settings for this strategy; throws CaptureError when the rig lacks a line
   // or capability the strategy needs.
   virtual void configure(drivers::CameraSettings& cs, const SweepArm& arm) = 0;
   // Camera streaming, actuator at rest at the run-up start: starts the ramp and the exposure
-  // source. Throws RpcError(device_error) when the wiring gives no edges.
+  // source. Throws CaptureError(device_error) when the wiring gives no edges.
   virtual SweepTimeline start(const SweepArm& arm) = 0;
   virtual Placement place(const drivers::Frame& f) = 0;
   // Host instant after which no further exposure of this sweep can happen.

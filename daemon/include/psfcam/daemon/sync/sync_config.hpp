@@ -7,6 +7,8 @@
 #include <optional>
 #include <string>
 
+#include "psfcam/daemon/errors.hpp"
+
 namespace psfcam::daemon::sync {
 
 enum class Strategy { controller_master, camera_master, host_trigger, free_run };
@@ -27,7 +29,7 @@ struct SyncConfig {
   int realtime_priority = 50;     // SCHED_FIFO priority of the trigger thread, where permitted; 0: off
 
   // From rig["sync"] (absent: free_run); `override_strategy` from capture.start params.sync.
-  // RpcError(invalid_params) naming rig.sync.<key> or params.params.sync.
+  // CaptureError(invalid_params) naming rig.sync.<key> or params.params.sync.
   static SyncConfig from_rig(const nlohmann::json& rig, const std::optional<std::string>& override_strategy);
   nlohmann::json to_json() const;
 };
