@@ -49,6 +49,21 @@ RpcError from_device_error(const drivers::DeviceError& e) {
                    {"field", e.field().empty() ? json() : json("params.settings." + e.field())}});
 }
 
+// A capture error's wire code: the code of the same name.
+ErrorCode code_of(CaptureError::Kind kind) {
+  switch (kind) {
+    case CaptureError::Kind::invalid_params: return ErrorCode::invalid_params;
+    case CaptureError::Kind::limit_exceeded: return ErrorCode::limit_exceeded;
+    case CaptureError::Kind::not_found: return ErrorCode::not_found;
+    case CaptureError::Kind::busy: return ErrorCode::busy;
+    case CaptureError::Kind::invalid_state: return ErrorCode::invalid_state;
+    case CaptureError::Kind::device_error: return ErrorCode::device_error;
+    case CaptureError::Kind::io_error: return ErrorCode::io_error;
+    case CaptureError::Kind::cancelled: return ErrorCode::cancelled;
+  }
+  return ErrorCode::internal_error;
+}
+
 RpcError from_session_error(const SessionError& e) {
   switch (e.kind()) {
     case SessionError::Kind::not_found: return RpcError(ErrorCode::not_found, e.what(), {{"field", "params." + e.field()}});
@@ -95,16 +110,32 @@ imageio::TiffShape tiff_shape_or_empty(const fs::path& file) {
 
 }  // namespace
 
+RpcError to_rpc_error(const CaptureError& e) {
+  // Null when the error names nothing: a reply then carries {} (make_error), a job record null.
+  json data = e.data();
+  if (!e.field().empty()) data["field"] = e.field();
+  return RpcError(code_of(e.kind()), e.what(), std::move(data));
+}
+
+JobFailure job_failure(const std::exception& e) {
+  if (const auto* c = dynamic_cast<const CaptureError*>(&e)) return job_failure(to_rpc_error(*c));
+  if (const auto* r = dynamic_cast<const RpcError*>(&e))
+    return {{{"code", static_cast<int>(r->code())}, {"message", r->what()}, {"data", r->data()}},
+            r->code() == ErrorCode::cancelled};
+  return {{{"code", static_cast<int>(ErrorCode::internal_error)}, {"message", e.what()}, {"data", json::object()}},
+          false};
+}
+
 // pipeline.run's memory, from frames.tif's directories and the params, before the job is queued.
 void Daemon::check_pipeline_cost(const std::string& mode, const fs::path& dir, const json& params) const {
   const imageio::TiffShape frames = tiff_shape_or_empty(dir / "frames.tif");
   try {
     check_job_bytes("pipeline.run", pipeline_run_cost(mode, frames, params), cfg_.limits.max_job_bytes,
                     "params.params");
-  } catch (const RpcError& e) {
+  } catch (const CaptureError& e) {
     json data = e.data();
     data["session"] = dir.filename().string();
-    throw RpcError(e.code(), e.what(), data);
+    throw CaptureError(e.kind(), e.field(), e.what(), data);
   }
 }
 
@@ -125,10 +156,11 @@ void Daemon::on_state(State from, State to, const std::string& reason) {
 void Daemon::start() {
   const auto recovered = store_.recover();
   for (const auto& id : recovered) spdlog::warn("session {} was cut off by a crash: marked incomplete", id);
-  jobs_ = std::make_unique<Jobs>(static_cast<std::size_t>(cfg_.limits.max_queued_jobs), [this](const json& snap) {
-    events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
-                             {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
-  });
+  jobs_ = std::make_unique<Jobs>(
+      static_cast<std::size_t>(cfg_.limits.max_queued_jobs), job_failure, [this](const json& snap) {
+        events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
+                                 {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
+      });
   try {
     rig_ = drivers::make_rig(cfg_.rig);
   } catch (const drivers::DeviceError& e) {
@@ -376,6 +408,10 @@ std::string Daemon::answer(const proto::Request& req, const std::function<json()
     ++counters_.errors;
     if (req.is_notification) return "";
     return proto::make_error(req.id, e.code(), e.what(), e.data());
+  } catch (const CaptureError& e) {
+    ++counters_.errors;
+    const RpcError r = to_rpc_error(e);
+    return req.is_notification ? "" : proto::make_error(req.id, r.code(), r.what(), r.data());
   } catch (const drivers::DeviceError& e) {
     ++counters_.errors;
     if (e.kind() == drivers::ErrorKind::lost) enter_fault(e.device(), e.what());
@@ -731,17 +767,18 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
   json result;
   try {
     result = run_capture(req, ctx);
-  } catch (const RpcError& e) {
+  } catch (const CaptureError& e) {
     {
       std::lock_guard lk(session_m_);
       active_session_.clear();
     }
-    if (e.code() == ErrorCode::device_error && e.data().value("kind", "") == "lost") {
+    if (e.kind() == CaptureError::Kind::device_error && e.data().value("kind", "") == "lost") {
       enter_fault(e.data().value("device", "?"), e.what());
     } else if (state_.state() != State::fault) {
-      state_.transition(State::idle, e.code() == ErrorCode::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
+      state_.transition(State::idle,
+                        e.kind() == CaptureError::Kind::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
     }
-    throw;
+    throw;  // recorded as the job's error by job_failure
   } catch (...) {
     {
       std::lock_guard lk(session_m_);
