@@ -1,5 +1,5 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate charts package \
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate breakdown charts package \
 	cross-arm64 clean format format-check tidy
 
 JOBS ?= $(shell nproc)
@@ -79,6 +79,10 @@ eval: build
 # into pipeline/src/common/confidence_calibration.cpp. Minutes, not in `make test`.
 calibrate: build
 	/usr/bin/python3 eval/calibrate.py --psfcam build/default/tools/psfcam --write $(CALIBRATE_ARGS)
+# Where each method breaks: one suite scene per method, one factor pushed at a time, then noise ×
+# contrast (eval/breakdown.py): docs/results/breakdown/. Minutes, not in `make test`.
+breakdown: build
+	/usr/bin/python3 eval/breakdown.py --psfcam build/default/tools/psfcam $(BREAKDOWN_ARGS)
 # Speed against accuracy on the independent suite's scenes, each mode's configurations and presets
 # (eval/frontier.py): docs/results/frontier/. Minutes, not in `make test`.
 charts: build

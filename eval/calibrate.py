@@ -34,17 +34,27 @@ BORDER = 16  # px left out on every side, as the suite scores (score.BORDER)
 TEXTURES = ("strong", "weak", "pink")
 # (mode, scene, extra simulate settings): the training set. Scenes and textures are the simulator's
 # own; shake and seeds vary the difficulty.
+# Low-contrast variants span the breakdown maps' range (docs/results/breakdown/), where a method
+# leaves its regime, so that the fit has seen it.
+LOW_CONTRAST = (0.1, 0.03, 0.01, 0.003)
 TRAIN = {
     "sweep": [(s, {"texture": t, "shake_px": sh, "seed": 11 + i})
               for i, (s, t, sh) in enumerate((s, t, sh) for s in ("staircase", "tilted_plane", "balls", "wall", "highlights")
-                                               for t in TEXTURES for sh in (0.0, 0.7))],
+                                               for t in TEXTURES for sh in (0.0, 0.7))] +
+             [(s, {"texture": "strong", "contrast": c, "seed": 41 + i})
+              for i, (s, c) in enumerate((s, c) for s in ("staircase", "tilted_plane", "balls") for c in LOW_CONTRAST)],
     # focused at the near end (0.8 m) and 0.12 m deep: blur 0–22 px, the range of the suite's pairs
     "coded_pair": [(s, {"texture": t, "seed": 31 + i, "near_m": 0.8, "far_m": 0.92})
                    for i, (s, t) in enumerate((s, t) for s in ("staircase", "tilted_plane", "plane", "wall", "highlights")
-                                              for t in TEXTURES)],
+                                              for t in TEXTURES)] +
+                  [(s, {"texture": "strong", "contrast": c, "seed": 61 + i, "near_m": 0.8, "far_m": 0.92})
+                   for i, (s, c) in enumerate((s, c) for s in ("staircase", "tilted_plane") for c in LOW_CONTRAST[:2])],
     "diffusion_pair": [(s, {"texture": t, "seed": 51 + i})
-                       for i, (s, t) in enumerate((s, t) for s in ("cards", "relief") for t in TEXTURES for _ in (0, 1))],
+                       for i, (s, t) in enumerate((s, t) for s in ("cards", "relief") for t in TEXTURES for _ in (0, 1))] +
+                      [("cards", {"texture": "strong", "contrast": c, "seed": 71 + i})
+                       for i, c in enumerate(LOW_CONTRAST[:2])],
 }
+MIN_FIT_PIXELS = 20000  # a regime with fewer pixels in the fit gets no table of its own
 PROCESS = {"sweep": "sweep", "coded_pair": "coded-pair", "diffusion_pair": "diffusion-pair"}
 TOLERANCE = {"sweep": ("index.tif", "index.tif", 1.0), "coded_pair": ("blur.tif", "blur.tif", 1.0),
              "diffusion_pair": ("depth.tif", "depth.tif", 0.05)}
@@ -93,10 +103,12 @@ def run_one(job):
     conf = read(os.path.join(out, "confidence.tif"))
     if est is None or truth is None or conf is None or est.shape != truth.shape:
         return mode, scene, None, "missing or mismatched outputs"
+    with open(os.path.join(out, "report.json")) as f:
+        regime = json.load(f).get("regime", {}).get("measured", {}).get("calibration", "in_range")
     e, t, c = inner(est), inner(truth), inner(conf)
     valid = np.isfinite(e) & np.isfinite(t) & np.isfinite(c)
     right = np.abs(e - t) <= tol
-    return mode, scene, (c[valid].astype(np.float32), right[valid]), ""
+    return mode, scene, (c[valid].astype(np.float32), right[valid], regime), ""
 
 
 def isotonic(y, w):
@@ -164,10 +176,10 @@ def write_tables(fits):
         text = f.read()
     lines = ["// BEGIN CALIBRATION TABLES (eval/calibrate.py)", "// clang-format off",
              "const ConfidenceCalibration kTables[] = {"]
-    for mode in ("sweep", "coded_pair", "diffusion_pair"):
-        fit = fits[mode]
+    for key in sorted(fits):
+        fit = fits[key]
         v = ["%.4ff" % x for x in fit["knots"]]
-        lines += ['    {"%s",' % mode,
+        lines += ['    {"%s", "%s",' % (fit["mode"], fit["regime"]),
                   "     {" + ", ".join(v[:11]) + ",",
                   "      " + ", ".join(v[11:]) + "},",
                   '     "%s", %d, %.4f, %.4f},' % (fit["fitted_on"], fit["pixels"], fit["ece_raw"], fit["ece"])]
@@ -200,24 +212,32 @@ def main():
     print(file=sys.stderr)
     fits = {}
     for mode in modes:
-        raw = np.concatenate([p[0] for p in data[mode]])
-        right = np.concatenate([p[1] for p in data[mode]])
-        knots = fit_knots(raw, right)
-        cal = apply_knots(knots, raw)
-        fits[mode] = {"knots": [float(x) for x in knots], "pixels": int(raw.size),
-                      "fitted_on": "simulator: %d scenes (%s)" % (len(TRAIN[mode]), ", ".join(sorted({s for s, _ in TRAIN[mode]}))),
-                      "accuracy": float(right.mean()), "ece_raw": ece(raw, right), "ece": ece(cal, right),
-                      "reliability_raw": reliability(raw, right), "reliability": reliability(cal, right)}
-        f = fits[mode]
-        print("%-15s %9d px  right %.3f  ECE raw %.3f -> calibrated %.3f  knots %s" % (
-            mode, f["pixels"], f["accuracy"], f["ece_raw"], f["ece"], " ".join("%.2f" % x for x in knots)))
+        for regime in ("in_range", "sparse", "out_of_range"):
+            runs = [p for p in data[mode] if p[2] == regime]
+            if not runs:
+                continue
+            raw = np.concatenate([p[0] for p in runs])
+            right = np.concatenate([p[1] for p in runs])
+            if raw.size < MIN_FIT_PIXELS:
+                print("%-15s %-12s %9d px: too few for a table of its own" % (mode, regime, raw.size))
+                continue
+            knots = fit_knots(raw, right)
+            cal = apply_knots(knots, raw)
+            key = mode + "/" + regime
+            fits[key] = {"mode": mode, "regime": regime, "knots": [float(x) for x in knots], "pixels": int(raw.size),
+                         "fitted_on": "simulator: %d runs" % len(runs), "accuracy": float(right.mean()),
+                         "ece_raw": ece(raw, right), "ece": ece(cal, right),
+                         "reliability_raw": reliability(raw, right), "reliability": reliability(cal, right)}
+            f = fits[key]
+            print("%-28s %9d px  right %.3f  ECE raw %.3f -> calibrated %.3f  knots %s" % (
+                key, f["pixels"], f["accuracy"], f["ece_raw"], f["ece"], " ".join("%.2f" % x for x in knots)))
     print("calibrate: %.0f s" % (time.time() - t0))
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(fits, fh, indent=1)
     if a.write:
-        if set(modes) != set(TRAIN):
-            sys.exit("calibrate: --write needs every mode (--modes %s)" % ",".join(TRAIN))
+        if set(modes) != set(TRAIN) or any(m + "/in_range" not in fits for m in TRAIN):
+            sys.exit("calibrate: --write needs every mode, each with an in_range fit (--modes %s)" % ",".join(TRAIN))
         write_tables(fits)
         print("calibrate: wrote " + os.path.relpath(TABLE_FILE, ROOT))
 

@@ -77,6 +77,10 @@ def run_cli(psfcam, args, out, cfg):
         rep = json.load(f)
     row["pipeline_s"] = rep.get("total_ms", float("nan")) / 1000.0
     row["stages_ms"] = {st["name"]: st["ms"] for st in rep.get("stages", [])}
+    if "regime" in rep:
+        row["regime"] = rep["regime"]
+    row["stage_metrics"] = {st["name"]: {k: v for k, v in st.get("metrics", {}).items() if isinstance(v, (int, float))}
+                            for st in rep.get("stages", [])}
     return row, rep
 
 
@@ -126,7 +130,7 @@ def sweep_run(psfcam, d, cfg):
     if rep is not None:
         tr = sweep_truth(d)
         idx, aif, conf = (run_eval.read(os.path.join(out, n)) for n in ("index.tif", "allfocus.tif", "confidence.tif"))
-        row.update(score.index_scores(idx, tr["index"], conf))
+        row.update(score.index_scores(idx, tr["index"], conf, cfg.get("tolerance", 1.0)))
         row["psnr"] = score.psnr(aif, tr["sharp"])
     shutil.rmtree(out, ignore_errors=True)  # the scores are kept; the images would fill the disk
     return row
@@ -477,7 +481,8 @@ def write_docs(mode, summary, rows, names, size, machine, docs, tkey):
         f.write(table(summary, set(front), len(names), size, machine, mode))
     with open(os.path.join(docs, mode + ".json"), "w") as f:
         json.dump({"machine": machine, "size": size, "scenes": names, "time_axis": tkey, "frontier": front,
-                   "summary": summary, "runs": rows}, f, indent=1, default=float)
+                   "summary": summary, "runs": [{k: v for k, v in r.items() if k != "stage_metrics"} for r in rows]},
+                  f, indent=1, default=float)
 
 
 if __name__ == "__main__":

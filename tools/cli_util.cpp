@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <iostream>
 #include <stdexcept>
 
 namespace psfcam::tools {
@@ -69,6 +70,12 @@ void ProgressBar::finish() {
     std::fputc('\n', stderr);
     drawn_ = false;
   }
+}
+
+void warn_regime(const nlohmann::json& report, const std::string& command) {
+  if (!report.contains("regime") || report["regime"].value("state", "") != "out_of_range") return;
+  for (const auto& r : report["regime"]["reasons"])
+    std::cerr << command << ": warning: out of range: " << r.get<std::string>() << "\n";
 }
 
 }  // namespace psfcam::tools

@@ -24,6 +24,10 @@ void add_preset_option(CLI::App* sub, std::string& preset);
 // preset is std::invalid_argument.
 nlohmann::json with_preset(nlohmann::json params, const std::string& preset);
 
+// A report whose regime is out_of_range (docs/methods.md §6): one warning line per reason on
+// stderr, whatever the output format, so a script sees it too.
+void warn_regime(const nlohmann::json& report, const std::string& command);
+
 // A one-line progress bar on stderr: "[#####.....]  42 %  stage".
 class ProgressBar {
  public:

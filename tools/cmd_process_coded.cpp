@@ -131,6 +131,7 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
                 << "), " << report["method"].get<std::string>() << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out
                 << "\n";
     }
+    warn_regime(report, "psfcam process coded");
     exit_code = kExitOk;
   } catch (const pipeline::PipelineError& e) {
     bar.finish();

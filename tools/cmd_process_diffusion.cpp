@@ -149,6 +149,7 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
       }
       std::cout << report["total_ms"].get<double>() / 1e3 << " s → " << a.out << "\n";
     }
+    warn_regime(report, "psfcam process diffusion-pair");
     exit_code = kExitOk;
   } catch (const pipeline::PipelineError& e) {
     bar.finish();

@@ -61,6 +61,7 @@ void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
       if (!report["depth"]["available"].get<bool>())
         std::cout << "  no depth.tif: " << report["depth"].value("reason", std::string()) << "\n";
     }
+    warn_regime(report, "psfcam process sweep");
     exit_code = kExitOk;
   } catch (const pipeline::PipelineError& e) {
     bar.finish();

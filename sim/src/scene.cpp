@@ -89,8 +89,16 @@ struct Builder {
   // Frame pixel (x, y) → canvas pixel.
   double cx(double x) const { return x + s.margin_px; }
   double cy(double y) const { return y + s.margin_px; }
+  // A layer's texture; scene parameter "contrast" scales its deviations about its mean (1 = as made).
   cv::Mat texture(const std::string& fallback, std::uint64_t salt) const {
-    return make_texture(param_string(p, "texture", fallback), canvas(), seed * 1000003ULL + salt);
+    cv::Mat t = make_texture(param_string(p, "texture", fallback), canvas(), seed * 1000003ULL + salt);
+    const double c = param_number(p, "contrast", 1.0);
+    if (!(c >= 0.0)) throw SimError("scene.contrast", "expected a number >= 0");
+    if (c != 1.0) {
+      const double mean = cv::mean(t)[0];
+      t.convertTo(t, CV_32F, c, (1.0 - c) * mean);
+    }
+    return t;
   }
 };
 

@@ -172,10 +172,13 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   throw_if_cancelled(ctx.cancel, "the coded pair run");
   StageTimer calibration_timer;
   nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
+  Regime regime;
+  regime.measured["calibration"] = "in_range";  // the pair measures no regime before the map
   if (bool_param(p, "calibrate_confidence", true)) {
     const ConfidenceCalibration& table = confidence_calibration("coded_pair");
     calibrate_confidence(r.confidence, table);
     calibration = calibration_report(r.confidence, table);
+    add_confidence_rule(regime, r.confidence);
   }
   const double calibration_ms = calibration_timer.elapsed_ms();
   StageTimer write_timer;
@@ -198,6 +201,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"hypotheses_used", r.hypotheses.size()},
                            {"hypotheses", r.hypotheses},
                            {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
+  report["regime"] = regime.to_json();
   if (lens.valid() && ctx.focus_distance_m) write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];
   nlohmann::json stages = pair_stages(r.report, report, write_timer.elapsed_ms());

@@ -4,6 +4,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdio>
+#include <utility>
 #include <opencv2/core.hpp>
 
 #include "psfcam/pipeline/report.hpp"
@@ -14,28 +16,72 @@ namespace {
 // BEGIN CALIBRATION TABLES (eval/calibrate.py)
 // clang-format off
 const ConfidenceCalibration kTables[] = {
-    {"sweep",
-     {0.5435f, 0.5440f, 0.5445f, 0.5450f, 0.5455f, 0.5460f, 0.5465f, 0.5470f, 0.6261f, 0.6550f, 0.6555f,
-      0.6560f, 0.6565f, 0.6570f, 0.8490f, 0.8495f, 0.8500f, 0.8505f, 0.8510f, 0.9257f, 0.9689f},
-     "simulator: 30 scenes (balls, highlights, staircase, tilted_plane, wall)", 5039441, 0.0901, 0.0014},
-    {"coded_pair",
-     {0.4043f, 0.8111f, 0.9232f, 0.9638f, 0.9701f, 0.9706f, 0.9738f, 0.9856f, 0.9934f, 0.9945f, 0.9950f,
+    {"coded_pair", "in_range",
+     {0.3066f, 0.8111f, 0.9232f, 0.9638f, 0.9701f, 0.9706f, 0.9738f, 0.9856f, 0.9934f, 0.9945f, 0.9950f,
       0.9955f, 0.9960f, 0.9965f, 0.9970f, 0.9975f, 0.9980f, 0.9985f, 0.9990f, 0.9995f, 1.0000f},
-     "simulator: 15 scenes (highlights, plane, staircase, tilted_plane, wall)", 2534400, 0.5083, 0.0073},
-    {"diffusion_pair",
-     {0.0850f, 0.0855f, 0.1007f, 0.1416f, 0.1693f, 0.1990f, 0.2679f, 0.3139f, 0.3915f, 0.4810f, 0.4992f,
+     "simulator: 19 runs", 3210240, 0.4123, 0.0059},
+    {"diffusion_pair", "in_range",
+     {0.1623f, 0.1628f, 0.1633f, 0.1638f, 0.1693f, 0.1990f, 0.2679f, 0.3139f, 0.3915f, 0.4810f, 0.4992f,
       0.5088f, 0.5314f, 0.5319f, 0.5602f, 0.5706f, 0.6160f, 0.6165f, 0.6170f, 0.6175f, 0.6180f},
-     "simulator: 12 scenes (cards, relief)", 760252, 0.0327, 0.0035},
+     "simulator: 14 runs", 811669, 0.0437, 0.0032},
+    {"sweep", "in_range",
+     {0.6104f, 0.7334f, 0.8086f, 0.8091f, 0.8096f, 0.8101f, 0.8106f, 0.8111f, 0.8116f, 0.8121f, 0.8126f,
+      0.8131f, 0.8136f, 0.8141f, 0.8573f, 0.8578f, 0.8583f, 0.8588f, 0.8593f, 0.9332f, 0.9848f},
+     "simulator: 27 runs", 4541465, 0.0356, 0.0009},
+    {"sweep", "out_of_range",
+     {0.1455f, 0.1663f, 0.1821f, 0.2257f, 0.3050f, 0.4954f, 0.6771f, 0.8679f, 0.9343f, 0.9899f, 0.9916f,
+      0.9932f, 0.9949f, 0.9965f, 0.9970f, 0.9975f, 0.9980f, 0.9985f, 0.9990f, 0.9995f, 1.0000f},
+     "simulator: 5 runs", 844800, 0.1649, 0.0079},
+    {"sweep", "sparse",
+     {0.2963f, 0.2968f, 0.2973f, 0.2978f, 0.4475f, 0.4480f, 0.4485f, 0.6249f, 0.6254f, 0.6259f, 0.6264f,
+      0.6269f, 0.6274f, 0.6279f, 0.6284f, 0.6289f, 0.6294f, 0.6299f, 0.6304f, 0.6309f, 0.6314f},
+     "simulator: 10 runs", 1680696, 0.2804, 0.0144},
 };
 // clang-format on
 // END CALIBRATION TABLES
 
 }  // namespace
 
-const ConfidenceCalibration& confidence_calibration(const std::string& mode) {
-  for (const auto& t : kTables)
-    if (mode == t.mode) return t;
+const ConfidenceCalibration& confidence_calibration(const std::string& mode, const std::string& regime) {
+  const ConfidenceCalibration* in_range = nullptr;
+  for (const auto& t : kTables) {
+    if (mode != t.mode) continue;
+    if (regime == t.regime) return t;
+    if (std::string(t.regime) == "in_range") in_range = &t;
+  }
+  if (in_range != nullptr) return *in_range;
   throw PipelineError("mode", "no confidence calibration for mode \"" + mode + "\"");
+}
+
+namespace {
+
+// Known pixels and those at or above 0.5.
+std::pair<long, long> share_counts(const cv::Mat& calibrated_confidence) {
+  long known = 0, at_least_half = 0;
+  for (int y = 0; y < calibrated_confidence.rows; ++y) {
+    const float* c = calibrated_confidence.ptr<float>(y);
+    for (int x = 0; x < calibrated_confidence.cols; ++x) {
+      if (std::isnan(c[x])) continue;
+      ++known;
+      at_least_half += c[x] >= 0.5f ? 1 : 0;
+    }
+  }
+  return {known, at_least_half};
+}
+
+}  // namespace
+
+void add_confidence_rule(Regime& regime, const cv::Mat& calibrated_confidence) {
+  const auto [known, at_least_half] = share_counts(calibrated_confidence);
+  const double share = known > 0 ? static_cast<double>(at_least_half) / static_cast<double>(known) : 0.0;
+  regime.measured["share_confidence_at_least_half"] = share;
+  if (share < 0.5) {
+    char text[160];
+    std::snprintf(text, sizeof text,
+                  "only %.0f %% of the known pixels are more likely right than wrong (calibrated confidence >= 0.5)",
+                  100.0 * share);
+    regime.reasons.emplace_back(text);
+  }
 }
 
 float calibrated(const ConfidenceCalibration& table, float raw) {
@@ -61,16 +107,9 @@ void calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& tabl
 }
 
 nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const ConfidenceCalibration& table) {
-  long known = 0, at_least_half = 0;
-  for (int y = 0; y < calibrated_confidence.rows; ++y) {
-    const float* c = calibrated_confidence.ptr<float>(y);
-    for (int x = 0; x < calibrated_confidence.cols; ++x) {
-      if (std::isnan(c[x])) continue;
-      ++known;
-      at_least_half += c[x] >= 0.5f ? 1 : 0;
-    }
-  }
+  const auto [known, at_least_half] = share_counts(calibrated_confidence);
   return {{"calibrated", true},
+          {"table", std::string(table.mode) + "/" + table.regime},
           {"meaning", "probability that the pixel is right, measured on the fit's pixels"},
           {"fitted_on", table.fitted_on},
           {"fit_pixels", table.pixels},

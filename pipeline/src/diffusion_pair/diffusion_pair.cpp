@@ -13,6 +13,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cstdio>
 #include <cmath>
 #include <limits>
 #include <numbers>
@@ -176,6 +177,35 @@ nlohmann::json describe_result(const DiffusionPairConfig& config, const Diffusio
            .to_json()});
 }
 
+// The breakdown maps (docs/results/breakdown/): as texture contrast falls, the share of pixels
+// whose best size sits at an end of the searched range rises (1.6 % on the cards at full contrast,
+// 8.5 % at 3 %, where 3 % of the pixels are right) and ever more pixels fall below min_confidence.
+constexpr double kMaxAtRangeEnd = 0.05;
+
+Regime diffusion_regime(double at_range_end_fraction, const cv::Mat& depth_mm) {
+  Regime regime;
+  regime.measured["calibration"] = "in_range";  // one table for every regime
+  regime.measured["at_range_end_fraction"] = at_range_end_fraction;
+  const double known = depth_mm.empty() ? 0.0
+                                        : static_cast<double>(cv::countNonZero(depth_mm == depth_mm)) /
+                                              static_cast<double>(depth_mm.total());
+  regime.measured["known_fraction"] = known;
+  char text[200];
+  if (at_range_end_fraction > kMaxAtRangeEnd) {
+    std::snprintf(text, sizeof text,
+                  "%.0f %% of the pixels' best size is at an end of the searched range (above %.0f %%): depths "
+                  "outside the range, or too little texture",
+                  100.0 * at_range_end_fraction, 100.0 * kMaxAtRangeEnd);
+    regime.reasons.emplace_back(text);
+  }
+  if (known < 0.5) {
+    std::snprintf(text, sizeof text, "depth is known at %.0f %% of the pixels (the rest is below min_confidence)",
+                  100.0 * known);
+    regime.reasons.emplace_back(text);
+  }
+  return regime;
+}
+
 }  // namespace
 
 DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
@@ -242,12 +272,17 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   nlohmann::json stages = describe_result(config, search, t_reflection, t_search, t_depth, out);
   StageTimer calibration_timer;
   nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
+  Regime regime = diffusion_regime(report["quality"]["at_range_end_fraction"].get<double>(), out.depth_mm);
   if (config.calibrate_confidence) {
     const ConfidenceCalibration& table = confidence_calibration("diffusion_pair");
     calibrate_confidence(out.confidence, table);
     calibration = calibration_report(out.confidence, table);
     calibration["unknown_rule"] = "depth is unknown where the raw score is below min_confidence";
+    cv::Mat known_confidence = out.confidence.clone();
+    known_confidence.setTo(std::numeric_limits<float>::quiet_NaN(), unknown);
+    add_confidence_rule(regime, known_confidence);
   }
+  report["regime"] = regime.to_json();
   stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(), nlohmann::json::object(), calibration}.to_json());
   finish_report(report, "diffusion_pair", stages, 1e3 * seconds_since(t_start));
   report["width"] = clear.cols;

@@ -11,6 +11,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include <algorithm>
+#include <cstdio>
 #include <cmath>
 #include <limits>
 #include <string>
@@ -163,6 +164,52 @@ SweepParams parse_sweep_params(const nlohmann::json& params) {
 
 nlohmann::json to_json(const SweepParams& p) { return sweep_param_table().to_json(p); }
 
+namespace {
+
+// The breakdown maps (docs/results/breakdown/) put the sweep's failure where the focus measure
+// finds a consistent index at (nearly) no pixel: with 4.5 % of the pixels consistent a slanted plane
+// still came out 0.58 right, with none 0.11–0.28, while the raw score stayed where a fill of a
+// textured scene sits. Below this share the run is out of range and its confidence is mapped by the
+// table fitted on such runs.
+constexpr double kMinReliableFraction = 0.02;
+// Between that and this share the index rests mostly on fills: such runs are calibrated by their
+// own table ("sparse"), fitted on the simulated runs that fell there.
+constexpr double kSparseReliableFraction = 0.5;
+
+// The regime, the calibrated (or raw) confidence and the calibrate_confidence stage (pushed).
+Regime calibrate_sweep_confidence(cv::Mat& confidence, double reliable_fraction, bool calibrate,
+                                  nlohmann::json& stages) {
+  Regime regime;
+  regime.measured["reliable_fraction"] = reliable_fraction;
+  std::string table_regime = "in_range";
+  if (reliable_fraction < kMinReliableFraction) {
+    char text[200];
+    std::snprintf(text, sizeof text,
+                  "the focus measure found a consistent index at %.1f %% of the pixels (below %.0f %%): too little "
+                  "texture for the noise, the index is a guess",
+                  100.0 * reliable_fraction, 100.0 * kMinReliableFraction);
+    regime.reasons.emplace_back(text);
+    table_regime = "out_of_range";
+  } else if (reliable_fraction < kSparseReliableFraction) {
+    table_regime = "sparse";
+  }
+  regime.measured["calibration"] = table_regime;
+  StageReport stage;
+  stage.name = "calibrate_confidence";
+  if (calibrate) {
+    const ConfidenceCalibration& table = confidence_calibration("sweep", table_regime);
+    calibrate_confidence(confidence, table);
+    stage.model = calibration_report(confidence, table);
+    add_confidence_rule(regime, confidence);
+  } else {
+    stage.model = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
+  }
+  stages.push_back(stage.to_json());
+  return regime;
+}
+
+}  // namespace
+
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
                       const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel,
                       const StreamedAllInFocus* streamed) {
@@ -185,6 +232,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
 
   SweepResult result;
   nlohmann::json stages = nlohmann::json::array();
+  double reliable_fraction = 1.0;  // pixels with an index consistent across scales (index_maps)
 
   report_progress(0.0, "stabilise");
   check_cancel(cancel);
@@ -280,6 +328,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
     }
     stages.push_back(ms.report.to_json());
+    reliable_fraction = ms.report.metrics.value("reliable_fraction", 1.0);
     // Only the level-0 costs (confidence) and the reliable index (the fill and its refinement) are
     // needed from here on; the per-level maps go now rather than at the end (peak memory).
     ms.level_maps.clear();
@@ -369,19 +418,13 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     }
   }
 
+  nlohmann::json regime_json;
   if (params.method != "dog") {
     StageTimer calibration_timer;
-    StageReport calibration;
-    calibration.name = "calibrate_confidence";
-    if (params.calibrate_confidence) {
-      const ConfidenceCalibration& table = confidence_calibration("sweep");
-      calibrate_confidence(result.confidence, table);
-      calibration.model = calibration_report(result.confidence, table);
-    } else {
-      calibration.model = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
-    }
-    calibration.ms = calibration_timer.elapsed_ms();
-    stages.push_back(calibration.to_json());
+    const Regime regime = calibrate_sweep_confidence(result.confidence, reliable_fraction, params.calibrate_confidence,
+                                                     stages);
+    stages.back()["ms"] = calibration_timer.elapsed_ms();
+    regime_json = regime.to_json();
   }
 
   nlohmann::json depth_info = {{"available", false}};
@@ -410,6 +453,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
                    {"depth", depth_info},
                    {"index_definition",
                     "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
+  if (!regime_json.is_null()) result.report["regime"] = std::move(regime_json);
   finish_report(result.report, "sweep", std::move(stages), total.elapsed_ms());
   return result;
 }

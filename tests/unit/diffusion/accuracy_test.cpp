@@ -147,9 +147,10 @@ struct ReliefScore {
   double median_confidence = 0.0;
 };
 
-ReliefScore relief_score(const nlohmann::json& rig) {
+ReliefScore relief_score(const nlohmann::json& rig, bool calibrate_confidence = true) {
   const PairRun run = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
-                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}});
+                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30},
+                               {"calibrate_confidence", calibrate_confidence}});
   const cv::Mat& truth = run.session.depth.at(0);
   const cv::Mat& est = run.result.depth_mm;
   const int border = 32;
@@ -211,8 +212,12 @@ TEST(DiffusionAccuracy, WideGaussianDiffuserOnTheReliefIsCoarseAndSaysSo) {
   ASSERT_GT(wide.scored, 0);
   RecordProperty("rmse_mm", std::to_string(wide.rmse_mm));  // 0.77 mm when written
   EXPECT_GT(wide.rmse_mm, 2.0 * rated.rmse_mm);
-  // median confidence 0.12 against 0.26 when written: the flatter energy curves show
-  EXPECT_LT(wide.median_confidence, 0.7 * rated.median_confidence);
+  // The raw score: median 0.12 against 0.26 when written, the flatter energy curves show.
+  const ReliefScore wide_raw = relief_score(rig, false);
+  const ReliefScore rated_raw = relief_score(sim::load_rig("sim-g5-diffusion"), false);
+  EXPECT_LT(wide_raw.median_confidence, 0.7 * rated_raw.median_confidence);
+  // The default, calibrated: a pixel within ±0.05 mm is unlikely (0.16 when written).
+  EXPECT_LT(wide.median_confidence, 0.5);
 }
 
 // Depth RMSE (mm) of circular-pair depth from defocus (radius ratio 1.5, focused at the nearest

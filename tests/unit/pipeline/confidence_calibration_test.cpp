@@ -41,6 +41,13 @@ TEST(ConfidenceCalibration, EveryModesTableIsFittedMonotoneAndWithinZeroToOne) {
       }
     }
   }
+  // The sweep maps a run out of range (no consistent index) by a table fitted on such runs; a mode
+  // without one uses its in-range table.
+  const ConfidenceCalibration& sweep_out = confidence_calibration("sweep", "out_of_range");
+  EXPECT_EQ(std::string(sweep_out.regime), "out_of_range");
+  EXPECT_GT(sweep_out.pixels, 100000);
+  EXPECT_LT(sweep_out.knots.front(), 0.5f);  // a guess is not reported as likely right
+  EXPECT_EQ(&confidence_calibration("coded_pair", "out_of_range"), &confidence_calibration("coded_pair"));
   try {
     confidence_calibration("coded_single");
     ADD_FAILURE() << "coded_single has no calibration";

@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <string>
+#include <vector>
 
 namespace psfcam::pipeline {
 
@@ -20,6 +21,7 @@ inline constexpr int kCalibrationKnots = 21;
 
 struct ConfidenceCalibration {
   const char* mode = "";                         // "sweep", "coded_pair", "diffusion_pair"
+  const char* regime = "";                       // "in_range", or a class the mode measures ("out_of_range", "sparse")
   std::array<float, kCalibrationKnots> knots{};  // P(right) at raw score k / (kCalibrationKnots − 1)
   const char* fitted_on = "";                    // what the fit saw
   long pixels = 0;                               // pixels in the fit
@@ -27,8 +29,25 @@ struct ConfidenceCalibration {
   double ece = 0.0;      // … and of the calibrated one
 };
 
-// The table of `mode`; a PipelineError("mode") when there is none.
-const ConfidenceCalibration& confidence_calibration(const std::string& mode);
+// The table of `mode` in `regime`; a mode with no table of its own for a regime uses its in_range
+// table. A PipelineError("mode") when the mode has none.
+const ConfidenceCalibration& confidence_calibration(const std::string& mode, const std::string& regime = "in_range");
+
+// Where a run stands against the conditions its method was measured to work in (report.json's
+// "regime"): "in_range", or "out_of_range" with the measured reasons. Every calibrated mode declares
+// it out of range when fewer than half of its known pixels have a calibrated confidence >= 0.5
+// (the result is more likely wrong than right), besides its own measured criteria.
+struct Regime {
+  std::vector<std::string> reasons;  // empty: in range
+  nlohmann::json measured = nlohmann::json::object();
+
+  bool out_of_range() const { return !reasons.empty(); }
+  const char* state() const { return out_of_range() ? "out_of_range" : "in_range"; }
+  nlohmann::json to_json() const { return {{"state", state()}, {"reasons", reasons}, {"measured", measured}}; }
+};
+
+// Adds the common rule to `regime` from a calibrated map (share of known pixels >= 0.5 below one half).
+void add_confidence_rule(Regime& regime, const cv::Mat& calibrated_confidence);
 
 // The calibrated value of one raw score (clamped to [0, 1] first; NaN stays NaN).
 float calibrated(const ConfidenceCalibration& table, float raw);
