@@ -60,6 +60,90 @@ void take_signals(sigset_t set, psfcam::daemon::Daemon& daemon) {
   }).detach();
 }
 
+// The command line: each option given overrides the config file's entry.
+struct Options {
+  std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, http, log_level;
+};
+
+// psfcamd's options, each bound to its field of `o`.
+void add_options(CLI::App& app, Options& o) {
+  app.add_option("--config", o.config_file, "daemon config file (JSON)")->capture_default_str();
+  app.add_option("--socket", o.socket_path, "Unix socket path (overrides the config)");
+  app.add_option("--data-dir", o.data_dir, "session store folder (overrides the config)");
+  app.add_option("--tcp", o.tcp, "also listen on HOST:PORT (needs tcp.token in the config)");
+  app.add_option("--http", o.http, "serve the browser viewer on HOST:PORT (docs/viewer.md)");
+  app.add_option("--log-level", o.log_level, "trace, debug, info, warn, error, off")
+      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "off"}));
+}
+
+// The config file with the command line's overrides; ConfigError when either is wrong.
+psfcam::config::DaemonConfig load_config(const Options& o) {
+  psfcam::config::DaemonConfig cfg = psfcam::config::load_daemon_config(o.config_file);
+  if (!o.socket_path.empty()) cfg.socket = o.socket_path;
+  if (!o.data_dir.empty()) cfg.data_dir = o.data_dir;
+  if (!o.tcp.empty()) {
+    psfcam::config::parse_host_port(o.tcp, "--tcp");
+    if (cfg.tcp_token.size() < 16)
+      throw psfcam::config::ConfigError(o.config_file, "tcp.token",
+                                        "--tcp needs a token of at least 16 characters in the config");
+    cfg.tcp_enabled = true;
+    cfg.tcp_listen = o.tcp;
+  }
+  if (!o.http.empty()) {
+    cfg.http_enabled = true;
+    cfg.http_listen = o.http;
+    psfcam::config::check_http_listen(cfg, "--http");
+  }
+  if (!o.log_level.empty()) cfg.log_level = o.log_level;
+  return cfg;
+}
+
+// SIGTERM, SIGINT and SIGHUP blocked in every thread (take_signals waits for them); SIGPIPE ignored.
+sigset_t block_signals() {
+  sigset_t set;
+  sigemptyset(&set);
+  sigaddset(&set, SIGTERM);
+  sigaddset(&set, SIGINT);
+  sigaddset(&set, SIGHUP);
+  pthread_sigmask(SIG_BLOCK, &set, nullptr);
+  std::signal(SIGPIPE, SIG_IGN);
+  return set;
+}
+
+// The daemon, its socket server and the viewer (when configured), until a shutdown is requested.
+void serve(const psfcam::config::DaemonConfig& cfg, sigset_t set) {
+  psfcam::daemon::Daemon daemon(cfg);
+  daemon.start();
+  psfcam::pipeline::release_freed_buffers();  // the rig's start-up temporaries (the simulator's scene)
+  psfcam::daemon::Server server(daemon, cfg);
+  server.listen(psfcam::daemon::service::listen_fd());
+  daemon.set_shutdown_handler([&server] { server.stop(); });
+  std::unique_ptr<psfcam::web::HttpServer> viewer;
+  if (cfg.http_enabled) {
+    viewer = psfcam::daemon::make_http_server(daemon, cfg);
+    viewer->start();
+    spdlog::info("viewer on {}", viewer->url());
+  }
+
+  take_signals(set, daemon);
+
+  std::atomic<std::int64_t> loop_beat_ns{steady_ns()};
+  psfcam::daemon::service::Watchdog watchdog(
+      [&](double max_age_s) { return stall_reason(loop_beat_ns, daemon, max_age_s); });
+  std::string status = state_line(daemon);
+  notify("READY=1\nSTATUS=" + status);
+  spdlog::info("psfcamd ready");
+  server.run([&] {
+    loop_beat_ns = steady_ns();
+    const std::string now = state_line(daemon);
+    if (now != status) notify("STATUS=" + (status = now));
+  });
+  notify("STOPPING=1");
+  if (viewer) viewer->stop();
+  spdlog::info("stopping: aborting jobs, parking the actuator");
+  daemon.stop();
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -69,14 +153,8 @@ int main(int argc, char** argv) {
   psfcam::pipeline::keep_freed_buffers();
   psfcam::pipeline::use_one_heap_arena();
   CLI::App app{"psfcamd: PSF-engineered camera rig daemon"};
-  std::string config_file = "/etc/psfcamd/psfcamd.json", socket_path, data_dir, tcp, http, log_level;
-  app.add_option("--config", config_file, "daemon config file (JSON)")->capture_default_str();
-  app.add_option("--socket", socket_path, "Unix socket path (overrides the config)");
-  app.add_option("--data-dir", data_dir, "session store folder (overrides the config)");
-  app.add_option("--tcp", tcp, "also listen on HOST:PORT (needs tcp.token in the config)");
-  app.add_option("--http", http, "serve the browser viewer on HOST:PORT (docs/viewer.md)");
-  app.add_option("--log-level", log_level, "trace, debug, info, warn, error, off")
-      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "off"}));
+  Options options;
+  add_options(app, options);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -89,22 +167,7 @@ int main(int argc, char** argv) {
 
   psfcam::config::DaemonConfig cfg;
   try {
-    cfg = psfcam::config::load_daemon_config(config_file);
-    if (!socket_path.empty()) cfg.socket = socket_path;
-    if (!data_dir.empty()) cfg.data_dir = data_dir;
-    if (!tcp.empty()) {
-      psfcam::config::parse_host_port(tcp, "--tcp");
-      if (cfg.tcp_token.size() < 16)
-        throw psfcam::config::ConfigError(config_file, "tcp.token", "--tcp needs a token of at least 16 characters in the config");
-      cfg.tcp_enabled = true;
-      cfg.tcp_listen = tcp;
-    }
-    if (!http.empty()) {
-      cfg.http_enabled = true;
-      cfg.http_listen = http;
-      psfcam::config::check_http_listen(cfg, "--http");
-    }
-    if (!log_level.empty()) cfg.log_level = log_level;
+    cfg = load_config(options);
   } catch (const psfcam::config::ConfigError& e) {
     std::cerr << "psfcamd: config error: " << e.what() << "\n";
     return 2;
@@ -118,45 +181,9 @@ int main(int argc, char** argv) {
   spdlog::info("ThreadSanitizer build: OpenCV's parallel loops run sequentially");
 #endif
 
-  sigset_t set;
-  sigemptyset(&set);
-  sigaddset(&set, SIGTERM);
-  sigaddset(&set, SIGINT);
-  sigaddset(&set, SIGHUP);
-  pthread_sigmask(SIG_BLOCK, &set, nullptr);
-  std::signal(SIGPIPE, SIG_IGN);
-
+  const sigset_t set = block_signals();
   try {
-    psfcam::daemon::Daemon daemon(cfg);
-    daemon.start();
-    psfcam::pipeline::release_freed_buffers();  // the rig's start-up temporaries (the simulator's scene)
-    psfcam::daemon::Server server(daemon, cfg);
-    server.listen(psfcam::daemon::service::listen_fd());
-    daemon.set_shutdown_handler([&server] { server.stop(); });
-    std::unique_ptr<psfcam::web::HttpServer> viewer;
-    if (cfg.http_enabled) {
-      viewer = psfcam::daemon::make_http_server(daemon, cfg);
-      viewer->start();
-      spdlog::info("viewer on {}", viewer->url());
-    }
-
-    take_signals(set, daemon);
-
-    std::atomic<std::int64_t> loop_beat_ns{steady_ns()};
-    psfcam::daemon::service::Watchdog watchdog(
-        [&](double max_age_s) { return stall_reason(loop_beat_ns, daemon, max_age_s); });
-    std::string status = state_line(daemon);
-    notify("READY=1\nSTATUS=" + status);
-    spdlog::info("psfcamd ready");
-    server.run([&] {
-      loop_beat_ns = steady_ns();
-      const std::string now = state_line(daemon);
-      if (now != status) notify("STATUS=" + (status = now));
-    });
-    notify("STOPPING=1");
-    if (viewer) viewer->stop();
-    spdlog::info("stopping: aborting jobs, parking the actuator");
-    daemon.stop();
+    serve(cfg, set);
   } catch (const psfcam::config::ConfigError& e) {
     std::cerr << "psfcamd: config error: " << e.what() << "\n";
     return 2;
