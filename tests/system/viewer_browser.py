@@ -167,7 +167,20 @@ class ViewerInBrowser(unittest.TestCase):
         self.assertTrue(self.driver.find_element(By.ID, "colorbar").is_displayed())
         self.assertIn("(m)", self.driver.find_element(By.ID, "bar-unit").text)
 
-    def test_5_no_console_errors(self):
+    def test_5_the_runs_chart_has_the_capture_at_its_report_figures(self):
+        session = self.js("psfcam.state.lastDone && psfcam.state.lastDone.session")
+        self.assertTrue(session, "test 2's capture")
+        self.wait_js(f"psfcam.state.runs.some((r) => r.session === '{session}')", 30, "the capture on the runs chart")
+        run = self.js(f"psfcam.state.runs.find((r) => r.session === '{session}')")
+        with urllib.request.urlopen(f"{self.url}api/sessions/{session}", timeout=10) as r:
+            report = json.load(r)["report"]
+        stage = next(s for s in report["stages"] if s["name"] == "calibrate_confidence")
+        self.assertAlmostEqual(run["expected"], stage["model"]["mean_confidence"], places=6)
+        self.assertAlmostEqual(run["seconds"], report["total_ms"] / 1000.0, places=6)
+        self.assertEqual(run["state"], report["regime"]["state"])
+        self.assertTrue(self.driver.find_element(By.ID, "runs").is_displayed())
+
+    def test_6_no_console_errors(self):
         logs = self.driver.get_log("browser")
         severe = [l for l in logs if l["level"] == "SEVERE"]
         self.assertEqual(severe, [], severe)

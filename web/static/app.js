@@ -27,6 +27,7 @@ const state = {
   live: null,
   warnings: 0,
   lastPath: null,
+  runs: [],
 };
 window.psfcam = {state};
 
@@ -169,6 +170,100 @@ async function loadSessions() {
     ul.appendChild(li);
   }
   return list;
+}
+
+// ---------------------------------------------------------------- the rig's runs (a chart)
+
+const MODE_COLOURS = {sweep: '#5fb3ff', coded_pair: '#ffb35f', diffusion_pair: '#6bd68a', coded_single: '#c58cff'};
+
+// One point per processed session: pipeline time and the mean calibrated confidence, read from its
+// report (the calibrate_confidence stage), with the regime the report declares.
+function runOf(s, report) {
+  if (!report || !Array.isArray(report.stages)) return null;
+  const stage = report.stages.find((st) => st.name === 'calibrate_confidence');
+  const mean = stage && stage.model ? stage.model.mean_confidence : undefined;
+  if (typeof mean !== 'number' || typeof report.total_ms !== 'number') return null;
+  const regime = report.regime || {};
+  return {session: s.session, mode: s.mode, seconds: report.total_ms / 1000, expected: mean,
+          state: regime.state || 'in_range', reasons: regime.reasons || []};
+}
+
+async function loadRuns(list) {
+  const runs = [];
+  for (const s of list.slice(0, 200)) {
+    const d = await getJson(api(s.session));
+    const r = runOf(s, d.report);
+    if (r) runs.push(r);
+  }
+  state.runs = runs;
+  drawRuns();
+}
+
+function drawRuns() {
+  const runs = state.runs;
+  $('runs').hidden = runs.length === 0;
+  if (!runs.length) return;
+  const c = $('runs-chart'), g = c.getContext('2d');
+  const W = c.width, H = c.height, L = 56, R = 12, T = 10, B = 36;
+  g.fillStyle = '#111';
+  g.fillRect(0, 0, W, H);
+  const ts = runs.map((r) => Math.max(r.seconds, 1e-3));
+  const lo = Math.log10(Math.min(...ts)) - 0.2, hi = Math.log10(Math.max(...ts)) + 0.2;
+  const x = (t) => L + (W - L - R) * (Math.log10(Math.max(t, 1e-3)) - lo) / Math.max(hi - lo, 1e-6);
+  const y = (v) => T + (H - T - B) * (1 - v);
+  g.strokeStyle = '#444';
+  g.fillStyle = '#9aa0a8';
+  g.font = '11px system-ui, sans-serif';
+  for (const v of [0, 0.25, 0.5, 0.75, 1]) {
+    g.beginPath();
+    g.moveTo(L, y(v));
+    g.lineTo(W - R, y(v));
+    g.stroke();
+    g.fillText(v.toFixed(2), 8, y(v) + 4);
+  }
+  for (let e = Math.ceil(lo); e <= Math.floor(hi); e++) g.fillText(`${Math.pow(10, e)} s`, x(Math.pow(10, e)) - 12, H - 20);
+  g.fillText('pipeline time (log)', W / 2 - 40, H - 6);
+  g.save();
+  g.translate(14, H / 2 + 60);
+  g.rotate(-Math.PI / 2);
+  g.fillText('expected share right', 0, 0);
+  g.restore();
+  for (const r of runs) {
+    const colour = MODE_COLOURS[r.mode] || '#e6e6e6';
+    g.beginPath();
+    g.arc(x(r.seconds), y(r.expected), 5, 0, 2 * Math.PI);
+    if (r.state === 'out_of_range') {
+      g.strokeStyle = colour;
+      g.lineWidth = 2;
+      g.stroke();
+      g.lineWidth = 1;
+    } else {
+      g.fillStyle = colour;
+      g.fill();
+    }
+    r.px = [x(r.seconds), y(r.expected)];
+  }
+  const table = $('runs-table');
+  table.innerHTML = '<tr><th>session</th><th>mode</th><th>s</th><th>expected right</th><th>regime</th></tr>';
+  for (const r of runs) {
+    const tr = table.insertRow();
+    for (const v of [r.session, r.mode, r.seconds.toFixed(2), r.expected.toFixed(3),
+                     r.state === 'out_of_range' ? `out of range: ${r.reasons.join('; ')}` : 'in range'])
+      tr.insertCell().textContent = v;
+  }
+}
+
+function wireRuns() {
+  $('runs-chart').addEventListener('click', guard(async (ev) => {
+    const c = $('runs-chart'), b = c.getBoundingClientRect();
+    const px = (ev.clientX - b.left) * c.width / b.width, py = (ev.clientY - b.top) * c.height / b.height;
+    let best = null, dist = 100;
+    for (const r of state.runs) {
+      const d = Math.hypot(r.px[0] - px, r.px[1] - py);
+      if (d < dist) [best, dist] = [r, d];
+    }
+    if (best) await openSession(best.session);
+  }));
 }
 
 // ---------------------------------------------------------------- viewing a session
@@ -580,8 +675,9 @@ async function jobDone(p) {
     $('stage').textContent = p.state;
   }
   await refreshStatus();
-  await loadSessions();
+  const list = await loadSessions();
   if (p.kind === 'capture' && p.state === 'done' && p.session) await openSession(p.session);
+  await loadRuns(list);
 }
 
 // ---------------------------------------------------------------- controls (authorised clients only)
@@ -657,6 +753,7 @@ function wireControls() {
 async function main() {
   wireCanvases();
   wireControls();
+  wireRuns();
   state.info = await getJson('/api/info');
   badge('server', state.info.websocket ? 'psfcamd' : 'session folder', '');
   const list = await loadSessions();
@@ -667,6 +764,7 @@ async function main() {
     await openSession(first);
   else
     say('no sessions yet');
+  await loadRuns(list);
 }
 
 document.addEventListener('DOMContentLoaded', guard(main));

@@ -5,7 +5,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
-#include <utility>
 #include <opencv2/core.hpp>
 
 #include "psfcam/pipeline/report.hpp"
@@ -55,31 +54,39 @@ const ConfidenceCalibration& confidence_calibration(const std::string& mode, con
 
 namespace {
 
-// Known pixels and those at or above 0.5.
-std::pair<long, long> share_counts(const cv::Mat& calibrated_confidence) {
+struct ShareCounts {
   long known = 0, at_least_half = 0;
+  double sum = 0.0;  // of the known values
+};
+
+// Known pixels, those at or above 0.5, and the sum of the known values.
+ShareCounts share_counts(const cv::Mat& calibrated_confidence) {
+  ShareCounts n;
   for (int y = 0; y < calibrated_confidence.rows; ++y) {
     const float* c = calibrated_confidence.ptr<float>(y);
     for (int x = 0; x < calibrated_confidence.cols; ++x) {
       if (std::isnan(c[x])) continue;
-      ++known;
-      at_least_half += c[x] >= 0.5f ? 1 : 0;
+      ++n.known;
+      n.at_least_half += c[x] >= 0.5f ? 1 : 0;
+      n.sum += c[x];
     }
   }
-  return {known, at_least_half};
+  return n;
 }
 
 }  // namespace
 
 void add_confidence_rule(Regime& regime, const cv::Mat& calibrated_confidence) {
-  const auto [known, at_least_half] = share_counts(calibrated_confidence);
-  const double share = known > 0 ? static_cast<double>(at_least_half) / static_cast<double>(known) : 0.0;
+  const ShareCounts n = share_counts(calibrated_confidence);
+  const double share =
+      n.known > 0 ? static_cast<double>(n.at_least_half) / static_cast<double>(n.known) : 0.0;
   regime.measured["share_confidence_at_least_half"] = share;
   if (share < 0.5) {
     char text[160];
-    std::snprintf(text, sizeof text,
-                  "only %.0f %% of the known pixels are more likely right than wrong (calibrated confidence >= 0.5)",
-                  100.0 * share);
+    std::snprintf(
+        text, sizeof text,
+        "only %.0f %% of the known pixels are more likely right than wrong (calibrated confidence >= 0.5)",
+        100.0 * share);
     regime.reasons.emplace_back(text);
   }
 }
@@ -107,7 +114,8 @@ void calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& tabl
 }
 
 nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const ConfidenceCalibration& table) {
-  const auto [known, at_least_half] = share_counts(calibrated_confidence);
+  const ShareCounts n = share_counts(calibrated_confidence);
+  const double known = static_cast<double>(n.known);
   return {{"calibrated", true},
           {"table", std::string(table.mode) + "/" + table.regime},
           {"meaning", "probability that the pixel is right, measured on the fit's pixels"},
@@ -115,8 +123,9 @@ nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const Co
           {"fit_pixels", table.pixels},
           {"fit_ece_raw", table.ece_raw},
           {"fit_ece", table.ece},
-          {"share_at_least_half",
-           known > 0 ? static_cast<double>(at_least_half) / static_cast<double>(known) : 0.0}};
+          {"share_at_least_half", n.known > 0 ? static_cast<double>(n.at_least_half) / known : 0.0},
+          // The share of the known pixels the run expects to be right.
+          {"mean_confidence", n.known > 0 ? n.sum / known : 0.0}};
 }
 
 }  // namespace psfcam::pipeline

@@ -20,8 +20,8 @@ namespace psfcam::pipeline {
 inline constexpr int kCalibrationKnots = 21;
 
 struct ConfidenceCalibration {
-  const char* mode = "";                         // "sweep", "coded_pair", "diffusion_pair"
-  const char* regime = "";                       // "in_range", or a class the mode measures ("out_of_range", "sparse")
+  const char* mode = "";    // "sweep", "coded_pair", "diffusion_pair"
+  const char* regime = "";  // "in_range", or a class the mode measures ("out_of_range", "sparse")
   std::array<float, kCalibrationKnots> knots{};  // P(right) at raw score k / (kCalibrationKnots − 1)
   const char* fitted_on = "";                    // what the fit saw
   long pixels = 0;                               // pixels in the fit
@@ -31,7 +31,8 @@ struct ConfidenceCalibration {
 
 // The table of `mode` in `regime`; a mode with no table of its own for a regime uses its in_range
 // table. A PipelineError("mode") when the mode has none.
-const ConfidenceCalibration& confidence_calibration(const std::string& mode, const std::string& regime = "in_range");
+const ConfidenceCalibration& confidence_calibration(const std::string& mode,
+                                                    const std::string& regime = "in_range");
 
 // Where a run stands against the conditions its method was measured to work in (report.json's
 // "regime"): "in_range", or "out_of_range" with the measured reasons. Every calibrated mode declares
@@ -43,7 +44,9 @@ struct Regime {
 
   bool out_of_range() const { return !reasons.empty(); }
   const char* state() const { return out_of_range() ? "out_of_range" : "in_range"; }
-  nlohmann::json to_json() const { return {{"state", state()}, {"reasons", reasons}, {"measured", measured}}; }
+  nlohmann::json to_json() const {
+    return {{"state", state()}, {"reasons", reasons}, {"measured", measured}};
+  }
 };
 
 // Adds the common rule to `regime` from a calibrated map (share of known pixels >= 0.5 below one half).
