@@ -6,6 +6,7 @@
 #include "psfcam/pipeline/coded/prior_fit.hpp"
 #include "psfcam/pipeline/coded/session_io.hpp"
 #include "psfcam/pipeline/confidence_calibration.hpp"
+#include "psfcam/pipeline/noise.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
@@ -20,6 +21,10 @@ namespace psfcam::pipeline {
 namespace coded {
 
 namespace {
+
+// An image whose measured noise is above this multiple of the σ given is taken at its measured σ.
+// On the independent suite's pairs the measurement is 0.5–0.9× the rig's σ (texture included).
+constexpr double kNoiseAboveGiven = 2.0;
 
 // The shared reader (param_table.hpp): numbers or numeric text, booleans true/false or the same text.
 double number_param(const nlohmann::json& p, const std::string& key, double fallback, double lo, double hi) {
@@ -162,8 +167,16 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   const double ma = cv::mean(a.image)[0], mb = cv::mean(b.image)[0];
   if (!(ma > 0) || !(mb > 0)) throw PipelineError("frames", "an image is black: nothing to measure");
   const double light_ratio = mb / ma;  // B's light relative to A's
-  s.sigma1 = ctx.sigma;
-  s.sigma2 = effective_sigma(ctx.sigma, light_ratio, noise);
+  // The σ given (--sigma, or the rig's gain table) is a design value; an image far noisier than it
+  // (Immerkær's estimate, an upper bound on texture) is taken at its measured σ: with the design σ
+  // the Wiener estimate reads the extra noise as sharpness and settles on a small blur everywhere,
+  // with confidence (a simulated pair at σ 0.03 against 0.0036 given: 13 % right at a mean
+  // confidence of 0.82; at its measured σ, 0.31 and out of range).
+  const double measured_sigma = measured_noise_sigma(a.image);
+  const bool noise_measured = measured_sigma > kNoiseAboveGiven * ctx.sigma;
+  const double sigma = noise_measured ? measured_sigma : ctx.sigma;
+  s.sigma1 = sigma;
+  s.sigma2 = effective_sigma(sigma, light_ratio, noise);
   const RigLens lens = rig_lens(ctx.rig);
   nlohmann::json blur_map;
   const BlurMap blur_of = blur_map_for(ctx, lens, lo, hi, blur_map);
@@ -174,6 +187,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
   Regime regime;
   regime.measured["calibration"] = "in_range";  // the pair measures no regime before the map
+  regime.measured["sigma_measured_over_given"] = ctx.sigma > 0.0 ? measured_sigma / ctx.sigma : 0.0;
   if (bool_param(p, "calibrate_confidence", true)) {
     const ConfidenceCalibration& table = confidence_calibration("coded_pair");
     calibrate_confidence(r.confidence, table);
@@ -193,7 +207,12 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"preset", p["preset"]},
                            {"apertures", {a.pattern_id, b.pattern_id}},
                            {"light_model", ctx.light_model},
-                           {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2}, {"source", ctx.sigma_source},
+                           {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2},
+                                      {"source", noise_measured ? "measured from image A (Immerkær), " +
+                                                                      std::to_string(measured_sigma / ctx.sigma) +
+                                                                      "× the σ given by " + ctx.sigma_source
+                                                                : ctx.sigma_source},
+                                      {"sigma_given", ctx.sigma}, {"sigma_measured_a", measured_sigma},
                                       {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
                            {"dfd", r.report},
                            {"prior", prior_report(prior, r.prior, r.prior_fitted, r.report.value("prior_fit", nlohmann::json()))},

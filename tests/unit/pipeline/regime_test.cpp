@@ -20,28 +20,30 @@ namespace {
 namespace fs = std::filesystem;
 
 struct RegimeCase {
-  std::string mode, scene, rig;
+  std::string name, mode, scene, rig;
   nlohmann::json params;
-  double broken_contrast;                         // the map's break point (or beyond it)
+  nlohmann::json broken;                          // the scene settings at the map's break point
   nlohmann::json sim = nlohmann::json::object();  // the scene's own settings
 };
 
-void PrintTo(const RegimeCase& c, std::ostream* os) { *os << c.mode; }
+void PrintTo(const RegimeCase& c, std::ostream* os) { *os << c.name; }
 
 struct Outcome {
   nlohmann::json regime;
   double mean_confidence = 0.0;
 };
 
-Outcome run_at(const RegimeCase& c, double contrast, const fs::path& tmp) {
-  const fs::path session = tmp / ("session-" + std::to_string(contrast));
+Outcome run_at(const RegimeCase& c, const nlohmann::json& setting, const std::string& tag,
+               const fs::path& tmp) {
+  const fs::path session = tmp / ("session-" + tag);
   nlohmann::json scene = {
-      {"width", 160}, {"height", 128}, {"seed", 9}, {"texture", "strong"}, {"contrast", contrast}};
+      {"width", 160}, {"height", 128}, {"seed", 9}, {"texture", "strong"}, {"contrast", 1.0}};
   scene.update(c.sim);
+  scene.update(setting);
   sim::simulate_session(c.scene, c.mode, sim::load_rig(c.rig), scene, session);
   RunContext ctx;
   ctx.session_dir = session;
-  ctx.out_dir = tmp / ("out-" + std::to_string(contrast));
+  ctx.out_dir = tmp / ("out-" + tag);
   ctx.params = c.params;
   const nlohmann::json report = run_session(c.mode, ctx);
   const cv::Mat conf = imageio::read_tiff(ctx.out_dir / "confidence.tif").at(0);
@@ -61,13 +63,13 @@ class Regimes : public ::testing::TestWithParam<RegimeCase> {};
 TEST_P(Regimes, OutOfRangeIsDeclaredWithLowConfidenceAtTheBreakPoint) {
   const RegimeCase& c = GetParam();
   const fs::path tmp =
-      fs::temp_directory_path() / ("psfcam_regime_" + c.mode + "_" + std::to_string(::getpid()));
+      fs::temp_directory_path() / ("psfcam_regime_" + c.name + "_" + std::to_string(::getpid()));
   fs::remove_all(tmp);
-  const Outcome full = run_at(c, 1.0, tmp);
-  const Outcome broken = run_at(c, c.broken_contrast, tmp);
-  std::printf("%s: full contrast %s (mean confidence %.3f); contrast %g %s (mean confidence %.3f) %s\n",
-              c.mode.c_str(), full.regime.value("state", "?").c_str(), full.mean_confidence,
-              c.broken_contrast, broken.regime.value("state", "?").c_str(), broken.mean_confidence,
+  const Outcome full = run_at(c, nlohmann::json::object(), "full", tmp);
+  const Outcome broken = run_at(c, c.broken, "broken", tmp);
+  std::printf("%s: as rendered %s (mean confidence %.3f); at %s %s (mean confidence %.3f) %s\n",
+              c.name.c_str(), full.regime.value("state", "?").c_str(), full.mean_confidence,
+              c.broken.dump().c_str(), broken.regime.value("state", "?").c_str(), broken.mean_confidence,
               broken.regime.dump().c_str());
   ASSERT_TRUE(full.regime.is_object()) << c.mode << ": no regime in the report";
   EXPECT_EQ(full.regime["state"], "in_range") << full.regime.dump();
@@ -79,18 +81,40 @@ TEST_P(Regimes, OutOfRangeIsDeclaredWithLowConfidenceAtTheBreakPoint) {
   fs::remove_all(tmp);
 }
 
+// The staircase at 0.8–0.92 m gives the coded pair 0–22 px of blur.
+const nlohmann::json kNearStairs = {{"near_m", 0.8}, {"far_m", 0.92}};
+
 INSTANTIATE_TEST_SUITE_P(
-    Modes, Regimes,
-    ::testing::Values(RegimeCase{"sweep", "staircase", "sim-voicecoil", nlohmann::json::object(), 0.005},
-                      // the staircase 0.8–0.92 m: blur 0–22 px
-                      RegimeCase{"coded_pair",
+    BreakPoints, Regimes,
+    ::testing::Values(RegimeCase{"sweep_contrast",
+                                 "sweep",
+                                 "staircase",
+                                 "sim-voicecoil",
+                                 nlohmann::json::object(),
+                                 {{"contrast", 0.005}}},
+                      RegimeCase{"coded_pair_contrast",
+                                 "coded_pair",
                                  "staircase",
                                  "sim-lcos",
                                  {{"blur_range", "-1:23"}},
-                                 0.03,
-                                 {{"near_m", 0.8}, {"far_m", 0.92}}},
-                      RegimeCase{"diffusion_pair", "cards", "sim-lcos", nlohmann::json::object(), 0.01}),
-    [](const ::testing::TestParamInfo<RegimeCase>& info) { return info.param.mode; });
+                                 {{"contrast", 0.03}},
+                                 kNearStairs},
+                      // Noise far above the rig's σ (0.0036): taken at its measured σ, the pair says it is
+                      // unsure rather than settling on a small blur with confidence 0.82.
+                      RegimeCase{"coded_pair_noise",
+                                 "coded_pair",
+                                 "staircase",
+                                 "sim-lcos",
+                                 {{"blur_range", "-1:23"}},
+                                 {{"noise", "calibrated"}, {"noise_sigma", 0.03}},
+                                 kNearStairs},
+                      RegimeCase{"diffusion_contrast",
+                                 "diffusion_pair",
+                                 "cards",
+                                 "sim-lcos",
+                                 nlohmann::json::object(),
+                                 {{"contrast", 0.01}}}),
+    [](const ::testing::TestParamInfo<RegimeCase>& info) { return info.param.name; });
 
 }  // namespace
 }  // namespace psfcam::pipeline
