@@ -78,7 +78,7 @@ eval: build
 # The confidence calibration of every mode, fitted on simulated sessions (eval/calibrate.py), written
 # into pipeline/src/common/confidence_calibration.cpp. Minutes, not in `make test`.
 calibrate: build
-	/usr/bin/python3 eval/calibrate.py --psfcam build/default/tools/psfcam --write $(CALIBRATE_ARGS)
+	/usr/bin/python3 eval/calibrate.py --psfcam build/default/tools/psfcam --write --json build/calibrate/fit.json $(CALIBRATE_ARGS)
 # Where each method breaks: one suite scene per method, one factor pushed at a time, then noise ×
 # contrast (eval/breakdown.py): docs/results/breakdown/. Minutes, not in `make test`.
 breakdown: build

@@ -179,14 +179,42 @@ def write_tables(fits):
     for key in sorted(fits):
         fit = fits[key]
         v = ["%.4ff" % x for x in fit["knots"]]
+        suite = fit.get("suite", {})
         lines += ['    {"%s", "%s",' % (fit["mode"], fit["regime"]),
                   "     {" + ", ".join(v[:11]) + ",",
                   "      " + ", ".join(v[11:]) + "},",
-                  '     "%s", %d, %.4f, %.4f},' % (fit["fitted_on"], fit["pixels"], fit["ece_raw"], fit["ece"])]
+                  '     "%s", %d, %.4f, %.4f, %.4f, %.4f, %.4f},' % (
+                      fit["fitted_on"], fit["pixels"], fit["ece_raw"], fit["ece"], suite.get("ece", -1.0),
+                      suite.get("share_at_least_half", -1.0), suite.get("right_at_least_half", -1.0))]
     lines += ["};", "// clang-format on", "// END CALIBRATION TABLES"]
     new = re.sub(r"// BEGIN CALIBRATION TABLES.*?// END CALIBRATION TABLES", "\n".join(lines), text, flags=re.S)
     with open(TABLE_FILE, "w") as f:
         f.write(new)
+
+
+# The default system of each mode in `make eval`'s results (eval/report.py CALIBRATED).
+SUITE_SYSTEM = {"sweep": ("sweep", "psfcam"), "coded_pair": ("pair", "coded pair-A/B"),
+                "diffusion_pair": ("diffusion", "psfcam")}
+
+
+def suite_figures(results_path):
+    """Per mode, the calibration checked on the independent suite: ECE and the split at 0.5 of
+    every scene's pixels pooled (make eval's results.json)."""
+    sys.path.insert(0, HERE)
+    import score
+    with open(results_path) as f:
+        results = json.load(f)
+    out = {}
+    for mode, (key, system) in SUITE_SYSTEM.items():
+        rows = [r for s in results.get(key, []) for r in s["rows"] if r["system"] == system and r.get("ok")]
+        b = score.pool_bins(rows)
+        n = b[:, 0].sum()
+        if n == 0:
+            continue
+        hi = b[score.CALIBRATION_BINS // 2:]
+        out[mode] = {"ece": score.ece(b), "share_at_least_half": float(hi[:, 0].sum() / n),
+                     "right_at_least_half": float(hi[:, 2].sum() / max(1.0, hi[:, 0].sum()))}
+    return out
 
 
 def main():
@@ -197,7 +225,24 @@ def main():
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--write", action="store_true", help="rewrite the tables in " + os.path.relpath(TABLE_FILE, ROOT))
     ap.add_argument("--json", default="", help="also write the fit (knots, reliability) to this file")
+    ap.add_argument("--from-json", default="", help="take the fit from this file (--json's) instead of fitting")
+    ap.add_argument("--suite", default="", help="make eval's results.json: record the suite's check in the tables")
     a = ap.parse_args()
+    if a.from_json:
+        with open(a.from_json) as f:
+            fits = json.load(f)
+        if a.suite:
+            checked = suite_figures(a.suite)
+            for fit in fits.values():
+                # The suite checks the default path, the in-range table's; the others keep -1.
+                if fit["regime"] == "in_range" and fit["mode"] in checked:
+                    fit["suite"] = checked[fit["mode"]]
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(fits, f, indent=1)
+        write_tables(fits)
+        print("calibrate: wrote " + os.path.relpath(TABLE_FILE, ROOT))
+        return
     modes = [m for m in a.modes.split(",") if m]
     jobs = [(a.psfcam, a.work, m, k, s, st) for m in modes for k, (s, st) in enumerate(TRAIN[m])]
     t0 = time.time()

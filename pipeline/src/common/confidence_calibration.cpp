@@ -18,23 +18,23 @@ const ConfidenceCalibration kTables[] = {
     {"coded_pair", "in_range",
      {0.3066f, 0.8111f, 0.9232f, 0.9638f, 0.9701f, 0.9706f, 0.9738f, 0.9856f, 0.9934f, 0.9945f, 0.9950f,
       0.9955f, 0.9960f, 0.9965f, 0.9970f, 0.9975f, 0.9980f, 0.9985f, 0.9990f, 0.9995f, 1.0000f},
-     "simulator: 19 runs", 3210240, 0.4123, 0.0059},
+     "simulator: 19 runs", 3210240, 0.4123, 0.0059, 0.0542, 0.7749, 0.8838},
     {"diffusion_pair", "in_range",
      {0.1623f, 0.1628f, 0.1633f, 0.1638f, 0.1693f, 0.1990f, 0.2679f, 0.3139f, 0.3915f, 0.4810f, 0.4992f,
       0.5088f, 0.5314f, 0.5319f, 0.5602f, 0.5706f, 0.6160f, 0.6165f, 0.6170f, 0.6175f, 0.6180f},
-     "simulator: 14 runs", 811669, 0.0437, 0.0032},
+     "simulator: 14 runs", 811669, 0.0437, 0.0032, 0.0688, 0.9033, 0.6588},
     {"sweep", "in_range",
      {0.6104f, 0.7334f, 0.8086f, 0.8091f, 0.8096f, 0.8101f, 0.8106f, 0.8111f, 0.8116f, 0.8121f, 0.8126f,
       0.8131f, 0.8136f, 0.8141f, 0.8573f, 0.8578f, 0.8583f, 0.8588f, 0.8593f, 0.9332f, 0.9848f},
-     "simulator: 27 runs", 4541465, 0.0356, 0.0009},
+     "simulator: 27 runs", 4541465, 0.0356, 0.0009, 0.0455, 0.9685, 0.9382},
     {"sweep", "out_of_range",
      {0.1455f, 0.1663f, 0.1821f, 0.2257f, 0.3050f, 0.4954f, 0.6771f, 0.8679f, 0.9343f, 0.9899f, 0.9916f,
       0.9932f, 0.9949f, 0.9965f, 0.9970f, 0.9975f, 0.9980f, 0.9985f, 0.9990f, 0.9995f, 1.0000f},
-     "simulator: 5 runs", 844800, 0.1649, 0.0079},
+     "simulator: 5 runs", 844800, 0.1649, 0.0079, -1.0000, -1.0000, -1.0000},
     {"sweep", "sparse",
      {0.2963f, 0.2968f, 0.2973f, 0.2978f, 0.4475f, 0.4480f, 0.4485f, 0.6249f, 0.6254f, 0.6259f, 0.6264f,
       0.6269f, 0.6274f, 0.6279f, 0.6284f, 0.6289f, 0.6294f, 0.6299f, 0.6304f, 0.6309f, 0.6314f},
-     "simulator: 10 runs", 1680696, 0.2804, 0.0144},
+     "simulator: 10 runs", 1680696, 0.2804, 0.0144, -1.0000, -1.0000, -1.0000},
 };
 // clang-format on
 // END CALIBRATION TABLES
@@ -125,7 +125,13 @@ nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const Co
           {"fit_ece", table.ece},
           {"share_at_least_half", n.known > 0 ? static_cast<double>(n.at_least_half) / known : 0.0},
           // The share of the known pixels the run expects to be right.
-          {"mean_confidence", n.known > 0 ? n.sum / known : 0.0}};
+          {"mean_confidence", n.known > 0 ? n.sum / known : 0.0},
+          {"suite", table.suite_ece < 0.0
+                        ? nlohmann::json("not checked")
+                        : nlohmann::json{{"ece", table.suite_ece},
+                                         {"share_at_least_half", table.suite_share_at_least_half},
+                                         {"right_at_least_half", table.suite_right_at_least_half},
+                                         {"source", "make eval on the independent suite, every scene's pixels"}}}};
 }
 
 }  // namespace psfcam::pipeline

@@ -30,8 +30,11 @@ TEST(ConfidenceCalibration, EveryModesTableIsFittedMonotoneAndWithinZeroToOne) {
     EXPECT_EQ(std::string(t.mode), mode);
     EXPECT_EQ(std::string(t.fitted_on).rfind("simulator", 0), 0u) << mode << ": " << t.fitted_on;
     EXPECT_GT(t.pixels, 100000) << mode;
-    // The fit must have improved on the raw score on its own pixels.
+    // The fit must have improved on the raw score on its own pixels, and the default table has been
+    // checked on the independent suite (make eval), whose figures every report quotes.
     EXPECT_LT(t.ece, t.ece_raw) << mode;
+    EXPECT_GE(t.suite_ece, 0.0) << mode;
+    EXPECT_GT(t.suite_right_at_least_half, 0.5) << mode;
     for (int k = 0; k < kCalibrationKnots; ++k) {
       EXPECT_GE(t.knots[static_cast<std::size_t>(k)], 0.0f) << mode << " knot " << k;
       EXPECT_LE(t.knots[static_cast<std::size_t>(k)], 1.0f) << mode << " knot " << k;

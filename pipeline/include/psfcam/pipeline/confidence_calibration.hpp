@@ -27,6 +27,10 @@ struct ConfidenceCalibration {
   long pixels = 0;                               // pixels in the fit
   double ece_raw = 0.0;  // expected calibration error of the raw score on the fit's pixels
   double ece = 0.0;      // … and of the calibrated one
+  // Checked on the independent suite (`make eval`, every scene's pixels pooled; −1 = not checked):
+  double suite_ece = -1.0;                // expected calibration error
+  double suite_share_at_least_half = -1.0;  // share of pixels at or above 0.5
+  double suite_right_at_least_half = -1.0;  // share of those that are right
 };
 
 // The table of `mode` in `regime`; a mode with no table of its own for a regime uses its in_range
