@@ -25,6 +25,14 @@ kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
 # Memory soak: psfcamd's RSS over back-to-back processed 20-frame sweeps (PSFCAM_SOAK_CAPTURES, default 50).
 /usr/bin/python3 "$root/bench/soak.py" "$build" --out "$build" | tee -a "$out"
 
+# focus-stack, the focus-stacking tool users reach for, beside `psfcam process sweep` on one
+# 20-frame 1280x1024 stack (FOCUS_STACK = its binary, built outside the repository: eval/README.md).
+if [ -n "${FOCUS_STACK:-}" ]; then
+  /usr/bin/python3 "$root/bench/focus_stack_peer.py" "$build" | tee -a "$out"
+else
+  echo "focus-stack: FOCUS_STACK not set, skipped" | tee -a "$out"
+fi
+
 # Google Benchmark executables (each prints its own table; --benchmark_min_time keeps runs short).
 for b in "$build"/bench/*_bench; do
   name=$(basename "$b")

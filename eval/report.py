@@ -19,6 +19,7 @@ from matplotlib import pyplot as plt  # noqa: E402
 import score  # noqa: E402
 
 PANEL = 160  # px per panel side in the pictures
+FOCUS_STACK = "focus-stack"  # the sweep system run_eval.py adds when FOCUS_STACK names its binary
 TARGETS = {"sweep_within": 0.95, "sweep_mae": 0.4, "sweep_psnr": 40.0, "pair_within": 0.85, "pair_rmse_ratio": 0.5,
            "card_mm": 0.05, "bias_mm": 0.02, "conf_ratio": 2.0}
 
@@ -204,12 +205,16 @@ def targets(results):
     if sw:
         w, m, p = _med(sw, "psfcam", "within"), _med(sw, "psfcam", "mae"), _med(sw, "psfcam", "psnr")
         others = [s for s in _systems(sw) if s != "psfcam" and not s.startswith("oracle")]
-        base_w = max([_med(sw, s, "within") for s in others if np.isfinite(_med(sw, s, "within"))], default=float("nan"))
-        base_p = max([_med(sw, s, "psnr") for s in others if np.isfinite(_med(sw, s, "psnr"))], default=float("nan"))
+        # Every other system with a finite median is a baseline here: DoG, variance of Laplacian,
+        # enfuse and, when FOCUS_STACK is set, focus-stack. The best of each is named.
+        best_w = max(((_med(sw, s, "within"), s) for s in others if np.isfinite(_med(sw, s, "within"))),
+                     default=(float("nan"), "none"))
+        best_p = max(((_med(sw, s, "psnr"), s) for s in others if np.isfinite(_med(sw, s, "psnr"))),
+                     default=(float("nan"), "none"))
         out += [("sweep ±1 frame ≥ 0.95", w, w >= 0.95), ("sweep index MAE ≤ 0.4", m, m <= 0.4),
                 ("sweep AIF PSNR ≥ 40 dB", p, p >= 40.0),
-                ("sweep ahead of every baseline (±1; AIF PSNR)", "%.3f vs %.3f; %.1f vs %.1f" % (w, base_w, p, base_p),
-                 w > base_w and p > base_p),
+                ("sweep ahead of every baseline (±1; AIF PSNR)", "%.3f vs %.3f (%s); %.1f vs %.1f (%s)" % (
+                    w, best_w[0], best_w[1], p, best_p[0], best_p[1]), w > best_w[0] and p > best_p[0]),
                 ("sweep confidence ratio ≥ 2", _med(sw, "psfcam", "conf_ratio"), _med(sw, "psfcam", "conf_ratio") >= 2),
                 _ece_target("sweep", sw, "psfcam")]
     pr = _rows(results, "pair")
@@ -239,6 +244,9 @@ def tables(results, size, elapsed):
         if key in results:
             full, med = fn(results)
             parts += ["", "### " + title, ""] + full + [""] + med
+            if key == "sweep" and FOCUS_STACK not in _systems(_rows(results, "sweep")):
+                parts += ["", "focus-stack: column absent (FOCUS_STACK not set); `FOCUS_STACK=/path/to/focus-stack "
+                          "make eval` adds it (eval/README.md: building it outside the repository)."]
     parts += ["", "### Targets (issue 15 §3) on the default settings", "", "| target | measured | held |", "|---|---|---|"]
     for name, v, ok in targets(results):
         parts.append("| %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**"))

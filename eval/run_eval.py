@@ -77,6 +77,23 @@ def oracle_allfocus(r):
     return out
 
 
+def focus_stack_row(binary, name, r, out, log):
+    """focus-stack (FOCUS_STACK) on the sweep's frames with its defaults: its all-in-focus image and
+    its depth map as a frame index, each at its crop's place in the middle frame's geometry (the
+    rest unknown), and the wall time of its run (eval/README.md)."""
+    row = {"scene": name, "system": report.FOCUS_STACK}
+    try:
+        secs, aif, depth, crops, cmd = baselines.focus_stack_run(binary, r["frames"], systems.SWEEP["bits"], out, log)
+    except (RuntimeError, OSError, subprocess.TimeoutExpired) as e:
+        return dict(row, ok=False, error=str(e)[:200])
+    row.update(ok=True, seconds=secs, command=cmd, crops=crops, psnr=score.psnr(aif, r["sharp"]))
+    if depth is not None:
+        idx = baselines.focus_stack_index(depth, len(r["frames"]))
+        row.update(score.index_scores(idx, r["index"]))
+        tifffile.imwrite(os.path.join(out, "index.tif"), idx.astype(np.float32))
+    return row
+
+
 def run_sweep_scene(job):
     i, scene_name, size, work, psfcam = job
     sc = scenes.depth_scenes((size + 2 * MARGIN,) * 2, [scene_name])[0]
@@ -113,6 +130,9 @@ def run_sweep_scene(job):
                      "psnr": score.psnr(eaif, r["sharp"])})
     except (RuntimeError, OSError, subprocess.TimeoutExpired) as e:
         rows.append({"scene": sc.name, "system": "enfuse (all-in-focus only)", "ok": False, "error": str(e)[:200]})
+    fs = baselines.focus_stack_binary()
+    if fs:
+        rows.append(focus_stack_row(fs, sc.name, r, os.path.join(d, "focus-stack"), log))
     rows.append({"scene": sc.name, "system": "oracle (nearest frame at the true index)", "ok": True,
                  "psnr": score.psnr(oracle_allfocus(r), r["sharp"])})
     png = report.sweep_picture(sc.name, r["index"], pics.get("psfcam"), len(r["frames"]))
@@ -233,6 +253,10 @@ def main():
         sys.exit("eval: %s not found: run `make build` first (or give --psfcam)" % a.psfcam)
     if shutil.which("enfuse") is None:
         print("eval: enfuse not found (scripts/install-deps.sh installs it); its rows will fail", file=sys.stderr)
+    fs = baselines.focus_stack_binary()
+    if fs and not os.access(fs, os.X_OK):
+        print("eval: FOCUS_STACK=%s is not an executable file; its rows will fail" % os.environ["FOCUS_STACK"],
+              file=sys.stderr)
     shutil.rmtree(a.work, ignore_errors=True)
     os.makedirs(a.work)
     t0 = time.time()
