@@ -4,41 +4,38 @@
 // `coded_bench --chart-data=DIR` instead dumps the raw criteria data (R vs σ, spectrum slices,
 // M curves, GA vs randomised linear search) as one JSON file; the charts in docs/results/coded
 // are drawn by bench/coded_charts.py from the psfcam CLI, not from this file.
-#include "psfcam/optics/aperture.hpp"
-#include "synthetic_images.hpp"
-#include "psfcam/pipeline/coded/aperture_search.hpp"
-#include "psfcam/pipeline/coded/criterion.hpp"
-#include "psfcam/pipeline/coded/deconvolution.hpp"
-#include "psfcam/pipeline/coded/pair_dfd.hpp"
-
 #include <benchmark/benchmark.h>
-#include <nlohmann/json.hpp>
-#include <opencv2/imgproc.hpp>
 
 #include <chrono>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/aperture_search.hpp"
+#include "psfcam/pipeline/coded/criterion.hpp"
+#include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/pair_dfd.hpp"
+#include "synthetic_images.hpp"
 
 using namespace psfcam::pipeline::coded;
 namespace optics = psfcam::optics;
 
 namespace {
 
-cv::Mat texture(int rows, int cols, int seed) {
-  return psfcam::testing::octave_texture(rows, cols, seed);
-}
+cv::Mat texture(int rows, int cols, int seed) { return psfcam::testing::octave_texture(rows, cols, seed); }
 
-cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf) {
-  return psfcam::testing::convolve(sharp, psf);
-}
+cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf) { return psfcam::testing::convolve(sharp, psf); }
 
 void BM_ApertureCriterionEvaluation(benchmark::State& state) {
   ApertureCriterion crit(CriterionSettings{});
   const cv::Mat t = optics::levin2007_transmittance();
   for (auto _ : state) benchmark::DoNotOptimize(crit.deblur_error(t));
-  state.counters["us_per_eval"] = benchmark::Counter(1e6, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+  state.counters["us_per_eval"] =
+      benchmark::Counter(1e6, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
 }
 BENCHMARK(BM_ApertureCriterionEvaluation);
 
@@ -70,7 +67,8 @@ void BM_CodedPairDepth1280x1024(benchmark::State& state) {
   // process — the daemon pays it once); it is reported apart and not timed with the rest.
   const auto c0 = std::chrono::steady_clock::now();
   pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
-  state.counters["first_call_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
+  state.counters["first_call_s"] =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
   for (auto _ : state) {
     const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
     const auto& t = r.report["timing"];
@@ -82,7 +80,12 @@ void BM_CodedPairDepth1280x1024(benchmark::State& state) {
     state.counters["allfocus_s"] = t.value("allfocus_s", 0.0);
   }
 }
-BENCHMARK(BM_CodedPairDepth1280x1024)->Arg(0)->Arg(1)->Iterations(2)->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_CodedPairDepth1280x1024)
+    ->Arg(0)
+    ->Arg(1)
+    ->Iterations(2)
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime();
 
 void BM_Deblur20Depths1280x1024(benchmark::State& state) {
   const cv::Mat sharp = texture(1024, 1280, 2);
@@ -93,7 +96,8 @@ void BM_Deblur20Depths1280x1024(benchmark::State& state) {
     // the first Deblurrer of a size in a process measures its FFT plans (reported, not timed)
     const auto c0 = std::chrono::steady_clock::now();
     Deblurrer first(img, 24, s);
-    state.counters["first_plan_s"] = std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
+    state.counters["first_plan_s"] =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - c0).count();
   }
   for (auto _ : state) {
     Deblurrer d(img, 24, s);  // one image spectrum, reused by every depth
@@ -117,7 +121,8 @@ nlohmann::json chart_data(const std::filesystem::path& bank) {
     std::ostringstream name;
     name << "sigma-" << s;
     const auto p = bank / (name.str() + ".json");
-    if (std::filesystem::exists(p)) bank_patterns["opt " + name.str()] = optics::load_aperture(p).transmittance;
+    if (std::filesystem::exists(p))
+      bank_patterns["opt " + name.str()] = optics::load_aperture(p).transmittance;
   }
   auto all = refs;
   all.insert(bank_patterns.begin(), bank_patterns.end());
@@ -141,7 +146,8 @@ nlohmann::json chart_data(const std::filesystem::path& bank) {
     ps.blur_px = d;
     ps.grid = 128;
     PairCriterion pc(ps);
-    const PairCurve curve = pc.curve(optics::circular_transmittance(65), optics::circular_transmittance(65, 1 / 1.5));
+    const PairCurve curve =
+        pc.curve(optics::circular_transmittance(65), optics::circular_transmittance(65, 1 / 1.5));
     out["m_curves"][std::to_string(static_cast<int>(d))] = {{"c", curve.c}, {"M", curve.m}};
   }
   for (const char* model : {"same_sigma", "shot"}) {
@@ -152,7 +158,8 @@ nlohmann::json chart_data(const std::filesystem::path& bank) {
     std::vector<double> ratios, scores;
     for (double r = 1.1; r <= 3.0 + 1e-9; r += 0.1) {
       ratios.push_back(r);
-      scores.push_back(pc.score(optics::circular_transmittance(65), optics::circular_transmittance(65, 1 / r)));
+      scores.push_back(
+          pc.score(optics::circular_transmittance(65), optics::circular_transmittance(65, 1 / r)));
     }
     out["ratio_sweep"][model] = {{"ratio", ratios}, {"R", scores}};
   }
@@ -174,7 +181,8 @@ nlohmann::json chart_data(const std::filesystem::path& bank) {
     PairCriterion pc(ps);
     const PairCurve opt = pc.curve(optics::load_aperture(bank / "pair-A.json").transmittance,
                                    optics::load_aperture(bank / "pair-B.json").transmittance);
-    const PairCurve circ = pc.curve(optics::circular_transmittance(33), optics::circular_transmittance(33, 1 / 1.5));
+    const PairCurve circ =
+        pc.curve(optics::circular_transmittance(33), optics::circular_transmittance(33, 1 / 1.5));
     out["pair_m_curves"] = {{"c", opt.c}, {"optimised", opt.m}, {"circular_1_5", circ.m}};
   }
   // GA vs randomised linear search (fig 3.2), σ = 0.005, Table 3.1 budget
@@ -182,8 +190,9 @@ nlohmann::json chart_data(const std::filesystem::path& bank) {
   CriterionSettings c5;
   const SingleSearchResult g = genetic_search_single(c5, ga);
   const SingleSearchResult r = random_linear_search_single(c5, ga);
-  out["convergence"] = {{"ga", {{"evaluations", g.evaluations_per_generation}, {"R", g.best_per_generation}}},
-                        {"random", {{"evaluations", r.evaluations_per_generation}, {"R", r.best_per_generation}}}};
+  out["convergence"] = {
+      {"ga", {{"evaluations", g.evaluations_per_generation}, {"R", g.best_per_generation}}},
+      {"random", {{"evaluations", r.evaluations_per_generation}, {"R", r.best_per_generation}}}};
   return out;
 }
 

@@ -112,8 +112,8 @@ int main(int argc, char** argv) {
     else if (a == "--register")
       base.register_pair = true;
     else {
-      std::cerr
-          << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] [--data=FILE] [--only=VARIANT,...] [--register]\n";
+      std::cerr << "usage: coded_staircase [--width=N] [--height=N] [--seed=N] [--markdown=FILE] "
+                   "[--data=FILE] [--only=VARIANT,...] [--register]\n";
       return 2;
     }
   }
@@ -140,7 +140,9 @@ int main(int argc, char** argv) {
                                 {"physical_fitted_prior", st::NoiseProtocol::kPhysical, Prior::kFitted}};
   if (!only.empty())
     variants.erase(std::remove_if(variants.begin(), variants.end(),
-                                  [&](const Variant& v) { return ("," + only + ",").find("," + v.name + ",") == std::string::npos; }),
+                                  [&](const Variant& v) {
+                                    return ("," + only + ",").find("," + v.name + ",") == std::string::npos;
+                                  }),
                    variants.end());
   // The first run at each padded size measures its FFT plans (seconds, kept for the process): one
   // untimed run per method first, so the time column is the steady-state cost.
@@ -161,8 +163,9 @@ int main(int argc, char** argv) {
         Row r{pname, tex, st::run(m, s, work)};
         std::cerr << pname << " " << tex << " " << st::method_id(m) << ": depth "
                   << fmt(r.score.depth_rmse_mm, 1) << " mm, blur " << fmt(r.score.blur_rmse_px, 3)
-                  << " px (±1 px " << fmt(r.score.blur_within_1px, 3) << "), all-in-focus " << fmt(r.score.allfocus_rmse, 4) << " (input "
-                  << fmt(r.score.input_rmse, 4) << "), " << fmt(r.score.time_s, 2) << " s\n";
+                  << " px (±1 px " << fmt(r.score.blur_within_1px, 3) << "), all-in-focus "
+                  << fmt(r.score.allfocus_rmse, 4) << " (input " << fmt(r.score.input_rmse, 4) << "), "
+                  << fmt(r.score.time_s, 2) << " s\n";
         // one column through every step (the middle row) for the plot
         const int y = s.height / 2;
         std::vector<float> est, truth;
@@ -211,12 +214,15 @@ int main(int argc, char** argv) {
   }
   std::filesystem::remove_all(work);
   const std::vector<std::pair<std::string, std::string>> titles{
-      {"thesis", "Thesis protocol (identical Gaussian noise σ = 0.005 on brightness-normalised images), fixed prior "
-                 "(scale 1e-3)"},
-      {"thesis_matched_prior", "Thesis protocol, weak texture with the prior matched to its contrast by hand (scale " +
-                                   fmt(st::matched_prior_scale("weak") * 1e5, 0) + "e-5)"},
+      {"thesis",
+       "Thesis protocol (identical Gaussian noise σ = 0.005 on brightness-normalised images), fixed prior "
+       "(scale 1e-3)"},
+      {"thesis_matched_prior",
+       "Thesis protocol, weak texture with the prior matched to its contrast by hand (scale " +
+           fmt(st::matched_prior_scale("weak") * 1e5, 0) + "e-5)"},
       {"thesis_fitted_prior", "Thesis protocol, prior fitted to the pair (prior_scale=auto)"},
-      {"physical", "Physical protocol (simulator's Poisson–Gaussian noise, one exposure for both frames), fixed prior"},
+      {"physical",
+       "Physical protocol (simulator's Poisson–Gaussian noise, one exposure for both frames), fixed prior"},
       {"physical_matched_prior", "Physical protocol, weak texture with the matched prior"},
       {"physical_fitted_prior", "Physical protocol, prior fitted to the pair (prior_scale=auto)"}};
   std::ostringstream md;

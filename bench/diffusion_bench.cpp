@@ -1,12 +1,12 @@
 // Depth from diffusion speed on the reference workload: a 1280×1024 pair, 30 diffusion sizes,
 // FFTW float with 2 threads (target ≤ 1.0 s wall in Release on the 2-core machine).
-#include "psfcam/pipeline/blur_search.hpp"
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-
 #include <benchmark/benchmark.h>
-#include <opencv2/imgproc.hpp>
 
 #include <numbers>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
 
 namespace {
 
@@ -60,7 +60,12 @@ void BM_DiffusionPair_1280x1024_30Sizes(benchmark::State& state) {
   state.counters["Mpx"] = 1280.0 * 1024.0 / 1e6;
   state.counters["sizes"] = 30;
 }
-BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
+BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes)
+    ->Arg(1)
+    ->Arg(2)
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime()
+    ->Iterations(3);
 
 void BM_DiffusionPair_PillboxSizes(benchmark::State& state) {
   const Pair& p = reference_pair();

@@ -23,8 +23,8 @@ cv::Mat coded_pattern_13() {
 }
 
 void report(benchmark::State& state) {
-  state.counters["per_kernel"] =
-      benchmark::Counter(1e3 / kBlurSizes, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
+  state.counters["per_kernel"] = benchmark::Counter(
+      1e3 / kBlurSizes, benchmark::Counter::kIsIterationInvariantRate | benchmark::Counter::kInvert);
 }
 
 void BM_PillboxPsfs30(benchmark::State& state) {
@@ -54,7 +54,8 @@ BENCHMARK(BM_DiffractionPsfs30_13x13)->Unit(benchmark::kMillisecond);
 void BM_AperturePsfAndOtf30_1280x1024(benchmark::State& state) {
   const cv::Mat pattern = coded_pattern_13();
   for (auto _ : state)
-    for (int d = 1; d <= kBlurSizes; ++d) benchmark::DoNotOptimize(psf_to_otf(aperture_psf(pattern, d + 0.5), kImage));
+    for (int d = 1; d <= kBlurSizes; ++d)
+      benchmark::DoNotOptimize(psf_to_otf(aperture_psf(pattern, d + 0.5), kImage));
   report(state);
 }
 BENCHMARK(BM_AperturePsfAndOtf30_1280x1024)->Unit(benchmark::kMillisecond);

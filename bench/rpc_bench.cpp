@@ -31,7 +31,8 @@ int main(int argc, char** argv) {
         for (int i = 0; i < calls; ++i) {
           const auto a = std::chrono::steady_clock::now();
           cl->call("system.status");
-          v.push_back(std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - a).count());
+          v.push_back(
+              std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - a).count());
         }
       } catch (const std::exception& e) {
         std::fprintf(stderr, "client %d: %s\n", c, e.what());
@@ -46,7 +47,9 @@ int main(int argc, char** argv) {
   std::sort(all.begin(), all.end());
   if (all.empty()) return 1;
   auto q = [&](double p) { return all[static_cast<std::size_t>(p * static_cast<double>(all.size() - 1))]; };
-  std::printf("| system.status round trip, %d clients x %d calls | p50 %.0f us | p90 %.0f us | p99 %.0f us | max %.0f us | %.0f calls/s | failures %d |\n",
-              clients, calls, q(0.5), q(0.9), q(0.99), all.back(), static_cast<double>(all.size()) / wall, failures);
+  std::printf(
+      "| system.status round trip, %d clients x %d calls | p50 %.0f us | p90 %.0f us | p99 %.0f us | max "
+      "%.0f us | %.0f calls/s | failures %d |\n",
+      clients, calls, q(0.5), q(0.9), q(0.99), all.back(), static_cast<double>(all.size()) / wall, failures);
   return failures ? 1 : 0;
 }

@@ -5,7 +5,6 @@
 #include <benchmark/benchmark.h>
 
 #include <fstream>
-
 #include <opencv2/core.hpp>
 
 #include "psfcam/optics/aperture.hpp"
@@ -47,8 +46,9 @@ OpticalState state_for(const ModeCase& c, const RigOptics& o, int variant) {
   const double p = o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, focus_mm));
   s.focus_start_mm = p + 0.001 * variant;
   s.focus_end_mm = p + 0.001 * variant + (c.sweep ? 0.0123 : 0.0);  // one sweep step during the exposure
-  if (c.coded) s.aperture = variant % 2 ? psfcam::optics::circular_transmittance(33, 0.667)
-                                       : psfcam::optics::levin2007_transmittance();
+  if (c.coded)
+    s.aperture = variant % 2 ? psfcam::optics::circular_transmittance(33, 0.667)
+                             : psfcam::optics::levin2007_transmittance();
   s.diffuser_in = c.diffuser;
   return s;
 }
@@ -119,7 +119,8 @@ void BM_RenderBlendedLive(benchmark::State& state) {
     benchmark::DoNotOptimize(renderer->render(s));
   }
   cv::setNumThreads(threads);
-  state.SetLabel(std::string("sweep live frame between prepared states, threads=") + std::to_string(state.range(0)));
+  state.SetLabel(std::string("sweep live frame between prepared states, threads=") +
+                 std::to_string(state.range(0)));
 }
 
 // The sensor model alone on a full frame (Poisson–Gaussian noise, quantisation), on one thread.
@@ -146,5 +147,10 @@ BENCHMARK(BM_RenderCold)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Itera
 BENCHMARK(BM_RenderWarm)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK(BM_RenderCached)->DenseRange(0, 3)->Unit(benchmark::kMillisecond)->MinTime(1.0);
 BENCHMARK(BM_ExposeFullFrame)->Unit(benchmark::kMillisecond)->MinTime(1.0);
-BENCHMARK(BM_RenderBlendedLive)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->Iterations(180)->UseRealTime();
+BENCHMARK(BM_RenderBlendedLive)
+    ->Arg(1)
+    ->Arg(2)
+    ->Unit(benchmark::kMillisecond)
+    ->Iterations(180)
+    ->UseRealTime();
 BENCHMARK_MAIN();

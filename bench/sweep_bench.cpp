@@ -5,20 +5,7 @@
 //   sweep_bench                       Google Benchmark timings (+ counters) and a summary table
 //   sweep_bench --charts OUT.json [NAME]  speed/accuracy points for bench/sweep_charts.py (only the
 //                                         configurations whose name contains NAME, if given)
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
-#include "synthetic_images.hpp"
-#include "psfcam/pipeline/sweep/index_map.hpp"
-#include "psfcam/pipeline/sweep/refine.hpp"
-#include "psfcam/pipeline/sweep/streaming.hpp"
-#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-
-#include "sweep_scene_score.hpp"
-
 #include <benchmark/benchmark.h>
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <malloc.h>
 
 #include <chrono>
@@ -27,7 +14,18 @@
 #include <cstring>
 #include <fstream>
 #include <map>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 #include <string>
+
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+#include "sweep_scene_score.hpp"
+#include "synthetic_images.hpp"
 
 namespace sw = psfcam::pipeline::sweep;
 
@@ -44,9 +42,7 @@ struct Workload {
   std::vector<double> focus_distance_m;
 };
 
-cv::Mat texture(cv::Size size, std::uint64_t seed) {
-  return psfcam::testing::one_over_f_texture(size, seed);
-}
+cv::Mat texture(cv::Size size, std::uint64_t seed) { return psfcam::testing::one_over_f_texture(size, seed); }
 
 // Staircase of 5 bands (indices 2…17) plus a card at index 6 over the middle bands; textured
 // everywhere except a flat panel; a hand-shake translation of up to ±2 px per frame.
@@ -56,7 +52,8 @@ const Workload& workload() {
     w.sharp = texture(kSize, 7);
     w.sharp(cv::Rect(1000, 700, 200, 200)).setTo(0.5);  // textureless panel
     w.true_index = cv::Mat(kSize, CV_32F);
-    for (int x = 0; x < kSize.width; ++x) w.true_index.col(x).setTo(2.0f + 15.0f * std::min(4, x * 5 / kSize.width) / 4.0f);
+    for (int x = 0; x < kSize.width; ++x)
+      w.true_index.col(x).setTo(2.0f + 15.0f * std::min(4, x * 5 / kSize.width) / 4.0f);
     w.true_index(cv::Rect(400, 300, 420, 380)).setTo(6.0f);
     std::map<float, cv::Mat> regions;
     for (int y = 0; y < kSize.height; ++y)
@@ -72,12 +69,16 @@ const Workload& workload() {
       for (const auto& [t, mask] : regions) {
         const double sigma = 0.7 * std::abs(i - t);
         cv::Mat b;
-        if (sigma < 0.05) b = w.sharp; else cv::GaussianBlur(w.sharp, b, cv::Size(), sigma, 0, cv::BORDER_REFLECT);
+        if (sigma < 0.05)
+          b = w.sharp;
+        else
+          cv::GaussianBlur(w.sharp, b, cv::Size(), sigma, 0, cv::BORDER_REFLECT);
         b.copyTo(frame, mask);
       }
       const double dx = 2.0 * std::sin(i * 1.7), dy = 2.0 * std::cos(i * 1.1);
       cv::Mat shifted;
-      cv::warpAffine(frame, shifted, cv::Matx23d(1, 0, dx, 0, 1, dy), kSize, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+      cv::warpAffine(frame, shifted, cv::Matx23d(1, 0, dx, 0, 1, dy), kSize, cv::INTER_CUBIC,
+                     cv::BORDER_REFLECT);
       cv::Mat noise(kSize, CV_32F);
       rng.fill(noise, cv::RNG::NORMAL, 0.0, 0.002);
       shifted += noise;
@@ -99,7 +100,9 @@ const Workload& workload() {
 
 std::vector<cv::Mat> unit_frames() {
   std::vector<cv::Mat> f(kFrames);
-  for (int i = 0; i < kFrames; ++i) workload().frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F, 1.0 / ((1 << kBits) - 1));
+  for (int i = 0; i < kFrames; ++i)
+    workload().frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F,
+                                                               1.0 / ((1 << kBits) - 1));
   return f;
 }
 
@@ -179,7 +182,9 @@ void BM_SweepEndToEnd(benchmark::State& state, const std::string& method) {
   for (auto _ : state) {
     reset_peak_rss();
     std::vector<cv::Mat> f(kFrames);
-    for (int i = 0; i < kFrames; ++i) w.frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F, 1.0 / ((1 << kBits) - 1));
+    for (int i = 0; i < kFrames; ++i)
+      w.frames16[static_cast<std::size_t>(i)].convertTo(f[static_cast<std::size_t>(i)], CV_32F,
+                                                        1.0 / ((1 << kBits) - 1));
     const auto r = sw::run_sweep(std::move(f), w.focus_distance_m, params_for(method));
     peak = peak_rss_mb();
     state.PauseTiming();
@@ -210,7 +215,8 @@ void BM_StreamingPush(benchmark::State& state) {
     s.push(w.frames16[static_cast<std::size_t>(i)], i);
     ++i;
   }
-  state.counters["fps"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+  state.counters["fps"] =
+      benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
   state.counters["buffers_MB"] = s.bytes_allocated() / 1048576.0;
 }
 
@@ -257,7 +263,8 @@ int write_chart_points(const std::string& path, const std::string& only) {
       {"zhou edge_local_wide=0", {{"edge_local_wide", 0}}},
       {"zhou edge_refine=0 (and both local passes)", {{"edge_refine", 0}}},
       {"zhou index_median=1", {{"index_median", 1}}},
-      {"zhou fill_refine=0 edge_refine=0 index_median=1", {{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}},
+      {"zhou fill_refine=0 edge_refine=0 index_median=1",
+       {{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}},
       {"dog", {{"method", "dog"}}},
       {"dog no median", {{"method", "dog"}, {"dog_median", 1}}},
       {"dog wide window", {{"method", "dog"}, {"dog_aggregate_sigma", 6}}},
@@ -284,20 +291,26 @@ int write_chart_points(const std::string& path, const std::string& only) {
     const Accuracy a = accuracy(r);
     nlohmann::json stages = nlohmann::json::object();
     for (const auto& s : r.report["stages"]) stages[s["name"].get<std::string>()] = s["ms"];
-    points.push_back({{"config", c.name}, {"method", p.method}, {"params", c.params}, {"seconds", best},
-                      {"peak_rss_mb", peak}, {"within1_all", a.within1_all},
-                      {"within1_textured", a.within1_textured}, {"aif_psnr_db", a.psnr_db}, {"stage_ms", stages}});
-    std::printf("%-22s %6.3f s  within±1 all %.3f textured %.3f  PSNR %.2f dB  peak %.0f MB\n", c.name.c_str(), best,
-                a.within1_all, a.within1_textured, a.psnr_db, peak);
+    points.push_back({{"config", c.name},
+                      {"method", p.method},
+                      {"params", c.params},
+                      {"seconds", best},
+                      {"peak_rss_mb", peak},
+                      {"within1_all", a.within1_all},
+                      {"within1_textured", a.within1_textured},
+                      {"aif_psnr_db", a.psnr_db},
+                      {"stage_ms", stages}});
+    std::printf("%-22s %6.3f s  within±1 all %.3f textured %.3f  PSNR %.2f dB  peak %.0f MB\n",
+                c.name.c_str(), best, a.within1_all, a.within1_textured, a.psnr_db, peak);
   }
-  nlohmann::json out = {{"workload", {{"frames", kFrames}, {"width", kSize.width}, {"height", kSize.height}, {"bits", kBits}}},
-                        {"threads", cv::getNumThreads()},
-                        {"load_average_1min", {load_before, load_average()}},
-                        {"points", points}};
+  nlohmann::json out = {
+      {"workload", {{"frames", kFrames}, {"width", kSize.width}, {"height", kSize.height}, {"bits", kBits}}},
+      {"threads", cv::getNumThreads()},
+      {"load_average_1min", {load_before, load_average()}},
+      {"points", points}};
   std::ofstream(path) << out.dump(2) << "\n";
   return 0;
 }
-
 
 }  // namespace
 

@@ -8,7 +8,7 @@
 //   position error:   true mid-exposure position − planned, in frame steps (p50, p99, max)
 //   missed slots:     slots that failed the daemon's own check, quiet and with the other core busy
 // usage: sync_timing [sweeps per strategy, default 3]
-#include <nlohmann/json.hpp>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -17,9 +17,8 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <nlohmann/json.hpp>
 #include <thread>
-
-#include <unistd.h>
 
 #include "psfcam/config/config.hpp"
 #include "psfcam/daemon/sequencer.hpp"
@@ -51,17 +50,29 @@ json small_rig() {
 }
 
 // One sweep; adds its figures.
-void sweep(const std::string& strategy, config::DaemonConfig& cfg, drivers::Rig& rig, daemon::SessionStore& store,
-           Figures& out) {
+void sweep(const std::string& strategy, config::DaemonConfig& cfg, drivers::Rig& rig,
+           daemon::SessionStore& store, Figures& out) {
   daemon::StateMachine state;
   daemon::EventBus events;
   daemon::Counters counters;
   std::atomic<bool> cancel{false};
-  daemon::CaptureContext ctx{cfg, rig, state, store, events, counters, "bench", cancel,
-                             [](double, const std::string&) {}, [](const std::string&) {},
-                             [](const std::string&) { return true; }, nullptr, nullptr};
+  daemon::CaptureContext ctx{cfg,
+                             rig,
+                             state,
+                             store,
+                             events,
+                             counters,
+                             "bench",
+                             cancel,
+                             [](double, const std::string&) {},
+                             [](const std::string&) {},
+                             [](const std::string&) { return true; },
+                             nullptr,
+                             nullptr};
   const auto req = daemon::parse_capture_request(
-      {{"mode", "sweep"}, {"process", false}, {"params", {{"z_min_m", 0.4}, {"frame_rate_hz", 120}, {"sync", strategy}}}});
+      {{"mode", "sweep"},
+       {"process", false},
+       {"params", {{"z_min_m", 0.4}, {"frame_rate_hz", 120}, {"sync", strategy}}}});
   json result;
   try {
     result = daemon::run_capture(req, ctx);
@@ -119,8 +130,9 @@ int main(int argc, char** argv) {
   daemon::SessionStore store(tmp);
   std::printf("## sync timing (sim-voicecoil, 120 fps, %d sweeps per strategy, %u cores)\n\n", repeats,
               std::thread::hardware_concurrency());
-  std::printf("| strategy | trigger→exposure p50 us | p99 us | jitter p99 us | position error p50 steps | p99 | max "
-              "| failed slots quiet | failed slots, other core busy |\n|---|---|---|---|---|---|---|---|---|\n");
+  std::printf(
+      "| strategy | trigger→exposure p50 us | p99 us | jitter p99 us | position error p50 steps | p99 | max "
+      "| failed slots quiet | failed slots, other core busy |\n|---|---|---|---|---|---|---|---|---|\n");
   for (const std::string s : {"controller_master", "camera_master", "host_trigger", "free_run"}) {
     Figures quiet, loaded;
     for (int i = 0; i < repeats; ++i) sweep(s, cfg, rig, store, quiet);
@@ -138,7 +150,8 @@ int main(int argc, char** argv) {
                 quiet.failed, quiet.slots, loaded.failed, loaded.slots);
     std::fflush(stdout);
   }
-  std::printf("\nfree_run's trigger→exposure column is the error of its estimated exposure start (no trigger).\n");
+  std::printf(
+      "\nfree_run's trigger→exposure column is the error of its estimated exposure start (no trigger).\n");
   std::error_code ec;
   fs::remove_all(tmp, ec);
   return 0;

@@ -218,7 +218,7 @@ fs::path write_manifest(const Request& req, const std::vector<fs::path>& session
   for (const auto& s : sessions) list.push_back(s.string());
   write_json(manifest, {{"label", req.label},
                         {"set", req.overrides},
-{"preset", req.overrides.value("preset", "balanced")},
+                        {"preset", req.overrides.value("preset", "balanced")},
                         {"psfcam_version", PSFCAM_VERSION},
                         {"psfcam", own_executable().string()},
                         {"created", utc_now()},
@@ -229,7 +229,7 @@ fs::path write_manifest(const Request& req, const std::vector<fs::path>& session
     write_json(dir / "provenance.json", {{"state", "queued"},
                                          {"label", req.label},
                                          {"set", req.overrides},
-{"preset", req.overrides.value("preset", "balanced")},
+                                         {"preset", req.overrides.value("preset", "balanced")},
                                          {"psfcam_version", PSFCAM_VERSION},
                                          {"queued", utc_now()},
                                          {"manifest", manifest.string()},

@@ -1,14 +1,14 @@
 #include "cli_util.hpp"
 
-#include "psfcam/pipeline/presets.hpp"
-
-#include <CLI/CLI.hpp>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <algorithm>
 #include <cstdio>
 #include <iostream>
 #include <stdexcept>
+
+#include "psfcam/pipeline/presets.hpp"
 
 namespace psfcam::tools {
 
@@ -16,7 +16,8 @@ nlohmann::json parse_set(const std::vector<std::string>& pairs) {
   nlohmann::json out = nlohmann::json::object();
   for (const auto& kv : pairs) {
     const auto eq = kv.find('=');
-    if (eq == std::string::npos || eq == 0) throw std::invalid_argument("--set " + kv + ": expected key=value");
+    if (eq == std::string::npos || eq == 0)
+      throw std::invalid_argument("--set " + kv + ": expected key=value");
     const std::string key = kv.substr(0, eq), text = kv.substr(eq + 1);
     nlohmann::json value = nlohmann::json::parse(text, nullptr, false);
     if (value.is_discarded()) value = text;
@@ -60,7 +61,8 @@ void ProgressBar::update(double fraction, const std::string& label) {
   const int width = 30, filled = static_cast<int>(fraction * width + 0.5);
   std::string bar(static_cast<std::size_t>(filled), '#');
   bar.append(static_cast<std::size_t>(width - filled), '.');
-  std::fprintf(stderr, "\r[%s] %3d %%  %-30.30s", bar.c_str(), static_cast<int>(fraction * 100 + 0.5), label.c_str());
+  std::fprintf(stderr, "\r[%s] %3d %%  %-30.30s", bar.c_str(), static_cast<int>(fraction * 100 + 0.5),
+               label.c_str());
   std::fflush(stderr);
   drawn_ = true;
 }

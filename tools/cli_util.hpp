@@ -2,7 +2,6 @@
 // Helpers shared by psfcam subcommands: --set k=v parsing, progress bar, printing.
 
 #include <nlohmann/json.hpp>
-
 #include <string>
 #include <vector>
 

@@ -5,7 +5,6 @@
 #include <iomanip>
 #include <iostream>
 #include <memory>
-
 #include <nlohmann/json.hpp>
 
 #include "cli_util.hpp"
@@ -51,9 +50,15 @@ int report_error(const char* cmd, const std::exception& e, const GlobalOptions& 
 }
 
 void evaluate(const EvaluateArgs& a, const GlobalOptions& opts, int& exit_code) {
-  nlohmann::json params = {{"patterns", a.patterns}, {"sigma", a.sigma},     {"blur_px", a.blur_px},
-                           {"grid", a.grid},         {"noise_model", a.noise_model}, {"lcos", a.lcos},
-                           {"pair", a.pair},         {"pair_blur_px", a.pair_blur_px}, {"slices", a.slices}};
+  nlohmann::json params = {{"patterns", a.patterns},
+                           {"sigma", a.sigma},
+                           {"blur_px", a.blur_px},
+                           {"grid", a.grid},
+                           {"noise_model", a.noise_model},
+                           {"lcos", a.lcos},
+                           {"pair", a.pair},
+                           {"pair_blur_px", a.pair_blur_px},
+                           {"slices", a.slices}};
   try {
     const nlohmann::json r = pipeline::evaluate_apertures(params);
     if (opts.json) {
@@ -62,14 +67,15 @@ void evaluate(const EvaluateArgs& a, const GlobalOptions& opts, int& exit_code) 
       std::cout << "R (eq 3.15, mean over frequencies) at blur " << a.blur_px << " px, sigma " << a.sigma
                 << ", noise model " << a.noise_model << (a.lcos ? ", LCoS" : "") << "\n";
       std::cout << std::left << std::setw(22) << "pattern" << std::setw(8) << "size" << std::setw(14) << "R"
-                << std::setw(12) << "rmse" << "open\n";
+                << std::setw(12) << "rmse"
+                << "open\n";
       for (const auto& x : r["results"])
         std::cout << std::setw(22) << x["id"].get<std::string>() << std::setw(8) << x["size"].get<int>()
                   << std::setw(14) << x["R"].get<double>() << std::setw(12) << x["rmse"].get<double>()
                   << x["open_fraction"].get<double>() << "\n";
       if (r.contains("pair"))
-        std::cout << "pair R (eq 4.9, larger is better) at d* = " << a.pair_blur_px << " px: "
-                  << r["pair"]["R"].get<double>() << "\n";
+        std::cout << "pair R (eq 4.9, larger is better) at d* = " << a.pair_blur_px
+                  << " px: " << r["pair"]["R"].get<double>() << "\n";
     }
     exit_code = kExitOk;
   } catch (const std::exception& e) {
@@ -107,11 +113,12 @@ void optimize(const OptimizeArgs& a, const GlobalOptions& opts, int& exit_code) 
     if (opts.json) {
       std::cout << r.dump() << "\n";
     } else {
-      std::cout << (a.pair ? "pair" : "single") << " aperture for sigma " << a.sigma << ": R = " << r["R"].get<double>()
-                << " after " << r["evaluations"].get<long>() << " evaluations in " << r["seconds"].get<double>()
-                << " s";
+      std::cout << (a.pair ? "pair" : "single") << " aperture for sigma " << a.sigma
+                << ": R = " << r["R"].get<double>() << " after " << r["evaluations"].get<long>()
+                << " evaluations in " << r["seconds"].get<double>() << " s";
       if (r.contains("R_circular")) std::cout << " (circular: " << r["R_circular"].get<double>() << ")";
-      if (r.contains("R_circular_pair_1_5")) std::cout << " (circular pair 1.5: " << r["R_circular_pair_1_5"].get<double>() << ")";
+      if (r.contains("R_circular_pair_1_5"))
+        std::cout << " (circular pair 1.5: " << r["R_circular_pair_1_5"].get<double>() << ")";
       std::cout << "\n";
       if (r.contains("files"))
         for (const auto& f : r["files"]) std::cout << "  wrote " << f.get<std::string>() << "\n";
@@ -124,11 +131,15 @@ void optimize(const OptimizeArgs& a, const GlobalOptions& opts, int& exit_code) 
   std::signal(SIGINT, previous);
 }
 
-const CommandRegistrar kEvaluate("aperture evaluate", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
+const CommandRegistrar kEvaluate("aperture evaluate", [](CLI::App& parent, const GlobalOptions& opts,
+                                                         int& exit_code) {
   auto a = std::make_shared<EvaluateArgs>();
-  CLI::App* sub = parent.add_subcommand("evaluate", "aperture quality R(K, sigma), eq 3.15 (and the pair criterion, eq 4.9)");
+  CLI::App* sub = parent.add_subcommand(
+      "evaluate", "aperture quality R(K, sigma), eq 3.15 (and the pair criterion, eq 4.9)");
   sub->add_option("patterns", a->patterns,
-                  "circular, circular:R, gaussian, gaussian:W, open, levin2007, veeraraghavan2007, or .png/.json files")->required();
+                  "circular, circular:R, gaussian, gaussian:W, open, levin2007, veeraraghavan2007, or "
+                  ".png/.json files")
+      ->required();
   sub->add_option("--sigma", a->sigma, "noise std, image range 0..1")->capture_default_str();
   sub->add_option("--blur-px", a->blur_px, "evaluation blur size (px)")->capture_default_str();
   sub->add_option("--grid", a->grid, "frequency grid size")->capture_default_str();
@@ -140,18 +151,22 @@ const CommandRegistrar kEvaluate("aperture evaluate", [](CLI::App& parent, const
   sub->callback([a, &opts, &exit_code] { evaluate(*a, opts, exit_code); });
 });
 
-const CommandRegistrar kOptimize("aperture optimize", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
+const CommandRegistrar kOptimize("aperture optimize", [](CLI::App& parent, const GlobalOptions& opts,
+                                                         int& exit_code) {
   auto a = std::make_shared<OptimizeArgs>();
-  CLI::App* sub = parent.add_subcommand("optimize", "genetic aperture search (Table 3.1); --pair: coded pair for DFD");
+  CLI::App* sub =
+      parent.add_subcommand("optimize", "genetic aperture search (Table 3.1); --pair: coded pair for DFD");
   sub->add_option("--sigma", a->sigma, "noise std the aperture is optimised for")->required();
   sub->add_flag("--pair", a->pair, "optimise an aperture pair (11x11 GA, then gradient refinement to 33x33)");
   sub->add_option("--out,-o", a->out, "output file (writes FILE.json and FILE.png; pairs FILE-A/-B)");
-  sub->add_option("--seed", a->seed, "random seed (results are deterministic for a seed)")->capture_default_str();
+  sub->add_option("--seed", a->seed, "random seed (results are deterministic for a seed)")
+      ->capture_default_str();
   sub->add_option("--threads", a->threads, "evaluation threads")->capture_default_str();
-  sub->add_option("--set", a->sets,
-                  "k=v: population, keep, crossover, mutation, generations, grid_n, blur_px, grid, noise_model, "
-                  "lcos, refine_grids, refine_iterations, pair_blur_px, search (genetic | random_linear | random: "
-                  "baselines at the same budget), patience (repeatable)");
+  sub->add_option(
+      "--set", a->sets,
+      "k=v: population, keep, crossover, mutation, generations, grid_n, blur_px, grid, noise_model, "
+      "lcos, refine_grids, refine_iterations, pair_blur_px, search (genetic | random_linear | random: "
+      "baselines at the same budget), patience (repeatable)");
   sub->callback([a, &opts, &exit_code] { optimize(*a, opts, exit_code); });
 });
 

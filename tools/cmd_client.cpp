@@ -24,7 +24,9 @@ int with_client(const GlobalOptions& opts, F&& body) {
     return kExitConnection;
   } catch (const proto::RpcError& e) {
     if (opts.json) {
-      std::cout << json{{"error", {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}}}}.dump(2)
+      std::cout << json{{"error",
+                         {{"code", static_cast<int>(e.code())}, {"message", e.what()}, {"data", e.data()}}}}
+                       .dump(2)
                 << "\n";
     } else {
       std::cerr << "psfcam: daemon error " << static_cast<int>(e.code()) << " (" << proto::to_string(e.code())
@@ -38,14 +40,16 @@ int with_client(const GlobalOptions& opts, F&& body) {
 }
 
 void print(const GlobalOptions& opts, const json& j, const std::function<void()>& human) {
-  if (opts.json) std::cout << j.dump(2) << "\n";
-  else human();
+  if (opts.json)
+    std::cout << j.dump(2) << "\n";
+  else
+    human();
 }
 
 std::string fmt_value(const json& v) { return v.is_string() ? v.get<std::string>() : v.dump(); }
 
-json capture_request(const std::string& mode, const std::vector<std::string>& sets, const std::string& overflow,
-                     bool no_process, const std::string& preset = "") {
+json capture_request(const std::string& mode, const std::vector<std::string>& sets,
+                     const std::string& overflow, bool no_process, const std::string& preset = "") {
   json req{{"mode", mode}, {"params", parse_set(sets)}};
   if (!overflow.empty()) req["overflow"] = overflow;
   if (!preset.empty()) req["preset"] = preset;
@@ -54,18 +58,21 @@ json capture_request(const std::string& mode, const std::vector<std::string>& se
 }
 
 void print_plan(const json& plan) {
-  std::cout << "mode " << plan["mode"].get<std::string>() << ": " << plan["frame_count"] << " frame(s), about "
-            << plan["estimated_time_s"].get<double>() << " s, " << (plan["feasible"].get<bool>() ? "feasible" : "NOT feasible")
-            << "\n";
-  for (const auto& v : plan["violations"]) std::cout << "  limit " << fmt_value(v["limit"]) << ": " << fmt_value(v["message"]) << "\n";
+  std::cout << "mode " << plan["mode"].get<std::string>() << ": " << plan["frame_count"]
+            << " frame(s), about " << plan["estimated_time_s"].get<double>() << " s, "
+            << (plan["feasible"].get<bool>() ? "feasible" : "NOT feasible") << "\n";
+  for (const auto& v : plan["violations"])
+    std::cout << "  limit " << fmt_value(v["limit"]) << ": " << fmt_value(v["message"]) << "\n";
   for (const auto& s : plan["suggestions"]) std::cout << "  suggestion: " << fmt_value(s) << "\n";
   if (plan.contains("derived"))
-    for (const auto& [k, v] : plan["derived"].items()) std::cout << "  " << k << " = " << fmt_value(v) << "\n";
+    for (const auto& [k, v] : plan["derived"].items())
+      std::cout << "  " << k << " = " << fmt_value(v) << "\n";
   for (const auto& f : plan["frames"]) {
     std::cout << "  frame " << f["index"] << "  t=" << fmt_value(f.value("time_s", json())) << " s";
     if (f.contains("actuator_mm")) std::cout << "  actuator=" << f["actuator_mm"] << " mm";
     if (f.contains("focus_distance_m")) std::cout << "  focus=" << fmt_value(f["focus_distance_m"]) << " m";
-    if (!f.value("aperture_pattern", json()).is_null()) std::cout << "  pattern=" << fmt_value(f["aperture_pattern"]);
+    if (!f.value("aperture_pattern", json()).is_null())
+      std::cout << "  pattern=" << fmt_value(f["aperture_pattern"]);
     if (f.value("diffuser_in", false)) std::cout << "  diffuser in";
     std::cout << "\n";
   }
@@ -103,7 +110,8 @@ int report_job(const json& st, const GlobalOptions& opts) {
     if (st["result"].is_object() && st["result"].contains("path"))
       std::cout << "folder " << st["result"]["path"].get<std::string>() << "\n";
     if (!st["error"].is_null()) std::cout << "error: " << st["error"]["message"].get<std::string>() << "\n";
-    if (st["result"].is_object() && st["result"].contains("pipeline") && st["result"]["pipeline"].contains("error"))
+    if (st["result"].is_object() && st["result"].contains("pipeline") &&
+        st["result"]["pipeline"].contains("error"))
       std::cout << "pipeline: " << st["result"]["pipeline"]["error"]["message"].get<std::string>() << "\n";
   });
   return st["state"] == "done" ? kExitOk : kExitDaemonError;
@@ -124,19 +132,23 @@ const CommandRegistrar status_cmd("status", [](CLI::App& app, const GlobalOption
       const json s = c.call("system.status");
       print(opts, s, [&] {
         std::cout << "state    " << s["state"].get<std::string>();
-        if (!s["state_reason"].get<std::string>().empty()) std::cout << " (" << s["state_reason"].get<std::string>() << ")";
-        std::cout << "\nrig      " << s["rig"].get<std::string>() << "\nuptime   " << static_cast<int>(s["uptime_s"].get<double>())
-                  << " s\nclients  " << s["clients"] << "\ndisk     " << static_cast<int>(s["free_disk_mb"].get<double>())
-                  << " MiB free in " << s["data_dir"].get<std::string>() << "\n";
+        if (!s["state_reason"].get<std::string>().empty())
+          std::cout << " (" << s["state_reason"].get<std::string>() << ")";
+        std::cout << "\nrig      " << s["rig"].get<std::string>() << "\nuptime   "
+                  << static_cast<int>(s["uptime_s"].get<double>()) << " s\nclients  " << s["clients"]
+                  << "\ndisk     " << static_cast<int>(s["free_disk_mb"].get<double>()) << " MiB free in "
+                  << s["data_dir"].get<std::string>() << "\n";
         for (const auto& [n, d] : s["devices"].items())
-          std::cout << "device   " << n << " (" << d["kind"].get<std::string>() << ", " << d["backend"].get<std::string>()
-                    << ") " << (d["connected"].get<bool>() ? "connected" : "NOT CONNECTED") << "\n";
+          std::cout << "device   " << n << " (" << d["kind"].get<std::string>() << ", "
+                    << d["backend"].get<std::string>() << ") "
+                    << (d["connected"].get<bool>() ? "connected" : "NOT CONNECTED") << "\n";
         std::cout << "counters";
         for (const auto& [k, v] : s["counters"].items()) std::cout << " " << k << "=" << v;
         std::cout << "\n";
         for (const auto& j : s["jobs"])
           std::cout << "job      " << j["id"].get<std::string>() << " " << j["kind"].get<std::string>() << " "
-                    << j["state"].get<std::string>() << " " << static_cast<int>(j["progress"].get<double>() * 100) << " %\n";
+                    << j["state"].get<std::string>() << " "
+                    << static_cast<int>(j["progress"].get<double>() * 100) << " %\n";
       });
       return kExitOk;
     });
@@ -175,14 +187,16 @@ const CommandRegistrar capture_cmd("capture", [](CLI::App& app, const GlobalOpti
   auto a = std::make_shared<CaptureArgs>();
   sub->add_option("mode", a->mode, "sweep, coded_pair, coded_single, diffusion_pair")->required();
   sub->add_option("--set", a->sets, "mode parameter key=value (repeatable)");
-  sub->add_option("--overflow", a->overflow, "fail or drop (default drop)")->check(CLI::IsMember({"fail", "drop"}));
+  sub->add_option("--overflow", a->overflow, "fail or drop (default drop)")
+      ->check(CLI::IsMember({"fail", "drop"}));
   sub->add_flag("--no-process", a->no_process, "do not run the pipeline after the capture");
   add_preset_option(sub, a->preset);
   sub->add_flag("--wait", a->wait, "wait for the job, with a progress bar");
   sub->callback([&opts, &rc, a] {
     rc = with_client(opts, [&](proto::Client& c) -> int {
       if (a->wait) c.call("events.subscribe", {{"events", {"progress", "warning", "done"}}});
-      const json r = c.call("capture.start", capture_request(a->mode, a->sets, a->overflow, a->no_process, a->preset));
+      const json r =
+          c.call("capture.start", capture_request(a->mode, a->sets, a->overflow, a->no_process, a->preset));
       if (!a->wait) {
         print(opts, r, [&] {
           std::cout << "job " << r["job"].get<std::string>() << "\n";
@@ -200,7 +214,11 @@ const CommandRegistrar abort_cmd("abort", [](CLI::App& app, const GlobalOptions&
   sub->callback([&opts, &rc] {
     rc = with_client(opts, [&](proto::Client& c) -> int {
       const json r = c.call("capture.abort");
-      print(opts, r, [&] { std::cout << (r["aborted"].get<bool>() ? "aborted " + r["job"].get<std::string>() : "no capture running") << "\n"; });
+      print(opts, r, [&] {
+        std::cout << (r["aborted"].get<bool>() ? "aborted " + r["job"].get<std::string>()
+                                               : "no capture running")
+                  << "\n";
+      });
       return kExitOk;
     });
   });
@@ -229,8 +247,8 @@ const CommandRegistrar jobs_cmd("jobs", [](CLI::App& app, const GlobalOptions& o
         const json r = c.call("job.list");
         print(opts, r, [&] {
           for (const auto& j : r)
-            std::cout << j["id"].get<std::string>() << "  " << j["kind"].get<std::string>() << "  " << j["state"].get<std::string>()
-                      << "  " << fmt_value(j["session"]) << "\n";
+            std::cout << j["id"].get<std::string>() << "  " << j["kind"].get<std::string>() << "  "
+                      << j["state"].get<std::string>() << "  " << fmt_value(j["session"]) << "\n";
         });
         return kExitOk;
       }
@@ -256,8 +274,8 @@ const CommandRegistrar sessions_cmd("sessions", [](CLI::App& app, const GlobalOp
       const json r = c.call("session.list");
       print(opts, r, [&] {
         for (const auto& s : r)
-          std::cout << s["session"].get<std::string>() << "  " << s["status"].get<std::string>() << "  " << s["frames"]
-                    << " frames  " << s["bytes"] << " bytes\n";
+          std::cout << s["session"].get<std::string>() << "  " << s["status"].get<std::string>() << "  "
+                    << s["frames"] << " frames  " << s["bytes"] << " bytes\n";
       });
       return kExitOk;
     });
@@ -281,7 +299,9 @@ const CommandRegistrar get_cmd("get", [](CLI::App& app, const GlobalOptions& opt
       ProgressBar bar(!opts.quiet && !opts.json);
       std::uint64_t offset = 0, size = 0;
       for (;;) {
-        const json r = c.call("session.read", {{"session", (*args)[0]}, {"file", (*args)[1]}, {"offset", offset}, {"length", 262144}});
+        const json r =
+            c.call("session.read",
+                   {{"session", (*args)[0]}, {"file", (*args)[1]}, {"offset", offset}, {"length", 262144}});
         const std::string data = proto::base64_decode(r["data"].get<std::string>());
         out.write(data.data(), static_cast<std::streamsize>(data.size()));
         offset += data.size();
@@ -296,7 +316,8 @@ const CommandRegistrar get_cmd("get", [](CLI::App& app, const GlobalOptions& opt
       }
       std::rename(tmp.c_str(), (*args)[2].c_str());
       bar.finish();
-      print(opts, json{{"bytes", offset}, {"dest", (*args)[2]}}, [&] { std::cout << offset << " bytes -> " << (*args)[2] << "\n"; });
+      print(opts, json{{"bytes", offset}, {"dest", (*args)[2]}},
+            [&] { std::cout << offset << " bytes -> " << (*args)[2] << "\n"; });
       return kExitOk;
     });
   });
@@ -305,7 +326,9 @@ const CommandRegistrar get_cmd("get", [](CLI::App& app, const GlobalOptions& opt
 const CommandRegistrar raw_cmd("raw", [](CLI::App& app, const GlobalOptions& opts, int& rc) {
   auto* sub = app.add_subcommand("raw", "send one JSON-RPC request line as given and print the reply");
   auto line = std::make_shared<std::string>();
-  sub->add_option("json", *line, "the request, e.g. '{\"jsonrpc\":\"2.0\",\"id\":1,\"method\":\"system.status\"}'")->required();
+  sub->add_option("json", *line,
+                  "the request, e.g. '{\"jsonrpc\":\"2.0\",\"id\":1,\"method\":\"system.status\"}'")
+      ->required();
   sub->callback([&opts, &rc, line] {
     rc = with_client(opts, [&](proto::Client& c) -> int {
       const std::string reply = c.call_raw(*line);

@@ -6,10 +6,9 @@
 #include <iomanip>
 #include <iostream>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <numbers>
 #include <sstream>
-
-#include <nlohmann/json.hpp>
 
 #include "commands.hpp"
 #include "psfcam/optics/diffuser.hpp"
@@ -27,7 +26,8 @@ struct DesignArgs {
 // "225x150", "225×150", "225X150" → {225, 150}
 bool parse_fov(std::string text, double& w, double& h) {
   for (const std::string sep : {"\xC3\x97", "X", "*"}) {
-    for (std::size_t p = text.find(sep); p != std::string::npos; p = text.find(sep)) text.replace(p, sep.size(), "x");
+    for (std::size_t p = text.find(sep); p != std::string::npos; p = text.find(sep))
+      text.replace(p, sep.size(), "x");
   }
   const auto x = text.find('x');
   if (x == std::string::npos) return false;
@@ -50,7 +50,8 @@ void run(const DesignArgs& a, const GlobalOptions& opts, int& exit_code) {
       throw std::invalid_argument("--fov: expected WIDTHxHEIGHT in mm, e.g. 225x150");
     }
     if (!(a.distance_mm > 0)) throw std::invalid_argument("--distance: expected a positive distance in mm");
-    if (!(a.precision > 0)) throw std::invalid_argument("--precision: expected a positive sensitivity in px/mm");
+    if (!(a.precision > 0))
+      throw std::invalid_argument("--precision: expected a positive sensitivity in px/mm");
     req.object_distance_mm = a.distance_mm;
     req.precision_px_per_mm = a.precision;
     std::string sensor_from = "thesis Table 5.1: Canon EOS 20D, 22.5 x 15 mm, 8 um pixels";
@@ -79,34 +80,44 @@ void run(const DesignArgs& a, const GlobalOptions& opts, int& exit_code) {
     const optics::DfdiffDesign d = optics::design_dfdiff(req);
     const double theta_deg = d.dfdiff_angle_rad * 180.0 / std::numbers::pi;
     nlohmann::json out = {
-        {"request", {{"fov_mm", {req.fov_width_mm, req.fov_height_mm}}, {"distance_mm", req.object_distance_mm},
-                     {"precision_px_per_mm", req.precision_px_per_mm}}},
-        {"sensor", {{"width_mm", req.sensor_width_mm}, {"height_mm", req.sensor_height_mm},
-                    {"pixel_pitch_mm", req.pixel_pitch_mm}, {"from", sensor_from}}},
+        {"request",
+         {{"fov_mm", {req.fov_width_mm, req.fov_height_mm}},
+          {"distance_mm", req.object_distance_mm},
+          {"precision_px_per_mm", req.precision_px_per_mm}}},
+        {"sensor",
+         {{"width_mm", req.sensor_width_mm},
+          {"height_mm", req.sensor_height_mm},
+          {"pixel_pitch_mm", req.pixel_pitch_mm},
+          {"from", sensor_from}}},
         {"magnification", d.magnification},
         {"dfd", {{"efl_mm", d.efl_mm}, {"f_number", d.dfd_f_number}, {"aperture_mm", d.dfd_aperture_mm}}},
-        {"dfdiff", {{"angle_deg", theta_deg},
-                    {"angle_convention", "pillbox half-angle / Gaussian scatter std (small-angle S = m*2*tan(theta))"},
-                    {"gaussian_fwhm_deg", theta_deg * optics::kGaussianFwhmPerStd},
-                    {"virtual_f_number", d.dfdiff_virtual_f_number},
-                    {"any_lens_with_efl_mm", d.efl_mm}}},
+        {"dfdiff",
+         {{"angle_deg", theta_deg},
+          {"angle_convention", "pillbox half-angle / Gaussian scatter std (small-angle S = m*2*tan(theta))"},
+          {"gaussian_fwhm_deg", theta_deg * optics::kGaussianFwhmPerStd},
+          {"virtual_f_number", d.dfdiff_virtual_f_number},
+          {"any_lens_with_efl_mm", d.efl_mm}}},
         {"relations", "S = m*D/U (DFD, eq 5.1); S = m*2*tan(theta) (DFDiff, eq 5.10); EFL = m*U"}};
     if (!rig_lens.is_null()) {
       const double f = rig_lens["focal_length_mm"].get<double>();
       const double n = rig_lens["f_number"].get<double>();
       const double m_rig = f / a.distance_mm;
       const double s_rig = optics::dfd_depth_sensitivity(f / n, m_rig, a.distance_mm) / req.pixel_pitch_mm;
-      out["rig_lens"] = {{"focal_length_mm", f}, {"f_number", n}, {"dfd_precision_px_per_mm", s_rig},
+      out["rig_lens"] = {{"focal_length_mm", f},
+                         {"f_number", n},
+                         {"dfd_precision_px_per_mm", s_rig},
                          {"meets_precision_with_dfd", s_rig >= a.precision}};
     }
     if (opts.json) {
       std::cout << out.dump() << "\n";
     } else {
       std::cout << std::fixed << std::setprecision(3);
-      std::cout << "FOV " << req.fov_width_mm << " x " << req.fov_height_mm << " mm at " << req.object_distance_mm
-                << " mm, precision " << req.precision_px_per_mm << " px/mm (sensor: " << sensor_from << ")\n";
+      std::cout << "FOV " << req.fov_width_mm << " x " << req.fov_height_mm << " mm at "
+                << req.object_distance_mm << " mm, precision " << req.precision_px_per_mm
+                << " px/mm (sensor: " << sensor_from << ")\n";
       std::cout << "  magnification m = " << d.magnification << ", EFL = " << d.efl_mm << " mm\n";
-      std::cout << "  DFD needs:    F/" << d.dfd_f_number << " (aperture D = " << d.dfd_aperture_mm << " mm)\n";
+      std::cout << "  DFD needs:    F/" << d.dfd_f_number << " (aperture D = " << d.dfd_aperture_mm
+                << " mm)\n";
       std::cout << "  DFDiff needs: diffuser theta = " << theta_deg << " deg (Gaussian FWHM "
                 << theta_deg * optics::kGaussianFwhmPerStd << " deg) with any lens of that EFL"
                 << " (virtual F/" << d.dfdiff_virtual_f_number << ")\n";
@@ -127,13 +138,15 @@ void run(const DesignArgs& a, const GlobalOptions& opts, int& exit_code) {
   }
 }
 
-const CommandRegistrar kDesignDfdiff("design dfdiff", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
+const CommandRegistrar kDesignDfdiff("design dfdiff", [](CLI::App& parent, const GlobalOptions& opts,
+                                                         int& exit_code) {
   auto a = std::make_shared<DesignArgs>();
   CLI::App* sub = parent.add_subcommand(
       "dfdiff", "lens a DFD system needs vs diffuser angle depth from diffusion needs (thesis Table 5.1)");
   sub->add_option("--fov", a->fov, "object size to cover, WIDTHxHEIGHT mm (e.g. 225x150)")->required();
   sub->add_option("--distance", a->distance_mm, "object distance U (mm)")->required();
-  sub->add_option("--precision", a->precision, "wanted depth sensitivity (px of blur per mm of depth)")->required();
+  sub->add_option("--precision", a->precision, "wanted depth sensitivity (px of blur per mm of depth)")
+      ->required();
   sub->add_option("--rig", a->rig, "rig profile JSON: its sensor instead of the thesis's Canon 20D");
   sub->callback([a, &opts, &exit_code] { run(*a, opts, exit_code); });
 });

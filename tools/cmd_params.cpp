@@ -2,9 +2,8 @@
 // values, meaning) — the markdown table of its README, or with --json the schema fragment.
 #include <iostream>
 #include <memory>
-#include <string>
-
 #include <nlohmann/json.hpp>
+#include <string>
 
 #include "commands.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
@@ -14,7 +13,8 @@ namespace {
 
 const CommandRegistrar kParams("params", [](CLI::App& app, const GlobalOptions& opts, int& exit_code) {
   auto mode = std::make_shared<std::string>();
-  CLI::App* cmd = app.add_subcommand("params", "a mode's parameters (--set k=v): default, unit, allowed values, meaning");
+  CLI::App* cmd =
+      app.add_subcommand("params", "a mode's parameters (--set k=v): default, unit, allowed values, meaning");
   cmd->add_option("mode", *mode, "pipeline mode")->required()->check(CLI::IsMember({"sweep"}));
   cmd->callback([mode, &opts, &exit_code] {
     const auto& table = pipeline::sweep::sweep_param_table();

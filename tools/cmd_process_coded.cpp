@@ -1,5 +1,6 @@
 // `psfcam process coded-pair --input A.tif B.tif --apertures PA PB --blur-range MIN:MAX [--sigma S]
-// [--rig RIG.json [--set focus_distance_m=ZA [--set focus_distance_b_m=ZB]]] --out DIR` and `psfcam process coded-single --input IMG --aperture P
+// [--rig RIG.json [--set focus_distance_m=ZA [--set focus_distance_b_m=ZB]]] --out DIR` and `psfcam process
+// coded-single --input IMG --aperture P
 // (--blur-px B | --blur-range MIN:MAX) --out DIR`: the coded-aperture pipelines on files. A session
 // folder may be given as the single --input instead (its meta.json names the patterns).
 #include <atomic>
@@ -7,7 +8,6 @@
 #include <fstream>
 #include <iostream>
 #include <memory>
-
 #include <nlohmann/json.hpp>
 
 #include "cli_util.hpp"
@@ -92,8 +92,9 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
     } else {
       const std::size_t need = pair ? 2 : 1;
       if (a.inputs.size() != need || a.apertures.size() != need)
-        throw pipeline::PipelineError("params.input", std::string("expected ") + (pair ? "two images and two apertures"
-                                                                                          : "one image and one aperture"));
+        throw pipeline::PipelineError(
+            "params.input", std::string("expected ") +
+                                (pair ? "two images and two apertures" : "one image and one aperture"));
       pipeline::coded::CodedRunContext ctx;
       ctx.params = params;
       if (!a.rig.empty()) {
@@ -104,11 +105,14 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
         } catch (const std::exception& e) {
           throw pipeline::PipelineError("--rig", std::string("not valid JSON: ") + e.what());
         }
-        if (params.contains("focus_distance_m")) ctx.focus_distance_m = params["focus_distance_m"].get<double>();
+        if (params.contains("focus_distance_m"))
+          ctx.focus_distance_m = params["focus_distance_m"].get<double>();
         // B focused elsewhere (two focal planes): its blur follows from A's through the rig's lens
-        if (params.contains("focus_distance_b_m")) ctx.focus_distance_b_m = params["focus_distance_b_m"].get<double>();
+        if (params.contains("focus_distance_b_m"))
+          ctx.focus_distance_b_m = params["focus_distance_b_m"].get<double>();
       }
-      const nlohmann::json meta = ctx.rig.is_object() ? nlohmann::json{{"rig", ctx.rig}} : nlohmann::json::object();
+      const nlohmann::json meta =
+          ctx.rig.is_object() ? nlohmann::json{{"rig", ctx.rig}} : nlohmann::json::object();
       ctx.sigma = pipeline::coded::frame_sigma(params, meta, params.value("gain_db", 0.0), &ctx.sigma_source);
       ctx.light_model = {{"device", a.lcos ? "lcos" : "photomask"}};
       ctx.progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
@@ -117,19 +121,20 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
         report = pipeline::coded::run_coded_pair(input_from(a.inputs[0], a.apertures[0], a.lcos),
                                                  input_from(a.inputs[1], a.apertures[1], a.lcos), ctx, a.out);
       else
-        report = pipeline::coded::run_coded_single(input_from(a.inputs[0], a.apertures[0], a.lcos), ctx, a.out);
+        report =
+            pipeline::coded::run_coded_single(input_from(a.inputs[0], a.apertures[0], a.lcos), ctx, a.out);
     }
     bar.finish();
     if (opts.json) {
       std::cout << report.dump() << "\n";
     } else if (pair) {
       std::cout << "coded pair: " << report["hypotheses_used"] << " blur hypotheses, mean confidence "
-                << report["confidence_mean"].get<double>() << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out
-                << "\n";
+                << report["confidence_mean"].get<double>() << ", " << report["total_ms"].get<double>() / 1e3
+                << " s → " << a.out << "\n";
     } else {
-      std::cout << "coded single: blur " << report["blur_px"].get<double>() << " px (" << report["blur_source"].get<std::string>()
-                << "), " << report["method"].get<std::string>() << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out
-                << "\n";
+      std::cout << "coded single: blur " << report["blur_px"].get<double>() << " px ("
+                << report["blur_source"].get<std::string>() << "), " << report["method"].get<std::string>()
+                << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out << "\n";
     }
     warn_regime(report, "psfcam process coded");
     exit_code = kExitOk;
@@ -137,7 +142,8 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
     bar.finish();
     if (opts.json) std::cout << nlohmann::json{{"error", e.what()}, {"field", e.field()}}.dump() << "\n";
     std::cerr << "psfcam " << cmd << ": " << e.field() << ": " << e.what() << "\n";
-    exit_code = e.field().rfind("params", 0) == 0 || e.field().rfind("--", 0) == 0 ? kExitUsage : kExitFailure;
+    exit_code =
+        e.field().rfind("params", 0) == 0 || e.field().rfind("--", 0) == 0 ? kExitUsage : kExitFailure;
   } catch (const std::invalid_argument& e) {
     bar.finish();
     std::cerr << "psfcam " << cmd << ": " << e.what() << "\n";
@@ -152,27 +158,33 @@ void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_cod
 
 void add_common(CLI::App* sub, CodedArgs& a) {
   sub->add_option("--out,-o", a.out, "output folder (created)")->required();
-  sub->add_option("--sigma", a.sigma, "noise std of the (first) image, 0..1 range; default: from the rig's gain table");
+  sub->add_option("--sigma", a.sigma,
+                  "noise std of the (first) image, 0..1 range; default: from the rig's gain table");
   sub->add_option("--rig", a.rig, "rig profile JSON (lens → depth.tif, noise table)");
   sub->add_flag("--lcos", a.lcos, "the patterns were shown on the LCoS (fill factor 0.92, contrast 221:1)");
   sub->add_option("--set", a.sets, "parameter k=v (see pipeline/README_coded.md; repeatable)");
   add_preset_option(sub, a.preset);
 }
 
-const CommandRegistrar kPair("process coded-pair", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
+const CommandRegistrar kPair("process coded-pair", [](CLI::App& parent, const GlobalOptions& opts,
+                                                      int& exit_code) {
   auto a = std::make_shared<CodedArgs>();
   CLI::App* sub = parent.add_subcommand(
       "coded-pair", "coded aperture pair DFD: blur/depth, all-in-focus, confidence (docs/methods.md §3)");
-  sub->add_option("--input,-i", a->inputs, "images A and B (or one session folder)")->required()->expected(1, 2);
+  sub->add_option("--input,-i", a->inputs, "images A and B (or one session folder)")
+      ->required()
+      ->expected(1, 2);
   sub->add_option("--apertures", a->apertures, "patterns of A and B (names or .png/.json)")->expected(0, 2);
   sub->add_option("--blur-range", a->blur_range, "scene blur range MIN:MAX in px (signed)");
   add_common(sub, *a);
   sub->callback([a, &opts, &exit_code] { run(*a, true, opts, exit_code); });
 });
 
-const CommandRegistrar kSingle("process coded-single", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
+const CommandRegistrar kSingle("process coded-single", [](CLI::App& parent, const GlobalOptions& opts,
+                                                          int& exit_code) {
   auto a = std::make_shared<CodedArgs>();
-  CLI::App* sub = parent.add_subcommand("coded-single", "coded aperture deblurring (Wiener with the 1/f prior, eq 3.12)");
+  CLI::App* sub =
+      parent.add_subcommand("coded-single", "coded aperture deblurring (Wiener with the 1/f prior, eq 3.12)");
   sub->add_option("--input,-i", a->inputs, "image (or one session folder)")->required()->expected(1);
   sub->add_option("--aperture", a->apertures, "pattern (name or .png/.json)")->expected(0, 1);
   sub->add_option("--blur-px", a->blur_px, "known blur size (px, signed)");

@@ -9,7 +9,6 @@
 #include <fstream>
 #include <iostream>
 #include <memory>
-
 #include <nlohmann/json.hpp>
 
 #include "cli_util.hpp"
@@ -39,7 +38,8 @@ cv::Mat load_frame(const std::string& path, const char* field) {
   if (!std::filesystem::exists(path)) throw pipeline::PipelineError(field, "no such file: " + path);
   try {
     const std::string ext = std::filesystem::path(path).extension().string();
-    if (ext == ".tif" || ext == ".tiff" || ext == ".TIF" || ext == ".TIFF") return imageio::read_tiff(path).at(0);
+    if (ext == ".tif" || ext == ".tiff" || ext == ".TIF" || ext == ".TIFF")
+      return imageio::read_tiff(path).at(0);
     return imageio::read_image(path);
   } catch (const std::exception& e) {
     throw pipeline::PipelineError(field, std::string("cannot read ") + path + ": " + e.what());
@@ -48,7 +48,8 @@ cv::Mat load_frame(const std::string& path, const char* field) {
 
 int bit_depth_for(const cv::Mat& a, const cv::Mat& b, const nlohmann::json& rig) {
   const auto optics = rig.value("optics", nlohmann::json::object());
-  if (optics.contains("bit_depth") && optics["bit_depth"].is_number_integer()) return optics["bit_depth"].get<int>();
+  if (optics.contains("bit_depth") && optics["bit_depth"].is_number_integer())
+    return optics["bit_depth"].get<int>();
   if (a.depth() == CV_8U) return 8;
   double hi = 0.0;
   for (const cv::Mat* m : {&a, &b}) {
@@ -80,7 +81,8 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
     nlohmann::json params = with_preset(parse_set(a.sets), a.preset);
     if (!a.diffuser.empty()) params["diffuser"] = a.diffuser;
     if (a.distance_mm != 0.0) {
-      if (!(a.distance_mm > 0.0)) throw pipeline::PipelineError("--distance", "expected a positive distance in mm");
+      if (!(a.distance_mm > 0.0))
+        throw pipeline::PipelineError("--distance", "expected a positive distance in mm");
       params["diffuser_distance_mm"] = a.distance_mm;
     }
     if (!a.depth_range.empty()) {
@@ -90,7 +92,8 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
         params["depth_min_mm"] = std::stod(a.depth_range.substr(0, colon));
         params["depth_max_mm"] = std::stod(a.depth_range.substr(colon + 1));
       } catch (const std::exception&) {
-        throw pipeline::PipelineError("--depth-range", "expected MIN:MAX in mm behind the diffuser, e.g. 0:3");
+        throw pipeline::PipelineError("--depth-range",
+                                      "expected MIN:MAX in mm behind the diffuser, e.g. 0:3");
       }
     }
     const auto progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
@@ -105,16 +108,20 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
       report = pipeline::run_session("diffusion_pair", ctx);
     } else {
       if (a.inputs.size() != 2) {
-        throw pipeline::PipelineError("--input", "expected CLEAR and DIFFUSED images (or one session folder)");
+        throw pipeline::PipelineError("--input",
+                                      "expected CLEAR and DIFFUSED images (or one session folder)");
       }
-      if (a.rig.empty()) throw pipeline::PipelineError("--rig", "a rig profile is needed for the lens and pixel pitch");
+      if (a.rig.empty())
+        throw pipeline::PipelineError("--rig", "a rig profile is needed for the lens and pixel pitch");
       nlohmann::json rig = read_rig(a.rig);
       if (!rig.contains("diffuser") && a.diffuser.empty()) {
-        throw pipeline::PipelineError("--diffuser", "the rig has no diffuser section: give e.g. --diffuser gaussian:20deg");
+        throw pipeline::PipelineError("--diffuser",
+                                      "the rig has no diffuser section: give e.g. --diffuser gaussian:20deg");
       }
       if (!rig.contains("diffuser")) rig["diffuser"] = nlohmann::json::object();
       if (!rig["diffuser"].contains("distance_mm") && !params.contains("diffuser_distance_mm")) {
-        throw pipeline::PipelineError("--distance", "the diffuser distance U (mm) is not in the rig: give --distance");
+        throw pipeline::PipelineError("--distance",
+                                      "the diffuser distance U (mm) is not in the rig: give --distance");
       }
       const cv::Mat clear_raw = load_frame(a.inputs[0], "--input CLEAR");
       const cv::Mat diffused_raw = load_frame(a.inputs[1], "--input DIFFUSED");
@@ -139,12 +146,14 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
       const auto& q = report["quality"];
       std::cout << "diffusion pair: " << report["search"]["sizes_px"]["count"] << " sizes "
                 << report["search"]["sizes_px"]["first"].get<double>() << ".."
-                << report["search"]["sizes_px"]["last"].get<double>() << " px; reflection a="
-                << report["reflection"]["a"].get<double>() << " b=" << report["reflection"]["b"].get<double>()
-                << " (" << report["reflection"]["method"].get<std::string>() << ")\n";
+                << report["search"]["sizes_px"]["last"].get<double>()
+                << " px; reflection a=" << report["reflection"]["a"].get<double>()
+                << " b=" << report["reflection"]["b"].get<double>() << " ("
+                << report["reflection"]["method"].get<std::string>() << ")\n";
       if (q["depth_mm"].contains("median")) {
-        std::cout << "depth behind the diffuser: median " << q["depth_mm"]["median"].get<double>() << " mm (5–95 %: "
-                  << q["depth_mm"]["p05"].get<double>() << "–" << q["depth_mm"]["p95"].get<double>() << " mm), "
+        std::cout << "depth behind the diffuser: median " << q["depth_mm"]["median"].get<double>()
+                  << " mm (5–95 %: " << q["depth_mm"]["p05"].get<double>() << "–"
+                  << q["depth_mm"]["p95"].get<double>() << " mm), "
                   << 100.0 * q["depth_mm"]["valid_fraction"].get<double>() << " % of pixels known\n";
       }
       std::cout << report["total_ms"].get<double>() / 1e3 << " s → " << a.out << "\n";
@@ -169,26 +178,27 @@ void run(const DiffusionArgs& a, const GlobalOptions& opts, int& exit_code) {
   std::signal(SIGINT, previous);
 }
 
-const CommandRegistrar kDiffusionPair(
-    "process diffusion-pair", [](CLI::App& parent, const GlobalOptions& opts, int& exit_code) {
-      auto a = std::make_shared<DiffusionArgs>();
-      CLI::App* sub = parent.add_subcommand(
-          "diffusion-pair",
-          "depth from diffusion: diffusion size, depth behind the diffuser, confidence (docs/methods.md §4)");
-      sub->add_option("--input,-i", a->inputs, "CLEAR (no diffuser) and DIFFUSED images, or one session folder")
-          ->required()
-          ->expected(1, 2);
-      sub->add_option("--diffuser", a->diffuser,
-                      "diffuser: gaussian:20deg (θ = std), gaussian:fwhm=47deg, pillbox:5deg (θ = half-angle); "
-                      "default: the rig's");
-      sub->add_option("--distance", a->distance_mm, "diffuser distance U from the lens (mm); default: the rig's");
-      sub->add_option("--depth-range", a->depth_range, "depths to search, MIN:MAX mm behind the diffuser");
-      sub->add_option("--rig", a->rig, "rig profile JSON (optics, diffuser)");
-      sub->add_option("--out,-o", a->out, "output folder (created)")->required();
-      sub->add_option("--set", a->sets, "parameter k=v (see pipeline/README_diffusion.md; repeatable)");
-      add_preset_option(sub, a->preset);
-      sub->callback([a, &opts, &exit_code] { run(*a, opts, exit_code); });
-    });
+const CommandRegistrar kDiffusionPair("process diffusion-pair", [](CLI::App& parent,
+                                                                   const GlobalOptions& opts,
+                                                                   int& exit_code) {
+  auto a = std::make_shared<DiffusionArgs>();
+  CLI::App* sub = parent.add_subcommand(
+      "diffusion-pair",
+      "depth from diffusion: diffusion size, depth behind the diffuser, confidence (docs/methods.md §4)");
+  sub->add_option("--input,-i", a->inputs, "CLEAR (no diffuser) and DIFFUSED images, or one session folder")
+      ->required()
+      ->expected(1, 2);
+  sub->add_option("--diffuser", a->diffuser,
+                  "diffuser: gaussian:20deg (θ = std), gaussian:fwhm=47deg, pillbox:5deg (θ = half-angle); "
+                  "default: the rig's");
+  sub->add_option("--distance", a->distance_mm, "diffuser distance U from the lens (mm); default: the rig's");
+  sub->add_option("--depth-range", a->depth_range, "depths to search, MIN:MAX mm behind the diffuser");
+  sub->add_option("--rig", a->rig, "rig profile JSON (optics, diffuser)");
+  sub->add_option("--out,-o", a->out, "output folder (created)")->required();
+  sub->add_option("--set", a->sets, "parameter k=v (see pipeline/README_diffusion.md; repeatable)");
+  add_preset_option(sub, a->preset);
+  sub->callback([a, &opts, &exit_code] { run(*a, opts, exit_code); });
+});
 
 }  // namespace
 }  // namespace psfcam::tools

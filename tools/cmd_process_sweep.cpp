@@ -4,7 +4,6 @@
 #include <csignal>
 #include <iostream>
 #include <memory>
-
 #include <nlohmann/json.hpp>
 
 #include "cli_util.hpp"
@@ -48,8 +47,8 @@ void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
     if (opts.json) {
       std::cout << report.dump() << "\n";
     } else {
-      std::cout << "sweep: " << report["frames"] << " frames " << report["size"][0] << "x" << report["size"][1]
-                << ", method " << report["method"].get<std::string>() << ", "
+      std::cout << "sweep: " << report["frames"] << " frames " << report["size"][0] << "x"
+                << report["size"][1] << ", method " << report["method"].get<std::string>() << ", "
                 << report["total_ms"].get<double>() / 1000.0 << " s → " << a.out << "\n";
       for (const auto& s : report["stages"]) {
         std::cout << "  " << s["name"].get<std::string>() << ": " << s["ms"].get<double>() << " ms";
@@ -65,8 +64,7 @@ void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
     exit_code = kExitOk;
   } catch (const pipeline::PipelineError& e) {
     bar.finish();
-    if (opts.json)
-      std::cout << nlohmann::json{{"error", e.what()}, {"field", e.field()}}.dump() << "\n";
+    if (opts.json) std::cout << nlohmann::json{{"error", e.what()}, {"field", e.field()}}.dump() << "\n";
     std::cerr << "psfcam process sweep: " << e.what() << "\n";
     exit_code = e.field().rfind("params", 0) == 0 ? kExitUsage : kExitFailure;
   } catch (const std::exception& e) {
@@ -82,11 +80,13 @@ const CommandRegistrar kProcessSweep("process sweep", [](CLI::App& parent, const
   auto args = std::make_shared<ProcessSweepArgs>();
   CLI::App* sub = parent.add_subcommand(
       "sweep", "focal sweep: all-in-focus image, in-focus index map, depth, confidence (docs/methods.md §5)");
-  sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")->required();
+  sub->add_option("--input,-i", args->input, "session folder, multi-page TIFF, or folder of images")
+      ->required();
   sub->add_option("--out,-o", args->out, "output folder (created)")->required();
-  sub->add_option("--set", args->sets,
-                  "parameter k=v (repeatable; `psfcam params sweep` lists each with its default and range): " +
-                      pipeline::sweep::sweep_param_table().keys());
+  sub->add_option(
+      "--set", args->sets,
+      "parameter k=v (repeatable; `psfcam params sweep` lists each with its default and range): " +
+          pipeline::sweep::sweep_param_table().keys());
   add_preset_option(sub, args->preset);
   sub->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
 });

@@ -2,7 +2,6 @@
 // capture session (frames, meta.json, truth/) with the rig simulator (sim/README.md).
 #include <iostream>
 #include <memory>
-
 #include <nlohmann/json.hpp>
 
 #include "commands.hpp"
@@ -26,7 +25,8 @@ nlohmann::json parse_sets(const std::vector<std::string>& sets) {
   nlohmann::json params = nlohmann::json::object();
   for (const auto& kv : sets) {
     const auto eq = kv.find('=');
-    if (eq == std::string::npos || eq == 0) throw sim::SimError("--set", "expected key=value, got \"" + kv + "\"");
+    if (eq == std::string::npos || eq == 0)
+      throw sim::SimError("--set", "expected key=value, got \"" + kv + "\"");
     const std::string key = kv.substr(0, eq), value = kv.substr(eq + 1);
     const auto parsed = nlohmann::json::parse(value, nullptr, false);
     params[key] = parsed.is_discarded() ? nlohmann::json(value) : parsed;
@@ -37,8 +37,8 @@ nlohmann::json parse_sets(const std::vector<std::string>& sets) {
 void progress_bar(int done, int total) {
   const int width = 30, filled = total > 0 ? done * width / total : width;
   std::cerr << "\rrendering [" << std::string(static_cast<std::size_t>(filled), '#')
-            << std::string(static_cast<std::size_t>(width - filled), ' ') << "] " << done << "/" << total << " frames"
-            << (done == total ? "\n" : "") << std::flush;
+            << std::string(static_cast<std::size_t>(width - filled), ' ') << "] " << done << "/" << total
+            << " frames" << (done == total ? "\n" : "") << std::flush;
 }
 
 void run(const SimulateArgs& a, const GlobalOptions& opts, int& exit_code) {
@@ -58,11 +58,11 @@ void run(const SimulateArgs& a, const GlobalOptions& opts, int& exit_code) {
                 << "\n";
     } else {
       const auto& t = result["truth"];
-      std::cout << "wrote " << result["meta"]["frames"].size() << " frames of scene " << a.scene << " (" << a.mode
-                << ") to " << a.out << "\n"
+      std::cout << "wrote " << result["meta"]["frames"].size() << " frames of scene " << a.scene << " ("
+                << a.mode << ") to " << a.out << "\n"
                 << "  rig " << rig.value("name", std::string("?")) << ", " << t["frame_size"][0] << "x"
-                << t["frame_size"][1] << ", depth " << t["depth_range_mm_from_lens"][0].get<double>() / 1000.0 << "–"
-                << t["depth_range_mm_from_lens"][1].get<double>() / 1000.0 << " m, noise "
+                << t["frame_size"][1] << ", depth " << t["depth_range_mm_from_lens"][0].get<double>() / 1000.0
+                << "–" << t["depth_range_mm_from_lens"][1].get<double>() / 1000.0 << " m, noise "
                 << t["noise"]["model"].get<std::string>() << " (σ ≈ " << t["noise"]["sigma_at_half_scale"]
                 << " at half scale)\n";
     }
@@ -80,13 +80,15 @@ const CommandRegistrar kSimulate("simulate", [](CLI::App& app, const GlobalOptio
   auto args = std::make_shared<SimulateArgs>();
   std::string scenes;
   for (const auto& n : sim::scene_names()) scenes += (scenes.empty() ? "" : ", ") + n;
-  CLI::App* cmd = app.add_subcommand("simulate", "render a simulated capture session (frames, meta.json, truth/)");
+  CLI::App* cmd =
+      app.add_subcommand("simulate", "render a simulated capture session (frames, meta.json, truth/)");
   cmd->add_option("scene", args->scene, "built-in scene: " + scenes)->required();
   cmd->add_option("--mode", args->mode, "sweep | coded_pair | coded_single | diffusion_pair")
       ->check(CLI::IsMember(sim::mode_names()))
       ->capture_default_str();
   cmd->add_option("--out", args->out, "session folder to write")->required();
-  cmd->add_option("--rig", args->rig, "rig profile file or name (default: sim-voicecoil for sweep, else sim-lcos)");
+  cmd->add_option("--rig", args->rig,
+                  "rig profile file or name (default: sim-voicecoil for sweep, else sim-lcos)");
   cmd->add_option("--set", args->sets, "scene/capture parameter key=value (repeatable; value may be JSON)")
       ->expected(1)
       ->multi_option_policy(CLI::MultiOptionPolicy::TakeAll);

@@ -3,7 +3,6 @@
 // CommandRegistrar, so a command is added by adding its file (no central list to edit).
 
 #include <CLI/CLI.hpp>
-
 #include <functional>
 #include <string>
 #include <vector>
@@ -13,10 +12,10 @@ namespace psfcam::tools {
 // Exit codes (documented in README.md "Using it" and tools/README.md).
 enum ExitCode : int {
   kExitOk = 0,
-  kExitFailure = 1,     // the work ran and failed (pipeline error, bad file)
-  kExitUsage = 2,       // bad command line
-  kExitDaemonError = 3, // the daemon answered with an error
-  kExitConnection = 4,  // could not reach the daemon / connection lost
+  kExitFailure = 1,      // the work ran and failed (pipeline error, bad file)
+  kExitUsage = 2,        // bad command line
+  kExitDaemonError = 3,  // the daemon answered with an error
+  kExitConnection = 4,   // could not reach the daemon / connection lost
 };
 
 struct GlobalOptions {

@@ -34,10 +34,11 @@ int main(int argc, char** argv) {
     }
     auto it = parents.find(first);
     if (it == parents.end()) {
-      CLI::App* p = app.add_subcommand(first, first == "process" ? "run a pipeline offline on files"
-                                              : first == "aperture" ? "evaluate and optimise aperture patterns"
-                                              : first == "design" ? "design calculators"
-                                                                  : first);
+      CLI::App* p =
+          app.add_subcommand(first, first == "process"    ? "run a pipeline offline on files"
+                                    : first == "aperture" ? "evaluate and optimise aperture patterns"
+                                    : first == "design"   ? "design calculators"
+                                                          : first);
       p->require_subcommand(1);
       it = parents.emplace(first, p).first;
     }

@@ -31,7 +31,8 @@ std::string read_file(const fs::path& file) {
   if (!fs::exists(file, ec)) throw ConfigError(file.string(), "", "no such file");
   if (fs::is_directory(file, ec)) throw ConfigError(file.string(), "", "is a folder, expected a JSON file");
   const auto size = fs::file_size(file, ec);
-  if (!ec && size > (16u << 20)) throw ConfigError(file.string(), "", "larger than 16 MiB; not a config file");
+  if (!ec && size > (16u << 20))
+    throw ConfigError(file.string(), "", "larger than 16 MiB; not a config file");
   std::ifstream in(file, std::ios::binary);
   if (!in) throw ConfigError(file.string(), "", "cannot be read (permissions?)");
   std::ostringstream ss;
@@ -53,14 +54,16 @@ nlohmann::json parse_json(const std::string& text, const std::string& file) {
         ++col;
       }
     }
-    throw ConfigError(file, "", "invalid JSON at line " + std::to_string(line) + ", column " + std::to_string(col));
+    throw ConfigError(file, "",
+                      "invalid JSON at line " + std::to_string(line) + ", column " + std::to_string(col));
   } catch (const nlohmann::json::exception& e) {
     // Well-formed text the parser still refuses, e.g. a number too large for a double.
     throw ConfigError(file, "", std::string("invalid JSON: ") + e.what());
   }
 }
 
-void check(const nlohmann::json& schema, const nlohmann::json& v, const std::string& file, const std::string& root = "") {
+void check(const nlohmann::json& schema, const nlohmann::json& v, const std::string& file,
+           const std::string& root = "") {
   if (auto bad = proto::validate(schema, v, root)) throw ConfigError(file, bad->path, bad->message);
 }
 
@@ -102,9 +105,10 @@ nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file) 
     const double a = dev.value("min_mm", 0.0), b = dev.value("max_mm", 1.0);
     const double u_max = std::max(at_zero + per_unit * a, at_zero + per_unit * b);
     if (u_max <= optics["focal_length_mm"].get<double>())
-      throw ConfigError(file, "focus.lens_sensor_mm_at_zero",
-                        "over the actuator's whole travel the lens-sensor distance stays within the focal length (" +
-                            optics["focal_length_mm"].dump() + " mm): nothing can be in focus");
+      throw ConfigError(
+          file, "focus.lens_sensor_mm_at_zero",
+          "over the actuator's whole travel the lens-sensor distance stays within the focal length (" +
+              optics["focal_length_mm"].dump() + " mm): nothing can be in focus");
   }
   if (out.contains("sensor") && out["sensor"].contains("noise_calibration")) {
     const auto& cal = out["sensor"]["noise_calibration"];
@@ -159,7 +163,8 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
   if (c.tcp_enabled) {
     parse_host_port(c.tcp_listen, "tcp.listen");
     if (c.tcp_token.size() < 16)
-      throw ConfigError(fname, "tcp.token", "TCP is enabled, so a token of at least 16 characters is required");
+      throw ConfigError(fname, "tcp.token",
+                        "TCP is enabled, so a token of at least 16 characters is required");
   }
   c.http_enabled = j["http"]["enabled"];
   c.http_listen = j["http"]["listen"];
@@ -179,7 +184,8 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
     try {
       c.rig = load_rig(rig);
     } catch (const ConfigError& e) {
-      if (!fs::exists(rig)) throw ConfigError(fname, "rig", "rig profile " + rig.string() + " does not exist");
+      if (!fs::exists(rig))
+        throw ConfigError(fname, "rig", "rig profile " + rig.string() + " does not exist");
       throw;
     }
     c.rig_source = rig;

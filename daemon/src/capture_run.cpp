@@ -19,7 +19,8 @@ void Run::check_disk() {
   if (ctx.store.free_mb() < ctx.cfg.limits.min_free_disk_mb)
     throw CaptureError(Kind::limit_exceeded, "",
                        "min_free_disk_mb: the data dir has less than " +
-                           std::to_string(static_cast<int>(ctx.cfg.limits.min_free_disk_mb)) + " MiB free; capture stopped",
+                           std::to_string(static_cast<int>(ctx.cfg.limits.min_free_disk_mb)) +
+                           " MiB free; capture stopped",
                        {{"limit", "min_free_disk_mb"}});
 }
 
@@ -35,7 +36,8 @@ void Run::save(const drivers::Frame& f, json record) {
   try {
     session->add_frame(f.image, record);
   } catch (const imageio::ImageIoError& e) {
-    throw CaptureError(Kind::io_error, "", std::string("saving frame failed: ") + e.what(), {{"path", e.path().string()}});
+    throw CaptureError(Kind::io_error, "", std::string("saving frame failed: ") + e.what(),
+                       {{"path", e.path().string()}});
   }
   ++saved;
   ctx.counters.saved = static_cast<std::uint64_t>(saved);
@@ -52,25 +54,32 @@ void Run::warn(const std::string& code, const std::string& message) {
 void Run::progress(int done, int expected) {
   const double f = static_cast<double>(done) / std::max(1, expected);
   ctx.progress(f * 0.9, "capturing");
-  ctx.events.publish("progress", {{"job", ctx.job_id}, {"kind", "capture"}, {"stage", "capturing"}, {"fraction", f},
-                                  {"frames_acquired", done}, {"frames_expected", expected}});
+  ctx.events.publish("progress", {{"job", ctx.job_id},
+                                  {"kind", "capture"},
+                                  {"stage", "capturing"},
+                                  {"fraction", f},
+                                  {"frames_acquired", done},
+                                  {"frames_expected", expected}});
 }
 
 std::chrono::milliseconds frame_timeout(double exposure_us, double frame_rate_hz) {
-  return std::chrono::milliseconds(std::max(3000, static_cast<int>(exposure_us * 1e-3 + 2000.0 / frame_rate_hz + 250)));
+  return std::chrono::milliseconds(
+      std::max(3000, static_cast<int>(exposure_us * 1e-3 + 2000.0 / frame_rate_hz + 250)));
 }
 
 drivers::Frame wait_one(drivers::Camera& cam, std::chrono::milliseconds timeout) {
   auto f = cam.wait_frame(timeout);
   if (!f)
-    throw CaptureError(Kind::device_error, "", cam.name() + ": no frame within " + std::to_string(timeout.count()) + " ms",
+    throw CaptureError(Kind::device_error, "",
+                       cam.name() + ": no frame within " + std::to_string(timeout.count()) + " ms",
                        {{"device", cam.name()}, {"kind", "timeout"}});
   return std::move(*f);
 }
 
 sync::SyncConfig sync_config(const CaptureRequest& req, const config::DaemonConfig& cfg) {
   std::optional<std::string> chosen;
-  if (req.params.contains("sync") && req.params["sync"].is_string()) chosen = req.params["sync"].get<std::string>();
+  if (req.params.contains("sync") && req.params["sync"].is_string())
+    chosen = req.params["sync"].get<std::string>();
   sync::SyncConfig c = sync::SyncConfig::from_rig(cfg.rig, chosen);
   if (req.mode != "sweep") {
     // A pair's exposures are single frames at rest, each after its pattern or diffuser settled:

@@ -2,10 +2,9 @@
 // What the capture modes' run functions share inside the daemon: the running capture (session,
 // counters, events) and small helpers. Not part of the daemon's public headers.
 
-#include <nlohmann/json.hpp>
-
 #include <chrono>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <utility>
 

@@ -41,35 +41,48 @@ std::string params_field(const std::string& field) {
   return field.rfind("params.", 0) == 0 ? field : "params." + field;
 }
 
-
 RpcError from_device_error(const drivers::DeviceError& e) {
-  return RpcError(e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
-                  e.device() + ": " + e.what(),
-                  {{"device", e.device()}, {"kind", drivers::to_string(e.kind())},
-                   {"field", e.field().empty() ? json() : json("params.settings." + e.field())}});
+  return RpcError(
+      e.kind() == drivers::ErrorKind::invalid_setting ? ErrorCode::invalid_params : ErrorCode::device_error,
+      e.device() + ": " + e.what(),
+      {{"device", e.device()},
+       {"kind", drivers::to_string(e.kind())},
+       {"field", e.field().empty() ? json() : json("params.settings." + e.field())}});
 }
 
 // A capture error's wire code: the code of the same name.
 ErrorCode code_of(CaptureError::Kind kind) {
   switch (kind) {
-    case CaptureError::Kind::invalid_params: return ErrorCode::invalid_params;
-    case CaptureError::Kind::limit_exceeded: return ErrorCode::limit_exceeded;
-    case CaptureError::Kind::not_found: return ErrorCode::not_found;
-    case CaptureError::Kind::busy: return ErrorCode::busy;
-    case CaptureError::Kind::invalid_state: return ErrorCode::invalid_state;
-    case CaptureError::Kind::device_error: return ErrorCode::device_error;
-    case CaptureError::Kind::io_error: return ErrorCode::io_error;
-    case CaptureError::Kind::cancelled: return ErrorCode::cancelled;
+    case CaptureError::Kind::invalid_params:
+      return ErrorCode::invalid_params;
+    case CaptureError::Kind::limit_exceeded:
+      return ErrorCode::limit_exceeded;
+    case CaptureError::Kind::not_found:
+      return ErrorCode::not_found;
+    case CaptureError::Kind::busy:
+      return ErrorCode::busy;
+    case CaptureError::Kind::invalid_state:
+      return ErrorCode::invalid_state;
+    case CaptureError::Kind::device_error:
+      return ErrorCode::device_error;
+    case CaptureError::Kind::io_error:
+      return ErrorCode::io_error;
+    case CaptureError::Kind::cancelled:
+      return ErrorCode::cancelled;
   }
   return ErrorCode::internal_error;
 }
 
 RpcError from_session_error(const SessionError& e) {
   switch (e.kind()) {
-    case SessionError::Kind::not_found: return RpcError(ErrorCode::not_found, e.what(), {{"field", "params." + e.field()}});
-    case SessionError::Kind::invalid_path: return RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
-    case SessionError::Kind::busy: return RpcError(ErrorCode::busy, e.what(), {{"field", "params." + e.field()}});
-    case SessionError::Kind::io: break;
+    case SessionError::Kind::not_found:
+      return RpcError(ErrorCode::not_found, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::invalid_path:
+      return RpcError(ErrorCode::invalid_params, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::busy:
+      return RpcError(ErrorCode::busy, e.what(), {{"field", "params." + e.field()}});
+    case SessionError::Kind::io:
+      break;
   }
   return RpcError(ErrorCode::io_error, e.what(), {{"field", "params." + e.field()}});
 }
@@ -122,7 +135,9 @@ JobFailure job_failure(const std::exception& e) {
   if (const auto* r = dynamic_cast<const RpcError*>(&e))
     return {{{"code", static_cast<int>(r->code())}, {"message", r->what()}, {"data", r->data()}},
             r->code() == ErrorCode::cancelled};
-  return {{{"code", static_cast<int>(ErrorCode::internal_error)}, {"message", e.what()}, {"data", json::object()}},
+  return {{{"code", static_cast<int>(ErrorCode::internal_error)},
+           {"message", e.what()},
+           {"data", json::object()}},
           false};
 }
 
@@ -149,18 +164,24 @@ Daemon::~Daemon() { stop(); }
 void Daemon::on_state(State from, State to, const std::string& reason) {
   spdlog::info("state {} -> {}{}{}", to_string(from), to_string(to), reason.empty() ? "" : ": ", reason);
   auto job = jobs_ ? jobs_->running_capture() : nullptr;
-  events_.publish("state", {{"state", to_string(to)}, {"previous", to_string(from)}, {"reason", reason},
+  events_.publish("state", {{"state", to_string(to)},
+                            {"previous", to_string(from)},
+                            {"reason", reason},
                             {"job", job ? json(job->id) : json()}});
 }
 
 void Daemon::start() {
   const auto recovered = store_.recover();
   for (const auto& id : recovered) spdlog::warn("session {} was cut off by a crash: marked incomplete", id);
-  jobs_ = std::make_unique<Jobs>(
-      static_cast<std::size_t>(cfg_.limits.max_queued_jobs), job_failure, [this](const json& snap) {
-        events_.publish("done", {{"job", snap["id"]}, {"kind", snap["kind"]}, {"state", snap["state"]},
-                                 {"session", snap["session"]}, {"result", snap["result"]}, {"error", snap["error"]}});
-      });
+  jobs_ = std::make_unique<Jobs>(static_cast<std::size_t>(cfg_.limits.max_queued_jobs), job_failure,
+                                 [this](const json& snap) {
+                                   events_.publish("done", {{"job", snap["id"]},
+                                                            {"kind", snap["kind"]},
+                                                            {"state", snap["state"]},
+                                                            {"session", snap["session"]},
+                                                            {"result", snap["result"]},
+                                                            {"error", snap["error"]}});
+                                 });
   try {
     rig_ = drivers::make_rig(cfg_.rig);
   } catch (const drivers::DeviceError& e) {
@@ -219,8 +240,8 @@ void Daemon::request_shutdown(const std::string& why) {
 
 std::vector<drivers::Device*> Daemon::devices() {
   std::vector<drivers::Device*> out;
-  for (drivers::Device* d : std::initializer_list<drivers::Device*>{rig_.camera.get(), rig_.focus.get(), rig_.aperture.get(),
-                                                                    rig_.trigger.get(), rig_.diffuser.get()})
+  for (drivers::Device* d : std::initializer_list<drivers::Device*>{
+           rig_.camera.get(), rig_.focus.get(), rig_.aperture.get(), rig_.trigger.get(), rig_.diffuser.get()})
     if (d) out.push_back(d);
   return out;
 }
@@ -308,14 +329,19 @@ json Daemon::capabilities() const {
   for (const auto& [e, v] : proto::method_schema()["events"].items()) events.push_back(e);
   for (const auto& [m, v] : proto::method_schema()["capture_modes"].items()) modes.push_back(m);
   json devs = json::object();
-  for (auto* d : const_cast<Daemon*>(this)->devices()) devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}};
-  return {{"modes", modes}, {"methods", methods}, {"events", events}, {"backends", drivers::compiled_backends()},
+  for (auto* d : const_cast<Daemon*>(this)->devices())
+    devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}};
+  return {{"modes", modes},
+          {"methods", methods},
+          {"events", events},
+          {"backends", drivers::compiled_backends()},
           {"devices", devs}};
 }
 
 json Daemon::status() {
   json devs = json::object();
-  for (auto* d : devices()) devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}};
+  for (auto* d : devices())
+    devs[d->name()] = {{"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}};
   std::string fault_device;
   json trigger_latency;
   {
@@ -367,11 +393,10 @@ void Daemon::handle(const std::string& line, ClientInfo& client, Reply reply) {
     auto r = std::make_shared<proto::Request>(std::move(req));
     pool_.post(
         [this, r, shared] {
-          (*shared)(answer(
-              *r, [&] {
-                ClientInfo no_client;  // pool handlers read files only, never the connection
-                return dispatch(r->method, proto::validate_params(r->method, r->params), no_client);
-              }));
+          (*shared)(answer(*r, [&] {
+            ClientInfo no_client;  // pool handlers read files only, never the connection
+            return dispatch(r->method, proto::validate_params(r->method, r->params), no_client);
+          }));
         },
         [this, r, shared] {
           (*shared)(answer(*r, []() -> json {
@@ -382,7 +407,8 @@ void Daemon::handle(const std::string& line, ClientInfo& client, Reply reply) {
   }
   reply(answer(req, [&] {
     if (!client.authenticated && req.method != "system.hello")
-      throw RpcError(ErrorCode::unauthorized, "this TCP connection must start with system.hello carrying the token",
+      throw RpcError(ErrorCode::unauthorized,
+                     "this TCP connection must start with system.hello carrying the token",
                      {{"field", "params.token"}});
     if (client.read_only && !proto::is_read_only(req.method) &&
         proto::method_schema()["methods"].contains(req.method))
@@ -424,7 +450,9 @@ std::string Daemon::answer(const proto::Request& req, const std::function<json()
   } catch (const std::exception& e) {
     ++counters_.errors;
     spdlog::error("internal error in {}: {}", req.method, e.what());
-    return req.is_notification ? "" : proto::make_error(req.id, ErrorCode::internal_error, std::string("internal error: ") + e.what());
+    return req.is_notification ? ""
+                               : proto::make_error(req.id, ErrorCode::internal_error,
+                                                   std::string("internal error: ") + e.what());
   }
 }
 
@@ -485,23 +513,27 @@ json Daemon::m_system_hello(const json& p, ClientInfo& client) {
           {"daemon", "psfcamd"},
           {"daemon_version", PSFCAM_VERSION},
           {"capabilities", capabilities()},
-          {"limits", {{"max_message_bytes", cfg_.limits.max_message_bytes}, {"max_clients", cfg_.limits.max_clients},
-                      {"max_queued_jobs", cfg_.limits.max_queued_jobs}, {"max_frames_per_stack", cfg_.limits.max_frames_per_stack},
-                      {"min_free_disk_mb", cfg_.limits.min_free_disk_mb}}}};
+          {"limits",
+           {{"max_message_bytes", cfg_.limits.max_message_bytes},
+            {"max_clients", cfg_.limits.max_clients},
+            {"max_queued_jobs", cfg_.limits.max_queued_jobs},
+            {"max_frames_per_stack", cfg_.limits.max_frames_per_stack},
+            {"min_free_disk_mb", cfg_.limits.min_free_disk_mb}}}};
 }
 
-json Daemon::m_system_status(const json& /*p*/, ClientInfo& /*client*/) {
-  return status();
-}
+json Daemon::m_system_status(const json& /*p*/, ClientInfo& /*client*/) { return status(); }
 
 json Daemon::m_system_shutdown(const json& /*p*/, ClientInfo& client) {
-  request_shutdown("system.shutdown from client " + (client.name.empty() ? std::to_string(client.id) : client.name));
+  request_shutdown("system.shutdown from client " +
+                   (client.name.empty() ? std::to_string(client.id) : client.name));
   return {{"stopping", true}};
 }
 
 json Daemon::m_device_list(const json& /*p*/, ClientInfo& /*client*/) {
   json out = json::array();
-  for (auto* d : devices()) out.push_back({{"name", d->name()}, {"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}});
+  for (auto* d : devices())
+    out.push_back(
+        {{"name", d->name()}, {"kind", d->kind()}, {"backend", d->backend()}, {"connected", d->connected()}});
   return out;
 }
 
@@ -509,9 +541,7 @@ json Daemon::m_device_describe(const json& p, ClientInfo& /*client*/) {
   return device(p["name"])->describe();
 }
 
-json Daemon::m_device_get(const json& p, ClientInfo& /*client*/) {
-  return device(p["name"])->get();
-}
+json Daemon::m_device_get(const json& p, ClientInfo& /*client*/) { return device(p["name"])->get(); }
 
 json Daemon::m_device_set(const json& p, ClientInfo& /*client*/) {
   drivers::Device* d = device(p["name"]);
@@ -539,7 +569,8 @@ json Daemon::m_capture_plan(const json& p, ClientInfo& /*client*/) {
 
 json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
   const CaptureRequest req = parse_capture_request(p);
-  if (req.process) pipeline_params(req.mode, req.preset, json::object());  // a preset the mode lacks is refused now
+  if (req.process)
+    pipeline_params(req.mode, req.preset, json::object());  // a preset the mode lacks is refused now
   std::unique_lock dev(device_m_);  // the checks and the submission, against device commands
   const State s = state_.state();
   if (jobs_->capture_busy()) {
@@ -547,7 +578,8 @@ json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
     throw RpcError(ErrorCode::busy, "a capture is already running (job " + j->id + ")", {{"job", j->id}});
   }
   if (s == State::fault)
-    throw RpcError(ErrorCode::invalid_state, "the daemon is in fault: " + state_.reason(), {{"state", "fault"}});
+    throw RpcError(ErrorCode::invalid_state, "the daemon is in fault: " + state_.reason(),
+                   {{"state", "fault"}});
   if (s != State::idle)
     throw RpcError(ErrorCode::busy, std::string("the daemon is ") + to_string(s), {{"state", to_string(s)}});
   // Refuse an infeasible plan now, not from the job: the client gets the reason in the reply.
@@ -557,7 +589,8 @@ json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
     const std::string limit = first["limit"];
     throw RpcError(limit == "max_frames_per_stack" || limit == "min_free_disk_mb" ? ErrorCode::limit_exceeded
                                                                                   : ErrorCode::invalid_params,
-                   "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+                   "the plan is not feasible: " + first["message"].get<std::string>() +
+                       " (capture.plan lists every limit)",
                    {{"limit", limit}, {"field", "params.params"}, {"violations", plan["violations"]}});
   }
   auto job = jobs_->submit("capture", "capture", [this, req](Job& j) { return capture_job(j, req); });
@@ -570,7 +603,8 @@ json Daemon::m_capture_start(const json& p, ClientInfo& /*client*/) {
 json Daemon::m_capture_abort(const json& /*p*/, ClientInfo& /*client*/) {
   auto job = jobs_->running_capture();
   if (!job) {
-    if (state_.state() != State::idle && state_.state() != State::fault) state_.transition(State::idle, "aborted");
+    if (state_.state() != State::idle && state_.state() != State::fault)
+      state_.transition(State::idle, "aborted");
     return {{"aborted", false}, {"job", nullptr}};
   }
   jobs_->cancel(job->id);
@@ -583,7 +617,8 @@ json Daemon::m_capture_abort(const json& /*p*/, ClientInfo& /*client*/) {
 
 json Daemon::m_capture_continue(const json& /*p*/, ClientInfo& /*client*/) {
   if (state_.state() != State::waiting_for_user)
-    throw RpcError(ErrorCode::invalid_state, std::string("nothing is waiting for the user (state ") + to_string(state_.state()) + ")",
+    throw RpcError(ErrorCode::invalid_state,
+                   std::string("nothing is waiting for the user (state ") + to_string(state_.state()) + ")",
                    {{"state", to_string(state_.state())}});
   {
     std::lock_guard lk(continue_m_);
@@ -594,13 +629,9 @@ json Daemon::m_capture_continue(const json& /*p*/, ClientInfo& /*client*/) {
   return {{"continued", true}, {"job", job ? json(job->id) : json()}};
 }
 
-json Daemon::m_job_status(const json& p, ClientInfo& /*client*/) {
-  return jobs_->status(p["job"]);
-}
+json Daemon::m_job_status(const json& p, ClientInfo& /*client*/) { return jobs_->status(p["job"]); }
 
-json Daemon::m_job_list(const json& /*p*/, ClientInfo& /*client*/) {
-  return jobs_->list();
-}
+json Daemon::m_job_list(const json& /*p*/, ClientInfo& /*client*/) { return jobs_->list(); }
 
 json Daemon::m_job_cancel(const json& p, ClientInfo& /*client*/) {
   const bool c = jobs_->cancel(p["job"]);
@@ -654,10 +685,13 @@ json Daemon::m_pipeline_run(const json& p, ClientInfo& /*client*/) {
 }
 
 json Daemon::m_aperture_upload(const json& p, ClientInfo& /*client*/) {
-  if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+  if (!rig_.aperture)
+    throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
   const cv::Mat pat = p["pattern"].is_array() ? pattern_from_rows(p["pattern"], "params.pattern")
                                               : resolve_pattern(p["pattern"], cfg_, "params.pattern");
-  if (pat.empty()) throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded", {{"field", "params.pattern"}});
+  if (pat.empty())
+    throw RpcError(ErrorCode::invalid_params, "params.pattern: 'open' cannot be uploaded",
+                   {{"field", "params.pattern"}});
   std::lock_guard dev(device_m_);
   refuse_during_capture("aperture.upload");
   rig_.aperture->upload(p["slot"], pat);
@@ -665,7 +699,8 @@ json Daemon::m_aperture_upload(const json& p, ClientInfo& /*client*/) {
 }
 
 json Daemon::m_aperture_select(const json& p, ClientInfo& /*client*/) {
-  if (!rig_.aperture) throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
+  if (!rig_.aperture)
+    throw RpcError(ErrorCode::not_found, "this rig has no aperture modulator", {{"field", "params.slot"}});
   std::lock_guard dev(device_m_);
   refuse_during_capture("aperture.select");
   const auto t = rig_.aperture->select(p["slot"]);
@@ -692,7 +727,10 @@ json Daemon::m_aperture_optimize(const json& p, ClientInfo& /*client*/) {
           q,
           [this, &j](double f, const json& info) {
             jobs_->update(j, f, "generation " + std::to_string(info.value("generation", 0)));
-            events_.publish("progress", {{"job", j.id}, {"kind", j.kind}, {"stage", "optimizing"}, {"fraction", f},
+            events_.publish("progress", {{"job", j.id},
+                                         {"kind", j.kind},
+                                         {"stage", "optimizing"},
+                                         {"fraction", f},
                                          {"best", info.value("best", json())}});
           },
           &j.cancel);
@@ -704,7 +742,8 @@ json Daemon::m_aperture_optimize(const json& p, ClientInfo& /*client*/) {
 }
 
 json Daemon::m_session_read(const json& p, ClientInfo& /*client*/) {
-  return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(), p["length"].get<std::size_t>());
+  return store_.read(p["session"], p["file"], p["offset"].get<std::uint64_t>(),
+                     p["length"].get<std::size_t>());
 }
 
 json Daemon::m_pipeline_refocus(const json& p, ClientInfo& /*client*/) {
@@ -745,25 +784,33 @@ json Daemon::m_aperture_evaluate(const json& p, ClientInfo& /*client*/) {
 }
 
 json Daemon::capture_job(Job& job, const CaptureRequest& req) {
-  CaptureContext ctx{cfg_, rig_, state_, store_, events_, counters_, job.id, job.cancel,
-                     [&](double f, const std::string& stage) { jobs_->update(job, f, stage); },
-                     [&](const std::string& s) {
-                       jobs_->set_session(job, s);
-                       std::lock_guard lk(session_m_);
-                       active_session_ = s;
-                     },
-                     [&](const std::string& prompt) {
-                       events_.publish("warning", {{"job", job.id}, {"code", "waiting_for_user"}, {"message", prompt}});
-                       std::unique_lock lk(continue_m_);
-                       continue_flag_ = false;
-                       continue_cv_.wait(lk, [&] { return continue_flag_ || job.cancel || stopping_; });
-                       return continue_flag_ && !job.cancel;
-                     },
-                     [&](const json& latency) {
-                       std::lock_guard lk(session_m_);
-                       last_trigger_latency_ = latency;
-                     },
-                     nullptr};
+  CaptureContext ctx{
+      cfg_,
+      rig_,
+      state_,
+      store_,
+      events_,
+      counters_,
+      job.id,
+      job.cancel,
+      [&](double f, const std::string& stage) { jobs_->update(job, f, stage); },
+      [&](const std::string& s) {
+        jobs_->set_session(job, s);
+        std::lock_guard lk(session_m_);
+        active_session_ = s;
+      },
+      [&](const std::string& prompt) {
+        events_.publish("warning", {{"job", job.id}, {"code", "waiting_for_user"}, {"message", prompt}});
+        std::unique_lock lk(continue_m_);
+        continue_flag_ = false;
+        continue_cv_.wait(lk, [&] { return continue_flag_ || job.cancel || stopping_; });
+        return continue_flag_ && !job.cancel;
+      },
+      [&](const json& latency) {
+        std::lock_guard lk(session_m_);
+        last_trigger_latency_ = latency;
+      },
+      nullptr};
   json result;
   try {
     result = run_capture(req, ctx);
@@ -775,8 +822,9 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
     if (e.kind() == CaptureError::Kind::device_error && e.data().value("kind", "") == "lost") {
       enter_fault(e.data().value("device", "?"), e.what());
     } else if (state_.state() != State::fault) {
-      state_.transition(State::idle,
-                        e.kind() == CaptureError::Kind::cancelled ? "aborted" : std::string("capture failed: ") + e.what());
+      state_.transition(State::idle, e.kind() == CaptureError::Kind::cancelled
+                                         ? "aborted"
+                                         : std::string("capture failed: ") + e.what());
     }
     throw;  // recorded as the job's error by job_failure
   } catch (...) {
@@ -796,8 +844,7 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
     try {
       result["pipeline"] =
           processing_job(job, req.mode, result["session"], result["path"],
-                         pipeline_params(req.mode, req.preset, json::object()),
-                         ctx.streamed);
+                         pipeline_params(req.mode, req.preset, json::object()), ctx.streamed);
     } catch (const RpcError& e) {
       // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
       state_.transition(State::idle,
@@ -855,8 +902,8 @@ json Daemon::pipeline_params(const std::string& mode, const std::string& preset,
     field = "params.preset";
     if (params.contains("preset") && params["preset"] != preset)
       throw RpcError(ErrorCode::invalid_params,
-                     "params.params.preset: " + params["preset"].dump() + " disagrees with preset \"" + preset +
-                         "\": give one",
+                     "params.params.preset: " + params["preset"].dump() + " disagrees with preset \"" +
+                         preset + "\": give one",
                      {{"field", "params.params.preset"}});
     params["preset"] = preset;
   } else if (!params.contains("preset")) {
@@ -882,7 +929,8 @@ json Daemon::pipeline_params(const std::string& mode, const std::string& preset,
   return params;
 }
 
-json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const json& params,
+json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir,
+                          const json& params,
                           std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed) {
   pipeline::RunContext ctx;
   ctx.streamed = std::move(streamed);

@@ -32,12 +32,21 @@ std::size_t EventBus::subscribers() const {
 }
 
 nlohmann::json Counters::to_json() const {
-  return {{"expected", expected.load()},   {"acquired", acquired.load()},     {"dropped", dropped.load()},
-          {"duplicate", duplicate.load()}, {"late", late.load()},             {"missing", missing.load()},
-          {"processed", processed.load()}, {"saved", saved.load()},           {"requests", requests.load()},
-          {"errors", errors.load()},       {"events_dropped", events_dropped.load()},
-          {"connections", connections.load()}, {"rejected_connections", rejected_connections.load()},
-          {"clients_dropped", clients_dropped.load()}, {"auth_failures", auth_failures.load()}};
+  return {{"expected", expected.load()},
+          {"acquired", acquired.load()},
+          {"dropped", dropped.load()},
+          {"duplicate", duplicate.load()},
+          {"late", late.load()},
+          {"missing", missing.load()},
+          {"processed", processed.load()},
+          {"saved", saved.load()},
+          {"requests", requests.load()},
+          {"errors", errors.load()},
+          {"events_dropped", events_dropped.load()},
+          {"connections", connections.load()},
+          {"rejected_connections", rejected_connections.load()},
+          {"clients_dropped", clients_dropped.load()},
+          {"auth_failures", auth_failures.load()}};
 }
 
 void Counters::reset_capture() {

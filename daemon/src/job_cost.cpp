@@ -76,10 +76,11 @@ void check_job_bytes(const std::string& method, const JobCost& cost, std::uint64
                      const std::string& field) {
   if (cost.bytes <= limit) return;
   auto mib = [](std::uint64_t b) { return std::to_string(b >> 20) + " MiB"; };
-  throw CaptureError(CaptureError::Kind::limit_exceeded, field,
-                     "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" +
-                         cost.counts.dump() + "), the limit is " + mib(limit),
-                     {{"limit", "max_job_bytes"}, {"value", limit}, {"bytes", cost.bytes}, {"counts", cost.counts}});
+  throw CaptureError(
+      CaptureError::Kind::limit_exceeded, field,
+      "max_job_bytes: " + method + " would hold about " + mib(cost.bytes) + " (" + cost.counts.dump() +
+          "), the limit is " + mib(limit),
+      {{"limit", "max_job_bytes"}, {"value", limit}, {"bytes", cost.bytes}, {"counts", cost.counts}});
 }
 
 }  // namespace psfcam::daemon

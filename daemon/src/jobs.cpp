@@ -10,11 +10,16 @@ using Kind = CaptureError::Kind;
 
 const char* to_string(JobState s) {
   switch (s) {
-    case JobState::queued: return "queued";
-    case JobState::running: return "running";
-    case JobState::done: return "done";
-    case JobState::failed: return "failed";
-    case JobState::cancelled: return "cancelled";
+    case JobState::queued:
+      return "queued";
+    case JobState::running:
+      return "running";
+    case JobState::done:
+      return "done";
+    case JobState::failed:
+      return "failed";
+    case JobState::cancelled:
+      return "cancelled";
   }
   return "unknown";
 }
@@ -48,11 +53,13 @@ void Jobs::stop() {
 std::shared_ptr<Job> Jobs::submit(const std::string& kind, const std::string& lane,
                                   std::function<nlohmann::json(Job&)> work, const std::string& session) {
   std::lock_guard lk(m_);
-  if (stopping_) throw CaptureError(Kind::invalid_state, "", "the daemon is shutting down", {{"state", "stopping"}});
+  if (stopping_)
+    throw CaptureError(Kind::invalid_state, "", "the daemon is shutting down", {{"state", "stopping"}});
   Lane& l = lanes_.at(lane);
   if (lane == "capture" && (l.running || !l.queue.empty()))
     throw CaptureError(Kind::busy, "",
-                       "a capture is already running (job " + (l.running ? l.running->id : l.queue.front()->id) +
+                       "a capture is already running (job " +
+                           (l.running ? l.running->id : l.queue.front()->id) +
                            "); abort it or wait for its done event",
                        {{"job", l.running ? l.running->id : l.queue.front()->id}});
   std::size_t queued = 0;
@@ -147,10 +154,17 @@ void Jobs::release_if_alone(const std::string& name) {
 }
 
 nlohmann::json Jobs::snapshot_locked(const Job& j) const {
-  return {{"id", j.id},           {"kind", j.kind},         {"state", to_string(j.state)},
-          {"progress", j.progress}, {"stage", j.stage},     {"session", j.session.empty() ? nlohmann::json() : nlohmann::json(j.session)},
-          {"result", j.result},   {"error", j.error.is_null() ? nlohmann::json() : j.error},
-          {"created", j.created_s}, {"started", j.started_s}, {"finished", j.finished_s}};
+  return {{"id", j.id},
+          {"kind", j.kind},
+          {"state", to_string(j.state)},
+          {"progress", j.progress},
+          {"stage", j.stage},
+          {"session", j.session.empty() ? nlohmann::json() : nlohmann::json(j.session)},
+          {"result", j.result},
+          {"error", j.error.is_null() ? nlohmann::json() : j.error},
+          {"created", j.created_s},
+          {"started", j.started_s},
+          {"finished", j.finished_s}};
 }
 
 nlohmann::json Jobs::snapshot(const Job& job) const {

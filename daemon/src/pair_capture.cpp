@@ -21,23 +21,28 @@ std::vector<std::string> upload_patterns(Run& run) {
   CaptureContext& ctx = run.ctx;
   const json& p = run.req.params;
   const bool single = run.req.mode == "coded_single";
-  if (!ctx.rig.aperture) throw CaptureError(Kind::invalid_state, "mode", "this rig has no aperture modulator");
+  if (!ctx.rig.aperture)
+    throw CaptureError(Kind::invalid_state, "mode", "this rig has no aperture modulator");
   std::vector<std::pair<std::string, std::string>> specs;
   if (single) {
     const std::string given = p.value("pattern", "auto");
-    specs.emplace_back("A", given == "auto" ? bank_pattern_for_sigma(ctx.cfg, sigma_for_gain(ctx.cfg.rig, p.value("gain_db", 0.0)))
-                                            : given);
+    specs.emplace_back(
+        "A", given == "auto"
+                 ? bank_pattern_for_sigma(ctx.cfg, sigma_for_gain(ctx.cfg.rig, p.value("gain_db", 0.0)))
+                 : given);
   } else {
     specs.emplace_back("A", pair_pattern_spec(run.req, ctx.cfg, false));
     specs.emplace_back("B", pair_pattern_spec(run.req, ctx.cfg, true));
     if (p.value("pattern_a", "auto") == "auto" && specs[0].second == "circular")
-      run.warn("pattern_fallback", "the aperture bank has no optimised pair (index.json \"pairs\"); using a circular "
-                                   "pair (ratio 1.5)");
+      run.warn("pattern_fallback",
+               "the aperture bank has no optimised pair (index.json \"pairs\"); using a circular "
+               "pair (ratio 1.5)");
   }
   json apertures = json::object();
   std::vector<std::string> labels;
   for (std::size_t i = 0; i < specs.size(); ++i) {
-    const std::string field = single ? "params.params.pattern" : (i == 0 ? "params.params.pattern_a" : "params.params.pattern_b");
+    const std::string field =
+        single ? "params.params.pattern" : (i == 0 ? "params.params.pattern_a" : "params.params.pattern_b");
     cv::Mat pat = resolve_pattern(specs[i].second, ctx.cfg, field);
     if (pat.empty()) pat = resolve_pattern("circular", ctx.cfg, field);  // "open" still needs a slot
     ctx.rig.aperture->upload(static_cast<int>(i), pat);
@@ -67,8 +72,9 @@ void place_diffuser(Run& run, bool want_in) {
     d.wait_settled(std::chrono::milliseconds(static_cast<int>(settle)));
   } else if (d.inserted() != want_in) {
     ctx.state.transition(State::waiting_for_user, want_in ? "place the diffuser" : "remove the diffuser");
-    const bool go = ctx.wait_for_user(want_in ? "place the diffuser in front of the scene, then call capture.continue"
-                                              : "remove the diffuser, then call capture.continue");
+    const bool go =
+        ctx.wait_for_user(want_in ? "place the diffuser in front of the scene, then call capture.continue"
+                                  : "remove the diffuser, then call capture.continue");
     if (!go) throw CaptureError(Kind::cancelled, "", "capture aborted while waiting for the user");
     d.confirm_manual(want_in);
     ctx.state.transition(State::capturing, "resumed");
@@ -82,7 +88,8 @@ void start_camera(Run& run, double exposure, double gain) {
   cs.gain_db = gain;
   cs.trigger = drivers::TriggerMode::software;
   cs.trigger_source = "Software";
-  cs.frame_rate_hz = std::min(cs.frame_rate_hz, std::min(cam.limits().max_frame_rate_hz, 1e6 / (exposure + 1000.0)));
+  cs.frame_rate_hz =
+      std::min(cs.frame_rate_hz, std::min(cam.limits().max_frame_rate_hz, 1e6 / (exposure + 1000.0)));
   cam.configure(cs);
   cam.start(4);
 }
@@ -93,7 +100,8 @@ sync::Observation expose(Run& run, const std::string& shown, double latency_us, 
   CaptureContext& ctx = run.ctx;
   sync::Observation obs;
   obs.position_start_mm = obs.position_mid_mm = obs.position_end_mm = kNaN;
-  if (ctx.rig.focus) obs.position_start_mm = obs.position_mid_mm = obs.position_end_mm = ctx.rig.focus->position().position_mm;
+  if (ctx.rig.focus)
+    obs.position_start_mm = obs.position_mid_mm = obs.position_end_mm = ctx.rig.focus->position().position_mm;
   const std::int64_t fired = drivers::monotonic_ns();
   ctx.rig.camera->software_trigger();
   out = wait_one(*ctx.rig.camera, timeout);
@@ -126,7 +134,9 @@ json run_pair_capture(Run& run) {
   ctx.state.transition(State::capturing, run.req.mode);
   for (int i = 0; i < n; ++i) {
     run.check_cancel();
-    json rec{{"aperture_pattern", nullptr}, {"diffuser_in", false}, {"commanded_position_mm", nullptr},
+    json rec{{"aperture_pattern", nullptr},
+             {"diffuser_in", false},
+             {"commanded_position_mm", nullptr},
              {"measured_position_mm", nullptr}};
     std::string shown;
     if (diffusion) {
@@ -136,7 +146,8 @@ json run_pair_capture(Run& run) {
       rec["pattern_ready_ns"] = commit_pattern(run, i, sc.pattern_settle_ms);
       // What the modulator shows when the trigger goes out (checked against the slot's plan).
       const int sel = ctx.rig.aperture->selected();
-      shown = sel >= 0 && sel < static_cast<int>(labels.size()) ? labels[static_cast<std::size_t>(sel)] : "none";
+      shown =
+          sel >= 0 && sel < static_cast<int>(labels.size()) ? labels[static_cast<std::size_t>(sel)] : "none";
       rec["aperture_pattern"] = shown;
     }
     drivers::Frame f;
@@ -153,8 +164,10 @@ json run_pair_capture(Run& run) {
   }
   ctx.rig.camera->stop();
   if (diffusion && ctx.rig.diffuser->info().motorised) ctx.rig.diffuser->set_inserted(false);
-  run.meta_extra["sync"] = {{"strategy", "host_trigger"}, {"trigger", "software command"},
-                            {"timing", "measured"}, {"config", sc.to_json()}};
+  run.meta_extra["sync"] = {{"strategy", "host_trigger"},
+                            {"trigger", "software command"},
+                            {"timing", "measured"},
+                            {"config", sc.to_json()}};
   run.meta_extra["slots"] = verifier.to_json();
   if (!verifier.complete()) run.incomplete_reason = verifier.summary();
   return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", verifier.missing()}};

@@ -79,8 +79,9 @@ cv::Mat decode_file(const PatternFile& f, const std::string& field, json* parsed
     img = imageio::decode_png_checked(f.bytes, f.name.filename().string(), kMaxPatternPixels);
   } catch (const imageio::ImageIoError& e) {
     const bool too_big = std::string(e.what()).find("allowed") != std::string::npos;
-    throw CaptureError(too_big ? Kind::limit_exceeded : Kind::invalid_params, field, field + ": " + e.what(),
-                       too_big ? json{{"limit", "max_pattern_pixels"}, {"value", kMaxPatternPixels}} : json());
+    throw CaptureError(
+        too_big ? Kind::limit_exceeded : Kind::invalid_params, field, field + ": " + e.what(),
+        too_big ? json{{"limit", "max_pattern_pixels"}, {"value", kMaxPatternPixels}} : json());
   }
   if (img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
   if (img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);

@@ -1,7 +1,5 @@
 #include "psfcam/daemon/sequencer.hpp"
 
-#include "capture_run.hpp"
-
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -14,6 +12,7 @@
 #include <opencv2/imgproc.hpp>
 #include <thread>
 
+#include "capture_run.hpp"
 #include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
@@ -36,9 +35,10 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 // A device's failure during a capture. data.field is the driver's own name for the setting, and is
 // there (empty) when the driver named none.
 CaptureError device_error(const drivers::DeviceError& e) {
-  return CaptureError(e.kind() == drivers::ErrorKind::invalid_setting ? Kind::invalid_params : Kind::device_error,
-                      e.field(), e.device() + ": " + e.what(),
-                      {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
+  return CaptureError(
+      e.kind() == drivers::ErrorKind::invalid_setting ? Kind::invalid_params : Kind::device_error, e.field(),
+      e.device() + ": " + e.what(),
+      {{"device", e.device()}, {"kind", drivers::to_string(e.kind())}, {"field", e.field()}});
 }
 
 }  // namespace
@@ -83,7 +83,9 @@ namespace {
 struct Violations {
   json list = json::array();
   json suggestions = json::array();
-  void add(const std::string& limit, const std::string& message) { list.push_back({{"limit", limit}, {"message", message}}); }
+  void add(const std::string& limit, const std::string& message) {
+    list.push_back({{"limit", limit}, {"message", message}});
+  }
 };
 
 double frame_bytes(const config::DaemonConfig& cfg) {
@@ -138,9 +140,11 @@ void check_exposure(const drivers::Rig& rig, double exposure_us, double gain_db,
   const auto lim = rig.camera->limits();
   if (exposure_us < lim.min_exposure_us || exposure_us > lim.max_exposure_us)
     v.add("exposure_us", "exposure " + std::to_string(exposure_us) + " us is outside the camera's [" +
-                             std::to_string(lim.min_exposure_us) + ", " + std::to_string(lim.max_exposure_us) + "] us");
+                             std::to_string(lim.min_exposure_us) + ", " +
+                             std::to_string(lim.max_exposure_us) + "] us");
   if (gain_db > lim.max_gain_db)
-    v.add("gain_db", "gain " + std::to_string(gain_db) + " dB exceeds the camera's " + std::to_string(lim.max_gain_db) + " dB");
+    v.add("gain_db", "gain " + std::to_string(gain_db) + " dB exceeds the camera's " +
+                         std::to_string(lim.max_gain_db) + " dB");
 }
 
 struct SweepSetup {
@@ -174,11 +178,14 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   r.z_max_m = p.contains("z_max_m") && p["z_max_m"].is_number() ? p["z_max_m"].get<double>() : kInf;
   r.exposure_s = s.exposure_us * 1e-6;
   const json focus = cfg.rig.value("focus", json::object());
-  r.mechanism = focus.value("mechanism", "sensor") == "lens" ? optics::FocusMechanism::lens : optics::FocusMechanism::sensor;
+  r.mechanism = focus.value("mechanism", "sensor") == "lens" ? optics::FocusMechanism::lens
+                                                             : optics::FocusMechanism::sensor;
   if (!(r.z_max_m > r.z_min_m))
-    throw CaptureError(Kind::invalid_params, "params.z_max_m", "params.z_max_m: must be greater than z_min_m");
+    throw CaptureError(Kind::invalid_params, "params.z_max_m",
+                       "params.z_max_m: must be greater than z_min_m");
   if (r.z_min_m * 1000.0 <= r.focal_length_mm * 1.01)
-    throw CaptureError(Kind::invalid_params, "params.z_min_m", "params.z_min_m: must be farther than the focal length");
+    throw CaptureError(Kind::invalid_params, "params.z_min_m",
+                       "params.z_min_m: must be farther than the focal length");
   std::optional<optics::ActuatorEnvelope> env;
   if (rig.focus) {
     const auto lim = rig.focus->limits();
@@ -209,10 +216,16 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
 json plan_frames_sweep(const SweepSetup& s) {
   json frames = json::array();
   for (const auto& f : s.plan.frames)
-    frames.push_back({{"index", f.index}, {"time_s", f.t_mid_s}, {"actuator_mm", f.actuator_mm},
-                      {"lens_sensor_mm", f.lens_sensor_mm}, {"focus_distance_m", finite_or_null(f.focus_distance_m)},
-                      {"z_near_m", finite_or_null(f.z_near_m)}, {"z_far_m", finite_or_null(f.z_far_m)},
-                      {"aperture_pattern", nullptr}, {"diffuser_in", false}, {"exposure_us", s.exposure_us},
+    frames.push_back({{"index", f.index},
+                      {"time_s", f.t_mid_s},
+                      {"actuator_mm", f.actuator_mm},
+                      {"lens_sensor_mm", f.lens_sensor_mm},
+                      {"focus_distance_m", finite_or_null(f.focus_distance_m)},
+                      {"z_near_m", finite_or_null(f.z_near_m)},
+                      {"z_far_m", finite_or_null(f.z_far_m)},
+                      {"aperture_pattern", nullptr},
+                      {"diffuser_in", false},
+                      {"exposure_us", s.exposure_us},
                       {"gain_db", s.gain_db}});
   return frames;
 }
@@ -240,7 +253,8 @@ CaptureRequest parse_capture_request(const json& params) {
   return r;
 }
 
-json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig, double free_disk_mb) {
+json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                  double free_disk_mb) {
   Violations v;
   json out{{"mode", req.mode}};
   const json& p = req.params;
@@ -251,16 +265,24 @@ json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, co
     out["frame_count"] = s.plan.frame_count;
     // Positioning to the run-up start, the sweep itself, and the camera's first-frame latency.
     const double position_s = rig.focus ? std::abs(s.plan.actuator_run_up_start_mm - s.envelope.min_mm) /
-                                                  std::max(1e-9, s.envelope.max_speed_mm_s) : 0.0;
+                                              std::max(1e-9, s.envelope.max_speed_mm_s)
+                                        : 0.0;
     out["estimated_time_s"] = position_s + 2 * s.plan.run_up_s + s.plan.total_time_s + 0.05;
-    out["derived"] = {{"step_mm", s.plan.step_mm}, {"speed_mm_s", s.plan.speed_mm_s},
-                      {"actuator_speed_mm_s", s.plan.actuator_speed_mm_s}, {"run_up_mm", s.plan.run_up_mm},
-                      {"run_up_s", s.plan.run_up_s}, {"sweep_time_s", s.plan.total_time_s},
-                      {"actuator_start_mm", s.plan.actuator_start_mm}, {"actuator_end_mm", s.plan.actuator_end_mm},
+    out["derived"] = {{"step_mm", s.plan.step_mm},
+                      {"speed_mm_s", s.plan.speed_mm_s},
+                      {"actuator_speed_mm_s", s.plan.actuator_speed_mm_s},
+                      {"run_up_mm", s.plan.run_up_mm},
+                      {"run_up_s", s.plan.run_up_s},
+                      {"sweep_time_s", s.plan.total_time_s},
+                      {"actuator_start_mm", s.plan.actuator_start_mm},
+                      {"actuator_end_mm", s.plan.actuator_end_mm},
                       {"actuator_run_up_start_mm", s.plan.actuator_run_up_start_mm},
                       {"actuator_run_out_end_mm", s.plan.actuator_run_out_end_mm},
-                      {"coc_mm", s.plan.coc_mm}, {"frame_rate_hz", s.frame_rate_hz}, {"exposure_us", s.exposure_us},
-                      {"gain_db", s.gain_db}, {"covered_near_m", finite_or_null(s.plan.covered_near_m)},
+                      {"coc_mm", s.plan.coc_mm},
+                      {"frame_rate_hz", s.frame_rate_hz},
+                      {"exposure_us", s.exposure_us},
+                      {"gain_db", s.gain_db},
+                      {"covered_near_m", finite_or_null(s.plan.covered_near_m)},
                       {"covered_far_m", finite_or_null(s.plan.covered_far_m)}};
   } else {
     const double exposure = p.value("exposure_us", 20000.0), gain = p.value("gain_db", 0.0);
@@ -271,13 +293,16 @@ json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, co
     double t = 0;
     json derived = json::object();
     if (req.mode == "coded_pair" || req.mode == "coded_single") {
-      if (!rig.aperture) v.add("aperture_modulator", "this rig has no aperture modulator (LCoS); " + req.mode + " needs one");
+      if (!rig.aperture)
+        v.add("aperture_modulator", "this rig has no aperture modulator (LCoS); " + req.mode + " needs one");
       const double switch_s = rig.aperture ? std::max(rig.aperture->limits().switch_latency_ms * 1e-3,
-                                                      1.0 / rig.aperture->limits().max_rate_hz) : 0.0;
+                                                      1.0 / rig.aperture->limits().max_rate_hz)
+                                           : 0.0;
       std::string pa, pb;
       if (req.mode == "coded_single") {
         const double sigma = sigma_for_gain(cfg.rig, gain);
-        pa = p.value("pattern", "auto") == "auto" ? bank_pattern_for_sigma(cfg, sigma) : p.value("pattern", "auto");
+        pa = p.value("pattern", "auto") == "auto" ? bank_pattern_for_sigma(cfg, sigma)
+                                                  : p.value("pattern", "auto");
         derived["sigma"] = sigma;
         derived["pattern"] = pa;
       } else {
@@ -288,18 +313,29 @@ json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, co
       }
       for (int i = 0; i < n; ++i) {
         t += switch_s;
-        frames.push_back({{"index", i}, {"time_s", t}, {"aperture_pattern", i == 0 ? "A" : "B"}, {"diffuser_in", false},
-                          {"exposure_us", exposure}, {"gain_db", gain}, {"focus_distance_m", nullptr}});
+        frames.push_back({{"index", i},
+                          {"time_s", t},
+                          {"aperture_pattern", i == 0 ? "A" : "B"},
+                          {"diffuser_in", false},
+                          {"exposure_us", exposure},
+                          {"gain_db", gain},
+                          {"focus_distance_m", nullptr}});
         t += exposure * 1e-6;
       }
     } else {  // diffusion_pair
-      if (!rig.diffuser) v.add("diffuser", "this rig has no diffuser device; diffusion_pair needs one (motorised or manual)");
+      if (!rig.diffuser)
+        v.add("diffuser", "this rig has no diffuser device; diffusion_pair needs one (motorised or manual)");
       const double settle_s = rig.diffuser ? rig.diffuser->info().settle_ms * 1e-3 : 0.0;
       derived["motorised_diffuser"] = rig.diffuser ? rig.diffuser->info().motorised : false;
       for (int i = 0; i < 2; ++i) {
         t += settle_s;
-        frames.push_back({{"index", i}, {"time_s", t}, {"aperture_pattern", nullptr}, {"diffuser_in", i == 1},
-                          {"exposure_us", exposure}, {"gain_db", gain}, {"focus_distance_m", nullptr}});
+        frames.push_back({{"index", i},
+                          {"time_s", t},
+                          {"aperture_pattern", nullptr},
+                          {"diffuser_in", i == 1},
+                          {"exposure_us", exposure},
+                          {"gain_db", gain},
+                          {"focus_distance_m", nullptr}});
         t += exposure * 1e-6;
       }
     }
@@ -357,7 +393,8 @@ void park_safely(drivers::Rig& rig) {
 json probe_trigger_latency(CaptureContext& ctx) {
   const json& dev = ctx.cfg.rig.value("devices", json::object());
   const json probe = dev.contains("trigger") ? dev["trigger"].value("latency_probe", json()) : json();
-  if (!ctx.rig.trigger || !probe.is_object()) return {{"measured", false}, {"why", "the rig profile has no devices.trigger.latency_probe"}};
+  if (!ctx.rig.trigger || !probe.is_object())
+    return {{"measured", false}, {"why", "the rig profile has no devices.trigger.latency_probe"}};
   const auto out = probe.value("output", std::string("exposure"));
   const auto in = probe.value("input", std::string("strobe"));
   const int pulses = probe.value("pulses", 8);
@@ -370,14 +407,17 @@ json probe_trigger_latency(CaptureContext& ctx) {
     j["output"] = out;
     j["input"] = in;
     if (stats.observed < stats.pulses)
-      ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "trigger_edges_missed"},
-                                     {"message", std::to_string(stats.pulses - stats.observed) + " of " +
-                                                     std::to_string(stats.pulses) + " strobe edges on '" + in +
-                                                     "' were not seen within " + std::to_string(period.count()) + " ms"}});
+      ctx.events.publish(
+          "warning", {{"job", ctx.job_id},
+                      {"code", "trigger_edges_missed"},
+                      {"message", std::to_string(stats.pulses - stats.observed) + " of " +
+                                      std::to_string(stats.pulses) + " strobe edges on '" + in +
+                                      "' were not seen within " + std::to_string(period.count()) + " ms"}});
     return j;
   } catch (const drivers::DeviceError& e) {
     // Lines missing or the controller gone: the capture does not need the figure, so it goes on.
-    ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "trigger_probe_failed"}, {"message", e.what()}});
+    ctx.events.publish("warning",
+                       {{"job", ctx.job_id}, {"code", "trigger_probe_failed"}, {"message", e.what()}});
     return {{"measured", false}, {"why", std::string(e.device()) + ": " + e.what()}};
   }
 }
@@ -389,18 +429,24 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   const json plan = plan_capture(req, ctx.cfg, ctx.rig, ctx.store.free_mb());
   if (!plan["feasible"].get<bool>()) {
     const auto& first = plan["violations"][0];
-    throw CaptureError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb" ? Kind::limit_exceeded
-                                                                                                        : Kind::invalid_params,
-                       "", "the plan is not feasible: " + first["message"].get<std::string>() + " (capture.plan lists every limit)",
+    throw CaptureError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb"
+                           ? Kind::limit_exceeded
+                           : Kind::invalid_params,
+                       "",
+                       "the plan is not feasible: " + first["message"].get<std::string>() +
+                           " (capture.plan lists every limit)",
                        {{"limit", first["limit"]}, {"violations", plan["violations"]}});
   }
   const sync::SyncConfig sync_cfg = sync_config(req, ctx.cfg);  // a bad rig.sync is refused before arming
   ctx.state.transition(State::armed, req.mode);
   for (const auto& id : ctx.store.recover_deferred())
-    ctx.events.publish("warning", {{"job", ctx.job_id}, {"code", "session_recovered"},
+    ctx.events.publish("warning", {{"job", ctx.job_id},
+                                   {"code", "session_recovered"},
                                    {"message", "session " + id + " (cut off by a full disk) was recovered"}});
   // The sync strategy is in meta.json from the start; the run adds its report when it ends.
-  json meta{{"rig", ctx.cfg.rig}, {"plan", plan}, {"params", req.params},
+  json meta{{"rig", ctx.cfg.rig},
+            {"plan", plan},
+            {"params", req.params},
             {"sync", {{"strategy", sync::to_string(sync_cfg.strategy)}}}};
   Run run{req, ctx, nullptr, 0, json::object(), {}};
   try {
@@ -410,7 +456,8 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
     throw CaptureError(Kind::io_error, "", e.what(), {{"path", ctx.store.root().string()}});
   } catch (const imageio::ImageIoError& e) {
     ctx.state.transition(State::idle, "session could not be created");
-    throw CaptureError(Kind::io_error, "", std::string("cannot create the session: ") + e.what(), {{"path", e.path().string()}});
+    throw CaptureError(Kind::io_error, "", std::string("cannot create the session: ") + e.what(),
+                       {{"path", e.path().string()}});
   }
   ctx.on_session(run.session->id());
   json result;
@@ -448,10 +495,11 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   // Every slot verified, or the session is incomplete with the failed slots named.
   const std::string status = run.incomplete_reason.empty() ? "complete" : "incomplete";
   if (const std::string err = finish(status, run.incomplete_reason); !err.empty())
-    throw CaptureError(Kind::io_error, "",
-                       "all frames were captured but the session could not be finalised: " + err +
-                           " (free space; the session is recovered at the next capture)",
-                       {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
+    throw CaptureError(
+        Kind::io_error, "",
+        "all frames were captured but the session could not be finalised: " + err +
+            " (free space; the session is recovered at the next capture)",
+        {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
   result["trigger_latency"] = latency;
   result["status"] = status;
   if (!run.incomplete_reason.empty()) result["status_reason"] = run.incomplete_reason;

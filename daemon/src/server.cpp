@@ -211,7 +211,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
  private:
   void read() {
     auto self = shared_from_this();
-    socket_.async_read_some(asio::buffer(buf_), asio::bind_executor(strand_, [self](std::error_code ec, std::size_t n) {
+    socket_.async_read_some(asio::buffer(buf_),
+                            asio::bind_executor(strand_, [self](std::error_code ec, std::size_t n) {
                               if (ec) return self->close();
                               self->on_data(n);
                             }));
@@ -246,8 +247,8 @@ class Connection : public std::enable_shared_from_this<Connection> {
       if (item.oversized) {
         daemon_.counters().errors += 1;
         enqueue(proto::make_error(nullptr, proto::ErrorCode::invalid_request,
-                                  "max_message_bytes: the message is longer than " + std::to_string(framer_.max_bytes()) +
-                                      " bytes and was discarded",
+                                  "max_message_bytes: the message is longer than " +
+                                      std::to_string(framer_.max_bytes()) + " bytes and was discarded",
                                   {{"limit", "max_message_bytes"}, {"value", framer_.max_bytes()}}),
                 false);
         continue;
@@ -513,7 +514,8 @@ struct Server::Impl {
   }
 };
 
-Server::Server(Daemon& daemon, const config::DaemonConfig& cfg) : impl_(std::make_unique<Impl>(daemon, cfg)) {}
+Server::Server(Daemon& daemon, const config::DaemonConfig& cfg)
+    : impl_(std::make_unique<Impl>(daemon, cfg)) {}
 Server::~Server() {
   stop();
   if (impl_->owns_socket_file) {

@@ -24,7 +24,8 @@ namespace {
 std::string utc_now_iso() {
   const auto now = std::chrono::system_clock::now();
   const std::time_t t = std::chrono::system_clock::to_time_t(now);
-  const auto ms = std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
+  const auto ms =
+      std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000;
   std::tm tm{};
   gmtime_r(&t, &tm);
   char buf[64];
@@ -46,7 +47,8 @@ std::string stamp_now() {
 // A session id is a single path component of safe characters.
 bool valid_id(const std::string& id) {
   if (id.empty() || id.size() > 128 || id == "." || id == "..") return false;
-  return std::all_of(id.begin(), id.end(), [](unsigned char c) { return std::isalnum(c) || c == '-' || c == '_' || c == '.'; });
+  return std::all_of(id.begin(), id.end(),
+                     [](unsigned char c) { return std::isalnum(c) || c == '-' || c == '_' || c == '.'; });
 }
 
 const char* kTimestampNotes[][2] = {
@@ -61,11 +63,13 @@ nlohmann::json read_json_file(const fs::path& file) {
   std::ifstream in(file);
   if (!in) throw SessionError(SessionError::Kind::not_found, "file", file.string() + ": cannot be read");
   nlohmann::json j = nlohmann::json::parse(in, nullptr, false);
-  if (j.is_discarded()) throw SessionError(SessionError::Kind::io, "file", file.string() + ": not valid JSON");
+  if (j.is_discarded())
+    throw SessionError(SessionError::Kind::io, "file", file.string() + ": not valid JSON");
   return j;
 }
 
-SessionWriter::SessionWriter(fs::path dir, nlohmann::json meta) : dir_(std::move(dir)), meta_(std::move(meta)) {
+SessionWriter::SessionWriter(fs::path dir, nlohmann::json meta)
+    : dir_(std::move(dir)), meta_(std::move(meta)) {
   id_ = dir_.filename().string();
   meta_["format"] = "psfcam-session/1";
   meta_["session"] = id_;
@@ -79,7 +83,9 @@ SessionWriter::SessionWriter(fs::path dir, nlohmann::json meta) : dir_(std::move
   write_meta();
   tiff_ = std::make_unique<imageio::TiffAppender>(dir_ / "frames.tif", "psfcam session " + id_);
   jsonl_.open(dir_ / "frames.jsonl.partial", std::ios::out | std::ios::trunc);
-  if (!jsonl_) throw SessionError(SessionError::Kind::io, "data_dir", "cannot write " + (dir_ / "frames.jsonl.partial").string());
+  if (!jsonl_)
+    throw SessionError(SessionError::Kind::io, "data_dir",
+                       "cannot write " + (dir_ / "frames.jsonl.partial").string());
 }
 
 SessionWriter::~SessionWriter() {
@@ -104,7 +110,8 @@ std::uint64_t SessionWriter::bytes_written() const { return tiff_ ? tiff_->bytes
 
 void SessionWriter::write_meta() { imageio::atomic_write(dir_ / "meta.json", meta_.dump(2) + "\n"); }
 
-void SessionWriter::finish(const std::string& status, const std::string& reason, const nlohmann::json& extra) {
+void SessionWriter::finish(const std::string& status, const std::string& reason,
+                           const nlohmann::json& extra) {
   if (finished_) return;
   finished_ = true;
   std::string final_status = status;
@@ -151,7 +158,9 @@ void restrict_dir(const fs::path& dir) {
 SessionStore::SessionStore(fs::path data_dir) : root_(std::move(data_dir)) {
   std::error_code ec;
   fs::create_directories(root_ / "sessions", ec);
-  if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + (root_ / "sessions").string() + ": " + ec.message());
+  if (ec)
+    throw SessionError(SessionError::Kind::io, "data_dir",
+                       "cannot create " + (root_ / "sessions").string() + ": " + ec.message());
   restrict_dir(root_);
   restrict_dir(root_ / "sessions");
 }
@@ -177,7 +186,9 @@ std::unique_ptr<SessionWriter> SessionStore::create(const std::string& mode, nlo
     dir = root_ / "sessions" / (stamp_now() + "-" + mode + "-" + seq);
     std::error_code ec;
     if (fs::create_directory(dir, ec)) break;
-    if (ec) throw SessionError(SessionError::Kind::io, "data_dir", "cannot create " + dir.string() + ": " + ec.message());
+    if (ec)
+      throw SessionError(SessionError::Kind::io, "data_dir",
+                         "cannot create " + dir.string() + ": " + ec.message());
   }
   meta["mode"] = mode;
   const std::string id = dir.filename().string();
@@ -327,7 +338,9 @@ bool SessionStore::recover_dir(const fs::path& dir) {
 }
 
 fs::path SessionStore::path_of(const std::string& id) const {
-  if (!valid_id(id)) throw SessionError(SessionError::Kind::invalid_path, "session", "session: '" + id + "' is not a session id");
+  if (!valid_id(id))
+    throw SessionError(SessionError::Kind::invalid_path, "session",
+                       "session: '" + id + "' is not a session id");
   fs::path dir = root_ / "sessions" / id;
   // A symlink is never a session folder (it could point anywhere): the same error as a missing one.
   std::error_code ec;
@@ -367,7 +380,8 @@ nlohmann::json SessionStore::list(std::size_t limit) const {
     const std::string seq = dash == std::string::npos ? std::string() : id.substr(dash + 1);
     return std::make_tuple(stamp, seq.size(), seq, id);
   };
-  std::sort(rows.begin(), rows.end(), [&](const auto& a, const auto& b) { return key(a.first) > key(b.first); });
+  std::sort(rows.begin(), rows.end(),
+            [&](const auto& a, const auto& b) { return key(a.first) > key(b.first); });
   nlohmann::json out = nlohmann::json::array();
   for (std::size_t i = 0; i < rows.size() && i < limit; ++i) out.push_back(rows[i].second);
   return out;
@@ -381,7 +395,8 @@ nlohmann::json SessionStore::describe(const std::string& id) const {
   for (const auto& f : fs::recursive_directory_iterator(dir, ec))
     if (!f.is_symlink() && f.is_regular_file()) paths.push_back(f.path());
   std::sort(paths.begin(), paths.end());
-  for (const auto& p : paths) files.push_back({{"name", fs::relative(p, dir).string()}, {"bytes", fs::file_size(p, ec)}});
+  for (const auto& p : paths)
+    files.push_back({{"name", fs::relative(p, dir).string()}, {"bytes", fs::file_size(p, ec)}});
   return {{"session", id}, {"path", dir.string()}, {"meta", truthful(id, read_meta(id))}, {"files", files}};
 }
 
@@ -399,7 +414,8 @@ nlohmann::json SessionStore::read(const std::string& id, const std::string& file
   try {
     fd = imageio::open_file_confined(root_ / "sessions", id + "/" + rel->string(), UINT64_MAX, size);
   } catch (const imageio::NotFound&) {
-    throw SessionError(SessionError::Kind::not_found, "file", "file: no file '" + file + "' in session " + id);
+    throw SessionError(SessionError::Kind::not_found, "file",
+                       "file: no file '" + file + "' in session " + id);
   }
   if (offset > size)
     throw SessionError(SessionError::Kind::invalid_path, "offset",
@@ -423,14 +439,17 @@ nlohmann::json SessionStore::read(const std::string& id, const std::string& file
 
 void SessionStore::remove(const std::string& id, const std::string& active_id) {
   const fs::path dir = path_of(id);
-  if (id == active_id) throw SessionError(SessionError::Kind::busy, "session", "session '" + id + "' is being captured");
+  if (id == active_id)
+    throw SessionError(SessionError::Kind::busy, "session", "session '" + id + "' is being captured");
   std::error_code ec;
   fs::remove_all(dir, ec);
-  if (ec) throw SessionError(SessionError::Kind::io, "session", "cannot delete " + dir.string() + ": " + ec.message());
+  if (ec)
+    throw SessionError(SessionError::Kind::io, "session",
+                       "cannot delete " + dir.string() + ": " + ec.message());
 }
 
 double SessionStore::free_mb() const {
-  struct statvfs s{};
+  struct statvfs s {};
   if (::statvfs(root_.c_str(), &s) != 0) return 0;
   return static_cast<double>(s.f_bavail) * static_cast<double>(s.f_frsize) / (1024.0 * 1024.0);
 }

@@ -35,8 +35,9 @@ struct Readback {
     if (samples.empty()) return std::nan("");
     if (samples.size() == 1) return samples.front().position_mm;
     // Bracketing samples (or the first/last two, to extrapolate a little).
-    auto it = std::lower_bound(samples.begin(), samples.end(), t_ns,
-                               [](const drivers::PositionSample& s, std::int64_t t) { return s.host_monotonic_ns < t; });
+    auto it = std::lower_bound(
+        samples.begin(), samples.end(), t_ns,
+        [](const drivers::PositionSample& s, std::int64_t t) { return s.host_monotonic_ns < t; });
     std::size_t i = static_cast<std::size_t>(std::distance(samples.begin(), it));
     i = std::clamp<std::size_t>(i, 1, samples.size() - 1);
     const auto& a = samples[i - 1];
@@ -101,7 +102,8 @@ void hint_plan(drivers::Camera& cam, const SweepInputs& in, double dir) {
 
 // Live path: each frame goes into the in-focus accumulation as it arrives (buffers for the whole
 // plan allocated here), so the pipeline after the capture has only the index maps left to do.
-std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const drivers::CameraSettings& cs, int n) {
+std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const drivers::CameraSettings& cs,
+                                                                int n) {
   if (!run.req.process || !run.ctx.cfg.run_pipeline_after_capture) return nullptr;
   try {
     // The batch stage smooths the weights' input for noisy stacks (SweepParams::aif_prefilter
@@ -109,8 +111,8 @@ std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const 
     // use it. For a clean stack the batch stage recomputes the in-focus image and says so.
     pipeline::sweep::AllInFocusParams live_params;
     live_params.prefilter = true;
-    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n, cs.bit_depth,
-                                                                  live_params);
+    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n,
+                                                                  cs.bit_depth, live_params);
   } catch (const std::exception& e) {
     run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
     return nullptr;
@@ -142,11 +144,13 @@ struct SweepState {
 // during the sweep, one frame period apart before this one.
 void count_gap(SweepState& st, const drivers::Frame& f, std::int64_t start_ns) {
   if (st.have_id && f.frame_id > st.last_id + 1) {
-    const std::uint64_t lost = lost_frames_in_window(f.frame_id - st.last_id - 1, start_ns, st.timeline.period_ns,
-                                                     st.timeline.start(0), st.timeline.end());
+    const std::uint64_t lost =
+        lost_frames_in_window(f.frame_id - st.last_id - 1, start_ns, st.timeline.period_ns,
+                              st.timeline.start(0), st.timeline.end());
     if (lost > 0) {
       st.run.ctx.counters.dropped += lost;
-      st.run.warn("frame_dropped", std::to_string(lost) + " frame(s) exposed during the sweep lost before sequence " +
+      st.run.warn("frame_dropped", std::to_string(lost) +
+                                       " frame(s) exposed during the sweep lost before sequence " +
                                        std::to_string(f.frame_id));
     }
   }
@@ -170,12 +174,13 @@ void check_late(SweepState& st, const drivers::Frame& f, int slot, std::int64_t 
   const double late_ms = static_cast<double>(f.host_monotonic_ns - (start_ns + st.exposure_ns)) * 1e-6;
   if (late_ms <= 2000.0 / st.in.frame_rate_hz + 20.0) return;
   st.run.ctx.counters.late += 1;
-  const std::string why = "late: frame " + std::to_string(f.frame_id) + " arrived " + std::to_string(late_ms) +
-                          " ms after its exposure ended";
+  const std::string why = "late: frame " + std::to_string(f.frame_id) + " arrived " +
+                          std::to_string(late_ms) + " ms after its exposure ended";
   st.verifier.flag(slot, why);
   st.run.warn("frame_late", why);
   if (st.run.req.overflow_fail)
-    throw CaptureError(Kind::limit_exceeded, "", "overflow policy 'fail': a frame arrived late", {{"limit", "overflow"}});
+    throw CaptureError(Kind::limit_exceeded, "", "overflow policy 'fail': a frame arrived late",
+                       {{"limit", "overflow"}});
 }
 
 void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Observation& o) {
@@ -208,12 +213,13 @@ bool take_frame(SweepState& st, const drivers::Frame& f) {
   }
   count_gap(st, f, at.exposure_start_ns);
   const int n = st.verifier.slots();
-  if (at.slot < 0) return true;        // the run-up
-  if (at.slot >= n) return false;      // exposed after the last slot
+  if (at.slot < 0) return true;    // the run-up
+  if (at.slot >= n) return false;  // exposed after the last slot
   const sync::Observation o = observe(st, f, at.exposure_start_ns);
   if (st.verifier.record(at.slot, o) == sync::SlotVerifier::Outcome::duplicate) {
     st.run.ctx.counters.duplicate += 1;
-    st.run.warn("frame_duplicate", "a second frame for schedule slot " + std::to_string(at.slot) + " was discarded");
+    st.run.warn("frame_duplicate",
+                "a second frame for schedule slot " + std::to_string(at.slot) + " was discarded");
     return true;
   }
   st.run.ctx.counters.acquired += 1;
@@ -261,7 +267,8 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy) {
   run.meta_extra["sync"] = report;
   run.meta_extra["slots"] = st.verifier.to_json();
   if (missing > 0)
-    run.warn("frames_missing", std::to_string(missing) + " of " + std::to_string(n) + " scheduled frames were not captured");
+    run.warn("frames_missing",
+             std::to_string(missing) + " of " + std::to_string(n) + " scheduled frames were not captured");
   if (failed > 0) {
     run.incomplete_reason = st.verifier.summary();
     run.warn("slots_failed", run.incomplete_reason);
@@ -279,8 +286,12 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy) {
     }
   }
   std::sort(dev.begin(), dev.end());
-  return {{"frames_expected", n}, {"frames_saved", run.saved}, {"missing", missing}, {"slots_failed", failed},
-          {"sync", sync::to_string(strategy.strategy())}, {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
+  return {{"frames_expected", n},
+          {"frames_saved", run.saved},
+          {"missing", missing},
+          {"slots_failed", failed},
+          {"sync", sync::to_string(strategy.strategy())},
+          {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
           {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
 }
 
@@ -298,8 +309,16 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   ctx.counters.expected = static_cast<std::uint64_t>(n);
   const sync::SyncConfig sc = sync_config(run.req, ctx.cfg);
   auto strategy = sync::make_sweep_sync(sc);
-  sync::SweepArm arm{cam, focus, ctx.rig.trigger.get(), n, in.frame_rate_hz, in.exposure_us, plan.run_up_s,
-                     plan.actuator_run_out_end_mm, plan.actuator_speed_mm_s, {},
+  sync::SweepArm arm{cam,
+                     focus,
+                     ctx.rig.trigger.get(),
+                     n,
+                     in.frame_rate_hz,
+                     in.exposure_us,
+                     plan.run_up_s,
+                     plan.actuator_run_out_end_mm,
+                     plan.actuator_speed_mm_s,
+                     {},
                      [&run](const std::string& c, const std::string& m) { run.warn(c, m); }};
   const double half = 0.5 * in.exposure_us * 1e-6 * plan.actuator_speed_mm_s * dir;
   for (const auto& f : plan.frames) arm.exposure_start_mm.push_back(f.actuator_mm - half);
@@ -313,8 +332,9 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   strategy->configure(cs, arm);
   cam.configure(cs);
   focus.move_to(plan.actuator_run_up_start_mm, focus.limits().max_speed_mm_s);
-  focus.wait_idle(std::chrono::milliseconds(static_cast<int>(
-      5000 + 2000.0 * std::abs(focus.limits().max_mm - focus.limits().min_mm) / focus.limits().max_speed_mm_s)));
+  focus.wait_idle(std::chrono::milliseconds(
+      static_cast<int>(5000 + 2000.0 * std::abs(focus.limits().max_mm - focus.limits().min_mm) /
+                                  focus.limits().max_speed_mm_s)));
   run.check_cancel();
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
@@ -323,8 +343,9 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   Readback rb;
   rb.add(focus.position());
   // Eight readings per frame step, between 0.5 and 5 ms apart.
-  ReadbackPoller poller(focus, rb, std::chrono::microseconds(static_cast<std::int64_t>(
-                                       std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
+  ReadbackPoller poller(focus, rb,
+                        std::chrono::microseconds(static_cast<std::int64_t>(
+                            std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
   SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
   st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
   try {

@@ -1,28 +1,39 @@
-#include "psfcam/drivers/camera.hpp"
 #include "psfcam/drivers/device.hpp"
 
 #include <ctime>
+
+#include "psfcam/drivers/camera.hpp"
 
 namespace psfcam::drivers {
 
 const char* to_string(ErrorKind kind) {
   switch (kind) {
-    case ErrorKind::invalid_setting: return "invalid_setting";
-    case ErrorKind::not_connected: return "not_connected";
-    case ErrorKind::lost: return "lost";
-    case ErrorKind::timeout: return "timeout";
-    case ErrorKind::io: return "io";
-    case ErrorKind::busy: return "busy";
-    case ErrorKind::unsupported: return "unsupported";
+    case ErrorKind::invalid_setting:
+      return "invalid_setting";
+    case ErrorKind::not_connected:
+      return "not_connected";
+    case ErrorKind::lost:
+      return "lost";
+    case ErrorKind::timeout:
+      return "timeout";
+    case ErrorKind::io:
+      return "io";
+    case ErrorKind::busy:
+      return "busy";
+    case ErrorKind::unsupported:
+      return "unsupported";
   }
   return "unknown";
 }
 
 const char* to_string(TriggerMode mode) {
   switch (mode) {
-    case TriggerMode::free_run: return "free_run";
-    case TriggerMode::software: return "software";
-    case TriggerMode::external: return "external";
+    case TriggerMode::free_run:
+      return "free_run";
+    case TriggerMode::software:
+      return "software";
+    case TriggerMode::external:
+      return "external";
   }
   return "free_run";
 }

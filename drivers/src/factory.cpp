@@ -95,12 +95,13 @@ Rig make_rig(const nlohmann::json& rig) {
       if (!out.camera) unknown_backend(name, backend);
     } else if (name == "focus") {
       if (backend == "mock") out.focus = mock::make_focus_actuator(name, cfg);
-      // ---- hardware focus backends ----
+        // ---- hardware focus backends ----
 #ifdef PSFCAM_HAVE_MODBUS
       if (backend == "modbus") out.focus = modbus::make_modbus_focus_actuator(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_USB
-      if (backend == "usb") out.focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
+      if (backend == "usb")
+        out.focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
 #endif
 #ifdef PSFCAM_HAVE_LIBCAMERA
       // The camera's VCM: "camera" sorts before "focus", so the camera exists by now.
@@ -110,7 +111,7 @@ Rig make_rig(const nlohmann::json& rig) {
       if (!out.focus) unknown_backend(name, backend);
     } else if (name == "aperture") {
       if (backend == "mock") out.aperture = mock::make_aperture_modulator(name, cfg);
-      // ---- hardware aperture backends ----
+        // ---- hardware aperture backends ----
 #ifdef PSFCAM_HAVE_FBDEV
       if (backend == "fbdev") out.aperture = fbdev::make_fbdev_modulator(name, cfg);
 #endif
@@ -122,12 +123,13 @@ Rig make_rig(const nlohmann::json& rig) {
       if (!out.aperture) unknown_backend(name, backend);
     } else if (name == "trigger") {
       if (backend == "mock") out.trigger = mock::make_trigger_io(name, cfg, world);
-      // ---- hardware trigger backends ----
+        // ---- hardware trigger backends ----
 #ifdef PSFCAM_HAVE_GPIOD
       if (backend == "gpiod") out.trigger = gpiod::make_gpiod_trigger(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_USB
-      if (backend == "usb") out.trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
+      if (backend == "usb")
+        out.trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
 #endif
       // ---- end ----
       if (!out.trigger) unknown_backend(name, backend);
@@ -137,9 +139,10 @@ Rig make_rig(const nlohmann::json& rig) {
       // ---- end ----
       if (!out.diffuser) unknown_backend(name, backend);
     } else {
-      throw DeviceError(ErrorKind::invalid_setting, name,
-                        "devices." + name + ": unknown device (expected camera, focus, aperture, trigger, diffuser)",
-                        "devices." + name);
+      throw DeviceError(
+          ErrorKind::invalid_setting, name,
+          "devices." + name + ": unknown device (expected camera, focus, aperture, trigger, diffuser)",
+          "devices." + name);
     }
   }
   if (!out.camera)

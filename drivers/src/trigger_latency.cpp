@@ -9,18 +9,21 @@
 
 namespace psfcam::drivers {
 
-void TriggerIo::arm_position_pulses(const std::string&, const std::vector<double>&, std::chrono::microseconds) {
-  throw DeviceError(ErrorKind::unsupported, name(),
-                    name() + " (" + backend() + ") cannot emit pulses at actuator positions (sync controller_master)");
+void TriggerIo::arm_position_pulses(const std::string&, const std::vector<double>&,
+                                    std::chrono::microseconds) {
+  throw DeviceError(
+      ErrorKind::unsupported, name(),
+      name() + " (" + backend() + ") cannot emit pulses at actuator positions (sync controller_master)");
 }
 
 nlohmann::json LatencyStats::to_json() const {
-  return {{"pulses", pulses}, {"observed", observed}, {"mean_us", mean_us}, {"std_us", std_us},
-          {"min_us", min_us}, {"max_us", max_us}};
+  return {{"pulses", pulses}, {"observed", observed}, {"mean_us", mean_us},
+          {"std_us", std_us}, {"min_us", min_us},     {"max_us", max_us}};
 }
 
-LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input, int count,
-                                     std::chrono::microseconds width, std::chrono::milliseconds period) {
+LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input,
+                                     int count, std::chrono::microseconds width,
+                                     std::chrono::milliseconds period) {
   LatencyStats s;
   std::vector<double> lat_us;
   for (int i = 0; i < count; ++i) {
@@ -45,7 +48,8 @@ LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, c
   double sum = 0, sq = 0;
   for (double v : lat_us) sum += v, sq += v * v;
   s.mean_us = sum / s.observed;
-  s.std_us = s.observed > 1 ? std::sqrt(std::max(0.0, (sq - sum * sum / s.observed) / (s.observed - 1))) : 0.0;
+  s.std_us =
+      s.observed > 1 ? std::sqrt(std::max(0.0, (sq - sum * sum / s.observed) / (s.observed - 1))) : 0.0;
   s.min_us = *std::min_element(lat_us.begin(), lat_us.end());
   s.max_us = *std::max_element(lat_us.begin(), lat_us.end());
   return s;

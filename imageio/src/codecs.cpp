@@ -11,6 +11,7 @@
 #include <opencv2/imgproc.hpp>
 #include <vector>
 
+// A block of its own, so that include sorting keeps libjpeg below <cstdio>.
 #include <jpeglib.h>
 #include <png.h>
 #include <zlib.h>
@@ -207,10 +208,16 @@ bool jpeg_header(JpegReader& r, const unsigned char* data, std::size_t size) {
 bool jpeg_begin(JpegReader& r) {
   if (setjmp(r.err.jump)) return false;
   switch (r.cinfo.jpeg_color_space) {
-    case JCS_GRAYSCALE: r.cinfo.out_color_space = JCS_GRAYSCALE; break;
+    case JCS_GRAYSCALE:
+      r.cinfo.out_color_space = JCS_GRAYSCALE;
+      break;
     case JCS_CMYK:
-    case JCS_YCCK: r.cinfo.out_color_space = JCS_CMYK; break;
-    default: r.cinfo.out_color_space = JCS_EXT_BGR; break;
+    case JCS_YCCK:
+      r.cinfo.out_color_space = JCS_CMYK;
+      break;
+    default:
+      r.cinfo.out_color_space = JCS_EXT_BGR;
+      break;
   }
   jpeg_start_decompress(&r.cinfo);
   return true;
@@ -263,9 +270,11 @@ cv::Mat decode_png(std::string_view bytes, const fs::path& name) {
 
 std::string encode_png(const cv::Mat& image, int compression) {
   const int depth = image.depth(), channels = image.channels();
-  if (image.empty() || (depth != CV_8U && depth != CV_16U) || (channels != 1 && channels != 3 && channels != 4))
-    throw std::invalid_argument("encode_png: expected a non-empty 8- or 16-bit image with 1, 3 or 4 channels, got " +
-                                cv::typeToString(image.type()));
+  if (image.empty() || (depth != CV_8U && depth != CV_16U) ||
+      (channels != 1 && channels != 3 && channels != 4))
+    throw std::invalid_argument(
+        "encode_png: expected a non-empty 8- or 16-bit image with 1, 3 or 4 channels, got " +
+        cv::typeToString(image.type()));
   PngWriter w;
   w.png = png_create_write_struct(PNG_LIBPNG_VER_STRING, &w, png_write_fail, png_quiet);
   if (w.png) w.info = png_create_info_struct(w.png);

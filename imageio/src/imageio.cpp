@@ -79,7 +79,8 @@ void write_page(TIFF* tif, const fs::path& path, const cv::Mat& page, const std:
                static_cast<uint16_t>(channels == 3 ? PHOTOMETRIC_RGB : PHOTOMETRIC_MINISBLACK));
   TIFFSetField(tif, TIFFTAG_PLANARCONFIG, static_cast<uint16_t>(PLANARCONFIG_CONTIG));
   TIFFSetField(tif, TIFFTAG_COMPRESSION, static_cast<uint16_t>(COMPRESSION_NONE));
-  TIFFSetField(tif, TIFFTAG_ROWSPERSTRIP, static_cast<uint32_t>(std::max(1, 65536 / static_cast<int>(page.step[0]))));
+  TIFFSetField(tif, TIFFTAG_ROWSPERSTRIP,
+               static_cast<uint32_t>(std::max(1, 65536 / static_cast<int>(page.step[0]))));
   TIFFSetField(tif, TIFFTAG_SUBFILETYPE, static_cast<uint32_t>(0));
   TIFFSetField(tif, TIFFTAG_PAGENUMBER, static_cast<uint16_t>(page_index), static_cast<uint16_t>(0));
   if (first && !description.empty()) TIFFSetField(tif, TIFFTAG_IMAGEDESCRIPTION, description.c_str());
@@ -136,7 +137,8 @@ const char* tiff_mode_for_pages(const fs::path& name, const std::vector<cv::Mat>
 }
 
 // Every page into an open TIFF (file or memory), each of page 0's size and type.
-void write_pages(TIFF* tif, const fs::path& name, const std::vector<cv::Mat>& pages, const std::string& description) {
+void write_pages(TIFF* tif, const fs::path& name, const std::vector<cv::Mat>& pages,
+                 const std::string& description) {
   for (std::size_t i = 0; i < pages.size(); ++i) {
     if (pages[i].size() != pages[0].size() || pages[i].type() != pages[0].type())
       throw ImageIoError(name, "page " + std::to_string(i) + " differs in size or type from page 0");
@@ -174,7 +176,8 @@ struct MemoryTiff {
 tmsize_t mem_read(thandle_t h, void* buf, tmsize_t n) {
   auto* m = static_cast<MemoryTiff*>(h);
   if (m->pos >= m->data.size()) return 0;
-  const auto k = static_cast<tmsize_t>(std::min<std::uint64_t>(static_cast<std::uint64_t>(n), m->data.size() - m->pos));
+  const auto k =
+      static_cast<tmsize_t>(std::min<std::uint64_t>(static_cast<std::uint64_t>(n), m->data.size() - m->pos));
   std::memcpy(buf, m->data.data() + m->pos, static_cast<std::size_t>(k));
   m->pos += static_cast<std::uint64_t>(k);
   return k;
@@ -211,8 +214,8 @@ std::string encode_tiff(const std::vector<cv::Mat>& pages, const std::string& de
   const fs::path name("(TIFF in memory)");
   const char* mode = tiff_mode_for_pages(name, pages);
   MemoryTiff mem;
-  TIFF* tif =
-      TIFFClientOpen("memory", mode, &mem, mem_read, mem_write, mem_seek, mem_close, mem_size, mem_map, mem_unmap);
+  TIFF* tif = TIFFClientOpen("memory", mode, &mem, mem_read, mem_write, mem_seek, mem_close, mem_size,
+                             mem_map, mem_unmap);
   if (!tif) throw ImageIoError(name, "cannot create: " + g_tiff_error);
   try {
     write_pages(tif, name, pages, description);
@@ -235,7 +238,8 @@ void read_rows(TIFF* tif, const fs::path& path, cv::Mat& page, std::size_t index
   const auto h = static_cast<uint32_t>(page.rows);
   const auto line = static_cast<tmsize_t>(page.step[0]);
   uint32_t rows_per_strip = 0;
-  if (!TIFFIsTiled(tif) && TIFFGetFieldDefaulted(tif, TIFFTAG_ROWSPERSTRIP, &rows_per_strip) && rows_per_strip > 0) {
+  if (!TIFFIsTiled(tif) && TIFFGetFieldDefaulted(tif, TIFFTAG_ROWSPERSTRIP, &rows_per_strip) &&
+      rows_per_strip > 0) {
     const uint32_t rps = std::min(rows_per_strip, h);
     const uint32_t strips = (h + rps - 1) / rps;
     if (TIFFNumberOfStrips(tif) == strips) {
@@ -243,15 +247,17 @@ void read_rows(TIFF* tif, const fs::path& path, cv::Mat& page, std::size_t index
         const uint32_t y0 = s * rps, rows = std::min(rps, h - y0);
         const tmsize_t want = static_cast<tmsize_t>(rows) * line;
         if (TIFFReadEncodedStrip(tif, s, page.ptr(static_cast<int>(y0)), want) != want)
-          throw ImageIoError(path, "page " + std::to_string(index) + " row " + std::to_string(y0) + ": " +
-                                       (g_tiff_error.empty() ? std::string("strip shorter than its rows") : g_tiff_error));
+          throw ImageIoError(
+              path, "page " + std::to_string(index) + " row " + std::to_string(y0) + ": " +
+                        (g_tiff_error.empty() ? std::string("strip shorter than its rows") : g_tiff_error));
       }
       return;
     }
   }
   for (uint32_t y = 0; y < h; ++y) {
     if (TIFFReadScanline(tif, page.ptr(static_cast<int>(y)), y, 0) < 0)
-      throw ImageIoError(path, "page " + std::to_string(index) + " row " + std::to_string(y) + ": " + g_tiff_error);
+      throw ImageIoError(path,
+                         "page " + std::to_string(index) + " row " + std::to_string(y) + ": " + g_tiff_error);
   }
 }
 
@@ -287,7 +293,8 @@ std::size_t for_each_tiff_page(const fs::path& path, bool allow_truncated,
       if (depth < 0 || (spp != 1 && spp != 3 && spp != 4) || (spp > 1 && planar != PLANARCONFIG_CONTIG)) {
         // Anything else (palette, 1-bit, planar, YCbCr...) goes through libtiff's RGBA reader.
         cv::Mat rgba(static_cast<int>(h), static_cast<int>(w), CV_8UC4);
-        if (!TIFFReadRGBAImageOriented(tif, w, h, reinterpret_cast<uint32_t*>(rgba.data), ORIENTATION_TOPLEFT, 0))
+        if (!TIFFReadRGBAImageOriented(tif, w, h, reinterpret_cast<uint32_t*>(rgba.data), ORIENTATION_TOPLEFT,
+                                       0))
           throw ImageIoError(path, "page " + std::to_string(count) + ": " + g_tiff_error);
         cv::Mat bgr;
         cv::cvtColor(rgba, bgr, cv::COLOR_RGBA2BGR);
@@ -473,7 +480,8 @@ void TiffAppender::append(const cv::Mat& page) {
   g_tiff_error.clear();
   if (TIFFFlush(impl_->tif) != 1)
     throw ImageIoError(path_, "writing page " + std::to_string(pages_) + " failed" +
-                                  (g_tiff_error.empty() ? std::string() : ": " + g_tiff_error) + " (disk full?)");
+                                  (g_tiff_error.empty() ? std::string() : ": " + g_tiff_error) +
+                                  " (disk full?)");
   impl_->broken = false;
   ++pages_;
   bytes_ += page.total() * page.elemSize();

@@ -1,15 +1,14 @@
 #include "psfcam/optics/aperture.hpp"
 
-#include "psfcam/imageio/imageio.hpp"
-
-#include <nlohmann/json.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <array>
 #include <cmath>
 #include <fstream>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
 #include <sstream>
+
+#include "psfcam/imageio/imageio.hpp"
 
 namespace psfcam::optics {
 namespace {
@@ -91,10 +90,10 @@ cv::Mat gaussian_transmittance(int grid_n, double width_fraction) {
 // spectra it produces at blur scales 1, 2 and 3 under the 1/f² prior — the depth-discrimination
 // idea of that paper. Open fraction 0.53.
 cv::Mat levin2007_transmittance() {
-  static const char* const kRows[13] = {
-      "1100000001110", "0010100100001", "1111110110011", "0011111111111", "0101111000000",
-      "0101110010110", "1000110110000", "0101111100000", "0100101111110", "0011111000010",
-      "1000110111110", "1111111001110", "0000110101001"};
+  static const char* const kRows[13] = {"1100000001110", "0010100100001", "1111110110011", "0011111111111",
+                                        "0101111000000", "0101110010110", "1000110110000", "0101111100000",
+                                        "0100101111110", "0011111000010", "1000110111110", "1111111001110",
+                                        "0000110101001"};
   return from_bits(kRows, 13);
 }
 
@@ -111,14 +110,13 @@ void validate_transmittance(const cv::Mat& t, const std::string& field) {
   if (t.empty()) throw ApertureError(field, "the pattern is empty");
   if (t.type() != CV_32FC1) throw ApertureError(field, "expected a single-channel float pattern");
   if (t.rows != t.cols)
-    throw ApertureError(field, "expected a square pattern, got " + std::to_string(t.rows) + "x" +
-                                   std::to_string(t.cols));
+    throw ApertureError(
+        field, "expected a square pattern, got " + std::to_string(t.rows) + "x" + std::to_string(t.cols));
   double lo = 0, hi = 0;
   cv::minMaxLoc(t, &lo, &hi);
   if (!std::isfinite(lo) || !std::isfinite(hi) || cv::checkRange(t) == false)
     throw ApertureError(field, "the pattern holds non-finite values");
-  if (lo < 0.0 || hi > 1.0)
-    throw ApertureError(field, "expected transmittance values in [0, 1]");
+  if (lo < 0.0 || hi > 1.0) throw ApertureError(field, "expected transmittance values in [0, 1]");
   if (cv::sum(t)[0] <= 0.0) throw ApertureError(field, "the pattern passes no light");
 }
 

@@ -1,17 +1,16 @@
 #include "psfcam/optics/diffuser.hpp"
 
-#include "psfcam/optics/psf.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cctype>
 #include <cmath>
 #include <limits>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 #include <sstream>
 #include <stdexcept>
 #include <vector>
+
+#include "psfcam/optics/psf.hpp"
 
 namespace psfcam::optics {
 namespace {
@@ -249,12 +248,11 @@ DfdiffDesign design_dfdiff(const DfdiffDesignRequest& r) {
   DfdiffDesign d;
   d.magnification = std::min(r.sensor_width_mm / r.fov_width_mm, r.sensor_height_mm / r.fov_height_mm);
   d.efl_mm = d.magnification * r.object_distance_mm;
-  const double s_mm_per_mm = r.precision_px_per_mm * r.pixel_pitch_mm;  // sensor mm per mm of depth
+  const double s_mm_per_mm = r.precision_px_per_mm * r.pixel_pitch_mm;       // sensor mm per mm of depth
   d.dfd_aperture_mm = s_mm_per_mm * r.object_distance_mm / d.magnification;  // S = m·D/U
   d.dfd_f_number = d.efl_mm / d.dfd_aperture_mm;
   d.dfdiff_angle_rad = std::atan(s_mm_per_mm / (2.0 * d.magnification));  // S = m·2·tanθ
-  d.dfdiff_virtual_f_number =
-      d.efl_mm / virtual_aperture_mm(d.dfdiff_angle_rad, r.object_distance_mm, 0.0);
+  d.dfdiff_virtual_f_number = d.efl_mm / virtual_aperture_mm(d.dfdiff_angle_rad, r.object_distance_mm, 0.0);
   return d;
 }
 

@@ -3,10 +3,9 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 #include <string>
-
-#include <opencv2/imgproc.hpp>
 
 namespace psfcam::optics {
 namespace {
@@ -18,7 +17,8 @@ double dft_frequency(int k, int n) { return (k <= n / 2 ? k : k - n) / static_ca
 
 cv::Mat as_unit_range_float(const cv::Mat& image, std::size_t index) {
   if (image.empty() || image.channels() != 1 || image.rows < 16 || image.cols < 16) {
-    throw std::invalid_argument("images[" + std::to_string(index) + "] must be single-channel and at least 16x16");
+    throw std::invalid_argument("images[" + std::to_string(index) +
+                                "] must be single-channel and at least 16x16");
   }
   double scale = 1.0;
   if (image.depth() == CV_8U) scale = 1.0 / 255;
@@ -45,8 +45,10 @@ cv::Mat dft_radial_frequency(cv::Size size) {
 }
 
 cv::Mat prior_power_spectrum(cv::Size size, const PowerLawPrior& prior) {
-  if (!std::isfinite(prior.alpha) || prior.alpha < 0) throw std::invalid_argument("prior alpha must be finite and >= 0");
-  if (!(prior.scale > 0) || std::isinf(prior.scale)) throw std::invalid_argument("prior scale must be positive");
+  if (!std::isfinite(prior.alpha) || prior.alpha < 0)
+    throw std::invalid_argument("prior alpha must be finite and >= 0");
+  if (!(prior.scale > 0) || std::isinf(prior.scale))
+    throw std::invalid_argument("prior scale must be positive");
   cv::Mat radius = dft_radial_frequency(size);
   radius.at<float>(0, 0) = static_cast<float>(0.5 / std::max(size.width, size.height));
   cv::Mat a;
@@ -55,8 +57,11 @@ cv::Mat prior_power_spectrum(cv::Size size, const PowerLawPrior& prior) {
 }
 
 PowerSpectrumRings::PowerSpectrumRings(double lo, double hi, int rings)
-    : lo_(lo), hi_(hi), power_sum_(static_cast<std::size_t>(std::max(rings, 0)), 0.0),
-      log_frequency_sum_(power_sum_.size(), 0.0), count_(power_sum_.size(), 0.0) {
+    : lo_(lo),
+      hi_(hi),
+      power_sum_(static_cast<std::size_t>(std::max(rings, 0)), 0.0),
+      log_frequency_sum_(power_sum_.size(), 0.0),
+      count_(power_sum_.size(), 0.0) {
   if (!(lo > 0) || !(hi > lo) || !std::isfinite(hi) || rings < 1)
     throw std::invalid_argument("PowerSpectrumRings: expected 0 < lo < hi and at least one ring");
   log_lo_ = std::log(lo);
@@ -66,7 +71,8 @@ PowerSpectrumRings::PowerSpectrumRings(double lo, double hi, int rings)
 void PowerSpectrumRings::add(double radius, double power, double multiplicity) {
   if (!(radius >= lo_) || radius >= hi_) return;
   const double log_r = std::log(radius);
-  const auto ring = static_cast<std::size_t>(std::min(rings() - 1, static_cast<int>((log_r - log_lo_) / log_step_)));
+  const auto ring =
+      static_cast<std::size_t>(std::min(rings() - 1, static_cast<int>((log_r - log_lo_) / log_step_)));
   power_sum_[ring] += multiplicity * power;
   log_frequency_sum_[ring] += multiplicity * log_r;
   count_[ring] += multiplicity;
@@ -95,14 +101,16 @@ PriorFit fit_power_law(const PowerSpectrumRings& rings, const PowerLawFitOptions
   const int used = static_cast<int>(xs.size());
   const int needed = options.fixed_alpha ? 2 : 3;
   if (used < needed)
-    throw std::invalid_argument("too little structure above the noise to fit a power law (" + std::to_string(used) +
-                                " usable rings, need " + std::to_string(needed) + ")");
+    throw std::invalid_argument("too little structure above the noise to fit a power law (" +
+                                std::to_string(used) + " usable rings, need " + std::to_string(needed) + ")");
   // log A = log scale − α·log |ξ|
   double sw = 0, sx = 0, sy = 0, sxx = 0, sxy = 0;
   for (std::size_t k = 0; k < xs.size(); ++k) {
-    sw += ws[k], sx += ws[k] * xs[k], sy += ws[k] * ys[k], sxx += ws[k] * xs[k] * xs[k], sxy += ws[k] * xs[k] * ys[k];
+    sw += ws[k], sx += ws[k] * xs[k], sy += ws[k] * ys[k], sxx += ws[k] * xs[k] * xs[k],
+        sxy += ws[k] * xs[k] * ys[k];
   }
-  const double slope = options.fixed_alpha ? -*options.fixed_alpha : (sw * sxy - sx * sy) / (sw * sxx - sx * sx);
+  const double slope =
+      options.fixed_alpha ? -*options.fixed_alpha : (sw * sxy - sx * sy) / (sw * sxx - sx * sx);
   const double intercept = (sy - slope * sx) / sw;
   PriorFit fit;
   fit.prior.alpha = -slope;

@@ -3,11 +3,10 @@
 #include <algorithm>
 #include <cmath>
 #include <complex>
+#include <opencv2/core.hpp>
 #include <stdexcept>
 #include <string>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 namespace psfcam::optics {
 namespace {
@@ -17,7 +16,8 @@ constexpr double kPointSizePx = 1e-9;
 
 void require_finite_nonnegative(double value, const char* name) {
   if (!(value >= 0) || std::isinf(value)) {
-    throw std::invalid_argument(std::string(name) + " must be a finite number >= 0, got " + std::to_string(value));
+    throw std::invalid_argument(std::string(name) + " must be a finite number >= 0, got " +
+                                std::to_string(value));
   }
 }
 
@@ -29,12 +29,15 @@ void require_finite_offset(cv::Point2d offset_px) {
 
 // Half-side of the smallest odd kernel whose pixels hold [−extent, extent] around the centre pixel's
 // centre (pixel j covers [j − 0.5, j + 0.5] relative to it).
-int half_side_for_extent(double extent_px) { return std::max(0, static_cast<int>(std::ceil(extent_px - 0.5 - 1e-9))); }
+int half_side_for_extent(double extent_px) {
+  return std::max(0, static_cast<int>(std::ceil(extent_px - 0.5 - 1e-9)));
+}
 
 int kernel_side(int size, double extent_px) {
   if (size == 0) return 2 * half_side_for_extent(extent_px) + 1;
   if (size < 0 || size % 2 == 0) {
-    throw std::invalid_argument("size must be 0 (automatic) or an odd positive number, got " + std::to_string(size));
+    throw std::invalid_argument("size must be 0 (automatic) or an odd positive number, got " +
+                                std::to_string(size));
   }
   return size;
 }
@@ -44,7 +47,8 @@ double max_abs(cv::Point2d p) { return std::max(std::abs(p.x), std::abs(p.y)); }
 cv::Mat normalised_to_unit_energy(cv::Mat psf64, const char* what) {
   const double total = cv::sum(psf64)[0];
   if (!(total > 0)) {
-    throw std::invalid_argument(std::string(what) + ": no energy falls inside the kernel (size too small for the offset?)");
+    throw std::invalid_argument(std::string(what) +
+                                ": no energy falls inside the kernel (size too small for the offset?)");
   }
   cv::Mat psf32;
   psf64.convertTo(psf32, CV_32F, 1.0 / total);
@@ -88,7 +92,9 @@ double disc_corner_area(double r, double x, double y) {
   if (x * x + y * y <= r * r) return x * y;
   // Below height y up to X0 = sqrt(r² − y²), under the circle from X0 to x.
   const double x0 = std::sqrt(std::max(0.0, r * r - y * y));
-  const auto under_circle = [r](double t) { return 0.5 * (t * std::sqrt(std::max(0.0, r * r - t * t)) + r * r * std::asin(t / r)); };
+  const auto under_circle = [r](double t) {
+    return 0.5 * (t * std::sqrt(std::max(0.0, r * r - t * t)) + r * r * std::asin(t / r));
+  };
   return y * x0 + under_circle(x) - under_circle(x0);
 }
 
@@ -167,12 +173,13 @@ double airy_diameter_px(const DiffractionOptics& optics) {
   return 2.44 * optics.wavelength_nm * 1e-6 * optics.f_number / (optics.pixel_pitch_um * 1e-3);
 }
 
-cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const DiffractionOptics& optics, cv::Point2d offset_px,
-                        int size) {
+cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const DiffractionOptics& optics,
+                        cv::Point2d offset_px, int size) {
   if (!std::isfinite(blur_px)) throw std::invalid_argument("blur_px must be finite");
   require_finite_offset(offset_px);
   const auto positive = [](double v, const char* name) {
-    if (!(v > 0) || std::isinf(v)) throw std::invalid_argument(std::string(name) + " must be a positive finite number");
+    if (!(v > 0) || std::isinf(v))
+      throw std::invalid_argument(std::string(name) + " must be a positive finite number");
   };
   positive(optics.wavelength_nm, "wavelength_nm");
   positive(optics.focal_length_mm, "focal_length_mm");
@@ -189,7 +196,8 @@ cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const Diffractio
   // Sensor samples dx_s = pitch/q and pupil samples dx_p obey dx_s·dx_p = λ·s/M. The intensity is the
   // autocorrelation of the pupil, so the pupil may fill at most half the grid: A/dx_p <= M/2, i.e.
   // q >= 2·A·pitch/(λ·s).
-  const int q = std::max(optics.supersample, static_cast<int>(std::ceil(2 * aperture_mm * pitch_mm / (lambda_mm * s_mm))));
+  const int q = std::max(optics.supersample,
+                         static_cast<int>(std::ceil(2 * aperture_mm * pitch_mm / (lambda_mm * s_mm))));
   const double airy_px = airy_diameter_px(optics);
   const int side = kernel_side(size, std::abs(blur_px) / 2 + max_abs(offset_px) + 2 * airy_px + 0.5);
   // Twice the kernel in the sensor window keeps the wrapped-around tails off the kernel.

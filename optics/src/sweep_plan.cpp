@@ -11,10 +11,10 @@
 namespace psfcam::optics {
 namespace {
 
-
 void require_positive_finite(double value, const char* name) {
   if (!(value > 0) || std::isinf(value)) {
-    throw std::invalid_argument(std::string(name) + " must be a positive finite number, got " + std::to_string(value));
+    throw std::invalid_argument(std::string(name) + " must be a positive finite number, got " +
+                                std::to_string(value));
   }
 }
 
@@ -43,13 +43,15 @@ void validate(const SweepRequest& r) {
   require_positive_finite(r.coc_px, "coc_px");
   require_positive_finite(r.frame_rate_hz, "frame_rate_hz");
   if (std::isnan(r.z_min_m) || std::isinf(r.z_min_m) || !(r.z_min_m * 1e3 > r.focal_length_mm)) {
-    throw std::invalid_argument("z_min_m must be finite and beyond the focal length, got " + std::to_string(r.z_min_m));
+    throw std::invalid_argument("z_min_m must be finite and beyond the focal length, got " +
+                                std::to_string(r.z_min_m));
   }
   if (std::isnan(r.z_max_m) || !(r.z_max_m > r.z_min_m)) {
     throw std::invalid_argument("z_max_m must exceed z_min_m, got " + std::to_string(r.z_max_m));
   }
   if (std::isnan(r.exposure_s) || r.exposure_s < 0 || std::isinf(r.exposure_s)) {
-    throw std::invalid_argument("exposure_s must be >= 0 (0 = full frame period), got " + std::to_string(r.exposure_s));
+    throw std::invalid_argument("exposure_s must be >= 0 (0 = full frame period), got " +
+                                std::to_string(r.exposure_s));
   }
   if (r.max_total_time_s) require_positive_finite(*r.max_total_time_s, "max_total_time_s");
   const double coc_mm = r.coc_px * r.pixel_pitch_um * 1e-3;
@@ -93,31 +95,38 @@ double lens_sensor_at(const ActuatorEnvelope& a, double position) {
 }
 
 // The depth range the actuator's travel can sample (ignoring run-up), for the travel suggestion.
-void suggest_reachable_range(const SweepRequest& r, const ActuatorEnvelope& a, double coc_mm, SweepPlan& plan) {
+void suggest_reachable_range(const SweepRequest& r, const ActuatorEnvelope& a, double coc_mm,
+                             SweepPlan& plan) {
   const double u_lo = std::min(lens_sensor_at(a, a.min_mm), lens_sensor_at(a, a.max_mm));
   const double u_hi = std::max(lens_sensor_at(a, a.min_mm), lens_sensor_at(a, a.max_mm));
   if (u_hi <= r.focal_length_mm) {
-    plan.suggestions.push_back("the actuator travel never focuses a finite distance (lens-sensor distance <= f); "
-                               "fix lens_sensor_mm_at_zero/mm_per_unit in the rig profile");
+    plan.suggestions.push_back(
+        "the actuator travel never focuses a finite distance (lens-sensor distance <= f); "
+        "fix lens_sensor_mm_at_zero/mm_per_unit in the rig profile");
     return;
   }
   const double near_m = reciprocal_dof(r.focal_length_mm, r.f_number, coc_mm, u_hi).near_m();
-  const double far_m = reciprocal_dof(r.focal_length_mm, r.f_number, coc_mm, std::max(u_lo, r.focal_length_mm)).far_m();
-  plan.suggestions.push_back(format("narrow the depth range to what the travel reaches: %.4g m to %.4g m", near_m, far_m));
+  const double far_m =
+      reciprocal_dof(r.focal_length_mm, r.f_number, coc_mm, std::max(u_lo, r.focal_length_mm)).far_m();
+  plan.suggestions.push_back(
+      format("narrow the depth range to what the travel reaches: %.4g m to %.4g m", near_m, far_m));
 }
 
 // Shift of the actuator zero that would fit [lo, hi] (actuator units) inside the travel, if its length fits.
 void suggest_zero_shift(const ActuatorEnvelope& a, double lo, double hi, SweepPlan& plan) {
   if (hi - lo > a.max_mm - a.min_mm) {
-    plan.suggestions.push_back(format("the move needs %.4g actuator units but the travel is %.4g: "
-                                      "use a shorter depth range or a longer-travel actuator",
-                                      hi - lo, a.max_mm - a.min_mm));
+    plan.suggestions.push_back(
+        format("the move needs %.4g actuator units but the travel is %.4g: "
+               "use a shorter depth range or a longer-travel actuator",
+               hi - lo, a.max_mm - a.min_mm));
     return;
   }
-  const double shift = lo < a.min_mm ? a.min_mm - lo : a.max_mm - hi;  // actuator units to add to every position
+  const double shift =
+      lo < a.min_mm ? a.min_mm - lo : a.max_mm - hi;  // actuator units to add to every position
   const double new_zero = a.lens_sensor_mm_at_zero - shift * a.mm_per_unit;
-  plan.suggestions.push_back(format("re-mount the actuator so lens_sensor_mm_at_zero = %.5g mm (positions shift by %+.4g units)",
-                                    new_zero, shift));
+  plan.suggestions.push_back(
+      format("re-mount the actuator so lens_sensor_mm_at_zero = %.5g mm (positions shift by %+.4g units)",
+             new_zero, shift));
 }
 
 void check_envelope(const SweepRequest& r, const ActuatorEnvelope& a, SweepPlan& plan) {
@@ -135,32 +144,36 @@ void check_envelope(const SweepRequest& r, const ActuatorEnvelope& a, SweepPlan&
   const double move_hi = std::max(plan.actuator_run_up_start_mm, plan.actuator_run_out_end_mm);
 
   if (!inside(seg_lo) || !inside(seg_hi)) {
-    plan.violations.push_back({"travel", format("the exposures need actuator positions %.5g to %.5g, outside the travel "
-                                                "[%.5g, ...]", seg_lo, seg_hi, a.min_mm) +
-                                             format(" (max %.5g)", a.max_mm)});
+    plan.violations.push_back(
+        {"travel", format("the exposures need actuator positions %.5g to %.5g, outside the travel "
+                          "[%.5g, ...]",
+                          seg_lo, seg_hi, a.min_mm) +
+                       format(" (max %.5g)", a.max_mm)});
     suggest_reachable_range(r, a, plan.coc_mm, plan);
     suggest_zero_shift(a, move_lo, move_hi, plan);
   } else if (!inside(move_lo) || !inside(move_hi)) {
     const double margin_up = direction > 0 ? first_edge - a.min_mm : a.max_mm - first_edge;
     const double margin_out = direction > 0 ? a.max_mm - last_edge : last_edge - a.min_mm;
     plan.violations.push_back(
-        {"acceleration", format("reaching %.4g units/s at %.4g units/s² needs a run-up and run-out of %.4g units each", plan.actuator_speed_mm_s,
-                                a.max_accel_mm_s2, plan.run_up_mm) +
-                             format("; the travel leaves %.4g before and %.4g after the exposures", margin_up, margin_out)});
+        {"acceleration",
+         format("reaching %.4g units/s at %.4g units/s² needs a run-up and run-out of %.4g units each",
+                plan.actuator_speed_mm_s, a.max_accel_mm_s2, plan.run_up_mm) +
+             format("; the travel leaves %.4g before and %.4g after the exposures", margin_up, margin_out)});
     const double margin = std::min(margin_up, margin_out);
     if (margin > 0) {
       // v²/2a <= margin  ->  v <= sqrt(2·a·margin); P = v·|mm_per_unit| / δu (eq 6.12).
       const double v_max = std::sqrt(2 * a.max_accel_mm_s2 * margin);
       const double fps = v_max * std::abs(a.mm_per_unit) / plan.step_mm;
-      plan.suggestions.push_back(format("lower the frame rate to %.4g fps (sweep %.4g s) so the run-up fits", fps,
-                                        plan.frame_count / fps));
+      plan.suggestions.push_back(format("lower the frame rate to %.4g fps (sweep %.4g s) so the run-up fits",
+                                        fps, plan.frame_count / fps));
     }
     suggest_zero_shift(a, move_lo, move_hi, plan);
   }
 
   if (plan.actuator_speed_mm_s > a.max_speed_mm_s) {
-    plan.violations.push_back({"speed", format("the sweep needs %.4g units/s, the actuator reaches %.4g units/s",
-                                               plan.actuator_speed_mm_s, a.max_speed_mm_s)});
+    plan.violations.push_back(
+        {"speed", format("the sweep needs %.4g units/s, the actuator reaches %.4g units/s",
+                         plan.actuator_speed_mm_s, a.max_speed_mm_s)});
     const double fps = a.max_speed_mm_s * std::abs(a.mm_per_unit) / plan.step_mm;
     plan.suggestions.push_back(format("lower the frame rate to %.4g fps (same %g frames, sweep %.4g s)", fps,
                                       plan.frame_count, plan.frame_count / fps));
@@ -170,27 +183,30 @@ void check_envelope(const SweepRequest& r, const ActuatorEnvelope& a, SweepPlan&
 void check_timing(const SweepRequest& r, SweepPlan& plan) {
   const double period_s = 1.0 / r.frame_rate_hz;
   if (r.exposure_s > period_s) {
-    plan.violations.push_back({"frame_rate", format("exposure %.4g s is longer than the frame period %.4g s", r.exposure_s, period_s)});
-    plan.suggestions.push_back(format("lower the frame rate to %.4g fps or shorten the exposure to %.4g s", 1.0 / r.exposure_s,
-                                      period_s));
+    plan.violations.push_back({"frame_rate", format("exposure %.4g s is longer than the frame period %.4g s",
+                                                    r.exposure_s, period_s)});
+    plan.suggestions.push_back(format("lower the frame rate to %.4g fps or shorten the exposure to %.4g s",
+                                      1.0 / r.exposure_s, period_s));
   }
   if (!r.max_total_time_s || plan.total_time_s <= *r.max_total_time_s) return;
   const double budget_s = *r.max_total_time_s;
-  plan.violations.push_back({"time_budget", format("the sweep takes %.4g s (%g frames), the budget is %.4g s", plan.total_time_s,
-                                                   plan.frame_count, budget_s)});
-  plan.suggestions.push_back(format("raise the frame rate to %.4g fps (sweep speed %.4g mm/s)", plan.frame_count / budget_s,
-                                    plan.step_mm * plan.frame_count / budget_s));
+  plan.violations.push_back({"time_budget", format("the sweep takes %.4g s (%g frames), the budget is %.4g s",
+                                                   plan.total_time_s, plan.frame_count, budget_s)});
+  plan.suggestions.push_back(format("raise the frame rate to %.4g fps (sweep speed %.4g mm/s)",
+                                    plan.frame_count / budget_s, plan.step_mm * plan.frame_count / budget_s));
   const int frames_in_budget = static_cast<int>(std::floor(budget_s * r.frame_rate_hz + 1e-9));
   if (frames_in_budget >= 2) {
     // Same span with fewer frames: each step grows from δu to span/(n'−1); the excess is a focus gap.
     const double span_mm = plan.u_start_mm - plan.u_end_mm;
     const double step_mm = span_mm / (frames_in_budget - 1);
     const double gap_mm = std::max(0.0, step_mm - plan.step_mm);
-    plan.suggestions.push_back(format("accept focus gaps of %.4g mm lens-sensor distance (%.3g%% of each step) with %g frames",
-                                      gap_mm, 100 * gap_mm / step_mm, frames_in_budget));
+    plan.suggestions.push_back(
+        format("accept focus gaps of %.4g mm lens-sensor distance (%.3g%% of each step) with %g frames",
+               gap_mm, 100 * gap_mm / step_mm, frames_in_budget));
   }
   const int sweeps = static_cast<int>(std::ceil(plan.total_time_s / budget_s - 1e-9));
-  plan.suggestions.push_back(format("split the range into %g sweeps of at most %.4g s each", sweeps, budget_s));
+  plan.suggestions.push_back(
+      format("split the range into %g sweeps of at most %.4g s each", sweeps, budget_s));
 }
 
 // Enough constant steps from the far anchor to reach the near anchor (the first frame overshoots

@@ -12,14 +12,16 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 
 void require_positive(double value, const char* name) {
   if (!(value > 0) || std::isnan(value) || std::isinf(value)) {
-    throw std::invalid_argument(std::string(name) + " must be a positive finite number, got " + std::to_string(value));
+    throw std::invalid_argument(std::string(name) + " must be a positive finite number, got " +
+                                std::to_string(value));
   }
 }
 
 void require_object_beyond_focus(double focal_length_mm, double object_distance_mm, const char* name) {
   if (std::isnan(object_distance_mm) || !(object_distance_mm > focal_length_mm)) {
-    throw std::invalid_argument(std::string(name) + " must exceed the focal length (" + std::to_string(focal_length_mm) +
-                                " mm), got " + std::to_string(object_distance_mm) + " mm");
+    throw std::invalid_argument(std::string(name) + " must exceed the focal length (" +
+                                std::to_string(focal_length_mm) + " mm), got " +
+                                std::to_string(object_distance_mm) + " mm");
   }
 }
 

@@ -89,7 +89,8 @@ std::optional<std::string> Client::read_line(std::chrono::milliseconds timeout) 
       buf_.erase(0, nl + 1);
       return line;
     }
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     pollfd p{fd_, POLLIN, 0};
     const int rc = ::poll(&p, 1, static_cast<int>(left.count()));
@@ -116,13 +117,15 @@ std::string Client::call_raw(const std::string& line, std::chrono::milliseconds 
   return *reply;
 }
 
-nlohmann::json Client::call(const std::string& method, const nlohmann::json& params, std::chrono::milliseconds timeout) {
+nlohmann::json Client::call(const std::string& method, const nlohmann::json& params,
+                            std::chrono::milliseconds timeout) {
   const std::int64_t id = next_id_++;
   nlohmann::json req{{"jsonrpc", "2.0"}, {"id", id}, {"method", method}, {"params", params}};
   write_all(req.dump() + "\n");
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     auto line = read_line(std::max(left, std::chrono::milliseconds(0)));
     if (!line) throw ConnectionError(method + ": no reply within " + std::to_string(timeout.count()) + " ms");
     nlohmann::json j = nlohmann::json::parse(*line, nullptr, false);
@@ -134,8 +137,8 @@ nlohmann::json Client::call(const std::string& method, const nlohmann::json& par
     if (j["id"] != id) continue;  // a late reply to an earlier, timed-out call
     if (j.contains("error")) {
       const auto& e = j["error"];
-      throw RpcError(static_cast<ErrorCode>(e.value("code", -32603)), e.value("message", std::string("error")),
-                     e.value("data", nlohmann::json::object()));
+      throw RpcError(static_cast<ErrorCode>(e.value("code", -32603)),
+                     e.value("message", std::string("error")), e.value("data", nlohmann::json::object()));
     }
     return j.value("result", nlohmann::json());
   }
@@ -149,7 +152,8 @@ std::optional<nlohmann::json> Client::next_notification(std::chrono::millisecond
   }
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     auto line = read_line(left);
     if (!line) return std::nullopt;

@@ -11,28 +11,43 @@ extern const std::string_view kMethodsJson;
 
 std::string_view to_string(ErrorCode code) {
   switch (code) {
-    case ErrorCode::parse_error: return "parse_error";
-    case ErrorCode::invalid_request: return "invalid_request";
-    case ErrorCode::method_not_found: return "method_not_found";
-    case ErrorCode::invalid_params: return "invalid_params";
-    case ErrorCode::internal_error: return "internal_error";
-    case ErrorCode::busy: return "busy";
-    case ErrorCode::limit_exceeded: return "limit_exceeded";
-    case ErrorCode::not_found: return "not_found";
-    case ErrorCode::device_error: return "device_error";
-    case ErrorCode::invalid_state: return "invalid_state";
-    case ErrorCode::unauthorized: return "unauthorized";
-    case ErrorCode::io_error: return "io_error";
-    case ErrorCode::pipeline_error: return "pipeline_error";
-    case ErrorCode::cancelled: return "cancelled";
+    case ErrorCode::parse_error:
+      return "parse_error";
+    case ErrorCode::invalid_request:
+      return "invalid_request";
+    case ErrorCode::method_not_found:
+      return "method_not_found";
+    case ErrorCode::invalid_params:
+      return "invalid_params";
+    case ErrorCode::internal_error:
+      return "internal_error";
+    case ErrorCode::busy:
+      return "busy";
+    case ErrorCode::limit_exceeded:
+      return "limit_exceeded";
+    case ErrorCode::not_found:
+      return "not_found";
+    case ErrorCode::device_error:
+      return "device_error";
+    case ErrorCode::invalid_state:
+      return "invalid_state";
+    case ErrorCode::unauthorized:
+      return "unauthorized";
+    case ErrorCode::io_error:
+      return "io_error";
+    case ErrorCode::pipeline_error:
+      return "pipeline_error";
+    case ErrorCode::cancelled:
+      return "cancelled";
   }
   return "unknown";
 }
 
 std::vector<ErrorCode> all_error_codes() {
-  return {ErrorCode::parse_error,    ErrorCode::invalid_request, ErrorCode::method_not_found, ErrorCode::invalid_params,
-          ErrorCode::internal_error, ErrorCode::busy,            ErrorCode::limit_exceeded,   ErrorCode::not_found,
-          ErrorCode::device_error,   ErrorCode::invalid_state,   ErrorCode::unauthorized,     ErrorCode::io_error,
+  return {ErrorCode::parse_error,    ErrorCode::invalid_request, ErrorCode::method_not_found,
+          ErrorCode::invalid_params, ErrorCode::internal_error,  ErrorCode::busy,
+          ErrorCode::limit_exceeded, ErrorCode::not_found,       ErrorCode::device_error,
+          ErrorCode::invalid_state,  ErrorCode::unauthorized,    ErrorCode::io_error,
           ErrorCode::pipeline_error, ErrorCode::cancelled};
 }
 
@@ -70,12 +85,15 @@ class LimitChecker final : public nlohmann::json_sax<nlohmann::json> {
   bool end_object() override { return close(); }
   bool end_array() override { return close(); }
   bool key(string_t& k) override {
-    if (++keys_ > l_.max_keys) return fail({"max_keys", l_.max_keys, "the request has more object members than"});
+    if (++keys_ > l_.max_keys)
+      return fail({"max_keys", l_.max_keys, "the request has more object members than"});
     if (!check_string(k)) return false;
     want_id_ = open_.size() == 1 && k == "id";
     return true;
   }
-  bool parse_error(std::size_t, const std::string&, const nlohmann::detail::exception&) override { return false; }
+  bool parse_error(std::size_t, const std::string&, const nlohmann::detail::exception&) override {
+    return false;
+  }
 
  private:
   bool fail(Break b) {
@@ -87,7 +105,8 @@ class LimitChecker final : public nlohmann::json_sax<nlohmann::json> {
     if (open_.empty()) return true;
     auto& [is_array, n] = open_.back();
     if (is_array && ++n > l_.max_array_length)
-      return fail({"max_array_length", l_.max_array_length, "an array in the request has more elements than"});
+      return fail(
+          {"max_array_length", l_.max_array_length, "an array in the request has more elements than"});
     return true;
   }
   bool scalar(const nlohmann::json& v) {
@@ -110,7 +129,8 @@ class LimitChecker final : public nlohmann::json_sax<nlohmann::json> {
   }
   bool check_string(const std::string& v) {
     if (v.size() > l_.max_string_bytes)
-      return fail({"max_string_bytes", l_.max_string_bytes, "a string in the request is longer (in bytes) than"});
+      return fail(
+          {"max_string_bytes", l_.max_string_bytes, "a string in the request is longer (in bytes) than"});
     return true;
   }
 
@@ -139,7 +159,8 @@ Request parse_request(std::string_view line, nlohmann::json* id_out, const Parse
   LimitChecker checker(limits, id_out);
   const bool well_formed = nlohmann::json::sax_parse(line, &checker);
   if (const auto& b = checker.breach())
-    throw RpcError(ErrorCode::limit_exceeded, std::string(b->limit) + ": " + b->what + " " + std::to_string(b->value),
+    throw RpcError(ErrorCode::limit_exceeded,
+                   std::string(b->limit) + ": " + b->what + " " + std::to_string(b->value),
                    {{"limit", b->limit}, {"value", b->value}});
   if (!well_formed) throw RpcError(ErrorCode::parse_error, "the message is not valid JSON");
   nlohmann::json j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
@@ -149,7 +170,8 @@ Request parse_request(std::string_view line, nlohmann::json* id_out, const Parse
   Request r;
   if (auto it = j.find("id"); it != j.end()) {
     if (!(it->is_string() || it->is_number_integer() || it->is_number_unsigned() || it->is_null()))
-      throw RpcError(ErrorCode::invalid_request, "id: expected a string, an integer or null", {{"field", "id"}});
+      throw RpcError(ErrorCode::invalid_request, "id: expected a string, an integer or null",
+                     {{"field", "id"}});
     r.id = *it;
     if (id_out) *id_out = *it;
   } else {
@@ -166,7 +188,8 @@ Request parse_request(std::string_view line, nlohmann::json* id_out, const Parse
     if (p->is_null()) {
       r.params = nlohmann::json::object();
     } else if (!p->is_object()) {
-      throw RpcError(ErrorCode::invalid_params, "params: expected an object (named parameters)", {{"field", "params"}});
+      throw RpcError(ErrorCode::invalid_params, "params: expected an object (named parameters)",
+                     {{"field", "params"}});
     } else {
       r.params = std::move(*p);
     }
@@ -195,8 +218,8 @@ nlohmann::json validate_params(const std::string& method, const nlohmann::json& 
   const auto& methods = method_schema()["methods"];
   auto it = methods.find(method);
   if (it == methods.end())
-    throw RpcError(ErrorCode::method_not_found, "unknown method '" + method + "' (system.hello lists the methods)",
-                   {{"method", method}});
+    throw RpcError(ErrorCode::method_not_found,
+                   "unknown method '" + method + "' (system.hello lists the methods)", {{"method", method}});
   nlohmann::json schema = (*it)["params"];
   if (schema.contains("$ref")) schema = method_schema()["definitions"][schema["$ref"].get<std::string>()];
   if (auto bad = validate(schema, params, "params")) {
@@ -210,7 +233,8 @@ std::string make_response(const nlohmann::json& id, const nlohmann::json& result
   return j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) + "\n";
 }
 
-std::string make_error(const nlohmann::json& id, ErrorCode code, const std::string& message, const nlohmann::json& data) {
+std::string make_error(const nlohmann::json& id, ErrorCode code, const std::string& message,
+                       const nlohmann::json& data) {
   nlohmann::json err{{"code", static_cast<int>(code)}, {"message", message}};
   nlohmann::json d = data.is_object() ? data : nlohmann::json::object();
   d["name"] = std::string(to_string(code));
@@ -262,8 +286,8 @@ std::string base64_encode(std::string_view in) {
   out.reserve((in.size() + 2) / 3 * 4);
   std::size_t i = 0;
   for (; i + 2 < in.size(); i += 3) {
-    const unsigned v = (static_cast<unsigned char>(in[i]) << 16) | (static_cast<unsigned char>(in[i + 1]) << 8) |
-                       static_cast<unsigned char>(in[i + 2]);
+    const unsigned v = (static_cast<unsigned char>(in[i]) << 16) |
+                       (static_cast<unsigned char>(in[i + 1]) << 8) | static_cast<unsigned char>(in[i + 2]);
     out += kB64[(v >> 18) & 63];
     out += kB64[(v >> 12) & 63];
     out += kB64[(v >> 6) & 63];

@@ -8,15 +8,23 @@ namespace {
 
 std::string type_of(const nlohmann::json& v) {
   switch (v.type()) {
-    case nlohmann::json::value_t::null: return "null";
-    case nlohmann::json::value_t::boolean: return "boolean";
+    case nlohmann::json::value_t::null:
+      return "null";
+    case nlohmann::json::value_t::boolean:
+      return "boolean";
     case nlohmann::json::value_t::number_integer:
-    case nlohmann::json::value_t::number_unsigned: return "integer";
-    case nlohmann::json::value_t::number_float: return "number";
-    case nlohmann::json::value_t::string: return "string";
-    case nlohmann::json::value_t::array: return "array";
-    case nlohmann::json::value_t::object: return "object";
-    default: return "unknown";
+    case nlohmann::json::value_t::number_unsigned:
+      return "integer";
+    case nlohmann::json::value_t::number_float:
+      return "number";
+    case nlohmann::json::value_t::string:
+      return "string";
+    case nlohmann::json::value_t::array:
+      return "array";
+    case nlohmann::json::value_t::object:
+      return "object";
+    default:
+      return "unknown";
   }
 }
 
@@ -39,7 +47,9 @@ std::string short_repr(const nlohmann::json& v) {
   return s;
 }
 
-std::string join(const std::string& path, const std::string& key) { return path.empty() ? key : path + "." + key; }
+std::string join(const std::string& path, const std::string& key) {
+  return path.empty() ? key : path + "." + key;
+}
 
 std::string fmt_num(double x) {
   std::ostringstream os;
@@ -97,9 +107,11 @@ std::optional<SchemaViolation> validate(const nlohmann::json& schema, const nloh
   }
   if (value.is_array()) {
     if (auto it = schema.find("minItems"); it != schema.end() && value.size() < it->get<std::size_t>())
-      return SchemaViolation{where, "must have at least " + it->dump() + " items, got " + std::to_string(value.size())};
+      return SchemaViolation{
+          where, "must have at least " + it->dump() + " items, got " + std::to_string(value.size())};
     if (auto it = schema.find("maxItems"); it != schema.end() && value.size() > it->get<std::size_t>())
-      return SchemaViolation{where, "must have at most " + it->dump() + " items, got " + std::to_string(value.size())};
+      return SchemaViolation{
+          where, "must have at most " + it->dump() + " items, got " + std::to_string(value.size())};
     if (auto it = schema.find("items"); it != schema.end()) {
       for (std::size_t i = 0; i < value.size(); ++i)
         if (auto v = validate(*it, value[i], where + "[" + std::to_string(i) + "]")) return v;
@@ -112,7 +124,8 @@ std::optional<SchemaViolation> validate(const nlohmann::json& schema, const nloh
         if (!value.contains(r.get<std::string>()))
           return SchemaViolation{join(path, r.get<std::string>()), "is required"};
     }
-    const bool closed = schema.contains("additionalProperties") && schema["additionalProperties"].is_boolean() &&
+    const bool closed = schema.contains("additionalProperties") &&
+                        schema["additionalProperties"].is_boolean() &&
                         !schema["additionalProperties"].get<bool>();
     for (const auto& [k, v] : value.items()) {
       if (auto p = props.find(k); p != props.end()) {
@@ -133,7 +146,8 @@ nlohmann::json apply_defaults(const nlohmann::json& schema, const nlohmann::json
   const auto props = schema.value("properties", nlohmann::json::object());
   for (const auto& [k, p] : props.items()) {
     if (!out.contains(k)) {
-      if (p.contains("default")) out[k] = p["default"];
+      if (p.contains("default"))
+        out[k] = p["default"];
       else if (p.value("type", "") == "object" && p.contains("properties") && !p.contains("required")) {
         // An optional section appears only when it has defaults to carry.
         nlohmann::json filled = apply_defaults(p, nlohmann::json::object());

@@ -1,10 +1,9 @@
 #include "psfcam/sim/psf.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 
 namespace psfcam::sim {
 
@@ -27,7 +26,9 @@ double aperture_throughput(const cv::Mat& transmittance) {
   return cv::mean(transmittance)[0] * 4.0 / std::numbers::pi;
 }
 
-int aperture_psf_radius_px(double blur_px) { return static_cast<int>(std::ceil(std::abs(blur_px) / 2.0)) + 1; }
+int aperture_psf_radius_px(double blur_px) {
+  return static_cast<int>(std::ceil(std::abs(blur_px) / 2.0)) + 1;
+}
 
 void accumulate_aperture_psf(const cv::Mat& transmittance, double blur_px, double weight, cv::Mat& kernel) {
   CV_Assert(kernel.type() == CV_32FC1 && kernel.rows == kernel.cols && kernel.rows % 2 == 1);
@@ -75,7 +76,8 @@ void accumulate_aperture_psf(const cv::Mat& transmittance, double blur_px, doubl
   }
   for (int ky = -reach; ky <= reach; ++ky)
     for (int kx = -reach; kx <= reach; ++kx)
-      kernel.at<float>(c + ky, c + kx) += static_cast<float>(weight * local.at<double>(ky + reach, kx + reach) / total);
+      kernel.at<float>(c + ky, c + kx) +=
+          static_cast<float>(weight * local.at<double>(ky + reach, kx + reach) / total);
 }
 
 cv::Mat defocus_psf(const cv::Mat& transmittance, double blur_start_px, double blur_end_px) {
@@ -85,7 +87,8 @@ cv::Mat defocus_psf(const cv::Mat& transmittance, double blur_start_px, double b
   const int steps = std::max(1, static_cast<int>(std::ceil(std::abs(blur_end_px - blur_start_px) / 0.25)));
   for (int i = 0; i < steps; ++i) {
     const double t = (i + 0.5) / steps;
-    accumulate_aperture_psf(transmittance, blur_start_px + t * (blur_end_px - blur_start_px), 1.0 / steps, kernel);
+    accumulate_aperture_psf(transmittance, blur_start_px + t * (blur_end_px - blur_start_px), 1.0 / steps,
+                            kernel);
   }
   kernel /= cv::sum(kernel)[0];
   return kernel;
@@ -104,7 +107,8 @@ cv::Mat diffusion_kernel(DiffuserProfile profile, double r_px) {
     cv::Mat k(2 * radius + 1, 2 * radius + 1, CV_32F);
     for (int y = 0; y < k.rows; ++y)
       for (int x = 0; x < k.cols; ++x)
-        k.at<float>(y, x) = static_cast<float>(w[static_cast<std::size_t>(y)] * w[static_cast<std::size_t>(x)]);
+        k.at<float>(y, x) =
+            static_cast<float>(w[static_cast<std::size_t>(y)] * w[static_cast<std::size_t>(x)]);
     k /= cv::sum(k)[0];
     return k;
   }
@@ -126,7 +130,7 @@ cv::Mat lens_aberration_kernel(const RigOptics& o) {
     const int samples = std::max(16, static_cast<int>(std::ceil(16.0 * len)));
     for (int i = 0; i < samples; ++i) {
       const double t = (i + 0.5) / samples;  // 0 at the core, 1 at the tail
-      const double w = 1.0 - t;             // the flare fades linearly to its tip
+      const double w = 1.0 - t;              // the flare fades linearly to its tip
       const double x = radius + t * len * dx, y = radius + t * len * dy;
       const int x0 = static_cast<int>(std::floor(x)), y0 = static_cast<int>(std::floor(y));
       const double fx = x - x0, fy = y - y0;
@@ -159,7 +163,8 @@ cv::Mat convolve_kernels(const cv::Mat& a, const cv::Mat& b) {
 }
 
 void convolve_add(const cv::Mat& src, const cv::Mat& kernel, cv::Point origin, cv::Mat& acc) {
-  CV_Assert(src.type() == acc.type() && kernel.type() == CV_32FC1 && kernel.rows % 2 == 1 && kernel.cols % 2 == 1);
+  CV_Assert(src.type() == acc.type() && kernel.type() == CV_32FC1 && kernel.rows % 2 == 1 &&
+            kernel.cols % 2 == 1);
   const int ry = kernel.rows / 2, rx = kernel.cols / 2;
   // Output region of the full linear convolution, in acc coordinates, clipped to acc.
   const cv::Rect full(origin.x - rx, origin.y - ry, src.cols + 2 * rx, src.rows + 2 * ry);
@@ -169,7 +174,8 @@ void convolve_add(const cv::Mat& src, const cv::Mat& kernel, cv::Point origin, c
     const cv::Rect s = cv::Rect(origin, src.size()) & cv::Rect(0, 0, acc.cols, acc.rows);
     if (s.empty()) return;
     cv::Mat dst = acc(s);
-    cv::scaleAdd(src(cv::Rect(s.x - origin.x, s.y - origin.y, s.width, s.height)), kernel.at<float>(0, 0), dst, dst);
+    cv::scaleAdd(src(cv::Rect(s.x - origin.x, s.y - origin.y, s.width, s.height)), kernel.at<float>(0, 0),
+                 dst, dst);
     return;
   }
   cv::Mat padded;

@@ -1,10 +1,9 @@
 #include "psfcam/sim/renderer.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/sim/psf.hpp"
 
@@ -40,7 +39,8 @@ RenderSettings render_settings_from_json(const nlohmann::json& p) {
   RenderSettings s;
   auto num = [&](const char* key, double& v, double lo) {
     if (!p.contains(key)) return;
-    if (!p[key].is_number() || p[key].get<double>() < lo) throw SimError(key, "expected a number >= " + std::to_string(lo));
+    if (!p[key].is_number() || p[key].get<double>() < lo)
+      throw SimError(key, "expected a number >= " + std::to_string(lo));
     v = p[key].get<double>();
   };
   num("level_step_px", s.level_step_px, 0.01);
@@ -62,14 +62,17 @@ SceneRenderer::LayerAtFrame SceneRenderer::layer_at(const Layer& layer, std::uin
   LayerAtFrame out{layer.radiance, layer.alpha, layer.depth_mm, layer.constant_depth_mm};
   if (!layer.moves() || frame_index == 0) return out;
   const double t = static_cast<double>(frame_index);
-  out.constant_depth_mm = std::max(optics_.focal_length_mm * 1.05, layer.constant_depth_mm + t * layer.depth_velocity_mm_per_frame);
+  out.constant_depth_mm = std::max(optics_.focal_length_mm * 1.05,
+                                   layer.constant_depth_mm + t * layer.depth_velocity_mm_per_frame);
   if (!out.depth_mm.empty()) out.depth_mm = out.depth_mm + t * layer.depth_velocity_mm_per_frame;
   if (layer.velocity_px_per_frame.x != 0.0 || layer.velocity_px_per_frame.y != 0.0) {
     const cv::Matx23d m(1, 0, t * layer.velocity_px_per_frame.x, 0, 1, t * layer.velocity_px_per_frame.y);
-    cv::warpAffine(layer.radiance, out.radiance, m, layer.radiance.size(), cv::INTER_LINEAR, cv::BORDER_CONSTANT);
+    cv::warpAffine(layer.radiance, out.radiance, m, layer.radiance.size(), cv::INTER_LINEAR,
+                   cv::BORDER_CONSTANT);
     cv::warpAffine(layer.alpha, out.alpha, m, layer.alpha.size(), cv::INTER_LINEAR, cv::BORDER_CONSTANT);
     if (!out.depth_mm.empty())
-      cv::warpAffine(out.depth_mm, out.depth_mm, m, out.depth_mm.size(), cv::INTER_NEAREST, cv::BORDER_REPLICATE);
+      cv::warpAffine(out.depth_mm, out.depth_mm, m, out.depth_mm.size(), cv::INTER_NEAREST,
+                     cv::BORDER_REPLICATE);
   }
   return out;
 }
@@ -93,7 +96,8 @@ SceneRenderer::Levels SceneRenderer::lens_levels(const LayerAtFrame& layer) cons
   cv::minMaxLoc(layer.depth_mm, &zmin, &zmax, nullptr, nullptr, covered);
   const double u = image_distance_mm(optics_.focal_length_mm, zmin) * 1.05;
   const double blur_per_diopter_mm = optics_.aperture_mm() * u / optics_.pixel_pitch_mm();
-  const TentSplit split = make_split(1.0 / zmax, 1.0 / zmin, settings_.level_step_px / blur_per_diopter_mm, settings_.max_levels);
+  const TentSplit split =
+      make_split(1.0 / zmax, 1.0 / zmin, settings_.level_step_px / blur_per_diopter_mm, settings_.max_levels);
   std::vector<cv::Rect> boxes(static_cast<std::size_t>(split.levels));
   std::vector<bool> used(boxes.size(), false);
   auto grow = [&](int l, int x, int y) {
@@ -142,7 +146,8 @@ SceneRenderer::Levels SceneRenderer::lens_levels(const LayerAtFrame& layer) cons
       }
     }
   }
-  levels.erase(std::remove_if(levels.begin(), levels.end(), [](const Level& l) { return l.packed.empty(); }), levels.end());
+  levels.erase(std::remove_if(levels.begin(), levels.end(), [](const Level& l) { return l.packed.empty(); }),
+               levels.end());
   return levels;
 }
 
@@ -170,14 +175,16 @@ SceneRenderer::Levels SceneRenderer::diffuser_levels(const LayerAtFrame& layer, 
   const cv::Mat cos2 = cos2_alpha_canvas(lens_sensor_mm);
   const double u_diff = optics_.diffuser_distance_mm;
   auto depth_at = [&](int x, int y) {
-    return layer.depth_mm.empty() ? layer.constant_depth_mm : static_cast<double>(layer.depth_mm.at<float>(y, x));
+    return layer.depth_mm.empty() ? layer.constant_depth_mm
+                                  : static_cast<double>(layer.depth_mm.at<float>(y, x));
   };
   cv::Mat r_map(layer.alpha.size(), CV_32F, cv::Scalar(0));
   double rmin = std::numeric_limits<double>::infinity(), rmax = 0.0;
   for (int y = box.y; y < box.br().y; ++y)
     for (int x = box.x; x < box.br().x; ++x) {
       if (layer.alpha.at<float>(y, x) <= 0.0f) continue;
-      const double r = diffusion_radius_px(optics_, lens_sensor_mm, depth_at(x, y) - u_diff, cos2.at<float>(y, x));
+      const double r =
+          diffusion_radius_px(optics_, lens_sensor_mm, depth_at(x, y) - u_diff, cos2.at<float>(y, x));
       r_map.at<float>(y, x) = static_cast<float>(r);
       rmin = std::min(rmin, r);
       rmax = std::max(rmax, r);
@@ -246,7 +253,8 @@ cv::Matx23d SceneRenderer::frame_transform(const OpticalState& state) const {
   cv::Matx23d m = scene_.shake_transform(state.frame_index);
   const double scale = 1.0 + optics_.breathing_per_mm * 0.5 * (state.focus_start_mm + state.focus_end_mm);
   if (scale != 1.0) {
-    const double cx = scene_.margin_px + scene_.frame_size.width / 2.0, cy = scene_.margin_px + scene_.frame_size.height / 2.0;
+    const double cx = scene_.margin_px + scene_.frame_size.width / 2.0,
+                 cy = scene_.margin_px + scene_.frame_size.height / 2.0;
     const cv::Matx33d s(scale, 0, cx * (1 - scale), 0, scale, cy * (1 - scale), 0, 0, 1);
     const cv::Matx33d m3(m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2), 0, 0, 1);
     const cv::Matx33d c = m3 * s;
@@ -255,7 +263,8 @@ cv::Matx23d SceneRenderer::frame_transform(const OpticalState& state) const {
   return m;
 }
 
-cv::Mat SceneRenderer::to_frame(const cv::Mat& canvas_image, const OpticalState& state, int interpolation) const {
+cv::Mat SceneRenderer::to_frame(const cv::Mat& canvas_image, const OpticalState& state,
+                                int interpolation) const {
   const cv::Matx23d m = frame_transform(state);
   const cv::Rect frame(scene_.margin_px, scene_.margin_px, scene_.frame_size.width, scene_.frame_size.height);
   if (m == cv::Matx23d(1, 0, 0, 0, 1, 0)) return canvas_image(frame).clone();
@@ -266,9 +275,11 @@ cv::Mat SceneRenderer::to_frame(const cv::Mat& canvas_image, const OpticalState&
 
 cv::Mat SceneRenderer::render_signal(const OpticalState& state) {
   if (state.width != scene_.frame_size.width || state.height != scene_.frame_size.height)
-    throw SimError("state.width", "frame size differs from the scene's (" + std::to_string(scene_.frame_size.width) + "x" +
+    throw SimError("state.width", "frame size differs from the scene's (" +
+                                      std::to_string(scene_.frame_size.width) + "x" +
                                       std::to_string(scene_.frame_size.height) + ")");
-  const cv::Mat transmittance = lcos_transmittance(state.aperture, optics_.lcos_fill_factor, optics_.lcos_contrast);
+  const cv::Mat transmittance =
+      lcos_transmittance(state.aperture, optics_.lcos_fill_factor, optics_.lcos_contrast);
   const bool diffused = state.diffuser_in && optics_.has_diffuser;
   const cv::Size canvas = scene_.canvas_size();
   cv::Mat image(canvas, CV_32F, cv::Scalar(0));
@@ -315,8 +326,10 @@ FrameTruth SceneRenderer::truth(const OpticalState& state) const {
     const LayerAtFrame at = layer_at(layer, state.frame_index);
     sharp = sharp.mul(1.0 - at.alpha) + at.radiance.mul(at.alpha);
     const cv::Mat visible = at.alpha >= 0.5f;
-    if (at.depth_mm.empty()) depth.setTo(at.constant_depth_mm, visible);
-    else at.depth_mm.copyTo(depth, visible);
+    if (at.depth_mm.empty())
+      depth.setTo(at.constant_depth_mm, visible);
+    else
+      at.depth_mm.copyTo(depth, visible);
   }
   const double pos_mid = 0.5 * (state.focus_start_mm + state.focus_end_mm);
   const bool diffused = state.diffuser_in && optics_.has_diffuser;
@@ -333,8 +346,9 @@ FrameTruth SceneRenderer::truth(const OpticalState& state) const {
       }
       blur.at<float>(y, x) = static_cast<float>(signed_blur_px(optics_, pos_mid, z));
       if (diffused)
-        diffusion.at<float>(y, x) = static_cast<float>(
-            diffusion_radius_px(optics_, optics_.lens_sensor_mm(pos_mid), z - optics_.diffuser_distance_mm, cos2.at<float>(y, x)));
+        diffusion.at<float>(y, x) =
+            static_cast<float>(diffusion_radius_px(optics_, optics_.lens_sensor_mm(pos_mid),
+                                                   z - optics_.diffuser_distance_mm, cos2.at<float>(y, x)));
     }
   depth.setTo(std::numeric_limits<float>::quiet_NaN(), depth <= 0.0f);
   FrameTruth t;

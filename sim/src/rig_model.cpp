@@ -1,9 +1,9 @@
 #include "psfcam/sim/rig_model.hpp"
 
-#include "psfcam/optics/diffuser.hpp"
-
 #include <algorithm>
 #include <cmath>
+
+#include "psfcam/optics/diffuser.hpp"
 
 namespace psfcam::sim {
 namespace {
@@ -46,10 +46,12 @@ RigOptics rig_optics_from_json(const nlohmann::json& rig) {
   o.breathing_per_mm = number(optics, "optics", "breathing_per_mm", 0.0);
   if (optics.contains("aberration")) {
     const auto& ab = optics["aberration"];
-    if (!ab.is_object()) throw SimError("optics.aberration", "expected an object {coma_px, coma_angle_deg, blur_px}");
+    if (!ab.is_object())
+      throw SimError("optics.aberration", "expected an object {coma_px, coma_angle_deg, blur_px}");
     for (const auto& [key, value] : ab.items())
       if (key != "coma_px" && key != "coma_angle_deg" && key != "blur_px")
-        throw SimError("optics.aberration." + key, "unknown field (expected coma_px, coma_angle_deg, blur_px)");
+        throw SimError("optics.aberration." + key,
+                       "unknown field (expected coma_px, coma_angle_deg, blur_px)");
     o.aberration_coma_px = number(ab, "optics.aberration", "coma_px", 0.0);
     o.aberration_coma_angle_deg = number(ab, "optics.aberration", "coma_angle_deg", 0.0);
     o.aberration_blur_px = number(ab, "optics.aberration", "blur_px", 0.0);
@@ -57,14 +59,18 @@ RigOptics rig_optics_from_json(const nlohmann::json& rig) {
       throw SimError("optics.aberration.coma_px", "expected 0..64 px");
     if (!(o.aberration_blur_px >= 0.0 && o.aberration_blur_px <= 16.0))
       throw SimError("optics.aberration.blur_px", "expected 0..16 px");
-    if (!std::isfinite(o.aberration_coma_angle_deg)) throw SimError("optics.aberration.coma_angle_deg", "expected a finite angle");
+    if (!std::isfinite(o.aberration_coma_angle_deg))
+      throw SimError("optics.aberration.coma_angle_deg", "expected a finite angle");
   }
 
   const auto& focus = section(rig, "focus");
   const std::string mech = focus.value("mechanism", std::string("sensor"));
-  if (mech == "sensor") o.mechanism = FocusMechanism::sensor;
-  else if (mech == "lens") o.mechanism = FocusMechanism::lens;
-  else throw SimError("focus.mechanism", "expected \"sensor\" or \"lens\", got \"" + mech + "\"");
+  if (mech == "sensor")
+    o.mechanism = FocusMechanism::sensor;
+  else if (mech == "lens")
+    o.mechanism = FocusMechanism::lens;
+  else
+    throw SimError("focus.mechanism", "expected \"sensor\" or \"lens\", got \"" + mech + "\"");
   o.lens_sensor_mm_at_zero = positive(focus, "focus", "lens_sensor_mm_at_zero", o.focal_length_mm);
   o.mm_per_unit = positive(focus, "focus", "mm_per_unit", 1.0);
 
@@ -78,23 +84,28 @@ RigOptics rig_optics_from_json(const nlohmann::json& rig) {
   if (devices.contains("aperture") && devices["aperture"].is_object()) {
     o.lcos_fill_factor = positive(devices["aperture"], "devices.aperture", "fill_factor", 1.0);
     o.lcos_contrast = positive(devices["aperture"], "devices.aperture", "contrast", o.lcos_contrast);
-    if (o.lcos_fill_factor > 1.0) throw SimError("devices.aperture.fill_factor", "expected a fraction in (0, 1]");
+    if (o.lcos_fill_factor > 1.0)
+      throw SimError("devices.aperture.fill_factor", "expected a fraction in (0, 1]");
   }
 
   if (rig.contains("diffuser")) {
     const auto& d = section(rig, "diffuser");
     o.has_diffuser = true;
     const std::string profile = d.value("profile", std::string("gaussian"));
-    if (profile == "gaussian") o.diffuser_profile = DiffuserProfile::gaussian;
-    else if (profile == "pillbox") o.diffuser_profile = DiffuserProfile::pillbox;
-    else throw SimError("diffuser.profile", "expected \"gaussian\" or \"pillbox\", got \"" + profile + "\"");
+    if (profile == "gaussian")
+      o.diffuser_profile = DiffuserProfile::gaussian;
+    else if (profile == "pillbox")
+      o.diffuser_profile = DiffuserProfile::pillbox;
+    else
+      throw SimError("diffuser.profile", "expected \"gaussian\" or \"pillbox\", got \"" + profile + "\"");
     o.diffuser_angle_deg = positive(d, "diffuser", "angle_deg", 5.0);
     if (d.contains("fwhm_deg")) {
       if (o.diffuser_profile != DiffuserProfile::gaussian)
         throw SimError("diffuser.fwhm_deg", "FWHM is only defined for a gaussian diffuser");
       o.diffuser_angle_deg = positive(d, "diffuser", "fwhm_deg", 1.0) / optics::kGaussianFwhmPerStd;
     }
-    if (o.diffuser_angle_deg >= 89.0) throw SimError("diffuser.angle_deg", "expected an angle below 89 degrees");
+    if (o.diffuser_angle_deg >= 89.0)
+      throw SimError("diffuser.angle_deg", "expected an angle below 89 degrees");
     o.diffuser_distance_mm = positive(d, "diffuser", "distance_mm", 500.0);
   }
   return o;
@@ -109,7 +120,8 @@ SensorModel sensor_model_from_json(const nlohmann::json& rig) {
   s.black_level_dn = number(sensor, "sensor", "black_level_dn", 0.0);
   s.bit_depth = rig_optics_from_json(rig).bit_depth;
   if (sensor.contains("noise_calibration")) {
-    if (!sensor["noise_calibration"].is_array()) throw SimError("sensor.noise_calibration", "expected an array");
+    if (!sensor["noise_calibration"].is_array())
+      throw SimError("sensor.noise_calibration", "expected an array");
     for (const auto& p : sensor["noise_calibration"]) {
       if (!p.is_object() || !p.contains("gain_db") || !p.contains("sigma"))
         throw SimError("sensor.noise_calibration", "expected entries {\"gain_db\": .., \"sigma\": ..}");

@@ -20,7 +20,8 @@ namespace {
 std::uint64_t hash_pattern(const cv::Mat& m) {
   if (m.empty()) return 0;
   cv::Mat c = m.isContinuous() ? m : m.clone();
-  std::uint64_t h = 1469598103934665603ULL ^ (static_cast<std::uint64_t>(m.rows) << 32 | static_cast<std::uint64_t>(m.type()));
+  std::uint64_t h = 1469598103934665603ULL ^
+                    (static_cast<std::uint64_t>(m.rows) << 32 | static_cast<std::uint64_t>(m.type()));
   const auto* p = c.data;
   for (std::size_t i = 0; i < c.total() * c.elemSize(); ++i) h = (h ^ p[i]) * 1099511628211ULL;
   return h;
@@ -32,7 +33,8 @@ class PhysicalRigRenderer final : public RigRenderer {
  public:
   explicit PhysicalRigRenderer(const nlohmann::json& rig)
       : optics_(rig_optics_from_json(rig)), sensor_(sensor_model_from_json(rig)) {
-    scene_params_ = rig.contains("scene") && rig["scene"].is_object() ? rig["scene"] : nlohmann::json::object();
+    scene_params_ =
+        rig.contains("scene") && rig["scene"].is_object() ? rig["scene"] : nlohmann::json::object();
     scene_name_ = scene_params_.value("name", std::string("staircase"));
     settings_ = render_settings_from_json(scene_params_);
     const double full_well_exposure_us = scene_params_.value("full_well_exposure_us", 10000.0);
@@ -85,7 +87,8 @@ class PhysicalRigRenderer final : public RigRenderer {
  private:
   SceneRenderer& renderer_for(cv::Size size) {
     if (!renderer_ || renderer_->scene().frame_size != size) {
-      renderer_ = std::make_unique<SceneRenderer>(make_scene(scene_name_, scene_params_, optics_, size), optics_, settings_);
+      renderer_ = std::make_unique<SceneRenderer>(make_scene(scene_name_, scene_params_, optics_, size),
+                                                  optics_, settings_);
       cache_.clear();
       lru_.clear();
     }
@@ -94,9 +97,13 @@ class PhysicalRigRenderer final : public RigRenderer {
 
   StateKey key(const OpticalState& s) {
     const bool dynamic = renderer_for({s.width, s.height}).scene().dynamic();
-    return {std::llround(s.focus_start_mm * 1e5), std::llround(s.focus_end_mm * 1e5),
+    return {std::llround(s.focus_start_mm * 1e5),
+            std::llround(s.focus_end_mm * 1e5),
             hash_pattern(s.aperture) ^ static_cast<std::uint64_t>(s.aperture.empty() ? 0 : 1),
-            s.diffuser_in, s.width, s.height, dynamic ? static_cast<long long>(s.frame_index) : -1};
+            s.diffuser_in,
+            s.width,
+            s.height,
+            dynamic ? static_cast<long long>(s.frame_index) : -1};
   }
 
   // A noise-free image, or two cached ones to blend with weight w on b (b null: a alone).
@@ -127,7 +134,8 @@ class PhysicalRigRenderer final : public RigRenderer {
     auto& slot = cache_[k] = signal;
     const Signal out{&slot};
     // Evict the least recently used unpinned entries beyond capacity.
-    for (auto r = lru_.rbegin(); cache_.size() > static_cast<std::size_t>(std::max(capacity_, 1)) && r != lru_.rend();) {
+    for (auto r = lru_.rbegin();
+         cache_.size() > static_cast<std::size_t>(std::max(capacity_, 1)) && r != lru_.rend();) {
       if (pinned_.count(*r) || *r == k) {
         ++r;
         continue;
@@ -152,8 +160,9 @@ class PhysicalRigRenderer final : public RigRenderer {
     const StateKey* below = nullptr;
     const StateKey* above = nullptr;
     for (const auto& [p, on] : pinned_) {
-      if (std::get<2>(p) != std::get<2>(k) || std::get<3>(p) != std::get<3>(k) || std::get<4>(p) != std::get<4>(k) ||
-          std::get<5>(p) != std::get<5>(k) || std::get<6>(p) != std::get<6>(k))
+      if (std::get<2>(p) != std::get<2>(k) || std::get<3>(p) != std::get<3>(k) ||
+          std::get<4>(p) != std::get<4>(k) || std::get<5>(p) != std::get<5>(k) ||
+          std::get<6>(p) != std::get<6>(k))
         continue;
       if (std::get<0>(p) <= start && (!below || std::get<0>(p) > std::get<0>(*below))) below = &p;
       if (std::get<0>(p) >= start && (!above || std::get<0>(p) < std::get<0>(*above))) above = &p;
@@ -163,7 +172,8 @@ class PhysicalRigRenderer final : public RigRenderer {
     if (a == cache_.end() || b == cache_.end()) return {};
     const long long span = std::get<0>(*above) - std::get<0>(*below);
     if (span == 0) return {&a->second};
-    return {&a->second, &b->second, static_cast<double>(start - std::get<0>(*below)) / static_cast<double>(span)};
+    return {&a->second, &b->second,
+            static_cast<double>(start - std::get<0>(*below)) / static_cast<double>(span)};
   }
 
   std::mutex m_;

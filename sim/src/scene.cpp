@@ -1,10 +1,9 @@
 #include "psfcam/sim/scene.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/sim/psf.hpp"
 #include "psfcam/sim/texture.hpp"
@@ -59,8 +58,9 @@ cv::Mat disk_alpha(cv::Size canvas, cv::Point2d centre, double radius) {
 // when focused anywhere in that range, plus the largest diffusion kernel reach. (Focusing outside
 // the scene is still rendered; only a border of the frame then misses light from beyond the canvas.)
 int blur_margin_px(const RigOptics& o, double near_mm, double far_mm, bool diffusion) {
-  std::vector<double> positions = {o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, near_mm)),
-                                   o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, far_mm))};
+  std::vector<double> positions = {
+      o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, near_mm)),
+      o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, far_mm))};
   double b = 0.0;
   for (double p : positions)
     for (double z : {near_mm, far_mm}) {
@@ -71,7 +71,8 @@ int blur_margin_px(const RigOptics& o, double near_mm, double far_mm, bool diffu
     }
   double reach = std::min(b, 400.0) / 2.0 + 2.0;
   if (diffusion && o.has_diffuser) {
-    const double r = diffusion_radius_px(o, image_distance_mm(o.focal_length_mm, near_mm), std::max(0.0, far_mm - o.diffuser_distance_mm), 0.9);
+    const double r = diffusion_radius_px(o, image_distance_mm(o.focal_length_mm, near_mm),
+                                         std::max(0.0, far_mm - o.diffuser_distance_mm), 0.9);
     reach += (o.diffuser_profile == DiffuserProfile::gaussian ? 4.0 : 1.0) * r;
   }
   return static_cast<int>(std::ceil(reach));
@@ -136,9 +137,10 @@ void build_tilted_plane(Builder& b) {
 
 void build_plane(Builder& b, bool flat) {
   const double depth = param_number(b.p, "depth_m", -1) > 0 ? param_number(b.p, "depth_m", 1) * 1000.0
-                                                               : 2.0 / (1.0 / b.s.near_mm + 1.0 / b.s.far_mm);
+                                                            : 2.0 / (1.0 / b.s.near_mm + 1.0 / b.s.far_mm);
   b.s.near_mm = b.s.far_mm = depth;
-  cv::Mat rad = flat ? cv::Mat(b.canvas(), CV_32F, cv::Scalar(param_number(b.p, "level", 0.5))) : b.texture("pink", 3);
+  cv::Mat rad =
+      flat ? cv::Mat(b.canvas(), CV_32F, cv::Scalar(param_number(b.p, "level", 0.5))) : b.texture("pink", 3);
   b.s.layers.push_back(constant_layer(flat ? "flat" : "plane", rad, full_alpha(b.canvas()), depth));
 }
 
@@ -174,8 +176,9 @@ void build_cards(Builder& b) {
     const int x0 = i == 0 ? 0 : static_cast<int>(b.cx(b.frame.width * i / (cards + 1.0)));
     const int y0 = i == 0 ? 0 : static_cast<int>(b.cy(b.frame.height * i / (cards + 1.0)));
     alpha(cv::Rect(x0, y0, b.canvas().width - x0, b.canvas().height - y0)).setTo(1.0f);
-    b.s.layers.push_back(constant_layer("card" + std::to_string(i), b.texture("strong", 10 + static_cast<std::uint64_t>(i)),
-                                        alpha, b.s.far_mm - i * step));
+    b.s.layers.push_back(constant_layer("card" + std::to_string(i),
+                                        b.texture("strong", 10 + static_cast<std::uint64_t>(i)), alpha,
+                                        b.s.far_mm - i * step));
   }
 }
 
@@ -193,12 +196,14 @@ void build_relief(Builder& b) {
   const int bumps = static_cast<int>(param_number(b.p, "bumps", 12));
   const double scale = std::min(b.frame.width, b.frame.height);
   for (int k = 0; k < bumps; ++k) {
-    const double x = b.cx(rng.uniform(0.1, 0.9) * b.frame.width), y = b.cy(rng.uniform(0.1, 0.9) * b.frame.height);
+    const double x = b.cx(rng.uniform(0.1, 0.9) * b.frame.width),
+                 y = b.cy(rng.uniform(0.1, 0.9) * b.frame.height);
     const double sigma = rng.uniform(0.06, 0.18) * scale, amp = rng.uniform(0.4, 1.0);
     for (int r = 0; r < h.rows; ++r) {
       auto* row = h.ptr<float>(r);
       for (int c = 0; c < h.cols; ++c)
-        row[c] += static_cast<float>(amp * std::exp(-((c - x) * (c - x) + (r - y) * (r - y)) / (2 * sigma * sigma)));
+        row[c] += static_cast<float>(
+            amp * std::exp(-((c - x) * (c - x) + (r - y) * (r - y)) / (2 * sigma * sigma)));
     }
   }
   double hmax;
@@ -232,7 +237,8 @@ void build_balls(Builder& b) {
     Layer l;
     l.name = "ball" + std::to_string(k);
     l.alpha = disk_alpha(b.canvas(), centre, radius);
-    const cv::Mat tex = make_texture("strong", b.canvas(), b.seed * 31ULL + 40 + static_cast<std::uint64_t>(k));
+    const cv::Mat tex =
+        make_texture("strong", b.canvas(), b.seed * 31ULL + 40 + static_cast<std::uint64_t>(k));
     // Lambertian shading under a light from the upper left.
     l.radiance = cv::Mat(b.canvas(), CV_32F, cv::Scalar(0.0f));
     for (int y = 0; y < b.canvas().height; ++y)
@@ -259,11 +265,13 @@ void build_balls(Builder& b) {
 void build_wall(Builder& b) {
   cv::Mat wall(b.canvas(), CV_32F, cv::Scalar(param_number(b.p, "wall_level", 0.55)));
   wall(cv::Rect(0, static_cast<int>(b.cy(b.frame.height * 0.7)), b.canvas().width,
-                std::max(1, b.frame.height / 12))).setTo(0.15f);
+                std::max(1, b.frame.height / 12)))
+      .setTo(0.15f);
   b.s.layers.push_back(constant_layer("wall", wall, full_alpha(b.canvas()), b.s.far_mm));
   cv::Mat panel_alpha(b.canvas(), CV_32F, cv::Scalar(0.0f));
-  panel_alpha(cv::Rect(static_cast<int>(b.cx(b.frame.width * 0.25)), static_cast<int>(b.cy(b.frame.height * 0.2)),
-                       b.frame.width / 3, b.frame.height / 2)).setTo(1.0f);
+  panel_alpha(cv::Rect(static_cast<int>(b.cx(b.frame.width * 0.25)),
+                       static_cast<int>(b.cy(b.frame.height * 0.2)), b.frame.width / 3, b.frame.height / 2))
+      .setTo(1.0f);
   cv::Mat panel(b.canvas(), CV_32F, cv::Scalar(param_number(b.p, "panel_level", 0.3)));
   b.s.layers.push_back(constant_layer("panel", panel, panel_alpha, b.s.near_mm));
 }
@@ -279,10 +287,13 @@ void build_highlights(Builder& b) {
   const int spots = static_cast<int>(param_number(b.p, "highlights", 40));
   const double peak = param_number(b.p, "highlight_radiance", 6.0);
   for (int k = 0; k < spots; ++k) {
-    const cv::Point2d c(b.cx(rng.uniform(0.0, 1.0) * b.frame.width), b.cy(rng.uniform(0.0, 1.0) * b.frame.height));
+    const cv::Point2d c(b.cx(rng.uniform(0.0, 1.0) * b.frame.width),
+                        b.cy(rng.uniform(0.0, 1.0) * b.frame.height));
     const double r = rng.uniform(1.0, 3.0);
-    const int x0 = std::max(0, static_cast<int>(c.x - r - 2)), x1 = std::min(bg.cols - 1, static_cast<int>(c.x + r + 2));
-    const int y0 = std::max(0, static_cast<int>(c.y - r - 2)), y1 = std::min(bg.rows - 1, static_cast<int>(c.y + r + 2));
+    const int x0 = std::max(0, static_cast<int>(c.x - r - 2)),
+              x1 = std::min(bg.cols - 1, static_cast<int>(c.x + r + 2));
+    const int y0 = std::max(0, static_cast<int>(c.y - r - 2)),
+              y1 = std::min(bg.rows - 1, static_cast<int>(c.y + r + 2));
     const double level = peak * rng.uniform(0.5, 1.0);
     for (int y = y0; y <= y1; ++y)
       for (int x = x0; x <= x1; ++x) {
@@ -292,8 +303,10 @@ void build_highlights(Builder& b) {
   }
   b.s.layers.push_back(constant_layer("background", bg, full_alpha(b.canvas()), b.s.far_mm));
   cv::Mat card_alpha(b.canvas(), CV_32F, cv::Scalar(0.0f));
-  card_alpha(cv::Rect(static_cast<int>(b.cx(b.frame.width * 0.3)), static_cast<int>(b.cy(b.frame.height * 0.3)),
-                      b.frame.width * 2 / 5, b.frame.height * 2 / 5)).setTo(1.0f);
+  card_alpha(cv::Rect(static_cast<int>(b.cx(b.frame.width * 0.3)),
+                      static_cast<int>(b.cy(b.frame.height * 0.3)), b.frame.width * 2 / 5,
+                      b.frame.height * 2 / 5))
+      .setTo(1.0f);
   b.s.layers.push_back(constant_layer("card", b.texture("strong", 52), card_alpha, b.s.near_mm));
 }
 
@@ -334,7 +347,8 @@ cv::Matx23d Scene::shake_transform(std::uint64_t frame_index) const {
   return cv::Matx23d(m);
 }
 
-Scene make_scene(const std::string& name, const nlohmann::json& params, const RigOptics& optics, cv::Size frame_size) {
+Scene make_scene(const std::string& name, const nlohmann::json& params, const RigOptics& optics,
+                 cv::Size frame_size) {
   if (!params.is_object()) throw SimError("scene", "expected an object of scene parameters");
   Builder b{name, params, optics, frame_size, Scene{}, 0};
   b.seed = static_cast<std::uint64_t>(param_number(params, "seed", 1));
@@ -344,7 +358,8 @@ Scene make_scene(const std::string& name, const nlohmann::json& params, const Ri
   auto [near_mm, far_mm] = default_depth_range_mm(name, optics);
   near_mm = param_number(params, "near_m", near_mm / 1000.0) * 1000.0;
   far_mm = param_number(params, "far_m", far_mm / 1000.0) * 1000.0;
-  if (!(near_mm > optics.focal_length_mm * 1.01)) throw SimError("scene.near_m", "expected a depth beyond the focal length");
+  if (!(near_mm > optics.focal_length_mm * 1.01))
+    throw SimError("scene.near_m", "expected a depth beyond the focal length");
   if (!(far_mm >= near_mm)) throw SimError("scene.far_m", "expected far_m >= near_m");
   b.s.near_mm = near_mm;
   b.s.far_mm = far_mm;
@@ -354,24 +369,35 @@ Scene make_scene(const std::string& name, const nlohmann::json& params, const Ri
   double margin_near = near_mm, margin_far = far_mm;
   if (diffusion) {
     // Bounds of the stacked cards / relief behind the diffuser (their builders set the exact range).
-    const double u = diffuser_distance(b, (name == "cards" ? 500.0 / 50.0 : 300.0 / 28.8) * optics.focal_length_mm);
+    const double u =
+        diffuser_distance(b, (name == "cards" ? 500.0 / 50.0 : 300.0 / 28.8) * optics.focal_length_mm);
     margin_near = u + param_number(params, "gap_mm", 1.0);
-    margin_far = margin_near + std::max(param_number(params, "relief_mm", 4.0), 5 * param_number(params, "step_mm", 0.29));
+    margin_far = margin_near +
+                 std::max(param_number(params, "relief_mm", 4.0), 5 * param_number(params, "step_mm", 0.29));
   }
   int margin = blur_margin_px(optics, margin_near, margin_far, diffusion);
   margin += static_cast<int>(std::ceil(4.0 * b.s.shake.translation_px + 2.0));
   b.s.margin_px = static_cast<int>(param_number(params, "margin_px", std::min(margin, 320)));
   if (b.s.margin_px < 0) throw SimError("scene.margin_px", "expected a number >= 0");
 
-  if (name == "staircase") build_staircase(b);
-  else if (name == "tilted_plane") build_tilted_plane(b);
-  else if (name == "plane") build_plane(b, false);
-  else if (name == "flat") build_plane(b, true);
-  else if (name == "cards") build_cards(b);
-  else if (name == "relief") build_relief(b);
-  else if (name == "balls") build_balls(b);
-  else if (name == "wall") build_wall(b);
-  else if (name == "highlights") build_highlights(b);
+  if (name == "staircase")
+    build_staircase(b);
+  else if (name == "tilted_plane")
+    build_tilted_plane(b);
+  else if (name == "plane")
+    build_plane(b, false);
+  else if (name == "flat")
+    build_plane(b, true);
+  else if (name == "cards")
+    build_cards(b);
+  else if (name == "relief")
+    build_relief(b);
+  else if (name == "balls")
+    build_balls(b);
+  else if (name == "wall")
+    build_wall(b);
+  else if (name == "highlights")
+    build_highlights(b);
   else {
     std::string list;
     for (const auto& n : scene_names()) list += (list.empty() ? "" : ", ") + n;

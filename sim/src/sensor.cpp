@@ -1,10 +1,9 @@
 #include "psfcam/sim/sensor.hpp"
 
-#include <opencv2/core/utility.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <numbers>
+#include <opencv2/core/utility.hpp>
 #include <random>
 #include <vector>
 
@@ -31,9 +30,12 @@ NoiseModel noise_model_from_string(const std::string& name) {
 
 std::string to_string(NoiseModel m) {
   switch (m) {
-    case NoiseModel::physical: return "physical";
-    case NoiseModel::calibrated: return "calibrated";
-    case NoiseModel::none: return "none";
+    case NoiseModel::physical:
+      return "physical";
+    case NoiseModel::calibrated:
+      return "calibrated";
+    case NoiseModel::none:
+      return "none";
   }
   return "physical";
 }
@@ -58,8 +60,10 @@ double inverse_normal_cdf(double p) {
   double lo = -40.0, hi = 40.0, x = 0.0;
   for (int i = 0; i < 200; ++i) {
     const double f = 0.5 * std::erfc(-x / std::numbers::sqrt2) - p;
-    if (f < 0) lo = x;
-    else hi = x;
+    if (f < 0)
+      lo = x;
+    else
+      hi = x;
     const double d = std::exp(-0.5 * x * x) / std::sqrt(2.0 * std::numbers::pi);
     double next = d > 0 ? x - f / d : 0.5 * (lo + hi);
     if (!(next > lo && next < hi)) next = 0.5 * (lo + hi);
@@ -82,7 +86,8 @@ const std::vector<float>& normal_quantiles() {
     }
     const double scale = 1.0 / std::sqrt(sum2 / n);
     std::vector<float> t(static_cast<std::size_t>(n));
-    for (int i = 0; i < n; ++i) t[static_cast<std::size_t>(i)] = static_cast<float>(q[static_cast<std::size_t>(i)] * scale);
+    for (int i = 0; i < n; ++i)
+      t[static_cast<std::size_t>(i)] = static_cast<float>(q[static_cast<std::size_t>(i)] * scale);
     return t;
   }();
   return table;
@@ -132,9 +137,11 @@ cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, cons
   const float read = static_cast<float>(sensor.read_noise_e);
   const float read2 = read * read;
   const float black = static_cast<float>(sensor.black_level_dn);
-  const float sigma_dn = st.model == NoiseModel::calibrated
-                             ? static_cast<float>((st.sigma >= 0 ? st.sigma : sensor.calibrated_sigma(st.gain_db)) * sensor.max_dn())
-                             : 0.0f;
+  const float sigma_dn =
+      st.model == NoiseModel::calibrated
+          ? static_cast<float>((st.sigma >= 0 ? st.sigma : sensor.calibrated_sigma(st.gain_db)) *
+                               sensor.max_dn())
+          : 0.0f;
   const bool noisy = st.model != NoiseModel::none;
   const bool physical = st.model == NoiseModel::physical;
   const int cols = signal.cols;
@@ -166,8 +173,10 @@ cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, cons
         if (physical) {
           // Poisson(λ) + N(0, read²) ≈ N(λ, λ + read²); the full well clips the photo-charge.
           for (int x = 0; x < cols; ++x) {
-            const float electrons = std::min(lm[x] + std::sqrt(lm[x] + read2) * zz[x], full_well + read * zz[x]);
-            oo[x] = static_cast<std::uint16_t>(static_cast<int>(std::clamp(electrons * g + black, 0.0f, max_dn) + 0.5f));
+            const float electrons =
+                std::min(lm[x] + std::sqrt(lm[x] + read2) * zz[x], full_well + read * zz[x]);
+            oo[x] = static_cast<std::uint16_t>(
+                static_cast<int>(std::clamp(electrons * g + black, 0.0f, max_dn) + 0.5f));
           }
         } else {
           for (int x = 0; x < cols; ++x) {
@@ -181,7 +190,8 @@ cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, cons
           if (!(lm[x] < 30.0f)) continue;
           std::poisson_distribution<int> pd(lm[x]);
           const float electrons = std::min(static_cast<float>(pd(poisson_rng)), full_well) + read * zz[x];
-          o[x] = static_cast<std::uint16_t>(static_cast<int>(std::clamp(electrons * g + black, 0.0f, max_dn) + 0.5f));
+          o[x] = static_cast<std::uint16_t>(
+              static_cast<int>(std::clamp(electrons * g + black, 0.0f, max_dn) + 0.5f));
         }
       }
     }
@@ -192,8 +202,10 @@ cv::Mat expose_blend(const cv::Mat& signal, const cv::Mat& other, double w, cons
 double expected_noise_sigma(const SensorModel& sensor, const ExposureSettings& st, double level_fraction) {
   const double max_dn = sensor.max_dn();
   switch (st.model) {
-    case NoiseModel::none: return 1.0 / std::sqrt(12.0) / max_dn;
-    case NoiseModel::calibrated: return st.sigma >= 0 ? st.sigma : sensor.calibrated_sigma(st.gain_db);
+    case NoiseModel::none:
+      return 1.0 / std::sqrt(12.0) / max_dn;
+    case NoiseModel::calibrated:
+      return st.sigma >= 0 ? st.sigma : sensor.calibrated_sigma(st.gain_db);
     case NoiseModel::physical: {
       const double g = sensor.dn_per_electron(st.gain_db);
       const double electrons = level_fraction * max_dn / g;

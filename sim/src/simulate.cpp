@@ -1,7 +1,5 @@
 #include "psfcam/sim/simulate.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -9,6 +7,7 @@
 #include <ctime>
 #include <fstream>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/aperture.hpp"
@@ -31,7 +30,8 @@ double num(const nlohmann::json& p, const char* key, double fallback) {
 }
 
 // An aperture given as a name / file (optics::named_aperture) or as an inline 2-D array.
-optics::AperturePattern aperture_param(const nlohmann::json& p, const char* key, const std::string& fallback) {
+optics::AperturePattern aperture_param(const nlohmann::json& p, const char* key,
+                                       const std::string& fallback) {
   if (!p.contains(key)) return optics::named_aperture(fallback);
   const auto& v = p[key];
   try {
@@ -40,9 +40,11 @@ optics::AperturePattern aperture_param(const nlohmann::json& p, const char* key,
       const int n = static_cast<int>(v.size());
       cv::Mat m(n, n, CV_32F);
       for (int r = 0; r < n; ++r) {
-        if (!v[static_cast<std::size_t>(r)].is_array() || static_cast<int>(v[static_cast<std::size_t>(r)].size()) != n)
+        if (!v[static_cast<std::size_t>(r)].is_array() ||
+            static_cast<int>(v[static_cast<std::size_t>(r)].size()) != n)
           throw SimError(key, "expected a square array of rows");
-        for (int c = 0; c < n; ++c) m.at<float>(r, c) = v[static_cast<std::size_t>(r)][static_cast<std::size_t>(c)].get<float>();
+        for (int c = 0; c < n; ++c)
+          m.at<float>(r, c) = v[static_cast<std::size_t>(r)][static_cast<std::size_t>(c)].get<float>();
       }
       optics::validate_transmittance(m, key);
       return {std::string(key), m, "given inline"};
@@ -176,7 +178,8 @@ void plan_sweep_frames(const PlanContext& c, Planned& out) {
   const nlohmann::json& params = c.params;
   const RigOptics& optics = c.optics;
   ExposureSettings& exposure = c.exposure;
-  const double period_us = c.period_us, near_mm = c.near_mm, far_mm = c.far_mm, frame_rate_hz = c.frame_rate_hz;
+  const double period_us = c.period_us, near_mm = c.near_mm, far_mm = c.far_mm,
+               frame_rate_hz = c.frame_rate_hz;
   const double full_well_exposure_us = c.full_well_exposure_us;
   std::vector<PlannedFrame>& planned = out.frames;
   nlohmann::json& plan = out.plan;
@@ -192,7 +195,8 @@ void plan_sweep_frames(const PlanContext& c, Planned& out) {
   const bool single_depth = far_mm < near_mm * 1.001;
   req.z_min_m = num(params, "sweep_near_m", (single_depth ? 0.8 : 1.0) * near_mm / 1000.0);
   req.z_max_m = num(params, "sweep_far_m", (single_depth ? 1.25 : 1.0) * far_mm / 1000.0);
-  req.mechanism = optics.mechanism == FocusMechanism::lens ? optics::FocusMechanism::lens : optics::FocusMechanism::sensor;
+  req.mechanism = optics.mechanism == FocusMechanism::lens ? optics::FocusMechanism::lens
+                                                           : optics::FocusMechanism::sensor;
   req.exposure_s = exposure.exposure_us * 1e-6;
   optics::SweepPlan sp;
   try {
@@ -209,9 +213,10 @@ void plan_sweep_frames(const PlanContext& c, Planned& out) {
     pf.state.focus_end_mm = optics.position_for_lens_sensor_mm(f.lens_sensor_mm - du / 2);
     planned.push_back(pf);
   }
-  plan["sweep"] = {{"step_mm", sp.step_mm}, {"speed_mm_s", sp.speed_mm_s}, {"frame_count", sp.frame_count},
-                   {"frame_rate_hz", frame_rate_hz}, {"z_min_m", req.z_min_m}, {"z_max_m", req.z_max_m},
-                   {"u_start_mm", sp.u_start_mm}, {"u_end_mm", sp.u_end_mm}, {"coc_mm", sp.coc_mm}};
+  plan["sweep"] = {
+      {"step_mm", sp.step_mm},          {"speed_mm_s", sp.speed_mm_s}, {"frame_count", sp.frame_count},
+      {"frame_rate_hz", frame_rate_hz}, {"z_min_m", req.z_min_m},      {"z_max_m", req.z_max_m},
+      {"u_start_mm", sp.u_start_mm},    {"u_end_mm", sp.u_end_mm},     {"coc_mm", sp.coc_mm}};
 }
 
 // coded_pair: A and B, through two apertures (or one aperture at two focus settings).
@@ -223,9 +228,10 @@ void plan_coded_pair_frames(const PlanContext& c, Planned& out) {
   nlohmann::json& apertures = out.apertures;
   // baseline=two_focal_planes (thesis §4.4.1): one circular aperture, A focused at the nearest
   // and B at the farthest depth, unless apertures or focus distances are given.
-  const std::string baseline =
-      params.contains("baseline") && params["baseline"].is_string() ? params["baseline"].get<std::string>()
-      : params.contains("baseline") ? std::string("?") : std::string("circular_pair");
+  const std::string baseline = params.contains("baseline") && params["baseline"].is_string()
+                                   ? params["baseline"].get<std::string>()
+                               : params.contains("baseline") ? std::string("?")
+                                                             : std::string("circular_pair");
   if (baseline != "circular_pair" && baseline != "two_focal_planes")
     throw SimError("baseline", "expected circular_pair or two_focal_planes");
   const bool two_planes = baseline == "two_focal_planes";
@@ -235,9 +241,11 @@ void plan_coded_pair_frames(const PlanContext& c, Planned& out) {
   // Circular pairs cannot tell front from behind: focus at the nearest point (thesis §4.4.1);
   // other pairs focus in the middle of the range in inverse depth.
   const double focus_mm = num(params, "focus_m", -1) > 0 ? num(params, "focus_m", 1) * 1000.0
-                          : defaults || two_planes ? near_mm : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
+                          : defaults || two_planes       ? near_mm
+                                                         : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
   const double focus_b_mm = num(params, "focus_b_m", -1) > 0 ? num(params, "focus_b_m", 1) * 1000.0
-                            : two_planes ? far_mm : focus_mm;
+                            : two_planes                     ? far_mm
+                                                             : focus_mm;
   for (const auto* ap : {&a, &b}) {
     PlannedFrame pf;
     pf.state = c.state_at(c.focus_position(ap == &a ? focus_mm : focus_b_mm));
@@ -245,7 +253,8 @@ void plan_coded_pair_frames(const PlanContext& c, Planned& out) {
     pf.state.aperture_slot = ap == &a ? 0 : 1;
     pf.pattern_id = ap == &a ? "A" : "B";
     planned.push_back(pf);
-    apertures[pf.pattern_id] = {{"id", ap->id}, {"description", ap->description}, {"pattern", pattern_json(ap->transmittance)}};
+    apertures[pf.pattern_id] = {
+        {"id", ap->id}, {"description", ap->description}, {"pattern", pattern_json(ap->transmittance)}};
   }
   plan["focus_m"] = focus_mm / 1000.0;
   if (focus_b_mm != focus_mm) plan["focus_b_m"] = focus_b_mm / 1000.0;
@@ -264,7 +273,8 @@ void plan_coded_single_frame(const PlanContext& c, Planned& out) {
   pf.state.aperture_slot = 0;
   pf.pattern_id = "A";
   out.frames.push_back(pf);
-  out.apertures["A"] = {{"id", a.id}, {"description", a.description}, {"pattern", pattern_json(a.transmittance)}};
+  out.apertures["A"] = {
+      {"id", a.id}, {"description", a.description}, {"pattern", pattern_json(a.transmittance)}};
   out.plan["focus_m"] = focus_mm / 1000.0;
 }
 
@@ -273,7 +283,7 @@ void plan_diffusion_frames(const PlanContext& c, Planned& out) {
   const nlohmann::json& params = c.params;
   const double near_mm = c.near_mm, far_mm = c.far_mm;
   const double focus_mm = num(params, "focus_m", -1) > 0 ? num(params, "focus_m", 1) * 1000.0
-                                                          : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
+                                                         : 2.0 / (1.0 / near_mm + 1.0 / far_mm);
   for (int i = 0; i < 2; ++i) {
     PlannedFrame pf;
     pf.state = c.state_at(c.focus_position(focus_mm));
@@ -291,9 +301,12 @@ Planned plan_frames(const std::string& mode, const PlanContext& c) {
     return out;
   }
   c.exposure.exposure_us = num(c.params, "exposure_us", 0.8 * c.full_well_exposure_us);
-  if (mode == "coded_pair") plan_coded_pair_frames(c, out);
-  else if (mode == "coded_single") plan_coded_single_frame(c, out);
-  else plan_diffusion_frames(c, out);
+  if (mode == "coded_pair")
+    plan_coded_pair_frames(c, out);
+  else if (mode == "coded_single")
+    plan_coded_single_frame(c, out);
+  else
+    plan_diffusion_frames(c, out);
   return out;
 }
 
@@ -328,31 +341,38 @@ void render_frames(SceneRenderer& renderer, const SensorModel& sensor, const Exp
     }
     const double pos_mid = 0.5 * (st.focus_start_mm + st.focus_end_mm);
     const double focus_mm = in_focus_depth_mm(optics.focal_length_mm, optics.lens_sensor_mm(pos_mid));
-    nlohmann::json fm = {{"index", i},
-                         {"sequence", i},
-                         {"sensor_timestamp_ns", st.exposure_start_ns},
-                         {"host_monotonic_ns", st.exposure_start_ns + static_cast<std::int64_t>(st.exposure_us * 1e3) + 1'000'000},
-                         {"host_realtime_ns", realtime0_ns + st.exposure_start_ns + static_cast<std::int64_t>(st.exposure_us * 1e3) + 1'000'000},
-                         {"commanded_position_mm", pos_mid},
-                         {"measured_position_mm", pos_mid},
-                         {"focus_start_mm", st.focus_start_mm},
-                         {"focus_end_mm", st.focus_end_mm},
-                         {"focus_distance_m", focus_json(focus_mm)},
-                         {"aperture_pattern", planned[i].pattern_id.empty() ? nlohmann::json(nullptr) : nlohmann::json(planned[i].pattern_id)},
-                         {"diffuser_in", st.diffuser_in},
-                         {"exposure_us", st.exposure_us},
-                         {"gain_db", st.gain_db}};
+    nlohmann::json fm = {
+        {"index", i},
+        {"sequence", i},
+        {"sensor_timestamp_ns", st.exposure_start_ns},
+        {"host_monotonic_ns",
+         st.exposure_start_ns + static_cast<std::int64_t>(st.exposure_us * 1e3) + 1'000'000},
+        {"host_realtime_ns",
+         realtime0_ns + st.exposure_start_ns + static_cast<std::int64_t>(st.exposure_us * 1e3) + 1'000'000},
+        {"commanded_position_mm", pos_mid},
+        {"measured_position_mm", pos_mid},
+        {"focus_start_mm", st.focus_start_mm},
+        {"focus_end_mm", st.focus_end_mm},
+        {"focus_distance_m", focus_json(focus_mm)},
+        {"aperture_pattern",
+         planned[i].pattern_id.empty() ? nlohmann::json(nullptr) : nlohmann::json(planned[i].pattern_id)},
+        {"diffuser_in", st.diffuser_in},
+        {"exposure_us", st.exposure_us},
+        {"gain_db", st.gain_db}};
     if (!std::isfinite(focus_mm)) fm["focus_at_infinity"] = true;
     frames_meta.push_back(fm);
     double bmin, bmax;
     cv::minMaxLoc(t.blur_px, &bmin, &bmax, nullptr, nullptr, t.blur_px == t.blur_px);
     const cv::Matx23d shake = sc.shake_transform(i);
-    nlohmann::json ft = {{"index", i},
-                         {"blur_min_px", bmin},
-                         {"blur_max_px", bmax},
-                         {"lens_sensor_mm", optics.lens_sensor_mm(pos_mid)},
-                         {"shake", {{shake(0, 0), shake(0, 1), shake(0, 2)}, {shake(1, 0), shake(1, 1), shake(1, 2)}}},
-                         {"expected_sigma_at_mean", expected_noise_sigma(sensor, e, cv::mean(signal)[0] * e.electrons_per_us * e.exposure_us / sensor.full_well_e)}};
+    nlohmann::json ft = {
+        {"index", i},
+        {"blur_min_px", bmin},
+        {"blur_max_px", bmax},
+        {"lens_sensor_mm", optics.lens_sensor_mm(pos_mid)},
+        {"shake", {{shake(0, 0), shake(0, 1), shake(0, 2)}, {shake(1, 0), shake(1, 1), shake(1, 2)}}},
+        {"expected_sigma_at_mean",
+         expected_noise_sigma(
+             sensor, e, cv::mean(signal)[0] * e.electrons_per_us * e.exposure_us / sensor.full_well_e)}};
     if (!t.diffusion_px.empty()) {
       double rmin, rmax;
       cv::minMaxLoc(t.diffusion_px, &rmin, &rmax, nullptr, nullptr, t.diffusion_px == t.diffusion_px);
@@ -364,67 +384,86 @@ void render_frames(SceneRenderer& renderer, const SensorModel& sensor, const Exp
   }
 }
 
-nlohmann::json truth_json(const SceneRenderer& renderer, const SensorModel& sensor, const ExposureSettings& exposure,
-                          const RigOptics& optics, const std::string& scene_name, const std::string& mode,
-                          double near_mm, double far_mm, bool per_frame_truth, bool has_diffusion,
+nlohmann::json truth_json(const SceneRenderer& renderer, const SensorModel& sensor,
+                          const ExposureSettings& exposure, const RigOptics& optics,
+                          const std::string& scene_name, const std::string& mode, double near_mm,
+                          double far_mm, bool per_frame_truth, bool has_diffusion,
                           nlohmann::json frames_truth) {
   const Scene& sc = renderer.scene();
   nlohmann::json layers = nlohmann::json::array();
   for (const auto& l : sc.layers)
-    layers.push_back({{"name", l.name},
-                      {"depth_mm", l.depth_mm.empty() ? nlohmann::json(l.constant_depth_mm) : nlohmann::json("per-pixel")},
-                      {"velocity_px_per_frame", {l.velocity_px_per_frame.x, l.velocity_px_per_frame.y}},
-                      {"depth_velocity_mm_per_frame", l.depth_velocity_mm_per_frame}});
+    layers.push_back(
+        {{"name", l.name},
+         {"depth_mm", l.depth_mm.empty() ? nlohmann::json(l.constant_depth_mm) : nlohmann::json("per-pixel")},
+         {"velocity_px_per_frame", {l.velocity_px_per_frame.x, l.velocity_px_per_frame.y}},
+         {"depth_velocity_mm_per_frame", l.depth_velocity_mm_per_frame}});
   nlohmann::json files = {{"sharp", "sharp.tif"}, {"depth", "depth.tif"}, {"blur", "blur.tif"}};
   if (mode == "sweep") files["index"] = "index.tif";
   if (has_diffusion) files["diffusion"] = "diffusion.tif";
   const auto& rs = renderer.settings();
-  return {
-      {"format", "psfcam-sim-truth/1"},
-      {"scene", scene_name},
-      {"mode", mode},
-      {"seed", sc.seed},
-      {"scene_params", sc.params},
-      {"frame_size", {optics.width, optics.height}},
-      {"margin_px", sc.margin_px},
-      {"depth_units", sc.relative_to_diffuser ? "mm from the diffuser" : "m from the lens"},
-      {"diffuser_distance_mm", sc.relative_to_diffuser ? nlohmann::json(sc.diffuser_distance_mm) : nlohmann::json(nullptr)},
-      {"depth_range_mm_from_lens", {near_mm, far_mm}},
-      {"per_frame_pages", per_frame_truth},
-      {"files", files},
-      {"blur_convention", "signed diameter (px) of the aperture pattern's full frame at mid-exposure; > 0 behind the focal plane"},
-      {"diffusion_convention", optics.diffuser_profile == DiffuserProfile::gaussian ? "Gaussian std r (px), eq 5.3" : "pillbox radius r (px), eq 5.3"},
-      {"index_definition", "fractional frame index where the pixel's signed blur crosses zero (the visible surface at each frame's pixel); NaN outside the sweep"},
-      {"noise", {{"model", to_string(exposure.model)}, {"electrons_per_us_white", exposure.electrons_per_us},
-                 {"full_well_e", sensor.full_well_e}, {"read_noise_e", sensor.read_noise_e},
-                 {"sigma_at_half_scale", expected_noise_sigma(sensor, exposure, 0.5)}}},
-      {"renderer", {{"level_step_px", rs.level_step_px}, {"diffusion_level_step_px", rs.diffusion_level_step_px},
-                    {"max_levels", rs.max_levels}, {"diffuser_transmittance", rs.diffuser_transmittance},
-                    {"diffuser_veil", rs.diffuser_veil}, {"lcos_fill_factor", optics.lcos_fill_factor},
-                    {"lcos_contrast", std::isfinite(optics.lcos_contrast) ? nlohmann::json(optics.lcos_contrast) : nlohmann::json(nullptr)}}},
-      {"layers", layers},
-      {"frames", frames_truth}};
-
+  return {{"format", "psfcam-sim-truth/1"},
+          {"scene", scene_name},
+          {"mode", mode},
+          {"seed", sc.seed},
+          {"scene_params", sc.params},
+          {"frame_size", {optics.width, optics.height}},
+          {"margin_px", sc.margin_px},
+          {"depth_units", sc.relative_to_diffuser ? "mm from the diffuser" : "m from the lens"},
+          {"diffuser_distance_mm",
+           sc.relative_to_diffuser ? nlohmann::json(sc.diffuser_distance_mm) : nlohmann::json(nullptr)},
+          {"depth_range_mm_from_lens", {near_mm, far_mm}},
+          {"per_frame_pages", per_frame_truth},
+          {"files", files},
+          {"blur_convention",
+           "signed diameter (px) of the aperture pattern's full frame at mid-exposure; > 0 behind the focal "
+           "plane"},
+          {"diffusion_convention", optics.diffuser_profile == DiffuserProfile::gaussian
+                                       ? "Gaussian std r (px), eq 5.3"
+                                       : "pillbox radius r (px), eq 5.3"},
+          {"index_definition",
+           "fractional frame index where the pixel's signed blur crosses zero (the visible surface at each "
+           "frame's pixel); NaN outside the sweep"},
+          {"noise",
+           {{"model", to_string(exposure.model)},
+            {"electrons_per_us_white", exposure.electrons_per_us},
+            {"full_well_e", sensor.full_well_e},
+            {"read_noise_e", sensor.read_noise_e},
+            {"sigma_at_half_scale", expected_noise_sigma(sensor, exposure, 0.5)}}},
+          {"renderer",
+           {{"level_step_px", rs.level_step_px},
+            {"diffusion_level_step_px", rs.diffusion_level_step_px},
+            {"max_levels", rs.max_levels},
+            {"diffuser_transmittance", rs.diffuser_transmittance},
+            {"diffuser_veil", rs.diffuser_veil},
+            {"lcos_fill_factor", optics.lcos_fill_factor},
+            {"lcos_contrast", std::isfinite(optics.lcos_contrast) ? nlohmann::json(optics.lcos_contrast)
+                                                                  : nlohmann::json(nullptr)}}},
+          {"layers", layers},
+          {"frames", frames_truth}};
 }
 
 }  // namespace
 
 std::vector<std::string> mode_names() { return {"sweep", "coded_pair", "coded_single", "diffusion_pair"}; }
 
-std::string default_rig_name(const std::string& mode) { return mode == "sweep" ? "sim-voicecoil" : "sim-lcos"; }
+std::string default_rig_name(const std::string& mode) {
+  return mode == "sweep" ? "sim-voicecoil" : "sim-lcos";
+}
 
 cv::Mat in_focus_index_in_frame(const SimulatedSession& session, int reference) {
   const int n = static_cast<int>(session.blur_px.size());
   if (session.mode != "sweep" || n == 0) throw SimError("mode", "an in-focus index needs a sweep session");
   if (reference < 0 || reference >= n)
-    throw SimError("reference", "frame " + std::to_string(reference) + " is outside the sweep of " + std::to_string(n));
+    throw SimError("reference",
+                   "frame " + std::to_string(reference) + " is outside the sweep of " + std::to_string(n));
   const auto& frames = session.truth.at("frames");
   const double margin = session.truth.at("margin_px").get<double>();
   auto transform = [&](int i) {  // canvas → canvas of frame i (the renderer's warp), as 3×3
     const auto& m = frames.at(static_cast<std::size_t>(i)).at("shake");
     return cv::Matx33d(m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], 0, 0, 1);
   };
-  const cv::Matx33d to_canvas(1, 0, margin, 0, 1, margin, 0, 0, 1), from_canvas(1, 0, -margin, 0, 1, -margin, 0, 0, 1);
+  const cv::Matx33d to_canvas(1, 0, margin, 0, 1, margin, 0, 0, 1),
+      from_canvas(1, 0, -margin, 0, 1, -margin, 0, 0, 1);
   const cv::Matx33d ref_inverse = transform(reference).inv();
   std::vector<cv::Mat> carried(static_cast<std::size_t>(n));
   for (int i = 0; i < n; ++i) {
@@ -435,8 +474,9 @@ cv::Mat in_focus_index_in_frame(const SimulatedSession& session, int reference) 
       carried[static_cast<std::size_t>(i)] = blur;
       continue;
     }
-    cv::warpAffine(blur, carried[static_cast<std::size_t>(i)], cv::Matx23d(m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2)),
-                   blur.size(), cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
+    cv::warpAffine(blur, carried[static_cast<std::size_t>(i)],
+                   cv::Matx23d(m(0, 0), m(0, 1), m(0, 2), m(1, 0), m(1, 1), m(1, 2)), blur.size(),
+                   cv::INTER_NEAREST | cv::WARP_INVERSE_MAP, cv::BORDER_CONSTANT, cv::Scalar(kNaN));
   }
   return in_focus_index(carried, session.meta.at("rig").at("optics").value("coc_px", RigOptics{}.coc_px));
 }
@@ -463,12 +503,14 @@ nlohmann::json load_rig(const std::string& name_or_path) {
   }
 }
 
-SimulatedSession simulate(const std::string& scene_name, const std::string& mode, const nlohmann::json& rig_in,
-                          const nlohmann::json& params, const ProgressFn& progress) {
+SimulatedSession simulate(const std::string& scene_name, const std::string& mode,
+                          const nlohmann::json& rig_in, const nlohmann::json& params,
+                          const ProgressFn& progress) {
   if (!params.is_object()) throw SimError("params", "expected an object");
   const auto modes = mode_names();
   if (std::find(modes.begin(), modes.end(), mode) == modes.end())
-    throw SimError("mode", "expected sweep, coded_pair, coded_single or diffusion_pair, got \"" + mode + "\"");
+    throw SimError("mode",
+                   "expected sweep, coded_pair, coded_single or diffusion_pair, got \"" + mode + "\"");
   nlohmann::json rig = rig_in;
   if (params.contains("width")) rig["optics"]["width"] = params["width"];
   if (params.contains("height")) rig["optics"]["height"] = params["height"];
@@ -499,7 +541,8 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
   if (!(frame_rate_hz > 0)) throw SimError("frame_rate_hz", "expected a number > 0");
   const double period_us = 1e6 / frame_rate_hz;
 
-  const PlanContext context{params, optics, exposure, near_mm, far_mm, period_us, full_well_exposure_us, frame_rate_hz};
+  const PlanContext context{params,       optics, exposure, near_mm, far_mm, period_us, full_well_exposure_us,
+                            frame_rate_hz};
   const Planned planned_frames = plan_frames(mode, context);
   const std::vector<PlannedFrame>& planned = planned_frames.frames;
 
@@ -507,11 +550,12 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
   out.scene = scene_name;
   out.mode = mode;
   nlohmann::json frames_meta = nlohmann::json::array(), frames_truth = nlohmann::json::array();
-  render_frames(renderer, sensor, exposure, optics, planned, period_us, progress, out, frames_meta, frames_truth);
+  render_frames(renderer, sensor, exposure, optics, planned, period_us, progress, out, frames_meta,
+                frames_truth);
   if (mode == "sweep") out.index = in_focus_index(out.blur_px, optics.coc_px);
   const bool per_frame_truth = sc.dynamic() || optics.breathing_per_mm != 0.0;
-  out.truth = truth_json(renderer, sensor, exposure, optics, scene_name, mode, near_mm, far_mm, per_frame_truth,
-                         !out.diffusion_px.empty(), std::move(frames_truth));
+  out.truth = truth_json(renderer, sensor, exposure, optics, scene_name, mode, near_mm, far_mm,
+                         per_frame_truth, !out.diffusion_px.empty(), std::move(frames_truth));
   const nlohmann::json& plan = planned_frames.plan;
   const nlohmann::json& apertures = planned_frames.apertures;
   out.meta = {{"format", "psfcam-session/1"},
@@ -524,11 +568,17 @@ SimulatedSession simulate(const std::string& scene_name, const std::string& mode
               {"rig", rig},
               {"plan", plan},
               {"params", params},
-              {"counters", {{"expected", planned.size()}, {"acquired", planned.size()}, {"dropped", 0},
-                            {"duplicate", 0}, {"late", 0}, {"saved", planned.size()}}},
-              {"timestamps", {{"sensor_timestamp_ns", "simulated camera clock, start of exposure (0 at frame 0)"},
-                              {"host_monotonic_ns", "simulated: end of exposure + 1 ms readout"},
-                              {"host_realtime_ns", "simulated: fixed epoch + host_monotonic_ns"}}},
+              {"counters",
+               {{"expected", planned.size()},
+                {"acquired", planned.size()},
+                {"dropped", 0},
+                {"duplicate", 0},
+                {"late", 0},
+                {"saved", planned.size()}}},
+              {"timestamps",
+               {{"sensor_timestamp_ns", "simulated camera clock, start of exposure (0 at frame 0)"},
+                {"host_monotonic_ns", "simulated: end of exposure + 1 ms readout"},
+                {"host_realtime_ns", "simulated: fixed epoch + host_monotonic_ns"}}},
               {"frames", frames_meta}};
   if (!apertures.empty()) out.meta["apertures"] = apertures;
   return out;
@@ -539,13 +589,15 @@ void write_session(const SimulatedSession& s, const std::filesystem::path& dir) 
   std::filesystem::create_directories(dir / "truth", ec);
   if (ec) throw SimError("out", "cannot create " + (dir / "truth").string() + ": " + ec.message());
   nlohmann::json meta = s.meta;
-  meta["session"] = dir.filename().string().empty() ? dir.parent_path().filename().string() : dir.filename().string();
+  meta["session"] =
+      dir.filename().string().empty() ? dir.parent_path().filename().string() : dir.filename().string();
   imageio::write_tiff(dir / "frames.tif", s.frames, "psfcam simulated " + s.mode + " frames");
   imageio::write_tiff(dir / "truth" / "sharp.tif", s.sharp, "sharp radiance");
   imageio::write_tiff(dir / "truth" / "depth.tif", s.depth, s.truth.value("depth_units", std::string("m")));
   imageio::write_tiff(dir / "truth" / "blur.tif", s.blur_px, "signed blur px per frame");
   if (!s.index.empty()) imageio::write_tiff(dir / "truth" / "index.tif", s.index, "in-focus frame index");
-  if (!s.diffusion_px.empty()) imageio::write_tiff(dir / "truth" / "diffusion.tif", s.diffusion_px, "diffusion size px");
+  if (!s.diffusion_px.empty())
+    imageio::write_tiff(dir / "truth" / "diffusion.tif", s.diffusion_px, "diffusion size px");
   imageio::atomic_write(dir / "truth" / "truth.json", s.truth.dump(2) + "\n");
   imageio::atomic_write(dir / "meta.json", meta.dump(2) + "\n");
 }

@@ -1,8 +1,7 @@
 #include "psfcam/sim/texture.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <cmath>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/sim/rig_model.hpp"
@@ -33,7 +32,8 @@ cv::Mat pink_noise_texture(cv::Size size, std::uint64_t seed, const PinkTextureP
   tex = tex(cv::Rect(0, 0, size.width, size.height)).clone();
   cv::Scalar mean, std;
   cv::meanStdDev(tex, mean, std);
-  tex.convertTo(tex, CV_32F, p.contrast_std / std::max(1e-12, std[0]), p.mean - mean[0] * p.contrast_std / std::max(1e-12, std[0]));
+  tex.convertTo(tex, CV_32F, p.contrast_std / std::max(1e-12, std[0]),
+                p.mean - mean[0] * p.contrast_std / std::max(1e-12, std[0]));
   cv::min(cv::max(tex, p.min_value), p.max_value, tex);
   return tex;
 }
@@ -58,7 +58,8 @@ cv::Mat weak_wood_texture(cv::Size size, std::uint64_t seed) {
     const float* g = grain.ptr<float>(y);
     float* o = out.ptr<float>(y);
     for (int x = 0; x < size.width; ++x)
-      o[x] = g[x] + 0.02f * static_cast<float>(std::sin(2.0 * 3.14159265 * (y / 37.0 + 12.0 * (g[x] - 0.45))));
+      o[x] =
+          g[x] + 0.02f * static_cast<float>(std::sin(2.0 * 3.14159265 * (y / 37.0 + 12.0 * (g[x] - 0.45))));
   }
   return out;
 }
@@ -72,15 +73,21 @@ cv::Mat texture_from_file(const std::filesystem::path& path, cv::Size size) {
   }
   if (img.empty()) throw SimError("texture", "cannot read texture file " + path.string());
   cv::Mat grey;
-  if (img.channels() == 3) cv::cvtColor(img, grey, cv::COLOR_BGR2GRAY);
-  else if (img.channels() == 4) cv::cvtColor(img, grey, cv::COLOR_BGRA2GRAY);
-  else grey = img;
+  if (img.channels() == 3)
+    cv::cvtColor(img, grey, cv::COLOR_BGR2GRAY);
+  else if (img.channels() == 4)
+    cv::cvtColor(img, grey, cv::COLOR_BGRA2GRAY);
+  else
+    grey = img;
   double scale = 1.0;
-  if (grey.depth() == CV_8U) scale = 1.0 / 255.0;
-  else if (grey.depth() == CV_16U) scale = 1.0 / 65535.0;
+  if (grey.depth() == CV_8U)
+    scale = 1.0 / 255.0;
+  else if (grey.depth() == CV_16U)
+    scale = 1.0 / 65535.0;
   cv::Mat f;
   grey.convertTo(f, CV_32F, scale);
-  const int top = std::max(0, (size.height - f.rows + 1) / 2), left = std::max(0, (size.width - f.cols + 1) / 2);
+  const int top = std::max(0, (size.height - f.rows + 1) / 2),
+            left = std::max(0, (size.width - f.cols + 1) / 2);
   cv::Mat tiled = f;
   while (tiled.rows < size.height || tiled.cols < size.width) {
     cv::Mat bigger;

@@ -35,12 +35,18 @@ std::string envelope(const std::string& method, const std::string& params) {
 // A number that is hard on a parser: long digit runs, exponents past double's range, edges.
 std::string huge_number(FuzzedDataProvider& in) {
   switch (in.ConsumeIntegralInRange(0, 5)) {
-    case 0: return std::string(in.ConsumeIntegralInRange<std::size_t>(1, 400000), '9');
-    case 1: return "1e" + std::to_string(in.ConsumeIntegral<int>());
-    case 2: return "-0." + std::string(in.ConsumeIntegralInRange<std::size_t>(1, 100000), '0') + "1";
-    case 3: return "18446744073709551616";
-    case 4: return "-9223372036854775809";
-    default: return std::to_string(in.ConsumeFloatingPoint<double>());
+    case 0:
+      return std::string(in.ConsumeIntegralInRange<std::size_t>(1, 400000), '9');
+    case 1:
+      return "1e" + std::to_string(in.ConsumeIntegral<int>());
+    case 2:
+      return "-0." + std::string(in.ConsumeIntegralInRange<std::size_t>(1, 100000), '0') + "1";
+    case 3:
+      return "18446744073709551616";
+    case 4:
+      return "-9223372036854775809";
+    default:
+      return std::to_string(in.ConsumeFloatingPoint<double>());
   }
 }
 
@@ -69,7 +75,8 @@ std::string many_keys(FuzzedDataProvider& in) {
   const std::size_t n = in.ConsumeIntegralInRange<std::size_t>(0, 100000);
   const bool duplicate = in.ConsumeBool();
   std::string s = "{";
-  for (std::size_t i = 0; i < n; ++i) s += (i ? ",\"k" : "\"k") + (duplicate ? std::string() : std::to_string(i)) + "\":0";
+  for (std::size_t i = 0; i < n; ++i)
+    s += (i ? ",\"k" : "\"k") + (duplicate ? std::string() : std::to_string(i)) + "\":0";
   return s + "}";
 }
 
@@ -88,21 +95,28 @@ json value_of_type(FuzzedDataProvider& in, const std::string& type, const json& 
   if (type == "integer" || type == "number") {
     const double lo = prop.value("minimum", -1e6), hi = prop.value("maximum", 1e6);
     switch (in.ConsumeIntegralInRange(0, 3)) {
-      case 0: return lo - 1;
-      case 1: return hi + 1;
-      case 2: return type == "integer" ? json(in.ConsumeIntegral<std::int64_t>()) : json(in.ConsumeFloatingPoint<double>());
-      default: return lo + (hi - lo) * in.ConsumeProbability<double>();
+      case 0:
+        return lo - 1;
+      case 1:
+        return hi + 1;
+      case 2:
+        return type == "integer" ? json(in.ConsumeIntegral<std::int64_t>())
+                                 : json(in.ConsumeFloatingPoint<double>());
+      default:
+        return lo + (hi - lo) * in.ConsumeProbability<double>();
     }
   }
   if (type == "string") {
     const std::size_t max = prop.value("maxLength", 64);
-    return std::string(in.ConsumeIntegralInRange<std::size_t>(0, max + 2), in.ConsumeIntegralInRange<char>('.', 'z'));
+    return std::string(in.ConsumeIntegralInRange<std::size_t>(0, max + 2),
+                       in.ConsumeIntegralInRange<char>('.', 'z'));
   }
   if (type == "boolean") return in.ConsumeBool();
   if (type == "array") {
     json a = json::array();
     const std::size_t n = in.ConsumeIntegralInRange<std::size_t>(0, prop.value("maxItems", 8) + 2);
-    for (std::size_t i = 0; i < n && in.remaining_bytes(); ++i) a.push_back(mutate(in, prop.value("items", json::object()), level + 1));
+    for (std::size_t i = 0; i < n && in.remaining_bytes(); ++i)
+      a.push_back(mutate(in, prop.value("items", json::object()), level + 1));
     return a;
   }
   if (type == "object") {
@@ -125,7 +139,8 @@ json mutate(FuzzedDataProvider& in, const json& prop, int level) {
   std::string type = "object";
   if (prop.contains("type")) {
     const auto& t = prop["type"];
-    type = t.is_array() ? t[in.ConsumeIntegralInRange<std::size_t>(0, t.size() - 1)].get<std::string>() : t.get<std::string>();
+    type = t.is_array() ? t[in.ConsumeIntegralInRange<std::size_t>(0, t.size() - 1)].get<std::string>()
+                        : t.get<std::string>();
   }
   // Sometimes the wrong type altogether.
   if (in.ConsumeIntegralInRange(0, 7) == 0)
@@ -141,24 +156,33 @@ std::string schema_guided(FuzzedDataProvider& in) {
   json p = it.value().value("params", json::object());
   if (p.contains("$ref")) p = schema["definitions"][p["$ref"].get<std::string>()];
   json params = value_of_type(in, "object", p, 0);
-  if (in.ConsumeIntegralInRange(0, 7) == 0) params["unknown_" + std::to_string(in.ConsumeIntegral<std::uint8_t>())] = 1;
+  if (in.ConsumeIntegralInRange(0, 7) == 0)
+    params["unknown_" + std::to_string(in.ConsumeIntegral<std::uint8_t>())] = 1;
   std::string text = params.dump();
   // Splice a hostile value in place of the closing brace now and then.
   if (in.ConsumeIntegralInRange(0, 3) == 0 && text.size() > 1) {
     text.pop_back();
-    text += std::string(text.size() > 1 ? "," : "") + "\"x\":" + (in.ConsumeBool() ? deep(in) : huge_number(in)) + "}";
+    text += std::string(text.size() > 1 ? "," : "") +
+            "\"x\":" + (in.ConsumeBool() ? deep(in) : huge_number(in)) + "}";
   }
   return envelope(it.key(), text);
 }
 
 std::string generate(FuzzedDataProvider& in) {
   switch (in.ConsumeIntegralInRange(0, 5)) {
-    case 1: return envelope("system.status", "{\"a\":" + deep(in) + "}");
-    case 2: return envelope("aperture.upload", "{\"slot\":0,\"pattern\":" + long_array(in) + "}");
-    case 3: return envelope("system.hello", many_keys(in));
-    case 4: return envelope("system.hello", "{\"client\":" + long_string(in) + "}");
-    case 5: return envelope("capture.plan", "{\"mode\":\"sweep\",\"params\":{\"z_min_m\":" + huge_number(in) + "}}");
-    default: return schema_guided(in);
+    case 1:
+      return envelope("system.status", "{\"a\":" + deep(in) + "}");
+    case 2:
+      return envelope("aperture.upload", "{\"slot\":0,\"pattern\":" + long_array(in) + "}");
+    case 3:
+      return envelope("system.hello", many_keys(in));
+    case 4:
+      return envelope("system.hello", "{\"client\":" + long_string(in) + "}");
+    case 5:
+      return envelope("capture.plan",
+                      "{\"mode\":\"sweep\",\"params\":{\"z_min_m\":" + huge_number(in) + "}}");
+    default:
+      return schema_guided(in);
   }
 }
 

@@ -1,8 +1,9 @@
 // Aravis backend against Aravis' own fake GigE Vision camera on loopback: discovery, settings,
 // streaming with frame ids and timestamps, packet loss accounting, loss of the camera and
 // reconnection. Every wait is bounded; every fake camera started is stopped.
-#include <gtest/gtest.h>
+#include "psfcam/drivers/aravis/aravis_camera.hpp"
 
+#include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <signal.h>
 #include <sys/socket.h>
@@ -15,8 +16,6 @@
 #include <string>
 #include <thread>
 #include <vector>
-
-#include "psfcam/drivers/aravis/aravis_camera.hpp"
 
 using namespace std::chrono_literals;
 namespace drv = psfcam::drivers;
@@ -49,7 +48,8 @@ class FakeCamera {
   void start(int lost_per_thousand) {
     // Another GigE Vision device on loopback would answer instead of ours: wait for it (bounded).
     for (int i = 0; i < 50 && !gvcp_port_free(); ++i) std::this_thread::sleep_for(100ms);
-    if (!gvcp_port_free()) throw std::runtime_error("UDP 127.0.0.1:3956 is taken by another GigE Vision device");
+    if (!gvcp_port_free())
+      throw std::runtime_error("UDP 127.0.0.1:3956 is taken by another GigE Vision device");
     pid_ = fork();
     if (pid_ == 0) {
       const std::string ratio = std::to_string(lost_per_thousand);
@@ -77,7 +77,9 @@ class FakeCamera {
   pid_t pid_ = -1;
 };
 
-nlohmann::json rig_entry() { return {{"backend", "aravis"}, {"address", kAddress}, {"control_probe_ms", 300}}; }
+nlohmann::json rig_entry() {
+  return {{"backend", "aravis"}, {"address", kAddress}, {"control_probe_ms", 300}};
+}
 
 // Connects, retrying for a bounded time while the fake camera comes up.
 std::unique_ptr<drv::Camera> open_camera(const nlohmann::json& cfg) {
@@ -192,7 +194,8 @@ TEST(AravisFakeCamera, StreamsConsecutiveFramesWithIncreasingTimestamps) {
   }
   // The fake camera's frame clock follows AcquisitionFrameRate; over 19 periods the host arrival
   // times must span 19/fps within scheduling slack (±40 %: the machine is shared and loaded).
-  const double span_s = static_cast<double>(frames.back().host_monotonic_ns - frames.front().host_monotonic_ns) * 1e-9;
+  const double span_s =
+      static_cast<double>(frames.back().host_monotonic_ns - frames.front().host_monotonic_ns) * 1e-9;
   EXPECT_NEAR(span_s, 19 / fps, 0.4 * 19 / fps);
   std::cout << "19 frame periods at " << fps << " fps took " << span_s << " s on the host clock" << std::endl;
   const auto c = cam->counters();

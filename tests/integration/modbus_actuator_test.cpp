@@ -1,8 +1,9 @@
 // Modbus focus actuator against an independent Modbus TCP controller simulation (pymodbus server,
 // tests/integration/modbus_controller_sim.py) on a free loopback port: a sweep with readback,
 // a timeout, an exception response, a controller fault, a dropped connection and reconnection.
-#include <gtest/gtest.h>
+#include "psfcam/drivers/modbus/modbus_actuator.hpp"
 
+#include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <poll.h>
 #include <signal.h>
@@ -16,8 +17,6 @@
 #include <string>
 #include <thread>
 #include <vector>
-
-#include "psfcam/drivers/modbus/modbus_actuator.hpp"
 
 using namespace std::chrono_literals;
 namespace drv = psfcam::drivers;
@@ -49,7 +48,8 @@ class ControllerSim {
       dup2(out[1], STDOUT_FILENO);
       close(out[0]);
       const std::string port = std::to_string(port_);
-      execl(PSFCAM_PYTHON3, PSFCAM_PYTHON3, MODBUS_SIM_SCRIPT, "--port", port.c_str(), static_cast<char*>(nullptr));
+      execl(PSFCAM_PYTHON3, PSFCAM_PYTHON3, MODBUS_SIM_SCRIPT, "--port", port.c_str(),
+            static_cast<char*>(nullptr));
       _exit(127);
     }
     close(out[1]);
@@ -86,7 +86,8 @@ class ControllerSim {
 
   // Writes the simulation's test-control register from a separate client.
   void poke(std::uint16_t value, int timeout_ms = 200) const {
-    auto link = mb::make_libmodbus_link("poke", {{"host", "127.0.0.1"}, {"port", port_}, {"timeout_ms", timeout_ms}});
+    auto link =
+        mb::make_libmodbus_link("poke", {{"host", "127.0.0.1"}, {"port", port_}, {"timeout_ms", timeout_ms}});
     link->open();
     try {
       link->write(90, 1, &value);
@@ -104,11 +105,22 @@ class ControllerSim {
 
 // The register map of the simulation (the driver's defaults), travel 0–2 mm, 1 count = 1 µm.
 nlohmann::json actuator_cfg(int port) {
-  return {{"backend", "modbus"}, {"transport", "tcp"}, {"host", "127.0.0.1"}, {"port", port}, {"unit_id", 1},
-          {"timeout_ms", 150}, {"poll_ms", 3}, {"min_mm", 0.0}, {"max_mm", 2.0}, {"max_speed_mm_s", 20.0},
-          {"max_accel_mm_s2", 500.0}, {"park_mm", 0.0},
-          {"scale", {{"position_counts_per_mm", 1000}, {"velocity_counts_per_mm_s", 1000},
-                     {"accel_counts_per_mm_s2", 1000}}}};
+  return {{"backend", "modbus"},
+          {"transport", "tcp"},
+          {"host", "127.0.0.1"},
+          {"port", port},
+          {"unit_id", 1},
+          {"timeout_ms", 150},
+          {"poll_ms", 3},
+          {"min_mm", 0.0},
+          {"max_mm", 2.0},
+          {"max_speed_mm_s", 20.0},
+          {"max_accel_mm_s2", 500.0},
+          {"park_mm", 0.0},
+          {"scale",
+           {{"position_counts_per_mm", 1000},
+            {"velocity_counts_per_mm_s", 1000},
+            {"accel_counts_per_mm_s2", 1000}}}};
 }
 
 }  // namespace
@@ -149,8 +161,8 @@ TEST(ModbusController, SweepsAtConstantSpeedWithReadbackDuringTheMove) {
   ASSERT_GE(n, 10);
   const double slope = (n * stp - st * sp) / (n * stt - st * st);
   EXPECT_NEAR(slope, speed, 0.1 * speed);
-  std::printf("cruise speed from %d readbacks: %.3f mm/s (commanded %.1f); %zu samples over the move\n", n, slope, speed,
-              samples.size());
+  std::printf("cruise speed from %d readbacks: %.3f mm/s (commanded %.1f); %zu samples over the move\n", n,
+              slope, speed, samples.size());
   EXPECT_NO_THROW(focus->wait_idle(500ms));
   focus->park();
   EXPECT_NEAR(focus->position().position_mm, 0.0, 0.001);
@@ -221,7 +233,8 @@ TEST(ModbusController, ExceptionResponseNamesTheRegisterAndTheException) {
   ControllerSim sim;
   ASSERT_TRUE(sim.ready());
   auto cfg = actuator_cfg(sim.port());
-  cfg["registers"] = {{"actual_position", {{"address", 200}, {"type", "int32"}}}};  // beyond the 100 registers
+  cfg["registers"] = {
+      {"actual_position", {{"address", 200}, {"type", "int32"}}}};  // beyond the 100 registers
   auto focus = mb::make_modbus_focus_actuator("focus", cfg);
   ASSERT_TRUE(focus->connected());
   try {

@@ -3,8 +3,8 @@
 // (a blur range where the mode requires one): the list the parameterised tests that must hold for
 // every mode (cancel rule, presets) run over.
 #include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 
+#include <nlohmann/json.hpp>
 #include <ostream>
 #include <string>
 #include <vector>

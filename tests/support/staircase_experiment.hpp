@@ -70,10 +70,9 @@ struct MethodNames {
 
 // Indexed by Method.
 inline const MethodNames& method_names(Method m) {
-  static const MethodNames names[] = {
-      {"coded_pair", "optimised coded pair (pair-A/B, focus 1.2 m)"},
-      {"circular_pair", "circular pair, ratio 1.5 (focus 0.8 m)"},
-      {"two_focal_planes", "two focal planes, circular (0.8 m, 1.8 m)"}};
+  static const MethodNames names[] = {{"coded_pair", "optimised coded pair (pair-A/B, focus 1.2 m)"},
+                                      {"circular_pair", "circular pair, ratio 1.5 (focus 0.8 m)"},
+                                      {"two_focal_planes", "two focal planes, circular (0.8 m, 1.8 m)"}};
   return names[static_cast<int>(m)];
 }
 

@@ -11,13 +11,12 @@
 // out (reflected borders of the window filters). "Textured" everywhere here: the sharp texture's
 // variance over 7×7 is above 1e-4 (std 0.01 of full scale).
 
-#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-#include "psfcam/sim/simulate.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+#include "psfcam/sim/simulate.hpp"
 
 namespace psfcam::sweep_score {
 
@@ -33,8 +32,8 @@ struct SceneScore {
 // grid, leaving out `border` px. `fit_gain`: compare the all-in-focus image after the
 // least-squares gain and offset that map it onto the sharp texture (frames in sensor units);
 // otherwise both are in the same units. Without a confidence map the confidence means are 0.
-inline SceneScore score_maps(const pipeline::sweep::SweepResult& r, const cv::Mat& truth, const cv::Mat& sharp,
-                             int border, bool fit_gain) {
+inline SceneScore score_maps(const pipeline::sweep::SweepResult& r, const cv::Mat& truth,
+                             const cv::Mat& sharp, int border, bool fit_gain) {
   cv::Mat mean, sq;
   cv::blur(sharp, mean, {7, 7});
   cv::blur(sharp.mul(sharp), sq, {7, 7});
@@ -80,12 +79,9 @@ inline SceneScore score_maps(const pipeline::sweep::SweepResult& r, const cv::Ma
       const double d = gain * r.all_in_focus.at<float>(y, x) + offset - target;
       se += d * d;
     }
-  return {all ? static_cast<double>(ok_all) / all : 0,
-          tex ? static_cast<double>(ok_tex) / tex : 0,
-          all ? 10.0 * std::log10(1.0 / (se / all)) : 0,
-          ok_all ? conf_ok / ok_all : 0,
-          all > ok_all ? conf_bad / (all - ok_all) : 0,
-          hi ? static_cast<double>(ok_hi) / hi : 1.0,
+  return {all ? static_cast<double>(ok_all) / all : 0,   tex ? static_cast<double>(ok_tex) / tex : 0,
+          all ? 10.0 * std::log10(1.0 / (se / all)) : 0, ok_all ? conf_ok / ok_all : 0,
+          all > ok_all ? conf_bad / (all - ok_all) : 0,  hi ? static_cast<double>(ok_hi) / hi : 1.0,
           lo ? static_cast<double>(ok_lo) / lo : 1.0};
 }
 

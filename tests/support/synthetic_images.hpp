@@ -2,12 +2,11 @@
 // Synthetic images shared by the unit tests and the benchmarks: textures with a known spectrum
 // and exact convolution with a PSF. Header-only; include dir tests/support.
 
-#include <opencv2/core.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <cmath>
 #include <cstdint>
 #include <initializer_list>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 
 namespace psfcam::testing {
 
@@ -46,12 +45,14 @@ inline cv::Mat one_over_f_texture(cv::Size size, std::uint64_t seed, double slop
 // (ξ in cycles/px, E|DFT|²/n): white noise (E|DFT|²/n = 1) shaped by the square root of that
 // power, no power at DC. The ground truth of the prior fits.
 inline cv::Mat power_law_image(cv::Size size, double alpha, double scale, std::uint64_t seed) {
-  return shaped_noise(size, seed, [alpha, scale](double f) { return std::sqrt(scale * std::pow(f, -alpha)); });
+  return shaped_noise(size, seed,
+                      [alpha, scale](double f) { return std::sqrt(scale * std::pow(f, -alpha)); });
 }
 
 // A roughly 1/f texture from white noise summed over octave Gaussian scales (weight = scale),
 // scaled to [0.15, 0.85]. CV_32FC1 rows × cols.
-inline cv::Mat octave_texture(int rows, int cols, int seed, std::initializer_list<double> scales = {1.0, 2.0, 4.0, 8.0}) {
+inline cv::Mat octave_texture(int rows, int cols, int seed,
+                              std::initializer_list<double> scales = {1.0, 2.0, 4.0, 8.0}) {
   cv::RNG rng(seed);
   cv::Mat sum(rows, cols, CV_32FC1, cv::Scalar(0));
   for (double s : scales) {

@@ -29,9 +29,8 @@ struct Refused {
 // Session ids, file and map names: letters, digits, '-', '_', '.', not starting with '.'.
 bool plain_name(const std::string& s) {
   if (s.empty() || s.size() > 128 || s[0] == '.') return false;
-  return std::all_of(s.begin(), s.end(), [](unsigned char c) {
-    return std::isalnum(c) || c == '_' || c == '-' || c == '.';
-  });
+  return std::all_of(s.begin(), s.end(),
+                     [](unsigned char c) { return std::isalnum(c) || c == '_' || c == '-' || c == '.'; });
 }
 
 std::vector<std::string> split_path(std::string_view path) {
@@ -243,7 +242,8 @@ std::shared_ptr<const std::vector<cv::Mat>> SessionView::frames(const fs::path& 
     return cache_.frames;
   std::shared_ptr<const std::vector<cv::Mat>> pages;
   try {
-    pages = std::make_shared<const std::vector<cv::Mat>>(imageio::read_tiff(file, /*allow_truncated=*/!*complete));
+    pages = std::make_shared<const std::vector<cv::Mat>>(
+        imageio::read_tiff(file, /*allow_truncated=*/!*complete));
   } catch (const imageio::ImageIoError&) {
     if (*complete) throw;
     // The capture is writing the stack: the partial file was renamed to frames.tif as the

@@ -22,7 +22,8 @@ class CameraMaster final : public SweepSyncBase {
   void configure(drivers::CameraSettings& cs, const SweepArm& arm) override {
     bool has_input = false;
     if (arm.trigger)
-      for (const auto& l : arm.trigger->lines()) has_input = has_input || (!l.output && l.name == cfg_.strobe_line);
+      for (const auto& l : arm.trigger->lines())
+        has_input = has_input || (!l.output && l.name == cfg_.strobe_line);
     if (!has_input)
       throw CaptureError(Kind::invalid_params, "rig.sync.strobe_line",
                          "rig.sync.strobe_line: camera_master needs a trigger io input '" + cfg_.strobe_line +
@@ -42,13 +43,14 @@ class CameraMaster final : public SweepSyncBase {
       std::this_thread::sleep_for(std::chrono::milliseconds(1));
     if (matcher_.edges() < 3) {
       stop_listener();
-      throw CaptureError(Kind::device_error, "",
-                         "sync camera_master: " + std::to_string(matcher_.edges()) + " strobe edge(s) on '" +
-                             cfg_.strobe_line + "' within " + std::to_string((4 * period_ns_ + 300'000'000) / 1'000'000) +
-                             " ms of the camera streaming at " + std::to_string(1e9 / static_cast<double>(period_ns_)) +
-                             " fps: check that the camera's exposure-active output (strobe) is wired to that input and "
-                             "enabled (docs/hardware.md)",
-                         {{"device", arm.trigger->name()}, {"kind", "no_strobe"}, {"line", cfg_.strobe_line}});
+      throw CaptureError(
+          Kind::device_error, "",
+          "sync camera_master: " + std::to_string(matcher_.edges()) + " strobe edge(s) on '" +
+              cfg_.strobe_line + "' within " + std::to_string((4 * period_ns_ + 300'000'000) / 1'000'000) +
+              " ms of the camera streaming at " + std::to_string(1e9 / static_cast<double>(period_ns_)) +
+              " fps: check that the camera's exposure-active output (strobe) is wired to that input and "
+              "enabled (docs/hardware.md)",
+          {{"device", arm.trigger->name()}, {"kind", "no_strobe"}, {"line", cfg_.strobe_line}});
     }
     // The ramp starts on the strobe clock: slot 0 is exposed at an edge, lead after the command.
     const auto edges = matcher_.edge_list();
@@ -90,7 +92,8 @@ class CameraMaster final : public SweepSyncBase {
  private:
   void listen(drivers::TriggerIo& io) {
     const auto strobe_latency = static_cast<std::int64_t>(cfg_.strobe_latency_us * 1e3);
-    const std::int64_t since = drivers::monotonic_ns();  // edges queued before (an earlier stream) are not ours
+    const std::int64_t since =
+        drivers::monotonic_ns();  // edges queued before (an earlier stream) are not ours
     while (!stop_) {
       try {
         auto e = io.wait_edge(cfg_.strobe_line, std::chrono::milliseconds(20));
@@ -113,6 +116,8 @@ class CameraMaster final : public SweepSyncBase {
 
 }  // namespace
 
-std::unique_ptr<SweepSync> make_camera_master(const SyncConfig& cfg) { return std::make_unique<CameraMaster>(cfg); }
+std::unique_ptr<SweepSync> make_camera_master(const SyncConfig& cfg) {
+  return std::make_unique<CameraMaster>(cfg);
+}
 
 }  // namespace psfcam::daemon::sync

@@ -78,7 +78,8 @@ void ClockMap::refit() {
 }
 
 nlohmann::json ClockMap::to_json() const {
-  return {{"method", kind_ == Kind::exact ? "least squares on matched edges" : "lower envelope of frame arrivals"},
+  return {{"method",
+           kind_ == Kind::exact ? "least squares on matched edges" : "lower envelope of frame arrivals"},
           {"offset_ns", offset_ns_},
           {"drift_ppm", drift_ * 1e6},
           {"residual_us", residual_us_},

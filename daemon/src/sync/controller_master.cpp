@@ -19,10 +19,12 @@ class ControllerMaster final : public SweepSyncBase {
 
   void configure(drivers::CameraSettings& cs, const SweepArm& arm) override {
     if (!arm.trigger || !arm.trigger->can_pulse_at_positions())
-      throw CaptureError(Kind::invalid_params, "rig.sync.strategy",
-                         "rig.sync.strategy: controller_master needs a rig controller that pulses at actuator positions "
-                         "(devices.trigger" + std::string(arm.trigger ? " '" + arm.trigger->backend() + "' cannot" : " is absent") +
-                             "); use host_trigger or camera_master");
+      throw CaptureError(
+          Kind::invalid_params, "rig.sync.strategy",
+          "rig.sync.strategy: controller_master needs a rig controller that pulses at actuator positions "
+          "(devices.trigger" +
+              std::string(arm.trigger ? " '" + arm.trigger->backend() + "' cannot" : " is absent") +
+              "); use host_trigger or camera_master");
     cs.trigger = drivers::TriggerMode::external;
     cs.trigger_source = cfg_.camera_trigger_source;
   }
@@ -52,15 +54,18 @@ class ControllerMaster final : public SweepSyncBase {
     const auto claimed = matcher_.claimed();
     for (std::size_t i = 0; i < claimed.size(); ++i)
       if (!claimed[i] && !v.filled(static_cast<int>(i)))
-        v.flag(static_cast<int>(i), "missed trigger: the controller pulsed but the camera exposed no frame for it");
+        v.flag(static_cast<int>(i),
+               "missed trigger: the controller pulsed but the camera exposed no frame for it");
     for (std::size_t i = pulses; i < static_cast<std::size_t>(v.slots()); ++i)
-      v.flag(static_cast<int>(i), "no pulse: the controller did not see the actuator cross this slot's position");
+      v.flag(static_cast<int>(i),
+             "no pulse: the controller did not see the actuator cross this slot's position");
     // The pulses' timing against the plan's clock shows how far the stage was from its planned motion.
     const auto edges = matcher_.edge_list();
     std::vector<double> off;
     for (std::size_t i = 0; i < edges.size(); ++i)
       off.push_back(static_cast<double>(edges[i] - timeline_.start(static_cast<int>(i))) * 1e-3);
-    extra_["pulse_offset_from_clock_us"] = {{"p50", percentile_abs(off, 50)}, {"max", percentile_abs(off, 100)}};
+    extra_["pulse_offset_from_clock_us"] = {{"p50", percentile_abs(off, 50)},
+                                            {"max", percentile_abs(off, 100)}};
     extra_["clock_map"] = matcher_.map().to_json();
     extra_["pulses"] = pulses;
     extra_["trigger"] = "controller line " + cfg_.trigger_line + " -> camera " + cfg_.camera_trigger_source;

@@ -15,7 +15,9 @@ class FreeRun final : public SweepSyncBase {
  public:
   using SweepSyncBase::SweepSyncBase;
   Strategy strategy() const override { return Strategy::free_run; }
-  void configure(drivers::CameraSettings& cs, const SweepArm&) override { cs.trigger = drivers::TriggerMode::free_run; }
+  void configure(drivers::CameraSettings& cs, const SweepArm&) override {
+    cs.trigger = drivers::TriggerMode::free_run;
+  }
 
   SweepTimeline start(const SweepArm& arm) override {
     timing_ = "estimated";
@@ -24,7 +26,8 @@ class FreeRun final : public SweepSyncBase {
          "check it); wire the camera's strobe or trigger and choose camera_master, controller_master or "
          "host_trigger for measured timing (docs/hardware.md)");
     // A few frames at rest fit the arrival map; the ramp then starts on the mapped frame clock.
-    const auto timeout = std::chrono::milliseconds(std::max(3000, static_cast<int>(3000.0 / arm.frame_rate_hz)));
+    const auto timeout =
+        std::chrono::milliseconds(std::max(3000, static_cast<int>(3000.0 / arm.frame_rate_hz)));
     std::int64_t last_start = 0;
     for (int i = 0; i < 8; ++i) {
       auto f = arm.camera.wait_frame(timeout);

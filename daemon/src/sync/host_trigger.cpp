@@ -26,9 +26,10 @@ class HostTrigger final : public SweepSyncBase {
   void configure(drivers::CameraSettings& cs, const SweepArm& arm) override {
     via_line_ = cfg_.host_trigger_via == "line";
     if (via_line_ && !arm.trigger)
-      throw CaptureError(Kind::invalid_params, "rig.sync.host_trigger_via",
-                         "rig.sync.host_trigger_via: 'line' needs a trigger io device (devices.trigger) with the output '" +
-                             cfg_.trigger_line + "'");
+      throw CaptureError(
+          Kind::invalid_params, "rig.sync.host_trigger_via",
+          "rig.sync.host_trigger_via: 'line' needs a trigger io device (devices.trigger) with the output '" +
+              cfg_.trigger_line + "'");
     cs.trigger = via_line_ ? drivers::TriggerMode::external : drivers::TriggerMode::software;
     cs.trigger_source = via_line_ ? cfg_.camera_trigger_source : "Software";
   }
@@ -45,9 +46,7 @@ class HostTrigger final : public SweepSyncBase {
     return timeline_;
   }
 
-  Placement place(const drivers::Frame& f) override {
-    return place_on_edge(matcher_, f);
-  }
+  Placement place(const drivers::Frame& f) override { return place_on_edge(matcher_, f); }
 
   std::int64_t last_exposure_ns() const override {
     return timeline_.end() + static_cast<std::int64_t>(cfg_.trigger_latency_us * 1e3) + 20'000'000;
@@ -58,7 +57,8 @@ class HostTrigger final : public SweepSyncBase {
     const auto claimed = matcher_.claimed();
     for (std::size_t i = 0; i < claimed.size(); ++i)
       if (!claimed[i] && !v.filled(static_cast<int>(i)))
-        v.flag(static_cast<int>(i), "missed trigger: the trigger was fired but the camera exposed no frame for it");
+        v.flag(static_cast<int>(i),
+               "missed trigger: the trigger was fired but the camera exposed no frame for it");
     extra_["clock_map"] = matcher_.map().to_json();
     extra_["triggers_fired"] = claimed.size();
     extra_["trigger"] = via_line_ ? "line " + cfg_.trigger_line + " -> camera " + cfg_.camera_trigger_source
@@ -76,8 +76,10 @@ class HostTrigger final : public SweepSyncBase {
       sleep_until_ns(at);
       std::int64_t fired = drivers::monotonic_ns();
       try {
-        if (via_line_) fired = arm.trigger->pulse(cfg_.trigger_line, width);
-        else arm.camera.software_trigger();
+        if (via_line_)
+          fired = arm.trigger->pulse(cfg_.trigger_line, width);
+        else
+          arm.camera.software_trigger();
       } catch (const std::exception&) {
         return;  // the device is gone; the capture meets it through the camera
       }
@@ -109,6 +111,8 @@ class HostTrigger final : public SweepSyncBase {
 
 }  // namespace
 
-std::unique_ptr<SweepSync> make_host_trigger(const SyncConfig& cfg) { return std::make_unique<HostTrigger>(cfg); }
+std::unique_ptr<SweepSync> make_host_trigger(const SyncConfig& cfg) {
+  return std::make_unique<HostTrigger>(cfg);
+}
 
 }  // namespace psfcam::daemon::sync

@@ -60,7 +60,8 @@ std::vector<std::string> SlotVerifier::reasons(std::size_t i) const {
   }
   const std::string& want = plan_[i].pattern;
   if (!want.empty() && s.obs.pattern != want)
-    out.push_back("wrong pattern: the aperture showed '" + s.obs.pattern + "', the slot needs '" + want + "'");
+    out.push_back("wrong pattern: the aperture showed '" + s.obs.pattern + "', the slot needs '" + want +
+                  "'");
   return out;
 }
 
@@ -86,13 +87,15 @@ json SlotVerifier::to_json() const {
   for (std::size_t i = 0; i < slots_.size(); ++i) {
     const Slot& s = slots_[i];
     const auto why = reasons(i);
-    json j{{"slot", i}, {"ok", why.empty()}, {"reasons", why}, {"commanded_mm", finite(plan_[i].commanded_mm)}};
+    json j{
+        {"slot", i}, {"ok", why.empty()}, {"reasons", why}, {"commanded_mm", finite(plan_[i].commanded_mm)}};
     if (!plan_[i].pattern.empty()) j["planned_pattern"] = plan_[i].pattern;
     if (s.filled) {
       j["sequence"] = s.obs.sequence;
       j["exposure_start_ns"] = s.obs.exposure_start_ns;
       j["exposure_end_ns"] = s.obs.exposure_end_ns;
-      j["position_mm"] = {{"start", finite(s.obs.position_start_mm)}, {"mid", finite(s.obs.position_mid_mm)},
+      j["position_mm"] = {{"start", finite(s.obs.position_start_mm)},
+                          {"mid", finite(s.obs.position_mid_mm)},
                           {"end", finite(s.obs.position_end_mm)}};
       j["pattern"] = s.obs.pattern.empty() ? json(nullptr) : json(s.obs.pattern);
       j["deviation_steps"] = step_ > 0 ? finite(s.deviation) : json(nullptr);

@@ -11,7 +11,8 @@ namespace psfcam::daemon::sync {
 using nlohmann::json;
 
 int SweepTimeline::nearest(std::int64_t t) const {
-  return static_cast<int>(std::llround(static_cast<double>(t - first_start_ns) / static_cast<double>(period_ns)));
+  return static_cast<int>(
+      std::llround(static_cast<double>(t - first_start_ns) / static_cast<double>(period_ns)));
 }
 
 double percentile_abs(std::vector<double> x, double p) {
@@ -142,8 +143,11 @@ void SweepSyncBase::warn(const SweepArm& arm, const std::string& code, const std
 }
 
 json SweepSyncBase::report() const {
-  json j{{"strategy", to_string(strategy())}, {"timing", timing_}, {"config", cfg_.to_json()},
-         {"arrival_clock_map", arrivals_.to_json()}, {"warnings", warnings_}};
+  json j{{"strategy", to_string(strategy())},
+         {"timing", timing_},
+         {"config", cfg_.to_json()},
+         {"arrival_clock_map", arrivals_.to_json()},
+         {"warnings", warnings_}};
   if (!jitter_us_.empty())
     j["trigger_jitter_us"] = {{"count", jitter_us_.size()},
                               {"p50", percentile_abs(jitter_us_, 50)},
@@ -155,10 +159,14 @@ json SweepSyncBase::report() const {
 
 std::unique_ptr<SweepSync> make_sweep_sync(const SyncConfig& cfg) {
   switch (cfg.strategy) {
-    case Strategy::controller_master: return make_controller_master(cfg);
-    case Strategy::camera_master: return make_camera_master(cfg);
-    case Strategy::host_trigger: return make_host_trigger(cfg);
-    case Strategy::free_run: return make_free_run(cfg);
+    case Strategy::controller_master:
+      return make_controller_master(cfg);
+    case Strategy::camera_master:
+      return make_camera_master(cfg);
+    case Strategy::host_trigger:
+      return make_host_trigger(cfg);
+    case Strategy::free_run:
+      return make_free_run(cfg);
   }
   return make_free_run(cfg);
 }

@@ -6,16 +6,21 @@ using Kind = CaptureError::Kind;
 
 const char* to_string(Strategy s) {
   switch (s) {
-    case Strategy::controller_master: return "controller_master";
-    case Strategy::camera_master: return "camera_master";
-    case Strategy::host_trigger: return "host_trigger";
-    case Strategy::free_run: return "free_run";
+    case Strategy::controller_master:
+      return "controller_master";
+    case Strategy::camera_master:
+      return "camera_master";
+    case Strategy::host_trigger:
+      return "host_trigger";
+    case Strategy::free_run:
+      return "free_run";
   }
   return "free_run";
 }
 
 std::optional<Strategy> strategy_from_string(const std::string& s) {
-  for (Strategy x : {Strategy::controller_master, Strategy::camera_master, Strategy::host_trigger, Strategy::free_run})
+  for (Strategy x :
+       {Strategy::controller_master, Strategy::camera_master, Strategy::host_trigger, Strategy::free_run})
     if (s == to_string(x)) return x;
   return std::nullopt;
 }
@@ -31,7 +36,8 @@ double number(const json& j, const char* key, double fallback, double lo, double
   const std::string field = std::string("rig.sync.") + key;
   if (!j[key].is_number()) bad(field, "expected a number");
   const double x = j[key].get<double>();
-  if (!(x >= lo && x <= hi)) bad(field, std::to_string(x) + " is outside [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  if (!(x >= lo && x <= hi))
+    bad(field, std::to_string(x) + " is outside [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
   return x;
 }
 
@@ -70,11 +76,17 @@ SyncConfig SyncConfig::from_rig(const json& rig, const std::optional<std::string
 }
 
 json SyncConfig::to_json() const {
-  return {{"strategy", to_string(strategy)}, {"trigger_line", trigger_line}, {"strobe_line", strobe_line},
-          {"camera_trigger_source", camera_trigger_source}, {"host_trigger_via", host_trigger_via},
-          {"trigger_latency_us", trigger_latency_us}, {"strobe_latency_us", strobe_latency_us},
-          {"pulse_width_us", pulse_width_us}, {"pattern_settle_ms", pattern_settle_ms},
-          {"tolerance_steps", tolerance_steps}, {"realtime_priority", realtime_priority}};
+  return {{"strategy", to_string(strategy)},
+          {"trigger_line", trigger_line},
+          {"strobe_line", strobe_line},
+          {"camera_trigger_source", camera_trigger_source},
+          {"host_trigger_via", host_trigger_via},
+          {"trigger_latency_us", trigger_latency_us},
+          {"strobe_latency_us", strobe_latency_us},
+          {"pulse_width_us", pulse_width_us},
+          {"pattern_settle_ms", pattern_settle_ms},
+          {"tolerance_steps", tolerance_steps},
+          {"realtime_priority", realtime_priority}};
 }
 
 }  // namespace psfcam::daemon::sync

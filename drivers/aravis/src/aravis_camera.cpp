@@ -7,14 +7,14 @@
 // wait_frame probes the control channel itself when no frame has come for control_probe_ms (the
 // heartbeat alone can take several seconds to notice). Both end in DeviceError(lost); connect()
 // opens the camera again and re-applies the last settings.
+#include "psfcam/drivers/aravis/aravis_camera.hpp"
+
 #include <arv.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <mutex>
-
-#include "psfcam/drivers/aravis/aravis_camera.hpp"
 
 namespace psfcam::drivers::aravis {
 namespace {
@@ -49,12 +49,16 @@ ErrorKind kind_of(const GError* e) {
       case ARV_DEVICE_ERROR_TIMEOUT:
       case ARV_DEVICE_ERROR_TRANSFER_ERROR:
       case ARV_DEVICE_ERROR_NOT_CONNECTED:
-      case ARV_DEVICE_ERROR_NOT_FOUND: return ErrorKind::lost;
+      case ARV_DEVICE_ERROR_NOT_FOUND:
+        return ErrorKind::lost;
       case ARV_DEVICE_ERROR_NOT_CONTROLLER:
-      case ARV_DEVICE_ERROR_PROTOCOL_ERROR_BUSY: return ErrorKind::busy;
+      case ARV_DEVICE_ERROR_PROTOCOL_ERROR_BUSY:
+        return ErrorKind::busy;
       case ARV_DEVICE_ERROR_FEATURE_NOT_FOUND:
-      case ARV_DEVICE_ERROR_PROTOCOL_ERROR_NOT_IMPLEMENTED: return ErrorKind::unsupported;
-      default: return ErrorKind::io;
+      case ARV_DEVICE_ERROR_PROTOCOL_ERROR_NOT_IMPLEMENTED:
+        return ErrorKind::unsupported;
+      default:
+        return ErrorKind::io;
     }
   }
   return ErrorKind::io;
@@ -62,12 +66,18 @@ ErrorKind kind_of(const GError* e) {
 
 std::string pixel_format_name(ArvPixelFormat f) {
   switch (f) {
-    case ARV_PIXEL_FORMAT_MONO_8: return "Mono8";
-    case ARV_PIXEL_FORMAT_MONO_10: return "Mono10";
-    case ARV_PIXEL_FORMAT_MONO_12: return "Mono12";
-    case ARV_PIXEL_FORMAT_MONO_12_PACKED: return "Mono12Packed";
-    case ARV_PIXEL_FORMAT_MONO_16: return "Mono16";
-    default: return "unknown";
+    case ARV_PIXEL_FORMAT_MONO_8:
+      return "Mono8";
+    case ARV_PIXEL_FORMAT_MONO_10:
+      return "Mono10";
+    case ARV_PIXEL_FORMAT_MONO_12:
+      return "Mono12";
+    case ARV_PIXEL_FORMAT_MONO_12_PACKED:
+      return "Mono12Packed";
+    case ARV_PIXEL_FORMAT_MONO_16:
+      return "Mono16";
+    default:
+      return "unknown";
   }
 }
 
@@ -111,18 +121,30 @@ class AravisCamera final : public Camera {
             {"serial", serial_},
             {"address", address_},
             {"protocol", protocol_},
-            {"capabilities", {"free_run", "software_trigger", "external_trigger", "sensor_timestamps",
-                              "frame_ids", "stream_statistics", "reconnect"}},
+            {"capabilities",
+             {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "frame_ids",
+              "stream_statistics", "reconnect"}},
             {"limits",
-             {{"max_width", limits_.max_width}, {"max_height", limits_.max_height},
-              {"min_exposure_us", limits_.min_exposure_us}, {"max_exposure_us", limits_.max_exposure_us},
-              {"max_gain_db", limits_.max_gain_db}, {"max_frame_rate_hz", limits_.max_frame_rate_hz},
-              {"bit_depth", limits_.bit_depth}, {"pixel_formats", formats}, {"trigger_sources", sources},
+             {{"max_width", limits_.max_width},
+              {"max_height", limits_.max_height},
+              {"min_exposure_us", limits_.min_exposure_us},
+              {"max_exposure_us", limits_.max_exposure_us},
+              {"max_gain_db", limits_.max_gain_db},
+              {"max_frame_rate_hz", limits_.max_frame_rate_hz},
+              {"bit_depth", limits_.bit_depth},
+              {"pixel_formats", formats},
+              {"trigger_sources", sources},
               {"gain_feature", gain_feature_}}},
             {"counters",
-             {{"delivered", c.delivered}, {"dropped", c.dropped}, {"underruns", c.underruns},
-              {"missing_packets", c.missing_packets}, {"resent_packets", c.resent_packets},
-              {"timeouts", c.timeouts}, {"resend_requests", resend_requests}, {"incomplete_frames", incomplete_}, {"reconnects", reconnects_}}},
+             {{"delivered", c.delivered},
+              {"dropped", c.dropped},
+              {"underruns", c.underruns},
+              {"missing_packets", c.missing_packets},
+              {"resent_packets", c.resent_packets},
+              {"timeouts", c.timeouts},
+              {"resend_requests", resend_requests},
+              {"incomplete_frames", incomplete_},
+              {"reconnects", reconnects_}}},
             {"pixel_format", pixel_format_},
             {"connected", connected_},
             {"streaming", streaming_.load()},
@@ -131,19 +153,26 @@ class AravisCamera final : public Camera {
 
   nlohmann::json get() const override {
     const CameraSettings s = settings();
-    return {{"width", s.width}, {"height", s.height}, {"bit_depth", s.bit_depth}, {"exposure_us", s.exposure_us},
-            {"gain_db", s.gain_db}, {"frame_rate_hz", s.frame_rate_hz}, {"trigger", to_string(s.trigger)},
+    return {{"width", s.width},
+            {"height", s.height},
+            {"bit_depth", s.bit_depth},
+            {"exposure_us", s.exposure_us},
+            {"gain_db", s.gain_db},
+            {"frame_rate_hz", s.frame_rate_hz},
+            {"trigger", to_string(s.trigger)},
             {"trigger_source", s.trigger_source}};
   }
 
   void set(const nlohmann::json& s) override {
     if (!s.is_object()) invalid("settings", "expected an object");
-    static const char* known[] = {"width", "height", "bit_depth", "exposure_us", "gain_db", "frame_rate_hz",
-                                  "trigger", "trigger_source"};
+    static const char* known[] = {"width",   "height",        "bit_depth", "exposure_us",
+                                  "gain_db", "frame_rate_hz", "trigger",   "trigger_source"};
     for (const auto& [k, v] : s.items()) {
       if (std::none_of(std::begin(known), std::end(known), [&](const char* n) { return k == n; }))
-        invalid(k, "unknown setting (known: width, height, bit_depth, exposure_us, gain_db, frame_rate_hz, trigger, "
-                   "trigger_source)");
+        invalid(
+            k,
+            "unknown setting (known: width, height, bit_depth, exposure_us, gain_db, frame_rate_hz, trigger, "
+            "trigger_source)");
       if (k == "trigger" || k == "trigger_source") {
         if (!v.is_string()) invalid(k, "expected a string");
       } else if (!v.is_number()) {
@@ -234,8 +263,9 @@ class AravisCamera final : public Camera {
       current = settings_;
     }
     if (live) {
-      if (streaming_ && (s.width != current.width || s.height != current.height || s.bit_depth != current.bit_depth ||
-                         s.trigger != current.trigger || s.trigger_source != current.trigger_source))
+      if (streaming_ &&
+          (s.width != current.width || s.height != current.height || s.bit_depth != current.bit_depth ||
+           s.trigger != current.trigger || s.trigger_source != current.trigger_source))
         throw DeviceError(ErrorKind::busy, name(),
                           "geometry, bit depth and trigger can only change while the camera is stopped");
       apply_locked(s);
@@ -255,9 +285,10 @@ class AravisCamera final : public Camera {
     ArvStream* stream = arv_camera_create_stream(camera_, nullptr, nullptr, err.out());
     if (err || !stream) fail(err, "creating the stream channel");
     if (ARV_IS_GV_STREAM(stream))
-      g_object_set(stream, "packet-resend",
-                   cfg_.packet_resend ? ARV_GV_STREAM_PACKET_RESEND_ALWAYS : ARV_GV_STREAM_PACKET_RESEND_NEVER,
-                   nullptr);
+      g_object_set(
+          stream, "packet-resend",
+          cfg_.packet_resend ? ARV_GV_STREAM_PACKET_RESEND_ALWAYS : ARV_GV_STREAM_PACKET_RESEND_NEVER,
+          nullptr);
     const std::size_t n = std::max<std::size_t>(2, buffer_count);
     for (std::size_t i = 0; i < n; ++i) arv_stream_push_buffer(stream, arv_buffer_new_allocate(payload));
     {
@@ -299,7 +330,8 @@ class AravisCamera final : public Camera {
       {
         std::lock_guard lk(io_m_);
         require_live();
-        if (!stream_) throw DeviceError(ErrorKind::not_connected, name(), name() + " is not streaming (call start)");
+        if (!stream_)
+          throw DeviceError(ErrorKind::not_connected, name(), name() + " is not streaming (call start)");
         const std::int64_t now = monotonic_ns();
         // Pop in short slices so settings and triggers from other threads are not held up.
         const std::int64_t slice_ns = std::clamp<std::int64_t>(deadline - now, 0, 20'000'000);
@@ -309,7 +341,8 @@ class AravisCamera final : public Camera {
           if (auto f = take_frame_locked(buffer)) return f;
           continue;
         }
-        if (monotonic_ns() - last_activity_ns_ > static_cast<std::int64_t>(cfg_.control_probe_ms) * 1'000'000) {
+        if (monotonic_ns() - last_activity_ns_ >
+            static_cast<std::int64_t>(cfg_.control_probe_ms) * 1'000'000) {
           probe_link_locked();
           last_activity_ns_ = monotonic_ns();
         }
@@ -357,10 +390,12 @@ class AravisCamera final : public Camera {
     std::lock_guard sl(m_);
     if (control_lost_) {
       streaming_ = false;
-      throw DeviceError(ErrorKind::lost, name(),
-                        name() + " lost its control link (camera " + opened_id_ + " unplugged or powered off)");
+      throw DeviceError(
+          ErrorKind::lost, name(),
+          name() + " lost its control link (camera " + opened_id_ + " unplugged or powered off)");
     }
-    if (!connected_ || !camera_) throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected");
+    if (!connected_ || !camera_)
+      throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected");
   }
 
   void validate(const CameraSettings& s) const {
@@ -376,7 +411,8 @@ class AravisCamera final : public Camera {
       invalid("width", "outside [1, " + std::to_string(l.max_width) + "]");
     if (s.height < 1 || (known && s.height > l.max_height))
       invalid("height", "outside [1, " + std::to_string(l.max_height) + "]");
-    if (!(s.exposure_us > 0) || (known && !(s.exposure_us >= l.min_exposure_us && s.exposure_us <= l.max_exposure_us)))
+    if (!(s.exposure_us > 0) ||
+        (known && !(s.exposure_us >= l.min_exposure_us && s.exposure_us <= l.max_exposure_us)))
       invalid("exposure_us", "outside [" + std::to_string(l.min_exposure_us) + ", " +
                                  std::to_string(l.max_exposure_us) + "] us");
     if (!(s.gain_db >= 0) || (known && s.gain_db > l.max_gain_db))
@@ -387,8 +423,8 @@ class AravisCamera final : public Camera {
       invalid("exposure_us", "longer than the frame period at " + std::to_string(s.frame_rate_hz) + " fps");
     if (s.trigger == TriggerMode::external) {
       std::lock_guard lk(m_);
-      if (!available_sources_.empty() &&
-          std::find(available_sources_.begin(), available_sources_.end(), s.trigger_source) == available_sources_.end())
+      if (!available_sources_.empty() && std::find(available_sources_.begin(), available_sources_.end(),
+                                                   s.trigger_source) == available_sources_.end())
         invalid("trigger_source", "'" + s.trigger_source + "' is not a trigger source of this camera");
     }
   }
@@ -405,8 +441,8 @@ class AravisCamera final : public Camera {
       seen += std::string(seen.empty() ? "" : ", ") + (serial ? serial : "?");
     }
     throw DeviceError(ErrorKind::lost, name(),
-                      name() + ": no camera with serial '" + cfg_.serial + "' found (discovered: " +
-                          (seen.empty() ? "none" : seen) + ")");
+                      name() + ": no camera with serial '" + cfg_.serial +
+                          "' found (discovered: " + (seen.empty() ? "none" : seen) + ")");
   }
 
   void open_locked() {
@@ -415,15 +451,18 @@ class AravisCamera final : public Camera {
     ArvCamera* cam = arv_camera_new(id.c_str(), err.out());
     if (!cam || err) {
       if (cam) g_object_unref(cam);
-      throw DeviceError(ErrorKind::lost, name(), name() + ": cannot open camera '" + id + "': " +
-                                                     (err ? err.message() : std::string("not found")));
+      throw DeviceError(
+          ErrorKind::lost, name(),
+          name() + ": cannot open camera '" + id + "': " + (err ? err.message() : std::string("not found")));
     }
     ArvDevice* dev = arv_camera_get_device(cam);
     control_lost_ = false;
     lost_handler_ = g_signal_connect(dev, "control-lost", G_CALLBACK(&AravisCamera::on_control_lost), this);
     if (arv_camera_is_gv_device(cam)) {
-      if (cfg_.packet_size > 0) arv_camera_gv_set_packet_size(cam, cfg_.packet_size, err.out());
-      else arv_camera_gv_auto_packet_size(cam, err.out());
+      if (cfg_.packet_size > 0)
+        arv_camera_gv_set_packet_size(cam, cfg_.packet_size, err.out());
+      else
+        arv_camera_gv_auto_packet_size(cam, err.out());
       err.clear();  // a camera that refuses test packets keeps its default size
     }
     const char* vendor = arv_camera_get_vendor_name(cam, nullptr);
@@ -435,7 +474,8 @@ class AravisCamera final : public Camera {
     vendor_ = vendor ? vendor : "";
     model_ = model ? model : "";
     serial_ = serial ? serial : "";
-    protocol_ = arv_camera_is_gv_device(cam) ? "GigEVision" : (arv_camera_is_uv_device(cam) ? "USB3Vision" : "other");
+    protocol_ =
+        arv_camera_is_gv_device(cam) ? "GigEVision" : (arv_camera_is_uv_device(cam) ? "USB3Vision" : "other");
     address_ = cfg_.address;
     if (address_.empty() && arv_camera_is_gv_device(cam)) {
       GSocketAddress* a = arv_gv_device_get_device_address(ARV_GV_DEVICE(dev));
@@ -471,8 +511,9 @@ class AravisCamera final : public Camera {
     if (arv_camera_is_gain_available(camera_, nullptr)) {
       arv_camera_get_gain_bounds(camera_, &lo, &hi, err.out());
       if (!err) l.max_gain_db = hi;
-      gain_feature = arv_device_is_feature_available(arv_camera_get_device(camera_), "Gain", nullptr) ? "Gain (dB)"
-                                                                                                       : "GainRaw (raw)";
+      gain_feature = arv_device_is_feature_available(arv_camera_get_device(camera_), "Gain", nullptr)
+                         ? "Gain (dB)"
+                         : "GainRaw (raw)";
     } else {
       l.max_gain_db = 0;
     }
@@ -508,17 +549,22 @@ class AravisCamera final : public Camera {
     s.height = h;
     s.exposure_us = arv_camera_get_exposure_time(camera_, err.out());
     if (err) s.exposure_us = 5000;
-    s.gain_db = arv_camera_is_gain_available(camera_, nullptr) ? arv_camera_get_gain(camera_, err.out()) : 0.0;
+    s.gain_db =
+        arv_camera_is_gain_available(camera_, nullptr) ? arv_camera_get_gain(camera_, err.out()) : 0.0;
     if (err) s.gain_db = 0;
-    s.frame_rate_hz = arv_camera_is_frame_rate_available(camera_, nullptr) ? arv_camera_get_frame_rate(camera_, err.out())
-                                                                            : 30.0;
+    s.frame_rate_hz = arv_camera_is_frame_rate_available(camera_, nullptr)
+                          ? arv_camera_get_frame_rate(camera_, err.out())
+                          : 30.0;
     if (err || !(s.frame_rate_hz > 0)) s.frame_rate_hz = 30.0;
     s.trigger = TriggerMode::free_run;
     s.trigger_source = "Software";
     const char* current = arv_camera_get_pixel_format_as_string(camera_, nullptr);
-    if (cfg_.bit_depth_given) s.bit_depth = cfg_.bit_depth;
-    else if (current && bit_depth_of(current) > 0) s.bit_depth = bit_depth_of(current);
-    else s.bit_depth = limits().bit_depth > 0 ? limits().bit_depth : 8;
+    if (cfg_.bit_depth_given)
+      s.bit_depth = cfg_.bit_depth;
+    else if (current && bit_depth_of(current) > 0)
+      s.bit_depth = bit_depth_of(current);
+    else
+      s.bit_depth = limits().bit_depth > 0 ? limits().bit_depth : 8;
     return s;
   }
 
@@ -535,8 +581,8 @@ class AravisCamera final : public Camera {
       };
       // 12 significant bits travel packed on cameras that have no unpacked Mono12.
       if (format == "Mono12" && !offered(format) && offered("Mono12Packed")) format = "Mono12Packed";
-      if (!available_formats_.empty() &&
-          std::find(available_formats_.begin(), available_formats_.end(), format) == available_formats_.end()) {
+      if (!available_formats_.empty() && std::find(available_formats_.begin(), available_formats_.end(),
+                                                   format) == available_formats_.end()) {
         std::string list;
         for (const auto& f : available_formats_) list += (list.empty() ? "" : ", ") + f;
         invalid("bit_depth", "this camera has no " + format + " (pixel formats: " + list + ")");
@@ -548,7 +594,9 @@ class AravisCamera final : public Camera {
       if (err) fail(err, "reading the region");
       if (w != s.width || h != s.height) {
         arv_camera_set_region(camera_, 0, 0, s.width, s.height, err.out());
-        if (err) fail(err, "setting the region " + std::to_string(s.width) + "x" + std::to_string(s.height), "width");
+        if (err)
+          fail(err, "setting the region " + std::to_string(s.width) + "x" + std::to_string(s.height),
+               "width");
       }
       arv_camera_set_pixel_format_from_string(camera_, format.c_str(), err.out());
       if (err) fail(err, "setting PixelFormat=" + format, "bit_depth");
@@ -557,9 +605,15 @@ class AravisCamera final : public Camera {
         if (err) fail(err, "setting the frame rate", "frame_rate_hz");
       }
       switch (s.trigger) {
-        case TriggerMode::free_run: arv_camera_clear_triggers(camera_, err.out()); break;
-        case TriggerMode::software: arv_camera_set_trigger(camera_, "Software", err.out()); break;
-        case TriggerMode::external: arv_camera_set_trigger(camera_, s.trigger_source.c_str(), err.out()); break;
+        case TriggerMode::free_run:
+          arv_camera_clear_triggers(camera_, err.out());
+          break;
+        case TriggerMode::software:
+          arv_camera_set_trigger(camera_, "Software", err.out());
+          break;
+        case TriggerMode::external:
+          arv_camera_set_trigger(camera_, s.trigger_source.c_str(), err.out());
+          break;
       }
       if (err) fail(err, std::string("setting the trigger to ") + to_string(s.trigger), "trigger");
     }
@@ -639,10 +693,14 @@ class AravisCamera final : public Camera {
     for (guint i = 0; i < n; ++i) {
       const std::string info = arv_stream_get_info_name(stream_, i);
       if (arv_stream_get_info_type(stream_, i) != G_TYPE_UINT64) continue;
-      if (info == "n_underruns") t.underruns = arv_stream_get_info_uint64(stream_, i);
-      else if (info == "n_missing_packets") t.missing_packets = arv_stream_get_info_uint64(stream_, i);
-      else if (info == "n_resent_packets") t.resent_packets = arv_stream_get_info_uint64(stream_, i);
-      else if (info == "n_resend_requests") t.resend_requests = arv_stream_get_info_uint64(stream_, i);
+      if (info == "n_underruns")
+        t.underruns = arv_stream_get_info_uint64(stream_, i);
+      else if (info == "n_missing_packets")
+        t.missing_packets = arv_stream_get_info_uint64(stream_, i);
+      else if (info == "n_resent_packets")
+        t.resent_packets = arv_stream_get_info_uint64(stream_, i);
+      else if (info == "n_resend_requests")
+        t.resend_requests = arv_stream_get_info_uint64(stream_, i);
     }
     return t;
   }
@@ -692,7 +750,8 @@ class AravisCamera final : public Camera {
   std::size_t pool_next_ = 0;
   std::int64_t last_activity_ns_ = 0;
   std::vector<std::string> available_formats_, available_sources_;
-  std::string opened_id_, vendor_, model_, serial_, address_, protocol_, pixel_format_, gain_feature_, last_error_;
+  std::string opened_id_, vendor_, model_, serial_, address_, protocol_, pixel_format_, gain_feature_,
+      last_error_;
 };
 
 }  // namespace

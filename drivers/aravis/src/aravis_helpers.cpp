@@ -8,14 +8,16 @@
 namespace psfcam::drivers::aravis {
 namespace {
 
-[[noreturn]] void bad_field(const std::string& device, const std::string& field, const std::string& expected) {
-  throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + "." + field + ": expected " + expected,
-                    field);
+[[noreturn]] void bad_field(const std::string& device, const std::string& field,
+                            const std::string& expected) {
+  throw DeviceError(ErrorKind::invalid_setting, device,
+                    "devices." + device + "." + field + ": expected " + expected, field);
 }
 
 std::string optional_string(const std::string& device, const nlohmann::json& cfg, const char* key) {
   if (!cfg.contains(key)) return {};
-  if (!cfg[key].is_string() || cfg[key].get<std::string>().empty()) bad_field(device, key, "a non-empty string");
+  if (!cfg[key].is_string() || cfg[key].get<std::string>().empty())
+    bad_field(device, key, "a non-empty string");
   return cfg[key].get<std::string>();
 }
 
@@ -55,24 +57,29 @@ AravisCameraConfig parse_aravis_config(const std::string& device, const nlohmann
 
 std::string mono_pixel_format(int bit_depth) {
   switch (bit_depth) {
-    case 8: return "Mono8";
-    case 10: return "Mono10";
-    case 12: return "Mono12";
-    case 16: return "Mono16";
-    default: return {};
+    case 8:
+      return "Mono8";
+    case 10:
+      return "Mono10";
+    case 12:
+      return "Mono12";
+    case 16:
+      return "Mono16";
+    default:
+      return {};
   }
 }
 
-void unpack_mono(const std::uint8_t* data, std::size_t size, const std::string& pixel_format, int width, int height,
-                 cv::Mat& out) {
+void unpack_mono(const std::uint8_t* data, std::size_t size, const std::string& pixel_format, int width,
+                 int height, cv::Mat& out) {
   if (width <= 0 || height <= 0) throw std::invalid_argument("unpack_mono: empty geometry");
   const auto pixels = static_cast<std::size_t>(width) * static_cast<std::size_t>(height);
   out.create(height, width, CV_16UC1);
   auto need = [&](std::size_t bytes) {
     if (size < bytes)
       throw std::invalid_argument("unpack_mono: " + pixel_format + " " + std::to_string(width) + "x" +
-                                  std::to_string(height) + " needs " + std::to_string(bytes) + " bytes, got " +
-                                  std::to_string(size));
+                                  std::to_string(height) + " needs " + std::to_string(bytes) +
+                                  " bytes, got " + std::to_string(size));
   };
   if (pixel_format == "Mono8") {
     need(pixels);
@@ -84,7 +91,8 @@ void unpack_mono(const std::uint8_t* data, std::size_t size, const std::string& 
       std::memcpy(out.data, data, pixels * 2);
     } else {
       for (int y = 0; y < height; ++y)
-        std::memcpy(out.ptr(y), data + static_cast<std::size_t>(y) * width * 2, static_cast<std::size_t>(width) * 2);
+        std::memcpy(out.ptr(y), data + static_cast<std::size_t>(y) * width * 2,
+                    static_cast<std::size_t>(width) * 2);
     }
   } else if (pixel_format == "Mono12Packed") {
     // GigE Vision Mono12Packed: bytes B0 B1 B2 hold pixel a = B0<<4 | (B1 & 0x0F) and

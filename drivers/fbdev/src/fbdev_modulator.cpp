@@ -1,29 +1,29 @@
 // LCoS aperture on a framebuffer. Patterns are rendered into panel bytes at upload(), so select()
 // is one write of a ready frame, then the panel's switch latency; the rate limit spaces switches.
+#include "psfcam/drivers/fbdev/fbdev_modulator.hpp"
+
 #include <fcntl.h>
 #include <linux/fb.h>
 #include <sys/ioctl.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
 #include <cstring>
 #include <mutex>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 #include <thread>
 #include <utility>
 
-#include "psfcam/drivers/fbdev/fbdev_modulator.hpp"
-
 namespace psfcam::drivers::fbdev {
 
-std::vector<std::uint8_t> render_panel(const cv::Mat& pattern, const PanelGeometry& panel, const cv::Rect& region,
-                                       double gamma) {
-  if (pattern.empty() || pattern.type() != CV_32FC1) throw std::invalid_argument("pattern: expected a CV_32FC1 image");
+std::vector<std::uint8_t> render_panel(const cv::Mat& pattern, const PanelGeometry& panel,
+                                       const cv::Rect& region, double gamma) {
+  if (pattern.empty() || pattern.type() != CV_32FC1)
+    throw std::invalid_argument("pattern: expected a CV_32FC1 image");
   if (region.width <= 0 || region.height <= 0 || region.x < 0 || region.y < 0 ||
       region.x + region.width > panel.width || region.y + region.height > panel.height)
     throw std::invalid_argument("region: outside the panel");
@@ -49,16 +49,24 @@ std::vector<std::uint8_t> render_panel(const cv::Mat& pattern, const PanelGeomet
       std::uint8_t* p = line + static_cast<std::size_t>(x) * bytes_pp;
       const std::uint8_t v = g[x];
       switch (panel.bits_per_pixel) {
-        case 8: p[0] = v; break;
+        case 8:
+          p[0] = v;
+          break;
         case 16: {  // RGB565, little-endian
           const auto w = static_cast<std::uint16_t>(((v >> 3) << 11) | ((v >> 2) << 5) | (v >> 3));
           p[0] = static_cast<std::uint8_t>(w & 0xFF);
           p[1] = static_cast<std::uint8_t>(w >> 8);
           break;
         }
-        case 24: p[0] = p[1] = p[2] = v; break;
-        case 32: p[0] = p[1] = p[2] = v; p[3] = 0xFF; break;
-        default: throw std::invalid_argument("bits_per_pixel: expected 8, 16, 24 or 32");
+        case 24:
+          p[0] = p[1] = p[2] = v;
+          break;
+        case 32:
+          p[0] = p[1] = p[2] = v;
+          p[3] = 0xFF;
+          break;
+        default:
+          throw std::invalid_argument("bits_per_pixel: expected 8, 16, 24 or 32");
       }
     }
   }
@@ -104,9 +112,13 @@ class FbdevModulator final : public ApertureModulator {
             {"device", path_},
             {"capabilities", {"upload", "select", "pattern_readback"}},
             {"limits",
-             {{"width", limits_.width}, {"height", limits_.height}, {"slots", limits_.slots},
-              {"fill_factor", limits_.fill_factor}, {"contrast", limits_.contrast},
-              {"max_rate_hz", limits_.max_rate_hz}, {"switch_latency_ms", limits_.switch_latency_ms},
+             {{"width", limits_.width},
+              {"height", limits_.height},
+              {"slots", limits_.slots},
+              {"fill_factor", limits_.fill_factor},
+              {"contrast", limits_.contrast},
+              {"max_rate_hz", limits_.max_rate_hz},
+              {"switch_latency_ms", limits_.switch_latency_ms},
               {"bits_per_pixel", panel_.bits_per_pixel},
               {"region", {region_.x, region_.y, region_.width, region_.height}}}},
             {"counters", {{"uploads", uploads_}, {"selects", selects_}, {"slots_loaded", loaded}}},
@@ -121,8 +133,10 @@ class FbdevModulator final : public ApertureModulator {
   void set(const nlohmann::json& s) override {
     if (!s.is_object()) bad("settings", "an object");
     for (const auto& [k, v] : s.items()) {
-      if (k != "selected") throw DeviceError(ErrorKind::invalid_setting, name(), k + ": unknown setting (known: selected)", k);
-      if (!v.is_number_integer()) throw DeviceError(ErrorKind::invalid_setting, name(), "selected: expected a slot number", k);
+      if (k != "selected")
+        throw DeviceError(ErrorKind::invalid_setting, name(), k + ": unknown setting (known: selected)", k);
+      if (!v.is_number_integer())
+        throw DeviceError(ErrorKind::invalid_setting, name(), "selected: expected a slot number", k);
     }
     if (s.contains("selected")) select(s["selected"].get<int>());
   }
@@ -155,7 +169,8 @@ class FbdevModulator final : public ApertureModulator {
       const off_t size = static_cast<off_t>(g.stride_bytes) * g.height;
       struct stat st {};
       if (fstat(fd, &st) == 0 && st.st_size < size && ftruncate(fd, size) != 0)
-        throw DeviceError(ErrorKind::io, name(), name() + ": cannot size " + path_ + ": " + std::strerror(errno));
+        throw DeviceError(ErrorKind::io, name(),
+                          name() + ": cannot size " + path_ + ": " + std::strerror(errno));
     }
     if (g.bits_per_pixel != 8 && g.bits_per_pixel != 16 && g.bits_per_pixel != 24 && g.bits_per_pixel != 32)
       bad("bits_per_pixel", "8, 16, 24 or 32 (the panel has " + std::to_string(g.bits_per_pixel) + ")");
@@ -166,7 +181,8 @@ class FbdevModulator final : public ApertureModulator {
       region = cv::Rect(r[0].get<int>(), r[1].get<int>(), r[2].get<int>(), r[3].get<int>());
       if (region.x < 0 || region.y < 0 || region.width <= 0 || region.height <= 0 ||
           region.x + region.width > g.width || region.y + region.height > g.height)
-        bad("region", "a rectangle inside the " + std::to_string(g.width) + "x" + std::to_string(g.height) + " panel");
+        bad("region",
+            "a rectangle inside the " + std::to_string(g.width) + "x" + std::to_string(g.height) + " panel");
     }
     fd_ = guard.release();
     panel_ = g;
@@ -196,11 +212,13 @@ class FbdevModulator final : public ApertureModulator {
   void upload(int slot, const cv::Mat& pattern) override {
     check_slot(slot);
     if (pattern.empty() || pattern.type() != CV_32FC1)
-      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern: expected a CV_32FC1 transmittance image", "pattern");
+      throw DeviceError(ErrorKind::invalid_setting, name(),
+                        "pattern: expected a CV_32FC1 transmittance image", "pattern");
     double lo = 0, hi = 0;
     cv::minMaxLoc(pattern, &lo, &hi);
     if (!(lo >= 0.0 && hi <= 1.0))
-      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern: transmittance must lie in [0, 1]", "pattern");
+      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern: transmittance must lie in [0, 1]",
+                        "pattern");
     std::lock_guard lk(m_);
     require_open();
     const auto s = static_cast<std::size_t>(slot);
@@ -216,7 +234,8 @@ class FbdevModulator final : public ApertureModulator {
     require_open();
     const auto s = static_cast<std::size_t>(slot);
     if (frames_[s].empty())
-      throw DeviceError(ErrorKind::invalid_setting, name(), "slot " + std::to_string(slot) + " holds no pattern", "slot");
+      throw DeviceError(ErrorKind::invalid_setting, name(),
+                        "slot " + std::to_string(slot) + " holds no pattern", "slot");
     // Rate limit: the panel cannot switch faster than max_rate_hz.
     const auto min_gap_ns = static_cast<std::int64_t>(1e9 / limits_.max_rate_hz);
     const std::int64_t wait_ns = last_switch_ns_ + min_gap_ns - monotonic_ns();
@@ -225,7 +244,8 @@ class FbdevModulator final : public ApertureModulator {
     last_switch_ns_ = monotonic_ns();
     selected_ = slot;
     ++selects_;
-    const std::int64_t stable_ns = last_switch_ns_ + static_cast<std::int64_t>(limits_.switch_latency_ms * 1e6);
+    const std::int64_t stable_ns =
+        last_switch_ns_ + static_cast<std::int64_t>(limits_.switch_latency_ms * 1e6);
     lk.unlock();
     const std::int64_t rest = stable_ns - monotonic_ns();
     if (rest > 0) std::this_thread::sleep_for(std::chrono::nanoseconds(rest));
@@ -243,8 +263,8 @@ class FbdevModulator final : public ApertureModulator {
 
  private:
   [[noreturn]] void bad(const std::string& field, const std::string& expected) const {
-    throw DeviceError(ErrorKind::invalid_setting, name(), "devices." + name() + "." + field + ": expected " + expected,
-                      field);
+    throw DeviceError(ErrorKind::invalid_setting, name(),
+                      "devices." + name() + "." + field + ": expected " + expected, field);
   }
   int int_in(const nlohmann::json& cfg, const char* key, int fallback, int lo, int hi) const {
     if (!cfg.contains(key)) {
@@ -263,12 +283,14 @@ class FbdevModulator final : public ApertureModulator {
   }
   void check_slot(int slot) const {
     if (slot < 0 || slot >= limits_.slots)
-      throw DeviceError(ErrorKind::invalid_setting, name(),
-                        "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(limits_.slots - 1) + "]",
-                        "slot");
+      throw DeviceError(
+          ErrorKind::invalid_setting, name(),
+          "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(limits_.slots - 1) + "]",
+          "slot");
   }
   void require_open() const {
-    if (fd_ < 0) throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected (" + path_ + ")");
+    if (fd_ < 0)
+      throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected (" + path_ + ")");
   }
   void write_frame(const std::vector<std::uint8_t>& frame) {
     std::size_t done = 0;

@@ -1,13 +1,13 @@
 // GPIO trigger io: pulses with host timestamps of the leading edge, inputs with kernel edge
 // timestamps. A pulse is timed on the host (sleep, then spin for the last tens of µs), so its width
 // is accurate to the scheduling jitter of this machine; describe() reports the widths achieved.
+#include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
+
 #include <algorithm>
 #include <cmath>
 #include <mutex>
 #include <system_error>
 #include <thread>
-
-#include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
 
 namespace psfcam::drivers::gpiod {
 namespace {
@@ -21,7 +21,8 @@ class GpiodTrigger final : public TriggerIo {
  public:
   GpiodTrigger(const std::string& name, const nlohmann::json& cfg, std::unique_ptr<GpioChip> chip)
       : TriggerIo(name), chip_(std::move(chip)) {
-    if (!cfg.contains("chip") || !cfg["chip"].is_string()) bad("chip", "a GPIO chip name, number or path (gpiochip0)");
+    if (!cfg.contains("chip") || !cfg["chip"].is_string())
+      bad("chip", "a GPIO chip name, number or path (gpiochip0)");
     chip_name_ = cfg["chip"];
     consumer_ = cfg.value("consumer", std::string("psfcamd"));
     const std::string clock = cfg.value("edge_clock", std::string("monotonic"));
@@ -33,7 +34,8 @@ class GpiodTrigger final : public TriggerIo {
       const auto& l = cfg["lines"][i];
       const std::string field = "lines[" + std::to_string(i) + "]";
       if (!l.is_object() || !l.contains("name") || !l["name"].is_string()) bad(field + ".name", "a string");
-      if (!l.contains("offset") || !l["offset"].is_number_integer() || l["offset"].get<long long>() < 0) bad(field + ".offset", "a line offset ≥ 0");
+      if (!l.contains("offset") || !l["offset"].is_number_integer() || l["offset"].get<long long>() < 0)
+        bad(field + ".offset", "a line offset ≥ 0");
       LineConfig c;
       c.line.name = l["name"];
       c.line.output = l.value("output", true);
@@ -41,7 +43,8 @@ class GpiodTrigger final : public TriggerIo {
       c.offset = l["offset"].get<unsigned>();
       for (const auto& other : lines_)
         if (other.line.name == c.line.name || other.offset == c.offset)
-          bad(field, "a unique name and offset (" + c.line.name + " / " + std::to_string(c.offset) + " repeats)");
+          bad(field,
+              "a unique name and offset (" + c.line.name + " / " + std::to_string(c.offset) + " repeats)");
       lines_.push_back(c);
     }
   }
@@ -52,7 +55,9 @@ class GpiodTrigger final : public TriggerIo {
     std::lock_guard lk(m_);
     nlohmann::json lines = nlohmann::json::array();
     for (const auto& l : lines_)
-      lines.push_back({{"name", l.line.name}, {"offset", l.offset}, {"output", l.line.output},
+      lines.push_back({{"name", l.line.name},
+                       {"offset", l.offset},
+                       {"output", l.line.output},
                        {"active_low", l.line.active_low}});
     return {{"backend", "gpiod"},
             {"model", "GPIO lines on " + (connected_ ? chip_->label() : chip_name_)},
@@ -60,7 +65,9 @@ class GpiodTrigger final : public TriggerIo {
             {"capabilities", {"pulse", "level", "edge_timestamps", "latency_measurement"}},
             {"limits", {{"lines", lines}, {"edge_clock", edge_realtime_ ? "realtime" : "monotonic"}}},
             {"counters",
-             {{"pulses", pulses_}, {"edges", edges_}, {"last_pulse_width_us", last_width_us_},
+             {{"pulses", pulses_},
+              {"edges", edges_},
+              {"last_pulse_width_us", last_width_us_},
               {"max_pulse_width_error_us", max_width_error_us_}}},
             {"connected", connected_},
             {"last_error", last_error_}};
@@ -132,7 +139,8 @@ class GpiodTrigger final : public TriggerIo {
       leading = t0 + (t1 - t0) / 2;
       const std::int64_t end = leading + width.count() * 1000;
       // Sleep most of the width, spin the rest: sleeping alone overshoots by the timer slack.
-      if (end - monotonic_ns() > 200'000) std::this_thread::sleep_for(std::chrono::nanoseconds(end - monotonic_ns() - 100'000));
+      if (end - monotonic_ns() > 200'000)
+        std::this_thread::sleep_for(std::chrono::nanoseconds(end - monotonic_ns() - 100'000));
       while (monotonic_ns() < end) {
       }
       const std::int64_t t2 = monotonic_ns();
@@ -141,7 +149,8 @@ class GpiodTrigger final : public TriggerIo {
     });
     ++pulses_;
     last_width_us_ = static_cast<double>(trailing - leading) * 1e-3;
-    max_width_error_us_ = std::max(max_width_error_us_, std::abs(last_width_us_ - static_cast<double>(width.count())));
+    max_width_error_us_ =
+        std::max(max_width_error_us_, std::abs(last_width_us_ - static_cast<double>(width.count())));
     return leading;
   }
 
@@ -171,15 +180,16 @@ class GpiodTrigger final : public TriggerIo {
 
  private:
   [[noreturn]] void bad(const std::string& field, const std::string& expected) const {
-    throw DeviceError(ErrorKind::invalid_setting, name(), "devices." + name() + "." + field + ": expected " + expected,
-                      field);
+    throw DeviceError(ErrorKind::invalid_setting, name(),
+                      "devices." + name() + "." + field + ": expected " + expected, field);
   }
   const LineConfig& find(const std::string& line, bool output) const {
     for (const auto& l : lines_) {
       if (l.line.name != line) continue;
       if (l.line.output != output)
         throw DeviceError(ErrorKind::invalid_setting, name(),
-                          "line '" + line + "' is an " + (l.line.output ? "output" : "input") + " line", "line");
+                          "line '" + line + "' is an " + (l.line.output ? "output" : "input") + " line",
+                          "line");
       return l;
     }
     throw DeviceError(ErrorKind::invalid_setting, name(), "no trigger line named '" + line + "'", "line");

@@ -10,7 +10,9 @@
 namespace psfcam::drivers::gpiod {
 namespace {
 
-[[noreturn]] void fail(const std::string& what) { throw std::system_error(errno, std::generic_category(), what); }
+[[noreturn]] void fail(const std::string& what) {
+  throw std::system_error(errno, std::generic_category(), what);
+}
 
 class LibgpiodChip final : public GpioChip {
  public:
@@ -34,8 +36,8 @@ class LibgpiodChip final : public GpioChip {
   }
   void request_output(unsigned offset, const std::string& consumer, bool active_low) override {
     gpiod_line* line = get(offset);
-    if (gpiod_line_request_output_flags(line, consumer.c_str(), active_low ? GPIOD_LINE_REQUEST_FLAG_ACTIVE_LOW : 0,
-                                        0) != 0)
+    if (gpiod_line_request_output_flags(line, consumer.c_str(),
+                                        active_low ? GPIOD_LINE_REQUEST_FLAG_ACTIVE_LOW : 0, 0) != 0)
       fail("requesting line " + std::to_string(offset) + " as output");
     lines_[offset] = line;
   }
@@ -47,11 +49,13 @@ class LibgpiodChip final : public GpioChip {
     lines_[offset] = line;
   }
   void set_value(unsigned offset, bool active) override {
-    if (gpiod_line_set_value(requested(offset), active ? 1 : 0) != 0) fail("setting line " + std::to_string(offset));
+    if (gpiod_line_set_value(requested(offset), active ? 1 : 0) != 0)
+      fail("setting line " + std::to_string(offset));
   }
   std::optional<GpioEdge> wait_edge(unsigned offset, std::chrono::nanoseconds timeout) override {
     gpiod_line* line = requested(offset);
-    timespec ts{static_cast<time_t>(timeout.count() / 1'000'000'000), static_cast<long>(timeout.count() % 1'000'000'000)};
+    timespec ts{static_cast<time_t>(timeout.count() / 1'000'000'000),
+                static_cast<long>(timeout.count() % 1'000'000'000)};
     const int rc = gpiod_line_event_wait(line, &ts);
     if (rc < 0) fail("waiting for an edge on line " + std::to_string(offset));
     if (rc == 0) return std::nullopt;

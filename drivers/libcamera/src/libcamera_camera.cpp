@@ -2,6 +2,8 @@
 // queue full: each completed frame is handed to a bounded queue (underrun when full) and a new
 // request is queued with the controls meant for the frame it will produce, L frames ahead
 // (L measured per control from the metadata).
+#include "psfcam/drivers/libcamera/libcamera_camera.hpp"
+
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -9,8 +11,6 @@
 #include <map>
 #include <mutex>
 #include <thread>
-
-#include "psfcam/drivers/libcamera/libcamera_camera.hpp"
 
 namespace psfcam::drivers::libcamera_backend {
 namespace {
@@ -41,13 +41,17 @@ std::map<std::string, std::weak_ptr<LensChannel>> g_lenses;
 class LibcameraCamera final : public Camera {
  public:
   LibcameraCamera(const std::string& name, const nlohmann::json& cfg, std::unique_ptr<CameraSession> session)
-      : Camera(name), session_(std::move(session)), lens_(std::make_shared<LensChannel>()),
-        exposure_latency_(latency_cfg(cfg, "exposure", 2)), gain_latency_(latency_cfg(cfg, "gain", 1)),
+      : Camera(name),
+        session_(std::move(session)),
+        lens_(std::make_shared<LensChannel>()),
+        exposure_latency_(latency_cfg(cfg, "exposure", 2)),
+        gain_latency_(latency_cfg(cfg, "gain", 1)),
         lens_latency_(latency_cfg(cfg, "lens", 1)) {
     id_ = cfg.value("id", std::string());
     role_ = cfg.value("role", std::string("raw"));
     if (role_ != "raw" && role_ != "mono")
-      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".role: expected \"raw\" or \"mono\"", "role");
+      throw DeviceError(ErrorKind::invalid_setting, name,
+                        "devices." + name + ".role: expected \"raw\" or \"mono\"", "role");
     std::lock_guard lk(g_lens_m);
     g_lenses[id_] = lens_;
     g_lenses[""] = lens_;  // "the only camera" for a lens entry without camera_id
@@ -64,30 +68,46 @@ class LibcameraCamera final : public Camera {
             {"model", info_.model},
             {"kind", kind()},
             {"id", info_.id},
-            {"capabilities", {"free_run", "sensor_timestamps", "per_frame_controls", "frame_metadata",
-                              info_.has_lens ? "lens" : "no_lens"}},
+            {"capabilities",
+             {"free_run", "sensor_timestamps", "per_frame_controls", "frame_metadata",
+              info_.has_lens ? "lens" : "no_lens"}},
             {"limits",
-             {{"max_width", limits_.max_width}, {"max_height", limits_.max_height},
-              {"min_exposure_us", limits_.min_exposure_us}, {"max_exposure_us", limits_.max_exposure_us},
-              {"max_gain_db", limits_.max_gain_db}, {"max_frame_rate_hz", limits_.max_frame_rate_hz},
-              {"bit_depth", limits_.bit_depth}, {"pixel_formats", info_.pixel_formats}}},
+             {{"max_width", limits_.max_width},
+              {"max_height", limits_.max_height},
+              {"min_exposure_us", limits_.min_exposure_us},
+              {"max_exposure_us", limits_.max_exposure_us},
+              {"max_gain_db", limits_.max_gain_db},
+              {"max_frame_rate_hz", limits_.max_frame_rate_hz},
+              {"bit_depth", limits_.bit_depth},
+              {"pixel_formats", info_.pixel_formats}}},
             {"control_latency_frames",
-             {{"exposure", exposure_latency_.latency_frames()}, {"gain", gain_latency_.latency_frames()},
-              {"lens", lens_latency_.latency_frames()}, {"measured_changes", exposure_latency_.samples() +
-                                                                                 gain_latency_.samples() +
-                                                                                 lens_latency_.samples()}}},
-            {"stream", {{"pixel_format", format_.pixel_format}, {"width", format_.width}, {"height", format_.height}}},
+             {{"exposure", exposure_latency_.latency_frames()},
+              {"gain", gain_latency_.latency_frames()},
+              {"lens", lens_latency_.latency_frames()},
+              {"measured_changes",
+               exposure_latency_.samples() + gain_latency_.samples() + lens_latency_.samples()}}},
+            {"stream",
+             {{"pixel_format", format_.pixel_format}, {"width", format_.width}, {"height", format_.height}}},
             {"counters",
-             {{"delivered", counters_.delivered}, {"dropped", counters_.dropped}, {"underruns", counters_.underruns},
-              {"missing_packets", 0}, {"resent_packets", 0}, {"timeouts", counters_.timeouts},
+             {{"delivered", counters_.delivered},
+              {"dropped", counters_.dropped},
+              {"underruns", counters_.underruns},
+              {"missing_packets", 0},
+              {"resent_packets", 0},
+              {"timeouts", counters_.timeouts},
               {"failed_requests", failed_}}},
             {"connected", connected_ && !lost_},
             {"streaming", streaming_.load()}};
   }
   nlohmann::json get() const override {
     const CameraSettings s = settings();
-    return {{"width", s.width}, {"height", s.height}, {"bit_depth", s.bit_depth}, {"exposure_us", s.exposure_us},
-            {"gain_db", s.gain_db}, {"frame_rate_hz", s.frame_rate_hz}, {"trigger", to_string(s.trigger)},
+    return {{"width", s.width},
+            {"height", s.height},
+            {"bit_depth", s.bit_depth},
+            {"exposure_us", s.exposure_us},
+            {"gain_db", s.gain_db},
+            {"frame_rate_hz", s.frame_rate_hz},
+            {"trigger", to_string(s.trigger)},
             {"trigger_source", s.trigger_source}};
   }
   void set(const nlohmann::json& s) override {
@@ -98,19 +118,28 @@ class LibcameraCamera final : public Camera {
         if (v != "free_run") bad("trigger", "libcamera streams free-running only (no trigger input)");
         continue;
       }
-      if (!v.is_number()) bad(k, "unknown setting or not a number (known: width, height, bit_depth, exposure_us, "
-                                 "gain_db, frame_rate_hz, trigger)");
+      if (!v.is_number())
+        bad(k,
+            "unknown setting or not a number (known: width, height, bit_depth, exposure_us, "
+            "gain_db, frame_rate_hz, trigger)");
       if ((k == "width" || k == "height" || k == "bit_depth") &&
           !(v.get<double>() >= 0 && v.get<double>() <= (1 << 20) &&
             std::floor(v.get<double>()) == v.get<double>()))
         bad(k, "expected a whole number of at most 2^20");  // checked before the cast to int
-      if (k == "width") next.width = v.get<int>();
-      else if (k == "height") next.height = v.get<int>();
-      else if (k == "bit_depth") next.bit_depth = v.get<int>();
-      else if (k == "exposure_us") next.exposure_us = v.get<double>();
-      else if (k == "gain_db") next.gain_db = v.get<double>();
-      else if (k == "frame_rate_hz") next.frame_rate_hz = v.get<double>();
-      else bad(k, "unknown setting");
+      if (k == "width")
+        next.width = v.get<int>();
+      else if (k == "height")
+        next.height = v.get<int>();
+      else if (k == "bit_depth")
+        next.bit_depth = v.get<int>();
+      else if (k == "exposure_us")
+        next.exposure_us = v.get<double>();
+      else if (k == "gain_db")
+        next.gain_db = v.get<double>();
+      else if (k == "frame_rate_hz")
+        next.frame_rate_hz = v.get<double>();
+      else
+        bad(k, "unknown setting");
     }
     configure(next);
   }
@@ -121,7 +150,8 @@ class LibcameraCamera final : public Camera {
       session_->close();
       info = session_->open(id_);
     } catch (const std::exception& e) {
-      throw DeviceError(ErrorKind::lost, name(), name() + ": cannot open libcamera camera '" + id_ + "': " + e.what());
+      throw DeviceError(ErrorKind::lost, name(),
+                        name() + ": cannot open libcamera camera '" + id_ + "': " + e.what());
     }
     std::lock_guard lk(m_);
     info_ = info;
@@ -136,7 +166,8 @@ class LibcameraCamera final : public Camera {
       settings_.width = info.max_width;
       settings_.height = info.max_height;
       settings_.bit_depth = info.bit_depth;
-      settings_.exposure_us = std::clamp(settings_.exposure_us, limits_.min_exposure_us, limits_.max_exposure_us);
+      settings_.exposure_us =
+          std::clamp(settings_.exposure_us, limits_.min_exposure_us, limits_.max_exposure_us);
       settings_.frame_rate_hz = 30;
       have_settings_ = true;
     }
@@ -172,17 +203,24 @@ class LibcameraCamera final : public Camera {
   }
   void configure(const CameraSettings& s) override {
     const CameraLimits l = limits();
-    if (s.width < 16 || s.width > l.max_width) bad("width", "outside [16, " + std::to_string(l.max_width) + "]");
-    if (s.height < 16 || s.height > l.max_height) bad("height", "outside [16, " + std::to_string(l.max_height) + "]");
+    if (s.width < 16 || s.width > l.max_width)
+      bad("width", "outside [16, " + std::to_string(l.max_width) + "]");
+    if (s.height < 16 || s.height > l.max_height)
+      bad("height", "outside [16, " + std::to_string(l.max_height) + "]");
     if (!(s.exposure_us >= l.min_exposure_us && s.exposure_us <= l.max_exposure_us))
-      bad("exposure_us", "outside [" + std::to_string(l.min_exposure_us) + ", " + std::to_string(l.max_exposure_us) + "]");
-    if (!(s.gain_db >= 0 && s.gain_db <= l.max_gain_db)) bad("gain_db", "outside [0, " + std::to_string(l.max_gain_db) + "]");
-    if (!(s.frame_rate_hz > 0 && s.frame_rate_hz <= l.max_frame_rate_hz)) bad("frame_rate_hz", "outside (0, max]");
+      bad("exposure_us",
+          "outside [" + std::to_string(l.min_exposure_us) + ", " + std::to_string(l.max_exposure_us) + "]");
+    if (!(s.gain_db >= 0 && s.gain_db <= l.max_gain_db))
+      bad("gain_db", "outside [0, " + std::to_string(l.max_gain_db) + "]");
+    if (!(s.frame_rate_hz > 0 && s.frame_rate_hz <= l.max_frame_rate_hz))
+      bad("frame_rate_hz", "outside (0, max]");
     if (s.exposure_us > 1e6 / s.frame_rate_hz) bad("exposure_us", "longer than the frame period");
     if (s.trigger != TriggerMode::free_run) bad("trigger", "libcamera streams free-running only");
     std::lock_guard lk(m_);
-    if (streaming_ && (s.width != settings_.width || s.height != settings_.height || s.bit_depth != settings_.bit_depth))
-      throw DeviceError(ErrorKind::busy, name(), name() + ": stop the stream to change geometry or bit depth");
+    if (streaming_ &&
+        (s.width != settings_.width || s.height != settings_.height || s.bit_depth != settings_.bit_depth))
+      throw DeviceError(ErrorKind::busy, name(),
+                        name() + ": stop the stream to change geometry or bit depth");
     settings_ = s;  // exposure, gain and rate go out with the next requests
   }
 
@@ -191,7 +229,8 @@ class LibcameraCamera final : public Camera {
     CameraSettings s;
     {
       std::lock_guard lk(m_);
-      if (!connected_ || lost_) throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected");
+      if (!connected_ || lost_)
+        throw DeviceError(ErrorKind::not_connected, name(), name() + " is not connected");
       s = settings_;
     }
     StreamFormat f;
@@ -224,7 +263,8 @@ class LibcameraCamera final : public Camera {
   }
   bool streaming() const override { return streaming_; }
   void software_trigger() override {
-    throw DeviceError(ErrorKind::unsupported, name(), name() + ": libcamera cameras have no software trigger");
+    throw DeviceError(ErrorKind::unsupported, name(),
+                      name() + ": libcamera cameras have no software trigger");
   }
   std::optional<Frame> wait_frame(std::chrono::milliseconds timeout) override {
     std::unique_lock lk(m_);
@@ -263,8 +303,9 @@ class LibcameraCamera final : public Camera {
     gain_latency_.requested(k, *c.analogue_gain);
     std::lock_guard ll(lens_->m);
     if (lens_->present) {
-      const auto ahead = static_cast<std::int64_t>(k + static_cast<std::uint64_t>(lens_latency_.latency_frames())) -
-                         static_cast<std::int64_t>(frames_completed_);
+      const auto ahead =
+          static_cast<std::int64_t>(k + static_cast<std::uint64_t>(lens_latency_.latency_frames())) -
+          static_cast<std::int64_t>(frames_completed_);
       const std::int64_t t = last_sensor_ns_ + ahead * period_ns_;
       c.lens_dioptre = static_cast<float>(lens_->at(t));
       lens_latency_.requested(k, *c.lens_dioptre);
@@ -294,10 +335,12 @@ class LibcameraCamera final : public Camera {
       if (!c) continue;
       std::lock_guard lk(m_);
       const std::uint64_t k = frames_completed_++;
-      if (have_last_sequence_ && c->sequence > last_sequence_ + 1) counters_.dropped += c->sequence - last_sequence_ - 1;
+      if (have_last_sequence_ && c->sequence > last_sequence_ + 1)
+        counters_.dropped += c->sequence - last_sequence_ - 1;
       if (have_last_sequence_ && c->sequence > last_sequence_ && c->sensor_timestamp_ns > last_sensor_ns_) {
         // Frame period from the sensor clock, smoothed: the lens prediction needs it.
-        const std::int64_t dt = (c->sensor_timestamp_ns - last_sensor_ns_) / static_cast<std::int64_t>(c->sequence - last_sequence_);
+        const std::int64_t dt = (c->sensor_timestamp_ns - last_sensor_ns_) /
+                                static_cast<std::int64_t>(c->sequence - last_sequence_);
         period_ns_ = (7 * period_ns_ + dt) / 8;
       }
       have_last_sequence_ = true;
@@ -368,7 +411,8 @@ class LibcameraLens final : public FocusActuator {
     cfg_min_ = cfg.value("min_dioptre", -1.0);
     cfg_max_ = cfg.value("max_dioptre", -1.0);
     if (!(mm_per_dioptre_ > 0))
-      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".mm_per_dioptre: expected > 0", "mm_per_dioptre");
+      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".mm_per_dioptre: expected > 0",
+                        "mm_per_dioptre");
   }
   std::string backend() const override { return "libcamera"; }
   nlohmann::json describe() const override {
@@ -378,8 +422,12 @@ class LibcameraLens final : public FocusActuator {
             {"model", "camera VCM (LensPosition)"},
             {"kind", kind()},
             {"capabilities", {"move_to", "readback_from_metadata", "stop", "park", "per_frame_ramp"}},
-            {"limits", {{"min_mm", l.min_mm}, {"max_mm", l.max_mm}, {"max_speed_mm_s", l.max_speed_mm_s},
-                        {"park_mm", l.park_mm}, {"mm_per_dioptre", mm_per_dioptre_}}},
+            {"limits",
+             {{"min_mm", l.min_mm},
+              {"max_mm", l.max_mm},
+              {"max_speed_mm_s", l.max_speed_mm_s},
+              {"park_mm", l.park_mm},
+              {"mm_per_dioptre", mm_per_dioptre_}}},
             {"counters", {{"moves", lens_->moves}}},
             {"connected", lens_->present && lens_->camera_connected}};
   }
@@ -399,7 +447,8 @@ class LibcameraLens final : public FocusActuator {
     move_to(s["target_mm"], s.value("speed_mm_s", limits().max_speed_mm_s));
   }
   void connect() override {
-    if (!connected()) throw DeviceError(ErrorKind::not_connected, name(), name() + ": connect the camera first");
+    if (!connected())
+      throw DeviceError(ErrorKind::not_connected, name(), name() + ": connect the camera first");
   }
   void disconnect() override {}
   bool connected() const override {
@@ -425,7 +474,8 @@ class LibcameraLens final : public FocusActuator {
       throw DeviceError(ErrorKind::invalid_setting, name(), "speed outside (0, max]", "speed_mm_s");
     std::lock_guard lk(lens_->m);
     if (!lens_->present || !lens_->camera_connected)
-      throw DeviceError(ErrorKind::not_connected, name(), name() + ": the camera is not connected or has no lens");
+      throw DeviceError(ErrorKind::not_connected, name(),
+                        name() + ": the camera is not connected or has no lens");
     const std::int64_t now = monotonic_ns();
     lens_->p0 = lens_->at(now);
     lens_->p1 = target_mm / mm_per_dioptre_;
@@ -444,7 +494,8 @@ class LibcameraLens final : public FocusActuator {
   // The position the last frame's metadata reported (LensPosition), at that frame's timestamp.
   PositionSample position() override {
     std::lock_guard lk(lens_->m);
-    if (!lens_->camera_connected) throw DeviceError(ErrorKind::lost, name(), name() + ": the camera disconnected");
+    if (!lens_->camera_connected)
+      throw DeviceError(ErrorKind::lost, name(), name() + ": the camera disconnected");
     return {lens_->measured * mm_per_dioptre_, lens_->measured_ns, monotonic_ns() < lens_->end_ns()};
   }
   bool moving() override {
@@ -493,7 +544,8 @@ std::unique_ptr<FocusActuator> make_libcamera_lens(const std::string& name, cons
   }
   if (!lens)
     throw DeviceError(ErrorKind::invalid_setting, name,
-                      "devices." + name + ".camera_id: no libcamera camera '" + id + "' in this rig", "camera_id");
+                      "devices." + name + ".camera_id: no libcamera camera '" + id + "' in this rig",
+                      "camera_id");
   return std::make_unique<LibcameraLens>(name, cfg, std::move(lens));
 }
 

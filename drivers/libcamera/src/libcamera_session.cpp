@@ -1,12 +1,11 @@
 // The real CameraSession: libcamera's CameraManager, one stream, requests recycled by the
 // completion handler (which runs on libcamera's thread: it copies the image out and returns the
 // request to the free list, so buffers are never held by the consumer).
+#include <libcamera/libcamera.h>
 #include <sys/mman.h>
 
-#include <libcamera/libcamera.h>
-
-#include <cmath>
 #include <atomic>
+#include <cmath>
 #include <condition_variable>
 #include <deque>
 #include <mutex>
@@ -96,7 +95,8 @@ class LibcameraSession final : public CameraSession {
 
   StreamFormat configure(const std::string& role, int width, int height, int bit_depth) override {
     if (!camera_) throw std::runtime_error("camera not open");
-    config_ = camera_->generateConfiguration({role == "raw" ? lc::StreamRole::Raw : lc::StreamRole::StillCapture});
+    config_ =
+        camera_->generateConfiguration({role == "raw" ? lc::StreamRole::Raw : lc::StreamRole::StillCapture});
     if (!config_ || config_->empty()) throw std::runtime_error("no configuration for role " + role);
     lc::StreamConfiguration& sc = config_->at(0);
     sc.size = lc::Size(static_cast<unsigned>(width), static_cast<unsigned>(height));
@@ -115,8 +115,10 @@ class LibcameraSession final : public CameraSession {
         sc.pixelFormat = f;
       }
     }
-    if (best.empty()) throw std::runtime_error("no raw or mono pixel format of ≤ " + std::to_string(bit_depth) + " bits");
-    if (config_->validate() == lc::CameraConfiguration::Invalid) throw std::runtime_error("configuration invalid");
+    if (best.empty())
+      throw std::runtime_error("no raw or mono pixel format of ≤ " + std::to_string(bit_depth) + " bits");
+    if (config_->validate() == lc::CameraConfiguration::Invalid)
+      throw std::runtime_error("configuration invalid");
     if (camera_->configure(config_.get()) != 0) throw std::runtime_error("camera refused the configuration");
     stream_ = sc.stream();
     format_.width = static_cast<int>(sc.size.width);
@@ -135,7 +137,8 @@ class LibcameraSession final : public CameraSession {
     std::lock_guard lk(m_);
     for (std::size_t i = 0; i < n; ++i) {
       auto req = camera_->createRequest(i);
-      if (!req || req->addBuffer(stream_, bufs[i].get()) != 0) throw std::runtime_error("request setup failed");
+      if (!req || req->addBuffer(stream_, bufs[i].get()) != 0)
+        throw std::runtime_error("request setup failed");
       const auto& plane = bufs[i]->planes()[0];
       void* base = mmap(nullptr, plane.offset + plane.length, PROT_READ, MAP_SHARED, plane.fd.get(), 0);
       if (base == MAP_FAILED) throw std::runtime_error("mmap of a frame buffer failed");

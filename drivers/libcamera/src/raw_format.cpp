@@ -24,17 +24,25 @@ void unpack_raw(const std::uint8_t* data, std::size_t size, const StreamFormat& 
   const int bits = bit_depth_of_format(f.pixel_format);
   if (bits == 0 || f.width <= 0 || f.height <= 0)
     throw std::invalid_argument("unpack_raw: unsupported format '" + f.pixel_format + "'");
-  const bool packed = f.pixel_format.size() > 6 && f.pixel_format.substr(f.pixel_format.size() - 6) == "_CSI2P";
+  const bool packed =
+      f.pixel_format.size() > 6 && f.pixel_format.substr(f.pixel_format.size() - 6) == "_CSI2P";
   std::size_t row_bytes;
-  if (bits == 8) row_bytes = static_cast<std::size_t>(f.width);
-  else if (!packed) row_bytes = static_cast<std::size_t>(f.width) * 2;
-  else if (bits == 10) row_bytes = (static_cast<std::size_t>(f.width) + 3) / 4 * 5;  // whole groups
-  else if (bits == 12) row_bytes = (static_cast<std::size_t>(f.width) + 1) / 2 * 3;
-  else throw std::invalid_argument("unpack_raw: CSI-2 packing of " + std::to_string(bits) + " bits is not supported");
+  if (bits == 8)
+    row_bytes = static_cast<std::size_t>(f.width);
+  else if (!packed)
+    row_bytes = static_cast<std::size_t>(f.width) * 2;
+  else if (bits == 10)
+    row_bytes = (static_cast<std::size_t>(f.width) + 3) / 4 * 5;  // whole groups
+  else if (bits == 12)
+    row_bytes = (static_cast<std::size_t>(f.width) + 1) / 2 * 3;
+  else
+    throw std::invalid_argument("unpack_raw: CSI-2 packing of " + std::to_string(bits) +
+                                " bits is not supported");
   const std::size_t stride = f.stride > 0 ? static_cast<std::size_t>(f.stride) : row_bytes;
   if (stride < row_bytes || size < stride * static_cast<std::size_t>(f.height - 1) + row_bytes)
-    throw std::invalid_argument("unpack_raw: payload of " + std::to_string(size) + " bytes is too short for " +
-                                f.pixel_format + " " + std::to_string(f.width) + "x" + std::to_string(f.height));
+    throw std::invalid_argument("unpack_raw: payload of " + std::to_string(size) +
+                                " bytes is too short for " + f.pixel_format + " " + std::to_string(f.width) +
+                                "x" + std::to_string(f.height));
   out.create(f.height, f.width, CV_16UC1);
   for (int y = 0; y < f.height; ++y) {
     const std::uint8_t* src = data + stride * static_cast<std::size_t>(y);

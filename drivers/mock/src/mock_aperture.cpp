@@ -33,9 +33,13 @@ class MockApertureModulator final : public ApertureModulator {
             {"kind", kind()},
             {"capabilities", {"upload", "select"}},
             {"limits",
-             {{"width", limits_.width}, {"height", limits_.height}, {"slots", limits_.slots},
-              {"fill_factor", limits_.fill_factor}, {"contrast", limits_.contrast},
-              {"max_rate_hz", limits_.max_rate_hz}, {"switch_latency_ms", limits_.switch_latency_ms}}},
+             {{"width", limits_.width},
+              {"height", limits_.height},
+              {"slots", limits_.slots},
+              {"fill_factor", limits_.fill_factor},
+              {"contrast", limits_.contrast},
+              {"max_rate_hz", limits_.max_rate_hz},
+              {"switch_latency_ms", limits_.switch_latency_ms}}},
             {"counters", {{"switches", switches_}, {"uploads", uploads_}, {"slots_used", used}}},
             {"connected", connected_}};
   }
@@ -53,16 +57,26 @@ class MockApertureModulator final : public ApertureModulator {
     }
     if (s.contains("selected")) select(integer_in(name(), s, "selected", 0, limits_.slots - 1));
   }
-  void connect() override { std::lock_guard lk(m_); connected_ = true; }
-  void disconnect() override { std::lock_guard lk(m_); connected_ = false; }
-  bool connected() const override { std::lock_guard lk(m_); return connected_; }
+  void connect() override {
+    std::lock_guard lk(m_);
+    connected_ = true;
+  }
+  void disconnect() override {
+    std::lock_guard lk(m_);
+    connected_ = false;
+  }
+  bool connected() const override {
+    std::lock_guard lk(m_);
+    return connected_;
+  }
   ModulatorLimits limits() const override { return limits_; }
 
   void upload(int slot, const cv::Mat& pattern) override {
     if (slot < 0 || slot >= limits_.slots)
-      throw DeviceError(ErrorKind::invalid_setting, name(),
-                        "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(limits_.slots - 1) + "]",
-                        "slot");
+      throw DeviceError(
+          ErrorKind::invalid_setting, name(),
+          "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(limits_.slots - 1) + "]",
+          "slot");
     if (pattern.empty() || pattern.channels() != 1 || pattern.rows != pattern.cols)
       throw DeviceError(ErrorKind::invalid_setting, name(), "pattern must be a non-empty square grey image",
                         "pattern");
@@ -71,7 +85,8 @@ class MockApertureModulator final : public ApertureModulator {
     double lo, hi;
     cv::minMaxLoc(f, &lo, &hi);
     if (lo < 0 || hi > 1)
-      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern transmittance must lie in [0, 1]", "pattern");
+      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern transmittance must lie in [0, 1]",
+                        "pattern");
     std::lock_guard lk(m_);
     require_connected(name(), connected_);
     slots_[static_cast<std::size_t>(slot)] = f.clone();
@@ -85,8 +100,8 @@ class MockApertureModulator final : public ApertureModulator {
       std::lock_guard lk(m_);
       require_connected(name(), connected_);
       if (slot < 0 || slot >= limits_.slots || slots_[static_cast<std::size_t>(slot)].empty())
-        throw DeviceError(ErrorKind::invalid_setting, name(), "slot " + std::to_string(slot) + " holds no pattern",
-                          "slot");
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          "slot " + std::to_string(slot) + " holds no pattern", "slot");
       earliest = last_switch_ns_ + static_cast<std::int64_t>(1e9 / limits_.max_rate_hz);
     }
     std::int64_t now = monotonic_ns();
@@ -104,7 +119,10 @@ class MockApertureModulator final : public ApertureModulator {
     std::this_thread::sleep_for(std::chrono::nanoseconds(stable - monotonic_ns()));
     return stable;
   }
-  int selected() const override { std::lock_guard lk(m_); return selected_; }
+  int selected() const override {
+    std::lock_guard lk(m_);
+    return selected_;
+  }
   cv::Mat pattern(int slot) const override {
     std::lock_guard lk(m_);
     if (slot < 0 || slot >= limits_.slots) return {};
@@ -132,12 +150,15 @@ class MockApertureModulator final : public ApertureModulator {
   std::uint64_t switches_ = 0, uploads_ = 0;
 };
 
-std::unique_ptr<ApertureModulator> make_aperture_modulator(const std::string& name, const nlohmann::json& cfg) {
+std::unique_ptr<ApertureModulator> make_aperture_modulator(const std::string& name,
+                                                           const nlohmann::json& cfg) {
   return std::make_unique<MockApertureModulator>(name, cfg);
 }
 std::pair<cv::Mat, int> pattern_at(const MockApertureModulator& aperture, std::int64_t t_ns) {
   return aperture.at(t_ns);
 }
-MockApertureModulator* as_mock(ApertureModulator* device) { return dynamic_cast<MockApertureModulator*>(device); }
+MockApertureModulator* as_mock(ApertureModulator* device) {
+  return dynamic_cast<MockApertureModulator*>(device);
+}
 
 }  // namespace psfcam::drivers::mock

@@ -94,16 +94,24 @@ class MockCamera final : public Camera, public ExposurePlanHint {
             {"model", "simulated sensor (rendered by the rig simulator)"},
             {"kind", kind()},
             {"capabilities",
-             {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "strobe", "fault_injection"}},
+             {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "strobe",
+              "fault_injection"}},
             {"limits",
-             {{"max_width", limits_.max_width}, {"max_height", limits_.max_height},
-              {"min_exposure_us", limits_.min_exposure_us}, {"max_exposure_us", limits_.max_exposure_us},
-              {"max_gain_db", limits_.max_gain_db}, {"max_frame_rate_hz", limits_.max_frame_rate_hz},
+             {{"max_width", limits_.max_width},
+              {"max_height", limits_.max_height},
+              {"min_exposure_us", limits_.min_exposure_us},
+              {"max_exposure_us", limits_.max_exposure_us},
+              {"max_gain_db", limits_.max_gain_db},
+              {"max_frame_rate_hz", limits_.max_frame_rate_hz},
               {"bit_depth", limits_.bit_depth}}},
             {"counters",
-             {{"delivered", c.delivered}, {"dropped", c.dropped}, {"underruns", c.underruns},
-              {"missing_packets", c.missing_packets}, {"resent_packets", c.resent_packets},
-              {"timeouts", c.timeouts}, {"triggers_missed", triggers_missed_}}},
+             {{"delivered", c.delivered},
+              {"dropped", c.dropped},
+              {"underruns", c.underruns},
+              {"missing_packets", c.missing_packets},
+              {"resent_packets", c.resent_packets},
+              {"timeouts", c.timeouts},
+              {"triggers_missed", triggers_missed_}}},
             {"renderer", world_ && world_->renderer ? world_->renderer->stats() : nlohmann::json()},
             {"connected", connected_},
             {"streaming", streaming_.load()}};
@@ -113,28 +121,42 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     return settings_json(settings_);
   }
   static nlohmann::json settings_json(const CameraSettings& s) {
-    return {{"width", s.width}, {"height", s.height}, {"bit_depth", s.bit_depth}, {"exposure_us", s.exposure_us},
-            {"gain_db", s.gain_db}, {"frame_rate_hz", s.frame_rate_hz}, {"trigger", to_string(s.trigger)},
+    return {{"width", s.width},
+            {"height", s.height},
+            {"bit_depth", s.bit_depth},
+            {"exposure_us", s.exposure_us},
+            {"gain_db", s.gain_db},
+            {"frame_rate_hz", s.frame_rate_hz},
+            {"trigger", to_string(s.trigger)},
             {"trigger_source", s.trigger_source}};
   }
   void set(const nlohmann::json& s) override {
-    reject_unknown(name(), s, {"width", "height", "exposure_us", "gain_db", "frame_rate_hz", "trigger",
-                               "trigger_source", "inject_fault"});
+    reject_unknown(name(), s,
+                   {"width", "height", "exposure_us", "gain_db", "frame_rate_hz", "trigger", "trigger_source",
+                    "inject_fault"});
     if (s.contains("inject_fault")) {
       if (!s["inject_fault"].is_string())
-        throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected a string", "inject_fault");
+        throw DeviceError(ErrorKind::invalid_setting, name(), "inject_fault: expected a string",
+                          "inject_fault");
       const std::string f = s["inject_fault"];
       set_hung(f == "hang");
       if (f == "hang") return;
       std::lock_guard lk(m_);
-      if (f == "disconnect") connected_ = false;
-      else if (f == "drop_next") drop_ids_.insert(next_id_);
-      else if (f == "duplicate_next") duplicate_ids_.insert(next_id_);
-      else if (f == "miss_next_trigger") miss_triggers_.insert(trigger_count_ + 1);
-      else if (f == "none") connected_ = true;
-      else throw DeviceError(ErrorKind::invalid_setting, name(),
-                             "inject_fault: expected disconnect, drop_next, duplicate_next, miss_next_trigger, hang or none",
-                             "inject_fault");
+      if (f == "disconnect")
+        connected_ = false;
+      else if (f == "drop_next")
+        drop_ids_.insert(next_id_);
+      else if (f == "duplicate_next")
+        duplicate_ids_.insert(next_id_);
+      else if (f == "miss_next_trigger")
+        miss_triggers_.insert(trigger_count_ + 1);
+      else if (f == "none")
+        connected_ = true;
+      else
+        throw DeviceError(
+            ErrorKind::invalid_setting, name(),
+            "inject_fault: expected disconnect, drop_next, duplicate_next, miss_next_trigger, hang or none",
+            "inject_fault");
       cv_.notify_all();
       return;
     }
@@ -142,20 +164,22 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     if (s.contains("width")) next.width = integer_in(name(), s, "width", 16, limits_.max_width);
     if (s.contains("height")) next.height = integer_in(name(), s, "height", 16, limits_.max_height);
     if (s.contains("exposure_us"))
-      next.exposure_us = number_in(name(), s, "exposure_us", limits_.min_exposure_us, limits_.max_exposure_us);
+      next.exposure_us =
+          number_in(name(), s, "exposure_us", limits_.min_exposure_us, limits_.max_exposure_us);
     if (s.contains("gain_db")) next.gain_db = number_in(name(), s, "gain_db", 0, limits_.max_gain_db);
     if (s.contains("frame_rate_hz"))
       next.frame_rate_hz = number_in(name(), s, "frame_rate_hz", 0.1, limits_.max_frame_rate_hz);
     if (s.contains("trigger")) {
       const auto m = s["trigger"].is_string() ? trigger_mode_from_string(s["trigger"]) : std::nullopt;
       if (!m)
-        throw DeviceError(ErrorKind::invalid_setting, name(), "trigger: expected free_run, software or external",
-                          "trigger");
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          "trigger: expected free_run, software or external", "trigger");
       next.trigger = *m;
     }
     if (s.contains("trigger_source")) {
       if (!s["trigger_source"].is_string())
-        throw DeviceError(ErrorKind::invalid_setting, name(), "trigger_source: expected a string", "trigger_source");
+        throw DeviceError(ErrorKind::invalid_setting, name(), "trigger_source: expected a string",
+                          "trigger_source");
       next.trigger_source = s["trigger_source"];
     }
     configure(next);
@@ -189,7 +213,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     auto bad = [&](const std::string& field, const std::string& msg) {
       throw DeviceError(ErrorKind::invalid_setting, name(), field + ": " + msg, field);
     };
-    if (s.width < 16 || s.width > limits_.max_width) bad("width", "outside [16, " + std::to_string(limits_.max_width) + "]");
+    if (s.width < 16 || s.width > limits_.max_width)
+      bad("width", "outside [16, " + std::to_string(limits_.max_width) + "]");
     if (s.height < 16 || s.height > limits_.max_height)
       bad("height", "outside [16, " + std::to_string(limits_.max_height) + "]");
     if (!(s.frame_rate_hz > 0 && s.frame_rate_hz <= limits_.max_frame_rate_hz))
@@ -304,7 +329,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       next += period_ns;
       // Exposure and readout happen in real time; render once the exposure window is over.
       const std::int64_t ready_at = t0 + exposure_ns + static_cast<std::int64_t>(readout_ms_ * 1e6);
-      if (const std::int64_t t = monotonic_ns(); ready_at > t) std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - t));
+      if (const std::int64_t t = monotonic_ns(); ready_at > t)
+        std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - t));
       std::uint64_t id;
       bool drop, disconnect, stall, duplicate;
       {
@@ -326,7 +352,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
         frame_cv_.notify_all();
         continue;
       }
-      if (stall) std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(stall_ms_ * 1e3)));
+      if (stall)
+        std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(stall_ms_ * 1e3)));
       sim::OpticalState os;
       os.exposure_us = s.exposure_us;
       os.gain_db = s.gain_db;
@@ -339,7 +366,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
         os.focus_start_mm = true_position_at(*world_->focus, t0);
         os.focus_end_mm = true_position_at(*world_->focus, t0 + exposure_ns);
       }
-      if (world_ && world_->aperture) std::tie(os.aperture, os.aperture_slot) = pattern_at(*world_->aperture, t0);
+      if (world_ && world_->aperture)
+        std::tie(os.aperture, os.aperture_slot) = pattern_at(*world_->aperture, t0);
       if (world_ && world_->diffuser) os.diffuser_in = diffuser_in_at(*world_->diffuser, t0);
       if (drop) {
         std::lock_guard lk(m_);
@@ -350,8 +378,9 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       f.image = world_ && world_->renderer ? world_->renderer->render(os)
                                            : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
       f.frame_id = id;
-      f.sensor_timestamp_ns = t0 + clock_offset_ns_ +
-                              static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
+      f.sensor_timestamp_ns =
+          t0 + clock_offset_ns_ +
+          static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
       // The frame reaches the host when a real camera's would: at the end of its exposure and
       // readout, plus an injected stall. The time the simulation spends rendering the picture is
       // not the camera's, so a loaded machine does not make the simulated camera deliver late.
@@ -399,7 +428,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
   struct {
     std::set<std::uint64_t> drop, duplicate, miss;
   } profile_faults_;
-  double software_latency_us_ = 150, software_jitter_us_ = 20, external_latency_us_ = 15, external_jitter_us_ = 1;
+  double software_latency_us_ = 150, software_jitter_us_ = 20, external_latency_us_ = 15,
+         external_jitter_us_ = 1;
   std::int64_t clock_offset_ns_ = 0, clock_epoch_ns_ = 0;
   double clock_drift_ = 0;
   std::mt19937 rng_{17};
@@ -409,7 +439,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
 
 }  // namespace
 
-std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg, std::shared_ptr<World> world) {
+std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
+                                    std::shared_ptr<World> world) {
   return std::make_unique<MockCamera>(name, cfg, std::move(world));
 }
 

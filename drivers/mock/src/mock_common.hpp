@@ -1,8 +1,7 @@
 #pragma once
 // Small helpers shared by the mock devices: settings validation against a JSON config.
-#include <nlohmann/json.hpp>
-
 #include <cmath>
+#include <nlohmann/json.hpp>
 #include <string>
 
 #include "psfcam/drivers/device.hpp"
@@ -12,8 +11,7 @@ namespace psfcam::drivers::mock {
 inline double number_in(const std::string& device, const nlohmann::json& j, const std::string& key, double lo,
                         double hi) {
   const auto& v = j.at(key);
-  if (!v.is_number())
-    throw DeviceError(ErrorKind::invalid_setting, device, key + ": expected a number", key);
+  if (!v.is_number()) throw DeviceError(ErrorKind::invalid_setting, device, key + ": expected a number", key);
   const double x = v.get<double>();
   if (!(x >= lo && x <= hi))
     throw DeviceError(ErrorKind::invalid_setting, device,

@@ -19,7 +19,8 @@ class MockDiffuser final : public Diffuser {
     // Vendors rate Gaussian diffusers by FWHM; the device reports θ as the standard deviation.
     if (cfg.contains("fwhm_deg")) {
       if (info_.profile != "gaussian")
-        throw DeviceError(ErrorKind::invalid_setting, name, "fwhm_deg is only defined for a gaussian diffuser", "fwhm_deg");
+        throw DeviceError(ErrorKind::invalid_setting, name,
+                          "fwhm_deg is only defined for a gaussian diffuser", "fwhm_deg");
       info_.angle_deg = cfg.value("fwhm_deg", 0.0) / optics::kGaussianFwhmPerStd;
     }
   }
@@ -30,7 +31,8 @@ class MockDiffuser final : public Diffuser {
             {"model", info_.motorised ? "simulated motorised diffuser" : "simulated hand-placed diffuser"},
             {"kind", kind()},
             {"capabilities", info_.motorised ? nlohmann::json{"insert", "remove"} : nlohmann::json{"manual"}},
-            {"limits", {{"settle_ms", info_.settle_ms}, {"profile", info_.profile}, {"angle_deg", info_.angle_deg}}},
+            {"limits",
+             {{"settle_ms", info_.settle_ms}, {"profile", info_.profile}, {"angle_deg", info_.angle_deg}}},
             {"counters", {{"moves", moves_}}},
             {"connected", connected_}};
   }
@@ -43,18 +45,30 @@ class MockDiffuser final : public Diffuser {
     if (s.contains("inserted")) {
       if (!s["inserted"].is_boolean())
         throw DeviceError(ErrorKind::invalid_setting, name(), "inserted: expected true or false", "inserted");
-      if (info_.motorised) set_inserted(s["inserted"].get<bool>());
-      else confirm_manual(s["inserted"].get<bool>());
+      if (info_.motorised)
+        set_inserted(s["inserted"].get<bool>());
+      else
+        confirm_manual(s["inserted"].get<bool>());
     }
   }
-  void connect() override { std::lock_guard lk(m_); connected_ = true; }
-  void disconnect() override { std::lock_guard lk(m_); connected_ = false; }
-  bool connected() const override { std::lock_guard lk(m_); return connected_; }
+  void connect() override {
+    std::lock_guard lk(m_);
+    connected_ = true;
+  }
+  void disconnect() override {
+    std::lock_guard lk(m_);
+    connected_ = false;
+  }
+  bool connected() const override {
+    std::lock_guard lk(m_);
+    return connected_;
+  }
   DiffuserInfo info() const override { return info_; }
 
   void set_inserted(bool inserted) override {
     if (!info_.motorised)
-      throw DeviceError(ErrorKind::unsupported, name(), "this diffuser is moved by hand (no motor in the rig profile)");
+      throw DeviceError(ErrorKind::unsupported, name(),
+                        "this diffuser is moved by hand (no motor in the rig profile)");
     std::lock_guard lk(m_);
     require_connected(name(), connected_);
     if (inserted == target_) return;

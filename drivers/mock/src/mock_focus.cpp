@@ -1,9 +1,9 @@
 // Mock focus actuator: trapezoidal kinematics (max speed, max acceleration), command latency,
 // travel limits and Gaussian readback noise. Fault: faults.lag_ms (or set {"lag_ms": x}) makes every
 // move start that much later than the latency its limits promise (a sluggish stage).
-#include <deque>
 #include <chrono>
 #include <cmath>
+#include <deque>
 #include <mutex>
 #include <random>
 #include <thread>
@@ -31,15 +31,22 @@ struct Move {
     double s;
     if (d < v * v / a) {  // triangular profile
       const double th = std::sqrt(d / a);
-      if (t < th) s = 0.5 * a * t * t;
-      else if (t < 2 * th) s = d - 0.5 * a * (2 * th - t) * (2 * th - t);
-      else s = d;
+      if (t < th)
+        s = 0.5 * a * t * t;
+      else if (t < 2 * th)
+        s = d - 0.5 * a * (2 * th - t) * (2 * th - t);
+      else
+        s = d;
     } else {
       const double ta = v / a, tc = (d - v * v / a) / v;
-      if (t < ta) s = 0.5 * a * t * t;
-      else if (t < ta + tc) s = 0.5 * v * ta + v * (t - ta);
-      else if (t < 2 * ta + tc) s = d - 0.5 * a * (2 * ta + tc - t) * (2 * ta + tc - t);
-      else s = d;
+      if (t < ta)
+        s = 0.5 * a * t * t;
+      else if (t < ta + tc)
+        s = 0.5 * v * ta + v * (t - ta);
+      else if (t < 2 * ta + tc)
+        s = d - 0.5 * a * (2 * ta + tc - t) * (2 * ta + tc - t);
+      else
+        s = d;
     }
     return p0 + dir * s;
   }
@@ -69,9 +76,13 @@ class MockFocusActuator final : public FocusActuator {
             {"kind", kind()},
             {"capabilities", {"move_to", "readback", "stop", "park"}},
             {"limits",
-             {{"min_mm", limits_.min_mm}, {"max_mm", limits_.max_mm}, {"max_speed_mm_s", limits_.max_speed_mm_s},
-              {"max_accel_mm_s2", limits_.max_accel_mm_s2}, {"latency_ms", limits_.latency_ms},
-              {"position_noise_mm", limits_.position_noise_mm}, {"park_mm", limits_.park_mm}}},
+             {{"min_mm", limits_.min_mm},
+              {"max_mm", limits_.max_mm},
+              {"max_speed_mm_s", limits_.max_speed_mm_s},
+              {"max_accel_mm_s2", limits_.max_accel_mm_s2},
+              {"latency_ms", limits_.latency_ms},
+              {"position_noise_mm", limits_.position_noise_mm},
+              {"park_mm", limits_.park_mm}}},
             {"counters", {{"moves", moves_}, {"readbacks", readbacks_}}},
             {"connected", connected_}};
   }
@@ -92,9 +103,11 @@ class MockFocusActuator final : public FocusActuator {
       connected_ = !disconnect;
       return;
     }
-    const double speed = s.contains("speed_mm_s") ? number_in(name(), s, "speed_mm_s", 1e-6, limits_.max_speed_mm_s)
-                                                  : limits_.max_speed_mm_s;
-    if (s.contains("target_mm")) move_to(number_in(name(), s, "target_mm", limits_.min_mm, limits_.max_mm), speed);
+    const double speed = s.contains("speed_mm_s")
+                             ? number_in(name(), s, "speed_mm_s", 1e-6, limits_.max_speed_mm_s)
+                             : limits_.max_speed_mm_s;
+    if (s.contains("target_mm"))
+      move_to(number_in(name(), s, "target_mm", limits_.min_mm, limits_.max_mm), speed);
   }
   void connect() override {
     std::lock_guard lk(m_);
@@ -147,8 +160,8 @@ class MockFocusActuator final : public FocusActuator {
       const std::int64_t now = monotonic_ns();
       if (now >= end) return;
       if (now >= deadline)
-        throw DeviceError(ErrorKind::timeout, name(), "move did not finish within " +
-                                                          std::to_string(timeout.count()) + " ms");
+        throw DeviceError(ErrorKind::timeout, name(),
+                          "move did not finish within " + std::to_string(timeout.count()) + " ms");
       std::this_thread::sleep_for(std::chrono::nanoseconds(std::min<std::int64_t>(end - now, 2'000'000)));
     }
   }

@@ -41,7 +41,8 @@ class MockTriggerIo final : public TriggerIo {
   MockTriggerIo(const std::string& name, const nlohmann::json& cfg, std::shared_ptr<World> world)
       : TriggerIo(name), world_(std::move(world)) {
     for (const auto& l : cfg.value("lines", nlohmann::json::array())) {
-      lines_.push_back({l.value("name", std::string("line")), l.value("output", true), l.value("active_low", false)});
+      lines_.push_back(
+          {l.value("name", std::string("line")), l.value("output", true), l.value("active_low", false)});
     }
     loopback_latency_us_ = cfg.value("loopback_latency_us", 35.0);
     loopback_jitter_us_ = cfg.value("loopback_jitter_us", 3.0);
@@ -69,21 +70,32 @@ class MockTriggerIo final : public TriggerIo {
   nlohmann::json describe() const override {
     std::lock_guard lk(m_);
     nlohmann::json lines = nlohmann::json::array();
-    for (const auto& l : lines_) lines.push_back({{"name", l.name}, {"output", l.output}, {"active_low", l.active_low}});
-    return {{"backend", "mock"},
-            {"model", "simulated trigger lines (wired to the mock camera, other outputs looped back)"},
-            {"kind", kind()},
-            {"capabilities", {"pulse", "level", "edge_timestamps", "position_pulses"}},
-            {"limits", {{"lines", lines}, {"loopback_latency_us", loopback_latency_us_}}},
-            {"wiring", {{"camera_trigger", wiring_.camera_trigger}, {"camera_strobe", wiring_.camera_strobe}}},
-            {"counters", {{"pulses", pulses_}, {"edges", edges_}}},
-            {"connected", connected_}};
+    for (const auto& l : lines_)
+      lines.push_back({{"name", l.name}, {"output", l.output}, {"active_low", l.active_low}});
+    return {
+        {"backend", "mock"},
+        {"model", "simulated trigger lines (wired to the mock camera, other outputs looped back)"},
+        {"kind", kind()},
+        {"capabilities", {"pulse", "level", "edge_timestamps", "position_pulses"}},
+        {"limits", {{"lines", lines}, {"loopback_latency_us", loopback_latency_us_}}},
+        {"wiring", {{"camera_trigger", wiring_.camera_trigger}, {"camera_strobe", wiring_.camera_strobe}}},
+        {"counters", {{"pulses", pulses_}, {"edges", edges_}}},
+        {"connected", connected_}};
   }
   nlohmann::json get() const override { return nlohmann::json::object(); }
   void set(const nlohmann::json& s) override { reject_unknown(name(), s, {}); }
-  void connect() override { std::lock_guard lk(m_); connected_ = true; }
-  void disconnect() override { std::lock_guard lk(m_); connected_ = false; }
-  bool connected() const override { std::lock_guard lk(m_); return connected_; }
+  void connect() override {
+    std::lock_guard lk(m_);
+    connected_ = true;
+  }
+  void disconnect() override {
+    std::lock_guard lk(m_);
+    connected_ = false;
+  }
+  bool connected() const override {
+    std::lock_guard lk(m_);
+    return connected_;
+  }
   std::vector<TriggerLine> lines() const override { return lines_; }
 
   std::int64_t pulse(const std::string& line, std::chrono::microseconds width) override {
@@ -121,7 +133,8 @@ class MockTriggerIo final : public TriggerIo {
           return e;
         }
       }
-      if (cv_.wait_until(lk, std::min(deadline, std::chrono::steady_clock::now() + std::chrono::microseconds(200))) ==
+      if (cv_.wait_until(
+              lk, std::min(deadline, std::chrono::steady_clock::now() + std::chrono::microseconds(200))) ==
               std::cv_status::timeout &&
           std::chrono::steady_clock::now() >= deadline)
         return std::nullopt;
@@ -163,7 +176,8 @@ class MockTriggerIo final : public TriggerIo {
                             "line " + line + " is an " + (l.output ? "output" : "input"), "line");
         return l;
       }
-    throw DeviceError(ErrorKind::invalid_setting, name(), "no line named " + line + " in the rig profile", "line");
+    throw DeviceError(ErrorKind::invalid_setting, name(), "no line named " + line + " in the rig profile",
+                      "line");
   }
 
   mutable std::mutex m_;
@@ -185,7 +199,8 @@ void MockTriggerIo::arm_position_pulses(const std::string& line, const std::vect
                                         std::chrono::microseconds width) {
   find(line, true);
   if (!world_->focus)
-    throw DeviceError(ErrorKind::unsupported, name(), "position pulses need the mock focus actuator's encoder");
+    throw DeviceError(ErrorKind::unsupported, name(),
+                      "position pulses need the mock focus actuator's encoder");
   disarm_pulses();
   {
     std::lock_guard lk(m_);
@@ -197,20 +212,22 @@ void MockTriggerIo::arm_position_pulses(const std::string& line, const std::vect
   // scheduled late (a loaded machine) still sees the crossings it missed, in its first interval.
   const std::int64_t t0 = monotonic_ns();
   const double p0 = true_position_at(*world_->focus, t0);
-  watcher_ = std::thread([this, line, positions, width, t0, p0] { watch_positions(line, positions, width, t0, p0); });
+  watcher_ = std::thread(
+      [this, line, positions, width, t0, p0] { watch_positions(line, positions, width, t0, p0); });
 }
 
 // Samples the actuator every poll_us and emits a pulse at each planned position it crosses, timed
 // by interpolating between the two samples around the crossing (an encoder compare unit).
-void MockTriggerIo::watch_positions(std::string line, std::vector<double> positions, std::chrono::microseconds,
-                                    std::int64_t t_prev, double p_prev) {
+void MockTriggerIo::watch_positions(std::string line, std::vector<double> positions,
+                                    std::chrono::microseconds, std::int64_t t_prev, double p_prev) {
   const double dir = positions.size() > 1 && positions.back() < positions.front() ? -1.0 : 1.0;
   std::size_t next = 0;
   while (armed_ && next < positions.size()) {
     std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(wiring_.poll_us)));
     const std::int64_t t = monotonic_ns();
     const double p = true_position_at(*world_->focus, t);
-    while (next < positions.size() && (p - positions[next]) * dir >= 0 && (p_prev - positions[next]) * dir < 0) {
+    while (next < positions.size() && (p - positions[next]) * dir >= 0 &&
+           (p_prev - positions[next]) * dir < 0) {
       const double w = (positions[next] - p_prev) / (p - p_prev);
       const auto crossing = t_prev + static_cast<std::int64_t>(w * static_cast<double>(t - t_prev));
       const std::int64_t edge = crossing + static_cast<std::int64_t>(wiring_.position_latency_us * 1e3);

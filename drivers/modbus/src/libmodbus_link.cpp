@@ -9,8 +9,8 @@ namespace psfcam::drivers::modbus {
 namespace {
 
 [[noreturn]] void bad(const std::string& device, const std::string& field, const std::string& expected) {
-  throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + "." + field + ": expected " + expected,
-                    field);
+  throw DeviceError(ErrorKind::invalid_setting, device,
+                    "devices." + device + "." + field + ": expected " + expected, field);
 }
 
 class LibmodbusLink final : public ModbusLink {
@@ -19,12 +19,13 @@ class LibmodbusLink final : public ModbusLink {
     transport_ = cfg.value("transport", std::string("tcp"));
     if (transport_ == "tcp") {
       host_ = cfg.value("host", std::string("127.0.0.1"));
-      if (cfg.contains("port") && (!cfg["port"].is_number_integer() || cfg["port"].get<int>() < 1 ||
-                                   cfg["port"].get<int>() > 65535))
+      if (cfg.contains("port") &&
+          (!cfg["port"].is_number_integer() || cfg["port"].get<int>() < 1 || cfg["port"].get<int>() > 65535))
         bad(device, "port", "a TCP port 1..65535");
       port_ = cfg.value("port", 502);
     } else if (transport_ == "rtu") {
-      if (!cfg.contains("device") || !cfg["device"].is_string()) bad(device, "device", "a serial device path");
+      if (!cfg.contains("device") || !cfg["device"].is_string())
+        bad(device, "device", "a serial device path");
       serial_ = cfg["device"];
       baud_ = cfg.value("baud", 115200);
       const std::string parity = cfg.value("parity", std::string("N"));
@@ -77,7 +78,8 @@ class LibmodbusLink final : public ModbusLink {
     if (rc != (count == 1 ? 1 : count)) fail("writing", address, count);
   }
   std::string describe_endpoint() const override {
-    if (transport_ == "tcp") return "modbus-tcp://" + host_ + ":" + std::to_string(port_) + " unit " + std::to_string(unit_id_);
+    if (transport_ == "tcp")
+      return "modbus-tcp://" + host_ + ":" + std::to_string(port_) + " unit " + std::to_string(unit_id_);
     return "modbus-rtu://" + serial_ + "@" + std::to_string(baud_) + " unit " + std::to_string(unit_id_);
   }
 
@@ -98,8 +100,9 @@ class LibmodbusLink final : public ModbusLink {
       modbus_flush(ctx_);
       late_answer_possible_ = true;
     }
-    throw LinkError(err, std::string(what) + " " + std::to_string(count) + " register(s) at " + std::to_string(address) +
-                             " on " + describe_endpoint() + ": " + modbus_strerror(err));
+    throw LinkError(err, std::string(what) + " " + std::to_string(count) + " register(s) at " +
+                             std::to_string(address) + " on " + describe_endpoint() + ": " +
+                             modbus_strerror(err));
   }
 
   modbus_t* ctx_ = nullptr;
@@ -117,7 +120,8 @@ std::unique_ptr<ModbusLink> make_libmodbus_link(const std::string& device, const
 
 ErrorKind classify_link_error(int errnum) {
   switch (errnum) {
-    case ETIMEDOUT: return ErrorKind::timeout;
+    case ETIMEDOUT:
+      return ErrorKind::timeout;
     case ECONNRESET:
     case ECONNREFUSED:
     case ECONNABORTED:
@@ -128,9 +132,12 @@ ErrorKind classify_link_error(int errnum) {
     case ENETUNREACH:
     case ENOENT:
     case ENODEV:
-    case EIO: return ErrorKind::lost;
-    case EMBXSBUSY: return ErrorKind::busy;
-    default: return ErrorKind::io;  // Modbus exceptions, CRC and framing errors
+    case EIO:
+      return ErrorKind::lost;
+    case EMBXSBUSY:
+      return ErrorKind::busy;
+    default:
+      return ErrorKind::io;  // Modbus exceptions, CRC and framing errors
   }
 }
 

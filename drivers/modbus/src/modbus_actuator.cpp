@@ -6,6 +6,8 @@
 // Safety: a link that fails is closed, opened once more and sent the stop command before the
 // error is reported; connect() always sends stop first, so the actuator is never left moving
 // by a lost link or a restarted daemon.
+#include "psfcam/drivers/modbus/modbus_actuator.hpp"
+
 #include <modbus.h>
 
 #include <algorithm>
@@ -13,30 +15,37 @@
 #include <mutex>
 #include <thread>
 
-#include "psfcam/drivers/modbus/modbus_actuator.hpp"
-
 namespace psfcam::drivers::modbus {
 namespace {
 
 const char* exception_name(int code) {
   switch (code) {
-    case MODBUS_EXCEPTION_ILLEGAL_FUNCTION: return "illegal function";
-    case MODBUS_EXCEPTION_ILLEGAL_DATA_ADDRESS: return "illegal data address";
-    case MODBUS_EXCEPTION_ILLEGAL_DATA_VALUE: return "illegal data value";
-    case MODBUS_EXCEPTION_SLAVE_OR_SERVER_FAILURE: return "server device failure";
-    case MODBUS_EXCEPTION_ACKNOWLEDGE: return "acknowledge";
-    case MODBUS_EXCEPTION_SLAVE_OR_SERVER_BUSY: return "server device busy";
-    case MODBUS_EXCEPTION_GATEWAY_PATH: return "gateway path unavailable";
-    case MODBUS_EXCEPTION_GATEWAY_TARGET: return "gateway target failed to respond";
-    default: return "unknown exception";
+    case MODBUS_EXCEPTION_ILLEGAL_FUNCTION:
+      return "illegal function";
+    case MODBUS_EXCEPTION_ILLEGAL_DATA_ADDRESS:
+      return "illegal data address";
+    case MODBUS_EXCEPTION_ILLEGAL_DATA_VALUE:
+      return "illegal data value";
+    case MODBUS_EXCEPTION_SLAVE_OR_SERVER_FAILURE:
+      return "server device failure";
+    case MODBUS_EXCEPTION_ACKNOWLEDGE:
+      return "acknowledge";
+    case MODBUS_EXCEPTION_SLAVE_OR_SERVER_BUSY:
+      return "server device busy";
+    case MODBUS_EXCEPTION_GATEWAY_PATH:
+      return "gateway path unavailable";
+    case MODBUS_EXCEPTION_GATEWAY_TARGET:
+      return "gateway target failed to respond";
+    default:
+      return "unknown exception";
   }
 }
 
 double number_or(const std::string& device, const nlohmann::json& cfg, const char* key, double fallback) {
   if (!cfg.contains(key)) return fallback;
   if (!cfg[key].is_number())
-    throw DeviceError(ErrorKind::invalid_setting, device, std::string("devices.") + device + "." + key +
-                                                              ": expected a number", key);
+    throw DeviceError(ErrorKind::invalid_setting, device,
+                      std::string("devices.") + device + "." + key + ": expected a number", key);
   return cfg[key].get<double>();
 }
 
@@ -53,10 +62,11 @@ class ModbusFocusActuator final : public FocusActuator {
     limits_.position_noise_mm = 1.0 / map_.position_counts_per_mm;  // one count
     limits_.park_mm = number_or(name, cfg, "park_mm", limits_.min_mm);
     if (!(limits_.max_mm > limits_.min_mm))
-      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".max_mm: expected > min_mm", "max_mm");
+      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".max_mm: expected > min_mm",
+                        "max_mm");
     if (!(limits_.park_mm >= limits_.min_mm && limits_.park_mm <= limits_.max_mm))
-      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".park_mm: expected inside the travel",
-                        "park_mm");
+      throw DeviceError(ErrorKind::invalid_setting, name,
+                        "devices." + name + ".park_mm: expected inside the travel", "park_mm");
     poll_ms_ = static_cast<int>(number_or(name, cfg, "poll_ms", 5));
     lost_after_timeouts_ = static_cast<int>(number_or(name, cfg, "lost_after_timeouts", 3));
     in_position_mm_ = number_or(name, cfg, "in_position_mm", 2.0 / map_.position_counts_per_mm);
@@ -80,12 +90,20 @@ class ModbusFocusActuator final : public FocusActuator {
             {"endpoint", link_->describe_endpoint()},
             {"capabilities", {"move_to", "readback", "stop", "park", "constant_velocity", "fault_code"}},
             {"limits",
-             {{"min_mm", limits_.min_mm}, {"max_mm", limits_.max_mm}, {"max_speed_mm_s", limits_.max_speed_mm_s},
-              {"max_accel_mm_s2", limits_.max_accel_mm_s2}, {"latency_ms", limits_.latency_ms},
-              {"position_noise_mm", limits_.position_noise_mm}, {"park_mm", limits_.park_mm}}},
+             {{"min_mm", limits_.min_mm},
+              {"max_mm", limits_.max_mm},
+              {"max_speed_mm_s", limits_.max_speed_mm_s},
+              {"max_accel_mm_s2", limits_.max_accel_mm_s2},
+              {"latency_ms", limits_.latency_ms},
+              {"position_noise_mm", limits_.position_noise_mm},
+              {"park_mm", limits_.park_mm}}},
             {"counters",
-             {{"moves", moves_}, {"readbacks", readbacks_}, {"timeouts", timeouts_}, {"exceptions", exceptions_},
-              {"reconnects", reconnects_}, {"stops_on_loss", stops_on_loss_}}},
+             {{"moves", moves_},
+              {"readbacks", readbacks_},
+              {"timeouts", timeouts_},
+              {"exceptions", exceptions_},
+              {"reconnects", reconnects_},
+              {"stops_on_loss", stops_on_loss_}}},
             {"last_fault_code", last_fault_code_},
             {"connected", connected_},
             {"last_error", last_error_}};
@@ -101,7 +119,8 @@ class ModbusFocusActuator final : public FocusActuator {
       throw DeviceError(ErrorKind::invalid_setting, name(), "settings: expected an object", "settings");
     for (const auto& [k, v] : s.items()) {
       if (k != "target_mm" && k != "speed_mm_s")
-        throw DeviceError(ErrorKind::invalid_setting, name(), k + ": unknown setting (known: target_mm, speed_mm_s)", k);
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          k + ": unknown setting (known: target_mm, speed_mm_s)", k);
       if (!v.is_number()) throw DeviceError(ErrorKind::invalid_setting, name(), k + ": expected a number", k);
     }
     const double speed = s.value("speed_mm_s", limits_.max_speed_mm_s);
@@ -119,7 +138,8 @@ class ModbusFocusActuator final : public FocusActuator {
       connected_ = false;
       last_error_ = e.what();
       // Refused or unreachable: still lost. An open link that does not answer: a timeout.
-      const ErrorKind kind = classify_link_error(e.errnum) == ErrorKind::timeout ? ErrorKind::timeout : ErrorKind::lost;
+      const ErrorKind kind =
+          classify_link_error(e.errnum) == ErrorKind::timeout ? ErrorKind::timeout : ErrorKind::lost;
       throw DeviceError(kind, name(), name() + ": " + e.what());
     }
     if (ever_connected_) ++reconnects_;
@@ -152,7 +172,8 @@ class ModbusFocusActuator final : public FocusActuator {
     check_move(target_mm, speed_mm_s);
     std::lock_guard lk(m_);
     io([&] {
-      if (map_.acceleration.present()) write_value(map_.acceleration, limits_.max_accel_mm_s2 * map_.accel_counts_per_mm_s2);
+      if (map_.acceleration.present())
+        write_value(map_.acceleration, limits_.max_accel_mm_s2 * map_.accel_counts_per_mm_s2);
       if (map_.velocity.present()) write_value(map_.velocity, speed_mm_s * map_.velocity_counts_per_mm_s);
       write_value(map_.target_position, target_mm * map_.position_counts_per_mm);
       write_value(map_.command, map_.start_command);
@@ -195,7 +216,8 @@ class ModbusFocusActuator final : public FocusActuator {
     std::lock_guard lk(m_);
     bool m = false;
     io([&] {
-      const double pos = map_.status.present() ? 0.0 : read_value(map_.actual_position) / map_.position_counts_per_mm;
+      const double pos =
+          map_.status.present() ? 0.0 : read_value(map_.actual_position) / map_.position_counts_per_mm;
       m = moving_locked(pos);
     });
     return m;
@@ -236,8 +258,9 @@ class ModbusFocusActuator final : public FocusActuator {
     const auto status = static_cast<std::uint16_t>(read_value(map_.status));
     if (status & (1u << map_.fault_bit)) {
       last_fault_code_ = map_.fault_code.present() ? static_cast<int>(read_value(map_.fault_code)) : -1;
-      throw DeviceError(ErrorKind::io, name(),
-                        name() + ": controller reports a fault (fault code " + std::to_string(last_fault_code_) + ")");
+      throw DeviceError(
+          ErrorKind::io, name(),
+          name() + ": controller reports a fault (fault code " + std::to_string(last_fault_code_) + ")");
     }
     const bool moving = (status & (1u << map_.moving_bit)) != 0;
     if (moving) {
@@ -314,7 +337,8 @@ class ModbusFocusActuator final : public FocusActuator {
   bool connected_ = false, ever_connected_ = false, start_pending_ = false;
   std::int64_t start_ns_ = 0;
   double start_grace_ms_ = 20;
-  std::uint64_t moves_ = 0, readbacks_ = 0, timeouts_ = 0, exceptions_ = 0, reconnects_ = 0, stops_on_loss_ = 0;
+  std::uint64_t moves_ = 0, readbacks_ = 0, timeouts_ = 0, exceptions_ = 0, reconnects_ = 0,
+                stops_on_loss_ = 0;
 };
 
 }  // namespace
@@ -329,7 +353,8 @@ std::unique_ptr<FocusActuator> make_modbus_focus_actuator(const std::string& nam
   return a;
 }
 
-std::unique_ptr<FocusActuator> make_modbus_focus_actuator(const std::string& name, const nlohmann::json& cfg) {
+std::unique_ptr<FocusActuator> make_modbus_focus_actuator(const std::string& name,
+                                                          const nlohmann::json& cfg) {
   return make_modbus_focus_actuator(name, cfg, make_libmodbus_link(name, cfg));
 }
 

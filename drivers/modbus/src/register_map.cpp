@@ -10,8 +10,8 @@ namespace psfcam::drivers::modbus {
 namespace {
 
 [[noreturn]] void bad(const std::string& device, const std::string& field, const std::string& expected) {
-  throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + "." + field + ": expected " + expected,
-                    field);
+  throw DeviceError(ErrorKind::invalid_setting, device,
+                    "devices." + device + "." + field + ": expected " + expected, field);
 }
 
 RegisterType type_from(const std::string& device, const std::string& field, const nlohmann::json& v) {
@@ -35,20 +35,23 @@ void parse_spec(const std::string& device, const nlohmann::json& regs, const cha
     spec.address = -1;
     return;
   }
-  if (!r.is_object() || !r.contains("address") || !r["address"].is_number_integer() || r["address"].get<int>() < 0 ||
-      r["address"].get<int>() > 65535)
+  if (!r.is_object() || !r.contains("address") || !r["address"].is_number_integer() ||
+      r["address"].get<int>() < 0 || r["address"].get<int>() > 65535)
     bad(device, field, "{\"address\": 0..65535, \"type\": ..., \"table\": \"holding\"|\"input\"}");
   spec.address = r["address"].get<int>();
   if (r.contains("type")) spec.type = type_from(device, field + ".type", r["type"]);
   if (r.contains("table")) {
-    if (r["table"] == "holding") spec.table = RegisterTable::holding;
-    else if (r["table"] == "input") spec.table = RegisterTable::input;
-    else bad(device, field + ".table", "\"holding\" or \"input\"");
+    if (r["table"] == "holding")
+      spec.table = RegisterTable::holding;
+    else if (r["table"] == "input")
+      spec.table = RegisterTable::input;
+    else
+      bad(device, field + ".table", "\"holding\" or \"input\"");
   }
 }
 
-double positive(const std::string& device, const nlohmann::json& j, const char* key, const std::string& prefix,
-                double fallback) {
+double positive(const std::string& device, const nlohmann::json& j, const char* key,
+                const std::string& prefix, double fallback) {
   if (!j.contains(key)) return fallback;
   if (!j[key].is_number() || !(j[key].get<double>() > 0)) bad(device, prefix + key, "a positive number");
   return j[key].get<double>();
@@ -61,8 +64,8 @@ RegisterMap parse_register_map(const std::string& device, const nlohmann::json& 
   const auto regs = cfg.value("registers", nlohmann::json::object());
   if (!regs.is_object()) bad(device, "registers", "an object");
   for (const auto& [k, v] : regs.items()) {
-    static const char* known[] = {"target_position", "velocity", "acceleration", "command",
-                                  "status", "actual_position", "fault_code"};
+    static const char* known[] = {"target_position", "velocity",        "acceleration", "command",
+                                  "status",          "actual_position", "fault_code"};
     bool ok = false;
     for (const char* n : known) ok = ok || k == n;
     if (!ok)
@@ -79,7 +82,8 @@ RegisterMap parse_register_map(const std::string& device, const nlohmann::json& 
   parse_spec(device, regs, "fault_code", m.fault_code, false);
   for (const RegisterSpec* w : {&m.target_position, &m.velocity, &m.acceleration, &m.command})
     if (w->present() && w->table == RegisterTable::input)
-      bad(device, "registers", "written registers (target_position, velocity, acceleration, command) in the holding table");
+      bad(device, "registers",
+          "written registers (target_position, velocity, acceleration, command) in the holding table");
 
   const auto cmds = cfg.value("commands", nlohmann::json::object());
   auto cmd = [&](const char* key, std::uint16_t& out) {
@@ -103,27 +107,37 @@ RegisterMap parse_register_map(const std::string& device, const nlohmann::json& 
   bit("fault", m.fault_bit);
 
   if (cfg.contains("word_order")) {
-    if (cfg["word_order"] == "high_first") m.word_order = WordOrder::high_first;
-    else if (cfg["word_order"] == "low_first") m.word_order = WordOrder::low_first;
-    else bad(device, "word_order", "\"high_first\" or \"low_first\"");
+    if (cfg["word_order"] == "high_first")
+      m.word_order = WordOrder::high_first;
+    else if (cfg["word_order"] == "low_first")
+      m.word_order = WordOrder::low_first;
+    else
+      bad(device, "word_order", "\"high_first\" or \"low_first\"");
   }
   const auto scale = cfg.value("scale", nlohmann::json::object());
-  m.position_counts_per_mm = positive(device, scale, "position_counts_per_mm", "scale.", m.position_counts_per_mm);
-  m.velocity_counts_per_mm_s = positive(device, scale, "velocity_counts_per_mm_s", "scale.", m.velocity_counts_per_mm_s);
-  m.accel_counts_per_mm_s2 = positive(device, scale, "accel_counts_per_mm_s2", "scale.", m.accel_counts_per_mm_s2);
+  m.position_counts_per_mm =
+      positive(device, scale, "position_counts_per_mm", "scale.", m.position_counts_per_mm);
+  m.velocity_counts_per_mm_s =
+      positive(device, scale, "velocity_counts_per_mm_s", "scale.", m.velocity_counts_per_mm_s);
+  m.accel_counts_per_mm_s2 =
+      positive(device, scale, "accel_counts_per_mm_s2", "scale.", m.accel_counts_per_mm_s2);
   return m;
 }
 
 std::vector<std::uint16_t> encode_register(double value, const RegisterSpec& spec, WordOrder order) {
   std::uint32_t raw = 0;
   switch (spec.type) {
-    case RegisterType::u16: return {static_cast<std::uint16_t>(std::clamp(std::lround(value), 0L, 65535L))};
+    case RegisterType::u16:
+      return {static_cast<std::uint16_t>(std::clamp(std::lround(value), 0L, 65535L))};
     case RegisterType::i16:
-      return {static_cast<std::uint16_t>(static_cast<std::int16_t>(std::clamp(std::lround(value), -32768L, 32767L)))};
-    case RegisterType::u32: raw = static_cast<std::uint32_t>(std::clamp<long long>(std::llround(value), 0, 0xFFFFFFFFLL)); break;
+      return {static_cast<std::uint16_t>(
+          static_cast<std::int16_t>(std::clamp(std::lround(value), -32768L, 32767L)))};
+    case RegisterType::u32:
+      raw = static_cast<std::uint32_t>(std::clamp<long long>(std::llround(value), 0, 0xFFFFFFFFLL));
+      break;
     case RegisterType::i32:
-      raw = static_cast<std::uint32_t>(static_cast<std::int32_t>(
-          std::clamp<long long>(std::llround(value), INT32_MIN, INT32_MAX)));
+      raw = static_cast<std::uint32_t>(
+          static_cast<std::int32_t>(std::clamp<long long>(std::llround(value), INT32_MIN, INT32_MAX)));
       break;
     case RegisterType::f32: {
       const float f = static_cast<float>(value);
@@ -138,9 +152,12 @@ std::vector<std::uint16_t> encode_register(double value, const RegisterSpec& spe
 
 double decode_register(const std::uint16_t* words, const RegisterSpec& spec, WordOrder order) {
   switch (spec.type) {
-    case RegisterType::u16: return words[0];
-    case RegisterType::i16: return static_cast<std::int16_t>(words[0]);
-    default: break;
+    case RegisterType::u16:
+      return words[0];
+    case RegisterType::i16:
+      return static_cast<std::int16_t>(words[0]);
+    default:
+      break;
   }
   const std::uint32_t hi = order == WordOrder::high_first ? words[0] : words[1];
   const std::uint32_t lo = order == WordOrder::high_first ? words[1] : words[0];

@@ -18,11 +18,16 @@ ErrorKind kind_of(int rc) {
   switch (rc) {
     case LIBUSB_ERROR_NO_DEVICE:
     case LIBUSB_ERROR_NOT_FOUND:
-    case LIBUSB_ERROR_PIPE: return ErrorKind::lost;
-    case LIBUSB_ERROR_TIMEOUT: return ErrorKind::timeout;
-    case LIBUSB_ERROR_BUSY: return ErrorKind::busy;
-    case LIBUSB_ERROR_ACCESS: return ErrorKind::not_connected;
-    default: return ErrorKind::io;
+    case LIBUSB_ERROR_PIPE:
+      return ErrorKind::lost;
+    case LIBUSB_ERROR_TIMEOUT:
+      return ErrorKind::timeout;
+    case LIBUSB_ERROR_BUSY:
+      return ErrorKind::busy;
+    case LIBUSB_ERROR_ACCESS:
+      return ErrorKind::not_connected;
+    default:
+      return ErrorKind::io;
   }
 }
 
@@ -34,10 +39,12 @@ class LibusbTransport final : public UsbTransport {
       return;
     }
     if (libusb_has_capability(LIBUSB_CAP_HAS_HOTPLUG)) {
-      libusb_hotplug_register_callback(
-          ctx_, static_cast<libusb_hotplug_event>(LIBUSB_HOTPLUG_EVENT_DEVICE_ARRIVED | LIBUSB_HOTPLUG_EVENT_DEVICE_LEFT),
-          LIBUSB_HOTPLUG_NO_FLAGS, id_.vendor_id, id_.product_id, LIBUSB_HOTPLUG_MATCH_ANY, &LibusbTransport::on_hotplug,
-          this, &hotplug_handle_);
+      libusb_hotplug_register_callback(ctx_,
+                                       static_cast<libusb_hotplug_event>(LIBUSB_HOTPLUG_EVENT_DEVICE_ARRIVED |
+                                                                         LIBUSB_HOTPLUG_EVENT_DEVICE_LEFT),
+                                       LIBUSB_HOTPLUG_NO_FLAGS, id_.vendor_id, id_.product_id,
+                                       LIBUSB_HOTPLUG_MATCH_ANY, &LibusbTransport::on_hotplug, this,
+                                       &hotplug_handle_);
       running_ = true;
       events_ = std::thread([this] {
         while (running_) {
@@ -60,12 +67,15 @@ class LibusbTransport final : public UsbTransport {
     if (!ctx_) throw TransportError(ErrorKind::unsupported, "libusb could not be initialised");
     libusb_device** list = nullptr;
     const ssize_t n = libusb_get_device_list(ctx_, &list);
-    if (n < 0) throw TransportError(ErrorKind::io, std::string("listing USB devices: ") + libusb_strerror(static_cast<int>(n)));
+    if (n < 0)
+      throw TransportError(ErrorKind::io,
+                           std::string("listing USB devices: ") + libusb_strerror(static_cast<int>(n)));
     libusb_device_handle* found = nullptr;
     int last_rc = LIBUSB_ERROR_NOT_FOUND;
     for (ssize_t i = 0; i < n && !found; ++i) {
       libusb_device_descriptor d{};
-      if (libusb_get_device_descriptor(list[i], &d) != 0 || d.idVendor != id_.vendor_id || d.idProduct != id_.product_id)
+      if (libusb_get_device_descriptor(list[i], &d) != 0 || d.idVendor != id_.vendor_id ||
+          d.idProduct != id_.product_id)
         continue;
       libusb_device_handle* h = nullptr;
       last_rc = libusb_open(list[i], &h);
@@ -84,9 +94,10 @@ class LibusbTransport final : public UsbTransport {
     }
     libusb_free_device_list(list, 1);
     if (!found)
-      throw TransportError(kind_of(last_rc) == ErrorKind::not_connected ? ErrorKind::not_connected : ErrorKind::lost,
-                           "no board " + id_.key() + " (" + libusb_strerror(last_rc) +
-                               (last_rc == LIBUSB_ERROR_ACCESS ? "; check the udev rule and group psfcam" : "") + ")");
+      throw TransportError(
+          kind_of(last_rc) == ErrorKind::not_connected ? ErrorKind::not_connected : ErrorKind::lost,
+          "no board " + id_.key() + " (" + libusb_strerror(last_rc) +
+              (last_rc == LIBUSB_ERROR_ACCESS ? "; check the udev rule and group psfcam" : "") + ")");
     libusb_set_auto_detach_kernel_driver(found, 1);
     const int rc = libusb_claim_interface(found, kInterface);
     if (rc != 0) {
@@ -109,8 +120,9 @@ class LibusbTransport final : public UsbTransport {
   }
   void write(const std::vector<std::uint8_t>& bytes, std::chrono::milliseconds timeout) override {
     int done = 0;
-    const int rc = libusb_bulk_transfer(require(), kOutEndpoint, const_cast<unsigned char*>(bytes.data()),
-                                        static_cast<int>(bytes.size()), &done, static_cast<unsigned>(timeout.count()));
+    const int rc =
+        libusb_bulk_transfer(require(), kOutEndpoint, const_cast<unsigned char*>(bytes.data()),
+                             static_cast<int>(bytes.size()), &done, static_cast<unsigned>(timeout.count()));
     if (rc != 0) throw TransportError(kind_of(rc), std::string("bulk OUT: ") + libusb_strerror(rc));
     if (done != static_cast<int>(bytes.size())) throw TransportError(ErrorKind::io, "bulk OUT: short write");
   }

@@ -1,11 +1,11 @@
 // The rig controller's link state machine: request/reply with sequence numbers, events queued,
 // timeouts counted, loss detected (transport error, hot-plug removal, N timeouts in a row).
+#include "psfcam/drivers/usb/rig_controller.hpp"
+
 #include <algorithm>
 #include <cstdio>
 #include <cstdlib>
 #include <map>
-
-#include "psfcam/drivers/usb/rig_controller.hpp"
 
 namespace psfcam::drivers::usb {
 
@@ -21,8 +21,10 @@ UsbIdentity parse_usb_identity(const std::string& device, const nlohmann::json& 
     if (!cfg.contains(key)) return;
     const auto& v = cfg[key];
     long value = -1;
-    if (v.is_number_integer()) value = v.get<long>();
-    else if (v.is_string()) value = std::strtol(v.get<std::string>().c_str(), nullptr, 0);
+    if (v.is_number_integer())
+      value = v.get<long>();
+    else if (v.is_string())
+      value = std::strtol(v.get<std::string>().c_str(), nullptr, 0);
     if (value < 0 || value > 0xFFFF)
       throw DeviceError(ErrorKind::invalid_setting, device,
                         "devices." + device + "." + key + ": expected a 16-bit id (\"0x1209\" or 4617)", key);
@@ -32,7 +34,8 @@ UsbIdentity parse_usb_identity(const std::string& device, const nlohmann::json& 
   hex16("product_id", id.product_id);
   if (cfg.contains("serial")) {
     if (!cfg["serial"].is_string())
-      throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + ".serial: expected a string", "serial");
+      throw DeviceError(ErrorKind::invalid_setting, device,
+                        "devices." + device + ".serial: expected a string", "serial");
     id.serial = cfg["serial"];
   }
   return id;
@@ -62,9 +65,12 @@ RigController::State RigController::state() const {
 
 const char* RigController::to_string(State s) {
   switch (s) {
-    case State::disconnected: return "disconnected";
-    case State::ready: return "ready";
-    case State::lost: return "lost";
+    case State::disconnected:
+      return "disconnected";
+    case State::ready:
+      return "ready";
+    case State::lost:
+      return "lost";
   }
   return "unknown";
 }
@@ -91,7 +97,8 @@ void RigController::connect(const std::string& device) {
     transport_->open();
   } catch (const TransportError& e) {
     state_ = State::lost;
-    throw DeviceError(ErrorKind::lost, device, device + ": USB rig controller " + transport_->describe() + ": " + e.what());
+    throw DeviceError(ErrorKind::lost, device,
+                      device + ": USB rig controller " + transport_->describe() + ": " + e.what());
   }
   decoder_.clear();
   edges_.clear();
@@ -103,8 +110,8 @@ void RigController::connect(const std::string& device) {
     hello_ = parse_hello(r);
     if (hello_.protocol != kProtocolVersion)
       throw DeviceError(ErrorKind::unsupported, device,
-                        device + ": the board speaks protocol " + std::to_string(hello_.protocol) + ", psfcam speaks " +
-                            std::to_string(kProtocolVersion) + " (update the firmware)");
+                        device + ": the board speaks protocol " + std::to_string(hello_.protocol) +
+                            ", psfcam speaks " + std::to_string(kProtocolVersion) + " (update the firmware)");
     sync_clock_locked(device);
     transact_locked(device, Command::coil_stop, {});  // start idle and safe
   } catch (const std::out_of_range& e) {
@@ -134,8 +141,9 @@ void RigController::disconnect() {
 
 void RigController::require_ready(const std::string& device) const {
   if (state_ == State::lost)
-    throw DeviceError(ErrorKind::lost, device, device + ": USB rig controller " + transport_->describe() +
-                                                   " is gone (unplugged or not answering); reconnect");
+    throw DeviceError(ErrorKind::lost, device,
+                      device + ": USB rig controller " + transport_->describe() +
+                          " is gone (unplugged or not answering); reconnect");
   if (state_ != State::ready)
     throw DeviceError(ErrorKind::not_connected, device, device + ": USB rig controller is not connected");
 }
@@ -143,14 +151,16 @@ void RigController::require_ready(const std::string& device) const {
 void RigController::fail_lost(const std::string& device, const std::string& why) {
   state_ = State::lost;
   transport_->close();
-  throw DeviceError(ErrorKind::lost, device, device + ": USB rig controller " + transport_->describe() + " lost: " + why);
+  throw DeviceError(ErrorKind::lost, device,
+                    device + ": USB rig controller " + transport_->describe() + " lost: " + why);
 }
 
 std::optional<Message> RigController::read_message(std::chrono::milliseconds timeout) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
     if (auto m = decoder_.next()) return m;
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     std::uint8_t buf[512];
     const std::size_t n = transport_->read(buf, sizeof buf, left);
@@ -173,7 +183,8 @@ std::vector<std::uint8_t> RigController::transact_locked(const std::string& devi
     transport_->write(encode_frame({static_cast<std::uint8_t>(cmd), seq, payload}), timeout_);
     const auto deadline = std::chrono::steady_clock::now() + timeout_;
     for (;;) {
-      const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+      const auto left =
+          std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
       auto m = left.count() > 0 ? read_message(left) : std::nullopt;
       if (!m) {
         ++counters_.timeouts;
@@ -203,13 +214,16 @@ std::vector<std::uint8_t> RigController::transact_locked(const std::string& devi
         continue;
       }
       consecutive_timeouts_ = 0;
-      if (m->payload.empty()) throw DeviceError(ErrorKind::io, device, device + ": empty reply from the rig controller");
+      if (m->payload.empty())
+        throw DeviceError(ErrorKind::io, device, device + ": empty reply from the rig controller");
       const auto status = static_cast<Status>(m->payload[0]);
       if (status != Status::ok) {
-        const ErrorKind kind = status == Status::bad_request || status == Status::out_of_range ? ErrorKind::invalid_setting
-                               : status == Status::busy                                         ? ErrorKind::busy
-                                                                                                : ErrorKind::io;
-        throw DeviceError(kind, device, device + ": rig controller refused the command: " + usb::to_string(status));
+        const ErrorKind kind = status == Status::bad_request || status == Status::out_of_range
+                                   ? ErrorKind::invalid_setting
+                               : status == Status::busy ? ErrorKind::busy
+                                                        : ErrorKind::io;
+        throw DeviceError(kind, device,
+                          device + ": rig controller refused the command: " + usb::to_string(status));
       }
       return {m->payload.begin() + 1, m->payload.end()};
     }
@@ -242,7 +256,8 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
       edges_.erase(it);
       return e;
     }
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     try {
       // Short slices so requests from the other devices on this board are not held up.
@@ -278,8 +293,8 @@ std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, 
   const int timeout_ms = cfg.value("timeout_ms", 100);
   const int lost_after = cfg.value("lost_after_timeouts", 3);
   if (timeout_ms < 1 || timeout_ms > 10000)
-    throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + ".timeout_ms: expected 1..10000",
-                      "timeout_ms");
+    throw DeviceError(ErrorKind::invalid_setting, device,
+                      "devices." + device + ".timeout_ms: expected 1..10000", "timeout_ms");
   auto rig = std::make_shared<RigController>(make_libusb_transport(id), std::chrono::milliseconds(timeout_ms),
                                              std::max(1, lost_after));
   registry[id.key()] = rig;

@@ -1,18 +1,24 @@
 // The USB rig-controller wire protocol: framing, CRC and payload encoding.
-#include <algorithm>
-
 #include "psfcam/drivers/usb/rig_protocol.hpp"
+
+#include <algorithm>
 
 namespace psfcam::drivers::usb {
 
 const char* to_string(Status s) {
   switch (s) {
-    case Status::ok: return "ok";
-    case Status::bad_request: return "bad request";
-    case Status::out_of_range: return "out of range";
-    case Status::busy: return "busy";
-    case Status::fault: return "fault";
-    case Status::unknown_command: return "unknown command";
+    case Status::ok:
+      return "ok";
+    case Status::bad_request:
+      return "bad request";
+    case Status::out_of_range:
+      return "out of range";
+    case Status::busy:
+      return "busy";
+    case Status::fault:
+      return "fault";
+    case Status::unknown_command:
+      return "unknown command";
   }
   return "unknown status";
 }
@@ -28,7 +34,8 @@ std::uint16_t crc16(const std::uint8_t* data, std::size_t n) {
 }
 
 std::vector<std::uint8_t> encode_frame(const Message& m) {
-  if (m.payload.size() > kMaxPayload) throw std::length_error("payload longer than " + std::to_string(kMaxPayload));
+  if (m.payload.size() > kMaxPayload)
+    throw std::length_error("payload longer than " + std::to_string(kMaxPayload));
   // Sized once and written by index (GCC 12 at -O3 misreads initializer-list inserts as overflows).
   const std::size_t body = kHeaderBytes + m.payload.size();
   std::vector<std::uint8_t> f(body + kCrcBytes);
@@ -71,7 +78,8 @@ std::optional<Message> FrameDecoder::next() {
     Message m;
     m.type = buf_[1];
     m.seq = static_cast<std::uint16_t>(buf_[2] | (buf_[3] << 8));
-    m.payload.assign(buf_.begin() + kHeaderBytes, buf_.begin() + static_cast<std::ptrdiff_t>(kHeaderBytes + n));
+    m.payload.assign(buf_.begin() + kHeaderBytes,
+                     buf_.begin() + static_cast<std::ptrdiff_t>(kHeaderBytes + n));
     buf_.erase(buf_.begin(), buf_.begin() + static_cast<std::ptrdiff_t>(total));
     return m;
   }
@@ -173,9 +181,12 @@ EdgeEvent parse_edge(PayloadReader& r) {
   e.board_time_us = r.u64();
   return e;
 }
-void write_edge(PayloadWriter& w, const EdgeEvent& e) { w.u8(e.line).u8(e.rising ? 1 : 0).u64(e.board_time_us); }
+void write_edge(PayloadWriter& w, const EdgeEvent& e) {
+  w.u8(e.line).u8(e.rising ? 1 : 0).u64(e.board_time_us);
+}
 
-void BoardClock::add_sample(std::int64_t host_sent_ns, std::int64_t host_received_ns, std::uint64_t board_us) {
+void BoardClock::add_sample(std::int64_t host_sent_ns, std::int64_t host_received_ns,
+                            std::uint64_t board_us) {
   const std::int64_t rtt = host_received_ns - host_sent_ns;
   const bool stale = host_received_ns - sample_at_ns_ > max_age_ns;
   if (valid_ && rtt > best_rtt_ns_ && !stale) return;

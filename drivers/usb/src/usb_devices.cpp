@@ -1,12 +1,11 @@
 // The three psfcam devices a USB rig controller provides, each a thin client of the shared
 // RigController: voice-coil focus, LCoS pattern index, trigger lines.
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <atomic>
+#include <cmath>
 #include <map>
 #include <mutex>
-#include <cmath>
+#include <opencv2/imgproc.hpp>
 #include <thread>
 
 #include "psfcam/drivers/usb/rig_controller.hpp"
@@ -17,20 +16,22 @@ namespace {
 double number_or(const std::string& device, const nlohmann::json& cfg, const char* key, double fallback) {
   if (!cfg.contains(key)) return fallback;
   if (!cfg[key].is_number())
-    throw DeviceError(ErrorKind::invalid_setting, device, "devices." + device + "." + key + ": expected a number", key);
+    throw DeviceError(ErrorKind::invalid_setting, device,
+                      "devices." + device + "." + key + ": expected a number", key);
   return cfg[key].get<double>();
 }
 
 nlohmann::json link_json(const RigController& rig) {
   const RigCounters c = rig.counters();
-  return {{"requests", c.requests}, {"timeouts", c.timeouts}, {"stale_replies", c.stale_replies},
-          {"crc_errors", c.crc_errors}, {"events", c.events}, {"reconnects", c.reconnects}, {"unplugs", c.unplugs}};
+  return {{"requests", c.requests},     {"timeouts", c.timeouts}, {"stale_replies", c.stale_replies},
+          {"crc_errors", c.crc_errors}, {"events", c.events},     {"reconnects", c.reconnects},
+          {"unplugs", c.unplugs}};
 }
 
 std::string board_model(const RigController& rig) {
   const auto& h = rig.hello();
-  return "psfcam USB rig controller (firmware " + std::to_string(h.fw_major) + "." + std::to_string(h.fw_minor) +
-         ", protocol " + std::to_string(h.protocol) + ")";
+  return "psfcam USB rig controller (firmware " + std::to_string(h.fw_major) + "." +
+         std::to_string(h.fw_minor) + ", protocol " + std::to_string(h.protocol) + ")";
 }
 
 // ---- voice coil ----
@@ -56,19 +57,28 @@ class UsbFocusActuator final : public FocusActuator {
             {"endpoint", rig_->endpoint()},
             {"capabilities", {"move_to", "readback", "stop", "park", "board_timestamps"}},
             {"limits",
-             {{"min_mm", l.min_mm}, {"max_mm", l.max_mm}, {"max_speed_mm_s", l.max_speed_mm_s},
-              {"max_accel_mm_s2", l.max_accel_mm_s2}, {"latency_ms", l.latency_ms},
-              {"position_noise_mm", l.position_noise_mm}, {"park_mm", l.park_mm}}},
-            {"counters", {{"moves", moves_.load()}, {"readbacks", readbacks_.load()}, {"link", link_json(*rig_)}}},
+             {{"min_mm", l.min_mm},
+              {"max_mm", l.max_mm},
+              {"max_speed_mm_s", l.max_speed_mm_s},
+              {"max_accel_mm_s2", l.max_accel_mm_s2},
+              {"latency_ms", l.latency_ms},
+              {"position_noise_mm", l.position_noise_mm},
+              {"park_mm", l.park_mm}}},
+            {"counters",
+             {{"moves", moves_.load()}, {"readbacks", readbacks_.load()}, {"link", link_json(*rig_)}}},
             {"link_state", RigController::to_string(rig_->state())},
             {"connected", connected()}};
   }
-  nlohmann::json get() const override { return {{"target_mm", target_mm_.load()}, {"speed_mm_s", speed_mm_s_.load()}}; }
+  nlohmann::json get() const override {
+    return {{"target_mm", target_mm_.load()}, {"speed_mm_s", speed_mm_s_.load()}};
+  }
   void set(const nlohmann::json& s) override {
-    if (!s.is_object()) throw DeviceError(ErrorKind::invalid_setting, name(), "settings: expected an object", "settings");
+    if (!s.is_object())
+      throw DeviceError(ErrorKind::invalid_setting, name(), "settings: expected an object", "settings");
     for (const auto& [k, v] : s.items())
       if ((k != "target_mm" && k != "speed_mm_s") || !v.is_number())
-        throw DeviceError(ErrorKind::invalid_setting, name(), k + ": unknown or not a number (known: target_mm, speed_mm_s)", k);
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          k + ": unknown or not a number (known: target_mm, speed_mm_s)", k);
     if (s.contains("target_mm")) move_to(s["target_mm"], s.value("speed_mm_s", limits().max_speed_mm_s));
   }
   void connect() override { rig_->connect(name()); }
@@ -101,8 +111,8 @@ class UsbFocusActuator final : public FocusActuator {
     const ActuatorLimits l = limits();
     if (!(target_mm >= l.min_mm - 1e-9 && target_mm <= l.max_mm + 1e-9))
       throw DeviceError(ErrorKind::invalid_setting, name(),
-                        "target " + std::to_string(target_mm) + " mm is outside the travel [" + std::to_string(l.min_mm) +
-                            ", " + std::to_string(l.max_mm) + "] mm",
+                        "target " + std::to_string(target_mm) + " mm is outside the travel [" +
+                            std::to_string(l.min_mm) + ", " + std::to_string(l.max_mm) + "] mm",
                         "target_mm");
     if (!(speed_mm_s > 0 && speed_mm_s <= l.max_speed_mm_s * (1 + 1e-9)))
       throw DeviceError(ErrorKind::invalid_setting, name(),
@@ -137,7 +147,8 @@ class UsbFocusActuator final : public FocusActuator {
   void park() override {
     const ActuatorLimits l = limits();
     move_to(l.park_mm, l.max_speed_mm_s);
-    wait_idle(std::chrono::milliseconds(static_cast<int>(1000 + 2000 * (l.max_mm - l.min_mm) / l.max_speed_mm_s)));
+    wait_idle(
+        std::chrono::milliseconds(static_cast<int>(1000 + 2000 * (l.max_mm - l.min_mm) / l.max_speed_mm_s)));
   }
 
  private:
@@ -146,7 +157,8 @@ class UsbFocusActuator final : public FocusActuator {
     PayloadReader r(reply);
     try {
       const CoilStatus s = parse_coil_status(r);
-      if (s.fault) throw DeviceError(ErrorKind::io, name(), name() + ": the voice-coil driver reports a fault");
+      if (s.fault)
+        throw DeviceError(ErrorKind::io, name(), name() + ": the voice-coil driver reports a fault");
       return s;
     } catch (const std::out_of_range& e) {
       throw DeviceError(ErrorKind::io, name(), name() + ": malformed coil status: " + e.what());
@@ -176,8 +188,13 @@ class UsbApertureModulator final : public ApertureModulator {
             {"endpoint", rig_->endpoint()},
             {"capabilities", {"upload", "select", "pattern_readback"}},
             {"limits",
-             {{"width", l.width}, {"height", l.height}, {"slots", l.slots}, {"fill_factor", l.fill_factor},
-              {"contrast", l.contrast}, {"max_rate_hz", l.max_rate_hz}, {"switch_latency_ms", l.switch_latency_ms}}},
+             {{"width", l.width},
+              {"height", l.height},
+              {"slots", l.slots},
+              {"fill_factor", l.fill_factor},
+              {"contrast", l.contrast},
+              {"max_rate_hz", l.max_rate_hz},
+              {"switch_latency_ms", l.switch_latency_ms}}},
             {"counters", {{"uploads", uploads_}, {"selects", selects_}, {"link", link_json(*rig_)}}},
             {"selected", selected_},
             {"connected", rig_->state() == RigController::State::ready}};
@@ -189,7 +206,8 @@ class UsbApertureModulator final : public ApertureModulator {
   void set(const nlohmann::json& s) override {
     if (!s.is_object() || (s.size() == 1 && !s.contains("selected")) || s.size() > 1 ||
         (s.contains("selected") && !s["selected"].is_number_integer()))
-      throw DeviceError(ErrorKind::invalid_setting, name(), "settings: only {\"selected\": slot} is settable", "selected");
+      throw DeviceError(ErrorKind::invalid_setting, name(), "settings: only {\"selected\": slot} is settable",
+                        "selected");
     if (s.contains("selected")) select(s["selected"]);
   }
   void connect() override { rig_->connect(name()); }
@@ -215,22 +233,31 @@ class UsbApertureModulator final : public ApertureModulator {
     const ModulatorLimits l = limits();
     check_slot(slot, l);
     if (pattern.empty() || pattern.type() != CV_32FC1)
-      throw DeviceError(ErrorKind::invalid_setting, name(), "pattern: expected a CV_32FC1 transmittance image", "pattern");
+      throw DeviceError(ErrorKind::invalid_setting, name(),
+                        "pattern: expected a CV_32FC1 transmittance image", "pattern");
     cv::Mat resized, grey;
     const bool enlarging = l.width >= pattern.cols && l.height >= pattern.rows;
-    cv::resize(pattern, resized, cv::Size(l.width, l.height), 0, 0, enlarging ? cv::INTER_NEAREST : cv::INTER_AREA);
+    cv::resize(pattern, resized, cv::Size(l.width, l.height), 0, 0,
+               enlarging ? cv::INTER_NEAREST : cv::INTER_AREA);
     resized.convertTo(grey, CV_8UC1, 255.0);
     const std::size_t total = grey.total();
     constexpr std::size_t chunk = 512;
     for (std::size_t off = 0; off < total; off += chunk) {
       const std::size_t n = std::min(chunk, total - off);
       rig_->transact(name(), Command::pattern_write,
-                     PayloadWriter().u16(static_cast<std::uint16_t>(slot)).u32(static_cast<std::uint32_t>(off))
-                         .bytes(grey.data + off, n).take());
+                     PayloadWriter()
+                         .u16(static_cast<std::uint16_t>(slot))
+                         .u32(static_cast<std::uint32_t>(off))
+                         .bytes(grey.data + off, n)
+                         .take());
     }
     rig_->transact(name(), Command::pattern_commit,
-                   PayloadWriter().u16(static_cast<std::uint16_t>(slot)).u16(static_cast<std::uint16_t>(l.width))
-                       .u16(static_cast<std::uint16_t>(l.height)).u16(crc16(grey.data, total)).take());
+                   PayloadWriter()
+                       .u16(static_cast<std::uint16_t>(slot))
+                       .u16(static_cast<std::uint16_t>(l.width))
+                       .u16(static_cast<std::uint16_t>(l.height))
+                       .u16(crc16(grey.data, total))
+                       .take());
     std::lock_guard lk(m_);
     patterns_[slot] = pattern.clone();
     ++uploads_;
@@ -269,8 +296,9 @@ class UsbApertureModulator final : public ApertureModulator {
  private:
   void check_slot(int slot, const ModulatorLimits& l) const {
     if (slot < 0 || slot >= l.slots)
-      throw DeviceError(ErrorKind::invalid_setting, name(),
-                        "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(l.slots - 1) + "]", "slot");
+      throw DeviceError(
+          ErrorKind::invalid_setting, name(),
+          "slot " + std::to_string(slot) + " is outside [0, " + std::to_string(l.slots - 1) + "]", "slot");
   }
   const nlohmann::json cfg_;
   std::shared_ptr<RigController> rig_;
@@ -288,12 +316,14 @@ class UsbTriggerIo final : public TriggerIo {
       : TriggerIo(name), rig_(std::move(rig)) {
     const auto lines = cfg.value("lines", nlohmann::json::array());
     if (!lines.is_array() || lines.empty())
-      throw DeviceError(ErrorKind::invalid_setting, name, "devices." + name + ".lines: expected a list of lines", "lines");
+      throw DeviceError(ErrorKind::invalid_setting, name,
+                        "devices." + name + ".lines: expected a list of lines", "lines");
     for (const auto& l : lines) {
       if (!l.is_object() || !l.contains("name") || !l["name"].is_string() || !l.contains("index") ||
           !l["index"].is_number_integer() || l["index"].get<int>() < 0 || l["index"].get<int>() > 255)
         throw DeviceError(ErrorKind::invalid_setting, name,
-                          "devices." + name + ".lines: expected {\"name\", \"index\" 0..255, \"output\"}", "lines");
+                          "devices." + name + ".lines: expected {\"name\", \"index\" 0..255, \"output\"}",
+                          "lines");
       lines_.push_back({l["name"], l.value("output", true), l.value("active_low", false)});
       index_.push_back(static_cast<std::uint8_t>(l["index"].get<int>()));
     }
@@ -302,7 +332,9 @@ class UsbTriggerIo final : public TriggerIo {
   nlohmann::json describe() const override {
     nlohmann::json lines = nlohmann::json::array();
     for (std::size_t i = 0; i < lines_.size(); ++i)
-      lines.push_back({{"name", lines_[i].name}, {"index", index_[i]}, {"output", lines_[i].output},
+      lines.push_back({{"name", lines_[i].name},
+                       {"index", index_[i]},
+                       {"output", lines_[i].output},
                        {"active_low", lines_[i].active_low}});
     return {{"backend", "usb"},
             {"model", board_model(*rig_) + " trigger lines"},
@@ -328,8 +360,9 @@ class UsbTriggerIo final : public TriggerIo {
     const std::uint8_t idx = find(line, true);
     if (width.count() <= 0 || width.count() > 0xFFFFFFFF)
       throw DeviceError(ErrorKind::invalid_setting, name(), "width: expected > 0 µs", "width");
-    const auto reply = rig_->transact(name(), Command::trigger_pulse,
-                                      PayloadWriter().u8(idx).u32(static_cast<std::uint32_t>(width.count())).u32(0).take());
+    const auto reply =
+        rig_->transact(name(), Command::trigger_pulse,
+                       PayloadWriter().u8(idx).u32(static_cast<std::uint32_t>(width.count())).u32(0).take());
     PayloadReader r(reply);
     try {
       const std::uint64_t board_us = r.u64();
@@ -385,7 +418,8 @@ std::unique_ptr<FocusActuator> make_usb_focus_actuator(const std::string& name, 
                                                        std::shared_ptr<RigController> rig) {
   return make_connected<UsbFocusActuator, FocusActuator>(name, cfg, std::move(rig));
 }
-std::unique_ptr<ApertureModulator> make_usb_aperture_modulator(const std::string& name, const nlohmann::json& cfg,
+std::unique_ptr<ApertureModulator> make_usb_aperture_modulator(const std::string& name,
+                                                               const nlohmann::json& cfg,
                                                                std::shared_ptr<RigController> rig) {
   return make_connected<UsbApertureModulator, ApertureModulator>(name, cfg, std::move(rig));
 }

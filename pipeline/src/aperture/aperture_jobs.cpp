@@ -1,15 +1,15 @@
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
 
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <limits>
+
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/aperture_search.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
-
-#include <algorithm>
-#include <cmath>
-#include <fstream>
-#include <limits>
 
 namespace psfcam::pipeline {
 namespace {
@@ -25,7 +25,8 @@ T get_number(const nlohmann::json& p, const std::string& key, T fallback, double
   const std::string field = "params." + key;
   const double v = read_number(field, p[key]);
   if (!between(lo, hi).contains(v)) detail::out_of_range(key, between(lo, hi).text(), p[key]);
-  if (std::is_integral_v<T> && std::floor(v) != v) throw PipelineError(field, field + " must be an integer, got " + p[key].dump());
+  if (std::is_integral_v<T> && std::floor(v) != v)
+    throw PipelineError(field, field + " must be an integer, got " + p[key].dump());
   return static_cast<T>(v);
 }
 
@@ -64,7 +65,8 @@ CriterionSettings single_settings(const nlohmann::json& p) {
 PairSettings pair_settings(const nlohmann::json& p) {
   PairSettings s;
   s.sigma = get_number<double>(p, "sigma", s.sigma, 1e-6, 1.0);
-  s.blur_px = get_number<double>(p, "pair_blur_px", get_number<double>(p, "blur_px", s.blur_px, 0.0, 200.0), 0.0, 200.0);
+  s.blur_px = get_number<double>(p, "pair_blur_px", get_number<double>(p, "blur_px", s.blur_px, 0.0, 200.0),
+                                 0.0, 200.0);
   s.grid = get_number<int>(p, "grid", s.grid, 8, 1024);
   if (s.grid < 3 * s.blur_px)
     throw PipelineError("params.grid", "expected a grid at least 3 × the pair blur size");
@@ -137,8 +139,8 @@ nlohmann::json evaluate_apertures(const nlohmann::json& params,
     const PairSettings ps = pair_settings(params);
     coded::PairCriterion pc(ps);
     const coded::PairCurve c = pc.curve(patterns[0].transmittance, patterns[1].transmittance);
-    out["pair"] = {{"criterion", ps.to_json()}, {"R", c.score}, {"c", c.c}, {"M", c.m},
-                   {"sigma1", c.sigma1}, {"sigma2", c.sigma2}};
+    out["pair"] = {{"criterion", ps.to_json()}, {"R", c.score},      {"c", c.c}, {"M", c.m},
+                   {"sigma1", c.sigma1},        {"sigma2", c.sigma2}};
   }
   return out;
 }
@@ -164,9 +166,10 @@ coded::GeneticSettings genetic_settings(const nlohmann::json& params, bool pair)
 }
 
 // One aperture for deblurring (eq 3.15), by the genetic search or a baseline; saved to out_path.
-nlohmann::json optimize_single(const nlohmann::json& params, const coded::GeneticSettings& ga, const std::string& method,
-                               int patience, const std::string& out_path, const std::string& sigma_tag,
-                               const SearchReport& report, const std::atomic<bool>* cancel) {
+nlohmann::json optimize_single(const nlohmann::json& params, const coded::GeneticSettings& ga,
+                               const std::string& method, int patience, const std::string& out_path,
+                               const std::string& sigma_tag, const SearchReport& report,
+                               const std::atomic<bool>* cancel) {
   nlohmann::json out;
   const CriterionSettings s = single_settings(params);
   // random_linear (the fig 3.2 baseline) and random (independent random patterns) spend the
@@ -181,8 +184,8 @@ nlohmann::json optimize_single(const nlohmann::json& params, const coded::Geneti
   const char* method_name = method == "genetic"         ? "genetic (Table 3.1)"
                             : method == "random_linear" ? "randomised linear (fig 3.2)"
                                                         : "random patterns";
-  nlohmann::json search = {{"method", method_name},
-                           {"grid_n", ga.grid_n}, {"population", ga.population}, {"keep", ga.keep},
+  nlohmann::json search = {{"method", method_name},         {"grid_n", ga.grid_n},
+                           {"population", ga.population},   {"keep", ga.keep},
                            {"generations", ga.generations}, {"seed", ga.seed}};
   if (method == "genetic") {
     search["crossover"] = ga.crossover;
@@ -232,7 +235,8 @@ nlohmann::json optimize_pair_patterns(const nlohmann::json& params, const coded:
   coded::PairSearchSettings search;
   search.ga = ga;
   if (params.contains("refine_grids")) {
-    if (!params["refine_grids"].is_array()) throw PipelineError("params.refine_grids", "expected a list of grid sizes");
+    if (!params["refine_grids"].is_array())
+      throw PipelineError("params.refine_grids", "expected a list of grid sizes");
     search.refine_grids.clear();
     for (const auto& g : params["refine_grids"]) {
       if (!g.is_number_integer() || g.get<int>() < ga.grid_n || g.get<int>() > 65)
@@ -240,7 +244,8 @@ nlohmann::json optimize_pair_patterns(const nlohmann::json& params, const coded:
       search.refine_grids.push_back(g.get<int>());
     }
   }
-  search.refine_iterations = get_number<int>(params, "refine_iterations", search.refine_iterations, 0, 100000);
+  search.refine_iterations =
+      get_number<int>(params, "refine_iterations", search.refine_iterations, 0, 100000);
   const PairSettings ps = pair_settings(params);
   const coded::PairSearchResult r = coded::optimize_pair(ps, search, report, cancel);
   coded::PairCriterion pc(ps);
@@ -248,10 +253,16 @@ nlohmann::json optimize_pair_patterns(const nlohmann::json& params, const coded:
   const double r_circ = pc.score(large, optics::circular_transmittance(33, 1.0 / 1.5));
   out = {{"kind", "pair"},
          {"criterion", ps.to_json()},
-         {"search", {{"method", "genetic on binary pairs, then projected gradient ascent"},
-                     {"gradient", r.gradient}, {"grid_n", ga.grid_n}, {"population", ga.population},
-                     {"keep", ga.keep}, {"generations", ga.generations}, {"seed", ga.seed},
-                     {"refine_grids", search.refine_grids}, {"refine_iterations", search.refine_iterations}}},
+         {"search",
+          {{"method", "genetic on binary pairs, then projected gradient ascent"},
+           {"gradient", r.gradient},
+           {"grid_n", ga.grid_n},
+           {"population", ga.population},
+           {"keep", ga.keep},
+           {"generations", ga.generations},
+           {"seed", ga.seed},
+           {"refine_grids", search.refine_grids},
+           {"refine_iterations", search.refine_iterations}}},
          {"R", r.best_score},
          {"R_binary", r.binary_score},
          {"R_circular_pair_1_5", r_circ},
@@ -307,8 +318,9 @@ nlohmann::json optimize_aperture(const nlohmann::json& params,
   const std::string sigma_tag = std::to_string(get_number<double>(params, "sigma", 0.005, 1e-6, 1.0));
   std::string method = "genetic";
   if (params.contains("search") && !params["search"].is_null()) {
-    if (!params["search"].is_string() || (params["search"] != "genetic" && params["search"] != "random_linear" &&
-                                          params["search"] != "random"))
+    if (!params["search"].is_string() ||
+        (params["search"] != "genetic" && params["search"] != "random_linear" &&
+         params["search"] != "random"))
       throw PipelineError("params.search", "expected genetic, random_linear or random");
     method = params["search"].get<std::string>();
   }

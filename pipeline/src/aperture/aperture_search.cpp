@@ -1,17 +1,17 @@
 #include "psfcam/pipeline/coded/aperture_search.hpp"
 
-#include "psfcam/optics/aperture.hpp"
-
 #include <algorithm>
-#include <complex>
 #include <chrono>
 #include <cmath>
+#include <complex>
 #include <limits>
 #include <memory>
 #include <numeric>
 #include <random>
 #include <stdexcept>
 #include <thread>
+
+#include "psfcam/optics/aperture.hpp"
 
 namespace psfcam::pipeline::coded {
 namespace {
@@ -149,7 +149,8 @@ SingleSearchResult genetic_search_single(const CriterionSettings& criterion, con
     auto crit = std::make_shared<ApertureCriterion>(criterion);
     return [crit, n](const Genome& g) { return crit->deblur_error(genome_to_pattern(g, n)); };
   };
-  GaOutcome o = run_genetic(n * n, 1, ga, factory, [](double s) { return s; }, progress, cancel);
+  GaOutcome o = run_genetic(
+      n * n, 1, ga, factory, [](double s) { return s; }, progress, cancel);
   SingleSearchResult r;
   r.best = genome_to_pattern(o.best, n);
   r.best_score = o.best_score;
@@ -193,8 +194,7 @@ SingleSearchResult run_sequential(const GeneticSettings& budget, const SearchCal
       r.best_per_generation.push_back(best_score);
       r.evaluations_per_generation.push_back(e);
       ++next_report;
-      if (progress)
-        progress(double(e) / total, SearchProgress{static_cast<int>(next_report), e, best_score});
+      if (progress) progress(double(e) / total, SearchProgress{static_cast<int>(next_report), e, best_score});
       if (cancel && cancel->load()) break;
     }
   }
@@ -238,8 +238,10 @@ SingleSearchResult random_linear_search_single(const CriterionSettings& criterio
     ensure_open(cand, 1, budget.min_open_cells, rng);
     const double s = crit.deblur_error(genome_to_pattern(cand, n));
     *evaluated = cand;
-    if (s < cur_score) cur = std::move(cand), cur_score = s, fails = 0;
-    else ++fails;
+    if (s < cur_score)
+      cur = std::move(cand), cur_score = s, fails = 0;
+    else
+      ++fails;
     return s;
   });
 }
@@ -308,24 +310,24 @@ class PairObjective {
 
  private:
   struct Side {
-    cv::Mat p;                // effective transmittance (CV_64F)
-    double alpha = 1.0;       // d t_eff / d t
+    cv::Mat p;           // effective transmittance (CV_64F)
+    double alpha = 1.0;  // d t_eff / d t
     double light = 1.0, s2 = 0.0;
-    std::vector<cv::Mat> k;   // OTF per blur (plain DFT of the unit-sum PSF), CV_32FC2
-    std::vector<cv::Mat> psf; // unit-sum PSF per blur, CV_64F
-    std::vector<double> sum;  // PSF sum before normalisation
+    std::vector<cv::Mat> k;    // OTF per blur (plain DFT of the unit-sum PSF), CV_32FC2
+    std::vector<cv::Mat> psf;  // unit-sum PSF per blur, CV_64F
+    std::vector<double> sum;   // PSF sum before normalisation
   };
   struct Grads {
     cv::Mat g1d, g2d, g1s, g2s;  // ∂Q/∂K̄ per OTF, CV_32FC2
-    double ds1 = 0, ds2 = 0;      // ∂Q/∂σ1², ∂Q/∂σ2²
+    double ds1 = 0, ds2 = 0;     // ∂Q/∂σ1², ∂Q/∂σ2²
   };
 
   Side side(const cv::Mat& t) {
     Side sd;
     cv::Mat eff = effective_transmittance(t, s_.light);
     eff.convertTo(sd.p, CV_64FC1);
-    sd.alpha = s_.light.contrast > 0 ? s_.light.fill_factor * (1.0 - 1.0 / s_.light.contrast)
-                                     : s_.light.fill_factor;
+    sd.alpha =
+        s_.light.contrast > 0 ? s_.light.fill_factor * (1.0 - 1.0 / s_.light.contrast) : s_.light.fill_factor;
     sd.light = cv::mean(sd.p)[0];
     const double se = effective_sigma(s_.sigma, sd.light, s_.noise);
     sd.s2 = se * se;
@@ -367,8 +369,8 @@ class PairObjective {
 
   // Q = (1/n) Σ A|D|² / Den (eq 4.8 squared, noise-weighted), D = K1d·K2s − K2d·K1s,
   // Den = σ2²|K1d|² + σ1²|K2d|² + σ1²σ2²/A. With `g`, the Wirtinger derivatives ∂Q/∂K̄.
-  double quad(const cv::Mat& k1d, const cv::Mat& k2d, const cv::Mat& k1s, const cv::Mat& k2s,
-              double s1, double s2, Grads* g) const {
+  double quad(const cv::Mat& k1d, const cv::Mat& k2d, const cv::Mat& k1s, const cv::Mat& k2s, double s1,
+              double s2, Grads* g) const {
     const double n = double(s_.grid) * s_.grid;
     if (g) {
       for (cv::Mat* m : {&g->g1d, &g->g2d, &g->g1s, &g->g2s}) m->create(k1d.size(), CV_32FC2), m->setTo(0);
@@ -382,7 +384,10 @@ class PairObjective {
         if (ia == 0.0f) continue;
         const double w = (x == 0 || (s_.grid % 2 == 0 && x == hc - 1)) ? 1.0 : 2.0;
         using C = std::complex<double>;
-        auto get = [&](const cv::Mat& m) { const cv::Vec2f v = m.at<cv::Vec2f>(y, x); return C(v[0], v[1]); };
+        auto get = [&](const cv::Mat& m) {
+          const cv::Vec2f v = m.at<cv::Vec2f>(y, x);
+          return C(v[0], v[1]);
+        };
         const C a = get(k1d), b = get(k2d), as = get(k1s), bs = get(k2s);
         const C d = a * bs - b * as;
         const double A = 1.0 / ia, d2 = std::norm(d);
@@ -440,7 +445,8 @@ class PairObjective {
 
 double pair_score_gradient(const PairSettings& criterion, const cv::Mat& t1, const cv::Mat& t2,
                            cv::Mat* grad1, cv::Mat* grad2) {
-  if (t1.size() != t2.size() || t1.rows != t1.cols) throw std::invalid_argument("pair patterns must be square, one size");
+  if (t1.size() != t2.size() || t1.rows != t1.cols)
+    throw std::invalid_argument("pair patterns must be square, one size");
   PairObjective obj(criterion, t1.rows);
   return obj.evaluate(t1, t2, grad1, grad2);
 }
@@ -457,9 +463,9 @@ PairSearchResult optimize_pair(const PairSettings& criterion, const PairSearchSe
     };
   };
   SearchCallback ga_progress;
-  if (progress)
-    ga_progress = [&](double f, const SearchProgress& p) { progress(f / stages, p); };
-  GaOutcome o = run_genetic(2 * n * n, 2, search.ga, factory, [](double s) { return -s; }, ga_progress, cancel);
+  if (progress) ga_progress = [&](double f, const SearchProgress& p) { progress(f / stages, p); };
+  GaOutcome o = run_genetic(
+      2 * n * n, 2, search.ga, factory, [](double s) { return -s; }, ga_progress, cancel);
   PairSearchResult r;
   r.best1 = genome_to_pattern(o.best, n, 0);
   r.best2 = genome_to_pattern(o.best, n, n * n);

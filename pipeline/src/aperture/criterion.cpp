@@ -1,10 +1,10 @@
 #include "psfcam/pipeline/coded/criterion.hpp"
 
-#include "psfcam/optics/aperture.hpp"
-
 #include <cmath>
 #include <map>
 #include <stdexcept>
+
+#include "psfcam/optics/aperture.hpp"
 
 namespace psfcam::pipeline::coded {
 
@@ -12,15 +12,17 @@ NoiseModel noise_model_from_string(const std::string& name) {
   if (name == "same_sigma" || name == "same") return NoiseModel::kSameSigma;
   if (name == "shot") return NoiseModel::kShot;
   if (name == "read") return NoiseModel::kRead;
-  throw std::invalid_argument("unknown noise model '" + name +
-                              "' (expected same_sigma, shot or read)");
+  throw std::invalid_argument("unknown noise model '" + name + "' (expected same_sigma, shot or read)");
 }
 
 std::string to_string(NoiseModel model) {
   switch (model) {
-    case NoiseModel::kSameSigma: return "same_sigma";
-    case NoiseModel::kShot: return "shot";
-    case NoiseModel::kRead: return "read";
+    case NoiseModel::kSameSigma:
+      return "same_sigma";
+    case NoiseModel::kShot:
+      return "shot";
+    case NoiseModel::kRead:
+      return "read";
   }
   return "same_sigma";
 }
@@ -37,9 +39,12 @@ cv::Mat effective_transmittance(const cv::Mat& t, const LightModel& light) {
 
 double effective_sigma(double sigma, double light_fraction, NoiseModel model) {
   switch (model) {
-    case NoiseModel::kSameSigma: return sigma;
-    case NoiseModel::kShot: return sigma / std::sqrt(light_fraction);
-    case NoiseModel::kRead: return sigma / light_fraction;
+    case NoiseModel::kSameSigma:
+      return sigma;
+    case NoiseModel::kShot:
+      return sigma / std::sqrt(light_fraction);
+    case NoiseModel::kRead:
+      return sigma / light_fraction;
   }
   return sigma;
 }
@@ -192,8 +197,7 @@ struct PairCriterion::Work {
   explicit Work(int grid) : fft(grid, grid, 1) {}
 };
 
-PairCriterion::PairCriterion(const PairSettings& s)
-    : settings_(s), work_(std::make_unique<Work>(s.grid)) {
+PairCriterion::PairCriterion(const PairSettings& s) : settings_(s), work_(std::make_unique<Work>(s.grid)) {
   if (!(s.c_step > 0) || s.c_max < s.c_min) throw std::invalid_argument("PairSettings: bad c range");
   work_->inv_a = inverse_prior(s.grid, s.grid, s.prior);
   work_->weights = half_spectrum_weights(s.grid, s.grid);
@@ -266,8 +270,8 @@ PairCurve PairCriterion::curve(const cv::Mat& t1_in, const cv::Mat& t2_in) {
   out.c = w.cs;
   out.score = 1e300;
   for (std::size_t i = 1; i < w.blurs.size(); ++i) {
-    const double m = pair_m(w.k1[i], w.k2[i], w.k1[0], w.k2[0], w.inv_a, w.weights, out.sigma1,
-                            out.sigma2, settings_.sigma);
+    const double m = pair_m(w.k1[i], w.k2[i], w.k1[0], w.k2[0], w.inv_a, w.weights, out.sigma1, out.sigma2,
+                            settings_.sigma);
     out.m.push_back(m);
     out.score = std::min(out.score, m);
   }
@@ -288,7 +292,8 @@ PairCurve PairCriterion::gaussian_curve(double std1_px, double ratio, double lig
       const double fy = (y <= g / 2 ? y : y - g) / double(g);
       for (int x = 0; x < g / 2 + 1; ++x) {
         const double fx = x / double(g);
-        k.at<cv::Vec2f>(y, x) = {static_cast<float>(std::exp(-2.0 * M_PI * M_PI * s * s * (fx * fx + fy * fy))), 0.0f};
+        k.at<cv::Vec2f>(y, x) = {
+            static_cast<float>(std::exp(-2.0 * M_PI * M_PI * s * s * (fx * fx + fy * fy))), 0.0f};
       }
     }
     return k;

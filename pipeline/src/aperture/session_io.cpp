@@ -1,15 +1,15 @@
 #include "psfcam/pipeline/coded/session_io.hpp"
 
+#include <cmath>
+#include <fstream>
+#include <limits>
+
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
-
-#include <cmath>
-#include <fstream>
-#include <limits>
 
 namespace psfcam::pipeline::coded {
 
@@ -31,23 +31,27 @@ CodedSession load_coded_session(const std::filesystem::path& dir) {
   }
   if (pages.empty()) throw PipelineError("frames.tif", "holds no frames");
   int bits = 16;
-  if (s.meta.contains("rig") && s.meta["rig"].contains("optics") && s.meta["rig"]["optics"].contains("bit_depth"))
+  if (s.meta.contains("rig") && s.meta["rig"].contains("optics") &&
+      s.meta["rig"]["optics"].contains("bit_depth"))
     bits = s.meta["rig"]["optics"]["bit_depth"].get<int>();
   // The device that showed the patterns: an LCoS passes fill·t and leaks 1/contrast when closed.
   LightModel light;
-  if (s.meta.contains("rig") && s.meta["rig"].contains("devices") && s.meta["rig"]["devices"].contains("aperture")) {
+  if (s.meta.contains("rig") && s.meta["rig"].contains("devices") &&
+      s.meta["rig"]["devices"].contains("aperture")) {
     const auto& ap = s.meta["rig"]["devices"]["aperture"];
     light.fill_factor = ap.value("fill_factor", 1.0);
     light.contrast = ap.value("contrast", 0.0);
   }
-  s.light_model = {{"fill_factor", light.fill_factor}, {"contrast", light.contrast},
+  s.light_model = {{"fill_factor", light.fill_factor},
+                   {"contrast", light.contrast},
                    {"device", light.contrast > 0 ? "lcos" : "photomask"}};
   const nlohmann::json frames = s.meta.value("frames", nlohmann::json::array());
   const nlohmann::json apertures = s.meta.value("apertures", nlohmann::json::object());
   for (std::size_t i = 0; i < pages.size(); ++i) {
     CodedFrame f;
-    const double scale = pages[i].depth() == CV_16U ? 1.0 / ((1 << bits) - 1)
-                         : pages[i].depth() == CV_8U ? 1.0 / 255.0 : 1.0;
+    const double scale = pages[i].depth() == CV_16U  ? 1.0 / ((1 << bits) - 1)
+                         : pages[i].depth() == CV_8U ? 1.0 / 255.0
+                                                     : 1.0;
     pages[i].convertTo(f.image, CV_32FC1, scale);
     if (f.image.channels() != 1) throw PipelineError("frames.tif", "expected grey frames");
     if (i < frames.size()) {
@@ -63,7 +67,8 @@ CodedSession load_coded_session(const std::filesystem::path& dir) {
       if (!apertures.contains(f.pattern_id) || !apertures[f.pattern_id].contains("pattern"))
         throw PipelineError(field, "frame " + std::to_string(i) + " names a pattern meta.json does not hold");
       const auto& rows = apertures[f.pattern_id]["pattern"];
-      if (!rows.is_array() || rows.empty()) throw PipelineError(field + ".pattern", "expected rows of numbers");
+      if (!rows.is_array() || rows.empty())
+        throw PipelineError(field + ".pattern", "expected rows of numbers");
       const int n = static_cast<int>(rows.size());
       cv::Mat t(n, n, CV_32FC1);
       for (int y = 0; y < n; ++y) {
@@ -108,14 +113,16 @@ std::pair<double, double> parse_range(const nlohmann::json& v, const std::string
   return {lo, hi};
 }
 
-double frame_sigma(const nlohmann::json& params, const nlohmann::json& meta, double gain_db, std::string* source) {
+double frame_sigma(const nlohmann::json& params, const nlohmann::json& meta, double gain_db,
+                   std::string* source) {
   if (params.contains("sigma") && !params["sigma"].is_null()) {
     if (!params["sigma"].is_number() || !(params["sigma"].get<double>() > 0))
       throw PipelineError("params.sigma", "expected a noise std > 0 (image range 0..1)");
     if (source) *source = "params.sigma";
     return params["sigma"].get<double>();
   }
-  if (meta.contains("rig") && meta["rig"].contains("sensor") && meta["rig"]["sensor"].contains("noise_calibration")) {
+  if (meta.contains("rig") && meta["rig"].contains("sensor") &&
+      meta["rig"]["sensor"].contains("noise_calibration")) {
     if (source) *source = "rig sensor.noise_calibration at " + std::to_string(gain_db) + " dB";
     return sigma_from_gain(meta["rig"]["sensor"]["noise_calibration"], gain_db);
   }

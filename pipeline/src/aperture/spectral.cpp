@@ -1,20 +1,20 @@
 #include "psfcam/pipeline/coded/spectral.hpp"
 
-#include "psfcam/optics/psf.hpp"
-#include "psfcam/pipeline/allocator.hpp"
-
 #include <fftw3.h>
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstdlib>
-#include <cstdint>
 #include <cstring>
 #include <filesystem>
 #include <mutex>
 #include <stdexcept>
 #include <string>
+
+#include "psfcam/optics/psf.hpp"
+#include "psfcam/pipeline/allocator.hpp"
 
 namespace psfcam::pipeline::coded {
 namespace {
@@ -38,13 +38,16 @@ const std::string& wisdom_file() {
   static const std::string path = []() -> std::string {
     if (const char* env = std::getenv("PSFCAM_FFTW_WISDOM")) return env;
     std::string dir;
-    if (const char* xdg = std::getenv("XDG_CACHE_HOME"); xdg && *xdg == '/') dir = std::string(xdg) + "/psfcam";
-    else if (const char* home = std::getenv("HOME"); home && *home == '/') dir = std::string(home) + "/.cache/psfcam";
+    if (const char* xdg = std::getenv("XDG_CACHE_HOME"); xdg && *xdg == '/')
+      dir = std::string(xdg) + "/psfcam";
+    else if (const char* home = std::getenv("HOME"); home && *home == '/')
+      dir = std::string(home) + "/.cache/psfcam";
     if (dir.empty()) return "";
     std::error_code ec;
     std::filesystem::create_directories(dir, ec);
     if (ec || !std::filesystem::is_directory(dir, ec)) return "";
-    std::filesystem::permissions(dir, std::filesystem::perms::owner_all, std::filesystem::perm_options::replace, ec);
+    std::filesystem::permissions(dir, std::filesystem::perms::owner_all,
+                                 std::filesystem::perm_options::replace, ec);
     return dir + "/fftw-wisdom";
   }();
   return path;
@@ -61,7 +64,8 @@ void export_wisdom() {
   if (wisdom_file().empty()) return;
   // write-then-rename: a process reading the file never sees half of it
   const std::string tmp = wisdom_file() + ".tmp." + std::to_string(::getpid());
-  if (fftwf_export_wisdom_to_filename(tmp.c_str()) && std::rename(tmp.c_str(), wisdom_file().c_str()) == 0) return;
+  if (fftwf_export_wisdom_to_filename(tmp.c_str()) && std::rename(tmp.c_str(), wisdom_file().c_str()) == 0)
+    return;
   std::remove(tmp.c_str());
 }
 
@@ -107,11 +111,15 @@ RealFft2::RealFft2(int rows, int cols, int threads, FftPlanning planning)
     import_wisdom_once();
     // Known sizes come straight from wisdom; only a new size pays for measuring (which scribbles
     // over the buffers: they hold nothing yet).
-    plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE | FFTW_WISDOM_ONLY);
-    plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE | FFTW_WISDOM_ONLY);
+    plans_->fwd =
+        fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE | FFTW_WISDOM_ONLY);
+    plans_->inv =
+        fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE | FFTW_WISDOM_ONLY);
     if (!plans_->fwd || !plans_->inv) {
-      if (!plans_->fwd) plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE);
-      if (!plans_->inv) plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE);
+      if (!plans_->fwd)
+        plans_->fwd = fftwf_plan_dft_r2c_2d(rows, cols, plans_->real, plans_->spec, FFTW_MEASURE);
+      if (!plans_->inv)
+        plans_->inv = fftwf_plan_dft_c2r_2d(rows, cols, plans_->spec, plans_->real, FFTW_MEASURE);
       export_wisdom();
     }
   }
@@ -152,8 +160,7 @@ void RealFft2::forward(const cv::Mat& image, cv::Mat& spectrum) {
 }
 
 void RealFft2::inverse(const cv::Mat& spectrum, cv::Mat& image) {
-  CV_Assert(spectrum.type() == CV_32FC2 && spectrum.rows == rows_ &&
-            spectrum.cols == spectrum_cols());
+  CV_Assert(spectrum.type() == CV_32FC2 && spectrum.rows == rows_ && spectrum.cols == spectrum_cols());
   float* dst = reinterpret_cast<float*>(plans_->spec);
   for (int y = 0; y < rows_; ++y)
     std::memcpy(dst + static_cast<std::size_t>(y) * spectrum_cols() * 2, spectrum.ptr<float>(y),
@@ -183,7 +190,8 @@ void RealFft2::inverse_unnormalised(cv::Mat& spectrum, cv::Mat& image) {
             spectrum.isContinuous());
   CV_Assert(image.type() == CV_32FC1 && image.rows == rows_ && image.cols == cols_ && image.isContinuous());
   CV_Assert(same_alignment(image.data, plans_->real) && same_alignment(spectrum.data, plans_->spec));
-  fftwf_execute_dft_c2r(plans_->inv, reinterpret_cast<fftwf_complex*>(spectrum.ptr<float>()), image.ptr<float>());
+  fftwf_execute_dft_c2r(plans_->inv, reinterpret_cast<fftwf_complex*>(spectrum.ptr<float>()),
+                        image.ptr<float>());
 }
 
 DirectOtf::DirectOtf(int rows, int cols) : rows_(rows), cols_(cols) {
@@ -230,7 +238,8 @@ void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
   auto store = [&](int j, const double* src) {
     float* re = columns.ptr<float>(2 * j);
     float* im = columns.ptr<float>(2 * j + 1);
-    for (int v = 0; v < hc; ++v) re[v] = static_cast<float>(src[2 * v]), im[v] = static_cast<float>(src[2 * v + 1]);
+    for (int v = 0; v < hc; ++v)
+      re[v] = static_cast<float>(src[2 * v]), im[v] = static_cast<float>(src[2 * v + 1]);
   };
   store(0, g.ptr<double>(hy));
   std::vector<double> sum(2 * hc), diff(2 * hc);

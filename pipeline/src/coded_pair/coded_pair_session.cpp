@@ -1,4 +1,9 @@
 // coded_pair: depth, all-in-focus image and confidence from two exposures through apertures A, B.
+#include <chrono>
+#include <cmath>
+#include <opencv2/imgproc.hpp>
+#include <tuple>
+
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/coded/coded_runs.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
@@ -10,12 +15,6 @@
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
-
-#include <opencv2/imgproc.hpp>
-
-#include <chrono>
-#include <tuple>
-#include <cmath>
 
 namespace psfcam::pipeline {
 namespace coded {
@@ -48,13 +47,13 @@ struct RigLens {
 RigLens rig_lens(const nlohmann::json& rig) {
   if (!rig.is_object() || !rig.contains("optics")) return {};
   const auto& o = rig["optics"];
-  const bool moves = rig.contains("focus") && rig["focus"].is_object() && rig["focus"].value("mechanism", "") == "lens";
+  const bool moves =
+      rig.contains("focus") && rig["focus"].is_object() && rig["focus"].value("mechanism", "") == "lens";
   return {o.value("focal_length_mm", 0.0), o.value("f_number", 0.0), o.value("pixel_pitch_um", 0.0), moves};
 }
 
 void check_input(const CodedInput& in, const std::string& name) {
-  if (in.image.empty() || in.image.type() != CV_32FC1)
-    throw PipelineError(name, "expected a grey image");
+  if (in.image.empty() || in.image.type() != CV_32FC1) throw PipelineError(name, "expected a grey image");
   if (in.transmittance.empty()) throw PipelineError(name, "no aperture pattern for this image");
 }
 
@@ -68,7 +67,8 @@ struct PairSettingsChoice {
 PairSettingsChoice pair_settings_from(const nlohmann::json& p) {
   PairSettingsChoice c;
   PairDfdSettings& s = c.settings;
-  if (!p.contains("blur_range")) throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
+  if (!p.contains("blur_range"))
+    throw PipelineError("params.blur_range", "required: the scene's blur range MIN:MAX in px");
   std::tie(s.value_min, s.value_max) = parse_range(p["blur_range"], "params.blur_range");
   s.window_px = static_cast<int>(number_param(p, "window_px", s.window_px, 1, 255));
   if (s.window_px % 2 == 0) ++s.window_px;
@@ -95,36 +95,45 @@ PairSettingsChoice pair_settings_from(const nlohmann::json& p) {
 
 // Image B's blur as a function of A's: the same (one focus setting), or through the thin lens when
 // A and B were focused at different distances (the two-focal-planes baseline). `report` says which.
-BlurMap blur_map_for(const CodedRunContext& ctx, const RigLens& lens, double lo, double hi, nlohmann::json& report) {
+BlurMap blur_map_for(const CodedRunContext& ctx, const RigLens& lens, double lo, double hi,
+                     nlohmann::json& report) {
   report = {{"kind", "same_focus"}};
   if (!(ctx.focus_distance_m && ctx.focus_distance_b_m &&
         std::abs(*ctx.focus_distance_b_m - *ctx.focus_distance_m) > 1e-4 * *ctx.focus_distance_m))
     return same_focus_blur_map();
   if (!lens.valid())
-    throw PipelineError("rig.optics", "images A and B were focused at different distances: B's blur needs the "
-                                      "rig's focal_length_mm, f_number and pixel_pitch_um");
+    throw PipelineError("rig.optics",
+                        "images A and B were focused at different distances: B's blur needs the "
+                        "rig's focal_length_mm, f_number and pixel_pitch_um");
   BlurMap blur_of = two_focus_blur_map(lens.focal_length_mm, lens.f_number, lens.pixel_pitch_um,
                                        *ctx.focus_distance_m, *ctx.focus_distance_b_m, lens.moves);
-  report = {{"kind", "two_focus"}, {"focus_a_m", *ctx.focus_distance_m}, {"focus_b_m", *ctx.focus_distance_b_m},
+  report = {{"kind", "two_focus"},
+            {"focus_a_m", *ctx.focus_distance_m},
+            {"focus_b_m", *ctx.focus_distance_b_m},
             {"blur_range_b_px", {blur_of(lo).second, blur_of(hi).second}},
-            {"model", lens.moves ? "thin lens, lens moves between A and B" : "thin lens, sensor moves: "
-                                       "b_B = (s_B/s_A)·b_A + (A/pitch)·(s_B/s_A − 1)"}};
+            {"model", lens.moves ? "thin lens, lens moves between A and B"
+                                 : "thin lens, sensor moves: "
+                                   "b_B = (s_B/s_A)·b_A + (A/pitch)·(s_B/s_A − 1)"}};
   return blur_of;
 }
 
 // depth.tif (and its preview) from the blur map through the thin lens, when the rig gives the lens.
-void write_depth(const cv::Mat& blur, const RigLens& lens, double focus_distance_m, const std::filesystem::path& out_dir,
-                 nlohmann::json& report) {
+void write_depth(const cv::Mat& blur, const RigLens& lens, double focus_distance_m,
+                 const std::filesystem::path& out_dir, nlohmann::json& report) {
   const double f = lens.focal_length_mm, n = lens.f_number, pitch = lens.pixel_pitch_um;
   cv::Mat depth(blur.size(), CV_32FC1);
   for (int y = 0; y < depth.rows; ++y)
     for (int x = 0; x < depth.cols; ++x)
-      depth.at<float>(y, x) = static_cast<float>(depth_from_blur_m(blur.at<float>(y, x), f, n, pitch, focus_distance_m));
+      depth.at<float>(y, x) =
+          static_cast<float>(depth_from_blur_m(blur.at<float>(y, x), f, n, pitch, focus_distance_m));
   write_float_tiff(out_dir / "depth.tif", depth);
   imageio::write_png_preview(out_dir / "depth.png", depth, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
   report["outputs"].push_back("depth.tif");
-  report["depth"] = {{"focal_length_mm", f}, {"f_number", n}, {"pixel_pitch_um", pitch},
-                     {"focus_distance_m", focus_distance_m}, {"model", "thin lens, blur = A(s−v)/v"}};
+  report["depth"] = {{"focal_length_mm", f},
+                     {"f_number", n},
+                     {"pixel_pitch_um", pitch},
+                     {"focus_distance_m", focus_distance_m},
+                     {"model", "thin lens, blur = A(s−v)/v"}};
 }
 
 // The pair's passes as report stages: pair_dfd's own timing, then the writing of the outputs.
@@ -136,12 +145,15 @@ nlohmann::json pair_stages(const nlohmann::json& dfd, const nlohmann::json& repo
   return nlohmann::json::array(
       {stage("register", "register_s", nlohmann::json::object(), dfd.at("registration")),
        stage("setup", "setup_s", nlohmann::json::object(), {{"prior", report.at("prior")}}),
-       stage("hypotheses", "hypotheses_s", {{"evaluated", report.at("hypotheses_used")}}, dfd.at("hypotheses")),
+       stage("hypotheses", "hypotheses_s", {{"evaluated", report.at("hypotheses_used")}},
+             dfd.at("hypotheses")),
        stage("refine", "refine_s", {{"confidence_mean", report.at("confidence_mean")}},
-             {{"rule", "cubic through the 5 hypotheses around the arg-min; confidence 1 − W_min / W_runner-up"}}),
+             {{"rule",
+               "cubic through the 5 hypotheses around the arg-min; confidence 1 − W_min / W_runner-up"}}),
        stage("allfocus", "allfocus_s", {{"hypotheses", t.value("allfocus_hypotheses", 0)}},
              {{"rule", "each pixel from the deblurred image at its chosen hypothesis"}}),
-       StageReport{"outputs", write_ms, {{"files", report.at("outputs").size()}}, nlohmann::json::object()}.to_json()});
+       StageReport{"outputs", write_ms, {{"files", report.at("outputs").size()}}, nlohmann::json::object()}
+           .to_json()});
 }
 
 }  // namespace
@@ -150,14 +162,13 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                               const std::filesystem::path& out_dir) {
   check_input(a, "image A");
   check_input(b, "image B");
-  if (a.image.size() != b.image.size())
-    throw PipelineError("image B", "expected the same size as image A");
+  if (a.image.size() != b.image.size()) throw PipelineError("image B", "expected the same size as image A");
   const auto t0 = std::chrono::steady_clock::now();
   const nlohmann::json p = apply_preset("coded_pair", ctx.params);
   check_known_keys(p, "coded_pair",
-                   {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px", "register",
-                    "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db", "focus_distance_m",
-                    "focus_distance_b_m", "calibrate_confidence"});
+                   {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px",
+                    "register", "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db",
+                    "focus_distance_m", "focus_distance_b_m", "calibrate_confidence"});
   PairSettingsChoice choice = pair_settings_from(p);
   PairDfdSettings& s = choice.settings;
   const double lo = s.value_min, hi = s.value_max;
@@ -180,11 +191,16 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   const RigLens lens = rig_lens(ctx.rig);
   nlohmann::json blur_map;
   const BlurMap blur_of = blur_map_for(ctx, lens, lo, hi, blur_map);
-  auto progress = [&](double f) { if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth"); };
-  PairDfdResult r = pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
+  auto progress = [&](double f) {
+    if (ctx.progress) ctx.progress(f * 0.95, "coded_pair depth");
+  };
+  PairDfdResult r =
+      pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
   throw_if_cancelled(ctx.cancel, "the coded pair run");
   StageTimer calibration_timer;
-  nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
+  nlohmann::json calibration = {
+      {"calibrated", false},
+      {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
   Regime regime;
   regime.measured["calibration"] = "in_range";  // the pair measures no regime before the map
   regime.measured["sigma_measured_over_given"] = ctx.sigma > 0.0 ? measured_sigma / ctx.sigma : 0.0;
@@ -203,28 +219,36 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   imageio::write_png_preview(out_dir / "blur.png", r.value, lo, hi, cv::COLORMAP_VIRIDIS);
   imageio::write_png_preview(out_dir / "allfocus.png", r.allfocus, 0.0, 1.0);
   imageio::write_png_preview(out_dir / "confidence.png", r.confidence, 0.0, 1.0);
-  nlohmann::json report = {{"mode", "coded_pair"},
-                           {"preset", p["preset"]},
-                           {"apertures", {a.pattern_id, b.pattern_id}},
-                           {"light_model", ctx.light_model},
-                           {"noise", {{"sigma_a", s.sigma1}, {"sigma_b", s.sigma2},
-                                      {"source", noise_measured ? "measured from image A (Immerkær), " +
-                                                                      std::to_string(measured_sigma / ctx.sigma) +
-                                                                      "× the σ given by " + ctx.sigma_source
-                                                                : ctx.sigma_source},
-                                      {"sigma_given", ctx.sigma}, {"sigma_measured_a", measured_sigma},
-                                      {"model", to_string(noise)}, {"light_ratio_b_over_a", light_ratio}}},
-                           {"dfd", r.report},
-                           {"prior", prior_report(prior, r.prior, r.prior_fitted, r.report.value("prior_fit", nlohmann::json()))},
-                           {"blur_map", blur_map},
-                           {"hypotheses_used", r.hypotheses.size()},
-                           {"hypotheses", r.hypotheses},
-                           {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
+  nlohmann::json report = {
+      {"mode", "coded_pair"},
+      {"preset", p["preset"]},
+      {"apertures", {a.pattern_id, b.pattern_id}},
+      {"light_model", ctx.light_model},
+      {"noise",
+       {{"sigma_a", s.sigma1},
+        {"sigma_b", s.sigma2},
+        {"source", noise_measured
+                       ? "measured from image A (Immerkær), " + std::to_string(measured_sigma / ctx.sigma) +
+                             "× the σ given by " + ctx.sigma_source
+                       : ctx.sigma_source},
+        {"sigma_given", ctx.sigma},
+        {"sigma_measured_a", measured_sigma},
+        {"model", to_string(noise)},
+        {"light_ratio_b_over_a", light_ratio}}},
+      {"dfd", r.report},
+      {"prior", prior_report(prior, r.prior, r.prior_fitted, r.report.value("prior_fit", nlohmann::json()))},
+      {"blur_map", blur_map},
+      {"hypotheses_used", r.hypotheses.size()},
+      {"hypotheses", r.hypotheses},
+      {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
   report["regime"] = regime.to_json();
-  if (lens.valid() && ctx.focus_distance_m) write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
+  if (lens.valid() && ctx.focus_distance_m)
+    write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];
   nlohmann::json stages = pair_stages(r.report, report, write_timer.elapsed_ms());
-  stages.insert(stages.end() - 1, StageReport{"calibrate_confidence", calibration_ms, nlohmann::json::object(), calibration}.to_json());
+  stages.insert(
+      stages.end() - 1,
+      StageReport{"calibrate_confidence", calibration_ms, nlohmann::json::object(), calibration}.to_json());
   finish_report(report, "coded_pair", std::move(stages),
                 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
@@ -256,7 +280,8 @@ nlohmann::json run_coded_pair_session(const RunContext& ctx) {
   rc.light_model = s.light_model;
   rc.progress = ctx.progress;
   rc.cancel = ctx.cancel;
-  if (!rc.params.contains("blur_range") && s.meta.contains("plan") && s.meta["plan"].contains("blur_range_px"))
+  if (!rc.params.contains("blur_range") && s.meta.contains("plan") &&
+      s.meta["plan"].contains("blur_range_px"))
     rc.params["blur_range"] = s.meta["plan"]["blur_range_px"];
   CodedInput a{s.frames[ia].image, s.frames[ia].transmittance, s.frames[ia].pattern_id};
   CodedInput b{s.frames[ib].image, s.frames[ib].transmittance, s.frames[ib].pattern_id};

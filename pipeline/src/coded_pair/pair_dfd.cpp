@@ -1,11 +1,5 @@
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 
-#include "psfcam/optics/thin_lens.hpp"
-#include "psfcam/pipeline/coded/deconvolution.hpp"
-#include "psfcam/pipeline/report.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <bit>
 #include <chrono>
@@ -18,11 +12,16 @@
 #include <memory>
 #include <mutex>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 #include <optional>
 #include <set>
 #include <stdexcept>
 #include <string>
 #include <thread>
+
+#include "psfcam/optics/thin_lens.hpp"
+#include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/report.hpp"
 
 namespace psfcam::pipeline::coded {
 
@@ -33,7 +32,8 @@ BlurMap same_focus_blur_map() {
 BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel_pitch_um, double focus1_m,
                            double focus2_m, bool lens_moves) {
   if (!(focal_length_mm > 0) || !(f_number > 0) || !(pixel_pitch_um > 0))
-    throw PipelineError("rig.optics", "two focus settings need the focal length, f-number and pixel pitch > 0");
+    throw PipelineError("rig.optics",
+                        "two focus settings need the focal length, f-number and pixel pitch > 0");
   if (!(focus1_m > focal_length_mm * 1e-3) || !(focus2_m > focal_length_mm * 1e-3))
     throw PipelineError("focus_distance_m", "both focus distances must lie beyond the focal length");
   const double f = focal_length_mm;
@@ -42,9 +42,11 @@ BlurMap two_focus_blur_map(double focal_length_mm, double f_number, double pixel
   const double ratio = s2 / s1;
   const double aperture_px = f / f_number / (pixel_pitch_um * 1e-3);
   if (!lens_moves)  // blur is affine in inverse depth for each image, so image 2's is affine in image 1's
-    return [ratio, aperture_px](double b1) { return std::make_pair(b1, ratio * b1 + aperture_px * (ratio - 1.0)); };
+    return [ratio, aperture_px](double b1) {
+      return std::make_pair(b1, ratio * b1 + aperture_px * (ratio - 1.0));
+    };
   return [f, s1, s2, aperture_px](double b1) {
-    const double inv_v1 = (b1 / aperture_px + 1.0) / s1;  // b1 = A(s1/v1 − 1)/pitch
+    const double inv_v1 = (b1 / aperture_px + 1.0) / s1;                 // b1 = A(s1/v1 − 1)/pitch
     const double inv_z2 = 1.0 / (1.0 / (1.0 / f - inv_v1) + (s1 - s2));  // lens s1 − s2 farther away
     return std::make_pair(b1, aperture_px * (s2 * (1.0 / f - inv_z2) - 1.0));
   };
@@ -58,7 +60,8 @@ CubicFit::CubicFit(const double* x, int n) : n_(n), x_(x, x + n) {
   cv::Mat a(n, 4, CV_64FC1);
   for (int i = 0; i < n; ++i) {
     const double t = x[i] - x0_;
-    a.at<double>(i, 0) = 1, a.at<double>(i, 1) = t, a.at<double>(i, 2) = t * t, a.at<double>(i, 3) = t * t * t;
+    a.at<double>(i, 0) = 1, a.at<double>(i, 1) = t, a.at<double>(i, 2) = t * t,
+                    a.at<double>(i, 3) = t * t * t;
   }
   cv::Mat ata_inv;
   cv::invert(a.t() * a, ata_inv, cv::DECOMP_SVD);
@@ -137,15 +140,18 @@ void in_parallel(int threads, const std::function<void()>& a, const std::functio
 struct PairWorker {
   PairWorker(int rows, int cols, int roi_rows, int roi_cols)
       : fft(rows, cols, 1, FftPlanning::kMeasure),
-        r1(large_mat(rows, cols / 2 + 1, CV_32FC2)), r2(large_mat(rows, cols / 2 + 1, CV_32FC2)),
-        s1(large_mat(rows, cols, CV_32FC1)), s2(large_mat(rows, cols, CV_32FC1)),
+        r1(large_mat(rows, cols / 2 + 1, CV_32FC2)),
+        r2(large_mat(rows, cols / 2 + 1, CV_32FC2)),
+        s1(large_mat(rows, cols, CV_32FC1)),
+        s2(large_mat(rows, cols, CV_32FC1)),
         sum(large_mat(roi_rows, roi_cols, CV_32FC1)),
-        k1(2 * (cols / 2 + 1)), k2(2 * (cols / 2 + 1)) {}
+        k1(2 * (cols / 2 + 1)),
+        k2(2 * (cols / 2 + 1)) {}
   RealFft2 fft;
-  cv::Mat cols1, cols2;  // the two kernels transformed along x (DirectOtf)
-  cv::Mat r1, r2;        // residual spectra, then F̂0 (destroyed by the inverse FFT)
-  cv::Mat s1, s2;        // their images
-  cv::Mat sum;           // Σ_i |r_i| / σ_i before the window
+  cv::Mat cols1, cols2;       // the two kernels transformed along x (DirectOtf)
+  cv::Mat r1, r2;             // residual spectra, then F̂0 (destroyed by the inverse FFT)
+  cv::Mat s1, s2;             // their images
+  cv::Mat sum;                // Σ_i |r_i| / σ_i before the window
   std::vector<float> k1, k2;  // one OTF row each: real parts, then imaginary parts
 };
 
@@ -158,31 +164,34 @@ class PairEvaluator {
  public:
   // band_hi1, band_hi2: each image's prior-fit band (flat_otf_frequency of its largest blur),
   // used when s.fit_prior.
-  PairEvaluator(const cv::Mat& i1, const cv::Mat& i2, const cv::Mat& t1, const cv::Mat& t2,
-                int max_kernel_px, const PairDfdSettings& s, double band_hi1 = 0.4, double band_hi2 = 0.4)
+  PairEvaluator(const cv::Mat& i1, const cv::Mat& i2, const cv::Mat& t1, const cv::Mat& t2, int max_kernel_px,
+                const PairDfdSettings& s, double band_hi1 = 0.4, double band_hi2 = 0.4)
       : t1_(t1), t2_(t2), s_(s) {
     const int margin = max_kernel_px + 8;
     cv::Mat p1, p2;
     double energy1 = 1.0, energy2 = 1.0;
-    in_parallel(s.threads, [&] { p1 = pad_and_taper(i1, margin, &roi_, &energy1); },
-                [&] { p2 = pad_and_taper(i2, margin, nullptr, &energy2); });
+    in_parallel(
+        s.threads, [&] { p1 = pad_and_taper(i1, margin, &roi_, &energy1); },
+        [&] { p2 = pad_and_taper(i2, margin, nullptr, &energy2); });
     rows_ = p1.rows, cols_ = p1.cols;
     otf_ = std::make_unique<DirectOtf>(rows_, cols_);
     PairWorker& w1 = worker(0);
     PairWorker& w2 = worker(s.threads > 1 ? 1 : 0);
     f1_.allocator = f2_.allocator = large_buffer_allocator();
     // image spectra are computed once and reused by every hypothesis
-    in_parallel(s.threads, [&] { w1.fft.forward(p1, f1_); }, [&] { w2.fft.forward(p2, f2_); });
+    in_parallel(
+        s.threads, [&] { w1.fft.forward(p1, f1_); }, [&] { w2.fft.forward(p2, f2_); });
     if (s.fit_prior) {  // from the spectra just made: no extra transform
       std::optional<ImagePriorFit> fits[2];
       const cv::Mat* spectra[2] = {&f1_, &f2_};
-      const double energies[2] = {energy1, energy2}, sigmas[2] = {s.sigma1, s.sigma2}, bands[2] = {band_hi1, band_hi2};
+      const double energies[2] = {energy1, energy2}, sigmas[2] = {s.sigma1, s.sigma2},
+                   bands[2] = {band_hi1, band_hi2};
       prior_fit_report_ = nlohmann::json::object();
       for (int i = 0; i < 2; ++i) {
         const std::string key = i == 0 ? "image_1" : "image_2";
         try {
-          fits[i] = fit_prior_from_spectrum(*spectra[i], rows_, cols_, roi_.size(), energies[i], sigmas[i], bands[i],
-                                            s.prior.alpha);
+          fits[i] = fit_prior_from_spectrum(*spectra[i], rows_, cols_, roi_.size(), energies[i], sigmas[i],
+                                            bands[i], s.prior.alpha);
           prior_fit_report_[key] = fits[i]->to_json();
         } catch (const std::invalid_argument& e) {  // e.g. a flat frame: no power above the noise
           prior_fit_report_[key] = {{"error", e.what()}};
@@ -266,7 +275,8 @@ class PairEvaluator {
     auto bytes = [](const cv::Mat& m) { return m.total() * m.elemSize(); };
     std::size_t n = bytes(f1_) + bytes(f2_) + bytes(f2_base_) + bytes(inv_a_);
     std::lock_guard<std::mutex> lock(workers_mutex_);
-    for (const auto& w : workers_) n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
+    for (const auto& w : workers_)
+      n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
     return n;
   }
 
@@ -300,7 +310,8 @@ class PairEvaluator {
         // F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A)
         const float nr = w1 * (ar * k1r[x] + ai * k1i[x]) + w2 * (br * k2r[x] + bi * k2i[x]);
         const float ni = w1 * (ai * k1r[x] - ar * k1i[x]) + w2 * (bi * k2r[x] - br * k2i[x]);
-        const float den = w1 * (k1r[x] * k1r[x] + k1i[x] * k1i[x]) + w2 * (k2r[x] * k2r[x] + k2i[x] * k2i[x]) + ia[x];
+        const float den =
+            w1 * (k1r[x] * k1r[x] + k1i[x] * k1i[x]) + w2 * (k2r[x] * k2r[x] + k2i[x] * k2i[x]) + ia[x];
         // den > 0 in every bin: K_i(0) = 1 (unit-sum PSFs) at DC, 1/A > 0 elsewhere; no guard, so
         // the loop vectorises
         const float inv = 1.0f / den;
@@ -431,7 +442,8 @@ std::vector<std::pair<double, double>> chosen_blurs(const ShiftLevel& level, con
 
 PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                               const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s) {
-  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 ||
+      image1.size() != image2.size())
     throw PipelineError("frames", "the pair's registration needs two grey float images of one size");
   if (!(s.shift_range_px >= 0) || !(s.shift_range_px <= 64))
     throw PipelineError("params.register_range_px", "params.register_range_px must be in [0, 64] px");
@@ -442,11 +454,12 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
   }
   // a central crop: the shift is global, and its cost is an average that a crop estimates well
   const cv::Rect crop((image1.cols - std::min(image1.cols, kShiftSearchSide)) / 2,
-                      (image1.rows - std::min(image1.rows, kShiftSearchSide)) / 2, std::min(image1.cols, kShiftSearchSide),
-                      std::min(image1.rows, kShiftSearchSide));
+                      (image1.rows - std::min(image1.rows, kShiftSearchSide)) / 2,
+                      std::min(image1.cols, kShiftSearchSide), std::min(image1.rows, kShiftSearchSide));
   // coarse levels (each halving the crop) until the range is ±2 px there, keeping ≥ 48 px
   int levels = 0;
-  while (s.shift_range_px / (1 << levels) > 2.0 && std::min(crop.width, crop.height) / (2 << levels) >= 48) ++levels;
+  while (s.shift_range_px / (1 << levels) > 2.0 && std::min(crop.width, crop.height) / (2 << levels) >= 48)
+    ++levels;
   std::vector<cv::Mat> pa{image1(crop).clone()}, pb{image2(crop).clone()};
   for (int l = 1; l <= levels; ++l) {
     pa.emplace_back(), pb.emplace_back();
@@ -466,12 +479,16 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
     for (int dy = -radius; dy <= radius; ++dy)
       for (int dx = -radius; dx <= radius; ++dx) {
         const cv::Point2d c = centre + cv::Point2d(dx, dy);
-        if (std::abs(c.x * level.scale) > s.shift_range_px + 0.5 || std::abs(c.y * level.scale) > s.shift_range_px + 0.5) continue;
+        if (std::abs(c.x * level.scale) > s.shift_range_px + 0.5 ||
+            std::abs(c.y * level.scale) > s.shift_range_px + 0.5)
+          continue;
         cv::Mat ch;
-        const double cost = shift_cost(*level.ev, level.blurs, c, level.inner, s.threads, l == 0 ? &ch : nullptr);
+        const double cost =
+            shift_cost(*level.ev, level.blurs, c, level.inner, s.threads, l == 0 ? &ch : nullptr);
         out.evaluations += static_cast<int>(level.blurs.size());
         // the smaller shift wins a tie (a flat image has no shift to find)
-        if (cost < best - 1e-12 || (cost <= best + 1e-12 && std::hypot(c.x, c.y) * level.scale < std::hypot(t.x, t.y))) {
+        if (cost < best - 1e-12 ||
+            (cost <= best + 1e-12 && std::hypot(c.x, c.y) * level.scale < std::hypot(t.x, t.y))) {
           best = cost;
           t = c * level.scale;
           chosen = ch;
@@ -542,9 +559,9 @@ double seconds_since(Clock::time_point t) { return std::chrono::duration<double>
 // 1. Registration and brightness: image 2 scaled to image 1's mean and, with register_pair, the
 // translation common to all depths (estimate_pair_shift). Returns image 2 before the shift (the
 // evaluator shifts its spectrum exactly); out.registered2 is the shifted copy for the caller.
-cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1, const cv::Mat& pattern2,
-                        const BlurMap& blur_of, const PairDfdSettings& s, std::optional<PairShift>& shift,
-                        PairDfdResult& out) {
+cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
+                        std::optional<PairShift>& shift, PairDfdResult& out) {
   cv::Mat moving = large_mat(image2.rows, image2.cols, CV_32FC1);
   image2.copyTo(moving);
   if (s.match_brightness) {
@@ -559,11 +576,17 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
     out.affine.at<float>(1, 2) = static_cast<float>(shift->shift.y);
     out.report["registration"] = {
         {"method", "translation minimising the mean of min_d W(d, x; t), estimated with depth"},
-        {"shift_px", {shift->shift.x, shift->shift.y}}, {"cost", shift->cost}, {"cost_at_zero", shift->cost_at_zero},
-        {"range_px", s.shift_range_px}, {"levels", shift->levels}, {"hypothesis_evaluations", shift->evaluations},
+        {"shift_px", {shift->shift.x, shift->shift.y}},
+        {"cost", shift->cost},
+        {"cost_at_zero", shift->cost_at_zero},
+        {"range_px", s.shift_range_px},
+        {"levels", shift->levels},
+        {"hypothesis_evaluations", shift->evaluations},
         {"decision",
          {{"rule", "keep the best shift when n·ln(cost(0)/cost(t)) > 2·ln n, n = searched area / window_px²"},
-          {"samples", shift->samples}, {"log_gain", shift->log_gain}, {"min_log_gain", shift->min_log_gain},
+          {"samples", shift->samples},
+          {"log_gain", shift->log_gain},
+          {"min_log_gain", shift->min_log_gain},
           {"kept", shift->shift != cv::Point2d(0, 0)}}}};
     if (shift->rejected)
       out.report["registration"]["decision"]["rejected_shift_px"] = {shift->rejected->x, shift->rejected->y};
@@ -572,7 +595,8 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
   }
   if (shift) {  // the evaluator shifts the spectrum exactly; this copy is for the caller to look at
     cv::Mat shifted = large_mat(moving.rows, moving.cols, CV_32FC1);
-    cv::warpAffine(moving, shifted, out.affine, moving.size(), cv::INTER_CUBIC | cv::WARP_INVERSE_MAP, cv::BORDER_REFLECT);
+    cv::warpAffine(moving, shifted, out.affine, moving.size(), cv::INTER_CUBIC | cv::WARP_INVERSE_MAP,
+                   cv::BORDER_REFLECT);
     out.registered2 = shifted;
   } else {
     out.registered2 = moving;
@@ -591,7 +615,8 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
              const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
   Setup setup;
   std::set<double>& coarse = setup.coarse;
-  const int n_coarse = std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
+  const int n_coarse =
+      std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
   for (int i = 0; i < n_coarse; ++i) coarse.insert(s.value_min + i * s.coarse_step);
   if (*coarse.rbegin() < s.value_max - 1e-9) coarse.insert(s.value_max);
   double kmax = 0, b1max = 0, b2max = 0;  // each image's largest blur (signed) over the range
@@ -606,17 +631,19 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
     band1 = flat_otf_frequency(pattern_psf(pattern1, b1max));
     band2 = flat_otf_frequency(pattern_psf(pattern2, b2max));
   }
-  const int shift_margin = shift ? static_cast<int>(std::ceil(std::max(std::abs(shift->shift.x), std::abs(shift->shift.y)))) : 0;
-  setup.ev = std::make_unique<PairEvaluator>(image1, moving, pattern1, pattern2,
-                                             static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1, band2);
+  const int shift_margin =
+      shift ? static_cast<int>(std::ceil(std::max(std::abs(shift->shift.x), std::abs(shift->shift.y)))) : 0;
+  setup.ev =
+      std::make_unique<PairEvaluator>(image1, moving, pattern1, pattern2,
+                                      static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1, band2);
   if (shift) setup.ev->shift_image2(shift->shift.x, shift->shift.y, false);
   return setup;
 }
 
 // The fine hypotheses: ±fine_step around the coarse values enough pixels chose (coarse-to-fine),
 // within the range and the hypothesis budget.
-std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size, const PairDfdSettings& s,
-                                    int budget) {
+std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size,
+                                    const PairDfdSettings& s, int budget) {
   // each pixel's best coarse value (the first of equal minima, in ascending order)
   std::vector<double> coarse_vals;
   std::vector<const cv::Mat*> coarse_maps;
@@ -643,7 +670,8 @@ std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::
     for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
       for (double cand : {v - f, v + f}) {
         if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
-        const bool is_known = std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
+        const bool is_known =
+            std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
         if (is_known || static_cast<int>(known.size()) >= budget) continue;
         known.push_back(cand);
         fine.push_back(cand);
@@ -656,8 +684,9 @@ std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::
 // 3. W(d) for every hypothesis, coarse then fine; the maps by value. Hypotheses run in parallel,
 // one worker (FFT plans + buffers) per thread: better on two cores than threading each FFT, whose
 // passes are too short to share well. Throws Cancelled after a pass when `cancel` is set.
-std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<double>& coarse, const BlurMap& blur_of,
-                                              const PairDfdSettings& s, const std::function<void(double)>& progress,
+std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<double>& coarse,
+                                              const BlurMap& blur_of, const PairDfdSettings& s,
+                                              const std::function<void(double)>& progress,
                                               const std::atomic<bool>* cancel, int& added) {
   std::map<double, cv::Mat> wmaps;
   const int budget = std::max<int>(s.max_hypotheses, static_cast<int>(coarse.size()));
@@ -692,7 +721,8 @@ std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<
 
 // 4. Per pixel: the arg-min over the hypotheses, a cubic refinement over d−2 … d+2 and the
 // confidence against the runner-up outside that window. `chosen` gets each pixel's hypothesis.
-void pick_per_pixel(const std::map<double, cv::Mat>& wmaps, cv::Size size, PairDfdResult& out, cv::Mat& chosen) {
+void pick_per_pixel(const std::map<double, cv::Mat>& wmaps, cv::Size size, PairDfdResult& out,
+                    cv::Mat& chosen) {
   std::vector<double> vals;
   std::vector<const cv::Mat*> maps;
   for (const auto& [v, m] : wmaps) vals.push_back(v), maps.push_back(&m);
@@ -768,8 +798,8 @@ void pick_per_pixel(const std::map<double, cv::Mat>& wmaps, cv::Size size, PairD
 
 // 5. All-in-focus (eq 4.14): f̂0 of each pixel's hypothesis, transformed back only for the
 // hypotheses some pixel chose. Returns how many were transformed.
-int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& blur_of, const PairDfdSettings& s,
-                     PairDfdResult& out) {
+int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& blur_of,
+                     const PairDfdSettings& s, PairDfdResult& out) {
   const std::vector<double>& vals = out.hypotheses;
   const int h = static_cast<int>(vals.size());
   std::vector<char> used(h, 0);
@@ -804,11 +834,13 @@ int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& bl
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
                        const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {
-  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 || image1.size() != image2.size())
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 ||
+      image1.size() != image2.size())
     throw PipelineError("frames", "pair DFD needs two grey float images of one size");
   if (!(s.value_max >= s.value_min) || !(s.coarse_step > 0) || !(s.fine_step > 0))
     throw PipelineError("params.blur_range", "pair DFD needs blur_range MIN ≤ MAX and steps > 0");
-  if (s.window_px < 1 || s.window_px % 2 == 0) throw PipelineError("params.window_px", "params.window_px must be odd and ≥ 1");
+  if (s.window_px < 1 || s.window_px % 2 == 0)
+    throw PipelineError("params.window_px", "params.window_px must be odd and ≥ 1");
   const auto t0 = Clock::now();
   PairDfdResult out;
   nlohmann::json timing;
@@ -823,7 +855,8 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   timing["setup_s"] = seconds_since(t0) - timing["register_s"].get<double>();
   const auto t1 = Clock::now();
   int added = 0;
-  const std::map<double, cv::Mat> wmaps = evaluate_hypotheses(ev, setup.coarse, blur_of, s, progress, cancel, added);
+  const std::map<double, cv::Mat> wmaps =
+      evaluate_hypotheses(ev, setup.coarse, blur_of, s, progress, cancel, added);
   timing["hypotheses_s"] = seconds_since(t1);
   const auto t2 = Clock::now();
   cv::Mat chosen;
@@ -834,10 +867,14 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   timing["allfocus_hypotheses"] = compose_allfocus(ev, chosen, blur_of, s, out);
   timing["allfocus_s"] = seconds_since(t3);
   timing["total_s"] = seconds_since(t0);
-  out.report["hypotheses"] = {{"coarse", setup.coarse.size()}, {"fine_added", added}, {"used", h},
-                              {"range", {s.value_min, s.value_max}}, {"coarse_step", s.coarse_step},
-                              {"fine_step", s.fine_step},
-                              {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
+  out.report["hypotheses"] = {
+      {"coarse", setup.coarse.size()},
+      {"fine_added", added},
+      {"used", h},
+      {"range", {s.value_min, s.value_max}},
+      {"coarse_step", s.coarse_step},
+      {"fine_step", s.fine_step},
+      {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
   out.report["window_px"] = s.window_px;
   out.report["sigma"] = {s.sigma1, s.sigma2};
   out.report["timing"] = timing;

@@ -1,4 +1,8 @@
 // coded_single: deblur one exposure through a coded aperture at a given or searched blur size.
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/coded/coded_runs.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
@@ -8,18 +12,15 @@
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 
-#include <algorithm>
-#include <chrono>
-#include <cmath>
-
 namespace psfcam::pipeline {
 namespace coded {
 
 namespace {
 
 // A known blur: one deconvolution at blur_px.
-cv::Mat deblur_known(const CodedInput& in, const nlohmann::json& p, DeblurSettings s, const PriorChoice& prior,
-                     const StageTimer& stage_timer, nlohmann::json& report, nlohmann::json& stages) {
+cv::Mat deblur_known(const CodedInput& in, const nlohmann::json& p, DeblurSettings s,
+                     const PriorChoice& prior, const StageTimer& stage_timer, nlohmann::json& report,
+                     nlohmann::json& stages) {
   cv::Mat out;
   const double b = read_number("params.blur_px", p["blur_px"]);
   if (!(std::abs(b) <= 200)) throw PipelineError("params.blur_px", "expected |blur| <= 200 px");
@@ -31,14 +32,17 @@ cv::Mat deblur_known(const CodedInput& in, const nlohmann::json& p, DeblurSettin
                                  d.prior_fit() ? d.prior_fit()->to_json() : nlohmann::json());
   report["blur_px"] = b;
   report["blur_source"] = "given";
-  stages.push_back(StageReport{"deblur", stage_timer.elapsed_ms(), {{"blur_px", b}}, {{"method", to_string(s.method)}}}.to_json());
+  stages.push_back(
+      StageReport{"deblur", stage_timer.elapsed_ms(), {{"blur_px", b}}, {{"method", to_string(s.method)}}}
+          .to_json());
   return out;
 }
 
 // An unknown blur: the Gaussian evidence over `hypotheses` blurs in blur_range picks it, then the
 // chosen method deblurs at it.
-cv::Mat deblur_searched(const CodedInput& in, const nlohmann::json& p, const DeblurSettings& s, const PriorChoice& prior,
-                        const StageTimer& stage_timer, nlohmann::json& report, nlohmann::json& stages) {
+cv::Mat deblur_searched(const CodedInput& in, const nlohmann::json& p, const DeblurSettings& s,
+                        const PriorChoice& prior, const StageTimer& stage_timer, nlohmann::json& report,
+                        nlohmann::json& stages) {
   cv::Mat out;
   const auto [lo, hi] = parse_range(p["blur_range"], "params.blur_range");
   const int n = p.contains("hypotheses") ? read_int("params.hypotheses", p["hypotheses"]) : 20;
@@ -61,12 +65,17 @@ cv::Mat deblur_searched(const CodedInput& in, const nlohmann::json& p, const Deb
             : deblur(in.image, pattern_psf(in.transmittance, r.best_blur_px), chosen);
   report["blur_px"] = r.best_blur_px;
   report["blur_source"] = "searched";
-  report["search"] = {{"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
-                      {"hypotheses_used", n}, {"blur_px", r.blur_px}, {"energy", r.energy}};
-  stages.push_back(StageReport{"blur_search_and_deblur", stage_timer.elapsed_ms(),
-                               {{"blur_px", r.best_blur_px}, {"hypotheses", n}},
-                               {{"criterion", report["search"]["criterion"]}, {"method", to_string(s.method)}}}
-                       .to_json());
+  report["search"] = {
+      {"criterion", "Gaussian evidence under the 1/f prior: mean |F|²/(A|K|²+σ²) + log(A|K|²+σ²)"},
+      {"hypotheses_used", n},
+      {"blur_px", r.blur_px},
+      {"energy", r.energy}};
+  stages.push_back(
+      StageReport{"blur_search_and_deblur",
+                  stage_timer.elapsed_ms(),
+                  {{"blur_px", r.best_blur_px}, {"hypotheses", n}},
+                  {{"criterion", report["search"]["criterion"]}, {"method", to_string(s.method)}}}
+          .to_json());
   return out;
 }
 
@@ -79,8 +88,8 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   const auto t0 = std::chrono::steady_clock::now();
   const nlohmann::json p = apply_preset("coded_single", ctx.params);
   check_known_keys(p, "coded_single",
-                   {"preset", "blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations", "prior_scale", "sigma",
-                    "gain_db", "focus_distance_m"});
+                   {"preset", "blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations",
+                    "prior_scale", "sigma", "gain_db", "focus_distance_m"});
   DeblurSettings s;
   s.sigma = ctx.sigma;
   if (p.contains("method")) {
@@ -95,9 +104,10 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   s.fit_prior = prior.fit;
   if (p.contains("lambda")) s.lambda = read_number("params.lambda", p["lambda"]);
   if (p.contains("rl_iterations")) s.rl_iterations = read_int("params.rl_iterations", p["rl_iterations"]);
-  nlohmann::json report = {{"mode", "coded_single"}, {"preset", p["preset"]}, {"aperture", in.pattern_id},
-                           {"method", to_string(s.method)}, {"light_model", ctx.light_model},
-                           {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};
+  nlohmann::json report = {
+      {"mode", "coded_single"},         {"preset", p["preset"]},
+      {"aperture", in.pattern_id},      {"method", to_string(s.method)},
+      {"light_model", ctx.light_model}, {"noise", {{"sigma", s.sigma}, {"source", ctx.sigma_source}}}};
   cv::Mat out;
   StageTimer stage_timer;
   nlohmann::json stages = nlohmann::json::array();
@@ -113,7 +123,8 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   write_float_tiff(out_dir / "deblurred.tif", out);
   imageio::write_png_preview(out_dir / "deblurred.png", out, 0.0, 1.0);
   report["outputs"] = {"deblurred.tif", "deblurred.png"};
-  stages.push_back(StageReport{"outputs", stage_timer.elapsed_ms(), {{"files", 2}}, nlohmann::json::object()}.to_json());
+  stages.push_back(
+      StageReport{"outputs", stage_timer.elapsed_ms(), {{"files", 2}}, nlohmann::json::object()}.to_json());
   finish_report(report, "coded_single", std::move(stages),
                 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
@@ -128,8 +139,12 @@ nlohmann::json run_coded_single_session(const RunContext& ctx) {
   CodedSession s = load_coded_session(ctx.session_dir);
   int idx = -1;
   for (std::size_t i = 0; i < s.frames.size(); ++i)
-    if (!s.frames[i].transmittance.empty()) { idx = static_cast<int>(i); break; }
-  if (idx < 0) throw PipelineError("meta.json: frames[].aperture_pattern", "no frame names its aperture pattern");
+    if (!s.frames[i].transmittance.empty()) {
+      idx = static_cast<int>(i);
+      break;
+    }
+  if (idx < 0)
+    throw PipelineError("meta.json: frames[].aperture_pattern", "no frame names its aperture pattern");
   CodedRunContext rc;
   rc.params = ctx.params;
   rc.rig = s.meta.value("rig", nlohmann::json());

@@ -1,10 +1,9 @@
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 
-#include <opencv2/core.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 #include <vector>
 
@@ -19,9 +18,12 @@ DeblurMethod deblur_method_from_string(const std::string& name) {
 
 std::string to_string(DeblurMethod m) {
   switch (m) {
-    case DeblurMethod::kWienerPrior: return "wiener (1/f prior, eq 3.12)";
-    case DeblurMethod::kWienerScalar: return "wiener_scalar";
-    case DeblurMethod::kRichardsonLucy: return "richardson_lucy";
+    case DeblurMethod::kWienerPrior:
+      return "wiener (1/f prior, eq 3.12)";
+    case DeblurMethod::kWienerScalar:
+      return "wiener_scalar";
+    case DeblurMethod::kRichardsonLucy:
+      return "richardson_lucy";
   }
   return "wiener";
 }
@@ -82,7 +84,8 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
   work_->padded = pad_and_taper(image, margin, &work_->roi, &window_energy);
   // measured plans: one image is deblurred at many depths (wisdom makes later Deblurrers of the
   // same size plan instantly)
-  work_->fft = std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads, FftPlanning::kMeasure);
+  work_->fft =
+      std::make_unique<RealFft2>(work_->padded.rows, work_->padded.cols, s.threads, FftPlanning::kMeasure);
   work_->otf = std::make_unique<DirectOtf>(work_->padded.rows, work_->padded.cols);
   work_->spectrum.allocator = large_buffer_allocator();
   work_->fft->forward(work_->padded, work_->spectrum);
@@ -90,8 +93,9 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
   work_->image = large_mat(work_->padded.rows, work_->padded.cols, CV_32FC1);
   if (s.fit_prior) {  // from the spectrum just made: no second transform
     try {
-      prior_fit_ = fit_prior_from_spectrum(work_->spectrum, work_->padded.rows, work_->padded.cols, image.size(),
-                                           window_energy, s.sigma, s.prior_fit_band_hi, s.prior.alpha);
+      prior_fit_ =
+          fit_prior_from_spectrum(work_->spectrum, work_->padded.rows, work_->padded.cols, image.size(),
+                                  window_energy, s.sigma, s.prior_fit_band_hi, s.prior.alpha);
       settings_.prior = prior_fit_->prior;
     } catch (const std::invalid_argument&) {
       // no power above the noise (a flat frame): the fixed prior stays, prior_fit() stays empty
@@ -131,26 +135,29 @@ cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
   const float g = static_cast<float>(1.0 / std::sqrt(double(w.padded.rows) * w.padded.cols));
   w.otf->transform_columns(psf, w.columns);
   const int n = w.spectrum.cols;
-  cv::parallel_for_(cv::Range(0, w.spectrum.rows), [&](const cv::Range& range) {
-    std::vector<float> krow(2 * n);
-    float* k_re = krow.data();
-    float* k_im = k_re + n;
-    for (int r = range.start; r < range.end; ++r) {
-      w.otf->row(w.columns, r, k_re, k_im);
-      const float* f = w.spectrum.ptr<float>(r);
-      const float* ia = w.inv_a.ptr<float>(r);
-      float* o = w.estimate.ptr<float>(r);
-      for (int c = 0; c < n; ++c) {
-        const float kr = k_re[c], ki = k_im[c], fr = f[2 * c], fi = f[2 * c + 1];
-        // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
-        const float den = kr * kr + ki * ki + (prior ? s2 * ia[c] : lambda);
-        const float inv = den > 0 ? g / den : 0.0f;  // σ = 0 or λ = 0 can leave a bin empty
-        // F·K̄ = (fr + i fi)(kr − i ki)
-        o[2 * c] = (fr * kr + fi * ki) * inv;
-        o[2 * c + 1] = (fi * kr - fr * ki) * inv;
-      }
-    }
-  }, settings_.threads);
+  cv::parallel_for_(
+      cv::Range(0, w.spectrum.rows),
+      [&](const cv::Range& range) {
+        std::vector<float> krow(2 * n);
+        float* k_re = krow.data();
+        float* k_im = k_re + n;
+        for (int r = range.start; r < range.end; ++r) {
+          w.otf->row(w.columns, r, k_re, k_im);
+          const float* f = w.spectrum.ptr<float>(r);
+          const float* ia = w.inv_a.ptr<float>(r);
+          float* o = w.estimate.ptr<float>(r);
+          for (int c = 0; c < n; ++c) {
+            const float kr = k_re[c], ki = k_im[c], fr = f[2 * c], fi = f[2 * c + 1];
+            // eq 3.12: F̂0 = F·K̄ / (|K|² + σ²/A); scalar baseline: |K|² + λ
+            const float den = kr * kr + ki * ki + (prior ? s2 * ia[c] : lambda);
+            const float inv = den > 0 ? g / den : 0.0f;  // σ = 0 or λ = 0 can leave a bin empty
+            // F·K̄ = (fr + i fi)(kr − i ki)
+            o[2 * c] = (fr * kr + fi * ki) * inv;
+            o[2 * c + 1] = (fi * kr - fr * ki) * inv;
+          }
+        }
+      },
+      settings_.threads);
   w.fft->inverse_unnormalised(w.estimate, w.image);
   cv::Mat deblurred = large_mat(w.roi.height, w.roi.width, CV_32FC1);
   w.image(w.roi).copyTo(deblurred);

@@ -1,10 +1,9 @@
 #include "psfcam/pipeline/blur_search.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 
 namespace psfcam::pipeline {
@@ -19,8 +18,7 @@ void aggregate_local(const cv::Mat& residual, cv::Mat& energy, int radius_px) {
     return;
   }
   const int side = 2 * radius_px + 1;
-  cv::boxFilter(residual, energy, CV_32F, cv::Size(side, side), cv::Point(-1, -1), true,
-                cv::BORDER_REFLECT);
+  cv::boxFilter(residual, energy, CV_32F, cv::Size(side, side), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
 }
 
 HypothesisSearch::HypothesisSearch(cv::Size size, int hypothesis_count) : count_(hypothesis_count) {

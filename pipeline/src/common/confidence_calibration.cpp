@@ -126,12 +126,13 @@ nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const Co
           {"share_at_least_half", n.known > 0 ? static_cast<double>(n.at_least_half) / known : 0.0},
           // The share of the known pixels the run expects to be right.
           {"mean_confidence", n.known > 0 ? n.sum / known : 0.0},
-          {"suite", table.suite_ece < 0.0
-                        ? nlohmann::json("not checked")
-                        : nlohmann::json{{"ece", table.suite_ece},
-                                         {"share_at_least_half", table.suite_share_at_least_half},
-                                         {"right_at_least_half", table.suite_right_at_least_half},
-                                         {"source", "make eval on the independent suite, every scene's pixels"}}}};
+          {"suite",
+           table.suite_ece < 0.0
+               ? nlohmann::json("not checked")
+               : nlohmann::json{{"ece", table.suite_ece},
+                                {"share_at_least_half", table.suite_share_at_least_half},
+                                {"right_at_least_half", table.suite_right_at_least_half},
+                                {"source", "make eval on the independent suite, every scene's pixels"}}}};
 }
 
 }  // namespace psfcam::pipeline

@@ -21,7 +21,8 @@ double read_number(const std::string& field, const nlohmann::json& v) {
 
 int read_int(const std::string& field, const nlohmann::json& v) {
   const double x = read_number(field, v);
-  if (x != std::floor(x) || std::abs(x) > 1e9) throw PipelineError(field, field + " must be an integer, got " + v.dump());
+  if (x != std::floor(x) || std::abs(x) > 1e9)
+    throw PipelineError(field, field + " must be an integer, got " + v.dump());
   return static_cast<int>(x);
 }
 
@@ -36,7 +37,8 @@ std::string read_string(const std::string& field, const nlohmann::json& v) {
   throw PipelineError(field, field + " must be a string, got " + v.dump());
 }
 
-void check_known_keys(const nlohmann::json& params, const std::string& mode, const std::vector<std::string>& known) {
+void check_known_keys(const nlohmann::json& params, const std::string& mode,
+                      const std::vector<std::string>& known) {
   if (params.is_null()) return;
   if (!params.is_object()) throw PipelineError("params", mode + " parameters must be a JSON object");
   for (const auto& [key, v] : params.items()) {
@@ -45,7 +47,8 @@ void check_known_keys(const nlohmann::json& params, const std::string& mode, con
     if (ok) continue;
     std::string list;
     for (const auto& k : known) list += (list.empty() ? "" : ", ") + k;
-    throw PipelineError("params." + key, "unknown " + mode + " parameter '" + key + "' (known: " + list + ")");
+    throw PipelineError("params." + key,
+                        "unknown " + mode + " parameter '" + key + "' (known: " + list + ")");
   }
 }
 

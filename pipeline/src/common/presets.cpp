@@ -16,7 +16,8 @@ namespace {
 std::vector<Preset> sweep_presets() {
   return {
       {"fast",
-       "the in-focus, index and fill stages on frames reduced 2x, one pyramid level, no coarse tier, no fill or "
+       "the in-focus, index and fill stages on frames reduced 2x, one pyramid level, no coarse tier, no fill "
+       "or "
        "edge refinement",
        {{"work_scale", 2}, {"k", 1}, {"coarse_d", 0}, {"fill_refine", 0}, {"edge_refine", 0}}},
       {"balanced", "the defaults", nlohmann::json::object()},
@@ -26,16 +27,24 @@ std::vector<Preset> sweep_presets() {
 
 std::vector<Preset> coded_pair_presets() {
   return {
-      {"fast", "hypotheses 2 px apart (1 px refined), at most 12, a 15 px window, the pair taken as registered",
-       {{"coarse_step_px", 2.0}, {"fine_step_px", 1.0}, {"max_hypotheses", 12}, {"register", false}, {"window_px", 15}}},
+      {"fast",
+       "hypotheses 2 px apart (1 px refined), at most 12, a 15 px window, the pair taken as registered",
+       {{"coarse_step_px", 2.0},
+        {"fine_step_px", 1.0},
+        {"max_hypotheses", 12},
+        {"register", false},
+        {"window_px", 15}}},
       {"balanced", "the defaults", nlohmann::json::object()},
-      {"best", "hypotheses 0.5 px apart, at most 60, a 25 px window",
+      {"best",
+       "hypotheses 0.5 px apart, at most 60, a 25 px window",
        {{"coarse_step_px", 0.5}, {"max_hypotheses", 60}, {"window_px", 25}}},
   };
 }
 
 // The independent suite has no single-frame scenes yet: only the defaults are measured.
-std::vector<Preset> coded_single_presets() { return {{"balanced", "the defaults", nlohmann::json::object()}}; }
+std::vector<Preset> coded_single_presets() {
+  return {{"balanced", "the defaults", nlohmann::json::object()}};
+}
 
 std::vector<Preset> diffusion_pair_presets() {
   return {

@@ -1,15 +1,14 @@
 #include "psfcam/pipeline/stack_io.hpp"
 
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cctype>
 #include <cmath>
 #include <fstream>
 #include <limits>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline {
 namespace fs = std::filesystem;
@@ -108,22 +107,23 @@ int bit_depth_from_data(const std::vector<cv::Mat>& frames) {
 
 nlohmann::json read_meta_object(const fs::path& meta_path) {
   nlohmann::json meta = read_json_file(meta_path);
-  if (!meta.is_object()) throw PipelineError(meta_path.string(), meta_path.string() + " must hold a JSON object");
+  if (!meta.is_object())
+    throw PipelineError(meta_path.string(), meta_path.string() + " must hold a JSON object");
   return meta;
 }
 
 void check_meta_bits(int meta_bits, int container_bits, const fs::path& meta_path) {
   if (meta_bits < 1 || meta_bits > container_bits)
-    throw PipelineError(meta_path.string() + ":bit_depth", "bit depth " + std::to_string(meta_bits) +
-                                                               " does not fit " + std::to_string(container_bits) +
-                                                               "-bit frames");
+    throw PipelineError(meta_path.string() + ":bit_depth",
+                        "bit depth " + std::to_string(meta_bits) + " does not fit " +
+                            std::to_string(container_bits) + "-bit frames");
 }
 
-std::string mismatch_text(const std::string& name, const cv::Mat& f, const std::string& first_name, cv::Size size0,
-                          int type0) {
-  return name + " is " + std::to_string(f.cols) + "x" + std::to_string(f.rows) + " " + cv::typeToString(f.type()) +
-         " but " + first_name + " is " + std::to_string(size0.width) + "x" + std::to_string(size0.height) + " " +
-         cv::typeToString(type0) + " (all frames must match)";
+std::string mismatch_text(const std::string& name, const cv::Mat& f, const std::string& first_name,
+                          cv::Size size0, int type0) {
+  return name + " is " + std::to_string(f.cols) + "x" + std::to_string(f.rows) + " " +
+         cv::typeToString(f.type()) + " but " + first_name + " is " + std::to_string(size0.width) + "x" +
+         std::to_string(size0.height) + " " + cv::typeToString(type0) + " (all frames must match)";
 }
 
 }  // namespace
@@ -198,8 +198,8 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
     const fs::path beside = path.parent_path() / "meta.json";
     if (fs::exists(beside)) meta_path = beside;
   } else {
-    throw PipelineError("input", path.string() +
-                                     ": expected a session folder, a folder of images or a TIFF stack");
+    throw PipelineError("input",
+                        path.string() + ": expected a session folder, a folder of images or a TIFF stack");
   }
 
   if (stack.size() < min_frames)
@@ -211,8 +211,9 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
     if (f.channels() == 4) cv::cvtColor(f, f, cv::COLOR_BGRA2BGR);
     const auto& f0 = stack.frames.front();
     if (f.size() != f0.size() || f.type() != f0.type())
-      throw PipelineError(names[static_cast<std::size_t>(i)],
-                          mismatch_text(names[static_cast<std::size_t>(i)], f, names.front(), f0.size(), f0.type()));
+      throw PipelineError(
+          names[static_cast<std::size_t>(i)],
+          mismatch_text(names[static_cast<std::size_t>(i)], f, names.front(), f0.size(), f0.type()));
   }
 
   if (!meta_path.empty()) {
@@ -273,7 +274,8 @@ FocalStack load_stack_unit_grey(const fs::path& path, int min_frames) {
         if (meta_bits != 0) check_meta_bits(meta_bits, container_bits, meta_path);
         stack.colour = page.channels() == 3;
       } else if (page.size() != first_size || page.type() != first_type) {
-        throw PipelineError(name, mismatch_text(name, page, tiff.string() + " page 0", first_size, first_type));
+        throw PipelineError(name,
+                            mismatch_text(name, page, tiff.string() + " page 0", first_size, first_type));
       }
       const int bits = meta_bits != 0 ? meta_bits : container_bits == 8 ? 8 : 0;
       if (bits == 0) {

@@ -2,23 +2,22 @@
 // choices made and the time taken in a report.
 #include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
 
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <limits>
+#include <numbers>
+#include <opencv2/imgproc.hpp>
+#include <stdexcept>
+#include <vector>
+
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/blur_search.hpp"
 #include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
-
-#include <opencv2/imgproc.hpp>
-
-#include <algorithm>
-#include <chrono>
-#include <cstdio>
-#include <cmath>
-#include <limits>
-#include <numbers>
-#include <stdexcept>
-#include <vector>
 
 namespace psfcam::pipeline::diffusion {
 namespace {
@@ -89,7 +88,8 @@ void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const D
   if (clear.depth() != CV_32F || diffused.depth() != CV_32F) {
     throw PipelineError("clear", "expected CV_32F images scaled to 0..1");
   }
-  if (clear.cols < 16 || clear.rows < 16) throw PipelineError("clear", "images must be at least 16x16 pixels");
+  if (clear.cols < 16 || clear.rows < 16)
+    throw PipelineError("clear", "images must be at least 16x16 pixels");
   try {
     optics::validate(config.camera);
   } catch (const std::invalid_argument& e) {
@@ -101,11 +101,11 @@ void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const D
   if (config.depth_max_mm != 0.0 && !(config.depth_max_mm > config.depth_min_mm)) {
     throw PipelineError("depth_max_mm", "must be larger than depth_min_mm (or 0 for max_size_px)");
   }
-
 }
 
 // The diffusion sizes to search: those the depth range produces anywhere in the frame (eq 5.3).
-std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size size, nlohmann::json& report) {
+std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size size,
+                                    nlohmann::json& report) {
   // ---- which sizes to search: those the depth range produces anywhere in the frame ----
   const double alpha_max = max_field_angle(config.camera, size);
   const double s_min = optics::diffusion_size_px(config.diffuser, config.camera, config.depth_min_mm, 0.0);
@@ -118,8 +118,11 @@ std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size 
   if (!(s_max > s_min)) throw PipelineError("max_size_px", "the size range to search is empty");
   const std::vector<double> sizes = linear_samples(s_min, s_max, config.hypotheses);
   report["preset"] = config.preset;
-  report["search"] = {{"sizes_px", {{"first", s_min}, {"last", s_max}, {"count", config.hypotheses},
-                                    {"step", (s_max - s_min) / (config.hypotheses - 1)}}},
+  report["search"] = {{"sizes_px",
+                       {{"first", s_min},
+                        {"last", s_max},
+                        {"count", config.hypotheses},
+                        {"step", (s_max - s_min) / (config.hypotheses - 1)}}},
                       {"range_from", range_reason},
                       {"depth_range_mm", {config.depth_min_mm, config.depth_max_mm}},
                       {"max_field_angle_deg", alpha_max / kDeg}};
@@ -136,9 +139,11 @@ cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const 
   if (config.correct_reflection) {
     out.reflection = estimate_reflection(clear, diffused, config.reflection_b);
     corrected = remove_reflection(diffused, out.reflection);
-    report["reflection"] = {{"a", out.reflection.a}, {"b", out.reflection.b},
+    report["reflection"] = {{"a", out.reflection.a},
+                            {"b", out.reflection.b},
                             {"model", "F2' = a*F2 + b, a and b shared by the colour channels"},
-                            {"method", out.reflection.method}, {"equations", out.reflection.samples}};
+                            {"method", out.reflection.method},
+                            {"equations", out.reflection.samples}};
   } else {
     report["reflection"] = {{"a", 1.0}, {"b", 0.0}, {"method", "none"}};
   }
@@ -147,32 +152,38 @@ cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const 
 
 // The search's and the maps' figures in the report, and the three stages' entries.
 nlohmann::json describe_result(const DiffusionPairConfig& config, const DiffusionSearchResult& search,
-                               double t_reflection, double t_search, double t_depth, DiffusionPairResult& out) {
+                               double t_reflection, double t_search, double t_depth,
+                               DiffusionPairResult& out) {
   nlohmann::json& report = out.report;
   report["search"]["highpass"] = {{"kind", "difference of Gaussians"},
                                   {"inner_px", config.highpass_inner_px},
                                   {"outer_px", search.highpass_outer_px}};
   report["search"]["window_radius_px"] = config.window_radius_px;
   report["search"]["noise_sigma"] = search.noise_sigma;
-  report["search"]["noise_sigma_from"] = config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
+  report["search"]["noise_sigma_from"] =
+      config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
   report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
   report["search"]["fft_threads"] = search.fft_threads;
   report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
   report["quality"] = {{"size_px", stats(out.size_px)},
                        {"depth_mm", stats(out.depth_mm)},
                        {"confidence", stats(out.confidence)},
-                       {"at_range_end_fraction",
-                        static_cast<double>(cv::countNonZero(search.at_range_end)) /
-                            static_cast<double>(search.at_range_end.total())},
+                       {"at_range_end_fraction", static_cast<double>(cv::countNonZero(search.at_range_end)) /
+                                                     static_cast<double>(search.at_range_end.total())},
                        {"min_confidence", config.min_confidence}};
   return nlohmann::json::array(
-      {StageReport{"reflection", 1e3 * t_reflection, nlohmann::json::object(), report["reflection"]}.to_json(),
-       StageReport{"diffusion_search", 1e3 * t_search,
-                   {{"noise_sigma", search.noise_sigma}, {"at_range_end_fraction", report["quality"]["at_range_end_fraction"]}},
+      {StageReport{"reflection", 1e3 * t_reflection, nlohmann::json::object(), report["reflection"]}
+           .to_json(),
+       StageReport{"diffusion_search",
+                   1e3 * t_search,
+                   {{"noise_sigma", search.noise_sigma},
+                    {"at_range_end_fraction", report["quality"]["at_range_end_fraction"]}},
                    {{"sizes_px", report["search"].value("sizes_px", nlohmann::json())},
                     {"highpass", report["search"]["highpass"]}}}
            .to_json(),
-       StageReport{"depth", 1e3 * t_depth, {{"min_confidence", config.min_confidence}},
+       StageReport{"depth",
+                   1e3 * t_depth,
+                   {{"min_confidence", config.min_confidence}},
                    {{"rule", "size below min_confidence is unknown (NaN); depth from the diffuser geometry"}}}
            .to_json()});
 }
@@ -192,14 +203,16 @@ Regime diffusion_regime(double at_range_end_fraction, const cv::Mat& depth_mm) {
   regime.measured["known_fraction"] = known;
   char text[200];
   if (at_range_end_fraction > kMaxAtRangeEnd) {
-    std::snprintf(text, sizeof text,
-                  "%.0f %% of the pixels' best size is at an end of the searched range (above %.0f %%): depths "
-                  "outside the range, or too little texture",
-                  100.0 * at_range_end_fraction, 100.0 * kMaxAtRangeEnd);
+    std::snprintf(
+        text, sizeof text,
+        "%.0f %% of the pixels' best size is at an end of the searched range (above %.0f %%): depths "
+        "outside the range, or too little texture",
+        100.0 * at_range_end_fraction, 100.0 * kMaxAtRangeEnd);
     regime.reasons.emplace_back(text);
   }
   if (known < 0.5) {
-    std::snprintf(text, sizeof text, "depth is known at %.0f %% of the pixels (the rest is below min_confidence)",
+    std::snprintf(text, sizeof text,
+                  "depth is known at %.0f %% of the pixels (the rest is below min_confidence)",
                   100.0 * known);
     regime.reasons.emplace_back(text);
   }
@@ -271,7 +284,8 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
 
   nlohmann::json stages = describe_result(config, search, t_reflection, t_search, t_depth, out);
   StageTimer calibration_timer;
-  nlohmann::json calibration = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
+  nlohmann::json calibration = {{"calibrated", false},
+                                {"meaning", "the raw score (calibrate_confidence=false)"}};
   Regime regime = diffusion_regime(report["quality"]["at_range_end_fraction"].get<double>(), out.depth_mm);
   if (config.calibrate_confidence) {
     const ConfidenceCalibration& table = confidence_calibration("diffusion_pair");
@@ -283,7 +297,9 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
     add_confidence_rule(regime, known_confidence);
   }
   report["regime"] = regime.to_json();
-  stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(), nlohmann::json::object(), calibration}.to_json());
+  stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(),
+                               nlohmann::json::object(), calibration}
+                       .to_json());
   finish_report(report, "diffusion_pair", stages, 1e3 * seconds_since(t_start));
   report["width"] = clear.cols;
   report["height"] = clear.rows;
@@ -296,17 +312,19 @@ namespace {
 optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& params) {
   optics::Diffuser d;
   if (params.contains("diffuser")) {
-    if (!params.at("diffuser").is_string()) throw PipelineError("params.diffuser", "expected e.g. \"gaussian:20deg\"");
+    if (!params.at("diffuser").is_string())
+      throw PipelineError("params.diffuser", "expected e.g. \"gaussian:20deg\"");
     try {
       d = optics::parse_diffuser(params.at("diffuser").get<std::string>(), "params.diffuser");
     } catch (const std::invalid_argument& e) {
       throw PipelineError("params.diffuser", e.what());
     }
   } else {
-    if (!dj.is_object() || dj.empty()) throw PipelineError("rig.diffuser", "the rig profile has no diffuser section");
+    if (!dj.is_object() || dj.empty())
+      throw PipelineError("rig.diffuser", "the rig profile has no diffuser section");
     try {
       d.profile = optics::parse_diffuser_profile(dj.value("profile", std::string("gaussian")),
-                                                          "rig.diffuser.profile");
+                                                 "rig.diffuser.profile");
     } catch (const std::invalid_argument& e) {
       throw PipelineError("rig.diffuser.profile", e.what());
     }
@@ -325,16 +343,31 @@ optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& p
 
 }  // namespace
 
-DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& given, cv::Size image_size,
-                                    double focus_distance_mm) {
+DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& given,
+                                    cv::Size image_size, double focus_distance_mm) {
   if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
   if (!given.is_object() && !given.is_null()) throw PipelineError("params", "expected an object");
   const nlohmann::json params = apply_preset("diffusion_pair", given);
-  check_known_keys(params, "diffusion_pair",
-                   {"preset", "diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm", "principal_x_px",
-                    "principal_y_px", "depth_min_mm", "depth_max_mm", "max_size_px", "hypotheses", "window_radius_px",
-                    "highpass_inner_px", "highpass_outer_px", "noise_sigma", "reflection_b", "min_confidence",
-                    "fft_threads", "correct_reflection", "calibrate_confidence"});
+  check_known_keys(params, "diffusion_pair", {"preset",
+                                              "diffuser",
+                                              "diffuser_distance_mm",
+                                              "lens_sensor_mm",
+                                              "focus_distance_mm",
+                                              "principal_x_px",
+                                              "principal_y_px",
+                                              "depth_min_mm",
+                                              "depth_max_mm",
+                                              "max_size_px",
+                                              "hypotheses",
+                                              "window_radius_px",
+                                              "highpass_inner_px",
+                                              "highpass_outer_px",
+                                              "noise_sigma",
+                                              "reflection_b",
+                                              "min_confidence",
+                                              "fft_threads",
+                                              "correct_reflection",
+                                              "calibrate_confidence"});
   DiffusionPairConfig c;
   c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
@@ -345,15 +378,16 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
   c.diffuser = diffuser_from(dj, params);
   const double u_mm = positive(params, "diffuser_distance_mm", "params",
                                number(dj, "distance_mm", "rig.diffuser", std::nan("")));
-  if (!std::isfinite(u_mm)) throw PipelineError("rig.diffuser.distance_mm", "the diffuser distance is missing");
+  if (!std::isfinite(u_mm))
+    throw PipelineError("rig.diffuser.distance_mm", "the diffuser distance is missing");
   c.camera.diffuser_distance_mm = u_mm;
   c.camera.pixel_pitch_mm = pitch_um * 1e-3;
 
   // V: given, or the thin lens focused at the frame's focus distance, or at the diffuser plane
   double v_mm = number(params, "lens_sensor_mm", "params", 0.0);
   if (v_mm == 0.0) {
-    const double focus_mm = positive(params, "focus_distance_mm", "params",
-                                     focus_distance_mm > 0.0 ? focus_distance_mm : u_mm);
+    const double focus_mm =
+        positive(params, "focus_distance_mm", "params", focus_distance_mm > 0.0 ? focus_distance_mm : u_mm);
     try {
       v_mm = optics::lens_sensor_for_focus_mm(f_mm, focus_mm * 1e-3);
     } catch (const std::invalid_argument& e) {
@@ -382,9 +416,11 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
     }
     c.correct_reflection = params.at("correct_reflection").get<bool>();
   }
-  if (params.contains("calibrate_confidence")) c.calibrate_confidence = read_bool("params.calibrate_confidence", params.at("calibrate_confidence"));
+  if (params.contains("calibrate_confidence"))
+    c.calibrate_confidence = read_bool("params.calibrate_confidence", params.at("calibrate_confidence"));
   if (c.hypotheses < 2 || c.hypotheses > 1000) throw PipelineError("params.hypotheses", "expected 2..1000");
-  if (c.window_radius_px < 0 || c.window_radius_px > 200) throw PipelineError("params.window_radius_px", "expected 0..200");
+  if (c.window_radius_px < 0 || c.window_radius_px > 200)
+    throw PipelineError("params.window_radius_px", "expected 0..200");
   if (c.fft_threads < 1 || c.fft_threads > 64) throw PipelineError("params.fft_threads", "expected 1..64");
   return c;
 }

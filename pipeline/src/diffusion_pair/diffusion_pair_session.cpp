@@ -1,16 +1,15 @@
 // The diffusion_pair mode on a stored session: frames.tif (two pages; meta.json frames[].diffuser_in
 // says which is which), the rig profile in meta.json ("diffuser" and "optics"), results beside it.
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-
-#include <nlohmann/json.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <fstream>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
 #include <sstream>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline {
 namespace diffusion {
@@ -31,7 +30,8 @@ void write_diffusion_outputs(const std::filesystem::path& dir, const DiffusionPa
   std::filesystem::create_directories(dir, ec);
   if (ec) throw PipelineError("out", "cannot create " + dir.string() + ": " + ec.message());
   try {
-    imageio::write_tiff(dir / "diffusion.tif", result.size_px, "diffusion size r (px, eq 5.3), NaN = unknown");
+    imageio::write_tiff(dir / "diffusion.tif", result.size_px,
+                        "diffusion size r (px, eq 5.3), NaN = unknown");
     imageio::write_tiff(dir / "depth.tif", result.depth_mm, "depth behind the diffuser (mm), NaN = unknown");
     imageio::write_tiff(dir / "confidence.tif", result.confidence, "confidence 0..1");
     imageio::write_png_preview(dir / "diffusion.png", result.size_px, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
@@ -83,7 +83,8 @@ int bit_depth_of(const nlohmann::json& meta, const std::vector<cv::Mat>& frames)
 nlohmann::json run_diffusion_pair_session(const RunContext& ctx) {
   const auto frames_path = ctx.session_dir / "frames.tif";
   const auto meta_path = ctx.session_dir / "meta.json";
-  if (!std::filesystem::exists(frames_path)) throw PipelineError("frames.tif", "missing: " + frames_path.string());
+  if (!std::filesystem::exists(frames_path))
+    throw PipelineError("frames.tif", "missing: " + frames_path.string());
   if (!std::filesystem::exists(meta_path)) throw PipelineError("meta.json", "missing: " + meta_path.string());
   const nlohmann::json meta = read_meta(meta_path);
   std::vector<cv::Mat> frames;
@@ -93,10 +94,12 @@ nlohmann::json run_diffusion_pair_session(const RunContext& ctx) {
     throw PipelineError("frames.tif", e.what());
   }
   if (frames.size() != 2) {
-    throw PipelineError("frames.tif", "a diffusion pair needs exactly 2 pages (got " + std::to_string(frames.size()) + ")");
+    throw PipelineError("frames.tif",
+                        "a diffusion pair needs exactly 2 pages (got " + std::to_string(frames.size()) + ")");
   }
   if (!meta.contains("rig") || !meta.at("rig").is_object()) {
-    throw PipelineError("meta.json", "no rig profile (meta.json \"rig\") to read the diffuser and optics from");
+    throw PipelineError("meta.json",
+                        "no rig profile (meta.json \"rig\") to read the diffuser and optics from");
   }
 
   // which page is which: frames[].diffuser_in; without it page 0 is the clear one
@@ -129,11 +132,14 @@ nlohmann::json run_diffusion_pair_session(const RunContext& ctx) {
   const cv::Mat diffused = diffusion::to_unit_float(frames[static_cast<std::size_t>(1 - clear_index)], bits);
   const diffusion::DiffusionPairConfig config =
       diffusion::config_from_rig(meta.at("rig"), ctx.params, clear.size(), focus_mm);
-  diffusion::DiffusionPairResult result = diffusion::run_diffusion_pair(clear, diffused, config, ctx.progress, ctx.cancel);
+  diffusion::DiffusionPairResult result =
+      diffusion::run_diffusion_pair(clear, diffused, config, ctx.progress, ctx.cancel);
   result.report["mode"] = "diffusion_pair";
   result.report["session"] = meta.value("session", std::string());
-  result.report["frames"] = {{"clear_page", clear_index}, {"diffused_page", 1 - clear_index},
-                             {"order_from", order_from}, {"bit_depth", bits}};
+  result.report["frames"] = {{"clear_page", clear_index},
+                             {"diffused_page", 1 - clear_index},
+                             {"order_from", order_from},
+                             {"bit_depth", bits}};
   result.report["params"] = ctx.params;
   diffusion::write_diffusion_outputs(ctx.out_dir.empty() ? ctx.session_dir : ctx.out_dir, result);
   return result.report;

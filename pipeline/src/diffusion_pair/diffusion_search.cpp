@@ -4,21 +4,20 @@
 // Every hypothesis reuses the two spectra: with A = H·F1 and B = H·F2 computed once,
 // R_s = IFFT(A·D_s − B), so a hypothesis costs one inverse FFT plus O(N) work. D_s is real (the
 // kernels are point-symmetric); the Gaussian's spectrum is the outer product of two 1-D spectra.
-#include "psfcam/optics/diffuser.hpp"
-#include "psfcam/pipeline/blur_search.hpp"
-#include "psfcam/pipeline/coded/spectral.hpp"
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
 #include <memory>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 #include <string>
 #include <vector>
+
+#include "psfcam/optics/diffuser.hpp"
+#include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/coded/spectral.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::diffusion {
 namespace {
@@ -49,7 +48,8 @@ cv::Mat diffusion_spectrum(optics::DiffuserProfile profile, double size_px, code
     const std::vector<double> dy = symmetric_kernel_dft(k1, rows, rows);
     for (int y = 0; y < rows; ++y) {
       float* row = d.ptr<float>(y);
-      for (int x = 0; x < hc; ++x) row[x] = static_cast<float>(dy[static_cast<std::size_t>(y)] * dx[static_cast<std::size_t>(x)]);
+      for (int x = 0; x < hc; ++x)
+        row[x] = static_cast<float>(dy[static_cast<std::size_t>(y)] * dx[static_cast<std::size_t>(x)]);
     }
     return d;
   }
@@ -134,7 +134,8 @@ void validate(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSear
   }
   if (p.window_radius_px < 0) throw PipelineError("window_radius_px", "must be ≥ 0");
   if (!(p.highpass_inner_px >= 0.0)) throw PipelineError("highpass_inner_px", "must be ≥ 0");
-  if (p.highpass_outer_px < 0.0 || (p.highpass_outer_px > 0.0 && p.highpass_outer_px <= p.highpass_inner_px)) {
+  if (p.highpass_outer_px < 0.0 ||
+      (p.highpass_outer_px > 0.0 && p.highpass_outer_px <= p.highpass_inner_px)) {
     throw PipelineError("highpass_outer_px", "must be 0 (automatic) or larger than highpass_inner_px");
   }
 }
@@ -211,7 +212,8 @@ PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const Diffus
   cv::Mat pad1;
   cv::Mat pad2;
   cv::copyMakeBorder(clear, pad1, margin, margin + extra_y, margin, margin + extra_x, cv::BORDER_REFLECT_101);
-  cv::copyMakeBorder(diffused, pad2, margin, margin + extra_y, margin, margin + extra_x, cv::BORDER_REFLECT_101);
+  cv::copyMakeBorder(diffused, pad2, margin, margin + extra_y, margin, margin + extra_x,
+                     cv::BORDER_REFLECT_101);
   p.fft = std::make_unique<coded::RealFft2>(rows, cols, std::max(1, params.fft_threads));
   cv::Mat spec1;
   cv::Mat spec2;
@@ -254,7 +256,8 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   cv::Mat energy;
   for (int k = 0; k < n; ++k) {
     throw_if_cancelled(cancel, "the diffusion search");
-    const cv::Mat d = diffusion_spectrum(params.profile, params.sizes_px[static_cast<std::size_t>(k)], *p.fft);
+    const cv::Mat d =
+        diffusion_spectrum(params.profile, params.sizes_px[static_cast<std::size_t>(k)], *p.fft);
     residual_spectrum(p.a, d, p.b, residual_spec);
     p.fft->inverse(residual_spec, residual);
     cv::multiply(residual(p.frame), residual(p.frame), squared);

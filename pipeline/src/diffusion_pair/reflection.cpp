@@ -1,11 +1,10 @@
 // Reflections off the diffuser surface (thesis §5.3.1): F2' = a·F2 + b, a and b shared by the
 // colour channels.
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-
+#include <cmath>
 #include <opencv2/imgproc.hpp>
 
-#include <cmath>
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::diffusion {
 

@@ -397,7 +397,8 @@ cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& inde
 
 cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback,
                            const cv::Mat& evidence, const ComposeParams& params) {
-  if (!(params.reach >= 0.0)) throw PipelineError("params.aif_compose_reach", "aif_compose_reach must be ≥ 0 frames");
+  if (!(params.reach >= 0.0))
+    throw PipelineError("params.aif_compose_reach", "aif_compose_reach must be ≥ 0 frames");
   const cv::Mat nearest = compose_at_index(frames, index, fallback);  // checks the inputs
   // Per pixel, Σ W^power over the frames within reach of the index and over all frames.
   cv::Mat near_den(index.size(), CV_32F, cv::Scalar(0)), all_den(index.size(), CV_32F, cv::Scalar(0));

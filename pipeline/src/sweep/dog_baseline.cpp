@@ -1,16 +1,15 @@
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 
-#include "parallel_stripes.hpp"
-#include "stripe_argmin.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/edge_refine.hpp"
-#include "psfcam/pipeline/sweep/refine.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
+
+#include "parallel_stripes.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+#include "stripe_argmin.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -41,7 +40,8 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
   scale.cost_before.create(size, CV_32F);
   scale.cost_after.create(size, CV_32F);
   scale.cost_mean.create(size, CV_32F);
-  const int halo = static_cast<int>(std::ceil(4.0 * (params.sigma_coarse_px + params.aggregate_sigma_px))) + 1;
+  const int halo =
+      static_cast<int>(std::ceil(4.0 * (params.sigma_coarse_px + params.aggregate_sigma_px))) + 1;
   detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
@@ -57,8 +57,10 @@ DogResult dog_index_map(const std::vector<cv::Mat>& frames, const DogParams& par
   cv::Mat raw = refine_subframe(scale);
   if (params.median_px > 1) {
     // cv::medianBlur works on float for windows up to 5; above, only on 8-bit (median_index).
-    if (params.median_px <= 5) cv::medianBlur(raw, out.index, params.median_px);
-    else out.index = median_index(raw, params.median_px).index;
+    if (params.median_px <= 5)
+      cv::medianBlur(raw, out.index, params.median_px);
+    else
+      out.index = median_index(raw, params.median_px).index;
   } else {
     out.index = raw;
   }

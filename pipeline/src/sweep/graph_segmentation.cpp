@@ -1,11 +1,10 @@
 #include "psfcam/pipeline/sweep/graph_segmentation.hpp"
 
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 #include <vector>
 
@@ -24,8 +23,10 @@ struct Edge {
 struct Components {
   std::vector<int> parent, size;
   std::vector<float> threshold;
-  Components(int n, float k) : parent(static_cast<std::size_t>(n)), size(static_cast<std::size_t>(n), 1),
-                               threshold(static_cast<std::size_t>(n), k) {
+  Components(int n, float k)
+      : parent(static_cast<std::size_t>(n)),
+        size(static_cast<std::size_t>(n), 1),
+        threshold(static_cast<std::size_t>(n), k) {
     for (int i = 0; i < n; ++i) parent[static_cast<std::size_t>(i)] = i;
   }
   int find(int p) {
@@ -66,8 +67,8 @@ cv::Mat graph_segmentation(const cv::Mat& image, double sigma, float k, int min_
   for (int y = 0; y < rows; ++y) {
     const float* p = smooth.ptr<float>(y);
     for (int x = 0; x < cols; ++x) {
-      const std::uint32_t from = static_cast<std::uint32_t>(y) * static_cast<std::uint32_t>(cols) +
-                                 static_cast<std::uint32_t>(x);
+      const std::uint32_t from =
+          static_cast<std::uint32_t>(y) * static_cast<std::uint32_t>(cols) + static_cast<std::uint32_t>(x);
       for (int d = 0; d < 4; ++d) {
         const int y2 = y + kDy[d], x2 = x + kDx[d];
         if (y2 < 0 || y2 >= rows || x2 < 0 || x2 >= cols) continue;
@@ -94,16 +95,19 @@ cv::Mat graph_segmentation(const cv::Mat& image, double sigma, float k, int min_
   for (Edge& e : edges) {
     const int a = cs.find(static_cast<int>(e.code >> 2)), b = cs.find(to_pixel(e.code));
     if (a == b) continue;
-    if (e.w <= cs.threshold[static_cast<std::size_t>(a)] && e.w <= cs.threshold[static_cast<std::size_t>(b)]) {
+    if (e.w <= cs.threshold[static_cast<std::size_t>(a)] &&
+        e.w <= cs.threshold[static_cast<std::size_t>(b)]) {
       const int r = cs.join(a, b);
-      cs.threshold[static_cast<std::size_t>(r)] = e.w + k / static_cast<float>(cs.size[static_cast<std::size_t>(r)]);
+      cs.threshold[static_cast<std::size_t>(r)] =
+          e.w + k / static_cast<float>(cs.size[static_cast<std::size_t>(r)]);
       e.w = 0.0f;  // merged: the small-segment pass skips it (as it skips edges of weight 0)
     }
   }
   for (const Edge& e : edges) {
     if (!(e.w > 0.0f)) continue;
     const int a = cs.find(static_cast<int>(e.code >> 2)), b = cs.find(to_pixel(e.code));
-    if (a != b && (cs.size[static_cast<std::size_t>(a)] < min_size || cs.size[static_cast<std::size_t>(b)] < min_size))
+    if (a != b &&
+        (cs.size[static_cast<std::size_t>(a)] < min_size || cs.size[static_cast<std::size_t>(b)] < min_size))
       cs.join(a, b);
   }
 

@@ -1,18 +1,17 @@
 #include "psfcam/pipeline/sweep/index_map.hpp"
 
-#include "parallel_stripes.hpp"
-#include "stripe_argmin.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/guided_filter.hpp"
-#include "psfcam/pipeline/sweep/refine.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <optional>
+
+#include "parallel_stripes.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/guided_filter.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+#include "stripe_argmin.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -28,7 +27,8 @@ void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
 }
 
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
-                                 bool prefilter, Similarity similarity, int guided_radius, double guided_eps) {
+                                 bool prefilter, Similarity similarity, int guided_radius,
+                                 double guided_eps) {
   if (frames.empty()) throw PipelineError("frames", "index map: empty stack");
   if (r < 1) throw PipelineError("params.r", "r must be ≥ 1, got " + std::to_string(r));
   const cv::Size size = all_in_focus.size();
@@ -130,9 +130,12 @@ cv::Mat resolves_index(const ScaleIndexMap& scale, double tau, double min_rise) 
         // Curvature of the parabola through the three costs; at an end of the stack the one
         // neighbour gives the symmetric parabola through it.
         float c = 0.0f;
-        if (std::isfinite(bb[x]) && std::isfinite(ba[x])) c = bb[x] - 2.0f * b[x] + ba[x];
-        else if (std::isfinite(bb[x])) c = 2.0f * (bb[x] - b[x]);
-        else if (std::isfinite(ba[x])) c = 2.0f * (ba[x] - b[x]);
+        if (std::isfinite(bb[x]) && std::isfinite(ba[x]))
+          c = bb[x] - 2.0f * b[x] + ba[x];
+        else if (std::isfinite(bb[x]))
+          c = 2.0f * (bb[x] - b[x]);
+        else if (std::isfinite(ba[x]))
+          c = 2.0f * (ba[x] - b[x]);
         o[x] = c * half_tau2 >= rise_min * b[x] && c > 0.0f ? 255 : 0;
       }
     }
@@ -197,7 +200,7 @@ int keep_level0_beside_reliable(cv::Mat& reliable, const cv::Mat& level0, int r,
   lo.setTo(big, missing);
   hi.setTo(-big, missing);
   const cv::Mat window = cv::getStructuringElement(cv::MORPH_RECT, cv::Size(2 * r + 1, 2 * r + 1));
-  cv::erode(lo, lo, window);  // smallest reliable index in the window
+  cv::erode(lo, lo, window);   // smallest reliable index in the window
   cv::dilate(hi, hi, window);  // largest
   const float t = static_cast<float>(tau);
   std::atomic<int> kept{0};
@@ -248,8 +251,8 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
     out.level_maps.push_back(level0);
   }
-  nlohmann::json abstained = nlohmann::json::array({1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
-                                                              static_cast<double>(size.area())});
+  nlohmann::json abstained = nlohmann::json::array(
+      {1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) / static_cast<double>(size.area())});
 
   std::vector<cv::Mat> level_frames;
   cv::Mat level_ref = all_in_focus;
@@ -266,7 +269,8 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
     level_frames = std::move(next);
     current = &level_frames;
     cv::pyrDown(level_ref, level_ref);
-    const ScaleIndexMap scale = index_map_at_scale(level_frames, level_ref, params.r, false, params.similarity);
+    const ScaleIndexMap scale =
+        index_map_at_scale(level_frames, level_ref, params.r, false, params.similarity);
     cv::Mat level = refine_subframe(scale);
     const cv::Mat resolves = resolves_index(scale, params.tau, params.min_rise);
     abstained.push_back(1.0 - cv::countNonZero(resolves) / static_cast<double>(level.total()));
@@ -305,11 +309,12 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.report.metrics["level_agreement_with_level0"] = agreement;
   out.report.model["level_sizes"] = level_sizes;
   out.report.model["r"] = params.r;
-  out.report.model["high_pass"] = params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)"
-                                                   : "3x3 Laplacian";
-  out.report.model["similarity"] = params.similarity == Similarity::ncc
-                                        ? "1 - normalised correlation of the high-passed frame and in-focus image"
-                                        : "mean |high-passed frame - high-passed in-focus image|";
+  out.report.model["high_pass"] =
+      params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)" : "3x3 Laplacian";
+  out.report.model["similarity"] =
+      params.similarity == Similarity::ncc
+          ? "1 - normalised correlation of the high-passed frame and in-focus image"
+          : "mean |high-passed frame - high-passed in-focus image|";
   out.report.model["tau"] = params.tau;
   out.report.model["min_contrast"] = params.min_contrast;
   out.report.model["min_rise"] = params.min_rise;

@@ -1,10 +1,10 @@
 #include "psfcam/pipeline/sweep/refine.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
+
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -81,7 +81,8 @@ cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, cons
 }
 
 cv::Mat fill_confidence(const cv::Mat& fill_kind, const cv::Mat& evidence, double min_evidence) {
-  if (fill_kind.type() != CV_8UC1) throw PipelineError("fill_kind", "fill_confidence: fill_kind must be CV_8U");
+  if (fill_kind.type() != CV_8UC1)
+    throw PipelineError("fill_kind", "fill_confidence: fill_kind must be CV_8U");
   if (!evidence.empty() && (evidence.type() != CV_32FC1 || evidence.size() != fill_kind.size()))
     throw PipelineError("evidence", "fill_confidence: evidence must be CV_32F of fill_kind's size");
   cv::Mat out(fill_kind.size(), CV_32F);
@@ -91,7 +92,8 @@ cv::Mat fill_confidence(const cv::Mat& fill_kind, const cv::Mat& evidence, doubl
     const float* e = evidence.empty() ? nullptr : evidence.ptr<float>(y);
     float* o = out.ptr<float>(y);
     for (int x = 0; x < out.cols; ++x) {
-      o[x] = k[x] == kFillReliable ? kConfidenceReliable : (k[x] == kFillPlane ? kConfidencePlane : kConfidenceNearest);
+      o[x] = k[x] == kFillReliable ? kConfidenceReliable
+                                   : (k[x] == kFillPlane ? kConfidencePlane : kConfidenceNearest);
       if (e && e[x] < floor) o[x] *= e[x];
     }
   }

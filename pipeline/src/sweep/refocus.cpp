@@ -1,10 +1,10 @@
 #include "psfcam/pipeline/sweep/refocus.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-
 #include <algorithm>
 #include <cmath>
 #include <limits>
+
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -35,8 +35,8 @@ RefocusPlan refocus_plan(const cv::Mat& index_map, int current_frame, int x, int
       }
     }
     if (std::isnan(target))
-      throw PipelineError("index_map", "no known in-focus index within 16 px of (" + std::to_string(x) + ", " +
-                                           std::to_string(y) + ")");
+      throw PipelineError("index_map", "no known in-focus index within 16 px of (" + std::to_string(x) +
+                                           ", " + std::to_string(y) + ")");
   }
   RefocusPlan plan;
   plan.target_frame = std::max(0, static_cast<int>(std::lround(target)));

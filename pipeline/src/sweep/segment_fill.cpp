@@ -1,25 +1,23 @@
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/graph_segmentation.hpp"
-
-#include <opencv2/imgproc.hpp>
-
 #include <algorithm>
 #include <array>
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 #include <vector>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/graph_segmentation.hpp"
 
 namespace psfcam::pipeline::sweep {
 
 Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params) {
   StageTimer timer;
   if (params.downscale != 1 && params.downscale != 2 && params.downscale != 4)
-    throw PipelineError("params.seg_downscale", "seg_downscale must be 1, 2 or 4, got " +
-                                                    std::to_string(params.downscale));
-  if (params.min_size_px < 1)
-    throw PipelineError("params.seg_min_size", "seg_min_size must be ≥ 1 px");
+    throw PipelineError("params.seg_downscale",
+                        "seg_downscale must be 1, 2 or 4, got " + std::to_string(params.downscale));
+  if (params.min_size_px < 1) throw PipelineError("params.seg_min_size", "seg_min_size must be ≥ 1 px");
   if (!(params.k > 0.0)) throw PipelineError("params.seg_k", "seg_k must be > 0");
   cv::Mat small = all_in_focus;
   for (int f = 1; f < params.downscale; f *= 2) cv::pyrDown(small, small);
@@ -27,7 +25,8 @@ Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& 
   small.convertTo(grey255, CV_32F, 255.0);
   const int min_size = std::max(1, params.min_size_px / (params.downscale * params.downscale));
   int count = 0;
-  const cv::Mat labels_small = graph_segmentation(grey255, params.sigma, static_cast<float>(params.k), min_size, &count);
+  const cv::Mat labels_small =
+      graph_segmentation(grey255, params.sigma, static_cast<float>(params.k), min_size, &count);
   Segmentation out;
   if (params.downscale > 1)
     cv::resize(labels_small, out.labels, all_in_focus.size(), 0, 0, cv::INTER_NEAREST);
@@ -78,7 +77,8 @@ struct PlaneSums {
 FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
   StageTimer timer;
   constexpr double kMinInlierShare = 0.8;
-  if (m < 3) throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
+  if (m < 3)
+    throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
   if (segmentation.labels.size() != reliable.size())
     throw PipelineError("labels", "segmentation and index map differ in size");
   const int rows = reliable.rows, cols = reliable.cols;
@@ -101,7 +101,8 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   }
   std::vector<std::array<double, 3>> plane(static_cast<std::size_t>(count));
   for (int s = 0; s < count; ++s)
-    if (sums[static_cast<std::size_t>(s)].n >= m) plane[static_cast<std::size_t>(s)] = sums[static_cast<std::size_t>(s)].solve();
+    if (sums[static_cast<std::size_t>(s)].n >= m)
+      plane[static_cast<std::size_t>(s)] = sums[static_cast<std::size_t>(s)].solve();
   std::vector<PlaneSums> inlier_sums(static_cast<std::size_t>(count));
   std::vector<float> lo(static_cast<std::size_t>(count), std::numeric_limits<float>::infinity());
   std::vector<float> hi(static_cast<std::size_t>(count), -std::numeric_limits<float>::infinity());
@@ -144,8 +145,10 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
     const float* d = reliable.ptr<float>(y);
     unsigned char* h = hole_mask.ptr<unsigned char>(y);
     for (int x = 0; x < cols; ++x) {
-      if (std::isnan(d[x])) h[x] = 255;
-      else reliable_values.push_back(d[x]);
+      if (std::isnan(d[x]))
+        h[x] = 255;
+      else
+        reliable_values.push_back(d[x]);
     }
   }
   if (reliable_values.empty()) {
@@ -162,10 +165,9 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
       unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
       for (int x = 0; x < cols; ++x) {
         if (!h[x]) continue;
-        const float near_value =
-            nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size()
-                ? reliable_values[static_cast<std::size_t>(nl[x] - 1)]
-                : std::numeric_limits<float>::quiet_NaN();
+        const float near_value = nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size()
+                                     ? reliable_values[static_cast<std::size_t>(nl[x] - 1)]
+                                     : std::numeric_limits<float>::quiet_NaN();
         const auto s = static_cast<std::size_t>(l[x]);
         if (use_plane[s]) {
           const double v = plane[s][0] * (x - origin[s].x) + plane[s][1] * (y - origin[s].y) + plane[s][2];
@@ -187,9 +189,10 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   const double total = static_cast<double>(reliable.total());
   out.report.name = "fill";
   out.report.model["m"] = m;
-  out.report.model["rule"] = "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
-                             "indices, ≥ 80 % of them fit the plane and the plane agrees with the nearest "
-                             "reliable index within 1 frame; nearest reliable index otherwise";
+  out.report.model["rule"] =
+      "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
+      "indices, ≥ 80 % of them fit the plane and the plane agrees with the nearest "
+      "reliable index within 1 frame; nearest reliable index otherwise";
   out.report.metrics["segments_plane"] = plane_segments;
   out.report.metrics["segments_nearest"] = count - plane_segments;
   out.report.metrics["plane_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillPlane) / total;

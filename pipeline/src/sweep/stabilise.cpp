@@ -1,17 +1,16 @@
 #include "psfcam/pipeline/sweep/stabilise.hpp"
 
-#include "psfcam/pipeline/session_runner.hpp"
-
-#include <opencv2/calib3d.hpp>
-#include <opencv2/imgproc.hpp>
-#include <opencv2/video/tracking.hpp>
-
 #include <algorithm>
 #include <array>
 #include <cmath>
 #include <limits>
 #include <numbers>
 #include <numeric>
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/video/tracking.hpp>
+
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -76,11 +75,16 @@ cv::Matx33d fit_translation(const std::vector<cv::Point2f>& from, const std::vec
 
 const char* to_string(MotionModel model) {
   switch (model) {
-    case MotionModel::identity: return "identity";
-    case MotionModel::translation: return "translation";
-    case MotionModel::similarity: return "similarity";
-    case MotionModel::affine: return "affine";
-    case MotionModel::homography: return "homography";
+    case MotionModel::identity:
+      return "identity";
+    case MotionModel::translation:
+      return "translation";
+    case MotionModel::similarity:
+      return "similarity";
+    case MotionModel::affine:
+      return "affine";
+    case MotionModel::homography:
+      return "homography";
   }
   return "identity";
 }
@@ -106,10 +110,10 @@ std::vector<MotionFit> fit_motion_models(const std::vector<cv::Point2f>& from,
   if (n >= 1) fits[1].transform = fit_translation(from, to, residual_clip_px);
   // RANSAC thresholds equal the clip radius, so inliers and the robust residual agree.
   if (n >= 3) {
-    fits[2].transform = to_3x3(cv::estimateAffinePartial2D(from, to, cv::noArray(), cv::RANSAC,
-                                                           residual_clip_px, 2000, 0.995, 10));
-    fits[3].transform = to_3x3(
-        cv::estimateAffine2D(from, to, cv::noArray(), cv::RANSAC, residual_clip_px, 2000, 0.995, 10));
+    fits[2].transform = to_3x3(
+        cv::estimateAffinePartial2D(from, to, cv::noArray(), cv::RANSAC, residual_clip_px, 2000, 0.995, 10));
+    fits[3].transform =
+        to_3x3(cv::estimateAffine2D(from, to, cv::noArray(), cv::RANSAC, residual_clip_px, 2000, 0.995, 10));
   }
   if (n >= 5) {
     cv::Mat h = cv::findHomography(from, to, cv::RANSAC, residual_clip_px, cv::noArray(), 2000, 0.995);
@@ -138,7 +142,8 @@ MotionModel choose_motion_model(const std::vector<std::vector<MotionFit>>& fits,
       const double n = 2.0 * f.points;
       if (n < 1.0) continue;
       const double variance = std::max(f.clipped_rss_px2 / n, kVarianceFloor);
-      bic[static_cast<std::size_t>(f.model)] += n * std::log(variance) + parameter_count(f.model) * std::log(n);
+      bic[static_cast<std::size_t>(f.model)] +=
+          n * std::log(variance) + parameter_count(f.model) * std::log(n);
     }
   }
   int best = 0;
@@ -184,8 +189,9 @@ TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
 // The largest displacement (px) of a frame corner under a neighbour transform.
 double corner_step_px(const cv::Matx33d& t, cv::Size sz) {
   double m = 0.0;
-  for (const cv::Vec3d& c : {cv::Vec3d(0, 0, 1), cv::Vec3d(sz.width - 1.0, 0, 1), cv::Vec3d(0, sz.height - 1.0, 1),
-                            cv::Vec3d(sz.width - 1.0, sz.height - 1.0, 1)}) {
+  for (const cv::Vec3d& c :
+       {cv::Vec3d(0, 0, 1), cv::Vec3d(sz.width - 1.0, 0, 1), cv::Vec3d(0, sz.height - 1.0, 1),
+        cv::Vec3d(sz.width - 1.0, sz.height - 1.0, 1)}) {
     const cv::Vec3d p = t * c;
     const double w = std::abs(p[2]) > 1e-12 ? p[2] : 1e-12;
     m = std::max(m, std::hypot(p[0] / w - c[0], p[1] / w - c[1]));
@@ -214,9 +220,9 @@ DenseShift dense_shift(const TrackingFrame& from, const TrackingFrame& to, int d
   DenseShift out;
   try {
     out.response_unmoved = cv::computeECC(b, a);
-    out.response = cv::findTransformECC(b, a, warp, cv::MOTION_TRANSLATION,
-                                        cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 50, 1e-4),
-                                        cv::noArray(), 5);
+    out.response = cv::findTransformECC(
+        b, a, warp, cv::MOTION_TRANSLATION,
+        cv::TermCriteria(cv::TermCriteria::COUNT | cv::TermCriteria::EPS, 50, 1e-4), cv::noArray(), 5);
   } catch (const cv::Exception&) {
     return DenseShift{};  // did not converge
   }
@@ -248,8 +254,8 @@ cv::Mat local_sharpness(const cv::Mat& reduced) {
 // The corners of a pair where one of its frames is near the sharpest any frame is there
 // (StabiliseParams::focus_fraction); at least `min_keep` of them, the sharpest first.
 std::vector<cv::Point2f> focus_gated_corners(const std::vector<cv::Point2f>& corners, const cv::Mat& sharp_a,
-                                             const cv::Mat& sharp_b, const cv::Mat& sharp_max, double fraction,
-                                             int min_keep) {
+                                             const cv::Mat& sharp_b, const cv::Mat& sharp_max,
+                                             double fraction, int min_keep) {
   if (fraction <= 0.0) return corners;
   std::vector<std::pair<float, std::size_t>> ranked;
   ranked.reserve(corners.size());
@@ -260,7 +266,8 @@ std::vector<cv::Point2f> focus_gated_corners(const std::vector<cv::Point2f>& cor
     const float here = std::max(sharp_a.at<float>(cy, cx), sharp_b.at<float>(cy, cx));
     ranked.emplace_back(best > 0.0f ? here / best : 1.0f, i);
   }
-  std::stable_sort(ranked.begin(), ranked.end(), [](const auto& x, const auto& y) { return x.first > y.first; });
+  std::stable_sort(ranked.begin(), ranked.end(),
+                   [](const auto& x, const auto& y) { return x.first > y.first; });
   std::vector<cv::Point2f> kept;
   for (std::size_t j = 0; j < ranked.size(); ++j) {
     if (ranked[j].first < fraction && static_cast<int>(j) >= min_keep) break;
@@ -270,8 +277,8 @@ std::vector<cv::Point2f> focus_gated_corners(const std::vector<cv::Point2f>& cor
 }
 
 // Forward–backward LK from `a` to `b` for the corners of `a`; points in full-resolution pixels.
-void track_pair(const TrackingFrame& a, const TrackingFrame& b, const std::vector<cv::Point2f>& corners, int down,
-                std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
+void track_pair(const TrackingFrame& a, const TrackingFrame& b, const std::vector<cv::Point2f>& corners,
+                int down, std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
   from_points.clear();
   to_points.clear();
   if (corners.size() < 3) return;
@@ -409,7 +416,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     if (!forced)
       throw PipelineError("params.stabilise",
                           "stabilise must be auto, off, identity, translation, similarity, affine or "
-                          "homography, got '" + params.mode + "'");
+                          "homography, got '" +
+                              params.mode + "'");
   }
 
   // Every frame is reduced, stretched and given its LK pyramid once (each frame serves the pair
@@ -420,14 +428,17 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   std::vector<cv::Mat> sharpness(static_cast<std::size_t>(n));
   std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
   const bool gate = params.focus_fraction > 0.0;
-  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
-    for (int i = range.start; i < range.end; ++i) {
-      const auto k = static_cast<std::size_t>(i);
-      reduced[k] = reduce_for_tracking(frames[k], down);
-      cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
-      if (gate) sharpness[k] = local_sharpness(reduced[k]);
-    }
-  }, cv::getNumThreads());
+  cv::parallel_for_(
+      cv::Range(0, n),
+      [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          reduced[k] = reduce_for_tracking(frames[k], down);
+          cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
+          if (gate) sharpness[k] = local_sharpness(reduced[k]);
+        }
+      },
+      cv::getNumThreads());
   cv::Mat sharpness_max;
   if (gate) {
     sharpness_max = sharpness.front().clone();
@@ -438,14 +449,17 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   const double hi = *std::max_element(highs.begin(), highs.end());
   std::vector<TrackingFrame> tracking(static_cast<std::size_t>(n));
   std::vector<std::vector<cv::Point2f>> corners(static_cast<std::size_t>(n));
-  cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
-    for (int i = range.start; i < range.end; ++i) {
-      const auto k = static_cast<std::size_t>(i);
-      tracking[k] = tracking_frame(reduced[k], lo, hi);
-      reduced[k].release();
-      if (i + 1 < n) corners[k] = tracking_corners(tracking[k], params.max_features);
-    }
-  }, cv::getNumThreads());
+  cv::parallel_for_(
+      cv::Range(0, n),
+      [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          tracking[k] = tracking_frame(reduced[k], lo, hi);
+          reduced[k].release();
+          if (i + 1 < n) corners[k] = tracking_corners(tracking[k], params.max_features);
+        }
+      },
+      cv::getNumThreads());
 
   std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
   std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0), detected(static_cast<std::size_t>(n - 1), 0);
@@ -453,21 +467,25 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   const auto poorly_tracked = [&](const MotionFit& f) {
     return f.points < kMinTracksPerPair || f.inliers < params.min_inlier_fraction * std::max(1, f.points);
   };
-  cv::parallel_for_(cv::Range(0, n - 1), [&](const cv::Range& range) {
-    std::vector<cv::Point2f> a, b;
-    for (int i = range.start; i < range.end; ++i) {
-      const auto k = static_cast<std::size_t>(i);
-      detected[k] = static_cast<int>(corners[k].size());
-      if (gate)
-        corners[k] = focus_gated_corners(corners[k], sharpness[k], sharpness[k + 1], sharpness_max,
-                                         params.focus_fraction, params.min_gated_tracks);
-      track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
-      tracked[k] = static_cast<int>(a.size());
-      fits[k] = fit_motion_models(a, b, params.residual_clip_px);
-      if (params.dense_fallback && poorly_tracked(fits[k][static_cast<std::size_t>(MotionModel::translation)]))
-        dense[k] = dense_shift(tracking[k], tracking[k + 1], down);
-    }
-  }, cv::getNumThreads());
+  cv::parallel_for_(
+      cv::Range(0, n - 1),
+      [&](const cv::Range& range) {
+        std::vector<cv::Point2f> a, b;
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          detected[k] = static_cast<int>(corners[k].size());
+          if (gate)
+            corners[k] = focus_gated_corners(corners[k], sharpness[k], sharpness[k + 1], sharpness_max,
+                                             params.focus_fraction, params.min_gated_tracks);
+          track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
+          tracked[k] = static_cast<int>(a.size());
+          fits[k] = fit_motion_models(a, b, params.residual_clip_px);
+          if (params.dense_fallback &&
+              poorly_tracked(fits[k][static_cast<std::size_t>(MotionModel::translation)]))
+            dense[k] = dense_shift(tracking[k], tracking[k + 1], down);
+        }
+      },
+      cv::getNumThreads());
   tracking.clear();
   result.report.metrics["tracking_ms"] = timer.elapsed_ms();
 
@@ -536,8 +554,10 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
         ++unregistered;
       }
       if (dense[k])
-        dense_json.push_back({{"pair", k}, {"shift_px", {dense[k]->shift.x, dense[k]->shift.y}},
-                              {"response", dense[k]->response}, {"response_unmoved", dense[k]->response_unmoved},
+        dense_json.push_back({{"pair", k},
+                              {"shift_px", {dense[k]->shift.x, dense[k]->shift.y}},
+                              {"response", dense[k]->response},
+                              {"response_unmoved", dense[k]->response_unmoved},
                               {"used", dense_ok(k)}});
     }
   }
@@ -551,8 +571,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
 
   // Chain neighbour transforms (i → i+1) to the reference.
   for (int i = ref - 1; i >= 0; --i)
-    result.to_reference[static_cast<std::size_t>(i)] =
-        result.to_reference[static_cast<std::size_t>(i + 1)] * fits[static_cast<std::size_t>(i)][mi].transform;
+    result.to_reference[static_cast<std::size_t>(i)] = result.to_reference[static_cast<std::size_t>(i + 1)] *
+                                                       fits[static_cast<std::size_t>(i)][mi].transform;
   for (int i = ref + 1; i < n; ++i)
     result.to_reference[static_cast<std::size_t>(i)] =
         result.to_reference[static_cast<std::size_t>(i - 1)] *
@@ -567,7 +587,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   }
   for (const auto& t : result.to_reference) {
     max_shift_px = std::max(max_shift_px, std::hypot(t(0, 2), t(1, 2)));
-    max_scale_dev = std::max(max_scale_dev, std::abs(std::sqrt(std::abs(t(0, 0) * t(1, 1) - t(0, 1) * t(1, 0))) - 1.0));
+    max_scale_dev =
+        std::max(max_scale_dev, std::abs(std::sqrt(std::abs(t(0, 0) * t(1, 1) - t(0, 1) * t(1, 0))) - 1.0));
   }
   result.report.metrics["max_shift_px"] = max_shift_px;
   result.report.metrics["max_scale_change"] = max_scale_dev;  // focus breathing
@@ -588,7 +609,8 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     const cv::Vec3d c((sz.width - 1) / 2.0, (sz.height - 1) / 2.0, 1.0);
     const cv::Vec3d m = t * c;
     const double w = std::abs(m[2]) > 1e-12 ? m[2] : 1e-12;
-    centre_shifts.push_back({std::round((m[0] / w - c[0]) * 1000.0) / 1000.0, std::round((m[1] / w - c[1]) * 1000.0) / 1000.0});
+    centre_shifts.push_back(
+        {std::round((m[0] / w - c[0]) * 1000.0) / 1000.0, std::round((m[1] / w - c[1]) * 1000.0) / 1000.0});
   }
   result.report.metrics["frame_centre_shift_px"] = std::move(centre_shifts);
 
@@ -597,24 +619,27 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   const int inter = lanczos ? cv::INTER_LANCZOS4 : cv::INTER_CUBIC;
   if (model != MotionModel::identity) result.report.model["interpolation"] = params.interpolation;
   if (model != MotionModel::identity) {
-    cv::parallel_for_(cv::Range(0, n), [&](const cv::Range& range) {
-      cv::Mat warped;
-      for (int i = range.start; i < range.end; ++i) {
-        if (i == ref) continue;
-        const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
-        auto& f = frames[static_cast<std::size_t>(i)];
-        if (model == MotionModel::translation)
-          (lanczos ? shift_lanczos4 : shift_bicubic)(f, t(0, 2), t(1, 2), warped);
-        else if (model == MotionModel::homography)
-          cv::warpPerspective(f, warped, cv::Mat(t), f.size(), inter, cv::BORDER_REPLICATE);
-        else
-          cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), inter, cv::BORDER_REPLICATE);
-        std::swap(f, warped);
-        // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
-        // share pixels): the next warp must not write into it.
-        warped.release();
-      }
-    }, cv::getNumThreads());
+    cv::parallel_for_(
+        cv::Range(0, n),
+        [&](const cv::Range& range) {
+          cv::Mat warped;
+          for (int i = range.start; i < range.end; ++i) {
+            if (i == ref) continue;
+            const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
+            auto& f = frames[static_cast<std::size_t>(i)];
+            if (model == MotionModel::translation)
+              (lanczos ? shift_lanczos4 : shift_bicubic)(f, t(0, 2), t(1, 2), warped);
+            else if (model == MotionModel::homography)
+              cv::warpPerspective(f, warped, cv::Mat(t), f.size(), inter, cv::BORDER_REPLICATE);
+            else
+              cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), inter, cv::BORDER_REPLICATE);
+            std::swap(f, warped);
+            // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
+            // share pixels): the next warp must not write into it.
+            warped.release();
+          }
+        },
+        cv::getNumThreads());
   }
   result.frames = std::move(frames);
   result.report.ms = timer.elapsed_ms();

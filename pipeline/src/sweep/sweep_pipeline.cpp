@@ -1,5 +1,12 @@
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <limits>
+#include <opencv2/imgproc.hpp>
+#include <string>
+
 #include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
 #include "psfcam/pipeline/presets.hpp"
@@ -8,21 +15,11 @@
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
 
-#include <opencv2/imgproc.hpp>
-
-#include <algorithm>
-#include <cstdio>
-#include <cmath>
-#include <limits>
-#include <string>
-
 namespace psfcam::pipeline::sweep {
 
 namespace {
 
-void check_cancel(const std::atomic<bool>* cancel) {
-  throw_if_cancelled(cancel, "the sweep run");
-}
+void check_cancel(const std::atomic<bool>* cancel) { throw_if_cancelled(cancel, "the sweep run"); }
 
 // Each frame reduced by `scale` (area average; the last partial block is dropped).
 std::vector<cv::Mat> reduce_frames(const std::vector<cv::Mat>& frames, int scale) {
@@ -47,7 +44,8 @@ cv::Mat enlarge_with_holes(const cv::Mat& m, cv::Size size) {
     const float* w = w_big.ptr<float>(y);
     const float* v = v_big.ptr<float>(y);
     float* o = out.ptr<float>(y);
-    for (int x = 0; x < size.width; ++x) o[x] = w[x] > 1e-6f ? v[x] / w[x] : std::numeric_limits<float>::quiet_NaN();
+    for (int x = 0; x < size.width; ++x)
+      o[x] = w[x] > 1e-6f ? v[x] / w[x] : std::numeric_limits<float>::quiet_NaN();
   }
   return out;
 }
@@ -55,7 +53,8 @@ cv::Mat enlarge_with_holes(const cv::Mat& m, cv::Size size) {
 // After the stages ran on reduced frames: the index and confidence at full size, and the returned
 // image from the full-size registered frames at that index (eq 6.13's reduced image, enlarged,
 // where the index is unknown), unless aif_compose=blend keeps that enlarged image.
-StageReport restore_full_size(SweepResult& result, const std::vector<cv::Mat>& full, const std::string& compose) {
+StageReport restore_full_size(SweepResult& result, const std::vector<cv::Mat>& full,
+                              const std::string& compose) {
   StageTimer timer;
   const cv::Size size = full.front().size();
   result.index = enlarge_with_holes(result.index, size);
@@ -67,20 +66,24 @@ StageReport restore_full_size(SweepResult& result, const std::vector<cv::Mat>& f
   result.all_in_focus = compose == "blend" ? blend : compose_at_index(full, result.index, blend);
   StageReport r;
   r.name = "restore";
-  r.model = {{"rule", compose == "blend" ? "index and confidence enlarged bilinearly (known values only); eq 6.13's "
-                                           "image enlarged"
-                                         : "index and confidence enlarged bilinearly (known values only); each pixel "
-                                           "from the full-size registered frame nearest the index"}};
+  r.model = {{"rule", compose == "blend"
+                          ? "index and confidence enlarged bilinearly (known values only); eq 6.13's "
+                            "image enlarged"
+                          : "index and confidence enlarged bilinearly (known values only); each pixel "
+                            "from the full-size registered frame nearest the index"}};
   r.ms = timer.elapsed_ms();
   return r;
 }
 
+// clang-format off
 #define PSFCAM_SWEEP_FIELD(expr) +[](SweepParams& p) -> auto& { return p.expr; }
+// clang-format on
 
 ParamTable<SweepParams> make_sweep_table() {
   using P = Param<SweepParams>;
-  const std::vector<std::string> stabilise_modes = {"auto", "off", "identity", "translation", "similarity", "affine",
-                                                    "homography"};
+  const std::vector<std::string> stabilise_modes = {"auto",       "off",    "identity",  "translation",
+                                                    "similarity", "affine", "homography"};
+  // clang-format off
   std::vector<P> t = {
       {"preset", PSFCAM_SWEEP_FIELD(preset), {}, preset_names(), "", "named parameter set the other keys are laid on: `fast`, `balanced` (the defaults) or `best` (docs/results/frontier/sweep.md)"},
       {"work_scale", PSFCAM_SWEEP_FIELD(work_scale), between(1, 4), {}, "", "run the in-focus, index and fill stages on the registered frames reduced 1, 2 or 4×; the index comes back to full size and the image is composed from the full-size frames"},
@@ -140,8 +143,10 @@ ParamTable<SweepParams> make_sweep_table() {
       {"dog_median", PSFCAM_SWEEP_FIELD(dog.median_px), odd_at_least(1), {}, "px", "median of the DoG index (1 = off)"},
       {"eps", PSFCAM_SWEEP_FIELD(eps), above(0), {}, "", "ε of eq 6.13"},
   };
+  // clang-format on
   std::vector<CrossRule<SweepParams>> rules = {
-      {"seg_downscale", [](const SweepParams& p) { return p.segmentation.downscale != 3; }, "must be 1, 2 or 4"},
+      {"seg_downscale", [](const SweepParams& p) { return p.segmentation.downscale != 3; },
+       "must be 1, 2 or 4"},
       {"work_scale", [](const SweepParams& p) { return p.work_scale != 3; }, "must be 1, 2 or 4"},
       {"dog_sigma_coarse", [](const SweepParams& p) { return p.dog.sigma_coarse_px > p.dog.sigma_fine_px; },
        "must exceed dog_sigma_fine"},
@@ -184,10 +189,11 @@ Regime calibrate_sweep_confidence(cv::Mat& confidence, double reliable_fraction,
   std::string table_regime = "in_range";
   if (reliable_fraction < kMinReliableFraction) {
     char text[200];
-    std::snprintf(text, sizeof text,
-                  "the focus measure found a consistent index at %.1f %% of the pixels (below %.0f %%): too little "
-                  "texture for the noise, the index is a guess",
-                  100.0 * reliable_fraction, 100.0 * kMinReliableFraction);
+    std::snprintf(
+        text, sizeof text,
+        "the focus measure found a consistent index at %.1f %% of the pixels (below %.0f %%): too little "
+        "texture for the noise, the index is a guess",
+        100.0 * reliable_fraction, 100.0 * kMinReliableFraction);
     regime.reasons.emplace_back(text);
     table_regime = "out_of_range";
   } else if (reliable_fraction < kSparseReliableFraction) {
@@ -223,10 +229,10 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   for (int i = 0; i < n; ++i) {
     const auto& f = frames[static_cast<std::size_t>(i)];
     if (f.type() != CV_32FC1 || f.size() != size)
-      throw PipelineError("frames", "frame " + std::to_string(i) + " must be CV_32FC1 of the first frame's size");
+      throw PipelineError("frames",
+                          "frame " + std::to_string(i) + " must be CV_32FC1 of the first frame's size");
   }
-  if (size.width < 8 || size.height < 8)
-    throw PipelineError("frames", "frames must be at least 8x8 px");
+  if (size.width < 8 || size.height < 8) throw PipelineError("frames", "frames must be at least 8x8 px");
   if (!focus_distance_m.empty() && static_cast<int>(focus_distance_m.size()) != n)
     throw PipelineError("focus_distance_m", "one focus distance per frame expected");
 
@@ -252,8 +258,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     reduce.name = "reduce";
     reduce.model = {{"work_scale", params.work_scale},
                     {"size", {frames.front().cols, frames.front().rows}},
-                    {"rule", "area average of each registered frame; d, r, seg_min_size and the other px "
-                             "parameters count pixels of the reduced frames"}};
+                    {"rule",
+                     "area average of each registered frame; d, r, seg_min_size and the other px "
+                     "parameters count pixels of the reduced frames"}};
     reduce.ms = reduce_timer.elapsed_ms();
     stages.push_back(reduce.to_json());
   }
@@ -283,13 +290,16 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     prefilter_choice["prefilter"] = prefilter;
     std::string streamed_unused;
     if (streamed) {
-      if (stab.model != MotionModel::identity) streamed_unused = "stabilisation warped the frames";
-      else if (!full.empty()) streamed_unused = "the stages run on reduced frames (work_scale)";
+      if (stab.model != MotionModel::identity)
+        streamed_unused = "stabilisation warped the frames";
+      else if (!full.empty())
+        streamed_unused = "the stages run on reduced frames (work_scale)";
       else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
                streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter ||
                streamed->params.coarse_d != params.coarse_d || streamed->params.scale_snr != params.scale_snr)
         streamed_unused = "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
-      else if (streamed->frames != n || streamed->image.size() != work_size || streamed->image.type() != CV_32FC1)
+      else if (streamed->frames != n || streamed->image.size() != work_size ||
+               streamed->image.type() != CV_32FC1)
         streamed_unused = "made from another frame set";
       else if (params.coarse_d > 0 && !streamed->finished)
         streamed_unused = "its coarse tier was not computed (StreamingAllInFocus::finish)";
@@ -299,13 +309,15 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       aif.image = streamed->image;
       aif.evidence = streamed->evidence;
       aif.report.name = "all_in_focus";
-      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"}, {"d", params.d},
-                          {"coarse_d", streamed->params.coarse_d}, {"scale_snr", streamed->params.scale_snr}};
+      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"},
+                          {"d", params.d},
+                          {"coarse_d", streamed->params.coarse_d},
+                          {"scale_snr", streamed->params.scale_snr}};
       aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
       aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
     } else {
-      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter, params.coarse_d,
-                                                  params.scale_snr, sigma});
+      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter,
+                                                  params.coarse_d, params.scale_snr, sigma});
       if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
     }
     aif.report.model["prefilter_choice"] = prefilter_choice;
@@ -314,13 +326,13 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
 
     report_progress(0.4, "index_maps");
     check_cancel(cancel);
-    MultiScaleIndex ms = multiscale_index_maps(frames, aif.image, IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
-                                                                    params.min_level_agreement, params.hp_prefilter,
-                                                                    params.edge_keep,
-                                                                    params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
-                                                                    params.min_evidence, params.cost_guided,
-                                                                    params.cost_guided_eps},
-                                            aif.evidence);
+    MultiScaleIndex ms = multiscale_index_maps(
+        frames, aif.image,
+        IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
+                       params.min_level_agreement, params.hp_prefilter, params.edge_keep,
+                       params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
+                       params.min_evidence, params.cost_guided, params.cost_guided_eps},
+        aif.evidence);
     if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
       // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
       // low-confidence guess rather than returning nothing.
@@ -345,7 +357,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
     FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
     stages.push_back(fill.report.to_json());
     result.index = std::move(fill.index);  // the previous map is freed here
-    seg = Segmentation{};  // the labels are not needed after the fill
+    seg = Segmentation{};                  // the labels are not needed after the fill
 
     // The stack is kept until here for the refinements' focus measure, then released (about
     // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
@@ -380,16 +392,19 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       StageReport compose;
       compose.name = "compose";
       if (params.aif_compose == "near") {
-        const ComposeParams cp{params.aif_compose_reach, params.d, params.aif_power, prefilter,
+        const ComposeParams cp{params.aif_compose_reach, params.d,           params.aif_power, prefilter,
                                params.aif_compose_share, params.min_evidence};
         result.all_in_focus = compose_near_index(frames, result.index, result.all_in_focus, aif.evidence, cp);
         compose.model["rule"] =
-            "the registered frame nearest the final index where the frames within aif_compose_reach of it hold "
-            "aif_compose_share of the eq 6.14 weights W^aif_power and noise does not explain them (evidence >= "
+            "the registered frame nearest the final index where the frames within aif_compose_reach of it "
+            "hold "
+            "aif_compose_share of the eq 6.14 weights W^aif_power and noise does not explain them (evidence "
+            ">= "
             "min_evidence); eq 6.13's image elsewhere";
       } else {
         result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
-        compose.model["rule"] = "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
+        compose.model["rule"] =
+            "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
       }
       compose.ms = compose_timer.elapsed_ms();
       stages.push_back(compose.to_json());
@@ -403,8 +418,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
                                      params.confidence_spread);
     StageReport conf;
     conf.name = "confidence";
-    conf.model["rule"] = "{1 consistent, 0.95 plane fill, 0.7 nearest fill} × (the evidence where below "
-                         "min_evidence) × exp(−(index std over confidence_window² / confidence_spread)²)";
+    conf.model["rule"] =
+        "{1 consistent, 0.95 plane fill, 0.7 nearest fill} × (the evidence where below "
+        "min_evidence) × exp(−(index std over confidence_window² / confidence_spread)²)";
     conf.metrics["mean"] = cv::mean(result.confidence)[0];
     conf.ms = conf_timer.elapsed_ms();
     stages.push_back(conf.to_json());
@@ -421,8 +437,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   nlohmann::json regime_json;
   if (params.method != "dog") {
     StageTimer calibration_timer;
-    const Regime regime = calibrate_sweep_confidence(result.confidence, reliable_fraction, params.calibrate_confidence,
-                                                     stages);
+    const Regime regime =
+        calibrate_sweep_confidence(result.confidence, reliable_fraction, params.calibrate_confidence, stages);
     stages.back()["ms"] = calibration_timer.elapsed_ms();
     regime_json = regime.to_json();
   }
@@ -446,13 +462,13 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   }
 
   report_progress(1.0, "done");
-  result.report = {{"method", params.method},
-                   {"frames", n},
-                   {"size", {size.width, size.height}},
-                   {"parameters", to_json(params)},
-                   {"depth", depth_info},
-                   {"index_definition",
-                    "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
+  result.report = {
+      {"method", params.method},
+      {"frames", n},
+      {"size", {size.width, size.height}},
+      {"parameters", to_json(params)},
+      {"depth", depth_info},
+      {"index_definition", "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
   if (!regime_json.is_null()) result.report["regime"] = std::move(regime_json);
   finish_report(result.report, "sweep", std::move(stages), total.elapsed_ms());
   return result;

@@ -1,12 +1,12 @@
 // run_sweep_session: load a stack, run the sweep pipeline, write the results and report.json.
+#include <opencv2/imgproc.hpp>
+
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/stack_io.hpp"
 #include "psfcam/pipeline/sweep/stage_report.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-
-#include <opencv2/imgproc.hpp>
 
 namespace psfcam::pipeline {
 namespace fs = std::filesystem;
@@ -16,7 +16,8 @@ namespace {
 void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_count, nlohmann::json& files) {
   try {
     imageio::write_tiff(out / "allfocus.tif", r.all_in_focus, "psfcam sweep all-in-focus, float32 grey 0..1");
-    imageio::write_tiff(out / "index.tif", r.index, "psfcam sweep in-focus index, float32 0-based, NaN unknown");
+    imageio::write_tiff(out / "index.tif", r.index,
+                        "psfcam sweep in-focus index, float32 0-based, NaN unknown");
     imageio::write_tiff(out / "confidence.tif", r.confidence, "psfcam sweep confidence, float32 0..1");
     imageio::write_png_preview(out / "allfocus.png", r.all_in_focus, 0.0, 1.0);
     imageio::write_png_preview(out / "index.png", r.index, 0.0, frame_count - 1.0, cv::COLORMAP_VIRIDIS);
@@ -31,7 +32,8 @@ void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_c
       cv::Mat dioptres;
       cv::divide(1.0, r.depth, dioptres);
       imageio::write_png_preview(out / "depth.png", dioptres, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
-      files["depth"] = {{"file", "depth.tif"}, {"type", "float32 metres, +inf at infinity focus, NaN unknown"}};
+      files["depth"] = {{"file", "depth.tif"},
+                        {"type", "float32 metres, +inf at infinity focus, NaN unknown"}};
       files["previews"].push_back("depth.png");
     }
   } catch (const imageio::ImageIoError& e) {
@@ -86,17 +88,17 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   auto progress = [&](double f, const std::string& stage) {
     if (ctx.progress) ctx.progress(0.05 + 0.9 * f, stage);
   };
-  sweep::SweepResult result = sweep::run_sweep(std::move(frames), stack.focus_distance_m, params, progress, ctx.cancel,
-                                               use_live ? &streamed : nullptr);
+  sweep::SweepResult result = sweep::run_sweep(std::move(frames), stack.focus_distance_m, params, progress,
+                                               ctx.cancel, use_live ? &streamed : nullptr);
 
   nlohmann::json report = result.report;
-  report["input"] = {{"source", use_live ? std::string("frames streamed during the capture") : stack.source.string()},
-                     {"meta", stack.meta_path.string()},
-                     {"bit_depth", stack.bit_depth},
-                     {"colour", colour},
-                     {"load_ms", load_ms}};
-  if (colour)
-    report["input"]["note"] = "colour frames were processed as grey (luma)";
+  report["input"] = {
+      {"source", use_live ? std::string("frames streamed during the capture") : stack.source.string()},
+      {"meta", stack.meta_path.string()},
+      {"bit_depth", stack.bit_depth},
+      {"colour", colour},
+      {"load_ms", load_ms}};
+  if (colour) report["input"]["note"] = "colour frames were processed as grey (luma)";
   nlohmann::json files = nlohmann::json::object();
   write_outputs(out, result, frame_count, files);
   report["outputs"] = files;

@@ -1,11 +1,12 @@
 #include "psfcam/pipeline/coded/aperture_jobs.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+
+#include "psfcam/pipeline/session_runner.hpp"
 
 using namespace psfcam::pipeline;
 
@@ -80,8 +81,8 @@ TEST(OptimizeAperture, ReportsProgressAndStopsWhenCancelled) {
 }
 
 TEST(OptimizeAperture, RandomLinearBaselineUsesTheGeneticBudget) {
-  const nlohmann::json base = {{"sigma", 0.005}, {"population", 40}, {"keep", 8}, {"generations", 5},
-                               {"grid_n", 7}};
+  const nlohmann::json base = {
+      {"sigma", 0.005}, {"population", 40}, {"keep", 8}, {"generations", 5}, {"grid_n", 7}};
   nlohmann::json p = base;
   const nlohmann::json ga = optimize_aperture(p, {}, nullptr);
   p["search"] = "random_linear";

@@ -1,10 +1,11 @@
-#include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/aperture_search.hpp"
-#include "psfcam/pipeline/coded/criterion.hpp"
 
 #include <gtest/gtest.h>
 
 #include <filesystem>
+
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/criterion.hpp"
 
 using namespace psfcam::pipeline::coded;
 namespace optics = psfcam::optics;
@@ -111,8 +112,9 @@ TEST(PairGradient, MatchesFiniteDifferences) {
     cv::Mat p = t1.clone(), m = t1.clone();
     p.at<float>(y, x) += h;
     m.at<float>(y, x) -= h;
-    const double num = (pair_score_gradient(s, p, t2, nullptr, nullptr) -
-                        pair_score_gradient(s, m, t2, nullptr, nullptr)) / (2 * h);
+    const double num =
+        (pair_score_gradient(s, p, t2, nullptr, nullptr) - pair_score_gradient(s, m, t2, nullptr, nullptr)) /
+        (2 * h);
     EXPECT_NEAR(g1.at<double>(y, x), num, 0.03 * gmax) << y << "," << x;
   }
 }
@@ -130,5 +132,6 @@ TEST(PairSearch, RefinementDoesNotLoseScoreAndBeatsTheCircularPair) {
   EXPECT_GE(r.best_score, r.binary_score);
   EXPECT_EQ(r.best1.rows, 22);
   PairCriterion crit(s);
-  EXPECT_GT(r.best_score, crit.score(optics::circular_transmittance(33), optics::circular_transmittance(33, 1 / 1.5)));
+  EXPECT_GT(r.best_score,
+            crit.score(optics::circular_transmittance(33), optics::circular_transmittance(33, 1 / 1.5)));
 }

@@ -1,5 +1,3 @@
-#include "psfcam/optics/aperture.hpp"
-#include "psfcam/optics/psf.hpp"
 #include "psfcam/pipeline/coded/criterion.hpp"
 
 #include <gtest/gtest.h>
@@ -7,6 +5,9 @@
 #include <algorithm>
 #include <cmath>
 #include <iostream>
+
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/optics/psf.hpp"
 
 using namespace psfcam::pipeline::coded;
 namespace optics = psfcam::optics;
@@ -16,7 +17,8 @@ namespace {
 // Radius ratio with the largest pair score R among `ratios`: the large disk fills the frame, the
 // small one has radius 1/ratio of it; both patterns share one 65×65 grid so their PSFs are
 // area-sampled at the same blur size.
-double best_circular_ratio(NoiseModel noise, const std::vector<double>& ratios, std::vector<double>* scores = nullptr) {
+double best_circular_ratio(NoiseModel noise, const std::vector<double>& ratios,
+                           std::vector<double>* scores = nullptr) {
   PairSettings s;  // d* = 15 px, σ = 0.005, A ∝ |ξ|^-2 (docs/methods.md §3)
   s.noise = noise;
   s.grid = 128;

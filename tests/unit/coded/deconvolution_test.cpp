@@ -1,9 +1,11 @@
-#include "psfcam/optics/aperture.hpp"
-#include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 
 #include <gtest/gtest.h>
+
 #include <opencv2/imgproc.hpp>
+
+#include "psfcam/optics/aperture.hpp"
+#include "synthetic_images.hpp"
 
 using namespace psfcam::pipeline::coded;
 namespace optics = psfcam::optics;
@@ -48,7 +50,7 @@ TEST(WienerPrior, RecoversAsymmetricBlurAndNeedsTheRightOrientation) {
   const cv::Mat bad = deblur(img, rotated, s);
   const double e_blur = rmse(img, sharp, 8), e_good = rmse(good, sharp, 8), e_bad = rmse(bad, sharp, 8);
   EXPECT_LT(e_good, 0.75 * e_blur);  // deblurring must remove a good part of the blur error
-  EXPECT_LT(e_good, 0.8 * e_bad);   // and the conjugate/orientation must matter
+  EXPECT_LT(e_good, 0.8 * e_bad);    // and the conjugate/orientation must matter
 }
 
 TEST(WienerPrior, PaddingAndTaperStopRingingFromTheBorders) {
@@ -62,7 +64,8 @@ TEST(WienerPrior, PaddingAndTaperStopRingingFromTheBorders) {
   DeblurSettings bare = padded;
   bare.margin_px = 1;  // (almost) no padding
   const cv::Rect band(0, 0, 80, 6);
-  EXPECT_LT(rmse(deblur(img, psf, padded)(band), sharp(band)), rmse(deblur(img, psf, bare)(band), sharp(band)));
+  EXPECT_LT(rmse(deblur(img, psf, padded)(band), sharp(band)),
+            rmse(deblur(img, psf, bare)(band), sharp(band)));
 }
 
 TEST(Deblur, BaselinesRunThroughTheSamePathAndImproveOnTheBlur) {

@@ -1,14 +1,15 @@
-#include "psfcam/optics/aperture.hpp"
-#include "synthetic_images.hpp"
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
-#include "psfcam/pipeline/report.hpp"
-#include "psfcam/pipeline/coded/spectral.hpp"
-#include "psfcam/sim/simulate.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgproc.hpp>
 
 #include <algorithm>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/spectral.hpp"
+#include "psfcam/pipeline/report.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "synthetic_images.hpp"
 
 using namespace psfcam::pipeline::coded;
 using psfcam::pipeline::PipelineError;
@@ -16,9 +17,7 @@ namespace optics = psfcam::optics;
 
 namespace {
 
-cv::Mat texture(int rows, int cols, int seed) {
-  return psfcam::testing::octave_texture(rows, cols, seed);
-}
+cv::Mat texture(int rows, int cols, int seed) { return psfcam::testing::octave_texture(rows, cols, seed); }
 
 cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf, double sigma, int seed) {
   return psfcam::testing::convolve_with_noise(sharp, psf, sigma, seed);
@@ -50,7 +49,8 @@ TEST(PairDfd, RecoversThePlaneBlurWithSubSamplePrecision) {
   cv::Mat tb;
   cv::flip(optics::levin2007_transmittance(), tb, 1);
   const double b = 7.4;
-  const cv::Mat ia = blur(sharp, pattern_psf(ta, b), 0.003, 2), ib = blur(sharp, pattern_psf(tb, b), 0.003, 3);
+  const cv::Mat ia = blur(sharp, pattern_psf(ta, b), 0.003, 2),
+                ib = blur(sharp, pattern_psf(tb, b), 0.003, 3);
   PairDfdSettings s;
   s.sigma1 = s.sigma2 = 0.003;
   s.value_min = 2;
@@ -89,7 +89,8 @@ TEST(PairDfd, CoarseToFineAddsHypothesesOnlyWhereChosen) {
   const cv::Mat ta = optics::levin2007_transmittance();
   cv::Mat tb;
   cv::flip(ta, tb, 0);
-  const cv::Mat ia = blur(sharp, pattern_psf(ta, 6.0), 0.002, 8), ib = blur(sharp, pattern_psf(tb, 6.0), 0.002, 9);
+  const cv::Mat ia = blur(sharp, pattern_psf(ta, 6.0), 0.002, 8),
+                ib = blur(sharp, pattern_psf(tb, 6.0), 0.002, 9);
   PairDfdSettings s;
   s.sigma1 = s.sigma2 = 0.002;
   s.value_min = 1;
@@ -111,8 +112,9 @@ TEST(PairDfd, TwoFocusBlurMapMatchesTheSimulatedBlurOfBothFrames) {
     nlohmann::json rig = psfcam::sim::load_rig("sim-lcos");
     rig["optics"]["f_number"] = 7.25;
     rig["focus"]["mechanism"] = mechanism;
-    const auto s = psfcam::sim::simulate("staircase", "coded_pair", rig,
-                                         {{"width", 96}, {"height", 32}, {"noise", "none"}, {"baseline", "two_focal_planes"}});
+    const auto s = psfcam::sim::simulate(
+        "staircase", "coded_pair", rig,
+        {{"width", 96}, {"height", 32}, {"noise", "none"}, {"baseline", "two_focal_planes"}});
     const double fa = s.meta["frames"][0]["focus_distance_m"], fb = s.meta["frames"][1]["focus_distance_m"];
     EXPECT_NEAR(fa, 0.8, 1e-3);
     EXPECT_NEAR(fb, 1.8, 1e-3);
@@ -142,14 +144,16 @@ TEST(PairDfd, TwoFocusBlurMapMatchesTheSimulatedBlurOfBothFrames) {
 TEST(PairDfd, RejectsMismatchedImages) {
   PairDfdSettings s;
   try {
-    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(12, 10, CV_32FC1), cv::Mat(), cv::Mat(), same_focus_blur_map(), s);
+    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(12, 10, CV_32FC1), cv::Mat(), cv::Mat(),
+             same_focus_blur_map(), s);
     ADD_FAILURE() << "images of two sizes were accepted";
   } catch (const PipelineError& e) {
     EXPECT_EQ(e.field(), "frames");
   }
   s.window_px = 4;
   try {
-    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(10, 10, CV_32FC1), cv::Mat(), cv::Mat(), same_focus_blur_map(), s);
+    pair_dfd(cv::Mat(10, 10, CV_32FC1), cv::Mat(10, 10, CV_32FC1), cv::Mat(), cv::Mat(),
+             same_focus_blur_map(), s);
     ADD_FAILURE() << "an even window was accepted";
   } catch (const PipelineError& e) {
     EXPECT_EQ(e.field(), "params.window_px");

@@ -9,10 +9,9 @@
 
 #include <gtest/gtest.h>
 
-#include <opencv2/core.hpp>
-
 #include <algorithm>
 #include <cmath>
+#include <opencv2/core.hpp>
 #include <vector>
 
 #include "staircase_experiment.hpp"
@@ -34,10 +33,14 @@ struct Pair {
 Pair plane_pair(double depth_m, int seed) {
   st::Setup setup;
   const nlohmann::json rig = st::rig(setup);
-  const nlohmann::json params = {{"width", 160},  {"height", 160},
-                                 {"seed", seed},  {"texture", "strong"},
-                                 {"noise", "none"}, {"aperture_a", st::bank_file("pair-A.json")},
-                                 {"aperture_b", st::bank_file("pair-B.json")}, {"focus_m", 1.2},
+  const nlohmann::json params = {{"width", 160},
+                                 {"height", 160},
+                                 {"seed", seed},
+                                 {"texture", "strong"},
+                                 {"noise", "none"},
+                                 {"aperture_a", st::bank_file("pair-A.json")},
+                                 {"aperture_b", st::bank_file("pair-B.json")},
+                                 {"focus_m", 1.2},
                                  {"depth_m", depth_m}};
   const auto session = psfcam::sim::simulate("plane", "coded_pair", rig, params);
   Pair p;
@@ -85,9 +88,11 @@ struct BlurScore {
 BlurScore score(const cv::Mat& value, const cv::Mat& truth, int border) {
   std::vector<double> e;
   for (int y = border; y < value.rows - border; ++y)
-    for (int x = border; x < value.cols - border; ++x) e.push_back(value.at<float>(y, x) - truth.at<float>(y, x));
+    for (int x = border; x < value.cols - border; ++x)
+      e.push_back(value.at<float>(y, x) - truth.at<float>(y, x));
   BlurScore s;
-  s.within_1px = std::count_if(e.begin(), e.end(), [](double d) { return std::abs(d) <= 1.0; }) / double(e.size());
+  s.within_1px =
+      std::count_if(e.begin(), e.end(), [](double d) { return std::abs(d) <= 1.0; }) / double(e.size());
   std::nth_element(e.begin(), e.begin() + e.size() / 2, e.end());
   s.median_error = e[e.size() / 2];
   return s;
@@ -116,7 +121,8 @@ TEST(PairRegistration, DefaultPathKeepsTheDisparityOfAPlaneOnEitherSideOfFocus) 
     ASSERT_GT(std::abs(b), 8.0) << depth_m;
     const PairDfdResult r = pair_dfd(p.a, p.b, p.ta, p.tb, same_focus_blur_map(), default_settings());
     const BlurScore sc = score(r.value, p.truth, 16);
-    EXPECT_GT(sc.within_1px, 0.9) << "depth " << depth_m << " m, blur " << b << ": " << r.report["registration"].dump();
+    EXPECT_GT(sc.within_1px, 0.9) << "depth " << depth_m << " m, blur " << b << ": "
+                                  << r.report["registration"].dump();
     EXPECT_LT(std::abs(sc.median_error), 0.5) << depth_m;
     // the pair is not misregistered: a quarter pixel is the search's last step
     EXPECT_LE(std::abs(r.affine.at<float>(0, 2)), 0.25) << depth_m;
@@ -171,8 +177,9 @@ TEST(PairRegistration, WeakPairNeedsNoShiftAndKeepsNone) {
       *m += noise;
     }
     const PairShift s = estimate_pair_shift(p.a, p.b, p.ta, p.tb, same_focus_blur_map(), default_settings());
-    EXPECT_EQ(s.shift, cv::Point2d(0, 0)) << "seed " << seed << ": cost " << s.cost << " at zero " << s.cost_at_zero
-                                          << ", log gain " << s.log_gain << " of " << s.min_log_gain;
+    EXPECT_EQ(s.shift, cv::Point2d(0, 0))
+        << "seed " << seed << ": cost " << s.cost << " at zero " << s.cost_at_zero << ", log gain "
+        << s.log_gain << " of " << s.min_log_gain;
     if (s.rejected) {
       EXPECT_LE(s.log_gain, s.min_log_gain);
     }
@@ -182,7 +189,8 @@ TEST(PairRegistration, WeakPairNeedsNoShiftAndKeepsNone) {
 // A misregistered pair keeps its shift, and the report says why (the BIC test passed).
 TEST(PairRegistration, KeptShiftReportsItsBicDecision) {
   const Pair p = plane_pair(1.8, 24);
-  const PairDfdResult r = pair_dfd(p.a, moved_by(p.b, {1.0, -1.0}), p.ta, p.tb, same_focus_blur_map(), default_settings());
+  const PairDfdResult r =
+      pair_dfd(p.a, moved_by(p.b, {1.0, -1.0}), p.ta, p.tb, same_focus_blur_map(), default_settings());
   const auto& d = r.report["registration"]["decision"];
   EXPECT_TRUE(d["kept"].get<bool>()) << d.dump();
   EXPECT_GT(d["log_gain"].get<double>(), d["min_log_gain"].get<double>());

@@ -1,10 +1,11 @@
-#include "psfcam/optics/aperture.hpp"
-#include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
+
+#include "psfcam/optics/aperture.hpp"
+#include "psfcam/pipeline/coded/pair_dfd.hpp"
 
 using namespace psfcam::pipeline::coded;
 namespace optics = psfcam::optics;

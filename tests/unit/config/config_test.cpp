@@ -1,9 +1,9 @@
+#include "psfcam/config/config.hpp"
+
 #include <gtest/gtest.h>
 
 #include <filesystem>
 #include <fstream>
-
-#include "psfcam/config/config.hpp"
 
 using namespace psfcam::config;
 namespace fs = std::filesystem;
@@ -38,13 +38,18 @@ TEST(Config, ErrorsNameTheFieldPath) {
   EXPECT_EQ(field_of(R"({"limits":{"max_clients":"many"}})"), "limits.max_clients");
   EXPECT_EQ(field_of(R"({"log_level":"loud"})"), "log_level");
   EXPECT_EQ(field_of(R"({"tcp":{"enabled":true,"token":"short"}})"), "tcp.token");
-  EXPECT_EQ(field_of(R"({"tcp":{"enabled":true,"listen":"nohost","token":"0123456789abcdef"}})"), "tcp.listen");
+  EXPECT_EQ(field_of(R"({"tcp":{"enabled":true,"listen":"nohost","token":"0123456789abcdef"}})"),
+            "tcp.listen");
   EXPECT_EQ(field_of(R"({"unknown_key":1})"), "unknown_key");
   EXPECT_EQ(field_of(R"({"rig":"rigs/does-not-exist.json"})"), "rig");
-  EXPECT_EQ(field_of(R"({"rig":{"name":"r","optics":{"focal_length_mm":-1,"f_number":1,"pixel_pitch_um":1},"devices":{"camera":{"backend":"mock"}}}})"),
-            "optics.focal_length_mm");
-  EXPECT_EQ(field_of(R"({"rig":{"name":"r","optics":{"focal_length_mm":9,"f_number":1,"pixel_pitch_um":1},"devices":{}}})"),
-            "devices.camera");
+  EXPECT_EQ(
+      field_of(
+          R"({"rig":{"name":"r","optics":{"focal_length_mm":-1,"f_number":1,"pixel_pitch_um":1},"devices":{"camera":{"backend":"mock"}}}})"),
+      "optics.focal_length_mm");
+  EXPECT_EQ(
+      field_of(
+          R"({"rig":{"name":"r","optics":{"focal_length_mm":9,"f_number":1,"pixel_pitch_um":1},"devices":{}}})"),
+      "devices.camera");
 }
 
 TEST(Config, BrokenJsonGivesLineAndColumn) {
@@ -72,7 +77,8 @@ TEST(Config, MissingFileIsAClearError) {
 }
 
 TEST(Config, RigChecksFocusAgainstFocalLength) {
-  auto rig = nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},
+  auto rig =
+      nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},
     "focus":{"mechanism":"sensor","lens_sensor_mm_at_zero":8.0},"devices":{"camera":{"backend":"mock"},"focus":{"backend":"mock","min_mm":0,"max_mm":0.5}}})");
   try {
     validate_rig(rig);

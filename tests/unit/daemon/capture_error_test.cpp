@@ -37,7 +37,8 @@ const std::vector<std::pair<Kind, proto::ErrorCode>>& every_kind() {
 
 TEST(CaptureError, EveryKindMapsToTheCodeOfItsNameWithTheFieldInData) {
   for (const auto& [kind, code] : every_kind()) {
-    const proto::RpcError r = daemon::to_rpc_error(CaptureError(kind, "params.z_min_m", "params.z_min_m: too near"));
+    const proto::RpcError r =
+        daemon::to_rpc_error(CaptureError(kind, "params.z_min_m", "params.z_min_m: too near"));
     EXPECT_EQ(r.code(), code) << daemon::to_string(kind);
     EXPECT_EQ(proto::to_string(r.code()), daemon::to_string(kind));
     EXPECT_STREQ(r.what(), "params.z_min_m: too near");
@@ -47,8 +48,8 @@ TEST(CaptureError, EveryKindMapsToTheCodeOfItsNameWithTheFieldInData) {
 }
 
 TEST(CaptureError, TheDataKeepsWhatTheErrorNamesBesidesTheField) {
-  const proto::RpcError r = daemon::to_rpc_error(
-      CaptureError(Kind::limit_exceeded, "params.pattern", "too big", {{"limit", "max_pattern_pixels"}, {"value", 7}}));
+  const proto::RpcError r = daemon::to_rpc_error(CaptureError(
+      Kind::limit_exceeded, "params.pattern", "too big", {{"limit", "max_pattern_pixels"}, {"value", 7}}));
   const json both = {{"field", "params.pattern"}, {"limit", "max_pattern_pixels"}, {"value", 7}};
   EXPECT_EQ(r.data(), both);
   // No field: no data.field.
@@ -72,13 +73,14 @@ TEST(CaptureError, AJobsFailureIsRecordedWithTheWireCodeMessageAndData) {
                           {"message", "no job 'job-9'"},
                           {"data", {{"field", "job"}}}};
   EXPECT_EQ(bad.error, not_found);
-  const daemon::JobFailure cancelled = daemon::job_failure(CaptureError(Kind::cancelled, "", "capture aborted"));
+  const daemon::JobFailure cancelled =
+      daemon::job_failure(CaptureError(Kind::cancelled, "", "capture aborted"));
   EXPECT_TRUE(cancelled.cancelled);
   EXPECT_EQ(cancelled.error["code"], static_cast<int>(proto::ErrorCode::cancelled));
   EXPECT_TRUE(cancelled.error["data"].is_null());
   // The daemon's own RpcErrors (pipeline runs) as they are; anything else is an internal error.
-  const daemon::JobFailure rpc =
-      daemon::job_failure(proto::RpcError(proto::ErrorCode::pipeline_error, "bad stack", {{"field", "session"}}));
+  const daemon::JobFailure rpc = daemon::job_failure(
+      proto::RpcError(proto::ErrorCode::pipeline_error, "bad stack", {{"field", "session"}}));
   EXPECT_EQ(rpc.error["code"], static_cast<int>(proto::ErrorCode::pipeline_error));
   const json session = {{"field", "session"}};
   EXPECT_EQ(rpc.error["data"], session);

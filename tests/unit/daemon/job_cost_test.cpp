@@ -74,7 +74,8 @@ TEST(JobCost, CodedPairCountsTheCoarsePassWhenItHasMoreHypothesesThanTheCap) {
 
 TEST(JobCost, AHugeDeclaredStackIsRefusedFromItsHeaderAlone) {
   const auto c = daemon::pipeline_run_cost("sweep", grey(60000, 60000, 1000), json::object());
-  EXPECT_THROW(daemon::check_job_bytes("pipeline.run", c, default_limit(), "params.params"), daemon::CaptureError);
+  EXPECT_THROW(daemon::check_job_bytes("pipeline.run", c, default_limit(), "params.params"),
+               daemon::CaptureError);
   const auto index = daemon::image_read_cost(grey(60000, 60000, 1));
   EXPECT_EQ(index.bytes, 4ull * 60000 * 60000);
   EXPECT_THROW(daemon::check_job_bytes("pipeline.refocus", index, default_limit(), "params.session"),

@@ -1,5 +1,3 @@
-#include "psfcam/daemon/jobs.hpp"
-
 #include <gtest/gtest.h>
 
 #include <chrono>
@@ -8,6 +6,7 @@
 #include <opencv2/core.hpp>
 
 #include "psfcam/daemon/daemon.hpp"
+#include "psfcam/daemon/jobs.hpp"
 #include "psfcam/pipeline/allocator.hpp"
 
 namespace psfcam::daemon {

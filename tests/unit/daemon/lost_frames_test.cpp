@@ -1,7 +1,7 @@
 // Counting a camera's lost frames that were exposed during the sweep (lost_frames_in_window).
-#include "psfcam/daemon/sequencer.hpp"
-
 #include <gtest/gtest.h>
+
+#include "psfcam/daemon/sequencer.hpp"
 
 namespace psfcam::daemon {
 namespace {

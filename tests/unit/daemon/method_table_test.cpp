@@ -1,12 +1,12 @@
 // The daemon's method table and proto/schema/methods.json name the same methods: a method added to
 // the schema without a handler (or the reverse) fails here, not at a client.
-#include "psfcam/daemon/daemon.hpp"
-#include "psfcam/proto/schema.hpp"
-
 #include <gtest/gtest.h>
 
 #include <set>
 #include <string>
+
+#include "psfcam/daemon/daemon.hpp"
+#include "psfcam/proto/schema.hpp"
 
 namespace psfcam::daemon {
 namespace {

@@ -1,5 +1,6 @@
-#include <gtest/gtest.h>
+#include "psfcam/daemon/session_store.hpp"
 
+#include <gtest/gtest.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -7,7 +8,6 @@
 #include <fstream>
 #include <functional>
 
-#include "psfcam/daemon/session_store.hpp"
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/proto/protocol.hpp"
 

@@ -1,20 +1,23 @@
+#include "psfcam/daemon/state_machine.hpp"
+
 #include <gtest/gtest.h>
 
 #include <vector>
-
-#include "psfcam/daemon/state_machine.hpp"
 
 using namespace psfcam::daemon;
 
 TEST(StateMachine, FollowsTheCaptureCycleAndReportsEveryTransition) {
   StateMachine sm;
   std::vector<std::string> seen;
-  sm.set_listener([&](State a, State b, const std::string&) { seen.push_back(std::string(to_string(a)) + ">" + to_string(b)); });
+  sm.set_listener([&](State a, State b, const std::string&) {
+    seen.push_back(std::string(to_string(a)) + ">" + to_string(b));
+  });
   sm.transition(State::armed);
   sm.transition(State::capturing);
   sm.transition(State::processing);
   sm.transition(State::idle);
-  EXPECT_EQ(seen, (std::vector<std::string>{"idle>armed", "armed>capturing", "capturing>processing", "processing>idle"}));
+  EXPECT_EQ(seen, (std::vector<std::string>{"idle>armed", "armed>capturing", "capturing>processing",
+                                            "processing>idle"}));
 }
 
 TEST(StateMachine, RejectsIllegalTransitions) {
@@ -26,7 +29,8 @@ TEST(StateMachine, RejectsIllegalTransitions) {
 }
 
 TEST(StateMachine, AbortAndFaultFromAnyState) {
-  for (State s : {State::idle, State::armed, State::capturing, State::waiting_for_user, State::processing, State::fault}) {
+  for (State s : {State::idle, State::armed, State::capturing, State::waiting_for_user, State::processing,
+                  State::fault}) {
     EXPECT_TRUE(StateMachine::allowed(s, State::fault)) << to_string(s);
     EXPECT_TRUE(StateMachine::allowed(s, State::idle)) << to_string(s);
   }

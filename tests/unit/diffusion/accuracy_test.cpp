@@ -2,22 +2,21 @@
 // (§5.5.2 playing cards, §5.5.3 relief). The simulator renders with its own layered forward model
 // (sub-pixel PSFs, occlusion, Poisson–Gaussian noise, 12-bit quantisation, diffuser transmittance
 // 0.9), so these figures are not an inverse crime.
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/sim/simulate.hpp"
-#include "synthetic_pair.hpp"
-
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
-#include <cmath>
 #include <map>
 #include <vector>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "synthetic_pair.hpp"
 
 namespace psfcam::pipeline::diffusion {
 namespace {
@@ -53,11 +52,13 @@ std::map<float, double> median_per_level(const cv::Mat& truth, const cv::Mat& es
   std::map<float, double> out;
   for (float level : levels) {
     cv::Mat mask = truth == level;
-    cv::erode(mask, mask, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(2 * erode_px + 1, 2 * erode_px + 1)));
+    cv::erode(mask, mask,
+              cv::getStructuringElement(cv::MORPH_RECT, cv::Size(2 * erode_px + 1, 2 * erode_px + 1)));
     std::vector<float> v;
     for (int y = 0; y < truth.rows; ++y)
       for (int x = 0; x < truth.cols; ++x)
-        if (mask.at<uchar>(y, x) && std::isfinite(estimate.at<float>(y, x))) v.push_back(estimate.at<float>(y, x));
+        if (mask.at<uchar>(y, x) && std::isfinite(estimate.at<float>(y, x)))
+          v.push_back(estimate.at<float>(y, x));
     if (v.size() < 50) continue;
     std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
     out[level] = v[v.size() / 2];
@@ -73,8 +74,8 @@ nlohmann::json cards_rig() {
 }
 
 const nlohmann::json kCardsSim = {{"width", 256}, {"height", 192}, {"seed", 4}};
-const nlohmann::json kCardsParams = {{"depth_min_mm", 0.5}, {"depth_max_mm", 3.0}, {"hypotheses", 30},
-                                     {"window_radius_px", 8}};
+const nlohmann::json kCardsParams = {
+    {"depth_min_mm", 0.5}, {"depth_max_mm", 3.0}, {"hypotheses", 30}, {"window_radius_px", 8}};
 
 // Five cards 0.29 mm apart, the top one 1 mm behind a 20° Gaussian diffuser at 500 mm: the thesis
 // reports 0.1 mm precision (fig. 5.7). Each card's median depth must be within 0.1 mm and the five
@@ -149,7 +150,9 @@ struct ReliefScore {
 
 ReliefScore relief_score(const nlohmann::json& rig, bool calibrate_confidence = true) {
   const PairRun run = run_sim("relief", rig, {{"width", 320}, {"height", 256}, {"seed", 5}},
-                              {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30},
+                              {{"depth_min_mm", 0.5},
+                               {"depth_max_mm", 5.5},
+                               {"hypotheses", 30},
                                {"calibrate_confidence", calibrate_confidence}});
   const cv::Mat& truth = run.session.depth.at(0);
   const cv::Mat& est = run.result.depth_mm;
@@ -159,7 +162,8 @@ ReliefScore relief_score(const nlohmann::json& rig, bool calibrate_confidence = 
   std::vector<float> confidence;
   for (int y = border; y < truth.rows - border; ++y)
     for (int x = border; x < truth.cols - border; ++x) {
-      if (std::isfinite(run.result.confidence.at<float>(y, x))) confidence.push_back(run.result.confidence.at<float>(y, x));
+      if (std::isfinite(run.result.confidence.at<float>(y, x)))
+        confidence.push_back(run.result.confidence.at<float>(y, x));
       const float e = est.at<float>(y, x);
       if (!std::isfinite(e)) {
         ++score.unknown;
@@ -223,7 +227,8 @@ TEST(DiffusionAccuracy, WideGaussianDiffuserOnTheReliefIsCoarseAndSaysSo) {
 // Depth RMSE (mm) of circular-pair depth from defocus (radius ratio 1.5, focused at the nearest
 // point so blur has one sign) on the relief rendered through `rig`'s lens without the diffuser.
 double circular_pair_dfd_relief_rmse(const nlohmann::json& rig) {
-  const auto session = sim::simulate("relief", "coded_pair", rig, {{"width", 320}, {"height", 256}, {"seed", 5}});
+  const auto session =
+      sim::simulate("relief", "coded_pair", rig, {{"width", 320}, {"height", 256}, {"seed", 5}});
   const std::filesystem::path dir =
       std::filesystem::temp_directory_path() / ("psfcam-relief-dfd-" + std::to_string(::getpid()));
   std::filesystem::remove_all(dir);
@@ -269,8 +274,8 @@ TEST(DiffusionAccuracy, CircularPairDfdWithTheSameLensIsLessAccurateOnTheRelief)
   const ReliefScore dfdiff = relief_score(rig);
   RecordProperty("dfd_rmse_mm", std::to_string(rmse));
   RecordProperty("dfdiff_rmse_mm", std::to_string(dfdiff.rmse_mm));
-  std::printf("relief depth RMSE, ideal lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm\n", rmse,
-              dfdiff.rmse_mm);
+  std::printf("relief depth RMSE, ideal lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm\n",
+              rmse, dfdiff.rmse_mm);
   EXPECT_GT(rmse, 1.5 * dfdiff.rmse_mm);
 }
 
@@ -287,8 +292,10 @@ TEST(DiffusionAccuracy, AnAberratedLensLeavesDepthFromDiffusionAloneAndDefeatsDf
   const double dfd = circular_pair_dfd_relief_rmse(rig);
   RecordProperty("dfdiff_rmse_mm", std::to_string(dfdiff.rmse_mm));
   RecordProperty("dfd_rmse_mm", std::to_string(dfd));
-  std::printf("relief depth RMSE, aberrated lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm (ideal lens %.3f)\n",
-              dfd, dfdiff.rmse_mm, ideal.rmse_mm);
+  std::printf(
+      "relief depth RMSE, aberrated lens: circular-pair DFD %.3f mm, depth from diffusion %.3f mm (ideal "
+      "lens %.3f)\n",
+      dfd, dfdiff.rmse_mm, ideal.rmse_mm);
   EXPECT_LE(dfdiff.rmse_mm, 0.25);
   EXPECT_NEAR(dfdiff.rmse_mm, ideal.rmse_mm, 0.05);
   EXPECT_GT(dfd, 0.8);

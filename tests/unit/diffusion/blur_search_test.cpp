@@ -33,8 +33,8 @@ TEST(HypothesisSearch, ConfidenceSeparatesASharpMinimumFromAFlatCurve) {
   HypothesisSearch search(cv::Size(2, 1), n);
   for (int k = 0; k < n; ++k) {
     cv::Mat e(1, 2, CV_32FC1);
-    e.at<float>(0, 0) = (k == 6) ? 0.01f : 1.0f;           // one hypothesis explains the data
-    e.at<float>(0, 1) = 1.0f + 0.001f * ((k * 7) % 3);     // textureless: all alike
+    e.at<float>(0, 0) = (k == 6) ? 0.01f : 1.0f;        // one hypothesis explains the data
+    e.at<float>(0, 1) = 1.0f + 0.001f * ((k * 7) % 3);  // textureless: all alike
     search.add(e);
   }
   const cv::Mat c = search.confidence(0.0);

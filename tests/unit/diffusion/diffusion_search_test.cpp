@@ -1,13 +1,13 @@
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/pipeline/blur_search.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "synthetic_pair.hpp"
-
 #include <gtest/gtest.h>
 
 #include <algorithm>
 #include <cmath>
 #include <vector>
+
+#include "psfcam/pipeline/blur_search.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "synthetic_pair.hpp"
 
 namespace psfcam::pipeline::diffusion {
 namespace {

@@ -1,8 +1,8 @@
+#include <gtest/gtest.h>
+
 #include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "synthetic_pair.hpp"
-
-#include <gtest/gtest.h>
 
 namespace psfcam::pipeline::diffusion {
 namespace {
@@ -28,10 +28,12 @@ TEST(Reflection, GreyPairGivesTheGainFromTheMeans) {
 // Colour: three channel means, one a and one b shared by them (§5.3.1).
 TEST(Reflection, SharesAAndBAcrossColourChannels) {
   std::vector<cv::Mat> ch;
-  for (int c = 0; c < 3; ++c) ch.push_back(test::random_texture(cv::Size(256, 192), 30 + c) * (0.6 + 0.2 * c));
+  for (int c = 0; c < 3; ++c)
+    ch.push_back(test::random_texture(cv::Size(256, 192), 30 + c) * (0.6 + 0.2 * c));
   cv::Mat clear;
   cv::merge(ch, clear);
-  cv::Mat diffused = test::convolve(clear, test::shared_diffusion_kernel(false, 2.0)) * 0.9 + cv::Scalar::all(0.03);
+  cv::Mat diffused =
+      test::convolve(clear, test::shared_diffusion_kernel(false, 2.0)) * 0.9 + cv::Scalar::all(0.03);
   const ReflectionModel m = estimate_reflection(clear, diffused);
   EXPECT_EQ(m.method, "channel_means");
   EXPECT_NEAR(m.a, 0.9, 0.005);

@@ -1,15 +1,14 @@
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/sim/simulate.hpp"
-
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/sim/simulate.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -17,7 +16,8 @@ namespace {
 namespace fs = std::filesystem;
 
 fs::path fresh_dir(const std::string& name) {
-  const fs::path dir = fs::temp_directory_path() / ("psfcam_diffusion_" + name + "_" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("psfcam_diffusion_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir);
   return dir;

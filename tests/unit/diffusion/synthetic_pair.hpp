@@ -4,13 +4,12 @@
 // diffused image = clear ⊗ diffusion kernel. The kernels come from optics/psf.hpp (the shared PSF
 // shapes), not from the estimator's own spectra, and are applied in the image domain.
 
-#include "psfcam/optics/psf.hpp"
-#include "synthetic_images.hpp"
-
+#include <cstdint>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
-#include <cstdint>
+#include "psfcam/optics/psf.hpp"
+#include "synthetic_images.hpp"
 
 namespace psfcam::test {
 

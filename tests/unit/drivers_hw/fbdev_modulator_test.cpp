@@ -1,6 +1,7 @@
 // LCoS-on-framebuffer aperture, backed by a plain file with configured geometry.
-#include <gtest/gtest.h>
+#include "psfcam/drivers/fbdev/fbdev_modulator.hpp"
 
+#include <gtest/gtest.h>
 #include <unistd.h>
 
 #include <filesystem>
@@ -8,15 +9,14 @@
 #include <iterator>
 #include <vector>
 
-#include "psfcam/drivers/fbdev/fbdev_modulator.hpp"
-
 namespace fb = psfcam::drivers::fbdev;
 namespace drv = psfcam::drivers;
 
 namespace {
 
 std::string temp_panel_path() {
-  return (std::filesystem::temp_directory_path() / ("psfcam_lcos_" + std::to_string(::getpid()) + ".raw")).string();
+  return (std::filesystem::temp_directory_path() / ("psfcam_lcos_" + std::to_string(::getpid()) + ".raw"))
+      .string();
 }
 
 std::vector<std::uint8_t> read_all(const std::string& path) {
@@ -56,8 +56,13 @@ TEST(FbdevRender, Rgb565AndXrgbCarryTheGreyLevel) {
 TEST(FbdevModulator, SelectWritesTheUploadedPatternToTheFile) {
   const std::string path = temp_panel_path();
   {
-    auto m = fb::make_fbdev_modulator("aperture", {{"device", path}, {"create", true}, {"width", 8}, {"height", 4},
-                                                   {"bits_per_pixel", 8}, {"switch_latency_ms", 1}, {"max_rate_hz", 1000}});
+    auto m = fb::make_fbdev_modulator("aperture", {{"device", path},
+                                                   {"create", true},
+                                                   {"width", 8},
+                                                   {"height", 4},
+                                                   {"bits_per_pixel", 8},
+                                                   {"switch_latency_ms", 1},
+                                                   {"max_rate_hz", 1000}});
     ASSERT_TRUE(m->connected());
     EXPECT_EQ(m->limits().width, 8);
     m->upload(0, half_open());
@@ -85,8 +90,12 @@ TEST(FbdevModulator, SelectWritesTheUploadedPatternToTheFile) {
 TEST(FbdevModulator, RateLimitSpacesSwitches) {
   const std::string path = temp_panel_path();
   {
-    auto m = fb::make_fbdev_modulator("aperture", {{"device", path}, {"create", true}, {"width", 4}, {"height", 4},
-                                                   {"switch_latency_ms", 0}, {"max_rate_hz", 50}});
+    auto m = fb::make_fbdev_modulator("aperture", {{"device", path},
+                                                   {"create", true},
+                                                   {"width", 4},
+                                                   {"height", 4},
+                                                   {"switch_latency_ms", 0},
+                                                   {"max_rate_hz", 50}});
     m->upload(0, half_open());
     const std::int64_t a = m->select(0);
     const std::int64_t b = m->select(0);
@@ -98,8 +107,8 @@ TEST(FbdevModulator, RateLimitSpacesSwitches) {
 TEST(FbdevModulator, RejectsBadSlotsPatternsAndMissingFiles) {
   const std::string path = temp_panel_path();
   {
-    auto m = fb::make_fbdev_modulator("aperture", {{"device", path}, {"create", true}, {"width", 4}, {"height", 4},
-                                                   {"slots", 2}});
+    auto m = fb::make_fbdev_modulator(
+        "aperture", {{"device", path}, {"create", true}, {"width", 4}, {"height", 4}, {"slots", 2}});
     try {
       m->upload(2, half_open());
       FAIL();
@@ -113,7 +122,8 @@ TEST(FbdevModulator, RejectsBadSlotsPatternsAndMissingFiles) {
     EXPECT_THROW(m->select(1), drv::DeviceError);  // empty slot
   }
   std::filesystem::remove(path);
-  auto missing = fb::make_fbdev_modulator("aperture", {{"device", "/nonexistent/fb9"}, {"width", 4}, {"height", 4}});
+  auto missing =
+      fb::make_fbdev_modulator("aperture", {{"device", "/nonexistent/fb9"}, {"width", 4}, {"height", 4}});
   EXPECT_FALSE(missing->connected());
   try {
     missing->connect();

@@ -1,5 +1,7 @@
 // gpiod trigger io through a fake GPIO chip: outputs are looped back to the input line with a fixed
 // delay, as a camera's strobe follows its trigger.
+#include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
+
 #include <gtest/gtest.h>
 
 #include <cerrno>
@@ -8,8 +10,6 @@
 #include <mutex>
 #include <system_error>
 #include <thread>
-
-#include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
 
 namespace gp = psfcam::drivers::gpiod;
 namespace drv = psfcam::drivers;
@@ -48,7 +48,8 @@ class FakeChip : public gp::GpioChip {
     if (s_->gone) throw std::system_error(ENODEV, std::generic_category(), "chip removed");
     const bool was = s_->outputs[offset];
     s_->outputs[offset] = active;
-    if (offset == 17 && active != was) s_->strobe.push_back({active, drv::monotonic_ns() + s_->loop_delay_ns});
+    if (offset == 17 && active != was)
+      s_->strobe.push_back({active, drv::monotonic_ns() + s_->loop_delay_ns});
   }
   std::optional<gp::GpioEdge> wait_edge(unsigned, std::chrono::nanoseconds timeout) override {
     const auto deadline = std::chrono::steady_clock::now() + timeout;
@@ -108,8 +109,8 @@ TEST(GpiodTrigger, MeasuresTriggerToStrobeLatency) {
   auto state = std::make_shared<ChipState>();
   state->loop_delay_ns = 300'000;
   auto t = gp::make_gpiod_trigger("trigger", rig(), std::make_unique<FakeChip>(state));
-  const auto s = psfcam::drivers::measure_trigger_latency(*t, "exposure", "strobe", 8, std::chrono::microseconds(100),
-                                             std::chrono::milliseconds(20));
+  const auto s = psfcam::drivers::measure_trigger_latency(
+      *t, "exposure", "strobe", 8, std::chrono::microseconds(100), std::chrono::milliseconds(20));
   EXPECT_EQ(s.pulses, 8);
   EXPECT_EQ(s.observed, 8);
   // The fake stamps the strobe 300 µs after its set_value ran; the leading-edge estimate is the

@@ -1,14 +1,14 @@
 // libcamera backend through a fake CameraSession that behaves like a sensor pipeline: controls
 // take effect a fixed number of frames after their request, metadata reports what was applied.
+#include "psfcam/drivers/libcamera/libcamera_camera.hpp"
+
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <condition_variable>
 #include <deque>
-#include <atomic>
 #include <mutex>
 #include <thread>
-
-#include "psfcam/drivers/libcamera/libcamera_camera.hpp"
 
 namespace lcb = psfcam::drivers::libcamera_backend;
 namespace drv = psfcam::drivers;
@@ -173,10 +173,10 @@ TEST(LibcameraCamera, FramesCarryAppliedExposureAndLatencyIsMeasured) {
 
 TEST(LibcameraCamera, LensMovesAsAPerRequestRampAndReadsBackFromMetadata) {
   auto session = std::make_unique<FakeSession>();
-  auto cam = lcb::make_libcamera_camera("camera", {{"id", "fake-imx"}, {"control_latency_frames", {{"lens", 1}}}},
-                                        std::move(session));
-  auto lens = lcb::make_libcamera_lens("focus", {{"camera_id", "fake-imx"}, {"mm_per_dioptre", 0.1},
-                                                 {"max_speed_dioptre_s", 100}});
+  auto cam = lcb::make_libcamera_camera(
+      "camera", {{"id", "fake-imx"}, {"control_latency_frames", {{"lens", 1}}}}, std::move(session));
+  auto lens = lcb::make_libcamera_lens(
+      "focus", {{"camera_id", "fake-imx"}, {"mm_per_dioptre", 0.1}, {"max_speed_dioptre_s", 100}});
   ASSERT_TRUE(lens->connected());
   EXPECT_DOUBLE_EQ(lens->limits().max_mm, 1.0);  // 10 dioptres × 0.1 mm
   cam->set({{"exposure_us", 1000}, {"frame_rate_hz", 200}, {"width", 32}, {"height", 16}});

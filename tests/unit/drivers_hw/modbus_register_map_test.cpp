@@ -11,8 +11,9 @@ namespace drv = psfcam::drivers;
 
 TEST(ModbusRegisterMap, DefaultsAndOverrides) {
   const auto m = mb::parse_register_map(
-      "focus", {{"registers", {{"actual_position", {{"address", 20}, {"type", "float32"}, {"table", "input"}}},
-                               {"fault_code", nullptr}}},
+      "focus", {{"registers",
+                 {{"actual_position", {{"address", 20}, {"type", "float32"}, {"table", "input"}}},
+                  {"fault_code", nullptr}}},
                 {"word_order", "low_first"},
                 {"scale", {{"position_counts_per_mm", 10000}}}});
   EXPECT_EQ(m.target_position.address, 0);
@@ -31,9 +32,11 @@ TEST(ModbusRegisterMap, RejectsUnknownRegistersAndWrittenInputRegisters) {
   } catch (const drv::DeviceError& e) {
     EXPECT_EQ(e.field(), "registers.speed");
   }
-  EXPECT_THROW(mb::parse_register_map("focus", {{"registers", {{"command", {{"address", 1}, {"table", "input"}}}}}}),
+  EXPECT_THROW(
+      mb::parse_register_map("focus", {{"registers", {{"command", {{"address", 1}, {"table", "input"}}}}}}),
+      drv::DeviceError);
+  EXPECT_THROW(mb::parse_register_map("focus", {{"registers", {{"target_position", nullptr}}}}),
                drv::DeviceError);
-  EXPECT_THROW(mb::parse_register_map("focus", {{"registers", {{"target_position", nullptr}}}}), drv::DeviceError);
 }
 
 TEST(ModbusEncoding, SignedThirtyTwoBitRoundTripsInBothWordOrders) {
@@ -47,7 +50,8 @@ TEST(ModbusEncoding, SignedThirtyTwoBitRoundTripsInBothWordOrders) {
   EXPECT_EQ(hi[0], 0x1234);
   EXPECT_EQ(hi[1], 0x5678);
   const auto f = mb::encode_register(1.5, {0, mb::RegisterType::f32}, mb::WordOrder::high_first);
-  EXPECT_FLOAT_EQ(static_cast<float>(mb::decode_register(f.data(), {0, mb::RegisterType::f32}, mb::WordOrder::high_first)),
+  EXPECT_FLOAT_EQ(static_cast<float>(
+                      mb::decode_register(f.data(), {0, mb::RegisterType::f32}, mb::WordOrder::high_first)),
                   1.5f);
 }
 
@@ -87,7 +91,8 @@ class FakeLink : public mb::ModbusLink {
 TEST(ModbusActuator, WritesScaledTargetVelocityAndStartCommand) {
   auto link = std::make_unique<FakeLink>();
   FakeLink* l = link.get();
-  auto a = mb::make_modbus_focus_actuator("focus", {{"max_mm", 2.0}, {"max_speed_mm_s", 20.0}}, std::move(link));
+  auto a =
+      mb::make_modbus_focus_actuator("focus", {{"max_mm", 2.0}, {"max_speed_mm_s", 20.0}}, std::move(link));
   ASSERT_TRUE(a->connected());
   EXPECT_EQ(l->regs[6], 2);  // connect() sends stop first
   a->move_to(1.25, 5.0);

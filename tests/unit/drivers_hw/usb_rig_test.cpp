@@ -5,8 +5,8 @@
 #include <cmath>
 #include <cstring>
 #include <deque>
-#include <map>
 #include <functional>
+#include <map>
 #include <mutex>
 #include <thread>
 
@@ -52,7 +52,7 @@ TEST(UsbRigProtocol, PayloadReaderRejectsShortPayloads) {
 
 TEST(UsbRigProtocol, BoardClockKeepsTheShortestRoundTrip) {
   usb::BoardClock c;
-  c.add_sample(1'000'000, 1'400'000, 100);  // board read 100 µs at host ≈ 1.2 ms (rtt 400 µs)
+  c.add_sample(1'000'000, 1'400'000, 100);   // board read 100 µs at host ≈ 1.2 ms (rtt 400 µs)
   c.add_sample(2'000'000, 2'100'000, 1100);  // rtt 100 µs: better; board 1100 µs at host 2.05 ms
   EXPECT_EQ(c.round_trip_ns(), 100'000);
   EXPECT_EQ(c.to_host_ns(1100), 2'050'000);
@@ -116,7 +116,8 @@ struct Board {
         usb::write_hello(w, h);
         return reply(req, w.take());
       }
-      case usb::Command::time: return reply(req, w.u64(now_us()).take());
+      case usb::Command::time:
+        return reply(req, w.u64(now_us()).take());
       case usb::Command::coil_move: {
         const std::int32_t t = r.i32();
         const std::uint32_t v = r.u32();
@@ -173,7 +174,8 @@ struct Board {
         }
         return;
       }
-      default: return reply(req, {}, usb::Status::unknown_command);
+      default:
+        return reply(req, {}, usb::Status::unknown_command);
     }
   }
   void unplug() {
@@ -238,7 +240,9 @@ struct Rig {
 };
 
 nlohmann::json trigger_cfg() {
-  return {{"lines", {{{"name", "exposure"}, {"index", 0}, {"output", true}}, {{"name", "strobe"}, {"index", 2}, {"output", false}}}}};
+  return {{"lines",
+           {{{"name", "exposure"}, {"index", 0}, {"output", true}},
+            {{"name", "strobe"}, {"index", 2}, {"output", false}}}}};
 }
 
 }  // namespace
@@ -344,7 +348,7 @@ TEST(UsbRigController, UnplugIsLostForEveryDeviceAndReplugRecovers) {
   rig.board->present = true;
   const int stops_before = rig.board->stops;
   focus->connect();
-  EXPECT_TRUE(trigger->connected());  // one board, one link
+  EXPECT_TRUE(trigger->connected());              // one board, one link
   EXPECT_EQ(rig.board->stops, stops_before + 1);  // reconnect leaves the coil stopped
   EXPECT_EQ(rig.ctl->counters().unplugs, 1u);
 }

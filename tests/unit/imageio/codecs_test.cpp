@@ -1,7 +1,6 @@
 // imageio's PNG and JPEG codecs against OpenCV's imgcodecs (the oracle: what the readers gave when
 // they went through OpenCV), and hostile input: every corruption is an ImageIoError naming the file.
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
 #include <array>
@@ -57,7 +56,8 @@ std::uint32_t crc32(const std::string& s) {
   return ~c;
 }
 std::string be32(std::uint32_t v) {
-  return {static_cast<char>(v >> 24), static_cast<char>(v >> 16), static_cast<char>(v >> 8), static_cast<char>(v)};
+  return {static_cast<char>(v >> 24), static_cast<char>(v >> 16), static_cast<char>(v >> 8),
+          static_cast<char>(v)};
 }
 std::string chunk(const std::string& type, const std::string& data) {
   return be32(static_cast<std::uint32_t>(data.size())) + type + data + be32(crc32(type + data));
@@ -109,8 +109,8 @@ TEST(Codecs, PngRoundTripsAndAgreesWithOpenCv) {
       EXPECT_TRUE(same(decode_png(ours, "ours.png"), img)) << cv::typeToString(type) << " level " << level;
       EXPECT_TRUE(same(cv_decode(ours), img)) << "OpenCV reads ours: " << cv::typeToString(type);
     }
-    EXPECT_TRUE(same(decode_png(cv_encode(".png", img), "cv.png"), img)) << "ours reads OpenCV's: "
-                                                                          << cv::typeToString(type);
+    EXPECT_TRUE(same(decode_png(cv_encode(".png", img), "cv.png"), img))
+        << "ours reads OpenCV's: " << cv::typeToString(type);
   }
   EXPECT_THROW(encode_png(cv::Mat(3, 3, CV_32F), 1), std::invalid_argument);
   EXPECT_THROW(encode_png(cv::Mat(), 1), std::invalid_argument);
@@ -124,11 +124,14 @@ TEST(Codecs, PngLayoutsDecodeAsOpenCvDecodesThem) {
       {"2-bit grey", make_png(5, 2, 2, 0, {std::string("\x1b\xc0", 2), std::string("\xe4\x40", 2)})},
       {"4-bit grey", make_png(3, 2, 4, 0, {std::string("\x0f\x70", 2), std::string("\xf0\x30", 2)})},
       {"grey + tRNS", make_png(3, 1, 8, 0, {std::string("\x01\x02\x03", 3)}, {}, std::string("\x00\x02", 2))},
-      {"grey + alpha", make_png(2, 2, 8, 4, {std::string("\x10\xff\x20\x00", 4), std::string("\x30\x80\x40\x40", 4)})},
+      {"grey + alpha",
+       make_png(2, 2, 8, 4, {std::string("\x10\xff\x20\x00", 4), std::string("\x30\x80\x40\x40", 4)})},
       {"16-bit grey + alpha", make_png(1, 1, 16, 4, {std::string("\x12\x34\xff\xff", 4)})},
-      {"palette", make_png(3, 2, 8, 3, {std::string("\x00\x01\x02", 3), std::string("\x02\x01\x00", 3)}, plte)},
+      {"palette",
+       make_png(3, 2, 8, 3, {std::string("\x00\x01\x02", 3), std::string("\x02\x01\x00", 3)}, plte)},
       {"4-bit palette", make_png(3, 1, 4, 3, {std::string("\x01\x20", 2)}, plte)},
-      {"palette + tRNS", make_png(3, 1, 8, 3, {std::string("\x00\x01\x02", 3)}, plte, std::string("\x80\xff", 2))},
+      {"palette + tRNS",
+       make_png(3, 1, 8, 3, {std::string("\x00\x01\x02", 3)}, plte, std::string("\x80\xff", 2))},
       {"RGB + colour key", make_png(2, 1, 8, 2, {std::string("\x01\x02\x03\x04\x05\x06", 6)}, {},
                                     std::string("\x00\x01\x00\x02\x00\x03", 6))},
   };
@@ -147,15 +150,17 @@ TEST(Codecs, JpegDecodesAsOpenCvDecodes) {
   cv::GaussianBlur(grey, grey, cv::Size(), 2.0);
   for (int quality : {50, 92}) {
     for (bool progressive : {false, true}) {
-      const std::vector<int> params{cv::IMWRITE_JPEG_QUALITY, quality, cv::IMWRITE_JPEG_PROGRESSIVE, progressive};
+      const std::vector<int> params{cv::IMWRITE_JPEG_QUALITY, quality, cv::IMWRITE_JPEG_PROGRESSIVE,
+                                    progressive};
       for (const cv::Mat* img : {&colour, &grey}) {
         const std::string jpg = cv_encode(".jpg", *img, params);
         const cv::Mat ours = decode_jpeg(jpg, "x.jpg");
-        EXPECT_TRUE(same(ours, cv_decode(jpg))) << "quality " << quality << " progressive " << progressive
-                                                << " channels " << img->channels();
+        EXPECT_TRUE(same(ours, cv_decode(jpg)))
+            << "quality " << quality << " progressive " << progressive << " channels " << img->channels();
         // A sanity bound on the decoded image itself (quality 50 with 4:2:0 chroma reaches 4.7 grey
         // levels of mean error on this colour noise).
-        EXPECT_LT(cv::norm(ours, *img, cv::NORM_L1) / static_cast<double>(img->total() * img->channels()), 8.0);
+        EXPECT_LT(cv::norm(ours, *img, cv::NORM_L1) / static_cast<double>(img->total() * img->channels()),
+                  8.0);
       }
     }
   }
@@ -188,7 +193,8 @@ TEST(Codecs, ReadImageTellsFormatsByTheirBytes) {
     EXPECT_NE(std::string(e.what()).find("not a PNG, JPEG or TIFF"), std::string::npos) << e.what();
   }
   EXPECT_THROW(read_image(tmp("missing.png")), ImageIoError);
-  for (const char* n : {"a.png", "png-named.jpg", "alpha.png", "b.jpeg", "c.tif", "tiff-without-extension", "d.bmp"})
+  for (const char* n :
+       {"a.png", "png-named.jpg", "alpha.png", "b.jpeg", "c.tif", "tiff-without-extension", "d.bmp"})
     fs::remove(tmp(n));
 }
 
@@ -213,7 +219,8 @@ TEST(Codecs, TiffInMemoryIsWhatWriteTiffWrites) {
     std::ofstream(tmp("m.tif"), std::ios::binary) << bytes;
     EXPECT_TRUE(same(read_tiff(tmp("m.tif")).at(0), img));
   }
-  const std::string two = encode_tiff(std::vector<cv::Mat>{random_image(CV_16UC1), random_image(CV_16UC1, {37, 23}, 5)});
+  const std::string two =
+      encode_tiff(std::vector<cv::Mat>{random_image(CV_16UC1), random_image(CV_16UC1, {37, 23}, 5)});
   std::ofstream(tmp("m.tif"), std::ios::binary) << two;
   EXPECT_EQ(read_tiff(tmp("m.tif")).size(), 2u);
   fs::remove(tmp("m.tif"));

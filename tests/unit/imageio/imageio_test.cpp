@@ -1,5 +1,6 @@
-#include <gtest/gtest.h>
+#include "psfcam/imageio/imageio.hpp"
 
+#include <gtest/gtest.h>
 #include <sys/resource.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -7,17 +8,16 @@
 #include <csignal>
 #include <filesystem>
 #include <fstream>
-
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-
-#include "psfcam/imageio/imageio.hpp"
 
 using namespace psfcam::imageio;
 namespace fs = std::filesystem;
 
 namespace {
-fs::path tmp(const std::string& name) { return fs::temp_directory_path() / ("psfcam-io-" + std::to_string(::getpid()) + "-" + name); }
+fs::path tmp(const std::string& name) {
+  return fs::temp_directory_path() / ("psfcam-io-" + std::to_string(::getpid()) + "-" + name);
+}
 }  // namespace
 
 TEST(ImageIo, MultiPage16BitAndFloatRoundTrip) {

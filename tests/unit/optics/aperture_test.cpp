@@ -1,11 +1,12 @@
 #include "psfcam/optics/aperture.hpp"
-#include "psfcam/optics/psf.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+
+#include "psfcam/optics/psf.hpp"
 
 using namespace psfcam::optics;
 
@@ -71,8 +72,8 @@ TEST(NamedAperture, ResolvesNamesAndRejectsUnknownOnes) {
   EXPECT_EQ(named_aperture("levin2007").id, "levin2007");
   EXPECT_EQ(named_aperture("circular:0.5").transmittance.rows, 33);
   // "gaussian" is w = 0.5 of the half frame; "gaussian:W" any width in (0, 1].
-  EXPECT_EQ(cv::norm(named_aperture("gaussian").transmittance, gaussian_transmittance(33, 0.5),
-                     cv::NORM_INF), 0.0);
+  EXPECT_EQ(cv::norm(named_aperture("gaussian").transmittance, gaussian_transmittance(33, 0.5), cv::NORM_INF),
+            0.0);
   EXPECT_EQ(named_aperture("gaussian:0.3").id, "gaussian:0.3");
   EXPECT_THROW(named_aperture("gaussian:wide"), ApertureError);
   EXPECT_THROW(named_aperture("gaussian:2"), ApertureError);

@@ -1,10 +1,10 @@
 #include "psfcam/optics/diffuser.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgproc.hpp>
 
 #include <cmath>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 #include <stdexcept>
 
 namespace psfcam::optics {
@@ -57,7 +57,8 @@ TEST(DiffuserGeometry, SizeAndDepthInvertEachOtherOnAndOffAxis) {
   }
   // eq 5.3 is eq 5.2 projected to the sensor by V/U: r = (V/U)·AB/2
   const double ab = diffusion_size_on_diffuser_mm(theta, 500.0, 3.0, 10.0 * kDeg);
-  EXPECT_NEAR(diffusion_radius_sensor_mm(theta, 500.0, 3.0, 55.6, 10.0 * kDeg), 55.6 / 500.0 * ab / 2.0, 1e-12);
+  EXPECT_NEAR(diffusion_radius_sensor_mm(theta, 500.0, 3.0, 55.6, 10.0 * kDeg), 55.6 / 500.0 * ab / 2.0,
+              1e-12);
   // beyond the asymptote r → V·tanθ/cos²α no depth exists
   EXPECT_TRUE(std::isnan(depth_from_diffusion_radius_mm(theta, 500.0, 55.6 * std::tan(theta), 55.6, 0.0)));
   EXPECT_TRUE(std::isnan(depth_from_diffusion_radius_mm(theta, 500.0, -0.1, 55.6, 0.0)));
@@ -106,11 +107,13 @@ TEST(DfdiffDesign, ReproducesThesisTable51) {
   struct Row {
     double distance_mm, precision, efl_mm, aperture_mm, f_number, theta_deg;
   };
+  // clang-format off
   const Row rows[] = {
       {500, 10, 50, 400, 0.125, 21.801}, {500, 1, 50, 40, 1.25, 2.291},   {500, 0.1, 50, 4, 12.5, 0.2292},
       {1000, 10, 100, 800, 0.125, 21.801}, {1000, 1, 100, 80, 1.25, 2.291}, {1000, 0.1, 100, 8, 12.5, 0.2292},
       {5000, 10, 500, 4000, 0.125, 21.801}, {5000, 1, 500, 400, 1.25, 2.291}, {5000, 0.1, 500, 40, 12.5, 0.2292},
   };
+  // clang-format on
   for (const Row& row : rows) {
     DfdiffDesignRequest req;
     req.fov_width_mm = 225.0;

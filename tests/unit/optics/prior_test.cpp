@@ -3,10 +3,9 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <opencv2/core.hpp>
 #include <stdexcept>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 namespace psfcam::optics {
 namespace {

@@ -3,10 +3,9 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
-#include <stdexcept>
-
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <stdexcept>
 
 namespace psfcam::optics {
 namespace {
@@ -50,8 +49,8 @@ TEST(Psf, ShapesHaveUnitEnergyOddSideAndCentroidAtOffset) {
   // Pixel-centre moments of an area-sampled shape differ from its true centroid by w(1 − w)/2-type
   // terms from the partially covered pixels at its edges. They vanish for a box of integer side (the
   // two edge terms cancel), checked to float precision, and for a smooth Gaussian (Poisson-summation
-  // error ~exp(−2π²σ²)), whose ±4σ cut tails (mass ~6e-5, lever ~7 px) leave < 5e-4; a disc and a ring keep a bias below 1/8 px times their edge
-  // energy (~0.1 here), checked at 5e-3.
+  // error ~exp(−2π²σ²)), whose ±4σ cut tails (mass ~6e-5, lever ~7 px) leave < 5e-4; a disc and a ring keep a
+  // bias below 1/8 px times their edge energy (~0.1 here), checked at 5e-3.
   const cv::Point2d offset(0.3, -0.45);
   const cv::Mat ring = [] {
     cv::Mat p = cv::Mat::ones(5, 5, CV_32F);
@@ -62,7 +61,8 @@ TEST(Psf, ShapesHaveUnitEnergyOddSideAndCentroidAtOffset) {
     cv::Mat psf;
     double centroid_tolerance;
   };
-  for (const Case& c : {Case{gaussian_psf(1.7, offset), 5e-4}, Case{aperture_psf(cv::Mat::ones(3, 3, CV_32F), -9.0, offset), 1e-4},
+  for (const Case& c : {Case{gaussian_psf(1.7, offset), 5e-4},
+                        Case{aperture_psf(cv::Mat::ones(3, 3, CV_32F), -9.0, offset), 1e-4},
                         Case{pillbox_psf(7.3, offset), 5e-3}, Case{aperture_psf(ring, -9.0, offset), 5e-3},
                         Case{aperture_psf(ring, 9.0, offset), 5e-3}}) {
     EXPECT_EQ(c.psf.type(), CV_32F);
@@ -95,7 +95,8 @@ TEST(Psf, PillboxPixelsEqualExactDiscAreas) {
           const double x = j - c - 0.5 + (b + 0.5) / ss - off.x, y = i - c - 0.5 + (a + 0.5) / ss - off.y;
           inside += x * x + y * y <= r * r;
         }
-      EXPECT_NEAR(psf.at<float>(i, j) * disc_area, static_cast<double>(inside) / (ss * ss), 4e-3) << i << "," << j;
+      EXPECT_NEAR(psf.at<float>(i, j) * disc_area, static_cast<double>(inside) / (ss * ss), 4e-3)
+          << i << "," << j;
     }
 }
 
@@ -137,11 +138,13 @@ TEST(Psf, PatternRotatesBehindTheFocalPlane) {
 }
 
 TEST(Psf, OpenPatternIsAnAreaSampledSquare) {
-  // A 4.5 px open square centred on a pixel centre: 3×3 full pixels (each 1/20.25), edges half, corners quarter.
+  // A 4.5 px open square centred on a pixel centre: 3×3 full pixels (each 1/20.25), edges half, corners
+  // quarter.
   const cv::Mat psf = aperture_psf(cv::Mat::ones(7, 7, CV_32F), 4.0 + 0.5 + 0.5);  // 5 px frame
   ASSERT_EQ(psf.rows, 5);
   EXPECT_NEAR(psf.at<float>(2, 2), 1.0 / 25, 1e-6);
-  const cv::Mat half = aperture_psf(cv::Mat::ones(2, 2, CV_32F), 4.0);  // frame ±2 px: edge pixels half covered
+  const cv::Mat half =
+      aperture_psf(cv::Mat::ones(2, 2, CV_32F), 4.0);  // frame ±2 px: edge pixels half covered
   ASSERT_EQ(half.rows, 5);
   EXPECT_NEAR(half.at<float>(2, 2), 1.0 / 16, 1e-6);
   EXPECT_NEAR(half.at<float>(0, 2), 0.5 / 16, 1e-6);
@@ -220,7 +223,8 @@ TEST(DiffractionPsf, ApproachesGeometricPsfAsWavelengthShrinks) {
     const cv::Mat geometric = aperture_psf(corner_pattern(), blur);
     const cv::Mat wave_visible = diffraction_psf(corner_pattern(), blur, visible, {}, geometric.rows);
     const cv::Mat wave_uv = diffraction_psf(corner_pattern(), blur, ultraviolet, {}, geometric.rows);
-    EXPECT_LT(cv::norm(geometric, wave_uv, cv::NORM_L1), cv::norm(geometric, wave_visible, cv::NORM_L1)) << blur;
+    EXPECT_LT(cv::norm(geometric, wave_uv, cv::NORM_L1), cv::norm(geometric, wave_visible, cv::NORM_L1))
+        << blur;
     cv::Mat g_smooth, w_smooth;
     cv::GaussianBlur(geometric, g_smooth, {0, 0}, 1.5);
     cv::GaussianBlur(wave_uv, w_smooth, {0, 0}, 1.5);

@@ -40,8 +40,8 @@ TEST(SweepPlan, ReproducesThesisPrototype) {
   // 9 mm f/1.4, 2.2 µm pixels, c = 2 px = 4.4 µm, 120 fps, 0.4 m → ∞ (thesis §6.3, prototype 1).
   const SweepPlan plan = plan_sweep(SweepRequest{});
   EXPECT_DOUBLE_EQ(plan.coc_mm, 0.0044);
-  EXPECT_NEAR(plan.step_mm, 0.01232, 1e-15);     // 2·c·N (eq 6.11)
-  EXPECT_NEAR(plan.speed_mm_s, 1.4784, 1e-12);   // 2·c·N·P (eq 6.12); the thesis: 1.47 mm/s
+  EXPECT_NEAR(plan.step_mm, 0.01232, 1e-15);    // 2·c·N (eq 6.11)
+  EXPECT_NEAR(plan.speed_mm_s, 1.4784, 1e-12);  // 2·c·N·P (eq 6.12); the thesis: 1.47 mm/s
   // Far anchor u = f·(1 + cN/f) = 9.00616 mm, near anchor (1 − cN/f)·v(0.4 m) = 9.20086 mm:
   // 0.19470 mm = 15.80 steps -> 17 frames.
   EXPECT_EQ(plan.frame_count, 17);
@@ -68,7 +68,8 @@ TEST(SweepPlan, ConsecutiveDepthsOfFieldLeaveNoGap) {
       EXPECT_GE(plan.frames[i - 1].z_far_m, plan.frames[i].z_near_m) << i;
       // ... and the overlap stays a small part of a DOF (constant step 2cN vs exact u-proportional step).
       const double overlap_diopter = 1 / plan.frames[i].z_near_m - 1 / plan.frames[i - 1].z_far_m;
-      const double width_diopter = 1 / plan.frames[i].z_near_m - (std::isinf(plan.frames[i].z_far_m) ? 0 : 1 / plan.frames[i].z_far_m);
+      const double width_diopter =
+          1 / plan.frames[i].z_near_m - (std::isinf(plan.frames[i].z_far_m) ? 0 : 1 / plan.frames[i].z_far_m);
       EXPECT_LT(overlap_diopter, 0.05 * width_diopter) << i;
     }
     EXPECT_LE(plan.covered_near_m, request.z_min_m);
@@ -96,8 +97,10 @@ TEST(SweepPlan, RunUpIsSpeedSquaredOverTwiceAcceleration) {
   const SweepPlan plan = plan_sweep(SweepRequest{}, roomy_voice_coil());
   EXPECT_NEAR(plan.run_up_mm, 1.4784 * 1.4784 / (2 * 2000.0), 1e-15);
   EXPECT_NEAR(plan.run_up_s, 1.4784 / 2000.0, 1e-15);
-  // Motion towards smaller u: run-up starts above frame 0's exposure start, run-out ends below the last exposure.
-  EXPECT_NEAR(plan.actuator_run_up_start_mm, plan.actuator_start_mm + plan.step_mm / 2 + plan.run_up_mm, 1e-12);
+  // Motion towards smaller u: run-up starts above frame 0's exposure start, run-out ends below the last
+  // exposure.
+  EXPECT_NEAR(plan.actuator_run_up_start_mm, plan.actuator_start_mm + plan.step_mm / 2 + plan.run_up_mm,
+              1e-12);
   EXPECT_NEAR(plan.actuator_run_out_end_mm, plan.actuator_end_mm - plan.step_mm / 2 - plan.run_up_mm, 1e-12);
   EXPECT_TRUE(plan.feasible());
 }

@@ -1,16 +1,15 @@
 // The one cancel rule of every mode (report.hpp): a run whose cancel flag is set throws Cancelled
 // (field "cancel") and writes nothing into its output folder.
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/sim/simulate.hpp"
-#include "every_mode_case.hpp"
-
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
 #include <atomic>
 #include <filesystem>
 #include <string>
+
+#include "every_mode_case.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/sim/simulate.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -20,7 +19,8 @@ namespace fs = std::filesystem;
 using psfcam::testing::ModeCase;
 
 fs::path fresh_dir(const std::string& name) {
-  const fs::path dir = fs::temp_directory_path() / ("psfcam_cancel_" + name + "_" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("psfcam_cancel_" + name + "_" + std::to_string(::getpid()));
   fs::remove_all(dir);
   return dir;
 }
@@ -30,7 +30,8 @@ class CancelRule : public ::testing::TestWithParam<ModeCase> {};
 TEST_P(CancelRule, ACancelledRunThrowsCancelledAndWritesNothing) {
   const ModeCase& c = GetParam();
   const fs::path session = fresh_dir(c.mode + "_session");
-  sim::simulate_session(c.scene, c.mode, sim::load_rig(c.rig), {{"width", 96}, {"height", 80}, {"seed", 3}}, session);
+  sim::simulate_session(c.scene, c.mode, sim::load_rig(c.rig), {{"width", 96}, {"height", 80}, {"seed", 3}},
+                        session);
   std::atomic<bool> cancel{true};
   RunContext ctx;
   ctx.session_dir = session;
@@ -43,7 +44,8 @@ TEST_P(CancelRule, ACancelledRunThrowsCancelledAndWritesNothing) {
   } catch (const Cancelled& e) {
     EXPECT_EQ(e.field(), "cancel");
   }
-  EXPECT_TRUE(!fs::exists(ctx.out_dir) || fs::is_empty(ctx.out_dir)) << c.mode << " wrote into " << ctx.out_dir;
+  EXPECT_TRUE(!fs::exists(ctx.out_dir) || fs::is_empty(ctx.out_dir))
+      << c.mode << " wrote into " << ctx.out_dir;
   // The same run without the flag completes: the throw above came from the cancel, not the input.
   cancel = false;
   const nlohmann::json report = run_session(c.mode, ctx);

@@ -1,10 +1,10 @@
 // The declarative parameter table (param_table.hpp) through the sweep's table: one reader, one bool
 // rule, errors naming the key, ranges, choices, cross rules, and to_json/parse agreeing.
-#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-
 #include <gtest/gtest.h>
 
 #include <string>
+
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -32,7 +32,8 @@ TEST(ParamTable, DefaultsRoundTripThroughToJson) {
 }
 
 TEST(ParamTable, NumbersAndBooleansMayComeAsText) {
-  const SweepParams p = parse_sweep_params({{"d", "9"}, {"tau", "0.5"}, {"edge_keep", "false"}, {"hp_prefilter", true}});
+  const SweepParams p =
+      parse_sweep_params({{"d", "9"}, {"tau", "0.5"}, {"edge_keep", "false"}, {"hp_prefilter", true}});
   EXPECT_EQ(p.d, 9);
   EXPECT_DOUBLE_EQ(p.tau, 0.5);
   EXPECT_FALSE(p.edge_keep);
@@ -43,13 +44,13 @@ TEST(ParamTable, NumbersAndBooleansMayComeAsText) {
 
 TEST(ParamTable, EveryRejectionNamesItsKey) {
   EXPECT_EQ(error_field({{"no_such_key", 1}}), "params.no_such_key");
-  EXPECT_EQ(error_field({{"d", 4}}), "params.d");             // odd only
-  EXPECT_EQ(error_field({{"d", 7.5}}), "params.d");           // an integer
-  EXPECT_EQ(error_field({{"d", "seven"}}), "params.d");       // a number
-  EXPECT_EQ(error_field({{"tau", 0}}), "params.tau");         // open lower end
-  EXPECT_EQ(error_field({{"min_contrast", 1}}), "params.min_contrast");  // [0, 1)
-  EXPECT_EQ(error_field({{"edge_keep", 1}}), "params.edge_keep");        // not a boolean
-  EXPECT_EQ(error_field({{"method", "magic"}}), "params.method");        // not a choice
+  EXPECT_EQ(error_field({{"d", 4}}), "params.d");                          // odd only
+  EXPECT_EQ(error_field({{"d", 7.5}}), "params.d");                        // an integer
+  EXPECT_EQ(error_field({{"d", "seven"}}), "params.d");                    // a number
+  EXPECT_EQ(error_field({{"tau", 0}}), "params.tau");                      // open lower end
+  EXPECT_EQ(error_field({{"min_contrast", 1}}), "params.min_contrast");    // [0, 1)
+  EXPECT_EQ(error_field({{"edge_keep", 1}}), "params.edge_keep");          // not a boolean
+  EXPECT_EQ(error_field({{"method", "magic"}}), "params.method");          // not a choice
   EXPECT_EQ(error_field({{"seg_downscale", 3}}), "params.seg_downscale");  // cross rule
   EXPECT_EQ(error_field({{"dog_sigma_coarse", 0.5}}), "params.dog_sigma_coarse");
   EXPECT_EQ(error_field("not an object"), "params");

@@ -9,10 +9,10 @@
 #include <filesystem>
 #include <string>
 
+#include "every_mode_case.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 #include "psfcam/sim/simulate.hpp"
-#include "every_mode_case.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -28,7 +28,8 @@ TEST(Presets, BalancedIsTheDefaultsAndTheCallersKeysWin) {
     // The measured modes have all three, fastest first; coded_single only its defaults.
     const std::size_t want = std::string(mode) == "coded_single" ? 1 : preset_names().size();
     ASSERT_EQ(mode_presets(mode).size(), want) << mode;
-    for (std::size_t i = 0; want > 1 && i < want; ++i) EXPECT_EQ(mode_presets(mode)[i].name, preset_names()[i]);
+    for (std::size_t i = 0; want > 1 && i < want; ++i)
+      EXPECT_EQ(mode_presets(mode)[i].name, preset_names()[i]);
     EXPECT_EQ(apply_preset(mode, nlohmann::json::object())["preset"], kDefaultPreset) << mode;
     for (const auto& p : mode_presets(mode)) {
       EXPECT_FALSE(p.summary.empty()) << mode << " " << p.name;
@@ -66,7 +67,8 @@ TEST(Presets, AnUnknownOrMistypedPresetIsRefusedByField) {
       ADD_FAILURE() << mode << " took preset 'fastest'";
     } catch (const PipelineError& e) {
       EXPECT_EQ(e.field(), "params.preset");
-      const char* known = std::string(mode) == "coded_single" ? "known: balanced)" : "known: fast, balanced, best)";
+      const char* known =
+          std::string(mode) == "coded_single" ? "known: balanced)" : "known: fast, balanced, best)";
       EXPECT_NE(std::string(e.what()).find(known), std::string::npos) << e.what();
     }
     try {

@@ -1,15 +1,14 @@
 // Every mode refuses a parameter it does not know, naming it, before any work and without
 // writing anything: a misspelt `--set` key is an error, never silently ignored.
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/sim/simulate.hpp"
-
 #include <gtest/gtest.h>
-
 #include <unistd.h>
 
 #include <filesystem>
 #include <ostream>
 #include <string>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/sim/simulate.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -28,7 +27,8 @@ class UnknownKeys : public ::testing::TestWithParam<KeyCase> {};
 
 TEST_P(UnknownKeys, AMisspeltKeyIsRefusedByNameAndNothingIsWritten) {
   const KeyCase& c = GetParam();
-  const fs::path tmp = fs::temp_directory_path() / ("psfcam_keys_" + c.mode + "_" + std::to_string(::getpid()));
+  const fs::path tmp =
+      fs::temp_directory_path() / ("psfcam_keys_" + c.mode + "_" + std::to_string(::getpid()));
   fs::remove_all(tmp);
   sim::simulate_session(c.scene, c.mode, sim::load_rig(c.rig), {{"width", 96}, {"height", 80}, {"seed", 4}},
                         tmp / "session");

@@ -1,9 +1,11 @@
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
+
 #include <opencv2/imgproc.hpp>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -45,7 +47,8 @@ TEST(AllInFocus, SharperThanMeanOfStackAndCloseToTexture) {
 }
 
 TEST(AllInFocus, FlatRegionFallsBackToMean) {
-  std::vector<cv::Mat> frames = {cv::Mat(16, 16, CV_32F, cv::Scalar(0.25)), cv::Mat(16, 16, CV_32F, cv::Scalar(0.75))};
+  std::vector<cv::Mat> frames = {cv::Mat(16, 16, CV_32F, cv::Scalar(0.25)),
+                                 cv::Mat(16, 16, CV_32F, cv::Scalar(0.75))};
   const auto r = all_in_focus(frames, AllInFocusParams{});
   EXPECT_NEAR(r.image.at<float>(8, 8), 0.5f, 1e-5f);
 }

@@ -69,7 +69,8 @@ TEST(GraphSegmentation, IdenticalToXimgprocOnGreyTextures) {
 TEST(GraphSegmentation, IdenticalToXimgprocWhereWeightsTie) {
   cv::Mat steps(120, 160, CV_8U);
   for (int y = 0; y < steps.rows; ++y)
-    for (int x = 0; x < steps.cols; ++x) steps.at<uchar>(y, x) = static_cast<uchar>(((x / 8 + y / 8) % 4) * 40);
+    for (int x = 0; x < steps.cols; ++x)
+      steps.at<uchar>(y, x) = static_cast<uchar>(((x / 8 + y / 8) % 4) * 40);
   const cv::Mat quantised = texture({200, 150}, CV_8U, 3, 3.0) / 32 * 32;
   const cv::Mat flat(64, 64, CV_8U, cv::Scalar(90));
   for (double sigma : {0.5, 1.0})

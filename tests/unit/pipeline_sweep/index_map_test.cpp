@@ -1,12 +1,13 @@
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
-#include "psfcam/pipeline/sweep/refine.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <limits>
+
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/refine.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -38,9 +39,11 @@ TEST(IndexMap, GuidedCostFilterHelpsWeakTextureInNoise) {
     for (int x = 0; x < size.width; ++x) truth.at<float>(y, x) = 2.0f + 15.0f * x / (size.width - 1.0f);
   const auto stack = render_stack(sharp, truth, 20, 0.7, 0.02, 9);
   const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
-  const double box = fraction_within(refine_subframe(index_map_at_scale(stack.frames, aif, 5)), truth, 1.0, {}, 6);
+  const double box =
+      fraction_within(refine_subframe(index_map_at_scale(stack.frames, aif, 5)), truth, 1.0, {}, 6);
   const double guided = fraction_within(
-      refine_subframe(index_map_at_scale(stack.frames, aif, 5, false, Similarity::ncc, 8, 1e-3)), truth, 1.0, {}, 6);
+      refine_subframe(index_map_at_scale(stack.frames, aif, 5, false, Similarity::ncc, 8, 1e-3)), truth, 1.0,
+      {}, 6);
   std::printf("weak slanted texture in noise, within ±1: box %.4f, guided %.4f\n", box, guided);
   EXPECT_GT(guided, box + 0.1);  // measured 0.39 → 0.55
 }
@@ -50,7 +53,8 @@ TEST(IndexMap, SupportedLevelsFollowImageSize) {
   EXPECT_EQ(supported_levels({256, 192}, 7, 5), 3);    // 192 → 48 at level 2
   EXPECT_EQ(supported_levels({4000, 3000}, 7, 5), 7);  // capped by k
   EXPECT_EQ(supported_levels({20, 20}, 7, 5), 1);
-  EXPECT_EQ(supported_levels({1280, 1024}, 7, 2), 6);  // a smaller window allows more levels (32 ≥ 20 at level 5)
+  EXPECT_EQ(supported_levels({1280, 1024}, 7, 2),
+            6);  // a smaller window allows more levels (32 ≥ 20 at level 5)
 }
 
 TEST(IndexMap, MergeKeepsOnlyConsistentIndices) {
@@ -102,8 +106,8 @@ TEST(IndexMap, LevelsStopWhereTheyCannotResolveTheBlurChange) {
   const cv::Mat known = ms.reliable == ms.reliable;
   const double density = cv::countNonZero(known) / static_cast<double>(size.area());
   const double ok = fraction_within(ms.reliable, truth, 1.0, known);
-  std::printf("slow sweep: levels used %d of %d, reliable density %.3f, correct where known %.4f\n", ms.levels_used,
-              ms.report.model["levels_supported"].get<int>(), density, ok);
+  std::printf("slow sweep: levels used %d of %d, reliable density %.3f, correct where known %.4f\n",
+              ms.levels_used, ms.report.model["levels_supported"].get<int>(), density, ok);
   EXPECT_LT(ms.levels_used, ms.report.model["levels_supported"].get<int>());
   EXPECT_GT(density, 0.6);  // most textured indices survive (band edges and abstentions do not)
   EXPECT_GE(ok, 0.98);      // and the survivors are right

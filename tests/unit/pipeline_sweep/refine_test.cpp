@@ -1,12 +1,13 @@
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
-#include "psfcam/pipeline/sweep/refocus.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <limits>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/edge_refine.hpp"
+#include "psfcam/pipeline/sweep/refocus.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -58,7 +59,7 @@ TEST(Confidence, LowForFlatCostAndForFilledPixels) {
   m.cost_far = (cv::Mat_<float>(1, 3) << 0.2f, std::numeric_limits<float>::infinity(), 0.5f);
   const cv::Mat f = confidence_map(m, kind);
   EXPECT_NEAR(f.at<float>(0, 0), 0.0f, 1e-6f);
-  EXPECT_NEAR(f.at<float>(0, 1), 0.0f, 1e-6f);         // no far cost: the mean's, as before
+  EXPECT_NEAR(f.at<float>(0, 1), 0.0f, 1e-6f);          // no far cost: the mean's, as before
   EXPECT_NEAR(f.at<float>(0, 2), 0.25f * 0.6f, 1e-6f);  // (0.5 − 0.2)/0.5, nearest-filled
 }
 

@@ -1,11 +1,12 @@
-#include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <limits>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {

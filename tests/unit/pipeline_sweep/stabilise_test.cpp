@@ -1,15 +1,16 @@
-#include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
-#include "psfcam/pipeline/stack_io.hpp"
-#include "psfcam/sim/simulate.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgproc.hpp>
 
 #include <array>
 #include <cmath>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/stack_io.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -34,16 +35,22 @@ std::vector<cv::Mat> moving_stack(const cv::Mat& scene, int n, const std::functi
 
 cv::Matx33d shift(double dx, double dy) { return {1, 0, dx, 0, 1, dy, 0, 0, 1}; }
 
-cv::Matx33d scale_about(double s, cv::Point2d c) { return shift(c.x, c.y) * cv::Matx33d(s, 0, 0, 0, s, 0, 0, 0, 1) * shift(-c.x, -c.y); }
+cv::Matx33d scale_about(double s, cv::Point2d c) {
+  return shift(c.x, c.y) * cv::Matx33d(s, 0, 0, 0, s, 0, 0, 0, 1) * shift(-c.x, -c.y);
+}
 
 // Residual misalignment (px) of frame i after stabilisation: where a reference-frame pixel's scene
 // point lands in frame i versus where to_reference maps it.
-double alignment_error_px(const StabiliseResult& r, const std::function<cv::Matx33d(int)>& motion, int i, cv::Size size) {
+double alignment_error_px(const StabiliseResult& r, const std::function<cv::Matx33d(int)>& motion, int i,
+                          cv::Size size) {
   const cv::Matx33d truth_i_to_ref = motion(r.reference_frame) * motion(i).inv();
   double worst = 0.0;
-  for (const cv::Point2d p : {cv::Point2d(10, 10), cv::Point2d(size.width - 10.0, 10), cv::Point2d(size.width / 2.0, size.height / 2.0),
-                              cv::Point2d(10, size.height - 10.0), cv::Point2d(size.width - 10.0, size.height - 10.0)}) {
-    const cv::Vec3d a = truth_i_to_ref * cv::Vec3d(p.x, p.y, 1), b = r.to_reference[static_cast<std::size_t>(i)] * cv::Vec3d(p.x, p.y, 1);
+  for (const cv::Point2d p :
+       {cv::Point2d(10, 10), cv::Point2d(size.width - 10.0, 10),
+        cv::Point2d(size.width / 2.0, size.height / 2.0), cv::Point2d(10, size.height - 10.0),
+        cv::Point2d(size.width - 10.0, size.height - 10.0)}) {
+    const cv::Vec3d a = truth_i_to_ref * cv::Vec3d(p.x, p.y, 1),
+                    b = r.to_reference[static_cast<std::size_t>(i)] * cv::Vec3d(p.x, p.y, 1);
     worst = std::max(worst, std::hypot(a[0] / a[2] - b[0] / b[2], a[1] / a[2] - b[1] / b[2]));
   }
   return worst;
@@ -85,7 +92,8 @@ TEST(Stabilise, CallersFramesAreNotOverwritten) {
   for (const auto& f : frames) before.push_back(f.clone());
   const auto r = stabilise_stack(frames, StabiliseParams{});  // shallow copies of `frames`
   ASSERT_NE(r.model, MotionModel::identity);
-  for (std::size_t i = 0; i < frames.size(); ++i) EXPECT_EQ(cv::norm(frames[i], before[i], cv::NORM_INF), 0.0) << i;
+  for (std::size_t i = 0; i < frames.size(); ++i)
+    EXPECT_EQ(cv::norm(frames[i], before[i], cv::NORM_INF), 0.0) << i;
 }
 
 TEST(Stabilise, HandShakeIsTranslationAndIsRemoved) {
@@ -115,7 +123,8 @@ TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
   for (const cv::Point2d t : {cv::Point2d(0.25, -1.75), cv::Point2d(-2.5, 3.125), cv::Point2d(4.0, 0.0)}) {
     cv::Mat ours, warped;
     shift_bicubic(f, t.x, t.y, ours);
-    cv::warpAffine(f, warped, cv::Matx23d(1, 0, t.x, 0, 1, t.y), f.size(), cv::INTER_CUBIC, cv::BORDER_REPLICATE);
+    cv::warpAffine(f, warped, cv::Matx23d(1, 0, t.x, 0, 1, t.y), f.size(), cv::INTER_CUBIC,
+                   cv::BORDER_REPLICATE);
     // Same kernel at the same positions: only float rounding differs (values are 0.15..0.85).
     const cv::Rect inner(6, 6, f.cols - 12, f.rows - 12);
     EXPECT_LT(cv::norm(ours(inner), warped(inner), cv::NORM_INF), 1e-4) << t;
@@ -124,10 +133,12 @@ TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
 
 // Amplitude left of a horizontal cosine at `cycles_per_px` after a shift of `dx` px and back by the
 // whole part, measured against the exact shifted cosine by least squares (the interior only).
-double passed_amplitude(void (*shifter)(const cv::Mat&, double, double, cv::Mat&), double cycles_per_px, double dx) {
+double passed_amplitude(void (*shifter)(const cv::Mat&, double, double, cv::Mat&), double cycles_per_px,
+                        double dx) {
   cv::Mat f(16, 128, CV_32F);
   for (int y = 0; y < f.rows; ++y)
-    for (int x = 0; x < f.cols; ++x) f.at<float>(y, x) = static_cast<float>(std::cos(2 * std::numbers::pi * cycles_per_px * x));
+    for (int x = 0; x < f.cols; ++x)
+      f.at<float>(y, x) = static_cast<float>(std::cos(2 * std::numbers::pi * cycles_per_px * x));
   cv::Mat out;
   shifter(f, dx, 0.0, out);
   double num = 0.0, den = 0.0;
@@ -182,7 +193,8 @@ TEST(Stabilise, ModelChoiceFollowsBicOnExactPoints) {
     const cv::Point2f p(rng.uniform(0.f, 200.f), rng.uniform(0.f, 200.f));
     const cv::Vec3d q = t * cv::Vec3d(p.x, p.y, 1);
     a.push_back(p);
-    b.emplace_back(static_cast<float>(q[0] + rng.gaussian(0.02)), static_cast<float>(q[1] + rng.gaussian(0.02)));
+    b.emplace_back(static_cast<float>(q[0] + rng.gaussian(0.02)),
+                   static_cast<float>(q[1] + rng.gaussian(0.02)));
   }
   const auto fits = fit_motion_models(a, b, 1.0);
   ASSERT_EQ(fits.size(), 5u);
@@ -191,7 +203,8 @@ TEST(Stabilise, ModelChoiceFollowsBicOnExactPoints) {
 }
 
 TEST(Stabilise, OffLeavesFramesUntouchedAndUnknownModeThrows) {
-  std::vector<cv::Mat> frames = {cv::Mat(32, 32, CV_32F, cv::Scalar(0.1)), cv::Mat(32, 32, CV_32F, cv::Scalar(0.2))};
+  std::vector<cv::Mat> frames = {cv::Mat(32, 32, CV_32F, cv::Scalar(0.1)),
+                                 cv::Mat(32, 32, CV_32F, cv::Scalar(0.2))};
   StabiliseParams p;
   p.mode = "off";
   const auto r = stabilise_stack(frames, p);
@@ -239,9 +252,12 @@ TEST(Stabilise, PairsTheTracksDoNotExplainAreRegisteredDensely) {
   // the pairs are left unregistered and the frames keep their shake.
   cv::Mat scene;
   cv::GaussianBlur(one_over_f_texture({256, 224}, 47, 1.0, 0.4, 0.6), scene, cv::Size(), 2.0);
-  const std::array<cv::Point2d, 6> walk = {cv::Point2d(0, 0), cv::Point2d(1.5, 0), cv::Point2d(1.5, 1.5),
-                                           cv::Point2d(0.4, 2.5), cv::Point2d(-1.0, 2.1), cv::Point2d(-1.3, 0.6)};
-  auto motion = [&](int i) { return shift(-20 + walk[static_cast<std::size_t>(i)].x, -20 + walk[static_cast<std::size_t>(i)].y); };
+  const std::array<cv::Point2d, 6> walk = {cv::Point2d(0, 0),      cv::Point2d(1.5, 0),
+                                           cv::Point2d(1.5, 1.5),  cv::Point2d(0.4, 2.5),
+                                           cv::Point2d(-1.0, 2.1), cv::Point2d(-1.3, 0.6)};
+  auto motion = [&](int i) {
+    return shift(-20 + walk[static_cast<std::size_t>(i)].x, -20 + walk[static_cast<std::size_t>(i)].y);
+  };
   const auto frames = moving_stack(scene, 6, motion, kSize);
   StabiliseParams p;
   p.mode = "translation";
@@ -289,11 +305,13 @@ TEST(Stabilise, StillCameraBeforeOcclusionEdgesStaysNearlyUnwarped) {
       m = std::max(m, std::hypot(r.to_reference[i](0, 2), r.to_reference[i](1, 2)));
     return m;
   };
-  std::printf("still staircase: every corner -> %s, largest shift %.2f px; focus-gated -> %s, %.2f px (last frame %.2f)\n",
-              to_string(ungated.model), largest(ungated), to_string(gated.model), largest(gated),
-              std::hypot(gated.to_reference.back()(0, 2), gated.to_reference.back()(1, 2)));
+  std::printf(
+      "still staircase: every corner -> %s, largest shift %.2f px; focus-gated -> %s, %.2f px (last frame "
+      "%.2f)\n",
+      to_string(ungated.model), largest(ungated), to_string(gated.model), largest(gated),
+      std::hypot(gated.to_reference.back()(0, 2), gated.to_reference.back()(1, 2)));
   EXPECT_GT(largest(ungated), 5.0);  // the failure being guarded
-  EXPECT_LT(largest(gated), 1.5);  // measured 0.97: a slow drift over the far frames
+  EXPECT_LT(largest(gated), 1.5);    // measured 0.97: a slow drift over the far frames
   EXPECT_LT(gated.report.metrics["corners_in_focus_mean"].get<double>(),
             gated.report.metrics["corners_detected_mean"].get<double>());
 }
@@ -317,8 +335,8 @@ TEST(Stabilise, DenseFallbackNeverChainsAnImplausibleShift) {
   unbounded.max_step_px = 1e9;
   const StabiliseResult slid = stabilise_stack(frames, unbounded);
   const StabiliseResult bounded = stabilise_stack(frames, StabiliseParams{});
-  std::printf("still camera, moving balls: unbounded dense shifts -> %.1f px; default -> %.2f px\n", largest(slid),
-              largest(bounded));
+  std::printf("still camera, moving balls: unbounded dense shifts -> %.1f px; default -> %.2f px\n",
+              largest(slid), largest(bounded));
   EXPECT_GT(largest(slid), 20.0);    // the failure being guarded (measured 292 px)
   EXPECT_LT(largest(bounded), 4.0);  // the camera did not move
   EXPECT_EQ(bounded.report.model["max_step_px"].get<double>(), 5.0);

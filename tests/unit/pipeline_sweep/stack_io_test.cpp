@@ -1,12 +1,13 @@
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/stack_io.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgcodecs.hpp>
 
 #include <cmath>
 #include <fstream>
+#include <opencv2/imgcodecs.hpp>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
 
 namespace psfcam::pipeline {
 namespace {
@@ -15,8 +16,9 @@ namespace fs = std::filesystem;
 class StackIo : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() /
-           ("psfcam_stack_io_" + std::string(::testing::UnitTest::GetInstance()->current_test_info()->name()));
+    dir_ =
+        fs::temp_directory_path() /
+        ("psfcam_stack_io_" + std::string(::testing::UnitTest::GetInstance()->current_test_info()->name()));
     fs::remove_all(dir_);
     fs::create_directories(dir_);
   }
@@ -91,19 +93,24 @@ TEST_F(StackIo, UnitGreyLoadIsLoadThenConvert) {
   const cv::Size size(301, 250);  // 64 KB strips: several per page, the last one shorter
   // A session with a bit depth: each page scaled as it is read.
   fs::create_directories(dir_ / "session");
-  imageio::write_tiff(dir_ / "session" / "frames.tif",
-                      std::vector<cv::Mat>{ramp(size, CV_16U, 4000), ramp(size, CV_16U, 3000), ramp(size, CV_16U, 100)});
-  write_text(dir_ / "session" / "meta.json", R"({"bit_depth": 12, "frames": [{}, {"focus_distance_m": 1}, {}]})");
+  imageio::write_tiff(
+      dir_ / "session" / "frames.tif",
+      std::vector<cv::Mat>{ramp(size, CV_16U, 4000), ramp(size, CV_16U, 3000), ramp(size, CV_16U, 100)});
+  write_text(dir_ / "session" / "meta.json",
+             R"({"bit_depth": 12, "frames": [{}, {"focus_distance_m": 1}, {}]})");
   expect_same_as_load_then_convert(dir_ / "session");
   // No metadata: 16-bit pages scaled once the largest value (10-bit here) is known.
-  imageio::write_tiff(dir_ / "raw16.tif", std::vector<cv::Mat>{ramp(size, CV_16U, 1000), ramp(size, CV_16U, 700)});
+  imageio::write_tiff(dir_ / "raw16.tif",
+                      std::vector<cv::Mat>{ramp(size, CV_16U, 1000), ramp(size, CV_16U, 700)});
   expect_same_as_load_then_convert(dir_ / "raw16.tif");
   // 8-bit grey and colour pages.
   fs::create_directories(dir_ / "eight");
-  imageio::write_tiff(dir_ / "eight" / "frames.tif", std::vector<cv::Mat>{ramp(size, CV_8U, 255), ramp(size, CV_8U, 90)});
+  imageio::write_tiff(dir_ / "eight" / "frames.tif",
+                      std::vector<cv::Mat>{ramp(size, CV_8U, 255), ramp(size, CV_8U, 90)});
   expect_same_as_load_then_convert(dir_ / "eight");
   fs::create_directories(dir_ / "colour");
-  imageio::write_tiff(dir_ / "colour" / "frames.tif", std::vector<cv::Mat>{ramp(size, CV_16UC3, 60000), ramp(size, CV_16UC3, 5000)});
+  imageio::write_tiff(dir_ / "colour" / "frames.tif",
+                      std::vector<cv::Mat>{ramp(size, CV_16UC3, 60000), ramp(size, CV_16UC3, 5000)});
   expect_same_as_load_then_convert(dir_ / "colour");
   EXPECT_TRUE(load_stack_unit_grey(dir_ / "colour").colour);
   // A folder of single images goes through load_stack.
@@ -154,7 +161,8 @@ void StackIo::expect_errors_name_the_file(FocalStack (*load)(const fs::path&, in
   expect_error(bad_meta, "meta.json");
   write_text(bad_meta / "meta.json", "{ not json");
   expect_error(bad_meta, "meta.json");
-  write_text(bad_meta / "meta.json", R"({"frames": [{"focus_distance_m": 1}, {"focus_distance_m": -2}, {}]})");
+  write_text(bad_meta / "meta.json",
+             R"({"frames": [{"focus_distance_m": 1}, {"focus_distance_m": -2}, {}]})");
   expect_error(bad_meta, "frames[1].focus_distance_m");
 }
 

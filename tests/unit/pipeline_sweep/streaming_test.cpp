@@ -1,9 +1,10 @@
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
+
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -11,7 +12,8 @@ using namespace testing;
 
 TEST(StreamingAllInFocus, MatchesBatchResultInAnyArrivalOrder) {
   const cv::Size size(64, 48);
-  const auto stack = render_stack(one_over_f_texture(size, 61), staircase_index(size, 2, 2.0f, 6.0f), 8, 0.8, 0.002, 3);
+  const auto stack =
+      render_stack(one_over_f_texture(size, 61), staircase_index(size, 2, 2.0f, 6.0f), 8, 0.8, 0.002, 3);
   std::vector<cv::Mat> frames16, unit;
   for (const auto& f : stack.frames) {
     cv::Mat q;

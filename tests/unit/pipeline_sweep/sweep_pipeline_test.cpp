@@ -1,15 +1,16 @@
-#include "psfcam/imageio/imageio.hpp"
-#include "psfcam/pipeline/session_runner.hpp"
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-#include "synthetic_stack.hpp"
 
 #include <gtest/gtest.h>
-#include <opencv2/imgcodecs.hpp>
 
 #include <algorithm>
 #include <fstream>
 #include <limits>
+#include <opencv2/imgcodecs.hpp>
+
+#include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/session_runner.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -40,8 +41,8 @@ Accuracy evaluate(const SweepResult& r, const SyntheticStack& s) {
 }
 
 TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
-  const auto s = render_stack(one_over_f_texture(kSize, 101), staircase_index(kSize, 5, 2.0f, 17.0f), kFrames, 0.7,
-                              0.002, 1);
+  const auto s = render_stack(one_over_f_texture(kSize, 101), staircase_index(kSize, 5, 2.0f, 17.0f), kFrames,
+                              0.7, 0.002, 1);
   const SweepResult r = run_sweep(s.frames, {}, kDefaults);
   const double ok = evaluate(r, s).within1;
   const double psnr = psnr_db(r.all_in_focus, s.sharp, 6);
@@ -69,8 +70,8 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
 // a map returned at the reduced size, shifted by the enlargement, or without its steps fails here).
 TEST(SweepPipeline, ReducedWorkScaleKeepsTheFullSizeAndTheStaircase) {
   const cv::Size size(2 * kSize.width, 2 * kSize.height);
-  const auto s = render_stack(one_over_f_texture(size, 101), staircase_index(size, 5, 2.0f, 17.0f), kFrames, 0.7,
-                              0.002, 1);
+  const auto s = render_stack(one_over_f_texture(size, 101), staircase_index(size, 5, 2.0f, 17.0f), kFrames,
+                              0.7, 0.002, 1);
   for (const auto& preset : {"fast", "balanced", "best"}) {
     const SweepResult r = run_sweep(s.frames, {}, parse_sweep_params({{"preset", preset}}));
     ASSERT_EQ(r.index.size(), size) << preset;
@@ -122,10 +123,10 @@ TEST(ComposeNearIndex, TakesTheIndexFrameOnlyWhereThePixelsWeightsAgree) {
   const cv::Mat fallback(size, CV_32F, cv::Scalar(-1.0f));
   ComposeParams p;
   const cv::Mat out = compose_near_index(frames, index, fallback, evidence, p);
-  EXPECT_EQ(out.at<float>(10, 5), -1.0f);                               // wrong index: fallback
-  EXPECT_EQ(out.at<float>(10, 25), frames[0].at<float>(10, 25));        // index frame
-  EXPECT_EQ(out.at<float>(20, 20), -1.0f);                              // unknown index
-  EXPECT_EQ(out.at<float>(30, 25), -1.0f);                              // noise-explained weights
+  EXPECT_EQ(out.at<float>(10, 5), -1.0f);                         // wrong index: fallback
+  EXPECT_EQ(out.at<float>(10, 25), frames[0].at<float>(10, 25));  // index frame
+  EXPECT_EQ(out.at<float>(20, 20), -1.0f);                        // unknown index
+  EXPECT_EQ(out.at<float>(30, 25), -1.0f);                        // noise-explained weights
   // With no share required the index decides wherever noise does not explain the weights.
   p.min_share = 0.0;
   const cv::Mat any = compose_near_index(frames, index, fallback, evidence, p);
@@ -166,12 +167,15 @@ TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {
   const SweepResult raw = run_sweep(s.frames, {}, raw_params);
   const double ok = evaluate(r, s).within1, ok_dog = evaluate(dog, s).within1;
   const cv::Rect textured(10, 10, 60, 108), flat(90, 10, 60, 108);
-  const double conf_textured = cv::mean(raw.confidence(textured))[0], conf_flat = cv::mean(raw.confidence(flat))[0];
+  const double conf_textured = cv::mean(raw.confidence(textured))[0],
+               conf_flat = cv::mean(raw.confidence(flat))[0];
   const double cal_textured = cv::mean(r.confidence(textured))[0], cal_flat = cv::mean(r.confidence(flat))[0];
-  std::printf("weak texture: within ±1 %.4f (dog %.4f), raw confidence textured %.3f flat %.3f, calibrated %.3f %.3f\n",
-              ok, ok_dog, conf_textured, conf_flat, cal_textured, cal_flat);
+  std::printf(
+      "weak texture: within ±1 %.4f (dog %.4f), raw confidence textured %.3f flat %.3f, calibrated %.3f "
+      "%.3f\n",
+      ok, ok_dog, conf_textured, conf_flat, cal_textured, cal_flat);
   EXPECT_EQ(cv::countNonZero(r.index != r.index), 0);  // no holes left
-  EXPECT_GE(ok, 0.90);                                  // issue target for all pixels
+  EXPECT_GE(ok, 0.90);                                 // issue target for all pixels
   EXPECT_GT(ok, ok_dog);
   EXPECT_LT(conf_flat, 0.5 * conf_textured);
   // The default (calibrated) map keeps the order: the filled wall is less certain. (Fills across
@@ -181,8 +185,8 @@ TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {
 }
 
 TEST(SweepPipeline, DepthFollowsFocusDistances) {
-  const auto s = render_stack(one_over_f_texture(kSize, 104), staircase_index(kSize, 2, 5.0f, 12.0f), kFrames, 0.7,
-                              0.002, 4);
+  const auto s = render_stack(one_over_f_texture(kSize, 104), staircase_index(kSize, 2, 5.0f, 12.0f), kFrames,
+                              0.7, 0.002, 4);
   std::vector<double> z;
   for (int i = 0; i < kFrames; ++i) z.push_back(1.0 / (2.5 - 0.125 * i));  // even in dioptres: 0.4 m … 6.4 m
   const SweepResult r = run_sweep(s.frames, z, kDefaults);
@@ -204,6 +208,7 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
   EXPECT_THROW(parse_sweep_params({{"stabilise", "rigid"}}), PipelineError);
   EXPECT_THROW(parse_sweep_params({{"tau", "abc"}}), PipelineError);
   // The parameters added for the simulator scenes: wrong types and ranges name the key.
+  // clang-format off
   for (const auto& [key, bad] : std::vector<std::pair<std::string, nlohmann::json>>{
            {"aif_prefilter", "sometimes"}, {"aif_prefilter", 3}, {"prefilter_noise_ratio", -0.1},
            {"hp_prefilter", "maybe"}, {"edge_keep", 1}, {"track_focus_fraction", 1.5},
@@ -215,6 +220,7 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
            {"index_median", 4}, {"index_median", 0}, {"confidence_spread", 0}, {"confidence_window", 4},
            {"cost_guided", -1}, {"cost_guided_eps", 0}, {"aif_compose_reach", -1}, {"aif_compose_share", 1.5},
            {"min_motion_px", 1}}) {
+    // clang-format on
     try {
       parse_sweep_params({{key, bad}});
       ADD_FAILURE() << key << " = " << bad.dump() << " was accepted";
@@ -222,15 +228,20 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
       EXPECT_EQ(e.field(), "params." + key) << bad.dump();
     }
   }
-  const SweepParams q = parse_sweep_params({{"edge_keep", "false"}, {"hp_prefilter", true}, {"aif_prefilter", false},
-                                            {"cost_guided", "0"}, {"coarse_d", 0}, {"similarity", "absdiff"}});
+  const SweepParams q = parse_sweep_params({{"edge_keep", "false"},
+                                            {"hp_prefilter", true},
+                                            {"aif_prefilter", false},
+                                            {"cost_guided", "0"},
+                                            {"coarse_d", 0},
+                                            {"similarity", "absdiff"}});
   EXPECT_FALSE(q.edge_keep);
   EXPECT_EQ(q.coarse_d, 0);  // 0 turns the coarse tier off
   EXPECT_EQ(q.similarity, "absdiff");
   EXPECT_TRUE(q.hp_prefilter);
   EXPECT_EQ(q.aif_prefilter, "off");
   EXPECT_EQ(q.cost_guided, 0);  // 0 turns the guided cost filter off
-  const SweepParams p = parse_sweep_params({{"d", "9"}, {"tau", "1.5"}, {"method", "dog"}, {"stabilise", "off"}});
+  const SweepParams p =
+      parse_sweep_params({{"d", "9"}, {"tau", "1.5"}, {"method", "dog"}, {"stabilise", "off"}});
   EXPECT_EQ(p.d, 9);
   EXPECT_DOUBLE_EQ(p.tau, 1.5);
   EXPECT_EQ(p.method, "dog");
@@ -238,9 +249,10 @@ TEST(SweepParams, UnknownKeyAndBadValuesNameTheKey) {
 }
 
 TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
-  const auto s = render_stack(one_over_f_texture(kSize, 104), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames, 0.7,
-                              0.002, 5);
-  const SweepResult r = run_sweep(s.frames, {}, parse_sweep_params({{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}));
+  const auto s = render_stack(one_over_f_texture(kSize, 104), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames,
+                              0.7, 0.002, 5);
+  const SweepResult r = run_sweep(
+      s.frames, {}, parse_sweep_params({{"fill_refine", 0}, {"edge_refine", 0}, {"index_median", 1}}));
   int off = 0;
   for (const auto& st : r.report["stages"])
     if (st["model"].value("off", false)) ++off;
@@ -251,14 +263,15 @@ TEST(SweepPipeline, RefinementsTurnOffAndTheirStagesSaySo) {
   // The refinements only move the index at edges and holes: both runs agree on most pixels, and
   // the default run is at least as accurate.
   EXPECT_GT(fraction_within(on.index, r.index, 0.0, {}, 6), 0.8);
-  EXPECT_GE(fraction_within(on.index, s.true_index, 1.0, {}, 6), fraction_within(r.index, s.true_index, 1.0, {}, 6));
+  EXPECT_GE(fraction_within(on.index, s.true_index, 1.0, {}, 6),
+            fraction_within(r.index, s.true_index, 1.0, {}, 6));
 }
 
 TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoise) {
   // A live image made without the coarse tier reports σ = −1; the fill's noise margin must then
   // come from the stack itself, not fall to 0 (which let noise move textureless patches).
-  const auto s = render_stack(one_over_f_texture(kSize, 106), staircase_index(kSize, 3, 4.0f, 14.0f), kFrames, 0.7,
-                              0.01, 8);
+  const auto s = render_stack(one_over_f_texture(kSize, 106), staircase_index(kSize, 3, 4.0f, 14.0f), kFrames,
+                              0.7, 0.01, 8);
   SweepParams p = parse_sweep_params({{"coarse_d", 0}, {"stabilise", "off"}});
   AllInFocusParams ap{p.d, p.eps, p.aif_power, false, 0, p.scale_snr, -1.0};
   StreamedAllInFocus live;
@@ -282,22 +295,26 @@ TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoi
 
 TEST(SweepPipeline, DogMedianAboveFiveUsesItsOwnWindow) {
   // dog_median 7 and up once ran a 5×5 median whatever was asked.
-  const auto s = render_stack(one_over_f_texture(kSize, 105), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames, 0.7,
-                              0.01, 6);
-  auto dog = [&](int median) { return run_sweep(s.frames, {}, parse_sweep_params({{"method", "dog"}, {"dog_median", median}})); };
+  const auto s = render_stack(one_over_f_texture(kSize, 105), staircase_index(kSize, 4, 3.0f, 16.0f), kFrames,
+                              0.7, 0.01, 6);
+  auto dog = [&](int median) {
+    return run_sweep(s.frames, {}, parse_sweep_params({{"method", "dog"}, {"dog_median", median}}));
+  };
   const SweepResult five = dog(5), nine = dog(9);
   EXPECT_LT(fraction_within(nine.index, five.index, 0.25, {}, 6), 1.0);
-  EXPECT_GE(fraction_within(nine.index, s.true_index, 1.0, {}, 6), fraction_within(five.index, s.true_index, 1.0, {}, 6) - 0.01);
+  EXPECT_GE(fraction_within(nine.index, s.true_index, 1.0, {}, 6),
+            fraction_within(five.index, s.true_index, 1.0, {}, 6) - 0.01);
 }
 
 TEST(SweepSession, WritesResultsAndReport) {
   const fs::path dir = fs::temp_directory_path() / "psfcam_sweep_session_test";
   fs::remove_all(dir);
   fs::create_directories(dir);
-  const auto s = render_stack(one_over_f_texture({96, 80}, 105), staircase_index({96, 80}, 2, 3.0f, 8.0f), 12, 0.8,
-                              0.002, 5);
+  const auto s = render_stack(one_over_f_texture({96, 80}, 105), staircase_index({96, 80}, 2, 3.0f, 8.0f), 12,
+                              0.8, 0.002, 5);
   std::vector<cv::Mat> pages;
-  nlohmann::json meta = {{"format", "psfcam-session/1"}, {"mode", "sweep"}, {"frames", nlohmann::json::array()}};
+  nlohmann::json meta = {
+      {"format", "psfcam-session/1"}, {"mode", "sweep"}, {"frames", nlohmann::json::array()}};
   for (int i = 0; i < 12; ++i) {
     cv::Mat q;
     s.frames[static_cast<std::size_t>(i)].convertTo(q, CV_16U, 4095.0);
@@ -320,8 +337,8 @@ TEST(SweepSession, WritesResultsAndReport) {
   const nlohmann::json report = run_session("sweep", ctx);
   EXPECT_DOUBLE_EQ(last, 1.0);
   ctx.progress = {};
-  for (const char* f : {"allfocus.tif", "index.tif", "depth.tif", "confidence.tif", "allfocus.png", "index.png",
-                        "depth.png", "confidence.png", "report.json"})
+  for (const char* f : {"allfocus.tif", "index.tif", "depth.tif", "confidence.tif", "allfocus.png",
+                        "index.png", "depth.png", "confidence.png", "report.json"})
     EXPECT_TRUE(fs::exists(ctx.out_dir / f)) << f;
   EXPECT_EQ(report["parameters"]["k"], 4);
   EXPECT_EQ(report["input"]["bit_depth"], 12);
@@ -347,7 +364,8 @@ TEST(SweepSession, FolderOfColourJpegsWithoutMetadata) {
   fs::create_directories(dir / "in");
   const cv::Size size(128, 96);
   constexpr int n = 12;
-  const auto s = render_stack(one_over_f_texture(size, 106), staircase_index(size, 3, 2.0f, 9.0f), n, 0.8, 0.002, 6);
+  const auto s =
+      render_stack(one_over_f_texture(size, 106), staircase_index(size, 3, 2.0f, 9.0f), n, 0.8, 0.002, 6);
   for (int i = 0; i < n; ++i) {
     cv::Mat grey8, bgr;
     s.frames[static_cast<std::size_t>(i)].convertTo(grey8, CV_8U, 255.0);
@@ -361,8 +379,8 @@ TEST(SweepSession, FolderOfColourJpegsWithoutMetadata) {
   ctx.session_dir = dir / "in";
   ctx.out_dir = dir / "out";
   const nlohmann::json report = run_session("sweep", ctx);
-  for (const char* f : {"allfocus.tif", "index.tif", "confidence.tif", "allfocus.png", "index.png", "confidence.png",
-                        "report.json"})
+  for (const char* f : {"allfocus.tif", "index.tif", "confidence.tif", "allfocus.png", "index.png",
+                        "confidence.png", "report.json"})
     EXPECT_TRUE(fs::exists(ctx.out_dir / f)) << f;
   EXPECT_FALSE(fs::exists(ctx.out_dir / "depth.tif"));
   EXPECT_TRUE(report["input"]["colour"].get<bool>());

@@ -1,15 +1,15 @@
 // Accuracy on the rig simulator (sim/: layered occlusion-aware blur, sweep integration during the
 // exposure, Poisson–Gaussian noise, 12-bit quantisation) — a stricter forward model than the one
 // the pipeline inverts. Small frames keep the tests fast; figures are printed for the report.
-#include "psfcam/pipeline/stack_io.hpp"
-#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
-#include "psfcam/sim/simulate.hpp"
-#include "sweep_scene_score.hpp"
-
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <string>
+
+#include "psfcam/pipeline/stack_io.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
+#include "psfcam/sim/simulate.hpp"
+#include "sweep_scene_score.hpp"
 
 namespace psfcam::pipeline::sweep {
 namespace {
@@ -40,17 +40,19 @@ Pair run_scene(const std::string& scene, nlohmann::json params) {
   const SweepResult zhou = run_sweep(frames, z, defaults);
   Pair p{score(zhou, s), score(run_sweep(frames, z, dog), s)};
   SweepResult oracle = zhou;
-  oracle.all_in_focus =
-      compose_at_index(frames, sim::in_focus_index_in_frame(s, static_cast<int>(frames.size()) / 2), zhou.all_in_focus);
+  oracle.all_in_focus = compose_at_index(
+      frames, sim::in_focus_index_in_frame(s, static_cast<int>(frames.size()) / 2), zhou.all_in_focus);
   p.oracle_psnr_db = score(oracle, s).psnr_db;
   // Built step by step: g++ 12 -O3 reports a false -Wrestrict on the one-expression concatenation.
   std::string label = scene;
   if (params.contains("texture")) label.append("/").append(params["texture"].get<std::string>());
-  std::printf("%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.2f dB confidence right %.3f wrong %.3f, "
-              "right if ≥ 0.5 %.3f / < 0.5 %.3f | dog: ±1 all %.3f textured %.3f PSNR %.2f dB | oracle PSNR %.2f dB\n",
-              label.c_str(), s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db,
-              p.zhou.confidence_right, p.zhou.confidence_wrong, p.zhou.right_if_confident, p.zhou.right_if_unsure,
-              p.dog.within1_all, p.dog.within1_textured, p.dog.psnr_db, p.oracle_psnr_db);
+  std::printf(
+      "%-22s frames %zu  zhou: ±1 all %.3f textured %.3f PSNR %.2f dB confidence right %.3f wrong %.3f, "
+      "right if ≥ 0.5 %.3f / < 0.5 %.3f | dog: ±1 all %.3f textured %.3f PSNR %.2f dB | oracle PSNR %.2f "
+      "dB\n",
+      label.c_str(), s.frames.size(), p.zhou.within1_all, p.zhou.within1_textured, p.zhou.psnr_db,
+      p.zhou.confidence_right, p.zhou.confidence_wrong, p.zhou.right_if_confident, p.zhou.right_if_unsure,
+      p.dog.within1_all, p.dog.within1_textured, p.dog.psnr_db, p.oracle_psnr_db);
   return p;
 }
 
@@ -85,7 +87,7 @@ TEST(SweepSimulator, StaircaseStrongTexture) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}});
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.993 against 0.985
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);              // 0.993 against 0.985
   EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db - kBlendAllowanceDb);  // 25.9 against 26.0 dB
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
@@ -98,7 +100,7 @@ TEST(SweepSimulator, CardsWithOcclusionEdges) {
   const Pair p = run_scene("cards", {});
   EXPECT_GE(p.zhou.within1_textured, 0.95);
   EXPECT_GE(p.zhou.within1_all, 0.90);
-  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.990 against 0.972
+  EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);              // 0.990 against 0.972
   EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db - kBlendAllowanceDb);  // 25.8 against 25.9 dB
   EXPECT_GT(p.zhou.confidence_right, 2.0 * p.zhou.confidence_wrong);
 }
@@ -177,7 +179,7 @@ TEST(SweepSimulator, MovingBalls) {
   const Pair p = run_scene("balls", {});
   EXPECT_GT(p.zhou.within1_all, 0.935);
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.985 against 0.979
-  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);           // 25.8 against 25.5 dB
+  EXPECT_GT(p.zhou.psnr_db, p.dog.psnr_db);          // 25.8 against 25.5 dB
   EXPECT_LT(p.zhou.right_if_unsure, p.zhou.right_if_confident - 0.2);
 }
 
@@ -187,8 +189,8 @@ TEST(SweepSimulator, MovingBalls) {
 // second on the same frames, saw scrambled ones (Stabilise.CallersFramesAreNotOverwritten).
 TEST(SweepSimulator, CameraShake) {
   const Pair p = run_scene("staircase", {{"texture", "strong"}, {"shake_px", 1.5}});
-  EXPECT_GE(p.zhou.within1_textured, 0.95);  // the target
-  EXPECT_GE(p.dog.within1_textured, 0.95);   // the baseline sees the same registered frames
+  EXPECT_GE(p.zhou.within1_textured, 0.95);          // the target
+  EXPECT_GE(p.dog.within1_textured, 0.95);           // the baseline sees the same registered frames
   EXPECT_GT(p.zhou.within1_all, p.dog.within1_all);  // 0.992 against 0.985
 }
 

@@ -3,27 +3,28 @@
 // a Gaussian blur whose width grows with |frame − true index|. Layered per index region (no
 // occlusion modelling — the simulator does that); deterministic for a given seed.
 
-#include <opencv2/core.hpp>
-#include <opencv2/imgproc.hpp>
-
-#include "synthetic_images.hpp"
-
 #include <cmath>
 #include <map>
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
 #include <vector>
+
+#include "synthetic_images.hpp"
 
 namespace psfcam::pipeline::sweep::testing {
 
 using psfcam::testing::one_over_f_texture;
 
 struct SyntheticStack {
-  cv::Mat sharp;                 // CV_32F ground-truth texture
-  cv::Mat true_index;            // CV_32F in-focus frame index
-  std::vector<cv::Mat> frames;   // CV_32F 0..1
+  cv::Mat sharp;                // CV_32F ground-truth texture
+  cv::Mat true_index;           // CV_32F in-focus frame index
+  std::vector<cv::Mat> frames;  // CV_32F 0..1
 };
 
 // Blur σ (px) of a frame `distance` frames away from focus.
-inline double blur_sigma_px(double distance, double px_per_frame) { return px_per_frame * std::abs(distance); }
+inline double blur_sigma_px(double distance, double px_per_frame) {
+  return px_per_frame * std::abs(distance);
+}
 
 inline cv::Mat blur_by(const cv::Mat& img, double sigma) {
   if (sigma < 0.05) return img.clone();
@@ -49,7 +50,8 @@ inline SyntheticStack render_stack(const cv::Mat& sharp, const cv::Mat& true_ind
   cv::RNG rng(seed);
   for (int i = 0; i < frame_count; ++i) {
     cv::Mat frame(sharp.size(), CV_32F, cv::Scalar(0));
-    for (const auto& [t, mask] : regions) blur_by(sharp, blur_sigma_px(i - t, px_per_frame)).copyTo(frame, mask);
+    for (const auto& [t, mask] : regions)
+      blur_by(sharp, blur_sigma_px(i - t, px_per_frame)).copyTo(frame, mask);
     cv::Mat noise(sharp.size(), CV_32F);
     rng.fill(noise, cv::RNG::NORMAL, 0.0, noise_sigma);
     frame += noise;
@@ -70,8 +72,8 @@ inline cv::Mat staircase_index(cv::Size size, int steps, float first, float last
 }
 
 // Fraction of pixels (in `mask` if given) whose |estimate − truth| ≤ tol; NaN estimates count as wrong.
-inline double fraction_within(const cv::Mat& estimate, const cv::Mat& truth, double tol, const cv::Mat& mask = {},
-                              int border_px = 0) {
+inline double fraction_within(const cv::Mat& estimate, const cv::Mat& truth, double tol,
+                              const cv::Mat& mask = {}, int border_px = 0) {
   int ok = 0, total = 0;
   for (int y = border_px; y < truth.rows - border_px; ++y)
     for (int x = border_px; x < truth.cols - border_px; ++x) {

@@ -136,12 +136,14 @@ TEST(ParseLimits, OnlyTheRequestObjectsOwnIdIsReportedOnALimitBreak) {
   ParseLimits l;
   l.max_array_length = 1;
   nlohmann::json id = "unset";
-  EXPECT_THROW(parse_request(R"({"id":"top","params":{"id":"inner","a":[1,2]},"jsonrpc":"2.0","method":"x"})", &id, l),
-               RpcError);
+  EXPECT_THROW(
+      parse_request(R"({"id":"top","params":{"id":"inner","a":[1,2]},"jsonrpc":"2.0","method":"x"})", &id, l),
+      RpcError);
   EXPECT_EQ(id, "top");
   id = "unset";
-  EXPECT_THROW(parse_request(R"({"params":{"id":"inner","a":[1,2]},"id":7,"jsonrpc":"2.0","method":"x"})", &id, l),
-               RpcError);
+  EXPECT_THROW(
+      parse_request(R"({"params":{"id":"inner","a":[1,2]},"id":7,"jsonrpc":"2.0","method":"x"})", &id, l),
+      RpcError);
   EXPECT_EQ(id, "unset");
 }
 

@@ -1,6 +1,6 @@
-#include <gtest/gtest.h>
-
 #include "psfcam/proto/protocol.hpp"
+
+#include <gtest/gtest.h>
 
 using namespace psfcam::proto;
 
@@ -45,7 +45,8 @@ TEST(Protocol, RejectsMalformedInputWithTheRightCode) {
   EXPECT_EQ(code_of(R"({"jsonrpc":"2.0","id":1,"method":5})"), ErrorCode::invalid_request);
   EXPECT_EQ(code_of(R"({"jsonrpc":"2.0","id":{},"method":"system.status"})"), ErrorCode::invalid_request);
   EXPECT_EQ(code_of(R"({"jsonrpc":"2.0","id":1,"method":"no.such"})"), ErrorCode::method_not_found);
-  EXPECT_EQ(code_of(R"({"jsonrpc":"2.0","id":1,"method":"system.status","params":[1]})"), ErrorCode::invalid_params);
+  EXPECT_EQ(code_of(R"({"jsonrpc":"2.0","id":1,"method":"system.status","params":[1]})"),
+            ErrorCode::invalid_params);
 }
 
 TEST(Protocol, InvalidRequestKeepsTheIdForTheReply) {

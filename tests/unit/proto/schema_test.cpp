@@ -1,6 +1,6 @@
-#include <gtest/gtest.h>
-
 #include "psfcam/proto/schema.hpp"
+
+#include <gtest/gtest.h>
 
 using psfcam::proto::apply_defaults;
 using psfcam::proto::validate;

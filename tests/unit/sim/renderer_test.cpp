@@ -1,12 +1,12 @@
-#include <gtest/gtest.h>
+#include "psfcam/sim/renderer.hpp"
 
-#include <opencv2/imgproc.hpp>
+#include <gtest/gtest.h>
 
 #include <cmath>
 #include <numbers>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/sim/psf.hpp"
-#include "psfcam/sim/renderer.hpp"
 #include "psfcam/sim/scene.hpp"
 #include "psfcam/sim/sensor.hpp"
 #include "sim_test_util.hpp"
@@ -34,7 +34,8 @@ cv::Mat reference_disk(double d, int radius) {
 
 OpticalState state_for(const RigOptics& o, double focus_mm, cv::Size size) {
   OpticalState s;
-  s.focus_start_mm = s.focus_end_mm = o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, focus_mm));
+  s.focus_start_mm = s.focus_end_mm =
+      o.position_for_lens_sensor_mm(image_distance_mm(o.focal_length_mm, focus_mm));
   s.width = size.width;
   s.height = size.height;
   s.exposure_us = 8000;
@@ -69,11 +70,13 @@ TEST(FrontoParallelPlane, RendersTextureConvolvedWithDiskPsfWithinTheNoise) {
   e.seed = 9;
   const cv::Mat frame = expose(signal, sensor, e);
   cv::Mat measured;
-  frame.convertTo(measured, CV_32F, 1.0 / (sensor.max_dn() * e.electrons_per_us * e.exposure_us / sensor.full_well_e));
+  frame.convertTo(measured, CV_32F,
+                  1.0 / (sensor.max_dn() * e.electrons_per_us * e.exposure_us / sensor.full_well_e));
   cv::Scalar mean, sd;
   cv::meanStdDev(measured - expected, mean, sd);
   const double rel_level = cv::mean(expected)[0] * e.electrons_per_us * e.exposure_us / sensor.full_well_e;
-  const double sigma = expected_noise_sigma(sensor, e, rel_level) / (e.electrons_per_us * e.exposure_us / sensor.full_well_e);
+  const double sigma =
+      expected_noise_sigma(sensor, e, rel_level) / (e.electrons_per_us * e.exposure_us / sensor.full_well_e);
   EXPECT_NEAR(sd[0], sigma, 0.1 * sigma);
   EXPECT_NEAR(mean[0], 0.0, 3.0 * sigma / std::sqrt(static_cast<double>(size.area())) + 1e-4);
 }
@@ -82,7 +85,8 @@ TEST(FrontoParallelPlane, FocusedPlaneIsTheSharpTexture) {
   const RigOptics optics = rig_optics_from_json(testing::rig("sim-lcos"));
   const cv::Size size(64, 48);
   Scene scene = make_scene("plane", {{"depth_m", 1.0}}, optics, size);
-  const cv::Mat texture = scene.layers[0].radiance(cv::Rect(scene.margin_px, scene.margin_px, size.width, size.height)).clone();
+  const cv::Mat texture =
+      scene.layers[0].radiance(cv::Rect(scene.margin_px, scene.margin_px, size.width, size.height)).clone();
   SceneRenderer renderer(std::move(scene), optics);
   const cv::Mat signal = renderer.render_signal(state_for(optics, 1000.0, size));
   EXPECT_LT(cv::norm(signal, texture, cv::NORM_INF), 1e-4);  // blur < 1/16 px → identity
@@ -206,7 +210,8 @@ TEST(LensAberration, AberratedFrameIsTheIdealFrameConvolvedWithTheLensKernel) {
   cv::flip(lens_aberration_kernel(aberrated), k, -1);
   cv::Mat expected;
   cv::filter2D(sharp_lens, expected, CV_32F, k, cv::Point(-1, -1), 0.0, cv::BORDER_REPLICATE);
-  const cv::Rect inner(12, 12, size.width - 24, size.height - 24);  // the canvas margin differs from the frame's edge
+  const cv::Rect inner(12, 12, size.width - 24,
+                       size.height - 24);  // the canvas margin differs from the frame's edge
   EXPECT_LT(cv::norm(soft_lens(inner), expected(inner), cv::NORM_INF), 1e-4);
   EXPECT_GT(cv::norm(soft_lens(inner), sharp_lens(inner), cv::NORM_INF), 1e-2);  // and the flare shows
 }

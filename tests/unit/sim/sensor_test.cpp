@@ -1,9 +1,10 @@
+#include "psfcam/sim/sensor.hpp"
+
 #include <gtest/gtest.h>
 
 #include <cmath>
 #include <vector>
 
-#include "psfcam/sim/sensor.hpp"
 #include "sim_test_util.hpp"
 
 namespace psfcam::sim {

@@ -1,9 +1,8 @@
 #pragma once
 // Shared helpers for the simulator's unit tests.
 
-#include <nlohmann/json.hpp>
-
 #include <fstream>
+#include <nlohmann/json.hpp>
 #include <string>
 
 namespace psfcam::sim::testing {

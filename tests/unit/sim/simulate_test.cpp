@@ -1,15 +1,15 @@
-#include <gtest/gtest.h>
+#include "psfcam/sim/simulate.hpp"
 
-#include <opencv2/imgproc.hpp>
+#include <gtest/gtest.h>
 
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/sim/rig_model.hpp"
 #include "psfcam/sim/rig_renderer.hpp"
-#include "psfcam/sim/simulate.hpp"
 #include "sim_test_util.hpp"
 
 namespace psfcam::sim {
@@ -29,7 +29,8 @@ TEST(SimulateSession, IsDeterministicForASeed) {
   const auto b = simulate("staircase", "coded_pair", rig, small({{"seed", 3}}));
   const auto c = simulate("staircase", "coded_pair", rig, small({{"seed", 4}}));
   ASSERT_EQ(a.frames.size(), 2u);
-  for (std::size_t i = 0; i < a.frames.size(); ++i) EXPECT_EQ(cv::norm(a.frames[i], b.frames[i], cv::NORM_INF), 0.0);
+  for (std::size_t i = 0; i < a.frames.size(); ++i)
+    EXPECT_EQ(cv::norm(a.frames[i], b.frames[i], cv::NORM_INF), 0.0);
   EXPECT_GT(cv::norm(a.frames[0], c.frames[0], cv::NORM_L1), 0.0);
 }
 
@@ -47,8 +48,8 @@ TEST(SimulateSession, WritesFramesMetaAndTruth) {
   EXPECT_EQ(meta["status"], "complete");
   ASSERT_EQ(meta["frames"].size(), 2u);
   for (const char* key : {"index", "sequence", "sensor_timestamp_ns", "host_monotonic_ns", "host_realtime_ns",
-                          "commanded_position_mm", "measured_position_mm", "focus_distance_m", "aperture_pattern",
-                          "diffuser_in", "exposure_us", "gain_db"})
+                          "commanded_position_mm", "measured_position_mm", "focus_distance_m",
+                          "aperture_pattern", "diffuser_in", "exposure_us", "gain_db"})
     EXPECT_TRUE(meta["frames"][0].contains(key)) << key;
   EXPECT_EQ(meta["frames"][0]["aperture_pattern"], "A");
   EXPECT_EQ(meta["frames"][1]["aperture_pattern"], "B");
@@ -75,8 +76,8 @@ TEST(SimulateSession, SmallerApertureOfThePairCollectsLessLight) {
 }
 
 TEST(SweepSession, InFocusIndexTruthPointsAtTheSharpestFrame) {
-  const auto s = simulate("plane", "sweep", testing::rig("sim-voicecoil"),
-                          small({{"noise", "none"}, {"depth_m", 0.2}}));
+  const auto s =
+      simulate("plane", "sweep", testing::rig("sim-voicecoil"), small({{"noise", "none"}, {"depth_m", 0.2}}));
   ASSERT_GE(s.frames.size(), 5u);
   const float idx = s.index.at<float>(36, 48);
   ASSERT_TRUE(std::isfinite(idx));
@@ -107,8 +108,9 @@ TEST(SweepSession, InFocusIndexOnAReferenceFrameFollowsTheShake) {
   shaken_params["shake_px"] = 1.5;
   const auto still = simulate("staircase", "sweep", testing::rig("sim-voicecoil"), base);
   const auto shaken = simulate("staircase", "sweep", testing::rig("sim-voicecoil"), shaken_params);
-  EXPECT_EQ(cv::norm(in_focus_index_in_frame(still, 3), still.index, cv::NORM_INF,
-                     still.index == still.index), 0.0);
+  EXPECT_EQ(
+      cv::norm(in_focus_index_in_frame(still, 3), still.index, cv::NORM_INF, still.index == still.index),
+      0.0);
   const int ref = static_cast<int>(shaken.frames.size()) / 2;
   const auto& m = shaken.truth["frames"][static_cast<std::size_t>(ref)]["shake"];
   const int dx = static_cast<int>(std::lround(m[0][2].get<double>()));
@@ -134,8 +136,9 @@ TEST(SweepSession, InFocusIndexOnAReferenceFrameFollowsTheShake) {
 
 TEST(DiffusionPair, DiffusedFrameIsTheClearFrameConvolvedWithTheDiffusionKernel) {
   // Prop. 5.2.2: P2 = P1 ⊗ D_r, whatever the lens PSF. One card (constant Z behind the diffuser).
-  const auto s = simulate("cards", "diffusion_pair", testing::rig("sim-lcos"),
-                          small({{"noise", "none"}, {"cards", 1}, {"gap_mm", 2.0}, {"diffuser_transmittance", 1.0}}));
+  const auto s =
+      simulate("cards", "diffusion_pair", testing::rig("sim-lcos"),
+               small({{"noise", "none"}, {"cards", 1}, {"gap_mm", 2.0}, {"diffuser_transmittance", 1.0}}));
   ASSERT_EQ(s.frames.size(), 2u);
   ASSERT_EQ(s.diffusion_px.size(), 1u);
   const double r = s.diffusion_px[0].at<float>(36, 48);
@@ -174,8 +177,10 @@ TEST(SweepTruth, AMovingObjectsPassageIsNotTakenForAFocusCrossing) {
       if (std::isnan(t)) continue;
       const int i0 = std::min(n - 1, static_cast<int>(std::floor(t))), i1 = std::min(n - 1, i0 + 1);
       const double b0 = std::abs(s.blur_px[i0].at<float>(y, x)), b1 = std::abs(s.blur_px[i1].at<float>(y, x));
-      if (t == std::floor(t)) EXPECT_LE(b0, coc + 1e-6) << y << "," << x;
-      else EXPECT_LE(std::max(b0, b1), 20.0) << y << "," << x << " index " << t;  // steps are ~4 px here
+      if (t == std::floor(t))
+        EXPECT_LE(b0, coc + 1e-6) << y << "," << x;
+      else
+        EXPECT_LE(std::max(b0, b1), 20.0) << y << "," << x << " index " << t;  // steps are ~4 px here
       ++checked;
     }
   EXPECT_GT(passages, 100);  // the scene does move over many pixels
@@ -191,8 +196,8 @@ TEST(Cards, OnARigWithoutADiffuserSpreadOverTheDepthRange) {
   EXPECT_GT(s.frames.size(), 10u);
   ASSERT_EQ(s.depth.size(), 1u);
   const cv::Mat& z = s.depth[0];
-  EXPECT_NEAR(z.at<float>(0, 0), 0.4, 1e-4);      // upper left: only card 0 is there
-  EXPECT_NEAR(z.at<float>(71, 95), 0.2, 1e-4);    // lower right: the top card
+  EXPECT_NEAR(z.at<float>(0, 0), 0.4, 1e-4);                            // upper left: only card 0 is there
+  EXPECT_NEAR(z.at<float>(71, 95), 0.2, 1e-4);                          // lower right: the top card
   EXPECT_NEAR(z.at<float>(72 * 2 / 6 + 2, 96 * 2 / 6 + 2), 0.3, 1e-4);  // inside card 2's corner
   double lo = 0, hi = 0;
   cv::minMaxLoc(z, &lo, &hi);

@@ -2,10 +2,9 @@
 // The daemon config and rig profiles: loading, schema validation (config/schema/*.json, embedded),
 // defaults. Every error names the offending field path and what was expected.
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
 #include <filesystem>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
 
@@ -15,7 +14,8 @@ class ConfigError : public std::runtime_error {
  public:
   ConfigError(std::string file, std::string field, const std::string& message)
       : std::runtime_error((file.empty() ? "" : file + ": ") + (field.empty() ? "" : field + ": ") + message),
-        file_(std::move(file)), field_(std::move(field)) {}
+        file_(std::move(file)),
+        field_(std::move(field)) {}
   const std::string& file() const { return file_; }
   const std::string& field() const { return field_; }
 

@@ -2,14 +2,13 @@
 // psfcamd: owns the rig's devices, the state machine, the job lanes, the session store and the
 // event bus; answers JSON-RPC requests (handle()) — the Server only moves bytes.
 
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <condition_variable>
 #include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <thread>
 
@@ -44,7 +43,7 @@ struct ClientInfo {
   bool read_only = false;     // the viewer's WebSocket before system.hello with the token
   int failed_auth = 0;        // system.hello calls with a wrong token (the server backs off and closes)
   std::string name;
-  EventBus::Sink sink;        // where this connection's notifications go
+  EventBus::Sink sink;  // where this connection's notifications go
 };
 
 class Daemon {
@@ -129,8 +128,10 @@ class Daemon {
   nlohmann::json processing_job(Job& job, const std::string& mode, const std::string& session,
                                 const std::string& session_dir, const nlohmann::json& params,
                                 std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed);
-  nlohmann::json pipeline_params(const std::string& mode, const std::string& preset, nlohmann::json params) const;
-  nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir, const nlohmann::json& params,
+  nlohmann::json pipeline_params(const std::string& mode, const std::string& preset,
+                                 nlohmann::json params) const;
+  nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir,
+                              const nlohmann::json& params,
                               std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);
   void refuse_during_capture(const std::string& method) const;

@@ -5,7 +5,6 @@
 // answers a request or records a job's failure, and nowhere else.
 
 #include <nlohmann/json.hpp>
-
 #include <stdexcept>
 #include <string>
 
@@ -41,14 +40,22 @@ class CaptureError : public std::runtime_error {
 
 inline const char* to_string(CaptureError::Kind kind) {
   switch (kind) {
-    case CaptureError::Kind::invalid_params: return "invalid_params";
-    case CaptureError::Kind::limit_exceeded: return "limit_exceeded";
-    case CaptureError::Kind::not_found: return "not_found";
-    case CaptureError::Kind::busy: return "busy";
-    case CaptureError::Kind::invalid_state: return "invalid_state";
-    case CaptureError::Kind::device_error: return "device_error";
-    case CaptureError::Kind::io_error: return "io_error";
-    case CaptureError::Kind::cancelled: return "cancelled";
+    case CaptureError::Kind::invalid_params:
+      return "invalid_params";
+    case CaptureError::Kind::limit_exceeded:
+      return "limit_exceeded";
+    case CaptureError::Kind::not_found:
+      return "not_found";
+    case CaptureError::Kind::busy:
+      return "busy";
+    case CaptureError::Kind::invalid_state:
+      return "invalid_state";
+    case CaptureError::Kind::device_error:
+      return "device_error";
+    case CaptureError::Kind::io_error:
+      return "io_error";
+    case CaptureError::Kind::cancelled:
+      return "cancelled";
   }
   return "unknown";
 }

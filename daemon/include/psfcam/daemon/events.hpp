@@ -2,13 +2,12 @@
 // Event fan-out to subscribed connections (JSON-RPC notifications "event.<kind>"), and the live
 // counters system.status reports.
 
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <cstdint>
 #include <functional>
 #include <map>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <set>
 #include <string>
 
@@ -37,9 +36,10 @@ class EventBus {
 
 // Capture and server counters (expected/acquired/dropped/processed/saved and friends).
 struct Counters {
-  std::atomic<std::uint64_t> expected{0}, acquired{0}, dropped{0}, duplicate{0}, late{0}, missing{0}, processed{0},
-      saved{0};
-  std::atomic<std::uint64_t> requests{0}, errors{0}, events_dropped{0}, connections{0}, rejected_connections{0};
+  std::atomic<std::uint64_t> expected{0}, acquired{0}, dropped{0}, duplicate{0}, late{0}, missing{0},
+      processed{0}, saved{0};
+  std::atomic<std::uint64_t> requests{0}, errors{0}, events_dropped{0}, connections{0},
+      rejected_connections{0};
   // Connections closed by a limit or a timeout (queue budget, request/auth/idle timeout), failed tokens.
   std::atomic<std::uint64_t> clients_dropped{0}, auth_failures{0};
   nlohmann::json to_json() const;

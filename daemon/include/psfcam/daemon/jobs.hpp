@@ -4,8 +4,6 @@
 // queued behind it: a second capture.start is `busy`) and "compute" (pipeline and aperture jobs,
 // bounded by max_queued_jobs).
 
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -15,6 +13,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <thread>
 #include <vector>
@@ -60,8 +59,8 @@ class Jobs {
 
   // Throws CaptureError: busy for a second capture, limit_exceeded when the queue is full,
   // invalid_state once stopping.
-  std::shared_ptr<Job> submit(const std::string& kind, const std::string& lane, std::function<nlohmann::json(Job&)> work,
-                              const std::string& session = {});
+  std::shared_ptr<Job> submit(const std::string& kind, const std::string& lane,
+                              std::function<nlohmann::json(Job&)> work, const std::string& session = {});
   nlohmann::json status(const std::string& id) const;  // throws CaptureError(not_found)
   nlohmann::json list() const;
   bool cancel(const std::string& id);  // throws CaptureError(not_found)

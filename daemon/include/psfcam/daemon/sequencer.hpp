@@ -5,14 +5,12 @@
 // (daemon/sync/slot_verifier.hpp: missing, duplicate, late, off plan, wrong pattern), applies the
 // overflow policy, and streams frames to the session store.
 
-#include <nlohmann/json.hpp>
-
-#include <opencv2/core.hpp>
-
 #include <atomic>
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <string>
 
 #include "psfcam/config/config.hpp"
@@ -31,19 +29,22 @@ namespace psfcam::daemon {
 // A validated capture request (capture.plan / capture.start params).
 struct CaptureRequest {
   std::string mode;
-  nlohmann::json params = nlohmann::json::object();  // validated against capture_modes[mode], defaults applied
+  nlohmann::json params =
+      nlohmann::json::object();  // validated against capture_modes[mode], defaults applied
   bool overflow_fail = false;
   bool process = true;
-  std::string preset;  // the pipeline preset after the capture ("" = the rig profile's pipeline.preset, else balanced)
+  std::string preset;  // the pipeline preset after the capture ("" = the rig profile's pipeline.preset, else
+                       // balanced)
 };
 
-// Validates params["params"] against the mode schema (CaptureError(invalid_params) naming params.params.<key>).
+// Validates params["params"] against the mode schema (CaptureError(invalid_params) naming
+// params.params.<key>).
 CaptureRequest parse_capture_request(const nlohmann::json& params);
 
 // The schedule and every limit it would break: {mode, feasible, violations, suggestions,
 // estimated_time_s, frame_count, frames, derived}. Pure: touches no device.
-nlohmann::json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
-                            double free_disk_mb);
+nlohmann::json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg,
+                            const drivers::Rig& rig, double free_disk_mb);
 
 struct CaptureContext {
   const config::DaemonConfig& cfg;

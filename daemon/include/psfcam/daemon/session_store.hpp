@@ -98,7 +98,8 @@ class SessionStore {
   nlohmann::json list(std::size_t limit) const;
   nlohmann::json describe(const std::string& id) const;
   // Reads [offset, offset+length) of a file inside the session. Refuses anything outside it.
-  nlohmann::json read(const std::string& id, const std::string& file, std::uint64_t offset, std::size_t length) const;
+  nlohmann::json read(const std::string& id, const std::string& file, std::uint64_t offset,
+                      std::size_t length) const;
   void remove(const std::string& id, const std::string& active_id);
   // Folder of a session id; throws SessionError(not_found / invalid_path).
   std::filesystem::path path_of(const std::string& id) const;

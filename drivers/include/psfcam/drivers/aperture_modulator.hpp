@@ -1,22 +1,21 @@
 #pragma once
 // Programmable aperture (reflective LCoS): upload patterns to slots, select one per exposure.
 
-#include <opencv2/core.hpp>
-
 #include <chrono>
 #include <cstdint>
+#include <opencv2/core.hpp>
 
 #include "psfcam/drivers/device.hpp"
 
 namespace psfcam::drivers {
 
 struct ModulatorLimits {
-  int width = 1024;          // device pixels
+  int width = 1024;  // device pixels
   int height = 768;
-  int slots = 16;            // patterns held on the device
+  int slots = 16;  // patterns held on the device
   double fill_factor = 0.92;
-  double contrast = 221.0;   // on:off transmittance ratio
-  double max_rate_hz = 25.0; // pattern switches per second
+  double contrast = 221.0;          // on:off transmittance ratio
+  double max_rate_hz = 25.0;        // pattern switches per second
   double switch_latency_ms = 40.0;  // select() to stable pattern
 };
 

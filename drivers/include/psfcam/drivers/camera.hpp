@@ -1,10 +1,9 @@
 #pragma once
 // Camera interface: configure, stream into pre-allocated buffers, timestamped frames.
 
-#include <opencv2/core.hpp>
-
 #include <chrono>
 #include <cstdint>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <vector>
@@ -41,20 +40,20 @@ struct CameraLimits {
 // One captured frame. The image is CV_16UC1 with `bit_depth` significant (low) bits.
 struct Frame {
   cv::Mat image;
-  std::uint64_t frame_id = 0;             // camera's own counter: a gap is a dropped frame
+  std::uint64_t frame_id = 0;  // camera's own counter: a gap is a dropped frame
   // Camera clock, at the start of exposure. Never assumed to be the host's: the sequencer maps it
   // (daemon/sync/clock_map.hpp).
   std::int64_t sensor_timestamp_ns = 0;
-  std::int64_t host_monotonic_ns = 0;     // host CLOCK_MONOTONIC when the buffer reached the host
-  std::int64_t host_realtime_ns = 0;      // host CLOCK_REALTIME at the same instant
+  std::int64_t host_monotonic_ns = 0;  // host CLOCK_MONOTONIC when the buffer reached the host
+  std::int64_t host_realtime_ns = 0;   // host CLOCK_REALTIME at the same instant
   double exposure_us = 0.0;
   double gain_db = 0.0;
 };
 
 struct CameraCounters {
   std::uint64_t delivered = 0;
-  std::uint64_t dropped = 0;        // frame-id gaps and frames the camera reported lost
-  std::uint64_t underruns = 0;      // no free buffer when a frame arrived
+  std::uint64_t dropped = 0;    // frame-id gaps and frames the camera reported lost
+  std::uint64_t underruns = 0;  // no free buffer when a frame arrived
   std::uint64_t missing_packets = 0;
   std::uint64_t resent_packets = 0;
   std::uint64_t timeouts = 0;

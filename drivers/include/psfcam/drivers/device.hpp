@@ -2,9 +2,8 @@
 // Common base of every device driver: identity, capability description, settings, connection.
 // Ownership: the daemon's device manager owns each device (std::unique_ptr); the sequencer borrows it.
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
 
@@ -19,7 +18,9 @@ const char* to_string(ErrorKind kind);
 class DeviceError : public std::runtime_error {
  public:
   DeviceError(ErrorKind kind, std::string device, std::string message, std::string field = {})
-      : std::runtime_error(std::move(message)), kind_(kind), device_(std::move(device)),
+      : std::runtime_error(std::move(message)),
+        kind_(kind),
+        device_(std::move(device)),
         field_(std::move(field)) {}
   ErrorKind kind() const { return kind_; }
   const std::string& device() const { return device_; }

@@ -3,9 +3,8 @@
 //   {"backend": "mock", ...}  {"backend": "aravis", "id": "..."}  {"backend": "modbus", ...}
 // Backends compiled out (package missing) give a clear DeviceError(unsupported).
 
-#include <nlohmann/json.hpp>
-
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <string>
 
 #include "psfcam/drivers/aperture_modulator.hpp"

@@ -15,9 +15,9 @@ struct ActuatorLimits {
   double max_mm = 1.0;
   double max_speed_mm_s = 10.0;
   double max_accel_mm_s2 = 500.0;
-  double latency_ms = 1.0;     // command to motion start
+  double latency_ms = 1.0;         // command to motion start
   double position_noise_mm = 0.0;  // readback noise (1 sigma)
-  double park_mm = 0.0;        // safe rest position
+  double park_mm = 0.0;            // safe rest position
 };
 
 struct PositionSample {

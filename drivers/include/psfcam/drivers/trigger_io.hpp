@@ -12,7 +12,7 @@
 namespace psfcam::drivers {
 
 struct TriggerLine {
-  std::string name;         // "exposure", "motor_start", "strobe", ...
+  std::string name;  // "exposure", "motor_start", "strobe", ...
   bool output = true;
   bool active_low = false;
 };
@@ -54,7 +54,8 @@ struct LatencyStats {
   double mean_us = 0, std_us = 0, min_us = 0, max_us = 0;
   nlohmann::json to_json() const;
 };
-LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input, int count,
-                                     std::chrono::microseconds width, std::chrono::milliseconds period);
+LatencyStats measure_trigger_latency(TriggerIo& io, const std::string& output, const std::string& input,
+                                     int count, std::chrono::microseconds width,
+                                     std::chrono::milliseconds period);
 
 }  // namespace psfcam::drivers

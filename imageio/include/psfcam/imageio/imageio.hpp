@@ -4,12 +4,11 @@
 // replacement (temp file, fsync, rename, fsync of the folder). Files open in Fiji, tifffile/PIL and
 // OpenCV without special readers.
 
-#include <opencv2/core.hpp>
-
 #include <cstdint>
 #include <filesystem>
 #include <functional>
 #include <memory>
+#include <opencv2/core.hpp>
 #include <stdexcept>
 #include <string>
 #include <string_view>
@@ -47,7 +46,8 @@ std::vector<cv::Mat> read_tiff(const std::filesystem::path& path, bool allow_tru
 // and may keep or release the image before the next is read (a stack converted page by page never
 // holds more than one page in its stored type). Same errors as read_tiff (allow_truncated = false);
 // pages handed over before an error stay handed over.
-void read_tiff_pages(const std::filesystem::path& path, const std::function<void(std::size_t, cv::Mat&)>& page);
+void read_tiff_pages(const std::filesystem::path& path,
+                     const std::function<void(std::size_t, cv::Mat&)>& page);
 
 // A TIFF's size from its directories alone (no pixel is read): the first page's width, height and
 // samples per pixel, the number of pages, and the largest page's samples (width x height x

@@ -4,9 +4,8 @@
 // sensor side. The defocus PSF of a pattern is the pattern scaled to the blur size (docs/methods.md
 // §1); see psf.hpp for that scaling.
 
-#include <opencv2/core.hpp>
-
 #include <filesystem>
+#include <opencv2/core.hpp>
 #include <stdexcept>
 #include <string>
 
@@ -24,9 +23,9 @@ class ApertureError : public std::runtime_error {
 };
 
 struct AperturePattern {
-  std::string id;            // short name, e.g. "circular", "levin2007", "opt-sigma0.005"
-  cv::Mat transmittance;     // CV_32FC1, square, values in [0,1]
-  std::string description;   // where it comes from (published / reconstructed / optimised ...)
+  std::string id;           // short name, e.g. "circular", "levin2007", "opt-sigma0.005"
+  cv::Mat transmittance;    // CV_32FC1, square, values in [0,1]
+  std::string description;  // where it comes from (published / reconstructed / optimised ...)
 };
 
 // A disk of radius `radius_fraction` × half the frame, centred in a grid_n × grid_n frame; each
@@ -71,8 +70,7 @@ double open_fraction(const cv::Mat& transmittance);
 
 // What an LCoS actually shows: reflective cells pass fill_factor·t, and "closed" cells still leak
 // 1/contrast of an open one (§3.4.2: fill factor 92 %, contrast 221:1).
-cv::Mat lcos_effective_transmittance(const cv::Mat& transmittance, double fill_factor,
-                                     double contrast);
+cv::Mat lcos_effective_transmittance(const cv::Mat& transmittance, double fill_factor, double contrast);
 
 // Nearest-cell resampling to another grid size (pattern search upsamples 11 → 22 → 33).
 cv::Mat resample_transmittance(const cv::Mat& transmittance, int grid_n);

@@ -13,7 +13,6 @@
 // Pure math, no I/O. Lengths in mm unless the name says px; angles in radians unless it says deg.
 
 #include <opencv2/core.hpp>
-
 #include <string>
 
 namespace psfcam::optics {
@@ -95,20 +94,20 @@ double dfd_depth_sensitivity(double aperture_mm, double magnification, double ob
 
 // Table 5.1: what a DFD lens and a DFDiff diffuser need for a wanted depth precision.
 struct DfdiffDesignRequest {
-  double fov_width_mm = 0.0;   // object size the view must cover
+  double fov_width_mm = 0.0;  // object size the view must cover
   double fov_height_mm = 0.0;
-  double object_distance_mm = 0.0;      // U
-  double precision_px_per_mm = 0.0;     // wanted sensitivity S (pixels of blur per mm of depth)
-  double sensor_width_mm = 22.5;        // thesis: Canon EOS 20D, 22.5 × 15 mm, 8 µm pixels
+  double object_distance_mm = 0.0;   // U
+  double precision_px_per_mm = 0.0;  // wanted sensitivity S (pixels of blur per mm of depth)
+  double sensor_width_mm = 22.5;     // thesis: Canon EOS 20D, 22.5 × 15 mm, 8 µm pixels
   double sensor_height_mm = 15.0;
   double pixel_pitch_mm = 0.008;
 };
 struct DfdiffDesign {
-  double magnification = 0.0;          // m = sensor / FOV (the tighter of the two axes)
-  double efl_mm = 0.0;                 // m·U, as the thesis sizes its lenses (V ≈ EFL)
-  double dfd_aperture_mm = 0.0;        // D = S·pitch·U / m   (from S = m·D/U)
-  double dfd_f_number = 0.0;           // EFL / D
-  double dfdiff_angle_rad = 0.0;       // θ = atan(S·pitch / (2·m))   (from S = m·2·tanθ)
+  double magnification = 0.0;            // m = sensor / FOV (the tighter of the two axes)
+  double efl_mm = 0.0;                   // m·U, as the thesis sizes its lenses (V ≈ EFL)
+  double dfd_aperture_mm = 0.0;          // D = S·pitch·U / m   (from S = m·D/U)
+  double dfd_f_number = 0.0;             // EFL / D
+  double dfdiff_angle_rad = 0.0;         // θ = atan(S·pitch / (2·m))   (from S = m·2·tanθ)
   double dfdiff_virtual_f_number = 0.0;  // EFL / A'B' (eq 5.10 at α = 0)
 };
 // Throws std::invalid_argument naming the field for a non-positive input.

@@ -8,7 +8,6 @@
 // the per-pixel noise variance σ² (white noise of std σ has E|DFT|²/n = σ²).
 
 #include <opencv2/core.hpp>
-
 #include <optional>
 #include <vector>
 
@@ -82,9 +81,9 @@ PriorFit fit_power_law(const PowerSpectrumRings& rings, const PowerLawFitOptions
 // is): each image minus its mean is Hann-windowed (so the image border does not add a spurious
 // |ξ|^−2 cross), its power spectrum per pixel (normalised by the window's energy) is averaged in 24
 // logarithmic rings between |ξ| = 2/min(rows, cols) and 0.4 cycles/px (above, sensor noise and
-// aliasing dominate), over all images; least squares of log A against log |ξ| (each ring weighted by its number of frequencies)
-// gives −α and log scale.
-// Throws std::invalid_argument for no images, multi-channel or smaller than 16×16 images.
+// aliasing dominate), over all images; least squares of log A against log |ξ| (each ring weighted by its
+// number of frequencies) gives −α and log scale. Throws std::invalid_argument for no images, multi-channel or
+// smaller than 16×16 images.
 PriorFit fit_prior_exponent(const std::vector<cv::Mat>& images);
 
 }  // namespace psfcam::optics

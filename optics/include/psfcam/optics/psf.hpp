@@ -36,12 +36,12 @@ cv::Mat aperture_psf(const cv::Mat& pattern, double blur_px, cv::Point2d offset_
 // defocus phase exp(−iπ·r²·b/(λ·s·A)) for a signed geometric blur b (mm) with the sensor at s from the
 // lens. Sampled `supersample`× finer than the pixels and box-integrated to pixels.
 struct DiffractionOptics {
-  double wavelength_nm = 550.0;     // monochromatic; green by default
-  double focal_length_mm = 9.0;     // with f_number gives the aperture diameter A = f/N
+  double wavelength_nm = 550.0;  // monochromatic; green by default
+  double focal_length_mm = 9.0;  // with f_number gives the aperture diameter A = f/N
   double f_number = 1.4;
-  double lens_sensor_mm = 9.0;      // s, the Fraunhofer distance; ≈ f for distant scenes
+  double lens_sensor_mm = 9.0;  // s, the Fraunhofer distance; ≈ f for distant scenes
   double pixel_pitch_um = 2.2;
-  int supersample = 4;              // sensor-plane samples per pixel
+  int supersample = 4;  // sensor-plane samples per pixel
 };
 cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const DiffractionOptics& optics,
                         cv::Point2d offset_px = {}, int size = 0);

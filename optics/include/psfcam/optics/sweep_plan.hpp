@@ -46,11 +46,13 @@ struct ActuatorEnvelope {
 
 struct SweepFrame {
   int index = 0;
-  double lens_sensor_mm = 0;    // u at mid-exposure
-  double actuator_mm = 0;       // actuator position at mid-exposure (lens_sensor_mm_at_zero-based; 0 without envelope)
-  double t_mid_s = 0;           // mid-exposure time; 0 at frame 0's mid-exposure
+  double lens_sensor_mm = 0;  // u at mid-exposure
+  double actuator_mm =
+      0;               // actuator position at mid-exposure (lens_sensor_mm_at_zero-based; 0 without envelope)
+  double t_mid_s = 0;  // mid-exposure time; 0 at frame 0's mid-exposure
   double focus_distance_m = 0;  // in-focus object distance (+inf allowed)
-  double z_near_m = 0, z_far_m = 0;  // depth range this frame covers (its exact thin-lens DOF at mid-exposure)
+  double z_near_m = 0,
+         z_far_m = 0;  // depth range this frame covers (its exact thin-lens DOF at mid-exposure)
 };
 
 struct PlanViolation {
@@ -59,25 +61,25 @@ struct PlanViolation {
 };
 
 struct SweepPlan {
-  double step_mm = 0;          // δu = 2·c·N (eq 6.11), c in mm
-  double speed_mm_s = 0;       // s = 2·c·N·P (eq 6.12), lens-sensor distance per second
+  double step_mm = 0;     // δu = 2·c·N (eq 6.11), c in mm
+  double speed_mm_s = 0;  // s = 2·c·N·P (eq 6.12), lens-sensor distance per second
   int frame_count = 0;
-  double total_time_s = 0;     // frame_count / P
+  double total_time_s = 0;  // frame_count / P
   double u_start_mm = 0, u_end_mm = 0;
   double actuator_start_mm = 0, actuator_end_mm = 0;  // positions of the first/last frame (mid-exposure)
-  double actuator_speed_mm_s = 0;                      // in actuator units/s (magnitude)
-  double run_up_mm = 0;        // distance the actuator needs to reach cruise speed (v²/2a) before frame 0
+  double actuator_speed_mm_s = 0;                     // in actuator units/s (magnitude)
+  double run_up_mm = 0;  // distance the actuator needs to reach cruise speed (v²/2a) before frame 0
   std::vector<SweepFrame> frames;
-  std::vector<PlanViolation> violations;   // empty when feasible
-  std::vector<std::string> suggestions;    // what would make it fit
+  std::vector<PlanViolation> violations;  // empty when feasible
+  std::vector<std::string> suggestions;   // what would make it fit
   bool feasible() const { return violations.empty(); }
 
   // Added detail.
-  double coc_mm = 0;            // circle of confusion c = coc_px · pitch
-  double exposure_s = 0;        // exposure used for the constant-speed segment
-  double run_up_s = 0;          // v/a, time to reach cruise speed (and to stop again)
-  double covered_near_m = 0;    // nearest distance in any frame's DOF (≤ z_min)
-  double covered_far_m = 0;     // farthest distance in any frame's DOF (≥ z_max; +inf allowed)
+  double coc_mm = 0;          // circle of confusion c = coc_px · pitch
+  double exposure_s = 0;      // exposure used for the constant-speed segment
+  double run_up_s = 0;        // v/a, time to reach cruise speed (and to stop again)
+  double covered_near_m = 0;  // nearest distance in any frame's DOF (≤ z_min)
+  double covered_far_m = 0;   // farthest distance in any frame's DOF (≥ z_max; +inf allowed)
   // Actuator positions the move needs: run-up start and run-out end (equal to the first/last frame
   // positions without an envelope).
   double actuator_run_up_start_mm = 0, actuator_run_out_end_mm = 0;
@@ -89,7 +91,8 @@ struct SweepPlan {
 // Physical limits that the request exceeds are reported in SweepPlan::violations, never thrown.
 // Throws std::length_error when the sweep needs more than request.max_frames frames (see
 // sweep_frame_count), before any frame is built.
-SweepPlan plan_sweep(const SweepRequest& request, const std::optional<ActuatorEnvelope>& actuator = std::nullopt);
+SweepPlan plan_sweep(const SweepRequest& request,
+                     const std::optional<ActuatorEnvelope>& actuator = std::nullopt);
 
 // The number of frames plan_sweep would lay out, in closed form (eq 6.11 steps between the two
 // DOF anchors) and as a double, so a request of astronomically many frames (a tiny coc_px) is

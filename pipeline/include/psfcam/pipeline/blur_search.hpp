@@ -9,7 +9,6 @@
 // Numerical kernels only: no I/O, no threads of its own.
 
 #include <opencv2/core.hpp>
-
 #include <vector>
 
 namespace psfcam::pipeline {

@@ -28,7 +28,7 @@ struct ConfidenceCalibration {
   double ece_raw = 0.0;  // expected calibration error of the raw score on the fit's pixels
   double ece = 0.0;      // … and of the calibrated one
   // Checked on the independent suite (`make eval`, every scene's pixels pooled; −1 = not checked):
-  double suite_ece = -1.0;                // expected calibration error
+  double suite_ece = -1.0;                  // expected calibration error
   double suite_share_at_least_half = -1.0;  // share of pixels at or above 0.5
   double suite_right_at_least_half = -1.0;  // share of those that are right
 };

@@ -7,15 +7,14 @@
 // or "true"/"false" (from a shell's `--set k=v`); anything else is a PipelineError naming
 // `params.<key>`.
 
-#include "psfcam/pipeline/report.hpp"
-
-#include <nlohmann/json.hpp>
-
 #include <functional>
 #include <limits>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <variant>
 #include <vector>
+
+#include "psfcam/pipeline/report.hpp"
 
 namespace psfcam::pipeline {
 
@@ -27,7 +26,8 @@ std::string read_string(const std::string& field, const nlohmann::json& v);
 // For a mode whose parameters are read key by key rather than through a ParamTable: every key of
 // `params` must be one of `known`, else a PipelineError("params.<key>") lists the known ones (a
 // misspelt key is an error, never silently ignored).
-void check_known_keys(const nlohmann::json& params, const std::string& mode, const std::vector<std::string>& known);
+void check_known_keys(const nlohmann::json& params, const std::string& mode,
+                      const std::vector<std::string>& known);
 
 // The values a numeric parameter may take: [min, max] (either end open or absent), optionally
 // odd only, optionally with 0 also allowed as "off".
@@ -58,10 +58,15 @@ using ParamRef = std::variant<int& (*)(P&), double& (*)(P&), bool& (*)(P&), std:
 
 template <class P>
 struct Param {
-  Param(std::string key_, ParamRef<P> ref_, Range range_, std::vector<std::string> choices_, std::string unit_,
-        std::string doc_, std::vector<std::string> bool_as_ = std::vector<std::string>())
-      : key(std::move(key_)), ref(ref_), range(range_), choices(std::move(choices_)), unit(std::move(unit_)),
-        doc(std::move(doc_)), bool_as(std::move(bool_as_)) {}
+  Param(std::string key_, ParamRef<P> ref_, Range range_, std::vector<std::string> choices_,
+        std::string unit_, std::string doc_, std::vector<std::string> bool_as_ = std::vector<std::string>())
+      : key(std::move(key_)),
+        ref(ref_),
+        range(range_),
+        choices(std::move(choices_)),
+        unit(std::move(unit_)),
+        doc(std::move(doc_)),
+        bool_as(std::move(bool_as_)) {}
 
   std::string key;
   ParamRef<P> ref;
@@ -104,7 +109,8 @@ class ParamTable {
   nlohmann::json to_json(const P& p) const {
     nlohmann::json out = nlohmann::json::object();
     P copy = p;
-    for (const auto& e : params_) out[e.key] = std::visit([&](auto ref) { return nlohmann::json(ref(copy)); }, e.ref);
+    for (const auto& e : params_)
+      out[e.key] = std::visit([&](auto ref) { return nlohmann::json(ref(copy)); }, e.ref);
     return out;
   }
 
@@ -118,7 +124,8 @@ class ParamTable {
   const Param<P>& find(const std::string& key) const {
     for (const auto& e : params_)
       if (e.key == key) return e;
-    throw PipelineError("params." + key, "unknown " + mode_ + " parameter '" + key + "' (known: " + keys() + ")");
+    throw PipelineError("params." + key,
+                        "unknown " + mode_ + " parameter '" + key + "' (known: " + keys() + ")");
   }
   void set(P& p, const Param<P>& e, const nlohmann::json& v) const;
   // The defaults as JSON. GCC 12 at -O3 reports the default object's strings as maybe used
@@ -166,7 +173,8 @@ void ParamTable<P>::set(P& p, const Param<P>& e, const nlohmann::json& v) const 
         } else if constexpr (std::is_same_v<T, bool>) {
           ref(p) = read_bool(field, v);
         } else {
-          const T x = std::is_same_v<T, int> ? static_cast<T>(read_int(field, v)) : static_cast<T>(read_number(field, v));
+          const T x = std::is_same_v<T, int> ? static_cast<T>(read_int(field, v))
+                                             : static_cast<T>(read_number(field, v));
           if (!e.range.contains(static_cast<double>(x))) detail::out_of_range(e.key, e.range.text(), v);
           ref(p) = x;
         }
@@ -207,9 +215,11 @@ std::string ParamTable<P>::markdown() const {
   for (const auto& e : params_) {
     const bool text = std::holds_alternative<std::string& (*)(P&)>(e.ref);
     const bool flag = std::holds_alternative<bool& (*)(P&)>(e.ref);
-    const std::string allowed = text ? detail::choices_text(e.choices) : flag ? "true, false" : e.range.text();
-    out += "| `" + e.key + "` | " + detail::json_cell(defaults[e.key]) + " | " + e.unit + " | " + allowed + " | " +
-           e.doc + " |\n";
+    const std::string allowed = text   ? detail::choices_text(e.choices)
+                                : flag ? "true, false"
+                                       : e.range.text();
+    out += "| `" + e.key + "` | " + detail::json_cell(defaults[e.key]) + " | " + e.unit + " | " + allowed +
+           " | " + e.doc + " |\n";
   }
   return out;
 }

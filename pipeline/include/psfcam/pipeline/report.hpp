@@ -11,10 +11,9 @@
 // "frames.tif"). Cancel: a run whose cancel flag is set throws Cancelled (field "cancel") from its
 // next check and writes nothing: no partial result files, no report.json.
 
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <chrono>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
 
@@ -51,7 +50,9 @@ struct StageReport {
   nlohmann::json metrics = nlohmann::json::object();
   nlohmann::json model = nlohmann::json::object();
 
-  nlohmann::json to_json() const { return {{"name", name}, {"ms", ms}, {"metrics", metrics}, {"model", model}}; }
+  nlohmann::json to_json() const {
+    return {{"name", name}, {"ms", ms}, {"metrics", metrics}, {"model", model}};
+  }
 };
 
 // Wall-clock time since construction (or the last restart), in milliseconds.
@@ -70,7 +71,8 @@ class StageTimer {
 // Sets the fields every report shares (schema, mode, status, stages, total_ms) on `report`, which
 // keeps its mode-specific fields.
 // `stages` is the array of StageReport::to_json() in run order.
-inline void finish_report(nlohmann::json& report, const std::string& mode, nlohmann::json stages, double total_ms) {
+inline void finish_report(nlohmann::json& report, const std::string& mode, nlohmann::json stages,
+                          double total_ms) {
   report["schema"] = kReportSchema;
   report["mode"] = mode;
   report["status"] = "complete";

@@ -4,16 +4,15 @@
 // (or into `out_dir` when set). Used by the daemon after a capture (`pipeline.run`) and by
 // `psfcam process`.
 
-#include "psfcam/pipeline/report.hpp"
-
-#include <nlohmann/json.hpp>
-
 #include <atomic>
 #include <filesystem>
 #include <functional>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
+
+#include "psfcam/pipeline/report.hpp"
 
 namespace psfcam::pipeline {
 namespace sweep {
@@ -22,7 +21,7 @@ class StreamingAllInFocus;
 
 struct RunContext {
   std::filesystem::path session_dir;
-  std::filesystem::path out_dir;  // empty = session_dir
+  std::filesystem::path out_dir;                     // empty = session_dir
   nlohmann::json params = nlohmann::json::object();  // mode parameters (`--set k=v`)
   // progress(fraction 0..1, stage name); may be empty.
   std::function<void(double, const std::string&)> progress;

@@ -3,10 +3,9 @@
 // TIFF, or a folder of single images (PNG, JPEG, TIFF) taken in name order. Frames keep the type
 // they had on disk; to_unit_grey() gives the CV_32F 0..1 grey image the stages work on.
 
+#include <filesystem>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
-
-#include <filesystem>
 #include <vector>
 
 namespace psfcam::pipeline {
@@ -19,8 +18,8 @@ struct FocalStack {
   // meta.json ("rig.sensor.bit_depth" or "bit_depth") when present, otherwise the smallest bit
   // count that holds the stack's largest value (at least 8).
   int bit_depth = 8;
-  std::filesystem::path source;              // what was loaded
-  std::filesystem::path meta_path;           // meta.json used, empty when none
+  std::filesystem::path source;     // what was loaded
+  std::filesystem::path meta_path;  // meta.json used, empty when none
   nlohmann::json meta = nlohmann::json::object();
   bool colour = false;  // the stored frames are colour (load_stack_unit_grey: converted to grey)
 

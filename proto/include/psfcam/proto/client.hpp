@@ -2,11 +2,10 @@
 // A blocking client for psfcamd (used by the psfcam CLI, tests and benchmarks).
 // Notifications that arrive while waiting for a reply are queued for next_notification().
 
-#include <nlohmann/json.hpp>
-
 #include <chrono>
 #include <deque>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <stdexcept>
 #include <string>

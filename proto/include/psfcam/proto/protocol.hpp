@@ -3,9 +3,8 @@
 // Framing, request parsing and validation against the method schema (proto/schema/methods.json),
 // stable error codes, and builders for responses and notifications.
 
-#include <nlohmann/json.hpp>
-
 #include <cstddef>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <stdexcept>
 #include <string>
@@ -19,19 +18,19 @@ inline constexpr std::size_t kDefaultMaxMessageBytes = 1 << 20;
 
 // Stable error codes. -327xx are JSON-RPC's own; -320xx are psfcamd's.
 enum class ErrorCode : int {
-  parse_error = -32700,       // not JSON
-  invalid_request = -32600,   // JSON but not a JSON-RPC 2.0 request (or too large)
+  parse_error = -32700,      // not JSON
+  invalid_request = -32600,  // JSON but not a JSON-RPC 2.0 request (or too large)
   method_not_found = -32601,
-  invalid_params = -32602,    // data.field names the parameter
+  invalid_params = -32602,  // data.field names the parameter
   internal_error = -32603,
-  busy = -32000,              // a capture is already running or queued
-  limit_exceeded = -32001,    // data.limit names the limit (max_message_bytes, max_clients, ...)
-  not_found = -32002,         // session, job, device or file; data.field says which
-  device_error = -32003,      // data.device, data.kind (lost, timeout, ...)
-  invalid_state = -32004,     // not allowed in the current state; data.state
-  unauthorized = -32005,      // TCP without a valid token
-  io_error = -32006,          // disk full, unreadable file; data.path
-  pipeline_error = -32007,    // a pipeline stage rejected its input; data.field
+  busy = -32000,            // a capture is already running or queued
+  limit_exceeded = -32001,  // data.limit names the limit (max_message_bytes, max_clients, ...)
+  not_found = -32002,       // session, job, device or file; data.field says which
+  device_error = -32003,    // data.device, data.kind (lost, timeout, ...)
+  invalid_state = -32004,   // not allowed in the current state; data.state
+  unauthorized = -32005,    // TCP without a valid token
+  io_error = -32006,        // disk full, unreadable file; data.path
+  pipeline_error = -32007,  // a pipeline stage rejected its input; data.field
   cancelled = -32008,
 };
 

@@ -6,7 +6,6 @@
 // maxLength, default (read by apply_defaults), description (ignored).
 
 #include <nlohmann/json.hpp>
-
 #include <optional>
 #include <stdexcept>
 #include <string>

@@ -10,11 +10,10 @@
 //    change during the exposure; with the diffuser in, it is convolved with the diffusion kernel
 //    of eq 5.3 at each pixel's own depth and field angle (PSF = L ⊗ D, prop. 5.2.2).
 
-#include <opencv2/core.hpp>
-
 #include <map>
 #include <memory>
 #include <mutex>
+#include <opencv2/core.hpp>
 #include <tuple>
 #include <vector>
 
@@ -28,8 +27,8 @@ struct RenderSettings {
   double level_step_px = 1.0;            // max blur change between lens depth levels
   double diffusion_level_step_px = 0.2;  // max diffusion-size change between diffuser depth levels
   int max_levels = 128;
-  double diffuser_transmittance = 0.9;   // F' = a·F + b with the diffuser in (thesis ch. 5)
-  double diffuser_veil = 0.0;            // b: light the diffuser reflects back into the lens
+  double diffuser_transmittance = 0.9;  // F' = a·F + b with the diffuser in (thesis ch. 5)
+  double diffuser_veil = 0.0;           // b: light the diffuser reflects back into the lens
 };
 
 // Settings from scene/simulation parameters (keys level_step_px, diffusion_level_step_px,
@@ -38,10 +37,11 @@ RenderSettings render_settings_from_json(const nlohmann::json& params);
 
 // Ground truth for one frame, in frame coordinates (after shake / breathing).
 struct FrameTruth {
-  cv::Mat sharp;         // CV_32F radiance of the visible surfaces, no blur, no noise
-  cv::Mat depth_mm;      // CV_32F depth of the visible surface, mm from the lens
-  cv::Mat blur_px;       // CV_32F signed blur diameter at mid-exposure (px)
-  cv::Mat diffusion_px;  // CV_32F diffusion size r (eq 5.3) of the visible surface; empty if the diffuser is out
+  cv::Mat sharp;     // CV_32F radiance of the visible surfaces, no blur, no noise
+  cv::Mat depth_mm;  // CV_32F depth of the visible surface, mm from the lens
+  cv::Mat blur_px;   // CV_32F signed blur diameter at mid-exposure (px)
+  cv::Mat
+      diffusion_px;  // CV_32F diffusion size r (eq 5.3) of the visible surface; empty if the diffuser is out
 };
 
 class SceneRenderer {

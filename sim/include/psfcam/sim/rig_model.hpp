@@ -3,9 +3,8 @@
 // Units: millimetres for lengths on the optical axis, micrometres for the pixel pitch, degrees for
 // diffuser angles. Every reader throws SimError naming the offending field.
 
-#include <nlohmann/json.hpp>
-
 #include <limits>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -48,7 +47,7 @@ struct RigOptics {
   // Diffuser ("diffuser" section); has_diffuser false when the rig has none.
   bool has_diffuser = false;
   DiffuserProfile diffuser_profile = DiffuserProfile::gaussian;
-  double diffuser_angle_deg = 0.0;  // θ: std of the scatter angle (gaussian) or half-angle (pillbox)
+  double diffuser_angle_deg = 0.0;    // θ: std of the scatter angle (gaussian) or half-angle (pillbox)
   double diffuser_distance_mm = 0.0;  // U: lens to diffuser
   // Lens aberration ("optics.aberration"): a depth-independent PSF L convolved with every frame
   // (PSF = L ⊗ defocus ⊗ diffusion, prop. 5.2.2). A coma-like flare of coma_px pixels in the
@@ -62,9 +61,13 @@ struct RigOptics {
   double aperture_mm() const { return focal_length_mm / f_number; }
   double pixel_pitch_mm() const { return pixel_pitch_um * 1e-3; }
   // Lens–sensor distance u for an actuator position (rig "focus" section).
-  double lens_sensor_mm(double position_mm) const { return lens_sensor_mm_at_zero + mm_per_unit * position_mm; }
+  double lens_sensor_mm(double position_mm) const {
+    return lens_sensor_mm_at_zero + mm_per_unit * position_mm;
+  }
   // Actuator position that puts the lens–sensor distance at u.
-  double position_for_lens_sensor_mm(double u_mm) const { return (u_mm - lens_sensor_mm_at_zero) / mm_per_unit; }
+  double position_for_lens_sensor_mm(double u_mm) const {
+    return (u_mm - lens_sensor_mm_at_zero) / mm_per_unit;
+  }
 };
 
 struct NoiseCalibrationPoint {

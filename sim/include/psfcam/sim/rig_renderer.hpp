@@ -2,11 +2,10 @@
 // The seam between the simulator and the mock drivers: the mock camera asks a RigRenderer for each
 // frame, given the optical state the mock focus actuator, LCoS and diffuser were in during exposure.
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <cstdint>
 #include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 
 namespace psfcam::sim {
 
@@ -21,8 +20,8 @@ struct OpticalState {
   bool diffuser_in = false;
   double exposure_us = 5000.0;
   double gain_db = 0.0;
-  std::uint64_t frame_index = 0;        // frames since acquisition start (drives motion / shake)
-  std::int64_t exposure_start_ns = 0;   // CLOCK_MONOTONIC
+  std::uint64_t frame_index = 0;       // frames since acquisition start (drives motion / shake)
+  std::int64_t exposure_start_ns = 0;  // CLOCK_MONOTONIC
   int width = 1280;
   int height = 1024;
   int bit_depth = 12;

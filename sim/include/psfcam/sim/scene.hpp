@@ -5,10 +5,9 @@
 // image and in depth) from frame to frame, and the camera may shake (a global per-frame transform).
 // A layer that is partly hidden by nearer ones extends behind them (no seams when blurred).
 
+#include <cstdint>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
-
-#include <cstdint>
 #include <string>
 #include <vector>
 
@@ -26,7 +25,8 @@ struct Layer {
   double depth_velocity_mm_per_frame = 0.0;
 
   bool moves() const {
-    return velocity_px_per_frame.x != 0.0 || velocity_px_per_frame.y != 0.0 || depth_velocity_mm_per_frame != 0.0;
+    return velocity_px_per_frame.x != 0.0 || velocity_px_per_frame.y != 0.0 ||
+           depth_velocity_mm_per_frame != 0.0;
   }
 };
 
@@ -51,7 +51,9 @@ struct Scene {
   double diffuser_distance_mm = 0.0;
   nlohmann::json params;  // the scene parameters in force (defaults filled in)
 
-  cv::Size canvas_size() const { return {frame_size.width + 2 * margin_px, frame_size.height + 2 * margin_px}; }
+  cv::Size canvas_size() const {
+    return {frame_size.width + 2 * margin_px, frame_size.height + 2 * margin_px};
+  }
   bool dynamic() const;
   // 2×3 affine map from canvas-rendered frame coordinates to the shaken frame (identity for frame 0).
   cv::Matx23d shake_transform(std::uint64_t frame_index) const;
@@ -62,7 +64,8 @@ struct Scene {
 //   shake_px, shake_deg, margin_px, plus per-scene keys documented in sim/README.md.
 // Depth ranges default to the thesis's settings scaled by focal_length/50 mm (staircase 0.8–1.8 m
 // for the 50 mm rig).
-Scene make_scene(const std::string& name, const nlohmann::json& params, const RigOptics& optics, cv::Size frame_size);
+Scene make_scene(const std::string& name, const nlohmann::json& params, const RigOptics& optics,
+                 cv::Size frame_size);
 std::vector<std::string> scene_names();
 
 // Default depth range (mm) of a scene for a rig, before near_m/far_m overrides.

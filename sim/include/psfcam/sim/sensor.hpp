@@ -3,9 +3,8 @@
 // full-well and ADC saturation. Deterministic for a (seed, frame_index) pair and independent of the
 // number of threads (noise is drawn per block of rows from its own stream).
 
-#include <opencv2/core.hpp>
-
 #include <cstdint>
+#include <opencv2/core.hpp>
 #include <string>
 #include <vector>
 
@@ -45,6 +44,7 @@ std::vector<float> normal_deviates(std::uint64_t stream, int count);
 
 // The noise std (fraction of full scale) expected for a mean signal level (fraction of full scale)
 // under `settings` — what a pipeline should assume as σ.
-double expected_noise_sigma(const SensorModel& sensor, const ExposureSettings& settings, double level_fraction);
+double expected_noise_sigma(const SensorModel& sensor, const ExposureSettings& settings,
+                            double level_fraction);
 
 }  // namespace psfcam::sim

@@ -11,11 +11,10 @@
 // Parameters (all optional) are listed in sim/README.md; scene parameters (seed, texture, near_m,
 // far_m, shake_px ...) go in the same object.
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <filesystem>
 #include <functional>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <string>
 #include <vector>
 
@@ -23,13 +22,13 @@ namespace psfcam::sim {
 
 struct SimulatedSession {
   std::string scene, mode;
-  nlohmann::json meta;   // meta.json
-  nlohmann::json truth;  // truth/truth.json
-  std::vector<cv::Mat> frames;        // CV_16UC1, one per frame
-  std::vector<cv::Mat> signal;        // CV_32F noise-free expected frames (1 = white, open lens)
-  std::vector<cv::Mat> sharp;         // CV_32F 0..1+; one page, or one per frame if the scene moves
-  std::vector<cv::Mat> depth;         // CV_32F metres (mm from the diffuser for diffusion scenes); pages as sharp
-  std::vector<cv::Mat> blur_px;       // CV_32F signed blur at mid-exposure, one per frame
+  nlohmann::json meta;           // meta.json
+  nlohmann::json truth;          // truth/truth.json
+  std::vector<cv::Mat> frames;   // CV_16UC1, one per frame
+  std::vector<cv::Mat> signal;   // CV_32F noise-free expected frames (1 = white, open lens)
+  std::vector<cv::Mat> sharp;    // CV_32F 0..1+; one page, or one per frame if the scene moves
+  std::vector<cv::Mat> depth;    // CV_32F metres (mm from the diffuser for diffusion scenes); pages as sharp
+  std::vector<cv::Mat> blur_px;  // CV_32F signed blur at mid-exposure, one per frame
   std::vector<cv::Mat> diffusion_px;  // CV_32F diffusion size r (eq 5.3) for each diffuser-in frame
   cv::Mat index;                      // sweeps: CV_32F in-focus frame index (fractional), NaN outside
 };
@@ -38,7 +37,8 @@ using ProgressFn = std::function<void(int frames_done, int frames_total)>;
 
 // modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Throws SimError naming the field.
 SimulatedSession simulate(const std::string& scene, const std::string& mode, const nlohmann::json& rig,
-                          const nlohmann::json& params = nlohmann::json::object(), const ProgressFn& progress = {});
+                          const nlohmann::json& params = nlohmann::json::object(),
+                          const ProgressFn& progress = {});
 
 // A sweep's in-focus frame index on the pixel grid of frame `reference`: every frame's blur map is
 // carried onto that frame's pixels through the camera-shake transforms before the zero crossing

@@ -2,18 +2,17 @@
 // Scene textures: procedural ones with natural-image (1/f) statistics, and image files.
 // Radiance is relative: 1 = a white surface; values above 1 are allowed (highlights).
 
-#include <opencv2/core.hpp>
-
 #include <cstdint>
 #include <filesystem>
+#include <opencv2/core.hpp>
 
 namespace psfcam::sim {
 
 struct PinkTextureParams {
   double spectrum_exponent = 2.0;  // power spectrum ∝ |ξ|^-exponent (natural images: ≈ 2)
   double mean = 0.5;
-  double contrast_std = 0.15;      // std of the radiance
-  double anisotropy = 1.0;         // > 1 stretches the grain along x (wood)
+  double contrast_std = 0.15;  // std of the radiance
+  double anisotropy = 1.0;     // > 1 stretches the grain along x (wood)
   double min_value = 0.02, max_value = 0.98;
 };
 

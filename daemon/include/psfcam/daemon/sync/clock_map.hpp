@@ -11,9 +11,8 @@
 //   the earliest arrival (the lower envelope), so the mapped instant errs late by at most the
 //   smallest transfer time seen.
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 

@@ -5,9 +5,8 @@
 // complete only when every slot holds one frame within the rig's tolerance; otherwise each failed
 // slot says why (missing, off plan, wrong pattern, late, duplicate).
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 

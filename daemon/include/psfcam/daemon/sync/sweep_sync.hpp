@@ -11,11 +11,10 @@
 //   camera_master      camera free-runs; its strobe is timestamped on a GPIO input, the ramp starts
 //                      on that clock and frames are matched to strobe edges by sequence
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 
@@ -51,7 +50,7 @@ struct SweepArm {
 };
 
 struct Placement {
-  int slot = -1;  // < 0: before the sweep; >= slots: after it; -1 also when the frame matches nothing
+  int slot = -1;        // < 0: before the sweep; >= slots: after it; -1 also when the frame matches nothing
   bool matched = true;  // false: the frame matches no trigger, pulse or strobe edge
   std::int64_t exposure_start_ns = 0;
 };

@@ -3,7 +3,6 @@
 // are wired (docs/hardware.md, "Synchronisation").
 
 #include <nlohmann/json.hpp>
-
 #include <optional>
 #include <string>
 
@@ -17,10 +16,11 @@ std::optional<Strategy> strategy_from_string(const std::string& s);
 
 struct SyncConfig {
   Strategy strategy = Strategy::free_run;
-  std::string trigger_line = "exposure";       // trigger io output wired to the camera's trigger input
-  std::string strobe_line = "strobe";          // trigger io input wired to the camera's exposure-active output
-  std::string camera_trigger_source = "Line0"; // the camera's trigger input (external trigger)
-  std::string host_trigger_via = "software";   // host_trigger: "software" (camera command) or "line" (GPIO pulse)
+  std::string trigger_line = "exposure";  // trigger io output wired to the camera's trigger input
+  std::string strobe_line = "strobe";     // trigger io input wired to the camera's exposure-active output
+  std::string camera_trigger_source = "Line0";  // the camera's trigger input (external trigger)
+  std::string host_trigger_via =
+      "software";                 // host_trigger: "software" (camera command) or "line" (GPIO pulse)
   double trigger_latency_us = 0;  // trigger edge (or software command) to exposure start
   double strobe_latency_us = 0;   // exposure start to the strobe edge's timestamp
   double pulse_width_us = 100;

@@ -3,28 +3,27 @@
 // for an aperture pair (eq 4.9) followed by continuous refinement by gradient ascent, plus the
 // randomised linear search the thesis compares against (fig 3.2).
 
-#include "psfcam/pipeline/coded/criterion.hpp"
-
-#include <opencv2/core.hpp>
-
 #include <atomic>
 #include <cstdint>
 #include <functional>
+#include <opencv2/core.hpp>
 #include <vector>
+
+#include "psfcam/pipeline/coded/criterion.hpp"
 
 namespace psfcam::pipeline::coded {
 
 // Table 3.1 defaults.
 struct GeneticSettings {
-  int grid_n = 13;          // N×N binary cells (L = N² bits)
-  int population = 4000;    // S
-  int keep = 400;           // M, the best kept each generation
-  double crossover = 0.2;   // c1: swap each corresponding bit with this probability
-  double mutation = 0.05;   // c2: flip each bit with this probability
-  int generations = 80;     // G
+  int grid_n = 13;         // N×N binary cells (L = N² bits)
+  int population = 4000;   // S
+  int keep = 400;          // M, the best kept each generation
+  double crossover = 0.2;  // c1: swap each corresponding bit with this probability
+  double mutation = 0.05;  // c2: flip each bit with this probability
+  int generations = 80;    // G
   int threads = 2;
   std::uint64_t seed = 1;
-  int min_open_cells = 1;   // a pattern must pass some light
+  int min_open_cells = 1;  // a pattern must pass some light
 };
 
 struct SearchProgress {
@@ -35,8 +34,8 @@ struct SearchProgress {
 using SearchCallback = std::function<void(double fraction, const SearchProgress&)>;
 
 struct SingleSearchResult {
-  cv::Mat best;                         // CV_32FC1 binary pattern
-  double best_score = 0.0;              // R (lower is better)
+  cv::Mat best;             // CV_32FC1 binary pattern
+  double best_score = 0.0;  // R (lower is better)
   std::vector<double> best_per_generation;
   std::vector<long> evaluations_per_generation;  // cumulative
   long evaluations = 0;
@@ -72,9 +71,9 @@ SingleSearchResult random_sampling_search_single(const CriterionSettings& criter
 
 struct PairSearchSettings {
   GeneticSettings ga{11, 1000, 100, 0.2, 0.05, 30, 2, 1, 4};  // 11×11 binary pairs
-  std::vector<int> refine_grids{22, 33};  // upsample and refine up to 33×33
-  int refine_iterations = 40;             // gradient steps per grid
-  double refine_step = 0.05;              // initial step on the transmittance
+  std::vector<int> refine_grids{22, 33};                      // upsample and refine up to 33×33
+  int refine_iterations = 40;                                 // gradient steps per grid
+  double refine_step = 0.05;                                  // initial step on the transmittance
 };
 
 struct PairSearchResult {

@@ -11,12 +11,11 @@
 // coded_single params: blur_px (known blur) or blur_range + hypotheses (20) for a search,
 //   method (wiener|wiener_scalar|rl), lambda (scalar Wiener), rl_iterations (30).
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <atomic>
 #include <filesystem>
 #include <functional>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 
@@ -30,10 +29,10 @@ struct CodedInput {
 
 struct CodedRunContext {
   nlohmann::json params = nlohmann::json::object();
-  nlohmann::json rig;                       // may be null: then no depth.tif
-  std::optional<double> focus_distance_m;   // image A's; needed with the rig for depth.tif
-  std::optional<double> focus_distance_b_m; // image B's (coded_pair); unset = A's
-  double sigma = 0.005;                     // image A's noise
+  nlohmann::json rig;                        // may be null: then no depth.tif
+  std::optional<double> focus_distance_m;    // image A's; needed with the rig for depth.tif
+  std::optional<double> focus_distance_b_m;  // image B's (coded_pair); unset = A's
+  double sigma = 0.005;                      // image A's noise
   std::string sigma_source = "default";
   nlohmann::json light_model;
   std::function<void(double, const std::string&)> progress;

@@ -8,14 +8,13 @@
 // Both model the light an aperture passes (its open area, optional LCoS fill factor and contrast)
 // through the noise model, and say which one they used.
 
-#include "psfcam/pipeline/coded/spectral.hpp"
-
+#include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
-
-#include <memory>
 #include <string>
 #include <vector>
+
+#include "psfcam/pipeline/coded/spectral.hpp"
 
 namespace psfcam::pipeline::coded {
 
@@ -40,9 +39,9 @@ cv::Mat effective_transmittance(const cv::Mat& transmittance, const LightModel& 
 double effective_sigma(double sigma, double light_fraction, NoiseModel model);
 
 struct CriterionSettings {
-  double sigma = 0.005;         // noise std of the fully open frame, image range 0..1
-  double blur_px = 26.0;        // evaluation blur size (pattern frame diameter on the sensor)
-  int grid = 64;                // frequency grid (grid × grid)
+  double sigma = 0.005;   // noise std of the fully open frame, image range 0..1
+  double blur_px = 26.0;  // evaluation blur size (pattern frame diameter on the sensor)
+  int grid = 64;          // frequency grid (grid × grid)
   NaturalImagePrior prior;
   NoiseModel noise = NoiseModel::kSameSigma;
   LightModel light;
@@ -67,8 +66,8 @@ class ApertureCriterion {
 };
 
 struct PairSettings {
-  double sigma = 0.005;       // the chapter's σ is lost in the text; 0.005 is our stated choice
-  double blur_px = 15.0;      // d*, the blur size the pair is judged at (staircase max blur)
+  double sigma = 0.005;   // the chapter's σ is lost in the text; 0.005 is our stated choice
+  double blur_px = 15.0;  // d*, the blur size the pair is judged at (staircase max blur)
   int grid = 64;
   NaturalImagePrior prior;
   NoiseModel noise = NoiseModel::kShot;
@@ -78,9 +77,9 @@ struct PairSettings {
 };
 
 struct PairCurve {
-  std::vector<double> c;   // hypothesis d = c·d* (c = 1 left out)
-  std::vector<double> m;   // M(K1, K2, c·d*, d*), eq 4.8
-  double score = 0.0;      // min over the curve, eq 4.9
+  std::vector<double> c;              // hypothesis d = c·d* (c = 1 left out)
+  std::vector<double> m;              // M(K1, K2, c·d*, d*), eq 4.8
+  double score = 0.0;                 // min over the curve, eq 4.9
   double sigma1 = 0.0, sigma2 = 0.0;  // the effective noise used for each image
 };
 

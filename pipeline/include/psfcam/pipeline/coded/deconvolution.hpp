@@ -5,15 +5,14 @@
 // sum 1 in convolution orientation (image = sharp ⊗ psf; an asymmetric PSF is NOT flipped by the
 // caller — the spectral conjugate K̄ does that).
 
-#include "psfcam/pipeline/coded/prior_fit.hpp"
-#include "psfcam/pipeline/coded/spectral.hpp"
-
-#include <opencv2/core.hpp>
-
 #include <memory>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <vector>
+
+#include "psfcam/pipeline/coded/prior_fit.hpp"
+#include "psfcam/pipeline/coded/spectral.hpp"
 
 namespace psfcam::pipeline::coded {
 
@@ -23,11 +22,11 @@ std::string to_string(DeblurMethod method);
 
 struct DeblurSettings {
   DeblurMethod method = DeblurMethod::kWienerPrior;
-  double sigma = 0.005;      // image noise std (0..1 range)
+  double sigma = 0.005;  // image noise std (0..1 range)
   NaturalImagePrior prior;
-  double lambda = 2e-3;      // scalar Wiener: |K|² + λ
+  double lambda = 2e-3;  // scalar Wiener: |K|² + λ
   int rl_iterations = 30;
-  int margin_px = -1;        // padding around the image; -1 = 2 × the largest kernel radius + 8
+  int margin_px = -1;  // padding around the image; -1 = 2 × the largest kernel radius + 8
   int threads = 2;
   // Fit the prior's scale to the image (prior_fit.hpp) instead of using prior.scale; the band
   // ends at prior_fit_band_hi (cycles/px: flat_otf_frequency of the largest blur's PSF).
@@ -69,11 +68,11 @@ cv::Mat deblur(const cv::Mat& image, const cv::Mat& psf, const DeblurSettings& s
 
 struct BlurSearch {
   std::vector<double> blur_px;
-  std::vector<double> energy;   // neg_log_evidence per hypothesis (lower = better)
+  std::vector<double> energy;  // neg_log_evidence per hypothesis (lower = better)
   int best = -1;
   double best_blur_px = 0.0;
-  cv::Mat deblurred;            // at the best hypothesis
-  NaturalImagePrior prior;      // the prior used
+  cv::Mat deblurred;                       // at the best hypothesis
+  NaturalImagePrior prior;                 // the prior used
   std::optional<ImagePriorFit> prior_fit;  // with DeblurSettings::fit_prior
 };
 

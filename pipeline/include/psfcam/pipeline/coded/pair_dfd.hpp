@@ -10,29 +10,28 @@
 // and two focal planes (same aperture, two focus settings) — a hypothesis is a scene value (blur
 // of image 1, or anything monotonic in depth) that maps to one blur size per image.
 
-#include "psfcam/pipeline/coded/prior_fit.hpp"
-#include "psfcam/pipeline/coded/spectral.hpp"
-
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <atomic>
 #include <functional>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <utility>
 #include <vector>
 
+#include "psfcam/pipeline/coded/prior_fit.hpp"
+#include "psfcam/pipeline/coded/spectral.hpp"
+
 namespace psfcam::pipeline::coded {
 
 struct PairDfdSettings {
-  double sigma1 = 0.005;          // noise std of each normalised image (after light scaling)
+  double sigma1 = 0.005;  // noise std of each normalised image (after light scaling)
   double sigma2 = 0.005;
   NaturalImagePrior prior;
-  double value_min = 1.0;         // scene range of the hypothesis value (e.g. blur of image 1, px)
+  double value_min = 1.0;  // scene range of the hypothesis value (e.g. blur of image 1, px)
   double value_max = 15.0;
-  double coarse_step = 1.0;       // first pass spacing
-  double fine_step = 0.5;         // added around the coarse minima that pixels actually chose
+  double coarse_step = 1.0;  // first pass spacing
+  double fine_step = 0.5;    // added around the coarse minima that pixels actually chose
   // The hypothesis budget and the aggregation window, chosen on the independent suite
   // (docs/results/frontier/pair.md): with a 30-value budget a wide blur range spends it all on the
   // coarse pass and no fine value is added; a 21 px window rather than the thesis's 11 holds the
@@ -40,12 +39,12 @@ struct PairDfdSettings {
   // 1.1–1.4× the time; the fine pass adds values only where pixels chose, so simple scenes pay
   // little for the larger budget.
   int max_hypotheses = 60;
-  int window_px = 21;             // local aggregation of the residual (box filter side)
+  int window_px = 21;  // local aggregation of the residual (box filter side)
   // Register image 2 onto image 1 by the translation estimated with depth (estimate_pair_shift),
   // searched within ±shift_range_px per axis.
   bool register_pair = true;
   double shift_range_px = 8.0;
-  bool match_brightness = true;   // scale image 2 to image 1's mean (apertures pass different light)
+  bool match_brightness = true;  // scale image 2 to image 1's mean (apertures pass different light)
   int threads = 2;
   // Fit the prior's scale to the pair (prior_fit.hpp) instead of using prior.scale: each image is
   // fitted below the flat band of its largest blur over the hypothesis range, and the image with
@@ -57,15 +56,15 @@ struct PairDfdSettings {
 using BlurMap = std::function<std::pair<double, double>(double value)>;
 
 struct PairDfdResult {
-  cv::Mat value;        // CV_32FC1: refined hypothesis value per pixel (NaN where undefined)
-  cv::Mat allfocus;     // CV_32FC1, in image 1's brightness
-  cv::Mat confidence;   // CV_32FC1 in [0,1]: 1 − W_min / W_runner-up
-  cv::Mat registered2;  // image 2 after registration and brightness matching
+  cv::Mat value;                   // CV_32FC1: refined hypothesis value per pixel (NaN where undefined)
+  cv::Mat allfocus;                // CV_32FC1, in image 1's brightness
+  cv::Mat confidence;              // CV_32FC1 in [0,1]: 1 − W_min / W_runner-up
+  cv::Mat registered2;             // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
-  cv::Mat affine;       // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)
-  NaturalImagePrior prior;  // the prior used (settings.prior, or the fitted one)
+  cv::Mat affine;  // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)
+  NaturalImagePrior prior;    // the prior used (settings.prior, or the fitted one)
   bool prior_fitted = false;  // settings.fit_prior and at least one image could be fitted
-  nlohmann::json report;    // with settings.fit_prior, "prior_fit": both images' fits and the one used
+  nlohmann::json report;      // with settings.fit_prior, "prior_fit": both images' fits and the one used
 };
 
 // Throws PipelineError naming the field for bad images or settings, and Cancelled when `cancel` is
@@ -115,7 +114,8 @@ struct PairShift {
 };
 
 PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
-                              const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& settings);
+                              const cv::Mat& pattern2, const BlurMap& blur_of,
+                              const PairDfdSettings& settings);
 
 // Least-squares cubic through (x_k, w_k), k = 0..n-1, minimised over [lo, hi].
 double cubic_minimum(const double* x, const double* w, int n, double lo, double hi);

@@ -8,12 +8,11 @@
 // sqrt(rows·cols), so white noise of std σ has E|ζ(ξ)|² = σ² in every bin and A(ξ) is in the same
 // units (see README_coded.md "Units").
 
-#include "psfcam/optics/prior.hpp"
-
-#include <opencv2/core.hpp>
-
 #include <memory>
+#include <opencv2/core.hpp>
 #include <vector>
+
+#include "psfcam/optics/prior.hpp"
 
 namespace psfcam::pipeline::coded {
 

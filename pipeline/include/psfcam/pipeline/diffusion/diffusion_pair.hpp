@@ -12,17 +12,16 @@
 //   3. optics::depth_map_from_diffusion_sizes — Z from S (eq 5.4).
 // run_diffusion_pair chains them for one pair and reports what it chose.
 
-#include "psfcam/optics/diffuser.hpp"
-
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <atomic>
 #include <filesystem>
 #include <functional>
 #include <limits>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <string>
 #include <vector>
+
+#include "psfcam/optics/diffuser.hpp"
 
 namespace psfcam::pipeline::diffusion {
 
@@ -52,18 +51,18 @@ cv::Mat remove_reflection(const cv::Mat& diffused, const ReflectionModel& model)
 
 struct DiffusionSearchParams {
   optics::DiffuserProfile profile = optics::DiffuserProfile::kGaussian;
-  std::vector<double> sizes_px;      // sampled sizes s (increasing), r of eq 5.3 (Gaussian: std)
-  double highpass_inner_px = 0.7;    // DoG inner σ: suppresses pixel noise
-  double highpass_outer_px = 0.0;    // DoG outer σ: removes illumination change; 0 = 8 px
-  int window_radius_px = 12;         // local aggregation box radius
-  double noise_sigma = -1.0;         // clear-image noise σ (0..1 units); < 0 = estimate it
-  int fft_threads = 2;               // at most; a transform under 1.2 MP gets one (coded::RealFft2)
+  std::vector<double> sizes_px;    // sampled sizes s (increasing), r of eq 5.3 (Gaussian: std)
+  double highpass_inner_px = 0.7;  // DoG inner σ: suppresses pixel noise
+  double highpass_outer_px = 0.0;  // DoG outer σ: removes illumination change; 0 = 8 px
+  int window_radius_px = 12;       // local aggregation box radius
+  double noise_sigma = -1.0;       // clear-image noise σ (0..1 units); < 0 = estimate it
+  int fft_threads = 2;             // at most; a transform under 1.2 MP gets one (coded::RealFft2)
 };
 
 struct DiffusionSearchResult {
-  cv::Mat size_px;        // CV_32FC1 sub-sample diffusion size
-  cv::Mat confidence;     // CV_32FC1 0..1
-  cv::Mat at_range_end;   // CV_8UC1 255 where the arg-min is the first / last sampled size
+  cv::Mat size_px;                 // CV_32FC1 sub-sample diffusion size
+  cv::Mat confidence;              // CV_32FC1 0..1
+  cv::Mat at_range_end;            // CV_8UC1 255 where the arg-min is the first / last sampled size
   double noise_sigma = 0.0;        // used for the noise bias correction
   double highpass_outer_px = 0.0;  // the DoG outer σ used
   cv::Size fft_size;               // padded transform size
@@ -103,8 +102,9 @@ struct DiffusionPairConfig {
   double noise_sigma = -1.0;
   bool correct_reflection = true;
   double reflection_b = std::numeric_limits<double>::quiet_NaN();  // known veil, NaN = estimate
-  double min_confidence = 0.05; // depth is NaN below this (on the raw score)
-  bool calibrate_confidence = true; // the returned confidence is P(depth within ±0.05 mm) (confidence_calibration.hpp)
+  double min_confidence = 0.05;  // depth is NaN below this (on the raw score)
+  bool calibrate_confidence =
+      true;  // the returned confidence is P(depth within ±0.05 mm) (confidence_calibration.hpp)
   int fft_threads = 2;
 };
 

@@ -3,11 +3,10 @@
 // needs no index map: I(x) = Σ_i W_i(x)·F_i(x) / (Σ_i W_i(x) + ε)  (eq 6.13), with W_i(x) the
 // variance of the Laplacian over the d×d patch around x in frame i (eq 6.14).
 
-#include "psfcam/pipeline/sweep/stage_report.hpp"
-
 #include <opencv2/core.hpp>
-
 #include <vector>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -89,12 +88,14 @@ class AllInFocusAccumulator {
   // `tiers`: also keep each pixel's largest fine weight, for the scale selection and the evidence.
   // `coarse_now`: allocate the coarse tier's sums at once (a live capture's memory is fixed at
   // its start); otherwise add_coarse allocates them when first called.
-  AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false, bool coarse_now = false);
+  AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false,
+                        bool coarse_now = false);
   void add(const cv::Mat& frame, const cv::Mat& weight);
   // The coarse tier's sums over all the frames added (the same frames, in any order). Needs
   // `tiers`. Rows where every pixel's fine weight reaches `fine_threshold` are skipped (result()
   // with the same threshold never reads them).
-  void add_coarse_tier(const std::vector<cv::Mat>& frames, int coarse_d, double fine_threshold, CoarseWeight& work);
+  void add_coarse_tier(const std::vector<cv::Mat>& frames, int coarse_d, double fine_threshold,
+                       CoarseWeight& work);
   // Whether any pixel's largest fine weight is below `fine_threshold` (TierFloors).
   bool needs_coarse(double fine_threshold) const;
   void merge(const AllInFocusAccumulator& other);  // fine sums of another accumulator (same size)
@@ -103,7 +104,8 @@ class AllInFocusAccumulator {
   // `coarse_fraction` receives the share of pixels on the coarse tier. `evidence` (with `tiers`)
   // receives, per pixel, the share of the chosen tier's largest weight that the sensor noise does
   // not explain, 1 − σ²g/max_i W_i, clamped to [0, 1].
-  cv::Mat result(const TierFloors& floors = {}, double* coarse_fraction = nullptr, cv::Mat* evidence = nullptr) const;
+  cv::Mat result(const TierFloors& floors = {}, double* coarse_fraction = nullptr,
+                 cv::Mat* evidence = nullptr) const;
   int frames() const { return frames_; }
   // The coarse sums hold every frame the fine ones do.
   bool coarse_ready() const { return coarse_frames_ > 0 && coarse_frames_ == frames_; }
@@ -139,11 +141,11 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
 cv::Mat compose_at_index(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& fallback);
 
 struct ComposeParams {
-  double reach = 1.0;       // frames around the index whose weights count as the index's
-  int d = 7;                // eq 6.14's patch
-  int power = 2;            // weights W^power
-  bool prefilter = false;   // as the in-focus stage chose (noise_to_texture)
-  double min_share = 0.5;   // of Σ W^power held by the frames within reach
+  double reach = 1.0;      // frames around the index whose weights count as the index's
+  int d = 7;               // eq 6.14's patch
+  int power = 2;           // weights W^power
+  bool prefilter = false;  // as the in-focus stage chose (noise_to_texture)
+  double min_share = 0.5;  // of Σ W^power held by the frames within reach
   double min_evidence = 0.5;
 };
 

@@ -4,11 +4,10 @@
 // focus measure is aggregated by a Gaussian window and the index map median-filtered (stated in
 // docs/methods.md §5), which is the cheap spatial prior such baselines are usually run with.
 
-#include "psfcam/pipeline/sweep/stage_report.hpp"
-
 #include <opencv2/core.hpp>
-
 #include <vector>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -20,9 +19,9 @@ struct DogParams {
 };
 
 struct DogResult {
-  cv::Mat index;        // CV_32F, sub-frame (parabola around the maximum), then median-filtered
-  cv::Mat all_in_focus; // each pixel from its argmax frame (photomontage)
-  cv::Mat confidence;   // (best − mean)/best of the focus measure, 0..1
+  cv::Mat index;         // CV_32F, sub-frame (parabola around the maximum), then median-filtered
+  cv::Mat all_in_focus;  // each pixel from its argmax frame (photomontage)
+  cv::Mat confidence;    // (best − mean)/best of the focus measure, 0..1
   StageReport report;
 };
 

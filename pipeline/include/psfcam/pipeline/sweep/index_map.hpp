@@ -8,11 +8,10 @@
 // too flat around its minimum to place it within ±τ frames. Such a level abstains at that pixel
 // instead of vetoing (resolves_index); level 0 must always resolve.
 
-#include "psfcam/pipeline/sweep/stage_report.hpp"
-
 #include <opencv2/core.hpp>
-
 #include <vector>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -20,11 +19,11 @@ namespace psfcam::pipeline::sweep {
 // costs of it and its two neighbours (for sub-frame refinement) and the mean over frames (for
 // confidence). Costs of neighbours outside the stack are +inf.
 struct ScaleIndexMap {
-  cv::Mat best_frame;  // CV_32S, argmin_i S_i
-  cv::Mat cost_best;   // CV_32F, S at the best frame
-  cv::Mat cost_before; // CV_32F, S at best − 1
-  cv::Mat cost_after;  // CV_32F, S at best + 1
-  cv::Mat cost_mean;   // CV_32F, mean_i S_i
+  cv::Mat best_frame;   // CV_32S, argmin_i S_i
+  cv::Mat cost_best;    // CV_32F, S at the best frame
+  cv::Mat cost_before;  // CV_32F, S at best − 1
+  cv::Mat cost_after;   // CV_32F, S at best + 1
+  cv::Mat cost_mean;    // CV_32F, mean_i S_i
   // CV_32F, the least S_i more than 2 frames from the best (+inf if none): where a window holds
   // two depths, or noise, a second minimum as deep as the first (index_map_at_scale only).
   cv::Mat cost_far;
@@ -93,8 +92,8 @@ struct IndexMapParams {
   double tau = 1.0;
   // An index is reliable only where the level-0 cost minimum is also distinct:
   // (far − best)/far ≥ min_contrast, far the least cost more than 2 frames away (ScaleIndexMap::
-  // cost_far; the mean cost in stacks of 5 frames or fewer). Where the stack has no texture every frame matches the
-  // in-focus image equally and the minimum is noise (contrast ≈ 0.1–0.2 for 20 frames); with few
+  // cost_far; the mean cost in stacks of 5 frames or fewer). Where the stack has no texture every frame
+  // matches the in-focus image equally and the minimum is noise (contrast ≈ 0.1–0.2 for 20 frames); with few
   // pyramid levels (small images) such noise indices can agree across levels by chance.
   double min_contrast = 0.3;
   // resolves_index threshold: a level takes part in the eq 6.17 check at a pixel only where its
@@ -123,12 +122,12 @@ struct IndexMapParams {
 };
 
 struct MultiScaleIndex {
-  ScaleIndexMap full;              // level 0 costs
-  cv::Mat full_index;              // CV_32F sub-frame index at level 0
-  std::vector<cv::Mat> level_maps; // CV_32F sub-frame index per level used, upsampled to full
-                                   // size; NaN where the level abstains (level 0: where it does
-                                   // not resolve τ frames or its contrast is below min_contrast)
-  cv::Mat reliable;                // D0, CV_32F, NaN = not consistent
+  ScaleIndexMap full;               // level 0 costs
+  cv::Mat full_index;               // CV_32F sub-frame index at level 0
+  std::vector<cv::Mat> level_maps;  // CV_32F sub-frame index per level used, upsampled to full
+                                    // size; NaN where the level abstains (level 0: where it does
+                                    // not resolve τ frames or its contrast is below min_contrast)
+  cv::Mat reliable;                 // D0, CV_32F, NaN = not consistent
   int levels_used = 0;
   StageReport report;
 };

@@ -1,12 +1,11 @@
 #pragma once
 // Stage 5: sub-frame index, depth in metres and a confidence map.
 
+#include <opencv2/core.hpp>
+#include <vector>
+
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
-
-#include <opencv2/core.hpp>
-
-#include <vector>
 
 namespace psfcam::pipeline::sweep {
 
@@ -24,11 +23,12 @@ double depth_at_index(double index, const std::vector<double>& focus_distance_m)
 cv::Mat index_to_depth(const cv::Mat& index, const std::vector<double>& focus_distance_m);
 
 // Confidence 0..1: how distinct the cost minimum is (minimum_contrast: against the least cost more
-// than 2 frames away, or the mean cost in short stacks), scaled by how the index was obtained (consistent across scales ×1, plane fill ×0.5, nearest
-// fill ×0.25), so textureless regions and filled holes say they are guesses. With `evidence`
-// (AllInFocusResult::evidence) it is scaled by that too: where sensor noise explains the weights,
-// the in-focus image and so every frame's match with it are noise.
-cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat());
+// than 2 frames away, or the mean cost in short stacks), scaled by how the index was obtained (consistent
+// across scales ×1, plane fill ×0.5, nearest fill ×0.25), so textureless regions and filled holes say they
+// are guesses. With `evidence` (AllInFocusResult::evidence) it is scaled by that too: where sensor noise
+// explains the weights, the in-focus image and so every frame's match with it are noise.
+cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind,
+                       const cv::Mat& evidence = cv::Mat());
 
 // The confidence run_sweep starts from, before scale_confidence_by_index_spread: per fill kind the
 // share of its pixels within ±1 frame of the truth on the independent suite (eval/, median over
@@ -39,6 +39,7 @@ cv::Mat confidence_map(const ScaleIndexMap& full, const cv::Mat& fill_kind, cons
 // contrast are right on 0.63–0.98 of them), so it is not used. `fill_kind`: CV_8U FillKind;
 // `evidence` empty or CV_32F of its size; throws PipelineError("fill_kind" / "evidence").
 constexpr float kConfidenceReliable = 1.0f, kConfidencePlane = 0.95f, kConfidenceNearest = 0.7f;
-cv::Mat fill_confidence(const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat(), double min_evidence = 0.5);
+cv::Mat fill_confidence(const cv::Mat& fill_kind, const cv::Mat& evidence = cv::Mat(),
+                        double min_evidence = 0.5);
 
 }  // namespace psfcam::pipeline::sweep

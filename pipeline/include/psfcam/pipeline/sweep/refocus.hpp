@@ -3,7 +3,6 @@
 // the current one to the frame the index map holds there, through every frame in between.
 
 #include <opencv2/core.hpp>
-
 #include <vector>
 
 namespace psfcam::pipeline::sweep {

@@ -3,22 +3,21 @@
 // each segment (thesis §6.5.3): a plane fitted to the segment's reliable indices where it has at
 // least m of them, otherwise the nearest reliable index — never an average across a depth edge.
 
-#include "psfcam/pipeline/sweep/stage_report.hpp"
-
 #include <opencv2/core.hpp>
-
 #include <string>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
 
 namespace psfcam::pipeline::sweep {
 
 struct SegmentationParams {
   // Felzenszwalb–Huttenlocher graph segmentation (graph_segmentation.hpp, as OpenCV ximgproc's).
-  double sigma = 0.5;       // pre-smoothing, px of the segmented image
+  double sigma = 0.5;  // pre-smoothing, px of the segmented image
   // Merge threshold in 8-bit grey-level units (larger = bigger segments). 50 over-segments a
   // textured 1/f scene into segments of a few hundred pixels, small enough to follow depth edges.
   double k = 50.0;
-  int min_size_px = 50;     // smallest segment, full-resolution px
-  int downscale = 2;        // segment an image reduced by this factor, labels scaled back (1, 2 or 4)
+  int min_size_px = 50;  // smallest segment, full-resolution px
+  int downscale = 2;     // segment an image reduced by this factor, labels scaled back (1, 2 or 4)
 };
 
 struct Segmentation {

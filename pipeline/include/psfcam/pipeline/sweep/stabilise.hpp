@@ -9,13 +9,12 @@
 // the translation model): a shorter kernel's blur depends on each frame's sub-pixel offset and
 // biases both the in-focus image and the index (see StabiliseParams::interpolation).
 
-#include "psfcam/pipeline/sweep/stage_report.hpp"
-
 #include <opencv2/core.hpp>
-
 #include <optional>
 #include <string>
 #include <vector>
+
+#include "psfcam/pipeline/sweep/stage_report.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -29,8 +28,8 @@ int parameter_count(MotionModel model);
 struct StabiliseParams {
   // "auto" (choose the model by BIC), "off" (no registration), or a model name to force it.
   std::string mode = "auto";
-  int reference_frame = -1;   // -1 = the middle frame (shortest chains)
-  int max_features = 400;     // corners tracked per neighbour pair
+  int reference_frame = -1;       // -1 = the middle frame (shortest chains)
+  int max_features = 400;         // corners tracked per neighbour pair
   double residual_clip_px = 1.0;  // robust residual: squared errors are clipped at this radius
   int tracking_downscale = 2;     // features are tracked on an image reduced by this factor (1 or 2)
   // Precision of a single track (px). Residuals below it are not evidence for a richer model:
@@ -81,7 +80,7 @@ struct MotionFit {
   cv::Matx33d transform = cv::Matx33d::eye();
   double clipped_rss_px2 = 0.0;  // Σ min(|residual|², clip²) over all tracked points
   int points = 0;
-  int inliers = 0;               // points with |residual| < clip
+  int inliers = 0;  // points with |residual| < clip
 };
 
 // Fits every motion model to matched points (`from` → `to`, pixels).
@@ -105,8 +104,8 @@ void shift_bicubic(const cv::Mat& frame, double dx, double dy, cv::Mat& out);
 void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out);
 
 struct StabiliseResult {
-  std::vector<cv::Mat> frames;               // warped onto the reference frame
-  std::vector<cv::Matx33d> to_reference;     // frame i → reference
+  std::vector<cv::Mat> frames;            // warped onto the reference frame
+  std::vector<cv::Matx33d> to_reference;  // frame i → reference
   MotionModel model = MotionModel::identity;
   int reference_frame = 0;
   StageReport report;

@@ -4,12 +4,11 @@
 // running in-focus image (eq 6.13), so after the last frame only the index maps remain to do.
 // Every buffer is allocated at construction for the given frame count.
 
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
-
-#include <opencv2/core.hpp>
-
 #include <cstddef>
+#include <opencv2/core.hpp>
 #include <vector>
+
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 
 namespace psfcam::pipeline::sweep {
 

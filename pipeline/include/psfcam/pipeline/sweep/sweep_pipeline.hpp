@@ -3,20 +3,19 @@
 // → multi-scale index maps → merge → over-segment + fill → sub-frame index, depth, confidence; or
 // the difference-of-Gaussians baseline (method=dog).
 
+#include <atomic>
+#include <functional>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+#include <string>
+#include <vector>
+
 #include "psfcam/pipeline/param_table.hpp"
+#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 #include "psfcam/pipeline/sweep/edge_refine.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
-#include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
-
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
-#include <atomic>
-#include <functional>
-#include <string>
-#include <vector>
 
 namespace psfcam::pipeline::sweep {
 
@@ -30,10 +29,10 @@ struct SweepParams {
   int k = 7;
   double tau = 1.0;
   int m = 10;
-  double min_contrast = 0.3;  // IndexMapParams::min_contrast
-  double min_rise = 0.1;      // IndexMapParams::min_rise
+  double min_contrast = 0.3;         // IndexMapParams::min_contrast
+  double min_rise = 0.1;             // IndexMapParams::min_rise
   double min_level_agreement = 0.9;  // IndexMapParams::min_level_agreement
-  std::string method = "zhou";  // "zhou" (thesis ch. 6) or "dog" (baseline)
+  std::string method = "zhou";       // "zhou" (thesis ch. 6) or "dog" (baseline)
   StabiliseParams stabilise;
   SegmentationParams segmentation;
   DogParams dog;
@@ -48,10 +47,10 @@ struct SweepParams {
   std::string aif_prefilter = "auto";
   double prefilter_noise_ratio = 0.03;
   bool hp_prefilter = false;
-  bool edge_keep = true;  // IndexMapParams::keep_level0_at_edges
-  int coarse_d = 15;       // AllInFocusParams::coarse_d (0 = no coarse tier)
-  double scale_snr = 8.0;  // AllInFocusParams::scale_snr
-  double min_evidence = 0.5;  // IndexMapParams::min_evidence
+  bool edge_keep = true;           // IndexMapParams::keep_level0_at_edges
+  int coarse_d = 15;               // AllInFocusParams::coarse_d (0 = no coarse tier)
+  double scale_snr = 8.0;          // AllInFocusParams::scale_snr
+  double min_evidence = 0.5;       // IndexMapParams::min_evidence
   int cost_guided = 8;             // IndexMapParams::guided_radius (px, 0 = off)
   double cost_guided_eps = 1e-3;   // IndexMapParams::guided_eps
   std::string similarity = "ncc";  // eq 6.16's S: ncc | absdiff (IndexMapParams::similarity)
@@ -63,13 +62,14 @@ struct SweepParams {
   std::string aif_compose = "near";
   double aif_compose_reach = 1.0;
   double aif_compose_share = 0.5;
-  double fill_refine = 6.0;         // refine_filled's Gaussian window (px, 0 = off)
-  double fill_refine_z = 2.0;       // refine_filled's margin over noise (standard deviations)
-  EdgeRefineParams edge_refine;     // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
-  int index_median = 11;            // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
-  double confidence_spread = 1.5;   // frames: scale_confidence_by_index_spread
-  int confidence_window = 5;        // odd px: the window of that spread
-  bool calibrate_confidence = true; // map the score to P(index within ±1 frame) (confidence_calibration.hpp)
+  double fill_refine = 6.0;    // refine_filled's Gaussian window (px, 0 = off)
+  double fill_refine_z = 2.0;  // refine_filled's margin over noise (standard deviations)
+  EdgeRefineParams
+      edge_refine;        // keys edge_refine (radius px, 0 = off), edge_refine_sigma, edge_refine_range
+  int index_median = 11;  // median_index's window (odd px, 1 = off): 2r+1, eq 6.16's window
+  double confidence_spread = 1.5;    // frames: scale_confidence_by_index_spread
+  int confidence_window = 5;         // odd px: the window of that spread
+  bool calibrate_confidence = true;  // map the score to P(index within ±1 frame) (confidence_calibration.hpp)
 };
 
 // The sweep's parameters, declared once (sweep_pipeline.cpp): their keys, members, ranges, units
@@ -84,11 +84,11 @@ SweepParams parse_sweep_params(const nlohmann::json& params);
 nlohmann::json to_json(const SweepParams& params);
 
 struct SweepResult {
-  cv::Mat all_in_focus;  // CV_32F 0..1 grey
-  cv::Mat index;         // CV_32F 0-based sub-frame index, NaN unknown
-  cv::Mat depth;         // CV_32F metres (empty when focus distances are unknown)
-  cv::Mat confidence;    // CV_32F 0..1
-  nlohmann::json report; // stages, model choices, parameters
+  cv::Mat all_in_focus;   // CV_32F 0..1 grey
+  cv::Mat index;          // CV_32F 0-based sub-frame index, NaN unknown
+  cv::Mat depth;          // CV_32F metres (empty when focus distances are unknown)
+  cv::Mat confidence;     // CV_32F 0..1
+  nlohmann::json report;  // stages, model choices, parameters
 };
 
 using ProgressFn = std::function<void(double, const std::string&)>;
@@ -100,8 +100,8 @@ struct StreamedAllInFocus {
   cv::Mat image;
   AllInFocusParams params;
   int frames = 0;
-  cv::Mat evidence;  // AllInFocusResult::evidence
-  bool finished = true;  // StreamingAllInFocus::finish() has run (the coarse tier is in the image)
+  cv::Mat evidence;              // AllInFocusResult::evidence
+  bool finished = true;          // StreamingAllInFocus::finish() has run (the coarse tier is in the image)
   double coarse_fraction = 0.0;  // share of pixels on the coarse tier
   double noise_sigma = -1.0;     // σ the tiers used
 };
@@ -110,6 +110,7 @@ struct StreamedAllInFocus {
 // empty. Throws PipelineError("cancel", …) when `cancel` becomes true between stages.
 SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
                       const SweepParams& params, const ProgressFn& progress = {},
-                      const std::atomic<bool>* cancel = nullptr, const StreamedAllInFocus* streamed = nullptr);
+                      const std::atomic<bool>* cancel = nullptr,
+                      const StreamedAllInFocus* streamed = nullptr);
 
 }  // namespace psfcam::pipeline::sweep

@@ -8,12 +8,11 @@
 //   optional: "buffer_timeout_ms", "packet_size", "packet_resend" (bool), "bit_depth" (8/10/12/16),
 //             "control_probe_ms" (how long without frames before wait_frame checks the control link).
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <cstddef>
 #include <cstdint>
 #include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 
@@ -22,12 +21,12 @@
 namespace psfcam::drivers::aravis {
 
 struct AravisCameraConfig {
-  std::string id;       // Aravis device id ("Vendor-Model-Serial" or "Vendor-Serial")
-  std::string serial;   // matched against discovered devices' serial numbers
-  std::string address;  // IP address: opened without discovery
-  int bit_depth = 12;   // 8 → Mono8, 10 → Mono10, 12 → Mono12, 16 → Mono16
+  std::string id;                // Aravis device id ("Vendor-Model-Serial" or "Vendor-Serial")
+  std::string serial;            // matched against discovered devices' serial numbers
+  std::string address;           // IP address: opened without discovery
+  int bit_depth = 12;            // 8 → Mono8, 10 → Mono10, 12 → Mono12, 16 → Mono16
   bool bit_depth_given = false;  // else the camera's current mono format (or its deepest) is kept
-  int packet_size = 0;  // GVSP packet size in bytes; 0 = negotiate (auto packet size)
+  int packet_size = 0;           // GVSP packet size in bytes; 0 = negotiate (auto packet size)
   bool packet_resend = true;
   int control_probe_ms = 500;
 };

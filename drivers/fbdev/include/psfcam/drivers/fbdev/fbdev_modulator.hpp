@@ -9,11 +9,10 @@
 //             "slots", "max_rate_hz", "switch_latency_ms", "fill_factor", "contrast",
 //             "gamma" (grey level = 255·t^(1/gamma); 1 = linear), "create" (make the file if missing).
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <cstdint>
 #include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <string>
 #include <vector>
 
@@ -31,8 +30,8 @@ struct PanelGeometry {
 // Renders a CV_32FC1 transmittance pattern (any size) into the panel's pixel bytes: resampled into
 // `region` (nearest neighbour when enlarging, so binary codes stay binary; area when shrinking),
 // grey level 255·t^(1/gamma), black outside the region. Throws std::invalid_argument on a bad pattern.
-std::vector<std::uint8_t> render_panel(const cv::Mat& pattern, const PanelGeometry& panel, const cv::Rect& region,
-                                       double gamma);
+std::vector<std::uint8_t> render_panel(const cv::Mat& pattern, const PanelGeometry& panel,
+                                       const cv::Rect& region, double gamma);
 
 std::unique_ptr<ApertureModulator> make_fbdev_modulator(const std::string& name, const nlohmann::json& cfg);
 

@@ -10,11 +10,10 @@
 // Kernel edge timestamps are CLOCK_MONOTONIC on Linux ≥ 5.7 (CLOCK_REALTIME before); set
 // "edge_clock": "realtime" on older kernels and they are converted.
 
-#include <nlohmann/json.hpp>
-
 #include <chrono>
 #include <cstdint>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <vector>

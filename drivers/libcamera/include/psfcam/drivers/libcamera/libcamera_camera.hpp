@@ -13,13 +13,12 @@
 // from the metadata as frames arrive (describe() reports it) and each control is submitted L
 // requests ahead of the frame it is meant for; until measured, the profile's value is used.
 
-#include <nlohmann/json.hpp>
-#include <opencv2/core.hpp>
-
 #include <chrono>
 #include <cstdint>
 #include <deque>
 #include <memory>
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <vector>

@@ -5,11 +5,10 @@
 // frame through sim::RigRenderer from the optical state the other mocks were in during the exposure.
 // Faults can be injected from the profile or at run time (`device.set {"inject_fault": ...}`).
 
-#include <nlohmann/json.hpp>
-
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
 
 #include "psfcam/drivers/aperture_modulator.hpp"
 #include "psfcam/drivers/camera.hpp"
@@ -37,8 +36,8 @@ struct World {
   // output going high at an instant. Each end installs its function and clears it when destroyed;
   // unwired ends stay empty and the edges go nowhere, as on a rig with the cable missing.
   std::mutex wiring_m;
-  std::function<void(std::int64_t)> camera_trigger_in;   // installed by the camera
-  std::function<void(std::int64_t)> camera_strobe_out;   // installed by the trigger io
+  std::function<void(std::int64_t)> camera_trigger_in;  // installed by the camera
+  std::function<void(std::int64_t)> camera_strobe_out;  // installed by the trigger io
   void trigger_camera(std::int64_t t_ns);
   void camera_exposed(std::int64_t t_ns);
 };
@@ -46,7 +45,8 @@ struct World {
 std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
                                     std::shared_ptr<World> world);
 std::unique_ptr<FocusActuator> make_focus_actuator(const std::string& name, const nlohmann::json& cfg);
-std::unique_ptr<ApertureModulator> make_aperture_modulator(const std::string& name, const nlohmann::json& cfg);
+std::unique_ptr<ApertureModulator> make_aperture_modulator(const std::string& name,
+                                                           const nlohmann::json& cfg);
 std::unique_ptr<TriggerIo> make_trigger_io(const std::string& name, const nlohmann::json& cfg,
                                            std::shared_ptr<World> world);
 std::unique_ptr<Diffuser> make_diffuser(const std::string& name, const nlohmann::json& cfg);

@@ -14,11 +14,10 @@
 //             "status_bits": {"moving": 0, "fault": 1},
 //             "min_mm": 0, "max_mm": 2, "max_speed_mm_s": 20, "max_accel_mm_s2": 500, "park_mm": 0}
 
-#include <nlohmann/json.hpp>
-
 #include <cstdint>
 #include <map>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <stdexcept>
 #include <string>

@@ -16,14 +16,13 @@
 //                          {"name": "strobe", "index": 2, "output": false}]}
 //   optional: "timeout_ms" (per request, default 100), "lost_after_timeouts" (default 3).
 
-#include <nlohmann/json.hpp>
-
 #include <chrono>
 #include <cstdint>
 #include <deque>
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <stdexcept>
 #include <string>
@@ -77,7 +76,8 @@ struct RigCounters {
 
 class RigController {
  public:
-  RigController(std::unique_ptr<UsbTransport> transport, std::chrono::milliseconds timeout, int lost_after_timeouts);
+  RigController(std::unique_ptr<UsbTransport> transport, std::chrono::milliseconds timeout,
+                int lost_after_timeouts);
   ~RigController();
   RigController(const RigController&) = delete;
   RigController& operator=(const RigController&) = delete;
@@ -94,9 +94,11 @@ class RigController {
 
   // One request/reply. Throws DeviceError: lost (link gone), timeout, or for a non-ok status
   // invalid_setting (bad_request/out_of_range), busy, io (fault/unknown command).
-  std::vector<std::uint8_t> transact(const std::string& device, Command cmd, const std::vector<std::uint8_t>& payload);
+  std::vector<std::uint8_t> transact(const std::string& device, Command cmd,
+                                     const std::vector<std::uint8_t>& payload);
   // Next input-edge event from the board, or nullopt after `timeout`.
-  std::optional<EdgeEvent> wait_edge(const std::string& device, std::uint8_t line, std::chrono::milliseconds timeout);
+  std::optional<EdgeEvent> wait_edge(const std::string& device, std::uint8_t line,
+                                     std::chrono::milliseconds timeout);
   std::int64_t board_to_host_ns(std::uint64_t board_us) const;
 
   RigCounters counters() const;
@@ -130,7 +132,8 @@ std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, 
 
 std::unique_ptr<FocusActuator> make_usb_focus_actuator(const std::string& name, const nlohmann::json& cfg,
                                                        std::shared_ptr<RigController> rig);
-std::unique_ptr<ApertureModulator> make_usb_aperture_modulator(const std::string& name, const nlohmann::json& cfg,
+std::unique_ptr<ApertureModulator> make_usb_aperture_modulator(const std::string& name,
+                                                               const nlohmann::json& cfg,
                                                                std::shared_ptr<RigController> rig);
 std::unique_ptr<TriggerIo> make_usb_trigger_io(const std::string& name, const nlohmann::json& cfg,
                                                std::shared_ptr<RigController> rig);

@@ -33,7 +33,14 @@ enum class Command : std::uint8_t {
 // Board → host without a request.
 enum class Event : std::uint8_t { edge = 0xC0, fault = 0xC1 };
 
-enum class Status : std::uint8_t { ok = 0, bad_request = 1, out_of_range = 2, busy = 3, fault = 4, unknown_command = 5 };
+enum class Status : std::uint8_t {
+  ok = 0,
+  bad_request = 1,
+  out_of_range = 2,
+  busy = 3,
+  fault = 4,
+  unknown_command = 5
+};
 const char* to_string(Status s);
 
 struct Message {
