@@ -41,15 +41,15 @@ demo-run: configure
 	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam
 	scripts/demo.sh build/default
 
-# Under CI (CI=true) the unit tests also run under ASan+UBSan, the daemon's under TSan, and each
-# fuzzer runs FUZZ_SECONDS.
+# Under CI (CI=true) every tracked C++ file is also checked against the house style (format-check),
+# the unit tests run under ASan+UBSan, the daemon's under TSan, and each fuzzer runs FUZZ_SECONDS.
 test:
 	@$(call TIMED,test-run,test)
 
 test-run: build
 	ctest --preset default
 ifeq ($(CI),true)
-	$(MAKE) test-asan test-tsan fuzz
+	$(MAKE) format-check test-asan test-tsan fuzz
 endif
 
 test-asan: deps
@@ -99,11 +99,12 @@ package: configure
 cross-arm64:
 	JOBS=$(JOBS) scripts/cross-arm64.sh
 
-format:
+# Rewrites every tracked C++ file in the house style (.clang-format).
+format: deps
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format -i
 
 # Fails when a tracked C++ file differs from the house style (.clang-format); changes nothing.
-format-check:
+format-check: deps
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format --dry-run --Werror
 
 # clang-tidy (.clang-tidy) over the daemon's sources, from the default build's compile commands.
