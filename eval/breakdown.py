@@ -254,6 +254,9 @@ def write_docs(docs, rows, size, elapsed):
                                            report._f(r["confident_wrong"]))))
         lines.append("")
         chart(method, mrows, os.path.join(out_dir, method + ".png"))
+    lines += ["At each break point the report must say `out_of_range` with a reason and the mean confidence must be "
+              "below one half: `tests/unit/pipeline/regime_test.cpp` asserts it on the simulator (sweep at contrast "
+              "0.005, coded pair at contrast 0.03 and at noise far above the rig's σ, diffusion at contrast 0.01).", ""]
     with open(os.path.join(out_dir, "README.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(out_dir, "breakdown.json"), "w") as f:
