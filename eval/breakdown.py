@@ -94,12 +94,7 @@ def render_case(method, factors, size, d, seed):
         for card in sc["cards"]:
             card["radiance"] = scaled(card["radiance"], factors.get("contrast", 1.0))
         r = systems.render_diffusion(sc, run_eval.MARGIN, rng, cfg)
-        import tifffile
-        for tag in ("clear", "diffused"):
-            tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
-        run_eval.write_truth(d, depth=r["depth_mm"], card=r["card_id"])
-        with open(os.path.join(d, "rig.json"), "w") as f:
-            json.dump(systems.diffusion_rig(cfg, width=size, height=size), f, indent=1)
+        run_eval.write_diffusion_files(d, r, size, cfg)
         facts = {"depths": [float(z) for z in r["depths"]]}
     else:
         sc = copy.deepcopy(scenes.depth_scenes(shape, [name])[0])

@@ -24,12 +24,14 @@ import time
 import numpy as np
 import tifffile
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import score  # noqa: E402
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 TABLE_FILE = os.path.join(ROOT, "pipeline", "src", "common", "confidence_calibration.cpp")
 KNOTS = 21
 RAMP = 0.01
-BORDER = 16  # px left out on every side, as the suite scores (score.BORDER)
 
 TEXTURES = ("strong", "weak", "pink")
 # (mode, scene, extra simulate settings): the training set. Scenes and textures are the simulator's
@@ -69,10 +71,6 @@ def read(path):
     return a[0] if a.ndim == 3 else a
 
 
-def inner(a, border=BORDER):
-    return a[border:a.shape[0] - border, border:a.shape[1] - border]
-
-
 def run_one(job):
     """Simulate one scene and process it with the raw score; returns (raw, right) of its valid pixels."""
     psfcam, work, mode, k, scene, settings = job
@@ -105,7 +103,7 @@ def run_one(job):
         return mode, scene, None, "missing or mismatched outputs"
     with open(os.path.join(out, "report.json")) as f:
         regime = json.load(f).get("regime", {}).get("measured", {}).get("calibration", "in_range")
-    e, t, c = inner(est), inner(truth), inner(conf)
+    e, t, c = score.inner(est), score.inner(truth), score.inner(conf)
     valid = np.isfinite(e) & np.isfinite(t) & np.isfinite(c)
     right = np.abs(e - t) <= tol
     return mode, scene, (c[valid].astype(np.float32), right[valid], regime), ""
@@ -147,27 +145,15 @@ def apply_knots(knots, raw):
     return np.interp(np.clip(raw, 0, 1), np.linspace(0, 1, KNOTS), knots)
 
 
-def ece(conf, right, bins=10):
-    """Expected calibration error: Σ_b n_b/N · |accuracy_b − mean confidence_b| over equal bins."""
-    conf = np.clip(conf, 0, 1)
-    b = np.minimum((conf * bins).astype(int), bins - 1)
-    n = np.bincount(b, minlength=bins).astype(float)
-    s_conf = np.bincount(b, weights=conf, minlength=bins)
-    s_right = np.bincount(b, weights=right.astype(float), minlength=bins)
-    ok = n > 0
-    return float(np.sum(np.abs(s_right[ok] - s_conf[ok])) / max(1.0, n.sum()))
+def ece(conf, right):
+    """Expected calibration error of pixels (score.py's, over its ten equal bins)."""
+    return score.ece(score.calibration_bins(conf, right, np.ones(conf.shape, bool)))
 
 
-def reliability(conf, right, bins=10):
+def reliability(conf, right):
     """Per bin: (mean confidence, accuracy, count) — the reliability diagram's points."""
-    conf = np.clip(conf, 0, 1)
-    b = np.minimum((conf * bins).astype(int), bins - 1)
-    rows = []
-    for k in range(bins):
-        m = b == k
-        if m.any():
-            rows.append((float(conf[m].mean()), float(right[m].mean()), int(m.sum())))
-    return rows
+    return [(s_conf / n, s_right / n, int(n))
+            for n, s_conf, s_right in score.calibration_bins(conf, right, np.ones(conf.shape, bool)) if n > 0]
 
 
 def write_tables(fits):
@@ -200,8 +186,6 @@ SUITE_SYSTEM = {"sweep": ("sweep", "psfcam"), "coded_pair": ("pair", "coded pair
 def suite_figures(results_path):
     """Per mode, the calibration checked on the independent suite: ECE and the split at 0.5 of
     every scene's pixels pooled (make eval's results.json)."""
-    sys.path.insert(0, HERE)
-    import score
     with open(results_path) as f:
         results = json.load(f)
     out = {}

@@ -207,16 +207,10 @@ def diffusion_scenes():
 
 
 def diffusion_prepare(names, size, work):
-    import tifffile
-
     def render_one(name, d):
         sc = scenes.cards_scenes((size + 2 * run_eval.MARGIN,) * 2, [name], run_eval.MARGIN)[0]
         r = systems.render_diffusion(sc, run_eval.MARGIN, np.random.default_rng(300 + diffusion_scenes().index(name)))
-        for tag in ("clear", "diffused"):
-            tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
-        run_eval.write_truth(d, depth=r["depth_mm"], card=r["card_id"])
-        with open(os.path.join(d, "rig.json"), "w") as f:
-            json.dump(systems.diffusion_rig(width=size, height=size), f, indent=1)
+        run_eval.write_diffusion_files(d, r, size)
         return {"size": size, "depths": [float(z) for z in r["depths"]]}
     return prepare(names, work, render_one)
 

@@ -150,6 +150,16 @@ def write_pair_files(d, p, size):
         json.dump(systems.pair_rig(width=size, height=size), f, indent=1)
 
 
+def write_diffusion_files(d, r, size, cfg=systems.DIFFUSION):
+    """The clear and diffused images, the truth (depth mm, card id) and the rig profile, in folder d."""
+    os.makedirs(d, exist_ok=True)
+    for tag in ("clear", "diffused"):
+        tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
+    write_truth(d, depth=r["depth_mm"], card=r["card_id"])
+    with open(os.path.join(d, "rig.json"), "w") as f:
+        json.dump(systems.diffusion_rig(cfg, width=size, height=size), f, indent=1)
+
+
 def aperture_arg(name):
     return name if name.startswith("circular") else os.path.join(systems.APERTURES, name + ".json")
 
@@ -202,12 +212,7 @@ def run_diffusion_scene(job):
     r = systems.render_diffusion(sc, MARGIN, rng)
     t_render = time.time() - t
     d = os.path.join(work, "diffusion", sc["name"])
-    os.makedirs(d, exist_ok=True)
-    for tag in ("clear", "diffused"):
-        tifffile.imwrite(os.path.join(d, tag + ".tif"), r[tag])
-    write_truth(d, depth=r["depth_mm"], card=r["card_id"])
-    with open(os.path.join(d, "rig.json"), "w") as f:
-        json.dump(systems.diffusion_rig(width=size, height=size), f, indent=1)
+    write_diffusion_files(d, r, size)
     rows = []
     runs = [("psfcam", [], "out", False), ("psfcam [--depth-range 0.5:3]", ["--depth-range", "0.5:3"], "out-range", True)]
     est_default = None

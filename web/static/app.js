@@ -188,11 +188,20 @@ function runOf(s, report) {
           state: regime.state || 'in_range', reasons: regime.reasons || []};
 }
 
-async function loadRuns(list) {
+// A session's report is read once per status: only sessions not seen in their current status (and
+// `fresh`, one a job has just finished) are fetched again when the list changes.
+const runCache = new Map();  // session → {status, run (null: no report)}
+
+async function loadRuns(list, fresh = null) {
+  if (fresh) runCache.delete(fresh);
   const runs = [];
   for (const s of list.slice(0, 200)) {
-    const d = await getJson(api(s.session));
-    const r = runOf(s, d.report);
+    const seen = runCache.get(s.session);
+    if (!seen || seen.status !== s.status) {
+      const d = await getJson(api(s.session));
+      runCache.set(s.session, {status: s.status, run: runOf(s, d.report)});
+    }
+    const r = runCache.get(s.session).run;
     if (r) runs.push(r);
   }
   state.runs = runs;
@@ -677,7 +686,7 @@ async function jobDone(p) {
   await refreshStatus();
   const list = await loadSessions();
   if (p.kind === 'capture' && p.state === 'done' && p.session) await openSession(p.session);
-  await loadRuns(list);
+  await loadRuns(list, p.session || null);
 }
 
 // ---------------------------------------------------------------- controls (authorised clients only)

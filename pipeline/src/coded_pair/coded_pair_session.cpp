@@ -206,9 +206,9 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   regime.measured["sigma_measured_over_given"] = ctx.sigma > 0.0 ? measured_sigma / ctx.sigma : 0.0;
   if (bool_param(p, "calibrate_confidence", true)) {
     const ConfidenceCalibration& table = confidence_calibration("coded_pair");
-    calibrate_confidence(r.confidence, table);
-    calibration = calibration_report(r.confidence, table);
-    add_confidence_rule(regime, r.confidence);
+    const ConfidenceSummary summary = calibrate_confidence(r.confidence, table);
+    calibration = calibration_report(summary, table);
+    add_confidence_rule(regime, summary);
   }
   const double calibration_ms = calibration_timer.elapsed_ms();
   StageTimer write_timer;

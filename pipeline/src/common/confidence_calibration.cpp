@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <mutex>
 #include <opencv2/core.hpp>
 
 #include "psfcam/pipeline/report.hpp"
@@ -52,34 +53,8 @@ const ConfidenceCalibration& confidence_calibration(const std::string& mode, con
   throw PipelineError("mode", "no confidence calibration for mode \"" + mode + "\"");
 }
 
-namespace {
-
-struct ShareCounts {
-  long known = 0, at_least_half = 0;
-  double sum = 0.0;  // of the known values
-};
-
-// Known pixels, those at or above 0.5, and the sum of the known values.
-ShareCounts share_counts(const cv::Mat& calibrated_confidence) {
-  ShareCounts n;
-  for (int y = 0; y < calibrated_confidence.rows; ++y) {
-    const float* c = calibrated_confidence.ptr<float>(y);
-    for (int x = 0; x < calibrated_confidence.cols; ++x) {
-      if (std::isnan(c[x])) continue;
-      ++n.known;
-      n.at_least_half += c[x] >= 0.5f ? 1 : 0;
-      n.sum += c[x];
-    }
-  }
-  return n;
-}
-
-}  // namespace
-
-void add_confidence_rule(Regime& regime, const cv::Mat& calibrated_confidence) {
-  const ShareCounts n = share_counts(calibrated_confidence);
-  const double share =
-      n.known > 0 ? static_cast<double>(n.at_least_half) / static_cast<double>(n.known) : 0.0;
+void add_confidence_rule(Regime& regime, const ConfidenceSummary& summary) {
+  const double share = summary.share_at_least_half();
   regime.measured["share_confidence_at_least_half"] = share;
   if (share < 0.5) {
     char text[160];
@@ -102,20 +77,36 @@ float calibrated(const ConfidenceCalibration& table, float raw) {
          w * (v[static_cast<std::size_t>(k) + 1] - v[static_cast<std::size_t>(k)]);
 }
 
-void calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& table) {
-  if (confidence.empty()) return;
+ConfidenceSummary calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& table,
+                                       const cv::Mat& known) {
+  ConfidenceSummary total;
+  if (confidence.empty()) return total;
   if (confidence.type() != CV_32FC1) throw PipelineError("confidence", "expected a CV_32F confidence map");
+  if (!known.empty() && (known.type() != CV_8UC1 || known.size() != confidence.size()))
+    throw PipelineError("confidence", "the known-pixel mask must be CV_8U of the map's size");
+  std::mutex m;
   cv::parallel_for_(cv::Range(0, confidence.rows), [&](const cv::Range& range) {
+    ConfidenceSummary part;
     for (int y = range.start; y < range.end; ++y) {
       float* c = confidence.ptr<float>(y);
-      for (int x = 0; x < confidence.cols; ++x) c[x] = calibrated(table, c[x]);
+      const unsigned char* k = known.empty() ? nullptr : known.ptr<unsigned char>(y);
+      for (int x = 0; x < confidence.cols; ++x) {
+        c[x] = calibrated(table, c[x]);
+        if (std::isnan(c[x]) || (k != nullptr && k[x] == 0)) continue;
+        ++part.known;
+        part.at_least_half += c[x] >= 0.5f ? 1 : 0;
+        part.sum += c[x];
+      }
     }
+    std::lock_guard lock(m);
+    total.known += part.known;
+    total.at_least_half += part.at_least_half;
+    total.sum += part.sum;
   });
+  return total;
 }
 
-nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const ConfidenceCalibration& table) {
-  const ShareCounts n = share_counts(calibrated_confidence);
-  const double known = static_cast<double>(n.known);
+nlohmann::json calibration_report(const ConfidenceSummary& summary, const ConfidenceCalibration& table) {
   return {{"calibrated", true},
           {"table", std::string(table.mode) + "/" + table.regime},
           {"meaning", "probability that the pixel is right, measured on the fit's pixels"},
@@ -123,9 +114,9 @@ nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const Co
           {"fit_pixels", table.pixels},
           {"fit_ece_raw", table.ece_raw},
           {"fit_ece", table.ece},
-          {"share_at_least_half", n.known > 0 ? static_cast<double>(n.at_least_half) / known : 0.0},
+          {"share_at_least_half", summary.share_at_least_half()},
           // The share of the known pixels the run expects to be right.
-          {"mean_confidence", n.known > 0 ? n.sum / known : 0.0},
+          {"mean_confidence", summary.mean()},
           {"suite",
            table.suite_ece < 0.0
                ? nlohmann::json("not checked")

@@ -289,12 +289,11 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   Regime regime = diffusion_regime(report["quality"]["at_range_end_fraction"].get<double>(), out.depth_mm);
   if (config.calibrate_confidence) {
     const ConfidenceCalibration& table = confidence_calibration("diffusion_pair");
-    calibrate_confidence(out.confidence, table);
-    calibration = calibration_report(out.confidence, table);
+    // Summarised over the pixels whose depth is known.
+    const ConfidenceSummary summary = calibrate_confidence(out.confidence, table, ~unknown);
+    calibration = calibration_report(summary, table);
     calibration["unknown_rule"] = "depth is unknown where the raw score is below min_confidence";
-    cv::Mat known_confidence = out.confidence.clone();
-    known_confidence.setTo(std::numeric_limits<float>::quiet_NaN(), unknown);
-    add_confidence_rule(regime, known_confidence);
+    add_confidence_rule(regime, summary);
   }
   report["regime"] = regime.to_json();
   stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(),

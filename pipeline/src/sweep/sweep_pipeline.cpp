@@ -204,9 +204,9 @@ Regime calibrate_sweep_confidence(cv::Mat& confidence, double reliable_fraction,
   stage.name = "calibrate_confidence";
   if (calibrate) {
     const ConfidenceCalibration& table = confidence_calibration("sweep", table_regime);
-    calibrate_confidence(confidence, table);
-    stage.model = calibration_report(confidence, table);
-    add_confidence_rule(regime, confidence);
+    const ConfidenceSummary summary = calibrate_confidence(confidence, table);
+    stage.model = calibration_report(summary, table);
+    add_confidence_rule(regime, summary);
   } else {
     stage.model = {{"calibrated", false}, {"meaning", "the raw score (calibrate_confidence=false)"}};
   }

@@ -75,12 +75,20 @@ TEST(ConfidenceCalibration, MapIsPiecewiseLinearThroughTheKnots) {
   cv::Mat m(2, 2, CV_32F, cv::Scalar(0.0f));
   m.at<float>(0, 1) = 1.0f;
   m.at<float>(1, 0) = std::numeric_limits<float>::quiet_NaN();
-  calibrate_confidence(m, t);
+  const ConfidenceSummary summary = calibrate_confidence(m, t);
   EXPECT_FLOAT_EQ(m.at<float>(0, 0), t.knots.front());
   EXPECT_FLOAT_EQ(m.at<float>(0, 1), t.knots.back());
   EXPECT_TRUE(std::isnan(m.at<float>(1, 0)));
-  const nlohmann::json r = calibration_report(m, t);
+  EXPECT_EQ(summary.known, 3);  // the NaN is not counted
+  const nlohmann::json r = calibration_report(summary, t);
   EXPECT_NEAR(r["share_at_least_half"].get<double>(), 1.0 / 3.0, 1e-9);  // 0.8 of three known pixels
+  EXPECT_NEAR(r["mean_confidence"].get<double>(), (2.0 * t.knots.front() + t.knots.back()) / 3.0, 1e-6);
+  // A mask leaves pixels out of the summary, not out of the map.
+  cv::Mat n(2, 2, CV_32F, cv::Scalar(1.0f));
+  cv::Mat known(2, 2, CV_8U, cv::Scalar(255));
+  known.at<unsigned char>(1, 1) = 0;
+  EXPECT_EQ(calibrate_confidence(n, t, known).known, 3);
+  EXPECT_FLOAT_EQ(n.at<float>(1, 1), t.knots.back());
 }
 
 class CalibratedDefaults : public ::testing::TestWithParam<psfcam::testing::ModeCase> {};

@@ -53,17 +53,29 @@ struct Regime {
   }
 };
 
-// Adds the common rule to `regime` from a calibrated map (share of known pixels >= 0.5 below one half).
-void add_confidence_rule(Regime& regime, const cv::Mat& calibrated_confidence);
+// What one pass over a calibrated map measures: the pixels counted (known ones: not NaN and, where
+// a mask is given, inside it), those at or above 0.5, and the sum of their values.
+struct ConfidenceSummary {
+  long known = 0, at_least_half = 0;
+  double sum = 0.0;
+
+  double share_at_least_half() const { return known > 0 ? static_cast<double>(at_least_half) / known : 0.0; }
+  double mean() const { return known > 0 ? sum / static_cast<double>(known) : 0.0; }
+};
+
+// Adds the common rule to `regime` (share of known pixels >= 0.5 below one half).
+void add_confidence_rule(Regime& regime, const ConfidenceSummary& summary);
 
 // The calibrated value of one raw score (clamped to [0, 1] first; NaN stays NaN).
 float calibrated(const ConfidenceCalibration& table, float raw);
 
-// Maps every pixel of a CV_32F confidence map in place.
-void calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& table);
+// Maps every pixel of a CV_32F confidence map in place, and summarises the calibrated values in the
+// same pass, over the pixels where `known` (CV_8U, optional) is non-zero.
+ConfidenceSummary calibrate_confidence(cv::Mat& confidence, const ConfidenceCalibration& table,
+                                       const cv::Mat& known = cv::Mat());
 
 // The report's entry: the map's provenance and, for this run, the share of pixels at or above 0.5
-// (the calibrated map says those are more likely right than wrong).
-nlohmann::json calibration_report(const cv::Mat& calibrated_confidence, const ConfidenceCalibration& table);
+// (the calibrated map says those are more likely right than wrong) and the mean.
+nlohmann::json calibration_report(const ConfidenceSummary& summary, const ConfidenceCalibration& table);
 
 }  // namespace psfcam::pipeline
