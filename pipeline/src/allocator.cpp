@@ -1,6 +1,7 @@
 #include "psfcam/pipeline/allocator.hpp"
 
 #include <sys/mman.h>
+#include <unistd.h>
 
 #include <cstdint>
 #include <cstdlib>  // defines __GLIBC__ where glibc is the C library
@@ -29,16 +30,26 @@ constexpr bool kSanitizedHeap = false;
 #endif
 
 constexpr std::size_t kUnit = std::size_t(2) << 20;  // one transparent huge page
-constexpr std::size_t kPage = 4096;
+// The kernel's page size: 4 KB on x86-64, 4, 16 or 64 KB on arm64 (the Raspberry Pi 5's kernel uses
+// 16 KB). Blocks are whole pages of it, so every munmap below starts and ends on a page boundary.
+std::size_t page_bytes() {
+  static const std::size_t page = [] {
+    const long n = ::sysconf(_SC_PAGESIZE);
+    return n > 0 ? static_cast<std::size_t>(n) : std::size_t(4096);
+  }();
+  return page;
+}
+
 constexpr std::size_t kPooledFrom = std::size_t(1) << 20;  // 1280×1024 8-bit masks and up
 
-// The mapped size of a block for `bytes`: whole huge pages, and the rest in 4 KB pages when it is
-// at most a quarter of a huge page (a 6.1 MB buffer maps 6.1 MB, not 8), else one more huge page
-// (a 5 MB float frame maps 6 MB: its 1 MB rest in 4 KB pages would take 5 ms to fault in, the
-// three huge pages under 1 ms).
+// The mapped size of a block for `bytes`: whole 2 MB units, and the rest in pages when it is at
+// most a quarter of a unit (a 6.1 MB buffer maps 6.1 MB, not 8), else one more unit (a 5 MB float
+// frame maps 6 MB: its 1 MB rest in 4 KB pages would take 5 ms to fault in, the three huge pages
+// under 1 ms).
 std::size_t block_bytes(std::size_t bytes) {
+  const std::size_t page = page_bytes();
   const std::size_t whole = bytes / kUnit * kUnit, rest = bytes - whole;
-  return rest > kUnit / 4 ? whole + kUnit : whole + (rest + kPage - 1) / kPage * kPage;
+  return rest > kUnit / 4 ? whole + kUnit : whole + (rest + page - 1) / page * page;
 }
 
 // 2 MB-aligned anonymous memory of `bytes` (block_bytes()), its whole 2 MB units advised as huge
@@ -59,7 +70,7 @@ void* map_block(std::size_t bytes) {
 class ImageBufferAllocator final : public cv::MatAllocator {
   struct Block {
     void* p;
-    std::size_t pages;  // 4 KB pages mapped
+    std::size_t pages;  // pages mapped (page_bytes() each)
   };
 
  public:
@@ -86,7 +97,7 @@ class ImageBufferAllocator final : public cv::MatAllocator {
     } else if (total >= kPooledFrom) {
       Block block{};
       try {
-        block = take(block_bytes(total) / kPage);
+        block = take(block_bytes(total) / page_bytes());
       } catch (...) {
         delete u;
         throw;
@@ -120,7 +131,7 @@ class ImageBufferAllocator final : public cv::MatAllocator {
       gone.swap(pool_);
       stats_.pooled_bytes = 0;
     }
-    for (const Block& b : gone) ::munmap(b.p, b.pages * kPage);
+    for (const Block& b : gone) ::munmap(b.p, b.pages * page_bytes());
   }
 
   ImageBufferPoolStats stats() const {
@@ -139,8 +150,8 @@ class ImageBufferAllocator final : public cv::MatAllocator {
         if (pool_[i].pages != pages) continue;
         const Block b = pool_[i];
         pool_.erase(pool_.begin() + static_cast<std::ptrdiff_t>(i));
-        stats_.pooled_bytes -= pages * kPage;
-        stats_.live_bytes += pages * kPage;
+        stats_.pooled_bytes -= pages * page_bytes();
+        stats_.live_bytes += pages * page_bytes();
         ++stats_.reused;
         return b;
       }
@@ -148,15 +159,15 @@ class ImageBufferAllocator final : public cv::MatAllocator {
       for (; n < pool_.size() && freed < pages; ++n) freed += pool_[n].pages;
       evicted.assign(pool_.begin(), pool_.begin() + static_cast<std::ptrdiff_t>(n));
       pool_.erase(pool_.begin(), pool_.begin() + static_cast<std::ptrdiff_t>(n));
-      stats_.pooled_bytes -= freed * kPage;
-      stats_.live_bytes += pages * kPage;
+      stats_.pooled_bytes -= freed * page_bytes();
+      stats_.live_bytes += pages * page_bytes();
       ++stats_.mapped;
     }
-    for (const Block& b : evicted) ::munmap(b.p, b.pages * kPage);
-    void* p = map_block(pages * kPage);
+    for (const Block& b : evicted) ::munmap(b.p, b.pages * page_bytes());
+    void* p = map_block(pages * page_bytes());
     if (!p) {
       std::lock_guard lk(m_);
-      stats_.live_bytes -= pages * kPage;
+      stats_.live_bytes -= pages * page_bytes();
       throw std::bad_alloc();
     }
     return {p, pages};
@@ -165,8 +176,8 @@ class ImageBufferAllocator final : public cv::MatAllocator {
   void give_back(void* p, std::size_t pages) const {
     std::lock_guard lk(m_);
     pool_.push_back({p, pages});
-    stats_.live_bytes -= pages * kPage;
-    stats_.pooled_bytes += pages * kPage;
+    stats_.live_bytes -= pages * page_bytes();
+    stats_.pooled_bytes += pages * page_bytes();
   }
 
   mutable std::mutex m_;

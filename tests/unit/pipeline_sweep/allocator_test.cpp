@@ -1,6 +1,7 @@
 #include "psfcam/pipeline/allocator.hpp"
 
 #include <gtest/gtest.h>
+#include <unistd.h>
 
 #include <cstdint>
 #include <cstdlib>
@@ -27,6 +28,9 @@ constexpr bool kSanitizedHeap = false;
 #endif
 
 constexpr std::size_t kHugePage = std::size_t(2) << 20;
+
+std::size_t page() { return static_cast<std::size_t>(::sysconf(_SC_PAGESIZE)); }
+std::size_t whole_pages(std::size_t bytes) { return (bytes + page() - 1) / page() * page(); }
 
 // A Mat from the pool (whatever the process default is).
 cv::Mat pooled(int rows, int cols, int type) {
@@ -119,7 +123,7 @@ TEST(Allocator, ReleaseReturnsEveryPooledBufferAndKeepsLiveOnes) {
 
 TEST(Allocator, AFrameMapsWholeHugePagesAndASmallRestInPages) {
   // 5 MB (1280×1024 float): its 1 MB rest takes a third huge page; 6.1 MB keeps its 0.1 MB rest
-  // in 4 KB pages.
+  // in the kernel's pages (4 KB here; 16 or 64 KB on some arm64 kernels).
   release_freed_buffers();
   const std::size_t base = image_buffer_pool_stats().live_bytes;
   {
@@ -127,7 +131,24 @@ TEST(Allocator, AFrameMapsWholeHugePagesAndASmallRestInPages) {
     EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, 3 * kHugePage);
   }
   cv::Mat wider = pooled(1024, 1560, CV_32F);  // 6 389 760 bytes
-  EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, 3 * kHugePage + 24 * 4096);
+  EXPECT_EQ(image_buffer_pool_stats().live_bytes - base,
+            3 * kHugePage + whole_pages(6389760 - 3 * kHugePage));
+}
+
+TEST(Allocator, EveryBlockIsWholePagesOfTheKernelsPageSize) {
+  // The pool unmaps the tail of each 2 MB-aligned mapping at the block's end, which the kernel
+  // accepts only on a page boundary: with a fixed 4 KB page, a 16 KB-page kernel would refuse and
+  // keep the tail mapped.
+  release_freed_buffers();
+  const std::size_t base = image_buffer_pool_stats().live_bytes;
+  for (const int cols : {1283, 1601, 2047}) {
+    cv::Mat odd = pooled(1031, cols, CV_8UC1);
+    const std::size_t mapped = image_buffer_pool_stats().live_bytes - base;
+    EXPECT_EQ(mapped % page(), 0u) << cols;
+    EXPECT_GE(mapped, odd.total() * odd.elemSize()) << cols;
+    odd.setTo(7);  // the whole buffer is writable
+    EXPECT_EQ(odd.at<uchar>(odd.rows - 1, odd.cols - 1), 7) << cols;
+  }
 }
 
 }  // namespace
