@@ -16,5 +16,5 @@ if(TARGET psfcamd AND TARGET psfcam_drivers_aravis AND PSFCAM_ARV_FAKE_GV_CAMERA
       --psfcamd $<TARGET_FILE:psfcamd> --fake-camera ${PSFCAM_ARV_FAKE_GV_CAMERA}
       --client-dir ${PROJECT_SOURCE_DIR}/clients/python ${psfcam_aravis_modbus_arg})
   set_tests_properties(integration.aravis_daemon_stack PROPERTIES
-    LABELS integration TIMEOUT 120 RESOURCE_LOCK arv_fake_gv_camera)
+    LABELS integration TIMEOUT 180 RESOURCE_LOCK arv_fake_gv_camera)
 endif()

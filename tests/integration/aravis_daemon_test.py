@@ -7,8 +7,11 @@ aperture backed by a file. The test starts the fake camera, the controller and t
 waits) and drives them through the socket API as a lab script would:
 - a coded pair (two software-triggered exposures, TriggerMode=On with TriggerSource=Software, the
   LCoS showing the bank's optimised pair A then B), checked slot by slot by the daemon;
-- a sweep under sync host_trigger: the daemon fires one software trigger per planned slot while the
-  Modbus stage ramps, and every slot's mid-exposure position must be on the plan;
+- a sweep under sync host_trigger at 5 fps: the daemon fires one software trigger per planned slot
+  while the Modbus stage ramps, and every slot's mid-exposure position must be on the plan (the
+  fake camera services software triggers on its own 25 Hz tick, so they must come well over a tick
+  apart);
+- a sweep under free_run at 20 fps, its timing estimated from frame arrivals;
 then the frames' ids and timestamps, the LCoS file and the camera's counters. Then it kills the fake
 camera and checks the daemon reports the camera lost, restarts it and checks the daemon recovers.
 Everything started is stopped.
@@ -103,18 +106,17 @@ def modbus_focus(port):
             "latency_ms": 3.0}
 
 
-def check_sweep(c, tmp):
-    """A free-running sweep on the Modbus stage: every planned slot filled and on the plan, by the
-    timing the daemon estimates from the fake camera's frame arrivals (it has no strobe line; its
-    software trigger answers too slowly for a host-triggered sweep at 20 fps, see docs/hardware.md)."""
-    final = c.capture("sweep", {"z_min_m": 0.5, "frame_rate_hz": 20, "exposure_us": 5000, "sync": "free_run"},
-                      process=False)
-    assert final["state"] == "done", final
+def read_meta(tmp, final):
     with open(os.path.join(tmp, "data", "sessions", final["session"], "meta.json")) as f:
-        meta = json.load(f)
-    assert meta["sync"]["strategy"] == "free_run", meta["sync"]
-    assert meta["sync"]["timing"] == "estimated", meta["sync"]
-    assert meta["status"] == "complete", (meta["status_reason"][:400], {k: v for k, v in meta["sync"].items() if k != "config"})
+        return json.load(f)
+
+
+def sync_summary(meta):
+    return {k: v for k, v in meta["sync"].items() if k != "config"}
+
+
+def check_slots_on_plan(meta):
+    assert meta["status"] == "complete", (meta["status_reason"][:400], sync_summary(meta))
     n = meta["plan"]["frame_count"]
     assert len(meta["slots"]) == n and all(s["ok"] for s in meta["slots"]), [s for s in meta["slots"] if not s["ok"]]
     assert len(meta["frames"]) == n, (len(meta["frames"]), n)
@@ -124,6 +126,51 @@ def check_sweep(c, tmp):
     pos = [f["measured_position_mm"] for f in meta["frames"]]
     steps = [b - a for a, b in zip(pos, pos[1:])]
     assert all(s > 0 for s in steps) or all(s < 0 for s in steps), pos
+    return n
+
+
+def check_host_triggered_sweep(c, tmp):
+    """A sweep whose every exposure the daemon triggers (TriggerMode=On, TriggerSource=Software) at
+    the planned instant, on the Modbus stage. The fake camera looks for a software trigger once per
+    40 ms tick, so each exposure starts up to a tick after its trigger; at 5 fps that is at most a
+    fifth of a step. A fake camera descheduled by other work answers later still: the daemon must
+    then say which slots it missed (missing / missed trigger), and the capture is tried again, up to
+    three times."""
+    tries = []
+    for _ in range(3):
+        final = c.capture("sweep", {"z_min_m": 0.5, "frame_rate_hz": 5, "exposure_us": 5000,
+                                    "sync": "host_trigger"}, process=False)
+        assert final["state"] == "done", final
+        meta = read_meta(tmp, final)
+        assert meta["sync"]["strategy"] == "host_trigger", meta["sync"]
+        assert meta["sync"]["timing"] == "measured", meta["sync"]
+        assert meta["sync"]["triggers_fired"] == meta["plan"]["frame_count"], meta["sync"]
+        assert meta["sync"]["trigger_jitter_us"]["count"] == meta["plan"]["frame_count"], meta["sync"]
+        if meta["status"] == "complete":
+            break
+        # Not on plan: every slot that failed says why, and the session is not called complete.
+        bad = [s for s in meta["slots"] if not s["ok"]]
+        assert bad and all(s["reasons"] for s in bad), meta["slots"]
+        tries.append([(s["slot"], s["reasons"][0][:40]) for s in bad])
+    n = check_slots_on_plan(meta)
+    # The camera's clock is mapped from the triggers, with a drift a clock can have.
+    cmap = meta["sync"]["clock_map"]
+    assert abs(cmap["drift_ppm"]) <= 1000, cmap
+    print(f"sweep of {n} host-triggered frames on the Modbus stage after {len(tries)} retries {tries};",
+          "deviation", meta["sync"]["deviation_steps"], "steps, trigger jitter",
+          meta["sync"]["trigger_jitter_us"], "us")
+
+
+def check_sweep(c, tmp):
+    """A free-running sweep on the Modbus stage: every planned slot filled and on the plan, by the
+    timing the daemon estimates from the fake camera's frame arrivals (it has no strobe line)."""
+    final = c.capture("sweep", {"z_min_m": 0.5, "frame_rate_hz": 20, "exposure_us": 5000, "sync": "free_run"},
+                      process=False)
+    assert final["state"] == "done", final
+    meta = read_meta(tmp, final)
+    assert meta["sync"]["strategy"] == "free_run", meta["sync"]
+    assert meta["sync"]["timing"] == "estimated", meta["sync"]
+    n = check_slots_on_plan(meta)
     # The camera clock (the fake's own epoch) is mapped to the host's, not assumed equal to it.
     assert abs(meta["sync"]["arrival_clock_map"]["offset_ns"]) > 1e9, meta["sync"]["arrival_clock_map"]
     print(f"sweep of {n} free-running frames on the Modbus stage; deviation",
@@ -150,10 +197,11 @@ def rig_profile(lcos_file, modbus_port=None):
             "aperture": {"backend": "fbdev", "device": lcos_file, "create": True, "width": 64, "height": 64,
                          "bits_per_pixel": 8, "switch_latency_ms": 5, "max_rate_hz": 100},
         },
-        # The pair is host-triggered (software trigger over GVCP on loopback). The sweep runs
-        # free_run: its exposures are estimated from frame arrivals and placed on a Modbus readback
-        # polled every 5 ms, 0.15 step off plan on a quiet machine and up to 0.4 on a loaded one, so
-        # the tolerance is the half step that still gives each frame its own slot.
+        # The pair and the 5 fps sweep are host-triggered (software trigger over GVCP on loopback).
+        # The 20 fps sweep runs free_run: its exposures are estimated from frame arrivals and placed
+        # on a Modbus readback polled every 5 ms, 0.15 step off plan on a quiet machine and up to
+        # 0.4 on a loaded one, so the tolerance is the half step that still gives each frame its
+        # own slot.
         "sync": {"strategy": "host_trigger", "host_trigger_via": "software", "tolerance_steps": 0.5,
                  "pattern_settle_ms": 2},
     }
@@ -222,6 +270,7 @@ def main():
             assert counters["delivered"] >= 2, counters
             print("captured", len(frames), "frames through psfcamd; camera counters", counters)
             if controller:
+                check_host_triggered_sweep(c, tmp)
                 check_sweep(c, tmp)
 
             # Loss and recovery through the daemon.

@@ -63,6 +63,8 @@ void ClockMap::refit() {
       }
     if (fxx > 0) drift_ = fxy / fxx;
   }
+  if (std::abs(drift_) * 1e6 > kMaxDriftPpm) drift_ = 0.0;  // not a clock's drift: offset only
+  if (drift_ == 0.0) offset = my;
   if (kind_ == Kind::upper_bound) {
     double lowest = std::numeric_limits<double>::infinity();
     for (std::size_t i = 0; i < n; ++i) lowest = std::min(lowest, ys[i] - drift_ * xs[i]);

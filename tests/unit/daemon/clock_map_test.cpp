@@ -61,6 +61,26 @@ TEST(ClockMap, ACameraOnTheHostClockFitsZeroOffsetAndDrift) {
   EXPECT_EQ(map.to_host(kHost0 + 777), kHost0 + 777);
 }
 
+TEST(ClockMap, ASlopeNoClockCouldHaveKeepsTheOffsetAlone) {
+  // A camera that services triggers on its own 40 ms tick exposes 0-40 ms after each trigger; two
+  // or three such pairs 200 ms apart give a least-squares slope of tens of thousands of ppm, which
+  // extrapolated over the rest of a stack would move later frames by more than a period.
+  ClockMap map(ClockMap::Kind::exact);
+  const std::int64_t delays_ms[] = {2, 38, 10, 31, 5, 22, 36, 1, 17, 29, 8, 40, 13, 25};
+  for (int i = 0; i < 14; ++i) {
+    const std::int64_t trigger = kHost0 + i * 200'000'000LL;
+    map.add(camera_of(trigger + delays_ms[i] * 1'000'000), trigger);
+    EXPECT_LE(std::abs(map.drift_ppm()), ClockMap::kMaxDriftPpm) << i;
+    // The next trigger's frame maps to within the tick (40 ms) of its trigger.
+    const std::int64_t next = trigger + 200'000'000LL;
+    EXPECT_NEAR(static_cast<double>(map.to_host(camera_of(next + delays_ms[(i + 1) % 14] * 1'000'000))),
+                static_cast<double>(next), 40e6)
+        << i;
+  }
+  // The 40 ppm clock itself is under the tick's noise here: the offset is the mean delay.
+  EXPECT_NEAR(map.residual_us(), 13000.0, 3000.0);
+}
+
 TEST(ClockMap, BeforeAnyPairTheInstantIsUnchangedAndNotReady) {
   ClockMap map(ClockMap::Kind::exact);
   EXPECT_FALSE(map.ready());

@@ -10,6 +10,12 @@
 //   positive transfer time): the drift is fitted by least squares and the offset is moved down to
 //   the earliest arrival (the lower envelope), so the mapped instant errs late by at most the
 //   smallest transfer time seen.
+//
+// A fitted drift beyond kMaxDriftPpm is not a clock's: camera and host oscillators differ by tens
+// of ppm. Such a slope comes from pairs whose spread is larger than their span (a camera that
+// services triggers on its own tick, a few pairs close together), and extrapolating it misplaces
+// every later frame; the map then keeps the offset alone (drift 0) until the pairs give a slope
+// within the bound.
 
 #include <cstdint>
 #include <nlohmann/json.hpp>
@@ -21,6 +27,7 @@ namespace psfcam::daemon::sync {
 class ClockMap {
  public:
   enum class Kind { exact, upper_bound };
+  static constexpr double kMaxDriftPpm = 1000.0;
   explicit ClockMap(Kind kind) : kind_(kind) {}
 
   // One pair: the same instant on the camera clock and on the host clock (or, for upper_bound, a
