@@ -1,6 +1,6 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
 .PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate breakdown charts package \
-	cross-arm64 clean format format-check tidy
+	cross-arm64 clean format format-check tidy function-size
 
 JOBS ?= $(shell nproc)
 # Compiler cache when installed: paths are made relative to the checkout so any clone shares it.
@@ -42,6 +42,7 @@ demo-run: configure
 	scripts/demo.sh build/default
 
 # Under CI (CI=true) every tracked C++ file is also checked against the house style (format-check),
+# no function outside the tests and benchmarks may be longer than 80 lines (function-size),
 # the unit tests run under ASan+UBSan, the daemon's under TSan, and each fuzzer runs FUZZ_SECONDS.
 test:
 	@$(call TIMED,test-run,test)
@@ -49,7 +50,7 @@ test:
 test-run: build
 	ctest --preset default
 ifeq ($(CI),true)
-	$(MAKE) format-check test-asan test-tsan fuzz
+	$(MAKE) format-check function-size test-asan test-tsan fuzz
 endif
 
 test-asan: deps
@@ -106,6 +107,10 @@ format: deps
 # Fails when a tracked C++ file differs from the house style (.clang-format); changes nothing.
 format-check: deps
 	git ls-files '*.cpp' '*.hpp' | xargs clang-format --dry-run --Werror
+
+# Fails when a function outside tests and benchmarks is longer than 80 lines (a few minutes).
+function-size: configure
+	JOBS=$(JOBS) scripts/function-size.sh
 
 # clang-tidy (.clang-tidy) over the daemon's sources, from the default build's compile commands.
 # Minutes on two cores: on demand, not part of `make test`.

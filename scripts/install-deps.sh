@@ -9,7 +9,7 @@ packages=(
   libasio-dev libtiff-dev libpng-dev libjpeg-dev libsystemd-dev
   libaravis-dev aravis-tools libcamera-dev libusb-1.0-0-dev libmodbus-dev libgpiod-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  clang libclang-rt-14-dev clang-format
+  clang libclang-rt-14-dev clang-format clang-tidy
   python3 python3-numpy python3-matplotlib python3-pymodbus
   python3-scipy python3-skimage python3-tifffile enfuse libtiff-tools
   socat systemd ccache
