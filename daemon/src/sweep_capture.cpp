@@ -12,6 +12,7 @@
 #include "psfcam/daemon/sync/slot_verifier.hpp"
 #include "psfcam/daemon/sync/sweep_sync.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
+#include "sweep_patterns.hpp"
 
 namespace psfcam::daemon {
 using nlohmann::json;
@@ -119,9 +120,10 @@ std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const 
   }
 }
 
-std::vector<sync::SlotPlan> slot_plan(const SweepInputs& in) {
+std::vector<sync::SlotPlan> slot_plan(const SweepInputs& in, const SweepPatterns* patterns) {
   std::vector<sync::SlotPlan> out;
-  for (const auto& f : in.plan.frames) out.push_back({f.actuator_mm, ""});
+  for (const auto& f : in.plan.frames)
+    out.push_back({f.actuator_mm, patterns ? patterns->planned(static_cast<int>(out.size())) : ""});
   return out;
 }
 
@@ -134,6 +136,7 @@ struct SweepState {
   Readback& rb;
   sync::SweepTimeline timeline;
   std::shared_ptr<pipeline::sweep::StreamingAllInFocus> live;
+  const SweepPatterns* patterns = nullptr;  // a coded sweep's aperture schedule
   std::int64_t exposure_ns = 0;
   std::uint64_t last_id = 0;
   bool have_id = false;
@@ -165,6 +168,7 @@ sync::Observation observe(const SweepState& st, const drivers::Frame& f, std::in
   o.position_start_mm = st.rb.at(start_ns);
   o.position_mid_mm = st.rb.at(start_ns + st.exposure_ns / 2);
   o.position_end_mm = st.rb.at(o.exposure_end_ns);
+  if (st.patterns) o.pattern = st.patterns->shown(o.exposure_start_ns, o.exposure_end_ns);
   o.sequence = f.frame_id;
   return o;
 }
@@ -188,7 +192,7 @@ void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Ob
            {"commanded_position_mm", st.in.plan.frames[static_cast<std::size_t>(slot)].actuator_mm},
            {"measured_position_mm", o.position_mid_mm},
            {"exposure_start_ns", o.exposure_start_ns},
-           {"aperture_pattern", nullptr},
+           {"aperture_pattern", st.patterns ? json(o.pattern) : json(nullptr)},
            {"diffuser_in", false}};
   const double z = focus_distance_for_actuator(st.run.ctx.cfg, o.position_mid_mm);
   rec["focus_distance_m"] = finite_or_null(z);
@@ -253,9 +257,13 @@ void frame_loop(SweepState& st, drivers::Camera& cam) {
 
 // Stops the strategy, verifies every slot and applies the overflow policy; the session is
 // incomplete (drop) or the run fails (fail) when a slot did not pass.
-json finish_sweep(SweepState& st, sync::SweepSync& strategy) {
+json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patterns) {
   Run& run = st.run;
   strategy.finish(st.verifier);
+  if (patterns) {
+    patterns->stop();
+    run.meta_extra["aperture_schedule"] = patterns->report();
+  }
   const int n = st.verifier.slots(), missing = st.verifier.missing(), failed = st.verifier.failed();
   run.ctx.counters.missing = static_cast<std::uint64_t>(missing);
   std::vector<double> dev = st.verifier.deviations();
@@ -336,10 +344,12 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
       static_cast<int>(5000 + 2000.0 * std::abs(focus.limits().max_mm - focus.limits().min_mm) /
                                   focus.limits().max_speed_mm_s)));
   run.check_cancel();
+  // A coded sweep's first pattern is shown and settled before the ramp starts.
+  const std::unique_ptr<SweepPatterns> patterns = SweepPatterns::open(run, in, sc);
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
                                              sync::to_string(sc.strategy) + ")");
-  sync::SlotVerifier verifier(slot_plan(in), step_act, sc.tolerance_steps);
+  sync::SlotVerifier verifier(slot_plan(in, patterns.get()), step_act, sc.tolerance_steps);
   Readback rb;
   rb.add(focus.position());
   // Eight readings per frame step, between 0.5 and 5 ms apart.
@@ -348,18 +358,24 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
                             std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
   SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
   st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
+  st.patterns = patterns.get();
   try {
     st.timeline = strategy->start(arm);
+    if (patterns) patterns->start(st.timeline);
     frame_loop(st, cam);
   } catch (...) {
     strategy->finish(verifier);
     run.meta_extra["sync"] = strategy->report();
     run.meta_extra["slots"] = verifier.to_json();
+    if (patterns) {
+      patterns->stop();
+      run.meta_extra["aperture_schedule"] = patterns->report();
+    }
     throw;
   }
   cam.stop();
   focus.stop();
-  return finish_sweep(st, *strategy);
+  return finish_sweep(st, *strategy, patterns.get());
 }
 
 }  // namespace psfcam::daemon

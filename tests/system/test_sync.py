@@ -186,6 +186,86 @@ class CodedPair(unittest.TestCase):
         finally:
             d.cleanup()
 
+# A coded sweep on the voice-coil test rig: its mock LCoS switches in 5 ms at up to 100 Hz, so at
+# 50 fps an 8 ms exposure leaves 12 ms between exposures for each switch.
+CODED = {"z_min_m": 1.0, "frame_rate_hz": 50, "exposure_us": 8000, "apertures": ["circular", "pair-A"]}
+
+
+class CodedSweep(DaemonTestCase):
+    """A sweep whose frames alternate between aperture patterns, each switched between exposures."""
+
+    def frames_of(self, session):
+        import tifffile
+        with tifffile.TiffFile(f"{self.d.data}/sessions/{session}/frames.tif") as t:
+            return [p.asarray().astype(float) for p in t.pages]
+
+    def check_alternating(self, strategy):
+        final, meta, _ = capture(self.d, "sweep", dict(CODED, sync=strategy))
+        self.assertEqual(final["state"], "done", final)
+        n = meta["plan"]["frame_count"]
+        self.assertGreaterEqual(n, 4)
+        planned = ["circular" if k % 2 == 0 else "pair-A" for k in range(n)]
+        self.assertEqual([s.get("planned_pattern") for s in meta["slots"]], planned)
+        self.assertEqual(set(meta["apertures"]), {"circular", "pair-A"})
+        # One switch per slot after the first, each ready before its slot's planned exposure.
+        commits = meta["aperture_schedule"]["commits"]
+        self.assertEqual([c["slot"] for c in commits], list(range(n)))
+        self.assertNotIn("error", meta["aperture_schedule"])
+        # The session is complete exactly when every frame saw its own pattern (and was on plan).
+        self.assertEqual(meta["status"] == "complete", all(s["ok"] for s in meta["slots"]), meta["status_reason"])
+        for s in meta["slots"]:
+            if "pattern" in s and s["pattern"] not in (None, s["planned_pattern"]):
+                self.assertFalse(s["ok"], s)
+                self.assertTrue(any(r.startswith("wrong pattern") for r in s["reasons"]), s)
+        return meta
+
+    def test_controller_master_shows_each_slots_pattern_for_its_whole_exposure(self):
+        meta = self.check_alternating("controller_master")
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        frames = meta["frames"]
+        self.assertEqual([f["aperture_pattern"] for f in frames],
+                         [meta["slots"][f["slot"]]["planned_pattern"] for f in frames])
+        # The simulated camera renders each frame through the pattern the LCoS showed: pair-A
+        # passes less light than the open disc, so every pair-A frame is darker than its neighbours.
+        means = [img.mean() for img in self.frames_of(meta["session"] if "session" in meta else meta["id"])]
+        for k, f in enumerate(frames):
+            if f["aperture_pattern"] == "pair-A":
+                for j in (k - 1, k + 1):
+                    if 0 <= j < len(frames):
+                        self.assertLess(means[k], means[j] * 0.95, (k, j, means))
+
+    def test_camera_master(self):
+        self.check_alternating("camera_master")
+
+    def test_host_trigger(self):
+        self.check_alternating("host_trigger")
+
+    def test_free_run(self):
+        self.check_alternating("free_run")
+
+    def test_one_pattern_is_shown_for_the_whole_sweep(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, apertures=["pair-A"]))
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(len(meta["aperture_schedule"]["commits"]), 1)
+        self.assertTrue(all(f["aperture_pattern"] == "pair-A" for f in meta["frames"]), meta["frames"][:2])
+
+    def test_an_exposure_that_leaves_no_time_to_switch_is_refused_naming_the_field(self):
+        with self.d.client() as c:
+            c.subscribe(["done"])
+            try:
+                job = c.call("capture.start", {"mode": "sweep", "process": False,
+                                               "params": dict(CODED, exposure_us=18000)})["job"]
+                final = c.wait_job(job, timeout=60)
+                err = final["error"]
+            except psfcam.RpcError as e:
+                err = {"data": e.data, "message": str(e)}
+        self.assertEqual(err["data"]["field"], "params.params.apertures", err)
+        self.assertIn("exposure_us at most", err["message"], err)
+        with self.d.client() as c:
+            with self.assertRaises(psfcam.RpcError) as e:
+                c.call("capture.start", {"mode": "sweep", "params": dict(CODED, apertures=[])})
+            self.assertEqual(e.exception.data["field"], "params.params.apertures")
+
 
 if __name__ == "__main__":
     unittest.main()

@@ -2,11 +2,7 @@
 // clock_nanosleep on CLOCK_MONOTONIC; SCHED_FIFO where the process may use it), either as a
 // software trigger command or as a pulse on a trigger io line wired to the camera's trigger input.
 // Each trigger's achieved instant is recorded; the difference from the plan is the jitter.
-#include <pthread.h>
-#include <sched.h>
-
 #include <atomic>
-#include <cstring>
 #include <thread>
 
 #include "sweep_sync_common.hpp"
@@ -86,15 +82,6 @@ class HostTrigger final : public SweepSyncBase {
       jitter_us_.push_back(static_cast<double>(fired - at) * 1e-3);
       matcher_.add_edge(fired + latency);
     }
-  }
-
-  static json try_realtime(int priority) {
-    if (priority <= 0) return {{"sched_fifo", false}, {"why", "rig.sync.realtime_priority is 0"}};
-    sched_param sp{};
-    sp.sched_priority = priority;
-    const int rc = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
-    if (rc == 0) return {{"sched_fifo", true}, {"priority", priority}};
-    return {{"sched_fifo", false}, {"why", std::string("SCHED_FIFO not permitted: ") + std::strerror(rc)}};
   }
 
   void stop_thread() {

@@ -1,11 +1,15 @@
 #include "sweep_sync_common.hpp"
 
+#include <pthread.h>
+#include <sched.h>
 #include <time.h>
 
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cstring>
 #include <limits>
+#include <string>
 
 namespace psfcam::daemon::sync {
 using nlohmann::json;
@@ -29,6 +33,15 @@ void sleep_until_ns(std::int64_t t_ns) {
   timespec ts{static_cast<time_t>(t_ns / 1'000'000'000), static_cast<long>(t_ns % 1'000'000'000)};
   while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, nullptr) == EINTR) {
   }
+}
+
+nlohmann::json try_realtime(int priority) {
+  if (priority <= 0) return {{"sched_fifo", false}, {"why", "rig.sync.realtime_priority is 0"}};
+  sched_param sp{};
+  sp.sched_priority = priority;
+  const int rc = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
+  if (rc == 0) return {{"sched_fifo", true}, {"priority", priority}};
+  return {{"sched_fifo", false}, {"why", std::string("SCHED_FIFO not permitted: ") + std::strerror(rc)}};
 }
 
 // ---- EdgeMatcher -------------------------------------------------------------------------------

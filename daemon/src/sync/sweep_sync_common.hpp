@@ -3,6 +3,7 @@
 
 #include <cstdint>
 #include <mutex>
+#include <nlohmann/json.hpp>
 #include <optional>
 #include <vector>
 
@@ -13,6 +14,10 @@ namespace psfcam::daemon::sync {
 
 // Absolute sleep on CLOCK_MONOTONIC (no drift from the time spent computing the instant).
 void sleep_until_ns(std::int64_t t_ns);
+
+// Puts the calling thread under SCHED_FIFO at `priority` (rig.sync.realtime_priority; 0: not
+// asked) where the process may; returns {sched_fifo, priority} or {sched_fifo: false, why}.
+nlohmann::json try_realtime(int priority);
 
 // Matches frames to exposure edges on the host clock (trigger instants, controller pulses, strobe
 // edges). The first frame is matched to the first edge (collected from before the stream started;
