@@ -185,6 +185,35 @@ class CodedPair(unittest.TestCase):
                 self.assertGreaterEqual(f["exposure_start_ns"], f["pattern_ready_ns"])
         finally:
             d.cleanup()
+    def test_a_camera_without_a_software_trigger_streams_and_each_exposure_follows_its_pattern(self):
+        # A libcamera sensor has no trigger: the simulated camera here is made the same. Each
+        # exposure is the first frame that started a period after its pattern was ready; the
+        # simulated camera renders every frame through the pattern the LCoS showed at its start,
+        # so a frame taken too early would show the other pattern's brightness.
+        import tifffile
+        rig = small_rig("sim-lcos")
+        rig["devices"]["camera"]["software_trigger"] = False
+        d = Daemon(rig=rig).start()
+        try:
+            with d.client() as c:
+                self.assertNotIn("software_trigger", c.call("device.describe", {"name": "camera"})["capabilities"])
+            final, meta, warnings = capture(d, "coded_pair", {"exposure_us": 2000, "pattern_a": "circular",
+                                                              "pattern_b": "pair-A"})
+            self.assertEqual(final["state"], "done", final)
+            self.assertEqual(meta["status"], "complete", meta["status_reason"])
+            self.assertEqual(meta["sync"]["strategy"], "free_run")
+            self.assertEqual(meta["sync"]["timing"], "estimated")
+            self.assertIn("timing_estimated", warnings)
+            self.assertEqual([s["pattern"] for s in meta["slots"]], ["A", "B"])
+            self.assertEqual([f["aperture_pattern"] for f in meta["frames"]], ["A", "B"])
+            for f in meta["frames"]:
+                self.assertGreater(f["exposure_start_ns"], f["pattern_ready_ns"])
+            with tifffile.TiffFile(f"{d.data}/sessions/{final['session']}/frames.tif") as t:
+                a, b = (p.asarray().astype(float).mean() for p in t.pages)
+            self.assertLess(b, 0.6 * a, (a, b))  # pair-A passes well under the open disc's light
+        finally:
+            d.cleanup()
+
 
 # A coded sweep on the voice-coil test rig: its mock LCoS switches in 5 ms at up to 100 Hz, so at
 # 50 fps an 8 ms exposure leaves 12 ms between exposures for each switch.

@@ -48,6 +48,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       profile_faults_.duplicate.insert(id.get<std::uint64_t>());
     for (const auto& k : faults.value("miss_triggers", nlohmann::json::array()))
       profile_faults_.miss.insert(k.get<std::uint64_t>());
+    // false: a sensor that only streams (as a libcamera one does), with no software trigger.
+    has_software_trigger_ = cfg.value("software_trigger", true);
     software_latency_us_ = cfg.value("software_trigger_latency_us", 150.0);
     software_jitter_us_ = cfg.value("software_trigger_jitter_us", 20.0);
     external_latency_us_ = cfg.value("external_trigger_latency_us", 15.0);
@@ -93,9 +95,11 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     return {{"backend", "mock"},
             {"model", "simulated sensor (rendered by the rig simulator)"},
             {"kind", kind()},
-            {"capabilities",
-             {"free_run", "software_trigger", "external_trigger", "sensor_timestamps", "strobe",
-              "fault_injection"}},
+            {"capabilities", has_software_trigger_
+                                 ? nlohmann::json{"free_run", "software_trigger", "external_trigger",
+                                                  "sensor_timestamps", "strobe", "fault_injection"}
+                                 : nlohmann::json{"free_run", "external_trigger", "sensor_timestamps",
+                                                  "strobe", "fault_injection"}},
             {"limits",
              {{"max_width", limits_.max_width},
               {"max_height", limits_.max_height},
@@ -256,6 +260,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
   }
   bool streaming() const override { return streaming_; }
   void software_trigger() override {
+    if (!has_software_trigger_)
+      throw DeviceError(ErrorKind::unsupported, name(), name() + ": this camera has no software trigger");
     std::lock_guard lk(m_);
     if (settings_.trigger != TriggerMode::software) return;  // the sensor listens to its line only
     accept_trigger(monotonic_ns() + delay_ns(software_latency_us_, software_jitter_us_));
@@ -432,6 +438,7 @@ class MockCamera final : public Camera, public ExposurePlanHint {
          external_jitter_us_ = 1;
   std::int64_t clock_offset_ns_ = 0, clock_epoch_ns_ = 0;
   double clock_drift_ = 0;
+  bool has_software_trigger_ = true;
   std::mt19937 rng_{17};
   std::int64_t disconnect_at_ = -1, stall_at_ = -1;
   double stall_ms_ = 0, readout_ms_ = 1.0;
