@@ -60,8 +60,14 @@ class CameraMaster final : public SweepSyncBase {
     const std::int64_t earliest = drivers::monotonic_ns() + 1'000'000 + lead;
     const std::int64_t k = std::max<std::int64_t>(1, (earliest - last + period - 1) / period);
     const std::int64_t planned = last + k * period - lead;
-    sleep_until_ns(planned);
-    const std::int64_t t_cmd = command_ramp(arm);
+    std::int64_t t_cmd = 0;
+    {
+      // A ramp commanded late shifts every exposure off its planned position.
+      const RealtimeScope rt(cfg_.realtime_priority);
+      sleep_until_ns(planned);
+      t_cmd = command_ramp(arm);
+      extra_["realtime"] = rt.report();
+    }
     note_jitter(static_cast<double>(t_cmd - planned) * 1e-3);
     timeline_ = timeline_from(arm, last + k * period);
     timeline_.period_ns = period;

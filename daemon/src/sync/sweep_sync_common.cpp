@@ -44,6 +44,24 @@ nlohmann::json try_realtime(int priority) {
   return {{"sched_fifo", false}, {"why", std::string("SCHED_FIFO not permitted: ") + std::strerror(rc)}};
 }
 
+RealtimeScope::RealtimeScope(int priority) {
+  sched_param old{};
+  if (pthread_getschedparam(pthread_self(), &policy_, &old) == 0) {
+    priority_ = old.sched_priority;
+    report_ = try_realtime(priority);
+    raised_ = report_.value("sched_fifo", false);
+  } else {
+    report_ = {{"sched_fifo", false}, {"why", "the thread's policy could not be read"}};
+  }
+}
+
+RealtimeScope::~RealtimeScope() {
+  if (!raised_) return;
+  sched_param old{};
+  old.sched_priority = priority_;
+  pthread_setschedparam(pthread_self(), policy_, &old);
+}
+
 // ---- EdgeMatcher -------------------------------------------------------------------------------
 
 void EdgeMatcher::reset(std::int64_t period_ns) {

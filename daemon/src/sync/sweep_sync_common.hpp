@@ -19,6 +19,24 @@ void sleep_until_ns(std::int64_t t_ns);
 // asked) where the process may; returns {sched_fifo, priority} or {sched_fifo: false, why}.
 nlohmann::json try_realtime(int priority);
 
+// SCHED_FIFO for the calling thread while in scope (where permitted), then its policy as before:
+// for a short, timed step on a thread that otherwise runs as any other (the ramp command of
+// camera_master, issued at a strobe-clock instant).
+class RealtimeScope {
+ public:
+  explicit RealtimeScope(int priority);
+  ~RealtimeScope();
+  RealtimeScope(const RealtimeScope&) = delete;
+  RealtimeScope& operator=(const RealtimeScope&) = delete;
+  const nlohmann::json& report() const { return report_; }
+
+ private:
+  int policy_ = 0;
+  int priority_ = 0;
+  bool raised_ = false;
+  nlohmann::json report_;
+};
+
 // Matches frames to exposure edges on the host clock (trigger instants, controller pulses, strobe
 // edges). The first frame is matched to the first edge (collected from before the stream started;
 // a first exposure lost shifts every slot by one, which the slot check then shows as off plan);
