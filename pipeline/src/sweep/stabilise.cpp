@@ -384,6 +384,313 @@ void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const Stabil
   track_pair(ta, tb, tracking_corners(ta, params.max_features), down, from_points, to_points);
 }
 
+namespace {
+
+// The model params.stabilise forces (nullopt for "auto"); throws for an unknown mode or
+// interpolation. The caller has already returned for "off".
+std::optional<MotionModel> forced_motion_model(const StabiliseParams& params) {
+  if (params.interpolation != "lanczos4" && params.interpolation != "cubic")
+    throw PipelineError("params.stabilise_interpolation",
+                        "must be lanczos4 or cubic, got '" + params.interpolation + "'");
+  if (params.mode == "auto") return std::nullopt;
+  const std::optional<MotionModel> forced = motion_model_from_string(params.mode);
+  if (!forced)
+    throw PipelineError("params.stabilise",
+                        "stabilise must be auto, off, identity, translation, similarity, affine or "
+                        "homography, got '" +
+                            params.mode + "'");
+  return forced;
+}
+
+// The whole stack as the tracker sees it: each frame's TrackingFrame (one stretch for the stack),
+// the corners of every frame but the last and, with the focus gate, each frame's local sharpness
+// and the largest any frame has.
+struct TrackingStack {
+  int down = 1;
+  bool gate = false;
+  std::vector<TrackingFrame> frames;
+  std::vector<std::vector<cv::Point2f>> corners;
+  std::vector<cv::Mat> sharpness;
+  cv::Mat sharpness_max;
+};
+
+// Every frame is reduced, stretched and given its LK pyramid once (each frame serves the pair
+// before it and the pair after it), on both cores. Only the final warp touches the full-size
+// frames again.
+TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const StabiliseParams& params) {
+  const int n = static_cast<int>(frames.size());
+  TrackingStack stack;
+  stack.down = params.tracking_downscale == 2 ? 2 : 1;
+  stack.gate = params.focus_fraction > 0.0;
+  std::vector<cv::Mat> reduced(static_cast<std::size_t>(n));
+  std::vector<cv::Mat>& sharpness = stack.sharpness;
+  sharpness.resize(static_cast<std::size_t>(n));
+  std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
+  cv::parallel_for_(
+      cv::Range(0, n),
+      [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          reduced[k] = reduce_for_tracking(frames[k], stack.down);
+          cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
+          if (stack.gate) sharpness[k] = local_sharpness(reduced[k]);
+        }
+      },
+      cv::getNumThreads());
+  if (stack.gate) {
+    stack.sharpness_max = sharpness.front().clone();
+    for (const auto& s : sharpness) cv::max(stack.sharpness_max, s, stack.sharpness_max);
+  }
+  // One stretch for the whole stack: the in-focus frames bound it, the blurred ones sit inside.
+  const double lo = *std::min_element(lows.begin(), lows.end());
+  const double hi = *std::max_element(highs.begin(), highs.end());
+  stack.frames.resize(static_cast<std::size_t>(n));
+  stack.corners.resize(static_cast<std::size_t>(n));
+  cv::parallel_for_(
+      cv::Range(0, n),
+      [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          stack.frames[k] = tracking_frame(reduced[k], lo, hi);
+          reduced[k].release();
+          if (i + 1 < n) stack.corners[k] = tracking_corners(stack.frames[k], params.max_features);
+        }
+      },
+      cv::getNumThreads());
+  return stack;
+}
+
+// Per neighbour pair (i, i+1): every motion model fitted to its tracks, the corners detected and
+// the points tracked, and the dense shift where the tracks do not explain the pair.
+struct PairMotion {
+  std::vector<std::vector<MotionFit>> fits;
+  std::vector<int> tracked, detected;
+  std::vector<std::optional<DenseShift>> dense;
+};
+
+// Too few tracks, or too few of them within the clip radius of the fit.
+bool poorly_tracked(const MotionFit& f, const StabiliseParams& params) {
+  return f.points < kMinTracksPerPair || f.inliers < params.min_inlier_fraction * std::max(1, f.points);
+}
+
+// The shift must correlate well and explain at least half of what the unmoved pair leaves
+// unexplained (1 − ρ): ECC also locks onto an object moving before a still background.
+bool dense_trusted(const std::optional<DenseShift>& dense, const StabiliseParams& params) {
+  return dense && dense->response >= params.dense_min_response &&
+         1.0 - dense->response <= 0.5 * (1.0 - dense->response_unmoved) &&
+         std::hypot(dense->shift.x, dense->shift.y) <= params.max_step_px;
+}
+
+// The neighbour pairs are independent: each is focus-gated, tracked and fitted on both cores (the
+// gate leaves its corners in `stack.corners`).
+PairMotion track_and_fit_pairs(TrackingStack& stack, const StabiliseParams& params) {
+  const int n = static_cast<int>(stack.frames.size());
+  const auto pairs = static_cast<std::size_t>(n - 1);
+  PairMotion m;
+  m.fits.resize(pairs);
+  m.tracked.assign(pairs, 0);
+  m.detected.assign(pairs, 0);
+  m.dense.resize(pairs);
+  cv::parallel_for_(
+      cv::Range(0, n - 1),
+      [&](const cv::Range& range) {
+        std::vector<cv::Point2f> a, b;
+        for (int i = range.start; i < range.end; ++i) {
+          const auto k = static_cast<std::size_t>(i);
+          auto& corners = stack.corners[k];
+          m.detected[k] = static_cast<int>(corners.size());
+          if (stack.gate)
+            corners =
+                focus_gated_corners(corners, stack.sharpness[k], stack.sharpness[k + 1], stack.sharpness_max,
+                                    params.focus_fraction, params.min_gated_tracks);
+          track_pair(stack.frames[k], stack.frames[k + 1], corners, stack.down, a, b);
+          m.tracked[k] = static_cast<int>(a.size());
+          m.fits[k] = fit_motion_models(a, b, params.residual_clip_px);
+          if (params.dense_fallback &&
+              poorly_tracked(m.fits[k][static_cast<std::size_t>(MotionModel::translation)], params))
+            m.dense[k] = dense_shift(stack.frames[k], stack.frames[k + 1], stack.down);
+        }
+      },
+      cv::getNumThreads());
+  return m;
+}
+
+// The stack's motion model: the lowest total BIC over the neighbour pairs, or the one
+// params.stabilise forces; identity when a pair with too few tracks has no trusted dense shift
+// (it cannot be fitted, so the stack stays unregistered). Records the choice, its reason, the BIC
+// per model and the tracking figures.
+MotionModel choose_stack_model(const PairMotion& pairs, const std::vector<std::vector<cv::Point2f>>& corners,
+                               std::optional<MotionModel> forced, const StabiliseParams& params,
+                               StageReport& report) {
+  const int pair_count = static_cast<int>(pairs.fits.size());
+  const int min_tracked = *std::min_element(pairs.tracked.begin(), pairs.tracked.end());
+  std::vector<double> bic;
+  MotionModel model = choose_motion_model(pairs.fits, params.tracking_precision_px, &bic);
+  std::string reason = "lowest total BIC over neighbour pairs";
+  if (forced) {
+    model = *forced;
+    reason = "forced by params.stabilise";
+  }
+  bool weak_pair_unexplained = false;
+  for (std::size_t k = 0; k < pairs.tracked.size(); ++k)
+    if (pairs.tracked[k] < kMinTracksPerPair && !dense_trusted(pairs.dense[k], params))
+      weak_pair_unexplained = true;
+  if (weak_pair_unexplained && model != MotionModel::identity) {
+    reason = "too few tracked features (" + std::to_string(min_tracked) + " in the weakest pair, need " +
+             std::to_string(kMinTracksPerPair) + "); frames left unregistered";
+    model = MotionModel::identity;
+  }
+  report.model["motion_model"] = to_string(model);
+  report.model["reason"] = reason;
+  nlohmann::json bic_json = nlohmann::json::object();
+  for (int i = 0; i < kModelCount; ++i)
+    bic_json[to_string(static_cast<MotionModel>(i))] = bic[static_cast<std::size_t>(i)];
+  report.model["bic"] = bic_json;
+  report.metrics["tracked_points_min"] = min_tracked;
+  std::size_t gated = 0;
+  for (const auto& c : corners) gated += c.size();
+  report.metrics["corners_detected_mean"] =
+      static_cast<double>(std::accumulate(pairs.detected.begin(), pairs.detected.end(), 0)) /
+      std::max(1, pair_count);
+  report.metrics["corners_in_focus_mean"] = static_cast<double>(gated) / std::max(1, pair_count);
+  report.model["focus_fraction"] = params.focus_fraction;
+  report.metrics["tracked_points_mean"] =
+      static_cast<double>(std::accumulate(pairs.tracked.begin(), pairs.tracked.end(), 0)) /
+      std::max(1, pair_count);
+  return model;
+}
+
+// Under a registering model, each pair's transform is checked before chaining: a well-tracked pair
+// that steps a frame corner beyond max_step_px becomes identity; a poorly tracked one takes its
+// trusted dense shift, or identity without one. Records the counts and the dense alignments.
+void screen_pair_transforms(PairMotion& pairs, MotionModel model, cv::Size frame_size,
+                            const StabiliseParams& params, StageReport& report) {
+  const auto mi = static_cast<std::size_t>(model);
+  int unregistered = 0, densely_registered = 0;
+  nlohmann::json dense_json = nlohmann::json::array();
+  int beyond_step = 0;
+  if (model != MotionModel::identity) {
+    for (std::size_t k = 0; k < pairs.fits.size(); ++k) {
+      auto& f = pairs.fits[k][mi];
+      const auto& dense = pairs.dense[k];
+      if (!poorly_tracked(f, params) && corner_step_px(f.transform, frame_size) > params.max_step_px) {
+        f.transform = cv::Matx33d::eye();
+        ++beyond_step;
+        ++unregistered;
+        continue;
+      }
+      if (!poorly_tracked(f, params)) continue;
+      if (dense_trusted(dense, params)) {
+        f.transform = cv::Matx33d(1, 0, dense->shift.x, 0, 1, dense->shift.y, 0, 0, 1);
+        ++densely_registered;
+      } else {
+        f.transform = cv::Matx33d::eye();
+        ++unregistered;
+      }
+      if (dense)
+        dense_json.push_back({{"pair", k},
+                              {"shift_px", {dense->shift.x, dense->shift.y}},
+                              {"response", dense->response},
+                              {"response_unmoved", dense->response_unmoved},
+                              {"used", dense_trusted(dense, params)}});
+    }
+  }
+  report.metrics["pairs_unregistered"] = unregistered;
+  report.metrics["pairs_beyond_max_step"] = beyond_step;
+  report.metrics["pairs_densely_registered"] = densely_registered;
+  if (!dense_json.empty()) report.metrics["dense_registration"] = std::move(dense_json);
+  report.model["dense_min_response"] = params.dense_min_response;
+  report.model["max_step_px"] = params.max_step_px;
+  report.model["min_inlier_fraction"] = params.min_inlier_fraction;
+}
+
+// Chains the neighbour transforms (i → i+1) under `model` to the reference frame `ref`.
+void chain_neighbour_transforms(const PairMotion& pairs, MotionModel model, int ref,
+                                std::vector<cv::Matx33d>& to_reference) {
+  const auto mi = static_cast<std::size_t>(model);
+  const int n = static_cast<int>(to_reference.size());
+  for (int i = ref - 1; i >= 0; --i)
+    to_reference[static_cast<std::size_t>(i)] =
+        to_reference[static_cast<std::size_t>(i + 1)] * pairs.fits[static_cast<std::size_t>(i)][mi].transform;
+  for (int i = ref + 1; i < n; ++i)
+    to_reference[static_cast<std::size_t>(i)] =
+        to_reference[static_cast<std::size_t>(i - 1)] *
+        pairs.fits[static_cast<std::size_t>(i - 1)][mi].transform.inv();
+}
+
+// The registered motion in the report: the largest shift and scale change of any frame, the
+// neighbour pairs' residual under `model`, the largest displacement of an image corner and where
+// each frame's centre lands on the reference.
+void report_registered_motion(const PairMotion& pairs, MotionModel model,
+                              const std::vector<cv::Matx33d>& to_reference, cv::Size sz,
+                              StageReport& report) {
+  const auto mi = static_cast<std::size_t>(model);
+  double max_shift_px = 0.0, max_scale_dev = 0.0, rms_residual = 0.0;
+  int residual_points = 0;
+  for (const auto& pair : pairs.fits) {
+    rms_residual += pair[mi].clipped_rss_px2;
+    residual_points += pair[mi].points;
+  }
+  for (const auto& t : to_reference) {
+    max_shift_px = std::max(max_shift_px, std::hypot(t(0, 2), t(1, 2)));
+    max_scale_dev =
+        std::max(max_scale_dev, std::abs(std::sqrt(std::abs(t(0, 0) * t(1, 1) - t(0, 1) * t(1, 0))) - 1.0));
+  }
+  report.metrics["max_shift_px"] = max_shift_px;
+  report.metrics["max_scale_change"] = max_scale_dev;  // focus breathing
+  report.metrics["neighbour_rms_residual_px"] =
+      residual_points > 0 ? std::sqrt(rms_residual / residual_points) : 0.0;
+
+  // Largest displacement of an image corner under any frame's transform (reported; the chosen
+  // model is applied whatever its size: a sub-pixel shake left in costs more than the warp's
+  // interpolation, and the BIC has already judged that the motion is real).
+  double max_corner_px = 0.0;
+  for (const auto& t : to_reference) max_corner_px = std::max(max_corner_px, corner_step_px(t, sz));
+  report.metrics["max_corner_displacement_px"] = max_corner_px;
+  // Where each frame's centre lands on the reference (px, 3 decimals): the registered motion, for a
+  // user to compare with the rig's own record of its shake.
+  nlohmann::json centre_shifts = nlohmann::json::array();
+  for (const auto& t : to_reference) {
+    const cv::Vec3d c((sz.width - 1) / 2.0, (sz.height - 1) / 2.0, 1.0);
+    const cv::Vec3d m = t * c;
+    const double w = std::abs(m[2]) > 1e-12 ? m[2] : 1e-12;
+    centre_shifts.push_back(
+        {std::round((m[0] / w - c[0]) * 1000.0) / 1000.0, std::round((m[1] / w - c[1]) * 1000.0) / 1000.0});
+  }
+  report.metrics["frame_centre_shift_px"] = std::move(centre_shifts);
+}
+
+// Warps every frame but the reference onto it, in place, on both cores: a separable shift for the
+// translation model, a perspective or affine warp otherwise.
+void warp_onto_reference(std::vector<cv::Mat>& frames, const std::vector<cv::Matx33d>& to_reference, int ref,
+                         MotionModel model, const std::string& interpolation) {
+  const bool lanczos = interpolation == "lanczos4";
+  const int inter = lanczos ? cv::INTER_LANCZOS4 : cv::INTER_CUBIC;
+  cv::parallel_for_(
+      cv::Range(0, static_cast<int>(frames.size())),
+      [&](const cv::Range& range) {
+        cv::Mat warped;
+        for (int i = range.start; i < range.end; ++i) {
+          if (i == ref) continue;
+          const cv::Matx33d& t = to_reference[static_cast<std::size_t>(i)];
+          auto& f = frames[static_cast<std::size_t>(i)];
+          if (model == MotionModel::translation)
+            (lanczos ? shift_lanczos4 : shift_bicubic)(f, t(0, 2), t(1, 2), warped);
+          else if (model == MotionModel::homography)
+            cv::warpPerspective(f, warped, cv::Mat(t), f.size(), inter, cv::BORDER_REPLICATE);
+          else
+            cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), inter, cv::BORDER_REPLICATE);
+          std::swap(f, warped);
+          // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
+          // share pixels): the next warp must not write into it.
+          warped.release();
+        }
+      },
+      cv::getNumThreads());
+}
+
+}  // namespace
+
 StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params) {
   StageTimer timer;
   StabiliseResult result;
@@ -399,7 +706,6 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   result.report.model["mode"] = params.mode;
   result.report.model["reference_frame"] = ref;
 
-  std::optional<MotionModel> forced;
   if (params.mode == "off") {
     result.frames = std::move(frames);
     result.model = MotionModel::identity;
@@ -408,238 +714,24 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
     result.report.ms = timer.elapsed_ms();
     return result;
   }
-  if (params.interpolation != "lanczos4" && params.interpolation != "cubic")
-    throw PipelineError("params.stabilise_interpolation",
-                        "must be lanczos4 or cubic, got '" + params.interpolation + "'");
-  if (params.mode != "auto") {
-    forced = motion_model_from_string(params.mode);
-    if (!forced)
-      throw PipelineError("params.stabilise",
-                          "stabilise must be auto, off, identity, translation, similarity, affine or "
-                          "homography, got '" +
-                              params.mode + "'");
-  }
+  const std::optional<MotionModel> forced = forced_motion_model(params);
 
-  // Every frame is reduced, stretched and given its LK pyramid once (each frame serves the pair
-  // before it and the pair after it); the neighbour pairs (i, i+1) are then independent and are
-  // tracked and fitted on both cores. Only the final warp touches the full-size frames again.
-  const int down = params.tracking_downscale == 2 ? 2 : 1;
-  std::vector<cv::Mat> reduced(static_cast<std::size_t>(n));
-  std::vector<cv::Mat> sharpness(static_cast<std::size_t>(n));
-  std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
-  const bool gate = params.focus_fraction > 0.0;
-  cv::parallel_for_(
-      cv::Range(0, n),
-      [&](const cv::Range& range) {
-        for (int i = range.start; i < range.end; ++i) {
-          const auto k = static_cast<std::size_t>(i);
-          reduced[k] = reduce_for_tracking(frames[k], down);
-          cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
-          if (gate) sharpness[k] = local_sharpness(reduced[k]);
-        }
-      },
-      cv::getNumThreads());
-  cv::Mat sharpness_max;
-  if (gate) {
-    sharpness_max = sharpness.front().clone();
-    for (const auto& s : sharpness) cv::max(sharpness_max, s, sharpness_max);
-  }
-  // One stretch for the whole stack: the in-focus frames bound it, the blurred ones sit inside.
-  const double lo = *std::min_element(lows.begin(), lows.end());
-  const double hi = *std::max_element(highs.begin(), highs.end());
-  std::vector<TrackingFrame> tracking(static_cast<std::size_t>(n));
-  std::vector<std::vector<cv::Point2f>> corners(static_cast<std::size_t>(n));
-  cv::parallel_for_(
-      cv::Range(0, n),
-      [&](const cv::Range& range) {
-        for (int i = range.start; i < range.end; ++i) {
-          const auto k = static_cast<std::size_t>(i);
-          tracking[k] = tracking_frame(reduced[k], lo, hi);
-          reduced[k].release();
-          if (i + 1 < n) corners[k] = tracking_corners(tracking[k], params.max_features);
-        }
-      },
-      cv::getNumThreads());
-
-  std::vector<std::vector<MotionFit>> fits(static_cast<std::size_t>(n - 1));
-  std::vector<int> tracked(static_cast<std::size_t>(n - 1), 0), detected(static_cast<std::size_t>(n - 1), 0);
-  std::vector<std::optional<DenseShift>> dense(static_cast<std::size_t>(n - 1));
-  const auto poorly_tracked = [&](const MotionFit& f) {
-    return f.points < kMinTracksPerPair || f.inliers < params.min_inlier_fraction * std::max(1, f.points);
-  };
-  cv::parallel_for_(
-      cv::Range(0, n - 1),
-      [&](const cv::Range& range) {
-        std::vector<cv::Point2f> a, b;
-        for (int i = range.start; i < range.end; ++i) {
-          const auto k = static_cast<std::size_t>(i);
-          detected[k] = static_cast<int>(corners[k].size());
-          if (gate)
-            corners[k] = focus_gated_corners(corners[k], sharpness[k], sharpness[k + 1], sharpness_max,
-                                             params.focus_fraction, params.min_gated_tracks);
-          track_pair(tracking[k], tracking[k + 1], corners[k], down, a, b);
-          tracked[k] = static_cast<int>(a.size());
-          fits[k] = fit_motion_models(a, b, params.residual_clip_px);
-          if (params.dense_fallback &&
-              poorly_tracked(fits[k][static_cast<std::size_t>(MotionModel::translation)]))
-            dense[k] = dense_shift(tracking[k], tracking[k + 1], down);
-        }
-      },
-      cv::getNumThreads());
-  tracking.clear();
+  TrackingStack stack = prepare_tracking(frames, params);
+  PairMotion pairs = track_and_fit_pairs(stack, params);
+  stack.frames.clear();
   result.report.metrics["tracking_ms"] = timer.elapsed_ms();
 
-  const int min_tracked = *std::min_element(tracked.begin(), tracked.end());
-  std::vector<double> bic;
-  MotionModel model = choose_motion_model(fits, params.tracking_precision_px, &bic);
-  std::string reason = "lowest total BIC over neighbour pairs";
-  if (forced) {
-    model = *forced;
-    reason = "forced by params.stabilise";
-  }
-  // A pair with too few tracks cannot be fitted; it is registered by its dense shift when that
-  // is trustworthy, and otherwise the stack stays unregistered.
-  const auto dense_ok = [&](std::size_t k) {
-    // The shift must correlate well and explain at least half of what the unmoved pair leaves
-    // unexplained (1 − ρ): ECC also locks onto an object moving before a still background.
-    return dense[k] && dense[k]->response >= params.dense_min_response &&
-           1.0 - dense[k]->response <= 0.5 * (1.0 - dense[k]->response_unmoved) &&
-           std::hypot(dense[k]->shift.x, dense[k]->shift.y) <= params.max_step_px;
-  };
-  bool weak_pair_unexplained = false;
-  for (std::size_t k = 0; k < tracked.size(); ++k)
-    if (tracked[k] < kMinTracksPerPair && !dense_ok(k)) weak_pair_unexplained = true;
-  if (weak_pair_unexplained && model != MotionModel::identity) {
-    reason = "too few tracked features (" + std::to_string(min_tracked) + " in the weakest pair, need " +
-             std::to_string(kMinTracksPerPair) + "); frames left unregistered";
-    model = MotionModel::identity;
-  }
+  const MotionModel model = choose_stack_model(pairs, stack.corners, forced, params, result.report);
   result.model = model;
-  result.report.model["motion_model"] = to_string(model);
-  result.report.model["reason"] = reason;
-  nlohmann::json bic_json = nlohmann::json::object();
-  for (int i = 0; i < kModelCount; ++i)
-    bic_json[to_string(static_cast<MotionModel>(i))] = bic[static_cast<std::size_t>(i)];
-  result.report.model["bic"] = bic_json;
-  result.report.metrics["tracked_points_min"] = min_tracked;
-  std::size_t gated = 0;
-  for (const auto& c : corners) gated += c.size();
-  result.report.metrics["corners_detected_mean"] =
-      static_cast<double>(std::accumulate(detected.begin(), detected.end(), 0)) / std::max(1, n - 1);
-  result.report.metrics["corners_in_focus_mean"] = static_cast<double>(gated) / std::max(1, n - 1);
-  result.report.model["focus_fraction"] = params.focus_fraction;
-  result.report.metrics["tracked_points_mean"] =
-      static_cast<double>(std::accumulate(tracked.begin(), tracked.end(), 0)) / std::max(1, n - 1);
-
-  const auto mi = static_cast<std::size_t>(model);
-  int unregistered = 0, densely_registered = 0;
-  nlohmann::json dense_json = nlohmann::json::array();
-  int beyond_step = 0;
   const cv::Size frame_size = frames.front().size();
-  if (model != MotionModel::identity) {
-    for (std::size_t k = 0; k < fits.size(); ++k) {
-      auto& f = fits[k][mi];
-      if (!poorly_tracked(f) && corner_step_px(f.transform, frame_size) > params.max_step_px) {
-        f.transform = cv::Matx33d::eye();
-        ++beyond_step;
-        ++unregistered;
-        continue;
-      }
-      if (!poorly_tracked(f)) continue;
-      if (dense_ok(k)) {
-        f.transform = cv::Matx33d(1, 0, dense[k]->shift.x, 0, 1, dense[k]->shift.y, 0, 0, 1);
-        ++densely_registered;
-      } else {
-        f.transform = cv::Matx33d::eye();
-        ++unregistered;
-      }
-      if (dense[k])
-        dense_json.push_back({{"pair", k},
-                              {"shift_px", {dense[k]->shift.x, dense[k]->shift.y}},
-                              {"response", dense[k]->response},
-                              {"response_unmoved", dense[k]->response_unmoved},
-                              {"used", dense_ok(k)}});
-    }
-  }
-  result.report.metrics["pairs_unregistered"] = unregistered;
-  result.report.metrics["pairs_beyond_max_step"] = beyond_step;
-  result.report.metrics["pairs_densely_registered"] = densely_registered;
-  if (!dense_json.empty()) result.report.metrics["dense_registration"] = std::move(dense_json);
-  result.report.model["dense_min_response"] = params.dense_min_response;
-  result.report.model["max_step_px"] = params.max_step_px;
-  result.report.model["min_inlier_fraction"] = params.min_inlier_fraction;
-
-  // Chain neighbour transforms (i → i+1) to the reference.
-  for (int i = ref - 1; i >= 0; --i)
-    result.to_reference[static_cast<std::size_t>(i)] = result.to_reference[static_cast<std::size_t>(i + 1)] *
-                                                       fits[static_cast<std::size_t>(i)][mi].transform;
-  for (int i = ref + 1; i < n; ++i)
-    result.to_reference[static_cast<std::size_t>(i)] =
-        result.to_reference[static_cast<std::size_t>(i - 1)] *
-        fits[static_cast<std::size_t>(i - 1)][mi].transform.inv();
-
-  double max_shift_px = 0.0, max_scale_dev = 0.0, rms_residual = 0.0;
-  int residual_points = 0;
-  for (int i = 0; i < n - 1; ++i) {
-    const auto& f = fits[static_cast<std::size_t>(i)][mi];
-    rms_residual += f.clipped_rss_px2;
-    residual_points += f.points;
-  }
-  for (const auto& t : result.to_reference) {
-    max_shift_px = std::max(max_shift_px, std::hypot(t(0, 2), t(1, 2)));
-    max_scale_dev =
-        std::max(max_scale_dev, std::abs(std::sqrt(std::abs(t(0, 0) * t(1, 1) - t(0, 1) * t(1, 0))) - 1.0));
-  }
-  result.report.metrics["max_shift_px"] = max_shift_px;
-  result.report.metrics["max_scale_change"] = max_scale_dev;  // focus breathing
-  result.report.metrics["neighbour_rms_residual_px"] =
-      residual_points > 0 ? std::sqrt(rms_residual / residual_points) : 0.0;
-
-  // Largest displacement of an image corner under any frame's transform (reported; the chosen
-  // model is applied whatever its size: a sub-pixel shake left in costs more than the warp's
-  // interpolation, and the BIC has already judged that the motion is real).
-  double max_corner_px = 0.0;
-  const cv::Size sz = frames.front().size();
-  for (const auto& t : result.to_reference) max_corner_px = std::max(max_corner_px, corner_step_px(t, sz));
-  result.report.metrics["max_corner_displacement_px"] = max_corner_px;
-  // Where each frame's centre lands on the reference (px, 3 decimals): the registered motion, for a
-  // user to compare with the rig's own record of its shake.
-  nlohmann::json centre_shifts = nlohmann::json::array();
-  for (const auto& t : result.to_reference) {
-    const cv::Vec3d c((sz.width - 1) / 2.0, (sz.height - 1) / 2.0, 1.0);
-    const cv::Vec3d m = t * c;
-    const double w = std::abs(m[2]) > 1e-12 ? m[2] : 1e-12;
-    centre_shifts.push_back(
-        {std::round((m[0] / w - c[0]) * 1000.0) / 1000.0, std::round((m[1] / w - c[1]) * 1000.0) / 1000.0});
-  }
-  result.report.metrics["frame_centre_shift_px"] = std::move(centre_shifts);
+  screen_pair_transforms(pairs, model, frame_size, params, result.report);
+  chain_neighbour_transforms(pairs, model, ref, result.to_reference);
+  report_registered_motion(pairs, model, result.to_reference, frame_size, result.report);
 
   const double warp_start_ms = timer.elapsed_ms();
-  const bool lanczos = params.interpolation == "lanczos4";
-  const int inter = lanczos ? cv::INTER_LANCZOS4 : cv::INTER_CUBIC;
-  if (model != MotionModel::identity) result.report.model["interpolation"] = params.interpolation;
   if (model != MotionModel::identity) {
-    cv::parallel_for_(
-        cv::Range(0, n),
-        [&](const cv::Range& range) {
-          cv::Mat warped;
-          for (int i = range.start; i < range.end; ++i) {
-            if (i == ref) continue;
-            const cv::Matx33d& t = result.to_reference[static_cast<std::size_t>(i)];
-            auto& f = frames[static_cast<std::size_t>(i)];
-            if (model == MotionModel::translation)
-              (lanczos ? shift_lanczos4 : shift_bicubic)(f, t(0, 2), t(1, 2), warped);
-            else if (model == MotionModel::homography)
-              cv::warpPerspective(f, warped, cv::Mat(t), f.size(), inter, cv::BORDER_REPLICATE);
-            else
-              cv::warpAffine(f, warped, cv::Mat(t).rowRange(0, 2), f.size(), inter, cv::BORDER_REPLICATE);
-            std::swap(f, warped);
-            // The swapped-out buffer may be shared with the caller's copy of the stack (Mat headers
-            // share pixels): the next warp must not write into it.
-            warped.release();
-          }
-        },
-        cv::getNumThreads());
+    result.report.model["interpolation"] = params.interpolation;
+    warp_onto_reference(frames, result.to_reference, ref, model, params.interpolation);
   }
   result.frames = std::move(frames);
   result.report.ms = timer.elapsed_ms();
