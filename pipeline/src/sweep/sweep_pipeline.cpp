@@ -214,15 +214,25 @@ Regime calibrate_sweep_confidence(cv::Mat& confidence, double reliable_fraction,
   return regime;
 }
 
-}  // namespace
+// What the stages of one run share: its parameters, progress and cancel hooks and the report's
+// stage records, in the order they ran.
+struct SweepRun {
+  const SweepParams& params;
+  const ProgressFn& progress;
+  const std::atomic<bool>* cancel;
+  nlohmann::json stages = nlohmann::json::array();
 
-SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
-                      const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel,
-                      const StreamedAllInFocus* streamed) {
-  StageTimer total;
-  auto report_progress = [&](double f, const std::string& stage) {
+  void report_progress(double f, const std::string& stage) const {
     if (progress) progress(f, stage);
-  };
+  }
+  // A stage starts: its progress is reported, then the run stops here if it was cancelled.
+  void begin(double f, const std::string& stage) const {
+    report_progress(f, stage);
+    check_cancel(cancel);
+  }
+};
+
+void check_sweep_inputs(const std::vector<cv::Mat>& frames, const std::vector<double>& focus_distance_m) {
   const int n = static_cast<int>(frames.size());
   if (n < 2) throw PipelineError("frames", "a sweep needs at least 2 frames, got " + std::to_string(n));
   const cv::Size size = frames.front().size();
@@ -235,233 +245,313 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   if (size.width < 8 || size.height < 8) throw PipelineError("frames", "frames must be at least 8x8 px");
   if (!focus_distance_m.empty() && static_cast<int>(focus_distance_m.size()) != n)
     throw PipelineError("focus_distance_m", "one focus distance per frame expected");
+}
 
-  SweepResult result;
-  nlohmann::json stages = nlohmann::json::array();
-  double reliable_fraction = 1.0;  // pixels with an index consistent across scales (index_maps)
+// work_scale > 1: the in-focus, index and fill stages run on the registered frames reduced by
+// that factor; the index and confidence come back to full size at the end, and the returned
+// image is composed from the full-size frames at that index (restore_full_size). Moves the
+// full-size frames to `full` and returns their reduction.
+std::vector<cv::Mat> reduce_stage(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::Mat>& full) {
+  StageTimer reduce_timer;
+  full = std::move(frames);
+  std::vector<cv::Mat> reduced = reduce_frames(full, run.params.work_scale);
+  StageReport reduce;
+  reduce.name = "reduce";
+  reduce.model = {{"work_scale", run.params.work_scale},
+                  {"size", {reduced.front().cols, reduced.front().rows}},
+                  {"rule",
+                   "area average of each registered frame; d, r, seg_min_size and the other px "
+                   "parameters count pixels of the reduced frames"}};
+  reduce.ms = reduce_timer.elapsed_ms();
+  run.stages.push_back(reduce.to_json());
+  return reduced;
+}
 
-  report_progress(0.0, "stabilise");
-  check_cancel(cancel);
-  StabiliseResult stab = stabilise_stack(std::move(frames), params.stabilise);
-  stages.push_back(stab.report.to_json());
-  frames = std::move(stab.frames);
+void dog_stage(SweepRun& run, const std::vector<cv::Mat>& frames, SweepResult& result) {
+  run.begin(0.3, "dog_baseline");
+  DogResult dog = dog_index_map(frames, run.params.dog);
+  run.stages.push_back(dog.report.to_json());
+  result.all_in_focus = dog.all_in_focus;
+  result.index = dog.index;
+  result.confidence = dog.confidence;
+}
 
-  // work_scale > 1: the in-focus, index and fill stages run on the registered frames reduced by
-  // that factor; the index and confidence come back to full size at the end, and the returned
-  // image is composed from the full-size frames at that index (restore_full_size).
-  std::vector<cv::Mat> full;
-  if (params.work_scale > 1 && params.method != "dog") {
-    StageTimer reduce_timer;
-    full = std::move(frames);
-    frames = reduce_frames(full, params.work_scale);
-    StageReport reduce;
-    reduce.name = "reduce";
-    reduce.model = {{"work_scale", params.work_scale},
-                    {"size", {frames.front().cols, frames.front().rows}},
-                    {"rule",
-                     "area average of each registered frame; d, r, seg_min_size and the other px "
-                     "parameters count pixels of the reduced frames"}};
-    reduce.ms = reduce_timer.elapsed_ms();
-    stages.push_back(reduce.to_json());
+// Whether eq 6.13's weights are computed on smoothed frames: forced by aif_prefilter, or under
+// "auto" by the stack's measured noise-to-texture ratio; `report` records the choice.
+struct PrefilterChoice {
+  bool on = false;
+  double sigma = -1.0;  // estimated by the in-focus stage unless the noise ratio measured it
+  nlohmann::json report;
+};
+
+PrefilterChoice choose_prefilter(const std::vector<cv::Mat>& frames, const SweepParams& params) {
+  PrefilterChoice choice;
+  choice.on = params.aif_prefilter == "on";
+  choice.report = {{"mode", params.aif_prefilter}};
+  if (params.aif_prefilter == "auto") {
+    const double ratio = noise_to_texture(frames, &choice.sigma);
+    choice.on = ratio >= params.prefilter_noise_ratio;
+    choice.report["noise_sigma"] = choice.sigma;
+    choice.report["noise_to_texture"] = ratio;
+    choice.report["threshold"] = params.prefilter_noise_ratio;
   }
-  const cv::Size work_size = frames.front().size();
+  choice.report["prefilter"] = choice.on;
+  return choice;
+}
 
-  if (params.method == "dog") {
-    report_progress(0.3, "dog_baseline");
-    check_cancel(cancel);
-    DogResult dog = dog_index_map(frames, params.dog);
-    stages.push_back(dog.report.to_json());
-    result.all_in_focus = dog.all_in_focus;
-    result.index = dog.index;
-    result.confidence = dog.confidence;
+// Why the streamed in-focus image cannot stand for eq 6.13 on `frames` ("" when it can): the
+// frames were warped (`warped`) or reduced (`reduced`) after it was made, or it was made with
+// other parameters or from other frames.
+std::string streamed_unusable(const StreamedAllInFocus& streamed, const std::vector<cv::Mat>& frames,
+                              const SweepParams& params, bool prefilter, bool warped, bool reduced) {
+  if (warped) return "stabilisation warped the frames";
+  if (reduced) return "the stages run on reduced frames (work_scale)";
+  if (streamed.params.d != params.d || streamed.params.eps != params.eps ||
+      streamed.params.power != params.aif_power || streamed.params.prefilter != prefilter ||
+      streamed.params.coarse_d != params.coarse_d || streamed.params.scale_snr != params.scale_snr)
+    return "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
+  if (streamed.frames != static_cast<int>(frames.size()) || streamed.image.size() != frames.front().size() ||
+      streamed.image.type() != CV_32FC1)
+    return "made from another frame set";
+  if (params.coarse_d > 0 && !streamed.finished)
+    return "its coarse tier was not computed (StreamingAllInFocus::finish)";
+  return "";
+}
+
+// The in-focus image (eq 6.13-6.14) and its evidence: the streamed one where it fits these frames,
+// computed otherwise.
+AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepParams& params,
+                                const PrefilterChoice& prefilter, const StreamedAllInFocus* streamed,
+                                bool warped, bool reduced) {
+  const std::string streamed_unused =
+      streamed ? streamed_unusable(*streamed, frames, params, prefilter.on, warped, reduced) : "";
+  AllInFocusResult aif;
+  if (streamed && streamed_unused.empty()) {
+    aif.image = streamed->image;
+    aif.evidence = streamed->evidence;
+    aif.report.name = "all_in_focus";
+    aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"},
+                        {"d", params.d},
+                        {"coarse_d", streamed->params.coarse_d},
+                        {"scale_snr", streamed->params.scale_snr}};
+    aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
+    aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
   } else {
-    report_progress(0.25, "all_in_focus");
-    check_cancel(cancel);
-    bool prefilter = params.aif_prefilter == "on";
-    nlohmann::json prefilter_choice = {{"mode", params.aif_prefilter}};
-    double sigma = -1.0;  // estimated by the stage unless the noise ratio measured it
-    if (params.aif_prefilter == "auto") {
-      const double ratio = noise_to_texture(frames, &sigma);
-      prefilter = ratio >= params.prefilter_noise_ratio;
-      prefilter_choice["noise_sigma"] = sigma;
-      prefilter_choice["noise_to_texture"] = ratio;
-      prefilter_choice["threshold"] = params.prefilter_noise_ratio;
-    }
-    prefilter_choice["prefilter"] = prefilter;
-    std::string streamed_unused;
-    if (streamed) {
-      if (stab.model != MotionModel::identity)
-        streamed_unused = "stabilisation warped the frames";
-      else if (!full.empty())
-        streamed_unused = "the stages run on reduced frames (work_scale)";
-      else if (streamed->params.d != params.d || streamed->params.eps != params.eps ||
-               streamed->params.power != params.aif_power || streamed->params.prefilter != prefilter ||
-               streamed->params.coarse_d != params.coarse_d || streamed->params.scale_snr != params.scale_snr)
-        streamed_unused = "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
-      else if (streamed->frames != n || streamed->image.size() != work_size ||
-               streamed->image.type() != CV_32FC1)
-        streamed_unused = "made from another frame set";
-      else if (params.coarse_d > 0 && !streamed->finished)
-        streamed_unused = "its coarse tier was not computed (StreamingAllInFocus::finish)";
-    }
-    AllInFocusResult aif;
-    if (streamed && streamed_unused.empty()) {
-      aif.image = streamed->image;
-      aif.evidence = streamed->evidence;
-      aif.report.name = "all_in_focus";
-      aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"},
-                          {"d", params.d},
-                          {"coarse_d", streamed->params.coarse_d},
-                          {"scale_snr", streamed->params.scale_snr}};
-      aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
-      aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
-    } else {
-      aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter,
-                                                  params.coarse_d, params.scale_snr, sigma});
-      if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
-    }
-    aif.report.model["prefilter_choice"] = prefilter_choice;
-    stages.push_back(aif.report.to_json());
-    result.all_in_focus = aif.image;
-
-    report_progress(0.4, "index_maps");
-    check_cancel(cancel);
-    MultiScaleIndex ms = multiscale_index_maps(
-        frames, aif.image,
-        IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
-                       params.min_level_agreement, params.hp_prefilter, params.edge_keep,
-                       params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
-                       params.min_evidence, params.cost_guided, params.cost_guided_eps},
-        aif.evidence);
-    if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
-      // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
-      // low-confidence guess rather than returning nothing.
-      ms.reliable = ms.full_index.clone();
-      ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
-    }
-    stages.push_back(ms.report.to_json());
-    reliable_fraction = ms.report.metrics.value("reliable_fraction", 1.0);
-    // Only the level-0 costs (confidence) and the reliable index (the fill and its refinement) are
-    // needed from here on; the per-level maps go now rather than at the end (peak memory).
-    ms.level_maps.clear();
-    ms.level_maps.shrink_to_fit();
-    ms.full_index.release();
-
-    report_progress(0.7, "oversegment");
-    check_cancel(cancel);
-    Segmentation seg = oversegment(aif.image, params.segmentation);
-    stages.push_back(seg.report.to_json());
-
-    report_progress(0.85, "fill");
-    check_cancel(cancel);
-    FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
-    stages.push_back(fill.report.to_json());
-    result.index = std::move(fill.index);  // the previous map is freed here
-    seg = Segmentation{};                  // the labels are not needed after the fill
-
-    // The stack is kept until here for the refinements' focus measure, then released (about
-    // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
-    report_progress(0.9, "refine");
-    check_cancel(cancel);
-    // σ as the in-focus stage measured it; a stage without tiers (coarse_d = 0) did not, and a
-    // streamed image made without them reports −1: then it is measured here, so the fill's noise
-    // margin never goes silently to 0.
-    double noise = aif.report.metrics.value("noise_sigma", -1.0);
-    if (!(noise > 0.0) && (params.fill_refine > 0.0 || params.edge_refine.local_passes > 0))
-      noise = stack_noise_sigma(frames);
-    EdgeRefineResult holes =
-        refine_filled(frames, result.index, ms.reliable, params.fill_refine, noise, params.fill_refine_z);
-    stages.push_back(holes.report.to_json());
-    result.index = std::move(holes.index);  // the previous map is freed here
-    EdgeRefineResult edges = refine_depth_edges(frames, result.index, params.edge_refine);
-    stages.push_back(edges.report.to_json());
-    result.index = std::move(edges.index);  // the previous map is freed here
-    EdgeRefineResult local = refine_local_edges(frames, result.index, params.edge_refine, noise);
-    stages.push_back(local.report.to_json());
-    result.index = std::move(local.index);  // the previous map is freed here
-    EdgeRefineResult median = median_index(result.index, params.index_median);
-    stages.push_back(median.report.to_json());
-    result.index = std::move(median.index);  // the previous map is freed here
-    // The wide quadrants after the median: on the simulator's halo 0.945 of the textured pixels
-    // before the median, 0.969 after (docs/results/sweep/history-2026-12.md).
-    EdgeRefineResult wide = refine_local_edges(frames, result.index, params.edge_refine, noise, true);
-    stages.push_back(wide.report.to_json());
-    result.index = std::move(wide.index);  // the previous map is freed here
-    if (params.aif_compose != "blend" && full.empty()) {
-      StageTimer compose_timer;
-      StageReport compose;
-      compose.name = "compose";
-      if (params.aif_compose == "near") {
-        const ComposeParams cp{params.aif_compose_reach, params.d,           params.aif_power, prefilter,
-                               params.aif_compose_share, params.min_evidence};
-        result.all_in_focus = compose_near_index(frames, result.index, result.all_in_focus, aif.evidence, cp);
-        compose.model["rule"] =
-            "the registered frame nearest the final index where the frames within aif_compose_reach of it "
-            "hold "
-            "aif_compose_share of the eq 6.14 weights W^aif_power and noise does not explain them (evidence "
-            ">= "
-            "min_evidence); eq 6.13's image elsewhere";
-      } else {
-        result.all_in_focus = compose_at_index(frames, result.index, result.all_in_focus);
-        compose.model["rule"] =
-            "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
-      }
-      compose.ms = compose_timer.elapsed_ms();
-      stages.push_back(compose.to_json());
-    }
-    frames.clear();
-    frames.shrink_to_fit();
-
-    StageTimer conf_timer;
-    result.confidence = fill_confidence(fill.fill_kind, aif.evidence, params.min_evidence);
-    scale_confidence_by_index_spread(result.confidence, result.index, params.confidence_window,
-                                     params.confidence_spread);
-    StageReport conf;
-    conf.name = "confidence";
-    conf.model["rule"] =
-        "{1 consistent, 0.95 plane fill, 0.7 nearest fill} × (the evidence where below "
-        "min_evidence) × exp(−(index std over confidence_window² / confidence_spread)²)";
-    conf.metrics["mean"] = cv::mean(result.confidence)[0];
-    conf.ms = conf_timer.elapsed_ms();
-    stages.push_back(conf.to_json());
-
-    if (!full.empty()) {
-      report_progress(0.93, "restore");
-      check_cancel(cancel);
-      stages.push_back(restore_full_size(result, full, params.aif_compose).to_json());
-      full.clear();
-      full.shrink_to_fit();
-    }
+    aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter.on,
+                                                params.coarse_d, params.scale_snr, prefilter.sigma});
+    if (streamed) aif.report.model["streamed_not_used"] = streamed_unused;
   }
+  aif.report.model["prefilter_choice"] = prefilter.report;
+  return aif;
+}
 
-  nlohmann::json regime_json;
-  if (params.method != "dog") {
-    StageTimer calibration_timer;
-    const Regime regime =
-        calibrate_sweep_confidence(result.confidence, reliable_fraction, params.calibrate_confidence, stages);
-    stages.back()["ms"] = calibration_timer.elapsed_ms();
-    regime_json = regime.to_json();
+// The multi-scale index maps and their consistent index D0 (eq 6.15-6.17).
+MultiScaleIndex index_maps_stage(const std::vector<cv::Mat>& frames, const AllInFocusResult& aif,
+                                 const SweepParams& params) {
+  MultiScaleIndex ms = multiscale_index_maps(
+      frames, aif.image,
+      IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
+                     params.min_level_agreement, params.hp_prefilter, params.edge_keep,
+                     params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
+                     params.min_evidence, params.cost_guided, params.cost_guided_eps},
+      aif.evidence);
+  if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
+    // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
+    // low-confidence guess rather than returning nothing.
+    ms.reliable = ms.full_index.clone();
+    ms.report.model["fallback"] = "no consistent index at any pixel; level-0 index used";
   }
+  return ms;
+}
 
+// The refinements of the filled index, in order: filled pixels, depth edges, local edges, median,
+// wide local edges. Each one's output replaces `index` (the previous map is freed there).
+// `aif_noise`: σ as the in-focus stage measured it; a stage without tiers (coarse_d = 0) did not,
+// and a streamed image made without them reports −1: then it is measured here, so the fill's noise
+// margin never goes silently to 0.
+void refine_index(SweepRun& run, const std::vector<cv::Mat>& frames, const cv::Mat& reliable,
+                  double aif_noise, cv::Mat& index) {
+  const SweepParams& params = run.params;
+  double noise = aif_noise;
+  if (!(noise > 0.0) && (params.fill_refine > 0.0 || params.edge_refine.local_passes > 0))
+    noise = stack_noise_sigma(frames);
+  EdgeRefineResult holes =
+      refine_filled(frames, index, reliable, params.fill_refine, noise, params.fill_refine_z);
+  run.stages.push_back(holes.report.to_json());
+  index = std::move(holes.index);
+  EdgeRefineResult edges = refine_depth_edges(frames, index, params.edge_refine);
+  run.stages.push_back(edges.report.to_json());
+  index = std::move(edges.index);
+  EdgeRefineResult local = refine_local_edges(frames, index, params.edge_refine, noise);
+  run.stages.push_back(local.report.to_json());
+  index = std::move(local.index);
+  EdgeRefineResult median = median_index(index, params.index_median);
+  run.stages.push_back(median.report.to_json());
+  index = std::move(median.index);
+  // The wide quadrants after the median: on the simulator's halo 0.945 of the textured pixels
+  // before the median, 0.969 after (docs/results/sweep/history-2026-12.md).
+  EdgeRefineResult wide = refine_local_edges(frames, index, params.edge_refine, noise, true);
+  run.stages.push_back(wide.report.to_json());
+  index = std::move(wide.index);
+}
+
+// The returned in-focus image from the registered frames at the final index (aif_compose near or
+// index); `image` holds eq 6.13's on entry, the fallback where the index does not decide.
+StageReport compose_stage(const std::vector<cv::Mat>& frames, const cv::Mat& index, const cv::Mat& evidence,
+                          bool prefilter, const SweepParams& params, cv::Mat& image) {
+  StageTimer compose_timer;
+  StageReport compose;
+  compose.name = "compose";
+  if (params.aif_compose == "near") {
+    const ComposeParams cp{params.aif_compose_reach, params.d,           params.aif_power, prefilter,
+                           params.aif_compose_share, params.min_evidence};
+    image = compose_near_index(frames, index, image, evidence, cp);
+    compose.model["rule"] =
+        "the registered frame nearest the final index where the frames within aif_compose_reach of it "
+        "hold "
+        "aif_compose_share of the eq 6.14 weights W^aif_power and noise does not explain them (evidence "
+        ">= "
+        "min_evidence); eq 6.13's image elsewhere";
+  } else {
+    image = compose_at_index(frames, index, image);
+    compose.model["rule"] =
+        "each pixel from the registered frame nearest its final index (eq 6.13's image where NaN)";
+  }
+  compose.ms = compose_timer.elapsed_ms();
+  return compose;
+}
+
+// The confidence from the fill kind and the evidence, lowered where the index spreads.
+StageReport confidence_stage(const cv::Mat& fill_kind, const cv::Mat& evidence, const SweepParams& params,
+                             SweepResult& result) {
+  StageTimer conf_timer;
+  result.confidence = fill_confidence(fill_kind, evidence, params.min_evidence);
+  scale_confidence_by_index_spread(result.confidence, result.index, params.confidence_window,
+                                   params.confidence_spread);
+  StageReport conf;
+  conf.name = "confidence";
+  conf.model["rule"] =
+      "{1 consistent, 0.95 plane fill, 0.7 nearest fill} × (the evidence where below "
+      "min_evidence) × exp(−(index std over confidence_window² / confidence_spread)²)";
+  conf.metrics["mean"] = cv::mean(result.confidence)[0];
+  conf.ms = conf_timer.elapsed_ms();
+  return conf;
+}
+
+// The thesis's method (ch. 6) on `frames`, the registered frames or, when `full` holds those, their
+// reduction: in-focus image, index maps, over-segmentation and fill, refinements, composed image,
+// confidence and, after a reduction, the restore to full size. `warped`: stabilisation moved the
+// frames. Returns the share of pixels with an index consistent across scales.
+double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::Mat>& full, bool warped,
+                   const StreamedAllInFocus* streamed, SweepResult& result) {
+  const SweepParams& params = run.params;
+  run.begin(0.25, "all_in_focus");
+  const PrefilterChoice prefilter = choose_prefilter(frames, params);
+  AllInFocusResult aif = in_focus_stage(frames, params, prefilter, streamed, warped, !full.empty());
+  run.stages.push_back(aif.report.to_json());
+  result.all_in_focus = aif.image;
+
+  run.begin(0.4, "index_maps");
+  MultiScaleIndex ms = index_maps_stage(frames, aif, params);
+  run.stages.push_back(ms.report.to_json());
+  const double reliable_fraction = ms.report.metrics.value("reliable_fraction", 1.0);
+  // Only the level-0 costs (confidence) and the reliable index (the fill and its refinement) are
+  // needed from here on; the per-level maps go now rather than at the end (peak memory).
+  ms.level_maps.clear();
+  ms.level_maps.shrink_to_fit();
+  ms.full_index.release();
+
+  run.begin(0.7, "oversegment");
+  Segmentation seg = oversegment(aif.image, params.segmentation);
+  run.stages.push_back(seg.report.to_json());
+
+  run.begin(0.85, "fill");
+  FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
+  run.stages.push_back(fill.report.to_json());
+  result.index = std::move(fill.index);  // the previous map is freed here
+  seg = Segmentation{};                  // the labels are not needed after the fill
+
+  // The stack is kept until here for the refinements' focus measure, then released (about
+  // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
+  run.begin(0.9, "refine");
+  refine_index(run, frames, ms.reliable, aif.report.metrics.value("noise_sigma", -1.0), result.index);
+  if (params.aif_compose != "blend" && full.empty())
+    run.stages.push_back(
+        compose_stage(frames, result.index, aif.evidence, prefilter.on, params, result.all_in_focus)
+            .to_json());
+  frames.clear();
+  frames.shrink_to_fit();
+
+  run.stages.push_back(confidence_stage(fill.fill_kind, aif.evidence, params, result).to_json());
+  if (!full.empty()) {
+    run.begin(0.93, "restore");
+    run.stages.push_back(restore_full_size(result, full, params.aif_compose).to_json());
+    full.clear();
+    full.shrink_to_fit();
+  }
+  return reliable_fraction;
+}
+
+// The depth map where every frame's focus distance is known; report.json's "depth" entry.
+nlohmann::json depth_stage(SweepRun& run, const std::vector<double>& focus_distance_m, SweepResult& result) {
   nlohmann::json depth_info = {{"available", false}};
   const bool distances_known =
       !focus_distance_m.empty() &&
       std::none_of(focus_distance_m.begin(), focus_distance_m.end(), [](double z) { return std::isnan(z); });
   if (distances_known) {
-    report_progress(0.95, "depth");
+    run.report_progress(0.95, "depth");
     StageTimer depth_timer;
     result.depth = index_to_depth(result.index, focus_distance_m);
     StageReport depth;
     depth.name = "depth";
     depth.model["interpolation"] = "linear in 1/z between the frames around the sub-frame index";
     depth.ms = depth_timer.elapsed_ms();
-    stages.push_back(depth.to_json());
+    run.stages.push_back(depth.to_json());
     depth_info = {{"available", true}};
   } else {
     depth_info["reason"] = "focus distances unknown for some frames";
   }
+  return depth_info;
+}
 
-  report_progress(1.0, "done");
+}  // namespace
+
+SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& focus_distance_m,
+                      const SweepParams& params, const ProgressFn& progress, const std::atomic<bool>* cancel,
+                      const StreamedAllInFocus* streamed) {
+  StageTimer total;
+  check_sweep_inputs(frames, focus_distance_m);
+  const int n = static_cast<int>(frames.size());
+  const cv::Size size = frames.front().size();
+  SweepRun run{params, progress, cancel};
+  SweepResult result;
+  double reliable_fraction = 1.0;  // pixels with an index consistent across scales (index_maps)
+
+  run.begin(0.0, "stabilise");
+  StabiliseResult stab = stabilise_stack(std::move(frames), params.stabilise);
+  run.stages.push_back(stab.report.to_json());
+  frames = std::move(stab.frames);
+  const bool warped = stab.model != MotionModel::identity;
+
+  std::vector<cv::Mat> full;  // the full-size registered frames while the stages run reduced
+  if (params.work_scale > 1 && params.method != "dog") frames = reduce_stage(run, frames, full);
+
+  if (params.method == "dog")
+    dog_stage(run, frames, result);
+  else
+    reliable_fraction = zhou_stages(run, frames, full, warped, streamed, result);
+
+  nlohmann::json regime_json;
+  if (params.method != "dog") {
+    StageTimer calibration_timer;
+    const Regime regime = calibrate_sweep_confidence(result.confidence, reliable_fraction,
+                                                     params.calibrate_confidence, run.stages);
+    run.stages.back()["ms"] = calibration_timer.elapsed_ms();
+    regime_json = regime.to_json();
+  }
+  const nlohmann::json depth_info = depth_stage(run, focus_distance_m, result);
+
+  run.report_progress(1.0, "done");
   result.report = {
       {"method", params.method},
       {"frames", n},
@@ -470,7 +560,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       {"depth", depth_info},
       {"index_definition", "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
   if (!regime_json.is_null()) result.report["regime"] = std::move(regime_json);
-  finish_report(result.report, "sweep", std::move(stages), total.elapsed_ms());
+  finish_report(result.report, "sweep", std::move(run.stages), total.elapsed_ms());
   return result;
 }
 
