@@ -72,72 +72,92 @@ struct PlaneSums {
   }
 };
 
-}  // namespace
+// A segment keeps its plane only where this share of its reliable indices lie within one frame of
+// it (and at least m do).
+constexpr double kMinInlierShare = 0.8;
 
-FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
-  StageTimer timer;
-  constexpr double kMinInlierShare = 0.8;
-  if (m < 3)
-    throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
-  if (segmentation.labels.size() != reliable.size())
-    throw PipelineError("labels", "segmentation and index map differ in size");
-  const int rows = reliable.rows, cols = reliable.cols;
-  const int count = segmentation.count;
-  const cv::Mat& labels = segmentation.labels;
+// Per segment: its plane d = a·x + b·y + c in coordinates relative to its first reliable pixel
+// (`origin`), the range of its inlier indices the plane's values are clamped to, and whether the
+// plane fills the segment's holes.
+struct SegmentPlanes {
+  std::vector<std::array<double, 3>> plane;
+  std::vector<cv::Point> origin;
+  std::vector<float> lo, hi;
+  std::vector<unsigned char> use_plane;
+  int plane_segments = 0;
+};
 
-  // Pass 1: plane per segment from all its reliable indices; pass 2 refits on the indices within
-  // one frame of the first plane, so a few wrong indices do not tilt it.
-  std::vector<PlaneSums> sums(static_cast<std::size_t>(count));
-  std::vector<cv::Point> origin(static_cast<std::size_t>(count), cv::Point(-1, -1));
-  for (int y = 0; y < rows; ++y) {
+// Pass 1: the sums of each segment's reliable indices, and its plane where it has at least m.
+std::vector<PlaneSums> fit_all_reliable(const cv::Mat& reliable, const cv::Mat& labels, int m,
+                                        SegmentPlanes& planes) {
+  const auto count = planes.plane.size();
+  std::vector<PlaneSums> sums(count);
+  for (int y = 0; y < reliable.rows; ++y) {
     const float* d = reliable.ptr<float>(y);
     const int* l = labels.ptr<int>(y);
-    for (int x = 0; x < cols; ++x) {
+    for (int x = 0; x < reliable.cols; ++x) {
       if (std::isnan(d[x])) continue;
-      auto& o = origin[static_cast<std::size_t>(l[x])];
+      auto& o = planes.origin[static_cast<std::size_t>(l[x])];
       if (o.x < 0) o = cv::Point(x, y);
       sums[static_cast<std::size_t>(l[x])].add(x - o.x, y - o.y, d[x]);
     }
   }
-  std::vector<std::array<double, 3>> plane(static_cast<std::size_t>(count));
-  for (int s = 0; s < count; ++s)
-    if (sums[static_cast<std::size_t>(s)].n >= m)
-      plane[static_cast<std::size_t>(s)] = sums[static_cast<std::size_t>(s)].solve();
-  std::vector<PlaneSums> inlier_sums(static_cast<std::size_t>(count));
-  std::vector<float> lo(static_cast<std::size_t>(count), std::numeric_limits<float>::infinity());
-  std::vector<float> hi(static_cast<std::size_t>(count), -std::numeric_limits<float>::infinity());
-  for (int y = 0; y < rows; ++y) {
+  for (std::size_t s = 0; s < count; ++s)
+    if (sums[s].n >= m) planes.plane[s] = sums[s].solve();
+  return sums;
+}
+
+// Pass 2: the refit on the indices within one frame of the first plane, so a few wrong indices do
+// not tilt it. A segment whose reliable indices do not lie on one plane straddles a depth edge the
+// image does not show: it is filled from the nearest reliable index instead of forcing a plane.
+void refit_on_inliers(const cv::Mat& reliable, const cv::Mat& labels, int m,
+                      const std::vector<PlaneSums>& sums, SegmentPlanes& planes) {
+  const auto count = planes.plane.size();
+  std::vector<PlaneSums> inlier_sums(count);
+  for (int y = 0; y < reliable.rows; ++y) {
     const float* d = reliable.ptr<float>(y);
     const int* l = labels.ptr<int>(y);
-    for (int x = 0; x < cols; ++x) {
+    for (int x = 0; x < reliable.cols; ++x) {
       if (std::isnan(d[x])) continue;
       const auto s = static_cast<std::size_t>(l[x]);
       if (sums[s].n < m) continue;
-      const double px = x - origin[s].x, py = y - origin[s].y;
-      const double fit = plane[s][0] * px + plane[s][1] * py + plane[s][2];
+      const double px = x - planes.origin[s].x, py = y - planes.origin[s].y;
+      const double fit = planes.plane[s][0] * px + planes.plane[s][1] * py + planes.plane[s][2];
       if (std::abs(d[x] - fit) <= 1.0) {
         inlier_sums[s].add(px, py, d[x]);
-        lo[s] = std::min(lo[s], d[x]);
-        hi[s] = std::max(hi[s], d[x]);
+        planes.lo[s] = std::min(planes.lo[s], d[x]);
+        planes.hi[s] = std::max(planes.hi[s], d[x]);
       }
     }
   }
-  int plane_segments = 0;
-  std::vector<unsigned char> use_plane(static_cast<std::size_t>(count), 0);
-  for (int s = 0; s < count; ++s) {
-    const auto si = static_cast<std::size_t>(s);
-    // A segment whose reliable indices do not lie on one plane straddles a depth edge the image
-    // does not show: fill it from the nearest reliable index instead of forcing a plane.
-    if (inlier_sums[si].n >= m && inlier_sums[si].n >= kMinInlierShare * sums[si].n) {
-      plane[si] = inlier_sums[si].solve();
-      use_plane[si] = 1;
-      ++plane_segments;
+  for (std::size_t s = 0; s < count; ++s) {
+    if (inlier_sums[s].n >= m && inlier_sums[s].n >= kMinInlierShare * sums[s].n) {
+      planes.plane[s] = inlier_sums[s].solve();
+      planes.use_plane[s] = 1;
+      ++planes.plane_segments;
     }
   }
+}
 
-  FillResult out;
-  out.index = reliable.clone();
-  out.fill_kind = cv::Mat(reliable.size(), CV_8U, cv::Scalar(kFillReliable));
+SegmentPlanes fit_segment_planes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
+  const auto count = static_cast<std::size_t>(segmentation.count);
+  SegmentPlanes planes;
+  planes.plane.resize(count);
+  planes.origin.assign(count, cv::Point(-1, -1));
+  planes.lo.assign(count, std::numeric_limits<float>::infinity());
+  planes.hi.assign(count, -std::numeric_limits<float>::infinity());
+  planes.use_plane.assign(count, 0);
+  const std::vector<PlaneSums> sums = fit_all_reliable(reliable, segmentation.labels, m, planes);
+  refit_on_inliers(reliable, segmentation.labels, m, sums, planes);
+  return planes;
+}
+
+// Sets every hole (NaN) of `out.index` and its fill kind: the segment's plane where it has one and
+// agrees with the nearest reliable index within one frame, the nearest reliable index otherwise.
+// With no reliable index at all every pixel is marked a nearest fill and the holes stay NaN.
+void fill_holes(const cv::Mat& reliable, const cv::Mat& labels, const SegmentPlanes& planes,
+                FillResult& out) {
+  const int rows = reliable.rows, cols = reliable.cols;
   cv::Mat hole_mask(reliable.size(), CV_8U, cv::Scalar(0));
   std::vector<float> reliable_values;  // in row-major order: the labels distanceTransform assigns
   reliable_values.reserve(static_cast<std::size_t>(reliable.total()));
@@ -153,38 +173,56 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
   }
   if (reliable_values.empty()) {
     out.fill_kind.setTo(kFillNearest);
-  } else {
-    // Voronoi labels of the reliable pixels: the nearest reliable index of every hole.
-    cv::Mat dist, nearest;
-    cv::distanceTransform(hole_mask, dist, nearest, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
-    for (int y = 0; y < rows; ++y) {
-      const int* l = labels.ptr<int>(y);
-      const int* nl = nearest.ptr<int>(y);
-      const unsigned char* h = hole_mask.ptr<unsigned char>(y);
-      float* o = out.index.ptr<float>(y);
-      unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
-      for (int x = 0; x < cols; ++x) {
-        if (!h[x]) continue;
-        const float near_value = nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size()
-                                     ? reliable_values[static_cast<std::size_t>(nl[x] - 1)]
-                                     : std::numeric_limits<float>::quiet_NaN();
-        const auto s = static_cast<std::size_t>(l[x]);
-        if (use_plane[s]) {
-          const double v = plane[s][0] * (x - origin[s].x) + plane[s][1] * (y - origin[s].y) + plane[s][2];
-          const float pv = std::clamp(static_cast<float>(v), lo[s], hi[s]);
-          // The plane interpolates only where it agrees with the nearest reliable index: a hole
-          // whose nearest evidence says another depth lies across an edge the segment missed.
-          if (!(std::abs(pv - near_value) > 1.0f)) {
-            o[x] = pv;
-            k[x] = kFillPlane;
-            continue;
-          }
+    return;
+  }
+  // Voronoi labels of the reliable pixels: the nearest reliable index of every hole.
+  cv::Mat dist, nearest;
+  cv::distanceTransform(hole_mask, dist, nearest, cv::DIST_L2, cv::DIST_MASK_5, cv::DIST_LABEL_PIXEL);
+  for (int y = 0; y < rows; ++y) {
+    const int* l = labels.ptr<int>(y);
+    const int* nl = nearest.ptr<int>(y);
+    const unsigned char* h = hole_mask.ptr<unsigned char>(y);
+    float* o = out.index.ptr<float>(y);
+    unsigned char* k = out.fill_kind.ptr<unsigned char>(y);
+    for (int x = 0; x < cols; ++x) {
+      if (!h[x]) continue;
+      const float near_value = nl[x] >= 1 && static_cast<std::size_t>(nl[x]) <= reliable_values.size()
+                                   ? reliable_values[static_cast<std::size_t>(nl[x] - 1)]
+                                   : std::numeric_limits<float>::quiet_NaN();
+      const auto s = static_cast<std::size_t>(l[x]);
+      if (planes.use_plane[s]) {
+        const auto& p = planes.plane[s];
+        const double v = p[0] * (x - planes.origin[s].x) + p[1] * (y - planes.origin[s].y) + p[2];
+        const float pv = std::clamp(static_cast<float>(v), planes.lo[s], planes.hi[s]);
+        // The plane interpolates only where it agrees with the nearest reliable index: a hole
+        // whose nearest evidence says another depth lies across an edge the segment missed.
+        if (!(std::abs(pv - near_value) > 1.0f)) {
+          o[x] = pv;
+          k[x] = kFillPlane;
+          continue;
         }
-        o[x] = near_value;
-        k[x] = kFillNearest;
       }
+      o[x] = near_value;
+      k[x] = kFillNearest;
     }
   }
+}
+
+}  // namespace
+
+FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segmentation, int m) {
+  StageTimer timer;
+  if (m < 3)
+    throw PipelineError("params.m", "m must be ≥ 3 (a plane needs three points), got " + std::to_string(m));
+  if (segmentation.labels.size() != reliable.size())
+    throw PipelineError("labels", "segmentation and index map differ in size");
+  const int count = segmentation.count;
+
+  const SegmentPlanes planes = fit_segment_planes(reliable, segmentation, m);
+  FillResult out;
+  out.index = reliable.clone();
+  out.fill_kind = cv::Mat(reliable.size(), CV_8U, cv::Scalar(kFillReliable));
+  fill_holes(reliable, segmentation.labels, planes, out);
 
   const double total = static_cast<double>(reliable.total());
   out.report.name = "fill";
@@ -193,8 +231,8 @@ FillResult fill_index_holes(const cv::Mat& reliable, const Segmentation& segment
       "plane fit (refit on inliers within 1 frame) where a segment has ≥ m reliable "
       "indices, ≥ 80 % of them fit the plane and the plane agrees with the nearest "
       "reliable index within 1 frame; nearest reliable index otherwise";
-  out.report.metrics["segments_plane"] = plane_segments;
-  out.report.metrics["segments_nearest"] = count - plane_segments;
+  out.report.metrics["segments_plane"] = planes.plane_segments;
+  out.report.metrics["segments_nearest"] = count - planes.plane_segments;
   out.report.metrics["plane_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillPlane) / total;
   out.report.metrics["nearest_filled_fraction"] = cv::countNonZero(out.fill_kind == kFillNearest) / total;
   out.report.ms = timer.elapsed_ms();
