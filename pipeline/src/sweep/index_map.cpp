@@ -224,6 +224,113 @@ int keep_level0_beside_reliable(cv::Mat& reliable, const cv::Mat& level0, int r,
   return kept;
 }
 
+namespace {
+
+// Level 0 is the index D0 keeps: where it cannot resolve τ frames, where its minimum is not
+// distinct (minimum_contrast: no texture, or two depths in the window) or where noise explains
+// the in-focus weights (evidence), it is not reliable. Coarser levels are judged against the
+// remaining pixels only.
+cv::Mat reliable_level0(const ScaleIndexMap& full, const cv::Mat& full_index, const IndexMapParams& params,
+                        const cv::Mat& evidence) {
+  cv::Mat level0 = full_index.clone();
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  level0.setTo(nan, resolves_index(full, params.tau, params.min_rise) == 0);
+  level0.setTo(nan, minimum_contrast(full) < params.min_contrast);
+  if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
+  return level0;
+}
+
+// What the stage reports per level, from level 0: the share of pixels each level computed abstains
+// at, the size of each level used, each coarser level's agreement with level 0, and why the
+// pyramid stopped before the coarsest supported level.
+struct LevelRecord {
+  nlohmann::json abstained = nlohmann::json::array();
+  nlohmann::json sizes = nlohmann::json::array();
+  nlohmann::json agreement = nlohmann::json::array();
+  std::string stop_reason;
+};
+
+// Adds the coarser levels' index maps (each the frames and the in-focus image reduced once more),
+// upsampled to full size, to `out.level_maps`, while each agrees with level 0 on
+// min_level_agreement of the pixels both resolve.
+void add_coarser_levels(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
+                        const IndexMapParams& params, int levels_supported, MultiScaleIndex& out,
+                        LevelRecord& record) {
+  const cv::Size size = all_in_focus.size();
+  std::vector<cv::Mat> level_frames;
+  cv::Mat level_ref = all_in_focus;
+  const std::vector<cv::Mat>* current = &frames;
+  for (int l = 1; l < levels_supported; ++l) {
+    std::vector<cv::Mat> next(current->size());
+    cv::parallel_for_(cv::Range(0, static_cast<int>(next.size())), [&](const cv::Range& range) {
+      for (int i = range.start; i < range.end; ++i)
+        cv::pyrDown((*current)[static_cast<std::size_t>(i)], next[static_cast<std::size_t>(i)]);
+    });
+    level_frames = std::move(next);
+    current = &level_frames;
+    cv::pyrDown(level_ref, level_ref);
+    const ScaleIndexMap scale =
+        index_map_at_scale(level_frames, level_ref, params.r, false, params.similarity);
+    cv::Mat level = refine_subframe(scale);
+    const cv::Mat resolves = resolves_index(scale, params.tau, params.min_rise);
+    record.abstained.push_back(1.0 - cv::countNonZero(resolves) / static_cast<double>(level.total()));
+    level.setTo(std::numeric_limits<float>::quiet_NaN(), resolves == 0);
+    cv::Mat up;
+    // Nearest neighbour: the coarse index is not blended across a depth edge before the check.
+    cv::resize(level, up, size, 0, 0, cv::INTER_NEAREST);
+    const double agrees = level_agreement(out.level_maps.front(), up, params.tau);
+    record.agreement.push_back(agrees);
+    if (agrees < params.min_level_agreement) {
+      // Each level halves the blur change per frame in its pixels; once registration error and
+      // noise outweigh it, this level's minima are mostly wrong, and every coarser level's more so.
+      record.stop_reason =
+          "level " + std::to_string(l) + " agrees with level 0 on " + std::to_string(agrees) +
+          " of the pixels both resolve (< min_level_agreement): it cannot resolve tau frames";
+      break;
+    }
+    out.level_maps.push_back(up);
+    record.sizes.push_back({level_ref.cols, level_ref.rows});
+    out.levels_used = l + 1;
+  }
+}
+
+// The stage's model choices and measured figures.
+void report_index_maps(MultiScaleIndex& out, const IndexMapParams& params, const LevelRecord& record,
+                       cv::Size size, int levels_supported, int kept, bool with_evidence) {
+  const double total = static_cast<double>(size.area());
+  const double reliable = static_cast<double>(cv::countNonZero(out.reliable == out.reliable));
+  out.report.model["levels_requested"] = params.k;
+  out.report.model["levels_supported"] = levels_supported;
+  out.report.model["levels_used"] = out.levels_used;
+  out.report.model["levels_reason"] =
+      "coarsest level keeps ≥ 4·(2r+1) = " + std::to_string(4 * (2 * params.r + 1)) +
+      " px on the shorter side (its window spans at most a quarter of the image)" +
+      (record.stop_reason.empty() ? std::string() : "; " + record.stop_reason);
+  out.report.model["min_level_agreement"] = params.min_level_agreement;
+  out.report.metrics["level_agreement_with_level0"] = record.agreement;
+  out.report.model["level_sizes"] = record.sizes;
+  out.report.model["r"] = params.r;
+  out.report.model["high_pass"] =
+      params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)" : "3x3 Laplacian";
+  out.report.model["similarity"] =
+      params.similarity == Similarity::ncc
+          ? "1 - normalised correlation of the high-passed frame and in-focus image"
+          : "mean |high-passed frame - high-passed in-focus image|";
+  out.report.model["tau"] = params.tau;
+  out.report.model["min_contrast"] = params.min_contrast;
+  out.report.model["min_rise"] = params.min_rise;
+  if (with_evidence) out.report.model["min_evidence"] = params.min_evidence;
+  out.report.model["abstain_rule"] =
+      "a level takes part in eq 6.17 at a pixel only where its cost parabola rises by >= min_rise x "
+      "S_best within +-tau frames of the minimum (level 0 must, or the pixel is unreliable)";
+  out.report.metrics["abstained_fraction_per_level"] = record.abstained;
+  out.report.metrics["reliable_fraction"] = reliable / total;
+  out.report.metrics["level0_kept_beside_reliable_fraction"] = kept / total;
+  out.report.model["edge_keep"] = params.keep_level0_at_edges;
+}
+
+}  // namespace
+
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
                                       const IndexMapParams& params, const cv::Mat& evidence) {
   StageTimer timer;
@@ -239,93 +346,18 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity,
                                 params.guided_radius, params.guided_eps);
   out.full_index = refine_subframe(out.full);
-  {
-    // Level 0 is the index D0 keeps: where it cannot resolve τ frames, where its minimum is not
-    // distinct (minimum_contrast: no texture, or two depths in the window) or where noise explains
-    // the in-focus weights (evidence), it is not reliable. Coarser levels are judged
-    // against the remaining pixels only.
-    cv::Mat level0 = out.full_index.clone();
-    const float nan = std::numeric_limits<float>::quiet_NaN();
-    level0.setTo(nan, resolves_index(out.full, params.tau, params.min_rise) == 0);
-    level0.setTo(nan, minimum_contrast(out.full) < params.min_contrast);
-    if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
-    out.level_maps.push_back(level0);
-  }
-  nlohmann::json abstained = nlohmann::json::array(
-      {1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) / static_cast<double>(size.area())});
+  out.level_maps.push_back(reliable_level0(out.full, out.full_index, params, evidence));
+  LevelRecord record;
+  record.abstained.push_back(1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
+                                       static_cast<double>(size.area()));
+  record.sizes.push_back({size.width, size.height});
+  add_coarser_levels(frames, all_in_focus, params, levels_supported, out, record);
 
-  std::vector<cv::Mat> level_frames;
-  cv::Mat level_ref = all_in_focus;
-  const std::vector<cv::Mat>* current = &frames;
-  nlohmann::json level_sizes = nlohmann::json::array({{size.width, size.height}});
-  nlohmann::json agreement = nlohmann::json::array();
-  std::string stop_reason;
-  for (int l = 1; l < levels_supported; ++l) {
-    std::vector<cv::Mat> next(current->size());
-    cv::parallel_for_(cv::Range(0, static_cast<int>(next.size())), [&](const cv::Range& range) {
-      for (int i = range.start; i < range.end; ++i)
-        cv::pyrDown((*current)[static_cast<std::size_t>(i)], next[static_cast<std::size_t>(i)]);
-    });
-    level_frames = std::move(next);
-    current = &level_frames;
-    cv::pyrDown(level_ref, level_ref);
-    const ScaleIndexMap scale =
-        index_map_at_scale(level_frames, level_ref, params.r, false, params.similarity);
-    cv::Mat level = refine_subframe(scale);
-    const cv::Mat resolves = resolves_index(scale, params.tau, params.min_rise);
-    abstained.push_back(1.0 - cv::countNonZero(resolves) / static_cast<double>(level.total()));
-    level.setTo(std::numeric_limits<float>::quiet_NaN(), resolves == 0);
-    cv::Mat up;
-    // Nearest neighbour: the coarse index is not blended across a depth edge before the check.
-    cv::resize(level, up, size, 0, 0, cv::INTER_NEAREST);
-    const double agrees = level_agreement(out.level_maps.front(), up, params.tau);
-    agreement.push_back(agrees);
-    if (agrees < params.min_level_agreement) {
-      // Each level halves the blur change per frame in its pixels; once registration error and
-      // noise outweigh it, this level's minima are mostly wrong, and every coarser level's more so.
-      stop_reason = "level " + std::to_string(l) + " agrees with level 0 on " + std::to_string(agrees) +
-                    " of the pixels both resolve (< min_level_agreement): it cannot resolve tau frames";
-      break;
-    }
-    out.level_maps.push_back(up);
-    level_sizes.push_back({level_ref.cols, level_ref.rows});
-    out.levels_used = l + 1;
-  }
   out.reliable = merge_consistent(out.level_maps, params.tau);
   int kept = 0;
   if (params.keep_level0_at_edges && out.levels_used > 1)
     kept = keep_level0_beside_reliable(out.reliable, out.level_maps.front(), params.r, params.tau);
-
-  const double total = static_cast<double>(size.area());
-  const double reliable = static_cast<double>(cv::countNonZero(out.reliable == out.reliable));
-  out.report.model["levels_requested"] = params.k;
-  out.report.model["levels_supported"] = levels_supported;
-  out.report.model["levels_used"] = out.levels_used;
-  out.report.model["levels_reason"] =
-      "coarsest level keeps ≥ 4·(2r+1) = " + std::to_string(4 * (2 * params.r + 1)) +
-      " px on the shorter side (its window spans at most a quarter of the image)" +
-      (stop_reason.empty() ? std::string() : "; " + stop_reason);
-  out.report.model["min_level_agreement"] = params.min_level_agreement;
-  out.report.metrics["level_agreement_with_level0"] = agreement;
-  out.report.model["level_sizes"] = level_sizes;
-  out.report.model["r"] = params.r;
-  out.report.model["high_pass"] =
-      params.prefilter ? "binomial 5-tap smoothing, then the 3x3 Laplacian (level 0)" : "3x3 Laplacian";
-  out.report.model["similarity"] =
-      params.similarity == Similarity::ncc
-          ? "1 - normalised correlation of the high-passed frame and in-focus image"
-          : "mean |high-passed frame - high-passed in-focus image|";
-  out.report.model["tau"] = params.tau;
-  out.report.model["min_contrast"] = params.min_contrast;
-  out.report.model["min_rise"] = params.min_rise;
-  if (!evidence.empty()) out.report.model["min_evidence"] = params.min_evidence;
-  out.report.model["abstain_rule"] =
-      "a level takes part in eq 6.17 at a pixel only where its cost parabola rises by >= min_rise x "
-      "S_best within +-tau frames of the minimum (level 0 must, or the pixel is unreliable)";
-  out.report.metrics["abstained_fraction_per_level"] = abstained;
-  out.report.metrics["reliable_fraction"] = reliable / total;
-  out.report.metrics["level0_kept_beside_reliable_fraction"] = kept / total;
-  out.report.model["edge_keep"] = params.keep_level0_at_edges;
+  report_index_maps(out, params, record, size, levels_supported, kept, !evidence.empty());
   out.report.ms = timer.elapsed_ms();
   return out;
 }
