@@ -269,10 +269,10 @@ EdgeRefineResult refine_depth_edges(const std::vector<cv::Mat>& frames, const cv
   return out;
 }
 
-EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
-                                    const EdgeRefineParams& params, double noise_sigma, bool wide) {
-  StageTimer timer;
-  const int passes_asked = wide ? params.wide_passes : params.local_passes;
+namespace {
+
+// Throws for a parameter of the local passes (or of the edge zone they share) out of range.
+void check_local_params(const EdgeRefineParams& params) {
   if (params.local_passes < 0)
     throw PipelineError("params.edge_local", "edge_local must be ≥ 0 passes (0 = off)");
   if (params.wide_passes < 0)
@@ -286,12 +286,11 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
   if (params.radius < 0) throw PipelineError("params.edge_refine", "edge_refine must be ≥ 0 px (0 = off)");
   if (!(params.min_range > 0.0))
     throw PipelineError("params.edge_refine_range", "edge_refine_range must be > 0 frames");
-  check_inputs(frames, index);
+}
 
-  EdgeRefineResult out;
-  out.index = index.clone();
-  out.report.name = wide ? "edge_local_wide" : "edge_local";
-  out.report.model = {
+// The local pass's rule and settings, as report.json records them.
+nlohmann::json local_edges_model(const EdgeRefineParams& params, bool wide, int passes_asked) {
+  return {
       {"rule", wide ? "where the index spans > range frames within (2·radius+1)² and the own frame's mean "
                       "|Laplacian| over that window exceeds context × (its wide least-quadrant "
                       "measure + one deviation), the candidate index (own, ±radius px in x and "
@@ -306,6 +305,31 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
       {"passes", passes_asked},
       {"radius_px", params.radius},
       {"context", wide ? params.wide_context : params.local_context}};
+}
+
+// The candidates' positions in a (2·radius+1)² window: the centre and ±radius px in x and y.
+cv::Mat candidate_cross(int radius) {
+  const int w = 2 * radius + 1;
+  cv::Mat cross(w, w, CV_8U, cv::Scalar(0));
+  for (const cv::Point at : {cv::Point(radius, radius), cv::Point(0, radius), cv::Point(w - 1, radius),
+                             cv::Point(radius, 0), cv::Point(radius, w - 1)})
+    cross.at<unsigned char>(at) = 1;
+  return cross;
+}
+
+}  // namespace
+
+EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv::Mat& index,
+                                    const EdgeRefineParams& params, double noise_sigma, bool wide) {
+  StageTimer timer;
+  const int passes_asked = wide ? params.wide_passes : params.local_passes;
+  check_local_params(params);
+  check_inputs(frames, index);
+
+  EdgeRefineResult out;
+  out.index = index.clone();
+  out.report.name = wide ? "edge_local_wide" : "edge_local";
+  out.report.model = local_edges_model(params, wide, passes_asked);
   if (!wide) out.report.model["z"] = params.local_z;
   if (passes_asked == 0 || params.radius == 0) {
     out.report.model["off"] = true;
@@ -332,12 +356,7 @@ EdgeRefineResult refine_local_edges(const std::vector<cv::Mat>& frames, const cv
   long changed_total = 0, zone_first = 0;
   int passes = 0;
   cv::Mat zone_mask, previous_zone, q, lo, hi, current, moved, recheck;
-  const int w = 2 * params.radius + 1;
-  cv::Mat cross(w, w, CV_8U, cv::Scalar(0));
-  for (const cv::Point at :
-       {cv::Point(params.radius, params.radius), cv::Point(0, params.radius), cv::Point(w - 1, params.radius),
-        cv::Point(params.radius, 0), cv::Point(params.radius, w - 1)})
-    cross.at<unsigned char>(at) = 1;
+  const cv::Mat cross = candidate_cross(params.radius);
   while (passes < passes_asked) {
     out.index.copyTo(current);  // candidates are read from the pass's input (its buffer is reused)
     edge_zone_mask(current, params.radius, params.min_range, zone_mask, q, lo, hi);
