@@ -706,11 +706,11 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   result.report.model["mode"] = params.mode;
   result.report.model["reference_frame"] = ref;
 
-  if (params.mode == "off") {
+  if (params.mode == "off" || n == 1) {
     result.frames = std::move(frames);
     result.model = MotionModel::identity;
     result.report.model["motion_model"] = "identity";
-    result.report.model["reason"] = "stabilisation switched off";
+    result.report.model["reason"] = n == 1 ? "one frame: nothing to register" : "stabilisation switched off";
     result.report.ms = timer.elapsed_ms();
     return result;
   }

@@ -65,6 +65,15 @@ TEST(Stabilise, StaticStackNeedsNoMotionModel) {
   EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
 }
 
+TEST(Stabilise, AOneFrameStackIsReturnedAsItIs) {
+  const cv::Mat scene = one_over_f_texture(kSize, 43);
+  auto motion = [](int) { return cv::Matx33d::eye(); };
+  const auto r = stabilise_stack(moving_stack(scene, 1, motion, kSize), StabiliseParams{});
+  EXPECT_EQ(r.model, MotionModel::identity);
+  ASSERT_EQ(r.frames.size(), 1u);
+  EXPECT_EQ(r.reference_frame, 0);
+}
+
 // Hand shake of 0.5 px per frame, the largest excursion 0.71 px: below a pixel, but real motion
 // the BIC reads as translation, and left in it costs every frame a sub-pixel misregistration
 // against its neighbours (on the independent suite's shaken stacks, 7 dB of all-in-focus PSNR).
