@@ -1,6 +1,7 @@
-// `psfcam view SESSION [--listen HOST:PORT] [--no-open] [--for SECONDS]`: serves one session folder
-// to the browser viewer (the same embedded page and REST view as psfcamd, without the WebSocket:
-// no live view, no controls) on the loopback, prints the URL and opens it when a display is there.
+// `psfcam view SESSION [--listen HOST:PORT] [--no-open] [--for SECONDS] [--charts DIR]`: serves one
+// session folder to the browser viewer (the same embedded page, REST view and reference charts as
+// psfcamd, without the WebSocket: no live view, no controls) on the loopback, prints the URL and
+// opens it when a display is there.
 #include <signal.h>
 
 #include <cstdlib>
@@ -10,6 +11,7 @@
 #include <opencv2/core/utility.hpp>
 
 #include "commands.hpp"
+#include "psfcam/web/chart_view.hpp"
 #include "psfcam/web/http_server.hpp"
 
 namespace psfcam::tools {
@@ -20,7 +22,8 @@ struct ViewArgs {
   std::string session;
   std::string listen = "127.0.0.1:0";
   bool no_open = false;
-  double for_s = 0;  // 0: until SIGINT / SIGTERM
+  double for_s = 0;    // 0: until SIGINT / SIGTERM
+  std::string charts;  // the reference charts' folder; empty: web::default_charts_dir()
 };
 
 void open_in_browser(const std::string& url) {
@@ -51,6 +54,11 @@ void run(const ViewArgs& a, const GlobalOptions& opts, int& exit_code) {
     exit_code = kExitUsage;
     return;
   }
+  if (!a.charts.empty() && !fs::is_directory(a.charts, ec)) {
+    std::cerr << "psfcam view: --charts: " << a.charts << " is not a folder\n";
+    exit_code = kExitUsage;
+    return;
+  }
   sigset_t set;
   sigemptyset(&set);
   sigaddset(&set, SIGINT);
@@ -63,6 +71,7 @@ void run(const ViewArgs& a, const GlobalOptions& opts, int& exit_code) {
   o.listen = a.listen;
   o.sessions_root = dir.parent_path();
   o.only_session = dir.filename().string();
+  o.charts_dir = a.charts.empty() ? web::default_charts_dir() : fs::absolute(a.charts);
   o.info = {{"server", "psfcam view"}, {"token_required", false}};
   try {
     web::HttpServer server(o);
@@ -91,6 +100,8 @@ const CommandRegistrar kView("view", [](CLI::App& app, const GlobalOptions& opts
   cmd->add_flag("--no-open", args->no_open, "only print the URL, do not open a browser");
   cmd->add_option("--for", args->for_s, "stop after this many seconds (default: at Ctrl-C)")
       ->check(CLI::NonNegativeNumber);
+  cmd->add_option("--charts", args->charts,
+                  "folder of the reference charts (default: the installed ones, share/psfcam/charts)");
   cmd->callback([args, &opts, &exit_code] { run(*args, opts, exit_code); });
 });
 

@@ -172,6 +172,13 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
   c.run_pipeline_after_capture = j["pipeline"]["run_after_capture"];
   c.pipeline_threads = j["pipeline"]["threads"];
   const fs::path base = file.empty() ? fs::current_path() : file.parent_path();
+  if (const std::string charts = j["http"]["charts_dir"]; !charts.empty()) {
+    const fs::path dir = charts;
+    c.http_charts_dir = dir.is_absolute() ? dir : base / dir;
+    std::error_code ec;
+    if (c.http_enabled && !fs::is_directory(c.http_charts_dir, ec))
+      throw ConfigError(fname, "http.charts_dir", c.http_charts_dir.string() + " is not a folder");
+  }
   if (j.contains("aperture_bank")) {
     fs::path bank = j["aperture_bank"].get<std::string>();
     c.aperture_bank = bank.is_absolute() ? bank : base / bank;

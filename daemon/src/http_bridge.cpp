@@ -1,6 +1,10 @@
 #include "psfcam/daemon/http_bridge.hpp"
 
+#include <spdlog/spdlog.h>
+
 #include <atomic>
+
+#include "psfcam/web/chart_view.hpp"
 
 namespace psfcam::daemon {
 namespace {
@@ -34,6 +38,13 @@ std::unique_ptr<web::HttpServer> make_http_server(Daemon& daemon, const config::
   web::HttpOptions opt;
   opt.listen = cfg.http_listen;
   opt.sessions_root = cfg.data_dir / "sessions";
+  opt.charts_dir = cfg.http_charts_dir.empty() ? web::default_charts_dir() : cfg.http_charts_dir;
+  if (cfg.http_enabled) {
+    if (opt.charts_dir.empty())
+      spdlog::warn("viewer: no reference charts found (set http.charts_dir)");
+    else
+      spdlog::debug("viewer: reference charts from {}", opt.charts_dir.string());
+  }
   opt.max_message_bytes = cfg.limits.max_message_bytes;
   opt.max_connections = cfg.limits.max_clients;
   const bool token_required = !cfg.tcp_token.empty();

@@ -12,9 +12,12 @@ import unittest
 
 import websocket  # Debian python3-websocket
 
-from daemon_fixture import PSFCAM, PSFCAMD, Daemon, small_rig
+from daemon_fixture import BUILD, PSFCAM, PSFCAMD, SOURCE, Daemon, small_rig
 
 TOKEN = "0123456789abcdef-viewer"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# The build's copy of the reference charts (docs/results/charts.json, laid out by web/CMakeLists.txt).
+BUILD_CHARTS = os.path.join(BUILD, "share", "psfcam", "charts")
 
 
 def free_port():
@@ -192,7 +195,122 @@ class ViewerEvents(unittest.TestCase):
             d.cleanup()
 
 
-class ViewCommand(unittest.TestCase):
+def chart_index():
+    with open(os.path.join(SOURCE, "docs", "results", "charts.json")) as f:
+        return json.load(f)
+
+
+def hostile_charts_folder(tmp):
+    """A charts folder with the build's charts and, beside them, what must not be served: a symlink to
+    a PNG outside the folder, a text file, a non-PNG named .png, a folder named .png."""
+    charts = os.path.join(tmp, "charts")
+    shutil.copytree(BUILD_CHARTS, charts)
+    outside = os.path.join(tmp, "outside.png")
+    shutil.copyfile(os.path.join(charts, "calibration.png"), outside)
+    os.symlink(outside, os.path.join(charts, "link.png"))
+    with open(os.path.join(charts, "notes.txt"), "w") as f:
+        f.write("not a chart\n")
+    with open(os.path.join(charts, "fake.png"), "w") as f:
+        f.write("not a png\n")
+    os.mkdir(os.path.join(charts, "folder.png"))
+    return charts
+
+
+class ChartChecks:
+    """The reference charts on a running viewer (self.port)."""
+
+    def check_the_list_has_every_group_with_captions(self):
+        status, headers, body = http_get(self.port, "/api/charts")
+        self.assertEqual(status, 200)
+        self.assertEqual(headers["Content-Type"], "application/json")
+        listing = json.loads(body)
+        index = chart_index()
+        self.assertEqual([c["name"] for c in listing["charts"]], [c["name"] for c in index["charts"]])
+        groups = {c["group"] for c in listing["charts"]}
+        for group in ("speed-accuracy", "breakdown", "calibration"):
+            self.assertIn(group, groups)
+        self.assertEqual([g["group"] for g in listing["groups"]], [g["group"] for g in index["groups"]])
+        for c in listing["charts"]:
+            self.assertTrue(c["caption"] and c["title"] and c["mode"], c)
+            self.assertEqual(c["url"], f"/api/charts/{c['name']}.png")
+        return listing
+
+    def check_a_chart_is_served_as_png(self):
+        for c in chart_index()["charts"][:3]:
+            status, headers, body = http_get(self.port, f"/api/charts/{c['name']}.png")
+            self.assertEqual(status, 200, c["name"])
+            self.assertEqual(headers["Content-Type"], "image/png")
+            self.assertEqual(headers["X-Content-Type-Options"], "nosniff")
+            with open(os.path.join(SOURCE, "docs", "results", c["source"]), "rb") as f:
+                self.assertEqual(body, f.read(), c["source"])
+            self.assertTrue(body.startswith(PNG_SIGNATURE))
+
+    def check_refused_as_not_found(self, extra=()):
+        status, _, missing = http_get(self.port, "/api/charts/no-such-chart.png")
+        self.assertEqual(status, 404)
+        self.assertEqual(json.loads(missing)["error"]["status"], 404)
+        for path in ("/api/charts/../sessions", "/api/charts/..%2f..%2fetc%2fpasswd", "/api/charts/%2e%2e/index.json",
+                     "/api/charts/index.json", "/api/charts/calibration", "/api/charts/CALIBRATION.png",
+                     "/api/charts/sub/calibration.png", "/api/charts/..\\calibration.png") + tuple(extra):
+            status, headers, body = http_get(self.port, path)
+            self.assertEqual((status, body), (404, missing), path)
+            self.assertEqual(headers["Content-Type"], "application/json", path)
+
+
+class ViewerCharts(unittest.TestCase, ChartChecks):
+    """psfcamd's reference charts: from the build's folder by default, from http.charts_dir when set."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.mkdtemp(prefix="psfcam-charts-")
+        cls.port = free_port()
+        cls.d = Daemon(overrides={"http": {"enabled": True, "listen": f"127.0.0.1:{cls.port}"}}).start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+        shutil.rmtree(cls.tmp, ignore_errors=True)
+
+    def test_the_list_has_every_group_with_captions(self):
+        self.check_the_list_has_every_group_with_captions()
+
+    def test_a_chart_is_served_as_png(self):
+        self.check_a_chart_is_served_as_png()
+
+    def test_traversal_and_other_names_are_not_found(self):
+        self.check_refused_as_not_found()
+
+    def test_a_symlink_a_non_png_and_a_folder_are_not_found_and_not_listed(self):
+        port = free_port()
+        charts = hostile_charts_folder(self.tmp)
+        d = Daemon(overrides={"http": {"enabled": True, "listen": f"127.0.0.1:{port}", "charts_dir": charts}}).start()
+        try:
+            saved, self.port = self.port, port
+            try:
+                listing = self.check_the_list_has_every_group_with_captions()
+                self.check_refused_as_not_found(("/api/charts/link.png", "/api/charts/fake.png",
+                                                 "/api/charts/folder.png", "/api/charts/notes.txt"))
+                # The symlink's target itself is a good PNG: it is the link that is refused.
+                self.assertTrue(os.path.isfile(os.path.realpath(os.path.join(charts, "link.png"))))
+                self.assertEqual(http_get(port, "/api/charts/calibration.png")[0], 200)
+            finally:
+                self.port = saved
+            self.assertFalse({"link", "fake", "folder", "notes"} & {c["name"] for c in listing["charts"]})
+        finally:
+            d.cleanup()
+
+    def test_a_charts_dir_that_is_not_a_folder_is_a_config_error(self):
+        d = Daemon(overrides={"http": {"enabled": True, "listen": "127.0.0.1:1",
+                                       "charts_dir": os.path.join(self.tmp, "nonexistent")}})
+        try:
+            r = subprocess.run([PSFCAMD, "--config", d.config_path], capture_output=True, text=True, timeout=30)
+        finally:
+            d.cleanup()
+        self.assertEqual(r.returncode, 2, r.stderr)
+        self.assertIn("http.charts_dir", r.stderr)
+
+
+class ViewCommand(unittest.TestCase, ChartChecks):
     """`psfcam view SESSION`: the same page and REST view for one folder, no WebSocket."""
 
     def test_serves_the_one_session_folder(self):
@@ -219,10 +337,41 @@ class ViewCommand(unittest.TestCase):
                 self.assertEqual(http_get(port, "/api/sessions/sweep-1/frames/0.png")[0], 200)
                 with self.assertRaises(websocket.WebSocketBadStatusException):
                     Ws(port)
+                # The same reference charts as psfcamd, from the build's folder by default.
+                self.port = port
+                self.check_the_list_has_every_group_with_captions()
+                self.check_a_chart_is_served_as_png()
+                self.check_refused_as_not_found()
             finally:
                 p.terminate()
                 _, err = p.communicate(timeout=10)
                 self.assertEqual(p.returncode, 0, err)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def test_charts_from_another_folder_refuse_a_symlink_and_a_non_png(self):
+        tmp = tempfile.mkdtemp(prefix="psfcam-view-")
+        try:
+            charts = hostile_charts_folder(tmp)
+            session = os.path.join(tmp, "s")
+            os.mkdir(session)
+            with open(os.path.join(session, "meta.json"), "w") as f:
+                json.dump({"mode": "sweep", "status": "complete", "frames": []}, f)
+            p = subprocess.Popen([PSFCAM, "--json", "view", session, "--no-open", "--for", "60", "--charts", charts],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            try:
+                self.port = int(json.loads(p.stdout.readline())["url"].split(":")[2].split("/")[0])
+                self.check_the_list_has_every_group_with_captions()
+                self.check_refused_as_not_found(("/api/charts/link.png", "/api/charts/fake.png",
+                                                 "/api/charts/folder.png", "/api/charts/notes.txt"))
+            finally:
+                p.terminate()
+                _, err = p.communicate(timeout=10)
+                self.assertEqual(p.returncode, 0, err)
+            r = subprocess.run([PSFCAM, "view", session, "--no-open", "--for", "1", "--charts",
+                                os.path.join(tmp, "nonexistent")], capture_output=True, text=True, timeout=30)
+            self.assertEqual(r.returncode, 2, r.stderr)
+            self.assertIn("--charts", r.stderr)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 

@@ -13,6 +13,7 @@
 #include <optional>
 #include <thread>
 
+#include "psfcam/web/chart_view.hpp"
 #include "psfcam/web/session_view.hpp"
 #include "psfcam/web/static_files.hpp"
 
@@ -39,11 +40,13 @@ class WsSession;
 struct Shared {
   HttpOptions opt;
   SessionView view;
+  ChartView charts;
   bool loopback = true;
   std::atomic<int> active{0};
   std::mutex m;
   std::vector<std::weak_ptr<WsSession>> websockets;  // to close their peers on stop()
-  Shared(HttpOptions o) : opt(std::move(o)), view(opt.sessions_root, opt.only_session) {}
+  Shared(HttpOptions o)
+      : opt(std::move(o)), view(opt.sessions_root, opt.only_session), charts(opt.charts_dir) {}
 };
 
 // Frees a connection slot when the last owner (the HTTP, then the WebSocket session) goes.
@@ -89,10 +92,15 @@ Reply route(const Shared& s, std::string_view target) {
   // character is refused before it reaches a handler.
   const bool control =
       std::any_of(path.begin(), path.end(), [](char c) { return static_cast<unsigned char>(c) < 0x20; });
+  const bool charts = path == "/api/charts" || path.rfind("/api/charts/", 0) == 0;
   if (path.empty() || path.front() != '/' || path.find("..") != std::string_view::npos ||
       path.find('%') != std::string_view::npos || path.find('\\') != std::string_view::npos || control)
-    return error_reply(
-        400, "path: '" + std::string(path.substr(0, 200)) + "' is refused (no '..', '%' or '\\\\')", "path");
+    // Under /api/charts a refused name and a missing one look the same.
+    return charts ? ChartView::not_found()
+                  : error_reply(400,
+                                "path: '" + std::string(path.substr(0, 200)) +
+                                    "' is refused (no '..', '%' or '\\\\')",
+                                "path");
   if (path == "/api/info") {
     json info{{"websocket", static_cast<bool>(s.opt.rpc)},
               {"only_session", s.opt.only_session},
@@ -100,6 +108,7 @@ Reply route(const Shared& s, std::string_view target) {
     info.update(s.opt.info);
     return {200, "application/json", info.dump(), false};
   }
+  if (charts) return s.charts.get(path);
   if (path.rfind("/api/", 0) == 0) return s.view.get(path, query);
   const std::string_view name = path == "/" ? std::string_view("index.html") : path.substr(1);
   for (const auto& f : static_files())

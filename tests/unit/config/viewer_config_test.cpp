@@ -54,3 +54,15 @@ TEST(ViewerConfig, BadListenNamesTheField) {
   EXPECT_EQ(error_of(R"({"http":{"enabled":true,"listen":"127.0.0.1"}})").rfind("http.listen", 0), 0u);
   EXPECT_EQ(error_of(R"({"http":{"enabled":true,"port":1}})").rfind("http.port", 0), 0u);
 }
+
+TEST(ViewerConfig, ChartsDirIsRelativeToTheConfigAndMustBeAFolderWhenOn) {
+  EXPECT_TRUE(parse_daemon_config("{}", kConfig).http_charts_dir.empty());  // the default folder
+  const auto rel = parse_daemon_config(R"({"http":{"charts_dir":"rigs"}})", kConfig);
+  EXPECT_EQ(rel.http_charts_dir, kConfig.parent_path() / "rigs");
+  EXPECT_EQ(error_of(R"({"http":{"enabled":true,"charts_dir":"rigs"}})"), "<no error>");
+  EXPECT_EQ(
+      error_of(R"({"http":{"enabled":true,"charts_dir":"no-such-folder"}})").rfind("http.charts_dir | ", 0),
+      0u);
+  // Off, nothing is checked.
+  EXPECT_EQ(error_of(R"({"http":{"enabled":false,"charts_dir":"no-such-folder"}})"), "<no error>");
+}

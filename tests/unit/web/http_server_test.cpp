@@ -66,6 +66,10 @@ struct Served {
     o.listen = "127.0.0.1:0";
     o.sessions_root = root;
     o.max_message_bytes = max_message;
+    fs::create_directories(root / "charts");
+    std::ofstream(root / "charts" / "a.png", std::ios::binary)
+        << std::string("\x89PNG\r\n\x1a\n", 8) << "png";
+    o.charts_dir = root / "charts";
     if (with_rpc) o.rpc = [](auto) { return std::make_unique<EchoPeer>(); };
     server = std::make_unique<HttpServer>(o);
     server->start();
@@ -110,6 +114,25 @@ TEST(HttpServer, RefusesPathTraversal) {
     const std::string r = get(s.port(), target);
     EXPECT_EQ(status_of(r), 400) << target;
     EXPECT_NE(r.find("\"field\":\"path\""), std::string::npos) << target;
+  }
+}
+
+// Under /api/charts a refused path (one the route refuses for every resource) and a missing chart
+// get one and the same reply.
+TEST(HttpServer, ServesChartsAndRefusesTheRestAsNotFound) {
+  Served s;
+  const std::string ok = get(s.port(), "/api/charts/a.png");
+  EXPECT_EQ(status_of(ok), 200);
+  EXPECT_NE(ok.find("Content-Type: image/png"), std::string::npos);
+  EXPECT_NE(get(s.port(), "/api/charts").find("\"url\":\"/api/charts/a.png\""), std::string::npos);
+  const auto body = [](const std::string& r) { return r.substr(r.find("\r\n\r\n")); };
+  const std::string missing = get(s.port(), "/api/charts/b.png");
+  EXPECT_EQ(status_of(missing), 404);
+  for (const char* target : {"/api/charts/../s1/meta.json", "/api/charts/%2e%2e%2fs1%2fmeta.json",
+                             "/api/charts/..\\a.png", "/api/charts/a.png/../a.png"}) {
+    const std::string r = get(s.port(), target);
+    EXPECT_EQ(status_of(r), 404) << target;
+    EXPECT_EQ(body(r), body(missing)) << target;
   }
 }
 

@@ -69,6 +69,7 @@ struct DaemonConfig {
   std::string tcp_token;
   bool http_enabled = false;  // the browser viewer (docs/viewer.md)
   std::string http_listen = "127.0.0.1:8080";
+  std::filesystem::path http_charts_dir;  // the viewer's reference charts; empty = the default folder
   TcpLimits tcp_limits;
   bool run_pipeline_after_capture = true;
   int pipeline_threads = 2;

@@ -1,10 +1,10 @@
 #pragma once
 // The viewer's HTTP server (Boost.Beast on its own Boost.Asio io_context, two threads, a strand per
 // connection): the embedded static files, the read-only REST view of sessions (SessionView),
-// /api/info, and a WebSocket at /ws whose text messages are JSON-RPC requests handed to an RpcPeer
-// (psfcamd: Daemon::handle), with the peer's notifications pushed back. Requests other than GET are
-// refused, CORS is closed (no Access-Control-* header, a cross-origin WebSocket upgrade is refused),
-// and on a loopback bind the Host header must name the loopback (no DNS rebinding).
+// the reference charts (ChartView), /api/info, and a WebSocket at /ws whose text messages are JSON-RPC
+// requests handed to an RpcPeer (psfcamd: Daemon::handle), with the peer's notifications pushed back.
+// Requests other than GET are refused, CORS is closed (no Access-Control-* header, a cross-origin WebSocket
+// upgrade is refused), and on a loopback bind the Host header must name the loopback (no DNS rebinding).
 
 #include <cstdint>
 #include <filesystem>
@@ -29,6 +29,7 @@ struct HttpOptions {
   std::string listen = "127.0.0.1:8080";    // HOST:PORT, an IP address; port 0 picks a free one
   std::filesystem::path sessions_root;      // folder of session folders
   std::string only_session;                 // when set, the one session served (psfcam view)
+  std::filesystem::path charts_dir;         // the reference charts (ChartView); empty: none
   std::size_t max_message_bytes = 1 << 20;  // a WebSocket message (the socket's limit)
   std::size_t max_header_bytes = 8192;      // a request's header block (method, target, fields)
   int max_connections = 64;
