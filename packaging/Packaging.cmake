@@ -10,10 +10,13 @@ set(PSFCAM_SHARE ${PSFCAM_PACKAGE_PREFIX}/share/psfcam)
 
 install(TARGETS psfcamd psfcam RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
-# Rig profiles (the shipped ones and the simulator's) and the aperture bank.
+# Rig profiles (the shipped ones and the simulator's), the aperture bank and the reference charts.
 file(GLOB PSFCAM_RIG_FILES ${PROJECT_SOURCE_DIR}/config/rigs/*.json ${PROJECT_SOURCE_DIR}/sim/rigs/*.json)
 install(FILES ${PSFCAM_RIG_FILES} DESTINATION ${CMAKE_INSTALL_DATADIR}/psfcam/rigs)
 install(DIRECTORY ${PROJECT_SOURCE_DIR}/config/apertures/ DESTINATION ${CMAKE_INSTALL_DATADIR}/psfcam/apertures)
+# The viewer's reference charts (docs/results/charts.json), as web/CMakeLists.txt lays them out in
+# the build; psfcamd and `psfcam view` find them at <exe>/../share/psfcam/charts.
+install(FILES ${PSFCAM_CHART_FILES} DESTINATION ${CMAKE_INSTALL_DATADIR}/psfcam/charts)
 install(FILES ${PROJECT_SOURCE_DIR}/config/schema/psfcamd.schema.json ${PROJECT_SOURCE_DIR}/config/schema/rig.schema.json
         DESTINATION ${CMAKE_INSTALL_DATADIR}/psfcam/schema)
 

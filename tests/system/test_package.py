@@ -1,19 +1,22 @@
 """The Debian package (`make package`, CPack DEB): built from this build's psfcamd and psfcam into a
 temporary folder, unpacked into a throw-away root and checked there: files, owners and modes, the
-conffile, the rewritten config (its daemon runs from the unpacked tree), the postinst (the user it
-creates, nothing enabled), and lintian without errors."""
+conffile, the rewritten config (its daemon runs from the unpacked tree and serves the packaged
+reference charts), the charts against docs/results, the postinst (the user it creates, nothing
+enabled), and lintian without errors."""
 
 import glob
 import json
 import os
 import re
 import shutil
+import socket
 import subprocess
 import tempfile
 import unittest
+import urllib.request
 
 import psfcam
-from daemon_fixture import BUILD, wait_until
+from daemon_fixture import BUILD, SOURCE, wait_until
 
 EXPECTED = {  # path in the package → mode
     "./usr/bin/psfcamd": "-rwxr-xr-x",
@@ -28,6 +31,10 @@ EXPECTED = {  # path in the package → mode
     "./usr/share/psfcam/rigs/hw-usb-voicecoil.json": "-rw-r--r--",
     "./usr/share/psfcam/apertures/index.json": "-rw-r--r--",
     "./usr/share/psfcam/apertures/pair-A.png": "-rw-r--r--",
+    "./usr/share/psfcam/charts/index.json": "-rw-r--r--",
+    "./usr/share/psfcam/charts/frontier-sweep.png": "-rw-r--r--",
+    "./usr/share/psfcam/charts/breakdown-sweep.png": "-rw-r--r--",
+    "./usr/share/psfcam/charts/calibration.png": "-rw-r--r--",
     "./usr/share/doc/psfcam/copyright": "-rw-r--r--",
     "./usr/share/doc/psfcam/changelog.gz": "-rw-r--r--",
 }
@@ -97,6 +104,18 @@ class DebianPackage(unittest.TestCase):
         self.assertTrue(os.path.isfile(self.root + cfg["rig"]))
         self.assertTrue(os.path.isfile(os.path.join(self.root + cfg["aperture_bank"], "index.json")))
 
+    def test_the_reference_charts_are_those_of_docs_results(self):
+        charts = os.path.join(self.root, "usr/share/psfcam/charts")
+        with open(os.path.join(SOURCE, "docs", "results", "charts.json")) as f:
+            index = json.load(f)
+        self.assertEqual(sorted(os.listdir(charts)), sorted(["index.json"] + [c["name"] + ".png" for c in index["charts"]]))
+        with open(os.path.join(charts, "index.json")) as f:
+            self.assertEqual(json.load(f), index)
+        for c in index["charts"]:
+            with open(os.path.join(charts, c["name"] + ".png"), "rb") as a, \
+                    open(os.path.join(SOURCE, "docs", "results", c["source"]), "rb") as b:
+                self.assertEqual(a.read(), b.read(), c["name"])
+
     def test_the_unpacked_daemon_runs_on_the_packaged_config(self):
         with open(os.path.join(self.root, "etc/psfcamd/psfcamd.json")) as f:
             text = f.read().replace('"/usr/share/psfcam/', '"' + self.root + "/usr/share/psfcam/")
@@ -104,6 +123,12 @@ class DebianPackage(unittest.TestCase):
         work = os.path.join(self.dir, "run")
         os.makedirs(work)
         cfg.update({"socket": os.path.join(work, "psfcamd.sock"), "data_dir": os.path.join(work, "data")})
+        # The viewer on, with no charts_dir: the daemon finds the packaged charts beside itself
+        # (<root>/usr/bin/../share/psfcam/charts), as an installed one finds /usr/share/psfcam/charts.
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        cfg["http"] = {"enabled": True, "listen": f"127.0.0.1:{port}"}
         with open(os.path.join(work, "psfcamd.json"), "w") as f:
             json.dump(cfg, f)
         log = open(os.path.join(work, "log"), "wb")
@@ -114,6 +139,13 @@ class DebianPackage(unittest.TestCase):
             with psfcam.Client(cfg["socket"], timeout=30) as c:
                 status = c.call("system.status")
             self.assertEqual(status["state"], "idle", status)
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/charts", timeout=10) as r:
+                listing = json.load(r)
+            self.assertTrue(listing["dir_found"])
+            self.assertIn("frontier-sweep", [c["name"] for c in listing["charts"]])
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/charts/frontier-sweep.png", timeout=10) as r:
+                self.assertEqual(r.headers["Content-Type"], "image/png")
+                self.assertEqual(r.read()[:8], b"\x89PNG\r\n\x1a\n")
         finally:
             proc.terminate()
             proc.wait(timeout=30)
