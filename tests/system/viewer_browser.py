@@ -1,7 +1,7 @@
 """The viewer in a real browser (Debian chromium + chromium-driver + python3-selenium): psfcamd on
 the simulated staircase with HTTP on a free port; the page loads, a capture started from the page
-completes, a click on a step ends on that step's in-focus frame, no console errors. Skips only
-where chromium cannot start."""
+completes, a click on a step ends on that step's in-focus frame, the reference charts show beside
+the runs chart, no console errors. Skips only where chromium cannot start."""
 
 import json
 import os
@@ -180,7 +180,31 @@ class ViewerInBrowser(unittest.TestCase):
         self.assertEqual(run["state"], report["regime"]["state"])
         self.assertTrue(self.driver.find_element(By.ID, "runs").is_displayed())
 
-    def test_6_no_console_errors(self):
+    def test_6_the_charts_panel_shows_the_reference_charts_beside_the_runs(self):
+        loaded = ("Array.from(document.querySelectorAll('#chart-groups details[data-group=\"speed-accuracy\"] img'))"
+                  ".filter((i) => i.complete && i.naturalWidth > 0).length")
+        self.wait_js(f"{loaded} > 0", 30, "a reference chart loaded")
+        with urllib.request.urlopen(f"{self.url}api/charts", timeout=10) as r:
+            listing = json.load(r)
+        frontier = [c for c in listing["charts"] if c["group"] == "speed-accuracy"]
+        self.assertGreaterEqual(len(frontier), 3)
+        self.wait_js(f"{loaded} === {len(frontier)}", 30, "every speed-accuracy chart loaded")
+        charts = self.driver.find_element(By.ID, "charts")
+        self.assertTrue(charts.is_displayed())
+        self.assertTrue(self.driver.find_element(By.ID, "runs").is_displayed())
+        self.assertEqual(self.js("document.getElementById('charts').parentElement.id"), "compare")
+        groups = self.js("Array.from(document.querySelectorAll('#chart-groups details')).map((d) => d.dataset.group)")
+        for group in ("speed-accuracy", "breakdown", "calibration"):
+            self.assertIn(group, groups)
+        first = frontier[0]
+        caption = self.js(f"document.querySelector('#chart-groups figure[data-chart=\"{first['name']}\"] figcaption').textContent")
+        self.assertIn(first["caption"], caption)
+        self.assertIn(first["title"], caption)
+        # The open session is a sweep: its mode's charts are outlined.
+        self.assertEqual(self.js("document.querySelector(`#chart-groups figure[data-chart='frontier-sweep']`).classList.contains('match')"),
+                         self.js("psfcam.state.mode === 'sweep'"))
+
+    def test_7_no_console_errors(self):
         logs = self.driver.get_log("browser")
         severe = [l for l in logs if l["level"] == "SEVERE"]
         self.assertEqual(severe, [], severe)

@@ -28,6 +28,7 @@ const state = {
   warnings: 0,
   lastPath: null,
   runs: [],
+  charts: [],
 };
 window.psfcam = {state};
 
@@ -275,6 +276,55 @@ function wireRuns() {
   }));
 }
 
+// ---------------------------------------------------------------- the reference charts (docs/results)
+
+// The charts shipped with psfcam (/api/charts: groups and, per chart, its group, mode, title and
+// caption), grouped; the first group (speed against accuracy) open. Text goes in as text only.
+async function loadCharts() {
+  const index = await getJson('/api/charts');
+  state.charts = index.charts;
+  const box = $('chart-groups');
+  box.textContent = '';
+  let first = true;
+  for (const g of index.groups) {
+    const charts = index.charts.filter((c) => c.group === g.group);
+    if (!charts.length) continue;
+    const details = document.createElement('details');
+    details.open = first;
+    details.dataset.group = g.group;
+    first = false;
+    const summary = document.createElement('summary');
+    summary.textContent = `${g.title || g.group} (${charts.length})`;
+    details.appendChild(summary);
+    const row = document.createElement('div');
+    row.className = 'charts-row';
+    for (const c of charts) {
+      const fig = document.createElement('figure');
+      fig.dataset.mode = c.mode;
+      fig.dataset.chart = c.name;
+      const img = document.createElement('img');
+      img.src = c.url;
+      img.alt = c.title;
+      const cap = document.createElement('figcaption');
+      const title = document.createElement('strong');
+      title.textContent = c.title;
+      cap.append(title, c.caption);
+      fig.append(img, cap);
+      row.appendChild(fig);
+    }
+    details.appendChild(row);
+    box.appendChild(details);
+  }
+  $('charts').hidden = state.charts.length === 0;
+  markCharts();
+}
+
+// Outlines the reference charts of the open session's mode.
+function markCharts() {
+  for (const fig of document.querySelectorAll('#chart-groups figure'))
+    fig.classList.toggle('match', Boolean(state.mode) && fig.dataset.mode === state.mode);
+}
+
 // ---------------------------------------------------------------- viewing a session
 
 function viewsFor(mode, maps, files) {
@@ -314,6 +364,7 @@ async function openSession(id) {
   for (const li of $('sessions').children) li.className = li.dataset.session === id ? 'active' : '';
   $('viewer').hidden = false;
   $('title').textContent = `${id} (${d.meta.mode}, ${d.meta.status})`;
+  markCharts();
   const files = d.files.map((f) => f.name);
   const views = viewsFor(d.meta.mode, d.maps, files);
   buildViewButtons(views);
@@ -766,6 +817,7 @@ async function main() {
   state.info = await getJson('/api/info');
   badge('server', state.info.websocket ? 'psfcamd' : 'session folder', '');
   const list = await loadSessions();
+  guard(loadCharts)();
   if (state.info.websocket) connect();
   const m = /session=([^&]+)/.exec(location.hash);
   const first = m ? decodeURIComponent(m[1]) : (list.find((s) => s.has_index) || list[0] || {}).session;
