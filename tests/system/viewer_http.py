@@ -4,10 +4,14 @@ methods, validation, limits and authorisation as the socket) and the refused req
 import http.client
 import json
 import os
+import random
+import signal
 import socket
 import shutil
 import subprocess
 import tempfile
+import threading
+import time
 import unittest
 
 import websocket  # Debian python3-websocket
@@ -310,6 +314,34 @@ class ViewerCharts(unittest.TestCase, ChartChecks):
         self.assertIn("http.charts_dir", r.stderr)
 
 
+def hammer(port, paths, stop):
+    """Requests until `stop` is set: keep-alive GETs (some replies left unread), WebSocket upgrades
+    (refused by `psfcam view`) and requests abandoned half-sent."""
+    rng = random.Random()
+    while not stop.is_set():
+        try:
+            roll = rng.random()
+            if roll < 0.15:
+                with socket.create_connection(("127.0.0.1", port), timeout=2) as s:
+                    s.sendall(b"GET /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                              b"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n\r\n")
+                continue
+            if roll < 0.25:
+                with socket.create_connection(("127.0.0.1", port), timeout=2) as s:
+                    s.sendall(b"GET /api/sessions HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+                continue
+            c = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
+            for _ in range(rng.randint(1, 4)):
+                c.request("GET", rng.choice(paths))
+                r = c.getresponse()
+                if rng.random() < 0.1:
+                    break
+                r.read()
+            c.close()
+        except (OSError, http.client.HTTPException):
+            pass  # the server going away mid-request is what this provokes
+
+
 class ViewCommand(unittest.TestCase, ChartChecks):
     """`psfcam view SESSION`: the same page and REST view for one folder, no WebSocket."""
 
@@ -372,6 +404,43 @@ class ViewCommand(unittest.TestCase, ChartChecks):
                                 os.path.join(tmp, "nonexistent")], capture_output=True, text=True, timeout=30)
             self.assertEqual(r.returncode, 2, r.stderr)
             self.assertIn("--charts", r.stderr)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def test_stops_cleanly_on_sigterm_under_load(self):
+        """SIGTERM at a random moment while six clients make requests: exit code 0 every time."""
+        tmp = tempfile.mkdtemp(prefix="psfcam-view-")
+        try:
+            rig = os.path.join(tmp, "rig.json")
+            with open(rig, "w") as f:
+                json.dump(small_rig("sim-voicecoil", 160, 128), f)
+            session = os.path.join(tmp, "sweep-1")
+            subprocess.run([PSFCAM, "--quiet", "simulate", "plane", "--mode", "sweep", "--rig", rig, "--out", session],
+                           check=True, capture_output=True, timeout=120)
+            paths = ["/", "/app.js", "/api/info", "/api/sessions", "/api/sessions/sweep-1",
+                     "/api/sessions/sweep-1/frames/0.png", "/api/sessions/sweep-1/frames/1.tif?scale=2",
+                     "/api/charts", "/api/charts/frontier-sweep.png", "/api/charts/../x", "/nothing"]
+            for i in range(int(os.environ.get("PSFCAM_VIEW_STOPS", "12"))):
+                p = subprocess.Popen([PSFCAM, "--json", "view", session, "--no-open", "--for", "60"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                stop = threading.Event()
+                clients = []
+                try:
+                    port = int(json.loads(p.stdout.readline())["url"].split(":")[2].split("/")[0])
+                    clients = [threading.Thread(target=hammer, args=(port, paths, stop)) for _ in range(6)]
+                    for t in clients:
+                        t.start()
+                    time.sleep(random.uniform(0.05, 0.4))
+                    p.send_signal(signal.SIGTERM)
+                    _, err = p.communicate(timeout=30)
+                finally:
+                    stop.set()
+                    for t in clients:
+                        t.join()
+                    if p.poll() is None:
+                        p.kill()
+                        p.communicate()
+                self.assertEqual(p.returncode, 0, f"stop {i}: {err}")
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 

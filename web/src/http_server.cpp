@@ -8,6 +8,7 @@
 #include <boost/beast/core.hpp>
 #include <boost/beast/http.hpp>
 #include <boost/beast/websocket.hpp>
+#include <condition_variable>
 #include <deque>
 #include <mutex>
 #include <optional>
@@ -37,6 +38,15 @@ constexpr const char* kCsp =
 
 class WsSession;
 
+// An open HTTP or WebSocket connection, as stop() sees it.
+class Connection {
+ public:
+  virtual ~Connection() = default;
+  // Closes the socket on the connection's own strand: its pending operations end with an error
+  // and it starts no new ones, so its last handler runs (and frees it) on an io thread.
+  virtual void shut_down() = 0;
+};
+
 struct Shared {
   HttpOptions opt;
   SessionView view;
@@ -44,7 +54,16 @@ struct Shared {
   bool loopback = true;
   std::atomic<int> active{0};
   std::mutex m;
-  std::vector<std::weak_ptr<WsSession>> websockets;  // to close their peers on stop()
+  std::vector<std::weak_ptr<WsSession>> websockets;    // to close their peers on stop()
+  std::vector<std::weak_ptr<Connection>> connections;  // every open connection, for stop()
+
+  void track(std::weak_ptr<Connection> c) {
+    std::lock_guard lk(m);
+    connections.erase(
+        std::remove_if(connections.begin(), connections.end(), [](const auto& w) { return w.expired(); }),
+        connections.end());
+    connections.push_back(std::move(c));
+  }
   Shared(HttpOptions o)
       : opt(std::move(o)), view(opt.sessions_root, opt.only_session), charts(opt.charts_dir) {}
 };
@@ -136,7 +155,7 @@ std::string strip_newline(std::string s) {
   return s;
 }
 
-class WsSession : public std::enable_shared_from_this<WsSession> {
+class WsSession : public Connection, public std::enable_shared_from_this<WsSession> {
  public:
   WsSession(tcp::socket&& socket, std::shared_ptr<Slot> slot)
       : ws_(std::move(socket)), slot_(std::move(slot)) {}
@@ -148,7 +167,16 @@ class WsSession : public std::enable_shared_from_this<WsSession> {
     // The socket's message limit: a longer message fails the connection with close code 1009.
     ws_.read_message_max(slot_->s->opt.max_message_bytes);
     ws_.text(true);
+    slot_->s->track(shared_from_this());
     ws_.async_accept(req, beast::bind_front_handler(&WsSession::on_accept, shared_from_this()));
+  }
+
+  void shut_down() override {
+    net::post(ws_.get_executor(), [self = shared_from_this()] {
+      beast::error_code ec;
+      beast::get_lowest_layer(self->ws_).socket().shutdown(tcp::socket::shutdown_both, ec);
+      beast::get_lowest_layer(self->ws_).close();
+    });
   }
 
   // Also called by HttpServer::stop() once the io threads have ended.
@@ -226,12 +254,24 @@ class WsSession : public std::enable_shared_from_this<WsSession> {
   bool closed_ = false;
 };
 
-class HttpSession : public std::enable_shared_from_this<HttpSession> {
+class HttpSession : public Connection, public std::enable_shared_from_this<HttpSession> {
  public:
   HttpSession(tcp::socket&& socket, std::shared_ptr<Slot> slot)
       : stream_(std::move(socket)), slot_(std::move(slot)) {}
   void run() {
+    slot_->s->track(shared_from_this());
     net::dispatch(stream_.get_executor(), beast::bind_front_handler(&HttpSession::read, shared_from_this()));
+  }
+
+  // Runs after any upgrade (the same strand): then the socket is the WebSocket's, shut down too, in
+  // case stop() listed the connections before that WebSocket was registered.
+  void shut_down() override {
+    net::post(stream_.get_executor(), [self = shared_from_this()] {
+      beast::error_code ec;
+      self->stream_.socket().shutdown(tcp::socket::shutdown_both, ec);
+      self->stream_.close();
+      if (auto ws = self->upgraded_.lock()) ws->shut_down();
+    });
   }
 
  private:
@@ -282,7 +322,9 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
       return send(make_response(req.version(), false,
                                 error_reply(403, "origin: a cross-origin WebSocket is refused", "origin")));
     stream_.expires_never();
-    std::make_shared<WsSession>(stream_.release_socket(), slot_)->run(std::move(req));
+    auto ws = std::make_shared<WsSession>(stream_.release_socket(), slot_);
+    upgraded_ = ws;
+    ws->run(std::move(req));
   }
 
   void send(http::response<http::string_body>&& res) {
@@ -312,6 +354,7 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
 
   beast::tcp_stream stream_;
   std::shared_ptr<Slot> slot_;
+  std::weak_ptr<WsSession> upgraded_;  // the WebSocket this connection became
   beast::flat_buffer buffer_;
   std::optional<http::request_parser<http::string_body>> parser_;
   http::response<http::string_body> res_;
@@ -327,16 +370,23 @@ bool is_loopback_address(const std::string& host) {
   return addr.is_loopback();
 }
 
+// The acceptor lives on its own strand: its accept handler and stop()'s close never run at once
+// on the two io threads (an acceptor is not thread-safe).
 struct HttpServer::Impl {
   std::shared_ptr<Shared> shared;
   net::io_context io{2};
-  tcp::acceptor acceptor{io};
+  net::strand<net::io_context::executor_type> accept_strand = net::make_strand(io);
+  tcp::acceptor acceptor{accept_strand};
   std::vector<std::thread> threads;
   std::string host;
+  unsigned short port = 0;
+  std::mutex m;
+  std::condition_variable cv;
+  int running = 0;  // io threads still in io.run()
 
   void accept() {
     acceptor.async_accept(net::make_strand(io), [this](beast::error_code ec, tcp::socket socket) {
-      if (!acceptor.is_open()) return;
+      if (ec == net::error::operation_aborted || !acceptor.is_open()) return;
       if (!ec) {
         if (shared->active.load() >= shared->opt.max_connections) {
           // Tiny, so the write cannot block: the client learns why before the close.
@@ -351,6 +401,20 @@ struct HttpServer::Impl {
       }
       accept();
     });
+  }
+
+  // On the accept strand: no connection is accepted after this, and every open one (each
+  // registered by the accept handler, on this strand, or by its HTTP session) is shut down.
+  void close_all() {
+    beast::error_code ec;
+    acceptor.close(ec);
+    std::vector<std::shared_ptr<Connection>> open;
+    {
+      std::lock_guard lk(shared->m);
+      for (const auto& w : shared->connections)
+        if (auto c = w.lock()) open.push_back(std::move(c));
+    }
+    for (const auto& c : open) c->shut_down();
   }
 };
 
@@ -372,27 +436,46 @@ void HttpServer::start() {
   if (!ec) d.acceptor.bind(ep, ec);
   if (!ec) d.acceptor.listen(net::socket_base::max_listen_connections, ec);
   if (ec) throw std::runtime_error("http.listen " + d.shared->opt.listen + ": " + ec.message());
-  d.accept();
-  for (int i = 0; i < 2; ++i) d.threads.emplace_back([&d] { d.io.run(); });
+  d.port = d.acceptor.local_endpoint().port();
+  net::dispatch(d.accept_strand, [&d] { d.accept(); });
+  d.running = 2;
+  for (int i = 0; i < 2; ++i)
+    d.threads.emplace_back([&d] {
+      d.io.run();
+      std::lock_guard lk(d.m);
+      --d.running;
+      d.cv.notify_all();
+    });
 }
 
+// Stops accepting, closes every connection and lets the io threads run what is left until they
+// run out of work, so every handler ends on an io thread and nothing is destroyed while one runs;
+// then joins them. A handler still busy after kStopGrace (a slow disk) is cut short by io.stop(),
+// and what is still queued is destroyed with the io_context, after the join.
 void HttpServer::stop() {
-  if (impl_->threads.empty()) return;
-  net::post(impl_->io, [this] {
-    beast::error_code ec;
-    impl_->acceptor.close(ec);
-    impl_->io.stop();
-  });
-  for (auto& t : impl_->threads) t.join();
-  impl_->threads.clear();
+  auto& d = *impl_;
+  if (d.threads.empty()) return;
+  constexpr auto kStopGrace = std::chrono::seconds(5);
+  net::post(d.accept_strand, [&d] { d.close_all(); });
+  {
+    std::unique_lock lk(d.m);
+    if (!d.cv.wait_for(lk, kStopGrace, [&d] { return d.running == 0; })) {
+      spdlog::warn("http: connections still busy {} s after stop; stopping the io threads",
+                   std::chrono::duration_cast<std::chrono::seconds>(kStopGrace).count());
+      d.io.stop();
+    }
+  }
+  for (auto& t : d.threads) t.join();
+  d.threads.clear();
   // The io threads are gone: drop every peer now, so no notification is posted to a closing context.
-  std::lock_guard lk(impl_->shared->m);
-  for (auto& w : impl_->shared->websockets)
+  std::lock_guard lk(d.shared->m);
+  for (auto& w : d.shared->websockets)
     if (auto ws = w.lock()) ws->finish();
-  impl_->shared->websockets.clear();
+  d.shared->websockets.clear();
+  d.shared->connections.clear();
 }
 
-unsigned short HttpServer::port() const { return impl_->acceptor.local_endpoint().port(); }
+unsigned short HttpServer::port() const { return impl_->port; }
 
 std::string HttpServer::url() const {
   std::string h = impl_->host;

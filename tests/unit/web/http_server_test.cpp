@@ -6,9 +6,13 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <atomic>
+#include <chrono>
 #include <filesystem>
 #include <fstream>
 #include <string>
+#include <thread>
+#include <vector>
 
 using namespace psfcam::web;
 namespace fs = std::filesystem;
@@ -193,4 +197,43 @@ TEST(HttpServer, LoopbackAddressesAreRecognised) {
   EXPECT_FALSE(is_loopback_address("0.0.0.0"));
   EXPECT_FALSE(is_loopback_address("192.168.1.2"));
   EXPECT_THROW(is_loopback_address("localhost"), std::runtime_error);
+}
+
+// stop() with an idle WebSocket open and HTTP requests arriving: every connection is closed and
+// stop() returns well within its grace period, each time (the acceptor's close and its accept
+// handler share a strand, so the handler never re-arms a half-closed acceptor).
+TEST(HttpServer, StopsPromptlyWithConnectionsOpenAndArriving) {
+  for (int i = 0; i < 20; ++i) {
+    auto s = std::make_unique<Served>(true);
+    const unsigned short port = s->port();
+    std::atomic<bool> done{false};
+    std::vector<std::thread> clients;
+    clients.emplace_back([&] {  // one WebSocket, opened and left idle
+      const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+      sockaddr_in addr{};
+      addr.sin_family = AF_INET;
+      addr.sin_port = htons(port);
+      addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+      if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) == 0) {
+        const std::string req =
+            "GET /ws HTTP/1.1\r\nHost: 127.0.0.1:" + std::to_string(port) + "\r\n" + kUpgrade + "\r\n";
+        ::send(fd, req.data(), req.size(), MSG_NOSIGNAL);
+        char buf[512];
+        ::recv(fd, buf, sizeof buf, 0);
+        while (!done) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      }
+      ::close(fd);
+    });
+    for (int c = 0; c < 2; ++c)
+      clients.emplace_back([&] {
+        while (!done) get(port, "/api/sessions", "");  // keep-alive: the server closes it at stop
+      });
+    std::this_thread::sleep_for(std::chrono::milliseconds(5 + 5 * (i % 4)));
+    const auto t0 = std::chrono::steady_clock::now();
+    s.reset();
+    const double stop_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    done = true;
+    for (auto& t : clients) t.join();
+    EXPECT_LT(stop_s, 3.0) << "stop " << i;
+  }
 }
