@@ -450,8 +450,9 @@ void HttpServer::start() {
 
 // Stops accepting, closes every connection and lets the io threads run what is left until they
 // run out of work, so every handler ends on an io thread and nothing is destroyed while one runs;
-// then joins them. A handler still busy after kStopGrace (a slow disk) is cut short by io.stop(),
-// and what is still queued is destroyed with the io_context, after the join.
+// then joins them. Work still left after kStopGrace (a slow disk read, a long RPC call) makes
+// io.stop() end the threads after their current handler; what is still queued is destroyed with
+// the io_context, after the join.
 void HttpServer::stop() {
   auto& d = *impl_;
   if (d.threads.empty()) return;
