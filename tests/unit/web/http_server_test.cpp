@@ -6,9 +6,13 @@
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <atomic>
+#include <chrono>
 #include <filesystem>
 #include <fstream>
 #include <string>
+#include <thread>
+#include <vector>
 
 using namespace psfcam::web;
 namespace fs = std::filesystem;
@@ -66,6 +70,10 @@ struct Served {
     o.listen = "127.0.0.1:0";
     o.sessions_root = root;
     o.max_message_bytes = max_message;
+    fs::create_directories(root / "charts");
+    std::ofstream(root / "charts" / "a.png", std::ios::binary)
+        << std::string("\x89PNG\r\n\x1a\n", 8) << "png";
+    o.charts_dir = root / "charts";
     if (with_rpc) o.rpc = [](auto) { return std::make_unique<EchoPeer>(); };
     server = std::make_unique<HttpServer>(o);
     server->start();
@@ -110,6 +118,25 @@ TEST(HttpServer, RefusesPathTraversal) {
     const std::string r = get(s.port(), target);
     EXPECT_EQ(status_of(r), 400) << target;
     EXPECT_NE(r.find("\"field\":\"path\""), std::string::npos) << target;
+  }
+}
+
+// Under /api/charts a refused path (one the route refuses for every resource) and a missing chart
+// get one and the same reply.
+TEST(HttpServer, ServesChartsAndRefusesTheRestAsNotFound) {
+  Served s;
+  const std::string ok = get(s.port(), "/api/charts/a.png");
+  EXPECT_EQ(status_of(ok), 200);
+  EXPECT_NE(ok.find("Content-Type: image/png"), std::string::npos);
+  EXPECT_NE(get(s.port(), "/api/charts").find("\"url\":\"/api/charts/a.png\""), std::string::npos);
+  const auto body = [](const std::string& r) { return r.substr(r.find("\r\n\r\n")); };
+  const std::string missing = get(s.port(), "/api/charts/b.png");
+  EXPECT_EQ(status_of(missing), 404);
+  for (const char* target : {"/api/charts/../s1/meta.json", "/api/charts/%2e%2e%2fs1%2fmeta.json",
+                             "/api/charts/..\\a.png", "/api/charts/a.png/../a.png"}) {
+    const std::string r = get(s.port(), target);
+    EXPECT_EQ(status_of(r), 404) << target;
+    EXPECT_EQ(body(r), body(missing)) << target;
   }
 }
 
@@ -170,4 +197,43 @@ TEST(HttpServer, LoopbackAddressesAreRecognised) {
   EXPECT_FALSE(is_loopback_address("0.0.0.0"));
   EXPECT_FALSE(is_loopback_address("192.168.1.2"));
   EXPECT_THROW(is_loopback_address("localhost"), std::runtime_error);
+}
+
+// stop() with an idle WebSocket open and HTTP requests arriving: every connection is closed and
+// stop() returns well within its grace period, each time (the acceptor's close and its accept
+// handler share a strand, so the handler never re-arms a half-closed acceptor).
+TEST(HttpServer, StopsPromptlyWithConnectionsOpenAndArriving) {
+  for (int i = 0; i < 20; ++i) {
+    auto s = std::make_unique<Served>(true);
+    const unsigned short port = s->port();
+    std::atomic<bool> done{false};
+    std::vector<std::thread> clients;
+    clients.emplace_back([&] {  // one WebSocket, opened and left idle
+      const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+      sockaddr_in addr{};
+      addr.sin_family = AF_INET;
+      addr.sin_port = htons(port);
+      addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+      if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) == 0) {
+        const std::string req =
+            "GET /ws HTTP/1.1\r\nHost: 127.0.0.1:" + std::to_string(port) + "\r\n" + kUpgrade + "\r\n";
+        ::send(fd, req.data(), req.size(), MSG_NOSIGNAL);
+        char buf[512];
+        ::recv(fd, buf, sizeof buf, 0);
+        while (!done) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      }
+      ::close(fd);
+    });
+    for (int c = 0; c < 2; ++c)
+      clients.emplace_back([&] {
+        while (!done) get(port, "/api/sessions", "");  // keep-alive: the server closes it at stop
+      });
+    std::this_thread::sleep_for(std::chrono::milliseconds(5 + 5 * (i % 4)));
+    const auto t0 = std::chrono::steady_clock::now();
+    s.reset();
+    const double stop_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    done = true;
+    for (auto& t : clients) t.join();
+    EXPECT_LT(stop_s, 3.0) << "stop " << i;
+  }
 }
