@@ -173,10 +173,9 @@ double airy_diameter_px(const DiffractionOptics& optics) {
   return 2.44 * optics.wavelength_nm * 1e-6 * optics.f_number / (optics.pixel_pitch_um * 1e-3);
 }
 
-cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const DiffractionOptics& optics,
-                        cv::Point2d offset_px, int size) {
-  if (!std::isfinite(blur_px)) throw std::invalid_argument("blur_px must be finite");
-  require_finite_offset(offset_px);
+namespace {
+
+void require_valid_optics(const DiffractionOptics& optics) {
   const auto positive = [](double v, const char* name) {
     if (!(v > 0) || std::isinf(v))
       throw std::invalid_argument(std::string(name) + " must be a positive finite number");
@@ -187,42 +186,63 @@ cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const Diffractio
   positive(optics.lens_sensor_mm, "lens_sensor_mm");
   positive(optics.pixel_pitch_um, "pixel_pitch_um");
   if (optics.supersample < 1) throw std::invalid_argument("supersample must be >= 1");
-  const cv::Mat transmittance = validated_pattern(pattern);
+}
 
-  const double lambda_mm = optics.wavelength_nm * 1e-6;
-  const double pitch_mm = optics.pixel_pitch_um * 1e-3;
-  const double aperture_mm = optics.focal_length_mm / optics.f_number;
-  const double s_mm = optics.lens_sensor_mm;
+// The sampling of the Fresnel computation: q sensor samples per pixel, a grid × grid DFT, the kernel
+// side, and the sample spacings on the sensor (dx_s) and in the pupil (dx_p), all lengths in mm.
+struct FresnelGrid {
+  double lambda_mm = 0, pitch_mm = 0, aperture_mm = 0, s_mm = 0;
+  int q = 0, side = 0, grid = 0;
+  double dx_s = 0, dx_p = 0;
+};
+
+FresnelGrid fresnel_grid(const DiffractionOptics& optics, double blur_px, cv::Point2d offset_px, int size) {
+  FresnelGrid g;
+  g.lambda_mm = optics.wavelength_nm * 1e-6;
+  g.pitch_mm = optics.pixel_pitch_um * 1e-3;
+  g.aperture_mm = optics.focal_length_mm / optics.f_number;
+  g.s_mm = optics.lens_sensor_mm;
   // Sensor samples dx_s = pitch/q and pupil samples dx_p obey dx_s·dx_p = λ·s/M. The intensity is the
   // autocorrelation of the pupil, so the pupil may fill at most half the grid: A/dx_p <= M/2, i.e.
   // q >= 2·A·pitch/(λ·s).
-  const int q = std::max(optics.supersample,
-                         static_cast<int>(std::ceil(2 * aperture_mm * pitch_mm / (lambda_mm * s_mm))));
+  g.q = std::max(optics.supersample,
+                 static_cast<int>(std::ceil(2 * g.aperture_mm * g.pitch_mm / (g.lambda_mm * g.s_mm))));
   const double airy_px = airy_diameter_px(optics);
-  const int side = kernel_side(size, std::abs(blur_px) / 2 + max_abs(offset_px) + 2 * airy_px + 0.5);
+  g.side = kernel_side(size, std::abs(blur_px) / 2 + max_abs(offset_px) + 2 * airy_px + 0.5);
   // Twice the kernel in the sensor window keeps the wrapped-around tails off the kernel.
-  const int grid = cv::getOptimalDFTSize(2 * side * q + 2 * q);
-  const double dx_s = pitch_mm / q;
-  const double dx_p = lambda_mm * s_mm / (grid * dx_s);
+  g.grid = cv::getOptimalDFTSize(2 * g.side * g.q + 2 * g.q);
+  g.dx_s = g.pitch_mm / g.q;
+  g.dx_p = g.lambda_mm * g.s_mm / (g.grid * g.dx_s);
+  return g;
+}
 
-  // Pupil intensity transmittance averaged over each pupil sample (exact overlap), amplitude = sqrt.
+// Pupil intensity transmittance averaged over each pupil sample (exact overlap): grid × grid.
+cv::Mat pupil_intensity(const cv::Mat& transmittance, const FresnelGrid& g) {
+  const int grid = g.grid;
   const int cells = transmittance.rows;
-  const double cell_samples = aperture_mm / dx_p / cells;
+  const double cell_samples = g.aperture_mm / g.dx_p / cells;
   const int centre = grid / 2;
   cv::Mat oy(grid, cells, CV_64F, cv::Scalar(0));
   for (int k = 0; k < grid; ++k) {
     const double lo = k - centre - 0.5, hi = lo + 1;
     for (int n = 0; n < cells; ++n) {
-      const double c_lo = -aperture_mm / dx_p / 2 + n * cell_samples, c_hi = c_lo + cell_samples;
+      const double c_lo = -g.aperture_mm / g.dx_p / 2 + n * cell_samples, c_hi = c_lo + cell_samples;
       oy.at<double>(k, n) = std::max(0.0, std::min(hi, c_hi) - std::max(lo, c_lo));
     }
   }
-  const cv::Mat intensity = oy * transmittance * oy.t();
+  return oy * transmittance * oy.t();
+}
 
+// The pupil's complex field: amplitude sqrt(intensity), the defocus phase of blur_px and the linear
+// phase that shifts the content by the offset (CV_64FC2).
+cv::Mat pupil_field(const cv::Mat& intensity, const FresnelGrid& g, double blur_px, cv::Point2d offset_px) {
+  const int grid = g.grid, q = g.q;
+  const int centre = grid / 2;
+  const double lambda_mm = g.lambda_mm, s_mm = g.s_mm, aperture_mm = g.aperture_mm, dx_p = g.dx_p;
   // Content shift (in sensor samples) so q×q sub-cells are centred on samples, plus the offset.
   const double shift_x = q / 2.0 - 0.5 - q / 2 + offset_px.x * q;
   const double shift_y = q / 2.0 - 0.5 - q / 2 + offset_px.y * q;
-  const double blur_mm = blur_px * pitch_mm;
+  const double blur_mm = blur_px * g.pitch_mm;
   cv::Mat field(grid, grid, CV_64FC2);
   for (int ky = 0; ky < grid; ++ky) {
     const double y_mm = (ky - centre) * dx_p;
@@ -241,8 +261,12 @@ cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const Diffractio
       field.at<cv::Vec2d>(ky, kx) = {amplitude * std::cos(phase), amplitude * std::sin(phase)};
     }
   }
-  cv::Mat spectrum;
-  cv::dft(field, spectrum);
+  return field;
+}
+
+// The sensor intensity |spectrum|² summed over each pixel's q×q samples: side × side, CV_64F.
+cv::Mat pixel_intensity(const cv::Mat& spectrum, const FresnelGrid& g) {
+  const int grid = g.grid, q = g.q, side = g.side;
   // Sample m reads the intensity at x = (m − centre_m)·dx_s with the zero frequency at m = 0.
   cv::Mat psf(side, side, CV_64F, cv::Scalar(0));
   const int kc = side / 2;
@@ -260,6 +284,22 @@ cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const Diffractio
       psf.at<double>(i, j) = sum;
     }
   }
+  return psf;
+}
+
+}  // namespace
+
+cv::Mat diffraction_psf(const cv::Mat& pattern, double blur_px, const DiffractionOptics& optics,
+                        cv::Point2d offset_px, int size) {
+  if (!std::isfinite(blur_px)) throw std::invalid_argument("blur_px must be finite");
+  require_finite_offset(offset_px);
+  require_valid_optics(optics);
+  const cv::Mat transmittance = validated_pattern(pattern);
+  const FresnelGrid g = fresnel_grid(optics, blur_px, offset_px, size);
+  const cv::Mat field = pupil_field(pupil_intensity(transmittance, g), g, blur_px, offset_px);
+  cv::Mat spectrum;
+  cv::dft(field, spectrum);
+  cv::Mat psf = pixel_intensity(spectrum, g);
   return normalised_to_unit_energy(psf, "diffraction_psf");
 }
 
