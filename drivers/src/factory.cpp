@@ -71,89 +71,136 @@ std::vector<std::string> compiled_backends() {
   return b;
 }
 
+namespace {
+
+// What the device entries build that is not a device: the mock world the mock devices share, and
+// whether any mock device needs the rig simulator's renderer.
+struct MockWiring {
+  std::shared_ptr<mock::World> world = std::make_shared<mock::World>();
+  bool any_mock = false;
+};
+
+std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
+                                    const std::string& backend, MockWiring& mock_wiring) {
+  std::unique_ptr<Camera> camera;
+  if (backend == "mock") {
+    camera = mock::make_camera(name, cfg, mock_wiring.world);
+    mock_wiring.any_mock = true;
+  }
+  // ---- hardware camera backends ----
+#ifdef PSFCAM_HAVE_ARAVIS
+  if (backend == "aravis") camera = aravis::make_aravis_camera(name, cfg);
+#endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+  if (backend == "libcamera") camera = libcamera_backend::make_libcamera_camera(name, cfg);
+#endif
+  // ---- end ----
+  if (!camera) unknown_backend(name, backend);
+  return camera;
+}
+
+std::unique_ptr<FocusActuator> make_focus(const std::string& name, const nlohmann::json& cfg,
+                                          const std::string& backend) {
+  std::unique_ptr<FocusActuator> focus;
+  if (backend == "mock") focus = mock::make_focus_actuator(name, cfg);
+    // ---- hardware focus backends ----
+#ifdef PSFCAM_HAVE_MODBUS
+  if (backend == "modbus") focus = modbus::make_modbus_focus_actuator(name, cfg);
+#endif
+#ifdef PSFCAM_HAVE_USB
+  if (backend == "usb")
+    focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+  // The camera's VCM: "camera" sorts before "focus", so the camera exists by now.
+  if (backend == "libcamera") focus = libcamera_backend::make_libcamera_lens(name, cfg);
+#endif
+  // ---- end ----
+  if (!focus) unknown_backend(name, backend);
+  return focus;
+}
+
+std::unique_ptr<ApertureModulator> make_aperture(const std::string& name, const nlohmann::json& cfg,
+                                                 const std::string& backend) {
+  std::unique_ptr<ApertureModulator> aperture;
+  if (backend == "mock") aperture = mock::make_aperture_modulator(name, cfg);
+    // ---- hardware aperture backends ----
+#ifdef PSFCAM_HAVE_FBDEV
+  if (backend == "fbdev") aperture = fbdev::make_fbdev_modulator(name, cfg);
+#endif
+#ifdef PSFCAM_HAVE_USB
+  if (backend == "usb")
+    aperture = usb::make_usb_aperture_modulator(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
+  // ---- end ----
+  if (!aperture) unknown_backend(name, backend);
+  return aperture;
+}
+
+std::unique_ptr<TriggerIo> make_trigger(const std::string& name, const nlohmann::json& cfg,
+                                        const std::string& backend, MockWiring& mock_wiring) {
+  std::unique_ptr<TriggerIo> trigger;
+  if (backend == "mock") trigger = mock::make_trigger_io(name, cfg, mock_wiring.world);
+    // ---- hardware trigger backends ----
+#ifdef PSFCAM_HAVE_GPIOD
+  if (backend == "gpiod") trigger = gpiod::make_gpiod_trigger(name, cfg);
+#endif
+#ifdef PSFCAM_HAVE_USB
+  if (backend == "usb") trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
+#endif
+  // ---- end ----
+  if (!trigger) unknown_backend(name, backend);
+  return trigger;
+}
+
+std::unique_ptr<Diffuser> make_diffuser(const std::string& name, const nlohmann::json& cfg,
+                                        const std::string& backend) {
+  std::unique_ptr<Diffuser> diffuser;
+  if (backend == "mock") diffuser = mock::make_diffuser(name, cfg);
+  // ---- hardware diffuser backends ----
+  // ---- end ----
+  if (!diffuser) unknown_backend(name, backend);
+  return diffuser;
+}
+
+// One devices.<name> entry into its slot of the rig, by the backend it names.
+void add_device(Rig& out, const std::string& name, const nlohmann::json& cfg, MockWiring& mock_wiring) {
+  const std::string backend = backend_of(cfg, name);
+  if (name == "camera") {
+    out.camera = make_camera(name, cfg, backend, mock_wiring);
+  } else if (name == "focus") {
+    out.focus = make_focus(name, cfg, backend);
+  } else if (name == "aperture") {
+    out.aperture = make_aperture(name, cfg, backend);
+  } else if (name == "trigger") {
+    out.trigger = make_trigger(name, cfg, backend, mock_wiring);
+  } else if (name == "diffuser") {
+    out.diffuser = make_diffuser(name, cfg, backend);
+  } else {
+    throw DeviceError(
+        ErrorKind::invalid_setting, name,
+        "devices." + name + ": unknown device (expected camera, focus, aperture, trigger, diffuser)",
+        "devices." + name);
+  }
+}
+
+}  // namespace
+
 Rig make_rig(const nlohmann::json& rig) {
   Rig out;
   const nlohmann::json devices = rig.value("devices", nlohmann::json::object());
-  auto world = std::make_shared<mock::World>();
-  bool any_mock = false;
-
-  for (const auto& [name, cfg] : devices.items()) {
-    const std::string backend = backend_of(cfg, name);
-    if (name == "camera") {
-      if (backend == "mock") {
-        out.camera = mock::make_camera(name, cfg, world);
-        any_mock = true;
-      }
-      // ---- hardware camera backends ----
-#ifdef PSFCAM_HAVE_ARAVIS
-      if (backend == "aravis") out.camera = aravis::make_aravis_camera(name, cfg);
-#endif
-#ifdef PSFCAM_HAVE_LIBCAMERA
-      if (backend == "libcamera") out.camera = libcamera_backend::make_libcamera_camera(name, cfg);
-#endif
-      // ---- end ----
-      if (!out.camera) unknown_backend(name, backend);
-    } else if (name == "focus") {
-      if (backend == "mock") out.focus = mock::make_focus_actuator(name, cfg);
-        // ---- hardware focus backends ----
-#ifdef PSFCAM_HAVE_MODBUS
-      if (backend == "modbus") out.focus = modbus::make_modbus_focus_actuator(name, cfg);
-#endif
-#ifdef PSFCAM_HAVE_USB
-      if (backend == "usb")
-        out.focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
-#endif
-#ifdef PSFCAM_HAVE_LIBCAMERA
-      // The camera's VCM: "camera" sorts before "focus", so the camera exists by now.
-      if (backend == "libcamera") out.focus = libcamera_backend::make_libcamera_lens(name, cfg);
-#endif
-      // ---- end ----
-      if (!out.focus) unknown_backend(name, backend);
-    } else if (name == "aperture") {
-      if (backend == "mock") out.aperture = mock::make_aperture_modulator(name, cfg);
-        // ---- hardware aperture backends ----
-#ifdef PSFCAM_HAVE_FBDEV
-      if (backend == "fbdev") out.aperture = fbdev::make_fbdev_modulator(name, cfg);
-#endif
-#ifdef PSFCAM_HAVE_USB
-      if (backend == "usb")
-        out.aperture = usb::make_usb_aperture_modulator(name, cfg, usb::shared_rig_controller(cfg, name));
-#endif
-      // ---- end ----
-      if (!out.aperture) unknown_backend(name, backend);
-    } else if (name == "trigger") {
-      if (backend == "mock") out.trigger = mock::make_trigger_io(name, cfg, world);
-        // ---- hardware trigger backends ----
-#ifdef PSFCAM_HAVE_GPIOD
-      if (backend == "gpiod") out.trigger = gpiod::make_gpiod_trigger(name, cfg);
-#endif
-#ifdef PSFCAM_HAVE_USB
-      if (backend == "usb")
-        out.trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
-#endif
-      // ---- end ----
-      if (!out.trigger) unknown_backend(name, backend);
-    } else if (name == "diffuser") {
-      if (backend == "mock") out.diffuser = mock::make_diffuser(name, cfg);
-      // ---- hardware diffuser backends ----
-      // ---- end ----
-      if (!out.diffuser) unknown_backend(name, backend);
-    } else {
-      throw DeviceError(
-          ErrorKind::invalid_setting, name,
-          "devices." + name + ": unknown device (expected camera, focus, aperture, trigger, diffuser)",
-          "devices." + name);
-    }
-  }
+  MockWiring mock_wiring;
+  for (const auto& [name, cfg] : devices.items()) add_device(out, name, cfg, mock_wiring);
   if (!out.camera)
     throw DeviceError(ErrorKind::invalid_setting, "camera", "devices.camera: every rig needs a camera",
                       "devices.camera");
 
   // The mock trigger io's position pulses follow a mock actuator even behind a real camera.
+  const std::shared_ptr<mock::World>& world = mock_wiring.world;
   world->focus = out.focus ? mock::as_mock(out.focus.get()) : nullptr;
   world->aperture = out.aperture ? mock::as_mock(out.aperture.get()) : nullptr;
   world->diffuser = out.diffuser ? mock::as_mock(out.diffuser.get()) : nullptr;
-  if (any_mock) world->renderer = sim::make_rig_renderer(rig);
+  if (mock_wiring.any_mock) world->renderer = sim::make_rig_renderer(rig);
   out.mock_world = world;
   return out;
 }
