@@ -310,6 +310,8 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     }
     return t;
   }
+  // The stream's frame loop: each pass exposes at the next clock tick (free run) or accepted trigger,
+  // waits out the exposure and readout, then delivers, drops or loses the frame as its faults say.
   void run() {
     const CameraSettings s = settings();
     const auto period_ns = static_cast<std::int64_t>(1e9 / s.frame_rate_hz);
@@ -321,85 +323,123 @@ class MockCamera final : public Camera, public ExposurePlanHint {
         if (!t) continue;
         next = *t;
       }
-      const std::int64_t now = monotonic_ns();
-      if (next > now) std::this_thread::sleep_for(std::chrono::nanoseconds(next - now));
+      sleep_until_monotonic(next);
       const std::int64_t t0 = next;
       busy_until = t0 + exposure_ns;
       if (world_) world_->camera_exposed(t0);
       next += period_ns;
       // Exposure and readout happen in real time; render once the exposure window is over.
       const std::int64_t ready_at = t0 + exposure_ns + static_cast<std::int64_t>(readout_ms_ * 1e6);
-      if (const std::int64_t t = monotonic_ns(); ready_at > t)
-        std::this_thread::sleep_for(std::chrono::nanoseconds(ready_at - t));
-      std::uint64_t id;
-      bool drop, disconnect, stall, duplicate;
-      {
-        std::lock_guard lk(m_);
-        if (!connected_) {
-          frame_cv_.notify_all();
-          continue;
-        }
-        id = next_id_++;
-        drop = drop_ids_.erase(id) > 0;
-        duplicate = duplicate_ids_.erase(id) > 0;
-        disconnect = disconnect_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == disconnect_at_;
-        stall = stall_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == stall_at_;
-      }
-      if (disconnect) {
-        std::lock_guard lk(m_);
-        connected_ = false;
-        disconnect_at_ = -1;
-        frame_cv_.notify_all();
+      sleep_until_monotonic(ready_at);
+      const std::optional<FrameFaults> faults = take_frame_id();
+      if (!faults) continue;
+      if (faults->disconnect) {
+        lose_link();
         continue;
       }
-      if (stall)
+      if (faults->stall)
         std::this_thread::sleep_for(std::chrono::microseconds(static_cast<std::int64_t>(stall_ms_ * 1e3)));
-      sim::OpticalState os;
-      os.exposure_us = s.exposure_us;
-      os.gain_db = s.gain_db;
-      os.frame_index = frame_index_++;
-      os.exposure_start_ns = t0;
-      os.width = s.width;
-      os.height = s.height;
-      os.bit_depth = s.bit_depth;
-      if (world_ && world_->focus) {
-        os.focus_start_mm = true_position_at(*world_->focus, t0);
-        os.focus_end_mm = true_position_at(*world_->focus, t0 + exposure_ns);
-      }
-      if (world_ && world_->aperture)
-        std::tie(os.aperture, os.aperture_slot) = pattern_at(*world_->aperture, t0);
-      if (world_ && world_->diffuser) os.diffuser_in = diffuser_in_at(*world_->diffuser, t0);
-      if (drop) {
+      const sim::OpticalState os = optical_state(s, t0, exposure_ns);
+      if (faults->drop) {
         std::lock_guard lk(m_);
         ++counters_.dropped;
         continue;
       }
-      Frame f;
-      f.image = world_ && world_->renderer ? world_->renderer->render(os)
-                                           : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
-      f.frame_id = id;
-      f.sensor_timestamp_ns =
-          t0 + clock_offset_ns_ +
-          static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
-      // The frame reaches the host when a real camera's would: at the end of its exposure and
-      // readout, plus an injected stall. The time the simulation spends rendering the picture is
-      // not the camera's, so a loaded machine does not make the simulated camera deliver late.
-      const std::int64_t arrived = ready_at + (stall ? static_cast<std::int64_t>(stall_ms_ * 1e6) : 0);
-      f.host_monotonic_ns = std::min(arrived, monotonic_ns());
-      f.host_realtime_ns = realtime_ns() - (monotonic_ns() - f.host_monotonic_ns);
-      f.exposure_us = s.exposure_us;
-      f.gain_db = s.gain_db;
-      std::lock_guard lk(m_);
-      if (queue_.size() >= capacity_) {
-        ++counters_.underruns;
-        ++counters_.dropped;
-        continue;
-      }
-      if (duplicate) queue_.push_back(f);  // the same buffer delivered twice (a driver fault)
-      queue_.push_back(std::move(f));
-      ++counters_.delivered;
-      frame_cv_.notify_all();
+      deliver(read_out(s, os, faults->id, ready_at, faults->stall), faults->duplicate);
     }
+  }
+
+  // Sleeps until the host monotonic clock reaches t_ns (returns at once when it has).
+  static void sleep_until_monotonic(std::int64_t t_ns) {
+    if (const std::int64_t now = monotonic_ns(); t_ns > now)
+      std::this_thread::sleep_for(std::chrono::nanoseconds(t_ns - now));
+  }
+
+  // A frame's id and the faults the profile or an injection set for it.
+  struct FrameFaults {
+    std::uint64_t id = 0;
+    bool drop = false, disconnect = false, stall = false, duplicate = false;
+  };
+
+  // Takes the next frame id with its faults; nullopt (waking the consumer) when the link is down.
+  std::optional<FrameFaults> take_frame_id() {
+    std::lock_guard lk(m_);
+    if (!connected_) {
+      frame_cv_.notify_all();
+      return std::nullopt;
+    }
+    FrameFaults f;
+    f.id = next_id_++;
+    f.drop = drop_ids_.erase(f.id) > 0;
+    f.duplicate = duplicate_ids_.erase(f.id) > 0;
+    f.disconnect = disconnect_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == disconnect_at_;
+    f.stall = stall_at_ >= 0 && static_cast<std::int64_t>(frame_index_) == stall_at_;
+    return f;
+  }
+
+  // The profile's disconnect_at_frame: the link drops once, and the consumer is woken to see it.
+  void lose_link() {
+    std::lock_guard lk(m_);
+    connected_ = false;
+    disconnect_at_ = -1;
+    frame_cv_.notify_all();
+  }
+
+  // The optical state during the exposure from t0 (actuator at its start and end, LCoS pattern,
+  // diffuser); takes the next frame index.
+  sim::OpticalState optical_state(const CameraSettings& s, std::int64_t t0, std::int64_t exposure_ns) {
+    sim::OpticalState os;
+    os.exposure_us = s.exposure_us;
+    os.gain_db = s.gain_db;
+    os.frame_index = frame_index_++;
+    os.exposure_start_ns = t0;
+    os.width = s.width;
+    os.height = s.height;
+    os.bit_depth = s.bit_depth;
+    if (world_ && world_->focus) {
+      os.focus_start_mm = true_position_at(*world_->focus, t0);
+      os.focus_end_mm = true_position_at(*world_->focus, t0 + exposure_ns);
+    }
+    if (world_ && world_->aperture)
+      std::tie(os.aperture, os.aperture_slot) = pattern_at(*world_->aperture, t0);
+    if (world_ && world_->diffuser) os.diffuser_in = diffuser_in_at(*world_->diffuser, t0);
+    return os;
+  }
+
+  // The frame rendered from its optical state, with its sensor timestamp and host arrival time.
+  Frame read_out(const CameraSettings& s, const sim::OpticalState& os, std::uint64_t id,
+                 std::int64_t ready_at, bool stall) {
+    const std::int64_t t0 = os.exposure_start_ns;
+    Frame f;
+    f.image = world_ && world_->renderer ? world_->renderer->render(os)
+                                         : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
+    f.frame_id = id;
+    f.sensor_timestamp_ns =
+        t0 + clock_offset_ns_ +
+        static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
+    // The frame reaches the host when a real camera's would: at the end of its exposure and
+    // readout, plus an injected stall. The time the simulation spends rendering the picture is
+    // not the camera's, so a loaded machine does not make the simulated camera deliver late.
+    const std::int64_t arrived = ready_at + (stall ? static_cast<std::int64_t>(stall_ms_ * 1e6) : 0);
+    f.host_monotonic_ns = std::min(arrived, monotonic_ns());
+    f.host_realtime_ns = realtime_ns() - (monotonic_ns() - f.host_monotonic_ns);
+    f.exposure_us = s.exposure_us;
+    f.gain_db = s.gain_db;
+    return f;
+  }
+
+  // Queues the frame for wait_frame, or drops it as an underrun when every buffer is full.
+  void deliver(Frame f, bool duplicate) {
+    std::lock_guard lk(m_);
+    if (queue_.size() >= capacity_) {
+      ++counters_.underruns;
+      ++counters_.dropped;
+      return;
+    }
+    if (duplicate) queue_.push_back(f);  // the same buffer delivered twice (a driver fault)
+    queue_.push_back(std::move(f));
+    ++counters_.delivered;
+    frame_cv_.notify_all();
   }
 
   void set_hung(bool hung) {
