@@ -230,6 +230,119 @@ json plan_frames_sweep(const SweepSetup& s) {
   return frames;
 }
 
+// The sweep's part of the plan: its frames, the time to position and sweep, the derived figures.
+void plan_sweep_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                        double free_disk_mb, Violations& v, json& out) {
+  SweepSetup s = sweep_setup(req, cfg, rig, free_disk_mb, v);
+  check_common(cfg, s.plan.frame_count, free_disk_mb, v);
+  out["frames"] = plan_frames_sweep(s);
+  out["frame_count"] = s.plan.frame_count;
+  // Positioning to the run-up start, the sweep itself, and the camera's first-frame latency.
+  const double position_s = rig.focus ? std::abs(s.plan.actuator_run_up_start_mm - s.envelope.min_mm) /
+                                            std::max(1e-9, s.envelope.max_speed_mm_s)
+                                      : 0.0;
+  out["estimated_time_s"] = position_s + 2 * s.plan.run_up_s + s.plan.total_time_s + 0.05;
+  out["derived"] = {{"step_mm", s.plan.step_mm},
+                    {"speed_mm_s", s.plan.speed_mm_s},
+                    {"actuator_speed_mm_s", s.plan.actuator_speed_mm_s},
+                    {"run_up_mm", s.plan.run_up_mm},
+                    {"run_up_s", s.plan.run_up_s},
+                    {"sweep_time_s", s.plan.total_time_s},
+                    {"actuator_start_mm", s.plan.actuator_start_mm},
+                    {"actuator_end_mm", s.plan.actuator_end_mm},
+                    {"actuator_run_up_start_mm", s.plan.actuator_run_up_start_mm},
+                    {"actuator_run_out_end_mm", s.plan.actuator_run_out_end_mm},
+                    {"coc_mm", s.plan.coc_mm},
+                    {"frame_rate_hz", s.frame_rate_hz},
+                    {"exposure_us", s.exposure_us},
+                    {"gain_db", s.gain_db},
+                    {"covered_near_m", finite_or_null(s.plan.covered_near_m)},
+                    {"covered_far_m", finite_or_null(s.plan.covered_far_m)}};
+}
+
+// The schedule of a capture of one or two exposures at one exposure time and gain: its frames, the
+// time the last one ends (t, s), and what the plan derives on the way.
+struct ExposureSchedule {
+  double exposure_us = 0, gain_db = 0;
+  json frames = json::array();
+  double t = 0;
+  json derived = json::object();
+
+  // Exposure `index` starts now, with the pattern and diffuser state given; the clock runs on by it.
+  void expose(int index, const json& aperture_pattern, bool diffuser_in) {
+    frames.push_back({{"index", index},
+                      {"time_s", t},
+                      {"aperture_pattern", aperture_pattern},
+                      {"diffuser_in", diffuser_in},
+                      {"exposure_us", exposure_us},
+                      {"gain_db", gain_db},
+                      {"focus_distance_m", nullptr}});
+    t += exposure_us * 1e-6;
+  }
+};
+
+// coded_pair and coded_single: each exposure after the aperture modulator switches to its pattern,
+// the patterns resolved ("auto": from the bank, for the noise level of the gain).
+void schedule_coded(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                    int n, Violations& v, ExposureSchedule& sch) {
+  const json& p = req.params;
+  if (!rig.aperture)
+    v.add("aperture_modulator", "this rig has no aperture modulator (LCoS); " + req.mode + " needs one");
+  const double switch_s = rig.aperture ? std::max(rig.aperture->limits().switch_latency_ms * 1e-3,
+                                                  1.0 / rig.aperture->limits().max_rate_hz)
+                                       : 0.0;
+  std::string pa, pb;
+  if (req.mode == "coded_single") {
+    const double sigma = sigma_for_gain(cfg.rig, sch.gain_db);
+    pa = p.value("pattern", "auto") == "auto" ? bank_pattern_for_sigma(cfg, sigma)
+                                              : p.value("pattern", "auto");
+    sch.derived["sigma"] = sigma;
+    sch.derived["pattern"] = pa;
+  } else {
+    pa = pair_pattern_spec(req, cfg, false);
+    pb = pair_pattern_spec(req, cfg, true);
+    sch.derived["pattern_a"] = pa;
+    sch.derived["pattern_b"] = pb;
+  }
+  for (int i = 0; i < n; ++i) {
+    sch.t += switch_s;
+    sch.expose(i, i == 0 ? "A" : "B", false);
+  }
+}
+
+// diffusion_pair: each exposure after the diffuser settles, the first without it, the second with it.
+void schedule_diffusion(const drivers::Rig& rig, Violations& v, ExposureSchedule& sch) {
+  if (!rig.diffuser)
+    v.add("diffuser", "this rig has no diffuser device; diffusion_pair needs one (motorised or manual)");
+  const double settle_s = rig.diffuser ? rig.diffuser->info().settle_ms * 1e-3 : 0.0;
+  sch.derived["motorised_diffuser"] = rig.diffuser ? rig.diffuser->info().motorised : false;
+  for (int i = 0; i < 2; ++i) {
+    sch.t += settle_s;
+    sch.expose(i, nullptr, i == 1);
+  }
+}
+
+// The plan of coded_pair, coded_single or diffusion_pair: the exposures, their time and the limits
+// they break.
+void plan_exposure_capture(const CaptureRequest& req, const config::DaemonConfig& cfg,
+                           const drivers::Rig& rig, double free_disk_mb, Violations& v, json& out) {
+  const json& p = req.params;
+  ExposureSchedule sch;
+  sch.exposure_us = p.value("exposure_us", 20000.0);
+  sch.gain_db = p.value("gain_db", 0.0);
+  check_exposure(rig, sch.exposure_us, sch.gain_db, v);
+  const int n = req.mode == "coded_single" ? 1 : 2;
+  check_common(cfg, n, free_disk_mb, v);
+  if (req.mode == "coded_pair" || req.mode == "coded_single")
+    schedule_coded(req, cfg, rig, n, v, sch);
+  else  // diffusion_pair
+    schedule_diffusion(rig, v, sch);
+  out["frames"] = sch.frames;
+  out["frame_count"] = n;
+  out["estimated_time_s"] = sch.t + 0.05;
+  out["derived"] = sch.derived;
+}
+
 }  // namespace
 
 double focus_distance_for_actuator(const config::DaemonConfig& cfg, double actuator_mm) {
@@ -257,93 +370,10 @@ json plan_capture(const CaptureRequest& req, const config::DaemonConfig& cfg, co
                   double free_disk_mb) {
   Violations v;
   json out{{"mode", req.mode}};
-  const json& p = req.params;
-  if (req.mode == "sweep") {
-    SweepSetup s = sweep_setup(req, cfg, rig, free_disk_mb, v);
-    check_common(cfg, s.plan.frame_count, free_disk_mb, v);
-    out["frames"] = plan_frames_sweep(s);
-    out["frame_count"] = s.plan.frame_count;
-    // Positioning to the run-up start, the sweep itself, and the camera's first-frame latency.
-    const double position_s = rig.focus ? std::abs(s.plan.actuator_run_up_start_mm - s.envelope.min_mm) /
-                                              std::max(1e-9, s.envelope.max_speed_mm_s)
-                                        : 0.0;
-    out["estimated_time_s"] = position_s + 2 * s.plan.run_up_s + s.plan.total_time_s + 0.05;
-    out["derived"] = {{"step_mm", s.plan.step_mm},
-                      {"speed_mm_s", s.plan.speed_mm_s},
-                      {"actuator_speed_mm_s", s.plan.actuator_speed_mm_s},
-                      {"run_up_mm", s.plan.run_up_mm},
-                      {"run_up_s", s.plan.run_up_s},
-                      {"sweep_time_s", s.plan.total_time_s},
-                      {"actuator_start_mm", s.plan.actuator_start_mm},
-                      {"actuator_end_mm", s.plan.actuator_end_mm},
-                      {"actuator_run_up_start_mm", s.plan.actuator_run_up_start_mm},
-                      {"actuator_run_out_end_mm", s.plan.actuator_run_out_end_mm},
-                      {"coc_mm", s.plan.coc_mm},
-                      {"frame_rate_hz", s.frame_rate_hz},
-                      {"exposure_us", s.exposure_us},
-                      {"gain_db", s.gain_db},
-                      {"covered_near_m", finite_or_null(s.plan.covered_near_m)},
-                      {"covered_far_m", finite_or_null(s.plan.covered_far_m)}};
-  } else {
-    const double exposure = p.value("exposure_us", 20000.0), gain = p.value("gain_db", 0.0);
-    check_exposure(rig, exposure, gain, v);
-    const int n = req.mode == "coded_single" ? 1 : 2;
-    check_common(cfg, n, free_disk_mb, v);
-    json frames = json::array();
-    double t = 0;
-    json derived = json::object();
-    if (req.mode == "coded_pair" || req.mode == "coded_single") {
-      if (!rig.aperture)
-        v.add("aperture_modulator", "this rig has no aperture modulator (LCoS); " + req.mode + " needs one");
-      const double switch_s = rig.aperture ? std::max(rig.aperture->limits().switch_latency_ms * 1e-3,
-                                                      1.0 / rig.aperture->limits().max_rate_hz)
-                                           : 0.0;
-      std::string pa, pb;
-      if (req.mode == "coded_single") {
-        const double sigma = sigma_for_gain(cfg.rig, gain);
-        pa = p.value("pattern", "auto") == "auto" ? bank_pattern_for_sigma(cfg, sigma)
-                                                  : p.value("pattern", "auto");
-        derived["sigma"] = sigma;
-        derived["pattern"] = pa;
-      } else {
-        pa = pair_pattern_spec(req, cfg, false);
-        pb = pair_pattern_spec(req, cfg, true);
-        derived["pattern_a"] = pa;
-        derived["pattern_b"] = pb;
-      }
-      for (int i = 0; i < n; ++i) {
-        t += switch_s;
-        frames.push_back({{"index", i},
-                          {"time_s", t},
-                          {"aperture_pattern", i == 0 ? "A" : "B"},
-                          {"diffuser_in", false},
-                          {"exposure_us", exposure},
-                          {"gain_db", gain},
-                          {"focus_distance_m", nullptr}});
-        t += exposure * 1e-6;
-      }
-    } else {  // diffusion_pair
-      if (!rig.diffuser)
-        v.add("diffuser", "this rig has no diffuser device; diffusion_pair needs one (motorised or manual)");
-      const double settle_s = rig.diffuser ? rig.diffuser->info().settle_ms * 1e-3 : 0.0;
-      derived["motorised_diffuser"] = rig.diffuser ? rig.diffuser->info().motorised : false;
-      for (int i = 0; i < 2; ++i) {
-        t += settle_s;
-        frames.push_back({{"index", i},
-                          {"time_s", t},
-                          {"aperture_pattern", nullptr},
-                          {"diffuser_in", i == 1},
-                          {"exposure_us", exposure},
-                          {"gain_db", gain},
-                          {"focus_distance_m", nullptr}});
-        t += exposure * 1e-6;
-      }
-    }
-    out["frames"] = frames;
-    out["frame_count"] = n;
-    out["estimated_time_s"] = t + 0.05;
-    out["derived"] = derived;
-  }
+  if (req.mode == "sweep")
+    plan_sweep_capture(req, cfg, rig, free_disk_mb, v, out);
+  else
+    plan_exposure_capture(req, cfg, rig, free_disk_mb, v, out);
   out["violations"] = v.list;
   out["suggestions"] = v.suggestions;
   out["feasible"] = v.list.empty();
@@ -422,35 +452,38 @@ json probe_trigger_latency(CaptureContext& ctx) {
   }
 }
 
-}  // namespace
+// Refuses a plan that breaks a limit: the message names the first, the data lists every one.
+void require_feasible(const json& plan) {
+  if (plan["feasible"].get<bool>()) return;
+  const auto& first = plan["violations"][0];
+  throw CaptureError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb"
+                         ? Kind::limit_exceeded
+                         : Kind::invalid_params,
+                     "",
+                     "the plan is not feasible: " + first["message"].get<std::string>() +
+                         " (capture.plan lists every limit)",
+                     {{"limit", first["limit"]}, {"violations", plan["violations"]}});
+}
 
-json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
-  ctx.counters.reset_capture();
-  const json plan = plan_capture(req, ctx.cfg, ctx.rig, ctx.store.free_mb());
-  if (!plan["feasible"].get<bool>()) {
-    const auto& first = plan["violations"][0];
-    throw CaptureError(first["limit"] == "max_frames_per_stack" || first["limit"] == "min_free_disk_mb"
-                           ? Kind::limit_exceeded
-                           : Kind::invalid_params,
-                       "",
-                       "the plan is not feasible: " + first["message"].get<std::string>() +
-                           " (capture.plan lists every limit)",
-                       {{"limit", first["limit"]}, {"violations", plan["violations"]}});
-  }
-  const sync::SyncConfig sync_cfg = sync_config(req, ctx.cfg);  // a bad rig.sync is refused before arming
-  ctx.state.transition(State::armed, req.mode);
+// Sessions a full disk cut off are recovered before the next capture, each with a warning.
+void recover_deferred_sessions(CaptureContext& ctx) {
   for (const auto& id : ctx.store.recover_deferred())
     ctx.events.publish("warning", {{"job", ctx.job_id},
                                    {"code", "session_recovered"},
                                    {"message", "session " + id + " (cut off by a full disk) was recovered"}});
-  // The sync strategy is in meta.json from the start; the run adds its report when it ends.
+}
+
+// The capture's session. The sync strategy is in meta.json from the start; the run adds its report
+// when it ends. When the session cannot be created the daemon goes back to idle and the capture
+// fails with an io_error.
+std::unique_ptr<SessionWriter> create_session(const CaptureRequest& req, CaptureContext& ctx,
+                                              const json& plan, const sync::SyncConfig& sync_cfg) {
   json meta{{"rig", ctx.cfg.rig},
             {"plan", plan},
             {"params", req.params},
             {"sync", {{"strategy", sync::to_string(sync_cfg.strategy)}}}};
-  Run run{req, ctx, nullptr, 0, json::object(), {}};
   try {
-    run.session = ctx.store.create(req.mode, meta);
+    return ctx.store.create(req.mode, meta);
   } catch (const SessionError& e) {
     ctx.state.transition(State::idle, "session could not be created");
     throw CaptureError(Kind::io_error, "", e.what(), {{"path", ctx.store.root().string()}});
@@ -459,42 +492,66 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
     throw CaptureError(Kind::io_error, "", std::string("cannot create the session: ") + e.what(),
                        {{"path", e.path().string()}});
   }
-  ctx.on_session(run.session->id());
-  json result;
-  json latency;
-  // On a full disk the final meta.json cannot be written: the session keeps its partial files and
-  // is recovered at the next capture (or start). Returns the error, empty when it was written.
-  auto finish = [&](const std::string& status, const std::string& reason) -> std::string {
-    try {
-      json extra = run.meta_extra;
-      extra["counters"] = ctx.counters.to_json();
-      extra["trigger_latency"] = latency;
-      run.session->finish(status, reason, extra);
-      return {};
-    } catch (const imageio::ImageIoError& e) {
-      ctx.store.defer_recovery(run.session->id());
-      run.warn("session_not_finalised", "session " + run.session->id() + ": " + e.what() +
-                                            "; its frames are kept and recovered at the next capture");
-      return e.what();
-    }
-  };
+}
+
+// Writes the session's final meta.json with the status, the counters and the trigger latency. On a
+// full disk it cannot be written: the session keeps its partial files and is recovered at the next
+// capture (or start). Returns the error, empty when it was written.
+std::string finish_session(Run& run, const json& latency, const std::string& status,
+                           const std::string& reason) {
+  try {
+    json extra = run.meta_extra;
+    extra["counters"] = run.ctx.counters.to_json();
+    extra["trigger_latency"] = latency;
+    run.session->finish(status, reason, extra);
+    return {};
+  } catch (const imageio::ImageIoError& e) {
+    run.ctx.store.defer_recovery(run.session->id());
+    run.warn("session_not_finalised", "session " + run.session->id() + ": " + e.what() +
+                                          "; its frames are kept and recovered at the next capture");
+    return e.what();
+  }
+}
+
+// The trigger latency probe, then the mode's capture. When either fails the rig is parked and the
+// session finished (incomplete when frames were saved, else failed) before the error goes on, a
+// device's as a CaptureError.
+json run_mode_capture(Run& run, json& latency) {
+  CaptureContext& ctx = run.ctx;
   try {
     latency = probe_trigger_latency(ctx);
     if (ctx.on_trigger_latency) ctx.on_trigger_latency(latency);
-    result = req.mode == "sweep" ? run_sweep(run) : run_pair_capture(run);
+    return run.req.mode == "sweep" ? run_sweep(run) : run_pair_capture(run);
   } catch (const CaptureError& e) {
     park_safely(ctx.rig);
-    finish(run.saved > 0 ? "incomplete" : "failed", e.what());
+    finish_session(run, latency, run.saved > 0 ? "incomplete" : "failed", e.what());
     throw;
   } catch (const drivers::DeviceError& e) {
     park_safely(ctx.rig);
-    finish(run.saved > 0 ? "incomplete" : "failed", std::string(e.device()) + ": " + e.what());
+    finish_session(run, latency, run.saved > 0 ? "incomplete" : "failed",
+                   std::string(e.device()) + ": " + e.what());
     throw device_error(e);
   }
+}
+
+}  // namespace
+
+json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
+  ctx.counters.reset_capture();
+  const json plan = plan_capture(req, ctx.cfg, ctx.rig, ctx.store.free_mb());
+  require_feasible(plan);
+  const sync::SyncConfig sync_cfg = sync_config(req, ctx.cfg);  // a bad rig.sync is refused before arming
+  ctx.state.transition(State::armed, req.mode);
+  recover_deferred_sessions(ctx);
+  Run run{req, ctx, nullptr, 0, json::object(), {}};
+  run.session = create_session(req, ctx, plan, sync_cfg);
+  ctx.on_session(run.session->id());
+  json latency;
+  json result = run_mode_capture(run, latency);
   park_safely(ctx.rig);
   // Every slot verified, or the session is incomplete with the failed slots named.
   const std::string status = run.incomplete_reason.empty() ? "complete" : "incomplete";
-  if (const std::string err = finish(status, run.incomplete_reason); !err.empty())
+  if (const std::string err = finish_session(run, latency, status, run.incomplete_reason); !err.empty())
     throw CaptureError(
         Kind::io_error, "",
         "all frames were captured but the session could not be finalised: " + err +
