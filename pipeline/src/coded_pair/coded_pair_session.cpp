@@ -156,6 +156,94 @@ nlohmann::json pair_stages(const nlohmann::json& dfd, const nlohmann::json& repo
            .to_json()});
 }
 
+// The request's parameters with the preset applied; a key coded_pair does not know is refused.
+nlohmann::json coded_pair_params(const CodedRunContext& ctx) {
+  const nlohmann::json p = apply_preset("coded_pair", ctx.params);
+  check_known_keys(p, "coded_pair",
+                   {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px",
+                    "register", "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db",
+                    "focus_distance_m", "focus_distance_b_m", "calibrate_confidence"});
+  return p;
+}
+
+// The pair's noise: image A's σ and B's after B is scaled to A's brightness.
+struct PairNoise {
+  double light_ratio = 0;     // B's light relative to A's
+  double measured_sigma = 0;  // Immerkær's estimate on image A
+  bool measured = false;      // A is taken at its measured σ, not the σ given
+};
+
+// Sets the settings' σ of each image and says where they came from. Image B is scaled to A's
+// brightness; its noise after scaling follows from the light ratio.
+PairNoise set_pair_noise(const CodedInput& a, const CodedInput& b, const CodedRunContext& ctx,
+                         NoiseModel noise, PairDfdSettings& s) {
+  const double ma = cv::mean(a.image)[0], mb = cv::mean(b.image)[0];
+  if (!(ma > 0) || !(mb > 0)) throw PipelineError("frames", "an image is black: nothing to measure");
+  PairNoise n;
+  n.light_ratio = mb / ma;
+  // The σ given (--sigma, or the rig's gain table) is a design value; an image far noisier than it
+  // (Immerkær's estimate, an upper bound on texture) is taken at its measured σ: with the design σ
+  // the Wiener estimate reads the extra noise as sharpness and settles on a small blur everywhere,
+  // with confidence (a simulated pair at σ 0.03 against 0.0036 given: 13 % right at a mean
+  // confidence of 0.82; at its measured σ, 0.31 and out of range).
+  n.measured_sigma = measured_noise_sigma(a.image);
+  n.measured = n.measured_sigma > kNoiseAboveGiven * ctx.sigma;
+  const double sigma = n.measured ? n.measured_sigma : ctx.sigma;
+  s.sigma1 = sigma;
+  s.sigma2 = effective_sigma(sigma, n.light_ratio, noise);
+  return n;
+}
+
+nlohmann::json noise_report(const PairDfdSettings& s, const PairNoise& n, NoiseModel model,
+                            const CodedRunContext& ctx) {
+  return {{"sigma_a", s.sigma1},
+          {"sigma_b", s.sigma2},
+          {"source", n.measured ? "measured from image A (Immerkær), " +
+                                      std::to_string(n.measured_sigma / ctx.sigma) + "× the σ given by " +
+                                      ctx.sigma_source
+                                : ctx.sigma_source},
+          {"sigma_given", ctx.sigma},
+          {"sigma_measured_a", n.measured_sigma},
+          {"model", to_string(model)},
+          {"light_ratio_b_over_a", n.light_ratio}};
+}
+
+// The calibrate_confidence stage: its report, the regime it measures and its time.
+struct PairCalibration {
+  nlohmann::json report = {{"calibrated", false},
+                           {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
+  Regime regime;
+  double ms = 0;
+};
+
+// Maps the raw confidence to the calibrated one in place unless calibrate_confidence=false.
+PairCalibration calibrate_pair_confidence(const nlohmann::json& p, const CodedRunContext& ctx,
+                                          double measured_sigma, cv::Mat& confidence) {
+  StageTimer timer;
+  PairCalibration c;
+  c.regime.measured["calibration"] = "in_range";  // the pair measures no regime before the map
+  c.regime.measured["sigma_measured_over_given"] = ctx.sigma > 0.0 ? measured_sigma / ctx.sigma : 0.0;
+  if (bool_param(p, "calibrate_confidence", true)) {
+    const ConfidenceCalibration& table = confidence_calibration("coded_pair");
+    const ConfidenceSummary summary = calibrate_confidence(confidence, table);
+    c.report = calibration_report(summary, table);
+    add_confidence_rule(c.regime, summary);
+  }
+  c.ms = timer.elapsed_ms();
+  return c;
+}
+
+// blur.tif, allfocus.tif and confidence.tif with their previews.
+void write_pair_maps(const std::filesystem::path& out_dir, const PairDfdResult& r, double lo, double hi) {
+  std::filesystem::create_directories(out_dir);
+  write_float_tiff(out_dir / "blur.tif", r.value);
+  write_float_tiff(out_dir / "allfocus.tif", r.allfocus);
+  write_float_tiff(out_dir / "confidence.tif", r.confidence);
+  imageio::write_png_preview(out_dir / "blur.png", r.value, lo, hi, cv::COLORMAP_VIRIDIS);
+  imageio::write_png_preview(out_dir / "allfocus.png", r.allfocus, 0.0, 1.0);
+  imageio::write_png_preview(out_dir / "confidence.png", r.confidence, 0.0, 1.0);
+}
+
 }  // namespace
 
 nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const CodedRunContext& ctx,
@@ -164,30 +252,11 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   check_input(b, "image B");
   if (a.image.size() != b.image.size()) throw PipelineError("image B", "expected the same size as image A");
   const auto t0 = std::chrono::steady_clock::now();
-  const nlohmann::json p = apply_preset("coded_pair", ctx.params);
-  check_known_keys(p, "coded_pair",
-                   {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px",
-                    "register", "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db",
-                    "focus_distance_m", "focus_distance_b_m", "calibrate_confidence"});
+  const nlohmann::json p = coded_pair_params(ctx);
   PairSettingsChoice choice = pair_settings_from(p);
   PairDfdSettings& s = choice.settings;
   const double lo = s.value_min, hi = s.value_max;
-  const PriorChoice& prior = choice.prior;
-  const NoiseModel noise = choice.noise;
-  // Image B is scaled to A's brightness; its noise after scaling follows from the light ratio.
-  const double ma = cv::mean(a.image)[0], mb = cv::mean(b.image)[0];
-  if (!(ma > 0) || !(mb > 0)) throw PipelineError("frames", "an image is black: nothing to measure");
-  const double light_ratio = mb / ma;  // B's light relative to A's
-  // The σ given (--sigma, or the rig's gain table) is a design value; an image far noisier than it
-  // (Immerkær's estimate, an upper bound on texture) is taken at its measured σ: with the design σ
-  // the Wiener estimate reads the extra noise as sharpness and settles on a small blur everywhere,
-  // with confidence (a simulated pair at σ 0.03 against 0.0036 given: 13 % right at a mean
-  // confidence of 0.82; at its measured σ, 0.31 and out of range).
-  const double measured_sigma = measured_noise_sigma(a.image);
-  const bool noise_measured = measured_sigma > kNoiseAboveGiven * ctx.sigma;
-  const double sigma = noise_measured ? measured_sigma : ctx.sigma;
-  s.sigma1 = sigma;
-  s.sigma2 = effective_sigma(sigma, light_ratio, noise);
+  const PairNoise noise = set_pair_noise(a, b, ctx, choice.noise, s);
   const RigLens lens = rig_lens(ctx.rig);
   nlohmann::json blur_map;
   const BlurMap blur_of = blur_map_for(ctx, lens, lo, hi, blur_map);
@@ -197,58 +266,29 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   PairDfdResult r =
       pair_dfd(a.image, b.image, a.transmittance, b.transmittance, blur_of, s, progress, ctx.cancel);
   throw_if_cancelled(ctx.cancel, "the coded pair run");
-  StageTimer calibration_timer;
-  nlohmann::json calibration = {
-      {"calibrated", false},
-      {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
-  Regime regime;
-  regime.measured["calibration"] = "in_range";  // the pair measures no regime before the map
-  regime.measured["sigma_measured_over_given"] = ctx.sigma > 0.0 ? measured_sigma / ctx.sigma : 0.0;
-  if (bool_param(p, "calibrate_confidence", true)) {
-    const ConfidenceCalibration& table = confidence_calibration("coded_pair");
-    const ConfidenceSummary summary = calibrate_confidence(r.confidence, table);
-    calibration = calibration_report(summary, table);
-    add_confidence_rule(regime, summary);
-  }
-  const double calibration_ms = calibration_timer.elapsed_ms();
+  const PairCalibration calibration = calibrate_pair_confidence(p, ctx, noise.measured_sigma, r.confidence);
   StageTimer write_timer;
-  std::filesystem::create_directories(out_dir);
-  write_float_tiff(out_dir / "blur.tif", r.value);
-  write_float_tiff(out_dir / "allfocus.tif", r.allfocus);
-  write_float_tiff(out_dir / "confidence.tif", r.confidence);
-  imageio::write_png_preview(out_dir / "blur.png", r.value, lo, hi, cv::COLORMAP_VIRIDIS);
-  imageio::write_png_preview(out_dir / "allfocus.png", r.allfocus, 0.0, 1.0);
-  imageio::write_png_preview(out_dir / "confidence.png", r.confidence, 0.0, 1.0);
-  nlohmann::json report = {
-      {"mode", "coded_pair"},
-      {"preset", p["preset"]},
-      {"apertures", {a.pattern_id, b.pattern_id}},
-      {"light_model", ctx.light_model},
-      {"noise",
-       {{"sigma_a", s.sigma1},
-        {"sigma_b", s.sigma2},
-        {"source", noise_measured
-                       ? "measured from image A (Immerkær), " + std::to_string(measured_sigma / ctx.sigma) +
-                             "× the σ given by " + ctx.sigma_source
-                       : ctx.sigma_source},
-        {"sigma_given", ctx.sigma},
-        {"sigma_measured_a", measured_sigma},
-        {"model", to_string(noise)},
-        {"light_ratio_b_over_a", light_ratio}}},
-      {"dfd", r.report},
-      {"prior", prior_report(prior, r.prior, r.prior_fitted, r.report.value("prior_fit", nlohmann::json()))},
-      {"blur_map", blur_map},
-      {"hypotheses_used", r.hypotheses.size()},
-      {"hypotheses", r.hypotheses},
-      {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
-  report["regime"] = regime.to_json();
+  write_pair_maps(out_dir, r, lo, hi);
+  nlohmann::json report = {{"mode", "coded_pair"},
+                           {"preset", p["preset"]},
+                           {"apertures", {a.pattern_id, b.pattern_id}},
+                           {"light_model", ctx.light_model},
+                           {"noise", noise_report(s, noise, choice.noise, ctx)},
+                           {"dfd", r.report},
+                           {"prior", prior_report(choice.prior, r.prior, r.prior_fitted,
+                                                  r.report.value("prior_fit", nlohmann::json()))},
+                           {"blur_map", blur_map},
+                           {"hypotheses_used", r.hypotheses.size()},
+                           {"hypotheses", r.hypotheses},
+                           {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
+  report["regime"] = calibration.regime.to_json();
   if (lens.valid() && ctx.focus_distance_m)
     write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];
   nlohmann::json stages = pair_stages(r.report, report, write_timer.elapsed_ms());
-  stages.insert(
-      stages.end() - 1,
-      StageReport{"calibrate_confidence", calibration_ms, nlohmann::json::object(), calibration}.to_json());
+  stages.insert(stages.end() - 1, StageReport{"calibrate_confidence", calibration.ms,
+                                              nlohmann::json::object(), calibration.report}
+                                      .to_json());
   finish_report(report, "coded_pair", std::move(stages),
                 std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
   write_report(out_dir / "report.json", report);
