@@ -438,6 +438,141 @@ std::vector<std::pair<double, double>> chosen_blurs(const ShiftLevel& level, con
   return out;
 }
 
+// The largest blur either image has over the value range (px).
+double largest_blur(const BlurMap& blur_of, const PairDfdSettings& s) {
+  double kmax = 0;
+  for (double v : {s.value_min, s.value_max}) {
+    const auto [a, b] = blur_of(v);
+    kmax = std::max({kmax, std::abs(a), std::abs(b)});
+  }
+  return kmax;
+}
+
+// The pair's central crop, level 0, and its coarser levels: a[l], b[l] for l = 0 … levels.
+struct ShiftPyramid {
+  std::vector<cv::Mat> a, b;
+  int levels = 0;
+};
+
+ShiftPyramid shift_pyramid(const cv::Mat& image1, const cv::Mat& image2, double shift_range_px) {
+  // a central crop: the shift is global, and its cost is an average that a crop estimates well
+  const cv::Rect crop((image1.cols - std::min(image1.cols, kShiftSearchSide)) / 2,
+                      (image1.rows - std::min(image1.rows, kShiftSearchSide)) / 2,
+                      std::min(image1.cols, kShiftSearchSide), std::min(image1.rows, kShiftSearchSide));
+  ShiftPyramid p;
+  // coarse levels (each halving the crop) until the range is ±2 px there, keeping ≥ 48 px
+  while (shift_range_px / (1 << p.levels) > 2.0 && std::min(crop.width, crop.height) / (2 << p.levels) >= 48)
+    ++p.levels;
+  p.a = {image1(crop).clone()};
+  p.b = {image2(crop).clone()};
+  for (int l = 1; l <= p.levels; ++l) {
+    p.a.emplace_back(), p.b.emplace_back();
+    cv::pyrDown(p.a[l - 1], p.a[l]);
+    cv::pyrDown(p.b[l - 1], p.b[l]);
+  }
+  return p;
+}
+
+// The search as it goes from level to level: the shift so far (full-size px), its cost, and the
+// result's counts and test figures.
+struct ShiftSearch {
+  cv::Point2d t{0, 0};
+  double best = std::numeric_limits<double>::infinity();
+  PairShift out;
+};
+
+// The integer shifts of one level within `radius` of the shift so far (at the level's scale) and
+// within the range. At full size (`full`) it also keeps the cost of no shift, and returns each
+// inner pixel's hypothesis at the winner.
+cv::Mat search_integer_shifts(const ShiftLevel& level, int radius, bool full, const PairDfdSettings& s,
+                              ShiftSearch& st) {
+  const cv::Point2d centre(std::round(st.t.x / level.scale), std::round(st.t.y / level.scale));
+  st.best = std::numeric_limits<double>::infinity();
+  cv::Mat chosen;
+  for (int dy = -radius; dy <= radius; ++dy)
+    for (int dx = -radius; dx <= radius; ++dx) {
+      const cv::Point2d c = centre + cv::Point2d(dx, dy);
+      if (std::abs(c.x * level.scale) > s.shift_range_px + 0.5 ||
+          std::abs(c.y * level.scale) > s.shift_range_px + 0.5)
+        continue;
+      cv::Mat ch;
+      const double cost = shift_cost(*level.ev, level.blurs, c, level.inner, s.threads, full ? &ch : nullptr);
+      st.out.evaluations += static_cast<int>(level.blurs.size());
+      // the smaller shift wins a tie (a flat image has no shift to find)
+      if (cost < st.best - 1e-12 ||
+          (cost <= st.best + 1e-12 && std::hypot(c.x, c.y) * level.scale < std::hypot(st.t.x, st.t.y))) {
+        st.best = cost;
+        st.t = c * level.scale;
+        chosen = ch;
+      }
+      if (full && dx == -centre.x && dy == -centre.y) st.out.cost_at_zero = cost;
+    }
+  return chosen;
+}
+
+// Sub-pixel: the 8 neighbours of the shift at ½ px, then at ¼ px, costed over `blurs`.
+void step_subpixel(const ShiftLevel& level, const std::vector<std::pair<double, double>>& blurs,
+                   const PairDfdSettings& s, ShiftSearch& st) {
+  for (double step : {0.5, 0.25}) {
+    const cv::Point2d from = st.t;
+    for (int dy = -1; dy <= 1; ++dy)
+      for (int dx = -1; dx <= 1; ++dx) {
+        if (dx == 0 && dy == 0) continue;
+        const cv::Point2d c = from + cv::Point2d(dx * step, dy * step);
+        const double cost = shift_cost(*level.ev, blurs, c, level.inner, s.threads);
+        st.out.evaluations += static_cast<int>(blurs.size());
+        if (cost < st.best) st.best = cost, st.t = c;
+      }
+  }
+}
+
+// No more model than the pair needs: the shift's two parameters must pay for themselves by BIC.
+// The residual is aggregated over window_px² boxes, so the cost map has about area / window_px²
+// independent samples; with n of them the shift is kept when n·ln(c(0) / c(t)) > 2·ln n, both costs
+// over the same hypotheses. (No shift found: gain 0.) `integer_t` and `integer_best` are the
+// integer winner and its cost over `blurs`.
+void test_shift_by_bic(const ShiftLevel& level, const std::vector<std::pair<double, double>>& blurs,
+                       cv::Point2d integer_t, double integer_best, const PairDfdSettings& s,
+                       ShiftSearch& st) {
+  PairShift& out = st.out;
+  out.samples = std::max(1.0, static_cast<double>(level.inner.area()) / (s.window_px * s.window_px));
+  out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
+  if (st.t.x == 0.0 && st.t.y == 0.0) return;
+  double zero = integer_best;
+  if (integer_t.x != 0.0 || integer_t.y != 0.0) {
+    zero = shift_cost(*level.ev, blurs, {0, 0}, level.inner, s.threads);
+    out.evaluations += static_cast<int>(blurs.size());
+  }
+  out.log_gain = st.best > 0 && zero > 0 ? std::log(zero / st.best) : 0.0;
+  if (!(out.log_gain > out.min_log_gain)) {
+    out.rejected = st.t;
+    st.t = {0, 0};
+    st.best = zero;
+  }
+}
+
+// The full-size level after its integer search: no shift unless a searched one beats it, then the
+// sub-pixel steps and the BIC test over the hypotheses the pixels chose.
+void refine_at_full_size(const ShiftLevel& level, cv::Mat chosen, const PairDfdSettings& s, ShiftSearch& st) {
+  if (!(st.out.cost_at_zero > 0)) {
+    cv::Mat ch;
+    st.out.cost_at_zero = shift_cost(*level.ev, level.blurs, {0, 0}, level.inner, s.threads, &ch);
+    st.out.evaluations += static_cast<int>(level.blurs.size());
+    // The coarse levels can lead the full-size window away from zero on a pair that needs no
+    // shift: no shift is the answer unless a searched one beats it.
+    if (st.out.cost_at_zero <= st.best) st.best = st.out.cost_at_zero, st.t = {0, 0}, chosen = ch;
+  }
+  const std::vector<std::pair<double, double>> refine_blurs = chosen_blurs(level, chosen);
+  // The sub-pixel steps compare costs over the chosen hypotheses only: the integer winner is
+  // re-costed over the same set, so a step wins by its shift, not by a smaller set.
+  st.best = shift_cost(*level.ev, refine_blurs, st.t, level.inner, s.threads);
+  st.out.evaluations += static_cast<int>(refine_blurs.size());
+  const cv::Point2d integer_t = st.t;
+  const double integer_best = st.best;
+  step_subpixel(level, refine_blurs, s, st);
+  test_shift_by_bic(level, refine_blurs, integer_t, integer_best, s, st);
+}
+
 }  // namespace
 
 PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
@@ -447,107 +582,20 @@ PairShift estimate_pair_shift(const cv::Mat& image1, const cv::Mat& image2, cons
     throw PipelineError("frames", "the pair's registration needs two grey float images of one size");
   if (!(s.shift_range_px >= 0) || !(s.shift_range_px <= 64))
     throw PipelineError("params.register_range_px", "params.register_range_px must be in [0, 64] px");
-  double kmax = 0;
-  for (double v : {s.value_min, s.value_max}) {
-    const auto [a, b] = blur_of(v);
-    kmax = std::max({kmax, std::abs(a), std::abs(b)});
-  }
-  // a central crop: the shift is global, and its cost is an average that a crop estimates well
-  const cv::Rect crop((image1.cols - std::min(image1.cols, kShiftSearchSide)) / 2,
-                      (image1.rows - std::min(image1.rows, kShiftSearchSide)) / 2,
-                      std::min(image1.cols, kShiftSearchSide), std::min(image1.rows, kShiftSearchSide));
-  // coarse levels (each halving the crop) until the range is ±2 px there, keeping ≥ 48 px
-  int levels = 0;
-  while (s.shift_range_px / (1 << levels) > 2.0 && std::min(crop.width, crop.height) / (2 << levels) >= 48)
-    ++levels;
-  std::vector<cv::Mat> pa{image1(crop).clone()}, pb{image2(crop).clone()};
-  for (int l = 1; l <= levels; ++l) {
-    pa.emplace_back(), pb.emplace_back();
-    cv::pyrDown(pa[l - 1], pa[l]);
-    cv::pyrDown(pb[l - 1], pb[l]);
-  }
-  PairShift out;
-  cv::Point2d t(0, 0);  // full-size px
-  double best = std::numeric_limits<double>::infinity();
-  std::vector<std::pair<double, double>> refine_blurs;
+  const double kmax = largest_blur(blur_of, s);
+  const ShiftPyramid pyramid = shift_pyramid(image1, image2, s.shift_range_px);
+  const int levels = pyramid.levels;
+  ShiftSearch st;
   for (int l = levels; l >= 0; --l) {
-    ShiftLevel level(pa[l], pb[l], pattern1, pattern2, blur_of, s, 1 << l, kmax);
+    const ShiftLevel level(pyramid.a[l], pyramid.b[l], pattern1, pattern2, blur_of, s, 1 << l, kmax);
     const int radius = l == levels ? static_cast<int>(std::ceil(s.shift_range_px / level.scale)) : 1;
-    const cv::Point2d centre(std::round(t.x / level.scale), std::round(t.y / level.scale));
-    best = std::numeric_limits<double>::infinity();
-    cv::Mat chosen;
-    for (int dy = -radius; dy <= radius; ++dy)
-      for (int dx = -radius; dx <= radius; ++dx) {
-        const cv::Point2d c = centre + cv::Point2d(dx, dy);
-        if (std::abs(c.x * level.scale) > s.shift_range_px + 0.5 ||
-            std::abs(c.y * level.scale) > s.shift_range_px + 0.5)
-          continue;
-        cv::Mat ch;
-        const double cost =
-            shift_cost(*level.ev, level.blurs, c, level.inner, s.threads, l == 0 ? &ch : nullptr);
-        out.evaluations += static_cast<int>(level.blurs.size());
-        // the smaller shift wins a tie (a flat image has no shift to find)
-        if (cost < best - 1e-12 ||
-            (cost <= best + 1e-12 && std::hypot(c.x, c.y) * level.scale < std::hypot(t.x, t.y))) {
-          best = cost;
-          t = c * level.scale;
-          chosen = ch;
-        }
-        if (l == 0 && dx == -centre.x && dy == -centre.y) out.cost_at_zero = cost;
-      }
-    if (l == 0) {
-      if (!(out.cost_at_zero > 0)) {
-        cv::Mat ch;
-        out.cost_at_zero = shift_cost(*level.ev, level.blurs, {0, 0}, level.inner, s.threads, &ch);
-        out.evaluations += static_cast<int>(level.blurs.size());
-        // The coarse levels can lead the full-size window away from zero on a pair that needs no
-        // shift: no shift is the answer unless a searched one beats it.
-        if (out.cost_at_zero <= best) best = out.cost_at_zero, t = {0, 0}, chosen = ch;
-      }
-      refine_blurs = chosen_blurs(level, chosen);
-      // The sub-pixel steps compare costs over the chosen hypotheses only: the integer winner is
-      // re-costed over the same set, so a step wins by its shift, not by a smaller set.
-      best = shift_cost(*level.ev, refine_blurs, t, level.inner, s.threads);
-      out.evaluations += static_cast<int>(refine_blurs.size());
-      const cv::Point2d integer_t = t;
-      const double integer_best = best;
-      // sub-pixel: the 8 neighbours at ½ px, then at ¼ px
-      for (double step : {0.5, 0.25}) {
-        const cv::Point2d from = t;
-        for (int dy = -1; dy <= 1; ++dy)
-          for (int dx = -1; dx <= 1; ++dx) {
-            if (dx == 0 && dy == 0) continue;
-            const cv::Point2d c = from + cv::Point2d(dx * step, dy * step);
-            const double cost = shift_cost(*level.ev, refine_blurs, c, level.inner, s.threads);
-            out.evaluations += static_cast<int>(refine_blurs.size());
-            if (cost < best) best = cost, t = c;
-          }
-      }
-      // No more model than the pair needs: the shift's two parameters must pay for themselves by
-      // BIC. The residual is aggregated over window_px² boxes, so the cost map has about
-      // area / window_px² independent samples; with n of them the shift is kept when
-      // n·ln(c(0) / c(t)) > 2·ln n, both costs over the same hypotheses. (No shift found: gain 0.)
-      out.samples = std::max(1.0, static_cast<double>(level.inner.area()) / (s.window_px * s.window_px));
-      out.min_log_gain = 2.0 * std::log(out.samples) / out.samples;
-      if (t.x != 0.0 || t.y != 0.0) {
-        double zero = integer_best;
-        if (integer_t.x != 0.0 || integer_t.y != 0.0) {
-          zero = shift_cost(*level.ev, refine_blurs, {0, 0}, level.inner, s.threads);
-          out.evaluations += static_cast<int>(refine_blurs.size());
-        }
-        out.log_gain = best > 0 && zero > 0 ? std::log(zero / best) : 0.0;
-        if (!(out.log_gain > out.min_log_gain)) {
-          out.rejected = t;
-          t = {0, 0};
-          best = zero;
-        }
-      }
-    }
+    cv::Mat chosen = search_integer_shifts(level, radius, l == 0, s, st);
+    if (l == 0) refine_at_full_size(level, chosen, s, st);
   }
-  out.shift = t;
-  out.cost = best;
-  out.levels = levels + 1;
-  return out;
+  st.out.shift = st.t;
+  st.out.cost = st.best;
+  st.out.levels = levels + 1;
+  return st.out;
 }
 
 namespace {
