@@ -69,72 +69,92 @@ pipeline::coded::CodedInput input_from(const std::string& image, const std::stri
   return in;
 }
 
+// The pipeline's parameters: the preset and --set, then the options that set one.
+nlohmann::json coded_params(const CodedArgs& a) {
+  nlohmann::json params = with_preset(parse_set(a.sets), a.preset);
+  if (!a.blur_range.empty()) params["blur_range"] = a.blur_range;
+  if (!std::isnan(a.blur_px)) params["blur_px"] = a.blur_px;
+  if (a.sigma > 0) params["sigma"] = a.sigma;
+  return params;
+}
+
+// A session folder: the pipeline reads its frames and patterns from the folder.
+nlohmann::json run_on_session(const CodedArgs& a, bool pair, const nlohmann::json& params, ProgressBar& bar) {
+  pipeline::RunContext ctx;
+  ctx.session_dir = a.inputs[0];
+  ctx.out_dir = a.out;
+  ctx.params = params;
+  ctx.progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
+  ctx.cancel = &g_cancel;
+  return pipeline::run_session(pair ? "coded_pair" : "coded_single", ctx);
+}
+
+// --rig into the context, with the focus distances --set gives for A and B.
+void read_rig(const CodedArgs& a, const nlohmann::json& params, pipeline::coded::CodedRunContext& ctx) {
+  std::ifstream in(a.rig);
+  if (!in) throw pipeline::PipelineError("--rig", "cannot open " + a.rig);
+  try {
+    in >> ctx.rig;
+  } catch (const std::exception& e) {
+    throw pipeline::PipelineError("--rig", std::string("not valid JSON: ") + e.what());
+  }
+  if (params.contains("focus_distance_m")) ctx.focus_distance_m = params["focus_distance_m"].get<double>();
+  // B focused elsewhere (two focal planes): its blur follows from A's through the rig's lens
+  if (params.contains("focus_distance_b_m"))
+    ctx.focus_distance_b_m = params["focus_distance_b_m"].get<double>();
+}
+
+// Image files with their apertures given on the command line.
+nlohmann::json run_on_files(const CodedArgs& a, bool pair, const nlohmann::json& params, ProgressBar& bar) {
+  const std::size_t need = pair ? 2 : 1;
+  if (a.inputs.size() != need || a.apertures.size() != need)
+    throw pipeline::PipelineError(
+        "params.input",
+        std::string("expected ") + (pair ? "two images and two apertures" : "one image and one aperture"));
+  pipeline::coded::CodedRunContext ctx;
+  ctx.params = params;
+  if (!a.rig.empty()) read_rig(a, params, ctx);
+  const nlohmann::json meta =
+      ctx.rig.is_object() ? nlohmann::json{{"rig", ctx.rig}} : nlohmann::json::object();
+  ctx.sigma = pipeline::coded::frame_sigma(params, meta, params.value("gain_db", 0.0), &ctx.sigma_source);
+  ctx.light_model = {{"device", a.lcos ? "lcos" : "photomask"}};
+  ctx.progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
+  ctx.cancel = &g_cancel;
+  if (pair)
+    return pipeline::coded::run_coded_pair(input_from(a.inputs[0], a.apertures[0], a.lcos),
+                                           input_from(a.inputs[1], a.apertures[1], a.lcos), ctx, a.out);
+  return pipeline::coded::run_coded_single(input_from(a.inputs[0], a.apertures[0], a.lcos), ctx, a.out);
+}
+
+// The one-line summary. The report is read with operator[] (a missing key reads as null, and the
+// number it should be then fails as a json type error).
+void print_summary(nlohmann::json& report, bool pair, const std::string& out) {
+  if (pair) {
+    std::cout << "coded pair: " << report["hypotheses_used"] << " blur hypotheses, mean confidence "
+              << report["confidence_mean"].get<double>() << ", " << report["total_ms"].get<double>() / 1e3
+              << " s → " << out << "\n";
+  } else {
+    std::cout << "coded single: blur " << report["blur_px"].get<double>() << " px ("
+              << report["blur_source"].get<std::string>() << "), " << report["method"].get<std::string>()
+              << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << out << "\n";
+  }
+}
+
 void run(const CodedArgs& a, bool pair, const GlobalOptions& opts, int& exit_code) {
   const char* cmd = pair ? "process coded-pair" : "process coded-single";
   ProgressBar bar(!opts.quiet);
   g_cancel.store(false);
   auto previous = std::signal(SIGINT, coded_on_interrupt);
   try {
-    nlohmann::json params = with_preset(parse_set(a.sets), a.preset);
-    if (!a.blur_range.empty()) params["blur_range"] = a.blur_range;
-    if (!std::isnan(a.blur_px)) params["blur_px"] = a.blur_px;
-    if (a.sigma > 0) params["sigma"] = a.sigma;
-    nlohmann::json report;
+    const nlohmann::json params = coded_params(a);
     const bool session = a.inputs.size() == 1 && std::filesystem::is_directory(a.inputs[0]);
-    if (session) {
-      pipeline::RunContext ctx;
-      ctx.session_dir = a.inputs[0];
-      ctx.out_dir = a.out;
-      ctx.params = params;
-      ctx.progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
-      ctx.cancel = &g_cancel;
-      report = pipeline::run_session(pair ? "coded_pair" : "coded_single", ctx);
-    } else {
-      const std::size_t need = pair ? 2 : 1;
-      if (a.inputs.size() != need || a.apertures.size() != need)
-        throw pipeline::PipelineError(
-            "params.input", std::string("expected ") +
-                                (pair ? "two images and two apertures" : "one image and one aperture"));
-      pipeline::coded::CodedRunContext ctx;
-      ctx.params = params;
-      if (!a.rig.empty()) {
-        std::ifstream in(a.rig);
-        if (!in) throw pipeline::PipelineError("--rig", "cannot open " + a.rig);
-        try {
-          in >> ctx.rig;
-        } catch (const std::exception& e) {
-          throw pipeline::PipelineError("--rig", std::string("not valid JSON: ") + e.what());
-        }
-        if (params.contains("focus_distance_m"))
-          ctx.focus_distance_m = params["focus_distance_m"].get<double>();
-        // B focused elsewhere (two focal planes): its blur follows from A's through the rig's lens
-        if (params.contains("focus_distance_b_m"))
-          ctx.focus_distance_b_m = params["focus_distance_b_m"].get<double>();
-      }
-      const nlohmann::json meta =
-          ctx.rig.is_object() ? nlohmann::json{{"rig", ctx.rig}} : nlohmann::json::object();
-      ctx.sigma = pipeline::coded::frame_sigma(params, meta, params.value("gain_db", 0.0), &ctx.sigma_source);
-      ctx.light_model = {{"device", a.lcos ? "lcos" : "photomask"}};
-      ctx.progress = [&bar](double f, const std::string& s) { bar.update(f, s); };
-      ctx.cancel = &g_cancel;
-      if (pair)
-        report = pipeline::coded::run_coded_pair(input_from(a.inputs[0], a.apertures[0], a.lcos),
-                                                 input_from(a.inputs[1], a.apertures[1], a.lcos), ctx, a.out);
-      else
-        report =
-            pipeline::coded::run_coded_single(input_from(a.inputs[0], a.apertures[0], a.lcos), ctx, a.out);
-    }
+    nlohmann::json report =
+        session ? run_on_session(a, pair, params, bar) : run_on_files(a, pair, params, bar);
     bar.finish();
     if (opts.json) {
       std::cout << report.dump() << "\n";
-    } else if (pair) {
-      std::cout << "coded pair: " << report["hypotheses_used"] << " blur hypotheses, mean confidence "
-                << report["confidence_mean"].get<double>() << ", " << report["total_ms"].get<double>() / 1e3
-                << " s → " << a.out << "\n";
     } else {
-      std::cout << "coded single: blur " << report["blur_px"].get<double>() << " px ("
-                << report["blur_source"].get<std::string>() << "), " << report["method"].get<std::string>()
-                << ", " << report["total_ms"].get<double>() / 1e3 << " s → " << a.out << "\n";
+      print_summary(report, pair, a.out);
     }
     warn_regime(report, "psfcam process coded");
     exit_code = kExitOk;
