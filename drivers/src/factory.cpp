@@ -18,6 +18,7 @@
 #endif
 #ifdef PSFCAM_HAVE_GPIOD
 #include "psfcam/drivers/gpiod/gpiod_trigger.hpp"
+#include "sim_gpio_chip.hpp"
 #endif
 #ifdef PSFCAM_HAVE_USB
 #include "psfcam/drivers/usb/rig_controller.hpp"
@@ -143,7 +144,11 @@ std::unique_ptr<TriggerIo> make_trigger(const std::string& name, const nlohmann:
   if (backend == "mock") trigger = mock::make_trigger_io(name, cfg, mock_wiring.world);
     // ---- hardware trigger backends ----
 #ifdef PSFCAM_HAVE_GPIOD
-  if (backend == "gpiod") trigger = gpiod::make_gpiod_trigger(name, cfg);
+  // "chip": "sim": the gpiod driver on a chip simulated on the mock camera's wiring.
+  if (backend == "gpiod")
+    trigger = cfg.value("chip", "") == "sim"
+                  ? gpiod::make_gpiod_trigger(name, cfg, make_sim_gpio_chip(cfg, mock_wiring.world))
+                  : gpiod::make_gpiod_trigger(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_USB
   if (backend == "usb") trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));

@@ -215,6 +215,74 @@ class CodedPair(unittest.TestCase):
             d.cleanup()
 
 
+def gpiod_rig(**sync):
+    """The voice-coil test rig with its trigger lines on the gpiod backend, whose GPIO chip is
+    simulated on the mock camera's wiring (drivers/src/sim_gpio_chip.hpp): the gpiod driver requests
+    lines, pulses and waits for kernel-stamped edges as on a board."""
+    r = small_rig("sim-voicecoil")
+    r["devices"]["trigger"] = {
+        "backend": "gpiod", "chip": "sim",
+        "lines": [{"name": "exposure", "offset": 5, "output": True}, {"name": "strobe", "offset": 6, "output": False},
+                  {"name": "camera_trigger", "offset": 17, "output": True},
+                  {"name": "camera_strobe", "offset": 27, "output": False}],
+        "sim_wiring": {"camera_trigger": 17, "camera_strobe": 27, "trigger_latency_us": 2, "strobe_latency_us": 3},
+        "latency_probe": {"output": "exposure", "input": "strobe", "pulses": 8, "period_ms": 5, "width_us": 100}}
+    r["sync"].update(sync)
+    return r
+
+
+class GpiodLines(unittest.TestCase):
+    """Sweeps timed through the gpiod backend's own code, its chip simulated on the rig's wiring."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon(rig=gpiod_rig(host_trigger_via="line")).start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+
+    def test_the_trigger_is_the_gpiod_backend_and_its_latency_probe_answers(self):
+        with self.d.client() as c:
+            t = c.call("device.describe", {"name": "trigger"})
+            self.assertEqual(t["backend"], "gpiod")
+            self.assertTrue(t["connected"], t)
+        # The probe runs with each capture: exposure looped back to strobe after the chip's 35 us.
+        capture(self.d, "sweep", dict(SWEEP, sync="camera_master"))
+        with self.d.client() as c:
+            lat = c.call("system.status")["trigger_latency"]
+        self.assertTrue(lat["measured"], lat)
+        self.assertEqual(lat["observed"], lat["pulses"], lat)
+        self.assertGreaterEqual(lat["min_us"], 35.0 - 1.0, lat)
+        self.assertLess(lat["mean_us"], 35.0 + 1000.0, lat)  # the host wakes for each edge
+
+    def test_camera_master_matches_every_frame_to_a_kernel_stamped_strobe_edge(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="camera_master"))
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["sync"]["strategy"], "camera_master")
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        self.assertGreaterEqual(meta["sync"]["strobe_edges"], meta["plan"]["frame_count"])
+        self.assertLess(meta["sync"]["deviation_steps"]["p50"], 0.15, meta["sync"])
+        with self.d.client() as c:
+            self.assertGreaterEqual(c.call("device.describe", {"name": "trigger"})["counters"]["edges"],
+                                    meta["plan"]["frame_count"])
+
+    def test_host_trigger_pulses_the_camera_line_once_per_slot(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="host_trigger"))
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["sync"]["trigger"], "line camera_trigger -> camera Line0")
+        self.assertEqual(meta["sync"]["triggers_fired"], meta["plan"]["frame_count"])
+        self.assertEqual(meta["status"] == "complete", all(s["ok"] for s in meta["slots"]), meta["status_reason"])
+        with self.d.client() as c:
+            pulses = c.call("device.describe", {"name": "trigger"})["counters"]["pulses"]
+        self.assertGreaterEqual(pulses, meta["plan"]["frame_count"])
+
+    def test_controller_master_is_refused_by_a_gpio_chip_with_the_reason(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="controller_master"))
+        self.assertEqual(final["state"], "failed", final)
+        self.assertIn("controller_master", final["error"]["message"], final)
+
+
 # A coded sweep on the voice-coil test rig: its mock LCoS switches in 5 ms at up to 100 Hz, so at
 # 50 fps an 8 ms exposure leaves 12 ms between exposures for each switch.
 CODED = {"z_min_m": 1.0, "frame_rate_hz": 50, "exposure_us": 8000, "apertures": ["circular", "pair-A"]}
