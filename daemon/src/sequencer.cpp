@@ -22,6 +22,7 @@
 #include "psfcam/pipeline/sweep/streaming.hpp"
 #include "psfcam/proto/protocol.hpp"
 #include "psfcam/proto/schema.hpp"
+#include "sweep_patterns.hpp"
 
 namespace psfcam::daemon {
 namespace fs = std::filesystem;
@@ -161,6 +162,7 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   const auto cam = rig.camera->limits();
   s.frame_rate_hz = p.contains("frame_rate_hz") ? p["frame_rate_hz"].get<double>() : cam.max_frame_rate_hz;
   s.exposure_us = p.contains("exposure_us") ? p["exposure_us"].get<double>() : 0.9e6 / s.frame_rate_hz;
+  coded_sweep_timing(req, cfg, rig, s.frame_rate_hz, s.exposure_us);
   s.gain_db = p.value("gain_db", 0.0);
   if (s.frame_rate_hz > cam.max_frame_rate_hz)
     v.add("frame_rate", "frame rate " + std::to_string(s.frame_rate_hz) + " fps exceeds the camera's " +
@@ -213,20 +215,26 @@ SweepSetup sweep_setup(const CaptureRequest& req, const config::DaemonConfig& cf
   return s;
 }
 
-json plan_frames_sweep(const SweepSetup& s) {
+// A coded sweep's frame k shows params.apertures[k mod n]; an ordinary sweep leaves the aperture.
+json plan_frames_sweep(const SweepSetup& s, const json& params) {
+  const json none = json::array();
+  const json& patterns =
+      params.contains("apertures") && params["apertures"].is_array() ? params["apertures"] : none;
   json frames = json::array();
   for (const auto& f : s.plan.frames)
-    frames.push_back({{"index", f.index},
-                      {"time_s", f.t_mid_s},
-                      {"actuator_mm", f.actuator_mm},
-                      {"lens_sensor_mm", f.lens_sensor_mm},
-                      {"focus_distance_m", finite_or_null(f.focus_distance_m)},
-                      {"z_near_m", finite_or_null(f.z_near_m)},
-                      {"z_far_m", finite_or_null(f.z_far_m)},
-                      {"aperture_pattern", nullptr},
-                      {"diffuser_in", false},
-                      {"exposure_us", s.exposure_us},
-                      {"gain_db", s.gain_db}});
+    frames.push_back(
+        {{"index", f.index},
+         {"time_s", f.t_mid_s},
+         {"actuator_mm", f.actuator_mm},
+         {"lens_sensor_mm", f.lens_sensor_mm},
+         {"focus_distance_m", finite_or_null(f.focus_distance_m)},
+         {"z_near_m", finite_or_null(f.z_near_m)},
+         {"z_far_m", finite_or_null(f.z_far_m)},
+         {"aperture_pattern",
+          patterns.empty() ? json(nullptr) : patterns[static_cast<std::size_t>(f.index) % patterns.size()]},
+         {"diffuser_in", false},
+         {"exposure_us", s.exposure_us},
+         {"gain_db", s.gain_db}});
   return frames;
 }
 
@@ -235,7 +243,7 @@ void plan_sweep_capture(const CaptureRequest& req, const config::DaemonConfig& c
                         double free_disk_mb, Violations& v, json& out) {
   SweepSetup s = sweep_setup(req, cfg, rig, free_disk_mb, v);
   check_common(cfg, s.plan.frame_count, free_disk_mb, v);
-  out["frames"] = plan_frames_sweep(s);
+  out["frames"] = plan_frames_sweep(s, req.params);
   out["frame_count"] = s.plan.frame_count;
   // Positioning to the run-up start, the sweep itself, and the camera's first-frame latency.
   const double position_s = rig.focus ? std::abs(s.plan.actuator_run_up_start_mm - s.envelope.min_mm) /

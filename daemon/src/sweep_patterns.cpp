@@ -35,17 +35,18 @@ std::vector<std::string> pattern_list(const json& p) {
 }
 
 // Two or more patterns switch between every pair of exposures: refused when the modulator cannot.
-void check_switch_time(const SweepInputs& in, const drivers::ModulatorLimits& lim, double settle_ms) {
-  if (in.frame_rate_hz > lim.max_rate_hz)
+void check_switch_time(double frame_rate_hz, double exposure_us, const drivers::ModulatorLimits& lim,
+                       double settle_ms) {
+  if (frame_rate_hz > lim.max_rate_hz)
     throw CaptureError(Kind::invalid_params, kField,
                        std::string(kField) + ": the modulator switches at most " +
                            std::to_string(lim.max_rate_hz) + " times a second, fewer than the sweep's " +
-                           std::to_string(in.frame_rate_hz) +
+                           std::to_string(frame_rate_hz) +
                            " frames a second; lower frame_rate_hz or give one pattern");
-  const double longest = longest_coded_exposure_us(in.frame_rate_hz, lim, settle_ms);
-  if (in.exposure_us > longest)
+  const double longest = longest_coded_exposure_us(frame_rate_hz, lim, settle_ms);
+  if (exposure_us > longest)
     throw CaptureError(Kind::invalid_params, kField,
-                       std::string(kField) + ": an exposure of " + std::to_string(in.exposure_us) +
+                       std::string(kField) + ": an exposure of " + std::to_string(exposure_us) +
                            " us leaves no time to switch the pattern between frames (switch " +
                            std::to_string(lim.switch_latency_ms) + " ms + settle " +
                            std::to_string(settle_ms) + " ms + 1 ms): give exposure_us at most " +
@@ -54,6 +55,19 @@ void check_switch_time(const SweepInputs& in, const drivers::ModulatorLimits& li
 }
 
 }  // namespace
+
+void coded_sweep_timing(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                        double frame_rate_hz, double& exposure_us) {
+  const json& p = req.params;
+  if (!p.contains("apertures") || !p["apertures"].is_array() || p["apertures"].size() < 2 || !rig.aperture)
+    return;
+  const drivers::ModulatorLimits lim = rig.aperture->limits();
+  const double settle_ms = sync_config(req, cfg).pattern_settle_ms;
+  if (!p.contains("exposure_us"))
+    exposure_us =
+        std::min(exposure_us, std::max(0.0, longest_coded_exposure_us(frame_rate_hz, lim, settle_ms)));
+  check_switch_time(frame_rate_hz, exposure_us, lim, settle_ms);
+}
 
 double longest_coded_exposure_us(double frame_rate_hz, const drivers::ModulatorLimits& limits,
                                  double settle_ms) {
@@ -74,7 +88,7 @@ std::unique_ptr<SweepPatterns> SweepPatterns::open(Run& run, const SweepInputs& 
     throw CaptureError(
         Kind::invalid_params, kField,
         std::string(kField) + ": the modulator holds " + std::to_string(mod.limits().slots) + " patterns");
-  if (ids.size() > 1) check_switch_time(in, mod.limits(), settle_ms);
+  if (ids.size() > 1) check_switch_time(in.frame_rate_hz, in.exposure_us, mod.limits(), settle_ms);
   json apertures = json::object();
   for (std::size_t i = 0; i < ids.size(); ++i) {
     const std::string field = std::string(kField) + "[" + std::to_string(i) + "]";

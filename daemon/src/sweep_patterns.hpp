@@ -56,6 +56,13 @@ class SweepPatterns {
   nlohmann::json realtime_;  // likewise
 };
 
+// A coded sweep of two or more patterns (params.apertures) at this frame rate: without a given
+// exposure_us, `exposure_us` is shortened to leave the switch its time; a given one that leaves no
+// time, or a frame rate the modulator cannot switch at, is refused naming params.params.apertures
+// (capture.plan and capture.start, before anything moves). Nothing for any other request.
+void coded_sweep_timing(const CaptureRequest& req, const config::DaemonConfig& cfg, const drivers::Rig& rig,
+                        double frame_rate_hz, double& exposure_us);
+
 // The longest exposure (us) that leaves the modulator time to switch between two exposures at this
 // frame rate: the period less the switch latency, the settle time and 1 ms (half a millisecond
 // after the previous exposure and before the next, for a trigger or a thread that wakes late).

@@ -348,21 +348,26 @@ class CodedSweep(DaemonTestCase):
 
     def test_an_exposure_that_leaves_no_time_to_switch_is_refused_naming_the_field(self):
         with self.d.client() as c:
-            c.subscribe(["done"])
-            try:
-                job = c.call("capture.start", {"mode": "sweep", "process": False,
-                                               "params": dict(CODED, exposure_us=18000)})["job"]
-                final = c.wait_job(job, timeout=60)
-                err = final["error"]
-            except psfcam.RpcError as e:
-                err = {"data": e.data, "message": str(e)}
-        self.assertEqual(err["data"]["field"], "params.params.apertures", err)
-        self.assertIn("exposure_us at most", err["message"], err)
-        with self.d.client() as c:
+            for method in ("capture.plan", "capture.start"):
+                with self.assertRaises(psfcam.RpcError) as e:
+                    c.call(method, {"mode": "sweep", "process": False, "params": dict(CODED, exposure_us=18000)})
+                self.assertEqual(e.exception.data["field"], "params.params.apertures", method)
+                self.assertIn("exposure_us at most", str(e.exception), method)
             with self.assertRaises(psfcam.RpcError) as e:
                 c.call("capture.start", {"mode": "sweep", "params": dict(CODED, apertures=[])})
             self.assertEqual(e.exception.data["field"], "params.params.apertures")
+            self.assertEqual(c.call("system.status")["state"], "idle")
 
+    def test_the_default_exposure_leaves_the_switch_its_time(self):
+        params = {k: v for k, v in CODED.items() if k != "exposure_us"}
+        with self.d.client() as c:
+            plan = c.call("capture.plan", {"mode": "sweep", "params": params})
+        # 50 fps: 20 ms less the mock LCoS's 5 ms switch and 1 ms, not 90 % of the period.
+        self.assertAlmostEqual(plan["derived"]["exposure_us"], 14000.0, delta=1.0)
+        self.assertEqual([f["aperture_pattern"] for f in plan["frames"][:3]], ["circular", "pair-A", "circular"])
+        final, meta, _ = capture(self.d, "sweep", params)
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["status"] == "complete", all(s["ok"] for s in meta["slots"]), meta["status_reason"])
 
 if __name__ == "__main__":
     unittest.main()
