@@ -12,11 +12,12 @@ export CCACHE_NOHASHDIR := 1
 export CCACHE_MAXSIZE := 5G
 FUZZ_SECONDS ?= 60
 # Unit suites run under ASan+UBSan in CI: the daemon core, its I/O and protocol, optics and the
-# hardware backends (the numerical pipeline suites run in the default build only, to keep CI short).
-ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw
-# Under ThreadSanitizer: the daemon's and the protocol's unit suites, and psfcamd for the system
-# tests the tsan test preset selects (the concurrency stress test among them).
-TSAN_TARGETS = unit_proto unit_daemon psfcamd
+# hardware backends and the viewer's HTTP server (the numerical pipeline suites run in the default
+# build only, to keep CI short).
+ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw unit_web
+# Under ThreadSanitizer: the daemon's, the protocol's and the HTTP server's unit suites, and psfcamd
+# for the system tests the tsan test preset selects (the concurrency stress test among them).
+TSAN_TARGETS = unit_proto unit_daemon unit_web psfcamd
 
 all: build
 
