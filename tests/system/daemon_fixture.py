@@ -160,6 +160,17 @@ def wait_for_frames(client, count, timeout):
             seen += 1
 
 
+def page_means(path):
+    """The mean of every page of a multi-page TIFF (read by Debian's python3-tifffile in a
+    subprocess, whichever python runs the tests)."""
+    code = ("import sys, tifffile\n"
+            "with tifffile.TiffFile(sys.argv[1]) as t:\n"
+            "    print(' '.join(repr(float(p.asarray().astype('float64').mean())) for p in t.pages))\n")
+    r = subprocess.run(["/usr/bin/python3", "-c", code, path], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return [float(x) for x in r.stdout.split()]
+
+
 def tifffile_warnings(path):
     """Pages tifffile reads and the warnings it logs (run in a subprocess: tifffile logs, not raises)."""
     code = ("import logging, sys, warnings, tifffile\n"

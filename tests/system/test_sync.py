@@ -6,7 +6,7 @@ import copy
 import unittest
 
 import psfcam
-from daemon_fixture import Daemon, DaemonTestCase, small_rig
+from daemon_fixture import Daemon, DaemonTestCase, page_means, small_rig
 
 # A short sweep keeps each capture well under a second of frames: 1.0 m to infinity.
 SWEEP = {"z_min_m": 1.0, "frame_rate_hz": 60}
@@ -190,7 +190,6 @@ class CodedPair(unittest.TestCase):
         # exposure is the first frame that started a period after its pattern was ready; the
         # simulated camera renders every frame through the pattern the LCoS showed at its start,
         # so a frame taken too early would show the other pattern's brightness.
-        import tifffile
         rig = small_rig("sim-lcos")
         rig["devices"]["camera"]["software_trigger"] = False
         d = Daemon(rig=rig).start()
@@ -208,8 +207,7 @@ class CodedPair(unittest.TestCase):
             self.assertEqual([f["aperture_pattern"] for f in meta["frames"]], ["A", "B"])
             for f in meta["frames"]:
                 self.assertGreater(f["exposure_start_ns"], f["pattern_ready_ns"])
-            with tifffile.TiffFile(f"{d.data}/sessions/{final['session']}/frames.tif") as t:
-                a, b = (p.asarray().astype(float).mean() for p in t.pages)
+            a, b = page_means(f"{d.data}/sessions/{final['session']}/frames.tif")
             self.assertLess(b, 0.6 * a, (a, b))  # pair-A passes well under the open disc's light
         finally:
             d.cleanup()
@@ -291,10 +289,6 @@ CODED = {"z_min_m": 1.0, "frame_rate_hz": 50, "exposure_us": 8000, "apertures": 
 class CodedSweep(DaemonTestCase):
     """A sweep whose frames alternate between aperture patterns, each switched between exposures."""
 
-    def frames_of(self, session):
-        import tifffile
-        with tifffile.TiffFile(f"{self.d.data}/sessions/{session}/frames.tif") as t:
-            return [p.asarray().astype(float) for p in t.pages]
 
     def check_alternating(self, strategy):
         final, meta, _ = capture(self.d, "sweep", dict(CODED, sync=strategy))
@@ -324,7 +318,7 @@ class CodedSweep(DaemonTestCase):
                          [meta["slots"][f["slot"]]["planned_pattern"] for f in frames])
         # The simulated camera renders each frame through the pattern the LCoS showed: pair-A
         # passes less light than the open disc, so every pair-A frame is darker than its neighbours.
-        means = [img.mean() for img in self.frames_of(meta["session"] if "session" in meta else meta["id"])]
+        means = page_means(f"{self.d.data}/sessions/{meta['session']}/frames.tif")
         for k, f in enumerate(frames):
             if f["aperture_pattern"] == "pair-A":
                 for j in (k - 1, k + 1):
