@@ -15,8 +15,10 @@ FUZZ_SECONDS ?= 60
 # hardware backends and the viewer's HTTP server (the numerical pipeline suites run in the default
 # build only, to keep CI short).
 ASAN_UNITS = unit_proto unit_config unit_daemon unit_imageio unit_optics unit_drivers_hw unit_web
-# Under ThreadSanitizer: the daemon's, the protocol's and the HTTP server's unit suites, and psfcamd
-# for the system tests the tsan test preset selects (the concurrency stress test among them).
+# Under ThreadSanitizer: the daemon's and the protocol's unit suites, the HTTP server's own tests
+# (unit_web's session views decode images through OpenCV, whose GDAL plugin TSan reports a
+# lock-order cycle in, single-threaded and inside GDAL), and psfcamd for the system tests the tsan
+# test preset selects (the concurrency stress test among them).
 TSAN_TARGETS = unit_proto unit_daemon unit_web psfcamd
 
 all: build
