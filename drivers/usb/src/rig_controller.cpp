@@ -285,19 +285,27 @@ std::int64_t RigController::board_to_host_ns(std::uint64_t board_us) const {
 }
 
 std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device) {
+  return shared_rig_controller(cfg, device, "", make_libusb_transport);
+}
+
+std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device,
+                                                     const std::string& scope,
+                                                     const TransportFactory& make_transport) {
   static std::mutex registry_m;
   static std::map<std::string, std::weak_ptr<RigController>> registry;
   const UsbIdentity id = parse_usb_identity(device, cfg);
+  const std::string key = scope + id.key();
   std::lock_guard lk(registry_m);
-  if (auto existing = registry[id.key()].lock()) return existing;
+  std::erase_if(registry, [](const auto& entry) { return entry.second.expired(); });  // boards let go
+  if (auto existing = registry[key].lock()) return existing;
   const int timeout_ms = cfg.value("timeout_ms", 100);
   const int lost_after = cfg.value("lost_after_timeouts", 3);
   if (timeout_ms < 1 || timeout_ms > 10000)
     throw DeviceError(ErrorKind::invalid_setting, device,
                       "devices." + device + ".timeout_ms: expected 1..10000", "timeout_ms");
-  auto rig = std::make_shared<RigController>(make_libusb_transport(id), std::chrono::milliseconds(timeout_ms),
+  auto rig = std::make_shared<RigController>(make_transport(id), std::chrono::milliseconds(timeout_ms),
                                              std::max(1, lost_after));
-  registry[id.key()] = rig;
+  registry[key] = rig;
   return rig;
 }
 

@@ -127,8 +127,15 @@ class RigController {
   RigCounters counters_;
 };
 
-// One RigController per board identity, shared by the devices that name it.
+// One RigController per board identity, shared by the devices that name it (over libusb).
 std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device);
+// The same over another transport: `make_transport` is called once, for the first device naming a
+// board; boards are keyed by `scope` and their identity, so boards of different scopes (a simulated
+// board per simulated rig) are never shared with each other or with libusb's.
+using TransportFactory = std::function<std::unique_ptr<UsbTransport>(const UsbIdentity&)>;
+std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device,
+                                                     const std::string& scope,
+                                                     const TransportFactory& make_transport);
 
 std::unique_ptr<FocusActuator> make_usb_focus_actuator(const std::string& name, const nlohmann::json& cfg,
                                                        std::shared_ptr<RigController> rig);
