@@ -2,6 +2,9 @@
 // compiled in (their package missing at build time) give a clear error.
 #include "psfcam/drivers/factory.hpp"
 
+#include <cstdio>
+#include <map>
+
 #include "psfcam/drivers/mock/mock.hpp"
 #include "psfcam/sim/rig_renderer.hpp"
 
@@ -22,6 +25,7 @@
 #endif
 #ifdef PSFCAM_HAVE_USB
 #include "psfcam/drivers/usb/rig_controller.hpp"
+#include "sim_usb_board.hpp"
 #endif
 #ifdef PSFCAM_HAVE_LIBCAMERA
 #include "psfcam/drivers/libcamera/libcamera_camera.hpp"
@@ -74,12 +78,65 @@ std::vector<std::string> compiled_backends() {
 
 namespace {
 
-// What the device entries build that is not a device: the mock world the mock devices share, and
-// whether any mock device needs the rig simulator's renderer.
+// What the device entries build that is not a device: the mock world the mock devices share,
+// whether any mock device needs the rig simulator's renderer, and the settings of each simulated
+// USB board (by board identity), gathered from all its devices before the first one connects.
 struct MockWiring {
   std::shared_ptr<mock::World> world = std::make_shared<mock::World>();
   bool any_mock = false;
+  std::map<std::string, nlohmann::json> usb_sim_boards;
 };
+
+#ifdef PSFCAM_HAVE_USB
+bool usb_sim_transport(const std::string& name, const nlohmann::json& cfg) {
+  if (!cfg.contains("transport")) return false;
+  const auto& t = cfg["transport"];
+  if (t == "sim") return true;
+  if (t == "libusb") return false;
+  throw DeviceError(ErrorKind::invalid_setting, name,
+                    "devices." + name + ".transport: expected \"libusb\" (the default) or \"sim\"",
+                    "devices." + name + ".transport");
+}
+
+// A simulated board's "sim_wiring" and "sim_board" settings from every device naming it: each key
+// from one device, or the same value in each.
+void gather_usb_sim_boards(const nlohmann::json& devices, MockWiring& out) {
+  for (const auto& [name, cfg] : devices.items()) {
+    if (!cfg.is_object() || cfg.value("backend", "") != "usb" || !usb_sim_transport(name, cfg)) continue;
+    nlohmann::json& board = out.usb_sim_boards[usb::parse_usb_identity(name, cfg).key()];
+    for (const char* section : {"sim_wiring", "sim_board"}) {
+      if (!cfg.contains(section)) continue;
+      if (!cfg[section].is_object())
+        throw DeviceError(ErrorKind::invalid_setting, name,
+                          "devices." + name + "." + section + ": expected an object",
+                          "devices." + name + "." + section);
+      for (const auto& [key, value] : cfg[section].items()) {
+        nlohmann::json& slot = board[section][key];
+        if (!slot.is_null() && slot != value)
+          throw DeviceError(ErrorKind::invalid_setting, name,
+                            "devices." + name + "." + section + "." + key +
+                                ": another device of this simulated board sets it otherwise",
+                            "devices." + name + "." + section + "." + key);
+        slot = value;
+      }
+    }
+  }
+}
+
+// The board a usb device names: over libusb, or simulated on this rig's mock world (one
+// simulated board per identity and rig, shared by its devices as a real board is).
+std::shared_ptr<usb::RigController> usb_rig(const std::string& name, const nlohmann::json& cfg,
+                                            MockWiring& mock_wiring) {
+  if (!usb_sim_transport(name, cfg)) return usb::shared_rig_controller(cfg, name);
+  nlohmann::json board = mock_wiring.usb_sim_boards[usb::parse_usb_identity(name, cfg).key()];
+  if (!board.is_object()) board = nlohmann::json::object();  // no device set any: the defaults
+  const std::shared_ptr<mock::World> world = mock_wiring.world;
+  char scope[32];
+  std::snprintf(scope, sizeof scope, "sim@%p/", static_cast<const void*>(world.get()));
+  return usb::shared_rig_controller(
+      cfg, name, scope, [board, world](const usb::UsbIdentity&) { return make_sim_usb_board(board, world); });
+}
+#endif
 
 std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
                                     const std::string& backend, MockWiring& mock_wiring) {
@@ -101,7 +158,8 @@ std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::jso
 }
 
 std::unique_ptr<FocusActuator> make_focus(const std::string& name, const nlohmann::json& cfg,
-                                          const std::string& backend) {
+                                          const std::string& backend,
+                                          [[maybe_unused]] MockWiring& mock_wiring) {
   std::unique_ptr<FocusActuator> focus;
   if (backend == "mock") focus = mock::make_focus_actuator(name, cfg);
     // ---- hardware focus backends ----
@@ -109,8 +167,7 @@ std::unique_ptr<FocusActuator> make_focus(const std::string& name, const nlohman
   if (backend == "modbus") focus = modbus::make_modbus_focus_actuator(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_USB
-  if (backend == "usb")
-    focus = usb::make_usb_focus_actuator(name, cfg, usb::shared_rig_controller(cfg, name));
+  if (backend == "usb") focus = usb::make_usb_focus_actuator(name, cfg, usb_rig(name, cfg, mock_wiring));
 #endif
 #ifdef PSFCAM_HAVE_LIBCAMERA
   // The camera's VCM: "camera" sorts before "focus", so the camera exists by now.
@@ -122,7 +179,8 @@ std::unique_ptr<FocusActuator> make_focus(const std::string& name, const nlohman
 }
 
 std::unique_ptr<ApertureModulator> make_aperture(const std::string& name, const nlohmann::json& cfg,
-                                                 const std::string& backend) {
+                                                 const std::string& backend,
+                                                 [[maybe_unused]] MockWiring& mock_wiring) {
   std::unique_ptr<ApertureModulator> aperture;
   if (backend == "mock") aperture = mock::make_aperture_modulator(name, cfg);
     // ---- hardware aperture backends ----
@@ -131,7 +189,7 @@ std::unique_ptr<ApertureModulator> make_aperture(const std::string& name, const 
 #endif
 #ifdef PSFCAM_HAVE_USB
   if (backend == "usb")
-    aperture = usb::make_usb_aperture_modulator(name, cfg, usb::shared_rig_controller(cfg, name));
+    aperture = usb::make_usb_aperture_modulator(name, cfg, usb_rig(name, cfg, mock_wiring));
 #endif
   // ---- end ----
   if (!aperture) unknown_backend(name, backend);
@@ -151,7 +209,8 @@ std::unique_ptr<TriggerIo> make_trigger(const std::string& name, const nlohmann:
                   : gpiod::make_gpiod_trigger(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_USB
-  if (backend == "usb") trigger = usb::make_usb_trigger_io(name, cfg, usb::shared_rig_controller(cfg, name));
+  // "transport": "sim": the USB driver on a board simulated on the mock camera's wiring.
+  if (backend == "usb") trigger = usb::make_usb_trigger_io(name, cfg, usb_rig(name, cfg, mock_wiring));
 #endif
   // ---- end ----
   if (!trigger) unknown_backend(name, backend);
@@ -174,9 +233,9 @@ void add_device(Rig& out, const std::string& name, const nlohmann::json& cfg, Mo
   if (name == "camera") {
     out.camera = make_camera(name, cfg, backend, mock_wiring);
   } else if (name == "focus") {
-    out.focus = make_focus(name, cfg, backend);
+    out.focus = make_focus(name, cfg, backend, mock_wiring);
   } else if (name == "aperture") {
-    out.aperture = make_aperture(name, cfg, backend);
+    out.aperture = make_aperture(name, cfg, backend, mock_wiring);
   } else if (name == "trigger") {
     out.trigger = make_trigger(name, cfg, backend, mock_wiring);
   } else if (name == "diffuser") {
@@ -195,6 +254,9 @@ Rig make_rig(const nlohmann::json& rig) {
   Rig out;
   const nlohmann::json devices = rig.value("devices", nlohmann::json::object());
   MockWiring mock_wiring;
+#ifdef PSFCAM_HAVE_USB
+  if (devices.is_object()) gather_usb_sim_boards(devices, mock_wiring);
+#endif
   for (const auto& [name, cfg] : devices.items()) add_device(out, name, cfg, mock_wiring);
   if (!out.camera)
     throw DeviceError(ErrorKind::invalid_setting, "camera", "devices.camera: every rig needs a camera",
