@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <map>
+#include <thread>
 
 namespace psfcam::drivers::usb {
 
@@ -56,6 +57,13 @@ RigController::RigController(std::unique_ptr<UsbTransport> transport, std::chron
 RigController::~RigController() {
   transport_->set_hotplug_handler({});
   disconnect();
+}
+
+std::lock_guard<std::mutex> RigController::lock_before_edge_waits() const {
+  ++requests_waiting_;
+  m_.lock();
+  --requests_waiting_;
+  return std::lock_guard<std::mutex>(m_, std::adopt_lock);
 }
 
 RigController::State RigController::state() const {
@@ -170,7 +178,7 @@ std::optional<Message> RigController::read_message(std::chrono::milliseconds tim
 
 std::vector<std::uint8_t> RigController::transact(const std::string& device, Command cmd,
                                                   const std::vector<std::uint8_t>& payload) {
-  std::lock_guard lk(m_);
+  const std::lock_guard lk = lock_before_edge_waits();
   return transact_locked(device, cmd, payload);
 }
 
@@ -248,6 +256,10 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
                                                   std::chrono::milliseconds timeout) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
+    // The other devices' requests go first: a waiter that let go of the lock between its slices
+    // and took it straight back would starve them (std::mutex is not fair).
+    while (requests_waiting_.load() > 0 && std::chrono::steady_clock::now() < deadline)
+      std::this_thread::sleep_for(std::chrono::microseconds(50));
     std::unique_lock lk(m_);
     require_ready(device);
     for (auto it = edges_.begin(); it != edges_.end(); ++it) {
@@ -261,7 +273,7 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
     if (left.count() <= 0) return std::nullopt;
     try {
       // Short slices so requests from the other devices on this board are not held up.
-      auto m = read_message(std::min(left, std::chrono::milliseconds(5)));
+      auto m = read_message(std::min(left, std::chrono::milliseconds(1)));
       if (m && m->type == static_cast<std::uint8_t>(Event::edge)) {
         PayloadReader r(m->payload);
         try {
@@ -280,7 +292,7 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
 }
 
 std::int64_t RigController::board_to_host_ns(std::uint64_t board_us) const {
-  std::lock_guard lk(m_);
+  const std::lock_guard lk = lock_before_edge_waits();
   return clock_.to_host_ns(board_us);
 }
 

@@ -16,6 +16,7 @@
 //                          {"name": "strobe", "index": 2, "output": false}]}
 //   optional: "timeout_ms" (per request, default 100), "lost_after_timeouts" (default 3).
 
+#include <atomic>
 #include <chrono>
 #include <cstdint>
 #include <deque>
@@ -106,6 +107,8 @@ class RigController {
 
  private:
   void require_ready(const std::string& device) const;
+  // m_ for a request, ahead of wait_edge(), which yields the lock between its read slices to it.
+  std::lock_guard<std::mutex> lock_before_edge_waits() const;
   [[noreturn]] void fail_lost(const std::string& device, const std::string& why);
   std::optional<Message> read_message(std::chrono::milliseconds timeout);  // events are queued
   std::vector<std::uint8_t> transact_locked(const std::string& device, Command cmd,
@@ -116,6 +119,7 @@ class RigController {
   const std::chrono::milliseconds timeout_;
   const int lost_after_timeouts_;
   mutable std::mutex m_;
+  mutable std::atomic<int> requests_waiting_{0};
   State state_ = State::disconnected;
   bool ever_ready_ = false;
   int consecutive_timeouts_ = 0;
