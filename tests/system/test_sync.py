@@ -281,6 +281,121 @@ class GpiodLines(unittest.TestCase):
         self.assertIn("controller_master", final["error"]["message"], final)
 
 
+def usb_rig(**sync):
+    """The voice-coil test rig with focus, aperture and trigger lines on one USB rig controller
+    board, simulated on the mock camera's wiring (drivers/src/sim_usb_board.hpp): the USB driver
+    frames, checks and answers requests, maps the board's clock and queues its edge events as with
+    a board. The mock camera renders focus from a mock actuator, so its frames do not refocus here."""
+    r = small_rig("sim-voicecoil")
+    board = {"backend": "usb", "transport": "sim", "serial": "SIM01"}
+    r["devices"]["focus"] = dict(board, max_mm=0.5, max_speed_mm_s=20.0, max_accel_mm_s2=2000.0, latency_ms=1.0,
+                                 park_mm=0.0)
+    r["devices"]["aperture"] = dict(board, switch_latency_ms=5, max_rate_hz=100)
+    r["devices"]["trigger"] = dict(
+        board,
+        lines=[{"name": "exposure", "index": 0, "output": True}, {"name": "strobe", "index": 2, "output": False},
+               {"name": "camera_trigger", "index": 3, "output": True},
+               {"name": "camera_strobe", "index": 4, "output": False}],
+        sim_wiring={"camera_trigger": 3, "camera_strobe": 4, "trigger_latency_us": 2, "strobe_latency_us": 3,
+                    "loopback": [[0, 2]]},
+        sim_board={"max_mm": 0.5, "max_speed_mm_s": 20.0, "max_accel_mm_s2": 2000.0, "latency_ms": 1.0,
+                   "switch_us": 5000, "uptime_s": 7.5},
+        latency_probe={"output": "exposure", "input": "strobe", "pulses": 8, "period_ms": 5, "width_us": 100})
+    r["sync"].update(sync)
+    return r
+
+
+class UsbRig(unittest.TestCase):
+    """Sweeps and a coded pair through the USB backend's own code, its board simulated on the rig's
+    wiring."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon(rig=usb_rig(host_trigger_via="line")).start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+
+    def test_the_three_devices_are_one_connected_usb_board(self):
+        with self.d.client() as c:
+            for name in ("focus", "aperture", "trigger"):
+                dev = c.call("device.describe", {"name": name})
+                self.assertEqual(dev["backend"], "usb", dev)
+                self.assertTrue(dev["connected"], dev)
+                self.assertEqual(dev["endpoint"], "simulated USB rig controller (mock camera wiring)", dev)
+            focus = c.call("device.describe", {"name": "focus"})
+            self.assertEqual(focus["limits"]["max_mm"], 0.5, focus)  # the travel the board reported
+            self.assertEqual(c.call("device.describe", {"name": "aperture"})["limits"]["slots"], 16)
+            # One link: every device counts the requests of all three.
+            link = c.call("device.describe", {"name": "trigger"})["counters"]["link"]
+            self.assertGreater(link["requests"], 0, link)
+            self.assertEqual(link["crc_errors"], 0, link)
+
+    def test_the_latency_probe_loops_the_boards_output_to_its_input(self):
+        capture(self.d, "sweep", dict(SWEEP, sync="camera_master"))
+        with self.d.client() as c:
+            lat = c.call("system.status")["trigger_latency"]
+        self.assertTrue(lat["measured"], lat)
+        # Each pulse has 5 ms for its edge; a host stall (this machine is shared) may cost one.
+        self.assertGreaterEqual(lat["observed"], lat["pulses"] - 1, lat)
+        # Pulse and edge are both stamped on the board's clock: the loopback's 35 us, to its
+        # microsecond ticks, whatever the host's scheduling.
+        self.assertAlmostEqual(lat["min_us"], 35.0, delta=1.01, msg=lat)
+        self.assertAlmostEqual(lat["max_us"], 35.0, delta=1.01, msg=lat)
+
+    def test_camera_master_matches_every_frame_to_a_board_stamped_strobe_edge(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="camera_master"))
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["sync"]["strategy"], "camera_master")
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        self.assertGreaterEqual(meta["sync"]["strobe_edges"], meta["plan"]["frame_count"])
+        self.assertLess(meta["sync"]["deviation_steps"]["p50"], 0.15, meta["sync"])
+        with self.d.client() as c:
+            t = c.call("device.describe", {"name": "trigger"})
+        self.assertGreaterEqual(t["counters"]["edges"], meta["plan"]["frame_count"])
+        self.assertGreaterEqual(t["counters"]["link"]["events"], meta["plan"]["frame_count"])
+
+    def test_host_trigger_pulses_the_camera_line_once_per_slot(self):
+        with self.d.client() as c:
+            before = c.call("device.describe", {"name": "trigger"})["counters"]["pulses"]
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="host_trigger"))
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["sync"]["trigger"], "line camera_trigger -> camera Line0")
+        self.assertEqual(meta["sync"]["triggers_fired"], meta["plan"]["frame_count"])
+        self.assertEqual(meta["status"] == "complete", all(s["ok"] for s in meta["slots"]), meta["status_reason"])
+        self.assertTrue(any(s["ok"] for s in meta["slots"]), failed_reasons(meta))  # the pulses reach the camera
+        with self.d.client() as c:
+            pulses = c.call("device.describe", {"name": "trigger"})["counters"]["pulses"]
+        # One per slot, and the latency probe's that runs with each capture.
+        self.assertEqual(pulses - before, meta["plan"]["frame_count"] + 8)
+
+    def test_a_coded_pair_shows_its_patterns_on_the_boards_lcos(self):
+        with self.d.client() as c:
+            before = c.call("device.describe", {"name": "aperture"})["counters"]
+        final, meta, _ = capture(self.d, "coded_pair", {"exposure_us": 2000})
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        self.assertEqual([s["pattern"] for s in meta["slots"]], ["A", "B"])
+        for f in meta["frames"]:
+            self.assertGreaterEqual(f["exposure_start_ns"], f["pattern_ready_ns"])
+        with self.d.client() as c:
+            after = c.call("device.describe", {"name": "aperture"})
+        # Both patterns went over the link (chunks and a committed CRC each) and were selected.
+        self.assertGreaterEqual(after["counters"]["uploads"] - before["uploads"], 2, after)
+        self.assertGreaterEqual(after["counters"]["selects"] - before["selects"], 2, after)
+        self.assertGreaterEqual(after["counters"]["link"]["requests"] - before["link"]["requests"],
+                                2 * (128 * 128 // 512 + 2), after)
+
+    def test_controller_master_is_refused_by_the_board_with_the_reason(self):
+        final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="controller_master"))
+        self.assertEqual(final["state"], "failed", final)
+        self.assertIn("controller_master", final["error"]["message"], final)
+        self.assertIn("'usb' cannot", final["error"]["message"], final)
+        with self.d.client() as c:
+            self.assertEqual(c.call("system.status")["state"], "idle")
+
+
 # A coded sweep on the voice-coil test rig: its mock LCoS switches in 5 ms at up to 100 Hz, so at
 # 50 fps an 8 ms exposure leaves 12 ms between exposures for each switch.
 CODED = {"z_min_m": 1.0, "frame_rate_hz": 50, "exposure_us": 8000, "apertures": ["circular", "pair-A"]}
