@@ -167,8 +167,10 @@ std::optional<Message> RigController::read_message(std::chrono::milliseconds tim
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
     if (auto m = decoder_.next()) return m;
+    // Rounded up: the transport counts whole milliseconds, and a wait of less than one that was
+    // truncated to none would never read (a 1 ms slice would read nothing at all).
     const auto left =
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+        std::chrono::ceil<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     std::uint8_t buf[512];
     const std::size_t n = transport_->read(buf, sizeof buf, left);

@@ -100,7 +100,7 @@ TEST(SimUsbBoard, APulseOnTheCameraLineExposesAFrameWhoseStrobeComesBackAsAnEdge
   const auto strobe = rig.trigger->wait_edge("camera_strobe", 500ms);
   const auto frame = rig.camera->wait_frame(2s);
   rig.camera->stop();
-  ASSERT_TRUE(strobe);
+  ASSERT_TRUE(strobe) << rig.camera->describe().dump() << "\n" << rig.trigger->describe().dump();
   EXPECT_TRUE(strobe->rising);
   // The pulse's edge, the cable and the camera's trigger latency, the strobe's: microseconds.
   EXPECT_GT(strobe->timestamp_ns, t);
