@@ -6,6 +6,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <map>
+#include <thread>
 
 namespace psfcam::drivers::usb {
 
@@ -56,6 +57,13 @@ RigController::RigController(std::unique_ptr<UsbTransport> transport, std::chron
 RigController::~RigController() {
   transport_->set_hotplug_handler({});
   disconnect();
+}
+
+std::lock_guard<std::mutex> RigController::lock_before_edge_waits() const {
+  ++requests_waiting_;
+  m_.lock();
+  --requests_waiting_;
+  return std::lock_guard<std::mutex>(m_, std::adopt_lock);
 }
 
 RigController::State RigController::state() const {
@@ -159,8 +167,10 @@ std::optional<Message> RigController::read_message(std::chrono::milliseconds tim
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
     if (auto m = decoder_.next()) return m;
+    // Rounded up: the transport counts whole milliseconds, and a wait of less than one that was
+    // truncated to none would never read (a 1 ms slice would read nothing at all).
     const auto left =
-        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+        std::chrono::ceil<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
     if (left.count() <= 0) return std::nullopt;
     std::uint8_t buf[512];
     const std::size_t n = transport_->read(buf, sizeof buf, left);
@@ -170,7 +180,7 @@ std::optional<Message> RigController::read_message(std::chrono::milliseconds tim
 
 std::vector<std::uint8_t> RigController::transact(const std::string& device, Command cmd,
                                                   const std::vector<std::uint8_t>& payload) {
-  std::lock_guard lk(m_);
+  const std::lock_guard lk = lock_before_edge_waits();
   return transact_locked(device, cmd, payload);
 }
 
@@ -248,6 +258,10 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
                                                   std::chrono::milliseconds timeout) {
   const auto deadline = std::chrono::steady_clock::now() + timeout;
   for (;;) {
+    // The other devices' requests go first: a waiter that let go of the lock between its slices
+    // and took it straight back would starve them (std::mutex is not fair).
+    while (requests_waiting_.load() > 0 && std::chrono::steady_clock::now() < deadline)
+      std::this_thread::sleep_for(std::chrono::microseconds(50));
     std::unique_lock lk(m_);
     require_ready(device);
     for (auto it = edges_.begin(); it != edges_.end(); ++it) {
@@ -261,7 +275,7 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
     if (left.count() <= 0) return std::nullopt;
     try {
       // Short slices so requests from the other devices on this board are not held up.
-      auto m = read_message(std::min(left, std::chrono::milliseconds(5)));
+      auto m = read_message(std::min(left, std::chrono::milliseconds(1)));
       if (m && m->type == static_cast<std::uint8_t>(Event::edge)) {
         PayloadReader r(m->payload);
         try {
@@ -280,24 +294,32 @@ std::optional<EdgeEvent> RigController::wait_edge(const std::string& device, std
 }
 
 std::int64_t RigController::board_to_host_ns(std::uint64_t board_us) const {
-  std::lock_guard lk(m_);
+  const std::lock_guard lk = lock_before_edge_waits();
   return clock_.to_host_ns(board_us);
 }
 
 std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device) {
+  return shared_rig_controller(cfg, device, "", make_libusb_transport);
+}
+
+std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device,
+                                                     const std::string& scope,
+                                                     const TransportFactory& make_transport) {
   static std::mutex registry_m;
   static std::map<std::string, std::weak_ptr<RigController>> registry;
   const UsbIdentity id = parse_usb_identity(device, cfg);
+  const std::string key = scope + id.key();
   std::lock_guard lk(registry_m);
-  if (auto existing = registry[id.key()].lock()) return existing;
+  std::erase_if(registry, [](const auto& entry) { return entry.second.expired(); });  // boards let go
+  if (auto existing = registry[key].lock()) return existing;
   const int timeout_ms = cfg.value("timeout_ms", 100);
   const int lost_after = cfg.value("lost_after_timeouts", 3);
   if (timeout_ms < 1 || timeout_ms > 10000)
     throw DeviceError(ErrorKind::invalid_setting, device,
                       "devices." + device + ".timeout_ms: expected 1..10000", "timeout_ms");
-  auto rig = std::make_shared<RigController>(make_libusb_transport(id), std::chrono::milliseconds(timeout_ms),
+  auto rig = std::make_shared<RigController>(make_transport(id), std::chrono::milliseconds(timeout_ms),
                                              std::max(1, lost_after));
-  registry[id.key()] = rig;
+  registry[key] = rig;
   return rig;
 }
 

@@ -16,6 +16,7 @@
 //                          {"name": "strobe", "index": 2, "output": false}]}
 //   optional: "timeout_ms" (per request, default 100), "lost_after_timeouts" (default 3).
 
+#include <atomic>
 #include <chrono>
 #include <cstdint>
 #include <deque>
@@ -106,6 +107,8 @@ class RigController {
 
  private:
   void require_ready(const std::string& device) const;
+  // m_ for a request, ahead of wait_edge(), which yields the lock between its read slices to it.
+  std::lock_guard<std::mutex> lock_before_edge_waits() const;
   [[noreturn]] void fail_lost(const std::string& device, const std::string& why);
   std::optional<Message> read_message(std::chrono::milliseconds timeout);  // events are queued
   std::vector<std::uint8_t> transact_locked(const std::string& device, Command cmd,
@@ -116,6 +119,7 @@ class RigController {
   const std::chrono::milliseconds timeout_;
   const int lost_after_timeouts_;
   mutable std::mutex m_;
+  mutable std::atomic<int> requests_waiting_{0};
   State state_ = State::disconnected;
   bool ever_ready_ = false;
   int consecutive_timeouts_ = 0;
@@ -127,8 +131,15 @@ class RigController {
   RigCounters counters_;
 };
 
-// One RigController per board identity, shared by the devices that name it.
+// One RigController per board identity, shared by the devices that name it (over libusb).
 std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device);
+// The same over another transport: `make_transport` is called once, for the first device naming a
+// board; boards are keyed by `scope` and their identity, so boards of different scopes (a simulated
+// board per simulated rig) are never shared with each other or with libusb's.
+using TransportFactory = std::function<std::unique_ptr<UsbTransport>(const UsbIdentity&)>;
+std::shared_ptr<RigController> shared_rig_controller(const nlohmann::json& cfg, const std::string& device,
+                                                     const std::string& scope,
+                                                     const TransportFactory& make_transport);
 
 std::unique_ptr<FocusActuator> make_usb_focus_actuator(const std::string& name, const nlohmann::json& cfg,
                                                        std::shared_ptr<RigController> rig);
