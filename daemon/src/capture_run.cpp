@@ -119,4 +119,12 @@ std::string pair_pattern_spec(const CaptureRequest& req, const config::DaemonCon
   return second ? "circular-1.5" : "circular";  // no optimised pair in the bank: run_pair_capture warns
 }
 
+std::int64_t commit_pattern(drivers::ApertureModulator& mod, int index, int slot, const std::string& label,
+                            double settle_ms, sync::PatternLog& log) {
+  const std::int64_t stable = mod.select(index);
+  const std::int64_t ready = stable + static_cast<std::int64_t>(settle_ms * 1e6);
+  log.add({slot, label, stable - static_cast<std::int64_t>(mod.limits().switch_latency_ms * 1e6), ready});
+  return ready;
+}
+
 }  // namespace psfcam::daemon

@@ -11,6 +11,7 @@
 #include "psfcam/daemon/errors.hpp"
 #include "psfcam/daemon/pattern_files.hpp"
 #include "psfcam/daemon/sequencer.hpp"
+#include "psfcam/daemon/sync/pattern_log.hpp"
 #include "psfcam/daemon/sync/sync_config.hpp"
 #include "psfcam/optics/sweep_plan.hpp"
 
@@ -59,5 +60,10 @@ std::optional<std::pair<std::string, std::string>> bank_pair(const config::Daemo
 // A mode's pattern parameter: "auto" resolves to the bank's pattern for the noise level.
 std::string pair_pattern_spec(const CaptureRequest& req, const config::DaemonConfig& cfg, bool second);
 std::string bank_pattern_for_sigma(const config::DaemonConfig& cfg, double sigma);
+
+// Shows the modulator's slot `index` for the capture's slot `slot` and logs the commit (switch
+// start, and the instant it is stable plus `settle_ms`); returns that ready instant.
+std::int64_t commit_pattern(drivers::ApertureModulator& mod, int index, int slot, const std::string& label,
+                            double settle_ms, sync::PatternLog& log);
 
 }  // namespace psfcam::daemon

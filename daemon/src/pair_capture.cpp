@@ -62,12 +62,9 @@ std::vector<std::string> upload_patterns(Run& run) {
 
 // Shows slot i and waits until the modulator reports it stable plus the rig's settle time (an
 // absolute sleep); returns that instant.
-std::int64_t commit_pattern(Run& run, int slot, double settle_ms, const std::string& label,
-                            sync::PatternLog& log) {
-  drivers::ApertureModulator& mod = *run.ctx.rig.aperture;
-  const std::int64_t stable = mod.select(slot);
-  const std::int64_t ready = stable + static_cast<std::int64_t>(settle_ms * 1e6);
-  log.add({slot, label, stable - static_cast<std::int64_t>(mod.limits().switch_latency_ms * 1e6), ready});
+std::int64_t show_pattern(Run& run, int slot, double settle_ms, const std::string& label,
+                          sync::PatternLog& log) {
+  const std::int64_t ready = commit_pattern(*run.ctx.rig.aperture, slot, slot, label, settle_ms, log);
   sync::sleep_until_ns(ready);
   return ready;
 }
@@ -229,7 +226,7 @@ json run_pair_capture(Run& run) {
       rec["diffuser_in"] = i == 1;
       ready = drivers::monotonic_ns();
     } else {
-      ready = commit_pattern(run, i, sc.pattern_settle_ms, labels[static_cast<std::size_t>(i)], log);
+      ready = show_pattern(run, i, sc.pattern_settle_ms, labels[static_cast<std::size_t>(i)], log);
       rec["pattern_ready_ns"] = ready;
       // What the modulator shows when the trigger goes out (checked against the slot's plan).
       const int sel = ctx.rig.aperture->selected();

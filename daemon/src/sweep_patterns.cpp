@@ -100,8 +100,7 @@ std::unique_ptr<SweepPatterns> SweepPatterns::open(Run& run, const SweepInputs& 
   run.session->meta()["apertures"] = apertures;
   std::unique_ptr<SweepPatterns> s(new SweepPatterns(mod, std::move(ids), settle_ms));
   s->realtime_priority_ = sc.realtime_priority;
-  s->commit(0);
-  sync::sleep_until_ns(s->log_.commits().back().ready_ns);
+  sync::sleep_until_ns(s->commit(0));
   return s;
 }
 
@@ -115,12 +114,9 @@ const std::string& SweepPatterns::planned(int slot) const {
   return labels_[static_cast<std::size_t>(slot) % labels_.size()];
 }
 
-void SweepPatterns::commit(int slot) {
+std::int64_t SweepPatterns::commit(int slot) {
   const auto index = static_cast<int>(static_cast<std::size_t>(slot) % labels_.size());
-  const std::int64_t stable = modulator_.select(index);
-  const auto latency = static_cast<std::int64_t>(modulator_.limits().switch_latency_ms * 1e6);
-  log_.add({slot, labels_[static_cast<std::size_t>(index)], stable - latency,
-            stable + static_cast<std::int64_t>(settle_ms_ * 1e6)});
+  return commit_pattern(modulator_, index, slot, labels_[static_cast<std::size_t>(index)], settle_ms_, log_);
 }
 
 void SweepPatterns::start(const sync::SweepTimeline& timeline) {

@@ -42,7 +42,7 @@ class SweepPatterns {
 
  private:
   SweepPatterns(drivers::ApertureModulator& modulator, std::vector<std::string> labels, double settle_ms);
-  void commit(int slot);
+  std::int64_t commit(int slot);  // the ready instant
   void switch_all(sync::SweepTimeline timeline);
 
   drivers::ApertureModulator& modulator_;

@@ -27,11 +27,6 @@ std::string PatternLog::during(std::int64_t start_ns, std::int64_t end_ns) const
   return pattern_during(commits_, start_ns, end_ns);
 }
 
-std::vector<PatternCommit> PatternLog::commits() const {
-  std::lock_guard lk(m_);
-  return commits_;
-}
-
 nlohmann::json PatternLog::to_json() const {
   std::lock_guard lk(m_);
   nlohmann::json out = nlohmann::json::array();

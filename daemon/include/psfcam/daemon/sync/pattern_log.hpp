@@ -29,7 +29,6 @@ class PatternLog {
  public:
   void add(PatternCommit c);
   std::string during(std::int64_t start_ns, std::int64_t end_ns) const;
-  std::vector<PatternCommit> commits() const;
   nlohmann::json to_json() const;
 
  private:
