@@ -114,6 +114,13 @@ void unpack_mono(const std::uint8_t* data, std::size_t size, const std::string& 
 
 FrameIdTracker::Step FrameIdTracker::observe(std::uint64_t raw_id) {
   Step s;
+  // GigE Vision never uses block id 0: Aravis gives it to a buffer it could not tie to a block (one
+  // that failed before its leader came). Counting from it would make the next real id a gap of
+  // tens of thousands of frames.
+  if (raw_id == 0) {
+    s.frame_id = have_last_ ? last_unwrapped_ : 0;
+    return s;
+  }
   if (!have_last_) {
     have_last_ = true;
     last_raw_ = raw_id;

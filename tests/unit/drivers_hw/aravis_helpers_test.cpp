@@ -80,6 +80,19 @@ TEST(FrameIdTracker, CounterRestartIsNotADrop) {
   EXPECT_EQ(t.observe(2).frame_id, 502u);
 }
 
+// A failed buffer Aravis could not tie to a block carries id 0: neither the first id of the
+// stream (the next real one would be a gap of 65 400 frames, as CI once counted) nor a step.
+TEST(FrameIdTracker, IdZeroOfAFailedBufferIsNoFrameOfTheCount) {
+  arv::FrameIdTracker t;
+  EXPECT_EQ(t.observe(0).missed, 0u);
+  EXPECT_EQ(t.observe(65401).missed, 0u);
+  EXPECT_EQ(t.observe(0).missed, 0u);
+  const auto s = t.observe(65402);
+  EXPECT_EQ(s.missed, 0u);
+  EXPECT_FALSE(s.restarted);
+  EXPECT_EQ(t.observe(65404).missed, 1u);
+}
+
 TEST(AravisClock, RealtimeStampMapsToMonotonic) {
   // A buffer stamped 3 ms before "now" on the realtime clock arrived 3 ms before now on monotonic.
   EXPECT_EQ(arv::realtime_to_monotonic_ns(1'000'000'000'000 - 3'000'000, 1'000'000'000'000, 42'000'000'000),
