@@ -366,6 +366,20 @@ MultiScaleIndex index_maps_stage(const std::vector<cv::Mat>& frames, const AllIn
 
 // The refinements of the filled index, in order: filled pixels, depth edges, local edges, median,
 // wide local edges. Each one's output replaces `index` (the previous map is freed there).
+// No NaN (no consistent index) anywhere: OpenCV's comparisons are false for NaN, so NaN == NaN
+// counts the known pixels.
+bool has_no_holes(const cv::Mat& index) {
+  return cv::countNonZero(index == index) == static_cast<int>(index.total());
+}
+
+// A stage that the scene gave nothing to do: its record says so and why, at no cost.
+nlohmann::json skipped_stage(const std::string& name, const std::string& why) {
+  StageReport skipped;
+  skipped.name = name;
+  skipped.model = {{"ran", false}, {"why", why}};
+  return skipped.to_json();
+}
+
 // `aif_noise`: σ as the in-focus stage measured it; a stage without tiers (coarse_d = 0) did not,
 // and a streamed image made without them reports −1: then it is measured here, so the fill's noise
 // margin never goes silently to 0.
@@ -375,10 +389,14 @@ void refine_index(SweepRun& run, const std::vector<cv::Mat>& frames, const cv::M
   double noise = aif_noise;
   if (!(noise > 0.0) && (params.fill_refine > 0.0 || params.edge_refine.local_passes > 0))
     noise = stack_noise_sigma(frames);
-  EdgeRefineResult holes =
-      refine_filled(frames, index, reliable, params.fill_refine, noise, params.fill_refine_z);
-  run.stages.push_back(holes.report.to_json());
-  index = std::move(holes.index);
+  if (has_no_holes(reliable)) {
+    run.stages.push_back(skipped_stage("fill_refine", "nothing was filled"));
+  } else {
+    EdgeRefineResult holes =
+        refine_filled(frames, index, reliable, params.fill_refine, noise, params.fill_refine_z);
+    run.stages.push_back(holes.report.to_json());
+    index = std::move(holes.index);
+  }
   EdgeRefineResult edges = refine_depth_edges(frames, index, params.edge_refine);
   run.stages.push_back(edges.report.to_json());
   index = std::move(edges.index);
@@ -438,6 +456,29 @@ StageReport confidence_stage(const cv::Mat& fill_kind, const cv::Mat& evidence, 
   return conf;
 }
 
+// The over-segmentation and the fill of the index's holes, run only where the index has holes:
+// without a hole the fill returns the reliable index as it is, so both are skipped (the same
+// result; on a plane about a fifth of the sweep's time). `index` receives the filled index; returns
+// the fill kind per pixel.
+cv::Mat fill_stages(SweepRun& run, const cv::Mat& all_in_focus, const cv::Mat& reliable, cv::Mat& index) {
+  if (has_no_holes(reliable)) {
+    const std::string why = "the index has no holes (every pixel is consistent across scales)";
+    run.stages.push_back(skipped_stage("oversegment", why));
+    run.stages.push_back(skipped_stage("fill", why));
+    index = reliable.clone();
+    return cv::Mat(reliable.size(), CV_8U, cv::Scalar(kFillReliable));
+  }
+  run.begin(0.7, "oversegment");
+  const Segmentation seg = oversegment(all_in_focus, run.params.segmentation);
+  run.stages.push_back(seg.report.to_json());
+
+  run.begin(0.85, "fill");
+  FillResult fill = fill_index_holes(reliable, seg, run.params.m);
+  run.stages.push_back(fill.report.to_json());
+  index = std::move(fill.index);
+  return fill.fill_kind;
+}
+
 // The thesis's method (ch. 6) on `frames`, the registered frames or, when `full` holds those, their
 // reduction: in-focus image, index maps, over-segmentation and fill, refinements, composed image,
 // confidence and, after a reduction, the restore to full size. `warped`: stabilisation moved the
@@ -461,15 +502,7 @@ double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::
   ms.level_maps.shrink_to_fit();
   ms.full_index.release();
 
-  run.begin(0.7, "oversegment");
-  Segmentation seg = oversegment(aif.image, params.segmentation);
-  run.stages.push_back(seg.report.to_json());
-
-  run.begin(0.85, "fill");
-  FillResult fill = fill_index_holes(ms.reliable, seg, params.m);
-  run.stages.push_back(fill.report.to_json());
-  result.index = std::move(fill.index);  // the previous map is freed here
-  seg = Segmentation{};                  // the labels are not needed after the fill
+  const cv::Mat fill_kind = fill_stages(run, aif.image, ms.reliable, result.index);
 
   // The stack is kept until here for the refinements' focus measure, then released (about
   // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).
@@ -482,7 +515,7 @@ double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::
   frames.clear();
   frames.shrink_to_fit();
 
-  run.stages.push_back(confidence_stage(fill.fill_kind, aif.evidence, params, result).to_json());
+  run.stages.push_back(confidence_stage(fill_kind, aif.evidence, params, result).to_json());
   if (!full.empty()) {
     run.begin(0.93, "restore");
     run.stages.push_back(restore_full_size(result, full, params.aif_compose).to_json());
@@ -512,6 +545,71 @@ nlohmann::json depth_stage(SweepRun& run, const std::vector<double>& focus_dista
     depth_info["reason"] = "focus distances unknown for some frames";
   }
   return depth_info;
+}
+
+const nlohmann::json& stage_named(const nlohmann::json& stages, const std::string& name) {
+  static const nlohmann::json none = nlohmann::json::object();
+  for (const auto& st : stages)
+    if (st.value("name", "") == name) return st;
+  return none;
+}
+
+bool ran(const nlohmann::json& stage) {
+  const nlohmann::json& model = stage.value("model", nlohmann::json::object());
+  return !stage.empty() && model.value("ran", true) && !model.value("off", false);
+}
+
+// The edge passes act only in the zones where the index spans more than edge_refine_range frames.
+void edge_decisions(const nlohmann::json& stages, nlohmann::json& out) {
+  for (const char* name : {"edge_refine", "edge_local", "edge_local_wide"}) {
+    const nlohmann::json& st = stage_named(stages, name);
+    if (st.empty()) continue;
+    const nlohmann::json metrics = st.value("metrics", nlohmann::json::object());
+    const double zone = metrics.value("edge_fraction", 0.0);
+    nlohmann::json measured = {{"edge_fraction", zone}};
+    if (metrics.contains("passes_run")) measured["passes_run"] = metrics["passes_run"];
+    out.push_back(model_decision(name, ran(st) && zone > 0.0,
+                                 "runs in the depth-edge zones (the index spans more than edge_refine_range "
+                                 "frames within the window); none: nothing to do",
+                                 measured));
+  }
+}
+
+// report.json's `model_order` for the sweep, from what its stages chose.
+nlohmann::json sweep_model_order(const nlohmann::json& stages) {
+  nlohmann::json out = nlohmann::json::array();
+  const nlohmann::json stab = stage_named(stages, "stabilise").value("model", nlohmann::json::object());
+  out.push_back(model_decision("motion_model", stab.value("motion_model", "identity"),
+                               stab.value("reason", "stabilise=" + stab.value("mode", std::string("none"))),
+                               stab.value("bic", nlohmann::json::object())));
+  const nlohmann::json aif = stage_named(stages, "all_in_focus");
+  if (!aif.empty()) {
+    const nlohmann::json& m = aif["model"];
+    out.push_back(model_decision("noise_prefilter", m.value("prefilter", false),
+                                 "aif_prefilter=auto: on when the noise σ over the texture's contrast is at "
+                                 "least prefilter_noise_ratio",
+                                 m.value("prefilter_choice", nlohmann::json::object())));
+    out.push_back(model_decision("coarse_tier", m.value("coarse_tier_computed", false),
+                                 m.value("scale_rule", ""),
+                                 {{"coarse_fraction", aif["metrics"].value("coarse_fraction", 0.0)}}));
+  }
+  const nlohmann::json levels = stage_named(stages, "index_maps");
+  if (!levels.empty()) {
+    const nlohmann::json& m = levels["model"];
+    out.push_back(
+        model_decision("pyramid_levels", m.value("levels_used", 0), m.value("levels_reason", ""),
+                       {{"levels_requested", m.value("levels_requested", 0)},
+                        {"level_agreement_with_level0",
+                         levels["metrics"].value("level_agreement_with_level0", nlohmann::json::array())}}));
+    const double holes = 1.0 - levels["metrics"].value("reliable_fraction", 1.0);
+    out.push_back(model_decision("fill", ran(stage_named(stages, "fill")),
+                                 "over-segment and fill only where the index has holes",
+                                 {{"hole_fraction", holes}}));
+    out.push_back(model_decision("fill_refine", ran(stage_named(stages, "fill_refine")),
+                                 "only where pixels were filled", {{"hole_fraction", holes}}));
+  }
+  edge_decisions(stages, out);
+  return out;
 }
 
 }  // namespace
@@ -560,6 +658,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
       {"depth", depth_info},
       {"index_definition", "sharpest frame in a small XYT tube at (x, y) (the thesis's first definition)"}};
   if (!regime_json.is_null()) result.report["regime"] = std::move(regime_json);
+  result.report["model_order"] = sweep_model_order(run.stages);
   finish_report(result.report, "sweep", std::move(run.stages), total.elapsed_ms());
   return result;
 }

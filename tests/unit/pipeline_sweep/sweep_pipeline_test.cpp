@@ -63,6 +63,46 @@ TEST(SweepPipeline, StaircaseStrongTextureMeetsIndexAndSharpnessTargets) {
   EXPECT_EQ(blend.report["stages"].size(), 12u);  // no compose stage
 }
 
+const nlohmann::json& decision(const SweepResult& r, const std::string& name) {
+  for (const auto& d : r.report["model_order"])
+    if (d["decision"] == name) return d;
+  ADD_FAILURE() << "no model_order decision " << name;
+  static const nlohmann::json none;
+  return none;
+}
+
+// The model the scene needs: a textured plane has one depth, so the index has no holes and no
+// depth edges, and the fill (with its over-segmentation and refinement) and the edge passes are
+// skipped, giving the same index as running them; a staircase has both and runs them. Each
+// decision names its criterion and what was measured.
+TEST(SweepPipeline, AFlatSceneSkipsTheFillAndTheEdgePassesAndTheStaircaseRunsThem) {
+  const auto plane = render_stack(one_over_f_texture(kSize, 7), cv::Mat(kSize, CV_32F, cv::Scalar(9.0f)),
+                                  kFrames, 0.7, 0.002, 1);
+  const SweepResult simple = run_sweep(plane.frames, {}, kDefaults);
+  EXPECT_EQ(decision(simple, "fill")["chosen"], false);
+  EXPECT_EQ(decision(simple, "fill")["measured"]["hole_fraction"], 0.0);
+  EXPECT_EQ(decision(simple, "fill_refine")["chosen"], false);
+  for (const char* pass : {"edge_refine", "edge_local", "edge_local_wide"})
+    EXPECT_EQ(decision(simple, pass)["chosen"], false) << pass;
+  EXPECT_EQ(decision(simple, "motion_model")["chosen"], "identity");
+  for (const auto& d : simple.report["model_order"]) {
+    EXPECT_FALSE(d["criterion"].get<std::string>().empty()) << d.dump();
+    EXPECT_TRUE(d.contains("measured")) << d.dump();
+  }
+  EXPECT_GE(fraction_within(simple.index, plane.true_index, 1.0, {}, 6), 0.99);
+
+  const auto stairs = render_stack(one_over_f_texture(kSize, 101), staircase_index(kSize, 5, 2.0f, 17.0f),
+                                   kFrames, 0.7, 0.002, 1);
+  const SweepResult complex = run_sweep(stairs.frames, {}, kDefaults);
+  EXPECT_EQ(decision(complex, "fill")["chosen"], true);
+  EXPECT_GT(decision(complex, "fill")["measured"]["hole_fraction"].get<double>(), 0.0);
+  EXPECT_EQ(decision(complex, "edge_refine")["chosen"], true);
+  std::vector<std::string> ran;
+  for (const auto& st : complex.report["stages"])
+    if (st["model"].value("ran", true)) ran.push_back(st["name"]);
+  EXPECT_NE(std::find(ran.begin(), ran.end(), "oversegment"), ran.end());
+}
+
 // The stages on frames reduced 2× (work_scale, the fast preset): the index and confidence come back
 // at full size, the image is composed from the full-size frames, and on a staircase of 64 px steps
 // the index stays within ±1 frame on 85 % of the pixels (measured 88 %: the reduced windows span

@@ -4,8 +4,11 @@
 // report.json (all modes):
 //   {"schema": "psfcam.report/1", "mode": "sweep"|"coded_pair"|"coded_single"|"diffusion_pair",
 //    "status": "complete", "total_ms": <wall time>, "stages": [{"name", "ms", "metrics", "model"}],
-//    ...the mode's own fields}
+//    "model_order": [{"decision", "chosen", "criterion", "measured"}], ...the mode's own fields}
 // A stage's `metrics` are the figures it measured, its `model` the choices it made (and why).
+// `model_order` gathers, in one list, every choice of how much model the run used that was made
+// from the data (a motion model, a pass run or skipped, a number of hypotheses), each with the
+// criterion it was decided by and the value measured against it.
 //
 // Errors: every bad parameter or input is a PipelineError whose field names it ("params.window_px",
 // "frames.tif"). Cancel: a run whose cancel flag is set throws Cancelled (field "cancel") from its
@@ -54,6 +57,15 @@ struct StageReport {
     return {{"name", name}, {"ms", ms}, {"metrics", metrics}, {"model", model}};
   }
 };
+
+// One entry of report.json's `model_order`.
+inline nlohmann::json model_decision(const std::string& decision, nlohmann::json chosen,
+                                     const std::string& criterion, nlohmann::json measured) {
+  return {{"decision", decision},
+          {"chosen", std::move(chosen)},
+          {"criterion", criterion},
+          {"measured", std::move(measured)}};
+}
 
 // Wall-clock time since construction (or the last restart), in milliseconds.
 class StageTimer {
