@@ -20,6 +20,15 @@ MODES = {
     "diffusion_pair": ("cards", "diffusion-pair", [], {"reflection", "diffusion_search", "depth"}),
 }
 
+# mode → the model-order decisions its report.json must name (model_order)
+DECISIONS = {
+    "sweep": {"motion_model", "noise_prefilter", "coarse_tier", "pyramid_levels", "fill", "fill_refine",
+              "edge_refine", "edge_local", "edge_local_wide"},
+    "coded_pair": {"registration", "hypotheses", "prior", "noise"},
+    "coded_single": {"blur", "prior"},
+    "diffusion_pair": {"sizes", "profile", "reflection", "noise"},
+}
+
 
 def run(*args):
     r = subprocess.run([PSFCAM, "--quiet", *args], capture_output=True, text=True, timeout=300)
@@ -56,9 +65,27 @@ class ReportSchemaTest(unittest.TestCase):
                     self.assertTrue(stages <= set(names), f"{mode}: stages {names} lack {stages - set(names)}")
                     # The stages ran inside the run: their times cannot add up to more than its total.
                     self.assertLessEqual(sum(st["ms"] for st in report["stages"]), report["total_ms"] * 1.01)
+                    self.check_model_order(mode, report)
                     # The old per-mode timing keys are gone.
                     for old in ("time_s", "seconds"):
                         self.assertNotIn(old, report)
+
+    def check_model_order(self, mode, report):
+        """Every model-order choice made from the data is named with its criterion and measurement."""
+        decisions = {d["decision"]: d for d in report["model_order"]}
+        self.assertEqual(set(decisions), DECISIONS[mode], mode)
+        for d in report["model_order"]:
+            self.assertEqual(set(d), {"decision", "chosen", "criterion", "measured"}, d)
+            self.assertTrue(d["criterion"], d)
+        if mode == "sweep":  # a plane: one depth, no holes to fill, no depth edges
+            for skipped in ("fill", "fill_refine", "edge_refine"):
+                self.assertIs(decisions[skipped]["chosen"], False, decisions[skipped])
+        if mode == "coded_pair":
+            self.assertEqual(decisions["hypotheses"]["chosen"], report["hypotheses_used"])
+            self.assertEqual(decisions["prior"]["chosen"]["scale"], report["prior"]["scale"])
+        if mode == "diffusion_pair":
+            self.assertEqual(decisions["sizes"]["chosen"]["count"], report["search"]["sizes_px"]["count"])
+            self.assertEqual(decisions["profile"]["chosen"], report["diffuser"]["profile"])
 
 
 if __name__ == "__main__":

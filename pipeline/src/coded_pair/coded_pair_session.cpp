@@ -208,6 +208,40 @@ nlohmann::json noise_report(const PairDfdSettings& s, const PairNoise& n, NoiseM
           {"light_ratio_b_over_a", n.light_ratio}};
 }
 
+// report.json's model_order: the pair's registration, the hypotheses sampled, the prior and the
+// noise level, each with what decided it.
+nlohmann::json pair_model_order(const nlohmann::json& report) {
+  nlohmann::json out = nlohmann::json::array();
+  const nlohmann::json& dfd = report.at("dfd");
+  const nlohmann::json reg = dfd.value("registration", nlohmann::json::object());
+  if (reg.value("method", "none") == "none") {
+    out.push_back(model_decision("registration", "none", "register=false: the pair is taken as registered",
+                                 nlohmann::json::object()));
+  } else {
+    const nlohmann::json d = reg.value("decision", nlohmann::json::object());
+    out.push_back(model_decision("registration", reg.value("shift_px", nlohmann::json::array()),
+                                 d.value("rule", ""),
+                                 {{"log_gain", d.value("log_gain", 0.0)},
+                                  {"min_log_gain", d.value("min_log_gain", 0.0)},
+                                  {"kept", d.value("kept", false)}}));
+  }
+  const nlohmann::json h = dfd.value("hypotheses", nlohmann::json::object());
+  out.push_back(model_decision("hypotheses", h.value("used", 0), h.value("why", ""),
+                               {{"range_px", h.value("range", nlohmann::json::array())},
+                                {"coarse", h.value("coarse", 0)},
+                                {"coarse_step_px", h.value("coarse_step", 0.0)},
+                                {"fine_added", h.value("fine_added", 0)},
+                                {"fine_step_px", h.value("fine_step", 0.0)}}));
+  out.push_back(prior_decision(report.at("prior")));
+  const nlohmann::json& noise = report.at("noise");
+  out.push_back(
+      model_decision("noise", {{"sigma_a", noise.value("sigma_a", 0.0)}, {"model", noise.value("model", "")}},
+                     noise.value("source", ""),
+                     {{"sigma_given", noise.value("sigma_given", 0.0)},
+                      {"sigma_measured_a", noise.value("sigma_measured_a", 0.0)}}));
+  return out;
+}
+
 // The calibrate_confidence stage: its report, the regime it measures and its time.
 struct PairCalibration {
   nlohmann::json report = {{"calibrated", false},
@@ -282,6 +316,7 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
                            {"hypotheses", r.hypotheses},
                            {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
   report["regime"] = calibration.regime.to_json();
+  report["model_order"] = pair_model_order(report);
   if (lens.valid() && ctx.focus_distance_m)
     write_depth(r.value, lens, *ctx.focus_distance_m, out_dir, report);
   report["confidence_mean"] = cv::mean(r.confidence)[0];

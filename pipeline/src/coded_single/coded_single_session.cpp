@@ -17,6 +17,23 @@ namespace coded {
 
 namespace {
 
+// report.json's model_order: the blur (given, or the searched hypothesis the evidence chose) and
+// the prior.
+nlohmann::json single_model_order(const nlohmann::json& report) {
+  nlohmann::json out = nlohmann::json::array();
+  if (report.value("blur_source", "") == "searched") {
+    const nlohmann::json& search = report.at("search");
+    out.push_back(model_decision(
+        "blur", report.at("blur_px"), search.value("criterion", ""),
+        {{"hypotheses", search.value("hypotheses_used", 0)},
+         {"energy_min", *std::min_element(search.at("energy").begin(), search.at("energy").end())}}));
+  } else {
+    out.push_back(model_decision("blur", report.at("blur_px"), "given (blur_px)", nlohmann::json::object()));
+  }
+  out.push_back(prior_decision(report.at("prior")));
+  return out;
+}
+
 // A known blur: one deconvolution at blur_px.
 cv::Mat deblur_known(const CodedInput& in, const nlohmann::json& p, DeblurSettings s,
                      const PriorChoice& prior, const StageTimer& stage_timer, nlohmann::json& report,
@@ -118,6 +135,7 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   else
     throw PipelineError("params.blur_px", "give blur_px (known blur) or blur_range MIN:MAX to search");
   throw_if_cancelled(ctx.cancel, "the coded single run");
+  report["model_order"] = single_model_order(report);
   stage_timer.restart();
   std::filesystem::create_directories(out_dir);
   write_float_tiff(out_dir / "deblurred.tif", out);

@@ -129,4 +129,19 @@ nlohmann::json prior_report(const PriorChoice& choice, const NaturalImagePrior& 
   return r;
 }
 
+nlohmann::json prior_decision(const nlohmann::json& prior) {
+  const nlohmann::json fit = prior.value("fit", nlohmann::json::object());
+  nlohmann::json measured = {{"source", prior.value("source", "")}};
+  if (fit.is_object())
+    for (const char* key : {"rms_log_residual", "band_cycles_per_px", "rings_used", "band_widened"})
+      if (fit.contains(key)) measured[key] = fit[key];
+  const std::string criterion =
+      prior.value("source", "") == "fitted"
+          ? "prior_scale=auto: the scale fitted to the image's power over the band where the largest "
+            "blur's OTF stays flat; alpha held (that band is too narrow to pin it)"
+          : "prior_scale given, or the fit failed: the scale as given";
+  return model_decision("prior", {{"scale", prior.value("scale", 0.0)}, {"alpha", prior.value("alpha", 2.0)}},
+                        criterion, measured);
+}
+
 }  // namespace psfcam::pipeline::coded

@@ -150,6 +150,26 @@ cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const 
   return corrected;
 }
 
+// report.json's model_order: the sizes searched, the diffuser profile, the reflection and the
+// noise level, each with what decided it.
+nlohmann::json diffusion_model_order(const nlohmann::json& report) {
+  nlohmann::json out = nlohmann::json::array();
+  const nlohmann::json& search = report.at("search");
+  out.push_back(
+      model_decision("sizes", search.at("sizes_px"), search.value("range_from", ""),
+                     {{"at_range_end_fraction", report["quality"].value("at_range_end_fraction", 0.0)}}));
+  out.push_back(model_decision("profile", report["diffuser"].value("profile", ""),
+                               report["diffuser"].value("profile_from", ""), nlohmann::json::object()));
+  const nlohmann::json& refl = report.at("reflection");
+  out.push_back(model_decision("reflection", {{"a", refl.value("a", 1.0)}, {"b", refl.value("b", 0.0)}},
+                               refl.value("method", "none") == "none" ? "correct_reflection=false"
+                                                                      : "fitted: " + refl.value("method", ""),
+                               {{"equations", refl.value("equations", 0)}}));
+  out.push_back(model_decision("noise", search.value("noise_sigma", 0.0),
+                               search.value("noise_sigma_from", ""), nlohmann::json::object()));
+  return out;
+}
+
 // The search's and the maps' figures in the report, and the three stages' entries.
 nlohmann::json describe_result(const DiffusionPairConfig& config, const DiffusionSearchResult& search,
                                double t_reflection, double t_search, double t_depth,
@@ -234,7 +254,8 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
                         {"angle_convention", config.diffuser.profile == optics::DiffuserProfile::kGaussian
                                                  ? "standard deviation of the scatter angle"
                                                  : "half-angle of the scatter cone"},
-                        {"distance_mm", config.camera.diffuser_distance_mm}};
+                        {"distance_mm", config.camera.diffuser_distance_mm},
+                        {"profile_from", config.profile_from}};
   report["camera"] = {{"lens_sensor_mm", config.camera.lens_sensor_mm},
                       {"pixel_pitch_mm", config.camera.pixel_pitch_mm},
                       {"principal_point_px", {config.camera.principal_x_px, config.camera.principal_y_px}}};
@@ -296,6 +317,7 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
     add_confidence_rule(regime, summary);
   }
   report["regime"] = regime.to_json();
+  report["model_order"] = diffusion_model_order(report);
   stages.push_back(StageReport{"calibrate_confidence", calibration_timer.elapsed_ms(),
                                nlohmann::json::object(), calibration}
                        .to_json());
@@ -375,6 +397,9 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
 
   const nlohmann::json dj = rig.value("diffuser", nlohmann::json::object());
   c.diffuser = diffuser_from(dj, params);
+  c.profile_from = params.contains("diffuser") ? "params.diffuser"
+                   : dj.contains("profile")    ? "rig.diffuser.profile"
+                                               : "not given: gaussian assumed";
   const double u_mm = positive(params, "diffuser_distance_mm", "params",
                                number(dj, "distance_mm", "rig.diffuser", std::nan("")));
   if (!std::isfinite(u_mm))

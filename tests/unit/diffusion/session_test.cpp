@@ -115,6 +115,15 @@ TEST(DiffusionPairConfig, ReadsRigDiffuserAndFwhmAndParams) {
   EXPECT_EQ(c.hypotheses, 20);
   const auto p = diffusion::config_from_rig(rig, {{"diffuser", "pillbox:5deg"}}, cv::Size(10, 10));
   EXPECT_EQ(p.diffuser.profile, optics::DiffuserProfile::kPillbox);
+  // report.json's model_order says where the profile came from; a rig that does not say assumes
+  // a Gaussian and says so.
+  EXPECT_EQ(c.profile_from, "rig.diffuser.profile");
+  EXPECT_EQ(p.profile_from, "params.diffuser");
+  nlohmann::json unsaid = rig;
+  unsaid["diffuser"].erase("profile");
+  const auto u = diffusion::config_from_rig(unsaid, {}, cv::Size(10, 10));
+  EXPECT_EQ(u.diffuser.profile, optics::DiffuserProfile::kGaussian);
+  EXPECT_EQ(u.profile_from, "not given: gaussian assumed");
   try {
     diffusion::config_from_rig(rig, {{"diffuser", "cloud:5"}}, cv::Size(10, 10));
     FAIL();

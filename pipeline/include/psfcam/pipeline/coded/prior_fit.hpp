@@ -63,4 +63,7 @@ PriorChoice prior_choice(const nlohmann::json& params);
 nlohmann::json prior_report(const PriorChoice& choice, const NaturalImagePrior& used, bool fitted,
                             const nlohmann::json& fit_details);
 
+// report.json's model_order entry for the prior, from prior_report()'s output.
+nlohmann::json prior_decision(const nlohmann::json& prior);
+
 }  // namespace psfcam::pipeline::coded

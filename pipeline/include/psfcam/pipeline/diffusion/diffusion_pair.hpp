@@ -89,6 +89,7 @@ double estimate_noise_sigma(const cv::Mat& image);
 struct DiffusionPairConfig {
   std::string preset = "balanced";  // the preset config_from_rig laid the parameters on (presets.hpp)
   optics::Diffuser diffuser;
+  std::string profile_from = "rig.diffuser.profile";  // where the diffuser's profile came from
   optics::DiffuserCamera camera;
   // Depth range to search (mm behind the diffuser). The sampled sizes span the sizes this range
   // produces anywhere in the frame (eq 5.3 at the centre and at the corners).
