@@ -490,6 +490,9 @@ std::unique_ptr<SessionWriter> create_session(const CaptureRequest& req, Capture
             {"plan", plan},
             {"params", req.params},
             {"sync", {{"strategy", sync::to_string(sync_cfg.strategy)}}}};
+  // The frames' significant bits as the camera delivers them: an offline run scales them as the
+  // live pipeline did.
+  if (ctx.rig.camera) meta["bit_depth"] = ctx.rig.camera->settings().bit_depth;
   try {
     return ctx.store.create(req.mode, meta);
   } catch (const SessionError& e) {

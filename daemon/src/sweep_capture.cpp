@@ -107,13 +107,10 @@ std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const 
                                                                 int n) {
   if (!run.req.process || !run.ctx.cfg.run_pipeline_after_capture) return nullptr;
   try {
-    // The batch stage smooths the weights' input for noisy stacks (SweepParams::aif_prefilter
-    // auto); sweep exposures are short and every simulated rig is that noisy, so the live sums
-    // use it. For a clean stack the batch stage recomputes the in-focus image and says so.
-    pipeline::sweep::AllInFocusParams live_params;
-    live_params.prefilter = true;
-    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(cv::Size(cs.width, cs.height), n,
-                                                                  cs.bit_depth, live_params);
+    // The same parameters as an offline run of the session (live_all_in_focus_params), so both
+    // give the same outputs.
+    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(
+        cv::Size(cs.width, cs.height), n, cs.bit_depth, pipeline::sweep::live_all_in_focus_params());
   } catch (const std::exception& e) {
     run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
     return nullptr;

@@ -84,13 +84,19 @@ void check_frame(const cv::Mat& frame, const std::string& name) {
                                   " (expected 8 or 16-bit grey or colour)");
 }
 
+// The frames' significant bits: what the capture recorded (`bit_depth`, the camera's setting),
+// else the rig profile's sensor or optics section; 0 when none says (then the data decides).
 int bit_depth_from_meta(const nlohmann::json& meta) {
-  const nlohmann::json* v = nullptr;
-  if (meta.contains("rig") && meta["rig"].is_object() && meta["rig"].contains("sensor") &&
-      meta["rig"]["sensor"].is_object() && meta["rig"]["sensor"].contains("bit_depth"))
-    v = &meta["rig"]["sensor"]["bit_depth"];
-  else if (meta.contains("bit_depth"))
-    v = &meta["bit_depth"];
+  auto from = [](const nlohmann::json& j, const char* section) -> const nlohmann::json* {
+    if (!j.is_object() || !j.contains(section) || !j[section].is_object() ||
+        !j[section].contains("bit_depth"))
+      return nullptr;
+    return &j[section]["bit_depth"];
+  };
+  const nlohmann::json* v = meta.contains("bit_depth") ? &meta["bit_depth"] : nullptr;
+  const nlohmann::json rig = meta.value("rig", nlohmann::json::object());
+  if (!v) v = from(rig, "sensor");
+  if (!v) v = from(rig, "optics");
   if (v && v->is_number_integer()) return v->get<int>();
   return 0;
 }

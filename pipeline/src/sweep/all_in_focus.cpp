@@ -351,9 +351,7 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
     result.report.model["coarse_tier_computed"] = coarse_needed;
     result.report.model["coarse_d"] = params.coarse_d;
     result.report.model["scale_snr"] = params.scale_snr;
-    result.report.model["scale_rule"] =
-        "coarse tier (pyramid level 1, coarse_d x coarse_d) where max_i W_i < scale_snr x sigma^2 x "
-        "the high-pass's noise gain";
+    result.report.model["scale_rule"] = kCoarseTierRule;
     result.report.metrics["noise_sigma"] = sigma;
     result.report.metrics["fine_threshold"] = floors.fine_threshold;
     result.report.metrics["coarse_fraction"] = coarse_fraction;

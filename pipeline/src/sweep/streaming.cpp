@@ -7,6 +7,12 @@
 
 namespace psfcam::pipeline::sweep {
 
+AllInFocusParams live_all_in_focus_params() {
+  AllInFocusParams p;
+  p.prefilter = true;
+  return p;
+}
+
 StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit_depth,
                                          AllInFocusParams params)
     : size_(size), frame_count_(frame_count), bit_depth_(bit_depth), params_(params) {

@@ -333,7 +333,9 @@ AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepP
     aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"},
                         {"d", params.d},
                         {"coarse_d", streamed->params.coarse_d},
-                        {"scale_snr", streamed->params.scale_snr}};
+                        {"scale_snr", streamed->params.scale_snr},
+                        {"coarse_tier_computed", streamed->coarse_fraction > 0.0},
+                        {"scale_rule", kCoarseTierRule}};
     aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
     aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
   } else {

@@ -10,6 +10,11 @@
 
 namespace psfcam::pipeline::sweep {
 
+// The scale selection's rule, as report.json states it.
+inline constexpr const char* kCoarseTierRule =
+    "coarse tier (pyramid level 1, coarse_d x coarse_d) where max_i W_i < scale_snr x sigma^2 x the "
+    "high-pass's noise gain";
+
 struct AllInFocusParams {
   int d = 7;           // patch side (odd, ≥ 3)
   double eps = 1e-10;  // ε of eq 6.13, in the units of the (powered) weights

@@ -12,6 +12,12 @@
 
 namespace psfcam::pipeline::sweep {
 
+// The in-focus parameters of the live path, and of an offline run, which takes the same path so
+// that both give the same outputs: the defaults, with the prefilter on (sweep exposures are short
+// and noisy). Where the run's own choice differs, the sweep recomputes the image from the frames
+// and says why in its report.
+AllInFocusParams live_all_in_focus_params();
+
 class StreamingAllInFocus {
  public:
   // `bit_depth`: significant bits of the pushed frames (their values are scaled by 2^bits − 1).
