@@ -844,7 +844,7 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
     try {
       result["pipeline"] =
           processing_job(job, req.mode, result["session"], result["path"],
-                         pipeline_params(req.mode, req.preset, json::object()), ctx.streamed);
+                         pipeline_params(req.mode, req.preset, json::object()), std::move(ctx.streamed));
     } catch (const RpcError& e) {
       // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
       state_.transition(State::idle,
@@ -861,7 +861,7 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
 // capture_status); a later successful run gives the capture's status back.
 json Daemon::processing_job(Job& job, const std::string& mode, const std::string& id, const std::string& dir,
                             const json& params,
-                            std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed) {
+                            std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed) {
   const json meta = store_.read_meta(id);
   const std::string capture_status = meta.value("capture_status", meta.value("status", "complete"));
   try {
@@ -931,7 +931,7 @@ json Daemon::pipeline_params(const std::string& mode, const std::string& preset,
 
 json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir,
                           const json& params,
-                          std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed) {
+                          std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed) {
   pipeline::RunContext ctx;
   ctx.streamed = std::move(streamed);
   ctx.session_dir = session_dir;

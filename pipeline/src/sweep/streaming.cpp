@@ -40,6 +40,7 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   if (index < 0 || index >= frame_count_)
     throw PipelineError(
         "index", "frame index " + std::to_string(index) + " outside 0.." + std::to_string(frame_count_ - 1));
+  if (frames_.empty()) throw PipelineError("frame", "the frames were taken (take_frames): no push follows");
   if (seen_[static_cast<std::size_t>(index)])
     throw PipelineError("index", "frame " + std::to_string(index) + " was already pushed");
   if (frame16.size() != size_ || frame16.channels() != 1 ||
@@ -61,6 +62,16 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   accumulator_.add(f, weight_);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
+}
+
+std::vector<cv::Mat> StreamingAllInFocus::take_frames() {
+  std::vector<cv::Mat> out = std::move(frames_);
+  frames_.clear();
+  // The per-push work buffers go too: no push follows.
+  weight_.release();
+  laplacian_.release();
+  scratch_.release();
+  return out;
 }
 
 bool StreamingAllInFocus::finish() {

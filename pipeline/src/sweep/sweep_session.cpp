@@ -88,7 +88,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   if (ctx.progress) ctx.progress(0.0, "load");
   // Frames pushed during the capture are used when they are the session's frames in its order
   // (every schedule slot filled, frame i = slot i); anything else reads frames.tif back.
-  const auto* live = ctx.streamed.get();
+  sweep::StreamingAllInFocus* live = ctx.streamed.get();
   bool use_live = live && live->complete() && fs::is_directory(ctx.session_dir);
   FocalStack stack;
   if (use_live) {
@@ -121,12 +121,12 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   std::vector<cv::Mat> frames;
   sweep::StreamedAllInFocus streamed;
   if (use_live) {
-    frames = live->frames();  // shares the pixel buffers: stabilisation warps into new ones
     streamed.params = live->params();
     streamed.frames = live->frame_count();
     streamed.finished = live->finished();
     streamed.image = live->all_in_focus(&streamed.coarse_fraction, &streamed.evidence);
     streamed.noise_sigma = live->noise_sigma();
+    frames = live->take_frames();  // the only reference: a warp frees each frame it replaces
   } else {
     frames = std::move(stack.frames);
   }

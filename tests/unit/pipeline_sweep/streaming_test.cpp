@@ -112,5 +112,29 @@ TEST(StreamingAllInFocus, RejectsBadPushes) {
   }
 }
 
+// take_frames hands the frames over (the caller then holds the only reference to each buffer),
+// keeps the in-focus image, and no push follows.
+TEST(StreamingAllInFocus, TakeFramesHandsTheOnlyReferenceOverAndKeepsTheImage) {
+  const cv::Size size(48, 40);
+  StreamingAllInFocus s(size, 3, 12);
+  cv::RNG rng(5);
+  for (int i = 0; i < 3; ++i) {
+    cv::Mat f(size, CV_16U);
+    rng.fill(f, cv::RNG::UNIFORM, 0, 4096);
+    s.push(f, i);
+  }
+  s.finish();
+  const cv::Mat before = s.all_in_focus().clone();
+  std::vector<cv::Mat> frames = s.take_frames();
+  ASSERT_EQ(frames.size(), 3u);
+  EXPECT_TRUE(s.frames().empty());
+  for (const auto& f : frames) {
+    ASSERT_NE(f.u, nullptr);
+    EXPECT_EQ(f.u->refcount, 1);  // a warp that replaces it frees it
+  }
+  EXPECT_EQ(cv::norm(s.all_in_focus(), before, cv::NORM_INF), 0.0);
+  EXPECT_THROW(s.push(cv::Mat(size, CV_16U, cv::Scalar(1)), 0), PipelineError);
+}
+
 }  // namespace
 }  // namespace psfcam::pipeline::sweep

@@ -62,7 +62,7 @@ struct CaptureContext {
   // The trigger-to-exposure latency measured before the capture (for system.status); may be empty.
   std::function<void(const nlohmann::json& latency)> on_trigger_latency;
   // Set by a sweep that pushed every frame into the live in-focus accumulation (for the pipeline run).
-  std::shared_ptr<const pipeline::sweep::StreamingAllInFocus> streamed;
+  std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed;
 };
 
 // Runs the capture; returns {session, counters, frames, status}. Throws CaptureError on failure

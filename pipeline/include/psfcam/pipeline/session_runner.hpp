@@ -29,8 +29,9 @@ struct RunContext {
   const std::atomic<bool>* cancel = nullptr;
   // Sweep only: frames already pushed during the capture (the daemon's live path). When it holds
   // every frame of the session, the run takes the frames and the in-focus image from it instead of
-  // reading frames.tif back.
-  std::shared_ptr<const sweep::StreamingAllInFocus> streamed;
+  // reading frames.tif back. The frames are moved out (StreamingAllInFocus::take_frames), so a
+  // stabilisation that warps them frees each one as it is replaced.
+  std::shared_ptr<sweep::StreamingAllInFocus> streamed;
 };
 
 // Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written

@@ -43,6 +43,10 @@ class StreamingAllInFocus {
   double noise_sigma() const { return params_.noise_sigma >= 0.0 ? params_.noise_sigma : sigma_; }
   // Frames as CV_32F 0..1, in index order (valid for pushed indices).
   const std::vector<cv::Mat>& frames() const { return frames_; }
+  // Moves the frames out for the rest of the pipeline, once finish() has run (the sums and the
+  // in-focus image stay; frames() is empty and push() refused afterwards). The caller then owns the only
+  // reference, so a stage that replaces a frame frees the old one.
+  std::vector<cv::Mat> take_frames();
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
   const std::vector<double>& frame_sharpness() const { return sharpness_; }
   std::size_t bytes_allocated() const;
