@@ -24,10 +24,16 @@ struct DesignArgs {
 };
 
 // "225x150", "225×150", "225X150" → {225, 150}
-bool parse_fov(std::string text, double& w, double& h) {
-  for (const std::string sep : {"\xC3\x97", "X", "*"}) {
-    for (std::size_t p = text.find(sep); p != std::string::npos; p = text.find(sep))
-      text.replace(p, sep.size(), "x");
+bool parse_fov(const std::string& given, double& w, double& h) {
+  // Copied character by character (GCC 12 at -O3 warns falsely on string::replace, -Wrestrict).
+  std::string text;
+  for (std::size_t i = 0; i < given.size(); ++i) {
+    if (given.compare(i, 2, "\xC3\x97") == 0) {
+      text += 'x';
+      ++i;
+    } else {
+      text += given[i] == 'X' || given[i] == '*' ? 'x' : given[i];
+    }
   }
   const auto x = text.find('x');
   if (x == std::string::npos) return false;
