@@ -103,6 +103,33 @@ TEST(SweepPipeline, AFlatSceneSkipsTheFillAndTheEdgePassesAndTheStaircaseRunsThe
   EXPECT_NE(std::find(ran.begin(), ran.end(), "oversegment"), ran.end());
 }
 
+// The noise prefilter and the coarse tier are chosen from the stack: a clean textured stack
+// gets neither; sensor noise near the texture's contrast turns the prefilter on (the measured
+// noise-to-texture ratio above its threshold), and a flat noisy half, where no frame's fine
+// weight stands above the noise, takes the coarse tier there.
+TEST(SweepPipeline, ThePrefilterAndTheCoarseTierFollowTheStacksNoise) {
+  const cv::Mat index(kSize, CV_32F, cv::Scalar(9.0f));
+  const auto clean = render_stack(one_over_f_texture(kSize, 11), index, kFrames, 0.7, 0.0005, 2);
+  const SweepResult c = run_sweep(clean.frames, {}, kDefaults);
+  const auto& pre_clean = decision(c, "noise_prefilter");
+  EXPECT_EQ(pre_clean["chosen"], false) << pre_clean.dump();
+  EXPECT_LT(pre_clean["measured"]["noise_to_texture"].get<double>(),
+            pre_clean["measured"]["threshold"].get<double>());
+  EXPECT_EQ(decision(c, "coarse_tier")["chosen"], false);
+
+  cv::Mat half = one_over_f_texture(kSize, 11);
+  half.colRange(kSize.width / 2, kSize.width).setTo(0.5);
+  const auto noisy = render_stack(half, index, kFrames, 0.7, 0.02, 3);
+  const SweepResult n = run_sweep(noisy.frames, {}, kDefaults);
+  const auto& pre_noisy = decision(n, "noise_prefilter");
+  EXPECT_EQ(pre_noisy["chosen"], true) << pre_noisy.dump();
+  EXPECT_GT(pre_noisy["measured"]["noise_to_texture"].get<double>(),
+            pre_noisy["measured"]["threshold"].get<double>());
+  const auto& coarse = decision(n, "coarse_tier");
+  EXPECT_EQ(coarse["chosen"], true) << coarse.dump();
+  EXPECT_GT(coarse["measured"]["coarse_fraction"].get<double>(), 0.2);  // most of the flat half
+}
+
 // The stages on frames reduced 2× (work_scale, the fast preset): the index and confidence come back
 // at full size, the image is composed from the full-size frames, and on a staircase of 64 px steps
 // the index stays within ±1 frame on 85 % of the pixels (measured 88 %: the reduced windows span
@@ -214,8 +241,9 @@ TEST(SweepPipeline, WeakTextureRegionGetsFilledAndLowConfidence) {
       "weak texture: within ±1 %.4f (dog %.4f), raw confidence textured %.3f flat %.3f, calibrated %.3f "
       "%.3f\n",
       ok, ok_dog, conf_textured, conf_flat, cal_textured, cal_flat);
-  EXPECT_EQ(cv::countNonZero(r.index != r.index), 0);  // no holes left
-  EXPECT_GE(ok, 0.90);                                 // issue target for all pixels
+  // No holes left (OpenCV's comparisons are false for NaN: index == index counts the known pixels).
+  EXPECT_EQ(cv::countNonZero(r.index == r.index), static_cast<int>(r.index.total()));
+  EXPECT_GE(ok, 0.90);  // issue target for all pixels
   EXPECT_GT(ok, ok_dog);
   EXPECT_LT(conf_flat, 0.5 * conf_textured);
   // The default (calibrated) map keeps the order: the filled wall is less certain. (Fills across
