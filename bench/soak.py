@@ -6,7 +6,8 @@ rig (1280 x 1024), with psfcamd's resident memory (VmRSS) sampled after every ca
 
 Each session is deleted after it is measured, so the disk stays bounded. Prints one table row
 (first, after the first 10, last and highest RSS, and the slope over the second half in MB per 100
-captures) and writes DIR/soak.csv and DIR/soak.png (RSS against capture number, with the 400 MB
+captures), and a row with the wait from each sweep's last frame to its results on disk (the job
+result's pipeline.after_last_frame_ms) and psfcamd's peak RSS and writes DIR/soak.csv and DIR/soak.png (RSS against capture number, with the 400 MB
 budget). Part of `make bench` (bench/run.sh) with PSFCAM_SOAK_CAPTURES captures (default 50).
 """
 import argparse
@@ -31,6 +32,15 @@ def rss_mb(pid):
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     raise RuntimeError("no VmRSS for pid %d" % pid)
+
+
+def hwm_mb(pid):
+    """The process's peak resident memory (VmHWM) so far."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def sweep_params(c):
@@ -91,7 +101,7 @@ def main():
     log = open(os.path.join(tmp, "psfcamd.log"), "wb")
     d = subprocess.Popen([os.path.join(a.build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
                          stdout=log, stderr=subprocess.STDOUT)
-    rss, started = [], time.monotonic()
+    rss, waits, started = [], [], time.monotonic()
     try:
         for _ in range(200):
             if os.path.exists(sock) or d.poll() is not None:
@@ -104,9 +114,13 @@ def main():
                 if final["state"] != "done":
                     raise RuntimeError(f"capture {i + 1}: {final}")
                 rss.append(rss_mb(d.pid))
+                wait = final.get("result", {}).get("pipeline", {}).get("after_last_frame_ms")
+                if wait is not None:
+                    waits.append(wait)
                 c.call("session.delete", {"session": final["session"]})
                 sys.stderr.write(f"\rsoak: {i + 1}/{a.captures} captures, RSS {rss[-1]:.0f} MB")
         sys.stderr.write("\n")
+        peak = hwm_mb(d.pid)
     finally:
         d.terminate()
         d.wait(timeout=30)
@@ -120,6 +134,11 @@ def main():
           f"after 10 {tenth:.0f} MB | last {rss[-1]:.0f} MB | max {max(rss):.0f} MB | "
           f"slope {slope_per_100(rss):+.1f} MB/100 | budget {BUDGET_MB:.0f} MB "
           f"{'held' if max(rss) <= BUDGET_MB else 'NOT held'} | {time.monotonic() - started:.0f} s |")
+    if waits:
+        waits.sort()
+        print(f"| after the last frame: results on disk | p50 {waits[len(waits) // 2]:.0f} ms | "
+              f"p90 {waits[int(0.9 * (len(waits) - 1))]:.0f} ms | max {waits[-1]:.0f} ms | "
+              f"psfcamd peak RSS {peak:.0f} MB (VmHWM) |")
     print(f"soak: {os.path.join(out, 'soak.csv')}" + (f", {os.path.join(out, 'soak.png')}" if drew else ""))
 
 

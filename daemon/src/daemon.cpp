@@ -845,6 +845,11 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
       result["pipeline"] =
           processing_job(job, req.mode, result["session"], result["path"],
                          pipeline_params(req.mode, req.preset, json::object()), std::move(ctx.streamed));
+      // What the user waits for after the sweep: from the last frame's arrival to the results
+      // written (the session finished, the pipeline run, report.json on disk).
+      if (const std::int64_t last = result.value("last_frame_monotonic_ns", std::int64_t{0}); last > 0)
+        result["pipeline"]["after_last_frame_ms"] =
+            static_cast<double>(drivers::monotonic_ns() - last) * 1e-6;
     } catch (const RpcError& e) {
       // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
       state_.transition(State::idle,

@@ -138,6 +138,7 @@ struct SweepState {
   std::uint64_t last_id = 0;
   bool have_id = false;
   int unmatched = 0;
+  std::int64_t last_arrival_ns = 0;  // host clock when the last frame reached the daemon
 };
 
 // Frames lost by the camera (a gap in its sequence) count as dropped where they were exposed
@@ -248,6 +249,7 @@ void frame_loop(SweepState& st, drivers::Camera& cam) {
       continue;
     }
     last_frame = now;
+    st.last_arrival_ns = now;
     if (!take_frame(st, *fr)) return;
   }
 }
@@ -297,6 +299,7 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patt
           {"slots_failed", failed},
           {"sync", sync::to_string(strategy.strategy())},
           {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
+          {"last_frame_monotonic_ns", st.last_arrival_ns},
           {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
 }
 

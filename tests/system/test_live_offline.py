@@ -28,6 +28,9 @@ class LiveAndOffline(DaemonTestCase):
         self.assertEqual(final["state"], "done", final)
         dirs = glob.glob(os.path.join(self.d.data, "**", final["session"]), recursive=True)
         self.assertEqual(len(dirs), 1, dirs)
+        # The wait after the sweep holds the whole pipeline run (and the session's finishing).
+        pipeline = final["result"]["pipeline"]
+        self.assertGreaterEqual(pipeline["after_last_frame_ms"], pipeline["total_ms"])
         return dirs[0]
 
     def test_an_offline_run_of_a_live_processed_sweep_gives_the_same_files(self):
