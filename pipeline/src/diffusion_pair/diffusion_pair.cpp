@@ -239,15 +239,8 @@ Regime diffusion_regime(double at_range_end_fraction, const cv::Mat& depth_mm) {
   return regime;
 }
 
-}  // namespace
-
-DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
-                                       const DiffusionPairConfig& config, const ProgressFn& progress,
-                                       const std::atomic<bool>* cancel) {
-  const auto t_start = Clock::now();
-  validate_pair_inputs(clear, diffused, config);
-  DiffusionPairResult out;
-  nlohmann::json& report = out.report;
+// The method, the diffuser (and where its profile came from) and the camera, in the report.
+void describe_setup(const DiffusionPairConfig& config, nlohmann::json& report) {
   report["method"] = "depth from diffusion (thesis ch. 5, eq 5.7-5.9, depth by eq 5.4)";
   report["diffuser"] = {{"profile", optics::to_string(config.diffuser.profile)},
                         {"angle_deg", config.diffuser.angle_rad / kDeg},
@@ -259,7 +252,18 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   report["camera"] = {{"lens_sensor_mm", config.camera.lens_sensor_mm},
                       {"pixel_pitch_mm", config.camera.pixel_pitch_mm},
                       {"principal_point_px", {config.camera.principal_x_px, config.camera.principal_y_px}}};
+}
 
+}  // namespace
+
+DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
+                                       const DiffusionPairConfig& config, const ProgressFn& progress,
+                                       const std::atomic<bool>* cancel) {
+  const auto t_start = Clock::now();
+  validate_pair_inputs(clear, diffused, config);
+  DiffusionPairResult out;
+  nlohmann::json& report = out.report;
+  describe_setup(config, report);
   const std::vector<double> sizes = sizes_to_search(config, clear.size(), report);
   DiffusionSearchParams sp;
   sp.profile = config.diffuser.profile;
@@ -329,6 +333,12 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
 
 namespace {
 
+// Where diffuser_from takes the profile from.
+std::string profile_source(const nlohmann::json& dj, const nlohmann::json& params) {
+  if (params.contains("diffuser")) return "params.diffuser";
+  return dj.contains("profile") ? "rig.diffuser.profile" : "not given: gaussian assumed";
+}
+
 // The diffuser: params.diffuser ("gaussian:20deg") overrides the rig's section `dj`.
 optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& params) {
   optics::Diffuser d;
@@ -397,9 +407,7 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
 
   const nlohmann::json dj = rig.value("diffuser", nlohmann::json::object());
   c.diffuser = diffuser_from(dj, params);
-  c.profile_from = params.contains("diffuser") ? "params.diffuser"
-                   : dj.contains("profile")    ? "rig.diffuser.profile"
-                                               : "not given: gaussian assumed";
+  c.profile_from = profile_source(dj, params);
   const double u_mm = positive(params, "diffuser_distance_mm", "params",
                                number(dj, "distance_mm", "rig.diffuser", std::nan("")));
   if (!std::isfinite(u_mm))
