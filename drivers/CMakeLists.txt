@@ -18,6 +18,7 @@ if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/fbdev/CMakeLists.txt)
   list(APPEND PSFCAM_DRIVER_BACKEND_DEFS PSFCAM_HAVE_FBDEV=1)
 endif()
 
-add_library(psfcam_drivers src/factory.cpp src/sim_gpio_chip.cpp src/sim_usb_board.cpp)
+add_library(psfcam_drivers src/factory.cpp src/sim_gpio_chip.cpp src/sim_usb_board.cpp
+  src/sim_libcamera_session.cpp)
 target_link_libraries(psfcam_drivers PUBLIC psfcam_drivers_iface ${PSFCAM_DRIVER_BACKEND_LIBS} PRIVATE psfcam_warnings)
 target_compile_definitions(psfcam_drivers PRIVATE ${PSFCAM_DRIVER_BACKEND_DEFS})

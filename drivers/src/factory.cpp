@@ -29,6 +29,7 @@
 #endif
 #ifdef PSFCAM_HAVE_LIBCAMERA
 #include "psfcam/drivers/libcamera/libcamera_camera.hpp"
+#include "sim_libcamera_session.hpp"
 #endif
 // ---- end of hardware backends ----
 
@@ -79,12 +80,14 @@ std::vector<std::string> compiled_backends() {
 namespace {
 
 // What the device entries build that is not a device: the mock world the mock devices share,
-// whether any mock device needs the rig simulator's renderer, and the settings of each simulated
-// USB board (by board identity), gathered from all its devices before the first one connects.
+// whether any mock device (or simulated sensor) needs the rig simulator's renderer, the settings
+// of each simulated USB board (by board identity), gathered from all its devices before the first
+// one connects, and the mm_per_dioptre of each libcamera lens (by the camera_id it names).
 struct MockWiring {
   std::shared_ptr<mock::World> world = std::make_shared<mock::World>();
   bool any_mock = false;
   std::map<std::string, nlohmann::json> usb_sim_boards;
+  std::map<std::string, double> libcamera_mm_per_dioptre;
 };
 
 #ifdef PSFCAM_HAVE_USB
@@ -138,6 +141,42 @@ std::shared_ptr<usb::RigController> usb_rig(const std::string& name, const nlohm
 }
 #endif
 
+#ifdef PSFCAM_HAVE_LIBCAMERA
+bool libcamera_sim_session(const std::string& name, const nlohmann::json& cfg) {
+  if (!cfg.contains("session")) return false;
+  const auto& s = cfg["session"];
+  if (s == "sim") return true;
+  if (s == "libcamera") return false;
+  throw DeviceError(ErrorKind::invalid_setting, name,
+                    "devices." + name + ".session: expected \"libcamera\" (the default) or \"sim\"",
+                    "devices." + name + ".session");
+}
+
+// Each libcamera lens's mm_per_dioptre by the camera it names: a simulated sensor renders its
+// LensPosition in the rig simulator's millimetres.
+void gather_libcamera_lenses(const nlohmann::json& devices, MockWiring& out) {
+  for (const auto& [name, cfg] : devices.items()) {
+    if (!cfg.is_object() || cfg.value("backend", "") != "libcamera" || name == "camera") continue;
+    const auto& k = cfg.contains("mm_per_dioptre") ? cfg["mm_per_dioptre"] : nlohmann::json(1.0);
+    if (k.is_number()) out.libcamera_mm_per_dioptre[cfg.value("camera_id", std::string())] = k.get<double>();
+  }
+}
+
+// "session": "sim": the libcamera driver on a sensor pipeline simulated on the mock world (its
+// frames rendered by the rig simulator, its strobe on the world's wiring).
+std::unique_ptr<Camera> make_libcamera(const std::string& name, const nlohmann::json& cfg,
+                                       MockWiring& mock_wiring) {
+  if (!libcamera_sim_session(name, cfg)) return libcamera_backend::make_libcamera_camera(name, cfg);
+  const auto& lenses = mock_wiring.libcamera_mm_per_dioptre;
+  auto lens = lenses.find(cfg.value("id", std::string()));
+  if (lens == lenses.end()) lens = lenses.find("");  // a lens entry without camera_id: the only camera
+  const double mm_per_dioptre = lens != lenses.end() ? lens->second : 1.0;
+  mock_wiring.any_mock = true;
+  return libcamera_backend::make_libcamera_camera(
+      name, cfg, make_sim_libcamera_session(name, cfg, mm_per_dioptre, mock_wiring.world));
+}
+#endif
+
 std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::json& cfg,
                                     const std::string& backend, MockWiring& mock_wiring) {
   std::unique_ptr<Camera> camera;
@@ -150,7 +189,7 @@ std::unique_ptr<Camera> make_camera(const std::string& name, const nlohmann::jso
   if (backend == "aravis") camera = aravis::make_aravis_camera(name, cfg);
 #endif
 #ifdef PSFCAM_HAVE_LIBCAMERA
-  if (backend == "libcamera") camera = libcamera_backend::make_libcamera_camera(name, cfg);
+  if (backend == "libcamera") camera = make_libcamera(name, cfg, mock_wiring);
 #endif
   // ---- end ----
   if (!camera) unknown_backend(name, backend);
@@ -256,6 +295,9 @@ Rig make_rig(const nlohmann::json& rig) {
   MockWiring mock_wiring;
 #ifdef PSFCAM_HAVE_USB
   if (devices.is_object()) gather_usb_sim_boards(devices, mock_wiring);
+#endif
+#ifdef PSFCAM_HAVE_LIBCAMERA
+  if (devices.is_object()) gather_libcamera_lenses(devices, mock_wiring);
 #endif
   for (const auto& [name, cfg] : devices.items()) add_device(out, name, cfg, mock_wiring);
   if (!out.camera)
