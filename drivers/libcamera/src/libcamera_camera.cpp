@@ -248,8 +248,10 @@ class LibcameraCamera final : public Camera {
     have_last_sequence_ = false;
     period_ns_ = static_cast<std::int64_t>(1e9 / s.frame_rate_hz);
     last_sensor_ns_ = monotonic_ns();
+    // A request index counts only a request the session took: it is the index of the frame that
+    // completes it (the allocator may give fewer buffers than asked).
     for (std::size_t i = 0; i < std::max<std::size_t>(2, buffer_count); ++i)
-      if (!session_->queue(controls_for_locked(requests_queued_++))) break;
+      if (!queue_next_locked()) break;
     streaming_ = true;
     pump_ = std::thread([this] { pump(); });
   }
@@ -299,8 +301,6 @@ class LibcameraCamera final : public Camera {
     c.exposure_us = static_cast<std::int32_t>(std::lround(settings_.exposure_us));
     c.analogue_gain = static_cast<float>(std::pow(10.0, settings_.gain_db / 20.0));
     c.frame_duration_us = static_cast<std::int64_t>(std::llround(1e6 / settings_.frame_rate_hz));
-    exposure_latency_.requested(k, *c.exposure_us);
-    gain_latency_.requested(k, *c.analogue_gain);
     std::lock_guard ll(lens_->m);
     if (lens_->present) {
       const auto ahead =
@@ -308,9 +308,19 @@ class LibcameraCamera final : public Camera {
           static_cast<std::int64_t>(frames_completed_);
       const std::int64_t t = last_sensor_ns_ + ahead * period_ns_;
       c.lens_dioptre = static_cast<float>(lens_->at(t));
-      lens_latency_.requested(k, *c.lens_dioptre);
     }
     return c;
+  }
+
+  // Queues the next request; its index is taken only when the session accepted it.
+  bool queue_next_locked() {
+    const RequestControls c = controls_for_locked(requests_queued_);
+    if (!session_->queue(c)) return false;
+    exposure_latency_.requested(requests_queued_, *c.exposure_us);
+    gain_latency_.requested(requests_queued_, *c.analogue_gain);
+    if (c.lens_dioptre) lens_latency_.requested(requests_queued_, *c.lens_dioptre);
+    ++requests_queued_;
+    return true;
   }
 
   void pump() {
@@ -354,7 +364,7 @@ class LibcameraCamera final : public Camera {
         lens_->measured = *c->lens_dioptre;
         lens_->measured_ns = c->sensor_timestamp_ns;
       }
-      session_->queue(controls_for_locked(requests_queued_++));
+      queue_next_locked();
       if (!c->ok) {
         ++failed_;
         ++counters_.dropped;
