@@ -26,6 +26,9 @@ struct LensChannel {
   double measured = 0;
   std::int64_t measured_ns = 0;
   std::uint64_t moves = 0;
+  // From a move command to the first frame whose request can carry it (while streaming; the
+  // camera updates it): a move's ramp starts then, so no frame shows a position it did not have.
+  std::int64_t latency_ns = 0;
 
   double at(std::int64_t t) const {
     if (t <= t0_ns || speed <= 0) return p0;
@@ -252,12 +255,17 @@ class LibcameraCamera final : public Camera {
     // completes it (the allocator may give fewer buffers than asked).
     for (std::size_t i = 0; i < std::max<std::size_t>(2, buffer_count); ++i)
       if (!queue_next_locked()) break;
+    publish_lens_latency_locked();
     streaming_ = true;
     pump_ = std::thread([this] { pump(); });
   }
   void stop() override {
     streaming_ = false;
     if (pump_.joinable()) pump_.join();
+    {
+      std::lock_guard ll(lens_->m);
+      lens_->latency_ns = 0;  // no request in flight: a move shows in the next stream's first frames
+    }
     try {
       session_->stop();
     } catch (const std::exception&) {
@@ -295,7 +303,9 @@ class LibcameraCamera final : public Camera {
   }
 
   // Controls for request index k. Exposure and gain follow the settings; the lens is set to where
-  // the ramp will be when the frame that shows it (k + L_lens) is exposed.
+  // the ramp will be in the middle of the exposure of the frame that shows it (k + L_lens),
+  // counted on the sensor clock from the last completed frame (before the first, from the
+  // stream's start): the VCM holds one position per frame.
   RequestControls controls_for_locked(std::uint64_t k) {
     RequestControls c;
     c.exposure_us = static_cast<std::int32_t>(std::lround(settings_.exposure_us));
@@ -303,13 +313,22 @@ class LibcameraCamera final : public Camera {
     c.frame_duration_us = static_cast<std::int64_t>(std::llround(1e6 / settings_.frame_rate_hz));
     std::lock_guard ll(lens_->m);
     if (lens_->present) {
+      const std::uint64_t last = frames_completed_ > 0 ? frames_completed_ - 1 : 0;
       const auto ahead =
           static_cast<std::int64_t>(k + static_cast<std::uint64_t>(lens_latency_.latency_frames())) -
-          static_cast<std::int64_t>(frames_completed_);
-      const std::int64_t t = last_sensor_ns_ + ahead * period_ns_;
+          static_cast<std::int64_t>(last);
+      const std::int64_t t = last_sensor_ns_ + ahead * period_ns_ + std::int64_t{*c.exposure_us} * 500;
       c.lens_dioptre = static_cast<float>(lens_->at(t));
     }
     return c;
+  }
+
+  // From a move command to the first frame that can follow it: the requests in flight carry
+  // their positions already, and the next one shows L_lens frames after its own frame.
+  void publish_lens_latency_locked() {
+    const auto in_flight = static_cast<std::int64_t>(requests_queued_ - frames_completed_);
+    std::lock_guard ll(lens_->m);
+    lens_->latency_ns = (in_flight + 1 + lens_latency_.latency_frames()) * period_ns_;
   }
 
   // Queues the next request; its index is taken only when the session accepted it.
@@ -348,10 +367,12 @@ class LibcameraCamera final : public Camera {
       if (have_last_sequence_ && c->sequence > last_sequence_ + 1)
         counters_.dropped += c->sequence - last_sequence_ - 1;
       if (have_last_sequence_ && c->sequence > last_sequence_ && c->sensor_timestamp_ns > last_sensor_ns_) {
-        // Frame period from the sensor clock, smoothed: the lens prediction needs it.
+        // Frame period from the sensor clock, smoothed: the lens prediction needs it. A step of
+        // over 5 % is a new frame duration taking effect (a stream's first frames still run at
+        // the previous one, the control applied L frames late), taken at once.
         const std::int64_t dt = (c->sensor_timestamp_ns - last_sensor_ns_) /
                                 static_cast<std::int64_t>(c->sequence - last_sequence_);
-        period_ns_ = (7 * period_ns_ + dt) / 8;
+        period_ns_ = std::abs(dt - period_ns_) * 20 > period_ns_ ? dt : (3 * period_ns_ + dt) / 4;
       }
       have_last_sequence_ = true;
       last_sequence_ = c->sequence;
@@ -361,10 +382,14 @@ class LibcameraCamera final : public Camera {
       if (c->lens_dioptre) {
         lens_latency_.observed(k, *c->lens_dioptre);
         std::lock_guard ll(lens_->m);
+        // The lens held that position for the whole exposure: a sample at its middle.
         lens_->measured = *c->lens_dioptre;
-        lens_->measured_ns = c->sensor_timestamp_ns;
+        lens_->measured_ns =
+            c->sensor_timestamp_ns +
+            static_cast<std::int64_t>(c->exposure_us ? *c->exposure_us : settings_.exposure_us) * 500;
       }
       queue_next_locked();
+      publish_lens_latency_locked();
       if (!c->ok) {
         ++failed_;
         ++counters_.dropped;
@@ -472,7 +497,7 @@ class LibcameraLens final : public FocusActuator {
     l.max_mm = (cfg_max_ >= 0 ? cfg_max_ : lens_->max_d) * mm_per_dioptre_;
     l.max_speed_mm_s = max_speed_dioptre_s_ * mm_per_dioptre_;
     l.max_accel_mm_s2 = 1e9;  // a VCM step per frame: no ramp-up of its own
-    l.latency_ms = 0;
+    l.latency_ms = static_cast<double>(lens_->latency_ns) * 1e-6;
     l.park_mm = l.min_mm;
     return l;
   }
@@ -490,7 +515,7 @@ class LibcameraLens final : public FocusActuator {
     lens_->p0 = lens_->at(now);
     lens_->p1 = target_mm / mm_per_dioptre_;
     lens_->speed = speed_mm_s / mm_per_dioptre_;
-    lens_->t0_ns = now;
+    lens_->t0_ns = now + lens_->latency_ns;  // the requests in flight keep their positions
     ++lens_->moves;
   }
   void wait_idle(std::chrono::milliseconds timeout) override {
