@@ -28,8 +28,18 @@ struct Readback {
   std::deque<drivers::PositionSample> samples;
   void add(const drivers::PositionSample& s) {
     std::lock_guard lk(m);
-    samples.push_back(s);
+    // In time order: the poller and a frame's own reading (take_frame) may add out of turn.
+    auto at = samples.end();
+    if (!samples.empty() && s.host_monotonic_ns < samples.back().host_monotonic_ns)
+      at = std::upper_bound(
+          samples.begin(), samples.end(), s.host_monotonic_ns,
+          [](std::int64_t t, const drivers::PositionSample& x) { return t < x.host_monotonic_ns; });
+    samples.insert(at, s);
     if (samples.size() > (1u << 17)) samples.pop_front();
+  }
+  std::int64_t latest_ns() const {
+    std::lock_guard lk(m);
+    return samples.empty() ? 0 : samples.back().host_monotonic_ns;
   }
   double at(std::int64_t t_ns) const {
     std::lock_guard lk(m);
@@ -219,6 +229,14 @@ bool take_frame(SweepState& st, const drivers::Frame& f) {
   const int n = st.verifier.slots();
   if (at.slot < 0) return true;    // the run-up
   if (at.slot >= n) return false;  // exposed after the last slot
+  // An actuator whose readback comes with the frames (a libcamera VCM reports its position in
+  // each frame's metadata) has this exposure's reading by now, which the poller may not have read.
+  if (st.rb.latest_ns() < at.exposure_start_ns + st.exposure_ns / 2) {
+    try {
+      st.rb.add(st.run.ctx.rig.focus->position());
+    } catch (const std::exception&) {  // a lost actuator: the poller has stopped and says so
+    }
+  }
   const sync::Observation o = observe(st, f, at.exposure_start_ns);
   if (st.verifier.record(at.slot, o) == sync::SlotVerifier::Outcome::duplicate) {
     st.run.ctx.counters.duplicate += 1;
