@@ -4,6 +4,7 @@
 // frames are matched to edges by sequence (the first by time, the rest by their camera-clock
 // distance). No edge within the first periods is a wiring error, reported as such.
 #include <atomic>
+#include <cstdlib>
 #include <thread>
 
 #include "sweep_sync_common.hpp"
@@ -37,9 +38,12 @@ class CameraMaster final : public SweepSyncBase {
   }
 
   SweepTimeline start(const SweepArm& arm) override {
-    // Edges within a few periods of the stream starting, or the wiring is wrong.
+    // Edges within a few periods of the stream starting, or the wiring is wrong. A stream's first
+    // exposures may still run at the sensor's previous frame duration (a libcamera sensor applies
+    // FrameDurationLimits a few frames late): the edges are collected until the last three are
+    // at the asked rate, or until the deadline.
     const std::int64_t wait_until = drivers::monotonic_ns() + 4 * period_ns_ + 300'000'000;
-    while (matcher_.edges() < 3 && drivers::monotonic_ns() < wait_until)
+    while (!at_asked_rate(matcher_.edge_list()) && drivers::monotonic_ns() < wait_until)
       std::this_thread::sleep_for(std::chrono::milliseconds(1));
     if (matcher_.edges() < 3) {
       stop_listener();
@@ -55,7 +59,8 @@ class CameraMaster final : public SweepSyncBase {
     // The ramp starts on the strobe clock: slot 0 is exposed at an edge, lead after the command.
     const auto edges = matcher_.edge_list();
     const std::int64_t last = edges.back();
-    const std::int64_t period = (edges.back() - edges.front()) / static_cast<std::int64_t>(edges.size() - 1);
+    const std::size_t first = at_asked_rate(edges) ? edges.size() - 3 : 0;  // the settled ones
+    const std::int64_t period = (last - edges[first]) / static_cast<std::int64_t>(edges.size() - 1 - first);
     const std::int64_t lead = lead_ns(arm);
     const std::int64_t earliest = drivers::monotonic_ns() + 1'000'000 + lead;
     const std::int64_t k = std::max<std::int64_t>(1, (earliest - last + period - 1) / period);
@@ -108,6 +113,13 @@ class CameraMaster final : public SweepSyncBase {
         return;
       }
     }
+  }
+  // The last three edges are a period apart, to 5 % of the asked frame rate's.
+  bool at_asked_rate(const std::vector<std::int64_t>& e) const {
+    const std::size_t n = e.size();
+    if (n < 3) return false;
+    const auto near = [&](std::int64_t d) { return std::abs(d - period_ns_) * 20 <= period_ns_; };
+    return near(e[n - 1] - e[n - 2]) && near(e[n - 2] - e[n - 3]);
   }
   void stop_listener() {
     stop_ = true;
