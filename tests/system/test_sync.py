@@ -3,6 +3,7 @@ records, per-slot verification, injected faults under both overflow policies, an
 coded pair. The mock devices have simulated wiring with realistic latencies (config/rigs/*.json)."""
 
 import copy
+import subprocess
 import unittest
 
 import psfcam
@@ -32,6 +33,7 @@ class Strategies(DaemonTestCase):
 
     def check_complete_sweep(self, strategy):
         final, meta, warnings = capture(self.d, "sweep", dict(SWEEP, sync=strategy))
+        self.last_final = final
         self.assertEqual(final["state"], "done", final)
         self.assertEqual(meta["sync"]["strategy"], strategy)
         self.assertEqual(meta["status"], "complete", meta["status_reason"])
@@ -402,6 +404,193 @@ class UsbRig(unittest.TestCase):
         self.assertIn("'usb' cannot", final["error"]["message"], final)
         with self.d.client() as c:
             self.assertEqual(c.call("system.status")["state"], "idle")
+
+
+def libcamera_rig(faults=None, **sync):
+    """The voice-coil test rig with its camera and focus on the libcamera backend, whose sensor
+    pipeline is simulated on the mock world (drivers/src/sim_libcamera_session.hpp): the libcamera
+    driver queues requests with per-request controls, reads SensorTimestamp, sequence numbers and
+    the applied controls from the metadata, and unpacks CSI-2 packed raw buffers as on a board,
+    while the rig simulator renders each frame through the LensPosition its request set. The VCM
+    (0..10 dioptres, 0.05 mm each) is the sweep's actuator; the sensor's exposure-active output is
+    wired to an input of a simulated gpiod chip. No trigger input: free_run and camera_master."""
+    r = small_rig("sim-voicecoil")
+    sensor = {"model": "simulated imx (libcamera)", "width": r["optics"]["width"], "height": r["optics"]["height"],
+              "pixel_formats": ["SRGGB10_CSI2P", "SRGGB12_CSI2P"], "max_frame_rate_hz": 120,
+              "min_exposure_us": 20, "max_exposure_us": 500000, "max_gain": 16, "max_dioptre": 10,
+              "buffers": 4, "control_latency_frames": {"exposure": 2, "gain": 1, "lens": 1},
+              "faults": faults or {}}
+    r["devices"]["camera"] = {"backend": "libcamera", "session": "sim", "id": "sim-imx", "role": "raw",
+                              "sim_sensor": sensor}
+    r["devices"]["focus"] = {"backend": "libcamera", "camera_id": "sim-imx", "mm_per_dioptre": 0.05,
+                             "min_dioptre": 0.0, "max_dioptre": 10.0, "max_speed_dioptre_s": 400.0}
+    r["devices"]["trigger"] = {
+        "backend": "gpiod", "chip": "sim",
+        "lines": [{"name": "camera_trigger", "offset": 17, "output": True},
+                  {"name": "camera_strobe", "offset": 27, "output": False}],
+        "sim_wiring": {"camera_strobe": 27, "strobe_latency_us": 3}}
+    r["sync"].update({"strategy": "free_run"}, **sync)
+    r["scene"]["depth_m"] = PLANE_M  # inside a sweep from 1 m: one frame of it in focus
+    return r
+
+
+PLANE_M = 1.5
+
+
+def page_sharpness(path):
+    """Mean absolute horizontal step of each page of a multi-page TIFF, binned 2x2 against the
+    sensor noise (Debian's python3-tifffile in a subprocess, as page_means)."""
+    code = ("import sys, tifffile\n"
+            "with tifffile.TiffFile(sys.argv[1]) as t:\n"
+            "    for p in t.pages:\n"
+            "        a = p.asarray().astype('float64'); h, w = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2\n"
+            "        b = a[:h, :w].reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))\n"
+            "        print(repr(float(abs(b[:, 1:] - b[:, :-1]).mean())))\n")
+    r = subprocess.run(["/usr/bin/python3", "-c", code, path], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return [float(x) for x in r.stdout.split()]
+
+
+class LibcameraRig(unittest.TestCase):
+    """Sweeps and a coded pair through the libcamera backend's own code (requests, metadata,
+    control latency, the VCM as a per-request ramp), its sensor pipeline simulated on the rig."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.d = Daemon(rig=libcamera_rig()).start()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.d.cleanup()
+
+    def check_sweep_on_plan(self, strategy):
+        final, meta, warnings = capture(self.d, "sweep", dict(SWEEP, sync=strategy))
+        self.last_final = final
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["sync"]["strategy"], strategy)
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        self.assertEqual(len(meta["slots"]), meta["plan"]["frame_count"])
+        self.assertTrue(all(s["ok"] for s in meta["slots"]), failed_reasons(meta))
+        # The mid-exposure position (the LensPosition the frames' metadata reported) is each
+        # slot's planned one, to the slot check's tolerance (a quarter step).
+        for s in meta["slots"]:
+            self.assertLess(abs(s["deviation_steps"]), 0.25, s)
+        # One frame per slot, in sequence: the driver's frame ids are the sensor's sequence numbers.
+        seqs = [s["sequence"] for s in meta["slots"]]
+        self.assertEqual(seqs, list(range(seqs[0], seqs[0] + len(seqs))), seqs)
+        return meta, warnings
+
+    def test_the_camera_and_focus_are_the_libcamera_backend_on_the_simulated_sensor(self):
+        with self.d.client() as c:
+            cam = c.call("device.describe", {"name": "camera"})
+            focus = c.call("device.describe", {"name": "focus"})
+        self.assertEqual(cam["backend"], "libcamera", cam)
+        self.assertEqual(cam["model"], "simulated imx (libcamera)", cam)
+        self.assertTrue(cam["connected"], cam)
+        self.assertNotIn("software_trigger", cam["capabilities"])
+        self.assertEqual(focus["backend"], "libcamera", focus)
+        self.assertAlmostEqual(focus["limits"]["max_mm"], 0.5, msg=focus)  # 10 dioptres x 0.05 mm
+
+    def test_a_free_run_sweep_through_the_vcm_follows_the_plan(self):
+        meta, warnings = self.check_sweep_on_plan("free_run")
+        self.assertEqual(meta["sync"]["timing"], "estimated")
+        self.assertIn("timing_estimated", warnings)
+        with self.d.client() as c:
+            cam = c.call("device.describe", {"name": "camera"})
+        # The 12-bit packed format was negotiated (and unpacked), and the lens latency the sensor
+        # has was measured from the metadata of the sweep's frames.
+        self.assertEqual(cam["stream"]["pixel_format"], "SRGGB12_CSI2P", cam)
+        self.assertEqual(cam["control_latency_frames"]["lens"], 1, cam)
+        self.assertGreater(cam["control_latency_frames"]["measured_changes"], 0, cam)
+        self.assertEqual(cam["counters"]["failed_requests"], 0, cam)
+        # The frames were rendered through the lens where each request put it: the sharpest is the
+        # one focused nearest the scene's plane.
+        final = self.last_final
+        sharp = page_sharpness(f"{self.d.data}/sessions/{final['session']}/frames.tif")
+        focus = [abs(f["focus_distance_m"] - PLANE_M) for f in meta["frames"]]
+        self.assertEqual(sharp.index(max(sharp)), focus.index(min(focus)), (sharp, focus))
+        self.assertGreater(max(sharp), 1.5 * min(sharp), sharp)
+
+    def test_a_camera_master_sweep_matches_every_frame_to_a_strobe_edge_of_the_sensor(self):
+        meta, _ = self.check_sweep_on_plan("camera_master")
+        self.assertEqual(meta["sync"]["timing"], "measured")
+        self.assertGreaterEqual(meta["sync"]["strobe_edges"], meta["plan"]["frame_count"])
+        self.assertEqual(meta["sync"]["unmatched_frames"], 0, meta["sync"])
+        # Each frame is placed on its strobe edge (the kernel's stamp less the wiring's 3 us): the
+        # sensor's exposure start, which its SensorTimestamp (CLOCK_MONOTONIC) also says.
+        for f in meta["frames"]:
+            self.assertLess(abs(f["exposure_start_ns"] - f["sensor_timestamp_ns"]), 2000, f)
+        with self.d.client() as c:
+            self.assertGreaterEqual(c.call("device.describe", {"name": "trigger"})["counters"]["edges"],
+                                    meta["plan"]["frame_count"])
+
+    def test_an_exposure_change_shows_after_the_sensors_two_frame_latency(self):
+        # The sensor keeps its exposure between streams; a second sweep asks another one, and the
+        # driver measures from the metadata after how many frames it shows.
+        for exposure_us in (4000, 3000):
+            final, meta, _ = capture(self.d, "sweep", dict(SWEEP, sync="free_run", exposure_us=exposure_us))
+            self.assertEqual(final["state"], "done", final)
+        with self.d.client() as c:
+            lat = c.call("device.describe", {"name": "camera"})["control_latency_frames"]
+        self.assertEqual(lat["exposure"], 2, lat)
+        self.assertEqual(lat["lens"], 1, lat)
+        # Every frame of the session reports the exposure it got: the one asked.
+        self.assertTrue(all(f["exposure_us"] == 3000 for f in meta["frames"]), meta["frames"][:3])
+
+    def test_a_coded_pair_streams_and_each_exposure_follows_its_pattern(self):
+        # No software trigger: each exposure is the first streamed frame placed a period after its
+        # pattern was ready (daemon/src/pair_capture.cpp); the simulated sensor renders through the
+        # pattern the LCoS showed at each exposure start.
+        final, meta, warnings = capture(self.d, "coded_pair", {"exposure_us": 2000, "pattern_a": "circular",
+                                                               "pattern_b": "pair-A"})
+        self.assertEqual(final["state"], "done", final)
+        self.assertEqual(meta["status"], "complete", meta["status_reason"])
+        self.assertEqual(meta["sync"]["strategy"], "free_run")
+        self.assertIn("timing_estimated", warnings)
+        self.assertEqual([s["pattern"] for s in meta["slots"]], ["A", "B"])
+        self.assertEqual([f["aperture_pattern"] for f in meta["frames"]], ["A", "B"])
+        for f in meta["frames"]:
+            self.assertGreater(f["exposure_start_ns"], f["pattern_ready_ns"])
+        a, b = page_means(f"{self.d.data}/sessions/{final['session']}/frames.tif")
+        self.assertLess(b, 0.6 * a, (a, b))  # pair-A passes well under the open disc's light
+
+    def test_host_trigger_and_controller_master_are_refused_for_a_sensor_without_a_trigger_input(self):
+        # The libcamera driver refuses a triggered stream, naming its setting.
+        final, _, _ = capture(self.d, "sweep", dict(SWEEP, sync="host_trigger"))
+        self.assertEqual(final["state"], "failed", final)
+        self.assertEqual((final["error"]["data"]["device"], final["error"]["data"]["field"]), ("camera", "trigger"))
+        self.assertIn("libcamera streams free-running only", final["error"]["message"])
+        # No rig controller pulses at the VCM's positions.
+        final, _, _ = capture(self.d, "sweep", dict(SWEEP, sync="controller_master"))
+        self.assertEqual(final["state"], "failed", final)
+        self.assertIn("controller_master", final["error"]["message"], final)
+        with self.d.client() as c:
+            self.assertEqual(c.call("system.status")["state"], "idle")
+
+    def test_a_sequence_gap_leaves_its_slot_missing(self):
+        # The sensor loses one exposure before a buffer: sequence 18, inside the sweep (whose first
+        # slot is sequence 14 to 16, after the eight frames at rest free_run fits its clock on and
+        # the lens's six frames of latency).
+        d = Daemon(rig=libcamera_rig(faults={"drop_sequences": [18]})).start()
+        try:
+            final, meta, _ = capture(d, "sweep", dict(SWEEP, sync="free_run"))
+            self.assertEqual(final["state"], "done", final)
+            self.assertEqual(meta["status"], "incomplete", meta["status_reason"])
+            # The lost exposure's slot is missing. The slots before it are on plan; the frames of
+            # the requests in flight at the loss are exposed a period later than their lenses were
+            # aimed at (a control goes with a request, not a sensor instant), so those show off plan.
+            missing = [s["slot"] for s in meta["slots"] if s["reasons"][:1] == ["missing: no frame was exposed for "
+                                                                                 "this slot"]]
+            self.assertEqual(len(missing), 1, failed_reasons(meta))
+            self.assertEqual(meta["slots"][missing[0] - 1]["sequence"], 17, meta["slots"])
+            self.assertTrue(all(s["ok"] for s in meta["slots"][:missing[0]]), failed_reasons(meta))
+            self.assertTrue(all(r.startswith(("missing", "off plan")) for r in failed_reasons(meta)),
+                            failed_reasons(meta))
+            self.assertIn(f"slot {missing[0]} missing", meta["status_reason"])
+            with d.client() as c:
+                self.assertGreaterEqual(c.call("device.describe", {"name": "camera"})["counters"]["dropped"], 1)
+        finally:
+            d.cleanup()
 
 
 # A coded sweep on the voice-coil test rig: its mock LCoS switches in 5 ms at up to 100 Hz, so at
