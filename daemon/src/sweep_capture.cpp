@@ -60,15 +60,20 @@ struct Readback {
   }
 };
 
-// Polls the actuator's position every `period` until destroyed. A read that fails (device lost)
+// Polls the actuator every `period` until destroyed, taking every reading since the last poll (one
+// for most actuators; each frame's for one that keeps them). A read that fails (device lost)
 // ends the polling; the capture loop then meets the loss through the camera or the final checks.
 class ReadbackPoller {
  public:
   ReadbackPoller(drivers::FocusActuator& focus, Readback& rb, std::chrono::microseconds period)
       : thread_([this, &focus, &rb, period] {
+          std::int64_t last = 0;
           while (!stop_) {
             try {
-              rb.add(focus.position());
+              for (const auto& s : focus.readings_since(last)) {
+                rb.add(s);
+                last = std::max(last, s.host_monotonic_ns);
+              }
             } catch (const std::exception&) {
               return;
             }
@@ -231,9 +236,9 @@ bool take_frame(SweepState& st, const drivers::Frame& f) {
   if (at.slot >= n) return false;  // exposed after the last slot
   // An actuator whose readback comes with the frames (a libcamera VCM reports its position in
   // each frame's metadata) has this exposure's reading by now, which the poller may not have read.
-  if (st.rb.latest_ns() < at.exposure_start_ns + st.exposure_ns / 2) {
+  if (const std::int64_t latest = st.rb.latest_ns(); latest < at.exposure_start_ns + st.exposure_ns / 2) {
     try {
-      st.rb.add(st.run.ctx.rig.focus->position());
+      for (const auto& s : st.run.ctx.rig.focus->readings_since(latest)) st.rb.add(s);
     } catch (const std::exception&) {  // a lost actuator: the poller has stopped and says so
     }
   }

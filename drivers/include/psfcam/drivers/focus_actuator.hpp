@@ -5,6 +5,7 @@
 
 #include <chrono>
 #include <cstdint>
+#include <vector>
 
 #include "psfcam/drivers/device.hpp"
 
@@ -39,6 +40,10 @@ class FocusActuator : public Device {
   virtual void wait_idle(std::chrono::milliseconds timeout) = 0;
   // Readback (measured position and when it was valid).
   virtual PositionSample position() = 0;
+  // The readings valid after `since_ns` (host monotonic), oldest first. An actuator whose
+  // readings come with events of their own (a camera VCM's position in each frame's metadata)
+  // keeps the recent ones, so a poller that ran late loses none; by default, position().
+  virtual std::vector<PositionSample> readings_since(std::int64_t /*since_ns*/) { return {position()}; }
   virtual bool moving() = 0;
   // Stop now (decelerate at max).
   virtual void stop() = 0;
