@@ -25,6 +25,7 @@ struct LensChannel {
   double p0 = 0, p1 = 0, speed = 1;
   double measured = 0;
   std::int64_t measured_ns = 0;
+  std::deque<std::pair<double, std::int64_t>> history;  // the last frames' (dioptres, instant)
   std::uint64_t moves = 0;
   // From a move command to the first frame whose request can carry it (while streaming; the
   // camera updates it): a move's ramp starts then, so no frame shows a position it did not have.
@@ -255,6 +256,7 @@ class LibcameraCamera final : public Camera {
     // completes it (the allocator may give fewer buffers than asked).
     for (std::size_t i = 0; i < std::max<std::size_t>(2, buffer_count); ++i)
       if (!queue_next_locked()) break;
+    depth_ = requests_queued_;
     publish_lens_latency_locked();
     streaming_ = true;
     pump_ = std::thread([this] { pump(); });
@@ -323,12 +325,14 @@ class LibcameraCamera final : public Camera {
     return c;
   }
 
-  // From a move command to the first frame that can follow it: the requests in flight carry
-  // their positions already, and the next one shows L_lens frames after its own frame.
+  // From a move command to the first frame that can follow it: the requests in flight (at most
+  // the pipeline's depth) carry their positions already, and the next one shows L_lens frames
+  // after its own frame. Counted in periods of the asked frame rate, so the latency a sweep leads
+  // by is the one its move then gets (a measured period would change in between).
   void publish_lens_latency_locked() {
-    const auto in_flight = static_cast<std::int64_t>(requests_queued_ - frames_completed_);
+    const auto period = static_cast<std::int64_t>(std::llround(1e9 / settings_.frame_rate_hz));
     std::lock_guard ll(lens_->m);
-    lens_->latency_ns = (in_flight + 1 + lens_latency_.latency_frames()) * period_ns_;
+    lens_->latency_ns = (static_cast<std::int64_t>(depth_) + 1 + lens_latency_.latency_frames()) * period;
   }
 
   // Queues the next request; its index is taken only when the session accepted it.
@@ -387,6 +391,8 @@ class LibcameraCamera final : public Camera {
         lens_->measured_ns =
             c->sensor_timestamp_ns +
             static_cast<std::int64_t>(c->exposure_us ? *c->exposure_us : settings_.exposure_us) * 500;
+        lens_->history.emplace_back(lens_->measured, lens_->measured_ns);
+        if (lens_->history.size() > 256) lens_->history.pop_front();
       }
       queue_next_locked();
       publish_lens_latency_locked();
@@ -432,6 +438,7 @@ class LibcameraCamera final : public Camera {
   std::atomic<bool> streaming_{false};
   bool connected_ = false, lost_ = false, have_settings_ = false, have_last_sequence_ = false;
   std::uint64_t requests_queued_ = 0, frames_completed_ = 0, failed_ = 0;
+  std::uint64_t depth_ = 0;  // requests the session took at the stream's start
   std::uint32_t last_sequence_ = 0;
   std::int64_t period_ns_ = 33'333'333, last_sensor_ns_ = 0;
 };
@@ -532,6 +539,17 @@ class LibcameraLens final : public FocusActuator {
     if (!lens_->camera_connected)
       throw DeviceError(ErrorKind::lost, name(), name() + ": the camera disconnected");
     return {lens_->measured * mm_per_dioptre_, lens_->measured_ns, monotonic_ns() < lens_->end_ns()};
+  }
+  // Every frame's reading after since_ns (the frames' metadata, kept for the last 256 frames).
+  std::vector<PositionSample> readings_since(std::int64_t since_ns) override {
+    std::lock_guard lk(lens_->m);
+    if (!lens_->camera_connected)
+      throw DeviceError(ErrorKind::lost, name(), name() + ": the camera disconnected");
+    std::vector<PositionSample> out;
+    const bool moving = monotonic_ns() < lens_->end_ns();
+    for (const auto& [dioptre, t] : lens_->history)
+      if (t > since_ns) out.push_back({dioptre * mm_per_dioptre_, t, moving});
+    return out;
   }
   bool moving() override {
     std::lock_guard lk(lens_->m);
