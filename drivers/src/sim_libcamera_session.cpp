@@ -183,7 +183,9 @@ class SimLibcameraSession final : public lcb::CameraSession {
   // The sensor's frame clock: each pass exposes one frame at its clock tick, raises the strobe,
   // and completes the frame's request after exposure and readout.
   void run() {
-    std::int64_t t0 = monotonic_ns() + 1'000'000;
+    // The sensor's first exposure starts a frame after the stream does (its start-up), as on a
+    // board: the driver has queued its first requests by then.
+    std::int64_t t0 = monotonic_ns() + frame_ns();
     for (std::uint32_t sequence = 0; running_; ++sequence) {
       sleep_until(t0);
       const Exposure e = expose(sequence);
@@ -278,6 +280,10 @@ class SimLibcameraSession final : public lcb::CameraSession {
     cv_.notify_all();
   }
 
+  std::int64_t frame_ns() const {
+    std::lock_guard lk(m_);
+    return state_.frame_duration_us * 1000;
+  }
   lcb::StreamFormat format() const {
     std::lock_guard lk(m_);
     return format_;

@@ -12,9 +12,10 @@
 //                             "max_dioptre": 10, "buffers": 4, "readout_ms": 1,
 //                             "control_latency_frames": {"exposure": 2, "gain": 1, "lens": 1},
 //                             "faults": {"drop_sequences": [12]}}}
-// The sensor exposes on its own frame clock, whose period is the FrameDurationLimits in force; a
-// control set in request n is applied to the frame that completes request n + L (L per control,
-// as a pipeline's delayed controls do); the sensor keeps its values between streams. Each frame
+// The sensor exposes on its own frame clock, whose period is the FrameDurationLimits in force (the
+// first exposure a frame after the stream starts); a control set in request n is applied to the
+// frame that completes request n + L (L per control, as a pipeline's delayed controls do); the
+// sensor keeps its values between streams. Each frame
 // takes the oldest queued request: an exposure with no request queued, or whose sequence number
 // is listed in faults.drop_sequences, is lost before a buffer (a gap in the sequence numbers).
 // SensorTimestamp is the exposure start on CLOCK_MONOTONIC. The lens is where the frame's
