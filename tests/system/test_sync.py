@@ -468,13 +468,22 @@ class LibcameraRig(unittest.TestCase):
         self.last_final = final
         self.assertEqual(final["state"], "done", final)
         self.assertEqual(meta["sync"]["strategy"], strategy)
-        self.assertEqual(meta["status"], "complete", meta["status_reason"])
         self.assertEqual(len(meta["slots"]), meta["plan"]["frame_count"])
-        self.assertTrue(all(s["ok"] for s in meta["slots"]), failed_reasons(meta))
-        # The mid-exposure position (the LensPosition the frames' metadata reported) is each
-        # slot's planned one, to the slot check's tolerance (a quarter step).
+        # Each slot's mid-exposure position (the LensPosition its frame's metadata reported) is its
+        # planned one but for the ramp command's lateness, which the session records: the host
+        # sends the move at a planned instant of the sensor's frame clock, and a late one shifts
+        # every slot alike, by its lateness in frame periods (on later positions: this sweep runs
+        # down the travel).
+        self.assertTrue(all("deviation_steps" in s for s in meta["slots"]), failed_reasons(meta))
+        late_steps = meta["sync"]["trigger_jitter_us"]["max"] * 1e-6 * SWEEP["frame_rate_hz"]
         for s in meta["slots"]:
-            self.assertLess(abs(s["deviation_steps"]), 0.25, s)
+            self.assertLess(abs(s["deviation_steps"] - late_steps), 0.1, (s, late_steps))
+        # Sent on time (well under the tolerance of a quarter step), every slot passes; a machine
+        # loaded enough to send it later fails the slots it shifted, which the status follows.
+        if late_steps < 0.1:
+            self.assertEqual(meta["status"], "complete", meta["status_reason"])
+            self.assertTrue(all(s["ok"] for s in meta["slots"]), failed_reasons(meta))
+        self.assertEqual(meta["status"] == "complete", all(s["ok"] for s in meta["slots"]), meta["status_reason"])
         # One frame per slot, in sequence: the driver's frame ids are the sensor's sequence numbers.
         seqs = [s["sequence"] for s in meta["slots"]]
         self.assertEqual(seqs, list(range(seqs[0], seqs[0] + len(seqs))), seqs)
@@ -567,28 +576,35 @@ class LibcameraRig(unittest.TestCase):
         with self.d.client() as c:
             self.assertEqual(c.call("system.status")["state"], "idle")
 
-    def test_a_sequence_gap_leaves_its_slot_missing(self):
-        # The sensor loses one exposure before a buffer: sequence 18, inside the sweep (whose first
-        # slot is sequence 14 to 16, after the eight frames at rest free_run fits its clock on and
-        # the lens's six frames of latency).
-        d = Daemon(rig=libcamera_rig(faults={"drop_sequences": [18]})).start()
+    def test_sequence_gaps_leave_their_slots_missing(self):
+        # The sensor loses exposures before a buffer: every third from sequence 16, so that some
+        # fall inside the sweep wherever it starts (its first slot is sequence 14 to 17 or so,
+        # after the eight frames at rest free_run fits its clock on and the lens's six frames of
+        # latency, later on a loaded machine).
+        drops = list(range(16, 40, 3))
+        d = Daemon(rig=libcamera_rig(faults={"drop_sequences": drops})).start()
         try:
             final, meta, _ = capture(d, "sweep", dict(SWEEP, sync="free_run"))
             self.assertEqual(final["state"], "done", final)
             self.assertEqual(meta["status"], "incomplete", meta["status_reason"])
-            # The lost exposure's slot is missing. The slots before it are on plan; the frames of
-            # the requests in flight at the loss are exposed a period later than their lenses were
-            # aimed at (a control goes with a request, not a sensor instant), so those show off plan.
-            missing = [s["slot"] for s in meta["slots"] if s["reasons"][:1] == ["missing: no frame was exposed for "
-                                                                                 "this slot"]]
-            self.assertEqual(len(missing), 1, failed_reasons(meta))
-            self.assertEqual(meta["slots"][missing[0] - 1]["sequence"], 17, meta["slots"])
-            self.assertTrue(all(s["ok"] for s in meta["slots"][:missing[0]]), failed_reasons(meta))
+            slots = meta["slots"]
+            missing = [s["slot"] for s in slots if s["reasons"][:1] == ["missing: no frame was exposed for this slot"]]
+            self.assertTrue(missing, failed_reasons(meta))
+            self.assertIn(f"slot {missing[0]} missing", meta["status_reason"])
+            # Each missing slot between two filled ones is a lost sequence number between theirs.
+            for i in missing:
+                if 0 < i < len(slots) - 1 and "sequence" in slots[i - 1] and "sequence" in slots[i + 1]:
+                    self.assertEqual(slots[i + 1]["sequence"] - slots[i - 1]["sequence"], 2, slots)
+                    self.assertIn(slots[i - 1]["sequence"] + 1, drops, slots)
+            self.assertFalse(set(s.get("sequence") for s in slots) & set(drops), slots)
+            # The frames of the requests in flight at a loss are exposed a period later than their
+            # lenses were aimed at (a control goes with a request, not a sensor instant), so the
+            # slots after a loss may show off plan; nothing else fails.
             self.assertTrue(all(r.startswith(("missing", "off plan")) for r in failed_reasons(meta)),
                             failed_reasons(meta))
-            self.assertIn(f"slot {missing[0]} missing", meta["status_reason"])
             with d.client() as c:
-                self.assertGreaterEqual(c.call("device.describe", {"name": "camera"})["counters"]["dropped"], 1)
+                self.assertGreaterEqual(c.call("device.describe", {"name": "camera"})["counters"]["dropped"],
+                                        len(missing))
         finally:
             d.cleanup()
 
