@@ -28,8 +28,18 @@ struct Readback {
   std::deque<drivers::PositionSample> samples;
   void add(const drivers::PositionSample& s) {
     std::lock_guard lk(m);
-    samples.push_back(s);
+    // In time order: the poller and a frame's own reading (take_frame) may add out of turn.
+    auto at = samples.end();
+    if (!samples.empty() && s.host_monotonic_ns < samples.back().host_monotonic_ns)
+      at = std::upper_bound(
+          samples.begin(), samples.end(), s.host_monotonic_ns,
+          [](std::int64_t t, const drivers::PositionSample& x) { return t < x.host_monotonic_ns; });
+    samples.insert(at, s);
     if (samples.size() > (1u << 17)) samples.pop_front();
+  }
+  std::int64_t latest_ns() const {
+    std::lock_guard lk(m);
+    return samples.empty() ? 0 : samples.back().host_monotonic_ns;
   }
   double at(std::int64_t t_ns) const {
     std::lock_guard lk(m);
@@ -50,15 +60,20 @@ struct Readback {
   }
 };
 
-// Polls the actuator's position every `period` until destroyed. A read that fails (device lost)
+// Polls the actuator every `period` until destroyed, taking every reading since the last poll (one
+// for most actuators; each frame's for one that keeps them). A read that fails (device lost)
 // ends the polling; the capture loop then meets the loss through the camera or the final checks.
 class ReadbackPoller {
  public:
   ReadbackPoller(drivers::FocusActuator& focus, Readback& rb, std::chrono::microseconds period)
       : thread_([this, &focus, &rb, period] {
+          std::int64_t last = 0;
           while (!stop_) {
             try {
-              rb.add(focus.position());
+              for (const auto& s : focus.readings_since(last)) {
+                rb.add(s);
+                last = std::max(last, s.host_monotonic_ns);
+              }
             } catch (const std::exception&) {
               return;
             }
@@ -217,6 +232,14 @@ bool take_frame(SweepState& st, const drivers::Frame& f) {
   const int n = st.verifier.slots();
   if (at.slot < 0) return true;    // the run-up
   if (at.slot >= n) return false;  // exposed after the last slot
+  // An actuator whose readback comes with the frames (a libcamera VCM reports its position in
+  // each frame's metadata) has this exposure's reading by now, which the poller may not have read.
+  if (const std::int64_t latest = st.rb.latest_ns(); latest < at.exposure_start_ns + st.exposure_ns / 2) {
+    try {
+      for (const auto& s : st.run.ctx.rig.focus->readings_since(latest)) st.rb.add(s);
+    } catch (const std::exception&) {  // a lost actuator: the poller has stopped and says so
+    }
+  }
   const sync::Observation o = observe(st, f, at.exposure_start_ns);
   if (st.verifier.record(at.slot, o) == sync::SlotVerifier::Outcome::duplicate) {
     st.run.ctx.counters.duplicate += 1;
