@@ -16,9 +16,11 @@ on its default rigs (sim-voicecoil for the sweep, sim-lcos for the pairs), one s
 
 A pair is two images whatever the size: the pair modes have no frame count.
 
-Each point runs once to warm up (the page cache; FFTW measures the plans of a new size and keeps
-them in a wisdom file of the work folder, so the timed runs read them as psfcamd does after its
-first run of a size), then --runs times (--big-runs at 6 MP and above); the medians are kept.
+A series renders all its points first, then runs them in turn, round after round, so that a slow
+moment of the (shared) machine falls on all points alike: one warm-up round (the page cache; FFTW
+measures the plans of a new size and keeps them in a wisdom file of the work folder, so the timed
+runs read them as psfcamd does after its first run of a size), then --runs timed rounds (points
+from 5 MP on take part in the first --big-runs of them only); the medians are kept.
 Times are report.json's: total_ms (reading the input, the stages, writing the outputs) and each
 stage's ms; the sweep's reading of the stack (input.load_ms) and the writing of its outputs (the
 rest of total_ms) are shown as stages "load" and "write"; for the pairs, what total_ms holds
@@ -144,40 +146,46 @@ def loadavg():
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def measure_point(psfcam, cmd_args, out, runs, env, mode):
-    """One warm-up run, then `runs` timed ones; the runs' rows."""
-    rows = []
-    for i in range(runs + 1):
-        shutil.rmtree(out, ignore_errors=True)
-        wall, cpu, rss = timed([psfcam, "-q"] + cmd_args + ["--out", out], env)
-        with open(os.path.join(out, "report.json")) as f:
-            rep = json.load(f)
-        row = {"warm_up": i == 0, "wall_s": wall, "cpu_s": cpu, "peak_rss_mb": rss,
-               "total_ms": float(rep["total_ms"]), "stages_ms": stage_times(rep, mode), "load": loadavg()}
-        if "hypotheses_used" in rep:
-            row["hypotheses"] = rep["hypotheses_used"]
-        rows.append(row)
+def run_once(psfcam, cmd_args, out, env, mode, warm_up):
+    """One `psfcam -q process ...` run: its times, peak RSS and report.json's stage times."""
     shutil.rmtree(out, ignore_errors=True)
-    return rows
+    wall, cpu, rss = timed([psfcam, "-q"] + cmd_args + ["--out", out], env)
+    with open(os.path.join(out, "report.json")) as f:
+        rep = json.load(f)
+    row = {"warm_up": warm_up, "wall_s": wall, "cpu_s": cpu, "peak_rss_mb": rss,
+           "total_ms": float(rep["total_ms"]), "stages_ms": stage_times(rep, mode), "load": loadavg()}
+    if "hypotheses_used" in rep:
+        row["hypotheses"] = rep["hypotheses_used"]
+    shutil.rmtree(out, ignore_errors=True)
+    return row
 
 
 def series(name, mode, work_axis, points, psfcam, work, env):
-    """points: [(work value, label, render(dir) -> (process args, facts))]."""
+    """points: [(work value, label, render(dir) -> (process args, facts), timed runs)]. Every point
+    is rendered first; then one warm-up round and the timed rounds run the points in turn, so a
+    slow moment of the machine falls on all of them alike."""
     print("== %s" % name, file=sys.stderr, flush=True)
-    s = {"name": name, "mode": mode, "axis": work_axis, "uptime_before": uptime(), "points": []}
+    s = {"name": name, "mode": mode, "axis": work_axis, "points": []}
+    jobs = []
     for value, label, render, runs in points:
         d = os.path.join(work, "%s-%s" % (name, label))
         t = time.monotonic()
         args, facts = render(d)
-        render_s = time.monotonic() - t
-        rows = measure_point(psfcam, args, os.path.join(d, "out"), runs, env, mode)
-        shutil.rmtree(d, ignore_errors=True)
-        pt = {"work": value, "label": label, "render_s": render_s, "runs": rows, **facts}
-        pt.update(medians(rows))
-        s["points"].append(pt)
-        print("  %-12s total %8.0f ms  wall %6.2f s  rss %6.0f MB  load %s" %
-              (label, pt["total_ms"], pt["wall_s"], pt["peak_rss_mb"], rows[-1]["load"]), file=sys.stderr, flush=True)
+        jobs.append((d, args, runs, {"work": value, "label": label, "render_s": time.monotonic() - t, "runs": [],
+                                     **facts}))
+    s["uptime_before"] = uptime()
+    for k in range(max(j[2] for j in jobs) + 1):
+        for d, args, runs, pt in jobs:
+            if k <= runs:
+                pt["runs"].append(run_once(psfcam, args, os.path.join(d, "out"), env, mode, k == 0))
+        print("  round %d done, load %s" % (k, loadavg()), file=sys.stderr, flush=True)
     s["uptime_after"] = uptime()
+    for d, args, runs, pt in jobs:
+        shutil.rmtree(d, ignore_errors=True)
+        pt.update(medians(pt["runs"]))
+        s["points"].append(pt)
+        print("  %-12s total %8.0f ms  wall %6.2f s  CPU %6.2f s  rss %6.0f MB" %
+              (pt["label"], pt["total_ms"], pt["wall_s"], pt["cpu_s"], pt["peak_rss_mb"]), file=sys.stderr, flush=True)
     return s
 
 
@@ -213,6 +221,7 @@ def fits(s):
     xs = [p["work"] for p in s["points"]]
     out = {"total": fit(xs, [p["total_ms"] for p in s["points"]])[1]}
     out["wall"] = fit(xs, [p["wall_s"] for p in s["points"]])[1]
+    out["cpu"] = fit(xs, [p["cpu_s"] for p in s["points"]])[1]
     out["peak_rss"] = fit(xs, [p["peak_rss_mb"] for p in s["points"]])[1]
     stages = {}
     for name in s["points"][-1]["stages_ms"]:
@@ -337,11 +346,11 @@ def tables(result):
               "count or the megapixels. For a cost ∝ n·log n over these megapixels the fit gives b = %.2f. "
               "\"upper half\" fits only the larger half of the points. — : the stage stays under %.0f ms." %
               (result["nlogn_exponent"], SMALL_MS), ""]
-    lines += ["| series | total | upper half | wall | peak RSS |", "|---|---|---|---|---|"]
+    lines += ["| series | total | upper half | wall | CPU (all threads) | peak RSS |", "|---|---|---|---|---|---|"]
     for s in result["series"]:
         f = s["fit"]
-        lines.append("| %s, against %s | **%.2f** | %.2f | %.2f | %.2f |" %
-                     (LABELS[s["name"]], s["axis"], f["total"], f["total_upper"], f["wall"], f["peak_rss"]))
+        lines.append("| %s, against %s | **%.2f** | %.2f | %.2f | %.2f | %.2f |" %
+                     (LABELS[s["name"]], s["axis"], f["total"], f["total_upper"], f["wall"], f["cpu"], f["peak_rss"]))
     lines.append("")
     for s in result["series"]:
         lines += ["### %s, against %s: stages" % (LABELS[s["name"]], s["axis"]), "",
