@@ -1,5 +1,5 @@
 # psfcam: `make demo` and `make test` do all the setup on a fresh Debian 12 machine.
-.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate breakdown charts package \
+.PHONY: all deps configure build demo demo-run test test-run test-asan test-tsan fuzz bench eval calibrate breakdown charts scaling package \
 	cross-arm64 clean format format-check tidy function-size
 
 JOBS ?= $(shell nproc)
@@ -91,6 +91,13 @@ breakdown: build
 # (eval/frontier.py): docs/results/frontier/. Minutes, not in `make test`.
 charts: build
 	/usr/bin/python3 eval/frontier.py --psfcam build/default/tools/psfcam $(CHARTS_ARGS)
+# Cost against work: time and peak RSS of `psfcam process <mode>` against the frame count and the
+# megapixels, per stage, with the fitted exponents (bench/scaling.py): docs/results/scaling/.
+# About 20 minutes on 2 cores, not in `make bench`.
+scaling: deps
+	$(CMAKE_CONFIGURE) release
+	cmake --build --preset release -j $(JOBS) --target psfcam
+	/usr/bin/python3 bench/scaling.py build/release $(SCALING_ARGS)
 # The Debian package, from the default build's psfcamd and psfcam (packaging/README.md).
 package: configure
 	cmake --build --preset default -j $(JOBS) --target psfcamd psfcam

@@ -409,8 +409,9 @@ def charts(result, out):
     import matplotlib.pyplot as plt
     by = {s["name"]: s for s in result["series"]}
     m = result["machine"]
-    foot = "%s, %d cores, %s; release build; medians; dotted: the fit log t = a + b log(work)" % (
-        m["date"][:10], m["cores"], m["cpu"])
+    loads = [r["load"][0] for s in result["series"] for p in s["points"] for r in p["runs"] if not r["warm_up"]]
+    foot = "%s, %d cores, %s, 1-min load average %.1f–%.1f during the runs; release build; medians; " \
+        "dotted: the fit log t = a + b log(work)" % (m["date"][:10], m["cores"], m["cpu"], min(loads), max(loads))
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     xs_of = {}
