@@ -359,6 +359,23 @@ def tables(result):
             lines.append("| %s | %s | %.1f | %.1f |" % (name, exp_cell(b), s["points"][0]["stages_ms"].get(name, 0.0),
                                                        s["points"][-1]["stages_ms"].get(name, 0.0)))
         lines.append("")
+    lines += ["## Local exponents", "",
+              "b between neighbouring points, log(t2/t1) / log(w2/w1): where in the range a cost steps up. "
+              "Stages that hold at least 5 % of the total at the largest point.", ""]
+    for s in result["series"]:
+        pts = s["points"]
+        head = ["%s→%s" % (p["label"], q["label"]) for p, q in zip(pts, pts[1:])]
+        lines += ["### %s, against %s" % (LABELS[s["name"]], s["axis"]), "",
+                  "| | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+        rows = [("total", [p["total_ms"] for p in pts]), ("CPU (all threads)", [p["cpu_s"] for p in pts])]
+        for name in pts[-1]["stages_ms"]:
+            if pts[-1]["stages_ms"][name] >= 0.05 * pts[-1]["total_ms"]:
+                rows.append((name, [p["stages_ms"].get(name, 0.0) for p in pts]))
+        for name, ys in rows:
+            cells = ["%.2f" % (math.log(y2 / y1) / math.log(q["work"] / p["work"])) if y1 > 0 and y2 > 0 else "—"
+                     for p, q, y1, y2 in zip(pts, pts[1:], ys, ys[1:])]
+            lines.append("| %s | %s |" % (name, " | ".join(cells)))
+        lines.append("")
     lines += ["## Medians", ""]
     for s in result["series"]:
         names = list(s["points"][-1]["stages_ms"])
