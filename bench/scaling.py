@@ -7,8 +7,9 @@ against the megapixels, per method and per stage, with the fitted exponent.
 BUILD is a Release build folder (`cmake --preset release`). The inputs come from `psfcam simulate`
 on its default rigs (sim-voicecoil for the sweep, sim-lcos for the pairs), one session per point:
 
-  sweep, frames:      staircase, 1280x1024, 5, 10, 20, 40 and 60 frames (the sweep's near limit
-                      is chosen so that the plan has that many frames; the scene stays the same)
+  sweep, frames:      staircase, 1280x1024, 5, 10, 20, 40 and 60 frames, every sweep over the
+                      scene's own depth range; the rig's circle of confusion (the focus step) is
+                      chosen so that the plan has that many frames
   sweep, megapixels:  staircase, 20 frames, 0.3 to 12 MP (the sensor is made wider and taller at
                       the same pixel pitch, so the scene covers more pixels at the same blur)
   coded pair:         staircase at 0.8-0.92 m (as eval/calibrate.py), 0.3 to 12 MP
@@ -63,6 +64,7 @@ BIG_MP = 5.0  # from here on a point runs --big-runs times
 CODED_SCENE = ("staircase", {"near_m": 0.8, "far_m": 0.92, "seed": 7})
 DIFFUSION_SCENE = ("cards", {"seed": 7})
 SWEEP_SCENE = ("staircase", {"seed": 7})
+SCENE_NEAR_M = 0.144  # the staircase's nearest step (its far end is 0.324 m)
 SMALL_MS = 5.0  # a stage below this at its largest point gets no exponent (timer noise)
 
 
@@ -77,10 +79,10 @@ def sets(params):
     return out
 
 
-def simulate(psfcam, scene, mode, params, out):
+def simulate(psfcam, scene, mode, params, out, rig=None):
     shutil.rmtree(out, ignore_errors=True)
-    r = subprocess.run([psfcam, "-q", "--json", "simulate", scene, "--mode", mode, "--out", out] + sets(params),
-                       capture_output=True, text=True)
+    r = subprocess.run([psfcam, "-q", "--json", "simulate", scene, "--mode", mode, "--out", out] + sets(params) +
+                       (["--rig", rig] if rig else []), capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError("psfcam simulate %s failed: %s" % (scene, (r.stderr or r.stdout)[-400:]))
     with open(os.path.join(out, "meta.json")) as f:
@@ -239,18 +241,53 @@ def fits(s):
 
 # ---- the series ----
 
+def rig_with_coc(work, coc_px):
+    """sim-voicecoil with another circle of confusion: the sweep's frame step (eq 6.11) scales with it."""
+    with open(os.path.join(ROOT, "config", "rigs", "sim-voicecoil.json")) as f:
+        rig = json.load(f)
+    rig["optics"]["coc_px"] = coc_px
+    path = os.path.join(work, "sim-voicecoil-coc%.4f.json" % coc_px)
+    with open(path, "w") as f:
+        json.dump(rig, f)
+    return path
+
+
+def coc_for_frames(psfcam, work, frames):
+    """The circle of confusion (px) whose sweep over the staircase's own depth range has `frames`
+    frames: searched on tiny renders (the count does not depend on the frame size)."""
+    scene, params = SWEEP_SCENE
+    lo, hi = 0.2, 20.0  # a larger circle of confusion gives fewer frames
+    probe = os.path.join(work, "probe")
+    for _ in range(40):
+        c = (lo * hi) ** 0.5
+        n = simulate(psfcam, scene, "sweep", dict(params, width=64, height=52, sweep_near_m=SCENE_NEAR_M),
+                     probe, rig_with_coc(work, c))
+        if n == frames:
+            shutil.rmtree(probe, ignore_errors=True)
+            return c
+        if n > frames:
+            lo = c
+        else:
+            hi = c
+    raise RuntimeError("no circle of confusion gives a %d-frame sweep" % frames)
+
+
 def sweep_frames_points(psfcam, work, runs, counts):
+    """Every sweep spans the staircase's own depth range (0.144-0.324 m), so every frame is focused
+    on some part of the scene; the frame count is set by the rig's circle of confusion (the focus
+    step), not by sweeping beyond the scene."""
     scene, params = SWEEP_SCENE
     pts = []
     for n in counts:
-        near = near_for_frames(psfcam, work, n)
+        coc = coc_for_frames(psfcam, work, n)
 
-        def render(d, n=n, near=near):
-            got = simulate(psfcam, scene, "sweep",
-                           dict(params, width=REFERENCE[0], height=REFERENCE[1], sweep_near_m=near), d)
+        def render(d, n=n, coc=coc):
+            got = simulate(psfcam, scene, "sweep", dict(params, width=REFERENCE[0], height=REFERENCE[1],
+                                                        sweep_near_m=SCENE_NEAR_M), d, rig_with_coc(work, coc))
             if got != n:
                 raise RuntimeError("asked for %d frames, the plan has %d" % (n, got))
-            return ["process", "sweep", "--input", d], {"frames": n, "size": list(REFERENCE), "sweep_near_m": near}
+            return (["process", "sweep", "--input", d],
+                    {"frames": n, "size": list(REFERENCE), "sweep_near_m": SCENE_NEAR_M, "coc_px": coc})
         pts.append((n, "%dframes" % n, render, runs))
     return pts
 
@@ -341,6 +378,10 @@ def tables(result):
              "Linux %s. Release build (`cmake --preset release`, -O3). Medians of the timed runs (the "
              "warm-up run is not among them; its total is the \"first\" column)." %
              (m["date"], m["commit"], m["cores"], m["cpu"], m["mhz"], m["memory"], m["kernel"]), ""]
+    if "frames_series_machine" in result:
+        lines += ["The frame-count series was run again on its own at %s (`--series sweep_frames --runs 5`), over the "
+                  "scene's own depth range; the first one is kept in frames-beyond-scene.json." %
+                  result["frames_series_machine"]["date"], ""]
     lines += ["## Fitted exponents", "",
               "log(time) = a + b·log(work) by least squares over each series' points; work is the frame "
               "count or the megapixels. For a cost ∝ n·log n over these megapixels the fit gives b = %.2f. "
