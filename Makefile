@@ -93,7 +93,7 @@ charts: build
 	/usr/bin/python3 eval/frontier.py --psfcam build/default/tools/psfcam $(CHARTS_ARGS)
 # Cost against work: time and peak RSS of `psfcam process <mode>` against the frame count and the
 # megapixels, per stage, with the fitted exponents (bench/scaling.py): docs/results/scaling/.
-# About 20 minutes on 2 cores, not in `make bench`.
+# 10-15 minutes on 2 cores, not in `make bench`.
 scaling: deps
 	$(CMAKE_CONFIGURE) release
 	cmake --build --preset release -j $(JOBS) --target psfcam
