@@ -183,16 +183,20 @@ void accumulate_row(const float* f, const float* w, float* num, float* den, floa
 }  // namespace
 
 void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
+  add_rows(frame, weight, 0, frame.rows);
+  ++frames_;
+}
+
+void AllInFocusAccumulator::add_rows(const cv::Mat& frame, const cv::Mat& weight, int y0, int y1) {
   CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
-            weight.size() == weighted_.size());
-  // One pass over the image for W^power, Σ W·F, Σ W and Σ F (and max W for the tiers).
+            weight.size() == weighted_.size() && 0 <= y0 && y0 <= y1 && y1 <= frame.rows);
+  // One pass over the rows for W^power, Σ W·F, Σ W and Σ F (and max W for the tiers).
   const bool tiers = !max_fine_.empty(), square = power_ == 2;
   auto row = tiers ? (square ? accumulate_row<true, true> : accumulate_row<true, false>)
                    : (square ? accumulate_row<false, true> : accumulate_row<false, false>);
-  for (int y = 0; y < frame.rows; ++y)
+  for (int y = y0; y < y1; ++y)
     row(frame.ptr<float>(y), weight.ptr<float>(y), weighted_.ptr<float>(y), weights_.ptr<float>(y),
         plain_.ptr<float>(y), tiers ? max_fine_.ptr<float>(y) : nullptr, frame.cols, power_);
-  ++frames_;
 }
 
 void AllInFocusAccumulator::add_coarse_tier(const std::vector<cv::Mat>& frames, int coarse_d,

@@ -80,9 +80,10 @@ TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   EXPECT_EQ(s.bytes_allocated(), before);
   EXPECT_EQ(&s.frames()[0], data0);
   EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
-  // 4 frames, 3 work planes, the fine tier's 3 sums, the coarse tier's 2 sums and the two tiers'
-  // weight maxima; the coarse weight and its 3 work buffers at half size (one plane together).
-  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u + 4u + 1u));
+  // 4 frames, the weights, one stripe of rows (32 rows are one stripe) with its 3 work planes, the
+  // fine tier's 3 sums, the coarse tier's 2 sums and the two tiers' weight maxima; the coarse
+  // weight and its 3 work buffers at half size (one plane together).
+  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 1u + 3u + 3u + 4u + 1u));
 }
 
 TEST(StreamingAllInFocus, RejectsBadPushes) {
@@ -112,8 +113,35 @@ TEST(StreamingAllInFocus, RejectsBadPushes) {
   }
 }
 
-// take_frames hands the frames over (the caller then holds the only reference to each buffer),
-// keeps the in-focus image, and no push follows.
+// A push filters stripes of rows on the cores (200 rows: three stripes): the weights and the image
+// are the whole frame's exactly, with the prefilter off and on (each stripe's halo covers what the
+// filters reach). The reference sums the whole frames' weights in the same order.
+TEST(StreamingAllInFocus, StripesOfRowsGiveTheWholeFramesResultExactly) {
+  const cv::Size size(96, 200);
+  const auto stack =
+      render_stack(one_over_f_texture(size, 71), staircase_index(size, 3, 1.0f, 5.0f), 6, 0.8, 0.004, 9);
+  for (const bool prefilter : {false, true}) {
+    AllInFocusParams p;
+    p.prefilter = prefilter;
+    p.coarse_d = 0;  // the fine tier only, so the reference needs no noise estimate
+    StreamingAllInFocus striped(size, 6, 12, p);
+    AllInFocusAccumulator whole(size, p.eps, p.power);
+    for (int i = 0; i < 6; ++i) {
+      cv::Mat q, unit;
+      stack.frames[static_cast<std::size_t>(i)].convertTo(q, CV_16U, 4095.0);
+      striped.push(q, i);
+      q.convertTo(unit, CV_32F, 1.0 / 4095.0);
+      const cv::Mat w = focus_weight(unit, p.d, prefilter);
+      whole.add(unit, w);
+      EXPECT_EQ(striped.frame_sharpness()[static_cast<std::size_t>(i)], cv::mean(w)[0]) << prefilter;
+    }
+    striped.finish();
+    EXPECT_EQ(cv::norm(striped.all_in_focus(), whole.result(), cv::NORM_INF), 0.0) << prefilter;
+  }
+}
+
+// take_frames hands the frames over (the caller then holds the only reference to each buffer) and
+// frees the rest; no push and no image follow.
 TEST(StreamingAllInFocus, TakeFramesHandsTheOnlyReferenceOverAndKeepsTheImage) {
   const cv::Size size(48, 40);
   StreamingAllInFocus s(size, 3, 12);
@@ -124,7 +152,6 @@ TEST(StreamingAllInFocus, TakeFramesHandsTheOnlyReferenceOverAndKeepsTheImage) {
     s.push(f, i);
   }
   s.finish();
-  const cv::Mat before = s.all_in_focus().clone();
   std::vector<cv::Mat> frames = s.take_frames();
   ASSERT_EQ(frames.size(), 3u);
   EXPECT_TRUE(s.frames().empty());
@@ -132,7 +159,8 @@ TEST(StreamingAllInFocus, TakeFramesHandsTheOnlyReferenceOverAndKeepsTheImage) {
     ASSERT_NE(f.u, nullptr);
     EXPECT_EQ(f.u->refcount, 1);  // a warp that replaces it frees it
   }
-  EXPECT_EQ(cv::norm(s.all_in_focus(), before, cv::NORM_INF), 0.0);
+  EXPECT_LT(s.bytes_allocated(), size.area() * sizeof(float));  // the sums and buffers are freed
+  EXPECT_THROW(s.all_in_focus(), PipelineError);
   EXPECT_THROW(s.push(cv::Mat(size, CV_16U, cv::Scalar(1)), 0), PipelineError);
 }
 

@@ -96,6 +96,10 @@ class AllInFocusAccumulator {
   AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false,
                         bool coarse_now = false);
   void add(const cv::Mat& frame, const cv::Mat& weight);
+  // add() in parts: rows [y0, y1) of one frame (disjoint row ranges may run at once), then
+  // frame_added() once the frame's rows are all in.
+  void add_rows(const cv::Mat& frame, const cv::Mat& weight, int y0, int y1);
+  void frame_added() { ++frames_; }
   // The coarse tier's sums over all the frames added (the same frames, in any order). Needs
   // `tiers`. Rows where every pixel's fine weight reaches `fine_threshold` are skipped (result()
   // with the same threshold never reads them).

@@ -2,7 +2,8 @@
 // The per-frame half of the sweep pipeline for a live capture: the daemon pushes frames as they
 // arrive; each push converts the frame, computes its focus weight (eq 6.14) and adds it to the
 // running in-focus image (eq 6.13), so after the last frame only the index maps remain to do.
-// Every buffer is allocated at construction for the given frame count.
+// Every buffer is allocated at construction for the given frame count. A push works on both cores,
+// in stripes of rows, with the same result as over the whole frame.
 
 #include <cstddef>
 #include <opencv2/core.hpp>
@@ -43,9 +44,10 @@ class StreamingAllInFocus {
   double noise_sigma() const { return params_.noise_sigma >= 0.0 ? params_.noise_sigma : sigma_; }
   // Frames as CV_32F 0..1, in index order (valid for pushed indices).
   const std::vector<cv::Mat>& frames() const { return frames_; }
-  // Moves the frames out for the rest of the pipeline, once finish() has run (the sums and the
-  // in-focus image stay; frames() is empty and push() refused afterwards). The caller then owns the only
-  // reference, so a stage that replaces a frame frees the old one.
+  // Moves the frames out for the rest of the pipeline, once finish() has run and the in-focus image
+  // has been read: the caller then owns the only reference, so a stage that replaces a frame frees
+  // the old one, and the sums and work buffers are freed. Afterwards frames() is empty, and push()
+  // and all_in_focus() are refused.
   std::vector<cv::Mat> take_frames();
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
   const std::vector<double>& frame_sharpness() const { return sharpness_; }
@@ -62,10 +64,19 @@ class StreamingAllInFocus {
   std::vector<cv::Mat> frames_;
   std::vector<bool> seen_;
   std::vector<double> sharpness_;
-  cv::Mat weight_, laplacian_, scratch_;
+  // Rows [y0, y1) of a frame's weights, computed from its rows [a, b) (a halo each side, so the
+  // filters see the same pixels as over the whole frame); the stripes run on the cores.
+  struct Stripe {
+    int y0 = 0, y1 = 0, a = 0, b = 0;
+    cv::Mat weight, laplacian, scratch;
+  };
+  std::vector<Stripe> stripes_;
+  void make_stripes();
+  cv::Mat weight_;
   CoarseWeight coarse_;
   double sigma_ = -1.0;
   bool finished_ = false;
+  bool taken_ = false;
   AllInFocusAccumulator accumulator_;
   int pushed_ = 0;
 };
