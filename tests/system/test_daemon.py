@@ -271,15 +271,14 @@ class DaemonBasics(DaemonTestCase):
                     self.assertIn("accumulated while the frames arrived", aif["model"].get("source", ""), aif["model"])
             else:
                 # A slot stayed empty (a loaded machine): the run must fall back to frames.tif.
-                self.assertIn(final["session"], report["input"]["source"], report["input"])
+                self.assertTrue(report["input"]["source"].endswith(final["session"]), report["input"])
             names = {f["name"] for f in c.call("session.describe", {"session": final["session"]})["files"]}
             self.assertLessEqual({"allfocus.tif", "index.tif", "depth.tif", "report.json", "allfocus.png"}, names)
             # A re-run reads the stored frames.
             rerun = c.call("pipeline.run", {"session": final["session"]})["job"]
             again = c.wait_job(rerun, timeout=180)
             self.assertEqual(again["state"], "done", again)
-            source = again["result"]["input"]["source"]
-            self.assertIn(os.path.join(final["session"], "frames.tif"), source)
+            self.assertTrue(again["result"]["input"]["source"].endswith(final["session"]))
 
     @unittest.skipUnless(shutil.which("socat"), "socat not installed")
     def test_socat_as_an_independent_client(self):

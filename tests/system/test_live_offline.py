@@ -1,7 +1,7 @@
 """A sweep processed live by psfcamd (each frame pushed into the in-focus sums as it arrives) and the
 same session processed offline by `psfcam process sweep` give the same outputs, byte for byte: the
-offline run reads the session's pages through the live path, in frame order, with the bit depth the
-capture recorded in meta.json."""
+batch in-focus stage sums the frames in the live path's order and stripes, and the offline run
+scales the frames by the bit depth the capture recorded in meta.json."""
 
 import glob
 import json
@@ -48,7 +48,7 @@ class LiveAndOffline(DaemonTestCase):
             self.assertEqual(r.returncode, 0, r.stderr)
             with open(os.path.join(out, "report.json")) as f:
                 offline = json.load(f)
-            self.assertIn("live capture's per-frame path", offline["input"]["source"])
+            self.assertEqual(offline["input"]["source"], session)
             for name in OUTPUTS:
                 self.assertEqual(read_bytes(os.path.join(session, name)), read_bytes(os.path.join(out, name)),
                                  f"{name}: live and offline differ")

@@ -315,6 +315,50 @@ cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_f
   return out;
 }
 
+StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter)
+    : d_(d), prefilter_(prefilter) {
+  const int rows = size.height;
+  const int count = std::clamp(std::min(cv::getNumThreads(), rows / 64), 1, 4);
+  // The box filters reach d/2 rows and the high-pass 1 (its 5-tap smoothing, when on, reads the
+  // frame's own rows beyond the view); the halo's first row, whose high-pass sees the view's
+  // edge, is never read for a kept row.
+  const int halo = d / 2 + 4;
+  for (int k = 0; k < count; ++k) {
+    Stripe st;
+    st.y0 = rows * k / count;
+    st.y1 = rows * (k + 1) / count;
+    st.a = std::max(0, st.y0 - halo);
+    st.b = std::min(rows, st.y1 + halo);
+    for (cv::Mat* m : {&st.weight, &st.laplacian, &st.scratch}) m->create(st.b - st.a, size.width, CV_32F);
+    stripes_.push_back(std::move(st));
+  }
+  weight_.create(size, CV_32F);
+}
+
+double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc) {
+  CV_Assert(frame.type() == CV_32FC1 && frame.size() == weight_.size());
+  cv::parallel_for_(
+      cv::Range(0, static_cast<int>(stripes_.size())),
+      [&](const cv::Range& range) {
+        for (int k = range.start; k < range.end; ++k) {
+          Stripe& st = stripes_[static_cast<std::size_t>(k)];
+          // A view of the frame: the filters read the real rows beyond it, as over the whole frame.
+          focus_weight(frame.rowRange(st.a, st.b), d_, st.weight, st.laplacian, st.scratch, prefilter_);
+          st.weight.rowRange(st.y0 - st.a, st.y1 - st.a).copyTo(weight_.rowRange(st.y0, st.y1));
+          acc.add_rows(frame, weight_, st.y0, st.y1);
+        }
+      },
+      static_cast<double>(stripes_.size()));
+  acc.frame_added();
+  return cv::mean(weight_)[0];
+}
+
+std::size_t StripedFocusWeights::bytes() const {
+  std::size_t n = weight_.total();
+  for (const Stripe& st : stripes_) n += 3 * st.weight.total();
+  return n * sizeof(float);
+}
+
 AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFocusParams& params) {
   StageTimer timer;
   if (frames.empty()) throw PipelineError("frames", "all-in-focus: empty stack");
@@ -322,25 +366,11 @@ AllInFocusResult all_in_focus(const std::vector<cv::Mat>& frames, const AllInFoc
   const cv::Size size = frames.front().size();
   const bool tiers = params.coarse_d > 0;
   const double sigma = tiers && params.noise_sigma < 0.0 ? stack_noise_sigma(frames) : params.noise_sigma;
-  // One accumulator per worker, merged at the end (two cores, frames are independent).
-  std::mutex mutex;
+  // Frame after frame, each on the cores in stripes of rows: the live path's order and result.
   AllInFocusAccumulator total(size, params.eps, params.power, tiers);
+  StripedFocusWeights weights(size, params.d, params.prefilter);
   std::vector<double> sharpness(frames.size(), 0.0);
-  cv::parallel_for_(
-      cv::Range(0, static_cast<int>(frames.size())),
-      [&](const cv::Range& range) {
-        AllInFocusAccumulator local(size, params.eps, params.power, tiers);
-        cv::Mat w, l, s;
-        for (int i = range.start; i < range.end; ++i) {
-          const cv::Mat& f = frames[static_cast<std::size_t>(i)];
-          focus_weight(f, params.d, w, l, s, params.prefilter);
-          sharpness[static_cast<std::size_t>(i)] = cv::mean(w)[0];
-          local.add(f, w);
-        }
-        std::lock_guard<std::mutex> lock(mutex);
-        total.merge(local);
-      },
-      cv::getNumThreads());
+  for (std::size_t i = 0; i < frames.size(); ++i) sharpness[i] = weights.add(frames[i], total);
   AllInFocusResult result;
   double coarse_fraction = 0.0;
   const TierFloors floors = tier_floors(params, sigma);

@@ -28,30 +28,10 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   for (int i = 0; i < frame_count; ++i) frames_.emplace_back(size, CV_32F, cv::Scalar(0));
   seen_.assign(static_cast<std::size_t>(frame_count), false);
   sharpness_.assign(static_cast<std::size_t>(frame_count), 0.0);
-  weight_.create(size, CV_32F);
-  make_stripes();
+  weights_ = StripedFocusWeights(size, params.d, params.prefilter);
   accumulator_ =
       AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0, params.coarse_d > 0);
   if (params.coarse_d > 0) coarse_.allocate(size);
-}
-
-// One stripe of rows per core (at most 4, each at least 64 rows), each with a halo of
-// d/2 + 4 rows: the box filters reach d/2 rows, the high-pass 1 (its 5-tap smoothing, when on,
-// reads the frame's own rows beyond the view), and the halo's first row, whose high-pass sees the
-// view's edge, is never read for a kept row.
-void StreamingAllInFocus::make_stripes() {
-  const int rows = size_.height;
-  const int count = std::clamp(std::min(cv::getNumThreads(), rows / 64), 1, 4);
-  const int halo = params_.d / 2 + 4;
-  for (int k = 0; k < count; ++k) {
-    Stripe st;
-    st.y0 = rows * k / count;
-    st.y1 = rows * (k + 1) / count;
-    st.a = std::max(0, st.y0 - halo);
-    st.b = std::min(rows, st.y1 + halo);
-    for (cv::Mat* m : {&st.weight, &st.laplacian, &st.scratch}) m->create(st.b - st.a, size_.width, CV_32F);
-    stripes_.push_back(std::move(st));
-  }
 }
 
 void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
@@ -70,21 +50,7 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   cv::Mat& f = frames_[static_cast<std::size_t>(index)];
   const int bits = frame16.depth() == CV_8U ? 8 : bit_depth_;
   frame16.convertTo(f, CV_32F, 1.0 / (std::ldexp(1.0, bits) - 1.0));
-  cv::parallel_for_(
-      cv::Range(0, static_cast<int>(stripes_.size())),
-      [&](const cv::Range& range) {
-        for (int k = range.start; k < range.end; ++k) {
-          Stripe& st = stripes_[static_cast<std::size_t>(k)];
-          // A view of the frame: the filters read the real rows beyond it, as over the whole frame.
-          focus_weight(f.rowRange(st.a, st.b), params_.d, st.weight, st.laplacian, st.scratch,
-                       params_.prefilter);
-          st.weight.rowRange(st.y0 - st.a, st.y1 - st.a).copyTo(weight_.rowRange(st.y0, st.y1));
-          accumulator_.add_rows(f, weight_, st.y0, st.y1);
-        }
-      },
-      static_cast<double>(stripes_.size()));
-  accumulator_.frame_added();
-  sharpness_[static_cast<std::size_t>(index)] = cv::mean(weight_)[0];
+  sharpness_[static_cast<std::size_t>(index)] = weights_.add(f, accumulator_);
   // σ as the batch stage takes it: the least of the first, middle and last frames' estimates.
   if (params_.coarse_d > 0 && params_.noise_sigma < 0.0 && is_noise_frame(index, frame_count_)) {
     const double s = sweep::noise_sigma(f);
@@ -98,8 +64,7 @@ std::vector<cv::Mat> StreamingAllInFocus::take_frames() {
   std::vector<cv::Mat> out = std::move(frames_);
   frames_.clear();
   // Everything else goes too (the sums: about 7 planes): no push and no image follow.
-  weight_.release();
-  stripes_.clear();
+  weights_ = StripedFocusWeights{};
   coarse_ = CoarseWeight{};
   accumulator_ = AllInFocusAccumulator{};
   taken_ = true;
@@ -122,10 +87,7 @@ cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evid
 
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  std::size_t stripes = 0;
-  for (const Stripe& st : stripes_) stripes += 3 * st.weight.total() * sizeof(float);
-  return plane * frames_.size() + weight_.total() * sizeof(float) + stripes + coarse_.bytes() +
-         accumulator_.bytes();
+  return plane * frames_.size() + weights_.bytes() + coarse_.bytes() + accumulator_.bytes();
 }
 
 }  // namespace psfcam::pipeline::sweep

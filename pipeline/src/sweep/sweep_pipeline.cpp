@@ -587,10 +587,11 @@ nlohmann::json sweep_model_order(const nlohmann::json& stages) {
   const nlohmann::json aif = stage_named(stages, "all_in_focus");
   if (!aif.empty()) {
     const nlohmann::json& m = aif["model"];
-    out.push_back(model_decision("noise_prefilter", m.value("prefilter", false),
-                                 "aif_prefilter=auto: on when the noise σ over the texture's contrast is at "
-                                 "least prefilter_noise_ratio",
-                                 m.value("prefilter_choice", nlohmann::json::object())));
+    out.push_back(model_decision(
+        "noise_prefilter", m.value("prefilter_choice", nlohmann::json::object()).value("prefilter", false),
+        "aif_prefilter=auto: on when the noise σ over the texture's contrast is at "
+        "least prefilter_noise_ratio",
+        m.value("prefilter_choice", nlohmann::json::object())));
     out.push_back(model_decision("coarse_tier", m.value("coarse_tier_computed", false),
                                  m.value("scale_rule", ""),
                                  {{"coarse_fraction", aif["metrics"].value("coarse_fraction", 0.0)}}));

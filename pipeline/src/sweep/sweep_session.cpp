@@ -1,5 +1,4 @@
 // run_sweep_session: load a stack, run the sweep pipeline, write the results and report.json.
-#include <memory>
 #include <opencv2/imgproc.hpp>
 
 #include "psfcam/imageio/imageio.hpp"
@@ -42,44 +41,6 @@ void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_c
   }
 }
 
-// A session whose frames.tif holds grey 8/16-bit pages of the bit depth meta.json gives, read
-// through the live capture's per-frame path: each page pushed into the in-focus accumulation as
-// it is decoded, in frame order. An offline run then gives the live run's outputs bit for bit
-// (the batch stage sums on two cores in another order: the same up to float rounding). Null, with
-// nothing kept, for any other input: the general loader reads it and names what is wrong.
-std::shared_ptr<sweep::StreamingAllInFocus> stream_session_frames(const fs::path& dir, FocalStack& stack) {
-  const fs::path tiff = dir / "frames.tif";
-  if (!fs::is_directory(dir) || !fs::is_regular_file(tiff) || !fs::is_regular_file(dir / "meta.json"))
-    return nullptr;
-  struct NotStreamable {};
-  try {
-    const imageio::TiffShape shape = imageio::tiff_shape(tiff);
-    if (shape.channels != 1 || shape.pages < 2 || shape.pages > 100000) return nullptr;
-    const int n = static_cast<int>(shape.pages);
-    FocalStack meta = load_session_meta(dir, n);
-    if (meta.bit_depth < 1 || meta.bit_depth > 16) return nullptr;
-    const cv::Size size(shape.width, shape.height);
-    auto live = std::make_shared<sweep::StreamingAllInFocus>(size, n, meta.bit_depth,
-                                                             sweep::live_all_in_focus_params());
-    imageio::read_tiff_pages(tiff, [&](std::size_t i, cv::Mat& page) {
-      const int container = page.depth() == CV_8U ? 8 : page.depth() == CV_16U ? 16 : 0;
-      if (page.size() != size || page.channels() != 1 || container < meta.bit_depth) throw NotStreamable{};
-      live->push(page, static_cast<int>(i));
-      page.release();  // its buffer serves the next page
-    });
-    if (!live->complete()) return nullptr;
-    live->finish();
-    stack = std::move(meta);
-    return live;
-  } catch (const NotStreamable&) {
-    return nullptr;
-  } catch (const imageio::ImageIoError&) {
-    return nullptr;
-  } catch (const PipelineError&) {
-    return nullptr;
-  }
-}
-
 }  // namespace
 
 nlohmann::json run_sweep_session(const RunContext& ctx) {
@@ -100,17 +61,12 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
       use_live = f.is_object() && f.value("slot", -1) == i;
     }
   }
-  // Offline, a session's grey frames take the live path (stream_session_frames); any other input
-  // is converted to grey floats as each page is read (load_stack_unit_grey).
-  std::shared_ptr<sweep::StreamingAllInFocus> offline;
-  if (!use_live) offline = stream_session_frames(ctx.session_dir, stack);
-  if (offline) live = offline.get();
-  if (!use_live && !offline) stack = load_stack_unit_grey(ctx.session_dir);
-  const std::string source = use_live  ? std::string("frames streamed during the capture")
-                             : offline ? (ctx.session_dir / "frames.tif").string() +
-                                             " (each page through the live capture's per-frame path)"
-                                       : stack.source.string();
-  use_live = use_live || offline != nullptr;
+  // Offline, frames are converted to grey floats as each page is read (load_stack_unit_grey); the
+  // batch in-focus stage sums them as the live path does (StripedFocusWeights), so an offline run
+  // of a session writes the live run's files.
+  if (!use_live) stack = load_stack_unit_grey(ctx.session_dir);
+  const std::string source =
+      use_live ? std::string("frames streamed during the capture") : stack.source.string();
   fs::path out = ctx.out_dir;
   if (out.empty()) out = fs::is_directory(ctx.session_dir) ? ctx.session_dir : ctx.session_dir.parent_path();
   std::error_code ec;

@@ -113,9 +113,10 @@ TEST(StreamingAllInFocus, RejectsBadPushes) {
   }
 }
 
-// A push filters stripes of rows on the cores (200 rows: three stripes): the weights and the image
-// are the whole frame's exactly, with the prefilter off and on (each stripe's halo covers what the
-// filters reach). The reference sums the whole frames' weights in the same order.
+// A push filters stripes of rows on the cores (200 rows: up to three stripes): the weights and the
+// image are the whole frame's exactly, with the prefilter off and on (each stripe's halo covers what
+// the filters reach), and the batch stage gives the same image. The reference sums the whole
+// frames' weights in the same order.
 TEST(StreamingAllInFocus, StripesOfRowsGiveTheWholeFramesResultExactly) {
   const cv::Size size(96, 200);
   const auto stack =
@@ -126,6 +127,7 @@ TEST(StreamingAllInFocus, StripesOfRowsGiveTheWholeFramesResultExactly) {
     p.coarse_d = 0;  // the fine tier only, so the reference needs no noise estimate
     StreamingAllInFocus striped(size, 6, 12, p);
     AllInFocusAccumulator whole(size, p.eps, p.power);
+    std::vector<cv::Mat> units;
     for (int i = 0; i < 6; ++i) {
       cv::Mat q, unit;
       stack.frames[static_cast<std::size_t>(i)].convertTo(q, CV_16U, 4095.0);
@@ -134,9 +136,12 @@ TEST(StreamingAllInFocus, StripesOfRowsGiveTheWholeFramesResultExactly) {
       const cv::Mat w = focus_weight(unit, p.d, prefilter);
       whole.add(unit, w);
       EXPECT_EQ(striped.frame_sharpness()[static_cast<std::size_t>(i)], cv::mean(w)[0]) << prefilter;
+      units.push_back(unit);
     }
     striped.finish();
     EXPECT_EQ(cv::norm(striped.all_in_focus(), whole.result(), cv::NORM_INF), 0.0) << prefilter;
+    // The batch stage on the same frames: the live path's image to the last bit.
+    EXPECT_EQ(cv::norm(striped.all_in_focus(), all_in_focus(units, p).image, cv::NORM_INF), 0.0) << prefilter;
   }
 }
 

@@ -133,6 +133,33 @@ class AllInFocusAccumulator {
   int coarse_frames_ = 0;
 };
 
+// Eq 6.14's weights of one frame at a time, on the cores in stripes of rows (one per core, at most
+// 4, each at least 64 rows), each read with a halo of d/2 + 4 rows so that the filters see the
+// pixels they see over the whole frame: the weights are the whole frame's exactly. Each frame's
+// rows go into an accumulator at once, frame after frame, so the batch stage and the live path
+// (StreamingAllInFocus) sum in the same order and give the same image to the last bit. Buffers
+// are allocated at construction.
+class StripedFocusWeights {
+ public:
+  StripedFocusWeights() = default;
+  StripedFocusWeights(cv::Size size, int d, bool prefilter);
+  // `frame`'s weights into weight() and its rows into `acc` (then acc.frame_added()); returns the
+  // mean weight (the frame's sharpness figure).
+  double add(const cv::Mat& frame, AllInFocusAccumulator& acc);
+  const cv::Mat& weight() const { return weight_; }
+  std::size_t bytes() const;
+
+ private:
+  struct Stripe {
+    int y0 = 0, y1 = 0, a = 0, b = 0;  // output rows [y0, y1) from frame rows [a, b)
+    cv::Mat weight, laplacian, scratch;
+  };
+  int d_ = 7;
+  bool prefilter_ = false;
+  std::vector<Stripe> stripes_;
+  cv::Mat weight_;
+};
+
 struct AllInFocusResult {
   cv::Mat image;     // CV_32F, the range of the input
   cv::Mat evidence;  // CV_32F 0..1 (AllInFocusAccumulator::result); empty without the coarse tier

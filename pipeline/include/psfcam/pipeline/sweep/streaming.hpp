@@ -2,8 +2,9 @@
 // The per-frame half of the sweep pipeline for a live capture: the daemon pushes frames as they
 // arrive; each push converts the frame, computes its focus weight (eq 6.14) and adds it to the
 // running in-focus image (eq 6.13), so after the last frame only the index maps remain to do.
-// Every buffer is allocated at construction for the given frame count. A push works on both cores,
-// in stripes of rows, with the same result as over the whole frame.
+// Every buffer is allocated at construction for the given frame count. A push works on the cores
+// in stripes of rows (StripedFocusWeights), as the batch stage does: frames pushed in index order
+// give the batch stage's image exactly.
 
 #include <cstddef>
 #include <opencv2/core.hpp>
@@ -64,15 +65,7 @@ class StreamingAllInFocus {
   std::vector<cv::Mat> frames_;
   std::vector<bool> seen_;
   std::vector<double> sharpness_;
-  // Rows [y0, y1) of a frame's weights, computed from its rows [a, b) (a halo each side, so the
-  // filters see the same pixels as over the whole frame); the stripes run on the cores.
-  struct Stripe {
-    int y0 = 0, y1 = 0, a = 0, b = 0;
-    cv::Mat weight, laplacian, scratch;
-  };
-  std::vector<Stripe> stripes_;
-  void make_stripes();
-  cv::Mat weight_;
+  StripedFocusWeights weights_;
   CoarseWeight coarse_;
   double sigma_ = -1.0;
   bool finished_ = false;
