@@ -306,40 +306,43 @@ def sweep_mp_points(psfcam, work, runs, big_runs, sizes):
     return pts
 
 
-def coded_points(psfcam, work, runs, big_runs, sizes):
-    scene, params = CODED_SCENE
-    # One blur range for every size (the truth's at the smallest, 1 px wider, as eval/calibrate.py
-    # gives it): the blur in pixels does not change with the frame size, nor the hypotheses.
-    probe = os.path.join(work, "coded-probe")
-    simulate(psfcam, scene, "coded_pair", dict(params, width=sizes[0][0], height=sizes[0][1]), probe)
-    lo, hi = truth_range(probe, "blur.tif", 1.0, floor=0.0)
+def truth_range_at_smallest(psfcam, work, scene, mode, params, size, truth, margin):
+    """The truth's range (truth/<truth>, widened by `margin`) of the scene rendered at the smallest
+    size: the pairs' blur and depth ranges do not change with the frame size, nor their hypotheses."""
+    probe = os.path.join(work, mode + "-probe")
+    simulate(psfcam, scene, mode, dict(params, width=size[0], height=size[1]), probe)
+    lo, hi = truth_range(probe, truth, margin, floor=0.0)
     shutil.rmtree(probe, ignore_errors=True)
-    blur = "%.1f:%.1f" % (math.floor(lo), math.ceil(hi))
+    return lo, hi
+
+
+def pair_points(psfcam, mode, scene, params, args, meta, runs, big_runs, sizes):
+    """One point a size: the pair rendered at that size and `psfcam process <mode> ARGS`."""
     pts = []
     for w, h in sizes:
         def render(d, w=w, h=h):
-            simulate(psfcam, scene, "coded_pair", dict(params, width=w, height=h), d)
-            return (["process", "coded-pair", "--input", d, "--blur-range", blur],
-                    {"size": [w, h], "blur_range": blur})
+            simulate(psfcam, scene, mode, dict(params, width=w, height=h), d)
+            return ["process", mode.replace("_", "-"), "--input", d, *args], dict(meta, size=[w, h])
         pts.append((mp((w, h)), "%dx%d" % (w, h), render, big_runs if mp((w, h)) >= BIG_MP else runs))
     return pts
+
+
+def coded_points(psfcam, work, runs, big_runs, sizes):
+    scene, params = CODED_SCENE
+    # One blur range for every size (the truth's at the smallest, 1 px wider, as eval/calibrate.py
+    # gives it).
+    lo, hi = truth_range_at_smallest(psfcam, work, scene, "coded_pair", params, sizes[0], "blur.tif", 1.0)
+    blur = "%.1f:%.1f" % (math.floor(lo), math.ceil(hi))
+    return pair_points(psfcam, "coded_pair", scene, params, ["--blur-range", blur], {"blur_range": blur},
+                       runs, big_runs, sizes)
 
 
 def diffusion_points(psfcam, work, runs, big_runs, sizes):
     scene, params = DIFFUSION_SCENE
-    probe = os.path.join(work, "diffusion-probe")
-    simulate(psfcam, scene, "diffusion_pair", dict(params, width=sizes[0][0], height=sizes[0][1]), probe)
-    lo, hi = truth_range(probe, "depth.tif", 0.5, floor=0.0)
-    shutil.rmtree(probe, ignore_errors=True)
+    lo, hi = truth_range_at_smallest(psfcam, work, scene, "diffusion_pair", params, sizes[0], "depth.tif", 0.5)
     depth = "%.2f:%.2f" % (lo, hi)
-    pts = []
-    for w, h in sizes:
-        def render(d, w=w, h=h):
-            simulate(psfcam, scene, "diffusion_pair", dict(params, width=w, height=h), d)
-            return (["process", "diffusion-pair", "--input", d, "--depth-range", depth],
-                    {"size": [w, h], "depth_range_mm": depth})
-        pts.append((mp((w, h)), "%dx%d" % (w, h), render, big_runs if mp((w, h)) >= BIG_MP else runs))
-    return pts
+    return pair_points(psfcam, "diffusion_pair", scene, params, ["--depth-range", depth],
+                       {"depth_range_mm": depth}, runs, big_runs, sizes)
 
 
 # ---- machine, tables, charts ----

@@ -234,9 +234,13 @@ bool take_frame(SweepState& st, const drivers::Frame& f) {
   if (at.slot >= n) return false;  // exposed after the last slot
   // An actuator whose readback comes with the frames (a libcamera VCM reports its position in
   // each frame's metadata) has this exposure's reading by now, which the poller may not have read.
-  if (const std::int64_t latest = st.rb.latest_ns(); latest < at.exposure_start_ns + st.exposure_ns / 2) {
+  // Any other actuator is left to the poller: a read here would be a bus transaction in the frame
+  // loop.
+  drivers::FocusActuator& focus = *st.run.ctx.rig.focus;
+  if (const std::int64_t latest = st.rb.latest_ns();
+      focus.readings_come_with_frames() && latest < at.exposure_start_ns + st.exposure_ns / 2) {
     try {
-      for (const auto& s : st.run.ctx.rig.focus->readings_since(latest)) st.rb.add(s);
+      for (const auto& s : focus.readings_since(latest)) st.rb.add(s);
     } catch (const std::exception&) {  // a lost actuator: the poller has stopped and says so
     }
   }

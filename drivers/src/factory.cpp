@@ -90,15 +90,22 @@ struct MockWiring {
   std::map<std::string, double> libcamera_mm_per_dioptre;
 };
 
+// Whether a hardware backend runs on its simulated device: devices.<name>.<key> is `real` (the
+// default, also when absent) or "sim"; anything else is refused naming the field.
+[[maybe_unused]] bool simulated(const std::string& name, const nlohmann::json& cfg, const char* key,
+                                const char* real) {
+  if (!cfg.contains(key)) return false;
+  const auto& v = cfg[key];
+  if (v == "sim") return true;
+  if (v == real) return false;
+  const std::string field = "devices." + name + "." + key;
+  throw DeviceError(ErrorKind::invalid_setting, name,
+                    field + ": expected \"" + real + "\" (the default) or \"sim\"", field);
+}
+
 #ifdef PSFCAM_HAVE_USB
 bool usb_sim_transport(const std::string& name, const nlohmann::json& cfg) {
-  if (!cfg.contains("transport")) return false;
-  const auto& t = cfg["transport"];
-  if (t == "sim") return true;
-  if (t == "libusb") return false;
-  throw DeviceError(ErrorKind::invalid_setting, name,
-                    "devices." + name + ".transport: expected \"libusb\" (the default) or \"sim\"",
-                    "devices." + name + ".transport");
+  return simulated(name, cfg, "transport", "libusb");
 }
 
 // A simulated board's "sim_wiring" and "sim_board" settings from every device naming it: each key
@@ -143,13 +150,7 @@ std::shared_ptr<usb::RigController> usb_rig(const std::string& name, const nlohm
 
 #ifdef PSFCAM_HAVE_LIBCAMERA
 bool libcamera_sim_session(const std::string& name, const nlohmann::json& cfg) {
-  if (!cfg.contains("session")) return false;
-  const auto& s = cfg["session"];
-  if (s == "sim") return true;
-  if (s == "libcamera") return false;
-  throw DeviceError(ErrorKind::invalid_setting, name,
-                    "devices." + name + ".session: expected \"libcamera\" (the default) or \"sim\"",
-                    "devices." + name + ".session");
+  return simulated(name, cfg, "session", "libcamera");
 }
 
 // Each libcamera lens's mm_per_dioptre by the camera it names: a simulated sensor renders its

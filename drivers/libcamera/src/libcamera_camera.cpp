@@ -540,6 +540,7 @@ class LibcameraLens final : public FocusActuator {
       throw DeviceError(ErrorKind::lost, name(), name() + ": the camera disconnected");
     return {lens_->measured * mm_per_dioptre_, lens_->measured_ns, monotonic_ns() < lens_->end_ns()};
   }
+  bool readings_come_with_frames() const override { return true; }
   // Every frame's reading after since_ns (the frames' metadata, kept for the last 256 frames).
   std::vector<PositionSample> readings_since(std::int64_t since_ns) override {
     std::lock_guard lk(lens_->m);

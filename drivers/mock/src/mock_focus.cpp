@@ -10,48 +10,11 @@
 
 #include "mock_common.hpp"
 #include "psfcam/drivers/mock/mock.hpp"
+#include "psfcam/drivers/mock/trapezoidal_move.hpp"
 
 namespace psfcam::drivers::mock {
 
-// One move: starts at t0_ns from p0 towards p1, cruise speed v, acceleration a.
-struct Move {
-  std::int64_t t0_ns = 0;
-  double p0 = 0, p1 = 0, v = 1, a = 1;
-
-  double duration_s() const {
-    const double d = std::abs(p1 - p0);
-    if (d == 0) return 0;
-    if (d < v * v / a) return 2.0 * std::sqrt(d / a);
-    return v / a + (d - v * v / a) / v + v / a;
-  }
-  double at(std::int64_t t_ns) const {
-    const double t = static_cast<double>(t_ns - t0_ns) * 1e-9;
-    if (t <= 0) return p0;
-    const double d = std::abs(p1 - p0), dir = p1 >= p0 ? 1.0 : -1.0;
-    double s;
-    if (d < v * v / a) {  // triangular profile
-      const double th = std::sqrt(d / a);
-      if (t < th)
-        s = 0.5 * a * t * t;
-      else if (t < 2 * th)
-        s = d - 0.5 * a * (2 * th - t) * (2 * th - t);
-      else
-        s = d;
-    } else {
-      const double ta = v / a, tc = (d - v * v / a) / v;
-      if (t < ta)
-        s = 0.5 * a * t * t;
-      else if (t < ta + tc)
-        s = 0.5 * v * ta + v * (t - ta);
-      else if (t < 2 * ta + tc)
-        s = d - 0.5 * a * (2 * ta + tc - t) * (2 * ta + tc - t);
-      else
-        s = d;
-    }
-    return p0 + dir * s;
-  }
-  std::int64_t end_ns() const { return t0_ns + static_cast<std::int64_t>(duration_s() * 1e9); }
-};
+using Move = TrapezoidalMove;  // in mm, mm/s and mm/s²
 
 class MockFocusActuator final : public FocusActuator {
  public:

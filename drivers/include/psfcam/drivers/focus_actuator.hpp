@@ -44,6 +44,9 @@ class FocusActuator : public Device {
   // readings come with events of their own (a camera VCM's position in each frame's metadata)
   // keeps the recent ones, so a poller that ran late loses none; by default, position().
   virtual std::vector<PositionSample> readings_since(std::int64_t /*since_ns*/) { return {position()}; }
+  // Whether each reading comes with a camera frame (the VCM's position in the frame's metadata),
+  // so that reading it when a frame arrives costs no bus transaction; false for a stage on a bus.
+  virtual bool readings_come_with_frames() const { return false; }
   virtual bool moving() = 0;
   // Stop now (decelerate at max).
   virtual void stop() = 0;
