@@ -143,6 +143,15 @@ class SimLibcameraSession final : public lcb::CameraSession {
       history_.clear();
       started_ = true;
     }
+    // One picture rendered before the stream starts: the simulator builds its scene on its first
+    // render, which would otherwise hold up the sensor's clock for the stream's first frames (a
+    // loaded machine then saw one strobe edge where camera_master waits for three).
+    SensorState warm;
+    {
+      std::lock_guard lk(m_);
+      warm = state_;
+    }
+    render(warm, monotonic_ns(), 0);
     running_ = true;
     sensor_ = std::thread([this] { run(); });
   }
