@@ -42,14 +42,16 @@ std::size_t page_bytes() {
 
 constexpr std::size_t kPooledFrom = std::size_t(1) << 20;  // 1280×1024 8-bit masks and up
 
-// The mapped size of a block for `bytes`: whole 2 MB units, and the rest in pages when it is at
-// most a quarter of a unit (a 6.1 MB buffer maps 6.1 MB, not 8), else one more unit (a 5 MB float
-// frame maps 6 MB: its 1 MB rest in 4 KB pages would take 5 ms to fault in, the three huge pages
-// under 1 ms).
+// The mapped size of a block for `bytes`: whole 2 MB units and the rest in the kernel's pages. A
+// rest rounded up to one more huge page would be resident whole: a 1280×1024 float frame (5.2 MB)
+// would hold 6 MB and a 640×512 one (1.3 MB) 2 MB, which put `psfcam process sweep`'s peak on 20
+// such frames at 310 MB instead of 258 MB. Faulting the rest in 4 KB pages costs 0.5–0.7 ms per MB
+// on the 2-core VM (a huge page 0.06 ms per MB once the host backs it, 3 ms per MB before), and
+// only when a block is first mapped: the pool serves the next Mat of the size from it.
 std::size_t block_bytes(std::size_t bytes) {
   const std::size_t page = page_bytes();
   const std::size_t whole = bytes / kUnit * kUnit, rest = bytes - whole;
-  return rest > kUnit / 4 ? whole + kUnit : whole + (rest + page - 1) / page * page;
+  return whole + (rest + page - 1) / page * page;
 }
 
 // 2 MB-aligned anonymous memory of `bytes` (block_bytes()), its whole 2 MB units advised as huge

@@ -315,8 +315,8 @@ cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_f
   return out;
 }
 
-StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter)
-    : d_(d), prefilter_(prefilter) {
+StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter, bool whole_frame)
+    : d_(d), prefilter_(prefilter), size_(size) {
   const int rows = size.height;
   const int count = std::clamp(std::min(cv::getNumThreads(), rows / 64), 1, 4);
   // The box filters reach d/2 rows and the high-pass 1 (its 5-tap smoothing, when on, reads the
@@ -332,11 +332,12 @@ StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter)
     for (cv::Mat* m : {&st.weight, &st.laplacian, &st.scratch}) m->create(st.b - st.a, size.width, CV_32F);
     stripes_.push_back(std::move(st));
   }
-  weight_.create(size, CV_32F);
+  if (whole_frame) weight_.create(size, CV_32F);
 }
 
-double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc) {
-  CV_Assert(frame.type() == CV_32FC1 && frame.size() == weight_.size());
+void StripedFocusWeights::add(const cv::Mat& frame,
+                              const std::function<void(int, int, const cv::Mat&)>& rows) {
+  CV_Assert(frame.type() == CV_32FC1 && frame.size() == size_);
   cv::parallel_for_(
       cv::Range(0, static_cast<int>(stripes_.size())),
       [&](const cv::Range& range) {
@@ -344,11 +345,18 @@ double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc
           Stripe& st = stripes_[static_cast<std::size_t>(k)];
           // A view of the frame: the filters read the real rows beyond it, as over the whole frame.
           focus_weight(frame.rowRange(st.a, st.b), d_, st.weight, st.laplacian, st.scratch, prefilter_);
-          st.weight.rowRange(st.y0 - st.a, st.y1 - st.a).copyTo(weight_.rowRange(st.y0, st.y1));
-          acc.add_rows(frame, weight_, st.y0, st.y1);
+          rows(st.y0, st.y1, st.weight.rowRange(st.y0 - st.a, st.y1 - st.a));
         }
       },
       static_cast<double>(stripes_.size()));
+}
+
+double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc) {
+  CV_Assert(!weight_.empty());
+  add(frame, [&](int y0, int y1, const cv::Mat& w) {
+    w.copyTo(weight_.rowRange(y0, y1));
+    acc.add_rows(frame, weight_, y0, y1);
+  });
   acc.frame_added();
   return cv::mean(weight_)[0];
 }
@@ -431,7 +439,7 @@ cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& in
                            const cv::Mat& evidence, const ComposeParams& params) {
   if (!(params.reach >= 0.0))
     throw PipelineError("params.aif_compose_reach", "aif_compose_reach must be ≥ 0 frames");
-  const cv::Mat nearest = compose_at_index(frames, index, fallback);  // checks the inputs
+  cv::Mat nearest = compose_at_index(frames, index, fallback);  // checks the inputs; becomes the result
   // Per pixel, Σ W^power over the frames within reach of the index and over all frames.
   cv::Mat near_den(index.size(), CV_32F, cv::Scalar(0)), all_den(index.size(), CV_32F, cv::Scalar(0));
   const float r = static_cast<float>(params.reach);
@@ -445,31 +453,26 @@ cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& in
       for (int x = 0; x < index.cols; ++x) q[x] = std::isnan(e[x]) ? 1e9f : std::round(e[x]);
     }
   });
-  cv::Mat lap, mean_sq, mean;
+  // Eq 6.14's weights as the in-focus stage computes them, on the cores in stripes of rows.
+  StripedFocusWeights weights(index.size(), params.d, params.prefilter, false);
+  const int power = params.power;
   for (std::size_t i = 0; i < frames.size(); ++i) {
-    // eq 6.14's weight (focus_weight()) fused with the sums: E[L²] − E[L]² is formed in the loop.
-    high_pass(frames[i], lap, params.prefilter);
-    const cv::Size box(params.d, params.d);
-    cv::sqrBoxFilter(lap, mean_sq, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-    cv::boxFilter(lap, mean, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
     const float fi = static_cast<float>(i);
-    const int power = params.power;
-    cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
-      for (int y = range.start; y < range.end; ++y) {
+    weights.add(frames[i], [&](int y0, int y1, const cv::Mat& wrows) {
+      for (int y = y0; y < y1; ++y) {
         const float* q = rounded.ptr<float>(y);
-        const float* sq = mean_sq.ptr<float>(y);
-        const float* m = mean.ptr<float>(y);
+        const float* w = wrows.ptr<float>(y - y0);
         float* nd = near_den.ptr<float>(y);
         float* ad = all_den.ptr<float>(y);
         if (power == 2) {
           for (int x = 0; x < index.cols; ++x) {
-            const float w = std::max(sq[x] - m[x] * m[x], 0.0f), wp = w * w;
+            const float wp = w[x] * w[x];
             ad[x] += wp;
             nd[x] += std::abs(fi - q[x]) <= r ? wp : 0.0f;
           }
         } else {
           for (int x = 0; x < index.cols; ++x) {
-            const float wp = powered(std::max(sq[x] - m[x] * m[x], 0.0f), power);
+            const float wp = powered(w[x], power);
             ad[x] += wp;
             nd[x] += std::abs(fi - q[x]) <= r ? wp : 0.0f;
           }
@@ -477,23 +480,22 @@ cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& in
       }
     });
   }
-  cv::Mat out(index.size(), CV_32F);
+  rounded.release();
   const float share = static_cast<float>(params.min_share), min_ev = static_cast<float>(params.min_evidence);
   cv::parallel_for_(cv::Range(0, index.rows), [&](const cv::Range& range) {
     for (int y = range.start; y < range.end; ++y) {
       const float* nd = near_den.ptr<float>(y);
       const float* ad = all_den.ptr<float>(y);
-      const float* nf = nearest.ptr<float>(y);
       const float* fb = fallback.ptr<float>(y);
       const float* ev = evidence.empty() ? nullptr : evidence.ptr<float>(y);
-      float* o = out.ptr<float>(y);
+      float* o = nearest.ptr<float>(y);
       for (int x = 0; x < index.cols; ++x) {
         const bool trusted = nd[x] >= share * ad[x] && (!ev || ev[x] >= min_ev);
-        o[x] = trusted ? nf[x] : fb[x];
+        o[x] = trusted ? o[x] : fb[x];
       }
     }
   });
-  return out;
+  return nearest;
 }
 
 }  // namespace psfcam::pipeline::sweep

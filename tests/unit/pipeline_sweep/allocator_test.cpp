@@ -100,7 +100,10 @@ TEST(Allocator, MatsUnderAMegabyteComeFromOpenCvsOwnAllocator) {
 
 TEST(Allocator, APoolMissUnmapsAtLeastAsMuchPooledMemoryAsItMaps) {
   release_freed_buffers();
-  { cv::Mat a = pooled(1024, 1280, CV_32F), b = pooled(1024, 1280, CV_32F), c = pooled(1024, 1280, CV_32F); }
+  {  // 4 × 5.2 MB pooled: more than the 16 MB asked for below
+    cv::Mat a = pooled(1024, 1280, CV_32F), b = pooled(1024, 1280, CV_32F), c = pooled(1024, 1280, CV_32F),
+            d = pooled(1024, 1280, CV_32F);
+  }
   const ImageBufferPoolStats before = image_buffer_pool_stats();
   ASSERT_GT(before.pooled_bytes, 0u);
   cv::Mat other = pooled(2048, 2048, CV_32F);  // 16 MB: no pooled block of its size
@@ -121,14 +124,20 @@ TEST(Allocator, ReleaseReturnsEveryPooledBufferAndKeepsLiveOnes) {
   EXPECT_EQ(cv::countNonZero(live != 3.0f), 0);
 }
 
-TEST(Allocator, AFrameMapsWholeHugePagesAndASmallRestInPages) {
-  // 5 MB (1280×1024 float): its 1 MB rest takes a third huge page; 6.1 MB keeps its 0.1 MB rest
-  // in the kernel's pages (4 KB here; 16 or 64 KB on some arm64 kernels).
+TEST(Allocator, AFrameMapsWholeHugePagesAndItsRestInPages) {
+  // 5 MB (1280×1024 float): two huge pages and its 1.2 MB rest in the kernel's pages (4 KB here;
+  // 16 or 64 KB on some arm64 kernels), not a third huge page that would be resident whole; a
+  // 640×512 float frame (1.3 MB) is pages only.
   release_freed_buffers();
   const std::size_t base = image_buffer_pool_stats().live_bytes;
   {
     cv::Mat frame = pooled(1024, 1280, CV_32F);
-    EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, 3 * kHugePage);
+    EXPECT_EQ(image_buffer_pool_stats().live_bytes - base,
+              2 * kHugePage + whole_pages(1280 * 1024 * 4 - 2 * kHugePage));
+  }
+  {
+    cv::Mat half = pooled(512, 640, CV_32F);
+    EXPECT_EQ(image_buffer_pool_stats().live_bytes - base, whole_pages(640 * 512 * 4));
   }
   cv::Mat wider = pooled(1024, 1560, CV_32F);  // 6 389 760 bytes
   EXPECT_EQ(image_buffer_pool_stats().live_bytes - base,

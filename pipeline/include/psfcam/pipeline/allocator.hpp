@@ -34,9 +34,9 @@ void release_freed_buffers();
 
 // A cv::MatAllocator for image buffers. Blocks of 1 MB or more are mapped on their own, 2 MB-aligned,
 // with their whole 2 MB units advised as transparent huge pages (one fault per 2 MB instead of
-// 512; advice only, small pages where the kernel refuses) and a remainder of up to 512 KB in the
-// kernel's pages (sysconf's page size: 4 KB on x86-64, 4, 16 or 64 KB on arm64; a larger remainder
-// takes another huge page). A freed block is kept in a pool for the next Mat
+// 512; advice only, small pages where the kernel refuses) and the remainder in the kernel's pages
+// (sysconf's page size: 4 KB on x86-64, 4, 16 or 64 KB on arm64), so that a block is resident for
+// what it holds and no more. A freed block is kept in a pool for the next Mat
 // of the same mapped size. The pool never makes the process bigger than its largest working set:
 // a request it cannot serve first unmaps as much pooled memory, oldest first, as it maps. Smaller
 // blocks come from OpenCV's own allocator. Thread-safe; lives for the whole process (Mats may

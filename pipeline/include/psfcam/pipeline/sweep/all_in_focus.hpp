@@ -3,6 +3,7 @@
 // needs no index map: I(x) = Σ_i W_i(x)·F_i(x) / (Σ_i W_i(x) + ε)  (eq 6.13), with W_i(x) the
 // variance of the Laplacian over the d×d patch around x in frame i (eq 6.14).
 
+#include <functional>
 #include <opencv2/core.hpp>
 #include <vector>
 
@@ -142,10 +143,16 @@ class AllInFocusAccumulator {
 class StripedFocusWeights {
  public:
   StripedFocusWeights() = default;
-  StripedFocusWeights(cv::Size size, int d, bool prefilter);
+  // `whole_frame`: keep each frame's weights as a whole image (weight(); needed by the
+  // accumulator's add) — the row-handing add alone does without it.
+  StripedFocusWeights(cv::Size size, int d, bool prefilter, bool whole_frame = true);
   // `frame`'s weights into weight() and its rows into `acc` (then acc.frame_added()); returns the
   // mean weight (the frame's sharpness figure).
   double add(const cv::Mat& frame, AllInFocusAccumulator& acc);
+  // `frame`'s weights stripe by stripe: `rows` gets each stripe's output rows [y0, y1) of the frame
+  // and their weights (`w`, row j = frame row y0 + j) as soon as they are in, on the core that
+  // computed them (the stripes' rows are disjoint).
+  void add(const cv::Mat& frame, const std::function<void(int y0, int y1, const cv::Mat& w)>& rows);
   const cv::Mat& weight() const { return weight_; }
   std::size_t bytes() const;
 
@@ -156,6 +163,7 @@ class StripedFocusWeights {
   };
   int d_ = 7;
   bool prefilter_ = false;
+  cv::Size size_;
   std::vector<Stripe> stripes_;
   cv::Mat weight_;
 };
