@@ -214,7 +214,7 @@ PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const Diffus
   cv::copyMakeBorder(clear, pad1, margin, margin + extra_y, margin, margin + extra_x, cv::BORDER_REFLECT_101);
   cv::copyMakeBorder(diffused, pad2, margin, margin + extra_y, margin, margin + extra_x,
                      cv::BORDER_REFLECT_101);
-  p.fft = std::make_unique<coded::RealFft2>(rows, cols, std::max(1, params.fft_threads));
+  p.fft = std::make_unique<coded::RealFft2>(rows, cols, 1);
   cv::Mat spec1;
   cv::Mat spec2;
   p.fft->forward(pad1, spec1);
@@ -235,6 +235,37 @@ double noise_energy(const PreparedPair& p, const cv::Mat& d, double sigma) {
   return sigma * sigma * full_spectrum_mean(hd2, p.cols);
 }
 
+// One thread's transform and buffers: the hypotheses run in parallel, one per worker, each on a
+// single-threaded transform (on two cores better than one transform threaded: its passes are too
+// short to share well), so a hypothesis's energy is the same whichever worker computes it.
+struct SearchWorker {
+  std::unique_ptr<coded::RealFft2> own;  // the workers after the first; the first uses the pair's
+  coded::RealFft2* fft = nullptr;
+  cv::Mat residual_spec, residual, squared, energy;
+};
+
+std::vector<SearchWorker> make_workers(PreparedPair& p, int count) {
+  std::vector<SearchWorker> workers(static_cast<std::size_t>(count));
+  for (std::size_t t = 0; t < workers.size(); ++t) {
+    if (t > 0) workers[t].own = std::make_unique<coded::RealFft2>(p.fft->rows(), p.fft->cols(), 1);
+    workers[t].fft = t > 0 ? workers[t].own.get() : p.fft.get();
+  }
+  return workers;
+}
+
+// Eq 5.7–5.8 for size s: the locally aggregated residual energy, less what F1's noise leaves.
+void hypothesis_energy(const PreparedPair& p, double size_px, const DiffusionSearchParams& params,
+                       double noise_sigma, SearchWorker& w) {
+  const cv::Mat d = diffusion_spectrum(params.profile, size_px, *w.fft);
+  residual_spectrum(p.a, d, p.b, w.residual_spec);
+  w.fft->inverse(w.residual_spec, w.residual);
+  cv::multiply(w.residual(p.frame), w.residual(p.frame), w.squared);
+  aggregate_local(w.squared, w.energy, params.window_radius_px);
+  // E[noise of F1 after H and D_s] = σ²·mean|H·D_s|²: subtract it so that larger s (which
+  // smooths F1's noise away) is not favoured
+  w.energy -= noise_energy(p, d, noise_sigma);
+}
+
 }  // namespace
 
 DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::Mat& diffused,
@@ -246,27 +277,28 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   result.noise_sigma = params.noise_sigma >= 0.0 ? params.noise_sigma : estimate_noise_sigma(clear);
   PreparedPair p = prepare(clear, diffused, params, result.highpass_outer_px);
   result.fft_size = cv::Size(p.fft->cols(), p.fft->rows());
-  result.fft_threads = p.fft->threads();
 
   const int n = static_cast<int>(params.sizes_px.size());
+  std::vector<SearchWorker> workers = make_workers(p, std::clamp(params.fft_threads, 1, n));
+  const int count = static_cast<int>(workers.size());
+  result.fft_threads = count;
   HypothesisSearch search(clear.size(), n);
-  cv::Mat residual_spec;
-  cv::Mat residual;
-  cv::Mat squared;
-  cv::Mat energy;
-  for (int k = 0; k < n; ++k) {
+  // Rounds of one hypothesis per worker; the energies go into the search in order.
+  for (int k0 = 0; k0 < n; k0 += count) {
     throw_if_cancelled(cancel, "the diffusion search");
-    const cv::Mat d =
-        diffusion_spectrum(params.profile, params.sizes_px[static_cast<std::size_t>(k)], *p.fft);
-    residual_spectrum(p.a, d, p.b, residual_spec);
-    p.fft->inverse(residual_spec, residual);
-    cv::multiply(residual(p.frame), residual(p.frame), squared);
-    aggregate_local(squared, energy, params.window_radius_px);
-    // E[noise of F1 after H and D_s] = σ²·mean|H·D_s|²: subtract it so that larger s (which
-    // smooths F1's noise away) is not favoured
-    energy -= noise_energy(p, d, result.noise_sigma);
-    search.add(energy);
-    if (progress) progress(static_cast<double>(k + 1) / n, "diffusion search");
+    const int m = std::min(count, n - k0);
+    cv::parallel_for_(
+        cv::Range(0, m),
+        [&](const cv::Range& range) {
+          for (int t = range.start; t < range.end; ++t)
+            hypothesis_energy(p, params.sizes_px[static_cast<std::size_t>(k0 + t)], params,
+                              result.noise_sigma, workers[static_cast<std::size_t>(t)]);
+        },
+        m);
+    for (int t = 0; t < m; ++t) {
+      search.add(workers[static_cast<std::size_t>(t)].energy);
+      if (progress) progress(static_cast<double>(k0 + t + 1) / n, "diffusion search");
+    }
   }
 
   const cv::Mat index = search.refined_index();

@@ -119,19 +119,23 @@ TEST(DiffusionSearch, RejectsBadInputNamingTheField) {
   }
 }
 
-// FFTW threads only where the transform is large enough to pay for the hand-over: a small pair
-// runs on one thread whatever fft_threads asks, and the result says so; the estimate does not
-// depend on it.
-TEST(DiffusionSearch, SmallTransformsRunOnOneFftThread) {
+// The sizes are searched on fft_threads workers, one hypothesis each at a time on its own
+// single-threaded transform: the result says how many ran, and the estimate does not depend on it
+// (each hypothesis's energy is computed alike whichever worker computes it).
+TEST(DiffusionSearch, TheEstimateDoesNotDependOnTheWorkers) {
   const cv::Mat clear = test::random_texture(cv::Size(128, 128), 14);
   cv::Mat diffused = test::convolve(clear, test::shared_diffusion_kernel(false, 3.0));
   DiffusionSearchParams p = params_for(false, 0.0, 8.0, 21);
   p.fft_threads = 2;
   const DiffusionSearchResult two = estimate_diffusion_sizes(clear, diffused, p);
-  EXPECT_EQ(two.fft_threads, 1);
+  EXPECT_EQ(two.fft_threads, 2);
   p.fft_threads = 1;
   const DiffusionSearchResult one = estimate_diffusion_sizes(clear, diffused, p);
+  EXPECT_EQ(one.fft_threads, 1);
   EXPECT_EQ(cv::norm(two.size_px, one.size_px, cv::NORM_INF), 0.0);
+  EXPECT_EQ(cv::norm(two.confidence, one.confidence, cv::NORM_INF), 0.0);
+  p.fft_threads = 64;  // never more workers than sizes
+  EXPECT_EQ(estimate_diffusion_sizes(clear, diffused, p).fft_threads, 21);
 }
 
 }  // namespace

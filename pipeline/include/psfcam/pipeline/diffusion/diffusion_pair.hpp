@@ -56,7 +56,7 @@ struct DiffusionSearchParams {
   double highpass_outer_px = 0.0;  // DoG outer σ: removes illumination change; 0 = 8 px
   int window_radius_px = 12;       // local aggregation box radius
   double noise_sigma = -1.0;       // clear-image noise σ (0..1 units); < 0 = estimate it
-  int fft_threads = 2;             // at most; a transform under 1.2 MP gets one (coded::RealFft2)
+  int fft_threads = 2;             // sizes searched in parallel, each on a single-threaded transform
 };
 
 struct DiffusionSearchResult {
@@ -66,7 +66,7 @@ struct DiffusionSearchResult {
   double noise_sigma = 0.0;        // used for the noise bias correction
   double highpass_outer_px = 0.0;  // the DoG outer σ used
   cv::Size fft_size;               // padded transform size
-  int fft_threads = 1;             // FFTW threads used (fft_threads, fewer on small transforms)
+  int fft_threads = 1;             // workers used (fft_threads, at most one per size)
 };
 
 using ProgressFn = std::function<void(double fraction, const std::string& stage)>;
