@@ -7,15 +7,28 @@
 // external trigger (an edge from the mock trigger io's wiring) after the sensor's own latency, and
 // each exposure raises the exposure-active output (the strobe). The sensor clock has its own
 // offset and drift from the host's (sensor_clock_offset_ms, sensor_clock_drift_ppm).
+//
+// "clock": "model" (the default) stamps each frame's arrival on the model's clock (the end of its
+// readout), whatever the render took, so a loaded machine does not make the camera deliver late.
+// "clock": "real" is a camera for timing the consumer: the pictures are pre-rendered (the planned
+// exposures of a capture when the plan hint arrives, any other state the first time it is
+// exposed), each frame is a copy of the picture nearest its optical state into a reused host
+// image, delivered when its readout ends on the host's steady clock and stamped with the instant
+// it was queued. At most "prerender_frames" pictures are held (default 64: 64 × width × height ×
+// 2 bytes, 168 MB at 1280 × 1024); a plan with more exposures keeps an evenly spaced subset.
+// "buffers" caps the stream's buffers whatever the consumer asks (as a driver's allocator does):
+// a frame that finds them all queued is dropped.
 #include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
 #include <deque>
+#include <map>
 #include <mutex>
 #include <random>
 #include <set>
 #include <thread>
+#include <tuple>
 
 #include "mock_common.hpp"
 #include "psfcam/drivers/mock/mock.hpp"
@@ -57,6 +70,7 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     clock_offset_ns_ = static_cast<std::int64_t>(cfg.value("sensor_clock_offset_ms", 0.0) * 1e6);
     clock_drift_ = cfg.value("sensor_clock_drift_ppm", 0.0) * 1e-6;
     clock_epoch_ns_ = monotonic_ns();
+    parse_stream_settings(cfg);
     if (world_) {
       std::lock_guard lk(world_->wiring_m);
       world_->camera_trigger_in = [this](std::int64_t t) { external_edge(t); };
@@ -86,6 +100,7 @@ class MockCamera final : public Camera, public ExposurePlanHint {
       states.push_back(os);
     }
     if (world_ && world_->renderer) world_->renderer->prepare(states);
+    if (real_clock_ && world_ && world_->renderer) prerender(states);
   }
 
   std::string backend() const override { return "mock"; }
@@ -117,6 +132,9 @@ class MockCamera final : public Camera, public ExposurePlanHint {
               {"timeouts", c.timeouts},
               {"triggers_missed", triggers_missed_}}},
             {"renderer", world_ && world_->renderer ? world_->renderer->stats() : nlohmann::json()},
+            {"clock", real_clock_ ? "real" : "model"},
+            {"prerendered", prerendered_count()},
+            {"buffers", capacity_},
             {"connected", connected_},
             {"streaming", streaming_.load()}};
   }
@@ -240,6 +258,10 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     std::lock_guard lk(m_);
     require_connected(name(), connected_);
     capacity_ = std::max<std::size_t>(1, buffer_count);
+    if (max_buffers_ > 0) capacity_ = std::min(capacity_, max_buffers_);
+    // Host images for the frames the queue and the consumer hold, allocated before the stream.
+    host_images_.assign(real_clock_ ? capacity_ + 2 : 0, cv::Mat());
+    for (auto& m : host_images_) m.create(settings_.height, settings_.width, CV_16UC1);
     queue_.clear();
     trigger_at_.clear();
     trigger_count_ = 0;
@@ -351,7 +373,9 @@ class MockCamera final : public Camera, public ExposurePlanHint {
         ++counters_.dropped;
         continue;
       }
-      deliver(read_out(s, os, faults->id, ready_at, faults->stall), faults->duplicate);
+      deliver(
+          real_clock_ ? real_out(s, os, faults->id) : read_out(s, os, faults->id, ready_at, faults->stall),
+          faults->duplicate);
     }
   }
 
@@ -415,23 +439,151 @@ class MockCamera final : public Camera, public ExposurePlanHint {
   // The frame rendered from its optical state, with its sensor timestamp and host arrival time.
   Frame read_out(const CameraSettings& s, const sim::OpticalState& os, std::uint64_t id,
                  std::int64_t ready_at, bool stall) {
-    const std::int64_t t0 = os.exposure_start_ns;
     Frame f;
     f.image = world_ && world_->renderer ? world_->renderer->render(os)
                                          : cv::Mat(s.height, s.width, CV_16UC1, cv::Scalar(0));
-    f.frame_id = id;
-    f.sensor_timestamp_ns =
-        t0 + clock_offset_ns_ +
-        static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
+    stamp(f, s, os, id);
     // The frame reaches the host when a real camera's would: at the end of its exposure and
     // readout, plus an injected stall. The time the simulation spends rendering the picture is
     // not the camera's, so a loaded machine does not make the simulated camera deliver late.
     const std::int64_t arrived = ready_at + (stall ? static_cast<std::int64_t>(stall_ms_ * 1e6) : 0);
     f.host_monotonic_ns = std::min(arrived, monotonic_ns());
     f.host_realtime_ns = realtime_ns() - (monotonic_ns() - f.host_monotonic_ns);
+    return f;
+  }
+
+  // "clock": "real": the pre-rendered picture copied into a free host image, stamped now (after
+  // the readout, and any stall, have passed on the host's clock).
+  Frame real_out(const CameraSettings& s, const sim::OpticalState& os, std::uint64_t id) {
+    Frame f;
+    const cv::Mat picture = world_ && world_->renderer ? prerendered(os) : cv::Mat();
+    cv::Mat image = free_host_image();
+    if (picture.empty()) {
+      image.create(s.height, s.width, CV_16UC1);
+      image.setTo(0);
+    } else {
+      picture.copyTo(image);
+    }
+    f.image = image;
+    stamp(f, s, os, id);
+    f.host_monotonic_ns = monotonic_ns();
+    f.host_realtime_ns = realtime_ns();
+    return f;
+  }
+
+  // A host image nobody holds any more (queued frames and the consumer's hold theirs), or a new
+  // one when the consumer keeps them all.
+  cv::Mat free_host_image() {
+    for (std::size_t i = 0; i < host_images_.size(); ++i) {
+      cv::Mat& m = host_images_[(host_next_ + i) % host_images_.size()];
+      if (m.u && m.u->refcount == 1) {
+        host_next_ = (host_next_ + i + 1) % host_images_.size();
+        return m;
+      }
+    }
+    return {};
+  }
+
+  void stamp(Frame& f, const CameraSettings& s, const sim::OpticalState& os, std::uint64_t id) const {
+    const std::int64_t t0 = os.exposure_start_ns;
+    f.frame_id = id;
+    f.sensor_timestamp_ns =
+        t0 + clock_offset_ns_ +
+        static_cast<std::int64_t>(clock_drift_ * static_cast<double>(t0 - clock_epoch_ns_));
     f.exposure_us = s.exposure_us;
     f.gain_db = s.gain_db;
-    return f;
+  }
+
+  // The profile's "clock", "buffers" and "prerender_frames", each refused naming its field.
+  void parse_stream_settings(const nlohmann::json& cfg) {
+    const auto field = [&](const char* key) { return "devices." + name() + "." + key; };
+    if (cfg.contains("clock")) {
+      const auto& c = cfg["clock"];
+      if (c != "model" && c != "real")
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          field("clock") + ": expected \"model\" (the default) or \"real\"", field("clock"));
+      real_clock_ = c == "real";
+    }
+    const auto count = [&](const char* key, std::size_t fallback) {
+      if (!cfg.contains(key)) return fallback;
+      const auto& v = cfg[key];
+      if (!v.is_number_integer() || v.get<std::int64_t>() < 1 || v.get<std::int64_t>() > 100000)
+        throw DeviceError(ErrorKind::invalid_setting, name(),
+                          field(key) + ": expected an integer in [1, 100000]", field(key));
+      return static_cast<std::size_t>(v.get<std::int64_t>());
+    };
+    max_buffers_ = count("buffers", 0);
+    prerender_cap_ = count("prerender_frames", 64);
+  }
+
+  // The plan's exposures rendered once (at most prerender_cap_ of them, evenly spaced), kept while
+  // the next plan is the same; the pictures a previous plan left for other states are dropped.
+  void prerender(const std::vector<sim::OpticalState>& states) {
+    std::vector<std::size_t> pick;
+    const std::size_t n = states.size(), cap = std::max<std::size_t>(prerender_cap_, 1);
+    for (std::size_t i = 0; i < std::min(n, cap); ++i)
+      pick.push_back(n <= cap || cap == 1 ? i : (i * (n - 1) + (cap - 1) / 2) / (cap - 1));
+    std::lock_guard lk(prerender_m_);
+    if (same_plan(states)) return;
+    planned_.clear();
+    first_use_.clear();
+    first_use_order_.clear();
+    for (const std::size_t i : pick)
+      planned_.push_back({0.5 * (states[i].focus_start_mm + states[i].focus_end_mm), states[i].width,
+                          states[i].height, world_->renderer->render(states[i])});
+    std::sort(planned_.begin(), planned_.end(),
+              [](const auto& a, const auto& b) { return a.focus_mm < b.focus_mm; });
+    // A state is taken for its nearest planned picture within the widest gap between two of them.
+    planned_reach_mm_ = 1e-3;
+    for (std::size_t i = 1; i < planned_.size(); ++i)
+      planned_reach_mm_ = std::max(planned_reach_mm_, planned_[i].focus_mm - planned_[i - 1].focus_mm);
+    planned_states_ = states;
+  }
+
+  bool same_plan(const std::vector<sim::OpticalState>& states) const {
+    if (states.size() != planned_states_.size() || planned_.empty()) return false;
+    for (std::size_t i = 0; i < states.size(); ++i) {
+      const auto &a = states[i], &b = planned_states_[i];
+      if (a.focus_start_mm != b.focus_start_mm || a.focus_end_mm != b.focus_end_mm ||
+          a.exposure_us != b.exposure_us || a.gain_db != b.gain_db || a.frame_index != b.frame_index ||
+          a.width != b.width || a.height != b.height || a.bit_depth != b.bit_depth)
+        return false;
+    }
+    return true;
+  }
+
+  // The picture for an exposure: the planned one nearest its mid-exposure position (open aperture,
+  // diffuser out, the same size), else the one rendered the first time this state was exposed
+  // (position to 0.1 um, the pattern shown (its slot and buffer), the diffuser, the size).
+  cv::Mat prerendered(const sim::OpticalState& os) {
+    const double mid = 0.5 * (os.focus_start_mm + os.focus_end_mm);
+    std::lock_guard lk(prerender_m_);
+    if (os.aperture.empty() && !os.diffuser_in && !planned_.empty() && planned_.front().width == os.width &&
+        planned_.front().height == os.height) {
+      auto it = std::lower_bound(planned_.begin(), planned_.end(), mid,
+                                 [](const Picture& p, double x) { return p.focus_mm < x; });
+      if (it == planned_.end() ||
+          (it != planned_.begin() && mid - std::prev(it)->focus_mm < it->focus_mm - mid))
+        it = std::prev(it);
+      if (std::abs(it->focus_mm - mid) <= planned_reach_mm_) return it->image;
+    }
+    const FirstUseKey k{
+        std::llround(mid * 1e4), os.aperture_slot, reinterpret_cast<std::uintptr_t>(os.aperture.data),
+        os.diffuser_in,          os.width,         os.height};
+    if (const auto it = first_use_.find(k); it != first_use_.end()) return it->second;
+    cv::Mat picture = world_->renderer->render(os);
+    first_use_[k] = picture;
+    first_use_order_.push_back(k);
+    while (first_use_order_.size() > 1 && planned_.size() + first_use_.size() > prerender_cap_) {
+      first_use_.erase(first_use_order_.front());
+      first_use_order_.pop_front();
+    }
+    return picture;
+  }
+
+  std::size_t prerendered_count() const {
+    std::lock_guard lk(prerender_m_);
+    return planned_.size() + first_use_.size();
   }
 
   // Queues the frame for wait_frame, or drops it as an underrun when every buffer is full.
@@ -482,6 +634,23 @@ class MockCamera final : public Camera, public ExposurePlanHint {
   std::mt19937 rng_{17};
   std::int64_t disconnect_at_ = -1, stall_at_ = -1;
   double stall_ms_ = 0, readout_ms_ = 1.0;
+  // "clock": "real" (see the top of the file).
+  bool real_clock_ = false;
+  std::size_t max_buffers_ = 0, prerender_cap_ = 64;
+  std::vector<cv::Mat> host_images_;  // the stream thread's own
+  std::size_t host_next_ = 0;
+  struct Picture {
+    double focus_mm = 0;
+    int width = 0, height = 0;
+    cv::Mat image;
+  };
+  using FirstUseKey = std::tuple<long long, int, std::uintptr_t, bool, int, int>;
+  mutable std::mutex prerender_m_;
+  std::vector<Picture> planned_;  // by focus_mm
+  double planned_reach_mm_ = 0;
+  std::vector<sim::OpticalState> planned_states_;
+  std::map<FirstUseKey, cv::Mat> first_use_;
+  std::deque<FirstUseKey> first_use_order_;
 };
 
 }  // namespace
