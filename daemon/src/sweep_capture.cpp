@@ -154,12 +154,17 @@ struct SweepState {
   bool have_id = false;
   int unmatched = 0;
   std::int64_t last_arrival_ns = 0;  // host clock when the last frame reached the daemon
+  // Per frame: how long it waited queued after its arrival stamp, and how long take_frame took.
+  std::vector<double> queue_lag_ms{}, handling_ms{};
+  std::uint64_t gap_frames = 0;             // frames lost between two delivered ones
+  std::uint64_t camera_dropped_before = 0;  // the camera's dropped counter before the stream
 };
 
 // Frames lost by the camera (a gap in its sequence) count as dropped where they were exposed
 // during the sweep, one frame period apart before this one.
 void count_gap(SweepState& st, const drivers::Frame& f, std::int64_t start_ns) {
   if (st.have_id && f.frame_id > st.last_id + 1) {
+    st.gap_frames += f.frame_id - st.last_id - 1;
     const std::uint64_t lost =
         lost_frames_in_window(f.frame_id - st.last_id - 1, start_ns, st.timeline.period_ns,
                               st.timeline.start(0), st.timeline.end());
@@ -277,8 +282,37 @@ void frame_loop(SweepState& st, drivers::Camera& cam) {
     }
     last_frame = now;
     st.last_arrival_ns = now;
-    if (!take_frame(st, *fr)) return;
+    st.queue_lag_ms.push_back(static_cast<double>(now - fr->host_monotonic_ns) * 1e-6);
+    const bool more = take_frame(st, *fr);
+    st.handling_ms.push_back(static_cast<double>(drivers::monotonic_ns() - now) * 1e-6);
+    if (!more) return;
   }
+}
+
+// p50, p99 and max of a per-frame figure (null when there were no frames).
+json spread(const std::vector<double>& x) {
+  return {{"p50", finite_or_null(sync::percentile_abs(x, 50))},
+          {"p99", finite_or_null(sync::percentile_abs(x, 99))},
+          {"max", finite_or_null(sync::percentile_abs(x, 100))}};
+}
+
+// Frames the camera dropped after the last one it delivered leave no gap in the sequence: its
+// own counter says how many. As many of the slots left empty at the end of the plan are flagged
+// dropped and counted (a camera out of buffers drops the frames a slow consumer has not taken).
+void count_trailing_drops(SweepState& st, const drivers::Camera& cam) {
+  const drivers::CameraCounters c = cam.counters();
+  const std::uint64_t lost = c.dropped - st.camera_dropped_before;
+  if (lost <= st.gap_frames) return;
+  std::uint64_t trailing = lost - st.gap_frames, flagged = 0;
+  for (int slot = st.verifier.slots() - 1; slot >= 0 && trailing > 0 && !st.verifier.filled(slot);
+       --slot, --trailing) {
+    st.verifier.flag(slot, "dropped: the camera lost this slot's frame after the last one it delivered");
+    ++flagged;
+  }
+  if (flagged == 0) return;
+  st.run.ctx.counters.dropped += flagged;
+  st.run.warn("frame_dropped",
+              std::to_string(flagged) + " frame(s) at the end of the sweep dropped by the camera");
 }
 
 // Stops the strategy, verifies every slot and applies the overflow policy; the session is
@@ -327,6 +361,10 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patt
           {"sync", sync::to_string(strategy.strategy())},
           {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
           {"last_frame_monotonic_ns", st.last_arrival_ns},
+          {"frames_handled", st.handling_ms.size()},
+          {"frame_handling_ms", spread(st.handling_ms)},
+          {"queue_lag_ms", spread(st.queue_lag_ms)},
+          {"frame_timing_ms", {{"handling", st.handling_ms}, {"queue_lag", st.queue_lag_ms}}},
           {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
 }
 
@@ -373,6 +411,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   run.check_cancel();
   // A coded sweep's first pattern is shown and settled before the ramp starts.
   const std::unique_ptr<SweepPatterns> patterns = SweepPatterns::open(run, in, sc);
+  const std::uint64_t dropped_before = cam.counters().dropped;
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
                                              sync::to_string(sc.strategy) + ")");
@@ -384,6 +423,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
                         std::chrono::microseconds(static_cast<std::int64_t>(
                             std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
   SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
+  st.camera_dropped_before = dropped_before;
   st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
   st.patterns = patterns.get();
   try {
@@ -402,6 +442,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   }
   cam.stop();
   focus.stop();
+  count_trailing_drops(st, cam);
   return finish_sweep(st, *strategy, patterns.get());
 }
 

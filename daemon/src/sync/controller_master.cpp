@@ -53,7 +53,7 @@ class ControllerMaster final : public SweepSyncBase {
     if (trigger_) trigger_->disarm_pulses();
     const auto claimed = matcher_.claimed();
     for (std::size_t i = 0; i < claimed.size(); ++i)
-      if (!claimed[i] && !v.filled(static_cast<int>(i)))
+      if (!claimed[i] && !v.filled(static_cast<int>(i)) && !v.flagged(static_cast<int>(i)))
         v.flag(static_cast<int>(i),
                "missed trigger: the controller pulsed but the camera exposed no frame for it");
     for (std::size_t i = pulses; i < static_cast<std::size_t>(v.slots()); ++i)

@@ -52,7 +52,7 @@ class HostTrigger final : public SweepSyncBase {
     stop_thread();
     const auto claimed = matcher_.claimed();
     for (std::size_t i = 0; i < claimed.size(); ++i)
-      if (!claimed[i] && !v.filled(static_cast<int>(i)))
+      if (!claimed[i] && !v.filled(static_cast<int>(i)) && !v.flagged(static_cast<int>(i)))
         v.flag(static_cast<int>(i),
                "missed trigger: the trigger was fired but the camera exposed no frame for it");
     extra_["clock_map"] = matcher_.map().to_json();

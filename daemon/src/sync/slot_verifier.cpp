@@ -33,6 +33,10 @@ bool SlotVerifier::filled(int slot) const {
   return slot >= 0 && slot < slots() && slots_[static_cast<std::size_t>(slot)].filled;
 }
 
+bool SlotVerifier::flagged(int slot) const {
+  return slot >= 0 && slot < slots() && !slots_[static_cast<std::size_t>(slot)].reasons.empty();
+}
+
 int SlotVerifier::filled_count() const {
   int n = 0;
   for (const auto& s : slots_) n += s.filled ? 1 : 0;

@@ -39,6 +39,7 @@ class SlotVerifier {
 
   int slots() const { return static_cast<int>(plan_.size()); }
   bool filled(int slot) const;
+  bool flagged(int slot) const;  // a fault was flagged for it
   int filled_count() const;
   int missing() const;
   int failed() const;  // slots not ok (missing included)
