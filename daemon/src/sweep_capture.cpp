@@ -155,7 +155,8 @@ struct SweepState {
   int unmatched = 0;
   std::int64_t last_arrival_ns = 0;  // host clock when the last frame reached the daemon
   // Per frame: how long it waited queued after its arrival stamp, and how long take_frame took.
-  std::vector<double> queue_lag_ms{}, handling_ms{};
+  // Of the handling: saving the frame, and pushing it into the live accumulation.
+  std::vector<double> queue_lag_ms{}, handling_ms{}, save_ms{}, live_push_ms{};
   std::uint64_t gap_frames = 0;             // frames lost between two delivered ones
   std::uint64_t camera_dropped_before = 0;  // the camera's dropped counter before the stream
 };
@@ -215,10 +216,14 @@ void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Ob
   const double z = focus_distance_for_actuator(st.run.ctx.cfg, o.position_mid_mm);
   rec["focus_distance_m"] = finite_or_null(z);
   if (!std::isfinite(z)) rec["focus_at_infinity"] = true;
+  const std::int64_t t0 = drivers::monotonic_ns();
   st.run.save(f, rec);
+  const std::int64_t t1 = drivers::monotonic_ns();
+  st.save_ms.push_back(static_cast<double>(t1 - t0) * 1e-6);
   if (st.live) {
     try {
       st.live->push(f.image, slot);
+      st.live_push_ms.push_back(static_cast<double>(drivers::monotonic_ns() - t1) * 1e-6);
     } catch (const std::exception& e) {
       st.live.reset();
       st.run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
@@ -364,7 +369,11 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patt
           {"frames_handled", st.handling_ms.size()},
           {"frame_handling_ms", spread(st.handling_ms)},
           {"queue_lag_ms", spread(st.queue_lag_ms)},
-          {"frame_timing_ms", {{"handling", st.handling_ms}, {"queue_lag", st.queue_lag_ms}}},
+          {"frame_timing_ms",
+           {{"handling", st.handling_ms},
+            {"queue_lag", st.queue_lag_ms},
+            {"save", st.save_ms},
+            {"live_push", st.live_push_ms}}},
           {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
 }
 
