@@ -25,6 +25,10 @@ kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
 # Memory soak: psfcamd's RSS over back-to-back processed 20-frame sweeps (PSFCAM_SOAK_CAPTURES, default 50).
 /usr/bin/python3 "$root/bench/soak.py" "$build" --out "$build" | tee -a "$out"
 
+# Live capture at 120 fps on the real-clock simulated camera: late, dropped, missing frames and the
+# per-frame handling time over PSFCAM_LIVE_SOAK_SECONDS (default 60) of back-to-back sweeps.
+/usr/bin/python3 "$root/bench/live_soak.py" "$build" --out "$build" | tee -a "$out"
+
 # focus-stack, the focus-stacking tool users reach for, beside `psfcam process sweep` on one
 # 20-frame 1280x1024 stack (FOCUS_STACK = its binary, built outside the repository: eval/README.md).
 if [ -n "${FOCUS_STACK:-}" ]; then
