@@ -304,20 +304,26 @@ json spread(const std::vector<double>& x) {
 // Frames the camera dropped after the last one it delivered leave no gap in the sequence: its
 // own counter says how many. As many of the slots left empty at the end of the plan are flagged
 // dropped and counted (a camera out of buffers drops the frames a slow consumer has not taken).
-void count_trailing_drops(SweepState& st, const drivers::Camera& cam) {
-  const drivers::CameraCounters c = cam.counters();
-  const std::uint64_t lost = c.dropped - st.camera_dropped_before;
-  if (lost <= st.gap_frames) return;
-  std::uint64_t trailing = lost - st.gap_frames, flagged = 0;
+// When the camera lost at least as many frames as slots are empty, every empty slot is one of
+// them (the gaps were counted as they came), not a missed trigger.
+void count_camera_drops(SweepState& st, const drivers::Camera& cam) {
+  const std::uint64_t lost = cam.counters().dropped - st.camera_dropped_before;
+  std::uint64_t trailing = lost > st.gap_frames ? lost - st.gap_frames : 0, flagged = 0;
   for (int slot = st.verifier.slots() - 1; slot >= 0 && trailing > 0 && !st.verifier.filled(slot);
        --slot, --trailing) {
     st.verifier.flag(slot, "dropped: the camera lost this slot's frame after the last one it delivered");
     ++flagged;
   }
-  if (flagged == 0) return;
-  st.run.ctx.counters.dropped += flagged;
-  st.run.warn("frame_dropped",
-              std::to_string(flagged) + " frame(s) at the end of the sweep dropped by the camera");
+  if (flagged > 0) {
+    st.run.ctx.counters.dropped += flagged;
+    st.run.warn("frame_dropped",
+                std::to_string(flagged) + " frame(s) at the end of the sweep dropped by the camera");
+  }
+  const int empty = st.verifier.slots() - st.verifier.filled_count();
+  if (lost == 0 || lost < static_cast<std::uint64_t>(empty)) return;
+  for (int slot = 0; slot < st.verifier.slots(); ++slot)
+    if (!st.verifier.filled(slot) && !st.verifier.flagged(slot))
+      st.verifier.flag(slot, "dropped: the camera lost this slot's frame (a gap in its frame ids)");
 }
 
 // Stops the strategy, verifies every slot and applies the overflow policy; the session is
@@ -451,7 +457,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   }
   cam.stop();
   focus.stop();
-  count_trailing_drops(st, cam);
+  count_camera_drops(st, cam);
   return finish_sweep(st, *strategy, patterns.get());
 }
 

@@ -60,6 +60,14 @@ class RealClock(unittest.TestCase):
             self.assertFalse(any("missed trigger" in x for x in r), r)
         self.assertIn("frame_dropped", warnings)
 
+    def test_a_frame_the_camera_loses_mid_sweep_is_a_drop_not_a_missed_trigger(self):
+        plan, final, meta, warnings = self.sweep(faults={"drop_frames": [3]})
+        self.assertEqual(meta["counters"]["dropped"], 1, meta["counters"])
+        reasons = {s["slot"]: s["reasons"] for s in meta["slots"] if not s["ok"]}
+        self.assertEqual(list(reasons), [2], reasons)
+        self.assertTrue(any(x.startswith("dropped") for x in reasons[2]), reasons)
+        self.assertFalse(any("missed trigger" in x for x in reasons[2]), reasons)
+
     def test_a_bad_clock_is_refused_naming_the_field(self):
         d = Daemon(rig=real_clock_rig(clock="wall"))
         try:
