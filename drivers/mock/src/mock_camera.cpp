@@ -259,9 +259,17 @@ class MockCamera final : public Camera, public ExposurePlanHint {
     require_connected(name(), connected_);
     capacity_ = std::max<std::size_t>(1, buffer_count);
     if (max_buffers_ > 0) capacity_ = std::min(capacity_, max_buffers_);
-    // Host images for the frames the queue and the consumer hold, allocated before the stream.
-    host_images_.assign(real_clock_ ? capacity_ + 2 : 0, cv::Mat());
-    for (auto& m : host_images_) m.create(settings_.height, settings_.width, CV_16UC1);
+    // Host images for the frames the queue and the consumer hold: allocated and their pages
+    // touched before the stream (a real driver's ring is), kept while the size stays.
+    const std::size_t images = real_clock_ ? capacity_ + 2 : 0;
+    if (host_images_.size() != images ||
+        (images > 0 && host_images_.front().size() != cv::Size(settings_.width, settings_.height))) {
+      host_images_.assign(images, cv::Mat());
+      for (auto& m : host_images_) {
+        m.create(settings_.height, settings_.width, CV_16UC1);
+        m.setTo(0);
+      }
+    }
     queue_.clear();
     trigger_at_.clear();
     trigger_count_ = 0;
