@@ -92,7 +92,8 @@ def main():
     ap.add_argument("build")
     ap.add_argument("--seconds", type=float, default=float(os.environ.get("PSFCAM_LIVE_SOAK_SECONDS", "60")))
     ap.add_argument("--buffers", type=int, default=8,
-                    help="the simulated camera's buffers (default 8, 67 ms of frames at 120 fps)")
+                    help="cap on the simulated camera's buffers (default 8, 67 ms of frames at 120 fps; "
+                         "the daemon asks for the plan's frames + 16)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     out = a.out or a.build
@@ -105,7 +106,7 @@ def main():
     log = open(os.path.join(tmp, "psfcamd.log"), "wb")
     d = subprocess.Popen([os.path.join(a.build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
                          stdout=log, stderr=subprocess.STDOUT)
-    first, soak, load_before, wall = Tally(), Tally(), None, 0.0
+    first, soak, load_before, wall, pool = Tally(), Tally(), None, 0.0, None
     try:
         for _ in range(200):
             if os.path.exists(sock) or d.poll() is not None:
@@ -116,6 +117,7 @@ def main():
             # The first sweep after start-up pays the daemon's first-use costs (its live buffers'
             # and the session files' first pages); it is reported on its own row.
             first.sweep(c, params)
+            pool = c.call("device.describe", {"name": "camera"})["buffers"]
             load_before = os.getloadavg()
             started = time.monotonic()
             while time.monotonic() - started < a.seconds:
@@ -130,12 +132,13 @@ def main():
         d.wait(timeout=30)
         log.close()
     load_after = os.getloadavg()
-    result = {"seconds": wall, "fps": FPS, "buffers": a.buffers, "first_sweep": first.__dict__,
+    result = {"seconds": wall, "fps": FPS, "buffers": a.buffers, "pool": pool, "first_sweep": first.__dict__,
               "soak": soak.__dict__, "loadavg_before": load_before, "loadavg_after": load_after}
     with open(os.path.join(out, "live_soak.json"), "w") as f:
         json.dump(result, f)
-    print(first.row(f"live capture, first sweep after start-up, {a.buffers} buffers"))
-    print(soak.row(f"live soak, {wall:.0f} s, {a.buffers} buffers") +
+    # The pool is the least of --buffers and what the daemon asks (the plan's frames + 16).
+    print(first.row(f"live capture, first sweep after start-up, {pool} buffers"))
+    print(soak.row(f"live soak, {wall:.0f} s, {pool} buffers") +
           f" load {load_before[0]:.2f} -> {load_after[0]:.2f} |")
     for t in (first, soak):
         if t.reasons:
