@@ -599,8 +599,9 @@ class LibcameraRig(unittest.TestCase):
             self.assertFalse(set(s.get("sequence") for s in slots) & set(drops), slots)
             # The frames of the requests in flight at a loss are exposed a period later than their
             # lenses were aimed at (a control goes with a request, not a sensor instant), so the
-            # slots after a loss may show off plan; nothing else fails.
-            self.assertTrue(all(r.startswith(("missing", "off plan")) for r in failed_reasons(meta)),
+            # slots after a loss may show off plan; a lost sequence's slot also says the camera
+            # dropped it; nothing else fails.
+            self.assertTrue(all(r.startswith(("missing", "dropped", "off plan")) for r in failed_reasons(meta)),
                             failed_reasons(meta))
             with d.client() as c:
                 self.assertGreaterEqual(c.call("device.describe", {"name": "camera"})["counters"]["dropped"],
