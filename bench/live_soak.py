@@ -23,6 +23,7 @@ per-frame lists). Part of `make bench` (bench/run.sh).
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -131,6 +132,10 @@ def main():
         d.terminate()
         d.wait(timeout=30)
         log.close()
+        if d.returncode not in (0, -15):
+            with open(os.path.join(tmp, "psfcamd.log"), errors="replace") as f:
+                sys.stderr.write(f.read()[-4000:])
+        shutil.rmtree(tmp, ignore_errors=True)
     load_after = os.getloadavg()
     result = {"seconds": wall, "fps": FPS, "buffers": a.buffers, "pool": pool, "first_sweep": first.__dict__,
               "soak": soak.__dict__, "loadavg_before": load_before, "loadavg_after": load_after}
