@@ -154,12 +154,18 @@ struct SweepState {
   bool have_id = false;
   int unmatched = 0;
   std::int64_t last_arrival_ns = 0;  // host clock when the last frame reached the daemon
+  // Per frame: how long it waited queued after its arrival stamp, and how long take_frame took.
+  // Of the handling: saving the frame, and pushing it into the live accumulation.
+  std::vector<double> queue_lag_ms{}, handling_ms{}, save_ms{}, live_push_ms{};
+  std::uint64_t gap_frames = 0;             // frames lost between two delivered ones
+  std::uint64_t camera_dropped_before = 0;  // the camera's dropped counter before the stream
 };
 
 // Frames lost by the camera (a gap in its sequence) count as dropped where they were exposed
 // during the sweep, one frame period apart before this one.
 void count_gap(SweepState& st, const drivers::Frame& f, std::int64_t start_ns) {
   if (st.have_id && f.frame_id > st.last_id + 1) {
+    st.gap_frames += f.frame_id - st.last_id - 1;
     const std::uint64_t lost =
         lost_frames_in_window(f.frame_id - st.last_id - 1, start_ns, st.timeline.period_ns,
                               st.timeline.start(0), st.timeline.end());
@@ -210,10 +216,14 @@ void save_slot(SweepState& st, const drivers::Frame& f, int slot, const sync::Ob
   const double z = focus_distance_for_actuator(st.run.ctx.cfg, o.position_mid_mm);
   rec["focus_distance_m"] = finite_or_null(z);
   if (!std::isfinite(z)) rec["focus_at_infinity"] = true;
+  const std::int64_t t0 = drivers::monotonic_ns();
   st.run.save(f, rec);
+  const std::int64_t t1 = drivers::monotonic_ns();
+  st.save_ms.push_back(static_cast<double>(t1 - t0) * 1e-6);
   if (st.live) {
     try {
       st.live->push(f.image, slot);
+      st.live_push_ms.push_back(static_cast<double>(drivers::monotonic_ns() - t1) * 1e-6);
     } catch (const std::exception& e) {
       st.live.reset();
       st.run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
@@ -277,8 +287,43 @@ void frame_loop(SweepState& st, drivers::Camera& cam) {
     }
     last_frame = now;
     st.last_arrival_ns = now;
-    if (!take_frame(st, *fr)) return;
+    st.queue_lag_ms.push_back(static_cast<double>(now - fr->host_monotonic_ns) * 1e-6);
+    const bool more = take_frame(st, *fr);
+    st.handling_ms.push_back(static_cast<double>(drivers::monotonic_ns() - now) * 1e-6);
+    if (!more) return;
   }
+}
+
+// p50, p99 and max of a per-frame figure (null when there were no frames).
+json spread(const std::vector<double>& x) {
+  return {{"p50", finite_or_null(sync::percentile_abs(x, 50))},
+          {"p99", finite_or_null(sync::percentile_abs(x, 99))},
+          {"max", finite_or_null(sync::percentile_abs(x, 100))}};
+}
+
+// Frames the camera dropped after the last one it delivered leave no gap in the sequence: its
+// own counter says how many. As many of the slots left empty at the end of the plan are flagged
+// dropped and counted (a camera out of buffers drops the frames a slow consumer has not taken).
+// When the camera lost at least as many frames as slots are empty, every empty slot is one of
+// them (the gaps were counted as they came), not a missed trigger.
+void count_camera_drops(SweepState& st, const drivers::Camera& cam) {
+  const std::uint64_t lost = cam.counters().dropped - st.camera_dropped_before;
+  std::uint64_t trailing = lost > st.gap_frames ? lost - st.gap_frames : 0, flagged = 0;
+  for (int slot = st.verifier.slots() - 1; slot >= 0 && trailing > 0 && !st.verifier.filled(slot);
+       --slot, --trailing) {
+    st.verifier.flag(slot, "dropped: the camera lost this slot's frame after the last one it delivered");
+    ++flagged;
+  }
+  if (flagged > 0) {
+    st.run.ctx.counters.dropped += flagged;
+    st.run.warn("frame_dropped",
+                std::to_string(flagged) + " frame(s) at the end of the sweep dropped by the camera");
+  }
+  const int empty = st.verifier.slots() - st.verifier.filled_count();
+  if (lost == 0 || lost < static_cast<std::uint64_t>(empty)) return;
+  for (int slot = 0; slot < st.verifier.slots(); ++slot)
+    if (!st.verifier.filled(slot) && !st.verifier.flagged(slot))
+      st.verifier.flag(slot, "dropped: the camera lost this slot's frame (a gap in its frame ids)");
 }
 
 // Stops the strategy, verifies every slot and applies the overflow policy; the session is
@@ -327,6 +372,14 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patt
           {"sync", sync::to_string(strategy.strategy())},
           {"streamed_to_pipeline", st.live ? st.live->pushed() : 0},
           {"last_frame_monotonic_ns", st.last_arrival_ns},
+          {"frames_handled", st.handling_ms.size()},
+          {"frame_handling_ms", spread(st.handling_ms)},
+          {"queue_lag_ms", spread(st.queue_lag_ms)},
+          {"frame_timing_ms",
+           {{"handling", st.handling_ms},
+            {"queue_lag", st.queue_lag_ms},
+            {"save", st.save_ms},
+            {"live_push", st.live_push_ms}}},
           {"schedule_phase_steps", dev.empty() ? json(nullptr) : json(dev[dev.size() / 2])}};
 }
 
@@ -373,6 +426,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   run.check_cancel();
   // A coded sweep's first pattern is shown and settled before the ramp starts.
   const std::unique_ptr<SweepPatterns> patterns = SweepPatterns::open(run, in, sc);
+  const std::uint64_t dropped_before = cam.counters().dropped;
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
                                              sync::to_string(sc.strategy) + ")");
@@ -384,6 +438,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
                         std::chrono::microseconds(static_cast<std::int64_t>(
                             std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
   SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
+  st.camera_dropped_before = dropped_before;
   st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
   st.patterns = patterns.get();
   try {
@@ -402,6 +457,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   }
   cam.stop();
   focus.stop();
+  count_camera_drops(st, cam);
   return finish_sweep(st, *strategy, patterns.get());
 }
 
