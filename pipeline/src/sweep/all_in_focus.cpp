@@ -189,13 +189,13 @@ void AllInFocusAccumulator::add(const cv::Mat& frame, const cv::Mat& weight) {
 
 void AllInFocusAccumulator::add_rows(const cv::Mat& frame, const cv::Mat& weight, int y0, int y1) {
   CV_Assert(frame.type() == CV_32FC1 && weight.type() == CV_32FC1 && frame.size() == weighted_.size() &&
-            weight.size() == weighted_.size() && 0 <= y0 && y0 <= y1 && y1 <= frame.rows);
+            0 <= y0 && y0 <= y1 && y1 <= frame.rows && weight.rows == y1 - y0 && weight.cols == frame.cols);
   // One pass over the rows for W^power, Σ W·F, Σ W and Σ F (and max W for the tiers).
   const bool tiers = !max_fine_.empty(), square = power_ == 2;
   auto row = tiers ? (square ? accumulate_row<true, true> : accumulate_row<true, false>)
                    : (square ? accumulate_row<false, true> : accumulate_row<false, false>);
   for (int y = y0; y < y1; ++y)
-    row(frame.ptr<float>(y), weight.ptr<float>(y), weighted_.ptr<float>(y), weights_.ptr<float>(y),
+    row(frame.ptr<float>(y), weight.ptr<float>(y - y0), weighted_.ptr<float>(y), weights_.ptr<float>(y),
         plain_.ptr<float>(y), tiers ? max_fine_.ptr<float>(y) : nullptr, frame.cols, power_);
 }
 
@@ -315,7 +315,7 @@ cv::Mat AllInFocusAccumulator::result(const TierFloors& floors, double* coarse_f
   return out;
 }
 
-StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter, bool whole_frame)
+StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter)
     : d_(d), prefilter_(prefilter), size_(size) {
   const int rows = size.height;
   const int count = std::clamp(std::min(cv::getNumThreads(), rows / 64), 1, 4);
@@ -332,7 +332,6 @@ StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter, b
     for (cv::Mat* m : {&st.weight, &st.laplacian, &st.scratch}) m->create(st.b - st.a, size.width, CV_32F);
     stripes_.push_back(std::move(st));
   }
-  if (whole_frame) weight_.create(size, CV_32F);
 }
 
 void StripedFocusWeights::add(const cv::Mat& frame,
@@ -352,17 +351,22 @@ void StripedFocusWeights::add(const cv::Mat& frame,
 }
 
 double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc) {
-  CV_Assert(!weight_.empty());
+  // Each stripe's rows go into the sums straight from its own buffer (no whole-frame copy), and
+  // its weights' sum into its slot, for the mean.
+  std::vector<double> sums(stripes_.size(), 0.0);
   add(frame, [&](int y0, int y1, const cv::Mat& w) {
-    w.copyTo(weight_.rowRange(y0, y1));
-    acc.add_rows(frame, weight_, y0, y1);
+    acc.add_rows(frame, w, y0, y1);
+    for (std::size_t k = 0; k < stripes_.size(); ++k)
+      if (stripes_[k].y0 == y0) sums[k] = cv::sum(w)[0];
   });
   acc.frame_added();
-  return cv::mean(weight_)[0];
+  double total = 0.0;
+  for (double v : sums) total += v;
+  return total / static_cast<double>(size_.area());
 }
 
 std::size_t StripedFocusWeights::bytes() const {
-  std::size_t n = weight_.total();
+  std::size_t n = 0;
   for (const Stripe& st : stripes_) n += 3 * st.weight.total();
   return n * sizeof(float);
 }
@@ -454,7 +458,7 @@ cv::Mat compose_near_index(const std::vector<cv::Mat>& frames, const cv::Mat& in
     }
   });
   // Eq 6.14's weights as the in-focus stage computes them, on the cores in stripes of rows.
-  StripedFocusWeights weights(index.size(), params.d, params.prefilter, false);
+  StripedFocusWeights weights(index.size(), params.d, params.prefilter);
   const int power = params.power;
   for (std::size_t i = 0; i < frames.size(); ++i) {
     const float fi = static_cast<float>(i);

@@ -80,10 +80,11 @@ TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   EXPECT_EQ(s.bytes_allocated(), before);
   EXPECT_EQ(&s.frames()[0], data0);
   EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
-  // 4 frames, the weights, one stripe of rows (32 rows are one stripe) with its 3 work planes, the
-  // fine tier's 3 sums, the coarse tier's 2 sums and the two tiers' weight maxima; the coarse
-  // weight and its 3 work buffers at half size (one plane together).
-  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 1u + 3u + 3u + 4u + 1u));
+  // 4 frames, one stripe of rows (32 rows are one stripe) with its 3 work planes (its weights go
+  // into the sums from there: no whole-frame copy), the fine tier's 3 sums, the coarse tier's 2
+  // sums and the two tiers' weight maxima; the coarse weight and its 3 work buffers at half size
+  // (one plane together).
+  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u + 4u + 1u));
 }
 
 TEST(StreamingAllInFocus, RejectsBadPushes) {
@@ -135,7 +136,9 @@ TEST(StreamingAllInFocus, StripesOfRowsGiveTheWholeFramesResultExactly) {
       q.convertTo(unit, CV_32F, 1.0 / 4095.0);
       const cv::Mat w = focus_weight(unit, p.d, prefilter);
       whole.add(unit, w);
-      EXPECT_EQ(striped.frame_sharpness()[static_cast<std::size_t>(i)], cv::mean(w)[0]) << prefilter;
+      // the mean from the stripes' sums: the whole frame's to the last few bits of a double
+      const double mean = cv::mean(w)[0];
+      EXPECT_NEAR(striped.frame_sharpness()[static_cast<std::size_t>(i)], mean, 1e-12 * mean) << prefilter;
       units.push_back(unit);
     }
     striped.finish();

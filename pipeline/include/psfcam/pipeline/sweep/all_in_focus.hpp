@@ -97,9 +97,10 @@ class AllInFocusAccumulator {
   AllInFocusAccumulator(cv::Size size, double eps, int power = 2, bool tiers = false,
                         bool coarse_now = false);
   void add(const cv::Mat& frame, const cv::Mat& weight);
-  // add() in parts: rows [y0, y1) of one frame (disjoint row ranges may run at once), then
-  // frame_added() once the frame's rows are all in.
-  void add_rows(const cv::Mat& frame, const cv::Mat& weight, int y0, int y1);
+  // add() in parts: rows [y0, y1) of one frame with their weights (`weight_rows`: y1 − y0 rows,
+  // row j for frame row y0 + j; disjoint row ranges may run at once), then frame_added() once the
+  // frame's rows are all in.
+  void add_rows(const cv::Mat& frame, const cv::Mat& weight_rows, int y0, int y1);
   void frame_added() { ++frames_; }
   // The coarse tier's sums over all the frames added (the same frames, in any order). Needs
   // `tiers`. Rows where every pixel's fine weight reaches `fine_threshold` are skipped (result()
@@ -143,17 +144,14 @@ class AllInFocusAccumulator {
 class StripedFocusWeights {
  public:
   StripedFocusWeights() = default;
-  // `whole_frame`: keep each frame's weights as a whole image (weight(); needed by the
-  // accumulator's add) — the row-handing add alone does without it.
-  StripedFocusWeights(cv::Size size, int d, bool prefilter, bool whole_frame = true);
-  // `frame`'s weights into weight() and its rows into `acc` (then acc.frame_added()); returns the
-  // mean weight (the frame's sharpness figure).
+  StripedFocusWeights(cv::Size size, int d, bool prefilter);
+  // `frame`'s weights, each stripe's rows into `acc` as soon as they are in (then
+  // acc.frame_added()); returns the mean weight (the frame's sharpness figure).
   double add(const cv::Mat& frame, AllInFocusAccumulator& acc);
   // `frame`'s weights stripe by stripe: `rows` gets each stripe's output rows [y0, y1) of the frame
   // and their weights (`w`, row j = frame row y0 + j) as soon as they are in, on the core that
   // computed them (the stripes' rows are disjoint).
   void add(const cv::Mat& frame, const std::function<void(int y0, int y1, const cv::Mat& w)>& rows);
-  const cv::Mat& weight() const { return weight_; }
   std::size_t bytes() const;
 
  private:
@@ -165,7 +163,6 @@ class StripedFocusWeights {
   bool prefilter_ = false;
   cv::Size size_;
   std::vector<Stripe> stripes_;
-  cv::Mat weight_;
 };
 
 struct AllInFocusResult {
