@@ -14,11 +14,13 @@
 #include <cstring>
 #include <fstream>
 #include <map>
+#include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 #include <string>
 
+#include "psfcam/pipeline/allocator.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
@@ -220,6 +222,24 @@ void BM_StreamingPush(benchmark::State& state) {
   state.counters["buffers_MB"] = s.bytes_allocated() / 1048576.0;
 }
 
+// The first frame of a capture, as the daemon meets it: the buffers a finished job freed were
+// returned to the kernel (Jobs::release_if_alone), and the live accumulation is set up afresh.
+void BM_StreamingFirstPush(benchmark::State& state) {
+  const auto& w = workload();
+  sw::AllInFocusParams live;
+  live.prefilter = true;
+  for (auto _ : state) {
+    state.PauseTiming();
+    psfcam::pipeline::release_freed_buffers();
+    auto s = std::make_unique<sw::StreamingAllInFocus>(kSize, kFrames, kBits, live);
+    state.ResumeTiming();
+    s->push(w.frames16[0], 0);
+    state.PauseTiming();
+    s.reset();
+    state.ResumeTiming();
+  }
+}
+
 // The 1-minute load average: the machine is shared, so every timing is reported with it.
 double load_average() {
   double one = 0.0;
@@ -321,6 +341,7 @@ BENCHMARK(BM_OversegmentAndFill)->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SweepEndToEnd, zhou, std::string("zhou"))->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK_CAPTURE(BM_SweepEndToEnd, dog, std::string("dog"))->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK(BM_StreamingPush)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_StreamingFirstPush)->Unit(benchmark::kMillisecond)->Iterations(10);
 
 int main(int argc, char** argv) {
   if ((argc == 3 || argc == 4) && std::strcmp(argv[1], "--charts") == 0)

@@ -29,6 +29,10 @@ StreamingAllInFocus::StreamingAllInFocus(cv::Size size, int frame_count, int bit
   seen_.assign(static_cast<std::size_t>(frame_count), false);
   sharpness_.assign(static_cast<std::size_t>(frame_count), 0.0);
   weights_ = StripedFocusWeights(size, params.d, params.prefilter);
+  // One pass of the weights over a blank frame, summed nowhere: every buffer the first push writes
+  // (the stripes', the filters' own on each worker thread) is faulted in here, before the stream,
+  // not by the first frame, whose push took 80–290 ms that way against an 8.3 ms frame period.
+  weights_.add(frames_.front(), [](int, int, const cv::Mat&) {});
   accumulator_ =
       AllInFocusAccumulator(size, params.eps, params.power, params.coarse_d > 0, params.coarse_d > 0);
   if (params.coarse_d > 0) coarse_.allocate(size);
