@@ -149,7 +149,10 @@ nlohmann::json pair_stages(const nlohmann::json& dfd, const nlohmann::json& repo
              dfd.at("hypotheses")),
        stage("refine", "refine_s", {{"confidence_mean", report.at("confidence_mean")}},
              {{"rule",
-               "cubic through the 5 hypotheses around the arg-min; confidence 1 − W_min / W_runner-up"}}),
+               "cubic through the 5 hypotheses around the arg-min; confidence (1 − W_min / W_runner-up) × "
+               "exp(−(s/confidence_spread_px)²), s the blur's std over the window"},
+              {"confidence_spread_px", dfd.value("confidence_spread_px", 0.0)},
+              {"window_px", dfd.value("window_px", 0)}}),
        stage("allfocus", "allfocus_s", {{"hypotheses", t.value("allfocus_hypotheses", 0)}},
              {{"rule", "each pixel from the deblurred image at its chosen hypothesis"}}),
        StageReport{"outputs", write_ms, {{"files", report.at("outputs").size()}}, nlohmann::json::object()}
@@ -244,8 +247,10 @@ nlohmann::json pair_model_order(const nlohmann::json& report) {
 
 // The calibrate_confidence stage: its report, the regime it measures and its time.
 struct PairCalibration {
-  nlohmann::json report = {{"calibrated", false},
-                           {"meaning", "the raw score 1 − W_min / W_runner-up (calibrate_confidence=false)"}};
+  nlohmann::json report = {
+      {"calibrated", false},
+      {"meaning",
+       "the raw score (1 − W_min / W_runner-up) × the window's flatness (calibrate_confidence=false)"}};
   Regime regime;
   double ms = 0;
 };

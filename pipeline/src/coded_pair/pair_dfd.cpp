@@ -21,6 +21,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/confidence_spread.hpp"
 #include "psfcam/pipeline/report.hpp"
 
 namespace psfcam::pipeline::coded {
@@ -909,6 +910,8 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   const auto t2 = Clock::now();
   cv::Mat chosen;
   pick_per_pixel(wmaps, ev.size(), out, chosen);
+  scale_confidence_by_spread(out.confidence, out.value, s.window_px, s.confidence_spread,
+                             "params.confidence_spread");
   const int h = static_cast<int>(out.hypotheses.size());
   timing["refine_s"] = seconds_since(t2);
   const auto t3 = Clock::now();
@@ -924,6 +927,7 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
       {"fine_step", s.fine_step},
       {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
   out.report["window_px"] = s.window_px;
+  out.report["confidence_spread_px"] = s.confidence_spread;
   out.report["sigma"] = {s.sigma1, s.sigma2};
   out.report["timing"] = timing;
   // hypothesis maps, spectra and work buffers, and the four per-pixel outputs

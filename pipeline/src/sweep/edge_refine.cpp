@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "parallel_stripes.hpp"
+#include "psfcam/pipeline/confidence_spread.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 
@@ -509,32 +510,7 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize) {
 void scale_confidence_by_index_spread(cv::Mat& confidence, const cv::Mat& index, int ksize, double spread) {
   if (!(spread > 0.0))
     throw PipelineError("params.confidence_spread", "confidence_spread must be > 0 frames");
-  if (ksize < 1 || ksize % 2 == 0) throw PipelineError("ksize", "the spread window must be odd and ≥ 1 px");
-  if (confidence.type() != CV_32FC1 || index.type() != CV_32FC1 || confidence.size() != index.size())
-    throw PipelineError("confidence", "confidence and index must be CV_32F maps of one size");
-  const cv::Mat finite_mask = index == index;
-  cv::Mat finite;
-  finite_mask.convertTo(finite, CV_32F, 1.0 / 255.0);
-  cv::Mat value = index.clone();
-  value.setTo(0.0f, ~finite_mask);
-  cv::Mat count, sum, sum_sq;
-  const cv::Size window(ksize, ksize);
-  cv::boxFilter(finite, count, CV_32F, window, {-1, -1}, false, cv::BORDER_REFLECT);
-  cv::boxFilter(value, sum, CV_32F, window, {-1, -1}, false, cv::BORDER_REFLECT);
-  cv::boxFilter(value.mul(value), sum_sq, CV_32F, window, {-1, -1}, false, cv::BORDER_REFLECT);
-  const float inv_spread_sq = static_cast<float>(1.0 / (spread * spread));
-  for (int y = 0; y < index.rows; ++y) {
-    const float* c = count.ptr<float>(y);
-    const float* s1 = sum.ptr<float>(y);
-    const float* s2 = sum_sq.ptr<float>(y);
-    float* out = confidence.ptr<float>(y);
-    for (int x = 0; x < index.cols; ++x) {
-      if (c[x] < 0.5f) continue;
-      const float mean = s1[x] / c[x];
-      const float var = std::max(0.0f, s2[x] / c[x] - mean * mean);
-      out[x] *= std::exp(-var * inv_spread_sq);
-    }
-  }
+  scale_confidence_by_spread(confidence, index, ksize, spread, "params.confidence_spread");
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -3,7 +3,9 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <cmath>
 #include <opencv2/imgproc.hpp>
+#include <vector>
 
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
@@ -139,6 +141,70 @@ TEST(PairDfd, TwoFocusBlurMapMatchesTheSimulatedBlurOfBothFrames) {
   } catch (const PipelineError& e) {
     EXPECT_EQ(e.field(), "rig.optics");
   }
+}
+
+// The confidence's flatness term: a pair whose left half is at blur 4 px and right half at 10 px
+// (each image spliced at column 64 from the whole frame blurred at either blur). The term changes
+// no blur; every pixel's confidence is the cost margin × exp(−var/2²), var the refined blur's
+// variance over the 21 px window (computed here in double precision from the run without the term);
+// on either side, away from the step, the window holds one blur and keeps at least nine tenths of
+// the margin, and in every row some pixel between the sides, whose window holds both blurs about
+// equally (var ≈ 9 px²), keeps under a fifth.
+TEST(PairDfd, ConfidenceFallsWhereTheWindowStraddlesADepthStep) {
+  const cv::Mat sharp = texture(96, 128, 11);
+  const cv::Mat ta = optics::levin2007_transmittance();
+  cv::Mat tb;
+  cv::flip(ta, tb, 1);
+  const cv::Rect right(64, 0, 64, 96);
+  auto spliced = [&](const cv::Mat& t, int seed) {
+    cv::Mat out = blur(sharp, pattern_psf(t, 4.0), 0.002, seed);
+    blur(sharp, pattern_psf(t, 10.0), 0.002, seed + 1)(right).copyTo(out(right));
+    return out;
+  };
+  const cv::Mat ia = spliced(ta, 12), ib = spliced(tb, 14);
+  PairDfdSettings s;
+  s.sigma1 = s.sigma2 = 0.002;
+  s.value_min = 2;
+  s.value_max = 12;
+  s.register_pair = false;
+  PairDfdSettings without = s;
+  without.confidence_spread = 1e6;  // exp(−var/10¹²): the bare margin
+  const PairDfdResult r = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  const PairDfdResult m = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), without);
+  ASSERT_EQ(cv::norm(r.value, m.value, cv::NORM_INF), 0.0);
+  const int half = s.window_px / 2;
+  std::vector<double> left_kept, right_kept, step_kept;
+  std::vector<double> row_least(ia.rows, 1.0);  // per row, the least kept share between the sides
+  for (int y = half; y < ia.rows - half; ++y) {
+    for (int x = half; x < ia.cols - half; ++x) {
+      double sum = 0, sum_sq = 0;
+      for (int dy = -half; dy <= half; ++dy)
+        for (int dx = -half; dx <= half; ++dx) {
+          const double v = m.value.at<float>(y + dy, x + dx);
+          sum += v, sum_sq += v * v;
+        }
+      const double n = s.window_px * s.window_px, var = std::max(0.0, sum_sq / n - (sum / n) * (sum / n));
+      const double margin = m.confidence.at<float>(y, x);
+      ASSERT_NEAR(r.confidence.at<float>(y, x), margin * std::exp(-var / 4.0), 2e-3) << x << "," << y;
+      const double kept = std::exp(-var / 4.0);
+      if (x + half < 60)
+        left_kept.push_back(kept);
+      else if (x - half > 68)
+        right_kept.push_back(kept);
+      else
+        row_least[y] = std::min(row_least[y], kept);
+    }
+    step_kept.push_back(row_least[y]);
+  }
+  auto median = [](std::vector<double> v) {
+    std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+    return v[v.size() / 2];
+  };
+  EXPECT_NEAR(median_inner(m.value(cv::Rect(10, 10, 40, 76)), 0), 4.0, 0.5);
+  EXPECT_NEAR(median_inner(m.value(cv::Rect(78, 10, 40, 76)), 0), 10.0, 0.5);
+  EXPECT_GT(median(left_kept), 0.9);
+  EXPECT_GT(median(right_kept), 0.9);
+  EXPECT_LT(median(step_kept), 0.2);
 }
 
 TEST(PairDfd, RejectsMismatchedImages) {

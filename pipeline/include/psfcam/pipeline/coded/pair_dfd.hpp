@@ -4,7 +4,8 @@
 // two-image Wiener deconvolution per depth hypothesis (eq 4.3, each image weighted by its own
 // noise), residual W(d) = Σ_i |IFFT(F̂0·K_i − F_i)| aggregated over a local window (eq 4.12–4.13),
 // U = argmin_d W(d), cubic sub-sample refinement over d−2 … d+2, all-in-focus image from the chosen
-// F̂0 (eq 4.14), and a confidence from the energy curve (minimum vs the runner-up away from it).
+// F̂0 (eq 4.14), and a confidence from the energy curve (minimum vs the runner-up away from it),
+// lowered where the chosen values spread over the window.
 //
 // The same code runs the thesis's baselines: a circular pair (different apertures, same focus)
 // and two focal planes (same aperture, two focus settings) — a hypothesis is a scene value (blur
@@ -40,6 +41,12 @@ struct PairDfdSettings {
   // little for the larger budget.
   int max_hypotheses = 60;
   int window_px = 21;  // local aggregation of the residual (box filter side)
+  // W sums the residual over the window as if one value held across it; where the chosen values
+  // spread inside the window (a depth edge, a steep slope) that model fails and the cost margin
+  // overstates the evidence. The confidence is × exp(−(s/confidence_spread)²), s the value's
+  // standard deviation over the window (scale_confidence_by_spread): 2 px, the width of the ±1 px
+  // a pixel is right within.
+  double confidence_spread = 2.0;
   // Register image 2 onto image 1 by the translation estimated with depth (estimate_pair_shift),
   // searched within ±shift_range_px per axis.
   bool register_pair = true;
@@ -58,7 +65,7 @@ using BlurMap = std::function<std::pair<double, double>(double value)>;
 struct PairDfdResult {
   cv::Mat value;                   // CV_32FC1: refined hypothesis value per pixel (NaN where undefined)
   cv::Mat allfocus;                // CV_32FC1, in image 1's brightness
-  cv::Mat confidence;              // CV_32FC1 in [0,1]: 1 − W_min / W_runner-up
+  cv::Mat confidence;              // CV_32FC1 in [0,1]: (1 − W_min / W_runner-up) × the window's flatness
   cv::Mat registered2;             // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
   cv::Mat affine;  // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)

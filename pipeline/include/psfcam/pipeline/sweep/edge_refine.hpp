@@ -94,7 +94,7 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize);
 // index over the ksize×ksize window (NaN left out). Near a depth edge or where the index is unstable
 // the window holds several depths and no single frame there is sure; on a surface s is the index's
 // own noise (0.3–0.5 frame on the simulator). Throws PipelineError("params.confidence_spread") for
-// spread ≤ 0.
+// spread ≤ 0. The index's case of scale_confidence_by_spread (confidence_spread.hpp).
 void scale_confidence_by_index_spread(cv::Mat& confidence, const cv::Mat& index, int ksize, double spread);
 
 }  // namespace psfcam::pipeline::sweep
