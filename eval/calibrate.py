@@ -34,25 +34,49 @@ KNOTS = 21
 RAMP = 0.01
 
 TEXTURES = ("strong", "weak", "pink")
+# Photographs as textures, from the Debian packages this script already needs (scipy's bundled
+# raccoon face and ascent, matplotlib's Grace Hopper): natural images have smooth patches, edges
+# and a wide spread of local contrast, which the synthetic textures do not. None of them is one of
+# the evaluation suite's photographs (scikit-image's, eval/README.md). Written to the work folder
+# as 16-bit grey TIFFs (values 0..1 of the 8-bit originals) and named "photo:NAME" below.
+PHOTOS = ("face", "ascent", "hopper")
 # (mode, scene, extra simulate settings): the training set. Scenes and textures are the simulator's
 # own; shake and seeds vary the difficulty.
 # Low-contrast variants span the breakdown maps' range (docs/results/breakdown/), where a method
 # leaves its regime, so that the fit has seen it.
 LOW_CONTRAST = (0.1, 0.03, 0.01, 0.003)
+BANK = os.path.join(ROOT, "config", "apertures")
+PAIR = {"aperture_a": os.path.join(BANK, "pair-A.json"), "aperture_b": os.path.join(BANK, "pair-B.json"),
+        "near_m": 0.8, "far_m": 0.92}
 TRAIN = {
     "sweep": [(s, {"texture": t, "shake_px": sh, "seed": 11 + i})
               for i, (s, t, sh) in enumerate((s, t, sh) for s in ("staircase", "tilted_plane", "balls", "wall", "highlights")
                                                for t in TEXTURES for sh in (0.0, 0.7))] +
              [(s, {"texture": "strong", "contrast": c, "seed": 41 + i})
               for i, (s, c) in enumerate((s, c) for s in ("staircase", "tilted_plane", "balls") for c in LOW_CONTRAST)],
-    # focused at the near end (0.8 m) and 0.12 m deep: blur 0–22 px, the range of the suite's pairs
-    "coded_pair": [(s, {"texture": t, "seed": 31 + i, "near_m": 0.8, "far_m": 0.92})
-                   for i, (s, t) in enumerate((s, t) for s in ("staircase", "tilted_plane", "plane", "wall", "highlights")
+    # The coded-pair mode's own pair, the bank's pair-A/B (config/apertures/index.json), focused in
+    # the middle of 0.8–0.92 m (1/z, the simulator's default for a non-circular pair): blur
+    # −11…+11 px, both sides of the focal plane, as a user focuses it. No fronto-parallel plane: its
+    # blur range (the truth's, 1 px wider) holds only 3–4 px, so every estimate in it is right
+    # whatever the raw score, which teaches the fit that a zero margin is right. The wall is
+    # untextured whatever the texture setting, so it runs once. The photographs (PHOTOS) are laid
+    # on the same scenes at full contrast and on the tilted plane at 0.3.
+    "coded_pair": [(s, dict(PAIR, texture=t, seed=31 + i))
+                   for i, (s, t) in enumerate((s, t) for s in ("staircase", "tilted_plane", "highlights")
                                               for t in TEXTURES)] +
-                  [(s, {"texture": "strong", "contrast": c, "seed": 61 + i, "near_m": 0.8, "far_m": 0.92})
+                  [("wall", dict(PAIR, seed=45))] +
+                  [(s, dict(PAIR, texture="photo:" + t, seed=81 + i))
+                   for i, (s, t) in enumerate((s, t) for s in ("staircase", "tilted_plane", "highlights")
+                                              for t in PHOTOS)] +
+                  [("tilted_plane", dict(PAIR, texture="photo:" + t, contrast=0.3, seed=91 + i))
+                   for i, t in enumerate(PHOTOS)] +
+                  [(s, dict(PAIR, texture="strong", contrast=c, seed=61 + i))
                    for i, (s, c) in enumerate((s, c) for s in ("staircase", "tilted_plane") for c in LOW_CONTRAST[:2])],
-    "diffusion_pair": [(s, {"texture": t, "seed": 51 + i})
-                       for i, (s, t) in enumerate((s, t) for s in ("cards", "relief") for t in TEXTURES for _ in (0, 1))] +
+    # Cards with each texture; the relief's texture is fixed by the simulator (the texture setting
+    # does not change it), so it runs with two seeds only.
+    "diffusion_pair": [("cards", {"texture": t, "seed": 51 + i})
+                       for i, t in enumerate(t for t in TEXTURES for _ in (0, 1))] +
+                      [("relief", {"seed": 57 + i}) for i in (0, 1)] +
                       [("cards", {"texture": "strong", "contrast": c, "seed": 71 + i})
                        for i, c in enumerate(LOW_CONTRAST[:2])],
 }
@@ -60,7 +84,7 @@ MIN_FIT_PIXELS = 20000  # a regime with fewer pixels in the fit gets no table of
 PROCESS = {"sweep": "sweep", "coded_pair": "coded-pair", "diffusion_pair": "diffusion-pair"}
 TOLERANCE = {"sweep": ("index.tif", "index.tif", 1.0), "coded_pair": ("blur.tif", "blur.tif", 1.0),
              "diffusion_pair": ("depth.tif", "depth.tif", 0.05)}
-SIZE = {"sweep": (512, 384), "coded_pair": (512, 384), "diffusion_pair": (320, 256)}
+SIZE = {"sweep": (512, 384), "coded_pair": (512, 384), "diffusion_pair": (512, 384)}
 
 
 def read(path):
@@ -71,12 +95,35 @@ def read(path):
     return a[0] if a.ndim == 3 else a
 
 
+def photo_path(work, name):
+    return os.path.join(work, "textures", name + ".tif")
+
+
+def write_photos(work):
+    """The PHOTOS as 16-bit grey TIFFs in work/textures/."""
+    import warnings
+    import matplotlib
+    import matplotlib.image
+    with warnings.catch_warnings():  # scipy.misc's images are deprecated in favour of a download
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import scipy.misc
+        images = {"face": scipy.misc.face(gray=True), "ascent": scipy.misc.ascent()}
+    hopper = matplotlib.image.imread(os.path.join(matplotlib.get_data_path(), "sample_data", "grace_hopper.jpg"))
+    images["hopper"] = hopper.astype(np.float64).mean(axis=2)
+    os.makedirs(os.path.join(work, "textures"), exist_ok=True)
+    for name in PHOTOS:
+        grey = np.clip(np.asarray(images[name], dtype=np.float64) / 255.0, 0.0, 1.0)
+        tifffile.imwrite(photo_path(work, name), np.round(grey * 65535).astype(np.uint16))
+
+
 def run_one(job):
     """Simulate one scene and process it with the raw score; returns (raw, right) of its valid pixels."""
     psfcam, work, mode, k, scene, settings = job
     d = os.path.join(work, mode, "%02d-%s" % (k, scene))
     w, h = SIZE[mode]
     sets = dict(settings, width=w, height=h)
+    if sets.get("texture", "").startswith("photo:"):
+        sets["texture"] = photo_path(work, sets["texture"][len("photo:"):])
     args = [psfcam, "-q", "simulate", scene, "--mode", mode, "--out", d]
     for key, v in sets.items():
         args += ["--set", "%s=%s" % (key, json.dumps(v) if not isinstance(v, str) else v)]
@@ -89,9 +136,7 @@ def run_one(job):
     if mode == "coded_pair":  # the scene's blur range, as a user gives it: the truth's, 1 px wider
         blur = read(os.path.join(d, "truth", "blur.tif"))
         extra = ["--blur-range", "%.1f:%.1f" % (np.floor(np.nanmin(blur)) - 1, np.ceil(np.nanmax(blur)) + 1)]
-    elif mode == "diffusion_pair":  # the depth range behind the diffuser, as a user gives it: 0.5 mm wider
-        depth = read(os.path.join(d, "truth", "depth.tif"))
-        extra = ["--depth-range", "%.2f:%.2f" % (max(0.0, np.nanmin(depth) - 0.5), np.nanmax(depth) + 0.5)]
+    # diffusion: the default search (no --depth-range), the one the table is applied on by default
     r = subprocess.run([psfcam, "-q", "process", PROCESS[mode], "--input", d, "--out", out,
                         "--set", "calibrate_confidence=false"] + extra, capture_output=True, text=True)
     if r.returncode != 0:
@@ -229,6 +274,7 @@ def main():
         return
     modes = [m for m in a.modes.split(",") if m]
     jobs = [(a.psfcam, a.work, m, k, s, st) for m in modes for k, (s, st) in enumerate(TRAIN[m])]
+    write_photos(a.work)
     t0 = time.time()
     data = {m: [] for m in modes}
     with multiprocessing.Pool(a.jobs) as pool:
