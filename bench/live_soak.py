@@ -23,15 +23,13 @@ per-frame lists). Part of `make bench` (bench/run.sh).
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
-import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "clients", "python"))
 import psfcam  # noqa: E402
+from soak import running_daemon  # noqa: E402  (bench/: the daemon set-up both soaks share)
 
 FPS = 120
 COUNTERS = ("expected", "acquired", "saved", "late", "dropped", "missing", "duplicate")
@@ -99,20 +97,8 @@ def main():
     a = ap.parse_args()
     out = a.out or a.build
     os.makedirs(out, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix="psfcam-live-soak-")
-    sock = os.path.join(tmp, "psfcamd.sock")
-    with open(os.path.join(tmp, "psfcamd.json"), "w") as f:
-        json.dump({"socket": sock, "data_dir": os.path.join(tmp, "data"), "log_level": "warn",
-                   "rig": rig(a.buffers)}, f)
-    log = open(os.path.join(tmp, "psfcamd.log"), "wb")
-    d = subprocess.Popen([os.path.join(a.build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
-                         stdout=log, stderr=subprocess.STDOUT)
     first, soak, load_before, wall, pool = Tally(), Tally(), None, 0.0, None
-    try:
-        for _ in range(200):
-            if os.path.exists(sock) or d.poll() is not None:
-                break
-            time.sleep(0.05)
+    with running_daemon(a.build, rig(a.buffers), "psfcam-live-soak-") as (sock, _):
         with psfcam.Client(sock, timeout=300) as c:
             params = {"frame_rate_hz": FPS}
             # The first sweep after start-up pays the daemon's first-use costs (its live buffers'
@@ -128,14 +114,6 @@ def main():
                                  f"{soak.totals['dropped']} dropped")
             wall = time.monotonic() - started
         sys.stderr.write("\n")
-    finally:
-        d.terminate()
-        d.wait(timeout=30)
-        log.close()
-        if d.returncode not in (0, -15):
-            with open(os.path.join(tmp, "psfcamd.log"), errors="replace") as f:
-                sys.stderr.write(f.read()[-4000:])
-        shutil.rmtree(tmp, ignore_errors=True)
     load_after = os.getloadavg()
     result = {"seconds": wall, "fps": FPS, "buffers": a.buffers, "pool": pool, "first_sweep": first.__dict__,
               "soak": soak.__dict__, "loadavg_before": load_before, "loadavg_after": load_after}

@@ -11,8 +11,10 @@ result's pipeline.after_last_frame_ms) and psfcamd's peak RSS and writes DIR/soa
 budget). Part of `make bench` (bench/run.sh) with PSFCAM_SOAK_CAPTURES captures (default 50).
 """
 import argparse
+import contextlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -85,6 +87,34 @@ def chart(path, rss):
     return True
 
 
+@contextlib.contextmanager
+def running_daemon(build, rig, prefix):
+    """psfcamd on `rig` (a profile path or a dict) in a temp folder, its socket ready or the daemon
+    gone: yields (socket path, the process). Stopped after, its log shown when it did not exit
+    cleanly, and the folder removed."""
+    tmp = tempfile.mkdtemp(prefix=prefix)
+    sock = os.path.join(tmp, "psfcamd.sock")
+    with open(os.path.join(tmp, "psfcamd.json"), "w") as f:
+        json.dump({"socket": sock, "data_dir": os.path.join(tmp, "data"), "log_level": "warn", "rig": rig}, f)
+    log = open(os.path.join(tmp, "psfcamd.log"), "wb")
+    d = subprocess.Popen([os.path.join(build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
+                         stdout=log, stderr=subprocess.STDOUT)
+    try:
+        for _ in range(200):
+            if os.path.exists(sock) or d.poll() is not None:
+                break
+            time.sleep(0.05)
+        yield sock, d
+    finally:
+        d.terminate()
+        d.wait(timeout=30)
+        log.close()
+        if d.returncode not in (0, -15):
+            with open(os.path.join(tmp, "psfcamd.log"), errors="replace") as f:
+                sys.stderr.write(f.read()[-4000:])
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("build")
@@ -93,20 +123,9 @@ def main():
     a = ap.parse_args()
     out = a.out or a.build
     os.makedirs(out, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix="psfcam-soak-")
-    sock = os.path.join(tmp, "psfcamd.sock")
-    with open(os.path.join(tmp, "psfcamd.json"), "w") as f:
-        json.dump({"socket": sock, "data_dir": os.path.join(tmp, "data"), "log_level": "warn",
-                   "rig": os.path.join(ROOT, "config", "rigs", "sim-voicecoil.json")}, f)
-    log = open(os.path.join(tmp, "psfcamd.log"), "wb")
-    d = subprocess.Popen([os.path.join(a.build, "daemon", "psfcamd"), "--config", os.path.join(tmp, "psfcamd.json")],
-                         stdout=log, stderr=subprocess.STDOUT)
     rss, waits, started = [], [], time.monotonic()
-    try:
-        for _ in range(200):
-            if os.path.exists(sock) or d.poll() is not None:
-                break
-            time.sleep(0.05)
+    rig = os.path.join(ROOT, "config", "rigs", "sim-voicecoil.json")
+    with running_daemon(a.build, rig, "psfcam-soak-") as (sock, d):
         with psfcam.Client(sock, timeout=300) as c:
             params = sweep_params(c)
             for i in range(a.captures):
@@ -121,10 +140,6 @@ def main():
                 sys.stderr.write(f"\rsoak: {i + 1}/{a.captures} captures, RSS {rss[-1]:.0f} MB")
         sys.stderr.write("\n")
         peak = hwm_mb(d.pid)
-    finally:
-        d.terminate()
-        d.wait(timeout=30)
-        log.close()
     with open(os.path.join(out, "soak.csv"), "w") as f:
         f.write("capture,rss_mb\n")
         f.writelines(f"{i + 1},{r:.1f}\n" for i, r in enumerate(rss))
