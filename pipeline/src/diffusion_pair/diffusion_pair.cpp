@@ -159,7 +159,8 @@ nlohmann::json diffusion_model_order(const nlohmann::json& report) {
       model_decision("sizes", search.at("sizes_px"), search.value("range_from", ""),
                      {{"at_range_end_fraction", report["quality"].value("at_range_end_fraction", 0.0)}}));
   out.push_back(model_decision("profile", report["diffuser"].value("profile", ""),
-                               report["diffuser"].value("profile_from", ""), nlohmann::json::object()));
+                               report["diffuser"].value("profile_from", ""),
+                               report["diffuser"].value("profile_choice", nlohmann::json::object())));
   const nlohmann::json& refl = report.at("reflection");
   out.push_back(model_decision("reflection", {{"a", refl.value("a", 1.0)}, {"b", refl.value("b", 0.0)}},
                                refl.value("method", "none") == "none" ? "correct_reflection=false"
@@ -184,6 +185,7 @@ nlohmann::json describe_result(const DiffusionPairConfig& config, const Diffusio
       config.noise_sigma >= 0.0 ? "given" : "estimated from the clear image";
   report["search"]["fft_size"] = {search.fft_size.width, search.fft_size.height};
   report["search"]["fft_threads"] = search.fft_threads;
+  report["search"]["mean_min_energy"] = search.mean_min_energy;
   report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
   report["quality"] = {{"size_px", stats(out.size_px)},
                        {"depth_mm", stats(out.depth_mm)},
@@ -256,9 +258,11 @@ void describe_setup(const DiffusionPairConfig& config, nlohmann::json& report) {
 
 }  // namespace
 
-DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
-                                       const DiffusionPairConfig& config, const ProgressFn& progress,
-                                       const std::atomic<bool>* cancel) {
+namespace {
+
+DiffusionPairResult run_one_profile(const cv::Mat& clear, const cv::Mat& diffused,
+                                    const DiffusionPairConfig& config, const ProgressFn& progress,
+                                    const std::atomic<bool>* cancel) {
   const auto t_start = Clock::now();
   validate_pair_inputs(clear, diffused, config);
   DiffusionPairResult out;
@@ -331,12 +335,51 @@ DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diff
   return out;
 }
 
+}  // namespace
+
+DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
+                                       const DiffusionPairConfig& config, const ProgressFn& progress,
+                                       const std::atomic<bool>* cancel) {
+  if (!config.choose_profile) return run_one_profile(clear, diffused, config, progress, cancel);
+  // The rig does not say which profile its diffuser has: both have one parameter, the size, so
+  // the one whose best sizes explain the pair better (the lower mean residual energy) is kept.
+  DiffusionPairResult runs[2];
+  const optics::DiffuserProfile profiles[2] = {optics::DiffuserProfile::kGaussian,
+                                               optics::DiffuserProfile::kPillbox};
+  for (int i = 0; i < 2; ++i) {
+    DiffusionPairConfig c = config;
+    c.choose_profile = false;
+    c.diffuser.profile = profiles[i];
+    const ProgressFn half = [&progress, i](double f, const std::string& stage) {
+      if (progress) progress(0.5 * (i + f), stage);
+    };
+    runs[i] = run_one_profile(clear, diffused, c, half, cancel);
+  }
+  const double e_gauss = runs[0].report["search"].value("mean_min_energy", 0.0);
+  const double e_pill = runs[1].report["search"].value("mean_min_energy", 0.0);
+  DiffusionPairResult& kept = e_pill < e_gauss ? runs[1] : runs[0];
+  const DiffusionPairResult& other = e_pill < e_gauss ? runs[0] : runs[1];
+  nlohmann::json& report = kept.report;
+  report["diffuser"]["profile_choice"] = {
+      {"gaussian_mean_residual", e_gauss},
+      {"pillbox_mean_residual", e_pill},
+      {"rule", "the profile whose best sizes leave the lower mean residual energy (eq 5.8's minimum)"}};
+  report["model_order"] = diffusion_model_order(report);
+  report["total_ms"] = report.value("total_ms", 0.0) + other.report.value("total_ms", 0.0);
+  return std::move(kept);
+}
+
 namespace {
 
-// Where diffuser_from takes the profile from.
-std::string profile_source(const nlohmann::json& dj, const nlohmann::json& params) {
+// Where diffuser_from takes the profile from; `choose` where nothing says (run_diffusion_pair then
+// searches with both profiles).
+std::string profile_source(const nlohmann::json& dj, const nlohmann::json& params, bool& choose) {
+  choose = false;
   if (params.contains("diffuser")) return "params.diffuser";
-  return dj.contains("profile") ? "rig.diffuser.profile" : "not given: gaussian assumed";
+  if (dj.contains("profile")) return "rig.diffuser.profile";
+  if (dj.contains("fwhm_deg")) return "rig.diffuser.fwhm_deg (a FWHM rates a gaussian)";
+  choose = true;
+  return "not given: the profile whose best sizes leave the lower mean residual (both searched)";
 }
 
 // The diffuser: params.diffuser ("gaussian:20deg") overrides the rig's section `dj`.
@@ -407,7 +450,7 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
 
   const nlohmann::json dj = rig.value("diffuser", nlohmann::json::object());
   c.diffuser = diffuser_from(dj, params);
-  c.profile_from = profile_source(dj, params);
+  c.profile_from = profile_source(dj, params, c.choose_profile);
   const double u_mm = positive(params, "diffuser_distance_mm", "params",
                                number(dj, "distance_mm", "rig.diffuser", std::nan("")));
   if (!std::isfinite(u_mm))

@@ -301,6 +301,11 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
     }
   }
 
+  {  // the fit's figure: the mean over the pixels of the least energy any size left
+    const cv::Mat& least = search.min_energy();
+    const cv::Mat known = least == least;  // NaN never compares equal
+    result.mean_min_energy = cv::countNonZero(known) > 0 ? cv::mean(least, known)[0] : 0.0;
+  }
   const cv::Mat index = search.refined_index();
   result.size_px = index_to_value(index, params.sizes_px);
   // What noise alone leaves at the right size is F2's noise through H (F1's was subtracted). A patch

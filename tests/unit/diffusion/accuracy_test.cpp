@@ -203,6 +203,62 @@ TEST(DiffusionAccuracy, FourMillimetreReliefThroughAPillboxDiffuser) {
   EXPECT_LT(score.unknown, score.scored / 20);
 }
 
+// A rig that does not say its diffuser's profile: the pair is searched with both, and the one whose
+// best sizes leave the lower residual is kept. The relief through the 5° pillbox and the cards
+// through the 20° Gaussian each come out with their own profile, and as accurate as when the rig
+// says it (the tests above: 0.25 mm RMSE, each card within 0.1 mm).
+TEST(DiffusionAccuracy, AnUnsaidProfileIsChosenFromThePair) {
+  nlohmann::json pill = sim::load_rig("sim-g5-diffusion");
+  pill["diffuser"] = {{"profile", "pillbox"}, {"angle_deg", 5.0}, {"distance_mm", 300.0}};
+  const sim::SimulatedSession relief =
+      sim::simulate("relief", "diffusion_pair", pill, {{"width", 320}, {"height", 256}, {"seed", 5}});
+  nlohmann::json unsaid = pill;
+  unsaid["diffuser"].erase("profile");
+  const int bits = pill["optics"].value("bit_depth", 12);
+  const double focus_mm = relief.meta["frames"][0]["focus_distance_m"].get<double>() * 1e3;
+  const cv::Mat clear = to_unit_float(relief.frames.at(0), bits),
+                diffused = to_unit_float(relief.frames.at(1), bits);
+  const DiffusionPairConfig config = config_from_rig(
+      unsaid, {{"depth_min_mm", 0.5}, {"depth_max_mm", 5.5}, {"hypotheses", 30}}, clear.size(), focus_mm);
+  ASSERT_TRUE(config.choose_profile);
+  const DiffusionPairResult r = run_diffusion_pair(clear, diffused, config);
+  EXPECT_EQ(r.report["diffuser"]["profile"], "pillbox");
+  const nlohmann::json& choice = r.report["diffuser"]["profile_choice"];
+  EXPECT_LT(choice["pillbox_mean_residual"].get<double>(), choice["gaussian_mean_residual"].get<double>());
+  const cv::Mat& truth = relief.depth.at(0);
+  double sum2 = 0.0;
+  int scored = 0;
+  for (int y = 32; y < truth.rows - 32; ++y)
+    for (int x = 32; x < truth.cols - 32; ++x)
+      if (const float e = r.depth_mm.at<float>(y, x); std::isfinite(e)) {
+        sum2 += (e - truth.at<float>(y, x)) * (e - truth.at<float>(y, x));
+        ++scored;
+      }
+  ASSERT_GT(scored, 0);
+  EXPECT_LE(std::sqrt(sum2 / scored), 0.25);
+
+  nlohmann::json cards = cards_rig();
+  cards["diffuser"].erase("profile");
+  const PairRun gauss = [&] {
+    PairRun run;
+    run.session = sim::simulate("cards", "diffusion_pair", cards_rig(), kCardsSim);
+    const cv::Mat c1 = to_unit_float(run.session.frames.at(0), bits),
+                  c2 = to_unit_float(run.session.frames.at(1), bits);
+    const double f_mm = run.session.meta["frames"][0]["focus_distance_m"].get<double>() * 1e3;
+    run.result = run_diffusion_pair(c1, c2, config_from_rig(cards, kCardsParams, c1.size(), f_mm));
+    return run;
+  }();
+  EXPECT_EQ(gauss.result.report["diffuser"]["profile"], "gaussian");
+  const auto medians = median_per_level(gauss.session.depth.at(0), gauss.result.depth_mm, 10);
+  ASSERT_EQ(medians.size(), 5u);
+  for (const auto& [level, median] : medians) EXPECT_NEAR(median, level, 0.1) << "card at " << level << " mm";
+  // model_order names the choice with both figures
+  bool named = false;
+  for (const auto& d : gauss.result.report["model_order"])
+    if (d.value("decision", "") == "profile") named = d["measured"].contains("gaussian_mean_residual");
+  EXPECT_TRUE(named);
+}
+
 // Where it breaks: a Gaussian whose standard deviation (not FWHM) is 5° spreads 4–20 px over the
 // relief. A 20 px Gaussian passes nothing above 1/(2π·20) ≈ 0.008 cycles/px, periods longer than
 // the 25 px aggregation window, so neighbouring sizes differ by less than the noise inside one

@@ -115,15 +115,26 @@ TEST(DiffusionPairConfig, ReadsRigDiffuserAndFwhmAndParams) {
   EXPECT_EQ(c.hypotheses, 20);
   const auto p = diffusion::config_from_rig(rig, {{"diffuser", "pillbox:5deg"}}, cv::Size(10, 10));
   EXPECT_EQ(p.diffuser.profile, optics::DiffuserProfile::kPillbox);
-  // report.json's model_order says where the profile came from; a rig that does not say assumes
-  // a Gaussian and says so.
+  // report.json's model_order says where the profile came from; a FWHM rates a Gaussian, and a rig
+  // that says neither has the profile chosen from the data.
   EXPECT_EQ(c.profile_from, "rig.diffuser.profile");
   EXPECT_EQ(p.profile_from, "params.diffuser");
-  nlohmann::json unsaid = rig;
-  unsaid["diffuser"].erase("profile");
+  EXPECT_FALSE(c.choose_profile);
+  EXPECT_FALSE(p.choose_profile);
+  nlohmann::json rated = rig;
+  rated["diffuser"].erase("profile");
+  const auto r = diffusion::config_from_rig(rated, {}, cv::Size(10, 10));
+  EXPECT_EQ(r.diffuser.profile, optics::DiffuserProfile::kGaussian);
+  EXPECT_FALSE(r.choose_profile);
+  EXPECT_EQ(r.profile_from, "rig.diffuser.fwhm_deg (a FWHM rates a gaussian)");
+  nlohmann::json unsaid = rated;
+  unsaid["diffuser"].erase("fwhm_deg");
+  unsaid["diffuser"]["angle_deg"] = 5.0;
   const auto u = diffusion::config_from_rig(unsaid, {}, cv::Size(10, 10));
-  EXPECT_EQ(u.diffuser.profile, optics::DiffuserProfile::kGaussian);
-  EXPECT_EQ(u.profile_from, "not given: gaussian assumed");
+  EXPECT_TRUE(u.choose_profile);
+  EXPECT_EQ(u.profile_from.rfind("not given: ", 0), 0u) << u.profile_from;
+  EXPECT_FALSE(
+      diffusion::config_from_rig(unsaid, {{"diffuser", "gaussian:5deg"}}, cv::Size(10, 10)).choose_profile);
   try {
     diffusion::config_from_rig(rig, {{"diffuser", "cloud:5"}}, cv::Size(10, 10));
     FAIL();

@@ -67,6 +67,7 @@ struct DiffusionSearchResult {
   double highpass_outer_px = 0.0;  // the DoG outer σ used
   cv::Size fft_size;               // padded transform size
   int fft_threads = 1;             // workers used (fft_threads, at most one per size)
+  double mean_min_energy = 0.0;    // mean over the pixels of the least energy over the sizes
 };
 
 using ProgressFn = std::function<void(double fraction, const std::string& stage)>;
@@ -90,6 +91,9 @@ struct DiffusionPairConfig {
   std::string preset = "balanced";  // the preset config_from_rig laid the parameters on (presets.hpp)
   optics::Diffuser diffuser;
   std::string profile_from = "rig.diffuser.profile";  // where the diffuser's profile came from
+  // The rig does not say (no profile, no FWHM) and no params.diffuser: run_diffusion_pair searches
+  // with each profile and keeps the one whose best sizes leave the lower mean residual.
+  bool choose_profile = false;
   optics::DiffuserCamera camera;
   // Depth range to search (mm behind the diffuser). The sampled sizes span the sizes this range
   // produces anywhere in the frame (eq 5.3 at the centre and at the corners).
@@ -118,7 +122,9 @@ struct DiffusionPairResult {
 };
 
 // clear, diffused: CV_32F 0..1, 1 or 3 channels (colour is used for the reflection fit and then
-// converted to grey).
+// converted to grey). With config.choose_profile, the pair is run with the Gaussian and the
+// pillbox profile and the run whose sizes leave the lower mean residual energy is returned
+// (report.diffuser.profile_choice has both figures; twice the time).
 DiffusionPairResult run_diffusion_pair(const cv::Mat& clear, const cv::Mat& diffused,
                                        const DiffusionPairConfig& config, const ProgressFn& progress = {},
                                        const std::atomic<bool>* cancel = nullptr);
