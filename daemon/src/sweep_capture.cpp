@@ -439,6 +439,8 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
                             std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
   SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
   st.camera_dropped_before = dropped_before;
+  for (auto* v : {&st.queue_lag_ms, &st.handling_ms, &st.save_ms, &st.live_push_ms})
+    v->reserve(static_cast<std::size_t>(n) + 16);  // no allocation in the frame loop
   st.exposure_ns = static_cast<std::int64_t>(in.exposure_us * 1e3);
   st.patterns = patterns.get();
   try {

@@ -512,16 +512,18 @@ class MockCamera final : public Camera, public ExposurePlanHint {
                           field("clock") + ": expected \"model\" (the default) or \"real\"", field("clock"));
       real_clock_ = c == "real";
     }
-    const auto count = [&](const char* key, std::size_t fallback) {
+    // Bounded before anything is allocated: each buffer and each picture holds a whole frame.
+    const auto count = [&](const char* key, std::size_t fallback, std::int64_t most) {
       if (!cfg.contains(key)) return fallback;
       const auto& v = cfg[key];
-      if (!v.is_number_integer() || v.get<std::int64_t>() < 1 || v.get<std::int64_t>() > 100000)
+      if (!v.is_number_integer() || v.get<std::int64_t>() < 1 || v.get<std::int64_t>() > most)
         throw DeviceError(ErrorKind::invalid_setting, name(),
-                          field(key) + ": expected an integer in [1, 100000]", field(key));
+                          field(key) + ": expected an integer in [1, " + std::to_string(most) + "]",
+                          field(key));
       return static_cast<std::size_t>(v.get<std::int64_t>());
     };
-    max_buffers_ = count("buffers", 0);
-    prerender_cap_ = count("prerender_frames", 64);
+    max_buffers_ = count("buffers", 0, 1024);
+    prerender_cap_ = count("prerender_frames", 64, 1000);
   }
 
   // The plan's exposures rendered once (at most prerender_cap_ of them, evenly spaced), kept while

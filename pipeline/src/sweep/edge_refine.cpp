@@ -508,8 +508,6 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize) {
 }
 
 void scale_confidence_by_index_spread(cv::Mat& confidence, const cv::Mat& index, int ksize, double spread) {
-  if (!(spread > 0.0))
-    throw PipelineError("params.confidence_spread", "confidence_spread must be > 0 frames");
   scale_confidence_by_spread(confidence, index, ksize, spread, "params.confidence_spread");
 }
 

@@ -142,4 +142,7 @@ TEST(MockCameraRealClock, BadSettingsAreRefusedNamingTheField) {
   EXPECT_EQ(refused({{"buffers", 0}}), "devices.camera.buffers");
   EXPECT_EQ(refused({{"buffers", 2.5}}), "devices.camera.buffers");
   EXPECT_EQ(refused({{"prerender_frames", "many"}}), "devices.camera.prerender_frames");
+  // bounded before anything is allocated: each picture and each buffer holds a whole frame
+  EXPECT_EQ(refused({{"prerender_frames", 1001}}), "devices.camera.prerender_frames");
+  EXPECT_EQ(refused({{"buffers", 1025}}), "devices.camera.buffers");
 }
