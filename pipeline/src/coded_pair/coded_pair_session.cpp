@@ -82,7 +82,9 @@ PairSettingsChoice pair_settings_from(const nlohmann::json& p) {
   // "auto" fits it to the pair (prior_fit.hpp).
   c.prior = prior_choice(p);
   s.prior.scale = c.prior.scale;
+  s.prior.alpha = c.prior.alpha;
   s.fit_prior = c.prior.fit;
+  s.prior_alpha_fit = c.prior.alpha_fit;
   if (p.contains("noise_model")) {
     try {
       c.noise = noise_model_from_string(p["noise_model"].get<std::string>());
@@ -164,8 +166,8 @@ nlohmann::json coded_pair_params(const CodedRunContext& ctx) {
   const nlohmann::json p = apply_preset("coded_pair", ctx.params);
   check_known_keys(p, "coded_pair",
                    {"preset", "blur_range", "window_px", "max_hypotheses", "coarse_step_px", "fine_step_px",
-                    "register", "register_range_px", "prior_scale", "noise_model", "sigma", "gain_db",
-                    "focus_distance_m", "focus_distance_b_m", "calibrate_confidence"});
+                    "register", "register_range_px", "prior_scale", "prior_alpha", "noise_model", "sigma",
+                    "gain_db", "focus_distance_m", "focus_distance_b_m", "calibrate_confidence"});
   return p;
 }
 
@@ -308,18 +310,19 @@ nlohmann::json run_coded_pair(const CodedInput& a, const CodedInput& b, const Co
   const PairCalibration calibration = calibrate_pair_confidence(p, ctx, noise.measured_sigma, r.confidence);
   StageTimer write_timer;
   write_pair_maps(out_dir, r, lo, hi);
-  nlohmann::json report = {{"mode", "coded_pair"},
-                           {"preset", p["preset"]},
-                           {"apertures", {a.pattern_id, b.pattern_id}},
-                           {"light_model", ctx.light_model},
-                           {"noise", noise_report(s, noise, choice.noise, ctx)},
-                           {"dfd", r.report},
-                           {"prior", prior_report(choice.prior, r.prior, r.prior_fitted,
-                                                  r.report.value("prior_fit", nlohmann::json()))},
-                           {"blur_map", blur_map},
-                           {"hypotheses_used", r.hypotheses.size()},
-                           {"hypotheses", r.hypotheses},
-                           {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
+  nlohmann::json report = {
+      {"mode", "coded_pair"},
+      {"preset", p["preset"]},
+      {"apertures", {a.pattern_id, b.pattern_id}},
+      {"light_model", ctx.light_model},
+      {"noise", noise_report(s, noise, choice.noise, ctx)},
+      {"dfd", r.report},
+      {"prior", prior_report(choice.prior, r.prior, r.prior_fitted,
+                             r.report.value("prior_fit", nlohmann::json()), &r.image_prior)},
+      {"blur_map", blur_map},
+      {"hypotheses_used", r.hypotheses.size()},
+      {"hypotheses", r.hypotheses},
+      {"outputs", {"blur.tif", "allfocus.tif", "confidence.tif"}}};
   report["regime"] = calibration.regime.to_json();
   report["model_order"] = pair_model_order(report);
   if (lens.valid() && ctx.focus_distance_m)

@@ -192,7 +192,7 @@ class PairEvaluator {
         const std::string key = i == 0 ? "image_1" : "image_2";
         try {
           fits[i] = fit_prior_from_spectrum(*spectra[i], rows_, cols_, roi_.size(), energies[i], sigmas[i],
-                                            bands[i], s.prior.alpha);
+                                            bands[i], s.prior.alpha, s.prior_alpha_fit);
           prior_fit_report_[key] = fits[i]->to_json();
         } catch (const std::invalid_argument& e) {  // e.g. a flat frame: no power above the noise
           prior_fit_report_[key] = {{"error", e.what()}};
@@ -203,7 +203,10 @@ class PairEvaluator {
       if (fits[0]) use = 0;
       if (fits[1] && (use < 0 || fits[1]->flat_frequency > fits[0]->flat_frequency)) use = 1;
       if (use >= 0) {
-        s_.prior = fits[use]->prior;
+        // the depth search holds the exponent (its scale fitted at α held); the all-in-focus
+        // image, an estimate of the scene's own spectrum, takes the exponent the fit chose
+        s_.prior = fits[use]->held;
+        image_prior_ = fits[use]->prior;
         prior_fit_report_["used"] = use == 0 ? "image_1" : "image_2";
       } else {
         prior_fit_report_["used"] = "none: the fixed scale was kept";
@@ -211,9 +214,13 @@ class PairEvaluator {
       prior_fitted_ = use >= 0;
     }
     inv_a_ = inverse_prior(rows_, cols_, s_.prior);
+    if (!image_prior_) image_prior_ = s_.prior;
+    if (image_prior_->alpha != s_.prior.alpha || image_prior_->scale != s_.prior.scale)
+      inv_a_image_ = inverse_prior(rows_, cols_, *image_prior_);
   }
 
   const NaturalImagePrior& prior() const { return s_.prior; }
+  const NaturalImagePrior& image_prior() const { return *image_prior_; }
   bool prior_fitted() const { return prior_fitted_; }
   const nlohmann::json& prior_fit_report() const { return prior_fit_report_; }
 
@@ -274,7 +281,7 @@ class PairEvaluator {
   // Bytes held by the image spectra, the prior and the workers' buffers.
   std::size_t buffer_bytes() {
     auto bytes = [](const cv::Mat& m) { return m.total() * m.elemSize(); };
-    std::size_t n = bytes(f1_) + bytes(f2_) + bytes(f2_base_) + bytes(inv_a_);
+    std::size_t n = bytes(f1_) + bytes(f2_) + bytes(f2_base_) + bytes(inv_a_) + bytes(inv_a_image_);
     std::lock_guard<std::mutex> lock(workers_mutex_);
     for (const auto& w : workers_)
       n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
@@ -293,6 +300,8 @@ class PairEvaluator {
     const float g1 = float(1.0 / std::sqrt(double(rows_) * cols_));
     const float g2 = float(g1 * s_.sigma1 / s_.sigma2);
     const int n = f1_.cols;
+    // the residuals under the search's prior, the deblurred estimate under the image's
+    const cv::Mat& inv_a = kResiduals || inv_a_image_.empty() ? inv_a_ : inv_a_image_;
     float* k1r = wk.k1.data();
     float* k1i = k1r + n;
     float* k2r = wk.k2.data();
@@ -302,7 +311,7 @@ class PairEvaluator {
       otf_->row(wk.cols2, y, k2r, k2i);
       const float* a = f1_.ptr<float>(y);
       const float* b = f2_.ptr<float>(y);
-      const float* ia = inv_a_.ptr<float>(y);
+      const float* ia = inv_a.ptr<float>(y);
       float* ra = wk.r1.ptr<float>(y);
       float* rb = wk.r2.ptr<float>(y);
       for (int x = 0; x < n; ++x) {
@@ -336,7 +345,8 @@ class PairEvaluator {
   cv::Rect roi_;
   int rows_ = 0, cols_ = 0;
   std::unique_ptr<DirectOtf> otf_;
-  cv::Mat f1_, f2_, f2_base_, inv_a_;
+  cv::Mat f1_, f2_, f2_base_, inv_a_, inv_a_image_;
+  std::optional<NaturalImagePrior> image_prior_;
   nlohmann::json prior_fit_report_;
   bool prior_fitted_ = false;
   std::mutex workers_mutex_;
@@ -899,6 +909,7 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   Setup setup = set_up(image1, moving, pattern1, pattern2, blur_of, s, shift);
   PairEvaluator& ev = *setup.ev;
   out.prior = ev.prior();
+  out.image_prior = ev.image_prior();
   out.prior_fitted = ev.prior_fitted();
   if (s.fit_prior) out.report["prior_fit"] = ev.prior_fit_report();
   timing["setup_s"] = seconds_since(t0) - timing["register_s"].get<double>();

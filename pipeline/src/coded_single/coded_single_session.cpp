@@ -106,7 +106,7 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   const nlohmann::json p = apply_preset("coded_single", ctx.params);
   check_known_keys(p, "coded_single",
                    {"preset", "blur_px", "blur_range", "hypotheses", "method", "lambda", "rl_iterations",
-                    "prior_scale", "sigma", "gain_db", "focus_distance_m"});
+                    "prior_scale", "prior_alpha", "sigma", "gain_db", "focus_distance_m"});
   DeblurSettings s;
   s.sigma = ctx.sigma;
   if (p.contains("method")) {
@@ -118,7 +118,9 @@ nlohmann::json run_coded_single(const CodedInput& in, const CodedRunContext& ctx
   }
   const PriorChoice prior = prior_choice(p);  // "auto": fitted to the frame (prior_fit.hpp)
   s.prior.scale = prior.scale;
+  s.prior.alpha = prior.alpha;
   s.fit_prior = prior.fit;
+  s.prior_alpha_fit = prior.alpha_fit;
   if (p.contains("lambda")) s.lambda = read_number("params.lambda", p["lambda"]);
   if (p.contains("rl_iterations")) s.rl_iterations = read_int("params.rl_iterations", p["rl_iterations"]);
   nlohmann::json report = {

@@ -93,9 +93,9 @@ Deblurrer::Deblurrer(const cv::Mat& image, int max_kernel_px, const DeblurSettin
   work_->image = large_mat(work_->padded.rows, work_->padded.cols, CV_32FC1);
   if (s.fit_prior) {  // from the spectrum just made: no second transform
     try {
-      prior_fit_ =
-          fit_prior_from_spectrum(work_->spectrum, work_->padded.rows, work_->padded.cols, image.size(),
-                                  window_energy, s.sigma, s.prior_fit_band_hi, s.prior.alpha);
+      prior_fit_ = fit_prior_from_spectrum(work_->spectrum, work_->padded.rows, work_->padded.cols,
+                                           image.size(), window_energy, s.sigma, s.prior_fit_band_hi,
+                                           s.prior.alpha, s.prior_alpha_fit);
       settings_.prior = prior_fit_->prior;
     } catch (const std::invalid_argument&) {
       // no power above the noise (a flat frame): the fixed prior stays, prior_fit() stays empty

@@ -14,6 +14,7 @@
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/coded_runs.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/pair_dfd.hpp"
 #include "psfcam/pipeline/coded/spectral.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "synthetic_images.hpp"
@@ -23,14 +24,16 @@ namespace {
 
 // What a runner does before its Wiener filters: pad and taper (margin = a 15 px kernel + 8), one
 // forward FFT, then the fit on that spectrum.
-ImagePriorFit fit_like_a_runner(const cv::Mat& image, double sigma, double band_hi) {
+ImagePriorFit fit_like_a_runner(const cv::Mat& image, double sigma, double band_hi,
+                                AlphaFit alpha_fit = AlphaFit::kHeld) {
   double energy = 0;
   cv::Rect roi;
   const cv::Mat padded = pad_and_taper(image, 15 + 8, &roi, &energy);
   RealFft2 fft(padded.rows, padded.cols);
   cv::Mat spectrum;
   fft.forward(padded, spectrum);
-  return fit_prior_from_spectrum(spectrum, padded.rows, padded.cols, image.size(), energy, sigma, band_hi);
+  return fit_prior_from_spectrum(spectrum, padded.rows, padded.cols, image.size(), energy, sigma, band_hi,
+                                 2.0, alpha_fit);
 }
 
 cv::Mat disk_psf(double blur_px) {
@@ -154,6 +157,125 @@ TEST(PriorFit, CodedSingleReportsTheFittedPrior) {
   EXPECT_GT(scale / 4e-5, 0.5);
   EXPECT_LT(scale / 4e-5, 1.3);
   EXPECT_DOUBLE_EQ(report["prior"]["fit"]["scale"].get<double>(), scale);
+}
+
+TEST(PriorFit, AnExponentFarFromTwoIsFittedByBic) {
+  // 1024² power-law images of exponent 1.4 (flatter than 1/f, like gravel) and 3 (smoother), fitted
+  // below a 15 px disk's flat band: 2/1024 … 0.021 cycles/px, 3.4 octaves, eight rings. Held at 2 the
+  // log-log residual grows with the slope's error, so BIC keeps the free exponent (measured: BIC
+  // lower by 15–30). The slope over the band's few low frequencies scatters: measured 1.42–1.50 and
+  // 2.82–3.00, so within 0.2. (At 512² the band spans 2.4 octaves and the scatter is ±0.2, with the
+  // reflect-and-taper frame flattening it by about as much: why the band must span two octaves.)
+  for (double alpha : {1.4, 3.0}) {
+    for (int seed = 1; seed <= 3; ++seed) {
+      const cv::Mat image = testing::power_law_image({1024, 1024}, alpha, 1e-4, 50 + seed) + 0.5;
+      const ImagePriorFit fit =
+          fit_like_a_runner(image, 0.0, flat_otf_frequency(disk_psf(15)), AlphaFit::kByBic);
+      ASSERT_TRUE(fit.alpha.considered) << fit.to_json().dump();
+      EXPECT_TRUE(fit.alpha.fitted) << alpha << " seed " << seed << ": " << fit.to_json().dump();
+      EXPECT_LT(fit.alpha.bic_free, fit.alpha.bic_held);
+      EXPECT_NEAR(fit.prior.alpha, alpha, 0.2) << seed;
+      EXPECT_DOUBLE_EQ(fit.held.alpha, 2.0);
+    }
+  }
+}
+
+TEST(PriorFit, TheOneOverFLawKeepsItsExponent) {
+  // Exponent 2 itself: the free slope is 2 up to its scatter, which seldom pays for the parameter.
+  // Whichever model BIC keeps, the exponent used is within 0.3 of 2, and on most seeds (at least 5
+  // of 8) the held one is kept (measured in the test's output).
+  int held = 0;
+  for (int seed = 1; seed <= 8; ++seed) {
+    const cv::Mat image = testing::power_law_image({512, 512}, 2.0, 1e-4, 70 + seed) + 0.5;
+    const ImagePriorFit fit =
+        fit_like_a_runner(image, 0.0, flat_otf_frequency(disk_psf(15)), AlphaFit::kByBic);
+    ASSERT_TRUE(fit.alpha.considered);
+    EXPECT_NEAR(fit.prior.alpha, 2.0, 0.3) << seed << ": " << fit.to_json().dump();
+    held += fit.alpha.fitted ? 0 : 1;
+  }
+  EXPECT_GE(held, 5);
+}
+
+TEST(PriorFit, ABandUnderTwoOctavesHoldsTheExponent) {
+  // the 128² image under a 26 px disk: the band is widened to one octave, too narrow for a slope
+  const cv::Mat image = testing::power_law_image({128, 128}, 1.4, 1e-3, 31) + 0.5;
+  const ImagePriorFit fit = fit_like_a_runner(image, 0.0, flat_otf_frequency(disk_psf(26)), AlphaFit::kByBic);
+  EXPECT_FALSE(fit.alpha.considered);
+  EXPECT_FALSE(fit.alpha.fitted);
+  EXPECT_DOUBLE_EQ(fit.prior.alpha, 2.0);
+  EXPECT_NEAR(fit.alpha.band_octaves, 1.0, 1e-9);
+}
+
+TEST(PriorFit, TheExponentParameterIsAutoOrANumber) {
+  EXPECT_EQ(prior_choice(nlohmann::json::object()).alpha_fit, kAlphaFitByDefault);
+  EXPECT_EQ(prior_choice({{"prior_alpha", "auto"}}).alpha_fit, AlphaFit::kByBic);
+  const PriorChoice held = prior_choice({{"prior_alpha", 1.8}});
+  EXPECT_EQ(held.alpha_fit, AlphaFit::kHeld);
+  EXPECT_DOUBLE_EQ(held.alpha, 1.8);
+  EXPECT_DOUBLE_EQ(prior_choice({{"prior_alpha", "2.5"}}).alpha, 2.5);
+  for (const nlohmann::json& bad :
+       {nlohmann::json("steep"), nlohmann::json(0.2), nlohmann::json(9.0), nlohmann::json::array()}) {
+    try {
+      prior_choice({{"prior_alpha", bad}});
+      ADD_FAILURE() << bad.dump() << " was accepted";
+    } catch (const PipelineError& e) {
+      EXPECT_EQ(e.field(), "params.prior_alpha") << e.what();
+    }
+  }
+}
+
+TEST(PriorFit, CodedSingleFitsOrHoldsTheExponentAsAsked) {
+  // A 256² image of exponent 1.4 blurred by a 5 px disk: its flat band (2/256 … 0.064) spans three
+  // octaves, so by default the exponent is fitted, and the report and its model order say so with
+  // both BICs; prior_alpha=2 holds it.
+  const cv::Mat t = optics::named_aperture("circular").transmittance;
+  const cv::Mat sharp = testing::power_law_image({256, 256}, 1.4, 1e-4, 43) + 0.5;
+  const cv::Mat blurred = testing::convolve_with_noise(sharp, pattern_psf(t, 5), 0.002, 44);
+  const auto dir =
+      std::filesystem::temp_directory_path() / ("psfcam-prior-alpha-" + std::to_string(::getpid()));
+  CodedRunContext ctx;
+  ctx.sigma = 0.002;
+  ctx.params = {{"blur_px", 5}};
+  const nlohmann::json fitted = run_coded_single({blurred, t, "circular"}, ctx, dir);
+  std::filesystem::remove_all(dir);
+  const nlohmann::json& decision = fitted["prior"]["fit"]["alpha_decision"];
+  EXPECT_EQ(fitted["prior"]["alpha_parameter"], "auto");
+  EXPECT_TRUE(decision["fitted"].get<bool>()) << fitted["prior"].dump();
+  EXPECT_NEAR(fitted["prior"]["alpha"].get<double>(), 1.4, 0.35);
+  bool in_model_order = false;
+  for (const auto& d : fitted["model_order"])
+    if (d.value("decision", "") == "prior") in_model_order = d["measured"]["alpha"]["fitted"].get<bool>();
+  EXPECT_TRUE(in_model_order) << fitted["model_order"].dump();
+  ctx.params["prior_alpha"] = 2;
+  const nlohmann::json held = run_coded_single({blurred, t, "circular"}, ctx, dir);
+  std::filesystem::remove_all(dir);
+  EXPECT_DOUBLE_EQ(held["prior"]["alpha"].get<double>(), 2.0);
+  EXPECT_FALSE(held["prior"]["fit"]["alpha_decision"]["considered"].get<bool>());
+}
+
+TEST(PriorFit, ThePairSearchHoldsTheExponentAndItsImageTakesTheFittedOne) {
+  // A 512² plane of exponent 1.4 at 3 px through the coded pair, fitted below a 4 px blur's flat
+  // band (2/512 … 0.08 cycles/px, 4.3 octaves): the depth search keeps α = 2 (its scale fitted at
+  // that α) and the all-in-focus image takes the fitted exponent (measured 1.55: the slope over the
+  // band scatters by ≈ 0.15 at this size, so within 0.25). With prior_alpha held both keep 2.
+  const cv::Mat sharp = testing::power_law_image({512, 512}, 1.4, 2e-5, 61) + 0.5;
+  const cv::Mat ta = optics::levin2007_transmittance();
+  cv::Mat tb;
+  cv::flip(ta, tb, 1);
+  const cv::Mat ia = testing::convolve_with_noise(sharp, pattern_psf(ta, 3), 0.002, 62);
+  const cv::Mat ib = testing::convolve_with_noise(sharp, pattern_psf(tb, 3), 0.002, 63);
+  PairDfdSettings s;
+  s.sigma1 = s.sigma2 = 0.002;
+  s.value_min = 2, s.value_max = 4, s.fine_step = 1.0;
+  s.register_pair = false;
+  s.fit_prior = true;
+  const PairDfdResult fitted = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  EXPECT_DOUBLE_EQ(fitted.prior.alpha, 2.0);
+  EXPECT_NEAR(fitted.image_prior.alpha, 1.4, 0.25) << fitted.report["prior_fit"].dump();
+  s.prior_alpha_fit = AlphaFit::kHeld;
+  const PairDfdResult held = pair_dfd(ia, ib, ta, tb, same_focus_blur_map(), s);
+  EXPECT_DOUBLE_EQ(held.image_prior.alpha, 2.0);
+  EXPECT_DOUBLE_EQ(held.prior.scale, fitted.prior.scale);  // the same search
 }
 
 }  // namespace

@@ -32,6 +32,7 @@ struct DeblurSettings {
   // ends at prior_fit_band_hi (cycles/px: flat_otf_frequency of the largest blur's PSF).
   bool fit_prior = false;
   double prior_fit_band_hi = 0.4;
+  AlphaFit prior_alpha_fit = kAlphaFitByDefault;  // with fit_prior: exponent held or chosen by BIC
 };
 
 // Reflect-pads `image` by `margin` on every side to an FFT-friendly size and fades the padded band

@@ -57,6 +57,8 @@ struct PairDfdSettings {
   // fitted below the flat band of its largest blur over the hypothesis range, and the image with
   // the wider band (the less blurred one) gives the scale.
   bool fit_prior = false;
+  // With fit_prior: the exponent held at prior.alpha or chosen by the fit's BIC (prior_fit.hpp).
+  AlphaFit prior_alpha_fit = kAlphaFitByDefault;
 };
 
 // value → (blur of image 1, blur of image 2), signed px.
@@ -69,9 +71,10 @@ struct PairDfdResult {
   cv::Mat registered2;             // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
   cv::Mat affine;  // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)
-  NaturalImagePrior prior;    // the prior used (settings.prior, or the fitted one)
-  bool prior_fitted = false;  // settings.fit_prior and at least one image could be fitted
-  nlohmann::json report;      // with settings.fit_prior, "prior_fit": both images' fits and the one used
+  NaturalImagePrior prior;        // the depth search's prior (settings.prior, or the fitted one, α held)
+  NaturalImagePrior image_prior;  // the all-in-focus image's (α as the fit chose; prior_fit.hpp)
+  bool prior_fitted = false;      // settings.fit_prior and at least one image could be fitted
+  nlohmann::json report;          // with settings.fit_prior, "prior_fit": both images' fits and the one used
 };
 
 // Throws PipelineError naming the field for bad images or settings, and Cancelled when `cancel` is
