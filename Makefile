@@ -89,8 +89,11 @@ breakdown: build
 	/usr/bin/python3 eval/breakdown.py --psfcam build/default/tools/psfcam $(BREAKDOWN_ARGS)
 # Speed against accuracy on the independent suite's scenes, each mode's configurations and presets
 # (eval/frontier.py): docs/results/frontier/. Minutes, not in `make test`.
+# Then the time each data-driven model-order decision saves against the accuracy it keeps
+# (eval/model_order.py): docs/results/model_order/.
 charts: build
 	/usr/bin/python3 eval/frontier.py --psfcam build/default/tools/psfcam $(CHARTS_ARGS)
+	/usr/bin/python3 eval/model_order.py --psfcam build/default/tools/psfcam $(MODEL_ORDER_ARGS)
 # Cost against work: time and peak RSS of `psfcam process <mode>` against the frame count and the
 # megapixels, per stage, with the fitted exponents (bench/scaling.py): docs/results/scaling/.
 # 10-15 minutes on 2 cores, not in `make bench`.
