@@ -386,15 +386,21 @@ def table(summary, front_names, nscenes, size, machine, mode):
     return head + "\n".join(lines) + "\n"
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def suite_args(doc):
+    """The options frontier.py and model_order.py share: modes, binary, size, scenes, work folder."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--modes", default="sweep,pair,diffusion")
     ap.add_argument("--psfcam", default=os.path.join(HERE, "..", "build", "default", "tools", "psfcam"))
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--scenes", default="", help="comma-separated scene names (default: every scene of the mode)")
+    ap.add_argument("--work", default=os.path.join(HERE, "..", "build", "frontier"))
+    return ap
+
+
+def main():
+    ap = suite_args(__doc__)
     ap.add_argument("--only", default="", help="configuration names, comma-separated (default: all)")
     ap.add_argument("--time", default="pipeline_s", choices=sorted(TIME_LABEL), help="the chart's time axis")
-    ap.add_argument("--work", default=os.path.join(HERE, "..", "build", "frontier"))
     ap.add_argument("--docs", default=os.path.join(HERE, "..", "docs", "results", "frontier"),
                     help="where MODE.{json,md,png} go ('' = do not write)")
     ap.add_argument("--merge", action="store_true",

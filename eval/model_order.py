@@ -23,7 +23,6 @@ import os
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
@@ -137,13 +136,8 @@ def table(results):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--modes", default="sweep,pair,diffusion")
-    ap.add_argument("--psfcam", default=os.path.join(HERE, "..", "build", "default", "tools", "psfcam"))
-    ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--scenes", default="", help="comma-separated scene names (default: every scene of the mode)")
+    ap = frontier.suite_args(__doc__)
     ap.add_argument("--repeat", type=int, default=3, help="rounds per scene; times are their medians")
-    ap.add_argument("--work", default=os.path.join(HERE, "..", "build", "frontier"))
     ap.add_argument("--docs", default=os.path.join(HERE, "..", "docs", "results", "model_order"),
                     help="where model_order.{json,png} go ('' = do not write)")
     a = ap.parse_args()
