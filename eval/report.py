@@ -237,6 +237,122 @@ def targets(results):
     return out
 
 
+# ---- where the defaults miss (score.class_scores) ----
+CLASS_NAMES = (("edge", "depth-edge zone (≤ %d px from a jump in the truth)" % score.EDGE_RADIUS),
+               ("textureless", "textureless (sharp image's std < %.2f over %d²)" % (score.FLAT_STD, score.FLAT_WINDOW)),
+               ("rest", "the rest"))
+
+
+def _class_sums(rows, system):
+    """Each class's counts summed over the system's scenes."""
+    out = {}
+    for r in rows:
+        if r["system"] != system or not r.get("ok") or "classes" not in r:
+            continue
+        for name, c in r["classes"].items():
+            acc = out.setdefault(name, {})
+            for k, v in c.items():
+                acc[k] = acc.get(k, 0) + v
+    return out
+
+
+def _outside_edges(rows, system):
+    """Per scene: the share right and the depth RMSE over the pixels outside the depth-edge zone; medians."""
+    within, rmse = [], []
+    for r in rows:
+        if r["system"] != system or not r.get("ok") or "classes" not in r:
+            continue
+        c = [r["classes"][k] for k in ("textureless", "rest")]
+        n = sum(x["pixels"] for x in c)
+        within.append(sum(x["right"] for x in c) / n if n else float("nan"))
+        dn = sum(x.get("depth_pixels", 0) for x in c)
+        rmse.append(np.sqrt(sum(x.get("depth_sq_err", 0.0) for x in c) / dn) if dn else float("nan"))
+    return score.median(within), score.median(rmse)
+
+
+def miss_lines(results):
+    """Pooled over each method's scenes: each pixel class's share, accuracy, share of the misses and
+    the confidence below 0.5 in it."""
+    out = ["| method | pixels | share | right | share of the misses | confidence < 0.5 | right among those |",
+           "|---" * 7 + "|"]
+    for key, title, system, _ in CALIBRATED[:2]:
+        sums = _class_sums(_rows(results, key), system)
+        total = sum(c["pixels"] for c in sums.values())
+        misses = sum(c["pixels"] - c["right"] for c in sums.values())
+        for name, label in CLASS_NAMES:
+            c = sums.get(name)
+            if not c or not total:
+                continue
+            out.append("| %s | %s | %s | %s | %s | %s | %s |" % (
+                title, label, _f(c["pixels"] / total), _f(c["right"] / max(1, c["pixels"])),
+                _f((c["pixels"] - c["right"]) / max(1, misses)), _f(c.get("low_conf", 0) / max(1, c["pixels"])),
+                _f(c.get("low_conf_right", 0) / c["low_conf"] if c.get("low_conf") else float("nan"))))
+    return out
+
+
+def _worst_card(rows):
+    """The default's worst card over the scenes: (scene, card, error, its texture, the median texture
+    of every card, the brute-force search's error on it)."""
+    worst = None
+    for r in rows:
+        if r["system"] != "psfcam" or not r.get("ok"):
+            continue
+        for k, e in enumerate(r.get("errors_mm", [])):
+            if e is not None and np.isfinite(e) and (worst is None or abs(e) > abs(worst[2])):
+                worst = (r["scene"], k, e, r.get("card_texture", [float("nan")] * (k + 1))[k])
+    if worst is None:
+        return None
+    textures = [t for r in rows if r["system"] == "psfcam" for t in r.get("card_texture", []) if np.isfinite(t)]
+    bf = next((r for r in rows if r["system"] == "brute-force size search" and r["scene"] == worst[0]), {})
+    bf_err = (bf.get("errors_mm") or [float("nan")] * (worst[1] + 1))[worst[1]]
+    return worst + (float(np.median(textures)) if textures else float("nan"), bf_err)
+
+
+def miss_causes(results):
+    """Why each missed target misses, from the class scores: {target name: sentence}."""
+    why = {}
+    sw, pr, df = _rows(results, "sweep"), _rows(results, "pair"), _rows(results, "diffusion")
+    if sw:
+        s = _class_sums(sw, "psfcam")
+        n = sum(c["pixels"] for c in s.values()) or 1
+        m = sum(c["pixels"] - c["right"] for c in s.values()) or 1
+        part = ["%s: %.0f %% of the pixels, right on %.3f, %.0f %% of the misses" % (
+            label.split(" (")[0], 100 * s[k]["pixels"] / n, s[k]["right"] / max(1, s[k]["pixels"]),
+            100 * (s[k]["pixels"] - s[k]["right"]) / m) for k, label in CLASS_NAMES if k in s]
+        why["sweep ±1 frame ≥ 0.95"] = "; ".join(part)
+        lo = sum(c.get("low_conf", 0) for c in s.values())
+        lr = sum(c.get("low_conf_right", 0) for c in s.values())
+        flat = s.get("textureless", {}).get("low_conf", 0)
+        why["sweep confidence ratio ≥ 2"] = (
+            "only %.1f %% of the pixels fall below 0.5 and %.0f %% of those are right; %.0f %% of them are on "
+            "textureless patches, where the fill's planes are right more often than the simulator's scenes taught "
+            "the calibration" % (100 * lo / n, 100 * lr / max(1, lo), 100 * flat / max(1, lo)))
+    if pr:
+        sc, si = _class_sums(pr, "coded pair-A/B"), _class_sums(pr, "circular pair 1.5")
+
+        def rmse(c):
+            return 1000 * np.sqrt(c.get("depth_sq_err", 0.0) / c["depth_pixels"]) if c.get("depth_pixels") else float("nan")
+        sq = sum(c.get("depth_sq_err", 0.0) for c in sc.values()) or 1.0
+        part = ["%s %.0f vs %.0f mm (%.0f %% of the coded pair's squared error)" % (
+            label.split(" (")[0], rmse(sc[k]), rmse(si.get(k, {})), 100 * sc[k].get("depth_sq_err", 0.0) / sq)
+            for k, label in CLASS_NAMES if k in sc]
+        why["coded depth RMSE ≤ ½ circular pair's"] = "RMSE pooled by class, coded vs circular: " + "; ".join(part)
+    if df:
+        pe = _med(df, "psfcam", "pixel_median_err_mm")
+        why["diffusion confidence ratio ≥ 2"] = (
+            "a pixel is right within 0.05 mm, and a pixel's own error is %.3f mm at the median (the cards' medians "
+            "are far closer): right and wrong pixels differ by less than the estimate's scatter, so no per-pixel "
+            "score separates them twofold" % pe)
+    worst = _worst_card(df) if df else None
+    if worst:
+        scene, k, err, tex, tex_med, bf_err = worst
+        why["diffusion every card within 0.05 mm (worst scene)"] = (
+            "%s card %d (%+.3f mm): its high-pass texture is %.4f against a median card's %.4f, and the brute-force "
+            "size search misses it too (%+.3f mm): the card carries too little signal" % (scene, k + 1, err, tex,
+                                                                                         tex_med, bf_err))
+    return why
+
+
 def tables(results, size, elapsed):
     parts = ["psfcam independent evaluation, %d×%d, %.0f s" % (size, size, elapsed)]
     for title, fn, key in (("Focal sweep", sweep_tables, "sweep"), ("Coded pair DFD", pair_tables, "pair"),
@@ -247,9 +363,18 @@ def tables(results, size, elapsed):
             if key == "sweep" and FOCUS_STACK not in _systems(_rows(results, "sweep")):
                 parts += ["", "focus-stack: column absent (FOCUS_STACK not set); `FOCUS_STACK=/path/to/focus-stack "
                           "make eval` adds it (eval/README.md: building it outside the repository)."]
-    parts += ["", "### Targets (issue 15 §3) on the default settings", "", "| target | measured | held |", "|---|---|---|"]
+    parts += ["", "### Targets (issue 15 §3) on the default settings", "",
+              "| target | measured | held | where the miss comes from |", "|---|---|---|---|"]
+    why = miss_causes(results)
     for name, v, ok in targets(results):
-        parts.append("| %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**"))
+        parts.append("| %s | %s | %s | %s |" % (name, v if isinstance(v, str) else _f(v), "yes" if ok else "**no**",
+                                               "" if ok else why.get(name, "")))
+    misses = miss_lines(results)
+    if len(misses) > 2:
+        parts += ["", "### Where the defaults miss", "",
+                  "Every valid pixel of every scene, pooled, by its class in the truth (`score.pixel_classes`): the "
+                  "depth-edge zone, where a window straddles two depths; textureless patches outside it; the rest.", ""]
+        parts += misses
     cal = calibration_lines(results)
     if len(cal) > 2:
         parts += ["", "### Confidence calibration", "",

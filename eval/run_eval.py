@@ -114,6 +114,7 @@ def run_sweep_scene(job):
         if row["ok"]:
             row.update(score.index_scores(idx, r["index"], conf))
             row["psnr"] = score.psnr(aif, r["sharp"])
+            row["classes"] = score.class_scores(idx, r["index"], r["sharp"], 1.0, conf=conf)
             pics[system] = idx
         rows.append(row)
     top = 2 ** systems.SWEEP["bits"] - 1
@@ -179,6 +180,8 @@ def pair_run(d, p, psfcam, extra, out_name):
     if row["ok"]:
         row.update(score.index_scores(blur, p["blur"], conf))
         row["depth_rmse_m"] = score.depth_rmse(depth, p["depth_m"]) if depth is not None else float("nan")
+        row["classes"] = score.class_scores(blur, p["blur"], p["sharp"], 1.0, conf=conf, depth_est=depth,
+                                            depth_truth=p["depth_m"])
         row["psnr"] = score.psnr(aif, p["sharp"]) if aif is not None else float("nan")
     return row, blur
 
@@ -229,6 +232,8 @@ def run_diffusion_scene(job):
             right = np.abs(depth - r["depth_mm"]) <= 0.05
             row.update(score.confidence_split(score.inner(conf), score.inner(right),
                                               score.inner(np.isfinite(depth))))
+            err = score.inner(np.abs(depth - r["depth_mm"]))
+            row["pixel_median_err_mm"] = float(np.nanmedian(err)) if np.isfinite(err).any() else float("nan")
             if not nondefault:
                 est_default = depth
         rows.append(row)
@@ -238,6 +243,9 @@ def run_diffusion_scene(job):
     row = {"scene": sc["name"], "system": "brute-force size search", "ok": True, "seconds": time.time() - t}
     row.update(score.card_scores(bf, r["card_id"], r["depths"]))
     rows.append(row)
+    texture = score.card_texture(r["clear"], r["card_id"], len(r["depths"]))
+    for row in rows:
+        row["card_texture"] = texture
     png = report.diffusion_picture(sc["name"], r["depth_mm"], est_default)
     return {"rows": rows, "png": png, "render_s": t_render, "description": sc["description"],
             "photos": sc["photos"], "name": sc["name"], "depths": r["depths"]}

@@ -99,3 +99,71 @@ def card_scores(depth_est, card_id, depths, erode=15):
 def median(values):
     v = [x for x in values if x is not None and np.isfinite(x)]
     return float(np.median(v)) if v else float("nan")
+
+
+# ---- where the misses are: pixel classes from the truth ----
+EDGE_RADIUS = 10  # px: half the coded pair's 21 px window; the sweep's (2r+1) = 11 px box sits inside it
+FLAT_WINDOW = 11  # px: the sweep's aggregation box at its default r = 5
+FLAT_STD = 0.01   # local std of the sharp image below which a pixel counts as textureless (of full scale)
+
+
+def pixel_classes(truth, sharp, jump):
+    """Masks over the inner frame: `edge` within EDGE_RADIUS px of a depth edge of the truth (two
+    neighbours differing by more than `jump`, or a known pixel beside an unknown one), `textureless`
+    (outside the edge zone, the sharp image's std over FLAT_WINDOW² below FLAT_STD), `rest`."""
+    t = np.asarray(truth, np.float64)
+    known = np.isfinite(t)
+    tt = np.where(known, t, 0.0)
+    jumps = np.zeros(t.shape, bool)
+    for axis in (0, 1):
+        d = (np.abs(np.diff(tt, axis=axis)) > jump) | (np.diff(known.astype(np.int8), axis=axis) != 0)
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(0, -1), slice(1, None)
+        jumps[tuple(lo)] |= d
+        jumps[tuple(hi)] |= d
+    edge = ndimage.distance_transform_edt(~jumps) <= EDGE_RADIUS if jumps.any() else np.zeros(t.shape, bool)
+    s = np.clip(np.asarray(sharp, np.float64), 0.0, 1.0)
+    mean = ndimage.uniform_filter(s, FLAT_WINDOW)
+    std = np.sqrt(np.maximum(ndimage.uniform_filter(s * s, FLAT_WINDOW) - mean * mean, 0.0))
+    flat = (std < FLAT_STD) & ~edge
+    return {"edge": inner(edge), "textureless": inner(flat), "rest": inner(~edge & ~flat)}
+
+
+def class_scores(est, truth, sharp, jump, tol=1.0, conf=None, depth_est=None, depth_truth=None):
+    """Per pixel class (pixel_classes): valid pixels, those right within ±tol, those with confidence
+    below 0.5 and how many of them are right, and (with depths) the squared depth error's sum."""
+    classes = pixel_classes(truth, sharp, jump)
+    e, t = inner(est), inner(truth)
+    valid = np.isfinite(e) & np.isfinite(t)
+    right = valid & (np.abs(np.where(valid, e - t, 0.0)) <= tol)
+    low = None if conf is None else ~(np.isfinite(inner(conf)) & (inner(conf) >= 0.5))
+    out = {}
+    for name, m in classes.items():
+        v = valid & m
+        c = {"pixels": int(v.sum()), "right": int(right[v].sum())}
+        if low is not None:
+            c["low_conf"] = int((v & low).sum())
+            c["low_conf_right"] = int((right & v & low).sum())
+        if depth_est is not None and depth_truth is not None:
+            de, dt = inner(depth_est), inner(depth_truth)
+            dv = np.isfinite(de) & np.isfinite(dt) & m
+            c["depth_pixels"] = int(dv.sum())
+            c["depth_sq_err"] = float(np.sum((de[dv] - dt[dv]) ** 2))
+        out[name] = c
+    return out
+
+
+def card_texture(clear, card_id, n_cards, erode=15, sigma=2.0):
+    """Per card: the std of the clear image's high-pass (image − Gaussian of `sigma` px, the band the
+    diffusion search reads) over its eroded visible region, in units of the image's full scale."""
+    img = np.asarray(clear, np.float64)
+    img = img / max(1e-12, float(np.nanmax(img)))
+    hp = img - ndimage.gaussian_filter(img, sigma)
+    keep = np.zeros(card_id.shape, bool)
+    keep[BORDER:-BORDER, BORDER:-BORDER] = True
+    out = []
+    for k in range(n_cards):
+        m = ndimage.binary_erosion(card_id == k, iterations=erode) & keep
+        out.append(float(np.std(hp[m])) if m.sum() > 50 else float("nan"))
+    return out
