@@ -10,6 +10,11 @@ if(PSFCAM_SYSTEM_PYTHON3)
       WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}/eval)
     set_tests_properties(integration.eval_crosscheck PROPERTIES LABELS integration TIMEOUT 120
       ENVIRONMENT "PSFCAM_BUILD_DIR=${PROJECT_BINARY_DIR}")
+    # the scores' pixel classes (where make eval says the misses are) on maps of known answer
+    add_test(NAME integration.eval_score
+      COMMAND ${PSFCAM_SYSTEM_PYTHON3} -m unittest -v test_score
+      WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}/eval)
+    set_tests_properties(integration.eval_score PROPERTIES LABELS integration TIMEOUT 60)
   else()
     message(STATUS "python3-numpy/scipy/skimage/tifffile not found: eval cross-check disabled")
   endif()
