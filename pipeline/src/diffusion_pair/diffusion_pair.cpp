@@ -97,6 +97,8 @@ void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const D
   }
   if (!(config.diffuser.angle_rad > 0.0)) throw PipelineError("diffuser.angle_deg", "must be positive");
   if (config.hypotheses < 2) throw PipelineError("hypotheses", "at least 2 diffusion sizes are needed");
+  if (config.size_range != "auto" && config.size_range != "full")
+    throw PipelineError("size_range", "expected \"auto\" or \"full\"");
   if (config.depth_min_mm < 0.0) throw PipelineError("depth_min_mm", "must be ≥ 0");
   if (config.depth_max_mm != 0.0 && !(config.depth_max_mm > config.depth_min_mm)) {
     throw PipelineError("depth_max_mm", "must be larger than depth_min_mm (or 0 for max_size_px)");
@@ -130,6 +132,36 @@ std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size 
   return sizes;
 }
 
+// The search over the sizes size_range leaves of the full range's `sp.sizes_px` (the coarse pass
+// first when it is auto), with report.search saying what was searched and why.
+DiffusionSearchResult search_sizes(const cv::Mat& grey1, const cv::Mat& grey2, const std::string& size_range,
+                                   DiffusionSearchParams sp, nlohmann::json& report,
+                                   const ProgressFn& progress, const std::atomic<bool>* cancel) {
+  // the noise σ once, for the coarse pass and the search
+  if (sp.noise_sigma < 0.0) sp.noise_sigma = estimate_noise_sigma(grey1);
+  const std::vector<double> full = sp.sizes_px;
+  const SizeRange range = choose_size_range(grey1, grey2, full, sp, size_range, cancel);
+  sp.sizes_px = range.sizes_px;
+  sp.outside_sizes_px = range.outside_sizes_px;
+  sp.outside_weights = range.outside_weights;
+  sp.open_below = range.open_below;
+  sp.open_above = range.open_above;
+  DiffusionSearchResult search = estimate_diffusion_sizes(grey1, grey2, sp, progress, cancel);
+  nlohmann::json& sizes = report["search"]["sizes_px"];
+  sizes["first"] = range.sizes_px.front();
+  sizes["last"] = range.sizes_px.back();
+  sizes["count"] = range.sizes_px.size();
+  sizes["narrowed"] = range.narrowed;
+  sizes["outside_costed"] = range.outside_sizes_px;
+  sizes["full"] = {{"first", full.front()}, {"last", full.back()}, {"count", full.size()}};
+  report["search"]["size_range"] = {{"mode", size_range},
+                                    {"narrowed", range.narrowed},
+                                    {"criterion", range.criterion},
+                                    {"measured", range.measured},
+                                    {"outside_fraction", search.outside_fraction}};
+  return search;
+}
+
 // The reflection off the diffuser removed from the diffused image (§5.3.1), or the image as given.
 cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionPairConfig& config,
                            DiffusionPairResult& out) {
@@ -155,9 +187,13 @@ cv::Mat correct_reflection(const cv::Mat& clear, const cv::Mat& diffused, const 
 nlohmann::json diffusion_model_order(const nlohmann::json& report) {
   nlohmann::json out = nlohmann::json::array();
   const nlohmann::json& search = report.at("search");
-  out.push_back(
-      model_decision("sizes", search.at("sizes_px"), search.value("range_from", ""),
-                     {{"at_range_end_fraction", report["quality"].value("at_range_end_fraction", 0.0)}}));
+  const nlohmann::json range = search.value("size_range", nlohmann::json::object());
+  nlohmann::json measured = range.value("measured", nlohmann::json::object());
+  measured["at_range_end_fraction"] = report["quality"].value("at_range_end_fraction", 0.0);
+  measured["outside_fraction"] = range.value("outside_fraction", 0.0);
+  out.push_back(model_decision("sizes", search.at("sizes_px"),
+                               search.value("range_from", "") + "; " + range.value("criterion", ""),
+                               measured));
   out.push_back(model_decision("profile", report["diffuser"].value("profile", ""),
                                report["diffuser"].value("profile_from", ""),
                                report["diffuser"].value("profile_choice", nlohmann::json::object())));
@@ -298,7 +334,8 @@ DiffusionPairResult run_one_profile(const cv::Mat& clear, const cv::Mat& diffuse
   const ProgressFn search_progress = [&progress](double f, const std::string& stage) {
     if (progress) progress(0.05 + 0.9 * f, stage);
   };
-  DiffusionSearchResult search = estimate_diffusion_sizes(grey1, grey2, sp, search_progress, cancel);
+  DiffusionSearchResult search =
+      search_sizes(grey1, grey2, config.size_range, sp, report, search_progress, cancel);
   const double t_search = seconds_since(t0);
 
   // ---- depth ----
@@ -422,26 +459,14 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
   if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
   if (!given.is_object() && !given.is_null()) throw PipelineError("params", "expected an object");
   const nlohmann::json params = apply_preset("diffusion_pair", given);
-  check_known_keys(params, "diffusion_pair", {"preset",
-                                              "diffuser",
-                                              "diffuser_distance_mm",
-                                              "lens_sensor_mm",
-                                              "focus_distance_mm",
-                                              "principal_x_px",
-                                              "principal_y_px",
-                                              "depth_min_mm",
-                                              "depth_max_mm",
-                                              "max_size_px",
-                                              "hypotheses",
-                                              "window_radius_px",
-                                              "highpass_inner_px",
-                                              "highpass_outer_px",
-                                              "noise_sigma",
-                                              "reflection_b",
-                                              "min_confidence",
-                                              "fft_threads",
-                                              "correct_reflection",
-                                              "calibrate_confidence"});
+  check_known_keys(params, "diffusion_pair",
+                   {"preset",           "diffuser",           "diffuser_distance_mm",
+                    "lens_sensor_mm",   "focus_distance_mm",  "principal_x_px",
+                    "principal_y_px",   "depth_min_mm",       "depth_max_mm",
+                    "max_size_px",      "hypotheses",         "size_range",
+                    "window_radius_px", "highpass_inner_px",  "highpass_outer_px",
+                    "noise_sigma",      "reflection_b",       "min_confidence",
+                    "fft_threads",      "correct_reflection", "calibrate_confidence"});
   DiffusionPairConfig c;
   c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
@@ -478,6 +503,11 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
   c.depth_max_mm = number(params, "depth_max_mm", "params", c.depth_max_mm);
   c.max_size_px = positive(params, "max_size_px", "params", c.max_size_px);
   c.hypotheses = static_cast<int>(number(params, "hypotheses", "params", c.hypotheses));
+  if (params.contains("size_range")) {
+    c.size_range = read_string("params.size_range", params.at("size_range"));
+    if (c.size_range != "auto" && c.size_range != "full")
+      throw PipelineError("params.size_range", "expected \"auto\" or \"full\"");
+  }
   c.window_radius_px = static_cast<int>(number(params, "window_radius_px", "params", c.window_radius_px));
   c.highpass_inner_px = number(params, "highpass_inner_px", "params", c.highpass_inner_px);
   c.highpass_outer_px = number(params, "highpass_outer_px", "params", c.highpass_outer_px);

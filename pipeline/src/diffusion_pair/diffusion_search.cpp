@@ -132,6 +132,14 @@ void validate(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSear
       throw PipelineError("sizes_px", "diffusion sizes must be finite, ≥ 0 and increasing");
     }
   }
+  for (double s : p.outside_sizes_px) {
+    if (!(s >= 0.0) || !std::isfinite(s))
+      throw PipelineError("outside_sizes_px", "diffusion sizes must be finite and ≥ 0");
+  }
+  if (p.outside_weights.size() != p.outside_sizes_px.size())
+    throw PipelineError("outside_weights", "one weight per outside size");
+  for (double w : p.outside_weights)
+    if (!(w > 0.0) || !std::isfinite(w)) throw PipelineError("outside_weights", "must be positive");
   if (p.window_radius_px < 0) throw PipelineError("window_radius_px", "must be ≥ 0");
   if (!(p.highpass_inner_px >= 0.0)) throw PipelineError("highpass_inner_px", "must be ≥ 0");
   if (p.highpass_outer_px < 0.0 ||
@@ -196,7 +204,9 @@ double outer_sigma_for(const DiffusionSearchParams& params) {
 PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSearchParams& params,
                      double outer_px) {
   PreparedPair p;
-  const double s_max = params.sizes_px.back();
+  // the outside sizes too: the transform is then the one the full range's search uses
+  double s_max = params.sizes_px.back();
+  for (double s : params.outside_sizes_px) s_max = std::max(s_max, s);
   // Reflect-pad by the widest kernel plus the window so that the circular convolution of the FFT
   // never wraps image content from one side onto the other inside the frame.
   // The window is applied after cropping (with reflected edges), so only the kernel needs room:
@@ -266,6 +276,61 @@ void hypothesis_energy(const PreparedPair& p, double size_px, const DiffusionSea
   w.energy -= noise_energy(p, d, noise_sigma);
 }
 
+// The costed sizes outside a narrowed search: the weighted sum and the least of their energies.
+struct OutsideEnergies {
+  cv::Mat sum;
+  cv::Mat least;
+  int count = 0;
+  double weight = 0.0;  // Σ of the weights
+  void add(const cv::Mat& energy, double w) {
+    weight += w;
+    if (count++ == 0) {
+      sum = energy * w;
+      least = energy.clone();
+      return;
+    }
+    cv::scaleAdd(energy, w, sum, sum);
+    cv::min(least, energy, least);
+  }
+};
+
+// A narrowed search's confidence: the energy curve's mean over the full range (the sizes searched
+// and, each standing for its weight's worth of left-out sizes, the outside ones), so that the score
+// means what the full search's does; 0 where the best size lies outside the searched sizes (an
+// outside size explains the patch better, or the best is an end the full range goes on beyond).
+void narrowed_confidence(const HypothesisSearch& search, const OutsideEnergies& outside,
+                         const DiffusionSearchParams& params, double noise_floor,
+                         DiffusionSearchResult& result) {
+  const double n = search.added();
+  const double total = n + outside.weight;
+  const cv::Mat mean_in = search.mean_energy();
+  const cv::Mat& best = search.min_energy();
+  const cv::Mat& k = search.best_index();
+  cv::Mat conf(best.size(), CV_32FC1);
+  cv::Mat beyond(best.size(), CV_8UC1, cv::Scalar(0));
+  for (int y = 0; y < conf.rows; ++y) {
+    const float* m = mean_in.ptr<float>(y);
+    const float* b = best.ptr<float>(y);
+    const int* ky = k.ptr<int>(y);
+    const float* s = outside.count > 0 ? outside.sum.ptr<float>(y) : nullptr;
+    const float* l = outside.count > 0 ? outside.least.ptr<float>(y) : nullptr;
+    float* o = conf.ptr<float>(y);
+    uchar* out = beyond.ptr<uchar>(y);
+    for (int x = 0; x < conf.cols; ++x) {
+      const bool cut_end = (params.open_below && ky[x] == 0) || (params.open_above && ky[x] == n - 1);
+      out[x] = (cut_end || (l && l[x] < b[x])) ? 255 : 0;
+      const double mean = (n * m[x] + (s ? s[x] : 0.0)) / total;
+      const double denom = mean + noise_floor;
+      const bool scored = ky[x] >= 0 && !out[x] && denom > 0.0;
+      o[x] = scored ? static_cast<float>(std::clamp((mean - b[x]) / denom, 0.0, 1.0)) : 0.0f;
+    }
+  }
+  result.confidence = conf;
+  result.at_range_end |= beyond;
+  result.outside_fraction =
+      static_cast<double>(cv::countNonZero(beyond)) / static_cast<double>(beyond.total());
+}
+
 }  // namespace
 
 DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::Mat& diffused,
@@ -279,25 +344,34 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   result.fft_size = cv::Size(p.fft->cols(), p.fft->rows());
 
   const int n = static_cast<int>(params.sizes_px.size());
-  std::vector<SearchWorker> workers = make_workers(p, std::clamp(params.fft_threads, 1, n));
+  // the searched sizes, then the outside ones a narrowed search still costs
+  std::vector<double> costed = params.sizes_px;
+  costed.insert(costed.end(), params.outside_sizes_px.begin(), params.outside_sizes_px.end());
+  const int total = static_cast<int>(costed.size());
+  std::vector<SearchWorker> workers = make_workers(p, std::clamp(params.fft_threads, 1, total));
   const int count = static_cast<int>(workers.size());
   result.fft_threads = count;
   HypothesisSearch search(clear.size(), n);
+  OutsideEnergies outside;
   // Rounds of one hypothesis per worker; the energies go into the search in order.
-  for (int k0 = 0; k0 < n; k0 += count) {
+  for (int k0 = 0; k0 < total; k0 += count) {
     throw_if_cancelled(cancel, "the diffusion search");
-    const int m = std::min(count, n - k0);
+    const int m = std::min(count, total - k0);
     cv::parallel_for_(
         cv::Range(0, m),
         [&](const cv::Range& range) {
           for (int t = range.start; t < range.end; ++t)
-            hypothesis_energy(p, params.sizes_px[static_cast<std::size_t>(k0 + t)], params,
-                              result.noise_sigma, workers[static_cast<std::size_t>(t)]);
+            hypothesis_energy(p, costed[static_cast<std::size_t>(k0 + t)], params, result.noise_sigma,
+                              workers[static_cast<std::size_t>(t)]);
         },
         m);
     for (int t = 0; t < m; ++t) {
-      search.add(workers[static_cast<std::size_t>(t)].energy);
-      if (progress) progress(static_cast<double>(k0 + t + 1) / n, "diffusion search");
+      const cv::Mat& energy = workers[static_cast<std::size_t>(t)].energy;
+      if (k0 + t < n)
+        search.add(energy);
+      else
+        outside.add(energy, params.outside_weights[static_cast<std::size_t>(k0 + t - n)]);
+      if (progress) progress(static_cast<double>(k0 + t + 1) / total, "diffusion search");
     }
   }
 
@@ -312,8 +386,11 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   // whose energy curve does not rise well above ~10× that is no better than a guess: blank patches
   // fluctuate by a good fraction of it from one hypothesis to the next.
   const double floor = 10.0 * result.noise_sigma * result.noise_sigma * full_spectrum_mean(p.h2, p.cols);
-  result.confidence = search.confidence(floor);
   result.at_range_end = search.at_range_end();
+  if (outside.count > 0 || params.open_below || params.open_above)
+    narrowed_confidence(search, outside, params, floor, result);
+  else
+    result.confidence = search.confidence(floor);
   return result;
 }
 

@@ -57,6 +57,16 @@ struct DiffusionSearchParams {
   int window_radius_px = 12;       // local aggregation box radius
   double noise_sigma = -1.0;       // clear-image noise σ (0..1 units); < 0 = estimate it
   int fft_threads = 2;             // sizes searched in parallel, each on a single-threaded transform
+  // A narrowed search (diffusion_size_range.hpp): sizes of the full range left out of sizes_px,
+  // a few of which are still costed. Each stands for its `outside_weights` left-out sizes in the mean
+  // energy the confidence is measured against (so that it keeps the full search's meaning), and a
+  // pixel one of them explains better than every size in sizes_px lies outside the searched range:
+  // confidence 0, at_range_end. open_below / open_above: the full range goes on below the first /
+  // above the last of sizes_px, so a pixel whose best is that end is outside too (confidence 0).
+  std::vector<double> outside_sizes_px;
+  std::vector<double> outside_weights;  // one per outside size, > 0
+  bool open_below = false;
+  bool open_above = false;
 };
 
 struct DiffusionSearchResult {
@@ -68,6 +78,7 @@ struct DiffusionSearchResult {
   cv::Size fft_size;               // padded transform size
   int fft_threads = 1;             // workers used (fft_threads, at most one per size)
   double mean_min_energy = 0.0;    // mean over the pixels of the least energy over the sizes
+  double outside_fraction = 0.0;   // share of the pixels whose best lies outside sizes_px (narrowed)
 };
 
 using ProgressFn = std::function<void(double fraction, const std::string& stage)>;
@@ -85,6 +96,33 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
 // little; the median keeps edges from dominating.
 double estimate_noise_sigma(const cv::Mat& image);
 
+// ---- the sizes a scene shows (size_range=auto) ----
+
+struct SizeRange {
+  std::vector<double> sizes_px;          // the sizes to search: full's, or a run of them
+  std::vector<double> outside_sizes_px;  // left-out sizes still costed (DiffusionSearchParams)
+  std::vector<double> outside_weights;
+  bool open_below = false;
+  bool open_above = false;
+  bool narrowed = false;
+  std::string criterion;    // what decided it (a fallback says why)
+  nlohmann::json measured;  // the coarse pass's figures
+};
+
+// From the full range's sizes `full` (evenly spaced, increasing) and the search parameters for the
+// full-resolution pair (noise_sigma resolved, ≥ 0): the coarse pass on the pair reduced 2x (every
+// second size halved, window, band-pass and noise σ halved) and, from its confident pixels' 2nd and
+// 98th percentile sizes widened by kSizeRangeMarginSteps steps, the run of `full` to search; the
+// full range when mode is "full", when there are fewer than kMinSizesToNarrow sizes, when too few
+// pixels are confident, when too many choices sit at an end of the range, or when the narrowed
+// search would cost nearly as much as the full one. Throws PipelineError("size_range") for a mode
+// other than "auto" or "full".
+constexpr int kMinSizesToNarrow = 16;
+constexpr int kSizeRangeMarginSteps = 3;
+SizeRange choose_size_range(const cv::Mat& clear, const cv::Mat& diffused, const std::vector<double>& full,
+                            const DiffusionSearchParams& params, const std::string& mode,
+                            const std::atomic<bool>* cancel = nullptr);
+
 // ---- one pair end to end ----
 
 struct DiffusionPairConfig {
@@ -101,6 +139,9 @@ struct DiffusionPairConfig {
   double depth_max_mm = 0.0;  // 0 = from max_size_px
   double max_size_px = 16.0;  // used when depth_max_mm is 0
   int hypotheses = 30;
+  // "auto": a coarse pass on the pair reduced 2x narrows the sizes to those the scene shows, at
+  // the same step (falls back to the full range when unsure); "full": the whole range.
+  std::string size_range = "auto";
   int window_radius_px = 12;
   double highpass_inner_px = 0.7;
   double highpass_outer_px = 0.0;
