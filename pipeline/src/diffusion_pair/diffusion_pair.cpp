@@ -146,6 +146,7 @@ DiffusionSearchResult search_sizes(const cv::Mat& grey1, const cv::Mat& grey2, c
   sp.outside_weights = range.outside_weights;
   sp.open_below = range.open_below;
   sp.open_above = range.open_above;
+  sp.pad_for_size_px = full.back();
   DiffusionSearchResult search = estimate_diffusion_sizes(grey1, grey2, sp, progress, cancel);
   nlohmann::json& sizes = report["search"]["sizes_px"];
   sizes["first"] = range.sizes_px.front();

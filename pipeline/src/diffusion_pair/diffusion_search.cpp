@@ -136,6 +136,8 @@ void validate(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSear
     if (!(s >= 0.0) || !std::isfinite(s))
       throw PipelineError("outside_sizes_px", "diffusion sizes must be finite and ≥ 0");
   }
+  if (!(p.pad_for_size_px >= 0.0) || !std::isfinite(p.pad_for_size_px))
+    throw PipelineError("pad_for_size_px", "must be finite and ≥ 0");
   if (p.outside_weights.size() != p.outside_sizes_px.size())
     throw PipelineError("outside_weights", "one weight per outside size");
   for (double w : p.outside_weights)
@@ -204,8 +206,8 @@ double outer_sigma_for(const DiffusionSearchParams& params) {
 PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSearchParams& params,
                      double outer_px) {
   PreparedPair p;
-  // the outside sizes too: the transform is then the one the full range's search uses
-  double s_max = params.sizes_px.back();
+  // the outside sizes and pad_for_size_px too: a narrowed search then uses the full one's transform
+  double s_max = std::max(params.sizes_px.back(), params.pad_for_size_px);
   for (double s : params.outside_sizes_px) s_max = std::max(s_max, s);
   // Reflect-pad by the widest kernel plus the window so that the circular convolution of the FFT
   // never wraps image content from one side onto the other inside the frame.

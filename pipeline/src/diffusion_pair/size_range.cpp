@@ -20,7 +20,7 @@ constexpr double kMinConfidentFraction = 0.2;  // fewer confident coarse pixels:
 constexpr double kMaxAtEndFraction = 0.05;     // more confident choices at an end: the full range
 constexpr double kLowPercentile = 0.02;
 constexpr double kHighPercentile = 0.98;
-constexpr int kOutsideStride = 4;         // every fourth left-out size is still costed
+constexpr int kOutsideStride = 4;         // one left-out size in four is still costed
 constexpr double kMaxNarrowedCost = 0.8;  // a narrowed search costing more: the full range
 
 cv::Mat half_size(const cv::Mat& image) {
@@ -93,17 +93,18 @@ bool narrow(const std::vector<double>& full, int k_lo, int k_hi, SizeRange& out)
   out.sizes_px.assign(full.begin() + k_lo, full.begin() + k_hi + 1);
   out.outside_sizes_px.clear();
   out.outside_weights.clear();
-  // every kOutsideStride-th left-out size from each far end, each standing for its side's share
-  const auto side = [&](int begin, int end, int dir) {  // [begin, end) walked from begin by dir
-    const int left_out = std::abs(end - begin);
-    const std::size_t first = out.outside_sizes_px.size();
-    for (int k = begin; dir * (end - k) > 0; k += dir * kOutsideStride)
-      out.outside_sizes_px.push_back(full[static_cast<std::size_t>(k)]);
-    const double w = static_cast<double>(left_out) / static_cast<double>(out.outside_sizes_px.size() - first);
-    out.outside_weights.resize(out.outside_sizes_px.size(), w);
+  // the left-out sizes of each side in blocks of kOutsideStride from the run outwards, each block
+  // costed at its middle size and standing for its sizes (the midpoint rule: no bias from a trend)
+  const auto side = [&](int from, int to, int dir) {  // from the run's neighbour `from` to `to`
+    for (int start = from; dir * (to - start) >= 0; start += dir * kOutsideStride) {
+      const int end =
+          dir > 0 ? std::min(to, start + kOutsideStride - 1) : std::max(to, start - kOutsideStride + 1);
+      out.outside_sizes_px.push_back(full[static_cast<std::size_t>((start + end) / 2)]);
+      out.outside_weights.push_back(std::abs(end - start) + 1.0);
+    }
   };
-  if (k_lo > 0) side(0, k_lo, 1);
-  if (k_hi < n - 1) side(n - 1, k_hi, -1);
+  if (k_lo > 0) side(k_lo - 1, 0, -1);
+  if (k_hi < n - 1) side(k_hi + 1, n - 1, 1);
   const int m = k_hi - k_lo + 1;
   const int costed = m + static_cast<int>(out.outside_sizes_px.size());
   out.measured["narrowed_sizes_px"] = sizes_json(out.sizes_px);

@@ -67,6 +67,9 @@ struct DiffusionSearchParams {
   std::vector<double> outside_weights;  // one per outside size, > 0
   bool open_below = false;
   bool open_above = false;
+  // The images are padded for this size at least (a narrowed search gives the full range's
+  // largest, so that its transform, and with it every energy, is the full search's); 0 = none.
+  double pad_for_size_px = 0.0;
 };
 
 struct DiffusionSearchResult {
