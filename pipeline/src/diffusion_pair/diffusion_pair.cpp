@@ -143,7 +143,7 @@ DiffusionSearchResult search_sizes(const cv::Mat& grey1, const cv::Mat& grey2, c
   const SizeRange range = choose_size_range(grey1, grey2, full, sp, size_range, cancel);
   sp.sizes_px = range.sizes_px;
   sp.outside_sizes_px = range.outside_sizes_px;
-  sp.outside_weights = range.outside_weights;
+  sp.mean_weights = range.mean_weights;
   sp.open_below = range.open_below;
   sp.open_above = range.open_above;
   sp.pad_for_size_px = full.back();

@@ -138,10 +138,10 @@ void validate(const cv::Mat& clear, const cv::Mat& diffused, const DiffusionSear
   }
   if (!(p.pad_for_size_px >= 0.0) || !std::isfinite(p.pad_for_size_px))
     throw PipelineError("pad_for_size_px", "must be finite and ≥ 0");
-  if (p.outside_weights.size() != p.outside_sizes_px.size())
-    throw PipelineError("outside_weights", "one weight per outside size");
-  for (double w : p.outside_weights)
-    if (!(w > 0.0) || !std::isfinite(w)) throw PipelineError("outside_weights", "must be positive");
+  if (!p.mean_weights.empty() && p.mean_weights.size() != p.sizes_px.size() + p.outside_sizes_px.size())
+    throw PipelineError("mean_weights", "one weight per size and outside size");
+  for (double w : p.mean_weights)
+    if (!(w > 0.0) || !std::isfinite(w)) throw PipelineError("mean_weights", "must be positive");
   if (p.window_radius_px < 0) throw PipelineError("window_radius_px", "must be ≥ 0");
   if (!(p.highpass_inner_px >= 0.0)) throw PipelineError("highpass_inner_px", "must be ≥ 0");
   if (p.highpass_outer_px < 0.0 ||
@@ -278,26 +278,31 @@ void hypothesis_energy(const PreparedPair& p, double size_px, const DiffusionSea
   w.energy -= noise_energy(p, d, noise_sigma);
 }
 
-// The costed sizes outside a narrowed search: the weighted sum and the least of their energies.
+// A narrowed search's extra terms: Σ (w − 1)·E over the searched sizes and Σ w·E over the outside
+// ones (w their mean_weights), and the least energy of the outside sizes.
 struct OutsideEnergies {
   cv::Mat sum;
   cv::Mat least;
-  int count = 0;
-  double weight = 0.0;  // Σ of the weights
-  void add(const cv::Mat& energy, double w) {
-    weight += w;
-    if (count++ == 0) {
-      sum = energy * w;
-      least = energy.clone();
-      return;
+  int count = 0;        // outside sizes added
+  double weight = 0.0;  // Σ of the weights added
+  void add(const cv::Mat& energy, double w, bool outside) {
+    if (w > 0.0) {
+      if (sum.empty())
+        sum = energy * w;
+      else
+        cv::scaleAdd(energy, w, sum, sum);
+      weight += w;
     }
-    cv::scaleAdd(energy, w, sum, sum);
-    cv::min(least, energy, least);
+    if (!outside) return;
+    if (count++ == 0)
+      least = energy.clone();
+    else
+      cv::min(least, energy, least);
   }
 };
 
 // A narrowed search's confidence: the energy curve's mean over the full range (the sizes searched
-// and, each standing for its weight's worth of left-out sizes, the outside ones), so that the score
+// and, weighted for the left-out sizes they stand for, the outside ones), so that the score
 // means what the full search's does; 0 where the best size lies outside the searched sizes (an
 // outside size explains the patch better, or the best is an end the full range goes on beyond).
 void narrowed_confidence(const HypothesisSearch& search, const OutsideEnergies& outside,
@@ -314,7 +319,7 @@ void narrowed_confidence(const HypothesisSearch& search, const OutsideEnergies& 
     const float* m = mean_in.ptr<float>(y);
     const float* b = best.ptr<float>(y);
     const int* ky = k.ptr<int>(y);
-    const float* s = outside.count > 0 ? outside.sum.ptr<float>(y) : nullptr;
+    const float* s = outside.sum.empty() ? nullptr : outside.sum.ptr<float>(y);
     const float* l = outside.count > 0 ? outside.least.ptr<float>(y) : nullptr;
     float* o = conf.ptr<float>(y);
     uchar* out = beyond.ptr<uchar>(y);
@@ -369,10 +374,10 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
         m);
     for (int t = 0; t < m; ++t) {
       const cv::Mat& energy = workers[static_cast<std::size_t>(t)].energy;
-      if (k0 + t < n)
-        search.add(energy);
-      else
-        outside.add(energy, params.outside_weights[static_cast<std::size_t>(k0 + t - n)]);
+      const int j = k0 + t;
+      const double w = params.mean_weights.empty() ? 1.0 : params.mean_weights[static_cast<std::size_t>(j)];
+      if (j < n) search.add(energy);
+      if (j >= n || w != 1.0) outside.add(energy, j < n ? w - 1.0 : w, j >= n);
       if (progress) progress(static_cast<double>(k0 + t + 1) / total, "diffusion search");
     }
   }
@@ -389,7 +394,7 @@ DiffusionSearchResult estimate_diffusion_sizes(const cv::Mat& clear, const cv::M
   // fluctuate by a good fraction of it from one hypothesis to the next.
   const double floor = 10.0 * result.noise_sigma * result.noise_sigma * full_spectrum_mean(p.h2, p.cols);
   result.at_range_end = search.at_range_end();
-  if (outside.count > 0 || params.open_below || params.open_above)
+  if (outside.count > 0 || outside.weight > 0.0 || params.open_below || params.open_above)
     narrowed_confidence(search, outside, params, floor, result);
   else
     result.confidence = search.confidence(floor);

@@ -91,20 +91,34 @@ nlohmann::json sizes_json(const std::vector<double>& s) {
 bool narrow(const std::vector<double>& full, int k_lo, int k_hi, SizeRange& out) {
   const int n = static_cast<int>(full.size());
   out.sizes_px.assign(full.begin() + k_lo, full.begin() + k_hi + 1);
+  // every kOutsideStride-th left-out size from the run outwards, and the far ends
+  std::vector<int> costed_k;
+  for (int k = k_hi + kOutsideStride; k < n - 1; k += kOutsideStride) costed_k.push_back(k);
+  if (k_hi < n - 1) costed_k.push_back(n - 1);
+  for (int k = k_lo - kOutsideStride; k > 0; k -= kOutsideStride) costed_k.push_back(k);
+  if (k_lo > 0) costed_k.push_back(0);
   out.outside_sizes_px.clear();
-  out.outside_weights.clear();
-  // the left-out sizes of each side in blocks of kOutsideStride from the run outwards, each block
-  // costed at its middle size and standing for its sizes (the midpoint rule: no bias from a trend)
-  const auto side = [&](int from, int to, int dir) {  // from the run's neighbour `from` to `to`
-    for (int start = from; dir * (to - start) >= 0; start += dir * kOutsideStride) {
-      const int end =
-          dir > 0 ? std::min(to, start + kOutsideStride - 1) : std::max(to, start - kOutsideStride + 1);
-      out.outside_sizes_px.push_back(full[static_cast<std::size_t>((start + end) / 2)]);
-      out.outside_weights.push_back(std::abs(end - start) + 1.0);
+  for (int k : costed_k) out.outside_sizes_px.push_back(full[static_cast<std::size_t>(k)]);
+  // each left-out size's energy, interpolated linearly between its nearest costed neighbours, is
+  // a share of theirs: their weights in the full range's mean
+  std::vector<double> w(static_cast<std::size_t>(n), 0.0);
+  std::vector<bool> known(static_cast<std::size_t>(n), false);
+  for (int k = k_lo; k <= k_hi; ++k) known[static_cast<std::size_t>(k)] = true;
+  for (int k : costed_k) known[static_cast<std::size_t>(k)] = true;
+  for (int k = 0; k < n; ++k) {
+    if (known[static_cast<std::size_t>(k)]) {
+      w[static_cast<std::size_t>(k)] += 1.0;
+      continue;
     }
-  };
-  if (k_lo > 0) side(k_lo - 1, 0, -1);
-  if (k_hi < n - 1) side(k_hi + 1, n - 1, 1);
+    int lo = k;
+    int hi = k;
+    while (!known[static_cast<std::size_t>(lo)]) --lo;  // the far ends are costed: both exist
+    while (!known[static_cast<std::size_t>(hi)]) ++hi;
+    w[static_cast<std::size_t>(lo)] += static_cast<double>(hi - k) / (hi - lo);
+    w[static_cast<std::size_t>(hi)] += static_cast<double>(k - lo) / (hi - lo);
+  }
+  out.mean_weights.assign(w.begin() + k_lo, w.begin() + k_hi + 1);
+  for (int k : costed_k) out.mean_weights.push_back(w[static_cast<std::size_t>(k)]);
   const int m = k_hi - k_lo + 1;
   const int costed = m + static_cast<int>(out.outside_sizes_px.size());
   out.measured["narrowed_sizes_px"] = sizes_json(out.sizes_px);
@@ -120,7 +134,7 @@ bool narrow(const std::vector<double>& full, int k_lo, int k_hi, SizeRange& out)
 SizeRange full_range(const std::vector<double>& full, SizeRange out, std::string why) {
   out.sizes_px = full;
   out.outside_sizes_px.clear();
-  out.outside_weights.clear();
+  out.mean_weights.clear();
   out.open_below = out.open_above = false;
   out.narrowed = false;
   out.criterion = "full range: " + std::move(why);

@@ -57,14 +57,16 @@ struct DiffusionSearchParams {
   int window_radius_px = 12;       // local aggregation box radius
   double noise_sigma = -1.0;       // clear-image noise σ (0..1 units); < 0 = estimate it
   int fft_threads = 2;             // sizes searched in parallel, each on a single-threaded transform
-  // A narrowed search (diffusion_size_range.hpp): sizes of the full range left out of sizes_px,
-  // a few of which are still costed. Each stands for its `outside_weights` left-out sizes in the mean
-  // energy the confidence is measured against (so that it keeps the full search's meaning), and a
-  // pixel one of them explains better than every size in sizes_px lies outside the searched range:
-  // confidence 0, at_range_end. open_below / open_above: the full range goes on below the first /
-  // above the last of sizes_px, so a pixel whose best is that end is outside too (confidence 0).
+  // A narrowed search (size_range=auto): sizes of the full range left out of sizes_px, a few of
+  // which are still costed. mean_weights (one per sizes_px, then one per outside_sizes_px; empty =
+  // 1 each) are the costed energies' weights in the mean energy over the full range the
+  // confidence is measured against (each left-out size interpolated between its costed
+  // neighbours), so that the score keeps the full search's meaning. A pixel an outside size
+  // explains better than every size in sizes_px lies outside the searched range: confidence 0,
+  // at_range_end. open_below / open_above: the full range goes on below the first / above the
+  // last of sizes_px, so a pixel whose best is that end is outside too (confidence 0).
   std::vector<double> outside_sizes_px;
-  std::vector<double> outside_weights;  // one per outside size, > 0
+  std::vector<double> mean_weights;
   bool open_below = false;
   bool open_above = false;
   // The images are padded for this size at least (a narrowed search gives the full range's
@@ -104,7 +106,7 @@ double estimate_noise_sigma(const cv::Mat& image);
 struct SizeRange {
   std::vector<double> sizes_px;          // the sizes to search: full's, or a run of them
   std::vector<double> outside_sizes_px;  // left-out sizes still costed (DiffusionSearchParams)
-  std::vector<double> outside_weights;
+  std::vector<double> mean_weights;
   bool open_below = false;
   bool open_above = false;
   bool narrowed = false;
