@@ -1,5 +1,6 @@
-// Depth from diffusion speed on the reference workload: a 1280×1024 pair, 30 diffusion sizes,
-// FFTW float with 2 threads (target ≤ 1.0 s wall in Release on the 2-core machine).
+// Depth from diffusion speed on the reference workload: a 1280×1024 pair, 30 diffusion sizes in the
+// full range (size_range=auto, the default, searches those the pair shows), FFTW float with 2 threads (target
+// ≤ 1.0 s wall in Release on the 2-core machine).
 #include <benchmark/benchmark.h>
 
 #include <numbers>
@@ -51,18 +52,85 @@ void BM_DiffusionPair_1280x1024_30Sizes(benchmark::State& state) {
   const Pair& p = reference_pair();
   const auto config = reference_config(static_cast<int>(state.range(0)));
   double search_s = 0.0;
+  double coarse_s = 0.0;
+  int searched = 0;
+  std::size_t costed = 0;
   for (auto _ : state) {
     auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
     search_s = r.report["stages"][1]["ms"].get<double>() / 1e3;
+    searched = r.report["search"]["sizes_px"]["count"].get<int>();
+    costed = r.report["search"]["sizes_px"]["outside_costed"].size();
+    const auto& m = r.report["search"]["size_range"]["measured"];
+    coarse_s = m.contains("coarse") ? m["coarse"]["ms"].get<double>() / 1e3 : 0.0;
     benchmark::DoNotOptimize(r.depth_mm.data);
   }
   state.counters["search_s"] = search_s;
+  state.counters["coarse_s"] = coarse_s;  // part of search_s
+  state.counters["outside_costed"] = static_cast<double>(costed);
   state.counters["Mpx"] = 1280.0 * 1024.0 / 1e6;
   state.counters["sizes"] = 30;
+  state.counters["searched"] = searched;
 }
 BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes)
     ->Arg(1)
     ->Arg(2)
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime()
+    ->Iterations(3);
+
+// The reference pair is one diffusion size (a 5 px Gaussian) of the 0..12.4 px the 0..3 mm range
+// allows: size_range=auto searches a few sizes about it; `full` all 30, as before size_range.
+void BM_DiffusionPair_1280x1024_30Sizes_FullRange(benchmark::State& state) {
+  const Pair& p = reference_pair();
+  auto config = reference_config(2);
+  config.size_range = "full";
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+}
+BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_FullRange)
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime()
+    ->Iterations(3);
+
+// A scene spanning the range: eight bands diffused by 1..12 px. size_range=auto's coarse pass
+// finds (nearly) the whole range and searches all of it; the difference from `full` is its cost.
+const Pair& wide_pair() {
+  static const Pair pair = [] {
+    Pair p;
+    p.clear = reference_pair().clear;
+    p.diffused = p.clear.clone();
+    const int bands = 8;
+    for (int i = 0; i < bands; ++i) {
+      const double sigma = 1.0 + 11.0 * i / (bands - 1);
+      cv::Mat d;
+      cv::GaussianBlur(p.clear, d, cv::Size(0, 0), sigma);
+      const cv::Rect band(i * p.clear.cols / bands, 0, p.clear.cols / bands, p.clear.rows);
+      d(band).copyTo(p.diffused(band));
+    }
+    p.diffused = p.diffused * 0.9;
+    return p;
+  }();
+  return pair;
+}
+
+void BM_DiffusionPair_1280x1024_WideScene(benchmark::State& state) {
+  const Pair& p = wide_pair();
+  auto config = reference_config(2);
+  config.size_range = state.range(0) ? "auto" : "full";
+  int searched = 0;
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    searched = r.report["search"]["sizes_px"]["count"].get<int>();
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+  state.counters["sizes"] = searched;
+}
+BENCHMARK(BM_DiffusionPair_1280x1024_WideScene)
+    ->Arg(1)
+    ->Arg(0)
+    ->ArgName("auto")
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime()
     ->Iterations(3);
