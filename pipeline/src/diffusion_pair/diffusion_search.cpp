@@ -286,7 +286,7 @@ struct OutsideEnergies {
   int count = 0;        // outside sizes added
   double weight = 0.0;  // Σ of the weights added
   void add(const cv::Mat& energy, double w, bool outside) {
-    if (w > 0.0) {
+    if (w != 0.0) {
       if (sum.empty())
         sum = energy * w;
       else

@@ -20,7 +20,7 @@ constexpr double kMinConfidentFraction = 0.2;  // fewer confident coarse pixels:
 constexpr double kMaxAtEndFraction = 0.05;     // more confident choices at an end: the full range
 constexpr double kLowPercentile = 0.02;
 constexpr double kHighPercentile = 0.98;
-constexpr int kOutsideStride = 4;         // one left-out size in four is still costed
+constexpr int kOutsideStride = 8;         // one left-out size in eight is still costed
 constexpr double kMaxNarrowedCost = 0.8;  // a narrowed search costing more: the full range
 
 cv::Mat half_size(const cv::Mat& image) {
