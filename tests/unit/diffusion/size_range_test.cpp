@@ -137,8 +137,8 @@ TEST(DiffusionSizeRange, ANarrowSceneIsSearchedOverTheSizesItShows) {
   const DiffusionPairResult full_raw = run(s, "full", false);
   for (const Region& r : s.regions) {
     const cv::Rect in = inner(r.rect, 16);
-    // the raw score keeps the full search's scale (0.85 against 0.83 when written; measured against
-    // the narrowed sizes' mean alone it fell to 0.64)
+    // the raw score keeps the full search's scale (0.83 and 0.81, each 0.002 below it, when written;
+    // measured against the narrowed sizes' mean alone it fell to 0.64)
     EXPECT_NEAR(median_finite(auto_raw.confidence(in)), median_finite(full_raw.confidence(in)), 0.03)
         << r.size_px;
   }
