@@ -21,6 +21,8 @@ double number_or(const json& p, const char* key, double fallback) {
 }
 
 // The hypotheses pair_dfd keeps a map of: max_hypotheses, or the coarse pass when it has more.
+// coarse_step_px "auto" (not a number) counts as the 1 px default: the auto spacing widens its steps
+// to fit max_hypotheses unless they are all 2 px already, so its coarse pass is never longer.
 double pair_hypotheses(const json& p) {
   const pipeline::coded::PairDfdSettings d;
   const double max_h = std::clamp(number_or(p, "max_hypotheses", d.max_hypotheses), 1.0, 500.0);

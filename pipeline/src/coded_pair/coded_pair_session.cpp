@@ -38,6 +38,26 @@ bool bool_param(const nlohmann::json& p, const std::string& key, bool fallback) 
   return read_bool("params." + key, p[key]);
 }
 
+// coarse_step_px: a number (px, the fixed first-pass spacing) or "auto" (the spacing the pair
+// resolves, choose_hypothesis_spacing in pair_spacing.hpp).
+void set_coarse_step(const nlohmann::json& p, PairDfdSettings& s) {
+  if (!p.contains("coarse_step_px") || p["coarse_step_px"].is_null()) return;
+  const nlohmann::json& v = p["coarse_step_px"];
+  if (v.is_string() && v.get<std::string>() == "auto") {
+    s.auto_step = true;
+    return;
+  }
+  if (!v.is_number() && !v.is_string())
+    throw PipelineError("params.coarse_step_px",
+                        "params.coarse_step_px must be \"auto\" or a number of px, got " + v.dump());
+  try {
+    s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
+  } catch (const PipelineError& e) {
+    throw PipelineError("params.coarse_step_px", std::string(e.what()) + " (or \"auto\")");
+  }
+  s.auto_step = false;
+}
+
 struct RigLens {
   double focal_length_mm = 0, f_number = 0, pixel_pitch_um = 0;
   bool moves = false;  // focus.mechanism "lens": the lens moves, not the sensor
@@ -73,7 +93,7 @@ PairSettingsChoice pair_settings_from(const nlohmann::json& p) {
   s.window_px = static_cast<int>(number_param(p, "window_px", s.window_px, 1, 255));
   if (s.window_px % 2 == 0) ++s.window_px;
   s.max_hypotheses = static_cast<int>(number_param(p, "max_hypotheses", s.max_hypotheses, 1, 500));
-  s.coarse_step = number_param(p, "coarse_step_px", s.coarse_step, 0.05, 50);
+  set_coarse_step(p, s);
   s.fine_step = number_param(p, "fine_step_px", s.fine_step, 0.05, 50);
   s.register_pair = bool_param(p, "register", true);
   s.shift_range_px = number_param(p, "register_range_px", s.shift_range_px, 0, 64);
@@ -211,6 +231,20 @@ nlohmann::json noise_report(const PairDfdSettings& s, const PairNoise& n, NoiseM
           {"light_ratio_b_over_a", n.light_ratio}};
 }
 
+// model_order's hypotheses: how many were searched and what spaced them (with "auto", the criterion
+// measured: δ at the sampled d*, the threshold and the resulting count).
+nlohmann::json hypotheses_decision(const nlohmann::json& h) {
+  nlohmann::json measured = {{"range_px", h.value("range", nlohmann::json::array())},
+                             {"coarse", h.value("coarse", 0)},
+                             {"coarse_step_px", h.value("coarse_step", nlohmann::json(0.0))},
+                             {"fine_added", h.value("fine_added", 0)},
+                             {"fine_step_px", h.value("fine_step", 0.0)}};
+  if (h.contains("spacing")) measured["spacing"] = h["spacing"];
+  const std::string criterion =
+      h.contains("spacing") ? h["spacing"].value("rule", "") + "; " + h.value("why", "") : h.value("why", "");
+  return model_decision("hypotheses", h.value("used", 0), criterion, measured);
+}
+
 // report.json's model_order: the pair's registration, the hypotheses sampled, the prior and the
 // noise level, each with what decided it.
 nlohmann::json pair_model_order(const nlohmann::json& report) {
@@ -228,13 +262,7 @@ nlohmann::json pair_model_order(const nlohmann::json& report) {
                                   {"min_log_gain", d.value("min_log_gain", 0.0)},
                                   {"kept", d.value("kept", false)}}));
   }
-  const nlohmann::json h = dfd.value("hypotheses", nlohmann::json::object());
-  out.push_back(model_decision("hypotheses", h.value("used", 0), h.value("why", ""),
-                               {{"range_px", h.value("range", nlohmann::json::array())},
-                                {"coarse", h.value("coarse", 0)},
-                                {"coarse_step_px", h.value("coarse_step", 0.0)},
-                                {"fine_added", h.value("fine_added", 0)},
-                                {"fine_step_px", h.value("fine_step", 0.0)}}));
+  out.push_back(hypotheses_decision(dfd.value("hypotheses", nlohmann::json::object())));
   out.push_back(prior_decision(report.at("prior")));
   const nlohmann::json& noise = report.at("noise");
   out.push_back(

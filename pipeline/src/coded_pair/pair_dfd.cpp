@@ -21,6 +21,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/pair_spacing.hpp"
 #include "psfcam/pipeline/confidence_spread.hpp"
 #include "psfcam/pipeline/report.hpp"
 
@@ -654,20 +655,28 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
 }
 
 // 2. The coarse hypotheses over the scene's range, and the evaluator set up for them (its padding
-// from the largest blur, the prior's fit band from the most blurred PSF of each image).
+// from the largest blur, the prior's fit band from the most blurred PSF of each image). With
+// auto_step the coarse values come from the pair's criterion at the run's noise and the
+// evaluator's prior (fitted or fixed), so after the evaluator is made.
 struct Setup {
   std::set<double> coarse;
   std::unique_ptr<PairEvaluator> ev;
+  std::optional<HypothesisSpacing> spacing;
 };
 
-Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& pattern1, const cv::Mat& pattern2,
-             const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
-  Setup setup;
-  std::set<double>& coarse = setup.coarse;
+// The fixed grid: value_min, value_min + coarse_step, … and value_max itself.
+std::set<double> fixed_coarse(const PairDfdSettings& s) {
+  std::set<double> coarse;
   const int n_coarse =
       std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
   for (int i = 0; i < n_coarse; ++i) coarse.insert(s.value_min + i * s.coarse_step);
   if (*coarse.rbegin() < s.value_max - 1e-9) coarse.insert(s.value_max);
+  return coarse;
+}
+
+Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& pattern1, const cv::Mat& pattern2,
+             const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
+  Setup setup;
   double kmax = 0, b1max = 0, b2max = 0;  // each image's largest blur (signed) over the range
   for (double v : {s.value_min, s.value_max}) {
     const auto [a, b] = blur_of(v);
@@ -686,11 +695,19 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
       std::make_unique<PairEvaluator>(image1, moving, pattern1, pattern2,
                                       static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1, band2);
   if (shift) setup.ev->shift_image2(shift->shift.x, shift->shift.y, false);
+  if (s.auto_step) {
+    setup.spacing = choose_hypothesis_spacing(pattern1, pattern2, blur_of, s, setup.ev->prior());
+    setup.coarse.insert(setup.spacing->values.begin(), setup.spacing->values.end());
+  } else {
+    setup.coarse = fixed_coarse(s);
+  }
   return setup;
 }
 
-// The fine hypotheses: ±fine_step around the coarse values enough pixels chose (coarse-to-fine),
-// within the range and the hypothesis budget.
+// The fine hypotheses: multiples of fine_step around the coarse values enough pixels chose
+// (coarse-to-fine), within the range and the hypothesis budget: ±k·fine_step < coarse_step on the
+// fixed grid; with auto_step, whose steps vary, short of the neighbouring coarse value on each side
+// (coarse_step beyond the ends).
 std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size,
                                     const PairDfdSettings& s, int budget) {
   // each pixel's best coarse value (the first of equal minima, in ascending order)
@@ -716,9 +733,14 @@ std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::
   std::vector<double> known(coarse_vals), fine;
   for (const auto& [n, v] : ranked) {
     if (n < min_votes) break;
-    for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
+    const auto at = std::lower_bound(coarse_vals.begin(), coarse_vals.end(), v);
+    const bool first = at == coarse_vals.begin(), last = at + 1 == coarse_vals.end();
+    const double gap_lo = !s.auto_step || first ? s.coarse_step : v - *(at - 1);
+    const double gap_hi = !s.auto_step || last ? s.coarse_step : *(at + 1) - v;
+    for (double f = s.fine_step; f < std::max(gap_lo, gap_hi) - 1e-9; f += s.fine_step) {
       for (double cand : {v - f, v + f}) {
         if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
+        if ((cand < v && f >= gap_lo - 1e-9) || (cand > v && f >= gap_hi - 1e-9)) continue;
         const bool is_known =
             std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
         if (is_known || static_cast<int>(known.size()) >= budget) continue;
@@ -759,7 +781,7 @@ std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<
   run(std::vector<double>(coarse.begin(), coarse.end()));
   throw_if_cancelled(cancel, "the coded pair run");
   added = 0;
-  if (s.fine_step < s.coarse_step && !wmaps.empty()) {
+  if ((s.auto_step || s.fine_step < s.coarse_step) && !wmaps.empty()) {
     const std::vector<double> fine = fine_hypotheses(wmaps, ev.size(), s, budget);
     run(fine);
     added = static_cast<int>(fine.size());
@@ -918,14 +940,22 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   timing["allfocus_hypotheses"] = compose_allfocus(ev, chosen, blur_of, s, out);
   timing["allfocus_s"] = seconds_since(t3);
   timing["total_s"] = seconds_since(t0);
+  out.coarse.assign(setup.coarse.begin(), setup.coarse.end());
   out.report["hypotheses"] = {
       {"coarse", setup.coarse.size()},
       {"fine_added", added},
       {"used", h},
       {"range", {s.value_min, s.value_max}},
-      {"coarse_step", s.coarse_step},
+      {"coarse_step", s.auto_step ? nlohmann::json("auto") : nlohmann::json(s.coarse_step)},
       {"fine_step", s.fine_step},
-      {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
+      {"why", s.auto_step
+                  ? "the coarse steps are what the pair resolves at the run's noise and prior "
+                    "(spacing); fine steps only where pixels chose"
+                  : "only the scene's range is sampled at coarse_step; fine steps only where pixels chose"}};
+  if (setup.spacing) {
+    out.report["hypotheses"]["spacing"] = setup.spacing->to_json();
+    timing["spacing_s"] = setup.spacing->seconds;
+  }
   out.report["window_px"] = s.window_px;
   out.report["confidence_spread_px"] = s.confidence_spread;
   out.report["sigma"] = {s.sigma1, s.sigma2};

@@ -31,8 +31,11 @@ struct PairDfdSettings {
   NaturalImagePrior prior;
   double value_min = 1.0;  // scene range of the hypothesis value (e.g. blur of image 1, px)
   double value_max = 15.0;
-  double coarse_step = 1.0;  // first pass spacing
-  double fine_step = 0.5;    // added around the coarse minima that pixels actually chose
+  double coarse_step = 1.0;  // first pass spacing (with auto_step: the registration's only)
+  // The first pass spaced by what the pair resolves at this noise and prior
+  // (choose_hypothesis_spacing, pair_spacing.hpp) instead of coarse_step: `coarse_step_px: "auto"`.
+  bool auto_step = false;
+  double fine_step = 0.5;  // added around the coarse minima that pixels actually chose
   // The hypothesis budget and the aggregation window, chosen on the independent suite
   // (docs/results/frontier/pair.md): with a 30-value budget a wide blur range spends it all on the
   // coarse pass and no fine value is added; a 21 px window rather than the thesis's 11 holds the
@@ -68,6 +71,7 @@ struct PairDfdResult {
   cv::Mat confidence;              // CV_32FC1 in [0,1]: (1 − W_min / W_runner-up) × the window's flatness
   cv::Mat registered2;             // image 2 after registration and brightness matching
   std::vector<double> hypotheses;  // values actually evaluated, ascending
+  std::vector<double> coarse;      // the first pass's values (the fixed grid, or the auto spacing's)
   cv::Mat affine;  // 2×3 translation applied to image 2 (WARP_INVERSE_MAP; identity when not registered)
   NaturalImagePrior prior;    // the prior used (settings.prior, or the fitted one)
   bool prior_fitted = false;  // settings.fit_prior and at least one image could be fitted
