@@ -62,7 +62,8 @@ void BM_CodedPairDepth1280x1024(benchmark::State& state) {
   s.value_max = 15.0;
   s.coarse_step = 0.5;  // exactly 30 blur sizes, no fine pass
   s.fine_step = 0.5;
-  s.register_pair = state.range(0) != 0;
+  s.register_pair = state.range(0) == 1;
+  s.auto_step = state.range(0) == 2;  // the spacing the pair resolves (here 0.5 px: 30 sizes too)
   // The first call in a process also measures FFT plans for this size (FFTW wisdom, kept for the
   // process — the daemon pays it once); it is reported apart and not timed with the rest.
   const auto c0 = std::chrono::steady_clock::now();
@@ -78,11 +79,14 @@ void BM_CodedPairDepth1280x1024(benchmark::State& state) {
     state.counters["hypotheses_s"] = t["hypotheses_s"].get<double>();
     state.counters["refine_s"] = t["refine_s"].get<double>();
     state.counters["allfocus_s"] = t.value("allfocus_s", 0.0);
+    state.counters["spacing_s"] = t.value("spacing_s", 0.0);
   }
 }
+// Arg 0: the pair taken as registered; 1: registered; 2: as 0 with coarse_step_px "auto".
 BENCHMARK(BM_CodedPairDepth1280x1024)
     ->Arg(0)
     ->Arg(1)
+    ->Arg(2)
     ->Iterations(2)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();

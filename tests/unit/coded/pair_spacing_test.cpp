@@ -227,6 +227,12 @@ TEST(PairSpacing, TheSessionReadsAutoAndReportsTheSpacingDecision) {
       EXPECT_NE(std::string(e.what()).find("auto"), std::string::npos) << e.what();
     }
   }
+  // The default the user gets: the fixed 1 px step (auto lost accuracy on the independent suite).
+  ctx.params.erase("coarse_step_px");
+  const nlohmann::json defaults = run_coded_pair(a, b, ctx, dir);
+  EXPECT_DOUBLE_EQ(defaults.at("dfd").at("hypotheses").at("coarse_step").get<double>(), 1.0);
+  EXPECT_EQ(defaults.at("dfd").at("hypotheses").at("coarse"), 8);  // 2, 3, …, 9
+  EXPECT_FALSE(defaults.at("dfd").at("hypotheses").contains("spacing"));
   ctx.params["coarse_step_px"] = "auto";
   const nlohmann::json report = run_coded_pair(a, b, ctx, dir);
   const nlohmann::json* decision = nullptr;

@@ -5,9 +5,10 @@
 //
 // coded_pair params: blur_range ("MIN:MAX" px, required), noise_model (same_sigma|shot|read,
 //   default shot: how image B's noise follows from its light), window_px (21), max_hypotheses (60),
-//   coarse_step_px (1), fine_step_px (0.5), register (true), prior_scale (1e-3). When A and B
-//   were focused at different distances (two focal planes) the hypothesis stays A's blur and B's
-//   follows from the rig's lens (two_focus_blur_map); the rig's optics are then required.
+//   coarse_step_px (1, or "auto": the spacing the pair resolves, pair_spacing.hpp), fine_step_px
+//   (0.5), register (true), prior_scale (1e-3). When A and B were focused at different distances
+//   (two focal planes) the hypothesis stays A's blur and B's follows from the rig's lens
+//   (two_focus_blur_map); the rig's optics are then required.
 // coded_single params: blur_px (known blur) or blur_range + hypotheses (20) for a search,
 //   method (wiener|wiener_scalar|rl), lambda (scalar Wiener), rl_iterations (30).
 
