@@ -704,10 +704,9 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
   return setup;
 }
 
-// The fine hypotheses: multiples of fine_step around the coarse values enough pixels chose
-// (coarse-to-fine), within the range and the hypothesis budget: ±k·fine_step < coarse_step on the
-// fixed grid; with auto_step, whose steps vary, short of the neighbouring coarse value on each side
-// (coarse_step beyond the ends).
+// The fine hypotheses around the coarse values enough pixels chose (coarse-to-fine), within the
+// range and the hypothesis budget: ±k·fine_step < coarse_step on the fixed grid; with auto_step,
+// whose steps vary, each side's gap evenly divided at about fine_step.
 std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size,
                                     const PairDfdSettings& s, int budget) {
   // each pixel's best coarse value (the first of equal minima, in ascending order)
@@ -731,22 +730,31 @@ std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::
   std::sort(ranked.rbegin(), ranked.rend());
   const long min_votes = static_cast<long>(0.002 * size.area());
   std::vector<double> known(coarse_vals), fine;
+  auto add = [&](double cand) {
+    if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) return;
+    const bool is_known =
+        std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
+    if (is_known || static_cast<int>(known.size()) >= budget) return;
+    known.push_back(cand);
+    fine.push_back(cand);
+  };
   for (const auto& [n, v] : ranked) {
     if (n < min_votes) break;
+    if (!s.auto_step) {
+      for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step)
+        for (double cand : {v - f, v + f}) add(cand);
+      continue;
+    }
+    // each side's gap to the neighbouring coarse value cut into round(gap / fine_step) equal
+    // parts, so the refined grid stays locally even (no value a sliver from a coarse one)
     const auto at = std::lower_bound(coarse_vals.begin(), coarse_vals.end(), v);
-    const bool first = at == coarse_vals.begin(), last = at + 1 == coarse_vals.end();
-    const double gap_lo = !s.auto_step || first ? s.coarse_step : v - *(at - 1);
-    const double gap_hi = !s.auto_step || last ? s.coarse_step : *(at + 1) - v;
-    for (double f = s.fine_step; f < std::max(gap_lo, gap_hi) - 1e-9; f += s.fine_step) {
-      for (double cand : {v - f, v + f}) {
-        if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
-        if ((cand < v && f >= gap_lo - 1e-9) || (cand > v && f >= gap_hi - 1e-9)) continue;
-        const bool is_known =
-            std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
-        if (is_known || static_cast<int>(known.size()) >= budget) continue;
-        known.push_back(cand);
-        fine.push_back(cand);
-      }
+    const double gap_lo = at == coarse_vals.begin() ? 0.0 : v - *(at - 1);
+    const double gap_hi = at + 1 == coarse_vals.end() ? 0.0 : *(at + 1) - v;
+    const int parts_lo = std::max(1, static_cast<int>(std::lround(gap_lo / s.fine_step)));
+    const int parts_hi = std::max(1, static_cast<int>(std::lround(gap_hi / s.fine_step)));
+    for (int k = 1; k < std::max(parts_lo, parts_hi); ++k) {
+      if (k < parts_lo) add(v - gap_lo * k / parts_lo);
+      if (k < parts_hi) add(v + gap_hi * k / parts_hi);
     }
   }
   return fine;

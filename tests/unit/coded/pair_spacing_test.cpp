@@ -37,6 +37,14 @@ PairDfdSettings range_settings(double lo, double hi, double sigma) {
   return s;
 }
 
+double median_of_inner(const cv::Mat& m, int border) {
+  std::vector<float> v;
+  for (int y = border; y < m.rows - border; ++y)
+    for (int x = border; x < m.cols - border; ++x) v.push_back(m.at<float>(y, x));
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  return v[v.size() / 2];
+}
+
 }  // namespace
 
 // μ is M/σ squared: the same number PairCriterion gives as M for one σ (same_sigma, photomask),
@@ -251,4 +259,34 @@ TEST(PairSpacing, TheSessionReadsAutoAndReportsTheSpacingDecision) {
   EXPECT_DOUBLE_EQ(fixed.at("dfd").at("hypotheses").at("coarse_step").get<double>(), 1.5);
   EXPECT_FALSE(fixed.at("dfd").at("hypotheses").contains("spacing"));
   std::filesystem::remove_all(dir);
+}
+
+// The fine pass cuts each gap of the uneven auto grid into equal parts of about fine_step, so no
+// value lands a sliver from a coarse one (adding fine_step multiples to a 0.7 px gap would leave
+// 0.2 px; the cubic through such uneven neighbours lost 0.1 of the ±1 px share on a suite scene).
+TEST(PairSpacing, TheFinePassKeepsTheUnevenGridLocallyEven) {
+  const CodedPairPatterns p;
+  const cv::Mat sharp = psfcam::testing::octave_texture(96, 96, 5);
+  const double sigma = 0.004;
+  const cv::Mat ia = psfcam::testing::convolve_with_noise(sharp, pattern_psf(p.a, 11.0), sigma, 6);
+  const cv::Mat ib = psfcam::testing::convolve_with_noise(sharp, pattern_psf(p.b, 11.0), sigma, 7);
+  PairDfdSettings s = range_settings(1, 15, sigma);
+  s.register_pair = false;
+  s.auto_step = true;
+  s.fit_prior = true;  // the fitted prior: steps of 0.5–0.7 px above 10 px here
+  const PairDfdResult r = pair_dfd(ia, ib, p.a, p.b, same_focus_blur_map(), s);
+  // the premise: gaps that are not multiples of fine_step, and a fine pass that added values
+  bool uneven = false;
+  for (std::size_t i = 1; i < r.coarse.size(); ++i) {
+    const double parts = (r.coarse[i] - r.coarse[i - 1]) / s.fine_step;
+    uneven |= std::abs(parts - std::round(parts)) > 0.2;
+  }
+  ASSERT_TRUE(uneven);
+  ASSERT_GT(r.hypotheses.size(), r.coarse.size());
+  auto coarse = [&](double v) { return std::binary_search(r.coarse.begin(), r.coarse.end(), v); };
+  for (std::size_t i = 1; i < r.hypotheses.size(); ++i)
+    if (!coarse(r.hypotheses[i]) || !coarse(r.hypotheses[i - 1])) {
+      EXPECT_GT(r.hypotheses[i] - r.hypotheses[i - 1], 0.6 * s.fine_step) << r.hypotheses[i];
+    }
+  EXPECT_NEAR(median_of_inner(r.value, 12), 11.0, 0.5);
 }
