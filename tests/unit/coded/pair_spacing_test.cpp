@@ -235,7 +235,7 @@ TEST(PairSpacing, TheSessionReadsAutoAndReportsTheSpacingDecision) {
       EXPECT_NE(std::string(e.what()).find("auto"), std::string::npos) << e.what();
     }
   }
-  // The default the user gets: the fixed 1 px step (auto lost accuracy on the independent suite).
+  // The default the user gets: the fixed 1 px step (auto lost on one suite scene, docs/methods.md).
   ctx.params.erase("coarse_step_px");
   const nlohmann::json defaults = run_coded_pair(a, b, ctx, dir);
   EXPECT_DOUBLE_EQ(defaults.at("dfd").at("hypotheses").at("coarse_step").get<double>(), 1.0);
