@@ -910,6 +910,27 @@ int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& bl
 
 }  // namespace
 
+std::vector<cv::Mat> residual_maps(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                                   const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
+                                   const std::vector<double>& values) {
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 ||
+      image1.size() != image2.size())
+    throw PipelineError("frames", "pair DFD needs two grey float images of one size");
+  double kmax = 0;
+  for (double v : values) {
+    const auto [a, b] = blur_of(v);
+    kmax = std::max({kmax, std::abs(a), std::abs(b)});
+  }
+  PairEvaluator ev(image1, image2, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s);
+  std::vector<cv::Mat> maps(values.size());
+  for (std::size_t i = 0; i < values.size(); ++i) {
+    const auto [b1, b2] = blur_of(values[i]);
+    ev.residual(b1, b2, ev.worker(0), maps[i]);
+    maps[i] = maps[i].clone();
+  }
+  return maps;
+}
+
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
                        const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {

@@ -5,7 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <filesystem>
-#include <iostream>
+#include <numbers>
 #include <opencv2/imgproc.hpp>
 #include <vector>
 
@@ -289,4 +289,44 @@ TEST(PairSpacing, TheFinePassKeepsTheUnevenGridLocallyEven) {
       EXPECT_GT(r.hypotheses[i] - r.hypotheses[i - 1], 0.6 * s.fine_step) << r.hypotheses[i];
     }
   EXPECT_NEAR(median_of_inner(r.value, 12), 11.0, 0.5);
+}
+
+// The threshold's statistics against W itself: a plane at d* = 8 px, W(d) − W(d*) read at the
+// centres of windows one window apart (independent), in units of σ. Its spread over the windows
+// is what the rule assumes, √(μ/N), to within 0.5–1.2× (measured 0.75–0.81×: the residual's noise
+// is a little below unit variance once the Wiener fit has absorbed some), so the pixels of a
+// window are not so correlated that N misleads. Its mean is not: the rise M predicts,
+// μ/√(2π), is larger than the measured one at every offset, and at +0.1 and +0.2 px the wrong
+// hypothesis's W is on average even lower (M leaves out the part of the residual energy that
+// depends on the hypothesis whatever the truth, which favours one side). That bias, not the noise,
+// bounds what
+// finer steps can buy.
+TEST(PairSpacing, TheWindowsSpreadIsTheRulesAndItsRiseIsBelowThePredictedOne) {
+  const CodedPairPatterns p;
+  const int side = 336;
+  const cv::Mat sharp = psfcam::testing::octave_texture(side, side, 9);
+  const double sigma = 0.004, d_star = 8.0;
+  const cv::Mat ia = psfcam::testing::convolve_with_noise(sharp, pattern_psf(p.a, d_star), sigma, 10);
+  const cv::Mat ib = psfcam::testing::convolve_with_noise(sharp, pattern_psf(p.b, d_star), sigma, 11);
+  const PairDfdSettings s = range_settings(1, 15, sigma);  // the fixed prior, as PairSeparation's
+  const std::vector<double> vals = {d_star, d_star - 0.2, d_star + 0.2, d_star + 0.4};
+  const std::vector<cv::Mat> w = residual_maps(ia, ib, p.a, p.b, same_focus_blur_map(), s, vals);
+  PairSeparation sep(p.a, p.b, same_focus_blur_map(), sigma, sigma, s.prior, 64);
+  const int n = s.window_px;
+  for (std::size_t k = 1; k < vals.size(); ++k) {
+    std::vector<double> dw;
+    for (int y = n; y + n < side; y += n)
+      for (int x = n; x + n < side; x += n)
+        dw.push_back((w[k].at<float>(y, x) - w[0].at<float>(y, x)) / sigma);
+    double mean = 0, var = 0;
+    for (double d : dw) mean += d;
+    mean /= static_cast<double>(dw.size());
+    for (double d : dw) var += (d - mean) * (d - mean);
+    var /= static_cast<double>(dw.size() - 1);
+    const double mu = sep.mu(vals[k], d_star);
+    const double spread = std::sqrt(var) / std::sqrt(mu / (n * n));
+    EXPECT_GT(spread, 0.5) << "d " << vals[k];
+    EXPECT_LT(spread, 1.2) << "d " << vals[k];
+    EXPECT_LT(mean, 0.5 * mu / std::sqrt(2.0 * std::numbers::pi)) << "d " << vals[k];
+  }
 }

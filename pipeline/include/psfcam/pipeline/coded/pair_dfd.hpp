@@ -85,6 +85,13 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
                        const std::function<void(double)>& progress = {},
                        const std::atomic<bool>* cancel = nullptr);
 
+// W(d) (eq 4.13, in units of σ1; image size, CV_32FC1) for each of `values`, on the pair as given
+// (no brightness matching or registration; settings.fit_prior is honoured): what pair_dfd compares
+// per pixel, for checking the spacing rule (pair_spacing.hpp) against the residual's statistics.
+std::vector<cv::Mat> residual_maps(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                                   const cv::Mat& pattern2, const BlurMap& blur_of,
+                                   const PairDfdSettings& settings, const std::vector<double>& values);
+
 // Same-focus pair (coded or circular): both images see blur size = the hypothesis value.
 BlurMap same_focus_blur_map();
 
