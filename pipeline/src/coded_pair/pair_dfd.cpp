@@ -21,6 +21,7 @@
 
 #include "psfcam/optics/thin_lens.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
+#include "psfcam/pipeline/coded/pair_spacing.hpp"
 #include "psfcam/pipeline/confidence_spread.hpp"
 #include "psfcam/pipeline/report.hpp"
 
@@ -664,20 +665,28 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
 }
 
 // 2. The coarse hypotheses over the scene's range, and the evaluator set up for them (its padding
-// from the largest blur, the prior's fit band from the most blurred PSF of each image).
+// from the largest blur, the prior's fit band from the most blurred PSF of each image). With
+// auto_step the coarse values come from the pair's criterion at the run's noise and the
+// evaluator's prior (fitted or fixed), so after the evaluator is made.
 struct Setup {
   std::set<double> coarse;
   std::unique_ptr<PairEvaluator> ev;
+  std::optional<HypothesisSpacing> spacing;
 };
 
-Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& pattern1, const cv::Mat& pattern2,
-             const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
-  Setup setup;
-  std::set<double>& coarse = setup.coarse;
+// The fixed grid: value_min, value_min + coarse_step, … and value_max itself.
+std::set<double> fixed_coarse(const PairDfdSettings& s) {
+  std::set<double> coarse;
   const int n_coarse =
       std::max(1, static_cast<int>(std::floor((s.value_max - s.value_min) / s.coarse_step + 1e-9)) + 1);
   for (int i = 0; i < n_coarse; ++i) coarse.insert(s.value_min + i * s.coarse_step);
   if (*coarse.rbegin() < s.value_max - 1e-9) coarse.insert(s.value_max);
+  return coarse;
+}
+
+Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& pattern1, const cv::Mat& pattern2,
+             const BlurMap& blur_of, const PairDfdSettings& s, const std::optional<PairShift>& shift) {
+  Setup setup;
   double kmax = 0, b1max = 0, b2max = 0;  // each image's largest blur (signed) over the range
   for (double v : {s.value_min, s.value_max}) {
     const auto [a, b] = blur_of(v);
@@ -696,11 +705,18 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
       std::make_unique<PairEvaluator>(image1, moving, pattern1, pattern2,
                                       static_cast<int>(std::ceil(kmax)) + 2 + shift_margin, s, band1, band2);
   if (shift) setup.ev->shift_image2(shift->shift.x, shift->shift.y, false);
+  if (s.auto_step) {
+    setup.spacing = choose_hypothesis_spacing(pattern1, pattern2, blur_of, s, setup.ev->prior());
+    setup.coarse.insert(setup.spacing->values.begin(), setup.spacing->values.end());
+  } else {
+    setup.coarse = fixed_coarse(s);
+  }
   return setup;
 }
 
-// The fine hypotheses: ±fine_step around the coarse values enough pixels chose (coarse-to-fine),
-// within the range and the hypothesis budget.
+// The fine hypotheses around the coarse values enough pixels chose (coarse-to-fine), within the
+// range and the hypothesis budget: ±k·fine_step < coarse_step on the fixed grid; with auto_step,
+// whose steps vary, each side's gap evenly divided at about fine_step.
 std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size,
                                     const PairDfdSettings& s, int budget) {
   // each pixel's best coarse value (the first of equal minima, in ascending order)
@@ -724,17 +740,31 @@ std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::
   std::sort(ranked.rbegin(), ranked.rend());
   const long min_votes = static_cast<long>(0.002 * size.area());
   std::vector<double> known(coarse_vals), fine;
+  auto add = [&](double cand) {
+    if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) return;
+    const bool is_known =
+        std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
+    if (is_known || static_cast<int>(known.size()) >= budget) return;
+    known.push_back(cand);
+    fine.push_back(cand);
+  };
   for (const auto& [n, v] : ranked) {
     if (n < min_votes) break;
-    for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step) {
-      for (double cand : {v - f, v + f}) {
-        if (cand < s.value_min - 1e-9 || cand > s.value_max + 1e-9) continue;
-        const bool is_known =
-            std::any_of(known.begin(), known.end(), [&](double k) { return std::abs(k - cand) < 1e-6; });
-        if (is_known || static_cast<int>(known.size()) >= budget) continue;
-        known.push_back(cand);
-        fine.push_back(cand);
-      }
+    if (!s.auto_step) {
+      for (double f = s.fine_step; f < s.coarse_step - 1e-9; f += s.fine_step)
+        for (double cand : {v - f, v + f}) add(cand);
+      continue;
+    }
+    // each side's gap to the neighbouring coarse value cut into round(gap / fine_step) equal
+    // parts, so the refined grid stays locally even (no value a sliver from a coarse one)
+    const auto at = std::lower_bound(coarse_vals.begin(), coarse_vals.end(), v);
+    const double gap_lo = at == coarse_vals.begin() ? 0.0 : v - *(at - 1);
+    const double gap_hi = at + 1 == coarse_vals.end() ? 0.0 : *(at + 1) - v;
+    const int parts_lo = std::max(1, static_cast<int>(std::lround(gap_lo / s.fine_step)));
+    const int parts_hi = std::max(1, static_cast<int>(std::lround(gap_hi / s.fine_step)));
+    for (int k = 1; k < std::max(parts_lo, parts_hi); ++k) {
+      if (k < parts_lo) add(v - gap_lo * k / parts_lo);
+      if (k < parts_hi) add(v + gap_hi * k / parts_hi);
     }
   }
   return fine;
@@ -769,7 +799,7 @@ std::map<double, cv::Mat> evaluate_hypotheses(PairEvaluator& ev, const std::set<
   run(std::vector<double>(coarse.begin(), coarse.end()));
   throw_if_cancelled(cancel, "the coded pair run");
   added = 0;
-  if (s.fine_step < s.coarse_step && !wmaps.empty()) {
+  if ((s.auto_step || s.fine_step < s.coarse_step) && !wmaps.empty()) {
     const std::vector<double> fine = fine_hypotheses(wmaps, ev.size(), s, budget);
     run(fine);
     added = static_cast<int>(fine.size());
@@ -890,6 +920,27 @@ int compose_allfocus(PairEvaluator& ev, const cv::Mat& chosen, const BlurMap& bl
 
 }  // namespace
 
+std::vector<cv::Mat> residual_maps(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
+                                   const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
+                                   const std::vector<double>& values) {
+  if (image1.empty() || image1.type() != CV_32FC1 || image2.type() != CV_32FC1 ||
+      image1.size() != image2.size())
+    throw PipelineError("frames", "pair DFD needs two grey float images of one size");
+  double kmax = 0;
+  for (double v : values) {
+    const auto [a, b] = blur_of(v);
+    kmax = std::max({kmax, std::abs(a), std::abs(b)});
+  }
+  PairEvaluator ev(image1, image2, pattern1, pattern2, static_cast<int>(std::ceil(kmax)) + 2, s);
+  std::vector<cv::Mat> maps(values.size());
+  for (std::size_t i = 0; i < values.size(); ++i) {
+    const auto [b1, b2] = blur_of(values[i]);
+    ev.residual(b1, b2, ev.worker(0), maps[i]);
+    maps[i] = maps[i].clone();
+  }
+  return maps;
+}
+
 PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::Mat& pattern1,
                        const cv::Mat& pattern2, const BlurMap& blur_of, const PairDfdSettings& s,
                        const std::function<void(double)>& progress, const std::atomic<bool>* cancel) {
@@ -929,14 +980,22 @@ PairDfdResult pair_dfd(const cv::Mat& image1, const cv::Mat& image2, const cv::M
   timing["allfocus_hypotheses"] = compose_allfocus(ev, chosen, blur_of, s, out);
   timing["allfocus_s"] = seconds_since(t3);
   timing["total_s"] = seconds_since(t0);
+  out.coarse.assign(setup.coarse.begin(), setup.coarse.end());
   out.report["hypotheses"] = {
       {"coarse", setup.coarse.size()},
       {"fine_added", added},
       {"used", h},
       {"range", {s.value_min, s.value_max}},
-      {"coarse_step", s.coarse_step},
+      {"coarse_step", s.auto_step ? nlohmann::json("auto") : nlohmann::json(s.coarse_step)},
       {"fine_step", s.fine_step},
-      {"why", "only the scene's range is sampled; fine steps only where pixels chose"}};
+      {"why", s.auto_step
+                  ? "the coarse steps are what the pair resolves at the run's noise and prior "
+                    "(spacing); fine steps only where pixels chose"
+                  : "only the scene's range is sampled at coarse_step; fine steps only where pixels chose"}};
+  if (setup.spacing) {
+    out.report["hypotheses"]["spacing"] = setup.spacing->to_json();
+    timing["spacing_s"] = setup.spacing->seconds;
+  }
   out.report["window_px"] = s.window_px;
   out.report["confidence_spread_px"] = s.confidence_spread;
   out.report["sigma"] = {s.sigma1, s.sigma2};
