@@ -112,7 +112,7 @@ def chart(results, path, machine):
         ax.axhline(0, color="0.3", lw=0.8)
         ax.axvline(0, color="0.3", lw=0.8)
         ax.set_xlabel("time saved by the decision, % of the forced run's pipeline time")
-        ax.set_ylabel("accuracy kept: defaults − forced, points of %s" % frontier.MODES[mode]["accuracy"].split(" of ")[0])
+        ax.set_ylabel("accuracy kept, points (defaults − forced)\n%s" % frontier.MODES[mode]["accuracy"], fontsize=8)
         ax.set_title("%s (%d scenes)" % (frontier.MODES[mode]["command"], len(results[mode]["scenes"])), fontsize=9)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, loc="best")
@@ -128,7 +128,7 @@ def table(results):
              "all-in-focus PSNR kept, dB |", "|---|---|---|---|---|---|"]
     for mode, r in results.items():
         for s in r["effects"]:
-            lines.append("| %s | %s | %.0f %% (%.0f – %.0f) | %.3f | %+.1f (%+.1f – %+.1f) | %s |" % (
+            lines.append("| %s | %s | %.0f %% (%.0f – %.0f) | %.3f | %+.2f (%+.2f – %+.2f) | %s |" % (
                 mode, s["config"], 100 * s["time_saved"], 100 * s["time_saved_q1"], 100 * s["time_saved_q3"],
                 s["seconds_saved"], 100 * s["accuracy_kept"], 100 * s["accuracy_kept_q1"],
                 100 * s["accuracy_kept_q3"], "%+.2f" % s["psnr_kept_db"] if np.isfinite(s["psnr_kept_db"]) else "—"))
@@ -140,7 +140,13 @@ def main():
     ap.add_argument("--repeat", type=int, default=3, help="rounds per scene; times are their medians")
     ap.add_argument("--docs", default=os.path.join(HERE, "..", "docs", "results", "model_order"),
                     help="where model_order.{json,png} go ('' = do not write)")
+    ap.add_argument("--replot", action="store_true", help="redraw the chart and table from model_order.json in --docs")
     a = ap.parse_args()
+    if a.replot:
+        with open(os.path.join(a.docs, "model_order.json")) as f:
+            d = json.load(f)
+        write_docs(a.docs, d["results"], d["machine"], d["size"])
+        return
     if not os.path.exists(a.psfcam):
         sys.exit("model_order: %s not found: run `make build` first (or give --psfcam)" % a.psfcam)
     with open(os.path.join(HERE, "model_order.json")) as f:
@@ -159,14 +165,17 @@ def main():
     machine = "%s, %d cores, %s" % (platform.machine(), os.cpu_count() or 0, time.strftime("%Y-%m-%d"))
     print(table(results))
     if a.docs and results:
-        os.makedirs(a.docs, exist_ok=True)
-        chart(results, os.path.join(a.docs, "model_order.png"), machine)
-        with open(os.path.join(a.docs, "model_order.json"), "w") as f:
-            json.dump({"machine": machine, "size": a.size, "results": results}, f, indent=1, default=float)
-        with open(os.path.join(a.docs, "table.md"), "w") as f:
-            f.write("Measured on %s, %d×%d scenes (eval/model_order.py).\n\n" % (machine, a.size, a.size) +
-                    table(results))
+        write_docs(a.docs, results, machine, a.size)
     sys.exit(1 if failed else 0)
+
+
+def write_docs(docs, results, machine, size):
+    os.makedirs(docs, exist_ok=True)
+    chart(results, os.path.join(docs, "model_order.png"), machine)
+    with open(os.path.join(docs, "model_order.json"), "w") as f:
+        json.dump({"machine": machine, "size": size, "results": results}, f, indent=1, default=float)
+    with open(os.path.join(docs, "table.md"), "w") as f:
+        f.write("Measured on %s, %d×%d scenes (eval/model_order.py).\n\n" % (machine, size, size) + table(results))
 
 
 if __name__ == "__main__":

@@ -48,7 +48,11 @@ std::vector<Preset> coded_single_presets() {
 
 std::vector<Preset> diffusion_pair_presets() {
   return {
-      {"fast", "20 diffusion sizes, an 18 px window", {{"hypotheses", 20}, {"window_radius_px", 18}}},
+      // the coarse pass of size_range=auto costs more than it saves over 20 sizes (measured on the
+      // independent suite: 143 against 133 ms, medians of 24 interleaved runs)
+      {"fast",
+       "20 diffusion sizes, an 18 px window, the full size range",
+       {{"hypotheses", 20}, {"window_radius_px", 18}, {"size_range", "full"}}},
       {"balanced", "the defaults", nlohmann::json::object()},
       {"best", "45 diffusion sizes, an 18 px window", {{"hypotheses", 45}, {"window_radius_px", 18}}},
   };
