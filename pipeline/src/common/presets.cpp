@@ -48,11 +48,12 @@ std::vector<Preset> coded_single_presets() {
 
 std::vector<Preset> diffusion_pair_presets() {
   return {
-      // the coarse pass of size_range=auto costs more than it saves over 20 sizes (measured on the
-      // independent suite: 143 against 133 ms, medians of 24 interleaved runs)
+      // the search on the pair reduced 2×: on the independent suite as accurate as the defaults in
+      // a third of their time, at half their spatial resolution (docs/results/frontier/README.md);
+      // the full size range, since over 20 sizes the coarse pass does not repay itself
       {"fast",
-       "20 diffusion sizes, an 18 px window, the full size range",
-       {{"hypotheses", 20}, {"window_radius_px", 18}, {"size_range", "full"}}},
+       "the search at half size, 20 diffusion sizes, an 18 px window, the full size range",
+       {{"work_scale", 2}, {"hypotheses", 20}, {"window_radius_px", 18}, {"size_range", "full"}}},
       {"balanced", "the defaults", nlohmann::json::object()},
       {"best", "45 diffusion sizes, an 18 px window", {{"hypotheses", 45}, {"window_radius_px", 18}}},
   };

@@ -99,6 +99,7 @@ void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const D
   if (config.hypotheses < 2) throw PipelineError("hypotheses", "at least 2 diffusion sizes are needed");
   if (config.size_range != "auto" && config.size_range != "full")
     throw PipelineError("size_range", "expected \"auto\" or \"full\"");
+  if (config.work_scale != 1 && config.work_scale != 2) throw PipelineError("work_scale", "expected 1 or 2");
   if (config.depth_min_mm < 0.0) throw PipelineError("depth_min_mm", "must be ≥ 0");
   if (config.depth_max_mm != 0.0 && !(config.depth_max_mm > config.depth_min_mm)) {
     throw PipelineError("depth_max_mm", "must be larger than depth_min_mm (or 0 for max_size_px)");
@@ -132,13 +133,53 @@ std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size 
   return sizes;
 }
 
+// A work_scale=2 search's maps brought back to the pair's size: sizes (doubled) and confidence by
+// linear interpolation, the range-end mask by the nearest pixel; a dropped odd row or column
+// repeats its neighbour.
+DiffusionSearchResult at_full_size(DiffusionSearchResult r, cv::Size size) {
+  auto up = [size](const cv::Mat& m, int interpolation) {
+    cv::Mat big;
+    cv::Mat out;
+    cv::resize(m, big, cv::Size(2 * m.cols, 2 * m.rows), 0.0, 0.0, interpolation);
+    cv::copyMakeBorder(big, out, 0, size.height - big.rows, 0, size.width - big.cols, cv::BORDER_REPLICATE);
+    return out;
+  };
+  r.size_px = up(r.size_px, cv::INTER_LINEAR) * 2.0;
+  r.confidence = up(r.confidence, cv::INTER_LINEAR);
+  r.at_range_end = up(r.at_range_end, cv::INTER_NEAREST);
+  r.noise_sigma *= 2.0;
+  r.highpass_outer_px *= 2.0;
+  return r;
+}
+
+// report.search.sizes_px from a work_scale=2 search, in the pair's own pixels.
+void sizes_report_at_full_size(nlohmann::json& sizes) {
+  for (const char* key : {"first", "last"})
+    if (sizes.contains(key)) sizes[key] = 2.0 * sizes[key].get<double>();
+  if (sizes.contains("outside_costed"))
+    for (auto& s : sizes["outside_costed"]) s = 2.0 * s.get<double>();
+  if (sizes.contains("full"))
+    for (const char* key : {"first", "last"}) sizes["full"][key] = 2.0 * sizes["full"][key].get<double>();
+}
+
 // The search over the sizes size_range leaves of the full range's `sp.sizes_px` (the coarse pass
-// first when it is auto), with report.search saying what was searched and why.
+// first when it is auto), with report.search saying what was searched and why; with work_scale 2
+// on the pair reduced 2×.
 DiffusionSearchResult search_sizes(const cv::Mat& grey1, const cv::Mat& grey2, const std::string& size_range,
                                    DiffusionSearchParams sp, nlohmann::json& report,
-                                   const ProgressFn& progress, const std::atomic<bool>* cancel) {
+                                   const ProgressFn& progress, const std::atomic<bool>* cancel,
+                                   int work_scale = 1) {
   // the noise σ once, for the coarse pass and the search
   if (sp.noise_sigma < 0.0) sp.noise_sigma = estimate_noise_sigma(grey1);
+  if (work_scale == 2) {
+    DiffusionSearchResult half = search_sizes(half_size(grey1), half_size(grey2), size_range,
+                                              halved_params(sp), report, progress, cancel);
+    sizes_report_at_full_size(report["search"]["sizes_px"]);
+    report["search"]["work_scale"] = {
+        {"scale", 2},
+        {"note", "the search ran on the pair reduced 2x; size_range.measured is in that image's px"}};
+    return at_full_size(std::move(half), grey1.size());
+  }
   const std::vector<double> full = sp.sizes_px;
   const SizeRange range = choose_size_range(grey1, grey2, full, sp, size_range, cancel);
   sp.sizes_px = range.sizes_px;
@@ -336,7 +377,7 @@ DiffusionPairResult run_one_profile(const cv::Mat& clear, const cv::Mat& diffuse
     if (progress) progress(0.05 + 0.9 * f, stage);
   };
   DiffusionSearchResult search =
-      search_sizes(grey1, grey2, config.size_range, sp, report, search_progress, cancel);
+      search_sizes(grey1, grey2, config.size_range, sp, report, search_progress, cancel, config.work_scale);
   const double t_search = seconds_since(t0);
 
   // ---- depth ----
@@ -461,13 +502,28 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
   if (!given.is_object() && !given.is_null()) throw PipelineError("params", "expected an object");
   const nlohmann::json params = apply_preset("diffusion_pair", given);
   check_known_keys(params, "diffusion_pair",
-                   {"preset",           "diffuser",           "diffuser_distance_mm",
-                    "lens_sensor_mm",   "focus_distance_mm",  "principal_x_px",
-                    "principal_y_px",   "depth_min_mm",       "depth_max_mm",
-                    "max_size_px",      "hypotheses",         "size_range",
-                    "window_radius_px", "highpass_inner_px",  "highpass_outer_px",
-                    "noise_sigma",      "reflection_b",       "min_confidence",
-                    "fft_threads",      "correct_reflection", "calibrate_confidence"});
+                   {"preset",
+                    "diffuser",
+                    "diffuser_distance_mm",
+                    "lens_sensor_mm",
+                    "focus_distance_mm",
+                    "principal_x_px",
+                    "principal_y_px",
+                    "depth_min_mm",
+                    "depth_max_mm",
+                    "max_size_px",
+                    "hypotheses",
+                    "size_range",
+                    "work_scale",
+                    "window_radius_px",
+                    "highpass_inner_px",
+                    "highpass_outer_px",
+                    "noise_sigma",
+                    "reflection_b",
+                    "min_confidence",
+                    "fft_threads",
+                    "correct_reflection",
+                    "calibrate_confidence"});
   DiffusionPairConfig c;
   c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());
@@ -510,6 +566,8 @@ DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::j
       throw PipelineError("params.size_range", "expected \"auto\" or \"full\"");
   }
   c.window_radius_px = static_cast<int>(number(params, "window_radius_px", "params", c.window_radius_px));
+  c.work_scale = static_cast<int>(number(params, "work_scale", "params", c.work_scale));
+  if (c.work_scale != 1 && c.work_scale != 2) throw PipelineError("params.work_scale", "expected 1 or 2");
   c.highpass_inner_px = number(params, "highpass_inner_px", "params", c.highpass_inner_px);
   c.highpass_outer_px = number(params, "highpass_outer_px", "params", c.highpass_outer_px);
   c.noise_sigma = number(params, "noise_sigma", "params", c.noise_sigma);

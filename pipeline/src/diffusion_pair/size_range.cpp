@@ -24,29 +24,18 @@ constexpr double kHighPercentile = 0.98;
 constexpr int kOutsideStride = 8;         // one left-out size in eight is still costed
 constexpr double kMaxNarrowedCost = 0.8;  // a narrowed search costing more: the full range
 
-cv::Mat half_size(const cv::Mat& image) {
-  const cv::Mat even = image(cv::Rect(0, 0, image.cols & ~1, image.rows & ~1));
-  cv::Mat out;
-  cv::resize(even, out, cv::Size(even.cols / 2, even.rows / 2), 0.0, 0.0, cv::INTER_AREA);
-  return out;
-}
-
-// The coarse pass's search: every second size (and the last) halved, the window, the band-pass
-// and the noise σ halved (a 2x2 mean halves white noise's σ).
+// The coarse pass's search: every second size (and the last) of the full range, at half size.
 DiffusionSearchParams coarse_params(const std::vector<double>& full, const DiffusionSearchParams& params) {
   DiffusionSearchParams c = params;
   c.sizes_px.clear();
   c.outside_sizes_px.clear();
+  c.mean_weights.clear();
   c.open_below = c.open_above = false;
+  c.pad_for_size_px = 0.0;
   const int n = static_cast<int>(full.size());
-  for (int k = 0; k < n; k += kCoarseStride) c.sizes_px.push_back(0.5 * full[static_cast<std::size_t>(k)]);
-  if ((n - 1) % kCoarseStride != 0) c.sizes_px.push_back(0.5 * full.back());
-  c.window_radius_px = std::max(1, (params.window_radius_px + 1) / 2);
-  c.highpass_inner_px = 0.5 * params.highpass_inner_px;
-  // 8 px: the search's automatic outer σ (outer_sigma_for in diffusion_search.cpp)
-  c.highpass_outer_px = 0.5 * (params.highpass_outer_px > 0.0 ? params.highpass_outer_px : 8.0);
-  c.noise_sigma = 0.5 * params.noise_sigma;
-  return c;
+  for (int k = 0; k < n; k += kCoarseStride) c.sizes_px.push_back(full[static_cast<std::size_t>(k)]);
+  if ((n - 1) % kCoarseStride != 0) c.sizes_px.push_back(full.back());
+  return halved_params(c);
 }
 
 struct CoarseFigures {
@@ -143,6 +132,26 @@ SizeRange full_range(const std::vector<double>& full, SizeRange out, std::string
 }
 
 }  // namespace
+
+cv::Mat half_size(const cv::Mat& image) {
+  const cv::Mat even = image(cv::Rect(0, 0, image.cols & ~1, image.rows & ~1));
+  cv::Mat out;
+  cv::resize(even, out, cv::Size(even.cols / 2, even.rows / 2), 0.0, 0.0, cv::INTER_AREA);
+  return out;
+}
+
+DiffusionSearchParams halved_params(const DiffusionSearchParams& params) {
+  DiffusionSearchParams c = params;
+  for (double& s : c.sizes_px) s *= 0.5;
+  for (double& s : c.outside_sizes_px) s *= 0.5;
+  c.pad_for_size_px *= 0.5;
+  c.window_radius_px = std::max(1, (params.window_radius_px + 1) / 2);
+  c.highpass_inner_px = 0.5 * params.highpass_inner_px;
+  // 8 px: the search's automatic outer σ (outer_sigma_for in diffusion_search.cpp)
+  c.highpass_outer_px = 0.5 * (params.highpass_outer_px > 0.0 ? params.highpass_outer_px : 8.0);
+  if (params.noise_sigma >= 0.0) c.noise_sigma = 0.5 * params.noise_sigma;
+  return c;
+}
 
 SizeRange choose_size_range(const cv::Mat& clear, const cv::Mat& diffused, const std::vector<double>& full,
                             const DiffusionSearchParams& params, const std::string& mode,

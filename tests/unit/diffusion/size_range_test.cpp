@@ -218,5 +218,47 @@ TEST(DiffusionSizeRange, TheModeIsValidatedNamingTheField) {
   }
 }
 
+// work_scale=2 (the fast preset's): the search on the pair reduced 2×. On four bands of 2.5–10 px
+// the median size of each band's inner part (12 px in) comes back within 0.3 px of its truth
+// (measured within 0.04 px; a size search that forgot to double its sizes would be off by half), the
+// maps have the pair's size, and the report gives the searched sizes in the pair's pixels and says
+// the scale.
+TEST(DiffusionWorkScale, TheHalfSizeSearchFindsTheBandsSizes) {
+  const Scene s = render(bands({2.5, 5.0, 7.5, 10.0}), 21);
+  DiffusionPairConfig c = user_config();
+  c.work_scale = 2;
+  const DiffusionPairResult half = run_diffusion_pair(s.clear, s.diffused, c);
+  ASSERT_EQ(half.size_px.size(), s.clear.size());
+  ASSERT_EQ(half.confidence.size(), s.clear.size());
+  ASSERT_TRUE(half.report["search"].contains("work_scale")) << half.report["search"].dump();
+  const nlohmann::json& full_range = half.report["search"]["sizes_px"]["full"];
+  EXPECT_NEAR(full_range["last"].get<double>(), 16.0, 1e-9);  // max_size_px, in the pair's px
+  for (const Region& r : s.regions) {
+    const double m = median_finite(half.size_px(inner(r.rect, 12)));
+    EXPECT_NEAR(m, r.size_px, 0.3) << "band at " << r.size_px << " px";
+  }
+}
+
+TEST(DiffusionWorkScale, AnOddSizedPairKeepsItsSizeAndTheScaleIsValidated) {
+  const Scene s = render(bands({4.0, 8.0}), 22);
+  const cv::Rect odd(0, 0, kSide - 1, kSide - 3);
+  DiffusionPairConfig c = user_config();
+  c.work_scale = 2;
+  const DiffusionPairResult r = run_diffusion_pair(s.clear(odd).clone(), s.diffused(odd).clone(), c);
+  EXPECT_EQ(r.size_px.size(), odd.size());
+  EXPECT_EQ(r.depth_mm.size(), odd.size());
+  EXPECT_TRUE(std::isfinite(r.size_px.at<float>(odd.height - 1, odd.width / 4)));  // the repeated last row
+  nlohmann::json rig = {{"optics", {{"focal_length_mm", 50.0}, {"pixel_pitch_um", 10.0}}},
+                        {"diffuser", {{"profile", "gaussian"}, {"angle_deg", 20.0}, {"distance_mm", 500.0}}}};
+  EXPECT_EQ(config_from_rig(rig, nlohmann::json::object(), cv::Size(64, 64)).work_scale, 1);
+  EXPECT_EQ(config_from_rig(rig, {{"work_scale", 2}}, cv::Size(64, 64)).work_scale, 2);
+  try {
+    config_from_rig(rig, {{"work_scale", 4}}, cv::Size(64, 64));
+    FAIL() << "work_scale=4 accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.work_scale");
+  }
+}
+
 }  // namespace
 }  // namespace psfcam::pipeline::diffusion

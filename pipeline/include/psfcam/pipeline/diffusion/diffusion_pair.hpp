@@ -122,6 +122,12 @@ struct SizeRange {
 // pixels are confident, when too many choices sit at an end of the range, or when the narrowed
 // search would cost nearly as much as the full one. Throws PipelineError("size_range") for a mode
 // other than "auto" or "full".
+// The pair reduced 2× (2×2 means; an odd last row or column is dropped), and the search's
+// parameters for it: every size, the window, both band-pass σs, the noise σ and the padding
+// halved (a 2×2 mean halves white noise's σ). The coarse pass of size_range=auto and work_scale=2.
+cv::Mat half_size(const cv::Mat& image);
+DiffusionSearchParams halved_params(const DiffusionSearchParams& params);
+
 constexpr int kMinSizesToNarrow = 16;
 constexpr int kSizeRangeMarginSteps = 3;
 SizeRange choose_size_range(const cv::Mat& clear, const cv::Mat& diffused, const std::vector<double>& full,
@@ -148,6 +154,9 @@ struct DiffusionPairConfig {
   // the same step (falls back to the full range when unsure); "full": the whole range.
   std::string size_range = "auto";
   int window_radius_px = 12;
+  // 2: the search runs on the pair reduced 2× (half_size, halved_params) and its sizes and
+  // confidence come back to full size by linear interpolation: a quarter of the pixels.
+  int work_scale = 1;
   double highpass_inner_px = 0.7;
   double highpass_outer_px = 0.0;
   double noise_sigma = -1.0;
