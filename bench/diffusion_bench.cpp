@@ -94,6 +94,36 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_FullRange)
     ->UseRealTime()
     ->Iterations(3);
 
+// work_scale=2 (the search on the pair reduced 2×), the 30 sizes of the defaults, and the fast
+// preset's own set (20 sizes, an 18 px window, the full range).
+void BM_DiffusionPair_1280x1024_30Sizes_HalfSize(benchmark::State& state) {
+  const Pair& p = reference_pair();
+  auto config = reference_config(2);
+  config.work_scale = 2;
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+}
+BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_HalfSize)
+    ->Unit(benchmark::kMillisecond)
+    ->UseRealTime()
+    ->Iterations(3);
+
+void BM_DiffusionPair_1280x1024_FastPreset(benchmark::State& state) {
+  const Pair& p = reference_pair();
+  auto config = reference_config(2);
+  config.work_scale = 2;
+  config.hypotheses = 20;
+  config.window_radius_px = 18;
+  config.size_range = "full";
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+}
+BENCHMARK(BM_DiffusionPair_1280x1024_FastPreset)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
+
 // A scene spanning the range: eight bands diffused by 1..12 px. size_range=auto's coarse pass
 // finds (nearly) the whole range and searches all of it; the difference from `full` is its cost.
 const Pair& wide_pair() {
