@@ -2,11 +2,13 @@
 // Synthetic images shared by the unit tests and the benchmarks: textures with a known spectrum
 // and exact convolution with a PSF. Header-only; include dir tests/support.
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <initializer_list>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <vector>
 
 namespace psfcam::testing {
 
@@ -79,6 +81,15 @@ inline cv::Mat convolve_with_noise(const cv::Mat& sharp, const cv::Mat& psf, dou
   cv::Mat n(out.size(), CV_32FC1);
   cv::RNG(seed).fill(n, cv::RNG::NORMAL, 0, sigma);
   return out + n;
+}
+
+// Median of a CV_32FC1 map `border` px inside its edges.
+inline double median_inner(const cv::Mat& m, int border) {
+  std::vector<float> v;
+  for (int y = border; y < m.rows - border; ++y)
+    for (int x = border; x < m.cols - border; ++x) v.push_back(m.at<float>(y, x));
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+  return v[v.size() / 2];
 }
 
 }  // namespace psfcam::testing

@@ -214,9 +214,6 @@ PairCriterion::PairCriterion(const PairSettings& s) : settings_(s), work_(std::m
 
 PairCriterion::~PairCriterion() = default;
 
-namespace {
-
-// M (eq 4.8, noise-weighted form): σ·sqrt(mean A|K1ᵈK2* − K2ᵈK1*|² / (σ2²|K1ᵈ|² + σ1²|K2ᵈ|² + σ1²σ2²/A)).
 double pair_m(const cv::Mat& k1d, const cv::Mat& k2d, const cv::Mat& k1s, const cv::Mat& k2s,
               const cv::Mat& inv_a, const cv::Mat& weights, double s1, double s2, double sigma) {
   const double s1s = s1 * s1, s2s = s2 * s2;
@@ -242,8 +239,6 @@ double pair_m(const cv::Mat& k1d, const cv::Mat& k2d, const cv::Mat& k1s, const 
   const double n = static_cast<double>(inv_a.rows) * (2 * (inv_a.cols - 1));
   return sigma * std::sqrt(sum / n);
 }
-
-}  // namespace
 
 PairCurve PairCriterion::curve(const cv::Mat& t1_in, const cv::Mat& t2_in) {
   Work& w = *work_;

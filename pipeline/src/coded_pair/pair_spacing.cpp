@@ -5,6 +5,8 @@
 #include <cmath>
 #include <numbers>
 
+#include "psfcam/pipeline/coded/criterion.hpp"
+
 namespace psfcam::pipeline::coded {
 
 int separation_grid(double largest_blur_px) {
@@ -42,31 +44,10 @@ const cv::Mat& PairSeparation::otf(int image, double v) {
 
 double PairSeparation::mu(double d, double d_star) {
   ++evaluations_;
-  const cv::Mat &k1d = otf(0, d), &k2d = otf(1, d), &k1s = otf(0, d_star), &k2s = otf(1, d_star);
-  const double s1s = s1_ * s1_, s2s = s2_ * s2_;
-  double sum = 0.0;
-  for (int y = 0; y < k1d.rows; ++y) {
-    const cv::Vec2f* a = k1d.ptr<cv::Vec2f>(y);
-    const cv::Vec2f* b = k2d.ptr<cv::Vec2f>(y);
-    const cv::Vec2f* as = k1s.ptr<cv::Vec2f>(y);
-    const cv::Vec2f* bs = k2s.ptr<cv::Vec2f>(y);
-    const float* ia = inv_a_.ptr<float>(y);
-    const float* wt = weights_.ptr<float>(y);
-    for (int x = 0; x < k1d.cols; ++x) {
-      if (ia[x] == 0.0f) continue;  // DC: every unit-sum PSF agrees there
-      // D = K1ᵈ·K2^{d*} − K2ᵈ·K1^{d*}
-      const double dr = (double(a[x][0]) * bs[x][0] - double(a[x][1]) * bs[x][1]) -
-                        (double(b[x][0]) * as[x][0] - double(b[x][1]) * as[x][1]);
-      const double di = (double(a[x][0]) * bs[x][1] + double(a[x][1]) * bs[x][0]) -
-                        (double(b[x][0]) * as[x][1] + double(b[x][1]) * as[x][0]);
-      const double k1 = double(a[x][0]) * a[x][0] + double(a[x][1]) * a[x][1];
-      const double k2 = double(b[x][0]) * b[x][0] + double(b[x][1]) * b[x][1];
-      const double inv_a = ia[x];
-      // A·|D|² / (σ2²|K1|² + σ1²|K2|² + σ1²σ2²/A), multiplied through by 1/A
-      sum += wt[x] * (dr * dr + di * di) / (inv_a * (s2s * k1 + s1s * k2) + s1s * s2s * inv_a * inv_a);
-    }
-  }
-  return sum / (static_cast<double>(grid_) * grid_);
+  // μ = (M/σ)²: eq 4.8's M at σ = 1
+  const double m =
+      pair_m(otf(0, d), otf(1, d), otf(0, d_star), otf(1, d_star), inv_a_, weights_, s1_, s2_, 1.0);
+  return m * m;
 }
 
 namespace {

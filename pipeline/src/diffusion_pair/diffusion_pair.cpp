@@ -496,34 +496,22 @@ optics::Diffuser diffuser_from(const nlohmann::json& dj, const nlohmann::json& p
 
 }  // namespace
 
+// Every key a diffusion_pair request may carry; any other is refused by name.
+// clang-format off
+const std::vector<std::string> kDiffusionPairKeys = {
+    "preset", "diffuser", "diffuser_distance_mm", "lens_sensor_mm", "focus_distance_mm",
+    "principal_x_px", "principal_y_px", "depth_min_mm", "depth_max_mm", "max_size_px",
+    "hypotheses", "size_range", "work_scale", "window_radius_px", "highpass_inner_px",
+    "highpass_outer_px", "noise_sigma", "reflection_b", "min_confidence", "fft_threads",
+    "correct_reflection", "calibrate_confidence"};
+// clang-format on
+
 DiffusionPairConfig config_from_rig(const nlohmann::json& rig, const nlohmann::json& given,
                                     cv::Size image_size, double focus_distance_mm) {
   if (!rig.is_object()) throw PipelineError("rig", "expected a rig profile object");
   if (!given.is_object() && !given.is_null()) throw PipelineError("params", "expected an object");
   const nlohmann::json params = apply_preset("diffusion_pair", given);
-  check_known_keys(params, "diffusion_pair",
-                   {"preset",
-                    "diffuser",
-                    "diffuser_distance_mm",
-                    "lens_sensor_mm",
-                    "focus_distance_mm",
-                    "principal_x_px",
-                    "principal_y_px",
-                    "depth_min_mm",
-                    "depth_max_mm",
-                    "max_size_px",
-                    "hypotheses",
-                    "size_range",
-                    "work_scale",
-                    "window_radius_px",
-                    "highpass_inner_px",
-                    "highpass_outer_px",
-                    "noise_sigma",
-                    "reflection_b",
-                    "min_confidence",
-                    "fft_threads",
-                    "correct_reflection",
-                    "calibrate_confidence"});
+  check_known_keys(params, "diffusion_pair", kDiffusionPairKeys);
   DiffusionPairConfig c;
   c.preset = params["preset"];
   const nlohmann::json optics_j = rig.value("optics", nlohmann::json::object());

@@ -25,13 +25,7 @@ cv::Mat blur(const cv::Mat& sharp, const cv::Mat& psf, double sigma, int seed) {
   return psfcam::testing::convolve_with_noise(sharp, psf, sigma, seed);
 }
 
-double median_inner(const cv::Mat& m, int border) {
-  std::vector<float> v;
-  for (int y = border; y < m.rows - border; ++y)
-    for (int x = border; x < m.cols - border; ++x) v.push_back(m.at<float>(y, x));
-  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
-  return v[v.size() / 2];
-}
+double median_inner(const cv::Mat& m, int border) { return psfcam::testing::median_inner(m, border); }
 
 }  // namespace
 

@@ -37,14 +37,6 @@ PairDfdSettings range_settings(double lo, double hi, double sigma) {
   return s;
 }
 
-double median_of_inner(const cv::Mat& m, int border) {
-  std::vector<float> v;
-  for (int y = border; y < m.rows - border; ++y)
-    for (int x = border; x < m.cols - border; ++x) v.push_back(m.at<float>(y, x));
-  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
-  return v[v.size() / 2];
-}
-
 }  // namespace
 
 // μ is M/σ squared: the same number PairCriterion gives as M for one σ (same_sigma, photomask),
@@ -288,7 +280,7 @@ TEST(PairSpacing, TheFinePassKeepsTheUnevenGridLocallyEven) {
     if (!coarse(r.hypotheses[i]) || !coarse(r.hypotheses[i - 1])) {
       EXPECT_GT(r.hypotheses[i] - r.hypotheses[i - 1], 0.6 * s.fine_step) << r.hypotheses[i];
     }
-  EXPECT_NEAR(median_of_inner(r.value, 12), 11.0, 0.5);
+  EXPECT_NEAR(psfcam::testing::median_inner(r.value, 12), 11.0, 0.5);
 }
 
 // The threshold's statistics against W itself: a plane at d* = 8 px, W(d) − W(d*) read at the

@@ -83,6 +83,13 @@ struct PairCurve {
   double sigma1 = 0.0, sigma2 = 0.0;  // the effective noise used for each image
 };
 
+// M (eq 4.8, noise-weighted form) from the OTFs of both images at hypothesis d and at the truth
+// d* (half spectra, DirectOtf layout), the inverse prior 1/A and the half spectrum's bin weights:
+// σ·sqrt(mean_ξ A|K1ᵈK2^{d*} − K2ᵈK1^{d*}|² / (σ2²|K1ᵈ|² + σ1²|K2ᵈ|² + σ1²σ2²/A)), the zero frequency
+// (1/A = 0 there) left out.
+double pair_m(const cv::Mat& k1d, const cv::Mat& k2d, const cv::Mat& k1s, const cv::Mat& k2s,
+              const cv::Mat& inv_a, const cv::Mat& weights, double s1, double s2, double sigma);
+
 // Pair criterion, eq 4.8–4.9. One object per thread.
 class PairCriterion {
  public:
