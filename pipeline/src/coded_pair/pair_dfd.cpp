@@ -1,6 +1,7 @@
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
 
 #include <algorithm>
+#include <array>
 #include <bit>
 #include <chrono>
 #include <cmath>
@@ -491,6 +492,10 @@ struct ShiftSearch {
   cv::Point2d t{0, 0};
   double best = std::numeric_limits<double>::infinity();
   PairShift out;
+  // the full-size level's 3×3 integer costs around its centre (over every hypothesis), row-major
+  std::array<double, 9> grid;
+  cv::Point2d grid_centre{0, 0};
+  bool grid_complete = false;
 };
 
 // The integer shifts of one level within `radius` of the shift so far (at the level's scale) and
@@ -500,6 +505,8 @@ cv::Mat search_integer_shifts(const ShiftLevel& level, int radius, bool full, co
                               ShiftSearch& st) {
   const cv::Point2d centre(std::round(st.t.x / level.scale), std::round(st.t.y / level.scale));
   st.best = std::numeric_limits<double>::infinity();
+  st.grid.fill(std::numeric_limits<double>::quiet_NaN());
+  st.grid_centre = centre;
   cv::Mat chosen;
   for (int dy = -radius; dy <= radius; ++dy)
     for (int dx = -radius; dx <= radius; ++dx) {
@@ -518,13 +525,56 @@ cv::Mat search_integer_shifts(const ShiftLevel& level, int radius, bool full, co
         chosen = ch;
       }
       if (full && dx == -centre.x && dy == -centre.y) st.out.cost_at_zero = cost;
+      if (full && radius == 1) st.grid[static_cast<std::size_t>(3 * (dy + 1) + dx + 1)] = cost;
     }
+  st.grid_complete = full && radius == 1 &&
+                     std::all_of(st.grid.begin(), st.grid.end(), [](double c) { return std::isfinite(c); });
   return chosen;
 }
 
-// Sub-pixel: the 8 neighbours of the shift at ½ px, then at ¼ px, costed over `blurs`.
+// The minimum of the least-squares quadratic c(x, y) = a + b·x + c·y + d·x² + e·y² + f·x·y through a
+// 3×3 grid of costs at x, y ∈ {−1, 0, 1}; nullopt unless the quadratic is convex and its minimum
+// lies within ½ px of the centre.
+std::optional<cv::Point2d> quadratic_minimum(const std::array<double, 9>& g) {
+  // on the symmetric 3×3 grid the least-squares coefficients separate
+  double sx = 0, sy = 0, sxx = 0, syy = 0, sxy = 0, mean = 0;
+  for (int y = -1; y <= 1; ++y)
+    for (int x = -1; x <= 1; ++x) {
+      const double c = g[static_cast<std::size_t>(3 * (y + 1) + x + 1)];
+      mean += c / 9.0, sx += x * c, sy += y * c, sxx += x * x * c, syy += y * y * c, sxy += x * y * c;
+    }
+  const double b = sx / 6.0, c = sy / 6.0, f = sxy / 4.0;
+  const double d = (sxx - 6.0 * mean) / 2.0, e = (syy - 6.0 * mean) / 2.0;
+  const double det = 4.0 * d * e - f * f;
+  if (!(d > 0.0) || !(det > 0.0)) return std::nullopt;
+  const cv::Point2d m((f * c - 2.0 * e * b) / det, (f * b - 2.0 * d * c) / det);
+  if (!(std::abs(m.x) <= 0.5) || !(std::abs(m.y) <= 0.5)) return std::nullopt;
+  return m;
+}
+
+// Sub-pixel: where the integer winner is the centre of a complete 3×3 of costs, the four ¼ px grid
+// points around the minimum of the quadratic through them, costed over `blurs` (4 costs instead of
+// 16); else, or when the fit has no minimum near the centre, the 8 neighbours of the shift at ½ px,
+// then at ¼ px.
 void step_subpixel(const ShiftLevel& level, const std::vector<std::pair<double, double>>& blurs,
                    const PairDfdSettings& s, ShiftSearch& st) {
+  const std::optional<cv::Point2d> fit =
+      st.grid_complete && st.t == st.grid_centre * level.scale ? quadratic_minimum(st.grid) : std::nullopt;
+  if (fit) {
+    st.out.subpixel = "quadratic";
+    const cv::Point2d from = st.t;
+    const double x0 = std::floor(fit->x * 4.0) / 4.0, y0 = std::floor(fit->y * 4.0) / 4.0;
+    for (double y : {y0, y0 + 0.25})
+      for (double x : {x0, x0 + 0.25}) {
+        if (x == 0.0 && y == 0.0) continue;  // the integer winner, costed already
+        const cv::Point2d c = from + cv::Point2d(x, y);
+        const double cost = shift_cost(*level.ev, blurs, c, level.inner, s.threads);
+        st.out.evaluations += static_cast<int>(blurs.size());
+        if (cost < st.best) st.best = cost, st.t = c;
+      }
+    return;
+  }
+  st.out.subpixel = "steps";
   for (double step : {0.5, 0.25}) {
     const cv::Point2d from = st.t;
     for (int dy = -1; dy <= 1; ++dy)
@@ -642,6 +692,7 @@ cv::Mat register_image2(const cv::Mat& image1, const cv::Mat& image2, const cv::
         {"range_px", s.shift_range_px},
         {"levels", shift->levels},
         {"hypothesis_evaluations", shift->evaluations},
+        {"subpixel", shift->subpixel},
         {"decision",
          {{"rule", "keep the best shift when n·ln(cost(0)/cost(t)) > 2·ln n, n = searched area / window_px²"},
           {"samples", shift->samples},

@@ -145,6 +145,26 @@ TEST(PairRegistration, MisregisteredPairRecoversTheShiftAndTheBlur) {
   }
 }
 
+// The sub-pixel step from the quadratic through the 3×3 integer costs (4 W maps per chosen
+// hypothesis instead of 16). It applies where the integer winner is the centre of the full-size
+// 3×3 window; where the coarse level left the winner at the window's edge the ½ and ¼ px steps
+// run instead. Over five shifts every one comes back within ¼ px, and the quadratic path is
+// taken on at least two (measured: three, (¼, ¼), (−2¼, 1¾) and (3½, 2¼) px).
+TEST(PairRegistration, TheSubPixelShiftComesFromTheQuadraticThroughTheIntegerCosts) {
+  const Pair p = plane_pair(1.8, 12);
+  int quadratic = 0;
+  for (const cv::Point2d t : {cv::Point2d(0.25, 0.25), cv::Point2d(1.0, -1.0), cv::Point2d(1.25, 0.5),
+                              cv::Point2d(-2.25, 1.75), cv::Point2d(3.5, 2.25)}) {
+    const PairDfdResult r =
+        pair_dfd(p.a, moved_by(p.b, t), p.ta, p.tb, same_focus_blur_map(), default_settings());
+    const nlohmann::json& reg = r.report["registration"];
+    EXPECT_NEAR(r.affine.at<float>(0, 2), t.x, 0.25) << reg.dump();
+    EXPECT_NEAR(r.affine.at<float>(1, 2), t.y, 0.25) << reg.dump();
+    quadratic += reg.value("subpixel", "") == "quadratic" ? 1 : 0;
+  }
+  EXPECT_GE(quadratic, 2);
+}
+
 // A flat image has nothing to register: the shift stays zero (ties go to the smaller shift).
 TEST(PairRegistration, FlatPairIsNotShifted) {
   const cv::Mat flat(96, 96, CV_32FC1, cv::Scalar(0.5));

@@ -128,6 +128,9 @@ struct PairShift {
   double cost_at_zero = 0;  // the same without a shift
   int levels = 0;           // pyramid levels searched
   int evaluations = 0;      // W(d) maps made
+  // how the sub-pixel shift was found: "quadratic" (the ¼ px points around the fit through the
+  // 3×3 integer costs) or "steps" (½ then ¼ px steps)
+  std::string subpixel;
   // The BIC test a non-zero shift must pass (estimate_pair_shift); `rejected` is the shift that
   // failed it (the result is then no shift).
   double samples = 0, log_gain = 0, min_log_gain = 0;
