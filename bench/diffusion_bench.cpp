@@ -8,6 +8,7 @@
 
 #include "psfcam/pipeline/blur_search.hpp"
 #include "psfcam/pipeline/diffusion/diffusion_pair.hpp"
+#include "psfcam/pipeline/presets.hpp"
 
 namespace {
 
@@ -94,8 +95,8 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_FullRange)
     ->UseRealTime()
     ->Iterations(3);
 
-// work_scale=2 (the search on the pair reduced 2×), the 30 sizes of the defaults, and the fast
-// preset's own set (20 sizes, an 18 px window, the full range).
+// work_scale=2 (the search on the pair reduced 2×) with the 30 sizes of the defaults, and the fast
+// preset as presets.cpp defines it.
 void BM_DiffusionPair_1280x1024_30Sizes_HalfSize(benchmark::State& state) {
   const Pair& p = reference_pair();
   auto config = reference_config(2);
@@ -113,10 +114,12 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_HalfSize)
 void BM_DiffusionPair_1280x1024_FastPreset(benchmark::State& state) {
   const Pair& p = reference_pair();
   auto config = reference_config(2);
-  config.work_scale = 2;
-  config.hypotheses = 20;
-  config.window_radius_px = 18;
-  config.size_range = "full";
+  // the preset's own keys (presets.cpp), so the case follows the preset if it changes
+  const nlohmann::json fast = pipeline::apply_preset("diffusion_pair", {{"preset", "fast"}});
+  config.work_scale = fast.value("work_scale", config.work_scale);
+  config.hypotheses = fast.value("hypotheses", config.hypotheses);
+  config.window_radius_px = fast.value("window_radius_px", config.window_radius_px);
+  config.size_range = fast.value("size_range", config.size_range);
   for (auto _ : state) {
     auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
     benchmark::DoNotOptimize(r.depth_mm.data);
