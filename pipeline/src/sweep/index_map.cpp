@@ -4,6 +4,7 @@
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <opencv2/core/hal/intrin.hpp>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 
@@ -25,6 +26,30 @@ void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
   cv::sepFilter2D(image, smooth, CV_32F, binomial, binomial, cv::Point(-1, -1), 0.0, cv::BORDER_REFLECT);
   cv::Laplacian(smooth, out, CV_32F, 1, 1.0, 0.0, cv::BORDER_REFLECT);
 }
+
+namespace {
+
+// One row of 1 − c / √(e·e_ref), and 1 where e·e_ref is not > 0, in place over `c`. Four lanes at
+// a time with OpenCV's universal intrinsics (SSE2 on x86-64, NEON on AArch64; their root and
+// quotient are rounded as the scalar ones, so the values do not depend on the lane count).
+void ncc_cost_row(float* c, const float* e, const float* e_ref, int cols) {
+  int x = 0;
+#if CV_SIMD128
+  const cv::v_float32x4 one = cv::v_setall_f32(1.0f), zero = cv::v_setzero_f32();
+  for (; x + 4 <= cols; x += 4) {
+    const cv::v_float32x4 norm = cv::v_load(e + x) * cv::v_load(e_ref + x);
+    const cv::v_float32x4 textured = norm > zero;
+    const cv::v_float32x4 v = one - cv::v_load(c + x) / cv::v_sqrt(cv::v_select(textured, norm, one));
+    cv::v_store(c + x, cv::v_select(textured, v, one));
+  }
+#endif
+  for (; x < cols; ++x) {
+    const float norm = e[x] * e_ref[x];
+    c[x] = norm > 0.0f ? 1.0f - c[x] / std::sqrt(norm) : 1.0f;
+  }
+}
+
+}  // namespace
 
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
                                  bool prefilter, Similarity similarity, int guided_radius,
@@ -66,15 +91,9 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
         cv::multiply(hp, hp_ref, diff);
         cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
         cv::sqrBoxFilter(hp, energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-        for (int y = 0; y < rows; ++y) {
-          float* c = cost.ptr<float>(y + off);
-          const float* e = energy.ptr<float>(y + off);
-          const float* er = ref_energy.ptr<float>(y + off);
-          for (int x = 0; x < cols; ++x) {
-            const float norm = e[x] * er[x];
-            c[x] = norm > 0.0f ? 1.0f - c[x] / std::sqrt(norm) : 1.0f;
-          }
-        }
+        for (int y = 0; y < rows; ++y)
+          ncc_cost_row(cost.ptr<float>(y + off), energy.ptr<float>(y + off), ref_energy.ptr<float>(y + off),
+                       cols);
       } else {
         cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
         cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);

@@ -24,7 +24,7 @@ class StripeArgmin {
       : out_(out), begin_(st.begin), end_(st.end), track_far_(track_far) {
     const int rows = st.end - st.begin;
     const cv::Scalar inf(kInf);
-    prev_ = cv::Mat(rows, cols, CV_32F, inf);
+    recent_[0] = cv::Mat(rows, cols, CV_32F, inf);
     sum_ = cv::Mat(rows, cols, CV_32F, cv::Scalar(0));
     best_frame_ = out.best_frame.rowRange(begin_, end_);
     best_ = out.cost_best.rowRange(begin_, end_);
@@ -35,8 +35,8 @@ class StripeArgmin {
     after_.setTo(inf);
     best_frame_.setTo(0);
     if (track_far_) {
-      prev2_ = cv::Mat(rows, cols, CV_32F, inf);
-      prev3_ = cv::Mat(rows, cols, CV_32F, inf);
+      recent_[1] = cv::Mat(rows, cols, CV_32F, inf);
+      recent_[2] = cv::Mat(rows, cols, CV_32F, inf);
       lagged_min_ = cv::Mat(rows, cols, CV_32F, inf);
       far_before_ = cv::Mat(rows, cols, CV_32F, inf);
       far_after_ = cv::Mat(rows, cols, CV_32F, inf);
@@ -49,13 +49,13 @@ class StripeArgmin {
     const float sign = negate ? -1.0f : 1.0f;
     for (int y = 0; y < best_.rows; ++y) {
       const float* s = cost.ptr<float>(y + off);
-      float* p = prev_.ptr<float>(y);
       float* acc = sum_.ptr<float>(y);
       int* idx = best_frame_.ptr<int>(y);
       float* b = best_.ptr<float>(y);
       float* bb = before_.ptr<float>(y);
       float* ba = after_.ptr<float>(y);
       if (!track_far_) {
+        float* p = recent_[0].ptr<float>(y);  // frame i − 1's cost, then frame i's
         for (int x = 0; x < best_.cols; ++x) {
           const float v = sign * s[x];
           if (v < b[x]) {
@@ -71,8 +71,10 @@ class StripeArgmin {
         }
         continue;
       }
-      float* p2 = prev2_.ptr<float>(y);
-      float* p3 = prev3_.ptr<float>(y);
+      // The last three frames' costs rotate through recent_: frame i − 1's is read, and frame i's
+      // takes the place of frame i − 3's once that has entered the lagged minimum.
+      const float* p = recent_[static_cast<std::size_t>((i + 2) % 3)].ptr<float>(y);
+      float* p3 = recent_[static_cast<std::size_t>(i % 3)].ptr<float>(y);
       float* lag = lagged_min_.ptr<float>(y);
       float* fb = far_before_.ptr<float>(y);
       float* fa = far_after_.ptr<float>(y);
@@ -90,9 +92,7 @@ class StripeArgmin {
           if (idx[x] == i - 1) ba[x] = v;
           if (i - idx[x] > kFar) fa[x] = std::min(fa[x], v);
         }
-        p3[x] = p2[x];
-        p2[x] = p[x];
-        p[x] = v;
+        p3[x] = v;
         acc[x] += v;
       }
     }
@@ -112,8 +112,9 @@ class StripeArgmin {
   ScaleIndexMap& out_;
   int begin_, end_;
   bool track_far_;
-  cv::Mat prev_, sum_, best_frame_, best_, before_, after_;
-  cv::Mat prev2_, prev3_, lagged_min_, far_before_, far_after_;
+  cv::Mat recent_[3];  // the last costs: [0] only, or three in rotation when tracking the far cost
+  cv::Mat sum_, best_frame_, best_, before_, after_;
+  cv::Mat lagged_min_, far_before_, far_after_;
 };
 
 }  // namespace psfcam::pipeline::sweep::detail
