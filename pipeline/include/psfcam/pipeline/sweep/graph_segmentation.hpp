@@ -7,15 +7,16 @@
 //   `sigma` px (cv::GaussianBlur, kernel from sigma, borders reflected; sigma ≤ 0 is taken as 0.001).
 // - Graph: every pixel joined to its 4 neighbours (up, left, down, right), each pair listed from
 //   both ends as ximgproc lists it; weight = Euclidean distance of the smoothed colours (float).
-// - Edges in increasing weight, sorted by std::sort on the same edge order as ximgproc, so that
-//   edges of equal weight are met in the same order. Components C1, C2 joined by an edge of weight
-//   w merge when w ≤ Int(C1) + k/|C1| and w ≤ Int(C2) + k/|C2| (Int: the weight of the edge that
-//   last grew the component; a single pixel's threshold is k).
+// - Edges in increasing weight, equal weights in the order listed (a stable radix sort; ximgproc
+//   uses std::sort, which leaves equal weights in an order of its own). Components C1, C2 joined
+//   by an edge of weight w merge when w ≤ Int(C1) + k/|C1| and w ≤ Int(C2) + k/|C2| (Int: the
+//   weight of the edge that last grew the component; a single pixel's threshold is k).
 // - Then, in the same edge order, every edge that did not merge joins its two components when
 //   either has fewer than `min_size` pixels.
 // - Labels CV_32S 0..count-1, numbered in raster order of first appearance (as ximgproc numbers
-//   them). Identical labels to ximgproc's on textured and flat images:
-//   tests/unit/pipeline_sweep/graph_segmentation_test.cpp.
+//   them). Identical labels to ximgproc's on textured and flat images; where distinct edges'
+//   weights tie (8-bit steps), the small-segment pass may join a few small segments differently
+//   (tests/unit/pipeline_sweep/graph_segmentation_test.cpp).
 
 #include <opencv2/core.hpp>
 
