@@ -8,6 +8,8 @@
 #include <mutex>
 #include <new>
 #include <opencv2/core.hpp>
+#include <optional>
+#include <unordered_map>
 #include <vector>
 
 #if defined(__GLIBC__)
@@ -41,6 +43,14 @@ std::size_t page_bytes() {
 }
 
 constexpr std::size_t kPooledFrom = std::size_t(1) << 20;  // 1280×1024 8-bit masks and up
+// An assembled block is made of at most this many mappings (each one more to move next time, and
+// one more of the kernel's mapping entries).
+constexpr std::size_t kMaxRuns = 32;
+#if defined(__linux__)
+constexpr bool kCanMove = true;  // mremap
+#else
+constexpr bool kCanMove = false;
+#endif
 
 // The mapped size of a block for `bytes`: whole 2 MB units and the rest in the kernel's pages. A
 // rest rounded up to one more huge page would be resident whole: a 1280×1024 float frame (5.2 MB)
@@ -72,7 +82,8 @@ void* map_block(std::size_t bytes) {
 class ImageBufferAllocator final : public cv::MatAllocator {
   struct Block {
     void* p;
-    std::size_t pages;  // pages mapped (page_bytes() each)
+    std::size_t pages;              // pages mapped (page_bytes() each)
+    std::vector<std::size_t> runs;  // its successive mappings in pages: {pages} unless assembled
   };
 
  public:
@@ -142,48 +153,135 @@ class ImageBufferAllocator final : public cv::MatAllocator {
   }
 
  private:
-  // A pooled block of exactly `pages` (the newest), or a new mapping after unmapping at least as
-  // much pooled memory, oldest first.
+  // A pooled block of exactly `pages` (the newest), or a block assembled from the pooled blocks
+  // of other sizes, oldest first: their pages are moved into a new mapping (mremap, no copy and
+  // no zeroing) and only what they lack is faulted in afresh. What pooled memory is left over is
+  // unmapped down to the pool's size before the request, so the process grows by no more than a
+  // pool miss grew it.
   Block take(std::size_t pages) const {
-    std::vector<Block> evicted;
+    std::vector<Block> sources;
     {
       std::lock_guard lk(m_);
       for (std::size_t i = pool_.size(); i-- > 0;) {
         if (pool_[i].pages != pages) continue;
-        const Block b = pool_[i];
+        Block b = std::move(pool_[i]);
         pool_.erase(pool_.begin() + static_cast<std::ptrdiff_t>(i));
         stats_.pooled_bytes -= pages * page_bytes();
         stats_.live_bytes += pages * page_bytes();
         ++stats_.reused;
+        note_runs(b);
         return b;
       }
-      std::size_t freed = 0, n = 0;
-      for (; n < pool_.size() && freed < pages; ++n) freed += pool_[n].pages;
-      evicted.assign(pool_.begin(), pool_.begin() + static_cast<std::ptrdiff_t>(n));
+      std::size_t got = 0, n = 0;
+      for (; n < pool_.size() && got < pages; ++n) got += pool_[n].pages;
+      sources.assign(std::make_move_iterator(pool_.begin()),
+                     std::make_move_iterator(pool_.begin() + static_cast<std::ptrdiff_t>(n)));
       pool_.erase(pool_.begin(), pool_.begin() + static_cast<std::ptrdiff_t>(n));
-      stats_.pooled_bytes -= freed * page_bytes();
+      stats_.pooled_bytes -= got * page_bytes();
       stats_.live_bytes += pages * page_bytes();
       ++stats_.mapped;
     }
-    for (const Block& b : evicted) ::munmap(b.p, b.pages * page_bytes());
     void* p = map_block(pages * page_bytes());
     if (!p) {
+      for (const Block& b : sources) ::munmap(b.p, b.pages * page_bytes());
       std::lock_guard lk(m_);
       stats_.live_bytes -= pages * page_bytes();
       throw std::bad_alloc();
     }
-    return {p, pages};
+    Block out{p, pages, {}};
+    Moved moved = move_pages_into(out, sources);
+    std::lock_guard lk(m_);
+    stats_.moved_bytes += moved.pages * page_bytes();
+    stats_.failed_moves += moved.failures;
+    if (moved.rest) {
+      stats_.pooled_bytes += moved.rest->pages * page_bytes();
+      pool_.insert(pool_.begin(), std::move(*moved.rest));  // the oldest pooled memory
+    }
+    note_runs(out);
+    return out;
+  }
+
+  // Moves the pages of `sources`, in order, to the front of the new mapping `out` (its tail keeps
+  // the mapping's own fresh pages) and unmaps what could not be moved. Returns the pages moved, the
+  // moves the kernel refused and the unused rest of the last source block, if any, for the pool.
+  // Without mremap (outside Linux) every source is unmapped.
+  struct Moved {
+    std::size_t pages = 0, failures = 0;
+    std::optional<Block> rest;
+  };
+  static Moved move_pages_into(Block& out, std::vector<Block>& sources) {
+    const std::size_t page = page_bytes();
+    std::size_t filled = 0;
+    bool moving = true;
+    Moved moved;
+    std::optional<Block>& rest = moved.rest;
+    for (Block& src : sources) {
+      auto* base = static_cast<char*>(src.p);
+      std::size_t at = 0, r = 0;  // pages and runs of `src` moved
+      while (r < src.runs.size() && moving && filled < out.pages) {
+        const std::size_t n = std::min(src.runs[r], out.pages - filled);
+        if (out.runs.size() + 2 > kMaxRuns) {
+          moving = false;
+          break;
+        }
+        if (!move_run(base + at * page, n, static_cast<char*>(out.p) + filled * page)) {
+          moving = false;
+          moved.failures += kCanMove ? 1 : 0;
+          break;
+        }
+        out.runs.push_back(n);
+        filled += n;
+        at += n;
+        if (n < src.runs[r])
+          src.runs[r] -= n;  // the run's rest stays where it is
+        else
+          ++r;
+      }
+      if (at == src.pages) continue;
+      if (moving && filled == out.pages && !rest) {  // what is left of the last source goes back to the pool
+        rest = Block{
+            base + at * page, src.pages - at,
+            std::vector<std::size_t>(src.runs.begin() + static_cast<std::ptrdiff_t>(r), src.runs.end())};
+        continue;
+      }
+      ::munmap(base + at * page, (src.pages - at) * page);
+    }
+    if (filled < out.pages) out.runs.push_back(out.pages - filled);
+    moved.pages = filled;
+    return moved;
+  }
+
+  // One run of `n` pages from `from` to `to` (both page-aligned, `from` inside one mapping).
+  static bool move_run([[maybe_unused]] void* from, [[maybe_unused]] std::size_t n,
+                       [[maybe_unused]] void* to) {
+#if defined(__linux__)
+    const std::size_t bytes = n * page_bytes();
+    return ::mremap(from, bytes, bytes, MREMAP_MAYMOVE | MREMAP_FIXED, to) != MAP_FAILED;
+#else
+    return false;
+#endif
+  }
+
+  // Keeps an assembled block's runs while it is live (deallocate() knows only its address).
+  void note_runs(Block& b) const {
+    if (b.runs.size() > 1) live_runs_[b.p] = std::move(b.runs);
   }
 
   void give_back(void* p, std::size_t pages) const {
     std::lock_guard lk(m_);
-    pool_.push_back({p, pages});
+    std::vector<std::size_t> runs{pages};
+    if (auto it = live_runs_.find(p); it != live_runs_.end()) {
+      runs = std::move(it->second);
+      live_runs_.erase(it);
+    }
+    pool_.push_back({p, pages, std::move(runs)});
     stats_.live_bytes -= pages * page_bytes();
     stats_.pooled_bytes += pages * page_bytes();
   }
 
   mutable std::mutex m_;
   mutable std::vector<Block> pool_;  // in the order the blocks were freed
+  mutable std::unordered_map<const void*, std::vector<std::size_t>> live_runs_;
   mutable ImageBufferPoolStats stats_;
 };
 

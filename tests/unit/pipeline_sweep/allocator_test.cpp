@@ -7,6 +7,8 @@
 #include <cstdlib>
 #include <cstring>
 #include <opencv2/core.hpp>
+#include <utility>
+#include <vector>
 
 #if defined(__GLIBC__)
 #include <malloc.h>
@@ -111,6 +113,71 @@ TEST(Allocator, APoolMissUnmapsAtLeastAsMuchPooledMemoryAsItMaps) {
   EXPECT_EQ(after.mapped, before.mapped + 1);
   EXPECT_LE(after.live_bytes + after.pooled_bytes, before.live_bytes + before.pooled_bytes);
 }
+
+#if defined(__linux__)
+// A pool miss takes the pooled blocks' pages over (moved, not copied or zeroed): the new block
+// holds what they held, the whole of it is writable, and the process holds no more memory than
+// before the request.
+TEST(Allocator, APoolMissMovesPooledPagesIntoItsBlock) {
+  release_freed_buffers();
+  {  // 4 × 5.2 MB pooled, each with its own value
+    cv::Mat a = pooled(1024, 1280, CV_32F), b = pooled(1024, 1280, CV_32F), c = pooled(1024, 1280, CV_32F),
+            d = pooled(1024, 1280, CV_32F);
+    a.setTo(1.0f);
+    b.setTo(2.0f);
+    c.setTo(3.0f);
+    d.setTo(4.0f);
+  }
+  const ImageBufferPoolStats before = image_buffer_pool_stats();
+  cv::Mat other = pooled(2048, 2048, CV_32F);  // 16 MB: three of the blocks and a fifth of the fourth
+  const ImageBufferPoolStats after = image_buffer_pool_stats();
+  EXPECT_EQ(after.mapped, before.mapped + 1);
+  EXPECT_LE(after.live_bytes + after.pooled_bytes, before.live_bytes + before.pooled_bytes);
+  EXPECT_EQ(after.moved_bytes - before.moved_bytes, 16u << 20);
+  EXPECT_EQ(after.failed_moves, before.failed_moves);
+  // The blocks were freed d, c, b, a (in reverse order of their declaration), and the oldest go
+  // first: d's pages, then c's (each block is 5 MB, whole pages).
+  const float* v = other.ptr<float>();
+  EXPECT_EQ(v[0], 4.0f);
+  EXPECT_EQ(v[1280 * 1024 + 5], 3.0f);
+  // What a did not give stays pooled: 4 × 5 MB less the 16 MB taken.
+  EXPECT_EQ(after.pooled_bytes, before.pooled_bytes - (16u << 20));
+  other.setTo(9.0f);
+  EXPECT_EQ(cv::countNonZero(other != 9.0f), 0);
+}
+
+// Blocks assembled from pieces of others, freed, reused and cut again never overlap a live block:
+// random sizes, each live Mat filled with its own value and checked before it is freed.
+TEST(Allocator, AssembledBlocksNeverOverlap) {
+  release_freed_buffers();
+  const ImageBufferPoolStats before = image_buffer_pool_stats();
+  cv::RNG rng(5);
+  std::vector<std::pair<cv::Mat, int>> live;
+  for (int step = 0; step < 400; ++step) {
+    if (live.size() > 6 || (!live.empty() && rng.uniform(0, 3) == 0)) {
+      const std::size_t i = static_cast<std::size_t>(rng.uniform(0, static_cast<int>(live.size())));
+      const auto& [m, value] = live[i];
+      ASSERT_EQ(cv::countNonZero(m != value), 0) << "step " << step;
+      live.erase(live.begin() + static_cast<std::ptrdiff_t>(i));
+      continue;
+    }
+    const int rows = rng.uniform(256, 2048), cols = rng.uniform(1024, 2048);
+    cv::Mat m = pooled(rows, cols, CV_8U);
+    const int value = 1 + step % 250;
+    m.setTo(value);
+    live.emplace_back(m, value);
+  }
+  for (const auto& [m, value] : live) EXPECT_EQ(cv::countNonZero(m != value), 0);
+  // Moves happened (most requests are a new size), and every one the pool tried succeeded: its
+  // bookkeeping of the blocks' mappings matches the kernel's.
+  const ImageBufferPoolStats after = image_buffer_pool_stats();
+  EXPECT_GT(after.moved_bytes, before.moved_bytes);
+  EXPECT_EQ(after.failed_moves, before.failed_moves);
+  live.clear();
+  release_freed_buffers();
+  EXPECT_EQ(image_buffer_pool_stats().pooled_bytes, 0u);
+}
+#endif
 
 TEST(Allocator, ReleaseReturnsEveryPooledBufferAndKeepsLiveOnes) {
   cv::Mat live = pooled(1024, 1280, CV_32F);

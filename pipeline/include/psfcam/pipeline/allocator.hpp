@@ -36,11 +36,14 @@ void release_freed_buffers();
 // with their whole 2 MB units advised as transparent huge pages (one fault per 2 MB instead of
 // 512; advice only, small pages where the kernel refuses) and the remainder in the kernel's pages
 // (sysconf's page size: 4 KB on x86-64, 4, 16 or 64 KB on arm64), so that a block is resident for
-// what it holds and no more. A freed block is kept in a pool for the next Mat
-// of the same mapped size. The pool never makes the process bigger than its largest working set:
-// a request it cannot serve first unmaps as much pooled memory, oldest first, as it maps. Smaller
-// blocks come from OpenCV's own allocator. Thread-safe; lives for the whole process (Mats may
-// outlive static destructors).
+// what it holds and no more. A freed block is kept in a pool for the next Mat of the same mapped
+// size. A request of another size takes the pooled blocks' pages over, oldest first: on Linux they
+// are moved into its new mapping (mremap: no copy, and no zeroing of fresh pages, which costs the
+// 2-core VM 0.3–3 ms per MB), with only what they lack faulted in afresh and the rest of the last
+// block left pooled; an assembled block is at most 32 mappings. So the pool never makes the
+// process bigger than its largest working set, and the pipelines' stages, each with buffers of its
+// own sizes, reuse each other's memory. Smaller blocks come from OpenCV's own allocator.
+// Thread-safe; lives for the whole process (Mats may outlive static destructors).
 cv::MatAllocator* image_buffer_allocator();
 
 struct ImageBufferPoolStats {
@@ -48,6 +51,8 @@ struct ImageBufferPoolStats {
   std::size_t pooled_bytes = 0;  // freed, mapped, kept for reuse
   std::size_t reused = 0;        // allocations served from the pool
   std::size_t mapped = 0;        // allocations that mapped a new block
+  std::size_t moved_bytes = 0;   // pooled pages moved into new blocks instead of faulted in afresh
+  std::size_t failed_moves = 0;  // moves the kernel refused (those pages were unmapped instead)
 };
 ImageBufferPoolStats image_buffer_pool_stats();
 
