@@ -5,6 +5,7 @@
 #include <cmath>
 #include <limits>
 #include <mutex>
+#include <opencv2/core/hal/intrin.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "psfcam/pipeline/noise.hpp"
@@ -168,15 +169,60 @@ namespace {
 
 // One row of eq 6.13's sums (and the tiers' running maximum of W). Instantiated for the default
 // power 2 so the compiler vectorises the loop without a power loop inside it.
+//
+// The squared weights four lanes at a time with OpenCV's universal intrinsics (SSE2 here, NEON on
+// AArch64): the compiler leaves the maximum's loop scalar. The lanes compute what the scalar loop
+// does (v_max(w, mx) keeps mx where w is NaN, as std::max(mx, w) does).
+#if CV_SIMD128
+inline void add_squared4(const float* f, const cv::v_float32x4& w, float* num, float* den, float* mx) {
+  const cv::v_float32x4 fv = cv::v_load(f), wp = w * w;
+  cv::v_store(num, cv::v_load(num) + wp * fv);
+  cv::v_store(den, cv::v_load(den) + wp);
+  if (mx) cv::v_store(mx, cv::v_max(w, cv::v_load(mx)));
+}
+#endif
+
 template <bool kMax, bool kSquare>
 void accumulate_row(const float* f, const float* w, float* num, float* den, float* sum, float* mx, int cols,
                     int power) {
-  for (int x = 0; x < cols; ++x) {
+  int x0 = 0;
+#if CV_SIMD128
+  if constexpr (kSquare) {
+    for (; x0 + 4 <= cols; x0 += 4) {
+      add_squared4(f + x0, cv::v_load(w + x0), num + x0, den + x0, kMax ? mx + x0 : nullptr);
+      cv::v_store(sum + x0, cv::v_load(sum + x0) + cv::v_load(f + x0));
+    }
+  }
+#endif
+  for (int x = x0; x < cols; ++x) {
     const float wp = kSquare ? w[x] * w[x] : powered(w[x], power);
     num[x] += wp * f[x];
     den[x] += wp;
     sum[x] += f[x];
     if constexpr (kMax) mx[x] = std::max(mx[x], w[x]);
+  }
+}
+
+// One row of the coarse tier's sums: the half-size weight wc[x / 2] serves two full-size pixels.
+void accumulate_coarse_row(const float* f, const float* wc, float* num, float* den, float* mc, int cols,
+                           int power) {
+  int x0 = 0;
+#if CV_SIMD128
+  if (power == 2) {
+    for (; x0 + 8 <= cols; x0 += 8) {
+      cv::v_float32x4 lo, hi;  // w0 w0 w1 w1, w2 w2 w3 w3
+      const cv::v_float32x4 w = cv::v_load(wc + x0 / 2);
+      cv::v_zip(w, w, lo, hi);
+      add_squared4(f + x0, lo, num + x0, den + x0, mc + x0);
+      add_squared4(f + x0 + 4, hi, num + x0 + 4, den + x0 + 4, mc + x0 + 4);
+    }
+  }
+#endif
+  for (int x = x0; x < cols; ++x) {
+    const float w = wc[x / 2], wp = powered(w, power);
+    num[x] += wp * f[x];
+    den[x] += wp;
+    mc[x] = std::max(mc[x], w);
   }
 }
 
@@ -213,27 +259,32 @@ void AllInFocusAccumulator::add_coarse_tier(const std::vector<cv::Mat>& frames, 
           std::any_of(mx, mx + weighted_.cols, [&](float v) { return v < threshold; });
     }
   const int power = power_;
-  // Frame by frame, each step parallel inside: the coarse sums are one set of planes, whatever the
-  // number of workers.
-  for (const cv::Mat& frame : frames) {
-    CV_Assert(frame.type() == CV_32FC1 && frame.size() == weighted_.size());
-    coarse_focus_weight(frame, coarse_d, work);
+  // Two frames' half-size weights at a time, one frame per worker (a half-size frame's filters
+  // barely use a second core), then both added row by row in frame order: the coarse sums are
+  // those of one frame after the other, whatever the number of workers.
+  CoarseWeight second;
+  CoarseWeight* const slots[2] = {&work, &second};
+  const int n = static_cast<int>(frames.size());
+  for (int i = 0; i < n; i += 2) {
+    const int m = std::min(2, n - i);
+    cv::parallel_for_(cv::Range(0, m), [&](const cv::Range& range) {
+      for (int k = range.start; k < range.end; ++k) {
+        const cv::Mat& frame = frames[static_cast<std::size_t>(i + k)];
+        CV_Assert(frame.type() == CV_32FC1 && frame.size() == weighted_.size());
+        coarse_focus_weight(frame, coarse_d, *slots[k]);
+      }
+    });
     // Each half-size weight serves its 2×2 block of full-size pixels: the weights vary over
     // 2·coarse_d px, far more slowly than the block steps.
-    cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& range) {
+    cv::parallel_for_(cv::Range(0, weighted_.rows), [&](const cv::Range& range) {
       for (int y = range.start; y < range.end; ++y) {
         if (!needed[static_cast<std::size_t>(y)]) continue;
-        const float* f = frame.ptr<float>(y);
-        const float* wc = work.weight.ptr<float>(y / 2);
         float* num = weighted_coarse_.ptr<float>(y);
         float* den = weights_coarse_.ptr<float>(y);
         float* mc = max_coarse_.ptr<float>(y);
-        for (int x = 0; x < frame.cols; ++x) {
-          const float w = wc[x / 2], wp = powered(w, power);
-          num[x] += wp * f[x];
-          den[x] += wp;
-          mc[x] = std::max(mc[x], w);
-        }
+        for (int k = 0; k < m; ++k)
+          accumulate_coarse_row(frames[static_cast<std::size_t>(i + k)].ptr<float>(y),
+                                slots[k]->weight.ptr<float>(y / 2), num, den, mc, weighted_.cols, power);
       }
     });
   }
