@@ -481,8 +481,8 @@ bool dense_trusted(const std::optional<DenseShift>& dense, const StabiliseParams
          std::hypot(dense->shift.x, dense->shift.y) <= params.max_step_px;
 }
 
-// The neighbour pairs are independent: each is focus-gated, tracked and fitted on both cores (the
-// gate leaves its corners in `stack.corners`).
+// The neighbour pairs are independent: each is focus-gated, tracked and fitted on both cores, taken
+// one by one (the gate leaves its corners in `stack.corners`).
 PairMotion track_and_fit_pairs(TrackingStack& stack, const StabiliseParams& params) {
   const int n = static_cast<int>(stack.frames.size());
   const auto pairs = static_cast<std::size_t>(n - 1);
@@ -511,7 +511,8 @@ PairMotion track_and_fit_pairs(TrackingStack& stack, const StabiliseParams& para
             m.dense[k] = dense_shift(stack.frames[k], stack.frames[k + 1], stack.down);
         }
       },
-      cv::getNumThreads());
+      n - 1);  // a pair per task: the dense fallback (20–50 ms a pair) gathers at one end of the sweep
+
   return m;
 }
 
