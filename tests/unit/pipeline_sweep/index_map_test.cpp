@@ -4,6 +4,7 @@
 
 #include <cmath>
 #include <limits>
+#include <vector>
 
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
@@ -46,6 +47,52 @@ TEST(IndexMap, GuidedCostFilterHelpsWeakTextureInNoise) {
       {}, 6);
   std::printf("weak slanted texture in noise, within ±1: box %.4f, guided %.4f\n", box, guided);
   EXPECT_GT(guided, box + 0.1);  // measured 0.39 → 0.55
+}
+
+// The running arg-min over the frames (eq 6.15) against the brute force over every frame's cost
+// slice, each slice the cost of a one-frame stack (the same filters on the same reference): the
+// least cost and its frame (the first of equals), its neighbours' costs (∞ beyond an end), the mean
+// and the least cost more than two frames from the minimum. Frames in an order that puts minima at
+// both ends and in the middle, and guided costs (the defaults').
+TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
+  const cv::Size size(96, 72);
+  const cv::Mat truth = staircase_index(size, 4, 0.0f, 19.0f);
+  const auto stack = render_stack(one_over_f_texture(size, 31), truth, 20, 0.7, 0.01, 13);
+  const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
+  const int n = static_cast<int>(stack.frames.size());
+  const ScaleIndexMap m = index_map_at_scale(stack.frames, aif, 5, false, Similarity::ncc, 8, 1e-3);
+  std::vector<cv::Mat> slice(static_cast<std::size_t>(n));
+  for (int i = 0; i < n; ++i)
+    slice[static_cast<std::size_t>(i)] = index_map_at_scale({stack.frames[static_cast<std::size_t>(i)]}, aif,
+                                                            5, false, Similarity::ncc, 8, 1e-3)
+                                             .cost_best;
+  const float inf = std::numeric_limits<float>::infinity();
+  int at_ends = 0, mismatches = 0;
+  for (int y = 0; y < size.height; ++y)
+    for (int x = 0; x < size.width; ++x) {
+      int best = 0;
+      double sum = 0.0;
+      for (int i = 0; i < n; ++i) {
+        const float c = slice[static_cast<std::size_t>(i)].at<float>(y, x);
+        sum += c;
+        if (c < slice[static_cast<std::size_t>(best)].at<float>(y, x)) best = i;
+      }
+      float far = inf;
+      for (int i = 0; i < n; ++i)
+        if (std::abs(i - best) > 2) far = std::min(far, slice[static_cast<std::size_t>(i)].at<float>(y, x));
+      const auto cost = [&](int i) {
+        return i < 0 || i >= n ? inf : slice[static_cast<std::size_t>(i)].at<float>(y, x);
+      };
+      at_ends += best == 0 || best == n - 1;
+      const bool same =
+          m.best_frame.at<int>(y, x) == best && m.cost_best.at<float>(y, x) == cost(best) &&
+          m.cost_before.at<float>(y, x) == cost(best - 1) && m.cost_after.at<float>(y, x) == cost(best + 1) &&
+          m.cost_far.at<float>(y, x) == far &&
+          std::abs(m.cost_mean.at<float>(y, x) - sum / n) <= 1e-5 * std::max(1.0, std::abs(sum / n));
+      mismatches += !same;
+    }
+  EXPECT_GT(at_ends, 0);  // the staircase spans the stack: some minima lie at its ends
+  EXPECT_EQ(mismatches, 0);
 }
 
 TEST(IndexMap, SupportedLevelsFollowImageSize) {
