@@ -48,17 +48,25 @@ nlohmann::json stats(const cv::Mat& m) {
   nlohmann::json j;
   j["valid_fraction"] = m.total() ? static_cast<double>(v.size()) / static_cast<double>(m.total()) : 0.0;
   if (v.empty()) return j;
-  // quantiles by selection, O(n): sorting a megapixel map three times cost ~0.3 s
-  auto q = [&v](double p) {
-    const auto k = static_cast<std::ptrdiff_t>(p * static_cast<double>(v.size() - 1));
-    std::nth_element(v.begin(), v.begin() + k, v.end());
-    return v[static_cast<std::size_t>(k)];
+  // Quantiles by selection, O(n) (sorting a megapixel map three times cost ~0.3 s), in increasing
+  // order: each selection leaves the larger values after its place, so the next searches only
+  // those, and the minimum and maximum lie in the first and last parts.
+  const auto place = [&v](double p) {
+    return v.begin() + static_cast<std::ptrdiff_t>(p * static_cast<double>(v.size() - 1));
   };
-  j["min"] = *std::min_element(v.begin(), v.end());
-  j["p05"] = q(0.05);
-  j["median"] = q(0.5);
-  j["p95"] = q(0.95);
-  j["max"] = *std::max_element(v.begin(), v.end());
+  auto from = v.begin();
+  const auto select = [&](double p) {
+    const auto k = place(p);
+    std::nth_element(from, k, v.end());
+    from = k;
+    return *k;
+  };
+  const float p05 = select(0.05);
+  j["min"] = *std::min_element(v.begin(), place(0.05) + 1);
+  j["p05"] = p05;
+  j["median"] = select(0.5);
+  j["p95"] = select(0.95);
+  j["max"] = *std::max_element(place(0.95), v.end());
   return j;
 }
 
@@ -265,9 +273,14 @@ nlohmann::json describe_result(const DiffusionPairConfig& config, const Diffusio
   report["search"]["fft_threads"] = search.fft_threads;
   report["search"]["mean_min_energy"] = search.mean_min_energy;
   report["search"]["subsample"] = "parabola through the arg-min and its neighbours";
-  report["quality"] = {{"size_px", stats(out.size_px)},
-                       {"depth_mm", stats(out.depth_mm)},
-                       {"confidence", stats(out.confidence)},
+  nlohmann::json quality[3];  // the three maps' figures, side by side
+  const cv::Mat* maps[3] = {&out.size_px, &out.depth_mm, &out.confidence};
+  cv::parallel_for_(cv::Range(0, 3), [&](const cv::Range& r) {
+    for (int i = r.start; i < r.end; ++i) quality[i] = stats(*maps[i]);
+  });
+  report["quality"] = {{"size_px", std::move(quality[0])},
+                       {"depth_mm", std::move(quality[1])},
+                       {"confidence", std::move(quality[2])},
                        {"at_range_end_fraction", static_cast<double>(cv::countNonZero(search.at_range_end)) /
                                                      static_cast<double>(search.at_range_end.total())},
                        {"min_confidence", config.min_confidence}};
