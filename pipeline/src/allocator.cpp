@@ -155,9 +155,8 @@ class ImageBufferAllocator final : public cv::MatAllocator {
  private:
   // A pooled block of exactly `pages` (the newest), or a block assembled from the pooled blocks
   // of other sizes, oldest first: their pages are moved into a new mapping (mremap, no copy and
-  // no zeroing) and only what they lack is faulted in afresh. What pooled memory is left over is
-  // unmapped down to the pool's size before the request, so the process grows by no more than a
-  // pool miss grew it.
+  // no zeroing), the rest of the last one stays pooled, and only what the pool lacked is faulted
+  // in afresh. So a request grows the process by no more than that lack.
   Block take(std::size_t pages) const {
     std::vector<Block> sources;
     {
