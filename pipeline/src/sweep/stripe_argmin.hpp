@@ -44,7 +44,8 @@ class StripeArgmin {
   }
 
   // Frame i's cost for this stripe, from row `off` of `cost` on (the stripe's read rows begin
-  // `off` rows above its output rows). `negate`: `cost` holds a measure to maximise.
+  // `off` rows above its output rows), for i = 0, 1, 2, … in turn. `negate`: `cost` holds a
+  // measure to maximise.
   void add(int i, const cv::Mat& cost, int off, bool negate = false) {
     const float sign = negate ? -1.0f : 1.0f;
     for (int y = 0; y < best_.rows; ++y) {
