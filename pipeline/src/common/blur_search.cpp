@@ -42,30 +42,33 @@ void HypothesisSearch::add(const cv::Mat& energy) {
   CV_Assert(energy.type() == CV_32FC1 && energy.size() == best_e_.size());
   if (added_ >= count_) throw std::logic_error("HypothesisSearch: more energies than hypotheses");
   const int k = added_;
-  for (int y = 0; y < energy.rows; ++y) {
-    const float* e = energy.ptr<float>(y);
-    float* best = best_e_.ptr<float>(y);
-    float* before = before_e_.ptr<float>(y);
-    float* after = after_e_.ptr<float>(y);
-    int* bk = best_k_.ptr<int>(y);
-    float* sum = sum_e_.ptr<float>(y);
-    float* prev = prev_e_.ptr<float>(y);
-    for (int x = 0; x < energy.cols; ++x) {
-      const float v = e[x];
-      if (std::isfinite(v)) {
-        sum[x] += v;
-        if (v < best[x]) {
-          best[x] = v;
-          before[x] = prev[x];
-          after[x] = kNaNf;
-          bk[x] = k;
-        } else if (bk[x] == k - 1) {
-          after[x] = v;
+  // Rows on the cores: each pixel's running minimum is its own.
+  cv::parallel_for_(cv::Range(0, energy.rows), [&](const cv::Range& rows) {
+    for (int y = rows.start; y < rows.end; ++y) {
+      const float* e = energy.ptr<float>(y);
+      float* best = best_e_.ptr<float>(y);
+      float* before = before_e_.ptr<float>(y);
+      float* after = after_e_.ptr<float>(y);
+      int* bk = best_k_.ptr<int>(y);
+      float* sum = sum_e_.ptr<float>(y);
+      float* prev = prev_e_.ptr<float>(y);
+      for (int x = 0; x < energy.cols; ++x) {
+        const float v = e[x];
+        if (std::isfinite(v)) {
+          sum[x] += v;
+          if (v < best[x]) {
+            best[x] = v;
+            before[x] = prev[x];
+            after[x] = kNaNf;
+            bk[x] = k;
+          } else if (bk[x] == k - 1) {
+            after[x] = v;
+          }
         }
+        prev[x] = v;
       }
-      prev[x] = v;
     }
-  }
+  });
   ++added_;
 }
 
