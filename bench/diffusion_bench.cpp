@@ -49,6 +49,15 @@ pipeline::diffusion::DiffusionPairConfig reference_config(int threads) {
   return c;
 }
 
+// Times the reference pair under `config`, one run per iteration.
+void time_reference_pair(benchmark::State& state, const pipeline::diffusion::DiffusionPairConfig& config) {
+  const Pair& p = reference_pair();
+  for (auto _ : state) {
+    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
+    benchmark::DoNotOptimize(r.depth_mm.data);
+  }
+}
+
 void BM_DiffusionPair_1280x1024_30Sizes(benchmark::State& state) {
   const Pair& p = reference_pair();
   const auto config = reference_config(static_cast<int>(state.range(0)));
@@ -82,13 +91,9 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes)
 // The reference pair is one diffusion size (a 5 px Gaussian) of the 0..12.4 px the 0..3 mm range
 // allows: size_range=auto searches a few sizes about it; `full` all 30, as before size_range.
 void BM_DiffusionPair_1280x1024_30Sizes_FullRange(benchmark::State& state) {
-  const Pair& p = reference_pair();
   auto config = reference_config(2);
   config.size_range = "full";
-  for (auto _ : state) {
-    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
-    benchmark::DoNotOptimize(r.depth_mm.data);
-  }
+  time_reference_pair(state, config);
 }
 BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_FullRange)
     ->Unit(benchmark::kMillisecond)
@@ -98,13 +103,9 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_FullRange)
 // work_scale=2 (the search on the pair reduced 2×) with the 30 sizes of the defaults, and the fast
 // preset as presets.cpp defines it.
 void BM_DiffusionPair_1280x1024_30Sizes_HalfSize(benchmark::State& state) {
-  const Pair& p = reference_pair();
   auto config = reference_config(2);
   config.work_scale = 2;
-  for (auto _ : state) {
-    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
-    benchmark::DoNotOptimize(r.depth_mm.data);
-  }
+  time_reference_pair(state, config);
 }
 BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_HalfSize)
     ->Unit(benchmark::kMillisecond)
@@ -112,7 +113,6 @@ BENCHMARK(BM_DiffusionPair_1280x1024_30Sizes_HalfSize)
     ->Iterations(3);
 
 void BM_DiffusionPair_1280x1024_FastPreset(benchmark::State& state) {
-  const Pair& p = reference_pair();
   auto config = reference_config(2);
   // the preset's own keys (presets.cpp), so the case follows the preset if it changes
   const nlohmann::json fast = pipeline::apply_preset("diffusion_pair", {{"preset", "fast"}});
@@ -120,10 +120,7 @@ void BM_DiffusionPair_1280x1024_FastPreset(benchmark::State& state) {
   config.hypotheses = fast.value("hypotheses", config.hypotheses);
   config.window_radius_px = fast.value("window_radius_px", config.window_radius_px);
   config.size_range = fast.value("size_range", config.size_range);
-  for (auto _ : state) {
-    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
-    benchmark::DoNotOptimize(r.depth_mm.data);
-  }
+  time_reference_pair(state, config);
 }
 BENCHMARK(BM_DiffusionPair_1280x1024_FastPreset)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
 
@@ -169,13 +166,9 @@ BENCHMARK(BM_DiffusionPair_1280x1024_WideScene)
     ->Iterations(3);
 
 void BM_DiffusionPair_PillboxSizes(benchmark::State& state) {
-  const Pair& p = reference_pair();
   auto config = reference_config(2);
   config.diffuser.profile = optics::DiffuserProfile::kPillbox;
-  for (auto _ : state) {
-    auto r = pipeline::diffusion::run_diffusion_pair(p.clear, p.diffused, config);
-    benchmark::DoNotOptimize(r.depth_mm.data);
-  }
+  time_reference_pair(state, config);
 }
 BENCHMARK(BM_DiffusionPair_PillboxSizes)->Unit(benchmark::kMillisecond)->UseRealTime()->Iterations(3);
 
