@@ -21,6 +21,7 @@
 #include <thread>
 
 #include "psfcam/optics/thin_lens.hpp"
+#include "psfcam/pipeline/box_filter.hpp"
 #include "psfcam/pipeline/coded/deconvolution.hpp"
 #include "psfcam/pipeline/coded/pair_spacing.hpp"
 #include "psfcam/pipeline/confidence_spread.hpp"
@@ -245,8 +246,7 @@ class PairEvaluator {
       float* o = wk.sum.ptr<float>(y);
       for (int x = 0; x < roi_.width; ++x) o[x] = std::abs(a[x]) + std::abs(b[x]);
     }
-    cv::boxFilter(wk.sum, w, CV_32F, cv::Size(s_.window_px, s_.window_px), cv::Point(-1, -1), true,
-                  cv::BORDER_REFLECT);
+    box_mean(wk.sum, w, s_.window_px);
   }
 
   // f̂0 for one hypothesis (eq 4.3): a view of the worker's buffer, valid until its next use.

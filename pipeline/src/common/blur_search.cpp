@@ -6,6 +6,8 @@
 #include <opencv2/imgproc.hpp>
 #include <stdexcept>
 
+#include "psfcam/pipeline/box_filter.hpp"
+
 namespace psfcam::pipeline {
 namespace {
 constexpr float kNaNf = std::numeric_limits<float>::quiet_NaN();
@@ -17,8 +19,7 @@ void aggregate_local(const cv::Mat& residual, cv::Mat& energy, int radius_px) {
     residual.copyTo(energy);
     return;
   }
-  const int side = 2 * radius_px + 1;
-  cv::boxFilter(residual, energy, CV_32F, cv::Size(side, side), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  box_mean(residual, energy, 2 * radius_px + 1);
 }
 
 HypothesisSearch::HypothesisSearch(cv::Size size, int hypothesis_count) : count_(hypothesis_count) {

@@ -8,41 +8,42 @@
 #include <opencv2/core/hal/intrin.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "psfcam/pipeline/box_filter.hpp"
 #include "psfcam/pipeline/noise.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
 
 namespace psfcam::pipeline::sweep {
 
-void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch,
-                  bool prefilter) {
-  // eq 6.14: V(∇²P_i(x, d)) = E[L²] − E[L]² over the d×d patch, from two normalised box filters.
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, bool prefilter) {
+  // eq 6.14: V(∇²P_i(x, d)) = E[L²] − E[L]² over the d×d patch, from the normalised box means of
+  // L² and L, both taken in one pass and combined row by row, clamped at 0 (rounding can leave
+  // tiny negatives).
   high_pass(frame, laplacian, prefilter);
-  cv::sqrBoxFilter(laplacian, weight, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-  cv::boxFilter(laplacian, scratch, CV_32F, cv::Size(d, d), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-  // One pass for E[L²] − E[L]², clamped at 0 (rounding can leave tiny negatives).
-  const int cols = weight.cols * weight.channels();
-  for (int y = 0; y < weight.rows; ++y) {
-    float* w = weight.ptr<float>(y);
-    const float* m = scratch.ptr<float>(y);
-    for (int x = 0; x < cols; ++x) w[x] = std::max(w[x] - m[x] * m[x], 0.0f);
-  }
+  weight.create(laplacian.size(), CV_32F);
+  box_means({{BoxTerm::Kind::square, &laplacian}, {BoxTerm::Kind::value, &laplacian}}, d,
+            [&](int y, int x0, int x1, const float* const* means) {
+              const float* sq = means[0];
+              const float* m = means[1];
+              float* w = weight.ptr<float>(y) + x0;
+              for (int x = 0; x < x1 - x0; ++x) w[x] = std::max(sq[x] - m[x] * m[x], 0.0f);
+            });
 }
 
 cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter) {
-  cv::Mat w, l, s;
-  focus_weight(frame, d, w, l, s, prefilter);
+  cv::Mat w, l;
+  focus_weight(frame, d, w, l, prefilter);
   return w;
 }
 
 void CoarseWeight::allocate(cv::Size frame_size) {
   const cv::Size half_size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2);
-  for (cv::Mat* m : {&weight, &half, &laplacian, &scratch}) m->create(half_size, CV_32F);
+  for (cv::Mat* m : {&weight, &half, &laplacian}) m->create(half_size, CV_32F);
 }
 
 void coarse_focus_weight(const cv::Mat& frame, int coarse_d, CoarseWeight& out) {
   cv::pyrDown(frame, out.half, cv::Size(), cv::BORDER_REFLECT);
-  focus_weight(out.half, coarse_d, out.weight, out.laplacian, out.scratch, false);
+  focus_weight(out.half, coarse_d, out.weight, out.laplacian, false);
 }
 
 void validate(const AllInFocusParams& params) {
@@ -380,7 +381,7 @@ StripedFocusWeights::StripedFocusWeights(cv::Size size, int d, bool prefilter)
     st.y1 = rows * (k + 1) / count;
     st.a = std::max(0, st.y0 - halo);
     st.b = std::min(rows, st.y1 + halo);
-    for (cv::Mat* m : {&st.weight, &st.laplacian, &st.scratch}) m->create(st.b - st.a, size.width, CV_32F);
+    for (cv::Mat* m : {&st.weight, &st.laplacian}) m->create(st.b - st.a, size.width, CV_32F);
     stripes_.push_back(std::move(st));
   }
 }
@@ -394,7 +395,7 @@ void StripedFocusWeights::add(const cv::Mat& frame,
         for (int k = range.start; k < range.end; ++k) {
           Stripe& st = stripes_[static_cast<std::size_t>(k)];
           // A view of the frame: the filters read the real rows beyond it, as over the whole frame.
-          focus_weight(frame.rowRange(st.a, st.b), d_, st.weight, st.laplacian, st.scratch, prefilter_);
+          focus_weight(frame.rowRange(st.a, st.b), d_, st.weight, st.laplacian, prefilter_);
           rows(st.y0, st.y1, st.weight.rowRange(st.y0 - st.a, st.y1 - st.a));
         }
       },
@@ -418,7 +419,7 @@ double StripedFocusWeights::add(const cv::Mat& frame, AllInFocusAccumulator& acc
 
 std::size_t StripedFocusWeights::bytes() const {
   std::size_t n = 0;
-  for (const Stripe& st : stripes_) n += 3 * st.weight.total();
+  for (const Stripe& st : stripes_) n += 2 * st.weight.total();
   return n * sizeof(float);
 }
 

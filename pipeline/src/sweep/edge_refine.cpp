@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "parallel_stripes.hpp"
+#include "psfcam/pipeline/box_filter.hpp"
 #include "psfcam/pipeline/confidence_spread.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
@@ -70,7 +71,7 @@ struct LocalMeasure {
     cv::min(padded(cv::Rect({0, 0}, size)), padded(cv::Rect({2 * shift, 0}, size)), upper);
     cv::min(padded(cv::Rect({0, 2 * shift}, size)), padded(cv::Rect({2 * shift, 2 * shift}, size)), measure);
     cv::min(upper, measure, measure);
-    if (context) cv::blur(lap, *context, {2 * radius + 1, 2 * radius + 1}, {-1, -1}, cv::BORDER_REFLECT);
+    if (context) box_mean(lap, *context, 2 * radius + 1);
   }
 };
 

@@ -9,6 +9,7 @@
 #include <optional>
 
 #include "parallel_stripes.hpp"
+#include "psfcam/pipeline/box_filter.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/guided_filter.hpp"
 #include "psfcam/pipeline/sweep/refine.hpp"
@@ -29,10 +30,10 @@ void high_pass(const cv::Mat& image, cv::Mat& out, bool prefilter) {
 
 namespace {
 
-// One row of 1 − c / √(e·e_ref), and 1 where e·e_ref is not > 0, in place over `c`. Four lanes at
-// a time with OpenCV's universal intrinsics (SSE2 on x86-64, NEON on AArch64; their root and
-// quotient are rounded as the scalar ones, so the values do not depend on the lane count).
-void ncc_cost_row(float* c, const float* e, const float* e_ref, int cols) {
+// One row of 1 − c / √(e·e_ref), and 1 where e·e_ref is not > 0, into `out`. Four lanes at a time
+// with OpenCV's universal intrinsics (SSE2 on x86-64, NEON on AArch64; their root and quotient
+// are rounded as the scalar ones, so the values do not depend on the lane count).
+void ncc_cost_row(float* out, const float* c, const float* e, const float* e_ref, int cols) {
   int x = 0;
 #if CV_SIMD128
   const cv::v_float32x4 one = cv::v_setall_f32(1.0f), zero = cv::v_setzero_f32();
@@ -40,12 +41,12 @@ void ncc_cost_row(float* c, const float* e, const float* e_ref, int cols) {
     const cv::v_float32x4 norm = cv::v_load(e + x) * cv::v_load(e_ref + x);
     const cv::v_float32x4 textured = norm > zero;
     const cv::v_float32x4 v = one - cv::v_load(c + x) / cv::v_sqrt(cv::v_select(textured, norm, one));
-    cv::v_store(c + x, cv::v_select(textured, v, one));
+    cv::v_store(out + x, cv::v_select(textured, v, one));
   }
 #endif
   for (; x < cols; ++x) {
     const float norm = e[x] * e_ref[x];
-    c[x] = norm > 0.0f ? 1.0f - c[x] / std::sqrt(norm) : 1.0f;
+    out[x] = norm > 0.0f ? 1.0f - c[x] / std::sqrt(norm) : 1.0f;
   }
 }
 
@@ -72,31 +73,39 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
-    const int rows = st.end - st.begin, cols = size.width;
+    const int cols = size.width;
     std::optional<GreyGuidedFilter> guided;
     if (guided_radius > 0) guided.emplace(all_in_focus.rowRange(read), guided_radius, guided_eps);
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
-    cv::Mat hp_ref, hp, diff, cost;
+    cv::Mat hp_ref, hp, cost;
     detail::StripeArgmin argmin(out, st, cols, true);
-    cv::Mat ref_energy, energy;
+    cv::Mat ref_energy;
     high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
     const bool ncc = similarity == Similarity::ncc;
-    const cv::Size box(window, window);
-    if (ncc) cv::sqrBoxFilter(hp_ref, ref_energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+    if (ncc) box_mean_of_squares(hp_ref, ref_energy, window);
     for (int i = 0; i < n; ++i) {
       high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
+      cost.create(hp.size(), CV_32F);
       if (ncc) {
-        // 1 − the normalised correlation of H(F_i) and H(I) over the window. A frame that holds
-        // less texture than I in that band scores as badly as one that holds more.
-        cv::multiply(hp, hp_ref, diff);
-        cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
-        cv::sqrBoxFilter(hp, energy, CV_32F, box, cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-        for (int y = 0; y < rows; ++y)
-          ncc_cost_row(cost.ptr<float>(y + off), energy.ptr<float>(y + off), ref_energy.ptr<float>(y + off),
-                       cols);
+        // 1 − the normalised correlation of H(F_i) and H(I) over the window, from the window's
+        // means of H(F_i)·H(I) and H(F_i)² (one pass). A frame that holds less texture than I in
+        // that band scores as badly as one that holds more.
+        box_means({{BoxTerm::Kind::product, &hp, &hp_ref}, {BoxTerm::Kind::square, &hp}}, window,
+                  [&](int y, int x0, int x1, const float* const* means) {
+                    float* c = cost.ptr<float>(y) + x0;
+                    if (y < off || y >= st.end - st.read_begin) {
+                      std::copy(means[0], means[0] + (x1 - x0), c);
+                      return;
+                    }
+                    ncc_cost_row(cost.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
+                                 x1 - x0);
+                  });
       } else {
-        cv::absdiff(hp, hp_ref, diff);  // |H(F_i) − H(I)|, then the local window
-        cv::blur(diff, cost, box, cv::Point(-1, -1), cv::BORDER_REFLECT);
+        // The window's mean of |H(F_i) − H(I)|.
+        box_means({{BoxTerm::Kind::abs_difference, &hp, &hp_ref}}, window,
+                  [&](int y, int x0, int x1, const float* const* means) {
+                    std::copy(means[0], means[0] + (x1 - x0), cost.ptr<float>(y) + x0);
+                  });
       }
       if (guided) guided->filter(cost, cost);
       argmin.add(i, cost, off);  // eq 6.15: running argmin over frames

@@ -80,11 +80,11 @@ TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   EXPECT_EQ(s.bytes_allocated(), before);
   EXPECT_EQ(&s.frames()[0], data0);
   EXPECT_EQ(s.frames()[0].data, pixels0);  // converted into the pre-allocated buffer
-  // 4 frames, one stripe of rows (32 rows are one stripe) with its 3 work planes (its weights go
+  // 4 frames, one stripe of rows (32 rows are one stripe) with its 2 work planes (its weights go
   // into the sums from there: no whole-frame copy), the fine tier's 3 sums, the coarse tier's 2
-  // sums and the two tiers' weight maxima; the coarse weight and its 3 work buffers at half size
-  // (one plane together).
-  EXPECT_EQ(before, 32u * 32u * 4u * (4u + 3u + 3u + 4u + 1u));
+  // sums and the two tiers' weight maxima; the coarse weight and its 2 work buffers at half size
+  // (three quarters of a plane together).
+  EXPECT_EQ(before, 32u * 32u * (4u * (4u + 2u + 3u + 4u) + 3u));
 }
 
 TEST(StreamingAllInFocus, RejectsBadPushes) {

@@ -56,17 +56,17 @@ double stack_noise_sigma(const std::vector<cv::Mat>& frames);
 // stack_noise_sigma and 20 the 3×3 Laplacian's noise gain.
 double noise_to_texture(const std::vector<cv::Mat>& frames, double* sigma = nullptr);
 
-// W_i of eq 6.14 for one CV_32F frame: var(Laplacian) over d×d, computed with two box filters.
-// `laplacian` and `scratch` are work buffers (reused between calls).
-void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, cv::Mat& scratch,
-                  bool prefilter = false);
+// W_i of eq 6.14 for one CV_32FC1 frame: var(Laplacian) over d×d, from the box means of L² and L
+// (box_means: cv::boxFilter's values, in one pass). `laplacian` is a work buffer (reused between
+// calls).
+void focus_weight(const cv::Mat& frame, int d, cv::Mat& weight, cv::Mat& laplacian, bool prefilter = false);
 cv::Mat focus_weight(const cv::Mat& frame, int d, bool prefilter = false);
 
 // The coarse tier's weight of a frame and its work buffers, all half size (⌈w/2⌉ × ⌈h/2⌉, CV_32F).
 struct CoarseWeight {
-  cv::Mat weight, half, laplacian, scratch;
+  cv::Mat weight, half, laplacian;
   void allocate(cv::Size frame_size);  // at once (a live capture's memory is fixed at its start)
-  std::size_t bytes() const { return 4 * weight.total() * sizeof(float); }
+  std::size_t bytes() const { return 3 * weight.total() * sizeof(float); }
 };
 // var(Laplacian) over coarse_d × coarse_d of pyrDown(frame), into `out.weight`.
 void coarse_focus_weight(const cv::Mat& frame, int coarse_d, CoarseWeight& out);
@@ -157,7 +157,7 @@ class StripedFocusWeights {
  private:
   struct Stripe {
     int y0 = 0, y1 = 0, a = 0, b = 0;  // output rows [y0, y1) from frame rows [a, b)
-    cv::Mat weight, laplacian, scratch;
+    cv::Mat weight, laplacian;
   };
   int d_ = 7;
   bool prefilter_ = false;

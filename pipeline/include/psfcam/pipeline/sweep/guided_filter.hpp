@@ -1,8 +1,9 @@
 #pragma once
 // The guided filter (He, Sun and Tang) with a grey guide, for many inputs filtered against one
 // guide: the sweep's level-0 cost slices, one per frame, all guided by the in-focus image. The
-// guide's box means and variance are formed once; each input then costs four box means and two
-// fused passes, into buffers the filter keeps between calls (no allocation per slice).
+// guide's box means and variance are formed once; each input then costs two passes of two box
+// means each (box_means: mean(p) and mean(I·p), giving a and b row by row; then mean(a) and
+// mean(b), giving q), into buffers the filter keeps between calls (no allocation per slice).
 //
 //   a = cov(I, p) / (var(I) + eps),  b = mean(p) − a·mean(I),  q = mean(a)·I + mean(b)
 //
@@ -23,7 +24,7 @@ class GreyGuidedFilter {
 
  private:
   cv::Mat guide_, mean_guide_, inv_var_;
-  cv::Mat mean_p_, mean_ip_, a_, mean_a_, mean_b_;
+  cv::Mat a_, b_;
   cv::Size box_;
 };
 
