@@ -68,8 +68,10 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   const int n = static_cast<int>(frames.size());
   const int window = 2 * r + 1;
 
-  // The guided filter's two box means reach 2·guided_radius rows beyond the costs' own r.
-  const int halo = r + 2 * std::max(0, guided_radius);
+  // Rows each stripe reads beyond its own: the costs' window r, the guided filter's two box means
+  // (2·guided_radius) and, with the prefilter, the Laplacian of the smoothed rows, which reflects
+  // at the read rows' edge (1). A stripe's rows then get the costs the whole image would give them.
+  const int halo = r + 2 * std::max(0, guided_radius) + (prefilter ? 1 : 0);
   detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
     const cv::Range read(st.read_begin, st.read_end);
     const int off = st.begin - st.read_begin;
@@ -92,11 +94,8 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
         // that band scores as badly as one that holds more.
         box_means({{BoxTerm::Kind::product, &hp, &hp_ref}, {BoxTerm::Kind::square, &hp}}, window,
                   [&](int y, int x0, int x1, const float* const* means) {
-                    float* c = cost.ptr<float>(y) + x0;
-                    if (y < off || y >= st.end - st.read_begin) {
-                      std::copy(means[0], means[0] + (x1 - x0), c);
-                      return;
-                    }
+                    // Every row read, not only the stripe's own: the guided filter averages the
+                    // halo's costs into the stripe's rows.
                     ncc_cost_row(cost.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
                                  x1 - x0);
                   });

@@ -95,6 +95,34 @@ TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
   EXPECT_EQ(mismatches, 0);
 }
 
+// The rows are split into stripes, two per worker, and each stripe reads `halo` rows beyond its
+// own: enough for every filter the cost passes through (the high-pass with its prefilter, the
+// (2r+1)² window and the guided filter's two boxes), with the cost of those rows formed as in their
+// own stripe. So the maps do not depend on the split (the worker count); only the box filters'
+// running sums restart at each stripe, which moves a cost by a rounding at most. Split wrongly (a
+// halo too short, or halo rows left without their correlation normalised) the rows beside each
+// seam get other costs, often another frame.
+TEST(IndexMap, TheSplitIntoStripesDoesNotChangeTheMaps) {
+  const cv::Size size(96, 160);
+  const cv::Mat truth = staircase_index(size, 4, 0.0f, 19.0f);
+  const auto stack = render_stack(one_over_f_texture(size, 41), truth, 20, 0.7, 0.01, 17);
+  const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
+  const int saved = cv::getNumThreads();
+  for (bool prefilter : {false, true}) {
+    ScaleIndexMap split[2];
+    for (int w = 0; w < 2; ++w) {
+      cv::setNumThreads(w == 0 ? 1 : 5);  // 2 stripes, then 10
+      split[w] = index_map_at_scale(stack.frames, aif, 5, prefilter, Similarity::ncc, 8, 1e-3);
+    }
+    cv::setNumThreads(saved);
+    EXPECT_EQ(cv::countNonZero(split[0].best_frame != split[1].best_frame), 0) << "prefilter " << prefilter;
+    EXPECT_LE(cv::norm(split[0].cost_best, split[1].cost_best, cv::NORM_INF), 1e-5)
+        << "prefilter " << prefilter;
+    EXPECT_LE(cv::norm(split[0].cost_far, split[1].cost_far, cv::NORM_INF), 1e-5)
+        << "prefilter " << prefilter;
+  }
+}
+
 TEST(IndexMap, SupportedLevelsFollowImageSize) {
   EXPECT_EQ(supported_levels({1280, 1024}, 7, 5), 5);  // 1024 → 64 px at level 4, 32 < 44 at level 5
   EXPECT_EQ(supported_levels({256, 192}, 7, 5), 3);    // 192 → 48 at level 2
