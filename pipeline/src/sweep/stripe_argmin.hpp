@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <limits>
 #include <opencv2/core.hpp>
+#include <opencv2/core/hal/intrin.hpp>
 
 #include "parallel_stripes.hpp"
 #include "psfcam/pipeline/sweep/index_map.hpp"
@@ -47,56 +48,7 @@ class StripeArgmin {
   // `off` rows above its output rows), for i = 0, 1, 2, … in turn. `negate`: `cost` holds a
   // measure to maximise.
   void add(int i, const cv::Mat& cost, int off, bool negate = false) {
-    const float sign = negate ? -1.0f : 1.0f;
-    for (int y = 0; y < best_.rows; ++y) {
-      const float* s = cost.ptr<float>(y + off);
-      float* acc = sum_.ptr<float>(y);
-      int* idx = best_frame_.ptr<int>(y);
-      float* b = best_.ptr<float>(y);
-      float* bb = before_.ptr<float>(y);
-      float* ba = after_.ptr<float>(y);
-      if (!track_far_) {
-        float* p = recent_[0].ptr<float>(y);  // frame i − 1's cost, then frame i's
-        for (int x = 0; x < best_.cols; ++x) {
-          const float v = sign * s[x];
-          if (v < b[x]) {
-            bb[x] = i > 0 ? p[x] : kInf;
-            b[x] = v;
-            ba[x] = kInf;
-            idx[x] = i;
-          } else if (idx[x] == i - 1) {
-            ba[x] = v;
-          }
-          p[x] = v;
-          acc[x] += v;
-        }
-        continue;
-      }
-      // The last three frames' costs rotate through recent_: frame i − 1's is read, and frame i's
-      // takes the place of frame i − 3's once that has entered the lagged minimum.
-      const float* p = recent_[static_cast<std::size_t>((i + 2) % 3)].ptr<float>(y);
-      float* p3 = recent_[static_cast<std::size_t>(i % 3)].ptr<float>(y);
-      float* lag = lagged_min_.ptr<float>(y);
-      float* fb = far_before_.ptr<float>(y);
-      float* fa = far_after_.ptr<float>(y);
-      for (int x = 0; x < best_.cols; ++x) {
-        const float v = sign * s[x];
-        lag[x] = std::min(lag[x], p3[x]);  // least cost of frames 0 … i − kFar − 1
-        if (v < b[x]) {
-          bb[x] = i > 0 ? p[x] : kInf;
-          b[x] = v;
-          ba[x] = kInf;
-          idx[x] = i;
-          fb[x] = lag[x];
-          fa[x] = kInf;
-        } else {
-          if (idx[x] == i - 1) ba[x] = v;
-          if (i - idx[x] > kFar) fa[x] = std::min(fa[x], v);
-        }
-        p3[x] = v;
-        acc[x] += v;
-      }
-    }
+    for (int y = 0; y < best_.rows; ++y) add_row(i, y, 0, best_.cols, cost.ptr<float>(y + off), negate);
   }
 
   // After the last frame: the mean cost over `frames`, and the far cost.
@@ -109,6 +61,109 @@ class StripeArgmin {
   }
 
  private:
+  // add() for one segment of the stripe's output row y: s[x − x0] is frame i's cost at column
+  // x ∈ [x0, x1).
+  void add_row(int i, int y, int x0, int x1, const float* s, bool negate = false) {
+    const float sign = negate ? -1.0f : 1.0f;
+    float* acc = sum_.ptr<float>(y) + x0;
+    int* idx = best_frame_.ptr<int>(y) + x0;
+    float* b = best_.ptr<float>(y) + x0;
+    float* bb = before_.ptr<float>(y) + x0;
+    float* ba = after_.ptr<float>(y) + x0;
+    const int n = x1 - x0;
+    if (!track_far_) {
+      float* p = recent_[0].ptr<float>(y) + x0;  // frame i − 1's cost, then frame i's
+      for (int x = 0; x < n; ++x) {
+        const float v = sign * s[x];
+        if (v < b[x]) {
+          bb[x] = i > 0 ? p[x] : kInf;
+          b[x] = v;
+          ba[x] = kInf;
+          idx[x] = i;
+        } else if (idx[x] == i - 1) {
+          ba[x] = v;
+        }
+        p[x] = v;
+        acc[x] += v;
+      }
+      return;
+    }
+    // The last three frames' costs rotate through recent_: frame i − 1's is read, and frame i's
+    // takes the place of frame i − 3's once that has entered the lagged minimum.
+    Row r{s,
+          acc,
+          idx,
+          b,
+          bb,
+          ba,
+          recent_[static_cast<std::size_t>((i + 2) % 3)].ptr<float>(y) + x0,
+          recent_[static_cast<std::size_t>(i % 3)].ptr<float>(y) + x0,
+          lagged_min_.ptr<float>(y) + x0,
+          far_before_.ptr<float>(y) + x0,
+          far_after_.ptr<float>(y) + x0};
+    add_tracking_far(i, sign, r, n);
+  }
+
+  struct Row {
+    const float* s;
+    float* acc;
+    int* idx;
+    float *b, *bb, *ba;
+    const float* p;  // frame i − 1's cost
+    float *p3, *lag, *fb, *fa;
+  };
+
+  // One segment of add_row with the far cost tracked; four lanes at a time with OpenCV's universal
+  // intrinsics (compare-and-select, the same values as the scalar loop after it).
+  static void add_tracking_far(int i, float sign, const Row& r, int n) {
+    int x = 0;
+#if CV_SIMD128
+    const cv::v_float32x4 vsign = cv::v_setall_f32(sign), inf = cv::v_setall_f32(kInf);
+    const cv::v_int32x4 vi = cv::v_setall_s32(i), prev = cv::v_setall_s32(i - 1),
+                        far = cv::v_setall_s32(i - kFar);
+    for (; x + 4 <= n; x += 4) {
+      const cv::v_float32x4 v = vsign * cv::v_load(r.s + x);
+      const cv::v_float32x4 p3 = cv::v_load(r.p3 + x), lag0 = cv::v_load(r.lag + x);
+      const cv::v_float32x4 lag = cv::v_select(p3 < lag0, p3, lag0);  // std::min(lag, p3)
+      const cv::v_float32x4 b = cv::v_load(r.b + x);
+      const cv::v_int32x4 idx = cv::v_load(r.idx + x);
+      const cv::v_float32x4 better = v < b;
+      const cv::v_float32x4 was_prev = cv::v_reinterpret_as_f32(idx == prev);
+      const cv::v_float32x4 beyond = cv::v_reinterpret_as_f32(far > idx);  // i − idx > kFar
+      const cv::v_float32x4 before = i > 0 ? cv::v_load(r.p + x) : inf;
+      const cv::v_float32x4 ba0 = cv::v_load(r.ba + x), fa0 = cv::v_load(r.fa + x);
+      const cv::v_float32x4 ba_else = cv::v_select(was_prev, v, ba0);
+      const cv::v_float32x4 fa_else = cv::v_select(beyond, cv::v_select(v < fa0, v, fa0), fa0);
+      cv::v_store(r.lag + x, lag);
+      cv::v_store(r.bb + x, cv::v_select(better, before, cv::v_load(r.bb + x)));
+      cv::v_store(r.b + x, cv::v_select(better, v, b));
+      cv::v_store(r.ba + x, cv::v_select(better, inf, ba_else));
+      cv::v_store(r.idx + x, cv::v_select(cv::v_reinterpret_as_s32(better), vi, idx));
+      cv::v_store(r.fb + x, cv::v_select(better, lag, cv::v_load(r.fb + x)));
+      cv::v_store(r.fa + x, cv::v_select(better, inf, fa_else));
+      cv::v_store(r.p3 + x, v);
+      cv::v_store(r.acc + x, cv::v_load(r.acc + x) + v);
+    }
+#endif
+    for (; x < n; ++x) {
+      const float v = sign * r.s[x];
+      r.lag[x] = std::min(r.lag[x], r.p3[x]);  // least cost of frames 0 … i − kFar − 1
+      if (v < r.b[x]) {
+        r.bb[x] = i > 0 ? r.p[x] : kInf;
+        r.b[x] = v;
+        r.ba[x] = kInf;
+        r.idx[x] = i;
+        r.fb[x] = r.lag[x];
+        r.fa[x] = kInf;
+      } else {
+        if (r.idx[x] == i - 1) r.ba[x] = v;
+        if (i - r.idx[x] > kFar) r.fa[x] = std::min(r.fa[x], v);
+      }
+      r.p3[x] = v;
+      r.acc[x] += v;
+    }
+  }
+
   static constexpr float kInf = std::numeric_limits<float>::infinity();
   ScaleIndexMap& out_;
   int begin_, end_;
