@@ -212,6 +212,7 @@ void column_steps(double* sum, const double* const* leaving, const double* const
 struct Scratch {
   std::vector<float> padded, means;
   std::vector<double> interleaved, sums, column, state;
+  bool busy = false;  // a box_means() call on this thread is using them
 };
 
 template <typename T>
@@ -228,7 +229,11 @@ class BoxRunner {
     const BoxTerm& first = *terms.begin();
     rows_ = first.a->rows;
     width_ = first.a->cols;
-    thread_local Scratch scratch;
+    // A call made from inside another's emit gets buffers of its own.
+    thread_local Scratch shared;
+    Scratch& scratch = shared.busy ? own_ : shared;
+    scratch.busy = true;
+    busy_ = &scratch.busy;
     const auto n = static_cast<std::size_t>(terms_);
     const auto span = static_cast<std::size_t>(kTile + k);
     padded_ = grown(scratch.padded, kRowsAtOnce * span);
@@ -238,6 +243,10 @@ class BoxRunner {
     state_ = grown(scratch.state, n * static_cast<std::size_t>(rows_ + k));
     means_ = grown(scratch.means, n * kRowsAtOnce * kTile);
   }
+
+  ~BoxRunner() { *busy_ = false; }
+  BoxRunner(const BoxRunner&) = delete;
+  BoxRunner& operator=(const BoxRunner&) = delete;
 
   void run(const BoxEmit& emit) {
     const double scale = 1.0 / (static_cast<double>(k_) * static_cast<double>(k_));
@@ -317,6 +326,8 @@ class BoxRunner {
       state[i] = chain_one(p[i], square, c0, c1, k_, state[i], ring_row(t, first + i));
   }
 
+  Scratch own_;
+  bool* busy_ = nullptr;
   std::array<Source, kMaxTerms> sources_{};
   int terms_ = 0, k_, half_, ring_, rows_ = 0, width_ = 0;
   float* padded_ = nullptr;

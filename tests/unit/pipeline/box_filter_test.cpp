@@ -146,6 +146,26 @@ TEST(BoxFilter, FusedTermsEqualOpenCvsFiltersOfTheirImages) {
   }
 }
 
+// A box filter run from inside another's emit (on the same thread) does not disturb it: each
+// gets its own buffers.
+TEST(BoxFilter, ANestedCallLeavesTheOuterOneIntact) {
+  cv::Mat outer_in(70, 300, CV_32F), inner_in(50, 260, CV_32F);
+  cv::RNG(21).fill(outer_in, cv::RNG::UNIFORM, -1.0, 1.0);
+  cv::RNG(22).fill(inner_in, cv::RNG::UNIFORM, 0.0, 5.0);
+  cv::Mat outer(outer_in.size(), CV_32F), inner;
+  int nested = 0;
+  box_means({{BoxTerm::Kind::value, &outer_in}}, 11, [&](int y, int x0, int x1, const float* const* means) {
+    if (y % 17 == 0) {
+      box_mean_of_squares(inner_in, inner, 9);
+      ++nested;
+    }
+    std::memcpy(outer.ptr<float>(y) + x0, means[0], static_cast<std::size_t>(x1 - x0) * sizeof(float));
+  });
+  EXPECT_GT(nested, 0);
+  EXPECT_TRUE(identical(outer, opencv_box(outer_in, 11, false)));
+  EXPECT_TRUE(identical(inner, opencv_box(inner_in, 9, true)));
+}
+
 // Windows below 7 and other types are OpenCV's own call.
 TEST(BoxFilter, SmallWindowsAndOtherTypesAreOpenCvsOwn) {
   cv::Mat image(40, 50, CV_32F);
