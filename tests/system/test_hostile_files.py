@@ -14,8 +14,11 @@ import time
 import unittest
 import zlib
 
+import tempfile
+
 import psfcam
-from daemon_fixture import Daemon, DaemonTestCase, small_rig, tiffinfo_messages, tifffile_warnings
+from batch_fixture import SIM_SETS
+from daemon_fixture import PSFCAM, Daemon, DaemonTestCase, small_rig, tiffinfo_messages, tifffile_warnings
 
 
 def rss_kib(pid, field="VmRSS"):
@@ -473,6 +476,27 @@ class TruthfulRecords(unittest.TestCase):
         finally:
             d.cleanup()
 
+
+
+class OutputFailure(unittest.TestCase):
+    """The sweep writes its result files side by side; one that cannot be written is named in the
+    error, the others are still written whole, and no report claims a finished run."""
+
+    def test_an_output_that_cannot_be_written_is_named_and_the_rest_are_written(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            session = os.path.join(tmp, "s")
+            subprocess.run([PSFCAM, "-q", "simulate", "staircase", "--mode", "sweep", "--out", session, *SIM_SETS],
+                           check=True, capture_output=True, timeout=120)
+            out = os.path.join(tmp, "out")
+            os.makedirs(os.path.join(out, "index.tif", "occupied"))  # a folder where the index should go
+            r = subprocess.run([PSFCAM, "-q", "process", "sweep", "--input", session, "--out", out],
+                               capture_output=True, text=True, timeout=120)
+            self.assertNotEqual(r.returncode, 0)
+            self.assertIn("index.tif", r.stderr)
+            self.assertFalse(os.path.exists(os.path.join(out, "report.json")))
+            for name in ("allfocus.tif", "confidence.tif", "allfocus.png", "index.png", "confidence.png"):
+                self.assertGreater(os.path.getsize(os.path.join(out, name)), 0, name)
+            self.assertEqual(tiffinfo_messages(os.path.join(out, "allfocus.tif")), (1, ""))
 
 if __name__ == "__main__":
     unittest.main()

@@ -1,5 +1,9 @@
 // run_sweep_session: load a stack, run the sweep pipeline, write the results and report.json.
+#include <exception>
+#include <functional>
+#include <future>
 #include <opencv2/imgproc.hpp>
+#include <vector>
 
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
@@ -14,30 +18,62 @@ namespace fs = std::filesystem;
 namespace {
 
 void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_count, nlohmann::json& files) {
-  try {
-    imageio::write_tiff(out / "allfocus.tif", r.all_in_focus, "psfcam sweep all-in-focus, float32 grey 0..1");
-    imageio::write_tiff(out / "index.tif", r.index,
-                        "psfcam sweep in-focus index, float32 0-based, NaN unknown");
-    imageio::write_tiff(out / "confidence.tif", r.confidence, "psfcam sweep confidence, float32 0..1");
-    imageio::write_png_preview(out / "allfocus.png", r.all_in_focus, 0.0, 1.0);
-    imageio::write_png_preview(out / "index.png", r.index, 0.0, frame_count - 1.0, cv::COLORMAP_VIRIDIS);
-    imageio::write_png_preview(out / "confidence.png", r.confidence, 0.0, 1.0);
-    files["allfocus"] = {{"file", "allfocus.tif"}, {"type", "float32 grey, 0..1 of the sensor range"}};
-    files["index"] = {{"file", "index.tif"}, {"type", "float32 0-based frame index, NaN unknown"}};
-    files["confidence"] = {{"file", "confidence.tif"}, {"type", "float32 0..1"}};
-    files["previews"] = {"allfocus.png", "index.png", "confidence.png"};
-    if (!r.depth.empty()) {
+  // Each file on a thread of its own: they are independent, and most of a file's time is the wait
+  // for the disk to confirm it (every file is synced before it takes its name). About 100 ms one
+  // after the other for the sweep's eight files at 1280×1024.
+  std::vector<std::function<void()>> writes = {
+      [&] {
+        imageio::write_tiff(out / "allfocus.tif", r.all_in_focus,
+                            "psfcam sweep all-in-focus, float32 grey 0..1");
+      },
+      [&] {
+        imageio::write_tiff(out / "index.tif", r.index,
+                            "psfcam sweep in-focus index, float32 0-based, NaN unknown");
+      },
+      [&] {
+        imageio::write_tiff(out / "confidence.tif", r.confidence, "psfcam sweep confidence, float32 0..1");
+      },
+      [&] { imageio::write_png_preview(out / "allfocus.png", r.all_in_focus, 0.0, 1.0); },
+      [&] {
+        imageio::write_png_preview(out / "index.png", r.index, 0.0, frame_count - 1.0, cv::COLORMAP_VIRIDIS);
+      },
+      [&] { imageio::write_png_preview(out / "confidence.png", r.confidence, 0.0, 1.0); },
+  };
+  if (!r.depth.empty()) {
+    writes.emplace_back([&] {
       imageio::write_tiff(out / "depth.tif", r.depth, "psfcam sweep depth, float32 metres, inf = infinity");
+    });
+    writes.emplace_back([&] {
       // Preview in dioptres: finite everywhere (infinity → 0) and even across the sweep's steps.
       cv::Mat dioptres;
       cv::divide(1.0, r.depth, dioptres);
       imageio::write_png_preview(out / "depth.png", dioptres, 0.0, 0.0, cv::COLORMAP_VIRIDIS);
-      files["depth"] = {{"file", "depth.tif"},
-                        {"type", "float32 metres, +inf at infinity focus, NaN unknown"}};
-      files["previews"].push_back("depth.png");
+    });
+  }
+  std::vector<std::future<void>> pending;
+  pending.reserve(writes.size());
+  for (const auto& w : writes) pending.push_back(std::async(std::launch::async, w));
+  // Every write finishes before the first failure (in the order above) is reported.
+  std::exception_ptr failure;
+  for (auto& p : pending) {
+    try {
+      p.get();
+    } catch (...) {
+      if (!failure) failure = std::current_exception();
     }
+  }
+  try {
+    if (failure) std::rethrow_exception(failure);
   } catch (const imageio::ImageIoError& e) {
     throw PipelineError(e.path().string(), e.what());
+  }
+  files["allfocus"] = {{"file", "allfocus.tif"}, {"type", "float32 grey, 0..1 of the sensor range"}};
+  files["index"] = {{"file", "index.tif"}, {"type", "float32 0-based frame index, NaN unknown"}};
+  files["confidence"] = {{"file", "confidence.tif"}, {"type", "float32 0..1"}};
+  files["previews"] = {"allfocus.png", "index.png", "confidence.png"};
+  if (!r.depth.empty()) {
+    files["depth"] = {{"file", "depth.tif"}, {"type", "float32 metres, +inf at infinity focus, NaN unknown"}};
+    files["previews"].push_back("depth.png");
   }
 }
 
