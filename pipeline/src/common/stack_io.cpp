@@ -62,7 +62,13 @@ cv::Mat read_image_checked(const fs::path& path) {
 // Grey CV_32F = stored value × scale (colour through the luma weights first).
 void convert_grey(const cv::Mat& frame, double scale, cv::Mat& out) {
   if (frame.channels() == 1) {
-    frame.convertTo(out, CV_32F, scale);
+    // In bands of rows on the cores: a fresh frame's pages are faulted in as they are written, and
+    // where the host must back them that costs more than the conversion (the same values).
+    out.create(frame.size(), CV_32F);
+    cv::parallel_for_(cv::Range(0, frame.rows), [&](const cv::Range& rows) {
+      cv::Mat band = out.rowRange(rows.start, rows.end);
+      frame.rowRange(rows.start, rows.end).convertTo(band, CV_32F, scale);
+    });
     return;
   }
   cv::Mat grey;
