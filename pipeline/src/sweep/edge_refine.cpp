@@ -485,25 +485,33 @@ EdgeRefineResult median_index(const cv::Mat& index, int ksize) {
   index.convertTo(shifted, CV_32F, 1.0, -lo);
   shifted.convertTo(q, CV_8U, 1.0 / step);  // saturating and rounding; NaN pixels are set below
   q.setTo(0, ~finite);
-  cv::medianBlur(q, q, ksize);
   out.index.create(index.size(), CV_32F);
-  long changed = 0;
-  for (int y = 0; y < index.rows; ++y) {
-    const float* e = index.ptr<float>(y);
-    const std::uint8_t* m = q.ptr<std::uint8_t>(y);
-    float* o = out.index.ptr<float>(y);
-    for (int x = 0; x < index.cols; ++x) {
-      const float median = static_cast<float>(lo + m[x] * step);
-      if (std::isnan(e[x]) || std::abs(e[x] - median) <= step) {
-        o[x] = e[x];
-      } else {
-        o[x] = median;
-        ++changed;
+  std::atomic<long> changed{0};
+  // In stripes of rows on the cores, each read with ksize/2 rows beyond its own: a median takes no
+  // rounding, so every kept row is the whole image's.
+  detail::for_each_stripe(index.rows, ksize / 2, [&](const detail::Stripe& st) {
+    cv::Mat m8;
+    cv::medianBlur(q.rowRange(st.read_begin, st.read_end), m8, ksize);
+    long n = 0;
+    for (int y = st.begin; y < st.end; ++y) {
+      const float* e = index.ptr<float>(y);
+      const std::uint8_t* m = m8.ptr<std::uint8_t>(y - st.read_begin);
+      float* o = out.index.ptr<float>(y);
+      for (int x = 0; x < index.cols; ++x) {
+        const float median = static_cast<float>(lo + m[x] * step);
+        if (std::isnan(e[x]) || std::abs(e[x] - median) <= step) {
+          o[x] = e[x];
+        } else {
+          o[x] = median;
+          ++n;
+        }
       }
     }
-  }
+    changed += n;
+  });
   out.report.model["quantum_frames"] = step;
-  out.report.metrics["changed_fraction"] = static_cast<double>(changed) / static_cast<double>(index.total());
+  out.report.metrics["changed_fraction"] =
+      static_cast<double>(changed.load()) / static_cast<double>(index.total());
   out.report.ms = timer.elapsed_ms();
   return out;
 }
