@@ -338,8 +338,16 @@ class BoxRunner {
   float* means_ = nullptr;
 };
 
-// Where the tiled sums do not apply (k < 7, an image smaller than its window): each term's image
-// and OpenCV's box filter of it, handed out row by row.
+// OpenCV's own normalised box filter of `image` (of its squares with `square`), BORDER_REFLECT.
+void opencv_box(const cv::Mat& image, cv::Mat& mean, int k, bool square) {
+  if (square)
+    cv::sqrBoxFilter(image, mean, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  else
+    cv::boxFilter(image, mean, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+}
+
+// Where the tiled sums do not apply (k < 7, an image smaller than its window, one row or one
+// column): each term's image and OpenCV's box filter of it, handed out row by row.
 void box_means_by_opencv(std::initializer_list<BoxTerm> terms, int k, const BoxEmit& emit) {
   std::vector<cv::Mat> means;
   for (const BoxTerm& t : terms) {
@@ -350,10 +358,7 @@ void box_means_by_opencv(std::initializer_list<BoxTerm> terms, int k, const BoxE
       cv::absdiff(*t.a, *t.b, image);
     else
       image = *t.a;
-    if (t.kind == Kind::square)
-      cv::sqrBoxFilter(image, mean, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-    else
-      cv::boxFilter(image, mean, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+    opencv_box(image, mean, k, t.kind == Kind::square);
     means.push_back(mean);
   }
   std::array<const float*, kMaxTerms> rows{};
@@ -402,11 +407,8 @@ void box_means(std::initializer_list<BoxTerm> terms, int k, const BoxEmit& emit)
 namespace {
 
 void box_into(const cv::Mat& src, cv::Mat& dst, int k, Kind kind) {
-  if (src.type() != CV_32FC1 || src.empty() || k < 1 || k % 2 == 0) {
-    if (kind == Kind::square)
-      cv::sqrBoxFilter(src, dst, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
-    else
-      cv::boxFilter(src, dst, CV_32F, cv::Size(k, k), cv::Point(-1, -1), true, cv::BORDER_REFLECT);
+  if (src.type() != CV_32FC1 || src.empty() || k < 1 || k % 2 == 0 || !tiled_sums_apply({{kind, &src}}, k)) {
+    opencv_box(src, dst, k, kind == Kind::square);
     return;
   }
   // Written row by row while later rows are still read: an output sharing the input's buffer goes

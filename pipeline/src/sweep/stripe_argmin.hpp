@@ -48,7 +48,7 @@ class StripeArgmin {
   // `off` rows above its output rows), for i = 0, 1, 2, … in turn. `negate`: `cost` holds a
   // measure to maximise.
   void add(int i, const cv::Mat& cost, int off, bool negate = false) {
-    for (int y = 0; y < best_.rows; ++y) add_row(i, y, 0, best_.cols, cost.ptr<float>(y + off), negate);
+    for (int y = 0; y < best_.rows; ++y) add_row(i, y, cost.ptr<float>(y + off), negate);
   }
 
   // After the last frame: the mean cost over `frames`, and the far cost.
@@ -61,18 +61,17 @@ class StripeArgmin {
   }
 
  private:
-  // add() for one segment of the stripe's output row y: s[x − x0] is frame i's cost at column
-  // x ∈ [x0, x1).
-  void add_row(int i, int y, int x0, int x1, const float* s, bool negate = false) {
+  // add() for the stripe's output row y: s[x] is frame i's cost at column x.
+  void add_row(int i, int y, const float* s, bool negate) {
     const float sign = negate ? -1.0f : 1.0f;
-    float* acc = sum_.ptr<float>(y) + x0;
-    int* idx = best_frame_.ptr<int>(y) + x0;
-    float* b = best_.ptr<float>(y) + x0;
-    float* bb = before_.ptr<float>(y) + x0;
-    float* ba = after_.ptr<float>(y) + x0;
-    const int n = x1 - x0;
+    float* acc = sum_.ptr<float>(y);
+    int* idx = best_frame_.ptr<int>(y);
+    float* b = best_.ptr<float>(y);
+    float* bb = before_.ptr<float>(y);
+    float* ba = after_.ptr<float>(y);
+    const int n = best_.cols;
     if (!track_far_) {
-      float* p = recent_[0].ptr<float>(y) + x0;  // frame i − 1's cost, then frame i's
+      float* p = recent_[0].ptr<float>(y);  // frame i − 1's cost, then frame i's
       for (int x = 0; x < n; ++x) {
         const float v = sign * s[x];
         if (v < b[x]) {
@@ -96,11 +95,11 @@ class StripeArgmin {
           b,
           bb,
           ba,
-          recent_[static_cast<std::size_t>((i + 2) % 3)].ptr<float>(y) + x0,
-          recent_[static_cast<std::size_t>(i % 3)].ptr<float>(y) + x0,
-          lagged_min_.ptr<float>(y) + x0,
-          far_before_.ptr<float>(y) + x0,
-          far_after_.ptr<float>(y) + x0};
+          recent_[static_cast<std::size_t>((i + 2) % 3)].ptr<float>(y),
+          recent_[static_cast<std::size_t>(i % 3)].ptr<float>(y),
+          lagged_min_.ptr<float>(y),
+          far_before_.ptr<float>(y),
+          far_after_.ptr<float>(y)};
     add_tracking_far(i, sign, r, n);
   }
 
