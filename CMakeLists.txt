@@ -7,6 +7,17 @@ set(CMAKE_CXX_EXTENSIONS OFF)
 set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
 set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 
+# Debug sections are stored compressed, in the objects and in what is linked from them. Each test
+# executable carries the debug information of every library it links (about 150 MB of it), and
+# `make test` under CI builds three trees of them; compressed, the trees take about a third of the
+# disk. gdb, perf and the sanitizers' symbolisers read the compressed sections as they are.
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag(-gz PSFCAM_HAVE_GZ)
+if(PSFCAM_HAVE_GZ)
+  add_compile_options(-gz)
+  add_link_options(-gz)
+endif()
+
 option(PSFCAM_WERROR "Treat warnings as errors" ON)
 option(PSFCAM_BUILD_TESTS "Build the tests" ON)
 option(PSFCAM_BUILD_BENCH "Build the benchmarks" ON)
