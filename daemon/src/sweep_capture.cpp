@@ -355,15 +355,9 @@ json finish_sweep(SweepState& st, sync::SweepSync& strategy, SweepPatterns* patt
       throw CaptureError(Kind::limit_exceeded, "", "overflow policy 'fail': " + run.incomplete_reason,
                          {{"limit", "overflow"}, {"slots_failed", failed}});
   }
-  if (st.live && st.live->complete()) {
-    try {
-      // The weights' coarse tier, where the stack needs it, runs once the frames are all in.
-      st.live->finish();
-      run.ctx.streamed = st.live;
-    } catch (const std::exception& e) {
-      run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
-    }
-  }
+  // The weights' coarse tier, where the stack needs it, runs in the pipeline, once stabilisation has
+  // shown that the frames stay as they were pushed (run_sweep_session).
+  if (st.live && st.live->complete()) run.ctx.streamed = st.live;
   std::sort(dev.begin(), dev.end());
   return {{"frames_expected", n},
           {"frames_saved", run.saved},

@@ -64,28 +64,40 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
   ++pushed_;
 }
 
-std::vector<cv::Mat> StreamingAllInFocus::take_frames() {
+std::vector<cv::Mat> StreamingAllInFocus::take_frames(bool keep_sums) {
   std::vector<cv::Mat> out = std::move(frames_);
   frames_.clear();
-  // Everything else goes too (the sums: about 7 planes): no push and no image follow.
-  weights_ = StripedFocusWeights{};
-  coarse_ = CoarseWeight{};
-  accumulator_ = AllInFocusAccumulator{};
   taken_ = true;
+  if (!keep_sums) release_sums();
   return out;
 }
 
-bool StreamingAllInFocus::finish() {
+void StreamingAllInFocus::release_sums() {
+  weights_ = StripedFocusWeights{};
+  coarse_ = CoarseWeight{};
+  accumulator_ = AllInFocusAccumulator{};
+  sums_released_ = true;
+}
+
+bool StreamingAllInFocus::finish() { return finish(frames_); }
+
+bool StreamingAllInFocus::finish(const std::vector<cv::Mat>& frames) {
   if (!complete() || finished_) return false;
+  if (sums_released_) throw PipelineError("frame", "the sums were released: no coarse tier follows");
+  if (static_cast<int>(frames.size()) != frame_count_ ||
+      std::any_of(frames.begin(), frames.end(),
+                  [&](const cv::Mat& f) { return f.size() != size_ || f.type() != CV_32FC1; }))
+    throw PipelineError("frames", "the coarse tier needs the " + std::to_string(frame_count_) +
+                                      " pushed frames, as they were pushed");
   finished_ = true;
   const double threshold = tier_floors(params_, std::max(0.0, noise_sigma())).fine_threshold;
   if (!accumulator_.needs_coarse(threshold)) return false;
-  accumulator_.add_coarse_tier(frames_, params_.coarse_d, threshold, coarse_);
+  accumulator_.add_coarse_tier(frames, params_.coarse_d, threshold, coarse_);
   return true;
 }
 
 cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evidence) const {
-  if (taken_) throw PipelineError("frame", "the frames were taken (take_frames): the sums are gone");
+  if (sums_released_) throw PipelineError("frame", "the sums were released (take_frames): no image follows");
   return accumulator_.result(tier_floors(params_, std::max(0.0, noise_sigma())), coarse_fraction, evidence);
 }
 

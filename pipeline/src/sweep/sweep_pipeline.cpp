@@ -6,6 +6,8 @@
 #include <limits>
 #include <opencv2/imgproc.hpp>
 #include <string>
+#include <tuple>
+#include <utility>
 
 #include "psfcam/pipeline/confidence_calibration.hpp"
 #include "psfcam/pipeline/param_table.hpp"
@@ -301,7 +303,7 @@ PrefilterChoice choose_prefilter(const std::vector<cv::Mat>& frames, const Sweep
 
 // Why the streamed in-focus image cannot stand for eq 6.13 on `frames` ("" when it can): the
 // frames were warped (`warped`) or reduced (`reduced`) after it was made, or it was made with
-// other parameters or from other frames.
+// other parameters or from other frames. Checks what is known before the image is formed.
 std::string streamed_unusable(const StreamedAllInFocus& streamed, const std::vector<cv::Mat>& frames,
                               const SweepParams& params, bool prefilter, bool warped, bool reduced) {
   if (warped) return "stabilisation warped the frames";
@@ -310,12 +312,37 @@ std::string streamed_unusable(const StreamedAllInFocus& streamed, const std::vec
       streamed.params.power != params.aif_power || streamed.params.prefilter != prefilter ||
       streamed.params.coarse_d != params.coarse_d || streamed.params.scale_snr != params.scale_snr)
     return "made with another d, eps, aif_power, prefilter, coarse_d or scale_snr";
-  if (streamed.frames != static_cast<int>(frames.size()) || streamed.image.size() != frames.front().size() ||
-      streamed.image.type() != CV_32FC1)
+  if (streamed.frames != static_cast<int>(frames.size())) return "made from another frame set";
+  return "";
+}
+
+// The checks of the formed image.
+std::string streamed_image_unusable(const StreamedAllInFocus& streamed, const std::vector<cv::Mat>& frames,
+                                    const SweepParams& params) {
+  if (streamed.image.size() != frames.front().size() || streamed.image.type() != CV_32FC1)
     return "made from another frame set";
   if (params.coarse_d > 0 && !streamed.finished)
     return "its coarse tier was not computed (StreamingAllInFocus::finish)";
   return "";
+}
+
+// The streamed image formed (StreamedAllInFocus::form) where it is formed on demand, or its sums
+// discarded when `unused` says why it cannot be used. Returns the formed copy and why it is
+// unusable ("" when it is usable).
+std::pair<StreamedAllInFocus, std::string> formed_streamed(const StreamedAllInFocus& streamed,
+                                                           const std::vector<cv::Mat>& frames,
+                                                           const SweepParams& params, std::string unused) {
+  StreamedAllInFocus formed = streamed;
+  if (unused.empty() && streamed.form) {
+    try {
+      streamed.form(formed, frames);
+    } catch (const std::exception& e) {
+      unused = std::string("forming it failed: ") + e.what();
+    }
+  }
+  if (!unused.empty() && streamed.discard) streamed.discard();
+  if (unused.empty()) unused = streamed_image_unusable(formed, frames, params);
+  return {std::move(formed), unused};
 }
 
 // The in-focus image (eq 6.13-6.14) and its evidence: the streamed one where it fits these frames,
@@ -323,21 +350,25 @@ std::string streamed_unusable(const StreamedAllInFocus& streamed, const std::vec
 AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepParams& params,
                                 const PrefilterChoice& prefilter, const StreamedAllInFocus* streamed,
                                 bool warped, bool reduced) {
-  const std::string streamed_unused =
-      streamed ? streamed_unusable(*streamed, frames, params, prefilter.on, warped, reduced) : "";
+  std::string streamed_unused;
+  StreamedAllInFocus formed;
+  if (streamed)
+    std::tie(formed, streamed_unused) =
+        formed_streamed(*streamed, frames, params,
+                        streamed_unusable(*streamed, frames, params, prefilter.on, warped, reduced));
   AllInFocusResult aif;
   if (streamed && streamed_unused.empty()) {
-    aif.image = streamed->image;
-    aif.evidence = streamed->evidence;
+    aif.image = formed.image;
+    aif.evidence = formed.evidence;
     aif.report.name = "all_in_focus";
     aif.report.model = {{"source", "accumulated while the frames arrived (eq 6.13-6.14)"},
                         {"d", params.d},
-                        {"coarse_d", streamed->params.coarse_d},
-                        {"scale_snr", streamed->params.scale_snr},
-                        {"coarse_tier_computed", streamed->coarse_fraction > 0.0},
+                        {"coarse_d", formed.params.coarse_d},
+                        {"scale_snr", formed.params.scale_snr},
+                        {"coarse_tier_computed", formed.coarse_fraction > 0.0},
                         {"scale_rule", kCoarseTierRule}};
-    aif.report.metrics["coarse_fraction"] = streamed->coarse_fraction;
-    aif.report.metrics["noise_sigma"] = streamed->noise_sigma;
+    aif.report.metrics["coarse_fraction"] = formed.coarse_fraction;
+    aif.report.metrics["noise_sigma"] = formed.noise_sigma;
   } else {
     aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter.on,
                                                 params.coarse_d, params.scale_snr, prefilter.sigma});
@@ -633,6 +664,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   run.stages.push_back(stab.report.to_json());
   frames = std::move(stab.frames);
   const bool warped = stab.model != MotionModel::identity;
+  // The streamed sums, kept for an image formed on demand, go as soon as no stage can use them.
+  if (streamed && streamed->discard && (warped || params.method == "dog")) streamed->discard();
 
   std::vector<cv::Mat> full;  // the full-size registered frames while the stages run reduced
   if (params.work_scale > 1 && params.method != "dog") frames = reduce_stage(run, frames, full);

@@ -115,10 +115,18 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   if (use_live) {
     streamed.params = live->params();
     streamed.frames = live->frame_count();
-    streamed.finished = live->finished();
-    streamed.image = live->all_in_focus(&streamed.coarse_fraction, &streamed.evidence);
-    streamed.noise_sigma = live->noise_sigma();
-    frames = live->take_frames();  // the only reference: a warp frees each frame it replaces
+    // The coarse tier and the image only once stabilisation has left the frames as they were
+    // pushed; with a warp (a hand-held capture) both would be thrown away.
+    streamed.form = [live](sweep::StreamedAllInFocus& s, const std::vector<cv::Mat>& unwarped) {
+      live->finish(unwarped);
+      s.finished = live->finished();
+      s.image = live->all_in_focus(&s.coarse_fraction, &s.evidence);
+      s.noise_sigma = live->noise_sigma();
+      live->release_sums();
+    };
+    streamed.discard = [live] { live->release_sums(); };
+    // The only reference: a warp frees each frame it replaces.
+    frames = live->take_frames(/*keep_sums=*/true);
   } else {
     frames = std::move(stack.frames);
   }

@@ -71,6 +71,47 @@ TEST(StreamingAllInFocus, CoarseTierComesWithFinish) {
   EXPECT_EQ(s.bytes_allocated(), bytes);  // the coarse tier's planes were there from the start
 }
 
+// The daemon's path: the frames are taken with the sums kept, and the coarse tier and the image
+// come later, over the taken frames, only if the pipeline uses them. They equal those of the
+// eager path (finish, image, then take) to the last bit; once released the sums are gone.
+TEST(StreamingAllInFocus, FramesTakenWithTheSumsKeptGiveTheSameImageLater) {
+  const cv::Size size(64, 48);
+  cv::Mat texture = one_over_f_texture(size, 62);
+  texture.colRange(32, 64).setTo(0.5);  // a flat half: the coarse tier has pixels to do
+  const auto stack = render_stack(texture, staircase_index(size, 2, 2.0f, 6.0f), 8, 0.8, 0.01, 5);
+  StreamingAllInFocus eager(size, 8, 12), lazy(size, 8, 12);
+  for (int i = 0; i < 8; ++i) {
+    cv::Mat q;
+    stack.frames[static_cast<std::size_t>(i)].convertTo(q, CV_16U, 4095.0);
+    eager.push(q, i);
+    lazy.push(q, i);
+  }
+  ASSERT_TRUE(eager.finish());
+  double eager_fraction = -1.0, lazy_fraction = -1.0;
+  cv::Mat eager_evidence, lazy_evidence;
+  const cv::Mat eager_image = eager.all_in_focus(&eager_fraction, &eager_evidence);
+  ASSERT_GT(eager_fraction, 0.0);
+
+  std::vector<cv::Mat> frames = lazy.take_frames(/*keep_sums=*/true);
+  ASSERT_EQ(frames.size(), 8u);
+  EXPECT_TRUE(lazy.frames().empty());
+  EXPECT_EQ(frames[3].u->refcount, 1);  // still the only reference: a warp frees it
+  EXPECT_THROW(lazy.push(cv::Mat(size, CV_16U, cv::Scalar(1)), 0), PipelineError);
+  // Another frame set is refused, and the coarse tier is still to do.
+  EXPECT_THROW(lazy.finish(std::vector<cv::Mat>(frames.begin(), frames.begin() + 7)), PipelineError);
+  EXPECT_FALSE(lazy.finished());
+  EXPECT_TRUE(lazy.finish(frames));
+  const cv::Mat lazy_image = lazy.all_in_focus(&lazy_fraction, &lazy_evidence);
+  EXPECT_EQ(cv::norm(lazy_image, eager_image, cv::NORM_INF), 0.0);
+  EXPECT_EQ(cv::norm(lazy_evidence, eager_evidence, cv::NORM_INF), 0.0);
+  EXPECT_EQ(lazy_fraction, eager_fraction);
+
+  lazy.release_sums();
+  lazy.release_sums();  // twice is harmless
+  EXPECT_LT(lazy.bytes_allocated(), size.area() * sizeof(float));
+  EXPECT_THROW(lazy.all_in_focus(), PipelineError);
+}
+
 TEST(StreamingAllInFocus, MemoryIsFixedAtConstruction) {
   StreamingAllInFocus s({32, 32}, 4, 16);
   const std::size_t before = s.bytes_allocated();

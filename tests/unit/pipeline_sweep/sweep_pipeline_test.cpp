@@ -10,6 +10,7 @@
 #include "psfcam/imageio/imageio.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/streaming.hpp"
 #include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
@@ -359,6 +360,45 @@ TEST(SweepPipeline, FillMarginComesFromTheStackWhenTheStreamedImageMeasuredNoNoi
   EXPECT_TRUE(streamed_used);
   EXPECT_GT(margin, 0.0);
   EXPECT_GT(local_deviation, 0.0);  // the local edge pass's margin has the same source
+}
+
+// An image formed on demand (the daemon's live path): formed only when the frames stay as they
+// were, and its sums discarded, never formed, when stabilisation warps them.
+TEST(SweepPipeline, AStreamedImageFormedOnDemandIsFormedOnlyForUnwarpedFrames) {
+  const auto s = render_stack(one_over_f_texture(kSize, 107), staircase_index(kSize, 3, 4.0f, 14.0f), kFrames,
+                              0.7, 0.01, 8);
+  const AllInFocusParams live_params = live_all_in_focus_params();
+  auto run = [&](const std::string& stabilise, int& formed, int& discarded) {
+    formed = discarded = 0;
+    StreamedAllInFocus live;
+    live.params = live_params;
+    live.frames = kFrames;
+    live.form = [&](StreamedAllInFocus& out, const std::vector<cv::Mat>& frames) {
+      ++formed;
+      const AllInFocusResult a = all_in_focus(frames, live_params);
+      out.image = a.image;
+      out.evidence = a.evidence;
+      out.finished = true;
+      out.noise_sigma = a.report.metrics.value("noise_sigma", -1.0);
+    };
+    live.discard = [&] { ++discarded; };
+    return run_sweep(s.frames, {}, parse_sweep_params({{"stabilise", stabilise}, {"aif_prefilter", "on"}}),
+                     {}, nullptr, &live);
+  };
+  auto aif_model = [](const SweepResult& r) {
+    for (const auto& st : r.report["stages"])
+      if (st["name"] == "all_in_focus") return st["model"];
+    return nlohmann::json();
+  };
+  int formed = 0, discarded = 0;
+  const SweepResult still = run("off", formed, discarded);
+  EXPECT_EQ(formed, 1);
+  EXPECT_EQ(discarded, 0);
+  EXPECT_TRUE(aif_model(still).contains("source")) << aif_model(still).dump();
+  const SweepResult moved = run("translation", formed, discarded);
+  EXPECT_EQ(formed, 0);
+  EXPECT_GE(discarded, 1);
+  EXPECT_EQ(aif_model(moved).value("streamed_not_used", ""), "stabilisation warped the frames");
 }
 
 TEST(SweepPipeline, DogMedianAboveFiveUsesItsOwnWindow) {

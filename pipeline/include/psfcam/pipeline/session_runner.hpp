@@ -30,7 +30,9 @@ struct RunContext {
   // Sweep only: frames already pushed during the capture (the daemon's live path). When it holds
   // every frame of the session, the run takes the frames and the in-focus image from it instead of
   // reading frames.tif back. The frames are moved out (StreamingAllInFocus::take_frames), so a
-  // stabilisation that warps them frees each one as it is replaced.
+  // stabilisation that warps them frees each one as it is replaced; the sums stay until the run
+  // knows whether the frames were warped, and the coarse tier and the image are formed only if
+  // they were not.
   std::shared_ptr<sweep::StreamingAllInFocus> streamed;
 };
 

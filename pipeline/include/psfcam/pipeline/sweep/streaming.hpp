@@ -35,6 +35,9 @@ class StreamingAllInFocus {
   // stored frames, if some pixel needs it; a push stays the fine tier's work only, so it keeps up
   // with the frame rate. Returns whether the coarse tier was computed (once; later calls: false).
   bool finish();
+  // The same over `frames`, which must be the pushed frames as they were pushed: those taken with
+  // take_frames(true), before any stage changed them. Throws PipelineError for another frame set.
+  bool finish(const std::vector<cv::Mat>& frames);
   bool finished() const { return finished_; }
   // The in-focus image so far (usable before the last frame, e.g. for a live preview); the coarse
   // tier takes part once finish() has computed it. σ for the floors comes from the first, middle
@@ -45,11 +48,15 @@ class StreamingAllInFocus {
   double noise_sigma() const { return params_.noise_sigma >= 0.0 ? params_.noise_sigma : sigma_; }
   // Frames as CV_32F 0..1, in index order (valid for pushed indices).
   const std::vector<cv::Mat>& frames() const { return frames_; }
-  // Moves the frames out for the rest of the pipeline, once finish() has run and the in-focus image
-  // has been read: the caller then owns the only reference, so a stage that replaces a frame frees
-  // the old one, and the sums and work buffers are freed. Afterwards frames() is empty, and push()
-  // and all_in_focus() are refused.
-  std::vector<cv::Mat> take_frames();
+  // Moves the frames out for the rest of the pipeline: the caller then owns the only reference, so a
+  // stage that replaces a frame frees the old one. Afterwards frames() is empty and push() is
+  // refused. Without `keep_sums` the sums and work buffers are freed too (finish() and the image
+  // come first) and all_in_focus() is refused. With it they stay, for a pipeline that forms the
+  // image only once it knows the frames were not warped (finish(frames), all_in_focus()), until
+  // release_sums().
+  std::vector<cv::Mat> take_frames(bool keep_sums = false);
+  // Frees the sums and work buffers (about 7 planes); all_in_focus() is refused afterwards.
+  void release_sums();
   // Mean focus weight per frame: a per-frame sharpness figure (0 for frames not yet pushed).
   const std::vector<double>& frame_sharpness() const { return sharpness_; }
   std::size_t bytes_allocated() const;
@@ -70,6 +77,7 @@ class StreamingAllInFocus {
   double sigma_ = -1.0;
   bool finished_ = false;
   bool taken_ = false;
+  bool sums_released_ = false;
   AllInFocusAccumulator accumulator_;
   int pushed_ = 0;
 };

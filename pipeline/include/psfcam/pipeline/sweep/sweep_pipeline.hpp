@@ -104,6 +104,13 @@ struct StreamedAllInFocus {
   bool finished = true;          // StreamingAllInFocus::finish() has run (the coarse tier is in the image)
   double coarse_fraction = 0.0;  // share of pixels on the coarse tier
   double noise_sigma = -1.0;     // σ the tiers used
+  // Set when the image is formed only if the run uses it (the daemon's live path: the coarse tier
+  // and the image would be wasted on frames that stabilisation warps). Called with the run's
+  // frames, unwarped, it fills image, evidence, finished, coarse_fraction and noise_sigma of the
+  // copy it is given. `discard` frees what `form` would have used, when the run does not use it.
+  // Unset, the fields above hold the image already.
+  std::function<void(StreamedAllInFocus&, const std::vector<cv::Mat>&)> form;
+  std::function<void()> discard;
 };
 
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
