@@ -768,23 +768,45 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
 // The fine hypotheses around the coarse values enough pixels chose (coarse-to-fine), within the
 // range and the hypothesis budget: ±k·fine_step < coarse_step on the fixed grid; with auto_step,
 // whose steps vary, each side's gap evenly divided at about fine_step.
+// How many pixels each map is the lowest at (the first of equal minima), on the cores in bands of
+// rows. W ≥ 0, so the maps' values compare as their bit patterns do as signed integers
+// (pick_per_pixel): the running arg-min is branch-free and vectorised.
+std::vector<long> lowest_counts(const std::vector<const cv::Mat*>& maps, cv::Size size) {
+  const std::size_t n = maps.size();
+  std::vector<long> counts(n, 0);
+  std::mutex counts_mutex;
+  cv::parallel_for_(cv::Range(0, size.height), [&](const cv::Range& range) {
+    std::vector<long> local(n, 0);
+    std::vector<std::int32_t> best(static_cast<std::size_t>(size.width));
+    std::vector<std::int32_t> index(static_cast<std::size_t>(size.width));
+    for (int y = range.start; y < range.end; ++y) {
+      const float* first = maps[0]->ptr<float>(y);
+      for (int x = 0; x < size.width; ++x) best[x] = std::bit_cast<std::int32_t>(first[x]), index[x] = 0;
+      for (std::size_t i = 1; i < n; ++i) {
+        const float* r = maps[i]->ptr<float>(y);
+        const auto k = static_cast<std::int32_t>(i);
+        for (int x = 0; x < size.width; ++x) {
+          const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
+          const bool lower = v < best[x];
+          best[x] = lower ? v : best[x];
+          index[x] = lower ? k : index[x];
+        }
+      }
+      for (int x = 0; x < size.width; ++x) ++local[static_cast<std::size_t>(index[x])];
+    }
+    std::lock_guard<std::mutex> lock(counts_mutex);
+    for (std::size_t i = 0; i < n; ++i) counts[i] += local[i];
+  });
+  return counts;
+}
+
 std::vector<double> fine_hypotheses(const std::map<double, cv::Mat>& wmaps, cv::Size size,
                                     const PairDfdSettings& s, int budget) {
   // each pixel's best coarse value (the first of equal minima, in ascending order)
   std::vector<double> coarse_vals;
   std::vector<const cv::Mat*> coarse_maps;
   for (const auto& [v, m] : wmaps) coarse_vals.push_back(v), coarse_maps.push_back(&m);
-  std::vector<long> counts(coarse_vals.size(), 0);
-  for (int y = 0; y < size.height; ++y) {
-    std::vector<const float*> rows;
-    for (const cv::Mat* m : coarse_maps) rows.push_back(m->ptr<float>(y));
-    for (int x = 0; x < size.width; ++x) {
-      std::size_t bi = 0;
-      for (std::size_t i = 1; i < rows.size(); ++i)
-        if (rows[i][x] < rows[bi][x]) bi = i;
-      ++counts[bi];
-    }
-  }
+  const std::vector<long> counts = lowest_counts(coarse_maps, size);
   std::vector<std::pair<long, double>> ranked;
   for (std::size_t i = 0; i < counts.size(); ++i)
     if (counts[i] > 0) ranked.emplace_back(counts[i], coarse_vals[i]);
