@@ -768,9 +768,25 @@ Setup set_up(const cv::Mat& image1, const cv::Mat& moving, const cv::Mat& patter
 // The fine hypotheses around the coarse values enough pixels chose (coarse-to-fine), within the
 // range and the hypothesis budget: ±k·fine_step < coarse_step on the fixed grid; with auto_step,
 // whose steps vary, each side's gap evenly divided at about fine_step.
-// How many pixels each map is the lowest at (the first of equal minima), on the cores in bands of
-// rows. W ≥ 0, so the maps' values compare as their bit patterns do as signed integers
-// (pick_per_pixel): the running arg-min is branch-free and vectorised.
+// Each pixel's lowest map in one row (the first of equal minima): its position in `rows` into
+// `index`, its value's bits into `best`. W ≥ 0, so the maps' values compare as their bit patterns do
+// as signed integers: the running arg-min is branch-free and vectorised (float compares are not,
+// under GCC's trapping-math default).
+void row_argmin(const std::vector<const float*>& rows, int cols, std::int32_t* best, int* index) {
+  for (int x = 0; x < cols; ++x) best[x] = std::bit_cast<std::int32_t>(rows[0][x]), index[x] = 0;
+  for (std::size_t i = 1; i < rows.size(); ++i) {
+    const float* r = rows[i];
+    const int k = static_cast<int>(i);
+    for (int x = 0; x < cols; ++x) {
+      const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
+      const bool lower = v < best[x];
+      best[x] = lower ? v : best[x];
+      index[x] = lower ? k : index[x];
+    }
+  }
+}
+
+// How many pixels each map is the lowest at (row_argmin), on the cores in bands of rows.
 std::vector<long> lowest_counts(const std::vector<const cv::Mat*>& maps, cv::Size size) {
   const std::size_t n = maps.size();
   std::vector<long> counts(n, 0);
@@ -778,20 +794,11 @@ std::vector<long> lowest_counts(const std::vector<const cv::Mat*>& maps, cv::Siz
   cv::parallel_for_(cv::Range(0, size.height), [&](const cv::Range& range) {
     std::vector<long> local(n, 0);
     std::vector<std::int32_t> best(static_cast<std::size_t>(size.width));
-    std::vector<std::int32_t> index(static_cast<std::size_t>(size.width));
+    std::vector<int> index(static_cast<std::size_t>(size.width));
+    std::vector<const float*> rows(n);
     for (int y = range.start; y < range.end; ++y) {
-      const float* first = maps[0]->ptr<float>(y);
-      for (int x = 0; x < size.width; ++x) best[x] = std::bit_cast<std::int32_t>(first[x]), index[x] = 0;
-      for (std::size_t i = 1; i < n; ++i) {
-        const float* r = maps[i]->ptr<float>(y);
-        const auto k = static_cast<std::int32_t>(i);
-        for (int x = 0; x < size.width; ++x) {
-          const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
-          const bool lower = v < best[x];
-          best[x] = lower ? v : best[x];
-          index[x] = lower ? k : index[x];
-        }
-      }
+      for (std::size_t i = 0; i < n; ++i) rows[i] = maps[i]->ptr<float>(y);
+      row_argmin(rows, size.width, best.data(), index.data());
       for (int x = 0; x < size.width; ++x) ++local[static_cast<std::size_t>(index[x])];
     }
     std::lock_guard<std::mutex> lock(counts_mutex);
@@ -917,17 +924,7 @@ void pick_per_pixel(const std::map<double, cv::Mat>& wmaps, cv::Size size, PairD
         float* value = out.value.ptr<float>(y);
         float* confidence = out.confidence.ptr<float>(y);
         int* index = chosen.ptr<int>(y);
-        // each pixel's best hypothesis (the first of equal minima)
-        for (int x = 0; x < cols; ++x) best[x] = std::bit_cast<std::int32_t>(rows[0][x]), index[x] = 0;
-        for (int i = 1; i < h; ++i) {
-          const float* r = rows[i];
-          for (int x = 0; x < cols; ++x) {
-            const std::int32_t v = std::bit_cast<std::int32_t>(r[x]);
-            const bool lower = v < best[x];
-            best[x] = lower ? v : best[x];
-            index[x] = lower ? i : index[x];
-          }
-        }
+        row_argmin(rows, cols, best.data(), index);  // each pixel's best hypothesis
         // the runner-up: the lowest W outside d−2 … d+2
         std::fill(runner.begin(), runner.end(), inf_bits);
         for (int i = 0; i < h; ++i) {

@@ -665,7 +665,8 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   frames = std::move(stab.frames);
   const bool warped = stab.model != MotionModel::identity;
   // The streamed sums, kept for an image formed on demand, go as soon as no stage can use them.
-  if (streamed && streamed->discard && (warped || params.method == "dog")) streamed->discard();
+  if (streamed && streamed->discard && (warped || params.method == "dog" || params.work_scale > 1))
+    streamed->discard();
 
   std::vector<cv::Mat> full;  // the full-size registered frames while the stages run reduced
   if (params.work_scale > 1 && params.method != "dog") frames = reduce_stage(run, frames, full);
