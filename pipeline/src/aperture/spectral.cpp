@@ -10,8 +10,10 @@
 #include <cstring>
 #include <filesystem>
 #include <mutex>
+#include <opencv2/core/hal/intrin.hpp>
 #include <stdexcept>
 #include <string>
+#include <vector>
 
 #include "psfcam/optics/psf.hpp"
 #include "psfcam/pipeline/allocator.hpp"
@@ -194,6 +196,15 @@ void RealFft2::inverse_unnormalised(cv::Mat& spectrum, cv::Mat& image) {
                         image.ptr<float>());
 }
 
+int fft_friendly_size(int n) {
+  for (int m = std::max(16, (n + 15) / 16 * 16);; m += 16) {
+    int r = m;
+    for (int p : {2, 3, 5, 7})
+      while (r % p == 0) r /= p;
+    if (r == 1) return m;
+  }
+}
+
 DirectOtf::DirectOtf(int rows, int cols) : rows_(rows), cols_(cols) {
   if (rows < 1 || cols < 1) throw std::invalid_argument("DirectOtf: empty size");
   auto table = [](int n, std::vector<float>& c, std::vector<float>& s) {
@@ -214,7 +225,7 @@ void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
   const int hy = psf.rows / 2, hx = psf.cols / 2, hc = spectrum_cols();
   // Entry 0: the centre kernel row transformed along x; then for each dy = 1 … hy the sum (entry
   // 2dy−1) and difference (entry 2dy) of the transforms of kernel rows hy+dy and hy−dy, which is
-  // what row() needs to share one twiddle between them. Entry j is stored as rows 2j (real) and
+  // what row_pair() needs to share one twiddle between them. Entry j is stored as rows 2j (real) and
   // 2j+1 (imaginary).
   cv::Mat g(psf.rows, hc, CV_64FC2);
   for (int y = 0; y < psf.rows; ++y) {
@@ -233,7 +244,7 @@ void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
       o[2 * v + 1] = im;
     }
   }
-  // split real and imaginary rows, so row() runs on plain float arrays
+  // split real and imaginary rows, so row_pair() runs on plain float arrays
   columns.create(2 * (2 * hy + 1), hc, CV_32FC1);
   auto store = [&](int j, const double* src) {
     float* re = columns.ptr<float>(2 * j);
@@ -252,34 +263,81 @@ void DirectOtf::transform_columns(const cv::Mat& psf, cv::Mat& columns) const {
   }
 }
 
-void DirectOtf::row(const cv::Mat& columns, int u, float* re, float* im) const {
+void DirectOtf::row_pair(const cv::Mat& columns, int u, float* re, float* im, float* re_mirror,
+                         float* im_mirror) const {
   const int hc = spectrum_cols(), hy = columns.rows / 4;
-  std::memcpy(re, columns.ptr<float>(0), sizeof(float) * hc);
-  std::memcpy(im, columns.ptr<float>(1), sizeof(float) * hc);
+  // cos φ, sin φ for φ = 2π·u·dy/rows, dy = 1 … hy
+  thread_local std::vector<float> twiddle;
+  twiddle.resize(2 * static_cast<std::size_t>(hy));
   for (int dy = 1; dy <= hy; ++dy) {
-    // e^{−iφ}·G₊ + e^{iφ}·G₋ = cos φ·(G₊+G₋) − i·sin φ·(G₊−G₋), φ = 2π·u·dy/rows
     const int m = static_cast<int>((static_cast<long>(u) * dy) % rows_);
-    const float c = row_cos_[m], s = row_sin_[m];
-    const float* sum_re = columns.ptr<float>(4 * dy - 2);
-    const float* sum_im = columns.ptr<float>(4 * dy - 1);
-    const float* diff_re = columns.ptr<float>(4 * dy);
-    const float* diff_im = columns.ptr<float>(4 * dy + 1);
-    for (int v = 0; v < hc; ++v) {
-      re[v] += c * sum_re[v] + s * diff_im[v];
-      im[v] += c * sum_im[v] - s * diff_re[v];
+    twiddle[2 * dy - 2] = row_cos_[m];
+    twiddle[2 * dy - 1] = row_sin_[m];
+  }
+  auto plane = [&](int j) { return columns.ptr<float>(j); };
+  // e^{∓iφ}·G₊ + e^{±iφ}·G₋ = cos φ·(G₊+G₋) ∓ i·sin φ·(G₊−G₋): C sums the first terms, D the sines.
+  // Both rows: K(u) = (C_re + D_im) + i·(C_im − D_re), K(−u) = (C_re − D_im) + i·(C_im + D_re).
+  auto store = [&](int v, float cr, float ci, float dr, float di) {
+    re[v] = cr + di, im[v] = ci - dr, re_mirror[v] = cr - di, im_mirror[v] = ci + dr;
+  };
+  int v = 0;
+#if CV_SIMD128
+  // Eight bins at a time, the eight sums held in registers over every dy (OpenCV's universal
+  // intrinsics: SSE2 here, NEON on AArch64).
+  for (; v + 8 <= hc; v += 8) {
+    cv::v_float32x4 cr[2] = {cv::v_load(plane(0) + v), cv::v_load(plane(0) + v + 4)};
+    cv::v_float32x4 ci[2] = {cv::v_load(plane(1) + v), cv::v_load(plane(1) + v + 4)};
+    cv::v_float32x4 dr[2] = {cv::v_setzero_f32(), cv::v_setzero_f32()};
+    cv::v_float32x4 di[2] = {cv::v_setzero_f32(), cv::v_setzero_f32()};
+    for (int dy = 1; dy <= hy; ++dy) {
+      const cv::v_float32x4 c = cv::v_setall_f32(twiddle[2 * dy - 2]),
+                            s = cv::v_setall_f32(twiddle[2 * dy - 1]);
+      const float* sum_re = plane(4 * dy - 2) + v;
+      const float* sum_im = plane(4 * dy - 1) + v;
+      const float* diff_re = plane(4 * dy) + v;
+      const float* diff_im = plane(4 * dy + 1) + v;
+      for (int h = 0; h < 2; ++h) {
+        cr[h] = cr[h] + c * cv::v_load(sum_re + 4 * h);
+        ci[h] = ci[h] + c * cv::v_load(sum_im + 4 * h);
+        dr[h] = dr[h] + s * cv::v_load(diff_re + 4 * h);
+        di[h] = di[h] + s * cv::v_load(diff_im + 4 * h);
+      }
     }
+    for (int h = 0; h < 2; ++h) {
+      const int o = v + 4 * h;
+      cv::v_store(re + o, cr[h] + di[h]);
+      cv::v_store(im + o, ci[h] - dr[h]);
+      cv::v_store(re_mirror + o, cr[h] - di[h]);
+      cv::v_store(im_mirror + o, ci[h] + dr[h]);
+    }
+  }
+#endif
+  for (; v < hc; ++v) {
+    float cr = plane(0)[v], ci = plane(1)[v], dr = 0.0f, di = 0.0f;
+    for (int dy = 1; dy <= hy; ++dy) {
+      const float c = twiddle[2 * dy - 2], s = twiddle[2 * dy - 1];
+      cr += c * plane(4 * dy - 2)[v];
+      ci += c * plane(4 * dy - 1)[v];
+      dr += s * plane(4 * dy)[v];
+      di += s * plane(4 * dy + 1)[v];
+    }
+    store(v, cr, ci, dr, di);
   }
 }
 
 cv::Mat DirectOtf::otf(const cv::Mat& psf) const {
   const int hc = spectrum_cols();
   cv::Mat columns, k(rows_, hc, CV_32FC2);
-  std::vector<float> re(hc), im(hc);
+  std::vector<float> buffer(4 * static_cast<std::size_t>(hc));
+  float* row_re[2] = {buffer.data(), buffer.data() + 2 * hc};
   transform_columns(psf, columns);
-  for (int u = 0; u < rows_; ++u) {
-    row(columns, u, re.data(), im.data());
-    float* o = k.ptr<float>(u);
-    for (int v = 0; v < hc; ++v) o[2 * v] = re[v], o[2 * v + 1] = im[v];
+  for (int u = 0; u <= rows_ / 2; ++u) {
+    row_pair(columns, u, row_re[0], row_re[0] + hc, row_re[1], row_re[1] + hc);
+    const int rows[2] = {u, mirror_row(u)};
+    for (int j = 0; j < (rows[1] != u ? 2 : 1); ++j) {
+      float* o = k.ptr<float>(rows[j]);
+      for (int v = 0; v < hc; ++v) o[2 * v] = row_re[j][v], o[2 * v + 1] = row_re[j][hc + v];
+    }
   }
   return k;
 }

@@ -149,14 +149,14 @@ struct PairWorker {
         s1(large_mat(rows, cols, CV_32FC1)),
         s2(large_mat(rows, cols, CV_32FC1)),
         sum(large_mat(roi_rows, roi_cols, CV_32FC1)),
-        k1(2 * (cols / 2 + 1)),
-        k2(2 * (cols / 2 + 1)) {}
+        k1(4 * (cols / 2 + 1)),
+        k2(4 * (cols / 2 + 1)) {}
   RealFft2 fft;
   cv::Mat cols1, cols2;       // the two kernels transformed along x (DirectOtf)
   cv::Mat r1, r2;             // residual spectra, then F̂0 (destroyed by the inverse FFT)
   cv::Mat s1, s2;             // their images
   cv::Mat sum;                // Σ_i |r_i| / σ_i before the window
-  std::vector<float> k1, k2;  // one OTF row each: real parts, then imaginary parts
+  std::vector<float> k1, k2;  // two OTF rows each (u and −u): real parts, then imaginary parts
 };
 
 // Evaluates depth hypotheses against one registered pair. The image spectra are made once; each
@@ -304,13 +304,7 @@ class PairEvaluator {
     const int n = f1_.cols;
     // the residuals under the search's prior, the deblurred estimate under the image's
     const cv::Mat& inv_a = kResiduals || inv_a_image_.empty() ? inv_a_ : inv_a_image_;
-    float* k1r = wk.k1.data();
-    float* k1i = k1r + n;
-    float* k2r = wk.k2.data();
-    float* k2i = k2r + n;
-    for (int y = 0; y < rows_; ++y) {
-      otf_->row(wk.cols1, y, k1r, k1i);
-      otf_->row(wk.cols2, y, k2r, k2i);
+    auto spectra_row = [&](int y, const float* k1r, const float* k1i, const float* k2r, const float* k2i) {
       const float* a = f1_.ptr<float>(y);
       const float* b = f2_.ptr<float>(y);
       const float* ia = inv_a.ptr<float>(y);
@@ -339,6 +333,16 @@ class PairEvaluator {
           ra[2 * x + 1] = g1 * fi;
         }
       }
+    };
+    // The OTF rows come in mirror pairs (y and −y share their products): k = [re, im, re(−y), im(−y)].
+    float* k1 = wk.k1.data();
+    float* k2 = wk.k2.data();
+    for (int y = 0; y <= rows_ / 2; ++y) {
+      otf_->row_pair(wk.cols1, y, k1, k1 + n, k1 + 2 * n, k1 + 3 * n);
+      otf_->row_pair(wk.cols2, y, k2, k2 + n, k2 + 2 * n, k2 + 3 * n);
+      spectra_row(y, k1, k1 + n, k2, k2 + n);
+      const int mirror = otf_->mirror_row(y);
+      if (mirror != y) spectra_row(mirror, k1 + 2 * n, k1 + 3 * n, k2 + 2 * n, k2 + 3 * n);
     }
   }
 

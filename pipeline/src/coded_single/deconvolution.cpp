@@ -31,8 +31,8 @@ std::string to_string(DeblurMethod m) {
 cv::Mat pad_and_taper(const cv::Mat& image, int margin, cv::Rect* roi, double* window_energy) {
   CV_Assert(image.type() == CV_32FC1);
   margin = std::max(margin, 1);
-  const int rows = cv::getOptimalDFTSize(image.rows + 2 * margin);
-  const int cols = cv::getOptimalDFTSize(image.cols + 2 * margin);
+  const int rows = fft_friendly_size(image.rows + 2 * margin);
+  const int cols = fft_friendly_size(image.cols + 2 * margin);
   const int top = (rows - image.rows) / 2, left = (cols - image.cols) / 2;
   cv::Mat padded;
   padded.allocator = large_buffer_allocator();
@@ -136,13 +136,11 @@ cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
   w.otf->transform_columns(psf, w.columns);
   const int n = w.spectrum.cols;
   cv::parallel_for_(
-      cv::Range(0, w.spectrum.rows),
+      cv::Range(0, w.spectrum.rows / 2 + 1),
       [&](const cv::Range& range) {
-        std::vector<float> krow(2 * n);
-        float* k_re = krow.data();
-        float* k_im = k_re + n;
-        for (int r = range.start; r < range.end; ++r) {
-          w.otf->row(w.columns, r, k_re, k_im);
+        // the OTF's rows in mirror pairs (u and −u share their products): re, im, re(−u), im(−u)
+        std::vector<float> krow(4 * n);
+        auto deblur_row = [&](int r, const float* k_re, const float* k_im) {
           const float* f = w.spectrum.ptr<float>(r);
           const float* ia = w.inv_a.ptr<float>(r);
           float* o = w.estimate.ptr<float>(r);
@@ -155,6 +153,13 @@ cv::Mat Deblurrer::deblur(const cv::Mat& psf) {
             o[2 * c] = (fr * kr + fi * ki) * inv;
             o[2 * c + 1] = (fi * kr - fr * ki) * inv;
           }
+        };
+        float* k = krow.data();
+        for (int r = range.start; r < range.end; ++r) {
+          w.otf->row_pair(w.columns, r, k, k + n, k + 2 * n, k + 3 * n);
+          deblur_row(r, k, k + n);
+          const int mirror = w.otf->mirror_row(r);
+          if (mirror != r) deblur_row(mirror, k + 2 * n, k + 3 * n);
         }
       },
       settings_.threads);

@@ -175,16 +175,6 @@ double estimate_noise_sigma(const cv::Mat& image) {
 
 namespace {
 
-// Smallest n' ≥ n whose prime factors are 2, 3, 5 and 7 (FFTW's fast radices).
-int fftw_friendly_size(int n) {
-  for (int m = std::max(1, n);; ++m) {
-    int r = m;
-    for (int p : {2, 3, 5, 7})
-      while (r % p == 0) r /= p;
-    if (r == 1) return m;
-  }
-}
-
 // Both images padded, transformed and band-passed once; every hypothesis reuses them.
 struct PreparedPair {
   std::unique_ptr<coded::RealFft2> fft;
@@ -217,8 +207,8 @@ PreparedPair prepare(const cv::Mat& clear, const cv::Mat& diffused, const Diffus
                         ? static_cast<int>(std::ceil(3.0 * s_max))
                         : static_cast<int>(std::ceil(s_max + 1.0));
   const int margin = reach + 4;
-  const int rows = fftw_friendly_size(clear.rows + 2 * margin);
-  const int cols = fftw_friendly_size(clear.cols + 2 * margin);
+  const int rows = coded::fft_friendly_size(clear.rows + 2 * margin);
+  const int cols = coded::fft_friendly_size(clear.cols + 2 * margin);
   const int extra_y = rows - clear.rows - 2 * margin;
   const int extra_x = cols - clear.cols - 2 * margin;
   cv::Mat pad1;

@@ -163,9 +163,12 @@ TEST(PriorFit, AnExponentFarFromTwoIsFittedByBic) {
   // 1024² power-law images of exponent 1.4 (flatter than 1/f, like gravel) and 3 (smoother), fitted
   // below a 15 px disk's flat band: 2/1024 … 0.021 cycles/px, 3.4 octaves, eight rings. Held at 2 the
   // log-log residual grows with the slope's error, so BIC keeps the free exponent (measured: BIC
-  // lower by 15–30). The slope over the band's few low frequencies scatters: measured 1.42–1.50 and
-  // 2.82–3.00, so within 0.2. (At 512² the band spans 2.4 octaves and the scatter is ±0.2, with the
-  // reflect-and-taper frame flattening it by about as much: why the band must span two octaves.)
+  // lower by 15–30). The slope over the band's few low frequencies scatters, and at 3 its bias
+  // follows the padded frame's taper: on the 1120² transform measured 1.41–1.52 and 3.10–3.25 on
+  // these seeds, over 16 seeds 1.27–1.54 and 2.94–3.28 (the 1080² transform of an earlier size rule
+  // gave 2.68–3.00 at 3, its taper band 20 px narrower), so within 0.3. (At 512² the band spans 2.4
+  // octaves and the scatter is ±0.2, with the reflect-and-taper frame flattening it by about as
+  // much: why the band must span two octaves.)
   for (double alpha : {1.4, 3.0}) {
     for (int seed = 1; seed <= 3; ++seed) {
       const cv::Mat image = testing::power_law_image({1024, 1024}, alpha, 1e-4, 50 + seed) + 0.5;
@@ -174,7 +177,7 @@ TEST(PriorFit, AnExponentFarFromTwoIsFittedByBic) {
       ASSERT_TRUE(fit.alpha.considered) << fit.to_json().dump();
       EXPECT_TRUE(fit.alpha.fitted) << alpha << " seed " << seed << ": " << fit.to_json().dump();
       EXPECT_LT(fit.alpha.bic_free, fit.alpha.bic_held);
-      EXPECT_NEAR(fit.prior.alpha, alpha, 0.2) << seed;
+      EXPECT_NEAR(fit.prior.alpha, alpha, 0.3) << seed;
       EXPECT_DOUBLE_EQ(fit.held.alpha, 2.0);
     }
   }
@@ -182,15 +185,16 @@ TEST(PriorFit, AnExponentFarFromTwoIsFittedByBic) {
 
 TEST(PriorFit, TheOneOverFLawKeepsItsExponent) {
   // Exponent 2 itself: the free slope is 2 up to its scatter, which seldom pays for the parameter.
-  // Whichever model BIC keeps, the exponent used is within 0.3 of 2, and on most seeds (at least 5
-  // of 8) the held one is kept (measured in the test's output).
+  // Whichever model BIC keeps, the exponent used is within 0.4 of 2 (where the free one is kept it
+  // scatters: measured 1.64–2.26 on these seeds, 1.57–2.26 over 16 seeds, rms 0.22), and on most
+  // seeds (at least 5 of 8) the held one is kept (measured in the test's output: 5).
   int held = 0;
   for (int seed = 1; seed <= 8; ++seed) {
     const cv::Mat image = testing::power_law_image({512, 512}, 2.0, 1e-4, 70 + seed) + 0.5;
     const ImagePriorFit fit =
         fit_like_a_runner(image, 0.0, flat_otf_frequency(disk_psf(15)), AlphaFit::kByBic);
     ASSERT_TRUE(fit.alpha.considered);
-    EXPECT_NEAR(fit.prior.alpha, 2.0, 0.3) << seed << ": " << fit.to_json().dump();
+    EXPECT_NEAR(fit.prior.alpha, 2.0, 0.4) << seed << ": " << fit.to_json().dump();
     held += fit.alpha.fitted ? 0 : 1;
   }
   EXPECT_GE(held, 5);

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <vector>
 
 #include "psfcam/optics/aperture.hpp"
 #include "psfcam/pipeline/coded/pair_dfd.hpp"
@@ -31,6 +32,52 @@ TEST(DirectOtf, WrapsKernelsLargerThanTheGrid) {
   const cv::Mat psf = pattern_psf(optics::levin2007_transmittance(), 21.0);  // 23×23 on 16×20
   RealFft2 fft(16, 20);
   EXPECT_LT(max_abs_difference(DirectOtf(16, 20).otf(psf), psf_to_otf(psf, fft)), 2e-6);
+}
+
+TEST(DirectOtf, ARowPairIsTheRowAndItsMirror) {
+  // Rows u and rows − u of the FFT's OTF, on an even and an odd grid, including the self-mirrored
+  // rows 0 and rows/2 (whose first output is the row).
+  const cv::Mat psf = pattern_psf(optics::levin2007_transmittance(), -7.6);
+  for (const cv::Size grid : {cv::Size(40, 30), cv::Size(37, 27)}) {
+    RealFft2 fft(grid.height, grid.width);
+    const DirectOtf direct(grid.height, grid.width);
+    const cv::Mat reference = psf_to_otf(psf, fft);
+    cv::Mat columns;
+    direct.transform_columns(psf, columns);
+    const int n = direct.spectrum_cols();
+    std::vector<float> k(4 * n);
+    for (int u = 0; u <= grid.height / 2; ++u) {
+      direct.row_pair(columns, u, k.data(), k.data() + n, k.data() + 2 * n, k.data() + 3 * n);
+      const int mirror = direct.mirror_row(u);
+      EXPECT_EQ(mirror, (grid.height - u) % grid.height);
+      for (int j = 0; j < (mirror != u ? 2 : 1); ++j) {
+        const auto* ref = reference.ptr<cv::Vec2f>(j == 0 ? u : mirror);
+        for (int v = 0; v < n; ++v) {
+          EXPECT_NEAR(k[2 * j * n + v], ref[v][0], 2e-6) << "row " << u << " mirror " << j << " bin " << v;
+          EXPECT_NEAR(k[(2 * j + 1) * n + v], ref[v][1], 2e-6)
+              << "row " << u << " mirror " << j << " bin " << v;
+        }
+      }
+    }
+  }
+}
+
+TEST(FftFriendlySize, IsTheSmallestMultipleOfSixteenWithFactorsUpToSeven) {
+  auto seven_smooth = [](int m) {
+    for (int p : {2, 3, 5, 7})
+      while (m % p == 0) m /= p;
+    return m == 1;
+  };
+  for (int n = 1; n <= 3000; ++n) {
+    const int m = fft_friendly_size(n);
+    ASSERT_GE(m, n);
+    ASSERT_EQ(m % 16, 0) << n;
+    ASSERT_TRUE(seven_smooth(m)) << n << " -> " << m;
+    for (int smaller = m - 16; smaller >= n; smaller -= 16) ASSERT_FALSE(seven_smooth(smaller)) << n;
+  }
+  // the sizes the 1280×1024 coded pair pads to (margins 23 and 39 px)
+  EXPECT_EQ(fft_friendly_size(1024 + 46), 1120);
+  EXPECT_EQ(fft_friendly_size(1280 + 78), 1440);
 }
 
 TEST(RealFft2, UnnormalisedTransformsMatchTheNormalisedOnesAndMeasuredPlans) {

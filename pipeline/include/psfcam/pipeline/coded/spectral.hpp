@@ -32,6 +32,13 @@ enum class FftPlanning { kEstimate, kMeasure };
 // plan gets a second thread only with at least this many pixels for each.
 constexpr long kMinFftPixelsPerThread = 600000;
 
+// The transform size for an n-pixel side padded for an FFT: the smallest multiple of 16 ≥ n with
+// no prime factor above 7. FFTW runs such sizes far faster than odd ones of the same area (its
+// r2c halves the last side, and its fastest codelets are powers of two): on the 2-core
+// development machine a 1125×1440 inverse took 5.6 ms against 2.9 ms for 1152×1440 and 1120×1440,
+// and 512×675 1.3 ms against 0.52 ms for 512×672.
+int fft_friendly_size(int n);
+
 // A real-to-complex / complex-to-real FFT of one size with its plans made once. Not thread-safe
 // per object (each thread owns its own); creating one is (planning is serialised internally).
 class RealFft2 {
@@ -86,10 +93,11 @@ cv::Mat psf_to_otf(const cv::Mat& psf, RealFft2& fft);
 
 // OTFs of small centred kernels on a rows×cols grid by the direct DFT instead of an FFT of the
 // zero-padded kernel: K(u, v) = Σ_y Σ_x psf(y, x)·exp(−2πi(u·(y−hy)/rows + v·(x−hx)/cols)). A k×k
-// kernel costs k·(cols/2+1) complex products for the column pass and (k/2+1)·rows·(cols/2+1) for
-// the row pass (the ±(y−hy) terms share one twiddle), far less than a full-grid FFT while k is
-// small; wrapping kernels need no special case (the exponent is periodic). The same values as
-// psf_to_otf to float rounding (a test checks). Thread-safe after construction (const methods).
+// kernel costs k·(cols/2+1) complex products for the column pass and about (k/2)·(rows/2)·(cols/2+1)
+// for the row pass (the ±(y−hy) terms share one twiddle, and rows ±u share every product), far
+// less than a full-grid FFT while k is small; wrapping kernels need no special case (the exponent is
+// periodic). The same values as psf_to_otf to float rounding (a test checks). Thread-safe after construction
+// (const methods).
 class DirectOtf {
  public:
   DirectOtf(int rows, int cols);
@@ -97,10 +105,17 @@ class DirectOtf {
   int spectrum_cols() const { return cols_ / 2 + 1; }
 
   // The kernel transformed along x (folded by ±y, real and imaginary parts apart), the input of
-  // row(). `columns` is reused storage.
+  // row_pair(). `columns` is reused storage.
   void transform_columns(const cv::Mat& psf, cv::Mat& columns) const;
-  // Spectrum row u (cols/2+1 values: real parts to `re`, imaginary parts to `im`).
-  void row(const cv::Mat& columns, int u, float* re, float* im) const;
+  // Spectrum rows u and its mirror (rows − u) mod rows together (cols/2+1 values each: real
+  // parts to `re`, imaginary parts to `im`; the mirror's to `re_mirror`, `im_mirror`; four distinct
+  // arrays). The two rows share every product: K(±u) = C ∓ i·D with C = G₀ + Σ cos φ·(G₊+G₋) and
+  // D = Σ sin φ·(G₊−G₋), so a pair costs what one row did. Where the mirror is row u itself (u = 0,
+  // and u = rows/2 for even rows) use the first row.
+  void row_pair(const cv::Mat& columns, int u, float* re, float* im, float* re_mirror,
+                float* im_mirror) const;
+  // The mirror of row u, (rows − u) mod rows.
+  int mirror_row(int u) const { return (rows_ - u) % rows_; }
   // The whole half-spectrum OTF (CV_32FC2 rows × (cols/2+1)), as psf_to_otf.
   cv::Mat otf(const cv::Mat& psf) const;
 
