@@ -7,6 +7,7 @@
 #include <cmath>
 #include <complex>
 #include <cstdint>
+#include <cstring>
 #include <exception>
 #include <limits>
 #include <map>
@@ -142,20 +143,18 @@ void in_parallel(int threads, const std::function<void()>& a, const std::functio
 
 // One thread's FFT plans and buffers, made once and reused by every hypothesis it evaluates.
 struct PairWorker {
-  PairWorker(int rows, int cols, int roi_rows, int roi_cols)
+  PairWorker(int rows, int cols)
       : fft(rows, cols, 1, FftPlanning::kMeasure),
         r1(large_mat(rows, cols / 2 + 1, CV_32FC2)),
         r2(large_mat(rows, cols / 2 + 1, CV_32FC2)),
         s1(large_mat(rows, cols, CV_32FC1)),
         s2(large_mat(rows, cols, CV_32FC1)),
-        sum(large_mat(roi_rows, roi_cols, CV_32FC1)),
         k1(4 * (cols / 2 + 1)),
         k2(4 * (cols / 2 + 1)) {}
   RealFft2 fft;
   cv::Mat cols1, cols2;       // the two kernels transformed along x (DirectOtf)
   cv::Mat r1, r2;             // residual spectra, then F̂0 (destroyed by the inverse FFT)
   cv::Mat s1, s2;             // their images
-  cv::Mat sum;                // Σ_i |r_i| / σ_i before the window
   std::vector<float> k1, k2;  // two OTF rows each (u and −u): real parts, then imaginary parts
 };
 
@@ -231,7 +230,7 @@ class PairEvaluator {
   PairWorker& worker(int i) {
     std::lock_guard<std::mutex> lock(workers_mutex_);
     while (static_cast<int>(workers_.size()) <= i)
-      workers_.push_back(std::make_unique<PairWorker>(rows_, cols_, roi_.height, roi_.width));
+      workers_.push_back(std::make_unique<PairWorker>(rows_, cols_));
     return *workers_[i];
   }
 
@@ -240,13 +239,14 @@ class PairEvaluator {
     spectra<true>(b1, b2, wk);
     wk.fft.inverse_unnormalised(wk.r1, wk.s1);
     wk.fft.inverse_unnormalised(wk.r2, wk.s2);  // σ1/σ2 and 1/sqrt(rows·cols) are already in
-    for (int y = 0; y < roi_.height; ++y) {
-      const float* a = wk.s1.ptr<float>(y + roi_.y) + roi_.x;
-      const float* b = wk.s2.ptr<float>(y + roi_.y) + roi_.x;
-      float* o = wk.sum.ptr<float>(y);
-      for (int x = 0; x < roi_.width; ++x) o[x] = std::abs(a[x]) + std::abs(b[x]);
-    }
-    box_mean(wk.sum, w, s_.window_px);
+    // the window's mean of |r_1| + |r_2| in one pass over the two images (the sum never stored)
+    const cv::Mat r1 = wk.s1(roi_), r2 = wk.s2(roi_);
+    w.create(roi_.size(), CV_32F);
+    box_means({{BoxTerm::Kind::abs_sum, &r1, &r2}}, s_.window_px,
+              [&](int y, int x0, int x1, const float* const* means) {
+                std::memcpy(w.ptr<float>(y) + x0, means[0],
+                            static_cast<std::size_t>(x1 - x0) * sizeof(float));
+              });
   }
 
   // f̂0 for one hypothesis (eq 4.3): a view of the worker's buffer, valid until its next use.
@@ -285,8 +285,7 @@ class PairEvaluator {
     auto bytes = [](const cv::Mat& m) { return m.total() * m.elemSize(); };
     std::size_t n = bytes(f1_) + bytes(f2_) + bytes(f2_base_) + bytes(inv_a_) + bytes(inv_a_image_);
     std::lock_guard<std::mutex> lock(workers_mutex_);
-    for (const auto& w : workers_)
-      n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2) + bytes(w->sum);
+    for (const auto& w : workers_) n += bytes(w->r1) + bytes(w->r2) + bytes(w->s1) + bytes(w->s2);
     return n;
   }
 

@@ -65,6 +65,7 @@ const float* terms_of(const Source& s, int half, int r, int jb, int je, float* o
     const int x = cv::borderInterpolate(x0 + j, s.whole.width, cv::BORDER_REFLECT);
     if (s.kind == Kind::product) return a[x] * b[x];
     if (s.kind == Kind::abs_difference) return std::abs(a[x] - b[x]);
+    if (s.kind == Kind::abs_sum) return std::abs(a[x]) + std::abs(b[x]);
     return a[x];
   };
   const int lo = std::clamp(-x0, jb, je), hi = std::clamp(s.whole.width - x0, lo, je);
@@ -73,6 +74,8 @@ const float* terms_of(const Source& s, int half, int r, int jb, int je, float* o
     for (int j = lo; j < hi; ++j) out[j - jb] = a[x0 + j] * b[x0 + j];
   } else if (s.kind == Kind::abs_difference) {
     for (int j = lo; j < hi; ++j) out[j - jb] = std::abs(a[x0 + j] - b[x0 + j]);
+  } else if (s.kind == Kind::abs_sum) {
+    for (int j = lo; j < hi; ++j) out[j - jb] = std::abs(a[x0 + j]) + std::abs(b[x0 + j]);
   } else if (hi > lo) {
     std::memcpy(out + (lo - jb), a + (x0 + lo), static_cast<std::size_t>(hi - lo) * sizeof(float));
   }
@@ -356,6 +359,8 @@ void box_means_by_opencv(std::initializer_list<BoxTerm> terms, int k, const BoxE
       cv::multiply(*t.a, *t.b, image);
     else if (t.kind == Kind::abs_difference)
       cv::absdiff(*t.a, *t.b, image);
+    else if (t.kind == Kind::abs_sum)
+      cv::add(cv::Mat(cv::abs(*t.a)), cv::Mat(cv::abs(*t.b)), image);
     else
       image = *t.a;
     opencv_box(image, mean, k, t.kind == Kind::square);
@@ -388,7 +393,7 @@ void check_terms(std::initializer_list<BoxTerm> terms, int k) {
   const cv::Size size = terms.begin()->a ? terms.begin()->a->size() : cv::Size();
   for (const BoxTerm& t : terms) {
     CV_Assert(t.a && t.a->type() == CV_32FC1 && t.a->size() == size && !t.a->empty());
-    if (t.kind == Kind::product || t.kind == Kind::abs_difference)
+    if (t.kind != Kind::value && t.kind != Kind::square)
       CV_Assert(t.b && t.b->type() == CV_32FC1 && t.b->size() == size);
   }
 }

@@ -108,7 +108,8 @@ TEST(BoxFilter, NanSpreadsToTheSamePixelsAsInOpenCv) {
 }
 
 // Several terms in one pass, as the stages use them: each equals OpenCV's box filter of the image
-// the term names (cv::multiply's product, cv::absdiff's difference, a view's squares), and every
+// the term names (cv::multiply's product, cv::absdiff's difference, a view's squares, the sum of
+// cv::abs of two planes), and every
 // pixel is handed out once.
 TEST(BoxFilter, FusedTermsEqualOpenCvsFiltersOfTheirImages) {
   cv::RNG rng(11);
@@ -143,6 +144,15 @@ TEST(BoxFilter, FusedTermsEqualOpenCvsFiltersOfTheirImages) {
     cv::minMaxLoc(seen, &lo, &hi);
     EXPECT_EQ(lo, 1.0);
     EXPECT_EQ(hi, 1.0);
+    // |a| + |b| (the coded pair's residual), a view of a larger image with another
+    cv::Mat magnitudes, got_sum(height, width, CV_32F);
+    cv::add(cv::Mat(cv::abs(view)), cv::Mat(cv::abs(other)), magnitudes);
+    box_means({{BoxTerm::Kind::abs_sum, &view, &other}}, k,
+              [&](int y, int x0, int x1, const float* const* means) {
+                std::memcpy(got_sum.ptr<float>(y) + x0, means[0],
+                            static_cast<std::size_t>(x1 - x0) * sizeof(float));
+              });
+    ASSERT_TRUE(identical(got_sum, opencv_box(magnitudes, k, false))) << width << "x" << height << " k " << k;
   }
 }
 

@@ -12,8 +12,8 @@
 //
 // Borders are BORDER_REFLECT, the window is k×k and centred. A value or a square of a submatrix
 // reads the parent's pixels beyond its edges and reflects at the parent's edges, as OpenCV's
-// filters do without BORDER_ISOLATED; a product or a difference reflects at its own edges, as a
-// box filter of the product image would. Windows below 7 and other types go to OpenCV itself.
+// filters do without BORDER_ISOLATED; a product, a difference or a sum of magnitudes reflects at its own
+// edges, as a box filter of the product image would. Windows below 7 and other types go to OpenCV itself.
 
 #include <functional>
 #include <initializer_list>
@@ -27,13 +27,13 @@ void box_mean(const cv::Mat& src, cv::Mat& dst, int k);
 // The mean of src² over the k×k window at each pixel (cv::sqrBoxFilter, normalised).
 void box_mean_of_squares(const cv::Mat& src, cv::Mat& dst, int k);
 
-// One quantity to average: a plane's values, their squares, the float product a·b or |a − b|
-// (as cv::multiply and cv::absdiff round them).
+// One quantity to average: a plane's values, their squares, the float product a·b, |a − b| or
+// |a| + |b| (as cv::multiply, cv::absdiff and cv::add of cv::abs round them).
 struct BoxTerm {
-  enum class Kind { value, square, product, abs_difference };
+  enum class Kind { value, square, product, abs_difference, abs_sum };
   Kind kind = Kind::value;
   const cv::Mat* a = nullptr;
-  const cv::Mat* b = nullptr;  // product and abs_difference only
+  const cv::Mat* b = nullptr;  // product, abs_difference and abs_sum only
 };
 
 // Called for each output row segment: row y, columns [x0, x1), means[t][x − x0] the k×k mean of
