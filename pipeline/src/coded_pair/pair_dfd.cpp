@@ -14,6 +14,7 @@
 #include <memory>
 #include <mutex>
 #include <numbers>
+#include <opencv2/core/hal/intrin.hpp>
 #include <opencv2/imgproc.hpp>
 #include <optional>
 #include <set>
@@ -139,6 +140,87 @@ void in_parallel(int threads, const std::function<void()>& a, const std::functio
   }
   other.join();
   if (error) std::rethrow_exception(error);
+}
+
+// One row of the pair's spectra: the images' spectra a, b (interleaved complex), 1/A, the two
+// OTF rows (real and imaginary parts apart) and where the results go.
+struct WienerRow {
+  const float *a, *b, *ia, *k1r, *k1i, *k2r, *k2i;
+  float *ra, *rb;
+};
+struct WienerGains {
+  float w1, w2;  // 1/σ1², 1/σ2²
+  float g1, g2;  // the inverse transform's scale, image 2's also times σ1/σ2
+};
+
+// F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A) per bin: eq 4.3 with each image
+// weighted by its own noise (σ1 = σ2 gives eq 4.3 exactly), for a float or a vector of them (the
+// same operations in the same order, so every lane count gives the same values). den > 0 in every
+// bin: K_i(0) = 1 (unit-sum PSFs) at DC, 1/A > 0 elsewhere; no guard, so the loops vectorise.
+template <typename V>
+struct Bins {
+  V ar, ai, br, bi, k1r, k1i, k2r, k2i;
+};
+template <typename V>
+void wiener_estimate(const Bins<V>& v, V ia, V w1, V w2, V one, V& fr, V& fi) {
+  const V nr = w1 * (v.ar * v.k1r + v.ai * v.k1i) + w2 * (v.br * v.k2r + v.bi * v.k2i);
+  const V ni = w1 * (v.ai * v.k1r - v.ar * v.k1i) + w2 * (v.bi * v.k2r - v.br * v.k2i);
+  const V den = w1 * (v.k1r * v.k1r + v.k1i * v.k1i) + w2 * (v.k2r * v.k2r + v.k2i * v.k2i) + ia;
+  const V inv = one / den;
+  fr = nr * inv, fi = ni * inv;
+}
+
+// The residual spectra F̂0·K_i − F_i (eq 4.12) of the bins, scaled by g1 and g2.
+template <typename V>
+void residuals(const Bins<V>& v, V fr, V fi, V g1, V g2, V& r1r, V& r1i, V& r2r, V& r2i) {
+  r1r = g1 * (fr * v.k1r - fi * v.k1i - v.ar);
+  r1i = g1 * (fr * v.k1i + fi * v.k1r - v.ai);
+  r2r = g2 * (fr * v.k2r - fi * v.k2i - v.br);
+  r2i = g2 * (fr * v.k2i + fi * v.k2r - v.bi);
+}
+
+// ra, rb ← the residual spectra, scaled for the inverse transform. Four bins at a time with
+// OpenCV's universal intrinsics (SSE2 here, NEON on AArch64): the compiler leaves this loop scalar
+// (its interleaved loads and stores), which made it the hypotheses' costliest pass after the FFTs.
+void wiener_residual_row(int n, const WienerRow& r, const WienerGains& g) {
+  int x = 0;
+#if CV_SIMD128
+  using V4 = cv::v_float32x4;
+  const V4 w1 = cv::v_setall_f32(g.w1), w2 = cv::v_setall_f32(g.w2), one = cv::v_setall_f32(1.0f);
+  const V4 g1 = cv::v_setall_f32(g.g1), g2 = cv::v_setall_f32(g.g2);
+  for (; x + 4 <= n; x += 4) {
+    Bins<V4> v;
+    cv::v_load_deinterleave(r.a + 2 * x, v.ar, v.ai);
+    cv::v_load_deinterleave(r.b + 2 * x, v.br, v.bi);
+    v.k1r = cv::v_load(r.k1r + x), v.k1i = cv::v_load(r.k1i + x);
+    v.k2r = cv::v_load(r.k2r + x), v.k2i = cv::v_load(r.k2i + x);
+    V4 fr, fi, r1r, r1i, r2r, r2i;
+    wiener_estimate(v, cv::v_load(r.ia + x), w1, w2, one, fr, fi);
+    residuals(v, fr, fi, g1, g2, r1r, r1i, r2r, r2i);
+    cv::v_store_interleave(r.ra + 2 * x, r1r, r1i);
+    cv::v_store_interleave(r.rb + 2 * x, r2r, r2i);
+  }
+#endif
+  for (; x < n; ++x) {
+    const Bins<float> v{r.a[2 * x], r.a[2 * x + 1], r.b[2 * x], r.b[2 * x + 1],
+                        r.k1r[x],   r.k1i[x],       r.k2r[x],   r.k2i[x]};
+    float fr, fi;
+    wiener_estimate(v, r.ia[x], g.w1, g.w2, 1.0f, fr, fi);
+    residuals(v, fr, fi, g.g1, g.g2, r.ra[2 * x], r.ra[2 * x + 1], r.rb[2 * x], r.rb[2 * x + 1]);
+  }
+}
+
+// ra ← F̂0, scaled for the inverse transform (rb unused); the compiler vectorises this one.
+void wiener_estimate_row(int n, const WienerRow& r, const WienerGains& gains) {
+  const WienerGains g = gains;
+  for (int x = 0; x < n; ++x) {
+    const Bins<float> v{r.a[2 * x], r.a[2 * x + 1], r.b[2 * x], r.b[2 * x + 1],
+                        r.k1r[x],   r.k1i[x],       r.k2r[x],   r.k2i[x]};
+    float fr, fi;
+    wiener_estimate(v, r.ia[x], g.w1, g.w2, 1.0f, fr, fi);
+    r.ra[2 * x] = g.g1 * fr;
+    r.ra[2 * x + 1] = g.g1 * fi;
+  }
 }
 
 // One thread's FFT plans and buffers, made once and reused by every hypothesis it evaluates.
@@ -303,35 +385,14 @@ class PairEvaluator {
     const int n = f1_.cols;
     // the residuals under the search's prior, the deblurred estimate under the image's
     const cv::Mat& inv_a = kResiduals || inv_a_image_.empty() ? inv_a_ : inv_a_image_;
+    const WienerGains gains{w1, w2, g1, g2};
     auto spectra_row = [&](int y, const float* k1r, const float* k1i, const float* k2r, const float* k2i) {
-      const float* a = f1_.ptr<float>(y);
-      const float* b = f2_.ptr<float>(y);
-      const float* ia = inv_a.ptr<float>(y);
-      float* ra = wk.r1.ptr<float>(y);
-      float* rb = wk.r2.ptr<float>(y);
-      for (int x = 0; x < n; ++x) {
-        const float ar = a[2 * x], ai = a[2 * x + 1], br = b[2 * x], bi = b[2 * x + 1];
-        // eq 4.3 with each image weighted by its own noise (σ1 = σ2 gives eq 4.3 exactly):
-        // F̂0 = (F1K̄1/σ1² + F2K̄2/σ2²) / (|K1|²/σ1² + |K2|²/σ2² + 1/A)
-        const float nr = w1 * (ar * k1r[x] + ai * k1i[x]) + w2 * (br * k2r[x] + bi * k2i[x]);
-        const float ni = w1 * (ai * k1r[x] - ar * k1i[x]) + w2 * (bi * k2r[x] - br * k2i[x]);
-        const float den =
-            w1 * (k1r[x] * k1r[x] + k1i[x] * k1i[x]) + w2 * (k2r[x] * k2r[x] + k2i[x] * k2i[x]) + ia[x];
-        // den > 0 in every bin: K_i(0) = 1 (unit-sum PSFs) at DC, 1/A > 0 elsewhere; no guard, so
-        // the loop vectorises
-        const float inv = 1.0f / den;
-        const float fr = nr * inv, fi = ni * inv;
-        if constexpr (kResiduals) {
-          // residuals F̂0·K_i − F_i (eq 4.12)
-          ra[2 * x] = g1 * (fr * k1r[x] - fi * k1i[x] - ar);
-          ra[2 * x + 1] = g1 * (fr * k1i[x] + fi * k1r[x] - ai);
-          rb[2 * x] = g2 * (fr * k2r[x] - fi * k2i[x] - br);
-          rb[2 * x + 1] = g2 * (fr * k2i[x] + fi * k2r[x] - bi);
-        } else {
-          ra[2 * x] = g1 * fr;
-          ra[2 * x + 1] = g1 * fi;
-        }
-      }
+      const WienerRow row{f1_.ptr<float>(y),   f2_.ptr<float>(y),  inv_a.ptr<float>(y), k1r, k1i, k2r, k2i,
+                          wk.r1.ptr<float>(y), wk.r2.ptr<float>(y)};
+      if constexpr (kResiduals)
+        wiener_residual_row(n, row, gains);
+      else
+        wiener_estimate_row(n, row, gains);
     };
     // The OTF rows come in mirror pairs (y and −y share their products): k = [re, im, re(−y), im(−y)].
     float* k1 = wk.k1.data();
