@@ -114,6 +114,9 @@ void validate_pair_inputs(const cv::Mat& clear, const cv::Mat& diffused, const D
   }
 }
 
+// The largest diffusion size (px) a search may reach, as the coded modes bound their blur sizes.
+constexpr double kMaxDiffusionSizePx = 200.0;
+
 // The diffusion sizes to search: those the depth range produces anywhere in the frame (eq 5.3).
 std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size size,
                                     nlohmann::json& report) {
@@ -127,6 +130,14 @@ std::vector<double> sizes_to_search(const DiffusionPairConfig& config, cv::Size 
     range_reason = "depth range at the centre and the farthest corner (eq 5.3)";
   }
   if (!(s_max > s_min)) throw PipelineError("max_size_px", "the size range to search is empty");
+  // Checked before any work: the transforms are padded by three of the largest size (Gaussian), so
+  // an unbounded size would ask for an unbounded frame (a 1e9 px size overflowed the padding).
+  if (s_max > kMaxDiffusionSizePx) {
+    throw PipelineError(config.depth_max_mm > 0.0 ? "depth_max_mm" : "max_size_px",
+                        "the search would reach a diffusion size of " + std::to_string(s_max) +
+                            " px; sizes beyond " + std::to_string(static_cast<int>(kMaxDiffusionSizePx)) +
+                            " px are not supported");
+  }
   const std::vector<double> sizes = linear_samples(s_min, s_max, config.hypotheses);
   report["preset"] = config.preset;
   report["search"] = {{"sizes_px",

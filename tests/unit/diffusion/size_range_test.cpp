@@ -260,5 +260,33 @@ TEST(DiffusionWorkScale, AnOddSizedPairKeepsItsSizeAndTheScaleIsValidated) {
   }
 }
 
+// A size range the search cannot pad for is refused before any work, naming the field that set it.
+TEST(DiffusionSizeRange, ASizeBeyondTheLimitIsRefusedNamingItsField) {
+  const Scene s = render(bands({2.0, 6.0}), 91);
+  for (double max_size : {201.0, 1e9}) {
+    DiffusionPairConfig c = user_config();
+    c.max_size_px = max_size;
+    try {
+      run_diffusion_pair(s.clear, s.diffused, c);
+      ADD_FAILURE() << "max_size_px " << max_size << " was accepted";
+    } catch (const PipelineError& e) {
+      EXPECT_EQ(e.field(), "max_size_px");
+      EXPECT_NE(std::string(e.what()).find("200 px"), std::string::npos) << e.what();
+    }
+  }
+  DiffusionPairConfig c = user_config();
+  c.max_size_px = 200.0;  // the limit itself is searched (two sizes: quick)
+  c.hypotheses = 2;
+  EXPECT_NO_THROW(run_diffusion_pair(s.clear, s.diffused, c));
+  c = user_config();
+  c.depth_max_mm = 1e9;  // a far limit: the sizes come from the depth range
+  try {
+    run_diffusion_pair(s.clear, s.diffused, c);
+    ADD_FAILURE() << "depth_max_mm 1e9 was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "depth_max_mm");
+  }
+}
+
 }  // namespace
 }  // namespace psfcam::pipeline::diffusion
