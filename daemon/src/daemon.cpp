@@ -784,6 +784,11 @@ json Daemon::m_aperture_evaluate(const json& p, ClientInfo& /*client*/) {
 }
 
 json Daemon::capture_job(Job& job, const CaptureRequest& req) {
+  const bool process = req.process && cfg_.run_pipeline_after_capture;
+  const auto clear_active_session = [&] {
+    std::lock_guard lk(session_m_);
+    active_session_.clear();
+  };
   CaptureContext ctx{
       cfg_,
       rig_,
@@ -810,15 +815,14 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
         std::lock_guard lk(session_m_);
         last_trigger_latency_ = latency;
       },
+      nullptr,
+      process,
       nullptr};
   json result;
   try {
     result = run_capture(req, ctx);
   } catch (const CaptureError& e) {
-    {
-      std::lock_guard lk(session_m_);
-      active_session_.clear();
-    }
+    clear_active_session();
     if (e.kind() == CaptureError::Kind::device_error && e.data().value("kind", "") == "lost") {
       enter_fault(e.data().value("device", "?"), e.what());
     } else if (state_.state() != State::fault) {
@@ -828,23 +832,17 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
     }
     throw;  // recorded as the job's error by job_failure
   } catch (...) {
-    {
-      std::lock_guard lk(session_m_);
-      active_session_.clear();
-    }
+    clear_active_session();
     if (state_.state() != State::fault) state_.transition(State::idle, "capture failed");
     throw;
   }
-  {
-    std::lock_guard lk(session_m_);
-    active_session_.clear();
-  }
-  if (req.process && cfg_.run_pipeline_after_capture) {
+  clear_active_session();
+  if (process) {
     state_.transition(State::processing, req.mode + " pipeline");
     try {
-      result["pipeline"] =
-          processing_job(job, req.mode, result["session"], result["path"],
-                         pipeline_params(req.mode, req.preset, json::object()), std::move(ctx.streamed));
+      result["pipeline"] = processing_job(job, req.mode, result["session"], result["path"],
+                                          pipeline_params(req.mode, req.preset, json::object()),
+                                          std::move(ctx.streamed), ctx.finishing);
       // What the user waits for after the sweep: from the last frame's arrival to the results
       // written (the session finished, the pipeline run, report.json on disk).
       if (const std::int64_t last = result.value("last_frame_monotonic_ns", std::int64_t{0}); last > 0)
@@ -854,6 +852,9 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
       // The frames stay; the session says failed (or cancelled) and the job fails with the reason.
       state_.transition(State::idle,
                         e.code() == ErrorCode::cancelled ? "processing cancelled" : "processing failed");
+      throw;
+    } catch (const CaptureError& e) {  // the session finished beside the pipeline could not be
+      state_.transition(State::idle, std::string("capture failed: ") + e.what());
       throw;
     }
   }
@@ -866,15 +867,20 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
 // capture_status); a later successful run gives the capture's status back.
 json Daemon::processing_job(Job& job, const std::string& mode, const std::string& id, const std::string& dir,
                             const json& params,
-                            std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed) {
-  const json meta = store_.read_meta(id);
+                            std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed,
+                            std::shared_ptr<CaptureFinishing> finishing) {
+  const json meta = finishing ? finishing->meta() : store_.read_meta(id);
   const std::string capture_status = meta.value("capture_status", meta.value("status", "complete"));
   try {
-    json report = pipeline_job(job, mode, dir, params, std::move(streamed));
+    json report = pipeline_job(job, mode, dir, params, std::move(streamed), finishing ? meta : json());
+    // The session's record is touched only once the capture has finished it (throws CaptureError
+    // when it could not).
+    if (finishing) finishing->wait();
     if (job.cancel) throw RpcError(ErrorCode::cancelled, "processing cancelled", {{"session", id}});
     if (meta.contains("capture_status")) store_.mark(id, capture_status, "", {{"processing", "done"}});
     return report;
   } catch (const RpcError& e) {
+    if (finishing) finishing->wait();
     const bool cancelled = job.cancel || e.code() == ErrorCode::cancelled;
     // A bad pipeline parameter is the request's fault, not the session's: its record stays.
     const std::string field = e.data().value("field", "");
@@ -935,10 +941,11 @@ json Daemon::pipeline_params(const std::string& mode, const std::string& preset,
 }
 
 json Daemon::pipeline_job(Job& job, const std::string& mode, const std::string& session_dir,
-                          const json& params,
-                          std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed) {
+                          const json& params, std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed,
+                          json session_meta) {
   pipeline::RunContext ctx;
   ctx.streamed = std::move(streamed);
+  ctx.session_meta = std::move(session_meta);
   ctx.session_dir = session_dir;
   ctx.params = params;
   ctx.cancel = &job.cancel;

@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <deque>
 #include <fstream>
+#include <future>
 #include <limits>
 #include <mutex>
 #include <opencv2/imgproc.hpp>
@@ -508,12 +509,18 @@ std::unique_ptr<SessionWriter> create_session(const CaptureRequest& req, Capture
 // Writes the session's final meta.json with the status, the counters and the trigger latency. On a
 // full disk it cannot be written: the session keeps its partial files and is recovered at the next
 // capture (or start). Returns the error, empty when it was written.
-std::string finish_session(Run& run, const json& latency, const std::string& status,
+// What meta.json gets beside the session's own fields when it is finished: the mode's records,
+// the counters and the trigger latency.
+json session_extra(const Run& run, const json& latency) {
+  json extra = run.meta_extra;
+  extra["counters"] = run.ctx.counters.to_json();
+  extra["trigger_latency"] = latency;
+  return extra;
+}
+
+std::string finish_session(Run& run, const json& extra, const std::string& status,
                            const std::string& reason) {
   try {
-    json extra = run.meta_extra;
-    extra["counters"] = run.ctx.counters.to_json();
-    extra["trigger_latency"] = latency;
     run.session->finish(status, reason, extra);
     return {};
   } catch (const imageio::ImageIoError& e) {
@@ -535,11 +542,11 @@ json run_mode_capture(Run& run, json& latency) {
     return run.req.mode == "sweep" ? run_sweep(run) : run_pair_capture(run);
   } catch (const CaptureError& e) {
     park_safely(ctx.rig);
-    finish_session(run, latency, run.saved > 0 ? "incomplete" : "failed", e.what());
+    finish_session(run, session_extra(run, latency), run.saved > 0 ? "incomplete" : "failed", e.what());
     throw;
   } catch (const drivers::DeviceError& e) {
     park_safely(ctx.rig);
-    finish_session(run, latency, run.saved > 0 ? "incomplete" : "failed",
+    finish_session(run, session_extra(run, latency), run.saved > 0 ? "incomplete" : "failed",
                    std::string(e.device()) + ": " + e.what());
     throw device_error(e);
   }
@@ -559,21 +566,34 @@ json run_capture(const CaptureRequest& req, CaptureContext& ctx) {
   ctx.on_session(run.session->id());
   json latency;
   json result = run_mode_capture(run, latency);
-  park_safely(ctx.rig);
   // Every slot verified, or the session is incomplete with the failed slots named.
   const std::string status = run.incomplete_reason.empty() ? "complete" : "incomplete";
-  if (const std::string err = finish_session(run, latency, status, run.incomplete_reason); !err.empty())
-    throw CaptureError(
-        Kind::io_error, "",
-        "all frames were captured but the session could not be finalised: " + err +
-            " (free space; the session is recovered at the next capture)",
-        {{"path", (run.session->dir() / "meta.json").string()}, {"session", run.session->id()}});
   result["trigger_latency"] = latency;
   result["status"] = status;
   if (!run.incomplete_reason.empty()) result["status_reason"] = run.incomplete_reason;
   result["session"] = run.session->id();
   result["path"] = run.session->dir().string();
   result["counters"] = ctx.counters.to_json();
+  const json extra = session_extra(run, latency);
+  // Parks the rig and finishes the session; throws when the session cannot be finalised.
+  auto finish = [status, extra, &rig = ctx.rig](Run& r) {
+    park_safely(rig);
+    if (const std::string err = finish_session(r, extra, status, r.incomplete_reason); !err.empty())
+      throw CaptureError(Kind::io_error, "",
+                         "all frames were captured but the session could not be finalised: " + err +
+                             " (free space; the session is recovered at the next capture)",
+                         {{"path", (r.session->dir() / "meta.json").string()}, {"session", r.session->id()}});
+  };
+  // The pipeline takes a streamed sweep's frames from memory: the actuator's travel to its park
+  // position and the stack's sync to disk need not hold it up.
+  if (ctx.finish_later && ctx.streamed) {
+    json meta = run.session->finished_meta(status, run.incomplete_reason, extra);
+    auto owned = std::make_shared<Run>(std::move(run));
+    ctx.finishing = std::make_shared<CaptureFinishing>(
+        std::move(meta), std::async(std::launch::async, [owned, finish] { finish(*owned); }).share());
+    return result;
+  }
+  finish(run);
   return result;
 }
 

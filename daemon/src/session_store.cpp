@@ -110,11 +110,23 @@ std::uint64_t SessionWriter::bytes_written() const { return tiff_ ? tiff_->bytes
 
 void SessionWriter::write_meta() { imageio::atomic_write(dir_ / "meta.json", meta_.dump(2) + "\n"); }
 
+nlohmann::json SessionWriter::finished_meta(const std::string& status, const std::string& reason,
+                                            const nlohmann::json& extra) const {
+  nlohmann::json meta = meta_;
+  meta["frames"] = records_;
+  // A stack with no page is removed by finish(): the session then failed.
+  meta["status"] = tiff_ && tiff_->pages() == 0 && status == "complete" ? "failed" : status;
+  meta["status_reason"] = reason;
+  meta["finished_realtime"] = utc_now_iso();
+  for (const auto& [k, v] : extra.items()) meta[k] = v;
+  return meta;
+}
+
 void SessionWriter::finish(const std::string& status, const std::string& reason,
                            const nlohmann::json& extra) {
   if (finished_) return;
   finished_ = true;
-  std::string final_status = status;
+  nlohmann::json final_meta = finished_meta(status, reason, extra);
   if (tiff_ && tiff_->pages() > 0) {
     try {
       tiff_->finish();
@@ -128,14 +140,9 @@ void SessionWriter::finish(const std::string& status, const std::string& reason,
     tiff_.reset();
     std::error_code ec;
     fs::remove(imageio::TiffAppender::partial_path(dir_ / "frames.tif"), ec);
-    if (final_status == "complete") final_status = "failed";
   }
   jsonl_.close();
-  meta_["frames"] = records_;
-  meta_["status"] = final_status;
-  meta_["status_reason"] = reason;
-  meta_["finished_realtime"] = utc_now_iso();
-  for (const auto& [k, v] : extra.items()) meta_[k] = v;
+  meta_ = std::move(final_meta);
   // The per-frame records leave frames.jsonl.partial only once meta.json holds them: on a full disk
   // write_meta throws, meta.json still says "capturing" and the partial files are recovered later.
   write_meta();

@@ -272,8 +272,24 @@ class DaemonBasics(DaemonTestCase):
             else:
                 # A slot stayed empty (a loaded machine): the run must fall back to frames.tif.
                 self.assertTrue(report["input"]["source"].endswith(final["session"]), report["input"])
-            names = {f["name"] for f in c.call("session.describe", {"session": final["session"]})["files"]}
+            described = c.call("session.describe", {"session": final["session"]})
+            names = {f["name"] for f in described["files"]}
             self.assertLessEqual({"allfocus.tif", "index.tif", "depth.tif", "report.json", "allfocus.png"}, names)
+            # The actuator's park and the session's finish (the stack synced, meta.json written) ran
+            # beside the pipeline; both are over once the job is done, and the run read the meta the
+            # finish wrote.
+            meta = described["meta"]
+            self.assertEqual(meta["status"], res["status"])
+            self.assertEqual(len(meta["frames"]), res["frames_saved"])
+            self.assertIn("sync", meta)
+            self.assertIn("frames.tif", names)
+            self.assertFalse(os.path.exists(os.path.join(res["path"], "frames.tif.partial")))
+            self.assertEqual(report["input"]["meta"], os.path.join(res["path"], "meta.json"))
+            focus = c.call("device.get", {"name": "focus"})
+            park = c.call("device.describe", {"name": "focus"})["limits"]["park_mm"]
+            self.assertAlmostEqual(focus["position_mm"], park, places=6)
+            self.assertAlmostEqual(focus["target_mm"], park, places=6)
+            self.assertEqual(c.call("system.status")["state"], "idle")
             # A re-run reads the stored frames.
             rerun = c.call("pipeline.run", {"session": final["session"]})["job"]
             again = c.wait_job(rerun, timeout=180)

@@ -320,12 +320,16 @@ FocalStack load_stack_unit_grey(const fs::path& path, int min_frames) {
 }
 
 FocalStack load_session_meta(const fs::path& session_dir, int frame_count) {
+  const fs::path meta_path = session_dir / "meta.json";
+  if (!fs::exists(meta_path)) throw PipelineError(meta_path.string(), meta_path.string() + " is missing");
+  return session_meta_from(read_json_file(meta_path), meta_path, frame_count);
+}
+
+FocalStack session_meta_from(const nlohmann::json& meta, const fs::path& meta_path, int frame_count) {
   FocalStack stack;
-  stack.source = session_dir;
-  stack.meta_path = session_dir / "meta.json";
-  if (!fs::exists(stack.meta_path))
-    throw PipelineError(stack.meta_path.string(), stack.meta_path.string() + " is missing");
-  stack.meta = read_json_file(stack.meta_path);
+  stack.source = meta_path.parent_path();  // the session folder
+  stack.meta_path = meta_path;
+  stack.meta = meta;
   if (!stack.meta.is_object())
     throw PipelineError(stack.meta_path.string(), stack.meta_path.string() + " must hold a JSON object");
   stack.focus_distance_m = focus_distances_from_meta(stack.meta, frame_count, stack.meta_path.string());

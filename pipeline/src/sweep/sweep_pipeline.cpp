@@ -350,6 +350,7 @@ std::pair<StreamedAllInFocus, std::string> formed_streamed(const StreamedAllInFo
 AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepParams& params,
                                 const PrefilterChoice& prefilter, const StreamedAllInFocus* streamed,
                                 bool warped, bool reduced) {
+  StageTimer timer;
   std::string streamed_unused;
   StreamedAllInFocus formed;
   if (streamed)
@@ -369,6 +370,8 @@ AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepP
                         {"scale_rule", kCoarseTierRule}};
     aif.report.metrics["coarse_fraction"] = formed.coarse_fraction;
     aif.report.metrics["noise_sigma"] = formed.noise_sigma;
+    // The coarse tier and the image, formed here from the sums kept during the capture.
+    aif.report.ms = timer.elapsed_ms();
   } else {
     aif = all_in_focus(frames, AllInFocusParams{params.d, params.eps, params.aif_power, prefilter.on,
                                                 params.coarse_d, params.scale_snr, prefilter.sigma});

@@ -77,6 +77,13 @@ void write_outputs(const fs::path& out, const sweep::SweepResult& r, int frame_c
   }
 }
 
+// The session's meta for frames streamed during its capture: the copy the capture handed over
+// while it writes meta.json, or the file.
+FocalStack streamed_session_meta(const RunContext& ctx, int frame_count) {
+  if (ctx.session_meta.is_null()) return load_session_meta(ctx.session_dir, frame_count);
+  return session_meta_from(ctx.session_meta, ctx.session_dir / "meta.json", frame_count);
+}
+
 }  // namespace
 
 nlohmann::json run_sweep_session(const RunContext& ctx) {
@@ -89,7 +96,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   bool use_live = live && live->complete() && fs::is_directory(ctx.session_dir);
   FocalStack stack;
   if (use_live) {
-    stack = load_session_meta(ctx.session_dir, live->frame_count());
+    stack = streamed_session_meta(ctx, live->frame_count());
     const nlohmann::json mf = stack.meta.value("frames", nlohmann::json::array());
     use_live = mf.is_array() && static_cast<int>(mf.size()) == live->frame_count();
     for (int i = 0; use_live && i < live->frame_count(); ++i) {

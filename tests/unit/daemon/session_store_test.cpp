@@ -70,6 +70,29 @@ TEST(SessionStore, CompleteSessionHasFramesAndMeta) {
   EXPECT_EQ(store.list(10)[0]["session"], id);
 }
 
+// What a pipeline run beside the session's finish reads (finished_meta) is what finish() writes:
+// the frame records, the status and the extra fields, the time stamp aside; a session without a
+// frame is failed in both.
+TEST(SessionStore, FinishedMetaIsWhatFinishWrites) {
+  TempDir t;
+  SessionStore store(t.path);
+  const nlohmann::json extra = {{"counters", {{"acquired", 3}}}, {"sync", {{"strategy", "camera_master"}}}};
+  for (const int frames : {3, 0}) {
+    auto w = store.create("sweep", {{"plan", {{"frames", 3}}}});
+    const std::string id = w->id();
+    for (int i = 0; i < frames; ++i) w->add_frame(frame(i * 100), {{"index", i}, {"slot", i}});
+    nlohmann::json preview = w->finished_meta("complete", "", extra);
+    w->finish("complete", "", extra);
+    nlohmann::json written = read_json_file(store.path_of(id) / "meta.json");
+    EXPECT_EQ(preview["status"], frames > 0 ? "complete" : "failed");
+    EXPECT_EQ(preview["frames"].size(), static_cast<std::size_t>(frames));
+    EXPECT_EQ(preview["sync"]["strategy"], "camera_master");
+    preview.erase("finished_realtime");
+    written.erase("finished_realtime");
+    EXPECT_EQ(preview, written) << "with " << frames << " frames";
+  }
+}
+
 // A capture of `count` frames (pixel values first, first+1, …) by a process that dies before
 // finishing the session, as a killed daemon would. Returns the session id.
 std::string cut_off_capture(const fs::path& root, int first, int count) {

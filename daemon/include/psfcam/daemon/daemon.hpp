@@ -127,12 +127,14 @@ class Daemon {
   nlohmann::json capture_job(Job& job, const struct CaptureRequest& req);
   nlohmann::json processing_job(Job& job, const std::string& mode, const std::string& session,
                                 const std::string& session_dir, const nlohmann::json& params,
-                                std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed);
+                                std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed,
+                                std::shared_ptr<CaptureFinishing> finishing = nullptr);
   nlohmann::json pipeline_params(const std::string& mode, const std::string& preset,
                                  nlohmann::json params) const;
   nlohmann::json pipeline_job(Job& job, const std::string& mode, const std::string& session_dir,
                               const nlohmann::json& params,
-                              std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed = nullptr);
+                              std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed = nullptr,
+                              nlohmann::json session_meta = nullptr);
   void enter_fault(const std::string& device, const std::string& reason);
   void refuse_during_capture(const std::string& method) const;
   void monitor_devices();

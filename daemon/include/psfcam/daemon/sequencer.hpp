@@ -8,6 +8,7 @@
 #include <atomic>
 #include <cstdint>
 #include <functional>
+#include <future>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
@@ -25,6 +26,22 @@ class StreamingAllInFocus;
 }
 
 namespace psfcam::daemon {
+
+// The end of a capture that run_capture left running (CaptureContext::finish_later): the actuator
+// parked and the session finished. `meta` is meta.json as it is being written. wait() returns once
+// both are over (at once after the first call) and throws, every call, the CaptureError
+// run_capture would have thrown when the session could not be finalised.
+class CaptureFinishing {
+ public:
+  CaptureFinishing(nlohmann::json meta, std::shared_future<void> done)
+      : meta_(std::move(meta)), done_(std::move(done)) {}
+  const nlohmann::json& meta() const { return meta_; }
+  void wait() const { done_.get(); }
+
+ private:
+  nlohmann::json meta_;
+  std::shared_future<void> done_;
+};
 
 // A validated capture request (capture.plan / capture.start params).
 struct CaptureRequest {
@@ -63,6 +80,12 @@ struct CaptureContext {
   std::function<void(const nlohmann::json& latency)> on_trigger_latency;
   // Set by a sweep that pushed every frame into the live in-focus accumulation (for the pipeline run).
   std::shared_ptr<pipeline::sweep::StreamingAllInFocus> streamed;
+  // Set by the caller when the pipeline runs right after the capture. A sweep that streamed every
+  // frame then returns before the rig is parked and the session finalised (the stack synced to
+  // disk, meta.json written): both run beside the pipeline, which needs neither, and `finishing`
+  // holds them.
+  bool finish_later = false;
+  std::shared_ptr<CaptureFinishing> finishing{};
 };
 
 // Runs the capture; returns {session, counters, frames, status}. Throws CaptureError on failure

@@ -53,6 +53,10 @@ class SessionWriter {
   // Throws imageio::ImageIoError when meta.json cannot be written (full disk); the partial files
   // are then kept for SessionStore::recover.
   void finish(const std::string& status, const std::string& reason, const nlohmann::json& extra);
+  // meta.json as finish() with these arguments will write it (its time stamp aside), written
+  // nowhere: what a pipeline run beside the finish reads instead of the file.
+  nlohmann::json finished_meta(const std::string& status, const std::string& reason,
+                               const nlohmann::json& extra) const;
   nlohmann::json& meta() { return meta_; }
 
  private:

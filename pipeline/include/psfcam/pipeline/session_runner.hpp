@@ -34,6 +34,9 @@ struct RunContext {
   // knows whether the frames were warped, and the coarse tier and the image are formed only if
   // they were not.
   std::shared_ptr<sweep::StreamingAllInFocus> streamed;
+  // With `streamed`: the session's meta.json as the capture is writing it (the daemon syncs the
+  // stack and writes the file beside the run), used instead of reading it. Null = read the file.
+  nlohmann::json session_meta;
 };
 
 // Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written

@@ -44,6 +44,10 @@ FocalStack load_stack_unit_grey(const std::filesystem::path& path, int min_frame
 // A session's meta.json alone (no frames): focus distances and bit depth for `frame_count` frames
 // that are already in memory (the daemon's streamed capture). Same errors as load_stack.
 FocalStack load_session_meta(const std::filesystem::path& session_dir, int frame_count);
+// The same from `meta`, the session's meta.json as it is being written (the daemon's capture
+// hands it over while the file is still being synced); `meta_path` names it in errors.
+FocalStack session_meta_from(const nlohmann::json& meta, const std::filesystem::path& meta_path,
+                             int frame_count);
 
 // focus distances from a meta.json object ("frames[].focus_distance_m"; null with
 // "focus_at_infinity": true = +inf; null or missing = NaN). Throws PipelineError for a count that
