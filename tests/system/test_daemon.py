@@ -533,5 +533,55 @@ class FullDisk(unittest.TestCase):
             subprocess.run(["umount", d.data], capture_output=True)
             d.cleanup()
 
+    def test_disk_full_as_a_processed_sweep_ends_fails_with_a_named_path_and_keeps_every_frame(self):
+        """The frames fit and little more: the session's finish and the pipeline's results, which run
+        side by side once the last frame is in, meet the full disk. Which of them fails first is a
+        race; either way the job fails naming what it could not write, the daemon carries on, and
+        every frame stays."""
+        d = Daemon(overrides={"limits": {"min_free_disk_mb": 0}})
+        os.makedirs(d.data)
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", d.data], check=True)
+        ballast = os.path.join(d.data, "ballast")
+        params = {"z_min_m": 0.4}
+        try:
+            d.start()
+            with d.client() as c:
+                # A first, unprocessed capture measures what the sweep's session takes on disk.
+                first = c.wait_job(c.call("capture.start", {"mode": "sweep", "params": params,
+                                                            "process": False})["job"], timeout=120)
+                self.assertEqual(first["state"], "done", first)
+                frames = first["result"]["frames_saved"]
+                c.call("session.delete", {"session": first["session"]})
+                # What the plan asks to be free (5 % over the 320x256 16-bit frames, and 1 MiB) and a
+                # little more: room for the frames and their records, not for the results (four float
+                # images of 320 KiB and their previews).
+                st = os.statvfs(d.data)
+                leave = int(frames * 320 * 256 * 2 * 1.05) + (1 << 20) + 64 * 1024
+                with open(ballast, "wb") as f:
+                    f.write(b"\0" * max(0, st.f_bavail * st.f_frsize - leave))
+                job = c.call("capture.start", {"mode": "sweep", "params": params})["job"]
+                final = c.wait_job(job, timeout=180)
+                self.assertEqual(final["state"], "failed", final)
+                # io_error (the session could not be finished) or pipeline_error (a result could not
+                # be written), naming the file.
+                self.assertIn(final["error"]["code"], (-32006, -32007), final["error"])
+                named = final["error"]["data"].get("path", final["error"]["data"].get("field", ""))
+                self.assertTrue(named.startswith(d.data), final["error"])
+                self.assertEqual(d.wait_state(c, ["idle"], timeout=10)["state"], "idle")
+                cut = final["session"]
+                # Freed, the next capture runs (and recovers the cut session if its finish failed).
+                os.remove(ballast)
+                done = c.wait_job(c.call("capture.start", {"mode": "sweep", "params": params,
+                                                           "process": False})["job"], timeout=120)
+                self.assertEqual(done["state"], "done", done)
+                meta = c.call("session.describe", {"session": cut})["meta"]
+                self.assertEqual(len(meta["frames"]), frames, meta.get("status_reason"))
+                self.assertEqual(tifffile_warnings(os.path.join(d.data, "sessions", cut, "frames.tif")),
+                                 (frames, []))
+        finally:
+            d.stop()
+            subprocess.run(["umount", d.data], capture_output=True)
+            d.cleanup()
+
 if __name__ == "__main__":
     unittest.main()
