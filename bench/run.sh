@@ -24,6 +24,8 @@ kill "$pid"; wait "$pid" 2>/dev/null; rm -rf "$tmp"
 
 # Memory soak: psfcamd's RSS over back-to-back processed 20-frame sweeps (PSFCAM_SOAK_CAPTURES, default 50).
 /usr/bin/python3 "$root/bench/soak.py" "$build" --out "$build" | tee -a "$out"
+# The same wait on sweeps whose range holds the scene (frames in focus, left unwarped).
+/usr/bin/python3 "$root/bench/soak.py" "$build" --hold-scene --captures 16 | tee -a "$out"
 
 # Live capture at 120 fps on the real-clock simulated camera: late, dropped, missing frames and the
 # per-frame handling time over PSFCAM_LIVE_SOAK_SECONDS (default 60) of back-to-back sweeps.

@@ -3,12 +3,15 @@
 rig (1280 x 1024), with psfcamd's resident memory (VmRSS) sampled after every capture.
 
     soak.py BUILD [--captures N] [--out DIR]
+    soak.py BUILD --hold-scene [--captures N]
 
 Each session is deleted after it is measured, so the disk stays bounded. Prints one table row
 (first, after the first 10, last and highest RSS, and the slope over the second half in MB per 100
 captures), and a row with the wait from each sweep's last frame to its results on disk (the job
 result's pipeline.after_last_frame_ms) and psfcamd's peak RSS and writes DIR/soak.csv and DIR/soak.png (RSS against capture number, with the 400 MB
 budget). Part of `make bench` (bench/run.sh) with PSFCAM_SOAK_CAPTURES captures (default 50).
+With --hold-scene: the wait after the last frame of sweeps whose range holds the scene (the
+soak's own sweep ends in front of it), and the stages' median times.
 """
 import argparse
 import contextlib
@@ -115,12 +118,52 @@ def running_daemon(build, rig, prefix):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+# A 20-frame sweep whose range holds the simulated staircase (0.144-0.324 m): frames come into
+# focus and, the rig being still, the stabiliser leaves them unwarped, so the in-focus image
+# accumulated while they arrived is used. The soak's own sweep (its near limit searched for 20
+# frames up to the rig's far limit) ends in front of the scene: no frame is in focus.
+HOLD_SCENE = {"z_min_m": 0.21, "z_max_m": 0.5}
+
+
+def hold_scene(build, captures):
+    """The wait after the last frame of `captures` sweeps that hold the scene, and the median time
+    of each pipeline stage: one table row."""
+    rig = os.path.join(ROOT, "config", "rigs", "sim-voicecoil.json")
+    waits, stages = [], {}
+    with running_daemon(build, rig, "psfcam-hold-") as (sock, d):
+        with psfcam.Client(sock, timeout=300) as c:
+            n = c.call("capture.plan", {"mode": "sweep", "params": HOLD_SCENE})["frame_count"]
+            for i in range(captures):
+                final = c.capture("sweep", HOLD_SCENE, process=True)
+                if final["state"] != "done":
+                    raise RuntimeError(f"capture {i + 1}: {final}")
+                p = final["result"]["pipeline"]
+                waits.append(p["after_last_frame_ms"])
+                for st in p["stages"]:
+                    stages.setdefault(st["name"], []).append(st.get("ms", 0.0))
+                c.call("session.delete", {"session": final["session"]})
+                sys.stderr.write(f"\rhold-scene: {i + 1}/{captures} captures")
+    sys.stderr.write("\n")
+    waits.sort()
+    med = {k: sorted(v)[len(v) // 2] for k, v in stages.items()}
+    top = ", ".join(f"{k} {v:.0f}" for k, v in sorted(med.items(), key=lambda kv: -kv[1])[:7])
+    print(f"| after the last frame, {n}-frame sweeps holding the scene ({HOLD_SCENE['z_min_m']}-"
+          f"{HOLD_SCENE['z_max_m']} m), {len(waits)} captures | p50 {waits[len(waits) // 2]:.0f} ms | "
+          f"p90 {waits[int(0.9 * (len(waits) - 1))]:.0f} ms | max {waits[-1]:.0f} ms | "
+          f"stage medians ms: {top} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("build")
     ap.add_argument("--captures", type=int, default=int(os.environ.get("PSFCAM_SOAK_CAPTURES", "50")))
     ap.add_argument("--out", default=None)
+    ap.add_argument("--hold-scene", action="store_true",
+                    help="only the wait after the last frame, on sweeps that hold the scene")
     a = ap.parse_args()
+    if a.hold_scene:
+        hold_scene(a.build, a.captures)
+        return
     out = a.out or a.build
     os.makedirs(out, exist_ok=True)
     rss, waits, started = [], [], time.monotonic()
