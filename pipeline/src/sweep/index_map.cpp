@@ -79,15 +79,16 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
     std::optional<GreyGuidedFilter> guided;
     if (guided_radius > 0) guided.emplace(all_in_focus.rowRange(read), guided_radius, guided_eps);
     // Filters on a row range of the full image read the real rows beyond it (no isolated border).
-    cv::Mat hp_ref, hp, cost;
+    cv::Mat hp_ref, hp, cost[2];
     detail::StripeArgmin argmin(out, st, cols, true);
     cv::Mat ref_energy;
     high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
     const bool ncc = similarity == Similarity::ncc;
     if (ncc) box_mean_of_squares(hp_ref, ref_energy, window);
-    for (int i = 0; i < n; ++i) {
+    // Frame i's cost slice over the read rows into `c`.
+    const auto frame_cost = [&](int i, cv::Mat& c) {
       high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
-      cost.create(hp.size(), CV_32F);
+      c.create(hp.size(), CV_32F);
       if (ncc) {
         // 1 − the normalised correlation of H(F_i) and H(I) over the window, from the window's
         // means of H(F_i)·H(I) and H(F_i)² (one pass). A frame that holds less texture than I in
@@ -96,18 +97,28 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
                   [&](int y, int x0, int x1, const float* const* means) {
                     // Every row read, not only the stripe's own: the guided filter averages the
                     // halo's costs into the stripe's rows.
-                    ncc_cost_row(cost.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
+                    ncc_cost_row(c.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
                                  x1 - x0);
                   });
       } else {
         // The window's mean of |H(F_i) − H(I)|.
         box_means({{BoxTerm::Kind::abs_difference, &hp, &hp_ref}}, window,
                   [&](int y, int x0, int x1, const float* const* means) {
-                    std::copy(means[0], means[0] + (x1 - x0), cost.ptr<float>(y) + x0);
+                    std::copy(means[0], means[0] + (x1 - x0), c.ptr<float>(y) + x0);
                   });
       }
-      if (guided) guided->filter(cost, cost);
-      argmin.add(i, cost, off);  // eq 6.15: running argmin over frames
+      if (guided) guided->filter(c, c);
+    };
+    // Eq 6.15's running argmin over the frames, two frames to a pass over its state.
+    int i = 0;
+    for (; i + 1 < n; i += 2) {
+      frame_cost(i, cost[0]);
+      frame_cost(i + 1, cost[1]);
+      argmin.add_two(i, cost[0], cost[1], off);
+    }
+    if (i < n) {
+      frame_cost(i, cost[0]);
+      argmin.add(i, cost[0], off);
     }
     argmin.finish(n);
   });

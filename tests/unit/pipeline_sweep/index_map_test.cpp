@@ -54,10 +54,12 @@ TEST(IndexMap, GuidedCostFilterHelpsWeakTextureInNoise) {
 // least cost and its frame (the first of equals), its neighbours' costs (∞ beyond an end), the mean
 // and the least cost more than two frames from the minimum. Frames in an order that puts minima at
 // both ends and in the middle, and guided costs (the defaults').
-TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
+static void check_running_argmin_against_brute_force(int count) {
+  SCOPED_TRACE(std::to_string(count) + " frames");
   const cv::Size size(96, 72);
   const cv::Mat truth = staircase_index(size, 4, 0.0f, 19.0f);
-  const auto stack = render_stack(one_over_f_texture(size, 31), truth, 20, 0.7, 0.01, 13);
+  auto stack = render_stack(one_over_f_texture(size, 31), truth, 20, 0.7, 0.01, 13);
+  stack.frames.resize(static_cast<std::size_t>(count));
   const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
   const int n = static_cast<int>(stack.frames.size());
   const ScaleIndexMap m = index_map_at_scale(stack.frames, aif, 5, false, Similarity::ncc, 8, 1e-3);
@@ -93,6 +95,12 @@ TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
     }
   EXPECT_GT(at_ends, 0);  // the staircase spans the stack: some minima lie at its ends
   EXPECT_EQ(mismatches, 0);
+}
+
+// The running argmin takes the frames two at a time (and an odd count's last one alone): every map
+// it keeps is the brute force's over the cost slices of single frames, for an even and an odd count.
+TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
+  for (const int count : {20, 19}) check_running_argmin_against_brute_force(count);
 }
 
 // The rows are split into stripes, two per worker, and each stripe reads `halo` rows beyond its
