@@ -718,6 +718,7 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   const std::optional<MotionModel> forced = forced_motion_model(params);
 
   TrackingStack stack = prepare_tracking(frames, params);
+  result.report.metrics["prepare_ms"] = timer.elapsed_ms();  // the reduced frames, corners, pyramids
   PairMotion pairs = track_and_fit_pairs(stack, params);
   stack.frames.clear();
   result.report.metrics["tracking_ms"] = timer.elapsed_ms();
