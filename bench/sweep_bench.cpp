@@ -158,11 +158,13 @@ void BM_AllInFocus(benchmark::State& state) {
   state.counters["coarse_fraction"] = r.report.metrics.value("coarse_fraction", 0.0);
 }
 
+// With the sweep's defaults (its guided filter of the cost slices, 8 px), as a capture runs it.
 void BM_IndexMaps(benchmark::State& state) {
   const auto frames = unit_frames();
   const cv::Mat aif = sw::all_in_focus(frames, {}).image;
+  const sw::IndexMapParams params = sw::index_map_params(sw::SweepParams{});
   int levels = 0;
-  for (auto _ : state) levels = sw::multiscale_index_maps(frames, aif, {}).levels_used;
+  for (auto _ : state) levels = sw::multiscale_index_maps(frames, aif, params).levels_used;
   state.counters["levels"] = levels;
 }
 

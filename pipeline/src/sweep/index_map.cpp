@@ -50,6 +50,16 @@ void ncc_cost_row(float* out, const float* c, const float* e, const float* e_ref
   }
 }
 
+// The most output rows a stripe of the cost pass takes. Per frame a stripe reads its frame rows,
+// writes and reads again its high-pass, cost and guided-filter rows, and its running arg-min keeps
+// about ten planes of state; at two stripes per core (256 rows of a 1280×1024 frame) that is about
+// 13 MB a stripe, which spills from the caches to memory frame after frame. Stripes of about
+// 128 K pixels (102 rows at 1280 columns) keep it near 2 MB, at the price of the halo's rows
+// computed twice (r + 2·guided radius = 21 each side with the sweep's defaults). BM_IndexMaps with
+// those defaults: 260–274 → 232–235 ms on the 2-core machine, level 0 of a CLI run 182–200 → 155–158 ms.
+// 4000-column frames keep 32 rows at least.
+int stripe_rows(int cols) { return std::max(32, (128 * 1024) / std::max(1, cols)); }
+
 }  // namespace
 
 ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus, int r,
@@ -72,56 +82,59 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   // (2·guided_radius) and, with the prefilter, the Laplacian of the smoothed rows, which reflects
   // at the read rows' edge (1). A stripe's rows then get the costs the whole image would give them.
   const int halo = r + 2 * std::max(0, guided_radius) + (prefilter ? 1 : 0);
-  detail::for_each_stripe(size.height, halo, [&](const detail::Stripe& st) {
-    const cv::Range read(st.read_begin, st.read_end);
-    const int off = st.begin - st.read_begin;
-    const int cols = size.width;
-    std::optional<GreyGuidedFilter> guided;
-    if (guided_radius > 0) guided.emplace(all_in_focus.rowRange(read), guided_radius, guided_eps);
-    // Filters on a row range of the full image read the real rows beyond it (no isolated border).
-    cv::Mat hp_ref, hp, cost[2];
-    detail::StripeArgmin argmin(out, st, cols, true);
-    cv::Mat ref_energy;
-    high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
-    const bool ncc = similarity == Similarity::ncc;
-    if (ncc) box_mean_of_squares(hp_ref, ref_energy, window);
-    // Frame i's cost slice over the read rows into `c`.
-    const auto frame_cost = [&](int i, cv::Mat& c) {
-      high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
-      c.create(hp.size(), CV_32F);
-      if (ncc) {
-        // 1 − the normalised correlation of H(F_i) and H(I) over the window, from the window's
-        // means of H(F_i)·H(I) and H(F_i)² (one pass). A frame that holds less texture than I in
-        // that band scores as badly as one that holds more.
-        box_means({{BoxTerm::Kind::product, &hp, &hp_ref}, {BoxTerm::Kind::square, &hp}}, window,
-                  [&](int y, int x0, int x1, const float* const* means) {
-                    // Every row read, not only the stripe's own: the guided filter averages the
-                    // halo's costs into the stripe's rows.
-                    ncc_cost_row(c.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
-                                 x1 - x0);
-                  });
-      } else {
-        // The window's mean of |H(F_i) − H(I)|.
-        box_means({{BoxTerm::Kind::abs_difference, &hp, &hp_ref}}, window,
-                  [&](int y, int x0, int x1, const float* const* means) {
-                    std::copy(means[0], means[0] + (x1 - x0), c.ptr<float>(y) + x0);
-                  });
-      }
-      if (guided) guided->filter(c, c);
-    };
-    // Eq 6.15's running argmin over the frames, two frames to a pass over its state.
-    int i = 0;
-    for (; i + 1 < n; i += 2) {
-      frame_cost(i, cost[0]);
-      frame_cost(i + 1, cost[1]);
-      argmin.add_two(i, cost[0], cost[1], off);
-    }
-    if (i < n) {
-      frame_cost(i, cost[0]);
-      argmin.add(i, cost[0], off);
-    }
-    argmin.finish(n);
-  });
+  detail::for_each_stripe(
+      size.height, halo,
+      [&](const detail::Stripe& st) {
+        const cv::Range read(st.read_begin, st.read_end);
+        const int off = st.begin - st.read_begin;
+        const int cols = size.width;
+        std::optional<GreyGuidedFilter> guided;
+        if (guided_radius > 0) guided.emplace(all_in_focus.rowRange(read), guided_radius, guided_eps);
+        // Filters on a row range of the full image read the real rows beyond it (no isolated border).
+        cv::Mat hp_ref, hp, cost[2];
+        detail::StripeArgmin argmin(out, st, cols, true);
+        cv::Mat ref_energy;
+        high_pass(all_in_focus.rowRange(read), hp_ref, prefilter);
+        const bool ncc = similarity == Similarity::ncc;
+        if (ncc) box_mean_of_squares(hp_ref, ref_energy, window);
+        // Frame i's cost slice over the read rows into `c`.
+        const auto frame_cost = [&](int i, cv::Mat& c) {
+          high_pass(frames[static_cast<std::size_t>(i)].rowRange(read), hp, prefilter);
+          c.create(hp.size(), CV_32F);
+          if (ncc) {
+            // 1 − the normalised correlation of H(F_i) and H(I) over the window, from the window's
+            // means of H(F_i)·H(I) and H(F_i)² (one pass). A frame that holds less texture than I in
+            // that band scores as badly as one that holds more.
+            box_means({{BoxTerm::Kind::product, &hp, &hp_ref}, {BoxTerm::Kind::square, &hp}}, window,
+                      [&](int y, int x0, int x1, const float* const* means) {
+                        // Every row read, not only the stripe's own: the guided filter averages the
+                        // halo's costs into the stripe's rows.
+                        ncc_cost_row(c.ptr<float>(y) + x0, means[0], means[1], ref_energy.ptr<float>(y) + x0,
+                                     x1 - x0);
+                      });
+          } else {
+            // The window's mean of |H(F_i) − H(I)|.
+            box_means({{BoxTerm::Kind::abs_difference, &hp, &hp_ref}}, window,
+                      [&](int y, int x0, int x1, const float* const* means) {
+                        std::copy(means[0], means[0] + (x1 - x0), c.ptr<float>(y) + x0);
+                      });
+          }
+          if (guided) guided->filter(c, c);
+        };
+        // Eq 6.15's running argmin over the frames, two frames to a pass over its state.
+        int i = 0;
+        for (; i + 1 < n; i += 2) {
+          frame_cost(i, cost[0]);
+          frame_cost(i + 1, cost[1]);
+          argmin.add_two(i, cost[0], cost[1], off);
+        }
+        if (i < n) {
+          frame_cost(i, cost[0]);
+          argmin.add(i, cost[0], off);
+        }
+        argmin.finish(n);
+      },
+      stripe_rows(size.width));
   return out;
 }
 
@@ -292,19 +305,23 @@ struct LevelRecord {
 // upsampled to full size, to `out.level_maps`, while each agrees with level 0 on
 // min_level_agreement of the pixels both resolve.
 void add_coarser_levels(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
-                        const IndexMapParams& params, int levels_supported, MultiScaleIndex& out,
-                        LevelRecord& record) {
+                        const IndexMapParams& params, int levels_supported, std::vector<cv::Mat> level1,
+                        MultiScaleIndex& out, LevelRecord& record) {
   const cv::Size size = all_in_focus.size();
   std::vector<cv::Mat> level_frames;
   cv::Mat level_ref = all_in_focus;
   const std::vector<cv::Mat>* current = &frames;
   for (int l = 1; l < levels_supported; ++l) {
-    std::vector<cv::Mat> next(current->size());
-    cv::parallel_for_(cv::Range(0, static_cast<int>(next.size())), [&](const cv::Range& range) {
-      for (int i = range.start; i < range.end; ++i)
-        cv::pyrDown((*current)[static_cast<std::size_t>(i)], next[static_cast<std::size_t>(i)]);
-    });
-    level_frames = std::move(next);
+    if (l == 1 && !level1.empty()) {
+      level_frames = std::move(level1);
+    } else {
+      std::vector<cv::Mat> next(current->size());
+      cv::parallel_for_(cv::Range(0, static_cast<int>(next.size())), [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i)
+          cv::pyrDown((*current)[static_cast<std::size_t>(i)], next[static_cast<std::size_t>(i)]);
+      });
+      level_frames = std::move(next);
+    }
     current = &level_frames;
     cv::pyrDown(level_ref, level_ref);
     const ScaleIndexMap scale =
@@ -369,8 +386,21 @@ void report_index_maps(MultiScaleIndex& out, const IndexMapParams& params, const
 
 }  // namespace
 
+namespace {
+
+// Whether `level1` holds one reduction (cv::pyrDown's size and type) per frame.
+bool usable_level1(const std::vector<cv::Mat>& level1, const std::vector<cv::Mat>& frames) {
+  if (level1.size() != frames.size() || frames.empty()) return false;
+  const cv::Size want((frames.front().cols + 1) / 2, (frames.front().rows + 1) / 2);
+  return std::all_of(level1.begin(), level1.end(),
+                     [&](const cv::Mat& m) { return m.size() == want && m.type() == CV_32FC1; });
+}
+
+}  // namespace
+
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
-                                      const IndexMapParams& params, const cv::Mat& evidence) {
+                                      const IndexMapParams& params, const cv::Mat& evidence,
+                                      std::vector<cv::Mat> level1) {
   StageTimer timer;
   if (params.k < 1) throw PipelineError("params.k", "k must be ≥ 1, got " + std::to_string(params.k));
   if (!(params.tau > 0.0))
@@ -389,7 +419,9 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   record.abstained.push_back(1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
                                        static_cast<double>(size.area()));
   record.sizes.push_back({size.width, size.height});
-  add_coarser_levels(frames, all_in_focus, params, levels_supported, out, record);
+  if (!usable_level1(level1, frames)) level1.clear();
+  out.report.model["level1_frames"] = level1.empty() ? "reduced here" : "the stabiliser's reductions";
+  add_coarser_levels(frames, all_in_focus, params, levels_supported, std::move(level1), out, record);
 
   out.reliable = merge_consistent(out.level_maps, params.tau);
   int kept = 0;

@@ -13,11 +13,15 @@ struct Stripe {
   int read_begin = 0, read_end = 0;  // rows to read (with halo)
 };
 
+// `max_rows`: no stripe has more output rows than this (more stripes then, handed to the workers in
+// turn), for a pass whose per-row state should stay in the cores' caches.
 template <typename Fn>
-void for_each_stripe(int rows, int halo, Fn&& fn) {
+void for_each_stripe(int rows, int halo, Fn&& fn, int max_rows = 0) {
   const int workers = std::max(1, cv::getNumThreads());
   // A few stripes per worker keep both cores busy when one stripe is slower.
-  const int stripes = std::min(rows, workers * 2);
+  int stripes = workers * 2;
+  if (max_rows > 0) stripes = std::max(stripes, (rows + max_rows - 1) / max_rows);
+  stripes = std::min(rows, stripes);
   cv::parallel_for_(
       cv::Range(0, stripes),
       [&](const cv::Range& range) {

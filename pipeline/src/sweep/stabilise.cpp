@@ -408,6 +408,7 @@ std::optional<MotionModel> forced_motion_model(const StabiliseParams& params) {
 struct TrackingStack {
   int down = 1;
   bool gate = false;
+  std::vector<cv::Mat> reduced;  // each frame through cv::pyrDown (down = 2 only)
   std::vector<TrackingFrame> frames;
   std::vector<std::vector<cv::Point2f>> corners;
   std::vector<cv::Mat> sharpness;
@@ -422,7 +423,8 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
   TrackingStack stack;
   stack.down = params.tracking_downscale == 2 ? 2 : 1;
   stack.gate = params.focus_fraction > 0.0;
-  std::vector<cv::Mat> reduced(static_cast<std::size_t>(n));
+  std::vector<cv::Mat>& reduced = stack.reduced;
+  reduced.resize(static_cast<std::size_t>(n));
   std::vector<cv::Mat>& sharpness = stack.sharpness;
   sharpness.resize(static_cast<std::size_t>(n));
   std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
@@ -452,7 +454,7 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
         for (int i = range.start; i < range.end; ++i) {
           const auto k = static_cast<std::size_t>(i);
           stack.frames[k] = tracking_frame(reduced[k], lo, hi);
-          reduced[k].release();
+          if (stack.down != 2) reduced[k].release();  // the frame itself
           if (i + 1 < n) stack.corners[k] = tracking_corners(stack.frames[k], params.max_features);
         }
       },
@@ -731,6 +733,9 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   report_registered_motion(pairs, model, result.to_reference, frame_size, result.report);
 
   const double warp_start_ms = timer.elapsed_ms();
+  // Frames left where they are keep their reductions for the index maps' first coarser level.
+  if (model == MotionModel::identity && stack.down == 2) result.reduced = std::move(stack.reduced);
+  stack.reduced.clear();
   if (model != MotionModel::identity) {
     result.report.model["interpolation"] = params.interpolation;
     warp_onto_reference(frames, result.to_reference, ref, model, params.interpolation);

@@ -223,6 +223,8 @@ struct SweepRun {
   const ProgressFn& progress;
   const std::atomic<bool>* cancel;
   nlohmann::json stages = nlohmann::json::array();
+  // The stabiliser's reductions of the frames it left unmoved, for the index maps' level 1.
+  std::vector<cv::Mat> reduced;
 
   void report_progress(double f, const std::string& stage) const {
     if (progress) progress(f, stage);
@@ -383,14 +385,9 @@ AllInFocusResult in_focus_stage(const std::vector<cv::Mat>& frames, const SweepP
 
 // The multi-scale index maps and their consistent index D0 (eq 6.15-6.17).
 MultiScaleIndex index_maps_stage(const std::vector<cv::Mat>& frames, const AllInFocusResult& aif,
-                                 const SweepParams& params) {
-  MultiScaleIndex ms = multiscale_index_maps(
-      frames, aif.image,
-      IndexMapParams{params.r, params.k, params.tau, params.min_contrast, params.min_rise,
-                     params.min_level_agreement, params.hp_prefilter, params.edge_keep,
-                     params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
-                     params.min_evidence, params.cost_guided, params.cost_guided_eps},
-      aif.evidence);
+                                 const SweepParams& params, std::vector<cv::Mat> reduced) {
+  MultiScaleIndex ms =
+      multiscale_index_maps(frames, aif.image, index_map_params(params), aif.evidence, std::move(reduced));
   if (cv::countNonZero(ms.reliable == ms.reliable) == 0) {
     // No index agreed across scales (e.g. a textureless stack): keep the single-scale index as a
     // low-confidence guess rather than returning nothing.
@@ -529,7 +526,8 @@ double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::
   result.all_in_focus = aif.image;
 
   run.begin(0.4, "index_maps");
-  MultiScaleIndex ms = index_maps_stage(frames, aif, params);
+  MultiScaleIndex ms = index_maps_stage(frames, aif, params, std::move(run.reduced));
+  run.reduced.clear();
   run.stages.push_back(ms.report.to_json());
   const double reliable_fraction = ms.report.metrics.value("reliable_fraction", 1.0);
   // Only the level-0 costs (confidence) and the reliable index (the fill and its refinement) are
@@ -658,7 +656,7 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   check_sweep_inputs(frames, focus_distance_m);
   const int n = static_cast<int>(frames.size());
   const cv::Size size = frames.front().size();
-  SweepRun run{params, progress, cancel};
+  SweepRun run{params, progress, cancel, nlohmann::json::array(), {}};
   SweepResult result;
   double reliable_fraction = 1.0;  // pixels with an index consistent across scales (index_maps)
 
@@ -667,6 +665,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   run.stages.push_back(stab.report.to_json());
   frames = std::move(stab.frames);
   const bool warped = stab.model != MotionModel::identity;
+  // At full size only: a reduced run's frames are others (reduce_stage); the DoG baseline has no levels.
+  if (params.work_scale == 1 && params.method != "dog") run.reduced = std::move(stab.reduced);
+  stab.reduced.clear();
   // The streamed sums, kept for an image formed on demand, go as soon as no stage can use them.
   if (streamed && streamed->discard && (warped || params.method == "dog" || params.work_scale > 1))
     streamed->discard();
@@ -701,6 +702,21 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   result.report["model_order"] = sweep_model_order(run.stages);
   finish_report(result.report, "sweep", std::move(run.stages), total.elapsed_ms());
   return result;
+}
+
+IndexMapParams index_map_params(const SweepParams& params) {
+  return IndexMapParams{params.r,
+                        params.k,
+                        params.tau,
+                        params.min_contrast,
+                        params.min_rise,
+                        params.min_level_agreement,
+                        params.hp_prefilter,
+                        params.edge_keep,
+                        params.similarity == "absdiff" ? Similarity::absdiff : Similarity::ncc,
+                        params.min_evidence,
+                        params.cost_guided,
+                        params.cost_guided_eps};
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -103,7 +103,8 @@ TEST(IndexMap, RunningArgminMatchesTheBruteForceOverEverySlice) {
   for (const int count : {20, 19}) check_running_argmin_against_brute_force(count);
 }
 
-// The rows are split into stripes, two per worker, and each stripe reads `halo` rows beyond its
+// The rows are split into stripes, two per worker (more for wide frames, whose stripes are kept
+// to about 128 K pixels), and each stripe reads `halo` rows beyond its
 // own: enough for every filter the cost passes through (the high-pass with its prefilter, the
 // (2r+1)² window and the guided filter's two boxes), with the cost of those rows formed as in their
 // own stripe. So the maps do not depend on the split (the worker count); only the box filters'
@@ -194,6 +195,30 @@ TEST(IndexMap, LevelsStopWhereTheyCannotResolveTheBlurChange) {
   EXPECT_LT(ms.levels_used, ms.report.model["levels_supported"].get<int>());
   EXPECT_GT(density, 0.6);  // most textured indices survive (band edges and abstentions do not)
   EXPECT_GE(ok, 0.98);      // and the survivors are right
+}
+
+// The caller's reductions of the frames (the stabiliser's) stand in for the stage's own: the maps
+// are the same to the bit. Reductions of the wrong size or count are ignored, not used.
+TEST(IndexMap, GivenLevelOneFramesGiveTheMapsOfTheStagesOwn) {
+  const cv::Size size(256, 192);
+  const cv::Mat truth = staircase_index(size, 3, 4.0f, 14.0f);
+  const auto stack = render_stack(one_over_f_texture(size, 23), truth, 12, 0.7, 0.002, 9);
+  const cv::Mat aif = all_in_focus(stack.frames, AllInFocusParams{}).image;
+  const MultiScaleIndex own = multiscale_index_maps(stack.frames, aif, IndexMapParams{});
+  ASSERT_GE(own.levels_used, 2);
+  std::vector<cv::Mat> level1(stack.frames.size());
+  for (std::size_t i = 0; i < level1.size(); ++i) cv::pyrDown(stack.frames[i], level1[i]);
+  std::vector<cv::Mat> short_one(level1.begin(), level1.end() - 1);
+  const MultiScaleIndex given = multiscale_index_maps(stack.frames, aif, IndexMapParams{}, {}, level1);
+  const MultiScaleIndex ignored = multiscale_index_maps(stack.frames, aif, IndexMapParams{}, {}, short_one);
+  EXPECT_EQ(given.report.model["level1_frames"], "the stabiliser's reductions");
+  EXPECT_EQ(ignored.report.model["level1_frames"], "reduced here");
+  for (const MultiScaleIndex* m : {&given, &ignored}) {
+    EXPECT_EQ(m->levels_used, own.levels_used);
+    const cv::Mat differ = (m->reliable != own.reliable) & (own.reliable == own.reliable);
+    EXPECT_EQ(cv::countNonZero(differ), 0);
+    EXPECT_EQ(cv::countNonZero((m->reliable == m->reliable) != (own.reliable == own.reliable)), 0);
+  }
 }
 
 TEST(IndexMap, MultiScaleReliableMapIsCorrectWhereDefined) {

@@ -65,6 +65,30 @@ TEST(Stabilise, StaticStackNeedsNoMotionModel) {
   EXPECT_EQ(r.model, MotionModel::identity) << r.report.to_json().dump();
 }
 
+// Frames left unmoved come back with their 2× reductions (the index maps' first coarser level):
+// exactly cv::pyrDown of each returned frame. Moved frames come back without them, since the
+// reductions were of the frames before their warp.
+TEST(Stabilise, UnmovedFramesComeWithTheirReductionsAndMovedOnesWithout) {
+  const cv::Mat scene = one_over_f_texture({256, 224}, 41);
+  auto still = [](int) { return cv::Matx33d::eye(); };
+  const auto r = stabilise_stack(moving_stack(scene, 6, still, kSize), StabiliseParams{});
+  ASSERT_EQ(r.model, MotionModel::identity);
+  ASSERT_EQ(r.reduced.size(), r.frames.size());
+  for (std::size_t i = 0; i < r.frames.size(); ++i) {
+    cv::Mat want;
+    cv::pyrDown(r.frames[i], want);
+    ASSERT_EQ(r.reduced[i].size(), want.size()) << i;
+    EXPECT_EQ(cv::norm(r.reduced[i], want, cv::NORM_INF), 0.0) << i;
+  }
+  auto shake = [](int i) { return shift(1.5 * i, -1.0 * i); };
+  const auto moved = stabilise_stack(moving_stack(scene, 6, shake, kSize), StabiliseParams{});
+  ASSERT_NE(moved.model, MotionModel::identity);
+  EXPECT_TRUE(moved.reduced.empty());
+  StabiliseParams full_size;
+  full_size.tracking_downscale = 1;
+  EXPECT_TRUE(stabilise_stack(moving_stack(scene, 6, still, kSize), full_size).reduced.empty());
+}
+
 TEST(Stabilise, AOneFrameStackIsReturnedAsItIs) {
   const cv::Mat scene = one_over_f_texture(kSize, 43);
   auto motion = [](int) { return cv::Matx33d::eye(); };

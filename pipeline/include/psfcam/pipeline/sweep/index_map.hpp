@@ -133,8 +133,11 @@ struct MultiScaleIndex {
 };
 
 // `evidence` (AllInFocusResult::evidence, may be empty): level 0 is unreliable where it is below
-// params.min_evidence.
+// params.min_evidence. `level1`: the frames each through cv::pyrDown, if the caller has them
+// (StabiliseResult::reduced), used instead of reducing the frames again and freed with that level;
+// ignored unless there is one per frame, each of pyrDown's size and type.
 MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const cv::Mat& all_in_focus,
-                                      const IndexMapParams& params, const cv::Mat& evidence = cv::Mat());
+                                      const IndexMapParams& params, const cv::Mat& evidence = cv::Mat(),
+                                      std::vector<cv::Mat> level1 = {});
 
 }  // namespace psfcam::pipeline::sweep

@@ -108,6 +108,10 @@ struct StabiliseResult {
   std::vector<cv::Matx33d> to_reference;  // frame i → reference
   MotionModel model = MotionModel::identity;
   int reference_frame = 0;
+  // Where no frame was moved (identity) and tracking reduced the frames (tracking_downscale 2):
+  // each returned frame through cv::pyrDown, which the index maps take as their first coarser
+  // level instead of reducing the frames again. Empty otherwise.
+  std::vector<cv::Mat> reduced;
   StageReport report;
 };
 

@@ -14,6 +14,7 @@
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
 #include "psfcam/pipeline/sweep/dog_baseline.hpp"
 #include "psfcam/pipeline/sweep/edge_refine.hpp"
+#include "psfcam/pipeline/sweep/index_map.hpp"
 #include "psfcam/pipeline/sweep/segment_fill.hpp"
 #include "psfcam/pipeline/sweep/stabilise.hpp"
 
@@ -82,6 +83,10 @@ const ParamTable<SweepParams>& sweep_param_table();
 // an unknown key, a wrong type or a value out of range.
 SweepParams parse_sweep_params(const nlohmann::json& params);
 nlohmann::json to_json(const SweepParams& params);
+
+// The index-map stage's parameters as the sweep passes them (its r, k, τ, thresholds, high-pass,
+// similarity and the guided filter of the cost slices).
+IndexMapParams index_map_params(const SweepParams& params);
 
 struct SweepResult {
   cv::Mat all_in_focus;   // CV_32F 0..1 grey
