@@ -7,8 +7,10 @@
 #include <numbers>
 #include <numeric>
 #include <opencv2/calib3d.hpp>
+#include <opencv2/core/hal/intrin.hpp>
 #include <opencv2/imgproc.hpp>
 #include <opencv2/video/tracking.hpp>
+#include <vector>
 
 #include "psfcam/pipeline/session_runner.hpp"
 
@@ -334,30 +336,80 @@ std::array<float, 8> lanczos4_weights(double frac) {
   return out;
 }
 
-// One axis of a translation's fractional part as a correlation kernel: taps at `first` … `last`
-// around the integer position, anchored on tap 0.
-cv::Mat fraction_kernel(double frac, bool lanczos) {
-  if (lanczos) {
-    const auto w = lanczos4_weights(frac);
-    return cv::Mat(8, 1, CV_32F, const_cast<float*>(w.data())).clone();
+// out(x, y) = Σ_j Σ_i ky[j]·kx[i]·frame(x + wx + first + i, y + wy + first + j), the frame's
+// coordinates clamped to it (a replicated border): the whole-pixel part of the shift (wx, wy) and
+// the interpolation's taps (first … first + taps − 1) read the frame where they fall, so no padded
+// copy of the frame is made (a copy of the whole frame per warp was an eighth of the stabiliser's
+// time on a shaken stack). Each output row is the vertical taps over the frame's rows, then the
+// horizontal taps over that row extended by its edge values; four lanes at a time with OpenCV's
+// universal intrinsics (SSE2 on x86-64, NEON on AArch64), the taps summed in the same order in
+// the lanes and in the scalar tail. `out` must not share `frame`'s pixels (it is written row by
+// row while the frame's later rows are still read); if it does, it gets a buffer of its own.
+void shift_clamped(const cv::Mat& frame, int wx, int wy, int first, const float* kx, const float* ky,
+                   int taps, cv::Mat& out) {
+  if (frame.type() != CV_32FC1 || frame.empty())
+    throw PipelineError("frame", "shift: the frame must be a non-empty CV_32FC1 image");
+  const int rows = frame.rows, cols = frame.cols;
+  if (!out.empty() && out.datastart == frame.datastart) {
+    cv::Mat own;  // `out` may be `frame` itself: the result goes to a buffer of its own first
+    shift_clamped(frame, wx, wy, first, kx, ky, taps, own);
+    out = own;
+    return;
   }
-  const auto w = cubic_weights(frac);
-  return cv::Mat(4, 1, CV_32F, const_cast<float*>(w.data())).clone();
+  out.create(frame.size(), CV_32F);
+  std::vector<float> vrow(static_cast<std::size_t>(cols));
+  std::vector<float> ext(static_cast<std::size_t>(cols + taps));
+  std::vector<const float*> src(static_cast<std::size_t>(taps));
+  for (int y = 0; y < rows; ++y) {
+    for (int j = 0; j < taps; ++j)
+      src[static_cast<std::size_t>(j)] = frame.ptr<float>(std::clamp(y + wy + first + j, 0, rows - 1));
+    int c = 0;
+#if CV_SIMD128
+    for (; c + 4 <= cols; c += 4) {
+      cv::v_float32x4 acc = cv::v_setall_f32(ky[0]) * cv::v_load(src[0] + c);
+      for (int j = 1; j < taps; ++j)
+        acc = acc + cv::v_setall_f32(ky[j]) * cv::v_load(src[static_cast<std::size_t>(j)] + c);
+      cv::v_store(vrow.data() + c, acc);
+    }
+#endif
+    for (; c < cols; ++c) {
+      float acc = ky[0] * src[0][c];
+      for (int j = 1; j < taps; ++j) acc = acc + ky[j] * src[static_cast<std::size_t>(j)][c];
+      vrow[static_cast<std::size_t>(c)] = acc;
+    }
+    // ext[u] is the row at column u + wx + first, clamped.
+    for (int u = 0; u < cols + taps - 1; ++u)
+      ext[static_cast<std::size_t>(u)] =
+          vrow[static_cast<std::size_t>(std::clamp(u + wx + first, 0, cols - 1))];
+    float* o = out.ptr<float>(y);
+    int x = 0;
+#if CV_SIMD128
+    for (; x + 4 <= cols; x += 4) {
+      cv::v_float32x4 acc = cv::v_setall_f32(kx[0]) * cv::v_load(ext.data() + x);
+      for (int i = 1; i < taps; ++i) acc = acc + cv::v_setall_f32(kx[i]) * cv::v_load(ext.data() + x + i);
+      cv::v_store(o + x, acc);
+    }
+#endif
+    for (; x < cols; ++x) {
+      float acc = kx[0] * ext[static_cast<std::size_t>(x)];
+      for (int i = 1; i < taps; ++i) acc = acc + kx[i] * ext[static_cast<std::size_t>(x + i)];
+      o[x] = acc;
+    }
+  }
 }
 
-// out(x, y) = frame(x − dx, y − dy), replicated borders. The whole-pixel part is a view into a
-// replicate-padded copy, so the filter has only the interpolation's taps (4 or 8) whatever the
-// size of the shift; the filter reads the padding around the view, not a border of its own.
+// out(x, y) = frame(x − dx, y − dy), replicated borders, with the interpolation's 4 (cubic) or 8
+// (Lanczos-4) taps per axis whatever the size of the shift.
 void shift_separable(const cv::Mat& frame, double dx, double dy, cv::Mat& out, bool lanczos) {
   const double sx = -dx, sy = -dy;  // the warp samples the source at x + s
   const int wx = static_cast<int>(std::floor(sx)), wy = static_cast<int>(std::floor(sy));
-  const int first = lanczos ? -3 : -1, last = lanczos ? 4 : 2;
-  const int pad = std::max(std::abs(wx), std::abs(wy)) + std::max(-first, last) + 1;
-  cv::Mat padded;
-  cv::copyMakeBorder(frame, padded, pad, pad, pad, pad, cv::BORDER_REPLICATE);
-  const cv::Mat view = padded(cv::Rect(pad + wx, pad + wy, frame.cols, frame.rows));
-  cv::sepFilter2D(view, out, CV_32F, fraction_kernel(sx - wx, lanczos), fraction_kernel(sy - wy, lanczos),
-                  cv::Point(-first, -first), 0.0, cv::BORDER_REPLICATE);
+  if (lanczos) {
+    const auto kx = lanczos4_weights(sx - wx), ky = lanczos4_weights(sy - wy);
+    shift_clamped(frame, wx, wy, -3, kx.data(), ky.data(), 8, out);
+  } else {
+    const auto kx = cubic_weights(sx - wx), ky = cubic_weights(sy - wy);
+    shift_clamped(frame, wx, wy, -1, kx.data(), ky.data(), 4, out);
+  }
 }
 
 }  // namespace

@@ -164,6 +164,55 @@ TEST(Stabilise, SeparableShiftMatchesCubicWarp) {
   }
 }
 
+// The shift reads the frame with clamped rows and columns instead of a replicate-padded copy: over
+// the whole image, borders included, it matches the padded copy filtered by OpenCV with the same
+// taps, for shifts within the taps' reach and far beyond it (37 px), both ways, on both axes, and
+// on an image narrower than the taps. Only the order of the float sums differs (values 0.15..0.85;
+// both sum 8×8 products of weights ≤ 1).
+TEST(Stabilise, ShiftWithClampedReadsMatchesThePaddedCopy) {
+  const auto padded_shift = [](const cv::Mat& f, double dx, double dy, bool lanczos) {
+    const double sx = -dx, sy = -dy;
+    const int wx = static_cast<int>(std::floor(sx)), wy = static_cast<int>(std::floor(sy));
+    const int first = lanczos ? -3 : -1, taps = lanczos ? 8 : 4;
+    const int pad = std::max(std::abs(wx), std::abs(wy)) + taps + 1;
+    cv::Mat padded, out;
+    cv::copyMakeBorder(f, padded, pad, pad, pad, pad, cv::BORDER_REPLICATE);
+    cv::Mat kx(taps, 1, CV_32F), ky(taps, 1, CV_32F);
+    for (int i = 0; i < taps; ++i) {
+      const double fx = sx - wx, fy = sy - wy;
+      // The shift's own weights, read back from a shift of a unit impulse.
+      cv::Mat impulse(1, 2 * taps + 1, CV_32F, cv::Scalar(0)), response;
+      impulse.at<float>(0, taps) = 1.0f;
+      (lanczos ? shift_lanczos4 : shift_bicubic)(impulse, -fx, 0.0, response);
+      kx.at<float>(i) = response.at<float>(0, taps - first - i);
+      cv::Mat impulse_y(2 * taps + 1, 1, CV_32F, cv::Scalar(0)), response_y;
+      impulse_y.at<float>(taps, 0) = 1.0f;
+      (lanczos ? shift_lanczos4 : shift_bicubic)(impulse_y, 0.0, -fy, response_y);
+      ky.at<float>(i) = response_y.at<float>(taps - first - i, 0);
+    }
+    const cv::Mat view = padded(cv::Rect(pad + wx, pad + wy, f.cols, f.rows));
+    cv::sepFilter2D(view, out, CV_32F, kx, ky, cv::Point(-first, -first), 0.0, cv::BORDER_REPLICATE);
+    return out;
+  };
+  const cv::Mat wide = one_over_f_texture({97, 83}, 46);
+  const cv::Mat narrow = one_over_f_texture({5, 40}, 47);
+  for (const bool lanczos : {true, false})
+    for (const cv::Point2d t : {cv::Point2d(0.3, -1.7), cv::Point2d(-2.5, 3.125), cv::Point2d(37.4, -0.6),
+                                cv::Point2d(-0.2, -41.9)})
+      for (const cv::Mat* f : {&wide, &narrow}) {
+        cv::Mat ours;
+        (lanczos ? shift_lanczos4 : shift_bicubic)(*f, t.x, t.y, ours);
+        ASSERT_EQ(ours.size(), f->size());
+        EXPECT_LT(cv::norm(ours, padded_shift(*f, t.x, t.y, lanczos), cv::NORM_INF), 2e-6)
+            << t << (lanczos ? " lanczos" : " cubic") << " " << f->cols << "x" << f->rows;
+      }
+  // In place: the shift reads the frame it replaces.
+  cv::Mat same = wide.clone(), want;
+  shift_lanczos4(wide, 1.5, -2.25, want);
+  shift_lanczos4(same, 1.5, -2.25, same);
+  EXPECT_EQ(cv::norm(same, want, cv::NORM_INF), 0.0);
+}
+
 // Amplitude left of a horizontal cosine at `cycles_per_px` after a shift of `dx` px and back by the
 // whole part, measured against the exact shifted cosine by least squares (the interior only).
 double passed_amplitude(void (*shifter)(const cv::Mat&, double, double, cv::Mat&), double cycles_per_px,
