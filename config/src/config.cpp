@@ -28,8 +28,11 @@ namespace {
 
 std::string read_file(const fs::path& file) {
   std::error_code ec;
-  if (!fs::exists(file, ec)) throw ConfigError(file.string(), "", "no such file");
-  if (fs::is_directory(file, ec)) throw ConfigError(file.string(), "", "is a folder, expected a JSON file");
+  const fs::file_status st = fs::status(file, ec);
+  if (st.type() == fs::file_type::not_found) throw ConfigError(file.string(), "", "no such file");
+  // A name too long, a loop of links, a folder without permission: the system's own words.
+  if (ec) throw ConfigError(file.string(), "", "cannot be read: " + ec.message());
+  if (fs::is_directory(st)) throw ConfigError(file.string(), "", "is a folder, expected a JSON file");
   const auto size = fs::file_size(file, ec);
   if (!ec && size > (16u << 20))
     throw ConfigError(file.string(), "", "larger than 16 MiB; not a config file");
@@ -191,8 +194,11 @@ DaemonConfig parse_daemon_config(const std::string& text, const fs::path& file) 
     try {
       c.rig = load_rig(rig);
     } catch (const ConfigError& e) {
-      if (!fs::exists(rig))
+      std::error_code ec;
+      if (fs::status(rig, ec).type() == fs::file_type::not_found)
         throw ConfigError(fname, "rig", "rig profile " + rig.string() + " does not exist");
+      if (ec)
+        throw ConfigError(fname, "rig", "rig profile " + rig.string() + " cannot be read: " + ec.message());
       throw;
     }
     c.rig_source = rig;

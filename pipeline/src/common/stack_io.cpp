@@ -138,6 +138,16 @@ std::string mismatch_text(const std::string& name, const cv::Mat& f, const std::
          std::to_string(size0.height) + " " + cv::typeToString(type0) + " (all frames must match)";
 }
 
+// The input must exist; a name the system refuses (too long, a loop of links, no permission)
+// is said in the system's words rather than thrown as a filesystem error.
+void require_input(const fs::path& path) {
+  std::error_code ec;
+  const fs::file_status st = fs::status(path, ec);
+  if (st.type() == fs::file_type::not_found)
+    throw PipelineError("input", path.string() + ": no such file or folder");
+  if (ec) throw PipelineError("input", path.string() + ": " + ec.message());
+}
+
 }  // namespace
 
 bool FocalStack::has_focus_distances() const {
@@ -179,7 +189,7 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
   stack.source = path;
   fs::path meta_path;
   std::vector<std::string> names;  // per frame, for error messages
-  if (!fs::exists(path)) throw PipelineError("input", path.string() + ": no such file or folder");
+  require_input(path);
 
   if (fs::is_directory(path)) {
     if (fs::exists(path / "frames.tif")) {
@@ -247,7 +257,7 @@ FocalStack load_stack(const fs::path& path, int min_frames) {
 }
 
 FocalStack load_stack_unit_grey(const fs::path& path, int min_frames) {
-  if (!fs::exists(path)) throw PipelineError("input", path.string() + ": no such file or folder");
+  require_input(path);
   fs::path tiff, meta_path;
   if (fs::is_directory(path) && fs::exists(path / "frames.tif")) {
     tiff = path / "frames.tif";

@@ -76,6 +76,19 @@ TEST(Config, MissingFileIsAClearError) {
   EXPECT_THROW(load_daemon_config("/nonexistent/psfcamd.json"), ConfigError);
 }
 
+// A name the system refuses to look up (longer than a file name may be) is a ConfigError naming the
+// rig, not a filesystem exception that ends the process (found by fuzz_config).
+TEST(Config, RigPathTheSystemRefusesIsAConfigError) {
+  const std::string name(300, 'a');
+  EXPECT_EQ(field_of(R"({"rig":")" + name + R"("})"), "rig");
+  try {
+    load_rig(fs::path("/tmp") / name);
+    ADD_FAILURE() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("too long"), std::string::npos) << e.what();
+  }
+}
+
 TEST(Config, RigChecksFocusAgainstFocalLength) {
   auto rig =
       nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},

@@ -143,6 +143,7 @@ void StackIo::expect_errors_name_the_file(FocalStack (*load)(const fs::path&, in
     }
   };
   expect_error(dir_ / "missing.tif", "missing.tif");
+  expect_error(dir_ / std::string(300, 'n'), "too long");  // a name the system refuses to look up
   write_text(dir_ / "corrupt.tif", "not a tiff at all");
   expect_error(dir_ / "corrupt.tif", "corrupt.tif");
   imageio::write_tiff(dir_ / "one.tif", pages(1));
