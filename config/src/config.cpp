@@ -33,6 +33,8 @@ std::string read_file(const fs::path& file) {
   // A name too long, a loop of links, a folder without permission: the system's own words.
   if (ec) throw ConfigError(file.string(), "", "cannot be read: " + ec.message());
   if (fs::is_directory(st)) throw ConfigError(file.string(), "", "is a folder, expected a JSON file");
+  // A device or a pipe (/dev/zero, a FIFO) would be read without end or wait for a writer.
+  if (!fs::is_regular_file(st)) throw ConfigError(file.string(), "", "is not a regular file");
   const auto size = fs::file_size(file, ec);
   if (!ec && size > (16u << 20))
     throw ConfigError(file.string(), "", "larger than 16 MiB; not a config file");

@@ -89,6 +89,15 @@ TEST(Config, RigPathTheSystemRefusesIsAConfigError) {
   }
 }
 
+TEST(Config, RigThatIsADeviceIsRefusedUnread) {
+  try {
+    load_rig("/dev/zero");  // read as a file it would never end
+    ADD_FAILURE() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_NE(std::string(e.what()).find("not a regular file"), std::string::npos) << e.what();
+  }
+}
+
 TEST(Config, RigChecksFocusAgainstFocalLength) {
   auto rig =
       nlohmann::json::parse(R"({"name":"r","optics":{"focal_length_mm":9,"f_number":1.4,"pixel_pitch_um":2.2},
