@@ -138,6 +138,29 @@ ScaleIndexMap index_map_at_scale(const std::vector<cv::Mat>& frames, const cv::M
   return out;
 }
 
+namespace {
+
+// One pixel of minimum_contrast: (far − best)/far, against the mean where no far cost is known.
+inline float contrast_at(float best, float mean, const float* far, int x) {
+  const float ref = far && std::isfinite(far[x]) ? far[x] : mean;
+  return ref > 0.0f ? std::clamp((ref - best) / ref, 0.0f, 1.0f) : 0.0f;
+}
+
+// One pixel of resolves_index: the curvature of the parabola through the three costs (at an end
+// of the stack the one neighbour gives the symmetric parabola through it) against the minimum.
+inline bool resolves_at(float best, float before, float after, float half_tau2, float rise_min) {
+  float c = 0.0f;
+  if (std::isfinite(before) && std::isfinite(after))
+    c = before - 2.0f * best + after;
+  else if (std::isfinite(before))
+    c = 2.0f * (before - best);
+  else if (std::isfinite(after))
+    c = 2.0f * (after - best);
+  return c * half_tau2 >= rise_min * best && c > 0.0f;
+}
+
+}  // namespace
+
 cv::Mat minimum_contrast(const ScaleIndexMap& scale) {
   cv::Mat out(scale.cost_best.size(), CV_32F);
   cv::parallel_for_(cv::Range(0, out.rows), [&](const cv::Range& range) {
@@ -146,10 +169,7 @@ cv::Mat minimum_contrast(const ScaleIndexMap& scale) {
       const float* m = scale.cost_mean.ptr<float>(y);
       const float* far = scale.cost_far.empty() ? nullptr : scale.cost_far.ptr<float>(y);
       float* o = out.ptr<float>(y);
-      for (int x = 0; x < out.cols; ++x) {
-        const float ref = far && std::isfinite(far[x]) ? far[x] : m[x];
-        o[x] = ref > 0.0f ? std::clamp((ref - b[x]) / ref, 0.0f, 1.0f) : 0.0f;
-      }
+      for (int x = 0; x < out.cols; ++x) o[x] = contrast_at(b[x], m[x], far, x);
     }
   });
   return out;
@@ -177,18 +197,7 @@ cv::Mat resolves_index(const ScaleIndexMap& scale, double tau, double min_rise) 
       const float* bb = scale.cost_before.ptr<float>(y);
       const float* ba = scale.cost_after.ptr<float>(y);
       unsigned char* o = out.ptr<unsigned char>(y);
-      for (int x = 0; x < cols; ++x) {
-        // Curvature of the parabola through the three costs; at an end of the stack the one
-        // neighbour gives the symmetric parabola through it.
-        float c = 0.0f;
-        if (std::isfinite(bb[x]) && std::isfinite(ba[x]))
-          c = bb[x] - 2.0f * b[x] + ba[x];
-        else if (std::isfinite(bb[x]))
-          c = 2.0f * (bb[x] - b[x]);
-        else if (std::isfinite(ba[x]))
-          c = 2.0f * (ba[x] - b[x]);
-        o[x] = c * half_tau2 >= rise_min * b[x] && c > 0.0f ? 255 : 0;
-      }
+      for (int x = 0; x < cols; ++x) o[x] = resolves_at(b[x], bb[x], ba[x], half_tau2, rise_min) ? 255 : 0;
     }
   });
   return out;
@@ -283,11 +292,31 @@ namespace {
 // remaining pixels only.
 cv::Mat reliable_level0(const ScaleIndexMap& full, const cv::Mat& full_index, const IndexMapParams& params,
                         const cv::Mat& evidence) {
-  cv::Mat level0 = full_index.clone();
+  // One pass over the planes (resolves_index, minimum_contrast and the evidence, each compared as
+  // OpenCV compares a float image with a threshold: in float) instead of a mask and a copy each.
+  cv::Mat level0(full_index.size(), CV_32F);
   const float nan = std::numeric_limits<float>::quiet_NaN();
-  level0.setTo(nan, resolves_index(full, params.tau, params.min_rise) == 0);
-  level0.setTo(nan, minimum_contrast(full) < params.min_contrast);
-  if (!evidence.empty()) level0.setTo(nan, evidence < params.min_evidence);
+  const float half_tau2 = static_cast<float>(0.5 * params.tau * params.tau);
+  const float rise_min = static_cast<float>(params.min_rise);
+  const float min_contrast = static_cast<float>(params.min_contrast);
+  const float min_evidence = static_cast<float>(params.min_evidence);
+  cv::parallel_for_(cv::Range(0, level0.rows), [&](const cv::Range& range) {
+    for (int y = range.start; y < range.end; ++y) {
+      const float* idx = full_index.ptr<float>(y);
+      const float* b = full.cost_best.ptr<float>(y);
+      const float* bb = full.cost_before.ptr<float>(y);
+      const float* ba = full.cost_after.ptr<float>(y);
+      const float* m = full.cost_mean.ptr<float>(y);
+      const float* far = full.cost_far.empty() ? nullptr : full.cost_far.ptr<float>(y);
+      const float* ev = evidence.empty() ? nullptr : evidence.ptr<float>(y);
+      float* o = level0.ptr<float>(y);
+      for (int x = 0; x < level0.cols; ++x) {
+        const bool kept = resolves_at(b[x], bb[x], ba[x], half_tau2, rise_min) &&
+                          !(contrast_at(b[x], m[x], far, x) < min_contrast) && !(ev && ev[x] < min_evidence);
+        o[x] = kept ? idx[x] : nan;
+      }
+    }
+  });
   return level0;
 }
 
