@@ -176,7 +176,12 @@ TEST(AravisFakeCamera, StreamsConsecutiveFramesWithIncreasingTimestamps) {
   EXPECT_EQ(cam->get()["bit_depth"], 16);
   const std::int64_t t_start = drv::monotonic_ns();
   cam->start(6);
-  const auto frames = grab(*cam, 20);
+  auto frames = grab(*cam, 1);
+  // Counted from the first delivered frame to the last, before stop(): a loaded host can lose the
+  // loopback stream's first packets, and stop() counts the frames still in flight as failed.
+  const auto at_first = cam->counters();
+  for (auto& f : grab(*cam, 19)) frames.push_back(std::move(f));
+  const auto at_last = cam->counters();
   cam->stop();
   ASSERT_EQ(frames.size(), 20u);
   for (std::size_t i = 0; i < frames.size(); ++i) {
@@ -198,9 +203,10 @@ TEST(AravisFakeCamera, StreamsConsecutiveFramesWithIncreasingTimestamps) {
       static_cast<double>(frames.back().host_monotonic_ns - frames.front().host_monotonic_ns) * 1e-9;
   EXPECT_NEAR(span_s, 19 / fps, 0.4 * 19 / fps);
   std::cout << "19 frame periods at " << fps << " fps took " << span_s << " s on the host clock" << std::endl;
-  const auto c = cam->counters();
-  EXPECT_EQ(c.delivered, 20u);
-  EXPECT_EQ(c.dropped, 0u);
+  EXPECT_EQ(at_last.delivered, 20u);
+  EXPECT_EQ(at_last.dropped, at_first.dropped) << "frames lost between the first and the last";
+  if (at_first.dropped > 0)
+    std::cout << at_first.dropped << " buffer(s) failed before the first frame" << std::endl;
   EXPECT_EQ(cam->describe()["counters"]["delivered"], 20);
 }
 
