@@ -1,6 +1,7 @@
 #include "psfcam/config/config.hpp"
 
 #include <gtest/gtest.h>
+#include <unistd.h>
 
 #include <filesystem>
 #include <fstream>
@@ -87,6 +88,21 @@ TEST(Config, RigPathTheSystemRefusesIsAConfigError) {
   } catch (const ConfigError& e) {
     EXPECT_NE(std::string(e.what()).find("too long"), std::string::npos) << e.what();
   }
+}
+
+TEST(Config, RigBehindALoopOfLinksIsAConfigErrorNamingTheRig) {
+  const fs::path dir = fs::temp_directory_path() / ("psfcam-config-loop-" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  fs::create_symlink(dir / "b.json", dir / "a.json");
+  fs::create_symlink(dir / "a.json", dir / "b.json");
+  try {
+    parse_daemon_config(R"({"rig":"a.json"})", dir / "psfcamd.json");
+    ADD_FAILURE() << "no error";
+  } catch (const ConfigError& e) {
+    EXPECT_EQ(e.field(), "rig");
+    EXPECT_NE(std::string(e.what()).find("cannot be read"), std::string::npos) << e.what();
+  }
+  fs::remove_all(dir);
 }
 
 TEST(Config, RigThatIsADeviceIsRefusedUnread) {
