@@ -22,46 +22,68 @@ struct Edge {
 };
 static_assert(sizeof(Edge) == 8, "an edge fills one CV_32FC2 element");
 
-// Edges in a cv::Mat's buffer rather than the heap: under the pipelines' allocator
+// n elements of T in a cv::Mat's buffer rather than the heap: under the pipelines' allocator
 // (keep_freed_buffers) the freed block returns to its pool, which serves the next large Mat from
 // it or unmaps it; the heap would keep the freed megabytes beside the pool for good (on the
-// sweep's 1.3 M edges, the sort's second buffer raised the run's peak by 7 MB).
-class EdgeList {
+// sweep's edges, the sort's second buffer raised the run's peak by 7 MB; run on a thread of its
+// own, the union-find's arrays went to a heap arena of that thread's and raised it by 6 MB).
+template <typename T>
+class PooledArray {
  public:
-  explicit EdgeList(std::size_t capacity, std::size_t size = 0)
-      : storage_(static_cast<int>(std::max<std::size_t>(1, (capacity + kRow - 1) / kRow)), kRow, CV_32FC2),
-        data_(reinterpret_cast<Edge*>(storage_.data)),
-        size_(size) {}
-  void push_back(const Edge& e) { data_[size_++] = e; }
-  Edge& operator[](std::size_t i) { return data_[i]; }
-  Edge* begin() { return data_; }
-  Edge* end() { return data_ + size_; }
-  const Edge* begin() const { return data_; }
-  const Edge* end() const { return data_ + size_; }
-  std::size_t size() const { return size_; }
-  void swap(EdgeList& other) noexcept {
+  explicit PooledArray(std::size_t n)
+      : storage_(static_cast<int>(std::max<std::size_t>(1, (n + kRow - 1) / kRow)), kRow,
+                 CV_8UC(static_cast<int>(sizeof(T)))),
+        data_(reinterpret_cast<T*>(storage_.data)) {}
+  T& operator[](std::size_t i) { return data_[i]; }
+  const T& operator[](std::size_t i) const { return data_[i]; }
+  T* data() { return data_; }
+  const T* data() const { return data_; }
+  void swap(PooledArray& other) noexcept {
     std::swap(storage_, other.storage_);
     std::swap(data_, other.data_);
-    std::swap(size_, other.size_);
   }
 
  private:
   static constexpr int kRow = 4096;
   cv::Mat storage_;
-  Edge* data_;
+  T* data_;
+};
+
+class EdgeList {
+ public:
+  explicit EdgeList(std::size_t capacity, std::size_t size = 0) : edges_(capacity), size_(size) {}
+  void push_back(const Edge& e) { edges_[size_++] = e; }
+  Edge& operator[](std::size_t i) { return edges_[i]; }
+  Edge* begin() { return edges_.data(); }
+  Edge* end() { return edges_.data() + size_; }
+  const Edge* begin() const { return edges_.data(); }
+  const Edge* end() const { return edges_.data() + size_; }
+  std::size_t size() const { return size_; }
+  void swap(EdgeList& other) noexcept {
+    edges_.swap(other.edges_);
+    std::swap(size_, other.size_);
+  }
+
+ private:
+  PooledArray<Edge> edges_;
   std::size_t size_;
 };
 
 // Union-find over pixels: union by size, path halving. Only the partition matters (thresholds are
 // kept per root), so the choice of root does not change the segmentation.
 struct Components {
-  std::vector<int> parent, size;
-  std::vector<float> threshold;
+  PooledArray<int> parent, size;
+  PooledArray<float> threshold;
   Components(int n, float k)
       : parent(static_cast<std::size_t>(n)),
-        size(static_cast<std::size_t>(n), 1),
-        threshold(static_cast<std::size_t>(n), k) {
-    for (int i = 0; i < n; ++i) parent[static_cast<std::size_t>(i)] = i;
+        size(static_cast<std::size_t>(n)),
+        threshold(static_cast<std::size_t>(n)) {
+    for (int i = 0; i < n; ++i) {
+      const auto u = static_cast<std::size_t>(i);
+      parent[u] = i;
+      size[u] = 1;
+      threshold[u] = k;
+    }
   }
   int find(int p) {
     while (parent[static_cast<std::size_t>(p)] != p) {
@@ -112,26 +134,45 @@ void sort_by_weight(EdgeList& edges) {
 }  // namespace
 
 cv::Mat graph_segmentation(const cv::Mat& image, double sigma, float k, int min_size, int* count) {
+  return graph_segmentation_of_smoothed(graph_segmentation_smoothing(image, sigma), k, min_size, count);
+}
+
+cv::Mat graph_segmentation_smoothing(const cv::Mat& image, double sigma) {
   if (image.empty()) throw std::invalid_argument("graph_segmentation: empty image");
-  const int rows = image.rows, cols = image.cols, channels = image.channels();
-  const std::uint64_t n = static_cast<std::uint64_t>(rows) * static_cast<std::uint64_t>(cols);
+  const std::uint64_t n = static_cast<std::uint64_t>(image.rows) * static_cast<std::uint64_t>(image.cols);
   if (n > (std::numeric_limits<std::uint32_t>::max() >> 2))
     throw std::invalid_argument("graph_segmentation: image too large (at most 2^30 pixels)");
   cv::Mat f, smooth;
   image.convertTo(f, CV_32F);
   cv::GaussianBlur(f, smooth, cv::Size(0, 0), sigma > 0 ? sigma : 0.001, sigma > 0 ? sigma : 0.001);
+  return smooth;
+}
 
-  // Edges in ximgproc's order: pixels in raster order, each with its neighbours above, left, below,
-  // right (those inside the image). The squared distance is summed channel by channel in float,
-  // each square formed in double, as ximgproc sums std::pow(difference, 2).
+cv::Mat graph_segmentation_of_smoothed(const cv::Mat& smooth, float k, int min_size, int* count) {
+  if (smooth.empty() || smooth.depth() != CV_32F)
+    throw std::invalid_argument("graph_segmentation: the smoothed image must be float");
+  const int rows = smooth.rows, cols = smooth.cols, channels = smooth.channels();
+  const std::uint64_t n = static_cast<std::uint64_t>(rows) * static_cast<std::uint64_t>(cols);
+  if (n > (std::numeric_limits<std::uint32_t>::max() >> 2))
+    throw std::invalid_argument("graph_segmentation: image too large (at most 2^30 pixels)");
+
+  // ximgproc lists each pixel's neighbours above, left, below and right, pixels in raster order,
+  // so every pair twice with one weight (the difference's sign does not change its square). In the
+  // stable order the pair's listing from its upper or left pixel comes first, and its second
+  // listing can never merge: either the first merged the pair, or a component's threshold was
+  // below the weight, and a threshold changes only when its component merges, which that same test
+  // forbids among equal weights; in the small-segment pass sizes only grow. So each pair is listed
+  // once, from that pixel (below, then right): the same labels, half the edges to sort and walk.
+  // The squared distance is summed channel by channel in float, each square formed in double, as
+  // ximgproc sums std::pow(difference, 2).
   static const int kDy[4] = {-1, 0, 1, 0}, kDx[4] = {0, -1, 0, 1};
-  EdgeList edges(static_cast<std::size_t>(4 * n));
+  EdgeList edges(static_cast<std::size_t>(2 * n));
   for (int y = 0; y < rows; ++y) {
     const float* p = smooth.ptr<float>(y);
     for (int x = 0; x < cols; ++x) {
       const std::uint32_t from =
           static_cast<std::uint32_t>(y) * static_cast<std::uint32_t>(cols) + static_cast<std::uint32_t>(x);
-      for (int d = 0; d < 4; ++d) {
+      for (int d = 2; d < 4; ++d) {
         const int y2 = y + kDy[d], x2 = x + kDx[d];
         if (y2 < 0 || y2 >= rows || x2 < 0 || x2 >= cols) continue;
         const float* q = smooth.ptr<float>(y2);
@@ -172,7 +213,8 @@ cv::Mat graph_segmentation(const cv::Mat& image, double sigma, float k, int min_
   }
 
   cv::Mat labels(rows, cols, CV_32S);
-  std::vector<int> id(static_cast<std::size_t>(n), -1);
+  PooledArray<int> id(static_cast<std::size_t>(n));
+  std::fill_n(id.data(), n, -1);
   int next = 0;
   for (int y = 0; y < rows; ++y) {
     int* l = labels.ptr<int>(y);

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <future>
 #include <limits>
 #include <opencv2/imgproc.hpp>
 #include <vector>
@@ -13,6 +14,11 @@
 namespace psfcam::pipeline::sweep {
 
 Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params) {
+  return OversegmentLater(all_in_focus, params, false).get();
+}
+
+OversegmentLater::OversegmentLater(const cv::Mat& all_in_focus, const SegmentationParams& params, bool beside)
+    : params_(params), size_(all_in_focus.size()), beside_(beside) {
   StageTimer timer;
   if (params.downscale != 1 && params.downscale != 2 && params.downscale != 4)
     throw PipelineError("params.seg_downscale",
@@ -23,24 +29,43 @@ Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& 
   for (int f = 1; f < params.downscale; f *= 2) cv::pyrDown(small, small);
   cv::Mat grey255;
   small.convertTo(grey255, CV_32F, 255.0);
+  cv::Mat smooth = graph_segmentation_smoothing(grey255, params.sigma);
   const int min_size = std::max(1, params.min_size_px / (params.downscale * params.downscale));
-  int count = 0;
-  const cv::Mat labels_small =
-      graph_segmentation(grey255, params.sigma, static_cast<float>(params.k), min_size, &count);
+  const auto k = static_cast<float>(params.k);
+  graph_ = std::async(beside ? std::launch::async : std::launch::deferred, [smooth, k, min_size] {
+    StageTimer graph_timer;
+    Graph g;
+    g.labels = graph_segmentation_of_smoothed(smooth, k, min_size, &g.count);
+    g.ms = graph_timer.elapsed_ms();
+    return g;
+  });
+  caller_ms_ = timer.elapsed_ms();
+}
+
+OversegmentLater::~OversegmentLater() {
+  if (graph_.valid()) graph_.wait();
+}
+
+Segmentation OversegmentLater::get() {
+  StageTimer timer;
+  Graph g = graph_.get();
   Segmentation out;
-  if (params.downscale > 1)
-    cv::resize(labels_small, out.labels, all_in_focus.size(), 0, 0, cv::INTER_NEAREST);
+  if (params_.downscale > 1)
+    cv::resize(g.labels, out.labels, size_, 0, 0, cv::INTER_NEAREST);
   else
-    out.labels = labels_small;
-  out.count = count;
+    out.labels = g.labels;
+  out.count = g.count;
   out.report.name = "oversegment";
   out.report.model["method"] = "graph (Felzenszwalb-Huttenlocher)";
-  out.report.model["sigma"] = params.sigma;
-  out.report.model["k"] = params.k;
-  out.report.model["min_size_px"] = params.min_size_px;
-  out.report.model["downscale"] = params.downscale;
+  out.report.model["sigma"] = params_.sigma;
+  out.report.model["k"] = params_.k;
+  out.report.model["min_size_px"] = params_.min_size_px;
+  out.report.model["downscale"] = params_.downscale;
   out.report.metrics["segments"] = out.count;
-  out.report.ms = timer.elapsed_ms();
+  // ms: the caller's time in this stage (with the graph beside other work, the wait for it).
+  out.report.metrics["graph_ms"] = g.ms;
+  if (beside_) out.report.model["graph"] = "on a thread of its own, beside the stages before it";
+  out.report.ms = caller_ms_ + timer.elapsed_ms();
   return out;
 }
 

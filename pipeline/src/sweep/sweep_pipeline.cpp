@@ -493,7 +493,7 @@ StageReport confidence_stage(const cv::Mat& fill_kind, const cv::Mat& evidence, 
 // without a hole the fill returns the reliable index as it is, so both are skipped (the same
 // result; on a plane about a fifth of the sweep's time). `index` receives the filled index; returns
 // the fill kind per pixel.
-cv::Mat fill_stages(SweepRun& run, const cv::Mat& all_in_focus, const cv::Mat& reliable, cv::Mat& index) {
+cv::Mat fill_stages(SweepRun& run, OversegmentLater& segmentation, const cv::Mat& reliable, cv::Mat& index) {
   if (has_no_holes(reliable)) {
     const std::string why = "the index has no holes (every pixel is consistent across scales)";
     run.stages.push_back(skipped_stage("oversegment", why));
@@ -502,7 +502,7 @@ cv::Mat fill_stages(SweepRun& run, const cv::Mat& all_in_focus, const cv::Mat& r
     return cv::Mat(reliable.size(), CV_8U, cv::Scalar(kFillReliable));
   }
   run.begin(0.7, "oversegment");
-  const Segmentation seg = oversegment(all_in_focus, run.params.segmentation);
+  const Segmentation seg = segmentation.get();
   run.stages.push_back(seg.report.to_json());
 
   run.begin(0.85, "fill");
@@ -525,6 +525,9 @@ double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::
   run.stages.push_back(aif.report.to_json());
   result.all_in_focus = aif.image;
 
+  // The over-segmentation needs only the in-focus image: its graph runs on a thread beside the
+  // index maps (on a stack without holes, where the fill is skipped, it is work thrown away).
+  OversegmentLater segmentation(aif.image, params.segmentation, cv::getNumThreads() > 1);
   run.begin(0.4, "index_maps");
   MultiScaleIndex ms = index_maps_stage(frames, aif, params, std::move(run.reduced));
   run.reduced.clear();
@@ -536,7 +539,7 @@ double zhou_stages(SweepRun& run, std::vector<cv::Mat>& frames, std::vector<cv::
   ms.level_maps.shrink_to_fit();
   ms.full_index.release();
 
-  const cv::Mat fill_kind = fill_stages(run, aif.image, ms.reliable, result.index);
+  const cv::Mat fill_kind = fill_stages(run, segmentation, ms.reliable, result.index);
 
   // The stack is kept until here for the refinements' focus measure, then released (about
   // 20 MB more peak on the bench's 20 × 1280×1024; its peak stays below the 400 MB budget).

@@ -4,6 +4,7 @@
 
 #include <cmath>
 #include <limits>
+#include <opencv2/imgproc.hpp>
 
 #include "psfcam/pipeline/session_runner.hpp"
 #include "synthetic_stack.hpp"
@@ -91,6 +92,41 @@ TEST(SegmentFill, OversegmentationFollowsIntensityEdges) {
   EXPECT_GE(s.count, 2);
   EXPECT_NE(s.labels.at<int>(30, 10), s.labels.at<int>(30, 50));
   EXPECT_EQ(s.labels.at<int>(5, 5), s.labels.at<int>(60, 25));
+}
+
+// The sweep starts the over-segmentation before its index maps and collects it after: the graph
+// on a thread of its own (beside) or in get() gives the labels oversegment() gives, at the
+// defaults (downscale 2: the labels scaled back) and at full size; bad parameters throw at the
+// start, naming the field; one never collected (a stack without holes) is destroyed safely.
+TEST(SegmentFill, OversegmentationStartedEarlyEqualsTheDirectOne) {
+  cv::Mat img(203, 317, CV_32F);
+  cv::RNG rng(5);
+  rng.fill(img, cv::RNG::UNIFORM, 0.0, 1.0);
+  cv::GaussianBlur(img, img, cv::Size(0, 0), 3.0);
+  for (int downscale : {2, 1}) {
+    SegmentationParams p;
+    p.downscale = downscale;
+    const Segmentation direct = oversegment(img, p);
+    ASSERT_GT(direct.count, 10);
+    for (bool beside : {true, false}) {
+      OversegmentLater later(img, p, beside);
+      const Segmentation s = later.get();
+      EXPECT_EQ(s.count, direct.count) << "beside " << beside << " downscale " << downscale;
+      ASSERT_EQ(s.labels.size(), img.size());
+      EXPECT_EQ(cv::countNonZero(s.labels != direct.labels), 0) << "beside " << beside;
+      EXPECT_EQ(s.report.model.contains("graph"), beside);
+      EXPECT_GT(s.report.metrics.value("graph_ms", -1.0), 0.0);
+    }
+  }
+  SegmentationParams bad;
+  bad.downscale = 3;
+  try {
+    OversegmentLater later(img, bad, true);
+    FAIL() << "seg_downscale 3 was accepted";
+  } catch (const PipelineError& e) {
+    EXPECT_EQ(e.field(), "params.seg_downscale");
+  }
+  { OversegmentLater uncollected(img, SegmentationParams{}, true); }
 }
 
 TEST(SegmentFill, RejectsTooSmallM) {

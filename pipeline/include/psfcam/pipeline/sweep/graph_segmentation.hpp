@@ -5,8 +5,9 @@
 //
 // - The image (any depth, 1–4 channels) is converted to float and smoothed by a Gaussian of
 //   `sigma` px (cv::GaussianBlur, kernel from sigma, borders reflected; sigma ≤ 0 is taken as 0.001).
-// - Graph: every pixel joined to its 4 neighbours (up, left, down, right), each pair listed from
-//   both ends as ximgproc lists it; weight = Euclidean distance of the smoothed colours (float).
+// - Graph: every pixel joined to its 4 neighbours; weight = Euclidean distance of the smoothed
+//   colours (float). ximgproc lists each pair from both ends; the second listing can never merge
+//   (graph_segmentation.cpp), so each pair is listed once, in ximgproc's order of first listings.
 // - Edges in increasing weight, equal weights in the order listed (a stable radix sort; ximgproc
 //   uses std::sort, which leaves equal weights in an order of its own). Components C1, C2 joined
 //   by an edge of weight w merge when w ≤ Int(C1) + k/|C1| and w ≤ Int(C2) + k/|C2| (Int: the
@@ -24,5 +25,12 @@ namespace psfcam::pipeline::sweep {
 
 // Returns the labels; `count` (optional) receives the number of segments.
 cv::Mat graph_segmentation(const cv::Mat& image, double sigma, float k, int min_size, int* count = nullptr);
+
+// The same in two steps: the float conversion and the Gaussian (OpenCV, on the cores), then the
+// graph on the smoothed image, which calls nothing of OpenCV's that runs in parallel: it can run
+// on a thread beside other work (OpenCV's parallel_for_ serves one caller at a time; any other
+// runs serially) without taking the cores from that work.
+cv::Mat graph_segmentation_smoothing(const cv::Mat& image, double sigma);
+cv::Mat graph_segmentation_of_smoothed(const cv::Mat& smooth, float k, int min_size, int* count = nullptr);
 
 }  // namespace psfcam::pipeline::sweep

@@ -3,6 +3,7 @@
 // each segment (thesis §6.5.3): a plane fitted to the segment's reliable indices where it has at
 // least m of them, otherwise the nearest reliable index — never an average across a depth edge.
 
+#include <future>
 #include <opencv2/core.hpp>
 #include <string>
 
@@ -27,6 +28,35 @@ struct Segmentation {
 };
 
 Segmentation oversegment(const cv::Mat& all_in_focus, const SegmentationParams& params);
+
+// The over-segmentation started now and collected later, so that its graph (serial, about 60 ms
+// of one core at 1280×1024) runs beside other work: the constructor checks the parameters and
+// reduces and smooths the image on the calling thread (OpenCV, on the cores); with `beside`, the
+// graph then runs on a thread of its own, which calls nothing of OpenCV's that runs in parallel
+// (graph_segmentation_of_smoothed), so the caller's own parallel work keeps both cores. get()
+// waits for the graph and scales the labels back (on the calling thread): the labels equal
+// oversegment()'s. Without `beside` the graph runs in get(). Destroying an uncollected one waits
+// for its graph.
+class OversegmentLater {
+ public:
+  OversegmentLater(const cv::Mat& all_in_focus, const SegmentationParams& params, bool beside);
+  OversegmentLater(const OversegmentLater&) = delete;
+  OversegmentLater& operator=(const OversegmentLater&) = delete;
+  ~OversegmentLater();
+  Segmentation get();
+
+ private:
+  struct Graph {
+    cv::Mat labels;
+    int count = 0;
+    double ms = 0.0;
+  };
+  SegmentationParams params_;
+  cv::Size size_;
+  bool beside_ = false;
+  double caller_ms_ = 0.0;  // the calling thread's share so far
+  std::future<Graph> graph_;
+};
 
 enum FillKind : unsigned char { kFillReliable = 0, kFillPlane = 1, kFillNearest = 2 };
 
