@@ -201,18 +201,22 @@ void BM_SweepEndToEnd(benchmark::State& state, const std::string& method) {
   state.counters["aif_psnr_dB"] = acc.psnr_db;
 }
 
-// Per pushed frame; 60 fps needs ≤ 16.7 ms. With the daemon's live settings (the weights' noise
-// prefilter on).
+// Per pushed frame; 120 fps needs ≤ 8.3 ms. With the daemon's live settings (the weights' noise
+// prefilter on); /1 also makes the stabiliser's per-frame half, as psfcamd's pushes do.
 void BM_StreamingPush(benchmark::State& state) {
   const auto& w = workload();
   sw::AllInFocusParams live;
   live.prefilter = true;
+  const bool tracking = state.range(0) == 1;
+  state.SetLabel(tracking ? "in-focus sums + tracking prep (psfcamd)" : "in-focus sums only");
   sw::StreamingAllInFocus s(kSize, kFrames, kBits, live);
+  if (tracking) s.prepare_tracking(sw::StabiliseParams{});
   int i = 0;
   for (auto _ : state) {
     if (i == kFrames) {
       state.PauseTiming();
       s = sw::StreamingAllInFocus(kSize, kFrames, kBits, live);
+      if (tracking) s.prepare_tracking(sw::StabiliseParams{});
       i = 0;
       state.ResumeTiming();
     }
@@ -342,7 +346,7 @@ BENCHMARK(BM_IndexMaps)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_OversegmentAndFill)->Unit(benchmark::kMillisecond);
 BENCHMARK_CAPTURE(BM_SweepEndToEnd, zhou, std::string("zhou"))->Unit(benchmark::kMillisecond)->Iterations(3);
 BENCHMARK_CAPTURE(BM_SweepEndToEnd, dog, std::string("dog"))->Unit(benchmark::kMillisecond)->Iterations(3);
-BENCHMARK(BM_StreamingPush)->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_StreamingPush)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_StreamingFirstPush)->Unit(benchmark::kMillisecond)->Iterations(10);
 
 int main(int argc, char** argv) {

@@ -817,7 +817,8 @@ json Daemon::capture_job(Job& job, const CaptureRequest& req) {
       },
       nullptr,
       process,
-      nullptr};
+      nullptr,
+      process ? pipeline_params(req.mode, req.preset, json::object()) : json::object()};
   json result;
   try {
     result = run_capture(req, ctx);

@@ -12,6 +12,7 @@
 #include "psfcam/daemon/sync/slot_verifier.hpp"
 #include "psfcam/daemon/sync/sweep_sync.hpp"
 #include "psfcam/pipeline/sweep/streaming.hpp"
+#include "psfcam/pipeline/sweep/sweep_pipeline.hpp"
 #include "sweep_patterns.hpp"
 
 namespace psfcam::daemon {
@@ -124,8 +125,18 @@ std::shared_ptr<pipeline::sweep::StreamingAllInFocus> open_live(Run& run, const 
   try {
     // The same parameters as an offline run of the session (live_all_in_focus_params), so both
     // give the same outputs.
-    return std::make_shared<pipeline::sweep::StreamingAllInFocus>(
+    auto live = std::make_shared<pipeline::sweep::StreamingAllInFocus>(
         cv::Size(cs.width, cs.height), n, cs.bit_depth, pipeline::sweep::live_all_in_focus_params());
+    // Each push also makes the stabiliser's per-frame half, for the run's own tracking parameters
+    // (a prep that does not fit the run is made again there).
+    pipeline::sweep::StabiliseParams tracking;
+    try {
+      tracking = pipeline::sweep::parse_sweep_params(run.ctx.pipeline_params).stabilise;
+    } catch (const pipeline::PipelineError&) {
+      // the defaults; the run itself reports its parameters' error
+    }
+    if (tracking.mode != "off") live->prepare_tracking(tracking);
+    return live;
   } catch (const std::exception& e) {
     run.warn("live_pipeline_off", std::string("frames are processed after the capture: ") + e.what());
     return nullptr;

@@ -243,10 +243,11 @@ std::vector<cv::Point2f> tracking_corners(const TrackingFrame& t, int max_featur
 constexpr int kSharpnessCell = 8;
 
 cv::Mat local_sharpness(const cv::Mat& reduced) {
-  cv::Mat lap;
+  thread_local cv::Mat lap;  // reused: a live push makes one per frame
   cv::Laplacian(reduced, lap, CV_32F);
+  cv::multiply(lap, lap, lap);
   cv::Mat cells;
-  cv::resize(lap.mul(lap), cells,
+  cv::resize(lap, cells,
              cv::Size((reduced.cols + kSharpnessCell - 1) / kSharpnessCell,
                       (reduced.rows + kSharpnessCell - 1) / kSharpnessCell),
              0, 0, cv::INTER_AREA);
@@ -425,6 +426,24 @@ void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
   shift_separable(frame, dx, dy, out, true);
 }
 
+void prepare_tracking_frame(const cv::Mat& frame, const StabiliseParams& params, TrackingPrep& into) {
+  into.down = params.tracking_downscale == 2 ? 2 : 1;
+  into.gate = params.focus_fraction > 0.0;
+  into.frame_size = frame.size();
+  const cv::Mat* reduced = &frame;
+  if (into.down == 2) {
+    cv::pyrDown(frame, into.reduced);
+    reduced = &into.reduced;
+  } else {
+    into.reduced.release();
+  }
+  cv::minMaxLoc(*reduced, &into.lo, &into.hi);
+  if (into.gate)
+    into.sharpness = local_sharpness(*reduced);
+  else
+    into.sharpness.release();
+}
+
 void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
                             std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
   const int down = params.tracking_downscale == 2 ? 2 : 1;
@@ -467,10 +486,19 @@ struct TrackingStack {
   cv::Mat sharpness_max;
 };
 
+// A prep made with the run's reduction and gate, for a frame of this size.
+bool prep_fits(const TrackingPrep& p, const StabiliseParams& params, cv::Size frame_size) {
+  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  return p.down == down && p.gate == (params.focus_fraction > 0.0) && p.frame_size == frame_size &&
+         (down != 2 || (!p.reduced.empty() && p.reduced.type() == CV_32FC1)) &&
+         (!p.gate || !p.sharpness.empty());
+}
+
 // Every frame is reduced, stretched and given its LK pyramid once (each frame serves the pair
-// before it and the pair after it), on both cores. Only the final warp touches the full-size
-// frames again.
-TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const StabiliseParams& params) {
+// before it and the pair after it), on both cores; the per-frame half comes from `prepared` where
+// a live capture made it. Only the final warp touches the full-size frames again.
+TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const StabiliseParams& params,
+                               std::vector<TrackingPrep>& prepared, int& given) {
   const int n = static_cast<int>(frames.size());
   TrackingStack stack;
   stack.down = params.tracking_downscale == 2 ? 2 : 1;
@@ -480,17 +508,27 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
   std::vector<cv::Mat>& sharpness = stack.sharpness;
   sharpness.resize(static_cast<std::size_t>(n));
   std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
+  prepared.resize(static_cast<std::size_t>(n));
+  std::vector<char> fits(static_cast<std::size_t>(n));
+  for (int i = 0; i < n; ++i)
+    fits[static_cast<std::size_t>(i)] =
+        prep_fits(prepared[static_cast<std::size_t>(i)], params, frames[static_cast<std::size_t>(i)].size());
+  given = static_cast<int>(std::count(fits.begin(), fits.end(), 1));
   cv::parallel_for_(
       cv::Range(0, n),
       [&](const cv::Range& range) {
         for (int i = range.start; i < range.end; ++i) {
           const auto k = static_cast<std::size_t>(i);
-          reduced[k] = reduce_for_tracking(frames[k], stack.down);
-          cv::minMaxLoc(reduced[k], &lows[k], &highs[k]);
-          if (stack.gate) sharpness[k] = local_sharpness(reduced[k]);
+          TrackingPrep& prep = prepared[k];
+          if (!fits[k]) prepare_tracking_frame(frames[k], params, prep);
+          reduced[k] = prep.reduced.empty() ? frames[k] : prep.reduced;
+          lows[k] = prep.lo;
+          highs[k] = prep.hi;
+          sharpness[k] = prep.sharpness;
         }
       },
       cv::getNumThreads());
+  prepared.clear();
   if (stack.gate) {
     stack.sharpness_max = sharpness.front().clone();
     for (const auto& s : sharpness) cv::max(stack.sharpness_max, s, stack.sharpness_max);
@@ -746,7 +784,8 @@ void warp_onto_reference(std::vector<cv::Mat>& frames, const std::vector<cv::Mat
 
 }  // namespace
 
-StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params) {
+StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params,
+                                std::vector<TrackingPrep> prepared) {
   StageTimer timer;
   StabiliseResult result;
   result.report.name = "stabilise";
@@ -771,8 +810,10 @@ StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabilisePara
   }
   const std::optional<MotionModel> forced = forced_motion_model(params);
 
-  TrackingStack stack = prepare_tracking(frames, params);
+  int given = 0;
+  TrackingStack stack = prepare_tracking(frames, params, prepared, given);
   result.report.metrics["prepare_ms"] = timer.elapsed_ms();  // the reduced frames, corners, pyramids
+  result.report.metrics["frames_prepared_as_they_arrived"] = given;
   PairMotion pairs = track_and_fit_pairs(stack, params);
   stack.frames.clear();
   result.report.metrics["tracking_ms"] = timer.elapsed_ms();

@@ -60,8 +60,26 @@ void StreamingAllInFocus::push(const cv::Mat& frame16, int index) {
     const double s = sweep::noise_sigma(f);
     sigma_ = sigma_ < 0.0 ? s : std::min(sigma_, s);
   }
+  if (tracking_) prepare_tracking_frame(f, *tracking_, preps_[static_cast<std::size_t>(index)]);
   seen_[static_cast<std::size_t>(index)] = true;
   ++pushed_;
+}
+
+void StreamingAllInFocus::prepare_tracking(const StabiliseParams& params) {
+  if (pushed_ > 0) throw PipelineError("frame", "prepare_tracking comes before the first push");
+  tracking_ = params;
+  preps_.assign(static_cast<std::size_t>(frame_count_), TrackingPrep{});
+  if (params.tracking_downscale != 2) return;
+  // cv::pyrDown's size, written in place by each push.
+  const cv::Size reduced((size_.width + 1) / 2, (size_.height + 1) / 2);
+  for (TrackingPrep& p : preps_) p.reduced = cv::Mat(reduced, CV_32F, cv::Scalar(0));
+}
+
+std::vector<TrackingPrep> StreamingAllInFocus::take_tracking() {
+  std::vector<TrackingPrep> out = std::move(preps_);
+  preps_.clear();
+  tracking_.reset();
+  return out;
 }
 
 std::vector<cv::Mat> StreamingAllInFocus::take_frames(bool keep_sums) {
@@ -103,7 +121,9 @@ cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evid
 
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
-  return plane * frames_.size() + weights_.bytes() + coarse_.bytes() + accumulator_.bytes();
+  std::size_t preps = 0;
+  for (const TrackingPrep& p : preps_) preps += p.reduced.total() * p.reduced.elemSize();
+  return plane * frames_.size() + weights_.bytes() + coarse_.bytes() + accumulator_.bytes() + preps;
 }
 
 }  // namespace psfcam::pipeline::sweep

@@ -664,7 +664,9 @@ SweepResult run_sweep(std::vector<cv::Mat> frames, const std::vector<double>& fo
   double reliable_fraction = 1.0;  // pixels with an index consistent across scales (index_maps)
 
   run.begin(0.0, "stabilise");
-  StabiliseResult stab = stabilise_stack(std::move(frames), params.stabilise);
+  StabiliseResult stab =
+      stabilise_stack(std::move(frames), params.stabilise,
+                      streamed && streamed->tracking ? streamed->tracking() : std::vector<TrackingPrep>{});
   run.stages.push_back(stab.report.to_json());
   frames = std::move(stab.frames);
   const bool warped = stab.model != MotionModel::identity;

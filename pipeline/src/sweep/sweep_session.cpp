@@ -132,6 +132,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
       live->release_sums();
     };
     streamed.discard = [live] { live->release_sums(); };
+    streamed.tracking = [live] { return live->take_tracking(); };
     // The only reference: a warp frees each frame it replaces.
     frames = live->take_frames(/*keep_sums=*/true);
   } else {

@@ -2,8 +2,11 @@
 
 #include <gtest/gtest.h>
 
+#include <opencv2/imgproc.hpp>
+
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/stabilise.hpp"
 #include "synthetic_stack.hpp"
 
 namespace psfcam::pipeline::sweep {
@@ -211,6 +214,62 @@ TEST(StreamingAllInFocus, TakeFramesHandsTheOnlyReferenceOverAndKeepsTheImage) {
   EXPECT_LT(s.bytes_allocated(), size.area() * sizeof(float));  // the sums and buffers are freed
   EXPECT_THROW(s.all_in_focus(), PipelineError);
   EXPECT_THROW(s.push(cv::Mat(size, CV_16U, cv::Scalar(1)), 0), PipelineError);
+}
+
+// The stabiliser's per-frame half made by the pushes gives the stabilisation the stage makes
+// without it, to the bit, for still and shaken stacks: the same transforms, the same reductions
+// for the index maps, the same frames; every prep is used. Preps made for other tracking
+// parameters (full-size tracking, no focus gate) are made again by the stage, with the same result.
+TEST(StreamingAllInFocus, TrackingPrepsFromThePushesGiveTheStagesStabilisation) {
+  const cv::Size size(192, 160);
+  const cv::Mat scene = one_over_f_texture({256, 224}, 52);
+  for (double step : {0.0, 1.5}) {
+    std::vector<cv::Mat> frames16, unit;
+    for (int i = 0; i < 6; ++i) {
+      cv::Mat moved;
+      const cv::Matx23d m(1, 0, -20 - step * i, 0, 1, -20 + step * i);
+      cv::warpAffine(scene, moved, cv::Mat(m), size, cv::INTER_CUBIC, cv::BORDER_REFLECT);
+      cv::Mat q;
+      blur_by(moved, 0.4 * std::abs(i - 3)).convertTo(q, CV_16U, 4095.0);
+      frames16.push_back(q);
+      cv::Mat u;
+      q.convertTo(u, CV_32F, 1.0 / 4095.0);
+      unit.push_back(u);
+    }
+    const StabiliseResult plain = stabilise_stack(unit, StabiliseParams{});
+    StabiliseParams other;
+    other.tracking_downscale = 1;
+    other.focus_fraction = 0.0;
+    for (const StabiliseParams& made_for : {StabiliseParams{}, other}) {
+      StreamingAllInFocus s(size, 6, 12);
+      s.prepare_tracking(made_for);
+      for (int i : {2, 0, 5, 1, 4, 3}) s.push(frames16[static_cast<std::size_t>(i)], i);
+      std::vector<TrackingPrep> preps = s.take_tracking();
+      ASSERT_EQ(preps.size(), 6u);
+      EXPECT_TRUE(s.take_tracking().empty());
+      const StabiliseResult r = stabilise_stack(s.take_frames(), StabiliseParams{}, std::move(preps));
+      const bool fits = made_for.tracking_downscale == 2;
+      EXPECT_EQ(r.report.metrics.value("frames_prepared_as_they_arrived", -1), fits ? 6 : 0);
+      ASSERT_EQ(r.model, plain.model) << "step " << step;
+      EXPECT_EQ(r.model == MotionModel::identity, step == 0.0);
+      for (std::size_t i = 0; i < 6; ++i) {
+        EXPECT_EQ(cv::norm(cv::Mat(r.to_reference[i]), cv::Mat(plain.to_reference[i]), cv::NORM_INF), 0.0)
+            << i;
+        EXPECT_EQ(cv::norm(r.frames[i], plain.frames[i], cv::NORM_INF), 0.0) << i;
+      }
+      ASSERT_EQ(r.reduced.size(), plain.reduced.size());
+      for (std::size_t i = 0; i < r.reduced.size(); ++i)
+        EXPECT_EQ(cv::norm(r.reduced[i], plain.reduced[i], cv::NORM_INF), 0.0) << i;
+    }
+  }
+}
+
+TEST(StreamingAllInFocus, TrackingPrepsAreAskedForBeforeThePushes) {
+  const cv::Size size(64, 48);
+  StreamingAllInFocus s(size, 2, 12);
+  EXPECT_TRUE(s.take_tracking().empty());
+  s.push(cv::Mat(size, CV_16U, cv::Scalar(100)), 0);
+  EXPECT_THROW(s.prepare_tracking(StabiliseParams{}), PipelineError);
 }
 
 }  // namespace

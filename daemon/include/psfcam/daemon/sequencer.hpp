@@ -86,6 +86,9 @@ struct CaptureContext {
   // holds them.
   bool finish_later = false;
   std::shared_ptr<CaptureFinishing> finishing{};
+  // The parameters the pipeline runs with after the capture: the live path prepares each frame for
+  // that run's stabiliser (empty: the defaults).
+  nlohmann::json pipeline_params = nlohmann::json::object();
 };
 
 // Runs the capture; returns {session, counters, frames, status}. Throws CaptureError on failure

@@ -115,7 +115,30 @@ struct StabiliseResult {
   StageReport report;
 };
 
-// `frames`: CV_32F grey, same size. Frames are moved in and warped in place.
-StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params);
+// What the stabiliser takes from one frame before any other frame is known: its reduction for
+// tracking, that reduction's range (the stack's common 8-bit stretch is their union) and, with the
+// focus gate, its local sharpness. A live capture prepares each frame as it arrives
+// (StreamingAllInFocus::prepare_tracking), so that after the last frame only the stretch, the
+// pyramids, the corners and the pairs' tracking remain.
+struct TrackingPrep {
+  cv::Mat reduced;            // the frame through cv::pyrDown (tracking_downscale 2), else empty
+  double lo = 0.0, hi = 0.0;  // the reduced frame's range
+  cv::Mat sharpness;          // local Laplacian energy per cell; empty without the focus gate
+  // What it was made for; stabilise_stack uses a prep only where these are the run's.
+  int down = 0;
+  bool gate = false;
+  cv::Size frame_size;
+};
+
+// `frame`: CV_32F grey. `into`: a prep whose buffers are reused (the reduction written in place
+// when it has the size), or a fresh one.
+void prepare_tracking_frame(const cv::Mat& frame, const StabiliseParams& params, TrackingPrep& into);
+
+// `frames`: CV_32F grey, same size. Frames are moved in and warped in place. `prepared`: empty, or
+// one prep per frame (prepare_tracking_frame on that frame, as it is given here); any made with
+// other parameters or for another frame size is prepared again. The result does not depend on
+// which were given.
+StabiliseResult stabilise_stack(std::vector<cv::Mat> frames, const StabiliseParams& params,
+                                std::vector<TrackingPrep> prepared = {});
 
 }  // namespace psfcam::pipeline::sweep

@@ -8,9 +8,11 @@
 
 #include <cstddef>
 #include <opencv2/core.hpp>
+#include <optional>
 #include <vector>
 
 #include "psfcam/pipeline/sweep/all_in_focus.hpp"
+#include "psfcam/pipeline/sweep/stabilise.hpp"
 
 namespace psfcam::pipeline::sweep {
 
@@ -28,6 +30,15 @@ class StreamingAllInFocus {
   // `frame16`: CV_16UC1 (CV_8UC1 accepted) of the constructed size; `index` in [0, frame_count),
   // each once. Throws PipelineError otherwise.
   void push(const cv::Mat& frame16, int index);
+
+  // From now on each push also makes the stabiliser's per-frame half (prepare_tracking_frame with
+  // `params`: the frame's reduction, range and local sharpness), so that stabilisation after the
+  // last frame starts from it. Call before the first push; the reductions' buffers are allocated
+  // (and touched) here, not by a push.
+  void prepare_tracking(const StabiliseParams& params);
+  // The preps, one per frame (empty without prepare_tracking); moved out, so a second call gives
+  // none.
+  std::vector<TrackingPrep> take_tracking();
 
   int pushed() const { return pushed_; }
   bool complete() const { return pushed_ == frame_count_; }
@@ -80,6 +91,8 @@ class StreamingAllInFocus {
   bool sums_released_ = false;
   AllInFocusAccumulator accumulator_;
   int pushed_ = 0;
+  std::optional<StabiliseParams> tracking_;
+  std::vector<TrackingPrep> preps_;
 };
 
 }  // namespace psfcam::pipeline::sweep

@@ -116,6 +116,9 @@ struct StreamedAllInFocus {
   // Unset, the fields above hold the image already.
   std::function<void(StreamedAllInFocus&, const std::vector<cv::Mat>&)> form;
   std::function<void()> discard;
+  // The stabiliser's per-frame half made as the frames arrived (StreamingAllInFocus::take_tracking),
+  // taken once, before stabilisation. Unset: the stabiliser prepares every frame.
+  std::function<std::vector<TrackingPrep>()> tracking;
 };
 
 // `frames`: CV_32F 0..1 grey, same size, ≥ 2. `focus_distance_m`: per frame (NaN unknown), or
