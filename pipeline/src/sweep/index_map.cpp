@@ -442,8 +442,10 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
 
   out.full = index_map_at_scale(frames, all_in_focus, params.r, params.prefilter, params.similarity,
                                 params.guided_radius, params.guided_eps);
+  out.report.metrics["level0_costs_ms"] = timer.elapsed_ms();
   out.full_index = refine_subframe(out.full);
   out.level_maps.push_back(reliable_level0(out.full, out.full_index, params, evidence));
+  out.report.metrics["level0_ms"] = timer.elapsed_ms();
   LevelRecord record;
   record.abstained.push_back(1.0 - cv::countNonZero(out.level_maps[0] == out.level_maps[0]) /
                                        static_cast<double>(size.area()));
@@ -451,6 +453,7 @@ MultiScaleIndex multiscale_index_maps(const std::vector<cv::Mat>& frames, const 
   if (!usable_level1(level1, frames)) level1.clear();
   out.report.model["level1_frames"] = level1.empty() ? "reduced here" : "the stabiliser's reductions";
   add_coarser_levels(frames, all_in_focus, params, levels_supported, std::move(level1), out, record);
+  out.report.metrics["levels_ms"] = timer.elapsed_ms();
 
   out.reliable = merge_consistent(out.level_maps, params.tau);
   int kept = 0;
