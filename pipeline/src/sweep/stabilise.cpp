@@ -178,13 +178,18 @@ cv::Mat reduce_for_tracking(const cv::Mat& frame, int down) {
   return small;
 }
 
-TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
-  TrackingFrame t;
+// `t`: empty, or buffers of an earlier call on a frame of this size, which are written in place.
+void make_tracking_frame(const cv::Mat& reduced, double lo, double hi, TrackingFrame& t) {
   const double scale = hi > lo ? 255.0 / (hi - lo) : 255.0;
   reduced.convertTo(t.grey8, CV_8U, scale, -lo * scale);
   // Without the derivative images (4 bytes a pixel per level, 54 MB for 28 frames at 1.3 MP):
   // LK computes them itself from the images, with the same Scharr filter.
   cv::buildOpticalFlowPyramid(t.grey8, t.pyramid, kLkWindow, kLkLevels, false);
+}
+
+TrackingFrame tracking_frame(const cv::Mat& reduced, double lo, double hi) {
+  TrackingFrame t;
+  make_tracking_frame(reduced, lo, hi, t);
   return t;
 }
 
@@ -426,6 +431,36 @@ void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
   shift_separable(frame, dx, dy, out, true);
 }
 
+void allocate_tracking_buffers(cv::Size frame_size, const StabiliseParams& params, TrackingPrep& into) {
+  const bool down = params.tracking_downscale == 2;
+  const cv::Size reduced =
+      down ? cv::Size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2) : frame_size;
+  const cv::Mat blank(reduced, CV_32F, cv::Scalar(0));
+  if (down) into.reduced = blank.clone();
+  // A pyramid as the stage builds it, of a blank frame: the same buffers, written (so faulted in).
+  TrackingFrame t;
+  make_tracking_frame(blank, 0.0, 1.0, t);
+  into.grey8 = t.grey8;
+  into.pyramid = std::move(t.pyramid);
+}
+
+void warm_up_corner_detector(cv::Size frame_size, const StabiliseParams& params) {
+  const bool down = params.tracking_downscale == 2;
+  const cv::Size reduced =
+      down ? cv::Size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2) : frame_size;
+  const cv::Mat blank(reduced, CV_8U, cv::Scalar(0));
+  // As many at once as the stage runs, so that each of its threads finds a set of buffers.
+  cv::parallel_for_(
+      cv::Range(0, std::max(1, cv::getNumThreads())),
+      [&](const cv::Range& range) {
+        for (int i = range.start; i < range.end; ++i) {
+          std::vector<cv::Point2f> corners;
+          cv::goodFeaturesToTrack(blank, corners, params.max_features, 0.01, 8.0, cv::noArray(), 7);
+        }
+      },
+      std::max(1, cv::getNumThreads()));
+}
+
 void prepare_tracking_frame(const cv::Mat& frame, const StabiliseParams& params, TrackingPrep& into) {
   into.down = params.tracking_downscale == 2 ? 2 : 1;
   into.gate = params.focus_fraction > 0.0;
@@ -509,6 +544,7 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
   sharpness.resize(static_cast<std::size_t>(n));
   std::vector<double> lows(static_cast<std::size_t>(n)), highs(static_cast<std::size_t>(n));
   prepared.resize(static_cast<std::size_t>(n));
+  stack.frames.resize(static_cast<std::size_t>(n));
   std::vector<char> fits(static_cast<std::size_t>(n));
   for (int i = 0; i < n; ++i)
     fits[static_cast<std::size_t>(i)] =
@@ -525,6 +561,9 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
           lows[k] = prep.lo;
           highs[k] = prep.hi;
           sharpness[k] = prep.sharpness;
+          // Buffers allocated before the frames came: the 8-bit image and pyramid are written there.
+          stack.frames[k].grey8 = prep.grey8;
+          stack.frames[k].pyramid = std::move(prep.pyramid);
         }
       },
       cv::getNumThreads());
@@ -536,14 +575,13 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
   // One stretch for the whole stack: the in-focus frames bound it, the blurred ones sit inside.
   const double lo = *std::min_element(lows.begin(), lows.end());
   const double hi = *std::max_element(highs.begin(), highs.end());
-  stack.frames.resize(static_cast<std::size_t>(n));
   stack.corners.resize(static_cast<std::size_t>(n));
   cv::parallel_for_(
       cv::Range(0, n),
       [&](const cv::Range& range) {
         for (int i = range.start; i < range.end; ++i) {
           const auto k = static_cast<std::size_t>(i);
-          stack.frames[k] = tracking_frame(reduced[k], lo, hi);
+          make_tracking_frame(reduced[k], lo, hi, stack.frames[k]);
           if (stack.down != 2) reduced[k].release();  // the frame itself
           if (i + 1 < n) stack.corners[k] = tracking_corners(stack.frames[k], params.max_features);
         }

@@ -69,10 +69,9 @@ void StreamingAllInFocus::prepare_tracking(const StabiliseParams& params) {
   if (pushed_ > 0) throw PipelineError("frame", "prepare_tracking comes before the first push");
   tracking_ = params;
   preps_.assign(static_cast<std::size_t>(frame_count_), TrackingPrep{});
-  if (params.tracking_downscale != 2) return;
-  // cv::pyrDown's size, written in place by each push.
-  const cv::Size reduced((size_.width + 1) / 2, (size_.height + 1) / 2);
-  for (TrackingPrep& p : preps_) p.reduced = cv::Mat(reduced, CV_32F, cv::Scalar(0));
+  // The reductions (written in place by each push) and the stage's 8-bit images and pyramids.
+  for (TrackingPrep& p : preps_) allocate_tracking_buffers(size_, params, p);
+  warm_up_corner_detector(size_, params);
 }
 
 std::vector<TrackingPrep> StreamingAllInFocus::take_tracking() {
@@ -122,7 +121,15 @@ cv::Mat StreamingAllInFocus::all_in_focus(double* coarse_fraction, cv::Mat* evid
 std::size_t StreamingAllInFocus::bytes_allocated() const {
   const std::size_t plane = static_cast<std::size_t>(size_.area()) * sizeof(float);
   std::size_t preps = 0;
-  for (const TrackingPrep& p : preps_) preps += p.reduced.total() * p.reduced.elemSize();
+  for (const TrackingPrep& p : preps_) {
+    preps += p.reduced.total() * p.reduced.elemSize() + p.grey8.total() * p.grey8.elemSize();
+    for (const cv::Mat& level : p.pyramid) {
+      cv::Size whole;
+      cv::Point ofs;
+      level.locateROI(whole, ofs);
+      preps += static_cast<std::size_t>(whole.area()) * level.elemSize();
+    }
+  }
   return plane * frames_.size() + weights_.bytes() + coarse_.bytes() + accumulator_.bytes() + preps;
 }
 

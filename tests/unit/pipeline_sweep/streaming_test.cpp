@@ -246,6 +246,9 @@ TEST(StreamingAllInFocus, TrackingPrepsFromThePushesGiveTheStagesStabilisation) 
       for (int i : {2, 0, 5, 1, 4, 3}) s.push(frames16[static_cast<std::size_t>(i)], i);
       std::vector<TrackingPrep> preps = s.take_tracking();
       ASSERT_EQ(preps.size(), 6u);
+      // Allocated before the pushes: the stage's 8-bit image and pyramid are written there.
+      EXPECT_FALSE(preps[0].grey8.empty());
+      EXPECT_FALSE(preps[0].pyramid.empty());
       EXPECT_TRUE(s.take_tracking().empty());
       const StabiliseResult r = stabilise_stack(s.take_frames(), StabiliseParams{}, std::move(preps));
       const bool fits = made_for.tracking_downscale == 2;

@@ -124,11 +124,25 @@ struct TrackingPrep {
   cv::Mat reduced;            // the frame through cv::pyrDown (tracking_downscale 2), else empty
   double lo = 0.0, hi = 0.0;  // the reduced frame's range
   cv::Mat sharpness;          // local Laplacian energy per cell; empty without the focus gate
+  // Buffers for the stage's 8-bit image and LK pyramid of the frame (allocate_tracking_buffers),
+  // written in place there: a pyramid made after the last frame then faults in no fresh pages.
+  cv::Mat grey8;
+  std::vector<cv::Mat> pyramid;
   // What it was made for; stabilise_stack uses a prep only where these are the run's.
   int down = 0;
   bool gate = false;
   cv::Size frame_size;
 };
+
+// The buffers a prep for frames of `frame_size` holds (its reduction, 8-bit image and pyramid),
+// allocated and written once (the pages faulted in), for a live capture to set up before its
+// frames come.
+void allocate_tracking_buffers(cv::Size frame_size, const StabiliseParams& params, TrackingPrep& into);
+// The corner detector run once per core on a blank reduced frame: its work buffers then wait in the
+// pipelines' buffer pool (keep_freed_buffers) for the stage, whose first detection on each thread
+// would otherwise fault them in (about 20 ms a thread on the development VM, where a page fault
+// costs about 10 µs).
+void warm_up_corner_detector(cv::Size frame_size, const StabiliseParams& params);
 
 // `frame`: CV_32F grey. `into`: a prep whose buffers are reused (the reduction written in place
 // when it has the size), or a fresh one.
