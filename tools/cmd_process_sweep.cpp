@@ -35,6 +35,7 @@ void run(const ProcessSweepArgs& a, const GlobalOptions& opts, int& exit_code) {
   }
   ctx.session_dir = a.input;
   ctx.out_dir = a.out;
+  ctx.release_freed_before_writing = true;  // one run, then the process ends: the lower peak
   ProgressBar bar(!opts.quiet);
   ctx.progress = [&bar](double f, const std::string& stage) { bar.update(f, stage); };
   // Ctrl-C asks the run to stop between stages instead of killing it mid-write.

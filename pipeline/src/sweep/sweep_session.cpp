@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "psfcam/imageio/imageio.hpp"
+#include "psfcam/pipeline/allocator.hpp"
 #include "psfcam/pipeline/session_runner.hpp"
 #include "psfcam/pipeline/stack_io.hpp"
 #include "psfcam/pipeline/sweep/stage_report.hpp"
@@ -154,6 +155,8 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
                      {"colour", colour},
                      {"load_ms", load_ms}};
   if (colour) report["input"]["note"] = "colour frames were processed as grey (luma)";
+  // The stack and the stages' planes are freed by now (RunContext::release_freed_before_writing).
+  if (ctx.release_freed_before_writing) release_freed_buffers();
   nlohmann::json files = nlohmann::json::object();
   write_outputs(out, result, frame_count, files);
   report["outputs"] = files;

@@ -37,6 +37,12 @@ struct RunContext {
   // With `streamed`: the session's meta.json as the capture is writing it (the daemon syncs the
   // stack and writes the file beside the run), used instead of reading it. Null = read the file.
   nlohmann::json session_meta;
+  // Sweep only: return the freed buffers kept by keep_freed_buffers() to the system once the stages
+  // are done, before the files are written (the encoders' buffers then take their place rather than
+  // adding to them: `psfcam process sweep`'s peak RSS 259 -> 248 MB at 1280x1024 x 20). Off in
+  // psfcamd, where the release (about 30 ms on the development VM) would add to the wait after the
+  // last frame and the job's end releases them anyway.
+  bool release_freed_before_writing = false;
 };
 
 // Modes: "sweep", "coded_pair", "coded_single", "diffusion_pair". Returns the report (also written
