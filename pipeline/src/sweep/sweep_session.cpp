@@ -85,6 +85,25 @@ FocalStack streamed_session_meta(const RunContext& ctx, int frame_count) {
   return session_meta_from(ctx.session_meta, ctx.session_dir / "meta.json", frame_count);
 }
 
+// What the run takes from the frames pushed during the capture: the in-focus sums, formed into the
+// image only once stabilisation has left the frames as they were pushed (with a warp, a hand-held
+// capture, both would be thrown away), and the stabiliser's per-frame half.
+sweep::StreamedAllInFocus streamed_from(sweep::StreamingAllInFocus* live) {
+  sweep::StreamedAllInFocus streamed;
+  streamed.params = live->params();
+  streamed.frames = live->frame_count();
+  streamed.form = [live](sweep::StreamedAllInFocus& s, const std::vector<cv::Mat>& unwarped) {
+    live->finish(unwarped);
+    s.finished = live->finished();
+    s.image = live->all_in_focus(&s.coarse_fraction, &s.evidence);
+    s.noise_sigma = live->noise_sigma();
+    live->release_sums();
+  };
+  streamed.discard = [live] { live->release_sums(); };
+  streamed.tracking = [live] { return live->take_tracking(); };
+  return streamed;
+}
+
 }  // namespace
 
 nlohmann::json run_sweep_session(const RunContext& ctx) {
@@ -121,19 +140,7 @@ nlohmann::json run_sweep_session(const RunContext& ctx) {
   std::vector<cv::Mat> frames;
   sweep::StreamedAllInFocus streamed;
   if (use_live) {
-    streamed.params = live->params();
-    streamed.frames = live->frame_count();
-    // The coarse tier and the image only once stabilisation has left the frames as they were
-    // pushed; with a warp (a hand-held capture) both would be thrown away.
-    streamed.form = [live](sweep::StreamedAllInFocus& s, const std::vector<cv::Mat>& unwarped) {
-      live->finish(unwarped);
-      s.finished = live->finished();
-      s.image = live->all_in_focus(&s.coarse_fraction, &s.evidence);
-      s.noise_sigma = live->noise_sigma();
-      live->release_sums();
-    };
-    streamed.discard = [live] { live->release_sums(); };
-    streamed.tracking = [live] { return live->take_tracking(); };
+    streamed = streamed_from(live);
     // The only reference: a warp frees each frame it replaces.
     frames = live->take_frames(/*keep_sums=*/true);
   } else {
