@@ -7,6 +7,7 @@
 #include <deque>
 #include <mutex>
 #include <thread>
+#include <utility>
 
 #include "capture_run.hpp"
 #include "psfcam/daemon/sync/slot_verifier.hpp"
@@ -431,6 +432,9 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   run.check_cancel();
   // A coded sweep's first pattern is shown and settled before the ramp starts.
   const std::unique_ptr<SweepPatterns> patterns = SweepPatterns::open(run, in, sc);
+  // The live path's buffers (the sums, the frames, the stabiliser's) before the camera streams:
+  // setting them up faults in their pages (tens of ms), which would otherwise queue frames.
+  auto live = open_live(run, cs, n);
   const std::uint64_t dropped_before = cam.counters().dropped;
   cam.start(static_cast<std::size_t>(n) + 16);
   ctx.state.transition(State::capturing, "sweep of " + std::to_string(n) + " frames (sync " +
@@ -442,7 +446,7 @@ json run_sweep_capture(Run& run, const SweepInputs& in) {
   ReadbackPoller poller(focus, rb,
                         std::chrono::microseconds(static_cast<std::int64_t>(
                             std::clamp(1e6 / in.frame_rate_hz / 8.0, 500.0, 5000.0))));
-  SweepState st{run, in, *strategy, verifier, rb, {}, open_live(run, cs, n)};
+  SweepState st{run, in, *strategy, verifier, rb, {}, std::move(live)};
   st.camera_dropped_before = dropped_before;
   for (auto* v : {&st.queue_lag_ms, &st.handling_ms, &st.save_ms, &st.live_push_ms})
     v->reserve(static_cast<std::size_t>(n) + 16);  // no allocation in the frame loop
