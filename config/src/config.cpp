@@ -95,6 +95,20 @@ std::pair<std::string, unsigned short> parse_host_port(const std::string& s, con
   return {host, static_cast<unsigned short>(p)};
 }
 
+namespace {
+
+// obj[key] as a number (`fallback` where it is absent); anything else is a ConfigError naming
+// `field`. The schema leaves some device fields to their backend, so they are checked here.
+double number_at(const nlohmann::json& obj, const char* key, double fallback, const std::string& file,
+                 const std::string& field) {
+  if (!obj.is_object() || !obj.contains(key)) return fallback;
+  const nlohmann::json& v = obj[key];
+  if (!v.is_number()) throw ConfigError(file, field, std::string("must be a number, got ") + v.type_name());
+  return v.get<double>();
+}
+
+}  // namespace
+
 nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file) {
   check(rig_schema(), rig, file);
   nlohmann::json out = proto::apply_defaults(rig_schema(), rig);
@@ -106,10 +120,13 @@ nlohmann::json validate_rig(const nlohmann::json& rig, const std::string& file) 
     // object distance can be in focus.
     const auto& focus = out["focus"];
     const nlohmann::json dev = out["devices"].value("focus", nlohmann::json::object());
-    const double at_zero = focus["lens_sensor_mm_at_zero"], per_unit = focus.value("mm_per_unit", 1.0);
-    const double a = dev.value("min_mm", 0.0), b = dev.value("max_mm", 1.0);
+    const double at_zero =
+        number_at(focus, "lens_sensor_mm_at_zero", 0.0, file, "focus.lens_sensor_mm_at_zero");
+    const double per_unit = number_at(focus, "mm_per_unit", 1.0, file, "focus.mm_per_unit");
+    const double a = number_at(dev, "min_mm", 0.0, file, "devices.focus.min_mm");
+    const double b = number_at(dev, "max_mm", 1.0, file, "devices.focus.max_mm");
     const double u_max = std::max(at_zero + per_unit * a, at_zero + per_unit * b);
-    if (u_max <= optics["focal_length_mm"].get<double>())
+    if (u_max <= number_at(optics, "focal_length_mm", 0.0, file, "optics.focal_length_mm"))
       throw ConfigError(
           file, "focus.lens_sensor_mm_at_zero",
           "over the actuator's whole travel the lens-sensor distance stays within the focal length (" +

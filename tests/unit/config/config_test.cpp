@@ -105,6 +105,25 @@ TEST(Config, RigBehindALoopOfLinksIsAConfigErrorNamingTheRig) {
   fs::remove_all(dir);
 }
 
+// The focus device's travel is left to its backend by the schema; a travel that is not a number
+// (a fuzzed input gave an array) is a ConfigError naming the field, not an uncaught json error.
+TEST(Config, AFocusTravelThatIsNotANumberIsAConfigErrorNamingIt) {
+  std::ifstream in(fs::path(PSFCAM_SOURCE_DIR) / "config" / "rigs" / "sim-voicecoil.json");
+  nlohmann::json rig = nlohmann::json::parse(in);
+  ASSERT_TRUE(rig["devices"].contains("focus"));
+  for (const char* key : {"min_mm", "max_mm"}) {
+    nlohmann::json bad = rig;
+    bad["devices"]["focus"][key] = nlohmann::json::array({1, 2});
+    try {
+      validate_rig(bad, "rig.json");
+      ADD_FAILURE() << key << ": no error";
+    } catch (const ConfigError& e) {
+      EXPECT_EQ(e.field(), std::string("devices.focus.") + key);
+      EXPECT_NE(std::string(e.what()).find("must be a number"), std::string::npos) << e.what();
+    }
+  }
+}
+
 TEST(Config, RigThatIsADeviceIsRefusedUnread) {
   try {
     load_rig("/dev/zero");  // read as a file it would never end
