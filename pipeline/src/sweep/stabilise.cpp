@@ -171,6 +171,15 @@ struct TrackingFrame {
   std::vector<cv::Mat> pyramid;
 };
 
+// The reduction tracking works at (tracking_downscale: 2, else 1) and the size it gives a frame
+// (cv::pyrDown's).
+int tracking_down(const StabiliseParams& params) { return params.tracking_downscale == 2 ? 2 : 1; }
+
+cv::Size tracking_size(cv::Size frame_size, const StabiliseParams& params) {
+  return tracking_down(params) == 2 ? cv::Size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2)
+                                    : frame_size;
+}
+
 cv::Mat reduce_for_tracking(const cv::Mat& frame, int down) {
   if (down != 2) return frame;
   cv::Mat small;
@@ -432,11 +441,8 @@ void shift_lanczos4(const cv::Mat& frame, double dx, double dy, cv::Mat& out) {
 }
 
 void allocate_tracking_buffers(cv::Size frame_size, const StabiliseParams& params, TrackingPrep& into) {
-  const bool down = params.tracking_downscale == 2;
-  const cv::Size reduced =
-      down ? cv::Size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2) : frame_size;
-  const cv::Mat blank(reduced, CV_32F, cv::Scalar(0));
-  if (down) into.reduced = blank.clone();
+  const cv::Mat blank(tracking_size(frame_size, params), CV_32F, cv::Scalar(0));
+  if (tracking_down(params) == 2) into.reduced = blank.clone();
   // A pyramid as the stage builds it, of a blank frame: the same buffers, written (so faulted in).
   TrackingFrame t;
   make_tracking_frame(blank, 0.0, 1.0, t);
@@ -445,10 +451,7 @@ void allocate_tracking_buffers(cv::Size frame_size, const StabiliseParams& param
 }
 
 void warm_up_corner_detector(cv::Size frame_size, const StabiliseParams& params) {
-  const bool down = params.tracking_downscale == 2;
-  const cv::Size reduced =
-      down ? cv::Size((frame_size.width + 1) / 2, (frame_size.height + 1) / 2) : frame_size;
-  const cv::Mat blank(reduced, CV_8U, cv::Scalar(0));
+  const cv::Mat blank(tracking_size(frame_size, params), CV_8U, cv::Scalar(0));
   // As many at once as the stage runs, so that each of its threads finds a set of buffers.
   cv::parallel_for_(
       cv::Range(0, std::max(1, cv::getNumThreads())),
@@ -462,7 +465,7 @@ void warm_up_corner_detector(cv::Size frame_size, const StabiliseParams& params)
 }
 
 void prepare_tracking_frame(const cv::Mat& frame, const StabiliseParams& params, TrackingPrep& into) {
-  into.down = params.tracking_downscale == 2 ? 2 : 1;
+  into.down = tracking_down(params);
   into.gate = params.focus_fraction > 0.0;
   into.frame_size = frame.size();
   const cv::Mat* reduced = &frame;
@@ -481,7 +484,7 @@ void prepare_tracking_frame(const cv::Mat& frame, const StabiliseParams& params,
 
 void track_neighbour_points(const cv::Mat& from, const cv::Mat& to, const StabiliseParams& params,
                             std::vector<cv::Point2f>& from_points, std::vector<cv::Point2f>& to_points) {
-  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  const int down = tracking_down(params);
   const cv::Mat a = reduce_for_tracking(from, down), b = reduce_for_tracking(to, down);
   // LK and the corner detector work on 8-bit images; stretch to the frame's own range first.
   double lo = 0.0, hi = 1.0;
@@ -523,7 +526,7 @@ struct TrackingStack {
 
 // A prep made with the run's reduction and gate, for a frame of this size.
 bool prep_fits(const TrackingPrep& p, const StabiliseParams& params, cv::Size frame_size) {
-  const int down = params.tracking_downscale == 2 ? 2 : 1;
+  const int down = tracking_down(params);
   return p.down == down && p.gate == (params.focus_fraction > 0.0) && p.frame_size == frame_size &&
          (down != 2 || (!p.reduced.empty() && p.reduced.type() == CV_32FC1)) &&
          (!p.gate || !p.sharpness.empty());
@@ -536,7 +539,7 @@ TrackingStack prepare_tracking(const std::vector<cv::Mat>& frames, const Stabili
                                std::vector<TrackingPrep>& prepared, int& given) {
   const int n = static_cast<int>(frames.size());
   TrackingStack stack;
-  stack.down = params.tracking_downscale == 2 ? 2 : 1;
+  stack.down = tracking_down(params);
   stack.gate = params.focus_fraction > 0.0;
   std::vector<cv::Mat>& reduced = stack.reduced;
   reduced.resize(static_cast<std::size_t>(n));
